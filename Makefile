@@ -1,0 +1,30 @@
+# Quick start: `make run` and `make test` on a fresh clone; each creates .venv on demand.
+PYTHON ?= python3
+VENV   ?= .venv
+PY     := $(VENV)/bin/python
+SEPA   := $(VENV)/bin/sepa
+STAMP  := $(VENV)/.installed
+
+.PHONY: run test bench venv clean
+
+venv: $(STAMP)
+
+$(STAMP): pyproject.toml
+	test -x $(PY) || $(PYTHON) -m venv $(VENV)
+	$(PY) -m pip install --quiet --disable-pip-version-check -e '.[test]'
+	touch $(STAMP)
+
+## The main job on the embedded default: the simulated rig, a log written and summarised.
+run: $(STAMP)
+	$(SEPA) run
+
+## The full test suite.
+test: $(STAMP)
+	$(PY) -m pytest
+
+## Benchmarks: timing is measured here, never asserted by unit tests.
+bench: $(STAMP)
+	$(PY) -m bench
+
+clean:
+	rm -rf $(VENV) logs out .pytest_cache

@@ -1,0 +1,1 @@
+"""DAQ backends behind one small interface (see drivers.base)."""

@@ -1,0 +1,113 @@
+"""The DAQ driver interface every backend implements (simulated, AD512-like serial, CAN bridge).
+
+Modelled on python-can's ``can.Bus`` and moteus's transport ``cycle()``: open/close, one
+``read()`` that returns every input of the cycle, one ``write()`` that sets every output of the
+cycle, ``safe()`` that forces the safe state, explicit timeouts. Backends are chosen by name
+(config ``daq.backend``) through :func:`drivers.registry.create_driver`.
+
+Units at this interface: analog inputs in volts at the card's input (after its A/D), analog
+outputs in card units (−1 … +1 ↦ −10 V … +10 V), time in seconds. A driver never imports the
+loop, the controllers or the CLI.
+"""
+
+from __future__ import annotations
+
+import abc
+from dataclasses import dataclass, field
+
+import numpy as np
+
+
+class DriverError(RuntimeError):
+    """A failure of the DAQ path. ``kind`` names it for the guards and the log.
+
+    kinds: ``timeout`` (no answer in time), ``link`` (framing/CRC/bus errors beyond retry),
+    ``disconnected``, ``estop`` (external emergency-stop chain open), ``device`` (the device
+    reported a fault), ``config`` (the device does not match the configuration).
+    """
+
+    def __init__(self, kind: str, message: str):
+        super().__init__(f"{kind}: {message}")
+        self.kind = kind
+        self.message = message
+
+
+@dataclass
+class InputSample:
+    """Every input of one cycle, sampled together.
+
+    t_s: the driver's timestamp of the sample (simulated time in lockstep), s.
+    volts: analog input voltages, one per input channel, V.
+    digital_in: the digital input port as an integer bit mask.
+    sample_counter: the device's sample counter (monotonic; equal to the last one = stale).
+    estop_open: True when the external emergency-stop chain is open (where the device has one).
+    """
+
+    t_s: float
+    volts: np.ndarray
+    digital_in: int = 0
+    sample_counter: int = 0
+    estop_open: bool = False
+
+
+@dataclass
+class DriverStats:
+    """Link statistics a driver exports to the status and the log."""
+
+    cycles: int = 0
+    round_trip_s_last: float = 0.0
+    retransmits: int = 0
+    crc_errors: int = 0
+    timeouts: int = 0
+    extra: dict = field(default_factory=dict)
+
+
+class DaqDriver(abc.ABC):
+    """One DAQ backend. Lifecycle: ``open()`` → (``read()`` → ``write()``)* → ``close()``.
+
+    ``write(units, drive_enable)`` sets every analog output (card units, clamped to ±1 by the
+    driver as a last line of defence) and the drive-enable digital output together.
+    ``safe()`` forces all outputs to 0 and drive enable low; it must never raise.
+    """
+
+    #: backend name as used in config ``daq.backend``
+    name: str = "abstract"
+    n_analog_inputs: int = 0
+    n_analog_outputs: int = 0
+
+    def __init__(self) -> None:
+        self.stats = DriverStats()
+
+    @abc.abstractmethod
+    def open(self) -> None: ...
+
+    @abc.abstractmethod
+    def close(self) -> None: ...
+
+    @abc.abstractmethod
+    def read(self, timeout_s: float) -> InputSample:
+        """Sample every input. Raises DriverError on timeout or link failure."""
+
+    @abc.abstractmethod
+    def write(self, card_units: np.ndarray, drive_enable: bool, timeout_s: float) -> None:
+        """Set every analog output (card units) and drive enable. Raises DriverError."""
+
+    @abc.abstractmethod
+    def safe(self) -> None:
+        """Force the safe state (outputs 0, drive enable low). Never raises."""
+
+    def __enter__(self) -> "DaqDriver":
+        self.open()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        try:
+            self.safe()
+        finally:
+            self.close()
+
+
+def clamp_units(card_units: np.ndarray) -> np.ndarray:
+    """Clamp card units to [−1, 1]; NaN becomes 0 (never write a NaN to an amplifier)."""
+    u = np.nan_to_num(np.asarray(card_units, dtype=float), nan=0.0, posinf=1.0, neginf=-1.0)
+    return np.clip(u, -1.0, 1.0)
