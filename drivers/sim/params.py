@@ -1,0 +1,257 @@
+"""Parameters of the simulated rig (config section ``[sim]``): the plant's *truth*.
+
+Everything the simulator needs beyond the rigid-body model (which the caller passes in as a
+``daemon.robots.RobotModel`` built from ``[robot]``): initial state, integrator, rotor inertia,
+friction, the actuator chain per output channel, the sensors and their calibration, the channel
+map, scheduled faults and the true payload. Every default is the experimental rig's value
+(shared/spec/rig.md). ``ideal = true`` changes the *defaults* (not explicitly given values) to
+an ideal plant: no rotor inertia, no friction, no noise, no quantisation.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Annotated, Any, Literal, Union
+
+from pydantic import BaseModel, ConfigDict, Discriminator, Field, Tag, field_validator, model_validator
+
+from drivers.sim.faults import N_ANALOG_INPUTS, FaultSpec, check_fault_channels
+
+#: Rig defaults (rig.md).
+RIG_ROTOR_INERTIA_KGM2 = 1.3e-4
+RIG_STATIC_FRICTION_NM = (0.09, 0.10)
+RIG_VISCOUS_NMS = (0.01, 0.01)
+RIG_KA_A_PER_V = 1.2
+RIG_KT_NM_PER_A = 0.23
+RIG_PEAK_CURRENT_A = 5.6
+RIG_CONTINUOUS_CURRENT_A = 2.2
+RIG_POT_RAD_PER_V = 0.2967
+RIG_POT_CENTER_RAD = (math.pi / 2.0, math.pi)
+RIG_TACH_RAD_S_PER_V = 7.48
+
+
+def _finite(values, what: str):
+    for v in (values if isinstance(values, (tuple, list)) else (values,)):
+        if not math.isfinite(v):
+            raise ValueError(f"{what} must be finite, got {v}")
+    return values
+
+
+class FrictionParams(BaseModel):
+    """Joint friction per generalised coordinate (the rig's identified values, rig.md).
+
+    Stick–slip: a joint at rest stays stuck while the torque needed to hold it is at most
+    ``static_nm``; slipping, it feels ``kinetic_nm·sgn(q̇) + viscous_nms·q̇``.
+    """
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    static_nm: tuple[float, float] = Field(RIG_STATIC_FRICTION_NM, description="breakaway (static) friction per joint, N·m")
+    kinetic_nm: tuple[float, float] | None = Field(None, description="kinetic Coulomb friction per joint, N·m; default = static_nm")
+    viscous_nms: tuple[float, float] = Field(RIG_VISCOUS_NMS, description="viscous friction per joint, N·m·s/rad")
+
+    @model_validator(mode="after")
+    def _physical(self) -> "FrictionParams":
+        for name in ("static_nm", "kinetic_nm", "viscous_nms"):
+            vals = getattr(self, name)
+            if vals is None:
+                continue
+            _finite(vals, name)
+            if min(vals) < 0.0:
+                raise ValueError(f"{name} must be >= 0 per joint, got {list(vals)}")
+        for j, (fk, fs) in enumerate(zip(self.kinetic, self.static_nm)):
+            if fk > fs:
+                raise ValueError(f"kinetic_nm[{j}] = {fk} N·m exceeds static_nm[{j}] = {fs} N·m (kinetic friction cannot exceed breakaway)")
+        return self
+
+    @property
+    def kinetic(self) -> tuple[float, float]:
+        """Kinetic Coulomb friction actually used, N·m."""
+        return self.static_nm if self.kinetic_nm is None else self.kinetic_nm
+
+
+class AmplifierParams(BaseModel):
+    """A PWM amplifier in current mode driving a DC motor (rig.md: MAX 250 class, S642 motor).
+
+    current = ka·V (V = D/A output volts), limited to ±peak_current_a; torque = kt·current.
+    Continuous-current policy ``foldback`` (i²t): a thermal state x (A²) follows the squared
+    current through a first-order lag, ``dx/dt = (I² − x)/thermal_time_constant_s``; when x reaches
+    continuous_current_a² the limit folds back to continuous_current_a, and returns to the peak
+    once x falls below foldback_release_fraction·continuous_current_a². With the defaults a cold
+    drive delivers the peak for −τ·ln(1 − (2.2/5.6)²) ≈ 1.7 s before folding back; any mean
+    current below the continuous limit never folds back. ``none``: the peak limit only.
+    """
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    kind: Literal["amplifier"] = "amplifier"
+    ka_a_per_v: float = Field(RIG_KA_A_PER_V, gt=0, description="transconductance, A/V")
+    kt_nm_per_a: float = Field(RIG_KT_NM_PER_A, gt=0, description="motor torque constant, N·m/A")
+    peak_current_a: float = Field(RIG_PEAK_CURRENT_A, gt=0, description="peak current limit, A")
+    continuous_current_a: float = Field(RIG_CONTINUOUS_CURRENT_A, gt=0, description="continuous (mean) current limit, A")
+    continuous_limit: Literal["foldback", "none"] = Field("foldback", description="continuous-current policy (i²t foldback or none)")
+    thermal_time_constant_s: float = Field(10.0, gt=0, description="i²t thermal time constant, s")
+    foldback_release_fraction: float = Field(0.9, gt=0, lt=1, description="foldback releases when x < this × continuous², 1")
+
+    @model_validator(mode="after")
+    def _limits(self) -> "AmplifierParams":
+        if self.continuous_current_a > self.peak_current_a:
+            raise ValueError(f"continuous_current_a ({self.continuous_current_a} A) exceeds peak_current_a ({self.peak_current_a} A)")
+        return self
+
+
+class IdealTorqueParams(BaseModel):
+    """An ideal torque source (design studies): torque = card units × full_scale_nm, no limits."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    kind: Literal["ideal_torque"] = "ideal_torque"
+    full_scale_nm: float = Field(gt=0, description="motor torque at card units ±1 (±10 V), N·m")
+
+
+def _actuator_kind(value: Any) -> str | None:
+    if isinstance(value, dict):
+        return value.get("kind", "amplifier")
+    return getattr(value, "kind", None)
+
+
+ActuatorParams = Annotated[
+    Union[Annotated[AmplifierParams, Tag("amplifier")], Annotated[IdealTorqueParams, Tag("ideal_torque")]],
+    Discriminator(_actuator_kind),
+]
+
+
+class SensorParams(BaseModel):
+    """Potentiometers and tachometers as the card sees them, and the card's converters.
+
+    Potentiometer: V = wrap(q − pot_center_rad)/pot_rad_per_v, pinned at ±10 V beyond the
+    electrical travel (one-turn pot: the angle wraps at ±π about the centre). Tachometer:
+    V = q̇/tach_rad_s_per_v. Each channel adds white Gaussian noise (seeded); the A/D clips to
+    ±10 V and, with ``quantise``, rounds to 12-bit two's complement (LSB 20/4096 V). ``quantise``
+    also applies the 12-bit offset-binary D/A quantisation to the outputs.
+    """
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    pot_rad_per_v: tuple[float, float] = Field((RIG_POT_RAD_PER_V,) * 2, description="potentiometer gain per channel, rad/V")
+    pot_center_rad: tuple[float, float] = Field(RIG_POT_CENTER_RAD, description="angle read as 0 V per channel, rad")
+    tach_rad_s_per_v: tuple[float, float] = Field((RIG_TACH_RAD_S_PER_V,) * 2, description="tachometer gain per channel, rad/s per V")
+    pot_noise_v: float = Field(0.002, ge=0, description="potentiometer noise, V RMS")
+    tach_noise_v: float = Field(0.03, ge=0, description="tachometer noise (amplifier PWM pickup), V RMS")
+    adc_noise_v: float = Field(0.001, ge=0, description="A/D noise floor on unused and open inputs, V RMS")
+    quantise: bool = Field(True, description="12-bit quantisation of the A/D (±10 V) and D/A")
+
+    @field_validator("pot_rad_per_v", "tach_rad_s_per_v")
+    @classmethod
+    def _gain(cls, v, info):
+        _finite(v, info.field_name)
+        if any(g == 0.0 for g in v):
+            raise ValueError(f"{info.field_name} must be nonzero per channel, got {list(v)}")
+        return v
+
+    @field_validator("pot_center_rad")
+    @classmethod
+    def _center(cls, v, info):
+        return _finite(v, info.field_name)
+
+
+class ChannelMap(BaseModel):
+    """Which card channel carries which signal (rig.md defaults)."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    pot_ai: tuple[int, int] = Field((0, 1), description="analog inputs of potentiometers 1, 2")
+    tach_ai: tuple[int, int] = Field((2, 3), description="analog inputs of tachometers 1, 2")
+    motor_ao: tuple[int, ...] | None = Field(None, description="analog output driving motor A, B[, C]; default 0, 1[, 2]")
+    drive_enable_bit: int = Field(0, ge=0, le=7, description="digital-output bit of the drive enable")
+
+    @model_validator(mode="after")
+    def _distinct(self) -> "ChannelMap":
+        used = list(self.pot_ai) + list(self.tach_ai)
+        for name in ("pot_ai", "tach_ai"):
+            for ch in getattr(self, name):
+                if not 0 <= ch < N_ANALOG_INPUTS:
+                    raise ValueError(f"{name}: channel {ch} is not an analog input 0…{N_ANALOG_INPUTS - 1}")
+        if len(set(used)) != len(used):
+            raise ValueError(f"pot_ai {list(self.pot_ai)} and tach_ai {list(self.tach_ai)} must be four distinct channels")
+        if self.motor_ao is not None and sorted(self.motor_ao) != list(range(len(self.motor_ao))):
+            raise ValueError(f"motor_ao {list(self.motor_ao)} must be a permutation of 0…{len(self.motor_ao) - 1}")
+        return self
+
+
+_IDEAL_DEFAULTS = {
+    "rotor_inertia_kgm2": 0.0,
+    "friction": {"static_nm": (0.0, 0.0), "viscous_nms": (0.0, 0.0)},
+    "sensors": {"pot_noise_v": 0.0, "tach_noise_v": 0.0, "adc_noise_v": 0.0, "quantise": False},
+}
+
+
+class SimParams(BaseModel):
+    """The simulated rig's truth (config ``[sim]``). Defaults are the experimental rig's values."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    ideal: bool = Field(False, description="defaults for an ideal plant: no rotor inertia, friction, noise, quantisation")
+    initial_q_rad: tuple[float, float] = Field((math.pi / 4.0, 3.0 * math.pi / 4.0), description="initial joint angles, rad")
+    initial_qd_rad_s: tuple[float, float] = Field((0.0, 0.0), description="initial joint rates, rad/s")
+    seed: int = Field(0, description="seed of the sensor-noise generators")
+    time_base: Literal["lockstep", "realtime"] = Field("lockstep", description="lockstep: one period per write; realtime: follows time.monotonic()")
+    integrator_step_s: float = Field(2.5e-4, gt=0, le=0.01, description="largest RK4 substep, s")
+    rotor_inertia_kgm2: float | tuple[float, ...] = Field(
+        RIG_ROTOR_INERTIA_KGM2, description="rotor inertia per motor (one value for all, or one per motor), kg·m²")
+    friction: FrictionParams = Field(default_factory=FrictionParams, description="joint friction (stick–slip)")
+    actuators: ActuatorParams | tuple[ActuatorParams, ...] = Field(
+        default_factory=AmplifierParams, description="actuator per output channel (one for all, or one per motor)")
+    sensors: SensorParams = Field(default_factory=SensorParams)
+    channels: ChannelMap = Field(default_factory=ChannelMap)
+    faults: tuple[FaultSpec, ...] = Field((), description="scheduled fault injections")
+    payload_kg: float = Field(0.0, ge=0, description="true point payload at the tip (added to the robot model's own), kg")
+
+    @model_validator(mode="before")
+    @classmethod
+    def _ideal_defaults(cls, data: Any) -> Any:
+        if isinstance(data, dict) and data.get("ideal"):
+            data = dict(data)
+            for key, default in _IDEAL_DEFAULTS.items():
+                if key not in data:
+                    data[key] = default
+                elif isinstance(default, dict) and isinstance(data[key], dict):
+                    data[key] = {**default, **data[key]}
+        return data
+
+    @model_validator(mode="after")
+    def _consistent(self) -> "SimParams":
+        _finite(self.initial_q_rad, "initial_q_rad")
+        _finite(self.initial_qd_rad_s, "initial_qd_rad_s")
+        rotor = self.rotor_inertia_kgm2 if isinstance(self.rotor_inertia_kgm2, tuple) else (self.rotor_inertia_kgm2,)
+        if not rotor or any(not math.isfinite(j) or j < 0.0 for j in rotor):
+            raise ValueError(f"rotor_inertia_kgm2 must be >= 0 per motor, got {self.rotor_inertia_kgm2}")
+        for i, fault in enumerate(self.faults):
+            check_fault_channels(fault, self.channels.pot_ai, self.channels.tach_ai, f"faults[{i}]")
+        return self
+
+    # --- per-motor views (the motor count comes from the robot model) -----------------------
+    def rotor_inertias(self, n_motors: int) -> tuple[float, ...]:
+        """Rotor inertia of each motor, kg·m². Raises ValueError on a count mismatch."""
+        if not isinstance(self.rotor_inertia_kgm2, tuple):
+            return (float(self.rotor_inertia_kgm2),) * n_motors
+        if len(self.rotor_inertia_kgm2) != n_motors:
+            raise ValueError(f"sim.rotor_inertia_kgm2 has {len(self.rotor_inertia_kgm2)} values, the robot has {n_motors} motors")
+        return self.rotor_inertia_kgm2
+
+    def actuator_list(self, n_motors: int) -> tuple:
+        """Actuator parameters of each motor channel. Raises ValueError on a count mismatch."""
+        if not isinstance(self.actuators, tuple):
+            return (self.actuators,) * n_motors
+        if len(self.actuators) != n_motors:
+            raise ValueError(f"sim.actuators has {len(self.actuators)} entries, the robot has {n_motors} motors")
+        return self.actuators
+
+    def motor_outputs(self, n_motors: int) -> tuple[int, ...]:
+        """Analog-output channel of each motor. Raises ValueError on a count mismatch."""
+        ao = self.channels.motor_ao
+        if ao is None:
+            return tuple(range(n_motors))
+        if len(ao) != n_motors:
+            raise ValueError(f"sim.channels.motor_ao has {len(ao)} channels, the robot has {n_motors} motors")
+        return ao

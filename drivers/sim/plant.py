@@ -1,0 +1,347 @@
+"""The simulated robot's true dynamics: rigid body + rotor inertia + stick–slip friction, integrated.
+
+Model (generalised coordinates q = (q1, q2), shared/spec/robot.md):
+
+    (M(q) + R) q̈ + V(q, q̇) + G(q) + F = τ_motors + τ_ext
+
+``M, V, G`` come from a frictionless ``daemon.robots.RobotModel`` (the caller passes
+``model.without_friction()``: friction is modelled here, once). ``R`` is the constant rotor
+inertia reflected onto the coordinates, ``R = B diag(J_rotor) Bᵀ`` with ``B`` the motor-to-
+generalised torque map (for direct drive ``R = diag(J_A, J_B)``; a motor C between two links
+adds ``J_C`` along their relative angle). A constant R adds no Coriolis terms.
+
+Friction, per coordinate j (static ``fs``, kinetic ``fk ≤ fs``, viscous ``b``):
+
+- slipping (q̇_j ≠ 0, or leaving rest): ``F_j = fk_j·d_j + b_j q̇_j`` with d_j the slip direction;
+- stuck: q̇_j = q̈_j = 0 exactly and ``F_j`` is whatever holds it, found from the constrained
+  coupled dynamics (the other joint's acceleration solved with this one locked); the joint stays
+  stuck while ``|F_j| ≤ fs_j`` (no creep: its angle does not change at all).
+
+At rest (q̇_j = 0) the mode of each such joint is decided as a small complementarity problem:
+the first consistent assignment among "all stuck", then one joint released (the one most over
+its breakaway first), then both released, where "stuck" needs |F_j| ≤ fs_j and "released in
+direction d" needs d·q̈_j > 0 under kinetic friction. With ``M`` positive definite a consistent
+assignment exists; preferring sticking is Karnopp's rule. A joint with zero static friction is
+frictionless (viscous only) and never sticks.
+
+Integration: classical fixed-step RK4 on (q, q̇), substeps of at most ``max_step_s`` splitting
+each interval evenly, the input torque held constant over the interval (ZOH). The friction mode
+is held fixed within a step, so the right-hand side is smooth over every RK4 step; mode changes
+are events located inside the step by Illinois regula falsi on the event function (slip: d·q̇_j
+crosses 0; stuck: fs_j − |F_j| crosses 0) to 1e-10 rad/s or N·m, the step split there, the
+velocity set to exactly 0 at a stop, the mode re-decided, and the rest of the step integrated.
+So there is no chatter at zero speed and no O(h) error from a discontinuity (and no velocity
+band is needed: a stop is found to within the tolerance and the speed then set to exactly 0).
+
+Measured error (tests/test_sim_plant.py; rig model, 1 kHz ZOH sine torques, 2 s), default
+2.5e-4 s step against a 10× finer one: fast coupled motion up to 16 rad/s, 3.6e-10 rad and
+5.3e-9 rad/s (halving the step divides it by ~27: RK4's O(h⁴)); slow motion through repeated
+stick–slip, 3e-12 rad (event-location floor; identical stick/slip pattern). A decoupled joint
+coasting to rest under Coulomb + viscous friction stops within 4e-15 rad of the closed form.
+Frictionless unforced motion (ideal plant plus rotor inertia, 3 and −2 rad/s): kinetic-energy
+drift 2.5e-11 relative over 60 s.
+
+Plain float arithmetic throughout (no numpy per substep): one 1 kHz period at the default step
+is 4 RK4 steps = 16 right-hand-side evaluations.
+"""
+
+from __future__ import annotations
+
+import math
+
+#: Event location tolerance on the event function: rad/s for a stop, N·m for a breakaway.
+EVENT_TOLERANCE = 1e-10
+#: Mode events handled per substep before the step is accepted as is (a safety bound).
+MAX_EVENTS_PER_STEP = 16
+_MAX_LOCATE_ITERATIONS = 30
+
+
+class Plant:
+    """State (q, q̇) of the true plant and its integrator. Units: rad, rad/s, N·m, kg·m², s.
+
+    ``model`` is a frictionless RobotModel (its coulomb/viscous terms are ignored here);
+    ``rotor_kgm2`` the reflected rotor inertia (R11, R12, R22); friction tuples per coordinate.
+    """
+
+    def __init__(self, model, rotor_kgm2: tuple[float, float, float], static_nm: tuple[float, float],
+                 kinetic_nm: tuple[float, float], viscous_nms: tuple[float, float],
+                 q_rad: tuple[float, float], qd_rad_s: tuple[float, float], max_step_s: float):
+        if not max_step_s > 0.0:
+            raise ValueError(f"max_step_s must be > 0, got {max_step_s}")
+        self._r11, self._r12, self._r22 = (float(x) for x in rotor_kgm2)
+        self._fs = (float(static_nm[0]), float(static_nm[1]))
+        self._fk = (float(kinetic_nm[0]), float(kinetic_nm[1]))
+        self._b1, self._b2 = float(viscous_nms[0]), float(viscous_nms[1])
+        self._has_friction = (self._fs[0] > 0.0, self._fs[1] > 0.0)
+        self.max_step_s = float(max_step_s)
+        self.q1, self.q2 = float(q_rad[0]), float(q_rad[1])
+        self.v1, self.v2 = float(qd_rad_s[0]), float(qd_rad_s[1])
+        self.tau1 = self.tau2 = 0.0
+        # friction mode per joint: stuck flag, slip direction (±1, 0 = none), applied Coulomb term
+        self._st1 = self._st2 = False
+        self._d1 = self._d2 = 0.0
+        self._c1 = self._c2 = 0.0
+        self._k = (0.0, 0.0, 0.0, 0.0)   # right-hand side at the current state and mode
+        self._needs_resolve = True
+        self.events = 0                  # mode events handled so far (diagnostics)
+        self.set_model(model)
+
+    # --- inputs ------------------------------------------------------------------------------
+    def set_model(self, model) -> None:
+        """Replace the rigid-body coefficients (e.g. a payload change); velocities are kept."""
+        self._m11 = model.a11 + self._r11
+        self._m22 = model.a22 + self._r22
+        self._a12 = model.a12
+        self._bc = model.b
+        self._g = model.gravity_nm
+        if self._m11 * self._m22 - (abs(self._a12) + abs(self._r12)) ** 2 <= 0.0:
+            raise ValueError("the plant's inertia matrix is not positive definite for every configuration")
+        self._needs_resolve = True
+
+    def set_torque(self, tau1_nm: float, tau2_nm: float) -> None:
+        """Generalised torque applied (motors + external), held until changed, N·m."""
+        if tau1_nm != self.tau1 or tau2_nm != self.tau2:
+            self.tau1 = float(tau1_nm)
+            self.tau2 = float(tau2_nm)
+            self._needs_resolve = True
+
+    # --- state views -------------------------------------------------------------------------
+    @property
+    def stuck(self) -> tuple[bool, bool]:
+        """Which joints are held by static friction."""
+        return self._st1, self._st2
+
+    def kinetic_energy(self) -> float:
+        """½ q̇ᵀ (M + R) q̇, J."""
+        m12 = self._a12 * math.cos(self.q2 - self.q1) + self._r12
+        v1, v2 = self.v1, self.v2
+        return 0.5 * (self._m11 * v1 * v1 + 2.0 * m12 * v1 * v2 + self._m22 * v2 * v2)
+
+    def accelerations(self) -> tuple[float, float]:
+        """q̈ at the current state, mode and torque, rad/s²."""
+        self._prepare()
+        return self._k[0], self._k[1]
+
+    def holding_torque_nm(self) -> tuple[float, float]:
+        """Friction torque holding each stuck joint (0 for a slipping one), N·m."""
+        self._prepare()
+        return self._k[2], self._k[3]
+
+    # --- integration -------------------------------------------------------------------------
+    def advance(self, dt_s: float) -> None:
+        """Integrate over dt_s with the torque held (ZOH), in even substeps <= max_step_s."""
+        if dt_s <= 0.0:
+            return
+        n = max(1, math.ceil(dt_s / self.max_step_s - 1e-9))
+        h = dt_s / n
+        self._prepare()
+        for _ in range(n):
+            self._substep(h)
+
+    def _prepare(self) -> None:
+        if self._needs_resolve:
+            self._resolve_modes()
+            self._needs_resolve = False
+
+    def _eval(self, q1: float, q2: float, v1: float, v2: float) -> tuple[float, float, float, float]:
+        """(q̈1, q̈2, F1, F2) under the current mode; F_j is the holding friction of a stuck joint."""
+        d = q2 - q1
+        m12 = self._a12 * math.cos(d) + self._r12
+        bs = self._bc * math.sin(d)
+        r1 = self.tau1 + bs * v2 * v2 - self._b1 * v1 - self._c1
+        r2 = self.tau2 - bs * v1 * v1 - self._b2 * v2 - self._c2
+        g = self._g
+        if g != 0.0:
+            r1 -= g * math.cos(q1)
+            r2 -= g * math.cos(q2)
+        if self._st1:
+            if self._st2:
+                return 0.0, 0.0, r1, r2
+            a2 = r2 / self._m22
+            return 0.0, a2, r1 - m12 * a2, 0.0
+        if self._st2:
+            a1 = r1 / self._m11
+            return a1, 0.0, 0.0, r2 - m12 * a1
+        m11, m22 = self._m11, self._m22
+        det = m11 * m22 - m12 * m12
+        return (m22 * r1 - m12 * r2) / det, (m11 * r2 - m12 * r1) / det, 0.0, 0.0
+
+    def _rk4(self, q1, q2, v1, v2, k, h):
+        a1, a2 = k[0], k[1]
+        hh = 0.5 * h
+        q1b, q2b, v1b, v2b = q1 + hh * v1, q2 + hh * v2, v1 + hh * a1, v2 + hh * a2
+        b1, b2, _, _ = self._eval(q1b, q2b, v1b, v2b)
+        q1c, q2c, v1c, v2c = q1 + hh * v1b, q2 + hh * v2b, v1 + hh * b1, v2 + hh * b2
+        c1, c2, _, _ = self._eval(q1c, q2c, v1c, v2c)
+        q1d, q2d, v1d, v2d = q1 + h * v1c, q2 + h * v2c, v1 + h * c1, v2 + h * c2
+        d1, d2, _, _ = self._eval(q1d, q2d, v1d, v2d)
+        h6 = h / 6.0
+        return (q1 + h6 * (v1 + 2.0 * (v1b + v1c) + v1d), q2 + h6 * (v2 + 2.0 * (v2b + v2c) + v2d),
+                v1 + h6 * (a1 + 2.0 * (b1 + c1) + d1), v2 + h6 * (a2 + 2.0 * (b2 + c2) + d2))
+
+    def _g_event(self, j: int, y, k) -> float | None:
+        """Event function of joint j (>= 0 while its mode holds), or None if it has no events."""
+        if j == 0:
+            if self._st1:
+                return self._fs[0] - abs(k[2])
+            return self._d1 * y[2] if self._d1 != 0.0 else None
+        if self._st2:
+            return self._fs[1] - abs(k[3])
+        return self._d2 * y[3] if self._d2 != 0.0 else None
+
+    def _substep(self, h: float) -> None:
+        remaining = h
+        handled = 0
+        while True:
+            y0 = (self.q1, self.q2, self.v1, self.v2)
+            k0 = self._k
+            y1 = self._rk4(*y0, k0, remaining)
+            k1 = self._eval(*y1)
+            g1a = self._g_event(0, y1, k1)
+            g1b = self._g_event(1, y1, k1)
+            fired = [j for j, g in ((0, g1a), (1, g1b)) if g is not None and g < 0.0]
+            if not fired or handled >= MAX_EVENTS_PER_STEP:
+                self.q1, self.q2, self.v1, self.v2 = y1
+                self._k = k1
+                if fired:           # safety bound reached: accept the step, then fix the modes
+                    self._on_event()
+                return
+            if len(fired) == 2:  # the earlier of the two by linear estimate
+                est = []
+                for j, g1 in ((0, g1a), (1, g1b)):
+                    g0 = self._g_event(j, y0, k0) or 0.0
+                    est.append(g0 / (g0 - g1) if g0 > g1 else 0.0)
+                fired.sort(key=lambda j: est[j])
+            frac, ye, ke = self._locate(fired[0], y0, k0, remaining, y1, k1)
+            self.q1, self.q2, self.v1, self.v2 = ye
+            self._k = ke
+            self._on_event()
+            handled += 1
+            self.events += 1
+            remaining *= 1.0 - frac
+            if remaining <= 1e-15:
+                return
+
+    def _locate(self, j, y0, k0, h, y1, k1):
+        """Earliest mode event in (0, h]: (fraction of h, state, rhs) just past it.
+
+        Locates joint j's event; if the other joint's event has already fired at that point it
+        came first, and is located inside the shorter interval instead.
+        """
+        frac, ye, ke = self._locate_joint(j, y0, k0, h, y1, k1)
+        for _ in range(2):
+            other = 1 - j
+            go = self._g_event(other, ye, ke)
+            if go is None or go >= 0.0 or frac == 0.0:
+                break
+            j = other
+            sub, ye, ke = self._locate_joint(j, y0, k0, h * frac, ye, ke)
+            frac *= sub
+        return frac, ye, ke
+
+    def _locate_joint(self, j, y0, k0, h, y1, k1):
+        """Illinois regula falsi on joint j's event function over a step h from y0 (fired at y1)."""
+        lo, glo = 0.0, self._g_event(j, y0, k0)
+        if glo is None or glo < 0.0:
+            return 0.0, y0, k0
+        hi, ghi, yhi, khi = 1.0, self._g_event(j, y1, k1), y1, k1
+        side = 0
+        for _ in range(_MAX_LOCATE_ITERATIONS):
+            a = hi - ghi * (hi - lo) / (ghi - glo)
+            if not lo < a < hi:
+                a = 0.5 * (lo + hi)
+            ya = self._rk4(*y0, k0, a * h)
+            ka = self._eval(*ya)
+            ga = self._g_event(j, ya, ka)
+            if ga < 0.0:
+                hi, ghi, yhi, khi = a, ga, ya, ka
+                if side == -1:
+                    glo *= 0.5
+                side = -1
+                if ga > -EVENT_TOLERANCE:
+                    break
+            else:
+                lo, glo = a, ga
+                if side == 1:
+                    ghi *= 0.5
+                side = 1
+            if (hi - lo) * h < 1e-15:
+                break
+        return hi, yhi, khi
+
+    def _on_event(self) -> None:
+        """At a located event: a slipping joint that reached zero speed stops exactly; re-decide."""
+        if not self._st1 and self._d1 != 0.0 and self._d1 * self.v1 <= 0.0:
+            self.v1 = 0.0
+        if not self._st2 and self._d2 != 0.0 and self._d2 * self.v2 <= 0.0:
+            self.v2 = 0.0
+        self._resolve_modes()
+
+    # --- stick–slip decision -----------------------------------------------------------------
+    def _set_mode(self, j: int, stuck: bool, d: float) -> None:
+        c = 0.0 if stuck else self._fk[j] * d
+        if j == 0:
+            self._st1, self._d1, self._c1 = stuck, (0.0 if stuck else d), c
+        else:
+            self._st2, self._d2, self._c2 = stuck, (0.0 if stuck else d), c
+
+    def _resolve_modes(self) -> None:
+        """Decide every joint's friction mode at the current state and torque; refresh the rhs."""
+        vel = (self.v1, self.v2)
+        stuck_now = (self._st1, self._st2)
+        at_rest = []
+        for j in (0, 1):
+            if not self._has_friction[j]:
+                self._set_mode(j, False, 0.0)
+            elif stuck_now[j] or vel[j] == 0.0:
+                at_rest.append(j)
+            else:
+                self._set_mode(j, False, 1.0 if vel[j] > 0.0 else -1.0)
+        if not at_rest:
+            self._k = self._eval(self.q1, self.q2, self.v1, self.v2)
+            return
+        for j in at_rest:
+            self._set_mode(j, True, 0.0)
+        y = (self.q1, self.q2, self.v1, self.v2)
+        k = self._eval(*y)
+        hold = (k[2], k[3])
+        if all(abs(hold[j]) <= self._fs[j] for j in at_rest):
+            self._k = k
+            return
+        candidates = []
+        order = sorted(at_rest, key=lambda j: -abs(hold[j]) / self._fs[j])
+        dirs = {j: ((1.0, -1.0) if hold[j] >= 0.0 else (-1.0, 1.0)) for j in at_rest}
+        if len(at_rest) == 2:
+            for j in order:
+                for d in dirs[j]:
+                    candidates.append(((j, False, d), (1 - j, True, 0.0)))
+            for d0 in dirs[0]:
+                for d1 in dirs[1]:
+                    candidates.append(((0, False, d0), (1, False, d1)))
+        else:
+            for d in dirs[at_rest[0]]:
+                candidates.append(((at_rest[0], False, d),))
+        for cand in candidates:
+            for j, st, d in cand:
+                self._set_mode(j, st, d)
+            k = self._eval(*y)
+            if self._consistent(at_rest, k):
+                self._k = k
+                return
+        # Fallback (not expected with a positive-definite inertia): release what exceeds breakaway.
+        for j in at_rest:
+            over = abs(hold[j]) > self._fs[j]
+            self._set_mode(j, not over, 1.0 if hold[j] >= 0.0 else -1.0)
+        self._k = self._eval(*y)
+
+    def _consistent(self, at_rest, k) -> bool:
+        for j in at_rest:
+            stuck = self._st1 if j == 0 else self._st2
+            if stuck:
+                if abs(k[2 + j]) > self._fs[j]:
+                    return False
+            else:
+                d = self._d1 if j == 0 else self._d2
+                if d * k[j] <= 0.0:
+                    return False
+        return True
