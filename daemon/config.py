@@ -1,0 +1,238 @@
+"""Configuration: TOML files (or the embedded default) + ``--set KEY=VALUE`` overrides → validated model.
+
+Every section is a pydantic model owned by the module that uses it; this module composes them,
+checks what spans sections, and turns validation errors into messages that name the key::
+
+    config/default.toml: controller.computed_torque.ki: kv·kp must exceed ki (joint 1: ...)
+
+``--set`` takes a dotted key; the value is read as a TOML value, or as a plain string when it
+is not one (``--set controller.name=pid``, ``--set 'trajectory.targets_rad=[[0.8, 2.2]]'``).
+"""
+
+from __future__ import annotations
+
+import json
+import tomllib
+from dataclasses import dataclass
+from importlib import resources
+from pathlib import Path
+from typing import Any, Literal
+
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+
+from daemon import CONFIG_SCHEMA_VERSION
+from daemon.controllers.params import ControllerParams
+from daemon.errors import UsageError
+from daemon.guards import GuardParams, LimitParams
+from daemon.output_stage import OutputParams
+from daemon.recorder.params import RecorderParams
+from daemon.robots import CoefficientModelParams, RobotModel, RobotParams
+from daemon.signals import SignalParams
+from daemon.trajectories import TrajectoryParams
+from drivers.sim.params import SimParams
+
+DEFAULT_CONFIG_NAME = "default.toml"
+
+
+class EstimateParams(BaseModel):
+    """Config section ``[controller.model]``: the controller's model *estimate* of the robot.
+
+    ``form``:
+      - ``"nominal"``: the nominal model of ``[robot]`` (its design or identified values), built as
+        a separate object — the simulator adds what no controller knows (rotor inertia, its own
+        stick–slip friction, amplifier limits, noise).
+      - ``"physical"``: the same kind as ``[robot]`` with its own physical parameters
+        (mass_kg, half_length_m, payload_kg, motor_mass_kg, cells, orientation, balanced).
+      - ``"coefficients"``: a11, a22, a12, b (kg·m²), gravity_nm, coulomb_nm, viscous_nms
+        (robot.md §4), e.g. the deliberately wrong model a11=2.1587, a22=1.82, a12=b=0.7.
+    ``friction``: whether the estimate carries a friction term F̂ (for ``nominal`` on the rig, the
+    identified f and b; set false for "no friction model", as in the robust-law experiments).
+    """
+
+    model_config = ConfigDict(extra="forbid")
+
+    form: Literal["nominal", "physical", "coefficients"] = "nominal"
+    friction: bool = Field(True, description="include the friction estimate F̂ (nominal/physical forms)")
+    physical: dict[str, Any] = Field(default_factory=dict, description="physical form: RobotParams fields except kind")
+    coefficients: CoefficientModelParams | None = Field(None, description="coefficient form (robot.md §4)")
+
+    @model_validator(mode="after")
+    def _form_has_its_data(self) -> "EstimateParams":
+        if self.form == "coefficients" and self.coefficients is None:
+            raise ValueError("form = 'coefficients' needs [controller.model.coefficients] with a11, a22, a12")
+        if self.form != "coefficients" and self.coefficients is not None:
+            raise ValueError(f"coefficients are given but form = {self.form!r}: set form = 'coefficients'")
+        if self.form != "physical" and self.physical:
+            raise ValueError(f"physical parameters are given but form = {self.form!r}: set form = 'physical'")
+        return self
+
+    def build(self, robot: RobotParams) -> RobotModel:
+        """A new model object: the estimate. Never the simulator's plant object."""
+        if self.form == "nominal":
+            model = robot.build()
+        elif self.form == "physical":
+            model = RobotParams(kind=robot.kind, motor_c_sign=robot.motor_c_sign, **self.physical).build()
+        else:
+            assert self.coefficients is not None
+            return self.coefficients.build(like=robot.build())
+        return model if self.friction else model.without_friction()
+
+
+class ControllerSection(ControllerParams):
+    """Config section ``[controller]``: the law's name, every law's gains, and the model estimate."""
+
+    model: EstimateParams = Field(default_factory=EstimateParams, description="the controller's model estimate")
+
+
+class DaqParams(BaseModel):
+    """Config section ``[daq]``: which DAQ backend, and its link settings."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    backend: Literal["sim", "ad512", "canbridge"] = Field("sim", description="DAQ backend by name")
+    port: str | None = Field(None, description="ad512: serial device path (e.g. /dev/ttyUSB0)")
+    interface: str = Field("virtual", description="canbridge: python-can interface name")
+    channel: str = Field("sepa0", description="canbridge: python-can channel")
+    emulate_bridge: bool = Field(False, description="canbridge: run the bridge emulator in-process on the virtual bus")
+    read_timeout_s: float = Field(0.02, gt=0, description="driver read timeout, s")
+    write_timeout_s: float = Field(0.02, gt=0, description="driver write timeout, s")
+
+
+class RealtimeParams(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+    fifo_priority: int | None = Field(80, ge=1, le=99, description="SCHED_FIFO priority of the control thread; null = SCHED_OTHER")
+    lock_memory: bool = Field(True, description="mlockall() so page faults cannot stall the loop")
+    cpus: list[int] | None = Field(None, description="pin the control thread to these CPUs")
+
+
+class LoopParams(BaseModel):
+    """Config section ``[loop]``: the fixed-rate executive."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    rate_hz: float = Field(1000.0, ge=1.0, le=20000.0, description="control rate, Hz")
+    duration_s: float = Field(10.0, gt=0, description="length of a `sepa run` task, s")
+    stop_ramp_s: float = Field(0.2, ge=0, description="controlled stop: torque ramped to zero over this time, s")
+    realtime: RealtimeParams = Field(default_factory=RealtimeParams)
+
+
+class SepaConfig(BaseModel):
+    """A whole configuration. ``schema_version`` must match this sepa's CONFIG_SCHEMA_VERSION."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    schema_version: int = Field(description="configuration layout version")
+    description: str = ""
+    robot: RobotParams = Field(default_factory=RobotParams)
+    daq: DaqParams = Field(default_factory=DaqParams)
+    sim: SimParams = Field(default_factory=SimParams)
+    signals: SignalParams = Field(default_factory=SignalParams)
+    controller: ControllerSection = Field(default_factory=ControllerSection)
+    trajectory: TrajectoryParams
+    limits: LimitParams = Field(default_factory=LimitParams)
+    guards: GuardParams = Field(default_factory=GuardParams)
+    output: OutputParams = Field(default_factory=OutputParams)
+    loop: LoopParams = Field(default_factory=LoopParams)
+    recorder: RecorderParams = Field(default_factory=RecorderParams)
+
+    @model_validator(mode="after")
+    def _cross_section(self) -> "SepaConfig":
+        if self.schema_version != CONFIG_SCHEMA_VERSION:
+            raise ValueError(f"schema_version {self.schema_version} is not supported (this sepa reads {CONFIG_SCHEMA_VERSION})")
+        n_motors = self.robot.build().n_motors
+        if len(self.output.channels) != n_motors:
+            raise ValueError(f"output.channels: {len(self.output.channels)} given, robot {self.robot.kind!r} has {n_motors} motors")
+        nyquist = self.loop.rate_hz / 2.0
+        if self.signals.tach_cutoff_hz >= nyquist:
+            raise ValueError(
+                f"signals.tach_cutoff_hz: {self.signals.tach_cutoff_hz} Hz is at or above half the sample rate "
+                f"({nyquist:g} Hz at loop.rate_hz = {self.loop.rate_hz:g}): no discrete filter can be designed there")
+        return self
+
+    def estimate(self) -> RobotModel:
+        """The controller's model estimate (a new object on every call)."""
+        return self.controller.model.build(self.robot)
+
+    def plant_model(self) -> RobotModel:
+        """The simulated plant's true rigid-body model (a new object; friction is the simulator's)."""
+        return self.robot.build()
+
+
+@dataclass
+class LoadedConfig:
+    config: SepaConfig
+    source: str          # file path, or "<embedded default>"
+    text: str            # the file's text (the log's attachment)
+    overrides: list[str]
+
+
+def embedded_default_text() -> str:
+    return resources.files("daemon").joinpath("data", DEFAULT_CONFIG_NAME).read_text()
+
+
+def parse_override(item: str) -> tuple[list[str], Any]:
+    """``a.b.c=VALUE`` → (['a', 'b', 'c'], value). VALUE as TOML, else as a plain string."""
+    if "=" not in item:
+        raise UsageError(f"--set {item!r}: expected KEY=VALUE")
+    key, raw = item.split("=", 1)
+    key = key.strip()
+    if not key or any(not part for part in key.split(".")):
+        raise UsageError(f"--set {item!r}: {key!r} is not a dotted key")
+    try:
+        value = tomllib.loads(f"v = {raw}")["v"]
+    except tomllib.TOMLDecodeError:
+        value = raw
+    return key.split("."), value
+
+
+def apply_override(data: dict, path: list[str], value: Any) -> None:
+    node = data
+    for depth, part in enumerate(path[:-1]):
+        child = node.setdefault(part, {})
+        if not isinstance(child, dict):
+            raise UsageError(f"--set {'.'.join(path)}: {'.'.join(path[:depth + 1])} is a value, not a section")
+        node = child
+    node[path[-1]] = value
+
+
+def format_validation_error(exc: ValidationError, source: str) -> str:
+    lines = []
+    for err in exc.errors():
+        loc = ".".join(str(p) for p in err["loc"]) or "(top level)"
+        msg = err["msg"].removeprefix("Value error, ")
+        if err["type"] == "extra_forbidden":
+            msg = "unknown key"
+        elif err["type"] == "missing":
+            msg = "required key is missing"
+        lines.append(f"{source}: {loc}: {msg}")
+    return "\n".join(lines)
+
+
+def load_config(path: str | Path | None = None, overrides: list[str] | None = None) -> LoadedConfig:
+    """Read, override and validate a configuration. Raises UsageError naming the key on failure."""
+    overrides = list(overrides or [])
+    if path is None:
+        source, text = "<embedded default>", embedded_default_text()
+    else:
+        source = str(path)
+        try:
+            text = Path(path).read_text()
+        except OSError as exc:
+            raise UsageError(f"cannot read config {source}: {exc.strerror}") from None
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise UsageError(f"{source}: not valid TOML: {exc}") from None
+    for item in overrides:
+        key, value = parse_override(item)
+        apply_override(data, key, value)
+    try:
+        config = SepaConfig.model_validate(data)
+    except ValidationError as exc:
+        raise UsageError(format_validation_error(exc, source)) from None
+    return LoadedConfig(config=config, source=source, text=text, overrides=overrides)
+
+
+def resolved_json(config: SepaConfig) -> str:
+    return json.dumps(config.model_dump(mode="json"), indent=2, sort_keys=False)

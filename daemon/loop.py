@@ -1,0 +1,393 @@
+"""The fixed-rate control loop: one readable cycle function, one call per stage.
+
+    driver.read → signals → reference → guards (pre) → controller → output stage
+      → guards (post) → driver.write (or the safe state) → recorder.put_cycle
+
+Time (definitions used everywhere):
+  period   = time between successive cycle starts
+  latency  = cycle start minus its deadline (0 in lockstep)
+  compute  = cycle start to the end of the output write (driver time included; also recorded alone)
+  late     = a cycle whose start missed its deadline by more than a period; the deadlines it
+             missed are skipped (never caught up in a burst) and counted in ``missed_deadlines``.
+
+Lockstep (simulated backend only): no waiting; simulated time advances one period per cycle;
+latency is 0 and compute is the cycle's wall time.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from daemon.controllers.base import Controller, JointState, Reference
+from daemon.guards import Guards
+from daemon.output_stage import OutputStage
+from daemon.record_layout import CYCLE_N_VALUES, CYCLE_OFFSETS, N_AI, N_OUT
+from daemon.realtime import DeadlineSleeper, GcGuard
+from daemon.signals import SignalConditioner
+from daemon.states import DRIVING_STATES, STATE_CODES
+from drivers.base import DaqDriver, DriverError
+
+@dataclass
+class LoopCounters:
+    cycles: int = 0
+    late_cycles: int = 0
+    missed_deadlines: int = 0
+    consecutive_late: int = 0
+    max_latency_s: float = 0.0
+
+
+@dataclass
+class ActiveReference:
+    """A trajectory placed on the loop's time axis: reference time = loop time − t0_s."""
+
+    trajectory: object
+    t0_s: float
+    name: str
+    hold_q: np.ndarray | None = None  # when set, the reference is "hold here" (zero speed)
+
+    def sample(self, t_s: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
+        if self.hold_q is not None:
+            z = np.zeros(2)
+            return self.hold_q, z, z, t_s - self.t0_s
+        tr = t_s - self.t0_s
+        q, qd, qdd = self.trajectory.sample(tr)
+        return q, qd, qdd, tr
+
+
+@dataclass
+class LoopParts:
+    """Everything one loop drives; built by daemon.run from a configuration."""
+
+    driver: DaqDriver
+    signals: SignalConditioner
+    controller: Controller
+    output: OutputStage
+    guards: Guards
+    recorder: object
+    rate_hz: float
+    lockstep: bool
+    read_timeout_s: float
+    write_timeout_s: float
+    stop_ramp_s: float
+
+
+class RunTask:
+    """The foreground task of `sepa run`: track the reference for ``duration_s``, then stop.
+
+    A task is what drives the loop's state between cycles: ``begin(loop, t_s)`` once, then
+    ``after_cycle(loop, t_s) -> bool`` after every cycle (False ends the loop). The service
+    supervisor is another task.
+    """
+
+    def __init__(self, duration_s: float):
+        self.duration_s = duration_s
+
+    def begin(self, loop: "ControlLoop", t_s: float) -> None:
+        loop.set_state(t_s, "tracking", f"task: {loop.reference.name}")
+
+    def after_cycle(self, loop: "ControlLoop", t_s: float) -> bool:
+        done = t_s + 0.5 * loop.period_s >= self.duration_s
+        if loop.state == "tracking" and (done or loop.stop_requested):
+            loop.begin_stop(t_s, loop.stop_reason or "task complete", "stopped" if loop.stop_requested else "completed")
+        elif loop.state == "faulted" and (done or loop.stop_requested):
+            return False  # the fault latched the safe state; the log keeps every cycle until here
+        return True
+
+
+class ControlLoop:
+    """Runs cycles at a fixed rate and owns the daemon state (tracking, faulted, stopping, …)."""
+
+    def __init__(self, parts: LoopParts, reference: ActiveReference):
+        self.p = parts
+        self.reference = reference
+        self.period_s = 1.0 / parts.rate_hz
+        self.period_ns = int(round(1e9 / parts.rate_hz))
+        self.counters = LoopCounters()
+        self.state = "starting"
+        self.end_state = "completed"
+        self.stop_requested = False
+        self.stop_reason = ""
+        self._finished = False
+        self._last_q = np.zeros(2)
+        self._last_qd = np.zeros(2)
+        self._ramp = 1.0
+        self._ramp_step = 1.0 / max(1, int(round(parts.stop_ramp_s * parts.rate_hz)))
+        self._joint_sat = np.zeros(2, dtype=bool)
+        self._vals = [0.0] * CYCLE_N_VALUES
+        self._last_fresh_t = 0.0
+        self._last_counter = None
+        self._tau = np.zeros(2)
+        self._zero_units = np.zeros(parts.output.n)
+
+    # --- state and commands (call between cycles: they take effect at the next cycle) ---------
+    def set_state(self, t_s: float, new: str, reason: str = "") -> None:
+        if new == self.state:
+            return
+        self.p.recorder.put_event(t_s, "state", **{"from": self.state, "to": new, "reason": reason})
+        self.state = new
+
+    def request_stop(self, reason: str = "stop requested") -> None:
+        """Controlled stop at the next cycle boundary (safe to call from a signal handler)."""
+        self.stop_requested = True
+        self.stop_reason = reason
+
+    def begin_stop(self, t_s: float, reason: str, end_state: str = "stopped") -> None:
+        """Hold the current reference position and ramp the torque to zero, then disable drives."""
+        self.end_state = end_state
+        if self.state in DRIVING_STATES:
+            self.hold(t_s)
+            self._ramp = 1.0
+            self.set_state(t_s, "stopping", reason)
+        else:  # drives already disabled (disarmed, faulted): nothing to ramp
+            self.set_state(t_s, end_state, reason)
+            self._finished = True
+
+    def hold(self, t_s: float, q: np.ndarray | None = None) -> None:
+        """Hold position: at ``q``, or where the reference is now (zero speed reference)."""
+        if q is None:
+            q, _, _, _ = self.reference.sample(t_s)
+        self.reference.hold_q = np.array(q, dtype=float)
+
+    def start_reference(self, t_s: float, trajectory, name: str) -> None:
+        """Follow ``trajectory`` from now: reference time 0 is this cycle boundary."""
+        self.reference = ActiveReference(trajectory, t_s + self.period_s, name)
+
+    def switch_controller(self, t_s: float, controller: Controller) -> None:
+        """Bumpless switch: the new law starts from the last measured state and the last torque."""
+        q, qd, qdd, ref_t = self.reference.sample(t_s + self.period_s)
+        controller.reset(t_s, JointState(self._last_q.copy(), self._last_qd.copy()), Reference(q, qd, qdd, ref_t),
+                         tau_prev=np.array(self._tau, dtype=float))
+        self.p.controller = controller
+
+    def trip(self, t_s: float, guard: str, reason: str) -> None:
+        """Trip a guard from outside the cycle (e.g. an emergency-stop command): latched, safe at once."""
+        n = len(self.p.guards.trips)
+        if self.p.guards.trip(t_s, guard, reason):
+            self._trip_events(t_s, n)
+            self.p.output.zero()
+            self.p.driver.safe()
+
+    @property
+    def measured_q(self) -> np.ndarray:
+        return self._last_q
+
+    def _trip_events(self, t_s: float, n_before: int) -> None:
+        for trip in self.p.guards.trips[n_before:]:
+            self.p.recorder.put_event(t_s, "trip", guard=trip.guard, reason=trip.reason)
+        if self.state != "faulted":
+            first = self.p.guards.trips[n_before]
+            self.set_state(t_s, "faulted", f"{first.guard}: {first.reason}")
+            self.end_state = "faulted"
+
+    # --- one cycle ---------------------------------------------------------------------------
+    def cycle(self, t_s: float, period_s: float, latency_s: float, missed: int) -> None:
+        p, g, v, off = self.p, self.p.guards, self._vals, CYCLE_OFFSETS
+        n_trips = len(g.trips)
+        c0 = time.perf_counter()
+        driver_s = 0.0
+
+        # 1. inputs
+        sample = None
+        try:
+            sample = p.driver.read(p.read_timeout_s)
+        except DriverError as exc:
+            g.trip(t_s, "driver", f"read failed: {exc}")
+        driver_s += time.perf_counter() - c0
+
+        # 2. signals
+        sig = None
+        if sample is not None:
+            sig = p.signals.process(t_s, sample.volts, sample.sample_counter)
+            if sample.sample_counter != self._last_counter:
+                self._last_counter = sample.sample_counter
+                self._last_fresh_t = t_s
+            if sample.estop_open:
+                g.trip(t_s, "estop", "external emergency-stop chain is open")
+            if sig.faults:
+                self._sensor_trips(t_s, sig)
+
+        # 3. reference
+        qr, qdr, qddr, ref_t = self.reference.sample(t_s)
+
+        # 4. guards (pre)
+        if sig is not None:
+            g.check_state(t_s, sig.q, sig.qd)
+            self._last_q = sig.q
+            self._last_qd = sig.qd
+        g.check_timing(t_s, self.counters.consecutive_late, t_s - self._last_fresh_t)
+
+        # 5. controller
+        driving = self.state in DRIVING_STATES and not g.tripped
+        if driving:
+            dt_s = period_s if period_s > 0.0 else self.period_s
+            tau = p.controller.update(t_s, dt_s, JointState(sig.q, sig.qd), Reference(qr, qdr, qddr, ref_t), self._joint_sat)
+            if self.state == "stopping":
+                tau = tau * self._ramp
+        else:
+            tau = np.zeros(2)
+        self._tau = tau
+
+        # 6. output stage
+        self._joint_sat = p.output.compute(tau)
+
+        # 7. guards (post)
+        if driving:
+            g.check_outputs(t_s, tau, p.output.saturation_mask)
+        if len(g.trips) > n_trips:
+            self._trip_events(t_s, n_trips)
+
+        # 8. write, or the safe state in this same cycle
+        w0 = time.perf_counter()
+        enable = self.state in DRIVING_STATES and not g.tripped
+        if not enable:
+            p.output.zero()
+        try:
+            p.driver.write(p.output.units if enable else self._zero_units, enable, p.write_timeout_s)
+        except DriverError as exc:
+            p.driver.safe()
+            p.output.zero()
+            enable = False
+            if g.trip(t_s, "driver", f"write failed: {exc}"):
+                self._trip_events(t_s, len(g.trips) - 1)
+        w1 = time.perf_counter()
+        driver_s += w1 - w0
+        compute_s = w1 - c0
+
+        # 9. record
+        s0, _ = off["cycle"]
+        v[s0] = self.counters.cycles
+        v[off["t_s"][0]] = t_s
+        v[off["ref_t_s"][0]] = ref_t
+        i0 = off["volts_in"][0]
+        if sample is not None:
+            volts = sample.volts
+            nv = min(len(volts), N_AI)
+            for i in range(nv):
+                v[i0 + i] = volts[i]
+            for i in range(nv, N_AI):
+                v[i0 + i] = 0.0
+        if sig is not None:
+            self._put2(off["q_raw_rad"][0], sig.q_raw)
+            self._put2(off["qd_raw_rad_s"][0], sig.qd_raw)
+            self._put2(off["q_rad"][0], sig.q)
+            self._put2(off["qd_rad_s"][0], sig.qd)
+            v[off["error_rad"][0]] = qr[0] - sig.q_raw[0]
+            v[off["error_rad"][0] + 1] = qr[1] - sig.q_raw[1]
+            v[off["error_rate_rad_s"][0]] = qdr[0] - sig.qd[0]
+            v[off["error_rate_rad_s"][0] + 1] = qdr[1] - sig.qd[1]
+        self._put2(off["q_ref_rad"][0], qr)
+        self._put2(off["qd_ref_rad_s"][0], qdr)
+        self._put2(off["qdd_ref_rad_s2"][0], qddr)
+        self._put2(off["tau_ctrl_nm"][0], tau)
+        out = p.output
+        for name, arr in (("tau_motor_nm", out.motor_nm), ("command_v", out.command_v), ("card_units", out.units)):
+            j = off[name][0]
+            for i in range(N_OUT):
+                v[j + i] = float(arr[i]) if i < out.n else 0.0
+        v[off["saturation_mask"][0]] = out.saturation_mask
+        v[off["guard_mask"][0]] = g.mask
+        v[off["state"][0]] = STATE_CODES[self.state]
+        v[off["drive_enable"][0]] = 1 if enable else 0
+        v[off["period_s"][0]] = period_s
+        v[off["latency_s"][0]] = latency_s
+        v[off["driver_s"][0]] = driver_s
+        v[off["missed_deadlines"][0]] = missed
+        v[off["compute_s"][0]] = compute_s
+        p.recorder.put_cycle(v)
+
+    def _put2(self, start: int, arr) -> None:
+        self._vals[start] = float(arr[0])
+        self._vals[start + 1] = float(arr[1])
+
+    def _sensor_trips(self, t_s: float, sig) -> None:
+        g = self.p.guards
+        for fault in sig.faults:
+            if fault.kind == "stale":
+                g.trip(t_s, "stale", fault.describe())
+            elif fault.kind in ("nan_input",):
+                g.trip(t_s, "nonfinite", fault.describe())
+            elif g.params.trip_on_sensor_fault:
+                g.trip(t_s, "sensor", fault.describe())
+
+    # --- between cycles ---------------------------------------------------------------------
+    def _after_cycle(self, t_s: float, task) -> bool:
+        """Stop ramp, status, then the task's own progression. Returns False to end the loop."""
+        rec = self.p.recorder
+        if rec.status_due(t_s):
+            rec.put_status(t_s, self.status())
+            if rec.hold_requested and self.state == "tracking":
+                self.hold(t_s)
+                self.set_state(t_s, "idle", "logging stopped (disk full): holding position (recorder.on_disk_full = 'hold')")
+        if self._finished:
+            return False
+        if self.state == "stopping":
+            self._ramp -= self._ramp_step
+            if self._ramp <= 0.0:
+                self.set_state(t_s, self.end_state if self.end_state != "faulted" else "stopped",
+                               "torque ramped to zero, drives disabled")
+                return False
+            return True
+        return task.after_cycle(self, t_s)
+
+    def status(self) -> dict:
+        """A small status snapshot (the ~1 Hz /sepa/status record)."""
+        c = self.counters
+        return {"state": self.state, "cycles": c.cycles, "late_cycles": c.late_cycles,
+                "missed_deadlines": c.missed_deadlines, "max_latency_us": c.max_latency_s * 1e6,
+                "controller": self.p.controller.name, "trajectory": self.reference.name,
+                "trips": [t.as_dict() for t in self.p.guards.trips]}
+
+    # --- executive -----------------------------------------------------------------------------
+    def run(self, task) -> None:
+        """Run cycles until ``task.after_cycle`` (or a finished stop) ends the loop."""
+        p = self.p
+        task.begin(self, 0.0)
+        with GcGuard():
+            if p.lockstep:
+                self._run_lockstep(task)
+            else:
+                self._run_realtime(task)
+        p.driver.safe()
+
+    def _run_lockstep(self, task) -> None:
+        k = 0
+        running = True
+        while running:
+            t_s = k * self.period_s
+            self.cycle(t_s, self.period_s if k else 0.0, 0.0, 0)
+            self.counters.cycles += 1
+            running = self._after_cycle(t_s, task)
+            k += 1
+
+    def _run_realtime(self, task) -> None:
+        sleeper = DeadlineSleeper()
+        period_ns = self.period_ns
+        t0_ns = time.monotonic_ns() + period_ns
+        deadline_ns = t0_ns
+        prev_start_ns = None
+        c = self.counters
+        running = True
+        while running:
+            sleeper.sleep_until_ns(deadline_ns)
+            start_ns = time.monotonic_ns()
+            latency_ns = start_ns - deadline_ns
+            missed = 0
+            if latency_ns > period_ns:
+                missed = latency_ns // period_ns  # deadlines that passed while we were late: skipped
+                c.late_cycles += 1
+                c.missed_deadlines += missed
+                c.consecutive_late += 1
+            else:
+                c.consecutive_late = 0
+            if latency_ns > c.max_latency_s * 1e9:
+                c.max_latency_s = latency_ns / 1e9
+            period_s = (start_ns - prev_start_ns) / 1e9 if prev_start_ns is not None else 0.0
+            prev_start_ns = start_ns
+            t_s = (deadline_ns + missed * period_ns - t0_ns) / 1e9
+            self.cycle(t_s, period_s, latency_ns / 1e9, int(missed))
+            c.cycles += 1
+            running = self._after_cycle(t_s, task)
+            deadline_ns += (missed + 1) * period_ns

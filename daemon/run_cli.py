@@ -1,0 +1,50 @@
+"""`sepa run`: the configured task in the foreground, summarised from its log."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+
+from daemon.config import load_config
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "run", help="run the configured task in the foreground and summarise its log",
+        description="Run the configured task in the foreground (Ctrl-C is a controlled stop) and print a "
+        "summary computed from the recorded log. Without --config the embedded default runs: the simulated "
+        "two-cell rig, computed torque with integral action on the medium sine, 1 kHz, 10 s.",
+        epilog="examples:\n  sepa run --lockstep --duration 2 --json\n  sepa run --set controller.name=pid "
+        "--set 'sim.initial_q_rad=[0.436, 1.833]'\n  sepa run --config config/rig-robust.toml --set loop.rate_hz=100",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    p.add_argument("--config", metavar="FILE", help="TOML configuration (default: the embedded default)")
+    p.add_argument("--set", metavar="KEY=VALUE", action="append", default=[], dest="overrides",
+                   help="override a config key by its dotted path; VALUE is TOML, else a plain string (repeatable)")
+    p.add_argument("--duration", metavar="S", type=float, help="task length, s (default: loop.duration_s)")
+    p.add_argument("--lockstep", action="store_true", help="simulated time, as fast as the CPU allows (sim backend)")
+    p.add_argument("--log", metavar="PATH", help="log file (default: <recorder.directory>/run-<time>.mcap)")
+    p.add_argument("--json", action="store_true", help="print the summary as one JSON object")
+    p.set_defaults(func=cmd_run)
+
+
+def cmd_run(args: argparse.Namespace) -> int:
+    from daemon.errors import UsageError
+    from daemon.run import run_task
+    from daemon.summary import format_text
+
+    overrides = list(args.overrides)
+    if args.lockstep:
+        overrides.append("sim.time_base=lockstep")
+    if args.duration is not None and not args.duration > 0:
+        raise UsageError(f"--duration: {args.duration} must be positive")
+    loaded = load_config(args.config, overrides)
+    result = run_task(loaded, log_path=args.log, duration_s=args.duration, install_sigint=True)
+    for w in result.warnings:
+        print(f"warning: {w}", file=sys.stderr)
+    if args.json:
+        print(json.dumps(result.summary))
+    else:
+        print(format_text(result.summary))
+    return 1 if result.summary["state"] == "faulted" else 0

@@ -1,0 +1,158 @@
+"""The run summary, computed from a recorded log (never from the loop's memory).
+
+Keys (``sepa run --json``)::
+
+    {"log", "log_parts", "state", "cycles", "rate_hz", "trips": [{"t_s", "guard", "reason"}],
+     "joints": [{"rms_error_rad", "max_error_rad"}] * 2,
+     "steps": [{"t_s", "size_rad": [,], "overshoot_pct": [,], "settling_time_s": [,]}],
+     "loop": {"period_p50_us", "period_p99_us", "latency_p50_us", "latency_p99_us",
+              "latency_max_us", "compute_p50_us", "compute_p99_us", "late_cycles"},
+     "recorder": {"records", "dropped"}}
+
+Errors are reference minus measured potentiometer angle over the tracking phase. Steps: the
+overshoot is the excursion past the target as a percentage of that joint's step (0 when there is
+none, null for a joint whose step is zero); the settling time runs from the step to the last
+entry into ±2 % of the step around the target (null if it never settles before the next step).
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Sequence
+
+import numpy as np
+
+from daemon.states import STATE_CODES
+
+SETTLING_BAND = 0.02
+
+
+def _pct(x: np.ndarray, q: float) -> float:
+    return float(np.percentile(x, q)) if len(x) else 0.0
+
+
+def loop_timing(cycles: np.ndarray) -> dict:
+    """Period, latency and compute percentiles (µs) and the late-cycle count."""
+    period = cycles["period_s"][1:] * 1e6 if len(cycles) > 1 else np.zeros(0)
+    lat = cycles["latency_s"] * 1e6
+    comp = cycles["compute_s"] * 1e6
+    return {
+        "period_p50_us": _pct(period, 50), "period_p99_us": _pct(period, 99),
+        "latency_p50_us": _pct(lat, 50), "latency_p99_us": _pct(lat, 99),
+        "latency_max_us": float(lat.max()) if len(lat) else 0.0,
+        "compute_p50_us": _pct(comp, 50), "compute_p99_us": _pct(comp, 99),
+        "late_cycles": int(np.count_nonzero(cycles["missed_deadlines"])),
+    }
+
+
+def joint_errors(cycles: np.ndarray) -> list[dict]:
+    """RMS and maximum |error| per joint over the cycles in the tracking state."""
+    track = cycles[cycles["state"] == STATE_CODES["tracking"]]
+    out = []
+    for j in range(2):
+        e = track["error_rad"][:, j] if len(track) else np.zeros(0)
+        out.append({
+            "rms_error_rad": float(np.sqrt(np.mean(e * e))) if len(e) else 0.0,
+            "max_error_rad": float(np.max(np.abs(e))) if len(e) else 0.0,
+        })
+    return out
+
+
+def step_metrics(cycles: np.ndarray, steps: Sequence[tuple[float, Sequence[float]]], q_start: Sequence[float]) -> list[dict]:
+    """Overshoot and 2 % settling time per step, from the measured potentiometer angles.
+
+    steps: (time along the reference s, target rad) per step; q_start: the set point before the
+    first step (rad). Each step's window ends at the next step or the end of the tracking phase.
+    """
+    track = cycles[cycles["state"] == STATE_CODES["tracking"]]
+    t = track["ref_t_s"]
+    q = track["q_raw_rad"]
+    out = []
+    prev = np.asarray(q_start, float)
+    for k, (t_step, target) in enumerate(steps):
+        target = np.asarray(target, float)
+        t_end = steps[k + 1][0] if k + 1 < len(steps) else math.inf
+        win = (t >= t_step) & (t < t_end)
+        size = target - prev
+        overshoot: list[float | None] = []
+        settling: list[float | None] = []
+        for j in range(2):
+            if size[j] == 0.0:
+                overshoot.append(None)
+                settling.append(None)
+                continue
+            qj, tj = q[win, j], t[win]
+            if len(qj) == 0:
+                overshoot.append(None)
+                settling.append(None)
+                continue
+            direction = math.copysign(1.0, size[j])
+            excursion = float(np.max((qj - target[j]) * direction))
+            overshoot.append(max(0.0, 100.0 * excursion / abs(size[j])))
+            outside = np.abs(qj - target[j]) > SETTLING_BAND * abs(size[j])
+            if outside[-1]:
+                settling.append(None)
+            else:
+                idx = np.nonzero(outside)[0]
+                settling.append(float(tj[idx[-1] + 1] - t_step) if len(idx) else float(tj[0] - t_step))
+        out.append({"t_s": float(t_step), "size_rad": [float(size[0]), float(size[1])],
+                    "overshoot_pct": overshoot, "settling_time_s": settling})
+        prev = target
+    return out
+
+
+def final_state(cycles: np.ndarray, events: list[dict]) -> str:
+    """completed | faulted | stopped: the last state the log recorded."""
+    for ev in reversed(events):
+        if ev.get("kind") == "state" and ev.get("to") in ("completed", "faulted", "stopped"):
+            return ev["to"]
+    if len(cycles) and int(cycles["state"][-1]) == STATE_CODES["faulted"]:
+        return "faulted"
+    return "stopped"
+
+
+def trips(events: list[dict]) -> list[dict]:
+    return [{"t_s": float(e["t_s"]), "guard": e["guard"], "reason": e["reason"]} for e in events if e.get("kind") == "trip"]
+
+
+def summarize(log, parts: list[str], rate_hz: float, steps, q_start, dropped: int) -> dict:
+    """The run summary dict from a read log (daemon.recorder.reader.Log)."""
+    cycles = log.cycles
+    return {
+        "log": parts[0] if parts else None,
+        "log_parts": parts,
+        "state": final_state(cycles, log.events),
+        "cycles": int(len(cycles)),
+        "rate_hz": float(rate_hz),
+        "trips": trips(log.events),
+        "joints": joint_errors(cycles),
+        "steps": step_metrics(cycles, steps, q_start) if steps else [],
+        "loop": loop_timing(cycles),
+        "recorder": {"records": int(len(cycles)), "dropped": int(dropped)},
+    }
+
+
+def format_text(summary: dict) -> str:
+    """A short human-readable rendering of the summary."""
+    lo = summary["loop"]
+    lines = [
+        f"log:      {summary['log']}" + (f"  (+{len(summary['log_parts']) - 1} parts)" if len(summary["log_parts"]) > 1 else ""),
+        f"state:    {summary['state']}   cycles: {summary['cycles']} at {summary['rate_hz']:g} Hz",
+    ]
+    for i, j in enumerate(summary["joints"], 1):
+        lines.append(f"joint {i}:  rms error {j['rms_error_rad']:.5f} rad   max error {j['max_error_rad']:.5f} rad")
+    for s in summary["steps"]:
+        def fmt(x, unit):
+            return "  —  " if x is None else f"{x:.3g}{unit}"
+        lines.append(
+            f"step at {s['t_s']:.3f} s: overshoot {fmt(s['overshoot_pct'][0], '%')} / {fmt(s['overshoot_pct'][1], '%')}, "
+            f"settling {fmt(s['settling_time_s'][0], ' s')} / {fmt(s['settling_time_s'][1], ' s')}")
+    lines.append(
+        f"loop:     period p50 {lo['period_p50_us']:.0f} µs p99 {lo['period_p99_us']:.0f} µs; latency p50 "
+        f"{lo['latency_p50_us']:.0f} µs p99 {lo['latency_p99_us']:.0f} µs max {lo['latency_max_us']:.0f} µs; "
+        f"compute p50 {lo['compute_p50_us']:.0f} µs p99 {lo['compute_p99_us']:.0f} µs; late cycles {lo['late_cycles']}")
+    rec = summary["recorder"]
+    lines.append(f"recorder: {rec['records']} records, {rec['dropped']} dropped")
+    for t in summary["trips"]:
+        lines.append(f"TRIP at {t['t_s']:.3f} s [{t['guard']}]: {t['reason']}")
+    return "\n".join(lines)

@@ -1,0 +1,27 @@
+"""Backends by name, as python-can chooses interfaces: config ``daq.backend`` → a DaqDriver."""
+
+from __future__ import annotations
+
+from drivers.base import DaqDriver
+
+#: Backend names accepted by config ``daq.backend``.
+BACKENDS = ("sim", "ad512", "canbridge")
+
+
+class BackendUnavailable(RuntimeError):
+    """The named backend cannot be created here (not built, or missing its hardware)."""
+
+
+def create_driver(backend: str, *, daq, sim, plant, rate_hz: float) -> DaqDriver:
+    """Create the driver for ``backend``.
+
+    daq: the [daq] parameters; sim: the [sim] parameters (simulated truth); plant: the simulated
+    robot's true model (a daemon.robots.RobotModel, never a controller's estimate).
+    """
+    if backend == "sim":
+        from drivers.sim import SimDriver
+
+        return SimDriver(sim, plant, rate_hz)
+    if backend in ("ad512", "canbridge"):
+        raise BackendUnavailable(f"daq.backend {backend!r} is not available in this build yet (use 'sim')")
+    raise BackendUnavailable(f"daq.backend {backend!r} is unknown: expected one of {', '.join(BACKENDS)}")
