@@ -224,8 +224,13 @@ def load_config(path: str | Path | None = None, overrides: list[str] | None = No
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
         raise UsageError(f"{source}: not valid TOML: {exc}") from None
-    for item in overrides:
-        key, value = parse_override(item)
+    parsed = [parse_override(item) for item in overrides]
+    # Changing the reference's kind starts its section afresh: the file's keys for the old kind
+    # (omega_rad_s of a sine, say) do not apply to the new one.
+    new_kind = [v for k, v in parsed if k == ["trajectory", "kind"]]
+    if new_kind and isinstance(data.get("trajectory"), dict) and data["trajectory"].get("kind") != new_kind[-1]:
+        data["trajectory"] = {}
+    for key, value in parsed:
         apply_override(data, key, value)
     try:
         config = SepaConfig.model_validate(data)

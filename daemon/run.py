@@ -46,86 +46,121 @@ class RunResult:
     warnings: list[str]
 
 
+class Runtime:
+    """One configured loop with its driver and recorder: ``start()`` → ``loop.run(task)`` → ``finish()``.
+
+    Used by `sepa run` (with a RunTask) and by the service (with its supervisor task). Building
+    validates everything that can be checked before anything moves; ``start()`` opens the driver
+    and the log; ``finish()`` always leaves the outputs safe, the driver closed and the log complete.
+    """
+
+    def __init__(self, loaded: LoadedConfig, log_path: Path | None = None, duration_s: float | None = None):
+        cfg = self.cfg = loaded.config
+        self.loaded = loaded
+        self.duration_s = duration_s if duration_s is not None else cfg.loop.duration_s
+        self.rate_hz = rate = cfg.loop.rate_hz
+        self.lockstep = cfg.sim.time_base == "lockstep"
+        if self.lockstep and cfg.daq.backend != "sim":
+            raise UsageError(f"lockstep time needs daq.backend = 'sim' (got {cfg.daq.backend!r})")
+        self.warnings: list[str] = []
+        self.estimate = cfg.estimate()
+        self.output = OutputStage(cfg.output, self.estimate)
+        self.limits = trajectory_limits(cfg, self.output)
+        self.trajectory = build_trajectory(cfg.trajectory)
+        self.validate(self.trajectory, self.duration_s)
+        self.controller = self.make_controller(cfg.controller)
+        self.signals = SignalConditioner(cfg.signals, rate)
+        self.guards = Guards(cfg.limits, cfg.guards, self.estimate.singularity_measure, rate)
+        try:
+            self.driver = create_driver(cfg.daq.backend, daq=cfg.daq, sim=cfg.sim, plant=cfg.plant_model(), rate_hz=rate)
+        except BackendUnavailable as exc:
+            raise UsageError(str(exc)) from None
+        self.log_path = Path(log_path) if log_path else default_log_path(cfg)
+        metadata = {
+            "config_source": loaded.source, "overrides": json.dumps(loaded.overrides),
+            "controller": cfg.controller.name, "trajectory": self.trajectory.describe(), "robot": cfg.robot.kind,
+            "daq_backend": cfg.daq.backend,
+            "sepa.config": {"json": resolved_json(cfg)},
+        }
+        config_name = "default.toml" if loaded.source.startswith("<") else Path(loaded.source).name
+        self.recorder = Recorder(cfg.recorder, self.log_path, lockstep=self.lockstep, metadata=metadata,
+                                 config_text=loaded.text, config_name=config_name, rate_hz=rate)
+        parts = LoopParts(driver=self.driver, signals=self.signals, controller=self.controller, output=self.output,
+                          guards=self.guards, recorder=self.recorder, rate_hz=rate, lockstep=self.lockstep,
+                          read_timeout_s=cfg.daq.read_timeout_s, write_timeout_s=cfg.daq.write_timeout_s,
+                          stop_ramp_s=cfg.loop.stop_ramp_s)
+        self.loop = ControlLoop(parts, ActiveReference(self.trajectory, 0.0, self.trajectory.describe()))
+        self._rt = None
+        self._started = False
+
+    def validate(self, trajectory, duration_s: float) -> None:
+        """Refuse (SepaError naming time and reason) a reference the arm must not follow."""
+        try:
+            validate_trajectory(trajectory, self.estimate, self.limits, duration_s, 1.0 / self.rate_hz)
+        except TrajectoryRefused as exc:
+            raise SepaError(f"trajectory refused before motion: {exc}") from None
+
+    def make_controller(self, params):
+        """A new controller from validated parameters, on the configured estimate."""
+        return create_controller(params.name, params, self.estimate, self.rate_hz)
+
+    def start(self) -> None:
+        """Open the log and the driver, take a first sample, start the controller bumplessly."""
+        self.log_path.parent.mkdir(parents=True, exist_ok=True)
+        self.recorder.start()
+        self._started = True
+        try:
+            self.driver.open()
+            first = self.driver.read(self.cfg.daq.read_timeout_s)
+            self.signals.reset(first.volts)
+            sig = self.signals.process(0.0, first.volts, first.sample_counter)
+            q0, qd0, qdd0 = self.trajectory.sample(0.0)
+            self.controller.prepare(self.trajectory.sample, 0.0, self.duration_s, self.rate_hz)
+            self.controller.reset(0.0, JointState(sig.q, sig.qd), Reference(q0, qd0, qdd0, 0.0), None)
+            if not self.lockstep:
+                rtp = self.cfg.loop.realtime
+                self._rt = setup_control_thread(rtp.fifo_priority, rtp.lock_memory, rtp.cpus)
+                for w in self._rt.warnings:
+                    self.warnings.append(w)
+                    self.recorder.put_event(0.0, "warning", message=w)
+        except BaseException:
+            self.finish()
+            raise
+
+    def finish(self):
+        """Safe outputs, driver closed, real-time released, log closed. Returns the RecorderResult."""
+        try:
+            self.driver.safe()
+        finally:
+            self.driver.close()
+            if self._rt is not None:
+                release_control_thread(self._rt)
+                self._rt = None
+        result = self.recorder.close() if self._started else None
+        if result is not None:
+            self.warnings.extend(f"recorder: {err}" for err in result.errors)
+        return result
+
+    def summary(self, result) -> dict:
+        """The run summary computed from the log the recorder wrote."""
+        log = read_log(result.parts)
+        self.warnings.extend(log.warnings)
+        return summarize(log, [str(p) for p in result.parts], self.rate_hz, self.trajectory.steps(),
+                         self.trajectory.start(), result.dropped)
+
+
 def run_task(loaded: LoadedConfig, log_path: Path | None = None, duration_s: float | None = None,
              install_sigint: bool = False) -> RunResult:
     """Run the configured task once, in the foreground; return the summary computed from the log."""
-    cfg = loaded.config
-    duration = duration_s if duration_s is not None else cfg.loop.duration_s
-    rate = cfg.loop.rate_hz
-    lockstep = cfg.sim.time_base == "lockstep"
-    if lockstep and cfg.daq.backend != "sim":
-        raise UsageError(f"lockstep time needs daq.backend = 'sim' (got {cfg.daq.backend!r})")
-    warnings: list[str] = []
-
-    plant = cfg.plant_model()
-    estimate = cfg.estimate()
-    output = OutputStage(cfg.output, estimate)
-    trajectory = build_trajectory(cfg.trajectory)
-    try:
-        validate_trajectory(trajectory, estimate, trajectory_limits(cfg, output), duration, 1.0 / rate)
-    except TrajectoryRefused as exc:
-        raise SepaError(f"trajectory refused before motion: {exc}") from None
-    controller = create_controller(cfg.controller.name, cfg.controller, estimate, rate)
-    signals = SignalConditioner(cfg.signals, rate)
-    guards = Guards(cfg.limits, cfg.guards, estimate.singularity_measure, rate)
-    try:
-        driver = create_driver(cfg.daq.backend, daq=cfg.daq, sim=cfg.sim, plant=plant, rate_hz=rate)
-    except BackendUnavailable as exc:
-        raise UsageError(str(exc)) from None
-
-    log_path = Path(log_path) if log_path else default_log_path(cfg)
-    log_path.parent.mkdir(parents=True, exist_ok=True)
-    metadata = {
-        "config_source": loaded.source, "overrides": json.dumps(loaded.overrides),
-        "controller": cfg.controller.name, "trajectory": trajectory.describe(), "robot": cfg.robot.kind,
-        "daq_backend": cfg.daq.backend,
-        "sepa.config": {"json": resolved_json(cfg)},
-    }
-    config_name = "default.toml" if loaded.source.startswith("<") else Path(loaded.source).name
-    recorder = Recorder(cfg.recorder, log_path, lockstep=lockstep, metadata=metadata,
-                        config_text=loaded.text, config_name=config_name, rate_hz=rate)
-    recorder.start()
-    parts = LoopParts(driver=driver, signals=signals, controller=controller, output=output, guards=guards,
-                      recorder=recorder, rate_hz=rate, lockstep=lockstep, read_timeout_s=cfg.daq.read_timeout_s,
-                      write_timeout_s=cfg.daq.write_timeout_s, stop_ramp_s=cfg.loop.stop_ramp_s)
-    loop = ControlLoop(parts, ActiveReference(trajectory, 0.0, trajectory.describe()))
-
-    rt = None
+    rt = Runtime(loaded, log_path, duration_s)
     old_handler = None
+    rt.start()
     try:
-        driver.open()
-        first = driver.read(cfg.daq.read_timeout_s)
-        signals.reset(first.volts)
-        sig = signals.process(0.0, first.volts, first.sample_counter)
-        q0, qd0, qdd0 = trajectory.sample(0.0)
-        controller.prepare(trajectory.sample, 0.0, duration, rate)
-        controller.reset(0.0, JointState(sig.q, sig.qd), Reference(q0, qd0, qdd0, 0.0), None)
-        if not lockstep:
-            rtp = cfg.loop.realtime
-            rt = setup_control_thread(rtp.fifo_priority, rtp.lock_memory, rtp.cpus)
-            for w in rt.warnings:
-                warnings.append(w)
-                recorder.put_event(0.0, "warning", message=w)
         if install_sigint:
-            old_handler = signal.signal(signal.SIGINT, lambda *_: loop.request_stop("interrupted (SIGINT)"))
-        loop.run(RunTask(duration))
-    except BaseException:
-        driver.safe()
-        raise
+            old_handler = signal.signal(signal.SIGINT, lambda *_: rt.loop.request_stop("interrupted (SIGINT)"))
+        rt.loop.run(RunTask(rt.duration_s))
     finally:
         if old_handler is not None:
             signal.signal(signal.SIGINT, old_handler)
-        if rt is not None:
-            release_control_thread(rt)
-        try:
-            driver.safe()
-        finally:
-            driver.close()
-        result = recorder.close()
-    for err in result.errors:
-        warnings.append(f"recorder: {err}")
-    log = read_log(result.parts)
-    warnings.extend(log.warnings)
-    steps = trajectory.steps()
-    summary = summarize(log, [str(p) for p in result.parts], rate, steps, trajectory.start(), result.dropped)
-    return RunResult(summary=summary, warnings=warnings)
+        result = rt.finish()
+    return RunResult(summary=rt.summary(result), warnings=rt.warnings)
