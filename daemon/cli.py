@@ -20,6 +20,7 @@ COMMAND_MODULES = [
     "daemon.studies.cli",
     "daemon.run_cli",
     "daemon.config_cli",
+    "daemon.recorder.cli",
 ]
 
 

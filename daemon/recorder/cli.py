@@ -1,0 +1,61 @@
+"""`sepa log salvage FILE [-o OUT] [--json]`: rewrite a truncated log into a valid MCAP file.
+
+``register(subparsers)`` adds the ``log`` command with its ``salvage`` sub-command. If another
+module owns ``sepa log``, call ``register_log_commands(log_subparsers)`` on its sub-parsers
+instead.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+from daemon.errors import UsageError
+
+
+def register(subparsers) -> argparse.ArgumentParser:
+    log = subparsers.add_parser("log", help="work with recorded MCAP logs",
+                                description="Work with recorded MCAP logs.")
+    log_sub = log.add_subparsers(dest="log_command", metavar="LOG_COMMAND")
+    register_log_commands(log_sub)
+    log.set_defaults(func=lambda args: (log.print_help(), 2)[1])
+    return log
+
+
+def register_log_commands(log_subparsers) -> None:
+    p = log_subparsers.add_parser(
+        "salvage", help="rewrite a truncated log (writer killed, disk full) into a valid one",
+        description="Copy every complete record of a truncated MCAP log and append a new summary "
+        "and footer, so any MCAP reader reads it completely.")
+    p.add_argument("file", type=Path, metavar="FILE", help="the truncated .mcap file")
+    p.add_argument("-o", "--output", type=Path, metavar="OUT",
+                   help="output file (default: FILE with .salvaged.mcap); never overwritten")
+    p.add_argument("--json", action="store_true", help="print the report as JSON")
+    p.set_defaults(func=run_salvage)
+
+
+def default_output(src: Path) -> Path:
+    name = src.name[: -len(".mcap")] if src.name.endswith(".mcap") else src.name
+    return src.with_name(f"{name}.salvaged.mcap")
+
+
+def run_salvage(args) -> int:
+    from daemon.recorder.salvage import salvage
+
+    src: Path = args.file
+    if not src.is_file():
+        raise UsageError(f"FILE {src}: no such file")
+    dst: Path = args.output or default_output(src)
+    report = salvage(src, dst)
+    if args.json:
+        print(json.dumps({"source": str(src), "output": str(dst), **report.as_dict()}, indent=2))
+    else:
+        last = "no cycles" if report.last_t_s is None else f"last cycle at t = {report.last_t_s:.6f} s"
+        print(f"salvaged {src} -> {dst}: {report.messages_recovered} messages "
+              f"({report.cycles_recovered} cycles, {report.events_recovered} events, "
+              f"{report.status_recovered} status) in {report.chunks} chunks; "
+              f"{report.bytes_lost} bytes lost; {last}")
+        for w in report.warnings:
+            print(f"  note: {w}")
+    return 0
