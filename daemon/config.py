@@ -27,6 +27,7 @@ from daemon.guards import GuardParams, LimitParams
 from daemon.output_stage import OutputParams
 from daemon.recorder.params import RecorderParams
 from daemon.robots import CoefficientModelParams, RobotModel, RobotParams
+from daemon.service.params import ServiceParams
 from daemon.signals import SignalParams
 from daemon.trajectories import TrajectoryParams
 from drivers.sim.params import SimParams
@@ -135,6 +136,7 @@ class SepaConfig(BaseModel):
     output: OutputParams = Field(default_factory=OutputParams)
     loop: LoopParams = Field(default_factory=LoopParams)
     recorder: RecorderParams = Field(default_factory=RecorderParams)
+    service: ServiceParams = Field(default_factory=ServiceParams)
 
     @model_validator(mode="after")
     def _cross_section(self) -> "SepaConfig":

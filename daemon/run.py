@@ -75,7 +75,8 @@ class Runtime:
             self.driver = create_driver(cfg.daq.backend, daq=cfg.daq, sim=cfg.sim, plant=cfg.plant_model(), rate_hz=rate)
         except BackendUnavailable as exc:
             raise UsageError(str(exc)) from None
-        self.log_path = Path(log_path) if log_path else default_log_path(cfg)
+        # absolute, so a relative --log is relative to the working directory, not recorder.directory
+        self.log_path = (Path(log_path) if log_path else default_log_path(cfg)).absolute()
         metadata = {
             "config_source": loaded.source, "overrides": json.dumps(loaded.overrides),
             "controller": cfg.controller.name, "trajectory": self.trajectory.describe(), "robot": cfg.robot.kind,
