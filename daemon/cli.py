@@ -21,6 +21,8 @@ COMMAND_MODULES = [
     "daemon.run_cli",
     "daemon.config_cli",
     "daemon.recorder.cli",
+    "daemon.emulate_can_cli",
+    "daemon.emulate_cli",
 ]
 
 

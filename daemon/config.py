@@ -30,6 +30,8 @@ from daemon.robots import CoefficientModelParams, RobotModel, RobotParams
 from daemon.service.params import ServiceParams
 from daemon.signals import SignalParams
 from daemon.trajectories import TrajectoryParams
+from drivers.ad512.params import Ad512Params
+from drivers.canbridge.params import CanBridgeParams
 from drivers.sim.params import SimParams
 
 DEFAULT_CONFIG_NAME = "default.toml"
@@ -97,6 +99,8 @@ class DaqParams(BaseModel):
     emulate_bridge: bool = Field(False, description="canbridge: run the bridge emulator in-process on the virtual bus")
     read_timeout_s: float = Field(0.02, gt=0, description="driver read timeout, s")
     write_timeout_s: float = Field(0.02, gt=0, description="driver write timeout, s")
+    ad512: Ad512Params = Field(default_factory=Ad512Params, description="ad512: link, watchdog and channel settings")
+    canbridge: CanBridgeParams = Field(default_factory=CanBridgeParams, description="canbridge: CiA 401 node settings")
 
 
 class RealtimeParams(BaseModel):
@@ -145,6 +149,11 @@ class SepaConfig(BaseModel):
         n_motors = self.robot.build().n_motors
         if len(self.output.channels) != n_motors:
             raise ValueError(f"output.channels: {len(self.output.channels)} given, robot {self.robot.kind!r} has {n_motors} motors")
+        if self.daq.backend == "ad512":
+            try:
+                self.daq.ad512.check_rate(self.loop.rate_hz)
+            except ValueError as exc:
+                raise ValueError(f"loop.rate_hz: {exc}") from None
         nyquist = self.loop.rate_hz / 2.0
         if self.signals.tach_cutoff_hz >= nyquist:
             raise ValueError(
@@ -211,6 +220,23 @@ def format_validation_error(exc: ValidationError, source: str) -> str:
     return "\n".join(lines)
 
 
+#: (section path, key) pairs whose value decides which other keys of the section apply: changing it
+#: with --set starts the section afresh (a sine's omega_rad_s does not apply to steps).
+SECTION_DISCRIMINATORS = ((("trajectory",), "kind"), (("controller", "model"), "form"))
+
+
+def _restart_section_if_redefined(data: dict, section: tuple[str, ...], key: str, parsed) -> None:
+    new = [v for k, v in parsed if tuple(k) == (*section, key)]
+    node = data
+    for part in section[:-1]:
+        node = node.get(part)
+        if not isinstance(node, dict):
+            return
+    old = node.get(section[-1])
+    if new and isinstance(old, dict) and old.get(key) != new[-1]:
+        node[section[-1]] = {}
+
+
 def load_config(path: str | Path | None = None, overrides: list[str] | None = None) -> LoadedConfig:
     """Read, override and validate a configuration. Raises UsageError naming the key on failure."""
     overrides = list(overrides or [])
@@ -227,11 +253,8 @@ def load_config(path: str | Path | None = None, overrides: list[str] | None = No
     except tomllib.TOMLDecodeError as exc:
         raise UsageError(f"{source}: not valid TOML: {exc}") from None
     parsed = [parse_override(item) for item in overrides]
-    # Changing the reference's kind starts its section afresh: the file's keys for the old kind
-    # (omega_rad_s of a sine, say) do not apply to the new one.
-    new_kind = [v for k, v in parsed if k == ["trajectory", "kind"]]
-    if new_kind and isinstance(data.get("trajectory"), dict) and data["trajectory"].get("kind") != new_kind[-1]:
-        data["trajectory"] = {}
+    for section, discriminator in SECTION_DISCRIMINATORS:
+        _restart_section_if_redefined(data, section, discriminator, parsed)
     for key, value in parsed:
         apply_override(data, key, value)
     try:

@@ -95,6 +95,7 @@ class Guards:
         self.params = params
         self._measure = singularity_measure
         self._sat_hold_cycles = max(1, int(math.ceil(params.saturation_hold_s * rate_hz)))
+        self._age_slack_s = 0.5 / rate_hz  # ages are differences of cycle times: allow their rounding
         self._sat_cycles = 0
         self.trips: list[Trip] = []
         self.mask = 0
@@ -139,7 +140,7 @@ class Guards:
         p = self.params
         if consecutive_missed >= p.max_consecutive_missed:
             self.trip(t_s, "timing", f"{consecutive_missed} consecutive late cycles (budget {p.max_consecutive_missed})")
-        if input_age_s > p.max_input_age_s:
+        if input_age_s > p.max_input_age_s + self._age_slack_s:
             self.trip(t_s, "timing", f"newest input is {input_age_s * 1e3:.1f} ms old (budget {p.max_input_age_s * 1e3:.1f} ms)")
 
     # --- post-controller --------------------------------------------------------------------

@@ -89,7 +89,7 @@ class RunTask:
         loop.set_state(t_s, "tracking", f"task: {loop.reference.name}")
 
     def after_cycle(self, loop: "ControlLoop", t_s: float) -> bool:
-        done = t_s + 0.5 * loop.period_s >= self.duration_s
+        done = t_s + 0.5 * loop.period_s >= self.duration_s  # tracking covers t = 0 … duration_s
         if loop.state == "tracking" and (done or loop.stop_requested):
             loop.begin_stop(t_s, loop.stop_reason or "task complete", "stopped" if loop.stop_requested else "completed")
         elif loop.state == "faulted" and (done or loop.stop_requested):
@@ -114,7 +114,10 @@ class ControlLoop:
         self._last_q = np.zeros(2)
         self._last_qd = np.zeros(2)
         self._ramp = 1.0
-        self._ramp_step = 1.0 / max(1, int(round(parts.stop_ramp_s * parts.rate_hz)))
+        self._ramp_cycles = max(1, int(round(parts.stop_ramp_s * parts.rate_hz)))
+        self._ramp_left = self._ramp_cycles
+        #: an InputSample taken before the loop started; cycle 0 uses it instead of reading again
+        self.pending_sample = None
         self._joint_sat = np.zeros(2, dtype=bool)
         self._vals = [0.0] * CYCLE_N_VALUES
         self._last_fresh_t = 0.0
@@ -139,7 +142,7 @@ class ControlLoop:
         self.end_state = end_state
         if self.state in DRIVING_STATES:
             self.hold(t_s)
-            self._ramp = 1.0
+            self._ramp, self._ramp_left = 1.0, self._ramp_cycles
             self.set_state(t_s, "stopping", reason)
         else:  # drives already disabled (disarmed, faulted): nothing to ramp
             self.set_state(t_s, end_state, reason)
@@ -174,6 +177,16 @@ class ControlLoop:
     def measured_q(self) -> np.ndarray:
         return self._last_q
 
+    @property
+    def measured_qd(self) -> np.ndarray:
+        """The last cycle's filtered joint speeds, rad/s (read between cycles)."""
+        return self._last_qd
+
+    @property
+    def last_record(self) -> list:
+        """The last cycle's record values in record_layout.CYCLE_FIELDS order (read between cycles; do not modify)."""
+        return self._vals
+
     def _trip_events(self, t_s: float, n_before: int) -> None:
         for trip in self.p.guards.trips[n_before:]:
             self.p.recorder.put_event(t_s, "trip", guard=trip.guard, reason=trip.reason)
@@ -189,12 +202,13 @@ class ControlLoop:
         c0 = time.perf_counter()
         driver_s = 0.0
 
-        # 1. inputs
-        sample = None
-        try:
-            sample = p.driver.read(p.read_timeout_s)
-        except DriverError as exc:
-            g.trip(t_s, "driver", f"read failed: {exc}")
+        # 1. inputs (the start-up sample, taken before the loop, is cycle 0's)
+        sample, self.pending_sample = self.pending_sample, None
+        if sample is None:
+            try:
+                sample = p.driver.read(p.read_timeout_s)
+            except DriverError as exc:
+                g.trip(t_s, "driver", f"read failed: {exc}")
         driver_s += time.perf_counter() - c0
 
         # 2. signals
@@ -324,10 +338,10 @@ class ControlLoop:
         if self._finished:
             return False
         if self.state == "stopping":
-            self._ramp -= self._ramp_step
-            if self._ramp <= 0.0:
-                self.set_state(t_s, self.end_state if self.end_state != "faulted" else "stopped",
-                               "torque ramped to zero, drives disabled")
+            self._ramp_left -= 1
+            self._ramp = self._ramp_left / self._ramp_cycles
+            if self._ramp_left <= 0:
+                self.set_state(t_s, self.end_state, "torque ramped to zero, drives disabled")
                 return False
             return True
         return task.after_cycle(self, t_s)

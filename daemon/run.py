@@ -22,6 +22,7 @@ from daemon.recorder.reader import read_log
 from daemon.signals import SignalConditioner
 from daemon.summary import summarize
 from daemon.trajectories import TrajectoryLimits, TrajectoryRefused, build_trajectory, validate_trajectory
+from drivers.base import DriverError
 from drivers.registry import BackendUnavailable, create_driver
 
 
@@ -75,6 +76,10 @@ class Runtime:
             self.driver = create_driver(cfg.daq.backend, daq=cfg.daq, sim=cfg.sim, plant=cfg.plant_model(), rate_hz=rate)
         except BackendUnavailable as exc:
             raise UsageError(str(exc)) from None
+        except DriverError as exc:
+            if exc.kind == "config":
+                raise UsageError(f"daq: {exc.message}") from None
+            raise SepaError(f"daq.backend {cfg.daq.backend!r}: {exc}") from None
         # absolute, so a relative --log is relative to the working directory, not recorder.directory
         self.log_path = (Path(log_path) if log_path else default_log_path(cfg)).absolute()
         metadata = {
@@ -114,10 +119,11 @@ class Runtime:
             self.driver.open()
             first = self.driver.read(self.cfg.daq.read_timeout_s)
             self.signals.reset(first.volts)
-            sig = self.signals.process(0.0, first.volts, first.sample_counter)
+            q_meas, qd_meas = self.signals.current()
+            self.loop.pending_sample = first  # cycle 0 conditions it: reading again would skip a sample
             q0, qd0, qdd0 = self.trajectory.sample(0.0)
             self.controller.prepare(self.trajectory.sample, 0.0, self.duration_s, self.rate_hz)
-            self.controller.reset(0.0, JointState(sig.q, sig.qd), Reference(q0, qd0, qdd0, 0.0), None)
+            self.controller.reset(0.0, JointState(q_meas, qd_meas), Reference(q0, qd0, qdd0, 0.0), None)
             if not self.lockstep:
                 rtp = self.cfg.loop.realtime
                 self._rt = setup_control_thread(rtp.fifo_priority, rtp.lock_memory, rtp.cpus)

@@ -395,6 +395,10 @@ class SignalConditioner:
             if math.isfinite(vt) and abs(vt) < self._rail:
                 self._prime_tach(j, self._tg[j] * vt)
 
+    def current(self) -> tuple[np.ndarray, np.ndarray]:
+        """Conditioned angles (rad) and speeds (rad/s) as of the last reset() or process()."""
+        return np.array(self._out_q, dtype=float), np.array(self._out_qd, dtype=float)
+
     def _need(self, n: int) -> None:
         if n < self._n_needed:
             self.check_inputs(n)

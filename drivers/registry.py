@@ -22,6 +22,13 @@ def create_driver(backend: str, *, daq, sim, plant, rate_hz: float) -> DaqDriver
         from drivers.sim import SimDriver
 
         return SimDriver(sim, plant, rate_hz)
-    if backend in ("ad512", "canbridge"):
-        raise BackendUnavailable(f"daq.backend {backend!r} is not available in this build yet (use 'sim')")
+    if backend == "canbridge":
+        from drivers.canbridge import create
+
+        return create(daq.canbridge, sim, plant, rate_hz, interface=daq.interface, channel=daq.channel,
+                      emulate_bridge=daq.emulate_bridge)
+    if backend == "ad512":
+        from drivers.ad512 import create
+
+        return create(daq, sim, plant, rate_hz)
     raise BackendUnavailable(f"daq.backend {backend!r} is unknown: expected one of {', '.join(BACKENDS)}")

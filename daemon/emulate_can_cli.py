@@ -1,0 +1,169 @@
+"""`sepa emulate canbridge`: the CiA 401 CAN bridge, emulated in its own process, with the simulated rig.
+
+    sepa emulate canbridge --socket PATH [--config FILE] [--record FILE.jsonl] [--control PATH] [--duration S]
+
+This process hosts the ``sepa-socket`` bus segment at PATH (the daemon connects with
+``daq.interface = "sepa-socket"``, ``daq.channel = PATH``), runs the bridge node on it with a
+realtime ``SimDriver`` behind it, records what it sees (JSON lines) and takes fault injections as
+JSON lines on the control socket (default ``PATH.ctl``; see drivers.canbridge.emulator.ControlServer).
+It prints one line ``ready: ...`` when the node has booted, and runs until SIGTERM/SIGINT, the
+control command ``shutdown``, or ``--duration``.
+
+The configuration file is a sepa TOML configuration; only ``[daq.canbridge]``, ``[sim]``
+(``time_base`` is forced to ``realtime``), ``[robot]`` and ``loop.rate_hz`` are read.
+Standalone: ``python -m daemon.emulate_can_cli canbridge --socket PATH``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import signal
+import sys
+import threading
+import time
+import tomllib
+from pathlib import Path
+
+from daemon.errors import SepaError, UsageError
+
+
+def register(subparsers) -> argparse.ArgumentParser:
+    """Add ``emulate`` (with its ``canbridge`` device) to the top-level sub-parsers."""
+    emulate = subparsers.add_parser("emulate", help="run a DAQ device emulator (for tests and demos)",
+                                    description="Run a DAQ device emulator with the simulated rig behind it.")
+    devices = emulate.add_subparsers(dest="device", metavar="DEVICE")
+    add_canbridge_parser(devices)
+    return emulate
+
+
+def add_canbridge_parser(emulate_subparsers) -> argparse.ArgumentParser:
+    """Add the ``canbridge`` device to an existing ``sepa emulate`` sub-parser set."""
+    p = emulate_subparsers.add_parser(
+        "canbridge", help="CiA 401 CAN I/O bridge on a sepa-socket bus segment",
+        description="Emulate the CiA 401 CAN I/O bridge in this process, hosting the sepa-socket bus at --socket.")
+    p.add_argument("--socket", required=True, metavar="PATH", help="Unix socket path of the bus segment (this process hosts the hub)")
+    p.add_argument("--config", metavar="FILE", help="sepa TOML config ([daq.canbridge], [sim], [robot], loop.rate_hz); default: built-in defaults")
+    p.add_argument("--record", metavar="FILE.jsonl", help="record outputs, drive enable and events as JSON lines")
+    p.add_argument("--control", metavar="PATH", help="JSON-lines control socket (default: PATH.ctl)")
+    p.add_argument("--duration", type=float, metavar="S", help="exit after S seconds (default: until SIGTERM/SIGINT)")
+    p.set_defaults(func=run_canbridge)
+    return p
+
+
+def _section(data: dict, dotted: str) -> dict:
+    node = data
+    for part in dotted.split("."):
+        node = node.get(part, {}) if isinstance(node, dict) else {}
+    if not isinstance(node, dict):
+        raise UsageError(f"{dotted} must be a table")
+    return node
+
+
+def _validate(model, data: dict, where: str, source: str):
+    from pydantic import ValidationError
+
+    try:
+        return model.model_validate(data)
+    except ValidationError as exc:
+        lines = []
+        for err in exc.errors():
+            loc = ".".join(str(p) for p in err["loc"])
+            msg = "unknown key" if err["type"] == "extra_forbidden" else err["msg"].removeprefix("Value error, ")
+            lines.append(f"{source}: {where}{'.' + loc if loc else ''}: {msg}")
+        raise UsageError("\n".join(lines)) from None
+
+
+def load_emulator_config(path: str | None):
+    """``(CanBridgeParams, SimParams (realtime), RobotModel, rate_hz)`` from a sepa TOML file or defaults."""
+    from daemon.robots import RobotParams
+    from drivers.canbridge import CanBridgeParams
+    from drivers.sim import SimParams
+
+    data: dict = {}
+    source = "<defaults>"
+    if path is not None:
+        source = str(path)
+        try:
+            data = tomllib.loads(Path(path).read_text())
+        except OSError as exc:
+            raise UsageError(f"cannot read config {source}: {exc.strerror}") from None
+        except tomllib.TOMLDecodeError as exc:
+            raise UsageError(f"{source}: not valid TOML: {exc}") from None
+    params = _validate(CanBridgeParams, _section(data, "daq.canbridge"), "daq.canbridge", source)
+    sim_data = dict(_section(data, "sim"))
+    sim_data["time_base"] = "realtime"
+    sim = _validate(SimParams, sim_data, "sim", source)
+    robot = _validate(RobotParams, _section(data, "robot"), "robot", source).build()
+    rate = _section(data, "loop").get("rate_hz", 1000.0)
+    if not isinstance(rate, (int, float)) or isinstance(rate, bool) or not rate > 0:
+        raise UsageError(f"{source}: loop.rate_hz: must be a positive number, got {rate!r}")
+    return params, sim, robot, float(rate)
+
+
+def run_canbridge(args) -> int:
+    from drivers.base import DriverError
+    from drivers.canbridge import BridgeEmulator, ControlServer, SocketBusHub
+    from drivers.sim import SimDriver
+
+    params, sim_params, robot, rate = load_emulator_config(args.config)
+    if args.duration is not None and not args.duration > 0:
+        raise UsageError(f"--duration must be positive, got {args.duration}")
+    try:
+        sim = SimDriver(sim_params, robot, rate)
+    except DriverError as exc:
+        raise UsageError(f"sim: {exc.message}") from None
+    try:
+        hub = SocketBusHub(args.socket).start()
+    except Exception as exc:  # noqa: BLE001 - CanInitializationError, OSError: say which path
+        raise SepaError(f"cannot host the bus segment at {args.socket}: {exc}") from None
+    stop = threading.Event()
+    emulator = BridgeEmulator(params, sim, interface="sepa-socket", channel=args.socket, record_path=args.record)
+    control_path = args.control or f"{args.socket}.ctl"
+    control = None
+    old = {}
+    try:
+        emulator.start()
+        control = ControlServer(emulator, control_path, on_shutdown=stop.set).start()
+        for sig in (signal.SIGTERM, signal.SIGINT):
+            old[sig] = signal.signal(sig, lambda *_: stop.set())
+        print(f"ready: canbridge node {params.node_id} on sepa-socket {args.socket} (control {control_path}, "
+              f"record {args.record or 'none'})", flush=True)
+        deadline = None if args.duration is None else time.monotonic() + args.duration
+        while not stop.is_set() and emulator.running:
+            if deadline is not None and time.monotonic() >= deadline:
+                break
+            stop.wait(0.05)
+    finally:
+        for sig, handler in old.items():
+            signal.signal(sig, handler)
+        if control is not None:
+            control.stop()
+        emulator.stop()
+        hub.stop()
+    if emulator.stopped_reason:
+        print(f"sepa emulate canbridge: {emulator.stopped_reason}", file=sys.stderr)
+        return 1
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="sepa emulate", description="Run a DAQ device emulator.")
+    add_canbridge_parser(parser.add_subparsers(dest="device", metavar="DEVICE"))
+    args = parser.parse_args(argv)
+    if not getattr(args, "func", None):
+        parser.print_help(sys.stderr)
+        return 2
+    try:
+        return int(args.func(args) or 0)
+    except UsageError as exc:
+        print(f"sepa emulate: error: {exc}", file=sys.stderr)
+        return 2
+    except SepaError as exc:
+        print(f"sepa emulate: {exc}", file=sys.stderr)
+        return 1
+    except KeyboardInterrupt:
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,62 @@
+"""The CAN I/O bridge path: a CiA 401 analog I/O module on CAN (config ``daq.backend = "canbridge"``).
+
+Public API:
+
+- ``CanBridgeParams`` (config ``[daq.canbridge]``), ``create(params, sim, plant, rate_hz, *,
+  interface, channel, emulate_bridge, record_path)`` → ``CanBridgeDriver``;
+- ``BridgeEmulator`` (the bridge, emulated, with drivers.sim behind it), ``ControlServer``;
+- ``SocketBus``/``SocketBusHub``: the ``sepa-socket`` python-can interface (registered on import).
+
+See docs/canbridge.md for the frames and objects the driver expects of a bridge.
+"""
+
+from __future__ import annotations
+
+from drivers.base import DriverError
+from drivers.canbridge.bustime import cycle_bus_time_s
+from drivers.canbridge.driver import CanBridgeDriver, open_bus
+from drivers.canbridge.emulator import BridgeEmulator, ControlServer, control_request, read_record
+from drivers.canbridge.params import BridgeEmulatorParams, CanBridgeParams, CobIdParams
+from drivers.canbridge.socketbus import INTERFACE_NAME, SocketBus, SocketBusHub
+
+__all__ = ["BridgeEmulator", "BridgeEmulatorParams", "CanBridgeDriver", "CanBridgeParams", "CobIdParams",
+           "ControlServer", "INTERFACE_NAME", "SocketBus", "SocketBusHub", "bus_load", "control_request", "create",
+           "open_bus", "read_record"]
+
+
+def bus_load(params: CanBridgeParams, rate_hz: float) -> float:
+    """Worst-case bus load of the control cycle at ``rate_hz`` (SYNC, input TPDOs, both RPDOs and
+    both heartbeats), as a fraction of the bus at ``params.bitrate_bit_s``."""
+    period_s = 1.0 / rate_hz
+    tpdo_bytes = [2 * len(subs) for _, _, subs in params.tpdo_groups()]
+    rpdo_bytes = [2 * params.n_analog_outputs, 1]
+    heartbeats = period_s / (params.daemon_heartbeat_period_ms / 1e3) + period_s / (params.bridge_heartbeat_period_ms / 1e3)
+    return cycle_bus_time_s(tpdo_bytes, rpdo_bytes, params.bitrate_bit_s, heartbeats) * rate_hz
+
+
+def create(params: CanBridgeParams, sim, plant, rate_hz: float, *, interface: str = "virtual", channel: str = "sepa0",
+           emulate_bridge: bool = False, record_path=None) -> CanBridgeDriver:
+    """The CAN-bridge driver for the configured link.
+
+    params: ``[daq.canbridge]``; interface/channel/emulate_bridge: ``daq.interface``,
+    ``daq.channel``, ``daq.emulate_bridge``. With ``emulate_bridge`` the bridge emulator, with a
+    ``drivers.sim.SimDriver(sim, plant, rate_hz)`` behind it, joins the same ``virtual`` channel
+    and runs on a thread of this process from ``open()`` to ``close()`` (record: ``record_path``,
+    else ``params.emulator.record_path``, JSON lines). Raises DriverError('config') when the loop rate would need more than
+    ``params.max_bus_load`` of the bus, or when emulation is asked for on another interface.
+    """
+    load = bus_load(params, rate_hz)
+    if load > params.max_bus_load:
+        raise DriverError("config", f"daq.canbridge: at {rate_hz:g} Hz one cycle's frames need {100 * load:.0f} % of the "
+                                    f"{params.bitrate_bit_s / 1e6:g} Mbit/s bus (max_bus_load {100 * params.max_bus_load:.0f} %): "
+                                    f"lower loop.rate_hz or raise bitrate_bit_s")
+    emulator = None
+    if emulate_bridge:
+        if interface != "virtual":
+            raise DriverError("config", f"daq.emulate_bridge needs daq.interface = 'virtual' (got {interface!r}); "
+                                        f"for another process use `sepa emulate canbridge --socket PATH`")
+        from drivers.sim import SimDriver
+
+        emulator = BridgeEmulator(params, SimDriver(sim, plant, rate_hz), interface=interface, channel=channel,
+                                  record_path=record_path or params.emulator.record_path)
+    return CanBridgeDriver(params, interface, channel, emulator=emulator)
