@@ -134,7 +134,8 @@ class SepaConfig(BaseModel):
     sim: SimParams = Field(default_factory=SimParams)
     signals: SignalParams = Field(default_factory=SignalParams)
     controller: ControllerSection = Field(default_factory=ControllerSection)
-    trajectory: TrajectoryParams
+    trajectory: TrajectoryParams = Field(default_factory=lambda: TrajectoryParams(kind="sine"),
+                                         description="the task's reference; default the medium sine")
     limits: LimitParams = Field(default_factory=LimitParams)
     guards: GuardParams = Field(default_factory=GuardParams)
     output: OutputParams = Field(default_factory=OutputParams)

@@ -21,8 +21,6 @@ import signal
 import sys
 import threading
 import time
-import tomllib
-from pathlib import Path
 
 from daemon.errors import SepaError, UsageError
 
@@ -50,54 +48,13 @@ def add_canbridge_parser(emulate_subparsers) -> argparse.ArgumentParser:
     return p
 
 
-def _section(data: dict, dotted: str) -> dict:
-    node = data
-    for part in dotted.split("."):
-        node = node.get(part, {}) if isinstance(node, dict) else {}
-    if not isinstance(node, dict):
-        raise UsageError(f"{dotted} must be a table")
-    return node
-
-
-def _validate(model, data: dict, where: str, source: str):
-    from pydantic import ValidationError
-
-    try:
-        return model.model_validate(data)
-    except ValidationError as exc:
-        lines = []
-        for err in exc.errors():
-            loc = ".".join(str(p) for p in err["loc"])
-            msg = "unknown key" if err["type"] == "extra_forbidden" else err["msg"].removeprefix("Value error, ")
-            lines.append(f"{source}: {where}{'.' + loc if loc else ''}: {msg}")
-        raise UsageError("\n".join(lines)) from None
-
-
 def load_emulator_config(path: str | None):
-    """``(CanBridgeParams, SimParams (realtime), RobotModel, rate_hz)`` from a sepa TOML file or defaults."""
-    from daemon.robots import RobotParams
-    from drivers.canbridge import CanBridgeParams
-    from drivers.sim import SimParams
+    """``(CanBridgeParams, SimParams (realtime), RobotModel, rate_hz)`` from a whole sepa configuration
+    (the same file the daemon runs; the embedded default without one)."""
+    from daemon.config import load_config
 
-    data: dict = {}
-    source = "<defaults>"
-    if path is not None:
-        source = str(path)
-        try:
-            data = tomllib.loads(Path(path).read_text())
-        except OSError as exc:
-            raise UsageError(f"cannot read config {source}: {exc.strerror}") from None
-        except tomllib.TOMLDecodeError as exc:
-            raise UsageError(f"{source}: not valid TOML: {exc}") from None
-    params = _validate(CanBridgeParams, _section(data, "daq.canbridge"), "daq.canbridge", source)
-    sim_data = dict(_section(data, "sim"))
-    sim_data["time_base"] = "realtime"
-    sim = _validate(SimParams, sim_data, "sim", source)
-    robot = _validate(RobotParams, _section(data, "robot"), "robot", source).build()
-    rate = _section(data, "loop").get("rate_hz", 1000.0)
-    if not isinstance(rate, (int, float)) or isinstance(rate, bool) or not rate > 0:
-        raise UsageError(f"{source}: loop.rate_hz: must be a positive number, got {rate!r}")
-    return params, sim, robot, float(rate)
+    cfg = load_config(path, ["sim.time_base=realtime"]).config
+    return cfg.daq.canbridge, cfg.sim, cfg.plant_model(), cfg.loop.rate_hz
 
 
 def run_canbridge(args) -> int:

@@ -16,9 +16,6 @@ import argparse
 import signal
 import sys
 import threading
-import tomllib
-from pathlib import Path
-from typing import Any
 
 from daemon.errors import SepaError, UsageError
 
@@ -70,71 +67,13 @@ def _no_device(parser: argparse.ArgumentParser) -> int:
 
 
 # --- configuration -----------------------------------------------------------------------------------
-def _parse_override(item: str) -> tuple[list[str], Any]:
-    if "=" not in item:
-        raise UsageError(f"--set {item!r}: expected KEY=VALUE")
-    key, raw = item.split("=", 1)
-    key = key.strip()
-    if not key or any(not part for part in key.split(".")):
-        raise UsageError(f"--set {item!r}: {key!r} is not a dotted key")
-    try:
-        value = tomllib.loads(f"v = {raw}")["v"]
-    except tomllib.TOMLDecodeError:
-        value = raw
-    return key.split("."), value
-
-
-def _apply_override(data: dict, path: list[str], value: Any) -> None:
-    node = data
-    for depth, part in enumerate(path[:-1]):
-        child = node.setdefault(part, {})
-        if not isinstance(child, dict):
-            raise UsageError(f"--set {'.'.join(path)}: {'.'.join(path[:depth + 1])} is a value, not a section")
-        node = child
-    node[path[-1]] = value
-
-
-def _validate(model, data: Any, section: str, source: str):
-    from pydantic import ValidationError
-
-    try:
-        return model.model_validate(data)
-    except ValidationError as exc:
-        lines = []
-        for err in exc.errors():
-            loc = ".".join([section] + [str(p) for p in err["loc"]])
-            msg = "unknown key" if err["type"] == "extra_forbidden" else err["msg"].removeprefix("Value error, ")
-            lines.append(f"{source}: {loc}: {msg}")
-        raise UsageError("\n".join(lines)) from None
-
-
 def load_emulator_config(path: str | None, overrides: list[str]):
-    """→ (Ad512Params, SimParams, RobotModel) from a sepa TOML file's [daq.ad512], [sim], [robot]."""
-    from daemon.robots import RobotParams
-    from drivers.ad512.params import Ad512Params
-    from drivers.sim.params import SimParams
+    """→ (Ad512Params, SimParams, RobotModel): the card settings, the simulated truth and the robot
+    of a whole sepa configuration (the same file the daemon runs; the embedded default without one)."""
+    from daemon.config import load_config
 
-    source = path or "<defaults>"
-    data: dict = {}
-    if path is not None:
-        try:
-            text = Path(path).read_text()
-        except OSError as exc:
-            raise UsageError(f"cannot read config {path}: {exc.strerror}") from None
-        try:
-            data = tomllib.loads(text)
-        except tomllib.TOMLDecodeError as exc:
-            raise UsageError(f"{path}: not valid TOML: {exc}") from None
-    for item in overrides:
-        key, value = _parse_override(item)
-        _apply_override(data, key, value)
-    daq = data.get("daq", {})
-    if not isinstance(daq, dict):
-        raise UsageError(f"{source}: daq: expected a section")
-    params = _validate(Ad512Params, daq.get("ad512", {}), "daq.ad512", source)
-    sim = _validate(SimParams, data.get("sim", {}), "sim", source)
-    robot_params = _validate(RobotParams, data.get("robot", {}), "robot", source)
-    return params, sim, robot_params.build()
+    cfg = load_config(path, overrides).config
+    return cfg.daq.ad512, cfg.sim, cfg.plant_model()
 
 
 # --- the command ----------------------------------------------------------------------------------------

@@ -441,10 +441,10 @@ def test_emulator_config_takes_its_sections_and_names_bad_keys(tmp_path):
 
     cfg = tmp_path / "c.toml"
     cfg.write_text('schema_version = 1\n[daq]\nbackend = "ad512"\nport = "/tmp/x"\n[daq.ad512.link]\nkind = "usb"\n'
-                   '[sim]\nseed = 7\n[trajectory]\nname = "anything"\n')
+                   '[loop]\nrate_hz = 500.0\n[sim]\nseed = 7\n')
     params, sim, robot = load_emulator_config(str(cfg), ["daq.ad512.watchdog_timeout_ms=80"])
     assert params.link.kind == "usb" and params.watchdog_timeout_ms == 80 and sim.seed == 7 and robot.kind == "rig"
-    cfg.write_text('[daq.ad512]\nwatchdog_ms = 80\n')
+    cfg.write_text('schema_version = 1\n[daq.ad512]\nwatchdog_ms = 80\n')
     with pytest.raises(UsageError, match=r"daq\.ad512\.watchdog_ms: unknown key"):
         load_emulator_config(str(cfg), [])
     with pytest.raises(UsageError, match=r"sim\.seed"):

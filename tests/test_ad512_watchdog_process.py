@@ -28,6 +28,8 @@ from drivers.ad512.protocol import MSG_CYCLE, ST_APPLIED, ST_WDOG_LATCHED, Cycle
 WATCHDOG_MS = 250
 TOLERANCE_S = 2.5          # 10× the timeout: a loaded 2-core VM may be slow to schedule the emulator
 CONFIG = f"""
+schema_version = 1
+
 [daq.ad512]
 watchdog_timeout_ms = {WATCHDOG_MS}
 request_timeout_s = 0.05
