@@ -20,9 +20,11 @@ COMMAND_MODULES = [
     "daemon.studies.cli",
     "daemon.run_cli",
     "daemon.config_cli",
+    "daemon.analysis.cli",
     "daemon.recorder.cli",
     "daemon.emulate_can_cli",
     "daemon.emulate_cli",
+    "daemon.calibrate_cli",
 ]
 
 

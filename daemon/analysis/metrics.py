@@ -1,0 +1,443 @@
+"""Metrics of a recorded run over any time window: the run summary and what a control engineer adds.
+
+:func:`analyze` returns a dict whose keys are a superset of the run summary's
+(:mod:`daemon.summary`, ``sepa run --json``). The shared keys are computed by
+:mod:`daemon.summary`'s own functions, so both always agree; the added keys are documented in
+docs/analysis.md. Everything is vectorised over the cycle array (an hour at 1 kHz, 3.6 M
+records, takes a second or two after reading).
+
+Windows: ``t_from``/``t_to`` select cycles by loop time ``t_s`` (inclusive), s.
+
+Steps are found in the logged reference, not in the configuration: a step is a change of
+``q_ref_rad`` between consecutive tracking cycles of one reference while ``qd_ref_rad_s`` is 0 on
+both (steps have θ̇d = 0, trajectories.md; a moving reference has θ̇d ≠ 0 and is never a step).
+Its time is the reference time (``ref_t_s``) of the first cycle with the new set point, its target
+that set point, the set point before it the previous one. Overshoot and 2 % settling come from
+:func:`daemon.summary.step_metrics`; the rise time (10–90 %) is added here.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from typing import Sequence
+
+import numpy as np
+
+from daemon import summary as run_summary
+from daemon.errors import UsageError
+from daemon.guards import GUARD_BITS
+from daemon.states import STATE_CODES, STATE_NAMES
+
+from .progress import Progress
+
+TRACKING = STATE_CODES["tracking"]
+#: a set-point change smaller than this is not a step, rad
+STEP_MIN_RAD = 1e-12
+#: rise-time levels, fraction of the step
+RISE_LOW, RISE_HIGH = 0.1, 0.9
+#: bins of the loop-timing histograms
+HIST_BINS = 60
+#: late-cycle times listed at most
+MAX_LISTED = 1000
+MOTOR_NAMES = ("A", "B", "C")
+
+
+# --- selection ----------------------------------------------------------------------------------
+
+def window(cycles: np.ndarray, t_from: float | None = None, t_to: float | None = None) -> np.ndarray:
+    """The cycles with t_from ≤ t_s ≤ t_to (a view when t_s is sorted, as in every run's log)."""
+    if t_from is not None and t_to is not None and t_from > t_to:
+        raise UsageError(f"--from {t_from:g} s is after --to {t_to:g} s")
+    if t_from is None and t_to is None:
+        return cycles
+    t = cycles["t_s"]
+    lo = -math.inf if t_from is None else float(t_from)
+    hi = math.inf if t_to is None else float(t_to)
+    if len(t) < 2 or bool(np.all(t[1:] >= t[:-1])):
+        i0 = int(np.searchsorted(t, lo, side="left"))
+        i1 = int(np.searchsorted(t, hi, side="right"))
+        return cycles[i0:i1]
+    return cycles[(t >= lo) & (t <= hi)]
+
+
+def compact(cycles: np.ndarray, fields: Sequence[str]) -> np.ndarray:
+    """A small structured array with only ``fields`` (daemon.summary's functions select rows of the
+    array they are given; on a 396-byte record that would copy every field)."""
+    dtype = np.dtype([(f, cycles.dtype.fields[f][0]) for f in fields])
+    out = np.empty(len(cycles), dtype=dtype)
+    for f in fields:
+        out[f] = cycles[f]
+    return out
+
+
+def tracking_segments(cycles: np.ndarray) -> list[tuple[int, int]]:
+    """[start, end) index ranges of consecutive tracking cycles that follow one reference
+    (a new segment where the state leaves tracking or the reference time goes back)."""
+    if len(cycles) == 0:
+        return []
+    trk = cycles["state"] == TRACKING
+    ref_t = cycles["ref_t_s"]
+    brk = np.ones(len(cycles), dtype=bool)
+    brk[1:] = (~trk[1:]) | (~trk[:-1]) | (ref_t[1:] < ref_t[:-1])
+    starts = np.nonzero(trk & brk)[0]
+    ends = np.empty_like(starts)
+    not_trk = np.nonzero(~trk)[0]
+    back = np.nonzero(np.r_[False, ref_t[1:] < ref_t[:-1]])[0]
+    bounds = np.union1d(not_trk, back)
+    for i, s in enumerate(starts):
+        j = np.searchsorted(bounds, s, side="right")
+        ends[i] = bounds[j] if j < len(bounds) else len(cycles)
+    return [(int(s), int(e)) for s, e in zip(starts, ends)]
+
+
+# --- steps --------------------------------------------------------------------------------------
+
+def detect_steps(cycles: np.ndarray) -> list[dict]:
+    """Steps of the logged reference in one tracking segment: [{"index", "t_s", "target", "before"}]
+    (index into ``cycles``, reference time s, set point after and before, rad)."""
+    if len(cycles) < 2:
+        return []
+    q = cycles["q_ref_rad"]
+    qd = cycles["qd_ref_rad_s"]
+    jump = np.any(np.abs(q[1:] - q[:-1]) > STEP_MIN_RAD, axis=1)
+    still = np.all(qd[1:] == 0.0, axis=1) & np.all(qd[:-1] == 0.0, axis=1)
+    idx = np.nonzero(jump & still)[0] + 1
+    return [{"index": int(i), "t_s": float(cycles["ref_t_s"][i]), "target": q[i].astype(float).copy(),
+             "before": q[i - 1].astype(float).copy()} for i in idx]
+
+
+def _crossing_time(t: np.ndarray, p: np.ndarray, level: float) -> float | None:
+    """First time the normalised response p reaches ``level`` (linear interpolation), s."""
+    hit = np.nonzero(p >= level)[0]
+    if not len(hit):
+        return None
+    i = int(hit[0])
+    if i == 0 or p[i] == p[i - 1]:
+        return float(t[i])
+    return float(t[i - 1] + (level - p[i - 1]) / (p[i] - p[i - 1]) * (t[i] - t[i - 1]))
+
+
+def rise_times(t: np.ndarray, q: np.ndarray, before: np.ndarray, target: np.ndarray) -> list[float | None]:
+    """10–90 % rise time per joint of one step's window (t s, q rad (n, 2)); None for a zero step or
+    a response that never reaches 90 %."""
+    out: list[float | None] = []
+    for j in range(2):
+        size = float(target[j] - before[j])
+        if size == 0.0 or len(t) == 0:
+            out.append(None)
+            continue
+        p = (q[:, j] - before[j]) / size
+        t10 = _crossing_time(t, p, RISE_LOW)
+        if t10 is None:
+            out.append(None)
+            continue
+        after = t >= t10
+        t90 = _crossing_time(t[after], p[after], RISE_HIGH)
+        out.append(None if t90 is None else t90 - t10)
+    return out
+
+
+def step_responses(cycles: np.ndarray) -> list[dict]:
+    """Every step of the window: the run summary's keys (t_s, size_rad, overshoot_pct,
+    settling_time_s, from daemon.summary.step_metrics) plus loop_t_s (the step's loop time),
+    rise_time_s and final_error_rad."""
+    out: list[dict] = []
+    for s0, s1 in tracking_segments(cycles):
+        seg = cycles[s0:s1]
+        steps = detect_steps(seg)
+        if not steps:
+            continue
+        first = steps[0]["index"]  # the step windows start here: hand daemon.summary only that part
+        small = compact(seg[first:], ("state", "ref_t_s", "q_raw_rad"))
+        metrics = run_summary.step_metrics(small, [(s["t_s"], s["target"]) for s in steps], steps[0]["before"])
+        t = seg["ref_t_s"]
+        q = seg["q_raw_rad"]
+        for k, (s, m) in enumerate(zip(steps, metrics)):
+            end = steps[k + 1]["index"] if k + 1 < len(steps) else len(seg)
+            tw = t[s["index"]:end]
+            qw = q[s["index"]:end]
+            m["loop_t_s"] = float(seg["t_s"][s["index"]])
+            m["rise_time_s"] = rise_times(tw, qw, s["before"], s["target"])
+            m["final_error_rad"] = [float(s["target"][j] - qw[-1, j]) if len(qw) else None for j in range(2)]
+            out.append(m)
+    return out
+
+
+# --- joints, outputs, timing --------------------------------------------------------------------
+
+def _hold_durations(cycles: np.ndarray, rate_hz: float) -> np.ndarray:
+    """How long each cycle's output was held: to the next cycle's t_s (the last: one period), s."""
+    t = cycles["t_s"]
+    d = np.empty(len(t))
+    if len(t):
+        d[:-1] = np.diff(t)
+        d[-1] = 1.0 / rate_hz
+    return d
+
+
+def _rms(x: np.ndarray) -> float:
+    return float(np.sqrt(np.mean(x * x))) if len(x) else 0.0
+
+
+def _maxabs(x: np.ndarray) -> float:
+    return float(np.max(np.abs(x))) if len(x) else 0.0
+
+
+def joint_metrics(cycles: np.ndarray) -> list[dict]:
+    """Per joint: the summary's RMS/max tracking error (tracking cycles) plus the mean error, the
+    time of the largest error, the RMS error rate, and the control effort over driving cycles."""
+    base = run_summary.joint_errors(compact(cycles, ("state", "error_rad")))
+    trk = cycles["state"] == TRACKING
+    drive = cycles["drive_enable"] != 0
+    t = cycles["t_s"]
+    for j, m in enumerate(base):
+        e = cycles["error_rad"][:, j][trk]
+        er = cycles["error_rate_rad_s"][:, j][trk]
+        tau = cycles["tau_ctrl_nm"][:, j][drive]
+        m["mean_error_rad"] = float(np.mean(e)) if len(e) else 0.0
+        m["max_error_t_s"] = float(t[trk][int(np.argmax(np.abs(e)))]) if len(e) else None
+        m["rms_error_rate_rad_s"] = _rms(er)
+        m["rms_torque_nm"] = _rms(tau)
+        m["max_abs_torque_nm"] = _maxabs(tau)
+    return base
+
+
+def _longest_run_s(flag: np.ndarray, hold: np.ndarray) -> float:
+    """Longest time of consecutive True cycles, s."""
+    if not flag.any():
+        return 0.0
+    f = np.r_[False, flag, False].astype(np.int8)
+    d = np.diff(f)
+    starts, ends = np.nonzero(d == 1)[0], np.nonzero(d == -1)[0]
+    csum = np.r_[0.0, np.cumsum(hold)]
+    return float(np.max(csum[ends] - csum[starts]))
+
+
+def output_metrics(cycles: np.ndarray, rate_hz: float, n_outputs: int) -> list[dict]:
+    """Per motor channel (A, B[, C]) over driving cycles: effort and time in saturation."""
+    drive = cycles["drive_enable"] != 0
+    hold = _hold_durations(cycles, rate_hz)
+    mask = cycles["saturation_mask"]
+    n_drive = int(np.count_nonzero(drive))
+    out = []
+    for i in range(n_outputs):
+        sat = ((mask >> np.uint64(i)) & np.uint64(1)).astype(bool) & drive
+        out.append({
+            "channel": MOTOR_NAMES[i],
+            "rms_torque_nm": _rms(cycles["tau_motor_nm"][:, i][drive]),
+            "max_abs_torque_nm": _maxabs(cycles["tau_motor_nm"][:, i][drive]),
+            "rms_command_v": _rms(cycles["command_v"][:, i][drive]),
+            "max_abs_command_v": _maxabs(cycles["command_v"][:, i][drive]),
+            "saturated_cycles": int(np.count_nonzero(sat)),
+            "saturated_s": float(np.sum(hold[sat])),
+            "saturated_fraction": float(np.count_nonzero(sat) / n_drive) if n_drive else 0.0,
+            "longest_saturation_s": _longest_run_s(sat, hold),
+        })
+    return out
+
+
+def histogram(x: np.ndarray, bins: int = HIST_BINS) -> dict:
+    """Counts of x (µs) in ``bins`` equal bins from its minimum to its 99.9th percentile, plus
+    the counts above (the long tail, e.g. stalls) — so one outlier does not flatten the rest."""
+    if len(x) == 0:
+        return {"edges_us": [], "counts": [], "above": 0}
+    lo = float(np.min(x))
+    hi = float(np.percentile(x, 99.9))
+    if hi <= lo:
+        hi = lo + 1.0
+    counts, edges = np.histogram(x, bins=bins, range=(lo, hi))
+    return {"edges_us": edges.tolist(), "counts": counts.tolist(), "above": int(np.count_nonzero(x > hi))}
+
+
+def loop_metrics(cycles: np.ndarray) -> dict:
+    """The summary's loop timing plus extremes, driver time, missed deadlines, the late cycles'
+    times and the histograms of period, latency and compute time."""
+    m = run_summary.loop_timing(cycles)
+    period = cycles["period_s"][1:] * 1e6 if len(cycles) > 1 else np.zeros(0)
+    lat = cycles["latency_s"] * 1e6
+    comp = cycles["compute_s"] * 1e6
+    drv = cycles["driver_s"] * 1e6
+    late = np.nonzero(cycles["missed_deadlines"])[0]
+    m.update({
+        "period_min_us": float(period.min()) if len(period) else 0.0,
+        "period_max_us": float(period.max()) if len(period) else 0.0,
+        "compute_max_us": float(comp.max()) if len(comp) else 0.0,
+        "driver_p50_us": float(np.percentile(drv, 50)) if len(drv) else 0.0,
+        "driver_p99_us": float(np.percentile(drv, 99)) if len(drv) else 0.0,
+        "missed_deadlines": int(np.sum(cycles["missed_deadlines"], dtype=np.uint64)),
+        "late_cycle_t_s": cycles["t_s"][late[:MAX_LISTED]].tolist(),
+        "histograms": {"period_us": histogram(period), "latency_us": histogram(lat), "compute_us": histogram(comp)},
+    })
+    return m
+
+
+# --- events, guards, recorder -------------------------------------------------------------------
+
+def _event_text(e: dict) -> str:
+    kind = e.get("kind", "")
+    if kind == "state":
+        reason = e.get("reason")
+        return f"{e.get('from', '?')} → {e.get('to', '?')}" + (f" ({reason})" if reason else "")
+    if kind == "trip":
+        return f"{e.get('guard', '?')}: {e.get('reason', '')}"
+    rest = {k: v for k, v in e.items() if k not in ("t_s", "kind")}
+    return json.dumps(rest, default=str)[:300]
+
+
+def timeline(events: list[dict], t_from: float | None = None, t_to: float | None = None) -> list[dict]:
+    """Events (state changes, trips, warnings, commands, recorder notices) in the window, in time order."""
+    lo = -math.inf if t_from is None else t_from
+    hi = math.inf if t_to is None else t_to
+    sel = [e for e in events if lo <= float(e.get("t_s", 0.0)) <= hi]
+    sel.sort(key=lambda e: float(e.get("t_s", 0.0)))
+    return [{"t_s": float(e.get("t_s", 0.0)), "kind": str(e.get("kind", "")), "text": _event_text(e)} for e in sel]
+
+
+def guard_names(mask: int) -> list[str]:
+    return [name for name, bit in GUARD_BITS.items() if mask & (1 << bit)]
+
+
+def guard_metrics(cycles: np.ndarray) -> dict:
+    """When the per-cycle guard mask changed and what was tripped."""
+    mask = cycles["guard_mask"]
+    if len(mask) == 0:
+        return {"changes": [], "tripped_at_end": [], "tripped_cycles": 0}
+    ch = np.nonzero(np.r_[mask[0] != 0, mask[1:] != mask[:-1]])[0]
+    changes = [{"t_s": float(cycles["t_s"][i]), "mask": int(mask[i]), "tripped": guard_names(int(mask[i]))}
+               for i in ch[:MAX_LISTED]]
+    return {"changes": changes, "tripped_at_end": guard_names(int(mask[-1])),
+            "tripped_cycles": int(np.count_nonzero(mask))}
+
+
+def recorder_metrics(log, cycles: np.ndarray) -> dict:
+    """Records in the window; dropped = the larger of what the recorder reported (its last
+    ``recorder.dropped`` event) and the cycle indexes missing between consecutive records of the
+    whole log; the window's own gaps; damage (truncation, bytes lost)."""
+    def last_total(kind: str) -> int:
+        vals = [int(e.get("dropped_total", 0)) for e in log.events if e.get("kind") == kind]
+        return max(vals) if vals else 0
+
+    def gaps(c: np.ndarray) -> tuple[int, int]:
+        if len(c) < 2:
+            return 0, 0
+        d = np.diff(c["cycle"].astype(np.int64))
+        g = d[d > 1]
+        return int(len(g)), int(np.sum(g - 1))
+
+    n_gaps, missing = gaps(cycles)
+    _, missing_all = gaps(log.cycles)
+    return {
+        "records": int(len(cycles)),
+        "dropped": max(last_total("recorder.dropped"), missing_all),
+        "cycle_gaps": n_gaps,
+        "missing_records": missing,
+        "events_dropped": last_total("recorder.events_dropped"),
+        "truncated": bool(log.truncated),
+        "bytes_lost": int(log.bytes_lost),
+        "parts": len(log.paths),
+    }
+
+
+def n_outputs_of(log, config=None) -> int:
+    """Motor channels used: from the configuration, else 3 if channel C ever carried a command."""
+    if config is not None:
+        return len(config.output.channels)
+    c = log.cycles
+    if len(c) and (np.any(c["command_v"][:, 2] != 0.0) or np.any(c["tau_motor_nm"][:, 2] != 0.0)):
+        return 3
+    return 2
+
+
+# --- the whole analysis -------------------------------------------------------------------------
+
+def analyze(log, t_from: float | None = None, t_to: float | None = None, config=None,
+            progress: bool | None = None) -> dict:
+    """The metrics of ``log`` (a read :class:`daemon.recorder.reader.Log`) over [t_from, t_to] s.
+
+    Keys: every key of the run summary (daemon.summary.summarize) plus window, outputs, events,
+    guards, states, warnings (docs/analysis.md). ``config``: the run's SepaConfig, if known (for
+    the number of motor channels); taken from the log's metadata otherwise.
+    """
+    from .loading import log_config, rate_of
+
+    if config is None:
+        try:
+            config = log_config(log)
+        except Exception:  # noqa: BLE001 - a log without (valid) config is still analysed
+            config = None
+    rate = rate_of(log)
+    with Progress("metrics", total=6, active=progress) as bar:
+        cyc = window(log.cycles, t_from, t_to)
+        parts = [str(p) for p in log.paths]
+        events = timeline(log.events, t_from, t_to)
+        trips = [t for t in run_summary.trips(log.events)
+                 if (t_from is None or t["t_s"] >= t_from) and (t_to is None or t["t_s"] <= t_to)]
+        out = {
+            "log": parts[0] if parts else None,
+            "log_parts": parts,
+            "state": run_summary.final_state(cyc, log.events),
+            "cycles": int(len(cyc)),
+            "rate_hz": float(rate),
+            "trips": trips,
+        }
+        bar.advance()
+        out["joints"] = joint_metrics(cyc)
+        bar.advance()
+        out["steps"] = step_responses(cyc)
+        bar.advance()
+        out["loop"] = loop_metrics(cyc)
+        bar.advance()
+        out["recorder"] = recorder_metrics(log, cyc)
+        out["outputs"] = output_metrics(cyc, rate, n_outputs_of(log, config))
+        bar.advance()
+        t = cyc["t_s"]
+        states = {}
+        if len(cyc):
+            codes, counts = np.unique(cyc["state"], return_counts=True)
+            states = {STATE_NAMES.get(int(c), str(int(c))): int(n) for c, n in zip(codes, counts)}
+        out["window"] = {
+            "from_s": t_from, "to_s": t_to,
+            "t_first_s": float(t[0]) if len(t) else None, "t_last_s": float(t[-1]) if len(t) else None,
+            "duration_s": float(t[-1] - t[0]) if len(t) else 0.0,
+            "log_cycles": int(len(log.cycles)),
+        }
+        out["states"] = states
+        out["events"] = events
+        out["guards"] = guard_metrics(cyc)
+        out["controller"] = config.controller.name if config is not None else log.metadata.get("sepa", {}).get("controller")
+        out["warnings"] = list(log.warnings)
+        bar.advance()
+    return out
+
+
+def format_text(result: dict) -> str:
+    """The run summary's text (daemon.summary.format_text) plus the added metrics."""
+    lines = [run_summary.format_text(result)]
+    w = result["window"]
+    if w["t_first_s"] is not None:
+        lines.append(f"window:   {w['t_first_s']:.3f} … {w['t_last_s']:.3f} s ({result['cycles']} of "
+                     f"{w['log_cycles']} cycles)" + (f", controller {result['controller']}" if result.get("controller") else ""))
+    for i, j in enumerate(result["joints"], 1):
+        lines.append(f"joint {i}:  mean error {j['mean_error_rad']:+.5f} rad, rms error rate {j['rms_error_rate_rad_s']:.4f} "
+                     f"rad/s, effort rms {j['rms_torque_nm']:.4f} N·m max {j['max_abs_torque_nm']:.4f} N·m")
+    for o in result["outputs"]:
+        lines.append(f"motor {o['channel']}:  command rms {o['rms_command_v']:.3f} V max {o['max_abs_command_v']:.3f} V; "
+                     f"saturated {o['saturated_s']:.3f} s ({100 * o['saturated_fraction']:.2f} %), longest "
+                     f"{o['longest_saturation_s']:.3f} s")
+    for s in result["steps"]:
+        rt = ", ".join("—" if x is None else f"{x:.3g} s" for x in s["rise_time_s"])
+        lines.append(f"step at {s['t_s']:.3f} s: rise time (10–90 %) {rt}")
+    lo = result["loop"]
+    lines.append(f"timing:   period {lo['period_min_us']:.0f} … {lo['period_max_us']:.0f} µs, compute max "
+                 f"{lo['compute_max_us']:.0f} µs, driver p50 {lo['driver_p50_us']:.0f} µs, missed deadlines "
+                 f"{lo['missed_deadlines']}")
+    rec = result["recorder"]
+    if rec["cycle_gaps"] or rec["truncated"] or rec["events_dropped"]:
+        lines.append(f"recorder: {rec['cycle_gaps']} gaps ({rec['missing_records']} records missing) in the window, "
+                     f"{rec['events_dropped']} events dropped" + (f"; TRUNCATED, {rec['bytes_lost']} bytes lost"
+                                                                   if rec["truncated"] else ""))
+    for e in result["events"]:
+        if e["kind"] != "trip":
+            lines.append(f"event at {e['t_s']:.3f} s [{e['kind']}]: {e['text']}")
+    return "\n".join(lines)
