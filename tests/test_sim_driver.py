@@ -396,3 +396,22 @@ torque_nm = [0.1, 0.0]
     drv = SimDriver(p, sepa("redundant"), RATE_HZ)
     assert drv.n_analog_outputs == 3 and p.actuator_list(3)[2].full_scale_nm == 3.0
     assert [f.kind for f in drv.faults] == ["open_wiper", "disturbance"]
+
+
+def test_actuation_delay_holds_the_previous_outputs_for_part_of_the_period():
+    """With a delay d, a new command acts for (period − d) of its cycle: less motion in the first period."""
+    from daemon.robots import rig
+    from drivers.base import DriverError
+    from drivers.sim import SimDriver, SimParams
+
+    def first_period_speed(delay):
+        d = SimDriver(SimParams(ideal=True, actuation_delay_s=delay), rig(), 100.0)
+        d.open()
+        d.read(0.0)
+        d.write(np.array([0.2, 0.0]), True, 0.0)
+        return d.true_qd[0]
+
+    v0, v_half = first_period_speed(0.0), first_period_speed(0.005)
+    assert v0 > 0 and v_half == pytest.approx(v0 / 2, rel=1e-6)
+    with pytest.raises(DriverError, match="actuation_delay_s"):
+        SimDriver(SimParams(actuation_delay_s=0.01), rig(), 100.0)

@@ -80,6 +80,9 @@ class SimDriver(DaqDriver):
         self.rate_hz = float(rate_hz)
         self.period_s = 1.0 / self.rate_hz
         self._realtime = params.time_base == "realtime"
+        if params.actuation_delay_s >= self.period_s:
+            raise DriverError("config", f"sim.actuation_delay_s = {params.actuation_delay_s} s must be below one period "
+                              f"({self.period_s} s at {self.rate_hz:g} Hz)")
         n = robot.n_motors
         self.n_analog_outputs = n
         try:
@@ -177,6 +180,9 @@ class SimDriver(DaqDriver):
         if self._faults.write_timeout(self._t):
             self.stats.timeouts += 1
             raise DriverError("timeout", f"sim: the card did not acknowledge the write at t = {self._t:.6f} s (write_timeout fault)")
+        delay = self.params.actuation_delay_s
+        if delay > 0.0 and not self._realtime:
+            self._integrate(delay)  # the previous outputs act until this cycle's are latched
         units, clamped = self._units, self._clamped
         for i, x in enumerate(values):
             self._requested[i] = x
@@ -192,7 +198,7 @@ class SimDriver(DaqDriver):
         self._latch_outputs()
         self.stats.cycles += 1
         if not self._realtime:
-            self._advance_period()
+            self._advance_period(self.period_s - delay)
             self._last_op = "write"
 
     def safe(self) -> None:
@@ -336,8 +342,9 @@ class SimDriver(DaqDriver):
         if changed:
             self._latch_outputs()
 
-    def _advance_period(self) -> None:
-        self._integrate(self.period_s)
+    def _advance_period(self, dt: float | None = None) -> None:
+        """Integrate to the next period boundary (``dt``: what remains of the period, s)."""
+        self._integrate(self.period_s if dt is None else dt)
         self._k += 1
         self._t = self._k * self.period_s
 

@@ -197,6 +197,9 @@ class SimParams(BaseModel):
     seed: int = Field(0, description="seed of the sensor-noise generators")
     time_base: Literal["lockstep", "realtime"] = Field("lockstep", description="lockstep: one period per write; realtime: follows time.monotonic()")
     integrator_step_s: float = Field(2.5e-4, gt=0, le=0.01, description="largest RK4 substep, s")
+    actuation_delay_s: float = Field(
+        0.0, ge=0, description="lockstep: time from a cycle's sample to its outputs taking effect (the computer's "
+        "compute and D/A latency), s; the previous outputs hold until then. Must be below one period")
     rotor_inertia_kgm2: float | tuple[float, ...] = Field(
         RIG_ROTOR_INERTIA_KGM2, description="rotor inertia per motor (one value for all, or one per motor), kg·m²")
     friction: FrictionParams = Field(default_factory=FrictionParams, description="joint friction (stick–slip)")
