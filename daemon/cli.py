@@ -25,6 +25,7 @@ COMMAND_MODULES = [
     "daemon.emulate_can_cli",
     "daemon.emulate_cli",
     "daemon.calibrate_cli",
+    "daemon.service_cli",
 ]
 
 

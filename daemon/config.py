@@ -191,6 +191,8 @@ def parse_override(item: str) -> tuple[list[str], Any]:
     key = key.strip()
     if not key or any(not part for part in key.split(".")):
         raise UsageError(f"--set {item!r}: {key!r} is not a dotted key")
+    if raw.strip() == "null":  # TOML has no null: this sets an optional key back to "unset"
+        return key.split("."), None
     try:
         value = tomllib.loads(f"v = {raw}")["v"]
     except tomllib.TOMLDecodeError:

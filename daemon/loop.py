@@ -153,14 +153,17 @@ class ControlLoop:
         if q is None:
             q, _, _, _ = self.reference.sample(t_s)
         self.reference.hold_q = np.array(q, dtype=float)
+        self.p.controller.forget_reference()
 
     def start_reference(self, t_s: float, trajectory, name: str) -> None:
         """Follow ``trajectory`` from now: reference time 0 is this cycle boundary."""
         self.reference = ActiveReference(trajectory, t_s + self.period_s, name)
+        self.p.controller.forget_reference()
 
     def switch_controller(self, t_s: float, controller: Controller) -> None:
         """Bumpless switch: the new law starts from the last measured state and the last torque."""
-        q, qd, qdd, ref_t = self.reference.sample(t_s + self.period_s)
+        # this cycle's state with this cycle's reference: the new law's output there equals the old one's
+        q, qd, qdd, ref_t = self.reference.sample(t_s)
         controller.reset(t_s, JointState(self._last_q.copy(), self._last_qd.copy()), Reference(q, qd, qdd, ref_t),
                          tau_prev=np.array(self._tau, dtype=float))
         self.p.controller = controller

@@ -494,3 +494,25 @@ def test_same_inputs_give_the_same_outputs(name):
     # the inputs are not modified
     inputs2 = random_inputs(np.random.default_rng(15), 60)
     assert all(np.array_equal(s.q, s2.q) and np.array_equal(r.q, r2.q) for (s, r), (s2, r2) in zip(inputs, inputs2))
+
+
+def test_feedforward_forgets_its_table_when_the_reference_changes():
+    """After forget_reference the model term is computed online for the reference it is given."""
+    import numpy as np
+
+    from daemon.controllers import create_controller
+    from daemon.controllers.base import JointState, Reference
+    from daemon.controllers.params import ControllerParams
+    from daemon.robots import rig
+
+    ff = create_controller("feedforward", ControllerParams(name="feedforward"), rig(), 100.0)
+    moving = lambda t: (np.array([1.0 + t, 2.0 + t]), np.array([1.0, 1.0]), np.array([5.0, -5.0]))
+    ff.prepare(moving, 0.0, 1.0, 100.0)
+    state = JointState(np.array([1.5, 2.5]), np.zeros(2))
+    hold = Reference(np.array([1.5, 2.5]), np.zeros(2), np.zeros(2), 0.5)  # a hold at t = 0.5 s
+    stale = ff.update(0.5, 0.01, state, hold, np.zeros(2, bool))
+    ff.forget_reference()
+    fresh = ff.update(0.5, 0.01, state, hold, np.zeros(2, bool))
+    expected = rig().friction(np.zeros(2))  # at rest, on the reference: only F̂(0) = 0 remains
+    assert np.allclose(fresh, expected, atol=1e-9)
+    assert not np.allclose(stale, fresh)

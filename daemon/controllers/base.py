@@ -240,6 +240,9 @@ class Controller(abc.ABC):
     def prepare(self, trajectory_sample: TrajectorySample, t0_s: float, duration_s: float, rate_hz: float) -> None:
         """Optional precomputation along a reference before motion starts (default: nothing)."""
 
+    def forget_reference(self) -> None:
+        """The reference changed (a new motion, a hold): drop what prepare() precomputed along the old one."""
+
     def diagnostics(self) -> dict[str, float]:
         """Cheap internal values for the status/log (default: the previous output)."""
         return {"tau_last_1_nm": self._last1, "tau_last_2_nm": self._last2}

@@ -80,6 +80,9 @@ class FeedforwardController(Controller):
         self._table_t0 = float(t0_s)
         self._table_rate = float(rate_hz)
 
+    def forget_reference(self) -> None:
+        self._table_n = 0  # the model term is computed online from here on
+
     def _model_term(self, reference) -> tuple[float, float]:
         x = (reference.t_s - self._table_t0) * self._table_rate
         k = int(x + 0.5) if x > -0.5 else -1

@@ -1,0 +1,200 @@
+"""Planning and validating what a command asks the arm to do (runs in the control-socket server).
+
+Every motion is validated exactly as a configured trajectory is, by ``Runtime.validate`` (joint
+limits, singularity margin, speed, acceleration and motor torque of the controller's estimate),
+before it is handed to the loop. A planned move is a rest-to-rest quintic from the measured state
+(``quintic_between``); without a given duration it is the shortest whose speed and acceleration
+stay within ``service.approach_speed_fraction`` of the limits (``quintic_min_duration_s``) and
+that passes validation (lengthened in steps of 25 % while only the torque limit refuses it).
+
+New controllers are built here too (``Runtime.make_controller``'s recipe with this config's
+estimate), so the loop receives a ready, validated object.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from pydantic import ValidationError
+
+from daemon.config import ControllerSection, SepaConfig, apply_override, format_validation_error, parse_override
+from daemon.controllers import create_controller
+from daemon.errors import SepaError, UsageError
+from daemon.output_stage import OutputStage
+from daemon.robots import ModelError
+from daemon.run import Runtime, trajectory_limits
+from daemon.service.supervisor import fmt_q as _fmt
+from daemon.trajectories import (
+    TrajectoryParams,
+    build_trajectory,
+    quintic_between,
+    quintic_min_duration_s,
+)
+
+#: how many times a planned move is lengthened (×1.25) when only the torque limit refuses it
+_TORQUE_RETRIES = 8
+
+
+class PlanRefused(SepaError):
+    """A command whose motion or controller cannot be accepted (message says why)."""
+
+
+class PlanInvalid(UsageError):
+    """A command whose arguments are wrong (a bad --set key or value)."""
+
+
+@dataclass
+class Plan:
+    """What the loop is to run: an optional approach, then the main trajectory."""
+
+    op: str
+    q0_rad: tuple[float, float]      #: the measured angles the plan starts from, rad
+    trajectory: object               #: the main trajectory (goto: the move; track: the reference)
+    name: str
+    approach: object | None = None   #: track: the planned move to the reference's start
+    detail: str = ""
+
+
+class Planner:
+    """Plans and validates from one configuration (the daemon's). Attributes as Runtime's:
+    ``estimate``, ``limits`` and ``rate_hz`` (``Runtime.validate`` uses them)."""
+
+    def __init__(self, cfg: SepaConfig):
+        self.cfg = cfg
+        self.service = cfg.service
+        self.estimate = cfg.estimate()
+        self.output = OutputStage(cfg.output, self.estimate)
+        self.limits = trajectory_limits(cfg, self.output)
+        self.rate_hz = cfg.loop.rate_hz
+
+    def validate(self, trajectory, duration_s: float = 0.0) -> None:
+        """``Runtime.validate``: raises SepaError('trajectory refused before motion: ...')."""
+        Runtime.validate(self, trajectory, duration_s)
+
+    # --- moves ---------------------------------------------------------------------------------
+    def shortest_move(self, q0, qf, what: str):
+        """The shortest rest-to-rest quintic q0 → qf within the planning limits that validates."""
+        frac = self.service.approach_speed_fraction
+        vmax = [frac * v for v in self.limits.qd_max_rad_s]
+        amax = [frac * a for a in self.limits.qdd_max_rad_s2]
+        tf = quintic_min_duration_s(q0, qf, vmax, amax, self.service.approach_min_duration_s)
+        for attempt in range(_TORQUE_RETRIES + 1):
+            move = quintic_between(q0, qf, tf)
+            try:
+                self.validate(move)
+                return move
+            except SepaError as exc:
+                if "torque limit" not in str(exc) or attempt == _TORQUE_RETRIES:
+                    raise PlanRefused(f"{what}: {exc}") from None
+                tf *= 1.25
+        raise AssertionError("unreachable")
+
+    def goto(self, q_now, q_target=None, tip_m=None, time_s: float | None = None) -> Plan:
+        q0 = _pair(q_now)
+        if tip_m is not None:
+            try:
+                q_target = self.estimate.inverse_kinematics(tip_m, self.service.ik_branch)
+            except ModelError as exc:
+                raise PlanRefused(f"goto refused: tip {_fmt(tip_m)} m: {exc}") from None
+        qf = _pair(q_target)
+        if time_s is None:
+            move = self.shortest_move(q0, qf, "goto refused")
+        else:
+            move = quintic_between(q0, qf, float(time_s))
+            try:
+                self.validate(move)
+            except SepaError as exc:
+                raise PlanRefused(f"goto refused: {exc}") from None
+        via = f" (tip {_fmt(tip_m)} m, branch {self.service.ik_branch})" if tip_m is not None else ""
+        return Plan("goto", tuple(q0), move, f"goto {_fmt(qf)} rad{via} in {move.duration_s:.3g} s",
+                    detail=move.describe())
+
+    def track(self, q_now, overrides: list[str], from_here: bool) -> Plan:
+        params = self.trajectory_params(overrides)
+        try:
+            reference = build_trajectory(params)
+        except UsageError as exc:
+            raise PlanInvalid(f"track: {exc}") from None
+        try:
+            self.validate(reference)
+        except SepaError as exc:
+            raise PlanRefused(f"track refused: the reference: {exc}") from None
+        q0 = _pair(q_now)
+        start = np.asarray(reference.start(), dtype=float)
+        name = reference.describe()
+        if from_here:
+            offset = float(np.max(np.abs(start - q0)))
+            if offset > self.service.from_here_max_offset_rad:
+                raise PlanRefused(
+                    f"track --from-here refused: the arm is {offset:.3f} rad from the reference's start "
+                    f"{_fmt(start)} rad, more than service.from_here_max_offset_rad = "
+                    f"{self.service.from_here_max_offset_rad:g} rad: track without --from-here for a planned approach")
+            return Plan("track", tuple(q0), reference, name, None,
+                        f"from here: initial error {_fmt(start - q0)} rad")
+        approach = self.shortest_move(q0, start, "track refused: the approach to the reference's start")
+        return Plan("track", tuple(q0), reference, name, approach,
+                    f"approach {approach.describe()}, then {name}")
+
+    def trajectory_params(self, overrides: list[str]) -> TrajectoryParams:
+        """The configured [trajectory] changed by ``trajectory.KEY=VALUE`` items (a new kind starts afresh)."""
+        data = self.cfg.trajectory.model_dump(mode="json", exclude_none=True)
+        parsed = self._section_overrides(overrides, "trajectory", "track")
+        kinds = [v for k, v in parsed if k == ["kind"]]
+        if kinds and kinds[-1] != data.get("kind"):
+            data = {}
+        for key, value in parsed:
+            apply_override(data, key, value)
+        try:
+            return TrajectoryParams.model_validate(data)
+        except Exception as exc:  # pydantic ValidationError or a validator's ValueError
+            raise PlanInvalid(f"track: trajectory: {_short_validation(exc)}") from None
+
+    # --- controllers -----------------------------------------------------------------------------
+    def controller(self, name: str, overrides: list[str]):
+        """A new controller ``name`` from the configured [controller] changed by ``controller.KEY=VALUE``."""
+        data = self.cfg.controller.model_dump(mode="json")
+        for key, value in self._section_overrides(overrides, "controller", "switch"):
+            if key == ["name"]:
+                raise PlanInvalid("switch: give the law with --controller NAME, not controller.name")
+            apply_override(data, key, value)
+        data["name"] = name
+        try:
+            section = ControllerSection.model_validate(data)
+        except Exception as exc:
+            raise PlanInvalid(f"switch: controller: {_short_validation(exc)}") from None
+        try:
+            estimate = section.model.build(self.cfg.robot)
+            return create_controller(section.name, section, estimate, self.rate_hz)
+        except UsageError as exc:
+            raise PlanInvalid(f"switch: {exc}") from None
+        except (ValueError, ModelError) as exc:
+            raise PlanRefused(f"switch refused: {exc}") from None
+
+    @staticmethod
+    def _section_overrides(items: list[str], section: str, op: str) -> list[tuple[list[str], object]]:
+        out = []
+        for item in items:
+            try:
+                path, value = parse_override(item)
+            except UsageError as exc:
+                raise PlanInvalid(f"{op}: {exc}") from None
+            if path[0] != section or len(path) < 2:
+                raise PlanInvalid(f"{op}: --set {item!r}: only {section}.KEY=VALUE keys apply to {op}")
+            out.append((path[1:], value))
+        return out
+
+
+def _pair(q) -> np.ndarray:
+    a = np.asarray(q, dtype=float).reshape(-1)
+    if a.shape != (2,) or not np.all(np.isfinite(a)):
+        raise PlanRefused(f"needs 2 finite angles, got {list(a)}")
+    return a
+
+
+def _short_validation(exc: Exception) -> str:
+    """A pydantic error as the config loader words it ("trajectory: bogus: unknown key"), on one line."""
+    if isinstance(exc, ValidationError):
+        return format_validation_error(exc, "").replace("\n", "; ").lstrip(": ").replace("; : ", "; ")
+    return str(exc)

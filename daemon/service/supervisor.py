@@ -1,0 +1,359 @@
+"""The service task: the daemon's state machine, run by the control loop between cycles.
+
+    starting → disarmed ─arm→ idle (holding position) ─goto/track→ tracking ─(motion done)/hold→ idle …
+    idle/tracking ─disarm→ (hold, torque ramped to zero) → disarmed
+    any ─guard trip / estop→ faulted (latched, safe outputs at once) ─reset→ disarmed
+    any ─stop / SIGTERM→ stopping (hold, torque ramped to zero, drives disabled) → stopped
+
+The daemon never arms itself: it starts disarmed, also after a restart by systemd or a crash.
+
+Per cycle (``after_cycle``), cheap and bounded: publish the cycle into the shared status block,
+take at most one command frame from the server (already parsed, authorised, planned and
+validated there) and apply it (it takes effect at the next cycle boundary), advance the running
+motion, send an info frame when the state/controller/reference/trips changed, and talk to systemd
+(READY=1 once, WATCHDOG=1 every watchdog interval / 3, STATUS= about once a second,
+STOPPING=1 when a stop begins), all from the control thread itself.
+
+Every transition is a ``state`` event (``ControlLoop.set_state``); every command (accepted or
+refused, here or by the server) is a ``command`` event with the sender's uid, gid, pid and user.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from daemon.controllers.base import JointState, Reference
+from daemon.loop import ActiveReference
+from daemon.service.protocol import why_not
+
+
+def fmt_q(q) -> str:
+    return "(" + ", ".join(f"{float(v):.4f}" for v in q) + ")"
+
+
+def who_text(who: dict) -> str:
+    user = who.get("user") or f"uid {who.get('uid')}"
+    return f"{user} (uid {who.get('uid')}, pid {who.get('pid')})"
+
+
+class TorqueRamp:
+    """Wraps the running law and scales its output from 1 down to 0 over ``n_cycles`` (a ramped disarm)."""
+
+    def __init__(self, inner, n_cycles: int):
+        self.inner = inner
+        self.name = inner.name
+        self.k = 1.0
+        self._step = 1.0 / max(1, int(n_cycles))
+
+    @property
+    def done(self) -> bool:
+        return self.k <= 0.0
+
+    def update(self, t_s, dt_s, state, reference, saturated):
+        tau = self.inner.update(t_s, dt_s, state, reference, saturated)
+        k = self.k
+        self.k = k - self._step if k > self._step else 0.0
+        return tau * k
+
+    def reset(self, *args, **kwargs):
+        return self.inner.reset(*args, **kwargs)
+
+    def prepare(self, *args, **kwargs):
+        return self.inner.prepare(*args, **kwargs)
+
+    def diagnostics(self):
+        return self.inner.diagnostics()
+
+
+@dataclass
+class Motion:
+    """The motion being run: ``phase`` goto | approach | reference, ending at loop time ``end_t_s``."""
+
+    phase: str
+    end_t_s: float
+    name: str
+    then: tuple | None = None     # approach: (trajectory, name) of the reference that follows
+
+
+class ServiceTask:
+    """The loop task of the service (``begin`` / ``after_cycle``, as daemon.loop.RunTask).
+
+    ``link``: the loop's end of the server link (None: no server, e.g. in-process tests of the
+    notifications); ``notifier``: sd_notify; ``crash``: what is known about a crashed previous
+    run (recorded as ``crash_detected``); ``on_ready(loop)``: called once the loop runs.
+    """
+
+    def __init__(self, link, notifier, *, status_period_s: float = 1.0, plan_tolerance_rad: float = 0.05,
+                 crash: dict | None = None, on_ready=None):
+        self.link = link
+        self.notifier = notifier
+        self.crash = crash
+        self.on_ready = on_ready
+        self.status_period_s = float(status_period_s)
+        self.plan_tolerance_rad = float(plan_tolerance_rad)
+        self.link_lost = False
+        self.ready = False
+        self._motion: Motion | None = None
+        self._ramp: TorqueRamp | None = None
+        self._stopping = False
+        self._first = True
+        self._seen = (None, -1, None, None)
+        ping = notifier.watchdog_ping_s if notifier is not None else None
+        self._wd_period = ping
+        self._next_wd = -math.inf if ping else math.inf
+        self._next_status = -math.inf
+        self._next_note = -math.inf
+
+    # --- the task protocol ---------------------------------------------------------------------
+    def begin(self, loop, t_s: float) -> None:
+        loop.set_state(t_s, "disarmed", "service started: the drives stay disabled until an explicit arm command")
+        if self.crash:
+            loop.p.recorder.put_event(t_s, "crash_detected", **self.crash)
+
+    def after_cycle(self, loop, t_s: float) -> bool:
+        if self._first:
+            self._first = False
+            self._hold(loop, t_s, loop.measured_q, "none (disarmed)")
+        link = self.link
+        if link is not None:
+            link.block.publish(loop.last_record, loop.counters)
+            msg = link.take()
+            if msg is not None:
+                self._handle(loop, t_s, msg)
+            elif link.lost and not self.link_lost:
+                self._link_lost(loop, t_s)
+            link.flush()
+        if self._ramp is not None and self._ramp.done:
+            self._ramp_done(loop, t_s)
+        m = self._motion
+        if m is not None and t_s >= m.end_t_s:
+            self._motion_done(loop, t_s, m)
+        seen = self._seen
+        if (loop.state != seen[0] or len(loop.p.guards.trips) != seen[1] or loop.p.controller is not seen[2]
+                or loop.reference is not seen[3]):
+            self._changed(loop, t_s)
+        now = time.monotonic()
+        if now >= self._next_note:
+            self._notify(loop, now)
+        if loop.stop_requested and not self._stopping:
+            self._stop(loop, t_s, loop.stop_reason)
+        return True
+
+    # --- commands ------------------------------------------------------------------------------
+    def _handle(self, loop, t_s: float, msg: dict) -> None:
+        op = msg.get("op")
+        if op == "record":  # a request the server refused: only logged (and acknowledged)
+            loop.p.recorder.put_event(t_s, "command", **msg.get("event", {}))
+            if self.link is not None and "seq" in msg:
+                self.link.send({"op": "reply", "seq": msg["seq"], "ok": True})
+            return
+        who = msg.get("who", {})
+        try:
+            handler = getattr(self, f"_op_{op}")
+            ok, text, data = handler(loop, t_s, msg, who)
+        except Exception as exc:  # noqa: BLE001 - a bug in one command must not take the loop down
+            ok, text, data = False, f"{op}: internal error: {type(exc).__name__}: {exc}", None
+        event = dict(op=op, **who, args=msg.get("args") or {}, result="accepted" if ok else "refused",
+                     message=text)
+        loop.p.recorder.put_event(t_s, "command", **event)
+        if self.link is not None and "seq" in msg:
+            self.link.send({"op": "reply", "seq": msg["seq"], "ok": ok, "message": text, "state": loop.state,
+                            "data": data, "error": None if ok else "refused"})
+        self._changed(loop, t_s)
+
+    def _refusal(self, loop, op: str) -> str | None:
+        return why_not(op, loop.state, self._ramp is not None)
+
+    def _op_arm(self, loop, t_s, msg, who):
+        reason = self._refusal(loop, "arm")
+        if reason:
+            return False, reason, None
+        q = np.array(loop.measured_q, dtype=float)
+        self._hold(loop, t_s, q, f"hold at {fmt_q(q)} rad")
+        z = np.zeros(2)
+        loop.p.controller.reset(t_s, JointState(q.copy(), np.array(loop.measured_qd, dtype=float)),
+                                Reference(q.copy(), z, z.copy(), 0.0), None)
+        loop.set_state(t_s, "idle", f"armed by {who_text(who)}: holding at {fmt_q(q)} rad")
+        return True, f"armed: holding at {fmt_q(q)} rad", None
+
+    def _op_disarm(self, loop, t_s, msg, who):
+        reason = self._refusal(loop, "disarm")
+        if reason:
+            return False, reason, None
+        self._motion = None
+        q = self._hold_here(loop, t_s)
+        n = int(round(loop.p.stop_ramp_s * loop.p.rate_hz))
+        if n <= 0:
+            loop.set_state(t_s, "disarmed", f"disarmed by {who_text(who)}: drives disabled")
+            return True, "disarmed: drives disabled", None
+        self._ramp = TorqueRamp(loop.p.controller, n)
+        loop.p.controller = self._ramp
+        loop.set_state(t_s, "idle", f"disarm by {who_text(who)}: holding at {fmt_q(q)} rad, torque ramping to zero")
+        return True, f"disarming: torque ramps to zero over {loop.p.stop_ramp_s:g} s, then the drives are disabled", None
+
+    def _op_estop(self, loop, t_s, msg, who):
+        reason = (msg.get("args") or {}).get("reason") or ""
+        self._cancel(loop)
+        text = f"emergency stop command from {who_text(who)}" + (f": {reason}" if reason else "")
+        already = loop.state == "faulted"
+        loop.trip(t_s, "estop", text)
+        return True, ("already faulted; " if already else "") + "emergency stop: outputs safe, fault latched", None
+
+    def _op_reset(self, loop, t_s, msg, who):
+        reason = self._refusal(loop, "reset")
+        if reason:
+            return False, reason, None
+        cleared = loop.p.guards.reset()
+        loop.counters.consecutive_late = 0
+        self._hold(loop, t_s, loop.measured_q, "none (disarmed)")
+        names = ", ".join(t.guard for t in cleared) or "none"
+        loop.set_state(t_s, "disarmed", f"reset by {who_text(who)}: cleared {names}; drives stay disabled")
+        return True, f"fault reset (cleared: {names}); disarmed", {"cleared": [t.as_dict() for t in cleared]}
+
+    def _op_hold(self, loop, t_s, msg, who):
+        reason = self._refusal(loop, "hold")
+        if reason:
+            return False, reason, None
+        self._motion = None
+        q = self._hold_here(loop, t_s)
+        loop.set_state(t_s, "idle", f"hold by {who_text(who)} at {fmt_q(q)} rad")
+        return True, f"holding at {fmt_q(q)} rad", None
+
+    def _op_goto(self, loop, t_s, msg, who):
+        return self._start_plan(loop, t_s, msg["plan"], who, "goto")
+
+    def _op_track(self, loop, t_s, msg, who):
+        return self._start_plan(loop, t_s, msg["plan"], who, "track")
+
+    def _start_plan(self, loop, t_s, plan, who, op):
+        reason = self._refusal(loop, op)
+        if reason:
+            return False, reason, None
+        if loop.p.recorder.hold_requested:
+            return False, f"{op} refused: logging has stopped (disk full or writer lost); the arm holds", None
+        moved = float(np.max(np.abs(np.asarray(loop.measured_q) - np.asarray(plan.q0_rad))))
+        if moved > self.plan_tolerance_rad:
+            return False, (f"{op} refused: the arm moved {moved:.3f} rad since the move was planned "
+                           f"(more than service.plan_tolerance_rad = {self.plan_tolerance_rad:g}): send it again"), None
+        if plan.approach is not None:
+            loop.start_reference(t_s, plan.approach, f"approach to {plan.name}")
+            self._motion = Motion("approach", loop.reference.t0_s + plan.approach.duration_s,
+                                  loop.reference.name, (plan.trajectory, plan.name))
+        else:
+            loop.start_reference(t_s, plan.trajectory, plan.name)
+            self._motion = Motion("goto" if op == "goto" else "reference",
+                                  loop.reference.t0_s + plan.trajectory.duration_s, plan.name)
+        loop.set_state(t_s, "tracking", f"{op} by {who_text(who)}: {plan.detail or plan.name}")
+        return True, f"{op}: {plan.detail or plan.name}", {"phase": self._motion.phase}
+
+    def _op_switch(self, loop, t_s, msg, who):
+        reason = self._refusal(loop, "switch")
+        if reason:
+            return False, reason, None
+        if self._ramp is not None:
+            return False, "switch refused: a disarm is ramping the torque down", None
+        new = msg["controller"]
+        old = loop.p.controller.name
+        loop.switch_controller(t_s, new)
+        text = f"controller {old} → {new.name} (bumpless: from the measured state and the last torque)"
+        loop.p.recorder.put_event(t_s, "controller", **{"from": old, "to": new.name, "by": who_text(who)})
+        return True, text, {"controller": new.name}
+
+    def _op_stop(self, loop, t_s, msg, who):
+        loop.request_stop(f"stop command from {who_text(who)}")
+        return True, "controlled stop: hold, torque ramped to zero, drives disabled, log closed", None
+
+    # --- motions and holds ---------------------------------------------------------------------
+    def _hold(self, loop, t_s: float, q, name: str) -> None:
+        """Hold ``q`` from the next cycle on (a zero-speed reference)."""
+        loop.reference = ActiveReference(None, t_s + loop.period_s, name, hold_q=np.array(q, dtype=float))
+
+    def _hold_here(self, loop, t_s: float) -> np.ndarray:
+        """Hold where the reference is at the next cycle; returns that position, rad."""
+        q = np.array(loop.reference.sample(t_s + loop.period_s)[0], dtype=float)
+        self._hold(loop, t_s, q, f"hold at {fmt_q(q)} rad")
+        return q
+
+    def _motion_done(self, loop, t_s: float, m: Motion) -> None:
+        if m.phase == "approach" and m.then is not None:
+            trajectory, name = m.then
+            loop.start_reference(t_s, trajectory, name)
+            self._motion = Motion("reference", loop.reference.t0_s + trajectory.duration_s, name)
+            loop.p.recorder.put_event(t_s, "motion", phase="reference", name=name, note="approach complete")
+            return
+        self._motion = None
+        q = self._hold_here(loop, t_s)
+        loop.set_state(t_s, "idle", f"{m.name} complete: holding at {fmt_q(q)} rad")
+
+    def _cancel(self, loop) -> None:
+        """Forget the motion and take the ramp wrapper out (fault, stop, estop)."""
+        self._motion = None
+        if self._ramp is not None:
+            if loop.p.controller is self._ramp:
+                loop.p.controller = self._ramp.inner
+            self._ramp = None
+
+    def _ramp_done(self, loop, t_s: float) -> None:
+        self._cancel(loop)
+        if loop.state in ("idle", "tracking"):
+            loop.set_state(t_s, "disarmed", "torque ramped to zero, drives disabled")
+
+    def _stop(self, loop, t_s: float, reason: str) -> None:
+        self._stopping = True
+        self._motion = None  # a disarm ramp in progress stays: the stop ramp scales what it leaves
+        if self.notifier is not None:
+            self.notifier.stopping(f"stopping: {reason}")
+        loop.begin_stop(t_s, reason or "stop requested", "stopped")
+        self._changed(loop, t_s)
+        if self.link is not None:
+            self.link.flush()
+
+    def _link_lost(self, loop, t_s: float) -> None:
+        self.link_lost = True
+        loop.p.recorder.put_event(t_s, "warning", message="the control-socket server process ended: "
+                                  "no commands can reach the daemon; stopping (controlled)")
+        loop.request_stop("control-socket server lost")
+
+    # --- change notices ------------------------------------------------------------------------
+    def _changed(self, loop, t_s: float) -> None:
+        if loop.state not in ("tracking",) and self._motion is not None:
+            self._motion = None
+        if loop.state == "faulted" and self._ramp is not None:
+            self._cancel(loop)  # drives are off; the law must be itself again for the next arm
+        trips = loop.p.guards.trips
+        self._seen = (loop.state, len(trips), loop.p.controller, loop.reference)
+        if self.link is not None:
+            self.link.send({"op": "info", "t_s": t_s, "state": loop.state, "disarming": self._ramp is not None,
+                            "phase": self._motion.phase if self._motion else None,
+                            "controller": loop.p.controller.name, "trajectory": loop.reference.name,
+                            "trips": [t.as_dict() for t in trips]})
+
+    def _notify(self, loop, now: float) -> None:
+        n = self.notifier
+        if not self.ready:
+            self.ready = True
+            if n is not None:
+                n.ready(self.status_text(loop))
+            self._next_status = now + self.status_period_s
+            if self.on_ready is not None:
+                self.on_ready(loop)
+        if now >= self._next_wd:
+            if n is not None:
+                n.watchdog()
+            self._next_wd = now + self._wd_period
+        if now >= self._next_status:
+            if n is not None:
+                n.status(self.status_text(loop))
+            self._next_status = now + self.status_period_s
+        self._next_note = min(self._next_wd, self._next_status)
+
+    def status_text(self, loop) -> str:
+        c = loop.counters
+        state = loop.state + (" (disarming)" if self._ramp is not None else "")
+        phase = f" [{self._motion.phase}]" if self._motion is not None else ""
+        return (f"{state}{phase}; {loop.p.controller.name}; {c.cycles} cycles, {c.late_cycles} late, "
+                f"max latency {c.max_latency_s * 1e6:.0f} us")
