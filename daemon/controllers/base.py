@@ -264,6 +264,45 @@ class Controller(abc.ABC):
         return p1, p2
 
 
+class IntegralTorqueLaw(Controller):
+    """A law of the form τ = (static part)(state, reference) + Ki ∫x dt, the integral in N·m.
+
+    Subclasses build ``self._integral`` (an :class:`Integral`) and implement
+    ``_static(state, reference) -> (u1, u2, x1, x2)``: the torque without the integral, N·m, and
+    the signal the integral integrates. Bumpless reset presets the integral to the difference
+    between ``tau_prev`` and the static part; ``_diagnostics_extra()`` adds law-specific values.
+    """
+
+    _integral: Integral
+
+    @abc.abstractmethod
+    def _static(self, state: JointState, reference: Reference) -> tuple[float, float, float, float]: ...
+
+    def reset(self, t_s, state, reference, tau_prev=None):
+        integ = self._integral
+        integ.clear()
+        u1, u2, _, _ = self._static(state, reference)
+        prev = self._start(tau_prev, u1, u2)
+        if prev is not None and integ.active:
+            integ.preset(prev[0] - u1, prev[1] - u2)
+
+    def update(self, t_s, dt_s, state, reference, saturated) -> np.ndarray:
+        u1, u2, x1, x2 = self._static(state, reference)
+        integ = self._integral
+        u1 += integ.i1
+        u2 += integ.i2
+        integ.advance(x1, x2, dt_s, saturated, self._last1, self._last2)
+        return self._remember(u1, u2)
+
+    def _diagnostics_extra(self) -> dict[str, float]:
+        return {}
+
+    def diagnostics(self) -> dict[str, float]:
+        d = super().diagnostics()
+        d.update(self._diagnostics_extra(), integral_1_nm=self._integral.i1, integral_2_nm=self._integral.i2)
+        return d
+
+
 def tau_prev_pair(name: str, tau_prev) -> tuple[float, float]:
     """tau_prev as 2 finite floats, N·m, or a ControllerError naming the law."""
     p = np.asarray(tau_prev, dtype=float)

@@ -20,14 +20,14 @@ from array import array
 
 import numpy as np
 
-from .base import Controller, ControllerError, Integral, ModelTerms
+from .base import IntegralTorqueLaw, ControllerError, Integral, ModelTerms
 from .params import FeedforwardParams
 
 #: A reference time within this fraction of a period of a table cycle uses the table.
 TABLE_TIME_TOLERANCE_CYCLES = 1e-6
 
 
-class FeedforwardController(Controller):
+class FeedforwardController(IntegralTorqueLaw):
     name = "feedforward"
     params_type = FeedforwardParams
     requires_model = True
@@ -106,23 +106,5 @@ class FeedforwardController(Controller):
         u2 = m2 + self._kp2 * e2 + self._kv2 * (v2 - w2)
         return u1, u2, e1, e2
 
-    def reset(self, t_s, state, reference, tau_prev=None):
-        self._integral.clear()
-        u1, u2, _, _ = self._static(state, reference)
-        prev = self._start(tau_prev, u1, u2)
-        if prev is not None:
-            self._integral.preset(prev[0] - u1, prev[1] - u2)
-
-    def update(self, t_s, dt_s, state, reference, saturated) -> np.ndarray:
-        u1, u2, e1, e2 = self._static(state, reference)
-        integ = self._integral
-        u1 += integ.i1
-        u2 += integ.i2
-        integ.advance(e1, e2, dt_s, saturated, self._last1, self._last2)
-        return self._remember(u1, u2)
-
-    def diagnostics(self) -> dict[str, float]:
-        d = super().diagnostics()
-        d.update(integral_1_nm=self._integral.i1, integral_2_nm=self._integral.i2,
-                 table_cycles=float(self._table_n), table_hits=float(self._table_hits), online_cycles=float(self._online))
-        return d
+    def _diagnostics_extra(self) -> dict[str, float]:
+        return dict(table_cycles=float(self._table_n), table_hits=float(self._table_hits), online_cycles=float(self._online))

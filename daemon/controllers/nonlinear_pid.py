@@ -16,9 +16,8 @@ from __future__ import annotations
 
 import math
 
-import numpy as np
 
-from .base import Controller, Integral, ModelTerms
+from .base import IntegralTorqueLaw, Integral, ModelTerms
 from .params import NonlinearPidParams
 
 
@@ -45,7 +44,7 @@ def sigmoidal_gain(e: float, k0: float, k1: float, k2: float) -> tuple[float, fl
     return gain, gain + k1 * 2.0 * ex / ((1.0 + ex) * (1.0 + ex)) * x
 
 
-class NonlinearPidController(Controller):
+class NonlinearPidController(IntegralTorqueLaw):
     name = "nonlinear-pid"
     params_type = NonlinearPidParams
 
@@ -93,22 +92,5 @@ class NonlinearPidController(Controller):
             u2 += gr2
         return u1, u2, x1, x2
 
-    def reset(self, t_s, state, reference, tau_prev=None):
-        self._integral.clear()
-        u1, u2, _, _ = self._static(state, reference)
-        prev = self._start(tau_prev, u1, u2)
-        if prev is not None:
-            self._integral.preset(prev[0] - u1, prev[1] - u2)
-
-    def update(self, t_s, dt_s, state, reference, saturated) -> np.ndarray:
-        u1, u2, x1, x2 = self._static(state, reference)
-        integ = self._integral
-        u1 += integ.i1
-        u2 += integ.i2
-        integ.advance(x1, x2, dt_s, saturated, self._last1, self._last2)
-        return self._remember(u1, u2)
-
-    def diagnostics(self) -> dict[str, float]:
-        d = super().diagnostics()
-        d.update(gain_1=self._g1, gain_2=self._g2, integral_1_nm=self._integral.i1, integral_2_nm=self._integral.i2)
-        return d
+    def _diagnostics_extra(self) -> dict[str, float]:
+        return dict(gain_1=self._g1, gain_2=self._g2)

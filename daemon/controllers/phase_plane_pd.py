@@ -15,13 +15,12 @@ from __future__ import annotations
 
 import math
 
-import numpy as np
 
-from .base import Controller, Integral, ModelTerms
+from .base import IntegralTorqueLaw, Integral, ModelTerms
 from .params import PhasePlanePdParams
 
 
-class PhasePlanePdController(Controller):
+class PhasePlanePdController(IntegralTorqueLaw):
     name = "phase-plane-pd"
     params_type = PhasePlanePdParams
 
@@ -66,23 +65,5 @@ class PhasePlanePdController(Controller):
             u2 += g2
         return u1, u2, e1, e2
 
-    def reset(self, t_s, state, reference, tau_prev=None):
-        integ = self._integral
-        integ.clear()
-        u1, u2, _, _ = self._static(state, reference)
-        prev = self._start(tau_prev, u1, u2)
-        if prev is not None and integ.active:
-            integ.preset(prev[0] - u1, prev[1] - u2)
-
-    def update(self, t_s, dt_s, state, reference, saturated) -> np.ndarray:
-        u1, u2, e1, e2 = self._static(state, reference)
-        integ = self._integral
-        u1 += integ.i1
-        u2 += integ.i2
-        integ.advance(e1, e2, dt_s, saturated, self._last1, self._last2)
-        return self._remember(u1, u2)
-
-    def diagnostics(self) -> dict[str, float]:
-        d = super().diagnostics()
-        d.update(omega_1=self._o1, omega_2=self._o2, integral_1_nm=self._integral.i1, integral_2_nm=self._integral.i2)
-        return d
+    def _diagnostics_extra(self) -> dict[str, float]:
+        return dict(omega_1=self._o1, omega_2=self._o2)

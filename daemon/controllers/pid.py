@@ -9,13 +9,12 @@ measurement, never from differencing the position.  Anti-windup and bumpless sta
 
 from __future__ import annotations
 
-import numpy as np
 
-from .base import Controller, Integral, JointState, ModelTerms, Reference
+from .base import IntegralTorqueLaw, Integral, JointState, ModelTerms, Reference
 from .params import PidParams
 
 
-class PidController(Controller):
+class PidController(IntegralTorqueLaw):
     name = "pid"
     params_type = PidParams
 
@@ -52,23 +51,3 @@ class PidController(Controller):
             u1 += g1
             u2 += g2
         return u1, u2, e1, e2
-
-    def reset(self, t_s, state, reference, tau_prev=None):
-        self._integral.clear()
-        u1, u2, _, _ = self._static(state, reference)
-        prev = self._start(tau_prev, u1, u2)
-        if prev is not None:
-            self._integral.preset(prev[0] - u1, prev[1] - u2)
-
-    def update(self, t_s, dt_s, state, reference, saturated) -> np.ndarray:
-        u1, u2, e1, e2 = self._static(state, reference)
-        integ = self._integral
-        u1 += integ.i1
-        u2 += integ.i2
-        integ.advance(e1, e2, dt_s, saturated, self._last1, self._last2)
-        return self._remember(u1, u2)
-
-    def diagnostics(self) -> dict[str, float]:
-        d = super().diagnostics()
-        d.update(integral_1_nm=self._integral.i1, integral_2_nm=self._integral.i2)
-        return d
