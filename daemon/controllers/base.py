@@ -264,6 +264,33 @@ class Controller(abc.ABC):
         return p1, p2
 
 
+class StaticLaw(Controller):
+    """A law without internal state: τ = _torque(state, reference), N·m.
+
+    Subclasses implement ``_torque(state, reference) -> (t1, t2)``; ``_diagnostics_extra()`` adds
+    law-specific values. Reset only records the output it would give (there is nothing to preset).
+    """
+
+    @abc.abstractmethod
+    def _torque(self, state: JointState, reference: Reference) -> tuple[float, float]: ...
+
+    def reset(self, t_s, state, reference, tau_prev=None):
+        t1, t2 = self._torque(state, reference)
+        self._start(tau_prev, t1, t2)
+
+    def update(self, t_s, dt_s, state, reference, saturated) -> np.ndarray:
+        t1, t2 = self._torque(state, reference)
+        return self._remember(t1, t2)
+
+    def _diagnostics_extra(self) -> dict[str, float]:
+        return {}
+
+    def diagnostics(self) -> dict[str, float]:
+        d = super().diagnostics()
+        d.update(self._diagnostics_extra())
+        return d
+
+
 class IntegralTorqueLaw(Controller):
     """A law of the form τ = (static part)(state, reference) + Ki ∫x dt, the integral in N·m.
 

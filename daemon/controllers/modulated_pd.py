@@ -10,13 +10,12 @@ ignores ``tau_prev``.  Units: k0 N·m/rad, k1 N·m/rad², b0 and d_min N·m·s/r
 
 from __future__ import annotations
 
-import numpy as np
 
-from .base import Controller, ModelTerms
+from .base import StaticLaw, ModelTerms
 from .params import ModulatedPdParams
 
 
-class ModulatedPdController(Controller):
+class ModulatedPdController(StaticLaw):
     name = "modulated-pd"
     params_type = ModulatedPdParams
 
@@ -63,15 +62,5 @@ class ModulatedPdController(Controller):
             u2 += g2
         return u1, u2
 
-    def reset(self, t_s, state, reference, tau_prev=None):
-        t1, t2 = self._torque(state, reference)
-        self._start(tau_prev, t1, t2)
-
-    def update(self, t_s, dt_s, state, reference, saturated) -> np.ndarray:
-        t1, t2 = self._torque(state, reference)
-        return self._remember(t1, t2)
-
-    def diagnostics(self) -> dict[str, float]:
-        d = super().diagnostics()
-        d.update(damping_1_nms=self._d1, damping_2_nms=self._d2)
-        return d
+    def _diagnostics_extra(self) -> dict[str, float]:
+        return dict(damping_1_nms=self._d1, damping_2_nms=self._d2)

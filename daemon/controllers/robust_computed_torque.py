@@ -15,9 +15,8 @@ from __future__ import annotations
 
 import math
 
-import numpy as np
 
-from .base import Controller, ModelTerms, refuse_unstable_sampling
+from .base import StaticLaw, ModelTerms, refuse_unstable_sampling
 from .params import RobustComputedTorqueParams
 
 
@@ -33,7 +32,7 @@ def reaching_time_bound_s(sigma0: float, k: float, q: float, alpha: float, band:
     return math.log((y0 + q / k) / (yb + q / k)) / ((1.0 - alpha) * k)
 
 
-class RobustComputedTorqueController(Controller):
+class RobustComputedTorqueController(StaticLaw):
     name = "robust-computed-torque"
     params_type = RobustComputedTorqueParams
     requires_model = True
@@ -76,15 +75,5 @@ class RobustComputedTorqueController(Controller):
             return self._terms.inverse_dynamics(q1, q2, w1, w2, a1, a2, w1, w2)
         return self._terms.inverse_dynamics(q1, q2, w1, w2, a1, a2, v1, v2)
 
-    def reset(self, t_s, state, reference, tau_prev=None):
-        t1, t2 = self._torque(state, reference)
-        self._start(tau_prev, t1, t2)
-
-    def update(self, t_s, dt_s, state, reference, saturated) -> np.ndarray:
-        t1, t2 = self._torque(state, reference)
-        return self._remember(t1, t2)
-
-    def diagnostics(self) -> dict[str, float]:
-        d = super().diagnostics()
-        d.update(sigma_1_rad_s=self._s1, sigma_2_rad_s=self._s2)
-        return d
+    def _diagnostics_extra(self) -> dict[str, float]:
+        return dict(sigma_1_rad_s=self._s1, sigma_2_rad_s=self._s2)
