@@ -106,7 +106,8 @@ class DaqParams(BaseModel):
 class RealtimeParams(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
-    fifo_priority: int | None = Field(80, ge=1, le=99, description="SCHED_FIFO priority of the control thread; null = SCHED_OTHER")
+    fifo_priority: int | None = Field(
+        80, ge=0, le=99, description="SCHED_FIFO priority of the control thread; 0 (or --set …=null) = SCHED_OTHER")
     lock_memory: bool = Field(True, description="mlockall() so page faults cannot stall the loop")
     cpus: list[int] | None = Field(None, description="pin the control thread to these CPUs")
 

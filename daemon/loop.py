@@ -350,12 +350,20 @@ class ControlLoop:
         return task.after_cycle(self, t_s)
 
     def status(self) -> dict:
-        """A small status snapshot (the ~1 Hz /sepa/status record)."""
+        """A small status snapshot (the ~1 Hz /sepa/status record), with the driver's link statistics."""
         c = self.counters
         return {"state": self.state, "cycles": c.cycles, "late_cycles": c.late_cycles,
                 "missed_deadlines": c.missed_deadlines, "max_latency_us": c.max_latency_s * 1e6,
                 "controller": self.p.controller.name, "trajectory": self.reference.name,
-                "trips": [t.as_dict() for t in self.p.guards.trips]}
+                "trips": [t.as_dict() for t in self.p.guards.trips], "driver": self.driver_stats()}
+
+    def driver_stats(self) -> dict:
+        """The driver's link statistics (round trip, retransmits, CRC errors, timeouts, …)."""
+        st = self.p.driver.stats
+        out = {"backend": self.p.driver.name, "cycles": st.cycles, "round_trip_s_last": st.round_trip_s_last,
+               "retransmits": st.retransmits, "crc_errors": st.crc_errors, "timeouts": st.timeouts}
+        out.update({k: v for k, v in st.extra.items() if isinstance(v, (int, float, str, bool))})
+        return out
 
     # --- executive -----------------------------------------------------------------------------
     def run(self, task) -> None:

@@ -130,12 +130,18 @@ class Runtime:
                 for w in self._rt.warnings:
                     self.warnings.append(w)
                     self.recorder.put_event(0.0, "warning", message=w)
+        except DriverError as exc:
+            self.finish()
+            raise SepaError(f"daq.backend {self.cfg.daq.backend!r} could not start: {exc}") from None
         except BaseException:
             self.finish()
             raise
 
     def finish(self):
         """Safe outputs, driver closed, real-time released, log closed. Returns the RecorderResult."""
+        if self._started:
+            self.recorder.put_event(self.loop.counters.cycles * self.loop.period_s, "driver_stats",
+                                    **self.loop.driver_stats())
         try:
             self.driver.safe()
         finally:

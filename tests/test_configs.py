@@ -125,7 +125,10 @@ def test_the_100hz_replay_cutoff_is_below_nyquist():
 
 @pytest.mark.parametrize("path", ALL_CONFIGS, ids=[p.name for p in ALL_CONFIGS])
 def test_every_shipped_file_runs_half_a_second_without_a_trip(tmp_path, path):
-    run = run_loop(tmp_path, path, duration_s=0.5)
+    # lockstep needs the sim backend: hardware configs run their robot, gains and task on it here
+    # (tests/test_hardware_e2e.py runs them through their real drivers and emulators)
+    backend = load_config(path).config.daq.backend
+    run = run_loop(tmp_path, path, [] if backend == "sim" else ["daq.backend=sim"], duration_s=0.5)
     s = run.summary
     assert s["trips"] == [], (path.name, s["trips"])
     assert s["state"] == "completed"
