@@ -8,7 +8,6 @@ from dataclasses import dataclass
 from datetime import datetime
 from pathlib import Path
 
-
 from daemon.config import LoadedConfig, SepaConfig, resolved_json
 from daemon.controllers import create_controller
 from daemon.controllers.base import JointState, Reference
@@ -37,8 +36,13 @@ def trajectory_limits(cfg: SepaConfig, output: OutputStage) -> TrajectoryLimits:
 
 
 def default_log_path(cfg: SepaConfig) -> Path:
+    """``<recorder.directory>/run-<local time>.mcap``, with a suffix if that name is taken."""
     stamp = datetime.now().strftime("%Y%m%d-%H%M%S")
-    return Path(cfg.recorder.directory) / f"run-{stamp}.mcap"
+    directory = Path(cfg.recorder.directory)
+    path, n = directory / f"run-{stamp}.mcap", 1
+    while path.exists():
+        path, n = directory / f"run-{stamp}-{n}.mcap", n + 1
+    return path
 
 
 @dataclass
