@@ -118,7 +118,7 @@ def main(argv=None) -> int:
     sock = os.path.join(tmp, "bus.sock")
     cfg = os.path.join(tmp, "bench.toml")
     with open(cfg, "w") as f:
-        f.write(f"[daq.canbridge.emulator]\nbus_timing = {'false' if args.no_bus_timing else 'true'}\n")
+        f.write(f"schema_version = 1\n[daq.canbridge.emulator]\nbus_timing = {'false' if args.no_bus_timing else 'true'}\n")
     proc = subprocess.Popen([sys.executable, "-m", "daemon.emulate_can_cli", "canbridge", "--socket", sock, "--config", cfg],
                             cwd=ROOT, stdout=subprocess.PIPE, text=True)
     try:
