@@ -104,22 +104,10 @@ def run_canbridge(args) -> int:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="sepa emulate", description="Run a DAQ device emulator.")
-    add_canbridge_parser(parser.add_subparsers(dest="device", metavar="DEVICE"))
-    args = parser.parse_args(argv)
-    if not getattr(args, "func", None):
-        parser.print_help(sys.stderr)
-        return 2
-    try:
-        return int(args.func(args) or 0)
-    except UsageError as exc:
-        print(f"sepa emulate: error: {exc}", file=sys.stderr)
-        return 2
-    except SepaError as exc:
-        print(f"sepa emulate: {exc}", file=sys.stderr)
-        return 1
-    except KeyboardInterrupt:
-        return 130
+    """Stand-alone entry: ``python -m daemon.emulate_can_cli canbridge --socket PATH ...`` (= ``sepa emulate``)."""
+    from daemon.cli import main as sepa_main
+
+    return sepa_main(["emulate", *(sys.argv[1:] if argv is None else argv)])
 
 
 if __name__ == "__main__":

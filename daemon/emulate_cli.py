@@ -115,22 +115,10 @@ def cmd_emulate_ad512(args: argparse.Namespace) -> int:
 
 
 def main(argv: list[str] | None = None) -> int:
-    """Stand-alone entry: ``python -m daemon.emulate_cli emulate ad512 --pty-link PATH ...``."""
-    parser = argparse.ArgumentParser(prog="sepa")
-    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
-    register(sub)
-    args = parser.parse_args(argv)
-    if not getattr(args, "func", None):
-        parser.print_help(sys.stderr)
-        return 2
-    try:
-        return int(args.func(args) or 0)
-    except UsageError as exc:
-        print(f"sepa {args.command}: error: {exc}", file=sys.stderr)
-        return 2
-    except SepaError as exc:
-        print(f"sepa {args.command}: {exc}", file=sys.stderr)
-        return 1
+    """Stand-alone entry: ``python -m daemon.emulate_cli emulate ad512 --pty-link PATH ...`` (= ``sepa``)."""
+    from daemon.cli import main as sepa_main
+
+    return sepa_main(argv)
 
 
 if __name__ == "__main__":
