@@ -500,13 +500,13 @@ class CanBridgeDriver(DaqDriver):
             except can.CanError as exc:
                 raise self._bus_failed(exc) from None
 
-    def _wait_heartbeat(self, state: int, timeout_s: float, message: str) -> None:
-        deadline = time.monotonic() + timeout_s
-        hb = self._ids["bridge_heartbeat"]
+    def _next_frame(self, deadline: float, timeout_message: str) -> can.Message:
+        """The next frame that is not an error frame (those are accounted for) before ``deadline``
+        (time.monotonic(), s); DriverError('timeout', timeout_message) once it has passed."""
         while True:
             remaining = deadline - time.monotonic()
             if remaining <= 0.0:
-                raise DriverError("timeout", message)
+                raise DriverError("timeout", timeout_message)
             try:
                 msg = self._bus.recv(remaining)
             except can.CanError as exc:
@@ -516,6 +516,13 @@ class CanBridgeDriver(DaqDriver):
             if msg.is_error_frame:
                 self._on_error_frame(msg)
                 continue
+            return msg
+
+    def _wait_heartbeat(self, state: int, timeout_s: float, message: str) -> None:
+        deadline = time.monotonic() + timeout_s
+        hb = self._ids["bridge_heartbeat"]
+        while True:
+            msg = self._next_frame(deadline, message)
             if msg.arbitration_id == hb and len(msg.data) == 1 and msg.data[0] & 0x7F == state:
                 self._bridge_hb_t = time.monotonic()
                 self._bridge_state = state
@@ -527,20 +534,10 @@ class CanBridgeDriver(DaqDriver):
                    self.params.sdo_timeout_s)
         deadline = time.monotonic() + self.params.sdo_timeout_s
         rsp_id = self._ids["sdo_response"]
+        no_reply = (f"bridge node {self._node}: no SDO response {what} {index:04X}h sub {sub} "
+                    f"within {self.params.sdo_timeout_s:g} s")
         while True:
-            remaining = deadline - time.monotonic()
-            if remaining <= 0.0:
-                raise DriverError("timeout", f"bridge node {self._node}: no SDO response {what} {index:04X}h sub {sub} "
-                                             f"within {self.params.sdo_timeout_s:g} s")
-            try:
-                msg = self._bus.recv(remaining)
-            except can.CanError as exc:
-                raise self._bus_failed(exc) from None
-            if msg is None:
-                continue
-            if msg.is_error_frame:
-                self._on_error_frame(msg)
-                continue
+            msg = self._next_frame(deadline, no_reply)
             if msg.arbitration_id != rsp_id:
                 self._dispatch(msg, time.monotonic())
                 continue
