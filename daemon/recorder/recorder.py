@@ -541,6 +541,11 @@ class Recorder:
         return self.params.on_disk_full == "hold" and self.logging_stopped
 
     @property
+    def shm_name(self) -> str | None:
+        """Name of the shared-memory ring (None before start): lets a restart remove a crashed run's ring."""
+        return None if self._shm is None else self._shm.name
+
+    @property
     def writer_pid(self) -> int | None:
         return None if self._proc is None else self._proc.pid
 

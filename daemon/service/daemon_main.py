@@ -109,12 +109,6 @@ def bind_socket(path: Path, params) -> socket.socket:
     return sock
 
 
-def _recorder_shm_name(recorder) -> str | None:
-    """The recorder ring's shared-memory name (for clean-up after a crash), if it can be told."""
-    shm = getattr(recorder, "_shm", None)
-    return getattr(shm, "name", None)
-
-
 def remove_stale_shm(names: list[str]) -> list[str]:
     """Unlink the POSIX shared-memory objects a crashed run left in /dev/shm. Returns those removed.
 
@@ -228,7 +222,7 @@ def _run(loaded, ready: ReadyPipe) -> int:
         loop.p.controller = rt.make_controller(cfg.controller)
         state.start(status="running", pid=os.getpid(), server_pid=server.pid, started_utc=started,
                     config=loaded.source, socket=str(paths.socket), log=str(rt.log_path), state="starting",
-                    shm=[n for n in (block.name, _recorder_shm_name(rt.recorder)) if n])
+                    shm=[n for n in (block.name, rt.recorder.shm_name) if n])
         if crash:
             print(f"sepa: the previous daemon (pid {crash.get('pid')}) did not stop cleanly: recorded as "
                   f"crash_detected" + (f"; {crash['hint']}" if crash.get("hint") else ""), file=sys.stderr)
