@@ -31,8 +31,10 @@ def channel() -> str:
 
 
 def fast_params(**fields) -> CanBridgeParams:
-    base = dict(bridge_heartbeat_period_ms=20, bridge_heartbeat_timeout_ms=120,
-                daemon_heartbeat_period_ms=10, daemon_heartbeat_timeout_ms=60)
+    # heartbeat timeouts well above this VM's occasional stalls (tens of ms): a loss is only ever
+    # what a test provokes by stopping a heartbeat, never a scheduling hiccup between cycles
+    base = dict(bridge_heartbeat_period_ms=20, bridge_heartbeat_timeout_ms=400,
+                daemon_heartbeat_period_ms=10, daemon_heartbeat_timeout_ms=300)
     base.update(fields)
     return CanBridgeParams(**base)
 
@@ -93,7 +95,7 @@ def test_open_configures_a_synchronous_tpdo_and_the_heartbeat_consumer(bare, tmp
     assert od(0x1800, 1) & c.PDO_COB_INVALID and od(0x1802, 1) & c.PDO_COB_INVALID   # unused TPDOs off
     assert [od(0x1601, s) for s in range(0, 3)] == [2, 0x64110110, 0x64110210]
     assert od(0x1600, 1) == 0x62000108
-    assert od(0x1016, 1) == (127 << 16) | 60
+    assert od(0x1016, 1) == (127 << 16) | drv.params.daemon_heartbeat_timeout_ms   # consumer: node 127
     assert od(0x1017, 0) == 20
     assert od(0x1029, 1) == 0 and od(0x6206, 1) == 0xFF and od(0x6207, 1) == 0
     assert emu.snapshot()["nmt_state"] == "operational"
