@@ -119,7 +119,7 @@ class LoopParams(BaseModel):
 
     rate_hz: float = Field(1000.0, ge=1.0, le=20000.0, description="control rate, Hz")
     duration_s: float = Field(10.0, gt=0, description="length of a `sepa run` task, s")
-    stop_ramp_s: float = Field(0.2, ge=0, description="controlled stop: torque ramped to zero over this time, s")
+    stop_ramp_s: float = Field(0.2, ge=0, description="controlled stop: torque ramped to zero over this time, s (integrals frozen meanwhile)")
     realtime: RealtimeParams = Field(default_factory=RealtimeParams)
 
 

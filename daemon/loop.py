@@ -240,6 +240,9 @@ class ControlLoop:
         driving = self.state in DRIVING_STATES and not g.tripped
         if driving:
             dt_s = period_s if period_s > 0.0 else self.period_s
+            if self.state == "stopping":
+                # the ramp takes authority away: an integral would wind up against it, so it is frozen
+                dt_s = 0.0
             tau = p.controller.update(t_s, dt_s, JointState(sig.q, sig.qd), Reference(qr, qdr, qddr, ref_t), self._joint_sat)
             if self.state == "stopping":
                 tau = tau * self._ramp

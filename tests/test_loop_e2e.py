@@ -196,6 +196,25 @@ def test_controlled_stop_ramps_the_torque_to_zero_then_disables_the_drives(tmp_p
     assert run.summary["state"] == "completed"
 
 
+def test_the_stop_ramp_freezes_the_integral_so_the_torque_falls_from_the_holding_torque(tmp_path):
+    ramp_s = 0.05
+    run = run_loop(tmp_path, overrides=["controller.name=pid", "controller.pid.ki=[2.0, 2.0]",
+                                        f"loop.stop_ramp_s={ramp_s}"], duration_s=0.4)
+    c = run.cycles
+    n = int(round(ramp_s * 1000))
+    stopping = np.nonzero(c["state"] == STATE_CODES["stopping"])[0]
+    assert len(stopping) == n
+    ramp = 1.0 - np.arange(n) / n
+    # what the law gave before the ramp, minus its PD part, is the integral term: constant while stopping
+    integral = c["tau_ctrl_nm"][stopping] / ramp[:, None] - _pd_unramped(run)[stopping]
+    assert np.abs(integral[0]).max() > 1e-4                   # there is an integral to freeze
+    assert np.allclose(integral, integral[0], rtol=1e-9, atol=1e-12)
+    # while tracking it was not constant (the check above could fail)
+    tracking_rows = np.nonzero(c["state"] == STATE_CODES["tracking"])[0][-n:]
+    moving = c["tau_ctrl_nm"][tracking_rows] - _pd_unramped(run)[tracking_rows]
+    assert not np.allclose(moving, moving[0], rtol=1e-6, atol=1e-9)
+
+
 class StopRequestTask(RunTask):
     def __init__(self, duration_s, at_s):
         super().__init__(duration_s)
