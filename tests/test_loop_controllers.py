@@ -18,6 +18,7 @@ from daemon.config import load_config
 from daemon.controllers import CONTROLLER_NAMES
 from daemon.controllers.robust_computed_torque import reaching_time_bound_s
 from daemon.errors import UsageError
+from daemon.states import STATE_CODES
 
 EXACT_MODEL = 'controller.model={form="nominal"}'  # replaces the SEPA files' wrong-model table
 
@@ -192,11 +193,10 @@ def test_anti_windup_holds_the_integral_at_saturation(tmp_path):
     # the law's own integral agrees with the one recovered from the log at the end
     diag = runs["true"].rt.loop.p.controller.diagnostics()
     last = _pid_integral_from_log(runs["true"])[-1]
-    p = runs["true"].rt.cfg.controller.pid
-    c_last = runs["true"].cycles[-1]
-    e_last = c_last["q_ref_rad"] - c_last["q_rad"]
+    # (the last cycle is the one-cycle stop "ramp", which freezes the integral: no increment after it)
+    assert runs["true"].cycles[-1]["state"] == STATE_CODES["stopping"]
     for j in range(2):
-        assert diag[f"integral_{j + 1}_nm"] == pytest.approx(last[j] + p.ki[j] * e_last[j] * 1e-3, abs=1e-9)
+        assert diag[f"integral_{j + 1}_nm"] == pytest.approx(last[j], abs=1e-9)
     for j in range(2):
         assert gain["true"][j] < 0.1 * gain["false"][j], gain
         assert gain["false"][j] > 0.2
