@@ -89,6 +89,27 @@ def test_open_identifies_configures_and_arms(bench, tmp_path):
     assert events.index("configured") < events.index("armed")
 
 
+def test_a_card_that_keeps_other_ranges_is_refused_by_its_configuration_checksum(bench):
+    ranges = ("bipolar_10v",) * 4 + ("unipolar_5v", "bipolar_5v", "unipolar_10v", "bipolar_10v")
+    # a card that ignores CONFIGURE still agrees when the configured ranges are its power-on ones
+    emu, drv = bench(FAST, open_driver=False)
+    emu.device.fixed_ranges = True
+    drv.open()
+    assert emu.stats()["armed"]
+    drv.close()
+    # ... and is refused when they differ: the checksum it reports is of what it really uses
+    other = Ad512Driver(variant(input_ranges=ranges), emu.link_path)
+    try:
+        with pytest.raises(DriverError) as exc:
+            other.open()
+    finally:
+        other.close()
+    assert exc.value.kind == "config"
+    assert "configuration checksum" in exc.value.message and "unipolar_5v" in exc.value.message
+    st = emu.stats()
+    assert not st["armed"] and st["ao"] == [2048, 2048] and not st["drive_enable"]
+
+
 def test_second_open_of_the_port_is_refused_and_missing_port_is_disconnected(bench, tmp_path):
     emu, drv = bench()
     other = Ad512Driver(FAST, emu.link_path)

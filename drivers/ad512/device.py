@@ -69,6 +69,9 @@ class Ad512Device:
                        "watchdog_idle_expiries": 0, "estop_trips": 0, "backplane_errors": 0}
         #: fault hook: the next N cycles repeat the previous sample and counter (firmware bug)
         self.stale_pending = 0
+        #: fault hook: CONFIGURE is acknowledged but the power-on ranges stay (a card variant without
+        #: programmable ranges); the reply's checksum then tells the host
+        self.fixed_ranges = False
         self.reset(time.monotonic())
 
     # --- state ------------------------------------------------------------------------------
@@ -234,7 +237,8 @@ class Ad512Device:
         self.armed = False
         self.deadline_s = math.inf
         self._go_safe(t_s, "configure")
-        self.ranges = bytearray(payload)
+        if not self.fixed_ranges:
+            self.ranges = bytearray(payload)
         self.configured = True
         self._events("configured", t_s, ranges=[RANGE_NAMES[c] for c in payload], checksum=self.checksum)
         return encode_frame(seq, MSG_CONFIGURE | REPLY, encode_configure_reply(self.status(), self.checksum))
