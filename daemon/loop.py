@@ -348,7 +348,8 @@ class ControlLoop:
             self._ramp = self._ramp_left / self._ramp_cycles
             if self._ramp_left <= 0:
                 self.set_state(t_s, self.end_state, "torque ramped to zero, drives disabled")
-                return False
+                # one last cycle in the end state writes (and records) the safe outputs, drives disabled
+                self._finished = True
             return True
         return task.after_cycle(self, t_s)
 

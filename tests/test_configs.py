@@ -134,7 +134,7 @@ def test_every_shipped_file_runs_half_a_second_without_a_trip(tmp_path, path):
     assert s["state"] == "completed"
     rate = run.rt.rate_hz
     ramp = run.rt.cfg.loop.stop_ramp_s
-    assert s["cycles"] == int(round(0.5 * rate)) + 1 + int(round(ramp * rate))
+    assert s["cycles"] == int(round(0.5 * rate)) + 1 + int(round(ramp * rate)) + 1  # + the final safe cycle
     assert run.log.metadata["sepa"]["controller"] == run.rt.cfg.controller.name
     assert run.log.attachments[0].name == path.name
     assert max(j["max_error_rad"] for j in s["joints"]) < 0.1

@@ -192,9 +192,9 @@ def test_anti_windup_holds_the_integral_at_saturation(tmp_path):
             gain[aw].append(integral[sat[-1], j] - integral[sat[0], j])
     # the law's own integral agrees with the one recovered from the log at the end
     diag = runs["true"].rt.loop.p.controller.diagnostics()
-    last = _pid_integral_from_log(runs["true"])[-1]
-    # (the last cycle is the one-cycle stop "ramp", which freezes the integral: no increment after it)
-    assert runs["true"].cycles[-1]["state"] == STATE_CODES["stopping"]
+    last = _pid_integral_from_log(runs["true"])[-2]  # the last cycle the law ran
+    # (that is the one-cycle stop "ramp", which freezes the integral: no increment after it)
+    assert runs["true"].cycles[-2]["state"] == STATE_CODES["stopping"]
     for j in range(2):
         assert diag[f"integral_{j + 1}_nm"] == pytest.approx(last[j], abs=1e-9)
     for j in range(2):

@@ -57,7 +57,7 @@ def test_log_is_valid_mcap_read_back_through_the_mcap_library(tmp_path):
     # one record per cycle, all of them
     c = m.cycles
     s = run.summary
-    assert len(c) == s["cycles"] == s["recorder"]["records"] == run.result.records == 1201
+    assert len(c) == s["cycles"] == s["recorder"]["records"] == run.result.records == 1202  # 1 s, ramp, final
     assert s["recorder"]["dropped"] == 0
     assert c.tobytes() == run.log.cycles.tobytes()  # read_log and the mcap library agree byte for byte
     assert np.array_equal(c["cycle"], np.arange(len(c)))
@@ -79,7 +79,7 @@ def test_log_is_valid_mcap_read_back_through_the_mcap_library(tmp_path):
 def test_two_identical_lockstep_runs_give_identical_records(tmp_path):
     runs = [run_loop(tmp_path / str(k), duration_s=1.0) for k in range(2)]
     a, b = (read_mcap(r.result.parts).cycles for r in runs)
-    assert len(a) == len(b) == 1201
+    assert len(a) == len(b) == 1202
     for name in CYCLE_FIELDS:
         if name in TIMING_FIELDS:
             continue
@@ -148,8 +148,8 @@ def test_rotated_log_reads_back_as_one(tmp_path):
     assert find_parts(parts[0]) == parts
     whole = read_log(parts)
     assert not whole.truncated and whole.warnings == []
-    assert len(whole.cycles) == run.summary["cycles"] == 1201
-    assert np.array_equal(whole.cycles["cycle"], np.arange(1201))
+    assert len(whole.cycles) == run.summary["cycles"] == 1202
+    assert np.array_equal(whole.cycles["cycle"], np.arange(1202))
     assert np.allclose(np.diff(whole.cycles["t_s"]), 1e-3, rtol=0, atol=1e-12)
     # each part on its own through the mcap library; concatenated they are the run
     pieces = []
@@ -176,7 +176,7 @@ def test_controlled_stop_ramps_the_torque_to_zero_then_disables_the_drives(tmp_p
     n = int(round(ramp_s * 1000))
     stopping = np.nonzero(c["state"] == STATE_CODES["stopping"])[0]
     assert len(stopping) == n
-    assert stopping[0] == 401 and stopping[-1] == len(c) - 1  # straight after the task, to the end
+    assert stopping[0] == 401 and stopping[-1] == len(c) - 2  # straight after the task, up to the final cycle
     # the reference holds where it was at the stop, at zero speed
     hold = c["q_ref_rad"][400]
     assert np.all(c["q_ref_rad"][stopping] == hold)
@@ -186,12 +186,16 @@ def test_controlled_stop_ramps_the_torque_to_zero_then_disables_the_drives(tmp_p
     ramp = 1.0 - np.arange(n) / n
     assert np.allclose(c["tau_ctrl_nm"][stopping], ramp[:, None] * law, rtol=1e-9, atol=1e-12)
     assert np.all(c["drive_enable"][stopping] == 1)
-    # then the drives are off and the log says so
+    # then one last cycle, recorded, in the end state: drives disabled, every output 0
+    final = c[-1]
+    assert final["state"] == STATE_CODES["completed"] and final["drive_enable"] == 0
+    assert np.all(final["card_units"] == 0.0) and np.all(final["tau_ctrl_nm"] == 0.0)
+    # and the drives are off and the log says so
     act = run.rt.driver.actuator
     assert act.drive_enable is False and all(t == 0.0 for t in act.motor_torques_nm)
     last = run.state_events()[-1]
     assert (last["from"], last["to"]) == ("stopping", "completed")
-    assert last["t_s"] == pytest.approx(c["t_s"][-1])
+    assert last["t_s"] == pytest.approx(c["t_s"][-2])
     assert "drives disabled" in last["reason"]
     assert run.summary["state"] == "completed"
 
@@ -232,7 +236,8 @@ def test_stop_request_mid_task_ends_stopped(tmp_path):
     assert states[1] == ("tracking", "stopping", "operator asked to stop")
     assert states[-1][:2] == ("stopping", "stopped")
     assert run.summary["state"] == "stopped"
-    assert run.cycles["t_s"][-1] == pytest.approx(0.3 + 0.02)
+    assert run.cycles["t_s"][-1] == pytest.approx(0.3 + 0.02 + 0.001)  # the ramp, then the final safe cycle
+    assert run.cycles["state"][-1] == STATE_CODES["stopped"] and run.cycles["drive_enable"][-1] == 0
     assert np.count_nonzero(run.cycles["state"] == STATE_CODES["stopping"]) == 20
 
 

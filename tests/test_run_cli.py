@@ -45,10 +45,10 @@ def test_run_json_prints_one_object_with_exactly_the_documented_keys(tmp_path):
     assert s["log"] == log and s["log_parts"] == [log]
     assert s["state"] == "completed" and s["trips"] == [] and s["steps"] == []
     assert s["rate_hz"] == 1000.0
-    assert s["cycles"] == s["recorder"]["records"] == 1201 and s["recorder"]["dropped"] == 0  # 1 s + 0.2 s ramp
+    assert s["cycles"] == s["recorder"]["records"] == 1202 and s["recorder"]["dropped"] == 0  # 1 s, 0.2 s ramp, final
     assert s["loop"]["late_cycles"] == 0 and s["loop"]["latency_max_us"] == 0.0
     assert 0.0 < s["joints"][0]["rms_error_rad"] < 0.01
-    assert len(read_log(log).cycles) == 1201
+    assert len(read_log(log).cycles) == 1202
 
 
 def test_set_takes_toml_values_and_plain_strings(tmp_path):
@@ -56,7 +56,7 @@ def test_set_takes_toml_values_and_plain_strings(tmp_path):
                     "--set", "sim.initial_q_rad=[0.8, 2.4]", "--set", "loop.stop_ramp_s=0.1")
     assert p.returncode == 0, p.stderr
     assert s["rate_hz"] == 500.0
-    assert s["cycles"] == 0.4 * 500 + 1 + 0.1 * 500
+    assert s["cycles"] == 0.4 * 500 + 1 + 0.1 * 500 + 1  # the task, the ramp, the final safe cycle
     log = read_log(s["log"])
     assert log.metadata["sepa"]["controller"] == "pid"
     assert log.cycles["q_raw_rad"][0] == pytest.approx([0.8, 2.4], abs=0.01)
