@@ -239,12 +239,11 @@ class ControlLoop:
         # 5. controller
         driving = self.state in DRIVING_STATES and not g.tripped
         if driving:
-            dt_s = period_s if period_s > 0.0 else self.period_s
-            if self.state == "stopping":
-                # the ramp takes authority away: an integral would wind up against it, so it is frozen
-                dt_s = 0.0
+            stopping = self.state == "stopping"
+            # dt = 0 freezes the integral: the stop ramp takes authority away and it would wind up against it
+            dt_s = 0.0 if stopping else (period_s if period_s > 0.0 else self.period_s)
             tau = p.controller.update(t_s, dt_s, JointState(sig.q, sig.qd), Reference(qr, qdr, qddr, ref_t), self._joint_sat)
-            if self.state == "stopping":
+            if stopping:
                 tau = tau * self._ramp
         else:
             tau = np.zeros(2)

@@ -240,7 +240,7 @@ class Ad512Device:
         if not self.fixed_ranges:
             self.ranges = bytearray(payload)
         self.configured = True
-        self._events("configured", t_s, ranges=[RANGE_NAMES[c] for c in payload], checksum=self.checksum)
+        self._events("configured", t_s, ranges=[RANGE_NAMES[c] for c in self.ranges], checksum=self.checksum)
         return encode_frame(seq, MSG_CONFIGURE | REPLY, encode_configure_reply(self.status(), self.checksum))
 
     def _arm(self, seq: int, payload: bytes, t_s: float) -> bytes:
