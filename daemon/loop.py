@@ -113,7 +113,7 @@ class ControlLoop:
         self._finished = False
         self._last_q = np.zeros(2)
         self._last_qd = np.zeros(2)
-        self._ramp = 1.0
+        self._ramping = False
         self._ramp_cycles = max(1, int(round(parts.stop_ramp_s * parts.rate_hz)))
         self._ramp_left = self._ramp_cycles
         #: an InputSample taken before the loop started; cycle 0 uses it instead of reading again
@@ -142,11 +142,28 @@ class ControlLoop:
         self.end_state = end_state
         if self.state in DRIVING_STATES:
             self.hold(t_s)
-            self._ramp, self._ramp_left = 1.0, self._ramp_cycles
+            self.start_torque_ramp()
             self.set_state(t_s, "stopping", reason)
         else:  # drives already disabled (disarmed, faulted): nothing to ramp
             self.set_state(t_s, end_state, reason)
             self._finished = True
+
+    def start_torque_ramp(self) -> None:
+        """Scale the law's torque down to zero over ``stop_ramp_s`` (whole cycles: 1, 1 − 1/n, …, 1/n),
+        its integral frozen meanwhile, from the next cycle on. A ramp already running carries on.
+        ``ramping`` turns False once it is done (a controlled stop then ends; a disarm disables the drives)."""
+        if not self._ramping:
+            self._ramping = True
+            self._ramp_left = self._ramp_cycles
+
+    def cancel_torque_ramp(self) -> None:
+        """Full torque again from the next cycle on (a fault ended the ramp: the drives are off)."""
+        self._ramping = False
+        self._ramp_left = self._ramp_cycles
+
+    @property
+    def ramping(self) -> bool:
+        return self._ramping
 
     def hold(self, t_s: float, q: np.ndarray | None = None) -> None:
         """Hold position: at ``q``, or where the reference is now (zero speed reference)."""
@@ -197,6 +214,7 @@ class ControlLoop:
             first = self.p.guards.trips[n_before]
             self.set_state(t_s, "faulted", f"{first.guard}: {first.reason}")
             self.end_state = "faulted"
+            self.cancel_torque_ramp()
 
     # --- one cycle ---------------------------------------------------------------------------
     def cycle(self, t_s: float, period_s: float, latency_s: float, missed: int) -> None:
@@ -239,12 +257,12 @@ class ControlLoop:
         # 5. controller
         driving = self.state in DRIVING_STATES and not g.tripped
         if driving:
-            stopping = self.state == "stopping"
-            # dt = 0 freezes the integral: the stop ramp takes authority away and it would wind up against it
-            dt_s = 0.0 if stopping else (period_s if period_s > 0.0 else self.period_s)
+            ramping = self._ramping
+            # dt = 0 freezes the integral: the ramp takes authority away and it would wind up against it
+            dt_s = 0.0 if ramping else (period_s if period_s > 0.0 else self.period_s)
             tau = p.controller.update(t_s, dt_s, JointState(sig.q, sig.qd), Reference(qr, qdr, qddr, ref_t), self._joint_sat)
-            if stopping:
-                tau = tau * self._ramp
+            if ramping:
+                tau = tau * (self._ramp_left / self._ramp_cycles)
         else:
             tau = np.zeros(2)
         self._tau = tau
@@ -342,13 +360,16 @@ class ControlLoop:
                 self.set_state(t_s, "idle", "logging stopped (disk full): holding position (recorder.on_disk_full = 'hold')")
         if self._finished:
             return False
-        if self.state == "stopping":
+        if self._ramping:
             self._ramp_left -= 1
-            self._ramp = self._ramp_left / self._ramp_cycles
             if self._ramp_left <= 0:
-                self.set_state(t_s, self.end_state, "torque ramped to zero, drives disabled")
-                # one last cycle in the end state writes (and records) the safe outputs, drives disabled
-                self._finished = True
+                self.cancel_torque_ramp()
+                if self.state == "stopping":
+                    self.set_state(t_s, self.end_state, "torque ramped to zero, drives disabled")
+                    # one last cycle in the end state writes (and records) the safe outputs, drives disabled
+                    self._finished = True
+                    return True
+        if self.state == "stopping":
             return True
         return task.after_cycle(self, t_s)
 

@@ -251,6 +251,29 @@ def test_disarm_holds_and_ramps_the_torque_to_zero(tmp_path):
     assert ("idle", "disarmed") in states(log)
 
 
+def test_the_disarm_ramp_freezes_the_integral_and_a_stop_during_it_carries_it_on(tmp_path):
+    # PID with integral, derivative on the error: its integral term is τ/ramp − kp·e − kd·ė
+    h = Harness(tmp_path, "sim.initial_q_rad=[0.9, 2.2]", "loop.stop_ramp_s=0.2", "controller.name=pid",
+                "controller.pid.ki=[2.0, 2.0]", "controller.pid.derivative_on=error")
+    log = h.run([(0.1, h.op("arm")), (0.2, h.goto((1.3, 2.0), 0.6)), (0.4, h.op("disarm")),
+                 (0.5, h.op("stop"))], end_t_s=2.0)
+    c = log.cycles
+    k0 = first_after(c, 0.4)
+    n = int(0.2 * RATE)
+    ramp = c[k0:k0 + n]
+    # one ramp of n cycles: the disarm's (idle), carried on by the stop (stopping), not restarted
+    assert set(np.unique(ramp["state"])) == {CODE["idle"], CODE["stopping"]} and ramp["drive_enable"].all()
+    assert len(c) == k0 + n + 1                               # then the final safe cycle, and the end
+    assert c[-1]["state"] == CODE["stopped"] and c[-1]["drive_enable"] == 0 and np.all(c[-1]["card_units"] == 0)
+    p = h.cfg.controller.pid
+    pd = np.asarray(p.kp) * ramp["error_rad"] + np.asarray(p.kd) * ramp["error_rate_rad_s"]
+    factor = 1.0 - np.arange(n) / n
+    integral = ramp["tau_ctrl_nm"] / factor[:, None] - pd
+    assert np.abs(integral[0]).max() > 1e-4
+    assert np.allclose(integral, integral[0], rtol=1e-9, atol=1e-12)
+    assert ("idle", "stopping") in states(log) and states(log)[-1] == ("stopping", "stopped")
+
+
 def test_a_move_planned_from_a_stale_state_is_refused(tmp_path):
     h = Harness(tmp_path)
     far = lambda loop: {"op": "goto", "plan": h.planner.goto(loop.measured_q + np.array([0.3, 0.0]), (1.0, 2.5))}

@@ -40,35 +40,6 @@ def who_text(who: dict) -> str:
     return f"{user} (uid {who.get('uid')}, pid {who.get('pid')})"
 
 
-class TorqueRamp:
-    """Wraps the running law and scales its output from 1 down to 0 over ``n_cycles`` (a ramped disarm)."""
-
-    def __init__(self, inner, n_cycles: int):
-        self.inner = inner
-        self.name = inner.name
-        self.k = 1.0
-        self._step = 1.0 / max(1, int(n_cycles))
-
-    @property
-    def done(self) -> bool:
-        return self.k <= 0.0
-
-    def update(self, t_s, dt_s, state, reference, saturated):
-        tau = self.inner.update(t_s, dt_s, state, reference, saturated)
-        k = self.k
-        self.k = k - self._step if k > self._step else 0.0
-        return tau * k
-
-    def reset(self, *args, **kwargs):
-        return self.inner.reset(*args, **kwargs)
-
-    def prepare(self, *args, **kwargs):
-        return self.inner.prepare(*args, **kwargs)
-
-    def diagnostics(self):
-        return self.inner.diagnostics()
-
-
 @dataclass
 class Motion:
     """The motion being run: ``phase`` goto | approach | reference, ending at loop time ``end_t_s``."""
@@ -98,7 +69,8 @@ class ServiceTask:
         self.link_lost = False
         self.ready = False
         self._motion: Motion | None = None
-        self._ramp: TorqueRamp | None = None
+        #: a disarm is ramping the torque down (the loop's torque ramp); the drives go off when it ends
+        self._disarming = False
         self._stopping = False
         self._first = True
         self._seen = (None, -1, None, None)
@@ -127,7 +99,7 @@ class ServiceTask:
             elif link.lost and not self.link_lost:
                 self._link_lost(loop, t_s)
             link.flush()
-        if self._ramp is not None and self._ramp.done:
+        if self._disarming and not loop.ramping:
             self._ramp_done(loop, t_s)
         m = self._motion
         if m is not None and t_s >= m.end_t_s:
@@ -166,7 +138,7 @@ class ServiceTask:
         self._changed(loop, t_s)
 
     def _refusal(self, loop, op: str) -> str | None:
-        return why_not(op, loop.state, self._ramp is not None)
+        return why_not(op, loop.state, self._disarming)
 
     def _op_arm(self, loop, t_s, msg, who):
         reason = self._refusal(loop, "arm")
@@ -190,8 +162,8 @@ class ServiceTask:
         if n <= 0:
             loop.set_state(t_s, "disarmed", f"disarmed by {who_text(who)}: drives disabled")
             return True, "disarmed: drives disabled", None
-        self._ramp = TorqueRamp(loop.p.controller, n)
-        loop.p.controller = self._ramp
+        loop.start_torque_ramp()
+        self._disarming = True
         loop.set_state(t_s, "idle", f"disarm by {who_text(who)}: holding at {fmt_q(q)} rad, torque ramping to zero")
         return True, f"disarming: torque ramps to zero over {loop.p.stop_ramp_s:g} s, then the drives are disabled", None
 
@@ -254,7 +226,7 @@ class ServiceTask:
         reason = self._refusal(loop, "switch")
         if reason:
             return False, reason, None
-        if self._ramp is not None:
+        if self._disarming:
             return False, "switch refused: a disarm is ramping the torque down", None
         new = msg["controller"]
         old = loop.p.controller.name
@@ -290,12 +262,11 @@ class ServiceTask:
         loop.set_state(t_s, "idle", f"{m.name} complete: holding at {fmt_q(q)} rad")
 
     def _cancel(self, loop) -> None:
-        """Forget the motion and take the ramp wrapper out (fault, stop, estop)."""
+        """Forget the motion and any disarm ramp (fault, estop, a finished ramp)."""
         self._motion = None
-        if self._ramp is not None:
-            if loop.p.controller is self._ramp:
-                loop.p.controller = self._ramp.inner
-            self._ramp = None
+        if self._disarming:
+            loop.cancel_torque_ramp()
+            self._disarming = False
 
     def _ramp_done(self, loop, t_s: float) -> None:
         self._cancel(loop)
@@ -304,7 +275,7 @@ class ServiceTask:
 
     def _stop(self, loop, t_s: float, reason: str) -> None:
         self._stopping = True
-        self._motion = None  # a disarm ramp in progress stays: the stop ramp scales what it leaves
+        self._motion = None  # a disarm ramp in progress carries on as the stop's ramp
         if self.notifier is not None:
             self.notifier.stopping(f"stopping: {reason}")
         loop.begin_stop(t_s, reason or "stop requested", "stopped")
@@ -322,12 +293,12 @@ class ServiceTask:
     def _changed(self, loop, t_s: float) -> None:
         if loop.state not in ("tracking",) and self._motion is not None:
             self._motion = None
-        if loop.state == "faulted" and self._ramp is not None:
-            self._cancel(loop)  # drives are off; the law must be itself again for the next arm
+        if loop.state == "faulted" and self._disarming:
+            self._cancel(loop)  # drives are off (the loop ended its ramp); nothing is disarming now
         trips = loop.p.guards.trips
         self._seen = (loop.state, len(trips), loop.p.controller, loop.reference)
         if self.link is not None:
-            self.link.send({"op": "info", "t_s": t_s, "state": loop.state, "disarming": self._ramp is not None,
+            self.link.send({"op": "info", "t_s": t_s, "state": loop.state, "disarming": self._disarming,
                             "phase": self._motion.phase if self._motion else None,
                             "controller": loop.p.controller.name, "trajectory": loop.reference.name,
                             "trips": [t.as_dict() for t in trips]})
@@ -353,7 +324,7 @@ class ServiceTask:
 
     def status_text(self, loop) -> str:
         c = loop.counters
-        state = loop.state + (" (disarming)" if self._ramp is not None else "")
+        state = loop.state + (" (disarming)" if self._disarming else "")
         phase = f" [{self._motion.phase}]" if self._motion is not None else ""
         return (f"{state}{phase}; {loop.p.controller.name}; {c.cycles} cycles, {c.late_cycles} late, "
                 f"max latency {c.max_latency_s * 1e6:.0f} us")
