@@ -222,8 +222,10 @@ def test_end_to_end_start_status_track_switch_goto_stop(daemon):
     # the switch: no step beyond the normal cycle-to-cycle changes of the torque
     t_sw = events(log, "controller")[0]["t_s"]
     k = int(np.searchsorted(c["t_s"], t_sw, side="right"))
-    dtau = np.abs(np.diff(c["tau_ctrl_nm"], axis=0)).max(1)
-    assert dtau[k - 1] <= 3.0 * np.percentile(dtau[k - 201:k - 1], 99)
+    # (as a rate, per second of the cycle's period: a VM stall lets the reference run on and the torque
+    # change with it, which is not a bump; a bump is a step whatever the period)
+    dtau_rate = np.abs(np.diff(c["tau_ctrl_nm"], axis=0)).max(1) / c["period_s"][1:]
+    assert dtau_rate[k - 1] <= 3.0 * np.percentile(dtau_rate[k - 201:k - 1], 99)
     # the controlled stop: holding, torque ramped down to its last step
     stopping = c[c["state"] == STATE_CODES["stopping"]]
     assert len(stopping) == 100 and np.allclose(stopping["q_ref_rad"], stopping["q_ref_rad"][0])
