@@ -172,9 +172,10 @@ class ControlLoop:
         self.reference.hold_q = np.array(q, dtype=float)
         self.p.controller.forget_reference()
 
-    def start_reference(self, t_s: float, trajectory, name: str) -> None:
-        """Follow ``trajectory`` from now: reference time 0 is this cycle boundary."""
-        self.reference = ActiveReference(trajectory, t_s + self.period_s, name)
+    def start_reference(self, t_s: float, trajectory, name: str, t0_s: float | None = None) -> None:
+        """Follow ``trajectory`` from now: reference time 0 is this cycle boundary, or loop time
+        ``t0_s`` (s, in the past) for a move planned from the state measured then."""
+        self.reference = ActiveReference(trajectory, t_s + self.period_s if t0_s is None else t0_s, name)
         self.p.controller.forget_reference()
 
     def switch_controller(self, t_s: float, controller: Controller) -> None:

@@ -264,9 +264,52 @@ class PointToPointTrajectory(Trajectory):
         return f"{self.profile} {_fmt(self.q0_rad)} → {_fmt(self.qf_rad)} rad in {self.duration_s:g} s"
 
 
-def quintic_between(q0_rad: Sequence[float], qf_rad: Sequence[float], duration_s: float) -> PointToPointTrajectory:
-    """Rest-to-rest quintic from q0 to qf in duration_s (the daemon's goto/approach moves)."""
-    return PointToPointTrajectory(q0_rad, qf_rad, duration_s, "quintic")
+class MovingStartQuintic(Trajectory):
+    """Quintic from a moving start to rest: θ(0) = θ0, θ̇(0) = v0, θ̈(0) = 0; θ(tf) = θf, θ̇(tf) = θ̈(tf) = 0.
+
+    Per joint θ(t) = θ0 + v0·t + c3·t³ + c4·t⁴ + c5·t⁵ with, for Δ = θf − θ0,
+    c3 = (20Δ − 12·v0·tf)/(2tf³), c4 = (16·v0·tf − 30Δ)/(2tf⁴), c5 = (12Δ − 6·v0·tf)/(2tf⁵).
+    With v0 = 0 it is the rest-to-rest quintic. The daemon's goto/approach from a moving arm.
+    """
+
+    kind = "quintic"
+
+    def __init__(self, q0_rad: Sequence[float], v0_rad_s: Sequence[float], qf_rad: Sequence[float], duration_s: float):
+        if not (duration_s > 0 and math.isfinite(duration_s)):
+            raise TrajectoryError(f"a quintic's duration must be a positive number of s, got {duration_s}")
+        self.q0_rad = _pair(q0_rad, "q0_rad")
+        self.v0_rad_s = _pair(v0_rad_s, "v0_rad_s")
+        self.qf_rad = _pair(qf_rad, "qf_rad")
+        self.duration_s = tf = float(duration_s)
+        d, v = self.qf_rad - self.q0_rad, self.v0_rad_s
+        #: (4, 2): v0, c3, c4, c5 per joint
+        self._c = np.array([v, (20 * d - 12 * v * tf) / (2 * tf**3), (16 * v * tf - 30 * d) / (2 * tf**4),
+                            (12 * d - 6 * v * tf) / (2 * tf**5)])
+
+    def sample(self, t_s: float) -> Sample:
+        if t_s < 0.0:
+            t_s = 0.0
+        if t_s >= self.duration_s:
+            return self.qf_rad.copy(), np.zeros(2), np.zeros(2)
+        c1, c3, c4, c5 = self._c
+        t, t2 = t_s, t_s * t_s
+        q = self.q0_rad + c1 * t + t2 * t * (c3 + t * (c4 + t * c5))
+        qd = c1 + t2 * (3 * c3 + t * (4 * c4 + 5 * t * c5))
+        qdd = t * (6 * c3 + t * (12 * c4 + 20 * t * c5))
+        return q, qd, qdd
+
+    def describe(self) -> str:
+        return (f"quintic {_fmt(self.q0_rad)} → {_fmt(self.qf_rad)} rad in {self.duration_s:g} s, "
+                f"starting at {_fmt(self.v0_rad_s)} rad/s")
+
+
+def quintic_between(q0_rad: Sequence[float], qf_rad: Sequence[float], duration_s: float,
+                    v0_rad_s: Sequence[float] | None = None) -> Trajectory:
+    """Quintic from q0 to qf in duration_s, ending at rest (the daemon's goto/approach moves):
+    rest-to-rest, or from the initial speed v0 (rad/s) when one is given and not zero."""
+    if v0_rad_s is None or not np.any(np.asarray(v0_rad_s, dtype=float)):
+        return PointToPointTrajectory(q0_rad, qf_rad, duration_s, "quintic")
+    return MovingStartQuintic(q0_rad, v0_rad_s, qf_rad, duration_s)
 
 
 def quintic_min_duration_s(q0_rad: Sequence[float], qf_rad: Sequence[float], qd_max_rad_s: Sequence[float],

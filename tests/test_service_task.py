@@ -20,6 +20,7 @@ import pytest
 from daemon.config import load_config
 from daemon.controllers.base import JointState, Reference
 from daemon.recorder import read_log
+from daemon.record_layout import CYCLE_OFFSETS
 from daemon.run import Runtime
 from daemon.service.link import FrameReader, FrameWriter, LoopLink, StatusBlock
 from daemon.service.notify import Notifier, socket_address
@@ -108,6 +109,24 @@ class Harness:
     def goto(self, q, time_s=None):
         return lambda loop: {"op": "goto", "plan": self.planner.goto(loop.measured_q.copy(), q, None, time_s)}
 
+    def goto_planned_while_moving(self, q, moving: bool = True):
+        """A goto planned as the server plans it while tracking — from this cycle's measured angles,
+        speeds and loop time (``moving``), or from the angles alone as at rest — to be sent later
+        (the server's round trip). Returns the script functions (plan, send) and the stash they share."""
+        stash = {}
+
+        def plan(loop):
+            t_s = float(loop.last_record[CYCLE_OFFSETS["t_s"][0]])
+            stash["plan"] = self.planner.goto(loop.measured_q.copy(), q, None, None,
+                                              (loop.measured_qd.copy(), t_s) if moving else None)
+            stash["t_s"] = t_s
+            return None
+
+        def send(loop):
+            return {"op": "goto", "plan": stash["plan"]}
+
+        return plan, send, stash
+
     def track(self, overrides=(), from_here=False):
         return lambda loop: {"op": "track", "plan": self.planner.track(loop.measured_q.copy(), list(overrides), from_here)}
 
@@ -190,6 +209,45 @@ def test_switch_is_bumpless_at_a_cycle_boundary(tmp_path, sim):
         # next cycle's reference, so the first error differs by about q̇·dt (kp·|q̇|·dt ≈ 3e-3 N·m here)
         qd = np.abs(c["qd_rad_s"][k - 1]).max()
         assert step <= 2.0 * max(h.cfg.controller.pid.kp) * qd / RATE + 2.0 * normal
+
+
+def test_goto_while_tracking_starts_from_the_moving_state_without_a_step_in_the_reference(tmp_path):
+    """A goto sent while the arm tracks the sine: planned from the measured angles and speeds, placed
+    on the loop's time axis at the cycle they were measured in, so the reference goes on from the
+    arm's motion; planned from rest (the old way) its speed would drop to zero at once."""
+    target = (1.2, 2.4)
+    runs = {}
+    for moving in (True, False):
+        h = Harness(tmp_path / str(moving))
+        plan, send, stash = h.goto_planned_while_moving(target, moving=moving)
+        log = h.run([(0.1, h.op("arm")), (0.2, h.track()), (2.2, plan), (2.2 + 5 / RATE, send)], end_t_s=5.0)
+        assert [r["ok"] for r in h.replies()] == [True, True, True], h.replies()
+        runs[moving] = (log.cycles, stash, log)
+    c, stash, log = runs[True]
+    k = first_after(c, 2.2 + 5 / RATE)                        # the first cycle of the goto
+    qd_arm = np.abs(c["qd_rad_s"][k - 1]).max()
+    assert qd_arm > 0.3                                       # the arm was moving
+    # the reference speed goes on from the arm's: the change is a few cycles of braking, not a drop to 0
+    jump = np.abs(c["qd_ref_rad_s"][k] - c["qd_rad_s"][k - 1]).max()
+    c0 = runs[False][0]
+    jump_at_rest = np.abs(c0["qd_ref_rad_s"][k] - c0["qd_rad_s"][k - 1]).max()
+    print(f"arm speed {qd_arm:.3f} rad/s; reference speed change {jump:.4f} (from rest: {jump_at_rest:.3f}) rad/s")
+    assert jump < 0.2 * qd_arm and jump_at_rest > 0.8 * qd_arm, (jump, jump_at_rest, qd_arm)
+    # the reference at that cycle is the plan at (loop time − measured time): the loop placed it there
+    q_plan, qd_plan, _ = stash["plan"].trajectory.sample(float(c["t_s"][k]) - stash["t_s"])
+    assert np.allclose(c["q_ref_rad"][k], q_plan, atol=1e-12) and np.allclose(c["qd_ref_rad_s"][k], qd_plan, atol=1e-12)
+    assert np.allclose(stash["plan"].trajectory.sample(0.0)[1], c["qd_rad_s"][first_after(c, 2.2) - 1])
+    # and the torque changes no more than in normal tracking, where the plan from rest kicks it
+    dtau = np.abs(np.diff(c["tau_ctrl_nm"], axis=0)).max(1)
+    dtau0 = np.abs(np.diff(c0["tau_ctrl_nm"], axis=0)).max(1)
+    normal = np.percentile(dtau[k - 201:k - 1], 99)
+    print(f"torque change at the goto {dtau[k - 1:k + 2].max():.4f}, from rest {dtau0[k - 1:k + 2].max():.4f}, "
+          f"normal p99 {normal:.4f} N·m")
+    assert dtau[k - 1:k + 2].max() <= 3.0 * normal < dtau0[k - 1:k + 2].max(), (dtau[k - 1:k + 2], normal, dtau0[k - 1:k + 2])
+    # it gets there and holds
+    k_end = first_after(c, 4.8)
+    assert ("tracking", "idle") in states(log)
+    assert np.allclose(c["q_ref_rad"][k_end], target, atol=1e-9) and np.abs(c["q_rad"][k_end] - target).max() < 0.03
 
 
 def test_track_runs_the_approach_then_the_reference(tmp_path):

@@ -343,6 +343,27 @@ def test_goto_shortest_move_respects_the_planning_fraction_of_the_limits(planner
     assert np.allclose(move.sample(move.duration_s)[0], qf) and np.allclose(move.sample(0.0)[0], q0)
 
 
+def test_goto_from_a_moving_arm_starts_at_its_speed_and_brakes_within_the_limits(planner):
+    q0, v0, qf = (0.8, 2.3), (1.2, -0.9), (1.4, 2.9)
+    plan = planner.goto(q0, qf, moving=(v0, 12.5))
+    move = plan.trajectory
+    assert plan.t0_s == 12.5 and plan.first is move
+    q, qd, qdd = move.sample(0.0)
+    assert np.allclose(q, q0) and np.allclose(qd, v0) and np.allclose(qdd, 0.0)
+    t = np.linspace(0, move.duration_s, 2001)
+    _, QD, QDD = move.sample_many(t)
+    lim = planner.limits
+    assert np.all(np.abs(QD) <= np.asarray(lim.qd_max_rad_s) + 1e-9)
+    assert np.all(np.abs(QDD) <= np.asarray(lim.qdd_max_rad_s2) + 1e-9)
+    planner.validate(move)
+    # at rest it is the rest-to-rest move, started at the next cycle
+    still = planner.goto(q0, qf)
+    assert still.t0_s is None and np.allclose(still.trajectory.sample(0.0)[1], 0.0)
+    # a track's approach starts from the moving state the same way
+    tr = planner.track(q0, [], False, moving=(v0, 3.0))
+    assert tr.t0_s == 3.0 and tr.first is tr.approach and np.allclose(tr.approach.sample(0.0)[1], v0)
+
+
 def test_goto_with_a_time_is_validated_like_a_trajectory(planner):
     with pytest.raises(PlanRefused, match="trajectory refused before motion: .*acceleration"):
         planner.goto((0.8, 2.3), (2.0, 3.2), time_s=0.05)

@@ -156,6 +156,29 @@ def test_quintic_min_duration_meets_the_limits_exactly():
     assert quintic_min_duration_s(q0, q0, vmax, amax, min_duration_s=0.5) == 0.5
 
 
+def test_quintic_from_a_moving_start_meets_its_six_boundary_conditions():
+    q0, v0, qf, tf = (0.2, 0.9), (0.8, -0.5), (1.0, 1.3), 0.9
+    tr = quintic_between(q0, qf, tf, v0)
+    q, qd, qdd = tr.sample(0.0)
+    assert np.allclose(q, q0, atol=1e-15) and np.allclose(qd, v0, atol=1e-15) and np.allclose(qdd, 0.0, atol=1e-15)
+    q, qd, qdd = tr.sample(tf * (1 - 1e-12))
+    assert np.allclose(q, qf, atol=1e-9) and np.allclose(qd, 0.0, atol=1e-9) and np.allclose(qdd, 0.0, atol=1e-7)
+    for t in (tf, 5.0):  # at rest at the target afterwards
+        q, qd, qdd = tr.sample(t)
+        assert np.allclose(q, qf) and not qd.any() and not qdd.any()
+    # speed and acceleration are the derivatives of what it returns (central differences)
+    h = 1e-6
+    for t in (0.1, 0.45, 0.8):
+        (qa, va, _), (qb, vb, _), (_, v, a) = tr.sample(t - h), tr.sample(t + h), tr.sample(t)
+        assert np.allclose((qb - qa) / (2 * h), v, atol=1e-6) and np.allclose((vb - va) / (2 * h), a, atol=1e-5)
+    assert_sample_many_agrees(tr, [-1, 0, 0.3, 0.9, 2.0])
+    # with no speed it is the rest-to-rest quintic, value for value
+    rest, general = quintic_between(q0, qf, tf), quintic_between(q0, qf, tf, (0.0, 0.0))
+    t = np.linspace(0, tf, 50)
+    assert all(np.allclose(a, b) for a, b in zip(rest.sample_many(t), general.sample_many(t)))
+    assert "starting at" in tr.describe() and "0.8000" in tr.describe()
+
+
 # --- steps ---------------------------------------------------------------------------------------
 def test_steps_hold_values_and_times():
     tr = build_trajectory(TrajectoryParams(kind="steps", start_rad=(0.8, 2.3), start_hold_s=0.5,

@@ -49,6 +49,7 @@ from pathlib import Path
 
 from daemon.errors import SepaError, UsageError
 from daemon.service.protocol import RequestError, Response, encode_line, parse_request, why_not
+from daemon.states import STATE_CODES
 
 _CRED = struct.Struct("3i")  # struct ucred: pid, uid, gid
 
@@ -504,7 +505,7 @@ class ControlServer:
         pending = Pending(c, op, rid, time.monotonic() + self.params.loop_reply_timeout_s)
         if op in ("goto", "track", "switch"):
             snap = self.status_reader.snapshot()
-            future = self.executor.submit(self._plan, req, snap.q_rad)
+            future = self.executor.submit(self._plan, req, snap)
             future.add_done_callback(lambda _f: self._wake())
             self.planning.append((future, pending, req))
             return
@@ -516,12 +517,14 @@ class ControlServer:
         self._record({**c.who, "op": op, "args": args, "result": "refused", "error": code, "message": reason})
         self._respond(c, Response(ok=False, op=op, id=rid, error=code, state=self.info["state"], message=reason))
 
-    def _plan(self, req, q_now):
-        """Runs in the planner thread: a Plan or a controller object (exceptions propagate)."""
+    def _plan(self, req, snap):
+        """Runs in the planner thread: a Plan or a controller object (exceptions propagate). Moves
+        start from the snapshot's measured state: while tracking, from its speeds too."""
+        moving = (snap.qd_rad_s, snap.t_s) if snap.state_code == STATE_CODES["tracking"] else None
         if req.op == "goto":
-            return self.planner.goto(q_now, req.q_rad, req.tip_m, req.time_s)
+            return self.planner.goto(snap.q_rad, req.q_rad, req.tip_m, req.time_s, moving)
         if req.op == "track":
-            return self.planner.track(q_now, list(req.set), req.from_here)
+            return self.planner.track(snap.q_rad, list(req.set), req.from_here, moving)
         return self.planner.controller(req.controller, list(req.set))
 
     def _wake(self) -> None:

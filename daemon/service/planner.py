@@ -2,10 +2,14 @@
 
 Every motion is validated exactly as a configured trajectory is, by ``Runtime.validate`` (joint
 limits, singularity margin, speed, acceleration and motor torque of the controller's estimate),
-before it is handed to the loop. A planned move is a rest-to-rest quintic from the measured state
-(``quintic_between``); without a given duration it is the shortest whose speed and acceleration
-stay within ``service.approach_speed_fraction`` of the limits (``quintic_min_duration_s``) and
-that passes validation (lengthened in steps of 25 % while only the torque limit refuses it).
+before it is handed to the loop. A planned move is a quintic from the measured state to rest
+(``quintic_between``): from the measured angles and, while the arm tracks, its measured speed (so
+the reference does not step to zero speed under a moving arm; the loop then places the move on its
+time axis at the cycle that state was measured in). Without a given duration it is the shortest
+whose speed and acceleration stay within ``service.approach_speed_fraction`` of the limits
+(``quintic_min_duration_s``; from a moving start at least the 3.94·|v0|/a time a quintic needs to
+brake) and that passes validation (lengthened in steps of 25 % while only the torque limit, or
+from a moving start the speed or acceleration limit, refuses it).
 
 New controllers are built here too (``Runtime.make_controller``'s recipe with this config's
 estimate), so the loop receives a ready, validated object.
@@ -55,6 +59,14 @@ class Plan:
     name: str
     approach: object | None = None   #: track: the planned move to the reference's start
     detail: str = ""
+    #: loop time of the moving state the first motion starts from, s: the loop starts it there on its
+    #: time axis; None: a start at rest, at the next cycle
+    t0_s: float | None = None
+
+    @property
+    def first(self):
+        """The motion the loop runs first (the approach, or the trajectory itself)."""
+        return self.approach if self.approach is not None else self.trajectory
 
 
 class Planner:
@@ -74,25 +86,33 @@ class Planner:
         Runtime.validate(self, trajectory, duration_s)
 
     # --- moves ---------------------------------------------------------------------------------
-    def shortest_move(self, q0, qf, what: str):
-        """The shortest rest-to-rest quintic q0 → qf within the planning limits that validates."""
+    def shortest_move(self, q0, qf, what: str, v0=None):
+        """The shortest quintic q0 → qf (from speed v0, rad/s, or from rest) ending at rest, within
+        the planning limits, that validates."""
         frac = self.service.approach_speed_fraction
         vmax = [frac * v for v in self.limits.qd_max_rad_s]
         amax = [frac * a for a in self.limits.qdd_max_rad_s2]
         tf = quintic_min_duration_s(q0, qf, vmax, amax, self.service.approach_min_duration_s)
+        moving = v0 is not None and bool(np.any(v0))
+        if moving:
+            tf = max(tf, max(3.94 * abs(v) / a for v, a in zip(v0, amax)))
+        retry_on = ("torque limit", "exceeds qd_max", "exceeds qdd_max") if moving else ("torque limit",)
         for attempt in range(_TORQUE_RETRIES + 1):
-            move = quintic_between(q0, qf, tf)
+            move = quintic_between(q0, qf, tf, v0)
             try:
                 self.validate(move)
                 return move
             except SepaError as exc:
-                if "torque limit" not in str(exc) or attempt == _TORQUE_RETRIES:
+                if not any(r in str(exc) for r in retry_on) or attempt == _TORQUE_RETRIES:
                     raise PlanRefused(f"{what}: {exc}") from None
                 tf *= 1.25
         raise AssertionError("unreachable")
 
-    def goto(self, q_now, q_target=None, tip_m=None, time_s: float | None = None) -> Plan:
+    def goto(self, q_now, q_target=None, tip_m=None, time_s: float | None = None, moving=None) -> Plan:
+        """A move to ``q_target`` (rad) or ``tip_m`` (m) from the measured angles ``q_now``; ``moving``
+        = (speeds rad/s, loop time s) of that state when the arm tracks, None at rest."""
         q0 = _pair(q_now)
+        v0, t0 = _moving(moving)
         if tip_m is not None:
             try:
                 q_target = self.estimate.inverse_kinematics(tip_m, self.service.ik_branch)
@@ -100,18 +120,20 @@ class Planner:
                 raise PlanRefused(f"goto refused: tip {_fmt(tip_m)} m: {exc}") from None
         qf = _pair(q_target)
         if time_s is None:
-            move = self.shortest_move(q0, qf, "goto refused")
+            move = self.shortest_move(q0, qf, "goto refused", v0)
         else:
-            move = quintic_between(q0, qf, float(time_s))
+            move = quintic_between(q0, qf, float(time_s), v0)
             try:
                 self.validate(move)
             except SepaError as exc:
                 raise PlanRefused(f"goto refused: {exc}") from None
         via = f" (tip {_fmt(tip_m)} m, branch {self.service.ik_branch})" if tip_m is not None else ""
         return Plan("goto", tuple(q0), move, f"goto {_fmt(qf)} rad{via} in {move.duration_s:.3g} s",
-                    detail=move.describe())
+                    detail=move.describe(), t0_s=t0)
 
-    def track(self, q_now, overrides: list[str], from_here: bool) -> Plan:
+    def track(self, q_now, overrides: list[str], from_here: bool, moving=None) -> Plan:
+        """The configured reference changed by ``overrides``, after a planned approach from ``q_now``
+        (``moving`` as for ``goto``), or at once from here."""
         params = self.trajectory_params(overrides)
         try:
             reference = build_trajectory(params)
@@ -133,9 +155,10 @@ class Planner:
                     f"{self.service.from_here_max_offset_rad:g} rad: track without --from-here for a planned approach")
             return Plan("track", tuple(q0), reference, name, None,
                         f"from here: initial error {_fmt(start - q0)} rad")
-        approach = self.shortest_move(q0, start, "track refused: the approach to the reference's start")
+        v0, t0 = _moving(moving)
+        approach = self.shortest_move(q0, start, "track refused: the approach to the reference's start", v0)
         return Plan("track", tuple(q0), reference, name, approach,
-                    f"approach {approach.describe()}, then {name}")
+                    f"approach {approach.describe()}, then {name}", t0_s=t0)
 
     def trajectory_params(self, overrides: list[str]) -> TrajectoryParams:
         """The configured [trajectory] changed by ``trajectory.KEY=VALUE`` items (a new kind starts afresh)."""
@@ -184,6 +207,14 @@ class Planner:
                 raise PlanInvalid(f"{op}: --set {item!r}: only {section}.KEY=VALUE keys apply to {op}")
             out.append((path[1:], value))
         return out
+
+
+def _moving(moving) -> tuple[np.ndarray | None, float | None]:
+    """(v0 rad/s, t0 s) of a moving start, or (None, None) for a start at rest."""
+    if moving is None:
+        return None, None
+    speeds, t0_s = moving
+    return _pair(speeds), float(t0_s)
 
 
 def _pair(q) -> np.ndarray:

@@ -207,16 +207,19 @@ class ServiceTask:
             return False, reason, None
         if loop.p.recorder.hold_requested:
             return False, f"{op} refused: logging has stopped (disk full or writer lost); the arm holds", None
-        moved = float(np.max(np.abs(np.asarray(loop.measured_q) - np.asarray(plan.q0_rad))))
+        # a move planned from a moving arm starts on the loop's time axis where its state was measured:
+        # the arm should be where the move is by now
+        expected = plan.q0_rad if plan.t0_s is None else plan.first.sample(t_s - plan.t0_s)[0]
+        moved = float(np.max(np.abs(np.asarray(loop.measured_q) - np.asarray(expected))))
         if moved > self.plan_tolerance_rad:
             return False, (f"{op} refused: the arm moved {moved:.3f} rad since the move was planned "
                            f"(more than service.plan_tolerance_rad = {self.plan_tolerance_rad:g}): send it again"), None
         if plan.approach is not None:
-            loop.start_reference(t_s, plan.approach, f"approach to {plan.name}")
+            loop.start_reference(t_s, plan.approach, f"approach to {plan.name}", plan.t0_s)
             self._motion = Motion("approach", loop.reference.t0_s + plan.approach.duration_s,
                                   loop.reference.name, (plan.trajectory, plan.name))
         else:
-            loop.start_reference(t_s, plan.trajectory, plan.name)
+            loop.start_reference(t_s, plan.trajectory, plan.name, plan.t0_s)
             self._motion = Motion("goto" if op == "goto" else "reference",
                                   loop.reference.t0_s + plan.trajectory.duration_s, plan.name)
         loop.set_state(t_s, "tracking", f"{op} by {who_text(who)}: {plan.detail or plan.name}")
