@@ -299,7 +299,7 @@ class MovingStartQuintic(Trajectory):
         return q, qd, qdd
 
     def describe(self) -> str:
-        return (f"quintic {_fmt(self.q0_rad)} → {_fmt(self.qf_rad)} rad in {self.duration_s:g} s, "
+        return (f"quintic {_fmt(self.q0_rad)} → {_fmt(self.qf_rad)} rad in {self.duration_s:.3g} s, "
                 f"starting at {_fmt(self.v0_rad_s)} rad/s")
 
 
