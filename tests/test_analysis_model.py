@@ -23,6 +23,7 @@ import pytest
 
 from daemon.analysis import identify as ident
 from daemon.analysis.synth import blank_cycles, write_log
+from daemon.analysis import validate as validate_mod
 from daemon.analysis.validate import validate_model
 from daemon.cli import main as sepa_main
 from daemon.config import SepaConfig, load_config, resolved_json
@@ -189,3 +190,53 @@ def test_identify_refuses_a_log_without_excitation_and_says_why(tmp_path, capsys
     with pytest.raises(ident.IdentificationRefused) as info:
         ident.identify(read_log(p))
     assert any("speed range too narrow" in x for x in info.value.reasons)
+
+
+# --- sensor-noise floors of the open-loop figures ---------------------------------------------------
+
+def test_white_noise_rms_recovers_the_noise_of_a_smooth_signal():
+    rng = np.random.default_rng(7)
+    t = np.arange(20000) / 1000.0
+    smooth = np.column_stack([0.6 * np.sin(0.8 * t), 0.3 * np.cos(2.0 * t)])
+    sigma = np.array([0.05, 0.002])
+    est = validate_mod.white_noise_rms(smooth + rng.normal(0.0, 1.0, smooth.shape) * sigma)
+    assert est == pytest.approx(sigma, rel=0.03)
+    assert np.all(validate_mod.white_noise_rms(smooth) < 1e-6)   # the motion itself is not noise
+
+
+def test_the_speed_noise_floor_is_what_smoothing_leaves_of_white_noise_over_the_horizon():
+    """Monte Carlo: the smoothed noisy speed's change over H cycles minus the true change has the RMS
+    the floor predicts, for one cycle (strongly correlated ends) and for 50 (independent ends)."""
+    rng = np.random.default_rng(11)
+    n, rate = 40000, 1000.0
+    t = np.arange(n) / rate
+    cyc = blank_cycles(n)
+    true_v = np.column_stack([0.6 * np.cos(0.8 * t), 0.4 * np.sin(1.3 * t)])
+    cyc["qd_raw_rad_s"] = true_v + rng.normal(0.0, 0.2, (n, 2))
+    cyc["q_raw_rad"] = np.column_stack([0.75 * np.sin(0.8 * t), 0.3 - 0.3 * np.cos(1.3 * t)]) \
+        + rng.normal(0.0, 5e-4, (n, 2))
+    smoothed = validate_mod.smoothed_speed(cyc, rate)
+    for h in (1, 50):
+        floor = validate_mod.noise_floors(cyc, rate, h)
+        err = (smoothed[h:] - smoothed[:-h]) - (true_v[h:] - true_v[:-h])
+        empirical = np.sqrt(np.mean(err[200:-200] ** 2, axis=0))
+        assert floor["speed"] == pytest.approx(empirical, rel=0.05), h
+        assert floor["angle"][0] > math.sqrt(2) * 5e-4 * 0.99     # at least both ends' angle noise
+
+
+def test_validate_model_reports_the_noise_floors_and_the_default_rig_sits_on_them(sepa_runs, tmp_path, capsys):
+    ideal, _ = validate_model(read_log(sepa_runs / "true.mcap"), progress=False)
+    for key in ("one_step", "horizon"):
+        for m in ideal[key]["joints"]:                          # noise-free sensors: no floor
+            assert m["noise_floor_speed_rad_s"] < 1e-5 and m["noise_floor_angle_rad"] < 1e-6
+    log = tmp_path / "rig.mcap"
+    run_task(load_config(None, ["sim.time_base=lockstep"]), log, 4.0)
+    assert sepa_main(["validate-model", str(log), "--json"]) == 0
+    r = json.loads(capsys.readouterr().out)
+    for key in ("one_step", "horizon"):
+        for m in r[key]["joints"]:
+            # the simulated rig's 30 mV tachometer noise bounds the figures: the estimate does no worse
+            assert 0.8 < m["rms_speed_rad_s"] / m["noise_floor_speed_rad_s"] < 1.25, (key, m)
+            assert 0.8 < m["rms_angle_rad"] / m["noise_floor_angle_rad"] < 1.25, (key, m)
+    text_rc = sepa_main(["validate-model", str(log)])
+    assert text_rc == 0 and "sensor-noise floor" in capsys.readouterr().out

@@ -28,6 +28,11 @@ Butterworth filter. Relative errors divide the prediction error by the motion th
 predict: for the speed the measured speed change over the horizon, for the angle the measured
 change minus the constant-speed extrapolation (both RMS over the starts); 0 is perfect, 1 is no
 better than predicting no acceleration at all.
+
+On a noisy rig the short-horizon figures are bounded below by the sensors, not the model: each
+horizon also reports ``noise_floor_speed_rad_s`` and ``noise_floor_angle_rad`` per joint, the RMS
+error a perfect model would still show there (:func:`noise_floors`). Errors near the floor say the
+model is as good as the log can tell.
 """
 
 from __future__ import annotations
@@ -108,6 +113,43 @@ def smoothed_speed(cycles: np.ndarray, rate_hz: float, window_s: float = SPEED_S
     if len(v) < max(win, 5) or win < 5:
         return v.copy()
     return savgol_filter(v, win, 3, axis=0, mode="interp")
+
+
+def white_noise_rms(x: np.ndarray) -> np.ndarray:
+    """Per column, the RMS of white noise on a smooth signal, from its second differences:
+    Var(Δ²n) = 6σ² for white n, while the motion's own second difference over one cycle is far
+    smaller (unit of x)."""
+    x = np.asarray(x, float)
+    if len(x) < 3:
+        return np.zeros(x.shape[1:])
+    return np.sqrt(np.mean(np.square(np.diff(x, 2, axis=0)), axis=0) / 6.0)
+
+
+def _smoothing_coeffs(n: int, rate_hz: float, window_s: float = SPEED_SMOOTHING_S) -> np.ndarray:
+    """The centre weights :func:`smoothed_speed` applies (a lone 1 when it does not smooth)."""
+    from scipy.signal import savgol_coeffs
+
+    win = int(round(window_s * rate_hz)) | 1
+    if n < max(win, 5) or win < 5:
+        return np.ones(1)
+    return savgol_coeffs(win, 3)
+
+
+def noise_floors(cycles: np.ndarray, rate_hz: float, horizon: int) -> dict:
+    """What white sensor noise alone makes of a perfect model's ``horizon``-cycle prediction, per
+    joint: ``speed`` (rad/s) — the smoothed speed's noise at the start and at the end, through the
+    smoothing weights c: σ_v·√Σ(c_i − c_{i−H})²; ``angle`` (rad) — the potentiometer's noise at both
+    ends and the start speed's noise over the horizon: √(2σ_q² + (σ_v·√Σc²·H·dt)²)."""
+    c = _smoothing_coeffs(len(cycles), rate_hz)
+    shifted = np.zeros(len(c) + horizon)
+    shifted[:len(c)] += c
+    shifted[horizon:] -= c
+    sigma_v = white_noise_rms(cycles["qd_raw_rad_s"])
+    sigma_q = white_noise_rms(cycles["q_raw_rad"])
+    sigma_v0 = sigma_v * math.sqrt(float(np.sum(c * c)))
+    span_s = horizon / rate_hz
+    return {"speed": (sigma_v * math.sqrt(float(np.sum(shifted * shifted)))).tolist(),
+            "angle": np.sqrt(2.0 * sigma_q**2 + (sigma_v0 * span_s) ** 2).tolist()}
 
 
 def tracking_range(cycles: np.ndarray) -> tuple[int, int, int]:
@@ -306,6 +348,11 @@ def validate_model(log, robot_kind: str | None = None, horizon_s: float = HORIZO
     one = prediction_errors(cyc, model, tau, speed, 1, MAX_ONE_STEP_STARTS, step, progress, "one-step")
     h = max(1, int(round(horizon_s * rate)))
     hor = prediction_errors(cyc, model, tau, speed, h, MAX_HORIZON_STARTS, step, progress, "horizon")
+    for res, cycles_ahead in ((one, 1), (hor, h)):
+        floors = noise_floors(cyc, rate, cycles_ahead)
+        for j, m in enumerate(res["joints"]):
+            m["noise_floor_speed_rad_s"] = floors["speed"][j]
+            m["noise_floor_angle_rad"] = floors["angle"][j]
     result = {
         "log": str(log.paths[0]) if log.paths else None,
         "log_parts": [str(p) for p in log.paths],
@@ -346,6 +393,8 @@ def format_text(result: dict) -> str:
                          f"{m['rms_speed_rad_s']:.3e} max {m['max_speed_rad_s']:.3e} rad/s"
                          + ("" if rel is None else f" ({100 * rel:.1f} % of the speed change)")
                          + f"  [{result[key]['starts']} starts]")
+            lines.append(f"{' ' * len(name)}  sensor-noise floor: angle {m['noise_floor_angle_rad']:.1e} rad, "
+                         f"speed {m['noise_floor_speed_rad_s']:.1e} rad/s")
     return "\n".join(lines)
 
 
