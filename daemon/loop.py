@@ -361,6 +361,11 @@ class ControlLoop:
                 self.set_state(t_s, "idle", "logging stopped (disk full): holding position (recorder.on_disk_full = 'hold')")
         if self._finished:
             return False
+        if self.state == "stopping":
+            # what must not wait for the ramp (an e-stop command) still reaches the task
+            while_stopping = getattr(task, "while_stopping", None)
+            if while_stopping is not None:
+                while_stopping(self, t_s)
         if self._ramping:
             self._ramp_left -= 1
             if self._ramp_left <= 0:

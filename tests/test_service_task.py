@@ -47,7 +47,7 @@ class Scripted:
     def begin(self, loop, t_s):
         self.task.begin(loop, t_s)
 
-    def after_cycle(self, loop, t_s):
+    def _send_due(self, loop, t_s):
         while self.script and t_s >= self.script[0][0] - 1e-9:
             _, make = self.script.pop(0)
             frame = make(loop)
@@ -56,16 +56,27 @@ class Scripted:
             frame.setdefault("who", WHO)
             frame["seq"] = next(self.seq)
             assert self.writer.send(frame)
-        keep = self.task.after_cycle(loop, t_s)
+
+    def _collect(self, loop, t_s):
         while self.hooks and t_s >= self.hooks[0][0] - 1e-9:
             self.hooks.pop(0)[1](loop)  # observers that run after the task
         self.reader.fill()
         while (msg := self.reader.next()) is not None:
             if msg.get("op") == "reply":
                 self.replies.append((t_s, msg))
+
+    def after_cycle(self, loop, t_s):
+        self._send_due(loop, t_s)
+        keep = self.task.after_cycle(loop, t_s)
+        self._collect(loop, t_s)
         if t_s >= self.end_t_s and not loop.stop_requested:
             loop.request_stop("test complete")
         return keep
+
+    def while_stopping(self, loop, t_s):
+        self._send_due(loop, t_s)
+        self.task.while_stopping(loop, t_s)
+        self._collect(loop, t_s)
 
 
 class Harness:
@@ -330,6 +341,36 @@ def test_the_disarm_ramp_freezes_the_integral_and_a_stop_during_it_carries_it_on
     assert np.abs(integral[0]).max() > 1e-4
     assert np.allclose(integral, integral[0], rtol=1e-9, atol=1e-12)
     assert ("idle", "stopping") in states(log) and states(log)[-1] == ("stopping", "stopped")
+
+
+def _the_loop_must_have_ended(loop):
+    raise AssertionError(f"the loop still runs, in state {loop.state}")
+
+
+def test_an_estop_during_the_stop_ramp_acts_at_once_and_the_stop_still_completes(tmp_path):
+    h = Harness(tmp_path, "loop.stop_ramp_s=0.2")
+    t_stop, t_estop = 0.5, 0.56
+    log = h.run([(0.1, h.op("arm")), (0.2, h.goto((1.3, 2.6), 3.0)), (t_stop, h.op("stop")),
+                 (t_estop, h.op("estop", reason="operator"))], end_t_s=5.0, hooks=[(2.0, _the_loop_must_have_ended)])
+    c = log.cycles
+    estop_reply = next(m for _, m in h.scripted.replies if "emergency stop" in (m.get("message") or ""))
+    assert estop_reply["ok"]
+    k = first_after(c, t_estop)                               # the first cycle after the e-stop
+    assert c["state"][k - 1] == CODE["stopping"] and c["drive_enable"][k - 1] == 1
+    assert c["drive_enable"][k:].sum() == 0 and np.all(c["card_units"][k:] == 0.0)
+    assert np.count_nonzero(c["state"] == CODE["stopping"]) < int(0.2 * RATE)  # it did not wait for the ramp
+    assert ("stopping", "faulted") in states(log) and states(log)[-1] == ("faulted", "stopped")
+    assert [e["guard"] for e in events(log, "trip")] == ["estop"]
+
+
+def test_a_guard_tripping_during_the_stop_ramp_still_ends_the_stop(tmp_path):
+    h = Harness(tmp_path, "loop.stop_ramp_s=0.2", 'sim.faults=[{kind="open_wiper", t_start_s=0.56, channel=0}]')
+    log = h.run([(0.1, h.op("arm")), (0.2, h.goto((1.3, 2.6), 3.0)), (0.5, h.op("stop"))], end_t_s=5.0,
+                hooks=[(2.0, _the_loop_must_have_ended)])
+    c = log.cycles
+    assert [e["guard"] for e in events(log, "trip")] == ["sensor"]
+    assert ("stopping", "faulted") in states(log) and states(log)[-1] == ("faulted", "stopped")
+    assert c["t_s"][-1] < 0.7 and c["drive_enable"][-1] == 0
 
 
 def test_a_move_planned_from_a_stale_state_is_refused(tmp_path):

@@ -90,15 +90,11 @@ class ServiceTask:
         if self._first:
             self._first = False
             self._hold(loop, t_s, loop.measured_q, "none (disarmed)")
-        link = self.link
-        if link is not None:
-            link.block.publish(loop.last_record, loop.counters)
-            msg = link.take()
-            if msg is not None:
-                self._handle(loop, t_s, msg)
-            elif link.lost and not self.link_lost:
-                self._link_lost(loop, t_s)
-            link.flush()
+        if self._stopping and loop.state == "faulted":
+            # a trip (a guard, an e-stop) ended the stop's ramp: the drives are off; finish the stop
+            loop.begin_stop(t_s, "stop completed after the fault: drives disabled", "stopped")
+            return True
+        self._serve_link(loop, t_s)
         if self._disarming and not loop.ramping:
             self._ramp_done(loop, t_s)
         m = self._motion
@@ -114,6 +110,27 @@ class ServiceTask:
         if loop.stop_requested and not self._stopping:
             self._stop(loop, t_s, loop.stop_reason)
         return True
+
+    def while_stopping(self, loop, t_s: float) -> None:
+        """Between the cycles of the stop ramp: the status block stays fresh, an e-stop acts at once
+        (anything else is refused: the daemon is stopping), and systemd's watchdog is kept fed."""
+        self._serve_link(loop, t_s)
+        now = time.monotonic()
+        if now >= self._next_note:
+            self._notify(loop, now)
+
+    def _serve_link(self, loop, t_s: float) -> None:
+        """Publish this cycle's status; take and handle at most one command."""
+        link = self.link
+        if link is None:
+            return
+        link.block.publish(loop.last_record, loop.counters)
+        msg = link.take()
+        if msg is not None:
+            self._handle(loop, t_s, msg)
+        elif link.lost and not self.link_lost:
+            self._link_lost(loop, t_s)
+        link.flush()
 
     # --- commands ------------------------------------------------------------------------------
     def _handle(self, loop, t_s: float, msg: dict) -> None:
