@@ -86,7 +86,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     c.set_defaults(func=cmd_send, request=lambda a: {"op": "estop", "reason": a.reason})
 
     c = cmds.add_parser("goto", parents=[address], help="planned quintic move to joint angles or a tip position",
-                        description="Move on a rest-to-rest quintic from the measured state: to joint angles --q (rad) "
+                        description="Move on a quintic from the measured state (its speed too, while tracking) to rest: to joint angles --q (rad) "
                         "or to the tip position --tip (m, inverse kinematics on service.ik_branch), in --time S or "
                         "the shortest time within the limits.", epilog=EPILOG, formatter_class=fmt)
     target = c.add_mutually_exclusive_group(required=True)

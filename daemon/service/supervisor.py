@@ -4,6 +4,7 @@
     idle/tracking ─disarm→ (hold, torque ramped to zero) → disarmed
     any ─guard trip / estop→ faulted (latched, safe outputs at once) ─reset→ disarmed
     any ─stop / SIGTERM→ stopping (hold, torque ramped to zero, drives disabled) → stopped
+    stopping ─guard trip / estop→ faulted → stopped (the stop completes with the drives off)
 
 The daemon never arms itself: it starts disarmed, also after a restart by systemd or a crash.
 
@@ -12,7 +13,8 @@ take at most one command frame from the server (already parsed, authorised, plan
 validated there) and apply it (it takes effect at the next cycle boundary), advance the running
 motion, send an info frame when the state/controller/reference/trips changed, and talk to systemd
 (READY=1 once, WATCHDOG=1 every watchdog interval / 3, STATUS= about once a second,
-STOPPING=1 when a stop begins), all from the control thread itself.
+STOPPING=1 when a stop begins), all from the control thread itself. During the stop ramp the
+loop calls ``while_stopping`` instead: status, one command (only ``estop`` is accepted), watchdog.
 
 Every transition is a ``state`` event (``ControlLoop.set_state``); every command (accepted or
 refused, here or by the server) is a ``command`` event with the sender's uid, gid, pid and user.
