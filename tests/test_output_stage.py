@@ -74,3 +74,31 @@ def test_zero_is_the_safe_output():
     out.compute(np.array([5.0, 5.0]))
     out.zero()
     assert out.units.tolist() == [0.0, 0.0] and out.saturation_mask == 0
+
+
+from hypothesis import given, settings  # noqa: E402
+from hypothesis import strategies as st  # noqa: E402
+
+_any_torque = st.one_of(st.floats(allow_nan=True, allow_infinity=True), st.floats(-1e6, 1e6))
+
+
+@settings(max_examples=300, deadline=None, derandomize=True)
+@given(tau=st.tuples(_any_torque, _any_torque), robot=st.sampled_from(["rig", "normal", "redundant", "serial"]),
+       ideal=st.booleans())
+def test_no_torque_gets_past_the_clamps(tau, robot, ideal):
+    """Whatever the law asks (huge, infinite, NaN), every written value is finite, within the card's
+    ±1 and within the amplifier's (or ideal source's) limit, and saturation is flagged when clipped."""
+    model = rig() if robot == "rig" else sepa(robot, 1, 0.5, 0.5)
+    n = model.n_motors
+    if ideal or robot != "rig":
+        params = OutputParams(channels=[ChannelParams(actuator="ideal", full_scale_nm=5.0)] * n)
+    else:
+        params = OutputParams()
+    out = OutputStage(params, model)
+    out.compute(np.array(tau, dtype=float))
+    units = np.asarray(out.units)
+    assert np.all(np.isfinite(units)) and np.all(np.abs(units) <= 1.0)
+    limit_units = np.array([ch.limit_v for ch in params.channels]) / 10.0  # the channel's limit, V → units
+    assert np.all(np.abs(units) <= limit_units + 1e-12)
+    clipped = ~np.isclose(units, np.where(np.isfinite(out.command_v), np.asarray(out.command_v) / 10.0, np.nan))
+    assert np.all(np.asarray(out.saturated)[clipped])
