@@ -264,6 +264,11 @@ class PointToPointTrajectory(Trajectory):
         return f"{self.profile} {_fmt(self.q0_rad)} → {_fmt(self.qf_rad)} rad in {self.duration_s:g} s"
 
 
+#: peak |θ̈|·tf/|v0| of a moving-start quintic that comes back to rest where it started (Δ = 0):
+#: max over τ of |−36τ + 96τ² − 60τ³|, at τ ≈ 0.243 — the least tf that brakes v0 within a is 3.94·|v0|/a
+QUINTIC_BRAKING_FACTOR = 3.9402
+
+
 class MovingStartQuintic(Trajectory):
     """Quintic from a moving start to rest: θ(0) = θ0, θ̇(0) = v0, θ̈(0) = 0; θ(tf) = θf, θ̇(tf) = θ̈(tf) = 0.
 

@@ -463,3 +463,10 @@ def test_table_reference_is_validated_and_bad_times_are_refused():
     validate_trajectory(tr, RIG, TrajectoryLimits())
     with pytest.raises(TrajectoryError, match="start at 0 s and increase strictly"):
         TableTrajectory(np.array([0.0, 1.0, 1.0]), np.ones((3, 2)))
+
+
+def test_the_braking_factor_is_the_peak_acceleration_of_a_quintic_back_to_its_start():
+    from daemon.trajectories import QUINTIC_BRAKING_FACTOR
+    v0, tf = (0.7, -1.3), 0.4
+    _, _, qdd = quintic_between((1.0, 2.0), (1.0, 2.0), tf, v0).sample_many(np.linspace(0, tf, 200001))
+    assert np.abs(qdd).max(0) == pytest.approx(QUINTIC_BRAKING_FACTOR * np.abs(v0) / tf, rel=1e-4)

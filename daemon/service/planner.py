@@ -31,6 +31,7 @@ from daemon.robots import ModelError
 from daemon.run import Runtime, trajectory_limits
 from daemon.service.supervisor import fmt_q as _fmt
 from daemon.trajectories import (
+    QUINTIC_BRAKING_FACTOR,
     TrajectoryParams,
     build_trajectory,
     quintic_between,
@@ -95,7 +96,7 @@ class Planner:
         tf = quintic_min_duration_s(q0, qf, vmax, amax, self.service.approach_min_duration_s)
         moving = v0 is not None and bool(np.any(v0))
         if moving:
-            tf = max(tf, max(3.94 * abs(v) / a for v, a in zip(v0, amax)))
+            tf = max(tf, max(QUINTIC_BRAKING_FACTOR * abs(v) / a for v, a in zip(v0, amax)))
         retry_on = ("torque limit", "exceeds qd_max", "exceeds qdd_max") if moving else ("torque limit",)
         for attempt in range(_TORQUE_RETRIES + 1):
             move = quintic_between(q0, qf, tf, v0)
