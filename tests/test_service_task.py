@@ -261,6 +261,15 @@ def test_goto_while_tracking_starts_from_the_moving_state_without_a_step_in_the_
     assert np.allclose(c["q_ref_rad"][k_end], target, atol=1e-9) and np.abs(c["q_rad"][k_end] - target).max() < 0.03
 
 
+def test_a_move_planned_from_the_arms_motion_is_refused_once_the_arm_holds(tmp_path):
+    h = Harness(tmp_path)
+    plan, send, _ = h.goto_planned_while_moving((1.2, 2.4))
+    log = h.run([(0.1, h.op("arm")), (0.2, h.track()), (1.5, plan), (1.51, h.op("hold")), (1.52, send)], end_t_s=2.0)
+    reply = h.replies()[-1]
+    assert not reply["ok"] and "planned from the arm's motion" in reply["message"] and "idle" in reply["message"]
+    assert states(log).count(("idle", "tracking")) == 1      # only the track ever moved it
+
+
 def test_track_runs_the_approach_then_the_reference(tmp_path):
     h = Harness(tmp_path)
     log = h.run([(0.1, h.op("arm")), (0.2, h.track())], end_t_s=2.0)

@@ -226,6 +226,9 @@ class ServiceTask:
             return False, reason, None
         if loop.p.recorder.hold_requested:
             return False, f"{op} refused: logging has stopped (disk full or writer lost); the arm holds", None
+        if plan.t0_s is not None and loop.state != "tracking":
+            return False, (f"{op} refused: it was planned from the arm's motion, and the arm is {loop.state} "
+                           "now: send it again"), None
         # a move planned from a moving arm starts on the loop's time axis where its state was measured:
         # the arm should be where the move is by now
         expected = plan.q0_rad if plan.t0_s is None else plan.first.sample(t_s - plan.t0_s)[0]
