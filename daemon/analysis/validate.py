@@ -104,13 +104,19 @@ def _plant(model, q, v, max_step_s: float):
                  (float(v[0]), float(v[1])), max_step_s)
 
 
+def _smoothing_window(n: int, rate_hz: float, window_s: float = SPEED_SMOOTHING_S) -> int | None:
+    """The Savitzky–Golay window (odd, cycles) for n samples at rate_hz, or None: too short to smooth."""
+    win = int(round(window_s * rate_hz)) | 1
+    return None if n < max(win, 5) or win < 5 else win
+
+
 def smoothed_speed(cycles: np.ndarray, rate_hz: float, window_s: float = SPEED_SMOOTHING_S) -> np.ndarray:
     """Tachometer speed smoothed by a zero-phase cubic Savitzky–Golay filter, rad/s (n, 2)."""
     from scipy.signal import savgol_filter
 
     v = np.asarray(cycles["qd_raw_rad_s"], float)
-    win = int(round(window_s * rate_hz)) | 1
-    if len(v) < max(win, 5) or win < 5:
+    win = _smoothing_window(len(v), rate_hz, window_s)
+    if win is None:
         return v.copy()
     return savgol_filter(v, win, 3, axis=0, mode="interp")
 
@@ -129,10 +135,8 @@ def _smoothing_coeffs(n: int, rate_hz: float, window_s: float = SPEED_SMOOTHING_
     """The centre weights :func:`smoothed_speed` applies (a lone 1 when it does not smooth)."""
     from scipy.signal import savgol_coeffs
 
-    win = int(round(window_s * rate_hz)) | 1
-    if n < max(win, 5) or win < 5:
-        return np.ones(1)
-    return savgol_coeffs(win, 3)
+    win = _smoothing_window(n, rate_hz, window_s)
+    return np.ones(1) if win is None else savgol_coeffs(win, 3)
 
 
 def noise_floors(cycles: np.ndarray, rate_hz: float, horizon: int) -> dict:
