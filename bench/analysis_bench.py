@@ -5,8 +5,8 @@
 Synthesises a log of ``seconds × rate`` cycle records (3.6 M by default) with plausible signals —
 a sine reference tracked with a small noisy error, a few step changes, motor commands that
 saturate now and then, loop timing with a handful of late cycles — writes it as a real MCAP file
-with the real schema (daemon.analysis.synth.write_log: numpy-built chunks, zstd), then times
-reading it (read_log) and computing the metrics (daemon.analysis.metrics.analyze), separately and
+with the real schema (sepa.analysis.synth.write_log: numpy-built chunks, zstd), then times
+reading it (read_log) and computing the metrics (sepa.analysis.metrics.analyze), separately and
 together. Timing is measured here, never asserted by tests.
 """
 
@@ -26,9 +26,9 @@ ROOT = Path(__file__).resolve().parents[1]
 if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
-from daemon.analysis.metrics import analyze  # noqa: E402
-from daemon.analysis.synth import blank_cycles, write_log  # noqa: E402
-from daemon.recorder.reader import read_log  # noqa: E402
+from sepa.analysis.metrics import analyze  # noqa: E402
+from sepa.analysis.synth import blank_cycles, write_log  # noqa: E402
+from sepa.recorder.reader import read_log  # noqa: E402
 
 
 def synthesize(n: int, rate_hz: float, seed: int = 7) -> np.ndarray:

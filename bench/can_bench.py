@@ -4,7 +4,7 @@
 
 Two set-ups, each with a realtime SimDriver behind the emulated bridge:
   in-process   — driver and BridgeEmulator thread in this process, python-can ``virtual`` bus;
-  socket bus   — BridgeEmulator in another process (``python -m daemon.emulate_can_cli``),
+  socket bus   — BridgeEmulator in another process (``python -m sepa.emulate_can_cli``),
                  driver here, over the ``sepa-socket`` interface.
 
 For each: a free-running burst (read+write back to back: the software ceiling), then paced runs
@@ -30,11 +30,11 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from daemon.robots import rig  # noqa: E402
-from drivers.base import DriverError  # noqa: E402
-from drivers.canbridge import BridgeEmulator, CanBridgeDriver, CanBridgeParams, bus_load  # noqa: E402
-from drivers.canbridge.params import BridgeEmulatorParams  # noqa: E402
-from drivers.sim import SimDriver, SimParams  # noqa: E402
+from sepa.robots import rig  # noqa: E402
+from sepa.drivers.base import DriverError  # noqa: E402
+from sepa.drivers.canbridge import BridgeEmulator, CanBridgeDriver, CanBridgeParams, bus_load  # noqa: E402
+from sepa.drivers.canbridge.params import BridgeEmulatorParams  # noqa: E402
+from sepa.drivers.sim import SimDriver, SimParams  # noqa: E402
 
 
 def run_cycles(drv: CanBridgeDriver, n: int, rate_hz: float | None, timeout_s: float = 0.02) -> dict:
@@ -119,7 +119,7 @@ def main(argv=None) -> int:
     cfg = os.path.join(tmp, "bench.toml")
     with open(cfg, "w") as f:
         f.write(f"schema_version = 1\n[daq.canbridge.emulator]\nbus_timing = {'false' if args.no_bus_timing else 'true'}\n")
-    proc = subprocess.Popen([sys.executable, "-m", "daemon.emulate_can_cli", "canbridge", "--socket", sock, "--config", cfg],
+    proc = subprocess.Popen([sys.executable, "-m", "sepa.emulate_can_cli", "canbridge", "--socket", sock, "--config", cfg],
                             cwd=ROOT, stdout=subprocess.PIPE, text=True)
     try:
         line = proc.stdout.readline()

@@ -1,6 +1,6 @@
 """Shared pieces of the benchmark sections: the run context, bounded runs of the loop, tables.
 
-Every loop run here goes through :class:`daemon.run.Runtime` (the same object `sepa run` uses)
+Every loop run here goes through :class:`sepa.run.Runtime` (the same object `sepa run` uses)
 and every timing figure is read back from the recorded log, so the bench measures what the
 daemon records. A run always ends in ``Runtime.finish()`` (outputs safe, driver closed,
 SCHED_FIFO and mlockall released, recorder writer process joined), also on an exception or
@@ -24,10 +24,10 @@ from typing import Any, Iterable, Sequence
 
 import numpy as np
 
-from daemon.config import load_config
-from daemon.loop import RunTask
-from daemon.recorder import read_log
-from daemon.run import Runtime
+from sepa.config import load_config
+from sepa.loop import RunTask
+from sepa.recorder import read_log
+from sepa.run import Runtime
 
 #: the checkout's root (bench/ lives in it); configuration paths are relative to it
 REPO = Path(__file__).resolve().parent.parent
@@ -59,7 +59,7 @@ class RunOutcome:
 
     cycles: np.ndarray
     summary: dict
-    recorder: Any              # daemon.recorder.RecorderResult
+    recorder: Any              # sepa.recorder.RecorderResult
     warnings: list[str]
     loop_wall_s: float         # wall time of loop.run() alone (start/finish excluded), s
     command: str               # the equivalent `sepa run` command line
@@ -90,7 +90,7 @@ def run_loop(ctx: BenchContext, config: Path | None, overrides: Sequence[str], d
              stem: str, keep_log: bool = False) -> RunOutcome:
     """Build a Runtime from ``config`` + ``overrides``, run a RunTask for ``duration_s``, read the log.
 
-    Raises what building raises (daemon.errors.SepaError / UsageError: a refused configuration,
+    Raises what building raises (sepa.errors.SepaError / UsageError: a refused configuration,
     an unstable sampled law, a refused trajectory). The log file is deleted afterwards unless
     ``keep_log``.
     """

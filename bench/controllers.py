@@ -19,11 +19,11 @@ import time
 import numpy as np
 
 from bench.common import DEFAULT_CONFIG, BenchContext, config_arg, emit, heading, note, pct, run_loop, table
-from daemon.config import load_config
-from daemon.controllers import CONTROLLER_NAMES, JointState, Reference, create_controller
-from daemon.realtime import GcGuard
-from daemon.states import STATE_CODES
-from daemon.trajectories import build_trajectory
+from sepa.config import load_config
+from sepa.controllers import CONTROLLER_NAMES, JointState, Reference, create_controller
+from sepa.realtime import GcGuard
+from sepa.states import STATE_CODES
+from sepa.trajectories import build_trajectory
 
 NAME = "controllers"
 TITLE = "1. controllers: compute time per cycle, each law"

@@ -5,7 +5,7 @@ Drops: the default configuration run in real time (SCHED_FIFO 80, recorder on) a
 ``recorder.dropped`` (records given to put_cycle and not written), plus the ring-full part of
 the drops, the events the recorder itself dropped and the log size.
 
-put_cycle: ``daemon.recorder.benchmark.put_cost`` — bursts of records that fit the ring, each
+put_cycle: ``sepa.recorder.benchmark.put_cost`` — bursts of records that fit the ring, each
 put timed with ``time.perf_counter_ns`` (the timer pair's own cost is reported beside it).
 """
 
@@ -15,7 +15,7 @@ import tempfile
 from pathlib import Path
 
 from bench.common import DEFAULT_CONFIG, BenchContext, config_arg, emit, heading, note, run_loop, table
-from daemon.recorder.benchmark import put_cost
+from sepa.recorder.benchmark import put_cost
 
 NAME = "recorder"
 TITLE = "5. recorder: drops in real time, put_cycle cost"
@@ -48,7 +48,7 @@ def run(ctx: BenchContext) -> dict:
         cost = put_cost(Path(tmp), bursts=bursts, burst=burst)
     put = {**cost, "bursts": bursts, "burst": burst}
     emit(f"\n  put_cycle ({bursts} bursts of {burst} records, real-time mode, writer draining between bursts; "
-         "daemon.recorder.benchmark.put_cost):")
+         "sepa.recorder.benchmark.put_cost):")
     emit(table(["", "p50 µs", "p99 µs", "max µs", "timer pair µs", "samples", "dropped"],
                [["put_cycle", cost["put_cycle_us_p50"], cost["put_cycle_us_p99"], cost["put_cycle_us_max"],
                  cost["timer_overhead_us_p50"], cost["samples"], cost["dropped"]]], [0, 2, 2, 1, 2, 0, 0]))

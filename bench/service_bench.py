@@ -3,7 +3,7 @@
     python bench/service_bench.py [--quick] [--seconds S] [--rate HZ] [--clients N] [--json FILE]
     python -m bench --only service
 
-A real daemon (``python -m daemon.service.daemon_main``, the simulated rig in real time, recorder
+A real daemon (``python -m sepa.service.daemon_main``, the simulated rig in real time, recorder
 on) is started, armed and left holding; then for ``--seconds`` nothing talks to it ("quiet"); then
 for as long the same client processes load the CPUs against a stand-in server that is not the
 daemon ("cpu load": the control experiment); then for as long ``--clients`` client processes per
@@ -39,9 +39,9 @@ if str(REPO) not in sys.path:
 import numpy as np  # noqa: E402
 
 from bench.common import emit, heading, machine_info, note, pct, table, write_json  # noqa: E402
-from daemon.config import embedded_default_text  # noqa: E402
-from daemon.recorder import read_log  # noqa: E402
-from daemon.service.control_socket import request  # noqa: E402
+from sepa.config import embedded_default_text  # noqa: E402
+from sepa.recorder import read_log  # noqa: E402
+from sepa.service.control_socket import request  # noqa: E402
 
 HAMMER = r"""
 import socket, sys, time
@@ -111,7 +111,7 @@ def start_daemon(work: Path, rate_hz: float, fifo: bool) -> tuple[subprocess.Pop
     cfg.write_text(embedded_default_text() + f'\n[service]\nsocket_path = "{sock}"\n'
                    f'state_directory = "{work}/state"\nmax_clients = 64\n')
     r, w = os.pipe()
-    cmd = [sys.executable, "-m", "daemon.service.daemon_main", "--config", str(cfg), "--ready-fd", str(w),
+    cmd = [sys.executable, "-m", "sepa.service.daemon_main", "--config", str(cfg), "--ready-fd", str(w),
            "--set", f"loop.rate_hz={rate_hz}", "--set", f"recorder.directory={work}/logs"]
     with open(work / "daemon.out", "ab") as out:
         proc = subprocess.Popen(cmd, pass_fds=(w,), cwd=REPO, stdout=out, stderr=out, start_new_session=True,

@@ -20,8 +20,8 @@ from __future__ import annotations
 import math
 
 from bench.common import CONFIG_DIR, BenchContext, emit, heading, note, run_loop, table
-from daemon.config import load_config
-from daemon.errors import SepaError
+from sepa.config import load_config
+from sepa.errors import SepaError
 
 NAME = "tracking"
 TITLE = "6. tracking: error per law on the simulated rig, lockstep, 100 Hz and 1 kHz"

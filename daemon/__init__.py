@@ -1,6 +1,6 @@
 """sepa: real-time control daemon for planar 2-DoF parallel robots.
 
-Keep this module free of imports: `drivers` imports the leaf module `daemon.robots`
+Keep this module free of imports: `drivers` imports the leaf module `sepa.robots`
 and must not pull in the loop, the controllers or the CLI by doing so.
 """
 

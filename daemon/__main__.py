@@ -1,7 +1,7 @@
-"""`python -m daemon` is the `sepa` command."""
+"""`python -m sepa` is the `sepa` command."""
 
 import sys
 
-from daemon.cli import main
+from sepa.cli import main
 
 sys.exit(main())

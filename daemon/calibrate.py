@@ -1,8 +1,8 @@
 """`sepa calibrate`: potentiometer and tachometer calibration through the DaqDriver interface.
 
 Works with every backend (``daq.backend`` sim, ad512, canbridge): the command only reads the
-inputs and writes outputs through ``drivers.registry.create_driver``'s driver, and drives the
-arm (tachometer ``drive`` mode) through the daemon's own loop (``daemon.run.Runtime``).
+inputs and writes outputs through ``sepa.drivers.registry.create_driver``'s driver, and drives the
+arm (tachometer ``drive`` mode) through the daemon's own loop (``sepa.run.Runtime``).
 
 Potentiometers (two known positions per joint). The user places the arm at pose 1 (joint 1 at
 ``a1``, joint 2 at ``a2``) and at pose 2 (``b1``, ``b2``); at each, the potentiometer volts are
@@ -50,10 +50,10 @@ from typing import Any, Callable, Literal, Sequence
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
-from daemon.config import LoadedConfig, load_config
-from daemon.errors import SepaError, UsageError
-from daemon.trajectories import Trajectory, TrajectoryRefused, validate_trajectory
-from drivers.base import DaqDriver, DriverError, InputSample
+from sepa.config import LoadedConfig, load_config
+from sepa.errors import SepaError, UsageError
+from sepa.trajectories import Trajectory, TrajectoryRefused, validate_trajectory
+from sepa.drivers.base import DaqDriver, DriverError, InputSample
 
 #: The [signals] keys `sepa calibrate` writes.
 CALIBRATION_KEYS = ("pot_rad_per_v", "pot_center_rad", "tach_rad_s_per_v", "tach_sign")
@@ -650,7 +650,7 @@ def write_config_text(path: Path, text: str, backup: bool = True) -> Path | None
 class Console:
     """What the procedure needs from the user: messages, and waiting for a key press or an
     answer while the driver keeps cycling. This one only prints (no prompts); the CLI's
-    ``daemon.calibrate_cli.TerminalConsole`` has the same two methods and reads stdin."""
+    ``sepa.calibrate_cli.TerminalConsole`` has the same two methods and reads stdin."""
 
     def say(self, text: str) -> None:
         print(text, flush=True)
@@ -703,7 +703,7 @@ class Calibrator:
 
     def __init__(self, loaded: LoadedConfig, params: CalibrationParams, console: Console | None = None,
                  log_path: Path | None = None):
-        from drivers.registry import BackendUnavailable, create_driver
+        from sepa.drivers.registry import BackendUnavailable, create_driver
 
         cfg = loaded.config
         self.loaded = loaded
@@ -872,9 +872,9 @@ class Calibrator:
         return fit
 
     def _tach_drive(self) -> tuple[list[TachFit], str]:
-        from daemon.loop import ActiveReference, RunTask
-        from daemon.recorder.reader import read_log
-        from daemon.states import STATE_CODES
+        from sepa.loop import ActiveReference, RunTask
+        from sepa.recorder.reader import read_log
+        from sepa.states import STATE_CODES
 
         p = self.params
         last = self.sampler.cycle()
@@ -945,7 +945,7 @@ class Calibrator:
 
 def _runtime_for(loaded: LoadedConfig, log_path: Path | None, duration_s: float):
     """A Runtime of ``loaded`` logging to ``log_path`` (default: recorder.directory/calibrate-<time>.mcap)."""
-    from daemon.run import Runtime
+    from sepa.run import Runtime
 
     if log_path is None:
         log_path = Path(loaded.config.recorder.directory) / f"calibrate-{datetime.now():%Y%m%d-%H%M%S}.mcap"

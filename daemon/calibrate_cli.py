@@ -3,7 +3,7 @@
     sepa calibrate --config FILE [--set KEY=VALUE] [--positions "a1,b1;a2,b2"] [--tach manual|drive|skip]
                    [--no-prompt] [--yes] [--dry-run | --output FILE] [--no-backup] [--json] ...
 
-The procedure and its arithmetic are daemon.calibrate's. This module is the command line: the
+The procedure and its arithmetic are sepa.calibrate's. This module is the command line: the
 options, the prompts on the terminal (Enter to measure; the driver keeps cycling with the
 outputs safe while it waits) and the writing of the result.
 """
@@ -17,7 +17,7 @@ import sys
 import time
 from pathlib import Path
 
-from daemon.errors import UsageError
+from sepa.errors import UsageError
 
 EPILOG = """\
 examples:
@@ -79,7 +79,7 @@ class TerminalConsole:
         print(text, file=self.out, flush=True)
 
     def wait_enter(self, prompt: str, idle, timeout_s: float) -> str:
-        from daemon.calibrate import CalibrationError
+        from sepa.calibrate import CalibrationError
 
         print(f"  {prompt}", file=self.out, flush=True)
         t_end = time.monotonic() + timeout_s
@@ -101,9 +101,9 @@ class TerminalConsole:
 def cmd_calibrate(args: argparse.Namespace) -> int:
     from pydantic import ValidationError
 
-    from daemon.calibrate import CalibrationParams, Calibrator, parse_positions, set_toml_keys, write_calibration, \
+    from sepa.calibrate import CalibrationParams, Calibrator, parse_positions, set_toml_keys, write_calibration, \
         write_config_text
-    from daemon.config import load_config
+    from sepa.config import load_config
 
     if args.config is None and args.output is None and not args.dry_run:
         raise UsageError("no file to write: give --config FILE (it is updated), --output FILE, or --dry-run")

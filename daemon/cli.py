@@ -11,21 +11,21 @@ import importlib
 import importlib.util
 import sys
 
-from daemon import __version__
-from daemon.errors import SepaError, UsageError
+from sepa import __version__
+from sepa.errors import SepaError, UsageError
 
 #: Modules that provide ``register(subparsers)``; each sets ``func`` on its parser(s).
 COMMAND_MODULES = [
-    "daemon.model_cli",
-    "daemon.studies.cli",
-    "daemon.run_cli",
-    "daemon.config_cli",
-    "daemon.analysis.cli",
-    "daemon.recorder.cli",
-    "daemon.emulate_can_cli",
-    "daemon.emulate_cli",
-    "daemon.calibrate_cli",
-    "daemon.service_cli",
+    "sepa.model_cli",
+    "sepa.studies.cli",
+    "sepa.run_cli",
+    "sepa.config_cli",
+    "sepa.analysis.cli",
+    "sepa.recorder.cli",
+    "sepa.emulate_can_cli",
+    "sepa.emulate_cli",
+    "sepa.calibrate_cli",
+    "sepa.service_cli",
 ]
 
 

@@ -20,19 +20,19 @@ from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
-from daemon import CONFIG_SCHEMA_VERSION
-from daemon.controllers.params import ControllerParams
-from daemon.errors import UsageError
-from daemon.guards import GuardParams, LimitParams
-from daemon.output_stage import OutputParams
-from daemon.recorder.params import RecorderParams
-from daemon.robots import CoefficientModelParams, RobotModel, RobotParams
-from daemon.service.params import ServiceParams
-from daemon.signals import SignalParams
-from daemon.trajectories import TrajectoryParams
-from drivers.ad512.params import Ad512Params
-from drivers.canbridge.params import CanBridgeParams
-from drivers.sim.params import SimParams
+from sepa import CONFIG_SCHEMA_VERSION
+from sepa.controllers.params import ControllerParams
+from sepa.errors import UsageError
+from sepa.guards import GuardParams, LimitParams
+from sepa.output_stage import OutputParams
+from sepa.recorder.params import RecorderParams
+from sepa.robots import CoefficientModelParams, RobotModel, RobotParams
+from sepa.service.params import ServiceParams
+from sepa.signals import SignalParams
+from sepa.trajectories import TrajectoryParams
+from sepa.drivers.ad512.params import Ad512Params
+from sepa.drivers.canbridge.params import CanBridgeParams
+from sepa.drivers.sim.params import SimParams
 
 DEFAULT_CONFIG_NAME = "default.toml"
 
@@ -181,7 +181,7 @@ class LoadedConfig:
 
 
 def embedded_default_text() -> str:
-    return resources.files("daemon").joinpath("data", DEFAULT_CONFIG_NAME).read_text()
+    return resources.files("sepa").joinpath("data", DEFAULT_CONFIG_NAME).read_text()
 
 
 def parse_override(item: str) -> tuple[list[str], Any]:

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import argparse
 
-from daemon.config import load_config, resolved_json
+from sepa.config import load_config, resolved_json
 
 
 def register(sub: argparse._SubParsersAction) -> None:

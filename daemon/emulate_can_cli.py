@@ -5,13 +5,13 @@
 This process hosts the ``sepa-socket`` bus segment at PATH (the daemon connects with
 ``daq.interface = "sepa-socket"``, ``daq.channel = PATH``), runs the bridge node on it with a
 realtime ``SimDriver`` behind it, records what it sees (JSON lines) and takes fault injections as
-JSON lines on the control socket (default ``PATH.ctl``; see drivers.canbridge.emulator.ControlServer).
+JSON lines on the control socket (default ``PATH.ctl``; see sepa.drivers.canbridge.emulator.ControlServer).
 It prints one line ``ready: ...`` when the node has booted, and runs until SIGTERM/SIGINT, the
 control command ``shutdown``, or ``--duration``.
 
 The configuration file is a sepa TOML configuration; only ``[daq.canbridge]``, ``[sim]``
 (``time_base`` is forced to ``realtime``), ``[robot]`` and ``loop.rate_hz`` are read.
-Standalone: ``python -m daemon.emulate_can_cli canbridge --socket PATH``.
+Standalone: ``python -m sepa.emulate_can_cli canbridge --socket PATH``.
 """
 
 from __future__ import annotations
@@ -22,7 +22,7 @@ import sys
 import threading
 import time
 
-from daemon.errors import SepaError, UsageError
+from sepa.errors import SepaError, UsageError
 
 
 def register(subparsers) -> argparse.ArgumentParser:
@@ -51,16 +51,16 @@ def add_canbridge_parser(emulate_subparsers) -> argparse.ArgumentParser:
 def load_emulator_config(path: str | None):
     """``(CanBridgeParams, SimParams (realtime), RobotModel, rate_hz)`` from a whole sepa configuration
     (the same file the daemon runs; the embedded default without one)."""
-    from daemon.config import load_config
+    from sepa.config import load_config
 
     cfg = load_config(path, ["sim.time_base=realtime"]).config
     return cfg.daq.canbridge, cfg.sim, cfg.plant_model(), cfg.loop.rate_hz
 
 
 def run_canbridge(args) -> int:
-    from drivers.base import DriverError
-    from drivers.canbridge import BridgeEmulator, ControlServer, SocketBusHub
-    from drivers.sim import SimDriver
+    from sepa.drivers.base import DriverError
+    from sepa.drivers.canbridge import BridgeEmulator, ControlServer, SocketBusHub
+    from sepa.drivers.sim import SimDriver
 
     params, sim_params, robot, rate = load_emulator_config(args.config)
     if args.duration is not None and not args.duration > 0:
@@ -104,8 +104,8 @@ def run_canbridge(args) -> int:
 
 
 def main(argv: list[str] | None = None) -> int:
-    """Stand-alone entry: ``python -m daemon.emulate_can_cli canbridge --socket PATH ...`` (= ``sepa emulate``)."""
-    from daemon.cli import main as sepa_main
+    """Stand-alone entry: ``python -m sepa.emulate_can_cli canbridge --socket PATH ...`` (= ``sepa emulate``)."""
+    from sepa.cli import main as sepa_main
 
     return sepa_main(["emulate", *(sys.argv[1:] if argv is None else argv)])
 

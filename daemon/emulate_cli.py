@@ -7,7 +7,7 @@ PATH becomes a symlink to the pty's slave device: point ``daq.port`` at it. From
 (a sepa TOML file) the emulator uses ``[robot]`` (the simulated robot, default the two-cell rig),
 ``[sim]`` (the simulated truth; its time base is forced to real time) and ``[daq.ad512]`` (the
 link whose timing it models and the wiring: drive-enable bit); every other section is ignored.
-Also runnable without the lead's CLI wiring: ``python -m daemon.emulate_cli emulate ad512 ...``.
+Also runnable without the lead's CLI wiring: ``python -m sepa.emulate_cli emulate ad512 ...``.
 """
 
 from __future__ import annotations
@@ -17,11 +17,11 @@ import signal
 import sys
 import threading
 
-from daemon.errors import SepaError, UsageError
+from sepa.errors import SepaError, UsageError
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    """Add ``emulate ad512``. If another module already added ``emulate`` (e.g. daemon.emulate_can_cli,
+    """Add ``emulate ad512``. If another module already added ``emulate`` (e.g. sepa.emulate_can_cli,
     registered first), ``ad512`` joins its devices instead of clashing with it."""
     existing = sub.choices.get("emulate")
     devices = None
@@ -70,7 +70,7 @@ def _no_device(parser: argparse.ArgumentParser) -> int:
 def load_emulator_config(path: str | None, overrides: list[str]):
     """→ (Ad512Params, SimParams, RobotModel): the card settings, the simulated truth and the robot
     of a whole sepa configuration (the same file the daemon runs; the embedded default without one)."""
-    from daemon.config import load_config
+    from sepa.config import load_config
 
     cfg = load_config(path, overrides).config
     return cfg.daq.ad512, cfg.sim, cfg.plant_model()
@@ -78,7 +78,7 @@ def load_emulator_config(path: str | None, overrides: list[str]):
 
 # --- the command ----------------------------------------------------------------------------------------
 def cmd_emulate_ad512(args: argparse.Namespace) -> int:
-    from drivers.ad512.emulator import FAULT_HELP, Ad512Emulator
+    from sepa.drivers.ad512.emulator import FAULT_HELP, Ad512Emulator
 
     params, sim, robot = load_emulator_config(args.config, args.overrides)
     if args.duration is not None and not args.duration > 0:
@@ -115,8 +115,8 @@ def cmd_emulate_ad512(args: argparse.Namespace) -> int:
 
 
 def main(argv: list[str] | None = None) -> int:
-    """Stand-alone entry: ``python -m daemon.emulate_cli emulate ad512 --pty-link PATH ...`` (= ``sepa``)."""
-    from daemon.cli import main as sepa_main
+    """Stand-alone entry: ``python -m sepa.emulate_cli emulate ad512 --pty-link PATH ...`` (= ``sepa``)."""
+    from sepa.cli import main as sepa_main
 
     return sepa_main(argv)
 

@@ -21,14 +21,14 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from daemon.controllers.base import Controller, JointState, Reference
-from daemon.guards import Guards
-from daemon.output_stage import OutputStage
-from daemon.record_layout import CYCLE_N_VALUES, CYCLE_OFFSETS, N_AI, N_OUT
-from daemon.realtime import DeadlineSleeper, GcGuard
-from daemon.signals import SignalConditioner
-from daemon.states import DRIVING_STATES, STATE_CODES
-from drivers.base import DaqDriver, DriverError
+from sepa.controllers.base import Controller, JointState, Reference
+from sepa.guards import Guards
+from sepa.output_stage import OutputStage
+from sepa.record_layout import CYCLE_N_VALUES, CYCLE_OFFSETS, N_AI, N_OUT
+from sepa.realtime import DeadlineSleeper, GcGuard
+from sepa.signals import SignalConditioner
+from sepa.states import DRIVING_STATES, STATE_CODES
+from sepa.drivers.base import DaqDriver, DriverError
 
 @dataclass
 class LoopCounters:
@@ -59,7 +59,7 @@ class ActiveReference:
 
 @dataclass
 class LoopParts:
-    """Everything one loop drives; built by daemon.run from a configuration."""
+    """Everything one loop drives; built by sepa.run from a configuration."""
 
     driver: DaqDriver
     signals: SignalConditioner

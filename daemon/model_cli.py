@@ -10,7 +10,7 @@ either a labelled text form with units or, with ``--json``, exactly one JSON obj
                 {"q": [q1, q2], "tip": [x, y], "singularity_measure": s}            (--tip)
 
 Units: rad, rad/s, rad/s², N·m, kg·m², m, m/rad.  Bad input exits with status 2 and a message
-naming the option (argparse errors, or ``UsageError`` mapped by daemon.cli).
+naming the option (argparse errors, or ``UsageError`` mapped by sepa.cli).
 """
 
 from __future__ import annotations
@@ -23,9 +23,9 @@ from typing import Any, Sequence
 
 from pydantic import ValidationError
 
-from daemon import robots
-from daemon.errors import UsageError
-from daemon.robots import ModelError, RobotModel, RobotParams
+from sepa import robots
+from sepa.errors import UsageError
+from sepa.robots import ModelError, RobotModel, RobotParams
 
 #: The command-line spelling of each RobotParams field.
 OPTION_FOR_FIELD = {

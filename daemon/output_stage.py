@@ -19,7 +19,7 @@ from typing import Literal
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
-from daemon.robots import RobotModel
+from sepa.robots import RobotModel
 
 CARD_FULL_SCALE_V = 10.0
 

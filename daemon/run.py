@@ -8,21 +8,21 @@ from dataclasses import dataclass
 from datetime import datetime
 from pathlib import Path
 
-from daemon.config import LoadedConfig, SepaConfig, resolved_json
-from daemon.controllers import create_controller
-from daemon.controllers.base import JointState, Reference
-from daemon.errors import SepaError, UsageError
-from daemon.guards import Guards
-from daemon.loop import ActiveReference, ControlLoop, LoopParts, RunTask
-from daemon.output_stage import OutputStage
-from daemon.realtime import release_control_thread, setup_control_thread
-from daemon.recorder import Recorder
-from daemon.recorder.reader import read_log
-from daemon.signals import SignalConditioner
-from daemon.summary import summarize
-from daemon.trajectories import TrajectoryLimits, TrajectoryRefused, build_trajectory, validate_trajectory
-from drivers.base import DriverError
-from drivers.registry import BackendUnavailable, create_driver
+from sepa.config import LoadedConfig, SepaConfig, resolved_json
+from sepa.controllers import create_controller
+from sepa.controllers.base import JointState, Reference
+from sepa.errors import SepaError, UsageError
+from sepa.guards import Guards
+from sepa.loop import ActiveReference, ControlLoop, LoopParts, RunTask
+from sepa.output_stage import OutputStage
+from sepa.realtime import release_control_thread, setup_control_thread
+from sepa.recorder import Recorder
+from sepa.recorder.reader import read_log
+from sepa.signals import SignalConditioner
+from sepa.summary import summarize
+from sepa.trajectories import TrajectoryLimits, TrajectoryRefused, build_trajectory, validate_trajectory
+from sepa.drivers.base import DriverError
+from sepa.drivers.registry import BackendUnavailable, create_driver
 
 
 def trajectory_limits(cfg: SepaConfig, output: OutputStage) -> TrajectoryLimits:

@@ -6,7 +6,7 @@ import argparse
 import json
 import sys
 
-from daemon.config import load_config
+from sepa.config import load_config
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -30,9 +30,9 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def cmd_run(args: argparse.Namespace) -> int:
-    from daemon.errors import UsageError
-    from daemon.run import run_task
-    from daemon.summary import format_text
+    from sepa.errors import UsageError
+    from sepa.run import run_task
+    from sepa.summary import format_text
 
     overrides = list(args.overrides)
     if args.lockstep:

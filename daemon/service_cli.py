@@ -1,4 +1,4 @@
-"""`sepa start | stop | status | send`: the daemon as a service (`sepa log salvage` is daemon.recorder.cli's).
+"""`sepa start | stop | status | send`: the daemon as a service (`sepa log salvage` is sepa.recorder.cli's).
 
     sepa start  [--config FILE] [--set KEY=VALUE ...] [--foreground]
     sepa stop   [--config FILE | --socket PATH] [--timeout S]
@@ -25,7 +25,7 @@ import sys
 import time
 from pathlib import Path
 
-from daemon.errors import SepaError, UsageError
+from sepa.errors import SepaError, UsageError
 
 EPILOG = ("Negative numbers go after '=': --q=-0.5,1.2. The daemon starts disarmed; it never arms itself.\n"
           "docs/service.md: states, socket protocol, systemd installation.")
@@ -140,9 +140,9 @@ def _positive(text: str) -> float:
 # --- addressing ----------------------------------------------------------------------------------
 def _address(args):
     """(socket path, InstancePaths, ServiceParams) of the daemon the arguments name."""
-    from daemon.config import load_config
-    from daemon.service.instance import instance_paths, paths_for_socket
-    from daemon.service.params import ServiceParams
+    from sepa.config import load_config
+    from sepa.service.instance import instance_paths, paths_for_socket
+    from sepa.service.params import ServiceParams
 
     sock = getattr(args, "socket", None)
     config = getattr(args, "config", None)
@@ -157,25 +157,25 @@ def _address(args):
 
 
 def _call(sock: Path, req: dict, timeout_s: float = 30.0) -> dict:
-    from daemon.service.control_socket import request
+    from sepa.service.control_socket import request
 
     return request(sock, req, timeout_s)
 
 
 # --- commands ------------------------------------------------------------------------------------
 def cmd_start(args) -> int:
-    from daemon.config import load_config
+    from sepa.config import load_config
 
     loaded = load_config(args.config, args.overrides)
     if args.foreground:
-        from daemon.service.daemon_main import run_daemon
+        from sepa.service.daemon_main import run_daemon
 
         return run_daemon(loaded)
     return _start_background(args, loaded)
 
 
 def _start_background(args, loaded) -> int:
-    from daemon.service.instance import ensure_directory, instance_paths, running_daemon
+    from sepa.service.instance import ensure_directory, instance_paths, running_daemon
 
     paths = instance_paths(loaded.config)
     svc = loaded.config.service
@@ -185,7 +185,7 @@ def _start_background(args, loaded) -> int:
                         f"{holder.get('config', '?')}): stop it first (sepa stop --socket {paths.socket})")
     ensure_directory(paths.state_directory, what="state directory")
     out_path = paths.output_file
-    cmd = [sys.executable, "-m", "daemon.service.daemon_main"]
+    cmd = [sys.executable, "-m", "sepa.service.daemon_main"]
     if args.config:
         cmd += ["--config", args.config]
     for item in args.overrides:
@@ -260,8 +260,8 @@ def _tail(path: Path, n: int = 20) -> str:
 
 
 def cmd_stop(args) -> int:
-    from daemon.service.control_socket import SocketUnavailable
-    from daemon.service.instance import running_daemon, wait_for_exit
+    from sepa.service.control_socket import SocketUnavailable
+    from sepa.service.instance import running_daemon, wait_for_exit
 
     sock, paths, svc = _address(args)
     timeout = args.timeout if args.timeout is not None else svc.stop_timeout_s
@@ -343,7 +343,7 @@ def format_status(st: dict) -> str:
 
 
 def cmd_send(args) -> int:
-    from daemon.service.protocol import USAGE_ERRORS
+    from sepa.service.protocol import USAGE_ERRORS
 
     sock, _, _ = _address(args)
     req = args.request(args)

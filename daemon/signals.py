@@ -1,7 +1,7 @@
 """Sensor signals: volts → rad and rad/s, Butterworth filtering, sensor plausibility.
 
 One :class:`SignalConditioner` per loop turns each cycle's analog input voltages
-(:class:`drivers.base.InputSample.volts`) into the joint state the controller uses
+(:class:`sepa.drivers.base.InputSample.volts`) into the joint state the controller uses
 (:class:`Signals`), and reports implausible sensor readings as a fault bit mask.
 
 Calibration (rig.md "Sensors"; per joint j, defaults until a rig is calibrated)::
@@ -73,7 +73,7 @@ from typing import Literal
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
-from daemon.errors import UsageError
+from sepa.errors import UsageError
 
 # --- fault bits ---------------------------------------------------------------------------------
 FAULT_NAN_INPUT = 1 << 0
@@ -311,7 +311,7 @@ class SignalConditioner:
 
     ``process(t_s, volts, sample_counter)`` once per cycle; ``reset(volts)`` to restart the
     filters from a sample (the first ``process`` does so by itself). Raises
-    :class:`~daemon.errors.UsageError` at construction for a cut-off at or above rate/2.
+    :class:`~sepa.errors.UsageError` at construction for a cut-off at or above rate/2.
     """
 
     def __init__(self, params: SignalParams, rate_hz: float):

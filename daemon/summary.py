@@ -22,7 +22,7 @@ from typing import Sequence
 
 import numpy as np
 
-from daemon.states import STATE_CODES
+from sepa.states import STATE_CODES
 
 SETTLING_BAND = 0.02
 
@@ -116,7 +116,7 @@ def trips(events: list[dict]) -> list[dict]:
 
 
 def summarize(log, parts: list[str], rate_hz: float, steps, q_start, dropped: int) -> dict:
-    """The run summary dict from a read log (daemon.recorder.reader.Log)."""
+    """The run summary dict from a read log (sepa.recorder.reader.Log)."""
     cycles = log.cycles
     return {
         "log": parts[0] if parts else None,

@@ -35,7 +35,7 @@ from typing import Literal, Sequence
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
-from daemon.errors import SepaError, UsageError
+from sepa.errors import SepaError, UsageError
 
 TAU = 2.0 * math.pi
 

@@ -1,1 +1,1 @@
-"""DAQ backends behind one small interface (see drivers.base)."""
+"""DAQ backends behind one small interface (see sepa.drivers.base)."""

@@ -3,7 +3,7 @@
 Modelled on python-can's ``can.Bus`` and moteus's transport ``cycle()``: open/close, one
 ``read()`` that returns every input of the cycle, one ``write()`` that sets every output of the
 cycle, ``safe()`` that forces the safe state, explicit timeouts. Backends are chosen by name
-(config ``daq.backend``) through :func:`drivers.registry.create_driver`.
+(config ``daq.backend``) through :func:`sepa.drivers.registry.create_driver`.
 
 Units at this interface: analog inputs in volts at the card's input (after its A/D), analog
 outputs in card units (−1 … +1 ↦ −10 V … +10 V), time in seconds. A driver never imports the

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from drivers.base import DaqDriver
+from sepa.drivers.base import DaqDriver
 
 #: Backend names accepted by config ``daq.backend``.
 BACKENDS = ("sim", "ad512", "canbridge")
@@ -16,19 +16,19 @@ def create_driver(backend: str, *, daq, sim, plant, rate_hz: float) -> DaqDriver
     """Create the driver for ``backend``.
 
     daq: the [daq] parameters; sim: the [sim] parameters (simulated truth); plant: the simulated
-    robot's true model (a daemon.robots.RobotModel, never a controller's estimate).
+    robot's true model (a sepa.robots.RobotModel, never a controller's estimate).
     """
     if backend == "sim":
-        from drivers.sim import SimDriver
+        from sepa.drivers.sim import SimDriver
 
         return SimDriver(sim, plant, rate_hz)
     if backend == "canbridge":
-        from drivers.canbridge import create
+        from sepa.drivers.canbridge import create
 
         return create(daq.canbridge, sim, plant, rate_hz, interface=daq.interface, channel=daq.channel,
                       emulate_bridge=daq.emulate_bridge)
     if backend == "ad512":
-        from drivers.ad512 import create
+        from sepa.drivers.ad512 import create
 
         return create(daq, sim, plant, rate_hz)
     raise BackendUnavailable(f"daq.backend {backend!r} is unknown: expected one of {', '.join(BACKENDS)}")

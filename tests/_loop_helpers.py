@@ -1,6 +1,6 @@
 """Shared helpers of the end-to-end loop tests (test_loop_*.py, test_run_cli.py, test_configs.py).
 
-Everything runs through the real pieces: ``daemon.run.Runtime`` builds the loop from a
+Everything runs through the real pieces: ``sepa.run.Runtime`` builds the loop from a
 configuration, the simulated backend runs in lockstep (simulated time, seeded noise), the real
 recorder writes real MCAP in its own process, and logs are read back with ``read_log`` and with
 the mcap library's own reader. Nothing here waits on or asserts wall-clock time.
@@ -20,14 +20,14 @@ from typing import Callable, Sequence
 import numpy as np
 from mcap.reader import make_reader
 
-from daemon.config import load_config
-from daemon.guards import GUARD_BITS
-from daemon.loop import ControlLoop, RunTask
-from daemon.record_layout import CYCLE_DTYPE, CYCLE_RECORD_SIZE
-from daemon.recorder.reader import Log, read_log
-from daemon.run import Runtime
-from daemon.states import STATE_CODES
-from drivers.sim import SimDriver
+from sepa.config import load_config
+from sepa.guards import GUARD_BITS
+from sepa.loop import ControlLoop, RunTask
+from sepa.record_layout import CYCLE_DTYPE, CYCLE_RECORD_SIZE
+from sepa.recorder.reader import Log, read_log
+from sepa.run import Runtime
+from sepa.states import STATE_CODES
+from sepa.drivers.sim import SimDriver
 
 REPO = Path(__file__).resolve().parents[1]
 CONFIG_DIR = REPO / "config"
@@ -123,7 +123,7 @@ def use_controller(rt: Runtime, controller) -> None:
 
 
 def sim_driver_like(rt: Runtime, cls: type[SimDriver], **kwargs) -> SimDriver:
-    """A SimDriver subclass built exactly as drivers.registry builds the runtime's own."""
+    """A SimDriver subclass built exactly as sepa.drivers.registry builds the runtime's own."""
     cfg = rt.cfg
     return cls(cfg.sim, cfg.plant_model(), rt.rate_hz, **kwargs)
 
@@ -232,7 +232,7 @@ def rms(x: np.ndarray) -> float:
 
 def step_metrics_independent(t_ref: np.ndarray, q: np.ndarray, steps, q_start, band: float = 0.02) -> list[dict]:
     """Overshoot (% of the step) and settling time (s, to the last entry into ±band·|step|) per
-    step and joint from the measured angle, written from the definitions, not from daemon.summary."""
+    step and joint from the measured angle, written from the definitions, not from sepa.summary."""
     out = []
     prev = [float(q_start[0]), float(q_start[1])]
     for k, (t_step, target) in enumerate(steps):
@@ -264,5 +264,5 @@ def step_metrics_independent(t_ref: np.ndarray, q: np.ndarray, steps, q_start, b
 
 
 def sepa_command() -> list[str]:
-    """The `sepa` command of this interpreter (``python -m daemon``)."""
+    """The `sepa` command of this interpreter (``python -m sepa``)."""
     return [sys.executable, "-m", "daemon"]

@@ -7,10 +7,10 @@ from pathlib import Path
 
 import pytest
 
-from drivers.ad512.codes import adc_field, dac_code
-from drivers.ad512.device import FIRMWARE_VERSION, SERIAL_NUMBER, Ad512Device
-from drivers.ad512.params import Ad512Params, LinkParams
-from drivers.ad512.protocol import (ERR_BAD_VALUE, MSG_ARM, MSG_CONFIGURE, MSG_CYCLE, MSG_IDENTIFY, MSG_NAK, REPLY,
+from sepa.drivers.ad512.codes import adc_field, dac_code
+from sepa.drivers.ad512.device import FIRMWARE_VERSION, SERIAL_NUMBER, Ad512Device
+from sepa.drivers.ad512.params import Ad512Params, LinkParams
+from sepa.drivers.ad512.protocol import (ERR_BAD_VALUE, MSG_ARM, MSG_CONFIGURE, MSG_CYCLE, MSG_IDENTIFY, MSG_NAK, REPLY,
                                     ST_APPLIED, ST_ARMED, ST_CONFIGURED, ST_WDOG_LATCHED, CycleCodec, Frame, Identity,
                                     config_checksum, crc16_ccitt_false, encode_arm, encode_arm_reply,
                                     encode_configure_reply, encode_cycle_reply, encode_frame, encode_nak)

@@ -14,13 +14,13 @@ import numpy as np
 import pytest
 import serial
 
-from drivers.ad512 import Ad512Driver, Ad512Params, LinkParams, create
-from drivers.ad512 import codes
-from drivers.ad512.emulator import Ad512Emulator, read_record, send_control
-from drivers.ad512.protocol import (MSG_CYCLE, MSG_NAK, REPLY, ST_APPLIED, ST_WDOG_LATCHED, CycleCodec,
+from sepa.drivers.ad512 import Ad512Driver, Ad512Params, LinkParams, create
+from sepa.drivers.ad512 import codes
+from sepa.drivers.ad512.emulator import Ad512Emulator, read_record, send_control
+from sepa.drivers.ad512.protocol import (MSG_CYCLE, MSG_NAK, REPLY, ST_APPLIED, ST_WDOG_LATCHED, CycleCodec,
                                     FrameDecoder, decode_nak, encode_frame)
-from drivers.base import DriverError
-from drivers.sim import SimParams
+from sepa.drivers.base import DriverError
+from sepa.drivers.sim import SimParams
 
 #: Fast link, timeouts far above any scheduling hiccup (retransmits only when a fault asks for them).
 FAST = Ad512Params(link=LinkParams(baud_rate=921600), request_timeout_s=0.25, max_retries=3,
@@ -457,8 +457,8 @@ def test_fault_socket_accepts_json_lines(bench, tmp_path):
 
 
 def test_emulator_config_takes_its_sections_and_names_bad_keys(tmp_path):
-    from daemon.emulate_cli import load_emulator_config
-    from daemon.errors import UsageError
+    from sepa.emulate_cli import load_emulator_config
+    from sepa.errors import UsageError
 
     cfg = tmp_path / "c.toml"
     cfg.write_text('schema_version = 1\n[daq]\nbackend = "ad512"\nport = "/tmp/x"\n[daq.ad512.link]\nkind = "usb"\n'
@@ -473,7 +473,7 @@ def test_emulator_config_takes_its_sections_and_names_bad_keys(tmp_path):
 
 
 def test_emulator_refuses_a_robot_with_more_motors_than_the_card_has_outputs(tmp_path):
-    from daemon.robots import sepa
+    from sepa.robots import sepa
 
     with pytest.raises(ValueError, match="3 motors"):
         Ad512Emulator(str(tmp_path / "p"), FAST, robot=sepa("redundant"))

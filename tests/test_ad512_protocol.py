@@ -10,11 +10,11 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from pydantic import ValidationError
 
-from drivers.ad512 import codes
-from drivers.ad512.device import Ad512Device
-from drivers.ad512.link_model import LinkModel, next_frame_boundary_s
-from drivers.ad512.params import Ad512Params, LinkParams
-from drivers.ad512.protocol import (MAX_PAYLOAD, MSG_ARM, MSG_CONFIGURE, MSG_CYCLE, MSG_IDENTIFY, MSG_NAK, REPLY,
+from sepa.drivers.ad512 import codes
+from sepa.drivers.ad512.device import Ad512Device
+from sepa.drivers.ad512.link_model import LinkModel, next_frame_boundary_s
+from sepa.drivers.ad512.params import Ad512Params, LinkParams
+from sepa.drivers.ad512.protocol import (MAX_PAYLOAD, MSG_ARM, MSG_CONFIGURE, MSG_CYCLE, MSG_IDENTIFY, MSG_NAK, REPLY,
                                     ST_APPLIED, ST_ARMED, ST_WDOG_LATCHED, CycleCodec, Frame, FrameDecoder, Identity,
                                     ProtocolError, config_checksum, crc16_ccitt_false, crc16_ccitt_false_bitwise,
                                     decode_arm_reply, decode_configure_reply, decode_nak, encode_arm, encode_frame)

@@ -1,6 +1,6 @@
 """The card's watchdog when the host process dies: emulator and host in separate processes, host SIGKILLed.
 
-``sepa emulate ad512`` (run as ``python -m daemon.emulate_cli``) serves the pty; a small host child
+``sepa emulate ad512`` (run as ``python -m sepa.emulate_cli``) serves the pty; a small host child
 opens the driver and cycles with nonzero outputs and drive enable high until it is killed. The
 emulator's record must show the outputs at code 2048 and drive enable low after the watchdog
 timeout (never before it, and within a generous tolerance after it), latched until re-armed.
@@ -20,10 +20,10 @@ import numpy as np
 import pytest
 import serial
 
-from drivers.ad512 import Ad512Driver, Ad512Params
-from drivers.ad512.codes import dac_code
-from drivers.ad512.emulator import read_record
-from drivers.ad512.protocol import MSG_CYCLE, ST_APPLIED, ST_WDOG_LATCHED, CycleCodec, FrameDecoder, encode_frame
+from sepa.drivers.ad512 import Ad512Driver, Ad512Params
+from sepa.drivers.ad512.codes import dac_code
+from sepa.drivers.ad512.emulator import read_record
+from sepa.drivers.ad512.protocol import MSG_CYCLE, ST_APPLIED, ST_WDOG_LATCHED, CycleCodec, FrameDecoder, encode_frame
 
 WATCHDOG_MS = 250
 TOLERANCE_S = 2.5          # 10× the timeout: a loaded 2-core VM may be slow to schedule the emulator
@@ -42,7 +42,7 @@ baud_rate = 460800
 
 HOST = r"""
 import sys, tomllib, numpy as np
-from drivers.ad512 import Ad512Driver, Ad512Params
+from sepa.drivers.ad512 import Ad512Driver, Ad512Params
 params = Ad512Params.model_validate(tomllib.loads(open(sys.argv[2]).read())["daq"]["ad512"])
 drv = Ad512Driver(params, sys.argv[1], rate_hz=200.0)
 drv.open()
@@ -83,7 +83,7 @@ def emulator_process(tmp_path):
     cfg.write_text(CONFIG)
     link, record = str(tmp_path / "ad512"), str(tmp_path / "record.jsonl")
     proc = subprocess.Popen(
-        [sys.executable, "-m", "daemon.emulate_cli", "emulate", "ad512", "--pty-link", link, "--config", str(cfg),
+        [sys.executable, "-m", "sepa.emulate_cli", "emulate", "ad512", "--pty-link", link, "--config", str(cfg),
          "--record", record], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
         line = _readline(proc, 30.0)

@@ -1,6 +1,6 @@
-"""Tests of daemon.analysis (metrics, report, plots, compare, export, CLI) against logs with known answers.
+"""Tests of sepa.analysis (metrics, report, plots, compare, export, CLI) against logs with known answers.
 
-Synthetic logs are written as real MCAP files with the real cycle schema (daemon.analysis.synth,
+Synthetic logs are written as real MCAP files with the real cycle schema (sepa.analysis.synth,
 checked here against the mcap library's own reader) or through the real Recorder (rotation). The
 expected answers come from outside the code under test: step responses from analytic
 first/second-order formulas (crossings found on the continuous function with a root finder),
@@ -24,20 +24,20 @@ import pytest
 from mcap.reader import make_reader
 from scipy.optimize import brentq
 
-from daemon.analysis import metrics, progress, report
-from daemon.analysis.cli import to_json
-from daemon.analysis.compare import compare, format_table, run_labels
-from daemon.analysis.export import csv_columns, read_csv
-from daemon.analysis.loading import load_run, run_parts
-from daemon.analysis.synth import blank_cycles, chunk_ends, write_log
-from daemon.cli import main as sepa_main
-from daemon.config import load_config
-from daemon.errors import UsageError
-from daemon.record_layout import CYCLE_FIELDS, CYCLE_OFFSETS, CYCLE_N_VALUES
-from daemon.recorder.params import RecorderParams
-from daemon.recorder.reader import read_log
-from daemon.recorder.recorder import Recorder
-from daemon.run import run_task
+from sepa.analysis import metrics, progress, report
+from sepa.analysis.cli import to_json
+from sepa.analysis.compare import compare, format_table, run_labels
+from sepa.analysis.export import csv_columns, read_csv
+from sepa.analysis.loading import load_run, run_parts
+from sepa.analysis.synth import blank_cycles, chunk_ends, write_log
+from sepa.cli import main as sepa_main
+from sepa.config import load_config
+from sepa.errors import UsageError
+from sepa.record_layout import CYCLE_FIELDS, CYCLE_OFFSETS, CYCLE_N_VALUES
+from sepa.recorder.params import RecorderParams
+from sepa.recorder.reader import read_log
+from sepa.recorder.recorder import Recorder
+from sepa.run import run_task
 
 RATE = 1000.0
 DT = 1.0 / RATE
@@ -387,7 +387,7 @@ def test_html_report_of_the_default_run_holds_every_plot_and_is_self_contained(d
 
 
 def test_plots_handle_an_empty_window_and_long_logs(tmp_path):
-    from daemon.analysis import plots
+    from sepa.analysis import plots
 
     c = blank_cycles(200000, RATE)
     c["q_raw_rad"][:, 0] = np.sin(c["t_s"])
@@ -446,7 +446,7 @@ def test_export_csv_flattens_arrays_and_round_trips_exactly(tmp_path, capsys):
             want = sel[name] if count == 1 else sel[name][:, i]
             assert np.array_equal(back[col], want.astype(float)), col
     buf = io.StringIO()
-    from daemon.analysis.export import write_csv
+    from sepa.analysis.export import write_csv
     assert write_csv(c[:3], buf) == 3 and buf.getvalue().count("\n") == 4
 
 

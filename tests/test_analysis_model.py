@@ -21,16 +21,16 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from daemon.analysis import identify as ident
-from daemon.analysis.synth import blank_cycles, write_log
-from daemon.analysis import validate as validate_mod
-from daemon.analysis.validate import validate_model
-from daemon.cli import main as sepa_main
-from daemon.config import SepaConfig, load_config, resolved_json
-from daemon.errors import SepaError
-from daemon.recorder.reader import read_log
-from daemon.robots import rig
-from daemon.run import run_task
+from sepa.analysis import identify as ident
+from sepa.analysis.synth import blank_cycles, write_log
+from sepa.analysis import validate as validate_mod
+from sepa.analysis.validate import validate_model
+from sepa.cli import main as sepa_main
+from sepa.config import SepaConfig, load_config, resolved_json
+from sepa.errors import SepaError
+from sepa.recorder.reader import read_log
+from sepa.robots import rig
+from sepa.run import run_task
 
 SEPA_CONFIG = Path("config/sepa-normal.toml")
 DURATION_S = 3.0

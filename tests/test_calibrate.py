@@ -36,13 +36,13 @@ import numpy as np
 import pytest
 
 from _loop_helpers import REPO, config_path, sepa_command
-from daemon.calibrate import (CalibrationError, ConstantSpeedMoves, PoseReading, TachFit, parse_positions,
+from sepa.calibrate import (CalibrationError, ConstantSpeedMoves, PoseReading, TachFit, parse_positions,
                               pot_calibration, set_toml_keys, tach_fit)
-from daemon.cli import main as sepa_main
-from daemon.config import load_config
-from daemon.errors import UsageError
-from drivers.ad512.emulator import Ad512Emulator, SimBackplane
-from drivers.sim import SensorParams, SimParams
+from sepa.cli import main as sepa_main
+from sepa.config import load_config
+from sepa.errors import UsageError
+from sepa.drivers.ad512.emulator import Ad512Emulator, SimBackplane
+from sepa.drivers.sim import SensorParams, SimParams
 
 TRUTH = SensorParams(pot_rad_per_v=(0.31, -0.285), pot_center_rad=(1.50, 3.25), tach_rad_s_per_v=(6.9, 8.1))
 POSES = ((0.6, 2.0), (1.3, 2.7))              # (joint 1, joint 2) at pose 1 and at pose 2, rad
@@ -380,7 +380,7 @@ def test_calibrate_without_prompts_and_a_driven_tach_move_against_the_ad512_emul
     assert any(l.startswith("drive: calibration moves") for l in seen), seen
     out = check_written(path, proc, TACH_REL_REALTIME)
     assert Path(out["log"]).exists()
-    from daemon.recorder.reader import read_log
+    from sepa.recorder.reader import read_log
 
     log = read_log(out["log"])
     assert not log.events_of("trip") and log.events_of("calibration")

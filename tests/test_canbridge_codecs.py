@@ -9,10 +9,10 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from pydantic import ValidationError
 
-from drivers.canbridge import CanBridgeParams, bus_load
-from drivers.canbridge import cia401 as c
-from drivers.canbridge.bustime import crc15, frame_bits, stuff_bit_count, worst_case_frame_bits
-from drivers.canbridge.socketbus import decode_frame, encode_frame
+from sepa.drivers.canbridge import CanBridgeParams, bus_load
+from sepa.drivers.canbridge import cia401 as c
+from sepa.drivers.canbridge.bustime import crc15, frame_bits, stuff_bit_count, worst_case_frame_bits
+from sepa.drivers.canbridge.socketbus import decode_frame, encode_frame
 
 
 # --- NMT, heartbeat, EMCY -----------------------------------------------------------------------

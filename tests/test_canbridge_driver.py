@@ -14,12 +14,12 @@ import can
 import numpy as np
 import pytest
 
-from daemon.robots import rig
-from drivers.base import DriverError
-from drivers.canbridge import BridgeEmulator, CanBridgeDriver, CanBridgeParams, create, read_record
-from drivers.canbridge import cia401 as c
-from drivers.canbridge.params import BridgeEmulatorParams
-from drivers.sim import SimDriver, SimParams
+from sepa.robots import rig
+from sepa.drivers.base import DriverError
+from sepa.drivers.canbridge import BridgeEmulator, CanBridgeDriver, CanBridgeParams, create, read_record
+from sepa.drivers.canbridge import cia401 as c
+from sepa.drivers.canbridge.params import BridgeEmulatorParams
+from sepa.drivers.sim import SimDriver, SimParams
 
 RATE_HZ = 1000.0
 READ_TIMEOUT_S = 0.2           # generous: the emulator shares a loaded 2-core VM

@@ -18,9 +18,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from daemon.emulate_can_cli import main as emulate_main
-from drivers.base import DriverError
-from drivers.canbridge import CanBridgeDriver, CanBridgeParams, control_request, read_record
+from sepa.emulate_can_cli import main as emulate_main
+from sepa.drivers.base import DriverError
+from sepa.drivers.canbridge import CanBridgeDriver, CanBridgeParams, control_request, read_record
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -41,7 +41,7 @@ CONFIG = textwrap.dedent("""
 HOST_CHILD = textwrap.dedent("""
     import sys, time
     import numpy as np
-    from drivers.canbridge import CanBridgeDriver, CanBridgeParams
+    from sepa.drivers.canbridge import CanBridgeDriver, CanBridgeParams
     params = CanBridgeParams.model_validate_json(sys.argv[2])
     drv = CanBridgeDriver(params, "sepa-socket", sys.argv[1])
     drv.open()
@@ -68,7 +68,7 @@ def emulator_process(tmp_path):
     config = tmp_path / "rig.toml"
     config.write_text(CONFIG)
     record = tmp_path / "bridge.jsonl"
-    proc = subprocess.Popen([sys.executable, "-m", "daemon.emulate_can_cli", "canbridge", "--socket", sock,
+    proc = subprocess.Popen([sys.executable, "-m", "sepa.emulate_can_cli", "canbridge", "--socket", sock,
                              "--config", str(config), "--record", str(record)],
                             cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     line = proc.stdout.readline()

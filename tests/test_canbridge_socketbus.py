@@ -14,16 +14,16 @@ import can
 import numpy as np
 import pytest
 
-import drivers.canbridge  # noqa: F401 - registers the interface
-from drivers.base import DriverError
-from drivers.canbridge import BridgeEmulator, CanBridgeDriver, CanBridgeParams, SocketBus, SocketBusHub
-from drivers.canbridge.socketbus import SegmentClosed
+import sepa.drivers.canbridge  # noqa: F401 - registers the interface
+from sepa.drivers.base import DriverError
+from sepa.drivers.canbridge import BridgeEmulator, CanBridgeDriver, CanBridgeParams, SocketBus, SocketBusHub
+from sepa.drivers.canbridge.socketbus import SegmentClosed
 
 ROOT = Path(__file__).resolve().parents[1]
 
 ECHO_CHILD = textwrap.dedent("""
     import sys, can
-    import drivers.canbridge            # registers sepa-socket
+    import sepa.drivers.canbridge            # registers sepa-socket
     bus = can.Bus(interface="sepa-socket", channel=sys.argv[1])
     print("ready", flush=True)
     while True:

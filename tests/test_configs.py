@@ -9,10 +9,10 @@ import math
 import pytest
 
 from _loop_helpers import ALL_CONFIGS, CONFIG_DIR, SEPA_MODES, run_loop, sepa_config
-from daemon.config import embedded_default_text, load_config
-from daemon.controllers import ControllerParams
-from daemon.controllers.params import SlidingModeParams
-from daemon.controllers.units import SOURCE_GAIN_SETS, params_to_source_gains, source_gains_to_params
+from sepa.config import embedded_default_text, load_config
+from sepa.controllers import ControllerParams
+from sepa.controllers.params import SlidingModeParams
+from sepa.controllers.units import SOURCE_GAIN_SETS, params_to_source_gains, source_gains_to_params
 
 RIG_CONFIGS = [p for p in ALL_CONFIGS if load_config(p).config.robot.kind == "rig"]
 #: the speed signal each unstated rig gain set is read with (as daemon/controllers/params.py does)

@@ -1,4 +1,4 @@
-"""Closed-loop behaviour of the control laws on simulated robots (daemon.robots models).
+"""Closed-loop behaviour of the control laws on simulated robots (sepa.robots models).
 
 The plant is integrated with RK4 at 1 ms in lockstep with the controller (zero-order hold of the
 torque over each control period); the controller sees the exact state.  No drivers, no clocks.
@@ -12,14 +12,14 @@ import numpy as np
 import pytest
 import scipy.linalg
 
-from daemon.controllers import (
+from sepa.controllers import (
     ComputedTorqueController, ComputedTorqueParams, JointState, PhasePlanePdController, PhasePlanePdParams,
     PidController, PidParams, Reference, RobustComputedTorqueController, RobustComputedTorqueParams,
     SlidingModeController, SlidingModeParams,
 )
-from daemon.controllers.robust_computed_torque import reaching_time_bound_s
-from daemon.controllers.units import source_gains_to_params
-from daemon.robots import CoefficientModelParams, rig, sepa
+from sepa.controllers.robust_computed_torque import reaching_time_bound_s
+from sepa.controllers.units import source_gains_to_params
+from sepa.robots import CoefficientModelParams, rig, sepa
 
 SIM_DT_S = 1e-3
 WRONG_MODEL = CoefficientModelParams(a11=2.1587, a22=1.82, a12=0.7, b=0.7)

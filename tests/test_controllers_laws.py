@@ -8,16 +8,16 @@ import math
 import numpy as np
 import pytest
 
-from daemon.controllers import (
+from sepa.controllers import (
     CONTROLLER_NAMES, MODEL_BASED, ComputedTorqueController, ComputedTorqueParams, ControllerError,
     ControllerParams, FeedforwardController, FeedforwardParams, JointState, ModulatedPdController, ModulatedPdParams,
     NonlinearPidController, NonlinearPidParams, PhasePlanePdController, PhasePlanePdParams, PidController, PidParams,
     Reference, RobustComputedTorqueController, RobustComputedTorqueParams, SlidingModeController, SlidingModeParams,
     create_controller,
 )
-from daemon.controllers.base import ModelTerms
-from daemon.controllers.nonlinear_pid import hyperbolic_gain, sigmoidal_gain
-from daemon.robots import multicell, rig, sepa
+from sepa.controllers.base import ModelTerms
+from sepa.controllers.nonlinear_pid import hyperbolic_gain, sigmoidal_gain
+from sepa.robots import multicell, rig, sepa
 
 NO_SAT = np.zeros(2, bool)
 ALL_SAT = np.ones(2, bool)
@@ -500,10 +500,10 @@ def test_feedforward_forgets_its_table_when_the_reference_changes():
     """After forget_reference the model term is computed online for the reference it is given."""
     import numpy as np
 
-    from daemon.controllers import create_controller
-    from daemon.controllers.base import JointState, Reference
-    from daemon.controllers.params import ControllerParams
-    from daemon.robots import rig
+    from sepa.controllers import create_controller
+    from sepa.controllers.base import JointState, Reference
+    from sepa.controllers.params import ControllerParams
+    from sepa.robots import rig
 
     ff = create_controller("feedforward", ControllerParams(name="feedforward"), rig(), 100.0)
     moving = lambda t: (np.array([1.0 + t, 2.0 + t]), np.array([1.0, 1.0]), np.array([5.0, -5.0]))

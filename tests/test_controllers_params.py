@@ -8,13 +8,13 @@ import numpy as np
 import pytest
 from pydantic import BaseModel, ValidationError
 
-from daemon.controllers import (
+from sepa.controllers import (
     CONTROLLER_NAMES, ComputedTorqueParams, ControllerParams, JointState, ModulatedPdController, ModulatedPdParams,
     NonlinearPidController, NonlinearPidParams, PhasePlanePdController, PhasePlanePdParams, PidController, PidParams,
     Reference, RobustComputedTorqueParams, SlidingModeParams,
 )
-from daemon.controllers import units
-from daemon.controllers.params import PARAMS_KEYS
+from sepa.controllers import units
+from sepa.controllers.params import PARAMS_KEYS
 
 RNG = np.random.default_rng(20240611)
 

@@ -2,8 +2,8 @@
 
 import pytest
 
-from daemon.config import load_config
-from daemon.run import Runtime
+from sepa.config import load_config
+from sepa.run import Runtime
 
 
 def runtime(tmp_path, *overrides):

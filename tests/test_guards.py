@@ -5,8 +5,8 @@ import math
 import pytest
 from pydantic import ValidationError
 
-from daemon.guards import GUARD_BITS, GuardParams, Guards, LimitParams
-from daemon.robots import rig, sepa
+from sepa.guards import GUARD_BITS, GuardParams, Guards, LimitParams
+from sepa.robots import rig, sepa
 
 
 def make(rate=1000.0, **kw):

@@ -37,15 +37,15 @@ import numpy as np
 import pytest
 
 from _loop_helpers import REPO, config_path, finish, first_set, guard_bit, rms, sepa_command, tracking
-from daemon.config import load_config
-from daemon.loop import RunTask
-from daemon.recorder.reader import read_log
-from daemon.run import Runtime
-from daemon.states import STATE_CODES
-from drivers.ad512.emulator import read_record as read_ad512_record
-from drivers.ad512.emulator import send_control
-from drivers.canbridge import control_request
-from drivers.canbridge import read_record as read_bridge_record
+from sepa.config import load_config
+from sepa.loop import RunTask
+from sepa.recorder.reader import read_log
+from sepa.run import Runtime
+from sepa.states import STATE_CODES
+from sepa.drivers.ad512.emulator import read_record as read_ad512_record
+from sepa.drivers.ad512.emulator import send_control
+from sepa.drivers.canbridge import control_request
+from sepa.drivers.canbridge import read_record as read_bridge_record
 
 AD512_CONFIG = config_path("rig-ad512")
 CAN_CONFIG = config_path("rig-canbridge")

@@ -13,12 +13,12 @@ import numpy as np
 import pytest
 
 from _loop_helpers import SEPA_MODES, config_path, run_loop, sepa_config, tracking
-from daemon.cli import main as sepa_main
-from daemon.config import load_config
-from daemon.controllers import CONTROLLER_NAMES
-from daemon.controllers.robust_computed_torque import reaching_time_bound_s
-from daemon.errors import UsageError
-from daemon.states import STATE_CODES
+from sepa.cli import main as sepa_main
+from sepa.config import load_config
+from sepa.controllers import CONTROLLER_NAMES
+from sepa.controllers.robust_computed_torque import reaching_time_bound_s
+from sepa.errors import UsageError
+from sepa.states import STATE_CODES
 
 EXACT_MODEL = 'controller.model={form="nominal"}'  # replaces the SEPA files' wrong-model table
 

@@ -15,12 +15,12 @@ import pytest
 from _loop_helpers import (
     TIMING_FIELDS, config_path, read_mcap, rms, run_loop, sepa_config, step_metrics_independent, tracking,
 )
-from daemon import LOG_SCHEMA_VERSION
-from daemon.config import SepaConfig
-from daemon.loop import RunTask
-from daemon.record_layout import CYCLE_DTYPE, CYCLE_SCHEMA_NAME, CYCLE_SCHEMA_TEXT
-from daemon.recorder.reader import find_parts, read_log
-from daemon.states import STATE_CODES
+from sepa import LOG_SCHEMA_VERSION
+from sepa.config import SepaConfig
+from sepa.loop import RunTask
+from sepa.record_layout import CYCLE_DTYPE, CYCLE_SCHEMA_NAME, CYCLE_SCHEMA_TEXT
+from sepa.recorder.reader import find_parts, read_log
+from sepa.states import STATE_CODES
 
 CYCLE_FIELDS = [n for n in CYCLE_DTYPE.names if n != "_cdr_header"]
 

@@ -18,11 +18,11 @@ from _loop_helpers import (
     Run, SnapshotTask, build_runtime, config_path, drive_cycles, finish, first_set, guard_bit, run_loop,
     sim_driver_like, use_controller, use_driver,
 )
-from daemon.controllers import CONTROLLER_CLASSES
-from daemon.guards import GUARD_BITS
-from daemon.loop import RunTask
-from daemon.states import STATE_CODES
-from drivers.sim import SimDriver
+from sepa.controllers import CONTROLLER_CLASSES
+from sepa.guards import GUARD_BITS
+from sepa.loop import RunTask
+from sepa.states import STATE_CODES
+from sepa.drivers.sim import SimDriver
 
 FAULTED = STATE_CODES["faulted"]
 T_FAULT_S = 0.3

@@ -1,5 +1,5 @@
 """`sepa model torque` / `sepa model kinematics`: numbers cross-checked against the spec's
-equations (written out here, not taken from daemon.robots), and bad input refused with exit 2
+equations (written out here, not taken from sepa.robots), and bad input refused with exit 2
 and a message naming the argument."""
 
 from __future__ import annotations
@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from daemon.cli import main
+from sepa.cli import main
 
 G = 9.81
 # design-study SEPA parameters (robot.md §4) and the rig's (robot.md §5)

@@ -5,8 +5,8 @@ import math
 import numpy as np
 import pytest
 
-from daemon.output_stage import ChannelParams, OutputParams, OutputStage
-from daemon.robots import rig, sepa
+from sepa.output_stage import ChannelParams, OutputParams, OutputStage
+from sepa.robots import rig, sepa
 
 KAKT = 1.2 * 0.23  # N·m per command volt on the rig
 

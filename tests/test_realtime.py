@@ -8,7 +8,7 @@ import time
 
 import pytest
 
-from daemon.realtime import DeadlineSleeper, GcGuard, setup_control_thread
+from sepa.realtime import DeadlineSleeper, GcGuard, setup_control_thread
 
 
 def test_sleep_until_an_absolute_deadline_never_returns_early():
@@ -30,7 +30,7 @@ def test_a_deadline_in_the_past_returns_at_once():
 def test_unprivileged_control_thread_gets_warnings_not_errors():
     child = textwrap.dedent("""
         import os, resource, json
-        from daemon.realtime import setup_control_thread  # import before losing access to the venv
+        from sepa.realtime import setup_control_thread  # import before losing access to the venv
         resource.setrlimit(resource.RLIMIT_RTPRIO, (0, 0))
         resource.setrlimit(resource.RLIMIT_MEMLOCK, (0, 0))
         os.setgid(65534); os.setuid(65534)

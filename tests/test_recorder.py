@@ -1,4 +1,4 @@
-"""Tests of daemon.recorder: MCAP round trip, back-pressure and drops, rotation, retention,
+"""Tests of sepa.recorder: MCAP round trip, back-pressure and drops, rotation, retention,
 disk full, parent/writer death, truncated logs and salvage.
 
 Every log is checked through the mcap library's own reader (``mcap.reader.make_reader``) as well
@@ -24,8 +24,8 @@ import pytest
 from mcap.reader import make_reader
 from pydantic import ValidationError
 
-from daemon import LOG_SCHEMA_VERSION, __version__
-from daemon.record_layout import (
+from sepa import LOG_SCHEMA_VERSION, __version__
+from sepa.record_layout import (
     CYCLE_DTYPE,
     CYCLE_FIELDS,
     CYCLE_N_VALUES,
@@ -35,12 +35,12 @@ from daemon.record_layout import (
     decode_cycles,
     encode_cycle,
 )
-from daemon.recorder import cli as recorder_cli
-from daemon.recorder.params import RecorderParams
-from daemon.recorder.reader import LogReadError, find_parts, read_log
-from daemon.recorder.recorder import Recorder, RecorderError
-from daemon.recorder.salvage import SalvageError, salvage
-from daemon.recorder.writer import FAULT_ENV, FAULT_LOW_FREE_ENV
+from sepa.recorder import cli as recorder_cli
+from sepa.recorder.params import RecorderParams
+from sepa.recorder.reader import LogReadError, find_parts, read_log
+from sepa.recorder.recorder import Recorder, RecorderError
+from sepa.recorder.salvage import SalvageError, salvage
+from sepa.recorder.writer import FAULT_ENV, FAULT_LOW_FREE_ENV
 
 SEED = 20240611
 DT_S = 0.001
@@ -405,8 +405,8 @@ CHILD = textwrap.dedent("""
     sys.path.insert(0, {root!r})
     sys.path.insert(0, {tests!r})
     from test_recorder import make_values, T_SLOT
-    from daemon.recorder.params import RecorderParams
-    from daemon.recorder.recorder import Recorder
+    from sepa.recorder.params import RecorderParams
+    from sepa.recorder.recorder import Recorder
 
     if __name__ == "__main__":
         rec = Recorder(RecorderParams(directory={dir!r}, min_free_bytes=0, chunk_bytes=16384),

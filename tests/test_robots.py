@@ -1,4 +1,4 @@
-"""Tests of daemon.robots against shared/spec/robot.md and against physics.
+"""Tests of sepa.robots against shared/spec/robot.md and against physics.
 
 Two kinds of check:
 
@@ -19,8 +19,8 @@ import numpy as np
 import pytest
 from pydantic import ValidationError
 
-from daemon import robots
-from daemon.robots import ModelError, RobotParams, CoefficientModelParams
+from sepa import robots
+from sepa.robots import ModelError, RobotParams, CoefficientModelParams
 
 G = 9.81  # m/s², the spec's gravity
 RNG_SEED = 20240611

@@ -1,4 +1,4 @@
-"""`sepa run` and `sepa check-config` as a user runs them: in a subprocess (``python -m daemon``),
+"""`sepa run` and `sepa check-config` as a user runs them: in a subprocess (``python -m sepa``),
 lockstep, with the exit status, stdout and stderr checked. Exit status: 0 done, 1 refused or
 faulted, 2 bad usage or configuration (the key named)."""
 
@@ -11,9 +11,9 @@ import subprocess
 import pytest
 
 from _loop_helpers import ALL_CONFIGS, REPO, sepa_command
-from daemon.cli import main as sepa_main
-from daemon.config import load_config, parse_override
-from daemon.recorder.reader import read_log
+from sepa.cli import main as sepa_main
+from sepa.config import load_config, parse_override
+from sepa.recorder.reader import read_log
 
 SUMMARY_KEYS = {"log", "log_parts", "state", "cycles", "rate_hz", "trips", "joints", "steps", "loop", "recorder"}
 LOOP_KEYS = {"period_p50_us", "period_p99_us", "latency_p50_us", "latency_p99_us", "latency_max_us",

@@ -28,18 +28,18 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from daemon.config import embedded_default_text
-from daemon.recorder import read_log
-from daemon.service.control_socket import request
-from daemon.service.instance import log_is_complete, wait_for_exit
-from daemon.service.notify import socket_address
-from daemon.states import STATE_CODES
+from sepa.config import embedded_default_text
+from sepa.recorder import read_log
+from sepa.service.control_socket import request
+from sepa.service.instance import log_is_complete, wait_for_exit
+from sepa.service.notify import socket_address
+from sepa.states import STATE_CODES
 
 REPO = Path(__file__).resolve().parents[1]
-# `sepa` with the service commands registered (daemon.cli lists its command modules)
+# `sepa` with the service commands registered (sepa.cli lists its command modules)
 SEPA = [sys.executable, "-c",
-        "import sys, daemon.cli as c\n"
-        "'daemon.service_cli' in c.COMMAND_MODULES or c.COMMAND_MODULES.append('daemon.service_cli')\n"
+        "import sys, sepa.cli as c\n"
+        "'sepa.service_cli' in c.COMMAND_MODULES or c.COMMAND_MODULES.append('sepa.service_cli')\n"
         "sys.exit(c.main())"]
 _libc = ctypes.CDLL(None, use_errno=True)
 PR_SET_CHILD_SUBREAPER, PR_CAPBSET_DROP, CAP_SYS_NICE = 36, 24, 23

@@ -20,7 +20,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from test_service_task import CODE, RATE, Harness, events, states
-from daemon.service.planner import PlanRefused
+from sepa.service.planner import PlanRefused
 
 RAMP_S = 0.1
 END_S = 1.6

@@ -17,16 +17,16 @@ import time
 import numpy as np
 import pytest
 
-from daemon.config import load_config
-from daemon.controllers.base import JointState, Reference
-from daemon.recorder import read_log
-from daemon.record_layout import CYCLE_OFFSETS
-from daemon.run import Runtime
-from daemon.service.link import FrameReader, FrameWriter, LoopLink, StatusBlock
-from daemon.service.notify import Notifier, socket_address
-from daemon.service.planner import Planner
-from daemon.service.supervisor import ServiceTask
-from daemon.states import STATE_CODES
+from sepa.config import load_config
+from sepa.controllers.base import JointState, Reference
+from sepa.recorder import read_log
+from sepa.record_layout import CYCLE_OFFSETS
+from sepa.run import Runtime
+from sepa.service.link import FrameReader, FrameWriter, LoopLink, StatusBlock
+from sepa.service.notify import Notifier, socket_address
+from sepa.service.planner import Planner
+from sepa.service.supervisor import ServiceTask
+from sepa.states import STATE_CODES
 
 RATE = 500.0
 WHO = {"uid": 1000, "gid": 1000, "pid": 4242, "user": "tester"}
@@ -432,7 +432,7 @@ def test_losing_the_server_is_a_controlled_stop(tmp_path):
 
 def test_status_block_follows_the_loop(tmp_path):
     h = Harness(tmp_path)
-    from daemon.service.link import StatusReader
+    from sepa.service.link import StatusReader
 
     seen = {}
 

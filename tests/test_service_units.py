@@ -16,10 +16,10 @@ import textwrap
 import numpy as np
 import pytest
 
-from daemon.config import load_config
-from daemon.errors import SepaError
-from daemon.service.control_socket import AccessPolicy
-from daemon.service.instance import (
+from sepa.config import load_config
+from sepa.errors import SepaError
+from sepa.service.control_socket import AccessPolicy
+from sepa.service.instance import (
     InstanceLock,
     InstanceRunning,
     StateFile,
@@ -28,13 +28,13 @@ from daemon.service.instance import (
     log_is_complete,
     resolve_socket_path,
 )
-from daemon.service.link import FrameReader, FrameWriter, StatusBlock, StatusReader
-from daemon.service.notify import Notifier, socket_address, watchdog_interval_s
-from daemon.service.params import ServiceParams
-from daemon.service.planner import PlanInvalid, PlanRefused, Planner
-from daemon.service.protocol import RequestError, Response, parse_request, why_not
-from daemon.record_layout import CYCLE_N_VALUES, CYCLE_OFFSETS
-from daemon.loop import LoopCounters
+from sepa.service.link import FrameReader, FrameWriter, StatusBlock, StatusReader
+from sepa.service.notify import Notifier, socket_address, watchdog_interval_s
+from sepa.service.params import ServiceParams
+from sepa.service.planner import PlanInvalid, PlanRefused, Planner
+from sepa.service.protocol import RequestError, Response, parse_request, why_not
+from sepa.record_layout import CYCLE_N_VALUES, CYCLE_OFFSETS
+from sepa.loop import LoopCounters
 
 LIMIT = 4096
 
@@ -289,8 +289,8 @@ def test_second_lock_on_the_same_key_is_refused_naming_the_holder(tmp_path):
     paths = instance_paths(_cfg(tmp_path))
     holder = subprocess.Popen([sys.executable, "-c", textwrap.dedent(f"""
         import sys, time
-        from daemon.config import load_config
-        from daemon.service.instance import InstanceLock, instance_paths
+        from sepa.config import load_config
+        from sepa.service.instance import InstanceLock, instance_paths
         cfg = load_config(None, ["service.socket_path={tmp_path}/s.sock"]).config
         lock = InstanceLock(instance_paths(cfg)); lock.acquire({{"pid": 4242, "socket": "S", "config": "C"}})
         print("locked", flush=True); sys.stdin.read()

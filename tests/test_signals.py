@@ -1,4 +1,4 @@
-"""Tests of daemon.signals: calibration, Butterworth filtering, plausibility faults."""
+"""Tests of sepa.signals: calibration, Butterworth filtering, plausibility faults."""
 
 from __future__ import annotations
 
@@ -9,8 +9,8 @@ import pytest
 from pydantic import ValidationError
 from scipy.signal import sosfilt, sosfilt_zi, sosfreqz
 
-from daemon.errors import UsageError
-from daemon.signals import (
+from sepa.errors import UsageError
+from sepa.signals import (
     FAULT_BITS,
     ButterworthLowpass,
     SignalConditioner,

@@ -5,10 +5,10 @@ import math
 import numpy as np
 import pytest
 
-from daemon.robots import rig, sepa
-from drivers.base import DriverError
-from drivers.sim import SimDriver, SimParams
-from drivers.sim.card import LSB_V, adc_code, adc_volts, dac_code, dac_volts
+from sepa.robots import rig, sepa
+from sepa.drivers.base import DriverError
+from sepa.drivers.sim import SimDriver, SimParams
+from sepa.drivers.sim.card import LSB_V, adc_code, adc_volts, dac_code, dac_volts
 
 RATE_HZ = 1000.0
 

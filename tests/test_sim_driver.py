@@ -7,10 +7,10 @@ import numpy as np
 import pytest
 from pydantic import ValidationError
 
-from daemon.robots import RIG_COULOMB_NM, rig, sepa
-from drivers.base import DaqDriver, DriverError
-from drivers.sim import FAULT_KINDS, SimDriver, SimParams
-from drivers.sim.card import LSB_V
+from sepa.robots import RIG_COULOMB_NM, rig, sepa
+from sepa.drivers.base import DaqDriver, DriverError
+from sepa.drivers.sim import FAULT_KINDS, SimDriver, SimParams
+from sepa.drivers.sim.card import LSB_V
 
 RATE_HZ = 1000.0
 KA_KT = 1.2 * 0.23
@@ -400,9 +400,9 @@ torque_nm = [0.1, 0.0]
 
 def test_actuation_delay_holds_the_previous_outputs_for_part_of_the_period():
     """With a delay d, a new command acts for (period − d) of its cycle: less motion in the first period."""
-    from daemon.robots import rig
-    from drivers.base import DriverError
-    from drivers.sim import SimDriver, SimParams
+    from sepa.robots import rig
+    from sepa.drivers.base import DriverError
+    from sepa.drivers.sim import SimDriver, SimParams
 
     def first_period_speed(delay):
         d = SimDriver(SimParams(ideal=True, actuation_delay_s=delay), rig(), 100.0)

@@ -6,9 +6,9 @@ import numpy as np
 import pytest
 from scipy.integrate import solve_ivp
 
-from daemon.robots import CoefficientModelParams, rig, sepa
-from drivers.sim import SimDriver, SimParams
-from drivers.sim.plant import Plant
+from sepa.robots import CoefficientModelParams, rig, sepa
+from sepa.drivers.sim import SimDriver, SimParams
+from sepa.drivers.sim.plant import Plant
 
 RATE_HZ = 1000.0
 KA_KT = 1.2 * 0.23

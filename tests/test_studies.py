@@ -1,4 +1,4 @@
-"""Design studies (daemon.studies) and the `sepa study` command, checked against independent derivations."""
+"""Design studies (sepa.studies) and the `sepa study` command, checked against independent derivations."""
 
 from __future__ import annotations
 
@@ -8,25 +8,25 @@ import math
 import numpy as np
 import pytest
 
-import daemon.cli
-from daemon.robots import GRAVITY_M_S2, RIG_LINK_MASS_KG, multicell, sepa
-from daemon.studies import balance, payload, redundancy, workspace
+import sepa.cli as sepa_cli
+from sepa.robots import GRAVITY_M_S2, RIG_LINK_MASS_KG, multicell, sepa
+from sepa.studies import balance, payload, redundancy, workspace
 
 PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 
 
 @pytest.fixture
 def sepa_main(monkeypatch):
-    """Run `sepa ...` through daemon.cli.main with only the study commands registered (other
+    """Run `sepa ...` through sepa.cli.main with only the study commands registered (other
     engineers' command modules are built concurrently and must not break these tests).
     Returns (exit code, stdout, stderr); argparse's own usage errors arrive as SystemExit."""
 
-    monkeypatch.setattr(daemon.cli, "COMMAND_MODULES", ["daemon.studies.cli"])
+    monkeypatch.setattr(sepa_cli, "COMMAND_MODULES", ["sepa.studies.cli"])
 
     def run(capsys, *argv: str) -> tuple[int, str, str]:
         capsys.readouterr()
         try:
-            rc = daemon.cli.main(list(argv))
+            rc = sepa_cli.main(list(argv))
         except SystemExit as exc:
             rc = exc.code
         out = capsys.readouterr()
@@ -65,7 +65,7 @@ def test_quintic_meets_its_boundary_conditions_and_derivatives():
 
 
 def _direct_peak(mode: str, payload_kg: float, samples: int = 20001) -> float:
-    """Peak |motor torque| built here from daemon.robots.sepa directly, without the study's code paths."""
+    """Peak |motor torque| built here from sepa.robots.sepa directly, without the study's code paths."""
     motor_mass = 0.0 if mode == "normal" else 0.44
     model = sepa(mode, mass_kg=0.25, half_length_m=0.125, motor_mass_kg=motor_mass, payload_kg=payload_kg)
     t = np.linspace(0.0, 1.0, samples)

@@ -1,4 +1,4 @@
-"""Tests of daemon.trajectories: analytic references, tables, and validation before motion."""
+"""Tests of sepa.trajectories: analytic references, tables, and validation before motion."""
 
 from __future__ import annotations
 
@@ -8,9 +8,9 @@ import numpy as np
 import pytest
 from pydantic import ValidationError
 
-from daemon import robots
-from daemon.errors import SepaError, UsageError
-from daemon.trajectories import (
+from sepa import robots
+from sepa.errors import SepaError, UsageError
+from sepa.trajectories import (
     PointToPointTrajectory,
     SineTrajectory,
     StepsTrajectory,
@@ -466,7 +466,7 @@ def test_table_reference_is_validated_and_bad_times_are_refused():
 
 
 def test_the_braking_factor_is_the_peak_acceleration_of_a_quintic_back_to_its_start():
-    from daemon.trajectories import QUINTIC_BRAKING_FACTOR
+    from sepa.trajectories import QUINTIC_BRAKING_FACTOR
     v0, tf = (0.7, -1.3), 0.4
     _, _, qdd = quintic_between((1.0, 2.0), (1.0, 2.0), tf, v0).sample_many(np.linspace(0, tf, 200001))
     assert np.abs(qdd).max(0) == pytest.approx(QUINTIC_BRAKING_FACTOR * np.abs(v0) / tf, rel=1e-4)

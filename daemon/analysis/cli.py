@@ -13,7 +13,7 @@ import math
 import sys
 from pathlib import Path
 
-from daemon.errors import UsageError
+from sepa.errors import UsageError
 
 EPILOG_PARTS = ("LOG: a .mcap log; the rotated parts of one run (run.mcap run.001.mcap …) may be given "
                 "together, and a first part alone brings its later parts in.")

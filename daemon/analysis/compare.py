@@ -1,6 +1,6 @@
 """Several runs side by side: their metrics in one table (or JSON) and overlaid plots.
 
-Each run is analysed with :func:`daemon.analysis.metrics.analyze` over the same window; the table
+Each run is analysed with :func:`sepa.analysis.metrics.analyze` over the same window; the table
 picks the figures that tell runs apart (tracking error, overshoot/settling, effort, saturation,
 timing, recorder health). Typical uses: the same controller at 100 Hz and at 1 kHz, two gain sets.
 """

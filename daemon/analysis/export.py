@@ -2,7 +2,7 @@
 
 One header row, then one row per cycle. Array fields are flattened as ``name_0, name_1, …``
 (``q_raw_rad_0, q_raw_rad_1``; ``volts_in_0 … volts_in_7``), in the record's field order
-(daemon.record_layout.CYCLE_FIELDS). Integers are written as integers; floats in their shortest
+(sepa.record_layout.CYCLE_FIELDS). Integers are written as integers; floats in their shortest
 form that reads back to the same double (Python ``repr``), so a round trip is exact.
 """
 
@@ -14,7 +14,7 @@ from typing import TextIO
 
 import numpy as np
 
-from daemon.record_layout import CYCLE_FIELDS
+from sepa.record_layout import CYCLE_FIELDS
 
 from .progress import Progress
 

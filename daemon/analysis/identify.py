@@ -61,7 +61,7 @@ from typing import Sequence
 
 import numpy as np
 
-from daemon.errors import SepaError, UsageError
+from sepa.errors import SepaError, UsageError
 
 from .loading import log_config, rate_of
 

@@ -3,7 +3,7 @@
 ``LOG`` arguments of the analysis commands name one run: one file, or its rotated parts
 (``run.mcap``, ``run.001.mcap`` …, any order). A single first part whose later parts lie next to
 it brings them in (:func:`run_parts`). Parts of different runs are refused (compare them with
-``sepa compare`` instead). Reading is :func:`daemon.recorder.reader.read_log`; a cut file is read
+``sepa compare`` instead). Reading is :func:`sepa.recorder.reader.read_log`; a cut file is read
 up to its last complete chunk and the loss is reported in ``Log.warnings`` — every command prints
 those warnings, nothing is dropped silently.
 """
@@ -15,9 +15,9 @@ import struct
 from pathlib import Path
 from typing import Sequence
 
-from daemon.errors import SepaError, UsageError
-from daemon.recorder.channels import META_CONFIG, META_SEPA
-from daemon.recorder.reader import Log, find_parts, read_log
+from sepa.errors import SepaError, UsageError
+from sepa.recorder.channels import META_CONFIG, META_SEPA
+from sepa.recorder.reader import Log, find_parts, read_log
 
 from .progress import watch_reading
 
@@ -112,13 +112,13 @@ def log_config_json(log: Log) -> str | None:
 
 
 def log_config(log: Log):
-    """The run's configuration as a validated :class:`daemon.config.SepaConfig`.
+    """The run's configuration as a validated :class:`sepa.config.SepaConfig`.
 
     Raises SepaError when the log carries none or it does not validate with this sepa.
     """
     from pydantic import ValidationError
 
-    from daemon.config import SepaConfig, format_validation_error
+    from sepa.config import SepaConfig, format_validation_error
 
     text = log_config_json(log)
     name = str(log.paths[0]) if log.paths else "log"

@@ -1,8 +1,8 @@
 """Metrics of a recorded run over any time window: the run summary and what a control engineer adds.
 
 :func:`analyze` returns a dict whose keys are a superset of the run summary's
-(:mod:`daemon.summary`, ``sepa run --json``). The shared keys are computed by
-:mod:`daemon.summary`'s own functions, so both always agree; the added keys are documented in
+(:mod:`sepa.summary`, ``sepa run --json``). The shared keys are computed by
+:mod:`sepa.summary`'s own functions, so both always agree; the added keys are documented in
 docs/analysis.md. Everything is vectorised over the cycle array (an hour at 1 kHz, 3.6 M
 records, takes a second or two after reading).
 
@@ -13,7 +13,7 @@ Steps are found in the logged reference, not in the configuration: a step is a c
 both (steps have θ̇d = 0, trajectories.md; a moving reference has θ̇d ≠ 0 and is never a step).
 Its time is the reference time (``ref_t_s``) of the first cycle with the new set point, its target
 that set point, the set point before it the previous one. Overshoot and 2 % settling come from
-:func:`daemon.summary.step_metrics`; the rise time (10–90 %) is added here.
+:func:`sepa.summary.step_metrics`; the rise time (10–90 %) is added here.
 """
 
 from __future__ import annotations
@@ -24,10 +24,10 @@ from typing import Sequence
 
 import numpy as np
 
-from daemon import summary as run_summary
-from daemon.errors import UsageError
-from daemon.guards import GUARD_BITS
-from daemon.states import STATE_CODES, STATE_NAMES
+from sepa import summary as run_summary
+from sepa.errors import UsageError
+from sepa.guards import GUARD_BITS
+from sepa.states import STATE_CODES, STATE_NAMES
 
 from .progress import Progress
 
@@ -62,7 +62,7 @@ def window(cycles: np.ndarray, t_from: float | None = None, t_to: float | None =
 
 
 def compact(cycles: np.ndarray, fields: Sequence[str]) -> np.ndarray:
-    """A small structured array with only ``fields`` (daemon.summary's functions select rows of the
+    """A small structured array with only ``fields`` (sepa.summary's functions select rows of the
     array they are given; on a 396-byte record that would copy every field)."""
     dtype = np.dtype([(f, cycles.dtype.fields[f][0]) for f in fields])
     out = np.empty(len(cycles), dtype=dtype)
@@ -140,7 +140,7 @@ def rise_times(t: np.ndarray, q: np.ndarray, before: np.ndarray, target: np.ndar
 
 def step_responses(cycles: np.ndarray) -> list[dict]:
     """Every step of the window: the run summary's keys (t_s, size_rad, overshoot_pct,
-    settling_time_s, from daemon.summary.step_metrics) plus loop_t_s (the step's loop time),
+    settling_time_s, from sepa.summary.step_metrics) plus loop_t_s (the step's loop time),
     rise_time_s and final_error_rad."""
     out: list[dict] = []
     for s0, s1 in tracking_segments(cycles):
@@ -148,7 +148,7 @@ def step_responses(cycles: np.ndarray) -> list[dict]:
         steps = detect_steps(seg)
         if not steps:
             continue
-        first = steps[0]["index"]  # the step windows start here: hand daemon.summary only that part
+        first = steps[0]["index"]  # the step windows start here: hand sepa.summary only that part
         small = compact(seg[first:], ("state", "ref_t_s", "q_raw_rad"))
         metrics = run_summary.step_metrics(small, [(s["t_s"], s["target"]) for s in steps], steps[0]["before"])
         t = seg["ref_t_s"]
@@ -353,9 +353,9 @@ def n_outputs_of(log, config=None) -> int:
 
 def analyze(log, t_from: float | None = None, t_to: float | None = None, config=None,
             progress: bool | None = None) -> dict:
-    """The metrics of ``log`` (a read :class:`daemon.recorder.reader.Log`) over [t_from, t_to] s.
+    """The metrics of ``log`` (a read :class:`sepa.recorder.reader.Log`) over [t_from, t_to] s.
 
-    Keys: every key of the run summary (daemon.summary.summarize) plus window, outputs, events,
+    Keys: every key of the run summary (sepa.summary.summarize) plus window, outputs, events,
     guards, states, warnings (docs/analysis.md). ``config``: the run's SepaConfig, if known (for
     the number of motor channels); taken from the log's metadata otherwise.
     """
@@ -412,7 +412,7 @@ def analyze(log, t_from: float | None = None, t_to: float | None = None, config=
 
 
 def format_text(result: dict) -> str:
-    """The run summary's text (daemon.summary.format_text) plus the added metrics."""
+    """The run summary's text (sepa.summary.format_text) plus the added metrics."""
     lines = [run_summary.format_text(result)]
     w = result["window"]
     if w["t_first_s"] is not None:

@@ -16,7 +16,7 @@ import numpy as np
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
-from daemon.states import STATE_CODES, STATE_NAMES
+from sepa.states import STATE_CODES, STATE_NAMES
 
 #: line points per series at most (min/max pairs beyond that)
 MAX_POINTS = 4000

@@ -5,7 +5,7 @@ writes (``sepa`` metadata with run id and part index, the resolved configuration
 ``sepa.config``, the cycle/event/status channels with their schemas, chunks with message indexes,
 a summary with statistics and chunk indexes) and is written with the mcap library's record
 classes. Chunk bodies are built with numpy: one ``/sepa/cycle`` Message record per cycle is a
-fixed-size row (:data:`daemon.recorder.reader.CYCLE_MESSAGE_DTYPE`), so an hour at 1 kHz
+fixed-size row (:data:`sepa.recorder.reader.CYCLE_MESSAGE_DTYPE`), so an hour at 1 kHz
 (3.6 M records) is written in a few seconds instead of the ~30 s a per-message writer takes.
 
     cycles = blank_cycles(2000, rate_hz=1000.0)         # t_s, cycle, tracking, drive enabled
@@ -29,12 +29,12 @@ from mcap.opcode import Opcode
 from mcap.records import (Attachment, AttachmentIndex, Channel, Chunk, ChunkIndex, DataEnd, Footer, Header, Message,
                           MessageIndex, Metadata, MetadataIndex, Schema, Statistics, SummaryOffset)
 
-from daemon import LOG_SCHEMA_VERSION, __version__
-from daemon.record_layout import CDR_LE_HEADER, CYCLE_DTYPE, CYCLE_RECORD_SIZE, CYCLE_SCHEMA_NAME, CYCLE_SCHEMA_TEXT
-from daemon.recorder.channels import (CYCLE_TOPIC, EVENT_JSON_SCHEMA, EVENT_SCHEMA_NAME, EVENT_TOPIC, META_CONFIG,
+from sepa import LOG_SCHEMA_VERSION, __version__
+from sepa.record_layout import CDR_LE_HEADER, CYCLE_DTYPE, CYCLE_RECORD_SIZE, CYCLE_SCHEMA_NAME, CYCLE_SCHEMA_TEXT
+from sepa.recorder.channels import (CYCLE_TOPIC, EVENT_JSON_SCHEMA, EVENT_SCHEMA_NAME, EVENT_TOPIC, META_CONFIG,
                                       META_SEPA, STATUS_JSON_SCHEMA, STATUS_SCHEMA_NAME, STATUS_TOPIC)
-from daemon.recorder.reader import CYCLE_MESSAGE_DTYPE
-from daemon.states import STATE_CODES
+from sepa.recorder.reader import CYCLE_MESSAGE_DTYPE
+from sepa.states import STATE_CODES
 
 MCAP_MAGIC = b"\x89MCAP0\r\n"
 _CYCLE_BODY_BYTES = CYCLE_MESSAGE_DTYPE.itemsize - 9
@@ -116,7 +116,7 @@ def write_log(
     compression: str = "zstd",
 ) -> Path:
     """Write ``cycles`` (a CYCLE_DTYPE array) and the JSON ``events``/``status`` (dicts with ``t_s``)
-    as one MCAP part. ``config_json``: the resolved configuration (``daemon.config.resolved_json``),
+    as one MCAP part. ``config_json``: the resolved configuration (``sepa.config.resolved_json``),
     stored as the ``sepa.config`` metadata record; ``config_text`` is attached as ``config.toml``.
     ``chunk_records`` cycle records per chunk (2600 ≈ the recorder's 1 MiB chunks). Returns the path.
     Existing files are overwritten (test data)."""

@@ -17,7 +17,7 @@ wrong):
 
 The model under test is the run's controller estimate by default (``[controller.model]`` of the
 logged configuration), or the nominal model of a robot kind (``--robot``). Its dynamics are
-integrated by the simulator's plant integrator (drivers.sim.plant.Plant: RK4 with stick–slip
+integrated by the simulator's plant integrator (sepa.drivers.sim.plant.Plant: RK4 with stick–slip
 friction events) with the model's Coulomb friction as both breakaway and kinetic friction and no
 rotor inertia — exactly what the model says, nothing the model does not.
 
@@ -42,8 +42,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from daemon.errors import SepaError, UsageError
-from daemon.states import STATE_CODES
+from sepa.errors import SepaError, UsageError
+from sepa.states import STATE_CODES
 
 from .loading import log_config, rate_of
 from .progress import Progress
@@ -62,7 +62,7 @@ MAX_HORIZON_STARTS = 400
 
 def model_under_test(config, robot_kind: str | None = None):
     """(model, description): the controller estimate of ``config``, or the nominal model of a kind."""
-    from daemon.robots import ROBOT_KINDS, RobotParams
+    from sepa.robots import ROBOT_KINDS, RobotParams
 
     if robot_kind is None:
         form = config.controller.model.form
@@ -83,7 +83,7 @@ def motor_to_generalized(model) -> np.ndarray:
 def applied_torques(cycles: np.ndarray, config, model) -> np.ndarray:
     """Generalised torques the written outputs produced, N·m (n, 2): card units × 10 V × ka·kt
     per channel (nominal chain of the configuration; 0 with the drives disabled), mapped by B."""
-    from daemon.output_stage import CARD_FULL_SCALE_V
+    from sepa.output_stage import CARD_FULL_SCALE_V
 
     chans = config.output.channels
     n = len(chans)
@@ -96,7 +96,7 @@ def applied_torques(cycles: np.ndarray, config, model) -> np.ndarray:
 
 
 def _plant(model, q, v, max_step_s: float):
-    from drivers.sim.plant import Plant
+    from sepa.drivers.sim.plant import Plant
 
     f = tuple(float(x) for x in model.coulomb_nm)
     b = tuple(float(x) for x in model.viscous_nms)
@@ -183,10 +183,10 @@ class Replay:
 def replay_closed_loop(cycles: np.ndarray, config, model, rate_hz: float, progress: bool | None = None) -> Replay:
     """Run the logged reference through the logged controller on ``model`` (see module docstring).
     ``cycles``: the tracking range (consecutive tracking cycles of one reference)."""
-    from daemon.controllers import create_controller
-    from daemon.controllers.base import JointState, Reference
-    from daemon.output_stage import OutputStage
-    from daemon.signals import SignalConditioner
+    from sepa.controllers import create_controller
+    from sepa.controllers.base import JointState, Reference
+    from sepa.output_stage import OutputStage
+    from sepa.signals import SignalConditioner
 
     n = len(cycles)
     estimate = config.estimate()
@@ -195,7 +195,7 @@ def replay_closed_loop(cycles: np.ndarray, config, model, rate_hz: float, progre
     if output.n != model.n_motors:
         raise UsageError(f"the model ({model.kind}) has {model.n_motors} motors but the logged output stage has "
                          f"{output.n} channels")
-    from daemon.output_stage import CARD_FULL_SCALE_V
+    from sepa.output_stage import CARD_FULL_SCALE_V
 
     gains = [ch.sign * ch.nm_per_v * CARD_FULL_SCALE_V for ch in config.output.channels]
     bmap = motor_to_generalized(model)

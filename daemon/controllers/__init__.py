@@ -1,6 +1,6 @@
 """Control laws of control.md §1–8 behind one interface (base.Controller), chosen by name.
 
-    from daemon.controllers import ControllerParams, create_controller, JointState, Reference
+    from sepa.controllers import ControllerParams, create_controller, JointState, Reference
     ctrl = create_controller(params.name, params, model_estimate, rate_hz)
     ctrl.prepare(sample, t0_s, duration_s, rate_hz)         # optional (feed-forward tabulates)
     ctrl.reset(t_s, state, reference, tau_prev=None)        # bumpless start
@@ -12,7 +12,7 @@ The torques are for the robot's two coordinates; the redundant/serial split over
 
 from __future__ import annotations
 
-from daemon.robots import RobotModel
+from sepa.robots import RobotModel
 
 from .base import Controller, ControllerError, JointState, Reference, TrajectorySample
 from .computed_torque import ComputedTorqueController

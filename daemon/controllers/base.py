@@ -36,8 +36,8 @@ from typing import Callable, ClassVar
 import numpy as np
 from pydantic import BaseModel
 
-from daemon.errors import UsageError
-from daemon.robots import RobotModel
+from sepa.errors import UsageError
+from sepa.robots import RobotModel
 
 from .params import PARAMS_KEYS, ControllerParams
 
@@ -81,7 +81,7 @@ def smooth_sign(v: float, band: float) -> float:
 class ModelTerms:
     """Float-math evaluation of a model estimate's τ = M̂(q) a + V̂(q, q̇) + Ĝ(q) + F̂(w).
 
-    The same form as :class:`daemon.robots.RobotModel` (its module docstring), read from the
+    The same form as :class:`sepa.robots.RobotModel` (its module docstring), read from the
     model's coefficients once, so a cycle costs a few float operations instead of several small
     numpy arrays.  ``coriolis`` / ``friction`` switch V̂ / F̂ off; F̂ uses :func:`smooth_sign` with
     ``friction_band_rad_s``; its speed argument w is chosen by the caller.
@@ -210,7 +210,7 @@ class Controller(abc.ABC):
         if not (isinstance(rate_hz, (int, float)) and math.isfinite(rate_hz) and rate_hz > 0):
             raise ControllerError(f"{self.name}: rate_hz must be a positive finite number, got {rate_hz!r}")
         if model is not None and not isinstance(model, RobotModel):
-            raise ControllerError(f"{self.name}: model must be a daemon.robots.RobotModel, got {type(model).__name__}")
+            raise ControllerError(f"{self.name}: model must be a sepa.robots.RobotModel, got {type(model).__name__}")
         if self.requires_model and model is None:
             raise ControllerError(
                 f"{self.name} is model-based: it needs the controller's model estimate, got model=None")

@@ -9,12 +9,12 @@
   acceleration-domain gains: 1/s², 1/s, 1/s³ (the model estimate M̂ turns them into torque).
 
 Diagonal gains are 2-element lists ``[joint 1, joint 2]`` (joint 2 is θ3 in SEPA serial mode).
-The model estimate is *not* here: the configuration layer builds it (daemon.robots) and passes it
-to :func:`daemon.controllers.create_controller`.
+The model estimate is *not* here: the configuration layer builds it (sepa.robots) and passes it
+to :func:`sepa.controllers.create_controller`.
 
 Defaults.  Where the spec gives a gain set in rad units it is the default as printed.  Where the
 source's set is in volts or in unstated units it is converted by
-:func:`daemon.controllers.units.source_gains_to_params` with the assumption named in the
+:func:`sepa.controllers.units.source_gains_to_params` with the assumption named in the
 sub-model's docstring, so the original volts numbers stay reproducible.  The default values are
 reasonable starting points for the two-cell rig, not tuned results.
 """

@@ -6,7 +6,7 @@
   of cycles plus events, status, metadata and attachments; truncated files read up to the cut.
 * :func:`salvage` (:mod:`.salvage`): rewrite a truncated file as a valid one.
 
-Names are imported lazily so the writer process (``python -m daemon.recorder.writer``) starts
+Names are imported lazily so the writer process (``python -m sepa.recorder.writer``) starts
 without numpy or pydantic.
 """
 
@@ -15,19 +15,19 @@ from __future__ import annotations
 import importlib
 
 _EXPORTS = {
-    "RecorderParams": "daemon.recorder.params",
-    "Recorder": "daemon.recorder.recorder",
-    "RecorderResult": "daemon.recorder.recorder",
-    "RecorderStats": "daemon.recorder.recorder",
-    "RecorderError": "daemon.recorder.recorder",
-    "read_log": "daemon.recorder.reader",
-    "find_parts": "daemon.recorder.reader",
-    "Log": "daemon.recorder.reader",
-    "LogAttachment": "daemon.recorder.reader",
-    "LogReadError": "daemon.recorder.reader",
-    "salvage": "daemon.recorder.salvage",
-    "SalvageReport": "daemon.recorder.salvage",
-    "SalvageError": "daemon.recorder.salvage",
+    "RecorderParams": "sepa.recorder.params",
+    "Recorder": "sepa.recorder.recorder",
+    "RecorderResult": "sepa.recorder.recorder",
+    "RecorderStats": "sepa.recorder.recorder",
+    "RecorderError": "sepa.recorder.recorder",
+    "read_log": "sepa.recorder.reader",
+    "find_parts": "sepa.recorder.reader",
+    "Log": "sepa.recorder.reader",
+    "LogAttachment": "sepa.recorder.reader",
+    "LogReadError": "sepa.recorder.reader",
+    "salvage": "sepa.recorder.salvage",
+    "SalvageReport": "sepa.recorder.salvage",
+    "SalvageError": "sepa.recorder.salvage",
 }
 
 __all__ = sorted(_EXPORTS)
@@ -36,5 +36,5 @@ __all__ = sorted(_EXPORTS)
 def __getattr__(name: str):
     module = _EXPORTS.get(name)
     if module is None:
-        raise AttributeError(f"module 'daemon.recorder' has no attribute {name!r}")
+        raise AttributeError(f"module 'sepa.recorder' has no attribute {name!r}")
     return getattr(importlib.import_module(module), name)

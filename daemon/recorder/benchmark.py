@@ -1,6 +1,6 @@
 """Recorder benchmark (timing is measured here, never asserted by tests).
 
-    python -m daemon.recorder.benchmark [--records 3600000] [--seconds 10] [--dir DIR] [--json]
+    python -m sepa.recorder.benchmark [--records 3600000] [--seconds 10] [--dir DIR] [--json]
 
 Measures:
   * put_cycle cost (p50/p99/max, µs) in bursts that fit the ring;
@@ -23,10 +23,10 @@ from pathlib import Path
 
 import numpy as np
 
-from daemon.record_layout import CYCLE_FIELDS, CYCLE_N_VALUES, CYCLE_OFFSETS
-from daemon.recorder.params import RecorderParams
-from daemon.recorder.reader import read_log
-from daemon.recorder.recorder import Recorder
+from sepa.record_layout import CYCLE_FIELDS, CYCLE_N_VALUES, CYCLE_OFFSETS
+from sepa.recorder.params import RecorderParams
+from sepa.recorder.reader import read_log
+from sepa.recorder.recorder import Recorder
 
 UINT = {name for name, typ, _, _ in CYCLE_FIELDS if typ == "uint64"}
 

@@ -11,7 +11,7 @@ import argparse
 import json
 from pathlib import Path
 
-from daemon.errors import UsageError
+from sepa.errors import UsageError
 
 
 def register(subparsers) -> argparse.ArgumentParser:
@@ -41,7 +41,7 @@ def default_output(src: Path) -> Path:
 
 
 def run_salvage(args) -> int:
-    from daemon.recorder.salvage import salvage
+    from sepa.recorder.salvage import salvage
 
     src: Path = args.file
     if not src.is_file():

@@ -32,10 +32,10 @@ from mcap.opcode import Opcode
 from mcap.reader import SeekingReader
 from mcap.records import Attachment, Channel, Chunk, Header, Metadata, Schema
 
-from daemon import LOG_SCHEMA_VERSION
-from daemon.errors import SepaError
-from daemon.record_layout import CYCLE_DTYPE, CYCLE_RECORD_SIZE, CYCLE_SCHEMA_NAME, CYCLE_SCHEMA_TEXT
-from daemon.recorder.channels import CYCLE_TOPIC, EVENT_TOPIC, META_SEPA, STATUS_TOPIC
+from sepa import LOG_SCHEMA_VERSION
+from sepa.errors import SepaError
+from sepa.record_layout import CYCLE_DTYPE, CYCLE_RECORD_SIZE, CYCLE_SCHEMA_NAME, CYCLE_SCHEMA_TEXT
+from sepa.recorder.channels import CYCLE_TOPIC, EVENT_TOPIC, META_SEPA, STATUS_TOPIC
 
 try:
     import zstandard
@@ -84,7 +84,7 @@ class LogAttachment:
 
 @dataclass
 class Log:
-    """A log read back. ``cycles`` has dtype :data:`daemon.record_layout.CYCLE_DTYPE`."""
+    """A log read back. ``cycles`` has dtype :data:`sepa.record_layout.CYCLE_DTYPE`."""
 
     cycles: np.ndarray
     events: list[dict]

@@ -2,7 +2,7 @@
 
 The control loop calls :meth:`Recorder.put_cycle` once per cycle (about a microsecond: one
 ``struct.pack_into`` into a preallocated slot and one counter store, no allocation besides the
-argument tuple, no system call, no lock). A separate writer process (:mod:`daemon.recorder.writer`)
+argument tuple, no system call, no lock). A separate writer process (:mod:`sepa.recorder.writer`)
 drains the ring, encodes MCAP, compresses, rotates and deletes parts, so the control process never
 holds the interpreter for encoding work and never waits for the disk.
 
@@ -33,9 +33,9 @@ from multiprocessing import shared_memory
 from pathlib import Path
 from typing import Mapping
 
-from daemon import LOG_SCHEMA_VERSION, __version__
-from daemon.errors import SepaError
-from daemon.record_layout import (
+from sepa import LOG_SCHEMA_VERSION, __version__
+from sepa.errors import SepaError
+from sepa.record_layout import (
     CDR_LE_HEADER,
     CYCLE_N_VALUES,
     CYCLE_RECORD_SIZE,
@@ -43,9 +43,9 @@ from daemon.record_layout import (
     CYCLE_SCHEMA_TEXT,
     CYCLE_STRUCT,
 )
-from daemon.recorder import ring
-from daemon.recorder.channels import META_CONFIG, META_SEPA, part_path
-from daemon.recorder.params import RecorderParams
+from sepa.recorder import ring
+from sepa.recorder.channels import META_CONFIG, META_SEPA, part_path
+from sepa.recorder.params import RecorderParams
 
 #: keys of the "sepa" metadata record that the recorder owns
 RESERVED_SEPA_KEYS = frozenset({
@@ -310,7 +310,7 @@ class Recorder:
         env["PYTHONPATH"] = pkg_root + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
         try:
             self._proc = subprocess.Popen(
-                [sys.executable, "-m", "daemon.recorder.writer", str(ctl_r), str(res_w)],
+                [sys.executable, "-m", "sepa.recorder.writer", str(ctl_r), str(res_w)],
                 pass_fds=(ctl_r, res_w), stdin=subprocess.DEVNULL, env=env, close_fds=True,
             )
         finally:

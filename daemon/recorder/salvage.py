@@ -27,8 +27,8 @@ from mcap.records import (
     SummaryOffset,
 )
 
-from daemon.errors import SepaError
-from daemon.recorder.reader import MCAP_MAGIC, FileScan, LogReadError, scan_file
+from sepa.errors import SepaError
+from sepa.recorder.reader import MCAP_MAGIC, FileScan, LogReadError, scan_file
 
 
 class SalvageError(SepaError):

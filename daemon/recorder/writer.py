@@ -1,6 +1,6 @@
 """The writer process: drains the shared-memory rings and writes MCAP parts.
 
-Started by :class:`daemon.recorder.recorder.Recorder` as ``python -m daemon.recorder.writer
+Started by :class:`sepa.recorder.recorder.Recorder` as ``python -m sepa.recorder.writer
 CTL_FD RESULT_FD`` (a fresh interpreter: nothing is forked from a process that may hold threads,
 and the caller's ``__main__`` is not re-imported). Stdlib + ``mcap`` only, so it starts in
 about 70 ms.
@@ -41,8 +41,8 @@ from mcap.opcode import Opcode
 from mcap.records import Channel, DataEnd, Footer, Message, Schema
 from mcap.writer import CompressionType, IndexType, Writer
 
-from daemon.recorder import ring
-from daemon.recorder.channels import (
+from sepa.recorder import ring
+from sepa.recorder.channels import (
     CYCLE_TOPIC,
     EVENT_JSON_SCHEMA,
     EVENT_SCHEMA_NAME,

@@ -3,7 +3,7 @@
 Why another process: CPython threads share one interpreter lock, and a thread that parses JSON,
 validates a trajectory (tens of milliseconds for a sine's period) or builds a controller can hold
 up the control thread for milliseconds. This process does all of that and hands the loop small,
-finished commands through :mod:`daemon.service.link`; the loop's cost per cycle is one
+finished commands through :mod:`sepa.service.link`; the loop's cost per cycle is one
 ``poll(0)`` and two ``struct.pack_into`` calls (bench/service_bench.py measures the wake-up
 latency with and without a client hammering the socket).
 
@@ -24,7 +24,7 @@ long validation never delays an ``estop`` or a ``status``):
 
 The server ends when the daemon closes its end of the link.
 
-Run as ``python -m daemon.service.control_socket`` by the daemon (bootstrap JSON on stdin).
+Run as ``python -m sepa.service.control_socket`` by the daemon (bootstrap JSON on stdin).
 """
 
 from __future__ import annotations
@@ -47,9 +47,9 @@ from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from daemon.errors import SepaError, UsageError
-from daemon.service.protocol import RequestError, Response, encode_line, parse_request, why_not
-from daemon.states import STATE_CODES
+from sepa.errors import SepaError, UsageError
+from sepa.service.protocol import RequestError, Response, encode_line, parse_request, why_not
+from sepa.states import STATE_CODES
 
 _CRED = struct.Struct("3i")  # struct ucred: pid, uid, gid
 
@@ -215,10 +215,10 @@ class ControlServer:
     """Serves the listening socket ``listen`` until the daemon closes the link."""
 
     def __init__(self, boot: dict, listen: socket.socket, cmd_fd: int, reply_fd: int):
-        from daemon.config import SepaConfig
-        from daemon.service.instance import StateFile
-        from daemon.service.link import FrameReader, FrameWriter, StatusReader
-        from daemon.service.planner import Planner
+        from sepa.config import SepaConfig
+        from sepa.service.instance import StateFile
+        from sepa.service.link import FrameReader, FrameWriter, StatusReader
+        from sepa.service.planner import Planner
 
         self.boot = boot
         self.cfg = SepaConfig.model_validate(json.loads(boot["config_json"]))
@@ -490,7 +490,7 @@ class ControlServer:
                                       data=self.status()))
             return
         if self.info["state"] == "starting":  # no info frame yet: the state the loop last published
-            from daemon.states import STATE_NAMES
+            from sepa.states import STATE_NAMES
 
             self.info["state"] = STATE_NAMES.get(self.status_reader.snapshot().state_code, "starting")
         if op == "stop" and self.info["state"] in ("stopping", "stopped", "completed"):
@@ -534,7 +534,7 @@ class ControlServer:
             pass
 
     def _planner_done(self) -> None:
-        from daemon.service.planner import PlanInvalid, PlanRefused
+        from sepa.service.planner import PlanInvalid, PlanRefused
 
         try:
             while os.read(self._wake_r, 4096):
@@ -665,7 +665,7 @@ class ControlServer:
     def status(self) -> dict:
         import numpy as np
 
-        from daemon.summary import loop_timing
+        from sepa.summary import loop_timing
 
         snap = self.status_reader.snapshot()
         rows = self.status_reader.timings(snap.cycles)
@@ -697,7 +697,7 @@ class ControlServer:
 # process
 # ================================================================================================
 def start_server_process(listen: socket.socket, cmd_w: int, reply_r: int, boot: dict, params):
-    """Start ``python -m daemon.service.control_socket`` with the listening socket and the link's
+    """Start ``python -m sepa.service.control_socket`` with the listening socket and the link's
     server ends; ``boot`` goes on its stdin as JSON. Returns the Popen."""
     import subprocess
 
@@ -705,7 +705,7 @@ def start_server_process(listen: socket.socket, cmd_w: int, reply_r: int, boot: 
     env = dict(os.environ)
     pkg_root = str(Path(__file__).resolve().parents[2])
     env["PYTHONPATH"] = pkg_root + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
-    proc = subprocess.Popen([sys.executable, "-m", "daemon.service.control_socket"],
+    proc = subprocess.Popen([sys.executable, "-m", "sepa.service.control_socket"],
                             pass_fds=(listen.fileno(), cmd_w, reply_r), stdin=subprocess.PIPE, env=env,
                             close_fds=True)
     try:

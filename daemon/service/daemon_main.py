@@ -32,7 +32,7 @@ import sys
 from datetime import datetime
 from pathlib import Path
 
-from daemon.errors import SepaError, UsageError
+from sepa.errors import SepaError, UsageError
 
 
 class ReadyPipe:
@@ -71,7 +71,7 @@ def bind_socket(path: Path, params) -> socket.socket:
 
     A leftover socket file is removed (the caller holds the instance lock, so nothing serves it);
     anything else at the path is refused."""
-    from daemon.service.instance import ensure_directory
+    from sepa.service.instance import ensure_directory
 
     ensure_directory(path.parent, 0o750, "socket directory")
     try:
@@ -161,12 +161,12 @@ def run_daemon(loaded, ready_fd: int | None = None) -> int:
 
 
 def _run(loaded, ready: ReadyPipe) -> int:
-    from daemon.run import Runtime
-    from daemon.service.control_socket import AccessPolicy, start_server_process
-    from daemon.service.instance import InstanceLock, StateFile, instance_paths, utc_now
-    from daemon.service.link import LoopLink, StatusBlock
-    from daemon.service.notify import Notifier
-    from daemon.service.supervisor import ServiceTask
+    from sepa.run import Runtime
+    from sepa.service.control_socket import AccessPolicy, start_server_process
+    from sepa.service.instance import InstanceLock, StateFile, instance_paths, utc_now
+    from sepa.service.link import LoopLink, StatusBlock
+    from sepa.service.notify import Notifier
+    from sepa.service.supervisor import ServiceTask
 
     cfg = loaded.config
     svc = cfg.service
@@ -261,10 +261,10 @@ def _run(loaded, ready: ReadyPipe) -> int:
 
 
 def main(argv: list[str] | None = None) -> int:
-    """``python -m daemon.service.daemon_main [--config FILE] [--set K=V ...] [--ready-fd N]``."""
-    from daemon.config import load_config
+    """``python -m sepa.service.daemon_main [--config FILE] [--set K=V ...] [--ready-fd N]``."""
+    from sepa.config import load_config
 
-    ap = argparse.ArgumentParser(prog="python -m daemon.service.daemon_main")
+    ap = argparse.ArgumentParser(prog="python -m sepa.service.daemon_main")
     ap.add_argument("--config")
     ap.add_argument("--set", action="append", default=[], dest="overrides")
     ap.add_argument("--ready-fd", type=int)

@@ -24,7 +24,7 @@ from dataclasses import dataclass, field
 from datetime import datetime, timezone
 from pathlib import Path
 
-from daemon.errors import SepaError, UsageError
+from sepa.errors import SepaError, UsageError
 
 SOCKET_NAME = "sepa.sock"
 #: longest path an AF_UNIX socket address holds (sun_path is 108 bytes with its NUL)

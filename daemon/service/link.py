@@ -28,7 +28,7 @@ from multiprocessing import shared_memory
 
 import numpy as np
 
-from daemon.record_layout import CYCLE_OFFSETS
+from sepa.record_layout import CYCLE_OFFSETS
 
 MAGIC = b"SEPASVC1"
 VERSION = 1

@@ -9,7 +9,7 @@ counted in :attr:`Notifier.errors` and the daemon carries on. :meth:`Notifier.fr
 removes the variables from ``os.environ`` so that child processes (the recorder's writer, the
 control-socket server) neither inherit nor answer for them.
 
-Who calls what (daemon.service.supervisor): the control loop's own ``after_cycle`` sends
+Who calls what (sepa.service.supervisor): the control loop's own ``after_cycle`` sends
 ``READY=1`` once the loop runs, ``WATCHDOG=1`` every watchdog interval / 3 and ``STATUS=`` about
 once a second, and ``STOPPING=1`` when a stop begins. Because the pings come from the control
 thread itself between cycles, a stuck loop sends none, and systemd's watchdog fires.

@@ -1,6 +1,6 @@
 """Validated parameters of the service (config section ``[service]``): socket, access, limits, motions.
 
-Paths left unset are resolved at start (:mod:`daemon.service.instance`):
+Paths left unset are resolved at start (:mod:`sepa.service.instance`):
 
 * ``socket_path``: ``$RUNTIME_DIRECTORY/sepa.sock`` under systemd (``RuntimeDirectory=sepa``),
   else ``/run/sepa/sepa.sock`` for root, else ``$XDG_RUNTIME_DIR/sepa/sepa.sock``, else

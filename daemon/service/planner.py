@@ -23,14 +23,14 @@ import numpy as np
 
 from pydantic import ValidationError
 
-from daemon.config import ControllerSection, SepaConfig, apply_override, format_validation_error, parse_override
-from daemon.controllers import create_controller
-from daemon.errors import SepaError, UsageError
-from daemon.output_stage import OutputStage
-from daemon.robots import ModelError
-from daemon.run import Runtime, trajectory_limits
-from daemon.service.supervisor import fmt_q as _fmt
-from daemon.trajectories import (
+from sepa.config import ControllerSection, SepaConfig, apply_override, format_validation_error, parse_override
+from sepa.controllers import create_controller
+from sepa.errors import SepaError, UsageError
+from sepa.output_stage import OutputStage
+from sepa.robots import ModelError
+from sepa.run import Runtime, trajectory_limits
+from sepa.service.supervisor import fmt_q as _fmt
+from sepa.trajectories import (
     QUINTIC_BRAKING_FACTOR,
     TrajectoryParams,
     build_trajectory,

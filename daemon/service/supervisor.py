@@ -28,9 +28,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from daemon.controllers.base import JointState, Reference
-from daemon.loop import ActiveReference
-from daemon.service.protocol import why_not
+from sepa.controllers.base import JointState, Reference
+from sepa.loop import ActiveReference
+from sepa.service.protocol import why_not
 
 
 def fmt_q(q) -> str:
@@ -53,7 +53,7 @@ class Motion:
 
 
 class ServiceTask:
-    """The loop task of the service (``begin`` / ``after_cycle``, as daemon.loop.RunTask).
+    """The loop task of the service (``begin`` / ``after_cycle``, as sepa.loop.RunTask).
 
     ``link``: the loop's end of the server link (None: no server, e.g. in-process tests of the
     notifications); ``notifier``: sd_notify; ``crash``: what is known about a crashed previous

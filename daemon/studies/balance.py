@@ -14,7 +14,7 @@ from dataclasses import dataclass
 
 from pydantic import BaseModel, ConfigDict, Field
 
-from daemon.robots import RIG_HALF_LENGTH_M, RIG_LINK_MASS_KG, balancing_mass_kg, multicell, multicell_coefficients
+from sepa.robots import RIG_HALF_LENGTH_M, RIG_LINK_MASS_KG, balancing_mass_kg, multicell, multicell_coefficients
 
 
 class BalanceStudyParams(BaseModel):
@@ -57,7 +57,7 @@ class BalanceResult:
 
 
 def run_balance_study(params: BalanceStudyParams) -> BalanceResult:
-    """Counter mass and inertia growth of balancing, built from daemon.robots' multi-cell models."""
+    """Counter mass and inertia growth of balancing, built from sepa.robots' multi-cell models."""
     n = params.cells - 1
     xi, psi = multicell_coefficients(n, balanced=False)
     xi_b, psi_b = multicell_coefficients(n, balanced=True)

@@ -18,8 +18,8 @@ from typing import Any, Callable
 
 from pydantic import BaseModel, ValidationError
 
-from daemon.errors import SepaError, UsageError
-from daemon.studies import balance, payload, redundancy, workspace
+from sepa.errors import SepaError, UsageError
+from sepa.studies import balance, payload, redundancy, workspace
 
 #: Parameter field -> command-line option, for error messages.
 _OPTION_OF_FIELD = {

@@ -32,8 +32,8 @@ from typing import Literal
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
-from daemon.errors import SepaError
-from daemon.robots import SEPA_HALF_LENGTH_M, SEPA_LINK_MASS_KG, SEPA_MOTOR_MASS_KG, RobotModel, sepa
+from sepa.errors import SepaError
+from sepa.robots import SEPA_HALF_LENGTH_M, SEPA_LINK_MASS_KG, SEPA_MOTOR_MASS_KG, RobotModel, sepa
 
 Mode = Literal["normal", "redundant", "serial"]
 #: The compared modes, in report order.

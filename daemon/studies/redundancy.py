@@ -36,7 +36,7 @@ from typing import Literal
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
-from daemon.errors import SepaError
+from sepa.errors import SepaError
 
 Placement = Literal["middle", "tip"]
 #: The compared placements, in report order (also the tie-break order: the first wins a tie).

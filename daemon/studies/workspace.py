@@ -22,7 +22,7 @@ from pathlib import Path
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
-from daemon.robots import RIG_HALF_LENGTH_M, RIG_LINK_MASS_KG, multicell, multicell_coefficients
+from sepa.robots import RIG_HALF_LENGTH_M, RIG_LINK_MASS_KG, multicell, multicell_coefficients
 
 
 class WorkspaceStudyParams(BaseModel):

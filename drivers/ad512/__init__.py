@@ -4,16 +4,16 @@ Public API:
 
 - ``Ad512Params`` / ``LinkParams`` (config ``[daq.ad512]``, ``[daq.ad512.link]``; the port is ``daq.port``)
 - ``Ad512Driver(params, port, rate_hz)`` — the DaqDriver; ``create(daq, sim, plant, rate_hz)`` its factory
-- ``drivers.ad512.emulator.Ad512Emulator`` — the card emulator on a pty (imported on demand: it
+- ``sepa.drivers.ad512.emulator.Ad512Emulator`` — the card emulator on a pty (imported on demand: it
   pulls in the simulator)
-- ``drivers.ad512.protocol`` — framing, CRC-16/CCITT-FALSE, codecs; ``drivers.ad512.codes`` — code formats;
+- ``sepa.drivers.ad512.protocol`` — framing, CRC-16/CCITT-FALSE, codecs; ``sepa.drivers.ad512.codes`` — code formats;
   ``transport`` — the host's port and retransmission; ``device`` — the card firmware model;
   ``link_model`` — UART/USB wire timing
 
 The protocol specification is docs/ad512-protocol.md.
 """
 
-from drivers.ad512.driver import Ad512Driver, create
-from drivers.ad512.params import Ad512Params, LinkParams
+from sepa.drivers.ad512.driver import Ad512Driver, create
+from sepa.drivers.ad512.params import Ad512Params, LinkParams
 
 __all__ = ["Ad512Driver", "Ad512Params", "LinkParams", "create"]

@@ -31,9 +31,9 @@ import math
 import time
 from typing import Callable, Protocol
 
-from drivers.ad512.codes import ADC_BITS, DAC_BITS, DAC_CODE_MAX, DAC_ZERO_CODE, RANGE_NAMES, adc_field
-from drivers.ad512.params import CARD_N_AI, CARD_N_AO
-from drivers.ad512.protocol import (ERR_BAD_LENGTH, ERR_BAD_VALUE, ERR_ESTOP_OPEN, ERR_NOT_CONFIGURED, ERR_UNKNOWN_TYPE,
+from sepa.drivers.ad512.codes import ADC_BITS, DAC_BITS, DAC_CODE_MAX, DAC_ZERO_CODE, RANGE_NAMES, adc_field
+from sepa.drivers.ad512.params import CARD_N_AI, CARD_N_AO
+from sepa.drivers.ad512.protocol import (ERR_BAD_LENGTH, ERR_BAD_VALUE, ERR_ESTOP_OPEN, ERR_NOT_CONFIGURED, ERR_UNKNOWN_TYPE,
                                     ESTOP_DI_BIT, MSG_ARM, MSG_CONFIGURE, MSG_CYCLE, MSG_IDENTIFY, MSG_NAK,
                                     PROTOCOL_VERSION, REPLY, ST_APPLIED, ST_ARMED, ST_CONFIGURED,
                                     ST_ESTOP_LATCHED, ST_ESTOP_OPEN, ST_WDOG_LATCHED, Frame, Identity,

@@ -36,15 +36,15 @@ import time
 
 import numpy as np
 
-from drivers.ad512.codes import ADC_BITS, DAC_BITS, DAC_ZERO_CODE, RANGES, units_to_dac_code
-from drivers.ad512.params import CARD_N_AI, CARD_N_AO, Ad512Params
-from drivers.ad512.protocol import (MSG_ARM, MSG_CONFIGURE, MSG_CYCLE, MSG_IDENTIFY, MSG_NAK, PROTOCOL_VERSION,
+from sepa.drivers.ad512.codes import ADC_BITS, DAC_BITS, DAC_ZERO_CODE, RANGES, units_to_dac_code
+from sepa.drivers.ad512.params import CARD_N_AI, CARD_N_AO, Ad512Params
+from sepa.drivers.ad512.protocol import (MSG_ARM, MSG_CONFIGURE, MSG_CYCLE, MSG_IDENTIFY, MSG_NAK, PROTOCOL_VERSION,
                                     ST_APPLIED, ST_ARMED, ST_ESTOP_LATCHED, ST_ESTOP_OPEN, ST_WDOG_LATCHED,
                                     CycleCodec, Frame, Identity, ProtocolError, config_checksum, decode_arm_reply,
                                     decode_configure_reply, decode_nak, describe_nak, encode_arm, encode_configure,
                                     ERR_ESTOP_OPEN)
-from drivers.ad512.transport import Ad512Link
-from drivers.base import DaqDriver, DriverError, InputSample
+from sepa.drivers.ad512.transport import Ad512Link
+from sepa.drivers.base import DaqDriver, DriverError, InputSample
 
 #: Percentiles of the round-trip time are refreshed every this many cycles (and by refresh_stats()).
 _PERCENTILE_EVERY = 128
@@ -340,7 +340,7 @@ class Ad512Driver(DaqDriver):
 
 
 def create(daq, sim=None, plant=None, rate_hz: float | None = None, *, port: str | None = None) -> Ad512Driver:
-    """Factory for ``drivers.registry``: ``create(cfg.daq, cfg.sim, plant, rate_hz)``.
+    """Factory for ``sepa.drivers.registry``: ``create(cfg.daq, cfg.sim, plant, rate_hz)``.
 
     ``daq``: the ``[daq]`` section (its ``port`` and ``ad512`` fields; ``ad512`` may be missing,
     a dict or an Ad512Params), or an Ad512Params itself with ``port=`` given. ``sim`` and

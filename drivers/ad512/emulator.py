@@ -2,15 +2,15 @@
 
 ``Ad512Emulator(link_path, params, ...)`` opens a pty (``os.openpty``, slave in raw mode) and makes
 ``link_path`` a symlink to its slave device, so the host driver opens it like a serial port.
-Behind it: the firmware model (drivers.ad512.device) and, by default, the simulated rig
-(``drivers.sim.SimDriver`` in real time, robot ``daemon.robots.rig()``) wired to the card:
+Behind it: the firmware model (sepa.drivers.ad512.device) and, by default, the simulated rig
+(``sepa.drivers.sim.SimDriver`` in real time, robot ``sepa.robots.rig()``) wired to the card:
 
     D/A codes → volts → card units → SimDriver.write(units, drive_enable)   (DO bit drive_enable_bit)
     SimDriver.read().volts (AI0…AI7) → A/D fields of each channel's range
 
 A pty has no baud rate, so every request is processed when its last byte would have arrived
 and every reply is written when its last byte would have been delivered, per the configured
-link (drivers.ad512.link_model): rates a real link could not sustain are not flattered. The
+link (sepa.drivers.ad512.link_model): rates a real link could not sustain are not flattered. The
 emulator's own processing time (the simulation step) adds to the modelled turnaround, never
 replaces it.
 
@@ -42,11 +42,11 @@ from typing import Annotated, Literal, Union
 
 from pydantic import BaseModel, ConfigDict, Field, TypeAdapter
 
-from drivers.ad512.codes import RANGE_NAMES, dac_code_to_units
-from drivers.ad512.device import Ad512Device
-from drivers.ad512.link_model import LinkModel
-from drivers.ad512.params import CARD_N_AO, Ad512Params
-from drivers.ad512.protocol import FRAME_GAP_S, ESTOP_DI_BIT, FrameDecoder, frame_length, request_plausible
+from sepa.drivers.ad512.codes import RANGE_NAMES, dac_code_to_units
+from sepa.drivers.ad512.device import Ad512Device
+from sepa.drivers.ad512.link_model import LinkModel
+from sepa.drivers.ad512.params import CARD_N_AO, Ad512Params
+from sepa.drivers.ad512.protocol import FRAME_GAP_S, ESTOP_DI_BIT, FrameDecoder, frame_length, request_plausible
 
 
 # --- fault commands ------------------------------------------------------------------------------
@@ -135,7 +135,7 @@ def parse_fault(data: dict):
 
 # --- what is wired to the card -----------------------------------------------------------------------
 class SimBackplane:
-    """The simulated rig behind the card (drivers.sim.SimDriver, real-time time base).
+    """The simulated rig behind the card (sepa.drivers.sim.SimDriver, real-time time base).
 
     D/A channel i drives the simulator's analog output i; DO bit ``drive_enable_bit`` is the
     amplifiers' enable; the simulator's eight input voltages are AI0…AI7; DI bit 7 is the e-stop
@@ -145,8 +145,8 @@ class SimBackplane:
     def __init__(self, sim_params=None, robot=None, drive_enable_bit: int = 0):
         import numpy as np
 
-        from daemon.robots import rig
-        from drivers.sim import SimDriver, SimParams
+        from sepa.robots import rig
+        from sepa.drivers.sim import SimDriver, SimParams
 
         params = (sim_params or SimParams()).model_copy(update={"time_base": "realtime"})
         robot = robot if robot is not None else rig()
@@ -211,7 +211,7 @@ class Ad512Emulator:
     """Serves the AD512 protocol on a pty at ``link_path``; see the module docstring.
 
     ``params``: the link timing and wiring (``Ad512Params``; the same section the host uses);
-    ``sim_params``/``robot``: the simulated rig (default SimParams(), daemon.robots.rig());
+    ``sim_params``/``robot``: the simulated rig (default SimParams(), sepa.robots.rig());
     ``backplane``: anything else wired to the card instead (device.Backplane, plus ``set_estop(open)``
     for the e-stop faults and optionally ``idle()``, called every ``idle_tick_s`` without requests).
     Use ``start()``/``stop()`` (a thread of this process) or ``run()`` (blocking, for a process).

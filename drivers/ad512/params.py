@@ -26,9 +26,9 @@ from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
-from drivers.ad512.codes import RANGES
-from drivers.ad512.link_model import LinkModel
-from drivers.ad512.protocol import cycle_reply_len, cycle_request_len, frame_length
+from sepa.drivers.ad512.codes import RANGES
+from sepa.drivers.ad512.link_model import LinkModel
+from sepa.drivers.ad512.protocol import cycle_reply_len, cycle_request_len, frame_length
 
 #: Analog inputs and outputs of the AD512 card.
 CARD_N_AI = 8

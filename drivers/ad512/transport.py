@@ -25,10 +25,10 @@ from array import array
 
 import numpy as np
 
-from drivers.ad512.params import Ad512Params
-from drivers.ad512.protocol import (MSG_NAK, REPLY, TYPE_NAMES, Frame, FrameDecoder, encode_frame,
+from sepa.drivers.ad512.params import Ad512Params
+from sepa.drivers.ad512.protocol import (MSG_NAK, REPLY, TYPE_NAMES, Frame, FrameDecoder, encode_frame,
                                     reply_plausible)
-from drivers.base import DriverError
+from sepa.drivers.base import DriverError
 
 #: Round trips kept for the percentiles.
 RTT_WINDOW = 1024

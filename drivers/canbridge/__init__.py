@@ -4,7 +4,7 @@ Public API:
 
 - ``CanBridgeParams`` (config ``[daq.canbridge]``), ``create(params, sim, plant, rate_hz, *,
   interface, channel, emulate_bridge, record_path)`` → ``CanBridgeDriver``;
-- ``BridgeEmulator`` (the bridge, emulated, with drivers.sim behind it), ``ControlServer``;
+- ``BridgeEmulator`` (the bridge, emulated, with sepa.drivers.sim behind it), ``ControlServer``;
 - ``SocketBus``/``SocketBusHub``: the ``sepa-socket`` python-can interface (registered on import).
 
 See docs/canbridge.md for the frames and objects the driver expects of a bridge.
@@ -12,12 +12,12 @@ See docs/canbridge.md for the frames and objects the driver expects of a bridge.
 
 from __future__ import annotations
 
-from drivers.base import DriverError
-from drivers.canbridge.bustime import cycle_bus_time_s
-from drivers.canbridge.driver import CanBridgeDriver, open_bus
-from drivers.canbridge.emulator import BridgeEmulator, ControlServer, control_request, read_record
-from drivers.canbridge.params import BridgeEmulatorParams, CanBridgeParams, CobIdParams
-from drivers.canbridge.socketbus import INTERFACE_NAME, SocketBus, SocketBusHub
+from sepa.drivers.base import DriverError
+from sepa.drivers.canbridge.bustime import cycle_bus_time_s
+from sepa.drivers.canbridge.driver import CanBridgeDriver, open_bus
+from sepa.drivers.canbridge.emulator import BridgeEmulator, ControlServer, control_request, read_record
+from sepa.drivers.canbridge.params import BridgeEmulatorParams, CanBridgeParams, CobIdParams
+from sepa.drivers.canbridge.socketbus import INTERFACE_NAME, SocketBus, SocketBusHub
 
 __all__ = ["BridgeEmulator", "BridgeEmulatorParams", "CanBridgeDriver", "CanBridgeParams", "CobIdParams",
            "ControlServer", "INTERFACE_NAME", "SocketBus", "SocketBusHub", "bus_load", "control_request", "create",
@@ -40,7 +40,7 @@ def create(params: CanBridgeParams, sim, plant, rate_hz: float, *, interface: st
 
     params: ``[daq.canbridge]``; interface/channel/emulate_bridge: ``daq.interface``,
     ``daq.channel``, ``daq.emulate_bridge``. With ``emulate_bridge`` the bridge emulator, with a
-    ``drivers.sim.SimDriver(sim, plant, rate_hz)`` behind it, joins the same ``virtual`` channel
+    ``sepa.drivers.sim.SimDriver(sim, plant, rate_hz)`` behind it, joins the same ``virtual`` channel
     and runs on a thread of this process from ``open()`` to ``close()`` (record: ``record_path``,
     else ``params.emulator.record_path``, JSON lines). Raises DriverError('config') when the loop rate would need more than
     ``params.max_bus_load`` of the bus, or when emulation is asked for on another interface.
@@ -55,7 +55,7 @@ def create(params: CanBridgeParams, sim, plant, rate_hz: float, *, interface: st
         if interface != "virtual":
             raise DriverError("config", f"daq.emulate_bridge needs daq.interface = 'virtual' (got {interface!r}); "
                                         f"for another process use `sepa emulate canbridge --socket PATH`")
-        from drivers.sim import SimDriver
+        from sepa.drivers.sim import SimDriver
 
         emulator = BridgeEmulator(params, SimDriver(sim, plant, rate_hz), interface=interface, channel=channel,
                                   record_path=record_path or params.emulator.record_path)

@@ -47,10 +47,10 @@ import time
 import can
 import numpy as np
 
-from drivers.base import DaqDriver, DriverError, InputSample
-from drivers.canbridge import cia401 as c
-from drivers.canbridge.params import CanBridgeParams
-from drivers.canbridge.socketbus import INTERFACE_NAME, SegmentClosed, SocketBus
+from sepa.drivers.base import DaqDriver, DriverError, InputSample
+from sepa.drivers.canbridge import cia401 as c
+from sepa.drivers.canbridge.params import CanBridgeParams
+from sepa.drivers.canbridge.socketbus import INTERFACE_NAME, SegmentClosed, SocketBus
 
 _RTT_REFRESH_CYCLES = 256
 _SAFE_SEND_TIMEOUT_S = 0.005
@@ -73,7 +73,7 @@ class CanBridgeDriver(DaqDriver):
     """Host side of the CAN I/O bridge (config ``daq.backend = "canbridge"``).
 
     params: ``[daq.canbridge]``; interface/channel: ``daq.interface``/``daq.channel``; emulator:
-    an optional :class:`drivers.canbridge.emulator.BridgeEmulator` this driver starts at
+    an optional :class:`sepa.drivers.canbridge.emulator.BridgeEmulator` this driver starts at
     ``open()`` and stops at ``close()`` (``daq.emulate_bridge``).
     """
 

@@ -25,7 +25,7 @@ What the node implements (enough for the host driver, faithful to CiA 301/401 wh
 - **Bus time**: every frame occupies the bus for its bit time (bustime.frame_bits, with bit
   stuffing); the emulator delivers its own frames when they would have finished on the wire
   (a SYNC + an 8-byte TPDO ≈ 0.2 ms at 1 Mbit/s), plus ``processing_delay_s`` of firmware.
-- **The simulated rig**: a ``drivers.sim.SimDriver``. At each SYNC the card is read (volts →
+- **The simulated rig**: a ``sepa.drivers.sim.SimDriver``. At each SYNC the card is read (volts →
   INTEGER16 counts in 6401h); analog outputs 6411h (counts → volts → card units) and the drive
   enable bit of 6200h are written to it. Lockstep sims get exactly one ``write`` per SYNC cycle
   (the outputs received since the last SYNC); realtime sims get every change at once.
@@ -51,10 +51,10 @@ from typing import Any
 
 import can
 
-from drivers.canbridge import cia401 as c
-from drivers.canbridge.bustime import ERROR_FRAME_BITS, frame_bits
-from drivers.canbridge.params import CanBridgeParams
-from drivers.canbridge.socketbus import INTERFACE_NAME, SocketBus
+from sepa.drivers.canbridge import cia401 as c
+from sepa.drivers.canbridge.bustime import ERROR_FRAME_BITS, frame_bits
+from sepa.drivers.canbridge.params import CanBridgeParams
+from sepa.drivers.canbridge.socketbus import INTERFACE_NAME, SocketBus
 
 #: fault kinds of :meth:`BridgeEmulator.inject`
 FAULT_KINDS = ("stop_heartbeat", "drop_tpdo", "error_frames", "bus_off")

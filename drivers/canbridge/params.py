@@ -27,7 +27,7 @@ from typing import Literal
 
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
-from drivers.canbridge import cia401
+from sepa.drivers.canbridge import cia401
 
 
 class CobIdParams(BaseModel):

@@ -15,14 +15,14 @@ Use::
     bus = SocketBus(path, hub="auto")                       # connect, or host the hub if none answers
 
 The hub lives in whichever process started it (``sepa emulate canbridge`` hosts it), or in its own
-process: ``python -m drivers.canbridge.socketbus HUB_PATH``. When the hub's process ends, every
+process: ``python -m sepa.drivers.canbridge.socketbus HUB_PATH``. When the hub's process ends, every
 participant's ``recv``/``send`` raises ``can.CanOperationError``.
 
 Registration: importing this module adds ``sepa-socket`` to ``can.interfaces.BACKENDS`` (and to
 the ``VALID_INTERFACES`` sets python-can 4.x checks when it reads its config files), so
 ``can.Bus(interface="sepa-socket", ...)`` works in this process. The packaging way, which needs no
 import, is the entry point ``[project.entry-points."can.interface"] sepa-socket =
-"drivers.canbridge.socketbus:SocketBus"``. On a kernel with SocketCAN use python-can's own
+"sepa.drivers.canbridge.socketbus:SocketBus"``. On a kernel with SocketCAN use python-can's own
 ``socketcan`` interface on ``vcan0``/``can0`` instead.
 
 Wire format of one packet (one CAN frame): ``<dIBB`` the sender's time.time() (the received
@@ -401,10 +401,10 @@ register()
 
 
 def main(argv: list[str] | None = None) -> int:
-    """``python -m drivers.canbridge.socketbus PATH``: run a hub until interrupted."""
+    """``python -m sepa.drivers.canbridge.socketbus PATH``: run a hub until interrupted."""
     args = sys.argv[1:] if argv is None else argv
     if len(args) != 1:
-        print("usage: python -m drivers.canbridge.socketbus HUB_SOCKET_PATH", file=sys.stderr)
+        print("usage: python -m sepa.drivers.canbridge.socketbus HUB_SOCKET_PATH", file=sys.stderr)
         return 2
     hub = SocketBusHub(args[0])
     print(f"sepa-socket hub on {args[0]}", flush=True)

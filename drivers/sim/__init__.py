@@ -4,9 +4,9 @@ Public API: ``SimParams`` (config ``[sim]``), ``SimDriver(params, robot, rate_hz
 ``ActuatorState`` it exposes, and the fault kinds ``FAULT_KINDS`` for ``SimDriver.inject``.
 """
 
-from drivers.sim.driver import ActuatorState, SimDriver
-from drivers.sim.faults import FAULT_KINDS
-from drivers.sim.params import AmplifierParams, ChannelMap, FrictionParams, IdealTorqueParams, SensorParams, SimParams
+from sepa.drivers.sim.driver import ActuatorState, SimDriver
+from sepa.drivers.sim.faults import FAULT_KINDS
+from sepa.drivers.sim.params import AmplifierParams, ChannelMap, FrictionParams, IdealTorqueParams, SensorParams, SimParams
 
 __all__ = ["ActuatorState", "AmplifierParams", "ChannelMap", "FAULT_KINDS", "FrictionParams", "IdealTorqueParams",
            "SensorParams", "SimDriver", "SimParams"]

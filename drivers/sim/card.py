@@ -17,8 +17,8 @@ from __future__ import annotations
 import math
 import random
 
-from drivers.sim.faults import N_ANALOG_INPUTS, SensorEffects
-from drivers.sim.params import AmplifierParams, ChannelMap, IdealTorqueParams, SensorParams
+from sepa.drivers.sim.faults import N_ANALOG_INPUTS, SensorEffects
+from sepa.drivers.sim.params import AmplifierParams, ChannelMap, IdealTorqueParams, SensorParams
 
 #: Card range, V (±10 V ↦ ±1 card unit).
 FULL_SCALE_V = 10.0

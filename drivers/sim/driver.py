@@ -1,7 +1,7 @@
 """``SimDriver``: the simulated rig behind the DaqDriver interface (config ``daq.backend = "sim"``).
 
-The true plant (drivers.sim.plant) is driven through the card's output chain and observed through
-its input chain (drivers.sim.card); faults (drivers.sim.faults) act on either side.
+The true plant (sepa.drivers.sim.plant) is driven through the card's output chain and observed through
+its input chain (sepa.drivers.sim.card); faults (sepa.drivers.sim.faults) act on either side.
 
 Time bases:
 
@@ -25,12 +25,12 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from daemon.robots import RobotModel
-from drivers.base import DaqDriver, DriverError, InputSample
-from drivers.sim.card import (FULL_SCALE_V, N_ANALOG_INPUTS, SensorChain, dac_code, dac_volts, make_actuator)
-from drivers.sim.faults import FaultSchedule, check_fault_channels, parse_fault
-from drivers.sim.params import SimParams
-from drivers.sim.plant import Plant
+from sepa.robots import RobotModel
+from sepa.drivers.base import DaqDriver, DriverError, InputSample
+from sepa.drivers.sim.card import (FULL_SCALE_V, N_ANALOG_INPUTS, SensorChain, dac_code, dac_volts, make_actuator)
+from sepa.drivers.sim.faults import FaultSchedule, check_fault_channels, parse_fault
+from sepa.drivers.sim.params import SimParams
+from sepa.drivers.sim.plant import Plant
 
 
 @dataclass(frozen=True)

@@ -1,7 +1,7 @@
 """Parameters of the simulated rig (config section ``[sim]``): the plant's *truth*.
 
 Everything the simulator needs beyond the rigid-body model (which the caller passes in as a
-``daemon.robots.RobotModel`` built from ``[robot]``): initial state, integrator, rotor inertia,
+``sepa.robots.RobotModel`` built from ``[robot]``): initial state, integrator, rotor inertia,
 friction, the actuator chain per output channel, the sensors and their calibration, the channel
 map, scheduled faults and the true payload. Every default is the experimental rig's value
 (shared/spec/rig.md). ``ideal = true`` changes the *defaults* (not explicitly given values) to
@@ -15,7 +15,7 @@ from typing import Annotated, Any, Literal, Union
 
 from pydantic import BaseModel, ConfigDict, Discriminator, Field, Tag, field_validator, model_validator
 
-from drivers.sim.faults import N_ANALOG_INPUTS, FaultSpec, check_fault_channels
+from sepa.drivers.sim.faults import N_ANALOG_INPUTS, FaultSpec, check_fault_channels
 
 #: Rig defaults (rig.md).
 RIG_ROTOR_INERTIA_KGM2 = 1.3e-4

@@ -4,7 +4,7 @@ Model (generalised coordinates q = (q1, q2), shared/spec/robot.md):
 
     (M(q) + R) q̈ + V(q, q̇) + G(q) + F = τ_motors + τ_ext
 
-``M, V, G`` come from a frictionless ``daemon.robots.RobotModel`` (the caller passes
+``M, V, G`` come from a frictionless ``sepa.robots.RobotModel`` (the caller passes
 ``model.without_friction()``: friction is modelled here, once). ``R`` is the constant rotor
 inertia reflected onto the coordinates, ``R = B diag(J_rotor) Bᵀ`` with ``B`` the motor-to-
 generalised torque map (for direct drive ``R = diag(J_A, J_B)``; a motor C between two links
