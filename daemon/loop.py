@@ -16,12 +16,14 @@ latency is 0 and compute is the cycle's wall time.
 
 from __future__ import annotations
 
+import copy
 import time
 from dataclasses import dataclass
 
 import numpy as np
 
 from sepa.controllers.base import Controller, JointState, Reference
+from sepa.errors import SepaError
 from sepa.guards import Guards
 from sepa.output_stage import OutputStage
 from sepa.record_layout import CYCLE_N_VALUES, CYCLE_OFFSETS, N_AI, N_OUT
@@ -29,6 +31,14 @@ from sepa.realtime import DeadlineSleeper, GcGuard
 from sepa.signals import SignalConditioner
 from sepa.states import DRIVING_STATES, STATE_CODES
 from sepa.drivers.base import DaqDriver, DriverError
+
+class SwitchRefused(SepaError):
+    """A controller switch that would not be bumpless (the message says by how much)."""
+
+
+def _fmt2(x) -> str:
+    return f"({float(x[0]):+.3f}, {float(x[1]):+.3f})"
+
 
 @dataclass
 class LoopCounters:
@@ -77,22 +87,51 @@ class LoopParts:
 class RunTask:
     """The foreground task of `sepa run`: track the reference for ``duration_s``, then stop.
 
+    With ``approach`` (a planned move from the measured arm to the reference's start, already the
+    loop's reference), the task runs it first and starts ``trajectory`` (named ``name``) when it
+    arrives; ``duration_s`` counts from there. Each segment is announced by a ``motion`` event
+    (``phase`` approach | reference, ``t0_s`` the loop time it starts at).
+
     A task is what drives the loop's state between cycles: ``begin(loop, t_s)`` once, then
     ``after_cycle(loop, t_s) -> bool`` after every cycle (False ends the loop). The service
     supervisor is another task.
     """
 
-    def __init__(self, duration_s: float):
+    def __init__(self, duration_s: float, approach=None, trajectory=None, name: str = ""):
         self.duration_s = duration_s
+        self._approach = approach
+        self._then = (trajectory, name) if approach is not None else None
+        #: loop time the tracked trajectory starts at, s (after the approach, when there is one)
+        self.t_track0_s = 0.0
 
     def begin(self, loop: "ControlLoop", t_s: float) -> None:
+        rec = loop.p.recorder
+        if self._approach is not None:
+            move = self._approach
+            rec.put_event(t_s, "motion", phase="approach", name=loop.reference.name, t0_s=loop.reference.t0_s,
+                          duration_s=move.duration_s, detail=move.describe())
+            loop.set_state(t_s, "tracking", f"task: {loop.reference.name}")
+            return
+        rec.put_event(t_s, "motion", phase="reference", name=loop.reference.name, t0_s=loop.reference.t0_s)
         loop.set_state(t_s, "tracking", f"task: {loop.reference.name}")
 
     def after_cycle(self, loop: "ControlLoop", t_s: float) -> bool:
-        done = t_s + 0.5 * loop.period_s >= self.duration_s  # tracking covers t = 0 … duration_s
+        if self._then is not None and loop.state == "tracking" and not loop.stop_requested:
+            ref = loop.reference
+            if t_s + 1.5 * loop.period_s >= ref.t0_s + self._approach.duration_s:  # the next cycle arrives
+                trajectory, name = self._then
+                self._then = None
+                loop.start_reference(t_s, trajectory, name)
+                self.t_track0_s = loop.reference.t0_s
+                loop.p.recorder.put_event(t_s, "motion", phase="reference", name=name, t0_s=self.t_track0_s,
+                                          note="approach complete")
+            return True
+        # tracking covers reference time 0 … duration_s
+        done = self._then is None and t_s - self.t_track0_s + 0.5 * loop.period_s >= self.duration_s
         if loop.state == "tracking" and (done or loop.stop_requested):
             loop.begin_stop(t_s, loop.stop_reason or "task complete", "stopped" if loop.stop_requested else "completed")
-        elif loop.state == "faulted" and (done or loop.stop_requested):
+        elif loop.state == "faulted" and (t_s + 0.5 * loop.period_s >= self.t_track0_s + self.duration_s
+                                          or loop.stop_requested):
             return False  # the fault latched the safe state; the log keeps every cycle until here
         return True
 
@@ -100,8 +139,11 @@ class RunTask:
 class ControlLoop:
     """Runs cycles at a fixed rate and owns the daemon state (tracking, faulted, stopping, …)."""
 
-    def __init__(self, parts: LoopParts, reference: ActiveReference):
+    def __init__(self, parts: LoopParts, reference: ActiveReference, clock=None):
+        """``clock``: the real-time executive's clock, with ``monotonic_ns()`` and
+        ``sleep_until_ns(ns)`` (default :class:`DeadlineSleeper`; a test may give a simulated one)."""
         self.p = parts
+        self.clock = clock if clock is not None else DeadlineSleeper()
         self.reference = reference
         self.period_s = 1.0 / parts.rate_hz
         self.period_ns = int(round(1e9 / parts.rate_hz))
@@ -124,6 +166,11 @@ class ControlLoop:
         self._last_counter = None
         self._tau = np.zeros(2)
         self._zero_units = np.zeros(parts.output.n)
+        # reference continuity and the following-error band (see _check_reference)
+        self._last_qr: tuple[float, float] | None = None
+        self._last_stepwise = False
+        self._last_ref: ActiveReference | None = None
+        self._fe_extra = [0.0, 0.0]
 
     # --- state and commands (call between cycles: they take effect at the next cycle) ---------
     def set_state(self, t_s: float, new: str, reason: str = "") -> None:
@@ -179,11 +226,26 @@ class ControlLoop:
         self.p.controller.forget_reference()
 
     def switch_controller(self, t_s: float, controller: Controller) -> None:
-        """Bumpless switch: the new law starts from the last measured state and the last torque."""
+        """Bumpless switch: the new law starts from the last measured state and the last torque the
+        outputs could deliver. Raises :class:`SwitchRefused` (nothing changed) when the new law's first
+        output would still differ from the current one by more than ``limits.switch_max_step_fraction``
+        of a channel's peak torque."""
         # this cycle's state with this cycle's reference: the new law's output there equals the old one's
         q, qd, qdd, ref_t = self.reference.sample(t_s)
-        controller.reset(t_s, JointState(self._last_q.copy(), self._last_qd.copy()), Reference(q, qd, qdd, ref_t),
-                         tau_prev=np.array(self._tau, dtype=float))
+        state = JointState(self._last_q.copy(), self._last_qd.copy())
+        reference = Reference(q, qd, qdd, ref_t)
+        out = self.p.output
+        tau_now = out.deliverable(self._tau)
+        controller.reset(t_s, state, reference, tau_prev=tau_now)
+        # what the new law would command first, computed on a copy (its update has side effects)
+        first = copy.deepcopy(controller).update(t_s, 0.0, state, reference, np.zeros(2, dtype=bool))
+        fraction = self.p.guards.limits.switch_max_step_fraction
+        step = out.motor_step_fraction(tau_now, out.deliverable(first))
+        if not step <= fraction:
+            raise SwitchRefused(
+                f"switch refused: {controller.name}'s first output {_fmt2(first)} N·m would differ from the current "
+                f"{_fmt2(tau_now)} N·m by {step:.0%} of a channel's peak torque (limits.switch_max_step_fraction = "
+                f"{fraction:g}); hold the arm still, or change the new law's gains")
         self.p.controller = controller
 
     def trip(self, t_s: float, guard: str, reason: str) -> None:
@@ -236,7 +298,8 @@ class ControlLoop:
         # 2. signals
         sig = None
         if sample is not None:
-            sig = p.signals.process(t_s, sample.volts, sample.sample_counter)
+            # the sample's own time, not the cycle's deadline: a late cycle is not a fast joint
+            sig = p.signals.process(sample.t_s, sample.volts, sample.sample_counter)
             if sample.sample_counter != self._last_counter:
                 self._last_counter = sample.sample_counter
                 self._last_fresh_t = t_s
@@ -253,10 +316,12 @@ class ControlLoop:
             g.check_state(t_s, sig.q, sig.qd)
             self._last_q = sig.q
             self._last_qd = sig.qd
-        g.check_timing(t_s, self.counters.consecutive_late, t_s - self._last_fresh_t)
+        g.check_timing(t_s, self.counters.consecutive_late, t_s - self._last_fresh_t, latency_s)
+        driving = self.state in DRIVING_STATES and not g.tripped
+        self._check_reference(t_s, qr, qdr, sig, driving)
 
         # 5. controller
-        driving = self.state in DRIVING_STATES and not g.tripped
+        driving = driving and not g.tripped
         if driving:
             ramping = self._ramping
             # dt = 0 freezes the integral: the ramp takes authority away and it would wind up against it
@@ -335,6 +400,33 @@ class ControlLoop:
         v[off["missed_deadlines"][0]] = missed
         v[off["compute_s"][0]] = compute_s
         p.recorder.put_cycle(v)
+
+    def _check_reference(self, t_s: float, qr, qdr, sig, driving: bool) -> None:
+        """Reference continuity and following error while the drives are on.
+
+        A continuous reference may move at most what the speed limit allows in one period (plus the
+        following-error band: a new motion starts at the measured arm, not at the old reference); a
+        set-point reference jumps by design, and the following-error band then grows by the step.
+        Neither check runs during a torque ramp, which takes the law's authority away on purpose."""
+        g = self.p.guards
+        ref = self.reference
+        stepwise = ref.hold_q is None and ref.trajectory is not None and ref.trajectory.piecewise_constant
+        last_qr, last_stepwise = self._last_qr, self._last_stepwise
+        new_motion = ref is not self._last_ref
+        self._last_qr, self._last_stepwise, self._last_ref = (float(qr[0]), float(qr[1])), stepwise, ref
+        extra = self._fe_extra
+        if new_motion:
+            extra[0] = extra[1] = 0.0
+            if sig is not None:  # the band starts from where the arm is when the motion begins
+                extra[0], extra[1] = abs(qr[0] - sig.q[0]), abs(qr[1] - sig.q[1])
+        elif stepwise and last_qr is not None and (qr[0] != last_qr[0] or qr[1] != last_qr[1]):
+            extra[0], extra[1] = abs(qr[0] - last_qr[0]), abs(qr[1] - last_qr[1])
+        if not driving or self._ramping:
+            return
+        if last_qr is not None and not stepwise and not last_stepwise:
+            g.check_reference_step(t_s, (qr[0] - last_qr[0], qr[1] - last_qr[1]), self.period_s)
+        if sig is not None:
+            g.check_following(t_s, qr, qdr, sig.q, extra)
 
     def _put2(self, start: int, arr) -> None:
         self._vals[start] = float(arr[0])
@@ -418,16 +510,16 @@ class ControlLoop:
             k += 1
 
     def _run_realtime(self, task) -> None:
-        sleeper = DeadlineSleeper()
+        clock = self.clock
         period_ns = self.period_ns
-        t0_ns = time.monotonic_ns() + period_ns
+        t0_ns = clock.monotonic_ns() + period_ns
         deadline_ns = t0_ns
         prev_start_ns = None
         c = self.counters
         running = True
         while running:
-            sleeper.sleep_until_ns(deadline_ns)
-            start_ns = time.monotonic_ns()
+            clock.sleep_until_ns(deadline_ns)
+            start_ns = clock.monotonic_ns()
             latency_ns = start_ns - deadline_ns
             missed = 0
             if latency_ns > period_ns:

@@ -129,6 +129,25 @@ class OutputStage:
             self.joint_saturated[:] = mask != 0
         return self.joint_saturated
 
+    def deliverable(self, tau) -> np.ndarray:
+        """``tau`` (N·m, generalised) scaled down, direction kept, until every motor's torque is within
+        its channel's peak: the torque the outputs can actually deliver (zeros for a non-finite tau)."""
+        t = np.asarray(tau, dtype=float)
+        if not np.all(np.isfinite(t)):
+            return np.zeros(2)
+        motor = self.model.motor_torques(t)
+        ratio = max(abs(float(m)) / pk for m, pk in zip(motor, self.peak_torque_nm))
+        return t / ratio if ratio > 1.0 else t.copy()
+
+    def motor_step_fraction(self, tau_a, tau_b) -> float:
+        """Largest change of a motor's torque between two generalised torques, as a fraction of that
+        channel's peak torque (inf when either is not finite)."""
+        a, b = np.asarray(tau_a, dtype=float), np.asarray(tau_b, dtype=float)
+        if not (np.all(np.isfinite(a)) and np.all(np.isfinite(b))):
+            return math.inf
+        d = self.model.motor_torques(b - a)
+        return max(abs(float(m)) / pk for m, pk in zip(d, self.peak_torque_nm))
+
     def zero(self) -> None:
         """The safe state's outputs: every channel 0."""
         self.units[:] = 0.0

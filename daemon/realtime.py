@@ -46,6 +46,11 @@ class DeadlineSleeper:
         self._ts = _Timespec()
         self._ref = ctypes.byref(self._ts)
 
+    @staticmethod
+    def monotonic_ns() -> int:
+        """Now on the clock the deadlines are on (CLOCK_MONOTONIC), ns."""
+        return time.monotonic_ns()
+
     def sleep_until_ns(self, deadline_ns: int) -> None:
         if _clock_nanosleep is None:
             delay = (deadline_ns - time.monotonic_ns()) / 1e9

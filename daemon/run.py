@@ -8,6 +8,8 @@ from dataclasses import dataclass
 from datetime import datetime
 from pathlib import Path
 
+import numpy as np
+
 from sepa.config import LoadedConfig, SepaConfig, resolved_json
 from sepa.controllers import create_controller
 from sepa.controllers.base import JointState, Reference
@@ -20,9 +22,19 @@ from sepa.recorder import Recorder
 from sepa.recorder.reader import read_log
 from sepa.signals import SignalConditioner
 from sepa.summary import summarize
-from sepa.trajectories import TrajectoryLimits, TrajectoryRefused, build_trajectory, validate_trajectory
+from sepa.motion import MotionContext, MotionRefused, shortest_move, validate_motion
+from sepa.trajectories import TrajectoryLimits, build_trajectory
 from sepa.drivers.base import DriverError
 from sepa.drivers.registry import BackendUnavailable, create_driver
+
+
+#: above this measured speed (rad/s, any joint) an approach starts from the arm's motion, below it from
+#: rest (the unpowered arm's tachometer noise is ≈ 0.2 rad/s RMS on the rig)
+APPROACH_FROM_MOTION_RAD_S = 0.5
+
+
+def _fmt2(q) -> str:
+    return f"({float(q[0]):.4f}, {float(q[1]):.4f})"
 
 
 def trajectory_limits(cfg: SepaConfig, output: OutputStage) -> TrajectoryLimits:
@@ -102,13 +114,12 @@ class Runtime:
         self.loop = ControlLoop(parts, ActiveReference(self.trajectory, 0.0, self.trajectory.describe()))
         self._rt = None
         self._started = False
+        #: the planned move to the reference's start (set by start() when the arm is elsewhere)
+        self.approach = None
 
     def validate(self, trajectory, duration_s: float) -> None:
-        """Refuse (SepaError naming time and reason) a reference the arm must not follow."""
-        try:
-            validate_trajectory(trajectory, self.estimate, self.limits, duration_s, 1.0 / self.rate_hz)
-        except TrajectoryRefused as exc:
-            raise SepaError(f"trajectory refused before motion: {exc}") from None
+        """Refuse (MotionRefused, a SepaError naming time and reason) a reference the arm must not follow."""
+        validate_motion(MotionContext(self.estimate, self.limits, self.rate_hz), trajectory, duration_s)
 
     def make_controller(self, params):
         """A new controller from validated parameters, on the configured estimate."""
@@ -125,8 +136,11 @@ class Runtime:
             self.signals.reset(first.volts)
             q_meas, qd_meas = self.signals.current()
             self.loop.pending_sample = first  # cycle 0 conditions it: reading again would skip a sample
-            q0, qd0, qdd0 = self.trajectory.sample(0.0)
-            self.controller.prepare(self.trajectory.sample, 0.0, self.duration_s, self.rate_hz)
+            self.approach = self._plan_start(q_meas, qd_meas)
+            first_motion = self.approach if self.approach is not None else self.trajectory
+            q0, qd0, qdd0 = first_motion.sample(0.0)
+            if self.approach is None:
+                self.controller.prepare(self.trajectory.sample, 0.0, self.duration_s, self.rate_hz)
             self.controller.reset(0.0, JointState(q_meas, qd_meas), Reference(q0, qd0, qdd0, 0.0), None)
             if not self.lockstep:
                 rtp = self.cfg.loop.realtime
@@ -140,6 +154,44 @@ class Runtime:
         except BaseException:
             self.finish()
             raise
+
+    def _plan_start(self, q_meas, qd_meas):
+        """Every motion starts from the measured arm: compare it (drives off, the start-up sample) with
+        the reference's start; beyond ``trajectory.start_tolerance_rad`` plan and validate an approach
+        move to it (returned, and made the loop's first reference), or refuse when
+        ``trajectory.approach`` is false. Returns None when the arm is at the start."""
+        tp = self.cfg.trajectory
+        start = np.asarray(self.trajectory.start(), dtype=float)
+        q = np.asarray(q_meas, dtype=float)
+        error = start - q
+        offset = float(np.max(np.abs(error)))
+        self.recorder.put_event(0.0, "start_check", measured_q_rad=q.tolist(), measured_qd_rad_s=list(map(float, qd_meas)),
+                                start_q_rad=start.tolist(), error_rad=error.tolist(),
+                                tolerance_rad=tp.start_tolerance_rad, approach=tp.approach)
+        if offset <= tp.start_tolerance_rad:
+            return None
+        where = (f"the arm is at {_fmt2(q)} rad, {offset:.4f} rad from the reference's start {_fmt2(start)} rad "
+                 f"(more than trajectory.start_tolerance_rad = {tp.start_tolerance_rad:g})")
+        if not tp.approach:
+            raise SepaError(f"refused before motion: {where}; trajectory.approach is false (--no-approach): "
+                            "move the arm there, or run without --no-approach for a planned approach")
+        qd = np.asarray(qd_meas, dtype=float)
+        v0 = qd if float(np.max(np.abs(qd))) > APPROACH_FROM_MOTION_RAD_S else None
+        svc = self.cfg.service
+        try:
+            move = shortest_move(MotionContext(self.estimate, self.limits, self.rate_hz), q, start,
+                                 svc.approach_speed_fraction, svc.approach_min_duration_s, v0)
+        except MotionRefused as exc:
+            raise SepaError(f"refused before motion: {where}, and the approach to it is refused: {exc}") from None
+        name = f"approach to {self.trajectory.describe()}"
+        self.loop.reference = ActiveReference(move, 0.0, name)
+        return move
+
+    def task(self) -> RunTask:
+        """The foreground task of `sepa run` for this runtime (after ``start()``: with its approach)."""
+        if self.approach is None:
+            return RunTask(self.duration_s)
+        return RunTask(self.duration_s, self.approach, self.trajectory, self.trajectory.describe())
 
     def finish(self):
         """Safe outputs, driver closed, real-time released, log closed. Returns the RecorderResult."""
@@ -175,7 +227,7 @@ def run_task(loaded: LoadedConfig, log_path: Path | None = None, duration_s: flo
     try:
         if install_sigint:
             old_handler = signal.signal(signal.SIGINT, lambda *_: rt.loop.request_stop("interrupted (SIGINT)"))
-        rt.loop.run(RunTask(rt.duration_s))
+        rt.loop.run(rt.task())
     finally:
         if old_handler is not None:
             signal.signal(signal.SIGINT, old_handler)

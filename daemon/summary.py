@@ -4,12 +4,14 @@ Keys (``sepa run --json``)::
 
     {"log", "log_parts", "state", "cycles", "rate_hz", "trips": [{"t_s", "guard", "reason"}],
      "joints": [{"rms_error_rad", "max_error_rad"}] * 2,
+     "approach": null | {"duration_s", "start_error_rad": [,], "max_error_rad": [,], "cycles"},
      "steps": [{"t_s", "size_rad": [,], "overshoot_pct": [,], "settling_time_s": [,]}],
      "loop": {"period_p50_us", "period_p99_us", "latency_p50_us", "latency_p99_us",
               "latency_max_us", "compute_p50_us", "compute_p99_us", "late_cycles"},
      "recorder": {"records", "dropped"}}
 
-Errors are reference minus measured potentiometer angle over the tracking phase. Steps: the
+Errors are reference minus measured potentiometer angle over the tracking phase; an approach
+move that brought the arm to the reference's start first is left out of them and reported beside. Steps: the
 overshoot is the excursion past the target as a percentage of that joint's step (0 when there is
 none, null for a joint whose step is zero); the settling time runs from the step to the last
 entry into ±2 % of the step around the target (null if it never settles before the next step).
@@ -45,9 +47,51 @@ def loop_timing(cycles: np.ndarray) -> dict:
     }
 
 
-def joint_errors(cycles: np.ndarray) -> list[dict]:
-    """RMS and maximum |error| per joint over the cycles in the tracking state."""
-    track = cycles[cycles["state"] == STATE_CODES["tracking"]]
+def approach_windows(events: list[dict]) -> list[tuple[float, float]]:
+    """Loop-time windows [start, end) of the approach moves, s: from each ``motion`` event of phase
+    ``approach`` to the next ``motion`` event (or the end of the log)."""
+    motions = [e for e in events if e.get("kind") == "motion" and "t0_s" in e]
+    out = []
+    for k, e in enumerate(motions):
+        if e.get("phase") == "approach":
+            end = float(motions[k + 1]["t0_s"]) if k + 1 < len(motions) else math.inf
+            out.append((float(e["t0_s"]), end))
+    return out
+
+
+def _in_windows(t: np.ndarray, windows: list[tuple[float, float]]) -> np.ndarray:
+    mask = np.zeros(len(t), dtype=bool)
+    for a, b in windows:
+        mask |= (t >= a - 1e-9) & (t < b - 1e-9)
+    return mask
+
+
+def approach_report(cycles: np.ndarray, events: list[dict]) -> dict | None:
+    """The approach that preceded the trajectory (None when there was none): its duration, the
+    error it started from and the largest error while it ran, rad per joint."""
+    windows = approach_windows(events)
+    if not windows:
+        return None
+    start = next(e for e in events if e.get("kind") == "start_check") if any(
+        e.get("kind") == "start_check" for e in events) else None
+    sel = cycles[_in_windows(cycles["t_s"], windows) & (cycles["state"] == STATE_CODES["tracking"])]
+    e = np.abs(sel["error_rad"]) if len(sel) else np.zeros((0, 2))
+    first = next(ev for ev in events if ev.get("kind") == "motion" and ev.get("phase") == "approach")
+    return {
+        "duration_s": float(first.get("duration_s", 0.0)),
+        "start_error_rad": [float(x) for x in start["error_rad"]] if start else None,
+        "max_error_rad": [float(e[:, 0].max()), float(e[:, 1].max())] if len(e) else [0.0, 0.0],
+        "cycles": int(len(sel)),
+    }
+
+
+def joint_errors(cycles: np.ndarray, events: list[dict] | None = None) -> list[dict]:
+    """RMS and maximum |error| per joint over the cycles in the tracking state, the approach moves
+    (``events``' motion segments) left out: they are reported beside (approach_report)."""
+    track_mask = cycles["state"] == STATE_CODES["tracking"]
+    if events:
+        track_mask &= ~_in_windows(cycles["t_s"], approach_windows(events))
+    track = cycles[track_mask]
     out = []
     for j in range(2):
         e = track["error_rad"][:, j] if len(track) else np.zeros(0)
@@ -125,7 +169,8 @@ def summarize(log, parts: list[str], rate_hz: float, steps, q_start, dropped: in
         "cycles": int(len(cycles)),
         "rate_hz": float(rate_hz),
         "trips": trips(log.events),
-        "joints": joint_errors(cycles),
+        "joints": joint_errors(cycles, log.events),
+        "approach": approach_report(cycles, log.events),
         "steps": step_metrics(cycles, steps, q_start) if steps else [],
         "loop": loop_timing(cycles),
         "recorder": {"records": int(len(cycles)), "dropped": int(dropped)},
@@ -139,6 +184,12 @@ def format_text(summary: dict) -> str:
         f"log:      {summary['log']}" + (f"  (+{len(summary['log_parts']) - 1} parts)" if len(summary["log_parts"]) > 1 else ""),
         f"state:    {summary['state']}   cycles: {summary['cycles']} at {summary['rate_hz']:g} Hz",
     ]
+    ap = summary.get("approach")
+    if ap:
+        se = ap["start_error_rad"] or [math.nan, math.nan]
+        lines.append(f"approach: {ap['duration_s']:.3g} s from an error of ({se[0]:+.4f}, {se[1]:+.4f}) rad; "
+                     f"max error on the way ({ap['max_error_rad'][0]:.5f}, {ap['max_error_rad'][1]:.5f}) rad "
+                     "(not in the tracking figures below)")
     for i, j in enumerate(summary["joints"], 1):
         lines.append(f"joint {i}:  rms error {j['rms_error_rad']:.5f} rad   max error {j['max_error_rad']:.5f} rad")
     for s in summary["steps"]:

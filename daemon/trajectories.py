@@ -65,13 +65,27 @@ class TrajectoryError(UsageError):
 class TrajectoryRefused(SepaError):
     """A reference refused by :func:`validate_trajectory` before any motion (exit status 1).
 
-    ``t_s``: the reference time of the first violation, s; ``reason``: what is violated.
+    ``t_s``: the reference time of the first violation, s; ``reason``: what is violated; ``kind``:
+    which check refused it (one of :data:`REFUSAL_KINDS`), for callers that react to it (a planner
+    that lengthens a move the torque limit refused) without reading the text.
     """
 
-    def __init__(self, t_s: float, reason: str):
+    def __init__(self, t_s: float, reason: str, kind: str = "other"):
         super().__init__(f"refused at t={t_s:.3f} s: {reason}")
         self.t_s = float(t_s)
         self.reason = reason
+        self.kind = kind
+
+
+#: What :func:`validate_trajectory` can refuse a reference for.
+REFUSAL_KINDS = ("nonfinite", "joint_limit", "singularity", "speed", "acceleration", "torque", "duration",
+                 "unbounded", "other")
+#: A motion shorter than this many loop periods is refused: the loop could not follow it, and a
+#: validation sampled at the loop's rate would see little more than its two ends.
+MIN_MOTION_PERIODS = 10
+#: A finite motion is validated at no fewer than this many points along it (finer than the loop's
+#: period when the motion is short).
+MIN_VALIDATION_POINTS = 200
 
 
 def _pair(x: Sequence[float], what: str) -> np.ndarray:
@@ -653,6 +667,14 @@ class TrajectoryParams(BaseModel):
         None, description="steps: hold per set point (one value, or one per set point), s; default 3")
     # table
     csv_path: str | None = Field(None, description="table: CSV file (relative to the configuration's folder)")
+    # every kind: where the motion may start
+    start_tolerance_rad: float = Field(
+        0.005, gt=0, le=0.1,
+        description="`sepa run`: the measured arm may differ from the reference's start by this much per joint, rad; "
+        "beyond it an approach move is planned first (or the run is refused with approach = false)")
+    approach: bool = Field(
+        True, description="`sepa run`: plan an approach move when the arm is not at the reference's start "
+        "(false: refuse to start, naming the error; `sepa run --no-approach`)")
 
     @field_validator("hold_s")
     @classmethod
@@ -778,7 +800,8 @@ def validation_horizon_s(traj: Trajectory, run_duration_s: float = 0.0) -> float
     if traj.period_s:
         end = min(end, traj.periodic_from_s + traj.period_s)
     if not math.isfinite(end):
-        raise TrajectoryRefused(0.0, f"{traj.describe()} is unbounded and not periodic: give the run a duration")
+        raise TrajectoryRefused(0.0, f"{traj.describe()} is unbounded and not periodic: give the run a duration",
+                                "unbounded")
     return max(end, 0.0)
 
 
@@ -843,9 +866,18 @@ def validate_trajectory(traj: Trajectory, model, limits: TrajectoryLimits, run_d
     if traj.piecewise_constant:
         _validate_set_points(traj, model, horizon, labels, margin, joint_reason, torque_reason)
         return
+    if math.isfinite(traj.duration_s) and traj.duration_s < MIN_MOTION_PERIODS * dt_s:
+        raise TrajectoryRefused(
+            0.0, f"{traj.describe()} lasts {traj.duration_s:g} s, shorter than {MIN_MOTION_PERIODS} loop periods "
+            f"({MIN_MOTION_PERIODS * dt_s:g} s): the loop cannot follow it", "duration")
+    _check_exact_peaks(traj, vmax, amax, labels)
 
-    n = int(math.floor(horizon / dt_s + 1e-9)) + 1
-    times = np.arange(n) * dt_s
+    # at the loop's own period, and at least MIN_VALIDATION_POINTS points along a short finite motion
+    step = dt_s
+    if math.isfinite(traj.duration_s) and traj.duration_s > 0:
+        step = min(dt_s, traj.duration_s / MIN_VALIDATION_POINTS)
+    n = int(math.floor(horizon / step + 1e-9)) + 1
+    times = np.arange(n) * step
     if times[-1] < horizon:
         times = np.append(times, horizon)
     Q, QD, QDD = traj.sample_many(times)
@@ -878,19 +910,45 @@ def validate_trajectory(traj: Trajectory, model, limits: TrajectoryLimits, run_d
     t = float(times[i])
     q, qd, qdd = Q[i], QD[i], QDD[i]
     if i == i_bad:
-        raise TrajectoryRefused(t, f"the reference is not finite: θd {_fmt(q)}, θ̇d {_fmt(qd)}, θ̈d {_fmt(qdd)}")
+        raise TrajectoryRefused(t, f"the reference is not finite: θd {_fmt(q)}, θ̇d {_fmt(qd)}, θ̈d {_fmt(qdd)}",
+                                "nonfinite")
     if i == i_joint:
-        raise TrajectoryRefused(t, joint_reason(q))
+        raise TrajectoryRefused(t, joint_reason(q), "joint_limit")
     if i == i_sing:
-        raise TrajectoryRefused(t, _singularity_reason(model, q, margin, labels))
+        raise TrajectoryRefused(t, _singularity_reason(model, q, margin, labels), "singularity")
     if i == i_speed:
         j = int(np.argmax(np.abs(qd) / vmax))
-        raise TrajectoryRefused(t, f"{labels[j]} speed {abs(qd[j]):.3f} rad/s exceeds qd_max_rad_s[{j}] = {vmax[j]:.3f} rad/s")
+        raise TrajectoryRefused(
+            t, f"{labels[j]} speed {abs(qd[j]):.3f} rad/s exceeds qd_max_rad_s[{j}] = {vmax[j]:.3f} rad/s", "speed")
     if i == i_acc:
         j = int(np.argmax(np.abs(qdd) / amax))
         raise TrajectoryRefused(
-            t, f"{labels[j]} acceleration {abs(qdd[j]):.3f} rad/s² exceeds qdd_max_rad_s2[{j}] = {amax[j]:.3f} rad/s²")
-    raise TrajectoryRefused(t, torque_reason(q, qd, qdd))
+            t, f"{labels[j]} acceleration {abs(qdd[j]):.3f} rad/s² exceeds qdd_max_rad_s2[{j}] = {amax[j]:.3f} rad/s²",
+            "acceleration")
+    raise TrajectoryRefused(t, torque_reason(q, qd, qdd), "torque")
+
+
+def _check_exact_peaks(traj, vmax, amax, labels) -> None:
+    """The exact peak speed and acceleration of a rest-to-rest polynomial (known in closed form), so
+    no sampling can step over them."""
+    if not isinstance(traj, PointToPointTrajectory):
+        return
+    d = np.abs(traj.qf_rad - traj.q0_rad)
+    tf = traj.duration_s
+    kv, ka = (1.875, 10.0 / math.sqrt(3.0)) if traj.profile == "quintic" else (1.5, 6.0)
+    peak_v, peak_a = kv * d / tf, ka * d / (tf * tf)
+    for j in range(2):
+        if peak_v[j] > vmax[j]:
+            raise TrajectoryRefused(
+                tf / 2.0, f"{labels[j]} peak speed {peak_v[j]:.3f} rad/s exceeds qd_max_rad_s[{j}] = {vmax[j]:.3f} rad/s "
+                f"(a {traj.profile} over {d[j]:.3f} rad needs at least {kv * d[j] / vmax[j]:.3g} s)", "speed")
+        if peak_a[j] > amax[j]:
+            # the quintic's acceleration peaks at τ = 1/2 − √3/6, the cubic's at the ends
+            t_peak = (0.5 - math.sqrt(3.0) / 6.0) * tf if traj.profile == "quintic" else 0.0
+            raise TrajectoryRefused(
+                t_peak, f"{labels[j]} peak acceleration {peak_a[j]:.3f} rad/s² exceeds qdd_max_rad_s2[{j}] = {amax[j]:.3f} "
+                f"rad/s² (a {traj.profile} over {d[j]:.3f} rad needs at least {math.sqrt(ka * d[j] / amax[j]):.3g} s)",
+                "acceleration")
 
 
 def _validate_set_points(traj, model, horizon, labels, margin, joint_reason, torque_reason) -> None:
@@ -907,10 +965,12 @@ def _validate_set_points(traj, model, horizon, labels, margin, joint_reason, tor
                 if r is not None:
                     reason = f"the straight joint-space path {_fmt(prev)} → {_fmt(q)} rad to this set point passes the singularity: {r}"
                     break
+        kind = "joint_limit" if joint_reason(q) else "singularity"
         if reason is None:
             reason = torque_reason(q, zero, zero)
+            kind = "torque"
             if reason is not None:
                 reason = "holding the set point: " + reason
         if reason is not None:
-            raise TrajectoryRefused(t, reason)
+            raise TrajectoryRefused(t, reason, kind)
         prev = q

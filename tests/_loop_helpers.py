@@ -265,4 +265,4 @@ def step_metrics_independent(t_ref: np.ndarray, q: np.ndarray, steps, q_start, b
 
 def sepa_command() -> list[str]:
     """The `sepa` command of this interpreter (``python -m sepa``)."""
-    return [sys.executable, "-m", "daemon"]
+    return [sys.executable, "-m", "sepa"]

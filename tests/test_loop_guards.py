@@ -19,6 +19,8 @@ from _loop_helpers import (
     sim_driver_like, use_controller, use_driver,
 )
 from sepa.controllers import CONTROLLER_CLASSES
+from sepa.errors import SepaError
+from sepa.recorder.reader import read_log
 from sepa.guards import GUARD_BITS
 from sepa.loop import RunTask
 from sepa.states import STATE_CODES
@@ -28,6 +30,8 @@ FAULTED = STATE_CODES["faulted"]
 T_FAULT_S = 0.3
 RATE_HZ = 1000.0
 PERIOD_S = 1.0 / RATE_HZ
+#: the widest following-error band the configuration allows
+WIDE_FOLLOWING = ["limits.following_error_rad=1.0", "limits.following_error_per_rad_s=1.0"]
 
 
 # --- small subclasses for faults the simulator has no knob for -----------------------------------
@@ -214,12 +218,13 @@ def test_open_tachometer_at_standstill_is_not_a_trip(tmp_path):
 
 
 @pytest.mark.parametrize("case", [
-    # (guard, overrides): the arm is pushed by an external torque until the guard trips
-    ("singularity", ["limits.qd_max_rad_s=[50.0, 50.0]",
+    # (guard, overrides): the arm is pushed by an external torque until the guard trips (the
+    # following-error band opened to its widest, which would otherwise trip first)
+    ("singularity", ["limits.qd_max_rad_s=[50.0, 50.0]", *WIDE_FOLLOWING,
                      _faults(f'{{kind="disturbance", t_start_s={T_FAULT_S}, torque_nm=[-4.0, 4.0]}}')]),
-    ("joint_limit", ["limits.qd_max_rad_s=[50.0, 50.0]", "limits.q_max_rad=[1.5, 4.5]",
+    ("joint_limit", ["limits.qd_max_rad_s=[50.0, 50.0]", "limits.q_max_rad=[1.5, 4.5]", *WIDE_FOLLOWING,
                      _faults(f'{{kind="disturbance", t_start_s={T_FAULT_S}, torque_nm=[2.0, 2.0]}}')]),
-    ("speed_limit", ["limits.qd_max_rad_s=[2.0, 2.0]",
+    ("speed_limit", ["limits.qd_max_rad_s=[2.0, 2.0]", *WIDE_FOLLOWING,
                      _faults(f'{{kind="disturbance", t_start_s={T_FAULT_S}, torque_nm=[2.0, 2.0]}}')]),
 ], ids=lambda c: c[0])
 def test_state_guard_trips_at_the_first_violating_cycle(tmp_path, case):
@@ -241,16 +246,22 @@ def test_state_guard_trips_at_the_first_violating_cycle(tmp_path, case):
 
 
 @pytest.mark.parametrize("case", [
-    ("singularity", "sim.initial_q_rad=[1.0, 1.1]"),    # |sin(0.1)| = 0.0998 < 0.17
-    ("joint_limit", "sim.initial_q_rad=[-0.7, 2.0]"),   # θ1 below q_min_rad[0] = −0.5
+    ("singularity", "sim.initial_q_rad=[1.0, 1.1]", "inside the singularity margin"),  # |sin(0.1)| < 0.17
+    ("joint_limit", "sim.initial_q_rad=[-0.7, 2.0]", "below its lower limit q_min_rad[0]"),  # θ1 < −0.5
 ], ids=lambda c: c[0])
-def test_initial_state_outside_the_envelope_never_enables_the_drives(tmp_path, case):
-    guard, override = case
-    run = run_loop(tmp_path, overrides=[override], duration_s=0.3, task=SnapshotTask(0.3))
-    i = check_latched_safe_trip(run, guard, 0.3)
-    assert i == 0
-    assert np.all(run.cycles["drive_enable"] == 0)
-    assert np.all(run.cycles["card_units"] == 0.0)
+def test_initial_state_outside_the_envelope_is_refused_before_the_drives_are_enabled(tmp_path, case):
+    # the arm is far from the reference's start, and the approach from where it is would leave the
+    # envelope: the run is refused before any cycle, naming the limit, and the log is closed intact
+    guard, override, words = case
+    rt = build_runtime(tmp_path, overrides=[override], duration_s=0.3)
+    with pytest.raises(SepaError, match="refused before motion") as info:
+        rt.start()
+    assert words in str(info.value) and "the approach to it is refused" in str(info.value)
+    _assert_actuator_off(rt.driver.actuator)
+    log = read_log(rt.log_path)
+    assert len(log.cycles) == 0
+    (check,) = log.events_of("start_check")
+    assert check["error_rad"] and check["approach"] is True
 
 
 def test_saturation_held_too_long_trips_after_exactly_the_hold_time(tmp_path):

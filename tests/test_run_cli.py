@@ -15,7 +15,7 @@ from sepa.cli import main as sepa_main
 from sepa.config import load_config, parse_override
 from sepa.recorder.reader import read_log
 
-SUMMARY_KEYS = {"log", "log_parts", "state", "cycles", "rate_hz", "trips", "joints", "steps", "loop", "recorder"}
+SUMMARY_KEYS = {"log", "log_parts", "state", "cycles", "rate_hz", "trips", "joints", "steps", "approach", "loop", "recorder"}
 LOOP_KEYS = {"period_p50_us", "period_p99_us", "latency_p50_us", "latency_p99_us", "latency_max_us",
              "compute_p50_us", "compute_p99_us", "late_cycles"}
 RECORDER_KEYS = {"records", "dropped"}
@@ -56,7 +56,9 @@ def test_set_takes_toml_values_and_plain_strings(tmp_path):
                     "--set", "sim.initial_q_rad=[0.8, 2.4]", "--set", "loop.stop_ramp_s=0.1")
     assert p.returncode == 0, p.stderr
     assert s["rate_hz"] == 500.0
-    assert s["cycles"] == 0.4 * 500 + 1 + 0.1 * 500 + 1  # the task, the ramp, the final safe cycle
+    # the arm starts 0.044 rad from the sine's start: an approach, then the task, the ramp, the final safe cycle
+    assert s["approach"] is not None and s["approach"]["cycles"] > 0
+    assert s["cycles"] == s["approach"]["cycles"] + 0.4 * 500 + 1 + 0.1 * 500 + 1
     log = read_log(s["log"])
     assert log.metadata["sepa"]["controller"] == "pid"
     assert log.cycles["q_raw_rad"][0] == pytest.approx([0.8, 2.4], abs=0.01)

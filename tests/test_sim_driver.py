@@ -143,7 +143,7 @@ def twins(**params):
 
 def test_every_fault_kind_is_known():
     assert set(FAULT_KINDS) == {"stale", "open_wiper", "open_tach", "noise_burst", "read_timeout",
-                                "write_timeout", "disturbance", "payload"}
+                                "write_timeout", "disturbance", "payload", "output_reversed", "output_dead"}
 
 
 def test_stale_freezes_volts_and_counter():

@@ -393,9 +393,9 @@ def test_beyond_the_joint_limits_is_refused():
 
 def test_speed_and_acceleration_limits():
     tr = build_trajectory(TrajectoryParams(kind="quintic"))  # peak speeds 2.62, 3.93 rad/s
-    with pytest.raises(TrajectoryRefused, match=r"θ2 speed 3.0\d\d rad/s exceeds qd_max_rad_s\[1\] = 3.000"):
+    with pytest.raises(TrajectoryRefused, match=r"refused at t=0.500 s: θ2 peak speed 3.927 rad/s exceeds qd_max_rad_s\[1\] = 3.000"):
         validate_trajectory(tr, robots.sepa("normal"), TrajectoryLimits(qd_max_rad_s=(5.0, 3.0), torque_limit_nm=6.5))
-    with pytest.raises(TrajectoryRefused, match=r"refused at t=0.0\d\d s: θ2 acceleration .* exceeds qdd_max_rad_s2\[1\]"):
+    with pytest.raises(TrajectoryRefused, match=r"refused at t=0.211 s: θ2 peak acceleration .* exceeds qdd_max_rad_s2\[1\]"):
         validate_trajectory(tr, robots.sepa("normal"), TrajectoryLimits(qdd_max_rad_s2=(40.0, 5.0), torque_limit_nm=6.5))
     validate_trajectory(tr, robots.sepa("normal"), TrajectoryLimits(torque_limit_nm=6.5))
 

@@ -29,7 +29,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from sepa.controllers.base import JointState, Reference
-from sepa.loop import ActiveReference
+from sepa.loop import ActiveReference, SwitchRefused
 from sepa.service.protocol import why_not
 
 
@@ -255,7 +255,10 @@ class ServiceTask:
             return False, "switch refused: a disarm is ramping the torque down", None
         new = msg["controller"]
         old = loop.p.controller.name
-        loop.switch_controller(t_s, new)
+        try:
+            loop.switch_controller(t_s, new)
+        except SwitchRefused as exc:
+            return False, str(exc), None
         text = f"controller {old} → {new.name} (bumpless: from the measured state and the last torque)"
         loop.p.recorder.put_event(t_s, "controller", **{"from": old, "to": new.name, "by": who_text(who)})
         return True, text, {"controller": new.name}

@@ -13,6 +13,10 @@ Time bases:
 - ``realtime``: simulated time is ``time.monotonic()`` since ``open()``; every read and write first
   advances the plant to now with the latched command held (ZOH).
 
+Output watchdog (both time bases, the AD512's semantics): when no write came for
+``sim.output_watchdog_s`` of simulated time, every output goes to 0 V and drive enable low until
+the next write, so a stalled or killed control process leaves the arm unpowered, not running on.
+
 ``InputSample.t_s`` is simulated time (during a ``stale`` fault it keeps advancing while the volts
 and the sample_counter stay frozen, so a loop clocked by t_s keeps a positive period).
 """
@@ -72,8 +76,10 @@ class SimDriver(DaqDriver):
     name = "sim"
     n_analog_inputs = N_ANALOG_INPUTS
 
-    def __init__(self, params: SimParams, robot: RobotModel, rate_hz: float):
+    def __init__(self, params: SimParams, robot: RobotModel, rate_hz: float, clock=time.monotonic):
+        """``clock``: the realtime time base, s (``time.monotonic``; a test may give a simulated one)."""
         super().__init__()
+        self._clock = clock
         if not (isinstance(rate_hz, (int, float)) and math.isfinite(rate_hz) and rate_hz > 0.0):
             raise DriverError("config", f"sim: rate_hz must be a positive finite number, got {rate_hz!r}")
         self.params = params
@@ -83,6 +89,9 @@ class SimDriver(DaqDriver):
         if params.actuation_delay_s >= self.period_s:
             raise DriverError("config", f"sim.actuation_delay_s = {params.actuation_delay_s} s must be below one period "
                               f"({self.period_s} s at {self.rate_hz:g} Hz)")
+        if params.output_watchdog_s < 2.0 * self.period_s:
+            raise DriverError("config", f"sim.output_watchdog_s = {params.output_watchdog_s} s must be at least two "
+                              f"periods ({2.0 * self.period_s:g} s at {self.rate_hz:g} Hz), else it expires between writes")
         n = robot.n_motors
         self.n_analog_outputs = n
         try:
@@ -108,6 +117,9 @@ class SimDriver(DaqDriver):
         self._sensors = SensorChain(params.sensors, params.channels, params.seed)
         self._quantise = params.sensors.quantise
         self._faults = FaultSchedule(params.faults)
+        self._t = 0.0
+        for i, fault in enumerate(params.faults):
+            self._check_output_channel(fault, f"sim.faults[{i}]")
         self._enable_mask = 1 << params.channels.drive_enable_bit
         # outputs (per analog-output channel), latched
         self._units = [0.0] * n
@@ -120,6 +132,12 @@ class SimDriver(DaqDriver):
         # time and sampling
         self._k = 0
         self._t = 0.0
+        self._tp = 0.0                 # simulated time the plant has been integrated to, s
+        self._last_write_tp = 0.0      # plant time of the last write (the output watchdog's start), s
+        self._watchdog_s = params.output_watchdog_s
+        self._watchdog_expired = False
+        #: times the output watchdog zeroed the outputs (no write for sim.output_watchdog_s)
+        self.watchdog_expiries = 0
         self._t0_monotonic = 0.0
         self._last_op = ""
         self._counter = 0
@@ -130,7 +148,8 @@ class SimDriver(DaqDriver):
     def open(self) -> None:
         """Connect; in realtime the simulated clock continues from t_s."""
         if self._realtime:
-            self._t0_monotonic = time.monotonic() - self._t
+            self._t0_monotonic = self._clock() - self._t
+        self._last_write_tp = self._tp
         self._open = True
 
     def close(self) -> None:
@@ -195,6 +214,8 @@ class SimDriver(DaqDriver):
             else:
                 units[i], clamped[i] = x, False
         self._enable = bool(drive_enable)
+        self._watchdog_expired = False
+        self._last_write_tp = self._tp
         self._latch_outputs()
         self.stats.cycles += 1
         if not self._realtime:
@@ -228,8 +249,16 @@ class SimDriver(DaqDriver):
         fault = parse_fault({"kind": kind, **fields})
         ch = self.params.channels
         check_fault_channels(fault, ch.pot_ai, ch.tach_ai, f"inject({kind!r})")
+        self._check_output_channel(fault, f"inject({kind!r})")
         self._faults.add(fault)
+        if kind in ("output_reversed", "output_dead"):
+            self._latch_outputs()
         return fault
+
+    def _check_output_channel(self, fault, where: str) -> None:
+        if fault.kind in ("output_reversed", "output_dead") and fault.channel >= self.n_analog_outputs:
+            raise DriverError("config", f"{where}.channel: {fault.kind} needs an analog-output channel 0 … "
+                              f"{self.n_analog_outputs - 1} (one per motor), got {fault.channel}")
 
     def clear_faults(self) -> None:
         """Remove every fault, scheduled or injected (the payload returns to sim.payload_kg)."""
@@ -307,8 +336,12 @@ class SimDriver(DaqDriver):
         """Recompute D/A, amplifier currents and motor torques from the latched command."""
         out = []
         quantise = self._quantise
+        faults = self._faults
         for m, act in enumerate(self._actuators):
-            v = self._units[self._motor_ao[m]] * FULL_SCALE_V
+            ao = self._motor_ao[m]
+            v = self._units[ao] * FULL_SCALE_V
+            if faults.faults:  # a reversed or dead channel acts behind the D/A, on the wire to the amplifier
+                v *= faults.output_gain(ao, self._t)
             code = dac_code(v)
             if quantise:
                 v = dac_volts(code)
@@ -334,6 +367,28 @@ class SimDriver(DaqDriver):
         self._plant.set_torque(g1 + self._dist[0], g2 + self._dist[1])
 
     def _integrate(self, dt: float) -> None:
+        if not self._watchdog_expired:
+            left = self._last_write_tp + self._watchdog_s - self._tp
+            if left < dt:  # the card's watchdog expires inside this interval: outputs off from then on
+                if left > 0.0:
+                    self._integrate_held(left)
+                    dt -= left
+                self._expire_watchdog()
+        if dt > 0.0:
+            self._integrate_held(dt)
+
+    def _expire_watchdog(self) -> None:
+        """No write for sim.output_watchdog_s: every output 0 V, drive enable low, until the next write."""
+        self._watchdog_expired = True
+        if self._enable or any(self._units):
+            self.watchdog_expiries += 1
+        self._units = [0.0] * self.n_analog_outputs
+        self._enable = False
+        self._latch_outputs()
+
+    def _integrate_held(self, dt: float) -> None:
+        """Integrate dt seconds with the latched outputs held."""
+        self._tp += dt
         self._apply_plant_inputs(self._t)
         self._plant.advance(dt)
         changed = False
@@ -349,7 +404,7 @@ class SimDriver(DaqDriver):
         self._t = self._k * self.period_s
 
     def _advance_to_now(self) -> None:
-        now = time.monotonic() - self._t0_monotonic
+        now = self._clock() - self._t0_monotonic
         dt = now - self._t
         if dt > 0.0:
             self._integrate(dt)

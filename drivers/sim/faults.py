@@ -17,7 +17,13 @@ Kinds (``channel`` is an analog-input channel number of the card, 0…7):
 ``write_timeout`` ``write()`` raises ``DriverError('timeout', ...)``; the command is not latched
 ``disturbance``  external generalised torque ``torque_nm = [τ1, τ2]`` N·m added to the plant
 ``payload``      the true tip payload becomes ``payload_kg`` kg (reverts at ``t_end_s``)
+``output_reversed`` analog output ``channel`` drives its motor the wrong way (torque sign flipped:
+                 a motor or amplifier wired reversed)
+``output_dead``  analog output ``channel`` gives no torque (a dead amplifier, a broken motor lead)
 =============== ======================================================================
+
+Output faults act on the analog-output channel ``channel`` (0 … number of motors − 1) from the
+first write inside their window.
 """
 
 from __future__ import annotations
@@ -31,7 +37,10 @@ from pydantic import BaseModel, ConfigDict, Field, TypeAdapter, model_validator
 N_ANALOG_INPUTS = 8
 
 FAULT_KINDS = ("stale", "open_wiper", "open_tach", "noise_burst", "read_timeout", "write_timeout",
-               "disturbance", "payload")
+               "disturbance", "payload", "output_reversed", "output_dead")
+
+#: Largest analog-output channel number of the simulated card (motors A, B, C).
+MAX_ANALOG_OUTPUT = 2
 
 
 class _FaultBase(BaseModel):
@@ -108,9 +117,23 @@ class PayloadFault(_FaultBase):
     payload_kg: float = Field(ge=0.0, description="true point payload at the tip, kg")
 
 
+class OutputReversedFault(_FaultBase):
+    """One analog output drives its motor the wrong way: the torque's sign is flipped."""
+
+    kind: Literal["output_reversed"]
+    channel: int = Field(ge=0, le=MAX_ANALOG_OUTPUT, description="analog-output channel (motor A = 0, B = 1, C = 2)")
+
+
+class OutputDeadFault(_FaultBase):
+    """One analog output gives no torque (dead amplifier, broken motor lead)."""
+
+    kind: Literal["output_dead"]
+    channel: int = Field(ge=0, le=MAX_ANALOG_OUTPUT, description="analog-output channel (motor A = 0, B = 1, C = 2)")
+
+
 FaultSpec = Annotated[
     Union[StaleFault, OpenWiperFault, OpenTachFault, NoiseBurstFault, ReadTimeoutFault, WriteTimeoutFault,
-          DisturbanceFault, PayloadFault],
+          DisturbanceFault, PayloadFault, OutputReversedFault, OutputDeadFault],
     Field(discriminator="kind"),
 ]
 
@@ -171,7 +194,7 @@ class FaultSchedule:
             if not f.active(t_s):
                 continue
             kind = f.kind
-            if kind in ("write_timeout", "disturbance", "payload"):
+            if kind in ("write_timeout", "disturbance", "payload", "output_reversed", "output_dead"):
                 continue
             if eff is None:
                 eff = SensorEffects()
@@ -191,6 +214,16 @@ class FaultSchedule:
                     eff.extra_rms_v[ch] = math.hypot(eff.extra_rms_v[ch], f.rms_v)
                 eff.any_channel = True
         return eff if eff is not None else _NO_EFFECTS
+
+    def output_gain(self, channel: int, t_s: float) -> float:
+        """What the output faults do to analog output ``channel`` at t_s: 1 (none), −1 (reversed), 0 (dead)."""
+        gain = 1.0
+        for f in self._faults:
+            if f.kind == "output_dead" and f.channel == channel and f.active(t_s):
+                return 0.0
+            if f.kind == "output_reversed" and f.channel == channel and f.active(t_s):
+                gain = -1.0
+        return gain
 
     def write_timeout(self, t_s: float) -> bool:
         return any(f.kind == "write_timeout" and f.active(t_s) for f in self._faults) if self._faults else False

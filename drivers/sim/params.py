@@ -209,6 +209,10 @@ class SimParams(BaseModel):
     channels: ChannelMap = Field(default_factory=ChannelMap)
     faults: tuple[FaultSpec, ...] = Field((), description="scheduled fault injections")
     payload_kg: float = Field(0.0, ge=0, description="true point payload at the tip (added to the robot model's own), kg")
+    output_watchdog_s: float = Field(
+        0.05, gt=0, le=10.0,
+        description="the card's output watchdog, as the AD512's: when no write came for this long (simulated time), "
+        "every output goes to 0 V and drive enable low until the next write, s")
 
     @model_validator(mode="before")
     @classmethod
