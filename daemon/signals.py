@@ -183,6 +183,15 @@ class SignalParams(BaseModel):
         return self
 
 
+def _median3_timed(a: float, ta: float, b: float, tb: float, c: float, tc: float) -> tuple[float, float]:
+    """The median of three samples and the timestamp of the sample it is (the middle one on ties)."""
+    if (a <= b <= c) or (c <= b <= a):
+        return b, tb
+    if (b <= a <= c) or (c <= a <= b):
+        return a, ta
+    return c, tc
+
+
 def _median3(a: float, b: float, c: float) -> float:
     """Median of three floats (a single-sample glitch filter)."""
     if a > b:
@@ -357,10 +366,12 @@ class SignalConditioner:
         self._last_q_t = [0.0, 0.0]       # its timestamp, s
         self._last_tach = [0.0, 0.0]      # last median-filtered tach per joint, rad/s
         self._hist_q = [[0.0, 0.0], [0.0, 0.0]]   # two previous valid q_raw per joint (median of 3)
+        self._hist_qt = [[0.0, 0.0], [0.0, 0.0]]  # their timestamps, s
         self._hist_w = [[0.0, 0.0], [0.0, 0.0]]   # two previous valid qd_raw per joint
         self._out_q = [0.0, 0.0]
         self._out_qd = [0.0, 0.0]
         self._out_ps = [0.0, 0.0]
+        self._out_ps_in = [0.0, 0.0]      # the last unfiltered pot speed, rad/s
         self._out_tc = [0.0, 0.0]         # tach through the pot-speed filter (cross-check)
         self._open_run = [0, 0]
         self._mism_run = [0, 0]
@@ -409,11 +420,13 @@ class SignalConditioner:
         self._out_q[j] = q
         self._last_q[j] = q
         self._hist_q[j][0] = self._hist_q[j][1] = q
+        self._hist_qt[j][0] = self._hist_qt[j][1] = t_s
         self._last_q_t[j] = t_s
         # the pot-speed filter starts at the best speed estimate there is: the tach, if valid
         ps = self._last_tach[j] if self._primed_tach[j] else 0.0
         self._ps_f[j].reset(ps)
         self._out_ps[j] = ps
+        self._out_ps_in[j] = ps
         self._primed_pot[j] = True
 
     def _prime_tach(self, j: int, w: float) -> None:
@@ -481,16 +494,22 @@ class SignalConditioner:
                         self._out_q[j] = self._pos_f[j].step(q)
                     else:
                         self._out_q[j] = q
-                    h = self._hist_q[j]
-                    m = _median3(h[0], h[1], q)
-                    h[0] = h[1]
-                    h[1] = q
-                    dt = t_s - self._last_q_t[j]
-                    if not dt >= 0.25 * self.dt_s:  # also NaN (reset without a time): nominal period
+                    h, ht = self._hist_q[j], self._hist_qt[j]
+                    # the median, and the time of the sample it is: the speed is the change between two
+                    # samples over the time between *those* samples (a late cycle is not a fast joint)
+                    m, mt = _median3_timed(h[0], ht[0], h[1], ht[1], q, t_s)
+                    h[0], ht[0] = h[1], ht[1]
+                    h[1], ht[1] = q, t_s
+                    dt = mt - self._last_q_t[j]
+                    if dt != dt:  # NaN: the first difference after a reset without a time
                         dt = self.dt_s
-                    self._out_ps[j] = self._ps_f[j].step((m - self._last_q[j]) / dt)
-                    self._last_q[j] = m
-                    self._last_q_t[j] = t_s
+                    if dt >= 0.25 * self.dt_s:
+                        self._out_ps_in[j] = (m - self._last_q[j]) / dt
+                        self._out_ps[j] = self._ps_f[j].step(self._out_ps_in[j])
+                        self._last_q[j] = m
+                        self._last_q_t[j] = mt
+                    else:  # two samples too close to difference: hold the speed, span the next interval
+                        self._out_ps[j] = self._ps_f[j].step(self._out_ps_in[j])
             # tachometer
             w = self._tg[j] * vt
             qd_raw[j] = w

@@ -94,15 +94,15 @@ def finish(rt: Runtime, task=None) -> Run:
 def run_loop(tmp_path: Path, config: str | Path | None = None, overrides: Sequence[str] = (),
              duration_s: float = 1.0, task=None, setup: Callable[[Runtime], None] | None = None,
              log_name: str = "run.mcap") -> Run:
-    """Build, start, run ``task`` (default: a RunTask of ``duration_s``) to its end, finish.
+    """Build, start, run ``task`` (default: the runtime's own RunTask of ``duration_s``) to its end, finish.
 
     ``setup(rt)`` runs after building and before ``start()`` (swap the driver or the controller).
     """
     rt = build_runtime(tmp_path, config, overrides, duration_s, log_name)
     if setup is not None:
         setup(rt)
-    task = task if task is not None else RunTask(duration_s)
     rt.start()
+    task = task if task is not None else rt.task()  # with the approach start() planned, if any
     try:
         rt.loop.run(task)
     finally:
