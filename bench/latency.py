@@ -14,29 +14,24 @@ summary. Note: cyclictest also holds /dev/cpu_dma_latency at 0 while it runs; se
 
 from __future__ import annotations
 
-import math
 import os
-import re
 import shutil
-import signal
 import subprocess
-from dataclasses import dataclass
 
 import numpy as np
 
 from bench.common import DEFAULT_CONFIG, BenchContext, config_arg, emit, heading, note, pct, run_loop, table
+from sepa.doctor.cyclictest import find_cyclictest, run_cyclictest
 
 NAME = "latency"
 TITLE = "2. latency: wake-up latency at 1 kHz, real time, SCHED_FIFO 80 (sepa loop vs cyclictest)"
 
 PERCENTILES = (50.0, 99.0, 99.9)
-HISTOGRAM_US = 10000
 
 
 def find_or_install_cyclictest() -> tuple[str | None, str]:
     """Path of cyclictest, installing Debian's rt-tests when it is missing. (path or None, how/why)."""
-    path = shutil.which("cyclictest") or next(
-        (p for p in ("/usr/bin/cyclictest", "/usr/sbin/cyclictest") if os.access(p, os.X_OK)), None)
+    path = find_cyclictest()
     if path:
         return path, "found"
     apt = shutil.which("apt-get")
@@ -62,73 +57,10 @@ def find_or_install_cyclictest() -> tuple[str | None, str]:
     if why is not None:
         emit(f"  ... {why}; apt-get update, then again")
         why = apt_get("update") or apt_get("install", "-y", "rt-tests")
-    path = shutil.which("cyclictest") or ("/usr/bin/cyclictest" if os.access("/usr/bin/cyclictest", os.X_OK) else None)
+    path = find_cyclictest()
     if why is None and path:
         return path, "installed rt-tests with apt-get"
     return None, f"could not install rt-tests ({why or 'no cyclictest after installing'})"
-
-
-@dataclass
-class CyclictestResult:
-    samples: int
-    histogram: np.ndarray  # counts per whole µs, 0 … HISTOGRAM_US−1
-    overflows: int
-    min_us: float
-    avg_us: float
-    max_us: float
-
-    def percentile_us(self, q: float) -> float:
-        """Nearest-rank percentile from the histogram, µs; inf when it falls among the overflows."""
-        total = self.samples
-        if total <= 0:
-            return math.nan
-        rank = max(1, math.ceil(q / 100.0 * total))
-        cum = np.cumsum(self.histogram)
-        idx = int(np.searchsorted(cum, rank))
-        return float(idx) if idx < len(cum) else math.inf
-
-
-def parse_cyclictest(text: str) -> CyclictestResult:
-    """Parse ``cyclictest -q -h N`` output (one thread): histogram lines plus the '#' summary."""
-    hist = np.zeros(HISTOGRAM_US, dtype=np.int64)
-    summary: dict[str, int] = {}
-    for line in text.splitlines():
-        m = re.match(r"^(\d+)\s+(\d+)", line)
-        if m:
-            b = int(m.group(1))
-            if b < HISTOGRAM_US:
-                hist[b] = int(m.group(2))
-            continue
-        m = re.match(r"^# (Total|Min Latencies|Avg Latencies|Max Latencies|Histogram Overflows):\s*(\d+)", line)
-        if m:
-            summary[m.group(1)] = int(m.group(2))
-    if "Total" not in summary:
-        raise ValueError("cyclictest output has no '# Total:' line (was it run with -h?)")
-    overflows = summary.get("Histogram Overflows", 0)
-    return CyclictestResult(samples=summary["Total"], histogram=hist, overflows=overflows,
-                            min_us=float(summary.get("Min Latencies", math.nan)),
-                            avg_us=float(summary.get("Avg Latencies", math.nan)),
-                            max_us=float(summary.get("Max Latencies", math.nan)))
-
-
-def run_cyclictest(path: str, loops: int, extra: list[str] | None = None) -> tuple[list[str], CyclictestResult]:
-    """Run cyclictest (bounded: killed if it overruns its expected time by 60 s)."""
-    cmd = [path, "-m", "-p", "80", "-i", "1000", "-l", str(loops), "-q", "-h", str(HISTOGRAM_US)] + list(extra or [])
-    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                            start_new_session=True)
-    try:
-        out, err = proc.communicate(timeout=loops * 1e-3 * 1.5 + 60)
-    except BaseException:
-        try:
-            os.killpg(proc.pid, signal.SIGTERM)
-            proc.wait(timeout=5)
-        except (ProcessLookupError, subprocess.TimeoutExpired):
-            os.killpg(proc.pid, signal.SIGKILL)
-            proc.wait()
-        raise
-    if proc.returncode != 0:
-        raise RuntimeError(f"{' '.join(cmd)} exited {proc.returncode}: {err.strip()[-300:]}")
-    return cmd, parse_cyclictest(out)
 
 
 def run(ctx: BenchContext) -> dict:

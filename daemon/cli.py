@@ -26,6 +26,7 @@ COMMAND_MODULES = [
     "sepa.emulate_cli",
     "sepa.calibrate_cli",
     "sepa.service_cli",
+    "sepa.doctor_cli",
 ]
 
 
