@@ -382,7 +382,7 @@ def check_cpu_dma_latency(root: Path, needs: LoopNeeds) -> Finding:
         qos = struct.unpack("<i", raw)[0] if len(raw) == 4 else None
     except OSError:
         qos = None
-    worst, worst_name = 0.0, "none"
+    worst, worst_name = -1.0, "none"
     for cpu in _cpu_dirs(root):
         for st in sorted((cpu / "cpuidle").glob("state*")):
             lat, dis = _read(st / "latency"), _read(st / "disable")
@@ -393,6 +393,7 @@ def check_cpu_dma_latency(root: Path, needs: LoopNeeds) -> Finding:
                 continue  # the PM QoS limit keeps the idle governor out of this state
             if lat_us > worst:
                 worst, worst_name = lat_us, _read(st / "name") or st.name
+    worst = max(worst, 0.0)
     held = "not held (default)" if qos in (None, DMA_LATENCY_DEFAULT_US) else f"held at {qos} µs"
     if qos is None:
         held = "unreadable"
