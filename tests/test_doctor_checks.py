@@ -407,6 +407,12 @@ def test_can_error_passive_vcan_and_no_ip_are_warnings(tmp_path):
     del vcan["linkinfo"]["info_data"]
     assert_finding(ck.check_can(root, CAN, vcan), WARNING, "vcan")
     assert_finding(ck.check_can(root, CAN, None), WARNING, "unknown")
+    assert_finding(ck.check_can(root, CAN, ip_details(state="SLEEPING")), WARNING, "unknown controller state")
+
+
+def test_serial_unreadable_latency_timer_is_a_warning(tmp_path):
+    root = tree(tmp_path, {"dev/ttyUSB0": "", "sys/bus/usb-serial/devices/ttyUSB0/latency_timer": "?"})
+    assert_finding(ck.check_serial_latency_timer(root, AD512), WARNING, "unreadable")
 
 
 # --- all of them ---------------------------------------------------------------------------------

@@ -555,7 +555,8 @@ def check_serial_latency_timer(root: Path, needs: LoopNeeds) -> Finding:
     try:
         ms = int(text)
     except ValueError:
-        return Finding("serial_latency_timer", WARNING, f"{tty}: unreadable latency timer {text!r}", "", src)
+        return Finding("serial_latency_timer", WARNING, f"{tty}: unreadable latency timer {text!r}",
+                       f"cat {src} (the adapter's driver, e.g. ftdi_sio, writes it)", src)
     period_ms = needs.period_us / 1000
     value = f"{port} → {tty}: latency timer {ms} ms (period {period_ms:g} ms)"
     fix = (f"echo 1 > {src}; persist with a udev rule: ACTION==\"add\", SUBSYSTEM==\"usb-serial\", "
@@ -614,7 +615,7 @@ def check_can(root: Path, needs: LoopNeeds, details: dict | None) -> Finding:
         return Finding("can", WARNING, value + ": bus errors", "check wiring, termination (120 Ω at both ends) and the "
                        "other nodes' bitrate", src)
     if state not in CAN_STATES_OK:
-        return Finding("can", WARNING, value, "", src)
+        return Finding("can", WARNING, value + ": an unknown controller state", f"ip -details link show {ch}", src)
     return Finding("can", OK, value, "", src)
 
 

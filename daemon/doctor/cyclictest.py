@@ -30,6 +30,9 @@ def find_cyclictest() -> str | None:
 
 @dataclass
 class CyclictestResult:
+    """One thread's figures. ``samples`` counts every cycle: cyclictest's ``# Total`` (the
+    histogram's sum) plus its overflows (wake-ups past the histogram's last bin)."""
+
     samples: int
     histogram: np.ndarray  # counts per whole µs, 0 … HISTOGRAM_US−1
     overflows: int
@@ -70,7 +73,7 @@ def parse_cyclictest(text: str) -> CyclictestResult:
     if "Total" not in summary:
         raise ValueError("cyclictest output has no '# Total:' line (was it run with -h?)")
     overflows = summary.get("Histogram Overflows", 0)
-    return CyclictestResult(samples=summary["Total"], histogram=hist, overflows=overflows,
+    return CyclictestResult(samples=summary["Total"] + overflows, histogram=hist, overflows=overflows,
                             min_us=float(summary.get("Min Latencies", math.nan)),
                             avg_us=float(summary.get("Avg Latencies", math.nan)),
                             max_us=float(summary.get("Max Latencies", math.nan)))
