@@ -177,6 +177,7 @@ def test_doctor_end_to_end_json_and_plot(tmp_path):
         assert ct["status"].startswith("not installed") and ct["command"] is None
     elif ct["status"] == "ran":
         assert ct["samples"] == n and f"-l {n}" in ct["command"] and "-i 1000" in ct["command"] and "-p 80" in ct["command"]
+        assert "--laptop" in ct["command"]  # like the loop, it leaves /dev/cpu_dma_latency alone
         finite = [x for x in (ct["p50_us"], ct["p90_us"], ct["p99_us"]) if x is not None]
         assert finite == sorted(finite) and ct["min_us"] <= ct["max_us"]
         assert 0 <= ct["late_cycles"] <= n
@@ -185,3 +186,15 @@ def test_doctor_end_to_end_json_and_plot(tmp_path):
 
     # the plot is a PNG
     assert doc["plot"] == str(plot) and plot.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+@pytest.mark.skipif(find_cyclictest() is None, reason="cyclictest (rt-tests) is not installed")
+def test_cyclictest_beside_runs_at_the_loops_period_priority_and_cpus():
+    loop = loop_of(np.full(100, 50.0), np.full(100, 100.0), rate_hz=500.0)
+    run = lat.run_cyclictest_beside(loop, 70, [0])
+    if run.status.startswith("failed"):  # e.g. SCHED_FIFO refused here: the reason is kept
+        assert run.command is None and run.result is None
+        return
+    assert run.status == "ran" and run.result.samples == 100
+    assert run.command[1:] == ["-m", "-p", "70", "-i", "2000", "-l", "100", "-q", "-h", str(HISTOGRAM_US),
+                               "--laptop", "--affinity=0"]

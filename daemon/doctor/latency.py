@@ -15,7 +15,8 @@ case the two could meet in one cycle. The worst cycle actually seen (max of wake
 one cycle) is reported beside it.
 
 cyclictest (when installed) runs right after the loop, not during it (on a small machine the two
-would disturb each other), for as many cycles, at the same interval and priority, on the same CPUs.
+would disturb each other), for as many cycles, at the same interval and priority, on the same CPUs,
+and with ``--laptop`` so that, like the loop, it leaves /dev/cpu_dma_latency alone.
 """
 
 from __future__ import annotations
@@ -162,7 +163,8 @@ def run_cyclictest_beside(loop: LoopLatency, priority: int | None, cpus: list[in
     path = find_cyclictest()
     if path is None:
         return CyclictestRun(None, None, "not installed (Debian/Ubuntu: apt install rt-tests)")
-    extra = ["-a", ",".join(str(c) for c in cpus)] if cpus else []
+    # --laptop: leave /dev/cpu_dma_latency alone, as the loop does (else cyclictest holds it at 0)
+    extra = ["--laptop"] + ([f"--affinity={','.join(str(c) for c in cpus)}"] if cpus else [])
     loops = max(1, len(loop.latency_us))
     try:
         cmd, res = run_cyclictest(path, loops, extra, interval_us=int(round(loop.period_us)), priority=priority or 80)
