@@ -256,6 +256,14 @@ def test_find_unit_prefers_the_installed_unit_and_applies_drop_ins(tmp_path):
         "/etc/systemd/system/sepa.service", True, 50.0, 64 * 2**20, True)
 
 
+def test_systemd_default_limits_apply_where_the_unit_sets_none(tmp_path):
+    root = tree(tmp_path, {"etc/systemd/system.conf": "[Manager]\n#DefaultLimitRTPRIO=\nDefaultLimitRTPRIO=20\n",
+                           "etc/systemd/system.conf.d/mem.conf": "[Manager]\nDefaultLimitMEMLOCK=16M\n",
+                           "usr/lib/systemd/system/sepa.service": "[Service]\nUser=sepa\nLimitRTPRIO=95\n"})
+    u = ck.find_unit(root)
+    assert (u.path, u.rtprio, u.memlock) == ("/usr/lib/systemd/system/sepa.service", 95.0, 16 * 2**20)
+
+
 def test_a_bad_unit_value_is_named(tmp_path):
     with pytest.raises(ValueError, match=r"x\.service: not a systemd limit value: 'lots'"):
         ck.parse_unit(["[Service]\nLimitRTPRIO=lots\n"], "x.service", True)

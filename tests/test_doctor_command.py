@@ -112,6 +112,7 @@ def sepa(*args: str, timeout: float = 120) -> subprocess.CompletedProcess:
     (["--duration", "-1"], "--duration"),
     (["--duration", "0", "--plot", "x.png"], "--plot needs a latency test"),
     (["--plot", "x.jpg"], "must end in .png"),
+    (["--plot", "/nonexistent/x.png"], "no directory /nonexistent"),
     (["--config", "/nonexistent/sepa.toml", "--duration", "0"], "cannot read config /nonexistent/sepa.toml"),
     (["--duration", "0", "--bogus"], "unrecognized arguments: --bogus"),
 ])

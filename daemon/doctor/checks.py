@@ -216,20 +216,38 @@ def parse_unit(texts: list[str], path: str, installed: bool) -> UnitLimits:
                       user=values.get("User") or None)
 
 
+def manager_defaults(root: Path) -> list[str]:
+    """systemd's DefaultLimitRTPRIO / DefaultLimitMEMLOCK (``/etc/systemd/system.conf`` and its
+    ``system.conf.d``), as [Service] lines that a unit's own settings then override."""
+    files = [root / "etc/systemd/system.conf"]
+    drop = root / "etc/systemd/system.conf.d"
+    if drop.is_dir():
+        files += sorted(drop.glob("*.conf"), key=lambda p: p.name)
+    lines = ["[Service]"]
+    for f in files:
+        for raw in (_read(f) or "").splitlines():
+            m = re.match(r"^\s*DefaultLimit(RTPRIO|MEMLOCK)\s*=\s*(\S+)", raw)
+            if m:
+                lines.append(f"Limit{m.group(1)}={m.group(2)}")
+    return ["\n".join(lines)] if len(lines) > 1 else []
+
+
 def find_unit(root: Path, shipped: Path | None = None) -> UnitLimits | None:
-    """The installed ``sepa.service`` under ``root`` (with its ``sepa.service.d/*.conf`` drop-ins),
-    else the ``shipped`` copy (the source tree's systemd/sepa.service), else None."""
+    """The installed ``sepa.service`` under ``root`` (with systemd's default limits and the unit's
+    ``sepa.service.d/*.conf`` drop-ins), else the ``shipped`` copy (the source tree's
+    systemd/sepa.service), else None."""
+    defaults = manager_defaults(root)
     for d in UNIT_DIRS:
         unit = root / d / UNIT_NAME
         if unit.is_file():
-            texts = [unit.read_text()]
+            texts = defaults + [unit.read_text()]
             for dd in UNIT_DIRS:  # drop-ins from every unit directory, ordered by file name
                 drop = root / dd / f"{UNIT_NAME}.d"
                 if drop.is_dir():
                     texts += [p.read_text() for p in sorted(drop.glob("*.conf"), key=lambda p: p.name)]
             return parse_unit(texts, "/" + str(unit.relative_to(root)), installed=True)
     if shipped is not None and shipped.is_file():
-        return parse_unit([shipped.read_text()], str(shipped), installed=False)
+        return parse_unit(defaults + [shipped.read_text()], str(shipped), installed=False)
     return None
 
 
@@ -351,7 +369,10 @@ def check_irq_affinity(root: Path, needs: LoopNeeds) -> Finding:
     except OSError:
         irqs = []
     for d in irqs:
-        handlers = [p.name for p in d.iterdir() if p.is_dir()]
+        try:
+            handlers = [p.name for p in d.iterdir() if p.is_dir()]
+        except OSError:
+            continue
         if not handlers:
             continue  # allocated, no handler: never fires
         aff = _read(d / "effective_affinity_list")

@@ -56,6 +56,8 @@ def run(args: argparse.Namespace) -> int:
         return usage("--plot needs a latency test (--duration > 0)")
     if args.plot and Path(args.plot).suffix.lower() != ".png":
         return usage(f"--plot {args.plot}: the file name must end in .png")
+    if args.plot and not Path(args.plot).absolute().parent.is_dir():
+        return usage(f"--plot {args.plot}: no directory {Path(args.plot).absolute().parent}")
     try:
         loaded = load_config(args.config, [])
     except UsageError as exc:
@@ -78,7 +80,7 @@ def run(args: argparse.Namespace) -> int:
         except UsageError as exc:
             return usage(str(exc))
         except SepaError as exc:
-            error = str(exc)
+            error = f"latency test failed: {exc}"
         else:
             cyclic = lat.run_cyclictest_beside(loop, needs.fifo_priority, list(needs.cpus) if needs.cpus else None)
             verdict = lat.verdict(loop, cyclic)

@@ -131,8 +131,8 @@ def format_text(doc: dict) -> str:
         lines += ["", f"  {v['status']:<8} verdict: {v['text']}"]
         if v["fix"]:
             lines.append(f"  {'':<8} fix: {v['fix']}")
-    elif doc["latency_error"]:
-        lines += ["", f"  problem  latency test failed: {doc['latency_error']}"]
+    if doc["latency_error"]:
+        lines += ["", f"  problem  {doc['latency_error']}"]
     if doc["plot"]:
         lines.append(f"  histogram: {doc['plot']}")
     n = doc["check_counts"]
@@ -179,6 +179,5 @@ def plot_histogram(path: Path, loop: LoopLatency, cyclic: CyclictestRun | None, 
     ax.grid(True, which="both", alpha=0.3)
     ax.legend(fontsize=8)
     fig.tight_layout()
-    Path(path).parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path)
     plt.close(fig)
