@@ -346,7 +346,7 @@ def test_serial_without_a_latency_timer_is_ok(tmp_path):
     (root / "tmp").mkdir()
     os.symlink("/dev/pts/3", root / "tmp/sepa-ad512")  # the emulator's pty link
     f = ck.check_serial_latency_timer(root, replace(AD512, serial_port="/tmp/sepa-ad512"))
-    assert_finding(f, OK, "→ 3", "no latency timer")
+    assert_finding(f, OK, "→ /dev/pts/3", "no latency timer")
 
 
 @pytest.mark.parametrize("timer_ms, rate_hz, status", [("1", 500.0, OK), ("16", 500.0, PROBLEM), ("2", 500.0, PROBLEM),
@@ -357,7 +357,7 @@ def test_serial_latency_timer(tmp_path, timer_ms, rate_hz, status):
     os.symlink("../../ttyUSB0", root / "dev/serial/by-id/usb-FTDI_FT232R-if00-port0")  # udev's relative link
     needs = replace(AD512, serial_port="/dev/serial/by-id/usb-FTDI_FT232R-if00-port0", rate_hz=rate_hz)
     f = ck.check_serial_latency_timer(root, needs)
-    assert_finding(f, status, "ttyUSB0", f"latency timer {timer_ms} ms")
+    assert_finding(f, status, "→ /dev/ttyUSB0", f"latency timer {timer_ms} ms")
     if status != OK:
         assert "echo 1 > /sys/bus/usb-serial/devices/ttyUSB0/latency_timer" in f.fix and "udev" in f.fix
 

@@ -548,7 +548,7 @@ def _resolve_under(root: Path, path: str, hops: int = 10) -> Path | None:
     for _ in range(hops):
         if p.is_symlink():
             target = os.readlink(p)
-            p = (root / target.lstrip("/")) if target.startswith("/") else (p.parent / target)
+            p = Path(os.path.normpath((root / target.lstrip("/")) if target.startswith("/") else (p.parent / target)))
             continue
         return p if p.exists() else None
     return None
@@ -567,11 +567,15 @@ def check_serial_latency_timer(root: Path, needs: LoopNeeds) -> Finding:
         return Finding("serial_latency_timer", PROBLEM, f"daq.port {port} does not exist (adapter unplugged, or the "
                        "emulator not running)", f"plug in the adapter or point daq.port at it (ls /dev/serial/by-id/)", port)
     tty = dev.name
+    try:
+        shown = "/" + str(dev.relative_to(root))
+    except ValueError:
+        shown = str(dev)
     lt_path = root / "sys/bus/usb-serial/devices" / tty / "latency_timer"
     src = f"/sys/bus/usb-serial/devices/{tty}/latency_timer"
     text = _read(lt_path)
     if text is None:
-        return Finding("serial_latency_timer", OK, f"{port} → {tty}: no latency timer (not a USB serial adapter: "
+        return Finding("serial_latency_timer", OK, f"{port} → {shown}: no latency timer (not a USB serial adapter: "
                        "native UART, CDC ACM or pty)", "", src)
     try:
         ms = int(text)
@@ -579,7 +583,7 @@ def check_serial_latency_timer(root: Path, needs: LoopNeeds) -> Finding:
         return Finding("serial_latency_timer", WARNING, f"{tty}: unreadable latency timer {text!r}",
                        f"cat {src} (the adapter's driver, e.g. ftdi_sio, writes it)", src)
     period_ms = needs.period_us / 1000
-    value = f"{port} → {tty}: latency timer {ms} ms (period {period_ms:g} ms)"
+    value = f"{port} → {shown}: latency timer {ms} ms (period {period_ms:g} ms)"
     fix = (f"echo 1 > {src}; persist with a udev rule: ACTION==\"add\", SUBSYSTEM==\"usb-serial\", "
            f"DRIVER==\"ftdi_sio\", ATTR{{latency_timer}}=\"1\"")
     if ms <= 1:
