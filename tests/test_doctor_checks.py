@@ -435,7 +435,6 @@ def test_run_checks_reports_every_item_once(tmp_path):
 
 def test_needs_from_the_shipped_configurations():
     from sepa.config import load_config
-    from sepa.doctor.command import add_arguments  # noqa: F401  (the module imports cleanly)
 
     repo = Path(__file__).resolve().parent.parent
     n = LoopNeeds.from_config(load_config(repo / "config/rig-ad512.toml").config)

@@ -11,7 +11,6 @@ import json
 import math
 import subprocess
 import sys
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -199,3 +198,18 @@ def test_cyclictest_beside_runs_at_the_loops_period_priority_and_cpus():
     assert run.status == "ran" and run.result.samples == 100
     assert run.command[1:] == ["-m", "-p", "70", "-i", "2000", "-l", "100", "-q", "-h", str(HISTOGRAM_US),
                                "--laptop", "--affinity=0"]
+
+
+def test_the_two_functions_mount_on_any_parser(capsys):
+    """How another CLI mounts the verb: add_arguments on its parser, run with the parsed args."""
+    import argparse
+
+    from sepa.doctor import command
+
+    parser = argparse.ArgumentParser(prog="x")
+    command.add_arguments(parser)
+    rc = command.run(parser.parse_args(["--duration", "0", "--json"]))
+    doc = json.loads(capsys.readouterr().out)
+    assert rc == (1 if doc["status"] == "problem" else 0) and doc["latency"] is None and len(doc["checks"]) == 12
+    assert command.run(parser.parse_args(["--duration", "-2"])) == 2
+    assert "--duration" in capsys.readouterr().err

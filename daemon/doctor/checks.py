@@ -22,7 +22,7 @@ import resource
 import shutil
 import struct
 import subprocess
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass
 from pathlib import Path
 
 OK, WARNING, PROBLEM, NA = "ok", "warning", "problem", "n/a"
