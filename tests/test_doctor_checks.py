@@ -128,6 +128,12 @@ def test_isolation_none(tmp_path):
     assert "isolcpus=3" in f.fix and "loop.realtime.cpus = [3]" in f.fix
 
 
+def test_isolation_on_one_cpu_cannot_isolate(tmp_path):
+    f = ck.check_isolation(tree(tmp_path, cpus(1)), NEEDS)
+    assert_finding(f, WARNING, "one CPU online")
+    assert "isolcpus" not in f.fix
+
+
 def test_isolation_isolated_but_loop_not_pinned(tmp_path):
     root = tree(tmp_path, cpus(4, **{"sys/devices/system/cpu/isolated": "2-3"}))
     f = ck.check_isolation(root, NEEDS)

@@ -343,6 +343,9 @@ def check_isolation(root: Path, needs: LoopNeeds) -> Finding:
                        f"(online: {format_cpulist(online)}): the pinning is refused", "set loop.realtime.cpus to an "
                        f"online, isolated CPU ({format_cpulist(isolated) or format_cpulist(online[-1:])})", src)
     spare = (online[-1:] if online else [1])
+    if not isolated and len(online) < 2:
+        return Finding("isolation", WARNING, f"{iso}; one CPU online: other tasks share the loop's CPU",
+                       "use a machine with two or more CPUs, one of them isolated for the loop", src)
     if not isolated:
         return Finding("isolation", WARNING, f"{iso}; {pinned}: other tasks share the loop's CPU",
                        f"boot with isolcpus={format_cpulist(spare)} nohz_full={format_cpulist(spare)} "
