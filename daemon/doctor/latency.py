@@ -29,6 +29,7 @@ from pathlib import Path
 import numpy as np
 
 from sepa.config import LoadedConfig, load_config
+from sepa.errors import SepaError
 from sepa.doctor.cyclictest import CyclictestResult, find_cyclictest, run_cyclictest
 from sepa.loop import RunTask
 from sepa.recorder.reader import read_log
@@ -149,6 +150,8 @@ def run_loop_latency(loaded: LoadedConfig, duration_s: float, log_dir: Path | No
             result = rt.finish()
         log = read_log(result.parts)
     c = log.cycles
+    if not len(c):
+        raise SepaError(f"the latency test's log has no cycle ({'; '.join(log.warnings) or 'nothing recorded'})")
     rtp = forced.config.loop.realtime
     return LoopLatency(
         rate_hz=rt.rate_hz, period_us=1e6 / rt.rate_hz, duration_s=duration_s,
