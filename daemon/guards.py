@@ -54,7 +54,7 @@ class LimitParams(BaseModel):
     qdd_max_rad_s2: tuple[float, float] = Field(
         (200.0, 200.0), description=f"planning limit on reference acceleration, rad/s², in (0, {MAX_JOINT_ACCEL_RAD_S2:g}]")
     following_error_rad: float = Field(
-        0.15, gt=0, le=MAX_FOLLOWING_ERROR_RAD,
+        0.12, gt=0, le=MAX_FOLLOWING_ERROR_RAD,
         description="following-error guard, constant part: trip when |θd − θ| of a joint exceeds this plus "
         "following_error_per_rad_s·|θ̇d|, rad (a set-point reference adds the size of its last step)")
     following_error_per_rad_s: float = Field(

@@ -669,9 +669,11 @@ class TrajectoryParams(BaseModel):
     csv_path: str | None = Field(None, description="table: CSV file (relative to the configuration's folder)")
     # every kind: where the motion may start
     start_tolerance_rad: float = Field(
-        0.005, gt=0, le=0.1,
+        0.005, gt=0, le=1.0,
         description="`sepa run`: the measured arm may differ from the reference's start by this much per joint, rad; "
-        "beyond it an approach move is planned first (or the run is refused with approach = false)")
+        "beyond it an approach move is planned first (or the run is refused with approach = false). A "
+        "deliberately disturbed start (a law's recovery from an initial error) raises it: the run then starts "
+        "tracking with that error, and the following-error band widens by it")
     approach: bool = Field(
         True, description="`sepa run`: plan an approach move when the arm is not at the reference's start "
         "(false: refuse to start, naming the error; `sepa run --no-approach`)")

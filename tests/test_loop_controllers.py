@@ -48,7 +48,7 @@ def test_every_law_has_a_bound():
 @pytest.mark.parametrize("law", CONTROLLER_NAMES)
 def test_every_law_tracks_the_medium_sine_on_the_default_rig(tmp_path, law):
     # the phase-plane PD is a set-point law: it lags a moving reference by up to 0.45 rad, which the
-    # default following-error band (0.15 rad + 0.1 s·|θ̇d|) trips on, so its band is widened here
+    # default following-error band (0.12 rad + 0.1 s·|θ̇d|) trips on, so its band is widened here
     wide = ["limits.following_error_per_rad_s=1.0"] if law == "phase-plane-pd" else []
     run = run_loop(tmp_path, overrides=[f"controller.name={law}", *wide], duration_s=2.0)
     s = run.summary
@@ -101,7 +101,9 @@ def test_robust_law_reaches_the_sliding_surface_in_finite_time(tmp_path, mode):
     3.14 rad/s; |σ| < 0.01 rad/s is reached by 1.02 s on every joint and mode (the exact-model
     reaching-law bound is 0.45 / 0.57 s), stays below 0.05 after, and |e| < 3.1e-4 rad after 2 s."""
     q0 = (math.radians(30.0), math.radians(99.0))
-    run = run_loop(tmp_path, sepa_config(mode), [f"sim.initial_q_rad=[{q0[0]!r}, {q0[1]!r}]"], duration_s=2.5)
+    # a deliberately disturbed start: tracking begins with the error (no approach move first)
+    run = run_loop(tmp_path, sepa_config(mode), [f"sim.initial_q_rad=[{q0[0]!r}, {q0[1]!r}]",
+                                                 "trajectory.start_tolerance_rad=1.0"], duration_s=2.5)
     assert run.summary["trips"] == []
     p = run.rt.cfg.controller.robust_computed_torque
     tr = tracking(run.cycles)
