@@ -66,7 +66,7 @@ def run_canbridge(args) -> int:
     if args.duration is not None and not args.duration > 0:
         raise UsageError(f"--duration must be positive, got {args.duration}")
     try:
-        sim = SimDriver(sim_params, robot, rate)
+        sim = SimDriver(sim_params, robot, rate, card_watchdog=False)  # the bridge has its own
     except DriverError as exc:
         raise UsageError(f"sim: {exc.message}") from None
     try:

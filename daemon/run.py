@@ -125,8 +125,12 @@ class Runtime:
         """A new controller from validated parameters, on the configured estimate."""
         return create_controller(params.name, params, self.estimate, self.rate_hz)
 
-    def start(self) -> None:
-        """Open the log and the driver, take a first sample, start the controller bumplessly."""
+    def start(self, plan_start: bool = True) -> None:
+        """Open the log and the driver, take a first sample, start the controller bumplessly.
+
+        ``plan_start``: check the measured arm against the trajectory's start and plan an approach
+        (or refuse) — what `sepa run` does; the service, which never runs the configured trajectory
+        on its own, starts disarmed instead."""
         self.log_path.parent.mkdir(parents=True, exist_ok=True)
         self.recorder.start()
         self._started = True
@@ -136,7 +140,7 @@ class Runtime:
             self.signals.reset(first.volts)
             q_meas, qd_meas = self.signals.current()
             self.loop.pending_sample = first  # cycle 0 conditions it: reading again would skip a sample
-            self.approach = self._plan_start(q_meas, qd_meas)
+            self.approach = self._plan_start(q_meas, qd_meas) if plan_start else None
             first_motion = self.approach if self.approach is not None else self.trajectory
             q0, qd0, qdd0 = first_motion.sample(0.0)
             if self.approach is None:

@@ -59,7 +59,7 @@ def approach_windows(events: list[dict]) -> list[tuple[float, float]]:
     return out
 
 
-def _in_windows(t: np.ndarray, windows: list[tuple[float, float]]) -> np.ndarray:
+def in_windows(t: np.ndarray, windows: list[tuple[float, float]]) -> np.ndarray:
     mask = np.zeros(len(t), dtype=bool)
     for a, b in windows:
         mask |= (t >= a - 1e-9) & (t < b - 1e-9)
@@ -74,7 +74,7 @@ def approach_report(cycles: np.ndarray, events: list[dict]) -> dict | None:
         return None
     start = next(e for e in events if e.get("kind") == "start_check") if any(
         e.get("kind") == "start_check" for e in events) else None
-    sel = cycles[_in_windows(cycles["t_s"], windows) & (cycles["state"] == STATE_CODES["tracking"])]
+    sel = cycles[in_windows(cycles["t_s"], windows) & (cycles["state"] == STATE_CODES["tracking"])]
     e = np.abs(sel["error_rad"]) if len(sel) else np.zeros((0, 2))
     first = next(ev for ev in events if ev.get("kind") == "motion" and ev.get("phase") == "approach")
     return {
@@ -90,7 +90,7 @@ def joint_errors(cycles: np.ndarray, events: list[dict] | None = None) -> list[d
     (``events``' motion segments) left out: they are reported beside (approach_report)."""
     track_mask = cycles["state"] == STATE_CODES["tracking"]
     if events:
-        track_mask &= ~_in_windows(cycles["t_s"], approach_windows(events))
+        track_mask &= ~in_windows(cycles["t_s"], approach_windows(events))
     track = cycles[track_mask]
     out = []
     for j in range(2):

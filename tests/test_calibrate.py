@@ -53,7 +53,8 @@ TACH_REL_REALTIME = 0.04
 TACH_REL_LOCKSTEP = 0.02
 AD512_CONFIG = config_path("rig-ad512")
 ROBUST = ["daq.ad512.request_timeout_s=0.02", "daq.ad512.watchdog_timeout_ms=250", "daq.read_timeout_s=0.1",
-          "daq.write_timeout_s=0.1", "guards.max_consecutive_missed=1000", "loop.realtime.lock_memory=false"]
+          "daq.write_timeout_s=0.1", "guards.max_consecutive_missed=1000", "loop.realtime.lock_memory=false",
+          "guards.max_stall_s=1.0"]
 
 
 # --- the arithmetic ------------------------------------------------------------------------------

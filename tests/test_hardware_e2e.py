@@ -59,7 +59,7 @@ MIN_CYCLE_SHARE = 0.5
 WAIT_S = 20.0
 
 #: what makes real-time runs robust on a shared VM (see the module doc)
-ROBUST = ["guards.max_consecutive_missed=1000", "loop.realtime.lock_memory=false",
+ROBUST = ["guards.max_consecutive_missed=1000", "guards.max_stall_s=1.0", "loop.realtime.lock_memory=false",
           "daq.read_timeout_s=0.1", "daq.write_timeout_s=0.1"]
 AD512_ROBUST = ROBUST + ["daq.ad512.request_timeout_s=0.02", "daq.ad512.watchdog_timeout_ms=250"]
 CAN_ROBUST = ROBUST + ["daq.canbridge.daemon_heartbeat_timeout_ms=500", "daq.canbridge.bridge_heartbeat_timeout_ms=1000"]
@@ -136,8 +136,8 @@ def run_realtime(tmp_path: Path, config: Path, overrides: list[str], duration_s:
     loaded = load_config(config, overrides)
     loaded.config.loop.realtime.fifo_priority = None
     rt = Runtime(loaded, log_path=tmp_path / f"{name}.mcap", duration_s=duration_s)
-    task = task if task is not None else RunTask(duration_s)
     rt.start()
+    task = task if task is not None else rt.task()
     try:
         rt.loop.run(task)
     finally:

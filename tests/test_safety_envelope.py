@@ -373,3 +373,28 @@ def test_late_cycles_are_not_a_tachometer_mismatch(tmp_path, pattern):
     run, _ = _realtime_run(tmp_path, clock, tight, duration_s=2.0)
     assert run.summary["trips"] == [], run.summary["trips"]
     assert np.max(run.cycles["latency_s"]) > 0.8e-3
+
+
+# --- the hardware path starts from where the arm is, too ------------------------------------------
+def test_a_run_through_the_can_bridge_approaches_from_where_its_arm_is(tmp_path):
+    # the CAN bridge emulated in-process (python-can's virtual bus) with its plant resting 0.26 rad
+    # from the sine's start: the run plans an approach instead of a −26 V first command
+    from _loop_helpers import config_path
+    overrides = ["daq.emulate_bridge=true", "sim.initial_q_rad=[1.05, 2.2]", "guards.max_consecutive_missed=1000",
+                 "guards.max_stall_s=1.0", "loop.realtime.lock_memory=false", "daq.read_timeout_s=0.1",
+                 "daq.write_timeout_s=0.1", "daq.canbridge.daemon_heartbeat_timeout_ms=500",
+                 "daq.canbridge.bridge_heartbeat_timeout_ms=1000"]
+    loaded = load_config(config_path("rig-canbridge"), overrides)
+    loaded.config.loop.realtime.fifo_priority = None
+    rt = Runtime(loaded, log_path=tmp_path / "can.mcap", duration_s=0.5)
+    rt.start()
+    try:
+        rt.loop.run(rt.task())
+    finally:
+        run = finish(rt)
+    (check,) = run.log.events_of("start_check")
+    assert max(abs(e) for e in check["error_rad"]) > 0.2
+    assert [m["phase"] for m in run.log.events_of("motion")] == ["approach", "reference"]
+    c = run.cycles
+    assert np.max(np.abs(c["command_v"][:20])) < 2.0, c["command_v"][:20]
+    assert run.summary["approach"] is not None and run.summary["trips"] == [], run.summary["trips"]

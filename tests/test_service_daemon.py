@@ -94,7 +94,9 @@ class Daemon:
         assert len(str(self.sock)) < 100
         self.config = root / "sepa.toml"
         self.config.write_text(embedded_default_text() + textwrap_service(self.sock, root, service))
+        # a VM stall of a few hundred ms is not what these tests are about (tests/test_safety_envelope.py is)
         self.sets = ["loop.rate_hz=500", "loop.realtime.lock_memory=false", f"recorder.directory={root}/logs",
+                     "guards.max_stall_s=1.0",
                      "recorder.flush_period_s=0.25", *sets]
         self.pid = None
 

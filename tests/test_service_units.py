@@ -365,7 +365,7 @@ def test_goto_from_a_moving_arm_starts_at_its_speed_and_brakes_within_the_limits
 
 
 def test_goto_with_a_time_is_validated_like_a_trajectory(planner):
-    with pytest.raises(PlanRefused, match="trajectory refused before motion: .*acceleration"):
+    with pytest.raises(PlanRefused, match="trajectory refused before motion: .*(speed|acceleration)"):
         planner.goto((0.8, 2.3), (2.0, 3.2), time_s=0.05)
     with pytest.raises(PlanRefused, match="singularity margin"):
         planner.goto((0.8, 2.3), (1.5, 1.6), time_s=5.0)

@@ -184,11 +184,14 @@ def _maxabs(x: np.ndarray) -> float:
     return float(np.max(np.abs(x))) if len(x) else 0.0
 
 
-def joint_metrics(cycles: np.ndarray) -> list[dict]:
-    """Per joint: the summary's RMS/max tracking error (tracking cycles) plus the mean error, the
-    time of the largest error, the RMS error rate, and the control effort over driving cycles."""
-    base = run_summary.joint_errors(compact(cycles, ("state", "error_rad")))
+def joint_metrics(cycles: np.ndarray, events: list[dict] | None = None) -> list[dict]:
+    """Per joint: the summary's RMS/max tracking error (tracking cycles, approach moves left out)
+    plus the mean error, the time of the largest error, the RMS error rate, and the control effort
+    over driving cycles."""
+    base = run_summary.joint_errors(compact(cycles, ("state", "error_rad", "t_s")), events)
     trk = cycles["state"] == TRACKING
+    if events:
+        trk &= ~run_summary.in_windows(cycles["t_s"], run_summary.approach_windows(events))
     drive = cycles["drive_enable"] != 0
     t = cycles["t_s"]
     for j, m in enumerate(base):
@@ -382,7 +385,8 @@ def analyze(log, t_from: float | None = None, t_to: float | None = None, config=
             "trips": trips,
         }
         bar.advance()
-        out["joints"] = joint_metrics(cyc)
+        out["joints"] = joint_metrics(cyc, log.events)
+        out["approach"] = run_summary.approach_report(cyc, log.events)
         bar.advance()
         out["steps"] = step_responses(cyc)
         bar.advance()

@@ -214,7 +214,7 @@ def _run(loaded, ready: ReadyPipe) -> int:
         cleanup.append(lambda: [signal.signal(s, h) for s, h in old.items()])
         signal.signal(signal.SIGHUP, signal.SIG_IGN)
 
-        rt.start()
+        rt.start(plan_start=False)  # the service comes up disarmed: no motion is planned until a command
         hello = link.wait_for("hello", 60.0)
         if hello is None:
             raise SepaError(f"the control-socket server did not start (exit status {server.poll()})")

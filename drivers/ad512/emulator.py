@@ -150,7 +150,7 @@ class SimBackplane:
 
         params = (sim_params or SimParams()).model_copy(update={"time_base": "realtime"})
         robot = robot if robot is not None else rig()
-        self.sim = SimDriver(params, robot, 1000.0)
+        self.sim = SimDriver(params, robot, 1000.0, card_watchdog=False)  # the card has its own
         n = self.sim.n_analog_outputs
         if n > CARD_N_AO:
             raise ValueError(f"robot {robot.kind!r} has {n} motors; the AD512 card has {CARD_N_AO} D/A outputs")

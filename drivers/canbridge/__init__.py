@@ -57,6 +57,6 @@ def create(params: CanBridgeParams, sim, plant, rate_hz: float, *, interface: st
                                         f"for another process use `sepa emulate canbridge --socket PATH`")
         from sepa.drivers.sim import SimDriver
 
-        emulator = BridgeEmulator(params, SimDriver(sim, plant, rate_hz), interface=interface, channel=channel,
+        emulator = BridgeEmulator(params, SimDriver(sim, plant, rate_hz, card_watchdog=False), interface=interface, channel=channel,
                                   record_path=record_path or params.emulator.record_path)
     return CanBridgeDriver(params, interface, channel, emulator=emulator)

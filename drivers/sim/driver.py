@@ -76,8 +76,12 @@ class SimDriver(DaqDriver):
     name = "sim"
     n_analog_inputs = N_ANALOG_INPUTS
 
-    def __init__(self, params: SimParams, robot: RobotModel, rate_hz: float, clock=time.monotonic):
-        """``clock``: the realtime time base, s (``time.monotonic``; a test may give a simulated one)."""
+    def __init__(self, params: SimParams, robot: RobotModel, rate_hz: float, clock=time.monotonic,
+                 card_watchdog: bool = True):
+        """``clock``: the realtime time base, s (``time.monotonic``; a test may give a simulated one).
+        ``card_watchdog``: this simulated card's own output watchdog (``sim.output_watchdog_s``); an
+        emulated card (AD512, CAN bridge) that drives this simulator as its plant has its own, and
+        turns this one off."""
         super().__init__()
         self._clock = clock
         if not (isinstance(rate_hz, (int, float)) and math.isfinite(rate_hz) and rate_hz > 0.0):
@@ -89,7 +93,7 @@ class SimDriver(DaqDriver):
         if params.actuation_delay_s >= self.period_s:
             raise DriverError("config", f"sim.actuation_delay_s = {params.actuation_delay_s} s must be below one period "
                               f"({self.period_s} s at {self.rate_hz:g} Hz)")
-        if params.output_watchdog_s < 2.0 * self.period_s:
+        if card_watchdog and params.output_watchdog_s < 2.0 * self.period_s:
             raise DriverError("config", f"sim.output_watchdog_s = {params.output_watchdog_s} s must be at least two "
                               f"periods ({2.0 * self.period_s:g} s at {self.rate_hz:g} Hz), else it expires between writes")
         n = robot.n_motors
@@ -134,7 +138,7 @@ class SimDriver(DaqDriver):
         self._t = 0.0
         self._tp = 0.0                 # simulated time the plant has been integrated to, s
         self._last_write_tp = 0.0      # plant time of the last write (the output watchdog's start), s
-        self._watchdog_s = params.output_watchdog_s
+        self._watchdog_s = params.output_watchdog_s if card_watchdog else math.inf
         self._watchdog_expired = False
         #: times the output watchdog zeroed the outputs (no write for sim.output_watchdog_s)
         self.watchdog_expiries = 0
