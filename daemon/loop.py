@@ -19,6 +19,7 @@ from __future__ import annotations
 import copy
 import time
 from dataclasses import dataclass
+from typing import Protocol
 
 import numpy as np
 
@@ -29,7 +30,7 @@ from sepa.output_stage import OutputStage
 from sepa.record_layout import CYCLE_N_VALUES, CYCLE_OFFSETS, N_AI, N_OUT
 from sepa.realtime import DeadlineSleeper, GcGuard
 from sepa.signals import SignalConditioner
-from sepa.states import DRIVING_STATES, STATE_CODES
+from sepa.states import DRIVING_STATES, STATE_CODES, State, check_transition
 from sepa.drivers.base import DaqDriver, DriverError
 
 class SwitchRefused(SepaError):
@@ -84,6 +85,23 @@ class LoopParts:
     stop_ramp_s: float
 
 
+class LoopTask(Protocol):
+    """What drives the loop's state between cycles (`sepa run`'s RunTask, the service's supervisor).
+
+    ``begin(loop, t_s)`` once before the first cycle; ``after_cycle(loop, t_s) -> bool`` after every
+    cycle (False ends the loop); ``while_stopping(loop, t_s)`` instead of it during a controlled
+    stop's torque ramp (what must not wait for the ramp, e.g. an e-stop command);
+    ``stopping`` is True once the task has begun the stop it was asked for."""
+
+    stopping: bool
+
+    def begin(self, loop: "ControlLoop", t_s: float) -> None: ...
+
+    def after_cycle(self, loop: "ControlLoop", t_s: float) -> bool: ...
+
+    def while_stopping(self, loop: "ControlLoop", t_s: float) -> None: ...
+
+
 class RunTask:
     """The foreground task of `sepa run`: track the reference for ``duration_s``, then stop.
 
@@ -103,6 +121,10 @@ class RunTask:
         self._then = (trajectory, name) if approach is not None else None
         #: loop time the tracked trajectory starts at, s (after the approach, when there is one)
         self.t_track0_s = 0.0
+        self.stopping = False
+
+    def while_stopping(self, loop: "ControlLoop", t_s: float) -> None:
+        """Nothing reaches `sepa run` during the stop ramp (SIGINT has asked for the stop already)."""
 
     def begin(self, loop: "ControlLoop", t_s: float) -> None:
         rec = loop.p.recorder
@@ -129,6 +151,7 @@ class RunTask:
         # tracking covers reference time 0 … duration_s
         done = self._then is None and t_s - self.t_track0_s + 0.5 * loop.period_s >= self.duration_s
         if loop.state == "tracking" and (done or loop.stop_requested):
+            self.stopping = True
             loop.begin_stop(t_s, loop.stop_reason or "task complete", "stopped" if loop.stop_requested else "completed")
         elif loop.state == "faulted" and (t_s + 0.5 * loop.period_s >= self.t_track0_s + self.duration_s
                                           or loop.stop_requested):
@@ -148,7 +171,7 @@ class ControlLoop:
         self.period_s = 1.0 / parts.rate_hz
         self.period_ns = int(round(1e9 / parts.rate_hz))
         self.counters = LoopCounters()
-        self.state = "starting"
+        self.state = State.STARTING
         self.end_state = "completed"
         self.stop_requested = False
         self.stop_reason = ""
@@ -174,10 +197,12 @@ class ControlLoop:
 
     # --- state and commands (call between cycles: they take effect at the next cycle) ---------
     def set_state(self, t_s: float, new: str, reason: str = "") -> None:
+        """Change state (recorded as a ``state`` event); only what states.TRANSITIONS lists."""
         if new == self.state:
             return
-        self.p.recorder.put_event(t_s, "state", **{"from": self.state, "to": new, "reason": reason})
-        self.state = new
+        check_transition(self.state, new)
+        self.p.recorder.put_event(t_s, "state", **{"from": str(self.state), "to": str(new), "reason": reason})
+        self.state = State(new)
 
     def request_stop(self, reason: str = "stop requested") -> None:
         """Controlled stop at the next cycle boundary (safe to call from a signal handler)."""
@@ -454,10 +479,7 @@ class ControlLoop:
         if self._finished:
             return False
         if self.state == "stopping":
-            # what must not wait for the ramp (an e-stop command) still reaches the task
-            while_stopping = getattr(task, "while_stopping", None)
-            if while_stopping is not None:
-                while_stopping(self, t_s)
+            task.while_stopping(self, t_s)  # what must not wait for the ramp (an e-stop command)
         if self._ramping:
             self._ramp_left -= 1
             if self._ramp_left <= 0:
@@ -488,7 +510,7 @@ class ControlLoop:
         return out
 
     # --- executive -----------------------------------------------------------------------------
-    def run(self, task) -> None:
+    def run(self, task: LoopTask) -> None:
         """Run cycles until ``task.after_cycle`` (or a finished stop) ends the loop."""
         p = self.p
         task.begin(self, 0.0)

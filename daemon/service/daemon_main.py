@@ -239,7 +239,7 @@ def _run(loaded, ready: ReadyPipe) -> int:
             state.update(status="failed", error=f"{type(exc).__name__}: {exc}", ended_utc=utc_now())
             raise
         end = loop.state
-        if not task._stopping and notifier.enabled:
+        if not task.stopping and notifier.enabled:
             notifier.stopping()
         result = rt.finish()
         rt = None

@@ -73,7 +73,7 @@ class ServiceTask:
         self._motion: Motion | None = None
         #: a disarm is ramping the torque down (the loop's torque ramp); the drives go off when it ends
         self._disarming = False
-        self._stopping = False
+        self.stopping = False
         self._first = True
         self._seen = (None, -1, None, None)
         ping = notifier.watchdog_ping_s if notifier is not None else None
@@ -92,7 +92,7 @@ class ServiceTask:
         if self._first:
             self._first = False
             self._hold(loop, t_s, loop.measured_q, "none (disarmed)")
-        if self._stopping and loop.state == "faulted":
+        if self.stopping and loop.state == "faulted":
             # a trip (a guard, an e-stop) ended the stop's ramp: the drives are off; finish the stop
             loop.begin_stop(t_s, "stop completed after the fault: drives disabled", "stopped")
             return True
@@ -109,7 +109,7 @@ class ServiceTask:
         now = time.monotonic()
         if now >= self._next_note:
             self._notify(loop, now)
-        if loop.stop_requested and not self._stopping:
+        if loop.stop_requested and not self.stopping:
             self._stop(loop, t_s, loop.stop_reason)
         return True
 
@@ -302,7 +302,7 @@ class ServiceTask:
             loop.set_state(t_s, "disarmed", "torque ramped to zero, drives disabled")
 
     def _stop(self, loop, t_s: float, reason: str) -> None:
-        self._stopping = True
+        self.stopping = True
         self._motion = None  # a disarm ramp in progress carries on as the stop's ramp
         if self.notifier is not None:
             self.notifier.stopping(f"stopping: {reason}")
