@@ -109,9 +109,15 @@ def test_open_configures_a_synchronous_tpdo_and_the_heartbeat_consumer(bare, tmp
     i_first_sdo = next(i for i, e in enumerate(events) if e["event"] == "sdo_download")
     i_start = names.index(("nmt", "NMT start", "operational"))
     assert i_reset < i_first_sdo < i_start
-    # the transmission type was written while the TPDO was invalid, the mapping while sub 0 was 0
+    # read first, write what differs: the CiA 401 default TPDO2 mapping (6401h 1…4 on 0x281) is
+    # kept; only its transmission type (255, event-driven) is changed; RPDO1 is left alone; RPDO2
+    # (four outputs by default, two configured) is remapped the CiA 301 way
     downloads = [(e["index"], e["sub"], e["value"]) for e in events if e["event"] == "sdo_download"]
-    assert downloads.index(("1801h", 1, 0xC000_0281)) < downloads.index(("1801h", 2, 1)) < downloads.index(("1801h", 1, 0x4000_0281))
+    assert [d for d in downloads if d[0] == "1801h" or d[0] == "1A01h"] == [("1801h", 2, 1)]
+    assert not [d for d in downloads if d[0] in ("1400h", "1600h")]
+    assert [d for d in downloads if d[0] in ("1401h", "1601h")] == [
+        ("1401h", 1, 0x8000_0301), ("1601h", 0, 0), ("1601h", 1, 0x64110110), ("1601h", 2, 0x64110210),
+        ("1601h", 0, 2), ("1401h", 1, 0x301)]
 
 
 def test_a_bridge_that_does_not_take_the_configuration_is_refused(bare):

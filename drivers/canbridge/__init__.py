@@ -4,8 +4,11 @@ Public API:
 
 - ``CanBridgeParams`` (config ``[daq.canbridge]``), ``create(params, sim, plant, rate_hz, *,
   interface, channel, emulate_bridge, record_path)`` → ``CanBridgeDriver``;
-- ``BridgeEmulator`` (the bridge, emulated, with sepa.drivers.sim behind it), ``ControlServer``;
-- ``SocketBus``/``SocketBusHub``: the ``sepa-socket`` python-can interface (registered on import).
+- ``BridgeEmulator`` (the bridge, emulated, with sepa.drivers.sim behind it), ``ControlServer``,
+  ``control_request``, ``read_record``: loaded on first use (``sepa.drivers.canbridge.emulator``),
+  so importing the driver does not import the emulator;
+- ``SocketBus``/``SocketBusHub``: the ``sepa-socket`` python-can interface (registered through
+  python-can's ``can.interface`` entry point, pyproject.toml).
 
 See docs/canbridge.md for the frames and objects the driver expects of a bridge.
 """
@@ -15,13 +18,24 @@ from __future__ import annotations
 from sepa.drivers.base import DriverError
 from sepa.drivers.canbridge.bustime import cycle_bus_time_s
 from sepa.drivers.canbridge.driver import CanBridgeDriver, open_bus
-from sepa.drivers.canbridge.emulator import BridgeEmulator, ControlServer, control_request, read_record
 from sepa.drivers.canbridge.params import BridgeEmulatorParams, CanBridgeParams, CobIdParams
 from sepa.drivers.canbridge.socketbus import INTERFACE_NAME, SocketBus, SocketBusHub
 
 __all__ = ["BridgeEmulator", "BridgeEmulatorParams", "CanBridgeDriver", "CanBridgeParams", "CobIdParams",
            "ControlServer", "INTERFACE_NAME", "SocketBus", "SocketBusHub", "bus_load", "control_request", "create",
            "open_bus", "read_record"]
+
+
+_EMULATOR_NAMES = ("BridgeEmulator", "ControlServer", "control_request", "read_record")
+
+
+def __getattr__(name: str):
+    """The emulator's names, imported on first use (PEP 562)."""
+    if name in _EMULATOR_NAMES:
+        from sepa.drivers.canbridge import emulator
+
+        return getattr(emulator, name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 
 def bus_load(params: CanBridgeParams, rate_hz: float) -> float:
@@ -55,8 +69,13 @@ def create(params: CanBridgeParams, sim, plant, rate_hz: float, *, interface: st
         if interface != "virtual":
             raise DriverError("config", f"daq.emulate_bridge needs daq.interface = 'virtual' (got {interface!r}); "
                                         f"for another process use `sepa emulate canbridge --socket PATH`")
+        from sepa.drivers.canbridge.emulator import BridgeEmulator
         from sepa.drivers.sim import SimDriver
 
+        if getattr(sim, "time_base", "realtime") == "lockstep" and params.link_check_syncs:
+            # a lockstep sim's time is not the wall clock's: a round trip measured against it means
+            # nothing, and every SYNC of the check would advance the simulated arm a period
+            params = params.model_copy(update={"link_check_syncs": 0})
         emulator = BridgeEmulator(params, SimDriver(sim, plant, rate_hz), interface=interface, channel=channel,
                                   record_path=record_path or params.emulator.record_path)
-    return CanBridgeDriver(params, interface, channel, emulator=emulator)
+    return CanBridgeDriver(params, interface, channel, emulator=emulator, rate_hz=rate_hz)

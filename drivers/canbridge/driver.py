@@ -49,6 +49,8 @@ import numpy as np
 
 from sepa.drivers.base import DaqDriver, DriverError, InputSample
 from sepa.drivers.canbridge import cia401 as c
+from sepa.drivers.canbridge.bustime import worst_case_frame_bits
+from sepa.drivers.canbridge.module_setup import DEAD_MAN_NODE_GUARDING, SdoAccess, configure_module
 from sepa.drivers.canbridge.params import CanBridgeParams
 from sepa.drivers.canbridge.socketbus import INTERFACE_NAME, SegmentClosed, SocketBus
 
@@ -80,9 +82,16 @@ class CanBridgeDriver(DaqDriver):
     name = "canbridge"
 
     def __init__(self, params: CanBridgeParams, interface: str = "virtual", channel: str = "sepa0", *,
-                 emulator=None, bus_kwargs: dict | None = None):
+                 emulator=None, bus_kwargs: dict | None = None, rate_hz: float | None = None):
         super().__init__()
         self.params = params
+        self.rate_hz = rate_hz
+        #: after open(): the link self-check's figures (JSON-able), None before
+        self.link_check: dict | None = None
+        #: after open(): what was accepted but is not configured (logged as warning events)
+        self.warnings: list[str] = []
+        #: after open(): the module's dead-man on the daemon (module_setup.DEAD_MAN_*)
+        self.dead_man: str | None = None
         self.interface, self.channel = interface, channel
         self.emulator = emulator
         self._bus_kwargs = dict(bus_kwargs or {})
@@ -110,6 +119,11 @@ class CanBridgeDriver(DaqDriver):
         self._sync_msg = can.Message(arbitration_id=ids["sync"], is_extended_id=False, data=b"")
         self._hb_msg = can.Message(arbitration_id=ids["daemon_heartbeat"], is_extended_id=False,
                                    data=c.heartbeat(c.STATE_OPERATIONAL))
+        self._heartbeat_msg = self._hb_msg
+        # node guarding (a module without 1016h): the guard request replaces the daemon's heartbeat
+        self._guard_msg = can.Message(arbitration_id=ids["bridge_heartbeat"], is_extended_id=False, is_remote_frame=True,
+                                      dlc=1)
+        self._guarding = False
         self._ao_msg = can.Message(arbitration_id=ids["rpdo_ao"], is_extended_id=False,
                                    data=bytes(2 * params.n_analog_outputs))
         self._do_msg = can.Message(arbitration_id=ids["rpdo_do"], is_extended_id=False, data=bytes(1))
@@ -118,6 +132,8 @@ class CanBridgeDriver(DaqDriver):
 
     def _reset_runtime(self) -> None:
         self._latched: DriverError | None = None
+        self._guarding = False
+        self._hb_msg = self._heartbeat_msg
         self._hb_armed = False
         self._hb_next = 0.0
         self._bridge_hb_t = 0.0
@@ -166,7 +182,10 @@ class CanBridgeDriver(DaqDriver):
                 self._bus.send(can.Message(arbitration_id=c.NMT_COB_ID, is_extended_id=False,
                                            data=c.nmt_command(c.NMT_ENTER_PRE_OPERATIONAL, self._node)),
                                timeout=_SAFE_SEND_TIMEOUT_S)
-                self._sdo_download(c.OD_CONSUMER_HEARTBEAT, 1, 0, 4)
+                if self._guarding:
+                    self._sdo_download(c.OD_GUARD_TIME, 0, 0, 2)      # life guarding off
+                else:
+                    self._sdo_download(c.OD_CONSUMER_HEARTBEAT, 1, 0, 4)
             except (DriverError, can.CanError):
                 pass
             self._leave_bus()
@@ -416,11 +435,13 @@ class CanBridgeDriver(DaqDriver):
         if dev & 0xFFFF != c.PROFILE_401 or dev & need != need:
             raise DriverError("config", f"bridge node {node}: device type 1000h = 0x{dev:08X} is not a CiA 401 module with "
                                         f"analog inputs, analog outputs and digital outputs (expected profile 401, bits 17…19)")
-        writes = self._configuration()
-        for index, sub, value, size, signed, _ in writes:
-            self._sdo_download(index, sub, value, size, signed)
+        self.warnings = []
+        setup = configure_module(SdoAccess(self._sdo_read_or_none, self._sdo_try_download), p, node)
+        self.warnings = list(setup.warnings)
+        self.dead_man = setup.dead_man
+        self._module_setup = setup
         expected: dict[tuple[int, int], tuple[int, bool, str]] = {}
-        for index, sub, value, size, signed, what in writes:
+        for index, sub, value, size, signed, what in setup.written:
             expected[(index, sub)] = (value, signed, what)
         for (index, sub), (value, signed, what) in expected.items():
             got = self._sdo_upload(index, sub, signed)
@@ -429,64 +450,82 @@ class CanBridgeDriver(DaqDriver):
                                             f"{_fmt(got)}, expected {_fmt(value)}: the bridge did not take the configuration")
         self._nmt(c.NMT_START)
         self._started = True
+        if setup.dead_man == DEAD_MAN_NODE_GUARDING:
+            # the guard requests are the daemon's liveness from now on (the module's life guarding
+            # starts with the first one), the answers the bridge's
+            self._guarding = True
+            self._hb_msg = self._guard_msg
+            self._hb_armed = True
+            self._hb_next = time.monotonic()
         self._wait_heartbeat(c.STATE_OPERATIONAL, self._bridge_timeout_s,
                              f"bridge node {node} did not report operational within {self._bridge_timeout_s * 1e3:.0f} ms of NMT start")
+        self._link_self_check()
 
-    def _configuration(self) -> list[tuple[int, int, int, int, bool, str]]:
-        """Every SDO download of open(), in order: (index, sub, value, size bytes, signed, meaning)."""
+    def _link_self_check(self) -> None:
+        """SYNC → TPDO round trips, ``link_check_syncs`` of them; refuse a link whose median round
+        trip takes more than ``max_round_trip_share`` of the control period. Sets ``link_check``."""
         p = self.params
-        ids = self._ids
-        out: list[tuple[int, int, int, int, bool, str]] = []
+        n = p.link_check_syncs
+        tpdo_bytes = [2 * len(subs) for _, _, subs in self._groups]
+        bits = worst_case_frame_bits(0) + sum(worst_case_frame_bits(b) for b in tpdo_bytes)
+        wire_s = bits / p.bitrate_bit_s
+        check: dict = {"backend": "canbridge", "syncs": n, "bitrate_bit_s": p.bitrate_bit_s,
+                       "expected_wire_s": wire_s, "dead_man": self.dead_man, "verdict": "not measured"}
+        if self.rate_hz:
+            check.update(rate_hz=float(self.rate_hz), period_s=1.0 / self.rate_hz,
+                         budget_s=p.max_round_trip_share / self.rate_hz, max_round_trip_share=p.max_round_trip_share)
+        self.link_check = check
+        if n == 0:
+            return
+        rtts = []
+        try:
+            for _ in range(n):
+                self.read(p.sdo_timeout_s)
+                rtts.append(self.stats.round_trip_s_last)
+        except DriverError as exc:
+            raise DriverError(exc.kind, f"link self-check at open(): {exc.message} (the {n} SYNCs of "
+                                        f"daq.canbridge.link_check_syncs)") from None
+        rtts.sort()
+        median = rtts[len(rtts) // 2]
+        implied = bits / median if median > 0 else math.inf
+        check.update(round_trip_p50_s=median, round_trip_min_s=rtts[0], round_trip_max_s=rtts[-1],
+                     implied_bitrate_max_bit_s=implied, verdict="ok")
+        # the check's cycles are not the loop's
+        self.stats.cycles = 0
+        self._rtt_n = self._rtt_i = 0
+        self.stats.round_trip_s_last = 0.0
+        if self.rate_hz and median > check["budget_s"]:
+            check["verdict"] = "refused"
+            raise DriverError("config", (
+                f"link self-check: the SYNC → TPDO round trip to bridge node {self._node} takes {1e3 * median:.2f} ms "
+                f"(median of {n}; {1e3 * rtts[0]:.2f}…{1e3 * rtts[-1]:.2f} ms), more than "
+                f"{p.max_round_trip_share:.0%} of the {1e3 / self.rate_hz:.3g} ms period at {self.rate_hz:g} Hz "
+                f"({1e3 * check['budget_s']:.2f} ms). SYNC + input TPDO(s) are {bits} bits, {1e3 * wire_s:.3f} ms at "
+                f"daq.canbridge.bitrate_bit_s = {p.bitrate_bit_s}; the measured time means a bus of at most "
+                f"{implied / 1e3:.0f} kbit/s, or a slow module or busy host. Check the bus bitrate (the adapter's and "
+                f"daq.canbridge.bitrate_bit_s), or lower loop.rate_hz, or raise daq.canbridge.max_round_trip_share"))
 
-        def w(index, sub, value, size, what, signed=False):
-            out.append((index, sub, value, size, signed, what))
+    def _sdo_read_or_none(self, index: int, sub: int, signed: bool = False) -> int | None:
+        rsp = self._sdo_transfer(c.sdo_upload_request(index, sub), index, sub, "reading")
+        if rsp.kind == "abort" and rsp.abort_code in (c.ABORT_NO_OBJECT, c.ABORT_NO_SUBINDEX):
+            return None
+        if rsp.kind == "abort":
+            raise DriverError("config", f"bridge node {self._node} refused reading {index:04X}h sub {sub}: "
+                                        f"SDO abort 0x{rsp.abort_code:08X} ({c.abort_message(rsp.abort_code)})")
+        if rsp.kind != "upload":
+            raise DriverError("config", f"bridge node {self._node}: {index:04X}h sub {sub} needs a {rsp.kind} SDO transfer "
+                                        f"(only expedited transfers are supported)")
+        return c.decode_value(rsp.data, signed)
 
-        w(c.OD_COB_ID_SYNC, 0, ids["sync"], 4, "COB-ID SYNC (consumer)")
-        used_tpdo = {n for n, _, _ in self._groups}
-        for n in range(4):
-            if n in used_tpdo:
-                continue
-            cob = self._sdo_upload_optional(c.OD_TPDO_COMM + n, 1)
-            if cob is not None and not cob & c.PDO_COB_INVALID:
-                w(c.OD_TPDO_COMM + n, 1, cob | c.PDO_COB_INVALID, 4, f"TPDO{n + 1} disabled (unused)")
-        for n, cob, subs in self._groups:
-            comm, mapping = c.OD_TPDO_COMM + n, c.OD_TPDO_MAP + n
-            w(comm, 1, cob | c.PDO_COB_NO_RTR | c.PDO_COB_INVALID, 4, f"TPDO{n + 1} COB-ID, invalid while remapped")
-            w(comm, 2, c.TT_SYNC_EVERY, 1, f"TPDO{n + 1} transmission type (1: synchronous, every SYNC)")
-            w(mapping, 0, 0, 1, f"TPDO{n + 1} mapping disabled")
-            for k, s in enumerate(subs, start=1):
-                w(mapping, k, c.map_entry(c.OD_ANALOG_INPUT_16, s, 16), 4, f"TPDO{n + 1} entry {k}: 6401h sub {s}, 16 bits")
-            w(mapping, 0, len(subs), 1, f"TPDO{n + 1} mapping count")
-            w(comm, 1, cob | c.PDO_COB_NO_RTR, 4, f"TPDO{n + 1} COB-ID 0x{cob:03X}, valid")
-        for n, cob, entries, what in ((0, ids["rpdo_do"], [c.map_entry(c.OD_DIGITAL_OUTPUT_8, 1, 8)], "digital outputs"),
-                                      (1, ids["rpdo_ao"], [c.map_entry(c.OD_ANALOG_OUTPUT_16, s, 16) for s in p.ao_subindices],
-                                       "analog outputs")):
-            comm, mapping = c.OD_RPDO_COMM + n, c.OD_RPDO_MAP + n
-            w(comm, 1, cob | c.PDO_COB_INVALID, 4, f"RPDO{n + 1} ({what}) COB-ID, invalid while remapped")
-            w(comm, 2, c.TT_EVENT_PROFILE, 1, f"RPDO{n + 1} transmission type (255: act on reception)")
-            w(mapping, 0, 0, 1, f"RPDO{n + 1} mapping disabled")
-            for k, e in enumerate(entries, start=1):
-                idx, s, bits = c.parse_map_entry(e)
-                w(mapping, k, e, 4, f"RPDO{n + 1} entry {k}: {idx:04X}h sub {s}, {bits} bits")
-            w(mapping, 0, len(entries), 1, f"RPDO{n + 1} mapping count")
-            w(comm, 1, cob, 4, f"RPDO{n + 1} COB-ID 0x{cob:03X}, valid")
-        for n in (2, 3):
-            cob = self._sdo_upload_optional(c.OD_RPDO_COMM + n, 1)
-            if cob is not None and not cob & c.PDO_COB_INVALID:
-                w(c.OD_RPDO_COMM + n, 1, cob | c.PDO_COB_INVALID, 4, f"RPDO{n + 1} disabled (unused)")
-        w(c.OD_ERROR_BEHAVIOR, 1, c.ERROR_BEHAVIOR_PRE_OPERATIONAL, 1, "error behaviour: pre-operational on a communication error")
-        w(c.OD_DO_ERROR_MODE_8, 1, 0xFF, 1, "digital outputs take their error value on a device failure")
-        w(c.OD_DO_ERROR_VALUE_8, 1, 0x00, 1, "digital-output error value: all low (drive enable low)")
-        for s in p.ao_subindices:
-            w(c.OD_AO_ERROR_MODE, s, 1, 1, f"analog output {s} takes its error value on a device failure")
-            w(c.OD_AO_ERROR_VALUE, s, 0, 4, f"analog output {s} error value 0", signed=True)
-        w(c.OD_DIGITAL_OUTPUT_8, 1, 0, 1, "digital outputs low")
-        for s in p.ao_subindices:
-            w(c.OD_ANALOG_OUTPUT_16, s, 0, 2, f"analog output {s} = 0", signed=True)
-        w(c.OD_PRODUCER_HEARTBEAT, 0, p.bridge_heartbeat_period_ms, 2, "bridge heartbeat producer time, ms")
-        w(c.OD_CONSUMER_HEARTBEAT, 1, c.consumer_heartbeat_entry(p.host_node_id, p.daemon_heartbeat_timeout_ms), 4,
-          f"heartbeat consumer: node {p.host_node_id}, {p.daemon_heartbeat_timeout_ms} ms")
-        return out
+    def _sdo_try_download(self, index: int, sub: int, value: int, size: int, signed: bool = False) -> int:
+        """An SDO download: 0, or the abort code that refused it. Raises DriverError otherwise."""
+        rsp = self._sdo_transfer(c.sdo_download_request(index, sub, c.encode_value(value, size, signed)), index, sub,
+                                 "writing")
+        if rsp.kind == "abort":
+            return rsp.abort_code
+        if rsp.kind != "download":
+            raise DriverError("device", f"bridge node {self._node}: unexpected SDO {rsp.kind} response writing {index:04X}h sub {sub}")
+        return 0
 
     def _nmt(self, command: int) -> None:
         self._send(can.Message(arbitration_id=c.NMT_COB_ID, is_extended_id=False, data=c.nmt_command(command, self._node)),
@@ -522,7 +561,15 @@ class CanBridgeDriver(DaqDriver):
         deadline = time.monotonic() + timeout_s
         hb = self._ids["bridge_heartbeat"]
         while True:
-            msg = self._next_frame(deadline, message)
+            if self._guarding and time.monotonic() >= self._hb_next:
+                self._heartbeat(time.monotonic())      # node guarding: the answer is the state
+            wait_until = min(deadline, self._hb_next) if self._guarding else deadline
+            try:
+                msg = self._next_frame(wait_until, message)
+            except DriverError as exc:
+                if exc.kind == "timeout" and time.monotonic() < deadline:
+                    continue
+                raise
             if msg.arbitration_id == hb and len(msg.data) == 1 and msg.data[0] & 0x7F == state:
                 self._bridge_hb_t = time.monotonic()
                 self._bridge_state = state
@@ -570,16 +617,6 @@ class CanBridgeDriver(DaqDriver):
             raise DriverError("config", f"bridge node {self._node}: {index:04X}h sub {sub} needs a {rsp.kind} SDO transfer "
                                         f"(only expedited transfers are supported)")
         return c.decode_value(rsp.data, signed)
-
-    def _sdo_upload_optional(self, index: int, sub: int) -> int | None:
-        """An upload, or None when the bridge has no such object (a smaller module)."""
-        rsp = self._sdo_transfer(c.sdo_upload_request(index, sub), index, sub, "reading")
-        if rsp.kind == "abort" and rsp.abort_code in (c.ABORT_NO_OBJECT, c.ABORT_NO_SUBINDEX):
-            return None
-        if rsp.kind != "upload":
-            raise DriverError("config", f"bridge node {self._node} refused reading {index:04X}h sub {sub}: "
-                                        f"SDO {rsp.kind} 0x{rsp.abort_code:08X} ({c.abort_message(rsp.abort_code)})")
-        return c.decode_value(rsp.data)
 
 
 def _fmt(value: int) -> str:

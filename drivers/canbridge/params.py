@@ -89,6 +89,13 @@ class CanBridgeParams(BaseModel):
     max_bus_load: float = Field(0.7, gt=0.0, le=1.0, description="largest bus load (worst-case stuffing) the loop rate may need, 1")
     error_frame_limit: int = Field(128, ge=8, le=4096,
                                    description="error-frame score that trips DriverError('link'): +8 per error frame, −1 per good frame (128 = error passive)")
+    accept_module_fault_defaults: bool = Field(
+        False, description="accept a module without 1029h/6206h/6207h/6443h/6444h (or with them read-only): its built-in "
+                           "fault behaviour is then used, and a warning names each object not configured")
+    link_check_syncs: int = Field(16, ge=0, le=1000,
+                                  description="SYNC → TPDO round trips measured at open() (0: no link self-check), cycles")
+    max_round_trip_share: float = Field(0.75, gt=0.0, le=1.0,
+                                        description="largest share of the control period the measured SYNC → TPDO round trip (median) may take, 1")
     rtt_window: int = Field(1024, ge=16, le=1_000_000, description="round trips kept for the p50/p99 statistics, cycles")
     emulator: BridgeEmulatorParams = Field(default_factory=BridgeEmulatorParams)
 

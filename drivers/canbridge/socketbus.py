@@ -10,7 +10,7 @@ that falls thousands of frames behind loses frames (counted by the hub), as a CA
 Use::
 
     hub = SocketBusHub("/run/sepa/can0.sock").start()      # in the process that outlives the others
-    bus = can.Bus(interface="sepa-socket", channel="/run/sepa/can0.sock")   # after importing this module
+    bus = can.Bus(interface="sepa-socket", channel="/run/sepa/can0.sock")   # python-can's entry point
     bus = SocketBus("/run/sepa/can0.sock")                  # or directly
     bus = SocketBus(path, hub="auto")                       # connect, or host the hub if none answers
 
@@ -18,11 +18,10 @@ The hub lives in whichever process started it (``sepa emulate canbridge`` hosts 
 process: ``python -m sepa.drivers.canbridge.socketbus HUB_PATH``. When the hub's process ends, every
 participant's ``recv``/``send`` raises ``can.CanOperationError``.
 
-Registration: importing this module adds ``sepa-socket`` to ``can.interfaces.BACKENDS`` (and to
-the ``VALID_INTERFACES`` sets python-can 4.x checks when it reads its config files), so
-``can.Bus(interface="sepa-socket", ...)`` works in this process. The packaging way, which needs no
-import, is the entry point ``[project.entry-points."can.interface"] sepa-socket =
-"sepa.drivers.canbridge.socketbus:SocketBus"``. On a kernel with SocketCAN use python-can's own
+Registration: the package's entry point ``[project.entry-points."can.interface"] sepa-socket =
+"sepa.drivers.canbridge.socketbus:SocketBus"`` (pyproject.toml), which python-can ≥ 4.3 reads when
+``can`` is imported, so ``can.Bus(interface="sepa-socket", ...)`` works in any process of an
+installed sepa without importing this module first. On a kernel with SocketCAN use python-can's own
 ``socketcan`` interface on ``vcan0``/``can0`` instead.
 
 Wire format of one packet (one CAN frame): ``<dIBB`` the sender's time.time() (the received
@@ -382,22 +381,6 @@ class SocketBus(BusABC):
     @staticmethod
     def _detect_available_configs() -> list:
         return []
-
-
-def register() -> None:
-    """Make ``can.Bus(interface="sepa-socket", ...)`` work in this process (idempotent)."""
-    import can.interfaces
-    import can.util
-
-    can.interfaces.BACKENDS.setdefault(INTERFACE_NAME, (__name__, "SocketBus"))
-    if INTERFACE_NAME not in can.util.VALID_INTERFACES:
-        valid = frozenset(can.interfaces.BACKENDS)
-        can.interfaces.VALID_INTERFACES = valid
-        can.util.VALID_INTERFACES = valid
-        can.VALID_INTERFACES = valid
-
-
-register()
 
 
 def main(argv: list[str] | None = None) -> int:
