@@ -28,7 +28,13 @@ What the node implements (enough for the host driver, faithful to CiA 301/401 wh
 - **The simulated rig**: a ``sepa.drivers.sim.SimDriver``. At each SYNC the card is read (volts →
   INTEGER16 counts in 6401h); analog outputs 6411h (counts → volts → card units) and the drive
   enable bit of 6200h are written to it. Lockstep sims get exactly one ``write`` per SYNC cycle
-  (the outputs received since the last SYNC); realtime sims get every change at once.
+  (the outputs received since the last SYNC); realtime sims get every change at once, and are
+  advanced in steps of at most ``plant_step_s`` (10 ms) from the node's own loop, busy or idle, so
+  a frame after a long silence is answered within the documented latency, not after integrating
+  the whole gap. 6401h read by SDO (pre-operational or operational) is the inputs as they are
+  (in lockstep: this cycle's sample, which the next SYNC then sends).
+- **Event timers** (1800h+n sub 5, asynchronous TPDOs): on a fixed grid from entering
+  operational, the loop waking for them.
 - **Faults** (:meth:`BridgeEmulator.inject`): ``stop_heartbeat``, ``drop_tpdo``, ``error_frames``,
   ``bus_off``; ``clear_faults``. The separate process takes them as JSON lines on a control socket
   (:class:`ControlServer`).
@@ -236,6 +242,8 @@ class BridgeEmulator:
         self._tpdo_count = [0, 0, 0, 0]
         self._tpdo_last: list[bytes | None] = [None] * 4
         self._tpdo_event_next = [0.0] * 4
+        self._plant_next = 0.0                   # realtime sim: next bounded plant step (off the bus path)
+        self._held_volts: list[float] | None = None   # lockstep: inputs sampled by SDO, reused by the next SYNC
         self._rpdo_pending: list[tuple[int, bytes]] = []
         self._outputs_pending = False
         self._sim_units: list[float] = []
@@ -421,9 +429,20 @@ class BridgeEmulator:
             due = min(due, self._err_burst[0])
         if self._out_record_pending is not None:
             due = min(due, self._out_record_due)
+        if self.sim is not None and not self._lockstep:
+            due = min(due, self._plant_next)
+        if self.state == c.STATE_OPERATIONAL:
+            for n in range(4):
+                if self._event_timer_active(n):
+                    due = min(due, self._tpdo_event_next[n])
         return due
 
     def _timers(self, now: float, drained: bool = True) -> None:
+        if self.sim is not None and not self._lockstep and now >= self._plant_next:
+            # the realtime plant integrates up to now in steps of at most ~plant_step_s, busy or
+            # idle: an SDO, NMT or SYNC after a long silence never waits for the whole gap
+            self._plant_next = now + self.params.emulator.plant_step_s
+            self._sample_inputs()
         period = self._hb_period_s()
         if period > 0.0 and not self._hb_stopped and now >= self._hb_next:
             self._send(c.HEARTBEAT_BASE + self.node_id, c.heartbeat(self.state), now)
@@ -537,6 +556,8 @@ class BridgeEmulator:
         if new == old:
             return
         self.state = new
+        if new == c.STATE_OPERATIONAL:
+            self._restart_event_timers(now)
         if self.record is not None:
             self.record.put(now, "nmt", flush=True, **{"from": c.state_name(old), "to": c.state_name(new), "cause": cause})
         if old == c.STATE_OPERATIONAL:
@@ -739,7 +760,9 @@ class BridgeEmulator:
     def _sample_inputs(self) -> bool:
         """Read the card behind the bridge into 6401h. False if the card did not answer."""
         volts = self._ai_v
-        if self.sim is not None:
+        if self.sim is not None and self._held_volts is not None and not self._outputs_pending:
+            volts = self._held_volts               # lockstep: this cycle's sample, taken by an SDO read
+        elif self.sim is not None:
             if self._lockstep and self._outputs_pending:
                 try:
                     self.sim.write(self._sim_units, self._sim_enable, 0.0)
@@ -750,10 +773,34 @@ class BridgeEmulator:
                 volts = self.sim.read(0.0).volts.tolist()
             except Exception:  # noqa: BLE001 - a card fault: no sample, no TPDO
                 return False
+        self._held_volts = None
         k = self.params.input_counts_per_v
         for s in range(1, min(self._n_ai, len(volts)) + 1):
             self.od[(c.OD_ANALOG_INPUT_16, s)] = c.volts_to_counts(volts[s - 1], k)
         return True
+
+    def _sample_for_sdo(self) -> None:
+        """6401h read by SDO, in pre-operational or operational: the inputs as they are now. In
+        lockstep the sample is this cycle's and the next SYNC reuses it (simulated time only
+        advances with the cycle's write)."""
+        if self.sim is None or self._held_volts is not None:
+            return
+        if self._lockstep:
+            if self._outputs_pending:
+                return                  # the next SYNC applies the outputs first; keep 6401h as sampled
+            try:
+                volts = self.sim.read(0.0).volts.tolist()
+            except Exception:  # noqa: BLE001 - a card fault: 6401h keeps its last value
+                return
+            self._sample_inputs_from(volts)
+            self._held_volts = volts
+            return
+        self._sample_inputs()
+
+    def _sample_inputs_from(self, volts: list[float]) -> None:
+        k = self.params.input_counts_per_v
+        for s in range(1, min(self._n_ai, len(volts)) + 1):
+            self.od[(c.OD_ANALOG_INPUT_16, s)] = c.volts_to_counts(volts[s - 1], k)
 
     def _transmit_tpdo(self, n: int, now: float) -> None:
         cob = self.od[(c.OD_TPDO_COMM + n, 1)]
@@ -794,16 +841,25 @@ class BridgeEmulator:
                 continue
             self._transmit_tpdo(n, start)
 
+    def _event_timer_active(self, n: int) -> bool:
+        """An asynchronous TPDO (254/255) with an event timer (1800h+n sub 5 ≠ 0)."""
+        return (not self.od[(c.OD_TPDO_COMM + n, 1)] & c.PDO_COB_INVALID
+                and self.od[(c.OD_TPDO_COMM + n, 2)] >= c.TT_EVENT_MANUFACTURER
+                and self.od[(c.OD_TPDO_COMM + n, 5)] != 0)
+
+    def _restart_event_timers(self, now: float) -> None:
+        for n in range(4):
+            self._tpdo_event_next[n] = now + self.od[(c.OD_TPDO_COMM + n, 5)] / 1000.0
+
     def _tpdo_event_timer(self, n: int, now: float) -> None:
-        cob = self.od[(c.OD_TPDO_COMM + n, 1)]
-        tt = self.od[(c.OD_TPDO_COMM + n, 2)]
-        ms = self.od[(c.OD_TPDO_COMM + n, 5)]
-        if cob & c.PDO_COB_INVALID or tt < c.TT_EVENT_MANUFACTURER or ms == 0:
+        if not self._event_timer_active(n) or now < self._tpdo_event_next[n]:
             return
-        if now >= self._tpdo_event_next[n]:
-            self._tpdo_event_next[n] = now + ms / 1000.0
-            if self._sample_inputs():
-                self._transmit_tpdo(n, now)
+        period = self.od[(c.OD_TPDO_COMM + n, 5)] / 1000.0
+        # on a fixed grid (no drift from late wake-ups); a timer more than a period behind restarts
+        nxt = self._tpdo_event_next[n] + period
+        self._tpdo_event_next[n] = nxt if nxt > now else now + period
+        if self._sample_inputs():
+            self._transmit_tpdo(n, now)
 
     # --- SDO server ------------------------------------------------------------------------------
     def _on_sdo(self, data: bytes, now: float) -> None:
@@ -824,6 +880,8 @@ class BridgeEmulator:
             self._send(rsp, c.sdo_abort(req.index, req.sub, code), now)
             return
         if req.kind == "upload":
+            if req.index == c.OD_ANALOG_INPUT_16 and req.sub >= 1:
+                self._sample_for_sdo()
             raw = entry.value.to_bytes(entry.size, "little", signed=entry.signed)
             self._send(rsp, c.sdo_upload_response(req.index, req.sub, raw), now)
             return
@@ -919,6 +977,7 @@ class BridgeEmulator:
         elif c.OD_TPDO_COMM <= index < c.OD_TPDO_COMM + 4:
             self._tpdo_count[index & 3] = 0
             self._tpdo_last[index & 3] = None
+            self._tpdo_event_next[index & 3] = now + self.od[(index, 5)] / 1000.0
         elif index in (c.OD_ANALOG_OUTPUT_16, c.OD_DIGITAL_OUTPUT_8):
             self._drive_outputs(now, "SDO")
 

@@ -52,6 +52,9 @@ class BridgeEmulatorParams(BaseModel):
     bus_timing: bool = Field(True, description="delay deliveries by the frames' bus time at bitrate_bit_s")
     stuffing: Literal["exact", "worst", "none"] = Field("exact", description="bit-stuffing estimate of the bus-time accounting")
     processing_delay_s: float = Field(5e-5, ge=0.0, le=0.01, description="firmware time from SYNC received to TPDO queued, s")
+    plant_step_s: float = Field(0.01, gt=0.0, le=0.1,
+                                description="realtime sim: the emulator advances the simulated rig (and refreshes 6401h) at least "
+                                            "this often, busy or idle, so no answer waits for a long integration, s")
     record_interval_s: float = Field(0.005, ge=0.0, le=1.0,
                                      description="record analog-output changes at most this often (drive-enable changes and events always), s")
     record_path: str | None = Field(None, description="in-process emulator (daq.emulate_bridge): JSON-lines record file")
