@@ -121,6 +121,12 @@ class Runtime:
         self._started = True
         try:
             self.driver.open()
+            for w in getattr(self.driver, "warnings", None) or ():
+                self.warnings.append(w)
+                self.recorder.put_event(0.0, "warning", message=w)
+            link_check = getattr(self.driver, "link_check", None)
+            if link_check:
+                self.recorder.put_event(0.0, "link_check", **link_check)
             first = self.driver.read(self.cfg.daq.read_timeout_s)
             self.signals.reset(first.volts)
             q_meas, qd_meas = self.signals.current()

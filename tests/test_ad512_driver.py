@@ -127,7 +127,7 @@ def test_factory_reads_daq_port_and_section_and_refuses_an_unsustainable_rate(tm
     drv = create(daq, None, None, 1000.0)
     assert isinstance(drv, Ad512Driver) and drv.port == daq["port"] and drv.params.link.baud_rate == 921600
     with pytest.raises(DriverError) as exc:
-        create({"port": "/dev/ttyUSB0"}, None, None, 1000.0)     # default 115200 baud
+        create({"port": "/dev/ttyUSB0", "ad512": {"link": {"baud_rate": 115200}}}, None, None, 1000.0)
     assert exc.value.kind == "config" and "283 Hz" in exc.value.message
     with pytest.raises(DriverError) as exc:
         create({"ad512": {}}, None, None, 100.0)

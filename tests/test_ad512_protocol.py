@@ -284,7 +284,7 @@ def test_params_defaults_and_one_range_for_all():
     ({"ai_channels": [3, 1]}, "ai_channels"),
     ({"ao_channels": [0, 2]}, "ao_channels"),
     ({"watchdog_timeout_ms": 10}, "retry budget"),
-    ({"request_timeout_s": 0.001}, "retransmitted"),
+    ({"request_timeout_s": 0.0005}, "retransmitted"),
     ({"bogus": 1}, "bogus"),
     ({"link": {"kind": "usb", "baud": 9600}}, "baud"),
 ])
@@ -294,7 +294,7 @@ def test_params_refuse_bad_values_naming_them(fields, words):
 
 
 def test_rate_check_uses_the_link_model():
-    uart = Ad512Params()                                   # 115200 baud: 30 bytes = 2.60 ms + turnaround
+    uart = Ad512Params(link=LinkParams(baud_rate=115200))   # 30 bytes = 2.60 ms + turnaround
     assert uart.round_trip_s() == pytest.approx(30 * 10 / 115200 + 5e-5)
     uart.check_rate(250.0)
     with pytest.raises(ValueError, match="baud_rate"):

@@ -188,3 +188,12 @@ def test_link_self_check_can_be_turned_off():
         assert drv.link_check["verdict"] == "not measured"
     finally:
         drv.close()
+
+
+def test_the_defaults_are_the_shipped_rig_config():
+    """`sepa emulate canbridge` without --config runs these defaults: the link rig-canbridge.toml expects."""
+    import tomllib
+    from pathlib import Path
+
+    shipped = tomllib.loads((Path(__file__).resolve().parents[1] / "config" / "rig-canbridge.toml").read_text())
+    assert CanBridgeParams.model_validate(shipped["daq"]["canbridge"]) == CanBridgeParams()

@@ -241,6 +241,10 @@ def test_ad512_tracks_like_the_simulated_backend(tmp_path, ad512_emulator, sim_e
     drv = run.rt.driver
     assert drv.name == "ad512" and drv.stats.cycles >= len(run.cycles) - 1
     assert drv.stats.extra["round_trip_s_p50"] > 0.0 and drv.stats.timeouts == 0
+    # the link self-check at open() is in the log, with its figures
+    (check,) = run.log.events_of("link_check")
+    assert check["backend"] == "ad512" and check["verdict"] == "ok" and check["rate_hz"] == 500.0
+    assert 0.0 < check["round_trip_p50_s"] <= check["budget_s"] and check["link"] == "UART 921600 baud"
     # the card saw the daemon drive it, and was left safe (0 V, drive enable low) and disarmed
     outputs = ad512_events(emu, t0, "outputs")
     assert any(e["drive_enable"] and e["ao"] != [2048, 2048] for e in outputs)
@@ -347,6 +351,10 @@ def test_canbridge_in_process_tracks_like_the_simulated_backend(tmp_path, sim_er
     assert drv.name == "canbridge" and drv.emulator is not None and drv.interface == "virtual"
     stats = drv.link_stats()
     assert drv.stats.cycles >= len(run.cycles) - 1 and stats["rtt_p50_s"] > 0.0 and stats["error_frames"] == 0
+    (check,) = run.log.events_of("link_check")
+    assert check["backend"] == "canbridge" and check["verdict"] == "ok" and check["syncs"] == 16
+    assert 0.0 < check["round_trip_p50_s"] <= check["budget_s"] and check["dead_man"] == "heartbeat consumer (1016h)"
+    assert not run.log.events_of("warning") or all("bridge node" not in w["message"] for w in run.log.events_of("warning"))
     rec = read_bridge_record(tmp_path / "bridge.jsonl")
     assert any(e["event"] == "outputs" and e["drive_enable"] for e in rec)
     last = [e for e in rec if e["event"] == "outputs"][-1]

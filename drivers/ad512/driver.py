@@ -73,6 +73,8 @@ class Ad512Driver(DaqDriver):
         self.rate_hz = rate_hz
         self.n_analog_outputs = len(params.ao_channels)
         self.warnings: list[str] = []
+        #: after open(): the link self-check's figures (JSON-able), None before
+        self.link_check: dict | None = None
         self.identity: Identity | None = None
         self.link = Ad512Link(port, params)
         self._codec = CycleCodec(CARD_N_AO, params.ai_channels)
@@ -117,11 +119,58 @@ class Ad512Driver(DaqDriver):
             self._configure()
             self._reset_cycle_state()
             self._arm(self.params.watchdog_timeout_ms)
+            self._link_self_check()
         except BaseException:
             self.link.close()
             raise
         self._open = True
         self._refresh_stats(percentiles=True)
+
+    def _link_self_check(self) -> None:
+        """A burst of ``link_check_cycles`` CYCLE round trips (outputs 0, drive enable low); refuse
+        a link whose median round trip takes more than ``max_round_trip_share`` of the period.
+        Sets ``link_check`` (JSON-able figures)."""
+        p = self.params
+        n = p.link_check_cycles
+        req, rep = p.cycle_frame_bytes()
+        check: dict = {"backend": "ad512", "cycles": n, "link": p.describe_link(), "request_bytes": req,
+                       "reply_bytes": rep, "expected_round_trip_s": p.round_trip_s(worst=False),
+                       "verdict": "not measured"}
+        if self.rate_hz:
+            check.update(rate_hz=float(self.rate_hz), period_s=1.0 / self.rate_hz,
+                         budget_s=p.max_round_trip_share / self.rate_hz, max_round_trip_share=p.max_round_trip_share)
+        self.link_check = check
+        if n == 0:
+            return
+        rtts = []
+        try:
+            for _ in range(n):
+                values, _ = self._cycle(time.monotonic() + self._budget_s)
+                self._check_counter(values)
+                rtts.append(self.link.rtt_last_s)
+        except DriverError as exc:
+            raise DriverError(exc.kind, f"link self-check at open(): {exc.message} (the {n} cycles of "
+                                        f"daq.ad512.link_check_cycles)") from None
+        self.stats.cycles = 0                       # the check's cycles are not the loop's
+        rtts.sort()
+        median = rtts[len(rtts) // 2]
+        check.update(round_trip_p50_s=median, round_trip_min_s=rtts[0], round_trip_max_s=rtts[-1], verdict="ok")
+        wire = max(median - p.link.device_turnaround_s, 1e-9)
+        if p.link.kind == "uart":
+            check["implied_baud_rate"] = 10.0 * (req + rep) / wire
+            implies = (f"a UART at about {check['implied_baud_rate']:.0f} baud or slower (daq.ad512.link.baud_rate = "
+                       f"{p.link.baud_rate} expects {1e3 * p.round_trip_s(worst=False):.2f} ms)")
+        else:
+            implies = (f"more than the {1e6 * p.link.usb_frame_s:g} µs USB frames of daq.ad512.link.usb_frame_s "
+                       f"(expected {1e3 * p.round_trip_s(worst=False):.2f} ms)")
+        if self.rate_hz and median > check["budget_s"]:
+            check["verdict"] = "refused"
+            raise DriverError("config", (
+                f"ad512 {self.port}: link self-check: a CYCLE round trip ({req} + {rep} bytes) takes {1e3 * median:.2f} ms "
+                f"(median of {n}; {1e3 * rtts[0]:.2f}…{1e3 * rtts[-1]:.2f} ms), more than {p.max_round_trip_share:.0%} of "
+                f"the {1e3 / self.rate_hz:.3g} ms period at {self.rate_hz:g} Hz ({1e3 * check['budget_s']:.2f} ms): the link "
+                f"behaves like {implies}. Make the card's link and daq.ad512.link agree (e.g. `sepa emulate ad512 "
+                f"--config` with the daemon's file), or lower loop.rate_hz, or raise daq.ad512.max_round_trip_share"))
 
     def close(self) -> None:
         """Disarm the card (it then holds its outputs safe) and close the port. Never raises."""

@@ -7,9 +7,9 @@ Example (the serial device path stays the top-level ``daq.port``)::
     port = "/dev/ttyUSB0"
 
     [daq.ad512]
-    request_timeout_s = 0.005
+    request_timeout_s = 0.01
     max_retries = 2
-    watchdog_timeout_ms = 50
+    watchdog_timeout_ms = 100
     input_ranges = "bipolar_10v"          # or one name per input AI0…AI7
     ai_channels = [0, 1, 2, 3]            # inputs sampled every cycle (rig: pots, tachs)
     ao_channels = [0, 1]                  # D/A channel of driver output 0, 1
@@ -17,7 +17,10 @@ Example (the serial device path stays the top-level ``daq.port``)::
 
     [daq.ad512.link]
     kind = "uart"                         # or "usb"
-    baud_rate = 115200
+    baud_rate = 921600
+
+The defaults are those of the shipped config/rig-ad512.toml, so ``sepa emulate ad512`` without
+``--config`` runs the link that file's daemon expects.
 """
 
 from __future__ import annotations
@@ -45,7 +48,7 @@ class LinkParams(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True)
 
     kind: Literal["uart", "usb"] = Field("uart", description="uart: 8N1 serial line; usb: native USB CDC device")
-    baud_rate: int = Field(115200, ge=1200, le=12_000_000, description="uart: line rate, bit/s (8N1: 10 bits per byte)")
+    baud_rate: int = Field(921600, ge=1200, le=12_000_000, description="uart: line rate, bit/s (8N1: 10 bits per byte)")
     usb_frame_s: float = Field(1e-3, gt=0, le=0.01, description="usb: (micro)frame period replies wait for, s (1 ms full speed, 125 µs high speed)")
     device_turnaround_s: float = Field(
         5e-5, ge=0, le=0.01, description="card firmware time from a request's last byte to its reply being ready (A/D included), s")
@@ -57,15 +60,20 @@ class Ad512Params(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True)
 
     link: LinkParams = Field(default_factory=LinkParams)
-    request_timeout_s: float = Field(0.005, gt=0, le=5.0, description="wait for one reply before retransmitting, s")
+    request_timeout_s: float = Field(0.01, gt=0, le=5.0, description="wait for one reply before retransmitting, s")
     max_retries: int = Field(2, ge=0, le=10, description="retransmissions of a request before DriverError('timeout')")
     watchdog_timeout_ms: int = Field(
-        50, ge=1, le=65535, description="card watchdog: outputs to 0 V and drive enable low if no cycle request arrives for this long, ms")
+        100, ge=1, le=65535, description="card watchdog: outputs to 0 V and drive enable low if no cycle request arrives for this long, ms")
     input_ranges: tuple[InputRange, ...] = Field(
         ("bipolar_10v",) * CARD_N_AI, description="A/D range per input AI0…AI7 (one name for all, or eight)")
     ai_channels: tuple[int, ...] = Field((0, 1, 2, 3), description="inputs sampled and returned every cycle, ascending")
     ao_channels: tuple[int, ...] = Field((0, 1), description="D/A channel of each driver output (write's card_units[i])")
     drive_enable_bit: int = Field(0, ge=0, le=7, description="digital-output bit of the amplifiers' drive enable")
+    link_check_cycles: int = Field(16, ge=0, le=1000,
+                                   description="CYCLE round trips measured at open() (0: no link self-check), cycles")
+    max_round_trip_share: float = Field(MAX_LINK_SHARE_OF_PERIOD, gt=0.0, le=1.0,
+                                        description="largest share of the control period a cycle round trip may take "
+                                                    "(the link model's worst case, and the median measured at open()), 1")
     low_latency: bool = Field(True, description="ask the serial driver for ASYNC_LOW_LATENCY (a warning where unsupported)")
 
     @field_validator("input_ranges", mode="before")
@@ -117,8 +125,8 @@ class Ad512Params(BaseModel):
 
     def max_rate_hz(self) -> float:
         """Highest control rate this link is accepted for: the worst-case round trip may take at
-        most MAX_LINK_SHARE_OF_PERIOD of the period, Hz."""
-        return MAX_LINK_SHARE_OF_PERIOD / self.round_trip_s(worst=True)
+        most ``max_round_trip_share`` of the period, Hz."""
+        return self.max_round_trip_share / self.round_trip_s(worst=True)
 
     def describe_link(self) -> str:
         if self.link.kind == "uart":
@@ -132,6 +140,6 @@ class Ad512Params(BaseModel):
             raise ValueError(
                 f"a cycle round trip over {self.describe_link()} takes up to {rtt * 1e3:.2f} ms "
                 f"({self.cycle_frame_bytes()[0]} + {self.cycle_frame_bytes()[1]} bytes), more than "
-                f"{MAX_LINK_SHARE_OF_PERIOD:.0%} of the {1e3 / rate_hz:.3g} ms period at {rate_hz:g} Hz: "
+                f"{self.max_round_trip_share:.0%} of the {1e3 / rate_hz:.3g} ms period at {rate_hz:g} Hz: "
                 f"the highest rate it sustains is {self.max_rate_hz():.0f} Hz (raise daq.ad512.link.baud_rate, "
                 f"sample fewer ai_channels, or lower loop.rate_hz)")

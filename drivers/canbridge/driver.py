@@ -487,7 +487,7 @@ class CanBridgeDriver(DaqDriver):
                                         f"daq.canbridge.link_check_syncs)") from None
         rtts.sort()
         median = rtts[len(rtts) // 2]
-        implied = bits / median if median > 0 else math.inf
+        implied = bits / median if median > 0 else None
         check.update(round_trip_p50_s=median, round_trip_min_s=rtts[0], round_trip_max_s=rtts[-1],
                      implied_bitrate_max_bit_s=implied, verdict="ok")
         # the check's cycles are not the loop's
