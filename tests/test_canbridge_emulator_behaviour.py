@@ -18,6 +18,7 @@ import pytest
 from sepa.drivers.base import DriverError
 from sepa.drivers.canbridge import BridgeEmulator, CanBridgeDriver, CanBridgeParams
 from sepa.drivers.canbridge import cia401 as c
+from sepa.drivers.canbridge.bustime import worst_case_frame_bits
 from sepa.drivers.sim import SimDriver, SimParams
 from sepa.robots import rig
 
@@ -160,7 +161,10 @@ def test_link_self_check_records_its_figures():
         json.dumps(check)
         assert check["verdict"] == "ok" and check["syncs"] == 16 and check["rate_hz"] == 10.0
         assert 0 < check["round_trip_min_s"] <= check["round_trip_p50_s"] <= check["round_trip_max_s"]
-        assert check["round_trip_p50_s"] >= check["expected_wire_s"]    # bus time is emulated
+        # SYNC (0 bytes) + TPDO2 (8 bytes) at worst-case stuffing, 1 Mbit/s
+        assert check["expected_wire_s"] == pytest.approx((worst_case_frame_bits(0) + worst_case_frame_bits(8)) / 1e6)
+        assert check["implied_bitrate_max_bit_s"] == pytest.approx(
+            (worst_case_frame_bits(0) + worst_case_frame_bits(8)) / check["round_trip_p50_s"])
         assert check["dead_man"] == "heartbeat consumer (1016h)"
         assert drv.stats.cycles == 0                                     # the check's SYNCs are not the loop's
     finally:

@@ -4,16 +4,26 @@ open() (the daemon is the NMT master; docs/canbridge.md lists every frame and ob
   1. NMT *reset communication* to the bridge, wait for its boot-up (pre-operational, default
      communication objects, a latched heartbeat error cleared);
   2. check 1000h: a CiA 401 device with analog inputs and outputs;
-  3. SDO configuration: SYNC COB-ID (1005h); the analog-input TPDO(s) made *synchronous*
-     (1800h+n sub 2 = 1: CiA 401 analog inputs are event-driven by default) and mapped to the
-     configured 6401h entries; RPDO1 = 6200h sub 1 (digital outputs), RPDO2 = the 6411h entries,
-     both asynchronous (255: act on reception); unused PDOs invalidated; error behaviour (1029h:
-     pre-operational on a communication error) and output error values (6206h/6207h, 6443h/6444h:
-     every output 0, drive enable low); outputs 0; bridge heartbeat producer (1017h); heartbeat
-     consumer of the daemon's heartbeat (1016h sub 1);
+  3. SDO configuration (``module_setup.configure_module``): read first, write only what differs.
+     SYNC COB-ID (1005h); the analog-input TPDO(s) *synchronous* (1800h+n sub 2 = 1: CiA 401
+     analog inputs are event-driven by default) and mapped to the configured 6401h entries;
+     RPDO1 = 6200h sub 1 (digital outputs), RPDO2 = the 6411h entries, both asynchronous (255);
+     a fixed mapping that matches is kept, one that differs refused naming found vs needed;
+     unused PDOs invalidated; error behaviour (1029h) and output error values (6206h/6207h,
+     6443h/6444h: every output 0, drive enable low) — refused when missing unless
+     ``accept_module_fault_defaults`` (then each is a warning in ``driver.warnings``); outputs 0;
+     the dead-man: heartbeat consumer of the daemon's heartbeat (1016h sub 1) with the bridge's
+     producer (1017h), or node guarding (100Ch/100Dh) on a module without 1016h;
   4. verification: every value written is read back by SDO upload; any difference →
      ``DriverError('config')``;
-  5. NMT *start*, and wait for the bridge's heartbeat reporting operational.
+  5. NMT *start*, and wait for the bridge's heartbeat (or guard answer) reporting operational;
+  6. link self-check: ``link_check_syncs`` SYNC → TPDO round trips, refused when the median takes
+     more than ``max_round_trip_share`` of the control period (``rate_hz``); the figures are
+     ``driver.link_check``.
+
+With node guarding the guard request (an RTR on 0x700 + node) takes the place of the daemon's
+heartbeat, from NMT start on (the module's life guarding arms with the first request), and the
+module's answers are the bridge's liveness (1017h is set to 0: CiA 301 runs one or the other).
 
 Each cycle: ``read()`` sends SYNC and waits (explicit timeout) for the TPDO(s) with the INTEGER16
 analog inputs → volts; ``write()`` sends the analog-output RPDO and the digital-output RPDO (on
