@@ -68,12 +68,14 @@ def _record(od, index, name, members):
     od.add_object(r)
 
 
-def cia401_od(*, mapping_access="rw", tpdo_map=(1, 2, 3, 4), rpdo_ao_map=(1, 2), omit=(), guarding=False) -> cod.ObjectDictionary:
+def cia401_od(*, mapping_access="rw", tpdo_map=(1, 2, 3, 4), rpdo_ao_map=(1, 2), omit=(), guarding=False,
+              fixed_tpdo_type=None, fixed_error_behaviour=None) -> cod.ObjectDictionary:
     """A small CiA 401 module: 4 analog inputs, 2 analog outputs, 8 digital outputs.
 
     mapping_access: "rw" or "ro" (a fixed mapping: 1600h/1601h/1A01h); tpdo_map: the 6401h subs
     TPDO2 maps from the factory; rpdo_ao_map: the 6411h subs RPDO2 maps; omit: indices left out;
-    guarding: offer node guarding (100Ch/100Dh).
+    guarding: offer node guarding (100Ch/100Dh); fixed_tpdo_type: TPDO2's transmission type
+    read-only at this value; fixed_error_behaviour: 1029h sub 1 read-only at this value.
     """
     od = cod.ObjectDictionary()
     U8, U16, U32, I16, I32 = dt.UNSIGNED8, dt.UNSIGNED16, dt.UNSIGNED32, dt.INTEGER16, dt.INTEGER32
@@ -87,7 +89,8 @@ def cia401_od(*, mapping_access="rw", tpdo_map=(1, 2, 3, 4), rpdo_ao_map=(1, 2),
     od.add_object(_var(0x1017, 0, "producer heartbeat", U16, "rw", 0))
     _record(od, 0x1018, "identity", [(0, U8, "const", 4), (1, U32, "ro", 0x0000_ABCD), (2, U32, "ro", 401),
                                      (3, U32, "ro", 1), (4, U32, "ro", 1)])
-    _record(od, 0x1029, "error behaviour", [(0, U8, "const", 1), (1, U8, "rw", 1)])
+    _record(od, 0x1029, "error behaviour", [(0, U8, "const", 1), (1, U8, "rw" if fixed_error_behaviour is None else "ro",
+                                                                    1 if fixed_error_behaviour is None else fixed_error_behaviour)])
     rpdos = {0: (0x200 + NODE, [c.map_entry(0x6200, 1, 8)]),
              1: (0x300 + NODE, [c.map_entry(0x6411, s, 16) for s in rpdo_ao_map])}
     for n, (cob, entries) in rpdos.items():
@@ -97,7 +100,8 @@ def cia401_od(*, mapping_access="rw", tpdo_map=(1, 2, 3, 4), rpdo_ao_map=(1, 2),
     tpdos = {0: (0x180 + NODE | c.PDO_COB_NO_RTR, [c.map_entry(0x6000, 1, 8)]),
              1: (0x280 + NODE | c.PDO_COB_NO_RTR, [c.map_entry(0x6401, s, 16) for s in tpdo_map])}
     for n, (cob, entries) in tpdos.items():
-        _record(od, 0x1800 + n, f"TPDO{n + 1} comm", [(0, U8, "const", 5), (1, U32, "rw", cob), (2, U8, "rw", 255),
+        tt_access, tt = ("ro", fixed_tpdo_type) if n == 1 and fixed_tpdo_type is not None else ("rw", 255)
+        _record(od, 0x1800 + n, f"TPDO{n + 1} comm", [(0, U8, "const", 5), (1, U32, "rw", cob), (2, U8, tt_access, tt),
                                                       (3, U16, "rw", 0), (5, U16, "rw", 0)])
         _record(od, 0x1A00 + n, f"TPDO{n + 1} map", [(0, U8, mapping_access, len(entries))]
                 + [(k, U32, mapping_access, entries[k - 1] if k <= len(entries) else 0) for k in range(1, 5)])
@@ -270,6 +274,26 @@ def test_a_fixed_output_mapping_that_differs_names_the_key(module):
         driver().open()
 
 
+def test_a_fixed_synchronous_transmission_type_is_used_and_an_event_driven_one_refused(module):
+    slave, driver = module(fixed_tpdo_type=1)
+    drv = driver()
+    drv.open()
+    assert (0x1801, 2) not in slave.writes
+    run_cycles(drv, 3)
+    slave, driver = module(fixed_tpdo_type=255)
+    with pytest.raises(DriverError, match=r"TPDO2 transmission type 1801h sub 2 is fixed at 255, the driver needs 1"):
+        driver().open()
+
+
+def test_a_read_only_fault_object_with_another_value_is_a_fault_default(module):
+    slave, driver = module(fixed_error_behaviour=1)                   # "no change of state" on an error
+    with pytest.raises(DriverError, match=r"1029h sub 1 \(error behaviour.*\) is read-only with another value"):
+        driver().open()
+    drv = driver(accept_module_fault_defaults=True)
+    drv.open()
+    assert len(drv.warnings) == 1 and "1029h sub 1 is read-only with another value: not configured" in drv.warnings[0]
+
+
 @pytest.mark.parametrize("missing", [(index,) for index in FAULT_OBJECTS] + [FAULT_OBJECTS])
 def test_missing_fault_objects_are_refused_by_default_naming_them(module, missing):
     slave, driver = module(omit=missing)
@@ -308,6 +332,22 @@ def test_without_1016h_node_guarding_is_the_dead_man(module):
     assert slave.guard_requests - before >= 10
     drv.close()
     assert slave.value(0x100C, 0) == 0                                            # life guarding disarmed
+
+
+def test_node_guarding_alone_without_a_heartbeat_producer_runs(module):
+    slave, driver = module(omit=(0x1016, 0x1017), guarding=True)
+    drv = driver()
+    drv.open()
+    t_end = time.monotonic() + 0.6                                     # > bridge_heartbeat_timeout_ms
+    while time.monotonic() < t_end:
+        run_cycles(drv, 1)
+    assert drv.dead_man == "node guarding (100Ch/100Dh)"
+
+
+def test_a_heartbeat_consumer_without_a_producer_is_refused(module):
+    slave, driver = module(omit=(0x1017,))
+    with pytest.raises(DriverError, match=r"heartbeat consumer \(1016h\) but no heartbeat producer \(1017h\)"):
+        driver().open()
 
 
 def test_without_1016h_and_without_node_guarding_the_module_is_refused(module):
