@@ -32,7 +32,7 @@ def test_a_link_slower_than_configured_is_refused_naming_the_figures(tmp_path):
             drv.open()
     msg = err.value.message
     assert err.value.kind == "config"
-    assert "500 Hz" in msg and "median of 16" in msg and "baud" in msg
+    assert "500 Hz" in msg and "fastest of 16" in msg and "baud" in msg
     for key in ("daq.ad512.link", "loop.rate_hz", "daq.ad512.max_round_trip_share"):
         assert key in msg
     check = drv.link_check

@@ -164,7 +164,7 @@ def test_link_self_check_records_its_figures():
         # SYNC (0 bytes) + TPDO2 (8 bytes) at worst-case stuffing, 1 Mbit/s
         assert check["expected_wire_s"] == pytest.approx((worst_case_frame_bits(0) + worst_case_frame_bits(8)) / 1e6)
         assert check["implied_bitrate_max_bit_s"] == pytest.approx(
-            (worst_case_frame_bits(0) + worst_case_frame_bits(8)) / check["round_trip_p50_s"])
+            (worst_case_frame_bits(0) + worst_case_frame_bits(8)) / check["round_trip_min_s"])
         assert check["dead_man"] == "heartbeat consumer (1016h)"
         assert drv.stats.cycles == 0                                     # the check's SYNCs are not the loop's
     finally:
@@ -179,9 +179,9 @@ def test_link_self_check_refuses_a_bus_slower_than_configured():
         drv.open()
     msg = err.value.message
     assert err.value.kind == "config"
-    assert "500 Hz" in msg and "median of 16" in msg and "kbit/s" in msg
+    assert "500 Hz" in msg and "fastest of 16" in msg and "kbit/s" in msg
     assert "daq.canbridge.bitrate_bit_s" in msg and "loop.rate_hz" in msg and "max_round_trip_share" in msg
-    assert drv.link_check["verdict"] == "refused" and drv.link_check["round_trip_p50_s"] > 0.0015
+    assert drv.link_check["verdict"] == "refused" and drv.link_check["round_trip_min_s"] > 0.0015
     assert not drv.emulator.running
 
 

@@ -128,7 +128,9 @@ class Ad512Driver(DaqDriver):
 
     def _link_self_check(self) -> None:
         """A burst of ``link_check_cycles`` CYCLE round trips (outputs 0, drive enable low); refuse
-        a link whose median round trip takes more than ``max_round_trip_share`` of the period.
+        a link whose *fastest* round trip takes more than ``max_round_trip_share`` of the period
+        (the fastest is the link's own time: a busy host only adds to it, and the loop's timing
+        guards judge that).
         Sets ``link_check`` (JSON-able figures)."""
         p = self.params
         n = p.link_check_cycles
@@ -154,8 +156,9 @@ class Ad512Driver(DaqDriver):
         self.stats.cycles = 0                       # the check's cycles are not the loop's
         rtts.sort()
         median = rtts[len(rtts) // 2]
+        fastest = rtts[0]       # the link's own time; what the others add is this host's scheduling
         check.update(round_trip_p50_s=median, round_trip_min_s=rtts[0], round_trip_max_s=rtts[-1], verdict="ok")
-        wire = max(median - p.link.device_turnaround_s, 1e-9)
+        wire = max(fastest - p.link.device_turnaround_s, 1e-9)
         if p.link.kind == "uart":
             check["implied_baud_rate"] = 10.0 * (req + rep) / wire
             implies = (f"a UART at about {check['implied_baud_rate']:.0f} baud or slower (daq.ad512.link.baud_rate = "
@@ -163,11 +166,11 @@ class Ad512Driver(DaqDriver):
         else:
             implies = (f"more than the {1e6 * p.link.usb_frame_s:g} µs USB frames of daq.ad512.link.usb_frame_s "
                        f"(expected {1e3 * p.round_trip_s(worst=False):.2f} ms)")
-        if self.rate_hz and median > check["budget_s"]:
+        if self.rate_hz and fastest > check["budget_s"]:
             check["verdict"] = "refused"
             raise DriverError("config", (
-                f"ad512 {self.port}: link self-check: a CYCLE round trip ({req} + {rep} bytes) takes {1e3 * median:.2f} ms "
-                f"(median of {n}; {1e3 * rtts[0]:.2f}…{1e3 * rtts[-1]:.2f} ms), more than {p.max_round_trip_share:.0%} of "
+                f"ad512 {self.port}: link self-check: a CYCLE round trip ({req} + {rep} bytes) takes {1e3 * fastest:.2f} ms "
+                f"at best (fastest of {n}; median {1e3 * median:.2f} ms, slowest {1e3 * rtts[-1]:.2f} ms), more than {p.max_round_trip_share:.0%} of "
                 f"the {1e3 / self.rate_hz:.3g} ms period at {self.rate_hz:g} Hz ({1e3 * check['budget_s']:.2f} ms): the link "
                 f"behaves like {implies}. Make the card's link and daq.ad512.link agree (e.g. `sepa emulate ad512 "
                 f"--config` with the daemon's file), or lower loop.rate_hz, or raise daq.ad512.max_round_trip_share"))

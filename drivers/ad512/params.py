@@ -73,7 +73,7 @@ class Ad512Params(BaseModel):
                                    description="CYCLE round trips measured at open() (0: no link self-check), cycles")
     max_round_trip_share: float = Field(MAX_LINK_SHARE_OF_PERIOD, gt=0.0, le=1.0,
                                         description="largest share of the control period a cycle round trip may take "
-                                                    "(the link model's worst case, and the median measured at open()), 1")
+                                                    "(the link model's worst case, and the fastest measured at open()), 1")
     low_latency: bool = Field(True, description="ask the serial driver for ASYNC_LOW_LATENCY (a warning where unsupported)")
 
     @field_validator("input_ranges", mode="before")

@@ -17,8 +17,8 @@ open() (the daemon is the NMT master; docs/canbridge.md lists every frame and ob
   4. verification: every value written is read back by SDO upload; any difference →
      ``DriverError('config')``;
   5. NMT *start*, and wait for the bridge's heartbeat (or guard answer) reporting operational;
-  6. link self-check: ``link_check_syncs`` SYNC → TPDO round trips, refused when the median takes
-     more than ``max_round_trip_share`` of the control period (``rate_hz``); the figures are
+  6. link self-check: ``link_check_syncs`` SYNC → TPDO round trips, refused when even the fastest takes
+     (fastest of them) more than ``max_round_trip_share`` of the control period; the figures are
      ``driver.link_check``.
 
 With node guarding the guard request (an RTR on 0x700 + node) takes the place of the daemon's
@@ -472,8 +472,10 @@ class CanBridgeDriver(DaqDriver):
         self._link_self_check()
 
     def _link_self_check(self) -> None:
-        """SYNC → TPDO round trips, ``link_check_syncs`` of them; refuse a link whose median round
-        trip takes more than ``max_round_trip_share`` of the control period. Sets ``link_check``."""
+        """SYNC → TPDO round trips, ``link_check_syncs`` of them; refuse a link whose *fastest*
+        round trip takes more than ``max_round_trip_share`` of the control period (the fastest is
+        the link's own time: a busy host only adds to it, and the loop's timing guards judge
+        that). Sets ``link_check``."""
         p = self.params
         n = p.link_check_syncs
         tpdo_bytes = [2 * len(subs) for _, _, subs in self._groups]
@@ -497,18 +499,19 @@ class CanBridgeDriver(DaqDriver):
                                         f"daq.canbridge.link_check_syncs)") from None
         rtts.sort()
         median = rtts[len(rtts) // 2]
-        implied = bits / median if median > 0 else None
+        fastest = rtts[0]       # the link's own time; what the others add is this host's scheduling
+        implied = bits / fastest if fastest > 0 else None
         check.update(round_trip_p50_s=median, round_trip_min_s=rtts[0], round_trip_max_s=rtts[-1],
                      implied_bitrate_max_bit_s=implied, verdict="ok")
         # the check's cycles are not the loop's
         self.stats.cycles = 0
         self._rtt_n = self._rtt_i = 0
         self.stats.round_trip_s_last = 0.0
-        if self.rate_hz and median > check["budget_s"]:
+        if self.rate_hz and fastest > check["budget_s"]:
             check["verdict"] = "refused"
             raise DriverError("config", (
-                f"link self-check: the SYNC → TPDO round trip to bridge node {self._node} takes {1e3 * median:.2f} ms "
-                f"(median of {n}; {1e3 * rtts[0]:.2f}…{1e3 * rtts[-1]:.2f} ms), more than "
+                f"link self-check: the SYNC → TPDO round trip to bridge node {self._node} takes {1e3 * fastest:.2f} ms "
+                f"at best (fastest of {n}; median {1e3 * median:.2f} ms, slowest {1e3 * rtts[-1]:.2f} ms), more than "
                 f"{p.max_round_trip_share:.0%} of the {1e3 / self.rate_hz:.3g} ms period at {self.rate_hz:g} Hz "
                 f"({1e3 * check['budget_s']:.2f} ms). SYNC + input TPDO(s) are {bits} bits, {1e3 * wire_s:.3f} ms at "
                 f"daq.canbridge.bitrate_bit_s = {p.bitrate_bit_s}; the measured time means a bus of at most "

@@ -98,7 +98,7 @@ class CanBridgeParams(BaseModel):
     link_check_syncs: int = Field(16, ge=0, le=1000,
                                   description="SYNC → TPDO round trips measured at open() (0: no link self-check), cycles")
     max_round_trip_share: float = Field(0.75, gt=0.0, le=1.0,
-                                        description="largest share of the control period the measured SYNC → TPDO round trip (median) may take, 1")
+                                        description="largest share of the control period the fastest SYNC → TPDO round trip of the check may take, 1")
     rtt_window: int = Field(1024, ge=16, le=1_000_000, description="round trips kept for the p50/p99 statistics, cycles")
     emulator: BridgeEmulatorParams = Field(default_factory=BridgeEmulatorParams)
 
