@@ -13,6 +13,7 @@ import json
 import time
 
 import can
+import numpy as np
 import pytest
 
 from sepa.drivers.base import DriverError
@@ -201,3 +202,56 @@ def test_the_defaults_are_the_shipped_rig_config():
 
     shipped = tomllib.loads((Path(__file__).resolve().parents[1] / "config" / "rig-canbridge.toml").read_text())
     assert CanBridgeParams.model_validate(shipped["daq"]["canbridge"]) == CanBridgeParams()
+
+
+# --- module variants of the emulator (daq.canbridge.emulator.omit_objects / fixed_mapping / node_guarding)
+def _variant_pair(rate_hz=100.0, driver_fields=None, **emulator_fields):
+    from sepa.drivers.canbridge.params import BridgeEmulatorParams
+
+    timing = dict(bridge_heartbeat_period_ms=20, bridge_heartbeat_timeout_ms=400, daemon_heartbeat_period_ms=10,
+                  daemon_heartbeat_timeout_ms=100)
+    emu_params = CanBridgeParams(**timing, emulator=BridgeEmulatorParams(**emulator_fields))
+    return _pair(CanBridgeParams(**timing, **(driver_fields or {})), emu_params, rate_hz)
+
+
+def test_node_guarding_variant_zeroes_the_outputs_when_the_guard_requests_stop(tmp_path):
+    drv = _variant_pair(omit_objects=(0x1016,), node_guarding=True)
+    emu = drv.emulator
+    drv.open()
+    try:
+        assert drv.dead_man == "node guarding (100Ch/100Dh)"
+        assert emu.od_value(c.OD_GUARD_TIME, 0) == 10 and emu.od_value(c.OD_LIFE_TIME_FACTOR, 0) == 0
+        time.sleep(0.3)                                         # a slow start (> the 100 ms life time) trips nothing
+        assert emu.snapshot()["comm_error"] is False
+        for _ in range(20):
+            drv.read(0.5)
+            drv.write(np.array([0.3, -0.3]), True, 0.5)
+        assert emu.snapshot()["drive_enable"] is True and emu.od_value(c.OD_LIFE_TIME_FACTOR, 0) == 10
+        deadline = time.monotonic() + 5.0                       # the daemon stops cycling: no guard request
+        while emu.snapshot()["drive_enable"] and time.monotonic() < deadline:
+            time.sleep(0.01)
+        snap = emu.snapshot()
+        assert snap["drive_enable"] is False and snap["ao_counts"][:2] == [0, 0]
+        assert snap["nmt_state"] == "pre-operational" and snap["comm_error"] is True
+    finally:
+        drv.close()
+
+
+def test_fixed_mapping_variant_is_refused_unless_the_config_matches_it():
+    drv = _variant_pair(fixed_mapping=True)                    # RPDO2 maps 6411h 1…4, the config 1, 2
+    with pytest.raises(DriverError, match=r"RPDO2 has a fixed mapping.*ao_subindices = \[1, 2, 3, 4\]"):
+        drv.open()
+    drv = _variant_pair(fixed_mapping=True, driver_fields={"ao_subindices": (1, 2, 3, 4)})
+    drv.open()
+    try:
+        drv.read(0.5)
+        drv.write(np.zeros(4), False, 0.5)
+    finally:
+        drv.close()
+
+
+def test_a_variant_may_only_omit_optional_objects():
+    from pydantic import ValidationError
+
+    with pytest.raises(ValidationError, match=r"1017h cannot be omitted"):
+        CanBridgeParams.model_validate({"emulator": {"omit_objects": [0x1017]}})

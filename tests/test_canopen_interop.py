@@ -321,8 +321,9 @@ def test_without_1016h_node_guarding_is_the_dead_man(module):
     drv = driver()
     drv.open()
     assert drv.dead_man == "node guarding (100Ch/100Dh)" and drv.link_check["dead_man"] == drv.dead_man
-    assert slave.value(0x100C, 0) == 10 and slave.value(0x100D, 0) == 30          # 10 ms × 30 = the 300 ms timeout
-    assert slave.value(0x1017, 0) == 0                                            # heartbeat off: CiA 301, not both
+    assert slave.value(0x100C, 0) == 10 and slave.value(0x1017, 0) == 0            # heartbeat off: CiA 301, not both
+    assert slave.value(0x100D, 0) == 0                                            # life guarding off until the loop runs
+    time.sleep(0.6)                                                               # a slow start: nothing trips
     before = slave.guard_requests
     # longer than bridge_heartbeat_timeout_ms (400 ms) without any heartbeat: the guard answers
     # are the bridge's liveness
@@ -330,6 +331,8 @@ def test_without_1016h_node_guarding_is_the_dead_man(module):
     while time.monotonic() < t_end:
         run_cycles(drv, 1)
     assert slave.guard_requests - before >= 10
+    assert slave.value(0x100D, 0) == 30                                           # 10 ms × 30 = the 300 ms timeout
+    assert drv.stats.extra["life_guarding"] == "armed: 10 ms × 30"
     drv.close()
     assert slave.value(0x100C, 0) == 0                                            # life guarding disarmed
 

@@ -362,6 +362,37 @@ def test_canbridge_in_process_tracks_like_the_simulated_backend(tmp_path, sim_er
     assert rec[-1]["event"] == "stop"
 
 
+def test_canbridge_module_without_fault_objects_is_refused_or_accepted_with_logged_warnings(tmp_path):
+    """A module lacking 1029h, 6206h/6207h, 6443h/6444h (the emulator's variant): `sepa run`
+    refuses it naming the key; with daq.canbridge.accept_module_fault_defaults it runs, and each
+    object not configured is a warning event in the log."""
+    from sepa.errors import SepaError
+
+    variant = ["daq.canbridge.emulator.omit_objects=[0x1029, 0x6206, 0x6207, 0x6443, 0x6444]"]
+    with pytest.raises(SepaError, match="accept_module_fault_defaults = true"):
+        run_realtime(tmp_path, CAN_CONFIG, can_inprocess_overrides(tmp_path, variant), FAULT_RUN_S, name="refused")
+    run = run_realtime(tmp_path, CAN_CONFIG, can_inprocess_overrides(
+        tmp_path, variant + ["daq.canbridge.accept_module_fault_defaults=true"]), FAULT_RUN_S)
+    assert run.summary["state"] == "completed" and run.summary["trips"] == []
+    warned = [e["message"] for e in run.log.events_of("warning") if e["message"].startswith("bridge node 1:")]
+    assert len(warned) == 7 and all("not configured" in w for w in warned)
+    for index in ("1029h sub 1", "6206h sub 1", "6207h sub 1", "6443h sub 1", "6443h sub 2", "6444h sub 1", "6444h sub 2"):
+        assert any(index in w for w in warned), index
+    assert all(w in run.rt.warnings for w in warned)
+
+
+def test_canbridge_module_with_node_guarding_instead_of_1016h_runs(tmp_path):
+    variant = ["daq.canbridge.emulator.omit_objects=[0x1016]", "daq.canbridge.emulator.node_guarding=true"]
+    run = run_realtime(tmp_path, CAN_CONFIG, can_inprocess_overrides(tmp_path, variant), FAULT_RUN_S)
+    assert run.summary["state"] == "completed" and run.summary["trips"] == []
+    (check,) = run.log.events_of("link_check")
+    assert check["dead_man"] == "node guarding (100Ch/100Dh)"
+    assert run.rt.driver.stats.extra["life_guarding"] == "armed: 20 ms × 25"     # the 500 ms of CAN_ROBUST
+    rec = read_bridge_record(tmp_path / "bridge.jsonl")
+    assert any(e["event"] == "life_guarding_armed" for e in rec)
+    assert not any(e["event"] == "life_guarding_lost" for e in rec)
+
+
 def test_canbridge_lost_bridge_heartbeat_trips_the_driver_guard(tmp_path):
     task = FaultAt(FAULT_RUN_S, FAULT_AT_S, lambda loop: loop.p.driver.emulator.inject("stop_heartbeat"))
     run = run_realtime(tmp_path, CAN_CONFIG,

@@ -22,8 +22,11 @@ open() (the daemon is the NMT master; docs/canbridge.md lists every frame and ob
      ``driver.link_check``.
 
 With node guarding the guard request (an RTR on 0x700 + node) takes the place of the daemon's
-heartbeat, from NMT start on (the module's life guarding arms with the first request), and the
-module's answers are the bridge's liveness (1017h is set to 0: CiA 301 runs one or the other).
+heartbeat; requests are sent from NMT start on, but the life time factor (100Dh) stays 0 until the
+first ``write()`` sends it (an SDO download acknowledged in the cycle), so the module's life
+guarding arms when the loop starts, as the heartbeat consumer does. The module's answers are the
+bridge's liveness (requests unanswered for ``bridge_heartbeat_timeout_ms`` → ``DriverError('link')``;
+1017h is set to 0: CiA 301 runs one or the other).
 
 Each cycle: ``read()`` sends SYNC and waits (explicit timeout) for the TPDO(s) with the INTEGER16
 analog inputs → volts; ``write()`` sends the analog-output RPDO and the digital-output RPDO (on
@@ -144,6 +147,10 @@ class CanBridgeDriver(DaqDriver):
         self._latched: DriverError | None = None
         self._guarding = False
         self._hb_msg = self._heartbeat_msg
+        self._guard_factor = 0                   # node guarding: life time factor the first write() sets
+        self._guard_arm_deadline: float | None = None   # its SDO download sent, not yet acknowledged
+        self._guard_unanswered_since: float | None = None
+        self._guard_factor_sent = 0
         self._hb_armed = False
         self._hb_next = 0.0
         self._bridge_hb_t = 0.0
@@ -223,7 +230,9 @@ class CanBridgeDriver(DaqDriver):
             raise DriverError(self._latched.kind, self._latched.message)
         now = time.monotonic()
         self._drain(now)
-        if now - self._bridge_hb_t > self._bridge_timeout_s:
+        if self._guarding:
+            self._check_guarding(now)
+        elif now - self._bridge_hb_t > self._bridge_timeout_s:
             self._latch("link", f"bridge node {self._node} heartbeat lost: none for {1e3 * (now - self._bridge_hb_t):.0f} ms "
                                 f"(bridge_heartbeat_timeout_ms = {self.params.bridge_heartbeat_timeout_ms})")
         if self._hb_armed and now >= self._hb_next:
@@ -294,6 +303,8 @@ class CanBridgeDriver(DaqDriver):
         enable = bool(drive_enable)
         self._do_msg.data[0] = self._de_mask if enable else 0
         now = time.monotonic()
+        if self._guard_factor:
+            self._arm_life_guarding(now)
         if not self._hb_armed:
             self._hb_armed = True
             self._hb_next = now
@@ -357,11 +368,49 @@ class CanBridgeDriver(DaqDriver):
         return err
 
     def _heartbeat(self, now: float) -> None:
+        if self._guarding and self._guard_unanswered_since is None:
+            self._guard_unanswered_since = now
         self._send(self._hb_msg, 0.01)
         self.stats.extra["heartbeats_sent"] += 1
         self._hb_next += self._hb_period_s
         if self._hb_next <= now:
             self._hb_next = now + self._hb_period_s
+
+    # --- node guarding (a module without 1016h) ---------------------------------------------------
+    def _check_guarding(self, now: float) -> None:
+        """The bridge's liveness under node guarding: guard requests unanswered for longer than
+        ``bridge_heartbeat_timeout_ms`` → DriverError('link'); the life time factor's SDO
+        download unacknowledged as long → DriverError('device')."""
+        since = self._guard_unanswered_since
+        if since is not None and now - since > self._bridge_timeout_s:
+            self._latch("link", f"bridge node {self._node} does not answer node guarding: no answer for "
+                                f"{1e3 * (now - since):.0f} ms (bridge_heartbeat_timeout_ms = {self.params.bridge_heartbeat_timeout_ms})")
+        if self._guard_arm_deadline is not None and now > self._guard_arm_deadline:
+            self._latch("device", f"bridge node {self._node} did not acknowledge 100Dh (life time factor "
+                                  f"{self._guard_factor}) within {self.params.bridge_heartbeat_timeout_ms} ms: its life "
+                                  f"guarding, the dead-man on the daemon, is not armed")
+
+    def _arm_life_guarding(self, now: float) -> None:
+        """First write(): the life time factor, by an expedited SDO download sent without waiting
+        (acknowledged through :meth:`_dispatch`); the module arms at the next guard request."""
+        factor, self._guard_factor = self._guard_factor, 0
+        req = c.sdo_download_request(c.OD_LIFE_TIME_FACTOR, 0, c.encode_value(factor, 1))
+        self._send(can.Message(arbitration_id=self._ids["sdo_request"], is_extended_id=False, data=req), 0.01)
+        self._guard_arm_deadline = now + self._bridge_timeout_s
+        self._guard_factor_sent = factor
+
+    def _on_life_guarding_ack(self, msg: can.Message) -> None:
+        try:
+            rsp = c.parse_sdo_response(msg.data)
+        except c.FrameError:
+            return
+        if (rsp.index, rsp.sub) != (c.OD_LIFE_TIME_FACTOR, 0):
+            return
+        self._guard_arm_deadline = None
+        if rsp.kind == "abort":
+            self._latch("config", f"bridge node {self._node} refused the life time factor 100Dh = {self._guard_factor_sent}: "
+                                  f"SDO abort 0x{rsp.abort_code:08X} ({c.abort_message(rsp.abort_code)})")
+        self.stats.extra["life_guarding"] = f"armed: {self.params.daemon_heartbeat_period_ms} ms × {self._guard_factor_sent}"
 
     def _latch(self, kind: str, message: str) -> None:
         self._latched = DriverError(kind, message)
@@ -392,8 +441,12 @@ class CanBridgeDriver(DaqDriver):
         if slot is not None:
             return slot
         ids = self._ids
+        if aid == ids["sdo_response"] and self._guard_arm_deadline is not None:
+            self._on_life_guarding_ack(msg)
+            return -1
         if aid == ids["bridge_heartbeat"] and len(msg.data) == 1:
             self._bridge_hb_t = now
+            self._guard_unanswered_since = None
             self._bridge_state = state = msg.data[0] & 0x7F
             self.stats.extra["bridge_heartbeats"] += 1
             if self._bus.state == can.BusState.ERROR:     # interfaces that report it (pcan, kvaser, …)
@@ -465,8 +518,9 @@ class CanBridgeDriver(DaqDriver):
             # starts with the first one), the answers the bridge's
             self._guarding = True
             self._hb_msg = self._guard_msg
-            self._hb_armed = True
+            self._hb_armed = True               # guard requests from now on; life guarding is still off
             self._hb_next = time.monotonic()
+            self._guard_factor = setup.life_time_factor
         self._wait_heartbeat(c.STATE_OPERATIONAL, self._bridge_timeout_s,
                              f"bridge node {node} did not report operational within {self._bridge_timeout_s * 1e3:.0f} ms of NMT start")
         self._link_self_check()
@@ -585,6 +639,7 @@ class CanBridgeDriver(DaqDriver):
                 raise
             if msg.arbitration_id == hb and len(msg.data) == 1 and msg.data[0] & 0x7F == state:
                 self._bridge_hb_t = time.monotonic()
+                self._guard_unanswered_since = None
                 self._bridge_state = state
                 return
 

@@ -35,6 +35,12 @@ What the node implements (enough for the host driver, faithful to CiA 301/401 wh
   (in lockstep: this cycle's sample, which the next SYNC then sends).
 - **Event timers** (1800h+n sub 5, asynchronous TPDOs): on a fixed grid from entering
   operational, the loop waking for them.
+- **Module variants** (``[daq.canbridge.emulator]``): ``omit_objects`` (1016h, 1029h,
+  6206h/6207h, 6443h/6444h missing: the built-in behaviour is then pre-operational and every
+  output 0 / low on an error), ``fixed_mapping`` (PDO mappings read-only at the defaults),
+  ``node_guarding`` (100Ch/100Dh: guard requests answered with state and toggle bit; the first
+  one arms life guarding, and a life time without one acts as a lost heartbeat: EMCY 8130h,
+  error values, the 1029h state, the latch).
 - **Faults** (:meth:`BridgeEmulator.inject`): ``stop_heartbeat``, ``drop_tpdo``, ``error_frames``,
   ``bus_off``; ``clear_faults``. The separate process takes them as JSON lines on a control socket
   (:class:`ControlServer`).
@@ -108,8 +114,29 @@ class ObjectDictionary:
                 e.value = e.default
 
 
-def build_object_dictionary(node_id: int, n_ai: int, n_ao: int, vendor_id: int) -> ObjectDictionary:
-    """The emulated module's object dictionary with CiA 401 defaults (``n_ai`` ≤ 8, ``n_ao`` ≤ 4)."""
+def build_object_dictionary(node_id: int, n_ai: int, n_ao: int, vendor_id: int, *, omit: tuple[int, ...] = (),
+                            fixed_mapping: bool = False, node_guarding: bool = False) -> ObjectDictionary:
+    """The emulated module's object dictionary with CiA 401 defaults (``n_ai`` ≤ 8, ``n_ao`` ≤ 4).
+
+    Module variants: ``omit`` optional indices the node lacks; ``fixed_mapping``: the PDO
+    mappings read-only at their defaults; ``node_guarding``: 100Ch/100Dh offered.
+    """
+    od = _build_object_dictionary(node_id, n_ai, n_ao, vendor_id)
+    if node_guarding:
+        od.add(c.OD_GUARD_TIME, 0, 2, "rw", 0)
+        od.add(c.OD_LIFE_TIME_FACTOR, 0, 1, "rw", 0)
+    for index in omit:
+        for key in [k for k in od.entries if k[0] == index]:
+            del od.entries[key]
+        od.indices.discard(index)
+    if fixed_mapping:
+        for (index, _), e in od.entries.items():
+            if c.OD_RPDO_MAP <= index < c.OD_RPDO_MAP + 4 or c.OD_TPDO_MAP <= index < c.OD_TPDO_MAP + 4:
+                e.access = "ro"
+    return od
+
+
+def _build_object_dictionary(node_id: int, n_ai: int, n_ao: int, vendor_id: int) -> ObjectDictionary:
     od = ObjectDictionary()
     od.add(c.OD_DEVICE_TYPE, 0, 4, "const", c.device_type_401(True, True, True, True))
     od.add(c.OD_ERROR_REGISTER, 0, 1, "ro", 0)
@@ -166,6 +193,10 @@ def build_object_dictionary(node_id: int, n_ai: int, n_ao: int, vendor_id: int) 
             od.add(index, s, size, "rw", default, signed=signed)
     od.add(c.OD_AI_GLOBAL_INTERRUPT, 0, 1, "rw", 0)
     return od
+
+
+def value_is_zero(od: ObjectDictionary, index: int) -> bool:
+    return od.get(index, 0, 0) == 0
 
 
 class JsonlRecord:
@@ -230,7 +261,10 @@ class BridgeEmulator:
         self._clock = clock
         self._bit_s = 1.0 / params.bitrate_bit_s
         self._n_ai, self._n_ao = ep.analog_inputs, ep.analog_outputs
-        self.od = build_object_dictionary(self.node_id, self._n_ai, self._n_ao, ep.vendor_id)
+        self.od = build_object_dictionary(self.node_id, self._n_ai, self._n_ao, ep.vendor_id, omit=ep.omit_objects,
+                                          fixed_mapping=ep.fixed_mapping, node_guarding=ep.node_guarding)
+        self._life = _Consumer()                 # node guarding: the master's guard requests
+        self._guard_toggle = 0
         self._ai_v = [0.0] * self._n_ai
         self._lockstep = getattr(getattr(sim, "params", None), "time_base", "realtime") == "lockstep"
         self._record_path = record_path
@@ -422,7 +456,7 @@ class BridgeEmulator:
         due = now + 0.01
         if self._hb_period_s() > 0.0 and not self._hb_stopped:
             due = min(due, self._hb_next)
-        for k in self._consumers:
+        for k in self._consumers + [self._life]:
             if k.armed and not k.lost:
                 due = min(due, k.last_s + k.timeout_s)
         if self._err_burst:
@@ -448,7 +482,7 @@ class BridgeEmulator:
             self._send(c.HEARTBEAT_BASE + self.node_id, c.heartbeat(self.state), now)
             self.counters["heartbeats_tx"] += 1
             self._hb_next = max(self._hb_next + period, now + 0.5 * period)
-        for k in self._consumers:
+        for k in self._consumers + [self._life]:
             # judged with the receive queue empty (a queued heartbeat is not a lost one), but
             # never postponed beyond twice the consumer time by a flood of frames
             silent = now - k.last_s
@@ -489,6 +523,9 @@ class BridgeEmulator:
             bits = ERROR_FRAME_BITS if msg.is_error_frame else frame_bits(
                 msg.arbitration_id, msg.data, msg.is_extended_id, msg.is_remote_frame, self.params.emulator.stuffing)
             now = max(now, self._wire(bits, now - min(age, 0.05)))
+        if msg.is_remote_frame and not msg.is_extended_id and msg.arbitration_id == c.HEARTBEAT_BASE + self.node_id:
+            self._on_guard_request(now)
+            return
         if msg.is_error_frame or msg.is_extended_id or msg.is_remote_frame:
             return
         aid = msg.arbitration_id
@@ -569,8 +606,9 @@ class BridgeEmulator:
 
     def _boot(self, now: float, cause: str) -> None:
         self.state = c.STATE_BOOTUP
-        for k in self._consumers:
+        for k in self._consumers + [self._life]:
             k.node, k.timeout_s, k.armed, k.lost = 0, 0.0, False, False
+        self._guard_toggle = 0
         self._tpdo_count = [0, 0, 0, 0]
         self._tpdo_last = [None] * 4
         self._rpdo_pending.clear()
@@ -597,7 +635,7 @@ class BridgeEmulator:
                 self.comm_error = False
                 self.od[(c.OD_ERROR_REGISTER, 0)] = 0
                 self._emcy(c.EMCY_NO_ERROR, now)
-                for k in self._consumers:
+                for k in self._consumers + [self._life]:
                     k.lost, k.armed = False, False
             self._set_state(c.STATE_OPERATIONAL, now, name)
         elif cmd == c.NMT_STOP:
@@ -633,20 +671,39 @@ class BridgeEmulator:
                     if self.record is not None:
                         self.record.put(now, "heartbeat_armed", flush=True, node=node, timeout_s=k.timeout_s)
 
+    def _on_guard_request(self, now: float) -> None:
+        """Node guarding: answer the state with the toggle bit; the first request arms life
+        guarding (guard time 100Ch × life time factor 100Dh, when both are non-zero)."""
+        if c.OD_GUARD_TIME not in self.od.indices or self.state == c.STATE_BOOTUP:
+            return
+        self._send(c.HEARTBEAT_BASE + self.node_id, bytes([(self._guard_toggle << 7) | self.state]), now)
+        self._guard_toggle ^= 1
+        life_s = self.od[(c.OD_GUARD_TIME, 0)] * self.od[(c.OD_LIFE_TIME_FACTOR, 0)] / 1000.0
+        k = self._life
+        k.timeout_s, k.last_s = life_s, now
+        if life_s > 0.0 and not k.armed and not k.lost:
+            k.armed, k.node = True, 0
+            if self.record is not None:
+                self.record.put(now, "life_guarding_armed", flush=True, life_time_s=life_s)
+        elif life_s == 0.0:
+            k.armed = False
+
     def _heartbeat_lost(self, k: _Consumer, now: float) -> None:
         k.lost, k.armed = True, False
         self.comm_error = True
         self.od[(c.OD_ERROR_REGISTER, 0)] = c.ERROR_REGISTER_GENERIC | c.ERROR_REGISTER_COMMUNICATION
         if self.record is not None:
-            self.record.put(now, "heartbeat_lost", flush=True, node=k.node, timeout_s=k.timeout_s,
+            self.record.put(now, "life_guarding_lost" if k is self._life else "heartbeat_lost", flush=True,
+                            node=k.node, timeout_s=k.timeout_s,
                             last_heartbeat_t_s=round(k.last_s - self._t0, 6), silent_s=round(now - k.last_s, 6))
         self._emcy(c.EMCY_HEARTBEAT, now)
-        behavior = self.od[(c.OD_ERROR_BEHAVIOR, 1)]
-        self._apply_error_values(now, f"heartbeat of node {k.node} lost")
+        behavior = self.od.get(c.OD_ERROR_BEHAVIOR, 1, c.ERROR_BEHAVIOR_PRE_OPERATIONAL)   # built in without 1029h
+        what = "life guarding: no guard request" if k is self._life else f"heartbeat of node {k.node}"
+        self._apply_error_values(now, f"{what} lost")
         if behavior == c.ERROR_BEHAVIOR_PRE_OPERATIONAL and self.state == c.STATE_OPERATIONAL:
-            self._set_state(c.STATE_PRE_OPERATIONAL, now, f"heartbeat of node {k.node} lost")
+            self._set_state(c.STATE_PRE_OPERATIONAL, now, f"{what} lost")
         elif behavior == c.ERROR_BEHAVIOR_STOPPED:
-            self._set_state(c.STATE_STOPPED, now, f"heartbeat of node {k.node} lost")
+            self._set_state(c.STATE_STOPPED, now, f"{what} lost")
 
     def _emcy(self, code: int, now: float) -> None:
         if self.state == c.STATE_STOPPED:
@@ -663,12 +720,13 @@ class BridgeEmulator:
         return bool(self.od[(c.OD_DIGITAL_OUTPUT_8, 1)] & (1 << self.params.drive_enable_bit))
 
     def _apply_error_values(self, now: float, cause: str) -> None:
+        # without 6443h/6444h or 6206h/6207h the module's built-in behaviour: every output 0 / low
         for s in range(1, self._n_ao + 1):
-            if self.od[(c.OD_AO_ERROR_MODE, s)]:
-                v = self.od[(c.OD_AO_ERROR_VALUE, s)]
+            if self.od.get(c.OD_AO_ERROR_MODE, s, 1):
+                v = self.od.get(c.OD_AO_ERROR_VALUE, s, 0)
                 self.od[(c.OD_ANALOG_OUTPUT_16, s)] = max(c.INT16_MIN, min(c.INT16_MAX, v))
-        mode = self.od[(c.OD_DO_ERROR_MODE_8, 1)]
-        value = self.od[(c.OD_DO_ERROR_VALUE_8, 1)]
+        mode = self.od.get(c.OD_DO_ERROR_MODE_8, 1, 0xFF)
+        value = self.od.get(c.OD_DO_ERROR_VALUE_8, 1, 0)
         out = self.od[(c.OD_DIGITAL_OUTPUT_8, 1)]
         self.od[(c.OD_DIGITAL_OUTPUT_8, 1)] = (out & ~mode & 0xFF) | (value & mode)
         self._rpdo_pending.clear()
@@ -974,6 +1032,8 @@ class BridgeEmulator:
             self._hb_next = now + self._hb_period_s()
         elif index == c.OD_CONSUMER_HEARTBEAT:
             self._load_consumer(sub)
+        elif index in (c.OD_GUARD_TIME, c.OD_LIFE_TIME_FACTOR) and value_is_zero(self.od, index):
+            self._life.armed = False
         elif c.OD_TPDO_COMM <= index < c.OD_TPDO_COMM + 4:
             self._tpdo_count[index & 3] = 0
             self._tpdo_last[index & 3] = None

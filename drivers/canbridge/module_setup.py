@@ -14,7 +14,9 @@ module must, should and may offer"):
 - 1016h consumer heartbeat: the module's only dead-man on the daemon. Missing → node guarding
   (100Ch guard time, 100Dh life time factor) is used instead when the module offers it (the
   driver then sends the guard requests from the control cycle and the module's guard answers
-  are the bridge's liveness; 1017h is set to 0, as CiA 301 forbids both at once); with neither
+  are the bridge's liveness; 1017h is set to 0, as CiA 301 forbids both at once; the life time
+  factor is 0 through open() and written by the first write(), so life guarding arms when the
+  loop starts, as the heartbeat consumer does with the first heartbeat); with neither
   the module is refused: nothing would make it safe if the daemon died.
 - 1029h error behaviour, 6206h/6207h digital-output error mode/value, 6443h/6444h analog-output
   error mode/value: they only choose *what* the outputs do on an error. Missing (or read-only
@@ -48,7 +50,8 @@ class ModuleSetup:
     written: every SDO download done, ``(index, sub, value, size, signed, meaning)``, in order;
     warnings: what was accepted but is not configured (one sentence each);
     dead_man: :data:`DEAD_MAN_HEARTBEAT` or :data:`DEAD_MAN_NODE_GUARDING`;
-    guard_time_ms / life_time_factor: node guarding's settings (0 when the heartbeat is used);
+    guard_time_ms / life_time_factor: node guarding's settings (0 when the heartbeat is used; the
+    factor is written by the driver's first write(), 100Dh is 0 until then);
     fixed: PDOs found already matching and left untouched (``"TPDO2"``, …).
     """
 
@@ -284,7 +287,9 @@ def configure_module(sdo: SdoAccess, params: CanBridgeParams, node: int) -> Modu
     if producer:
         k.must_write(c.OD_PRODUCER_HEARTBEAT, 0, 0, 2, "bridge heartbeat off (node guarding answers instead)")
     k.must_write(c.OD_GUARD_TIME, 0, p.daemon_heartbeat_period_ms, 2, "node guarding: guard time, ms")
-    k.must_write(c.OD_LIFE_TIME_FACTOR, 0, factor, 1, "node guarding: life time factor")
+    # life guarding stays off (factor 0) through open(): the driver writes the factor with its
+    # first write(), as the heartbeat consumer arms with the first heartbeat from write()
+    k.must_write(c.OD_LIFE_TIME_FACTOR, 0, 0, 1, "node guarding: life time factor 0 until the first write()")
     k.out.dead_man = DEAD_MAN_NODE_GUARDING
     k.out.guard_time_ms = p.daemon_heartbeat_period_ms
     k.out.life_time_factor = factor

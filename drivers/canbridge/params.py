@@ -58,7 +58,16 @@ class BridgeEmulatorParams(BaseModel):
     record_interval_s: float = Field(0.005, ge=0.0, le=1.0,
                                      description="record analog-output changes at most this often (drive-enable changes and events always), s")
     record_path: str | None = Field(None, description="in-process emulator (daq.emulate_bridge): JSON-lines record file")
+    omit_objects: tuple[int, ...] = Field(
+        (), description="module variant: optional objects the node lacks, from 1016h, 1029h, 6206h, 6207h, 6443h, 6444h "
+                        "(its built-in fault behaviour then applies: error values 0 / low, pre-operational on an error)")
+    fixed_mapping: bool = Field(False, description="module variant: PDO mappings (1600h…/1A00h…) read-only at the CiA 401 defaults")
+    node_guarding: bool = Field(False, description="module variant: offers node guarding (100Ch guard time, 100Dh life time factor)")
     vendor_id: int = Field(0x0000_5E9A, ge=0, le=0xFFFF_FFFF, description="1018h sub 1 (emulator's made-up vendor id)")
+
+
+#: optional objects a module variant of the emulator may lack (``emulator.omit_objects``)
+OMITTABLE_OBJECTS = (0x1016, 0x1029, 0x6206, 0x6207, 0x6443, 0x6444)
 
 
 class CanBridgeParams(BaseModel):
@@ -104,6 +113,10 @@ class CanBridgeParams(BaseModel):
 
     @model_validator(mode="after")
     def _consistent(self) -> "CanBridgeParams":
+        bad = [f"{i:04X}h" for i in self.emulator.omit_objects if i not in OMITTABLE_OBJECTS]
+        if bad:
+            raise ValueError(f"emulator.omit_objects: {', '.join(bad)} cannot be omitted: only "
+                             f"{', '.join(f'{i:04X}h' for i in OMITTABLE_OBJECTS)} are optional objects the driver has a policy for")
         for name, subs, top in (("ai_subindices", self.ai_subindices, 0xFE), ("ao_subindices", self.ao_subindices, 0xFE)):
             if any(not 1 <= s <= top for s in subs):
                 raise ValueError(f"{name}: sub-indices must be within 1…254, got {list(subs)}")
