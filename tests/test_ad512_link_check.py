@@ -77,3 +77,41 @@ def test_the_defaults_are_the_shipped_rig_config():
     """`sepa emulate ad512` without --config runs these defaults: the link rig-ad512.toml expects."""
     shipped = tomllib.loads((ROOT / "config" / "rig-ad512.toml").read_text())["daq"]["ad512"]
     assert Ad512Params.model_validate(shipped) == Ad512Params()
+
+
+def test_after_idle_the_card_emulator_never_integrates_the_whole_gap(tmp_path):
+    """The simulated rig behind the card is advanced every idle tick (10 ms) while no request
+    comes, so the first request after a silence is answered without a long integration."""
+    from sepa.drivers.ad512.emulator import SimBackplane
+
+    class Spy(SimBackplane):
+        steps: list = []
+
+        def _timed(self, fn, *args):
+            before = self.sim.t_s
+            try:
+                return fn(*args)
+            finally:
+                self.steps.append(self.sim.t_s - before)
+
+        def apply_outputs(self, ao_codes, do_port):
+            return self._timed(super().apply_outputs, ao_codes, do_port)
+
+        def sample_volts(self):
+            return self._timed(super().sample_volts)
+
+        def idle(self):
+            return self._timed(super().idle)
+
+    link = str(tmp_path / "ad512")
+    params = Ad512Params(**SLOW_OK)
+    spy = Spy(drive_enable_bit=params.drive_enable_bit)
+    with Ad512Emulator(link, params, backplane=spy):
+        import time
+
+        time.sleep(1.5)
+        spy.steps.clear()
+        drv = Ad512Driver(params, link, rate_hz=20.0)
+        drv.open()
+        drv.close()
+    assert spy.steps and max(spy.steps) < 0.5, max(spy.steps)
