@@ -285,6 +285,20 @@ def test_a_fixed_synchronous_transmission_type_is_used_and_an_event_driven_one_r
         driver().open()
 
 
+def test_a_module_that_changes_a_pdo_only_while_it_is_invalid_is_configured(module):
+    slave, driver = module()
+
+    def only_while_invalid(index, subindex, od, data):
+        if index == 0x1801 and subindex == 2 and not slave.value(0x1801, 1) & c.PDO_COB_INVALID:
+            raise canopen.SdoAbortedError(c.ABORT_DEVICE_STATE)
+    slave.node.add_write_callback(only_while_invalid)
+    drv = driver()
+    drv.open()
+    assert slave.writes.count((0x1801, 2)) == 2                         # refused while valid, then taken
+    assert slave.value(0x1801, 2) == 1 and not slave.value(0x1801, 1) & c.PDO_COB_INVALID
+    run_cycles(drv, 3)
+
+
 def test_a_read_only_fault_object_with_another_value_is_a_fault_default(module):
     slave, driver = module(fixed_error_behaviour=1)                   # "no change of state" on an error
     with pytest.raises(DriverError, match=r"1029h sub 1 \(error behaviour.*\) is read-only with another value"):

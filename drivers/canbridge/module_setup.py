@@ -169,6 +169,9 @@ class _Configurator:
             valid = False
         if not tt_same:
             code = self.write(comm, 2, tt_ok[0], 1, f"{name} transmission type {tt_ok[0]}")
+            if code and valid and not self.write(comm, 1, cur_cob | c.PDO_COB_INVALID, 4, f"{name} COB-ID, invalid while changed"):
+                valid = False                   # some modules change a PDO's parameters only while it is invalid
+                code = self.write(comm, 2, tt_ok[0], 1, f"{name} transmission type {tt_ok[0]}")
             if code:
                 raise self.refuse(f"{name} transmission type {comm:04X}h sub 2 is fixed at {cur_tt}, the driver needs "
                                   f"{' or '.join(map(str, tt_ok))} (SDO abort 0x{code:08X}: {c.abort_message(code)})")
