@@ -255,3 +255,21 @@ def test_a_variant_may_only_omit_optional_objects():
 
     with pytest.raises(ValidationError, match=r"1017h cannot be omitted"):
         CanBridgeParams.model_validate({"emulator": {"omit_objects": [0x1017]}})
+
+
+def test_node_guarding_variant_unanswered_requests_trip_the_driver():
+    drv = _variant_pair(omit_objects=(0x1016,), node_guarding=True)
+    drv.open()
+    try:
+        for _ in range(5):
+            drv.read(0.5)
+            drv.write(np.zeros(2), False, 0.5)
+        drv.emulator.inject("stop_heartbeat")
+        deadline = time.monotonic() + 5.0
+        with pytest.raises(DriverError) as err:
+            while time.monotonic() < deadline:
+                drv.read(0.5)
+                drv.write(np.zeros(2), False, 0.5)
+        assert err.value.kind == "link" and "does not answer node guarding" in err.value.message
+    finally:
+        drv.close()

@@ -362,7 +362,7 @@ class BridgeEmulator:
     def inject(self, kind: str, **fields: Any) -> None:
         """Inject a fault now. Raises ValueError naming a bad kind or field.
 
-        ``stop_heartbeat``: the heartbeat producer falls silent (until cleared).
+        ``stop_heartbeat``: the heartbeat producer (and node-guarding answers) fall silent (until cleared).
         ``drop_tpdo``, ``count`` (int ≥ 1, or None/omitted = every TPDO until cleared): TPDOs not sent.
         ``error_frames``, ``count`` (default 40), ``interval_s`` (default 0.0005): a burst of
         protocol-violation error frames with rising error counters (controller error passive at 128).
@@ -676,8 +676,9 @@ class BridgeEmulator:
         guarding (guard time 100Ch × life time factor 100Dh, when both are non-zero)."""
         if c.OD_GUARD_TIME not in self.od.indices or self.state == c.STATE_BOOTUP:
             return
-        self._send(c.HEARTBEAT_BASE + self.node_id, bytes([(self._guard_toggle << 7) | self.state]), now)
-        self._guard_toggle ^= 1
+        if not self._hb_stopped:                # stop_heartbeat: the node's answers fall silent
+            self._send(c.HEARTBEAT_BASE + self.node_id, bytes([(self._guard_toggle << 7) | self.state]), now)
+            self._guard_toggle ^= 1
         life_s = self.od[(c.OD_GUARD_TIME, 0)] * self.od[(c.OD_LIFE_TIME_FACTOR, 0)] / 1000.0
         k = self._life
         k.timeout_s, k.last_s = life_s, now
