@@ -17,8 +17,8 @@ open() (the daemon is the NMT master; docs/canbridge.md lists every frame and ob
   4. verification: every value written is read back by SDO upload; any difference →
      ``DriverError('config')``;
   5. NMT *start*, and wait for the bridge's heartbeat (or guard answer) reporting operational;
-  6. link self-check: ``link_check_syncs`` SYNC → TPDO round trips, refused when even the fastest takes
-     (fastest of them) more than ``max_round_trip_share`` of the control period; the figures are
+  6. link self-check: ``link_check_syncs`` SYNC → TPDO round trips, refused when even the fastest
+     takes more than ``max_round_trip_share`` of the control period; the figures are
      ``driver.link_check``.
 
 With node guarding the guard request (an RTR on 0x700 + node) takes the place of the daemon's
@@ -387,7 +387,7 @@ class CanBridgeDriver(DaqDriver):
                                 f"{1e3 * (now - since):.0f} ms (bridge_heartbeat_timeout_ms = {self.params.bridge_heartbeat_timeout_ms})")
         if self._guard_arm_deadline is not None and now > self._guard_arm_deadline:
             self._latch("device", f"bridge node {self._node} did not acknowledge 100Dh (life time factor "
-                                  f"{self._guard_factor}) within {self.params.bridge_heartbeat_timeout_ms} ms: its life "
+                                  f"{self._guard_factor_sent}) within {self.params.bridge_heartbeat_timeout_ms} ms: its life "
                                   f"guarding, the dead-man on the daemon, is not armed")
 
     def _arm_life_guarding(self, now: float) -> None:
@@ -502,7 +502,6 @@ class CanBridgeDriver(DaqDriver):
         setup = configure_module(SdoAccess(self._sdo_read_or_none, self._sdo_try_download), p, node)
         self.warnings = list(setup.warnings)
         self.dead_man = setup.dead_man
-        self._module_setup = setup
         expected: dict[tuple[int, int], tuple[int, bool, str]] = {}
         for index, sub, value, size, signed, what in setup.written:
             expected[(index, sub)] = (value, signed, what)
@@ -514,8 +513,8 @@ class CanBridgeDriver(DaqDriver):
         self._nmt(c.NMT_START)
         self._started = True
         if setup.dead_man == DEAD_MAN_NODE_GUARDING:
-            # the guard requests are the daemon's liveness from now on (the module's life guarding
-            # starts with the first one), the answers the bridge's
+            # guard requests from now on, their answers the bridge's liveness; the module's life
+            # guarding stays off (100Dh = 0) until the first write() sends the factor
             self._guarding = True
             self._hb_msg = self._guard_msg
             self._hb_armed = True               # guard requests from now on; life guarding is still off
