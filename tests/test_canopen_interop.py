@@ -18,7 +18,6 @@ from __future__ import annotations
 
 import itertools
 import struct
-import threading
 import time
 
 import can

@@ -36,9 +36,6 @@ from sepa.drivers.base import DriverError
 from sepa.drivers.canbridge import cia401 as c
 from sepa.drivers.canbridge.params import CanBridgeParams
 
-#: SDO abort codes meaning "this entry cannot be written (now or ever)": a fixed entry.
-FIXED_ABORTS = (c.ABORT_READ_ONLY, c.ABORT_UNSUPPORTED_ACCESS, c.ABORT_DEVICE_STATE, c.ABORT_GENERAL)
-
 DEAD_MAN_HEARTBEAT = "heartbeat consumer (1016h)"
 DEAD_MAN_NODE_GUARDING = "node guarding (100Ch/100Dh)"
 
@@ -52,7 +49,7 @@ class ModuleSetup:
     dead_man: :data:`DEAD_MAN_HEARTBEAT` or :data:`DEAD_MAN_NODE_GUARDING`;
     guard_time_ms / life_time_factor: node guarding's settings (0 when the heartbeat is used; the
     factor is written by the driver's first write(), 100Dh is 0 until then);
-    fixed: PDOs found already matching and left untouched (``"TPDO2"``, …).
+    untouched: PDOs found already matching and left as they were (``"TPDO2"``, …).
     """
 
     written: list[tuple[int, int, int, int, bool, str]] = field(default_factory=list)
