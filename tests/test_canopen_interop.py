@@ -434,3 +434,45 @@ def test_canopen_master_drives_the_emulator(master_and_emulator):
         time.sleep(0.01)
     assert len(tpdo1) >= 5                                            # 0.3 s of a 10 ms event timer: ~30
     node.nmt.state = "PRE-OPERATIONAL"
+
+
+def test_canopen_master_node_guards_the_emulator_variant():
+    """canopen's node-guarding producer against the emulator's node_guarding variant: answers with
+    the state and a toggling bit 7; life guarding, once armed, zeroes the outputs when it stops."""
+    from sepa.drivers.canbridge.params import BridgeEmulatorParams
+
+    ch = channel()
+    emu = BridgeEmulator(CanBridgeParams(emulator=BridgeEmulatorParams(omit_objects=(0x1016,), node_guarding=True)),
+                         None, interface="virtual", channel=ch).start()
+    network = canopen.Network()
+    network.NOTIFIER_CYCLE = 0.05
+    network.connect(interface="virtual", channel=ch)
+    node = canopen.RemoteNode(NODE, cod.ObjectDictionary())
+    network.add_node(node)
+    node.sdo.RESPONSE_TIMEOUT = 1.0
+    answers = []
+    network.subscribe(0x700 + NODE, lambda can_id, data, ts: answers.append(bytes(data)))
+    try:
+        with pytest.raises(canopen.SdoAbortedError):
+            node.sdo.upload(0x1016, 1)                                 # the variant has no heartbeat consumer
+        node.sdo.download(0x100C, 0, struct.pack("<H", 20))
+        node.sdo.download(0x100D, 0, bytes([5]))                      # life time 100 ms
+        node.nmt.start_node_guarding(0.02)
+        assert node.nmt.wait_for_heartbeat(2.0) == "PRE-OPERATIONAL"
+        node.nmt.state = "OPERATIONAL"
+        deadline = time.monotonic() + 2.0
+        while emu.state != c.STATE_OPERATIONAL and time.monotonic() < deadline:
+            time.sleep(0.01)
+        time.sleep(0.2)
+        toggles = [a[0] >> 7 for a in answers if len(a) == 1]
+        assert len(toggles) >= 5 and all(x != y for x, y in zip(toggles, toggles[1:]))
+        assert answers[-1][0] & 0x7F == c.STATE_OPERATIONAL
+        node.nmt.stop_node_guarding()                                 # the master falls silent
+        deadline = time.monotonic() + 3.0
+        while emu.state == c.STATE_OPERATIONAL and time.monotonic() < deadline:
+            time.sleep(0.01)
+        snap = emu.snapshot()
+        assert snap["nmt_state"] == "pre-operational" and snap["comm_error"] and not snap["drive_enable"]
+    finally:
+        network.disconnect()
+        emu.stop()
