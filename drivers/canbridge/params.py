@@ -52,10 +52,22 @@ class BridgeEmulatorParams(BaseModel):
     bus_timing: bool = Field(True, description="delay deliveries by the frames' bus time at bitrate_bit_s")
     stuffing: Literal["exact", "worst", "none"] = Field("exact", description="bit-stuffing estimate of the bus-time accounting")
     processing_delay_s: float = Field(5e-5, ge=0.0, le=0.01, description="firmware time from SYNC received to TPDO queued, s")
+    plant_step_s: float = Field(0.01, gt=0.0, le=0.1,
+                                description="realtime sim: the emulator advances the simulated rig (and refreshes 6401h) at least "
+                                            "this often, busy or idle, so no answer waits for a long integration, s")
     record_interval_s: float = Field(0.005, ge=0.0, le=1.0,
                                      description="record analog-output changes at most this often (drive-enable changes and events always), s")
     record_path: str | None = Field(None, description="in-process emulator (daq.emulate_bridge): JSON-lines record file")
+    omit_objects: tuple[int, ...] = Field(
+        (), description="module variant: optional objects the node lacks, from 1016h, 1029h, 6206h, 6207h, 6443h, 6444h "
+                        "(its built-in fault behaviour then applies: error values 0 / low, pre-operational on an error)")
+    fixed_mapping: bool = Field(False, description="module variant: PDO mappings (1600h…/1A00h…) read-only at the CiA 401 defaults")
+    node_guarding: bool = Field(False, description="module variant: offers node guarding (100Ch guard time, 100Dh life time factor)")
     vendor_id: int = Field(0x0000_5E9A, ge=0, le=0xFFFF_FFFF, description="1018h sub 1 (emulator's made-up vendor id)")
+
+
+#: optional objects a module variant of the emulator may lack (``emulator.omit_objects``)
+OMITTABLE_OBJECTS = (0x1016, 0x1029, 0x6206, 0x6207, 0x6443, 0x6444)
 
 
 class CanBridgeParams(BaseModel):
@@ -89,11 +101,22 @@ class CanBridgeParams(BaseModel):
     max_bus_load: float = Field(0.7, gt=0.0, le=1.0, description="largest bus load (worst-case stuffing) the loop rate may need, 1")
     error_frame_limit: int = Field(128, ge=8, le=4096,
                                    description="error-frame score that trips DriverError('link'): +8 per error frame, −1 per good frame (128 = error passive)")
+    accept_module_fault_defaults: bool = Field(
+        False, description="accept a module without 1029h/6206h/6207h/6443h/6444h (or with them read-only): its built-in "
+                           "fault behaviour is then used, and a warning names each object not configured")
+    link_check_syncs: int = Field(16, ge=0, le=1000,
+                                  description="SYNC → TPDO round trips measured at open() (0: no link self-check), cycles")
+    max_round_trip_share: float = Field(0.75, gt=0.0, le=1.0,
+                                        description="largest share of the control period the fastest SYNC → TPDO round trip of the check may take, 1")
     rtt_window: int = Field(1024, ge=16, le=1_000_000, description="round trips kept for the p50/p99 statistics, cycles")
     emulator: BridgeEmulatorParams = Field(default_factory=BridgeEmulatorParams)
 
     @model_validator(mode="after")
     def _consistent(self) -> "CanBridgeParams":
+        bad = [f"{i:04X}h" for i in self.emulator.omit_objects if i not in OMITTABLE_OBJECTS]
+        if bad:
+            raise ValueError(f"emulator.omit_objects: {', '.join(bad)} cannot be omitted: only "
+                             f"{', '.join(f'{i:04X}h' for i in OMITTABLE_OBJECTS)} are optional objects the driver has a policy for")
         for name, subs, top in (("ai_subindices", self.ai_subindices, 0xFE), ("ao_subindices", self.ao_subindices, 0xFE)):
             if any(not 1 <= s <= top for s in subs):
                 raise ValueError(f"{name}: sub-indices must be within 1…254, got {list(subs)}")
