@@ -29,6 +29,8 @@ import abc
 import bisect
 import csv
 import math
+import os
+import stat
 from pathlib import Path
 from typing import Literal, Sequence
 
@@ -537,26 +539,97 @@ _COLUMN_SETS = (
 )
 
 
-def load_table(path: str | Path) -> TableTrajectory:
+#: the largest table trajectory read at all, bytes (``sepa run``; the service has its own, smaller
+#: ``service.trajectory_max_bytes``)
+TABLE_MAX_BYTES = 64 << 20
+
+
+def read_table_file(path: str | Path, max_bytes: int = TABLE_MAX_BYTES,
+                    allowed_dirs: Sequence[str | Path] | None = None) -> str:
+    """The text of a table file, read only if it is a regular file of at most ``max_bytes`` bytes
+    (and, with ``allowed_dirs``, only if its real path, symbolic links resolved, lies under one of
+    them). Never blocks on a FIFO and never reads a device: the file is checked with ``stat``
+    before it is opened, opened with ``O_NONBLOCK`` and checked again with ``fstat`` (so a file
+    swapped in between is caught). Errors name the file and what is wrong, never its content."""
+    p = Path(path)
+    where = f"trajectory table {p}"
+    try:
+        st = os.stat(p)
+    except OSError as exc:
+        raise TrajectoryError(f"{where}: cannot be read ({exc.strerror or exc})") from None
+    if not stat.S_ISREG(st.st_mode):
+        raise TrajectoryError(f"{where}: not a regular file ({_file_kind(st.st_mode)}): refused")
+    try:
+        fd = os.open(p, os.O_RDONLY | os.O_NONBLOCK | os.O_CLOEXEC | getattr(os, "O_NOCTTY", 0))
+    except OSError as exc:
+        raise TrajectoryError(f"{where}: cannot be read ({exc.strerror or exc})") from None
+    try:
+        st = os.fstat(fd)
+        if not stat.S_ISREG(st.st_mode):
+            raise TrajectoryError(f"{where}: not a regular file ({_file_kind(st.st_mode)}): refused")
+        if allowed_dirs is not None:
+            real = os.path.realpath(f"/proc/self/fd/{fd}") if os.path.exists(f"/proc/self/fd/{fd}") \
+                else os.path.realpath(p)
+            roots = [os.path.realpath(d) for d in allowed_dirs]
+            if not any(os.path.commonpath([real, r]) == r for r in roots):
+                shown = ", ".join(roots) if roots else "none configured"
+                raise TrajectoryError(f"{where}: outside the directories tables may be read from "
+                                      f"(service.trajectory_dirs: {shown}): refused")
+        if st.st_size > max_bytes:
+            raise TrajectoryError(f"{where}: {st.st_size} bytes, more than the limit of {max_bytes} bytes: refused")
+        chunks, total = [], 0
+        while True:  # read at most max_bytes + 1: a file that grows while read is caught too
+            chunk = os.read(fd, min(1 << 20, max_bytes + 1 - total))
+            if not chunk:
+                break
+            chunks.append(chunk)
+            total += len(chunk)
+            if total > max_bytes:
+                raise TrajectoryError(f"{where}: more than the limit of {max_bytes} bytes: refused")
+    except BlockingIOError:
+        raise TrajectoryError(f"{where}: would block: refused") from None
+    except OSError as exc:
+        raise TrajectoryError(f"{where}: cannot be read ({exc.strerror or exc})") from None
+    finally:
+        os.close(fd)
+    try:
+        return b"".join(chunks).decode("utf-8")
+    except UnicodeDecodeError as exc:
+        raise TrajectoryError(f"{where}: not UTF-8 text (byte {exc.start})") from None
+
+
+def _file_kind(mode: int) -> str:
+    for test, name in ((stat.S_ISDIR, "a directory"), (stat.S_ISFIFO, "a FIFO"), (stat.S_ISCHR, "a character device"),
+                       (stat.S_ISBLK, "a block device"), (stat.S_ISSOCK, "a socket")):
+        if test(mode):
+            return name
+    return "not a plain file"
+
+
+def load_table(path: str | Path, *, max_bytes: int = TABLE_MAX_BYTES,
+               allowed_dirs: Sequence[str | Path] | None = None, quote_content: bool = True) -> TableTrajectory:
     """Read a reference table from CSV and build its :class:`TableTrajectory`.
 
     Format: a header line naming the columns (any order): ``t_s, q1_rad, q2_rad`` and optionally
     ``qd1_rad_s, qd2_rad_s`` (both) and then ``qdd1_rad_s2, qdd2_rad_s2`` (both); short names
     ``t, q1, q2, qd1, qd2, qdd1, qdd2`` are accepted. Then one row per sample, times in s from
     0, strictly increasing. Blank lines and lines starting with ``#`` are skipped.
-    Errors name the file, the line and the column.
+    Errors name the file, the line and the column; the offending text too unless ``quote_content``
+    is false (the service: a refusal must not show a client the content of a file it named).
+    The file is read by :func:`read_table_file` (regular files only, ``max_bytes``, ``allowed_dirs``).
     """
     p = Path(path)
-    try:
-        text = p.read_text(encoding="utf-8")
-    except OSError as exc:
-        raise TrajectoryError(f"trajectory table {p}: cannot be read ({exc.strerror or exc})") from exc
+    text = read_table_file(p, max_bytes, allowed_dirs)
+    q_ = (lambda t: f" {t.strip()!r}") if quote_content else (lambda t: "")
     rows: list[tuple[int, list[str]]] = []
     for lineno, line in enumerate(text.splitlines(), start=1):
         stripped = line.strip()
         if not stripped or stripped.startswith("#"):
             continue
-        rows.append((lineno, next(csv.reader([line]))))
+        try:
+            rows.append((lineno, next(csv.reader([line]))))
+        except csv.Error as exc:
+            raise TrajectoryError(f"trajectory table {p} line {lineno}: not CSV ({exc})") from None
     if not rows:
         raise TrajectoryError(f"trajectory table {p}: empty (no header line)")
     head_line, header = rows[0]
@@ -565,10 +638,10 @@ def load_table(path: str | Path) -> TableTrajectory:
         key = h.strip()
         if key not in _ALIAS:
             raise TrajectoryError(
-                f"trajectory table {p} line {head_line}, column {col}: unknown column {key!r} "
+                f"trajectory table {p} line {head_line}, column {col}: unknown column{q_(key)} "
                 f"(expected {', '.join(TABLE_COLUMNS)})")
         if _ALIAS[key] in names:
-            raise TrajectoryError(f"trajectory table {p} line {head_line}, column {col}: column {key!r} given twice")
+            raise TrajectoryError(f"trajectory table {p} line {head_line}, column {col}: column {_ALIAS[key]} given twice")
         names.append(_ALIAS[key])
     if tuple(sorted(names, key=list(TABLE_COLUMNS).index)) not in _COLUMN_SETS:
         raise TrajectoryError(
@@ -585,10 +658,10 @@ def load_table(path: str | Path) -> TableTrajectory:
                 v = float(f)
             except ValueError:
                 raise TrajectoryError(
-                    f"trajectory table {p} line {lineno}, column {col} ({name}): {f.strip()!r} is not a number") from None
+                    f"trajectory table {p} line {lineno}, column {col} ({name}):{q_(f)} is not a number") from None
             if not math.isfinite(v):
                 raise TrajectoryError(
-                    f"trajectory table {p} line {lineno}, column {col} ({name}): {f.strip()!r} is not a finite number")
+                    f"trajectory table {p} line {lineno}, column {col} ({name}):{q_(f)} is not a finite number")
             data[r, col - 1] = v
         t = data[r, names.index("t_s")]
         tcol = names.index("t_s") + 1

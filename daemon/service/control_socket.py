@@ -48,10 +48,17 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from sepa.errors import SepaError, UsageError
+from sepa.service.params import LOOP_GRACE_S
 from sepa.service.protocol import RequestError, Response, encode_line, parse_request, why_not
 from sepa.states import STATE_CODES
 
 _CRED = struct.Struct("3i")  # struct ucred: pid, uid, gid
+#: planner threads (motions and controllers are planned in parallel; each has service.plan_timeout_s)
+PLANNER_WORKERS = 4
+#: the only requests served on a reserved connection (one beyond service.max_clients)
+RESERVED_OPS = frozenset({"estop", "status"})
+#: these cancel every goto, track and switch still being planned (commands act in the order received)
+CANCELS_PLANS = frozenset({"hold", "estop", "disarm", "stop", "reset"})
 
 
 def peer_credentials(sock: socket.socket) -> tuple[int, int, int]:
@@ -174,7 +181,11 @@ class Client:
     busy: bool = False          # a request is being served (planner or loop)
     eof: bool = False           # the peer will send no more
     closing: bool = False       # close once ``out`` is flushed
+    #: when it connected or was last answered, monotonic s: a whole request line must arrive within
+    #: service.client_idle_timeout_s of it (bytes trickling in do not extend it)
     last_active: float = 0.0
+    #: beyond max_clients: only estop and status, one request, its line within reserved_request_timeout_s
+    reserved: bool = False
     registered: int = -1
     drain_until: float = 0.0    # refused: last response sent, input read and dropped until EOF or then
     shut: bool = False
@@ -190,6 +201,9 @@ class Pending:
     deadline: float
     frame: dict | None = None
     seq: int = 0
+    #: order of receipt (a later hold or motion cancels this one while it is being planned)
+    order: int = 0
+    cancelled: bool = False
 
 
 class TokenBucket:
@@ -224,7 +238,7 @@ class ControlServer:
         self.cfg = SepaConfig.model_validate(json.loads(boot["config_json"]))
         self.params = self.cfg.service
         self.policy = AccessPolicy(self.params, boot.get("daemon_uid"))
-        self.planner = Planner(self.cfg)
+        self.planner = Planner(self.cfg, boot.get("config_source"))
         self.status_reader = StatusReader(boot["shm_path"])
         self.listen = listen
         listen.setblocking(False)
@@ -246,7 +260,11 @@ class ControlServer:
         self.in_flight: Pending | None = None
         self.seq = 0
         self.planning: list[tuple[object, Pending, object]] = []
-        self.executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix="sepa-planner")
+        # several workers: a plan that overruns its deadline (it cannot be killed, only ignored) leaves
+        # the others to plan the next commands; hold, estop, disarm, stop and status never wait for them
+        self.executor = ThreadPoolExecutor(max_workers=PLANNER_WORKERS, thread_name_prefix="sepa-planner")
+        self.overrun: list[object] = []   # futures of plans answered 'timeout' that still run
+        self.received = 0
         self.rejects = TokenBucket(self.params.rejected_events_per_s)
         self.counts = collections.Counter()
         self.state_file = StateFile(Path(boot["state_file"])) if boot.get("state_file") else None
@@ -335,12 +353,31 @@ class ControlServer:
                 self.counts["unauthorized"] += 1
                 self._reject_record(who, "unauthorized", why, None)
                 self._last_word(client, Response(ok=False, error="unauthorized", message=why))
-            elif sum(1 for c in self.clients.values() if not c.drain_until) > self.params.max_clients:
-                self.counts["busy"] += 1
-                self._last_word(client, Response(ok=False, error="busy", message=(
-                    f"too many connections (service.max_clients = {self.params.max_clients}): try again")))
+            elif sum(1 for c in self.clients.values() if not c.drain_until and not c.reserved) > self.params.max_clients:
+                self._admit_reserved(client)
             else:
                 self._interest(client)
+
+    def _admit_reserved(self, client: Client) -> None:
+        """All max_clients slots are taken: serve ``client`` on a reserved slot (estop and status only).
+        When the reserved slots are full too, the oldest one not waiting for an answer is displaced, so
+        the newest connection (the operator's estop) always gets in."""
+        client.reserved = True
+        reserved = [c for c in self.clients.values() if c.reserved and not c.drain_until and c is not client]
+        if len(reserved) >= self.params.reserved_clients:
+            idle = [c for c in reserved if not c.busy]
+            if not idle:
+                self.counts["busy"] += 1
+                self._last_word(client, Response(ok=False, error="busy", message=(
+                    f"too many connections (service.max_clients = {self.params.max_clients}, and the "
+                    f"{self.params.reserved_clients} reserved for estop and status are all answering): try again")))
+                return
+            oldest = min(idle, key=lambda c: c.last_active)
+            self.counts["displaced"] += 1
+            self._last_word(oldest, Response(ok=False, error="busy", message=(
+                "reserved connection displaced by a newer one before it sent a request: try again")))
+        self.counts["reserved"] += 1
+        self._interest(client)
 
     def _last_word(self, c: Client, resp: Response) -> None:
         """Send a final response and end the connection without losing it: our side is shut down
@@ -385,7 +422,6 @@ class ControlServer:
                 c.eof = True
             elif data and not c.drain_until:
                 c.inbuf += data
-                c.last_active = time.monotonic()
             if not c.drain_until:
                 self._next_line(c)
         if c.sock.fileno() >= 0:
@@ -457,6 +493,9 @@ class ControlServer:
         """Queue one response line; the client's next request is read after this event round."""
         if c is None or c.sock.fileno() < 0:
             return
+        if c.reserved:  # one request per reserved connection: answered, then closed
+            self._last_word(c, resp)
+            return
         c.out += resp.line()
         c.busy = False
         c.last_active = time.monotonic()
@@ -480,11 +519,22 @@ class ControlServer:
         except RequestError as exc:
             self.counts[exc.code] += 1
             self._reject_record(c.who, exc.code, exc.message, line[:80], exc.op)
-            self._respond(c, Response(ok=False, op=exc.op, id=exc.request_id, error=exc.code,
-                                      state=self.info["state"], message=exc.message))
+            resp = Response(ok=False, op=exc.op, id=exc.request_id, error=exc.code, state=self.info["state"],
+                            message=exc.message + (": connection closed" if exc.code == "too_large" else ""))
+            if exc.code == "too_large" or c.reserved:  # as the protocol says: an oversized line ends it
+                self._last_word(c, resp)
+            else:
+                self._respond(c, resp)
             return
         c.busy = True
         op, rid = req.op, req.id
+        if c.reserved and op not in RESERVED_OPS:
+            self.counts["busy"] += 1
+            self._last_word(c, Response(ok=False, op=op, id=rid, error="busy", state=self.info["state"], message=(
+                f"{op}: too many connections (service.max_clients = {self.params.max_clients}); on this reserved "
+                "connection only estop and status are served: try again")))
+            return
+        self.received += 1
         if op == "status":
             self._respond(c, Response(ok=True, op=op, id=rid, state=self.info["state"], message=self.info["state"],
                                       data=self.status()))
@@ -502,14 +552,36 @@ class ControlServer:
             self._refuse(c, op, rid, reason, req)
             return
         args = req.model_dump(exclude={"op", "id"}, exclude_none=True)
-        pending = Pending(c, op, rid, time.monotonic() + self.params.loop_reply_timeout_s)
+        now = time.monotonic()
+        pending = Pending(c, op, rid, now + self.params.loop_reply_timeout_s, order=self.received)
         if op in ("goto", "track", "switch"):
+            self.overrun = [f for f in self.overrun if not f.done()]
+            if len(self.overrun) >= PLANNER_WORKERS:
+                self._refuse(c, op, rid, (
+                    f"{op}: the planner is still busy with {len(self.overrun)} plans that overran "
+                    f"service.plan_timeout_s = {self.params.plan_timeout_s:g} s: try again later"), req, "busy")
+                return
+            pending.deadline = now + self.params.plan_timeout_s
             snap = self.status_reader.snapshot()
             future = self.executor.submit(self._plan, req, snap)
             future.add_done_callback(lambda _f: self._wake())
             self.planning.append((future, pending, req))
             return
+        if op in CANCELS_PLANS:
+            self._cancel_plans(lambda p: True, f"a {op} was received while it was being planned")
         self._forward(pending, {"op": op, "args": args, "who": c.who})
+
+    def _cancel_plans(self, which, why: str) -> None:
+        """Answer the plans ``which(pending)`` selects as cancelled: they will never be executed."""
+        for future, p, req in self.planning:
+            if not p.cancelled and which(p):
+                p.cancelled = True
+                self.counts["cancelled"] += 1
+                if not future.done():
+                    self.overrun.append(future)
+                if p.client is not None and p.client.busy:
+                    self._refuse(p.client, p.op, p.rid, f"{p.op} cancelled: {why}: not executed", req, "cancelled")
+        self.planning = [e for e in self.planning if not e[1].cancelled]
 
     def _refuse(self, c, op, rid, reason, req=None, code: str = "refused") -> None:
         self.counts[code] += 1
@@ -541,12 +613,15 @@ class ControlServer:
                 pass
         except BlockingIOError:
             pass
-        still = []
-        for future, pending, req in self.planning:
-            if not future.done():
-                still.append((future, pending, req))
+        done = sorted((e for e in self.planning if e[0].done()), key=lambda e: e[1].order)
+        for future, pending, req in done:
+            if pending.cancelled:
                 continue
+            self.planning.remove((future, pending, req))
             c = pending.client
+            if time.monotonic() > pending.deadline:  # answered 'timeout' by now, or about to be: never executed
+                self._plan_timeout(pending, req)
+                continue
             try:
                 result = future.result()
             except PlanInvalid as exc:
@@ -562,17 +637,31 @@ class ControlServer:
             frame = {"op": req.op, "args": req.model_dump(exclude={"op", "id"}, exclude_none=True), "who": c.who}
             frame["controller" if req.op == "switch" else "plan"] = result
             pending.deadline = time.monotonic() + self.params.loop_reply_timeout_s
+            if req.op in ("goto", "track"):  # motions act in the order received: an older one still planning is void
+                self._cancel_plans(lambda p, o=pending.order: p.op in ("goto", "track") and p.order < o,
+                                   f"a later {req.op} was planned first")
             self._forward(pending, frame)
-        self.planning = still
+
+    def _plan_timeout(self, pending: Pending, req) -> None:
+        pending.cancelled = True
+        self.counts["plan_timeout"] += 1
+        if pending.client is not None and pending.client.busy:
+            self._refuse(pending.client, pending.op, pending.rid, (
+                f"{pending.op}: planning took longer than service.plan_timeout_s = "
+                f"{self.params.plan_timeout_s:g} s: not executed"), req, "timeout")
 
     def _forward(self, pending: Pending, frame: dict) -> None:
         waiting = len(self.queue) + (self.in_flight is not None) + len(self.planning)
-        if pending.client is not None and waiting > self.params.max_queued_commands:
+        if pending.client is not None and frame["op"] != "estop" and waiting > self.params.max_queued_commands:
             self._refuse(pending.client, pending.op, pending.rid, (
                 f"{pending.op}: {waiting} commands are waiting for the loop "
                 f"(service.max_queued_commands = {self.params.max_queued_commands}): try again"), None, "busy")
             return
         pending.frame = frame
+        if pending.client is not None and frame["op"] != "estop":
+            # the loop refuses the command if it takes it after this (CLOCK_MONOTONIC, shared by both
+            # processes): nothing is executed after its client was told 'timeout'
+            frame["expires_ns"] = int(pending.deadline * 1e9)
         if frame["op"] == "estop":
             self.queue.appendleft(pending)
         else:
@@ -643,22 +732,42 @@ class ControlServer:
     def _timers(self) -> None:
         now = time.monotonic()
         p = self.in_flight
-        if p is not None and now > p.deadline and p.client is not None and p.client.busy:
+        # the loop answers a frame it took in time (applied) or late (refused as expired); only when it
+        # does not answer at all does the server answer for it
+        if p is not None and now > p.deadline + LOOP_GRACE_S and p.client is not None and p.client.busy:
             self._respond(p.client, Response(ok=False, op=p.op, id=p.rid, error="timeout", state=self.info["state"],
-                                             message=(f"the control loop did not take {p.op} within "
+                                             message=(f"the control loop did not answer {p.op} within "
                                                       f"{self.params.loop_reply_timeout_s:g} s (it may be stuck "
-                                                      "or stopping); the command may still be applied")))
+                                                      "or stopping); it refuses the command if it takes it "
+                                                      "after that")))
             p.client = None
         for q in list(self.queue):
             if q.client is not None and now > q.deadline and q.client.busy:
+                if q.op == "estop":  # an e-stop stays queued for the loop, however late
+                    self._respond(q.client, Response(ok=False, op=q.op, id=q.rid, error="timeout",
+                                                     state=self.info["state"], message=(
+                                                         "the control loop did not take the estop within "
+                                                         f"{self.params.loop_reply_timeout_s:g} s; it stays queued")))
+                    q.client = None
+                    continue
                 self.queue.remove(q)
                 self._respond(q.client, Response(ok=False, op=q.op, id=q.rid, error="timeout", state=self.info["state"],
                                                  message=f"{q.op} waited {self.params.loop_reply_timeout_s:g} s for "
                                                  "the control loop: not applied"))
+        for future, pending, req in list(self.planning):
+            if now > pending.deadline and not pending.cancelled:
+                self.planning.remove((future, pending, req))
+                if not future.done():
+                    self.overrun.append(future)
+                self._plan_timeout(pending, req)
         idle = self.params.client_idle_timeout_s
         for c in list(self.clients.values()):
-            if (c.drain_until and now > c.drain_until) or (not c.busy and not c.drain_until
-                                                         and now - c.last_active > idle):
+            if c.drain_until:
+                if now > c.drain_until:
+                    self._close(c)
+            elif not c.busy and now - c.last_active > (
+                    min(idle, self.params.reserved_request_timeout_s) if c.reserved else idle):
+                self.counts["idle_closed"] += 1
                 self._close(c)
 
     # --- status --------------------------------------------------------------------------------

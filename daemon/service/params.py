@@ -17,7 +17,14 @@ from __future__ import annotations
 import math
 from typing import Literal
 
-from pydantic import BaseModel, ConfigDict, Field, field_validator
+from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
+
+#: how long `sepa send` (and `sepa status`) wait for an answer, s: every answer must be sent before
+#: that, so plan_timeout_s + loop_reply_timeout_s (+ the loop's one-second grace) must stay below it
+CLIENT_WAIT_S = 30.0
+#: the server waits this long past a command's deadline for the loop's own answer (applied, or
+#: refused as expired) before it answers ``timeout`` itself, s
+LOOP_GRACE_S = 1.0
 
 
 class ServiceParams(BaseModel):
@@ -48,10 +55,19 @@ class ServiceParams(BaseModel):
     # --- how much ---------------------------------------------------------------------------
     request_max_bytes: int = Field(
         4096, ge=64, le=1 << 20, description="longest request line (JSON, newline excluded), bytes; longer is refused")
-    max_clients: int = Field(16, ge=1, le=1024, description="connections served at once; more are refused")
-    client_idle_timeout_s: float = Field(60.0, gt=0, description="a connection idle this long is closed, s")
+    max_clients: int = Field(16, ge=1, le=1024, description="connections served at once; more go to the reserved "
+                             "slots (estop and status only)")
+    reserved_clients: int = Field(
+        4, ge=1, le=64, description="connections accepted beyond max_clients on which only estop and status are "
+        "served (one request each, sent within reserved_request_timeout_s); a newer one displaces the oldest")
+    reserved_request_timeout_s: float = Field(
+        2.0, gt=0, le=30.0, description="a reserved connection must send its request line within this, s")
+    client_idle_timeout_s: float = Field(
+        10.0, gt=0, le=3600.0, description="a connection is closed when this long has passed since it connected or "
+        "was last answered without a whole request line from it (idle, or a partial line), s")
     loop_reply_timeout_s: float = Field(
-        2.0, gt=0, le=60.0, description="longest wait for the control loop to take a command, s (then 'timeout')")
+        2.0, gt=0, le=20.0, description="longest wait for the control loop to take a command, s (then 'timeout'; "
+        "the loop refuses a command it takes later)")
     max_queued_commands: int = Field(32, ge=1, le=4096, description="commands waiting for the loop; more are 'busy'")
     rejected_events_per_s: float = Field(
         10.0, gt=0, description="malformed/unauthorised requests recorded in the log at most this often, 1/s "
@@ -78,6 +94,14 @@ class ServiceParams(BaseModel):
     plan_tolerance_rad: float = Field(
         0.05, gt=0, description="a move planned from the measured state is refused when the arm has moved more "
         "than this before the loop takes it, rad")
+    plan_timeout_s: float = Field(
+        10.0, gt=0, le=20.0, description="longest planning and validation of a goto, track or switch, s: one that "
+        "takes longer is answered 'timeout' and never executed")
+    trajectory_dirs: list[str] = Field(
+        default_factory=list, description="directories `track` may read table trajectories (csv_path) from, "
+        "symbolic links resolved; relative to the config file's directory; empty = the config file's directory")
+    trajectory_max_bytes: int = Field(
+        16 << 20, ge=1024, le=64 << 20, description="largest table trajectory `track` reads, bytes")
     from_here_max_offset_rad: float = Field(
         0.5, gt=0, description="`track --from-here`: largest distance from the arm to the reference's start "
         "accepted without an approach, rad (per joint)")
@@ -101,9 +125,27 @@ class ServiceParams(BaseModel):
 
     @field_validator("client_idle_timeout_s", "loop_reply_timeout_s", "start_timeout_s", "stop_timeout_s",
                      "notify_status_period_s", "approach_min_duration_s", "plan_tolerance_rad",
-                     "from_here_max_offset_rad", "rejected_events_per_s")
+                     "from_here_max_offset_rad", "rejected_events_per_s", "plan_timeout_s",
+                     "reserved_request_timeout_s")
     @classmethod
     def _finite(cls, v):
         if not math.isfinite(v):
             raise ValueError(f"must be a finite number, got {v}")
         return v
+
+    @field_validator("trajectory_dirs")
+    @classmethod
+    def _dirs(cls, v):
+        if any(not d or "\0" in d for d in v):
+            raise ValueError("directory names must be non-empty (and without NUL)")
+        return v
+
+    @model_validator(mode="after")
+    def _answers_in_time(self) -> "ServiceParams":
+        total = self.plan_timeout_s + self.loop_reply_timeout_s + LOOP_GRACE_S
+        if total >= CLIENT_WAIT_S:
+            raise ValueError(
+                f"plan_timeout_s ({self.plan_timeout_s:g} s) + loop_reply_timeout_s ({self.loop_reply_timeout_s:g} s) "
+                f"+ {LOOP_GRACE_S:g} s of grace = {total:g} s: must stay below the {CLIENT_WAIT_S:g} s `sepa send` "
+                "waits for an answer, so that every command is answered before its client gives up")
+        return self

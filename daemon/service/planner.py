@@ -11,13 +11,20 @@ whose speed and acceleration stay within ``service.approach_speed_fraction`` of 
 brake) and that passes validation (lengthened in steps of 25 % while only the torque limit, or
 from a moving start the speed or acceleration limit, refuses it).
 
+Table trajectories (``trajectory.kind = "table"``) are read only from regular files, at most
+``service.trajectory_max_bytes``, whose real path lies under ``service.trajectory_dirs`` (default:
+the config file's directory; relative ``csv_path`` and directories are relative to it), without
+blocking on a FIFO; a refusal names the file and the reason, never a line of it.
+
 New controllers are built here too (``Runtime.make_controller``'s recipe with this config's
 estimate), so the loop receives a ready, validated object.
 """
 
 from __future__ import annotations
 
+import os
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 
@@ -34,6 +41,7 @@ from sepa.trajectories import (
     QUINTIC_BRAKING_FACTOR,
     TrajectoryParams,
     build_trajectory,
+    load_table,
     quintic_between,
     quintic_min_duration_s,
 )
@@ -74,9 +82,17 @@ class Planner:
     """Plans and validates from one configuration (the daemon's). Attributes as Runtime's:
     ``estimate``, ``limits`` and ``rate_hz`` (``Runtime.validate`` uses them)."""
 
-    def __init__(self, cfg: SepaConfig):
+    def __init__(self, cfg: SepaConfig, config_source: str | None = None):
+        """``config_source``: the config file's path (``LoadedConfig.source``; None or
+        ``<embedded default>`` when there is none), the base of relative table paths."""
         self.cfg = cfg
         self.service = cfg.service
+        src = config_source if config_source and not config_source.startswith("<") else None
+        self.config_dir = Path(os.path.abspath(Path(src).parent)) if src else None
+        base = self.config_dir or Path(os.getcwd())
+        dirs = self.service.trajectory_dirs
+        self.trajectory_dirs = ([base / d for d in dirs] if dirs else
+                                [self.config_dir] if self.config_dir is not None else [])
         self.estimate = cfg.estimate()
         self.output = OutputStage(cfg.output, self.estimate)
         self.limits = trajectory_limits(cfg, self.output)
@@ -137,7 +153,7 @@ class Planner:
         (``moving`` as for ``goto``), or at once from here."""
         params = self.trajectory_params(overrides)
         try:
-            reference = build_trajectory(params)
+            reference = self.table(params.csv_path) if params.kind == "table" else build_trajectory(params)
         except UsageError as exc:
             raise PlanInvalid(f"track: {exc}") from None
         try:
@@ -160,6 +176,18 @@ class Planner:
         approach = self.shortest_move(q0, start, "track refused: the approach to the reference's start", v0)
         return Plan("track", tuple(q0), reference, name, approach,
                     f"approach {approach.describe()}, then {name}", t0_s=t0)
+
+    def table(self, csv_path: str):
+        """The table trajectory ``csv_path`` under the rules of the module docstring."""
+        if not self.trajectory_dirs:
+            raise PlanRefused(
+                "track refused: no directory may hold table trajectories: set service.trajectory_dirs (the "
+                "default, the config file's directory, does not exist: the daemon runs on the embedded default)")
+        path = Path(csv_path)
+        if not path.is_absolute():
+            path = (self.config_dir or self.trajectory_dirs[0]) / path
+        return load_table(path, max_bytes=self.service.trajectory_max_bytes, allowed_dirs=self.trajectory_dirs,
+                          quote_content=False)
 
     def trajectory_params(self, overrides: list[str]) -> TrajectoryParams:
         """The configured [trajectory] changed by ``trajectory.KEY=VALUE`` items (a new kind starts afresh)."""

@@ -143,17 +143,25 @@ class ServiceTask:
                 self.link.send({"op": "reply", "seq": msg["seq"], "ok": True})
             return
         who = msg.get("who", {})
-        try:
-            handler = getattr(self, f"_op_{op}")
-            ok, text, data = handler(loop, t_s, msg, who)
-        except Exception as exc:  # noqa: BLE001 - a bug in one command must not take the loop down
-            ok, text, data = False, f"{op}: internal error: {type(exc).__name__}: {exc}", None
+        expires_ns = msg.get("expires_ns")
+        error = "refused"
+        if expires_ns is not None and time.monotonic_ns() > expires_ns:
+            # its client has been (or is being) told 'timeout': executing it now would act behind its back
+            late_ms = (time.monotonic_ns() - expires_ns) / 1e6
+            ok, text, data, error = False, f"{op} not applied: the loop took it {late_ms:.0f} ms after its deadline", \
+                None, "timeout"
+        else:
+            try:
+                handler = getattr(self, f"_op_{op}")
+                ok, text, data = handler(loop, t_s, msg, who)
+            except Exception as exc:  # noqa: BLE001 - a bug in one command must not take the loop down
+                ok, text, data = False, f"{op}: internal error: {type(exc).__name__}: {exc}", None
         event = dict(op=op, **who, args=msg.get("args") or {}, result="accepted" if ok else "refused",
                      message=text)
         loop.p.recorder.put_event(t_s, "command", **event)
         if self.link is not None and "seq" in msg:
             self.link.send({"op": "reply", "seq": msg["seq"], "ok": ok, "message": text, "state": loop.state,
-                            "data": data, "error": None if ok else "refused"})
+                            "data": data, "error": None if ok else error})
         self._changed(loop, t_s)
 
     def _refusal(self, loop, op: str) -> str | None:
