@@ -482,7 +482,9 @@ def test_oversized_slow_and_excess_clients_do_not_stop_the_service(shared):
             s.connect(str(shared.sock))
             s.sendall(b'{"op":"sta')
             idle.append(s)
-        busy = raw_exchange(shared.sock, b'{"op":"status"}\n')
+        # the next one gets a reserved slot: status (and estop) are served there, nothing else
+        assert json.loads(raw_exchange(shared.sock, b'{"op":"status"}\n')[0])["ok"] is True
+        busy = raw_exchange(shared.sock, b'{"op":"hold"}\n')
         assert json.loads(busy[0])["error"] == "busy" and "max_clients" in json.loads(busy[0])["message"]
         # idle connections are closed by the server after client_idle_timeout_s, unanswered
         for s in idle:
