@@ -7,19 +7,26 @@ finished commands through :mod:`sepa.service.link`; the loop's cost per cycle is
 ``poll(0)`` and two ``struct.pack_into`` calls (bench/service_bench.py measures the wake-up
 latency with and without a client hammering the socket).
 
-Serving (single-threaded ``selectors`` loop; a planner thread for motions and controllers, so a
-long validation never delays an ``estop`` or a ``status``):
+Serving (single-threaded ``selectors`` loop; planner threads for motions and controllers, so a
+long validation never delays an ``estop`` or a ``status``; docs/service.md "Commands answer or die"
+and "The e-stop is always reachable" give the rules):
 
 * accept → ``SO_PEERCRED`` → :class:`AccessPolicy` (the daemon's own user, root if allowed, the
   configured users, and members of the configured groups, supplementary groups from the user
   database counting); a refused client gets one ``unauthorized`` response and is closed;
+* beyond ``max_clients`` a connection gets a reserved slot (``reserved_clients``; the newest
+  displaces the oldest) on which only ``estop`` and ``status`` are served, one request each;
+  a connection with no whole request line ``client_idle_timeout_s`` after it connected or was last
+  answered is closed;
 * newline-delimited JSON requests of at most ``request_max_bytes``; one response line each, in
   order; one request at a time per connection; malformed, oversized, unknown or invalid requests
   get an error response and the server carries on (an oversized line also closes the connection);
 * ``status`` is answered here from the shared status block; ``goto``/``track``/``switch`` are
-  planned and validated in the planner thread; every command is then forwarded to the loop, one
-  frame in flight at a time (``estop`` jumps the queue), and answered when the loop has taken it
-  (or ``timeout`` after ``loop_reply_timeout_s``);
+  planned and validated in a planner thread within ``plan_timeout_s`` (later: ``timeout``, never
+  executed; a hold, estop, disarm, stop or reset cancels them); every command is then forwarded to
+  the loop with its deadline, one frame in flight at a time (``estop`` jumps the queue), and
+  answered when the loop has taken it (or ``timeout`` after ``loop_reply_timeout_s``: the loop
+  refuses a frame taken after its deadline);
 * requests refused here are recorded in the log too (rate-limited: ``rejected_events_per_s``).
 
 The server ends when the daemon closes its end of the link.

@@ -19,8 +19,9 @@ Response (one line)::
 
 ``error`` codes: ``malformed`` (not a JSON object, not UTF-8), ``too_large``, ``unknown_op``,
 ``invalid`` (a field or a --set key/value is wrong), ``unauthorized``, ``refused`` (not in this
-state, or the motion fails validation), ``busy``, ``timeout`` (the loop did not take the command
-in time), ``unavailable`` (the daemon is stopping), ``internal``. The CLI exits 2 for
+state, or the motion fails validation), ``busy``, ``timeout`` (planning or the loop did not finish
+in time: not executed), ``cancelled`` (a later hold, estop, disarm, stop, reset or motion came while
+it was being planned: not executed), ``unavailable`` (the daemon is stopping), ``internal``. The CLI exits 2 for
 ``malformed``/``unknown_op``/``invalid`` and 1 for the others.
 """
 
