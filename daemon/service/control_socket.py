@@ -62,6 +62,10 @@ from sepa.states import STATE_CODES
 _CRED = struct.Struct("3i")  # struct ucred: pid, uid, gid
 #: planner threads (motions and controllers are planned in parallel; each has service.plan_timeout_s)
 PLANNER_WORKERS = 4
+#: a moving start is predicted at least this far ahead of the snapshot, s (and 3 × the average
+#: planning time + the margin, the way to the loop, when that is longer)
+PLAN_LEAD_MIN_S = 0.15
+PLAN_LEAD_MARGIN_S = 0.05
 #: the only requests served on a reserved connection (one beyond service.max_clients)
 RESERVED_OPS = frozenset({"estop", "status"})
 #: these cancel every goto, track and switch still being planned (commands act in the order received)
@@ -262,7 +266,7 @@ class ControlServer:
         self.clients: dict[int, Client] = {}
         self._resume: set[Client] = set()
         self.info: dict = {"state": "starting", "disarming": False, "phase": None, "controller": "",
-                           "trajectory": "", "trips": []}
+                           "trajectory": "", "trips": [], "ref_t0_s": None}
         self.queue: collections.deque[Pending] = collections.deque()
         self.in_flight: Pending | None = None
         self.seq = 0
@@ -271,6 +275,10 @@ class ControlServer:
         # the others to plan the next commands; hold, estop, disarm, stop and status never wait for them
         self.executor = ThreadPoolExecutor(max_workers=PLANNER_WORKERS, thread_name_prefix="sepa-planner")
         self.overrun: list[object] = []   # futures of plans answered 'timeout' that still run
+        # the motions of the last goto/track the loop accepted, by reference name (approach, reference,
+        # move): what the loop follows, for predicting where a new motion starts
+        self.segments: dict[str, object] = {}
+        self.plan_ema_s = 0.1             # how long a plan takes, s (exponential average)
         self.received = 0
         self.rejects = TokenBucket(self.params.rejected_events_per_s)
         self.counts = collections.Counter()
@@ -570,7 +578,11 @@ class ControlServer:
                 return
             pending.deadline = now + self.params.plan_timeout_s
             snap = self.status_reader.snapshot()
-            future = self.executor.submit(self._plan, req, snap)
+            ref = None
+            name, ref_t0 = self.info.get("trajectory"), self.info.get("ref_t0_s")
+            if self.info.get("state") == "tracking" and name in self.segments and ref_t0 is not None:
+                ref = (self.segments[name], float(ref_t0), name)
+            future = self.executor.submit(self._plan, req, snap, ref)
             future.add_done_callback(lambda _f: self._wake())
             self.planning.append((future, pending, req))
             return
@@ -596,15 +608,49 @@ class ControlServer:
         self._record({**c.who, "op": op, "args": args, "result": "refused", "error": code, "message": reason})
         self._respond(c, Response(ok=False, op=op, id=rid, error=code, state=self.info["state"], message=reason))
 
-    def _plan(self, req, snap):
+    def plan_lead_s(self) -> float:
+        """How far ahead of the snapshot a moving start is predicted, s: well beyond what planning
+        takes (three times its running average) plus the way to the loop."""
+        return min(max(PLAN_LEAD_MIN_S, 3.0 * self.plan_ema_s + PLAN_LEAD_MARGIN_S), self.params.plan_timeout_s)
+
+    def _plan(self, req, snap, ref=None):
         """Runs in the planner thread: a Plan or a controller object (exceptions propagate). Moves
-        start from the snapshot's measured state: while tracking, from its speeds too."""
-        moving = (snap.qd_rad_s, snap.t_s) if snap.state_code == STATE_CODES["tracking"] else None
-        if req.op == "goto":
-            return self.planner.goto(snap.q_rad, req.q_rad, req.tip_m, req.time_s, moving)
-        if req.op == "track":
-            return self.planner.track(snap.q_rad, list(req.set), req.from_here, moving)
-        return self.planner.controller(req.controller, list(req.set))
+        start from the snapshot's measured state; while tracking, from the state the reference the
+        loop follows (``ref``: segment, its loop t0, its name) predicts for a cycle ``plan_lead_s``
+        ahead (the loop hands over there), or, when that cannot be predicted, from the measured
+        angles and speeds of the snapshot's cycle."""
+        t_begin = time.monotonic()
+        try:
+            if req.op == "switch":
+                return self.planner.controller(req.controller, list(req.set))
+            tracking = snap.state_code == STATE_CODES["tracking"]
+            q_now, moving = snap.q_rad, ((snap.qd_rad_s, snap.t_s) if tracking else None)
+            pred = None
+            if tracking and ref is not None and not (req.op == "track" and req.from_here):
+                pred = self.planner.predicted_start(ref[0], ref[1], snap.t_s, self.plan_lead_s())
+            if pred is not None:
+                q_now, moving = pred[0], (pred[1], pred[2])
+            if req.op == "goto":
+                plan = self.planner.goto(q_now, req.q_rad, req.tip_m, req.time_s, moving)
+            else:
+                plan = self.planner.track(q_now, list(req.set), req.from_here, moving)
+            if pred is not None and plan.t0_s is not None:
+                plan = self.planner.hand_over(plan, ref[0], ref[1], ref[2])
+            return plan
+        finally:
+            self.plan_ema_s += 0.3 * ((time.monotonic() - t_begin) - self.plan_ema_s)
+
+    def _remember(self, plan) -> None:
+        """The motions of a goto/track the loop accepted, by the names the loop gives them."""
+        from sepa.service.planner import Handover
+
+        def inner(t):
+            return t.after if isinstance(t, Handover) else t
+
+        if plan.approach is not None:
+            self.segments = {f"approach to {plan.name}": inner(plan.approach), plan.name: inner(plan.trajectory)}
+        else:
+            self.segments = {plan.name: inner(plan.trajectory)}
 
     def _wake(self) -> None:
         try:
@@ -715,6 +761,8 @@ class ControlServer:
                 p = self.in_flight
                 if p is not None and msg.get("seq") == p.seq:
                     self.in_flight = None
+                    if p.op in ("goto", "track") and msg.get("ok") and p.frame and p.frame.get("plan") is not None:
+                        self._remember(p.frame["plan"])
                     if p.client is not None and p.client.busy:
                         data = msg.get("data") or None
                         if p.op == "stop":
@@ -728,7 +776,8 @@ class ControlServer:
 
     def _on_info(self, msg: dict) -> None:
         old = self.info.get("state")
-        self.info = {k: msg.get(k) for k in ("state", "disarming", "phase", "controller", "trajectory", "trips", "t_s")}
+        self.info = {k: msg.get(k) for k in ("state", "disarming", "phase", "controller", "trajectory", "trips", "t_s",
+                                             "ref_t0_s")}
         if self.state_file is not None and (msg.get("state") != old or msg.get("trips")):
             try:
                 self.state_file.update(state=msg.get("state"), state_t_s=msg.get("t_s"),

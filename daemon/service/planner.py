@@ -16,6 +16,15 @@ Table trajectories (``trajectory.kind = "table"``) are read only from regular fi
 the config file's directory; relative ``csv_path`` and directories are relative to it), without
 blocking on a FIFO; a refusal names the file and the reason, never a line of it.
 
+A move asked for while the arm tracks is planned from the state *predicted* for the cycle it
+will start in (:meth:`Planner.predicted_start`): the server knows the reference the loop follows
+(the segment of the last motion it planned, placed on the loop's time axis where the loop said),
+so it samples that reference at ``now + lead`` — ``lead`` longer than planning and the way to the
+loop take — and plans from there; the loop keeps the old reference until then
+(:class:`Handover`), so the reference is continuous and the arm is where the plan starts,
+wherever it is on its path. A reference the server cannot predict (a table, or a motion that ends
+before ``now + lead``) falls back to the measured state at the snapshot's cycle.
+
 New controllers are built here too (``Runtime.make_controller``'s recipe with this config's
 estimate), so the loop receives a ready, validated object.
 """
@@ -39,6 +48,8 @@ from sepa.run import Runtime, trajectory_limits
 from sepa.service.supervisor import fmt_q as _fmt
 from sepa.trajectories import (
     QUINTIC_BRAKING_FACTOR,
+    TableTrajectory,
+    Trajectory,
     TrajectoryParams,
     build_trajectory,
     load_table,
@@ -71,6 +82,9 @@ class Plan:
     #: loop time of the moving state the first motion starts from, s: the loop starts it there on its
     #: time axis; None: a start at rest, at the next cycle
     t0_s: float | None = None
+    #: (name, t0_s) of the loop's reference a predicted start was sampled from: the loop refuses the
+    #: plan if it no longer follows that reference; None: planned from the measured state
+    from_ref: tuple[str, float] | None = None
 
     @property
     def first(self):
@@ -101,6 +115,37 @@ class Planner:
     def validate(self, trajectory, duration_s: float = 0.0) -> None:
         """``Runtime.validate``: raises SepaError('trajectory refused before motion: ...')."""
         Runtime.validate(self, trajectory, duration_s)
+
+    # --- a moving start, predicted ---------------------------------------------------------------
+    @staticmethod
+    def predicted_start(segment, segment_t0_s: float, t_now_s: float, lead_s: float):
+        """(θ rad, θ̇ rad/s, loop time s) of the reference ``segment`` (placed at loop time
+        ``segment_t0_s``) at ``t_now_s + lead_s``, or None when it cannot be predicted there (a
+        table, which the server does not keep; the segment ends before then; not finite)."""
+        if segment is None or isinstance(segment, (TableTrajectory, Handover)) or not lead_s > 0:
+            return None
+        t_start = float(t_now_s) + float(lead_s)
+        tr = t_start - float(segment_t0_s)
+        if not (0.0 <= tr < segment.duration_s):
+            return None
+        q, qd, _ = segment.sample(tr)
+        q, qd = np.asarray(q, dtype=float), np.asarray(qd, dtype=float)
+        if not (np.all(np.isfinite(q)) and np.all(np.isfinite(qd))):
+            return None
+        return q, qd, t_start
+
+    @staticmethod
+    def hand_over(plan: Plan, segment, segment_t0_s: float, name: str) -> Plan:
+        """``plan`` (made from a predicted start at ``plan.t0_s``) with its first motion preceded by
+        the old reference ``segment`` until then, tied to that reference (``from_ref``)."""
+        wrapped = Handover(segment, segment_t0_s, plan.first, plan.t0_s)
+        if plan.approach is not None:
+            plan.approach = wrapped
+        else:
+            plan.trajectory = wrapped
+        plan.from_ref = (name, float(segment_t0_s))
+        plan.detail += f" (from the reference's state at t = {plan.t0_s:.3f} s)"
+        return plan
 
     # --- moves ---------------------------------------------------------------------------------
     def shortest_move(self, q0, qf, what: str, v0=None):
@@ -236,6 +281,35 @@ class Planner:
                 raise PlanInvalid(f"{op}: --set {item!r}: only {section}.KEY=VALUE keys apply to {op}")
             out.append((path[1:], value))
         return out
+
+
+class Handover(Trajectory):
+    """Reference time < 0: the reference the loop followed (``before``, a trajectory placed at loop
+    time ``before_t0_s``), up to the hand-over at loop time ``t0_s``; from 0 on: ``after``. The
+    loop places it at ``t0_s`` (``Plan.t0_s``), so it keeps following the old reference until then."""
+
+    def __init__(self, before: Trajectory, before_t0_s: float, after: Trajectory, t0_s: float):
+        self.before, self.after = before, after
+        self.offset_s = float(t0_s) - float(before_t0_s)   # reference time of ``before`` at the hand-over
+        self.kind = after.kind
+        self.duration_s = after.duration_s
+        self.period_s = after.period_s
+        self.periodic_from_s = after.periodic_from_s
+        self.piecewise_constant = after.piecewise_constant
+
+    def sample(self, t_s: float):
+        if t_s < 0.0:
+            return self.before.sample(t_s + self.offset_s)
+        return self.after.sample(t_s)
+
+    def start(self) -> np.ndarray:
+        return self.after.start()
+
+    def steps(self):
+        return self.after.steps()
+
+    def describe(self) -> str:
+        return self.after.describe()
 
 
 def _moving(moving) -> tuple[np.ndarray | None, float | None]:

@@ -237,7 +237,14 @@ class ServiceTask:
         if plan.t0_s is not None and loop.state != "tracking":
             return False, (f"{op} refused: it was planned from the arm's motion, and the arm is {loop.state} "
                            "now: send it again"), None
-        # a move planned from a moving arm starts on the loop's time axis where its state was measured:
+        from_ref = getattr(plan, "from_ref", None)
+        if from_ref is not None and (loop.reference.name != from_ref[0]
+                                     or abs(loop.reference.t0_s - from_ref[1]) > 1e-9):
+            # planned to take over from a reference the loop no longer follows (a hold, another motion)
+            return False, (f"{op} refused: it was planned to take over from the reference {from_ref[0]!r}, and the "
+                           f"loop follows {loop.reference.name!r} now: send it again"), None
+        # a move planned from a moving arm starts on the loop's time axis where its state was measured
+        # (or, taking over from the reference, where it was predicted: until then it is that reference):
         # the arm should be where the move is by now
         expected = plan.q0_rad if plan.t0_s is None else plan.first.sample(t_s - plan.t0_s)[0]
         moved = float(np.max(np.abs(np.asarray(loop.measured_q) - np.asarray(expected))))
@@ -334,6 +341,7 @@ class ServiceTask:
             self.link.send({"op": "info", "t_s": t_s, "state": loop.state, "disarming": self._disarming,
                             "phase": self._motion.phase if self._motion else None,
                             "controller": loop.p.controller.name, "trajectory": loop.reference.name,
+                            "ref_t0_s": loop.reference.t0_s,
                             "trips": [t.as_dict() for t in trips]})
 
     def _notify(self, loop, now: float) -> None:
