@@ -197,3 +197,25 @@ def test_a_fifo_csv_path_is_refused_at_once_and_the_service_carries_on(tables):
     assert "outside the directories" in out and "root:" not in out
     assert request(d.sock, {"op": "hold"}, 30.0)["ok"] is True
     assert d.status()["state"] == "idle"
+
+
+def test_changing_the_sine_of_a_tracking_arm_is_accepted_every_time(tmp_path):
+    """Issue 15: `track --set trajectory.omega_rad_s=1.5708` while tracking, three times in a row, at
+    wherever the arm happens to be on its path: each is accepted (planned from the state the
+    reference predicts for the cycle it starts in)."""
+    d = Daemon(tmp_path)
+    d.start()
+    try:
+        d.send("arm")
+        d.wait_state("idle")
+        d.send("track")
+        d.wait_state("tracking", "reference", limit_s=30.0)
+        for i in range(3):
+            time.sleep(0.7 + 0.4 * i)
+            r = d.send("track", "--set", "trajectory.omega_rad_s=1.5708")
+            assert "from the reference's state" in r.stdout, r.stdout
+            d.wait_state("tracking", "reference", limit_s=30.0)
+        st = d.status()
+        assert st["state"] == "tracking" and not st["trips"]
+    finally:
+        d.kill()
