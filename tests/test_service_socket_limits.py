@@ -25,6 +25,9 @@ from sepa.service.control_socket import request
 from test_service_daemon import Daemon, sepa, subreaper, wait_until  # noqa: F401 - subreaper: fixture
 
 PARTIAL = b'{"op":'
+#: these tests are about the socket and the planner, not the loop's timing: on a loaded test machine
+#: (the big tables are parsed beside the loop) a timing trip would fault the daemon and hide them
+TOLERANT = ("guards.max_consecutive_missed=250",)
 
 
 def connect(sock: Path, payload: bytes = b"") -> socket.socket:
@@ -44,7 +47,7 @@ def events(log, kind):
 def held(tmp_path):
     """A daemon with the default max_clients (16) and a long idle timeout: only the reserved slots
     can let a client through while 16 partial requests hold the socket."""
-    d = Daemon(tmp_path, service="client_idle_timeout_s = 600.0")
+    d = Daemon(tmp_path, *TOLERANT, service="client_idle_timeout_s = 600.0")
     d.start()
     yield d
     d.kill()
@@ -79,7 +82,7 @@ def test_estop_gets_through_sixteen_partial_clients_and_is_applied(held):
 
 
 def test_a_partial_request_trickled_byte_by_byte_is_closed_after_the_idle_timeout(tmp_path):
-    d = Daemon(tmp_path, service="client_idle_timeout_s = 1.0")
+    d = Daemon(tmp_path, *TOLERANT, service="client_idle_timeout_s = 1.0")
     d.start()
     try:
         s = connect(d.sock, b"{")
@@ -115,7 +118,7 @@ def test_a_partial_request_trickled_byte_by_byte_is_closed_after_the_idle_timeou
 
 
 def test_a_request_line_over_the_limit_gets_too_large_and_its_connection_is_closed(tmp_path):
-    d = Daemon(tmp_path)
+    d = Daemon(tmp_path, *TOLERANT)
     d.start()
     try:
         s = connect(d.sock)
@@ -149,7 +152,7 @@ def tables(tmp_path):
     tdir = tmp_path / "tables"
     tdir.mkdir()
     slow_table(tdir / "slow.csv")
-    d = Daemon(tmp_path, service=f'plan_timeout_s = 0.2\ntrajectory_dirs = ["{tdir}"]\n'
+    d = Daemon(tmp_path, *TOLERANT, service=f'plan_timeout_s = 0.2\ntrajectory_dirs = ["{tdir}"]\n'
                                  "trajectory_max_bytes = 33554432")
     d.tdir = tdir
     d.start()
@@ -176,7 +179,8 @@ def test_a_slow_plan_is_answered_timeout_never_executed_and_never_blocks_hold_or
     # the plan's thread may run on for seconds: wait for it, then make sure nothing was executed
     wait_until(lambda: d.status()["server"].get("plan_timeout", 0) + d.status()["server"].get("cancelled", 0) >= 1)
     time.sleep(6.0)   # generous: the overrunning plan has finished by now (it is ignored)
-    assert d.status()["state"] == "idle" and d.status()["phase"] is None
+    st = d.status()
+    assert st["state"] == "idle" and st["phase"] is None, st["trips"]
     assert sepa("stop", "--config", d.config).returncode == 0
     wait_until(lambda: not d.alive(), 30.0)
     log = read_log(log_path)
@@ -203,7 +207,7 @@ def test_changing_the_sine_of_a_tracking_arm_is_accepted_every_time(tmp_path):
     """Issue 15: `track --set trajectory.omega_rad_s=1.5708` while tracking, three times in a row, at
     wherever the arm happens to be on its path: each is accepted (planned from the state the
     reference predicts for the cycle it starts in)."""
-    d = Daemon(tmp_path)
+    d = Daemon(tmp_path, *TOLERANT)
     d.start()
     try:
         d.send("arm")
@@ -217,5 +221,26 @@ def test_changing_the_sine_of_a_tracking_arm_is_accepted_every_time(tmp_path):
             d.wait_state("tracking", "reference", limit_s=30.0)
         st = d.status()
         assert st["state"] == "tracking" and not st["trips"]
+    finally:
+        d.kill()
+
+
+def test_a_motion_whose_client_hung_up_while_it_was_planned_is_never_executed(tmp_path):
+    tdir = tmp_path / "tables"
+    tdir.mkdir()
+    slow_table(tdir / "slow.csv")
+    d = Daemon(tmp_path, *TOLERANT, service=f'plan_timeout_s = 15.0\ntrajectory_dirs = ["{tdir}"]\n'
+                                 "trajectory_max_bytes = 33554432")
+    d.start()
+    try:
+        d.send("arm")
+        d.wait_state("idle")
+        s = connect(d.sock, json.dumps({"op": "track", "set": [
+            "trajectory.kind=table", f"trajectory.csv_path={tdir / 'slow.csv'}"]}).encode() + b"\n")
+        time.sleep(0.2)
+        s.close()      # the client gives up while the plan runs
+        wait_until(lambda: d.status()["server"].get("client_gone", 0) >= 1, 60.0, show=d.status)
+        st = d.status()
+        assert st["state"] == "idle" and st["phase"] is None
     finally:
         d.kill()

@@ -42,6 +42,7 @@ import grp
 import json
 import os
 import pwd
+import select
 import selectors
 import signal
 import socket
@@ -66,6 +67,8 @@ PLANNER_WORKERS = 4
 #: planning time + the margin, the way to the loop, when that is longer)
 PLAN_LEAD_MIN_S = 0.15
 PLAN_LEAD_MARGIN_S = 0.05
+#: requests planned in the planner threads
+MOTION_OPS = frozenset({"goto", "track", "switch"})
 #: the only requests served on a reserved connection (one beyond service.max_clients)
 RESERVED_OPS = frozenset({"estop", "status"})
 #: these cancel every goto, track and switch still being planned (commands act in the order received)
@@ -183,6 +186,17 @@ def request(socket_path: str | Path, req: dict, timeout_s: float = 10.0) -> dict
 # ================================================================================================
 # server side
 # ================================================================================================
+def client_gone(c) -> bool:
+    """True when the peer has closed its socket (POLLHUP: both directions shut; a peer that only
+    shut its sending side still reads its answer), or ours is closed."""
+    fd = c.sock.fileno()
+    if fd < 0:
+        return True
+    p = select.poll()
+    p.register(fd, select.POLLHUP)
+    return any(ev & (select.POLLHUP | select.POLLERR | select.POLLNVAL) for _, ev in p.poll(0))
+
+
 @dataclass(eq=False)
 class Client:
     sock: socket.socket
@@ -675,6 +689,9 @@ class ControlServer:
             if time.monotonic() > pending.deadline:  # answered 'timeout' by now, or about to be: never executed
                 self._plan_timeout(pending, req)
                 continue
+            if client_gone(c):  # its answer cannot be sent: never executed
+                self.counts["client_gone"] += 1
+                continue
             try:
                 result = future.result()
             except PlanInvalid as exc:
@@ -739,7 +756,12 @@ class ControlServer:
     def _pump(self) -> None:
         """Send the next frame when none is in flight."""
         while self.in_flight is None and self.queue:
-            p = self.queue.popleft()  # a request once accepted is carried out, even if its client has gone
+            # hold, estop, disarm, stop, reset are carried out even if their client has gone; a motion or a
+            # switch only while its client can still be answered (it is never executed unanswered)
+            p = self.queue.popleft()
+            if p.op in MOTION_OPS and p.client is not None and client_gone(p.client):
+                self.counts["client_gone"] += 1
+                continue
             self.seq += 1
             p.seq = self.seq
             p.frame["seq"] = self.seq
