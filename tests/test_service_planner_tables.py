@@ -173,3 +173,14 @@ def test_the_loop_refuses_a_command_taken_after_its_deadline_and_applies_one_in_
     cmds = [(e["op"], e["result"]) for e in events(log, "command")]
     assert cmds == [("arm", "accepted"), ("goto", "refused"), ("hold", "accepted"), ("goto", "accepted")]
     assert states(log).count(("idle", "tracking")) == 1
+
+
+def test_a_plan_too_big_for_the_link_is_refused_with_its_size(tmp_path, monkeypatch):
+    from sepa.service import link
+    from sepa.service.control_socket import ControlServer
+
+    plan = track_table(planner_for(tmp_path), write_table(tmp_path / "t.csv", n=2000))
+    ControlServer._fits_the_link(plan)                       # 2000 samples fit in 16 MiB
+    monkeypatch.setattr(link, "MAX_FRAME_BYTES", 100_000)
+    with pytest.raises(PlanRefused, match=r"MiB to hand to the loop, more than the link's"):
+        ControlServer._fits_the_link(plan)

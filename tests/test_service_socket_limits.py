@@ -138,7 +138,7 @@ def test_a_request_line_over_the_limit_gets_too_large_and_its_connection_is_clos
         d.kill()
 
 
-def slow_table(path: Path, duration_s: float = 240.0, rate_hz: float = 1000.0) -> None:
+def slow_table(path: Path, duration_s: float = 150.0, rate_hz: float = 1000.0) -> None:
     """A valid, gentle table long enough that reading and validating it takes seconds."""
     t = np.arange(0.0, duration_s, 1.0 / rate_hz)
     q1 = np.pi / 2 + 0.05 * np.sin(0.5 * t)
@@ -153,7 +153,7 @@ def tables(tmp_path):
     tdir.mkdir()
     slow_table(tdir / "slow.csv")
     d = Daemon(tmp_path, *TOLERANT, service=f'plan_timeout_s = 0.2\ntrajectory_dirs = ["{tdir}"]\n'
-                                 "trajectory_max_bytes = 33554432")
+                                 "trajectory_max_bytes = 8388608")
     d.tdir = tdir
     d.start()
     yield d
@@ -230,7 +230,7 @@ def test_a_motion_whose_client_hung_up_while_it_was_planned_is_never_executed(tm
     tdir.mkdir()
     slow_table(tdir / "slow.csv")
     d = Daemon(tmp_path, *TOLERANT, service=f'plan_timeout_s = 15.0\ntrajectory_dirs = ["{tdir}"]\n'
-                                 "trajectory_max_bytes = 33554432")
+                                 "trajectory_max_bytes = 8388608")
     d.start()
     try:
         d.send("arm")

@@ -650,9 +650,24 @@ class ControlServer:
                 plan = self.planner.track(q_now, list(req.set), req.from_here, moving)
             if pred is not None and plan.t0_s is not None:
                 plan = self.planner.hand_over(plan, ref[0], ref[1], ref[2])
+            self._fits_the_link(plan)
             return plan
         finally:
             self.plan_ema_s += 0.3 * ((time.monotonic() - t_begin) - self.plan_ema_s)
+
+    @staticmethod
+    def _fits_the_link(plan) -> None:
+        """Refuse a plan too big to hand to the loop in one frame (a long table), here in the
+        planner thread rather than as an internal error in the serving thread."""
+        import pickle
+
+        from sepa.service.link import MAX_FRAME_BYTES
+        from sepa.service.planner import PlanRefused
+
+        size = len(pickle.dumps(plan, protocol=pickle.HIGHEST_PROTOCOL))
+        if size > MAX_FRAME_BYTES - 65536:
+            raise PlanRefused(f"{plan.op} refused: the planned motion takes {size / 2**20:.1f} MiB to hand to the "
+                              f"loop, more than the link's {MAX_FRAME_BYTES / 2**20:.0f} MiB: use a shorter table")
 
     def _remember(self, plan) -> None:
         """The motions of a goto/track the loop accepted, by the names the loop gives them."""
@@ -765,7 +780,13 @@ class ControlServer:
             self.seq += 1
             p.seq = self.seq
             p.frame["seq"] = self.seq
-            if not self.to_loop.send(p.frame):
+            try:
+                sent = self.to_loop.send(p.frame)
+            except ValueError as exc:  # too big for one frame (refused in the planner already; a last line)
+                if p.client is not None and p.client.busy:
+                    self._refuse(p.client, p.op, p.rid, f"{p.op} refused: {exc}", None, "refused")
+                continue
+            if not sent:
                 self.running = False
                 return
             self.in_flight = p
