@@ -225,22 +225,66 @@ def test_changing_the_sine_of_a_tracking_arm_is_accepted_every_time(tmp_path):
         d.kill()
 
 
-def test_a_motion_whose_client_hung_up_while_it_was_planned_is_never_executed(tmp_path):
-    tdir = tmp_path / "tables"
+@pytest.fixture(scope="module")
+def patient(tmp_path_factory):
+    """A daemon that gives plans 15 s, and a table that takes seconds to plan."""
+    root = tmp_path_factory.mktemp("patient")
+    tdir = root / "tables"
     tdir.mkdir()
-    slow_table(tdir / "slow.csv")
-    d = Daemon(tmp_path, *TOLERANT, service=f'plan_timeout_s = 15.0\ntrajectory_dirs = ["{tdir}"]\n'
-                                 "trajectory_max_bytes = 8388608")
+    slow_table(tdir / "slow.csv", duration_s=50.0)   # seconds to plan, and it fits the link (12 MiB)
+    d = Daemon(root, *TOLERANT, service=f'plan_timeout_s = 15.0\ntrajectory_dirs = ["{tdir}"]\n'
+                                        "trajectory_max_bytes = 8388608")
+    d.slow = {"op": "track", "set": ["trajectory.kind=table", f"trajectory.csv_path={tdir / 'slow.csv'}"]}
     d.start()
-    try:
-        d.send("arm")
-        d.wait_state("idle")
-        s = connect(d.sock, json.dumps({"op": "track", "set": [
-            "trajectory.kind=table", f"trajectory.csv_path={tdir / 'slow.csv'}"]}).encode() + b"\n")
-        time.sleep(0.2)
-        s.close()      # the client gives up while the plan runs
-        wait_until(lambda: d.status()["server"].get("client_gone", 0) >= 1, 60.0, show=d.status)
-        st = d.status()
-        assert st["state"] == "idle" and st["phase"] is None
-    finally:
-        d.kill()
+    d.send("arm")
+    d.wait_state("idle")
+    yield d
+    d.kill()
+
+
+def in_background(d, req) -> tuple[threading.Thread, dict]:
+    answer = {}
+    t = threading.Thread(target=lambda: answer.update(request(d.sock, req, 40.0)))
+    t.start()
+    return t, answer
+
+
+
+def test_a_motion_whose_client_hung_up_while_it_was_planned_is_never_executed(patient):
+    d = patient
+    st = d.status()
+    before, q_before = st["server"].get("client_gone", 0), st["q_ref_rad"]
+    s = connect(d.sock, json.dumps(d.slow).encode() + b"\n")
+    time.sleep(0.2)
+    s.close()      # the client gives up while the plan runs
+    wait_until(lambda: d.status()["server"].get("client_gone", 0) > before, 60.0, show=d.status)
+    time.sleep(1.0)
+    st = d.status()
+    assert st["state"] == "idle" and st["phase"] is None and st["q_ref_rad"] == q_before, st
+
+
+def test_a_hold_cancels_a_motion_still_being_planned(patient):
+    d = patient
+    t, answer = in_background(d, d.slow)
+    wait_until(lambda: d.status()["server"].get("requests", 0) >= 1, 30.0)
+    time.sleep(0.3)
+    assert request(d.sock, {"op": "hold"}, 30.0)["ok"] is True
+    t.join(40.0)
+    assert answer["error"] == "cancelled" and "a hold was received while it was being planned" in answer["message"]
+    time.sleep(8.0)   # generous: the cancelled plan has ended by now, and nothing came of it
+    st = d.status()
+    assert st["state"] == "idle" and st["phase"] is None, st
+
+
+def test_a_later_motion_voids_an_older_one_still_planning(patient):
+    d = patient
+    t, answer = in_background(d, d.slow)
+    time.sleep(0.5)
+    r = request(d.sock, {"op": "goto", "q_rad": [0.9, 2.45]}, 30.0)
+    assert r["ok"] is True, r
+    t.join(40.0)
+    assert answer["error"] == "cancelled" and "a later goto was planned first" in answer["message"]
+    d.wait_state("idle", limit_s=30.0)   # the goto ends and holds; the slow track never starts
+    time.sleep(6.0)
+    st = d.status()
+    assert st["state"] == "idle" and abs(st["q_ref_rad"][0] - 0.9) < 1e-6, st

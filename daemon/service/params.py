@@ -101,8 +101,8 @@ class ServiceParams(BaseModel):
         default_factory=list, description="directories `track` may read table trajectories (csv_path) from, "
         "symbolic links resolved; relative to the config file's directory; empty = the config file's directory")
     trajectory_max_bytes: int = Field(
-        2 << 20, ge=1024, le=8 << 20, description="largest table trajectory `track` reads, bytes (a planned "
-        "table goes to the loop in one frame of at most 16 MiB, about five times the CSV's size)")
+        1 << 20, ge=1024, le=8 << 20, description="largest table trajectory `track` reads, bytes (a planned "
+        "table goes to the loop in one frame of at most 16 MiB, about nine times the CSV's size)")
     from_here_max_offset_rad: float = Field(
         0.5, gt=0, description="`track --from-here`: largest distance from the arm to the reference's start "
         "accepted without an approach, rad (per joint)")
