@@ -403,8 +403,7 @@ class ControlServer:
                 return
             oldest = min(idle, key=lambda c: c.last_active)
             self.counts["displaced"] += 1
-            self._last_word(oldest, Response(ok=False, error="busy", message=(
-                "reserved connection displaced by a newer one before it sent a request: try again")))
+            self._close(oldest)  # at once, unanswered (it sent no whole request): a storm holds no descriptors
         self.counts["reserved"] += 1
         self._interest(client)
 
