@@ -896,7 +896,9 @@ class ControlServer:
             "log": b.get("log"), "socket": b.get("socket"), "config": b.get("config_source"),
             "rate_hz": self.cfg.loop.rate_hz, "started_utc": b.get("started_utc"),
             "uptime_s": time.time() - self.started, "last_crash": b.get("crash"),
-            "server": {"pid": os.getpid(), "clients": len(self.clients), **dict(self.counts)},
+            "server": {"pid": os.getpid(), "clients": len(self.clients), "planning": len(self.planning),
+                       "plans_overrunning": sum(1 for f in self.overrun if not f.done()),
+                       "plan_avg_s": self.plan_ema_s, "plan_lead_s": self.plan_lead_s(), **dict(self.counts)},
         }
 
 
