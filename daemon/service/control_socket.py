@@ -7,19 +7,26 @@ finished commands through :mod:`sepa.service.link`; the loop's cost per cycle is
 ``poll(0)`` and two ``struct.pack_into`` calls (bench/service_bench.py measures the wake-up
 latency with and without a client hammering the socket).
 
-Serving (single-threaded ``selectors`` loop; a planner thread for motions and controllers, so a
-long validation never delays an ``estop`` or a ``status``):
+Serving (single-threaded ``selectors`` loop; planner threads for motions and controllers, so a
+long validation never delays an ``estop`` or a ``status``; docs/service.md "Commands answer or die"
+and "The e-stop is always reachable" give the rules):
 
 * accept → ``SO_PEERCRED`` → :class:`AccessPolicy` (the daemon's own user, root if allowed, the
   configured users, and members of the configured groups, supplementary groups from the user
   database counting); a refused client gets one ``unauthorized`` response and is closed;
+* beyond ``max_clients`` a connection gets a reserved slot (``reserved_clients``; the newest
+  displaces the oldest) on which only ``estop`` and ``status`` are served, one request each;
+  a connection with no whole request line ``client_idle_timeout_s`` after it connected or was last
+  answered is closed;
 * newline-delimited JSON requests of at most ``request_max_bytes``; one response line each, in
   order; one request at a time per connection; malformed, oversized, unknown or invalid requests
   get an error response and the server carries on (an oversized line also closes the connection);
 * ``status`` is answered here from the shared status block; ``goto``/``track``/``switch`` are
-  planned and validated in the planner thread; every command is then forwarded to the loop, one
-  frame in flight at a time (``estop`` jumps the queue), and answered when the loop has taken it
-  (or ``timeout`` after ``loop_reply_timeout_s``);
+  planned and validated in a planner thread within ``plan_timeout_s`` (later: ``timeout``, never
+  executed; a hold, estop, disarm, stop or reset cancels them); every command is then forwarded to
+  the loop with its deadline, one frame in flight at a time (``estop`` jumps the queue), and
+  answered when the loop has taken it (or ``timeout`` after ``loop_reply_timeout_s``: the loop
+  refuses a frame taken after its deadline);
 * requests refused here are recorded in the log too (rate-limited: ``rejected_events_per_s``).
 
 The server ends when the daemon closes its end of the link.
@@ -35,6 +42,7 @@ import grp
 import json
 import os
 import pwd
+import select
 import selectors
 import signal
 import socket
@@ -48,10 +56,23 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from sepa.errors import SepaError, UsageError
+from sepa.service.params import LOOP_GRACE_S
 from sepa.service.protocol import RequestError, Response, encode_line, parse_request, why_not
 from sepa.states import STATE_CODES
 
 _CRED = struct.Struct("3i")  # struct ucred: pid, uid, gid
+#: planner threads (motions and controllers are planned in parallel; each has service.plan_timeout_s)
+PLANNER_WORKERS = 4
+#: a moving start is predicted at least this far ahead of the snapshot, s (and 3 × the average
+#: planning time + the margin, the way to the loop, when that is longer)
+PLAN_LEAD_MIN_S = 0.15
+PLAN_LEAD_MARGIN_S = 0.05
+#: requests planned in the planner threads
+MOTION_OPS = frozenset({"goto", "track", "switch"})
+#: the only requests served on a reserved connection (one beyond service.max_clients)
+RESERVED_OPS = frozenset({"estop", "status"})
+#: these cancel every goto, track and switch still being planned (commands act in the order received)
+CANCELS_PLANS = frozenset({"hold", "estop", "disarm", "stop", "reset"})
 
 
 def peer_credentials(sock: socket.socket) -> tuple[int, int, int]:
@@ -165,6 +186,17 @@ def request(socket_path: str | Path, req: dict, timeout_s: float = 10.0) -> dict
 # ================================================================================================
 # server side
 # ================================================================================================
+def client_gone(c) -> bool:
+    """True when the peer has closed its socket (POLLHUP: both directions shut; a peer that only
+    shut its sending side still reads its answer), or ours is closed."""
+    fd = c.sock.fileno()
+    if fd < 0:
+        return True
+    p = select.poll()
+    p.register(fd, select.POLLHUP)
+    return any(ev & (select.POLLHUP | select.POLLERR | select.POLLNVAL) for _, ev in p.poll(0))
+
+
 @dataclass(eq=False)
 class Client:
     sock: socket.socket
@@ -174,7 +206,11 @@ class Client:
     busy: bool = False          # a request is being served (planner or loop)
     eof: bool = False           # the peer will send no more
     closing: bool = False       # close once ``out`` is flushed
+    #: when it connected or was last answered, monotonic s: a whole request line must arrive within
+    #: service.client_idle_timeout_s of it (bytes trickling in do not extend it)
     last_active: float = 0.0
+    #: beyond max_clients: only estop and status, one request, its line within reserved_request_timeout_s
+    reserved: bool = False
     registered: int = -1
     drain_until: float = 0.0    # refused: last response sent, input read and dropped until EOF or then
     shut: bool = False
@@ -190,6 +226,9 @@ class Pending:
     deadline: float
     frame: dict | None = None
     seq: int = 0
+    #: order of receipt (a later hold or motion cancels this one while it is being planned)
+    order: int = 0
+    cancelled: bool = False
 
 
 class TokenBucket:
@@ -224,7 +263,7 @@ class ControlServer:
         self.cfg = SepaConfig.model_validate(json.loads(boot["config_json"]))
         self.params = self.cfg.service
         self.policy = AccessPolicy(self.params, boot.get("daemon_uid"))
-        self.planner = Planner(self.cfg)
+        self.planner = Planner(self.cfg, boot.get("config_source"))
         self.status_reader = StatusReader(boot["shm_path"])
         self.listen = listen
         listen.setblocking(False)
@@ -241,12 +280,20 @@ class ControlServer:
         self.clients: dict[int, Client] = {}
         self._resume: set[Client] = set()
         self.info: dict = {"state": "starting", "disarming": False, "phase": None, "controller": "",
-                           "trajectory": "", "trips": []}
+                           "trajectory": "", "trips": [], "ref_t0_s": None}
         self.queue: collections.deque[Pending] = collections.deque()
         self.in_flight: Pending | None = None
         self.seq = 0
         self.planning: list[tuple[object, Pending, object]] = []
-        self.executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix="sepa-planner")
+        # several workers: a plan that overruns its deadline (it cannot be killed, only ignored) leaves
+        # the others to plan the next commands; hold, estop, disarm, stop and status never wait for them
+        self.executor = ThreadPoolExecutor(max_workers=PLANNER_WORKERS, thread_name_prefix="sepa-planner")
+        self.overrun: list[object] = []   # futures of plans answered 'timeout' that still run
+        # the motions of the last goto/track the loop accepted, by reference name (approach, reference,
+        # move): what the loop follows, for predicting where a new motion starts
+        self.segments: dict[str, object] = {}
+        self.plan_ema_s = 0.1             # how long a plan takes, s (exponential average)
+        self.received = 0
         self.rejects = TokenBucket(self.params.rejected_events_per_s)
         self.counts = collections.Counter()
         self.state_file = StateFile(Path(boot["state_file"])) if boot.get("state_file") else None
@@ -335,12 +382,30 @@ class ControlServer:
                 self.counts["unauthorized"] += 1
                 self._reject_record(who, "unauthorized", why, None)
                 self._last_word(client, Response(ok=False, error="unauthorized", message=why))
-            elif sum(1 for c in self.clients.values() if not c.drain_until) > self.params.max_clients:
-                self.counts["busy"] += 1
-                self._last_word(client, Response(ok=False, error="busy", message=(
-                    f"too many connections (service.max_clients = {self.params.max_clients}): try again")))
+            elif sum(1 for c in self.clients.values() if not c.drain_until and not c.reserved) > self.params.max_clients:
+                self._admit_reserved(client)
             else:
                 self._interest(client)
+
+    def _admit_reserved(self, client: Client) -> None:
+        """All max_clients slots are taken: serve ``client`` on a reserved slot (estop and status only).
+        When the reserved slots are full too, the oldest one not waiting for an answer is displaced, so
+        the newest connection (the operator's estop) always gets in."""
+        client.reserved = True
+        reserved = [c for c in self.clients.values() if c.reserved and not c.drain_until and c is not client]
+        if len(reserved) >= self.params.reserved_clients:
+            idle = [c for c in reserved if not c.busy]
+            if not idle:
+                self.counts["busy"] += 1
+                self._last_word(client, Response(ok=False, error="busy", message=(
+                    f"too many connections (service.max_clients = {self.params.max_clients}, and the "
+                    f"{self.params.reserved_clients} reserved for estop and status are all answering): try again")))
+                return
+            oldest = min(idle, key=lambda c: c.last_active)
+            self.counts["displaced"] += 1
+            self._close(oldest)  # at once, unanswered (it sent no whole request): a storm holds no descriptors
+        self.counts["reserved"] += 1
+        self._interest(client)
 
     def _last_word(self, c: Client, resp: Response) -> None:
         """Send a final response and end the connection without losing it: our side is shut down
@@ -385,7 +450,6 @@ class ControlServer:
                 c.eof = True
             elif data and not c.drain_until:
                 c.inbuf += data
-                c.last_active = time.monotonic()
             if not c.drain_until:
                 self._next_line(c)
         if c.sock.fileno() >= 0:
@@ -457,6 +521,9 @@ class ControlServer:
         """Queue one response line; the client's next request is read after this event round."""
         if c is None or c.sock.fileno() < 0:
             return
+        if c.reserved:  # one request per reserved connection: answered, then closed
+            self._last_word(c, resp)
+            return
         c.out += resp.line()
         c.busy = False
         c.last_active = time.monotonic()
@@ -480,11 +547,22 @@ class ControlServer:
         except RequestError as exc:
             self.counts[exc.code] += 1
             self._reject_record(c.who, exc.code, exc.message, line[:80], exc.op)
-            self._respond(c, Response(ok=False, op=exc.op, id=exc.request_id, error=exc.code,
-                                      state=self.info["state"], message=exc.message))
+            resp = Response(ok=False, op=exc.op, id=exc.request_id, error=exc.code, state=self.info["state"],
+                            message=exc.message + (": connection closed" if exc.code == "too_large" else ""))
+            if exc.code == "too_large" or c.reserved:  # as the protocol says: an oversized line ends it
+                self._last_word(c, resp)
+            else:
+                self._respond(c, resp)
             return
         c.busy = True
         op, rid = req.op, req.id
+        if c.reserved and op not in RESERVED_OPS:
+            self.counts["busy"] += 1
+            self._last_word(c, Response(ok=False, op=op, id=rid, error="busy", state=self.info["state"], message=(
+                f"{op}: too many connections (service.max_clients = {self.params.max_clients}); on this reserved "
+                "connection only estop and status are served: try again")))
+            return
+        self.received += 1
         if op == "status":
             self._respond(c, Response(ok=True, op=op, id=rid, state=self.info["state"], message=self.info["state"],
                                       data=self.status()))
@@ -502,14 +580,40 @@ class ControlServer:
             self._refuse(c, op, rid, reason, req)
             return
         args = req.model_dump(exclude={"op", "id"}, exclude_none=True)
-        pending = Pending(c, op, rid, time.monotonic() + self.params.loop_reply_timeout_s)
+        now = time.monotonic()
+        pending = Pending(c, op, rid, now + self.params.loop_reply_timeout_s, order=self.received)
         if op in ("goto", "track", "switch"):
+            self.overrun = [f for f in self.overrun if not f.done()]
+            if len(self.overrun) >= PLANNER_WORKERS:
+                self._refuse(c, op, rid, (
+                    f"{op}: the planner is still busy with {len(self.overrun)} plans that overran "
+                    f"service.plan_timeout_s = {self.params.plan_timeout_s:g} s: try again later"), req, "busy")
+                return
+            pending.deadline = now + self.params.plan_timeout_s
             snap = self.status_reader.snapshot()
-            future = self.executor.submit(self._plan, req, snap)
+            ref = None
+            name, ref_t0 = self.info.get("trajectory"), self.info.get("ref_t0_s")
+            if self.info.get("state") == "tracking" and name in self.segments and ref_t0 is not None:
+                ref = (self.segments[name], float(ref_t0), name)
+            future = self.executor.submit(self._plan, req, snap, ref)
             future.add_done_callback(lambda _f: self._wake())
             self.planning.append((future, pending, req))
             return
+        if op in CANCELS_PLANS:
+            self._cancel_plans(lambda p: True, f"a {op} was received while it was being planned")
         self._forward(pending, {"op": op, "args": args, "who": c.who})
+
+    def _cancel_plans(self, which, why: str) -> None:
+        """Answer the plans ``which(pending)`` selects as cancelled: they will never be executed."""
+        for future, p, req in self.planning:
+            if not p.cancelled and which(p):
+                p.cancelled = True
+                self.counts["cancelled"] += 1
+                if not future.done():
+                    self.overrun.append(future)
+                if p.client is not None and p.client.busy:
+                    self._refuse(p.client, p.op, p.rid, f"{p.op} cancelled: {why}: not executed", req, "cancelled")
+        self.planning = [e for e in self.planning if not e[1].cancelled]
 
     def _refuse(self, c, op, rid, reason, req=None, code: str = "refused") -> None:
         self.counts[code] += 1
@@ -517,15 +621,64 @@ class ControlServer:
         self._record({**c.who, "op": op, "args": args, "result": "refused", "error": code, "message": reason})
         self._respond(c, Response(ok=False, op=op, id=rid, error=code, state=self.info["state"], message=reason))
 
-    def _plan(self, req, snap):
+    def plan_lead_s(self) -> float:
+        """How far ahead of the snapshot a moving start is predicted, s: well beyond what planning
+        takes (three times its running average) plus the way to the loop."""
+        return min(max(PLAN_LEAD_MIN_S, 3.0 * self.plan_ema_s + PLAN_LEAD_MARGIN_S), self.params.plan_timeout_s)
+
+    def _plan(self, req, snap, ref=None):
         """Runs in the planner thread: a Plan or a controller object (exceptions propagate). Moves
-        start from the snapshot's measured state: while tracking, from its speeds too."""
-        moving = (snap.qd_rad_s, snap.t_s) if snap.state_code == STATE_CODES["tracking"] else None
-        if req.op == "goto":
-            return self.planner.goto(snap.q_rad, req.q_rad, req.tip_m, req.time_s, moving)
-        if req.op == "track":
-            return self.planner.track(snap.q_rad, list(req.set), req.from_here, moving)
-        return self.planner.controller(req.controller, list(req.set))
+        start from the snapshot's measured state; while tracking, from the state the reference the
+        loop follows (``ref``: segment, its loop t0, its name) predicts for a cycle ``plan_lead_s``
+        ahead (the loop hands over there), or, when that cannot be predicted, from the measured
+        angles and speeds of the snapshot's cycle."""
+        t_begin = time.monotonic()
+        try:
+            if req.op == "switch":
+                return self.planner.controller(req.controller, list(req.set))
+            tracking = snap.state_code == STATE_CODES["tracking"]
+            q_now, moving = snap.q_rad, ((snap.qd_rad_s, snap.t_s) if tracking else None)
+            pred = None
+            if tracking and ref is not None and not (req.op == "track" and req.from_here):
+                pred = self.planner.predicted_start(ref[0], ref[1], snap.t_s, self.plan_lead_s())
+            if pred is not None:
+                q_now, moving = pred[0], (pred[1], pred[2])
+            if req.op == "goto":
+                plan = self.planner.goto(q_now, req.q_rad, req.tip_m, req.time_s, moving)
+            else:
+                plan = self.planner.track(q_now, list(req.set), req.from_here, moving)
+            if pred is not None and plan.t0_s is not None:
+                plan = self.planner.hand_over(plan, ref[0], ref[1], ref[2])
+            self._fits_the_link(plan)
+            return plan
+        finally:
+            self.plan_ema_s += 0.3 * ((time.monotonic() - t_begin) - self.plan_ema_s)
+
+    @staticmethod
+    def _fits_the_link(plan) -> None:
+        """Refuse a plan too big to hand to the loop in one frame (a long table), here in the
+        planner thread rather than as an internal error in the serving thread."""
+        import pickle
+
+        from sepa.service.link import MAX_FRAME_BYTES
+        from sepa.service.planner import PlanRefused
+
+        size = len(pickle.dumps(plan, protocol=pickle.HIGHEST_PROTOCOL))
+        if size > MAX_FRAME_BYTES - 65536:
+            raise PlanRefused(f"{plan.op} refused: the planned motion takes {size / 2**20:.1f} MiB to hand to the "
+                              f"loop, more than the link's {MAX_FRAME_BYTES / 2**20:.0f} MiB: use a shorter table")
+
+    def _remember(self, plan) -> None:
+        """The motions of a goto/track the loop accepted, by the names the loop gives them."""
+        from sepa.service.planner import Handover
+
+        def inner(t):
+            return t.after if isinstance(t, Handover) else t
+
+        if plan.approach is not None:
+            self.segments = {f"approach to {plan.name}": inner(plan.approach), plan.name: inner(plan.trajectory)}
+        else:
+            self.segments = {plan.name: inner(plan.trajectory)}
 
     def _wake(self) -> None:
         try:
@@ -541,12 +694,18 @@ class ControlServer:
                 pass
         except BlockingIOError:
             pass
-        still = []
-        for future, pending, req in self.planning:
-            if not future.done():
-                still.append((future, pending, req))
+        done = sorted((e for e in self.planning if e[0].done()), key=lambda e: e[1].order)
+        for future, pending, req in done:
+            if pending.cancelled:
                 continue
+            self.planning.remove((future, pending, req))
             c = pending.client
+            if time.monotonic() > pending.deadline:  # answered 'timeout' by now, or about to be: never executed
+                self._plan_timeout(pending, req)
+                continue
+            if client_gone(c):  # its answer cannot be sent: never executed
+                self.counts["client_gone"] += 1
+                continue
             try:
                 result = future.result()
             except PlanInvalid as exc:
@@ -562,17 +721,31 @@ class ControlServer:
             frame = {"op": req.op, "args": req.model_dump(exclude={"op", "id"}, exclude_none=True), "who": c.who}
             frame["controller" if req.op == "switch" else "plan"] = result
             pending.deadline = time.monotonic() + self.params.loop_reply_timeout_s
+            if req.op in ("goto", "track"):  # motions act in the order received: an older one still planning is void
+                self._cancel_plans(lambda p, o=pending.order: p.op in ("goto", "track") and p.order < o,
+                                   f"a later {req.op} was planned first")
             self._forward(pending, frame)
-        self.planning = still
+
+    def _plan_timeout(self, pending: Pending, req) -> None:
+        pending.cancelled = True
+        self.counts["plan_timeout"] += 1
+        if pending.client is not None and pending.client.busy:
+            self._refuse(pending.client, pending.op, pending.rid, (
+                f"{pending.op}: planning took longer than service.plan_timeout_s = "
+                f"{self.params.plan_timeout_s:g} s: not executed"), req, "timeout")
 
     def _forward(self, pending: Pending, frame: dict) -> None:
         waiting = len(self.queue) + (self.in_flight is not None) + len(self.planning)
-        if pending.client is not None and waiting > self.params.max_queued_commands:
+        if pending.client is not None and frame["op"] != "estop" and waiting > self.params.max_queued_commands:
             self._refuse(pending.client, pending.op, pending.rid, (
                 f"{pending.op}: {waiting} commands are waiting for the loop "
                 f"(service.max_queued_commands = {self.params.max_queued_commands}): try again"), None, "busy")
             return
         pending.frame = frame
+        if pending.client is not None and frame["op"] != "estop":
+            # the loop refuses the command if it takes it after this (CLOCK_MONOTONIC, shared by both
+            # processes): nothing is executed after its client was told 'timeout'
+            frame["expires_ns"] = int(pending.deadline * 1e9)
         if frame["op"] == "estop":
             self.queue.appendleft(pending)
         else:
@@ -597,11 +770,22 @@ class ControlServer:
     def _pump(self) -> None:
         """Send the next frame when none is in flight."""
         while self.in_flight is None and self.queue:
-            p = self.queue.popleft()  # a request once accepted is carried out, even if its client has gone
+            # hold, estop, disarm, stop, reset are carried out even if their client has gone; a motion or a
+            # switch only while its client can still be answered (it is never executed unanswered)
+            p = self.queue.popleft()
+            if p.op in MOTION_OPS and p.client is not None and client_gone(p.client):
+                self.counts["client_gone"] += 1
+                continue
             self.seq += 1
             p.seq = self.seq
             p.frame["seq"] = self.seq
-            if not self.to_loop.send(p.frame):
+            try:
+                sent = self.to_loop.send(p.frame)
+            except ValueError as exc:  # too big for one frame (refused in the planner already; a last line)
+                if p.client is not None and p.client.busy:
+                    self._refuse(p.client, p.op, p.rid, f"{p.op} refused: {exc}", None, "refused")
+                continue
+            if not sent:
                 self.running = False
                 return
             self.in_flight = p
@@ -619,6 +803,8 @@ class ControlServer:
                 p = self.in_flight
                 if p is not None and msg.get("seq") == p.seq:
                     self.in_flight = None
+                    if p.op in ("goto", "track") and msg.get("ok") and p.frame and p.frame.get("plan") is not None:
+                        self._remember(p.frame["plan"])
                     if p.client is not None and p.client.busy:
                         data = msg.get("data") or None
                         if p.op == "stop":
@@ -632,7 +818,8 @@ class ControlServer:
 
     def _on_info(self, msg: dict) -> None:
         old = self.info.get("state")
-        self.info = {k: msg.get(k) for k in ("state", "disarming", "phase", "controller", "trajectory", "trips", "t_s")}
+        self.info = {k: msg.get(k) for k in ("state", "disarming", "phase", "controller", "trajectory", "trips", "t_s",
+                                             "ref_t0_s")}
         if self.state_file is not None and (msg.get("state") != old or msg.get("trips")):
             try:
                 self.state_file.update(state=msg.get("state"), state_t_s=msg.get("t_s"),
@@ -643,22 +830,42 @@ class ControlServer:
     def _timers(self) -> None:
         now = time.monotonic()
         p = self.in_flight
-        if p is not None and now > p.deadline and p.client is not None and p.client.busy:
+        # the loop answers a frame it took in time (applied) or late (refused as expired); only when it
+        # does not answer at all does the server answer for it
+        if p is not None and now > p.deadline + LOOP_GRACE_S and p.client is not None and p.client.busy:
             self._respond(p.client, Response(ok=False, op=p.op, id=p.rid, error="timeout", state=self.info["state"],
-                                             message=(f"the control loop did not take {p.op} within "
+                                             message=(f"the control loop did not answer {p.op} within "
                                                       f"{self.params.loop_reply_timeout_s:g} s (it may be stuck "
-                                                      "or stopping); the command may still be applied")))
+                                                      "or stopping); it refuses the command if it takes it "
+                                                      "after that")))
             p.client = None
         for q in list(self.queue):
             if q.client is not None and now > q.deadline and q.client.busy:
+                if q.op == "estop":  # an e-stop stays queued for the loop, however late
+                    self._respond(q.client, Response(ok=False, op=q.op, id=q.rid, error="timeout",
+                                                     state=self.info["state"], message=(
+                                                         "the control loop did not take the estop within "
+                                                         f"{self.params.loop_reply_timeout_s:g} s; it stays queued")))
+                    q.client = None
+                    continue
                 self.queue.remove(q)
                 self._respond(q.client, Response(ok=False, op=q.op, id=q.rid, error="timeout", state=self.info["state"],
                                                  message=f"{q.op} waited {self.params.loop_reply_timeout_s:g} s for "
                                                  "the control loop: not applied"))
+        for future, pending, req in list(self.planning):
+            if now > pending.deadline and not pending.cancelled:
+                self.planning.remove((future, pending, req))
+                if not future.done():
+                    self.overrun.append(future)
+                self._plan_timeout(pending, req)
         idle = self.params.client_idle_timeout_s
         for c in list(self.clients.values()):
-            if (c.drain_until and now > c.drain_until) or (not c.busy and not c.drain_until
-                                                         and now - c.last_active > idle):
+            if c.drain_until:
+                if now > c.drain_until:
+                    self._close(c)
+            elif not c.busy and now - c.last_active > (
+                    min(idle, self.params.reserved_request_timeout_s) if c.reserved else idle):
+                self.counts["idle_closed"] += 1
                 self._close(c)
 
     # --- status --------------------------------------------------------------------------------
@@ -689,7 +896,9 @@ class ControlServer:
             "log": b.get("log"), "socket": b.get("socket"), "config": b.get("config_source"),
             "rate_hz": self.cfg.loop.rate_hz, "started_utc": b.get("started_utc"),
             "uptime_s": time.time() - self.started, "last_crash": b.get("crash"),
-            "server": {"pid": os.getpid(), "clients": len(self.clients), **dict(self.counts)},
+            "server": {"pid": os.getpid(), "clients": len(self.clients), "planning": len(self.planning),
+                       "plans_overrunning": sum(1 for f in self.overrun if not f.done()),
+                       "plan_avg_s": self.plan_ema_s, "plan_lead_s": self.plan_lead_s(), **dict(self.counts)},
         }
 
 

@@ -143,17 +143,25 @@ class ServiceTask:
                 self.link.send({"op": "reply", "seq": msg["seq"], "ok": True})
             return
         who = msg.get("who", {})
-        try:
-            handler = getattr(self, f"_op_{op}")
-            ok, text, data = handler(loop, t_s, msg, who)
-        except Exception as exc:  # noqa: BLE001 - a bug in one command must not take the loop down
-            ok, text, data = False, f"{op}: internal error: {type(exc).__name__}: {exc}", None
+        expires_ns = msg.get("expires_ns")
+        error = "refused"
+        if expires_ns is not None and time.monotonic_ns() > expires_ns:
+            # its client has been (or is being) told 'timeout': executing it now would act behind its back
+            late_ms = (time.monotonic_ns() - expires_ns) / 1e6
+            ok, text, data, error = False, f"{op} not applied: the loop took it {late_ms:.0f} ms after its deadline", \
+                None, "timeout"
+        else:
+            try:
+                handler = getattr(self, f"_op_{op}")
+                ok, text, data = handler(loop, t_s, msg, who)
+            except Exception as exc:  # noqa: BLE001 - a bug in one command must not take the loop down
+                ok, text, data = False, f"{op}: internal error: {type(exc).__name__}: {exc}", None
         event = dict(op=op, **who, args=msg.get("args") or {}, result="accepted" if ok else "refused",
                      message=text)
         loop.p.recorder.put_event(t_s, "command", **event)
         if self.link is not None and "seq" in msg:
             self.link.send({"op": "reply", "seq": msg["seq"], "ok": ok, "message": text, "state": loop.state,
-                            "data": data, "error": None if ok else "refused"})
+                            "data": data, "error": None if ok else error})
         self._changed(loop, t_s)
 
     def _refusal(self, loop, op: str) -> str | None:
@@ -229,7 +237,14 @@ class ServiceTask:
         if plan.t0_s is not None and loop.state != "tracking":
             return False, (f"{op} refused: it was planned from the arm's motion, and the arm is {loop.state} "
                            "now: send it again"), None
-        # a move planned from a moving arm starts on the loop's time axis where its state was measured:
+        from_ref = getattr(plan, "from_ref", None)
+        if from_ref is not None and (loop.reference.name != from_ref[0]
+                                     or abs(loop.reference.t0_s - from_ref[1]) > 1e-9):
+            # planned to take over from a reference the loop no longer follows (a hold, another motion)
+            return False, (f"{op} refused: it was planned to take over from the reference {from_ref[0]!r}, and the "
+                           f"loop follows {loop.reference.name!r} now: send it again"), None
+        # a move planned from a moving arm starts on the loop's time axis where its state was measured
+        # (or, taking over from the reference, where it was predicted: until then it is that reference):
         # the arm should be where the move is by now
         expected = plan.q0_rad if plan.t0_s is None else plan.first.sample(t_s - plan.t0_s)[0]
         moved = float(np.max(np.abs(np.asarray(loop.measured_q) - np.asarray(expected))))
@@ -329,6 +344,7 @@ class ServiceTask:
             self.link.send({"op": "info", "t_s": t_s, "state": loop.state, "disarming": self._disarming,
                             "phase": self._motion.phase if self._motion else None,
                             "controller": loop.p.controller.name, "trajectory": loop.reference.name,
+                            "ref_t0_s": loop.reference.t0_s,
                             "trips": [t.as_dict() for t in trips]})
 
     def _notify(self, loop, now: float) -> None:
