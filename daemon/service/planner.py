@@ -1,6 +1,6 @@
 """Planning and validating what a command asks the arm to do (runs in the control-socket server).
 
-Every motion is validated exactly as a configured trajectory is, by ``Runtime.validate`` (joint
+Every motion is validated exactly as a configured trajectory is, by ``sepa.motion.validate_motion`` (joint
 limits, singularity margin, speed, acceleration and motor torque of the controller's estimate),
 before it is handed to the loop. A planned move is a quintic from the measured state to rest
 (``quintic_between``): from the measured angles and, while the arm tracks, its measured speed (so
@@ -44,21 +44,18 @@ from sepa.controllers import create_controller
 from sepa.errors import SepaError, UsageError
 from sepa.output_stage import OutputStage
 from sepa.robots import ModelError
-from sepa.run import Runtime, trajectory_limits
+from sepa.motion import MotionContext, MotionRefused, shortest_move, validate_motion
+from sepa.run import trajectory_limits
 from sepa.service.supervisor import fmt_q as _fmt
 from sepa.trajectories import (
-    QUINTIC_BRAKING_FACTOR,
     TableTrajectory,
     Trajectory,
     TrajectoryParams,
     build_trajectory,
     load_table,
     quintic_between,
-    quintic_min_duration_s,
 )
 
-#: how many times a planned move is lengthened (×1.25) when only the torque limit refuses it
-_TORQUE_RETRIES = 8
 
 
 class PlanRefused(SepaError):
@@ -93,8 +90,8 @@ class Plan:
 
 
 class Planner:
-    """Plans and validates from one configuration (the daemon's). Attributes as Runtime's:
-    ``estimate``, ``limits`` and ``rate_hz`` (``Runtime.validate`` uses them)."""
+    """Plans and validates from one configuration (the daemon's): ``estimate``, ``limits`` and
+    ``rate_hz`` as the runtime's, and their ``motion`` context for sepa.motion."""
 
     def __init__(self, cfg: SepaConfig, config_source: str | None = None):
         """``config_source``: the config file's path (``LoadedConfig.source``; None or
@@ -111,10 +108,11 @@ class Planner:
         self.output = OutputStage(cfg.output, self.estimate)
         self.limits = trajectory_limits(cfg, self.output)
         self.rate_hz = cfg.loop.rate_hz
+        self.motion = MotionContext(self.estimate, self.limits, self.rate_hz)
 
     def validate(self, trajectory, duration_s: float = 0.0) -> None:
-        """``Runtime.validate``: raises SepaError('trajectory refused before motion: ...')."""
-        Runtime.validate(self, trajectory, duration_s)
+        """:func:`sepa.motion.validate_motion`: raises MotionRefused('trajectory refused before motion: ...')."""
+        validate_motion(self.motion, trajectory, duration_s)
 
     # --- a moving start, predicted ---------------------------------------------------------------
     @staticmethod
@@ -150,25 +148,12 @@ class Planner:
     # --- moves ---------------------------------------------------------------------------------
     def shortest_move(self, q0, qf, what: str, v0=None):
         """The shortest quintic q0 → qf (from speed v0, rad/s, or from rest) ending at rest, within
-        the planning limits, that validates."""
-        frac = self.service.approach_speed_fraction
-        vmax = [frac * v for v in self.limits.qd_max_rad_s]
-        amax = [frac * a for a in self.limits.qdd_max_rad_s2]
-        tf = quintic_min_duration_s(q0, qf, vmax, amax, self.service.approach_min_duration_s)
-        moving = v0 is not None and bool(np.any(v0))
-        if moving:
-            tf = max(tf, max(QUINTIC_BRAKING_FACTOR * abs(v) / a for v, a in zip(v0, amax)))
-        retry_on = ("torque limit", "exceeds qd_max", "exceeds qdd_max") if moving else ("torque limit",)
-        for attempt in range(_TORQUE_RETRIES + 1):
-            move = quintic_between(q0, qf, tf, v0)
-            try:
-                self.validate(move)
-                return move
-            except SepaError as exc:
-                if not any(r in str(exc) for r in retry_on) or attempt == _TORQUE_RETRIES:
-                    raise PlanRefused(f"{what}: {exc}") from None
-                tf *= 1.25
-        raise AssertionError("unreachable")
+        the planning limits, that validates (:func:`sepa.motion.shortest_move`)."""
+        try:
+            return shortest_move(self.motion, q0, qf, self.service.approach_speed_fraction,
+                                 self.service.approach_min_duration_s, v0)
+        except MotionRefused as exc:
+            raise PlanRefused(f"{what}: {exc}") from None
 
     def goto(self, q_now, q_target=None, tip_m=None, time_s: float | None = None, moving=None) -> Plan:
         """A move to ``q_target`` (rad) or ``tip_m`` (m) from the measured angles ``q_now``; ``moving``
