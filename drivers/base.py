@@ -19,17 +19,79 @@ import numpy as np
 
 
 class DriverError(RuntimeError):
-    """A failure of the DAQ path. ``kind`` names it for the guards and the log.
-
-    kinds: ``timeout`` (no answer in time), ``link`` (framing/CRC/bus errors beyond retry),
-    ``disconnected``, ``estop`` (external emergency-stop chain open), ``device`` (the device
-    reported a fault), ``config`` (the device does not match the configuration).
+    """A failure of the DAQ path. ``kind`` names it for the guards and the log; each kind has its
+    own subclass (raise those): :class:`DriverTimeout` (no answer in time), :class:`DriverLinkError`
+    (framing/CRC/bus errors beyond retry), :class:`DriverDisconnected`, :class:`DriverEstop`
+    (external emergency-stop chain open), :class:`DriverDeviceFault` (the device reported a fault),
+    :class:`DriverConfigError` (the device does not match the configuration).
     """
 
     def __init__(self, kind: str, message: str):
         super().__init__(f"{kind}: {message}")
         self.kind = kind
         self.message = message
+
+    def __reduce__(self):  # pickles (across processes) as what it is
+        return (_rebuild_driver_error, (type(self), self.kind, self.message))
+
+
+def _rebuild_driver_error(cls, kind: str, message: str) -> "DriverError":
+    err = DriverError.__new__(cls)
+    DriverError.__init__(err, kind, message)
+    return err
+
+
+class _KindOfDriverError(DriverError):
+    KIND = "driver"
+
+    def __init__(self, message: str):
+        super().__init__(self.KIND, message)
+
+
+class DriverTimeout(_KindOfDriverError):
+    """No answer within the timeout."""
+
+    KIND = "timeout"
+
+
+class DriverLinkError(_KindOfDriverError):
+    """Framing, CRC or bus errors beyond what retries recover, or a lost heartbeat."""
+
+    KIND = "link"
+
+
+class DriverDisconnected(_KindOfDriverError):
+    """The device or its port is gone (or was never opened)."""
+
+    KIND = "disconnected"
+
+
+class DriverEstop(_KindOfDriverError):
+    """The external emergency-stop chain is open."""
+
+    KIND = "estop"
+
+
+class DriverDeviceFault(_KindOfDriverError):
+    """The device reported a fault of its own."""
+
+    KIND = "device"
+
+
+class DriverConfigError(_KindOfDriverError):
+    """The device does not match the configuration (or the configuration is impossible)."""
+
+    KIND = "config"
+
+
+_BY_KIND = {c.KIND: c for c in (DriverTimeout, DriverLinkError, DriverDisconnected, DriverEstop, DriverDeviceFault,
+                                 DriverConfigError)}
+
+
+def driver_error(kind: str, message: str) -> DriverError:
+    """The DriverError subclass of ``kind`` (a plain DriverError for a kind without one)."""
+    cls = _BY_KIND.get(kind)
+    return cls(message) if cls is not None else DriverError(kind, message)
 
 
 @dataclass

@@ -44,7 +44,17 @@ from sepa.drivers.ad512.protocol import (MSG_ARM, MSG_CONFIGURE, MSG_CYCLE, MSG_
                                     decode_configure_reply, decode_nak, describe_nak, encode_arm, encode_configure,
                                     ERR_ESTOP_OPEN)
 from sepa.drivers.ad512.transport import Ad512Link
-from sepa.drivers.base import DaqDriver, DriverError, InputSample
+from sepa.drivers.base import (
+    DaqDriver,
+    DriverConfigError,
+    DriverDeviceFault,
+    DriverDisconnected,
+    DriverError,
+    driver_error,
+    DriverEstop,
+    DriverLinkError,
+    InputSample,
+)
 
 #: Percentiles of the round-trip time are refreshed every this many cycles (and by refresh_stats()).
 _PERCENTILE_EVERY = 128
@@ -60,14 +70,14 @@ class Ad512Driver(DaqDriver):
     def __init__(self, params: Ad512Params, port: str, rate_hz: float | None = None):
         super().__init__()
         if not isinstance(port, str) or not port:
-            raise DriverError("config", f"ad512: daq.port must name the serial device (e.g. /dev/ttyUSB0), got {port!r}")
+            raise DriverConfigError(f"ad512: daq.port must name the serial device (e.g. /dev/ttyUSB0), got {port!r}")
         if rate_hz is not None:
             if not (isinstance(rate_hz, (int, float)) and math.isfinite(rate_hz) and rate_hz > 0):
-                raise DriverError("config", f"ad512: rate_hz must be a positive finite number, got {rate_hz!r}")
+                raise DriverConfigError(f"ad512: rate_hz must be a positive finite number, got {rate_hz!r}")
             try:
                 params.check_rate(float(rate_hz))
             except ValueError as exc:
-                raise DriverError("config", f"ad512: loop.rate_hz {rate_hz:g} Hz: {exc}") from None
+                raise DriverConfigError(f"ad512: loop.rate_hz {rate_hz:g} Hz: {exc}") from None
         self.params = params
         self.port = port
         self.rate_hz = rate_hz
@@ -168,7 +178,7 @@ class Ad512Driver(DaqDriver):
                        f"(expected {1e3 * p.round_trip_s(worst=False):.2f} ms)")
         if self.rate_hz and fastest > check["budget_s"]:
             check["verdict"] = "refused"
-            raise DriverError("config", (
+            raise DriverConfigError((
                 f"ad512 {self.port}: link self-check: a CYCLE round trip ({req} + {rep} bytes) takes {1e3 * fastest:.2f} ms "
                 f"at best (fastest of {n}; median {1e3 * median:.2f} ms, slowest {1e3 * rtts[-1]:.2f} ms), more than {p.max_round_trip_share:.0%} of "
                 f"the {1e3 / self.rate_hz:.3g} ms period at {self.rate_hz:g} Hz ({1e3 * check['budget_s']:.2f} ms): the link "
@@ -213,7 +223,7 @@ class Ad512Driver(DaqDriver):
         values = card_units.tolist() if isinstance(card_units, np.ndarray) else list(card_units)
         chans = self._ao_channels
         if len(values) != len(chans):
-            raise DriverError("config", f"ad512: write got {len(values)} analog outputs, "
+            raise DriverConfigError(f"ad512: write got {len(values)} analog outputs, "
                                         f"daq.ad512.ao_channels maps {len(chans)}")
         codes = self._ao_codes
         for ch, u in zip(chans, values):
@@ -271,7 +281,7 @@ class Ad512Driver(DaqDriver):
             return
         self._open = False
         why = self.link.gone_reason or "the driver is not open (call open() first)"
-        raise DriverError("disconnected", f"ad512 {self.port}: {why}")
+        raise DriverDisconnected(f"ad512 {self.port}: {why}")
 
     def _request(self, mtype: int, payload: bytes, what: str) -> Frame:
         try:
@@ -282,7 +292,7 @@ class Ad512Driver(DaqDriver):
             self.naks += 1
             _, err, _ = decode_nak(reply.payload) if len(reply.payload) == 3 else (0, 0, 0)
             kind = "estop" if err == ERR_ESTOP_OPEN else "device"
-            raise DriverError(kind, f"ad512 {self.port}: {what}: {describe_nak(reply.payload)}")
+            raise driver_error(kind, f"ad512 {self.port}: {what}: {describe_nak(reply.payload)}")
         return reply
 
     def _identify(self) -> Identity:
@@ -290,7 +300,7 @@ class Ad512Driver(DaqDriver):
         try:
             ident = Identity.decode(reply.payload)
         except ProtocolError as exc:
-            raise DriverError("link", f"ad512 {self.port}: {exc}") from None
+            raise DriverLinkError(f"ad512 {self.port}: {exc}") from None
         problems = []
         if ident.protocol_version != PROTOCOL_VERSION:
             problems.append(f"protocol version {ident.protocol_version} (this driver speaks {PROTOCOL_VERSION})")
@@ -299,7 +309,7 @@ class Ad512Driver(DaqDriver):
         if ident.adc_bits != ADC_BITS or ident.dac_bits != DAC_BITS:
             problems.append(f"{ident.adc_bits}-bit A/D, {ident.dac_bits}-bit D/A (needs 12 / 12)")
         if problems:
-            raise DriverError("config", f"ad512 {self.port}: the card is not an AD512-class card: " + "; ".join(problems))
+            raise DriverConfigError(f"ad512 {self.port}: the card is not an AD512-class card: " + "; ".join(problems))
         return ident
 
     def _configure(self) -> None:
@@ -307,9 +317,9 @@ class Ad512Driver(DaqDriver):
         try:
             _, checksum = decode_configure_reply(reply.payload)
         except ProtocolError as exc:
-            raise DriverError("link", f"ad512 {self.port}: {exc}") from None
+            raise DriverLinkError(f"ad512 {self.port}: {exc}") from None
         if checksum != self._expected_checksum:
-            raise DriverError("config", f"ad512 {self.port}: configuration checksum 0x{checksum:04X} from the card, "
+            raise DriverConfigError(f"ad512 {self.port}: configuration checksum 0x{checksum:04X} from the card, "
                                         f"0x{self._expected_checksum:04X} expected for input_ranges "
                                         f"{list(self.params.input_ranges)}")
 
@@ -318,9 +328,9 @@ class Ad512Driver(DaqDriver):
         try:
             status, echoed = decode_arm_reply(reply.payload)
         except ProtocolError as exc:
-            raise DriverError("link", f"ad512 {self.port}: {exc}") from None
+            raise DriverLinkError(f"ad512 {self.port}: {exc}") from None
         if echoed != timeout_ms or not status & ST_ARMED:
-            raise DriverError("device", f"ad512 {self.port}: ARM {timeout_ms} ms answered with {echoed} ms, "
+            raise DriverDeviceFault(f"ad512 {self.port}: ARM {timeout_ms} ms answered with {echoed} ms, "
                                         f"status 0x{status:02X}")
         self.device_status = status
 
@@ -333,11 +343,11 @@ class Ad512Driver(DaqDriver):
                                              retries)
             if reply.mtype == MSG_NAK:
                 self.naks += 1
-                raise DriverError("device", f"ad512 {self.port}: {describe_nak(reply.payload)}")
+                raise DriverDeviceFault(f"ad512 {self.port}: {describe_nak(reply.payload)}")
             try:
                 values = self._codec.decode_reply(reply.payload)
             except ProtocolError as exc:
-                raise DriverError("link", f"ad512 {self.port}: {exc}") from None
+                raise DriverLinkError(f"ad512 {self.port}: {exc}") from None
             self.stats.cycles += 1
             return values, t_rx
         finally:
@@ -355,7 +365,7 @@ class Ad512Driver(DaqDriver):
         delta = (raw - last) & 0xFFFF
         if delta == 0:
             self.stale_samples += 1
-            raise DriverError("device", f"ad512 {self.port}: stale sample: the card's sample counter stayed at {raw} "
+            raise DriverDeviceFault(f"ad512 {self.port}: stale sample: the card's sample counter stayed at {raw} "
                                         "(the inputs were not sampled again)")
         if delta > 1:
             self.skipped_samples += delta - 1
@@ -367,23 +377,23 @@ class Ad512Driver(DaqDriver):
         estop_open = bool(status & ST_ESTOP_OPEN)
         if not estop_open:                 # an open chain is reported in the sample (the estop guard trips)
             if status & ST_WDOG_LATCHED:
-                raise DriverError("device", f"ad512 {self.port}: the card's watchdog fired (no cycle request within "
+                raise DriverDeviceFault(f"ad512 {self.port}: the card's watchdog fired (no cycle request within "
                                             f"{self.params.watchdog_timeout_ms} ms): outputs held at 0 V, drive "
                                             "enable low, until re-armed")
             if status & ST_ESTOP_LATCHED:
-                raise DriverError("estop", f"ad512 {self.port}: the emergency-stop chain opened since arming: outputs "
+                raise DriverEstop(f"ad512 {self.port}: the emergency-stop chain opened since arming: outputs "
                                            "held safe until re-armed")
             if not status & ST_ARMED:
-                raise DriverError("device", f"ad512 {self.port}: the card is not armed (was it reset?): outputs held safe")
+                raise DriverDeviceFault(f"ad512 {self.port}: the card is not armed (was it reset?): outputs held safe")
             if self._sent_enable and not status & ST_APPLIED:
-                raise DriverError("device", f"ad512 {self.port}: the card did not apply the outputs (status 0x{status:02X})")
+                raise DriverDeviceFault(f"ad512 {self.port}: the card did not apply the outputs (status 0x{status:02X})")
         volts = self._nan_volts.copy()
         k = 3
         for ch, bipolar, scale in self._decode:
             field = values[k]
             k += 1
             if field > 0xFFF:
-                raise DriverError("link", f"ad512 {self.port}: A/D field 0x{field:04X} of AI{ch} has bits above 12")
+                raise DriverLinkError(f"ad512 {self.port}: A/D field 0x{field:04X} of AI{ch} has bits above 12")
             if bipolar and field & 0x800:
                 field -= 0x1000
             volts[ch] = field * scale
@@ -415,9 +425,9 @@ def create(daq, sim=None, plant=None, rate_hz: float | None = None, *, port: str
             except ValidationError as exc:
                 first = exc.errors()[0]
                 loc = ".".join(str(p) for p in first["loc"])
-                raise DriverError("config", f"daq.ad512.{loc}: {first['msg']}") from None
+                raise DriverConfigError(f"daq.ad512.{loc}: {first['msg']}") from None
         if port is None:
             port = daq.get("port") if isinstance(daq, dict) else getattr(daq, "port", None)
     if not port:
-        raise DriverError("config", "daq.port must name the serial device (e.g. /dev/ttyUSB0) for daq.backend = 'ad512'")
+        raise DriverConfigError("daq.port must name the serial device (e.g. /dev/ttyUSB0) for daq.backend = 'ad512'")
     return Ad512Driver(params, port, rate_hz)

@@ -28,7 +28,7 @@ import numpy as np
 from sepa.drivers.ad512.params import Ad512Params
 from sepa.drivers.ad512.protocol import (MSG_NAK, REPLY, TYPE_NAMES, Frame, FrameDecoder, encode_frame,
                                     reply_plausible)
-from sepa.drivers.base import DriverError
+from sepa.drivers.base import DriverDisconnected, DriverError, DriverLinkError, DriverTimeout
 
 #: Round trips kept for the percentiles.
 RTT_WINDOW = 1024
@@ -90,7 +90,7 @@ class Ad512Link:
         except serial.SerialException as exc:
             raise self._open_error(exc) from None
         except (OSError, ValueError) as exc:
-            raise DriverError("link", f"{self.port}: cannot open: {exc}") from None
+            raise DriverLinkError(f"{self.port}: cannot open: {exc}") from None
         warnings = []
         if self.params.low_latency:
             try:
@@ -108,12 +108,12 @@ class Ad512Link:
     def _open_error(self, exc) -> DriverError:
         code = getattr(exc, "errno", None)
         if code in (errno.ENOENT, errno.ENODEV, errno.ENXIO):
-            return DriverError("disconnected", f"{self.port}: no such serial device ({exc})")
+            return DriverDisconnected(f"{self.port}: no such serial device ({exc})")
         if code in (errno.EAGAIN, errno.EBUSY, errno.EWOULDBLOCK):
-            return DriverError("link", f"{self.port}: in use by another process (exclusive lock held): {exc}")
+            return DriverLinkError(f"{self.port}: in use by another process (exclusive lock held): {exc}")
         if code == errno.EACCES:
-            return DriverError("link", f"{self.port}: permission denied (is the user in group 'dialout'?): {exc}")
-        return DriverError("link", f"{self.port}: cannot open: {exc}")
+            return DriverLinkError(f"{self.port}: permission denied (is the user in group 'dialout'?): {exc}")
+        return DriverLinkError(f"{self.port}: cannot open: {exc}")
 
     def close(self) -> None:
         """Close the port. Never raises."""
@@ -129,13 +129,13 @@ class Ad512Link:
     def _lost(self, why: str) -> DriverError:
         self._gone = why
         self.close()
-        return DriverError("disconnected", f"{self.port}: {why}")
+        return DriverDisconnected(f"{self.port}: {why}")
 
     def _check_fd(self) -> int:
         if self._fd < 0:
             if self._gone:
-                raise DriverError("disconnected", f"{self.port}: {self._gone}")
-            raise DriverError("disconnected", f"{self.port}: the port is not open (call open() first)")
+                raise DriverDisconnected(f"{self.port}: {self._gone}")
+            raise DriverDisconnected(f"{self.port}: the port is not open (call open() first)")
         return self._fd
 
     # --- raw I/O -----------------------------------------------------------------------------------
@@ -149,7 +149,7 @@ class Ad512Link:
         except OSError as exc:
             if exc.errno in _GONE_ERRNOS:
                 raise self._lost(f"device disconnected (read: {exc.strerror})") from None
-            raise DriverError("link", f"{self.port}: read failed: {exc}") from None
+            raise DriverLinkError(f"{self.port}: read failed: {exc}") from None
         if not data:
             raise self._lost("device disconnected (end of file on the port)")
         return data
@@ -179,11 +179,11 @@ class Ad512Link:
             except OSError as exc:
                 if exc.errno in _GONE_ERRNOS:
                     raise self._lost(f"device disconnected (write: {exc.strerror})") from None
-                raise DriverError("link", f"{self.port}: write failed: {exc}") from None
+                raise DriverLinkError(f"{self.port}: write failed: {exc}") from None
             remaining = deadline_s - time.monotonic()
             if remaining <= 0 or not select.select([], [fd], [], remaining)[1]:
                 self.timeouts += 1
-                raise DriverError("timeout", f"{self.port}: the port did not accept the request in time (output buffer full)")
+                raise DriverTimeout(f"{self.port}: the port did not accept the request in time (output buffer full)")
 
     # --- one request/reply ---------------------------------------------------------------------------
     def transact(self, mtype: int, payload: bytes, deadline_s: float, retries: int | None = None) -> tuple[Frame, float]:
@@ -218,10 +218,10 @@ class Ad512Link:
                 spent = (time.monotonic() - t_first) * 1e3
                 if why == "crc":
                     self.link_failures += 1
-                    raise DriverError("link", f"{self.port}: {name} seq {seq}: only corrupted replies "
+                    raise DriverLinkError(f"{self.port}: {name} seq {seq}: only corrupted replies "
                                               f"(CRC errors) in {attempt + 1} attempt(s), {spent:.1f} ms")
                 self.timeouts += 1
-                raise DriverError("timeout", f"{self.port}: {name} seq {seq}: no reply in {attempt + 1} "
+                raise DriverTimeout(f"{self.port}: {name} seq {seq}: no reply in {attempt + 1} "
                                              f"attempt(s), {spent:.1f} ms (request timeout "
                                              f"{self.request_timeout_s * 1e3:g} ms)")
             attempt += 1

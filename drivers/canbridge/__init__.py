@@ -15,7 +15,7 @@ See docs/canbridge.md for the frames and objects the driver expects of a bridge.
 
 from __future__ import annotations
 
-from sepa.drivers.base import DriverError
+from sepa.drivers.base import DriverConfigError, DriverError
 from sepa.drivers.canbridge.bustime import cycle_bus_time_s
 from sepa.drivers.canbridge.driver import CanBridgeDriver, open_bus
 from sepa.drivers.canbridge.params import BridgeEmulatorParams, CanBridgeParams, CobIdParams
@@ -61,13 +61,13 @@ def create(params: CanBridgeParams, sim, plant, rate_hz: float, *, interface: st
     """
     load = bus_load(params, rate_hz)
     if load > params.max_bus_load:
-        raise DriverError("config", f"daq.canbridge: at {rate_hz:g} Hz one cycle's frames need {100 * load:.0f} % of the "
+        raise DriverConfigError(f"daq.canbridge: at {rate_hz:g} Hz one cycle's frames need {100 * load:.0f} % of the "
                                     f"{params.bitrate_bit_s / 1e6:g} Mbit/s bus (max_bus_load {100 * params.max_bus_load:.0f} %): "
                                     f"lower loop.rate_hz or raise bitrate_bit_s")
     emulator = None
     if emulate_bridge:
         if interface != "virtual":
-            raise DriverError("config", f"daq.emulate_bridge needs daq.interface = 'virtual' (got {interface!r}); "
+            raise DriverConfigError(f"daq.emulate_bridge needs daq.interface = 'virtual' (got {interface!r}); "
                                         f"for another process use `sepa emulate canbridge --socket PATH`")
         from sepa.drivers.canbridge.emulator import BridgeEmulator
         from sepa.drivers.sim import SimDriver

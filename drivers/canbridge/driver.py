@@ -60,7 +60,17 @@ import time
 import can
 import numpy as np
 
-from sepa.drivers.base import DaqDriver, DriverError, InputSample
+from sepa.drivers.base import (
+    DaqDriver,
+    DriverConfigError,
+    DriverDeviceFault,
+    DriverDisconnected,
+    DriverError,
+    driver_error,
+    DriverLinkError,
+    DriverTimeout,
+    InputSample,
+)
 from sepa.drivers.canbridge import cia401 as c
 from sepa.drivers.canbridge.bustime import worst_case_frame_bits
 from sepa.drivers.canbridge.module_setup import DEAD_MAN_NODE_GUARDING, SdoAccess, configure_module
@@ -81,7 +91,7 @@ def open_bus(interface: str, channel: str, **kwargs) -> can.BusABC:
             return SocketBus(channel, **kwargs)
         return can.Bus(interface=interface, channel=channel, ignore_config=True, **kwargs)
     except (can.CanError, NotImplementedError, ValueError, OSError, ImportError) as exc:
-        raise DriverError("disconnected", f"cannot open CAN interface {interface!r} channel {channel!r}: {exc}") from None
+        raise DriverDisconnected(f"cannot open CAN interface {interface!r} channel {channel!r}: {exc}") from None
 
 
 class CanBridgeDriver(DaqDriver):
@@ -225,7 +235,7 @@ class CanBridgeDriver(DaqDriver):
         """SYNC, then the analog-input TPDO(s) within ``timeout_s``. Raises DriverError."""
         bus = self._bus
         if bus is None:
-            raise DriverError("disconnected", "canbridge driver is not open: call open() first")
+            raise DriverDisconnected("canbridge driver is not open: call open() first")
         if self._latched is not None:
             raise DriverError(self._latched.kind, self._latched.message)
         now = time.monotonic()
@@ -247,7 +257,7 @@ class CanBridgeDriver(DaqDriver):
             if remaining <= 0.0:
                 self.stats.timeouts += 1
                 missing = [f"0x{cob:03X}" for i, (_, cob, _) in enumerate(self._groups) if not got >> i & 1]
-                raise DriverError("timeout", f"no analog-input TPDO {', '.join(missing)} from bridge node {self._node} "
+                raise DriverTimeout(f"no analog-input TPDO {', '.join(missing)} from bridge node {self._node} "
                                              f"within {1e3 * timeout_s:.1f} ms of SYNC")
             try:
                 msg = bus.recv(remaining)
@@ -281,13 +291,13 @@ class CanBridgeDriver(DaqDriver):
     def write(self, card_units, drive_enable: bool, timeout_s: float) -> None:
         """Analog outputs (card units, ±1 ↦ ±10 V, clamped; NaN → 0) and drive enable. Raises DriverError."""
         if self._bus is None:
-            raise DriverError("disconnected", "canbridge driver is not open: call open() first")
+            raise DriverDisconnected("canbridge driver is not open: call open() first")
         if self._latched is not None:
             raise DriverError(self._latched.kind, self._latched.message)
         values = card_units.tolist() if isinstance(card_units, np.ndarray) else list(card_units)
         n = self.n_analog_outputs
         if len(values) != n:
-            raise DriverError("config", f"canbridge: write got {len(values)} analog outputs, the bridge is configured for {n}")
+            raise DriverConfigError(f"canbridge: write got {len(values)} analog outputs, the bridge is configured for {n}")
         counts = [0] * n
         k = self._out_counts_per_v * 10.0
         for i, x in enumerate(values):
@@ -361,9 +371,9 @@ class CanBridgeDriver(DaqDriver):
 
     def _bus_failed(self, exc: Exception) -> DriverError:
         if isinstance(exc, SegmentClosed):
-            err = DriverError("disconnected", f"CAN bus {self.interface}:{self.channel} is gone: {exc}")
+            err = DriverDisconnected(f"CAN bus {self.interface}:{self.channel} is gone: {exc}")
         else:
-            err = DriverError("link", f"CAN bus {self.interface}:{self.channel} failed: {exc}")
+            err = DriverLinkError(f"CAN bus {self.interface}:{self.channel} failed: {exc}")
         self._latched = err
         return err
 
@@ -413,8 +423,8 @@ class CanBridgeDriver(DaqDriver):
         self.stats.extra["life_guarding"] = f"armed: {self.params.daemon_heartbeat_period_ms} ms × {self._guard_factor_sent}"
 
     def _latch(self, kind: str, message: str) -> None:
-        self._latched = DriverError(kind, message)
-        raise DriverError(kind, message)
+        self._latched = driver_error(kind, message)
+        raise self._latched
 
     def _drain(self, now: float) -> None:
         """Handle every frame already received (heartbeats, EMCY, error frames, late TPDOs)."""
@@ -496,7 +506,7 @@ class CanBridgeDriver(DaqDriver):
         dev = self._sdo_upload(c.OD_DEVICE_TYPE, 0)
         need = c.DEVICE_TYPE_ANALOG_IN | c.DEVICE_TYPE_ANALOG_OUT | c.DEVICE_TYPE_DIGITAL_OUT
         if dev & 0xFFFF != c.PROFILE_401 or dev & need != need:
-            raise DriverError("config", f"bridge node {node}: device type 1000h = 0x{dev:08X} is not a CiA 401 module with "
+            raise DriverConfigError(f"bridge node {node}: device type 1000h = 0x{dev:08X} is not a CiA 401 module with "
                                         f"analog inputs, analog outputs and digital outputs (expected profile 401, bits 17…19)")
         self.warnings = []
         setup = configure_module(SdoAccess(self._sdo_read_or_none, self._sdo_try_download), p, node)
@@ -508,7 +518,7 @@ class CanBridgeDriver(DaqDriver):
         for (index, sub), (value, signed, what) in expected.items():
             got = self._sdo_upload(index, sub, signed)
             if got != value:
-                raise DriverError("config", f"bridge node {node}: {index:04X}h sub {sub} ({what}) reads back "
+                raise DriverConfigError(f"bridge node {node}: {index:04X}h sub {sub} ({what}) reads back "
                                             f"{_fmt(got)}, expected {_fmt(value)}: the bridge did not take the configuration")
         self._nmt(c.NMT_START)
         self._started = True
@@ -562,7 +572,7 @@ class CanBridgeDriver(DaqDriver):
         self.stats.round_trip_s_last = 0.0
         if self.rate_hz and fastest > check["budget_s"]:
             check["verdict"] = "refused"
-            raise DriverError("config", (
+            raise DriverConfigError((
                 f"link self-check: the SYNC → TPDO round trip to bridge node {self._node} takes {1e3 * fastest:.2f} ms "
                 f"at best (fastest of {n}; median {1e3 * median:.2f} ms, slowest {1e3 * rtts[-1]:.2f} ms), more than "
                 f"{p.max_round_trip_share:.0%} of the {1e3 / self.rate_hz:.3g} ms period at {self.rate_hz:g} Hz "
@@ -576,10 +586,10 @@ class CanBridgeDriver(DaqDriver):
         if rsp.kind == "abort" and rsp.abort_code in (c.ABORT_NO_OBJECT, c.ABORT_NO_SUBINDEX):
             return None
         if rsp.kind == "abort":
-            raise DriverError("config", f"bridge node {self._node} refused reading {index:04X}h sub {sub}: "
+            raise DriverConfigError(f"bridge node {self._node} refused reading {index:04X}h sub {sub}: "
                                         f"SDO abort 0x{rsp.abort_code:08X} ({c.abort_message(rsp.abort_code)})")
         if rsp.kind != "upload":
-            raise DriverError("config", f"bridge node {self._node}: {index:04X}h sub {sub} needs a {rsp.kind} SDO transfer "
+            raise DriverConfigError(f"bridge node {self._node}: {index:04X}h sub {sub} needs a {rsp.kind} SDO transfer "
                                         f"(only expedited transfers are supported)")
         return c.decode_value(rsp.data, signed)
 
@@ -590,7 +600,7 @@ class CanBridgeDriver(DaqDriver):
         if rsp.kind == "abort":
             return rsp.abort_code
         if rsp.kind != "download":
-            raise DriverError("device", f"bridge node {self._node}: unexpected SDO {rsp.kind} response writing {index:04X}h sub {sub}")
+            raise DriverDeviceFault(f"bridge node {self._node}: unexpected SDO {rsp.kind} response writing {index:04X}h sub {sub}")
         return 0
 
     def _nmt(self, command: int) -> None:
@@ -611,7 +621,7 @@ class CanBridgeDriver(DaqDriver):
         while True:
             remaining = deadline - time.monotonic()
             if remaining <= 0.0:
-                raise DriverError("timeout", timeout_message)
+                raise DriverTimeout(timeout_message)
             try:
                 msg = self._bus.recv(remaining)
             except can.CanError as exc:
@@ -658,7 +668,7 @@ class CanBridgeDriver(DaqDriver):
             try:
                 rsp = c.parse_sdo_response(msg.data)
             except c.FrameError as exc:
-                raise DriverError("device", f"bridge node {self._node}: bad SDO response {what} {index:04X}h sub {sub}: {exc}") from None
+                raise DriverDeviceFault(f"bridge node {self._node}: bad SDO response {what} {index:04X}h sub {sub}: {exc}") from None
             if (rsp.index, rsp.sub) != (index, sub):
                 continue
             return rsp
@@ -667,21 +677,21 @@ class CanBridgeDriver(DaqDriver):
         try:
             raw = c.encode_value(value, size, signed)
         except ValueError as exc:
-            raise DriverError("config", f"{index:04X}h sub {sub}: {exc}") from None
+            raise DriverConfigError(f"{index:04X}h sub {sub}: {exc}") from None
         rsp = self._sdo_transfer(c.sdo_download_request(index, sub, raw), index, sub, "writing")
         if rsp.kind == "abort":
-            raise DriverError("config", f"bridge node {self._node} refused writing {_fmt(value)} to {index:04X}h sub {sub}: "
+            raise DriverConfigError(f"bridge node {self._node} refused writing {_fmt(value)} to {index:04X}h sub {sub}: "
                                         f"SDO abort 0x{rsp.abort_code:08X} ({c.abort_message(rsp.abort_code)})")
         if rsp.kind != "download":
-            raise DriverError("device", f"bridge node {self._node}: unexpected SDO {rsp.kind} response writing {index:04X}h sub {sub}")
+            raise DriverDeviceFault(f"bridge node {self._node}: unexpected SDO {rsp.kind} response writing {index:04X}h sub {sub}")
 
     def _sdo_upload(self, index: int, sub: int, signed: bool = False) -> int:
         rsp = self._sdo_transfer(c.sdo_upload_request(index, sub), index, sub, "reading")
         if rsp.kind == "abort":
-            raise DriverError("config", f"bridge node {self._node} refused reading {index:04X}h sub {sub}: "
+            raise DriverConfigError(f"bridge node {self._node} refused reading {index:04X}h sub {sub}: "
                                         f"SDO abort 0x{rsp.abort_code:08X} ({c.abort_message(rsp.abort_code)})")
         if rsp.kind != "upload":
-            raise DriverError("config", f"bridge node {self._node}: {index:04X}h sub {sub} needs a {rsp.kind} SDO transfer "
+            raise DriverConfigError(f"bridge node {self._node}: {index:04X}h sub {sub} needs a {rsp.kind} SDO transfer "
                                         f"(only expedited transfers are supported)")
         return c.decode_value(rsp.data, signed)
 

@@ -32,7 +32,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import Callable
 
-from sepa.drivers.base import DriverError
+from sepa.drivers.base import DriverConfigError, DriverError
 from sepa.drivers.canbridge import cia401 as c
 from sepa.drivers.canbridge.params import CanBridgeParams
 
@@ -91,7 +91,7 @@ class _Configurator:
         self.out = ModuleSetup()
 
     def refuse(self, message: str) -> DriverError:
-        return DriverError("config", f"bridge node {self.node}: {message}")
+        return DriverConfigError(f"bridge node {self.node}: {message}")
 
     def write(self, index: int, sub: int, value: int, size: int, what: str, signed: bool = False) -> int:
         try:

@@ -30,7 +30,14 @@ from dataclasses import dataclass
 import numpy as np
 
 from sepa.robots import RobotModel
-from sepa.drivers.base import DaqDriver, DriverError, InputSample
+from sepa.drivers.base import (
+    DaqDriver,
+    DriverConfigError,
+    DriverDisconnected,
+    DriverError,
+    DriverTimeout,
+    InputSample,
+)
 from sepa.drivers.sim.card import (FULL_SCALE_V, N_ANALOG_INPUTS, SensorChain, dac_code, dac_volts, make_actuator)
 from sepa.drivers.sim.faults import FaultSchedule, check_fault_channels, parse_fault
 from sepa.drivers.sim.params import SimParams
@@ -85,16 +92,16 @@ class SimDriver(DaqDriver):
         super().__init__()
         self._clock = clock
         if not (isinstance(rate_hz, (int, float)) and math.isfinite(rate_hz) and rate_hz > 0.0):
-            raise DriverError("config", f"sim: rate_hz must be a positive finite number, got {rate_hz!r}")
+            raise DriverConfigError(f"sim: rate_hz must be a positive finite number, got {rate_hz!r}")
         self.params = params
         self.rate_hz = float(rate_hz)
         self.period_s = 1.0 / self.rate_hz
         self._realtime = params.time_base == "realtime"
         if params.actuation_delay_s >= self.period_s:
-            raise DriverError("config", f"sim.actuation_delay_s = {params.actuation_delay_s} s must be below one period "
+            raise DriverConfigError(f"sim.actuation_delay_s = {params.actuation_delay_s} s must be below one period "
                               f"({self.period_s} s at {self.rate_hz:g} Hz)")
         if card_watchdog and params.output_watchdog_s < 2.0 * self.period_s:
-            raise DriverError("config", f"sim.output_watchdog_s = {params.output_watchdog_s} s must be at least two "
+            raise DriverConfigError(f"sim.output_watchdog_s = {params.output_watchdog_s} s must be at least two "
                               f"periods ({2.0 * self.period_s:g} s at {self.rate_hz:g} Hz), else it expires between writes")
         n = robot.n_motors
         self.n_analog_outputs = n
@@ -103,7 +110,7 @@ class SimDriver(DaqDriver):
             act_params = params.actuator_list(n)
             self._motor_ao = params.motor_outputs(n)
         except ValueError as exc:
-            raise DriverError("config", f"{exc} ({robot.kind}: motors {', '.join(robot.motors)})") from None
+            raise DriverConfigError(f"{exc} ({robot.kind}: motors {', '.join(robot.motors)})") from None
         # motor → generalised torque map B (2 × n), from the model's own distribution
         cols = [robot.generalized_torques([1.0 if i == m else 0.0 for i in range(n)]) for m in range(n)]
         self._b_map = tuple((float(c[0]), float(c[1])) for c in cols)
@@ -162,7 +169,7 @@ class SimDriver(DaqDriver):
 
     def _check_open(self) -> None:
         if not self._open:
-            raise DriverError("disconnected", "sim driver is not open: call open() first")
+            raise DriverDisconnected("sim driver is not open: call open() first")
 
     # --- the cycle ---------------------------------------------------------------------------
     def read(self, timeout_s: float = 0.0) -> InputSample:
@@ -177,7 +184,7 @@ class SimDriver(DaqDriver):
         eff = self._faults.sensor_effects(t)
         if eff.read_timeout:
             self.stats.timeouts += 1
-            raise DriverError("timeout", f"sim: no answer from the card at t = {t:.6f} s (read_timeout fault)")
+            raise DriverTimeout(f"sim: no answer from the card at t = {t:.6f} s (read_timeout fault)")
         if eff.stale and self._last_sample is not None:
             last = self._last_sample
             return InputSample(t_s=t, volts=last.volts.copy(), sample_counter=last.sample_counter)
@@ -197,12 +204,12 @@ class SimDriver(DaqDriver):
         self._check_open()
         values = np.asarray(card_units, dtype=float).ravel().tolist()
         if len(values) != self.n_analog_outputs:
-            raise DriverError("config", f"sim: write got {len(values)} analog outputs, the card has {self.n_analog_outputs}")
+            raise DriverConfigError(f"sim: write got {len(values)} analog outputs, the card has {self.n_analog_outputs}")
         if self._realtime:
             self._advance_to_now()
         if self._faults.write_timeout(self._t):
             self.stats.timeouts += 1
-            raise DriverError("timeout", f"sim: the card did not acknowledge the write at t = {self._t:.6f} s (write_timeout fault)")
+            raise DriverTimeout(f"sim: the card did not acknowledge the write at t = {self._t:.6f} s (write_timeout fault)")
         delay = self.params.actuation_delay_s
         if delay > 0.0 and not self._realtime:
             self._integrate(delay)  # the previous outputs act until this cycle's are latched
@@ -261,7 +268,7 @@ class SimDriver(DaqDriver):
 
     def _check_output_channel(self, fault, where: str) -> None:
         if fault.kind in ("output_reversed", "output_dead") and fault.channel >= self.n_analog_outputs:
-            raise DriverError("config", f"{where}.channel: {fault.kind} needs an analog-output channel 0 … "
+            raise DriverConfigError(f"{where}.channel: {fault.kind} needs an analog-output channel 0 … "
                               f"{self.n_analog_outputs - 1} (one per motor), got {fault.channel}")
 
     def clear_faults(self) -> None:
