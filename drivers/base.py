@@ -168,8 +168,3 @@ class DaqDriver(abc.ABC):
         finally:
             self.close()
 
-
-def clamp_units(card_units: np.ndarray) -> np.ndarray:
-    """Clamp card units to [−1, 1]; NaN becomes 0 (never write a NaN to an amplifier)."""
-    u = np.nan_to_num(np.asarray(card_units, dtype=float), nan=0.0, posinf=1.0, neginf=-1.0)
-    return np.clip(u, -1.0, 1.0)

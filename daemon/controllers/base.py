@@ -108,11 +108,6 @@ class ModelTerms:
             return 0.0, 0.0
         return g * math.cos(q1), g * math.cos(q2)
 
-    def friction_torque(self, w1: float, w2: float) -> tuple[float, float]:
-        """F̂(w) with the smooth sign, N·m."""
-        band = self.band
-        return (self.f1 * smooth_sign(w1, band) + self.bv1 * w1, self.f2 * smooth_sign(w2, band) + self.bv2 * w2)
-
     def inverse_dynamics(self, q1: float, q2: float, qd1: float, qd2: float, a1: float, a2: float,
                          w1: float, w2: float) -> tuple[float, float]:
         """M̂(q) a + V̂(q, q̇) + Ĝ(q) + F̂(w), N·m (a in rad/s², w the friction speed in rad/s)."""

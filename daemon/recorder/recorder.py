@@ -549,10 +549,6 @@ class Recorder:
     def writer_pid(self) -> int | None:
         return None if self._proc is None else self._proc.pid
 
-    @property
-    def parts_opened(self) -> int:
-        return 0 if self._buf is None else ring.read_u64(self._buf, ring.OFF_PARTS)
-
     def stats(self) -> RecorderStats:
         """Live counts read from shared memory (about a microsecond plus one waitpid)."""
         buf = self._buf

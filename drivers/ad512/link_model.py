@@ -46,10 +46,6 @@ class LinkModel:
     def reset(self) -> None:
         self._rx_free_s = self._tx_free_s = -math.inf
 
-    def wire_time_s(self, n_bytes: int) -> float:
-        """Time the bytes of one frame occupy a line, s."""
-        return n_bytes * self.byte_s
-
     # --- emulator side: when does the device have the request, when does the host have the reply
     def request_received_s(self, t_sent_s: float, n_bytes: int) -> float:
         """Time the device has received the last byte of a request the host began to send at t_sent_s."""

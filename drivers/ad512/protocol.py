@@ -260,11 +260,6 @@ def encode_arm(timeout_ms: int) -> bytes:
     return _ARM.pack(timeout_ms)
 
 
-def decode_arm(payload: bytes) -> int:
-    _need(payload, _ARM.size, "ARM request")
-    return _ARM.unpack(payload)[0]
-
-
 def encode_arm_reply(status: int, timeout_ms: int) -> bytes:
     return _ARM_REPLY.pack(status, timeout_ms)
 
@@ -328,13 +323,6 @@ class CycleCodec:
 def cycle_request_len(n_ao: int) -> int:
     """CYCLE request payload length for a card with ``n_ao`` D/A outputs."""
     return 2 * n_ao + 2
-
-
-def decode_cycle_request(payload: bytes, n_ao: int) -> tuple[list[int], int, int]:
-    """Device side: → (D/A codes, DO port, AI mask). Raises ProtocolError on a wrong length."""
-    _need(payload, cycle_request_len(n_ao), "CYCLE request")
-    codes = list(struct.unpack_from("<" + "H" * n_ao, payload))
-    return codes, payload[2 * n_ao], payload[2 * n_ao + 1]
 
 
 def encode_cycle_reply(status: int, di: int, counter: int, fields: list[int]) -> bytes:

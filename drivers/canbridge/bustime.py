@@ -130,11 +130,6 @@ def worst_case_frame_bits(n_bytes: int, extended: bool = False) -> int:
     return frame_bits(0, bytes(n_bytes), extended=extended, stuffing="worst")
 
 
-def bit_time_s(bitrate_bit_s: float) -> float:
-    """Duration of one bit, s."""
-    return 1.0 / bitrate_bit_s
-
-
 def cycle_bus_time_s(n_tpdo_bytes: list[int], n_rpdo_bytes: list[int], bitrate_bit_s: float,
                      heartbeats_per_cycle: float = 0.0) -> float:
     """Worst-case bus time of one control cycle: a SYNC, the TPDOs, the RPDOs, and a share of

@@ -133,10 +133,6 @@ class SocketBusHub:
             probe.close()
         raise CanInitializationError(f"sepa-socket hub: another hub already serves {self.path}")
 
-    @property
-    def participants(self) -> int:
-        return len(self._clients)
-
     def start(self) -> "SocketBusHub":
         self._thread = threading.Thread(target=self.serve_forever, name=f"sepa-socket hub {self.path}", daemon=True)
         self._thread.start()
