@@ -3,7 +3,7 @@
     .venv/bin/python bench/ad512_bench.py [--quick] [--json]     (also run by `python -m bench`)
 
 For each link model (UART 115200 and 921600 baud, USB full speed 1 ms frames, USB high speed
-125 µs microframes) the emulator runs in its own process (``python -m sepa.emulate_cli emulate
+125 µs microframes) the emulator runs in its own process (``python -m sepa emulate
 ad512``, the simulated rig behind it) and the host driver in this one:
 
 - back to back: write()+read() as fast as possible → round trip p50/p99/max (the driver's own
@@ -45,7 +45,7 @@ def start_emulator(link: str, link_fields: dict, params: Ad512Params) -> subproc
     sets = [f"daq.ad512.link.{k}={json.dumps(v)}" for k, v in link_fields.items()]
     sets += [f"daq.ad512.request_timeout_s={params.request_timeout_s}", f"daq.ad512.max_retries={params.max_retries}",
              f"daq.ad512.watchdog_timeout_ms={params.watchdog_timeout_ms}"]
-    cmd = [sys.executable, "-m", "sepa.emulate_cli", "emulate", "ad512", "--pty-link", link]
+    cmd = [sys.executable, "-m", "sepa", "emulate", "ad512", "--pty-link", link]
     for s in sets:
         cmd += ["--set", s]
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)

@@ -4,7 +4,7 @@
 
 Two set-ups, each with a realtime SimDriver behind the emulated bridge:
   in-process   — driver and BridgeEmulator thread in this process, python-can ``virtual`` bus;
-  socket bus   — BridgeEmulator in another process (``python -m sepa.emulate_can_cli``),
+  socket bus   — BridgeEmulator in another process (``python -m sepa.cli.emulate``),
                  driver here, over the ``sepa-socket`` interface.
 
 For each: a free-running burst (read+write back to back: the software ceiling), then paced runs
@@ -119,7 +119,7 @@ def main(argv=None) -> int:
     cfg = os.path.join(tmp, "bench.toml")
     with open(cfg, "w") as f:
         f.write(f"schema_version = 1\n[daq.canbridge.emulator]\nbus_timing = {'false' if args.no_bus_timing else 'true'}\n")
-    proc = subprocess.Popen([sys.executable, "-m", "sepa.emulate_can_cli", "canbridge", "--socket", sock, "--config", cfg],
+    proc = subprocess.Popen([sys.executable, "-m", "sepa.cli.emulate", "canbridge", "--socket", sock, "--config", cfg],
                             cwd=ROOT, stdout=subprocess.PIPE, text=True)
     try:
         line = proc.stdout.readline()

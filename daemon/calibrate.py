@@ -650,7 +650,7 @@ def write_config_text(path: Path, text: str, backup: bool = True) -> Path | None
 class Console:
     """What the procedure needs from the user: messages, and waiting for a key press or an
     answer while the driver keeps cycling. This one only prints (no prompts); the CLI's
-    ``sepa.calibrate_cli.TerminalConsole`` has the same two methods and reads stdin."""
+    ``sepa.cli.calibrate.TerminalConsole`` has the same two methods and reads stdin."""
 
     def say(self, text: str) -> None:
         print(text, flush=True)

@@ -457,7 +457,7 @@ def test_fault_socket_accepts_json_lines(bench, tmp_path):
 
 
 def test_emulator_config_takes_its_sections_and_names_bad_keys(tmp_path):
-    from sepa.emulate_cli import load_emulator_config
+    from sepa.cli.emulate import load_emulator_config
     from sepa.errors import UsageError
 
     cfg = tmp_path / "c.toml"

@@ -1,6 +1,6 @@
 """The card's watchdog when the host process dies: emulator and host in separate processes, host SIGKILLed.
 
-``sepa emulate ad512`` (run as ``python -m sepa.emulate_cli``) serves the pty; a small host child
+``sepa emulate ad512`` (run as ``python -m sepa emulate ad512``) serves the pty; a small host child
 opens the driver and cycles with nonzero outputs and drive enable high until it is killed. The
 emulator's record must show the outputs at code 2048 and drive enable low after the watchdog
 timeout (never before it, and within a generous tolerance after it), latched until re-armed.
@@ -83,7 +83,7 @@ def emulator_process(tmp_path):
     cfg.write_text(CONFIG)
     link, record = str(tmp_path / "ad512"), str(tmp_path / "record.jsonl")
     proc = subprocess.Popen(
-        [sys.executable, "-m", "sepa.emulate_cli", "emulate", "ad512", "--pty-link", link, "--config", str(cfg),
+        [sys.executable, "-m", "sepa", "emulate", "ad512", "--pty-link", link, "--config", str(cfg),
          "--record", record], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
         line = _readline(proc, 30.0)

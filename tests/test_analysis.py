@@ -25,7 +25,7 @@ from mcap.reader import make_reader
 from scipy.optimize import brentq
 
 from sepa.analysis import metrics, progress, report
-from sepa.analysis.cli import to_json
+from sepa.cli._logs import to_json
 from sepa.analysis.compare import compare, format_table, run_labels
 from sepa.analysis.export import csv_columns, read_csv
 from sepa.analysis.loading import load_run, run_parts

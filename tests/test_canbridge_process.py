@@ -18,7 +18,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from sepa.emulate_can_cli import main as emulate_main
+from sepa.cli.emulate import main as emulate_main
 from sepa.drivers.base import DriverError
 from sepa.drivers.canbridge import CanBridgeDriver, CanBridgeParams, control_request, read_record
 
@@ -68,7 +68,7 @@ def emulator_process(tmp_path):
     config = tmp_path / "rig.toml"
     config.write_text(CONFIG)
     record = tmp_path / "bridge.jsonl"
-    proc = subprocess.Popen([sys.executable, "-m", "sepa.emulate_can_cli", "canbridge", "--socket", sock,
+    proc = subprocess.Popen([sys.executable, "-m", "sepa.cli.emulate", "canbridge", "--socket", sock,
                              "--config", str(config), "--record", str(record)],
                             cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     line = proc.stdout.readline()

@@ -35,7 +35,7 @@ from sepa.record_layout import (
     decode_cycles,
     encode_cycle,
 )
-from sepa.recorder import cli as recorder_cli
+from sepa.cli import log as recorder_cli
 from sepa.recorder.params import RecorderParams
 from sepa.recorder.reader import LogReadError, find_parts, read_log
 from sepa.recorder.recorder import Recorder, RecorderError

@@ -39,7 +39,7 @@ REPO = Path(__file__).resolve().parents[1]
 # `sepa` with the service commands registered (sepa.cli lists its command modules)
 SEPA = [sys.executable, "-c",
         "import sys, sepa.cli as c\n"
-        "'sepa.service_cli' in c.COMMAND_MODULES or c.COMMAND_MODULES.append('sepa.service_cli')\n"
+        "'sepa.cli.start' in c.COMMAND_MODULES or c.COMMAND_MODULES.append('sepa.cli.start')\n"
         "sys.exit(c.main())"]
 _libc = ctypes.CDLL(None, use_errno=True)
 PR_SET_CHILD_SUBREAPER, PR_CAPBSET_DROP, CAP_SYS_NICE = 36, 24, 23

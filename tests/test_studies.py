@@ -21,7 +21,7 @@ def sepa_main(monkeypatch):
     engineers' command modules are built concurrently and must not break these tests).
     Returns (exit code, stdout, stderr); argparse's own usage errors arrive as SystemExit."""
 
-    monkeypatch.setattr(sepa_cli, "COMMAND_MODULES", ["sepa.studies.cli"])
+    monkeypatch.setattr(sepa_cli, "COMMAND_MODULES", ["sepa.cli.study"])
 
     def run(capsys, *argv: str) -> tuple[int, str, str]:
         capsys.readouterr()

@@ -6,12 +6,20 @@ import argparse
 import json
 import sys
 
-from sepa.config import load_config
+from sepa.cli._args import add_config, add_set
+
+#: The verb this module adds, and its line in `sepa --help` (also shown before it is registered).
+VERB = "run"
+HELP = "run the configured task in the foreground and summarise its log"
+
+
+#: The override ``--no-approach`` stands for.
+NO_APPROACH_OVERRIDE = "trajectory.approach=false"
 
 
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
-        "run", help="run the configured task in the foreground and summarise its log",
+        VERB, help=HELP,
         description="Run the configured task in the foreground (Ctrl-C is a controlled stop) and print a "
         "summary computed from the recorded log. Without --config the embedded default runs: the simulated "
         "two-cell rig, computed torque with integral action on the medium sine, 1 kHz, 10 s.",
@@ -19,24 +27,34 @@ def register(sub: argparse._SubParsersAction) -> None:
         "--set 'sim.initial_q_rad=[0.436, 1.833]'\n  sepa run --config config/rig-robust.toml --set loop.rate_hz=100",
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
-    p.add_argument("--config", metavar="FILE", help="TOML configuration (default: the embedded default)")
-    p.add_argument("--set", metavar="KEY=VALUE", action="append", default=[], dest="overrides",
-                   help="override a config key by its dotted path; VALUE is TOML, else a plain string (repeatable)")
+    add_config(p)
+    add_set(p, help="override a config key by its dotted path; VALUE is TOML, else a plain string (repeatable)")
     p.add_argument("--duration", metavar="S", type=float, help="task length, s (default: loop.duration_s)")
     p.add_argument("--lockstep", action="store_true", help="simulated time, as fast as the CPU allows (sim backend)")
+    p.add_argument("--no-approach", action="store_true",
+                   help="refuse to start when the arm is not at the trajectory's start (no approach move)")
     p.add_argument("--log", metavar="PATH", help="log file (default: <recorder.directory>/run-<time>.mcap)")
     p.add_argument("--json", action="store_true", help="print the summary as one JSON object")
     p.set_defaults(func=cmd_run)
 
 
+def run_overrides(args: argparse.Namespace) -> list[str]:
+    """The ``--set`` overrides of the parsed options, with those the flags stand for appended."""
+    overrides = list(args.overrides)
+    if args.lockstep:
+        overrides.append("sim.time_base=lockstep")
+    if args.no_approach:
+        overrides.append(NO_APPROACH_OVERRIDE)
+    return overrides
+
+
 def cmd_run(args: argparse.Namespace) -> int:
+    from sepa.config import load_config
     from sepa.errors import UsageError
     from sepa.run import run_task
     from sepa.summary import format_text
 
-    overrides = list(args.overrides)
-    if args.lockstep:
-        overrides.append("sim.time_base=lockstep")
+    overrides = run_overrides(args)
     if args.duration is not None and not args.duration > 0:
         raise UsageError(f"--duration: {args.duration} must be positive")
     loaded = load_config(args.config, overrides)

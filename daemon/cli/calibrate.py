@@ -17,7 +17,13 @@ import sys
 import time
 from pathlib import Path
 
+from sepa.cli._args import add_config, add_set
 from sepa.errors import UsageError
+
+#: The verb this module adds, and its line in `sepa --help` (also shown before it is registered).
+VERB = "calibrate"
+HELP = "calibrate the potentiometers and tachometers and write [signals] of the config"
+
 
 EPILOG = """\
 examples:
@@ -32,7 +38,7 @@ examples:
 
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
-        "calibrate", help="calibrate the potentiometers and tachometers and write [signals] of the config",
+        VERB, help=HELP,
         description="Potentiometers: the arm is placed at two known poses (--positions); at each, the pot volts are "
         "averaged once the arm is still; gain = Δangle/ΔV, centre = angle − gain·V. Tachometers: a constant-speed "
         "move per joint (by hand: --tach manual; by the daemon's controller: --tach drive); the scale is the ratio "
@@ -40,9 +46,8 @@ def register(sub: argparse._SubParsersAction) -> None:
         "The result replaces signals.pot_rad_per_v, pot_center_rad, tach_rad_s_per_v (and tach_sign) in the "
         "config file, every other line kept, the original saved as FILE.bak.",
         epilog=EPILOG, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--config", metavar="FILE", help="TOML configuration to calibrate (and to write, unless --output/--dry-run)")
-    p.add_argument("--set", metavar="KEY=VALUE", action="append", default=[], dest="overrides",
-                   help="override a config key for this command, e.g. daq.port=/dev/ttyUSB0 (not written; repeatable)")
+    add_config(p, help="TOML configuration to calibrate (and to write, unless --output/--dry-run)")
+    add_set(p, help="override a config key for this command, e.g. daq.port=/dev/ttyUSB0 (not written; repeatable)")
     p.add_argument("--positions", metavar="A1,B1;A2,B2",
                    help="known angles, rad: joint 1 at pose 1 and pose 2; joint 2 at pose 1 and pose 2 "
                    "(omitted: keep the configured potentiometer calibration)")

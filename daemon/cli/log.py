@@ -1,8 +1,7 @@
 """`sepa log salvage FILE [-o OUT] [--json]`: rewrite a truncated log into a valid MCAP file.
 
-``register(subparsers)`` adds the ``log`` command with its ``salvage`` sub-command. If another
-module owns ``sepa log``, call ``register_log_commands(log_subparsers)`` on its sub-parsers
-instead.
+``register(subparsers)`` adds the ``log`` command with its ``salvage`` sub-command; a later
+``sepa log`` sub-command joins ``register_log_commands``.
 """
 
 from __future__ import annotations
@@ -13,9 +12,13 @@ from pathlib import Path
 
 from sepa.errors import UsageError
 
+#: The verb this module adds, and its line in `sepa --help` (also shown before it is registered).
+VERB = "log"
+HELP = "work with recorded MCAP logs"
+
 
 def register(subparsers) -> argparse.ArgumentParser:
-    log = subparsers.add_parser("log", help="work with recorded MCAP logs",
+    log = subparsers.add_parser(VERB, help=HELP,
                                 description="Work with recorded MCAP logs.")
     log_sub = log.add_subparsers(dest="log_command", metavar="LOG_COMMAND")
     register_log_commands(log_sub)

@@ -17,15 +17,27 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import sys
-from typing import Any, Sequence
+from typing import TYPE_CHECKING, Any, Sequence
 
-from pydantic import ValidationError
-
-from sepa import robots
+from sepa.cli._args import integer as _integer
+from sepa.cli._args import number as _number
+from sepa.cli._args import number_pair as _number_pair
 from sepa.errors import UsageError
-from sepa.robots import ModelError, RobotModel, RobotParams
+
+#: The verb this module adds, and its line in `sepa --help` (also shown before it is registered).
+VERB = "model"
+HELP = "robot model calculator: joint torques, kinematics"
+
+
+if TYPE_CHECKING:
+    from pydantic import ValidationError
+
+    from sepa.robots import RobotModel, RobotParams
+
+#: ``sepa.robots.ROBOT_KINDS``, spelled out so that parsing does not import the model library
+#: (numpy); tests/test_cli_imports.py holds the two equal.
+ROBOT_KINDS = ("multicell", "sepa-normal", "sepa-redundant", "sepa-serial", "rig")
 
 #: The command-line spelling of each RobotParams field.
 OPTION_FOR_FIELD = {
@@ -69,40 +81,11 @@ class _ModelParser(argparse.ArgumentParser):
         super().error(message)
 
 
-# --- argument types ---------------------------------------------------------------------------
-
-def _number(text: str) -> float:
-    """A finite float, or an argparse error naming the text."""
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text.strip()!r} is not a number") from None
-    if not math.isfinite(value):
-        raise argparse.ArgumentTypeError(f"{text.strip()!r} is not a finite number")
-    return value
-
-
-def _integer(text: str) -> int:
-    try:
-        return int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text.strip()!r} is not an integer") from None
-
-
-def _number_pair(text: str) -> tuple[float, float]:
-    """'A,B' -> (A, B): exactly two comma-separated finite numbers."""
-    parts = text.split(",")
-    values = tuple(_number(p) for p in parts)
-    if len(values) != 2:
-        raise argparse.ArgumentTypeError(f"needs 2 comma-separated values A,B, got {len(values)} in {text!r}")
-    return values  # type: ignore[return-value]
-
-
 # --- parser -----------------------------------------------------------------------------------
 
 def _add_robot_options(parser: argparse.ArgumentParser) -> None:
     g = parser.add_argument_group("robot (the physical options are refused for --robot rig: fixed coefficients)")
-    g.add_argument("--robot", required=True, choices=robots.ROBOT_KINDS, help="robot variant (see below)")
+    g.add_argument("--robot", required=True, choices=ROBOT_KINDS, help="robot variant (see below)")
     g.add_argument("--cells", type=_integer, metavar="C",
                    help="multicell: number of cells C >= 1 (junctions n = C - 1); default 1")
     g.add_argument("--orientation", choices=("horizontal", "vertical"),
@@ -124,7 +107,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     """Add `sepa model torque` and `sepa model kinematics`."""
     fmt = argparse.RawDescriptionHelpFormatter
     model = subparsers.add_parser(
-        "model", formatter_class=fmt, help="robot model calculator: joint torques, kinematics",
+        VERB, formatter_class=fmt, help=HELP,
         description="Evaluate a robot model (shared/spec/robot.md): inverse dynamics or kinematics.",
         epilog=_NEGATIVE_NUMBERS_EPILOG,
     )
@@ -176,6 +159,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 def robot_params_from_args(args: argparse.Namespace) -> RobotParams:
     """RobotParams from the parsed options; a refusal is a UsageError naming the option."""
+    from pydantic import ValidationError
+
+    from sepa.robots import RobotParams
+
     given = {
         "cells": args.cells, "orientation": args.orientation, "balanced": args.balanced,
         "mass_kg": args.mass, "half_length_m": args.half_length, "payload_kg": args.payload,
@@ -204,6 +191,8 @@ def _describe_validation_error(exc: ValidationError, kind: str) -> str:
 
 
 def _parameter_summary(params: RobotParams, model: RobotModel) -> str:
+    from sepa import robots
+
     if params.kind == "rig":
         j = robots.RIG_J_KGM2
         return (f"fixed refined model: J = {j:g} kg*m^2, M11 = M22 = {model.a11 / j:g} J, "
@@ -222,6 +211,8 @@ def _parameter_summary(params: RobotParams, model: RobotModel) -> str:
 
 
 def _build(args: argparse.Namespace) -> tuple[RobotParams, RobotModel]:
+    from sepa.robots import ModelError
+
     params = robot_params_from_args(args)
     try:
         return params, params.build()
@@ -315,6 +306,8 @@ def run_kinematics(args: argparse.Namespace) -> int:
         ]
         print("\n".join(lines))
         return 0
+    from sepa.robots import ModelError
+
     try:
         q = model.inverse_kinematics(args.tip, args.branch)
     except ModelError as exc:

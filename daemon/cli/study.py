@@ -14,12 +14,21 @@ import argparse
 import json
 import sys
 from pathlib import Path
-from typing import Any, Callable
-
-from pydantic import BaseModel, ValidationError
+from typing import TYPE_CHECKING, Any, Callable
 
 from sepa.errors import SepaError, UsageError
-from sepa.studies import balance, payload, redundancy, workspace
+
+#: The verb this module adds, and its line in `sepa --help` (also shown before it is registered).
+VERB = "study"
+HELP = "offline design studies (payload, redundancy, balance, workspace)"
+
+
+if TYPE_CHECKING:
+    from pydantic import BaseModel
+
+#: The load cases of ``sepa.studies.redundancy.CASE_MOTOR_MASS_KG``, spelled out so that parsing does
+#: not import the study (numpy); tests/test_cli_imports.py holds the two equal.
+REDUNDANCY_CASES = ("I", "II")
 
 #: Parameter field -> command-line option, for error messages.
 _OPTION_OF_FIELD = {
@@ -35,6 +44,8 @@ _OPTION_OF_FIELD = {
 
 def _params(model: type[BaseModel], **values: Any) -> Any:
     """Build validated parameters from options given (None = default); errors name the option."""
+    from pydantic import ValidationError
+
     given = {k: v for k, v in values.items() if v is not None}
     try:
         return model(**given)
@@ -74,6 +85,8 @@ def _print_json(doc: dict) -> None:
 # --- sub-commands -----------------------------------------------------------------------------
 
 def _cmd_payload(args: argparse.Namespace) -> int:
+    from sepa.studies import payload
+
     params = _params(payload.PayloadStudyParams, torque_limit_nm=args.torque_limit, mass_kg=args.mass,
                      half_length_m=args.half_length, motor_mass_kg=args.motor_mass)
     plot = _plot_path(args.plot)
@@ -88,6 +101,8 @@ def _cmd_payload(args: argparse.Namespace) -> int:
 
 
 def _cmd_redundancy(args: argparse.Namespace) -> int:
+    from sepa.studies import redundancy
+
     params = _params(redundancy.RedundancyStudyParams, case=args.case)
     plot = _plot_path(args.plot)
     result = redundancy.run_redundancy_study(params)
@@ -101,6 +116,8 @@ def _cmd_redundancy(args: argparse.Namespace) -> int:
 
 
 def _cmd_balance(args: argparse.Namespace) -> int:
+    from sepa.studies import balance
+
     params = _params(balance.BalanceStudyParams, cells=args.cells, mass_kg=args.mass, half_length_m=args.half_length)
     result = balance.run_balance_study(params)
     if args.json:
@@ -111,6 +128,8 @@ def _cmd_balance(args: argparse.Namespace) -> int:
 
 
 def _cmd_workspace(args: argparse.Namespace) -> int:
+    from sepa.studies import workspace
+
     params = _params(workspace.WorkspaceStudyParams, cells=args.cells, half_length_m=args.half_length,
                      mass_kg=args.mass, singularity_margin=args.singularity_margin)
     plot = _plot_path(args.plot)
@@ -130,7 +149,7 @@ def _case(value: str) -> str:
 
 def register(subparsers: argparse._SubParsersAction) -> None:
     """Add `study` with its sub-commands to the `sepa` parser."""
-    study = subparsers.add_parser("study", help="offline design studies (payload, redundancy, balance, workspace)",
+    study = subparsers.add_parser(VERB, help=HELP,
                                   description="Offline design studies built on the robot models (studies.md).")
     sub = study.add_subparsers(dest="study", metavar="STUDY")
 
@@ -154,7 +173,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     r = sub.add_parser("redundancy", help="redundant motor at the middle joint vs at the tip",
                        description="Peak and RMS of |τ1|+|τ2|+|τ_redundant| along the cubic for the eight load "
                                    "tests, redundant motor at the middle joint or at the tip joint.")
-    r.add_argument("--case", type=_case, choices=sorted(redundancy.CASE_MOTOR_MASS_KG), default="I",
+    r.add_argument("--case", type=_case, choices=REDUNDANCY_CASES, default="I",
                    help="I: motor 0.44 kg, II: motor 0.88 kg (default I)")
     r.add_argument("--json", action="store_true", help="print the result as JSON")
     r.add_argument("--plot", metavar="FILE.png", help="write summed torque vs time, a panel per test")

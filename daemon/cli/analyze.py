@@ -1,0 +1,62 @@
+"""`sepa analyze LOG...`: metrics, report and plots of a recorded run over any window."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+from sepa.cli._logs import EPILOG_PARTS, FORMATTER, add_window, check_window, load, out_path, to_json
+
+#: The verb this module adds, and its line in `sepa --help` (also shown before it is registered).
+VERB = "analyze"
+HELP = "metrics, report and plots of a recorded run over any window"
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        VERB, help=HELP,
+        description="Compute a recorded run's metrics over a time window: every key of `sepa run --json` plus "
+        "tracking-error statistics, step responses (overshoot, 10–90 % rise, 2 % settling, from the logged "
+        "reference), control effort and time in saturation, loop timing histograms and late cycles, guard and "
+        "other events, recorder drops and damage (docs/analysis.md). A truncated log is analysed up to its last "
+        "complete chunk, with a warning saying how much was lost.",
+        epilog=EPILOG_PARTS + "\nexamples:\n  sepa analyze logs/run.mcap --report run.html\n"
+        "  sepa analyze logs/run.mcap --from 2 --to 4 --json", formatter_class=FORMATTER)
+    p.add_argument("logs", nargs="+", metavar="LOG", help="the log (or the parts of one run)")
+    add_window(p)
+    p.add_argument("--json", action="store_true", help="print the metrics as one JSON object")
+    p.add_argument("--report", metavar="FILE.html", help="write a self-contained HTML report with every plot")
+    p.add_argument("--plot", metavar="FILE.png", help="write the overview figure as PNG")
+    p.set_defaults(func=cmd_analyze)
+
+
+def cmd_analyze(args) -> int:
+    from sepa.analysis import metrics
+    from sepa.analysis.loading import log_config
+
+    check_window(args)
+    rep = out_path(args.report, ".html", "--report")
+    png = out_path(args.plot, ".png", "--plot")
+    log = load(args.logs)
+    try:
+        config = log_config(log)
+    except Exception:  # noqa: BLE001 - analysed without it
+        config = None
+    result = metrics.analyze(log, args.t_from, args.t_to, config=config)
+    cyc = metrics.window(log.cycles, args.t_from, args.t_to)
+    limits = [ch.limit_v for ch in config.output.channels] if config is not None else []
+    if rep is not None:
+        from sepa.analysis import report
+
+        report.run_report(rep, cyc, result, limits)
+        print(f"report: {rep}", file=sys.stderr)
+    if png is not None:
+        from sepa.analysis import plots
+
+        fig = plots.figure_main(cyc, result["events"], len(result["outputs"]),
+                                f"{Path(result['log']).name if result['log'] else 'log'}: {result.get('controller') or ''}")
+        png.write_bytes(plots.png_bytes(fig))
+        print(f"plot: {png}", file=sys.stderr)
+    print(to_json(result) if args.json else metrics.format_text(result))
+    return 0
