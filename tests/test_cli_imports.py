@@ -1,0 +1,245 @@
+"""What `sepa` imports before it does its job, and the constants the CLI spells out to stay light.
+
+Argument parsing and the client verbs (status, send, stop) must not import numpy, scipy,
+matplotlib, pydantic (or the drivers' libraries): an operator types them dozens of times an hour.
+Checked with ``python -X importtime``, which names every module a process imports, on the real
+`sepa` entry point; against a real daemon for the client verbs. No timing is asserted here
+(bench and the final report measure it).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import io
+import json
+import socket
+import subprocess
+import sys
+import threading
+
+import pytest
+
+import sepa.cli as sepa_cli
+from sepa.cli import _service, build_parser
+from sepa.cli.run import NO_APPROACH_OVERRIDE, run_overrides
+from sepa.service import client
+
+#: Top-level packages no parser and no client verb may import.
+HEAVY = {"numpy", "scipy", "matplotlib", "pydantic", "pydantic_core", "mcap", "can", "serial", "zstandard", "lz4"}
+VERBS = [__import__(name, fromlist=["VERB"]).VERB for name in sepa_cli.COMMAND_MODULES]
+
+
+def imported_modules(*args: str, env: dict | None = None, timeout: float = 60.0) -> tuple[set[str], subprocess.CompletedProcess]:
+    """Run ``python -X importtime -m sepa ARGS``; the top-level names of every module it imported."""
+    r = subprocess.run([sys.executable, "-X", "importtime", "-m", "sepa", *args], capture_output=True, text=True,
+                       timeout=timeout, env=env)
+    names = set()
+    rest = []
+    for line in r.stderr.splitlines():
+        if line.startswith("import time:"):
+            name = line.rsplit("|", 1)[1].strip()
+            if name != "package":  # the header line
+                names.add(name.split(".")[0])
+        else:
+            rest.append(line)
+    r.stderr = "\n".join(rest)
+    return names, r
+
+
+# --- what a verb imports ----------------------------------------------------------------------------------
+
+def test_the_importtime_probe_sees_a_heavy_import():
+    """The probe itself: a verb that does import numpy is seen to."""
+    names, r = imported_modules("model", "kinematics", "--robot", "rig", "--q=0.5,2.0", "--json")
+    assert r.returncode == 0, r.stderr
+    assert "numpy" in names and "pydantic" in names
+
+
+@pytest.mark.parametrize("verb", ["", *VERBS])
+def test_help_of_every_verb_imports_nothing_heavy(verb):
+    names, r = imported_modules(*([verb] if verb else []), "--help")
+    assert r.returncode == 0, r.stderr
+    assert "usage: sepa" in r.stdout
+    assert names & HEAVY == set()
+
+
+def test_client_verbs_without_a_daemon_import_nothing_heavy(tmp_path):
+    sock = str(tmp_path / "none.sock")
+    for args in (["status", "--json", "--socket", sock], ["send", "--socket", sock, "goto", "--q=-0.5,1.2"],
+                 ["stop", "--socket", sock], ["status"]):
+        names, r = imported_modules(*args)
+        assert r.returncode == 1 and "no sepa daemon at" in r.stderr, (args, r.stderr)
+        assert names & HEAVY == set(), args
+
+
+def test_bad_usage_is_refused_without_heavy_imports():
+    names, r = imported_modules("send", "--socket", "/tmp/x.sock", "goto", "--q=abc,1")
+    assert r.returncode == 2 and "argument --q: 'abc' is not a number" in r.stderr
+    assert names & HEAVY == set()
+
+
+def test_client_verbs_against_a_running_daemon_import_nothing_heavy(tmp_path):
+    """A real daemon (the embedded default, sockets and files under tmp_path): status, send, stop."""
+    sock = tmp_path / "s.sock"
+    sets = [f"service.socket_path={sock}", f"service.state_directory={tmp_path}/state", "loop.rate_hz=200",
+            f"recorder.directory={tmp_path}/logs", "loop.realtime.lock_memory=false", "loop.realtime.fifo_priority=0"]
+    start = subprocess.run([sys.executable, "-m", "sepa", "start", *[f"--set={s}" for s in sets]],
+                           capture_output=True, text=True, timeout=120)
+    assert start.returncode == 0, start.stderr
+    pid = int(start.stdout.split("pid ")[1].split(",")[0])
+    try:
+        names, r = imported_modules("status", "--json", "--socket", str(sock))
+        assert r.returncode == 0, r.stderr
+        status = json.loads(r.stdout)
+        assert status["state"] == "disarmed" and status["pid"] == pid
+        assert names & HEAVY == set()
+
+        names, r = imported_modules("send", "--socket", str(sock), "goto", "--q=0.5,2.0")
+        assert r.returncode == 1 and "arm" in r.stderr, r.stderr  # refused while disarmed, reason printed
+        assert names & HEAVY == set()
+
+        names, r = imported_modules("send", "--socket", str(sock), "switch", "--controller", "no-such-law")
+        assert r.returncode == 2, r.stderr  # 'invalid' answers are bad usage
+        assert names & HEAVY == set()
+    finally:
+        names, r = imported_modules("stop", "--socket", str(sock), timeout=120)
+    assert r.returncode == 0 and f"sepa daemon pid {pid} stopped" in r.stdout, r.stderr
+    assert names & HEAVY == set()
+
+
+# --- one verb's parser is the same parser -----------------------------------------------------------------
+
+def _help(parser, argv) -> str:
+    out = io.StringIO()
+    with contextlib.redirect_stdout(out), pytest.raises(SystemExit):
+        parser.parse_args(argv)
+    return out.getvalue()
+
+
+@pytest.mark.parametrize("verb", VERBS)
+def test_a_verb_built_alone_has_the_help_of_the_whole_parser(verb, monkeypatch):
+    monkeypatch.setenv("COLUMNS", "100")
+    assert _help(build_parser(verb), [verb, "--help"]) == _help(build_parser(), [verb, "--help"])
+
+
+def test_top_level_help_lists_every_verb_with_its_help_line(monkeypatch):
+    monkeypatch.setenv("COLUMNS", "100")
+    text = _help(build_parser(""), ["--help"])
+    assert text == _help(build_parser(), ["--help"])
+    assert all(f"    {v} " in text or f"    {v}\n" in text for v in VERBS)
+
+
+# --- constants spelled out in the CLI ---------------------------------------------------------------------
+
+def test_constants_spelled_out_in_the_cli_equal_their_sources():
+    from sepa import robots
+    from sepa.cli.model import ROBOT_KINDS
+    from sepa.cli.study import REDUNDANCY_CASES
+    from sepa.service.params import ServiceParams
+    from sepa.service.protocol import USAGE_ERRORS
+    from sepa.studies.redundancy import CASE_MOTOR_MASS_KG
+
+    assert ROBOT_KINDS == robots.ROBOT_KINDS
+    assert REDUNDANCY_CASES == tuple(sorted(CASE_MOTOR_MASS_KG))
+    assert client.USAGE_ERRORS == USAGE_ERRORS
+    assert _service.DEFAULT_STOP_TIMEOUT_S == ServiceParams().stop_timeout_s
+
+
+@pytest.mark.parametrize("runtime_dir", [None, "/run/user/4242/sepa-test"])
+def test_the_default_address_is_the_embedded_default_configurations(runtime_dir, monkeypatch):
+    from sepa.config import load_config
+    from sepa.service.instance import instance_paths
+
+    if runtime_dir:
+        monkeypatch.setenv("RUNTIME_DIRECTORY", runtime_dir)
+    else:
+        monkeypatch.delenv("RUNTIME_DIRECTORY", raising=False)
+    found = _service.default_address()
+    cfg = load_config(None, []).config
+    assert found is not None
+    assert found.paths == instance_paths(cfg)
+    assert found.socket == instance_paths(cfg).socket
+    assert found.stop_timeout_s == cfg.service.stop_timeout_s
+
+
+def test_a_config_file_is_validated_before_its_daemon_is_asked(tmp_path, capsys):
+    bad = tmp_path / "bad.toml"
+    bad.write_text("[service]\nsocket_path = 42\n")
+    assert sepa_cli.main(["status", "--config", str(bad)]) == 2
+    assert "socket_path" in capsys.readouterr().err
+    assert sepa_cli.main(["status", "--config", str(bad), "--socket", "/tmp/x.sock"]) == 2
+    assert "not both" in capsys.readouterr().err
+
+
+# --- sepa run --no-approach -------------------------------------------------------------------------------
+
+def test_no_approach_is_exactly_the_override():
+    parser = build_parser("run")
+    flag = parser.parse_args(["run", "--no-approach", "--set", "loop.rate_hz=100"])
+    override = parser.parse_args(["run", "--set", "loop.rate_hz=100", "--set", "trajectory.approach=false"])
+    assert run_overrides(flag) == run_overrides(override) == ["loop.rate_hz=100", NO_APPROACH_OVERRIDE]
+    assert NO_APPROACH_OVERRIDE == "trajectory.approach=false"
+    assert run_overrides(parser.parse_args(["run"])) == []
+    assert run_overrides(parser.parse_args(["run", "--lockstep", "--no-approach"])) == \
+        ["sim.time_base=lockstep", "trajectory.approach=false"]
+
+
+# --- the stdlib client ------------------------------------------------------------------------------------
+
+def test_client_names_a_missing_and_a_stale_socket(tmp_path):
+    missing = tmp_path / "missing.sock"
+    with pytest.raises(client.SocketUnavailable, match="the socket does not exist"):
+        client.request(missing, {"op": "status"}, 1.0)
+    stale = tmp_path / "stale.sock"
+    s = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+    s.bind(str(stale))
+    s.close()  # the file stays, nobody listens
+    with pytest.raises(client.SocketUnavailable, match="connection refused"):
+        client.request(stale, {"op": "status"}, 1.0)
+
+
+def test_client_sends_one_line_and_reads_one_answer(tmp_path):
+    path = tmp_path / "one.sock"
+    server = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+    server.bind(str(path))
+    server.listen(1)
+    got = {}
+
+    def serve():
+        conn, _ = server.accept()
+        with conn:
+            buf = b""
+            while not buf.endswith(b"\n"):
+                buf += conn.recv(4096)
+            got["line"] = buf
+            conn.sendall(b'{"ok":true,"op":"goto","data":{"pid":7}}\n{"ignored":1}\n')
+
+    t = threading.Thread(target=serve)
+    t.start()
+    try:
+        resp = client.request(path, {"op": "goto", "q_rad": (0.5, -1.25)}, 5.0)
+    finally:
+        t.join(5.0)
+        server.close()
+    assert got["line"] == b'{"op":"goto","q_rad":[0.5,-1.25]}\n'
+    assert resp == {"ok": True, "op": "goto", "data": {"pid": 7}}
+
+
+def test_client_names_a_daemon_that_hangs_up(tmp_path):
+    path = tmp_path / "hangup.sock"
+    server = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+    server.bind(str(path))
+    server.listen(1)
+    def serve():
+        conn, _ = server.accept()
+        conn.recv(4096)
+        conn.close()
+
+    t = threading.Thread(target=serve)
+    t.start()
+    try:
+        with pytest.raises(client.SocketUnavailable, match="closed the connection without answering"):
+            client.request(path, {"op": "status"}, 5.0)
+    finally:
+        t.join(5.0)
+        server.close()
