@@ -243,3 +243,58 @@ def test_client_names_a_daemon_that_hangs_up(tmp_path):
     finally:
         t.join(5.0)
         server.close()
+
+
+# --- the writer process `sepa run` starts before it imports -----------------------------------------------
+
+def _recorder(tmp_path, name):
+    from sepa.recorder import Recorder, RecorderParams
+
+    return Recorder(RecorderParams(directory=str(tmp_path), ring_records=64), tmp_path / name, lockstep=True,
+                    rate_hz=1000.0)
+
+
+def test_the_recorder_takes_the_prestarted_writer(tmp_path):
+    from sepa.recorder import read_log, spawn
+
+    spawn.prestart_writer()
+    prestarted = spawn._spare.proc
+    rec = _recorder(tmp_path, "a.mcap")
+    rec.start()
+    assert rec.writer_pid == prestarted.pid and spawn._spare is None
+    result = rec.close()
+    assert prestarted.poll() == 0
+    log = read_log(result.parts)
+    assert log.metadata["sepa"]["run_id"] == rec.run_id and len(log.cycles) == 0
+    # the next recorder starts its own writer
+    rec = _recorder(tmp_path, "b.mcap")
+    rec.start()
+    assert rec.writer_pid != prestarted.pid
+    rec.close()
+
+
+def test_a_writer_prestarted_from_another_environment_is_not_taken(tmp_path, monkeypatch):
+    from sepa.recorder import spawn
+
+    spawn.prestart_writer()
+    prestarted = spawn._spare.proc
+    monkeypatch.setenv("SEPA_TEST_ENVIRONMENT_CHANGED", "1")  # the writer reads test hooks from its environment
+    rec = _recorder(tmp_path, "c.mcap")
+    rec.start()
+    try:
+        assert rec.writer_pid != prestarted.pid
+        assert prestarted.poll() is not None  # given up and reaped
+    finally:
+        rec.close()
+
+
+def test_an_unused_prestarted_writer_exits_and_is_reaped():
+    from sepa.recorder import spawn
+
+    spawn.prestart_writer()
+    first = spawn._spare.proc
+    spawn.prestart_writer()  # replaces it
+    assert first.poll() == 1  # EOF before a configuration: the writer reported it and exited
+    second = spawn._spare.proc
+    spawn._discard_spare()
+    assert second.poll() == 1 and spawn._spare is None

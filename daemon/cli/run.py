@@ -49,14 +49,17 @@ def run_overrides(args: argparse.Namespace) -> list[str]:
 
 
 def cmd_run(args: argparse.Namespace) -> int:
-    from sepa.config import load_config
     from sepa.errors import UsageError
-    from sepa.run import run_task
-    from sepa.summary import format_text
+    from sepa.recorder.spawn import prestart_writer
 
     overrides = run_overrides(args)
     if args.duration is not None and not args.duration > 0:
         raise UsageError(f"--duration: {args.duration} must be positive")
+    prestart_writer()  # the log's writer process starts while this one imports and builds the loop
+    from sepa.config import load_config
+    from sepa.run import run_task
+    from sepa.summary import format_text
+
     loaded = load_config(args.config, overrides)
     result = run_task(loaded, log_path=args.log, duration_s=args.duration, install_sigint=True)
     for w in result.warnings:

@@ -23,7 +23,6 @@ import os
 import select
 import struct
 import subprocess
-import sys
 import threading
 import time
 import uuid
@@ -46,6 +45,7 @@ from sepa.record_layout import (
 from sepa.recorder import ring
 from sepa.recorder.channels import META_CONFIG, META_SEPA, part_path
 from sepa.recorder.params import RecorderParams
+from sepa.recorder.spawn import take_writer
 
 #: keys of the "sepa" metadata record that the recorder owns
 RESERVED_SEPA_KEYS = frozenset({
@@ -267,10 +267,11 @@ class Recorder:
         buf = self._shm.buf
         self._buf = buf
         self._layout.write_description(buf)
-        # pre-fill the CDR header of every slot (also faults in every page of the ring now)
-        for i in range(self._cap):
-            off = self._base + i * self._size
-            buf[off:off + 4] = CDR_LE_HEADER
+        # pre-fill the CDR header of every slot (also faults in every page of the ring now): byte k of
+        # every header in one strided copy
+        end = self._base + self._cap * self._size
+        for k in range(len(CDR_LE_HEADER)):
+            buf[self._base + k:end:self._size] = CDR_LE_HEADER[k:k + 1] * self._cap
         mb, ms = self._layout.msg_base, self._layout.msg_slot_bytes
         for i in range(self._layout.msg_slots):
             buf[mb + i * ms] = 0
@@ -302,20 +303,9 @@ class Recorder:
             "library": f"sepa-recorder/{__version__}",
             "start_wall_time_ns": wall_ns,
         }
-        ctl_r, ctl_w = os.pipe()
-        res_r, res_w = os.pipe()
-        self._ctl_w, self._res_r = ctl_w, res_r
-        env = dict(os.environ)
-        pkg_root = str(Path(__file__).resolve().parents[2])
-        env["PYTHONPATH"] = pkg_root + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
-        try:
-            self._proc = subprocess.Popen(
-                [sys.executable, "-m", "sepa.recorder.writer", str(ctl_r), str(res_w)],
-                pass_fds=(ctl_r, res_w), stdin=subprocess.DEVNULL, env=env, close_fds=True,
-            )
-        finally:
-            os.close(ctl_r)
-            os.close(res_w)
+        writer = take_writer()  # prestarted by `sepa run` while it imported, or started now
+        self._proc, self._ctl_w, self._res_r = writer.proc, writer.ctl_w, writer.res_r
+        ctl_w = writer.ctl_w
         data = (json.dumps(config) + "\n").encode()
         try:
             while data:
