@@ -147,9 +147,10 @@ def test_constants_spelled_out_in_the_cli_equal_their_sources():
 
 @pytest.mark.parametrize("runtime_dir", [None, "/run/user/4242/sepa-test"])
 def test_the_default_address_is_the_embedded_default_configurations(runtime_dir, monkeypatch):
-    from sepa.config import load_config
+    from sepa.config import embedded_default_text, load_config
     from sepa.service.instance import instance_paths
 
+    assert _service.embedded_default_path().read_text() == embedded_default_text()
     if runtime_dir:
         monkeypatch.setenv("RUNTIME_DIRECTORY", runtime_dir)
     else:

@@ -70,16 +70,23 @@ def default_address() -> Address | None:
     """The embedded default configuration's daemon, read with ``tomllib`` alone; None when that
     configuration says more than its socket follows from (a ``[service]`` table, hardware)."""
     import tomllib
-    from importlib import resources
     from types import SimpleNamespace
 
     from sepa.service import instance
 
-    data = tomllib.loads(resources.files("sepa").joinpath("data", "default.toml").read_text())
+    data = tomllib.loads(embedded_default_path().read_text())
     if "service" in data or data.get("daq", {}).get("backend") != "sim":
         return None
     sock = instance.resolve_socket_path(SimpleNamespace(socket_path=None))
     return Address(sock, instance.paths_for_socket(sock), DEFAULT_STOP_TIMEOUT_S)
+
+
+def embedded_default_path() -> Path:
+    """The file of the embedded default configuration (``sepa.config.embedded_default_text``'s, found
+    without ``importlib.resources``, which imports ``tempfile`` and ``shutil``)."""
+    import sepa
+
+    return Path(sepa.__file__).parent / "data" / "default.toml"
 
 
 def call(sock: Path, req: dict, timeout_s: float = 30.0) -> dict:
