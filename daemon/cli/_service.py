@@ -14,6 +14,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING
 
+from sepa.cli._args import add_config
 from sepa.errors import UsageError
 
 if TYPE_CHECKING:
@@ -29,8 +30,8 @@ DEFAULT_STOP_TIMEOUT_S = 15.0
 def address_parent() -> argparse.ArgumentParser:
     """The ``--config FILE | --socket PATH`` options of stop, status and send (a parent parser)."""
     address = argparse.ArgumentParser(add_help=False)
-    address.add_argument("--config", metavar="FILE", default=argparse.SUPPRESS,
-                         help="find the daemon by this configuration's socket (service.socket_path)")
+    add_config(address, help="find the daemon by this configuration's socket (service.socket_path)",
+               default=argparse.SUPPRESS)
     address.add_argument("--socket", metavar="PATH", default=argparse.SUPPRESS, help="the daemon's control socket")
     return address
 
