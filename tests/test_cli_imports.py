@@ -26,7 +26,8 @@ from sepa.service import client
 
 #: Top-level packages no parser and no client verb may import.
 HEAVY = {"numpy", "scipy", "matplotlib", "pydantic", "pydantic_core", "mcap", "can", "serial", "zstandard", "lz4"}
-VERBS = [__import__(name, fromlist=["VERB"]).VERB for name in sepa_cli.COMMAND_MODULES]
+MODULES = [__import__(name, fromlist=["register"]) for name in sepa_cli.COMMAND_MODULES]
+VERBS = [m.VERB for m in MODULES if hasattr(m, "VERB")]
 
 
 def imported_modules(*args: str, env: dict | None = None, timeout: float = 60.0) -> tuple[set[str], subprocess.CompletedProcess]:
@@ -105,6 +106,12 @@ def test_client_verbs_against_a_running_daemon_import_nothing_heavy(tmp_path):
         names, r = imported_modules("stop", "--socket", str(sock), timeout=120)
     assert r.returncode == 0 and f"sepa daemon pid {pid} stopped" in r.stdout, r.stderr
     assert names & HEAVY == set()
+
+
+def test_every_verb_module_names_its_verb_and_help_line():
+    """VERB and HELP let `sepa OTHER` skip building this verb's parser (sepa.cli.build_parser)."""
+    for m in MODULES:
+        assert isinstance(getattr(m, "VERB", None), str) and isinstance(getattr(m, "HELP", None), str), m.__name__
 
 
 # --- one verb's parser is the same parser -----------------------------------------------------------------

@@ -53,10 +53,11 @@ def build_parser(verb: str | None = None) -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     for name in COMMAND_MODULES:
         module = importlib.import_module(name)
-        if verb is None or verb == module.VERB:
+        name_of = getattr(module, "VERB", None)  # a module without VERB/HELP is always built in full
+        if verb is None or name_of is None or verb == name_of:
             module.register(sub)
         else:
-            sub.add_parser(module.VERB, help=module.HELP)
+            sub.add_parser(name_of, help=module.HELP)
     return parser
 
 
