@@ -1,8 +1,9 @@
 """The writer process: drains the shared-memory rings and writes MCAP parts.
 
-Started by :class:`sepa.recorder.recorder.Recorder` as ``python -m sepa.recorder.writer
-CTL_FD RESULT_FD`` (a fresh interpreter: nothing is forked from a process that may hold threads,
-and the caller's ``__main__`` is not re-imported). Stdlib + ``mcap`` only, so it starts in
+Started for a :class:`sepa.recorder.recorder.Recorder` by :mod:`sepa.recorder.spawn` as
+``python -m sepa.recorder.writer CTL_FD RESULT_FD`` (a fresh interpreter: nothing is forked from a
+process that may hold threads, and the caller's ``__main__`` is not re-imported), possibly before
+the recorder exists (it waits for its configuration line). Stdlib + ``mcap`` only, so it starts in
 about 70 ms.
 
 Protocol
