@@ -41,6 +41,10 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def cmd_start(args) -> int:
+    if args.foreground:  # this process runs the loop: its log's writer starts while it imports
+        from sepa.recorder.spawn import prestart_writer
+
+        prestart_writer()
     from sepa.config import load_config
 
     loaded = load_config(args.config, args.overrides)
