@@ -246,9 +246,11 @@ class ServiceTask:
         # a move planned from a moving arm starts on the loop's time axis where its state was measured
         # (or, taking over from the reference, where it was predicted: until then it is that reference):
         # the arm should be where the move is by now
+        # Taking over from the reference the loop follows, the reference stays continuous whatever the
+        # arm's tracking error (which the following-error guard bounds): nothing to compare.
         expected = plan.q0_rad if plan.t0_s is None else plan.first.sample(t_s - plan.t0_s)[0]
         moved = float(np.max(np.abs(np.asarray(loop.measured_q) - np.asarray(expected))))
-        if moved > self.plan_tolerance_rad:
+        if from_ref is None and moved > self.plan_tolerance_rad:
             return False, (f"{op} refused: the arm moved {moved:.3f} rad since the move was planned "
                            f"(more than service.plan_tolerance_rad = {self.plan_tolerance_rad:g}): send it again"), None
         if plan.approach is not None:
