@@ -12,29 +12,42 @@ is not one (``--set controller.name=pid``, ``--set 'trajectory.targets_rad=[[0.8
 from __future__ import annotations
 
 import json
+import math
 import tomllib
 from dataclasses import dataclass
 from importlib import resources
 from pathlib import Path
-from typing import Any, Literal
+from typing import Annotated, Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
 from sepa import CONFIG_SCHEMA_VERSION
 from sepa.controllers.params import ControllerParams
-from sepa.errors import UsageError
-from sepa.guards import GuardParams, LimitParams
-from sepa.output_stage import OutputParams
+from sepa.errors import SepaError, UsageError
+from sepa.guards import GuardParams, Guards, LimitParams
+from sepa.output_stage import OutputParams, OutputStage
 from sepa.recorder.params import RecorderParams
 from sepa.robots import CoefficientModelParams, RobotModel, RobotParams
 from sepa.service.params import ServiceParams
-from sepa.signals import SignalParams
+from sepa.signals import SignalConditioner, SignalParams
 from sepa.trajectories import TrajectoryParams
 from sepa.drivers.ad512.params import Ad512Params
 from sepa.drivers.canbridge.params import CanBridgeParams
 from sepa.drivers.sim.params import SimParams
 
 DEFAULT_CONFIG_NAME = "default.toml"
+
+#: Upper bounds that keep a value's meaning (see the field descriptions).
+MAX_DURATION_S = 86400.0      # a `sepa run` task: one day
+MAX_STOP_RAMP_S = 2.0         # the controlled stop's torque ramp
+MAX_IO_TIMEOUT_S = 1.0        # one driver read or write
+MAX_CPU_INDEX = 1023          # CPU_SETSIZE − 1
+#: A configuration file is text of at most this size, bytes.
+MAX_CONFIG_BYTES = 1 << 20
+#: Tables and arrays nest at most this deep (the deepest real key, sim.faults[i].x, is 3).
+MAX_NESTING = 16
+#: TOML integers are 64-bit signed.
+_INT64 = (-(1 << 63), (1 << 63) - 1)
 
 
 class EstimateParams(BaseModel):
@@ -90,36 +103,49 @@ class ControllerSection(ControllerParams):
 class DaqParams(BaseModel):
     """Config section ``[daq]``: which DAQ backend, and its link settings."""
 
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
 
     backend: Literal["sim", "ad512", "canbridge"] = Field("sim", description="DAQ backend by name")
     port: str | None = Field(None, description="ad512: serial device path (e.g. /dev/ttyUSB0)")
     interface: str = Field("virtual", description="canbridge: python-can interface name")
     channel: str = Field("sepa0", description="canbridge: python-can channel")
     emulate_bridge: bool = Field(False, description="canbridge: run the bridge emulator in-process on the virtual bus")
-    read_timeout_s: float = Field(0.02, gt=0, description="driver read timeout, s")
-    write_timeout_s: float = Field(0.02, gt=0, description="driver write timeout, s")
+    read_timeout_s: float = Field(
+        0.02, gt=0, le=MAX_IO_TIMEOUT_S, description=f"driver read timeout, s (≤ {MAX_IO_TIMEOUT_S:g} s: a "
+        "longer wait is a stall the timing guard must see, not a slow read)")
+    write_timeout_s: float = Field(
+        0.02, gt=0, le=MAX_IO_TIMEOUT_S, description=f"driver write timeout, s (≤ {MAX_IO_TIMEOUT_S:g} s)")
     ad512: Ad512Params = Field(default_factory=Ad512Params, description="ad512: link, watchdog and channel settings")
     canbridge: CanBridgeParams = Field(default_factory=CanBridgeParams, description="canbridge: CiA 401 node settings")
 
 
 class RealtimeParams(BaseModel):
+    """Config section ``[loop.realtime]``: scheduling of the control thread (real-time runs only)."""
+
     model_config = ConfigDict(extra="forbid")
 
     fifo_priority: int | None = Field(
         80, ge=0, le=99, description="SCHED_FIFO priority of the control thread; 0 (or --set …=null) = SCHED_OTHER")
     lock_memory: bool = Field(True, description="mlockall() so page faults cannot stall the loop")
-    cpus: list[int] | None = Field(None, description="pin the control thread to these CPUs")
+    cpus: list[Annotated[int, Field(ge=0, le=MAX_CPU_INDEX)]] | None = Field(
+        None, min_length=1, max_length=MAX_CPU_INDEX + 1,
+        description=f"pin the control thread to these CPUs (indices 0…{MAX_CPU_INDEX}); None = no pinning")
 
 
 class LoopParams(BaseModel):
-    """Config section ``[loop]``: the fixed-rate executive."""
+    """Config section ``[loop]``: the fixed-rate executive. Every value is finite and bounded."""
 
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
 
-    rate_hz: float = Field(1000.0, ge=1.0, le=20000.0, description="control rate, Hz")
-    duration_s: float = Field(10.0, gt=0, description="length of a `sepa run` task, s")
-    stop_ramp_s: float = Field(0.2, ge=0, description="controlled stop: torque ramped to zero over this time, s (integrals frozen meanwhile)")
+    rate_hz: float = Field(1000.0, ge=1.0, le=20000.0, description="control rate, Hz (1…20000)")
+    duration_s: float = Field(
+        10.0, gt=0, le=MAX_DURATION_S,
+        description=f"length of a `sepa run` task, s (at most {MAX_DURATION_S:g} s, one day)")
+    stop_ramp_s: float = Field(
+        0.2, ge=0, le=MAX_STOP_RAMP_S,
+        description=f"controlled stop: torque ramped to zero over this time, s (integrals frozen meanwhile); "
+        f"0…{MAX_STOP_RAMP_S:g} s: a stop must end well within systemd's TimeoutStopSec (15 s), or the "
+        "daemon is killed and the log cut")
     realtime: RealtimeParams = Field(default_factory=RealtimeParams)
 
 
@@ -198,6 +224,8 @@ def parse_override(item: str) -> tuple[list[str], Any]:
         value = tomllib.loads(f"v = {raw}")["v"]
     except tomllib.TOMLDecodeError:
         value = raw
+    except RecursionError:
+        raise UsageError(f"--set {key}: value nested too deeply (at most {MAX_NESTING} levels)") from None
     return key.split("."), value
 
 
@@ -241,30 +269,132 @@ def _restart_section_if_redefined(data: dict, section: tuple[str, ...], key: str
         node[section[-1]] = {}
 
 
+def read_config_text(path: str | Path) -> str:
+    """The text of a configuration file: at most MAX_CONFIG_BYTES of UTF-8. UsageError naming the file."""
+    source = str(path)
+    try:
+        with open(path, "rb") as fh:
+            raw = fh.read(MAX_CONFIG_BYTES + 1)  # bounded: /dev/zero or a huge file cannot fill memory
+    except OSError as exc:
+        raise UsageError(f"cannot read config {source}: {exc.strerror}") from None
+    if len(raw) > MAX_CONFIG_BYTES:
+        raise UsageError(f"{source}: larger than {MAX_CONFIG_BYTES} bytes: not a configuration file")
+    try:
+        return raw.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        line = raw.count(b"\n", 0, exc.start) + 1
+        raise UsageError(f"{source}: not UTF-8 text (byte {raw[exc.start]:#04x} at offset {exc.start}, line {line}): "
+                         "TOML files are UTF-8") from None
+
+
+def _parse_toml(text: str, what: str) -> dict:
+    """tomllib.loads with its two failures as UsageError naming ``what``."""
+    try:
+        return tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise UsageError(f"{what}: not valid TOML: {exc}") from None
+    except RecursionError:  # tomllib recurses once per nesting level
+        raise UsageError(f"{what}: arrays or tables nested too deeply (at most {MAX_NESTING} levels)") from None
+
+
+def check_values(data: Any, source: str) -> None:
+    """Refuse, naming the key, what no field may hold: a non-finite float (inf, nan), an integer
+    outside TOML's 64 bits, or nesting deeper than MAX_NESTING. Iterative, so any depth is safe."""
+    stack: list[tuple[str, Any, int]] = [("", data, 0)]
+    while stack:
+        key, value, depth = stack.pop()
+        where = key or "(top level)"
+        if depth > MAX_NESTING:
+            raise UsageError(f"{source}: {where}: arrays or tables nested deeper than {MAX_NESTING} levels")
+        if isinstance(value, dict):
+            stack.extend((f"{key}.{k}" if key else str(k), v, depth + 1) for k, v in value.items())
+        elif isinstance(value, list):
+            stack.extend((f"{key}.{i}", v, depth + 1) for i, v in enumerate(value))
+        elif isinstance(value, float) and not math.isfinite(value):
+            raise UsageError(f"{source}: {where}: must be a finite number, got {value}")
+        elif isinstance(value, int) and not isinstance(value, bool) and not _INT64[0] <= value <= _INT64[1]:
+            raise UsageError(f"{source}: {where}: integer {value} is outside the 64-bit range")
+
+
+def check_buildable(cfg: SepaConfig, source: str) -> None:
+    """Build, once, every part `sepa run` builds from the configuration before anything moves (model
+    estimate, output stage, planning limits, reference, controller, filters, guards, the simulator),
+    so a configuration that check-config accepts is one `sepa run` can start. UsageError naming the
+    section on failure. The reference is not validated against the limits here: that depends on the
+    run's duration (`sepa run --duration`) and is the run's own refusal ("refused before motion")."""
+    from sepa.controllers import create_controller  # lazy: these modules import this one
+    from sepa.drivers.registry import create_driver
+    from sepa.run import trajectory_limits
+    from sepa.drivers.base import DriverError
+    from sepa.trajectories import build_trajectory
+
+    def fail(section: str, exc: Exception | str):
+        if isinstance(exc, ValidationError):
+            msg = "; ".join(f"{'.'.join(str(p) for p in e['loc'])}: {e['msg'].removeprefix('Value error, ')}".lstrip(": ")
+                            for e in exc.errors())
+        else:
+            msg = str(exc)
+        if msg.startswith((f"{section}.", f"{section}:", f"{section} ")):  # already names its key
+            raise UsageError(f"{source}: {msg}") from None
+        raise UsageError(f"{source}: {section}: {msg}") from None
+
+    rate = cfg.loop.rate_hz
+    try:
+        estimate = cfg.estimate()
+    except (ValueError, TypeError) as exc:  # ModelError, pydantic ValidationError (a ValueError)
+        fail("controller.model", exc)
+    try:
+        output = OutputStage(cfg.output, estimate)
+    except ValueError as exc:
+        fail("output", exc)
+    try:
+        trajectory_limits(cfg, output)
+    except ValueError as exc:
+        fail("limits", exc)
+    try:
+        build_trajectory(cfg.trajectory)
+    except (ValueError, SepaError) as exc:
+        fail("trajectory", exc)
+    try:
+        create_controller(cfg.controller.name, cfg.controller, estimate, rate)
+    except (ValueError, SepaError) as exc:
+        fail(f"controller.{cfg.controller.name.replace('-', '_')}", exc)
+    try:
+        SignalConditioner(cfg.signals, rate)
+    except (ValueError, SepaError) as exc:
+        fail("signals", exc)
+    try:
+        Guards(cfg.limits, cfg.guards, estimate.singularity_measure, rate)
+    except (ValueError, OverflowError) as exc:
+        fail("guards", exc)
+    if cfg.daq.backend == "sim":  # the other backends open links when created
+        try:
+            create_driver("sim", daq=cfg.daq, sim=cfg.sim, plant=cfg.plant_model(), rate_hz=rate)
+        except DriverError as exc:
+            fail("sim", exc.message)
+        except ValueError as exc:
+            fail("sim", exc)
+
+
 def load_config(path: str | Path | None = None, overrides: list[str] | None = None) -> LoadedConfig:
     """Read, override and validate a configuration. Raises UsageError naming the key on failure."""
     overrides = list(overrides or [])
     if path is None:
         source, text = "<embedded default>", embedded_default_text()
     else:
-        source = str(path)
-        try:
-            text = Path(path).read_text()
-        except OSError as exc:
-            raise UsageError(f"cannot read config {source}: {exc.strerror}") from None
-    try:
-        data = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as exc:
-        raise UsageError(f"{source}: not valid TOML: {exc}") from None
+        source, text = str(path), read_config_text(path)
+    data = _parse_toml(text, source)
     parsed = [parse_override(item) for item in overrides]
     for section, discriminator in SECTION_DISCRIMINATORS:
         _restart_section_if_redefined(data, section, discriminator, parsed)
     for key, value in parsed:
         apply_override(data, key, value)
+    check_values(data, source)
     try:
         config = SepaConfig.model_validate(data)
     except ValidationError as exc:
         raise UsageError(format_validation_error(exc, source)) from None
+    check_buildable(config, source)
     return LoadedConfig(config=config, source=source, text=text, overrides=overrides)
 
 
