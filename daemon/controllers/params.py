@@ -36,13 +36,63 @@ ControllerName = Literal[
     "nonlinear-pid", "modulated-pd", "phase-plane-pd",
 ]
 
+#: Ceilings per unit: no sane rig needs more (the two-cell rig's amplifiers give 1.29 N·m; a gain at
+#: the ceiling saturates them at a fraction of a milliradian), yet each is far above every shipped,
+#: spec or source gain set. They exist so a typo (1e12 for 1e2) is refused, not run.
+MAX_NM_PER_RAD = 1e4          # N·m/rad: stiffness (pid, feedforward, nonlinear-pid, pd laws)
+MAX_NM_PER_RAD2 = 1e5         # N·m/rad²: modulated-pd stiffness growth
+MAX_NMS_PER_RAD = 1e3         # N·m·s/rad: damping
+MAX_NMS_PER_RAD2 = 1e4        # N·m·s/rad²: modulated-pd damping decrease
+MAX_NM_PER_RAD_S = 1e5        # N·m/(rad·s): integral gain in torque units
+MAX_PER_S2 = 1e6              # 1/s²: acceleration-domain kp (ω_n = 1000 rad/s)
+MAX_PER_S = 1e4               # 1/s: acceleration-domain kv, surface slopes Λ, reaching gain K
+MAX_PER_S3 = 1e8              # 1/s³: acceleration-domain ki
+MAX_RAD_S2 = 1e5              # rad/s² (or (rad/s²)/(rad/s)^α): reaching gains, disturbance bounds
+MAX_BAND_RAD_S = 100.0        # rad/s: speed bands and boundary layers (beyond any joint speed limit)
+MAX_INTEGRAL_NM = 1e3         # N·m: integral clamps in torque units
+MAX_INTEGRAL_RAD_S2 = 1e6     # rad/s²: integral clamp of computed torque
+MAX_DIMENSIONLESS = 1e3       # nonlinear-pid K0, |K1|
+MAX_PER_RAD = 1e3             # 1/rad: nonlinear-pid K2
+MAX_S_PER_RAD = 1e3           # s/rad: phase-plane sharpness k
+MAX_EXPONENT = 20.0           # phase-plane exponent clip: Ω ≤ 1 + e^20 ≈ 4.9e8
+
+
+def _range(lo: float | None, hi: float, strict_lo: bool = False):
+    """A finite float in [lo, hi] (or (lo, hi] with strict_lo)."""
+    bound = {"gt": lo} if strict_lo else ({"ge": lo} if lo is not None else {})
+    return Annotated[float, Field(le=hi, allow_inf_nan=False, **bound)]
+
+
+def _pair(item):
+    """A per-joint pair [joint 1, joint 2] of ``item``."""
+    return Annotated[list[item], Field(min_length=2, max_length=2)]
+
+
+def _nonneg_pair(hi: float):
+    return _pair(_range(0.0, hi))
+
+
+def _pos_pair(hi: float):
+    return _pair(_range(0.0, hi, strict_lo=True))
+
+
 _Finite = Annotated[float, Field(allow_inf_nan=False)]
 _NonNeg = Annotated[float, Field(ge=0, allow_inf_nan=False)]
 _Pos = Annotated[float, Field(gt=0, allow_inf_nan=False)]
-#: A per-joint pair [joint 1, joint 2].
+#: A per-joint pair [joint 1, joint 2] (no ceiling; the laws' fields use the bounded forms below).
 FinitePair = Annotated[list[_Finite], Field(min_length=2, max_length=2)]
 NonNegPair = Annotated[list[_NonNeg], Field(min_length=2, max_length=2)]
 PosPair = Annotated[list[_Pos], Field(min_length=2, max_length=2)]
+
+
+_IntegralLimitNm = Annotated[float, Field(gt=0, le=MAX_INTEGRAL_NM, allow_inf_nan=False)] | None
+_INTEGRAL_LIMIT_NM_DOC = f"clamp |Ki ∫e| per joint, N·m, > 0 and ≤ {MAX_INTEGRAL_NM:g} (None = no clamp)"
+
+
+def _rng(hi: float, unit: str, lo: str = "0") -> str:
+    """The range as the field descriptions state it."""
+    return f"{lo}…{hi:g} {unit}".rstrip()
+
 
 # Converted source gain sets (see units.py for the unit assumptions).
 _PID_RIG = source_gains_to_params("pid", speed_signal="pot")
@@ -59,7 +109,7 @@ def _default(values: dict, key: str):
 
 
 class _Strict(BaseModel):
-    model_config = ConfigDict(extra="forbid", frozen=True)
+    model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
 
 
 class _IntegralOptions(_Strict):
@@ -72,9 +122,9 @@ class _IntegralOptions(_Strict):
 class _FrictionEstimate(_Strict):
     include_friction: bool = Field(
         True, description="add the estimate's friction F̂ = f sgn(w) + b w (N·m); false drops it")
-    friction_sign_band_rad_s: _NonNeg = Field(
+    friction_sign_band_rad_s: _range(0.0, MAX_BAND_RAD_S) = Field(
         0.05, description="smooth sign for F̂: sgn(w) is replaced by clip(w / band, −1, 1) within this "
-        "speed band, rad/s (0 = exact sign; a noisy speed then chatters the Coulomb term by ±f)")
+        f"speed band, rad/s, 0…{MAX_BAND_RAD_S:g} (0 = exact sign; a noisy speed then chatters the Coulomb term by ±f)")
 
 
 class _MeasuredFrictionEstimate(_FrictionEstimate):
@@ -91,14 +141,19 @@ class PidParams(_IntegralOptions):
     0.930 N·m·s/rad, 0.279 N·m/(rad·s); about critically damped on the rig model.
     """
 
-    kp: NonNegPair = Field(default_factory=_default(_PID_RIG, "kp"), description="proportional gain per joint, N·m/rad")
-    kd: NonNegPair = Field(default_factory=_default(_PID_RIG, "kd"), description="derivative gain per joint, N·m·s/rad")
-    ki: NonNegPair = Field(default_factory=_default(_PID_RIG, "ki"), description="integral gain per joint, N·m/(rad·s) (0 = no integral)")
+    kp: _pos_pair(MAX_NM_PER_RAD) = Field(
+        default_factory=_default(_PID_RIG, "kp"),
+        description=f"proportional gain per joint, N·m/rad, > 0 and ≤ {MAX_NM_PER_RAD:g} (every variant has the P term)")
+    kd: _nonneg_pair(MAX_NMS_PER_RAD) = Field(
+        default_factory=_default(_PID_RIG, "kd"), description=f"derivative gain per joint, N·m·s/rad, {_rng(MAX_NMS_PER_RAD, '')}")
+    ki: _nonneg_pair(MAX_NM_PER_RAD_S) = Field(
+        default_factory=_default(_PID_RIG, "ki"),
+        description=f"integral gain per joint, N·m/(rad·s), {_rng(MAX_NM_PER_RAD_S, '')} (0 = no integral)")
     derivative_on: Literal["error", "measurement"] = Field(
         "measurement", description="'measurement': damp −θ̇ (set-point variant, the spec's default for "
         "regulation); 'error': damp ė = θ̇d − θ̇ (tracking variant)")
     gravity_compensation: bool = Field(False, description="add the estimate's gravity Ĝ(θ), N·m (vertical robots)")
-    integral_limit_nm: _Pos | None = Field(None, description="clamp |Ki ∫e| per joint, N·m (None = no clamp)")
+    integral_limit_nm: _IntegralLimitNm = Field(None, description=_INTEGRAL_LIMIT_NM_DOC)
 
 
 class FeedforwardParams(_IntegralOptions, _FrictionEstimate):
@@ -108,10 +163,14 @@ class FeedforwardParams(_IntegralOptions, _FrictionEstimate):
     to torque units; τ_model is computed in N·m here, so only these feedback gains convert.
     """
 
-    kp: NonNegPair = Field(default_factory=_default(_FF_RIG, "kp"), description="proportional gain per joint, N·m/rad")
-    kv: NonNegPair = Field(default_factory=_default(_FF_RIG, "kv"), description="derivative gain on ė per joint, N·m·s/rad")
-    ki: NonNegPair = Field(default_factory=_default(_FF_RIG, "ki"), description="integral gain per joint, N·m/(rad·s)")
-    integral_limit_nm: _Pos | None = Field(None, description="clamp |Ki ∫e| per joint, N·m (None = no clamp)")
+    kp: _pos_pair(MAX_NM_PER_RAD) = Field(
+        default_factory=_default(_FF_RIG, "kp"),
+        description=f"proportional gain per joint, N·m/rad, > 0 and ≤ {MAX_NM_PER_RAD:g} (the feedback that corrects the model)")
+    kv: _nonneg_pair(MAX_NMS_PER_RAD) = Field(
+        default_factory=_default(_FF_RIG, "kv"), description=f"derivative gain on ė per joint, N·m·s/rad, {_rng(MAX_NMS_PER_RAD, '')}")
+    ki: _nonneg_pair(MAX_NM_PER_RAD_S) = Field(
+        default_factory=_default(_FF_RIG, "ki"), description=f"integral gain per joint, N·m/(rad·s), {_rng(MAX_NM_PER_RAD_S, '')}")
+    integral_limit_nm: _IntegralLimitNm = Field(None, description=_INTEGRAL_LIMIT_NM_DOC)
     max_table_cycles: int = Field(
         2_000_000, ge=0, le=50_000_000, description="largest τ_model table prepare() builds, cycles "
         "(16 bytes each); beyond it τ_model is computed online")
@@ -124,10 +183,14 @@ class ComputedTorqueParams(_IntegralOptions, _MeasuredFrictionEstimate):
     integral kv > 0, ki > 0, kv·kp > ki.  Defaults: the rig set (100, 20, 80), errors in rad.
     """
 
-    kp: NonNegPair = Field(default_factory=_default(_CT_RIG, "kp"), description="position gain per joint, 1/s²")
-    kv: NonNegPair = Field(default_factory=_default(_CT_RIG, "kv"), description="velocity gain per joint, 1/s")
-    ki: NonNegPair = Field(default_factory=_default(_CT_RIG, "ki"), description="integral gain per joint, 1/s³ (0 = no integral)")
-    integral_limit_rad_s2: _Pos | None = Field(None, description="clamp |Ki ∫e| per joint, rad/s² (None = no clamp)")
+    kp: _nonneg_pair(MAX_PER_S2) = Field(
+        default_factory=_default(_CT_RIG, "kp"), description=f"position gain per joint, 1/s², {_rng(MAX_PER_S2, '')} (Routh–Hurwitz below)")
+    kv: _nonneg_pair(MAX_PER_S) = Field(
+        default_factory=_default(_CT_RIG, "kv"), description=f"velocity gain per joint, 1/s, {_rng(MAX_PER_S, '')}")
+    ki: _nonneg_pair(MAX_PER_S3) = Field(
+        default_factory=_default(_CT_RIG, "ki"), description=f"integral gain per joint, 1/s³, {_rng(MAX_PER_S3, '')} (0 = no integral)")
+    integral_limit_rad_s2: _range(0.0, MAX_INTEGRAL_RAD_S2, strict_lo=True) | None = Field(
+        None, description=f"clamp |Ki ∫e| per joint, rad/s², > 0 and ≤ {MAX_INTEGRAL_RAD_S2:g} (None = no clamp)")
 
     @model_validator(mode="after")
     def _routh_hurwitz(self) -> "ComputedTorqueParams":
@@ -157,14 +220,18 @@ class SlidingModeParams(_MeasuredFrictionEstimate):
     φ 0.5 rad/s) give Kv = 25 1/s, Kp = 100 1/s² inside the layer, like the rig's computed torque.
     """
 
-    lam: PosPair = Field(default_factory=lambda: [5.0, 5.0], description="surface slope Λ per joint, 1/s")
-    q: NonNegPair = Field(default_factory=lambda: [5.0, 5.0], description="reaching gain Q per joint, rad/s²")
-    disturbance_bound: NonNegPair = Field(
-        default_factory=lambda: [5.0, 5.0], description="bound f on |M⁻¹ T_d| per joint (an acceleration), rad/s²")
+    lam: _pos_pair(MAX_PER_S) = Field(
+        default_factory=lambda: [5.0, 5.0], description=f"surface slope Λ per joint, 1/s, > 0 and ≤ {MAX_PER_S:g}")
+    q: _nonneg_pair(MAX_RAD_S2) = Field(
+        default_factory=lambda: [5.0, 5.0], description=f"reaching gain Q per joint, rad/s², {_rng(MAX_RAD_S2, '')}")
+    disturbance_bound: _nonneg_pair(MAX_RAD_S2) = Field(
+        default_factory=lambda: [5.0, 5.0],
+        description=f"bound f on |M⁻¹ T_d| per joint (an acceleration), rad/s², {_rng(MAX_RAD_S2, '')}")
     switching: Literal["sign", "boundary-layer"] = Field(
         "boundary-layer", description="'sign': sgn(σ) (chatters when sampled); 'boundary-layer': sat(σ/φ)")
-    boundary_layer: PosPair = Field(
-        default_factory=lambda: [0.5, 0.5], description="boundary-layer width φ per joint, rad/s (units of σ)")
+    boundary_layer: _pos_pair(MAX_BAND_RAD_S) = Field(
+        default_factory=lambda: [0.5, 0.5],
+        description=f"boundary-layer width φ per joint, rad/s (units of σ), > 0 and ≤ {MAX_BAND_RAD_S:g}")
 
     @model_validator(mode="after")
     def _reaching_gain(self) -> "SlidingModeParams":
@@ -185,9 +252,13 @@ class RobustComputedTorqueParams(_MeasuredFrictionEstimate):
     K (9, 8), Λ (10, 10), q (5, 8), α 0.7.
     """
 
-    k: PosPair = Field(default_factory=_default(_RCT_RIG, "k"), description="linear reaching gain K per joint, 1/s")
-    lam: PosPair = Field(default_factory=_default(_RCT_RIG, "lam"), description="surface slope Λ per joint, 1/s")
-    q: PosPair = Field(default_factory=_default(_RCT_RIG, "q"), description="power-rate gain q per joint, (rad/s²)/(rad/s)^α")
+    k: _pos_pair(MAX_PER_S) = Field(
+        default_factory=_default(_RCT_RIG, "k"), description=f"linear reaching gain K per joint, 1/s, > 0 and ≤ {MAX_PER_S:g}")
+    lam: _pos_pair(MAX_PER_S) = Field(
+        default_factory=_default(_RCT_RIG, "lam"), description=f"surface slope Λ per joint, 1/s, > 0 and ≤ {MAX_PER_S:g}")
+    q: _pos_pair(MAX_RAD_S2) = Field(
+        default_factory=_default(_RCT_RIG, "q"),
+        description=f"power-rate gain q per joint, (rad/s²)/(rad/s)^α, > 0 and ≤ {MAX_RAD_S2:g}")
     alpha: float = Field(_RCT_RIG["alpha"], gt=0.0, lt=1.0, description="power-rate exponent α, 0 < α < 1 (dimensionless)")
     include_coriolis: bool = Field(True, description="include V̂(θ, θ̇); false = the variant that drops the Coriolis estimate")
 
@@ -202,14 +273,24 @@ class NonlinearPidParams(_IntegralOptions):
     """
 
     shape: Literal["hyperbolic", "sigmoidal"] = Field("hyperbolic", description="gain shape K(e)")
-    k0: NonNegPair = Field(default_factory=_default(_NPID_RIG, "k0"), description="K0 = K(0) per joint, dimensionless")
-    k1: FinitePair = Field(default_factory=_default(_NPID_RIG, "k1"), description="K1 = K(∞) − K(0) per joint, dimensionless")
-    k2: NonNegPair = Field(default_factory=_default(_NPID_RIG, "k2"), description="K2 error scale per joint, 1/rad")
-    kp: NonNegPair = Field(default_factory=_default(_NPID_RIG, "kp"), description="proportional gain on ẽ per joint, N·m/rad")
-    kv: NonNegPair = Field(default_factory=_default(_NPID_RIG, "kv"), description="derivative gain on dẽ/dt per joint, N·m·s/rad")
-    ki: NonNegPair = Field(default_factory=_default(_NPID_RIG, "ki"), description="integral gain on ẽ per joint, N·m/(rad·s)")
+    k0: _nonneg_pair(MAX_DIMENSIONLESS) = Field(
+        default_factory=_default(_NPID_RIG, "k0"), description=f"K0 = K(0) per joint, dimensionless, {_rng(MAX_DIMENSIONLESS, '')}")
+    k1: _pair(_range(-MAX_DIMENSIONLESS, MAX_DIMENSIONLESS)) = Field(
+        default_factory=_default(_NPID_RIG, "k1"),
+        description=f"K1 = K(∞) − K(0) per joint, dimensionless, −{MAX_DIMENSIONLESS:g}…{MAX_DIMENSIONLESS:g} (k0 + k1 > 0)")
+    k2: _nonneg_pair(MAX_PER_RAD) = Field(
+        default_factory=_default(_NPID_RIG, "k2"), description=f"K2 error scale per joint, 1/rad, {_rng(MAX_PER_RAD, '')}")
+    kp: _pos_pair(MAX_NM_PER_RAD) = Field(
+        default_factory=_default(_NPID_RIG, "kp"),
+        description=f"proportional gain on ẽ per joint, N·m/rad, > 0 and ≤ {MAX_NM_PER_RAD:g}")
+    kv: _nonneg_pair(MAX_NMS_PER_RAD) = Field(
+        default_factory=_default(_NPID_RIG, "kv"),
+        description=f"derivative gain on dẽ/dt per joint, N·m·s/rad, {_rng(MAX_NMS_PER_RAD, '')}")
+    ki: _nonneg_pair(MAX_NM_PER_RAD_S) = Field(
+        default_factory=_default(_NPID_RIG, "ki"),
+        description=f"integral gain on ẽ per joint, N·m/(rad·s), {_rng(MAX_NM_PER_RAD_S, '')}")
     gravity_compensation: bool = Field(False, description="add the estimate's gravity Ĝ(θ), N·m (vertical robots)")
-    integral_limit_nm: _Pos | None = Field(None, description="clamp |ki ∫ẽ| per joint, N·m (None = no clamp)")
+    integral_limit_nm: _IntegralLimitNm = Field(None, description=_INTEGRAL_LIMIT_NM_DOC.replace("Ki ∫e", "ki ∫ẽ"))
 
     @model_validator(mode="after")
     def _sector(self) -> "NonlinearPidParams":
@@ -229,12 +310,18 @@ class ModulatedPdParams(_Strict):
     (3, 4, 20, 5) read as sensor volts -> command volts with the speed in tachometer volts.
     """
 
-    k0: NonNegPair = Field(default_factory=_default(_MPD_RIG, "k0"), description="P gain at zero error per joint, N·m/rad")
-    k1: NonNegPair = Field(default_factory=_default(_MPD_RIG, "k1"), description="P gain growth with |e| per joint, N·m/rad²")
-    b0: NonNegPair = Field(default_factory=_default(_MPD_RIG, "b0"), description="damping at zero error per joint, N·m·s/rad")
-    b1: NonNegPair = Field(default_factory=_default(_MPD_RIG, "b1"), description="damping decrease with |e| per joint, N·m·s/rad²")
-    min_damping: NonNegPair = Field(
-        default_factory=lambda: [0.0, 0.0], description="floor of the damping b0 − b1|e| per joint, N·m·s/rad (≥ 0)")
+    k0: _pos_pair(MAX_NM_PER_RAD) = Field(
+        default_factory=_default(_MPD_RIG, "k0"), description=f"P gain at zero error per joint, N·m/rad, > 0 and ≤ {MAX_NM_PER_RAD:g}")
+    k1: _nonneg_pair(MAX_NM_PER_RAD2) = Field(
+        default_factory=_default(_MPD_RIG, "k1"), description=f"P gain growth with |e| per joint, N·m/rad², {_rng(MAX_NM_PER_RAD2, '')}")
+    b0: _nonneg_pair(MAX_NMS_PER_RAD) = Field(
+        default_factory=_default(_MPD_RIG, "b0"), description=f"damping at zero error per joint, N·m·s/rad, {_rng(MAX_NMS_PER_RAD, '')}")
+    b1: _nonneg_pair(MAX_NMS_PER_RAD2) = Field(
+        default_factory=_default(_MPD_RIG, "b1"),
+        description=f"damping decrease with |e| per joint, N·m·s/rad², {_rng(MAX_NMS_PER_RAD2, '')}")
+    min_damping: _nonneg_pair(MAX_NMS_PER_RAD) = Field(
+        default_factory=lambda: [0.0, 0.0],
+        description=f"floor of the damping b0 − b1|e| per joint, N·m·s/rad, {_rng(MAX_NMS_PER_RAD, '')}")
     gravity_compensation: bool = Field(False, description="add the estimate's gravity Ĝ(θ), N·m (vertical robots)")
 
 
@@ -249,14 +336,21 @@ class PhasePlanePdParams(_IntegralOptions):
     λ 0.630 1/s, k 5.35 s/rad.  The spec's simulation set is Kp 9, Kv 4.5, λ 2, k 2 (rad units).
     """
 
-    kp: NonNegPair = Field(default_factory=_default(_PPD_RIG, "kp"), description="proportional gain per joint, N·m/rad")
-    kv: NonNegPair = Field(default_factory=_default(_PPD_RIG, "kv"), description="least damping gain per joint, N·m·s/rad")
-    lam: NonNegPair = Field(default_factory=_default(_PPD_RIG, "lam"), description="phase-plane line slope λ per joint, 1/s")
-    k: NonNegPair = Field(default_factory=_default(_PPD_RIG, "k"), description="modulation sharpness k per joint, s/rad")
+    kp: _pos_pair(MAX_NM_PER_RAD) = Field(
+        default_factory=_default(_PPD_RIG, "kp"), description=f"proportional gain per joint, N·m/rad, > 0 and ≤ {MAX_NM_PER_RAD:g}")
+    kv: _nonneg_pair(MAX_NMS_PER_RAD) = Field(
+        default_factory=_default(_PPD_RIG, "kv"), description=f"least damping gain per joint, N·m·s/rad, {_rng(MAX_NMS_PER_RAD, '')}")
+    lam: _nonneg_pair(MAX_PER_S) = Field(
+        default_factory=_default(_PPD_RIG, "lam"), description=f"phase-plane line slope λ per joint, 1/s, {_rng(MAX_PER_S, '')}")
+    k: _nonneg_pair(MAX_S_PER_RAD) = Field(
+        default_factory=_default(_PPD_RIG, "k"), description=f"modulation sharpness k per joint, s/rad, {_rng(MAX_S_PER_RAD, '')}")
     max_exponent: float = Field(
-        4.0, ge=0.0, le=700.0, description="upper clip of the exponent −kψ (dimensionless): Ω ≤ 1 + e^max_exponent")
-    ki: NonNegPair = Field(default_factory=lambda: [0.0, 0.0], description="optional integral gain per joint, N·m/(rad·s) (0 = off)")
-    integral_limit_nm: _Pos | None = Field(None, description="clamp |Ki ∫e| per joint, N·m (None = no clamp)")
+        4.0, ge=0.0, le=MAX_EXPONENT,
+        description=f"upper clip of the exponent −kψ (dimensionless), 0…{MAX_EXPONENT:g}: Ω ≤ 1 + e^max_exponent")
+    ki: _nonneg_pair(MAX_NM_PER_RAD_S) = Field(
+        default_factory=lambda: [0.0, 0.0],
+        description=f"optional integral gain per joint, N·m/(rad·s), {_rng(MAX_NM_PER_RAD_S, '')} (0 = off)")
+    integral_limit_nm: _IntegralLimitNm = Field(None, description=_INTEGRAL_LIMIT_NM_DOC)
     gravity_compensation: bool = Field(True, description="add the estimate's gravity Ĝ(θ), N·m (part of the law; needs a model)")
 
 
