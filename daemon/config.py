@@ -152,7 +152,7 @@ class LoopParams(BaseModel):
 class SepaConfig(BaseModel):
     """A whole configuration. ``schema_version`` must match this sepa's CONFIG_SCHEMA_VERSION."""
 
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
 
     schema_version: int = Field(description="configuration layout version")
     description: str = ""
@@ -182,6 +182,11 @@ class SepaConfig(BaseModel):
                 self.daq.ad512.check_rate(self.loop.rate_hz)
             except ValueError as exc:
                 raise ValueError(f"loop.rate_hz: {exc}") from None
+        for key, cycles in (("signals.stale_cycles", self.signals.stale_cycles),
+                            ("signals.tach_check.persist_cycles", self.signals.tach_check.persist_cycles)):
+            if cycles > self.loop.rate_hz:
+                raise ValueError(f"{key}: {cycles} cycles is more than one second at loop.rate_hz = "
+                                 f"{self.loop.rate_hz:g}: the fault would be seen too late to mean anything")
         nyquist = self.loop.rate_hz / 2.0
         if self.signals.tach_cutoff_hz >= nyquist:
             raise ValueError(
@@ -248,8 +253,19 @@ def format_validation_error(exc: ValidationError, source: str) -> str:
             msg = "unknown key"
         elif err["type"] == "missing":
             msg = "required key is missing"
-        lines.append(f"{source}: {loc}: {msg}")
+        if _names_its_key(msg, loc):  # a cross-field check that already says which key
+            lines.append(f"{source}: {msg}")
+        else:
+            lines.append(f"{source}: {loc}: {msg}")
     return "\n".join(lines)
+
+
+def _names_its_key(msg: str, loc: str) -> bool:
+    """True if ``msg`` starts with the full key it is about (``signals.rail_v ...`` at loc ``signals``)."""
+    head = msg.split(" ", 1)[0].rstrip(":")
+    if loc == "(top level)":
+        return "." in head and head.split(".", 1)[0].isidentifier()
+    return head.startswith((f"{loc}.", f"{loc}["))
 
 
 #: (section path, key) pairs whose value decides which other keys of the section apply: changing it

@@ -106,21 +106,42 @@ def fault_names(mask: int) -> list[str]:
 # --- parameters ---------------------------------------------------------------------------------
 Pair = tuple[float, float]
 
+#: Bounds of the [signals] values (each keeps its check meaningful; see the field descriptions).
+CARD_RANGE_V = 10.0            # the cards' input range is ±10 V
+MAX_CHECK_SPEED_RAD_S = 50.0   # tach cross-check thresholds, rad/s
+MAX_DISAGREEMENT_RATIO = 1.0   # a 100 % calibration error is a wrong sensor, not a tolerance
+MAX_PERSIST_CYCLES = 20000     # one second at the fastest loop rate (the per-rate check is in sepa.config)
+MIN_SENSOR_GAIN = 1e-4         # |rad/V| or rad/s per V
+MAX_POT_RAD_PER_V = 10.0       # rad/V: a 30-turn potentiometer over ±10 V
+MAX_TACH_RAD_S_PER_V = 1000.0  # rad/s per V
+MAX_POT_CENTER_RAD = 100.0     # rad
+MIN_CUTOFF_HZ = 0.1            # Hz: a slower "filter" holds a stale speed for seconds
+
 
 class TachCheckParams(BaseModel):
     """Tachometer-versus-potentiometer cross-check (config ``[signals.tach_check]``)."""
 
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
 
     enabled: bool = Field(True, description="run the cross-check (open_tach, tach_mismatch faults)")
     min_pot_speed_rad_s: float = Field(
-        0.5, gt=0, description="speed (differentiated pot, or tach) above which the two must agree, rad/s")
+        0.5, gt=0, le=MAX_CHECK_SPEED_RAD_S,
+        description=f"speed (differentiated pot, or tach) above which the two must agree, rad/s, ≤ {MAX_CHECK_SPEED_RAD_S:g} "
+        "(a threshold above every speed limit would never check)")
     open_tach_max_rad_s: float = Field(
-        0.15, ge=0, description="a tach reading at or below this while the pot moves counts as open, rad/s")
-    max_disagreement_rad_s: float = Field(0.5, gt=0, description="allowed |pot_speed − tach|, absolute part, rad/s")
+        0.15, ge=0, le=MAX_CHECK_SPEED_RAD_S,
+        description="a tach reading at or below this while the pot moves counts as open, rad/s (< min_pot_speed_rad_s)")
+    max_disagreement_rad_s: float = Field(
+        0.5, gt=0, le=MAX_CHECK_SPEED_RAD_S,
+        description=f"allowed |pot_speed − tach|, absolute part, rad/s, ≤ {MAX_CHECK_SPEED_RAD_S:g}")
     max_disagreement_ratio: float = Field(
-        0.2, ge=0, description="allowed |pot_speed − tach|, part proportional to |pot_speed| (calibration error), 1")
-    persist_cycles: int = Field(20, ge=1, description="consecutive disagreeing cycles before it is a fault")
+        0.2, ge=0, le=MAX_DISAGREEMENT_RATIO,
+        description=f"allowed |pot_speed − tach|, part proportional to |pot_speed| (calibration error), 1, "
+        f"0…{MAX_DISAGREEMENT_RATIO:g}")
+    persist_cycles: int = Field(
+        20, ge=1, le=MAX_PERSIST_CYCLES,
+        description="consecutive disagreeing cycles before it is a fault (at most one second of cycles, "
+        "checked against loop.rate_hz)")
 
     @model_validator(mode="after")
     def _open_below_min(self) -> "TachCheckParams":
@@ -137,7 +158,7 @@ class SignalParams(BaseModel):
     Defaults are the spec's uncalibrated rig values (rig.md "Sensors", "DAQ card").
     """
 
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
 
     pot_rad_per_v: Pair = Field((0.2967, 0.2967), description="potentiometer gain per joint, rad/V (sign = direction)")
     pot_center_rad: Pair = Field((math.pi / 2, math.pi), description="joint angle at 0 V per joint, rad")
@@ -148,16 +169,27 @@ class SignalParams(BaseModel):
     tach_channels: tuple[int, int] = Field((2, 3), description="analog input index of tachometer 1, 2")
 
     tach_filter_order: int = Field(1, ge=1, le=8, description="Butterworth order of the tachometer low-pass")
-    tach_cutoff_hz: float = Field(50.0, gt=0, description="tachometer low-pass cut-off (−3 dB), Hz; < rate/2")
+    tach_cutoff_hz: float = Field(
+        50.0, ge=MIN_CUTOFF_HZ, description=f"tachometer low-pass cut-off (−3 dB), Hz; {MIN_CUTOFF_HZ:g} Hz … < rate/2")
     position_filter_order: int = Field(1, ge=1, le=8, description="Butterworth order of the optional position low-pass")
-    position_cutoff_hz: float | None = Field(None, gt=0, description="position low-pass cut-off, Hz; None = no position filter")
+    position_cutoff_hz: float | None = Field(
+        None, ge=MIN_CUTOFF_HZ, description=f"position low-pass cut-off, Hz, {MIN_CUTOFF_HZ:g} Hz … < rate/2; None = no position filter")
     pot_speed_filter_order: int = Field(1, ge=1, le=8, description="Butterworth order of the differentiated-pot low-pass")
     pot_speed_cutoff_hz: float = Field(
-        10.0, gt=0, description="cut-off of the differentiated-pot speed (and of the tach copy it is checked against), Hz")
+        10.0, ge=MIN_CUTOFF_HZ, description="cut-off of the differentiated-pot speed (and of the tach copy it is checked "
+        f"against), Hz, {MIN_CUTOFF_HZ:g} Hz … < rate/2")
 
-    rail_v: float = Field(9.95, gt=0, description="|V| at or above this is the rail: open wiper (pot) or clipped tach, V")
-    max_abs_v: float = Field(10.0, gt=0, description="|V| above this is out of the card's range (driver/scaling fault), V")
-    stale_cycles: int = Field(3, ge=1, description="consecutive repeated samples that make the input stale")
+    rail_v: float = Field(
+        9.95, gt=0, le=CARD_RANGE_V,
+        description=f"|V| at or above this is the rail: open wiper (pot) or clipped tach, V (≤ {CARD_RANGE_V:g})")
+    max_abs_v: float = Field(
+        10.0, gt=0, le=CARD_RANGE_V,
+        description=f"|V| above this is out of the card's range (driver/scaling fault), V (≤ the ±{CARD_RANGE_V:g} V "
+        "range: a larger value could never trip)")
+    stale_cycles: int = Field(
+        3, ge=1, le=MAX_PERSIST_CYCLES,
+        description="consecutive repeated samples that make the input stale (at most one second of cycles, "
+        "checked against loop.rate_hz)")
     stale_source: Literal["auto", "counter", "volts"] = Field(
         "auto", description="repeat detection: sample counter, identical volts, or auto (counter once seen advancing)")
     tach_check: TachCheckParams = Field(default_factory=TachCheckParams)
@@ -165,6 +197,14 @@ class SignalParams(BaseModel):
     @model_validator(mode="after")
     def _consistent(self) -> "SignalParams":
         for j in range(2):
+            if not MIN_SENSOR_GAIN <= abs(self.pot_rad_per_v[j]) <= MAX_POT_RAD_PER_V:
+                raise ValueError(f"signals.pot_rad_per_v[{j}] = {self.pot_rad_per_v[j]} rad/V: |gain| must be within "
+                                 f"{MIN_SENSOR_GAIN:g}…{MAX_POT_RAD_PER_V:g} rad/V (sign = direction)")
+            if not MIN_SENSOR_GAIN <= self.tach_rad_s_per_v[j] <= MAX_TACH_RAD_S_PER_V:
+                raise ValueError(f"signals.tach_rad_s_per_v[{j}] = {self.tach_rad_s_per_v[j]} rad/s per V must be within "
+                                 f"{MIN_SENSOR_GAIN:g}…{MAX_TACH_RAD_S_PER_V:g} (polarity goes in tach_sign)")
+            if not abs(self.pot_center_rad[j]) <= MAX_POT_CENTER_RAD:
+                raise ValueError(f"signals.pot_center_rad[{j}] = {self.pot_center_rad[j]} rad is beyond ±{MAX_POT_CENTER_RAD:g} rad")
             if self.pot_rad_per_v[j] == 0.0 or not math.isfinite(self.pot_rad_per_v[j]):
                 raise ValueError(f"signals.pot_rad_per_v[{j}] must be a finite non-zero gain, got {self.pot_rad_per_v[j]}")
             if not self.tach_rad_s_per_v[j] > 0.0 or not math.isfinite(self.tach_rad_s_per_v[j]):

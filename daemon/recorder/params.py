@@ -2,9 +2,18 @@
 
 from __future__ import annotations
 
-from typing import Literal
+from typing import Annotated, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, model_validator
+
+
+#: Bounds of the [recorder] values (each keeps its meaning; see the field descriptions).
+MAX_BYTES = 1 << 50            # 1 PiB: byte sizes and limits
+MAX_ROTATE_S = 7 * 86400.0     # a part per week at the longest
+MAX_KEEP_PARTS = 1_000_000
+MIN_STATUS_PERIOD_S = 0.01     # status messages at most 100 per second
+MAX_STATUS_PERIOD_S = 60.0
+MAX_WAIT_S = 120.0             # a wait for the writer longer than this is a lost writer
 
 
 class RecorderParams(BaseModel):
@@ -14,7 +23,7 @@ class RecorderParams(BaseModel):
     where the description says so.
     """
 
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
 
     directory: str = Field(
         "logs", description="directory of the log files; a relative log path is resolved against it"
@@ -41,22 +50,26 @@ class RecorderParams(BaseModel):
         description="longest time a record waits in an unfinished chunk before it is written, s",
     )
     rotate_bytes: int = Field(
-        0, ge=0, description="start a new part when the current one reaches this size, bytes (0 = off)"
+        0, ge=0, le=MAX_BYTES,
+        description="start a new part when the current one reaches this size, bytes (0 = off, else 4096 … 2⁵⁰)"
     )
     rotate_s: float = Field(
-        0.0, ge=0.0,
-        description="start a new part every this much cycle time (t_s, simulated in lockstep), s (0 = off)",
+        0.0, ge=0.0, le=MAX_ROTATE_S,
+        description="start a new part every this much cycle time (t_s, simulated in lockstep), s "
+        f"(0 = off, at most {MAX_ROTATE_S:g} s, a week)",
     )
     keep_parts: int = Field(
-        0, ge=0, description="parts of a run kept on disk, the current one included (0 = all)"
+        0, ge=0, le=MAX_KEEP_PARTS,
+        description=f"parts of a run kept on disk, the current one included (0 = all, at most {MAX_KEEP_PARTS})"
     )
     max_total_bytes: int = Field(
-        0, ge=0,
-        description="oldest parts of the run are deleted while the run's parts exceed this, bytes (0 = off)",
+        0, ge=0, le=MAX_BYTES,
+        description="oldest parts of the run are deleted while the run's parts exceed this, bytes (0 = off, ≤ 2⁵⁰)",
     )
     min_free_bytes: int = Field(
-        64 << 20, ge=0,
-        description="free space below which the disk counts as full and writing stops, bytes",
+        64 << 20, ge=0, le=(1 << 63) - 1,
+        description="free space below which the disk counts as full and writing stops, bytes (a value above "
+        "the disk's size refuses to start: the disk counts as full)",
     )
     on_disk_full: Literal["hold", "continue"] = Field(
         "hold",
@@ -64,16 +77,19 @@ class RecorderParams(BaseModel):
         "arm (Recorder.hold_requested), 'continue' lets it carry on unlogged",
     )
     status_period_s: float = Field(
-        1.0, gt=0.0, description="period of status messages (Recorder.status_due), s of cycle time"
+        1.0, ge=MIN_STATUS_PERIOD_S, le=MAX_STATUS_PERIOD_S,
+        description=f"period of status messages (Recorder.status_due), s of cycle time, "
+        f"{MIN_STATUS_PERIOD_S:g}…{MAX_STATUS_PERIOD_S:g} s"
     )
     backpressure_timeout_s: float = Field(
-        30.0, gt=0.0,
-        description="lockstep only: longest wait for ring space before a record is dropped, s",
+        30.0, gt=0.0, le=MAX_WAIT_S,
+        description=f"lockstep only: longest wait for ring space before a record is dropped, s (≤ {MAX_WAIT_S:g} s)",
     )
     start_timeout_s: float = Field(
-        15.0, gt=0.0, description="longest wait for the writer process to open the log, s"
+        15.0, gt=0.0, le=MAX_WAIT_S,
+        description=f"longest wait for the writer process to open the log, s (≤ {MAX_WAIT_S:g} s)"
     )
-    writer_cpus: list[int] = Field(
+    writer_cpus: list[Annotated[int, Field(ge=0, le=1023)]] = Field(
         default_factory=list,
         description="CPUs the writer process may run on (empty = all), e.g. to keep it off the "
         "control thread's CPU",
@@ -90,6 +106,4 @@ class RecorderParams(BaseModel):
         if self.max_total_bytes and not rotating:
             raise ValueError("max_total_bytes needs rotate_bytes or rotate_s: without rotation "
                              "there is only the current part, which is never deleted")
-        if any(c < 0 for c in self.writer_cpus):
-            raise ValueError(f"writer_cpus: CPU numbers must be >= 0, got {self.writer_cpus}")
         return self

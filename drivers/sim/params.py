@@ -29,6 +29,12 @@ RIG_POT_RAD_PER_V = 0.2967
 RIG_POT_CENTER_RAD = (math.pi / 2.0, math.pi)
 RIG_TACH_RAD_S_PER_V = 7.48
 
+#: Bounds on the simulated truth: far beyond any rig, small enough that the plant stays finite.
+MAX_FRICTION = 1000.0              # N·m, N·m·s/rad
+MAX_NOISE_V = 10.0                 # V RMS: the whole ±10 V range
+MAX_PAYLOAD_KG = 1000.0
+MAX_ROTOR_INERTIA_KGM2 = 10.0
+
 
 def _finite(values, what: str):
     for v in (values if isinstance(values, (tuple, list)) else (values,)):
@@ -44,7 +50,7 @@ class FrictionParams(BaseModel):
     ``static_nm``; slipping, it feels ``kinetic_nm·sgn(q̇) + viscous_nms·q̇``.
     """
 
-    model_config = ConfigDict(extra="forbid", frozen=True)
+    model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
 
     static_nm: tuple[float, float] = Field(RIG_STATIC_FRICTION_NM, description="breakaway (static) friction per joint, N·m")
     kinetic_nm: tuple[float, float] | None = Field(None, description="kinetic Coulomb friction per joint, N·m; default = static_nm")
@@ -57,8 +63,8 @@ class FrictionParams(BaseModel):
             if vals is None:
                 continue
             _finite(vals, name)
-            if min(vals) < 0.0:
-                raise ValueError(f"{name} must be >= 0 per joint, got {list(vals)}")
+            if min(vals) < 0.0 or max(vals) > MAX_FRICTION:
+                raise ValueError(f"{name} must be within 0…{MAX_FRICTION:g} per joint, got {list(vals)}")
         for j, (fk, fs) in enumerate(zip(self.kinetic, self.static_nm)):
             if fk > fs:
                 raise ValueError(f"kinetic_nm[{j}] = {fk} N·m exceeds static_nm[{j}] = {fs} N·m (kinetic friction cannot exceed breakaway)")
@@ -82,15 +88,17 @@ class AmplifierParams(BaseModel):
     current below the continuous limit never folds back. ``none``: the peak limit only.
     """
 
-    model_config = ConfigDict(extra="forbid", frozen=True)
+    model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
 
     kind: Literal["amplifier"] = "amplifier"
-    ka_a_per_v: float = Field(RIG_KA_A_PER_V, gt=0, description="transconductance, A/V")
-    kt_nm_per_a: float = Field(RIG_KT_NM_PER_A, gt=0, description="motor torque constant, N·m/A")
-    peak_current_a: float = Field(RIG_PEAK_CURRENT_A, gt=0, description="peak current limit, A")
-    continuous_current_a: float = Field(RIG_CONTINUOUS_CURRENT_A, gt=0, description="continuous (mean) current limit, A")
+    ka_a_per_v: float = Field(RIG_KA_A_PER_V, ge=1e-3, le=100.0, description="transconductance, A/V, 0.001…100")
+    kt_nm_per_a: float = Field(RIG_KT_NM_PER_A, ge=1e-4, le=100.0, description="motor torque constant, N·m/A, 0.0001…100")
+    peak_current_a: float = Field(RIG_PEAK_CURRENT_A, ge=1e-3, le=1000.0, description="peak current limit, A, 0.001…1000")
+    continuous_current_a: float = Field(
+        RIG_CONTINUOUS_CURRENT_A, ge=1e-3, le=1000.0, description="continuous (mean) current limit, A, 0.001…1000")
     continuous_limit: Literal["foldback", "none"] = Field("foldback", description="continuous-current policy (i²t foldback or none)")
-    thermal_time_constant_s: float = Field(10.0, gt=0, description="i²t thermal time constant, s")
+    thermal_time_constant_s: float = Field(
+        10.0, ge=1e-3, le=1e5, description="i²t thermal time constant, s, 0.001…100000")
     foldback_release_fraction: float = Field(0.9, gt=0, lt=1, description="foldback releases when x < this × continuous², 1")
 
     @model_validator(mode="after")
@@ -103,10 +111,10 @@ class AmplifierParams(BaseModel):
 class IdealTorqueParams(BaseModel):
     """An ideal torque source (design studies): torque = card units × full_scale_nm, no limits."""
 
-    model_config = ConfigDict(extra="forbid", frozen=True)
+    model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
 
     kind: Literal["ideal_torque"] = "ideal_torque"
-    full_scale_nm: float = Field(gt=0, description="motor torque at card units ±1 (±10 V), N·m")
+    full_scale_nm: float = Field(ge=1e-3, le=1e4, description="motor torque at card units ±1 (±10 V), N·m, 0.001…10000")
 
 
 def _actuator_kind(value: Any) -> str | None:
@@ -131,28 +139,33 @@ class SensorParams(BaseModel):
     also applies the 12-bit offset-binary D/A quantisation to the outputs.
     """
 
-    model_config = ConfigDict(extra="forbid", frozen=True)
+    model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
 
     pot_rad_per_v: tuple[float, float] = Field((RIG_POT_RAD_PER_V,) * 2, description="potentiometer gain per channel, rad/V")
     pot_center_rad: tuple[float, float] = Field(RIG_POT_CENTER_RAD, description="angle read as 0 V per channel, rad")
     tach_rad_s_per_v: tuple[float, float] = Field((RIG_TACH_RAD_S_PER_V,) * 2, description="tachometer gain per channel, rad/s per V")
-    pot_noise_v: float = Field(0.002, ge=0, description="potentiometer noise, V RMS")
-    tach_noise_v: float = Field(0.03, ge=0, description="tachometer noise (amplifier PWM pickup), V RMS")
-    adc_noise_v: float = Field(0.001, ge=0, description="A/D noise floor on unused and open inputs, V RMS")
+    pot_noise_v: float = Field(0.002, ge=0, le=MAX_NOISE_V, description=f"potentiometer noise, V RMS, 0…{MAX_NOISE_V:g}")
+    tach_noise_v: float = Field(
+        0.03, ge=0, le=MAX_NOISE_V, description=f"tachometer noise (amplifier PWM pickup), V RMS, 0…{MAX_NOISE_V:g}")
+    adc_noise_v: float = Field(
+        0.001, ge=0, le=MAX_NOISE_V, description=f"A/D noise floor on unused and open inputs, V RMS, 0…{MAX_NOISE_V:g}")
     quantise: bool = Field(True, description="12-bit quantisation of the A/D (±10 V) and D/A")
 
     @field_validator("pot_rad_per_v", "tach_rad_s_per_v")
     @classmethod
     def _gain(cls, v, info):
         _finite(v, info.field_name)
-        if any(g == 0.0 for g in v):
-            raise ValueError(f"{info.field_name} must be nonzero per channel, got {list(v)}")
+        if any(not 1e-4 <= abs(g) <= 1000.0 for g in v):
+            raise ValueError(f"{info.field_name}: |gain| must be within 0.0001…1000 per channel, got {list(v)}")
         return v
 
     @field_validator("pot_center_rad")
     @classmethod
     def _center(cls, v, info):
-        return _finite(v, info.field_name)
+        _finite(v, info.field_name)
+        if any(abs(c) > 100.0 for c in v):
+            raise ValueError(f"{info.field_name} must be within ±100 rad per channel, got {list(v)}")
+        return v
 
 
 class ChannelMap(BaseModel):
@@ -189,16 +202,16 @@ _IDEAL_DEFAULTS = {
 class SimParams(BaseModel):
     """The simulated rig's truth (config ``[sim]``). Defaults are the experimental rig's values."""
 
-    model_config = ConfigDict(extra="forbid", frozen=True)
+    model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
 
     ideal: bool = Field(False, description="defaults for an ideal plant: no rotor inertia, friction, noise, quantisation")
     initial_q_rad: tuple[float, float] = Field((math.pi / 4.0, 3.0 * math.pi / 4.0), description="initial joint angles, rad")
     initial_qd_rad_s: tuple[float, float] = Field((0.0, 0.0), description="initial joint rates, rad/s")
-    seed: int = Field(0, description="seed of the sensor-noise generators")
+    seed: int = Field(0, ge=0, le=(1 << 63) - 1, description="seed of the sensor-noise generators, 0…2⁶³−1")
     time_base: Literal["lockstep", "realtime"] = Field("lockstep", description="lockstep: one period per write; realtime: follows time.monotonic()")
     integrator_step_s: float = Field(2.5e-4, gt=0, le=0.01, description="largest RK4 substep, s")
     actuation_delay_s: float = Field(
-        0.0, ge=0, description="lockstep: time from a cycle's sample to its outputs taking effect (the computer's "
+        0.0, ge=0, le=1.0, description="lockstep: time from a cycle's sample to its outputs taking effect (the computer's "
         "compute and D/A latency), s; the previous outputs hold until then. Must be below one period")
     rotor_inertia_kgm2: float | tuple[float, ...] = Field(
         RIG_ROTOR_INERTIA_KGM2, description="rotor inertia per motor (one value for all, or one per motor), kg·m²")
@@ -208,7 +221,9 @@ class SimParams(BaseModel):
     sensors: SensorParams = Field(default_factory=SensorParams)
     channels: ChannelMap = Field(default_factory=ChannelMap)
     faults: tuple[FaultSpec, ...] = Field((), description="scheduled fault injections")
-    payload_kg: float = Field(0.0, ge=0, description="true point payload at the tip (added to the robot model's own), kg")
+    payload_kg: float = Field(
+        0.0, ge=0, le=MAX_PAYLOAD_KG,
+        description=f"true point payload at the tip (added to the robot model's own), kg, 0…{MAX_PAYLOAD_KG:g}")
 
     @model_validator(mode="before")
     @classmethod
@@ -227,8 +242,13 @@ class SimParams(BaseModel):
         _finite(self.initial_q_rad, "initial_q_rad")
         _finite(self.initial_qd_rad_s, "initial_qd_rad_s")
         rotor = self.rotor_inertia_kgm2 if isinstance(self.rotor_inertia_kgm2, tuple) else (self.rotor_inertia_kgm2,)
-        if not rotor or any(not math.isfinite(j) or j < 0.0 for j in rotor):
-            raise ValueError(f"rotor_inertia_kgm2 must be >= 0 per motor, got {self.rotor_inertia_kgm2}")
+        if not rotor or any(not math.isfinite(j) or not 0.0 <= j <= MAX_ROTOR_INERTIA_KGM2 for j in rotor):
+            raise ValueError(f"rotor_inertia_kgm2 must be within 0…{MAX_ROTOR_INERTIA_KGM2:g} kg·m² per motor, "
+                             f"got {self.rotor_inertia_kgm2}")
+        for name, values, bound in (("initial_q_rad", self.initial_q_rad, 100.0),
+                                    ("initial_qd_rad_s", self.initial_qd_rad_s, 1000.0)):
+            if any(abs(v) > bound for v in values):
+                raise ValueError(f"{name} must be within ±{bound:g} per joint, got {list(values)}")
         for i, fault in enumerate(self.faults):
             check_fault_channels(fault, self.channels.pot_ai, self.channels.tach_ai, f"faults[{i}]")
         return self
