@@ -209,7 +209,8 @@ class SimParams(BaseModel):
     initial_qd_rad_s: tuple[float, float] = Field((0.0, 0.0), description="initial joint rates, rad/s")
     seed: int = Field(0, ge=0, le=(1 << 63) - 1, description="seed of the sensor-noise generators, 0…2⁶³−1")
     time_base: Literal["lockstep", "realtime"] = Field("lockstep", description="lockstep: one period per write; realtime: follows time.monotonic()")
-    integrator_step_s: float = Field(2.5e-4, gt=0, le=0.01, description="largest RK4 substep, s")
+    integrator_step_s: float = Field(
+        2.5e-4, ge=1e-6, le=0.01, description="largest RK4 substep, s, 1e-6…0.01 (smaller only costs time)")
     actuation_delay_s: float = Field(
         0.0, ge=0, le=1.0, description="lockstep: time from a cycle's sample to its outputs taking effect (the computer's "
         "compute and D/A latency), s; the previous outputs hold until then. Must be below one period")
