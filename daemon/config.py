@@ -19,7 +19,7 @@ from importlib import resources
 from pathlib import Path
 from typing import Annotated, Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
 from sepa import CONFIG_SCHEMA_VERSION
 from sepa.controllers.params import ControllerParams
@@ -31,8 +31,9 @@ from sepa.robots import CoefficientModelParams, RobotModel, RobotParams
 from sepa.service.params import ServiceParams
 from sepa.signals import SignalConditioner, SignalParams
 from sepa.trajectories import TrajectoryParams
-from sepa.drivers.ad512.params import Ad512Params
+from sepa.drivers.ad512.params import CARD_N_AI as AD512_N_AI, Ad512Params
 from sepa.drivers.canbridge.params import CanBridgeParams
+from sepa.drivers.sim.faults import N_ANALOG_INPUTS as SIM_N_AI
 from sepa.drivers.sim.params import SimParams
 
 DEFAULT_CONFIG_NAME = "default.toml"
@@ -42,6 +43,7 @@ MAX_DURATION_S = 86400.0      # a `sepa run` task: one day
 MAX_STOP_RAMP_S = 2.0         # the controlled stop's torque ramp
 MAX_IO_TIMEOUT_S = 1.0        # one driver read or write
 MAX_CPU_INDEX = 1023          # CPU_SETSIZE − 1
+MAX_COEFFICIENT = 1e6         # [controller.model.coefficients] values: kg·m², N·m, N·m·s/rad
 #: A configuration file is text of at most this size, bytes.
 MAX_CONFIG_BYTES = 1 << 20
 #: Tables and arrays nest at most this deep (the deepest real key, sim.faults[i].x, is 3).
@@ -71,6 +73,18 @@ class EstimateParams(BaseModel):
     friction: bool = Field(True, description="include the friction estimate F̂ (nominal/physical forms)")
     physical: dict[str, Any] = Field(default_factory=dict, description="physical form: RobotParams fields except kind")
     coefficients: CoefficientModelParams | None = Field(None, description="coefficient form (robot.md §4)")
+
+    @field_validator("coefficients", mode="before")
+    @classmethod
+    def _coefficients_in_range(cls, value: Any) -> Any:
+        # before CoefficientModelParams' own checks, whose products overflow for values near 1e308
+        if isinstance(value, dict):
+            for key, v in value.items():
+                for x in (v if isinstance(v, (list, tuple)) else [v]):
+                    if isinstance(x, (int, float)) and not isinstance(x, bool) and abs(x) > MAX_COEFFICIENT:
+                        raise ValueError(f"{key}: |{x:g}| exceeds {MAX_COEFFICIENT:g} "
+                                         "(kg·m², N·m or N·m·s/rad: no rig is that large)")
+        return value
 
     @model_validator(mode="after")
     def _form_has_its_data(self) -> "EstimateParams":
@@ -182,6 +196,12 @@ class SepaConfig(BaseModel):
                 self.daq.ad512.check_rate(self.loop.rate_hz)
             except ValueError as exc:
                 raise ValueError(f"loop.rate_hz: {exc}") from None
+        n_inputs = self.analog_inputs()
+        needed = max(*self.signals.pot_channels, *self.signals.tach_channels)
+        if needed >= n_inputs:
+            raise ValueError(
+                f"signals.pot_channels {list(self.signals.pot_channels)} / tach_channels {list(self.signals.tach_channels)}: "
+                f"analog input {needed} does not exist, daq.backend {self.daq.backend!r} has inputs 0…{n_inputs - 1}")
         for key, cycles in (("signals.stale_cycles", self.signals.stale_cycles),
                             ("signals.tach_check.persist_cycles", self.signals.tach_check.persist_cycles)):
             if cycles > self.loop.rate_hz:
@@ -193,6 +213,14 @@ class SepaConfig(BaseModel):
                 f"signals.tach_cutoff_hz: {self.signals.tach_cutoff_hz} Hz is at or above half the sample rate "
                 f"({nyquist:g} Hz at loop.rate_hz = {self.loop.rate_hz:g}): no discrete filter can be designed there")
         return self
+
+    def analog_inputs(self) -> int:
+        """Number of analog inputs of the configured DAQ backend."""
+        if self.daq.backend == "ad512":
+            return AD512_N_AI
+        if self.daq.backend == "canbridge":
+            return self.daq.canbridge.n_analog_inputs
+        return SIM_N_AI
 
     def estimate(self) -> RobotModel:
         """The controller's model estimate (a new object on every call)."""
@@ -246,8 +274,11 @@ def apply_override(data: dict, path: list[str], value: Any) -> None:
 
 def format_validation_error(exc: ValidationError, source: str) -> str:
     lines = []
-    for err in exc.errors():
-        loc = ".".join(str(p) for p in err["loc"]) or "(top level)"
+    errors = exc.errors()
+    if len(errors) > 1:  # a list given to a one-or-many union: the one-item branch's complaint is noise
+        errors = [e for e in errors if e["type"] != "union_tag_not_found"] or errors
+    for err in errors:
+        loc = ".".join(str(p) for p in err["loc"] if not _is_internal_loc(p)) or "(top level)"
         msg = err["msg"].removeprefix("Value error, ")
         if err["type"] == "extra_forbidden":
             msg = "unknown key"
@@ -258,6 +289,12 @@ def format_validation_error(exc: ValidationError, source: str) -> str:
         else:
             lines.append(f"{source}: {loc}: {msg}")
     return "\n".join(lines)
+
+
+def _is_internal_loc(part) -> bool:
+    """A location element that is pydantic's name of a union branch (``tuple[...]``,
+    ``function-after[...]``), not a key of the file."""
+    return isinstance(part, str) and "[" in part
 
 
 def _names_its_key(msg: str, loc: str) -> bool:
@@ -357,39 +394,39 @@ def check_buildable(cfg: SepaConfig, source: str) -> None:
     rate = cfg.loop.rate_hz
     try:
         estimate = cfg.estimate()
-    except (ValueError, TypeError) as exc:  # ModelError, pydantic ValidationError (a ValueError)
+    except (ValueError, TypeError, ArithmeticError) as exc:  # ModelError, ValidationError, overflow
         fail("controller.model", exc)
     try:
         output = OutputStage(cfg.output, estimate)
-    except ValueError as exc:
+    except (ValueError, ArithmeticError) as exc:
         fail("output", exc)
     try:
         trajectory_limits(cfg, output)
-    except ValueError as exc:
+    except (ValueError, ArithmeticError) as exc:
         fail("limits", exc)
     try:
         build_trajectory(cfg.trajectory)
-    except (ValueError, SepaError) as exc:
+    except (ValueError, ArithmeticError, SepaError) as exc:
         fail("trajectory", exc)
     try:
         create_controller(cfg.controller.name, cfg.controller, estimate, rate)
-    except (ValueError, SepaError) as exc:
+    except (ValueError, ArithmeticError, SepaError) as exc:
         fail(f"controller.{cfg.controller.name.replace('-', '_')}", exc)
     try:
         SignalConditioner(cfg.signals, rate)
-    except (ValueError, SepaError) as exc:
+    except (ValueError, ArithmeticError, SepaError) as exc:
         fail("signals", exc)
     try:
         Guards(cfg.limits, cfg.guards, estimate.singularity_measure, rate)
-    except (ValueError, OverflowError) as exc:
+    except (ValueError, ArithmeticError) as exc:
         fail("guards", exc)
     if cfg.daq.backend == "sim":  # the other backends open links when created
         try:
             create_driver("sim", daq=cfg.daq, sim=cfg.sim, plant=cfg.plant_model(), rate_hz=rate)
         except DriverError as exc:
-            fail("sim", exc.message)
-        except ValueError as exc:
-            fail("sim", exc)
+            fail("sim", f"{exc.message} (the simulated plant is [robot] with [sim]'s truth)")
+        except (ValueError, ArithmeticError) as exc:
+            fail("sim", f"{exc} (the simulated plant is [robot] with [sim]'s truth)")
 
 
 def load_config(path: str | Path | None = None, overrides: list[str] | None = None) -> LoadedConfig:
@@ -410,6 +447,9 @@ def load_config(path: str | Path | None = None, overrides: list[str] | None = No
         config = SepaConfig.model_validate(data)
     except ValidationError as exc:
         raise UsageError(format_validation_error(exc, source)) from None
+    except ArithmeticError as exc:  # a validator's arithmetic overflowed (pydantic passes only ValueError on)
+        raise UsageError(f"{source}: a value is too large to check ({exc}): see the ranges in the field "
+                         "descriptions") from None
     check_buildable(config, source)
     return LoadedConfig(config=config, source=source, text=text, overrides=overrides)
 

@@ -165,8 +165,9 @@ class SignalParams(BaseModel):
     tach_rad_s_per_v: Pair = Field((7.48, 7.48), description="tachometer gain per joint, rad/s per V (> 0)")
     tach_sign: tuple[Literal[1, -1], Literal[1, -1]] = Field(
         (1, 1), description="tachometer polarity per joint: −1 for a tach wired the other way")
-    pot_channels: tuple[int, int] = Field((0, 1), description="analog input index of potentiometer 1, 2")
-    tach_channels: tuple[int, int] = Field((2, 3), description="analog input index of tachometer 1, 2")
+    pot_channels: tuple[int, int] = Field(
+        (0, 1), description="analog input index of potentiometer 1, 2 (an input of the backend, checked by sepa.config)")
+    tach_channels: tuple[int, int] = Field((2, 3), description="analog input index of tachometer 1, 2 (likewise)")
 
     tach_filter_order: int = Field(1, ge=1, le=8, description="Butterworth order of the tachometer low-pass")
     tach_cutoff_hz: float = Field(

@@ -14,6 +14,8 @@ MAX_KEEP_PARTS = 1_000_000
 MIN_STATUS_PERIOD_S = 0.01     # status messages at most 100 per second
 MAX_STATUS_PERIOD_S = 60.0
 MAX_WAIT_S = 120.0             # a wait for the writer longer than this is a lost writer
+MIN_WAIT_S = 0.01
+MIN_START_TIMEOUT_S = 1.0
 
 
 class RecorderParams(BaseModel):
@@ -82,12 +84,14 @@ class RecorderParams(BaseModel):
         f"{MIN_STATUS_PERIOD_S:g}…{MAX_STATUS_PERIOD_S:g} s"
     )
     backpressure_timeout_s: float = Field(
-        30.0, gt=0.0, le=MAX_WAIT_S,
-        description=f"lockstep only: longest wait for ring space before a record is dropped, s (≤ {MAX_WAIT_S:g} s)",
+        30.0, ge=MIN_WAIT_S, le=MAX_WAIT_S,
+        description=f"lockstep only: longest wait for ring space before a record is dropped, s, "
+        f"{MIN_WAIT_S:g}…{MAX_WAIT_S:g} s",
     )
     start_timeout_s: float = Field(
-        15.0, gt=0.0, le=MAX_WAIT_S,
-        description=f"longest wait for the writer process to open the log, s (≤ {MAX_WAIT_S:g} s)"
+        15.0, ge=MIN_START_TIMEOUT_S, le=MAX_WAIT_S,
+        description=f"longest wait for the writer process to open the log, s, {MIN_START_TIMEOUT_S:g}…{MAX_WAIT_S:g} s "
+        "(starting a process takes a while on a loaded machine)"
     )
     writer_cpus: list[Annotated[int, Field(ge=0, le=1023)]] = Field(
         default_factory=list,

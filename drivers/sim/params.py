@@ -34,6 +34,7 @@ MAX_FRICTION = 1000.0              # N·m, N·m·s/rad
 MAX_NOISE_V = 10.0                 # V RMS: the whole ±10 V range
 MAX_PAYLOAD_KG = 1000.0
 MAX_ROTOR_INERTIA_KGM2 = 10.0
+MAX_DISTURBANCE_NM = 1000.0        # external torque of a 'disturbance' fault, N·m
 
 
 def _finite(values, what: str):
@@ -41,6 +42,23 @@ def _finite(values, what: str):
         if not math.isfinite(v):
             raise ValueError(f"{what} must be finite, got {v}")
     return values
+
+
+def _check_fault_magnitudes(fault, where: str) -> None:
+    """A scheduled fault's sizes stay physical, so the simulated plant stays finite."""
+    torque = getattr(fault, "torque_nm", None)
+    if torque is not None and any(not math.isfinite(t) or abs(t) > MAX_DISTURBANCE_NM for t in torque):
+        raise ValueError(f"{where}.torque_nm must be within ±{MAX_DISTURBANCE_NM:g} N·m per joint, got {list(torque)}")
+    rms = getattr(fault, "rms_v", None)
+    if rms is not None and not rms <= MAX_NOISE_V:
+        raise ValueError(f"{where}.rms_v must be at most {MAX_NOISE_V:g} V RMS, got {rms}")
+    payload = getattr(fault, "payload_kg", None)
+    if payload is not None and not payload <= MAX_PAYLOAD_KG:
+        raise ValueError(f"{where}.payload_kg must be at most {MAX_PAYLOAD_KG:g} kg, got {payload}")
+    for name in ("t_start_s", "t_end_s"):
+        t = getattr(fault, name, None)
+        if t is not None and not math.isfinite(t):
+            raise ValueError(f"{where}.{name} must be finite, got {t}")
 
 
 class FrictionParams(BaseModel):
@@ -252,6 +270,7 @@ class SimParams(BaseModel):
                 raise ValueError(f"{name} must be within ±{bound:g} per joint, got {list(values)}")
         for i, fault in enumerate(self.faults):
             check_fault_channels(fault, self.channels.pot_ai, self.channels.tach_ai, f"faults[{i}]")
+            _check_fault_magnitudes(fault, f"faults[{i}]")
         return self
 
     # --- per-motor views (the motor count comes from the robot model) -----------------------
