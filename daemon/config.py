@@ -14,6 +14,7 @@ from __future__ import annotations
 import json
 import math
 import tomllib
+import typing
 from dataclasses import dataclass
 from importlib import resources
 from pathlib import Path
@@ -272,7 +273,9 @@ def apply_override(data: dict, path: list[str], value: Any) -> None:
     node[path[-1]] = value
 
 
-def format_validation_error(exc: ValidationError, source: str) -> str:
+def format_validation_error(exc: ValidationError, source: str, root: type[BaseModel] | None = None) -> str:
+    """One line per error, ``SOURCE: dotted.key: message``; a range error quotes the field's
+    description (units and range) when ``root``, the model validated, is given."""
     lines = []
     errors = exc.errors()
     if len(errors) > 1:  # a list given to a one-or-many union: the one-item branch's complaint is noise
@@ -284,11 +287,43 @@ def format_validation_error(exc: ValidationError, source: str) -> str:
             msg = "unknown key"
         elif err["type"] == "missing":
             msg = "required key is missing"
+        if root is not None and err["type"] in _RANGE_ERRORS:
+            desc = field_description(tuple(err["loc"]), root)
+            if desc:
+                msg = f"{msg} ({desc})"
         if _names_its_key(msg, loc):  # a cross-field check that already says which key
             lines.append(f"{source}: {msg}")
         else:
             lines.append(f"{source}: {loc}: {msg}")
     return "\n".join(lines)
+
+
+#: pydantic error types of a value outside its range: the refusal then quotes the field's description
+#: (its units and range), so check-config shows what would be accepted.
+_RANGE_ERRORS = {"greater_than", "greater_than_equal", "less_than", "less_than_equal", "finite_number"}
+
+
+def _models_in(annotation) -> list[type[BaseModel]]:
+    """The pydantic models inside a field's annotation (Optional, list, tuple, unions, Annotated)."""
+    if isinstance(annotation, type) and issubclass(annotation, BaseModel):
+        return [annotation]
+    return [m for arg in typing.get_args(annotation) for m in _models_in(arg)]
+
+
+def field_description(loc: tuple, root: type[BaseModel]) -> str | None:
+    """The description of the field at an error location ``loc`` under ``root``, if there is one."""
+    models, desc = [root], None
+    for part in loc:
+        if not isinstance(part, str):
+            continue  # a list index
+        owner = next((m for m in models if part in m.model_fields), None)
+        if owner is None:
+            if models and all(part not in m.model_fields for m in models) and "[" not in part:
+                desc = None  # a union tag or a key of a free-form table: keep looking below it
+            continue
+        info = owner.model_fields[part]
+        desc, models = info.description, _models_in(info.annotation)
+    return desc
 
 
 def _is_internal_loc(part) -> bool:
@@ -446,7 +481,7 @@ def load_config(path: str | Path | None = None, overrides: list[str] | None = No
     try:
         config = SepaConfig.model_validate(data)
     except ValidationError as exc:
-        raise UsageError(format_validation_error(exc, source)) from None
+        raise UsageError(format_validation_error(exc, source, SepaConfig)) from None
     except ArithmeticError as exc:  # a validator's arithmetic overflowed (pydantic passes only ValueError on)
         raise UsageError(f"{source}: a value is too large to check ({exc}): see the ranges in the field "
                          "descriptions") from None
