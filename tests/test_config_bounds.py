@@ -178,3 +178,17 @@ def test_loop_params_models_refuse_non_finite_even_without_the_loader():
     for bad in (math.inf, math.nan):
         with pytest.raises(ValueError, match="finite"):
             LoopParams(stop_ramp_s=bad)
+
+
+def test_the_documented_ceilings_are_the_code_s():
+    import sepa.controllers.params as P
+    from sepa.config import MAX_DURATION_S, MAX_STOP_RAMP_S
+
+    doc = (REPO / "docs" / "control-loop.md").read_text()
+    rows = dict(re.findall(r"^\| (N·m/rad|N·m·s/rad|N·m/\(rad·s\)|1/s²|1/s|1/s³|rad/s²|rad/s|N·m) \| ([0-9e.]+) \|", doc, re.M))
+    assert {unit: float(v) for unit, v in rows.items()} == {
+        "N·m/rad": P.MAX_NM_PER_RAD, "N·m·s/rad": P.MAX_NMS_PER_RAD, "N·m/(rad·s)": P.MAX_NM_PER_RAD_S,
+        "1/s²": P.MAX_PER_S2, "1/s": P.MAX_PER_S, "1/s³": P.MAX_PER_S3, "rad/s²": P.MAX_RAD_S2,
+        "rad/s": P.MAX_BAND_RAD_S, "N·m": P.MAX_INTEGRAL_NM}
+    assert f"| `loop.stop_ramp_s` | 0 … {MAX_STOP_RAMP_S:g} s |" in doc
+    assert f"| `loop.duration_s` | > 0, ≤ {MAX_DURATION_S:g} s |" in doc
