@@ -68,10 +68,24 @@ def test_issue_cases_are_refused_naming_the_key(override, key):
     assert "Traceback" not in msg and "pydantic" not in msg, msg
 
 
-@pytest.mark.xfail(reason="[guards] is the lead's section (guards.py): max_consecutive_missed needs its ceiling "
-                   "there; int64-max still passes the 64-bit check", strict=False)
-def test_max_consecutive_missed_at_int64_max_is_refused():
-    assert "guards.max_consecutive_missed" in refusal(["guards.max_consecutive_missed=9223372036854775807"])
+#: Values that disable a guard in [limits] and [guards] (guards.py, the lead's): finite, so the loader
+#: passes them, but no trip can happen. Expected refusals the lead adds there (xfail until then).
+LEAD_EXPECTED_REFUSALS = [
+    ("guards.max_consecutive_missed=9223372036854775807", "guards.max_consecutive_missed"),  # from the issue
+    ("guards.max_input_age_s=1e300", "guards.max_input_age_s"),
+    ("guards.saturation_hold_s=1e300", "guards.saturation_hold_s"),
+    ("limits.qd_max_rad_s=[1e300, 1e300]", "limits.qd_max_rad_s"),
+    ("limits.q_min_rad=[-1e300, -1e300]", "limits.q_min_rad"),
+    ("limits.q_max_rad=[1e300, 1e300]", "limits.q_max_rad"),
+    ("limits.qdd_max_rad_s2=[1e300, 1e300]", "limits.qdd_max_rad_s2"),
+    ("limits.torque_limit_nm=[1e300, 1e300]", "limits.torque_limit_nm"),
+]
+
+
+@pytest.mark.xfail(reason="[limits]/[guards] bounds belong in guards.py (the lead's)", strict=False)
+@pytest.mark.parametrize("override, key", LEAD_EXPECTED_REFUSALS)
+def test_values_that_disable_a_guard_are_refused(override, key):
+    assert key in refusal([override])
 
 
 def test_a_non_finite_value_in_a_file_names_the_file_and_key(tmp_path):
