@@ -33,6 +33,9 @@ from sepa.run import run_task
 #: and canbridge drivers): values of them that check-config still accepts and that defeat their
 #: meaning are expected refusals the lead adds. Excluded from mutation, exactly these, and no more.
 EXPECTED_LEAD_REFUSALS: dict[str, str] = {
+    # guards.py: 1e308 s overflows ceil(saturation_hold_s · rate_hz) when Guards is built; check-config
+    # refuses it cleanly ("guards: cannot convert float infinity to integer") but not by key.
+    "guards.saturation_hold_s": "needs a ceiling in GuardParams (guards.py)",
     # robots.py ([robot]) has no ceilings: mass_kg = 1e300 overflows the simulated plant's inertia
     # check, 5e-324 makes it singular. check-config refuses both cleanly, but as "sim: ...", not by key.
     "robot.mass_kg": "needs a physical range in RobotParams (robots.py)",
