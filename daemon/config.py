@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import json
 import math
+import re
 import tomllib
 import typing
 from dataclasses import dataclass
@@ -424,6 +425,12 @@ def check_buildable(cfg: SepaConfig, source: str) -> None:
             msg = str(exc)
         if msg.startswith((f"{section}.", f"{section}:", f"{section} ")):  # already names its key
             raise UsageError(f"{source}: {msg}") from None
+        node = cfg
+        for part in section.split("."):
+            node = getattr(node, part, None)
+        head = re.match(r"[a-z_0-9]+", msg)
+        if head and isinstance(node, BaseModel) and head.group() in type(node).model_fields:
+            raise UsageError(f"{source}: {section}.{msg}") from None  # "qd_max_rad_s[0] ..." -> limits.qd_max_rad_s[0]
         raise UsageError(f"{source}: {section}: {msg}") from None
 
     rate = cfg.loop.rate_hz

@@ -42,7 +42,7 @@ def check_config(*args: str, capsys) -> tuple[int, str]:
     ("loop.stop_ramp_s=nan", "loop.stop_ramp_s"),
     ("loop.duration_s=inf", "loop.duration_s"),
     ("loop.duration_s=1e12", "loop.duration_s"),
-    ("limits.qd_max_rad_s=[0.0, 0.0]", "limits"),           # was a raw pydantic traceback at start
+    ("limits.qd_max_rad_s=[0.0, 0.0]", "limits.qd_max_rad_s[0]"),           # was a raw pydantic traceback at start
     ("guards.max_input_age_s=inf", "guards.max_input_age_s"),  # disabled the stale-input guard
     ("controller.pid.kp=[1e308, 1e308]", "controller.pid.kp"),
     ("controller.computed_torque.kp=[1e308, 1e308]", "controller.computed_torque.kp"),
