@@ -82,6 +82,24 @@ LEAD_EXPECTED_REFUSALS = [
 ]
 
 
+# --- holes the generated-config test (test_config_fuzz.py) found: each was a crash at start or a traceback
+@pytest.mark.parametrize("path, overrides, expected", [
+    (None, ["signals.tach_channels=[9223372036854775807, 3]"], "analog input 9223372036854775807 does not exist"),
+    (None, ["recorder.start_timeout_s=1e-286"], "recorder.start_timeout_s: Input should be greater than or equal to 1"),
+    (None, ['sim.faults=[{kind = "disturbance", torque_nm = [3.4e16, -0.1], t_start_s = 0.0}]'],
+     "sim: faults[0].torque_nm must be within ±1000 N·m"),
+    ("sepa-normal", ["controller.model.form=coefficients",
+                     "controller.model.coefficients={a11 = 1.0, a22 = 1.0, a12 = -1e308}"],
+     "controller.model.coefficients: a12: |-1e+308| exceeds 1e+06"),
+    ("sepa-normal", ["robot.mass_kg=1e300"], "sim: (34, 'Numerical result out of range')"),  # robots.py: no ceiling yet
+    (None, ["sim.integrator_step_s=5e-324"], "sim.integrator_step_s: Input should be greater than or equal to 0.000001"),
+], ids=["channel-beyond-inputs", "tiny-start-timeout", "huge-disturbance", "huge-coefficient", "huge-mass",
+        "subnormal-step"])
+def test_found_holes_are_refusals_not_crashes(path, overrides, expected):
+    msg = refusal(overrides, REPO / "config" / f"{path}.toml" if path else None)
+    assert expected in msg, msg
+
+
 @pytest.mark.xfail(reason="[limits]/[guards] bounds belong in guards.py (the lead's)", strict=False)
 @pytest.mark.parametrize("override, key", LEAD_EXPECTED_REFUSALS)
 def test_values_that_disable_a_guard_are_refused(override, key):
