@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import itertools
 import math
+import os
 from pathlib import Path
 
 import pytest
@@ -52,6 +53,9 @@ NOT_RUN_SECTIONS = ("service.", "daq.ad512.", "daq.canbridge.")
 #: Base overrides of every example: lockstep on the simulator, as short a run as possible.
 LOCKSTEP = ["sim.time_base=lockstep", "daq.backend=sim"]
 RUN_S = 0.01
+#: Examples per run: 80 by default (about 15 of them reach `sepa run`); more for a longer search, e.g.
+#: ``SEPA_CONFIG_FUZZ_EXAMPLES=1000 pytest tests/test_config_fuzz.py`` (still derandomized).
+EXAMPLES = int(os.environ.get("SEPA_CONFIG_FUZZ_EXAMPLES", "80"))
 _RUN_NUMBER = itertools.count()
 RAN: list[str] = []  # bases of the examples that ran (the property test appends)
 
@@ -184,7 +188,7 @@ def names_a_key(message: str, keys: list[str]) -> bool:
     return False
 
 
-@settings(max_examples=80, derandomize=True, deadline=None, database=None,
+@settings(max_examples=EXAMPLES, derandomize=True, deadline=None, database=None,
           suppress_health_check=[HealthCheck.function_scoped_fixture, HealthCheck.too_slow])
 @given(example=generated_configs())
 def test_what_check_config_accepts_sepa_run_starts(tmp_path, example):
@@ -214,4 +218,4 @@ def test_the_generated_configs_reached_the_run():
     """Guards the generator itself: enough examples got past check-config to exercise `sepa run`.
     (Runs after the property test in file order; alone it checks nothing.)"""
     if RAN:
-        assert len(RAN) >= 10, f"only {len(RAN)} generated configurations were run"
+        assert len(RAN) >= EXAMPLES // 8, f"only {len(RAN)} of {EXAMPLES} generated configurations were run"
