@@ -12,29 +12,46 @@ is not one (``--set controller.name=pid``, ``--set 'trajectory.targets_rad=[[0.8
 from __future__ import annotations
 
 import json
+import math
+import re
 import tomllib
+import typing
 from dataclasses import dataclass
 from importlib import resources
 from pathlib import Path
-from typing import Any, Literal
+from typing import Annotated, Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
 from sepa import CONFIG_SCHEMA_VERSION
 from sepa.controllers.params import ControllerParams
-from sepa.errors import UsageError
-from sepa.guards import GuardParams, LimitParams
-from sepa.output_stage import OutputParams
+from sepa.errors import SepaError, UsageError
+from sepa.guards import GuardParams, Guards, LimitParams
+from sepa.output_stage import OutputParams, OutputStage
 from sepa.recorder.params import RecorderParams
 from sepa.robots import CoefficientModelParams, RobotModel, RobotParams
 from sepa.service.params import ServiceParams
-from sepa.signals import SignalParams
+from sepa.signals import SignalConditioner, SignalParams
 from sepa.trajectories import TrajectoryParams
-from sepa.drivers.ad512.params import Ad512Params
+from sepa.drivers.ad512.params import CARD_N_AI as AD512_N_AI, Ad512Params
 from sepa.drivers.canbridge.params import CanBridgeParams
+from sepa.drivers.sim.faults import N_ANALOG_INPUTS as SIM_N_AI
 from sepa.drivers.sim.params import SimParams
 
 DEFAULT_CONFIG_NAME = "default.toml"
+
+#: Upper bounds that keep a value's meaning (see the field descriptions).
+MAX_DURATION_S = 86400.0      # a `sepa run` task: one day
+MAX_STOP_RAMP_S = 2.0         # the controlled stop's torque ramp
+MAX_IO_TIMEOUT_S = 1.0        # one driver read or write
+MAX_CPU_INDEX = 1023          # CPU_SETSIZE − 1
+MAX_COEFFICIENT = 1e6         # [controller.model.coefficients] values: kg·m², N·m, N·m·s/rad
+#: A configuration file is text of at most this size, bytes.
+MAX_CONFIG_BYTES = 1 << 20
+#: Tables and arrays nest at most this deep (the deepest real key, sim.faults[i].x, is 3).
+MAX_NESTING = 16
+#: TOML integers are 64-bit signed.
+_INT64 = (-(1 << 63), (1 << 63) - 1)
 
 
 class EstimateParams(BaseModel):
@@ -58,6 +75,18 @@ class EstimateParams(BaseModel):
     friction: bool = Field(True, description="include the friction estimate F̂ (nominal/physical forms)")
     physical: dict[str, Any] = Field(default_factory=dict, description="physical form: RobotParams fields except kind")
     coefficients: CoefficientModelParams | None = Field(None, description="coefficient form (robot.md §4)")
+
+    @field_validator("coefficients", mode="before")
+    @classmethod
+    def _coefficients_in_range(cls, value: Any) -> Any:
+        # before CoefficientModelParams' own checks, whose products overflow for values near 1e308
+        if isinstance(value, dict):
+            for key, v in value.items():
+                for x in (v if isinstance(v, (list, tuple)) else [v]):
+                    if isinstance(x, (int, float)) and not isinstance(x, bool) and abs(x) > MAX_COEFFICIENT:
+                        raise ValueError(f"{key}: |{x:g}| exceeds {MAX_COEFFICIENT:g} "
+                                         "(kg·m², N·m or N·m·s/rad: no rig is that large)")
+        return value
 
     @model_validator(mode="after")
     def _form_has_its_data(self) -> "EstimateParams":
@@ -90,43 +119,56 @@ class ControllerSection(ControllerParams):
 class DaqParams(BaseModel):
     """Config section ``[daq]``: which DAQ backend, and its link settings."""
 
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
 
     backend: Literal["sim", "ad512", "canbridge"] = Field("sim", description="DAQ backend by name")
     port: str | None = Field(None, description="ad512: serial device path (e.g. /dev/ttyUSB0)")
     interface: str = Field("virtual", description="canbridge: python-can interface name")
     channel: str = Field("sepa0", description="canbridge: python-can channel")
     emulate_bridge: bool = Field(False, description="canbridge: run the bridge emulator in-process on the virtual bus")
-    read_timeout_s: float = Field(0.02, gt=0, description="driver read timeout, s")
-    write_timeout_s: float = Field(0.02, gt=0, description="driver write timeout, s")
+    read_timeout_s: float = Field(
+        0.02, gt=0, le=MAX_IO_TIMEOUT_S, description=f"driver read timeout, s (≤ {MAX_IO_TIMEOUT_S:g} s: a "
+        "longer wait is a stall the timing guard must see, not a slow read)")
+    write_timeout_s: float = Field(
+        0.02, gt=0, le=MAX_IO_TIMEOUT_S, description=f"driver write timeout, s (≤ {MAX_IO_TIMEOUT_S:g} s)")
     ad512: Ad512Params = Field(default_factory=Ad512Params, description="ad512: link, watchdog and channel settings")
     canbridge: CanBridgeParams = Field(default_factory=CanBridgeParams, description="canbridge: CiA 401 node settings")
 
 
 class RealtimeParams(BaseModel):
+    """Config section ``[loop.realtime]``: scheduling of the control thread (real-time runs only)."""
+
     model_config = ConfigDict(extra="forbid")
 
     fifo_priority: int | None = Field(
         80, ge=0, le=99, description="SCHED_FIFO priority of the control thread; 0 (or --set …=null) = SCHED_OTHER")
     lock_memory: bool = Field(True, description="mlockall() so page faults cannot stall the loop")
-    cpus: list[int] | None = Field(None, description="pin the control thread to these CPUs")
+    cpus: list[Annotated[int, Field(ge=0, le=MAX_CPU_INDEX)]] | None = Field(
+        None, min_length=1, max_length=MAX_CPU_INDEX + 1,
+        description=f"pin the control thread to these CPUs (indices 0…{MAX_CPU_INDEX}); None = no pinning")
 
 
 class LoopParams(BaseModel):
-    """Config section ``[loop]``: the fixed-rate executive."""
+    """Config section ``[loop]``: the fixed-rate executive. Every value is finite and bounded."""
 
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
 
-    rate_hz: float = Field(1000.0, ge=1.0, le=20000.0, description="control rate, Hz")
-    duration_s: float = Field(10.0, gt=0, description="length of a `sepa run` task, s")
-    stop_ramp_s: float = Field(0.2, ge=0, description="controlled stop: torque ramped to zero over this time, s (integrals frozen meanwhile)")
+    rate_hz: float = Field(1000.0, ge=1.0, le=20000.0, description="control rate, Hz (1…20000)")
+    duration_s: float = Field(
+        10.0, gt=0, le=MAX_DURATION_S,
+        description=f"length of a `sepa run` task, s (at most {MAX_DURATION_S:g} s, one day)")
+    stop_ramp_s: float = Field(
+        0.2, ge=0, le=MAX_STOP_RAMP_S,
+        description=f"controlled stop: torque ramped to zero over this time, s (integrals frozen meanwhile); "
+        f"0…{MAX_STOP_RAMP_S:g} s: a stop must end well within systemd's TimeoutStopSec (15 s), or the "
+        "daemon is killed and the log cut")
     realtime: RealtimeParams = Field(default_factory=RealtimeParams)
 
 
 class SepaConfig(BaseModel):
     """A whole configuration. ``schema_version`` must match this sepa's CONFIG_SCHEMA_VERSION."""
 
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
 
     schema_version: int = Field(description="configuration layout version")
     description: str = ""
@@ -156,12 +198,31 @@ class SepaConfig(BaseModel):
                 self.daq.ad512.check_rate(self.loop.rate_hz)
             except ValueError as exc:
                 raise ValueError(f"loop.rate_hz: {exc}") from None
+        n_inputs = self.analog_inputs()
+        needed = max(*self.signals.pot_channels, *self.signals.tach_channels)
+        if needed >= n_inputs:
+            raise ValueError(
+                f"signals.pot_channels {list(self.signals.pot_channels)} / tach_channels {list(self.signals.tach_channels)}: "
+                f"analog input {needed} does not exist, daq.backend {self.daq.backend!r} has inputs 0…{n_inputs - 1}")
+        for key, cycles in (("signals.stale_cycles", self.signals.stale_cycles),
+                            ("signals.tach_check.persist_cycles", self.signals.tach_check.persist_cycles)):
+            if cycles > self.loop.rate_hz:
+                raise ValueError(f"{key}: {cycles} cycles is more than one second at loop.rate_hz = "
+                                 f"{self.loop.rate_hz:g}: the fault would be seen too late to mean anything")
         nyquist = self.loop.rate_hz / 2.0
         if self.signals.tach_cutoff_hz >= nyquist:
             raise ValueError(
                 f"signals.tach_cutoff_hz: {self.signals.tach_cutoff_hz} Hz is at or above half the sample rate "
                 f"({nyquist:g} Hz at loop.rate_hz = {self.loop.rate_hz:g}): no discrete filter can be designed there")
         return self
+
+    def analog_inputs(self) -> int:
+        """Number of analog inputs of the configured DAQ backend."""
+        if self.daq.backend == "ad512":
+            return AD512_N_AI
+        if self.daq.backend == "canbridge":
+            return self.daq.canbridge.n_analog_inputs
+        return SIM_N_AI
 
     def estimate(self) -> RobotModel:
         """The controller's model estimate (a new object on every call)."""
@@ -198,6 +259,8 @@ def parse_override(item: str) -> tuple[list[str], Any]:
         value = tomllib.loads(f"v = {raw}")["v"]
     except tomllib.TOMLDecodeError:
         value = raw
+    except RecursionError:
+        raise UsageError(f"--set {key}: value nested too deeply (at most {MAX_NESTING} levels)") from None
     return key.split("."), value
 
 
@@ -211,17 +274,71 @@ def apply_override(data: dict, path: list[str], value: Any) -> None:
     node[path[-1]] = value
 
 
-def format_validation_error(exc: ValidationError, source: str) -> str:
+def format_validation_error(exc: ValidationError, source: str, root: type[BaseModel] | None = None) -> str:
+    """One line per error, ``SOURCE: dotted.key: message``; a range error quotes the field's
+    description (units and range) when ``root``, the model validated, is given."""
     lines = []
-    for err in exc.errors():
-        loc = ".".join(str(p) for p in err["loc"]) or "(top level)"
+    errors = exc.errors()
+    if len(errors) > 1:  # a list given to a one-or-many union: the one-item branch's complaint is noise
+        errors = [e for e in errors if e["type"] != "union_tag_not_found"] or errors
+    for err in errors:
+        loc = ".".join(str(p) for p in err["loc"] if not _is_internal_loc(p)) or "(top level)"
         msg = err["msg"].removeprefix("Value error, ")
         if err["type"] == "extra_forbidden":
             msg = "unknown key"
         elif err["type"] == "missing":
             msg = "required key is missing"
-        lines.append(f"{source}: {loc}: {msg}")
+        if root is not None and err["type"] in _RANGE_ERRORS:
+            desc = field_description(tuple(err["loc"]), root)
+            if desc:
+                msg = f"{msg} ({desc})"
+        if _names_its_key(msg, loc):  # a cross-field check that already says which key
+            lines.append(f"{source}: {msg}")
+        else:
+            lines.append(f"{source}: {loc}: {msg}")
     return "\n".join(lines)
+
+
+#: pydantic error types of a value outside its range: the refusal then quotes the field's description
+#: (its units and range), so check-config shows what would be accepted.
+_RANGE_ERRORS = {"greater_than", "greater_than_equal", "less_than", "less_than_equal", "finite_number"}
+
+
+def _models_in(annotation) -> list[type[BaseModel]]:
+    """The pydantic models inside a field's annotation (Optional, list, tuple, unions, Annotated)."""
+    if isinstance(annotation, type) and issubclass(annotation, BaseModel):
+        return [annotation]
+    return [m for arg in typing.get_args(annotation) for m in _models_in(arg)]
+
+
+def field_description(loc: tuple, root: type[BaseModel]) -> str | None:
+    """The description of the field at an error location ``loc`` under ``root``, if there is one."""
+    models, desc = [root], None
+    for part in loc:
+        if not isinstance(part, str):
+            continue  # a list index
+        owner = next((m for m in models if part in m.model_fields), None)
+        if owner is None:
+            if models and all(part not in m.model_fields for m in models) and "[" not in part:
+                desc = None  # a union tag or a key of a free-form table: keep looking below it
+            continue
+        info = owner.model_fields[part]
+        desc, models = info.description, _models_in(info.annotation)
+    return desc
+
+
+def _is_internal_loc(part) -> bool:
+    """A location element that is pydantic's name of a union branch (``tuple[...]``,
+    ``function-after[...]``), not a key of the file."""
+    return isinstance(part, str) and "[" in part
+
+
+def _names_its_key(msg: str, loc: str) -> bool:
+    """True if ``msg`` starts with the full key it is about (``signals.rail_v ...`` at loc ``signals``)."""
+    head = msg.split(" ", 1)[0].rstrip(":")
+    if loc == "(top level)":
+        return "." in head and head.split(".", 1)[0].isidentifier()
+    return head.startswith((f"{loc}.", f"{loc}["))
 
 
 #: (section path, key) pairs whose value decides which other keys of the section apply: changing it
@@ -241,30 +358,141 @@ def _restart_section_if_redefined(data: dict, section: tuple[str, ...], key: str
         node[section[-1]] = {}
 
 
+def read_config_text(path: str | Path) -> str:
+    """The text of a configuration file: at most MAX_CONFIG_BYTES of UTF-8. UsageError naming the file."""
+    source = str(path)
+    try:
+        with open(path, "rb") as fh:
+            raw = fh.read(MAX_CONFIG_BYTES + 1)  # bounded: /dev/zero or a huge file cannot fill memory
+    except OSError as exc:
+        raise UsageError(f"cannot read config {source}: {exc.strerror}") from None
+    if len(raw) > MAX_CONFIG_BYTES:
+        raise UsageError(f"{source}: larger than {MAX_CONFIG_BYTES} bytes: not a configuration file")
+    try:
+        return raw.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        line = raw.count(b"\n", 0, exc.start) + 1
+        raise UsageError(f"{source}: not UTF-8 text (byte {raw[exc.start]:#04x} at offset {exc.start}, line {line}): "
+                         "TOML files are UTF-8") from None
+
+
+def _parse_toml(text: str, what: str) -> dict:
+    """tomllib.loads with its two failures as UsageError naming ``what``."""
+    try:
+        return tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise UsageError(f"{what}: not valid TOML: {exc}") from None
+    except RecursionError:  # tomllib recurses once per nesting level
+        raise UsageError(f"{what}: arrays or tables nested too deeply (at most {MAX_NESTING} levels)") from None
+
+
+def check_values(data: Any, source: str) -> None:
+    """Refuse, naming the key, what no field may hold: a non-finite float (inf, nan), an integer
+    outside TOML's 64 bits, or nesting deeper than MAX_NESTING. Iterative, so any depth is safe."""
+    stack: list[tuple[str, Any, int]] = [("", data, 0)]
+    while stack:
+        key, value, depth = stack.pop()
+        where = key or "(top level)"
+        if depth > MAX_NESTING:
+            raise UsageError(f"{source}: {where}: arrays or tables nested deeper than {MAX_NESTING} levels")
+        if isinstance(value, dict):
+            stack.extend((f"{key}.{k}" if key else str(k), v, depth + 1) for k, v in value.items())
+        elif isinstance(value, list):
+            stack.extend((f"{key}.{i}", v, depth + 1) for i, v in enumerate(value))
+        elif isinstance(value, float) and not math.isfinite(value):
+            raise UsageError(f"{source}: {where}: must be a finite number, got {value}")
+        elif isinstance(value, int) and not isinstance(value, bool) and not _INT64[0] <= value <= _INT64[1]:
+            raise UsageError(f"{source}: {where}: integer {value} is outside the 64-bit range")
+
+
+def check_buildable(cfg: SepaConfig, source: str) -> None:
+    """Build, once, every part `sepa run` builds from the configuration before anything moves (model
+    estimate, output stage, planning limits, reference, controller, filters, guards, the simulator),
+    so a configuration that check-config accepts is one `sepa run` can start. UsageError naming the
+    section on failure. The reference is not validated against the limits here: that depends on the
+    run's duration (`sepa run --duration`) and is the run's own refusal ("refused before motion")."""
+    from sepa.controllers import create_controller  # lazy: these modules import this one
+    from sepa.drivers.registry import create_driver
+    from sepa.run import trajectory_limits
+    from sepa.drivers.base import DriverError
+    from sepa.trajectories import build_trajectory
+
+    def fail(section: str, exc: Exception | str):
+        if isinstance(exc, ValidationError):
+            msg = "; ".join(f"{'.'.join(str(p) for p in e['loc'])}: {e['msg'].removeprefix('Value error, ')}".lstrip(": ")
+                            for e in exc.errors())
+        else:
+            msg = str(exc)
+        if msg.startswith((f"{section}.", f"{section}:", f"{section} ")):  # already names its key
+            raise UsageError(f"{source}: {msg}") from None
+        node = cfg
+        for part in section.split("."):
+            node = getattr(node, part, None)
+        head = re.match(r"[a-z_0-9]+", msg)
+        if head and isinstance(node, BaseModel) and head.group() in type(node).model_fields:
+            raise UsageError(f"{source}: {section}.{msg}") from None  # "qd_max_rad_s[0] ..." -> limits.qd_max_rad_s[0]
+        raise UsageError(f"{source}: {section}: {msg}") from None
+
+    rate = cfg.loop.rate_hz
+    try:
+        estimate = cfg.estimate()
+    except (ValueError, TypeError, ArithmeticError) as exc:  # ModelError, ValidationError, overflow
+        fail("controller.model", exc)
+    try:
+        output = OutputStage(cfg.output, estimate)
+    except (ValueError, ArithmeticError) as exc:
+        fail("output", exc)
+    try:
+        trajectory_limits(cfg, output)
+    except (ValueError, ArithmeticError) as exc:
+        fail("limits", exc)
+    try:
+        build_trajectory(cfg.trajectory)
+    except (ValueError, ArithmeticError, SepaError) as exc:
+        fail("trajectory", exc)
+    try:
+        create_controller(cfg.controller.name, cfg.controller, estimate, rate)
+    except (ValueError, ArithmeticError, SepaError) as exc:
+        fail(f"controller.{cfg.controller.name.replace('-', '_')}", exc)
+    try:
+        SignalConditioner(cfg.signals, rate)
+    except (ValueError, ArithmeticError, SepaError) as exc:
+        fail("signals", exc)
+    try:
+        Guards(cfg.limits, cfg.guards, estimate.singularity_measure, rate)
+    except (ValueError, ArithmeticError) as exc:
+        fail("guards", exc)
+    if cfg.daq.backend == "sim":  # the other backends open links when created
+        try:
+            create_driver("sim", daq=cfg.daq, sim=cfg.sim, plant=cfg.plant_model(), rate_hz=rate)
+        except DriverError as exc:
+            fail("sim", f"{exc.message} (the simulated plant is [robot] with [sim]'s truth)")
+        except (ValueError, ArithmeticError) as exc:
+            fail("sim", f"{exc} (the simulated plant is [robot] with [sim]'s truth)")
+
+
 def load_config(path: str | Path | None = None, overrides: list[str] | None = None) -> LoadedConfig:
     """Read, override and validate a configuration. Raises UsageError naming the key on failure."""
     overrides = list(overrides or [])
     if path is None:
         source, text = "<embedded default>", embedded_default_text()
     else:
-        source = str(path)
-        try:
-            text = Path(path).read_text()
-        except OSError as exc:
-            raise UsageError(f"cannot read config {source}: {exc.strerror}") from None
-    try:
-        data = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as exc:
-        raise UsageError(f"{source}: not valid TOML: {exc}") from None
+        source, text = str(path), read_config_text(path)
+    data = _parse_toml(text, source)
     parsed = [parse_override(item) for item in overrides]
     for section, discriminator in SECTION_DISCRIMINATORS:
         _restart_section_if_redefined(data, section, discriminator, parsed)
     for key, value in parsed:
         apply_override(data, key, value)
+    check_values(data, source)
     try:
         config = SepaConfig.model_validate(data)
     except ValidationError as exc:
-        raise UsageError(format_validation_error(exc, source)) from None
+        raise UsageError(format_validation_error(exc, source, SepaConfig)) from None
+    except ArithmeticError as exc:  # a validator's arithmetic overflowed (pydantic passes only ValueError on)
+        raise UsageError(f"{source}: a value is too large to check ({exc}): see the ranges in the field "
+                         "descriptions") from None
+    check_buildable(config, source)
     return LoadedConfig(config=config, source=source, text=text, overrides=overrides)
 
 
