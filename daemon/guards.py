@@ -40,6 +40,8 @@ MAX_JOINT_SPEED_RAD_S = 100.0
 MAX_JOINT_ACCEL_RAD_S2 = 1.0e5
 MAX_FOLLOWING_ERROR_RAD = 1.0
 MAX_GUARD_TIME_S = 5.0
+MAX_JOINT_ANGLE_RAD = 4.0 * math.pi
+MAX_TORQUE_LIMIT_NM = 1.0e4
 
 
 class LimitParams(BaseModel):
@@ -77,17 +79,22 @@ class LimitParams(BaseModel):
         for name in ("q_min_rad", "q_max_rad", "qd_max_rad_s", "qdd_max_rad_s2"):
             for i, v in enumerate(getattr(self, name)):
                 if not math.isfinite(v):
-                    raise ValueError(f"{name}[{i}] must be a finite number, got {v}")
+                    raise ValueError(f"limits.{name}[{i}] must be a finite number, got {v}")
+        for name in ("q_min_rad", "q_max_rad"):
+            for i, v in enumerate(getattr(self, name)):
+                if not abs(v) <= MAX_JOINT_ANGLE_RAD:
+                    raise ValueError(f"limits.{name}[{i}] = {v} rad must be within ±{MAX_JOINT_ANGLE_RAD:.4g} rad (±2 turns)")
         for i in range(2):
             if not 0.0 < self.qd_max_rad_s[i] <= MAX_JOINT_SPEED_RAD_S:
-                raise ValueError(f"qd_max_rad_s[{i}] = {self.qd_max_rad_s[i]} rad/s must be in (0, {MAX_JOINT_SPEED_RAD_S:g}]")
+                raise ValueError(f"limits.qd_max_rad_s[{i}] = {self.qd_max_rad_s[i]} rad/s must be in "
+                                 f"(0, {MAX_JOINT_SPEED_RAD_S:g}]")
             if not 0.0 < self.qdd_max_rad_s2[i] <= MAX_JOINT_ACCEL_RAD_S2:
                 raise ValueError(
-                    f"qdd_max_rad_s2[{i}] = {self.qdd_max_rad_s2[i]} rad/s² must be in (0, {MAX_JOINT_ACCEL_RAD_S2:g}]")
+                    f"limits.qdd_max_rad_s2[{i}] = {self.qdd_max_rad_s2[i]} rad/s² must be in (0, {MAX_JOINT_ACCEL_RAD_S2:g}]")
         if self.torque_limit_nm is not None:
             for i, v in enumerate(self.torque_limit_nm):
-                if not (math.isfinite(v) and v > 0.0):
-                    raise ValueError(f"torque_limit_nm[{i}] = {v} N·m must be a positive finite number")
+                if not 0.0 < v <= MAX_TORQUE_LIMIT_NM:
+                    raise ValueError(f"limits.torque_limit_nm[{i}] = {v} N·m must be in (0, {MAX_TORQUE_LIMIT_NM:g}]")
         for i in range(2):
             if self.q_min_rad[i] >= self.q_max_rad[i]:
                 raise ValueError(f"q_min_rad[{i}] = {self.q_min_rad[i]} must be below q_max_rad[{i}] = {self.q_max_rad[i]}")

@@ -435,10 +435,12 @@ class RobotParams(BaseModel):
     cells: int | None = Field(None, ge=1, le=50, description="multicell: number of cells (junctions n = cells − 1); default 1")
     orientation: Literal["horizontal", "vertical"] | None = Field(None, description="multicell: plane of motion; default horizontal (vertical when balanced)")
     balanced: bool | None = Field(None, description="multicell: statically balanced (counter mass Mc = 2 m n (n+2))")
-    mass_kg: float | None = Field(None, gt=0, description="link mass m, kg")
-    half_length_m: float | None = Field(None, gt=0, description="link half-length L, m (links are 2L long)")
-    payload_kg: float | None = Field(None, ge=0, description="point payload at the tip, kg")
-    motor_mass_kg: float | None = Field(None, ge=0, description="SEPA: mass of motor C at joint C, kg")
+    # the ranges span every planar arm a desk or a lab floor holds; beyond them the models lose precision
+    mass_kg: float | None = Field(None, ge=1e-3, le=1e3, description="link mass m, kg, 0.001…1000")
+    half_length_m: float | None = Field(
+        None, ge=1e-3, le=10.0, description="link half-length L, m (links are 2L long), 0.001…10")
+    payload_kg: float | None = Field(None, ge=0, le=1e3, description="point payload at the tip, kg, 0…1000")
+    motor_mass_kg: float | None = Field(None, ge=0, le=1e3, description="SEPA: mass of motor C at joint C, kg, 0…1000")
     motor_c_sign: Literal[1, -1] = Field(1, description="SEPA: +1 if positive τC drives θ1 − θ2 up (robot.md §4)")
 
     @model_validator(mode="after")

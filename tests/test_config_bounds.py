@@ -68,8 +68,7 @@ def test_issue_cases_are_refused_naming_the_key(override, key):
     assert "Traceback" not in msg and "pydantic" not in msg, msg
 
 
-#: Values that disable a guard in [limits] and [guards] (guards.py, the lead's): finite, so the loader
-#: passes them, but no trip can happen. Expected refusals the lead adds there (xfail until then).
+#: Values that would disable a guard in [limits] and [guards]: finite, so only their ranges refuse them.
 LEAD_EXPECTED_REFUSALS = [
     ("guards.max_consecutive_missed=9223372036854775807", "guards.max_consecutive_missed"),  # from the issue
     ("guards.max_input_age_s=1e300", "guards.max_input_age_s"),
@@ -100,7 +99,6 @@ def test_found_holes_are_refusals_not_crashes(path, overrides, expected):
     assert expected in msg, msg
 
 
-@pytest.mark.xfail(reason="[limits]/[guards] bounds belong in guards.py (the lead's)", strict=False)
 @pytest.mark.parametrize("override, key", LEAD_EXPECTED_REFUSALS)
 def test_values_that_disable_a_guard_are_refused(override, key):
     assert key in refusal([override])

@@ -30,19 +30,9 @@ from sepa.config import load_config
 from sepa.errors import SepaError, UsageError
 from sepa.run import run_task
 
-#: Keys whose bounds belong to sections this branch does not own (guards.py, service/*, the ad512
-#: and canbridge drivers): values of them that check-config still accepts and that defeat their
-#: meaning are expected refusals the lead adds. Excluded from mutation, exactly these, and no more.
+#: Keys excluded from mutation because check-config still accepts values of them that defeat their
+#: meaning (each with the reason). Empty: every key is mutated.
 EXPECTED_LEAD_REFUSALS: dict[str, str] = {
-    # guards.py: 1e308 s overflows ceil(saturation_hold_s · rate_hz) when Guards is built; check-config
-    # refuses it cleanly ("guards: cannot convert float infinity to integer") but not by key.
-    "guards.saturation_hold_s": "needs a ceiling in GuardParams (guards.py)",
-    # robots.py ([robot]) has no ceilings: mass_kg = 1e300 overflows the simulated plant's inertia
-    # check, 5e-324 makes it singular. check-config refuses both cleanly, but as "sim: ...", not by key.
-    "robot.mass_kg": "needs a physical range in RobotParams (robots.py)",
-    "robot.half_length_m": "needs a physical range in RobotParams (robots.py)",
-    "robot.payload_kg": "needs a physical range in RobotParams (robots.py)",
-    "robot.motor_mass_kg": "needs a physical range in RobotParams (robots.py)",
 }
 #: Keys whose refusal depends on the machine, not the file: `sepa run` refuses them at start, by key.
 ENVIRONMENT_REFUSALS = {
@@ -205,7 +195,8 @@ def test_what_check_config_accepts_sepa_run_starts(tmp_path, example):
     try:
         result = run_task(loaded, log_path=log, duration_s=RUN_S)
     except SepaError as exc:
-        if str(exc).startswith("trajectory refused before motion"):
+        # refusals that depend on where the arm is, or on --duration, name what they refuse
+        if str(exc).startswith(("trajectory refused before motion", "refused before motion")):
             return
         if any(k in ENVIRONMENT_REFUSALS and ENVIRONMENT_REFUSALS[k] in str(exc) and k in str(exc) for k in keys):
             return

@@ -270,7 +270,7 @@ TORQUE_STATE = ["--q=0.1,1.0", "--qd=0,0", "--qdd=0,0"]
 
 @pytest.mark.parametrize("argv, fragments", [
     (["model", "torque", "--robot", "scara", *TORQUE_STATE], ["--robot", "scara"]),
-    (["model", "torque", "--robot", "sepa-normal", "--mass=-0.2", *TORQUE_STATE], ["--mass", "greater than 0"]),
+    (["model", "torque", "--robot", "sepa-normal", "--mass=-0.2", *TORQUE_STATE], ["--mass", "greater than or equal to 0.001"]),
     (["model", "torque", "--robot", "sepa-normal", "--half-length", "0", *TORQUE_STATE], ["--half-length"]),
     (["model", "torque", "--robot", "sepa-serial", "--payload=-1", *TORQUE_STATE], ["--payload"]),
     (["model", "torque", "--robot", "rig", "--q=abc,1", "--qd=0,0", "--qdd=0,0"], ["--q: 'abc' is not a number"]),
