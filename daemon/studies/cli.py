@@ -4,6 +4,7 @@
     sepa study redundancy [--case I|II] [--json] [--plot FILE.png]
     sepa study balance    --cells C [--mass KG] [--half-length M] [--json]
     sepa study workspace  --cells C [--half-length M] [--mass KG] [--singularity-margin S] [--plot FILE.png] [--json]
+    sepa study experiments [--no-effects] [--markdown FILE.md] [--plot FILE.png] [--json]
 
 Exit status: 0 done, 1 failed, 2 bad usage (the option is named).
 """
@@ -19,7 +20,7 @@ from typing import Any, Callable
 from pydantic import BaseModel, ValidationError
 
 from sepa.errors import SepaError, UsageError
-from sepa.studies import balance, payload, redundancy, workspace
+from sepa.studies import balance, experiments, payload, redundancy, workspace
 
 #: Parameter field -> command-line option, for error messages.
 _OPTION_OF_FIELD = {
@@ -124,6 +125,42 @@ def _cmd_workspace(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_experiments(args: argparse.Namespace) -> int:
+    """`sepa study experiments`: replay config/source/ in lockstep; the side-by-side table (glue: port as is)."""
+    plot = _plot_path(args.plot)
+    md = Path(args.markdown) if args.markdown else None
+    if md is not None and not md.parent.is_dir():
+        raise UsageError(f"--markdown: directory {str(md.parent)!r} does not exist")
+    progress = None if args.json else (lambda name: print(f"running {name}", file=sys.stderr, flush=True))
+    result = experiments.run_experiments(effects=not args.no_effects, progress=progress)
+    if args.json:
+        _print_json(result.to_json_dict())
+    else:
+        print(experiments.format_text(result))
+    if md is not None:
+        command = "sepa study experiments" + (" --no-effects" if args.no_effects else "") + f" --markdown {args.markdown}"
+        try:
+            md.write_text(experiments.format_markdown(result, command))
+        except OSError as exc:
+            raise SepaError(f"cannot write {str(md)!r}: {exc}") from exc
+        print(f"report written to {md}", file=sys.stderr if args.json else sys.stdout)
+    if plot:
+        _write_plot(lambda p: experiments.plot_experiments(result, p), plot, args.json)
+    return 0
+
+
+def add_experiments_parser(sub) -> None:
+    """The `experiments` sub-command's options (glue for the study CLI's new home)."""
+    e = sub.add_parser("experiments", help="replay the source's rig experiments (config/source/) beside its figures",
+                       description="Run every configuration of config/source/ in lockstep and print the source's "
+                                   "figure, the simulator's, their ratio and whether each finding of the source holds.")
+    e.add_argument("--no-effects", action="store_true", help="skip the plant-effect variants of the fast-sine run")
+    e.add_argument("--markdown", metavar="FILE.md", help="write the report (docs/EXPERIMENTS.md is written this way)")
+    e.add_argument("--plot", metavar="FILE.png", help="write source vs simulator bars and the effect variants")
+    e.add_argument("--json", action="store_true", help="print the result as JSON")
+    e.set_defaults(func=cmd_experiments)
+
+
 def _case(value: str) -> str:
     return value.strip().upper()
 
@@ -178,3 +215,5 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     w.add_argument("--json", action="store_true", help="print the result as JSON")
     w.add_argument("--plot", metavar="FILE.png", help="draw the reachable region for several cell counts")
     w.set_defaults(func=_cmd_workspace)
+
+    add_experiments_parser(sub)

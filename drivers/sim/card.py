@@ -6,8 +6,10 @@ Output chain, per motor (shared/spec/rig.md):
     amplifier current ka·V_out limited to ±limit (peak, or the i²t foldback limit) → torque kt·I.
     Drive enable low: amplifiers inhibited, zero current. An ideal torque source instead gives
     torque = (V_out/10)·full_scale_nm.
-Input chain, per channel: sensor volts (+ seeded white Gaussian noise) → A/D clipping at ±10 V →
-12-bit two's-complement code ``round(V/LSB)`` clipped −2048…2047, V = code·LSB, LSB = 20/4096 V.
+Input chain, per channel: sensor volts [→ first-order analogue low-pass, ``sim.analog_filters``,
+advanced with the plant's substeps: sepa.drivers.sim.analog] (+ seeded white Gaussian noise, the
+level the A/D sees) → A/D clipping at ±10 V → 12-bit two's-complement code ``round(V/LSB)`` clipped
+−2048…2047, V = code·LSB, LSB = 20/4096 V.
 
 Units: volts, amperes, N·m, rad, rad/s, s. Plain float math (called every cycle).
 """
@@ -17,8 +19,9 @@ from __future__ import annotations
 import math
 import random
 
+from sepa.drivers.sim.analog import AnalogLowPass
 from sepa.drivers.sim.faults import N_ANALOG_INPUTS, SensorEffects
-from sepa.drivers.sim.params import AmplifierParams, ChannelMap, IdealTorqueParams, SensorParams
+from sepa.drivers.sim.params import AmplifierParams, AnalogFilterParams, ChannelMap, IdealTorqueParams, SensorParams
 
 #: Card range, V (±10 V ↦ ±1 card unit).
 FULL_SCALE_V = 10.0
@@ -130,7 +133,8 @@ def make_actuator(p):
 class SensorChain:
     """Potentiometers, tachometers and the A/D of the card: true state → 8 channel voltages."""
 
-    def __init__(self, sensors: SensorParams, channels: ChannelMap, seed: int):
+    def __init__(self, sensors: SensorParams, channels: ChannelMap, seed: int,
+                 analog: AnalogFilterParams | None = None):
         self.pot_ch = channels.pot_ai
         self.tach_ch = channels.tach_ai
         self.pot_gain = sensors.pot_rad_per_v
@@ -147,6 +151,34 @@ class SensorChain:
         self.noisy = any(s > 0.0 for s in sigma)
         self._rng = random.Random(seed)                  # the sensors' own noise
         self._burst_rng = random.Random(f"sim-noise-burst-{seed}")  # fault noise, a separate stream
+        # analogue low-pass per sensor (None: unfiltered): [pot1, pot2], [tach1, tach2]
+        analog = analog or AnalogFilterParams()
+        self.pot_filters = [AnalogLowPass(f) for f in analog.pot_cutoff_hz] if analog.pot_cutoff_hz else None
+        self.tach_filters = [AnalogLowPass(f) for f in analog.tach_cutoff_hz] if analog.tach_cutoff_hz else None
+
+    def attach(self, plant) -> None:
+        """Settle the analogue filters on the plant's state and advance them with its substeps."""
+        if self.pot_filters is None and self.tach_filters is None:
+            return
+        r1, r2 = plant.tach_rates()
+        self._settle(plant.q1, plant.q2, r1, r2)
+        plant.observers.append(self._advance_filters)
+
+    def _settle(self, q1: float, q2: float, r1: float, r2: float) -> None:
+        if self.pot_filters:
+            self.pot_filters[0].reset(self.pot_volts(0, q1))
+            self.pot_filters[1].reset(self.pot_volts(1, q2))
+        if self.tach_filters:
+            self.tach_filters[0].reset(r1 / self.tach_gain[0])
+            self.tach_filters[1].reset(r2 / self.tach_gain[1])
+
+    def _advance_filters(self, h_s: float, q1: float, q2: float, r1: float, r2: float) -> None:
+        if self.pot_filters:
+            self.pot_filters[0].advance(h_s, self.pot_volts(0, q1))
+            self.pot_filters[1].advance(h_s, self.pot_volts(1, q2))
+        if self.tach_filters:
+            self.tach_filters[0].advance(h_s, r1 / self.tach_gain[0])
+            self.tach_filters[1].advance(h_s, r2 / self.tach_gain[1])
 
     def pot_volts(self, j: int, q_rad: float) -> float:
         """Noise-free potentiometer voltage of joint j at angle q (pinned at ±10 V), V."""
@@ -165,6 +197,12 @@ class SensorChain:
         volts[self.pot_ch[1]] = self.pot_volts(1, q2)
         volts[self.tach_ch[0]] = v1 / self.tach_gain[0]
         volts[self.tach_ch[1]] = v2 / self.tach_gain[1]
+        if self.pot_filters:      # the analogue filter's output is what reaches the A/D
+            volts[self.pot_ch[0]] = self.pot_filters[0].y
+            volts[self.pot_ch[1]] = self.pot_filters[1].y
+        if self.tach_filters:
+            volts[self.tach_ch[0]] = self.tach_filters[0].y
+            volts[self.tach_ch[1]] = self.tach_filters[1].y
         if self.noisy:
             gauss = self._rng.gauss
             sigma = self.sigma

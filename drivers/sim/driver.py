@@ -113,8 +113,9 @@ class SimDriver(DaqDriver):
         fr = params.friction
         self._plant = Plant(self._base_model.with_tip_payload(self._payload_kg), self._rotor_matrix,
                             fr.static_nm, fr.kinetic, fr.viscous_nms, params.initial_q_rad,
-                            params.initial_qd_rad_s, params.integrator_step_s)
-        self._sensors = SensorChain(params.sensors, params.channels, params.seed)
+                            params.initial_qd_rad_s, params.integrator_step_s, effects=params.effects)
+        self._sensors = SensorChain(params.sensors, params.channels, params.seed, params.analog_filters)
+        self._sensors.attach(self._plant)   # analogue filters, advanced with the plant (issue 14)
         self._quantise = params.sensors.quantise
         self._faults = FaultSchedule(params.faults)
         self._t = 0.0
@@ -178,7 +179,7 @@ class SimDriver(DaqDriver):
             last = self._last_sample
             return InputSample(t_s=t, volts=last.volts.copy(), sample_counter=last.sample_counter)
         p = self._plant
-        volts = self._sensors.sample(p.q1, p.q2, p.v1, p.v2, eff)
+        volts = self._sensors.sample(p.q1, p.q2, *p.tach_rates(), eff)
         self._counter += 1
         sample = InputSample(t_s=t, volts=np.array(volts), sample_counter=self._counter)
         self._last_sample = sample
@@ -364,7 +365,7 @@ class SimDriver(DaqDriver):
             self._plant.set_model(self._base_model.with_tip_payload(payload))
         self._dist = faults.disturbance_nm(t) if faults.faults else (0.0, 0.0)
         g1, g2 = self._generalized()
-        self._plant.set_torque(g1 + self._dist[0], g2 + self._dist[1])
+        self._plant.set_torque(g1 + self._dist[0], g2 + self._dist[1], motor_nm=(g1, g2))
 
     def _integrate(self, dt: float) -> None:
         if not self._watchdog_expired:

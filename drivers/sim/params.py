@@ -179,6 +179,99 @@ class ChannelMap(BaseModel):
         return self
 
 
+class AnalogFilterParams(BaseModel):
+    """First-order analogue low-pass filters ahead of the A/D (sepa.drivers.sim.analog), per channel.
+
+    ``None`` (the default, the daemon's recommended rig): no analogue filter on that signal. The
+    source filtered its tachometers at 50 Hz this way in the robust-control work (100 Hz sampling),
+    which a digital filter cannot do (50 Hz is the Nyquist frequency there). The sensor noise
+    (``sensors.*_noise_v``) is added after the filter: its level is what the A/D sees, the only
+    level a rig log can measure (``sepa identify``).
+    """
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    pot_cutoff_hz: tuple[float, float] | None = Field(None, description="cut-off per potentiometer channel, Hz (none: unfiltered)")
+    tach_cutoff_hz: tuple[float, float] | None = Field(None, description="cut-off per tachometer channel, Hz (none: unfiltered)")
+
+    @field_validator("pot_cutoff_hz", "tach_cutoff_hz")
+    @classmethod
+    def _positive(cls, v, info):
+        if v is not None:
+            _finite(v, info.field_name)
+            if min(v) <= 0.0:
+                raise ValueError(f"{info.field_name} must be > 0 Hz per channel, got {list(v)}")
+        return v
+
+
+class ComplianceParams(BaseModel):
+    """Joint compliance: a spring–damper between each motor's rotor and its link (off by default).
+
+    The source names link and joint flexibility as an error source without sizing it. With it on,
+    each rotor (``sim.rotor_inertia_kgm2``) becomes its own body, coupled to its link coordinate by
+    ``τ = k·(θ_m − q) + c·(θ̇_m − q̇)``; the tachometer (in the motor) reads the rotor's speed, the
+    potentiometer the link's angle. Direct drive only (one motor per coordinate).
+    """
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    stiffness_nm_per_rad: tuple[float, float] = Field(description="spring stiffness per drive, N·m/rad")
+    damping_nms_per_rad: tuple[float, float] = Field((0.0, 0.0), description="spring damping per drive, N·m·s/rad")
+
+    @model_validator(mode="after")
+    def _physical(self) -> "ComplianceParams":
+        _finite(self.stiffness_nm_per_rad, "stiffness_nm_per_rad")
+        _finite(self.damping_nms_per_rad, "damping_nms_per_rad")
+        if min(self.stiffness_nm_per_rad) <= 0.0:
+            raise ValueError(f"stiffness_nm_per_rad must be > 0 per drive, got {list(self.stiffness_nm_per_rad)}")
+        if min(self.damping_nms_per_rad) < 0.0:
+            raise ValueError(f"damping_nms_per_rad must be >= 0 per drive, got {list(self.damping_nms_per_rad)}")
+        return self
+
+
+class UnactuatedFrictionParams(BaseModel):
+    """Friction of the unactuated (passive) joints, acting on the relative angle θ2 − θ1.
+
+    The rig's identified dry friction (0.09, 0.10) N·m was measured one motor at a time with the
+    other motor off (rig.md), i.e. with the other link held by its own friction, so every
+    breakaway read the driven joint's friction *plus* this one. ``split = true`` (default) keeps
+    those readings: the per-joint static and kinetic friction are reduced by this amount.
+    """
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    static_nm: float = Field(0.0, ge=0, description="breakaway friction on θ2 − θ1, N·m")
+    kinetic_nm: float | None = Field(None, ge=0, description="kinetic Coulomb friction on θ2 − θ1, N·m; default = static_nm")
+    viscous_nms: float = Field(0.0, ge=0, description="viscous friction on θ2 − θ1, N·m·s/rad")
+    split: bool = Field(True, description="take the static/kinetic part out of the per-joint friction (breakaway readings unchanged)")
+
+    @property
+    def kinetic(self) -> float:
+        return self.static_nm if self.kinetic_nm is None else self.kinetic_nm
+
+    @model_validator(mode="after")
+    def _order(self) -> "UnactuatedFrictionParams":
+        if self.kinetic > self.static_nm:
+            raise ValueError(f"kinetic_nm = {self.kinetic} N·m exceeds static_nm = {self.static_nm} N·m")
+        return self
+
+
+class PlantEffectsParams(BaseModel):
+    """Plant effects the source named but never sized (issue 14). Every one is off by default.
+
+    ``current_time_constant_s``: the amplifiers' current loop as a first-order lag from the
+    commanded to the delivered current (0: instantaneous, the default). ``compliance``: a spring–
+    damper per drive. ``unactuated_friction``: friction on θ2 − θ1. docs/domain/experiments.md
+    gives the physical reading and a plausible range of each.
+    """
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    current_time_constant_s: float = Field(0.0, ge=0, le=0.01, description="amplifier current-loop lag, s (0: none)")
+    compliance: ComplianceParams | None = Field(None, description="spring–damper between rotor and link per drive (none: rigid)")
+    unactuated_friction: UnactuatedFrictionParams = Field(default_factory=UnactuatedFrictionParams)
+
+
 _IDEAL_DEFAULTS = {
     "rotor_inertia_kgm2": 0.0,
     "friction": {"static_nm": (0.0, 0.0), "viscous_nms": (0.0, 0.0)},
@@ -213,6 +306,11 @@ class SimParams(BaseModel):
         0.05, gt=0, le=10.0,
         description="the card's output watchdog, as the AD512's: when no write came for this long (simulated time), "
         "every output goes to 0 V and drive enable low until the next write, s")
+    # --- issue 14: the source's analogue filters and the plant effects it named (all off by default) ---
+    analog_filters: AnalogFilterParams = Field(
+        default_factory=AnalogFilterParams, description="first-order analogue low-pass filters ahead of the A/D")
+    effects: PlantEffectsParams = Field(
+        default_factory=PlantEffectsParams, description="plant effects the source named but did not size (all off)")
 
     @model_validator(mode="before")
     @classmethod

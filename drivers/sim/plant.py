@@ -65,10 +65,18 @@ class Plant:
 
     def __init__(self, model, rotor_kgm2: tuple[float, float, float], static_nm: tuple[float, float],
                  kinetic_nm: tuple[float, float], viscous_nms: tuple[float, float],
-                 q_rad: tuple[float, float], qd_rad_s: tuple[float, float], max_step_s: float):
+                 q_rad: tuple[float, float], qd_rad_s: tuple[float, float], max_step_s: float, effects=None):
+        """``effects``: a ``sepa.drivers.sim.params.PlantEffectsParams`` (None: none; see ``_setup_effects``)."""
         if not max_step_s > 0.0:
             raise ValueError(f"max_step_s must be > 0, got {max_step_s}")
         self._r11, self._r12, self._r22 = (float(x) for x in rotor_kgm2)
+        #: called after every integrator substep as ``f(h_s, q1, q2, tach_rate1, tach_rate2)`` (analogue filters)
+        self.observers: list = []
+        self._drive = None
+        if effects is not None:
+            self._drive = DriveDynamics.build(effects, (self._r11, self._r12, self._r22), q_rad, qd_rad_s)
+            if self._drive is not None and self._drive.compliant:
+                self._r11 = self._r12 = self._r22 = 0.0   # the rotors are their own bodies, behind the springs
         self._fs = (float(static_nm[0]), float(static_nm[1]))
         self._fk = (float(kinetic_nm[0]), float(kinetic_nm[1]))
         self._b1, self._b2 = float(viscous_nms[0]), float(viscous_nms[1])
@@ -98,8 +106,16 @@ class Plant:
             raise ValueError("the plant's inertia matrix is not positive definite for every configuration")
         self._needs_resolve = True
 
-    def set_torque(self, tau1_nm: float, tau2_nm: float) -> None:
-        """Generalised torque applied (motors + external), held until changed, N·m."""
+    def set_torque(self, tau1_nm: float, tau2_nm: float, motor_nm: tuple[float, float] | None = None) -> None:
+        """Generalised torque applied (motors + external), held until changed, N·m.
+
+        ``motor_nm``: the motors' share of it (the rest is external). With drive dynamics on
+        (current lag, compliance) that share passes through them; without, it is ignored.
+        """
+        if self._drive is not None:
+            m = (tau1_nm, tau2_nm) if motor_nm is None else motor_nm
+            self._drive.set_command(float(m[0]), float(m[1]), float(tau1_nm - m[0]), float(tau2_nm - m[1]))
+            return
         if tau1_nm != self.tau1 or tau2_nm != self.tau2:
             self.tau1 = float(tau1_nm)
             self.tau2 = float(tau2_nm)
@@ -110,6 +126,12 @@ class Plant:
     def stuck(self) -> tuple[bool, bool]:
         """Which joints are held by static friction."""
         return self._st1, self._st2
+
+    def tach_rates(self) -> tuple[float, float]:
+        """What the motor-mounted tachometers turn at: the link rates, or the rotors' behind a compliance, rad/s."""
+        if self._drive is not None and self._drive.compliant:
+            return self._drive.wm1, self._drive.wm2
+        return self.v1, self.v2
 
     def kinetic_energy(self) -> float:
         """½ q̇ᵀ (M + R) q̇, J."""
@@ -134,9 +156,21 @@ class Plant:
             return
         n = max(1, math.ceil(dt_s / self.max_step_s - 1e-9))
         h = dt_s / n
-        self._prepare()
+        drive, observers = self._drive, self.observers
+        if drive is None:
+            self._prepare()
         for _ in range(n):
+            if drive is not None:   # the drives' torque over this substep, then the link under it
+                t1, t2 = drive.step(h, self.q1, self.q2, self.v1, self.v2)
+                if t1 != self.tau1 or t2 != self.tau2:
+                    self.tau1, self.tau2 = t1, t2
+                    self._needs_resolve = True
+                self._prepare()
             self._substep(h)
+            if observers:
+                r1, r2 = self.tach_rates()
+                for ob in observers:
+                    ob(h, self.q1, self.q2, r1, r2)
 
     def _prepare(self) -> None:
         if self._needs_resolve:
@@ -345,3 +379,103 @@ class Plant:
                 if d * k[j] <= 0.0:
                     return False
         return True
+
+
+class DriveDynamics:
+    """The drives between the card's commanded torque and the links (issue 14 effects, off by default).
+
+    - Current lag: each amplifier delivers its commanded current through a first-order lag of time
+      constant τ_i (the current loop's bandwidth); over a substep of length h the delivered
+      torque's exact mean, ``T* + (T0 − T*)·(τ_i/h)(1 − e^(−h/τ_i))``, is applied.
+    - Compliance: rotor j (inertia J_j) is joined to link coordinate j by a spring–damper,
+      ``J_j ω̇_j = T_j − k_j(θ_j − q_j) − c_j(ω_j − q̇_j)``; the link feels the spring torque.
+      Each substep integrates the rotors (RK4, inner steps ≤ 0.2/ω_n) against the link moving at
+      its start-of-substep speed, and applies the spring torque's mean (trapezoid over the inner
+      steps) to the link for that substep: a staggered coupling, first order in h, whose error
+      vanishes as the spring stiffens (tests/test_sim_effects.py).
+
+    External (fault) torques bypass both. Units: N·m, rad, rad/s, kg·m², s.
+    """
+
+    def __init__(self, lag_s: float, rotor: tuple[float, float], stiffness, damping, q_rad, qd_rad_s):
+        self.lag_s = float(lag_s)
+        self.compliant = stiffness is not None
+        self.cmd = (0.0, 0.0)        # commanded motor torque (generalised), N·m
+        self.ext = (0.0, 0.0)        # external torque, N·m
+        self.delivered = [0.0, 0.0]  # motor torque after the current lag, N·m
+        if self.compliant:
+            self.J = (float(rotor[0]), float(rotor[1]))
+            if min(self.J) <= 0.0:
+                raise ValueError("sim.effects.compliance needs a rotor inertia > 0 per motor (sim.rotor_inertia_kgm2)")
+            self.k = (float(stiffness[0]), float(stiffness[1]))
+            self.c = (float(damping[0]), float(damping[1]))
+            self.wn = max(math.sqrt(k / j) for k, j in zip(self.k, self.J))
+            self.thm1, self.thm2 = float(q_rad[0]), float(q_rad[1])
+            self.wm1, self.wm2 = float(qd_rad_s[0]), float(qd_rad_s[1])
+
+    @classmethod
+    def build(cls, effects, rotor_matrix, q_rad, qd_rad_s):
+        """From PlantEffectsParams; None when no drive effect is on. ValueError on an unsupported robot."""
+        comp = effects.compliance
+        if effects.current_time_constant_s <= 0.0 and comp is None:
+            return None
+        if comp is not None and rotor_matrix[1] != 0.0:
+            raise ValueError("sim.effects.compliance is for one motor per coordinate (direct drive, the rig); "
+                             "this robot has a motor acting on both coordinates")
+        return cls(effects.current_time_constant_s, (rotor_matrix[0], rotor_matrix[2]),
+                   comp.stiffness_nm_per_rad if comp else None, comp.damping_nms_per_rad if comp else (0.0, 0.0),
+                   q_rad, qd_rad_s)
+
+    def set_command(self, m1: float, m2: float, e1: float, e2: float) -> None:
+        self.cmd = (m1, m2)
+        self.ext = (e1, e2)
+
+    def step(self, h: float, q1: float, q2: float, v1: float, v2: float) -> tuple[float, float]:
+        """Advance the drives over a substep h; the generalised torque on the links for it, N·m."""
+        if self.lag_s > 0.0:
+            a = math.exp(-h / self.lag_s)
+            mean_f = self.lag_s / h * (1.0 - a)
+            t = []
+            for j in (0, 1):
+                target, t0 = self.cmd[j], self.delivered[j]
+                t.append(target + (t0 - target) * mean_f)
+                self.delivered[j] = target + (t0 - target) * a
+        else:
+            t = list(self.cmd)
+            self.delivered = list(self.cmd)
+        if self.compliant:
+            s1 = self._rotor(0, h, t[0], q1, v1)
+            s2 = self._rotor(1, h, t[1], q2, v2)
+            t = [s1, s2]
+        return t[0] + self.ext[0], t[1] + self.ext[1]
+
+    def _rotor(self, j: int, h: float, torque: float, q0: float, v: float) -> float:
+        """Integrate rotor j over h (link at q0 + v·t); mean spring torque on the link, N·m."""
+        k, c, J = self.k[j], self.c[j], self.J[j]
+        th, w = (self.thm1, self.wm1) if j == 0 else (self.thm2, self.wm2)
+        n = max(1, math.ceil(h * self.wn / 0.2))
+        dt = h / n
+
+        def acc(t_in, th_, w_):
+            return (torque - k * (th_ - (q0 + v * t_in)) - c * (w_ - v)) / J
+
+        spring = lambda t_in, th_, w_: k * (th_ - (q0 + v * t_in)) + c * (w_ - v)   # noqa: E731
+        total = 0.5 * spring(0.0, th, w)
+        tt = 0.0
+        for i in range(n):
+            a1 = acc(tt, th, w)
+            a2 = acc(tt + 0.5 * dt, th + 0.5 * dt * w, w + 0.5 * dt * a1)
+            w2 = w + 0.5 * dt * a1
+            a3 = acc(tt + 0.5 * dt, th + 0.5 * dt * w2, w + 0.5 * dt * a2)
+            w3 = w + 0.5 * dt * a2
+            a4 = acc(tt + dt, th + dt * w3, w + dt * a3)
+            w4 = w + dt * a3
+            th = th + dt / 6.0 * (w + 2.0 * w2 + 2.0 * w3 + w4)
+            w = w + dt / 6.0 * (a1 + 2.0 * a2 + 2.0 * a3 + a4)
+            tt += dt
+            total += spring(tt, th, w) * (0.5 if i == n - 1 else 1.0)
+        if j == 0:
+            self.thm1, self.wm1 = th, w
+        else:
+            self.thm2, self.wm2 = th, w
+        return total / n
