@@ -34,7 +34,7 @@ from sepa.drivers.base import DaqDriver, DriverError, InputSample
 from sepa.drivers.sim.card import (FULL_SCALE_V, N_ANALOG_INPUTS, SensorChain, dac_code, dac_volts, make_actuator)
 from sepa.drivers.sim.faults import FaultSchedule, check_fault_channels, parse_fault
 from sepa.drivers.sim.params import SimParams
-from sepa.drivers.sim.plant import Plant
+from sepa.drivers.sim.plant import make_plant
 
 
 @dataclass(frozen=True)
@@ -111,7 +111,7 @@ class SimDriver(DaqDriver):
         self._base_model = robot.without_friction()
         self._payload_kg = params.payload_kg
         fr = params.friction
-        self._plant = Plant(self._base_model.with_tip_payload(self._payload_kg), self._rotor_matrix,
+        self._plant = make_plant(self._base_model.with_tip_payload(self._payload_kg), self._rotor_matrix,
                             fr.static_nm, fr.kinetic, fr.viscous_nms, params.initial_q_rad,
                             params.initial_qd_rad_s, params.integrator_step_s, effects=params.effects)
         self._sensors = SensorChain(params.sensors, params.channels, params.seed, params.analog_filters)

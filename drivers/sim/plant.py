@@ -204,11 +204,14 @@ class Plant:
         a1, a2 = k[0], k[1]
         hh = 0.5 * h
         q1b, q2b, v1b, v2b = q1 + hh * v1, q2 + hh * v2, v1 + hh * a1, v2 + hh * a2
-        b1, b2, _, _ = self._eval(q1b, q2b, v1b, v2b)
+        kb = self._eval(q1b, q2b, v1b, v2b)
+        b1, b2 = kb[0], kb[1]
         q1c, q2c, v1c, v2c = q1 + hh * v1b, q2 + hh * v2b, v1 + hh * b1, v2 + hh * b2
-        c1, c2, _, _ = self._eval(q1c, q2c, v1c, v2c)
+        kc = self._eval(q1c, q2c, v1c, v2c)
+        c1, c2 = kc[0], kc[1]
         q1d, q2d, v1d, v2d = q1 + h * v1c, q2 + h * v2c, v1 + h * c1, v2 + h * c2
-        d1, d2, _, _ = self._eval(q1d, q2d, v1d, v2d)
+        kd = self._eval(q1d, q2d, v1d, v2d)
+        d1, d2 = kd[0], kd[1]
         h6 = h / 6.0
         return (q1 + h6 * (v1 + 2.0 * (v1b + v1c) + v1d), q2 + h6 * (v2 + 2.0 * (v2b + v2c) + v2d),
                 v1 + h6 * (a1 + 2.0 * (b1 + c1) + d1), v2 + h6 * (a2 + 2.0 * (b2 + c2) + d2))
@@ -479,3 +482,213 @@ class DriveDynamics:
         else:
             self.thm2, self.wm2 = th, w
         return total / n
+
+
+class PassiveFrictionPlant(Plant):
+    """A Plant with stick–slip friction also on the passive joints' relative angle φ = q2 − q1.
+
+    A third friction contact: static ``fs_r``, kinetic ``fk_r``, viscous ``b_r`` on φ̇ = q̇2 − q̇1.
+    Its torque F_r on φ enters the coordinates as (−F_r, +F_r). Modes (Karnopp, sticking preferred):
+    none stuck; joint 1 or joint 2 stuck; φ stuck (the links turn together, q̈1 = q̈2 =
+    (r1 + r2)/(m11 + 2m12 + m22), holding F_r = (m11 + m12)q̈ − r1); or all held (q̇ = 0) — statically
+    indeterminate, held while some F_r fits all three capacities: F_r ∈ [−fs_r, fs_r] ∩
+    [−fs1 − r1, fs1 − r1] ∩ [r2 − fs2, r2 + fs2] (its width is the event function). With the one-motor-
+    off breakaway test (τ = (T, 0), the other link free) the arm moves at T = fs1 + min(fs_r, fs2):
+    with ``split`` the per-joint friction is reduced by fs_r, so the reading stays fs1 as identified.
+    Events, location and integration are the base class's, over three contacts.
+    """
+
+    def __init__(self, *args, passive=None, split: bool = True, **kwargs):
+        super().__init__(*args, **kwargs)
+        fs_r, fk_r, b_r = (float(x) for x in passive)
+        if split:
+            for j in (0, 1):
+                if fs_r > self._fs[j] or fk_r > self._fk[j]:
+                    raise ValueError(f"sim.effects.unactuated_friction ({fs_r:g} N·m static, {fk_r:g} kinetic) exceeds joint "
+                                     f"{j + 1}'s friction ({self._fs[j]:g}, {self._fk[j]:g} N·m) it is split from")
+            self._fs = (self._fs[0] - fs_r, self._fs[1] - fs_r)
+            self._fk = (self._fk[0] - fk_r, self._fk[1] - fk_r)
+            self._has_friction = (self._fs[0] > 0.0, self._fs[1] > 0.0)
+        self._fsr, self._fkr, self._br = fs_r, fk_r, b_r
+        self._str = False
+        self._dr = 0.0
+        self._cr = 0.0
+        self._needs_resolve = True
+
+    @property
+    def phi_stuck(self) -> bool:
+        """θ2 − θ1 held by the passive joints' static friction."""
+        return self._str or (self._st1 and self._st2)
+
+    def _eval(self, q1, q2, v1, v2):
+        """(q̈1, q̈2, F1, F2, F_r, slack): holding torques of stuck contacts; slack of the all-held mode."""
+        d = q2 - q1
+        m12 = self._a12 * math.cos(d) + self._r12
+        bs = self._bc * math.sin(d)
+        rel = self._cr + self._br * (v2 - v1)
+        r1 = self.tau1 + bs * v2 * v2 - self._b1 * v1 - self._c1 + rel
+        r2 = self.tau2 - bs * v1 * v1 - self._b2 * v2 - self._c2 - rel
+        g = self._g
+        if g != 0.0:
+            r1 -= g * math.cos(q1)
+            r2 -= g * math.cos(q2)
+        m11, m22 = self._m11, self._m22
+        if self._st1 and self._st2:
+            lo = max(-self._fsr, -self._fs[0] - r1, r2 - self._fs[1])
+            hi = min(self._fsr, self._fs[0] - r1, r2 + self._fs[1])
+            lam = min(max(0.0, lo), hi)
+            return 0.0, 0.0, r1 + lam, r2 - lam, lam, hi - lo
+        if self._st1:
+            a2 = r2 / m22
+            return 0.0, a2, r1 - m12 * a2, 0.0, 0.0, 0.0
+        if self._st2:
+            a1 = r1 / m11
+            return a1, 0.0, 0.0, r2 - m12 * a1, 0.0, 0.0
+        if self._str:
+            a = (r1 + r2) / (m11 + 2.0 * m12 + m22)
+            return a, a, 0.0, 0.0, (m11 + m12) * a - r1, 0.0
+        det = m11 * m22 - m12 * m12
+        return (m22 * r1 - m12 * r2) / det, (m11 * r2 - m12 * r1) / det, 0.0, 0.0, 0.0, 0.0
+
+    def _g_event(self, j, y, k):
+        if self._st1 and self._st2:
+            return k[5] if j == 0 else None
+        if j == 2:
+            if self._str:
+                return self._fsr - abs(k[4])
+            return self._dr * (y[3] - y[2]) if self._dr != 0.0 else None
+        return super()._g_event(j, y, k)
+
+    def _substep(self, h: float) -> None:
+        remaining = h
+        handled = 0
+        while True:
+            y0 = (self.q1, self.q2, self.v1, self.v2)
+            k0 = self._k
+            y1 = self._rk4(*y0, k0, remaining)
+            k1 = self._eval(*y1)
+            g1 = [self._g_event(j, y1, k1) for j in (0, 1, 2)]
+            fired = [j for j in (0, 1, 2) if g1[j] is not None and g1[j] < 0.0]
+            if not fired or handled >= MAX_EVENTS_PER_STEP:
+                self.q1, self.q2, self.v1, self.v2 = y1
+                self._k = k1
+                if fired:
+                    self._on_event()
+                return
+            if len(fired) > 1:  # the earliest by linear estimate
+                def est(j):
+                    g0 = self._g_event(j, y0, k0) or 0.0
+                    return g0 / (g0 - g1[j]) if g0 > g1[j] else 0.0
+                fired.sort(key=est)
+            frac, ye, ke = self._locate3(fired[0], y0, k0, remaining, y1, k1)
+            self.q1, self.q2, self.v1, self.v2 = ye
+            self._k = ke
+            self._on_event()
+            handled += 1
+            self.events += 1
+            remaining *= 1.0 - frac
+            if remaining <= 1e-15:
+                return
+
+    def _locate3(self, j, y0, k0, h, y1, k1):
+        frac, ye, ke = self._locate_joint(j, y0, k0, h, y1, k1)
+        for _ in range(3):
+            earlier = [o for o in (0, 1, 2) if o != j and (g := self._g_event(o, ye, ke)) is not None and g < 0.0]
+            if not earlier or frac == 0.0:
+                break
+            j = earlier[0]
+            sub, ye, ke = self._locate_joint(j, y0, k0, h * frac, ye, ke)
+            frac *= sub
+        return frac, ye, ke
+
+    def _on_event(self) -> None:
+        stop0 = not self._st1 and self._d1 != 0.0 and self._d1 * self.v1 <= 0.0
+        stop1 = not self._st2 and self._d2 != 0.0 and self._d2 * self.v2 <= 0.0
+        stopr = not self._str and self._dr != 0.0 and self._dr * (self.v2 - self.v1) <= 0.0
+        if stop0:
+            self.v1 = 0.0
+        if stop1:
+            self.v2 = 0.0
+        if stopr:
+            if self._st1 or stop0 or self._st2 or stop1:
+                self.v1 = self.v2 = 0.0
+            else:
+                self.v1 = self.v2 = 0.5 * (self.v1 + self.v2)
+        self._resolve_modes()
+
+    def _set_rel(self, stuck: bool, d: float) -> None:
+        self._str, self._dr = stuck, (0.0 if stuck else d)
+        self._cr = 0.0 if stuck else self._fkr * d
+
+    def _resolve_modes(self) -> None:
+        v1, v2 = self.v1, self.v2
+        sgn = lambda x: 1.0 if x > 0.0 else (-1.0 if x < 0.0 else 0.0)   # noqa: E731
+        rest = [j for j in (0, 1) if self._has_friction[j] and ((self._st1, self._st2)[j] or (v1, v2)[j] == 0.0)]
+        rel_rest = self._fsr > 0.0 and (self._str or (self._st1 and self._st2) or v1 == v2)
+        # moving contacts slip with their speed's sign
+        for j in (0, 1):
+            if j not in rest:
+                self._set_mode(j, False, sgn((v1, v2)[j]) if self._has_friction[j] else 0.0)
+        if not rel_rest:
+            self._set_rel(False, sgn(v2 - v1) if self._fsr > 0.0 or self._fkr > 0.0 else 0.0)
+        contacts = rest + ([2] if rel_rest else [])
+        y = (self.q1, self.q2, v1, v2)
+        if not contacts:
+            self._k = self._eval(*y)
+            return
+
+        def assign(stuck: set, dirs: dict) -> None:
+            for c in contacts:
+                st, d = c in stuck, dirs.get(c, 0.0)
+                if c == 2:
+                    self._set_rel(st, d)
+                else:
+                    self._set_mode(c, st, d)
+
+        def consistent(stuck: set, dirs: dict, k) -> bool:
+            if len(stuck) >= 2:
+                return k[5] >= 0.0
+            for c in contacts:
+                if c in stuck:
+                    cap = self._fsr if c == 2 else self._fs[c]
+                    if abs(k[4] if c == 2 else k[2 + c]) > cap:
+                        return False
+                else:
+                    acc = (k[1] - k[0]) if c == 2 else k[c]
+                    if dirs[c] * acc <= 0.0:
+                        return False
+            return True
+
+        cands: list[tuple[set, dict]] = []
+        if v1 == 0.0 and v2 == 0.0 and len(contacts) >= 2:
+            cands.append((set(contacts), {}))          # all held
+        for s in [set([c]) for c in contacts] + [set()]:
+            free = [c for c in contacts if c not in s]
+            for bits in range(1 << len(free)):
+                dirs = {c: (1.0 if bits >> i & 1 else -1.0) for i, c in enumerate(free)}
+                cands.append((s, dirs))
+        for stuck, dirs in cands:
+            if len(stuck) >= 2:
+                self._set_mode(0, True, 0.0)
+                self._set_mode(1, True, 0.0)
+                self._set_rel(True, 0.0)
+            else:
+                assign(stuck, dirs)
+            k = self._eval(*y)
+            if consistent(stuck, dirs, k):
+                self._k = k
+                return
+        # Fallback (not expected): release everything at rest in the direction of its free acceleration
+        assign(set(), {c: 0.0 for c in contacts})
+        k = self._eval(*y)
+        assign(set(), {c: (sgn(k[1] - k[0]) if c == 2 else sgn(k[c])) for c in contacts})
+        self._k = self._eval(*y)
+
+
+def make_plant(model, rotor_kgm2, static_nm, kinetic_nm, viscous_nms, q_rad, qd_rad_s, max_step_s, effects=None) -> Plant:
+    """The plant for the simulator's parameters: a PassiveFrictionPlant when the unactuated-joint friction is on."""
+    uf = getattr(effects, "unactuated_friction", None)
+    if uf is not None and (uf.static_nm > 0.0 or uf.viscous_nms > 0.0):
+        return PassiveFrictionPlant(model, rotor_kgm2, static_nm, kinetic_nm, viscous_nms, q_rad, qd_rad_s, max_step_s,
+                                    effects=effects, passive=(uf.static_nm, uf.kinetic, uf.viscous_nms), split=uf.split)
+    return Plant(model, rotor_kgm2, static_nm, kinetic_nm, viscous_nms, q_rad, qd_rad_s, max_step_s, effects=effects)
