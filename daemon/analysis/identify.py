@@ -160,6 +160,25 @@ def white_noise_variance(x: np.ndarray) -> np.ndarray:
     return np.var(np.diff(x, 2, axis=0), axis=0) / 6.0
 
 
+def tach_noise(log, config=None) -> dict:
+    """The tachometers' white-noise level at the A/D from a log (settable as ``sim.sensors.tach_noise_v``).
+
+    From the logged unfiltered tachometer speeds (``qd_raw_rad_s``) converted back to volts with the
+    log's ``signals.tach_rad_s_per_v``: σ² = var(Δ²x)/6 per channel (white noise plus a signal smooth
+    at the sampling rate; the motion's own second difference is far below the noise at the rig's
+    rates). What it measures is what reaches the A/D: the pickup after any analogue filter, plus the
+    converter's quantisation (LSB²/12, (1.4 mV)² for 12 bits over ±10 V).
+    """
+    config = config if config is not None else log_config(log)
+    cyc = log.cycles
+    gains = np.abs(np.asarray(config.signals.tach_rad_s_per_v, dtype=float))
+    speed = np.asarray(cyc["qd_raw_rad_s"], dtype=float) if len(cyc) else np.zeros((0, 2))
+    sigma_rad_s = np.sqrt(white_noise_variance(speed)) if len(speed) >= 4 else np.zeros(2)
+    sigma_v = sigma_rad_s / gains
+    return {"rms_v": [float(x) for x in sigma_v], "rms_rad_s": [float(x) for x in sigma_rad_s],
+            "samples": int(len(speed)), "method": "var(Δ²x)/6 of the unfiltered tachometer speed, in volts at the A/D"}
+
+
 def _dilate(flag: np.ndarray, half: int) -> np.ndarray:
     """True wherever a True lies within ±half samples."""
     if not flag.any():
@@ -325,6 +344,7 @@ def identify(log, config=None, cutoff_hz: float = CUTOFF_HZ, min_speed_rad_s: fl
                       "signal_noise_rms": data["signal_noise"], "errors_in_variables_correction": eiv_correction},
         "samples": {"time_samples": data["time_samples"], "rows": int(len(y)), "excluded": data["excluded"]},
         "excitation": {"joints": excitation},
+        "tach_noise": tach_noise(log, config),
         "refused": False, "reasons": [],
     }
     if len(y) < 5:
@@ -396,6 +416,8 @@ def config_fragment(result: dict, source: str) -> str:
     def ci(x: dict) -> str:
         return f"{x['value']:.6g} (95 % CI {x['ci95'][0]:.6g} … {x['ci95'][1]:.6g})"
 
+    tn = result.get("tach_noise", {}).get("rms_v", [0.0, 0.0])
+
     lines = [
         f"# Identified by `sepa identify` from {source}",
         f"# inertia scale s = {ci(p['inertia_scale'])} applied to the nominal {m['kind']} model",
@@ -403,6 +425,8 @@ def config_fragment(result: dict, source: str) -> str:
         f"# viscous friction, N·m·s/rad: {ci(p['viscous_nms'][0])}; {ci(p['viscous_nms'][1])}",
         f"# fit: {result['samples']['rows']} equations, RMS residual {result['fit']['rms_residual_nm']:.4g} N·m, "
         f"condition number {result['fit']['condition_number']:.3g}",
+        f"# tachometer noise at the A/D, V RMS: {tn[0]:.4g}, {tn[1]:.4g} — for the simulator "
+        f"`--set sim.sensors.tach_noise_v={max(tn):.4g}`",
         "# Replaces the configuration's [controller.model] table.",
         "[controller.model]",
         'form = "coefficients"',
@@ -434,4 +458,8 @@ def format_text(result: dict) -> str:
            line("Coulomb friction joint 2", p["coulomb_nm"][1], "N·m"),
            line("viscous friction joint 1", p["viscous_nms"][0], "N·m·s/rad"),
            line("viscous friction joint 2", p["viscous_nms"][1], "N·m·s/rad")]
+    tn = result.get("tach_noise")
+    if tn:
+        out.append(f"{'tachometer noise at A/D':<26} {tn['rms_v'][0] * 1e3:.3g} / {tn['rms_v'][1] * 1e3:.3g} mV RMS "
+                   f"(sim.sensors.tach_noise_v)")
     return "\n".join(out)

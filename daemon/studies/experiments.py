@@ -150,6 +150,8 @@ def _step_metrics(cycles, traj) -> list[dict]:
     t, q, e = track["ref_t_s"], track["q_raw_rad"], track["error_rad"]
     out = []
     for k, t0, t1 in _single_steps(traj):
+        if not len(t) or t0 >= t[-1]:
+            break   # the run ended before this step
         prev = np.asarray(steps[k - 1][1] if k else traj.start(), float)
         target = np.asarray(steps[k][1], float)
         win = (t >= t0) & (t < min(t1, t[-1] + 1.0 if len(t) else t1))
@@ -235,6 +237,10 @@ class Finding:
     statement: str
     evidence: str
     holds: bool | None   # None: not reproducible here (the table says why)
+
+    def __post_init__(self):
+        if self.holds is not None:
+            self.holds = bool(self.holds)   # numpy comparisons give numpy booleans
 
 
 @dataclass
