@@ -4,7 +4,7 @@
     sepa study redundancy [--case I|II] [--json] [--plot FILE.png]
     sepa study balance    --cells C [--mass KG] [--half-length M] [--json]
     sepa study workspace  --cells C [--half-length M] [--mass KG] [--singularity-margin S] [--plot FILE.png] [--json]
-    sepa study experiments [--no-effects] [--markdown FILE.md] [--plot FILE.png] [--json]
+    sepa study experiments [--configs DIR] [--no-effects] [--markdown FILE.md] [--plot FILE.png] [--json]
 
 Exit status: 0 done, 1 failed, 2 bad usage (the option is named).
 """
@@ -132,7 +132,10 @@ def cmd_experiments(args: argparse.Namespace) -> int:
     if md is not None and not md.parent.is_dir():
         raise UsageError(f"--markdown: directory {str(md.parent)!r} does not exist")
     progress = None if args.json else (lambda name: print(f"running {name}", file=sys.stderr, flush=True))
-    result = experiments.run_experiments(effects=not args.no_effects, progress=progress)
+    directory = Path(args.configs) if args.configs else experiments.SOURCE_CONFIG_DIR
+    if not directory.is_dir():
+        raise UsageError(f"--configs: directory {str(directory)!r} does not exist")
+    result = experiments.run_experiments(directory, effects=not args.no_effects, progress=progress)
     if args.json:
         _print_json(result.to_json_dict())
     else:
@@ -154,6 +157,7 @@ def add_experiments_parser(sub) -> None:
     e = sub.add_parser("experiments", help="replay the source's rig experiments (config/source/) beside its figures",
                        description="Run every configuration of config/source/ in lockstep and print the source's "
                                    "figure, the simulator's, their ratio and whether each finding of the source holds.")
+    e.add_argument("--configs", metavar="DIR", help="the source configurations (default: the repository's config/source/)")
     e.add_argument("--no-effects", action="store_true", help="skip the plant-effect variants of the fast-sine run")
     e.add_argument("--markdown", metavar="FILE.md", help="write the report (docs/EXPERIMENTS.md is written this way)")
     e.add_argument("--plot", metavar="FILE.png", help="write source vs simulator bars and the effect variants")

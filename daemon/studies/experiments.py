@@ -59,25 +59,30 @@ SOURCE_STATEMENTS: dict[int, str] = {
     11: "phase-plane PD: no overshoot, no saturation; small dry-friction offsets",
 }
 
-#: Plant-effect variants of the fast-sine robust run (experiment 6): label, --set overrides, why this value.
-EFFECT_VARIANTS: list[tuple[str, list[str], str]] = [
-    ("as configured (30 mV tach noise, rigid, instant current)", [], "the simulator's defaults"),
-    ("tach noise 0 mV", ["sim.sensors.tach_noise_v=0"], "no pickup at all: the noise's share of the error"),
-    ("sampling 1 kHz", ["loop.rate_hz=1000", "signals.tach_cutoff_hz=499"],
+#: The plant effects the source named, each at a physically plausible value (why: the third field).
+_LAG = ["sim.effects.current_time_constant_s=0.0002"]
+_SOFT = ["sim.effects.compliance.stiffness_nm_per_rad=[300,300]", "sim.effects.compliance.damping_nms_per_rad=[0.02,0.02]"]
+_STIFF = ["sim.effects.compliance.stiffness_nm_per_rad=[2600,2600]", "sim.effects.compliance.damping_nms_per_rad=[0.058,0.058]"]
+_PASSIVE = ["sim.effects.unactuated_friction.static_nm=0.03", "sim.effects.unactuated_friction.viscous_nms=0.003"]
+_ALL = _LAG + _SOFT + _PASSIVE
+
+#: Variants of the robust runs (experiments 4–6): label, configuration, --set overrides, why this value.
+EFFECT_VARIANTS: list[tuple[str, str, list[str], str]] = [
+    ("as configured", "06-robust-fast", [], "30 mV tach noise, rigid drives, instantaneous current"),
+    ("tach noise 0 mV", "06-robust-fast", ["sim.sensors.tach_noise_v=0"], "no pickup at all: the noise's share of the error"),
+    ("sampling 1 kHz", "06-robust-fast", ["loop.rate_hz=1000", "signals.tach_cutoff_hz=499"],
      "experiment 7: the rate the source could not reach (digital filter again just under Nyquist)"),
-    ("current lag 0.2 ms", ["sim.effects.current_time_constant_s=0.0002"],
+    ("current lag 0.2 ms", "06-robust-fast", _LAG,
      "a current loop of ≈ 800 Hz bandwidth, the slow end for a PWM current amplifier on a low-inductance motor"),
-    ("compliance 300 N·m/rad", ["sim.effects.compliance.stiffness_nm_per_rad=[300,300]",
-                                "sim.effects.compliance.damping_nms_per_rad=[0.02,0.02]"],
-     "a 6 mm steel shaft 30 mm long (G·πd⁴/32L ≈ 335 N·m/rad), 5 % damping of the rotor mode"),
-    ("unactuated friction 0.03 N·m", ["sim.effects.unactuated_friction.static_nm=0.03",
-                                      "sim.effects.unactuated_friction.viscous_nms=0.003"],
+    ("compliance 300 N·m/rad", "06-robust-fast", _SOFT,
+     "a 6 mm steel shaft 30 mm long (G·πd⁴/32L ≈ 335 N·m/rad), 5 % damping of the rotor mode (≈ 240 Hz)"),
+    ("compliance 2600 N·m/rad", "06-robust-fast", _STIFF,
+     "a 10 mm steel shaft 30 mm long (≈ 2600 N·m/rad), 5 % damping (rotor mode ≈ 710 Hz)"),
+    ("unactuated friction 0.03 N·m", "06-robust-fast", _PASSIVE,
      "a third of the measured breakaway in the two passive joints, split out of it (readings unchanged)"),
-    ("all effects", ["sim.effects.current_time_constant_s=0.0002",
-                     "sim.effects.compliance.stiffness_nm_per_rad=[300,300]",
-                     "sim.effects.compliance.damping_nms_per_rad=[0.02,0.02]",
-                     "sim.effects.unactuated_friction.static_nm=0.03",
-                     "sim.effects.unactuated_friction.viscous_nms=0.003"], "the three together"),
+    ("all effects", "06-robust-fast", _ALL, "current lag, the softer shaft and the passive friction together"),
+    ("all effects, slow sine", "04-robust-slow", _ALL, "the same plant on the slow sine: speed dependence"),
+    ("all effects, medium sine", "05-robust-medium", _ALL, "the same plant on the medium sine"),
 ]
 
 #: |error| below which a disturbed start counts as pulled in, rad
@@ -279,11 +284,10 @@ def run_experiments(directory: Path = SOURCE_CONFIG_DIR, effects: bool = True,
                 progress(name)
             runs[name] = run_one(name, path, [], work, disturbed="disturbed" in name)
         if effects:
-            fast = directory / "06-robust-fast.toml"
-            for label, ov, why in EFFECT_VARIANTS:
+            for label, stem, ov, why in EFFECT_VARIANTS:
                 if progress:
-                    progress(f"06-robust-fast: {label}")
-                variants.append((label, why, run_one("06-robust-fast", fast, ov, work)))
+                    progress(f"{stem}: {label}")
+                variants.append((label, why, run_one(stem, directory / f"{stem}.toml", ov, work)))
     finally:
         shutil.rmtree(work, ignore_errors=True)
     return ExperimentsResult(runs=runs, effects=variants, findings=findings(runs, variants), wall_s=time.perf_counter() - t0)
@@ -346,11 +350,15 @@ def findings(runs: dict[str, RunMetrics], effects: list[tuple[str, str, RunMetri
         src = SOURCE_FIGURES["06-robust-fast"] / SOURCE_FIGURES["04-robust-slow"]
         out.append(Finding(6, "robust CT: the error grows with speed (source: fast/slow ≈ 4)",
                            f"fast/slow max |e| = {fast / slow:.2f}", fast / slow >= 2.0))
-    base = next((m for lab, _w, m in effects if lab.startswith("as configured")), None)
-    rate = next((m for lab, _w, m in effects if lab == "sampling 1 kHz"), None)
+    var = {lab: m for lab, _w, m in effects}
+    if "all effects" in var and "all effects, slow sine" in var:
+        fast, slow = var["all effects"].worst_rad, var["all effects, slow sine"].worst_rad
+        out.append(Finding(6, "robust CT: the error grows with speed, with every named effect on",
+                           f"fast/slow max |e| = {fast / slow:.2f}", fast / slow >= 2.0))
+    base, rate = var.get("as configured"), var.get("sampling 1 kHz")
     if base is not None and rate is not None:
-        others = {lab: m.worst_rad for lab, _w, m in effects if lab not in ("sampling 1 kHz", "all effects")
-                  and not lab.startswith("as configured")}
+        others = {lab: m.worst_rad for lab, _w, m in effects if lab not in ("sampling 1 kHz", "as configured")
+                  and not lab.startswith("all effects")}
         gain_rate = base.worst_rad / rate.worst_rad
         best_other = max(others.items(), key=lambda kv: abs(math.log(base.worst_rad / kv[1]))) if others else ("", base.worst_rad)
         out.append(Finding(7, "the sampling rate is the most effective parameter",
@@ -443,14 +451,16 @@ def format_markdown(res: ExperimentsResult, command: str) -> str:
           "never run on the rig and has no configuration.", ""]
     if res.effects:
         base = res.effects[0][2].worst_rad
-        src = SOURCE_FIGURES["06-robust-fast"]
         L += ["## Experiment 6 (fast sine) with the effects the source named", "",
-              "Each variant changes one thing of `config/source/06-robust-fast.toml` (`--set` shown), at a value "
-              "chosen for its physics, not to meet the source's 0.2 rad.", "",
+              "Each variant changes one thing of `config/source/06-robust-fast.toml` (the last two: of the slow and "
+              "medium sine files) with the `--set` shown, at a value chosen for its physics, not to meet the "
+              "source's 0.2 rad. \"vs as configured\" compares with the first row; sim/source with the source's "
+              "figure for that sine.", "",
               "| variant | why this value | j1 / j2 max \\|e\\| rad | vs as configured | sim/source |",
               "| --- | --- | --- | --- | --- |"]
         for label, why, m in res.effects:
             sets = " ".join(f"`{o}`" for o in m.overrides) or "—"
+            src = SOURCE_FIGURES[Path(m.config).stem]
             L.append(f"| {label} {sets} | {why} | {m.max_error_rad[0]:.3f} / {m.max_error_rad[1]:.3f} | "
                      f"×{m.worst_rad / base:.2f} | {m.worst_rad / src:.2f} |")
         L.append("")
@@ -484,9 +494,10 @@ def format_text(res: ExperimentsResult) -> str:
         L.append(f"[{_yn(f.holds):>3}] {f.number:>2} {f.statement}: {f.evidence}")
     if res.effects:
         L.append("")
-        L.append("experiment 6 (fast sine) with the named effects:")
+        L.append("experiments 4–6 with the named effects (max |e| j1 / j2, source's figure):")
         for label, _why, m in res.effects:
-            L.append(f"  {label:<58} {m.max_error_rad[0]:.3f} / {m.max_error_rad[1]:.3f} rad")
+            L.append(f"  {label:<32} {m.max_error_rad[0]:.3f} / {m.max_error_rad[1]:.3f} rad   "
+                     f"(source {SOURCE_FIGURES[Path(m.config).stem]:g})")
     return "\n".join(L)
 
 
@@ -507,12 +518,14 @@ def plot_experiments(res: ExperimentsResult, path: str | Path) -> Path:
     a.set_title("robust computed torque, 100 Hz")
     a.legend()
     if res.effects:
-        labels = [lab.split(" (")[0] for lab, _w, _m in res.effects]
+        labels = [lab for lab, _w, _m in res.effects]
         b.barh(np.arange(len(labels)), [m.worst_rad for _l, _w, m in res.effects])
-        b.axvline(SOURCE_FIGURES["06-robust-fast"], color="k", ls="--", lw=1, label="source 0.2 rad")
+        b.axvline(SOURCE_FIGURES["06-robust-fast"], color="k", ls="--", lw=1, label="source, fast: 0.2 rad")
+        b.axvline(SOURCE_FIGURES["04-robust-slow"], color="k", ls=":", lw=1, label="source, slow/medium: 0.05 rad")
         b.set_yticks(np.arange(len(labels)), labels)
         b.set_xlabel("max |error|, rad")
-        b.set_title("fast sine: effects")
+        b.set_title("robust CT with the named effects")
+        b.invert_yaxis()
         b.legend()
     fig.tight_layout()
     out = Path(path)
