@@ -11,7 +11,6 @@ from sepa.analysis.identify import tach_noise
 from sepa.cli import main as sepa_main
 from sepa.config import load_config
 from sepa.controllers.units import source_gains_to_params
-from sepa.errors import SepaError
 from sepa.loop import RunTask
 from sepa.recorder.reader import read_log
 from sepa.run import Runtime

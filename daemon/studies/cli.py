@@ -141,9 +141,16 @@ def cmd_experiments(args: argparse.Namespace) -> int:
     else:
         print(experiments.format_text(result))
     if md is not None:
-        command = "sepa study experiments" + (" --no-effects" if args.no_effects else "") + f" --markdown {args.markdown}"
+        command = ("sepa study experiments" + (" --no-effects" if args.no_effects else "") + f" --markdown {args.markdown}"
+                   + (f" --plot {args.plot}" if plot else ""))
+        figure = None
+        if plot is not None:   # linked relative to the report when it sits beside it
+            try:
+                figure = str(plot.resolve().relative_to(md.resolve().parent))
+            except ValueError:
+                figure = str(plot.resolve())
         try:
-            md.write_text(experiments.format_markdown(result, command))
+            md.write_text(experiments.format_markdown(result, command, figure))
         except OSError as exc:
             raise SepaError(f"cannot write {str(md)!r}: {exc}") from exc
         print(f"report written to {md}", file=sys.stderr if args.json else sys.stdout)

@@ -43,6 +43,13 @@ drift 2.5e-11 relative over 60 s.
 
 Plain float arithmetic throughout (no numpy per substep): one 1 kHz period at the default step
 is 4 RK4 steps = 16 right-hand-side evaluations.
+
+Effects the source named (``sim.effects``, issue 14; all off by default, and then the code paths
+above are untouched): the amplifiers' current lag and a rotor–link compliance per drive
+(:class:`DriveDynamics`, stepped once per substep ahead of the link), and stick–slip friction of
+the unactuated joints on θ2 − θ1 (:class:`PassiveFrictionPlant`, a third friction contact;
+:func:`make_plant` picks it). ``Plant.observers`` are called after every substep (the analogue
+sensor filters of sepa.drivers.sim.analog ride on them).
 """
 
 from __future__ import annotations
