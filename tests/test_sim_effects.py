@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 from pydantic import ValidationError
 
+from sepa.drivers.base import DriverError
 from sepa.drivers.sim import SimDriver, SimParams
 from sepa.drivers.sim.analog import AnalogLowPass
 from sepa.drivers.sim.plant import PassiveFrictionPlant, Plant
@@ -152,7 +153,7 @@ def test_compliance_static_deflection_is_torque_over_stiffness():
 def test_compliance_refuses_bad_parameters():
     with pytest.raises(ValidationError, match="stiffness"):
         SimParams(effects={"compliance": {"stiffness_nm_per_rad": (0.0, 100.0)}})
-    with pytest.raises(ValueError, match="rotor inertia"):
+    with pytest.raises(DriverError, match="rotor inertia"):
         opened(SimParams(rotor_inertia_kgm2=0.0, effects={"compliance": {"stiffness_nm_per_rad": (100.0, 100.0)}}))
 
 
@@ -190,7 +191,7 @@ def test_passive_friction_couples_the_links_when_both_are_pushed():
 
 def test_passive_friction_off_is_the_plain_plant():
     assert type(opened(SimParams())._plant) is Plant
-    with pytest.raises(ValueError, match="exceeds joint"):
+    with pytest.raises(DriverError, match="exceeds joint"):
         opened(SimParams(effects={"unactuated_friction": {"static_nm": 0.095}}))
 
 

@@ -111,9 +111,12 @@ class SimDriver(DaqDriver):
         self._base_model = robot.without_friction()
         self._payload_kg = params.payload_kg
         fr = params.friction
-        self._plant = make_plant(self._base_model.with_tip_payload(self._payload_kg), self._rotor_matrix,
-                            fr.static_nm, fr.kinetic, fr.viscous_nms, params.initial_q_rad,
-                            params.initial_qd_rad_s, params.integrator_step_s, effects=params.effects)
+        try:
+            self._plant = make_plant(self._base_model.with_tip_payload(self._payload_kg), self._rotor_matrix,
+                                     fr.static_nm, fr.kinetic, fr.viscous_nms, params.initial_q_rad,
+                                     params.initial_qd_rad_s, params.integrator_step_s, effects=params.effects)
+        except ValueError as exc:   # e.g. sim.effects that do not fit this robot
+            raise DriverError("config", f"sim: {exc}") from None
         self._sensors = SensorChain(params.sensors, params.channels, params.seed, params.analog_filters)
         self._sensors.attach(self._plant)   # analogue filters, advanced with the plant (issue 14)
         self._quantise = params.sensors.quantise
