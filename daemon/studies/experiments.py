@@ -84,6 +84,12 @@ EFFECT_VARIANTS: list[tuple[str, str, list[str], str]] = [
     ("all effects, medium sine", "05-robust-medium", _ALL, "the same plant on the medium sine"),
 ]
 
+#: Tachometer-noise sensitivity (the level has no source figure): configuration, noise at the A/D in V RMS.
+NOISE_VARIANTS: list[tuple[str, float]] = [
+    ("06-robust-fast", 0.0), ("06-robust-fast", 0.01), ("06-robust-fast", 0.03),
+    ("11-phase-plane-pd", 0.0), ("11-phase-plane-pd", 0.01), ("11-phase-plane-pd", 0.03),
+]
+
 #: |error| below which a disturbed start counts as pulled in, rad
 CONVERGED_RAD = 0.05
 #: hysteresis of the oscillation count (sign changes of the error after a step), rad
@@ -253,11 +259,13 @@ class ExperimentsResult:
     effects: list[tuple[str, str, RunMetrics]]
     findings: list[Finding]
     wall_s: float
+    noise: list[tuple[float, RunMetrics]] = field(default_factory=list)   # (tach noise V RMS, run)
 
     def to_json_dict(self) -> dict:
         return {"runs": {k: v.to_json_dict() for k, v in self.runs.items()},
                 "effects": [{"label": lab, "why": why, **m.to_json_dict()} for lab, why, m in self.effects],
                 "findings": [f.__dict__ for f in self.findings], "source_figures_rad": SOURCE_FIGURES,
+                "tach_noise": [{"tach_noise_v": v, **m.to_json_dict()} for v, m in self.noise],
                 "wall_s": self.wall_s}
 
 
@@ -276,6 +284,7 @@ def run_experiments(directory: Path = SOURCE_CONFIG_DIR, effects: bool = True,
     work = Path(tempfile.mkdtemp(prefix="sepa-experiments-"))
     runs: dict[str, RunMetrics] = {}
     variants: list[tuple[str, str, RunMetrics]] = []
+    noise: list[tuple[float, RunMetrics]] = []
     try:
         for path in source_configs(directory):
             name = path.stem
@@ -287,9 +296,14 @@ def run_experiments(directory: Path = SOURCE_CONFIG_DIR, effects: bool = True,
                 if progress:
                     progress(f"{stem}: {label}")
                 variants.append((label, why, run_one(stem, directory / f"{stem}.toml", ov, work)))
+            for stem, level in NOISE_VARIANTS:
+                if progress:
+                    progress(f"{stem}: tach noise {1e3 * level:g} mV")
+                noise.append((level, run_one(stem, directory / f"{stem}.toml", [f"sim.sensors.tach_noise_v={level!r}"], work)))
     finally:
         shutil.rmtree(work, ignore_errors=True)
-    return ExperimentsResult(runs=runs, effects=variants, findings=findings(runs, variants), wall_s=time.perf_counter() - t0)
+    return ExperimentsResult(runs=runs, effects=variants, findings=findings(runs, variants), wall_s=time.perf_counter() - t0,
+                             noise=noise)
 
 
 # --- the source's qualitative findings, each checked on the replays ----------------------------
@@ -471,6 +485,17 @@ def format_markdown(res: ExperimentsResult, command: str, plot_name: str | None 
             L.append(f"| {label} {sets} | {why} | {m.max_error_rad[0]:.3f} / {m.max_error_rad[1]:.3f} | "
                      f"×{m.worst_rad / base:.2f} | {m.worst_rad / src:.2f} |")
         L.append("")
+    if res.noise:
+        L += ["## Tachometer noise", "",
+              "The source gives no level for the tachometers' PWM pickup; the simulator's 30 mV RMS at the A/D has no "
+              "figure behind it ([domain/experiments.md](domain/experiments.md#tachometer-noise)). The same "
+              "configurations at three levels (`--set sim.sensors.tach_noise_v=…`):", "",
+              "| configuration | tach noise at the A/D | j1 / j2 max \\|e\\| rad | saturated | overshoot (single steps) |",
+              "| --- | --- | --- | --- | --- |"]
+        for level, m in res.noise:
+            L.append(f"| `{Path(m.config).stem}` | {1e3 * level:g} mV | {m.max_error_rad[0]:.3f} / {m.max_error_rad[1]:.3f} | "
+                     f"{100 * m.saturation_fraction:.1f} % | {(f'{_max_overshoot(m):.1f} %' if m.steps else '—')} |")
+        L.append("")
     L += ["## Every run", "",
           "| configuration | end state | j1 / j2 max \\|e\\| rad | j1 / j2 RMS rad | saturated | overshoot (single steps) | notes |",
           "| --- | --- | --- | --- | --- | --- | --- |"]
@@ -505,6 +530,12 @@ def format_text(res: ExperimentsResult) -> str:
         for label, _why, m in res.effects:
             L.append(f"  {label:<32} {m.max_error_rad[0]:.3f} / {m.max_error_rad[1]:.3f} rad   "
                      f"(source {SOURCE_FIGURES[Path(m.config).stem]:g})")
+    if res.noise:
+        L.append("")
+        L.append("tachometer noise at the A/D (max |e| j1 / j2, saturated cycles):")
+        for level, m in res.noise:
+            L.append(f"  {Path(m.config).stem:<20} {1e3 * level:>4g} mV   {m.max_error_rad[0]:.3f} / {m.max_error_rad[1]:.3f} rad"
+                     f"   {100 * m.saturation_fraction:.1f} %")
     return "\n".join(L)
 
 
