@@ -92,6 +92,8 @@ NOISE_VARIANTS: list[tuple[str, float]] = [
 
 #: |error| below which a disturbed start counts as pulled in, rad
 CONVERGED_RAD = 0.05
+#: a "better"/"faster" between two single noisy runs needs this ratio (smaller differences count as none)
+MARGIN = 1.1
 #: hysteresis of the oscillation count (sign changes of the error after a step), rad
 OSCILLATION_BAND_RAD = 0.01
 
@@ -350,14 +352,15 @@ def findings(runs: dict[str, RunMetrics], effects: list[tuple[str, str, RunMetri
         pairs = [(r[f"01-ff-{s}"].worst_rad, r[f"02-ct-{s}"].worst_rad) for s in ("medium", "fast")]
         out.append(Finding(2, "computed torque tracks better than feed-forward",
                            "max |e| FF vs CT: medium " + f"{pairs[0][0]:.3f} vs {pairs[0][1]:.3f}, fast {pairs[1][0]:.3f} vs {pairs[1][1]:.3f} rad",
-                           all(ct < ff for ff, ct in pairs)))
+                           all(ff > MARGIN * ct for ff, ct in pairs)))
         out.append(Finding(2, "computed torque: the slower sine tracks better than the faster",
-                           f"CT max |e| medium {pairs[0][1]:.3f} rad, fast {pairs[1][1]:.3f} rad", pairs[0][1] < pairs[1][1]))
+                           f"CT max |e| medium {pairs[0][1]:.3f} rad, fast {pairs[1][1]:.3f} rad (a difference under "
+                           f"{100 * (MARGIN - 1):.0f} % counts as none)", pairs[1][1] > MARGIN * pairs[0][1]))
     if have("03-ff-disturbed", "03-ct-disturbed"):
         a, b = r["03-ff-disturbed"].converged_s, r["03-ct-disturbed"].converged_s
         out.append(Finding(3, "from the disturbed start computed torque converges faster than feed-forward",
                            f"time to |e| < {CONVERGED_RAD} rad on both joints: FF {_f(a, 's')}, CT {_f(b, 's')}",
-                           None if b is None else (a is None or b < a)))
+                           None if b is None else (a is None or a > MARGIN * b)))
     if have("04-robust-slow", "06-robust-fast"):
         slow, fast = r["04-robust-slow"].worst_rad, r["06-robust-fast"].worst_rad
         src = SOURCE_FIGURES["06-robust-fast"] / SOURCE_FIGURES["04-robust-slow"]
@@ -405,7 +408,7 @@ def findings(runs: dict[str, RunMetrics], effects: list[tuple[str, str, RunMetri
                            all(max(a, b) / min(a, b) < 1.5 for a, b in pd)))
         a, b = _final(r["08-pid-pid-caseI"]), _final(r["08-nlpid-pid"])
         out.append(Finding(8, "linear PID (higher gains) overcomes stiction, the nonlinear PID does not",
-                           f"mean |e| over the last 0.2 s of each single step: linear {a:.4f}, nonlinear {b:.4f} rad", a < b))
+                           f"mean |e| over the last 0.2 s of each single step: linear {a:.4f}, nonlinear {b:.4f} rad", b > MARGIN * a))
         laws = [n for n in r if n.startswith("08-") and ("pd" in n.split("-")[2] or n.split("-")[2] == "pid")]
         over = {n: _max_overshoot(r[n]) for n in sorted(laws)}
         out.append(Finding(8, "overshoot is present in every PD and PID",
@@ -413,13 +416,13 @@ def findings(runs: dict[str, RunMetrics], effects: list[tuple[str, str, RunMetri
     if have("09-pid-sine-caseI", "09-pid-sine-caseII", "09-nlpid-sine"):
         a, b, c = (r[n].worst_rad for n in ("09-pid-sine-caseI", "09-pid-sine-caseII", "09-nlpid-sine"))
         out.append(Finding(9, "on a sine the linear PID with the higher gains tracks best",
-                           f"max |e| case I {a:.3f}, case II {b:.3f}, nonlinear {c:.3f} rad", a <= min(b, c)))
+                           f"max |e| case I {a:.3f}, case II {b:.3f}, nonlinear {c:.3f} rad", MARGIN * a <= min(b, c)))
         out.append(Finding(9, "on a sine linear and nonlinear differ little", f"nonlinear/linear = {c / a:.2f}", max(a, c) / min(a, c) < 1.5))
     if have("10-modulated-pd", "08-pid-pd-caseI"):
         m, pd = r["10-modulated-pd"], r["08-pid-pd-caseI"]
         ra, rb = _rise(m), _rise(pd)
         out.append(Finding(10, "modulated PD rises faster than the linear PD",
-                           f"mean 90 % rise time {_f(ra, 's')} vs {_f(rb, 's')}", None if ra is None or rb is None else ra < rb))
+                           f"mean 90 % rise time {_f(ra, 's')} vs {_f(rb, 's')}", None if ra is None or rb is None else rb > MARGIN * ra))
         out.append(Finding(10, "modulated PD overshoots where the outputs saturate",
                            f"overshoot {_max_overshoot(m):.1f} %, saturated {100 * m.saturation_fraction:.1f} % of cycles",
                            _max_overshoot(m) > 1.0 and m.saturation_fraction > 0.0))
@@ -468,7 +471,8 @@ def format_markdown(res: ExperimentsResult, command: str, plot_name: str | None 
     L += ["", "## The source's findings", "", "| # | finding | simulator | holds |", "| --- | --- | --- | --- |"]
     for f in res.findings:
         L.append(f"| {f.number} | {_cell(f.statement)} | {_cell(f.evidence)} | {_yn(f.holds)} |")
-    L += ["", "\"n/a\": the replay cannot show it, the evidence column says why. Experiment 12 (sliding mode) was "
+    L += ["", f"A comparison between two single runs (\"better\", \"faster\") needs a margin of {100 * (MARGIN - 1):.0f} %; "
+          "\"n/a\": the replay cannot show it, the evidence column says why. Experiment 12 (sliding mode) was "
           "never run on the rig and has no configuration.", ""]
     if res.effects:
         base = res.effects[0][2].worst_rad
@@ -509,7 +513,7 @@ def format_markdown(res: ExperimentsResult, command: str, plot_name: str | None 
             notes.append(f"final |e| {_final(m):.4f} rad, rise {_f(_rise(m), 's')}")
         L.append(f"| `{name}` | {m.state} | {m.max_error_rad[0]:.3f} / {m.max_error_rad[1]:.3f} | "
                  f"{m.rms_error_rad[0]:.3f} / {m.rms_error_rad[1]:.3f} | {100 * m.saturation_fraction:.1f} % | "
-                 f"{(f'{_max_overshoot(m):.0f} %' if m.steps else '—')} | {'; '.join(notes)} |")
+                 f"{(f'{_max_overshoot(m):.0f} %' if m.steps else '—')} | {_cell('; '.join(notes))} |")
     L.append("")
     return "\n".join(L)
 
