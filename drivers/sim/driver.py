@@ -41,7 +41,7 @@ from sepa.drivers.base import (
 from sepa.drivers.sim.card import (FULL_SCALE_V, N_ANALOG_INPUTS, SensorChain, dac_code, dac_volts, make_actuator)
 from sepa.drivers.sim.faults import FaultSchedule, check_fault_channels, parse_fault
 from sepa.drivers.sim.params import SimParams
-from sepa.drivers.sim.plant import Plant
+from sepa.drivers.sim.plant import make_plant
 
 
 @dataclass(frozen=True)
@@ -122,10 +122,14 @@ class SimDriver(DaqDriver):
         self._base_model = robot.without_friction()
         self._payload_kg = params.payload_kg
         fr = params.friction
-        self._plant = Plant(self._base_model.with_tip_payload(self._payload_kg), self._rotor_matrix,
-                            fr.static_nm, fr.kinetic, fr.viscous_nms, params.initial_q_rad,
-                            params.initial_qd_rad_s, params.integrator_step_s)
-        self._sensors = SensorChain(params.sensors, params.channels, params.seed)
+        try:
+            self._plant = make_plant(self._base_model.with_tip_payload(self._payload_kg), self._rotor_matrix,
+                                     fr.static_nm, fr.kinetic, fr.viscous_nms, params.initial_q_rad,
+                                     params.initial_qd_rad_s, params.integrator_step_s, effects=params.effects)
+        except ValueError as exc:   # e.g. sim.effects that do not fit this robot
+            raise DriverError("config", f"sim: {exc}") from None
+        self._sensors = SensorChain(params.sensors, params.channels, params.seed, params.analog_filters)
+        self._sensors.attach(self._plant)   # analogue filters, advanced with the plant (issue 14)
         self._quantise = params.sensors.quantise
         self._faults = FaultSchedule(params.faults)
         self._t = 0.0
@@ -189,7 +193,7 @@ class SimDriver(DaqDriver):
             last = self._last_sample
             return InputSample(t_s=t, volts=last.volts.copy(), sample_counter=last.sample_counter)
         p = self._plant
-        volts = self._sensors.sample(p.q1, p.q2, p.v1, p.v2, eff)
+        volts = self._sensors.sample(p.q1, p.q2, *p.tach_rates(), eff)
         self._counter += 1
         sample = InputSample(t_s=t, volts=np.array(volts), sample_counter=self._counter)
         self._last_sample = sample
@@ -375,7 +379,7 @@ class SimDriver(DaqDriver):
             self._plant.set_model(self._base_model.with_tip_payload(payload))
         self._dist = faults.disturbance_nm(t) if faults.faults else (0.0, 0.0)
         g1, g2 = self._generalized()
-        self._plant.set_torque(g1 + self._dist[0], g2 + self._dist[1])
+        self._plant.set_torque(g1 + self._dist[0], g2 + self._dist[1], motor_nm=(g1, g2))
 
     def _integrate(self, dt: float) -> None:
         if not self._watchdog_expired:
