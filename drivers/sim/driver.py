@@ -127,7 +127,7 @@ class SimDriver(DaqDriver):
                                      fr.static_nm, fr.kinetic, fr.viscous_nms, params.initial_q_rad,
                                      params.initial_qd_rad_s, params.integrator_step_s, effects=params.effects)
         except ValueError as exc:   # e.g. sim.effects that do not fit this robot
-            raise DriverError("config", f"sim: {exc}") from None
+            raise DriverConfigError(f"sim: {exc}") from None
         self._sensors = SensorChain(params.sensors, params.channels, params.seed, params.analog_filters)
         self._sensors.attach(self._plant)   # analogue filters, advanced with the plant (issue 14)
         self._quantise = params.sensors.quantise
