@@ -10,7 +10,7 @@ At 100 Hz a tachometer cut-off at or above Nyquist (the robust law's 50 Hz) is l
 as config/rig-robust-100hz.toml does. A law whose sampled error dynamics are unstable at the
 rate (or a reference the planner refuses) is reported as "refused: reason", not as a failure.
 
-Beside the robust law: what the source reports for the real rig at 100 Hz (control.md §5):
+Beside the robust law: what the source reports for the real rig at 100 Hz (docs/domain/experiments.md#robust-computed-torque-on-the-rig):
 about 0.05 rad on the slow and medium sines and 0.2 rad on the fast one — with no friction
 model, so the robust law also runs with ``controller.model.friction=false`` ("no F̂").
 """
@@ -27,7 +27,7 @@ NAME = "tracking"
 TITLE = "6. tracking: error per law on the simulated rig, lockstep, 100 Hz and 1 kHz"
 
 SINES = {"slow": math.pi / 8, "medium": math.pi / 4, "fast": math.pi / 2}
-#: the source's real-rig figures for the robust law at 100 Hz, rad (control.md §5)
+#: the source's real-rig figures for the robust law at 100 Hz, rad (docs/domain/experiments.md#robust-computed-torque-on-the-rig)
 REAL_RIG_100HZ_RAD = {"slow": 0.05, "medium": 0.05, "fast": 0.2}
 #: each law's own rig configuration
 LAW_CONFIGS = {
@@ -106,6 +106,6 @@ def run(ctx: BenchContext) -> dict:
     emit("")
     emit(table(["law", "sine", "rate Hz", "j1 RMS rad", "j1 max rad", "j2 RMS rad", "j2 max rad",
                 "real rig @100 Hz rad (source)", "end state"], rows, [0, 0, 0, 4, 4, 4, 4, 2, 0]))
-    emit("  real rig column: the source's approximate error for the robust law at 100 Hz (control.md §5), no "
+    emit("  real rig column: the source's approximate error for the robust law at 100 Hz (docs/domain/experiments.md#robust-computed-torque-on-the-rig), no "
          "friction model; '—' where the source gives no figure.")
     return {"seconds": seconds, "runs": results}

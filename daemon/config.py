@@ -64,7 +64,7 @@ class EstimateParams(BaseModel):
       - ``"physical"``: the same kind as ``[robot]`` with its own physical parameters
         (mass_kg, half_length_m, payload_kg, motor_mass_kg, cells, orientation, balanced).
       - ``"coefficients"``: a11, a22, a12, b (kg·m²), gravity_nm, coulomb_nm, viscous_nms
-        (robot.md §4), e.g. the deliberately wrong model a11=2.1587, a22=1.82, a12=b=0.7.
+        (docs/domain/robots.md#the-common-form-of-every-model), e.g. the deliberately wrong model a11=2.1587, a22=1.82, a12=b=0.7.
     ``friction``: whether the estimate carries a friction term F̂ (for ``nominal`` on the rig, the
     identified f and b; set false for "no friction model", as in the robust-law experiments).
     """
@@ -74,7 +74,7 @@ class EstimateParams(BaseModel):
     form: Literal["nominal", "physical", "coefficients"] = "nominal"
     friction: bool = Field(True, description="include the friction estimate F̂ (nominal/physical forms)")
     physical: dict[str, Any] = Field(default_factory=dict, description="physical form: RobotParams fields except kind")
-    coefficients: CoefficientModelParams | None = Field(None, description="coefficient form (robot.md §4)")
+    coefficients: CoefficientModelParams | None = Field(None, description="coefficient form (docs/domain/robots.md#the-common-form-of-every-model)")
 
     @field_validator("coefficients", mode="before")
     @classmethod

@@ -7,7 +7,7 @@ driver errors, emergency stop); post-controller guards look at what would be wri
 estop latch, moteus's latched fault): the loop forces the safe state in the same cycle and the
 guard stays tripped until :meth:`Guards.reset`.
 
-The source fixed none of these limits (control.md §9b): every value here is the daemon's own,
+The source fixed none of these limits (docs/domain/control-laws.md#what-the-source-left-open): every value here is the daemon's own,
 configuration, documented in the field descriptions.
 """
 

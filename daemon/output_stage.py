@@ -1,7 +1,7 @@
 """Output stage: generalised torques → motor torques → command volts → card units, clamped.
 
-    motor torques   τm = split(τ)                      (robot.md §4: direct, redundant, serial)
-    command volts   u  = τm / (ka·kt)                   (amplifier channels, rig.md)
+    motor torques   τm = split(τ)                      (docs/domain/robots.md#torque-distribution: direct, redundant, serial)
+    command volts   u  = τm / (ka·kt)                   (amplifier channels, docs/domain/rig.md#amplifiers)
                     u  = 10 V · τm / full_scale         (ideal torque sources)
     limited volts   u  clipped to ±limit_v              (the amplifier's peak current: I_peak / ka)
     card units      c  = u / 10, clamped to ±1          (±10 V range ↦ ±1)

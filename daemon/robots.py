@@ -17,7 +17,7 @@ Passivity (θ̇ᵀ(Ṁ − 2C)θ̇ = 0) holds exactly when ``a12 == b``; every p
 below gives that, only a deliberately wrong coefficient-form estimate may break it.
 
 Units: angles rad, rates rad/s, lengths m, masses kg, torques N·m. Formulas and parameter
-names follow shared/spec/robot.md (section numbers quoted in the docstrings).
+names follow docs/domain/robots.md (its sections are cited in the docstrings).
 """
 
 from __future__ import annotations
@@ -37,7 +37,7 @@ GRAVITY_M_S2 = 9.81
 ROBOT_KINDS = ("multicell", "sepa-normal", "sepa-redundant", "sepa-serial", "rig")
 
 # Spec defaults --------------------------------------------------------------------------------
-#: Two-cell rig (robot.md §5, rig.md): J in kg·m², refined inertia coefficients (dimensionless).
+#: Two-cell rig (docs/domain/robots.md#two-cell-rig): J in kg·m², refined inertia coefficients (dimensionless).
 RIG_J_KGM2 = 4.0e-4
 RIG_INERTIA_COEFF = 162.0
 RIG_COUPLING_COEFF = 142.0
@@ -46,11 +46,11 @@ RIG_LINK_MASS_KG = 0.1467
 RIG_HALF_LENGTH_M = math.sqrt(3.0 * RIG_J_KGM2 / RIG_LINK_MASS_KG)
 RIG_COULOMB_NM = (0.09, 0.10)
 RIG_VISCOUS_NMS = (0.01, 0.01)
-#: SEPA design-study parameters (robot.md §4).
+#: SEPA design-study parameters (docs/domain/robots.md#sepa-robot).
 SEPA_LINK_MASS_KG = 0.25
 SEPA_HALF_LENGTH_M = 0.125
 SEPA_MOTOR_MASS_KG = 0.44
-#: SEPA motor torque limit, N·m per motor (robot.md §4).
+#: SEPA motor torque limit, N·m per motor (docs/domain/robots.md#sepa-robot).
 SEPA_MOTOR_TORQUE_LIMIT_NM = 6.5
 #: Relative slack on the workspace boundary in inverse_kinematics: a tip computed by
 #: tip_position at the fully extended singularity may exceed the reach by rounding only.
@@ -178,7 +178,7 @@ class RobotModel:
         """U with G = ∂U/∂q (zero for a horizontal robot), J."""
         return self.gravity_nm * (math.sin(q[0]) + math.sin(q[1]))
 
-    # --- torque distribution (robot.md §4, control.md §9) -------------------------------------
+    # --- torque distribution (docs/domain/robots.md#torque-distribution) -------------------------------------
     def motor_torques(self, tau: Sequence[float]) -> np.ndarray:
         """Split generalised torques (τ1, τ2) into motor torques (A, B[, C]), N·m.
 
@@ -205,7 +205,7 @@ class RobotModel:
             return np.array([a + c, b_ - c])
         return np.array([a + b_ - c, c])
 
-    # --- kinematics (robot.md §2, §3) ---------------------------------------------------------
+    # --- kinematics (docs/domain/robots.md#geometry-and-kinematics, docs/domain/robots.md#singularities) ---------------------------------------------------------
     def tip_position(self, q: Sequence[float]) -> np.ndarray:
         """End-effector position P, m."""
         r = self.reach_m
@@ -229,7 +229,7 @@ class RobotModel:
         return 2.0 * self.reach_m
 
     def inverse_kinematics(self, tip: Sequence[float], branch: Literal["+", "-"] = "+") -> np.ndarray:
-        """Joint angles reaching tip (x, y) m on the assembly branch, rad (robot.md §2).
+        """Joint angles reaching tip (x, y) m on the assembly branch, rad (docs/domain/robots.md#geometry-and-kinematics).
 
         Branch '+' gives q2 − q1 ∈ [0, π), '−' gives q2 − q1 ∈ (−π, 0]; φ = atan2(y, x) ∈ (−π, π].
         Raises ModelError for a tip outside the workspace (|tip| > max_reach_m()) or at the
@@ -279,7 +279,7 @@ def solve2(m: np.ndarray, rhs: np.ndarray) -> np.ndarray:
 # --- constructors ------------------------------------------------------------------------------
 
 def multicell_coefficients(junctions: int, balanced: bool = False) -> tuple[float, float]:
-    """(ξ, ψ) of robot.md §2 for n junctions, or (ξ̃, ψ̃) for the statically balanced robot."""
+    """(ξ, ψ) of docs/domain/robots.md#horizontal-plane for n junctions, or (ξ̃, ψ̃) for the statically balanced robot."""
     n = junctions
     if balanced:
         return 8 * n**3 + 36 * n**2 + 50 * n + 20, 16 * n**3 + 72 * n**2 + 92 * n + 24
@@ -299,7 +299,7 @@ def multicell(
     balanced: bool = False,
     payload_kg: float = 0.0,
 ) -> RobotModel:
-    """Multi-cell manipulator of ``cells`` cells (n = cells − 1 junctions), robot.md §2.
+    """Multi-cell manipulator of ``cells`` cells (n = cells − 1 junctions), docs/domain/robots.md#multi-cell-manipulator.
 
     ``mass_kg`` is the normal link mass m (cross-links 2m), ``half_length_m`` the half-length L
     of a normal link (cross-links are 4L long), ``payload_kg`` a point mass at the tip.
@@ -339,7 +339,7 @@ def sepa(
     payload_kg: float = 0.0,
     motor_c_sign: float = 1.0,
 ) -> RobotModel:
-    """SEPA robot in one of its three modes, robot.md §4 (motor C of mass m_m at joint C).
+    """SEPA robot in one of its three modes, docs/domain/robots.md#sepa-robot (motor C of mass m_m at joint C).
 
     ``mass_kg`` is the link mass m, ``half_length_m`` the half-length L (links 2L long),
     ``payload_kg`` a point mass at P.  In normal mode ``motor_mass_kg`` is motor C's mass riding
@@ -379,7 +379,7 @@ def rig(
     viscous_nms: Sequence[float] = RIG_VISCOUS_NMS,
     half_length_m: float = RIG_HALF_LENGTH_M,
 ) -> RobotModel:
-    """The two-cell experimental rig's refined model with its identified friction, robot.md §5.
+    """The two-cell experimental rig's refined model with its identified friction, docs/domain/robots.md#two-cell-rig.
 
     ``j_kgm2`` is the J of the coefficient form (kg·m²), the coefficients dimensionless,
     ``coulomb_nm`` (N·m) and ``viscous_nms`` (N·m·s/rad) per joint, index 1 the "up" chain.
@@ -441,7 +441,7 @@ class RobotParams(BaseModel):
         None, ge=1e-3, le=10.0, description="link half-length L, m (links are 2L long), 0.001…10")
     payload_kg: float | None = Field(None, ge=0, le=1e3, description="point payload at the tip, kg, 0…1000")
     motor_mass_kg: float | None = Field(None, ge=0, le=1e3, description="SEPA: mass of motor C at joint C, kg, 0…1000")
-    motor_c_sign: Literal[1, -1] = Field(1, description="SEPA: +1 if positive τC drives θ1 − θ2 up (robot.md §4)")
+    motor_c_sign: Literal[1, -1] = Field(1, description="SEPA: +1 if positive τC drives θ1 − θ2 up (docs/domain/robots.md#sign-of-motor-c)")
 
     @model_validator(mode="after")
     def _fields_apply_to_kind(self) -> "RobotParams":
@@ -501,7 +501,7 @@ class RobotParams(BaseModel):
 
 
 class CoefficientModelParams(BaseModel):
-    """A model estimate given directly in the coefficient form of robot.md §4.
+    """A model estimate given directly in the coefficient form of docs/domain/robots.md#the-common-form-of-every-model.
 
     ``τ = [[a11, a12 c], [a12 c, a22]] q̈ + b s [−q̇2², q̇1²] + g_nm [cos q1, cos q2] + f sgn q̇ + b_v q̇``.
     """

@@ -4,7 +4,7 @@ One :class:`SignalConditioner` per loop turns each cycle's analog input voltages
 (:class:`sepa.drivers.base.InputSample.volts`) into the joint state the controller uses
 (:class:`Signals`), and reports implausible sensor readings as a fault bit mask.
 
-Calibration (rig.md "Sensors"; per joint j, defaults until a rig is calibrated)::
+Calibration (docs/domain/rig.md#sensors; per joint j, defaults until a rig is calibrated)::
 
     q_raw[j]  = pot_center_rad[j] + pot_rad_per_v[j] · V_pot[j]                  rad
     qd_raw[j] = tach_sign[j] · tach_rad_s_per_v[j] · V_tach[j]                   rad/s
@@ -155,7 +155,7 @@ class TachCheckParams(BaseModel):
 class SignalParams(BaseModel):
     """Sensor calibration, channel map, filters and plausibility limits (config ``[signals]``).
 
-    Defaults are the spec's uncalibrated rig values (rig.md "Sensors", "DAQ card").
+    Defaults are the source's uncalibrated rig values (docs/domain/rig.md#sensors, docs/domain/rig.md#daq-card).
     """
 
     model_config = ConfigDict(extra="forbid", allow_inf_nan=False)

@@ -6,7 +6,7 @@ exact derivatives of the position formula or of a smooth interpolant, never fini
 differences. Before ``t = 0`` a reference gives its start with zero speed and acceleration;
 after its end (``duration_s``) its final value with zero speed and acceleration.
 
-Kinds (trajectories.md; config section ``[trajectory]``, :class:`TrajectoryParams`):
+Kinds (docs/domain/trajectories.md; config section ``[trajectory]``, :class:`TrajectoryParams`):
 
 ``sine``     θd = offset − amplitude·cos(ω t); starts at rest at offset − amplitude.
 ``quintic``  rest-to-rest θ0 + (θf − θ0)(10τ³ − 15τ⁴ + 6τ⁵), τ = t/tf (zero speed and
@@ -19,7 +19,7 @@ Kinds (trajectories.md; config section ``[trajectory]``, :class:`TrajectoryParam
 
 :func:`validate_trajectory` refuses a reference that leaves the joint limits, comes inside the
 singularity margin, or needs more speed, acceleration or motor torque than allowed
-(:class:`TrajectoryLimits`: the source fixed none of these, control.md §9b; the defaults are the
+(:class:`TrajectoryLimits`: the source fixed none of these, docs/domain/control-laws.md#what-the-source-left-open; the defaults are the
 daemon's own).
 """
 
@@ -41,7 +41,7 @@ from sepa.errors import SepaError, UsageError
 
 TAU = 2.0 * math.pi
 
-#: Named sine speeds, rad/s (trajectories.md: slow, medium, fast).
+#: Named sine speeds, rad/s (docs/domain/trajectories.md#sine: slow, medium, fast).
 SINE_OMEGA_RAD_S = {"slow": math.pi / 8, "medium": math.pi / 4, "fast": math.pi / 2}
 #: Spec defaults.
 SINE_OFFSET_RAD = (math.pi / 2, math.pi)
@@ -715,7 +715,7 @@ TRAJECTORY_FIELDS: dict[str, frozenset[str]] = {
 
 class TrajectoryParams(BaseModel):
     """The reference of a run (config section ``[trajectory]``). Only the fields of ``kind``
-    may be set; unset fields take the spec defaults (trajectories.md)."""
+    may be set; unset fields take the defaults (docs/domain/trajectories.md)."""
 
     model_config = ConfigDict(extra="forbid")
 
@@ -812,8 +812,8 @@ def build_trajectory(params: TrajectoryParams, base_dir: str | Path | None = Non
 class TrajectoryLimits(BaseModel):
     """Limits every reference is checked against before motion (config section ``[limits]``).
 
-    The source fixed none of these (control.md §9b): every default here is the daemon's own,
-    chosen to admit the spec's reference motions on the two-cell rig — configure them per robot.
+    The source fixed none of these (docs/domain/control-laws.md#what-the-source-left-open): every default here is the daemon's own,
+    chosen to admit the source's reference motions on the two-cell rig — configure them per robot.
     """
 
     model_config = ConfigDict(extra="forbid")

@@ -103,7 +103,7 @@ def test_sepa_configs_are_the_controller_study(mode):
     assert all(ch.actuator == "ideal" for ch in cfg.output.channels)
     assert len(cfg.sim.actuator_list(true.n_motors)) == MOTORS[mode]
     assert all(a.kind == "ideal_torque" for a in cfg.sim.actuator_list(true.n_motors))
-    # robust computed torque on the slow sine, with the spec's simulation gains
+    # robust computed torque on the slow sine, with the source's simulation gains
     assert cfg.controller.name == "robust-computed-torque"
     assert cfg.trajectory.kind == "sine"
     assert cfg.trajectory.omega_rad_s == pytest.approx(math.pi / 8, rel=1e-15)

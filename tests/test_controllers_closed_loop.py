@@ -26,7 +26,7 @@ WRONG_MODEL = CoefficientModelParams(a11=2.1587, a22=1.82, a12=0.7, b=0.7)
 
 
 def sepa_sim(mode: str):
-    """The controller-simulation robots of robot.md §4: m = 1 kg, L = 0.5 m, m_m = 0.5 kg."""
+    """The controller-simulation robots of docs/domain/robots.md#controller-study-coefficients: m = 1 kg, L = 0.5 m, m_m = 0.5 kg."""
     return sepa(mode, 1.0, 0.5, 0.0 if mode == "normal" else 0.5)
 
 

@@ -104,7 +104,7 @@ def test_gains_unstable_when_sampled_are_refused_at_construction():
         create_controller("robust-computed-torque", params, rig(), 5.0)
 
 
-# --- §1 PID -------------------------------------------------------------------------------------------
+# --- docs/domain/control-laws.md#independent-joint-pid PID -------------------------------------------------------------------------------------------
 
 @pytest.mark.parametrize("variant,kd,ki", [("P", 0.0, 0.0), ("PD", 0.7, 0.0), ("PI", 0.0, 1.5), ("PID", 0.7, 1.5)])
 @pytest.mark.parametrize("derivative_on", ["measurement", "error"])
@@ -141,10 +141,10 @@ def test_pid_gravity_compensation_adds_the_estimates_gravity():
     assert np.all(np.abs(model.gravity(state.q)) > 0.01)
 
 
-# --- §2 feed-forward --------------------------------------------------------------------------------
+# --- docs/domain/control-laws.md#feed-forward feed-forward --------------------------------------------------------------------------------
 
 def quintic(t: float):
-    """robot.md payload-study quintic, 1 s, extended flat beyond its end."""
+    """docs/domain/trajectories.md#quintic-point-to-point, 1 s, extended flat beyond its end."""
     q0, qf = np.array([0.1745, 0.7854]), np.array([1.5708, 2.8798])
     s = min(max(t, 0.0), 1.0)
     p = 10 * s**3 - 15 * s**4 + 6 * s**5
@@ -199,7 +199,7 @@ def test_feedforward_prepare_refuses_bad_arguments():
     assert capped.diagnostics()["table_cycles"] == 10
 
 
-# --- §3 computed torque ---------------------------------------------------------------------------
+# --- docs/domain/control-laws.md#computed-torque computed torque ---------------------------------------------------------------------------
 
 def test_computed_torque_is_the_estimates_inverse_dynamics_of_the_outer_loop_acceleration():
     model = vertical()
@@ -233,7 +233,7 @@ def test_computed_torque_friction_options():
     assert f0 == pytest.approx([0.0, 0.0], abs=1e-15)
 
 
-# --- §4 sliding mode ---------------------------------------------------------------------------------
+# --- docs/domain/control-laws.md#sliding-mode sliding mode ---------------------------------------------------------------------------------
 
 def test_sliding_mode_inside_the_boundary_layer_equals_computed_torque_with_the_equivalent_gains():
     model = vertical()
@@ -272,7 +272,7 @@ def test_sliding_mode_sign_switching_uses_the_full_gain_off_the_surface():
         assert smc.update(0.0, 0.001, state, ref, NO_SAT) == pytest.approx(model.inverse_dynamics(state.q, state.qd, a), rel=1e-12)
 
 
-# --- §5 robust computed torque ---------------------------------------------------------------------
+# --- docs/domain/control-laws.md#robust-computed-torque robust computed torque ---------------------------------------------------------------------
 
 @pytest.mark.parametrize("include_coriolis", [True, False])
 def test_robust_computed_torque_formula_and_the_variant_without_coriolis(include_coriolis):
@@ -290,7 +290,7 @@ def test_robust_computed_torque_formula_and_the_variant_without_coriolis(include
         assert ctrl.update(0.0, 0.01, state, ref, NO_SAT) == pytest.approx(want, rel=1e-12)
 
 
-# --- §6 nonlinear PID -----------------------------------------------------------------------------
+# --- docs/domain/control-laws.md#nonlinear-pid nonlinear PID -----------------------------------------------------------------------------
 
 @pytest.mark.parametrize("shape", [hyperbolic_gain, sigmoidal_gain], ids=["hyperbolic", "sigmoidal"])
 def test_nonlinear_pid_gain_shapes_are_even_start_at_k0_and_saturate_at_k0_plus_k1(shape):
@@ -338,7 +338,7 @@ def test_nonlinear_pid_output_uses_the_chain_rule_derivative(shape):
     assert np.all(np.isfinite(ctrl.update(0.0, 0.005, big, huge_ref, NO_SAT)))
 
 
-# --- §7 modulated PD ------------------------------------------------------------------------------
+# --- docs/domain/control-laws.md#modulated-pd modulated PD ------------------------------------------------------------------------------
 
 def test_modulated_pd_damping_is_never_negative_for_large_errors():
     p = ModulatedPdParams(k0=[3.0, 3.0], k1=[4.0, 4.0], b0=[20.0, 20.0], b1=[5.0, 5.0])
@@ -349,7 +349,7 @@ def test_modulated_pd_damping_is_never_negative_for_large_errors():
         ref = Reference(q=q + err, qd=np.zeros(2), qdd=np.zeros(2), t_s=0.0)
         moving = ctrl.update(0.0, 0.005, JointState(q, speed), ref, NO_SAT)
         damping = np.array([ctrl.diagnostics()["damping_1_nms"], ctrl.diagnostics()["damping_2_nms"]])
-        want = max(0.0, 20.0 - 5.0 * abs(err))  # the spec's b0 − b1|e|, floored at 0
+        want = max(0.0, 20.0 - 5.0 * abs(err))  # the source's b0 − b1|e|, floored at 0
         assert damping == pytest.approx([want, want], abs=1e-12)
         assert ctrl.damping(err, 0) == damping[0]
         assert moving == pytest.approx((3.0 + 4.0 * abs(err)) * err - damping * speed, rel=1e-12)
@@ -360,7 +360,7 @@ def test_modulated_pd_damping_is_never_negative_for_large_errors():
     assert floor.damping(10.0, 0) == 0.5 and floor.damping(-10.0, 1) == 1.0 and floor.damping(0.0, 0) == 20.0
 
 
-# --- §8 phase-plane PD ----------------------------------------------------------------------------
+# --- docs/domain/control-laws.md#phase-plane-pd phase-plane PD ----------------------------------------------------------------------------
 
 def test_phase_plane_pd_omega_doubles_on_the_line_and_stays_bounded_for_huge_speeds():
     p = PhasePlanePdParams(kp=[9.0, 9.0], kv=[4.5, 4.5], lam=[2.0, 2.0], k=[2.0, 2.0], max_exponent=6.0,

@@ -131,7 +131,7 @@ PLAIN_PD_SEPA = ["controller.name=pid", "controller.pid.kp=[9.0, 9.0]", "control
 
 @pytest.mark.parametrize("mode, tolerance_pct", [("normal", 0.5), ("redundant", 0.5), ("serial", 2.0)])
 def test_phase_plane_pd_steps_do_not_overshoot_where_a_plain_pd_does(tmp_path, mode, tolerance_pct):
-    """The spec's simulation gains (Kp 9, Kv 4.5, λ 2, k 2) on a 0.41 / 0.34 rad step: measured
+    """The source's simulation gains (Kp 9, Kv 4.5, λ 2, k 2) on a 0.41 / 0.34 rad step: measured
     overshoot 0 % (normal, redundant) and 1.2 % / 0 % (serial, where a22 is small and the coupling
     is strong); the plain PD with the same Kp and Kv overshoots 13 % / 9 % (normal), 13 % / 14 %
     (redundant), 24 % / 1 % (serial)."""

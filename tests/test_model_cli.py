@@ -1,4 +1,4 @@
-"""`sepa model torque` / `sepa model kinematics`: numbers cross-checked against the spec's
+"""`sepa model torque` / `sepa model kinematics`: numbers cross-checked against the source's
 equations (written out here, not taken from sepa.robots), and bad input refused with exit 2
 and a message naming the argument."""
 
@@ -17,13 +17,13 @@ import pytest
 from sepa.cli import main
 
 G = 9.81
-# design-study SEPA parameters (robot.md §4) and the rig's (robot.md §5)
+# design-study SEPA parameters (docs/domain/robots.md#sepa-robot) and the rig's (docs/domain/robots.md#two-cell-rig)
 SEPA_M, SEPA_L, SEPA_MM = 0.25, 0.125, 0.44
 RIG_J, RIG_M = 4e-4, 0.1467
 RIG_L = math.sqrt(3 * RIG_J / RIG_M)
 
 
-# --- the spec's equations ------------------------------------------------------------------------
+# --- the source's equations ------------------------------------------------------------------------
 
 def spec_sepa_parallel(m, L, mm, ml, q, qd, qdd):
     J = m * L * L / 3

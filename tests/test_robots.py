@@ -1,11 +1,11 @@
-"""Tests of sepa.robots against shared/spec/robot.md and against physics.
+"""Tests of sepa.robots against docs/domain/robots.md and against physics.
 
 Two kinds of check:
 
-* the spec's equations written out again here, independently of the library, and compared at
+* the source's equations written out again here, independently of the library, and compared at
   random states (seeded);
 * physics that must hold whatever the formulas say: the kinetic and potential energy of the
-  mechanism built link by link from the geometry of robot.md §2 (every link a uniform rod
+  mechanism built link by link from the geometry of docs/domain/robots.md#geometry-and-kinematics (every link a uniform rod
   between two pins), passivity, energy conservation of an unforced frictionless simulation,
   and the algebra of the torque splits and kinematics.
 """
@@ -22,7 +22,7 @@ from pydantic import ValidationError
 from sepa import robots
 from sepa.robots import ModelError, RobotParams, CoefficientModelParams
 
-G = 9.81  # m/s², the spec's gravity
+G = 9.81  # m/s², the source's gravity
 RNG_SEED = 20240611
 
 
@@ -39,7 +39,7 @@ def random_states(count, rate_scale=3.0, acc_scale=10.0, seed=RNG_SEED):
 
 
 # ================================================================================================
-# The spec's equations, written out independently (robot.md §2, §4, §5)
+# The source's equations, written out independently (docs/domain/robots.md)
 # ================================================================================================
 
 def spec_xi_psi(n):
@@ -51,7 +51,7 @@ def spec_xi_psi_balanced(n):
 
 
 def spec_multicell_tau(n, m, L, q, qd, qdd, vertical=False, balanced=False):
-    """robot.md §2: τ1 = J (2ξ θ̈1 + ψ c θ̈2 − ψ s θ̇2²) (+ m g L φg cos θ1 when vertical)."""
+    """docs/domain/robots.md#horizontal-plane: τ1 = J (2ξ θ̈1 + ψ c θ̈2 − ψ s θ̇2²) (+ m g L φg cos θ1 when vertical)."""
     J = m * L * L / 3.0
     xi, psi = spec_xi_psi_balanced(n) if balanced else spec_xi_psi(n)
     c, s = math.cos(q[1] - q[0]), math.sin(q[1] - q[0])
@@ -65,7 +65,7 @@ def spec_multicell_tau(n, m, L, q, qd, qdd, vertical=False, balanced=False):
 
 
 def spec_sepa_parallel_tau(m, L, mm, ml, q, qd, qdd):
-    """robot.md §4 normal/redundant parallel: generalised (τ1, τ2) = (τA[+τC], τB[−τC])."""
+    """docs/domain/robots.md#normal-parallel-mode normal/redundant parallel: generalised (τ1, τ2) = (τA[+τC], τB[−τC])."""
     J = m * L * L / 3.0
     xi1 = 10 * J + 2 * ml * L**2
     xi2 = xi1 + 2 * mm * L**2
@@ -77,7 +77,7 @@ def spec_sepa_parallel_tau(m, L, mm, ml, q, qd, qdd):
 
 
 def spec_sepa_serial_tau(m, L, mm, ml, q, qd, qdd):
-    """robot.md §4 serial mode, q = (θ1, θ3)."""
+    """docs/domain/robots.md#serial-mode, q = (θ1, θ3)."""
     J = m * L * L / 3.0
     l1 = 16 * J + 2 * (ml + mm) * L**2
     l2 = 4 * J + 2 * ml * L**2
@@ -89,7 +89,7 @@ def spec_sepa_serial_tau(m, L, mm, ml, q, qd, qdd):
 
 
 def spec_rig_tau(q, qd, qdd, f=(0.09, 0.10), b=(0.01, 0.01)):
-    """robot.md §5 refined rig model with friction (rig.md values)."""
+    """docs/domain/robots.md#two-cell-rig refined rig model with friction (docs/domain/rig.md#friction values)."""
     J = 4e-4
     c, s = math.cos(q[1] - q[0]), math.sin(q[1] - q[0])
     sg = lambda x: math.copysign(1.0, x) if x != 0 else 0.0  # noqa: E731
@@ -99,7 +99,7 @@ def spec_rig_tau(q, qd, qdd, f=(0.09, 0.10), b=(0.01, 0.01)):
 
 
 # ================================================================================================
-# An independent link-by-link mechanism (robot.md §2 geometry)
+# An independent link-by-link mechanism (docs/domain/robots.md#geometry-and-kinematics geometry)
 # ================================================================================================
 # A pin's position is L (k1 u(q1) + k2 u(q2)) with integer (k1, k2) and u(θ) = (cos θ, sin θ):
 # every link is parallel to an input link, so every pin is such a combination.  A link is a
@@ -231,7 +231,7 @@ MODEL_LIST = [model for _, model in MODELS]
 
 
 # ================================================================================================
-# 1. The models reproduce the spec's equations
+# 1. The models reproduce the source's equations
 # ================================================================================================
 
 @pytest.mark.parametrize("n", [0, 1, 2, 4])
@@ -320,7 +320,7 @@ def test_table_of_robot_md_section_4():
 def test_coefficients_n0_and_ideal_rig():
     assert robots.multicell_coefficients(0) == (10, 12)  # 2ξ = 20, ψ = 12
     xi, psi = robots.multicell_coefficients(1)
-    assert (2 * xi, psi) == (136, 120)                   # §5: ideal rig 2ξ = 136, ψ = 120
+    assert (2 * xi, psi) == (136, 120)                   # docs/domain/robots.md#two-cell-rig: ideal rig 2ξ = 136, ψ = 120
     for n in range(0, 8):
         assert robots.multicell_coefficients(n) == spec_xi_psi(n)
         assert robots.multicell_coefficients(n, balanced=True) == spec_xi_psi_balanced(n)
@@ -348,7 +348,7 @@ def test_rig_half_length_follows_from_mass_and_inertia():
 
 @pytest.mark.parametrize("n", [0, 1, 2])
 def test_multicell_geometry_is_a_consistent_lazy_tongs(n):
-    """The independent mechanism is rigid and its tip and junctions are where §2 says."""
+    """The independent mechanism is rigid and its tip and junctions are where docs/domain/robots.md#geometry-and-kinematics says."""
     L = 0.17
     mech = multicell_mechanism(n, 1.0, L)
     model = robots.multicell(cells=n + 1, half_length_m=L)
@@ -593,7 +593,7 @@ def test_friction_dissipates_energy():
 
 
 # ================================================================================================
-# 5. Torque distribution (robot.md §4)
+# 5. Torque distribution (docs/domain/robots.md#torque-distribution)
 # ================================================================================================
 
 @pytest.mark.parametrize("mode", ["normal", "redundant", "serial"])
@@ -657,7 +657,7 @@ def test_direct_drive_split_is_identity():
 
 
 # ================================================================================================
-# 6. Kinematics (robot.md §2, §3)
+# 6. Kinematics (docs/domain/robots.md#geometry-and-kinematics, docs/domain/robots.md#singularities)ts.md#geometry-and-kinematics, docs/domain/robots.md#singularities)
 # ================================================================================================
 
 KINEMATIC_MODELS = [robots.rig(), robots.multicell(cells=1), robots.multicell(cells=4, half_length_m=0.1),
@@ -692,7 +692,7 @@ def test_inverse_then_forward_kinematics_both_branches(model):
             np.testing.assert_allclose(model.tip_position(q), tip, atol=1e-12 * reach)
             delta = q[1] - q[0]
             assert sign * delta > 0 and abs(delta) < math.pi
-            # the spec's formula: δ = ±2 acos(r / (4L(n+1)))
+            # the source's formula: δ = ±2 acos(r / (4L(n+1)))
             assert abs(delta) == pytest.approx(2 * math.acos(r / reach), abs=1e-12)
             assert 0.5 * (q[0] + q[1]) == pytest.approx(a, abs=1e-12)
 

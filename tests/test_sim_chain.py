@@ -74,7 +74,7 @@ def test_amplifier_clips_at_peak_current_before_the_card_saturates():
     assert act.motor_torques_nm == pytest.approx((5.6 * 0.23, -5.6 * 0.23))
     assert act.saturated == (True, True)
     assert act.clamped == (False, False)
-    # 4.7 V is just below the peak: not saturated (rig.md: the limit is reached at about 4.7 V)
+    # 4.7 V is just below the peak: not saturated (docs/domain/rig.md#amplifiers: the limit is reached at about 4.7 V)
     drv.read(0.0)
     drv.write(np.array([0.46, 0.0]), True, 0.0)
     assert not drv.actuator.saturated[0]

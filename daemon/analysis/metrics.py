@@ -10,7 +10,7 @@ Windows: ``t_from``/``t_to`` select cycles by loop time ``t_s`` (inclusive), s.
 
 Steps are found in the logged reference, not in the configuration: a step is a change of
 ``q_ref_rad`` between consecutive tracking cycles of one reference while ``qd_ref_rad_s`` is 0 on
-both (steps have θ̇d = 0, trajectories.md; a moving reference has θ̇d ≠ 0 and is never a step).
+both (steps have θ̇d = 0, docs/domain/trajectories.md#steps; a moving reference has θ̇d ≠ 0 and is never a step).
 Its time is the reference time (``ref_t_s``) of the first cycle with the new set point, its target
 that set point, the set point before it the previous one. Overshoot and 2 % settling come from
 :func:`sepa.summary.step_metrics`; the rise time (10–90 %) is added here.

@@ -3,7 +3,7 @@
 Two tests, because a closed loop hides model error (the controller corrects what the model gets
 wrong):
 
-1. **Closed loop, as the rig's model was validated** (rig.md, "Model validation procedure"): the
+1. **Closed loop, as the rig's model was validated** (docs/domain/rig.md#model-validation): the
    logged reference is run through the logged controller — rebuilt from the resolved configuration
    in the log's metadata, with the same gains, estimate, signal conditioning (Butterworth) and
    output stage (clamps) — on the model under test instead of the robot, from the logged initial

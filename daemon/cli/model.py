@@ -58,7 +58,7 @@ Negative numbers: write the value after '=', e.g. --q=-0.5,1.2 (argparse reads
 
 _ROBOTS_HELP = """\
 robots and their default parameters:
-  multicell       n+1 cells of the lazy-tongs manipulator (robot.md §2); defaults: one cell
+  multicell       n+1 cells of the lazy-tongs manipulator (docs/domain/robots.md#multi-cell-manipulator); defaults: one cell
                   (--cells 1), the rig's link mass 0.1467 kg and half-length sqrt(3J/m)
                   = 0.0904 m, horizontal plane (vertical when --balanced)
   sepa-normal     SEPA, motors A and B; motor C removed by default (--motor-mass 0), as in
@@ -68,7 +68,7 @@ robots and their default parameters:
   sepa-serial     SEPA in serial mode, coordinates (theta1, theta3); same defaults as
                   sepa-redundant
   rig             the two-cell experimental rig's fixed refined model with friction
-                  (robot.md §5); no physical option may be given
+                  (docs/domain/robots.md#two-cell-rig); no physical option may be given
 """
 
 
@@ -108,7 +108,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     fmt = argparse.RawDescriptionHelpFormatter
     model = subparsers.add_parser(
         VERB, formatter_class=fmt, help=HELP,
-        description="Evaluate a robot model (shared/spec/robot.md): inverse dynamics or kinematics.",
+        description="Evaluate a robot model (docs/domain/robots.md): inverse dynamics or kinematics.",
         epilog=_NEGATIVE_NUMBERS_EPILOG,
     )
     actions = model.add_subparsers(dest="model_command", metavar="ACTION", parser_class=_ModelParser)

@@ -1,4 +1,4 @@
-"""`sepa study ...`: the offline design studies of studies.md on the command line.
+"""`sepa study ...`: the offline design studies of docs/domain/studies.md on the command line.
 
     sepa study payload    [--torque-limit N·M] [--mass KG] [--half-length M] [--motor-mass KG] [--json] [--plot FILE.png]
     sepa study redundancy [--case I|II] [--json] [--plot FILE.png]
@@ -200,7 +200,7 @@ def _case(value: str) -> str:
 def register(subparsers: argparse._SubParsersAction) -> None:
     """Add `study` with its sub-commands to the `sepa` parser."""
     study = subparsers.add_parser(VERB, help=HELP,
-                                  description="Offline design studies built on the robot models (studies.md).")
+                                  description="Offline design studies built on the robot models (docs/domain/studies.md).")
     sub = study.add_subparsers(dest="study", metavar="STUDY")
 
     def _no_study(_args: argparse.Namespace) -> int:

@@ -1,4 +1,4 @@
-"""Control laws of control.md §1–8 behind one interface (base.Controller), chosen by name.
+"""Control laws of docs/domain/control-laws.md behind one interface (base.Controller), chosen by name.
 
     from sepa.controllers import ControllerParams, create_controller, JointState, Reference
     ctrl = create_controller(params.name, params, model_estimate, rate_hz)
@@ -7,7 +7,7 @@
     tau = ctrl.update(t_s, dt_s, state, reference, saturated)   # N·m (2,) generalised torques
 
 The torques are for the robot's two coordinates; the redundant/serial split over the motors
-(control.md §9) is the output stage's job (``RobotModel.motor_torques``).
+(docs/domain/robots.md#torque-distribution) is the output stage's job (``RobotModel.motor_torques``).
 """
 
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""control.md §3: computed torque (feedback linearisation) with optional integral action.
+"""docs/domain/control-laws.md#computed-torque: computed torque (feedback linearisation) with optional integral action.
 
     τ = M̂(θ) (θ̈d + Kv ė + Kp e + Ki ∫e dt) + V̂(θ, θ̇) + Ĝ(θ) + F̂(w)
 
@@ -8,7 +8,7 @@ parameters are refused unless Routh–Hurwitz stable (params.py); the constructo
 whose sampled error dynamics are unstable at the configured rate (base.sampled_spectral_radius).
 
 F̂: ``include_friction`` switches the estimate's friction on/off; ``friction_speed`` picks its
-speed w: the measured θ̇ (the spec's F̂(θ̇)) or the reference θ̇d.  Because sgn of a noisy measured
+speed w: the measured θ̇ (the source's F̂(θ̇)) or the reference θ̇d.  Because sgn of a noisy measured
 speed chatters the Coulomb term between ±f, the sign is smoothed, sgn(w) -> clip(w/band, −1, 1)
 within ``friction_sign_band_rad_s`` (0 restores the exact sign).
 """

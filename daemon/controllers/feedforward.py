@@ -1,4 +1,4 @@
-"""control.md §2: feed-forward (inverse model outside the loop) plus independent-joint PID.
+"""docs/domain/control-laws.md#feed-forward: feed-forward (inverse model outside the loop) plus independent-joint PID.
 
     τ = τ_model(θd, θ̇d, θ̈d) + Kp e + Kv ė + Ki ∫e dt
     τ_model = M̂(θd) θ̈d + V̂(θd, θ̇d) + Ĝ(θd) + F̂(θ̇d)

@@ -1,4 +1,4 @@
-"""control.md §7: PD with error-modulated gains.
+"""docs/domain/control-laws.md#modulated-pd: PD with error-modulated gains.
 
     u = (k0 + k1 |e|) e − D(e) θ̇ (+ Ĝ(θ)),    D(e) = max(d_min, b0 − b1 |e|)
 

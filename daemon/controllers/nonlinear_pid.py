@@ -1,4 +1,4 @@
-"""control.md §6: nonlinear PID with an error-dependent gain (Seraji type).
+"""docs/domain/control-laws.md#nonlinear-pid: nonlinear PID with an error-dependent gain (Seraji type).
 
     ẽ = K(e)·e,   u = kp ẽ + kv dẽ/dt + ki ∫ẽ dt (+ Ĝ(θ))
     hyperbolic:  K(e) = K0 + K1 (1 − 2/(exp(K2 e) + exp(−K2 e))) = K0 + K1 (1 − sech(K2 e))

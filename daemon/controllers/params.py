@@ -1,18 +1,18 @@
-"""Validated controller parameters (pydantic v2): one sub-model per control law of control.md.
+"""Validated controller parameters (pydantic v2): one sub-model per control law of docs/domain/control-laws.md.
 
 ``ControllerParams`` holds every law's sub-model, each always present with defaults, so switching
 ``name`` alone switches the law.  Units are in every field description:
 
 - independent-joint laws (pid, feedforward feedback part, nonlinear-pid, modulated-pd,
   phase-plane-pd) work in torque units: N·m/rad, N·m·s/rad, N·m/(rad·s);
-- model-based laws (computed-torque, sliding-mode, robust-computed-torque) use the spec's
+- model-based laws (computed-torque, sliding-mode, robust-computed-torque) use the source's
   acceleration-domain gains: 1/s², 1/s, 1/s³ (the model estimate M̂ turns them into torque).
 
 Diagonal gains are 2-element lists ``[joint 1, joint 2]`` (joint 2 is θ3 in SEPA serial mode).
 The model estimate is *not* here: the configuration layer builds it (sepa.robots) and passes it
 to :func:`sepa.controllers.create_controller`.
 
-Defaults.  Where the spec gives a gain set in rad units it is the default as printed.  Where the
+Defaults.  Where the source gives a gain set in rad units it is the default as printed.  Where the
 source's set is in volts or in unstated units it is converted by
 :func:`sepa.controllers.units.source_gains_to_params` with the assumption named in the
 sub-model's docstring, so the original volts numbers stay reproducible.  The default values are
@@ -129,12 +129,12 @@ class _FrictionEstimate(_Strict):
 
 class _MeasuredFrictionEstimate(_FrictionEstimate):
     friction_speed: Literal["measured", "reference"] = Field(
-        "measured", description="speed w fed to F̂: 'measured' (θ̇, the spec's F̂(θ̇); smoothed by the band) "
+        "measured", description="speed w fed to F̂: 'measured' (θ̇, the source's F̂(θ̇); smoothed by the band) "
         "or 'reference' (θ̇d: noise-free, no feedback through the friction term)")
 
 
 class PidParams(_IntegralOptions):
-    """§1 P, PI, PD, PID: u = Kp e + Kd ė + Ki ∫e dt (+ Ĝ(θ)); the variant is set by zero gains.
+    """docs/domain/control-laws.md#independent-joint-pid P, PI, PD, PID: u = Kp e + Kd ė + Ki ∫e dt (+ Ĝ(θ)); the variant is set by zero gains.
 
     Defaults: the source's (kp 3, kv 1, ki 0.3) read as sensor volts -> command volts, the
     derivative on the differentiated potentiometer signal (units.py), i.e. 2.79 N·m/rad,
@@ -150,14 +150,14 @@ class PidParams(_IntegralOptions):
         default_factory=_default(_PID_RIG, "ki"),
         description=f"integral gain per joint, N·m/(rad·s), {_rng(MAX_NM_PER_RAD_S, '')} (0 = no integral)")
     derivative_on: Literal["error", "measurement"] = Field(
-        "measurement", description="'measurement': damp −θ̇ (set-point variant, the spec's default for "
+        "measurement", description="'measurement': damp −θ̇ (set-point variant, the source's default for "
         "regulation); 'error': damp ė = θ̇d − θ̇ (tracking variant)")
     gravity_compensation: bool = Field(False, description="add the estimate's gravity Ĝ(θ), N·m (vertical robots)")
     integral_limit_nm: _IntegralLimitNm = Field(None, description=_INTEGRAL_LIMIT_NM_DOC)
 
 
 class FeedforwardParams(_IntegralOptions, _FrictionEstimate):
-    """§2 τ = τ_model(θd, θ̇d, θ̈d) + Kp e + Kv ė + Ki ∫e, τ_model = M̂(θd)θ̈d + V̂ + Ĝ(θd) + F̂(θ̇d).
+    """docs/domain/control-laws.md#feed-forward τ = τ_model(θd, θ̇d, θ̈d) + Kp e + Kv ė + Ki ∫e, τ_model = M̂(θd)θ̈d + V̂ + Ĝ(θd) + F̂(θ̇d).
 
     Defaults: the source's rig set (Kp 5, Kv 0.08/0.05, Ki 2.5 in V/V, V/(V/s), V/(V·s)) converted
     to torque units; τ_model is computed in N·m here, so only these feedback gains convert.
@@ -177,7 +177,7 @@ class FeedforwardParams(_IntegralOptions, _FrictionEstimate):
 
 
 class ComputedTorqueParams(_IntegralOptions, _MeasuredFrictionEstimate):
-    """§3 τ = M̂(θ)(θ̈d + Kv ė + Kp e + Ki ∫e) + V̂ + Ĝ + F̂; acceleration-domain gains.
+    """docs/domain/control-laws.md#computed-torque τ = M̂(θ)(θ̈d + Kv ė + Kp e + Ki ∫e) + V̂ + Ĝ + F̂; acceleration-domain gains.
 
     Refused unless Routh–Hurwitz stable per joint: without integral (ki = 0) kp > 0, kv > 0; with
     integral kv > 0, ki > 0, kv·kp > ki.  Defaults: the rig set (100, 20, 80), errors in rad.
@@ -213,10 +213,10 @@ class ComputedTorqueParams(_IntegralOptions, _MeasuredFrictionEstimate):
 
 
 class SlidingModeParams(_MeasuredFrictionEstimate):
-    """§4 σ = Λe + ė, τ = M̂(θ̈d + Λė + Q̃ sw(σ)) + V̂ + Ĝ + F̂, Q̃ = Q + f.
+    """docs/domain/control-laws.md#sliding-mode σ = Λe + ė, τ = M̂(θ̈d + Λė + Q̃ sw(σ)) + V̂ + Ĝ + F̂, Q̃ = Q + f.
 
     sw = sgn(σ) ('sign') or sat(σ/φ) ('boundary-layer'); inside the layer the law equals computed
-    torque with Kv = Λ + Q̃/φ, Kp = Q̃Λ/φ.  The spec gives no gains; the defaults (Λ 5, Q 5, f 5,
+    torque with Kv = Λ + Q̃/φ, Kp = Q̃Λ/φ.  The source gives no gains; the defaults (Λ 5, Q 5, f 5,
     φ 0.5 rad/s) give Kv = 25 1/s, Kp = 100 1/s² inside the layer, like the rig's computed torque.
     """
 
@@ -246,7 +246,7 @@ class SlidingModeParams(_MeasuredFrictionEstimate):
 
 
 class RobustComputedTorqueParams(_MeasuredFrictionEstimate):
-    """§5 τ = M̂{θ̈d + (K+Λ)ė + KΛe + Ψ(σ)} + V̂ + Ĝ + F̂, Ψi = qi |σi|^α sgn σi, σ = Λe + ė.
+    """docs/domain/control-laws.md#robust-computed-torque τ = M̂{θ̈d + (K+Λ)ė + KΛe + Ψ(σ)} + V̂ + Ĝ + F̂, Ψi = qi |σi|^α sgn σi, σ = Λe + ė.
 
     Reaching law σ̇i = −ki σi − qi |σi|^α sgn σi (finite time).  Defaults: the rig set
     K (9, 8), Λ (10, 10), q (5, 8), α 0.7.
@@ -264,7 +264,7 @@ class RobustComputedTorqueParams(_MeasuredFrictionEstimate):
 
 
 class NonlinearPidParams(_IntegralOptions):
-    """§6 ẽ = K(e)·e, u = kp ẽ + kv dẽ/dt + ki ∫ẽ dt (+ Ĝ(θ)).
+    """docs/domain/control-laws.md#nonlinear-pid ẽ = K(e)·e, u = kp ẽ + kv dẽ/dt + ki ∫ẽ dt (+ Ĝ(θ)).
 
     hyperbolic K(e) = K0 + K1 (1 − 2/(exp(K2 e) + exp(−K2 e)));
     sigmoidal  K(e) = K0 + K1 (2/(1 + exp(−K2 |e|)) − 1)  (the even, sector-bounded form).
@@ -303,9 +303,9 @@ class NonlinearPidParams(_IntegralOptions):
 
 
 class ModulatedPdParams(_Strict):
-    """§7 u = (k0 + k1|e|) e − max(min_damping, b0 − b1|e|) θ̇ (+ Ĝ(θ)).
+    """docs/domain/control-laws.md#modulated-pd u = (k0 + k1|e|) e − max(min_damping, b0 − b1|e|) θ̇ (+ Ĝ(θ)).
 
-    The damping b0 − b1|e| of the spec turns negative for |e| > b0/b1; it is clamped at
+    The damping b0 − b1|e| of the source turns negative for |e| > b0/b1; it is clamped at
     ``min_damping`` (≥ 0), so the damping is never negative.  Defaults: the source's
     (3, 4, 20, 5) read as sensor volts -> command volts with the speed in tachometer volts.
     """
@@ -326,14 +326,14 @@ class ModulatedPdParams(_Strict):
 
 
 class PhasePlanePdParams(_IntegralOptions):
-    """§8 τ = Kp e − Ω Kv θ̇ + Ĝ(θ) (+ Ki ∫e), Ωi = 1 + exp(−ki ψi), ψi = λi|ei| − |θ̇i|.
+    """docs/domain/control-laws.md#phase-plane-pd τ = Kp e − Ω Kv θ̇ + Ĝ(θ) (+ Ki ∫e), Ωi = 1 + exp(−ki ψi), ψi = λi|ei| − |θ̇i|.
 
     The exponent −kψ is clipped at ``max_exponent``, so 1 ≤ Ω ≤ 1 + e^max_exponent.  In a sampled
     loop the braking damping Ω·Kv must stay below about 2·M/dt (M the joint's inertia, dt the
     period) or the braking itself oscillates: keep (1 + e^max_exponent)·Kv·dt/M < 2.
     Defaults: the source's rig set (Kp 5, 3; Kv 14; λ 0.025; k 40) read as sensor volts ->
     command volts with the speed in tachometer volts: Kp 4.65/2.79 N·m/rad, Kv 0.517 N·m·s/rad,
-    λ 0.630 1/s, k 5.35 s/rad.  The spec's simulation set is Kp 9, Kv 4.5, λ 2, k 2 (rad units).
+    λ 0.630 1/s, k 5.35 s/rad.  The source's simulation set is Kp 9, Kv 4.5, λ 2, k 2 (rad units).
     """
 
     kp: _pos_pair(MAX_NM_PER_RAD) = Field(

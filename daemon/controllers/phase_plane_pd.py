@@ -1,4 +1,4 @@
-"""control.md §8: PD with phase-plane-modulated damping (the study's new PD law).
+"""docs/domain/control-laws.md#phase-plane-pd: PD with phase-plane-modulated damping (the study's new PD law).
 
     τ = Kp e − Ω(e, θ̇) Kv θ̇ + Ĝ(θ) (+ Ki ∫e dt, optional, off by default)
     Ωi = 1 + exp(−ki ψi),   ψi = λi |ei| − |θ̇i|

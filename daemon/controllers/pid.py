@@ -1,4 +1,4 @@
-"""control.md §1: independent-joint P, PI, PD, PID (the variant is chosen by zero gains).
+"""docs/domain/control-laws.md#independent-joint-pid: independent-joint P, PI, PD, PID (the variant is chosen by zero gains).
 
     u = Kp e + Kd d + Ki ∫e dt (+ Ĝ(θ))      d = −θ̇ ('measurement', set-point variant)
                                                d = ė = θ̇d − θ̇ ('error', tracking variant)

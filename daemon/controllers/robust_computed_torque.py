@@ -1,4 +1,4 @@
-"""control.md §5: robust computed torque (power-rate reaching law; the study's new law).
+"""docs/domain/control-laws.md#robust-computed-torque: robust computed torque (power-rate reaching law; the study's new law).
 
     σ = Λ e + ė                                                        rad/s
     τ = M̂(θ) {θ̈d + (K + Λ) ė + KΛ e + Ψ(σ)} + V̂(θ, θ̇) + Ĝ(θ) + F̂(w)

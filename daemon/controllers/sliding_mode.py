@@ -1,4 +1,4 @@
-"""control.md §4: sliding-mode control (reaching-law design), sign or boundary-layer switching.
+"""docs/domain/control-laws.md#sliding-mode: sliding-mode control (reaching-law design), sign or boundary-layer switching.
 
     σ = Λ e + ė                                         rad/s
     τ = M̂(θ) (θ̈d + Λ ė + Q̃ sw(σ)) + V̂(θ, θ̇) + Ĝ(θ) + F̂(w),   Q̃ = Q + f   (rad/s²)

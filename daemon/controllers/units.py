@@ -5,7 +5,7 @@ N·m.  The experimental rig's controllers were partly written in *volts*: errors
 voltages, output as amplifier command voltage.  This module converts such gains so that a
 configuration can state "these are the source's volt gains" and reproduce them exactly.
 
-Signal chain (rig.md), defaults below:
+Signal chain (docs/domain/rig.md#signal-chain-in-numbers), defaults below:
 
     command     u_V  = τ / (ka·kt)           ka = 1.2 A/V, kt = 0.23 N·m/A  ->  ka·kt = 0.276 N·m/V
     position    e_V  = e_rad / pot_gain      pot_gain  = 0.2967 rad/V   (potentiometer)
@@ -30,7 +30,7 @@ same rule, torque = volts × (ka·kt)^t / (pot_gain^a · speed_gain^b), with (t,
 given in :data:`FIELD_DIMENSIONS` (e.g. modulated-PD ``k1`` multiplies |e_V|·e_V: t=1, a=2, b=0;
 phase-plane ``lam`` compares λ|e_V| with |w_V|: t=0, a=1, b=−1, so λ_rad = λ_V·speed_gain/pot_gain).
 
-Which of the spec's gain sets are in which units (control.md):
+Which of the source's gain sets are in which units (docs/domain/control-laws.md#gains-in-volts-and-how-they-are-converted):
 
 - computed torque (kp 100, kv 20, ki 80): rad-domain acceleration gains (1/s², 1/s, 1/s³).
 - robust computed torque (K, Λ, q, α): rad-domain.
@@ -57,13 +57,13 @@ import math
 from dataclasses import dataclass
 from typing import Literal, Mapping, Sequence
 
-#: Amplifier transconductance, A/V (rig.md).
+#: Amplifier transconductance, A/V (docs/domain/rig.md#amplifiers).
 KA_A_PER_V = 1.2
-#: Motor torque constant, N·m/A (rig.md).
+#: Motor torque constant, N·m/A (docs/domain/rig.md#motors).
 KT_NM_PER_A = 0.23
-#: Potentiometer calibration, rad per sensor volt (rig.md default).
+#: Potentiometer calibration, rad per sensor volt (docs/domain/rig.md#potentiometers default).
 POT_GAIN_RAD_PER_V = 0.2967
-#: Tachometer calibration, (rad/s) per sensor volt (rig.md: 0.014 V/rpm).
+#: Tachometer calibration, (rad/s) per sensor volt (docs/domain/rig.md#tachometers: 0.014 V/rpm).
 TACH_GAIN_RAD_S_PER_V = 7.48
 
 GainKind = Literal["position", "tach_speed", "pot_speed", "integral"]
@@ -144,11 +144,11 @@ def torque_gain_to_volts(
 
 # --- the laws' fields ---------------------------------------------------------------------------
 #: Per law and params field: (t, a, b, speed) with torque = volts · (ka·kt)^t / (pot^a · speed^b).
-#: speed = "given" uses the caller's ``speed_signal``; "pot"/"tach" is fixed by the spec;
+#: speed = "given" uses the caller's ``speed_signal``; "pot"/"tach" is fixed by the source;
 #: None = the field has no speed dimension.  Fields not listed pass through unchanged.
 FIELD_DIMENSIONS: dict[str, dict[str, tuple[int, int, int, str | None]]] = {
     "pid": {"kp": (1, 1, 0, None), "kd": (1, 0, 1, "given"), "ki": (1, 1, 0, None)},
-    # control.md §2: errors in V and V/s -> the derivative gain acts on the differentiated pot.
+    # docs/domain/control-laws.md#feed-forward: errors in V and V/s -> the derivative gain acts on the differentiated pot.
     "feedforward": {"kp": (1, 1, 0, None), "kv": (1, 0, 1, "pot"), "ki": (1, 1, 0, None)},
     "computed-torque": {},
     "sliding-mode": {},
@@ -183,7 +183,7 @@ _PAIR_FIELDS: dict[str, set[str]] = {
 
 @dataclass(frozen=True)
 class SourceGainSet:
-    """One gain set as printed by the source (control.md), with the status of its units.
+    """One gain set as printed by the source (docs/domain/control-laws.md#summary-of-the-source-gain-sets), with the status of its units.
 
     units: "volts" (stated: sensor volts in, command volts out), "rad" (stated: rad-domain, the
     daemon's own units for that law), "unstated" (most likely volts; the speed signal unknown).

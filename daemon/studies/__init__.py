@@ -1,4 +1,4 @@
-"""Offline design studies built on the robot models (shared/spec/studies.md).
+"""Offline design studies built on the robot models (docs/domain/studies.md).
 
 - :mod:`sepa.studies.payload`: payload capacity of the SEPA normal / redundant / serial modes.
 - :mod:`sepa.studies.redundancy`: redundant motor at the middle joint vs at the tip joint.

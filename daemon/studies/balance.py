@@ -1,4 +1,4 @@
-"""Static balancing of a vertical multi-cell robot (studies.md "Static balancing", robot.md §2).
+"""Static balancing of a vertical multi-cell robot (docs/domain/studies.md#static-balancing, docs/domain/robots.md#statically-balanced-vertical-robot).
 
 A counter-cell (the main cell mirrored through the base, links of mass m) carrying one counter
 mass ``Mc = 2 m n (n + 2)`` at its far corner cancels gravity in every configuration of an

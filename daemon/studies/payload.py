@@ -1,6 +1,6 @@
-"""Payload capacity of the SEPA robot's three working modes (studies.md, "Payload capacity").
+"""Payload capacity of the SEPA robot's three working modes (docs/domain/studies.md#payload-capacity-of-the-sepa-modes).
 
-The SEPA robot (robot.md §4) follows the quintic point-to-point motion of trajectories.md by
+The SEPA robot (docs/domain/robots.md#sepa-robot) follows the quintic point-to-point motion of docs/domain/trajectories.md#quintic-point-to-point by
 inverse dynamics; the point payload at P is raised until the largest absolute motor torque
 anywhere along the motion reaches the torque limit common to all motors.
 
@@ -38,9 +38,9 @@ from sepa.robots import SEPA_HALF_LENGTH_M, SEPA_LINK_MASS_KG, SEPA_MOTOR_MASS_K
 Mode = Literal["normal", "redundant", "serial"]
 #: The compared modes, in report order.
 MODES: tuple[str, ...] = ("normal", "redundant", "serial")
-#: Motor torque limit common to all three motors (robot.md §4), N·m.
+#: Motor torque limit common to all three motors (docs/domain/robots.md#sepa-robot), N·m.
 DEFAULT_TORQUE_LIMIT_NM = 6.5
-#: Quintic of trajectories.md: start and end joint angles (rad) and duration (s).
+#: Quintic of docs/domain/trajectories.md#quintic-point-to-point: start and end joint angles (rad) and duration (s).
 QUINTIC_THETA0_RAD = (0.1745, 0.7854)
 QUINTIC_THETAF_RAD = (1.5708, 2.8798)
 QUINTIC_DURATION_S = 1.0
@@ -52,7 +52,7 @@ _MAX_SAMPLES = 1_000_001
 
 
 class PayloadStudyParams(BaseModel):
-    """Parameters of the payload study (defaults: robot.md §4 design study, trajectories.md quintic)."""
+    """Parameters of the payload study (defaults: docs/domain/robots.md#sepa-robot design study, docs/domain/trajectories.md#quintic-point-to-point quintic)."""
 
     model_config = ConfigDict(extra="forbid", frozen=True)
 
@@ -74,7 +74,7 @@ class PayloadStudyParams(BaseModel):
 # --- the motion -------------------------------------------------------------------------------
 
 def quintic_motion(t_s: np.ndarray, theta0_rad, thetaf_rad, duration_s: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Quintic point-to-point reference of trajectories.md, analytically differentiated.
+    """Quintic point-to-point reference of docs/domain/trajectories.md#quintic-point-to-point, analytically differentiated.
 
     θ(t) = θ0 + (θf − θ0)(10τ³ − 15τ⁴ + 6τ⁵), τ = t/tf, zero speed and acceleration at both ends.
     Returns (θ rad, θ̇ rad/s, θ̈ rad/s²), each of shape (len(t), 2).

@@ -1,4 +1,4 @@
-"""Where a redundant motor belongs: middle joint or tip joint (studies.md, "Where a redundant motor belongs").
+"""Where a redundant motor belongs: middle joint or tip joint (docs/domain/studies.md#where-a-redundant-motor-belongs).
 
 General model of the one-cell robot, main motors at the base (τ1, τ2), a redundant motor either
 at the middle joint D (τ3, mass ``m_n``) or at the tip joint P (τ4, mass ``m_m``), a point payload
@@ -6,7 +6,7 @@ at the middle joint D (τ3, mass ``m_n``) or at the tip joint P (τ4, mass ``m_m
 
     k1 = 16 + 12 (m_m + m_p + m_n)/m,   k2 = 2 (m_m + m_p)/m + 1,   k3 = 3 (m_m + m_p)/m + 1
 
-the two reduced equations, exactly as studies.md writes them (note the argument θ1 − θ2 and
+the two reduced equations, exactly as docs/domain/studies.md#where-a-redundant-motor-belongs writes them (note the argument θ1 − θ2 and
 the θ̇1² of the second equation, which follows the derivation, not the source's script):
 
     u1 = τ1 + τ4 − τ3 = J(k1 + 4) θ̈1 + 6J(k2 + 1) cos(θ1 − θ2) θ̈2 + 6J(k2 + 1) sin(θ1 − θ2) θ̇2²
@@ -20,7 +20,7 @@ P = 2ℓ(cos θ1 + cos θ2, sin θ1 + sin θ2): f is the force the environment e
 Minimum-norm splits: middle (τ4 = 0): τ1 = (2u1 + u2)/3, τ2 = (u1 + 2u2)/3, τ3 = (u2 − u1)/3;
 tip (τ3 = 0): τ1, τ2 as before, τ4 = (u1 − u2)/3.
 
-The study drives the cubic of trajectories.md and compares, for each of eight load tests, the
+The study drives the cubic of docs/domain/trajectories.md#cubic-point-to-point and compares, for each of eight load tests, the
 peak and the RMS over time of |τ1| + |τ2| + |τ_redundant| for the two placements.
 
 Units: kg, m, s, rad, N, N·m.
@@ -46,7 +46,7 @@ CASE_MOTOR_MASS_KG = {"I": 0.44, "II": 0.88}
 #: Source parameters: link mass (kg) and half-length ℓ (m); J = m ℓ²/3 ≈ 0.0004 kg·m².
 REDUNDANT_CELL_MASS_KG = 0.31
 REDUNDANT_CELL_HALF_LENGTH_M = 0.0625
-#: Cubic of trajectories.md: start and end joint angles (rad) and duration (s).
+#: Cubic of docs/domain/trajectories.md#cubic-point-to-point: start and end joint angles (rad) and duration (s).
 CUBIC_THETA0_RAD = (math.pi / 18, math.pi / 4)
 CUBIC_THETAF_RAD = (math.pi / 2, 2 * math.pi / 3)
 CUBIC_DURATION_S = 2.0
@@ -56,7 +56,7 @@ TIE_RELATIVE_TOLERANCE = 1e-9
 
 @dataclass(frozen=True)
 class LoadTest:
-    """One row of the studies.md table: payload at P (kg) and tip force (N)."""
+    """One row of the docs/domain/studies.md#where-a-redundant-motor-belongs table: payload at P (kg) and tip force (N)."""
 
     number: int
     payload_kg: float
@@ -64,7 +64,7 @@ class LoadTest:
     fy_n: float
 
 
-#: The eight tests of studies.md.
+#: The eight tests of docs/domain/studies.md#where-a-redundant-motor-belongs.
 LOAD_TESTS: tuple[LoadTest, ...] = (
     LoadTest(1, 0.0, 0.0, 0.0),
     LoadTest(2, 0.5, 0.0, 0.0),
@@ -99,7 +99,7 @@ class RedundantCellParams(BaseModel):
 
     @property
     def k(self) -> tuple[float, float, float]:
-        """(k1, k2, k3) of studies.md (dimensionless)."""
+        """(k1, k2, k3) of docs/domain/studies.md#where-a-redundant-motor-belongs (dimensionless)."""
         m = self.mass_kg
         tip = self.tip_motor_mass_kg + self.payload_kg
         k1 = 16.0 + 12.0 * (tip + self.middle_motor_mass_kg) / m
@@ -119,7 +119,7 @@ def reduced_equations(params: RedundantCellParams, q: np.ndarray, qd: np.ndarray
     k1, k2, k3 = params.k
     fx, fy = params.tip_force_n
     ell2 = 2.0 * params.half_length_m
-    c12 = np.cos(t1 - t2)  # θ1 − θ2, as studies.md writes it (not the usual θ2 − θ1)
+    c12 = np.cos(t1 - t2)  # θ1 − θ2, as docs/domain/studies.md#where-a-redundant-motor-belongs writes it (not the usual θ2 − θ1)
     s12 = np.sin(t1 - t2)
     coupling = 6.0 * j * (k2 + 1.0)
     u1 = (j * (k1 + 4.0) * qdd[..., 0] + coupling * c12 * qdd[..., 1] + coupling * s12 * qd[..., 1] ** 2
@@ -157,7 +157,7 @@ def generalized_from_motors(placement: str, motor: np.ndarray) -> np.ndarray:
 
 
 def cubic_motion(t_s: np.ndarray, theta0_rad, thetaf_rad, duration_s: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Cubic point-to-point reference of trajectories.md, analytically differentiated.
+    """Cubic point-to-point reference of docs/domain/trajectories.md#cubic-point-to-point, analytically differentiated.
 
     θ(t) = θ0 + (θf − θ0)(3τ² − 2τ³), τ = t/tf.  Returns (θ rad, θ̇ rad/s, θ̈ rad/s²), shape (N, 2).
     """
@@ -170,7 +170,7 @@ def cubic_motion(t_s: np.ndarray, theta0_rad, thetaf_rad, duration_s: float) -> 
 
 
 class RedundancyStudyParams(BaseModel):
-    """Parameters of the placement study (defaults: studies.md source parameters, case I)."""
+    """Parameters of the placement study (defaults: docs/domain/studies.md#where-a-redundant-motor-belongs source parameters, case I)."""
 
     model_config = ConfigDict(extra="forbid", frozen=True)
 

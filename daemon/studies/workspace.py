@@ -1,4 +1,4 @@
-"""Workspace of the multi-cell robot vs its inertia (studies.md "Workspace", robot.md §2).
+"""Workspace of the multi-cell robot vs its inertia (docs/domain/studies.md#workspace, docs/domain/robots.md#geometry-and-kinematics).
 
 The tip of an (n + 1)-cell robot lies at radius ``r = 4L(n + 1)|cos((θ2 − θ1)/2)|`` in the
 direction φ = (θ1 + θ2)/2. On the rig's assembly branch ``0 < θ2 − θ1 < π`` every direction is

@@ -1,4 +1,4 @@
-"""Converter codes of the AD512-class card: volts ↔ 12-bit codes (shared/spec/rig.md, "Code formats").
+"""Converter codes of the AD512-class card: volts ↔ 12-bit codes (docs/domain/rig.md#converter-codes).
 
 D/A (both outputs, ±10 V): offset binary, ``code = round(4096·(V + 10)/20)`` clipped to 0…4095,
 so 2048 is 0 V, 0 is −10 V and 4095 is +9.9951 V; ``V = code·20/4096 − 10``. Card units

@@ -1,6 +1,6 @@
 """The simulated AD512-class card and what hangs on it: D/A, amplifiers/motors, sensors, A/D.
 
-Output chain, per motor (shared/spec/rig.md):
+Output chain, per motor (docs/domain/rig.md#signal-chain-in-numbers):
     card units u (clamped to ±1) → volts 10·u → D/A offset-binary 12-bit code
     ``round(4096·(V + 10)/20)`` clipped 0…4095 → V_out = code·20/4096 − 10 →
     amplifier current ka·V_out limited to ±limit (peak, or the i²t foldback limit) → torque kt·I.

@@ -4,7 +4,7 @@ Everything the simulator needs beyond the rigid-body model (which the caller pas
 ``sepa.robots.RobotModel`` built from ``[robot]``): initial state, integrator, rotor inertia,
 friction, the actuator chain per output channel, the sensors and their calibration, the channel
 map, scheduled faults and the true payload. Every default is the experimental rig's value
-(shared/spec/rig.md). ``ideal = true`` changes the *defaults* (not explicitly given values) to
+(docs/domain/rig.md). ``ideal = true`` changes the *defaults* (not explicitly given values) to
 an ideal plant: no rotor inertia, no friction, no noise, no quantisation.
 """
 
@@ -17,7 +17,7 @@ from pydantic import BaseModel, ConfigDict, Discriminator, Field, Tag, field_val
 
 from sepa.drivers.sim.faults import N_ANALOG_INPUTS, FaultSpec, check_fault_channels
 
-#: Rig defaults (rig.md).
+#: Rig defaults (docs/domain/rig.md).
 RIG_ROTOR_INERTIA_KGM2 = 1.3e-4
 RIG_STATIC_FRICTION_NM = (0.09, 0.10)
 RIG_VISCOUS_NMS = (0.01, 0.01)
@@ -62,7 +62,7 @@ def _check_fault_magnitudes(fault, where: str) -> None:
 
 
 class FrictionParams(BaseModel):
-    """Joint friction per generalised coordinate (the rig's identified values, rig.md).
+    """Joint friction per generalised coordinate (the rig's identified values, docs/domain/rig.md#friction).
 
     Stick–slip: a joint at rest stays stuck while the torque needed to hold it is at most
     ``static_nm``; slipping, it feels ``kinetic_nm·sgn(q̇) + viscous_nms·q̇``.
@@ -95,7 +95,7 @@ class FrictionParams(BaseModel):
 
 
 class AmplifierParams(BaseModel):
-    """A PWM amplifier in current mode driving a DC motor (rig.md: MAX 250 class, S642 motor).
+    """A PWM amplifier in current mode driving a DC motor (docs/domain/rig.md#amplifiers: MAX 250 class, S642 motor).
 
     current = ka·V (V = D/A output volts), limited to ±peak_current_a; torque = kt·current.
     Continuous-current policy ``foldback`` (i²t): a thermal state x (A²) follows the squared
@@ -187,7 +187,7 @@ class SensorParams(BaseModel):
 
 
 class ChannelMap(BaseModel):
-    """Which card channel carries which signal (rig.md defaults)."""
+    """Which card channel carries which signal (docs/domain/rig.md#channel-map defaults)."""
 
     model_config = ConfigDict(extra="forbid", frozen=True)
 
@@ -264,7 +264,7 @@ class UnactuatedFrictionParams(BaseModel):
     """Friction of the unactuated (passive) joints, acting on the relative angle θ2 − θ1.
 
     The rig's identified dry friction (0.09, 0.10) N·m was measured one motor at a time with the
-    other motor off (rig.md), i.e. with the other link held by its own friction, so every
+    other motor off (docs/domain/rig.md), i.e. with the other link held by its own friction, so every
     breakaway read the driven joint's friction *plus* this one. ``split = true`` (default) keeps
     those readings: the per-joint static and kinetic friction are reduced by this amount.
     """

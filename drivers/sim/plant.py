@@ -1,6 +1,6 @@
 """The simulated robot's true dynamics: rigid body + rotor inertia + stick–slip friction, integrated.
 
-Model (generalised coordinates q = (q1, q2), shared/spec/robot.md):
+Model (generalised coordinates q = (q1, q2), docs/domain/robots.md#the-common-form-of-every-model):
 
     (M(q) + R) q̈ + V(q, q̇) + G(q) + F = τ_motors + τ_ext
 
