@@ -8,7 +8,7 @@ from pathlib import Path
 import pytest
 
 from sepa.drivers.ad512.codes import adc_field, dac_code
-from sepa.drivers.ad512.device import FIRMWARE_VERSION, SERIAL_NUMBER, Ad512Device
+from sepa.drivers.emulators.ad512_device import FIRMWARE_VERSION, SERIAL_NUMBER, Ad512Device
 from sepa.drivers.ad512.params import Ad512Params, LinkParams
 from sepa.drivers.ad512.protocol import (ERR_BAD_VALUE, MSG_ARM, MSG_CONFIGURE, MSG_CYCLE, MSG_IDENTIFY, MSG_NAK, REPLY,
                                     ST_APPLIED, ST_ARMED, ST_CONFIGURED, ST_WDOG_LATCHED, CycleCodec, Frame, Identity,

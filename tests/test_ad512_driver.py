@@ -16,7 +16,7 @@ import serial
 
 from sepa.drivers.ad512 import Ad512Driver, Ad512Params, LinkParams, create
 from sepa.drivers.ad512 import codes
-from sepa.drivers.ad512.emulator import Ad512Emulator, read_record, send_control
+from sepa.drivers.emulators.ad512 import Ad512Emulator, read_record, send_control
 from sepa.drivers.ad512.protocol import (MSG_CYCLE, MSG_NAK, REPLY, ST_APPLIED, ST_WDOG_LATCHED, CycleCodec,
                                     FrameDecoder, decode_nak, encode_frame)
 from sepa.drivers.base import DriverError

@@ -14,7 +14,7 @@ from pathlib import Path
 import pytest
 
 from sepa.drivers.ad512 import Ad512Driver, Ad512Params, LinkParams
-from sepa.drivers.ad512.emulator import Ad512Emulator
+from sepa.drivers.emulators.ad512 import Ad512Emulator
 from sepa.drivers.base import DriverError
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -82,7 +82,7 @@ def test_the_defaults_are_the_shipped_rig_config():
 def test_after_idle_the_card_emulator_never_integrates_the_whole_gap(tmp_path):
     """The simulated rig behind the card is advanced every idle tick (10 ms) while no request
     comes, so the first request after a silence is answered without a long integration."""
-    from sepa.drivers.ad512.emulator import SimBackplane
+    from sepa.drivers.emulators.ad512 import SimBackplane
 
     class Spy(SimBackplane):
         steps: list = []

@@ -11,7 +11,7 @@ from hypothesis import strategies as st
 from pydantic import ValidationError
 
 from sepa.drivers.ad512 import codes
-from sepa.drivers.ad512.device import Ad512Device
+from sepa.drivers.emulators.ad512_device import Ad512Device
 from sepa.drivers.ad512.link_model import LinkModel, next_frame_boundary_s
 from sepa.drivers.ad512.params import Ad512Params, LinkParams
 from sepa.drivers.ad512.protocol import (MAX_PAYLOAD, MSG_ARM, MSG_CONFIGURE, MSG_CYCLE, MSG_IDENTIFY, MSG_NAK, REPLY,

@@ -22,7 +22,7 @@ import serial
 
 from sepa.drivers.ad512 import Ad512Driver, Ad512Params
 from sepa.drivers.ad512.codes import dac_code
-from sepa.drivers.ad512.emulator import read_record
+from sepa.drivers.emulators.ad512 import read_record
 from sepa.drivers.ad512.protocol import MSG_CYCLE, ST_APPLIED, ST_WDOG_LATCHED, CycleCodec, FrameDecoder, encode_frame
 
 WATCHDOG_MS = 250

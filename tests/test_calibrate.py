@@ -41,7 +41,7 @@ from sepa.calibrate import (CalibrationError, ConstantSpeedMoves, PoseReading, T
 from sepa.cli import main as sepa_main
 from sepa.config import load_config
 from sepa.errors import UsageError
-from sepa.drivers.ad512.emulator import Ad512Emulator, SimBackplane
+from sepa.drivers.emulators.ad512 import Ad512Emulator, SimBackplane
 from sepa.drivers.sim import SensorParams, SimParams
 
 TRUTH = SensorParams(pot_rad_per_v=(0.31, -0.285), pot_center_rad=(1.50, 3.25), tach_rad_s_per_v=(6.9, 8.1))

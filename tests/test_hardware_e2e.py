@@ -42,8 +42,8 @@ from sepa.loop import RunTask
 from sepa.recorder.reader import read_log
 from sepa.run import Runtime
 from sepa.states import STATE_CODES
-from sepa.drivers.ad512.emulator import read_record as read_ad512_record
-from sepa.drivers.ad512.emulator import send_control
+from sepa.drivers.emulators.ad512 import read_record as read_ad512_record
+from sepa.drivers.emulators.ad512 import send_control
 from sepa.drivers.canbridge import control_request
 from sepa.drivers.canbridge import read_record as read_bridge_record
 

@@ -8,7 +8,7 @@
 ``daq.interface = "sepa-socket"``, ``daq.channel = PATH``), runs the CiA 401 bridge node on it with
 a realtime ``SimDriver`` behind it, records what it sees (JSON lines) and takes fault injections
 as JSON lines on the control socket (default ``PATH.ctl``; see
-sepa.drivers.canbridge.emulator.ControlServer). It prints one line ``ready: ...`` when the node
+sepa.drivers.emulators.canbridge.ControlServer). It prints one line ``ready: ...`` when the node
 has booted, and runs until SIGTERM/SIGINT, the control command ``shutdown``, or ``--duration``.
 Only ``[daq.canbridge]``, ``[sim]`` (``time_base`` forced to ``realtime``), ``[robot]`` and
 ``loop.rate_hz`` of the configuration are read.
@@ -153,7 +153,7 @@ def load_emulator_config(path: str | None, overrides: list[str]):
 
 
 def cmd_emulate_ad512(args: argparse.Namespace) -> int:
-    from sepa.drivers.ad512.emulator import FAULT_HELP, Ad512Emulator
+    from sepa.drivers.emulators.ad512 import FAULT_HELP, Ad512Emulator
 
     params, sim, robot = load_emulator_config(args.config, args.overrides)
     if args.duration is not None and not args.duration > 0:

@@ -4,7 +4,7 @@ Public API:
 
 - ``Ad512Params`` / ``LinkParams`` (config ``[daq.ad512]``, ``[daq.ad512.link]``; the port is ``daq.port``)
 - ``Ad512Driver(params, port, rate_hz)`` — the DaqDriver; ``create(daq, sim, plant, rate_hz)`` its factory
-- ``sepa.drivers.ad512.emulator.Ad512Emulator`` — the card emulator on a pty (imported on demand: it
+- ``sepa.drivers.emulators.ad512.Ad512Emulator`` — the card emulator on a pty (imported on demand: it
   pulls in the simulator)
 - ``sepa.drivers.ad512.protocol`` — framing, CRC-16/CCITT-FALSE, codecs; ``sepa.drivers.ad512.codes`` — code formats;
   ``transport`` — the host's port and retransmission; ``device`` — the card firmware model;

@@ -5,7 +5,7 @@ Public API:
 - ``CanBridgeParams`` (config ``[daq.canbridge]``), ``create(params, sim, plant, rate_hz, *,
   interface, channel, emulate_bridge, record_path)`` → ``CanBridgeDriver``;
 - ``BridgeEmulator`` (the bridge, emulated, with sepa.drivers.sim behind it), ``ControlServer``,
-  ``control_request``, ``read_record``: loaded on first use (``sepa.drivers.canbridge.emulator``),
+  ``control_request``, ``read_record``: loaded on first use (``sepa.drivers.emulators.canbridge``),
   so importing the driver does not import the emulator;
 - ``SocketBus``/``SocketBusHub``: the ``sepa-socket`` python-can interface (registered through
   python-can's ``can.interface`` entry point, pyproject.toml).
@@ -32,7 +32,7 @@ _EMULATOR_NAMES = ("BridgeEmulator", "ControlServer", "control_request", "read_r
 def __getattr__(name: str):
     """The emulator's names, imported on first use (PEP 562)."""
     if name in _EMULATOR_NAMES:
-        from sepa.drivers.canbridge import emulator
+        from sepa.drivers.emulators import canbridge as emulator
 
         return getattr(emulator, name)
     raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
@@ -69,7 +69,7 @@ def create(params: CanBridgeParams, sim, plant, rate_hz: float, *, interface: st
         if interface != "virtual":
             raise DriverConfigError(f"daq.emulate_bridge needs daq.interface = 'virtual' (got {interface!r}); "
                                         f"for another process use `sepa emulate canbridge --socket PATH`")
-        from sepa.drivers.canbridge.emulator import BridgeEmulator
+        from sepa.drivers.emulators.canbridge import BridgeEmulator
         from sepa.drivers.sim import SimDriver
 
         if getattr(sim, "time_base", "realtime") == "lockstep" and params.link_check_syncs:

@@ -98,7 +98,7 @@ class CanBridgeDriver(DaqDriver):
     """Host side of the CAN I/O bridge (config ``daq.backend = "canbridge"``).
 
     params: ``[daq.canbridge]``; interface/channel: ``daq.interface``/``daq.channel``; emulator:
-    an optional :class:`sepa.drivers.canbridge.emulator.BridgeEmulator` this driver starts at
+    an optional :class:`sepa.drivers.emulators.canbridge.BridgeEmulator` this driver starts at
     ``open()`` and stops at ``close()`` (``daq.emulate_bridge``).
     """
 

@@ -2,7 +2,7 @@
 
 ``Ad512Emulator(link_path, params, ...)`` opens a pty (``os.openpty``, slave in raw mode) and makes
 ``link_path`` a symlink to its slave device, so the host driver opens it like a serial port.
-Behind it: the firmware model (sepa.drivers.ad512.device) and, by default, the simulated rig
+Behind it: the firmware model (sepa.drivers.emulators.ad512_device) and, by default, the simulated rig
 (``sepa.drivers.sim.SimDriver`` in real time, robot ``sepa.robots.rig()``) wired to the card:
 
     D/A codes → volts → card units → SimDriver.write(units, drive_enable)   (DO bit drive_enable_bit)
@@ -43,7 +43,7 @@ from typing import Annotated, Literal, Union
 from pydantic import BaseModel, ConfigDict, Field, TypeAdapter
 
 from sepa.drivers.ad512.codes import RANGE_NAMES, dac_code_to_units
-from sepa.drivers.ad512.device import Ad512Device
+from sepa.drivers.emulators.ad512_device import Ad512Device
 from sepa.drivers.ad512.link_model import LinkModel
 from sepa.drivers.ad512.params import CARD_N_AO, Ad512Params
 from sepa.drivers.ad512.protocol import FRAME_GAP_S, ESTOP_DI_BIT, FrameDecoder, frame_length, request_plausible
