@@ -52,7 +52,7 @@ from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from sepa.config import LoadedConfig, load_config
 from sepa.errors import SepaError, UsageError
-from sepa.trajectories import Trajectory, TrajectoryRefused, validate_trajectory
+from sepa.trajectories import Trajectory
 from sepa.drivers.base import DaqDriver, DriverError, InputSample
 
 #: The [signals] keys `sepa calibrate` writes.
@@ -703,7 +703,7 @@ class Calibrator:
 
     def __init__(self, loaded: LoadedConfig, params: CalibrationParams, console: Console | None = None,
                  log_path: Path | None = None):
-        from sepa.drivers.registry import BackendUnavailable, create_driver
+        from sepa.run import open_driver
 
         cfg = loaded.config
         self.loaded = loaded
@@ -723,15 +723,7 @@ class Calibrator:
         sig = cfg.signals
         self.pot_ch = tuple(sig.pot_channels)
         self.tach_ch = tuple(sig.tach_channels)
-        try:
-            self.driver = create_driver(cfg.daq.backend, daq=cfg.daq, sim=cfg.sim, plant=cfg.plant_model(),
-                                        rate_hz=self.rate_hz)
-        except BackendUnavailable as exc:
-            raise UsageError(str(exc)) from None
-        except DriverError as exc:
-            if exc.kind == "config":
-                raise UsageError(f"daq: {exc.message}") from None
-            raise CalibrationError(f"daq.backend {cfg.daq.backend!r}: {exc}") from None
+        self.driver = open_driver(cfg)
         self.sampler = SafeSampler(self.driver, self.rate_hz, cfg.daq.read_timeout_s, cfg.daq.write_timeout_s,
                                    paced=not self.lockstep)
         self.pots = PotCalibration(tuple(sig.pot_rad_per_v), tuple(sig.pot_center_rad))
@@ -872,7 +864,6 @@ class Calibrator:
         return fit
 
     def _tach_drive(self) -> tuple[list[TachFit], str]:
-        from sepa.loop import ActiveReference, RunTask
         from sepa.recorder.reader import read_log
         from sepa.states import STATE_CODES
 
@@ -890,12 +881,18 @@ class Calibrator:
         candidates = [ConstantSpeedMoves(q0, [(0, s1 * p.tach_distance_rad), (1, s2 * p.tach_distance_rad)],
                                          p.tach_speed_rad_s, p.tach_accel_rad_s2)
                       for s1, s2 in ((1, 1), (1, -1), (-1, 1), (-1, -1))]
-        rt = _runtime_for(loaded, self.log_path, candidates[0].duration_s)
+        from sepa.motion import MotionContext, MotionRefused, validate_motion
+        from sepa.output_stage import OutputStage
+        from sepa.run import trajectory_limits
+
+        cfg = loaded.config
+        estimate = cfg.estimate()
+        ctx = MotionContext(estimate, trajectory_limits(cfg, OutputStage(cfg.output, estimate)), cfg.loop.rate_hz)
         traj, refusal = None, None
         for cand in candidates:                                       # the first direction the limits allow
             try:
-                validate_trajectory(cand, rt.estimate, rt.limits, cand.duration_s, 1.0 / rt.rate_hz)
-            except TrajectoryRefused as exc:
+                validate_motion(ctx, cand, cand.duration_s)
+            except MotionRefused as exc:
                 refusal = refusal or exc
                 continue
             traj = cand
@@ -909,17 +906,15 @@ class Calibrator:
             answer = self.console.wait_enter("keep clear of the arm; type 'yes' and Enter to move", self.sampler.cycle, p.wait_s)
             if answer.strip().lower() != "yes":
                 raise CalibrationError("the calibration move was not confirmed: nothing moved")
-        rt.trajectory = traj
-        rt.loop.reference = ActiveReference(traj, 0.0, traj.describe())
-        rt.driver = self.driver            # the open driver: the arm's state (and a bridge's session) carries on
-        rt.loop.p.driver = self.driver
+        # the open driver: the arm's state (and a bridge's session) carries on
+        rt = _runtime_for(loaded, self.log_path, traj.duration_s, driver=self.driver, reference=traj)
         try:
             rt.start()
         except DriverError as exc:
             raise CalibrationError(f"daq ({self.cfg.daq.backend}): cannot start the calibration move: {exc}") from None
         try:
             rt.recorder.put_event(0.0, "calibration", message=traj.describe())
-            rt.loop.run(RunTask(traj.duration_s))
+            rt.loop.run(rt.task())
         finally:
             result = rt.finish()
         summary = rt.summary(result)
@@ -943,13 +938,14 @@ class Calibrator:
         return fits, log_name
 
 
-def _runtime_for(loaded: LoadedConfig, log_path: Path | None, duration_s: float):
-    """A Runtime of ``loaded`` logging to ``log_path`` (default: recorder.directory/calibrate-<time>.mcap)."""
-    from sepa.run import Runtime
+def _runtime_for(loaded: LoadedConfig, log_path: Path | None, duration_s: float, **parts):
+    """A runtime of ``loaded`` logging to ``log_path`` (default: recorder.directory/calibrate-<time>.mcap);
+    ``parts``: build_runtime's driver / controller / reference."""
+    from sepa.run import build_runtime
 
     if log_path is None:
         log_path = Path(loaded.config.recorder.directory) / f"calibrate-{datetime.now():%Y%m%d-%H%M%S}.mcap"
-    return Runtime(loaded, log_path=log_path, duration_s=duration_s)
+    return build_runtime(loaded, log_path=log_path, duration_s=duration_s, **parts)
 
 
 def write_calibration(result: CalibrationResult, path: Path, backup: bool = True) -> Path | None:

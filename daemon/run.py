@@ -47,6 +47,28 @@ def trajectory_limits(cfg: SepaConfig, output: OutputStage) -> TrajectoryLimits:
     )
 
 
+def open_driver(cfg: SepaConfig):
+    """The DAQ driver ``daq.backend`` names, built from the configuration (not opened yet: Runtime.start
+    opens it). A configuration the device cannot take is a UsageError naming ``daq``; any other
+    failure a SepaError naming the backend."""
+    try:
+        return create_driver(cfg.daq.backend, daq=cfg.daq, sim=cfg.sim, plant=cfg.plant_model(), rate_hz=cfg.loop.rate_hz)
+    except BackendUnavailable as exc:
+        raise UsageError(str(exc)) from None
+    except DriverError as exc:
+        if exc.kind == "config":
+            raise UsageError(f"daq: {exc.message}") from None
+        raise SepaError(f"daq.backend {cfg.daq.backend!r}: {exc}") from None
+
+
+def build_runtime(loaded: LoadedConfig, *, log_path: Path | None = None, duration_s: float | None = None,
+                  driver=None, controller=None, reference=None) -> "Runtime":
+    """The one way a runtime is built (`sepa run`, the service, calibration, the tests): from the
+    configuration, with an already-open ``driver``, a ready ``controller`` or another ``reference``
+    (a trajectory, validated like the configured one) where the caller has them."""
+    return Runtime(loaded, log_path, duration_s, driver=driver, controller=controller, reference=reference)
+
+
 def default_log_path(cfg: SepaConfig) -> Path:
     """``<recorder.directory>/run-<local time>.mcap``, with a suffix if that name is taken."""
     stamp = datetime.now().strftime("%Y%m%d-%H%M%S")
@@ -71,7 +93,10 @@ class Runtime:
     and the log; ``finish()`` always leaves the outputs safe, the driver closed and the log complete.
     """
 
-    def __init__(self, loaded: LoadedConfig, log_path: Path | None = None, duration_s: float | None = None):
+    def __init__(self, loaded: LoadedConfig, log_path: Path | None = None, duration_s: float | None = None, *,
+                 driver=None, controller=None, reference=None):
+        """``driver``, ``controller``, ``reference``: use these (an open driver whose session carries on,
+        a ready law, a trajectory) instead of building them from the configuration; see build_runtime."""
         cfg = self.cfg = loaded.config
         self.loaded = loaded
         self.duration_s = duration_s if duration_s is not None else cfg.loop.duration_s
@@ -83,19 +108,12 @@ class Runtime:
         self.estimate = cfg.estimate()
         self.output = OutputStage(cfg.output, self.estimate)
         self.limits = trajectory_limits(cfg, self.output)
-        self.trajectory = build_trajectory(cfg.trajectory)
+        self.trajectory = reference if reference is not None else build_trajectory(cfg.trajectory)
         self.validate(self.trajectory, self.duration_s)
-        self.controller = self.make_controller(cfg.controller)
+        self.controller = controller if controller is not None else self.make_controller(cfg.controller)
         self.signals = SignalConditioner(cfg.signals, rate)
         self.guards = Guards(cfg.limits, cfg.guards, self.estimate.singularity_measure, rate)
-        try:
-            self.driver = create_driver(cfg.daq.backend, daq=cfg.daq, sim=cfg.sim, plant=cfg.plant_model(), rate_hz=rate)
-        except BackendUnavailable as exc:
-            raise UsageError(str(exc)) from None
-        except DriverError as exc:
-            if exc.kind == "config":
-                raise UsageError(f"daq: {exc.message}") from None
-            raise SepaError(f"daq.backend {cfg.daq.backend!r}: {exc}") from None
+        self.driver = driver if driver is not None else open_driver(cfg)
         # absolute, so a relative --log is relative to the working directory, not recorder.directory
         self.log_path = (Path(log_path) if log_path else default_log_path(cfg)).absolute()
         metadata = {
@@ -149,7 +167,7 @@ class Runtime:
             self.approach = self._plan_start(q_meas, qd_meas) if plan_start else None
             first_motion = self.approach if self.approach is not None else self.trajectory
             q0, qd0, qdd0 = first_motion.sample(0.0)
-            if self.approach is None:
+            if self.approach is None and plan_start:  # the service follows no configured reference on its own
                 self.controller.prepare(self.trajectory.sample, 0.0, self.duration_s, self.rate_hz)
             self.controller.reset(0.0, JointState(q_meas, qd_meas), Reference(q0, qd0, qdd0, 0.0), None)
             if not self.lockstep:
@@ -231,7 +249,7 @@ class Runtime:
 def run_task(loaded: LoadedConfig, log_path: Path | None = None, duration_s: float | None = None,
              install_sigint: bool = False) -> RunResult:
     """Run the configured task once, in the foreground; return the summary computed from the log."""
-    rt = Runtime(loaded, log_path, duration_s)
+    rt = build_runtime(loaded, log_path=log_path, duration_s=duration_s)
     old_handler = None
     rt.start()
     try:

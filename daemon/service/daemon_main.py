@@ -161,7 +161,7 @@ def run_daemon(loaded, ready_fd: int | None = None) -> int:
 
 
 def _run(loaded, ready: ReadyPipe) -> int:
-    from sepa.run import Runtime
+    from sepa.run import build_runtime
     from sepa.service.control_socket import AccessPolicy, start_server_process
     from sepa.service.instance import InstanceLock, StateFile, instance_paths, utc_now
     from sepa.service.link import LoopLink, StatusBlock
@@ -206,7 +206,7 @@ def _run(loaded, ready: ReadyPipe) -> int:
         listener.close()  # the server holds the listening socket now
         link = LoopLink(block, cmd_r, reply_w)
         cleanup.append(lambda: _stop_server(server, link))
-        rt = Runtime(loaded, log_path)  # validates everything while the server process imports
+        rt = build_runtime(loaded, log_path=log_path)  # validates everything while the server process imports
 
         loop = rt.loop
         old = {s: signal.signal(s, lambda signum, _f: loop.request_stop(f"{signal.Signals(signum).name} received"))
@@ -218,8 +218,6 @@ def _run(loaded, ready: ReadyPipe) -> int:
         hello = link.wait_for("hello", 60.0)
         if hello is None:
             raise SepaError(f"the control-socket server did not start (exit status {server.poll()})")
-        # a fresh, unprepared law: the service never follows the configured reference's tabulation
-        loop.p.controller = rt.make_controller(cfg.controller)
         state.start(status="running", pid=os.getpid(), server_pid=server.pid, started_utc=started,
                     config=loaded.source, socket=str(paths.socket), log=str(rt.log_path), state="starting",
                     shm=[n for n in (block.name, rt.recorder.shm_name) if n])
