@@ -94,6 +94,18 @@ def driver_error(kind: str, message: str) -> DriverError:
     return cls(message) if cls is not None else DriverError(kind, message)
 
 
+def clamp_card_units(x: float) -> tuple[float, bool]:
+    """One analog output in card units clamped to ±1, and whether the clamp acted; NaN → 0 (and
+    clamped): no driver ever writes an undefined command. The drivers' last line of defence."""
+    if x != x:
+        return 0.0, True
+    if x > 1.0:
+        return 1.0, True
+    if x < -1.0:
+        return -1.0, True
+    return x, False
+
+
 @dataclass
 class InputSample:
     """Every input of one cycle, sampled together.

@@ -66,6 +66,7 @@ from sepa.drivers.base import (
     DriverDeviceFault,
     DriverDisconnected,
     DriverError,
+    clamp_card_units,
     driver_error,
     DriverLinkError,
     DriverTimeout,
@@ -301,14 +302,7 @@ class CanBridgeDriver(DaqDriver):
         counts = [0] * n
         k = self._out_counts_per_v * 10.0
         for i, x in enumerate(values):
-            x = float(x)
-            if x != x:
-                x = 0.0
-            elif x > 1.0:
-                x = 1.0
-            elif x < -1.0:
-                x = -1.0
-            counts[i] = c.volts_to_counts(x, k)
+            counts[i] = c.volts_to_counts(clamp_card_units(float(x))[0], k)
         self._ao_struct.pack_into(self._ao_msg.data, 0, *counts)
         enable = bool(drive_enable)
         self._do_msg.data[0] = self._de_mask if enable else 0

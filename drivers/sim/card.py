@@ -22,6 +22,8 @@ import random
 from sepa.drivers.sim.analog import AnalogLowPass
 from sepa.drivers.sim.faults import N_ANALOG_INPUTS, SensorEffects
 from sepa.drivers.sim.params import AmplifierParams, AnalogFilterParams, ChannelMap, IdealTorqueParams, SensorParams
+# the D/A code maths of a ±10 V 12-bit card is written once, in the card's codes (NaN → the 0 V code)
+from sepa.drivers.ad512.codes import dac_code, dac_volts  # noqa: F401 - re-exported for the simulator
 
 #: Card range, V (±10 V ↦ ±1 card unit).
 FULL_SCALE_V = 10.0
@@ -30,17 +32,6 @@ LSB_V = 20.0 / 4096.0
 DAC_CODE_MAX = 4095
 ADC_CODE_MIN, ADC_CODE_MAX = -2048, 2047
 _TWO_PI = 2.0 * math.pi
-
-
-def dac_code(volts: float) -> int:
-    """Offset-binary D/A code of a requested output voltage (round half up, clipped 0…4095)."""
-    code = math.floor(4096.0 * (volts + 10.0) / 20.0 + 0.5)
-    return 0 if code < 0 else (DAC_CODE_MAX if code > DAC_CODE_MAX else code)
-
-
-def dac_volts(code: int) -> float:
-    """Output voltage of a D/A code, V."""
-    return code * LSB_V - 10.0
 
 
 def adc_code(volts: float) -> int:

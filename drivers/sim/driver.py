@@ -31,10 +31,10 @@ import numpy as np
 
 from sepa.robots import RobotModel
 from sepa.drivers.base import (
+    clamp_card_units,
     DaqDriver,
     DriverConfigError,
     DriverDisconnected,
-    DriverError,
     DriverTimeout,
     InputSample,
 )
@@ -220,14 +220,7 @@ class SimDriver(DaqDriver):
         units, clamped = self._units, self._clamped
         for i, x in enumerate(values):
             self._requested[i] = x
-            if x != x:
-                units[i], clamped[i] = 0.0, True
-            elif x > 1.0:
-                units[i], clamped[i] = 1.0, True
-            elif x < -1.0:
-                units[i], clamped[i] = -1.0, True
-            else:
-                units[i], clamped[i] = x, False
+            units[i], clamped[i] = clamp_card_units(x)
         self._enable = bool(drive_enable)
         self._watchdog_expired = False
         self._last_write_tp = self._tp
