@@ -57,7 +57,8 @@ from pathlib import Path
 
 from sepa.errors import SepaError, UsageError
 from sepa.service.params import LOOP_GRACE_S
-from sepa.service.protocol import RequestError, Response, encode_line, parse_request, why_not
+from sepa.service.client import SocketUnavailable, request  # noqa: F401 - the one client, re-exported
+from sepa.service.protocol import RequestError, Response, parse_request, why_not
 from sepa.states import STATE_CODES
 
 _CRED = struct.Struct("3i")  # struct ucred: pid, uid, gid
@@ -145,42 +146,6 @@ class AccessPolicy:
 # ================================================================================================
 # client side
 # ================================================================================================
-class SocketUnavailable(SepaError):
-    """No daemon answers at the socket (message says why)."""
-
-
-def request(socket_path: str | Path, req: dict, timeout_s: float = 10.0) -> dict:
-    """Send one request, return its response (a dict). SocketUnavailable when nobody answers."""
-    path = str(socket_path)
-    sock = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM | socket.SOCK_CLOEXEC)
-    sock.settimeout(timeout_s)
-    try:
-        try:
-            sock.connect(path)
-        except FileNotFoundError:
-            raise SocketUnavailable(f"no sepa daemon at {path}: the socket does not exist") from None
-        except ConnectionRefusedError:
-            raise SocketUnavailable(f"no sepa daemon at {path}: connection refused (stale socket)") from None
-        except PermissionError:
-            raise SocketUnavailable(f"cannot connect to {path}: permission denied (are you in the "
-                                    "service's group?)") from None
-        except OSError as exc:
-            raise SocketUnavailable(f"cannot connect to {path}: {exc.strerror or exc}") from None
-        try:
-            sock.sendall(encode_line(req))
-            buf = bytearray()
-            while b"\n" not in buf:
-                chunk = sock.recv(65536)
-                if not chunk:
-                    raise SocketUnavailable(f"the daemon at {path} closed the connection without answering")
-                buf += chunk
-        except socket.timeout:
-            raise SocketUnavailable(f"the daemon at {path} did not answer within {timeout_s:g} s") from None
-        except OSError as exc:
-            raise SocketUnavailable(f"talking to {path}: {exc.strerror or exc}") from None
-        return json.loads(bytes(buf[: buf.index(b"\n")]))
-    finally:
-        sock.close()
 
 
 # ================================================================================================

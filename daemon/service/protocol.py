@@ -33,8 +33,7 @@ from typing import Annotated, Any, Literal, Union
 
 from pydantic import BaseModel, ConfigDict, Field, TypeAdapter, ValidationError, model_validator
 
-#: error codes the CLI maps to exit status 2 (bad usage); every other error is exit status 1
-USAGE_ERRORS = frozenset({"malformed", "unknown_op", "invalid"})
+from sepa.service.client import USAGE_ERRORS  # noqa: F401 - the error codes of bad usage, defined with the client
 
 Finite = Annotated[float, Field(allow_inf_nan=False)]
 RequestId = Union[int, Annotated[str, Field(max_length=64)]]
