@@ -22,7 +22,7 @@ from typing import Sequence
 
 import numpy as np
 
-from sepa.states import STATE_CODES
+from sepa.states import STATE_CODES, STATE_NAMES
 
 SETTLING_BAND = 0.02
 
@@ -101,14 +101,23 @@ def step_metrics(cycles: np.ndarray, steps: Sequence[tuple[float, Sequence[float
     return out
 
 
-def final_state(cycles: np.ndarray, events: list[dict]) -> str:
-    """completed | faulted | stopped: the last state the log recorded."""
+END_STATES = ("completed", "faulted", "stopped")
+
+
+def final_state(cycles: np.ndarray, events: list[dict], truncated: bool = False) -> str:
+    """How the log ends: completed | faulted | stopped (its last end-state event, else the last
+    cycle's state when it is one of those), or, for a log without either, the state it was in
+    when it ended: "truncated while tracking" for a cut log, "ended while tracking" for a log
+    closed without an end state (the loop was killed), "stopped" for a log with no cycles."""
     for ev in reversed(events):
-        if ev.get("kind") == "state" and ev.get("to") in ("completed", "faulted", "stopped"):
+        if ev.get("kind") == "state" and ev.get("to") in END_STATES:
             return ev["to"]
-    if len(cycles) and int(cycles["state"][-1]) == STATE_CODES["faulted"]:
-        return "faulted"
-    return "stopped"
+    last = STATE_NAMES.get(int(cycles["state"][-1]), f"state {int(cycles['state'][-1])}") if len(cycles) else None
+    if last == "faulted" or (last in END_STATES and not truncated):
+        return last
+    if truncated:
+        return f"truncated while {last}" if last else "truncated before its first cycle"
+    return f"ended while {last}" if last else "stopped"
 
 
 def trips(events: list[dict]) -> list[dict]:
@@ -121,7 +130,7 @@ def summarize(log, parts: list[str], rate_hz: float, steps, q_start, dropped: in
     return {
         "log": parts[0] if parts else None,
         "log_parts": parts,
-        "state": final_state(cycles, log.events),
+        "state": final_state(cycles, log.events, truncated=bool(getattr(log, "truncated", False))),
         "cycles": int(len(cycles)),
         "rate_hz": float(rate_hz),
         "trips": trips(log.events),

@@ -469,7 +469,8 @@ def test_killed_writer_leaves_a_truncated_file_that_salvage_repairs(tmp_path):
     assert len(msgs) == report.messages_recovered
     assert mcap_summary(out).statistics.message_count == report.messages_recovered
     fixed = read_log(out)
-    assert not fixed.truncated and fixed.cycles.tobytes() == log.cycles.tobytes()
+    assert fixed.truncated and fixed.salvaged is not None  # a salvaged cut log still says it was cut
+    assert fixed.cycles.tobytes() == log.cycles.tobytes()
     assert fixed.metadata["sepa"]["log_schema_version"] == str(LOG_SCHEMA_VERSION)
 
 
@@ -571,7 +572,7 @@ def test_truncated_files_read_their_complete_prefix_and_salvage_to_valid_files(t
         summary = mcap_summary(fixed_path)
         assert summary is not None and summary.statistics.message_count == len(msgs)
         fixed = read_log(fixed_path)
-        assert not fixed.truncated and fixed.cycles.tobytes() == want[:n].tobytes()
+        assert fixed.truncated and fixed.cycles.tobytes() == want[:n].tobytes()  # salvaged, still marked cut
         if cut > 700:
             assert [a.name for a in fixed.attachments] == ["rig.toml"]
             assert fixed.metadata["sepa"]["rate_hz"] == "1000.0"

@@ -273,7 +273,7 @@ def test_sigkill_leaves_a_salvageable_log_and_the_restart_records_the_crash(daem
     r = sepa("log", "salvage", log_path, "-o", out)
     assert r.returncode == 0 and "salvaged" in r.stdout, r.stderr
     fixed = read_log(out)
-    assert not fixed.truncated and len(fixed.cycles) == len(cut.cycles)
+    assert fixed.truncated and len(fixed.cycles) == len(cut.cycles)  # salvaged, still marked cut
     assert (fixed.cycles["state"][-50:] == STATE_CODES["tracking"]).all()
 
     r = daemon.start()                                       # a restart after the crash

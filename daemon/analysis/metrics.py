@@ -313,7 +313,8 @@ def guard_metrics(cycles: np.ndarray) -> dict:
 def recorder_metrics(log, cycles: np.ndarray) -> dict:
     """Records in the window; dropped = the larger of what the recorder reported (its last
     ``recorder.dropped`` event) and the cycle indexes missing between consecutive records of the
-    whole log; the window's own gaps; damage (truncation, bytes lost)."""
+    whole log; the window's own gaps; damage (truncation, bytes lost, chunks skipped as damaged
+    or repeated, records dropped as repeats or put back in order, salvage)."""
     def last_total(kind: str) -> int:
         vals = [int(e.get("dropped_total", 0)) for e in log.events if e.get("kind") == kind]
         return max(vals) if vals else 0
@@ -336,6 +337,24 @@ def recorder_metrics(log, cycles: np.ndarray) -> dict:
         "truncated": bool(log.truncated),
         "bytes_lost": int(log.bytes_lost),
         "parts": len(log.paths),
+        **damage_metrics(log),
+    }
+
+
+def damage_metrics(log) -> dict:
+    """What was damaged in the log as a whole (sepa.recorder.reader.Log's damage fields)."""
+    damage = list(getattr(log, "damage", []))
+    expected = int(getattr(log, "expected_cycles", 0))
+    return {
+        "damaged": bool(damage or getattr(log, "duplicates_dropped", 0) or getattr(log, "reordered", 0)),
+        "damaged_ranges": len(damage),
+        "bytes_damaged": int(sum(int(d.get("length", 0)) for d in damage)),
+        "damage": [{k: d.get(k) for k in ("file", "offset", "length", "what")} for d in damage[:MAX_LISTED]],
+        "duplicates_dropped": int(getattr(log, "duplicates_dropped", 0)),
+        "reordered_records": int(getattr(log, "reordered", 0)),
+        "records_expected": expected or None,
+        "records_lost": max(0, expected - len(log.cycles)) if expected else None,
+        "salvaged": getattr(log, "salvaged", None) is not None,
     }
 
 
@@ -376,7 +395,7 @@ def analyze(log, t_from: float | None = None, t_to: float | None = None, config=
         out = {
             "log": parts[0] if parts else None,
             "log_parts": parts,
-            "state": run_summary.final_state(cyc, log.events),
+            "state": run_summary.final_state(log.cycles, log.events, truncated=bool(log.truncated)),
             "cycles": int(len(cyc)),
             "rate_hz": float(rate),
             "trips": trips,
@@ -433,6 +452,11 @@ def format_text(result: dict) -> str:
                  f"{lo['compute_max_us']:.0f} µs, driver p50 {lo['driver_p50_us']:.0f} µs, missed deadlines "
                  f"{lo['missed_deadlines']}")
     rec = result["recorder"]
+    if rec.get("damaged"):
+        lost = "" if rec.get("records_lost") is None else f", {rec['records_lost']} of {rec['records_expected']} records lost"
+        lines.append(f"DAMAGED:  {rec['damaged_ranges']} damaged or repeated ranges ({rec['bytes_damaged']} bytes) "
+                     f"skipped, {rec['duplicates_dropped']} repeated records dropped, {rec['reordered_records']} "
+                     f"records put back in order{lost} (see the warnings)")
     if rec["cycle_gaps"] or rec["truncated"] or rec["events_dropped"]:
         lines.append(f"recorder: {rec['cycle_gaps']} gaps ({rec['missing_records']} records missing) in the window, "
                      f"{rec['events_dropped']} events dropped" + (f"; TRUNCATED, {rec['bytes_lost']} bytes lost"

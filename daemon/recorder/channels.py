@@ -12,6 +12,8 @@ STATUS_TOPIC = "/sepa/status"
 #: metadata record names
 META_SEPA = "sepa"
 META_CONFIG = "sepa.config"
+#: written by `sepa log salvage` into the file it writes: what the source had lost or damaged
+META_SALVAGE = "sepa.salvage"
 
 EVENT_SCHEMA_NAME = "sepa.Event"
 STATUS_SCHEMA_NAME = "sepa.Status"

@@ -3,8 +3,16 @@
 :func:`read_log` reads one file or the rotated parts of one run (ordered by their
 ``part_index`` metadata) and returns a :class:`Log`. A file cut short (a crash of the writer,
 a full disk) is read up to its last complete record; ``Log.truncated`` is set and a warning says
-how many bytes were lost. Reading never raises for a cut file; it raises :class:`LogReadError`
-only for a file that is not MCAP at all or whose cycle schema is not this version's.
+how many bytes were lost. Reading never raises for a cut or damaged file; it raises
+:class:`LogReadError` only for a file that is not MCAP at all or whose cycle schema is not this
+version's.
+
+Damage (bit flips, repeated, reordered or zeroed bytes) loses the damaged chunk only: a chunk that
+does not decompress, fails its CRC or is inconsistent is skipped, and where the record framing is
+lost the reader resynchronises on the next chunk that decompresses and passes its CRC. A chunk
+repeated byte for byte is read once; cycle records are put back in cycle-number order and a cycle
+number read twice is kept once (every record carries its cycle number). Each of these is listed
+in ``Log.damage`` and in ``Log.warnings``; nothing is dropped or reordered silently.
 
 How it is fast: the file is walked record by record (the mcap library's record classes parse
 headers, schemas, channels, metadata, attachments and chunks); inside each decompressed chunk,
@@ -35,7 +43,7 @@ from mcap.records import Attachment, Channel, Chunk, Header, Metadata, Schema
 from sepa import LOG_SCHEMA_VERSION
 from sepa.errors import SepaError
 from sepa.record_layout import CYCLE_DTYPE, CYCLE_RECORD_SIZE, CYCLE_SCHEMA_NAME, CYCLE_SCHEMA_TEXT
-from sepa.recorder.channels import CYCLE_TOPIC, EVENT_TOPIC, META_SEPA, STATUS_TOPIC
+from sepa.recorder.channels import CYCLE_TOPIC, EVENT_TOPIC, META_SALVAGE, META_SEPA, STATUS_TOPIC
 
 try:
     import zstandard
@@ -94,7 +102,22 @@ class Log:
     truncated: bool
     warnings: list[str]
     paths: list[Path] = field(default_factory=list)  #: files read, in run order
-    bytes_lost: int = 0  #: bytes after the last complete record, all files
+    bytes_lost: int = 0  #: bytes after the last complete record, all files (and before a salvage)
+    #: byte ranges skipped as damaged or repeated: {"file", "offset", "length", "what"}
+    damage: list[dict] = field(default_factory=list)
+    duplicates_dropped: int = 0  #: cycle records whose cycle number was already read (dropped)
+    reordered: int = 0           #: cycle records that were out of cycle-number order (put back)
+    expected_cycles: int = 0     #: cycle records the intact summaries count (0: unknown)
+    salvaged: dict | None = None  #: the ``sepa.salvage`` metadata when this file was salvaged
+
+    @property
+    def damaged(self) -> bool:
+        """True when anything was skipped, repeated or reordered (truncation aside)."""
+        return bool(self.damage or self.duplicates_dropped or self.reordered)
+
+    @property
+    def bytes_damaged(self) -> int:
+        return sum(int(d.get("length", 0)) for d in self.damage)
 
     @property
     def rate_hz(self) -> float | None:
@@ -184,10 +207,39 @@ def _alloc_rows(n: int) -> np.ndarray:
     return np.empty((n, CYCLE_RECORD_SIZE), dtype=np.uint8)
 
 
+class _Damaged(Exception):
+    """A record that is there but not what it claims to be (message says what is wrong)."""
+
+
+class _Skipped(Exception):
+    """A record whose framing is intact, already reported, that is not kept (a repeated or an
+    unparseable chunk): reading goes on right after it."""
+
+
+class _Duplicate(_Skipped):
+    pass
+
+
+class _Handled(_Skipped):
+    pass
+
+
+#: records the sepa writer puts in a data section (anything else there is damage)
+_DATA_OPS = frozenset({Opcode.HEADER, Opcode.SCHEMA, Opcode.CHANNEL, Opcode.MESSAGE, Opcode.CHUNK,
+                       Opcode.MESSAGE_INDEX, Opcode.ATTACHMENT, Opcode.METADATA, Opcode.DATA_END})
+_COMPRESSIONS = ("zstd", "lz4", "")
+#: a chunk claiming to decompress to more than this is damaged (the recorder writes ~1 MiB chunks)
+_MAX_CHUNK_BYTES = 1 << 30
+#: bytes read at a time while looking for the next chunk after damage
+_RESYNC_WINDOW = 1 << 22
+
+
 class FileScan:
-    """One pass over one MCAP file: everything complete in it, and where the cut is.
+    """One pass over one MCAP file: everything complete in it, where the cut is, what is damaged.
 
     ``decode=True`` keeps cycles, events and status; ``decode=False`` (salvage) only counts.
+    ``spans`` lists the byte ranges of the data-section records that were read intact (what
+    salvage copies); ``damage`` the ranges that were skipped and why.
     """
 
     def __init__(self, path: Path, decode: bool = True, validate_crcs: bool = True,
@@ -213,11 +265,20 @@ class FileScan:
         self.status: list[dict] = []
         self.cycle_channel: int | None = None
         self.data_end: int | None = None  #: offset of the DataEnd record
-        self.good_end = 0                  #: end of the last complete data-section record
+        self.data_crc = 0                  #: the DataEnd's data-section CRC (0: not written)
+        self.good_end = 0                  #: end of the last data-section record read
         self.footer_ok = False
         self.truncated = False
         self.bytes_lost = 0
         self.warnings: list[str] = []
+        self.spans: list[tuple[int, int]] = []   #: (start, end) of each intact data-section record
+        self.damage: list[dict] = []             #: {"file", "offset", "length", "what"} per skip
+        self.duplicate_chunks = 0
+        self._summary_start: int | None = None   #: from an intact footer
+        self._summary_schemas: dict[int, Schema] = {}
+        self._summary_channels: dict[int, Channel] = {}
+        self._seen_chunks: set[tuple[int, int, int, int]] = set()
+        self._index_target: ChunkInfo | None = None  # the chunk the next message indexes belong to
         self._warned: set[str] = set()
 
     # -- entry -----------------------------------------------------------------------------------
@@ -229,18 +290,46 @@ class FileScan:
             raise LogReadError(f"cannot read log {self.path}: {exc}") from exc
         with f:
             self.size = os.fstat(f.fileno()).st_size
-            if self.peek or (self.decode and not self.cycles.keep):
-                self.expected_cycles = _expected_cycles(f)
-                f.seek(0)
-                if not self.peek:
-                    self.cycles = _CycleSink(keep=True, expected=self.expected_cycles)
+            self._read_summary(f)
+            f.seek(0)
+            if self.decode and not self.cycles.keep and not self.peek:
+                self.cycles = _CycleSink(keep=True, expected=self.expected_cycles)
             self._walk(f)
+            if not self.peek:
+                self._check_data_crc(f)
         return self
 
     @property
     def cycle_count(self) -> int:
         """Cycle records found in this file."""
         return self.cycles.count - self._cycles_before
+
+    @property
+    def bytes_damaged(self) -> int:
+        return sum(d["length"] for d in self.damage)
+
+    def _read_summary(self, f) -> None:
+        """From an intact summary: the cycle-count hint, where the data section ends, and the
+        summary's copies of schemas and channels (used when the data section's are damaged or
+        lost with the first chunk)."""
+        try:
+            f.seek(max(0, self.size - 8 - 29))
+            tail = f.read(37)
+            if len(tail) == 37 and tail[-8:] == MCAP_MAGIC and tail[0] == Opcode.FOOTER:
+                op, length, summary_start, _offsets, _crc = struct.unpack_from("<BQQQI", tail, 0)
+                if length == 20 and summary_start < self.size:
+                    self._summary_start = summary_start
+            f.seek(0)
+            summary = SeekingReader(f).get_summary()
+            if summary is None:
+                return
+            self._summary_schemas = dict(summary.schemas)
+            self._summary_channels = dict(summary.channels)
+            if summary.statistics is not None:
+                ids = [c.id for c in summary.channels.values() if c.topic == CYCLE_TOPIC]
+                self.expected_cycles = sum(summary.statistics.channel_message_counts.get(i, 0) for i in ids)
+        except Exception:  # noqa: BLE001 - a cut or damaged summary: no hints, the walk will tell
+            self._summary_schemas, self._summary_channels = {}, {}
 
     def _walk(self, f) -> None:
         magic = f.read(len(MCAP_MAGIC))
@@ -253,44 +342,129 @@ class FileScan:
         self.good_end = pos
         in_summary = False
         while True:
+            f.seek(pos)
             head = f.read(9)
-            if len(head) < 9:
-                if in_summary:
+            if in_summary:
+                if len(head) < 9:
                     self._summary_cut(pos)
-                else:
-                    self._cut(pos, "no footer" if not head else "the file ends inside a record header")
+                    return
+                op, length = _OPLEN.unpack(head)
+                if op == Opcode.FOOTER:
+                    f.seek(pos + 9 + length)
+                    if f.read(len(MCAP_MAGIC)) == MCAP_MAGIC:
+                        self.footer_ok = True
+                    else:
+                        self._summary_cut(pos)
+                    return
+                if op == 0 or length > self.size - pos - 9:
+                    self._summary_cut(pos)
+                    return
+                pos += 9 + length
+                continue
+            if len(head) < 9:
+                self._cut(pos, "no footer" if not head else "the file ends inside a record header")
                 return
             op, length = _OPLEN.unpack(head)
-            if op == 0 or length > self.size - pos - 9:
-                why = ("zero bytes where a record should start" if op == 0
-                       else f"a record (opcode {op:#04x}) longer than the rest of the file")
-                if in_summary:
-                    self._summary_cut(pos)
-                else:
+            why = None
+            if op == 0:
+                why = "zero bytes where a record should start"
+            elif op not in _DATA_OPS or (op == Opcode.HEADER and pos != len(MCAP_MAGIC)):
+                why = f"a record of opcode {op:#04x}, which does not belong there"
+            elif length > self.size - pos - 9:
+                why = f"a record (opcode {op:#04x}) longer than the rest of the file"
+            if why is None:
+                body = f.read(length)
+                if self.peek and op in (Opcode.CHUNK, Opcode.DATA_END, Opcode.MESSAGE):
+                    return
+                try:
+                    self._record(op, body, pos, 9 + length)
+                except _Skipped:
+                    pos += 9 + length
+                    continue
+                except (_Damaged, *_RECORD_ERRORS) as exc:
+                    why = f"an unreadable record (opcode {op:#04x}): {exc}"
+            if why is not None:
+                if self.peek:
+                    return
+                nxt = self._resync(f, pos + 1)
+                if nxt is None:
                     self._cut(pos, why)
-                return
-            body = f.read(length)
-            start, pos = pos, pos + 9 + length
-            if self.peek and op in (Opcode.CHUNK, Opcode.DATA_END, Opcode.MESSAGE):
-                return
-            if op == Opcode.FOOTER:
-                tail = f.read(len(MCAP_MAGIC))
-                if tail == MCAP_MAGIC:
-                    self.footer_ok = True
-                else:
-                    self._summary_cut(start)
-                return
-            if in_summary:
+                    return
+                self._skip(pos, nxt, why)
+                pos = nxt
                 continue
-            try:
-                self._record(op, body, start, 9 + length)
-            except _RECORD_ERRORS as exc:
-                self._cut(start, f"unreadable record (opcode {op:#04x}): {exc}")
-                return
+            self.spans.append((pos, pos + 9 + length))
+            pos += 9 + length
             self.good_end = pos
             if op == Opcode.DATA_END:
-                self.data_end = start
+                self.data_end = self.spans[-1][0]
+                self.data_crc = struct.unpack_from("<I", body, 0)[0] if len(body) >= 4 else 0
                 in_summary = True
+
+    # -- damage ----------------------------------------------------------------------------------
+
+    def _resync(self, f, start: int) -> int | None:
+        """Offset of the next record the walk can continue from after damage at ``start - 1``:
+        the next chunk that decompresses and passes its CRC, else the DataEnd an intact footer
+        points to; None when there is neither (the rest of the file is lost)."""
+        data_end = None
+        if self._summary_start is not None and self._summary_start >= start + 13:
+            data_end = self._summary_start - 13  # DataEnd is 9 + 4 bytes
+            f.seek(data_end)
+            if f.read(9) != _OPLEN.pack(Opcode.DATA_END, 4):
+                data_end = None
+        limit = data_end if data_end is not None else self.size
+        q = start
+        while q < limit:
+            f.seek(q)
+            window = f.read(min(_RESYNC_WINDOW + 64, limit - q))
+            i = 0
+            while True:
+                i = window.find(b"\x06", i)
+                if i < 0 or i >= _RESYNC_WINDOW:
+                    break
+                cand = q + i
+                if self._chunk_at(f, cand, window, i, limit):
+                    return cand
+                i += 1
+            q += _RESYNC_WINDOW
+        return data_end
+
+    def _chunk_at(self, f, at: int, window: bytes, i: int, limit: int) -> bool:
+        """Whether a complete, valid chunk record starts at ``at`` (window[i] is its first byte)."""
+        head = window[i:i + 9 + _CHUNK_HEAD.size]
+        if len(head) < 9 + _CHUNK_HEAD.size:
+            f.seek(at)
+            head = f.read(9 + _CHUNK_HEAD.size + 16 + 8)
+            if len(head) < 9 + _CHUNK_HEAD.size:
+                return False
+        _op, length = _OPLEN.unpack_from(head, 0)
+        if length > limit - at - 9 or length < _CHUNK_HEAD.size + 8:
+            return False
+        clen = _CHUNK_HEAD.unpack_from(head, 9)[4]
+        if clen > 4:
+            return False
+        f.seek(at + 9)
+        body = f.read(length)
+        try:
+            self._decode_chunk(body, at)
+        except (_Damaged, *_RECORD_ERRORS):
+            return False
+        return True
+
+    def _skip(self, at: int, nxt: int, why: str) -> None:
+        self.damage.append({"file": str(self.path), "offset": at, "length": nxt - at, "what": why})
+        self.warnings.append(
+            f"{self.path}: damaged at byte {at}: {why}; {nxt - at} bytes skipped, reading goes on at "
+            f"byte {nxt} (the records in them are lost)")
+        self._index_target = None
+
+    def _damaged_chunk(self, start: int, total: int, why: str) -> None:
+        """A chunk whose framing is intact but whose content is not: that chunk is lost."""
+        self.damage.append({"file": str(self.path), "offset": start, "length": total, "what": why})
+        self.warnings.append(f"{self.path}: chunk at byte {start} ({total} bytes) {why}: skipped, "
+                             "its records are lost")
+        self._index_target = None
 
     def _cut(self, at: int, why: str) -> None:
         self.truncated = True
@@ -312,6 +486,25 @@ class FileScan:
             f"{self.path}: the data section is complete but the summary after byte {at} is cut "
             "(the writer was stopped while finishing): no records lost")
 
+    def _check_data_crc(self, f) -> None:
+        """Check the data-section CRC when the writer recorded one (it covers the records outside
+        chunks too: metadata, attachments, the header)."""
+        if not self.data_crc or self.data_end is None or not self.validate_crcs or self.damage:
+            return
+        f.seek(0)
+        crc, left = 0, self.data_end
+        while left:
+            block = f.read(min(left, 1 << 22))
+            if not block:
+                return
+            crc = zlib.crc32(block, crc)
+            left -= len(block)
+        if crc != self.data_crc:
+            self.damage.append({"file": str(self.path), "offset": 0, "length": self.data_end,
+                                "what": "data-section CRC mismatch"})
+            self.warnings.append(f"{self.path}: the data section fails its CRC although every chunk passes "
+                                 "its own: a record outside the chunks (metadata, attachment) is damaged")
+
     def _warn_once(self, key: str, text: str) -> None:
         if key not in self._warned:
             self._warned.add(key)
@@ -322,31 +515,50 @@ class FileScan:
     def _record(self, op: int, body: bytes, start: int, total: int) -> None:
         if op == Opcode.CHUNK:
             self._chunk(body, start, total)
-        elif op == Opcode.MESSAGE_INDEX:
-            if self.chunks and len(body) >= 2:
-                c = self.chunks[-1]
+            return
+        if op == Opcode.MESSAGE_INDEX:
+            if len(body) < 6 or 6 + struct.unpack_from("<I", body, 2)[0] != len(body) or (len(body) - 6) % 16:
+                raise _Damaged("a message index whose lengths do not add up")
+            c = self._index_target
+            if c is not None:
                 c.index_offsets[_U16.unpack_from(body, 0)[0]] = start
                 c.index_length += total
-        elif op == Opcode.MESSAGE:
+            return
+        self._index_target = None
+        if op == Opcode.MESSAGE:
             ch, _seq, log_t, _pub = _MSG_HDR.unpack_from(body, 0)
             self._message(ch, log_t, body[_MSG_HDR.size:], None)
         elif op == Opcode.SCHEMA:
-            self._schema(Schema.read(_stream(body)))
+            self._schema(Schema.read(_stream(body)), start)
         elif op == Opcode.CHANNEL:
-            self._channel(Channel.read(_stream(body)))
+            self._channel(Channel.read(_stream(body)), start)
         elif op == Opcode.METADATA:
             m = Metadata.read(_stream(body))
             self.metadata.append((m.name, m.metadata, start, total))
         elif op == Opcode.ATTACHMENT:
+            crc = struct.unpack_from("<I", body, len(body) - 4)[0] if len(body) >= 4 else 0
+            if crc and self.validate_crcs and zlib.crc32(memoryview(body)[:-4]) != crc:
+                raise _Damaged("an attachment that fails its CRC")
             self.attachments.append((Attachment.read(_stream(body)), start, total))
         elif op == Opcode.HEADER:
             self.header = Header.read(_stream(body))
-        # DataEnd handled by the caller; other records (indexes, statistics) are not needed
+        # DataEnd handled by the caller
 
-    def _schema(self, s: Schema) -> None:
+    def _schema(self, s: Schema, start: int | None = None) -> None:
+        copy = self._summary_schemas.get(s.id)
+        if copy is not None and (copy.name, copy.encoding, bytes(copy.data)) != (s.name, s.encoding, bytes(s.data)):
+            self._warn_once(f"schema{s.id}", f"schema record {s.id} at byte {start} differs from the summary's "
+                            "copy (damaged): the summary's is used")
+            s = copy
         self.schemas[s.id] = s
 
-    def _channel(self, c: Channel) -> None:
+    def _channel(self, c: Channel, start: int | None = None) -> None:
+        copy = self._summary_channels.get(c.id)
+        if copy is not None and (copy.topic, copy.schema_id, copy.message_encoding) != (
+                c.topic, c.schema_id, c.message_encoding):
+            self._warn_once(f"channel{c.id}", f"channel record {c.id} at byte {start} differs from the "
+                            "summary's copy (damaged): the summary's is used")
+            c = copy
         self.channels[c.id] = c
         if c.topic != CYCLE_TOPIC:
             return
@@ -363,34 +575,71 @@ class FileScan:
                 f"record layout (log_schema_version {LOG_SCHEMA_VERSION}); read it with the sepa "
                 "version that wrote it")
 
-    def _chunk(self, body: bytes, start: int, total: int) -> None:
+    def _adopt_summary_channels(self) -> None:
+        """Before the first chunk's own records: the summary's schemas and channels, so a first
+        chunk lost to damage does not make every later message unattributable."""
+        for sid, s in self._summary_schemas.items():
+            self.schemas.setdefault(sid, s)
+        for cid, c in self._summary_channels.items():
+            if cid not in self.channels:
+                try:
+                    self._channel(c)
+                except LogReadError:
+                    pass  # the data section's own channel record decides (and raises) if it comes
+
+    def _decode_chunk(self, body: bytes, start: int) -> tuple[Chunk, bytes]:
+        """The chunk record and its decompressed records; raises _Damaged (or a parse error) for
+        a chunk that is not intact."""
         chunk = _chunk_view(body)  # the Chunk record, its data a view of body (no copy)
+        if chunk.compression not in _COMPRESSIONS:
+            raise _Damaged(f"uses unknown compression {chunk.compression!r}")
+        if chunk.uncompressed_size > _MAX_CHUNK_BYTES:
+            raise _Damaged(f"claims {chunk.uncompressed_size} uncompressed bytes")
         if chunk.compression == "zstd":
             if zstandard is None:
                 raise LogReadError("zstd-compressed log but the zstandard package is missing")
-            data = zstandard.ZstdDecompressor().decompress(chunk.data, max_output_size=chunk.uncompressed_size)
+            data = zstandard.ZstdDecompressor().decompress(chunk.data, max_output_size=max(1, chunk.uncompressed_size))
         elif chunk.compression == "lz4":
             if lz4_frame is None:
                 raise LogReadError("lz4-compressed log but the lz4 package is missing")
             data = lz4_frame.decompress(chunk.data)
-        elif chunk.compression == "":
-            data = bytes(chunk.data)
         else:
-            raise LogReadError(f"{self.path}: chunk at byte {start} uses unknown compression {chunk.compression!r}")
+            data = bytes(chunk.data)
         if len(data) != chunk.uncompressed_size:
-            self._warn_once(f"size{start}", f"chunk at byte {start} decompresses to {len(data)} bytes, "
-                            f"expected {chunk.uncompressed_size}: skipped (corrupt)")
-            return
+            raise _Damaged(f"decompresses to {len(data)} bytes, expected {chunk.uncompressed_size}")
         if self.validate_crcs and chunk.uncompressed_crc and zlib.crc32(data) != chunk.uncompressed_crc:
-            self._warn_once(f"crc{start}", f"chunk at byte {start} fails its CRC: skipped (corrupt)")
-            return
+            raise _Damaged("fails its CRC")
+        return chunk, data
+
+    def _chunk(self, body: bytes, start: int, total: int) -> None:
+        chunk, data = self._decode_chunk(body, start)
+        crc = chunk.uncompressed_crc or zlib.crc32(data)
+        key = (crc, chunk.uncompressed_size, chunk.message_start_time, chunk.message_end_time)
+        if key in self._seen_chunks:
+            self.duplicate_chunks += 1
+            self.damage.append({"file": str(self.path), "offset": start, "length": total,
+                                "what": "a repeat of an earlier chunk"})
+            self.warnings.append(f"{self.path}: chunk at byte {start} repeats an earlier chunk byte for byte: "
+                                 "read once")
+            self._index_target = None
+            raise _Duplicate()
+        if not self.chunks:
+            self._adopt_summary_channels()
         info = ChunkInfo(offset=start, length=total, compression=chunk.compression,
                          compressed_size=len(chunk.data), uncompressed_size=chunk.uncompressed_size,
                          message_start_time=chunk.message_start_time, message_end_time=chunk.message_end_time)
+        try:
+            self._chunk_records(data, info, dry=True)
+        except (_Damaged, *_RECORD_ERRORS) as exc:  # (with CRCs off) records that do not parse
+            self._damaged_chunk(start, total, f"holds records that do not parse ({exc})")
+            raise _Handled() from None
+        self._seen_chunks.add(key)
         self._chunk_records(data, info)
         self.chunks.append(info)
+        self._index_target = info
 
-    def _chunk_records(self, data: bytes, info: ChunkInfo) -> None:
+    def _chunk_records(self, data: bytes, info: ChunkInfo, dry: bool = False) -> None:
+        """The records of one decompressed chunk. ``dry``: only check that they parse."""
         n = len(data)
         p = 0
         while p < n:
@@ -402,6 +651,11 @@ class FileScan:
             if end > n:
                 raise ValueError("a record runs past the end of its chunk")
             if op == Opcode.MESSAGE:
+                if length < _MSG_HDR.size:
+                    raise ValueError("a message record shorter than its header")
+                if dry:
+                    p = end
+                    continue
                 ch = _U16.unpack_from(data, body)[0]
                 info.channels.add(ch)
                 if ch == self.cycle_channel and length == _CYCLE_BODY_BYTES:
@@ -410,9 +664,13 @@ class FileScan:
                 ch, _seq, log_t, _pub = _MSG_HDR.unpack_from(data, body)
                 self._message(ch, log_t, data[body + _MSG_HDR.size:end], info)
             elif op == Opcode.SCHEMA:
-                self._schema(Schema.read(_stream(data[body:end])))
+                s = Schema.read(_stream(data[body:end]))
+                if not dry:
+                    self._schema(s, None)
             elif op == Opcode.CHANNEL:
-                self._channel(Channel.read(_stream(data[body:end])))
+                c = Channel.read(_stream(data[body:end]))
+                if not dry:
+                    self._channel(c, None)
             p = end
 
     def _cycle_run(self, data: bytes, p: int, n: int) -> int:
@@ -483,19 +741,6 @@ class FileScan:
         return sum(self.msg_counts.values())
 
 
-def _expected_cycles(f) -> int:
-    """Cycle count from the summary's statistics, when the file has an intact summary (a hint
-    for preallocation only: 0 when unknown)."""
-    try:
-        summary = SeekingReader(f).get_summary()
-        if summary is None or summary.statistics is None:
-            return 0
-        ids = [c.id for c in summary.channels.values() if c.topic == CYCLE_TOPIC]
-        return sum(summary.statistics.channel_message_counts.get(i, 0) for i in ids)
-    except Exception:  # noqa: BLE001 - a cut or odd footer: no hint, the walk will tell
-        return 0
-
-
 _CHUNK_HEAD = struct.Struct("<QQQII")  # start time, end time, uncompressed size, crc, compression length
 
 
@@ -508,8 +753,8 @@ def _chunk_view(body: bytes) -> Chunk:
     p += clen
     (dlen,) = struct.unpack_from("<Q", body, p)
     p += 8
-    if p + dlen > len(body):
-        raise ValueError("chunk data runs past the end of its record")
+    if p + dlen != len(body):
+        raise ValueError(f"chunk data of {dlen} bytes does not fill its record of {len(body)}")
     return Chunk(compression=compression, data=memoryview(body)[p:p + dlen], message_end_time=end_t,
                  message_start_time=start_t, uncompressed_crc=crc, uncompressed_size=size)
 
@@ -576,17 +821,123 @@ def read_log(paths: list[Path] | Path | str, validate_crcs: bool = True) -> Log:
             if key not in seen:
                 seen.add(key)
                 attachments.append(LogAttachment(a.name, a.media_type, a.data, a.log_time, a.create_time))
+    damage = [d for s in scans for d in s.damage]
+    truncated = any(s.truncated for s in scans)
+    bytes_lost = sum(s.bytes_lost for s in scans)
+    salvaged = None
+    for s in scans:
+        mark = next((dict(data) for name, data, _, _ in s.metadata if name == META_SALVAGE), None)
+        if mark is None:
+            continue
+        salvaged = mark
+        t, lost, notes = _salvage_notes(s.path, mark)
+        truncated |= t
+        bytes_lost += lost
+        warnings += notes
+        damage += _salvage_damage(mark)
+    cycles = sink.array()
+    events = [e for s in scans for e in s.events]
+    status = [m for s in scans for m in s.status]
+    runs = {s.sepa_metadata.get("run_id", "") for s in scans}
+    reordered = dups = 0
+    if len(runs) == 1:  # cycle numbers are unique within one run (not across runs)
+        cycles, reordered, dups, note = _order_cycles(cycles)
+        if note:
+            warnings.append(note)
+        if reordered:  # the events and status of the displaced chunks are out of order too
+            events.sort(key=lambda e: _t_of(e))
+            status.sort(key=lambda e: _t_of(e))
+    expected = sum(s.expected_cycles for s in scans)
+    if (damage or truncated) and expected and expected != len(cycles) + dups:
+        warnings.append(f"the summary counts {expected} cycle records; {len(cycles)} were read"
+                        + (f" ({expected - len(cycles)} lost)" if expected > len(cycles) else ""))
     return Log(
-        cycles=sink.array(),
-        events=[e for s in scans for e in s.events],
-        status=[m for s in scans for m in s.status],
+        cycles=cycles,
+        events=events,
+        status=status,
         metadata=metadata,
         attachments=attachments,
-        truncated=any(s.truncated for s in scans),
+        truncated=truncated,
         warnings=warnings,
         paths=[s.path for s in scans],
-        bytes_lost=sum(s.bytes_lost for s in scans),
+        bytes_lost=bytes_lost,
+        damage=damage,
+        duplicates_dropped=dups,
+        reordered=reordered,
+        expected_cycles=expected,
+        salvaged=salvaged,
     )
+
+
+def _t_of(e: dict) -> float:
+    try:
+        return float(e.get("t_s", 0.0))
+    except (TypeError, ValueError):
+        return 0.0
+
+
+def _order_cycles(cycles: np.ndarray) -> tuple[np.ndarray, int, int, str | None]:
+    """Cycle records in cycle-number order with each cycle number once (the first copy read).
+
+    Returns (cycles, records that were out of order, records dropped as repeats, a warning or
+    None). Every record carries its cycle number, so a chunk that was moved or repeated is
+    recognised from the records themselves.
+    """
+    if len(cycles) < 2:
+        return cycles, 0, 0, None
+    num = cycles["cycle"]
+    step = np.diff(num.astype(np.int64))
+    if bool(np.all(step > 0)):
+        return cycles, 0, 0, None
+    notes = []
+    reordered = 0
+    if bool(np.any(step < 0)):
+        order = np.argsort(num, kind="stable")
+        reordered = int(np.count_nonzero(order != np.arange(len(order))))
+        cycles = cycles[order]
+        num = cycles["cycle"]
+        notes.append(f"{reordered} cycle records were out of cycle-number order (chunks moved): put back in order")
+    keep = np.ones(len(cycles), dtype=bool)
+    keep[1:] = num[1:] != num[:-1]
+    dups = int(len(cycles) - np.count_nonzero(keep))
+    if dups:
+        first = np.nonzero(keep)[0]
+        owner = first[np.searchsorted(first, np.nonzero(~keep)[0], side="right") - 1]
+        raw = cycles.view(np.uint8).reshape(len(cycles), CYCLE_RECORD_SIZE)
+        differ = int(np.count_nonzero(np.any(raw[~keep] != raw[owner], axis=1)))
+        repeated = np.unique(num[~keep])
+        notes.append(f"{dups} cycle records repeat a cycle number already read (cycles {int(repeated[0])}"
+                     f"…{int(repeated[-1])}; a repeated chunk?): the first copy is kept"
+                     + (f"; {differ} of the repeats differ from it" if differ else ""))
+        cycles = cycles[keep]
+    return cycles, reordered, dups, "; ".join(notes)
+
+
+def _salvage_notes(path: Path, mark: dict[str, str]) -> tuple[bool, int, list[str]]:
+    """What a ``sepa.salvage`` mark says about the log the file was salvaged from."""
+    truncated = mark.get("truncated") == "true"
+    try:
+        lost = int(mark.get("bytes_lost", "0"))
+    except ValueError:
+        lost = 0
+    notes = []
+    src = mark.get("source", "?")
+    if truncated:
+        notes.append(f"{path}: salvaged from {src}, which was truncated ({lost} bytes after its last complete "
+                     "record lost): whatever the writer had not written is missing")
+    damaged = mark.get("bytes_damaged", "0")
+    if damaged not in ("", "0"):
+        notes.append(f"{path}: salvaged from {src}, in which {damaged} damaged or repeated bytes were skipped")
+    return truncated, lost, notes
+
+
+def _salvage_damage(mark: dict[str, str]) -> list[dict]:
+    try:
+        ranges = json.loads(mark.get("damage", "[]"))
+        return [{"file": mark.get("source", "?"), "offset": int(d["offset"]), "length": int(d["length"]),
+                 "what": f"{d['what']} (before salvage)"} for d in ranges]
+    except (ValueError, TypeError, KeyError):
+        return [{"file": mark.get("source", "?"), "offset": 0, "length": 0, "what": "unreadable salvage record"}]
 
 
 def _order_parts(scans: list[FileScan]) -> tuple[list[FileScan], list[str]]:
