@@ -192,3 +192,35 @@ def test_a_log_closed_without_an_end_state_does_not_read_stopped(tmp_path):
                   events=[{"t_s": 0.0, "kind": "state", "from": "starting", "to": "tracking"}])
     r = metrics.analyze(read_log(p))
     assert r["state"] == "ended while tracking"
+
+
+def test_damage_outside_the_chunks_is_caught_by_the_data_section_crc_when_written(tmp_path):
+    """Metadata records carry no CRC of their own; a writer that records the data-section CRC
+    (mcap's enable_data_crcs) makes a flip there visible. sepa's writer does not record it yet."""
+    from mcap.writer import Writer
+
+    p = tmp_path / "crc.mcap"
+    with open(p, "wb") as f:
+        w = Writer(f, enable_data_crcs=True)
+        w.start(profile="", library="test")
+        w.add_metadata("sepa", {"rate_hz": "1000.0", "run_id": "x"})
+        s = w.register_schema("sepa.Event", "jsonschema", b"{}")
+        ch = w.register_channel("/sepa/events", "json", s)
+        w.add_message(ch, log_time=0, data=b'{"t_s": 0.0, "kind": "mark"}', publish_time=0)
+        w.finish()
+    good = read_log(p)
+    assert not good.damaged and good.metadata["sepa"]["rate_hz"] == "1000.0"
+    data = bytearray(p.read_bytes())
+    at = data.index(b"1000.0")
+    data[at + 3] ^= 0x01  # "1000.0" -> "1001.0": still a valid metadata record
+    p.write_bytes(bytes(data))
+    bad = read_log(p)
+    assert bad.metadata["sepa"]["rate_hz"] == "1001.0"
+    assert bad.damaged and any("data section fails its CRC" in w for w in bad.warnings)
+
+
+def test_a_damaged_rate_in_the_metadata_is_warned_about(tmp_path):
+    p = write_log(tmp_path / "rate.mcap", blank_cycles(2000), metadata={"rate_hz": "1004.0"})  # a 1-bit flip of "1000.0"
+    log = read_log(p)
+    assert any("rate_hz 1004.0 disagrees" in w for w in log.warnings)
+    assert not any("rate_hz" in w for w in read_log(write_log(tmp_path / "ok.mcap", blank_cycles(2000))).warnings)

@@ -315,10 +315,18 @@ class FileScan:
         try:
             f.seek(max(0, self.size - 8 - 29))
             tail = f.read(37)
-            if len(tail) == 37 and tail[-8:] == MCAP_MAGIC and tail[0] == Opcode.FOOTER:
-                op, length, summary_start, _offsets, _crc = struct.unpack_from("<BQQQI", tail, 0)
-                if length == 20 and summary_start < self.size:
-                    self._summary_start = summary_start
+            if len(tail) != 37 or tail[-8:] != MCAP_MAGIC or tail[0] != Opcode.FOOTER:
+                return
+            op, length, summary_start, _offsets, crc = struct.unpack_from("<BQQQI", tail, 0)
+            footer_at = self.size - 37
+            if length != 20 or not 0 < summary_start <= footer_at:
+                return
+            if crc:  # trust the summary only when it is the one the footer describes
+                f.seek(summary_start)
+                if zlib.crc32(tail[:25], zlib.crc32(f.read(footer_at - summary_start))) != crc:
+                    self.warnings.append(f"{self.path}: the summary section fails its CRC: not used")
+                    return
+            self._summary_start = summary_start
             f.seek(0)
             summary = SeekingReader(f).get_summary()
             if summary is None:
@@ -628,11 +636,12 @@ class FileScan:
         info = ChunkInfo(offset=start, length=total, compression=chunk.compression,
                          compressed_size=len(chunk.data), uncompressed_size=chunk.uncompressed_size,
                          message_start_time=chunk.message_start_time, message_end_time=chunk.message_end_time)
-        try:
-            self._chunk_records(data, info, dry=True)
-        except (_Damaged, *_RECORD_ERRORS) as exc:  # (with CRCs off) records that do not parse
-            self._damaged_chunk(start, total, f"holds records that do not parse ({exc})")
-            raise _Handled() from None
+        if not (self.validate_crcs and chunk.uncompressed_crc):
+            try:  # no CRC vouches for the content: check that it parses before taking any of it
+                self._chunk_records(data, info, dry=True)
+            except (_Damaged, *_RECORD_ERRORS) as exc:
+                self._damaged_chunk(start, total, f"holds records that do not parse ({exc})")
+                raise _Handled() from None
         self._seen_chunks.add(key)
         self._chunk_records(data, info)
         self.chunks.append(info)
@@ -847,6 +856,9 @@ def read_log(paths: list[Path] | Path | str, validate_crcs: bool = True) -> Log:
         if reordered:  # the events and status of the displaced chunks are out of order too
             events.sort(key=lambda e: _t_of(e))
             status.sort(key=lambda e: _t_of(e))
+    note = _check_rate(metadata.get(META_SEPA, {}), cycles)
+    if note:
+        warnings.append(note)
     expected = sum(s.expected_cycles for s in scans)
     if (damage or truncated) and expected and expected != len(cycles) + dups:
         warnings.append(f"the summary counts {expected} cycle records; {len(cycles)} were read"
@@ -867,6 +879,39 @@ def read_log(paths: list[Path] | Path | str, validate_crcs: bool = True) -> Log:
         expected_cycles=expected,
         salvaged=salvaged,
     )
+
+
+#: the metadata's loop rate and the cycles' median period may differ by this fraction (the median
+#: period of a real-time loop that keeps absolute deadlines is within a few µs of nominal)
+_RATE_TOLERANCE = 0.002
+
+
+def _check_rate(meta: dict[str, str], cycles: np.ndarray) -> str | None:
+    """A warning when the ``rate_hz`` metadata is not a rate or disagrees with the cycles' median
+    period (from ``t_s`` and the cycle numbers). Metadata records carry no CRC: this catches a
+    damaged rate before it skews figures."""
+    value = meta.get("rate_hz")
+    if value is None:
+        return None
+    try:
+        rate = float(value)
+    except ValueError:
+        rate = float("nan")
+    if not (rate > 0.0 and np.isfinite(rate)):
+        return f"metadata rate_hz {value!r} is not a loop rate (damaged metadata?)"
+    if len(cycles) <= 10:
+        return None
+    steps = np.diff(cycles["cycle"].astype(np.int64))
+    ok = steps > 0
+    period = np.diff(cycles["t_s"])[ok] / steps[ok]  # per cycle, across gaps too
+    period = period[period > 0]
+    if not len(period):
+        return None
+    median = float(np.median(period))
+    if abs(median * rate - 1.0) > _RATE_TOLERANCE:
+        return (f"metadata rate_hz {value} disagrees with the cycles' median period {median * 1e3:.4g} ms "
+                f"({1.0 / median:.6g} Hz): damaged metadata, or a loop that mostly ran late")
+    return None
 
 
 def _t_of(e: dict) -> float:
