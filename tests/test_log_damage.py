@@ -124,7 +124,7 @@ def test_a_repeated_chunk_is_read_once_and_reported(run, tmp_path):
     log = read_log(p)
     assert log.cycles.tobytes() == run.full.cycles.tobytes()
     assert len(log.events) == len(run.full.events) and len(log.status) == len(run.full.status)
-    assert log.damaged and "repeat" in log.damage[0]["what"] and log.damage[0]["offset"] == b
+    assert log.damaged and any("repeat" in d["what"] and d["offset"] == b for d in log.damage)
     assert any("repeats an earlier chunk" in w for w in log.warnings)
     r = metrics.analyze(log)
     assert r["cycles"] == len(run.full.cycles) and r["recorder"]["damaged"]

@@ -148,6 +148,8 @@ class ChunkInfo:
     channels: set[int] = field(default_factory=set)
     index_offsets: dict[int, int] = field(default_factory=dict)
     index_length: int = 0
+    t_lo: int | None = None  #: the earliest and latest log time of its messages, ns
+    t_hi: int | None = None
 
 
 class _CycleSink:
@@ -279,6 +281,7 @@ class FileScan:
         self._summary_channels: dict[int, Channel] = {}
         self._seen_chunks: set[tuple[int, int, int, int]] = set()
         self._index_target: ChunkInfo | None = None  # the chunk the next message indexes belong to
+        self._index_data: bytes | None = None         # and its decompressed records
         self._warned: set[str] = set()
 
     # -- entry -----------------------------------------------------------------------------------
@@ -324,7 +327,10 @@ class FileScan:
             if crc:  # trust the summary only when it is the one the footer describes
                 f.seek(summary_start)
                 if zlib.crc32(tail[:25], zlib.crc32(f.read(footer_at - summary_start))) != crc:
-                    self.warnings.append(f"{self.path}: the summary section fails its CRC: not used")
+                    self.damage.append({"file": str(self.path), "offset": summary_start,
+                                        "length": footer_at - summary_start, "what": "a summary that fails its CRC"})
+                    self.warnings.append(f"{self.path}: the summary section fails its CRC: not used (the "
+                                         "records are read from the data section)")
                     return
             self._summary_start = summary_start
             f.seek(0)
@@ -529,7 +535,15 @@ class FileScan:
                 raise _Damaged("a message index whose lengths do not add up")
             c = self._index_target
             if c is not None:
-                c.index_offsets[_U16.unpack_from(body, 0)[0]] = start
+                ch = _U16.unpack_from(body, 0)[0]
+                # read_log does not use message indexes; salvage copies them, so it checks them
+                if not self.decode and not self._index_matches(ch, body):
+                    self.damage.append({"file": str(self.path), "offset": start, "length": total,
+                                        "what": "a message index that does not match its chunk"})
+                    self.warnings.append(f"{self.path}: message index at byte {start} (channel {ch}) does not "
+                                         "match its chunk (damaged): not used, the chunk is read whole")
+                    raise _Handled()
+                c.index_offsets[ch] = start
                 c.index_length += total
             return
         self._index_target = None
@@ -551,6 +565,26 @@ class FileScan:
         elif op == Opcode.HEADER:
             self.header = Header.read(_stream(body))
         # DataEnd handled by the caller
+
+    def _index_matches(self, ch: int, body: bytes) -> bool:
+        """Whether every entry (log time, offset) of a message index points at a message of
+        channel ``ch`` with that log time in the chunk just read (indexes are outside its CRC)."""
+        data = self._index_data
+        if data is None:
+            return True
+        e = np.frombuffer(body, dtype="<u8", offset=6).reshape(-1, 2)
+        if not len(e):
+            return True
+        off = e[:, 1]
+        if int(off.max()) + 9 + _MSG_HDR.size > len(data):
+            return False
+        buf = np.frombuffer(data, dtype=np.uint8)
+        off = off.astype(np.int64)
+        ops = buf[off]
+        fields = buf[off[:, None] + np.arange(9, 9 + 14)]  # channel u16, sequence u32, log time u64
+        chs = fields[:, 0:2].copy().view("<u2")[:, 0]
+        t = fields[:, 6:14].copy().view("<u8")[:, 0]
+        return bool(np.all(ops == Opcode.MESSAGE) and np.all(chs == ch) and np.all(t == e[:, 0]))
 
     def _schema(self, s: Schema, start: int | None = None) -> None:
         copy = self._summary_schemas.get(s.id)
@@ -644,8 +678,18 @@ class FileScan:
                 raise _Handled() from None
         self._seen_chunks.add(key)
         self._chunk_records(data, info)
+        if info.t_lo is not None and (info.t_lo, info.t_hi) != (info.message_start_time, info.message_end_time):
+            # the chunk's time range is outside its CRC: a flip there misleads indexed readers
+            self.damage.append({"file": str(self.path), "offset": start, "length": 24,
+                                "what": "a chunk header whose time range differs from its messages'"})
+            self.warnings.append(
+                f"{self.path}: chunk at byte {start} claims messages from {info.message_start_time} to "
+                f"{info.message_end_time} ns but holds {info.t_lo} to {info.t_hi} ns (damaged header; its "
+                "records are intact and read; salvage writes the true range)")
+            info.message_start_time, info.message_end_time = info.t_lo, info.t_hi
         self.chunks.append(info)
         self._index_target = info
+        self._index_data = data
 
     def _chunk_records(self, data: bytes, info: ChunkInfo, dry: bool = False) -> None:
         """The records of one decompressed chunk. ``dry``: only check that they parse."""
@@ -668,7 +712,7 @@ class FileScan:
                 ch = _U16.unpack_from(data, body)[0]
                 info.channels.add(ch)
                 if ch == self.cycle_channel and length == _CYCLE_BODY_BYTES:
-                    p += self._cycle_run(data, p, n) * _CYCLE_MESSAGE_BYTES
+                    p += self._cycle_run(data, p, n, info) * _CYCLE_MESSAGE_BYTES
                     continue
                 ch, _seq, log_t, _pub = _MSG_HDR.unpack_from(data, body)
                 self._message(ch, log_t, data[body + _MSG_HDR.size:end], info)
@@ -682,7 +726,7 @@ class FileScan:
                     self._channel(c, None)
             p = end
 
-    def _cycle_run(self, data: bytes, p: int, n: int) -> int:
+    def _cycle_run(self, data: bytes, p: int, n: int, info: ChunkInfo) -> int:
         """Length of the run of cycle messages starting at p; its payloads go to the sink."""
         maxk = (n - p) // _CYCLE_MESSAGE_BYTES
         cid = self.cycle_channel
@@ -706,12 +750,17 @@ class FileScan:
         lo, hi = int(log.min()), int(log.max())
         self.time_min = lo if self.time_min is None else min(self.time_min, lo)
         self.time_max = hi if self.time_max is None else max(self.time_max, hi)
+        info.t_lo = lo if info.t_lo is None else min(info.t_lo, lo)
+        info.t_hi = hi if info.t_hi is None else max(info.t_hi, hi)
         return k
 
     def _message(self, ch: int, log_t: int, data: bytes, info: ChunkInfo | None) -> None:
         self.msg_counts[ch] = self.msg_counts.get(ch, 0) + 1
         self.time_min = log_t if self.time_min is None else min(self.time_min, log_t)
         self.time_max = log_t if self.time_max is None else max(self.time_max, log_t)
+        if info is not None:
+            info.t_lo = log_t if info.t_lo is None else min(info.t_lo, log_t)
+            info.t_hi = log_t if info.t_hi is None else max(info.t_hi, log_t)
         channel = self.channels.get(ch)
         if channel is None:
             self._warn_once(f"ch{ch}", f"messages on channel id {ch}, which has no channel record")
@@ -884,6 +933,8 @@ def read_log(paths: list[Path] | Path | str, validate_crcs: bool = True) -> Log:
 #: the metadata's loop rate and the cycles' median period may differ by this fraction (the median
 #: period of a real-time loop that keeps absolute deadlines is within a few µs of nominal)
 _RATE_TOLERANCE = 0.002
+#: cycles the median period is taken over (the first of the log)
+_RATE_SAMPLE = 20_000
 
 
 def _check_rate(meta: dict[str, str], cycles: np.ndarray) -> str | None:
@@ -901,9 +952,10 @@ def _check_rate(meta: dict[str, str], cycles: np.ndarray) -> str | None:
         return f"metadata rate_hz {value!r} is not a loop rate (damaged metadata?)"
     if len(cycles) <= 10:
         return None
-    steps = np.diff(cycles["cycle"].astype(np.int64))
+    block = cycles[: _RATE_SAMPLE]  # a long block is as good as the whole log, and far cheaper
+    steps = np.diff(block["cycle"].astype(np.int64))
     ok = steps > 0
-    period = np.diff(cycles["t_s"])[ok] / steps[ok]  # per cycle, across gaps too
+    period = np.diff(block["t_s"])[ok] / steps[ok]  # per cycle, across gaps too
     period = period[period > 0]
     if not len(period):
         return None
