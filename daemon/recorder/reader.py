@@ -346,12 +346,19 @@ class FileScan:
             self._summary_schemas, self._summary_channels = {}, {}
 
     def _walk(self, f) -> None:
-        magic = f.read(len(MCAP_MAGIC))
-        if magic != MCAP_MAGIC:
+        magic = f.read(len(MCAP_MAGIC) + 1)
+        if magic[:8] != MCAP_MAGIC:
             if len(magic) < len(MCAP_MAGIC) and MCAP_MAGIC.startswith(magic):
                 self._cut(0, "the file ends inside the MCAP magic")
                 return
-            raise LogReadError(f"{self.path} is not an MCAP file (bad magic {magic[:8]!r})")
+            wrong = sum(a != b for a, b in zip(magic, MCAP_MAGIC))
+            if len(magic) == 9 and wrong <= 2 and magic[8] == Opcode.HEADER:  # a damaged magic
+                self.damage.append({"file": str(self.path), "offset": 0, "length": 8,
+                                    "what": f"a damaged MCAP magic {magic[:8]!r}"})
+                self.warnings.append(f"{self.path}: the MCAP magic is damaged ({magic[:8]!r}) but an MCAP "
+                                     "header follows it: read on")
+            else:
+                raise LogReadError(f"{self.path} is not an MCAP file (bad magic {magic[:8]!r})")
         pos = len(MCAP_MAGIC)
         self.good_end = pos
         in_summary = False
