@@ -224,3 +224,17 @@ def test_a_damaged_rate_in_the_metadata_is_warned_about(tmp_path):
     log = read_log(p)
     assert any("rate_hz 1004.0 disagrees" in w for w in log.warnings)
     assert not any("rate_hz" in w for w in read_log(write_log(tmp_path / "ok.mcap", blank_cycles(2000))).warnings)
+
+
+def test_losing_the_first_chunk_keeps_the_rest_readable_through_the_summarys_channels(run, tmp_path):
+    """The schemas and channels are in the first chunk; the summary repeats them."""
+    at = run.chunks[0].chunk_start_offset + 9 + 8 + 8 + 8 + 4 + 4
+    bad = bytearray(run.data)
+    bad[at + 2] ^= 0x10
+    bad[0] ^= 0x01  # and the MCAP magic
+    p = tmp_path / "first.mcap"
+    p.write_bytes(bytes(bad))
+    log = read_log(p)
+    want = run.full.cycles[~np.isin(run.full.cycles["cycle"], run.chunk_cycles[0])]
+    assert len(want) and log.cycles.tobytes() == want.tobytes()
+    assert {d["offset"] for d in log.damage} == {0, run.chunks[0].chunk_start_offset}

@@ -37,8 +37,7 @@ import numpy as np
 from mcap.data_stream import ReadDataStream
 from mcap.exceptions import McapError
 from mcap.opcode import Opcode
-from mcap.reader import SeekingReader
-from mcap.records import Attachment, Channel, Chunk, Header, Metadata, Schema
+from mcap.records import Attachment, Channel, Chunk, Header, Metadata, Schema, Statistics
 
 from sepa import LOG_SCHEMA_VERSION
 from sepa.errors import SepaError
@@ -333,17 +332,29 @@ class FileScan:
                                          "records are read from the data section)")
                     return
             self._summary_start = summary_start
-            f.seek(0)
-            summary = SeekingReader(f).get_summary()
-            if summary is None:
-                return
-            self._summary_schemas = dict(summary.schemas)
-            self._summary_channels = dict(summary.channels)
-            if summary.statistics is not None:
-                ids = [c.id for c in summary.channels.values() if c.topic == CYCLE_TOPIC]
-                self.expected_cycles = sum(summary.statistics.channel_message_counts.get(i, 0) for i in ids)
+            f.seek(summary_start)
+            summary = f.read(footer_at - summary_start)
+            schemas, channels, counts = {}, {}, None
+            p = 0
+            while p + 9 <= len(summary):  # the summary's own records (its footer already checked)
+                op, length = _OPLEN.unpack_from(summary, p)
+                body = summary[p + 9: p + 9 + length]
+                if op == Opcode.SCHEMA:
+                    sc = Schema.read(_stream(body))
+                    schemas[sc.id] = sc
+                elif op == Opcode.CHANNEL:
+                    c = Channel.read(_stream(body))
+                    channels[c.id] = c
+                elif op == Opcode.STATISTICS:
+                    counts = Statistics.read(_stream(body)).channel_message_counts
+                p += 9 + length
+            self._summary_schemas, self._summary_channels = schemas, channels
+            if counts is not None:
+                ids = [c.id for c in channels.values() if c.topic == CYCLE_TOPIC]
+                self.expected_cycles = sum(counts.get(i, 0) for i in ids)
         except Exception:  # noqa: BLE001 - a cut or damaged summary: no hints, the walk will tell
             self._summary_schemas, self._summary_channels = {}, {}
+            self.expected_cycles = 0
 
     def _walk(self, f) -> None:
         magic = f.read(len(MCAP_MAGIC) + 1)
