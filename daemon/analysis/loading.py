@@ -4,8 +4,9 @@
 (``run.mcap``, ``run.001.mcap`` …, any order). A single first part whose later parts lie next to
 it brings them in (:func:`run_parts`). Parts of different runs are refused (compare them with
 ``sepa compare`` instead). Reading is :func:`sepa.recorder.reader.read_log`; a cut file is read
-up to its last complete chunk and the loss is reported in ``Log.warnings`` — every command prints
-those warnings, nothing is dropped silently.
+up to its last complete chunk, a damaged chunk is skipped, repeated and reordered chunks are
+recognised by the records' cycle numbers, and all of it is reported in ``Log.warnings`` and
+``Log.damage`` — every command prints those warnings, nothing is dropped silently.
 """
 
 from __future__ import annotations
