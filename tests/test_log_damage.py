@@ -14,6 +14,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from mcap.data_stream import ReadDataStream
 from mcap.reader import breakup_chunk, make_reader
 from mcap.records import Chunk, Message
 
@@ -42,7 +43,6 @@ class RunLog:
             self.chunk_cycles: list[np.ndarray] = []
             for ci in self.chunks:
                 f.seek(ci.chunk_start_offset + 9)
-                from mcap.data_stream import ReadDataStream
                 chunk = Chunk.read(ReadDataStream(f))
                 payload = b"".join(r.data for r in breakup_chunk(chunk, validate_crc=True)
                                    if isinstance(r, Message) and r.channel_id == cycle_ch)

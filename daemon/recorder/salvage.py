@@ -79,9 +79,10 @@ class SalvageReport:
 
 
 def salvage(src: Path | str, dst: Path | str, overwrite: bool = False) -> SalvageReport:
-    """Write a valid MCAP file ``dst`` with everything complete in ``src``.
+    """Write a valid MCAP file ``dst`` with everything complete and intact in ``src``.
 
-    Raises SalvageError when ``src`` holds no complete MCAP header, when ``dst`` is ``src``, or
+    Raises SalvageError when ``src`` holds neither a complete MCAP header nor an intact chunk,
+    when ``dst`` is ``src``, or
     when ``dst`` exists and ``overwrite`` is False; LogReadError when ``src`` is not MCAP.
     """
     src, dst = Path(src), Path(dst)
@@ -123,8 +124,6 @@ def salvage(src: Path | str, dst: Path | str, overwrite: bool = False) -> Salvag
                 head = hb.end()
                 fout.write(head)
                 at += len(head)
-                if spans and spans[0][0] == len(MCAP_MAGIC):
-                    raise SalvageError(f"salvage: {src}: no header record but data at its place")  # cannot happen
             new_starts = []
             for a, b in spans:
                 new_starts.append(at)
