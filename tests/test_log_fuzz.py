@@ -1,6 +1,7 @@
 """Fuzzing the log reader and salvage: a log made by the real recorder, damaged at random.
 
-Each example damages a copy of one recorded run with real byte edits — a cut at a random offset,
+Each example damages a copy of one recorded run (zstd-compressed chunks, then uncompressed
+ones) with real byte edits — a cut at a random offset,
 1-3 bit flips, a chunk repeated, two chunks swapped, a chunk or a random range zeroed — then reads
 it with ``read_log``, salvages it and reads the salvaged file (also with the mcap library's own
 reader). Whatever the damage:
@@ -14,7 +15,7 @@ reader). Whatever the damage:
 * salvage keeps exactly what the reader read, and the salvaged file still says what was wrong.
 
 Hypothesis is derandomized (same examples every run). ``SEPA_FUZZ_EXAMPLES`` sets the number of
-examples (default 200 for ``make test``; tens of thousands for a long run). The counts of what
+examples per compression (default 200 for ``make test``; tens of thousands for a long run). The counts of what
 was tried and found are printed at the end of the module (past pytest's capture, so they show
 without ``-s``).
 """
@@ -80,16 +81,20 @@ class Base:
         return {k for k, (a, b) in enumerate(zip(self.starts, self.ends)) if a < hi and lo < b}
 
 
-@pytest.fixture(scope="module")
+@pytest.fixture(scope="module", params=["zstd", "none"])
 def base(tmp_path_factory, request) -> Base:
+    """The recorded run, with zstd-compressed chunks and with uncompressed ones (where a flip in
+    the data is caught by the CRC alone)."""
     d = tmp_path_factory.mktemp("fuzzbase")
-    loaded = load_config(None, ["sim.time_base=lockstep", "recorder.chunk_bytes=32768"])
+    loaded = load_config(None, ["sim.time_base=lockstep", "recorder.chunk_bytes=32768",
+                                f"recorder.compression={request.param}"])
     run_task(loaded, log_path=d / "run.mcap", duration_s=1.0)
     b = Base(d / "run.mcap")
     assert len(b.starts) >= 8
     yield b
     line = ", ".join(f"{k} {v}" for k, v in sorted(COUNTS.items()))
-    text = f"[log fuzz] {EXAMPLES} examples: {line}"
+    text = f"[log fuzz, {request.param} chunks] {EXAMPLES} examples: {line}"
+    COUNTS.clear()
     capture = request.config.pluginmanager.get_plugin("capturemanager")
     if capture is not None:
         with capture.global_and_fixture_disabled():
