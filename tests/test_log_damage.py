@@ -105,6 +105,7 @@ def test_a_bit_flip_in_one_chunks_compression_name_loses_that_chunk_only(run, tm
     rec = r["recorder"]
     assert rec["damaged"] and rec["damaged_ranges"] == 1 and rec["records_lost"] == len(lost)
     assert rec["missing_records"] == len(lost) and rec["cycle_gaps"] == 1
+    assert rec["records_lost_to_damage"] == len(lost) and rec["dropped"] == 0  # lost, not dropped
     assert r["state"] == "completed"  # the end-state event is in a later chunk
     assert "DAMAGED" in metrics.format_text(r)
 
@@ -115,6 +116,7 @@ def test_a_bit_flip_in_one_chunks_compression_name_loses_that_chunk_only(run, tm
     fixed = read_log(out)
     assert fixed.cycles.tobytes() == want.tobytes() and fixed.salvaged is not None
     assert fixed.damaged and "before salvage" in fixed.damage[0]["what"] and not fixed.truncated
+    assert fixed.records_lost_to_damage == len(lost) and fixed.expected_cycles == len(run.full.cycles)
 
 
 def test_a_repeated_chunk_is_read_once_and_reported(run, tmp_path):

@@ -179,6 +179,9 @@ def check_log(base: Base, log, allowed: set[int] | None, cut_at: int | None) -> 
     assert np.all(idx >= 0), "a cycle number that was never recorded"
     raw = c.view(np.uint8).reshape(len(c), base.raw.shape[1])
     assert np.array_equal(raw, base.raw[idx]), "a cycle record that differs from the recorded one"
+    steps = np.diff(nums)
+    in_gaps = int(np.sum(steps[steps > 1] - 1))
+    assert in_gaps == log.records_lost_to_damage, "records missing in gaps not put down to the damage (false drops)"
     missing = set(base.by_cycle) - set(int(x) for x in nums)
     if cut_at is not None:
         gone = {k for k, a in enumerate(base.starts) if base.ends[k] > cut_at}

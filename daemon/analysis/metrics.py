@@ -313,7 +313,7 @@ def guard_metrics(cycles: np.ndarray) -> dict:
 def recorder_metrics(log, cycles: np.ndarray) -> dict:
     """Records in the window; dropped = the larger of what the recorder reported (its last
     ``recorder.dropped`` event) and the cycle indexes missing between consecutive records of the
-    whole log; the window's own gaps; damage (truncation, bytes lost, chunks skipped as damaged
+    whole log, less those missing where damaged ranges were skipped; the window's own gaps; damage (truncation, bytes lost, chunks skipped as damaged
     or repeated, records dropped as repeats or put back in order, salvage)."""
     def last_total(kind: str) -> int:
         vals = [int(e.get("dropped_total", 0)) for e in log.events if e.get("kind") == kind]
@@ -328,6 +328,8 @@ def recorder_metrics(log, cycles: np.ndarray) -> dict:
 
     n_gaps, missing = gaps(cycles)
     _, missing_all = gaps(log.cycles)
+    # records missing where damaged ranges were skipped were lost to damage, not dropped
+    missing_all = max(0, missing_all - int(getattr(log, "records_lost_to_damage", 0)))
     return {
         "records": int(len(cycles)),
         "dropped": max(last_total("recorder.dropped"), missing_all),
@@ -354,6 +356,7 @@ def damage_metrics(log) -> dict:
         "reordered_records": int(getattr(log, "reordered", 0)),
         "records_expected": expected or None,
         "records_lost": max(0, expected - len(log.cycles)) if expected else None,
+        "records_lost_to_damage": int(getattr(log, "records_lost_to_damage", 0)),
         "salvaged": getattr(log, "salvaged", None) is not None,
     }
 
@@ -455,7 +458,8 @@ def format_text(result: dict) -> str:
     if rec.get("damaged"):
         lost = "" if rec.get("records_lost") is None else f", {rec['records_lost']} of {rec['records_expected']} records lost"
         lines.append(f"DAMAGED:  {rec['damaged_ranges']} damaged or repeated ranges ({rec['bytes_damaged']} bytes) "
-                     f"skipped, {rec['duplicates_dropped']} repeated records dropped, {rec['reordered_records']} "
+                     f"skipped ({rec['records_lost_to_damage']} cycle records lost there), "
+                     f"{rec['duplicates_dropped']} repeated records dropped, {rec['reordered_records']} "
                      f"records put back in order{lost} (see the warnings)")
     if rec["cycle_gaps"] or rec["truncated"] or rec["events_dropped"]:
         lines.append(f"recorder: {rec['cycle_gaps']} gaps ({rec['missing_records']} records missing) in the window, "

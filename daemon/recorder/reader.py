@@ -104,6 +104,8 @@ class Log:
     bytes_lost: int = 0  #: bytes after the last complete record, all files (and before a salvage)
     #: byte ranges skipped as damaged or repeated: {"file", "offset", "length", "what"}
     damage: list[dict] = field(default_factory=list)
+    #: cycle records missing where damaged ranges were skipped (the gap in cycle numbers there)
+    records_lost_to_damage: int = 0
     duplicates_dropped: int = 0  #: cycle records whose cycle number was already read (dropped)
     reordered: int = 0           #: cycle records that were out of cycle-number order (put back)
     expected_cycles: int = 0     #: cycle records the intact summaries count (0: unknown)
@@ -159,6 +161,9 @@ class _CycleSink:
         self.keep = keep
         self.count = 0
         self.last_t_s: float | None = None
+        self.last_cycle: int | None = None  #: cycle number of the last record added
+        self.lost_to_damage = 0              #: cycle numbers skipped across damaged ranges
+        self._gap = False
         self._rows = _alloc_rows(max(expected, 1024) if keep else 0)
 
     def _reserve(self, n: int) -> None:
@@ -168,10 +173,20 @@ class _CycleSink:
             grown[: self.count] = self._rows[: self.count]
             self._rows = grown
 
+    def mark_gap(self) -> None:
+        """Records were lost here (a damaged range was skipped): the gap in cycle numbers up to
+        the next record added counts as lost to damage."""
+        self._gap = True
+
     def add_rows(self, rows: np.ndarray) -> None:
         """rows: (k, CYCLE_RECORD_SIZE) uint8, possibly strided."""
         k = len(rows)
         self.last_t_s = struct.unpack_from("<d", rows[-1, 12:20].tobytes())[0]
+        first = struct.unpack_from("<Q", rows[0, 4:12].tobytes())[0]
+        if self._gap and self.last_cycle is not None:
+            self.lost_to_damage += max(0, first - self.last_cycle - 1)
+        self._gap = False
+        self.last_cycle = struct.unpack_from("<Q", rows[-1, 4:12].tobytes())[0]
         if self.keep:
             self._reserve(k)
             self._rows[self.count: self.count + k] = rows
@@ -309,6 +324,11 @@ class FileScan:
     @property
     def bytes_damaged(self) -> int:
         return sum(d["length"] for d in self.damage)
+
+    @property
+    def records_lost_to_damage(self) -> int:
+        """Cycle records missing across the ranges this scan skipped (from the cycle numbers)."""
+        return self.cycles.lost_to_damage
 
     def _read_summary(self, f) -> None:
         """From an intact summary: the cycle-count hint, where the data section ends, and the
@@ -486,6 +506,7 @@ class FileScan:
 
     def _skip(self, at: int, nxt: int, why: str) -> None:
         self.damage.append({"file": str(self.path), "offset": at, "length": nxt - at, "what": why})
+        self.cycles.mark_gap()
         self.warnings.append(
             f"{self.path}: damaged at byte {at}: {why}; {nxt - at} bytes skipped, reading goes on at "
             f"byte {nxt} (the records in them are lost)")
@@ -494,6 +515,7 @@ class FileScan:
     def _damaged_chunk(self, start: int, total: int, why: str) -> None:
         """A chunk whose framing is intact but whose content is not: that chunk is lost."""
         self.damage.append({"file": str(self.path), "offset": start, "length": total, "what": why})
+        self.cycles.mark_gap()
         self.warnings.append(f"{self.path}: chunk at byte {start} ({total} bytes) {why}: skipped, "
                              "its records are lost")
         self._index_target = None
@@ -912,6 +934,7 @@ def read_log(paths: list[Path] | Path | str, validate_crcs: bool = True) -> Log:
         warnings += notes
         damage += _salvage_damage(mark)
     cycles = sink.array()
+    lost_to_damage = sink.lost_to_damage
     events = [e for s in scans for e in s.events]
     status = [m for s in scans for m in s.status]
     runs = {s.sepa_metadata.get("run_id", "") for s in scans}
@@ -927,6 +950,8 @@ def read_log(paths: list[Path] | Path | str, validate_crcs: bool = True) -> Log:
     if note:
         warnings.append(note)
     expected = sum(s.expected_cycles for s in scans)
+    if salvaged is not None:  # the salvaged file's own summary counts only what was recovered
+        expected = int(salvaged.get("cycles_expected", "0") or 0)
     if (damage or truncated) and expected and expected != len(cycles) + dups:
         warnings.append(f"the summary counts {expected} cycle records; {len(cycles)} were read"
                         + (f" ({expected - len(cycles)} lost)" if expected > len(cycles) else ""))
@@ -945,6 +970,8 @@ def read_log(paths: list[Path] | Path | str, validate_crcs: bool = True) -> Log:
         reordered=reordered,
         expected_cycles=expected,
         salvaged=salvaged,
+        records_lost_to_damage=lost_to_damage + (int(salvaged.get("records_lost_to_damage", "0") or 0)
+                                                 if salvaged else 0),
     )
 
 

@@ -112,6 +112,9 @@ def salvage(src: Path | str, dst: Path | str, overwrite: bool = False) -> Salvag
         "bytes_damaged": str(scan.bytes_damaged + int(prior.get("bytes_damaged", "0") or 0)),
         "damage": json.dumps(damage),
         "cycles_recovered": str(scan.cycle_count),
+        # what the source's summary counted (0: unknown) and the records its damage cost
+        "cycles_expected": prior.get("cycles_expected") or str(scan.expected_cycles),
+        "records_lost_to_damage": str(int(prior.get("records_lost_to_damage", "0") or 0) + scan.records_lost_to_damage),
     }
     tmp = dst.with_name(f".{dst.name}.salvage-{os.getpid()}")
     try:
