@@ -10,7 +10,9 @@ reader). Whatever the damage:
 * no silently wrong figure: every cycle record read is byte for byte the recorded one with that
   cycle number, in cycle order, each once; the events read are recorded ones;
 * a damaged chunk loses that chunk only: the cycles missing all belong to chunks whose bytes were
-  touched (for a cut: the chunks the cut runs through or after); a repeat or a swap loses nothing;
+  touched (for a cut: the chunks the cut runs through or after; for flips in both the first chunk
+  and the summary, which hold the only two copies of the channels, any); a repeat or a swap loses
+  nothing;
 * anything lost, repeated or reordered is reported (``truncated`` or ``damaged``);
 * salvage keeps exactly what the reader read, and the salvaged file still says what was wrong.
 
@@ -133,6 +135,10 @@ def damage(base: Base, op: tuple) -> tuple[bytes, set[int] | None, str]:
             pos %= len(d)
             b[pos] ^= 1 << bit
             touched |= base.chunks_touching(pos, pos + 1)
+        if 0 in touched and any(pos % len(d) >= base.data_end for pos, _ in op[1]):
+            # the first chunk holds the schemas and channels, the summary their only other copy:
+            # with both damaged, the other chunks' messages cannot be attributed (and are reported lost)
+            touched = set(range(n))
         return bytes(b), touched, kind
     if kind == "zero":
         _, k, off, length, whole = op

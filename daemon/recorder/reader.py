@@ -293,6 +293,8 @@ class FileScan:
         self._summary_start: int | None = None   #: from an intact footer
         self._summary_schemas: dict[int, Schema] = {}
         self._summary_channels: dict[int, Channel] = {}
+        self._fallback_schemas: dict[int, Schema] = {}    # from a summary failing its CRC
+        self._fallback_channels: dict[int, Channel] = {}
         self._seen_chunks: set[tuple[int, int, int, int]] = set()
         self._index_target: ChunkInfo | None = None  # the chunk the next message indexes belong to
         self._index_data: bytes | None = None         # and its decompressed records
@@ -345,29 +347,20 @@ class FileScan:
                 return
             if crc:  # trust the summary only when it is the one the footer describes
                 f.seek(summary_start)
-                if zlib.crc32(tail[:25], zlib.crc32(f.read(footer_at - summary_start))) != crc:
+                summary = f.read(footer_at - summary_start)
+                if zlib.crc32(tail[:25], zlib.crc32(summary)) != crc:
                     self.damage.append({"file": str(self.path), "offset": summary_start,
                                         "length": footer_at - summary_start, "what": "a summary that fails its CRC"})
                     self.warnings.append(f"{self.path}: the summary section fails its CRC: not used (the "
                                          "records are read from the data section)")
+                    # its schema and channel records may still be whole: candidates, used only for
+                    # sepa's own topics when the data section's are lost (see _adopt_summary_channels)
+                    self._fallback_schemas, self._fallback_channels, _ = _summary_records(summary)
                     return
             self._summary_start = summary_start
             f.seek(summary_start)
             summary = f.read(footer_at - summary_start)
-            schemas, channels, counts = {}, {}, None
-            p = 0
-            while p + 9 <= len(summary):  # the summary's own records (its footer already checked)
-                op, length = _OPLEN.unpack_from(summary, p)
-                body = summary[p + 9: p + 9 + length]
-                if op == Opcode.SCHEMA:
-                    sc = Schema.read(_stream(body))
-                    schemas[sc.id] = sc
-                elif op == Opcode.CHANNEL:
-                    c = Channel.read(_stream(body))
-                    channels[c.id] = c
-                elif op == Opcode.STATISTICS:
-                    counts = Statistics.read(_stream(body)).channel_message_counts
-                p += 9 + length
+            schemas, channels, counts = _summary_records(summary)
             self._summary_schemas, self._summary_channels = schemas, channels
             if counts is not None:
                 ids = [c.id for c in channels.values() if c.topic == CYCLE_TOPIC]
@@ -660,12 +653,17 @@ class FileScan:
     def _adopt_summary_channels(self) -> None:
         """Before the first chunk's own records: the summary's schemas and channels, so a first
         chunk lost to damage does not make every later message unattributable."""
-        for sid, s in self._summary_schemas.items():
+        trusted = bool(self._summary_channels)
+        schemas = self._summary_schemas if trusted else self._fallback_schemas
+        channels = self._summary_channels if trusted else {
+            i: c for i, c in self._fallback_channels.items()  # untrusted: sepa's own topics only
+            if c.topic in (CYCLE_TOPIC, EVENT_TOPIC, STATUS_TOPIC)}
+        for sid, s in schemas.items():
             self.schemas.setdefault(sid, s)
-        for cid, c in self._summary_channels.items():
+        for cid, c in channels.items():
             if cid not in self.channels:
                 try:
-                    self._channel(c)
+                    self._channel(c)  # the cycle channel only with this sepa's exact schema
                 except LogReadError:
                     pass  # the data section's own channel record decides (and raises) if it comes
 
@@ -837,6 +835,31 @@ class FileScan:
     @property
     def message_count(self) -> int:
         return sum(self.msg_counts.values())
+
+
+def _summary_records(summary: bytes) -> tuple[dict[int, Schema], dict[int, Channel], dict[int, int] | None]:
+    """The schemas, channels and per-channel message counts in a summary section's bytes (what
+    parses of them: a damaged record ends the walk)."""
+    schemas: dict[int, Schema] = {}
+    channels: dict[int, Channel] = {}
+    counts = None
+    p = 0
+    try:
+        while p + 9 <= len(summary):
+            op, length = _OPLEN.unpack_from(summary, p)
+            body = summary[p + 9: p + 9 + length]
+            if op == Opcode.SCHEMA:
+                sc = Schema.read(_stream(body))
+                schemas[sc.id] = sc
+            elif op == Opcode.CHANNEL:
+                c = Channel.read(_stream(body))
+                channels[c.id] = c
+            elif op == Opcode.STATISTICS:
+                counts = Statistics.read(_stream(body)).channel_message_counts
+            p += 9 + length
+    except _RECORD_ERRORS:
+        pass
+    return schemas, channels, counts
 
 
 _CHUNK_HEAD = struct.Struct("<QQQII")  # start time, end time, uncompressed size, crc, compression length
