@@ -240,3 +240,19 @@ def test_losing_the_first_chunk_keeps_the_rest_readable_through_the_summarys_cha
     want = run.full.cycles[~np.isin(run.full.cycles["cycle"], run.chunk_cycles[0])]
     assert len(want) and log.cycles.tobytes() == want.tobytes()
     assert {d["offset"] for d in log.damage} == {0, run.chunks[0].chunk_start_offset}
+
+
+def test_metadata_whose_form_is_broken_is_reported_as_damage(tmp_path):
+    p = write_log(tmp_path / "meta.mcap", blank_cycles(200), config_json='{"loop": {"rate_hz": 1000.0}}')
+    data = bytearray(p.read_bytes())
+    at = data.index(b'{"loop"')
+    data[at] ^= 0x01  # '{' -> 'z': the configuration JSON no longer parses
+    wall = data.index(b"start_wall_time_ns") + len(b"start_wall_time_ns") + 4 + 1
+    data[wall] ^= 0x40  # a digit becomes a letter
+    p.write_bytes(bytes(data))
+    log = read_log(p)
+    assert log.damaged and {d["what"] for d in log.damage} == {"a damaged sepa.config metadata record",
+                                                             "a damaged sepa metadata record"}
+    assert log.start_wall_time_ns is None  # no crash on the damaged value
+    r = metrics.analyze(log)  # analysed without the configuration, the damage reported
+    assert r["recorder"]["damaged"] and r["cycles"] == 200

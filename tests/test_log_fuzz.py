@@ -14,7 +14,9 @@ reader). Whatever the damage:
   and the summary, which hold the only two copies of the channels, any); a repeat or a swap loses
   nothing;
 * anything lost, repeated or reordered is reported (``truncated`` or ``damaged``);
-* salvage keeps exactly what the reader read, and the salvaged file still says what was wrong.
+* salvage keeps exactly what the reader read, and the salvaged file still says what was wrong;
+* every fifth example is also analysed (``analyze``, its text): no crash, no records "dropped"
+  that damage lost, a cut log never reads "stopped".
 
 Hypothesis is derandomized (same examples every run). ``SEPA_FUZZ_EXAMPLES`` sets the number of
 examples per compression (default 200 for ``make test``; tens of thousands for a long run). The counts of what
@@ -38,6 +40,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from mcap.reader import make_reader
 
+from sepa.analysis import metrics
 from sepa.config import load_config
 from sepa.recorder.reader import LogReadError, read_log
 from sepa.recorder.salvage import SalvageError, salvage
@@ -94,7 +97,7 @@ def base(tmp_path_factory, request) -> Base:
     b = Base(d / "run.mcap")
     assert len(b.starts) >= 8
     yield b
-    line = ", ".join(f"{k} {v}" for k, v in sorted(COUNTS.items()))
+    line = ", ".join(f"{k} {v}" for k, v in sorted(COUNTS.items()) if not k.startswith("_"))
     text = f"[log fuzz, {request.param} chunks] {EXAMPLES} examples: {line}"
     COUNTS.clear()
     capture = request.config.pluginmanager.get_plugin("capturemanager")
@@ -258,6 +261,15 @@ def test_damaged_logs_lose_only_the_damaged_chunks_and_say_so(base, tmp_path_fac
             flagged = log.damaged or log.truncated
             COUNTS["metadata changed (reported)" if flagged else "metadata changed undetected"] += 1
         check_salvage(base, log, p)
+        COUNTS["_n"] += 1
+        if COUNTS["_n"] % 5 == 0:  # the analysis of a damaged log: no crash, no false drops
+            r = metrics.analyze(log, progress=False)
+            metrics.format_text(r)
+            assert r["recorder"]["dropped"] == 0, "records lost to damage counted as dropped by the recorder"
+            assert r["recorder"]["damaged"] == log.damaged and r["recorder"]["truncated"] == log.truncated
+            if log.truncated:
+                assert not r["state"] in ("stopped",), "a cut log read as stopped"
+            COUNTS["analysed"] += 1
     for f in d.iterdir():
         f.unlink()
     d.rmdir()

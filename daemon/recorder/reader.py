@@ -42,7 +42,7 @@ from mcap.records import Attachment, Channel, Chunk, Header, Metadata, Schema, S
 from sepa import LOG_SCHEMA_VERSION
 from sepa.errors import SepaError
 from sepa.record_layout import CYCLE_DTYPE, CYCLE_RECORD_SIZE, CYCLE_SCHEMA_NAME, CYCLE_SCHEMA_TEXT
-from sepa.recorder.channels import CYCLE_TOPIC, EVENT_TOPIC, META_SALVAGE, META_SEPA, STATUS_TOPIC
+from sepa.recorder.channels import CYCLE_TOPIC, EVENT_TOPIC, META_CONFIG, META_SALVAGE, META_SEPA, STATUS_TOPIC
 
 try:
     import zstandard
@@ -122,13 +122,17 @@ class Log:
 
     @property
     def rate_hz(self) -> float | None:
-        value = self.metadata.get(META_SEPA, {}).get("rate_hz")
-        return float(value) if value else None
+        """The nominal loop rate from the metadata, Hz (None: absent or not a rate)."""
+        try:
+            value = float(self.metadata.get(META_SEPA, {}).get("rate_hz") or "nan")
+        except ValueError:
+            return None
+        return value if value > 0.0 and np.isfinite(value) else None
 
     @property
     def start_wall_time_ns(self) -> int | None:
         value = self.metadata.get(META_SEPA, {}).get("start_wall_time_ns")
-        return int(value) if value else None
+        return int(value) if value and value.isdigit() else None
 
     def events_of(self, kind: str) -> list[dict]:
         """Events of one kind, in log order."""
@@ -972,6 +976,11 @@ def read_log(paths: list[Path] | Path | str, validate_crcs: bool = True) -> Log:
     note = _check_rate(metadata.get(META_SEPA, {}), cycles)
     if note:
         warnings.append(note)
+    for name, note in _check_metadata(metadata):
+        warnings.append(f"{first_meta.path}: {note}")
+        at = next(((off, n) for nm, _, off, n in first_meta.metadata if nm == name), (0, 0))
+        damage.append({"file": str(first_meta.path), "offset": at[0], "length": at[1],
+                       "what": f"a damaged {name} metadata record"})
     expected = sum(s.expected_cycles for s in scans)
     if salvaged is not None:  # the salvaged file's own summary counts only what was recovered
         expected = int(salvaged.get("cycles_expected", "0") or 0)
@@ -1032,6 +1041,29 @@ def _check_rate(meta: dict[str, str], cycles: np.ndarray) -> str | None:
         return (f"metadata rate_hz {value} disagrees with the cycles' median period {median * 1e3:.4g} ms "
                 f"({1.0 / median:.6g} Hz): damaged metadata, or a loop that mostly ran late")
     return None
+
+
+#: ``sepa`` metadata values that are decimal integers when intact
+_INT_KEYS = ("log_schema_version", "part_index", "start_wall_time_ns", "cycle_record_bytes")
+
+
+def _check_metadata(metadata: dict[str, dict[str, str]]) -> list[tuple[str, str]]:
+    """(record name, warning) for metadata values that cannot be what the recorder wrote
+    (metadata records carry no CRC; this catches the flips that break a value's form)."""
+    notes = []
+    sepa = metadata.get(META_SEPA, {})
+    for key in _INT_KEYS:
+        value = sepa.get(key)
+        if value is not None and not value.isdigit():
+            notes.append((META_SEPA, f"metadata {META_SEPA}.{key} = {value[:40]!r} is not an integer (damaged)"))
+    config = metadata.get(META_CONFIG, {}).get("json")
+    if config is not None:
+        try:
+            json.loads(config)
+        except ValueError as exc:
+            notes.append((META_CONFIG, f"metadata {META_CONFIG} is not valid JSON ({exc}): damaged; the run's "
+                          "configuration cannot be used"))
+    return notes
 
 
 def _t_of(e: dict) -> float:
