@@ -316,7 +316,8 @@ def guard_metrics(cycles: np.ndarray) -> dict:
 def recorder_metrics(log, cycles: np.ndarray) -> dict:
     """Records in the window; dropped = the larger of what the recorder reported (its last
     ``recorder.dropped`` event) and the cycle indexes missing between consecutive records of the
-    whole log; the window's own gaps; damage (truncation, bytes lost)."""
+    whole log, less those missing where damaged ranges were skipped; the window's own gaps; damage (truncation, bytes lost, chunks skipped as damaged
+    or repeated, records dropped as repeats or put back in order, salvage)."""
     def last_total(kind: str) -> int:
         vals = [int(e.get("dropped_total", 0)) for e in log.events if e.get("kind") == kind]
         return max(vals) if vals else 0
@@ -330,6 +331,8 @@ def recorder_metrics(log, cycles: np.ndarray) -> dict:
 
     n_gaps, missing = gaps(cycles)
     _, missing_all = gaps(log.cycles)
+    # records missing where damaged ranges were skipped were lost to damage, not dropped
+    missing_all = max(0, missing_all - int(getattr(log, "records_lost_to_damage", 0)))
     return {
         "records": int(len(cycles)),
         "dropped": max(last_total("recorder.dropped"), missing_all),
@@ -339,6 +342,25 @@ def recorder_metrics(log, cycles: np.ndarray) -> dict:
         "truncated": bool(log.truncated),
         "bytes_lost": int(log.bytes_lost),
         "parts": len(log.paths),
+        **damage_metrics(log),
+    }
+
+
+def damage_metrics(log) -> dict:
+    """What was damaged in the log as a whole (sepa.recorder.reader.Log's damage fields)."""
+    damage = list(getattr(log, "damage", []))
+    expected = int(getattr(log, "expected_cycles", 0))
+    return {
+        "damaged": bool(damage or getattr(log, "duplicates_dropped", 0) or getattr(log, "reordered", 0)),
+        "damaged_ranges": len(damage),
+        "bytes_damaged": int(sum(int(d.get("length", 0)) for d in damage)),
+        "damage": [{k: d.get(k) for k in ("file", "offset", "length", "what")} for d in damage[:MAX_LISTED]],
+        "duplicates_dropped": int(getattr(log, "duplicates_dropped", 0)),
+        "reordered_records": int(getattr(log, "reordered", 0)),
+        "records_expected": expected or None,
+        "records_lost": max(0, expected - len(log.cycles)) if expected else None,
+        "records_lost_to_damage": int(getattr(log, "records_lost_to_damage", 0)),
+        "salvaged": getattr(log, "salvaged", None) is not None,
     }
 
 
@@ -379,7 +401,7 @@ def analyze(log, t_from: float | None = None, t_to: float | None = None, config=
         out = {
             "log": parts[0] if parts else None,
             "log_parts": parts,
-            "state": run_summary.final_state(cyc, log.events),
+            "state": run_summary.final_state(log.cycles, log.events, truncated=bool(log.truncated)),
             "cycles": int(len(cyc)),
             "rate_hz": float(rate),
             "trips": trips,
@@ -437,6 +459,12 @@ def format_text(result: dict) -> str:
                  f"{lo['compute_max_us']:.0f} µs, driver p50 {lo['driver_p50_us']:.0f} µs, missed deadlines "
                  f"{lo['missed_deadlines']}")
     rec = result["recorder"]
+    if rec.get("damaged"):
+        lost = "" if rec.get("records_lost") is None else f", {rec['records_lost']} of {rec['records_expected']} records lost"
+        lines.append(f"DAMAGED:  {rec['damaged_ranges']} damaged or repeated ranges ({rec['bytes_damaged']} bytes) "
+                     f"skipped ({rec['records_lost_to_damage']} cycle records lost there), "
+                     f"{rec['duplicates_dropped']} repeated records dropped, {rec['reordered_records']} "
+                     f"records put back in order{lost} (see the warnings)")
     if rec["cycle_gaps"] or rec["truncated"] or rec["events_dropped"]:
         lines.append(f"recorder: {rec['cycle_gaps']} gaps ({rec['missing_records']} records missing) in the window, "
                      f"{rec['events_dropped']} events dropped" + (f"; TRUNCATED, {rec['bytes_lost']} bytes lost"
