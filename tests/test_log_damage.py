@@ -22,7 +22,7 @@ from sepa.analysis import metrics
 from sepa.analysis.synth import blank_cycles, write_log
 from sepa.config import load_config
 from sepa.record_layout import decode_cycles
-from sepa.recorder import cli as recorder_cli
+from sepa.cli import log as recorder_cli
 from sepa.recorder.reader import read_log
 from sepa.recorder.salvage import salvage
 from sepa.run import run_task

@@ -248,6 +248,9 @@ class WriterSession:
             chunk_size=int(self.params["chunk_bytes"]),
             compression=_COMPRESSION[self.params["compression"]],
             index_types=IndexType.ALL,
+            # the data-section CRC covers what lies outside the chunks (metadata, attachments): the
+            # reader checks it, so a bit flip there is reported instead of read as the truth
+            enable_data_crcs=True,
         )
         self.mcap = w
         self.part_has_cycles = False
