@@ -51,9 +51,9 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from sepa.config import LoadedConfig, load_config
+from sepa.drivers.base import DaqDriver, DriverError, InputSample
 from sepa.errors import SepaError, UsageError
 from sepa.trajectories import Trajectory
-from sepa.drivers.base import DaqDriver, DriverError, InputSample
 
 #: The [signals] keys `sepa calibrate` writes.
 CALIBRATION_KEYS = ("pot_rad_per_v", "pot_center_rad", "tach_rad_s_per_v", "tach_sign")
@@ -76,8 +76,10 @@ class CalibrationParams(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True)
 
     positions_rad: tuple[tuple[float, float], tuple[float, float]] | None = Field(
-        None, description="known angles per joint ((joint 1 at pose 1, at pose 2), (joint 2 at pose 1, at pose 2)), rad; "
-        "None: keep the configured potentiometer calibration")
+        None,
+        description="known angles per joint ((joint 1 at pose 1, at pose 2), (joint 2 at pose 1, at pose 2)), rad; "
+        "None: keep the configured potentiometer calibration",
+    )
     tach: Literal["manual", "drive", "skip"] = Field("manual", description="tachometer calibration mode")
     prompt: bool = Field(True, description="wait for Enter before each measurement (False: wait for the arm instead)")
     confirm_motion: bool = Field(False, description="drive mode: the motion is confirmed in advance (--yes)")
@@ -90,9 +92,13 @@ class CalibrationParams(BaseModel):
     tach_distance_rad: float = Field(1.0, gt=0.0, le=3.0, description="drive mode: distance each joint moves, rad")
     tach_accel_rad_s2: float = Field(5.0, gt=0.0, le=100.0, description="drive mode: acceleration to the speed, rad/s²")
     tach_record_s: float = Field(3.0, gt=0.0, le=60.0, description="manual mode: recording time per joint, s")
-    tach_tolerance: float = Field(0.15, gt=0.0, lt=1.0, description="steady part: speed within ± this fraction of the median, 1")
+    tach_tolerance: float = Field(
+        0.15, gt=0.0, lt=1.0, description="steady part: speed within ± this fraction of the median, 1"
+    )
     min_steady_s: float = Field(0.3, gt=0.0, description="shortest steady part accepted, s")
-    speed_window_s: float = Field(0.1, gt=0.0, le=1.0, description="window of the pot differentiation (steady detection), s")
+    speed_window_s: float = Field(
+        0.1, gt=0.0, le=1.0, description="window of the pot differentiation (steady detection), s"
+    )
     min_speed_rad_s: float = Field(0.2, gt=0.0, description="slowest speed that counts as moving, rad/s")
 
     @model_validator(mode="after")
@@ -102,12 +108,18 @@ class CalibrationParams(BaseModel):
                 if not all(math.isfinite(a) for a in pair):
                     raise ValueError(f"positions of joint {j + 1} must be finite, got {list(pair)}")
                 if abs(pair[1] - pair[0]) < self.min_delta_rad:
-                    raise ValueError(f"joint {j + 1}: the two known angles {pair[0]:g} and {pair[1]:g} rad must differ by at "
-                                     f"least {self.min_delta_rad:g} rad")
+                    raise ValueError(
+                        f"joint {j + 1}: the two known angles {pair[0]:g} and {pair[1]:g} rad must differ by at "
+                        f"least {self.min_delta_rad:g} rad"
+                    )
         if self.positions_rad is None and self.tach == "skip":
-            raise ValueError("nothing to calibrate: give known positions (--positions) and/or a tachometer mode (--tach)")
+            raise ValueError(
+                "nothing to calibrate: give known positions (--positions) and/or a tachometer mode (--tach)"
+            )
         if self.min_steady_s >= self.tach_record_s:
-            raise ValueError(f"min_steady_s {self.min_steady_s:g} s must be shorter than tach_record_s {self.tach_record_s:g} s")
+            raise ValueError(
+                f"min_steady_s {self.min_steady_s:g} s must be shorter than tach_record_s {self.tach_record_s:g} s"
+            )
         return self
 
 
@@ -140,17 +152,17 @@ def parse_positions(text: str) -> tuple[tuple[float, float], tuple[float, float]
 class PoseReading:
     """The potentiometers at one known pose: means over a still window."""
 
-    angles_rad: tuple[float, float]    #: the known angles the arm was placed at, rad
-    pot_v: tuple[float, float]         #: mean potentiometer volts per joint, V
-    pot_std_v: tuple[float, float]     #: standard deviation of the samples, V
-    drift_v: tuple[float, float]       #: |least-squares slope| × window: how much the pot moved, V
+    angles_rad: tuple[float, float]  #: the known angles the arm was placed at, rad
+    pot_v: tuple[float, float]  #: mean potentiometer volts per joint, V
+    pot_std_v: tuple[float, float]  #: standard deviation of the samples, V
+    drift_v: tuple[float, float]  #: |least-squares slope| × window: how much the pot moved, V
     n_samples: int
     window_s: float
 
 
 @dataclass(frozen=True)
 class PotCalibration:
-    pot_rad_per_v: tuple[float, float]   #: rad/V
+    pot_rad_per_v: tuple[float, float]  #: rad/V
     pot_center_rad: tuple[float, float]  #: rad
 
     def angle(self, j: int, volts):
@@ -166,12 +178,15 @@ def pot_calibration(first: PoseReading, second: PoseReading, min_delta_v: float 
         dq = second.angles_rad[j] - first.angles_rad[j]
         dv = second.pot_v[j] - first.pot_v[j]
         if dq == 0.0:
-            raise CalibrationError(f"joint {j + 1}: both known angles are {first.angles_rad[j]:g} rad: give two different angles")
+            raise CalibrationError(
+                f"joint {j + 1}: both known angles are {first.angles_rad[j]:g} rad: give two different angles"
+            )
         if not abs(dv) >= min_delta_v:
             raise CalibrationError(
                 f"joint {j + 1}: its potentiometer read {first.pot_v[j]:.4f} V and {second.pot_v[j]:.4f} V at the two poses "
                 f"(Δ {dv * 1e3:.1f} mV, less than {min_delta_v * 1e3:g} mV for Δ {dq:g} rad): did the joint move between the "
-                f"poses, and is its potentiometer on the configured input?")
+                f"poses, and is its potentiometer on the configured input?"
+            )
         g = dq / dv
         gains.append(g)
         centres.append(first.angles_rad[j] - g * first.pot_v[j])
@@ -182,14 +197,14 @@ def pot_calibration(first: PoseReading, second: PoseReading, min_delta_v: float 
 class TachFit:
     """A tachometer scale from one constant-speed move."""
 
-    joint: int                  #: 0-based
-    ratio_rad_s_per_v: float    #: signed pot speed / tach volts over the steady part, rad/s per V
-    speed_rad_s: float          #: mean potentiometer speed over the steady part, rad/s
-    tach_v: float               #: mean tachometer volts over the steady part, V
-    t_start_s: float            #: steady part, in the samples' time base, s
+    joint: int  #: 0-based
+    ratio_rad_s_per_v: float  #: signed pot speed / tach volts over the steady part, rad/s per V
+    speed_rad_s: float  #: mean potentiometer speed over the steady part, rad/s
+    tach_v: float  #: mean tachometer volts over the steady part, V
+    t_start_s: float  #: steady part, in the samples' time base, s
     t_end_s: float
     n_samples: int
-    residual_rad_s: float       #: RMS of pot speed − ratio × tach volts (both over speed_window_s), rad/s
+    residual_rad_s: float  #: RMS of pot speed − ratio × tach volts (both over speed_window_s), rad/s
 
     @property
     def steady_s(self) -> float:
@@ -217,8 +232,9 @@ def central_speed(t_s: np.ndarray, x: np.ndarray, window_s: float) -> np.ndarray
     return out
 
 
-def steady_segment(t_s: np.ndarray, speed: np.ndarray, min_speed: float, tolerance: float,
-                   min_duration_s: float, what: str) -> tuple[int, int]:
+def steady_segment(
+    t_s: np.ndarray, speed: np.ndarray, min_speed: float, tolerance: float, min_duration_s: float, what: str
+) -> tuple[int, int]:
     """The longest run of samples whose speed stays within ±tolerance of the median moving speed
     (moving: |speed| ≥ min_speed, in the dominant direction). → (first, last + 1) indices.
 
@@ -228,7 +244,9 @@ def steady_segment(t_s: np.ndarray, speed: np.ndarray, min_speed: float, toleran
     moving = np.isfinite(speed) & (np.abs(speed) >= min_speed)
     if not moving.any():
         peak = float(np.nanmax(np.abs(speed))) if np.isfinite(speed).any() else 0.0
-        raise CalibrationError(f"{what}: no motion recorded (fastest {peak:.3f} rad/s, moving means ≥ {min_speed:g} rad/s)")
+        raise CalibrationError(
+            f"{what}: no motion recorded (fastest {peak:.3f} rad/s, moving means ≥ {min_speed:g} rad/s)"
+        )
     pos, neg = moving & (speed > 0), moving & (speed < 0)
     sel = pos if pos.sum() >= neg.sum() else neg
     ref = float(np.median(speed[sel]))
@@ -246,13 +264,22 @@ def steady_segment(t_s: np.ndarray, speed: np.ndarray, min_speed: float, toleran
     if duration < min_duration_s:
         raise CalibrationError(
             f"{what}: the speed held steady (±{tolerance:.0%} of {ref:.3f} rad/s) for only {duration:.2f} s, "
-            f"{min_duration_s:g} s needed: move it more evenly, or over a longer distance")
+            f"{min_duration_s:g} s needed: move it more evenly, or over a longer distance"
+        )
     return i0, i1
 
 
-def tach_fit(joint: int, t_s: Sequence[float], q_rad: Sequence[float], tach_v: Sequence[float], *,
-             speed_window_s: float = 0.1, min_speed_rad_s: float = 0.2, tolerance: float = 0.15,
-             min_steady_s: float = 0.3) -> TachFit:
+def tach_fit(
+    joint: int,
+    t_s: Sequence[float],
+    q_rad: Sequence[float],
+    tach_v: Sequence[float],
+    *,
+    speed_window_s: float = 0.1,
+    min_speed_rad_s: float = 0.2,
+    tolerance: float = 0.15,
+    min_steady_s: float = 0.3,
+) -> TachFit:
     """Tachometer scale of joint ``joint`` (0-based) from a recorded move: sample times (s),
     calibrated potentiometer angles (rad) and raw tachometer volts (V). See the module doc."""
     t = np.asarray(t_s, dtype=float)
@@ -268,18 +295,22 @@ def tach_fit(joint: int, t_s: Sequence[float], q_rad: Sequence[float], tach_v: S
     speed = central_speed(t, q, speed_window_s)
     i0, i1 = steady_segment(t, speed, min_speed_rad_s, tolerance, min_steady_s, what)
     ts, qs, vs = t[i0:i1], q[i0:i1], v[i0:i1]
-    phi = np.concatenate(([0.0], np.cumsum(0.5 * (vs[1:] + vs[:-1]) * np.diff(ts))))   # ∫V dt, V·s
+    phi = np.concatenate(([0.0], np.cumsum(0.5 * (vs[1:] + vs[:-1]) * np.diff(ts))))  # ∫V dt, V·s
     dphi = phi - phi.mean()
     den = float(np.dot(dphi, dphi))
     if not den > 0.0:
-        raise CalibrationError(f"{what}: its tachometer read a constant {vs[0]:.4f} V while the joint moved "
-                               f"(open tachometer, or the wrong input?)")
+        raise CalibrationError(
+            f"{what}: its tachometer read a constant {vs[0]:.4f} V while the joint moved "
+            f"(open tachometer, or the wrong input?)"
+        )
     k = float(np.dot(dphi, qs - qs.mean()) / den)
     duration = float(ts[-1] - ts[0])
     mean_v = float(phi[-1] / duration)
     if not (math.isfinite(k) and k != 0.0) or abs(mean_v) < 1e-4:
-        raise CalibrationError(f"{what}: its tachometer averaged {mean_v * 1e3:.2f} mV while the joint moved at "
-                               f"{float(np.median(speed[i0:i1])):.3f} rad/s: open tachometer, or the wrong input?")
+        raise CalibrationError(
+            f"{what}: its tachometer averaged {mean_v * 1e3:.2f} mV while the joint moved at "
+            f"{float(np.median(speed[i0:i1])):.3f} rad/s: open tachometer, or the wrong input?"
+        )
     tq = np.polyfit(ts - ts[0], qs, 1)[0]
     tach_speed = central_speed(ts, k * phi, speed_window_s)
     diff = speed[i0:i1] - tach_speed
@@ -299,8 +330,9 @@ class SafeSampler:
     deadlines it missed. Driver failures become CalibrationError.
     """
 
-    def __init__(self, driver: DaqDriver, rate_hz: float, read_timeout_s: float, write_timeout_s: float,
-                 paced: bool = True):
+    def __init__(
+        self, driver: DaqDriver, rate_hz: float, read_timeout_s: float, write_timeout_s: float, paced: bool = True
+    ):
         self.driver = driver
         self.period_s = 1.0 / rate_hz
         self.read_timeout_s = read_timeout_s
@@ -390,20 +422,28 @@ class ConstantSpeedMoves(Trajectory):
 
     kind = "calibration"
 
-    def __init__(self, q0_rad: Sequence[float], moves: Sequence[tuple[int, float]], speed_rad_s: float,
-                 accel_rad_s2: float, hold_s: float = 0.5):
+    def __init__(
+        self,
+        q0_rad: Sequence[float],
+        moves: Sequence[tuple[int, float]],
+        speed_rad_s: float,
+        accel_rad_s2: float,
+        hold_s: float = 0.5,
+    ):
         self.q0 = np.array(q0_rad, dtype=float)
         self.v = float(speed_rad_s)
         self.a = float(accel_rad_s2)
         self.t_acc = self.v / self.a
-        self.moves = []           # (joint, signed distance, t_start, t_end)
-        self.cruise = []          # (joint, t_cruise_start, t_cruise_end)
+        self.moves = []  # (joint, signed distance, t_start, t_end)
+        self.cruise = []  # (joint, t_cruise_start, t_cruise_end)
         t = hold_s
         for joint, dist in moves:
             d = abs(float(dist))
             if d < self.v * self.t_acc:
-                raise CalibrationError(f"joint {joint + 1}: a {d:g} rad move cannot reach {self.v:g} rad/s at "
-                                       f"{self.a:g} rad/s² (needs ≥ {self.v * self.t_acc:.3f} rad)")
+                raise CalibrationError(
+                    f"joint {joint + 1}: a {d:g} rad move cannot reach {self.v:g} rad/s at "
+                    f"{self.a:g} rad/s² (needs ≥ {self.v * self.t_acc:.3f} rad)"
+                )
             t_cruise = (d - self.v * self.t_acc) / self.v
             self.moves.append((int(joint), float(dist), t, t + 2 * self.t_acc + t_cruise))
             self.cruise.append((int(joint), t + self.t_acc, t + self.t_acc + t_cruise))
@@ -439,8 +479,10 @@ class ConstantSpeedMoves(Trajectory):
 
     def describe(self) -> str:
         parts = [f"joint {j + 1} {d:+.3f} rad" for j, d, _, _ in self.moves]
-        return (f"calibration moves from ({self.q0[0]:.4f}, {self.q0[1]:.4f}) rad: {', then '.join(parts)} "
-                f"at {self.v:g} rad/s ({self.a:g} rad/s²)")
+        return (
+            f"calibration moves from ({self.q0[0]:.4f}, {self.q0[1]:.4f}) rad: {', then '.join(parts)} "
+            f"at {self.v:g} rad/s ({self.a:g} rad/s²)"
+        )
 
 
 # ================================================================================================
@@ -495,10 +537,10 @@ def _path_of(parsed: dict) -> tuple[str, ...]:
 
 @dataclass
 class _Item:
-    kind: str            # "header" | "kv"
-    start: int           # first line index
-    n: int               # lines
-    path: tuple          # header: table path; kv: key path
+    kind: str  # "header" | "kv"
+    start: int  # first line index
+    n: int  # lines
+    path: tuple  # header: table path; kv: key path
 
 
 def _scan(lines: list[str], source: str) -> list[_Item]:
@@ -522,7 +564,7 @@ def _scan(lines: list[str], source: str) -> list[_Item]:
             continue
         for n in range(1, len(lines) - i + 1):
             try:
-                parsed = tomllib.loads("".join(lines[i:i + n]))
+                parsed = tomllib.loads("".join(lines[i : i + n]))
             except tomllib.TOMLDecodeError:
                 continue
             items.append(_Item("kv", i, n, _path_of(parsed)))
@@ -533,8 +575,9 @@ def _scan(lines: list[str], source: str) -> list[_Item]:
     return items
 
 
-def set_toml_keys(text: str, section: str, values: dict[str, Any], note: str | None = None,
-                  source: str = "<config>") -> str:
+def set_toml_keys(
+    text: str, section: str, values: dict[str, Any], note: str | None = None, source: str = "<config>"
+) -> str:
     """``text`` with ``[section]``'s keys set to ``values`` (replaced where they are, added after
     the section's last key otherwise; the section is appended when missing), every other line and
     comment kept, a key's own trailing comment kept. ``note`` becomes a comment line above the
@@ -552,11 +595,11 @@ def set_toml_keys(text: str, section: str, values: dict[str, Any], note: str | N
         lines[-1] += newline
     items = _scan(lines, source)
     target = (section,)
-    sec_start = sec_end = None      # line index of the header, first line after the section
+    sec_start = sec_end = None  # line index of the header, first line after the section
     for k, it in enumerate(items):
         if it.kind == "header" and it.path == target:
             sec_start = it.start
-            nxt = next((x for x in items[k + 1:] if x.kind == "header"), None)
+            nxt = next((x for x in items[k + 1 :] if x.kind == "header"), None)
             sec_end = nxt.start if nxt is not None else len(lines)
             break
     note_line = f"{NOTE_PREFIX}{note}{newline}" if note else None
@@ -568,7 +611,7 @@ def set_toml_keys(text: str, section: str, values: dict[str, Any], note: str | N
         new_lines = lines + [b for b in block if b]
     else:
         kvs = [it for it in items if it.kind == "kv" and sec_start < it.start < sec_end]
-        edits: list[tuple[int, int, list[str]]] = []     # (start, n lines replaced, new lines)
+        edits: list[tuple[int, int, list[str]]] = []  # (start, n lines replaced, new lines)
         missing = []
         for key, value in values.items():
             it = next((x for x in kvs if x.path == (key,)), None)
@@ -584,7 +627,9 @@ def set_toml_keys(text: str, section: str, values: dict[str, Any], note: str | N
         edits.sort(key=lambda e: e[0])
         first = edits[0][0]
         if note_line:
-            old_note = next((i for i in range(sec_start + 1, sec_end) if lines[i].lstrip().startswith(NOTE_PREFIX)), None)
+            old_note = next(
+                (i for i in range(sec_start + 1, sec_end) if lines[i].lstrip().startswith(NOTE_PREFIX)), None
+            )
             if old_note is not None:
                 edits.append((old_note, 1, [note_line]))
             else:
@@ -593,7 +638,7 @@ def set_toml_keys(text: str, section: str, values: dict[str, Any], note: str | N
         # from the end, so earlier indices stay valid; at one index a replacement goes before an insertion,
         # and insertions keep their order (the note is queued last: it ends up above the keys)
         for start, n, repl in sorted(edits, key=lambda e: (e[0], e[1]), reverse=True):
-            new_lines[start:start + n] = repl
+            new_lines[start : start + n] = repl
     new_text = "".join(new_lines)
     expected = copy.deepcopy(original)
     node = expected.setdefault(section, {})
@@ -603,12 +648,16 @@ def set_toml_keys(text: str, section: str, values: dict[str, Any], note: str | N
     try:
         edited = tomllib.loads(new_text)
     except tomllib.TOMLDecodeError as exc:
-        raise CalibrationError(f"{source}: editing [{section}] would not leave valid TOML ({exc}); "
-                               f"the file was not changed — set the keys by hand") from None
+        raise CalibrationError(
+            f"{source}: editing [{section}] would not leave valid TOML ({exc}); "
+            f"the file was not changed — set the keys by hand"
+        ) from None
     if _normalise(edited) != _normalise(expected):
-        raise CalibrationError(f"{source}: editing [{section}] as text would change more than "
-                               f"{', '.join(values)} (is [{section}] given with dotted keys or inline?); "
-                               f"the file was not changed — set the keys by hand")
+        raise CalibrationError(
+            f"{source}: editing [{section}] as text would change more than "
+            f"{', '.join(values)} (is [{section}] given with dotted keys or inline?); "
+            f"the file was not changed — set the keys by hand"
+        )
     return new_text
 
 
@@ -665,20 +714,40 @@ class CalibrationResult:
     """What was measured, the values to write (rounded as written), and the ones they replace."""
 
     backend: str
-    values: dict[str, list]                   #: [signals] key → new value (only the calibrated keys)
-    previous: dict[str, list]                 #: the same keys as configured before
+    values: dict[str, list]  #: [signals] key → new value (only the calibrated keys)
+    previous: dict[str, list]  #: the same keys as configured before
     poses: list[PoseReading] = field(default_factory=list)
     tach: list[TachFit] = field(default_factory=list)
-    log: str | None = None                    #: the drive mode's log
+    log: str | None = None  #: the drive mode's log
 
     def as_dict(self) -> dict:
         return {
-            "backend": self.backend, "values": self.values, "previous": self.previous,
-            "poses": [{"angles_rad": list(p.angles_rad), "pot_v": list(p.pot_v), "pot_std_v": list(p.pot_std_v),
-                       "drift_v": list(p.drift_v), "n_samples": p.n_samples, "window_s": p.window_s} for p in self.poses],
-            "tach": [{"joint": f.joint + 1, "ratio_rad_s_per_v": f.ratio_rad_s_per_v, "speed_rad_s": f.speed_rad_s,
-                      "tach_v": f.tach_v, "steady_s": f.steady_s, "n_samples": f.n_samples,
-                      "residual_rad_s": f.residual_rad_s} for f in self.tach],
+            "backend": self.backend,
+            "values": self.values,
+            "previous": self.previous,
+            "poses": [
+                {
+                    "angles_rad": list(p.angles_rad),
+                    "pot_v": list(p.pot_v),
+                    "pot_std_v": list(p.pot_std_v),
+                    "drift_v": list(p.drift_v),
+                    "n_samples": p.n_samples,
+                    "window_s": p.window_s,
+                }
+                for p in self.poses
+            ],
+            "tach": [
+                {
+                    "joint": f.joint + 1,
+                    "ratio_rad_s_per_v": f.ratio_rad_s_per_v,
+                    "speed_rad_s": f.speed_rad_s,
+                    "tach_v": f.tach_v,
+                    "steady_s": f.steady_s,
+                    "n_samples": f.n_samples,
+                    "residual_rad_s": f.residual_rad_s,
+                }
+                for f in self.tach
+            ],
             "log": self.log,
         }
 
@@ -689,8 +758,11 @@ class CalibrationResult:
             b = self.poses[1].angles_rad
             what.append(f"pots from poses ({a[0]:g}, {a[1]:g}) and ({b[0]:g}, {b[1]:g}) rad")
         if self.tach:
-            what.append("tachs from constant-speed moves at " + ", ".join(f"{abs(f.speed_rad_s):.2f}" for f in self.tach)
-                        + " rad/s")
+            what.append(
+                "tachs from constant-speed moves at "
+                + ", ".join(f"{abs(f.speed_rad_s):.2f}" for f in self.tach)
+                + " rad/s"
+            )
         return f"{datetime.now():%Y-%m-%d %H:%M} ({self.backend}): " + "; ".join(what)
 
 
@@ -701,8 +773,13 @@ class Calibrator:
     drive mode's log (default ``<recorder.directory>/calibrate-<time>.mcap``).
     """
 
-    def __init__(self, loaded: LoadedConfig, params: CalibrationParams, console: Console | None = None,
-                 log_path: Path | None = None):
+    def __init__(
+        self,
+        loaded: LoadedConfig,
+        params: CalibrationParams,
+        console: Console | None = None,
+        log_path: Path | None = None,
+    ):
         from sepa.run import open_driver
 
         cfg = loaded.config
@@ -716,24 +793,33 @@ class Calibrator:
         if self.lockstep and cfg.daq.backend != "sim":
             raise UsageError(f"lockstep time needs daq.backend = 'sim' (got {cfg.daq.backend!r})")
         if params.tach == "manual" and self.lockstep:
-            raise UsageError("--tach manual needs someone to move the arm in real time: the lockstep simulator "
-                             "cannot be moved by hand (use --tach drive, or sim.time_base = 'realtime')")
+            raise UsageError(
+                "--tach manual needs someone to move the arm in real time: the lockstep simulator "
+                "cannot be moved by hand (use --tach drive, or sim.time_base = 'realtime')"
+            )
         if params.tach == "drive" and not params.prompt and not params.confirm_motion:
-            raise UsageError("--tach drive moves the arm under closed-loop control: with --no-prompt, confirm it with --yes")
+            raise UsageError(
+                "--tach drive moves the arm under closed-loop control: with --no-prompt, confirm it with --yes"
+            )
         sig = cfg.signals
         self.pot_ch = tuple(sig.pot_channels)
         self.tach_ch = tuple(sig.tach_channels)
         self.driver = open_driver(cfg)
-        self.sampler = SafeSampler(self.driver, self.rate_hz, cfg.daq.read_timeout_s, cfg.daq.write_timeout_s,
-                                   paced=not self.lockstep)
+        self.sampler = SafeSampler(
+            self.driver, self.rate_hz, cfg.daq.read_timeout_s, cfg.daq.write_timeout_s, paced=not self.lockstep
+        )
         self.pots = PotCalibration(tuple(sig.pot_rad_per_v), tuple(sig.pot_center_rad))
 
     # --- top level ---------------------------------------------------------------------------------
     def run(self) -> CalibrationResult:
         """Open the driver, measure, close it. → the result (nothing is written here)."""
         sig = self.cfg.signals
-        previous = {"pot_rad_per_v": list(sig.pot_rad_per_v), "pot_center_rad": list(sig.pot_center_rad),
-                    "tach_rad_s_per_v": list(sig.tach_rad_s_per_v), "tach_sign": list(sig.tach_sign)}
+        previous = {
+            "pot_rad_per_v": list(sig.pot_rad_per_v),
+            "pot_center_rad": list(sig.pot_center_rad),
+            "tach_rad_s_per_v": list(sig.tach_rad_s_per_v),
+            "tach_sign": list(sig.tach_sign),
+        }
         result = CalibrationResult(self.cfg.daq.backend, {}, {})
         try:
             self.driver.open()
@@ -746,10 +832,17 @@ class Calibrator:
                 self.pots = pot_calibration(result.poses[0], result.poses[1], self.params.min_delta_v)
                 result.values["pot_rad_per_v"] = [round_sig(g) for g in self.pots.pot_rad_per_v]
                 result.values["pot_center_rad"] = [round_sig(c) for c in self.pots.pot_center_rad]
-                self.pots = PotCalibration(tuple(result.values["pot_rad_per_v"]), tuple(result.values["pot_center_rad"]))
-                self.console.say("potentiometers: " + "; ".join(
-                    f"joint {j + 1} gain {self.pots.pot_rad_per_v[j]:.6g} rad/V, centre {self.pots.pot_center_rad[j]:.6g} rad "
-                    f"(was {previous['pot_rad_per_v'][j]:.6g}, {previous['pot_center_rad'][j]:.6g})" for j in range(2)))
+                self.pots = PotCalibration(
+                    tuple(result.values["pot_rad_per_v"]), tuple(result.values["pot_center_rad"])
+                )
+                self.console.say(
+                    "potentiometers: "
+                    + "; ".join(
+                        f"joint {j + 1} gain {self.pots.pot_rad_per_v[j]:.6g} rad/V, centre {self.pots.pot_center_rad[j]:.6g} rad "
+                        f"(was {previous['pot_rad_per_v'][j]:.6g}, {previous['pot_center_rad'][j]:.6g})"
+                        for j in range(2)
+                    )
+                )
             if self.params.tach == "manual":
                 result.tach = [self._tach_manual(j) for j in range(2)]
             elif self.params.tach == "drive":
@@ -771,8 +864,10 @@ class Calibrator:
         n = len(sample.volts)
         need = max(self.pot_ch + self.tach_ch)
         if n <= need:
-            raise CalibrationError(f"daq ({self.cfg.daq.backend}) returns {n} analog inputs; signals.pot_channels "
-                                   f"{list(self.pot_ch)} / tach_channels {list(self.tach_ch)} need input {need}")
+            raise CalibrationError(
+                f"daq ({self.cfg.daq.backend}) returns {n} analog inputs; signals.pot_channels "
+                f"{list(self.pot_ch)} / tach_channels {list(self.tach_ch)} need input {need}"
+            )
 
     # --- potentiometers -------------------------------------------------------------------------------
     def _measure_poses(self) -> list[PoseReading]:
@@ -780,14 +875,17 @@ class Calibrator:
         readings: list[PoseReading] = []
         for k in range(2):
             angles = (pos[0][k], pos[1][k])
-            self.console.say(f"pose {k + 1} of 2: place joint 1 at {angles[0]:.4f} rad and joint 2 at {angles[1]:.4f} rad, "
-                             f"and hold the arm still")
+            self.console.say(
+                f"pose {k + 1} of 2: place joint 1 at {angles[0]:.4f} rad and joint 2 at {angles[1]:.4f} rad, "
+                f"and hold the arm still"
+            )
             reading = self._measure_pose(angles, readings[-1] if readings else None)
             readings.append(reading)
             self.console.say(
                 f"pose {k + 1}: pots {reading.pot_v[0]:+.4f} V, {reading.pot_v[1]:+.4f} V "
                 f"(σ {reading.pot_std_v[0] * 1e3:.1f}, {reading.pot_std_v[1] * 1e3:.1f} mV; {reading.n_samples} samples over "
-                f"{reading.window_s:.2f} s)")
+                f"{reading.window_s:.2f} s)"
+            )
         return readings
 
     def _measure_pose(self, angles: tuple[float, float], previous: PoseReading | None) -> PoseReading:
@@ -802,7 +900,7 @@ class Calibrator:
             self._check_rails(s)
             window.add(s)
             moved = True
-            if not p.prompt and previous is not None:   # wait for the arm to leave the previous pose
+            if not p.prompt and previous is not None:  # wait for the arm to leave the previous pose
                 cur = window.samples[-1]
                 moved = all(abs(cur[1 + j] - previous.pot_v[j]) >= p.min_delta_v for j in range(2))
                 if not moved:
@@ -810,13 +908,18 @@ class Calibrator:
             if moved and window.still():
                 return window.reading(angles)
             if time.monotonic() > t_end:
-                what = ("the arm to leave the previous pose" if not moved else
-                        f"the arm to be still (drift ≤ {p.still_v * 1e3:g} mV over {p.average_s:g} s)")
+                what = (
+                    "the arm to leave the previous pose"
+                    if not moved
+                    else f"the arm to be still (drift ≤ {p.still_v * 1e3:g} mV over {p.average_s:g} s)"
+                )
                 raise CalibrationError(f"waited {p.wait_s:g} s for {what}")
             if p.prompt and window.full and not reported:
                 r = window.reading(angles)
-                self.console.say(f"  the arm is moving (pots drift {r.drift_v[0] * 1e3:.1f}, {r.drift_v[1] * 1e3:.1f} mV "
-                                 f"over {p.average_s:g} s): hold it still")
+                self.console.say(
+                    f"  the arm is moving (pots drift {r.drift_v[0] * 1e3:.1f}, {r.drift_v[1] * 1e3:.1f} mV "
+                    f"over {p.average_s:g} s): hold it still"
+                )
                 reported = True
 
     def _check_rails(self, s: InputSample) -> None:
@@ -824,20 +927,25 @@ class Calibrator:
         for j, ch in enumerate(self.pot_ch):
             v = float(s.volts[ch])
             if not math.isfinite(v) or abs(v) >= rail:
-                raise CalibrationError(f"joint {j + 1}: its potentiometer (input {ch}) reads {v:.3f} V, at the rail "
-                                       f"(±{rail:g} V): an open wiper, or the joint is beyond the pot's travel")
+                raise CalibrationError(
+                    f"joint {j + 1}: its potentiometer (input {ch}) reads {v:.3f} V, at the rail "
+                    f"(±{rail:g} V): an open wiper, or the joint is beyond the pot's travel"
+                )
 
     # --- tachometers ------------------------------------------------------------------------------------
     def _tach_manual(self, j: int) -> TachFit:
         p = self.params
         span_s = max(1.0, 2.0 * p.min_steady_s)
-        self.console.say(f"tachometer {j + 1}: move joint {j + 1} steadily at about {p.tach_speed_rad_s:g} rad/s for at "
-                         f"least {span_s:g} s (about {p.tach_speed_rad_s * span_s:.2f} rad), the other joint still")
+        self.console.say(
+            f"tachometer {j + 1}: move joint {j + 1} steadily at about {p.tach_speed_rad_s:g} rad/s for at "
+            f"least {span_s:g} s (about {p.tach_speed_rad_s * span_s:.2f} rad), the other joint still"
+        )
         attempts = 3 if p.prompt else 1
         for attempt in range(attempts):
             if p.prompt:
-                self.console.wait_enter(f"press Enter, then start moving (recording {p.tach_record_s:g} s)",
-                                        self.sampler.cycle, p.wait_s)
+                self.console.wait_enter(
+                    f"press Enter, then start moving (recording {p.tach_record_s:g} s)", self.sampler.cycle, p.wait_s
+                )
             self.console.say(f"recording joint {j + 1} for {p.tach_record_s:g} s")
             samples = self.sampler.collect(p.tach_record_s)
             t = np.array([s.t_s for s in samples])
@@ -855,12 +963,22 @@ class Calibrator:
 
     def _fit(self, j: int, t, q, v) -> TachFit:
         p = self.params
-        fit = tach_fit(j, t, q, v, speed_window_s=p.speed_window_s, min_speed_rad_s=p.min_speed_rad_s,
-                       tolerance=p.tach_tolerance, min_steady_s=p.min_steady_s)
+        fit = tach_fit(
+            j,
+            t,
+            q,
+            v,
+            speed_window_s=p.speed_window_s,
+            min_speed_rad_s=p.min_speed_rad_s,
+            tolerance=p.tach_tolerance,
+            min_steady_s=p.min_steady_s,
+        )
         old = self.cfg.signals.tach_rad_s_per_v[j] * self.cfg.signals.tach_sign[j]
-        self.console.say(f"tachometer {j + 1}: steady {fit.steady_s:.2f} s at {fit.speed_rad_s:+.3f} rad/s, "
-                         f"{fit.tach_v * 1e3:+.1f} mV: {fit.ratio_rad_s_per_v:+.6g} rad/s per V (was {old:+.6g}; "
-                         f"residual {fit.residual_rad_s:.3f} rad/s)")
+        self.console.say(
+            f"tachometer {j + 1}: steady {fit.steady_s:.2f} s at {fit.speed_rad_s:+.3f} rad/s, "
+            f"{fit.tach_v * 1e3:+.1f} mV: {fit.ratio_rad_s_per_v:+.6g} rad/s per V (was {old:+.6g}; "
+            f"residual {fit.residual_rad_s:.3f} rad/s)"
+        )
         return fit
 
     def _tach_drive(self) -> tuple[list[TachFit], str]:
@@ -873,14 +991,20 @@ class Calibrator:
         overrides = list(self.loaded.overrides) + [
             f"signals.pot_rad_per_v={format_toml_value([float(x) for x in self.pots.pot_rad_per_v])}",
             f"signals.pot_center_rad={format_toml_value([float(x) for x in self.pots.pot_center_rad])}",
-            "signals.tach_check.enabled=false",     # the tachometers are what is being calibrated
+            "signals.tach_check.enabled=false",  # the tachometers are what is being calibrated
         ]
         source = None if self.loaded.source.startswith("<") else self.loaded.source
         loaded = load_config(source, overrides)
-        loaded.config.loop.realtime = self.cfg.loop.realtime          # as configured (tests set it in code)
-        candidates = [ConstantSpeedMoves(q0, [(0, s1 * p.tach_distance_rad), (1, s2 * p.tach_distance_rad)],
-                                         p.tach_speed_rad_s, p.tach_accel_rad_s2)
-                      for s1, s2 in ((1, 1), (1, -1), (-1, 1), (-1, -1))]
+        loaded.config.loop.realtime = self.cfg.loop.realtime  # as configured (tests set it in code)
+        candidates = [
+            ConstantSpeedMoves(
+                q0,
+                [(0, s1 * p.tach_distance_rad), (1, s2 * p.tach_distance_rad)],
+                p.tach_speed_rad_s,
+                p.tach_accel_rad_s2,
+            )
+            for s1, s2 in ((1, 1), (1, -1), (-1, 1), (-1, -1))
+        ]
         from sepa.motion import MotionContext, MotionRefused, validate_motion
         from sepa.output_stage import OutputStage
         from sepa.run import trajectory_limits
@@ -889,7 +1013,7 @@ class Calibrator:
         estimate = cfg.estimate()
         ctx = MotionContext(estimate, trajectory_limits(cfg, OutputStage(cfg.output, estimate)), cfg.loop.rate_hz)
         traj, refusal = None, None
-        for cand in candidates:                                       # the first direction the limits allow
+        for cand in candidates:  # the first direction the limits allow
             try:
                 validate_motion(ctx, cand, cand.duration_s)
             except MotionRefused as exc:
@@ -898,12 +1022,18 @@ class Calibrator:
             traj = cand
             break
         if traj is None:
-            raise CalibrationError(f"no constant-speed move of {p.tach_distance_rad:g} rad per joint from ({q0[0]:.3f}, "
-                                   f"{q0[1]:.3f}) rad stays within the limits: {refusal}")
-        self.console.say(f"drive: {traj.describe()}, under closed-loop control ({loaded.config.controller.name}), "
-                         f"drives ENABLED, {traj.duration_s:.1f} s")
+            raise CalibrationError(
+                f"no constant-speed move of {p.tach_distance_rad:g} rad per joint from ({q0[0]:.3f}, "
+                f"{q0[1]:.3f}) rad stays within the limits: {refusal}"
+            )
+        self.console.say(
+            f"drive: {traj.describe()}, under closed-loop control ({loaded.config.controller.name}), "
+            f"drives ENABLED, {traj.duration_s:.1f} s"
+        )
         if not p.confirm_motion:
-            answer = self.console.wait_enter("keep clear of the arm; type 'yes' and Enter to move", self.sampler.cycle, p.wait_s)
+            answer = self.console.wait_enter(
+                "keep clear of the arm; type 'yes' and Enter to move", self.sampler.cycle, p.wait_s
+            )
             if answer.strip().lower() != "yes":
                 raise CalibrationError("the calibration move was not confirmed: nothing moved")
         # the open driver: the arm's state (and a bridge's session) carries on
@@ -921,8 +1051,10 @@ class Calibrator:
         log_name = summary.get("log") or str(rt.log_path)
         if summary["trips"]:
             trip = summary["trips"][0]
-            raise CalibrationError(f"the calibration move tripped {trip['guard']} at {trip['t_s']:.3f} s: {trip['reason']} "
-                                   f"(log {log_name})")
+            raise CalibrationError(
+                f"the calibration move tripped {trip['guard']} at {trip['t_s']:.3f} s: {trip['reason']} "
+                f"(log {log_name})"
+            )
         cycles = read_log(result.parts).cycles
         cycles = cycles[cycles["state"] == STATE_CODES["tracking"]]
         fits = []
@@ -930,7 +1062,9 @@ class Calibrator:
             sel = (cycles["ref_t_s"] >= c0) & (cycles["ref_t_s"] <= c1)
             part = cycles[sel]
             if len(part) < 10:
-                raise CalibrationError(f"tachometer {joint + 1}: only {len(part)} cycles recorded during the move (log {log_name})")
+                raise CalibrationError(
+                    f"tachometer {joint + 1}: only {len(part)} cycles recorded during the move (log {log_name})"
+                )
             t = part["t_s"]
             q = self.pots.angle(joint, part["volts_in"][:, self.pot_ch[joint]])
             v = part["volts_in"][:, self.tach_ch[joint]]

@@ -25,6 +25,11 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_valida
 
 from sepa import CONFIG_SCHEMA_VERSION
 from sepa.controllers.params import ControllerParams
+from sepa.drivers.ad512.params import CARD_N_AI as AD512_N_AI
+from sepa.drivers.ad512.params import Ad512Params
+from sepa.drivers.canbridge.params import CanBridgeParams
+from sepa.drivers.sim.faults import N_ANALOG_INPUTS as SIM_N_AI
+from sepa.drivers.sim.params import SimParams
 from sepa.errors import SepaError, UsageError
 from sepa.guards import GuardParams, Guards, LimitParams
 from sepa.output_stage import OutputParams, OutputStage
@@ -33,19 +38,15 @@ from sepa.robots import CoefficientModelParams, RobotModel, RobotParams
 from sepa.service.params import ServiceParams
 from sepa.signals import SignalConditioner, SignalParams
 from sepa.trajectories import TrajectoryParams
-from sepa.drivers.ad512.params import CARD_N_AI as AD512_N_AI, Ad512Params
-from sepa.drivers.canbridge.params import CanBridgeParams
-from sepa.drivers.sim.faults import N_ANALOG_INPUTS as SIM_N_AI
-from sepa.drivers.sim.params import SimParams
 
 DEFAULT_CONFIG_NAME = "default.toml"
 
 #: Upper bounds that keep a value's meaning (see the field descriptions).
-MAX_DURATION_S = 86400.0      # a `sepa run` task: one day
-MAX_STOP_RAMP_S = 2.0         # the controlled stop's torque ramp
-MAX_IO_TIMEOUT_S = 1.0        # one driver read or write
-MAX_CPU_INDEX = 1023          # CPU_SETSIZE − 1
-MAX_COEFFICIENT = 1e6         # [controller.model.coefficients] values: kg·m², N·m, N·m·s/rad
+MAX_DURATION_S = 86400.0  # a `sepa run` task: one day
+MAX_STOP_RAMP_S = 2.0  # the controlled stop's torque ramp
+MAX_IO_TIMEOUT_S = 1.0  # one driver read or write
+MAX_CPU_INDEX = 1023  # CPU_SETSIZE − 1
+MAX_COEFFICIENT = 1e6  # [controller.model.coefficients] values: kg·m², N·m, N·m·s/rad
 #: A configuration file is text of at most this size, bytes.
 MAX_CONFIG_BYTES = 1 << 20
 #: Tables and arrays nest at most this deep (the deepest real key, sim.faults[i].x, is 3).
@@ -74,7 +75,9 @@ class EstimateParams(BaseModel):
     form: Literal["nominal", "physical", "coefficients"] = "nominal"
     friction: bool = Field(True, description="include the friction estimate F̂ (nominal/physical forms)")
     physical: dict[str, Any] = Field(default_factory=dict, description="physical form: RobotParams fields except kind")
-    coefficients: CoefficientModelParams | None = Field(None, description="coefficient form (docs/domain/robots.md#the-common-form-of-every-model)")
+    coefficients: CoefficientModelParams | None = Field(
+        None, description="coefficient form (docs/domain/robots.md#the-common-form-of-every-model)"
+    )
 
     @field_validator("coefficients", mode="before")
     @classmethod
@@ -82,10 +85,12 @@ class EstimateParams(BaseModel):
         # before CoefficientModelParams' own checks, whose products overflow for values near 1e308
         if isinstance(value, dict):
             for key, v in value.items():
-                for x in (v if isinstance(v, (list, tuple)) else [v]):
+                for x in v if isinstance(v, (list, tuple)) else [v]:
                     if isinstance(x, (int, float)) and not isinstance(x, bool) and abs(x) > MAX_COEFFICIENT:
-                        raise ValueError(f"{key}: |{x:g}| exceeds {MAX_COEFFICIENT:g} "
-                                         "(kg·m², N·m or N·m·s/rad: no rig is that large)")
+                        raise ValueError(
+                            f"{key}: |{x:g}| exceeds {MAX_COEFFICIENT:g} "
+                            "(kg·m², N·m or N·m·s/rad: no rig is that large)"
+                        )
         return value
 
     @model_validator(mode="after")
@@ -127,10 +132,15 @@ class DaqParams(BaseModel):
     channel: str = Field("sepa0", description="canbridge: python-can channel")
     emulate_bridge: bool = Field(False, description="canbridge: run the bridge emulator in-process on the virtual bus")
     read_timeout_s: float = Field(
-        0.02, gt=0, le=MAX_IO_TIMEOUT_S, description=f"driver read timeout, s (≤ {MAX_IO_TIMEOUT_S:g} s: a "
-        "longer wait is a stall the timing guard must see, not a slow read)")
+        0.02,
+        gt=0,
+        le=MAX_IO_TIMEOUT_S,
+        description=f"driver read timeout, s (≤ {MAX_IO_TIMEOUT_S:g} s: a "
+        "longer wait is a stall the timing guard must see, not a slow read)",
+    )
     write_timeout_s: float = Field(
-        0.02, gt=0, le=MAX_IO_TIMEOUT_S, description=f"driver write timeout, s (≤ {MAX_IO_TIMEOUT_S:g} s)")
+        0.02, gt=0, le=MAX_IO_TIMEOUT_S, description=f"driver write timeout, s (≤ {MAX_IO_TIMEOUT_S:g} s)"
+    )
     ad512: Ad512Params = Field(default_factory=Ad512Params, description="ad512: link, watchdog and channel settings")
     canbridge: CanBridgeParams = Field(default_factory=CanBridgeParams, description="canbridge: CiA 401 node settings")
 
@@ -141,11 +151,15 @@ class RealtimeParams(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
     fifo_priority: int | None = Field(
-        80, ge=0, le=99, description="SCHED_FIFO priority of the control thread; 0 (or --set …=null) = SCHED_OTHER")
+        80, ge=0, le=99, description="SCHED_FIFO priority of the control thread; 0 (or --set …=null) = SCHED_OTHER"
+    )
     lock_memory: bool = Field(True, description="mlockall() so page faults cannot stall the loop")
     cpus: list[Annotated[int, Field(ge=0, le=MAX_CPU_INDEX)]] | None = Field(
-        None, min_length=1, max_length=MAX_CPU_INDEX + 1,
-        description=f"pin the control thread to these CPUs (indices 0…{MAX_CPU_INDEX}); None = no pinning")
+        None,
+        min_length=1,
+        max_length=MAX_CPU_INDEX + 1,
+        description=f"pin the control thread to these CPUs (indices 0…{MAX_CPU_INDEX}); None = no pinning",
+    )
 
 
 class LoopParams(BaseModel):
@@ -155,13 +169,19 @@ class LoopParams(BaseModel):
 
     rate_hz: float = Field(1000.0, ge=1.0, le=20000.0, description="control rate, Hz (1…20000)")
     duration_s: float = Field(
-        10.0, gt=0, le=MAX_DURATION_S,
-        description=f"length of a `sepa run` task, s (at most {MAX_DURATION_S:g} s, one day)")
+        10.0,
+        gt=0,
+        le=MAX_DURATION_S,
+        description=f"length of a `sepa run` task, s (at most {MAX_DURATION_S:g} s, one day)",
+    )
     stop_ramp_s: float = Field(
-        0.2, ge=0, le=MAX_STOP_RAMP_S,
+        0.2,
+        ge=0,
+        le=MAX_STOP_RAMP_S,
         description=f"controlled stop: torque ramped to zero over this time, s (integrals frozen meanwhile); "
         f"0…{MAX_STOP_RAMP_S:g} s: a stop must end well within systemd's TimeoutStopSec (15 s), or the "
-        "daemon is killed and the log cut")
+        "daemon is killed and the log cut",
+    )
     realtime: RealtimeParams = Field(default_factory=RealtimeParams)
 
 
@@ -177,8 +197,10 @@ class SepaConfig(BaseModel):
     sim: SimParams = Field(default_factory=SimParams)
     signals: SignalParams = Field(default_factory=SignalParams)
     controller: ControllerSection = Field(default_factory=ControllerSection)
-    trajectory: TrajectoryParams = Field(default_factory=lambda: TrajectoryParams(kind="sine"),
-                                         description="the task's reference; default the medium sine")
+    trajectory: TrajectoryParams = Field(
+        default_factory=lambda: TrajectoryParams(kind="sine"),
+        description="the task's reference; default the medium sine",
+    )
     limits: LimitParams = Field(default_factory=LimitParams)
     guards: GuardParams = Field(default_factory=GuardParams)
     output: OutputParams = Field(default_factory=OutputParams)
@@ -189,10 +211,14 @@ class SepaConfig(BaseModel):
     @model_validator(mode="after")
     def _cross_section(self) -> "SepaConfig":
         if self.schema_version != CONFIG_SCHEMA_VERSION:
-            raise ValueError(f"schema_version {self.schema_version} is not supported (this sepa reads {CONFIG_SCHEMA_VERSION})")
+            raise ValueError(
+                f"schema_version {self.schema_version} is not supported (this sepa reads {CONFIG_SCHEMA_VERSION})"
+            )
         n_motors = self.robot.build().n_motors
         if len(self.output.channels) != n_motors:
-            raise ValueError(f"output.channels: {len(self.output.channels)} given, robot {self.robot.kind!r} has {n_motors} motors")
+            raise ValueError(
+                f"output.channels: {len(self.output.channels)} given, robot {self.robot.kind!r} has {n_motors} motors"
+            )
         if self.daq.backend == "ad512":
             try:
                 self.daq.ad512.check_rate(self.loop.rate_hz)
@@ -203,17 +229,23 @@ class SepaConfig(BaseModel):
         if needed >= n_inputs:
             raise ValueError(
                 f"signals.pot_channels {list(self.signals.pot_channels)} / tach_channels {list(self.signals.tach_channels)}: "
-                f"analog input {needed} does not exist, daq.backend {self.daq.backend!r} has inputs 0…{n_inputs - 1}")
-        for key, cycles in (("signals.stale_cycles", self.signals.stale_cycles),
-                            ("signals.tach_check.persist_cycles", self.signals.tach_check.persist_cycles)):
+                f"analog input {needed} does not exist, daq.backend {self.daq.backend!r} has inputs 0…{n_inputs - 1}"
+            )
+        for key, cycles in (
+            ("signals.stale_cycles", self.signals.stale_cycles),
+            ("signals.tach_check.persist_cycles", self.signals.tach_check.persist_cycles),
+        ):
             if cycles > self.loop.rate_hz:
-                raise ValueError(f"{key}: {cycles} cycles is more than one second at loop.rate_hz = "
-                                 f"{self.loop.rate_hz:g}: the fault would be seen too late to mean anything")
+                raise ValueError(
+                    f"{key}: {cycles} cycles is more than one second at loop.rate_hz = "
+                    f"{self.loop.rate_hz:g}: the fault would be seen too late to mean anything"
+                )
         nyquist = self.loop.rate_hz / 2.0
         if self.signals.tach_cutoff_hz >= nyquist:
             raise ValueError(
                 f"signals.tach_cutoff_hz: {self.signals.tach_cutoff_hz} Hz is at or above half the sample rate "
-                f"({nyquist:g} Hz at loop.rate_hz = {self.loop.rate_hz:g}): no discrete filter can be designed there")
+                f"({nyquist:g} Hz at loop.rate_hz = {self.loop.rate_hz:g}): no discrete filter can be designed there"
+            )
         return self
 
     def analog_inputs(self) -> int:
@@ -236,8 +268,8 @@ class SepaConfig(BaseModel):
 @dataclass
 class LoadedConfig:
     config: SepaConfig
-    source: str          # file path, or "<embedded default>"
-    text: str            # the file's text (the log's attachment)
+    source: str  # file path, or "<embedded default>"
+    text: str  # the file's text (the log's attachment)
     overrides: list[str]
 
 
@@ -269,7 +301,7 @@ def apply_override(data: dict, path: list[str], value: Any) -> None:
     for depth, part in enumerate(path[:-1]):
         child = node.setdefault(part, {})
         if not isinstance(child, dict):
-            raise UsageError(f"--set {'.'.join(path)}: {'.'.join(path[:depth + 1])} is a value, not a section")
+            raise UsageError(f"--set {'.'.join(path)}: {'.'.join(path[: depth + 1])} is a value, not a section")
         node = child
     node[path[-1]] = value
 
@@ -372,8 +404,10 @@ def read_config_text(path: str | Path) -> str:
         return raw.decode("utf-8")
     except UnicodeDecodeError as exc:
         line = raw.count(b"\n", 0, exc.start) + 1
-        raise UsageError(f"{source}: not UTF-8 text (byte {raw[exc.start]:#04x} at offset {exc.start}, line {line}): "
-                         "TOML files are UTF-8") from None
+        raise UsageError(
+            f"{source}: not UTF-8 text (byte {raw[exc.start]:#04x} at offset {exc.start}, line {line}): "
+            "TOML files are UTF-8"
+        ) from None
 
 
 def _parse_toml(text: str, what: str) -> dict:
@@ -412,15 +446,17 @@ def check_buildable(cfg: SepaConfig, source: str) -> None:
     section on failure. The reference is not validated against the limits here: that depends on the
     run's duration (`sepa run --duration`) and is the run's own refusal ("refused before motion")."""
     from sepa.controllers import create_controller  # lazy: these modules import this one
+    from sepa.drivers.base import DriverError
     from sepa.drivers.registry import create_driver
     from sepa.run import trajectory_limits
-    from sepa.drivers.base import DriverError
     from sepa.trajectories import build_trajectory
 
     def fail(section: str, exc: Exception | str):
         if isinstance(exc, ValidationError):
-            msg = "; ".join(f"{'.'.join(str(p) for p in e['loc'])}: {e['msg'].removeprefix('Value error, ')}".lstrip(": ")
-                            for e in exc.errors())
+            msg = "; ".join(
+                f"{'.'.join(str(p) for p in e['loc'])}: {e['msg'].removeprefix('Value error, ')}".lstrip(": ")
+                for e in exc.errors()
+            )
         else:
             msg = str(exc)
         if msg.startswith((f"{section}.", f"{section}:", f"{section} ")):  # already names its key
@@ -490,8 +526,9 @@ def load_config(path: str | Path | None = None, overrides: list[str] | None = No
     except ValidationError as exc:
         raise UsageError(format_validation_error(exc, source, SepaConfig)) from None
     except ArithmeticError as exc:  # a validator's arithmetic overflowed (pydantic passes only ValueError on)
-        raise UsageError(f"{source}: a value is too large to check ({exc}): see the ranges in the field "
-                         "descriptions") from None
+        raise UsageError(
+            f"{source}: a value is too large to check ({exc}): see the ranges in the field descriptions"
+        ) from None
     check_buildable(config, source)
     return LoadedConfig(config=config, source=source, text=text, overrides=overrides)
 

@@ -52,27 +52,48 @@ class LimitParams(BaseModel):
     q_min_rad: tuple[float, float] = Field((-0.5, 0.3), description="lowest joint angle per coordinate, rad (trip)")
     q_max_rad: tuple[float, float] = Field((3.0, 4.5), description="highest joint angle per coordinate, rad (trip)")
     qd_max_rad_s: tuple[float, float] = Field(
-        (8.0, 8.0), description=f"speed limit per coordinate, rad/s (trip), in (0, {MAX_JOINT_SPEED_RAD_S:g}]")
+        (8.0, 8.0), description=f"speed limit per coordinate, rad/s (trip), in (0, {MAX_JOINT_SPEED_RAD_S:g}]"
+    )
     qdd_max_rad_s2: tuple[float, float] = Field(
-        (200.0, 200.0), description=f"planning limit on reference acceleration, rad/s², in (0, {MAX_JOINT_ACCEL_RAD_S2:g}]")
+        (200.0, 200.0),
+        description=f"planning limit on reference acceleration, rad/s², in (0, {MAX_JOINT_ACCEL_RAD_S2:g}]",
+    )
     following_error_rad: float = Field(
-        0.12, gt=0, le=MAX_FOLLOWING_ERROR_RAD,
+        0.12,
+        gt=0,
+        le=MAX_FOLLOWING_ERROR_RAD,
         description="following-error guard, constant part: trip when |θd − θ| of a joint exceeds this plus "
-        "following_error_per_rad_s·|θ̇d|, rad (a set-point reference adds the size of its last step)")
+        "following_error_per_rad_s·|θ̇d|, rad (a set-point reference adds the size of its last step)",
+    )
     following_error_per_rad_s: float = Field(
-        0.1, ge=0, le=1.0,
-        description="following-error guard, part proportional to the reference speed |θ̇d|, s (rad per rad/s)")
+        0.1,
+        ge=0,
+        le=1.0,
+        description="following-error guard, part proportional to the reference speed |θ̇d|, s (rad per rad/s)",
+    )
     singularity_margin: float = Field(
-        0.17, gt=0, lt=1,
-        description="trip when |sin(q2 − q1)| falls below this (mode-aware: q2 is θ3 in serial mode); 0.17 ≈ 10°")
+        0.17,
+        gt=0,
+        lt=1,
+        description="trip when |sin(q2 − q1)| falls below this (mode-aware: q2 is θ3 in serial mode); 0.17 ≈ 10°",
+    )
     plan_singularity_margin: float = Field(
-        0.26, gt=0, lt=1, description="references must keep |sin(q2 − q1)| at or above this along their whole path (≈ 15°)")
+        0.26,
+        gt=0,
+        lt=1,
+        description="references must keep |sin(q2 − q1)| at or above this along their whole path (≈ 15°)",
+    )
     switch_max_step_fraction: float = Field(
-        0.25, gt=0, le=1.0,
+        0.25,
+        gt=0,
+        le=1.0,
         description="a controller switch is refused when the new law's first output would change a motor's torque "
-        "by more than this fraction of its channel's peak torque, 1")
+        "by more than this fraction of its channel's peak torque, 1",
+    )
     torque_limit_nm: list[float] | None = Field(
-        None, description="peak torque per motor for planning, N·m; default: each output channel's peak (amplifier limit)")
+        None,
+        description="peak torque per motor for planning, N·m; default: each output channel's peak (amplifier limit)",
+    )
 
     @model_validator(mode="after")
     def _consistent(self) -> "LimitParams":
@@ -83,25 +104,32 @@ class LimitParams(BaseModel):
         for name in ("q_min_rad", "q_max_rad"):
             for i, v in enumerate(getattr(self, name)):
                 if not abs(v) <= MAX_JOINT_ANGLE_RAD:
-                    raise ValueError(f"limits.{name}[{i}] = {v} rad must be within ±{MAX_JOINT_ANGLE_RAD:.4g} rad (±2 turns)")
+                    raise ValueError(
+                        f"limits.{name}[{i}] = {v} rad must be within ±{MAX_JOINT_ANGLE_RAD:.4g} rad (±2 turns)"
+                    )
         for i in range(2):
             if not 0.0 < self.qd_max_rad_s[i] <= MAX_JOINT_SPEED_RAD_S:
-                raise ValueError(f"limits.qd_max_rad_s[{i}] = {self.qd_max_rad_s[i]} rad/s must be in "
-                                 f"(0, {MAX_JOINT_SPEED_RAD_S:g}]")
+                raise ValueError(
+                    f"limits.qd_max_rad_s[{i}] = {self.qd_max_rad_s[i]} rad/s must be in (0, {MAX_JOINT_SPEED_RAD_S:g}]"
+                )
             if not 0.0 < self.qdd_max_rad_s2[i] <= MAX_JOINT_ACCEL_RAD_S2:
                 raise ValueError(
-                    f"limits.qdd_max_rad_s2[{i}] = {self.qdd_max_rad_s2[i]} rad/s² must be in (0, {MAX_JOINT_ACCEL_RAD_S2:g}]")
+                    f"limits.qdd_max_rad_s2[{i}] = {self.qdd_max_rad_s2[i]} rad/s² must be in (0, {MAX_JOINT_ACCEL_RAD_S2:g}]"
+                )
         if self.torque_limit_nm is not None:
             for i, v in enumerate(self.torque_limit_nm):
                 if not 0.0 < v <= MAX_TORQUE_LIMIT_NM:
                     raise ValueError(f"limits.torque_limit_nm[{i}] = {v} N·m must be in (0, {MAX_TORQUE_LIMIT_NM:g}]")
         for i in range(2):
             if self.q_min_rad[i] >= self.q_max_rad[i]:
-                raise ValueError(f"q_min_rad[{i}] = {self.q_min_rad[i]} must be below q_max_rad[{i}] = {self.q_max_rad[i]}")
+                raise ValueError(
+                    f"q_min_rad[{i}] = {self.q_min_rad[i]} must be below q_max_rad[{i}] = {self.q_max_rad[i]}"
+                )
         if self.plan_singularity_margin < self.singularity_margin:
             raise ValueError(
                 f"plan_singularity_margin {self.plan_singularity_margin} must be at least the trip margin "
-                f"singularity_margin {self.singularity_margin} (else a planned motion would trip the guard)")
+                f"singularity_margin {self.singularity_margin} (else a planned motion would trip the guard)"
+            )
         return self
 
 
@@ -111,16 +139,25 @@ class GuardParams(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
     max_consecutive_missed: int = Field(
-        5, ge=1, le=1000, description="trip after this many consecutive cycles that each missed deadlines "
-        "(a single late cycle on a shared VM is counted, not tripped on)")
+        5,
+        ge=1,
+        le=1000,
+        description="trip after this many consecutive cycles that each missed deadlines "
+        "(a single late cycle on a shared VM is counted, not tripped on)",
+    )
     max_stall_s: float = Field(
-        0.1, gt=0, le=1.0,
+        0.1,
+        gt=0,
+        le=1.0,
         description="trip when one cycle starts this long after its deadline, s: the process was stalled "
-        "(SIGSTOP, a VM pause, swap) and the arm ran under its last command meanwhile")
+        "(SIGSTOP, a VM pause, swap) and the arm ran under its last command meanwhile",
+    )
     max_input_age_s: float = Field(
-        0.05, gt=0, le=MAX_GUARD_TIME_S, description="trip when the newest fresh input sample is older than this, s")
+        0.05, gt=0, le=MAX_GUARD_TIME_S, description="trip when the newest fresh input sample is older than this, s"
+    )
     saturation_hold_s: float = Field(
-        2.0, gt=0, le=60.0, description="trip when any output channel stays saturated this long without a break, s")
+        2.0, gt=0, le=60.0, description="trip when any output channel stays saturated this long without a break, s"
+    )
     trip_on_sensor_fault: bool = Field(True, description="open wiper / open tachometer / out-of-range trip the arm")
 
 
@@ -176,12 +213,20 @@ class Guards:
                 self.trip(t_s, "nonfinite", f"joint {i + 1} input is not finite (q={qi}, qd={vi})")
                 return
             if qi < lim.q_min_rad[i] or qi > lim.q_max_rad[i]:
-                self.trip(t_s, "joint_limit", f"joint {i + 1} at {qi:.4f} rad is outside [{lim.q_min_rad[i]}, {lim.q_max_rad[i]}] rad")
+                self.trip(
+                    t_s,
+                    "joint_limit",
+                    f"joint {i + 1} at {qi:.4f} rad is outside [{lim.q_min_rad[i]}, {lim.q_max_rad[i]}] rad",
+                )
             if abs(vi) > lim.qd_max_rad_s[i]:
                 self.trip(t_s, "speed_limit", f"joint {i + 1} speed {vi:.3f} rad/s exceeds {lim.qd_max_rad_s[i]} rad/s")
         s = self._measure(q)
         if s < lim.singularity_margin:
-            self.trip(t_s, "singularity", f"|sin(q2 − q1)| = {s:.4f} is below the margin {lim.singularity_margin} (q = {q[0]:.4f}, {q[1]:.4f} rad)")
+            self.trip(
+                t_s,
+                "singularity",
+                f"|sin(q2 − q1)| = {s:.4f} is below the margin {lim.singularity_margin} (q = {q[0]:.4f}, {q[1]:.4f} rad)",
+            )
 
     def check_following(self, t_s: float, q_ref, qd_ref, q, extra_rad) -> None:
         """Following error: |θd − θ| per joint within following_error_rad + following_error_per_rad_s·|θ̇d|
@@ -191,12 +236,15 @@ class Guards:
             err = q_ref[i] - q[i]
             allowed = lim.following_error_rad + lim.following_error_per_rad_s * abs(qd_ref[i]) + extra_rad[i]
             if not abs(err) <= allowed:
-                self.trip(t_s, "following_error",
-                          f"joint {i + 1} is {err:+.4f} rad from its reference (allowed {allowed:.4f} rad = "
-                          f"limits.following_error_rad {lim.following_error_rad:g} + following_error_per_rad_s "
-                          f"{lim.following_error_per_rad_s:g} × |θ̇d| {abs(qd_ref[i]):.3f} rad/s"
-                          + (f" + last step {extra_rad[i]:.3f} rad" if extra_rad[i] else "")
-                          + "): a reversed or dead output, a wrong calibration sign, or an arm that is blocked")
+                self.trip(
+                    t_s,
+                    "following_error",
+                    f"joint {i + 1} is {err:+.4f} rad from its reference (allowed {allowed:.4f} rad = "
+                    f"limits.following_error_rad {lim.following_error_rad:g} + following_error_per_rad_s "
+                    f"{lim.following_error_per_rad_s:g} × |θ̇d| {abs(qd_ref[i]):.3f} rad/s"
+                    + (f" + last step {extra_rad[i]:.3f} rad" if extra_rad[i] else "")
+                    + "): a reversed or dead output, a wrong calibration sign, or an arm that is blocked",
+                )
                 return
 
     def check_reference_step(self, t_s: float, step_rad, period_s: float) -> None:
@@ -207,20 +255,33 @@ class Guards:
         for i in range(2):
             allowed = lim.qd_max_rad_s[i] * period_s * 1.5 + lim.following_error_rad
             if not abs(step_rad[i]) <= allowed:
-                self.trip(t_s, "reference",
-                          f"joint {i + 1} reference moved {step_rad[i]:+.4f} rad in one period ({period_s * 1e3:.3g} ms), "
-                          f"more than the speed limit allows ({allowed:.4f} rad): the motion was not validated")
+                self.trip(
+                    t_s,
+                    "reference",
+                    f"joint {i + 1} reference moved {step_rad[i]:+.4f} rad in one period ({period_s * 1e3:.3g} ms), "
+                    f"more than the speed limit allows ({allowed:.4f} rad): the motion was not validated",
+                )
                 return
 
     def check_timing(self, t_s: float, consecutive_missed: int, input_age_s: float, latency_s: float = 0.0) -> None:
         p = self.params
         if latency_s > p.max_stall_s:
-            self.trip(t_s, "timing", f"the cycle started {latency_s * 1e3:.1f} ms after its deadline "
-                      f"(stall budget guards.max_stall_s = {p.max_stall_s * 1e3:.0f} ms): the control process was stalled")
+            self.trip(
+                t_s,
+                "timing",
+                f"the cycle started {latency_s * 1e3:.1f} ms after its deadline "
+                f"(stall budget guards.max_stall_s = {p.max_stall_s * 1e3:.0f} ms): the control process was stalled",
+            )
         if consecutive_missed >= p.max_consecutive_missed:
-            self.trip(t_s, "timing", f"{consecutive_missed} consecutive late cycles (budget {p.max_consecutive_missed})")
+            self.trip(
+                t_s, "timing", f"{consecutive_missed} consecutive late cycles (budget {p.max_consecutive_missed})"
+            )
         if input_age_s > p.max_input_age_s + self._age_slack_s:
-            self.trip(t_s, "timing", f"newest input is {input_age_s * 1e3:.1f} ms old (budget {p.max_input_age_s * 1e3:.1f} ms)")
+            self.trip(
+                t_s,
+                "timing",
+                f"newest input is {input_age_s * 1e3:.1f} ms old (budget {p.max_input_age_s * 1e3:.1f} ms)",
+            )
 
     # --- post-controller --------------------------------------------------------------------
     def check_outputs(self, t_s: float, tau, saturation_mask: int) -> None:
@@ -229,6 +290,10 @@ class Guards:
         if saturation_mask:
             self._sat_cycles += 1
             if self._sat_cycles >= self._sat_hold_cycles:
-                self.trip(t_s, "saturation", f"outputs saturated (mask {saturation_mask:#x}) for {self.params.saturation_hold_s} s without a break")
+                self.trip(
+                    t_s,
+                    "saturation",
+                    f"outputs saturated (mask {saturation_mask:#x}) for {self.params.saturation_hold_s} s without a break",
+                )
         else:
             self._sat_cycles = 0

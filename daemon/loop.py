@@ -24,14 +24,15 @@ from typing import Protocol
 import numpy as np
 
 from sepa.controllers.base import Controller, JointState, Reference
+from sepa.drivers.base import DaqDriver, DriverError
 from sepa.errors import SepaError
 from sepa.guards import Guards
 from sepa.output_stage import OutputStage
-from sepa.record_layout import CYCLE_N_VALUES, CYCLE_OFFSETS, N_AI, N_OUT
 from sepa.realtime import DeadlineSleeper, GcGuard
+from sepa.record_layout import CYCLE_N_VALUES, CYCLE_OFFSETS, N_AI, N_OUT
 from sepa.signals import SignalConditioner
 from sepa.states import DRIVING_STATES, STATE_CODES, State, check_transition
-from sepa.drivers.base import DaqDriver, DriverError
+
 
 class SwitchRefused(SepaError):
     """A controller switch that would not be bumpless (the message says by how much)."""
@@ -130,8 +131,15 @@ class RunTask:
         rec = loop.p.recorder
         if self._approach is not None:
             move = self._approach
-            rec.put_event(t_s, "motion", phase="approach", name=loop.reference.name, t0_s=loop.reference.t0_s,
-                          duration_s=move.duration_s, detail=move.describe())
+            rec.put_event(
+                t_s,
+                "motion",
+                phase="approach",
+                name=loop.reference.name,
+                t0_s=loop.reference.t0_s,
+                duration_s=move.duration_s,
+                detail=move.describe(),
+            )
             loop.set_state(t_s, "tracking", f"task: {loop.reference.name}")
             return
         rec.put_event(t_s, "motion", phase="reference", name=loop.reference.name, t0_s=loop.reference.t0_s)
@@ -145,16 +153,18 @@ class RunTask:
                 self._then = None
                 loop.start_reference(t_s, trajectory, name)
                 self.t_track0_s = loop.reference.t0_s
-                loop.p.recorder.put_event(t_s, "motion", phase="reference", name=name, t0_s=self.t_track0_s,
-                                          note="approach complete")
+                loop.p.recorder.put_event(
+                    t_s, "motion", phase="reference", name=name, t0_s=self.t_track0_s, note="approach complete"
+                )
             return True
         # tracking covers reference time 0 … duration_s
         done = self._then is None and t_s - self.t_track0_s + 0.5 * loop.period_s >= self.duration_s
         if loop.state == "tracking" and (done or loop.stop_requested):
             self.stopping = True
             loop.begin_stop(t_s, loop.stop_reason or "task complete", "stopped" if loop.stop_requested else "completed")
-        elif loop.state == "faulted" and (t_s + 0.5 * loop.period_s >= self.t_track0_s + self.duration_s
-                                          or loop.stop_requested):
+        elif loop.state == "faulted" and (
+            t_s + 0.5 * loop.period_s >= self.t_track0_s + self.duration_s or loop.stop_requested
+        ):
             return False  # the fault latched the safe state; the log keeps every cycle until here
         return True
 
@@ -270,7 +280,8 @@ class ControlLoop:
             raise SwitchRefused(
                 f"switch refused: {controller.name}'s first output {_fmt2(first)} N·m would differ from the current "
                 f"{_fmt2(tau_now)} N·m by {step:.0%} of a channel's peak torque (limits.switch_max_step_fraction = "
-                f"{fraction:g}); hold the arm still, or change the new law's gains")
+                f"{fraction:g}); hold the arm still, or change the new law's gains"
+            )
         self.p.controller = controller
 
     def trip(self, t_s: float, guard: str, reason: str) -> None:
@@ -351,7 +362,9 @@ class ControlLoop:
             ramping = self._ramping
             # dt = 0 freezes the integral: the ramp takes authority away and it would wind up against it
             dt_s = 0.0 if ramping else (period_s if period_s > 0.0 else self.period_s)
-            tau = p.controller.update(t_s, dt_s, JointState(sig.q, sig.qd), Reference(qr, qdr, qddr, ref_t), self._joint_sat)
+            tau = p.controller.update(
+                t_s, dt_s, JointState(sig.q, sig.qd), Reference(qr, qdr, qddr, ref_t), self._joint_sat
+            )
             if ramping:
                 tau = tau * (self._ramp_left / self._ramp_cycles)
         else:
@@ -475,7 +488,9 @@ class ControlLoop:
             rec.put_status(t_s, self.status())
             if rec.hold_requested and self.state == "tracking":
                 self.hold(t_s)
-                self.set_state(t_s, "idle", "logging stopped (disk full): holding position (recorder.on_disk_full = 'hold')")
+                self.set_state(
+                    t_s, "idle", "logging stopped (disk full): holding position (recorder.on_disk_full = 'hold')"
+                )
         if self._finished:
             return False
         if self.state == "stopping":
@@ -496,16 +511,29 @@ class ControlLoop:
     def status(self) -> dict:
         """A small status snapshot (the ~1 Hz /sepa/status record), with the driver's link statistics."""
         c = self.counters
-        return {"state": self.state, "cycles": c.cycles, "late_cycles": c.late_cycles,
-                "missed_deadlines": c.missed_deadlines, "max_latency_us": c.max_latency_s * 1e6,
-                "controller": self.p.controller.name, "trajectory": self.reference.name,
-                "trips": [t.as_dict() for t in self.p.guards.trips], "driver": self.driver_stats()}
+        return {
+            "state": self.state,
+            "cycles": c.cycles,
+            "late_cycles": c.late_cycles,
+            "missed_deadlines": c.missed_deadlines,
+            "max_latency_us": c.max_latency_s * 1e6,
+            "controller": self.p.controller.name,
+            "trajectory": self.reference.name,
+            "trips": [t.as_dict() for t in self.p.guards.trips],
+            "driver": self.driver_stats(),
+        }
 
     def driver_stats(self) -> dict:
         """The driver's link statistics (round trip, retransmits, CRC errors, timeouts, …)."""
         st = self.p.driver.stats
-        out = {"backend": self.p.driver.name, "cycles": st.cycles, "round_trip_s_last": st.round_trip_s_last,
-               "retransmits": st.retransmits, "crc_errors": st.crc_errors, "timeouts": st.timeouts}
+        out = {
+            "backend": self.p.driver.name,
+            "cycles": st.cycles,
+            "round_trip_s_last": st.round_trip_s_last,
+            "retransmits": st.retransmits,
+            "crc_errors": st.crc_errors,
+            "timeouts": st.timeouts,
+        }
         out.update({k: v for k, v in st.extra.items() if isinstance(v, (int, float, str, bool))})
         return out
 

@@ -30,15 +30,14 @@ class ChannelParams(BaseModel):
     model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
 
     actuator: Literal["amplifier", "ideal"] = Field("amplifier", description="amplifier (ka·kt) or ideal torque source")
-    ka_a_per_v: float = Field(
-        1.2, ge=1e-3, le=100.0, description="amplifier transconductance, A/V, 0.001…100")
-    kt_nm_per_a: float = Field(
-        0.23, ge=1e-4, le=100.0, description="motor torque constant, N·m/A, 0.0001…100")
+    ka_a_per_v: float = Field(1.2, ge=1e-3, le=100.0, description="amplifier transconductance, A/V, 0.001…100")
+    kt_nm_per_a: float = Field(0.23, ge=1e-4, le=100.0, description="motor torque constant, N·m/A, 0.0001…100")
     peak_current_a: float = Field(
-        5.6, ge=1e-3, le=1000.0,
-        description="amplifier peak current limit, A, 0.001…1000 (commands beyond it saturate)")
+        5.6, ge=1e-3, le=1000.0, description="amplifier peak current limit, A, 0.001…1000 (commands beyond it saturate)"
+    )
     full_scale_nm: float = Field(
-        10.0, ge=1e-3, le=1e4, description="ideal source: torque at card unit 1 (10 V), N·m, 0.001…10000")
+        10.0, ge=1e-3, le=1e4, description="ideal source: torque at card unit 1 (10 V), N·m, 0.001…10000"
+    )
     sign: Literal[1, -1] = Field(1, description="−1 if the motor/amplifier is wired reversed")
 
     @property

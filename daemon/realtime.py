@@ -93,7 +93,9 @@ def setup_control_thread(fifo_priority: int | None, lock_memory: bool, cpus: lis
             rep.memory_locked = True
         else:
             err = ctypes.get_errno()
-            rep.warnings.append(f"mlockall failed ({os.strerror(err)}): page faults may stall the loop (raise LimitMEMLOCK)")
+            rep.warnings.append(
+                f"mlockall failed ({os.strerror(err)}): page faults may stall the loop (raise LimitMEMLOCK)"
+            )
     if fifo_priority:
         try:
             os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(fifo_priority))

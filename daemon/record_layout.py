@@ -75,9 +75,10 @@ for _name, _typ, _count, _ in CYCLE_FIELDS:
 del _i, _name, _typ, _count
 
 CYCLE_SCHEMA_NAME = "sepa_msgs/msg/Cycle"
-CYCLE_SCHEMA_TEXT = "\n".join(
-    f"{typ}{f'[{count}]' if count > 1 else ''} {name}  # {doc}" for name, typ, count, doc in CYCLE_FIELDS
-) + "\n"
+CYCLE_SCHEMA_TEXT = (
+    "\n".join(f"{typ}{f'[{count}]' if count > 1 else ''} {name}  # {doc}" for name, typ, count, doc in CYCLE_FIELDS)
+    + "\n"
+)
 
 assert CYCLE_DTYPE.itemsize == CYCLE_RECORD_SIZE
 

@@ -205,7 +205,7 @@ class RobotModel:
             return np.array([a + c, b_ - c])
         return np.array([a + b_ - c, c])
 
-    # --- kinematics (docs/domain/robots.md#geometry-and-kinematics, docs/domain/robots.md#singularities) ---------------------------------------------------------
+    # --- kinematics (docs/domain/robots.md#geometry-and-kinematics, docs/domain/robots.md#singularities) -------------
     def tip_position(self, q: Sequence[float]) -> np.ndarray:
         """End-effector position P, m."""
         r = self.reach_m
@@ -258,7 +258,7 @@ class RobotModel:
         _non_negative(payload_kg, "payload_kg")
         if payload_kg == 0.0:
             return self
-        k = payload_kg * self.reach_m ** 2
+        k = payload_kg * self.reach_m**2
         g = self.gravity_nm + (payload_kg * GRAVITY_M_S2 * self.reach_m if self.vertical else 0.0)
         return replace(self, a11=self.a11 + k, a22=self.a22 + k, a12=self.a12 + k, b=self.b + k, gravity_nm=g)
 
@@ -277,6 +277,7 @@ def solve2(m: np.ndarray, rhs: np.ndarray) -> np.ndarray:
 
 
 # --- constructors ------------------------------------------------------------------------------
+
 
 def multicell_coefficients(junctions: int, balanced: bool = False) -> tuple[float, float]:
     """(ξ, ψ) of docs/domain/robots.md#horizontal-plane for n junctions, or (ξ̃, ψ̃) for the statically balanced robot."""
@@ -324,9 +325,16 @@ def multicell(
         g = mass_kg * GRAVITY_M_S2 * half_length_m * 4.0 * (n + 1) ** 2
     desc = f"{cells}-cell multi-cell, {orientation}" + (", statically balanced" if balanced else "")
     model = RobotModel(
-        kind="multicell", a11=2 * xi * j, a22=2 * xi * j, a12=psi * j, b=psi * j, gravity_nm=g,
+        kind="multicell",
+        a11=2 * xi * j,
+        a22=2 * xi * j,
+        a12=psi * j,
+        b=psi * j,
+        gravity_nm=g,
         vertical=orientation == "vertical",
-        half_length_m=half_length_m, reach_m=2.0 * half_length_m * (n + 1), description=desc,
+        half_length_m=half_length_m,
+        reach_m=2.0 * half_length_m * (n + 1),
+        description=desc,
     )
     return model.with_tip_payload(payload_kg)
 
@@ -355,8 +363,15 @@ def sepa(
         xi2 = xi1 + 2 * mm * L * L
         xi3 = 12 * j + 4 * ml * L * L
         return RobotModel(
-            kind=f"sepa-{mode}", a11=2 * xi1, a22=2 * xi2, a12=xi3, b=xi3, half_length_m=L, reach_m=2 * L,
-            distribution="direct" if mode == "normal" else "redundant", motor_c_sign=motor_c_sign,
+            kind=f"sepa-{mode}",
+            a11=2 * xi1,
+            a22=2 * xi2,
+            a12=xi3,
+            b=xi3,
+            half_length_m=L,
+            reach_m=2 * L,
+            distribution="direct" if mode == "normal" else "redundant",
+            motor_c_sign=motor_c_sign,
             description=f"SEPA {mode} parallel mode",
         )
     if mode == "serial":
@@ -364,8 +379,16 @@ def sepa(
         lam2 = 4 * j + 2 * ml * L * L
         lam3 = 12 * j + 4 * ml * L * L
         return RobotModel(
-            kind="sepa-serial", a11=2 * lam1, a22=2 * lam2, a12=lam3, b=lam3, half_length_m=L, reach_m=2 * L,
-            distribution="serial", motor_c_sign=motor_c_sign, coordinates=("theta1", "theta3"),
+            kind="sepa-serial",
+            a11=2 * lam1,
+            a22=2 * lam2,
+            a12=lam3,
+            b=lam3,
+            half_length_m=L,
+            reach_m=2 * L,
+            distribution="serial",
+            motor_c_sign=motor_c_sign,
+            coordinates=("theta1", "theta3"),
             description="SEPA serial mode (second coordinate is theta3)",
         )
     raise ModelError(f"unknown SEPA mode {mode!r}: expected normal, redundant or serial")
@@ -388,13 +411,24 @@ def rig(
     half_length_m = _positive(half_length_m, "half_length_m")
     coulomb = _pair(coulomb_nm, "coulomb_nm")
     viscous = _pair(viscous_nms, "viscous_nms")
-    for value, what in ((coulomb[0], "coulomb_nm[0]"), (coulomb[1], "coulomb_nm[1]"),
-                        (viscous[0], "viscous_nms[0]"), (viscous[1], "viscous_nms[1]")):
+    for value, what in (
+        (coulomb[0], "coulomb_nm[0]"),
+        (coulomb[1], "coulomb_nm[1]"),
+        (viscous[0], "viscous_nms[0]"),
+        (viscous[1], "viscous_nms[1]"),
+    ):
         _non_negative(value, what)
     return RobotModel(
-        kind="rig", a11=inertia_coeff * j_kgm2, a22=inertia_coeff * j_kgm2, a12=coupling_coeff * j_kgm2,
-        b=coupling_coeff * j_kgm2, coulomb_nm=coulomb, viscous_nms=viscous,
-        half_length_m=half_length_m, reach_m=4.0 * half_length_m, description="two-cell experimental rig (refined model)",
+        kind="rig",
+        a11=inertia_coeff * j_kgm2,
+        a22=inertia_coeff * j_kgm2,
+        a12=coupling_coeff * j_kgm2,
+        b=coupling_coeff * j_kgm2,
+        coulomb_nm=coulomb,
+        viscous_nms=viscous,
+        half_length_m=half_length_m,
+        reach_m=4.0 * half_length_m,
+        description="two-cell experimental rig (refined model)",
     )
 
 
@@ -431,17 +465,25 @@ class RobotParams(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
 
     kind: Literal["multicell", "sepa-normal", "sepa-redundant", "sepa-serial", "rig"] = Field(
-        "rig", description="robot variant; the same names as `sepa model torque --robot`")
-    cells: int | None = Field(None, ge=1, le=50, description="multicell: number of cells (junctions n = cells − 1); default 1")
-    orientation: Literal["horizontal", "vertical"] | None = Field(None, description="multicell: plane of motion; default horizontal (vertical when balanced)")
+        "rig", description="robot variant; the same names as `sepa model torque --robot`"
+    )
+    cells: int | None = Field(
+        None, ge=1, le=50, description="multicell: number of cells (junctions n = cells − 1); default 1"
+    )
+    orientation: Literal["horizontal", "vertical"] | None = Field(
+        None, description="multicell: plane of motion; default horizontal (vertical when balanced)"
+    )
     balanced: bool | None = Field(None, description="multicell: statically balanced (counter mass Mc = 2 m n (n+2))")
     # the ranges span every planar arm a desk or a lab floor holds; beyond them the models lose precision
     mass_kg: float | None = Field(None, ge=1e-3, le=1e3, description="link mass m, kg, 0.001…1000")
     half_length_m: float | None = Field(
-        None, ge=1e-3, le=10.0, description="link half-length L, m (links are 2L long), 0.001…10")
+        None, ge=1e-3, le=10.0, description="link half-length L, m (links are 2L long), 0.001…10"
+    )
     payload_kg: float | None = Field(None, ge=0, le=1e3, description="point payload at the tip, kg, 0…1000")
     motor_mass_kg: float | None = Field(None, ge=0, le=1e3, description="SEPA: mass of motor C at joint C, kg, 0…1000")
-    motor_c_sign: Literal[1, -1] = Field(1, description="SEPA: +1 if positive τC drives θ1 − θ2 up (docs/domain/robots.md#sign-of-motor-c)")
+    motor_c_sign: Literal[1, -1] = Field(
+        1, description="SEPA: +1 if positive τC drives θ1 − θ2 up (docs/domain/robots.md#sign-of-motor-c)"
+    )
 
     @model_validator(mode="after")
     def _fields_apply_to_kind(self) -> "RobotParams":
@@ -452,7 +494,8 @@ class RobotParams(BaseModel):
             if is_set:
                 why = "its model is fixed coefficients" if self.kind == "rig" else "it does not apply"
                 raise PydanticCustomError(
-                    "not_applicable", "{field} cannot be set for robot kind '{kind}': {why}",
+                    "not_applicable",
+                    "{field} cannot be set for robot kind '{kind}': {why}",
                     {"field": name, "kind": self.kind, "why": why},
                 )
         return self
@@ -489,13 +532,19 @@ class RobotParams(BaseModel):
         p = self.resolved()
         if p.kind == "multicell":
             return multicell(
-                cells=p.cells, mass_kg=p.mass_kg, half_length_m=p.half_length_m,  # type: ignore[arg-type]
-                orientation=p.orientation, balanced=bool(p.balanced), payload_kg=p.payload_kg,  # type: ignore[arg-type]
+                cells=p.cells,
+                mass_kg=p.mass_kg,
+                half_length_m=p.half_length_m,  # type: ignore[arg-type]
+                orientation=p.orientation,
+                balanced=bool(p.balanced),
+                payload_kg=p.payload_kg,  # type: ignore[arg-type]
             )
         return sepa(
             p.kind.removeprefix("sepa-"),  # type: ignore[arg-type]
-            mass_kg=p.mass_kg, half_length_m=p.half_length_m,  # type: ignore[arg-type]
-            motor_mass_kg=p.motor_mass_kg, payload_kg=p.payload_kg,  # type: ignore[arg-type]
+            mass_kg=p.mass_kg,
+            half_length_m=p.half_length_m,  # type: ignore[arg-type]
+            motor_mass_kg=p.motor_mass_kg,
+            payload_kg=p.payload_kg,  # type: ignore[arg-type]
             motor_c_sign=float(p.motor_c_sign),
         )
 
@@ -514,18 +563,29 @@ class CoefficientModelParams(BaseModel):
     b: float | None = Field(None, description="Coriolis coefficient, kg·m²; default a12")
     gravity_nm: float = Field(0.0, description="gravity coefficient g_nm, N·m")
     coulomb_nm: tuple[_NonNegative, _NonNegative] = Field((0.0, 0.0), description="Coulomb friction per joint, N·m")
-    viscous_nms: tuple[_NonNegative, _NonNegative] = Field((0.0, 0.0), description="viscous friction per joint, N·m·s/rad")
+    viscous_nms: tuple[_NonNegative, _NonNegative] = Field(
+        (0.0, 0.0), description="viscous friction per joint, N·m·s/rad"
+    )
 
     @model_validator(mode="after")
     def _positive_definite(self) -> "CoefficientModelParams":
-        if self.a11 * self.a22 - self.a12 ** 2 <= 0:
-            raise ValueError(f"a11·a22 must exceed a12² for a positive-definite inertia (a11={self.a11}, a22={self.a22}, a12={self.a12})")
+        if self.a11 * self.a22 - self.a12**2 <= 0:
+            raise ValueError(
+                f"a11·a22 must exceed a12² for a positive-definite inertia (a11={self.a11}, a22={self.a22}, a12={self.a12})"
+            )
         return self
 
     def build(self, like: RobotModel) -> RobotModel:
         """The estimate as a model with ``like``'s kinematics and torque distribution, new object."""
         return replace(
-            like, kind=f"{like.kind} (coefficient estimate)", a11=self.a11, a22=self.a22, a12=self.a12,
-            b=self.a12 if self.b is None else self.b, gravity_nm=self.gravity_nm,
-            coulomb_nm=self.coulomb_nm, viscous_nms=self.viscous_nms, description="coefficient-form estimate",
+            like,
+            kind=f"{like.kind} (coefficient estimate)",
+            a11=self.a11,
+            a22=self.a22,
+            a12=self.a12,
+            b=self.a12 if self.b is None else self.b,
+            gravity_nm=self.gravity_nm,
+            coulomb_nm=self.coulomb_nm,
+            viscous_nms=self.viscous_nms,
+            description="coefficient-form estimate",
         )

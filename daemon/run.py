@@ -13,20 +13,19 @@ import numpy as np
 from sepa.config import LoadedConfig, SepaConfig, resolved_json
 from sepa.controllers import create_controller
 from sepa.controllers.base import JointState, Reference
+from sepa.drivers.base import DriverError
+from sepa.drivers.registry import BackendUnavailable, create_driver
 from sepa.errors import SepaError, UsageError
 from sepa.guards import Guards
 from sepa.loop import ActiveReference, ControlLoop, LoopParts, RunTask
+from sepa.motion import MotionContext, MotionRefused, shortest_move, validate_motion
 from sepa.output_stage import OutputStage
 from sepa.realtime import release_control_thread, setup_control_thread
 from sepa.recorder import Recorder
 from sepa.recorder.reader import read_log
 from sepa.signals import SignalConditioner
 from sepa.summary import summarize
-from sepa.motion import MotionContext, MotionRefused, shortest_move, validate_motion
 from sepa.trajectories import TrajectoryLimits, build_trajectory
-from sepa.drivers.base import DriverError
-from sepa.drivers.registry import BackendUnavailable, create_driver
-
 
 #: above this measured speed (rad/s, any joint) an approach starts from the arm's motion, below it from
 #: rest (the unpowered arm's tachometer noise is ≈ 0.2 rad/s RMS on the rig)
@@ -41,8 +40,11 @@ def trajectory_limits(cfg: SepaConfig, output: OutputStage) -> TrajectoryLimits:
     lim = cfg.limits
     torque = lim.torque_limit_nm if lim.torque_limit_nm is not None else list(output.peak_torque_nm)
     return TrajectoryLimits(
-        q_min_rad=list(lim.q_min_rad), q_max_rad=list(lim.q_max_rad), qd_max_rad_s=list(lim.qd_max_rad_s),
-        qdd_max_rad_s2=list(lim.qdd_max_rad_s2), singularity_margin=lim.plan_singularity_margin,
+        q_min_rad=list(lim.q_min_rad),
+        q_max_rad=list(lim.q_max_rad),
+        qd_max_rad_s=list(lim.qd_max_rad_s),
+        qdd_max_rad_s2=list(lim.qdd_max_rad_s2),
+        singularity_margin=lim.plan_singularity_margin,
         torque_limit_nm=torque,
     )
 
@@ -52,7 +54,9 @@ def open_driver(cfg: SepaConfig):
     opens it). A configuration the device cannot take is a UsageError naming ``daq``; any other
     failure a SepaError naming the backend."""
     try:
-        return create_driver(cfg.daq.backend, daq=cfg.daq, sim=cfg.sim, plant=cfg.plant_model(), rate_hz=cfg.loop.rate_hz)
+        return create_driver(
+            cfg.daq.backend, daq=cfg.daq, sim=cfg.sim, plant=cfg.plant_model(), rate_hz=cfg.loop.rate_hz
+        )
     except BackendUnavailable as exc:
         raise UsageError(str(exc)) from None
     except DriverError as exc:
@@ -61,8 +65,15 @@ def open_driver(cfg: SepaConfig):
         raise SepaError(f"daq.backend {cfg.daq.backend!r}: {exc}") from None
 
 
-def build_runtime(loaded: LoadedConfig, *, log_path: Path | None = None, duration_s: float | None = None,
-                  driver=None, controller=None, reference=None) -> "Runtime":
+def build_runtime(
+    loaded: LoadedConfig,
+    *,
+    log_path: Path | None = None,
+    duration_s: float | None = None,
+    driver=None,
+    controller=None,
+    reference=None,
+) -> "Runtime":
     """The one way a runtime is built (`sepa run`, the service, calibration, the tests): from the
     configuration, with an already-open ``driver``, a ready ``controller`` or another ``reference``
     (a trajectory, validated like the configured one) where the caller has them."""
@@ -93,8 +104,16 @@ class Runtime:
     and the log; ``finish()`` always leaves the outputs safe, the driver closed and the log complete.
     """
 
-    def __init__(self, loaded: LoadedConfig, log_path: Path | None = None, duration_s: float | None = None, *,
-                 driver=None, controller=None, reference=None):
+    def __init__(
+        self,
+        loaded: LoadedConfig,
+        log_path: Path | None = None,
+        duration_s: float | None = None,
+        *,
+        driver=None,
+        controller=None,
+        reference=None,
+    ):
         """``driver``, ``controller``, ``reference``: use these (an open driver whose session carries on,
         a ready law, a trajectory) instead of building them from the configuration; see build_runtime."""
         cfg = self.cfg = loaded.config
@@ -117,18 +136,37 @@ class Runtime:
         # absolute, so a relative --log is relative to the working directory, not recorder.directory
         self.log_path = (Path(log_path) if log_path else default_log_path(cfg)).absolute()
         metadata = {
-            "config_source": loaded.source, "overrides": json.dumps(loaded.overrides),
-            "controller": cfg.controller.name, "trajectory": self.trajectory.describe(), "robot": cfg.robot.kind,
+            "config_source": loaded.source,
+            "overrides": json.dumps(loaded.overrides),
+            "controller": cfg.controller.name,
+            "trajectory": self.trajectory.describe(),
+            "robot": cfg.robot.kind,
             "daq_backend": cfg.daq.backend,
             "sepa.config": {"json": resolved_json(cfg)},
         }
         config_name = "default.toml" if loaded.source.startswith("<") else Path(loaded.source).name
-        self.recorder = Recorder(cfg.recorder, self.log_path, lockstep=self.lockstep, metadata=metadata,
-                                 config_text=loaded.text, config_name=config_name, rate_hz=rate)
-        parts = LoopParts(driver=self.driver, signals=self.signals, controller=self.controller, output=self.output,
-                          guards=self.guards, recorder=self.recorder, rate_hz=rate, lockstep=self.lockstep,
-                          read_timeout_s=cfg.daq.read_timeout_s, write_timeout_s=cfg.daq.write_timeout_s,
-                          stop_ramp_s=cfg.loop.stop_ramp_s)
+        self.recorder = Recorder(
+            cfg.recorder,
+            self.log_path,
+            lockstep=self.lockstep,
+            metadata=metadata,
+            config_text=loaded.text,
+            config_name=config_name,
+            rate_hz=rate,
+        )
+        parts = LoopParts(
+            driver=self.driver,
+            signals=self.signals,
+            controller=self.controller,
+            output=self.output,
+            guards=self.guards,
+            recorder=self.recorder,
+            rate_hz=rate,
+            lockstep=self.lockstep,
+            read_timeout_s=cfg.daq.read_timeout_s,
+            write_timeout_s=cfg.daq.write_timeout_s,
+            stop_ramp_s=cfg.loop.stop_ramp_s,
+        )
         self.loop = ControlLoop(parts, ActiveReference(self.trajectory, 0.0, self.trajectory.describe()))
         self._rt = None
         self._started = False
@@ -193,22 +231,39 @@ class Runtime:
         q = np.asarray(q_meas, dtype=float)
         error = start - q
         offset = float(np.max(np.abs(error)))
-        self.recorder.put_event(0.0, "start_check", measured_q_rad=q.tolist(), measured_qd_rad_s=list(map(float, qd_meas)),
-                                start_q_rad=start.tolist(), error_rad=error.tolist(),
-                                tolerance_rad=tp.start_tolerance_rad, approach=tp.approach)
+        self.recorder.put_event(
+            0.0,
+            "start_check",
+            measured_q_rad=q.tolist(),
+            measured_qd_rad_s=list(map(float, qd_meas)),
+            start_q_rad=start.tolist(),
+            error_rad=error.tolist(),
+            tolerance_rad=tp.start_tolerance_rad,
+            approach=tp.approach,
+        )
         if offset <= tp.start_tolerance_rad:
             return None
-        where = (f"the arm is at {_fmt2(q)} rad, {offset:.4f} rad from the reference's start {_fmt2(start)} rad "
-                 f"(more than trajectory.start_tolerance_rad = {tp.start_tolerance_rad:g})")
+        where = (
+            f"the arm is at {_fmt2(q)} rad, {offset:.4f} rad from the reference's start {_fmt2(start)} rad "
+            f"(more than trajectory.start_tolerance_rad = {tp.start_tolerance_rad:g})"
+        )
         if not tp.approach:
-            raise SepaError(f"refused before motion: {where}; trajectory.approach is false (--no-approach): "
-                            "move the arm there, or run without --no-approach for a planned approach")
+            raise SepaError(
+                f"refused before motion: {where}; trajectory.approach is false (--no-approach): "
+                "move the arm there, or run without --no-approach for a planned approach"
+            )
         qd = np.asarray(qd_meas, dtype=float)
         v0 = qd if float(np.max(np.abs(qd))) > APPROACH_FROM_MOTION_RAD_S else None
         svc = self.cfg.service
         try:
-            move = shortest_move(MotionContext(self.estimate, self.limits, self.rate_hz), q, start,
-                                 svc.approach_speed_fraction, svc.approach_min_duration_s, v0)
+            move = shortest_move(
+                MotionContext(self.estimate, self.limits, self.rate_hz),
+                q,
+                start,
+                svc.approach_speed_fraction,
+                svc.approach_min_duration_s,
+                v0,
+            )
         except MotionRefused as exc:
             raise SepaError(f"refused before motion: {where}, and the approach to it is refused: {exc}") from None
         name = f"approach to {self.trajectory.describe()}"
@@ -224,8 +279,9 @@ class Runtime:
     def finish(self):
         """Safe outputs, driver closed, real-time released, log closed. Returns the RecorderResult."""
         if self._started:
-            self.recorder.put_event(self.loop.counters.cycles * self.loop.period_s, "driver_stats",
-                                    **self.loop.driver_stats())
+            self.recorder.put_event(
+                self.loop.counters.cycles * self.loop.period_s, "driver_stats", **self.loop.driver_stats()
+            )
         try:
             self.driver.safe()
         finally:
@@ -242,12 +298,19 @@ class Runtime:
         """The run summary computed from the log the recorder wrote."""
         log = read_log(result.parts)
         self.warnings.extend(log.warnings)
-        return summarize(log, [str(p) for p in result.parts], self.rate_hz, self.trajectory.steps(),
-                         self.trajectory.start(), result.dropped)
+        return summarize(
+            log,
+            [str(p) for p in result.parts],
+            self.rate_hz,
+            self.trajectory.steps(),
+            self.trajectory.start(),
+            result.dropped,
+        )
 
 
-def run_task(loaded: LoadedConfig, log_path: Path | None = None, duration_s: float | None = None,
-             install_sigint: bool = False) -> RunResult:
+def run_task(
+    loaded: LoadedConfig, log_path: Path | None = None, duration_s: float | None = None, install_sigint: bool = False
+) -> RunResult:
     """Run the configured task once, in the foreground; return the summary computed from the log."""
     rt = build_runtime(loaded, log_path=log_path, duration_s=duration_s)
     old_handler = None

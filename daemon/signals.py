@@ -56,7 +56,8 @@ differentiated, and so is the tachometer before the cross-check, so one wild sam
 sensor never reaches ``pot_speed`` or the check (it costs one sample of delay in ``pot_speed``).
 For the cross-check the (median) tachometer is averaged over consecutive samples — which puts it
 at the backward difference's half-sample delay — and passed through a copy of the pot-speed
-filter, so the two compared signals have the same lag and only disagree when the sensors do. A cycle on which a joint's pot or tach is invalid (NaN, out of range, rail) or the sample is
+filter, so the two compared signals have the same lag and only disagree when the sensors do. A cycle on which a
+joint's pot or tach is invalid (NaN, out of range, rail) or the sample is
 stale leaves that joint's persistence counters as they are (neither counts nor clears).
 
 Invalid channels: the raw outputs show what was read (NaN stays NaN), but an invalid reading is
@@ -107,15 +108,15 @@ def fault_names(mask: int) -> list[str]:
 Pair = tuple[float, float]
 
 #: Bounds of the [signals] values (each keeps its check meaningful; see the field descriptions).
-CARD_RANGE_V = 10.0            # the cards' input range is ±10 V
-MAX_CHECK_SPEED_RAD_S = 50.0   # tach cross-check thresholds, rad/s
-MAX_DISAGREEMENT_RATIO = 1.0   # a 100 % calibration error is a wrong sensor, not a tolerance
-MAX_PERSIST_CYCLES = 20000     # one second at the fastest loop rate (the per-rate check is in sepa.config)
-MIN_SENSOR_GAIN = 1e-4         # |rad/V| or rad/s per V
-MAX_POT_RAD_PER_V = 10.0       # rad/V: a 30-turn potentiometer over ±10 V
+CARD_RANGE_V = 10.0  # the cards' input range is ±10 V
+MAX_CHECK_SPEED_RAD_S = 50.0  # tach cross-check thresholds, rad/s
+MAX_DISAGREEMENT_RATIO = 1.0  # a 100 % calibration error is a wrong sensor, not a tolerance
+MAX_PERSIST_CYCLES = 20000  # one second at the fastest loop rate (the per-rate check is in sepa.config)
+MIN_SENSOR_GAIN = 1e-4  # |rad/V| or rad/s per V
+MAX_POT_RAD_PER_V = 10.0  # rad/V: a 30-turn potentiometer over ±10 V
 MAX_TACH_RAD_S_PER_V = 1000.0  # rad/s per V
-MAX_POT_CENTER_RAD = 100.0     # rad
-MIN_CUTOFF_HZ = 0.1            # Hz: a slower "filter" holds a stale speed for seconds
+MAX_POT_CENTER_RAD = 100.0  # rad
+MIN_CUTOFF_HZ = 0.1  # Hz: a slower "filter" holds a stale speed for seconds
 
 
 class TachCheckParams(BaseModel):
@@ -125,30 +126,46 @@ class TachCheckParams(BaseModel):
 
     enabled: bool = Field(True, description="run the cross-check (open_tach, tach_mismatch faults)")
     min_pot_speed_rad_s: float = Field(
-        0.5, gt=0, le=MAX_CHECK_SPEED_RAD_S,
+        0.5,
+        gt=0,
+        le=MAX_CHECK_SPEED_RAD_S,
         description=f"speed (differentiated pot, or tach) above which the two must agree, rad/s, ≤ {MAX_CHECK_SPEED_RAD_S:g} "
-        "(a threshold above every speed limit would never check)")
+        "(a threshold above every speed limit would never check)",
+    )
     open_tach_max_rad_s: float = Field(
-        0.15, ge=0, le=MAX_CHECK_SPEED_RAD_S,
-        description="a tach reading at or below this while the pot moves counts as open, rad/s (< min_pot_speed_rad_s)")
+        0.15,
+        ge=0,
+        le=MAX_CHECK_SPEED_RAD_S,
+        description="a tach reading at or below this while the pot moves counts as open, rad/s (< min_pot_speed_rad_s)",
+    )
     max_disagreement_rad_s: float = Field(
-        0.5, gt=0, le=MAX_CHECK_SPEED_RAD_S,
-        description=f"allowed |pot_speed − tach|, absolute part, rad/s, ≤ {MAX_CHECK_SPEED_RAD_S:g}")
+        0.5,
+        gt=0,
+        le=MAX_CHECK_SPEED_RAD_S,
+        description=f"allowed |pot_speed − tach|, absolute part, rad/s, ≤ {MAX_CHECK_SPEED_RAD_S:g}",
+    )
     max_disagreement_ratio: float = Field(
-        0.2, ge=0, le=MAX_DISAGREEMENT_RATIO,
+        0.2,
+        ge=0,
+        le=MAX_DISAGREEMENT_RATIO,
         description=f"allowed |pot_speed − tach|, part proportional to |pot_speed| (calibration error), 1, "
-        f"0…{MAX_DISAGREEMENT_RATIO:g}")
+        f"0…{MAX_DISAGREEMENT_RATIO:g}",
+    )
     persist_cycles: int = Field(
-        20, ge=1, le=MAX_PERSIST_CYCLES,
+        20,
+        ge=1,
+        le=MAX_PERSIST_CYCLES,
         description="consecutive disagreeing cycles before it is a fault (at most one second of cycles, "
-        "checked against loop.rate_hz)")
+        "checked against loop.rate_hz)",
+    )
 
     @model_validator(mode="after")
     def _open_below_min(self) -> "TachCheckParams":
         if self.open_tach_max_rad_s >= self.min_pot_speed_rad_s:
             raise ValueError(
                 f"signals.tach_check.open_tach_max_rad_s ({self.open_tach_max_rad_s}) must be below "
-                f"min_pot_speed_rad_s ({self.min_pot_speed_rad_s})")
+                f"min_pot_speed_rad_s ({self.min_pot_speed_rad_s})"
+            )
         return self
 
 
@@ -164,61 +181,92 @@ class SignalParams(BaseModel):
     pot_center_rad: Pair = Field((math.pi / 2, math.pi), description="joint angle at 0 V per joint, rad")
     tach_rad_s_per_v: Pair = Field((7.48, 7.48), description="tachometer gain per joint, rad/s per V (> 0)")
     tach_sign: tuple[Literal[1, -1], Literal[1, -1]] = Field(
-        (1, 1), description="tachometer polarity per joint: −1 for a tach wired the other way")
+        (1, 1), description="tachometer polarity per joint: −1 for a tach wired the other way"
+    )
     pot_channels: tuple[int, int] = Field(
-        (0, 1), description="analog input index of potentiometer 1, 2 (an input of the backend, checked by sepa.config)")
+        (0, 1), description="analog input index of potentiometer 1, 2 (an input of the backend, checked by sepa.config)"
+    )
     tach_channels: tuple[int, int] = Field((2, 3), description="analog input index of tachometer 1, 2 (likewise)")
 
     tach_filter_order: int = Field(1, ge=1, le=8, description="Butterworth order of the tachometer low-pass")
     tach_cutoff_hz: float = Field(
-        50.0, ge=MIN_CUTOFF_HZ, description=f"tachometer low-pass cut-off (−3 dB), Hz; {MIN_CUTOFF_HZ:g} Hz … < rate/2")
+        50.0, ge=MIN_CUTOFF_HZ, description=f"tachometer low-pass cut-off (−3 dB), Hz; {MIN_CUTOFF_HZ:g} Hz … < rate/2"
+    )
     position_filter_order: int = Field(1, ge=1, le=8, description="Butterworth order of the optional position low-pass")
     position_cutoff_hz: float | None = Field(
-        None, ge=MIN_CUTOFF_HZ, description=f"position low-pass cut-off, Hz, {MIN_CUTOFF_HZ:g} Hz … < rate/2; None = no position filter")
-    pot_speed_filter_order: int = Field(1, ge=1, le=8, description="Butterworth order of the differentiated-pot low-pass")
+        None,
+        ge=MIN_CUTOFF_HZ,
+        description=f"position low-pass cut-off, Hz, {MIN_CUTOFF_HZ:g} Hz … < rate/2; None = no position filter",
+    )
+    pot_speed_filter_order: int = Field(
+        1, ge=1, le=8, description="Butterworth order of the differentiated-pot low-pass"
+    )
     pot_speed_cutoff_hz: float = Field(
-        10.0, ge=MIN_CUTOFF_HZ, description="cut-off of the differentiated-pot speed (and of the tach copy it is checked "
-        f"against), Hz, {MIN_CUTOFF_HZ:g} Hz … < rate/2")
+        10.0,
+        ge=MIN_CUTOFF_HZ,
+        description="cut-off of the differentiated-pot speed (and of the tach copy it is checked "
+        f"against), Hz, {MIN_CUTOFF_HZ:g} Hz … < rate/2",
+    )
 
     rail_v: float = Field(
-        9.95, gt=0, le=CARD_RANGE_V,
-        description=f"|V| at or above this is the rail: open wiper (pot) or clipped tach, V (≤ {CARD_RANGE_V:g})")
+        9.95,
+        gt=0,
+        le=CARD_RANGE_V,
+        description=f"|V| at or above this is the rail: open wiper (pot) or clipped tach, V (≤ {CARD_RANGE_V:g})",
+    )
     max_abs_v: float = Field(
-        10.0, gt=0, le=CARD_RANGE_V,
+        10.0,
+        gt=0,
+        le=CARD_RANGE_V,
         description=f"|V| above this is out of the card's range (driver/scaling fault), V (≤ the ±{CARD_RANGE_V:g} V "
-        "range: a larger value could never trip)")
+        "range: a larger value could never trip)",
+    )
     stale_cycles: int = Field(
-        3, ge=1, le=MAX_PERSIST_CYCLES,
+        3,
+        ge=1,
+        le=MAX_PERSIST_CYCLES,
         description="consecutive repeated samples that make the input stale (at most one second of cycles, "
-        "checked against loop.rate_hz)")
+        "checked against loop.rate_hz)",
+    )
     stale_source: Literal["auto", "counter", "volts"] = Field(
-        "auto", description="repeat detection: sample counter, identical volts, or auto (counter once seen advancing)")
+        "auto", description="repeat detection: sample counter, identical volts, or auto (counter once seen advancing)"
+    )
     tach_check: TachCheckParams = Field(default_factory=TachCheckParams)
 
     @model_validator(mode="after")
     def _consistent(self) -> "SignalParams":
         for j in range(2):
             if not MIN_SENSOR_GAIN <= abs(self.pot_rad_per_v[j]) <= MAX_POT_RAD_PER_V:
-                raise ValueError(f"signals.pot_rad_per_v[{j}] = {self.pot_rad_per_v[j]} rad/V: |gain| must be within "
-                                 f"{MIN_SENSOR_GAIN:g}…{MAX_POT_RAD_PER_V:g} rad/V (sign = direction)")
+                raise ValueError(
+                    f"signals.pot_rad_per_v[{j}] = {self.pot_rad_per_v[j]} rad/V: |gain| must be within "
+                    f"{MIN_SENSOR_GAIN:g}…{MAX_POT_RAD_PER_V:g} rad/V (sign = direction)"
+                )
             if not MIN_SENSOR_GAIN <= self.tach_rad_s_per_v[j] <= MAX_TACH_RAD_S_PER_V:
-                raise ValueError(f"signals.tach_rad_s_per_v[{j}] = {self.tach_rad_s_per_v[j]} rad/s per V must be within "
-                                 f"{MIN_SENSOR_GAIN:g}…{MAX_TACH_RAD_S_PER_V:g} (polarity goes in tach_sign)")
+                raise ValueError(
+                    f"signals.tach_rad_s_per_v[{j}] = {self.tach_rad_s_per_v[j]} rad/s per V must be within "
+                    f"{MIN_SENSOR_GAIN:g}…{MAX_TACH_RAD_S_PER_V:g} (polarity goes in tach_sign)"
+                )
             if not abs(self.pot_center_rad[j]) <= MAX_POT_CENTER_RAD:
-                raise ValueError(f"signals.pot_center_rad[{j}] = {self.pot_center_rad[j]} rad is beyond ±{MAX_POT_CENTER_RAD:g} rad")
+                raise ValueError(
+                    f"signals.pot_center_rad[{j}] = {self.pot_center_rad[j]} rad is beyond ±{MAX_POT_CENTER_RAD:g} rad"
+                )
             if self.pot_rad_per_v[j] == 0.0 or not math.isfinite(self.pot_rad_per_v[j]):
-                raise ValueError(f"signals.pot_rad_per_v[{j}] must be a finite non-zero gain, got {self.pot_rad_per_v[j]}")
+                raise ValueError(
+                    f"signals.pot_rad_per_v[{j}] must be a finite non-zero gain, got {self.pot_rad_per_v[j]}"
+                )
             if not self.tach_rad_s_per_v[j] > 0.0 or not math.isfinite(self.tach_rad_s_per_v[j]):
                 raise ValueError(
                     f"signals.tach_rad_s_per_v[{j}] must be a finite positive gain (polarity goes in tach_sign), "
-                    f"got {self.tach_rad_s_per_v[j]}")
+                    f"got {self.tach_rad_s_per_v[j]}"
+                )
         chans = list(self.pot_channels) + list(self.tach_channels)
         if min(chans) < 0:
             raise ValueError(f"signals.pot_channels/tach_channels must be input indices ≥ 0, got {chans}")
         if len(set(chans)) != 4:
             raise ValueError(
                 f"signals.pot_channels {list(self.pot_channels)} and tach_channels {list(self.tach_channels)} "
-                "must name four different inputs")
+                "must name four different inputs"
+            )
         if self.rail_v > self.max_abs_v:
             raise ValueError(f"signals.rail_v ({self.rail_v} V) must not exceed signals.max_abs_v ({self.max_abs_v} V)")
         return self
@@ -267,7 +315,8 @@ class ButterworthLowpass:
             raise UsageError(
                 f"{key} = {cutoff_hz:g} Hz is at or above half the sample rate ({rate_hz:g} Hz / 2 = "
                 f"{nyquist:g} Hz): no discrete low-pass exists there; choose a cut-off below {nyquist:g} Hz "
-                "or run the loop faster")
+                "or run the loop faster"
+            )
         if int(order) != order or not 1 <= order <= 8:
             raise UsageError(f"filter order for {key} must be an integer 1…8, got {order}")
         self.order = int(order)
@@ -371,14 +420,20 @@ class SignalConditioner:
         self.rate_hz = float(rate_hz)
         self.dt_s = 1.0 / self.rate_hz
         p = params
-        self._tach_f = [ButterworthLowpass(p.tach_filter_order, p.tach_cutoff_hz, rate_hz, "signals.tach_cutoff_hz")
-                        for _ in range(2)]
+        self._tach_f = [
+            ButterworthLowpass(p.tach_filter_order, p.tach_cutoff_hz, rate_hz, "signals.tach_cutoff_hz")
+            for _ in range(2)
+        ]
         self._pos_f = None
         if p.position_cutoff_hz is not None:
-            self._pos_f = [ButterworthLowpass(p.position_filter_order, p.position_cutoff_hz, rate_hz,
-                                              "signals.position_cutoff_hz") for _ in range(2)]
-        self._ps_f = [ButterworthLowpass(p.pot_speed_filter_order, p.pot_speed_cutoff_hz, rate_hz,
-                                         "signals.pot_speed_cutoff_hz") for _ in range(4)]
+            self._pos_f = [
+                ButterworthLowpass(p.position_filter_order, p.position_cutoff_hz, rate_hz, "signals.position_cutoff_hz")
+                for _ in range(2)
+            ]
+        self._ps_f = [
+            ButterworthLowpass(p.pot_speed_filter_order, p.pot_speed_cutoff_hz, rate_hz, "signals.pot_speed_cutoff_hz")
+            for _ in range(4)
+        ]
         # calibration constants as plain floats
         self._pc = p.pot_channels
         self._tc = p.tach_channels
@@ -403,17 +458,17 @@ class SignalConditioner:
     def _clear_state(self) -> None:
         self._primed_pot = [False, False]
         self._primed_tach = [False, False]
-        self._last_q = [0.0, 0.0]         # last valid q_raw per joint, rad
-        self._last_q_t = [0.0, 0.0]       # its timestamp, s
-        self._last_tach = [0.0, 0.0]      # last median-filtered tach per joint, rad/s
-        self._hist_q = [[0.0, 0.0], [0.0, 0.0]]   # two previous valid q_raw per joint (median of 3)
+        self._last_q = [0.0, 0.0]  # last valid q_raw per joint, rad
+        self._last_q_t = [0.0, 0.0]  # its timestamp, s
+        self._last_tach = [0.0, 0.0]  # last median-filtered tach per joint, rad/s
+        self._hist_q = [[0.0, 0.0], [0.0, 0.0]]  # two previous valid q_raw per joint (median of 3)
         self._hist_qt = [[0.0, 0.0], [0.0, 0.0]]  # their timestamps, s
-        self._hist_w = [[0.0, 0.0], [0.0, 0.0]]   # two previous valid qd_raw per joint
+        self._hist_w = [[0.0, 0.0], [0.0, 0.0]]  # two previous valid qd_raw per joint
         self._out_q = [0.0, 0.0]
         self._out_qd = [0.0, 0.0]
         self._out_ps = [0.0, 0.0]
-        self._out_ps_in = [0.0, 0.0]      # the last unfiltered pot speed, rad/s
-        self._out_tc = [0.0, 0.0]         # tach through the pot-speed filter (cross-check)
+        self._out_ps_in = [0.0, 0.0]  # the last unfiltered pot speed, rad/s
+        self._out_tc = [0.0, 0.0]  # tach through the pot-speed filter (cross-check)
         self._open_run = [0, 0]
         self._mism_run = [0, 0]
         self._have_last = False
@@ -428,7 +483,8 @@ class SignalConditioner:
             p = self.params
             raise UsageError(
                 f"signals.pot_channels {list(p.pot_channels)} / signals.tach_channels {list(p.tach_channels)} "
-                f"need analog input {self._n_needed - 1}, but the driver has only {n_analog_inputs} inputs")
+                f"need analog input {self._n_needed - 1}, but the driver has only {n_analog_inputs} inputs"
+            )
 
     def reset(self, volts: np.ndarray) -> None:
         """Re-initialise every filter from one sample (its steady state) and clear all counters.
@@ -582,8 +638,9 @@ class SignalConditioner:
                 if aps > self._min_speed and abs(tw) <= self._open_max:
                     self._open_run[j] += 1
                     self._mism_run[j] = 0
-                elif (aps > self._min_speed or abs(tw) > self._min_speed) and \
-                        abs(ps - tw) > self._dis_abs + self._dis_ratio * aps:
+                elif (aps > self._min_speed or abs(tw) > self._min_speed) and abs(
+                    ps - tw
+                ) > self._dis_abs + self._dis_ratio * aps:
                     self._mism_run[j] += 1
                     self._open_run[j] = 0
                 else:
@@ -610,33 +667,68 @@ class SignalConditioner:
         """The fault objects of a faulty cycle (only built when something is wrong)."""
         p = self.params
         out = []
-        chans = [("potentiometer", j, p.pot_channels[j], vp[j]) for j in range(2)] + \
-                [("tachometer", j, p.tach_channels[j], vt[j]) for j in range(2)]
+        chans = [("potentiometer", j, p.pot_channels[j], vp[j]) for j in range(2)] + [
+            ("tachometer", j, p.tach_channels[j], vt[j]) for j in range(2)
+        ]
         if mask & FAULT_NAN_INPUT:
             bad = [f"{what} {j + 1} (AI{ch}) = {v}" for what, j, ch, v in chans if not math.isfinite(v)]
             out.append(SensorFault("nan_input", None, "non-finite reading: " + ", ".join(bad)))
         if mask & FAULT_OUT_OF_RANGE:
-            bad = [f"{what} {j + 1} (AI{ch}) = {v:.3f} V" for what, j, ch, v in chans
-                   if math.isfinite(v) and (abs(v) > self._vmax or (what == "tachometer" and abs(v) >= self._rail))]
-            out.append(SensorFault(
-                "out_of_range", None,
-                ", ".join(bad) + f" (card range ±{self._vmax:g} V; a tachometer at the ±{self._rail:g} V rail is clipped)"))
+            bad = [
+                f"{what} {j + 1} (AI{ch}) = {v:.3f} V"
+                for what, j, ch, v in chans
+                if math.isfinite(v) and (abs(v) > self._vmax or (what == "tachometer" and abs(v) >= self._rail))
+            ]
+            out.append(
+                SensorFault(
+                    "out_of_range",
+                    None,
+                    ", ".join(bad)
+                    + f" (card range ±{self._vmax:g} V; a tachometer at the ±{self._rail:g} V rail is clipped)",
+                )
+            )
         if mask & FAULT_STALE:
-            how = "sample counter" if (self._stale_source == "counter" or
-                                       (self._stale_source == "auto" and self._counter_seen)) else "identical volts"
-            out.append(SensorFault("stale", None, f"the input repeated for {self._repeat_run} cycles ({how}; "
-                                                  f"signals.stale_cycles = {self._stale_k})"))
+            how = (
+                "sample counter"
+                if (self._stale_source == "counter" or (self._stale_source == "auto" and self._counter_seen))
+                else "identical volts"
+            )
+            out.append(
+                SensorFault(
+                    "stale",
+                    None,
+                    f"the input repeated for {self._repeat_run} cycles ({how}; signals.stale_cycles = {self._stale_k})",
+                )
+            )
         for j in range(2):
             if mask & FAULT_OPEN_WIPER[j]:
-                out.append(SensorFault("open_wiper", j + 1, f"potentiometer {j + 1} (AI{p.pot_channels[j]}) reads "
-                                                            f"{vp[j]:.3f} V, at the rail (|V| ≥ {self._rail:g} V): "
-                                                            "open wiper or broken wire"))
+                out.append(
+                    SensorFault(
+                        "open_wiper",
+                        j + 1,
+                        f"potentiometer {j + 1} (AI{p.pot_channels[j]}) reads "
+                        f"{vp[j]:.3f} V, at the rail (|V| ≥ {self._rail:g} V): "
+                        "open wiper or broken wire",
+                    )
+                )
             if mask & FAULT_OPEN_TACH[j]:
-                out.append(SensorFault("open_tach", j + 1, f"tachometer {j + 1} (AI{p.tach_channels[j]}) reads "
-                                                           f"{self._out_tc[j]:.3f} rad/s while the potentiometer says "
-                                                           f"{self._out_ps[j]:.3f} rad/s, for {self._open_run[j]} cycles"))
+                out.append(
+                    SensorFault(
+                        "open_tach",
+                        j + 1,
+                        f"tachometer {j + 1} (AI{p.tach_channels[j]}) reads "
+                        f"{self._out_tc[j]:.3f} rad/s while the potentiometer says "
+                        f"{self._out_ps[j]:.3f} rad/s, for {self._open_run[j]} cycles",
+                    )
+                )
             if mask & FAULT_TACH_MISMATCH[j]:
-                out.append(SensorFault("tach_mismatch", j + 1, f"tachometer {j + 1} says {self._out_tc[j]:.3f} rad/s, "
-                                                               f"the potentiometer {self._out_ps[j]:.3f} rad/s, for "
-                                                               f"{self._mism_run[j]} cycles"))
+                out.append(
+                    SensorFault(
+                        "tach_mismatch",
+                        j + 1,
+                        f"tachometer {j + 1} says {self._out_tc[j]:.3f} rad/s, "
+                        f"the potentiometer {self._out_ps[j]:.3f} rad/s, for "
+                        f"{self._mism_run[j]} cycles",
+                    )
+                )
         return tuple(out)

@@ -39,10 +39,13 @@ def loop_timing(cycles: np.ndarray) -> dict:
     lat = cycles["latency_s"] * 1e6
     comp = cycles["compute_s"] * 1e6
     return {
-        "period_p50_us": _pct(period, 50), "period_p99_us": _pct(period, 99),
-        "latency_p50_us": _pct(lat, 50), "latency_p99_us": _pct(lat, 99),
+        "period_p50_us": _pct(period, 50),
+        "period_p99_us": _pct(period, 99),
+        "latency_p50_us": _pct(lat, 50),
+        "latency_p99_us": _pct(lat, 99),
         "latency_max_us": float(lat.max()) if len(lat) else 0.0,
-        "compute_p50_us": _pct(comp, 50), "compute_p99_us": _pct(comp, 99),
+        "compute_p50_us": _pct(comp, 50),
+        "compute_p99_us": _pct(comp, 99),
         "late_cycles": int(np.count_nonzero(cycles["missed_deadlines"])),
     }
 
@@ -72,8 +75,11 @@ def approach_report(cycles: np.ndarray, events: list[dict]) -> dict | None:
     windows = approach_windows(events)
     if not windows:
         return None
-    start = next(e for e in events if e.get("kind") == "start_check") if any(
-        e.get("kind") == "start_check" for e in events) else None
+    start = (
+        next(e for e in events if e.get("kind") == "start_check")
+        if any(e.get("kind") == "start_check" for e in events)
+        else None
+    )
     sel = cycles[in_windows(cycles["t_s"], windows) & (cycles["state"] == STATE_CODES["tracking"])]
     e = np.abs(sel["error_rad"]) if len(sel) else np.zeros((0, 2))
     first = next(ev for ev in events if ev.get("kind") == "motion" and ev.get("phase") == "approach")
@@ -95,14 +101,18 @@ def joint_errors(cycles: np.ndarray, events: list[dict] | None = None) -> list[d
     out = []
     for j in range(2):
         e = track["error_rad"][:, j] if len(track) else np.zeros(0)
-        out.append({
-            "rms_error_rad": float(np.sqrt(np.mean(e * e))) if len(e) else 0.0,
-            "max_error_rad": float(np.max(np.abs(e))) if len(e) else 0.0,
-        })
+        out.append(
+            {
+                "rms_error_rad": float(np.sqrt(np.mean(e * e))) if len(e) else 0.0,
+                "max_error_rad": float(np.max(np.abs(e))) if len(e) else 0.0,
+            }
+        )
     return out
 
 
-def step_metrics(cycles: np.ndarray, steps: Sequence[tuple[float, Sequence[float]]], q_start: Sequence[float]) -> list[dict]:
+def step_metrics(
+    cycles: np.ndarray, steps: Sequence[tuple[float, Sequence[float]]], q_start: Sequence[float]
+) -> list[dict]:
     """Overshoot and 2 % settling time per step, from the measured potentiometer angles.
 
     steps: (time along the reference s, target rad) per step; q_start: the set point before the
@@ -139,8 +149,14 @@ def step_metrics(cycles: np.ndarray, steps: Sequence[tuple[float, Sequence[float
             else:
                 idx = np.nonzero(outside)[0]
                 settling.append(float(tj[idx[-1] + 1] - t_step) if len(idx) else float(tj[0] - t_step))
-        out.append({"t_s": float(t_step), "size_rad": [float(size[0]), float(size[1])],
-                    "overshoot_pct": overshoot, "settling_time_s": settling})
+        out.append(
+            {
+                "t_s": float(t_step),
+                "size_rad": [float(size[0]), float(size[1])],
+                "overshoot_pct": overshoot,
+                "settling_time_s": settling,
+            }
+        )
         prev = target
     return out
 
@@ -165,7 +181,9 @@ def final_state(cycles: np.ndarray, events: list[dict], truncated: bool = False)
 
 
 def trips(events: list[dict]) -> list[dict]:
-    return [{"t_s": float(e["t_s"]), "guard": e["guard"], "reason": e["reason"]} for e in events if e.get("kind") == "trip"]
+    return [
+        {"t_s": float(e["t_s"]), "guard": e["guard"], "reason": e["reason"]} for e in events if e.get("kind") == "trip"
+    ]
 
 
 def summarize(log, parts: list[str], rate_hz: float, steps, q_start, dropped: int) -> dict:
@@ -190,27 +208,34 @@ def format_text(summary: dict) -> str:
     """A short human-readable rendering of the summary."""
     lo = summary["loop"]
     lines = [
-        f"log:      {summary['log']}" + (f"  (+{len(summary['log_parts']) - 1} parts)" if len(summary["log_parts"]) > 1 else ""),
+        f"log:      {summary['log']}"
+        + (f"  (+{len(summary['log_parts']) - 1} parts)" if len(summary["log_parts"]) > 1 else ""),
         f"state:    {summary['state']}   cycles: {summary['cycles']} at {summary['rate_hz']:g} Hz",
     ]
     ap = summary.get("approach")
     if ap:
         se = ap["start_error_rad"] or [math.nan, math.nan]
-        lines.append(f"approach: {ap['duration_s']:.3g} s from an error of ({se[0]:+.4f}, {se[1]:+.4f}) rad; "
-                     f"max error on the way ({ap['max_error_rad'][0]:.5f}, {ap['max_error_rad'][1]:.5f}) rad "
-                     "(not in the tracking figures below)")
+        lines.append(
+            f"approach: {ap['duration_s']:.3g} s from an error of ({se[0]:+.4f}, {se[1]:+.4f}) rad; "
+            f"max error on the way ({ap['max_error_rad'][0]:.5f}, {ap['max_error_rad'][1]:.5f}) rad "
+            "(not in the tracking figures below)"
+        )
     for i, j in enumerate(summary["joints"], 1):
         lines.append(f"joint {i}:  rms error {j['rms_error_rad']:.5f} rad   max error {j['max_error_rad']:.5f} rad")
     for s in summary["steps"]:
+
         def fmt(x, unit):
             return "  —  " if x is None else f"{x:.3g}{unit}"
+
         lines.append(
             f"step at {s['t_s']:.3f} s: overshoot {fmt(s['overshoot_pct'][0], '%')} / {fmt(s['overshoot_pct'][1], '%')}, "
-            f"settling {fmt(s['settling_time_s'][0], ' s')} / {fmt(s['settling_time_s'][1], ' s')}")
+            f"settling {fmt(s['settling_time_s'][0], ' s')} / {fmt(s['settling_time_s'][1], ' s')}"
+        )
     lines.append(
         f"loop:     period p50 {lo['period_p50_us']:.0f} µs p99 {lo['period_p99_us']:.0f} µs; latency p50 "
         f"{lo['latency_p50_us']:.0f} µs p99 {lo['latency_p99_us']:.0f} µs max {lo['latency_max_us']:.0f} µs; "
-        f"compute p50 {lo['compute_p50_us']:.0f} µs p99 {lo['compute_p99_us']:.0f} µs; late cycles {lo['late_cycles']}")
+        f"compute p50 {lo['compute_p50_us']:.0f} µs p99 {lo['compute_p99_us']:.0f} µs; late cycles {lo['late_cycles']}"
+    )
     rec = summary["recorder"]
     lines.append(f"recorder: {rec['records']} records, {rec['dropped']} dropped")
     for t in summary["trips"]:

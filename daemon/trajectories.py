@@ -80,8 +80,17 @@ class TrajectoryRefused(SepaError):
 
 
 #: What :func:`validate_trajectory` can refuse a reference for.
-REFUSAL_KINDS = ("nonfinite", "joint_limit", "singularity", "speed", "acceleration", "torque", "duration",
-                 "unbounded", "other")
+REFUSAL_KINDS = (
+    "nonfinite",
+    "joint_limit",
+    "singularity",
+    "speed",
+    "acceleration",
+    "torque",
+    "duration",
+    "unbounded",
+    "other",
+)
 #: A motion shorter than this many loop periods is refused: the loop could not follow it, and a
 #: validation sampled at the loop's rate would see little more than its two ends.
 MIN_MOTION_PERIODS = 10
@@ -156,14 +165,22 @@ class SineTrajectory(Trajectory):
 
     kind = "sine"
 
-    def __init__(self, omega_rad_s: float, offset_rad: Sequence[float] = SINE_OFFSET_RAD,
-                 amplitude_rad: float | Sequence[float] = SINE_AMPLITUDE_RAD, duration_s: float = 0.0):
+    def __init__(
+        self,
+        omega_rad_s: float,
+        offset_rad: Sequence[float] = SINE_OFFSET_RAD,
+        amplitude_rad: float | Sequence[float] = SINE_AMPLITUDE_RAD,
+        duration_s: float = 0.0,
+    ):
         if not (omega_rad_s > 0 and math.isfinite(omega_rad_s)):
             raise TrajectoryError(f"trajectory.omega_rad_s must be a positive number of rad/s, got {omega_rad_s}")
         if not duration_s >= 0:
             raise TrajectoryError(f"trajectory.duration_s must be ≥ 0 s (0 = unbounded), got {duration_s}")
-        amp = np.broadcast_to(np.asarray(amplitude_rad, dtype=float), (2,)) if np.ndim(amplitude_rad) == 0 \
+        amp = (
+            np.broadcast_to(np.asarray(amplitude_rad, dtype=float), (2,))
+            if np.ndim(amplitude_rad) == 0
             else np.asarray(amplitude_rad, dtype=float)
+        )
         self.omega_rad_s = float(omega_rad_s)
         self.offset_rad = _pair(offset_rad, "trajectory.offset_rad")
         self.amplitude_rad = _pair(amp, "trajectory.amplitude_rad")
@@ -187,9 +204,11 @@ class SineTrajectory(Trajectory):
         c = math.cos(w * t_s)
         s = math.sin(w * t_s)
         (o1, o2), (a1, a2) = self._o, self._a
-        return (np.array([o1 - a1 * c, o2 - a2 * c]),
-                np.array([a1 * w * s, a2 * w * s]),
-                np.array([a1 * w * w * c, a2 * w * w * c]))
+        return (
+            np.array([o1 - a1 * c, o2 - a2 * c]),
+            np.array([a1 * w * s, a2 * w * s]),
+            np.array([a1 * w * w * c, a2 * w * w * c]),
+        )
 
     def sample_many(self, t_s: np.ndarray) -> Sample:
         t = np.asarray(t_s, dtype=float).reshape(-1)
@@ -211,8 +230,11 @@ class SineTrajectory(Trajectory):
     def describe(self) -> str:
         name = next((k for k, v in SINE_OMEGA_RAD_S.items() if abs(v - self.omega_rad_s) < 1e-12), None)
         dur = "unbounded" if math.isinf(self.duration_s) else f"{self.duration_s:g} s"
-        return (f"sine ω = {self.omega_rad_s:.4f} rad/s" + (f" ({name})" if name else "")
-                + f", offset {_fmt(self.offset_rad)} rad, amplitude {_fmt(self.amplitude_rad)} rad, {dur}")
+        return (
+            f"sine ω = {self.omega_rad_s:.4f} rad/s"
+            + (f" ({name})" if name else "")
+            + f", offset {_fmt(self.offset_rad)} rad, amplitude {_fmt(self.amplitude_rad)} rad, {dur}"
+        )
 
 
 class PointToPointTrajectory(Trajectory):
@@ -223,10 +245,17 @@ class PointToPointTrajectory(Trajectory):
     1.5·|Δ|/tf (cubic); peak acceleration 5.7735·|Δ|/tf² (quintic), 6·|Δ|/tf² (cubic).
     """
 
-    def __init__(self, q0_rad: Sequence[float], qf_rad: Sequence[float], duration_s: float,
-                 profile: Literal["quintic", "cubic"] = "quintic"):
+    def __init__(
+        self,
+        q0_rad: Sequence[float],
+        qf_rad: Sequence[float],
+        duration_s: float,
+        profile: Literal["quintic", "cubic"] = "quintic",
+    ):
         if not (duration_s > 0 and math.isfinite(duration_s)):
-            raise TrajectoryError(f"trajectory.duration_s of a {profile} must be a positive number of s, got {duration_s}")
+            raise TrajectoryError(
+                f"trajectory.duration_s of a {profile} must be a positive number of s, got {duration_s}"
+            )
         if profile not in ("quintic", "cubic"):
             raise TrajectoryError(f"point-to-point profile must be 'quintic' or 'cubic', got {profile!r}")
         self.kind = profile
@@ -244,9 +273,11 @@ class PointToPointTrajectory(Trajectory):
         if self.profile == "quintic":
             t2 = tau * tau
             t3 = t2 * tau
-            return (t3 * (10.0 - 15.0 * tau + 6.0 * t2),
-                    30.0 * t2 * (1.0 - 2.0 * tau + t2) * k,
-                    60.0 * tau * (1.0 - 3.0 * tau + 2.0 * t2) * k * k)
+            return (
+                t3 * (10.0 - 15.0 * tau + 6.0 * t2),
+                30.0 * t2 * (1.0 - 2.0 * tau + t2) * k,
+                60.0 * tau * (1.0 - 3.0 * tau + 2.0 * t2) * k * k,
+            )
         return (tau * tau * (3.0 - 2.0 * tau), 6.0 * tau * (1.0 - tau) * k, (6.0 - 12.0 * tau) * k * k)
 
     def sample(self, t_s: float) -> Sample:
@@ -304,8 +335,14 @@ class MovingStartQuintic(Trajectory):
         self.duration_s = tf = float(duration_s)
         d, v = self.qf_rad - self.q0_rad, self.v0_rad_s
         #: (4, 2): v0, c3, c4, c5 per joint
-        self._c = np.array([v, (20 * d - 12 * v * tf) / (2 * tf**3), (16 * v * tf - 30 * d) / (2 * tf**4),
-                            (12 * d - 6 * v * tf) / (2 * tf**5)])
+        self._c = np.array(
+            [
+                v,
+                (20 * d - 12 * v * tf) / (2 * tf**3),
+                (16 * v * tf - 30 * d) / (2 * tf**4),
+                (12 * d - 6 * v * tf) / (2 * tf**5),
+            ]
+        )
 
     def sample(self, t_s: float) -> Sample:
         if t_s < 0.0:
@@ -320,12 +357,15 @@ class MovingStartQuintic(Trajectory):
         return q, qd, qdd
 
     def describe(self) -> str:
-        return (f"quintic {_fmt(self.q0_rad)} → {_fmt(self.qf_rad)} rad in {self.duration_s:.3g} s, "
-                f"starting at {_fmt(self.v0_rad_s)} rad/s")
+        return (
+            f"quintic {_fmt(self.q0_rad)} → {_fmt(self.qf_rad)} rad in {self.duration_s:.3g} s, "
+            f"starting at {_fmt(self.v0_rad_s)} rad/s"
+        )
 
 
-def quintic_between(q0_rad: Sequence[float], qf_rad: Sequence[float], duration_s: float,
-                    v0_rad_s: Sequence[float] | None = None) -> Trajectory:
+def quintic_between(
+    q0_rad: Sequence[float], qf_rad: Sequence[float], duration_s: float, v0_rad_s: Sequence[float] | None = None
+) -> Trajectory:
     """Quintic from q0 to qf in duration_s, ending at rest (the daemon's goto/approach moves):
     rest-to-rest, or from the initial speed v0 (rad/s) when one is given and not zero."""
     if v0_rad_s is None or not np.any(np.asarray(v0_rad_s, dtype=float)):
@@ -333,8 +373,13 @@ def quintic_between(q0_rad: Sequence[float], qf_rad: Sequence[float], duration_s
     return MovingStartQuintic(q0_rad, v0_rad_s, qf_rad, duration_s)
 
 
-def quintic_min_duration_s(q0_rad: Sequence[float], qf_rad: Sequence[float], qd_max_rad_s: Sequence[float],
-                           qdd_max_rad_s2: Sequence[float], min_duration_s: float = 0.0) -> float:
+def quintic_min_duration_s(
+    q0_rad: Sequence[float],
+    qf_rad: Sequence[float],
+    qd_max_rad_s: Sequence[float],
+    qdd_max_rad_s2: Sequence[float],
+    min_duration_s: float = 0.0,
+) -> float:
     """Shortest tf for which a rest-to-rest quintic q0 → qf keeps every joint within
     qd_max (peak 1.875·|Δ|/tf) and qdd_max (peak 5.7735·|Δ|/tf²), and at least min_duration_s, s."""
     d = np.abs(_pair(qf_rad, "qf_rad") - _pair(q0_rad, "q0_rad"))
@@ -354,14 +399,20 @@ class StepsTrajectory(Trajectory):
     kind = "steps"
     piecewise_constant = True
 
-    def __init__(self, start_rad: Sequence[float], targets_rad: Sequence[Sequence[float]],
-                 hold_s: float | Sequence[float], start_hold_s: float = STEPS_START_HOLD_S):
+    def __init__(
+        self,
+        start_rad: Sequence[float],
+        targets_rad: Sequence[Sequence[float]],
+        hold_s: float | Sequence[float],
+        start_hold_s: float = STEPS_START_HOLD_S,
+    ):
         if len(targets_rad) == 0:
             raise TrajectoryError("trajectory.targets_rad needs at least one set point [q1, q2]")
         holds = [float(hold_s)] * len(targets_rad) if np.ndim(hold_s) == 0 else [float(h) for h in hold_s]
         if len(holds) != len(targets_rad):
             raise TrajectoryError(
-                f"trajectory.hold_s has {len(holds)} values for {len(targets_rad)} set points: give one value, or one per set point")
+                f"trajectory.hold_s has {len(holds)} values for {len(targets_rad)} set points: give one value, or one per set point"
+            )
         for i, h in enumerate(holds):
             if not (h > 0 and math.isfinite(h)):
                 raise TrajectoryError(f"trajectory.hold_s[{i}] must be a positive number of s, got {h}")
@@ -417,8 +468,14 @@ class TableTrajectory(Trajectory):
 
     kind = "table"
 
-    def __init__(self, t_s: np.ndarray, q_rad: np.ndarray, qd_rad_s: np.ndarray | None = None,
-                 qdd_rad_s2: np.ndarray | None = None, source: str = "table"):
+    def __init__(
+        self,
+        t_s: np.ndarray,
+        q_rad: np.ndarray,
+        qd_rad_s: np.ndarray | None = None,
+        qdd_rad_s2: np.ndarray | None = None,
+        source: str = "table",
+    ):
         from scipy.interpolate import BPoly, CubicSpline, PPoly
 
         t = np.asarray(t_s, dtype=float).reshape(-1)
@@ -558,8 +615,9 @@ _COLUMN_SETS = (
 TABLE_MAX_BYTES = 64 << 20
 
 
-def read_table_file(path: str | Path, max_bytes: int = TABLE_MAX_BYTES,
-                    allowed_dirs: Sequence[str | Path] | None = None) -> str:
+def read_table_file(
+    path: str | Path, max_bytes: int = TABLE_MAX_BYTES, allowed_dirs: Sequence[str | Path] | None = None
+) -> str:
     """The text of a table file, read only if it is a regular file of at most ``max_bytes`` bytes
     (and, with ``allowed_dirs``, only if its real path, symbolic links resolved, lies under one of
     them). Never blocks on a FIFO and never reads a device: the file is checked with ``stat``
@@ -582,13 +640,18 @@ def read_table_file(path: str | Path, max_bytes: int = TABLE_MAX_BYTES,
         if not stat.S_ISREG(st.st_mode):
             raise TrajectoryError(f"{where}: not a regular file ({_file_kind(st.st_mode)}): refused")
         if allowed_dirs is not None:
-            real = os.path.realpath(f"/proc/self/fd/{fd}") if os.path.exists(f"/proc/self/fd/{fd}") \
+            real = (
+                os.path.realpath(f"/proc/self/fd/{fd}")
+                if os.path.exists(f"/proc/self/fd/{fd}")
                 else os.path.realpath(p)
+            )
             roots = [os.path.realpath(d) for d in allowed_dirs]
             if not any(os.path.commonpath([real, r]) == r for r in roots):
                 shown = ", ".join(roots) if roots else "none configured"
-                raise TrajectoryError(f"{where}: outside the directories tables may be read from "
-                                      f"(service.trajectory_dirs: {shown}): refused")
+                raise TrajectoryError(
+                    f"{where}: outside the directories tables may be read from "
+                    f"(service.trajectory_dirs: {shown}): refused"
+                )
         if st.st_size > max_bytes:
             raise TrajectoryError(f"{where}: {st.st_size} bytes, more than the limit of {max_bytes} bytes: refused")
         chunks, total = [], 0
@@ -613,15 +676,25 @@ def read_table_file(path: str | Path, max_bytes: int = TABLE_MAX_BYTES,
 
 
 def _file_kind(mode: int) -> str:
-    for test, name in ((stat.S_ISDIR, "a directory"), (stat.S_ISFIFO, "a FIFO"), (stat.S_ISCHR, "a character device"),
-                       (stat.S_ISBLK, "a block device"), (stat.S_ISSOCK, "a socket")):
+    for test, name in (
+        (stat.S_ISDIR, "a directory"),
+        (stat.S_ISFIFO, "a FIFO"),
+        (stat.S_ISCHR, "a character device"),
+        (stat.S_ISBLK, "a block device"),
+        (stat.S_ISSOCK, "a socket"),
+    ):
         if test(mode):
             return name
     return "not a plain file"
 
 
-def load_table(path: str | Path, *, max_bytes: int = TABLE_MAX_BYTES,
-               allowed_dirs: Sequence[str | Path] | None = None, quote_content: bool = True) -> TableTrajectory:
+def load_table(
+    path: str | Path,
+    *,
+    max_bytes: int = TABLE_MAX_BYTES,
+    allowed_dirs: Sequence[str | Path] | None = None,
+    quote_content: bool = True,
+) -> TableTrajectory:
     """Read a reference table from CSV and build its :class:`TableTrajectory`.
 
     Format: a header line naming the columns (any order): ``t_s, q1_rad, q2_rad`` and optionally
@@ -653,40 +726,49 @@ def load_table(path: str | Path, *, max_bytes: int = TABLE_MAX_BYTES,
         if key not in _ALIAS:
             raise TrajectoryError(
                 f"trajectory table {p} line {head_line}, column {col}: unknown column{q_(key)} "
-                f"(expected {', '.join(TABLE_COLUMNS)})")
+                f"(expected {', '.join(TABLE_COLUMNS)})"
+            )
         if _ALIAS[key] in names:
-            raise TrajectoryError(f"trajectory table {p} line {head_line}, column {col}: column {_ALIAS[key]} given twice")
+            raise TrajectoryError(
+                f"trajectory table {p} line {head_line}, column {col}: column {_ALIAS[key]} given twice"
+            )
         names.append(_ALIAS[key])
     if tuple(sorted(names, key=list(TABLE_COLUMNS).index)) not in _COLUMN_SETS:
         raise TrajectoryError(
             f"trajectory table {p} line {head_line}: columns {names} are not a valid set: give t_s, q1_rad, q2_rad, "
-            "optionally with qd1_rad_s, qd2_rad_s, optionally then with qdd1_rad_s2, qdd2_rad_s2")
+            "optionally with qd1_rad_s, qd2_rad_s, optionally then with qdd1_rad_s2, qdd2_rad_s2"
+        )
     data = np.empty((len(rows) - 1, len(names)))
     prev_t = None
     for r, (lineno, fields) in enumerate(rows[1:]):
         if len(fields) != len(names):
             raise TrajectoryError(
-                f"trajectory table {p} line {lineno}: {len(fields)} columns, the header has {len(names)}")
+                f"trajectory table {p} line {lineno}: {len(fields)} columns, the header has {len(names)}"
+            )
         for col, (name, f) in enumerate(zip(names, fields), start=1):
             try:
                 v = float(f)
             except ValueError:
                 raise TrajectoryError(
-                    f"trajectory table {p} line {lineno}, column {col} ({name}):{q_(f)} is not a number") from None
+                    f"trajectory table {p} line {lineno}, column {col} ({name}):{q_(f)} is not a number"
+                ) from None
             if not math.isfinite(v):
                 raise TrajectoryError(
-                    f"trajectory table {p} line {lineno}, column {col} ({name}):{q_(f)} is not a finite number")
+                    f"trajectory table {p} line {lineno}, column {col} ({name}):{q_(f)} is not a finite number"
+                )
             data[r, col - 1] = v
         t = data[r, names.index("t_s")]
         tcol = names.index("t_s") + 1
         if prev_t is None and t != 0.0:
             raise TrajectoryError(
                 f"trajectory table {p} line {lineno}, column {tcol} (t_s): the first time must be 0 s, got {t:g} "
-                "(shift the table)")
+                "(shift the table)"
+            )
         if prev_t is not None and not t > prev_t:
             raise TrajectoryError(
                 f"trajectory table {p} line {lineno}, column {tcol} (t_s): time {t:g} s is not after the previous "
-                f"{prev_t:g} s (times must increase strictly)")
+                f"{prev_t:g} s (times must increase strictly)"
+            )
         prev_t = t
     if data.shape[0] < 2:
         raise TrajectoryError(f"trajectory table {p}: needs at least 2 samples, has {data.shape[0]}")
@@ -722,34 +804,46 @@ class TrajectoryParams(BaseModel):
     kind: Literal["sine", "quintic", "cubic", "steps", "table"] = Field("sine", description="reference kind")
     # sine
     speed: Literal["slow", "medium", "fast"] | None = Field(
-        None, description="sine: named ω (π/8, π/4, π/2 rad/s); exclusive with omega_rad_s")
+        None, description="sine: named ω (π/8, π/4, π/2 rad/s); exclusive with omega_rad_s"
+    )
     omega_rad_s: float | None = Field(None, gt=0, description="sine: angular frequency ω, rad/s; default π/4 (medium)")
     offset_rad: Pair | None = Field(None, description="sine: centre per joint, rad; default (π/2, π)")
-    amplitude_rad: float | Pair | None = Field(None, description="sine: amplitude (one, or per joint), rad; default π/4")
+    amplitude_rad: float | Pair | None = Field(
+        None, description="sine: amplitude (one, or per joint), rad; default π/4"
+    )
     # sine, quintic, cubic
     duration_s: float | None = Field(
-        None, ge=0, description="sine: run length, 0 = unbounded (default); quintic/cubic: tf, s (default 1 / 2)")
+        None, ge=0, description="sine: run length, 0 = unbounded (default); quintic/cubic: tf, s (default 1 / 2)"
+    )
     # quintic, cubic
     q0_rad: Pair | None = Field(None, description="quintic/cubic: start, rad")
     qf_rad: Pair | None = Field(None, description="quintic/cubic: end, rad")
     # steps
     start_rad: Pair | None = Field(None, description="steps: starting configuration, rad; default (π/4, 3π/4)")
-    start_hold_s: float | None = Field(None, ge=0, description="steps: time the start is held before the first step, s; default 1")
+    start_hold_s: float | None = Field(
+        None, ge=0, description="steps: time the start is held before the first step, s; default 1"
+    )
     targets_rad: list[Pair] | None = Field(None, description="steps: set points [q1, q2], rad, in order")
     hold_s: float | list[float] | None = Field(
-        None, description="steps: hold per set point (one value, or one per set point), s; default 3")
+        None, description="steps: hold per set point (one value, or one per set point), s; default 3"
+    )
     # table
     csv_path: str | None = Field(None, description="table: CSV file (relative to the configuration's folder)")
     # every kind: where the motion may start
     start_tolerance_rad: float = Field(
-        0.005, gt=0, le=1.0,
+        0.005,
+        gt=0,
+        le=1.0,
         description="`sepa run`: the measured arm may differ from the reference's start by this much per joint, rad; "
         "beyond it an approach move is planned first (or the run is refused with approach = false). A "
         "deliberately disturbed start (a law's recovery from an initial error) raises it: the run then starts "
-        "tracking with that error, and the following-error band widens by it")
+        "tracking with that error, and the following-error band widens by it",
+    )
     approach: bool = Field(
-        True, description="`sepa run`: plan an approach move when the arm is not at the reference's start "
-        "(false: refuse to start, naming the error; `sepa run --no-approach`)")
+        True,
+        description="`sepa run`: plan an approach move when the arm is not at the reference's start "
+        "(false: refuse to start, naming the error; `sepa run --no-approach`)",
+    )
 
     @field_validator("hold_s")
     @classmethod
@@ -776,7 +870,8 @@ class TrajectoryParams(BaseModel):
             if isinstance(self.hold_s, list) and len(self.hold_s) != len(self.targets_rad):
                 raise ValueError(
                     f"trajectory.hold_s has {len(self.hold_s)} values for {len(self.targets_rad)} set points: "
-                    "give one value, or one per set point")
+                    "give one value, or one per set point"
+                )
         if self.kind == "table" and not self.csv_path:
             raise ValueError("trajectory.csv_path is required for kind 'table'")
         return self
@@ -787,19 +882,27 @@ def build_trajectory(params: TrajectoryParams, base_dir: str | Path | None = Non
     p = params
     if p.kind == "sine":
         omega = p.omega_rad_s if p.omega_rad_s is not None else SINE_OMEGA_RAD_S[p.speed or "medium"]
-        return SineTrajectory(omega, p.offset_rad or SINE_OFFSET_RAD,
-                              SINE_AMPLITUDE_RAD if p.amplitude_rad is None else p.amplitude_rad,
-                              p.duration_s or 0.0)
+        return SineTrajectory(
+            omega,
+            p.offset_rad or SINE_OFFSET_RAD,
+            SINE_AMPLITUDE_RAD if p.amplitude_rad is None else p.amplitude_rad,
+            p.duration_s or 0.0,
+        )
     if p.kind == "quintic":
-        return PointToPointTrajectory(p.q0_rad or QUINTIC_Q0_RAD, p.qf_rad or QUINTIC_QF_RAD,
-                                      p.duration_s or QUINTIC_DURATION_S, "quintic")
+        return PointToPointTrajectory(
+            p.q0_rad or QUINTIC_Q0_RAD, p.qf_rad or QUINTIC_QF_RAD, p.duration_s or QUINTIC_DURATION_S, "quintic"
+        )
     if p.kind == "cubic":
-        return PointToPointTrajectory(p.q0_rad or CUBIC_Q0_RAD, p.qf_rad or CUBIC_QF_RAD,
-                                      p.duration_s or CUBIC_DURATION_S, "cubic")
+        return PointToPointTrajectory(
+            p.q0_rad or CUBIC_Q0_RAD, p.qf_rad or CUBIC_QF_RAD, p.duration_s or CUBIC_DURATION_S, "cubic"
+        )
     if p.kind == "steps":
-        return StepsTrajectory(p.start_rad or STEPS_START_RAD, p.targets_rad or [],
-                               STEPS_HOLD_S if p.hold_s is None else p.hold_s,
-                               STEPS_START_HOLD_S if p.start_hold_s is None else p.start_hold_s)
+        return StepsTrajectory(
+            p.start_rad or STEPS_START_RAD,
+            p.targets_rad or [],
+            STEPS_HOLD_S if p.hold_s is None else p.hold_s,
+            STEPS_START_HOLD_S if p.start_hold_s is None else p.start_hold_s,
+        )
     path = Path(p.csv_path or "")
     if base_dir is not None and not path.is_absolute():
         path = Path(base_dir) / path
@@ -819,20 +922,29 @@ class TrajectoryLimits(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
     q_min_rad: Pair = Field((0.0, 0.5), description="lower joint limit per coordinate, rad (daemon default)")
-    q_max_rad: Pair = Field((math.pi, 1.5 * math.pi), description="upper joint limit per coordinate, rad (daemon default)")
+    q_max_rad: Pair = Field(
+        (math.pi, 1.5 * math.pi), description="upper joint limit per coordinate, rad (daemon default)"
+    )
     qd_max_rad_s: Pair = Field((6.0, 6.0), description="reference speed limit per coordinate, rad/s (daemon default)")
-    qdd_max_rad_s2: Pair = Field((40.0, 40.0), description="reference acceleration limit per coordinate, rad/s² (daemon default)")
+    qdd_max_rad_s2: Pair = Field(
+        (40.0, 40.0), description="reference acceleration limit per coordinate, rad/s² (daemon default)"
+    )
     singularity_margin: float = Field(
-        0.1, gt=0, lt=1, description="minimum |sin(q2 − q1)| allowed along a reference, 1 (daemon default)")
+        0.1, gt=0, lt=1, description="minimum |sin(q2 − q1)| allowed along a reference, 1 (daemon default)"
+    )
     torque_limit_nm: float | list[float] = Field(
-        1.29, description="peak torque per motor (one value for all, or one per motor A, B[, C]), N·m; "
-        "default: the rig amplifiers' 5.6 A peak × 0.23 N·m/A")
+        1.29,
+        description="peak torque per motor (one value for all, or one per motor A, B[, C]), N·m; "
+        "default: the rig amplifiers' 5.6 A peak × 0.23 N·m/A",
+    )
 
     @model_validator(mode="after")
     def _consistent(self) -> "TrajectoryLimits":
         for j in range(2):
             if not self.q_min_rad[j] < self.q_max_rad[j]:
-                raise ValueError(f"q_min_rad[{j}] ({self.q_min_rad[j]}) must be below q_max_rad[{j}] ({self.q_max_rad[j]})")
+                raise ValueError(
+                    f"q_min_rad[{j}] ({self.q_min_rad[j]}) must be below q_max_rad[{j}] ({self.q_max_rad[j]})"
+                )
             if not self.qd_max_rad_s[j] > 0:
                 raise ValueError(f"qd_max_rad_s[{j}] must be > 0, got {self.qd_max_rad_s[j]}")
             if not self.qdd_max_rad_s2[j] > 0:
@@ -849,7 +961,8 @@ class TrajectoryLimits(BaseModel):
         if len(self.torque_limit_nm) != model.n_motors:
             raise UsageError(
                 f"torque_limit_nm has {len(self.torque_limit_nm)} values but {model.kind} has {model.n_motors} motors "
-                f"{'/'.join(model.motors)}: give one value, or one per motor")
+                f"{'/'.join(model.motors)}: give one value, or one per motor"
+            )
         return tuple(float(v) for v in self.torque_limit_nm)
 
 
@@ -875,8 +988,9 @@ def validation_horizon_s(traj: Trajectory, run_duration_s: float = 0.0) -> float
     if traj.period_s:
         end = min(end, traj.periodic_from_s + traj.period_s)
     if not math.isfinite(end):
-        raise TrajectoryRefused(0.0, f"{traj.describe()} is unbounded and not periodic: give the run a duration",
-                                "unbounded")
+        raise TrajectoryRefused(
+            0.0, f"{traj.describe()} is unbounded and not periodic: give the run a duration", "unbounded"
+        )
     return max(end, 0.0)
 
 
@@ -884,13 +998,16 @@ def _singularity_reason(model, q, margin: float, labels) -> str | None:
     m = model.singularity_measure(q)
     if m < margin:
         d = float(q[1] - q[0])
-        return (f"{labels[1]} − {labels[0]} = {d:.4f} rad is inside the singularity margin {margin:g} "
-                f"(|sin| {m:.4f} < {margin:g})")
+        return (
+            f"{labels[1]} − {labels[0]} = {d:.4f} rad is inside the singularity margin {margin:g} "
+            f"(|sin| {m:.4f} < {margin:g})"
+        )
     return None
 
 
-def validate_trajectory(traj: Trajectory, model, limits: TrajectoryLimits, run_duration_s: float = 0.0,
-                        dt_s: float = 0.001) -> None:
+def validate_trajectory(
+    traj: Trajectory, model, limits: TrajectoryLimits, run_duration_s: float = 0.0, dt_s: float = 0.001
+) -> None:
     """Refuse a reference before any motion: raises :class:`TrajectoryRefused` naming the time
     of the earliest violation and what it violates; returns None when the reference is safe.
 
@@ -934,8 +1051,10 @@ def validate_trajectory(traj: Trajectory, model, limits: TrajectoryLimits, run_d
         tau = model.motor_torques(model.inverse_dynamics(q, qd, qdd))
         for k, name in enumerate(model.motors):
             if not abs(tau[k]) <= tlim[k]:
-                return (f"motor {name} needs {abs(tau[k]):.3f} N·m (estimate model), beyond its torque limit "
-                        f"{tlim[k]:.3f} N·m")
+                return (
+                    f"motor {name} needs {abs(tau[k]):.3f} N·m (estimate model), beyond its torque limit "
+                    f"{tlim[k]:.3f} N·m"
+                )
         return None
 
     if traj.piecewise_constant:
@@ -943,8 +1062,11 @@ def validate_trajectory(traj: Trajectory, model, limits: TrajectoryLimits, run_d
         return
     if math.isfinite(traj.duration_s) and traj.duration_s < MIN_MOTION_PERIODS * dt_s:
         raise TrajectoryRefused(
-            0.0, f"{traj.describe()} lasts {traj.duration_s:g} s, shorter than {MIN_MOTION_PERIODS} loop periods "
-            f"({MIN_MOTION_PERIODS * dt_s:g} s): the loop cannot follow it", "duration")
+            0.0,
+            f"{traj.describe()} lasts {traj.duration_s:g} s, shorter than {MIN_MOTION_PERIODS} loop periods "
+            f"({MIN_MOTION_PERIODS * dt_s:g} s): the loop cannot follow it",
+            "duration",
+        )
     _check_exact_peaks(traj, vmax, amax, labels)
 
     # at the loop's own period, and at least MIN_VALIDATION_POINTS points along a short finite motion
@@ -985,8 +1107,9 @@ def validate_trajectory(traj: Trajectory, model, limits: TrajectoryLimits, run_d
     t = float(times[i])
     q, qd, qdd = Q[i], QD[i], QDD[i]
     if i == i_bad:
-        raise TrajectoryRefused(t, f"the reference is not finite: θd {_fmt(q)}, θ̇d {_fmt(qd)}, θ̈d {_fmt(qdd)}",
-                                "nonfinite")
+        raise TrajectoryRefused(
+            t, f"the reference is not finite: θd {_fmt(q)}, θ̇d {_fmt(qd)}, θ̈d {_fmt(qdd)}", "nonfinite"
+        )
     if i == i_joint:
         raise TrajectoryRefused(t, joint_reason(q), "joint_limit")
     if i == i_sing:
@@ -994,12 +1117,15 @@ def validate_trajectory(traj: Trajectory, model, limits: TrajectoryLimits, run_d
     if i == i_speed:
         j = int(np.argmax(np.abs(qd) / vmax))
         raise TrajectoryRefused(
-            t, f"{labels[j]} speed {abs(qd[j]):.3f} rad/s exceeds qd_max_rad_s[{j}] = {vmax[j]:.3f} rad/s", "speed")
+            t, f"{labels[j]} speed {abs(qd[j]):.3f} rad/s exceeds qd_max_rad_s[{j}] = {vmax[j]:.3f} rad/s", "speed"
+        )
     if i == i_acc:
         j = int(np.argmax(np.abs(qdd) / amax))
         raise TrajectoryRefused(
-            t, f"{labels[j]} acceleration {abs(qdd[j]):.3f} rad/s² exceeds qdd_max_rad_s2[{j}] = {amax[j]:.3f} rad/s²",
-            "acceleration")
+            t,
+            f"{labels[j]} acceleration {abs(qdd[j]):.3f} rad/s² exceeds qdd_max_rad_s2[{j}] = {amax[j]:.3f} rad/s²",
+            "acceleration",
+        )
     raise TrajectoryRefused(t, torque_reason(q, qd, qdd), "torque")
 
 
@@ -1015,15 +1141,20 @@ def _check_exact_peaks(traj, vmax, amax, labels) -> None:
     for j in range(2):
         if peak_v[j] > vmax[j]:
             raise TrajectoryRefused(
-                tf / 2.0, f"{labels[j]} peak speed {peak_v[j]:.3f} rad/s exceeds qd_max_rad_s[{j}] = {vmax[j]:.3f} rad/s "
-                f"(a {traj.profile} over {d[j]:.3f} rad needs at least {kv * d[j] / vmax[j]:.3g} s)", "speed")
+                tf / 2.0,
+                f"{labels[j]} peak speed {peak_v[j]:.3f} rad/s exceeds qd_max_rad_s[{j}] = {vmax[j]:.3f} rad/s "
+                f"(a {traj.profile} over {d[j]:.3f} rad needs at least {kv * d[j] / vmax[j]:.3g} s)",
+                "speed",
+            )
         if peak_a[j] > amax[j]:
             # the quintic's acceleration peaks at τ = 1/2 − √3/6, the cubic's at the ends
             t_peak = (0.5 - math.sqrt(3.0) / 6.0) * tf if traj.profile == "quintic" else 0.0
             raise TrajectoryRefused(
-                t_peak, f"{labels[j]} peak acceleration {peak_a[j]:.3f} rad/s² exceeds qdd_max_rad_s2[{j}] = {amax[j]:.3f} "
+                t_peak,
+                f"{labels[j]} peak acceleration {peak_a[j]:.3f} rad/s² exceeds qdd_max_rad_s2[{j}] = {amax[j]:.3f} "
                 f"rad/s² (a {traj.profile} over {d[j]:.3f} rad needs at least {math.sqrt(ka * d[j] / amax[j]):.3g} s)",
-                "acceleration")
+                "acceleration",
+            )
 
 
 def _validate_set_points(traj, model, horizon, labels, margin, joint_reason, torque_reason) -> None:

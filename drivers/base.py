@@ -84,8 +84,10 @@ class DriverConfigError(_KindOfDriverError):
     KIND = "config"
 
 
-_BY_KIND = {c.KIND: c for c in (DriverTimeout, DriverLinkError, DriverDisconnected, DriverEstop, DriverDeviceFault,
-                                 DriverConfigError)}
+_BY_KIND = {
+    c.KIND: c
+    for c in (DriverTimeout, DriverLinkError, DriverDisconnected, DriverEstop, DriverDeviceFault, DriverConfigError)
+}
 
 
 def driver_error(kind: str, message: str) -> DriverError:
@@ -179,4 +181,3 @@ class DaqDriver(abc.ABC):
             self.safe()
         finally:
             self.close()
-

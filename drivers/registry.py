@@ -25,8 +25,15 @@ def create_driver(backend: str, *, daq, sim, plant, rate_hz: float) -> DaqDriver
     if backend == "canbridge":
         from sepa.drivers.canbridge import create
 
-        return create(daq.canbridge, sim, plant, rate_hz, interface=daq.interface, channel=daq.channel,
-                      emulate_bridge=daq.emulate_bridge)
+        return create(
+            daq.canbridge,
+            sim,
+            plant,
+            rate_hz,
+            interface=daq.interface,
+            channel=daq.channel,
+            emulate_bridge=daq.emulate_bridge,
+        )
     if backend == "ad512":
         from sepa.drivers.ad512 import create
 

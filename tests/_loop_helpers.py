@@ -21,13 +21,13 @@ import numpy as np
 from mcap.reader import make_reader
 
 from sepa.config import load_config
+from sepa.drivers.sim import SimDriver
 from sepa.guards import GUARD_BITS
 from sepa.loop import ControlLoop, RunTask
 from sepa.record_layout import CYCLE_DTYPE, CYCLE_RECORD_SIZE
 from sepa.recorder.reader import Log, read_log
 from sepa.run import Runtime
 from sepa.states import STATE_CODES
-from sepa.drivers.sim import SimDriver
 
 REPO = Path(__file__).resolve().parents[1]
 CONFIG_DIR = REPO / "config"
@@ -77,8 +77,13 @@ class Run:
         return self.log.events_of("state")
 
 
-def build_runtime(tmp_path: Path, config: str | Path | None = None, overrides: Sequence[str] = (),
-                  duration_s: float = 1.0, log_name: str = "run.mcap") -> Runtime:
+def build_runtime(
+    tmp_path: Path,
+    config: str | Path | None = None,
+    overrides: Sequence[str] = (),
+    duration_s: float = 1.0,
+    log_name: str = "run.mcap",
+) -> Runtime:
     """A lockstep Runtime of ``config`` (None: the embedded default) with ``--set``-style overrides."""
     loaded = load_config(config, [LOCKSTEP, *overrides])
     return Runtime(loaded, log_path=Path(tmp_path) / log_name, duration_s=duration_s)
@@ -91,9 +96,15 @@ def finish(rt: Runtime, task=None) -> Run:
     return Run(rt=rt, result=result, summary=summary, log=read_log(result.parts), task=task)
 
 
-def run_loop(tmp_path: Path, config: str | Path | None = None, overrides: Sequence[str] = (),
-             duration_s: float = 1.0, task=None, setup: Callable[[Runtime], None] | None = None,
-             log_name: str = "run.mcap") -> Run:
+def run_loop(
+    tmp_path: Path,
+    config: str | Path | None = None,
+    overrides: Sequence[str] = (),
+    duration_s: float = 1.0,
+    task=None,
+    setup: Callable[[Runtime], None] | None = None,
+    log_name: str = "run.mcap",
+) -> Run:
     """Build, start, run ``task`` (default: the runtime's own RunTask of ``duration_s``) to its end, finish.
 
     ``setup(rt)`` runs after building and before ``start()`` (swap the driver or the controller).
@@ -196,8 +207,9 @@ def read_mcap(paths: Sequence[str | Path]) -> McapContent:
             if summary is not None and summary.statistics is not None:
                 out.statistics_message_count += summary.statistics.message_count
             for schema, channel, message in reader.iter_messages(log_time_order=False):
-                out.channels.setdefault(channel.topic, (channel.message_encoding, schema.name, schema.encoding,
-                                                        bytes(schema.data)))
+                out.channels.setdefault(
+                    channel.topic, (channel.message_encoding, schema.name, schema.encoding, bytes(schema.data))
+                )
                 if channel.topic == "/sepa/cycle":
                     assert len(message.data) == CYCLE_RECORD_SIZE
                     payloads.append(message.data)

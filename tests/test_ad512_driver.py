@@ -14,17 +14,23 @@ import numpy as np
 import pytest
 import serial
 
-from sepa.drivers.ad512 import Ad512Driver, Ad512Params, LinkParams, create
-from sepa.drivers.ad512 import codes
-from sepa.drivers.emulators.ad512 import Ad512Emulator, read_record, send_control
-from sepa.drivers.ad512.protocol import (MSG_CYCLE, MSG_NAK, REPLY, ST_APPLIED, ST_WDOG_LATCHED, CycleCodec,
-                                    FrameDecoder, decode_nak, encode_frame)
+from sepa.drivers.ad512 import Ad512Driver, Ad512Params, LinkParams, codes, create
+from sepa.drivers.ad512.protocol import (
+    MSG_CYCLE,
+    MSG_NAK,
+    ST_APPLIED,
+    ST_WDOG_LATCHED,
+    CycleCodec,
+    FrameDecoder,
+    decode_nak,
+    encode_frame,
+)
 from sepa.drivers.base import DriverError
+from sepa.drivers.emulators.ad512 import Ad512Emulator, read_record, send_control
 from sepa.drivers.sim import SimParams
 
 #: Fast link, timeouts far above any scheduling hiccup (retransmits only when a fault asks for them).
-FAST = Ad512Params(link=LinkParams(baud_rate=921600), request_timeout_s=0.25, max_retries=3,
-                   watchdog_timeout_ms=5000)
+FAST = Ad512Params(link=LinkParams(baud_rate=921600), request_timeout_s=0.25, max_retries=3, watchdog_timeout_ms=5000)
 BUDGET_S = 3.0
 
 
@@ -75,8 +81,9 @@ def drive(drv: Ad512Driver, units, enable: bool, n: int):
 
 
 def test_open_identifies_configures_and_arms(bench, tmp_path):
-    params = variant(**{"input_ranges": ("bipolar_10v",) * 4 + ("unipolar_5v", "bipolar_5v",
-                                                                             "unipolar_10v", "bipolar_10v")})
+    params = variant(
+        **{"input_ranges": ("bipolar_10v",) * 4 + ("unipolar_5v", "bipolar_5v", "unipolar_10v", "bipolar_10v")}
+    )
     emu, drv = bench(params)
     assert drv.identity.n_ai == 8 and drv.identity.n_ao == 2 and drv.identity.firmware_version == "1.0.0"
     st = emu.stats()
@@ -119,7 +126,7 @@ def test_second_open_of_the_port_is_refused_and_missing_port_is_disconnected(ben
     with pytest.raises(DriverError) as exc:
         Ad512Driver(FAST, str(tmp_path / "no-such-port")).open()
     assert exc.value.kind == "disconnected"
-    drive(drv, [0.0, 0.0], False, 2)            # the first driver is unaffected
+    drive(drv, [0.0, 0.0], False, 2)  # the first driver is unaffected
 
 
 def test_factory_reads_daq_port_and_section_and_refuses_an_unsustainable_rate(tmp_path):
@@ -148,7 +155,7 @@ def test_cycle_latches_codes_and_reads_the_simulated_arm(bench):
     for j, ch in enumerate((0, 1)):
         expect = (sim.true_q[j] - sp.sensors.pot_center_rad[j]) / sp.sensors.pot_rad_per_v[j]
         assert s0.volts[ch] == pytest.approx(expect, abs=0.03)
-    assert all(math.isnan(v) for v in s0.volts[4:])       # not sampled
+    assert all(math.isnan(v) for v in s0.volts[4:])  # not sampled
     assert s0.estop_open is False and s0.digital_in & 0x80
 
     # the volts are the exact decode of the codes the card sent
@@ -157,7 +164,7 @@ def test_cycle_latches_codes_and_reads_the_simulated_arm(bench):
 
     # outputs: written, then latched by the next read together with drive enable
     drv.write(np.array([0.3, -0.1]), True, BUDGET_S)
-    assert emu.stats()["ao"] == [2048, 2048]            # write() alone does not send
+    assert emu.stats()["ao"] == [2048, 2048]  # write() alone does not send
     s1 = drv.read(BUDGET_S)
     assert s1.sample_counter == s0.sample_counter + 1
     st = emu.stats()
@@ -170,8 +177,8 @@ def test_cycle_latches_codes_and_reads_the_simulated_arm(bench):
     s = s1
     while s.volts[0] < s0.volts[0] + 0.5 and time.monotonic() < t_end:
         s = drive(drv, [0.2, 0.0], True, 1)
-    assert s.volts[0] >= s0.volts[0] + 0.5                 # pot 1 moved up
-    assert s.volts[2] > 0.0 and sim.true_qd[0] > 0         # tach 1 (≈ 0.2 V, 7σ of its noise) positive, as the plant
+    assert s.volts[0] >= s0.volts[0] + 0.5  # pot 1 moved up
+    assert s.volts[2] > 0.0 and sim.true_qd[0] > 0  # tach 1 (≈ 0.2 V, 7σ of its noise) positive, as the plant
     assert drv.stats.cycles >= 3
 
 
@@ -196,17 +203,31 @@ class FixedVolts:
 
 
 def test_input_ranges_end_to_end_twos_complement_and_plain_binary(bench):
-    ranges = ("bipolar_10v", "bipolar_10v", "bipolar_10v", "bipolar_5v", "unipolar_5v", "unipolar_10v",
-              "bipolar_5v", "unipolar_5v")
+    ranges = (
+        "bipolar_10v",
+        "bipolar_10v",
+        "bipolar_10v",
+        "bipolar_5v",
+        "unipolar_5v",
+        "unipolar_10v",
+        "bipolar_5v",
+        "unipolar_5v",
+    )
     volts = [3.3, -7.2, -10.7, -2.5, 2.5, 9.99, 6.0, -1.0]
     params = variant(**{"input_ranges": ranges, "ai_channels": tuple(range(8))})
     emu, drv = bench(params, backplane=FixedVolts(volts))
     s = drv.read(BUDGET_S)
     lsb10, lsb5 = 20 / 4096, 10 / 4096
-    expect = [round(3.3 / lsb10) * lsb10, round(-7.2 / lsb10) * lsb10, -2048 * lsb10,     # clipped at −10 V
-              -1024 * lsb5, 2048 * (5 / 4096), round(9.99 / (10 / 4096)) * (10 / 4096),
-              2047 * lsb5,                                                               # clipped at +5 V
-              0.0]                                                                       # unipolar floor
+    expect = [
+        round(3.3 / lsb10) * lsb10,
+        round(-7.2 / lsb10) * lsb10,
+        -2048 * lsb10,  # clipped at −10 V
+        -1024 * lsb5,
+        2048 * (5 / 4096),
+        round(9.99 / (10 / 4096)) * (10 / 4096),
+        2047 * lsb5,  # clipped at +5 V
+        0.0,
+    ]  # unipolar floor
     assert s.volts.tolist() == pytest.approx(expect, abs=1e-12)
 
 
@@ -225,7 +246,7 @@ def test_drive_enable_drop_is_sent_at_once_and_safe_zeroes_everything(bench):
     emu, drv = bench()
     drive(drv, [0.2, 0.2], True, 2)
     assert emu.stats()["drive_enable"]
-    drv.write(np.array([0.0, 0.0]), False, BUDGET_S)     # no read(): sent by write itself
+    drv.write(np.array([0.0, 0.0]), False, BUDGET_S)  # no read(): sent by write itself
     st = emu.stats()
     assert not st["drive_enable"] and st["ao"] == [2048, 2048]
     drive(drv, [-0.4, 0.1], True, 2)
@@ -235,16 +256,17 @@ def test_drive_enable_drop_is_sent_at_once_and_safe_zeroes_everything(bench):
     drv.close()
     st = emu.stats()
     assert not st["armed"] and st["ao"] == [2048, 2048]
-    drv.safe()                                           # closed: still never raises
+    drv.safe()  # closed: still never raises
 
 
 def test_round_trip_is_never_faster_than_the_modelled_wire(bench):
-    params = Ad512Params(link=LinkParams(baud_rate=115200), request_timeout_s=0.25, max_retries=3,
-                         watchdog_timeout_ms=5000)
+    params = Ad512Params(
+        link=LinkParams(baud_rate=115200), request_timeout_s=0.25, max_retries=3, watchdog_timeout_ms=5000
+    )
     emu, drv = bench(params)
     drive(drv, [0.0, 0.0], False, 20)
     drv.refresh_stats()
-    wire = 30 * 10 / 115200                              # 12-byte request + 18-byte reply, 8N1
+    wire = 30 * 10 / 115200  # 12-byte request + 18-byte reply, 8N1
     assert drv.stats.extra["round_trip_s_p50"] >= wire
     assert drv.stats.round_trip_s_last >= wire
     assert drv.stats.extra["round_trip_s_p99"] >= drv.stats.extra["round_trip_s_p50"] > 0
@@ -312,10 +334,10 @@ def test_delay_beyond_the_timeout_is_a_timeout_and_the_link_recovers(bench):
     with pytest.raises(DriverError) as exc:
         drv.read(1.0)
     assert exc.value.kind == "timeout"
-    assert time.monotonic() - t0 < 5.0                   # bounded by the retries (0.3 s), not by the reply
+    assert time.monotonic() - t0 < 5.0  # bounded by the retries (0.3 s), not by the reply
     assert drv.stats.timeouts == 1 and drv.stats.retransmits == 2
     emu.inject("clear")
-    s = drv.read(BUDGET_S)                               # late replies of the old request are ignored
+    s = drv.read(BUDGET_S)  # late replies of the old request are ignored
     assert s.sample_counter > 0
 
 
@@ -326,7 +348,7 @@ def test_stale_sample_counter_is_a_device_error(bench):
     with pytest.raises(DriverError) as exc:
         drv.read(BUDGET_S)
     assert exc.value.kind == "device" and "stale" in exc.value.message
-    drv.read(BUDGET_S)                                   # the next fresh sample is accepted
+    drv.read(BUDGET_S)  # the next fresh sample is accepted
 
 
 def test_disconnect_is_reported_and_the_card_can_be_reopened(bench):
@@ -356,15 +378,15 @@ def test_estop_open_is_reported_in_the_sample_and_latches(bench):
     drive(drv, [0.2, 0.2], True, 2)
     emu.inject("estop_open")
     st = emu.stats()
-    assert st["estop_open"] and st["ao"] == [2048, 2048] and not st["drive_enable"]   # the card acted alone
+    assert st["estop_open"] and st["ao"] == [2048, 2048] and not st["drive_enable"]  # the card acted alone
     s = drive(drv, [0.2, 0.2], True, 1)
     assert s.estop_open is True and emu.stats()["ao"] == [2048, 2048]
     with pytest.raises(DriverError) as exc:
-        drv.rearm()                                      # refused while the chain is open
+        drv.rearm()  # refused while the chain is open
     assert exc.value.kind == "estop"
     emu.inject("estop_close")
     with pytest.raises(DriverError) as exc:
-        drive(drv, [0.2, 0.2], True, 1)                   # closed again, but latched until re-armed
+        drive(drv, [0.2, 0.2], True, 1)  # closed again, but latched until re-armed
     assert exc.value.kind == "estop"
     assert emu.stats()["ao"] == [2048, 2048]
     drv.rearm()
@@ -380,15 +402,15 @@ def test_watchdog_zeroes_outputs_when_cycles_stop_and_stays_latched(bench, tmp_p
     emu, drv = bench(params)
     drive(drv, [0.25, -0.25], True, 5)
     assert emu.stats()["drive_enable"]
-    wd = wait_until(lambda: emu.watchdog_events, what="the watchdog")[0]   # host stops cycling
-    assert wd["t_real_s"] - wd["last_request_t_s"] >= 0.4 - 1e-6          # never early
+    wd = wait_until(lambda: emu.watchdog_events, what="the watchdog")[0]  # host stops cycling
+    assert wd["t_real_s"] - wd["last_request_t_s"] >= 0.4 - 1e-6  # never early
     last_out = emu.outputs_history[-1]
     assert last_out[1] == (2048, 2048) and last_out[2] == 0 and last_out[3] == "watchdog"
     assert emu.backplane.sim.actuator.drive_enable is False
     with pytest.raises(DriverError) as exc:
         drive(drv, [0.25, -0.25], True, 1)
     assert exc.value.kind == "device" and "watchdog" in exc.value.message
-    assert emu.stats()["wdog_latched"] and emu.stats()["ao"] == [2048, 2048]   # cycles do not un-latch it
+    assert emu.stats()["wdog_latched"] and emu.stats()["ao"] == [2048, 2048]  # cycles do not un-latch it
     drv.rearm()
     drive(drv, [0.25, -0.25], True, 2)
     assert not emu.stats()["wdog_latched"] and emu.stats()["drive_enable"]
@@ -401,7 +423,7 @@ def test_watchdog_zeroes_outputs_when_cycles_stop_and_stays_latched(bench, tmp_p
 def test_watchdog_does_not_trip_while_outputs_are_already_safe(bench):
     params = variant(**{"request_timeout_s": 0.1, "max_retries": 1, "watchdog_timeout_ms": 400})
     emu, drv = bench(params)
-    drv.read(BUDGET_S)                                   # safe outputs only, then a long pause
+    drv.read(BUDGET_S)  # safe outputs only, then a long pause
     wait_until(lambda: emu.device.counts["watchdog_idle_expiries"] >= 1, what="an idle expiry")
     s = drive(drv, [0.1, 0.1], True, 2)
     assert s is not None and emu.stats()["drive_enable"] and not emu.stats()["wdog_latched"]
@@ -412,7 +434,7 @@ def test_retransmitted_cycle_bytes_are_not_applied_twice_and_latch_holds(bench):
     params = variant(**{"request_timeout_s": 0.1, "max_retries": 2, "watchdog_timeout_ms": 300})
     emu, drv = bench(params)
     drive(drv, [0.3, 0.3], True, 2)
-    drv.link.close()                                      # release the port; the host "dies"
+    drv.link.close()  # release the port; the host "dies"
     wait_until(lambda: emu.watchdog_events, what="the watchdog")
     port = serial.Serial(emu.link_path, timeout=0, exclusive=True)
     dec = FrameDecoder()
@@ -427,7 +449,7 @@ def test_retransmitted_cycle_bytes_are_not_applied_twice_and_latch_holds(bench):
     status = codec.decode_reply(r1.payload)[0]
     assert status & ST_WDOG_LATCHED and not status & ST_APPLIED and emu.stats()["ao"] == [2048, 2048]
     cycles = emu.device.counts["cycles"]
-    r2 = exchange(live)                                   # the same bytes again: a retransmission
+    r2 = exchange(live)  # the same bytes again: a retransmission
     assert r2 == r1 and emu.device.counts["cycles"] == cycles and emu.device.counts["duplicates"] >= 1
     bad = exchange(encode_frame(201, MSG_CYCLE, codec.encode_request([5000, 1000], 1)))
     assert bad.mtype == MSG_NAK and decode_nak(bad.payload)[:2] == (MSG_CYCLE, 3)
@@ -461,8 +483,10 @@ def test_emulator_config_takes_its_sections_and_names_bad_keys(tmp_path):
     from sepa.errors import UsageError
 
     cfg = tmp_path / "c.toml"
-    cfg.write_text('schema_version = 1\n[daq]\nbackend = "ad512"\nport = "/tmp/x"\n[daq.ad512.link]\nkind = "usb"\n'
-                   '[loop]\nrate_hz = 500.0\n[sim]\nseed = 7\n')
+    cfg.write_text(
+        'schema_version = 1\n[daq]\nbackend = "ad512"\nport = "/tmp/x"\n[daq.ad512.link]\nkind = "usb"\n'
+        '[loop]\nrate_hz = 500.0\n[sim]\nseed = 7\n'
+    )
     params, sim, robot = load_emulator_config(str(cfg), ["daq.ad512.watchdog_timeout_ms=80"])
     assert params.link.kind == "usb" and params.watchdog_timeout_ms == 80 and sim.seed == 7 and robot.kind == "rig"
     cfg.write_text('schema_version = 1\n[daq.ad512]\nwatchdog_ms = 80\n')

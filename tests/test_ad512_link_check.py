@@ -14,8 +14,8 @@ from pathlib import Path
 import pytest
 
 from sepa.drivers.ad512 import Ad512Driver, Ad512Params, LinkParams
-from sepa.drivers.emulators.ad512 import Ad512Emulator
 from sepa.drivers.base import DriverError
+from sepa.drivers.emulators.ad512 import Ad512Emulator
 
 ROOT = Path(__file__).resolve().parents[1]
 #: timeouts far above any scheduling hiccup; only the baud rate differs between the tests' links
@@ -24,10 +24,10 @@ SLOW_OK = dict(request_timeout_s=0.25, max_retries=3, watchdog_timeout_ms=5000)
 
 def test_a_link_slower_than_configured_is_refused_naming_the_figures(tmp_path):
     link = str(tmp_path / "ad512")
-    card = Ad512Params(link=LinkParams(baud_rate=115200), **SLOW_OK)      # the emulator's old default
-    daemon = Ad512Params(link=LinkParams(baud_rate=921600), **SLOW_OK)    # what rig-ad512.toml believes
+    card = Ad512Params(link=LinkParams(baud_rate=115200), **SLOW_OK)  # the emulator's old default
+    daemon = Ad512Params(link=LinkParams(baud_rate=921600), **SLOW_OK)  # what rig-ad512.toml believes
     with Ad512Emulator(link, card):
-        drv = Ad512Driver(daemon, link, rate_hz=500.0)                   # the model allows 1997 Hz at 921600
+        drv = Ad512Driver(daemon, link, rate_hz=500.0)  # the model allows 1997 Hz at 921600
         with pytest.raises(DriverError) as err:
             drv.open()
     msg = err.value.message
@@ -37,7 +37,7 @@ def test_a_link_slower_than_configured_is_refused_naming_the_figures(tmp_path):
         assert key in msg
     check = drv.link_check
     assert check["verdict"] == "refused" and check["round_trip_p50_s"] >= 30 * 10 / 115200
-    assert check["implied_baud_rate"] < 130_000                           # what the link really is
+    assert check["implied_baud_rate"] < 130_000  # what the link really is
     assert not drv.link.is_open
 
 
@@ -51,10 +51,10 @@ def test_a_matching_link_passes_and_its_figures_are_kept(tmp_path):
             check = drv.link_check
             json.dumps(check)
             assert check["verdict"] == "ok" and check["cycles"] == 16 and check["link"] == "UART 921600 baud"
-            assert check["round_trip_min_s"] >= 30 * 10 / 921600                 # the emulated wire
+            assert check["round_trip_min_s"] >= 30 * 10 / 921600  # the emulated wire
             assert check["implied_baud_rate"] <= 921600 * 1.01
             assert drv.stats.cycles == 0
-            drv.read(1.0)                                                     # the counter continues
+            drv.read(1.0)  # the counter continues
             assert drv.skipped_samples == 0 and drv.stale_samples == 0
         finally:
             drv.close()

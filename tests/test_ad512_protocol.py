@@ -11,13 +11,34 @@ from hypothesis import strategies as st
 from pydantic import ValidationError
 
 from sepa.drivers.ad512 import codes
-from sepa.drivers.emulators.ad512_device import Ad512Device
 from sepa.drivers.ad512.link_model import LinkModel, next_frame_boundary_s
 from sepa.drivers.ad512.params import Ad512Params, LinkParams
-from sepa.drivers.ad512.protocol import (MAX_PAYLOAD, MSG_ARM, MSG_CONFIGURE, MSG_CYCLE, MSG_IDENTIFY, MSG_NAK, REPLY,
-                                    ST_APPLIED, ST_ARMED, ST_WDOG_LATCHED, CycleCodec, Frame, FrameDecoder, Identity,
-                                    ProtocolError, config_checksum, crc16_ccitt_false, crc16_ccitt_false_bitwise,
-                                    decode_arm_reply, decode_configure_reply, decode_nak, encode_arm, encode_frame)
+from sepa.drivers.ad512.protocol import (
+    MAX_PAYLOAD,
+    MSG_ARM,
+    MSG_CONFIGURE,
+    MSG_CYCLE,
+    MSG_IDENTIFY,
+    MSG_NAK,
+    REPLY,
+    ST_APPLIED,
+    ST_ARMED,
+    ST_WDOG_LATCHED,
+    CycleCodec,
+    Frame,
+    FrameDecoder,
+    Identity,
+    ProtocolError,
+    config_checksum,
+    crc16_ccitt_false,
+    crc16_ccitt_false_bitwise,
+    decode_arm_reply,
+    decode_configure_reply,
+    decode_nak,
+    encode_arm,
+    encode_frame,
+)
+from sepa.drivers.emulators.ad512_device import Ad512Device
 
 # --- CRC ------------------------------------------------------------------------------------------------
 
@@ -38,7 +59,7 @@ def test_crc_table_and_bitwise_agree(data):
 def test_good_frame_has_zero_crc_residue_and_single_bit_errors_are_caught():
     frame = encode_frame(7, MSG_CYCLE, bytes(range(6)))
     assert frame[0] == 0xA5 and frame[1] == 6 and frame[2] == 7 and frame[3] == MSG_CYCLE
-    assert crc16_ccitt_false(frame[1:]) == 0        # CRC sent high byte first
+    assert crc16_ccitt_false(frame[1:]) == 0  # CRC sent high byte first
     for i in range(1, len(frame)):
         for bit in range(8):
             bad = bytearray(frame)
@@ -49,7 +70,8 @@ def test_good_frame_has_zero_crc_residue_and_single_bit_errors_are_caught():
 # --- framing and resynchronisation ------------------------------------------------------------------------
 
 frames_st = st.lists(
-    st.tuples(st.integers(0, 255), st.integers(0, 255), st.binary(max_size=MAX_PAYLOAD)), min_size=1, max_size=6)
+    st.tuples(st.integers(0, 255), st.integers(0, 255), st.binary(max_size=MAX_PAYLOAD)), min_size=1, max_size=6
+)
 
 
 @settings(derandomize=True, max_examples=300)
@@ -70,11 +92,11 @@ def test_resync_after_random_garbage(frames, garbage, chunk):
         wire += encode_frame(s, t, p) + garbage[i + 1]
     dec = FrameDecoder()
     out = []
-    for i in range(0, len(wire), chunk):           # arbitrary read sizes
-        out += dec.feed(bytes(wire[i:i + chunk]))
+    for i in range(0, len(wire), chunk):  # arbitrary read sizes
+        out += dec.feed(bytes(wire[i : i + chunk]))
     # a false frame inside the trailing garbage can only be held pending, never emitted without a CRC match
-    assert out[:len(frames)] == [Frame(s, t, p) for s, t, p in frames]
-    if any(garbage[:len(frames) + 1]):
+    assert out[: len(frames)] == [Frame(s, t, p) for s, t, p in frames]
+    if any(garbage[: len(frames) + 1]):
         assert dec.discarded_bytes + dec.pending > 0
 
 
@@ -84,7 +106,7 @@ def test_resync_counts_and_false_sync_inside_a_frame():
     # a false SYNC whose LEN swallows the start of the real frame, then the real frame
     frames = dec.feed(b"\x00\x11\xa5\x03\x09" + good)
     assert frames == [Frame(1, MSG_CYCLE | REPLY, b"\x01\x80\x05\x00")]
-    assert dec.resyncs == 1 and dec.discarded_bytes == 5 and dec.crc_errors == 1   # the false frame failed its CRC
+    assert dec.resyncs == 1 and dec.discarded_bytes == 5 and dec.crc_errors == 1  # the false frame failed its CRC
     # a corrupted frame counts a CRC error and the next good one is still found
     bad = bytearray(good)
     bad[6] ^= 0x40
@@ -106,7 +128,7 @@ def test_oversized_length_is_a_false_sync():
 def test_dac_offset_binary():
     assert codes.dac_code(0.0) == 2048
     assert codes.dac_code(-10.0) == 0
-    assert codes.dac_code(10.0) == 4095            # 4096 clipped
+    assert codes.dac_code(10.0) == 4095  # 4096 clipped
     assert codes.dac_code(25.0) == 4095 and codes.dac_code(-25.0) == 0
     assert codes.dac_code(5.0) == 3072 and codes.dac_code(-5.0) == 1024
     assert codes.dac_code(float("nan")) == 2048
@@ -123,9 +145,9 @@ def test_dac_offset_binary():
 def test_bipolar_inputs_are_twos_complement():
     lsb = 20 / 4096
     assert codes.adc_field(0.0, "bipolar_10v") == 0x000
-    assert codes.adc_field(-lsb, "bipolar_10v") == 0xFFF            # −1
-    assert codes.adc_field(-10.0, "bipolar_10v") == 0x800           # −2048
-    assert codes.adc_field(10.0, "bipolar_10v") == 0x7FF            # +2047, clipped
+    assert codes.adc_field(-lsb, "bipolar_10v") == 0xFFF  # −1
+    assert codes.adc_field(-10.0, "bipolar_10v") == 0x800  # −2048
+    assert codes.adc_field(10.0, "bipolar_10v") == 0x7FF  # +2047, clipped
     assert codes.adc_field(-30.0, "bipolar_10v") == 0x800
     assert codes.adc_volts(0xFFF, "bipolar_10v") == pytest.approx(-lsb)
     assert codes.adc_volts(0x800, "bipolar_10v") == pytest.approx(-10.0)
@@ -141,7 +163,7 @@ def test_unipolar_inputs_are_plain_binary():
     assert codes.adc_field(11.0, "unipolar_10v") == 4095
     assert codes.adc_field(2.5, "unipolar_5v") == 2048
     assert codes.adc_volts(4095, "unipolar_5v") == pytest.approx(4095 * 5 / 4096)
-    assert codes.adc_volts(0xFFF, "unipolar_10v") > 9.99      # 0xFFF is full scale here, not −1
+    assert codes.adc_volts(0xFFF, "unipolar_10v") > 9.99  # 0xFFF is full scale here, not −1
 
 
 @settings(derandomize=True, max_examples=300)
@@ -154,7 +176,7 @@ def test_adc_round_trip_within_half_an_lsb_inside_the_range(v, rng):
     if lo <= v <= hi - lsb:
         assert abs(back - v) <= lsb / 2 + 1e-12
     else:
-        assert lo <= back <= hi          # clipped to the range, never wrapped around
+        assert lo <= back <= hi  # clipped to the range, never wrapped around
 
 
 # --- messages -------------------------------------------------------------------------------------------------
@@ -171,7 +193,7 @@ def test_identity_codec_round_trip():
 def test_cycle_codec_layout():
     codec = CycleCodec(2, (0, 1, 2, 3))
     req = codec.encode_request([0x123, 0xABC], 0x01)
-    assert req == bytes([0x23, 0x01, 0xBC, 0x0A, 0x01, 0x0F])     # little-endian codes, DO, AI mask
+    assert req == bytes([0x23, 0x01, 0xBC, 0x0A, 0x01, 0x0F])  # little-endian codes, DO, AI mask
     assert codec.request_len == 6 and codec.reply_len == 12
     with pytest.raises(ProtocolError, match="ascending"):
         CycleCodec(2, (3, 1))
@@ -258,7 +280,7 @@ def test_device_refuses_bad_values_and_arming_with_estop_open():
     bench = _Bench([0.0] * 8)
     dev = Ad512Device(bench)
     r = _reply(dev, 1, MSG_CONFIGURE, bytes([0, 1, 2, 3, 4, 0, 0, 0]), 0.0)
-    assert r.mtype == MSG_NAK and decode_nak(r.payload) == (MSG_CONFIGURE, 3, 4)   # range code 4 on AI4
+    assert r.mtype == MSG_NAK and decode_nak(r.payload) == (MSG_CONFIGURE, 3, 4)  # range code 4 on AI4
     _reply(dev, 2, MSG_CONFIGURE, bytes(8), 0.0)
     r = _reply(dev, 3, MSG_CYCLE, CycleCodec(2, (0,)).encode_request([4096, 0], 0), 0.0)
     assert r.mtype == MSG_NAK and decode_nak(r.payload) == (MSG_CYCLE, 3, 0)
@@ -279,22 +301,25 @@ def test_params_defaults_and_one_range_for_all():
     assert p.cycle_frame_bytes() == (12, 18)
 
 
-@pytest.mark.parametrize("fields, words", [
-    ({"input_ranges": ["bipolar_10v"] * 7}, "one range per input"),
-    ({"ai_channels": [3, 1]}, "ai_channels"),
-    ({"ao_channels": [0, 2]}, "ao_channels"),
-    ({"watchdog_timeout_ms": 10}, "retry budget"),
-    ({"request_timeout_s": 0.0005}, "retransmitted"),
-    ({"bogus": 1}, "bogus"),
-    ({"link": {"kind": "usb", "baud": 9600}}, "baud"),
-])
+@pytest.mark.parametrize(
+    "fields, words",
+    [
+        ({"input_ranges": ["bipolar_10v"] * 7}, "one range per input"),
+        ({"ai_channels": [3, 1]}, "ai_channels"),
+        ({"ao_channels": [0, 2]}, "ao_channels"),
+        ({"watchdog_timeout_ms": 10}, "retry budget"),
+        ({"request_timeout_s": 0.0005}, "retransmitted"),
+        ({"bogus": 1}, "bogus"),
+        ({"link": {"kind": "usb", "baud": 9600}}, "baud"),
+    ],
+)
 def test_params_refuse_bad_values_naming_them(fields, words):
     with pytest.raises(ValidationError, match=words):
         Ad512Params.model_validate(fields)
 
 
 def test_rate_check_uses_the_link_model():
-    uart = Ad512Params(link=LinkParams(baud_rate=115200))   # 30 bytes = 2.60 ms + turnaround
+    uart = Ad512Params(link=LinkParams(baud_rate=115200))  # 30 bytes = 2.60 ms + turnaround
     assert uart.round_trip_s() == pytest.approx(30 * 10 / 115200 + 5e-5)
     uart.check_rate(250.0)
     with pytest.raises(ValueError, match="baud_rate"):
@@ -304,7 +329,7 @@ def test_rate_check_uses_the_link_model():
     usb_fs = Ad512Params(link=LinkParams(kind="usb"))
     usb_fs.check_rate(500.0)
     with pytest.raises(ValueError, match="USB"):
-        usb_fs.check_rate(1000.0)                           # a reply may wait a whole 1 ms frame
+        usb_fs.check_rate(1000.0)  # a reply may wait a whole 1 ms frame
     Ad512Params(link=LinkParams(kind="usb", usb_frame_s=125e-6)).check_rate(2000.0)
 
 

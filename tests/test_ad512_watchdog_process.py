@@ -22,11 +22,11 @@ import serial
 
 from sepa.drivers.ad512 import Ad512Driver, Ad512Params
 from sepa.drivers.ad512.codes import dac_code
-from sepa.drivers.emulators.ad512 import read_record
 from sepa.drivers.ad512.protocol import MSG_CYCLE, ST_APPLIED, ST_WDOG_LATCHED, CycleCodec, FrameDecoder, encode_frame
+from sepa.drivers.emulators.ad512 import read_record
 
 WATCHDOG_MS = 250
-TOLERANCE_S = 2.5          # 10× the timeout: a loaded 2-core VM may be slow to schedule the emulator
+TOLERANCE_S = 2.5  # 10× the timeout: a loaded 2-core VM may be slow to schedule the emulator
 CONFIG = f"""
 schema_version = 1
 
@@ -83,8 +83,23 @@ def emulator_process(tmp_path):
     cfg.write_text(CONFIG)
     link, record = str(tmp_path / "ad512"), str(tmp_path / "record.jsonl")
     proc = subprocess.Popen(
-        [sys.executable, "-m", "sepa", "emulate", "ad512", "--pty-link", link, "--config", str(cfg),
-         "--record", record], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        [
+            sys.executable,
+            "-m",
+            "sepa",
+            "emulate",
+            "ad512",
+            "--pty-link",
+            link,
+            "--config",
+            str(cfg),
+            "--record",
+            record,
+        ],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
     try:
         line = _readline(proc, 30.0)
         assert "ad512 emulator" in line and link in line
@@ -97,13 +112,14 @@ def emulator_process(tmp_path):
             proc.kill()
             proc.wait()
     assert proc.returncode == 0, proc.stderr.read()
-    assert not os.path.lexists(link)                     # the emulator removed its symlink
+    assert not os.path.lexists(link)  # the emulator removed its symlink
 
 
 def test_watchdog_zeroes_outputs_after_the_host_is_killed(emulator_process):
     link, record, cfg = emulator_process
-    host = subprocess.Popen([sys.executable, "-c", HOST, link, cfg], stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True)
+    host = subprocess.Popen(
+        [sys.executable, "-c", HOST, link, cfg], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True
+    )
     try:
         assert _readline(host, 30.0).strip() == "RUNNING"
     finally:
@@ -153,7 +169,7 @@ def test_watchdog_zeroes_outputs_after_the_host_is_killed(emulator_process):
     causes = [e["cause"] for e in later]
     assert "cycle" in causes
     first_cycle = causes.index("cycle")
-    assert later[first_cycle]["ao"] == [dac_code(1.0)] * 2          # the re-armed host's outputs, not 3000/1000
+    assert later[first_cycle]["ao"] == [dac_code(1.0)] * 2  # the re-armed host's outputs, not 3000/1000
     assert all(e["ao"] != [3000, 1000] for e in later)
     armed = [e for e in rec[i_wd:] if e["event"] == "armed" and e["timeout_ms"] == WATCHDOG_MS]
     assert armed and armed[0]["t_s"] < later[first_cycle]["t_s"]

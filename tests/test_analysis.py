@@ -25,15 +25,15 @@ from mcap.reader import make_reader
 from scipy.optimize import brentq
 
 from sepa.analysis import metrics, progress, report
-from sepa.cli._logs import to_json
 from sepa.analysis.compare import compare, format_table, run_labels
 from sepa.analysis.export import csv_columns, read_csv
 from sepa.analysis.loading import load_run, run_parts
 from sepa.analysis.synth import blank_cycles, chunk_ends, write_log
 from sepa.cli import main as sepa_main
+from sepa.cli._logs import to_json
 from sepa.config import load_config
 from sepa.errors import UsageError
-from sepa.record_layout import CYCLE_FIELDS, CYCLE_OFFSETS, CYCLE_N_VALUES
+from sepa.record_layout import CYCLE_FIELDS, CYCLE_N_VALUES, CYCLE_OFFSETS
 from sepa.recorder.params import RecorderParams
 from sepa.recorder.reader import read_log
 from sepa.recorder.recorder import Recorder
@@ -44,6 +44,7 @@ DT = 1.0 / RATE
 
 
 # --- known responses ------------------------------------------------------------------------------
+
 
 def second_order(tau: np.ndarray, zeta: float, wn: float) -> np.ndarray:
     """Unit step response of an underdamped second-order system (0 for tau < 0)."""
@@ -74,11 +75,11 @@ def last_outside(f, band: float, hi: float) -> float:
 
 STEP1_T, STEP2_T, END_T = 0.5, 2.0, 4.0
 START = (0.8, 2.2)
-TARGET1 = (1.0, 2.2)        # joint 2 does not move: a zero step
+TARGET1 = (1.0, 2.2)  # joint 2 does not move: a zero step
 TARGET2 = (0.9, 2.5)
-Z1, W1 = 0.3, 20.0          # joint 1, step 1: second order
-T2 = 0.05                   # joint 1, step 2: first order
-Z2, W2 = 0.5, 15.0          # joint 2, step 2: second order
+Z1, W1 = 0.3, 20.0  # joint 1, step 1: second order
+T2 = 0.05  # joint 1, step 2: first order
+Z2, W2 = 0.5, 15.0  # joint 2, step 2: second order
 
 
 def step_log(path: Path, **kw) -> tuple[Path, np.ndarray]:
@@ -106,12 +107,19 @@ def step_log(path: Path, **kw) -> tuple[Path, np.ndarray]:
 
 # --- the synthetic writer itself ---------------------------------------------------------------
 
+
 def test_synthetic_log_is_valid_mcap_and_reads_back_exactly(tmp_path):
     c = blank_cycles(7000, RATE)
     c["q_raw_rad"] = np.random.default_rng(3).standard_normal((7000, 2))
     events = [{"t_s": 0.1, "kind": "state", "from": "a", "to": "b"}, {"t_s": 6.9, "kind": "warning", "message": "x"}]
-    p = write_log(tmp_path / "s.mcap", c, events=events, status=[{"t_s": 1.0, "state": "tracking"}],
-                  chunk_records=1000, config_text="schema_version = 1\n")
+    p = write_log(
+        tmp_path / "s.mcap",
+        c,
+        events=events,
+        status=[{"t_s": 1.0, "state": "tracking"}],
+        chunk_records=1000,
+        config_text="schema_version = 1\n",
+    )
     with open(p, "rb") as f:
         reader = make_reader(f, validate_crcs=True)
         msgs = list(reader.iter_messages())
@@ -127,6 +135,7 @@ def test_synthetic_log_is_valid_mcap_and_reads_back_exactly(tmp_path):
 
 # --- step responses ---------------------------------------------------------------------------------
 
+
 def test_step_overshoot_rise_and_settling_match_the_analytic_responses(tmp_path):
     path, _ = step_log(tmp_path / "steps.mcap")
     r = metrics.analyze(read_log(path))
@@ -136,8 +145,8 @@ def test_step_overshoot_rise_and_settling_match_the_analytic_responses(tmp_path)
     assert s1["size_rad"] == pytest.approx([0.2, 0.0]) and s2["size_rad"] == pytest.approx([-0.1, 0.3])
     assert s1["overshoot_pct"][1] is None and s1["settling_time_s"][1] is None and s1["rise_time_s"][1] is None
     # overshoot: exp(−πζ/√(1−ζ²)) of each second-order response, none for the first-order one
-    assert s1["overshoot_pct"][0] == pytest.approx(100 * math.exp(-math.pi * Z1 / math.sqrt(1 - Z1 ** 2)), abs=0.02)
-    assert s2["overshoot_pct"][1] == pytest.approx(100 * math.exp(-math.pi * Z2 / math.sqrt(1 - Z2 ** 2)), abs=0.02)
+    assert s1["overshoot_pct"][0] == pytest.approx(100 * math.exp(-math.pi * Z1 / math.sqrt(1 - Z1**2)), abs=0.02)
+    assert s2["overshoot_pct"][1] == pytest.approx(100 * math.exp(-math.pi * Z2 / math.sqrt(1 - Z2**2)), abs=0.02)
     assert s2["overshoot_pct"][0] == 0.0
     # rise time 10–90 %: T ln 9 for first order; root-found crossings for second order
     assert s2["rise_time_s"][0] == pytest.approx(T2 * math.log(9), abs=2e-5)
@@ -146,9 +155,11 @@ def test_step_overshoot_rise_and_settling_match_the_analytic_responses(tmp_path)
     assert s1["rise_time_s"][0] == pytest.approx(crossing(f1, 0.9, 1.0) - crossing(f1, 0.1, 1.0), abs=2e-5)
     assert s2["rise_time_s"][1] == pytest.approx(crossing(f2, 0.9, 1.0) - crossing(f2, 0.1, 1.0), abs=2e-5)
     # 2 % settling: the first sample after the last exit from the band (within one period of the truth)
-    for got, truth in ((s1["settling_time_s"][0], last_outside(f1, 0.02, 1.4)),
-                       (s2["settling_time_s"][1], last_outside(f2, 0.02, 1.9)),
-                       (s2["settling_time_s"][0], T2 * math.log(50))):
+    for got, truth in (
+        (s1["settling_time_s"][0], last_outside(f1, 0.02, 1.4)),
+        (s2["settling_time_s"][1], last_outside(f2, 0.02, 1.9)),
+        (s2["settling_time_s"][0], T2 * math.log(50)),
+    ):
         assert truth - 1e-9 <= got <= truth + DT + 1e-9
     assert s2["final_error_rad"] == pytest.approx([0.0, 0.0], abs=1e-6)
 
@@ -179,6 +190,7 @@ def test_window_selects_by_loop_time_and_only_its_steps(tmp_path):
 
 # --- timing, saturation, guards, events -------------------------------------------------------------
 
+
 def test_late_cycles_timing_histograms_saturation_and_guards_are_counted(tmp_path):
     n = 5000
     c = blank_cycles(n, RATE)
@@ -190,16 +202,18 @@ def test_late_cycles_timing_histograms_saturation_and_guards_are_counted(tmp_pat
     c["latency_s"][late] = (missed + 0.2) * DT
     c["period_s"][late] = (missed + 1.2) * DT
     sat = np.zeros(n, dtype=bool)
-    sat[1000:1250] = True          # motor A: 250 cycles, longest run 250
-    sat[3000:3100] = True          # and 100 more
+    sat[1000:1250] = True  # motor A: 250 cycles, longest run 250
+    sat[3000:3100] = True  # and 100 more
     c["saturation_mask"][sat] = 1
     c["saturation_mask"][2000:2010] |= np.uint64(2)  # motor B: 10 cycles
-    c["guard_mask"][4500:] = 1 << 0                  # singularity guard tripped from cycle 4500
+    c["guard_mask"][4500:] = 1 << 0  # singularity guard tripped from cycle 4500
     c["state"][4500:] = 4
     c["drive_enable"][4500:] = 0
-    events = [{"t_s": 4.5, "kind": "trip", "guard": "singularity", "reason": "margin"},
-              {"t_s": 4.5, "kind": "state", "from": "tracking", "to": "faulted", "reason": "singularity: margin"},
-              {"t_s": 1.0, "kind": "recorder.dropped", "dropped_total": 3, "dropped_new": 3}]
+    events = [
+        {"t_s": 4.5, "kind": "trip", "guard": "singularity", "reason": "margin"},
+        {"t_s": 4.5, "kind": "state", "from": "tracking", "to": "faulted", "reason": "singularity: margin"},
+        {"t_s": 1.0, "kind": "recorder.dropped", "dropped_total": 3, "dropped_new": 3},
+    ]
     r = metrics.analyze(read_log(write_log(tmp_path / "t.mcap", c, events=events)))
     lo = r["loop"]
     assert lo["late_cycles"] == 7 and lo["missed_deadlines"] == int(missed.sum())
@@ -219,17 +233,17 @@ def test_late_cycles_timing_histograms_saturation_and_guards_are_counted(tmp_pat
 
 
 def test_error_statistics_and_control_effort_have_their_known_values(tmp_path):
-    n = 4000                                     # 4 s: whole periods of the 1 Hz and 2 Hz signals below
+    n = 4000  # 4 s: whole periods of the 1 Hz and 2 Hz signals below
     c = blank_cycles(n, RATE)
     t = c["t_s"]
-    c["error_rad"][:, 0] = 0.01 * np.sin(2 * np.pi * t)          # RMS 0.01/√2, max 0.01 at t = 0.25 s
+    c["error_rad"][:, 0] = 0.01 * np.sin(2 * np.pi * t)  # RMS 0.01/√2, max 0.01 at t = 0.25 s
     c["error_rad"][:, 1] = 0.002 + 0.004 * np.cos(2 * np.pi * 2 * t)
     c["error_rate_rad_s"][:, 0] = 0.3 * np.cos(2 * np.pi * t)
     tau = np.where(np.sin(2 * np.pi * 2 * t) >= 0, 0.4, -0.4)
     c["tau_ctrl_nm"][:, 0] = tau
     c["tau_motor_nm"][:, 0] = tau
     c["command_v"][:, 0] = tau / 0.276
-    c["drive_enable"][3000:] = 0                 # effort counts the driving cycles only
+    c["drive_enable"][3000:] = 0  # effort counts the driving cycles only
     c["tau_ctrl_nm"][3000:, 0] = 9.0
     r = metrics.analyze(read_log(write_log(tmp_path / "e.mcap", c)))
     j1, j2 = r["joints"]
@@ -254,6 +268,7 @@ def test_cycle_index_gaps_count_as_dropped_records(tmp_path):
 
 # --- damaged logs -----------------------------------------------------------------------------------
 
+
 def test_truncated_logs_are_analysed_up_to_the_last_complete_chunk_with_a_warning(tmp_path, capsys):
     path, c = step_log(tmp_path / "full.mcap", chunk_records=300)
     data = path.read_bytes()
@@ -261,8 +276,15 @@ def test_truncated_logs_are_analysed_up_to_the_last_complete_chunk_with_a_warnin
     with open(path, "rb") as f:
         idx = sorted(make_reader(f).get_summary().chunk_indexes, key=lambda ci: ci.chunk_start_offset)
     data_end = data.rfind(b"\x0f\x04\x00\x00\x00\x00\x00\x00\x00")  # the DataEnd record (opcode 0x0F, length 4)
-    cuts = [5, 200, idx[0].chunk_start_offset + 100, ends[4][0], idx[7].chunk_start_offset + idx[7].chunk_length // 2,
-            data_end + 13 + 40, len(data) - 5]
+    cuts = [
+        5,
+        200,
+        idx[0].chunk_start_offset + 100,
+        ends[4][0],
+        idx[7].chunk_start_offset + idx[7].chunk_length // 2,
+        data_end + 13 + 40,
+        len(data) - 5,
+    ]
     for cut in cuts:
         p = tmp_path / f"cut{cut}.mcap"
         p.write_bytes(data[:cut])
@@ -287,6 +309,7 @@ def test_truncated_logs_are_analysed_up_to_the_last_complete_chunk_with_a_warnin
 
 # --- rotated logs -----------------------------------------------------------------------------------
 
+
 def flat_values(cycles: np.ndarray) -> list[list]:
     cols = []
     for name, _, count, _ in CYCLE_FIELDS:
@@ -297,8 +320,12 @@ def flat_values(cycles: np.ndarray) -> list[list]:
 
 def test_rotated_parts_from_the_real_recorder_read_as_one_run(tmp_path, capsys):
     _, c = step_log(tmp_path / "ref.mcap")
-    rec = Recorder(RecorderParams(directory=str(tmp_path), rotate_s=1.0, min_free_bytes=0, chunk_bytes=16384),
-                   "rot.mcap", lockstep=True, rate_hz=RATE)
+    rec = Recorder(
+        RecorderParams(directory=str(tmp_path), rotate_s=1.0, min_free_bytes=0, chunk_bytes=16384),
+        "rot.mcap",
+        lockstep=True,
+        rate_hz=RATE,
+    )
     rec.start()
     assert rec.put_event(0.0, "state", **{"from": "starting", "to": "tracking", "reason": "test"})
     for v in flat_values(c):
@@ -326,6 +353,7 @@ def test_rotated_parts_from_the_real_recorder_read_as_one_run(tmp_path, capsys):
 
 # --- the run summary, the report, the plots ---------------------------------------------------------
 
+
 @pytest.fixture(scope="module")
 def default_run(tmp_path_factory):
     """The default configuration (simulated rig, computed torque, medium sine), 5 s lockstep."""
@@ -340,7 +368,7 @@ def test_analysis_is_a_superset_of_the_run_summary_and_agrees_with_it(default_ru
     r = metrics.analyze(read_log(d / "default.mcap"))
     for key, value in summary.items():
         if key in ("joints", "recorder", "loop"):
-            for k, v in (value.items() if isinstance(value, dict) else []):
+            for k, v in value.items() if isinstance(value, dict) else []:
                 assert r[key][k] == v, (key, k)
             if key == "joints":
                 for mine, theirs in zip(r["joints"], value):
@@ -351,7 +379,9 @@ def test_analysis_is_a_superset_of_the_run_summary_and_agrees_with_it(default_ru
 
 
 def test_step_run_summary_and_detected_steps_agree(tmp_path):
-    loaded = load_config(Path("config/rig-steps-phase-plane-pd.toml"), ["sim.time_base=lockstep", "loop.duration_s=3.0"])
+    loaded = load_config(
+        Path("config/rig-steps-phase-plane-pd.toml"), ["sim.time_base=lockstep", "loop.duration_s=3.0"]
+    )
     res = run_task(loaded, log_path=tmp_path / "steps.mcap", duration_s=3.0)
     r = metrics.analyze(read_log(tmp_path / "steps.mcap"))
     expected = [s for s in res.summary["steps"] if s["t_s"] < 3.0]
@@ -403,6 +433,7 @@ def test_plots_handle_an_empty_window_and_long_logs(tmp_path):
 
 # --- compare -------------------------------------------------------------------------------------
 
+
 def test_compare_puts_runs_side_by_side(tmp_path, capsys):
     p1, _ = step_log(tmp_path / "a.mcap")
     c = blank_cycles(2000, 100.0)
@@ -427,6 +458,7 @@ def test_compare_puts_runs_side_by_side(tmp_path, capsys):
 
 # --- export ---------------------------------------------------------------------------------------
 
+
 def test_export_csv_flattens_arrays_and_round_trips_exactly(tmp_path, capsys):
     path, c = step_log(tmp_path / "s.mcap")
     c["volts_in"][:, 3] = np.random.default_rng(5).standard_normal(len(c)) / 3.0
@@ -440,17 +472,19 @@ def test_export_csv_flattens_arrays_and_round_trips_exactly(tmp_path, capsys):
     back = read_csv(out)
     sel = c[(c["t_s"] >= 0.5) & (c["t_s"] <= 0.6)]
     assert len(back["t_s"]) == len(sel) == 101
-    for name, (start, count) in CYCLE_OFFSETS.items():
+    for name, (_start, count) in CYCLE_OFFSETS.items():
         for i in range(count):
             col = name if count == 1 else f"{name}_{i}"
             want = sel[name] if count == 1 else sel[name][:, i]
             assert np.array_equal(back[col], want.astype(float)), col
     buf = io.StringIO()
     from sepa.analysis.export import write_csv
+
     assert write_csv(c[:3], buf) == 3 and buf.getvalue().count("\n") == 4
 
 
 # --- CLI errors, JSON, progress, Foxglove layout ----------------------------------------------------
+
 
 def test_cli_refuses_bad_arguments_with_the_offending_one_named(tmp_path, capsys):
     path, _ = step_log(tmp_path / "s.mcap")
@@ -467,8 +501,11 @@ def test_cli_refuses_bad_arguments_with_the_offending_one_named(tmp_path, capsys
 
 
 def test_json_output_has_no_nan():
-    assert json.loads(to_json({"a": float("nan"), "b": [1.0, float("inf")], "c": np.float64(2.5)})) == \
-        {"a": None, "b": [1.0, None], "c": 2.5}
+    assert json.loads(to_json({"a": float("nan"), "b": [1.0, float("inf")], "c": np.float64(2.5)})) == {
+        "a": None,
+        "b": [1.0, None],
+        "c": 2.5,
+    }
 
 
 def test_progress_bar_draws_only_on_a_terminal(monkeypatch):

@@ -22,8 +22,8 @@ import numpy as np
 import pytest
 
 from sepa.analysis import identify as ident
-from sepa.analysis.synth import blank_cycles, write_log
 from sepa.analysis import validate as validate_mod
+from sepa.analysis.synth import blank_cycles, write_log
 from sepa.analysis.validate import validate_model
 from sepa.cli import main as sepa_main
 from sepa.config import SepaConfig, load_config, resolved_json
@@ -102,10 +102,17 @@ OMEGA, AMPLITUDE = 5.0, 0.25
 def fast_sine(tmp_path_factory):
     d = tmp_path_factory.mktemp("ident")
     q0 = [math.pi / 2 - AMPLITUDE, math.pi - AMPLITUDE]  # start on the reference
-    loaded = load_config(None, [
-        "sim.time_base=lockstep", f"trajectory.omega_rad_s={OMEGA}", f"trajectory.amplitude_rad={AMPLITUDE}",
-        f"sim.initial_q_rad={q0}", f"sim.rotor_inertia_kgm2={ROTOR}",
-        "sim.friction={static_nm=[0.12, 0.13], kinetic_nm=[%r, %r], viscous_nms=[%r, %r]}" % (*KINETIC, *VISCOUS)])
+    loaded = load_config(
+        None,
+        [
+            "sim.time_base=lockstep",
+            f"trajectory.omega_rad_s={OMEGA}",
+            f"trajectory.amplitude_rad={AMPLITUDE}",
+            f"sim.initial_q_rad={q0}",
+            f"sim.rotor_inertia_kgm2={ROTOR}",
+            "sim.friction={static_nm=[0.12, 0.13], kinetic_nm=[%r, %r], viscous_nms=[%r, %r]}" % (*KINETIC, *VISCOUS),
+        ],
+    )
     res = run_task(loaded, d / "fast.mcap", 12.0)
     assert res.summary["state"] == "completed"
     return d / "fast.mcap", loaded
@@ -120,14 +127,16 @@ def test_identify_recovers_the_simulators_friction_and_rotor_inertia_within_its_
     # the in-phase sine keeps θ2 − θ1 = π/2, so M̂ is diagonal and the plant's M̂ + R is exactly s·M̂ with
     # s = 1 + R/a11 (rig a11 = a22)
     s_true = 1.0 + ROTOR / rig().a11
-    truths = [(p["inertia_scale"], s_true, 0.004)] + \
-             [(p["coulomb_nm"][j], KINETIC[j], 0.01) for j in range(2)] + \
-             [(p["viscous_nms"][j], VISCOUS[j], 0.01) for j in range(2)]
+    truths = (
+        [(p["inertia_scale"], s_true, 0.004)]
+        + [(p["coulomb_nm"][j], KINETIC[j], 0.01) for j in range(2)]
+        + [(p["viscous_nms"][j], VISCOUS[j], 0.01) for j in range(2)]
+    )
     for est, truth, max_half_width in truths:
         lo, hi = est["ci95"]
         assert lo <= truth <= hi, (est, truth)
-        assert hi - lo < 2 * max_half_width, est            # and the interval is tight enough to mean something
-    assert p["inertia_scale"]["ci95"][0] > 1.0                   # the rotor inertia shows: s is above 1
+        assert hi - lo < 2 * max_half_width, est  # and the interval is tight enough to mean something
+    assert p["inertia_scale"]["ci95"][0] > 1.0  # the rotor inertia shows: s is above 1
     assert r["fit"]["condition_number"] < 100 and r["samples"]["excluded"]["disabled_or_saturated"] == 0
     # the fragment is a valid [controller.model] for this configuration, with the identified values
     frag = tomllib.loads(out.read_text())
@@ -149,7 +158,7 @@ def test_the_errors_in_variables_correction_removes_the_bias_of_a_noisy_regresso
     kw = {"speed_source": "tach", "cutoff_hz": 10.0}
     corrected = ident.identify(log, **kw)["parameters"]["inertia_scale"]
     plain = ident.identify(log, eiv_correction=False, **kw)["parameters"]["inertia_scale"]
-    assert plain["ci95"][1] < s_true                      # plain least squares: biased low, truth outside
+    assert plain["ci95"][1] < s_true  # plain least squares: biased low, truth outside
     assert abs(corrected["value"] - s_true) < 0.25 * abs(plain["value"] - s_true)
     assert corrected["ci95"][0] <= s_true <= corrected["ci95"][1]
 
@@ -183,7 +192,7 @@ def test_identify_refuses_a_log_without_excitation_and_says_why(tmp_path, capsys
     tri = blank_cycles(12000)
     t = tri["t_s"]
     phase = (t % 4.0) / 4.0
-    wave = np.where(phase < 0.5, phase, 1.0 - phase) * 2.0      # 0 → 1 → 0 over 4 s: speed ±0.5 rad/s
+    wave = np.where(phase < 0.5, phase, 1.0 - phase) * 2.0  # 0 → 1 → 0 over 4 s: speed ±0.5 rad/s
     tri["q_raw_rad"] = np.stack([0.5 + wave, 2.0 + wave], axis=1)
     tri["tau_motor_nm"][:, :2] = 0.1 * np.sign(np.gradient(wave))[:, None]
     p = write_log(tmp_path / "tri.mcap", tri, config_json=_config_json())
@@ -194,6 +203,7 @@ def test_identify_refuses_a_log_without_excitation_and_says_why(tmp_path, capsys
 
 # --- sensor-noise floors of the open-loop figures ---------------------------------------------------
 
+
 def test_white_noise_rms_recovers_the_noise_of_a_smooth_signal():
     rng = np.random.default_rng(7)
     t = np.arange(20000) / 1000.0
@@ -201,7 +211,7 @@ def test_white_noise_rms_recovers_the_noise_of_a_smooth_signal():
     sigma = np.array([0.05, 0.002])
     est = validate_mod.white_noise_rms(smooth + rng.normal(0.0, 1.0, smooth.shape) * sigma)
     assert est == pytest.approx(sigma, rel=0.03)
-    assert np.all(validate_mod.white_noise_rms(smooth) < 1e-6)   # the motion itself is not noise
+    assert np.all(validate_mod.white_noise_rms(smooth) < 1e-6)  # the motion itself is not noise
 
 
 def test_the_speed_noise_floor_is_what_smoothing_leaves_of_white_noise_over_the_horizon():
@@ -213,21 +223,22 @@ def test_the_speed_noise_floor_is_what_smoothing_leaves_of_white_noise_over_the_
     cyc = blank_cycles(n)
     true_v = np.column_stack([0.6 * np.cos(0.8 * t), 0.4 * np.sin(1.3 * t)])
     cyc["qd_raw_rad_s"] = true_v + rng.normal(0.0, 0.2, (n, 2))
-    cyc["q_raw_rad"] = np.column_stack([0.75 * np.sin(0.8 * t), 0.3 - 0.3 * np.cos(1.3 * t)]) \
-        + rng.normal(0.0, 5e-4, (n, 2))
+    cyc["q_raw_rad"] = np.column_stack([0.75 * np.sin(0.8 * t), 0.3 - 0.3 * np.cos(1.3 * t)]) + rng.normal(
+        0.0, 5e-4, (n, 2)
+    )
     smoothed = validate_mod.smoothed_speed(cyc, rate)
     for h in (1, 50):
         floor = validate_mod.noise_floors(cyc, rate, h)
         err = (smoothed[h:] - smoothed[:-h]) - (true_v[h:] - true_v[:-h])
         empirical = np.sqrt(np.mean(err[200:-200] ** 2, axis=0))
         assert floor["speed"] == pytest.approx(empirical, rel=0.05), h
-        assert floor["angle"][0] > math.sqrt(2) * 5e-4 * 0.99     # at least both ends' angle noise
+        assert floor["angle"][0] > math.sqrt(2) * 5e-4 * 0.99  # at least both ends' angle noise
 
 
 def test_validate_model_reports_the_noise_floors_and_the_default_rig_sits_on_them(sepa_runs, tmp_path, capsys):
     ideal, _ = validate_model(read_log(sepa_runs / "true.mcap"), progress=False)
     for key in ("one_step", "horizon"):
-        for m in ideal[key]["joints"]:                          # noise-free sensors: no floor
+        for m in ideal[key]["joints"]:  # noise-free sensors: no floor
             assert m["noise_floor_speed_rad_s"] < 1e-5 and m["noise_floor_angle_rad"] < 1e-6
     log = tmp_path / "rig.mcap"
     run_task(load_config(None, ["sim.time_base=lockstep"]), log, 4.0)

@@ -18,7 +18,8 @@ Tolerances (what limits them): pot gain within POT_GAIN_REL (the hand holds a po
 friction / stiffness ≈ 0.3 mrad; 12-bit A/D, 2 mV noise), pot centre within POT_CENTER_RAD; tach
 scale within TACH_REL_REALTIME for a real-time move (the simulated tach carries 30 mV RMS of PWM
 pickup: one 0.7–0.9 s steady part at 1 rad/s scatters 1–3 %; the seeded noise keeps it near 1–2 %
-here) and TACH_REL_LOCKSTEP for the lockstep simulator (deterministic: 0.2 % and 0.6 %). The mis-calibration they must correct is 4–17 % in gain, 70–110 mrad in centre and
+here) and TACH_REL_LOCKSTEP for the lockstep simulator (deterministic: 0.2 % and 0.6 %). The mis-calibration they
+must correct is 4–17 % in gain, 70–110 mrad in centre and
 7.7–8.4 % in tach scale.
 """
 
@@ -34,27 +35,41 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-
 from _loop_helpers import REPO, config_path, sepa_command
-from sepa.calibrate import (CalibrationError, ConstantSpeedMoves, PoseReading, TachFit, parse_positions,
-                              pot_calibration, set_toml_keys, tach_fit)
+
+from sepa.calibrate import (
+    CalibrationError,
+    ConstantSpeedMoves,
+    PoseReading,
+    TachFit,
+    parse_positions,
+    pot_calibration,
+    set_toml_keys,
+    tach_fit,
+)
 from sepa.cli import main as sepa_main
 from sepa.config import load_config
-from sepa.errors import UsageError
 from sepa.drivers.emulators.ad512 import Ad512Emulator, SimBackplane
 from sepa.drivers.sim import SensorParams, SimParams
+from sepa.errors import UsageError
 
 TRUTH = SensorParams(pot_rad_per_v=(0.31, -0.285), pot_center_rad=(1.50, 3.25), tach_rad_s_per_v=(6.9, 8.1))
-POSES = ((0.6, 2.0), (1.3, 2.7))              # (joint 1, joint 2) at pose 1 and at pose 2, rad
-POSITIONS = "0.6,1.3;2.0,2.7"                 # the same, as --positions: joint 1 a,b; joint 2 a,b
+POSES = ((0.6, 2.0), (1.3, 2.7))  # (joint 1, joint 2) at pose 1 and at pose 2, rad
+POSITIONS = "0.6,1.3;2.0,2.7"  # the same, as --positions: joint 1 a,b; joint 2 a,b
 POT_GAIN_REL = 0.005
 POT_CENTER_RAD = 0.003
 TACH_REL_REALTIME = 0.04
 TACH_REL_LOCKSTEP = 0.02
 AD512_CONFIG = config_path("rig-ad512")
-ROBUST = ["daq.ad512.request_timeout_s=0.02", "daq.ad512.watchdog_timeout_ms=250", "daq.read_timeout_s=0.1",
-          "daq.write_timeout_s=0.1", "guards.max_consecutive_missed=1000", "loop.realtime.lock_memory=false",
-          "guards.max_stall_s=1.0"]
+ROBUST = [
+    "daq.ad512.request_timeout_s=0.02",
+    "daq.ad512.watchdog_timeout_ms=250",
+    "daq.read_timeout_s=0.1",
+    "daq.write_timeout_s=0.1",
+    "guards.max_consecutive_missed=1000",
+    "loop.realtime.lock_memory=false",
+    "guards.max_stall_s=1.0",
+]
 
 
 # --- the arithmetic ------------------------------------------------------------------------------
@@ -77,8 +92,12 @@ def test_pot_calibration_from_two_known_poses():
 def test_parse_positions_names_what_is_wrong():
     assert parse_positions(POSITIONS) == ((0.6, 1.3), (2.0, 2.7))
     assert parse_positions(" -0.5 , 1 ; 2,3 ") == ((-0.5, 1.0), (2.0, 3.0))
-    for bad, what in (("0.6,1.3", "two joints"), ("0.6;2,3", "joint 1 needs two angles"),
-                      ("0.6,x;2,3", "joint 1: '0.6,x' are not numbers"), ("0.6,1;2,nan", "finite")):
+    for bad, what in (
+        ("0.6,1.3", "two joints"),
+        ("0.6;2,3", "joint 1 needs two angles"),
+        ("0.6,x;2,3", "joint 1: '0.6,x' are not numbers"),
+        ("0.6,1;2,nan", "finite"),
+    ):
         with pytest.raises(UsageError, match=what):
             parse_positions(bad)
 
@@ -99,8 +118,8 @@ def test_tach_fit_recovers_the_scale_of_a_noisy_constant_speed_move():
     fit = tach_fit(0, t, q, v)
     assert isinstance(fit, TachFit) and fit.ratio_rad_s_per_v == pytest.approx(6.9, rel=0.02)
     assert fit.tach_sign == 1 and fit.speed_rad_s == pytest.approx(0.8, rel=0.01)
-    (_, c0, c1), = traj.cruise
-    assert c0 - 0.05 <= fit.t_start_s and fit.t_end_s <= c1 + 0.05          # the steady part is the cruise
+    ((_, c0, c1),) = traj.cruise
+    assert c0 - 0.05 <= fit.t_start_s and fit.t_end_s <= c1 + 0.05  # the steady part is the cruise
     assert fit.steady_s > 0.8 * (c1 - c0)
     # backwards, with the tach wired the other way round: a negative ratio → tach_sign −1
     t, q, v, _ = synthetic_move(-8.1, -0.8, 0.0, seed=4)
@@ -113,7 +132,7 @@ def test_tach_fit_refuses_no_motion_an_unsteady_move_and_an_open_tach():
     t = np.arange(0.0, 2.0, 0.002)
     with pytest.raises(CalibrationError, match="tachometer 1: no motion recorded"):
         tach_fit(0, t, np.full(t.size, 0.7) + np.random.default_rng(0).normal(0, 6e-4, t.size), np.zeros(t.size))
-    wobble = 0.5 * t + 0.3 * np.sin(2 * math.pi * 3.0 * t)                 # speed swings ±5.7 rad/s around 0.5
+    wobble = 0.5 * t + 0.3 * np.sin(2 * math.pi * 3.0 * t)  # speed swings ±5.7 rad/s around 0.5
     with pytest.raises(CalibrationError, match="held steady .* for only"):
         tach_fit(0, t, wobble, np.gradient(wobble, t) / 7.0)
     t, q, _, _ = synthetic_move(6.9, 0.8, 0.0, seed=5)
@@ -134,10 +153,10 @@ def test_set_toml_keys_changes_those_keys_and_keeps_every_other_line():
     old_cfg = tomllib.loads(text)
     for k, v in VALUES.items():
         old_cfg["signals"][k] = v
-    assert cfg == old_cfg                                             # nothing else changed …
-    removed = [l for l in text.splitlines() if l not in new.splitlines()]
-    added = [l for l in new.splitlines() if l not in text.splitlines()]
-    assert len(removed) == 3 and all(l.split(" = ")[0] in VALUES for l in removed)   # … not even a comment
+    assert cfg == old_cfg  # nothing else changed …
+    removed = [line for line in text.splitlines() if line not in new.splitlines()]
+    added = [line for line in new.splitlines() if line not in text.splitlines()]
+    assert len(removed) == 3 and all(line.split(" = ")[0] in VALUES for line in removed)  # … not even a comment
     assert added[0] == "# sepa calibrate 2025-01-01 12:00 (ad512): test"
     assert "pot_rad_per_v = [0.310102, -0.284903]" in added
     # a second calibration replaces the note instead of piling notes up; a missing key is added
@@ -187,8 +206,22 @@ def test_drive_mode_on_the_lockstep_simulator_writes_the_true_tach_scale(tmp_pat
     """Every backend goes through the DaqDriver interface: here the simulator, in lockstep (deterministic)."""
     path = miscalibrated_config(tmp_path, "\n[sim.sensors]\ntach_rad_s_per_v = [6.9, 8.1]\n")
     original = path.read_text()
-    rc = sepa_main(["calibrate", "--config", str(path), "--set", "sim.time_base=lockstep", "--tach", "drive", "--yes",
-                    "--no-prompt", "--log", str(tmp_path / "drive.mcap"), "--json"])
+    rc = sepa_main(
+        [
+            "calibrate",
+            "--config",
+            str(path),
+            "--set",
+            "sim.time_base=lockstep",
+            "--tach",
+            "drive",
+            "--yes",
+            "--no-prompt",
+            "--log",
+            str(tmp_path / "drive.mcap"),
+            "--json",
+        ]
+    )
     assert rc == 0
     import json
 
@@ -209,11 +242,27 @@ def test_usage_errors_name_the_problem(tmp_path, capsys):
         (["calibrate", "--config", str(path), "--tach", "skip"], "nothing to calibrate"),
         (["calibrate", "--config", str(path), "--tach", "drive", "--no-prompt"], "confirm it with --yes"),
         (["calibrate", "--config", str(path), "--set", "sim.time_base=lockstep"], "cannot be moved by hand"),
-        (["calibrate", "--config", str(path), "--positions", "0.6,0.61;2,2.7", "--tach", "skip"],
-         "must differ by at least 0.05 rad"),
-        (["calibrate", "--config", str(path), "--set", "daq.backend=ad512", "--set", "loop.rate_hz=200",
-          "--set", "sim.time_base=lockstep",
-          "--tach", "drive", "--yes"], "lockstep time needs daq.backend = 'sim'"),
+        (
+            ["calibrate", "--config", str(path), "--positions", "0.6,0.61;2,2.7", "--tach", "skip"],
+            "must differ by at least 0.05 rad",
+        ),
+        (
+            [
+                "calibrate",
+                "--config",
+                str(path),
+                "--set",
+                "daq.backend=ad512",
+                "--set",
+                "loop.rate_hz=200",
+                "--set",
+                "sim.time_base=lockstep",
+                "--tach",
+                "drive",
+                "--yes",
+            ],
+            "lockstep time needs daq.backend = 'sim'",
+        ),
     ]
     for argv, message in cases:
         assert sepa_main(argv) == 2, argv
@@ -232,7 +281,7 @@ class HandOnTheArm(SimBackplane):
 
     def __init__(self, sim_params: SimParams):
         super().__init__(sim_params)
-        self.plan = None         # time.monotonic() → (q_target, qd_target), or None: hands off
+        self.plan = None  # time.monotonic() → (q_target, qd_target), or None: hands off
 
     def place(self, q) -> None:
         target = np.array(q, dtype=float)
@@ -288,10 +337,26 @@ def rig_with_hand(tmp_path):
 
 def start_calibrate(tmp_path: Path, link: str, *args: str) -> tuple[subprocess.Popen, Path]:
     path = tmp_path / "rig-ad512.toml"
-    path.write_text(AD512_CONFIG.read_text())                    # nominal [signals]: mis-calibrated for TRUTH
-    proc = subprocess.Popen([*sepa_command(), "calibrate", "--config", str(path), f"--set=daq.port={link}",
-                             *(f"--set={o}" for o in ROBUST), "--positions", POSITIONS, "--json", *args],
-                            cwd=REPO, stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    path.write_text(AD512_CONFIG.read_text())  # nominal [signals]: mis-calibrated for TRUTH
+    proc = subprocess.Popen(
+        [
+            *sepa_command(),
+            "calibrate",
+            "--config",
+            str(path),
+            f"--set=daq.port={link}",
+            *(f"--set={o}" for o in ROBUST),
+            "--positions",
+            POSITIONS,
+            "--json",
+            *args,
+        ],
+        cwd=REPO,
+        stdin=subprocess.PIPE,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
     return proc, path
 
 
@@ -329,8 +394,10 @@ def check_written(path: Path, proc: subprocess.Popen, tach_rel: float) -> dict:
     out = json.loads(proc.stdout.read().strip().splitlines()[-1])
     assert proc.wait(30) == 0
     sig = load_config(path).config.signals
-    print(f"calibrated (truth {TRUTH.pot_rad_per_v}, {TRUTH.pot_center_rad}, {TRUTH.tach_rad_s_per_v}): "
-          f"{sig.pot_rad_per_v}, {sig.pot_center_rad}, {sig.tach_rad_s_per_v}")
+    print(
+        f"calibrated (truth {TRUTH.pot_rad_per_v}, {TRUTH.pot_center_rad}, {TRUTH.tach_rad_s_per_v}): "
+        f"{sig.pot_rad_per_v}, {sig.pot_center_rad}, {sig.tach_rad_s_per_v}"
+    )
     assert sig.pot_rad_per_v == pytest.approx(TRUTH.pot_rad_per_v, rel=POT_GAIN_REL)
     assert sig.pot_center_rad == pytest.approx(TRUTH.pot_center_rad, abs=POT_CENTER_RAD)
     assert sig.tach_rad_s_per_v == pytest.approx(TRUTH.tach_rad_s_per_v, rel=tach_rel)
@@ -351,7 +418,7 @@ def test_calibrate_by_hand_with_prompts_against_the_ad512_emulator(tmp_path, rig
             pose = 1
             hand.place(POSES[1])
         elif "press Enter to measure" in line:
-            wait_until(lambda: hand.settled(POSES[pose]))
+            wait_until(lambda pose=pose: hand.settled(POSES[pose]))
             proc.stdin.write("\n")
             proc.stdin.flush()
         elif "press Enter, then start moving" in line:
@@ -360,7 +427,7 @@ def test_calibrate_by_hand_with_prompts_against_the_ad512_emulator(tmp_path, rig
         elif line.startswith("recording joint"):
             j = int(line.split()[2]) - 1
             hand.push(j, -1.0 if j == 0 else 1.0, 1.0)
-    assert any(l.startswith("wrote [signals]") for l in seen), seen
+    assert any(line.startswith("wrote [signals]") for line in seen), seen
     out = check_written(path, proc, TACH_REL_REALTIME)
     assert out["log"] is None and [f["joint"] for f in out["tach"]] == [1, 2]
 
@@ -369,8 +436,9 @@ def test_calibrate_without_prompts_and_a_driven_tach_move_against_the_ad512_emul
     """Scripted: each pose is measured once the arm has moved there and is still; the tachometers
     from the daemon's own constant-speed moves (the hand lets go first)."""
     hand, link = rig_with_hand
-    proc, path = start_calibrate(tmp_path, link, "--no-prompt", "--tach", "drive", "--yes",
-                                 "--log", str(tmp_path / "drive.mcap"))
+    proc, path = start_calibrate(
+        tmp_path, link, "--no-prompt", "--tach", "drive", "--yes", "--log", str(tmp_path / "drive.mcap")
+    )
     seen = []
     for line in messages(proc):
         seen.append(line)
@@ -378,7 +446,7 @@ def test_calibrate_without_prompts_and_a_driven_tach_move_against_the_ad512_emul
             hand.place(POSES[1])
         elif line.startswith("pose 2:"):
             hand.release()
-    assert any(l.startswith("drive: calibration moves") for l in seen), seen
+    assert any(line.startswith("drive: calibration moves") for line in seen), seen
     out = check_written(path, proc, TACH_REL_REALTIME)
     assert Path(out["log"]).exists()
     from sepa.recorder.reader import read_log

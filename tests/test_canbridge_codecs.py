@@ -31,7 +31,7 @@ def test_nmt_frames_are_command_then_node():
 def test_heartbeat_carries_the_nmt_state_and_masks_the_toggle_bit():
     for state in (c.STATE_BOOTUP, c.STATE_STOPPED, c.STATE_OPERATIONAL, c.STATE_PRE_OPERATIONAL):
         assert c.parse_heartbeat(c.heartbeat(state)) == state
-    assert c.parse_heartbeat(b"\x85") == c.STATE_OPERATIONAL      # node-guarding toggle bit set
+    assert c.parse_heartbeat(b"\x85") == c.STATE_OPERATIONAL  # node-guarding toggle bit set
     with pytest.raises(ValueError):
         c.heartbeat(0x06)
     with pytest.raises(c.FrameError):
@@ -53,7 +53,7 @@ def test_sdo_download_request_command_byte_encodes_the_size(size, cmd):
     frame = c.sdo_download_request(0x1801, 2, value)
     assert frame[0] == cmd
     assert frame[1:4] == b"\x01\x18\x02"
-    assert frame[4:4 + size] == value and frame[4 + size:] == bytes(4 - size)
+    assert frame[4 : 4 + size] == value and frame[4 + size :] == bytes(4 - size)
     req = c.parse_sdo_request(frame)
     assert (req.kind, req.index, req.sub, req.data) == ("download", 0x1801, 2, value)
 
@@ -93,7 +93,7 @@ def test_sdo_size_not_indicated_means_four_bytes_and_segmented_is_reported():
         c.sdo_download_request(0x1000, 0, b"12345")
 
 
-@given(st.integers(0, 0xFFFF), st.integers(0, 0xFF), st.integers(-(2 ** 31), 2 ** 31 - 1), st.sampled_from([1, 2, 4]))
+@given(st.integers(0, 0xFFFF), st.integers(0, 0xFF), st.integers(-(2**31), 2**31 - 1), st.sampled_from([1, 2, 4]))
 @settings(max_examples=200, deadline=None)
 def test_sdo_download_round_trips_signed_values(index, sub, value, size):
     lo, hi = -(2 ** (8 * size - 1)), 2 ** (8 * size - 1) - 1
@@ -134,7 +134,7 @@ def test_volts_to_counts_scales_rounds_and_saturates():
     assert c.volts_to_counts(10.0, k) == 32767
     assert c.volts_to_counts(-10.0, k) == -32767
     assert c.volts_to_counts(25.0, k) == 32767 and c.volts_to_counts(-25.0, k) == -32767
-    assert c.volts_to_counts(5.0, k) == 16384                 # 16383.5 rounds away from zero
+    assert c.volts_to_counts(5.0, k) == 16384  # 16383.5 rounds away from zero
     assert c.volts_to_counts(-5.0, k) == -16384
     assert c.volts_to_counts(float("nan"), k) == 0
     assert c.volts_to_counts(1.0, 1000.0) == 1000
@@ -165,15 +165,17 @@ def test_frame_bits_bounds_for_the_cycle_frames():
     assert frame_bits(0x281, bytes(8), stuffing="none") == 111
     assert worst_case_frame_bits(8) == 135
     # a cycle (SYNC, 8-byte TPDO, 4-byte RPDO, 1-byte RPDO) is about 0.3 ms at 1 Mbit/s
-    exact = sum(frame_bits(i, d) for i, d in ((0x080, b""), (0x281, bytes([0x12, 0xF3] * 4)),
-                                              (0x301, b"\x11\x0c\xef\xf3"), (0x201, b"\x01")))
+    exact = sum(
+        frame_bits(i, d)
+        for i, d in ((0x080, b""), (0x281, bytes([0x12, 0xF3] * 4)), (0x301, b"\x11\x0c\xef\xf3"), (0x201, b"\x01"))
+    )
     assert 292 <= exact <= 350
 
 
 def test_stuffing_counts_runs_of_five():
     assert stuff_bit_count(0b11111, 5) == 1
     assert stuff_bit_count(0b1111, 4) == 0
-    assert stuff_bit_count(0b0000000000, 10) == 2        # 00000[1]00000[1]
+    assert stuff_bit_count(0b0000000000, 10) == 2  # 00000[1]00000[1]
     assert stuff_bit_count(0b1010101010, 10) == 0
     # the stuff bit starts a new run: 00000 (1) 1111 → the stuffed 1 plus four 1s makes five
     assert stuff_bit_count(0b000001111, 9) == 2
@@ -218,13 +220,13 @@ def _crc15_reference(value: int, nbits: int) -> int:
     return crc
 
 
-@given(st.integers(1, 140).flatmap(lambda n: st.tuples(st.just(n), st.integers(0, 2 ** n - 1), st.integers(0, 3))))
+@given(st.integers(1, 140).flatmap(lambda n: st.tuples(st.just(n), st.integers(0, 2**n - 1), st.integers(0, 3))))
 @settings(max_examples=500, deadline=None)
 def test_fast_stuffing_and_crc_match_the_bitwise_reference(case):
     n, value, sparsity = case
-    for _ in range(sparsity):                       # long runs of zeros (and, inverted, of ones)
+    for _ in range(sparsity):  # long runs of zeros (and, inverted, of ones)
         value &= value >> 3
-    for v in (value, ~value & (2 ** n - 1)):
+    for v in (value, ~value & (2**n - 1)):
         assert stuff_bit_count(v, n) == _stuff_bits_reference(v, n)
         assert crc15(v, n) == _crc15_reference(v, n)
 
@@ -240,15 +242,21 @@ def test_all_zero_frame_needs_many_stuff_bits():
 def test_socket_bus_packet_round_trips_every_frame_kind():
     import can
 
-    for msg in (can.Message(arbitration_id=0x281, data=b"\x01\x02", is_extended_id=False),
-                can.Message(arbitration_id=0x1ABCDE01, data=b"", is_extended_id=True),
-                can.Message(arbitration_id=0x123, is_remote_frame=True, dlc=4, is_extended_id=False),
-                can.Message(arbitration_id=c.CAN_ERR_BUSOFF | c.CAN_ERR_CNT, is_error_frame=True, data=bytes(8),
-                            is_extended_id=False)):
+    for msg in (
+        can.Message(arbitration_id=0x281, data=b"\x01\x02", is_extended_id=False),
+        can.Message(arbitration_id=0x1ABCDE01, data=b"", is_extended_id=True),
+        can.Message(arbitration_id=0x123, is_remote_frame=True, dlc=4, is_extended_id=False),
+        can.Message(
+            arbitration_id=c.CAN_ERR_BUSOFF | c.CAN_ERR_CNT, is_error_frame=True, data=bytes(8), is_extended_id=False
+        ),
+    ):
         back = decode_frame(encode_frame(msg))
         assert back.arbitration_id == msg.arbitration_id
         assert (back.is_extended_id, back.is_remote_frame, back.is_error_frame) == (
-            msg.is_extended_id, msg.is_remote_frame, msg.is_error_frame)
+            msg.is_extended_id,
+            msg.is_remote_frame,
+            msg.is_error_frame,
+        )
         assert back.dlc == msg.dlc and bytes(back.data) == bytes(msg.data)
 
 
@@ -264,18 +272,21 @@ def test_params_defaults_follow_the_predefined_connection_set():
     assert [g[:2] for g in p8.tpdo_groups()] == [(1, 0x281), (2, 0x381)]
 
 
-@pytest.mark.parametrize("fields, match", [
-    ({"nodeid": 3}, "Extra inputs"),
-    ({"node_id": 0}, "greater than or equal to 1"),
-    ({"node_id": 9, "host_node_id": 9}, "cannot share"),
-    ({"ai_subindices": (1, 1, 2)}, "distinct"),
-    ({"ao_subindices": (1, 2, 3, 4, 5)}, "at most 4"),
-    ({"daemon_heartbeat_period_ms": 50, "daemon_heartbeat_timeout_ms": 80}, "daemon_heartbeat_timeout_ms"),
-    ({"bridge_heartbeat_period_ms": 100, "bridge_heartbeat_timeout_ms": 150}, "bridge_heartbeat_timeout_ms"),
-    ({"cob_ids": {"rpdo_ao": 0x281}}, "used twice"),
-    ({"cob_ids": {"tpdo_ai": 0x601}}, "reserves"),
-    ({"input_counts_per_v": 0.0}, "greater than 0"),
-])
+@pytest.mark.parametrize(
+    "fields, match",
+    [
+        ({"nodeid": 3}, "Extra inputs"),
+        ({"node_id": 0}, "greater than or equal to 1"),
+        ({"node_id": 9, "host_node_id": 9}, "cannot share"),
+        ({"ai_subindices": (1, 1, 2)}, "distinct"),
+        ({"ao_subindices": (1, 2, 3, 4, 5)}, "at most 4"),
+        ({"daemon_heartbeat_period_ms": 50, "daemon_heartbeat_timeout_ms": 80}, "daemon_heartbeat_timeout_ms"),
+        ({"bridge_heartbeat_period_ms": 100, "bridge_heartbeat_timeout_ms": 150}, "bridge_heartbeat_timeout_ms"),
+        ({"cob_ids": {"rpdo_ao": 0x281}}, "used twice"),
+        ({"cob_ids": {"tpdo_ai": 0x601}}, "reserves"),
+        ({"input_counts_per_v": 0.0}, "greater than 0"),
+    ],
+)
 def test_params_refuse_what_would_not_work(fields, match):
     with pytest.raises(ValidationError, match=match):
         CanBridgeParams(**fields)
@@ -283,6 +294,6 @@ def test_params_refuse_what_would_not_work(fields, match):
 
 def test_bus_load_grows_with_rate_and_falls_with_bitrate():
     p = CanBridgeParams()
-    assert 0.3 < bus_load(p, 1000.0) < 0.4           # about 0.35 ms of bus per 1 ms cycle
+    assert 0.3 < bus_load(p, 1000.0) < 0.4  # about 0.35 ms of bus per 1 ms cycle
     assert bus_load(p, 2000.0) == pytest.approx(2 * bus_load(p, 1000.0), rel=0.05)
     assert bus_load(CanBridgeParams(bitrate_bit_s=500_000), 1000.0) == pytest.approx(2 * bus_load(p, 1000.0))

@@ -14,15 +14,15 @@ import can
 import numpy as np
 import pytest
 
-from sepa.robots import rig
 from sepa.drivers.base import DriverError
 from sepa.drivers.canbridge import BridgeEmulator, CanBridgeDriver, CanBridgeParams, create, read_record
 from sepa.drivers.canbridge import cia401 as c
 from sepa.drivers.canbridge.params import BridgeEmulatorParams
 from sepa.drivers.sim import SimDriver, SimParams
+from sepa.robots import rig
 
 RATE_HZ = 1000.0
-READ_TIMEOUT_S = 0.2           # generous: the emulator shares a loaded 2-core VM
+READ_TIMEOUT_S = 0.2  # generous: the emulator shares a loaded 2-core VM
 _channels = itertools.count()
 
 
@@ -33,8 +33,12 @@ def channel() -> str:
 def fast_params(**fields) -> CanBridgeParams:
     # heartbeat timeouts well above this VM's occasional stalls (tens of ms): a loss is only ever
     # what a test provokes by stopping a heartbeat, never a scheduling hiccup between cycles
-    base = dict(bridge_heartbeat_period_ms=20, bridge_heartbeat_timeout_ms=400,
-                daemon_heartbeat_period_ms=10, daemon_heartbeat_timeout_ms=300)
+    base = dict(
+        bridge_heartbeat_period_ms=20,
+        bridge_heartbeat_timeout_ms=400,
+        daemon_heartbeat_period_ms=10,
+        daemon_heartbeat_timeout_ms=300,
+    )
     base.update(fields)
     return CanBridgeParams(**base)
 
@@ -86,22 +90,22 @@ def bare():
 def test_open_configures_a_synchronous_tpdo_and_the_heartbeat_consumer(bare, tmp_path):
     record = tmp_path / "bridge.jsonl"
     drv, emu = bare(record_path=record)
-    assert emu.od_value(0x1801, 2) == c.TT_EVENT_PROFILE            # CiA 401 default: event-driven
+    assert emu.od_value(0x1801, 2) == c.TT_EVENT_PROFILE  # CiA 401 default: event-driven
     drv.open()
     od = emu.od_value
-    assert od(0x1801, 2) == 1                                       # synchronous, every SYNC
-    assert od(0x1801, 1) == 0x4000_0281                             # TPDO2 valid on 0x281
+    assert od(0x1801, 2) == 1  # synchronous, every SYNC
+    assert od(0x1801, 1) == 0x4000_0281  # TPDO2 valid on 0x281
     assert [od(0x1A01, s) for s in range(0, 5)] == [4, 0x64010110, 0x64010210, 0x64010310, 0x64010410]
-    assert od(0x1800, 1) & c.PDO_COB_INVALID and od(0x1802, 1) & c.PDO_COB_INVALID   # unused TPDOs off
+    assert od(0x1800, 1) & c.PDO_COB_INVALID and od(0x1802, 1) & c.PDO_COB_INVALID  # unused TPDOs off
     assert [od(0x1601, s) for s in range(0, 3)] == [2, 0x64110110, 0x64110210]
     assert od(0x1600, 1) == 0x62000108
-    assert od(0x1016, 1) == (127 << 16) | drv.params.daemon_heartbeat_timeout_ms   # consumer: node 127
+    assert od(0x1016, 1) == (127 << 16) | drv.params.daemon_heartbeat_timeout_ms  # consumer: node 127
     assert od(0x1017, 0) == 20
     assert od(0x1029, 1) == 0 and od(0x6206, 1) == 0xFF and od(0x6207, 1) == 0
     assert emu.snapshot()["nmt_state"] == "operational"
     assert drv.stats.extra["sdo_transfers"] > 30
     drv.close()
-    assert od(0x1016, 1) == 0                                       # close() disarmed the consumer
+    assert od(0x1016, 1) == 0  # close() disarmed the consumer
     assert emu.state == c.STATE_PRE_OPERATIONAL
     events = read_record(record)
     names = [(e["event"], e.get("cause"), e.get("to")) for e in events]
@@ -116,8 +120,13 @@ def test_open_configures_a_synchronous_tpdo_and_the_heartbeat_consumer(bare, tmp
     assert [d for d in downloads if d[0] == "1801h" or d[0] == "1A01h"] == [("1801h", 2, 1)]
     assert not [d for d in downloads if d[0] in ("1400h", "1600h")]
     assert [d for d in downloads if d[0] in ("1401h", "1601h")] == [
-        ("1401h", 1, 0x8000_0301), ("1601h", 0, 0), ("1601h", 1, 0x64110110), ("1601h", 2, 0x64110210),
-        ("1601h", 0, 2), ("1401h", 1, 0x301)]
+        ("1401h", 1, 0x8000_0301),
+        ("1601h", 0, 0),
+        ("1601h", 1, 0x64110110),
+        ("1601h", 2, 0x64110210),
+        ("1601h", 0, 2),
+        ("1401h", 1, 0x301),
+    ]
 
 
 def test_a_bridge_that_does_not_take_the_configuration_is_refused(bare):
@@ -136,12 +145,12 @@ def test_a_bridge_that_does_not_take_the_configuration_is_refused(bare):
         drv.open()
     assert err.value.kind == "config"
     assert "1801h sub 2" in err.value.message and "reads back 255" in err.value.message
-    assert drv.emulator.running is False                             # open() cleaned up
+    assert drv.emulator.running is False  # open() cleaned up
 
 
 def test_not_a_cia401_module_is_refused(bare):
     drv, emu = bare()
-    emu.od.entries[(0x1000, 0)].default = emu.od.entries[(0x1000, 0)].value = 0x0002_0192   # a CiA 402 drive
+    emu.od.entries[(0x1000, 0)].default = emu.od.entries[(0x1000, 0)].value = 0x0002_0192  # a CiA 402 drive
     with pytest.raises(DriverError, match="not a CiA 401 module") as err:
         drv.open()
     assert err.value.kind == "config"
@@ -172,7 +181,7 @@ def test_unknown_interface_is_disconnected():
 
 # --- the cycle ------------------------------------------------------------------------------------------
 def test_inputs_are_scaled_and_ordered_by_the_channel_map(bare):
-    params = fast_params(ai_subindices=(3, 1, 8, 2, 5, 4, 7, 6))       # eight inputs: TPDO2 and TPDO3
+    params = fast_params(ai_subindices=(3, 1, 8, 2, 5, 4, 7, 6))  # eight inputs: TPDO2 and TPDO3
     drv, emu = bare(params)
     inputs = [1.0, -2.5, 3.3, 9.99, -10.0, 0.0, 0.123, -7.75]
     emu.set_analog_inputs(inputs)
@@ -207,7 +216,7 @@ def test_outputs_are_scaled_clamped_and_drive_enable_is_its_bit(bare):
 def test_cycles_follow_the_simulated_arm(tmp_path):
     """Through CAN the inputs equal a directly driven SimDriver's (same seed) within a count."""
     params = fast_params()
-    sim_params = SimParams()                                   # lockstep, seeded noise, quantised card
+    sim_params = SimParams()  # lockstep, seeded noise, quantised card
     drv = create(params, sim_params, rig(), RATE_HZ, interface="virtual", channel=channel(), emulate_bridge=True)
     ref = SimDriver(sim_params, rig(), RATE_HZ)
     ref.open()
@@ -224,7 +233,7 @@ def test_cycles_follow_the_simulated_arm(tmp_path):
             drv.write(units, True, READ_TIMEOUT_S)
             # the bridge applies INTEGER16 counts: give the reference the same command
             ref.write(np.array([c.volts_to_counts(u, k) / k for u in units]), True)
-        assert np.max(np.abs(r.volts[:2] - first[:2])) > 0.05     # the arm moved: the comparison means something
+        assert np.max(np.abs(r.volts[:2] - first[:2])) > 0.05  # the arm moved: the comparison means something
         assert drv.stats.cycles == 150 and drv.stats.timeouts == 0
         ex = drv.link_stats()
         assert 0.0 < ex["rtt_p50_s"] <= ex["rtt_p99_s"] <= ex["rtt_max_s"]
@@ -248,7 +257,7 @@ def test_realtime_emulated_bridge_reads_the_arm_at_rest():
     gain, center = sim_params.sensors.pot_rad_per_v, sim_params.sensors.pot_center_rad
     q = [center[j] + gain[j] * volts[j] for j in range(2)]
     assert q == pytest.approx([1.2, 2.0], abs=0.01)
-    assert np.abs(volts[2:4]).max() < 0.1                     # tachometers: standstill
+    assert np.abs(volts[2:4]).max() < 0.1  # tachometers: standstill
 
 
 def test_factory_refuses_a_rate_the_bus_cannot_carry():
@@ -256,7 +265,15 @@ def test_factory_refuses_a_rate_the_bus_cannot_carry():
         create(CanBridgeParams(), SimParams(), rig(), 5000.0)
     assert err.value.kind == "config"
     with pytest.raises(DriverError, match="emulate_bridge needs daq.interface = 'virtual'"):
-        create(CanBridgeParams(), SimParams(), rig(), RATE_HZ, interface="sepa-socket", channel="/tmp/x", emulate_bridge=True)
+        create(
+            CanBridgeParams(),
+            SimParams(),
+            rig(),
+            RATE_HZ,
+            interface="sepa-socket",
+            channel="/tmp/x",
+            emulate_bridge=True,
+        )
     ok = create(CanBridgeParams(bitrate_bit_s=1_000_000), SimParams(), rig(), 1000.0)
     assert ok.name == "canbridge" and ok.emulator is None and ok.n_analog_outputs == 2
 
@@ -272,7 +289,7 @@ def test_lost_bridge_heartbeat_is_a_link_error_and_latches(bare):
     assert err.kind == "link" and "heartbeat lost" in err.message
     emu.clear_faults()
     time.sleep(0.1)
-    with pytest.raises(DriverError) as again:            # latched until open() again
+    with pytest.raises(DriverError) as again:  # latched until open() again
         cycle(drv)
     assert again.value.kind == "link"
     drv.open()
@@ -284,12 +301,12 @@ def test_dropped_tpdo_is_a_timeout_that_does_not_latch(bare):
     drv.open()
     cycle(drv)
     emu.inject("drop_tpdo", count=1)
-    time.sleep(0.02)                                     # the command reaches the emulator thread
+    time.sleep(0.02)  # the command reaches the emulator thread
     with pytest.raises(DriverError) as err:
         drv.read(0.05)
     assert err.value.kind == "timeout" and "0x281" in err.value.message
     assert drv.stats.timeouts == 1
-    cycle(drv)                                           # the next SYNC is answered again
+    cycle(drv)  # the next SYNC is answered again
     assert emu.counters["tpdo_dropped"] == 1
 
 
@@ -379,8 +396,13 @@ def test_bridge_zeroes_outputs_when_the_daemon_stops_cycling(bare, tmp_path):
 
 
 def _raw_sdo_download(raw, node, index, sub, value, size):
-    raw.send(can.Message(arbitration_id=0x600 + node, is_extended_id=False,
-                         data=c.sdo_download_request(index, sub, c.encode_value(value, size))))
+    raw.send(
+        can.Message(
+            arbitration_id=0x600 + node,
+            is_extended_id=False,
+            data=c.sdo_download_request(index, sub, c.encode_value(value, size)),
+        )
+    )
     deadline = time.monotonic() + 5.0
     while time.monotonic() < deadline:
         msg = raw.recv(0.1)
@@ -398,7 +420,7 @@ def test_the_heartbeat_latch_ignores_rpdos_until_nmt_start(bare):
         assert _raw_sdo_download(raw, emu.node_id, 0x1029, 1, c.ERROR_BEHAVIOR_NO_CHANGE, 1).kind == "download"
         for _ in range(5):
             cycle(drv, (0.2, 0.2), True)
-        assert wait_for(lambda: emu.snapshot()["comm_error"])          # the daemon stopped cycling
+        assert wait_for(lambda: emu.snapshot()["comm_error"])  # the daemon stopped cycling
         snap = emu.snapshot()
         assert snap["nmt_state"] == "operational" and snap["drive_enable"] is False and snap["ao_counts"][0] == 0
         before = emu.counters["rpdo_ignored"]

@@ -70,9 +70,11 @@ def test_after_idle_the_plant_never_integrates_the_whole_gap_on_the_bus_path():
     params = CanBridgeParams()
     spy = StepSpy(SimDriver(SimParams(time_base="realtime"), rig(), 500.0))
     ch = channel()
-    with BridgeEmulator(params, spy, interface="virtual", channel=ch) as emu, \
-            can.Bus(interface="virtual", channel=ch, ignore_config=True) as bus:
-        time.sleep(1.5)                                     # the bus is silent
+    with (
+        BridgeEmulator(params, spy, interface="virtual", channel=ch) as emu,
+        can.Bus(interface="virtual", channel=ch, ignore_config=True) as bus,
+    ):
+        time.sleep(1.5)  # the bus is silent
         spy.steps.clear()
         # what the driver's open() begins with: NMT reset communication (the outputs go to the
         # card behind the bridge), then SDO
@@ -89,15 +91,17 @@ def test_analog_inputs_are_readable_by_sdo_in_pre_operational_and_operational():
     params = CanBridgeParams()
     sim = SimDriver(SimParams(time_base="realtime"), rig(), 500.0)
     sim.open()
-    expected = sim.read(0.0).volts[0] * params.input_counts_per_v      # pot 1 at the initial pose
+    expected = sim.read(0.0).volts[0] * params.input_counts_per_v  # pot 1 at the initial pose
     sim.close()
-    tol = 0.1 * params.input_counts_per_v                              # 0.1 V: the unpowered arm settles slowly
+    tol = 0.1 * params.input_counts_per_v  # 0.1 V: the unpowered arm settles slowly
     ch = channel()
-    with BridgeEmulator(params, sim, interface="virtual", channel=ch) as emu, \
-            can.Bus(interface="virtual", channel=ch, ignore_config=True) as bus:
+    with (
+        BridgeEmulator(params, sim, interface="virtual", channel=ch) as emu,
+        can.Bus(interface="virtual", channel=ch, ignore_config=True) as bus,
+    ):
         assert emu.state == c.STATE_PRE_OPERATIONAL
         pot1 = sdo_upload(bus, 1, c.OD_ANALOG_INPUT_16, 1)
-        assert abs(expected) > 1000 and abs(pot1 - expected) < tol      # not 0 before any SYNC
+        assert abs(expected) > 1000 and abs(pot1 - expected) < tol  # not 0 before any SYNC
         bus.send(can.Message(arbitration_id=0, is_extended_id=False, data=c.nmt_command(c.NMT_START, 1)))
         deadline = time.monotonic() + 2.0
         while emu.state != c.STATE_OPERATIONAL and time.monotonic() < deadline:
@@ -110,7 +114,7 @@ def test_lockstep_inputs_read_by_sdo_are_the_next_syncs_sample():
     """In lockstep an SDO read samples the current cycle; the SYNC that follows sends that same
     sample (simulated time advances with the cycle's write only)."""
     params = CanBridgeParams()
-    sim = SimDriver(SimParams(), rig(), 500.0)                      # lockstep
+    sim = SimDriver(SimParams(), rig(), 500.0)  # lockstep
     emu = BridgeEmulator(params, sim)
     sim.open()
     emu.state = c.STATE_OPERATIONAL
@@ -119,25 +123,25 @@ def test_lockstep_inputs_read_by_sdo_are_the_next_syncs_sample():
     via_sdo = [emu.od[(c.OD_ANALOG_INPUT_16, s)] for s in range(1, 5)]
     t_sdo = sim.t_s
     assert any(via_sdo)
-    emu._on_sync(0.0)                                               # no bus: the TPDO is packed only
+    emu._on_sync(0.0)  # no bus: the TPDO is packed only
     assert [emu.od[(c.OD_ANALOG_INPUT_16, s)] for s in range(1, 5)] == via_sdo
     assert sim.t_s == t_sdo
-    emu._on_sync(0.0)                                               # a read after a read: next period
+    emu._on_sync(0.0)  # a read after a read: next period
     assert sim.t_s > t_sdo
 
 
 def test_event_timer_tpdos_run_on_a_fixed_grid():
-    emu = BridgeEmulator(CanBridgeParams())                         # bare module, not started: explicit times
+    emu = BridgeEmulator(CanBridgeParams())  # bare module, not started: explicit times
     emu.state = c.STATE_OPERATIONAL
-    emu.od[(0x1800, 5)] = 10                                        # TPDO1 (digital inputs, type 255) every 10 ms
+    emu.od[(0x1800, 5)] = 10  # TPDO1 (digital inputs, type 255) every 10 ms
     emu._restart_event_timers(0.0)
-    assert emu._next_due(0.0) <= 0.010 + 1e-12                      # the loop wakes for it
+    assert emu._next_due(0.0) <= 0.010 + 1e-12  # the loop wakes for it
     sent = []
     emu._transmit_tpdo = lambda n, now: sent.append((n, now))
-    for t in (0.0104, 0.0213, 0.0299, 0.0301, 0.0702):              # late wake-ups do not shift the grid
+    for t in (0.0104, 0.0213, 0.0299, 0.0301, 0.0702):  # late wake-ups do not shift the grid
         emu._tpdo_event_timer(0, t)
     assert [round(t, 4) for _, t in sent] == [0.0104, 0.0213, 0.0301, 0.0702]
-    assert emu._tpdo_event_next[0] == pytest.approx(0.0802)         # more than a period behind: restarted
+    assert emu._tpdo_event_next[0] == pytest.approx(0.0802)  # more than a period behind: restarted
     emu2 = BridgeEmulator(CanBridgeParams())
     emu2.state = c.STATE_OPERATIONAL
     emu2.od[(0x1800, 5)] = 10
@@ -145,7 +149,7 @@ def test_event_timer_tpdos_run_on_a_fixed_grid():
     emu2._transmit_tpdo = lambda n, now: None
     for t in (0.0104, 0.0213, 0.0301):
         emu2._tpdo_event_timer(0, t)
-    assert emu2._tpdo_event_next[0] == pytest.approx(0.040)        # k·10 ms, not 30.1 + 10
+    assert emu2._tpdo_event_next[0] == pytest.approx(0.040)  # k·10 ms, not 30.1 + 10
 
 
 def _pair(driver_params: CanBridgeParams, emulator_params: CanBridgeParams, rate_hz: float):
@@ -165,9 +169,10 @@ def test_link_self_check_records_its_figures():
         # SYNC (0 bytes) + TPDO2 (8 bytes) at worst-case stuffing, 1 Mbit/s
         assert check["expected_wire_s"] == pytest.approx((worst_case_frame_bits(0) + worst_case_frame_bits(8)) / 1e6)
         assert check["implied_bitrate_max_bit_s"] == pytest.approx(
-            (worst_case_frame_bits(0) + worst_case_frame_bits(8)) / check["round_trip_min_s"])
+            (worst_case_frame_bits(0) + worst_case_frame_bits(8)) / check["round_trip_min_s"]
+        )
         assert check["dead_man"] == "heartbeat consumer (1016h)"
-        assert drv.stats.cycles == 0                                     # the check's SYNCs are not the loop's
+        assert drv.stats.cycles == 0  # the check's SYNCs are not the loop's
     finally:
         drv.close()
 
@@ -208,8 +213,12 @@ def test_the_defaults_are_the_shipped_rig_config():
 def _variant_pair(rate_hz=100.0, driver_fields=None, **emulator_fields):
     from sepa.drivers.canbridge.params import BridgeEmulatorParams
 
-    timing = dict(bridge_heartbeat_period_ms=20, bridge_heartbeat_timeout_ms=400, daemon_heartbeat_period_ms=10,
-                  daemon_heartbeat_timeout_ms=100)
+    timing = dict(
+        bridge_heartbeat_period_ms=20,
+        bridge_heartbeat_timeout_ms=400,
+        daemon_heartbeat_period_ms=10,
+        daemon_heartbeat_timeout_ms=100,
+    )
     emu_params = CanBridgeParams(**timing, emulator=BridgeEmulatorParams(**emulator_fields))
     return _pair(CanBridgeParams(**timing, **(driver_fields or {})), emu_params, rate_hz)
 
@@ -221,13 +230,13 @@ def test_node_guarding_variant_zeroes_the_outputs_when_the_guard_requests_stop(t
     try:
         assert drv.dead_man == "node guarding (100Ch/100Dh)"
         assert emu.od_value(c.OD_GUARD_TIME, 0) == 10 and emu.od_value(c.OD_LIFE_TIME_FACTOR, 0) == 0
-        time.sleep(0.3)                                         # a slow start (> the 100 ms life time) trips nothing
+        time.sleep(0.3)  # a slow start (> the 100 ms life time) trips nothing
         assert emu.snapshot()["comm_error"] is False
         for _ in range(20):
             drv.read(0.5)
             drv.write(np.array([0.3, -0.3]), True, 0.5)
         assert emu.snapshot()["drive_enable"] is True and emu.od_value(c.OD_LIFE_TIME_FACTOR, 0) == 10
-        deadline = time.monotonic() + 5.0                       # the daemon stops cycling: no guard request
+        deadline = time.monotonic() + 5.0  # the daemon stops cycling: no guard request
         while emu.snapshot()["drive_enable"] and time.monotonic() < deadline:
             time.sleep(0.01)
         snap = emu.snapshot()
@@ -238,7 +247,7 @@ def test_node_guarding_variant_zeroes_the_outputs_when_the_guard_requests_stop(t
 
 
 def test_fixed_mapping_variant_is_refused_unless_the_config_matches_it():
-    drv = _variant_pair(fixed_mapping=True)                    # RPDO2 maps 6411h 1…4, the config 1, 2
+    drv = _variant_pair(fixed_mapping=True)  # RPDO2 maps 6411h 1…4, the config 1, 2
     with pytest.raises(DriverError, match=r"RPDO2 has a fixed mapping.*ao_subindices = \[1, 2, 3, 4\]"):
         drv.open()
     drv = _variant_pair(fixed_mapping=True, driver_fields={"ao_subindices": (1, 2, 3, 4)})

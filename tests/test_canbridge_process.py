@@ -58,8 +58,13 @@ HOST_CHILD = textwrap.dedent("""
 
 
 def params_of_config() -> CanBridgeParams:
-    return CanBridgeParams(node_id=3, daemon_heartbeat_period_ms=20, daemon_heartbeat_timeout_ms=150,
-                           bridge_heartbeat_period_ms=20, bridge_heartbeat_timeout_ms=200)
+    return CanBridgeParams(
+        node_id=3,
+        daemon_heartbeat_period_ms=20,
+        daemon_heartbeat_timeout_ms=150,
+        bridge_heartbeat_period_ms=20,
+        bridge_heartbeat_timeout_ms=200,
+    )
 
 
 @pytest.fixture
@@ -68,9 +73,24 @@ def emulator_process(tmp_path):
     config = tmp_path / "rig.toml"
     config.write_text(CONFIG)
     record = tmp_path / "bridge.jsonl"
-    proc = subprocess.Popen([sys.executable, "-m", "sepa.cli.emulate", "canbridge", "--socket", sock,
-                             "--config", str(config), "--record", str(record)],
-                            cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    proc = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "sepa.cli.emulate",
+            "canbridge",
+            "--socket",
+            sock,
+            "--config",
+            str(config),
+            "--record",
+            str(record),
+        ],
+        cwd=ROOT,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
     line = proc.stdout.readline()
     if not line.startswith("ready:"):
         proc.kill()
@@ -102,8 +122,13 @@ def wait_for(predicate, budget_s=15.0, step_s=0.02):
 def test_bridge_zeroes_outputs_after_the_host_process_is_killed(emulator_process):
     proc, sock, ctl, record = emulator_process
     params = params_of_config()
-    host = subprocess.Popen([sys.executable, "-c", HOST_CHILD, sock, params.model_dump_json()], cwd=ROOT,
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    host = subprocess.Popen(
+        [sys.executable, "-c", HOST_CHILD, sock, params.model_dump_json()],
+        cwd=ROOT,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
     try:
         line = host.stdout.readline()
         assert line.strip() == "running", host.stderr.read()
@@ -128,12 +153,12 @@ def test_bridge_zeroes_outputs_after_the_host_process_is_killed(emulator_process
     assert found, "the bridge never recorded the daemon's heartbeat loss"
     events, i_lost = found
     on = [i for i, e in enumerate(events) if e["event"] == "outputs" and e["drive_enable"] and e["ao_counts"][0] > 0]
-    assert on and on[0] < i_lost                              # driven first …
+    assert on and on[0] < i_lost  # driven first …
     lost = events[i_lost]
     assert lost["node"] == 127 and lost["timeout_s"] == pytest.approx(0.150)
     assert lost["silent_s"] > lost["timeout_s"]
     off = next(e for e in events[i_lost:] if e["event"] == "outputs")
-    assert off["drive_enable"] is False and off["ao_counts"] == [0, 0, 0, 0]   # … then zeroed, enable low
+    assert off["drive_enable"] is False and off["ao_counts"] == [0, 0, 0, 0]  # … then zeroed, enable low
     assert not any(e["event"] == "outputs" and e["drive_enable"] for e in events[i_lost:])
     status = control_request(ctl, {"cmd": "status"})
     assert status["comm_error"] is True and status["nmt_state"] == "pre-operational"

@@ -69,10 +69,12 @@ def test_frames_relay_between_two_processes_like_a_bus_segment(sock_path):
     child = subprocess.Popen([sys.executable, "-c", ECHO_CHILD, sock_path], cwd=ROOT, stdout=subprocess.PIPE, text=True)
     try:
         assert child.stdout.readline().strip() == "ready"
-        me = can.Bus(interface="sepa-socket", channel=sock_path)          # through python-can's config path
-        listener = SocketBus(sock_path)                                     # a third participant
-        sent = [can.Message(arbitration_id=0x100 + i, data=bytes([i, 255 - i, i * 3 % 256]), is_extended_id=False)
-                for i in range(60)]
+        me = can.Bus(interface="sepa-socket", channel=sock_path)  # through python-can's config path
+        listener = SocketBus(sock_path)  # a third participant
+        sent = [
+            can.Message(arbitration_id=0x100 + i, data=bytes([i, 255 - i, i * 3 % 256]), is_extended_id=False)
+            for i in range(60)
+        ]
         sent.append(can.Message(arbitration_id=0x1ABCDE0, data=b"\x01", is_extended_id=True))
         sent.append(can.Message(arbitration_id=0x040, data=bytes(8), is_error_frame=True, is_extended_id=False))
         sent.append(can.Message(arbitration_id=0x123, is_remote_frame=True, dlc=3, is_extended_id=False))
@@ -80,13 +82,17 @@ def test_frames_relay_between_two_processes_like_a_bus_segment(sock_path):
             me.send(m)
         echoes = recv_n(me, len(sent))
         assert len(echoes) == len(sent)
-        for m, e in zip(sent, echoes):                      # in order, from the other process
+        for m, e in zip(sent, echoes):  # in order, from the other process
             assert e.arbitration_id == (m.arbitration_id if m.is_error_frame else m.arbitration_id + 1)
             assert bytes(e.data) == bytes(reversed(m.data)) and e.dlc == m.dlc
-            assert (e.is_extended_id, e.is_error_frame, e.is_remote_frame) == (m.is_extended_id, m.is_error_frame, m.is_remote_frame)
-        heard = recv_n(listener, 2 * len(sent))             # the third participant hears both sides
+            assert (e.is_extended_id, e.is_error_frame, e.is_remote_frame) == (
+                m.is_extended_id,
+                m.is_error_frame,
+                m.is_remote_frame,
+            )
+        heard = recv_n(listener, 2 * len(sent))  # the third participant hears both sides
         assert len(heard) == 2 * len(sent)
-        assert me.recv(0.05) is None                       # a sender does not hear itself
+        assert me.recv(0.05) is None  # a sender does not hear itself
         me.send(can.Message(arbitration_id=0x7FF, is_extended_id=False))
         assert child.wait(timeout=10) == 0
         me.shutdown()
@@ -103,8 +109,10 @@ def test_a_slow_reader_gets_every_frame_in_order(sock_path):
     fast, slow = SocketBus(sock_path), SocketBus(sock_path)
     try:
         for i in range(500):
-            fast.send(can.Message(arbitration_id=0x100 + (i % 0x100), data=i.to_bytes(2, "little"), is_extended_id=False))
-        time.sleep(0.2)                                  # the slow participant has not read anything yet
+            fast.send(
+                can.Message(arbitration_id=0x100 + (i % 0x100), data=i.to_bytes(2, "little"), is_extended_id=False)
+            )
+        time.sleep(0.2)  # the slow participant has not read anything yet
         got = [int.from_bytes(m.data, "little") for m in recv_n(slow, 500)]
         assert got == list(range(500))
         assert hub.dropped == 0
@@ -132,7 +140,7 @@ def test_no_hub_is_a_clear_initialisation_error(sock_path):
 def test_hub_replaces_a_stale_socket_file_but_not_a_live_hub(sock_path):
     stale = socket.socket(socket.AF_UNIX, socket.SOCK_SEQPACKET)
     stale.bind(sock_path)
-    stale.close()                                   # the file stays, nobody listens
+    stale.close()  # the file stays, nobody listens
     hub = SocketBusHub(sock_path).start()
     try:
         with pytest.raises(can.CanInitializationError, match="another hub"):

@@ -47,8 +47,13 @@ def channel() -> str:
 
 def params(**fields) -> CanBridgeParams:
     # timeouts far above a loaded VM's stalls; the SDO timeout covers canopen's Python SDO server
-    base = dict(bridge_heartbeat_period_ms=20, bridge_heartbeat_timeout_ms=400, daemon_heartbeat_period_ms=10,
-                daemon_heartbeat_timeout_ms=300, sdo_timeout_s=1.0)
+    base = dict(
+        bridge_heartbeat_period_ms=20,
+        bridge_heartbeat_timeout_ms=400,
+        daemon_heartbeat_period_ms=10,
+        daemon_heartbeat_timeout_ms=300,
+        sdo_timeout_s=1.0,
+    )
     base.update(fields)
     return CanBridgeParams(**base)
 
@@ -67,8 +72,16 @@ def _record(od, index, name, members):
     od.add_object(r)
 
 
-def cia401_od(*, mapping_access="rw", tpdo_map=(1, 2, 3, 4), rpdo_ao_map=(1, 2), omit=(), guarding=False,
-              fixed_tpdo_type=None, fixed_error_behaviour=None) -> cod.ObjectDictionary:
+def cia401_od(
+    *,
+    mapping_access="rw",
+    tpdo_map=(1, 2, 3, 4),
+    rpdo_ao_map=(1, 2),
+    omit=(),
+    guarding=False,
+    fixed_tpdo_type=None,
+    fixed_error_behaviour=None,
+) -> cod.ObjectDictionary:
     """A small CiA 401 module: 4 analog inputs, 2 analog outputs, 8 digital outputs.
 
     mapping_access: "rw" or "ro" (a fixed mapping: 1600h/1601h/1A01h); tpdo_map: the 6401h subs
@@ -86,24 +99,58 @@ def cia401_od(*, mapping_access="rw", tpdo_map=(1, 2, 3, 4), rpdo_ao_map=(1, 2),
         od.add_object(_var(0x100D, 0, "life time factor", U8, "rw", 0))
     _record(od, 0x1016, "consumer heartbeat", [(0, U8, "const", 1), (1, U32, "rw", 0)])
     od.add_object(_var(0x1017, 0, "producer heartbeat", U16, "rw", 0))
-    _record(od, 0x1018, "identity", [(0, U8, "const", 4), (1, U32, "ro", 0x0000_ABCD), (2, U32, "ro", 401),
-                                     (3, U32, "ro", 1), (4, U32, "ro", 1)])
-    _record(od, 0x1029, "error behaviour", [(0, U8, "const", 1), (1, U8, "rw" if fixed_error_behaviour is None else "ro",
-                                                                    1 if fixed_error_behaviour is None else fixed_error_behaviour)])
-    rpdos = {0: (0x200 + NODE, [c.map_entry(0x6200, 1, 8)]),
-             1: (0x300 + NODE, [c.map_entry(0x6411, s, 16) for s in rpdo_ao_map])}
+    _record(
+        od,
+        0x1018,
+        "identity",
+        [(0, U8, "const", 4), (1, U32, "ro", 0x0000_ABCD), (2, U32, "ro", 401), (3, U32, "ro", 1), (4, U32, "ro", 1)],
+    )
+    _record(
+        od,
+        0x1029,
+        "error behaviour",
+        [
+            (0, U8, "const", 1),
+            (
+                1,
+                U8,
+                "rw" if fixed_error_behaviour is None else "ro",
+                1 if fixed_error_behaviour is None else fixed_error_behaviour,
+            ),
+        ],
+    )
+    rpdos = {
+        0: (0x200 + NODE, [c.map_entry(0x6200, 1, 8)]),
+        1: (0x300 + NODE, [c.map_entry(0x6411, s, 16) for s in rpdo_ao_map]),
+    }
     for n, (cob, entries) in rpdos.items():
         _record(od, 0x1400 + n, f"RPDO{n + 1} comm", [(0, U8, "const", 2), (1, U32, "rw", cob), (2, U8, "rw", 255)])
-        _record(od, 0x1600 + n, f"RPDO{n + 1} map", [(0, U8, mapping_access, len(entries))]
-                + [(k, U32, mapping_access, entries[k - 1] if k <= len(entries) else 0) for k in range(1, 5)])
-    tpdos = {0: (0x180 + NODE | c.PDO_COB_NO_RTR, [c.map_entry(0x6000, 1, 8)]),
-             1: (0x280 + NODE | c.PDO_COB_NO_RTR, [c.map_entry(0x6401, s, 16) for s in tpdo_map])}
+        _record(
+            od,
+            0x1600 + n,
+            f"RPDO{n + 1} map",
+            [(0, U8, mapping_access, len(entries))]
+            + [(k, U32, mapping_access, entries[k - 1] if k <= len(entries) else 0) for k in range(1, 5)],
+        )
+    tpdos = {
+        0: (0x180 + NODE | c.PDO_COB_NO_RTR, [c.map_entry(0x6000, 1, 8)]),
+        1: (0x280 + NODE | c.PDO_COB_NO_RTR, [c.map_entry(0x6401, s, 16) for s in tpdo_map]),
+    }
     for n, (cob, entries) in tpdos.items():
         tt_access, tt = ("ro", fixed_tpdo_type) if n == 1 and fixed_tpdo_type is not None else ("rw", 255)
-        _record(od, 0x1800 + n, f"TPDO{n + 1} comm", [(0, U8, "const", 5), (1, U32, "rw", cob), (2, U8, tt_access, tt),
-                                                      (3, U16, "rw", 0), (5, U16, "rw", 0)])
-        _record(od, 0x1A00 + n, f"TPDO{n + 1} map", [(0, U8, mapping_access, len(entries))]
-                + [(k, U32, mapping_access, entries[k - 1] if k <= len(entries) else 0) for k in range(1, 5)])
+        _record(
+            od,
+            0x1800 + n,
+            f"TPDO{n + 1} comm",
+            [(0, U8, "const", 5), (1, U32, "rw", cob), (2, U8, tt_access, tt), (3, U16, "rw", 0), (5, U16, "rw", 0)],
+        )
+        _record(
+            od,
+            0x1A00 + n,
+            f"TPDO{n + 1} map",
+            [(0, U8, mapping_access, len(entries))]
+            + [(k, U32, mapping_access, entries[k - 1] if k <= len(entries) else 0) for k in range(1, 5)],
+        )
     _record(od, 0x6000, "digital inputs", [(0, U8, "const", 1), (1, U8, "ro", 0)])
     _record(od, 0x6200, "digital outputs", [(0, U8, "const", 1), (1, U8, "rw", 0)])
     _record(od, 0x6206, "DO error mode", [(0, U8, "const", 1), (1, U8, "rw", 0xFF)])
@@ -125,7 +172,7 @@ class Cia401Slave:
 
     def __init__(self, ch: str, od: cod.ObjectDictionary, inputs=(1000, -2000, 3000, -4000)):
         self.network = canopen.Network()
-        self.network.NOTIFIER_CYCLE = 0.05                             # a quick disconnect
+        self.network.NOTIFIER_CYCLE = 0.05  # a quick disconnect
         self.network.connect(interface="virtual", channel=ch, receive_own_messages=False)
         self.node = canopen.LocalNode(NODE, od)
         self.network.add_node(self.node)
@@ -149,15 +196,15 @@ class Cia401Slave:
         return obj.decode_raw(self.node.get_data(index, sub))
 
     def _power_on(self) -> None:
-        self.network.send_message(0x700 + NODE, [0])                 # boot-up
-        self.node.nmt._state = 127                                     # pre-operational
+        self.network.send_message(0x700 + NODE, [0])  # boot-up
+        self.node.nmt._state = 127  # pre-operational
         if 0x1017 in self.node.object_dictionary and self.value(0x1017, 0):
             self.node.nmt.start_heartbeat(self.value(0x1017, 0))
 
     def _on_nmt(self, can_id, data, ts) -> None:
         cmd, node = data[0], data[1]
         if node in (0, NODE) and cmd in (c.NMT_RESET_NODE, c.NMT_RESET_COMMUNICATION):
-            self._power_on()                                           # the stack set state 0 and stops there
+            self._power_on()  # the stack set state 0 and stops there
 
     def _on_sync(self, can_id, data, ts) -> None:
         if self.node.nmt.state != "OPERATIONAL":
@@ -209,7 +256,9 @@ def module():
             drv = CanBridgeDriver(params(**fields), "virtual", ch, rate_hz=RATE_HZ)
             made.append(drv)
             return drv
+
         return slave, driver
+
     yield make
     for thing in reversed(made):
         thing.close()
@@ -226,12 +275,12 @@ def run_cycles(drv: CanBridgeDriver, n: int, units=(0.25, -0.5), enable=True):
 
 # --- LocalNode as the slave, the driver as the master ----------------------------------------------------
 def test_writable_mapping_is_remapped_and_the_cycle_runs(module):
-    slave, driver = module(tpdo_map=(1, 2))                            # the factory maps two inputs only
+    slave, driver = module(tpdo_map=(1, 2))  # the factory maps two inputs only
     drv = driver()
     drv.open()
     assert [slave.value(0x1A01, k) for k in range(5)] == [4] + [c.map_entry(0x6401, s, 16) for s in (1, 2, 3, 4)]
     assert slave.value(0x1801, 2) == 1 and slave.value(0x1016, 1) == (127 << 16) | 300 and slave.value(0x1017, 0) == 20
-    assert (0x1601, 0) not in slave.writes and (0x1600, 0) not in slave.writes    # RPDOs matched: untouched
+    assert (0x1601, 0) not in slave.writes and (0x1600, 0) not in slave.writes  # RPDOs matched: untouched
     assert drv.warnings == [] and drv.dead_man == "heartbeat consumer (1016h)"
     assert drv.link_check["verdict"] == "ok" and slave.node.nmt.state == "OPERATIONAL"
     s = run_cycles(drv, 20)
@@ -246,7 +295,7 @@ def test_a_fixed_mapping_that_matches_is_accepted_untouched(module):
     drv = driver()
     drv.open()
     assert not [w for w in slave.writes if w[0] in (0x1600, 0x1601, 0x1A00, 0x1A01)]
-    assert {w[0] for w in slave.writes} >= {0x1801, 0x1016, 0x1017}                 # the rest is configured
+    assert {w[0] for w in slave.writes} >= {0x1801, 0x1016, 0x1017}  # the rest is configured
     run_cycles(drv, 5)
 
 
@@ -290,16 +339,17 @@ def test_a_module_that_changes_a_pdo_only_while_it_is_invalid_is_configured(modu
     def only_while_invalid(index, subindex, od, data):
         if index == 0x1801 and subindex == 2 and not slave.value(0x1801, 1) & c.PDO_COB_INVALID:
             raise canopen.SdoAbortedError(c.ABORT_DEVICE_STATE)
+
     slave.node.add_write_callback(only_while_invalid)
     drv = driver()
     drv.open()
-    assert slave.writes.count((0x1801, 2)) == 2                         # refused while valid, then taken
+    assert slave.writes.count((0x1801, 2)) == 2  # refused while valid, then taken
     assert slave.value(0x1801, 2) == 1 and not slave.value(0x1801, 1) & c.PDO_COB_INVALID
     run_cycles(drv, 3)
 
 
 def test_a_read_only_fault_object_with_another_value_is_a_fault_default(module):
-    slave, driver = module(fixed_error_behaviour=1)                   # "no change of state" on an error
+    slave, driver = module(fixed_error_behaviour=1)  # "no change of state" on an error
     with pytest.raises(DriverError, match=r"1029h sub 1 \(error behaviour.*\) is read-only with another value"):
         driver().open()
     drv = driver(accept_module_fault_defaults=True)
@@ -325,7 +375,7 @@ def test_missing_fault_objects_are_accepted_knowingly_with_a_warning_each(module
     named = sorted(w.split(": ")[1].split(" ")[0] for w in drv.warnings)
     assert named == ["1029h", "6206h", "6207h", "6443h", "6443h", "6444h", "6444h"]
     assert all("not configured" in w and "accept_module_fault_defaults" in w for w in drv.warnings)
-    assert drv.dead_man == "heartbeat consumer (1016h)"                              # safety is not optional
+    assert drv.dead_man == "heartbeat consumer (1016h)"  # safety is not optional
     run_cycles(drv, 5)
 
 
@@ -334,9 +384,9 @@ def test_without_1016h_node_guarding_is_the_dead_man(module):
     drv = driver()
     drv.open()
     assert drv.dead_man == "node guarding (100Ch/100Dh)" and drv.link_check["dead_man"] == drv.dead_man
-    assert slave.value(0x100C, 0) == 10 and slave.value(0x1017, 0) == 0            # heartbeat off: CiA 301, not both
-    assert slave.value(0x100D, 0) == 0                                            # life guarding off until the loop runs
-    time.sleep(0.6)                                                               # a slow start: nothing trips
+    assert slave.value(0x100C, 0) == 10 and slave.value(0x1017, 0) == 0  # heartbeat off: CiA 301, not both
+    assert slave.value(0x100D, 0) == 0  # life guarding off until the loop runs
+    time.sleep(0.6)  # a slow start: nothing trips
     before = slave.guard_requests
     # longer than bridge_heartbeat_timeout_ms (400 ms) without any heartbeat: the guard answers
     # are the bridge's liveness
@@ -344,17 +394,17 @@ def test_without_1016h_node_guarding_is_the_dead_man(module):
     while time.monotonic() < t_end:
         run_cycles(drv, 1)
     assert slave.guard_requests - before >= 10
-    assert slave.value(0x100D, 0) == 30                                           # 10 ms × 30 = the 300 ms timeout
+    assert slave.value(0x100D, 0) == 30  # 10 ms × 30 = the 300 ms timeout
     assert drv.stats.extra["life_guarding"] == "armed: 10 ms × 30"
     drv.close()
-    assert slave.value(0x100C, 0) == 0                                            # life guarding disarmed
+    assert slave.value(0x100C, 0) == 0  # life guarding disarmed
 
 
 def test_node_guarding_alone_without_a_heartbeat_producer_runs(module):
     slave, driver = module(omit=(0x1016, 0x1017), guarding=True)
     drv = driver()
     drv.open()
-    t_end = time.monotonic() + 0.6                                     # > bridge_heartbeat_timeout_ms
+    t_end = time.monotonic() + 0.6  # > bridge_heartbeat_timeout_ms
     while time.monotonic() < t_end:
         run_cycles(drv, 1)
     assert drv.dead_man == "node guarding (100Ch/100Dh)"
@@ -369,7 +419,7 @@ def test_a_heartbeat_consumer_without_a_producer_is_refused(module):
 def test_without_1016h_and_without_node_guarding_the_module_is_refused(module):
     slave, driver = module(omit=(0x1016,))
     with pytest.raises(DriverError, match=r"neither a heartbeat consumer \(1016h\) nor node guarding"):
-        driver(accept_module_fault_defaults=True).open()                          # not a fault default
+        driver(accept_module_fault_defaults=True).open()  # not a fault default
 
 
 # --- canopen's master against the emulator -----------------------------------------------------------------
@@ -395,13 +445,13 @@ def u(node, index, sub, fmt="<I"):
 
 def test_canopen_master_drives_the_emulator(master_and_emulator):
     network, node, emu = master_and_emulator
-    time.sleep(1.0)                                                   # the bus idle, then NMT + SDO at once
-    node.nmt.send_command(0x82)                                       # reset communication
+    time.sleep(1.0)  # the bus idle, then NMT + SDO at once
+    node.nmt.send_command(0x82)  # reset communication
     node.nmt.wait_for_bootup(2.0)
     assert u(node, 0x1000, 0) == emu.od_value(0x1000, 0) and u(node, 0x1000, 0) & 0xFFFF == 401
     assert u(node, 0x1018, 1) == 0x5E9A
     pot1 = u(node, 0x6401, 1, "<h")
-    assert pot1 != 0                                                  # pre-operational, before any SYNC
+    assert pot1 != 0  # pre-operational, before any SYNC
     with pytest.raises(canopen.SdoAbortedError) as err:
         node.sdo.download(0x1000, 0, struct.pack("<I", 0))
     assert err.value.code == c.ABORT_READ_ONLY
@@ -410,8 +460,8 @@ def test_canopen_master_drives_the_emulator(master_and_emulator):
     assert err.value.code == c.ABORT_NO_OBJECT
     node.sdo.download(0x1017, 0, struct.pack("<H", 20))
     assert node.nmt.wait_for_heartbeat(2.0) == "PRE-OPERATIONAL"
-    node.sdo.download(0x1801, 2, bytes([1]))                          # TPDO2 synchronous
-    node.sdo.download(0x1800, 5, struct.pack("<H", 10))               # TPDO1 (digital inputs, type 255) every 10 ms
+    node.sdo.download(0x1801, 2, bytes([1]))  # TPDO2 synchronous
+    node.sdo.download(0x1800, 5, struct.pack("<H", 10))  # TPDO1 (digital inputs, type 255) every 10 ms
     tpdo2, tpdo1 = [], []
     network.subscribe(0x281, lambda can_id, data, ts: tpdo2.append(bytes(data)))
     network.subscribe(0x181, lambda can_id, data, ts: tpdo1.append(bytes(data)))
@@ -420,7 +470,7 @@ def test_canopen_master_drives_the_emulator(master_and_emulator):
     while node.nmt.wait_for_heartbeat(2.0) != "OPERATIONAL" and time.monotonic() < deadline:
         pass
     assert emu.state == c.STATE_OPERATIONAL
-    assert abs(u(node, 0x6401, 1, "<h") - pot1) < 330                # readable by SDO in operational too
+    assert abs(u(node, 0x6401, 1, "<h") - pot1) < 330  # readable by SDO in operational too
     for _ in range(5):
         network.sync.transmit()
         time.sleep(0.01)
@@ -432,7 +482,7 @@ def test_canopen_master_drives_the_emulator(master_and_emulator):
     t_end = time.monotonic() + 0.3
     while time.monotonic() < t_end:
         time.sleep(0.01)
-    assert len(tpdo1) >= 5                                            # 0.3 s of a 10 ms event timer: ~30
+    assert len(tpdo1) >= 5  # 0.3 s of a 10 ms event timer: ~30
     node.nmt.state = "PRE-OPERATIONAL"
 
 
@@ -442,8 +492,12 @@ def test_canopen_master_node_guards_the_emulator_variant():
     from sepa.drivers.canbridge.params import BridgeEmulatorParams
 
     ch = channel()
-    emu = BridgeEmulator(CanBridgeParams(emulator=BridgeEmulatorParams(omit_objects=(0x1016,), node_guarding=True)),
-                         None, interface="virtual", channel=ch).start()
+    emu = BridgeEmulator(
+        CanBridgeParams(emulator=BridgeEmulatorParams(omit_objects=(0x1016,), node_guarding=True)),
+        None,
+        interface="virtual",
+        channel=ch,
+    ).start()
     network = canopen.Network()
     network.NOTIFIER_CYCLE = 0.05
     network.connect(interface="virtual", channel=ch)
@@ -454,9 +508,9 @@ def test_canopen_master_node_guards_the_emulator_variant():
     network.subscribe(0x700 + NODE, lambda can_id, data, ts: answers.append(bytes(data)))
     try:
         with pytest.raises(canopen.SdoAbortedError):
-            node.sdo.upload(0x1016, 1)                                 # the variant has no heartbeat consumer
+            node.sdo.upload(0x1016, 1)  # the variant has no heartbeat consumer
         node.sdo.download(0x100C, 0, struct.pack("<H", 20))
-        node.sdo.download(0x100D, 0, bytes([5]))                      # life time 100 ms
+        node.sdo.download(0x100D, 0, bytes([5]))  # life time 100 ms
         node.nmt.start_node_guarding(0.02)
         assert node.nmt.wait_for_heartbeat(2.0) == "PRE-OPERATIONAL"
         node.nmt.state = "OPERATIONAL"
@@ -467,7 +521,7 @@ def test_canopen_master_node_guards_the_emulator_variant():
         toggles = [a[0] >> 7 for a in answers if len(a) == 1]
         assert len(toggles) >= 5 and all(x != y for x, y in zip(toggles, toggles[1:]))
         assert answers[-1][0] & 0x7F == c.STATE_OPERATIONAL
-        node.nmt.stop_node_guarding()                                 # the master falls silent
+        node.nmt.stop_node_guarding()  # the master falls silent
         deadline = time.monotonic() + 3.0
         while emu.state == c.STATE_OPERATIONAL and time.monotonic() < deadline:
             time.sleep(0.01)

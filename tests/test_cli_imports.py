@@ -30,10 +30,17 @@ MODULES = [__import__(name, fromlist=["register"]) for name in sepa_cli.COMMAND_
 VERBS = [m.VERB for m in MODULES if hasattr(m, "VERB")]
 
 
-def imported_modules(*args: str, env: dict | None = None, timeout: float = 60.0) -> tuple[set[str], subprocess.CompletedProcess]:
+def imported_modules(
+    *args: str, env: dict | None = None, timeout: float = 60.0
+) -> tuple[set[str], subprocess.CompletedProcess]:
     """Run ``python -X importtime -m sepa ARGS``; the top-level names of every module it imported."""
-    r = subprocess.run([sys.executable, "-X", "importtime", "-m", "sepa", *args], capture_output=True, text=True,
-                       timeout=timeout, env=env)
+    r = subprocess.run(
+        [sys.executable, "-X", "importtime", "-m", "sepa", *args],
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+        env=env,
+    )
     names = set()
     rest = []
     for line in r.stderr.splitlines():
@@ -48,6 +55,7 @@ def imported_modules(*args: str, env: dict | None = None, timeout: float = 60.0)
 
 
 # --- what a verb imports ----------------------------------------------------------------------------------
+
 
 def test_the_importtime_probe_sees_a_heavy_import():
     """The probe itself: a verb that does import numpy is seen to."""
@@ -66,8 +74,12 @@ def test_help_of_every_verb_imports_nothing_heavy(verb):
 
 def test_client_verbs_without_a_daemon_import_nothing_heavy(tmp_path):
     sock = str(tmp_path / "none.sock")
-    for args in (["status", "--json", "--socket", sock], ["send", "--socket", sock, "goto", "--q=-0.5,1.2"],
-                 ["stop", "--socket", sock], ["status"]):
+    for args in (
+        ["status", "--json", "--socket", sock],
+        ["send", "--socket", sock, "goto", "--q=-0.5,1.2"],
+        ["stop", "--socket", sock],
+        ["status"],
+    ):
         names, r = imported_modules(*args)
         assert r.returncode == 1 and "no sepa daemon at" in r.stderr, (args, r.stderr)
         assert names & HEAVY == set(), args
@@ -82,10 +94,20 @@ def test_bad_usage_is_refused_without_heavy_imports():
 def test_client_verbs_against_a_running_daemon_import_nothing_heavy(tmp_path):
     """A real daemon (the embedded default, sockets and files under tmp_path): status, send, stop."""
     sock = tmp_path / "s.sock"
-    sets = [f"service.socket_path={sock}", f"service.state_directory={tmp_path}/state", "loop.rate_hz=200",
-            f"recorder.directory={tmp_path}/logs", "loop.realtime.lock_memory=false", "loop.realtime.fifo_priority=0"]
-    start = subprocess.run([sys.executable, "-m", "sepa", "start", *[f"--set={s}" for s in sets]],
-                           capture_output=True, text=True, timeout=120)
+    sets = [
+        f"service.socket_path={sock}",
+        f"service.state_directory={tmp_path}/state",
+        "loop.rate_hz=200",
+        f"recorder.directory={tmp_path}/logs",
+        "loop.realtime.lock_memory=false",
+        "loop.realtime.fifo_priority=0",
+    ]
+    start = subprocess.run(
+        [sys.executable, "-m", "sepa", "start", *[f"--set={s}" for s in sets]],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert start.returncode == 0, start.stderr
     pid = int(start.stdout.split("pid ")[1].split(",")[0])
     try:
@@ -116,6 +138,7 @@ def test_every_verb_module_names_its_verb_and_help_line():
 
 # --- one verb's parser is the same parser -----------------------------------------------------------------
 
+
 def _help(parser, argv) -> str:
     out = io.StringIO()
     with contextlib.redirect_stdout(out), pytest.raises(SystemExit):
@@ -137,6 +160,7 @@ def test_top_level_help_lists_every_verb_with_its_help_line(monkeypatch):
 
 
 # --- constants spelled out in the CLI ---------------------------------------------------------------------
+
 
 def test_constants_spelled_out_in_the_cli_equal_their_sources():
     from sepa import robots
@@ -181,6 +205,7 @@ def test_a_config_file_is_validated_before_its_daemon_is_asked(tmp_path, capsys)
 
 # --- sepa run --no-approach -------------------------------------------------------------------------------
 
+
 def test_no_approach_is_exactly_the_override():
     parser = build_parser("run")
     flag = parser.parse_args(["run", "--no-approach", "--set", "loop.rate_hz=100"])
@@ -188,11 +213,14 @@ def test_no_approach_is_exactly_the_override():
     assert run_overrides(flag) == run_overrides(override) == ["loop.rate_hz=100", NO_APPROACH_OVERRIDE]
     assert NO_APPROACH_OVERRIDE == "trajectory.approach=false"
     assert run_overrides(parser.parse_args(["run"])) == []
-    assert run_overrides(parser.parse_args(["run", "--lockstep", "--no-approach"])) == \
-        ["sim.time_base=lockstep", "trajectory.approach=false"]
+    assert run_overrides(parser.parse_args(["run", "--lockstep", "--no-approach"])) == [
+        "sim.time_base=lockstep",
+        "trajectory.approach=false",
+    ]
 
 
 # --- the stdlib client ------------------------------------------------------------------------------------
+
 
 def test_client_names_a_missing_and_a_stale_socket(tmp_path):
     missing = tmp_path / "missing.sock"
@@ -238,6 +266,7 @@ def test_client_names_a_daemon_that_hangs_up(tmp_path):
     server = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
     server.bind(str(path))
     server.listen(1)
+
     def serve():
         conn, _ = server.accept()
         conn.recv(4096)
@@ -255,11 +284,13 @@ def test_client_names_a_daemon_that_hangs_up(tmp_path):
 
 # --- the writer process `sepa run` starts before it imports -----------------------------------------------
 
+
 def _recorder(tmp_path, name):
     from sepa.recorder import Recorder, RecorderParams
 
-    return Recorder(RecorderParams(directory=str(tmp_path), ring_records=64), tmp_path / name, lockstep=True,
-                    rate_hz=1000.0)
+    return Recorder(
+        RecorderParams(directory=str(tmp_path), ring_records=64), tmp_path / name, lockstep=True, rate_hz=1000.0
+    )
 
 
 def test_the_recorder_takes_the_prestarted_writer(tmp_path):

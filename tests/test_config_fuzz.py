@@ -23,17 +23,17 @@ import os
 from pathlib import Path
 
 import pytest
-from hypothesis import HealthCheck, given, settings, strategies as st
-
 from _loop_helpers import ALL_CONFIGS
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
 from sepa.config import load_config
 from sepa.errors import SepaError, UsageError
 from sepa.run import run_task
 
 #: Keys excluded from mutation because check-config still accepts values of them that defeat their
 #: meaning (each with the reason). Empty: every key is mutated.
-EXPECTED_LEAD_REFUSALS: dict[str, str] = {
-}
+EXPECTED_LEAD_REFUSALS: dict[str, str] = {}
 #: Keys whose refusal depends on the machine, not the file: `sepa run` refuses them at start, by key.
 ENVIRONMENT_REFUSALS = {
     "recorder.min_free_bytes": "disk full",  # more free space than the disk has: logging refuses to start
@@ -64,8 +64,11 @@ def _numeric_leaves(node, prefix: str = "") -> dict[str, object]:
         pass
     elif isinstance(node, (int, float)):
         out[prefix] = node
-    elif isinstance(node, (list, tuple)) and node and all(isinstance(x, (int, float)) and not isinstance(x, bool)
-                                                          for x in node):
+    elif (
+        isinstance(node, (list, tuple))
+        and node
+        and all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in node)
+    ):
         out[prefix] = list(node)
     elif isinstance(node, (list, tuple)) and node and all(isinstance(x, dict) for x in node):
         for i, item in enumerate(node):
@@ -76,10 +79,14 @@ def _numeric_leaves(node, prefix: str = "") -> dict[str, object]:
 #: The configurations mutated: every shipped file, and the default with scheduled faults (no
 #: shipped file has any) so the fault parameters are mutated too. name -> (file, its base overrides)
 BASES: dict[str, tuple[Path, list[str]]] = {p.stem: (p, []) for p in ALL_CONFIGS}
-BASES["default+faults"] = (next(p for p in ALL_CONFIGS if p.stem == "default"), [
-    'sim.faults=[{kind = "noise_burst", rms_v = 0.05, t_start_s = 0.0}, '
-    '{kind = "disturbance", torque_nm = [0.1, -0.1], t_start_s = 0.002, t_end_s = 0.008}, '
-    '{kind = "payload", payload_kg = 0.2, t_start_s = 0.005}]'])
+BASES["default+faults"] = (
+    next(p for p in ALL_CONFIGS if p.stem == "default"),
+    [
+        'sim.faults=[{kind = "noise_burst", rms_v = 0.05, t_start_s = 0.0}, '
+        '{kind = "disturbance", torque_nm = [0.1, -0.1], t_start_s = 0.002, t_end_s = 0.008}, '
+        '{kind = "payload", payload_kg = 0.2, t_start_s = 0.005}]'
+    ],
+)
 
 
 def _resolved(name: str) -> dict:
@@ -88,9 +95,14 @@ def _resolved(name: str) -> dict:
 
 
 RESOLVED = {name: _resolved(name) for name in BASES}
-LEAVES = {name: sorted((k, v) for k, v in _numeric_leaves(data).items()
-                       if k not in EXPECTED_LEAD_REFUSALS and not k.startswith(NOT_RUN_SECTIONS))
-          for name, data in RESOLVED.items()}
+LEAVES = {
+    name: sorted(
+        (k, v)
+        for k, v in _numeric_leaves(data).items()
+        if k not in EXPECTED_LEAD_REFUSALS and not k.startswith(NOT_RUN_SECTIONS)
+    )
+    for name, data in RESOLVED.items()
+}
 
 
 def _toml(value) -> str:
@@ -123,7 +135,7 @@ def as_override(name: str, key: str, value) -> str:
         node = node[part]
     array = [dict(item) for item in node]
     item = array[int(parts[index])]
-    for part in parts[index + 1:-1]:
+    for part in parts[index + 1 : -1]:
         item[part] = dict(item[part])
         item = item[part]
     item[parts[-1]] = value
@@ -158,8 +170,14 @@ def _mutation(draw, leaves):
 def generated_configs(draw):
     name = draw(st.sampled_from(sorted(LEAVES)))
     # unique by array too: two --set of one array of tables would keep only the last change
-    mutations = draw(st.lists(_mutation(LEAVES[name]), min_size=1, max_size=3,
-                              unique_by=lambda m: m[0].split(".0.")[0].split(".1.")[0].split(".2.")[0]))
+    mutations = draw(
+        st.lists(
+            _mutation(LEAVES[name]),
+            min_size=1,
+            max_size=3,
+            unique_by=lambda m: m[0].split(".0.")[0].split(".1.")[0].split(".2.")[0],
+        )
+    )
     return name, mutations
 
 
@@ -178,8 +196,13 @@ def names_a_key(message: str, keys: list[str]) -> bool:
     return False
 
 
-@settings(max_examples=EXAMPLES, derandomize=True, deadline=None, database=None,
-          suppress_health_check=[HealthCheck.function_scoped_fixture, HealthCheck.too_slow])
+@settings(
+    max_examples=EXAMPLES,
+    derandomize=True,
+    deadline=None,
+    database=None,
+    suppress_health_check=[HealthCheck.function_scoped_fixture, HealthCheck.too_slow],
+)
 @given(example=generated_configs())
 def test_what_check_config_accepts_sepa_run_starts(tmp_path, example):
     name, mutations = example

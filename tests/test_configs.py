@@ -7,8 +7,8 @@ from __future__ import annotations
 import math
 
 import pytest
-
 from _loop_helpers import ALL_CONFIGS, CONFIG_DIR, SEPA_MODES, run_loop, sepa_config
+
 from sepa.config import embedded_default_text, load_config
 from sepa.controllers import ControllerParams
 from sepa.controllers.params import SlidingModeParams
@@ -17,8 +17,13 @@ from sepa.controllers.units import SOURCE_GAIN_SETS, params_to_source_gains, sou
 RIG_CONFIGS = [p for p in ALL_CONFIGS if load_config(p).config.robot.kind == "rig"]
 #: the speed signal each unstated rig gain set is read with (as daemon/controllers/params.py does)
 RIG_SPEED_SIGNAL = {
-    "pid": "pot", "feedforward": None, "computed-torque": None, "robust-computed-torque": None,
-    "nonlinear-pid": "pot", "modulated-pd": "tach", "phase-plane-pd": "tach",
+    "pid": "pot",
+    "feedforward": None,
+    "computed-torque": None,
+    "robust-computed-torque": None,
+    "nonlinear-pid": "pot",
+    "modulated-pd": "tach",
+    "phase-plane-pd": "tach",
 }
 WRONG_MODEL = {"a11": 2.1587, "a22": 1.82, "a12": 0.7, "b": 0.7}
 MOTORS = {"normal": 2, "redundant": 3, "serial": 3}
@@ -26,8 +31,13 @@ MOTORS = {"normal": 2, "redundant": 3, "serial": 3}
 
 def test_the_shipped_files_are_all_there():
     names = {p.name for p in ALL_CONFIGS}
-    assert {"default.toml", "sepa-normal.toml", "sepa-redundant.toml", "sepa-serial.toml",
-            "rig-robust-100hz.toml"} <= names
+    assert {
+        "default.toml",
+        "sepa-normal.toml",
+        "sepa-redundant.toml",
+        "sepa-serial.toml",
+        "rig-robust-100hz.toml",
+    } <= names
     assert len(RIG_CONFIGS) >= 10
 
 
@@ -77,8 +87,10 @@ def test_rig_configs_use_the_rig_nominal_model_and_amplifiers():
     for path in RIG_CONFIGS:
         cfg = load_config(path).config
         assert cfg.controller.model.form == "nominal", path.name
-        assert all(ch.actuator == "amplifier" and ch.ka_a_per_v == 1.2 and ch.kt_nm_per_a == 0.23
-                   and ch.peak_current_a == 5.6 for ch in cfg.output.channels), path.name
+        assert all(
+            ch.actuator == "amplifier" and ch.ka_a_per_v == 1.2 and ch.kt_nm_per_a == 0.23 and ch.peak_current_a == 5.6
+            for ch in cfg.output.channels
+        ), path.name
         assert not cfg.sim.ideal
 
 

@@ -13,9 +13,18 @@ import pytest
 import scipy.linalg
 
 from sepa.controllers import (
-    ComputedTorqueController, ComputedTorqueParams, JointState, PhasePlanePdController, PhasePlanePdParams,
-    PidController, PidParams, Reference, RobustComputedTorqueController, RobustComputedTorqueParams,
-    SlidingModeController, SlidingModeParams,
+    ComputedTorqueController,
+    ComputedTorqueParams,
+    JointState,
+    PhasePlanePdController,
+    PhasePlanePdParams,
+    PidController,
+    PidParams,
+    Reference,
+    RobustComputedTorqueController,
+    RobustComputedTorqueParams,
+    SlidingModeController,
+    SlidingModeParams,
 )
 from sepa.controllers.robust_computed_torque import reaching_time_bound_s
 from sepa.controllers.units import source_gains_to_params
@@ -37,6 +46,7 @@ def sine_reference(omega: float):
         qd = np.array([math.pi / 4 * omega * s] * 2)
         qdd = np.array([math.pi / 4 * omega * omega * c] * 2)
         return q, qd, qdd
+
     return sample
 
 
@@ -49,6 +59,7 @@ def constant_reference(q):
 def rk4_step(plant, q, qd, tau, h):
     def f(q_, qd_):
         return qd_, plant.forward_dynamics(q_, qd_, tau)
+
     k1q, k1v = f(q, qd)
     k2q, k2v = f(q + 0.5 * h * k1q, qd + 0.5 * h * k1v)
     k3q, k3v = f(q + 0.5 * h * k2q, qd + 0.5 * h * k2v)
@@ -88,6 +99,7 @@ def simulate(plant, ctrl, reference, q0, qd0, t_end_s, control_period_s=SIM_DT_S
 
 
 # --- computed torque ------------------------------------------------------------------------------
+
 
 def test_computed_torque_with_exact_model_gives_the_analytic_second_order_error():
     plant, estimate = sepa_sim("serial"), sepa_sim("serial")
@@ -129,7 +141,9 @@ def test_computed_torque_with_the_wrong_model_tracks_worse_but_bounded(mode):
     ref = sine_reference(math.pi / 4)
     on_ref = ref(0.0)[0]  # the no-initial-error variant: start on the reference
     exact = simulate(plant, ComputedTorqueController(params, sepa_sim(mode), 1000.0), ref, on_ref, [0, 0], 8.0)
-    wrong = simulate(plant, ComputedTorqueController(params, WRONG_MODEL.build(plant), 1000.0), ref, on_ref, [0, 0], 8.0)
+    wrong = simulate(
+        plant, ComputedTorqueController(params, WRONG_MODEL.build(plant), 1000.0), ref, on_ref, [0, 0], 8.0
+    )
     err_exact = np.max(np.abs(exact["e"]))
     err_wrong = np.max(np.abs(wrong["e"]))
     assert err_exact < 1e-5  # rad: only the sampling
@@ -146,9 +160,12 @@ def test_computed_torque_with_the_wrong_model_tracks_worse_but_bounded(mode):
 
 # --- sliding mode -----------------------------------------------------------------------------------
 
+
 def test_sliding_mode_boundary_layer_is_invariant_under_the_wrong_model():
     plant = sepa_sim("normal")
-    params = SlidingModeParams(lam=[5.0, 5.0], q=[10.0, 10.0], disturbance_bound=[10.0, 10.0], boundary_layer=[0.2, 0.2])
+    params = SlidingModeParams(
+        lam=[5.0, 5.0], q=[10.0, 10.0], disturbance_bound=[10.0, 10.0], boundary_layer=[0.2, 0.2]
+    )
     ctrl = SlidingModeController(params, WRONG_MODEL.build(plant), 1000.0)
     run = simulate(plant, ctrl, sine_reference(math.pi / 4), np.radians([30.0, 99.0]), [0, 0], 6.0)
     sigma = np.array([[d["sigma_1_rad_s"], d["sigma_2_rad_s"]] for d in run["diag"]])
@@ -158,6 +175,7 @@ def test_sliding_mode_boundary_layer_is_invariant_under_the_wrong_model():
 
 
 # --- robust computed torque ---------------------------------------------------------------------------
+
 
 def _first_time_below(t, x, band):
     idx = np.nonzero(np.abs(x) < band)[0]
@@ -169,10 +187,12 @@ def test_robust_computed_torque_reaches_the_surface_in_the_power_rate_time_faste
     plant, estimate = sepa_sim("normal"), sepa_sim("normal")
     k, lam, q, alpha = 5.0, 5.0, 3.0, 0.7
     rct = RobustComputedTorqueController(
-        RobustComputedTorqueParams(k=[k, k], lam=[lam, lam], q=[q, q], alpha=alpha), estimate, 1000.0)
+        RobustComputedTorqueParams(k=[k, k], lam=[lam, lam], q=[q, q], alpha=alpha), estimate, 1000.0
+    )
     # the plain linear reaching law σ̇ = −Kσ from the same gains: computed torque Kv = K + Λ, Kp = KΛ
     ct = ComputedTorqueController(
-        ComputedTorqueParams(kp=[k * lam] * 2, kv=[k + lam] * 2, ki=[0.0, 0.0]), sepa_sim("normal"), 1000.0)
+        ComputedTorqueParams(kp=[k * lam] * 2, kv=[k + lam] * 2, ki=[0.0, 0.0]), sepa_sim("normal"), 1000.0
+    )
     target = np.array([math.pi / 4, 3 * math.pi / 4])
     e0 = np.array([0.3, -0.2])
     ref = constant_reference(target)
@@ -196,6 +216,7 @@ def test_robust_computed_torque_reaches_the_surface_in_the_power_rate_time_faste
 
 # --- phase-plane PD -------------------------------------------------------------------------------
 
+
 def _overshoot(run, step):
     """Largest excursion past the target along the step direction, as a fraction of |step|."""
     over = []
@@ -213,7 +234,8 @@ def test_phase_plane_pd_steps_have_no_overshoot_while_plain_pd_overshoots(size):
     start = np.array([math.pi / 4, 3 * math.pi / 4])
     step = np.array([size, size])
     ppd = PhasePlanePdController(
-        PhasePlanePdParams(kp=[9.0, 9.0], kv=[4.5, 4.5], lam=[2.0, 2.0], k=[2.0, 2.0]), estimate, 1000.0)
+        PhasePlanePdParams(kp=[9.0, 9.0], kv=[4.5, 4.5], lam=[2.0, 2.0], k=[2.0, 2.0]), estimate, 1000.0
+    )
     pd = PidController(PidParams(kp=[9.0, 9.0], kd=[4.5, 4.5], ki=[0.0, 0.0]), None, 1000.0)
     ref = constant_reference(start + step)
     run_ppd = simulate(plant, ppd, ref, start, [0, 0], 6.0)
@@ -244,6 +266,7 @@ def test_phase_plane_pd_rig_gains_converted_from_volts_do_not_overshoot_on_the_r
 
 # --- anti-windup in the loop ----------------------------------------------------------------------
 
+
 def test_anti_windup_reduces_the_overshoot_after_saturation():
     plant = rig()
     start = np.array([math.pi / 2, math.pi])
@@ -251,8 +274,9 @@ def test_anti_windup_reduces_the_overshoot_after_saturation():
     runs = {}
     for aw in (True, False):
         params = PidParams(kp=[3.0, 3.0], kd=[0.5, 0.5], ki=[3.0, 3.0], anti_windup=aw)
-        runs[aw] = simulate(plant, PidController(params, None, 200.0), ref, start, [0, 0], 6.0,
-                            control_period_s=0.005, clamp_nm=0.4)
+        runs[aw] = simulate(
+            plant, PidController(params, None, 200.0), ref, start, [0, 0], 6.0, control_period_s=0.005, clamp_nm=0.4
+        )
     step = np.array([1.0, 0.5])
     assert _overshoot(runs[False], step) > 2.0 * _overshoot(runs[True], step)
     integral = np.array([[d["integral_1_nm"], d["integral_2_nm"]] for d in runs[True]["diag"]])

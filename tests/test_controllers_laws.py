@@ -9,10 +9,28 @@ import numpy as np
 import pytest
 
 from sepa.controllers import (
-    CONTROLLER_NAMES, MODEL_BASED, ComputedTorqueController, ComputedTorqueParams, ControllerError,
-    ControllerParams, FeedforwardController, FeedforwardParams, JointState, ModulatedPdController, ModulatedPdParams,
-    NonlinearPidController, NonlinearPidParams, PhasePlanePdController, PhasePlanePdParams, PidController, PidParams,
-    Reference, RobustComputedTorqueController, RobustComputedTorqueParams, SlidingModeController, SlidingModeParams,
+    CONTROLLER_NAMES,
+    MODEL_BASED,
+    ComputedTorqueController,
+    ComputedTorqueParams,
+    ControllerError,
+    ControllerParams,
+    FeedforwardController,
+    FeedforwardParams,
+    JointState,
+    ModulatedPdController,
+    ModulatedPdParams,
+    NonlinearPidController,
+    NonlinearPidParams,
+    PhasePlanePdController,
+    PhasePlanePdParams,
+    PidController,
+    PidParams,
+    Reference,
+    RobustComputedTorqueController,
+    RobustComputedTorqueParams,
+    SlidingModeController,
+    SlidingModeParams,
     create_controller,
 )
 from sepa.controllers.base import ModelTerms
@@ -34,7 +52,9 @@ def random_inputs(rng, n):
     for k in range(n):
         q = np.array([rng.uniform(0.2, 1.2), rng.uniform(1.8, 2.8)])
         state = JointState(q=q, qd=rng.uniform(-2.0, 2.0, 2))
-        ref = Reference(q=q + rng.uniform(-0.5, 0.5, 2), qd=rng.uniform(-1.5, 1.5, 2), qdd=rng.uniform(-3, 3, 2), t_s=0.01 * k)
+        ref = Reference(
+            q=q + rng.uniform(-0.5, 0.5, 2), qd=rng.uniform(-1.5, 1.5, 2), qdd=rng.uniform(-3, 3, 2), t_s=0.01 * k
+        )
         out.append((state, ref))
     return out
 
@@ -45,6 +65,7 @@ def _errors(state, ref):
 
 # --- shared pieces --------------------------------------------------------------------------------
 
+
 @pytest.mark.parametrize("model", [rig(), sepa("serial"), vertical()], ids=["rig", "sepa-serial", "vertical"])
 def test_model_terms_equal_the_robot_models_inverse_dynamics(model):
     terms = ModelTerms(model, friction_band_rad_s=0.0)
@@ -54,7 +75,8 @@ def test_model_terms_equal_the_robot_models_inverse_dynamics(model):
         got = terms.inverse_dynamics(*state.q, *state.qd, *ref.qdd, *state.qd)
         assert got == pytest.approx(want, rel=1e-12, abs=1e-14)
         assert terms.solve_mass(*state.q, *want) == pytest.approx(
-            np.linalg.solve(model.mass_matrix(state.q), want), rel=1e-10)
+            np.linalg.solve(model.mass_matrix(state.q), want), rel=1e-10
+        )
 
 
 def test_every_law_is_built_by_name_and_returns_a_fresh_array_of_two():
@@ -98,19 +120,27 @@ def test_gains_unstable_when_sampled_are_refused_at_construction():
         create_controller("computed-torque", params, rig(), 10.0)
     with pytest.raises(ControllerError, match="boundary layer"):
         create_controller("sliding-mode", ControllerParams(sliding_mode={"boundary_layer": [0.01, 0.01]}), rig(), 100.0)
-    create_controller("sliding-mode", ControllerParams(sliding_mode={"boundary_layer": [0.01, 0.01], "switching": "sign"}), rig(), 100.0)
+    create_controller(
+        "sliding-mode",
+        ControllerParams(sliding_mode={"boundary_layer": [0.01, 0.01], "switching": "sign"}),
+        rig(),
+        100.0,
+    )
     create_controller("robust-computed-torque", params, rig(), 100.0)
     with pytest.raises(ControllerError, match="linear part"):
         create_controller("robust-computed-torque", params, rig(), 5.0)
 
 
-# --- docs/domain/control-laws.md#independent-joint-pid PID -------------------------------------------------------------------------------------------
+# --- docs/domain/control-laws.md#independent-joint-pid PID -----------------------------------------------------------
+
 
 @pytest.mark.parametrize("variant,kd,ki", [("P", 0.0, 0.0), ("PD", 0.7, 0.0), ("PI", 0.0, 1.5), ("PID", 0.7, 1.5)])
 @pytest.mark.parametrize("derivative_on", ["measurement", "error"])
 def test_pid_variants_follow_from_zero_gains(variant, kd, ki, derivative_on):
     kp, dt = 3.0, 0.005
-    ctrl = PidController(PidParams(kp=[kp, 2 * kp], kd=[kd, 2 * kd], ki=[ki, 2 * ki], derivative_on=derivative_on), None, 200.0)
+    ctrl = PidController(
+        PidParams(kp=[kp, 2 * kp], kd=[kd, 2 * kd], ki=[ki, 2 * ki], derivative_on=derivative_on), None, 200.0
+    )
     inputs = random_inputs(np.random.default_rng(3), 5)
     ctrl.reset(0.0, *inputs[0])
     integral = np.zeros(2)
@@ -142,6 +172,7 @@ def test_pid_gravity_compensation_adds_the_estimates_gravity():
 
 
 # --- docs/domain/control-laws.md#feed-forward feed-forward --------------------------------------------------------------------------------
+
 
 def quintic(t: float):
     """docs/domain/trajectories.md#quintic-point-to-point, 1 s, extended flat beyond its end."""
@@ -179,12 +210,14 @@ def test_feedforward_table_equals_the_online_model_term():
     ff = FeedforwardController(params, model, rate)
     ff.prepare(quintic, 0.0, 0.6, rate)
     assert ff.update(0.3, 0.0, JointState(q.copy(), qd.copy()), ref, NO_SAT) == pytest.approx(
-        model.inverse_dynamics(q, qd, qdd), rel=1e-12)
+        model.inverse_dynamics(q, qd, qdd), rel=1e-12
+    )
     # off the table's grid the reference is used online (still exact)
     t = 0.3 + 0.4 / rate
     q, qd, qdd = quintic(t)
     assert ff.update(t, 0.0, JointState(q.copy(), qd.copy()), Reference(q, qd, qdd, t), NO_SAT) == pytest.approx(
-        model.inverse_dynamics(q, qd, qdd), rel=1e-12)
+        model.inverse_dynamics(q, qd, qdd), rel=1e-12
+    )
     assert ff.diagnostics()["online_cycles"] == 1
 
 
@@ -199,18 +232,21 @@ def test_feedforward_prepare_refuses_bad_arguments():
     assert capped.diagnostics()["table_cycles"] == 10
 
 
-# --- docs/domain/control-laws.md#computed-torque computed torque ---------------------------------------------------------------------------
+# --- docs/domain/control-laws.md#computed-torque computed torque -----------------------------------------------------
+
 
 def test_computed_torque_is_the_estimates_inverse_dynamics_of_the_outer_loop_acceleration():
     model = vertical()
     kp, kv = np.array([100.0, 64.0]), np.array([20.0, 16.0])
     ctrl = ComputedTorqueController(
-        ComputedTorqueParams(kp=list(kp), kv=list(kv), ki=[0.0, 0.0], friction_sign_band_rad_s=0.0), model, 1000.0)
+        ComputedTorqueParams(kp=list(kp), kv=list(kv), ki=[0.0, 0.0], friction_sign_band_rad_s=0.0), model, 1000.0
+    )
     for state, ref in random_inputs(np.random.default_rng(7), 20):
         e, ed = _errors(state, ref)
         a = ref.qdd + kv * ed + kp * e
         assert ctrl.update(0.0, 0.001, state, ref, NO_SAT) == pytest.approx(
-            model.inverse_dynamics(state.q, state.qd, a), rel=1e-12)
+            model.inverse_dynamics(state.q, state.qd, a), rel=1e-12
+        )
 
 
 def test_computed_torque_friction_options():
@@ -218,8 +254,12 @@ def test_computed_torque_friction_options():
     state, ref = random_inputs(np.random.default_rng(8), 1)[0]
     base = dict(ki=[0.0, 0.0], friction_sign_band_rad_s=0.0)
     with_f = ComputedTorqueController(ComputedTorqueParams(**base), model, 1000.0).update(0, 0.001, state, ref, NO_SAT)
-    without = ComputedTorqueController(ComputedTorqueParams(**base, include_friction=False), model, 1000.0).update(0, 0.001, state, ref, NO_SAT)
-    by_ref = ComputedTorqueController(ComputedTorqueParams(**base, friction_speed="reference"), model, 1000.0).update(0, 0.001, state, ref, NO_SAT)
+    without = ComputedTorqueController(ComputedTorqueParams(**base, include_friction=False), model, 1000.0).update(
+        0, 0.001, state, ref, NO_SAT
+    )
+    by_ref = ComputedTorqueController(ComputedTorqueParams(**base, friction_speed="reference"), model, 1000.0).update(
+        0, 0.001, state, ref, NO_SAT
+    )
     assert with_f - without == pytest.approx(model.friction(state.qd), rel=1e-12)
     assert by_ref - without == pytest.approx(model.friction(ref.qd), rel=1e-12)
     # the smooth sign: inside the band the Coulomb term is linear in the speed, never a jump
@@ -233,13 +273,15 @@ def test_computed_torque_friction_options():
     assert f0 == pytest.approx([0.0, 0.0], abs=1e-15)
 
 
-# --- docs/domain/control-laws.md#sliding-mode sliding mode ---------------------------------------------------------------------------------
+# --- docs/domain/control-laws.md#sliding-mode sliding mode -----------------------------------------------------------
+
 
 def test_sliding_mode_inside_the_boundary_layer_equals_computed_torque_with_the_equivalent_gains():
     model = vertical()
     lam, q, f, phi = np.array([5.0, 4.0]), np.array([3.0, 6.0]), np.array([2.0, 1.0]), np.array([0.4, 0.7])
-    smc = SlidingModeController(SlidingModeParams(lam=list(lam), q=list(q), disturbance_bound=list(f),
-                                                  boundary_layer=list(phi)), model, 1000.0)
+    smc = SlidingModeController(
+        SlidingModeParams(lam=list(lam), q=list(q), disturbance_bound=list(f), boundary_layer=list(phi)), model, 1000.0
+    )
     qt = q + f
     kv, kp = lam + qt / phi, qt * lam / phi
     assert smc.equivalent_gains() == (pytest.approx(list(kv)), pytest.approx(list(kp)))
@@ -264,22 +306,29 @@ def test_sliding_mode_inside_the_boundary_layer_equals_computed_torque_with_the_
 def test_sliding_mode_sign_switching_uses_the_full_gain_off_the_surface():
     model = sepa("normal")
     lam, qt = 5.0, 7.0
-    smc = SlidingModeController(SlidingModeParams(lam=[lam, lam], q=[4.0, 4.0], disturbance_bound=[3.0, 3.0],
-                                                  switching="sign"), model, 1000.0)
+    smc = SlidingModeController(
+        SlidingModeParams(lam=[lam, lam], q=[4.0, 4.0], disturbance_bound=[3.0, 3.0], switching="sign"), model, 1000.0
+    )
     for state, ref in random_inputs(np.random.default_rng(10), 20):
         e, ed = _errors(state, ref)
         a = ref.qdd + lam * ed + qt * np.sign(lam * e + ed)
-        assert smc.update(0.0, 0.001, state, ref, NO_SAT) == pytest.approx(model.inverse_dynamics(state.q, state.qd, a), rel=1e-12)
+        assert smc.update(0.0, 0.001, state, ref, NO_SAT) == pytest.approx(
+            model.inverse_dynamics(state.q, state.qd, a), rel=1e-12
+        )
 
 
-# --- docs/domain/control-laws.md#robust-computed-torque robust computed torque ---------------------------------------------------------------------
+# --- docs/domain/control-laws.md#robust-computed-torque robust computed torque ---------------------------------------
+
 
 @pytest.mark.parametrize("include_coriolis", [True, False])
 def test_robust_computed_torque_formula_and_the_variant_without_coriolis(include_coriolis):
     model = sepa("redundant")
     k, lam, q, alpha = np.array([9.0, 8.0]), np.array([10.0, 10.0]), np.array([5.0, 8.0]), 0.7
-    ctrl = RobustComputedTorqueController(RobustComputedTorqueParams(
-        k=list(k), lam=list(lam), q=list(q), alpha=alpha, include_coriolis=include_coriolis), model, 100.0)
+    ctrl = RobustComputedTorqueController(
+        RobustComputedTorqueParams(k=list(k), lam=list(lam), q=list(q), alpha=alpha, include_coriolis=include_coriolis),
+        model,
+        100.0,
+    )
     for state, ref in random_inputs(np.random.default_rng(11), 20):
         e, ed = _errors(state, ref)
         sigma = lam * e + ed
@@ -291,6 +340,7 @@ def test_robust_computed_torque_formula_and_the_variant_without_coriolis(include
 
 
 # --- docs/domain/control-laws.md#nonlinear-pid nonlinear PID -----------------------------------------------------------------------------
+
 
 @pytest.mark.parametrize("shape", [hyperbolic_gain, sigmoidal_gain], ids=["hyperbolic", "sigmoidal"])
 def test_nonlinear_pid_gain_shapes_are_even_start_at_k0_and_saturate_at_k0_plus_k1(shape):
@@ -319,7 +369,9 @@ def test_the_printed_sigmoid_would_be_odd_the_implemented_one_is_even():
 
 @pytest.mark.parametrize("shape", ["hyperbolic", "sigmoidal"])
 def test_nonlinear_pid_output_uses_the_chain_rule_derivative(shape):
-    p = NonlinearPidParams(shape=shape, k0=[0.5, 0.4], k1=[0.5, 0.9], k2=[1.7, 3.0], kp=[3.0, 2.0], kv=[1.0, 0.5], ki=[0.3, 0.2])
+    p = NonlinearPidParams(
+        shape=shape, k0=[0.5, 0.4], k1=[0.5, 0.9], k2=[1.7, 3.0], kp=[3.0, 2.0], kv=[1.0, 0.5], ki=[0.3, 0.2]
+    )
     ctrl = NonlinearPidController(p, None, 200.0)
     fn = hyperbolic_gain if shape == "hyperbolic" else sigmoidal_gain
     inputs = random_inputs(np.random.default_rng(12), 10)
@@ -339,6 +391,7 @@ def test_nonlinear_pid_output_uses_the_chain_rule_derivative(shape):
 
 
 # --- docs/domain/control-laws.md#modulated-pd modulated PD ------------------------------------------------------------------------------
+
 
 def test_modulated_pd_damping_is_never_negative_for_large_errors():
     p = ModulatedPdParams(k0=[3.0, 3.0], k1=[4.0, 4.0], b0=[20.0, 20.0], b1=[5.0, 5.0])
@@ -362,9 +415,11 @@ def test_modulated_pd_damping_is_never_negative_for_large_errors():
 
 # --- docs/domain/control-laws.md#phase-plane-pd phase-plane PD ----------------------------------------------------------------------------
 
+
 def test_phase_plane_pd_omega_doubles_on_the_line_and_stays_bounded_for_huge_speeds():
-    p = PhasePlanePdParams(kp=[9.0, 9.0], kv=[4.5, 4.5], lam=[2.0, 2.0], k=[2.0, 2.0], max_exponent=6.0,
-                           gravity_compensation=False)
+    p = PhasePlanePdParams(
+        kp=[9.0, 9.0], kv=[4.5, 4.5], lam=[2.0, 2.0], k=[2.0, 2.0], max_exponent=6.0, gravity_compensation=False
+    )
     ctrl = PhasePlanePdController(p, None, 1000.0)
     assert ctrl.omega(0.5, 1.0, 0) == pytest.approx(2.0)  # λ|e| = |θ̇|
     assert ctrl.omega(3.0, 0.0, 0) == pytest.approx(1.0 + math.exp(-12.0))  # far: least damping
@@ -395,20 +450,53 @@ def test_phase_plane_pd_law_with_gravity():
 
 # --- integrals: anti-windup, clamp, bumpless start -------------------------------------------------
 
+
 def integral_laws(model):
     """(law, controller factory taking anti_windup, diagnostics key of joint 1's integral)."""
     return [
-        ("pid", lambda aw, lim=None: PidController(PidParams(ki=[2.0, 2.0], anti_windup=aw, integral_limit_nm=lim), None, 200.0), "integral_1_nm"),
-        ("feedforward", lambda aw, lim=None: FeedforwardController(FeedforwardParams(anti_windup=aw, integral_limit_nm=lim), model, 200.0), "integral_1_nm"),
-        ("computed-torque", lambda aw, lim=None: ComputedTorqueController(ComputedTorqueParams(anti_windup=aw, integral_limit_rad_s2=lim), model, 200.0), "integral_1_rad_s2"),
-        ("nonlinear-pid", lambda aw, lim=None: NonlinearPidController(NonlinearPidParams(anti_windup=aw, integral_limit_nm=lim), None, 200.0), "integral_1_nm"),
-        ("phase-plane-pd", lambda aw, lim=None: PhasePlanePdController(PhasePlanePdParams(ki=[1.0, 1.0], anti_windup=aw, integral_limit_nm=lim), model, 200.0), "integral_1_nm"),
+        (
+            "pid",
+            lambda aw, lim=None: PidController(
+                PidParams(ki=[2.0, 2.0], anti_windup=aw, integral_limit_nm=lim), None, 200.0
+            ),
+            "integral_1_nm",
+        ),
+        (
+            "feedforward",
+            lambda aw, lim=None: FeedforwardController(
+                FeedforwardParams(anti_windup=aw, integral_limit_nm=lim), model, 200.0
+            ),
+            "integral_1_nm",
+        ),
+        (
+            "computed-torque",
+            lambda aw, lim=None: ComputedTorqueController(
+                ComputedTorqueParams(anti_windup=aw, integral_limit_rad_s2=lim), model, 200.0
+            ),
+            "integral_1_rad_s2",
+        ),
+        (
+            "nonlinear-pid",
+            lambda aw, lim=None: NonlinearPidController(
+                NonlinearPidParams(anti_windup=aw, integral_limit_nm=lim), None, 200.0
+            ),
+            "integral_1_nm",
+        ),
+        (
+            "phase-plane-pd",
+            lambda aw, lim=None: PhasePlanePdController(
+                PhasePlanePdParams(ki=[1.0, 1.0], anti_windup=aw, integral_limit_nm=lim), model, 200.0
+            ),
+            "integral_1_nm",
+        ),
     ]
 
 
 def _constant_error_inputs(err):
     q = np.array([0.8, 2.4])
-    return JointState(q=q, qd=np.zeros(2)), Reference(q=q + np.asarray(err, float), qd=np.zeros(2), qdd=np.zeros(2), t_s=0.0)
+    return JointState(q=q, qd=np.zeros(2)), Reference(
+        q=q + np.asarray(err, float), qd=np.zeros(2), qdd=np.zeros(2), t_s=0.0
+    )
 
 
 @pytest.mark.parametrize("law", [x[0] for x in integral_laws(rig())])
@@ -506,7 +594,10 @@ def test_feedforward_forgets_its_table_when_the_reference_changes():
     from sepa.robots import rig
 
     ff = create_controller("feedforward", ControllerParams(name="feedforward"), rig(), 100.0)
-    moving = lambda t: (np.array([1.0 + t, 2.0 + t]), np.array([1.0, 1.0]), np.array([5.0, -5.0]))
+
+    def moving(t):
+        return (np.array([1.0 + t, 2.0 + t]), np.array([1.0, 1.0]), np.array([5.0, -5.0]))
+
     ff.prepare(moving, 0.0, 1.0, 100.0)
     state = JointState(np.array([1.5, 2.5]), np.zeros(2))
     hold = Reference(np.array([1.5, 2.5]), np.zeros(2), np.zeros(2), 0.5)  # a hold at t = 0.5 s

@@ -9,17 +9,30 @@ import pytest
 from pydantic import BaseModel, ValidationError
 
 from sepa.controllers import (
-    CONTROLLER_NAMES, ComputedTorqueParams, ControllerParams, JointState, ModulatedPdController, ModulatedPdParams,
-    NonlinearPidController, NonlinearPidParams, PhasePlanePdController, PhasePlanePdParams, PidController, PidParams,
-    Reference, RobustComputedTorqueParams, SlidingModeParams,
+    CONTROLLER_NAMES,
+    ComputedTorqueParams,
+    ControllerParams,
+    JointState,
+    ModulatedPdController,
+    ModulatedPdParams,
+    NonlinearPidController,
+    NonlinearPidParams,
+    PhasePlanePdController,
+    PhasePlanePdParams,
+    PidController,
+    PidParams,
+    Reference,
+    RobustComputedTorqueParams,
+    SlidingModeParams,
+    units,
 )
-from sepa.controllers import units
 from sepa.controllers.params import PARAMS_KEYS
 
 RNG = np.random.default_rng(20240611)
 
 
 # --- parameters ------------------------------------------------------------------------------------
+
 
 def test_defaults_build_every_sub_model_and_name_alone_switches_law():
     p = ControllerParams()
@@ -42,14 +55,34 @@ def test_unknown_keys_are_refused_at_every_level():
 
 def test_every_field_has_a_description_and_gains_name_their_unit():
     unit_tokens = ("N·m", "1/s", "rad", "dimensionless", "s/rad")
-    gain_like = {"kp", "kd", "kv", "ki", "k", "k0", "k1", "k2", "b0", "b1", "lam", "q", "disturbance_bound",
-                 "boundary_layer", "min_damping", "alpha", "integral_limit_nm", "integral_limit_rad_s2"}
+    gain_like = {
+        "kp",
+        "kd",
+        "kv",
+        "ki",
+        "k",
+        "k0",
+        "k1",
+        "k2",
+        "b0",
+        "b1",
+        "lam",
+        "q",
+        "disturbance_bound",
+        "boundary_layer",
+        "min_damping",
+        "alpha",
+        "integral_limit_nm",
+        "integral_limit_rad_s2",
+    }
     for key in PARAMS_KEYS.values():
         model = type(getattr(ControllerParams(), key))
         for name, field in model.model_fields.items():
             assert field.description, f"{key}.{name} has no description"
             if name in gain_like:
-                assert any(t in field.description for t in unit_tokens), f"{key}.{name}: no unit in {field.description!r}"
+                assert any(t in field.description for t in unit_tokens), (
+                    f"{key}.{name}: no unit in {field.description!r}"
+                )
 
 
 def test_gains_are_two_element_finite_non_negative_lists():
@@ -105,6 +138,7 @@ def test_params_are_immutable():
 
 # --- units ------------------------------------------------------------------------------------------
 
+
 def test_numeric_example_kp_5_volts_is_4_651_nm_per_rad():
     assert units.volts_gain_to_torque(5.0, "position") == pytest.approx(5 * 0.276 / 0.2967, rel=1e-12)
     assert units.volts_gain_to_torque(5.0, "position") == pytest.approx(4.651, abs=5e-4)
@@ -118,8 +152,12 @@ def test_numeric_example_kp_5_volts_is_4_651_nm_per_rad():
 def test_gain_conversions_round_trip(kind):
     for _ in range(20):
         v = float(RNG.uniform(0.0, 100.0))
-        calib = dict(ka=float(RNG.uniform(0.5, 2)), kt=float(RNG.uniform(0.1, 0.5)),
-                     pot_gain=float(RNG.uniform(0.1, 0.5)), tach_gain=float(RNG.uniform(2, 10)))
+        calib = dict(
+            ka=float(RNG.uniform(0.5, 2)),
+            kt=float(RNG.uniform(0.1, 0.5)),
+            pot_gain=float(RNG.uniform(0.1, 0.5)),
+            tach_gain=float(RNG.uniform(2, 10)),
+        )
         there = units.volts_gain_to_torque(v, kind, **calib)
         assert units.torque_gain_to_volts(there, kind, **calib) == pytest.approx(v, rel=1e-13)
     with pytest.raises(ValueError, match="unknown gain kind"):
@@ -178,10 +216,16 @@ def test_converted_nonlinear_sets_give_the_source_volts_law_times_ka_kt():
     """The converted torque law equals ka·kt × the source's law written in sensor/command volts."""
     kakt = units.KA_A_PER_V * units.KT_NM_PER_A
     sat = np.zeros(2, bool)
-    mpd = ModulatedPdController(ModulatedPdParams(**units.source_gains_to_params("modulated-pd", speed_signal="tach")), None, 200.0)
+    mpd = ModulatedPdController(
+        ModulatedPdParams(**units.source_gains_to_params("modulated-pd", speed_signal="tach")), None, 200.0
+    )
     ppd = PhasePlanePdController(
-        PhasePlanePdParams(**units.source_gains_to_params("phase-plane-pd", speed_signal="tach"), gravity_compensation=False),
-        None, 200.0)
+        PhasePlanePdParams(
+            **units.source_gains_to_params("phase-plane-pd", speed_signal="tach"), gravity_compensation=False
+        ),
+        None,
+        200.0,
+    )
     for _ in range(50):
         e_v, w_v = _volts_state(RNG)
         state, ref = _rad_inputs(e_v, w_v)
@@ -197,18 +241,26 @@ def test_converted_nonlinear_sets_give_the_source_volts_law_times_ka_kt():
 def test_converted_pid_and_nonlinear_pid_sets_give_the_source_volts_law_times_ka_kt():
     kakt = units.KA_A_PER_V * units.KT_NM_PER_A
     sat = np.zeros(2, bool)
-    pid = PidController(PidParams(**units.source_gains_to_params("pid", speed_signal="pot"), derivative_on="error"), None, 200.0)
-    npid = NonlinearPidController(NonlinearPidParams(**units.source_gains_to_params("nonlinear-pid", speed_signal="pot")), None, 200.0)
+    pid = PidController(
+        PidParams(**units.source_gains_to_params("pid", speed_signal="pot"), derivative_on="error"), None, 200.0
+    )
+    npid = NonlinearPidController(
+        NonlinearPidParams(**units.source_gains_to_params("nonlinear-pid", speed_signal="pot")), None, 200.0
+    )
     for _ in range(50):
         e_v = RNG.uniform(-3.0, 3.0, 2)
         ed_v = RNG.uniform(-2.0, 2.0, 2)  # de_V/dt, V/s of the potentiometer signal
         q = np.array([1.0, 2.5])
         state = JointState(q=q.copy(), qd=np.zeros(2))
-        ref = Reference(q=q + e_v * units.POT_GAIN_RAD_PER_V, qd=ed_v * units.POT_GAIN_RAD_PER_V, qdd=np.zeros(2), t_s=0.0)
+        ref = Reference(
+            q=q + e_v * units.POT_GAIN_RAD_PER_V, qd=ed_v * units.POT_GAIN_RAD_PER_V, qdd=np.zeros(2), t_s=0.0
+        )
         pid.reset(0.0, state, ref)
         npid.reset(0.0, state, ref)
         assert pid.update(0.0, 0.005, state, ref, sat) == pytest.approx(kakt * (3.0 * e_v + 1.0 * ed_v), rel=1e-9)
         # u = kp K(e) e + kv (K + e K') ė, hyperbolic K0 = K1 = K2 = 0.5 in volts
         k = 0.5 + 0.5 * (1.0 - 1.0 / np.cosh(0.5 * e_v))
         slope = k + 0.5 * e_v * (np.sinh(0.5 * e_v) / np.cosh(0.5 * e_v) ** 2) * 0.5
-        assert npid.update(0.0, 0.005, state, ref, sat) == pytest.approx(kakt * (3.0 * k * e_v + 1.0 * slope * ed_v), rel=1e-9)
+        assert npid.update(0.0, 0.005, state, ref, sat) == pytest.approx(
+            kakt * (3.0 * k * e_v + 1.0 * slope * ed_v), rel=1e-9
+        )

@@ -15,10 +15,12 @@ from sepa.doctor import checks as ck
 from sepa.doctor.checks import NA, OK, PROBLEM, STATUSES, WARNING, LoopNeeds, ProcessLimits, UnitLimits
 
 NEEDS = LoopNeeds(rate_hz=1000.0, fifo_priority=80, lock_memory=True, cpus=None, backend="sim")
-PROC_CAPLESS = ProcessLimits(rtprio=(0.0, 0.0), memlock=(8 * 2**20, 8 * 2**20), cap_sys_nice=False,
-                             cap_ipc_lock=False, vm_size_bytes=200 * 2**20)
-SERVICE = UnitLimits(path="/etc/systemd/system/sepa.service", installed=True, rtprio=90.0, memlock=math.inf,
-                     user="sepa")
+PROC_CAPLESS = ProcessLimits(
+    rtprio=(0.0, 0.0), memlock=(8 * 2**20, 8 * 2**20), cap_sys_nice=False, cap_ipc_lock=False, vm_size_bytes=200 * 2**20
+)
+SERVICE = UnitLimits(
+    path="/etc/systemd/system/sepa.service", installed=True, rtprio=90.0, memlock=math.inf, user="sepa"
+)
 
 
 def tree(root: Path, files: dict[str, str | bytes]) -> Path:
@@ -53,6 +55,7 @@ def assert_finding(f: ck.Finding, status: str, *words: str) -> None:
 
 # --- helpers -------------------------------------------------------------------------------------
 
+
 def test_cpulist_round_trip():
     assert ck.parse_cpulist("0-3,6,8-9\n") == [0, 1, 2, 3, 6, 8, 9]
     assert ck.parse_cpulist("") == [] and ck.parse_cpulist(None) == []
@@ -72,24 +75,45 @@ def test_systemd_limit_values():
 
 # --- kernel --------------------------------------------------------------------------------------
 
-@pytest.mark.parametrize("files, status, word", [
-    ({"proc/version": "Linux version 6.1.0-rt-amd64 (x) #1 SMP PREEMPT_RT Debian"}, OK, "PREEMPT_RT"),
-    ({"proc/version": "Linux version 6.12.0 (x) #1 SMP PREEMPT_DYNAMIC", "sys/kernel/realtime": "1"}, OK, "PREEMPT_RT"),
-    ({"proc/version": "Linux version 4.19.0-rt (x) #1 SMP PREEMPT RT"}, OK, "PREEMPT_RT"),
-    ({"proc/version": "Linux version 6.8.0 (x) #1 SMP PREEMPT_DYNAMIC Mon"}, WARNING, "mode unknown"),
-    ({"proc/version": "Linux version 6.8.0 (x) #1 SMP PREEMPT_DYNAMIC",
-      "sys/kernel/debug/sched/preempt": "none voluntary (full)"}, WARNING, "preempt=full"),
-    ({"proc/version": "Linux version 6.8.0 (x) #1 SMP PREEMPT_DYNAMIC",
-      "sys/kernel/debug/sched/preempt": "none (voluntary) full"}, PROBLEM, "preempt=voluntary"),
-    ({"proc/version": "Linux version 5.10.0 (x) #1 SMP PREEMPT Tue"}, WARNING, "low-latency"),
-    ({"proc/version": "Linux version 5.10.0-amd64 (x) #1 SMP Debian"}, PROBLEM, "no kernel preemption"),
-])
+
+@pytest.mark.parametrize(
+    "files, status, word",
+    [
+        ({"proc/version": "Linux version 6.1.0-rt-amd64 (x) #1 SMP PREEMPT_RT Debian"}, OK, "PREEMPT_RT"),
+        (
+            {"proc/version": "Linux version 6.12.0 (x) #1 SMP PREEMPT_DYNAMIC", "sys/kernel/realtime": "1"},
+            OK,
+            "PREEMPT_RT",
+        ),
+        ({"proc/version": "Linux version 4.19.0-rt (x) #1 SMP PREEMPT RT"}, OK, "PREEMPT_RT"),
+        ({"proc/version": "Linux version 6.8.0 (x) #1 SMP PREEMPT_DYNAMIC Mon"}, WARNING, "mode unknown"),
+        (
+            {
+                "proc/version": "Linux version 6.8.0 (x) #1 SMP PREEMPT_DYNAMIC",
+                "sys/kernel/debug/sched/preempt": "none voluntary (full)",
+            },
+            WARNING,
+            "preempt=full",
+        ),
+        (
+            {
+                "proc/version": "Linux version 6.8.0 (x) #1 SMP PREEMPT_DYNAMIC",
+                "sys/kernel/debug/sched/preempt": "none (voluntary) full",
+            },
+            PROBLEM,
+            "preempt=voluntary",
+        ),
+        ({"proc/version": "Linux version 5.10.0 (x) #1 SMP PREEMPT Tue"}, WARNING, "low-latency"),
+        ({"proc/version": "Linux version 5.10.0-amd64 (x) #1 SMP Debian"}, PROBLEM, "no kernel preemption"),
+    ],
+)
 def test_kernel(tmp_path, files, status, word):
     f = ck.check_kernel(tree(tmp_path, files))
     assert_finding(f, status, word)
 
 
 # --- governor, SMT ---------------------------------------------------------------------------
+
 
 def test_governor_no_cpufreq_is_ok(tmp_path):
     assert_finding(ck.check_governor(tree(tmp_path, cpus(2))), OK, "no cpufreq")
@@ -101,8 +125,13 @@ def test_governor_performance_everywhere_is_ok(tmp_path):
 
 
 def test_governor_powersave_is_a_warning_naming_the_cpu(tmp_path):
-    files = cpus(2, **{"sys/devices/system/cpu/cpu0/cpufreq/scaling_governor": "performance",
-                       "sys/devices/system/cpu/cpu1/cpufreq/scaling_governor": "powersave"})
+    files = cpus(
+        2,
+        **{
+            "sys/devices/system/cpu/cpu0/cpufreq/scaling_governor": "performance",
+            "sys/devices/system/cpu/cpu1/cpufreq/scaling_governor": "powersave",
+        },
+    )
     f = ck.check_governor(tree(tmp_path, files))
     assert_finding(f, WARNING, "cpu1 powersave")
     assert "cpu0" not in f.value and "performance" in f.fix
@@ -121,6 +150,7 @@ def test_smt_not_reported_is_ok(tmp_path):
 
 
 # --- isolation and IRQ affinity ------------------------------------------------------------------
+
 
 def test_isolation_none(tmp_path):
     f = ck.check_isolation(tree(tmp_path, cpus(4, **{"sys/devices/system/cpu/isolated": "\n"})), NEEDS)
@@ -172,8 +202,15 @@ def test_irq_affinity_without_an_isolated_or_pinned_cpu_is_na(tmp_path):
 
 
 def test_irq_affinity_an_interrupt_on_the_isolated_cpu_is_a_warning(tmp_path):
-    root = tree(tmp_path, cpus(4, **{"sys/devices/system/cpu/isolated": "3"}, **irq(24, "0-3", "eth0"),
-                               **irq(25, "0-3", "xhci_hcd", effective="0")))
+    root = tree(
+        tmp_path,
+        cpus(
+            4,
+            **{"sys/devices/system/cpu/isolated": "3"},
+            **irq(24, "0-3", "eth0"),
+            **irq(25, "0-3", "xhci_hcd", effective="0"),
+        ),
+    )
     f = ck.check_irq_affinity(root, NEEDS)
     assert_finding(f, WARNING, "1 device interrupt", "24 (eth0)")
     assert "25" not in f.value  # its effective affinity is CPU 0
@@ -187,12 +224,15 @@ def test_irq_affinity_moved_off_the_pinned_cpu_is_ok(tmp_path):
 
 # --- cpu_dma_latency -------------------------------------------------------------------------
 
+
 def idle_states(latencies_us: list[int], disabled: tuple[int, ...] = (), n: int = 2) -> dict[str, str]:
     files = {}
     for c in range(n):
         for i, lat in enumerate(latencies_us):
             base = f"sys/devices/system/cpu/cpu{c}/cpuidle/state{i}"
-            files.update({f"{base}/name": f"C{i}", f"{base}/latency": str(lat), f"{base}/disable": "1" if i in disabled else "0"})
+            files.update(
+                {f"{base}/name": f"C{i}", f"{base}/latency": str(lat), f"{base}/disable": "1" if i in disabled else "0"}
+            )
     return files
 
 
@@ -233,12 +273,21 @@ def test_cpu_dma_latency_deep_c_state_against_the_period_is_a_problem(tmp_path):
 
 # --- RT throttling ---------------------------------------------------------------------------
 
-@pytest.mark.parametrize("runtime, status, word", [
-    ("-1", OK, "off"), ("950000", OK, "95%"), ("600000", WARNING, "60%"), ("0", PROBLEM, "0%"),
-    ("garbage", WARNING, "unreadable"),
-])
+
+@pytest.mark.parametrize(
+    "runtime, status, word",
+    [
+        ("-1", OK, "off"),
+        ("950000", OK, "95%"),
+        ("600000", WARNING, "60%"),
+        ("0", PROBLEM, "0%"),
+        ("garbage", WARNING, "unreadable"),
+    ],
+)
 def test_rt_throttling(tmp_path, runtime, status, word):
-    root = tree(tmp_path, {"proc/sys/kernel/sched_rt_runtime_us": runtime, "proc/sys/kernel/sched_rt_period_us": "1000000"})
+    root = tree(
+        tmp_path, {"proc/sys/kernel/sched_rt_runtime_us": runtime, "proc/sys/kernel/sched_rt_period_us": "1000000"}
+    )
     assert_finding(ck.check_rt_throttling(root), status, word)
 
 
@@ -254,18 +303,33 @@ def test_find_unit_prefers_the_installed_unit_and_applies_drop_ins(tmp_path):
     u = ck.find_unit(root, shipped)
     assert u == UnitLimits(str(shipped), False, 90.0, math.inf, False, "sepa")
     assert ck.find_unit(root, None) is None
-    tree(root, {"etc/systemd/system/sepa.service": UNIT,
-                "etc/systemd/system/sepa.service.d/10-limits.conf": "[Service]\nLimitRTPRIO=50\nLimitMEMLOCK=64M\n",
-                "etc/systemd/system/sepa.service.d/20-rt.conf": "[Service]\nRestrictRealtime=yes\n"})
+    tree(
+        root,
+        {
+            "etc/systemd/system/sepa.service": UNIT,
+            "etc/systemd/system/sepa.service.d/10-limits.conf": "[Service]\nLimitRTPRIO=50\nLimitMEMLOCK=64M\n",
+            "etc/systemd/system/sepa.service.d/20-rt.conf": "[Service]\nRestrictRealtime=yes\n",
+        },
+    )
     u = ck.find_unit(root, shipped)
     assert (u.path, u.installed, u.rtprio, u.memlock, u.restrict_realtime) == (
-        "/etc/systemd/system/sepa.service", True, 50.0, 64 * 2**20, True)
+        "/etc/systemd/system/sepa.service",
+        True,
+        50.0,
+        64 * 2**20,
+        True,
+    )
 
 
 def test_systemd_default_limits_apply_where_the_unit_sets_none(tmp_path):
-    root = tree(tmp_path, {"etc/systemd/system.conf": "[Manager]\n#DefaultLimitRTPRIO=\nDefaultLimitRTPRIO=20\n",
-                           "etc/systemd/system.conf.d/mem.conf": "[Manager]\nDefaultLimitMEMLOCK=16M\n",
-                           "usr/lib/systemd/system/sepa.service": "[Service]\nUser=sepa\nLimitRTPRIO=95\n"})
+    root = tree(
+        tmp_path,
+        {
+            "etc/systemd/system.conf": "[Manager]\n#DefaultLimitRTPRIO=\nDefaultLimitRTPRIO=20\n",
+            "etc/systemd/system.conf.d/mem.conf": "[Manager]\nDefaultLimitMEMLOCK=16M\n",
+            "usr/lib/systemd/system/sepa.service": "[Service]\nUser=sepa\nLimitRTPRIO=95\n",
+        },
+    )
     u = ck.find_unit(root)
     assert (u.path, u.rtprio, u.memlock) == ("/usr/lib/systemd/system/sepa.service", 95.0, 16 * 2**20)
 
@@ -276,7 +340,7 @@ def test_a_bad_unit_value_is_named(tmp_path):
 
 
 def test_process_limits_read_capabilities_and_size_from_proc_self_status(tmp_path):
-    caps = (1 << ck.CAP_SYS_NICE)
+    caps = 1 << ck.CAP_SYS_NICE
     root = tree(tmp_path, {"proc/self/status": f"Name:\tpython\nVmSize:\t  2048 kB\nCapEff:\t{caps:016x}\n"})
     p = ProcessLimits.current(root)
     assert (p.cap_sys_nice, p.cap_ipc_lock, p.vm_size_bytes) == (True, False, 2048 * 1024)
@@ -292,7 +356,9 @@ def test_rtprio_states():
     assert_finding(f, PROBLEM, "LimitRTPRIO=50", "SCHED_OTHER")
     assert "LimitRTPRIO=90" in f.fix
     assert_finding(ck.check_rtprio(NEEDS, PROC_CAPLESS, replace(SERVICE, rtprio=None)), PROBLEM, "LimitRTPRIO=unset")
-    assert_finding(ck.check_rtprio(NEEDS, PROC_CAPLESS, replace(SERVICE, restrict_realtime=True)), PROBLEM, "RestrictRealtime")
+    assert_finding(
+        ck.check_rtprio(NEEDS, PROC_CAPLESS, replace(SERVICE, restrict_realtime=True)), PROBLEM, "RestrictRealtime"
+    )
     assert_finding(ck.check_rtprio(NEEDS, PROC_CAPLESS, replace(SERVICE, rtprio=None, user="root")), OK, "root")
     shipped = replace(SERVICE, path="/src/systemd/sepa.service", installed=False)
     assert_finding(ck.check_rtprio(NEEDS, PROC_CAPLESS, shipped), OK, "shipped unit", "not installed")
@@ -310,8 +376,9 @@ def test_memlock_states():
     f = ck.check_memlock(NEEDS, PROC_CAPLESS, replace(SERVICE, memlock=float(512 * 2**20)))
     assert_finding(f, WARNING, "512.0 MiB", "once the daemon maps more")
     assert "LimitMEMLOCK=infinity" in f.fix
-    assert_finding(ck.check_memlock(NEEDS, PROC_CAPLESS, replace(SERVICE, memlock=float(64 * 2**20))), PROBLEM,
-                   "mlockall fails")
+    assert_finding(
+        ck.check_memlock(NEEDS, PROC_CAPLESS, replace(SERVICE, memlock=float(64 * 2**20))), PROBLEM, "mlockall fails"
+    )
     assert_finding(ck.check_memlock(NEEDS, PROC_CAPLESS, replace(SERVICE, memlock=None)), PROBLEM, "unset")
     assert_finding(ck.check_memlock(NEEDS, PROC_CAPLESS, None), PROBLEM, "RLIMIT_MEMLOCK soft 8.0 MiB")
     assert_finding(ck.check_memlock(NEEDS, replace(PROC_CAPLESS, cap_ipc_lock=True), None), OK, "CAP_IPC_LOCK yes")
@@ -355,8 +422,10 @@ def test_serial_without_a_latency_timer_is_ok(tmp_path):
     assert_finding(f, OK, "→ /dev/pts/3", "no latency timer")
 
 
-@pytest.mark.parametrize("timer_ms, rate_hz, status", [("1", 500.0, OK), ("16", 500.0, PROBLEM), ("2", 500.0, PROBLEM),
-                                                       ("16", 50.0, WARNING), ("4", 100.0, WARNING)])
+@pytest.mark.parametrize(
+    "timer_ms, rate_hz, status",
+    [("1", 500.0, OK), ("16", 500.0, PROBLEM), ("2", 500.0, PROBLEM), ("16", 50.0, WARNING), ("4", 100.0, WARNING)],
+)
 def test_serial_latency_timer(tmp_path, timer_ms, rate_hz, status):
     root = tree(tmp_path, {"dev/ttyUSB0": "", "sys/bus/usb-serial/devices/ttyUSB0/latency_timer": timer_ms + "\n"})
     (root / "dev/serial/by-id").mkdir(parents=True)
@@ -370,16 +439,40 @@ def test_serial_latency_timer(tmp_path, timer_ms, rate_hz, status):
 
 # --- CAN -----------------------------------------------------------------------------------------
 
-CAN = replace(NEEDS, backend="canbridge", can_interface="socketcan", can_channel="can0", can_bitrate_bit_s=1_000_000,
-              rate_hz=500.0)
+CAN = replace(
+    NEEDS,
+    backend="canbridge",
+    can_interface="socketcan",
+    can_channel="can0",
+    can_bitrate_bit_s=1_000_000,
+    rate_hz=500.0,
+)
 
 
 def ip_details(state="ERROR-ACTIVE", bitrate=1_000_000, kind="can", flags=("NOARP", "UP", "LOWER_UP")) -> dict:
     """What `ip -details -json link show can0` prints for a SocketCAN adapter (first element)."""
-    text = json.dumps([{"ifindex": 5, "ifname": "can0", "flags": list(flags), "mtu": 16, "operstate": "UP",
-                        "link_type": "can", "linkinfo": {"info_kind": kind, "info_data": {
-                            "ctrlmode": [], "state": state, "berr_counter": {"tx": 0, "rx": 0}, "restart_ms": 100,
-                            "bittiming": {"bitrate": bitrate, "sample_point": "0.875", "tq": 25}}}}])
+    text = json.dumps(
+        [
+            {
+                "ifindex": 5,
+                "ifname": "can0",
+                "flags": list(flags),
+                "mtu": 16,
+                "operstate": "UP",
+                "link_type": "can",
+                "linkinfo": {
+                    "info_kind": kind,
+                    "info_data": {
+                        "ctrlmode": [],
+                        "state": state,
+                        "berr_counter": {"tx": 0, "rx": 0},
+                        "restart_ms": 100,
+                        "bittiming": {"bitrate": bitrate, "sample_point": "0.875", "tq": 25},
+                    },
+                },
+            }
+        ]
+    )
     return json.loads(text)[0]
 
 
@@ -431,11 +524,24 @@ def test_serial_unreadable_latency_timer_is_a_warning(tmp_path):
 
 # --- all of them ---------------------------------------------------------------------------------
 
+
 def test_run_checks_reports_every_item_once(tmp_path):
     found = ck.run_checks(tmp_path, NEEDS, PROC_CAPLESS, SERVICE)
     names = [f.item for f in found]
-    assert names == ["kernel", "governor", "smt", "isolation", "irq_affinity", "cpu_dma_latency", "rt_throttling",
-                     "rlimit_rtprio", "rlimit_memlock", "swap", "serial_latency_timer", "can"]
+    assert names == [
+        "kernel",
+        "governor",
+        "smt",
+        "isolation",
+        "irq_affinity",
+        "cpu_dma_latency",
+        "rt_throttling",
+        "rlimit_rtprio",
+        "rlimit_memlock",
+        "swap",
+        "serial_latency_timer",
+        "can",
+    ]
     assert all(f.status in STATUSES for f in found)
 
 
@@ -445,8 +551,14 @@ def test_needs_from_the_shipped_configurations():
     repo = Path(__file__).resolve().parent.parent
     n = LoopNeeds.from_config(load_config(repo / "config/rig-ad512.toml").config)
     assert (n.backend, n.serial_port, n.rate_hz, n.can_channel) == ("ad512", "/tmp/sepa-ad512", 500.0, None)
-    n = LoopNeeds.from_config(load_config(repo / "config/rig-canbridge.toml",
-                                          ["daq.interface=socketcan", "daq.channel=can0"]).config)
-    assert (n.can_interface, n.can_channel, n.can_bitrate_bit_s, n.serial_port) == ("socketcan", "can0", 1_000_000, None)
+    n = LoopNeeds.from_config(
+        load_config(repo / "config/rig-canbridge.toml", ["daq.interface=socketcan", "daq.channel=can0"]).config
+    )
+    assert (n.can_interface, n.can_channel, n.can_bitrate_bit_s, n.serial_port) == (
+        "socketcan",
+        "can0",
+        1_000_000,
+        None,
+    )
     n = LoopNeeds.from_config(load_config(None, ["loop.realtime.cpus=[1]", "loop.realtime.fifo_priority=0"]).config)
     assert (n.cpus, n.fifo_priority, n.period_us) == ((1,), None, 1000.0)

@@ -43,9 +43,9 @@ def test_parse_cyclictest_counts_overflows_as_samples():
     ct = parse_cyclictest(CYCLICTEST_OUT)
     assert ct.samples == 200 and ct.overflows == 146 and int(ct.histogram.sum()) == 54
     assert (ct.min_us, ct.avg_us, ct.max_us) == (9.0, 32.0, 103.0)
-    assert ct.percentile_us(0.5) == 9.0          # rank 1
-    assert ct.percentile_us(27.0) == 19.0        # rank 54: the last histogram sample
-    assert ct.percentile_us(50.0) == math.inf    # among the overflows
+    assert ct.percentile_us(0.5) == 9.0  # rank 1
+    assert ct.percentile_us(27.0) == 19.0  # rank 54: the last histogram sample
+    assert ct.percentile_us(50.0) == math.inf  # among the overflows
     assert ct.late(10.0) == 3 + 5 + 43 + 146 and ct.late(1000.0) == 146  # bins 11, 12, 19 and the overflows
     with pytest.raises(ValueError, match="Total"):
         parse_cyclictest("000001 000002\n")
@@ -53,10 +53,21 @@ def test_parse_cyclictest_counts_overflows_as_samples():
 
 def loop_of(latency_us, compute_us, rate_hz=1000.0, missed=None) -> lat.LoopLatency:
     missed = np.zeros(len(latency_us), dtype=np.uint64) if missed is None else np.asarray(missed, dtype=np.uint64)
-    return lat.LoopLatency(rate_hz=rate_hz, period_us=1e6 / rate_hz, duration_s=len(latency_us) / rate_hz,
-                           latency_us=np.asarray(latency_us, float), compute_us=np.asarray(compute_us, float),
-                           late_cycles=int(np.count_nonzero(missed)), missed_deadlines=int(missed.sum()),
-                           fifo_priority=80, lock_memory=True, cpus=None, warnings=[], trips=[], log_dropped=0)
+    return lat.LoopLatency(
+        rate_hz=rate_hz,
+        period_us=1e6 / rate_hz,
+        duration_s=len(latency_us) / rate_hz,
+        latency_us=np.asarray(latency_us, float),
+        compute_us=np.asarray(compute_us, float),
+        late_cycles=int(np.count_nonzero(missed)),
+        missed_deadlines=int(missed.sum()),
+        fifo_priority=80,
+        lock_memory=True,
+        cpus=None,
+        warnings=[],
+        trips=[],
+        log_dropped=0,
+    )
 
 
 def test_margin_is_the_period_less_worst_wakeup_and_worst_compute():
@@ -67,10 +78,10 @@ def test_margin_is_the_period_less_worst_wakeup_and_worst_compute():
 
 
 def test_verdict_states():
-    assert lat.verdict(loop_of([10, 20], [100, 200])).status == "ok"                  # margin 780 µs
-    v = lat.verdict(loop_of([10, 500], [100, 400]))                                    # margin 100 µs
+    assert lat.verdict(loop_of([10, 20], [100, 200])).status == "ok"  # margin 780 µs
+    v = lat.verdict(loop_of([10, 500], [100, 400]))  # margin 100 µs
     assert v.status == "warning" and "margin of 100 µs" in v.text and "loop.rate_hz" in v.fix
-    v = lat.verdict(loop_of([10, 900], [100, 400]))                                    # margin −300 µs
+    v = lat.verdict(loop_of([10, 900], [100, 400]))  # margin −300 µs
     assert v.status == "problem" and "margin of -300 µs" in v.text
     v = lat.verdict(loop_of([10, 1500, 20], [100, 100, 100], missed=[0, 1, 0]))
     assert v.status == "problem" and "1 late cycle(s)" in v.text
@@ -107,14 +118,17 @@ def sepa(*args: str, timeout: float = 120) -> subprocess.CompletedProcess:
     return subprocess.run([sys.executable, "-m", "sepa", *args], capture_output=True, text=True, timeout=timeout)
 
 
-@pytest.mark.parametrize("args, message", [
-    (["--duration", "-1"], "--duration"),
-    (["--duration", "0", "--plot", "x.png"], "--plot needs a latency test"),
-    (["--plot", "x.jpg"], "must end in .png"),
-    (["--plot", "/nonexistent/x.png"], "no directory /nonexistent"),
-    (["--config", "/nonexistent/sepa.toml", "--duration", "0"], "cannot read config /nonexistent/sepa.toml"),
-    (["--duration", "0", "--bogus"], "unrecognized arguments: --bogus"),
-])
+@pytest.mark.parametrize(
+    "args, message",
+    [
+        (["--duration", "-1"], "--duration"),
+        (["--duration", "0", "--plot", "x.png"], "--plot needs a latency test"),
+        (["--plot", "x.jpg"], "must end in .png"),
+        (["--plot", "/nonexistent/x.png"], "no directory /nonexistent"),
+        (["--config", "/nonexistent/sepa.toml", "--duration", "0"], "cannot read config /nonexistent/sepa.toml"),
+        (["--duration", "0", "--bogus"], "unrecognized arguments: --bogus"),
+    ],
+)
 def test_bad_usage_exits_2_naming_it(args, message):
     proc = sepa("doctor", *args)
     assert proc.returncode == 2, proc
@@ -124,8 +138,20 @@ def test_bad_usage_exits_2_naming_it(args, message):
 def test_checks_only_text_report_lists_every_item():
     proc = sepa("doctor", "--duration", "0")
     assert proc.returncode in (0, 1), proc.stderr
-    for item in ("kernel", "governor", "smt", "isolation", "irq_affinity", "cpu_dma_latency", "rt_throttling",
-                 "rlimit_rtprio", "rlimit_memlock", "swap", "serial_latency_timer", "can"):
+    for item in (
+        "kernel",
+        "governor",
+        "smt",
+        "isolation",
+        "irq_affinity",
+        "cpu_dma_latency",
+        "rt_throttling",
+        "rlimit_rtprio",
+        "rlimit_memlock",
+        "swap",
+        "serial_latency_timer",
+        "can",
+    ):
         assert f" {item} " in proc.stdout
     assert "Overall: " in proc.stdout and "Latency test" not in proc.stdout
 
@@ -142,8 +168,15 @@ def test_doctor_end_to_end_json_and_plot(tmp_path):
         assert c["status"] in STATUSES and c["value"]
         assert bool(c["fix"]) == (c["status"] in ("warning", "problem")), c
     assert sum(doc["check_counts"].values()) == 12
-    assert doc["config"] == {"source": "<embedded default>", "rate_hz": 1000.0, "period_us": 1000.0, "backend": "sim",
-                             "fifo_priority": 80, "lock_memory": True, "cpus": None}
+    assert doc["config"] == {
+        "source": "<embedded default>",
+        "rate_hz": 1000.0,
+        "period_us": 1000.0,
+        "backend": "sim",
+        "fifo_priority": 80,
+        "lock_memory": True,
+        "cpus": None,
+    }
 
     # the loop's figures agree with each other
     L = doc["latency"]
@@ -165,10 +198,17 @@ def test_doctor_end_to_end_json_and_plot(tmp_path):
 
     # the verdict follows from them
     v = L["verdict"]
-    expected = ("problem" if loop["margin_us"] <= 0 or loop["late_cycles"] else
-                "ok" if loop["margin_us"] > lat.MARGIN_OK_SHARE * L["period_us"] else "warning")
+    expected = (
+        "problem"
+        if loop["margin_us"] <= 0 or loop["late_cycles"]
+        else "ok"
+        if loop["margin_us"] > lat.MARGIN_OK_SHARE * L["period_us"]
+        else "warning"
+    )
     assert v["status"] == expected and f"margin of {loop['margin_us']:.0f} µs" in v["text"]
-    assert doc["status"] == overall([Finding(c["item"], c["status"], "") for c in doc["checks"]], lat.Verdict(v["status"], ""))
+    assert doc["status"] == overall(
+        [Finding(c["item"], c["status"], "") for c in doc["checks"]], lat.Verdict(v["status"], "")
+    )
     assert proc.returncode == (1 if doc["status"] == "problem" else 0)
 
     # cyclictest beside it, when installed
@@ -176,7 +216,12 @@ def test_doctor_end_to_end_json_and_plot(tmp_path):
     if find_cyclictest() is None:
         assert ct["status"].startswith("not installed") and ct["command"] is None
     elif ct["status"] == "ran":
-        assert ct["samples"] == n and f"-l {n}" in ct["command"] and "-i 1000" in ct["command"] and "-p 80" in ct["command"]
+        assert (
+            ct["samples"] == n
+            and f"-l {n}" in ct["command"]
+            and "-i 1000" in ct["command"]
+            and "-p 80" in ct["command"]
+        )
         assert "--laptop" in ct["command"]  # like the loop, it leaves /dev/cpu_dma_latency alone
         finite = [x for x in (ct["p50_us"], ct["p90_us"], ct["p99_us"]) if x is not None]
         assert finite == sorted(finite) and ct["min_us"] <= ct["max_us"]
@@ -196,8 +241,20 @@ def test_cyclictest_beside_runs_at_the_loops_period_priority_and_cpus():
         assert run.command is None and run.result is None
         return
     assert run.status == "ran" and run.result.samples == 100
-    assert run.command[1:] == ["-m", "-p", "70", "-i", "2000", "-l", "100", "-q", "-h", str(HISTOGRAM_US),
-                               "--laptop", "--affinity=0"]
+    assert run.command[1:] == [
+        "-m",
+        "-p",
+        "70",
+        "-i",
+        "2000",
+        "-l",
+        "100",
+        "-q",
+        "-h",
+        str(HISTOGRAM_US),
+        "--laptop",
+        "--affinity=0",
+    ]
 
 
 def test_the_two_functions_mount_on_any_parser(capsys):

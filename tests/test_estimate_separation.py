@@ -7,7 +7,9 @@ from sepa.run import Runtime
 
 
 def runtime(tmp_path, *overrides):
-    return Runtime(load_config(None, ["sim.time_base=lockstep", *overrides]), log_path=tmp_path / "x.mcap", duration_s=1.0)
+    return Runtime(
+        load_config(None, ["sim.time_base=lockstep", *overrides]), log_path=tmp_path / "x.mcap", duration_s=1.0
+    )
 
 
 def test_estimate_and_plant_are_distinct_objects(tmp_path):
@@ -22,8 +24,11 @@ def test_estimate_and_plant_are_distinct_objects(tmp_path):
 
 def test_a_wrong_estimate_leaves_the_plant_untouched(tmp_path):
     right = runtime(tmp_path)
-    wrong = runtime(tmp_path, "controller.model.form=coefficients",
-                    "controller.model.coefficients={a11 = 1.0, a22 = 1.0, a12 = 0.1}")
+    wrong = runtime(
+        tmp_path,
+        "controller.model.form=coefficients",
+        "controller.model.coefficients={a11 = 1.0, a22 = 1.0, a12 = 0.1}",
+    )
     assert wrong.estimate.a11 == 1.0 and wrong.estimate.a12 == 0.1
     assert wrong.driver.true_model.a11 == pytest.approx(right.driver.true_model.a11)
     assert wrong.driver.true_model.a12 == pytest.approx(right.driver.true_model.a12)

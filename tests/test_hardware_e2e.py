@@ -35,17 +35,17 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-
 from _loop_helpers import REPO, config_path, finish, first_set, guard_bit, rms, sepa_command, tracking
+
 from sepa.config import load_config
+from sepa.drivers.canbridge import control_request
+from sepa.drivers.canbridge import read_record as read_bridge_record
+from sepa.drivers.emulators.ad512 import read_record as read_ad512_record
+from sepa.drivers.emulators.ad512 import send_control
 from sepa.loop import RunTask
 from sepa.recorder.reader import read_log
 from sepa.run import Runtime
 from sepa.states import STATE_CODES
-from sepa.drivers.emulators.ad512 import read_record as read_ad512_record
-from sepa.drivers.emulators.ad512 import send_control
-from sepa.drivers.canbridge import control_request
-from sepa.drivers.canbridge import read_record as read_bridge_record
 
 AD512_CONFIG = config_path("rig-ad512")
 CAN_CONFIG = config_path("rig-canbridge")
@@ -59,10 +59,18 @@ MIN_CYCLE_SHARE = 0.5
 WAIT_S = 20.0
 
 #: what makes real-time runs robust on a shared VM (see the module doc)
-ROBUST = ["guards.max_consecutive_missed=1000", "guards.max_stall_s=1.0", "loop.realtime.lock_memory=false",
-          "daq.read_timeout_s=0.1", "daq.write_timeout_s=0.1"]
+ROBUST = [
+    "guards.max_consecutive_missed=1000",
+    "guards.max_stall_s=1.0",
+    "loop.realtime.lock_memory=false",
+    "daq.read_timeout_s=0.1",
+    "daq.write_timeout_s=0.1",
+]
 AD512_ROBUST = ROBUST + ["daq.ad512.request_timeout_s=0.02", "daq.ad512.watchdog_timeout_ms=250"]
-CAN_ROBUST = ROBUST + ["daq.canbridge.daemon_heartbeat_timeout_ms=500", "daq.canbridge.bridge_heartbeat_timeout_ms=1000"]
+CAN_ROBUST = ROBUST + [
+    "daq.canbridge.daemon_heartbeat_timeout_ms=500",
+    "daq.canbridge.bridge_heartbeat_timeout_ms=1000",
+]
 
 _channels = itertools.count()
 
@@ -127,7 +135,7 @@ class FaultAt(RunTask):
     def after_cycle(self, loop, t_s: float) -> bool:
         if self.fault_cycle is None and t_s >= self.t_fault_s:
             self.inject(loop)
-            self.fault_cycle = loop.counters.cycles     # the next cycle is the first after the fault
+            self.fault_cycle = loop.counters.cycles  # the next cycle is the first after the fault
         return super().after_cycle(loop, t_s)
 
 
@@ -173,7 +181,7 @@ def assert_safe_from_trip_on(run, guard: str, reason_part: str) -> int:
     c = run.cycles
     k = first_set(c["guard_mask"], guard_bit(guard))
     assert k is not None and k > 0
-    assert c["drive_enable"][k - 1] == 1                       # it was driving until then
+    assert c["drive_enable"][k - 1] == 1  # it was driving until then
     assert np.all(c["card_units"][k:] == 0.0)
     assert np.all(c["drive_enable"][k:] == 0)
     assert np.all(c["state"][k:] == STATE_CODES["faulted"])
@@ -204,13 +212,29 @@ def ad512_emulator(tmp_path_factory):
     """`sepa emulate ad512` in its own process, on the link of config/rig-ad512.toml."""
     d = tmp_path_factory.mktemp("ad512")
     link, ctl, record = unique("ad512"), unique("ad512-ctl"), str(d / "ad512.jsonl")
-    proc = subprocess.Popen([*sepa_command(), "emulate", "ad512", "--pty-link", link, "--config", str(AD512_CONFIG),
-                             "--fault-socket", ctl, "--record", record], cwd=REPO,
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    proc = subprocess.Popen(
+        [
+            *sepa_command(),
+            "emulate",
+            "ad512",
+            "--pty-link",
+            link,
+            "--config",
+            str(AD512_CONFIG),
+            "--fault-socket",
+            ctl,
+            "--record",
+            record,
+        ],
+        cwd=REPO,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
     try:
         line = readline(proc)
         assert "ad512 emulator" in line and link in line, line
-        readline(proc)                                       # the fault-socket line
+        readline(proc)  # the fault-socket line
         yield {"link": link, "ctl": ctl, "record": record}
     finally:
         stop_process(proc)
@@ -267,7 +291,7 @@ def test_ad512_dropped_reply_is_retransmitted_without_a_trip(tmp_path, ad512_emu
     # the retransmission (same SEQ) was answered from the card's cache, not executed twice
     dup = [e for e in ad512_events(emu, dropped[0]["t_s"], "duplicate") if e["seq"] == dropped[0]["seq"]]
     assert dup and dup[0]["type"] == dropped[0]["type"]
-    assert np.all(np.diff(run.cycles["cycle"]) == 1)             # every cycle recorded, none lost
+    assert np.all(np.diff(run.cycles["cycle"]) == 1)  # every cycle recorded, none lost
 
 
 def test_ad512_unplugged_trips_the_driver_guard_and_goes_safe(tmp_path, ad512_emulator):
@@ -308,12 +332,28 @@ def test_ad512_watchdog_zeroes_the_card_when_the_daemon_is_killed(tmp_path, ad51
     emu = ad512_emulator
     t0 = time.monotonic()
     log = tmp_path / "killed.mcap"
-    daemon = subprocess.Popen([*sepa_command(), "run", "--config", str(AD512_CONFIG), "--duration", "60", "--log", str(log),
-                               *(f"--set={o}" for o in ad512_overrides(emu))],
-                              cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    daemon = subprocess.Popen(
+        [
+            *sepa_command(),
+            "run",
+            "--config",
+            str(AD512_CONFIG),
+            "--duration",
+            "60",
+            "--log",
+            str(log),
+            *(f"--set={o}" for o in ad512_overrides(emu)),
+        ],
+        cwd=REPO,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
     try:
         driving = wait_for(lambda: [e for e in ad512_events(emu, t0, "outputs") if e["drive_enable"]], 30.0)
-        assert driving, f"the daemon never drove the card: {daemon.poll()} {daemon.stderr.read() if daemon.poll() else ''}"
+        assert driving, (
+            f"the daemon never drove the card: {daemon.poll()} {daemon.stderr.read() if daemon.poll() else ''}"
+        )
         time.sleep(0.3)
         assert daemon.poll() is None
         t_kill = time.monotonic()
@@ -328,7 +368,7 @@ def test_ad512_watchdog_zeroes_the_card_when_the_daemon_is_killed(tmp_path, ad51
     assert wd, "the card's watchdog never fired after the daemon was killed"
     assert wd[0]["timeout_ms"] == 250 and wd[0]["deadline_s"] - wd[0]["last_request_t_s"] == pytest.approx(0.25)
     before = [e for e in ad512_events(emu, t0, "outputs") if e["t_s"] < wd[0]["t_s"]]
-    assert before[-1]["drive_enable"] is True and before[-1]["ao"] != [2048, 2048]   # live until the watchdog
+    assert before[-1]["drive_enable"] is True and before[-1]["ao"] != [2048, 2048]  # live until the watchdog
     after = ad512_events(emu, wd[0]["t_s"], "outputs")
     assert after[0]["cause"] == "watchdog" and after[0]["ao"] == [2048, 2048] and after[0]["drive_enable"] is False
     assert not any(e["drive_enable"] for e in after)
@@ -340,8 +380,12 @@ def test_ad512_watchdog_zeroes_the_card_when_the_daemon_is_killed(tmp_path, ad51
 
 # --- CAN bridge, in this process (virtual bus) ---------------------------------------------------
 def can_inprocess_overrides(tmp_path: Path, extra=()) -> list[str]:
-    return [f"daq.channel=e2e-{os.getpid()}-{next(_channels)}",
-            f"daq.canbridge.emulator.record_path={tmp_path / 'bridge.jsonl'}", *CAN_ROBUST, *extra]
+    return [
+        f"daq.channel=e2e-{os.getpid()}-{next(_channels)}",
+        f"daq.canbridge.emulator.record_path={tmp_path / 'bridge.jsonl'}",
+        *CAN_ROBUST,
+        *extra,
+    ]
 
 
 def test_canbridge_in_process_tracks_like_the_simulated_backend(tmp_path, sim_errors):
@@ -354,7 +398,9 @@ def test_canbridge_in_process_tracks_like_the_simulated_backend(tmp_path, sim_er
     (check,) = run.log.events_of("link_check")
     assert check["backend"] == "canbridge" and check["verdict"] == "ok" and check["syncs"] == 16
     assert 0.0 < check["round_trip_p50_s"] <= check["budget_s"] and check["dead_man"] == "heartbeat consumer (1016h)"
-    assert not run.log.events_of("warning") or all("bridge node" not in w["message"] for w in run.log.events_of("warning"))
+    assert not run.log.events_of("warning") or all(
+        "bridge node" not in w["message"] for w in run.log.events_of("warning")
+    )
     rec = read_bridge_record(tmp_path / "bridge.jsonl")
     assert any(e["event"] == "outputs" and e["drive_enable"] for e in rec)
     last = [e for e in rec if e["event"] == "outputs"][-1]
@@ -371,12 +417,24 @@ def test_canbridge_module_without_fault_objects_is_refused_or_accepted_with_logg
     variant = ["daq.canbridge.emulator.omit_objects=[0x1029, 0x6206, 0x6207, 0x6443, 0x6444]"]
     with pytest.raises(SepaError, match="accept_module_fault_defaults = true"):
         run_realtime(tmp_path, CAN_CONFIG, can_inprocess_overrides(tmp_path, variant), FAULT_RUN_S, name="refused")
-    run = run_realtime(tmp_path, CAN_CONFIG, can_inprocess_overrides(
-        tmp_path, variant + ["daq.canbridge.accept_module_fault_defaults=true"]), FAULT_RUN_S)
+    run = run_realtime(
+        tmp_path,
+        CAN_CONFIG,
+        can_inprocess_overrides(tmp_path, variant + ["daq.canbridge.accept_module_fault_defaults=true"]),
+        FAULT_RUN_S,
+    )
     assert run.summary["state"] == "completed" and run.summary["trips"] == []
     warned = [e["message"] for e in run.log.events_of("warning") if e["message"].startswith("bridge node 1:")]
     assert len(warned) == 7 and all("not configured" in w for w in warned)
-    for index in ("1029h sub 1", "6206h sub 1", "6207h sub 1", "6443h sub 1", "6443h sub 2", "6444h sub 1", "6444h sub 2"):
+    for index in (
+        "1029h sub 1",
+        "6206h sub 1",
+        "6207h sub 1",
+        "6443h sub 1",
+        "6443h sub 2",
+        "6444h sub 1",
+        "6444h sub 2",
+    ):
         assert any(index in w for w in warned), index
     assert all(w in run.rt.warnings for w in warned)
 
@@ -387,7 +445,7 @@ def test_canbridge_module_with_node_guarding_instead_of_1016h_runs(tmp_path):
     assert run.summary["state"] == "completed" and run.summary["trips"] == []
     (check,) = run.log.events_of("link_check")
     assert check["dead_man"] == "node guarding (100Ch/100Dh)"
-    assert run.rt.driver.stats.extra["life_guarding"] == "armed: 20 ms × 25"     # the 500 ms of CAN_ROBUST
+    assert run.rt.driver.stats.extra["life_guarding"] == "armed: 20 ms × 25"  # the 500 ms of CAN_ROBUST
     rec = read_bridge_record(tmp_path / "bridge.jsonl")
     assert any(e["event"] == "life_guarding_armed" for e in rec)
     assert not any(e["event"] == "life_guarding_lost" for e in rec)
@@ -395,9 +453,13 @@ def test_canbridge_module_with_node_guarding_instead_of_1016h_runs(tmp_path):
 
 def test_canbridge_lost_bridge_heartbeat_trips_the_driver_guard(tmp_path):
     task = FaultAt(FAULT_RUN_S, FAULT_AT_S, lambda loop: loop.p.driver.emulator.inject("stop_heartbeat"))
-    run = run_realtime(tmp_path, CAN_CONFIG,
-                       can_inprocess_overrides(tmp_path, ["daq.canbridge.bridge_heartbeat_timeout_ms=300"]),
-                       FAULT_RUN_S, task)
+    run = run_realtime(
+        tmp_path,
+        CAN_CONFIG,
+        can_inprocess_overrides(tmp_path, ["daq.canbridge.bridge_heartbeat_timeout_ms=300"]),
+        FAULT_RUN_S,
+        task,
+    )
     k = assert_safe_from_trip_on(run, "driver", "heartbeat lost")
     assert "link" in run.trip_events()[0]["reason"] and k >= task.fault_cycle
 
@@ -414,8 +476,23 @@ def test_canbridge_bus_off_trips_the_driver_guard(tmp_path):
 def can_emulator(tmp_path_factory):
     d = tmp_path_factory.mktemp("can")
     sock, record = unique("can") + ".sock", d / "bridge.jsonl"
-    proc = subprocess.Popen([*sepa_command(), "emulate", "canbridge", "--socket", sock, "--config", str(CAN_CONFIG),
-                             "--record", str(record)], cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    proc = subprocess.Popen(
+        [
+            *sepa_command(),
+            "emulate",
+            "canbridge",
+            "--socket",
+            sock,
+            "--config",
+            str(CAN_CONFIG),
+            "--record",
+            str(record),
+        ],
+        cwd=REPO,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
     try:
         line = readline(proc)
         assert line.startswith("ready:"), line
@@ -450,9 +527,23 @@ def test_canbridge_heartbeat_consumer_zeroes_the_bridge_when_the_daemon_is_kille
     emu = can_emulator
     log = tmp_path / "killed.mcap"
     n0 = len(read_bridge_record(emu["record"]))
-    daemon = subprocess.Popen([*sepa_command(), "run", "--config", str(CAN_CONFIG), "--duration", "60", "--log", str(log),
-                               *(f"--set={o}" for o in can_socket_overrides(emu))],
-                              cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    daemon = subprocess.Popen(
+        [
+            *sepa_command(),
+            "run",
+            "--config",
+            str(CAN_CONFIG),
+            "--duration",
+            "60",
+            "--log",
+            str(log),
+            *(f"--set={o}" for o in can_socket_overrides(emu)),
+        ],
+        cwd=REPO,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
     try:
         driving = wait_for(lambda: control_request(emu["ctl"], {"cmd": "status"})["drive_enable"], 30.0, 0.05)
         assert driving, f"the daemon never drove the bridge: {daemon.poll()}"
@@ -472,18 +563,18 @@ def test_canbridge_heartbeat_consumer_zeroes_the_bridge_when_the_daemon_is_kille
         lost = [i for i in range(n_kill, len(rec)) if rec[i]["event"] == "heartbeat_lost"]
         if not lost:
             return None
-        after = [e for e in rec[lost[0]:] if e["event"] == "outputs"]
+        after = [e for e in rec[lost[0] :] if e["event"] == "outputs"]
         return (rec, lost[0]) if after else None
 
     found = wait_for(lost_then_safe)
     assert found, "the bridge never recorded the daemon's heartbeat loss after the kill"
     rec, i_lost = found
     driven = [e for e in rec[n0:i_lost] if e["event"] == "outputs" and e["drive_enable"]]
-    assert driven                                                   # it was driven until the kill …
+    assert driven  # it was driven until the kill …
     lost = rec[i_lost]
     assert lost["node"] == 127 and lost["timeout_s"] == pytest.approx(0.5) and lost["silent_s"] > lost["timeout_s"]
     off = next(e for e in rec[i_lost:] if e["event"] == "outputs")
-    assert off["drive_enable"] is False and off["ao_counts"] == [0, 0, 0, 0]   # … then zeroed, drive enable low
+    assert off["drive_enable"] is False and off["ao_counts"] == [0, 0, 0, 0]  # … then zeroed, drive enable low
     assert not any(e["event"] == "outputs" and e["drive_enable"] for e in rec[i_lost:])
     status = control_request(emu["ctl"], {"cmd": "status"})
     assert status["comm_error"] is True and status["drive_enable"] is False

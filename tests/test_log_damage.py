@@ -20,9 +20,9 @@ from mcap.records import Chunk, Message
 
 from sepa.analysis import metrics
 from sepa.analysis.synth import blank_cycles, write_log
+from sepa.cli import log as recorder_cli
 from sepa.config import load_config
 from sepa.record_layout import decode_cycles
-from sepa.cli import log as recorder_cli
 from sepa.recorder.reader import read_log
 from sepa.recorder.salvage import salvage
 from sepa.run import run_task
@@ -44,8 +44,11 @@ class RunLog:
             for ci in self.chunks:
                 f.seek(ci.chunk_start_offset + 9)
                 chunk = Chunk.read(ReadDataStream(f))
-                payload = b"".join(r.data for r in breakup_chunk(chunk, validate_crc=True)
-                                   if isinstance(r, Message) and r.channel_id == cycle_ch)
+                payload = b"".join(
+                    r.data
+                    for r in breakup_chunk(chunk, validate_crc=True)
+                    if isinstance(r, Message) and r.channel_id == cycle_ch
+                )
                 self.chunk_cycles.append(decode_cycles(payload)["cycle"].copy())
         self.full = read_log(path)
 
@@ -87,7 +90,7 @@ def salvage_cli(src: Path, capsys) -> dict:
 def test_a_bit_flip_in_one_chunks_compression_name_loses_that_chunk_only(run, tmp_path, capsys):
     k = 4
     at = run.chunks[k].chunk_start_offset + 9 + 8 + 8 + 8 + 4 + 4  # the compression string
-    assert run.data[at:at + 4] == b"zstd"
+    assert run.data[at : at + 4] == b"zstd"
     bad = bytearray(run.data)
     bad[at + 2] ^= 0x10  # 't' -> 'd': "zsdd"
     p = tmp_path / "flip.mcap"
@@ -190,8 +193,11 @@ def test_a_log_cut_while_tracking_says_so_and_salvage_keeps_it_cut(run, tmp_path
 
 
 def test_a_log_closed_without_an_end_state_does_not_read_stopped(tmp_path):
-    p = write_log(tmp_path / "open.mcap", blank_cycles(500),
-                  events=[{"t_s": 0.0, "kind": "state", "from": "starting", "to": "tracking"}])
+    p = write_log(
+        tmp_path / "open.mcap",
+        blank_cycles(500),
+        events=[{"t_s": 0.0, "kind": "state", "from": "starting", "to": "tracking"}],
+    )
     r = metrics.analyze(read_log(p))
     assert r["state"] == "ended while tracking"
 
@@ -222,7 +228,9 @@ def test_damage_outside_the_chunks_is_caught_by_the_data_section_crc_when_writte
 
 
 def test_a_damaged_rate_in_the_metadata_is_warned_about(tmp_path):
-    p = write_log(tmp_path / "rate.mcap", blank_cycles(2000), metadata={"rate_hz": "1004.0"})  # a 1-bit flip of "1000.0"
+    p = write_log(
+        tmp_path / "rate.mcap", blank_cycles(2000), metadata={"rate_hz": "1004.0"}
+    )  # a 1-bit flip of "1000.0"
     log = read_log(p)
     assert any("rate_hz 1004.0 disagrees" in w for w in log.warnings)
     assert not any("rate_hz" in w for w in read_log(write_log(tmp_path / "ok.mcap", blank_cycles(2000))).warnings)
@@ -251,8 +259,10 @@ def test_metadata_whose_form_is_broken_is_reported_as_damage(tmp_path):
     data[wall] ^= 0x40  # a digit becomes a letter
     p.write_bytes(bytes(data))
     log = read_log(p)
-    assert log.damaged and {d["what"] for d in log.damage} == {"a damaged sepa.config metadata record",
-                                                             "a damaged sepa metadata record"}
+    assert log.damaged and {d["what"] for d in log.damage} == {
+        "a damaged sepa.config metadata record",
+        "a damaged sepa metadata record",
+    }
     assert log.start_wall_time_ns is None  # no crash on the damaged value
     r = metrics.analyze(log)  # analysed without the configuration, the damage reported
     assert r["recorder"]["damaged"] and r["cycles"] == 200

@@ -91,8 +91,9 @@ def base(tmp_path_factory, request) -> Base:
     """The recorded run, with zstd-compressed chunks and with uncompressed ones (where a flip in
     the data is caught by the CRC alone)."""
     d = tmp_path_factory.mktemp("fuzzbase")
-    loaded = load_config(None, ["sim.time_base=lockstep", "recorder.chunk_bytes=32768",
-                                f"recorder.compression={request.param}"])
+    loaded = load_config(
+        None, ["sim.time_base=lockstep", "recorder.chunk_bytes=32768", f"recorder.compression={request.param}"]
+    )
     run_task(loaded, log_path=d / "run.mcap", duration_s=1.0)
     b = Base(d / "run.mcap")
     assert len(b.starts) >= 8
@@ -112,6 +113,7 @@ def base(tmp_path_factory, request) -> Base:
 def no_hang(what: str):
     def alarm(*_):
         raise TimeoutError(f"{what}: no result within {HANG_S} s (a hang)")
+
     old = signal.signal(signal.SIGALRM, alarm)
     signal.alarm(HANG_S)
     try:
@@ -122,6 +124,7 @@ def no_hang(what: str):
 
 
 # -- the damage ----------------------------------------------------------------------------------
+
 
 def damage(base: Base, op: tuple) -> tuple[bytes, set[int] | None, str]:
     """(damaged bytes, chunks allowed to be lost (None: any from the cut on), kind)."""
@@ -179,6 +182,7 @@ OPS = st.one_of(
 
 # -- the checks ----------------------------------------------------------------------------------
 
+
 def check_log(base: Base, log, allowed: set[int] | None, cut_at: int | None) -> None:
     """No silently wrong figure, loss bounded to the damaged chunks, loss reported."""
     c = log.cycles
@@ -229,9 +233,13 @@ def check_salvage(base: Base, log, src: Path) -> None:
     COUNTS["salvaged"] += 1
 
 
-@settings(max_examples=EXAMPLES, derandomize=True, deadline=None, database=None,
-          suppress_health_check=[HealthCheck.too_slow, HealthCheck.function_scoped_fixture,
-                                 HealthCheck.data_too_large])
+@settings(
+    max_examples=EXAMPLES,
+    derandomize=True,
+    deadline=None,
+    database=None,
+    suppress_health_check=[HealthCheck.too_slow, HealthCheck.function_scoped_fixture, HealthCheck.data_too_large],
+)
 @given(op=OPS)
 def test_damaged_logs_lose_only_the_damaged_chunks_and_say_so(base, tmp_path_factory, op):
     data, allowed, kind = damage(base, op)
@@ -268,7 +276,7 @@ def test_damaged_logs_lose_only_the_damaged_chunks_and_say_so(base, tmp_path_fac
             assert r["recorder"]["dropped"] == 0, "records lost to damage counted as dropped by the recorder"
             assert r["recorder"]["damaged"] == log.damaged and r["recorder"]["truncated"] == log.truncated
             if log.truncated:
-                assert not r["state"] in ("stopped",), "a cut log read as stopped"
+                assert r["state"] not in ("stopped",), "a cut log read as stopped"
             COUNTS["analysed"] += 1
     for f in d.iterdir():
         f.unlink()

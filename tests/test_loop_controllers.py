@@ -11,8 +11,8 @@ import math
 
 import numpy as np
 import pytest
-
 from _loop_helpers import SEPA_MODES, config_path, run_loop, sepa_config, tracking
+
 from sepa.cli import main as sepa_main
 from sepa.config import load_config
 from sepa.controllers import CONTROLLER_NAMES
@@ -69,14 +69,17 @@ def test_every_law_tracks_the_medium_sine_on_the_default_rig(tmp_path, law):
 def test_computed_torque_with_the_exact_model_decouples_on_the_ideal_plant(tmp_path, mode):
     # exact model on the ideal plant: only sampling is left (measured RMS ≈ 1.8e-5 rad on every
     # mode); the deliberately wrong model leaves 2e-4 … 1.6e-3 rad
-    exact = run_loop(tmp_path / "exact", sepa_config(mode),
-                     ["controller.name=computed-torque", EXACT_MODEL], duration_s=2.0)
+    exact = run_loop(
+        tmp_path / "exact", sepa_config(mode), ["controller.name=computed-torque", EXACT_MODEL], duration_s=2.0
+    )
     wrong = run_loop(tmp_path / "wrong", sepa_config(mode), ["controller.name=computed-torque"], duration_s=2.0)
     for run in (exact, wrong):
         assert run.summary["trips"] == [] and run.summary["state"] == "completed"
     true_model = exact.rt.driver.true_model
     est = exact.rt.estimate
-    assert (est.a11, est.a22, est.a12, est.b) == pytest.approx((true_model.a11, true_model.a22, true_model.a12, true_model.b))
+    assert (est.a11, est.a22, est.a12, est.b) == pytest.approx(
+        (true_model.a11, true_model.a22, true_model.a12, true_model.b)
+    )
     e_exact = max(j["rms_error_rad"] for j in exact.summary["joints"])
     e_wrong = max(j["rms_error_rad"] for j in wrong.summary["joints"])
     assert e_exact < 5e-5
@@ -102,8 +105,12 @@ def test_robust_law_reaches_the_sliding_surface_in_finite_time(tmp_path, mode):
     reaching-law bound is 0.45 / 0.57 s), stays below 0.05 after, and |e| < 3.1e-4 rad after 2 s."""
     q0 = (math.radians(30.0), math.radians(99.0))
     # a deliberately disturbed start: tracking begins with the error (no approach move first)
-    run = run_loop(tmp_path, sepa_config(mode), [f"sim.initial_q_rad=[{q0[0]!r}, {q0[1]!r}]",
-                                                 "trajectory.start_tolerance_rad=1.0"], duration_s=2.5)
+    run = run_loop(
+        tmp_path,
+        sepa_config(mode),
+        [f"sim.initial_q_rad=[{q0[0]!r}, {q0[1]!r}]", "trajectory.start_tolerance_rad=1.0"],
+        duration_s=2.5,
+    )
     assert run.summary["trips"] == []
     p = run.rt.cfg.controller.robust_computed_torque
     tr = tracking(run.cycles)
@@ -123,10 +130,19 @@ def test_robust_law_reaches_the_sliding_surface_in_finite_time(tmp_path, mode):
     assert np.max(np.abs(tr["error_rad"][late])) < 1e-3
 
 
-STEPS = ["trajectory.kind=steps", "trajectory.start_hold_s=0.2", "trajectory.targets_rad=[[1.2, 2.7]]",
-         "trajectory.hold_s=4.0"]
-PLAIN_PD_SEPA = ["controller.name=pid", "controller.pid.kp=[9.0, 9.0]", "controller.pid.kd=[4.5, 4.5]",
-                 "controller.pid.ki=[0.0, 0.0]", "controller.pid.derivative_on=measurement"]
+STEPS = [
+    "trajectory.kind=steps",
+    "trajectory.start_hold_s=0.2",
+    "trajectory.targets_rad=[[1.2, 2.7]]",
+    "trajectory.hold_s=4.0",
+]
+PLAIN_PD_SEPA = [
+    "controller.name=pid",
+    "controller.pid.kp=[9.0, 9.0]",
+    "controller.pid.kd=[4.5, 4.5]",
+    "controller.pid.ki=[0.0, 0.0]",
+    "controller.pid.derivative_on=measurement",
+]
 
 
 @pytest.mark.parametrize("mode, tolerance_pct", [("normal", 0.5), ("redundant", 0.5), ("serial", 2.0)])
@@ -157,9 +173,18 @@ def test_phase_plane_pd_on_the_rig_steps_config_does_not_overshoot(tmp_path):
     cfg = config_path("rig-steps-phase-plane-pd")
     ppd = run_loop(tmp_path / "ppd", cfg, duration_s=2.5)
     g = ppd.rt.cfg.controller.phase_plane_pd
-    pd = run_loop(tmp_path / "pd", cfg, ["controller.name=pid", f"controller.pid.kp={g.kp!r}", f"controller.pid.kd={g.kv!r}",
-                                        "controller.pid.ki=[0.0, 0.0]", "controller.pid.derivative_on=measurement"],
-                  duration_s=2.5)
+    pd = run_loop(
+        tmp_path / "pd",
+        cfg,
+        [
+            "controller.name=pid",
+            f"controller.pid.kp={g.kp!r}",
+            f"controller.pid.kd={g.kv!r}",
+            "controller.pid.ki=[0.0, 0.0]",
+            "controller.pid.derivative_on=measurement",
+        ],
+        duration_s=2.5,
+    )
     first_ppd = ppd.summary["steps"][0]
     assert first_ppd["t_s"] == 1.0
     assert max(first_ppd["overshoot_pct"]) <= 0.5
@@ -179,12 +204,21 @@ def test_anti_windup_holds_the_integral_at_saturation(tmp_path):
     while saturated and the step overshoots 13 % / 14 %; without it gains 0.51 / 0.57 N·m and
     overshoots 25 % / 26 %."""
     amp = "{ actuator = \"amplifier\", ka_a_per_v = 1.2, kt_nm_per_a = 0.23, peak_current_a = 2.5 }"
-    base = ["trajectory.start_hold_s=0.2", "trajectory.targets_rad=[[1.6, 3.1]]", "trajectory.hold_s=3.0",
-            f"output.channels=[{amp}, {amp}]", "controller.name=pid", "controller.pid.ki=[3.0, 3.0]",
-            "controller.pid.derivative_on=measurement", "loop.stop_ramp_s=0"]  # no ramp: τ as the law gave it
+    base = [
+        "trajectory.start_hold_s=0.2",
+        "trajectory.targets_rad=[[1.6, 3.1]]",
+        "trajectory.hold_s=3.0",
+        f"output.channels=[{amp}, {amp}]",
+        "controller.name=pid",
+        "controller.pid.ki=[3.0, 3.0]",
+        "controller.pid.derivative_on=measurement",
+        "loop.stop_ramp_s=0",
+    ]  # no ramp: τ as the law gave it
     cfg = config_path("rig-steps-phase-plane-pd")
-    runs = {aw: run_loop(tmp_path / aw, cfg, base + [f"controller.pid.anti_windup={aw}"], duration_s=2.5)
-            for aw in ("true", "false")}
+    runs = {
+        aw: run_loop(tmp_path / aw, cfg, base + [f"controller.pid.anti_windup={aw}"], duration_s=2.5)
+        for aw in ("true", "false")
+    }
     gain = {}
     for aw, run in runs.items():
         assert run.summary["trips"] == []
@@ -218,8 +252,20 @@ def test_routh_hurwitz_refusal_through_the_configuration(capsys, tmp_path):
     assert "controller.computed_torque" in msg and "Routh–Hurwitz" in msg and "kv·kp > ki" in msg
     assert "2000" in msg and "3000" in msg  # the values that fail it
 
-    rc = sepa_main(["run", "--lockstep", "--duration", "0.1", "--log", str(tmp_path / "x.mcap"),
-                    "--set", "controller.computed_torque.kv=[1.0, 1.0]", "--set", "controller.computed_torque.kp=[10.0, 10.0]"])
+    rc = sepa_main(
+        [
+            "run",
+            "--lockstep",
+            "--duration",
+            "0.1",
+            "--log",
+            str(tmp_path / "x.mcap"),
+            "--set",
+            "controller.computed_torque.kv=[1.0, 1.0]",
+            "--set",
+            "controller.computed_torque.kp=[10.0, 10.0]",
+        ]
+    )
     err = capsys.readouterr().err
     assert rc == 2
     assert "controller.computed_torque" in err and "kv·kp > ki" in err

@@ -11,10 +11,17 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-
 from _loop_helpers import (
-    TIMING_FIELDS, config_path, read_mcap, rms, run_loop, sepa_config, step_metrics_independent, tracking,
+    TIMING_FIELDS,
+    config_path,
+    read_mcap,
+    rms,
+    run_loop,
+    sepa_config,
+    step_metrics_independent,
+    tracking,
 )
+
 from sepa import LOG_SCHEMA_VERSION
 from sepa.config import SepaConfig
 from sepa.loop import RunTask
@@ -72,7 +79,10 @@ def test_log_is_valid_mcap_read_back_through_the_mcap_library(tmp_path):
     assert m.events == run.log.events
     assert all("t_s" in e and "kind" in e for e in m.events)
     assert [(e["from"], e["to"]) for e in m.events if e["kind"] == "state"] == [
-        ("starting", "tracking"), ("tracking", "stopping"), ("stopping", "completed")]
+        ("starting", "tracking"),
+        ("tracking", "stopping"),
+        ("stopping", "completed"),
+    ]
     assert len(m.status) >= 1 and m.status[0]["controller"] == "robust-computed-torque"
 
 
@@ -115,12 +125,18 @@ def test_summary_recomputed_independently_from_the_decoded_log(tmp_path):
 def test_steps_summary_recomputed_independently(tmp_path):
     # PID on the ideal SEPA normal plant: the first step overshoots (~11 %) and does not settle
     # within its 1.5 s hold, the second (smaller, opposite) settles without overshoot
-    steps = ["trajectory.kind=steps", "trajectory.start_hold_s=0.2", "trajectory.targets_rad=[[1.2, 2.7], [1.0, 2.5]]",
-             "trajectory.hold_s=[1.5, 1.5]", "controller.name=pid"]
+    steps = [
+        "trajectory.kind=steps",
+        "trajectory.start_hold_s=0.2",
+        "trajectory.targets_rad=[[1.2, 2.7], [1.0, 2.5]]",
+        "trajectory.hold_s=[1.5, 1.5]",
+        "controller.name=pid",
+    ]
     run = run_loop(tmp_path, sepa_config("normal"), steps, duration_s=3.2)
     tr = tracking(read_mcap(run.result.parts).cycles)
-    expected = step_metrics_independent(tr["ref_t_s"], tr["q_raw_rad"], [(0.2, (1.2, 2.7)), (1.7, (1.0, 2.5))],
-                                        (math.pi / 4, 3 * math.pi / 4))
+    expected = step_metrics_independent(
+        tr["ref_t_s"], tr["q_raw_rad"], [(0.2, (1.2, 2.7)), (1.7, (1.0, 2.5))], (math.pi / 4, 3 * math.pi / 4)
+    )
     got = run.summary["steps"]
     assert len(got) == 2
     for g, e in zip(got, expected):
@@ -170,8 +186,11 @@ def _pd_unramped(run) -> np.ndarray:
 
 def test_controlled_stop_ramps_the_torque_to_zero_then_disables_the_drives(tmp_path):
     ramp_s, duration_s = 0.05, 0.4
-    run = run_loop(tmp_path, overrides=["controller.name=pid", "controller.pid.ki=[0.0, 0.0]",
-                                        f"loop.stop_ramp_s={ramp_s}"], duration_s=duration_s)
+    run = run_loop(
+        tmp_path,
+        overrides=["controller.name=pid", "controller.pid.ki=[0.0, 0.0]", f"loop.stop_ramp_s={ramp_s}"],
+        duration_s=duration_s,
+    )
     c = run.cycles
     n = int(round(ramp_s * 1000))
     stopping = np.nonzero(c["state"] == STATE_CODES["stopping"])[0]
@@ -202,8 +221,11 @@ def test_controlled_stop_ramps_the_torque_to_zero_then_disables_the_drives(tmp_p
 
 def test_the_stop_ramp_freezes_the_integral_so_the_torque_falls_from_the_holding_torque(tmp_path):
     ramp_s = 0.05
-    run = run_loop(tmp_path, overrides=["controller.name=pid", "controller.pid.ki=[2.0, 2.0]",
-                                        f"loop.stop_ramp_s={ramp_s}"], duration_s=0.4)
+    run = run_loop(
+        tmp_path,
+        overrides=["controller.name=pid", "controller.pid.ki=[2.0, 2.0]", f"loop.stop_ramp_s={ramp_s}"],
+        duration_s=0.4,
+    )
     c = run.cycles
     n = int(round(ramp_s * 1000))
     stopping = np.nonzero(c["state"] == STATE_CODES["stopping"])[0]
@@ -211,7 +233,7 @@ def test_the_stop_ramp_freezes_the_integral_so_the_torque_falls_from_the_holding
     ramp = 1.0 - np.arange(n) / n
     # what the law gave before the ramp, minus its PD part, is the integral term: constant while stopping
     integral = c["tau_ctrl_nm"][stopping] / ramp[:, None] - _pd_unramped(run)[stopping]
-    assert np.abs(integral[0]).max() > 1e-4                   # there is an integral to freeze
+    assert np.abs(integral[0]).max() > 1e-4  # there is an integral to freeze
     assert np.allclose(integral, integral[0], rtol=1e-9, atol=1e-12)
     # while tracking it was not constant (the check above could fail)
     tracking_rows = np.nonzero(c["state"] == STATE_CODES["tracking"])[0][-n:]

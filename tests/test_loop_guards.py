@@ -13,18 +13,28 @@ import math
 
 import numpy as np
 import pytest
-
 from _loop_helpers import (
-    Run, SnapshotTask, build_runtime, config_path, drive_cycles, finish, first_set, guard_bit, run_loop,
-    sim_driver_like, use_controller, use_driver,
+    Run,
+    SnapshotTask,
+    build_runtime,
+    config_path,
+    drive_cycles,
+    finish,
+    first_set,
+    guard_bit,
+    run_loop,
+    sim_driver_like,
+    use_controller,
+    use_driver,
 )
+
 from sepa.controllers import CONTROLLER_CLASSES
+from sepa.drivers.sim import SimDriver
 from sepa.errors import SepaError
-from sepa.recorder.reader import read_log
 from sepa.guards import GUARD_BITS
 from sepa.loop import RunTask
+from sepa.recorder.reader import read_log
 from sepa.states import STATE_CODES
-from sepa.drivers.sim import SimDriver
 
 FAULTED = STATE_CODES["faulted"]
 T_FAULT_S = 0.3
@@ -78,6 +88,7 @@ def nan_after(law: str, t_start_s: float):
 def _swap_driver(cls, **kw):
     def setup(rt):
         use_driver(rt, sim_driver_like(rt, cls, **kw))
+
     return setup
 
 
@@ -85,6 +96,7 @@ def _swap_controller_nan(t_start_s):
     def setup(rt):
         cls = nan_after(rt.cfg.controller.name, t_start_s)
         use_controller(rt, cls(rt.cfg.controller, rt.estimate, rt.rate_hz))
+
     return setup
 
 
@@ -103,7 +115,9 @@ def check_latched_safe_trip(run: Run, guard: str, duration_s: float, between_cyc
     i = first_set(c["guard_mask"], bit)
     assert i is not None, f"{guard} never tripped: trips {run.summary['trips']}"
     first_any = int(np.nonzero(c["guard_mask"])[0][0])
-    assert first_any == i, f"another guard tripped first: mask {int(c['guard_mask'][first_any]):#x} at cycle {first_any}"
+    assert first_any == i, (
+        f"another guard tripped first: mask {int(c['guard_mask'][first_any]):#x} at cycle {first_any}"
+    )
     assert run.summary["trips"][0]["guard"] == guard
 
     # safe in that same cycle: every channel 0, drive enable low, nothing commanded
@@ -161,14 +175,27 @@ def _assert_actuator_off(act) -> None:
 DURATION_S = 0.6
 TIMED_CASES = [
     ("open-wiper-high", "sensor", [_faults(f'{{kind="open_wiper", t_start_s={T_FAULT_S}, channel=0}}')], None, 0.0),
-    ("open-wiper-low", "sensor",
-     [_faults(f'{{kind="open_wiper", t_start_s={T_FAULT_S}, channel=1, rail="low"}}')], None, 0.0),
+    (
+        "open-wiper-low",
+        "sensor",
+        [_faults(f'{{kind="open_wiper", t_start_s={T_FAULT_S}, channel=1, rail="low"}}')],
+        None,
+        0.0,
+    ),
     ("stale", "stale", [_faults(f'{{kind="stale", t_start_s={T_FAULT_S}}}')], None, 3 * PERIOD_S),
     ("read-timeout", "driver", [_faults(f'{{kind="read_timeout", t_start_s={T_FAULT_S}}}')], None, 0.0),
     ("write-timeout", "driver", [_faults(f'{{kind="write_timeout", t_start_s={T_FAULT_S}}}')], None, 0.0),
-    ("input-age", "timing",
-     ["signals.stale_cycles=1000", "guards.max_input_age_s=0.01", _faults(f'{{kind="stale", t_start_s={T_FAULT_S}}}')],
-     None, 0.01 + 2 * PERIOD_S),
+    (
+        "input-age",
+        "timing",
+        [
+            "signals.stale_cycles=1000",
+            "guards.max_input_age_s=0.01",
+            _faults(f'{{kind="stale", t_start_s={T_FAULT_S}}}'),
+        ],
+        None,
+        0.01 + 2 * PERIOD_S,
+    ),
     ("nan-pot", "nonfinite", [], _swap_driver(BadVoltsDriver, channel=0, t_start_s=T_FAULT_S, value=math.nan), 0.0),
     ("inf-tach", "nonfinite", [], _swap_driver(BadVoltsDriver, channel=3, t_start_s=T_FAULT_S, value=math.inf), 0.0),
     ("nan-controller-output", "nonfinite", [], _swap_controller_nan(T_FAULT_S), 0.0),
@@ -179,8 +206,7 @@ TIMED_CASES = [
 @pytest.mark.parametrize("case", TIMED_CASES, ids=[c[0] for c in TIMED_CASES])
 def test_fault_trips_its_guard_safe_in_the_same_cycle(tmp_path, case):
     name, guard, overrides, setup, latest_after_s = case
-    run = run_loop(tmp_path, overrides=overrides, duration_s=DURATION_S, setup=setup,
-                   task=SnapshotTask(DURATION_S))
+    run = run_loop(tmp_path, overrides=overrides, duration_s=DURATION_S, setup=setup, task=SnapshotTask(DURATION_S))
     i = check_latched_safe_trip(run, guard, DURATION_S)
     t_trip = float(run.cycles["t_s"][i])
     # within one period of the onset (the log's time axis may lag the simulator's by one period:
@@ -192,8 +218,8 @@ def test_nan_controller_output_never_reaches_the_card(tmp_path):
     run = run_loop(tmp_path, duration_s=0.4, setup=_swap_controller_nan(T_FAULT_S), task=SnapshotTask(0.4))
     i = check_latched_safe_trip(run, "nonfinite", 0.4)
     c = run.cycles
-    assert np.isnan(c["tau_ctrl_nm"][i]).all()            # the law's output, as recorded
-    assert np.isfinite(c["card_units"]).all()             # never a NaN written
+    assert np.isnan(c["tau_ctrl_nm"][i]).all()  # the law's output, as recorded
+    assert np.isfinite(c["card_units"]).all()  # never a NaN written
     assert "controller output is not finite" in run.trip_events()[0]["reason"]
     assert c["t_s"][i] == pytest.approx(T_FAULT_S, abs=1e-12)  # the very cycle the law went NaN
 
@@ -201,9 +227,15 @@ def test_nan_controller_output_never_reaches_the_card(tmp_path):
 def test_open_tachometer_trips_while_moving(tmp_path):
     # the fast sine moves at ~1 rad/s at 0.6 s; the cross-check needs 20 disagreeing cycles
     t0 = 0.6
-    run = run_loop(tmp_path, overrides=["trajectory.omega_rad_s=1.5707963267948966",
-                                        _faults(f'{{kind="open_tach", t_start_s={t0}, channel=2}}')],
-                   duration_s=0.8, task=SnapshotTask(0.8))
+    run = run_loop(
+        tmp_path,
+        overrides=[
+            "trajectory.omega_rad_s=1.5707963267948966",
+            _faults(f'{{kind="open_tach", t_start_s={t0}, channel=2}}'),
+        ],
+        duration_s=0.8,
+        task=SnapshotTask(0.8),
+    )
     i = check_latched_safe_trip(run, "sensor", 0.8)
     assert t0 + 19 * PERIOD_S <= run.cycles["t_s"][i] <= t0 + 0.1
     assert run.trip_events()[0]["reason"].startswith("open_tach_1")
@@ -211,22 +243,49 @@ def test_open_tachometer_trips_while_moving(tmp_path):
 
 def test_open_tachometer_at_standstill_is_not_a_trip(tmp_path):
     # the steps configuration holds its start for 1 s: an open tach reads like standstill there
-    run = run_loop(tmp_path, config_path("rig-steps-phase-plane-pd"),
-                   overrides=[_faults('{kind="open_tach", t_start_s=0.1, channel=2}')], duration_s=0.8)
+    run = run_loop(
+        tmp_path,
+        config_path("rig-steps-phase-plane-pd"),
+        overrides=[_faults('{kind="open_tach", t_start_s=0.1, channel=2}')],
+        duration_s=0.8,
+    )
     assert run.summary["trips"] == []
     assert np.all(run.cycles["guard_mask"] == 0)
 
 
-@pytest.mark.parametrize("case", [
-    # (guard, overrides): the arm is pushed by an external torque until the guard trips (the
-    # following-error band opened to its widest, which would otherwise trip first)
-    ("singularity", ["limits.qd_max_rad_s=[50.0, 50.0]", *WIDE_FOLLOWING,
-                     _faults(f'{{kind="disturbance", t_start_s={T_FAULT_S}, torque_nm=[-4.0, 4.0]}}')]),
-    ("joint_limit", ["limits.qd_max_rad_s=[50.0, 50.0]", "limits.q_max_rad=[1.5, 4.5]", *WIDE_FOLLOWING,
-                     _faults(f'{{kind="disturbance", t_start_s={T_FAULT_S}, torque_nm=[2.0, 2.0]}}')]),
-    ("speed_limit", ["limits.qd_max_rad_s=[2.0, 2.0]", *WIDE_FOLLOWING,
-                     _faults(f'{{kind="disturbance", t_start_s={T_FAULT_S}, torque_nm=[2.0, 2.0]}}')]),
-], ids=lambda c: c[0])
+@pytest.mark.parametrize(
+    "case",
+    [
+        # (guard, overrides): the arm is pushed by an external torque until the guard trips (the
+        # following-error band opened to its widest, which would otherwise trip first)
+        (
+            "singularity",
+            [
+                "limits.qd_max_rad_s=[50.0, 50.0]",
+                *WIDE_FOLLOWING,
+                _faults(f'{{kind="disturbance", t_start_s={T_FAULT_S}, torque_nm=[-4.0, 4.0]}}'),
+            ],
+        ),
+        (
+            "joint_limit",
+            [
+                "limits.qd_max_rad_s=[50.0, 50.0]",
+                "limits.q_max_rad=[1.5, 4.5]",
+                *WIDE_FOLLOWING,
+                _faults(f'{{kind="disturbance", t_start_s={T_FAULT_S}, torque_nm=[2.0, 2.0]}}'),
+            ],
+        ),
+        (
+            "speed_limit",
+            [
+                "limits.qd_max_rad_s=[2.0, 2.0]",
+                *WIDE_FOLLOWING,
+                _faults(f'{{kind="disturbance", t_start_s={T_FAULT_S}, torque_nm=[2.0, 2.0]}}'),
+            ],
+        ),
+    ],
+    ids=lambda c: c[0],
+)
 def test_state_guard_trips_at_the_first_violating_cycle(tmp_path, case):
     guard, overrides = case
     run = run_loop(tmp_path, overrides=overrides, duration_s=1.0, task=SnapshotTask(1.0))
@@ -245,10 +304,14 @@ def test_state_guard_trips_at_the_first_violating_cycle(tmp_path, case):
     assert c["t_s"][i] > T_FAULT_S  # it took the disturbance to get there
 
 
-@pytest.mark.parametrize("case", [
-    ("singularity", "sim.initial_q_rad=[1.0, 1.1]", "inside the singularity margin"),  # |sin(0.1)| < 0.17
-    ("joint_limit", "sim.initial_q_rad=[-0.7, 2.0]", "below its lower limit q_min_rad[0]"),  # θ1 < −0.5
-], ids=lambda c: c[0])
+@pytest.mark.parametrize(
+    "case",
+    [
+        ("singularity", "sim.initial_q_rad=[1.0, 1.1]", "inside the singularity margin"),  # |sin(0.1)| < 0.17
+        ("joint_limit", "sim.initial_q_rad=[-0.7, 2.0]", "below its lower limit q_min_rad[0]"),  # θ1 < −0.5
+    ],
+    ids=lambda c: c[0],
+)
 def test_initial_state_outside_the_envelope_is_refused_before_the_drives_are_enabled(tmp_path, case):
     # the arm is far from the reference's start, and the approach from where it is would leave the
     # envelope: the run is refused before any cycle, naming the limit, and the log is closed intact
@@ -268,9 +331,16 @@ def test_saturation_held_too_long_trips_after_exactly_the_hold_time(tmp_path):
     # amplifier peak 0.05 A → 0.0115 N·m per motor: friction alone saturates it; planning is told
     # the drives can do more so the reference is not refused before motion
     hold_s = 0.15
-    run = run_loop(tmp_path, overrides=[
-        "output.channels=[{peak_current_a=0.05}, {peak_current_a=0.05}]", "limits.torque_limit_nm=[5.0, 5.0]",
-        f"guards.saturation_hold_s={hold_s}"], duration_s=0.4, task=SnapshotTask(0.4))
+    run = run_loop(
+        tmp_path,
+        overrides=[
+            "output.channels=[{peak_current_a=0.05}, {peak_current_a=0.05}]",
+            "limits.torque_limit_nm=[5.0, 5.0]",
+            f"guards.saturation_hold_s={hold_s}",
+        ],
+        duration_s=0.4,
+        task=SnapshotTask(0.4),
+    )
     i = check_latched_safe_trip(run, "saturation", 0.4)
     sat = run.cycles["saturation_mask"] != 0
     n_hold = int(math.ceil(hold_s * RATE_HZ))
@@ -297,10 +367,21 @@ def test_saturation_with_a_break_restarts_the_hold_time(tmp_path):
     # two big steps with PID through 2.5 A amplifiers: two saturated stretches of ~190 cycles
     # (measured 193 and 180), together longer than the 0.25 s hold, each one shorter: no trip
     amp = '{ actuator = "amplifier", ka_a_per_v = 1.2, kt_nm_per_a = 0.23, peak_current_a = 2.5 }'
-    run = run_loop(tmp_path, config_path("rig-steps-phase-plane-pd"), [
-        "trajectory.start_hold_s=0.2", "trajectory.targets_rad=[[1.6, 3.1], [0.9, 2.4]]", "trajectory.hold_s=[1.0, 1.0]",
-        f"output.channels=[{amp}, {amp}]", "controller.name=pid", "controller.pid.ki=[3.0, 3.0]",
-        "controller.pid.derivative_on=measurement", "guards.saturation_hold_s=0.25"], duration_s=2.2)
+    run = run_loop(
+        tmp_path,
+        config_path("rig-steps-phase-plane-pd"),
+        [
+            "trajectory.start_hold_s=0.2",
+            "trajectory.targets_rad=[[1.6, 3.1], [0.9, 2.4]]",
+            "trajectory.hold_s=[1.0, 1.0]",
+            f"output.channels=[{amp}, {amp}]",
+            "controller.name=pid",
+            "controller.pid.ki=[3.0, 3.0]",
+            "controller.pid.derivative_on=measurement",
+            "guards.saturation_hold_s=0.25",
+        ],
+        duration_s=2.2,
+    )
     runs = _saturated_runs(run.cycles["saturation_mask"] != 0)
     long_runs = [r for r in runs if r > 100]
     assert len(long_runs) == 2

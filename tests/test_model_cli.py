@@ -25,6 +25,7 @@ RIG_L = math.sqrt(3 * RIG_J / RIG_M)
 
 # --- the source's equations ------------------------------------------------------------------------
 
+
 def spec_sepa_parallel(m, L, mm, ml, q, qd, qdd):
     J = m * L * L / 3
     xi1 = 10 * J + 2 * ml * L**2
@@ -79,6 +80,7 @@ def tau_of(M, V, G_, F, qdd):
 
 # --- helpers -------------------------------------------------------------------------------------
 
+
 def csv(v):
     return ",".join(repr(float(x)) for x in v)
 
@@ -94,8 +96,9 @@ def run(capsys, argv):
 
 
 def torque_json(capsys, robot_args, q, qd, qdd):
-    code, out, err = run(capsys, ["model", "torque", *robot_args, f"--q={csv(q)}", f"--qd={csv(qd)}",
-                                  f"--qdd={csv(qdd)}", "--json"])
+    code, out, err = run(
+        capsys, ["model", "torque", *robot_args, f"--q={csv(q)}", f"--qd={csv(qd)}", f"--qdd={csv(qdd)}", "--json"]
+    )
     assert code == 0, err
     return json.loads(out)  # exactly one JSON object: json.loads refuses trailing data
 
@@ -116,6 +119,7 @@ def assert_torque_output(data, M, V, G_, F, qdd, keys=("tau", "M", "V", "G", "F"
 
 
 # --- torque ---------------------------------------------------------------------------------------
+
 
 def test_torque_sepa_redundant_defaults_and_minimum_norm_split(capsys):
     for q, qd, qdd in states(5, seed=1):
@@ -146,7 +150,18 @@ def test_torque_sepa_normal_defaults_to_motor_c_removed(capsys):
 
 
 def test_torque_sepa_serial_with_payload_and_split(capsys):
-    args = ["--robot", "sepa-serial", "--mass", "0.3", "--half-length", "0.15", "--payload", "0.5", "--motor-mass", "0.6"]
+    args = [
+        "--robot",
+        "sepa-serial",
+        "--mass",
+        "0.3",
+        "--half-length",
+        "0.15",
+        "--payload",
+        "0.5",
+        "--motor-mass",
+        "0.6",
+    ]
     for q, qd, qdd in states(5, seed=2):
         data = torque_json(capsys, args, q, qd, qdd)
         M, V = spec_sepa_serial(0.3, 0.15, 0.6, 0.5, q, qd, qdd)
@@ -169,7 +184,18 @@ def test_torque_multicell_default_is_one_cell_of_rig_links(capsys):
 @pytest.mark.parametrize("cells", [1, 2, 4])
 def test_torque_multicell_vertical(capsys, cells):
     n = cells - 1
-    args = ["--robot", "multicell", "--cells", str(cells), "--orientation", "vertical", "--mass", "0.2", "--half-length", "0.1"]
+    args = [
+        "--robot",
+        "multicell",
+        "--cells",
+        str(cells),
+        "--orientation",
+        "vertical",
+        "--mass",
+        "0.2",
+        "--half-length",
+        "0.1",
+    ]
     for q, qd, qdd in states(3, seed=cells):
         data = torque_json(capsys, args, q, qd, qdd)
         M, V = spec_multicell(n, 0.2, 0.1, q, qd)
@@ -202,10 +228,27 @@ def test_negative_values_after_equals(capsys):
 
 
 def test_torque_text_form_is_labelled_with_units(capsys):
-    code, out, err = run(capsys, ["model", "torque", "--robot", "sepa-redundant", "--q=-0.5,1.2", "--qd=0.3,-1", "--qdd=2,0"])
+    code, out, err = run(
+        capsys, ["model", "torque", "--robot", "sepa-redundant", "--q=-0.5,1.2", "--qd=0.3,-1", "--qdd=2,0"]
+    )
     assert code == 0, err
-    for label in ("sepa-redundant", "tau", "N*m", "kg*m^2", "rad/s", "Coriolis", "gravity", "friction",
-                  "motor torques", "A ", "B ", "C ", "m = 0.25 kg", "L = 0.125 m", "m_m = 0.44 kg"):
+    for label in (
+        "sepa-redundant",
+        "tau",
+        "N*m",
+        "kg*m^2",
+        "rad/s",
+        "Coriolis",
+        "gravity",
+        "friction",
+        "motor torques",
+        "A ",
+        "B ",
+        "C ",
+        "m = 0.25 kg",
+        "L = 0.125 m",
+        "m_m = 0.44 kg",
+    ):
         assert label in out
     M, V = spec_sepa_parallel(SEPA_M, SEPA_L, SEPA_MM, 0.0, (-0.5, 1.2), (0.3, -1), (2, 0))
     t1 = tau_of(M, V, [0, 0], [0, 0], (2, 0))[0]
@@ -216,11 +259,15 @@ def test_torque_text_form_is_labelled_with_units(capsys):
 
 # --- kinematics -----------------------------------------------------------------------------------
 
-@pytest.mark.parametrize("robot_args, leg", [
-    (["--robot", "rig"], 4 * RIG_L),
-    (["--robot", "multicell", "--cells", "3", "--half-length", "0.1"], 2 * 0.1 * 3),
-    (["--robot", "sepa-serial"], 2 * SEPA_L),
-])
+
+@pytest.mark.parametrize(
+    "robot_args, leg",
+    [
+        (["--robot", "rig"], 4 * RIG_L),
+        (["--robot", "multicell", "--cells", "3", "--half-length", "0.1"], 2 * 0.1 * 3),
+        (["--robot", "sepa-serial"], 2 * SEPA_L),
+    ],
+)
 def test_kinematics_forward(capsys, robot_args, leg):
     for q, _, _ in states(4, seed=4):
         code, out, err = run(capsys, ["model", "kinematics", *robot_args, f"--q={csv(q)}", "--json"])
@@ -238,8 +285,9 @@ def test_kinematics_forward(capsys, robot_args, leg):
 def test_kinematics_inverse_both_branches(capsys, branch, sign):
     leg = 2 * SEPA_L
     for tip in ((0.1, -0.3), (-0.35, 0.2), (0.0, 0.45)):
-        code, out, err = run(capsys, ["model", "kinematics", "--robot", "sepa-normal", f"--tip={csv(tip)}",
-                                      "--branch", branch, "--json"])
+        code, out, err = run(
+            capsys, ["model", "kinematics", "--robot", "sepa-normal", f"--tip={csv(tip)}", "--branch", branch, "--json"]
+        )
         assert code == 0, err
         data = json.loads(out)
         assert set(data) == {"q", "tip", "singularity_measure"}
@@ -268,35 +316,50 @@ def test_kinematics_text_form(capsys):
 TORQUE_STATE = ["--q=0.1,1.0", "--qd=0,0", "--qdd=0,0"]
 
 
-@pytest.mark.parametrize("argv, fragments", [
-    (["model", "torque", "--robot", "scara", *TORQUE_STATE], ["--robot", "scara"]),
-    (["model", "torque", "--robot", "sepa-normal", "--mass=-0.2", *TORQUE_STATE], ["--mass", "greater than or equal to 0.001"]),
-    (["model", "torque", "--robot", "sepa-normal", "--half-length", "0", *TORQUE_STATE], ["--half-length"]),
-    (["model", "torque", "--robot", "sepa-serial", "--payload=-1", *TORQUE_STATE], ["--payload"]),
-    (["model", "torque", "--robot", "rig", "--q=abc,1", "--qd=0,0", "--qdd=0,0"], ["--q: 'abc' is not a number"]),
-    (["model", "torque", "--robot", "rig", "--q=0.1,1", "--qd=1,x", "--qdd=0,0"], ["--qd: 'x' is not a number"]),
-    (["model", "torque", "--robot", "rig", "--q=0.1,1,2", "--qd=0,0", "--qdd=0,0"], ["--q", "2", "got 3"]),
-    (["model", "torque", "--robot", "rig", "--q=0.1", "--qd=0,0", "--qdd=0,0"], ["--q", "got 1"]),
-    (["model", "torque", "--robot", "rig", "--q=nan,1", "--qd=0,0", "--qdd=0,0"], ["--q", "finite"]),
-    (["model", "torque", "--robot", "rig", "--q", "-0.5,1", "--qd=0,0", "--qdd=0,0"], ["--q", "--q=-0.5,1.2"]),
-    (["model", "torque", "--robot", "rig", "--qd=0,0", "--qdd=0,0"], ["--q"]),
-    (["model", "torque", "--robot", "rig", "--mass", "0.2", *TORQUE_STATE], ["--mass", "rig", "fixed coefficients"]),
-    (["model", "torque", "--robot", "rig", "--payload", "0.2", *TORQUE_STATE], ["--payload", "rig"]),
-    (["model", "torque", "--robot", "rig", "--cells", "2", *TORQUE_STATE], ["--cells", "rig"]),
-    (["model", "torque", "--robot", "sepa-redundant", "--balanced", *TORQUE_STATE], ["--balanced", "sepa-redundant"]),
-    (["model", "torque", "--robot", "sepa-serial", "--cells", "2", *TORQUE_STATE], ["--cells", "sepa-serial"]),
-    (["model", "torque", "--robot", "sepa-normal", "--orientation", "vertical", *TORQUE_STATE], ["--orientation"]),
-    (["model", "torque", "--robot", "multicell", "--motor-mass", "0.4", *TORQUE_STATE], ["--motor-mass", "multicell"]),
-    (["model", "torque", "--robot", "multicell", "--cells", "0", *TORQUE_STATE], ["--cells"]),
-    (["model", "torque", "--robot", "multicell", "--cells", "two", *TORQUE_STATE], ["--cells", "'two'"]),
-    (["model", "kinematics", "--robot", "sepa-normal", "--tip=0.4,0.4", "--branch", "+"], ["--tip", "reach 0.5 m"]),
-    (["model", "kinematics", "--robot", "sepa-normal", "--tip=0,0", "--branch", "+"], ["--tip", "singularity"]),
-    (["model", "kinematics", "--robot", "sepa-normal", "--tip=0.1,0.2"], ["--tip", "--branch"]),
-    (["model", "kinematics", "--robot", "sepa-normal", "--q=0.1,0.2", "--branch", "+"], ["--branch"]),
-    (["model", "kinematics", "--robot", "sepa-normal", "--q=0.1,0.2", "--tip=0.1,0.2"], ["--q", "--tip"]),
-    (["model", "kinematics", "--robot", "sepa-normal"], ["--q", "--tip"]),
-    (["model", "kinematics", "--robot", "rig", "--half-length", "0.1", "--q=0,1"], ["--half-length", "rig"]),
-])
+@pytest.mark.parametrize(
+    "argv, fragments",
+    [
+        (["model", "torque", "--robot", "scara", *TORQUE_STATE], ["--robot", "scara"]),
+        (
+            ["model", "torque", "--robot", "sepa-normal", "--mass=-0.2", *TORQUE_STATE],
+            ["--mass", "greater than or equal to 0.001"],
+        ),
+        (["model", "torque", "--robot", "sepa-normal", "--half-length", "0", *TORQUE_STATE], ["--half-length"]),
+        (["model", "torque", "--robot", "sepa-serial", "--payload=-1", *TORQUE_STATE], ["--payload"]),
+        (["model", "torque", "--robot", "rig", "--q=abc,1", "--qd=0,0", "--qdd=0,0"], ["--q: 'abc' is not a number"]),
+        (["model", "torque", "--robot", "rig", "--q=0.1,1", "--qd=1,x", "--qdd=0,0"], ["--qd: 'x' is not a number"]),
+        (["model", "torque", "--robot", "rig", "--q=0.1,1,2", "--qd=0,0", "--qdd=0,0"], ["--q", "2", "got 3"]),
+        (["model", "torque", "--robot", "rig", "--q=0.1", "--qd=0,0", "--qdd=0,0"], ["--q", "got 1"]),
+        (["model", "torque", "--robot", "rig", "--q=nan,1", "--qd=0,0", "--qdd=0,0"], ["--q", "finite"]),
+        (["model", "torque", "--robot", "rig", "--q", "-0.5,1", "--qd=0,0", "--qdd=0,0"], ["--q", "--q=-0.5,1.2"]),
+        (["model", "torque", "--robot", "rig", "--qd=0,0", "--qdd=0,0"], ["--q"]),
+        (
+            ["model", "torque", "--robot", "rig", "--mass", "0.2", *TORQUE_STATE],
+            ["--mass", "rig", "fixed coefficients"],
+        ),
+        (["model", "torque", "--robot", "rig", "--payload", "0.2", *TORQUE_STATE], ["--payload", "rig"]),
+        (["model", "torque", "--robot", "rig", "--cells", "2", *TORQUE_STATE], ["--cells", "rig"]),
+        (
+            ["model", "torque", "--robot", "sepa-redundant", "--balanced", *TORQUE_STATE],
+            ["--balanced", "sepa-redundant"],
+        ),
+        (["model", "torque", "--robot", "sepa-serial", "--cells", "2", *TORQUE_STATE], ["--cells", "sepa-serial"]),
+        (["model", "torque", "--robot", "sepa-normal", "--orientation", "vertical", *TORQUE_STATE], ["--orientation"]),
+        (
+            ["model", "torque", "--robot", "multicell", "--motor-mass", "0.4", *TORQUE_STATE],
+            ["--motor-mass", "multicell"],
+        ),
+        (["model", "torque", "--robot", "multicell", "--cells", "0", *TORQUE_STATE], ["--cells"]),
+        (["model", "torque", "--robot", "multicell", "--cells", "two", *TORQUE_STATE], ["--cells", "'two'"]),
+        (["model", "kinematics", "--robot", "sepa-normal", "--tip=0.4,0.4", "--branch", "+"], ["--tip", "reach 0.5 m"]),
+        (["model", "kinematics", "--robot", "sepa-normal", "--tip=0,0", "--branch", "+"], ["--tip", "singularity"]),
+        (["model", "kinematics", "--robot", "sepa-normal", "--tip=0.1,0.2"], ["--tip", "--branch"]),
+        (["model", "kinematics", "--robot", "sepa-normal", "--q=0.1,0.2", "--branch", "+"], ["--branch"]),
+        (["model", "kinematics", "--robot", "sepa-normal", "--q=0.1,0.2", "--tip=0.1,0.2"], ["--q", "--tip"]),
+        (["model", "kinematics", "--robot", "sepa-normal"], ["--q", "--tip"]),
+        (["model", "kinematics", "--robot", "rig", "--half-length", "0.1", "--q=0,1"], ["--half-length", "rig"]),
+    ],
+)
 def test_bad_input_exits_2_naming_the_argument(capsys, argv, fragments):
     code, out, err = run(capsys, argv)
     assert code == 2
@@ -324,9 +387,21 @@ def test_console_script_torque_subprocess():
     assert SEPA_SCRIPT.exists(), f"console script not installed at {SEPA_SCRIPT}"
     q, qd, qdd = (-0.7, 0.9), (1.5, -2.5), (4.0, -3.0)
     proc = subprocess.run(
-        [str(SEPA_SCRIPT), "model", "torque", "--robot", "sepa-serial", f"--q={csv(q)}", f"--qd={csv(qd)}",
-         f"--qdd={csv(qdd)}", "--json"],
-        capture_output=True, text=True, timeout=60, env=dict(os.environ),
+        [
+            str(SEPA_SCRIPT),
+            "model",
+            "torque",
+            "--robot",
+            "sepa-serial",
+            f"--q={csv(q)}",
+            f"--qd={csv(qd)}",
+            f"--qdd={csv(qdd)}",
+            "--json",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=60,
+        env=dict(os.environ),
     )
     assert proc.returncode == 0, proc.stderr
     data = json.loads(proc.stdout)
@@ -340,7 +415,10 @@ def test_console_script_torque_subprocess():
 def test_console_script_bad_input_subprocess():
     proc = subprocess.run(
         [str(SEPA_SCRIPT), "model", "torque", "--robot", "rig", "--mass", "1", "--q=0,1", "--qd=0,0", "--qdd=0,0"],
-        capture_output=True, text=True, timeout=60, env=dict(os.environ),
+        capture_output=True,
+        text=True,
+        timeout=60,
+        env=dict(os.environ),
     )
     assert proc.returncode == 2
     assert "--mass" in proc.stderr and proc.stdout == ""

@@ -83,8 +83,11 @@ _any_torque = st.one_of(st.floats(allow_nan=True, allow_infinity=True), st.float
 
 
 @settings(max_examples=300, deadline=None, derandomize=True)
-@given(tau=st.tuples(_any_torque, _any_torque), robot=st.sampled_from(["rig", "normal", "redundant", "serial"]),
-       ideal=st.booleans())
+@given(
+    tau=st.tuples(_any_torque, _any_torque),
+    robot=st.sampled_from(["rig", "normal", "redundant", "serial"]),
+    ideal=st.booleans(),
+)
 def test_no_torque_gets_past_the_clamps(tau, robot, ideal):
     """Whatever the law asks (huge, infinite, NaN), every written value is finite, within the card's
     ±1 and within the amplifier's (or ideal source's) limit, and saturation is flagged when clipped."""

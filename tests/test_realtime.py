@@ -37,8 +37,13 @@ def test_unprivileged_control_thread_gets_warnings_not_errors():
         rep = setup_control_thread(80, True, None)
         print(json.dumps({"fifo": rep.fifo_priority, "locked": rep.memory_locked, "warnings": rep.warnings}))
     """)
-    out = subprocess.run([sys.executable, "-c", child], capture_output=True, text=True, timeout=60,
-                         cwd=os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+    out = subprocess.run(
+        [sys.executable, "-c", child],
+        capture_output=True,
+        text=True,
+        timeout=60,
+        cwd=os.path.dirname(os.path.dirname(os.path.abspath(__file__))),
+    )
     assert out.returncode == 0, out.stderr
     import json
 

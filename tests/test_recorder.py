@@ -25,6 +25,7 @@ from mcap.reader import make_reader
 from pydantic import ValidationError
 
 from sepa import LOG_SCHEMA_VERSION, __version__
+from sepa.cli import log as recorder_cli
 from sepa.record_layout import (
     CYCLE_DTYPE,
     CYCLE_FIELDS,
@@ -35,7 +36,6 @@ from sepa.record_layout import (
     decode_cycles,
     encode_cycle,
 )
-from sepa.cli import log as recorder_cli
 from sepa.recorder.params import RecorderParams
 from sepa.recorder.reader import LogReadError, find_parts, read_log
 from sepa.recorder.recorder import Recorder, RecorderError
@@ -77,9 +77,15 @@ def params(tmp_path: Path, **kw) -> RecorderParams:
 
 def record(tmp_path, values, *, lockstep=True, name="run.mcap", events=(), status=(), **kw):
     """Record values (plus events (t, kind, fields) and status (t, dict)) and close."""
-    rec = Recorder(params(tmp_path, **kw), name, lockstep=lockstep,
-                   metadata={"robot": "rig", "sepa.config": '{"loop": {"rate_hz": 1000.0}}'},
-                   config_text=CONFIG_TOML, config_name="rig.toml", rate_hz=1000.0)
+    rec = Recorder(
+        params(tmp_path, **kw),
+        name,
+        lockstep=lockstep,
+        metadata={"robot": "rig", "sepa.config": '{"loop": {"rate_hz": 1000.0}}'},
+        config_text=CONFIG_TOML,
+        config_name="rig.toml",
+        rate_hz=1000.0,
+    )
     rec.start(wall_time_ns=1_700_000_000_000_000_000)
     ev = sorted(events, key=lambda e: e[0])
     st = sorted(status, key=lambda s: s[0])
@@ -135,9 +141,11 @@ def proc_state(pid: int) -> str | None:
 
 def test_round_trip_through_mcap_library_and_read_log(tmp_path):
     values = make_values(3000)
-    events = [(0.5, "state", {"from": "idle", "to": "run"}),
-              (1.25, "trip", {"guard": "singularity", "reason": "margin 0.01 < 0.05"}),
-              (2.0, "command", {"command": "hold", "uid": 1000, "pid": 4242})]
+    events = [
+        (0.5, "state", {"from": "idle", "to": "run"}),
+        (1.25, "trip", {"guard": "singularity", "reason": "margin 0.01 < 0.05"}),
+        (2.0, "command", {"command": "hold", "uid": 1000, "pid": 4242}),
+    ]
     status = [(float(t), {"state": "run", "late_cycles": t * 3}) for t in (0.0, 1.0, 2.0)]
     rec, result = record(tmp_path, values, events=events, status=status)
     assert result.errors == []
@@ -272,8 +280,14 @@ def test_realtime_drops_are_counted_reported_and_kept_records_in_order(tmp_path)
 
 def test_rotation_by_size_gives_valid_parts_that_read_as_one_run(tmp_path):
     values = make_values(1200, seed=21)
-    _, result = record(tmp_path, values, compression="none", chunk_bytes=8192, rotate_bytes=32768,
-                       events=[(0.3, "state", {"to": "run"})])
+    _, result = record(
+        tmp_path,
+        values,
+        compression="none",
+        chunk_bytes=8192,
+        rotate_bytes=32768,
+        events=[(0.3, "state", {"to": "run"})],
+    )
     parts = result.parts
     assert len(parts) >= 10
     assert parts[0] == tmp_path / "run.mcap" and parts[1] == tmp_path / "run.001.mcap"
@@ -312,8 +326,7 @@ def test_rotation_by_time_splits_at_cycle_time_boundaries(tmp_path):
 
 def test_retention_keep_parts_deletes_oldest(tmp_path):
     values = make_values(1500, seed=23)
-    _, result = record(tmp_path, values, compression="none", chunk_bytes=8192, rotate_bytes=32768,
-                       keep_parts=3)
+    _, result = record(tmp_path, values, compression="none", chunk_bytes=8192, rotate_bytes=32768, keep_parts=3)
     assert len(result.parts) == 3 and len(result.deleted_parts) >= 8
     assert all(not p.exists() for p in result.deleted_parts)
     assert result.deleted_parts[0] == tmp_path / "run.mcap"
@@ -321,7 +334,7 @@ def test_retention_keep_parts_deletes_oldest(tmp_path):
     log = read_log(result.parts)
     assert any("not among the files read" in w for w in log.warnings)
     want = expected_cycles(values)
-    assert log.cycles.tobytes() == want[-len(log.cycles):].tobytes()  # the newest records
+    assert log.cycles.tobytes() == want[-len(log.cycles) :].tobytes()  # the newest records
     deleted = {e["path"] for e in log.events_of("recorder.part_deleted")}
     assert deleted and deleted <= {str(p) for p in result.deleted_parts}
     assert result.records == 1500  # all were written; retention removed the old parts
@@ -329,8 +342,9 @@ def test_retention_keep_parts_deletes_oldest(tmp_path):
 
 def test_retention_max_total_bytes(tmp_path):
     values = make_values(1500, seed=24)
-    _, result = record(tmp_path, values, compression="none", chunk_bytes=8192, rotate_bytes=32768,
-                       max_total_bytes=120_000)
+    _, result = record(
+        tmp_path, values, compression="none", chunk_bytes=8192, rotate_bytes=32768, max_total_bytes=120_000
+    )
     sizes = [p.stat().st_size for p in result.parts]
     assert result.deleted_parts and sum(sizes[:-1]) <= 120_000
     assert all(not p.exists() for p in result.deleted_parts)
@@ -343,8 +357,9 @@ def test_retention_max_total_bytes(tmp_path):
 def test_disk_full_enospc_stops_writing_without_crash(tmp_path, monkeypatch, policy):
     monkeypatch.setenv(FAULT_ENV, "60000")
     values = make_values(2000, seed=31)
-    rec = Recorder(params(tmp_path, compression="none", chunk_bytes=8192, on_disk_full=policy),
-                   "full.mcap", lockstep=True)
+    rec = Recorder(
+        params(tmp_path, compression="none", chunk_bytes=8192, on_disk_full=policy), "full.mcap", lockstep=True
+    )
     rec.start()
     for v in values:
         rec.put_cycle(v)
@@ -371,8 +386,9 @@ def test_disk_full_enospc_stops_writing_without_crash(tmp_path, monkeypatch, pol
 def test_disk_full_by_min_free_bytes_mid_run(tmp_path, monkeypatch):
     # free space reads as 0 once 200 kB are written (real statvfs: see the start-refusal test)
     monkeypatch.setenv(FAULT_LOW_FREE_ENV, "200000")
-    rec = Recorder(params(tmp_path, compression="none", chunk_bytes=8192, min_free_bytes=1 << 20),
-                   "minfree.mcap", lockstep=True)
+    rec = Recorder(
+        params(tmp_path, compression="none", chunk_bytes=8192, min_free_bytes=1 << 20), "minfree.mcap", lockstep=True
+    )
     rec.start()
     values = make_values(3000, seed=32)  # 1.3 MB
     for v in values:
@@ -423,8 +439,9 @@ CHILD = textwrap.dedent("""
 def test_writer_finishes_the_file_when_the_control_process_is_killed(tmp_path):
     root = str(Path(__file__).resolve().parents[1])
     script = CHILD.format(root=root, tests=str(Path(__file__).parent), dir=str(tmp_path))
-    child = subprocess.Popen([sys.executable, "-c", script], stdout=subprocess.PIPE, text=True,
-                             stderr=subprocess.DEVNULL)  # its resource tracker reports the orphaned ring
+    child = subprocess.Popen(
+        [sys.executable, "-c", script], stdout=subprocess.PIPE, text=True, stderr=subprocess.DEVNULL
+    )  # its resource tracker reports the orphaned ring
     try:
         writer_pid = int(child.stdout.readline())
     finally:
@@ -525,7 +542,7 @@ def test_writer_keeps_logging_after_sigterm_until_closed(tmp_path):
     for v in values[:200]:
         rec.put_cycle(v)
     os.kill(rec.writer_pid, signal.SIGTERM)  # e.g. systemd stopping the whole cgroup
-    os.kill(rec.writer_pid, signal.SIGINT)   # e.g. Ctrl-C reaching the process group
+    os.kill(rec.writer_pid, signal.SIGINT)  # e.g. Ctrl-C reaching the process group
     for v in values[200:]:
         rec.put_cycle(v)
     result = rec.close()
@@ -545,8 +562,18 @@ def test_truncated_files_read_their_complete_prefix_and_salvage_to_valid_files(t
     full = read_log(path)
     want = expected_cycles(values)
     assert full.cycles.tobytes() == want.tobytes()
-    cuts = [5, 30, 120, 700, len(data) // 5, len(data) // 3 + 17, len(data) // 2, (9 * len(data)) // 10,
-            len(data) - 200, len(data) - 1]
+    cuts = [
+        5,
+        30,
+        120,
+        700,
+        len(data) // 5,
+        len(data) // 3 + 17,
+        len(data) // 2,
+        (9 * len(data)) // 10,
+        len(data) - 200,
+        len(data) - 1,
+    ]
     counts = []
     for cut in cuts:
         cut_path = tmp_path / f"cut{cut}.mcap"

@@ -20,7 +20,7 @@ import pytest
 from pydantic import ValidationError
 
 from sepa import robots
-from sepa.robots import ModelError, RobotParams, CoefficientModelParams
+from sepa.robots import CoefficientModelParams, ModelError, RobotParams
 
 G = 9.81  # m/s², the source's gravity
 RNG_SEED = 20240611
@@ -34,13 +34,17 @@ def random_states(count, rate_scale=3.0, acc_scale=10.0, seed=RNG_SEED):
     """(q, q̇, q̈) triples: angles anywhere on the circle, rates and accelerations of both signs."""
     g = np.random.default_rng(seed)
     for _ in range(count):
-        yield (g.uniform(-math.pi, math.pi, 2), g.uniform(-rate_scale, rate_scale, 2),
-               g.uniform(-acc_scale, acc_scale, 2))
+        yield (
+            g.uniform(-math.pi, math.pi, 2),
+            g.uniform(-rate_scale, rate_scale, 2),
+            g.uniform(-acc_scale, acc_scale, 2),
+        )
 
 
 # ================================================================================================
 # The source's equations, written out independently (docs/domain/robots.md)
 # ================================================================================================
+
 
 def spec_xi_psi(n):
     return 8 * n**3 + 24 * n**2 + 26 * n + 10, 16 * n**3 + 48 * n**2 + 44 * n + 12
@@ -107,6 +111,7 @@ def spec_rig_tau(q, qd, qdd, f=(0.09, 0.10), b=(0.01, 0.01)):
 # on a pin.  Velocities are the time derivatives of those positions; a rod's angular velocity
 # is (d × ḋ)/|d|² for its pin-to-pin vector d -- nothing here uses the library's coefficients.
 
+
 def _u(t):
     return np.array([math.cos(t), math.sin(t)])
 
@@ -118,7 +123,7 @@ def _u_perp(t):
 class Mechanism:
     def __init__(self, L):
         self.L = L
-        self.rods = []    # (pin_a, pin_b, mass, nominal length)
+        self.rods = []  # (pin_a, pin_b, mass, nominal length)
         self.points = []  # (pin, mass)
 
     def rod(self, a, b, mass, length):
@@ -164,9 +169,9 @@ def multicell_mechanism(n, m, L, payload=0.0, counter_mass=None):
     through the base) and the point mass Mc at its far corner Q = −2L(u1 + u2).
     """
     mech = Mechanism(L)
-    mech.rod((0, 0), (2, 0), m, 2 * L)           # AD: input link at θ1
-    mech.rod((0, 0), (0, 2), m, 2 * L)           # BC: input link at θ2
-    for k in range(1, n + 1):                    # junction k at 2Lk (u1 + u2)
+    mech.rod((0, 0), (2, 0), m, 2 * L)  # AD: input link at θ1
+    mech.rod((0, 0), (0, 2), m, 2 * L)  # BC: input link at θ2
+    for k in range(1, n + 1):  # junction k at 2Lk (u1 + u2)
         mech.rod((2 * k - 2, 2 * k), (2 * k + 2, 2 * k), 2 * m, 4 * L)  # cross-link ∥ θ1
         mech.rod((2 * k, 2 * k - 2), (2 * k, 2 * k + 2), 2 * m, 4 * L)  # cross-link ∥ θ2
     tip = (2 * n + 2, 2 * n + 2)
@@ -175,11 +180,11 @@ def multicell_mechanism(n, m, L, payload=0.0, counter_mass=None):
     if payload:
         mech.point(tip, payload)
     if counter_mass is not None:
-        mech.rod((0, 0), (-2, 0), m, 2 * L)      # OA: AD continued backwards through the base
-        mech.rod((0, 0), (0, -2), m, 2 * L)      # OB
-        mech.rod((-2, 0), (-2, -2), m, 2 * L)    # AQ
-        mech.rod((0, -2), (-2, -2), m, 2 * L)    # BQ
-        mech.point((-2, -2), counter_mass)       # Mc at Q
+        mech.rod((0, 0), (-2, 0), m, 2 * L)  # OA: AD continued backwards through the base
+        mech.rod((0, 0), (0, -2), m, 2 * L)  # OB
+        mech.rod((-2, 0), (-2, -2), m, 2 * L)  # AQ
+        mech.rod((0, -2), (-2, -2), m, 2 * L)  # BQ
+        mech.point((-2, -2), counter_mass)  # Mc at Q
     return mech
 
 
@@ -211,12 +216,15 @@ def sepa_serial_mechanism(m, L, motor_mass, payload):
 # Models under test
 # ================================================================================================
 
+
 def all_models():
     """(label, model) for every variant, with and without payload / motor mass."""
     out = [("rig", robots.rig()), ("rig frictionless", robots.rig().without_friction())]
     for cells in (1, 2, 3, 5):
         out.append((f"multicell {cells} horizontal", robots.multicell(cells=cells, mass_kg=0.3, half_length_m=0.2)))
-        out.append((f"multicell {cells} vertical", robots.multicell(cells=cells, orientation="vertical", payload_kg=0.4)))
+        out.append(
+            (f"multicell {cells} vertical", robots.multicell(cells=cells, orientation="vertical", payload_kg=0.4))
+        )
         out.append((f"multicell {cells} balanced", robots.multicell(cells=cells, balanced=True)))
     for mode in ("normal", "redundant", "serial"):
         out.append((f"sepa {mode}", robots.sepa(mode)))
@@ -233,6 +241,7 @@ MODEL_LIST = [model for _, model in MODELS]
 # ================================================================================================
 # 1. The models reproduce the source's equations
 # ================================================================================================
+
 
 @pytest.mark.parametrize("n", [0, 1, 2, 4])
 @pytest.mark.parametrize("orientation", ["horizontal", "vertical"])
@@ -294,8 +303,9 @@ def test_rig_friction_values_and_zero_at_standstill():
 
 def test_table_of_robot_md_section_4():
     """m = 1 kg, L = 0.5 m, m_m = 0.5 kg, no payload: the derivation values 1.667 … 1.000."""
+
     def coeffs(model):
-        a = model.mass_matrix((0.3, 0.3))                      # c = 1
+        a = model.mass_matrix((0.3, 0.3))  # c = 1
         b = model.coriolis((0.0, math.pi / 2), (1.0, 0.0))[1]  # s = 1, V2 = b q̇1²
         return a[0, 0], a[1, 1], a[0, 1], b
 
@@ -304,14 +314,26 @@ def test_table_of_robot_md_section_4():
     serial = robots.sepa("serial", mass_kg=1.0, half_length_m=0.5, motor_mass_kg=0.5)
     tol = dict(abs=5e-4)
     a11, a22, a12, b = coeffs(normal)
-    assert (a11, a22, a12, b) == (pytest.approx(1.667, **tol), pytest.approx(1.667, **tol),
-                                  pytest.approx(1.000, **tol), pytest.approx(1.000, **tol))
+    assert (a11, a22, a12, b) == (
+        pytest.approx(1.667, **tol),
+        pytest.approx(1.667, **tol),
+        pytest.approx(1.000, **tol),
+        pytest.approx(1.000, **tol),
+    )
     a11, a22, a12, b = coeffs(redundant)
-    assert (a11, a22, a12, b) == (pytest.approx(1.667, **tol), pytest.approx(2.167, **tol),
-                                  pytest.approx(1.000, **tol), pytest.approx(1.000, **tol))
+    assert (a11, a22, a12, b) == (
+        pytest.approx(1.667, **tol),
+        pytest.approx(2.167, **tol),
+        pytest.approx(1.000, **tol),
+        pytest.approx(1.000, **tol),
+    )
     a11, a22, a12, b = coeffs(serial)
-    assert (a11, a22, a12, b) == (pytest.approx(3.167, **tol), pytest.approx(0.667, **tol),
-                                  pytest.approx(1.000, **tol), pytest.approx(1.000, **tol))
+    assert (a11, a22, a12, b) == (
+        pytest.approx(3.167, **tol),
+        pytest.approx(0.667, **tol),
+        pytest.approx(1.000, **tol),
+        pytest.approx(1.000, **tol),
+    )
     # exactly: 20J, 20J + 4 m_m L², 32J + 4 m_m L², 8J, 12J with J = 1/12
     assert serial.a22 == pytest.approx(8 / 12, rel=1e-12)
     assert redundant.a22 == pytest.approx(20 / 12 + 0.5, rel=1e-12)
@@ -320,7 +342,7 @@ def test_table_of_robot_md_section_4():
 def test_coefficients_n0_and_ideal_rig():
     assert robots.multicell_coefficients(0) == (10, 12)  # 2ξ = 20, ψ = 12
     xi, psi = robots.multicell_coefficients(1)
-    assert (2 * xi, psi) == (136, 120)                   # docs/domain/robots.md#two-cell-rig: ideal rig 2ξ = 136, ψ = 120
+    assert (2 * xi, psi) == (136, 120)  # docs/domain/robots.md#two-cell-rig: ideal rig 2ξ = 136, ψ = 120
     for n in range(0, 8):
         assert robots.multicell_coefficients(n) == spec_xi_psi(n)
         assert robots.multicell_coefficients(n, balanced=True) == spec_xi_psi_balanced(n)
@@ -346,6 +368,7 @@ def test_rig_half_length_follows_from_mass_and_inertia():
 # 2. Physics: energy from the mechanism built link by link
 # ================================================================================================
 
+
 @pytest.mark.parametrize("n", [0, 1, 2])
 def test_multicell_geometry_is_a_consistent_lazy_tongs(n):
     """The independent mechanism is rigid and its tip and junctions are where docs/domain/robots.md#geometry-and-kinematics says."""
@@ -358,7 +381,7 @@ def test_multicell_geometry_is_a_consistent_lazy_tongs(n):
         np.testing.assert_allclose(mech.pos((2 * n + 2, 2 * n + 2), q), model.tip_position(q), rtol=1e-12, atol=1e-15)
         s = _u(q[0]) + _u(q[1])
         for k in range(1, n + 1):  # cross-links pinned at their centres, at k 2L (u1 + u2)
-            for a, b, _, _ in mech.rods[2 * k: 2 * k + 2]:
+            for a, b, _, _ in mech.rods[2 * k : 2 * k + 2]:
                 centre = 0.5 * (mech.pos(a, q) + mech.pos(b, q))
                 np.testing.assert_allclose(centre, 2 * L * k * s, atol=1e-14)
 
@@ -430,10 +453,9 @@ def test_vertical_gravity_is_gradient_of_link_potential(n):
     model = robots.multicell(cells=n + 1, mass_kg=m, half_length_m=L, orientation="vertical", payload_kg=payload)
     h = 1e-6
     for q, _, _ in random_states(15, seed=n):
-        grad = np.array([
-            (mech.potential_energy(q + h * e) - mech.potential_energy(q - h * e)) / (2 * h)
-            for e in np.eye(2)
-        ])
+        grad = np.array(
+            [(mech.potential_energy(q + h * e) - mech.potential_energy(q - h * e)) / (2 * h) for e in np.eye(2)]
+        )
         np.testing.assert_allclose(model.gravity(q), grad, rtol=1e-7, atol=1e-8)
         # and the model's own U differs from the links' by a constant (here: none, base at z = 0)
         assert model.potential_energy(q) == pytest.approx(mech.potential_energy(q), rel=1e-12, abs=1e-12)
@@ -482,6 +504,7 @@ def test_balanced_robot_keeps_payload_gravity():
 # 3. Physics: structure of M, C, V
 # ================================================================================================
 
+
 @pytest.mark.parametrize("model", MODEL_LIST, ids=MODEL_IDS)
 def test_mass_matrix_symmetric_positive_definite(model):
     for q, _, _ in random_states(200):
@@ -511,8 +534,9 @@ def test_coriolis_from_lagrange_equation(model):
     """V = d/dt(∂T/∂q̇) − M q̈ − ∂T/∂q, by finite differences of the model's own T."""
     h = 1e-6
     for q, qd, _ in random_states(20):
-        dT_dq = np.array([(model.kinetic_energy(q + h * e, qd) - model.kinetic_energy(q - h * e, qd)) / (2 * h)
-                          for e in np.eye(2)])
+        dT_dq = np.array(
+            [(model.kinetic_energy(q + h * e, qd) - model.kinetic_energy(q - h * e, qd)) / (2 * h) for e in np.eye(2)]
+        )
         # d/dt (M q̇) at zero acceleration = Ṁ q̇
         V = model.mass_matrix_derivative(q, qd) @ qd - dT_dq
         np.testing.assert_allclose(model.coriolis(q, qd), V, rtol=1e-6, atol=1e-9 * model.a11)
@@ -536,6 +560,7 @@ def test_solve2_matches_numpy():
 # ================================================================================================
 # 4. Energy conservation of an unforced, frictionless simulation (fixed-step RK4)
 # ================================================================================================
+
 
 def rk4_kinetic_energy_drift(model, q0, qd0, step_s, duration_s):
     """Integrate q̈ = forward_dynamics(q, q̇, 0); return max |T(t) − T(0)| / T(0) (sampled 10 ms)."""
@@ -565,10 +590,13 @@ def rk4_kinetic_energy_drift(model, q0, qd0, step_s, duration_s):
 ENERGY_DRIFT_BOUND = 1e-7
 
 
-@pytest.mark.parametrize("label, model, q0, qd0", [
-    ("rig without friction", robots.rig().without_friction(), (0.3, 1.9), (2.0, -1.5)),
-    ("sepa serial", robots.sepa("serial"), (0.2, 1.0), (3.0, -4.0)),
-])
+@pytest.mark.parametrize(
+    "label, model, q0, qd0",
+    [
+        ("rig without friction", robots.rig().without_friction(), (0.3, 1.9), (2.0, -1.5)),
+        ("sepa serial", robots.sepa("serial"), (0.2, 1.0), (3.0, -4.0)),
+    ],
+)
 def test_unforced_frictionless_motion_conserves_energy(label, model, q0, qd0):
     drift = rk4_kinetic_energy_drift(model, q0, qd0, step_s=1e-3, duration_s=60.0)
     assert drift < ENERGY_DRIFT_BOUND, f"{label}: kinetic-energy drift {drift:.3g}"
@@ -595,6 +623,7 @@ def test_friction_dissipates_energy():
 # ================================================================================================
 # 5. Torque distribution (docs/domain/robots.md#torque-distribution)
 # ================================================================================================
+
 
 @pytest.mark.parametrize("mode", ["normal", "redundant", "serial"])
 @pytest.mark.parametrize("sign", [1.0, -1.0])
@@ -657,11 +686,16 @@ def test_direct_drive_split_is_identity():
 
 
 # ================================================================================================
-# 6. Kinematics (docs/domain/robots.md#geometry-and-kinematics, docs/domain/robots.md#singularities)ts.md#geometry-and-kinematics, docs/domain/robots.md#singularities)
+# 6. Kinematics (docs/domain/robots.md#geometry-and-kinematics, docs/domain/robots.md#singularities)
 # ================================================================================================
 
-KINEMATIC_MODELS = [robots.rig(), robots.multicell(cells=1), robots.multicell(cells=4, half_length_m=0.1),
-                    robots.sepa("redundant"), robots.sepa("serial")]
+KINEMATIC_MODELS = [
+    robots.rig(),
+    robots.multicell(cells=1),
+    robots.multicell(cells=4, half_length_m=0.1),
+    robots.sepa("redundant"),
+    robots.sepa("serial"),
+]
 
 
 @pytest.mark.parametrize("model", KINEMATIC_MODELS, ids=lambda m: m.description)
@@ -719,7 +753,9 @@ def test_inverse_kinematics_refuses_unreachable_tips():
 def test_jacobian_matches_finite_differences_and_spec_velocity(model):
     h = 1e-7
     for q, qd, _ in random_states(20):
-        Jfd = np.column_stack([(model.tip_position(q + h * e) - model.tip_position(q - h * e)) / (2 * h) for e in np.eye(2)])
+        Jfd = np.column_stack(
+            [(model.tip_position(q + h * e) - model.tip_position(q - h * e)) / (2 * h) for e in np.eye(2)]
+        )
         np.testing.assert_allclose(model.jacobian(q), Jfd, rtol=1e-6, atol=1e-9)
         r = model.reach_m  # ė = 2L(n+1) [[−sin θ1, −sin θ2], [cos θ1, cos θ2]] θ̇
         e_dot = r * np.array([[-math.sin(q[0]), -math.sin(q[1])], [math.cos(q[0]), math.cos(q[1])]]) @ qd
@@ -746,14 +782,15 @@ def test_singularity_measure(model):
 # 7. Constructors and validated parameters
 # ================================================================================================
 
+
 def test_robot_params_defaults():
     mc = RobotParams(kind="multicell").build()
     assert mc.reach_m == pytest.approx(2 * robots.RIG_HALF_LENGTH_M)  # one cell
-    assert mc.a11 == pytest.approx(20 * 4e-4, rel=1e-12)              # J = m L²/3 = 4e-4 by construction
+    assert mc.a11 == pytest.approx(20 * 4e-4, rel=1e-12)  # J = m L²/3 = 4e-4 by construction
     normal = RobotParams(kind="sepa-normal").build()
-    assert normal.a22 == pytest.approx(normal.a11)                    # motor C removed: m_m = 0
+    assert normal.a22 == pytest.approx(normal.a11)  # motor C removed: m_m = 0
     red = RobotParams(kind="sepa-redundant").build()
-    assert red.a22 - red.a11 == pytest.approx(4 * 0.44 * 0.125**2)    # m_m = 0.44 kg
+    assert red.a22 - red.a11 == pytest.approx(4 * 0.44 * 0.125**2)  # m_m = 0.44 kg
     ser = RobotParams(kind="sepa-serial").build()
     assert ser.a11 == pytest.approx(2 * (16 * 0.25 * 0.125**2 / 3 + 2 * 0.44 * 0.125**2))
     rig = RobotParams(kind="rig").build()
@@ -768,18 +805,23 @@ def test_robot_params_builds_new_objects_and_matches_constructors():
     assert a == b and a is not b
     assert a == robots.sepa("serial", mass_kg=0.3, payload_kg=0.2, motor_c_sign=-1)
     p = RobotParams(kind="multicell", cells=3, orientation="vertical", mass_kg=0.2, half_length_m=0.1, payload_kg=0.1)
-    assert p.build() == robots.multicell(cells=3, orientation="vertical", mass_kg=0.2, half_length_m=0.1, payload_kg=0.1)
+    assert p.build() == robots.multicell(
+        cells=3, orientation="vertical", mass_kg=0.2, half_length_m=0.1, payload_kg=0.1
+    )
 
 
-@pytest.mark.parametrize("kwargs, field", [
-    (dict(kind="rig", mass_kg=0.2), "mass_kg"),
-    (dict(kind="rig", cells=2), "cells"),
-    (dict(kind="rig", motor_c_sign=-1), "motor_c_sign"),
-    (dict(kind="multicell", motor_c_sign=-1), "motor_c_sign"),
-    (dict(kind="sepa-normal", balanced=True), "balanced"),
-    (dict(kind="sepa-serial", cells=2), "cells"),
-    (dict(kind="multicell", motor_mass_kg=0.3), "motor_mass_kg"),
-])
+@pytest.mark.parametrize(
+    "kwargs, field",
+    [
+        (dict(kind="rig", mass_kg=0.2), "mass_kg"),
+        (dict(kind="rig", cells=2), "cells"),
+        (dict(kind="rig", motor_c_sign=-1), "motor_c_sign"),
+        (dict(kind="multicell", motor_c_sign=-1), "motor_c_sign"),
+        (dict(kind="sepa-normal", balanced=True), "balanced"),
+        (dict(kind="sepa-serial", cells=2), "cells"),
+        (dict(kind="multicell", motor_mass_kg=0.3), "motor_mass_kg"),
+    ],
+)
 def test_robot_params_refuse_fields_that_do_not_apply(kwargs, field):
     with pytest.raises(ValidationError) as info:
         RobotParams(**kwargs)
@@ -794,16 +836,19 @@ def test_robot_params_accept_the_default_motor_c_sign_for_every_kind():
         assert RobotParams(kind=kind, motor_c_sign=1).build() == RobotParams(kind=kind).build()
 
 
-@pytest.mark.parametrize("kwargs, field", [
-    (dict(kind="sepa-normal", mass_kg=-0.2), "mass_kg"),
-    (dict(kind="sepa-normal", mass_kg=float("inf")), "mass_kg"),
-    (dict(kind="sepa-normal", half_length_m=0.0), "half_length_m"),
-    (dict(kind="sepa-normal", payload_kg=-1.0), "payload_kg"),
-    (dict(kind="multicell", cells=0), "cells"),
-    (dict(kind="sepa-redundant", motor_mass_kg=float("nan")), "motor_mass_kg"),
-    (dict(kind="robot-x"), "kind"),
-    (dict(kind="rig", colour="red"), "colour"),
-])
+@pytest.mark.parametrize(
+    "kwargs, field",
+    [
+        (dict(kind="sepa-normal", mass_kg=-0.2), "mass_kg"),
+        (dict(kind="sepa-normal", mass_kg=float("inf")), "mass_kg"),
+        (dict(kind="sepa-normal", half_length_m=0.0), "half_length_m"),
+        (dict(kind="sepa-normal", payload_kg=-1.0), "payload_kg"),
+        (dict(kind="multicell", cells=0), "cells"),
+        (dict(kind="sepa-redundant", motor_mass_kg=float("nan")), "motor_mass_kg"),
+        (dict(kind="robot-x"), "kind"),
+        (dict(kind="rig", colour="red"), "colour"),
+    ],
+)
 def test_robot_params_refuse_bad_values(kwargs, field):
     with pytest.raises(ValidationError) as info:
         RobotParams(**kwargs)

@@ -9,15 +9,35 @@ import re
 import subprocess
 
 import pytest
-
 from _loop_helpers import ALL_CONFIGS, REPO, sepa_command
+
 from sepa.cli import main as sepa_main
 from sepa.config import load_config, parse_override
 from sepa.recorder.reader import read_log
 
-SUMMARY_KEYS = {"log", "log_parts", "state", "cycles", "rate_hz", "trips", "joints", "steps", "approach", "loop", "recorder"}
-LOOP_KEYS = {"period_p50_us", "period_p99_us", "latency_p50_us", "latency_p99_us", "latency_max_us",
-             "compute_p50_us", "compute_p99_us", "late_cycles"}
+SUMMARY_KEYS = {
+    "log",
+    "log_parts",
+    "state",
+    "cycles",
+    "rate_hz",
+    "trips",
+    "joints",
+    "steps",
+    "approach",
+    "loop",
+    "recorder",
+}
+LOOP_KEYS = {
+    "period_p50_us",
+    "period_p99_us",
+    "latency_p50_us",
+    "latency_p99_us",
+    "latency_max_us",
+    "compute_p50_us",
+    "compute_p99_us",
+    "late_cycles",
+}
 RECORDER_KEYS = {"records", "dropped"}
 
 
@@ -52,8 +72,19 @@ def test_run_json_prints_one_object_with_exactly_the_documented_keys(tmp_path):
 
 
 def test_set_takes_toml_values_and_plain_strings(tmp_path):
-    p, s = run_json(tmp_path, "--duration", "0.4", "--set", "controller.name=pid", "--set", "loop.rate_hz=500",
-                    "--set", "sim.initial_q_rad=[0.8, 2.4]", "--set", "loop.stop_ramp_s=0.1")
+    p, s = run_json(
+        tmp_path,
+        "--duration",
+        "0.4",
+        "--set",
+        "controller.name=pid",
+        "--set",
+        "loop.rate_hz=500",
+        "--set",
+        "sim.initial_q_rad=[0.8, 2.4]",
+        "--set",
+        "loop.stop_ramp_s=0.1",
+    )
     assert p.returncode == 0, p.stderr
     assert s["rate_hz"] == 500.0
     # the arm starts 0.044 rad from the sine's start: an approach, then the task, the ramp, the final safe cycle
@@ -64,25 +95,35 @@ def test_set_takes_toml_values_and_plain_strings(tmp_path):
     assert log.cycles["q_raw_rad"][0] == pytest.approx([0.8, 2.4], abs=0.01)
 
 
-@pytest.mark.parametrize("item, key, value", [
-    ("controller.name=pid", ["controller", "name"], "pid"),               # not TOML: a plain string
-    ('controller.name="pid"', ["controller", "name"], "pid"),             # a TOML string
-    ("loop.rate_hz=500", ["loop", "rate_hz"], 500),
-    ("sim.initial_q_rad=[0.8, 2.4]", ["sim", "initial_q_rad"], [0.8, 2.4]),
-    ("sim.ideal=true", ["sim", "ideal"], True),
-    ('sim.faults=[{kind="stale", t_start_s=0.5}]', ["sim", "faults"], [{"kind": "stale", "t_start_s": 0.5}]),
-])
+@pytest.mark.parametrize(
+    "item, key, value",
+    [
+        ("controller.name=pid", ["controller", "name"], "pid"),  # not TOML: a plain string
+        ('controller.name="pid"', ["controller", "name"], "pid"),  # a TOML string
+        ("loop.rate_hz=500", ["loop", "rate_hz"], 500),
+        ("sim.initial_q_rad=[0.8, 2.4]", ["sim", "initial_q_rad"], [0.8, 2.4]),
+        ("sim.ideal=true", ["sim", "ideal"], True),
+        ('sim.faults=[{kind="stale", t_start_s=0.5}]', ["sim", "faults"], [{"kind": "stale", "t_start_s": 0.5}]),
+    ],
+)
 def test_override_values_parse_as_toml_else_as_strings(item, key, value):
     assert parse_override(item) == (key, value)
 
 
-@pytest.mark.parametrize("overrides, names", [
-    (["loop.bogus=1"], ["loop.bogus", "unknown key"]),
-    (["controller.pid.kpp=[1.0, 1.0]"], ["controller.pid.kpp", "unknown key"]),
-    (["loop.rate_hz=fast"], ["loop.rate_hz", "number"]),
-    (["controller.name=pidd"], ["controller.name"]),
-    (["loop.rate_hz=100", "signals.tach_cutoff_hz=50"], ["signals.tach_cutoff_hz", "half the sample rate", "50 Hz"]),
-], ids=["unknown-key", "unknown-nested-key", "wrong-type", "bad-law-name", "cutoff-at-nyquist"])
+@pytest.mark.parametrize(
+    "overrides, names",
+    [
+        (["loop.bogus=1"], ["loop.bogus", "unknown key"]),
+        (["controller.pid.kpp=[1.0, 1.0]"], ["controller.pid.kpp", "unknown key"]),
+        (["loop.rate_hz=fast"], ["loop.rate_hz", "number"]),
+        (["controller.name=pidd"], ["controller.name"]),
+        (
+            ["loop.rate_hz=100", "signals.tach_cutoff_hz=50"],
+            ["signals.tach_cutoff_hz", "half the sample rate", "50 Hz"],
+        ),
+    ],
+    ids=["unknown-key", "unknown-nested-key", "wrong-type", "bad-law-name", "cutoff-at-nyquist"],
+)
 def test_invalid_configuration_exits_2_naming_the_key(tmp_path, overrides, names):
     args = [a for o in overrides for a in ("--set", o)]
     p = sepa("run", "--lockstep", "--duration", "1", "--log", str(tmp_path / "x.mcap"), *args)
@@ -95,9 +136,20 @@ def test_invalid_configuration_exits_2_naming_the_key(tmp_path, overrides, names
 
 def test_trajectory_through_a_singularity_is_refused_before_motion(tmp_path):
     # a quintic from θ2 − θ1 = 1.6 rad to 0.1 rad: |sin| passes the planning margin 0.26 on the way
-    p = sepa("run", "--lockstep", "--duration", "1", "--log", str(tmp_path / "x.mcap"),
-             "--set", "trajectory.kind=quintic", "--set", "trajectory.q0_rad=[0.8, 2.4]",
-             "--set", "trajectory.qf_rad=[1.6, 1.7]")
+    p = sepa(
+        "run",
+        "--lockstep",
+        "--duration",
+        "1",
+        "--log",
+        str(tmp_path / "x.mcap"),
+        "--set",
+        "trajectory.kind=quintic",
+        "--set",
+        "trajectory.q0_rad=[0.8, 2.4]",
+        "--set",
+        "trajectory.qf_rad=[1.6, 1.7]",
+    )
     assert p.returncode == 1, p.stderr
     assert "refused before motion" in p.stderr and "singularity" in p.stderr
     m = re.search(r"t=([0-9.]+) s", p.stderr)
@@ -105,12 +157,20 @@ def test_trajectory_through_a_singularity_is_refused_before_motion(tmp_path):
     assert not (tmp_path / "x.mcap").exists()
 
 
-@pytest.mark.parametrize("overrides", [
-    ["limits.torque_limit_nm=[0.01, 0.01]"],
-    # 0.8 rad in 0.3 s rest to rest: the quintic needs more than the amplifiers' 1.288 N·m
-    ["trajectory.kind=quintic", "trajectory.q0_rad=[0.785, 2.356]", "trajectory.qf_rad=[1.6, 3.2]",
-     "trajectory.duration_s=0.3"],
-], ids=["tiny-torque-limit", "fast-big-quintic"])
+@pytest.mark.parametrize(
+    "overrides",
+    [
+        ["limits.torque_limit_nm=[0.01, 0.01]"],
+        # 0.8 rad in 0.3 s rest to rest: the quintic needs more than the amplifiers' 1.288 N·m
+        [
+            "trajectory.kind=quintic",
+            "trajectory.q0_rad=[0.785, 2.356]",
+            "trajectory.qf_rad=[1.6, 3.2]",
+            "trajectory.duration_s=0.3",
+        ],
+    ],
+    ids=["tiny-torque-limit", "fast-big-quintic"],
+)
 def test_trajectory_beyond_the_drives_is_refused(tmp_path, overrides):
     args = [a for o in overrides for a in ("--set", o)]
     p = sepa("run", "--lockstep", "--duration", "1", "--log", str(tmp_path / "x.mcap"), *args)
@@ -121,7 +181,9 @@ def test_trajectory_beyond_the_drives_is_refused(tmp_path, overrides):
 
 
 def test_faulted_run_exits_1_and_still_prints_its_summary(tmp_path):
-    p, s = run_json(tmp_path, "--duration", "0.8", "--set", 'sim.faults=[{kind="open_wiper", t_start_s=0.5, channel=0}]')
+    p, s = run_json(
+        tmp_path, "--duration", "0.8", "--set", 'sim.faults=[{kind="open_wiper", t_start_s=0.5, channel=0}]'
+    )
     assert p.returncode == 1, p.stderr
     assert s is not None and set(s) == SUMMARY_KEYS
     assert s["state"] == "faulted"
@@ -133,8 +195,18 @@ def test_faulted_run_exits_1_and_still_prints_its_summary(tmp_path):
 
 
 def test_text_summary_of_a_faulted_run_shows_the_trip(tmp_path, capsys):
-    rc = sepa_main(["run", "--lockstep", "--duration", "0.3", "--log", str(tmp_path / "x.mcap"),
-                    "--set", 'sim.faults=[{kind="read_timeout", t_start_s=0.2}]'])
+    rc = sepa_main(
+        [
+            "run",
+            "--lockstep",
+            "--duration",
+            "0.3",
+            "--log",
+            str(tmp_path / "x.mcap"),
+            "--set",
+            'sim.faults=[{kind="read_timeout", t_start_s=0.2}]',
+        ]
+    )
     out = capsys.readouterr().out
     assert rc == 1
     assert "state:    faulted" in out

@@ -17,20 +17,26 @@ import math
 
 import numpy as np
 import pytest
-
 from _loop_helpers import (
-    SnapshotTask, build_runtime, finish, first_set, guard_bit, run_loop, sim_driver_like, use_driver,
+    SnapshotTask,
+    build_runtime,
+    finish,
+    first_set,
+    guard_bit,
+    run_loop,
+    sim_driver_like,
+    use_driver,
 )
+
 from sepa.config import load_config
 from sepa.controllers import create_controller
+from sepa.drivers.sim import SimDriver
 from sepa.errors import SepaError
 from sepa.loop import ActiveReference, RunTask, SwitchRefused
-from sepa.motion import MotionRefused
 from sepa.recorder.reader import read_log
 from sepa.run import Runtime, run_task
 from sepa.states import STATE_CODES
 from sepa.trajectories import Trajectory, TrajectoryRefused, quintic_between
-from sepa.drivers.sim import SimDriver
 
 TRACKING = STATE_CODES["tracking"]
 FAULTED = STATE_CODES["faulted"]
@@ -95,8 +101,15 @@ def test_no_approach_refuses_naming_the_error_and_keeps_the_log(tmp_path):
 
 
 def test_sepa_run_no_approach_flag_refuses_with_exit_status_1(tmp_path):
-    loaded = load_config(None, ["sim.time_base=lockstep", "sim.initial_q_rad=[1.05, 2.2]", "trajectory.approach=false",
-                                f"recorder.directory={tmp_path}"])
+    loaded = load_config(
+        None,
+        [
+            "sim.time_base=lockstep",
+            "sim.initial_q_rad=[1.05, 2.2]",
+            "trajectory.approach=false",
+            f"recorder.directory={tmp_path}",
+        ],
+    )
     with pytest.raises(SepaError, match="refused before motion"):
         run_task(loaded, duration_s=0.2)
 
@@ -108,8 +121,12 @@ T_FAULT_S = 0.5
 @pytest.mark.parametrize("kind", ["output_reversed", "output_dead"])
 @pytest.mark.parametrize("channel", [0, 1])
 def test_a_reversed_or_dead_output_trips_the_following_error_guard(tmp_path, kind, channel):
-    run = run_loop(tmp_path, overrides=[_faults(f'{{kind="{kind}", t_start_s={T_FAULT_S}, channel={channel}}}')],
-                   duration_s=2.5, task=SnapshotTask(2.5))
+    run = run_loop(
+        tmp_path,
+        overrides=[_faults(f'{{kind="{kind}", t_start_s={T_FAULT_S}, channel={channel}}}')],
+        duration_s=2.5,
+        task=SnapshotTask(2.5),
+    )
     i = _trip(run, "following_error")
     t_trip = float(run.cycles["t_s"][i])
     assert T_FAULT_S < t_trip < T_FAULT_S + 1.0, t_trip
@@ -125,6 +142,7 @@ def test_the_following_error_guard_never_trips_on_the_shipped_default(tmp_path):
 
 def test_a_step_reference_widens_the_band_by_its_step(tmp_path):
     from _loop_helpers import config_path
+
     run = run_loop(tmp_path, config_path("rig-steps-phase-plane-pd"), duration_s=3.0)
     assert run.summary["trips"] == []
     assert float(np.max(np.abs(run.cycles["error_rad"]))) > 0.2  # outside the constant band of 0.12 rad
@@ -133,9 +151,14 @@ def test_a_step_reference_widens_the_band_by_its_step(tmp_path):
 def test_a_blocked_arm_during_a_step_trips(tmp_path):
     # a set-point law with a reversed motor drives away from its target: beyond step + band it trips
     from _loop_helpers import config_path
-    run = run_loop(tmp_path, config_path("rig-steps-phase-plane-pd"),
-                   overrides=[_faults('{kind="output_reversed", t_start_s=0.9, channel=0}')], duration_s=3.0,
-                   task=SnapshotTask(3.0))
+
+    run = run_loop(
+        tmp_path,
+        config_path("rig-steps-phase-plane-pd"),
+        overrides=[_faults('{kind="output_reversed", t_start_s=0.9, channel=0}')],
+        duration_s=3.0,
+        task=SnapshotTask(3.0),
+    )
     i = _trip(run, "following_error")
     assert run.cycles["t_s"][i] > 1.0
 
@@ -143,6 +166,7 @@ def test_a_blocked_arm_during_a_step_trips(tmp_path):
 # --- motions the loop could not follow ---------------------------------------------------------
 def test_a_goto_shorter_than_the_loop_can_follow_is_refused():
     from sepa.service.planner import Planner, PlanRefused
+
     cfg = load_config(None, []).config
     planner = Planner(cfg)
     with pytest.raises(PlanRefused, match=r"shorter than 10 loop periods"):
@@ -154,22 +178,31 @@ def test_a_goto_shorter_than_the_loop_can_follow_is_refused():
 
 def test_a_track_with_a_too_short_quintic_is_refused():
     from sepa.service.planner import Planner, PlanRefused
+
     planner = Planner(load_config(None, []).config)
     with pytest.raises(PlanRefused, match=r"shorter than 10 loop periods"):
         planner.track((0.7854, 2.3562), ["trajectory.kind=quintic", "trajectory.duration_s=0.0005"], from_here=False)
 
 
 def test_sepa_run_with_a_too_short_quintic_is_refused(tmp_path):
-    loaded = load_config(None, ["sim.time_base=lockstep", "trajectory.kind=quintic", "trajectory.duration_s=0.0005",
-                                f"recorder.directory={tmp_path}"])
+    loaded = load_config(
+        None,
+        [
+            "sim.time_base=lockstep",
+            "trajectory.kind=quintic",
+            "trajectory.duration_s=0.0005",
+            f"recorder.directory={tmp_path}",
+        ],
+    )
     with pytest.raises(SepaError, match=r"shorter than 10 loop periods"):
         Runtime(loaded, log_path=tmp_path / "x.mcap")
 
 
 def test_short_motions_are_validated_between_the_loop_periods():
-    from sepa.run import trajectory_limits
     from sepa.output_stage import OutputStage
+    from sepa.run import trajectory_limits
     from sepa.trajectories import validate_trajectory
+
     cfg = load_config(None, []).config
     est = cfg.estimate()
     limits = trajectory_limits(cfg, OutputStage(cfg.output, est))
@@ -286,8 +319,16 @@ class SimulatedMonotonic:
 
 
 def _realtime_run(tmp_path, clock, overrides=(), duration_s=1.0) -> tuple:
-    rt = build_runtime(tmp_path, overrides=["sim.time_base=realtime", "loop.realtime.fifo_priority=0",
-                                            "loop.realtime.lock_memory=false", *overrides], duration_s=duration_s)
+    rt = build_runtime(
+        tmp_path,
+        overrides=[
+            "sim.time_base=realtime",
+            "loop.realtime.fifo_priority=0",
+            "loop.realtime.lock_memory=false",
+            *overrides,
+        ],
+        duration_s=duration_s,
+    )
     driver = SimDriver(rt.cfg.sim, rt.cfg.plant_model(), rt.rate_hz, clock=clock.seconds)
     use_driver(rt, driver)
     rt.loop.clock = clock
@@ -333,19 +374,20 @@ def test_the_simulated_cards_watchdog_acts_in_lockstep_too(tmp_path):
     drv.read()
     drv.write(np.array([0.2, -0.2]), True)
     assert drv.actuator.drive_enable and drv.actuator.motor_torques_nm[0] != 0.0
-    for _ in range(49):            # 49 periods without a write: still within the 50 ms
+    for _ in range(49):  # 49 periods without a write: still within the 50 ms
         drv.read()
     assert drv.actuator.drive_enable
-    drv.read()                     # the 50th: expired
+    drv.read()  # the 50th: expired
     assert drv.actuator.drive_enable is False and drv.actuator.motor_torques_nm == (0.0, 0.0)
     assert drv.watchdog_expiries == 1
-    drv.write(np.array([0.2, -0.2]), True)   # a write re-arms it
+    drv.write(np.array([0.2, -0.2]), True)  # a write re-arms it
     assert drv.actuator.drive_enable
     drv.close()
 
 
 def test_an_output_fault_on_a_channel_the_card_lacks_is_refused(tmp_path):
     from sepa.drivers.base import DriverError
+
     rt = build_runtime(tmp_path)
     drv = sim_driver_like(rt, SimDriver)
     with pytest.raises(DriverError, match=r"analog-output channel 0 … 1"):
@@ -366,10 +408,17 @@ LATENESS = {
 @pytest.mark.parametrize("pattern", sorted(LATENESS))
 def test_late_cycles_are_not_a_tachometer_mismatch(tmp_path, pattern):
     clock = SimulatedMonotonic(LATENESS[pattern])
-    tight = ["sim.sensors.pot_noise_v=0.0", "sim.sensors.tach_noise_v=0.0", "sim.sensors.adc_noise_v=0.0",
-             "sim.sensors.quantise=false", "trajectory.omega_rad_s=1.5707963267948966",
-             "signals.tach_check.max_disagreement_rad_s=0.05", "signals.tach_check.max_disagreement_ratio=0.05",
-             "signals.tach_check.persist_cycles=3", "guards.max_consecutive_missed=1000"]
+    tight = [
+        "sim.sensors.pot_noise_v=0.0",
+        "sim.sensors.tach_noise_v=0.0",
+        "sim.sensors.adc_noise_v=0.0",
+        "sim.sensors.quantise=false",
+        "trajectory.omega_rad_s=1.5707963267948966",
+        "signals.tach_check.max_disagreement_rad_s=0.05",
+        "signals.tach_check.max_disagreement_ratio=0.05",
+        "signals.tach_check.persist_cycles=3",
+        "guards.max_consecutive_missed=1000",
+    ]
     run, _ = _realtime_run(tmp_path, clock, tight, duration_s=2.0)
     assert run.summary["trips"] == [], run.summary["trips"]
     assert np.max(run.cycles["latency_s"]) > 0.8e-3
@@ -380,10 +429,18 @@ def test_a_run_through_the_can_bridge_approaches_from_where_its_arm_is(tmp_path)
     # the CAN bridge emulated in-process (python-can's virtual bus) with its plant resting 0.26 rad
     # from the sine's start: the run plans an approach instead of a −26 V first command
     from _loop_helpers import config_path
-    overrides = ["daq.emulate_bridge=true", "sim.initial_q_rad=[1.05, 2.2]", "guards.max_consecutive_missed=1000",
-                 "guards.max_stall_s=1.0", "loop.realtime.lock_memory=false", "daq.read_timeout_s=0.1",
-                 "daq.write_timeout_s=0.1", "daq.canbridge.daemon_heartbeat_timeout_ms=500",
-                 "daq.canbridge.bridge_heartbeat_timeout_ms=1000"]
+
+    overrides = [
+        "daq.emulate_bridge=true",
+        "sim.initial_q_rad=[1.05, 2.2]",
+        "guards.max_consecutive_missed=1000",
+        "guards.max_stall_s=1.0",
+        "loop.realtime.lock_memory=false",
+        "daq.read_timeout_s=0.1",
+        "daq.write_timeout_s=0.1",
+        "daq.canbridge.daemon_heartbeat_timeout_ms=500",
+        "daq.canbridge.bridge_heartbeat_timeout_ms=1000",
+    ]
     loaded = load_config(config_path("rig-canbridge"), overrides)
     loaded.config.loop.realtime.fifo_priority = None
     rt = Runtime(loaded, log_path=tmp_path / "can.mcap", duration_s=0.5)

@@ -37,10 +37,13 @@ from sepa.states import STATE_CODES
 
 REPO = Path(__file__).resolve().parents[1]
 # `sepa` with the service commands registered (sepa.cli lists its command modules)
-SEPA = [sys.executable, "-c",
-        "import sys, sepa.cli as c\n"
-        "'sepa.cli.start' in c.COMMAND_MODULES or c.COMMAND_MODULES.append('sepa.cli.start')\n"
-        "sys.exit(c.main())"]
+SEPA = [
+    sys.executable,
+    "-c",
+    "import sys, sepa.cli as c\n"
+    "'sepa.cli.start' in c.COMMAND_MODULES or c.COMMAND_MODULES.append('sepa.cli.start')\n"
+    "sys.exit(c.main())",
+]
 _libc = ctypes.CDLL(None, use_errno=True)
 PR_SET_CHILD_SUBREAPER, PR_CAPBSET_DROP, CAP_SYS_NICE = 36, 24, 23
 
@@ -71,8 +74,15 @@ def reap() -> None:
 
 
 def sepa(*args, timeout=60, env=None) -> subprocess.CompletedProcess:
-    return subprocess.run(SEPA + [str(a) for a in args], capture_output=True, text=True, timeout=timeout,
-                          preexec_fn=never_fifo, cwd=REPO, env=env)
+    return subprocess.run(
+        SEPA + [str(a) for a in args],
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+        preexec_fn=never_fifo,
+        cwd=REPO,
+        env=env,
+    )
 
 
 def wait_until(pred, limit_s=15.0, every_s=0.05, show=None):
@@ -95,9 +105,14 @@ class Daemon:
         self.config = root / "sepa.toml"
         self.config.write_text(embedded_default_text() + textwrap_service(self.sock, root, service))
         # a VM stall of a few hundred ms is not what these tests are about (tests/test_safety_envelope.py is)
-        self.sets = ["loop.rate_hz=500", "loop.realtime.lock_memory=false", f"recorder.directory={root}/logs",
-                     "guards.max_stall_s=1.0",
-                     "recorder.flush_period_s=0.25", *sets]
+        self.sets = [
+            "loop.rate_hz=500",
+            "loop.realtime.lock_memory=false",
+            f"recorder.directory={root}/logs",
+            "guards.max_stall_s=1.0",
+            "recorder.flush_period_s=0.25",
+            *sets,
+        ]
         self.pid = None
 
     def start(self, expect_rc=0) -> subprocess.CompletedProcess:
@@ -119,8 +134,13 @@ class Daemon:
         return r
 
     def wait_state(self, state, phase=None, limit_s=15.0):
-        return wait_until(lambda: (lambda s: s if s["state"] == state and (phase is None or s["phase"] == phase)
-                                   else None)(self.status()), limit_s, show=self.status)
+        return wait_until(
+            lambda: (lambda s: s if s["state"] == state and (phase is None or s["phase"] == phase) else None)(
+                self.status()
+            ),
+            limit_s,
+            show=self.status,
+        )
 
     def alive(self) -> bool:
         return self.pid is not None and not wait_for_exit(self.pid, 0.0)
@@ -145,8 +165,9 @@ class Daemon:
 
 
 def textwrap_service(sock: Path, root: Path, extra: str) -> str:
-    return (f'\n[service]\nsocket_path = "{sock}"\nstate_directory = "{root}/state"\n'
-            f"loop_reply_timeout_s = 3.0\n{extra}\n")
+    return (
+        f'\n[service]\nsocket_path = "{sock}"\nstate_directory = "{root}/state"\nloop_reply_timeout_s = 3.0\n{extra}\n'
+    )
 
 
 @pytest.fixture
@@ -179,14 +200,22 @@ def test_end_to_end_start_status_track_switch_goto_stop(daemon):
     assert st["state"] == "disarmed" and st["pid"] == daemon.pid and not st["drive_enable"]
     for key in ("controller", "trajectory", "cycles", "trips", "loop", "log"):
         assert key in st
-    assert set(st["loop"]) == {"period_p50_us", "period_p99_us", "latency_p50_us", "latency_p99_us",
-                               "latency_max_us", "compute_p50_us", "compute_p99_us", "late_cycles"}
+    assert set(st["loop"]) == {
+        "period_p50_us",
+        "period_p99_us",
+        "latency_p50_us",
+        "latency_p99_us",
+        "latency_max_us",
+        "compute_p50_us",
+        "compute_p99_us",
+        "late_cycles",
+    }
     assert st["cycles"] > 0 and 1500 < st["loop"]["period_p50_us"] < 2500  # 500 Hz
 
     second = daemon.start(expect_rc=1)
     assert "already runs" in second.stderr and str(daemon.pid) in second.stderr
 
-    daemon.send("goto", "--q=1.0,2.5", expect_rc=1)          # refused: not armed
+    daemon.send("goto", "--q=1.0,2.5", expect_rc=1)  # refused: not armed
     assert "arm it first" in sepa("send", "--config", daemon.config, "goto", "--q=1.0,2.5").stderr
     assert "armed" in daemon.send("arm").stdout
     daemon.wait_state("idle")
@@ -196,7 +225,7 @@ def test_end_to_end_start_status_track_switch_goto_stop(daemon):
     assert "bumpless" in daemon.send("switch", "--controller", "pid").stdout
     assert daemon.status()["controller"] == "pid"
     time.sleep(0.5)
-    r = daemon.send("goto", "--q=3.5,4.0", expect_rc=1)      # beyond the joint limits: refused, with why
+    r = daemon.send("goto", "--q=3.5,4.0", expect_rc=1)  # beyond the joint limits: refused, with why
     assert "above its upper limit" in r.stderr
     daemon.send("track", "--set", "trajectory.bogus=1", expect_rc=2)
     assert "goto" in daemon.send("goto", "--q=1.0,2.5").stdout
@@ -212,22 +241,31 @@ def test_end_to_end_start_status_track_switch_goto_stop(daemon):
 
     log = read_log(log_path)
     assert not log.truncated
-    assert in_order(transitions(log), [("starting", "disarmed"), ("disarmed", "idle"), ("idle", "tracking"),
-                                       ("tracking", "idle"), ("idle", "stopping"), ("stopping", "stopped")])
+    assert in_order(
+        transitions(log),
+        [
+            ("starting", "disarmed"),
+            ("disarmed", "idle"),
+            ("idle", "tracking"),
+            ("tracking", "idle"),
+            ("idle", "stopping"),
+            ("stopping", "stopped"),
+        ],
+    )
     cmds = events(log, "command")
     assert [e["op"] for e in cmds if e["result"] == "accepted"] == ["arm", "track", "switch", "goto", "stop"]
     assert all(e["uid"] == os.getuid() and e["pid"] > 0 for e in cmds)
     assert {"goto", "track"} <= {e["op"] for e in cmds if e["result"] == "refused"}
     c = log.cycles
     k_arm = int(np.searchsorted(c["t_s"], next(e["t_s"] for e in cmds if e["op"] == "arm"), side="right"))
-    assert not c["drive_enable"][:k_arm].any()                # never armed before the command
+    assert not c["drive_enable"][:k_arm].any()  # never armed before the command
     # the switch: no step beyond the normal cycle-to-cycle changes of the torque
     t_sw = events(log, "controller")[0]["t_s"]
     k = int(np.searchsorted(c["t_s"], t_sw, side="right"))
     # (as a rate, per second of the cycle's period: a VM stall lets the reference run on and the torque
     # change with it, which is not a bump; a bump is a step whatever the period)
     dtau_rate = np.abs(np.diff(c["tau_ctrl_nm"], axis=0)).max(1) / c["period_s"][1:]
-    assert dtau_rate[k - 1] <= 3.0 * np.percentile(dtau_rate[k - 201:k - 1], 99)
+    assert dtau_rate[k - 1] <= 3.0 * np.percentile(dtau_rate[k - 201 : k - 1], 99)
     # the controlled stop: holding, torque ramped down to its last step
     stopping = c[c["state"] == STATE_CODES["stopping"]]
     assert len(stopping) == 100 and np.allclose(stopping["q_ref_rad"], stopping["q_ref_rad"][0])
@@ -264,12 +302,12 @@ def test_sigkill_leaves_a_salvageable_log_and_the_restart_records_the_crash(daem
     st = daemon.wait_state("tracking", phase="reference")
     time.sleep(1.0)
     old_pid = daemon.pid
-    os.killpg(old_pid, signal.SIGKILL)                      # the daemon, its writer and its server
+    os.killpg(old_pid, signal.SIGKILL)  # the daemon, its writer and its server
     assert wait_for_exit(old_pid, 10.0)
     reap()
     log_path = Path(st["log"])
     assert log_is_complete(log_path) is False
-    cut = read_log(log_path)                                 # readable up to the last complete chunk
+    cut = read_log(log_path)  # readable up to the last complete chunk
     assert cut.truncated and len(cut.cycles) > 500
     out = tmp_path / "salvaged.mcap"
     r = sepa("log", "salvage", log_path, "-o", out)
@@ -278,7 +316,7 @@ def test_sigkill_leaves_a_salvageable_log_and_the_restart_records_the_crash(daem
     assert fixed.truncated and len(fixed.cycles) == len(cut.cycles)  # salvaged, still marked cut
     assert (fixed.cycles["state"][-50:] == STATE_CODES["tracking"]).all()
 
-    r = daemon.start()                                       # a restart after the crash
+    r = daemon.start()  # a restart after the crash
     assert "did not stop cleanly" in r.stderr and str(old_pid) in r.stderr
     assert daemon.pid != old_pid
     st = daemon.status()
@@ -292,12 +330,12 @@ def test_sigkill_leaves_a_salvageable_log_and_the_restart_records_the_crash(daem
     # the crashed run's shared memory (status block, recorder ring) was removed, not leaked
     assert len(crash[0]["stale_shm_removed"]) == 2 and crash[0]["stale_shm_removed"] == crash[0]["shm"]
     assert not any(Path("/dev/shm", n).exists() for n in crash[0]["shm"])
-    assert not log.cycles["drive_enable"].any()              # it came up disarmed and stayed so
+    assert not log.cycles["drive_enable"].any()  # it came up disarmed and stayed so
 
 
 def test_stop_escalates_to_sigkill_when_the_daemon_does_not_stop(daemon):
     daemon.start()
-    os.kill(daemon.pid, signal.SIGSTOP)                      # a daemon that cannot stop by itself
+    os.kill(daemon.pid, signal.SIGSTOP)  # a daemon that cannot stop by itself
     try:
         r = sepa("stop", "--config", daemon.config, "--timeout", "4")
     finally:
@@ -312,8 +350,15 @@ def test_bad_configuration_is_refused_with_the_key_named(tmp_path):
     d = Daemon(tmp_path)
     r = sepa("start", "--config", d.config, "--set", "service.request_max_bytes=1")
     assert r.returncode == 2 and "service.request_max_bytes" in r.stderr
-    r = sepa("start", "--config", d.config, "--set", "service.allowed_users=['no-such-user-xyz']",
-             "--set", "loop.realtime.lock_memory=false")
+    r = sepa(
+        "start",
+        "--config",
+        d.config,
+        "--set",
+        "service.allowed_users=['no-such-user-xyz']",
+        "--set",
+        "loop.realtime.lock_memory=false",
+    )
     assert r.returncode == 2 and "no user 'no-such-user-xyz'" in r.stderr
     assert not d.sock.exists()
 
@@ -328,10 +373,17 @@ def test_sd_notify_ready_watchdog_status_stopping(tmp_path):
     args = ["start", "--foreground", "--config", d.config]
     for s in d.sets:
         args += ["--set", s]
-    proc = subprocess.Popen(SEPA + [str(a) for a in args], env=env, cwd=REPO, preexec_fn=never_fifo,
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    proc = subprocess.Popen(
+        SEPA + [str(a) for a in args],
+        env=env,
+        cwd=REPO,
+        preexec_fn=never_fifo,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+    )
     got: list[str] = []
     try:
+
         def received(pred):
             try:
                 got.append(srv.recv(4096).decode())
@@ -360,8 +412,9 @@ def test_systemd_unit_verifies_cleanly():
     tool = shutil.which("systemd-analyze")
     if tool is None:
         pytest.skip("systemd-analyze is not installed")
-    r = subprocess.run([tool, "verify", str(REPO / "systemd" / "sepa.service")], capture_output=True, text=True,
-                       timeout=60)
+    r = subprocess.run(
+        [tool, "verify", str(REPO / "systemd" / "sepa.service")], capture_output=True, text=True, timeout=60
+    )
     assert r.returncode == 0 and r.stdout == "" and r.stderr == "", (r.stdout, r.stderr)
 
 
@@ -372,8 +425,9 @@ def shared(tmp_path_factory):
     # the socket must be reachable by an unprivileged client: pytest's own tmp tree is 0700
     sock_dir = Path(tempfile.mkdtemp(prefix="sepa-test-", dir="/tmp"))
     os.chmod(sock_dir, 0o755)
-    d = Daemon(root, socket_dir=sock_dir, service='socket_group = "nogroup"\nmax_clients = 8\n'
-                                                   'client_idle_timeout_s = 2.0')
+    d = Daemon(
+        root, socket_dir=sock_dir, service='socket_group = "nogroup"\nmax_clients = 8\nclient_idle_timeout_s = 2.0'
+    )
     d.start()
     yield d
     d.kill()
@@ -381,15 +435,17 @@ def shared(tmp_path_factory):
 
 
 def unprivileged_request(sock: Path, payload: bytes) -> str:
-    code = ("import socket, sys\n"
-            "s = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM); s.settimeout(10)\n"
-            f"s.connect({str(sock)!r}); s.sendall({payload!r})\n"
-            "buf = b''\n"
-            "while not buf.endswith(b'\\n'):\n"
-            "    chunk = s.recv(4096)\n"
-            "    if not chunk: break\n"
-            "    buf += chunk\n"
-            "sys.stdout.write(buf.decode())\n")
+    code = (
+        "import socket, sys\n"
+        "s = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM); s.settimeout(10)\n"
+        f"s.connect({str(sock)!r}); s.sendall({payload!r})\n"
+        "buf = b''\n"
+        "while not buf.endswith(b'\\n'):\n"
+        "    chunk = s.recv(4096)\n"
+        "    if not chunk: break\n"
+        "    buf += chunk\n"
+        "sys.stdout.write(buf.decode())\n"
+    )
 
     def drop():
         os.setgroups([])
@@ -418,7 +474,7 @@ def test_a_client_that_is_not_allowed_is_refused(shared):
     resp = json.loads(unprivileged_request(shared.sock, b'{"op":"arm"}\n'))
     assert resp["ok"] is False and resp["error"] == "unauthorized"
     assert "uid 65534" in resp["message"] and "not allowed" in resp["message"]
-    st = shared.status()                                     # root is allowed, and nothing was armed
+    st = shared.status()  # root is allowed, and nothing was armed
     assert st["state"] == "disarmed" and st["server"]["unauthorized"] >= 1
 
 
@@ -440,11 +496,24 @@ def raw_exchange(sock: Path, payload: bytes, timeout_s: float = 10.0) -> list[by
 
 json_values = st.recursive(
     st.none() | st.booleans() | st.integers() | st.floats(allow_nan=False) | st.text(max_size=20),
-    lambda kids: st.lists(kids, max_size=4) | st.dictionaries(st.text(max_size=8), kids, max_size=4), max_leaves=12)
+    lambda kids: st.lists(kids, max_size=4) | st.dictionaries(st.text(max_size=8), kids, max_size=4),
+    max_leaves=12,
+)
 ops = st.sampled_from(["status", "disarm", "reset", "hold", "goto", "track", "switch", "estop", "launch", "", "ARM"])
-near_valid = st.fixed_dictionaries({"op": ops}, optional={
-    "id": json_values, "q_rad": json_values, "tip_m": json_values, "time_s": json_values, "set": json_values,
-    "controller": st.text(max_size=30), "from_here": json_values, "reason": json_values, "extra": json_values})
+near_valid = st.fixed_dictionaries(
+    {"op": ops},
+    optional={
+        "id": json_values,
+        "q_rad": json_values,
+        "tip_m": json_values,
+        "time_s": json_values,
+        "set": json_values,
+        "controller": st.text(max_size=30),
+        "from_here": json_values,
+        "reason": json_values,
+        "extra": json_values,
+    },
+)
 hostile = st.one_of(
     st.binary(max_size=400).map(lambda b: b + b"\n"),
     json_values.map(lambda v: json.dumps(v).encode() + b"\n"),
@@ -453,8 +522,9 @@ hostile = st.one_of(
 )
 
 
-@settings(max_examples=120, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture,
-                                                                   HealthCheck.too_slow])
+@settings(
+    max_examples=120, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture, HealthCheck.too_slow]
+)
 @given(payload=hostile)
 def test_hostile_requests_get_error_responses_and_the_daemon_carries_on(shared, payload):
     lines = raw_exchange(shared.sock, payload)

@@ -7,13 +7,13 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from test_service_task import RATE, Harness, events
 
 from sepa.record_layout import CYCLE_OFFSETS
 from sepa.service.planner import Handover, Planner
-from test_service_task import RATE, Harness, events
 
 NEW = ["trajectory.omega_rad_s=1.5708"]
-LEAD_S, ROUND_TRIP_S = 0.3, 0.2   # the server predicts 0.3 s ahead; the frame reaches the loop 0.2 s later
+LEAD_S, ROUND_TRIP_S = 0.3, 0.2  # the server predicts 0.3 s ahead; the frame reaches the loop 0.2 s later
 
 
 def loop_time(loop) -> float:
@@ -30,7 +30,7 @@ def planned_while_tracking(h, predicted: bool):
         ref = loop.reference
         seg = ref.trajectory.after if isinstance(ref.trajectory, Handover) else ref.trajectory
         pred = Planner.predicted_start(seg, ref.t0_s, t, LEAD_S) if predicted else None
-        if pred is None:   # as before: from the measured state of this cycle
+        if pred is None:  # as before: from the measured state of this cycle
             stash["plan"] = h.planner.track(loop.measured_q.copy(), NEW, False, (loop.measured_qd.copy(), t))
         else:
             p = h.planner.track(pred[0], NEW, False, (pred[1], pred[2]))
@@ -46,8 +46,9 @@ def planned_while_tracking(h, predicted: bool):
 def run_change_at(tmp_path, t_plan: float, predicted: bool):
     h = Harness(tmp_path)
     plan, send = planned_while_tracking(h, predicted)
-    log = h.run([(0.1, h.op("arm")), (0.2, h.track()), (t_plan, plan), (t_plan + ROUND_TRIP_S, send)],
-                end_t_s=t_plan + 2.0)
+    log = h.run(
+        [(0.1, h.op("arm")), (0.2, h.track()), (t_plan, plan), (t_plan + ROUND_TRIP_S, send)], end_t_s=t_plan + 2.0
+    )
     return h, log
 
 
@@ -75,4 +76,4 @@ def test_planned_from_the_measured_state_the_same_changes_are_refused(tmp_path):
         h, _ = run_change_at(tmp_path / str(i), t_plan, predicted=False)
         change = h.replies()[2]
         refused += (not change["ok"]) and "since the move was planned" in change["message"]
-    assert refused >= 3   # lockstep: all four are, today
+    assert refused >= 3  # lockstep: all four are, today

@@ -13,12 +13,12 @@ import time
 import numpy as np
 import pytest
 from pydantic import ValidationError
+from test_service_task import Harness, events, states
 
 from sepa.config import load_config
 from sepa.service.params import ServiceParams
-from sepa.service.planner import PlanInvalid, PlanRefused, Planner
+from sepa.service.planner import PlanInvalid, Planner, PlanRefused
 from sepa.trajectories import TrajectoryError, load_table
-from test_service_task import Harness, events, states
 
 SECRET = "secret-line-do-not-echo"
 
@@ -59,7 +59,7 @@ def track_table(planner, path):
 # --- table files: what may be read ----------------------------------------------------------------
 def test_a_table_in_the_config_directory_is_planned(tmp_path):
     write_table(tmp_path / "ok.csv")
-    plan = track_table(planner_for(tmp_path), "ok.csv")           # relative: to the config's directory
+    plan = track_table(planner_for(tmp_path), "ok.csv")  # relative: to the config's directory
     assert plan.trajectory.duration_s == pytest.approx(0.49)
 
 
@@ -121,7 +121,7 @@ def test_the_size_limit_and_configured_directories(tmp_path):
     assert planner.trajectory_dirs == [tmp_path / "tables"]
     with pytest.raises(PlanInvalid, match="more than the limit of 2048 bytes"):
         track_table(planner, tdir / "big.csv")
-    with pytest.raises(PlanInvalid, match="outside the directories"):   # the config's own dir no longer counts
+    with pytest.raises(PlanInvalid, match="outside the directories"):  # the config's own dir no longer counts
         track_table(planner, "here.csv")
 
 
@@ -132,16 +132,19 @@ def test_without_a_config_file_tables_need_configured_directories():
 
 
 # --- [service] bounds -----------------------------------------------------------------------------
-@pytest.mark.parametrize("key, value, words", [
-    ("plan_timeout_s", float("inf"), "less than or equal to 20"),
-    ("plan_timeout_s", float("nan"), "plan_timeout_s"),
-    ("plan_timeout_s", 0.0, "greater than 0"),
-    ("plan_timeout_s", 21.0, "less than or equal to 20"),
-    ("client_idle_timeout_s", 1e9, "less than or equal to 3600"),
-    ("reserved_clients", 0, "greater than or equal to 1"),
-    ("trajectory_dirs", [""], "non-empty"),
-    ("trajectory_max_bytes", 1 << 40, "less than or equal to"),
-])
+@pytest.mark.parametrize(
+    "key, value, words",
+    [
+        ("plan_timeout_s", float("inf"), "less than or equal to 20"),
+        ("plan_timeout_s", float("nan"), "plan_timeout_s"),
+        ("plan_timeout_s", 0.0, "greater than 0"),
+        ("plan_timeout_s", 21.0, "less than or equal to 20"),
+        ("client_idle_timeout_s", 1e9, "less than or equal to 3600"),
+        ("reserved_clients", 0, "greater than or equal to 1"),
+        ("trajectory_dirs", [""], "non-empty"),
+        ("trajectory_max_bytes", 1 << 40, "less than or equal to"),
+    ],
+)
 def test_service_keys_are_bounded(key, value, words):
     with pytest.raises(ValidationError, match=words):
         ServiceParams(**{key: value})
@@ -158,12 +161,18 @@ def test_the_loop_refuses_a_command_taken_after_its_deadline_and_applies_one_in_
     h = Harness(tmp_path)
 
     def late(loop):
-        return {"op": "goto", "plan": h.planner.goto(loop.measured_q.copy(), (1.2, 2.6)),
-                "expires_ns": time.monotonic_ns() - 1}
+        return {
+            "op": "goto",
+            "plan": h.planner.goto(loop.measured_q.copy(), (1.2, 2.6)),
+            "expires_ns": time.monotonic_ns() - 1,
+        }
 
     def in_time(loop):
-        return {"op": "goto", "plan": h.planner.goto(loop.measured_q.copy(), (1.2, 2.6)),
-                "expires_ns": time.monotonic_ns() + 60_000_000_000}
+        return {
+            "op": "goto",
+            "plan": h.planner.goto(loop.measured_q.copy(), (1.2, 2.6)),
+            "expires_ns": time.monotonic_ns() + 60_000_000_000,
+        }
 
     log = h.run([(0.1, h.op("arm")), (0.2, late), (0.4, h.op("hold")), (0.5, in_time)], end_t_s=0.8)
     arm, goto_late, hold, goto_ok = h.replies()
@@ -180,7 +189,7 @@ def test_a_plan_too_big_for_the_link_is_refused_with_its_size(tmp_path, monkeypa
     from sepa.service.control_socket import ControlServer
 
     plan = track_table(planner_for(tmp_path), write_table(tmp_path / "t.csv", n=2000))
-    ControlServer._fits_the_link(plan)                       # 2000 samples fit in 16 MiB
+    ControlServer._fits_the_link(plan)  # 2000 samples fit in 16 MiB
     monkeypatch.setattr(link, "MAX_FRAME_BYTES", 100_000)
     with pytest.raises(PlanRefused, match=r"MiB to hand to the loop, more than the link's"):
         ControlServer._fits_the_link(plan)

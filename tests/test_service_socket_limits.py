@@ -19,10 +19,10 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from test_service_daemon import Daemon, sepa, subreaper, wait_until  # noqa: F401 - subreaper: fixture
 
 from sepa.recorder import read_log
 from sepa.service.control_socket import request
-from test_service_daemon import Daemon, sepa, subreaper, wait_until  # noqa: F401 - subreaper: fixture
 
 PARTIAL = b'{"op":'
 #: these tests are about the socket and the planner, not the loop's timing: on a loaded test machine
@@ -107,7 +107,7 @@ def test_a_partial_request_trickled_byte_by_byte_is_closed_after_the_idle_timeou
             except ConnectionResetError:
                 data = b""
             assert data == b"", data  # closed by the server, unanswered, long before 300 bytes trickled
-            assert t.is_alive()      # ... while the client was still trickling
+            assert t.is_alive()  # ... while the client was still trickling
         finally:
             closed.set()
             t.join(5.0)
@@ -124,7 +124,7 @@ def test_a_request_line_over_the_limit_gets_too_large_and_its_connection_is_clos
         s = connect(d.sock)
         body = b'{"op":"status","id":"' + b"x" * (4097 - len(b'{"op":"status","id":""}')) + b'"}'
         assert len(body) == 4097
-        s.sendall(body + b"\n")            # the client keeps its side open and would send more
+        s.sendall(body + b"\n")  # the client keeps its side open and would send more
         s.settimeout(30.0)
         buf = bytearray()
         while chunk := s.recv(65536):
@@ -132,7 +132,7 @@ def test_a_request_line_over_the_limit_gets_too_large_and_its_connection_is_clos
         lines = bytes(buf).split(b"\n")
         resp = json.loads(lines[0])
         assert resp["error"] == "too_large" and "connection closed" in resp["message"]
-        assert lines[1:] == [b""]         # nothing more, then EOF: the server closed it
+        assert lines[1:] == [b""]  # nothing more, then EOF: the server closed it
         s.close()
     finally:
         d.kill()
@@ -143,8 +143,7 @@ def slow_table(path: Path, duration_s: float = 150.0, rate_hz: float = 1000.0) -
     t = np.arange(0.0, duration_s, 1.0 / rate_hz)
     q1 = np.pi / 2 + 0.05 * np.sin(0.5 * t)
     q2 = np.pi + 0.05 * np.sin(0.5 * t)
-    np.savetxt(path, np.column_stack([t, q1, q2]), fmt="%.6f", delimiter=",", header="t_s,q1_rad,q2_rad",
-               comments="")
+    np.savetxt(path, np.column_stack([t, q1, q2]), fmt="%.6f", delimiter=",", header="t_s,q1_rad,q2_rad", comments="")
 
 
 @pytest.fixture
@@ -152,8 +151,11 @@ def tables(tmp_path):
     tdir = tmp_path / "tables"
     tdir.mkdir()
     slow_table(tdir / "slow.csv")
-    d = Daemon(tmp_path, *TOLERANT, service=f'plan_timeout_s = 0.2\ntrajectory_dirs = ["{tdir}"]\n'
-                                 "trajectory_max_bytes = 8388608")
+    d = Daemon(
+        tmp_path,
+        *TOLERANT,
+        service=f'plan_timeout_s = 0.2\ntrajectory_dirs = ["{tdir}"]\ntrajectory_max_bytes = 8388608',
+    )
     d.tdir = tdir
     d.start()
     yield d
@@ -166,8 +168,15 @@ def test_a_slow_plan_is_answered_timeout_never_executed_and_never_blocks_hold_or
     d.wait_state("idle")
     log_path = Path(d.status()["log"])
     answer = {}
-    t = threading.Thread(target=lambda: answer.update(request(d.sock, {
-        "op": "track", "set": ["trajectory.kind=table", f"trajectory.csv_path={d.tdir / 'slow.csv'}"]}, 30.0)))
+    t = threading.Thread(
+        target=lambda: answer.update(
+            request(
+                d.sock,
+                {"op": "track", "set": ["trajectory.kind=table", f"trajectory.csv_path={d.tdir / 'slow.csv'}"]},
+                30.0,
+            )
+        )
+    )
     t.start()
     # while it plans, status and hold are answered
     st = d.status()
@@ -178,7 +187,7 @@ def test_a_slow_plan_is_answered_timeout_never_executed_and_never_blocks_hold_or
     assert "not executed" in answer["message"]
     # the plan's thread may run on for seconds: wait for it, then make sure nothing was executed
     wait_until(lambda: d.status()["server"].get("plan_timeout", 0) + d.status()["server"].get("cancelled", 0) >= 1)
-    time.sleep(6.0)   # generous: the overrunning plan has finished by now (it is ignored)
+    time.sleep(6.0)  # generous: the overrunning plan has finished by now (it is ignored)
     st = d.status()
     assert st["state"] == "idle" and st["phase"] is None, st["trips"]
     assert sepa("stop", "--config", d.config).returncode == 0
@@ -231,9 +240,10 @@ def patient(tmp_path_factory):
     root = tmp_path_factory.mktemp("patient")
     tdir = root / "tables"
     tdir.mkdir()
-    slow_table(tdir / "slow.csv", duration_s=50.0)   # seconds to plan, and it fits the link (12 MiB)
-    d = Daemon(root, *TOLERANT, service=f'plan_timeout_s = 15.0\ntrajectory_dirs = ["{tdir}"]\n'
-                                        "trajectory_max_bytes = 8388608")
+    slow_table(tdir / "slow.csv", duration_s=50.0)  # seconds to plan, and it fits the link (12 MiB)
+    d = Daemon(
+        root, *TOLERANT, service=f'plan_timeout_s = 15.0\ntrajectory_dirs = ["{tdir}"]\ntrajectory_max_bytes = 8388608'
+    )
     d.slow = {"op": "track", "set": ["trajectory.kind=table", f"trajectory.csv_path={tdir / 'slow.csv'}"]}
     d.start()
     d.send("arm")
@@ -249,14 +259,13 @@ def in_background(d, req) -> tuple[threading.Thread, dict]:
     return t, answer
 
 
-
 def test_a_motion_whose_client_hung_up_while_it_was_planned_is_never_executed(patient):
     d = patient
     st = d.status()
     before, q_before = st["server"].get("client_gone", 0), st["q_ref_rad"]
     s = connect(d.sock, json.dumps(d.slow).encode() + b"\n")
     time.sleep(0.2)
-    s.close()      # the client gives up while the plan runs
+    s.close()  # the client gives up while the plan runs
     wait_until(lambda: d.status()["server"].get("client_gone", 0) > before, 60.0, show=d.status)
     time.sleep(1.0)
     st = d.status()
@@ -271,7 +280,7 @@ def test_a_hold_cancels_a_motion_still_being_planned(patient):
     assert request(d.sock, {"op": "hold"}, 30.0)["ok"] is True
     t.join(40.0)
     assert answer["error"] == "cancelled" and "a hold was received while it was being planned" in answer["message"]
-    time.sleep(8.0)   # generous: the cancelled plan has ended by now, and nothing came of it
+    time.sleep(8.0)  # generous: the cancelled plan has ended by now, and nothing came of it
     st = d.status()
     assert st["state"] == "idle" and st["phase"] is None, st
 
@@ -284,7 +293,7 @@ def test_a_later_motion_voids_an_older_one_still_planning(patient):
     assert r["ok"] is True, r
     t.join(40.0)
     assert answer["error"] == "cancelled" and "a later goto was planned first" in answer["message"]
-    d.wait_state("idle", limit_s=30.0)   # the goto ends and holds; the slow track never starts
+    d.wait_state("idle", limit_s=30.0)  # the goto ends and holds; the slow track never starts
     time.sleep(6.0)
     st = d.status()
     assert st["state"] == "idle" and abs(st["q_ref_rad"][0] - 0.9) < 1e-6, st

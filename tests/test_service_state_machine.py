@@ -15,11 +15,10 @@ Whatever is sent, and whenever, the log must show the invariants the daemon prom
 from __future__ import annotations
 
 import numpy as np
-import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
-
 from test_service_task import CODE, RATE, Harness, events, states
+
 from sepa.service.planner import PlanRefused
 
 RAMP_S = 0.1
@@ -30,6 +29,7 @@ DRIVING = {CODE["idle"], CODE["tracking"], CODE["stopping"]}
 
 def _frame(h: Harness, op: str, arg: int):
     """The frame the server would send for ``op`` (planned now, from the measured state)."""
+
     def make(loop):
         try:
             if op == "goto":
@@ -41,6 +41,7 @@ def _frame(h: Harness, op: str, arg: int):
         except PlanRefused:
             return None  # the server answers that itself; nothing reaches the loop
         return {"op": op, "args": {}}
+
     return make
 
 
@@ -49,23 +50,36 @@ def _loop_must_have_ended(loop):
 
 
 commands = st.lists(
-    st.tuples(st.floats(0.02, END_S - 0.05), st.sampled_from(["arm", "arm", "disarm", "estop", "reset", "hold",
-                                                               "goto", "goto", "track", "switch", "stop"]),
-              st.integers(0, 5)),
-    min_size=1, max_size=14)
+    st.tuples(
+        st.floats(0.02, END_S - 0.05),
+        st.sampled_from(["arm", "arm", "disarm", "estop", "reset", "hold", "goto", "goto", "track", "switch", "stop"]),
+        st.integers(0, 5),
+    ),
+    min_size=1,
+    max_size=14,
+)
 
 
-@settings(max_examples=25, deadline=None, derandomize=True,
-          suppress_health_check=[HealthCheck.function_scoped_fixture, HealthCheck.too_slow])
+@settings(
+    max_examples=25,
+    deadline=None,
+    derandomize=True,
+    suppress_health_check=[HealthCheck.function_scoped_fixture, HealthCheck.too_slow],
+)
 @given(script=commands, fault_at=st.one_of(st.none(), st.floats(0.1, END_S)))
 def test_random_command_sequences_keep_the_state_machine_invariants(tmp_path_factory, script, fault_at):
     overrides = [f"loop.stop_ramp_s={RAMP_S}"]
     if fault_at is not None:
-        overrides.append(f'sim.faults=[{{kind="open_wiper", t_start_s={fault_at:.4f}, channel=1, t_end_s={fault_at + 0.05:.4f}}}]')
+        overrides.append(
+            f'sim.faults=[{{kind="open_wiper", t_start_s={fault_at:.4f}, channel=1, t_end_s={fault_at + 0.05:.4f}}}]'
+        )
     h = Harness(tmp_path_factory.mktemp("sm"), *overrides)
     timed = sorted((round(t, 3), op, arg) for t, op, arg in script)
-    log = h.run([(t, _frame(h, op, arg)) for t, op, arg in timed], end_t_s=END_S,
-                hooks=[(END_S + RAMP_S + 0.5, _loop_must_have_ended)])
+    log = h.run(
+        [(t, _frame(h, op, arg)) for t, op, arg in timed],
+        end_t_s=END_S,
+        hooks=[(END_S + RAMP_S + 0.5, _loop_must_have_ended)],
+    )
     c = log.cycles
     cmds = events(log, "command")
     accepted = [(e["op"], e["t_s"]) for e in cmds if e["result"] == "accepted"]

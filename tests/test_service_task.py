@@ -19,8 +19,8 @@ import pytest
 
 from sepa.config import load_config
 from sepa.controllers.base import JointState, Reference
-from sepa.recorder import read_log
 from sepa.record_layout import CYCLE_OFFSETS
+from sepa.recorder import read_log
 from sepa.run import Runtime
 from sepa.service.link import FrameReader, FrameWriter, LoopLink, StatusBlock
 from sepa.service.notify import Notifier, socket_address
@@ -81,8 +81,9 @@ class Scripted:
 
 class Harness:
     def __init__(self, tmp_path, *overrides):
-        loaded = load_config(None, ["sim.time_base=lockstep", f"loop.rate_hz={RATE}",
-                                    f"recorder.directory={tmp_path}", *overrides])
+        loaded = load_config(
+            None, ["sim.time_base=lockstep", f"loop.rate_hz={RATE}", f"recorder.directory={tmp_path}", *overrides]
+        )
         self.cfg = loaded.config
         self.rt = Runtime(loaded, tmp_path / "service.mcap")
         self.planner = Planner(self.cfg)
@@ -128,8 +129,9 @@ class Harness:
 
         def plan(loop):
             t_s = float(loop.last_record[CYCLE_OFFSETS["t_s"][0]])
-            stash["plan"] = self.planner.goto(loop.measured_q.copy(), q, None, None,
-                                              (loop.measured_qd.copy(), t_s) if moving else None)
+            stash["plan"] = self.planner.goto(
+                loop.measured_q.copy(), q, None, None, (loop.measured_qd.copy(), t_s) if moving else None
+            )
             stash["t_s"] = t_s
             return None
 
@@ -139,7 +141,10 @@ class Harness:
         return plan, send, stash
 
     def track(self, overrides=(), from_here=False):
-        return lambda loop: {"op": "track", "plan": self.planner.track(loop.measured_q.copy(), list(overrides), from_here)}
+        return lambda loop: {
+            "op": "track",
+            "plan": self.planner.track(loop.measured_q.copy(), list(overrides), from_here),
+        }
 
     def switch(self, name, overrides=()):
         return lambda loop: {"op": "switch", "controller": self.planner.controller(name, list(overrides))}
@@ -184,7 +189,7 @@ def test_arm_goto_completes_and_holds_the_target(tmp_path):
     assert "complete" in done["reason"]
     # the drives were disabled until the arm command, enabled after
     k_arm = first_after(c, 0.1)
-    assert not c["drive_enable"][:k_arm].any() and c["drive_enable"][k_arm:k_arm + 10].all()
+    assert not c["drive_enable"][:k_arm].any() and c["drive_enable"][k_arm : k_arm + 10].all()
     # holding the target afterwards, and the arm is there
     k = first_after(c, 2.3)
     assert np.allclose(c["q_ref_rad"][k], target, atol=1e-9)
@@ -198,11 +203,11 @@ def test_switch_is_bumpless_at_a_cycle_boundary(tmp_path, sim):
     c = log.cycles
     ev = events(log, "controller")
     assert len(ev) == 1 and ev[0]["from"] == "computed-torque" and ev[0]["to"] == "pid"
-    k = first_after(c, ev[0]["t_s"])           # the first cycle of the new law
+    k = first_after(c, ev[0]["t_s"])  # the first cycle of the new law
     assert c["state"][k] == CODE["tracking"]
     tau = c["tau_ctrl_nm"]
     dtau = np.abs(np.diff(tau, axis=0)).max(1)
-    normal = np.percentile(dtau[k - 201:k - 1], 99)
+    normal = np.percentile(dtau[k - 201 : k - 1], 99)
     step = float(np.abs(tau[k] - tau[k - 1]).max())
     if sim == "noisy":  # the rig as simulated: the switch is lost in the normal cycle-to-cycle changes
         assert step <= 3.0 * normal, (step, normal)
@@ -235,9 +240,9 @@ def test_goto_while_tracking_starts_from_the_moving_state_without_a_step_in_the_
         assert [r["ok"] for r in h.replies()] == [True, True, True], h.replies()
         runs[moving] = (log.cycles, stash, log)
     c, stash, log = runs[True]
-    k = first_after(c, 2.2 + 5 / RATE)                        # the first cycle of the goto
+    k = first_after(c, 2.2 + 5 / RATE)  # the first cycle of the goto
     qd_arm = np.abs(c["qd_rad_s"][k - 1]).max()
-    assert qd_arm > 0.3                                       # the arm was moving
+    assert qd_arm > 0.3  # the arm was moving
     # the reference speed goes on from the arm's: the change is a few cycles of braking, not a drop to 0
     jump = np.abs(c["qd_ref_rad_s"][k] - c["qd_rad_s"][k - 1]).max()
     c0 = runs[False][0]
@@ -251,10 +256,16 @@ def test_goto_while_tracking_starts_from_the_moving_state_without_a_step_in_the_
     # and the torque changes no more than in normal tracking, where the plan from rest kicks it
     dtau = np.abs(np.diff(c["tau_ctrl_nm"], axis=0)).max(1)
     dtau0 = np.abs(np.diff(c0["tau_ctrl_nm"], axis=0)).max(1)
-    normal = np.percentile(dtau[k - 201:k - 1], 99)
-    print(f"torque change at the goto {dtau[k - 1:k + 2].max():.4f}, from rest {dtau0[k - 1:k + 2].max():.4f}, "
-          f"normal p99 {normal:.4f} N·m")
-    assert dtau[k - 1:k + 2].max() <= 3.0 * normal < dtau0[k - 1:k + 2].max(), (dtau[k - 1:k + 2], normal, dtau0[k - 1:k + 2])
+    normal = np.percentile(dtau[k - 201 : k - 1], 99)
+    print(
+        f"torque change at the goto {dtau[k - 1 : k + 2].max():.4f}, from rest {dtau0[k - 1 : k + 2].max():.4f}, "
+        f"normal p99 {normal:.4f} N·m"
+    )
+    assert dtau[k - 1 : k + 2].max() <= 3.0 * normal < dtau0[k - 1 : k + 2].max(), (
+        dtau[k - 1 : k + 2],
+        normal,
+        dtau0[k - 1 : k + 2],
+    )
     # it gets there and holds
     k_end = first_after(c, 4.8)
     assert ("tracking", "idle") in states(log)
@@ -267,7 +278,7 @@ def test_a_move_planned_from_the_arms_motion_is_refused_once_the_arm_holds(tmp_p
     log = h.run([(0.1, h.op("arm")), (0.2, h.track()), (1.5, plan), (1.51, h.op("hold")), (1.52, send)], end_t_s=2.0)
     reply = h.replies()[-1]
     assert not reply["ok"] and "planned from the arm's motion" in reply["message"] and "idle" in reply["message"]
-    assert states(log).count(("idle", "tracking")) == 1      # only the track ever moved it
+    assert states(log).count(("idle", "tracking")) == 1  # only the track ever moved it
 
 
 def test_track_runs_the_approach_then_the_reference(tmp_path):
@@ -280,7 +291,7 @@ def test_track_runs_the_approach_then_the_reference(tmp_path):
     sine0 = h.planner.track((0.8, 2.3), [], False).trajectory.start()
     # the reference starts where the approach ended, at rest: no jump in the reference
     assert np.allclose(c["q_ref_rad"][k], sine0, atol=1e-6)
-    assert np.abs(np.diff(c["q_ref_rad"][k - 5:k + 5], axis=0)).max() < 0.01
+    assert np.abs(np.diff(c["q_ref_rad"][k - 5 : k + 5], axis=0)).max() < 0.01
     assert c["state"][k + 50] == CODE["tracking"]
 
 
@@ -297,8 +308,15 @@ def test_track_from_here_starts_the_reference_at_once(tmp_path):
 
 def test_estop_is_an_immediate_latched_fault_and_reset_disarms(tmp_path):
     h = Harness(tmp_path)
-    script = [(0.1, h.op("arm")), (0.2, h.goto((1.2, 2.7))), (0.4, h.op("estop", reason="test")),
-              (0.5, h.goto((1.0, 2.5))), (0.52, h.op("arm")), (0.6, h.op("reset")), (0.7, h.op("arm"))]
+    script = [
+        (0.1, h.op("arm")),
+        (0.2, h.goto((1.2, 2.7))),
+        (0.4, h.op("estop", reason="test")),
+        (0.5, h.goto((1.0, 2.5))),
+        (0.52, h.op("arm")),
+        (0.6, h.op("reset")),
+        (0.7, h.op("arm")),
+    ]
     log = h.run(script, end_t_s=1.0)
     ok = [r["ok"] for r in h.replies()]
     msgs = [r["message"] for r in h.replies()]
@@ -307,7 +325,7 @@ def test_estop_is_an_immediate_latched_fault_and_reset_disarms(tmp_path):
     c = log.cycles
     trip = events(log, "trip")[0]
     assert trip["guard"] == "estop" and "tester" in trip["reason"] and "test" in trip["reason"]
-    k = first_after(c, trip["t_s"])          # the very next cycle
+    k = first_after(c, trip["t_s"])  # the very next cycle
     assert c["drive_enable"][k] == 0 and c["state"][k] == CODE["faulted"] and not c["card_units"][k].any()
     assert c["drive_enable"][k - 1] == 1
     assert ("faulted", "disarmed") in states(log) and states(log).count(("disarmed", "idle")) == 2
@@ -319,29 +337,36 @@ def test_disarm_holds_and_ramps_the_torque_to_zero(tmp_path):
     c = log.cycles
     k0 = first_after(c, 0.4)
     n = int(0.2 * RATE)
-    ramp = c[k0:k0 + n]
+    ramp = c[k0 : k0 + n]
     assert ramp["drive_enable"].all() and (ramp["state"] == CODE["idle"]).all()
     assert np.allclose(ramp["q_ref_rad"], ramp["q_ref_rad"][0])  # holding
     # |τ| is bounded by the ramp factor times what the law asks: it reaches zero
-    assert np.abs(ramp["tau_ctrl_nm"][-1]).max() < 0.05 * np.abs(c["tau_ctrl_nm"][k0 - 20:k0]).max() + 1e-9
-    after = c[k0 + n + 1:]
+    assert np.abs(ramp["tau_ctrl_nm"][-1]).max() < 0.05 * np.abs(c["tau_ctrl_nm"][k0 - 20 : k0]).max() + 1e-9
+    after = c[k0 + n + 1 :]
     assert not after["drive_enable"][:-1].any() and (after["state"][:-1] == CODE["disarmed"]).all()
     assert ("idle", "disarmed") in states(log)
 
 
 def test_the_disarm_ramp_freezes_the_integral_and_a_stop_during_it_carries_it_on(tmp_path):
     # PID with integral, derivative on the error: its integral term is τ/ramp − kp·e − kd·ė
-    h = Harness(tmp_path, "sim.initial_q_rad=[0.9, 2.2]", "loop.stop_ramp_s=0.2", "controller.name=pid",
-                "controller.pid.ki=[2.0, 2.0]", "controller.pid.derivative_on=error")
-    log = h.run([(0.1, h.op("arm")), (0.2, h.goto((1.3, 2.0), 0.6)), (0.4, h.op("disarm")),
-                 (0.5, h.op("stop"))], end_t_s=2.0)
+    h = Harness(
+        tmp_path,
+        "sim.initial_q_rad=[0.9, 2.2]",
+        "loop.stop_ramp_s=0.2",
+        "controller.name=pid",
+        "controller.pid.ki=[2.0, 2.0]",
+        "controller.pid.derivative_on=error",
+    )
+    log = h.run(
+        [(0.1, h.op("arm")), (0.2, h.goto((1.3, 2.0), 0.6)), (0.4, h.op("disarm")), (0.5, h.op("stop"))], end_t_s=2.0
+    )
     c = log.cycles
     k0 = first_after(c, 0.4)
     n = int(0.2 * RATE)
-    ramp = c[k0:k0 + n]
+    ramp = c[k0 : k0 + n]
     # one ramp of n cycles: the disarm's (idle), carried on by the stop (stopping), not restarted
     assert set(np.unique(ramp["state"])) == {CODE["idle"], CODE["stopping"]} and ramp["drive_enable"].all()
-    assert len(c) == k0 + n + 1                               # then the final safe cycle, and the end
+    assert len(c) == k0 + n + 1  # then the final safe cycle, and the end
     assert c[-1]["state"] == CODE["stopped"] and c[-1]["drive_enable"] == 0 and np.all(c[-1]["card_units"] == 0)
     p = h.cfg.controller.pid
     pd = np.asarray(p.kp) * ramp["error_rad"] + np.asarray(p.kd) * ramp["error_rate_rad_s"]
@@ -359,12 +384,20 @@ def _the_loop_must_have_ended(loop):
 def test_an_estop_during_the_stop_ramp_acts_at_once_and_the_stop_still_completes(tmp_path):
     h = Harness(tmp_path, "loop.stop_ramp_s=0.2")
     t_stop, t_estop = 0.5, 0.56
-    log = h.run([(0.1, h.op("arm")), (0.2, h.goto((1.3, 2.6), 3.0)), (t_stop, h.op("stop")),
-                 (t_estop, h.op("estop", reason="operator"))], end_t_s=5.0, hooks=[(2.0, _the_loop_must_have_ended)])
+    log = h.run(
+        [
+            (0.1, h.op("arm")),
+            (0.2, h.goto((1.3, 2.6), 3.0)),
+            (t_stop, h.op("stop")),
+            (t_estop, h.op("estop", reason="operator")),
+        ],
+        end_t_s=5.0,
+        hooks=[(2.0, _the_loop_must_have_ended)],
+    )
     c = log.cycles
     estop_reply = next(m for _, m in h.scripted.replies if "emergency stop" in (m.get("message") or ""))
     assert estop_reply["ok"]
-    k = first_after(c, t_estop)                               # the first cycle after the e-stop
+    k = first_after(c, t_estop)  # the first cycle after the e-stop
     assert c["state"][k - 1] == CODE["stopping"] and c["drive_enable"][k - 1] == 1
     assert c["drive_enable"][k:].sum() == 0 and np.all(c["card_units"][k:] == 0.0)
     assert np.count_nonzero(c["state"] == CODE["stopping"]) < int(0.2 * RATE)  # it did not wait for the ramp
@@ -374,8 +407,11 @@ def test_an_estop_during_the_stop_ramp_acts_at_once_and_the_stop_still_completes
 
 def test_a_guard_tripping_during_the_stop_ramp_still_ends_the_stop(tmp_path):
     h = Harness(tmp_path, "loop.stop_ramp_s=0.2", 'sim.faults=[{kind="open_wiper", t_start_s=0.56, channel=0}]')
-    log = h.run([(0.1, h.op("arm")), (0.2, h.goto((1.3, 2.6), 3.0)), (0.5, h.op("stop"))], end_t_s=5.0,
-                hooks=[(2.0, _the_loop_must_have_ended)])
+    log = h.run(
+        [(0.1, h.op("arm")), (0.2, h.goto((1.3, 2.6), 3.0)), (0.5, h.op("stop"))],
+        end_t_s=5.0,
+        hooks=[(2.0, _the_loop_must_have_ended)],
+    )
     c = log.cycles
     assert [e["guard"] for e in events(log, "trip")] == ["sensor"]
     assert ("stopping", "faulted") in states(log) and states(log)[-1] == ("faulted", "stopped")
@@ -384,7 +420,10 @@ def test_a_guard_tripping_during_the_stop_ramp_still_ends_the_stop(tmp_path):
 
 def test_a_move_planned_from_a_stale_state_is_refused(tmp_path):
     h = Harness(tmp_path)
-    far = lambda loop: {"op": "goto", "plan": h.planner.goto(loop.measured_q + np.array([0.3, 0.0]), (1.0, 2.5))}
+
+    def far(loop):
+        return {"op": "goto", "plan": h.planner.goto(loop.measured_q + np.array([0.3, 0.0]), (1.0, 2.5))}
+
     log = h.run([(0.1, h.op("arm")), (0.2, far)], end_t_s=0.5)
     reply = h.replies()[1]
     assert not reply["ok"] and "moved" in reply["message"] and "plan_tolerance_rad" in reply["message"]
@@ -471,13 +510,21 @@ def test_watchdog_pings_only_while_the_loop_runs(tmp_path):
     srv = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
     srv.bind(socket_address(name))
     srv.settimeout(0.05)
-    loaded = load_config(None, ["sim.time_base=realtime", "loop.rate_hz=200", f"recorder.directory={tmp_path}",
-                                "loop.realtime.lock_memory=false", "loop.realtime.fifo_priority=1"])
+    loaded = load_config(
+        None,
+        [
+            "sim.time_base=realtime",
+            "loop.rate_hz=200",
+            f"recorder.directory={tmp_path}",
+            "loop.realtime.lock_memory=false",
+            "loop.realtime.fifo_priority=1",
+        ],
+    )
     loaded.config.loop.realtime.fifo_priority = None  # never SCHED_FIFO in a test (TOML has no null)
     rt = Runtime(loaded, tmp_path / "wd.mcap")
     driver = HoldableDriver(rt.driver)
     rt.driver = rt.loop.p.driver = driver
-    notifier = Notifier(name, watchdog_s=0.3)        # pings every 0.1 s
+    notifier = Notifier(name, watchdog_s=0.3)  # pings every 0.1 s
     task = ServiceTask(None, notifier, status_period_s=0.2)
     got: list[tuple[float, str]] = []
 
@@ -503,8 +550,8 @@ def test_watchdog_pings_only_while_the_loop_runs(tmp_path):
         assert "disarmed" in next(m for _, m in got if m.startswith("READY=1"))
         wait_for(lambda: sum(m == "WATCHDOG=1" for _, m in got) >= 3)
         wait_for(lambda: any(m.startswith("STATUS=") for _, m in got))
-        driver.free.clear()                          # the control thread blocks in read()
-        drain(0.3)                                   # a ping already under way may still land
+        driver.free.clear()  # the control thread blocks in read()
+        drain(0.3)  # a ping already under way may still land
         t_stuck = time.monotonic()
         drain(1.2)
         assert not [m for t, m in got if t > t_stuck and m == "WATCHDOG=1"]

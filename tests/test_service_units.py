@@ -18,6 +18,8 @@ import pytest
 
 from sepa.config import load_config
 from sepa.errors import SepaError
+from sepa.loop import LoopCounters
+from sepa.record_layout import CYCLE_N_VALUES, CYCLE_OFFSETS
 from sepa.service.control_socket import AccessPolicy
 from sepa.service.instance import (
     InstanceLock,
@@ -31,46 +33,50 @@ from sepa.service.instance import (
 from sepa.service.link import FrameReader, FrameWriter, StatusBlock, StatusReader
 from sepa.service.notify import Notifier, socket_address, watchdog_interval_s
 from sepa.service.params import ServiceParams
-from sepa.service.planner import PlanInvalid, PlanRefused, Planner
+from sepa.service.planner import PlanInvalid, Planner, PlanRefused
 from sepa.service.protocol import RequestError, Response, parse_request, why_not
-from sepa.record_layout import CYCLE_N_VALUES, CYCLE_OFFSETS
-from sepa.loop import LoopCounters
 
 LIMIT = 4096
 
 
 # --- protocol ------------------------------------------------------------------------------------
-@pytest.mark.parametrize("line, op", [
-    (b'{"op":"status"}', "status"),
-    (b'{"op":"goto","q_rad":[1.0,2.5],"time_s":2}', "goto"),
-    (b'{"op":"goto","tip_m":[0.1,0.2]}', "goto"),
-    (b'{"op":"track","set":["trajectory.kind=steps"],"from_here":true,"id":"a1"}', "track"),
-    (b'{"op":"switch","controller":"pid","set":["controller.pid.kp=[1.0,1.0]"]}', "switch"),
-    (b'{"op":"estop","reason":"operator"}', "estop"),
-])
+@pytest.mark.parametrize(
+    "line, op",
+    [
+        (b'{"op":"status"}', "status"),
+        (b'{"op":"goto","q_rad":[1.0,2.5],"time_s":2}', "goto"),
+        (b'{"op":"goto","tip_m":[0.1,0.2]}', "goto"),
+        (b'{"op":"track","set":["trajectory.kind=steps"],"from_here":true,"id":"a1"}', "track"),
+        (b'{"op":"switch","controller":"pid","set":["controller.pid.kp=[1.0,1.0]"]}', "switch"),
+        (b'{"op":"estop","reason":"operator"}', "estop"),
+    ],
+)
 def test_valid_requests_parse_to_their_model(line, op):
     req = parse_request(line, LIMIT)
     assert req.op == op
 
 
-@pytest.mark.parametrize("line, code, words", [
-    (b"\xff\xfe", "malformed", "UTF-8"),
-    (b"not json", "malformed", "not JSON"),
-    (b"[1, 2]", "malformed", "JSON object"),
-    (b'{"id": 3}', "malformed", "no \"op\""),
-    (b'{"op": "launch"}', "unknown_op", "launch"),
-    (b'{"op": 7}', "unknown_op", "int"),
-    (b'{"op":"goto"}', "invalid", "exactly one of q_rad or tip_m"),
-    (b'{"op":"goto","q_rad":[1.0,2.0],"tip_m":[0.1,0.1]}', "invalid", "exactly one"),
-    (b'{"op":"goto","q_rad":[NaN,2.0]}', "invalid", "finite"),
-    (b'{"op":"goto","q_rad":[1e999,2.0]}', "invalid", "finite"),
-    (b'{"op":"goto","q_rad":["1",2.0]}', "invalid", "valid number"),
-    (b'{"op":"goto","q_rad":[1.0,2.0,3.0]}', "invalid", "q_rad"),
-    (b'{"op":"goto","q_rad":[1.0,2.0],"time_s":-1}', "invalid", "time_s"),
-    (b'{"op":"arm","force":true}', "invalid", "force: unknown key"),
-    (b'{"op":"switch"}', "invalid", "controller"),
-    (b'[' * 3000, "malformed", "not JSON"),
-])
+@pytest.mark.parametrize(
+    "line, code, words",
+    [
+        (b"\xff\xfe", "malformed", "UTF-8"),
+        (b"not json", "malformed", "not JSON"),
+        (b"[1, 2]", "malformed", "JSON object"),
+        (b'{"id": 3}', "malformed", "no \"op\""),
+        (b'{"op": "launch"}', "unknown_op", "launch"),
+        (b'{"op": 7}', "unknown_op", "int"),
+        (b'{"op":"goto"}', "invalid", "exactly one of q_rad or tip_m"),
+        (b'{"op":"goto","q_rad":[1.0,2.0],"tip_m":[0.1,0.1]}', "invalid", "exactly one"),
+        (b'{"op":"goto","q_rad":[NaN,2.0]}', "invalid", "finite"),
+        (b'{"op":"goto","q_rad":[1e999,2.0]}', "invalid", "finite"),
+        (b'{"op":"goto","q_rad":["1",2.0]}', "invalid", "valid number"),
+        (b'{"op":"goto","q_rad":[1.0,2.0,3.0]}', "invalid", "q_rad"),
+        (b'{"op":"goto","q_rad":[1.0,2.0],"time_s":-1}', "invalid", "time_s"),
+        (b'{"op":"arm","force":true}', "invalid", "force: unknown key"),
+        (b'{"op":"switch"}', "invalid", "controller"),
+        (b'[' * 3000, "malformed", "not JSON"),
+    ],
+)
 def test_bad_requests_are_refused_with_a_code_and_the_reason(line, code, words):
     with pytest.raises(RequestError) as info:
         parse_request(line, LIMIT)
@@ -96,16 +102,32 @@ def test_response_line_is_one_json_object_per_line():
     assert json.loads(line) == {"ok": False, "op": "arm", "error": "refused", "message": "why\nnot"}
 
 
-@pytest.mark.parametrize("op, state, allowed", [
-    ("arm", "disarmed", True), ("arm", "idle", False), ("arm", "faulted", False),
-    ("disarm", "idle", True), ("disarm", "disarmed", False),
-    ("goto", "idle", True), ("goto", "tracking", True), ("goto", "disarmed", False), ("goto", "faulted", False),
-    ("track", "disarmed", False), ("hold", "tracking", True),
-    ("reset", "faulted", True), ("reset", "idle", False),
-    ("switch", "disarmed", True), ("switch", "faulted", False),
-    ("estop", "disarmed", True), ("estop", "tracking", True), ("estop", "faulted", True),
-    ("stop", "faulted", True), ("goto", "stopping", False), ("estop", "stopping", True),
-])
+@pytest.mark.parametrize(
+    "op, state, allowed",
+    [
+        ("arm", "disarmed", True),
+        ("arm", "idle", False),
+        ("arm", "faulted", False),
+        ("disarm", "idle", True),
+        ("disarm", "disarmed", False),
+        ("goto", "idle", True),
+        ("goto", "tracking", True),
+        ("goto", "disarmed", False),
+        ("goto", "faulted", False),
+        ("track", "disarmed", False),
+        ("hold", "tracking", True),
+        ("reset", "faulted", True),
+        ("reset", "idle", False),
+        ("switch", "disarmed", True),
+        ("switch", "faulted", False),
+        ("estop", "disarmed", True),
+        ("estop", "tracking", True),
+        ("estop", "faulted", True),
+        ("stop", "faulted", True),
+        ("goto", "stopping", False),
+        ("estop", "stopping", True),
+    ],
+)
 def test_state_table(op, state, allowed):
     reason = why_not(op, state)
     assert (reason is None) == allowed
@@ -122,9 +144,9 @@ def test_arm_from_faulted_says_reset_first_and_disarm_ramp_blocks_motion():
 # --- access policy (the machine's user database) ------------------------------------------------
 def test_access_policy_own_user_root_and_listed_users():
     policy = AccessPolicy(ServiceParams(allowed_users=[65534]), daemon_uid=1234)
-    assert policy.check(1234, 1234)[0]                     # the daemon's own user
-    assert policy.check(0, 0)[0]                           # root (allow_root)
-    assert policy.check(65534, 65534)[0]                   # listed uid
+    assert policy.check(1234, 1234)[0]  # the daemon's own user
+    assert policy.check(0, 0)[0]  # root (allow_root)
+    assert policy.check(65534, 65534)[0]  # listed uid
     allowed, why = policy.check(4321, 4321)
     assert not allowed and "uid 4321" in why and "not allowed" in why
 
@@ -266,8 +288,9 @@ def test_frames_through_a_pipe_arrive_whole_even_when_large():
 
 # --- instance ------------------------------------------------------------------------------------
 def _cfg(tmp_path, *extra):
-    return load_config(None, [f"service.socket_path={tmp_path}/s.sock", f"service.state_directory={tmp_path}/state",
-                              *extra]).config
+    return load_config(
+        None, [f"service.socket_path={tmp_path}/s.sock", f"service.state_directory={tmp_path}/state", *extra]
+    ).config
 
 
 def test_socket_path_resolution(tmp_path, monkeypatch):
@@ -287,14 +310,23 @@ def test_hardware_keys_lock_the_serial_port_not_just_the_socket(tmp_path):
 
 def test_second_lock_on_the_same_key_is_refused_naming_the_holder(tmp_path):
     paths = instance_paths(_cfg(tmp_path))
-    holder = subprocess.Popen([sys.executable, "-c", textwrap.dedent(f"""
+    holder = subprocess.Popen(
+        [
+            sys.executable,
+            "-c",
+            textwrap.dedent(f"""
         import sys, time
         from sepa.config import load_config
         from sepa.service.instance import InstanceLock, instance_paths
         cfg = load_config(None, ["service.socket_path={tmp_path}/s.sock"]).config
         lock = InstanceLock(instance_paths(cfg)); lock.acquire({{"pid": 4242, "socket": "S", "config": "C"}})
         print("locked", flush=True); sys.stdin.read()
-        """)], stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
+        """),
+        ],
+        stdin=subprocess.PIPE,
+        stdout=subprocess.PIPE,
+        text=True,
+    )
     try:
         assert holder.stdout.readline().strip() == "locked"
         assert lock_is_held(paths.lock_file(paths.keys[0]))

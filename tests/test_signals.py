@@ -66,8 +66,14 @@ def test_params_refuse_unknown_keys_and_bad_channel_maps():
 
 # --- calibration ---------------------------------------------------------------------------------
 def test_calibration_of_known_volts():
-    p = SignalParams(pot_rad_per_v=(0.3, -0.25), pot_center_rad=(1.0, 2.0), tach_rad_s_per_v=(7.0, 8.0),
-                     tach_sign=(1, -1), pot_channels=(4, 5), tach_channels=(0, 7))
+    p = SignalParams(
+        pot_rad_per_v=(0.3, -0.25),
+        pot_center_rad=(1.0, 2.0),
+        tach_rad_s_per_v=(7.0, 8.0),
+        tach_sign=(1, -1),
+        pot_channels=(4, 5),
+        tach_channels=(0, 7),
+    )
     sc = SignalConditioner(p, 1000.0)
     v = np.zeros(8)
     v[4], v[5], v[0], v[7] = 2.0, -4.0, 0.5, 0.25
@@ -292,7 +298,9 @@ def test_open_tach_is_a_fault_only_while_the_pot_moves():
     sc = SignalConditioner(p, rate)
     t, vp, vt, _ = moving_sensor_volts(5000, rate, 1.0, rng, still_s=100.0)  # never starts moving
     vt0 = np.round(rng.normal(0, 0.003, (2, 5000)) / LSB_V) * LSB_V
-    assert all(sc.process(t[i], volts(vp[0, i], vp[1, i], vt0[0, i], vt0[1, i]), i + 1).fault_mask == 0 for i in range(5000))
+    assert all(
+        sc.process(t[i], volts(vp[0, i], vp[1, i], vt0[0, i], vt0[1, i]), i + 1).fault_mask == 0 for i in range(5000)
+    )
     # moving pot with the same dead tach: open_tach on both joints
     sc = SignalConditioner(p, rate)
     t, vp, _, qd = moving_sensor_volts(5000, rate, 2.0, rng)
@@ -303,7 +311,7 @@ def test_open_tach_is_a_fault_only_while_the_pot_moves():
     assert any(f & FAULT_BITS["open_tach_1"] and f & FAULT_BITS["open_tach_2"] for f in flags)
     # it took persist_cycles of a clearly moving pot: the speed had to pass the threshold first
     assert first >= n_persist
-    assert np.max(np.abs(qd[:first - n_persist + 1])) > p.tach_check.min_pot_speed_rad_s
+    assert np.max(np.abs(qd[: first - n_persist + 1])) > p.tach_check.min_pot_speed_rad_s
 
 
 def test_open_tach_on_one_joint_only_names_that_joint():
@@ -372,7 +380,7 @@ def test_tach_mismatch_needs_persist_cycles_in_a_row():
         sc2.process(i / 1000, volts(vp, 0.0, 5.0 / 7.48, 0.0), i + 1)
         ps, tw = sc2._out_ps[0], sc2._out_tc[0]
         disagree.append(abs(ps - tw) > 0.5 + 0.2 * abs(ps))
-    assert all(disagree[first - 6:first + 1]) and not disagree[first - 7]
+    assert all(disagree[first - 6 : first + 1]) and not disagree[first - 7]
 
 
 def test_tach_check_can_be_disabled():
@@ -386,11 +394,12 @@ def test_pot_speed_follows_the_true_speed():
     rate = 1000.0
     sc = SignalConditioner(SignalParams(), rate)
     t, vp, vt, qd = moving_sensor_volts(4000, rate, 2.0, np.random.default_rng(4))
-    ps = np.array([sc.process(t[i], volts(vp[0, i], vp[1, i], vt[0, i], vt[1, i]), i + 1).pot_speed[0]
-                   for i in range(4000)])
+    ps = np.array(
+        [sc.process(t[i], volts(vp[0, i], vp[1, i], vt[0, i], vt[1, i]), i + 1).pot_speed[0] for i in range(4000)]
+    )
     # a first-order 10 Hz filter lags by about 1/(2π·10) s; compare with the delayed truth
     lag = int(round(rate / (2 * math.pi * 10.0)))
-    err = ps[500:] - qd[500 - lag:4000 - lag]
+    err = ps[500:] - qd[500 - lag : 4000 - lag]
     assert np.sqrt(np.mean(err**2)) < 0.1 * np.max(np.abs(qd))
 
 

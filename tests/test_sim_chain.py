@@ -5,10 +5,10 @@ import math
 import numpy as np
 import pytest
 
-from sepa.robots import rig, sepa
 from sepa.drivers.base import DriverError
 from sepa.drivers.sim import SimDriver, SimParams
 from sepa.drivers.sim.card import LSB_V, adc_code, adc_volts, dac_code, dac_volts
+from sepa.robots import rig, sepa
 
 RATE_HZ = 1000.0
 
@@ -27,10 +27,11 @@ def quiet(**kw) -> SimParams:
 
 # --- converters --------------------------------------------------------------------------------
 
+
 def test_dac_code_is_offset_binary_and_clipped():
     assert dac_code(0.0) == 2048
     assert dac_code(-10.0) == 0
-    assert dac_code(10.0) == 4095          # 4096 clipped
+    assert dac_code(10.0) == 4095  # 4096 clipped
     assert dac_code(-12.0) == 0 and dac_code(12.0) == 4095
     assert dac_code(1.0) == round(4096 * 11.0 / 20.0)
     assert dac_volts(2048) == 0.0
@@ -47,6 +48,7 @@ def test_adc_code_is_twos_complement_12_bit():
 
 
 # --- output chain ------------------------------------------------------------------------------
+
 
 def test_known_command_gives_code_current_and_torque():
     drv = opened(quiet())
@@ -68,7 +70,7 @@ def test_known_command_gives_code_current_and_torque():
 def test_amplifier_clips_at_peak_current_before_the_card_saturates():
     drv = opened(quiet())
     drv.read(0.0)
-    drv.write(np.array([0.6, -1.0]), True, 0.0)   # 6 V → 7.2 A wanted; −10 V → −12 A wanted
+    drv.write(np.array([0.6, -1.0]), True, 0.0)  # 6 V → 7.2 A wanted; −10 V → −12 A wanted
     act = drv.actuator
     assert act.currents_a == pytest.approx((5.6, -5.6))
     assert act.motor_torques_nm == pytest.approx((5.6 * 0.23, -5.6 * 0.23))
@@ -92,7 +94,7 @@ def test_card_clamp_and_nan():
 
 
 def test_drive_enable_low_gives_zero_current_and_no_motion():
-    params = SimParams(ideal=True, initial_qd_rad_s=(0.0, 0.0))   # frictionless: any torque would move it
+    params = SimParams(ideal=True, initial_qd_rad_s=(0.0, 0.0))  # frictionless: any torque would move it
     drv = opened(params)
     q0 = drv.true_q.copy()
     for _ in range(500):
@@ -112,7 +114,7 @@ def test_safe_zeroes_outputs_and_never_raises():
     act = drv.actuator
     assert act.motor_torques_nm == (0.0, 0.0) and not act.drive_enable and drv.digital_out == 0
     drv.close()
-    drv.safe()                       # closed: still fine
+    drv.safe()  # closed: still fine
     with pytest.raises(DriverError) as err:
         drv.read(0.0)
     assert err.value.kind == "disconnected"
@@ -173,11 +175,12 @@ def test_ideal_torque_source_on_three_channels():
     act = drv.actuator
     assert act.motor_torques_nm == pytest.approx(tuple(6.5 * units))
     ta, tb, tc = 6.5 * units
-    assert act.generalized_torques_nm == pytest.approx((ta + tc, tb - tc))   # τ1 = τA + τC, τ2 = τB − τC
+    assert act.generalized_torques_nm == pytest.approx((ta + tc, tb - tc))  # τ1 = τA + τC, τ2 = τB − τC
     assert act.generalized_torques_nm == pytest.approx(tuple(model.generalized_torques(6.5 * units)))
 
 
 # --- input chain -------------------------------------------------------------------------------
+
 
 def test_sensor_volts_from_a_known_state():
     q, qd = (1.2, 2.5), (3.0, -7.0)
@@ -197,7 +200,12 @@ def test_sensor_volts_from_a_known_state():
 
 
 def test_custom_calibration_and_channel_map():
-    sensors = {"pot_rad_per_v": (-0.25, 0.3), "pot_center_rad": (1.0, 2.0), "tach_rad_s_per_v": (5.0, 10.0), "quantise": False}
+    sensors = {
+        "pot_rad_per_v": (-0.25, 0.3),
+        "pot_center_rad": (1.0, 2.0),
+        "tach_rad_s_per_v": (5.0, 10.0),
+        "quantise": False,
+    }
     channels = {"pot_ai": (5, 4), "tach_ai": (7, 6)}
     drv = opened(quiet(initial_q_rad=(1.5, 1.4), initial_qd_rad_s=(2.0, 4.0), sensors=sensors, channels=channels))
     v = drv.read(0.0).volts
@@ -208,8 +216,10 @@ def test_custom_calibration_and_channel_map():
 
 def test_pot_rails_beyond_electrical_travel_and_wrap():
     travel = 10.0 * 0.2967
-    cases = [((math.pi / 2 + travel + 0.1, math.pi - travel - 0.1), (2047, -2048)),
-             ((math.pi / 2 + 2 * math.pi + 0.5, math.pi - 2 * math.pi - 0.5), None)]
+    cases = [
+        ((math.pi / 2 + travel + 0.1, math.pi - travel - 0.1), (2047, -2048)),
+        ((math.pi / 2 + 2 * math.pi + 0.5, math.pi - 2 * math.pi - 0.5), None),
+    ]
     (q_rail, codes), (q_wrap, _) = cases
     v = opened(quiet(initial_q_rad=q_rail)).read(0.0).volts
     assert round(v[0] / LSB_V) == codes[0] and round(v[1] / LSB_V) == codes[1]
@@ -225,10 +235,12 @@ def test_tach_clips_at_the_input_range():
 
 
 def test_noise_levels_per_channel():
-    params = SimParams(sensors={"pot_noise_v": 0.004, "tach_noise_v": 0.04, "adc_noise_v": 0.002, "quantise": False}, seed=7)
+    params = SimParams(
+        sensors={"pot_noise_v": 0.004, "tach_noise_v": 0.04, "adc_noise_v": 0.002, "quantise": False}, seed=7
+    )
     drv = opened(params)
     samples = []
-    for _ in range(4000):          # at rest, stuck by static friction, outputs disabled
+    for _ in range(4000):  # at rest, stuck by static friction, outputs disabled
         samples.append(drv.read(0.0).volts)
         drv.write(np.zeros(2), False, 0.0)
     s = np.array(samples)

@@ -7,10 +7,10 @@ import numpy as np
 import pytest
 from pydantic import ValidationError
 
-from sepa.robots import RIG_COULOMB_NM, rig, sepa
 from sepa.drivers.base import DaqDriver, DriverError
 from sepa.drivers.sim import FAULT_KINDS, SimDriver, SimParams
 from sepa.drivers.sim.card import LSB_V
+from sepa.robots import RIG_COULOMB_NM, rig, sepa
 
 RATE_HZ = 1000.0
 KA_KT = 1.2 * 0.23
@@ -33,6 +33,7 @@ def collect(drv: SimDriver, n: int, units=(0.0, 0.0), enable=True):
 
 
 # --- interface and time bases ----------------------------------------------------------------
+
 
 def test_is_a_daq_driver_with_the_cards_channel_counts():
     drv = SimDriver(SimParams(), rig(), RATE_HZ)
@@ -63,7 +64,7 @@ def test_realtime_time_base_follows_the_monotonic_clock():
     params = SimParams(ideal=True, time_base="realtime")
     drv = opened(params)
     first = drv.read(0.0)
-    drv.write(np.array([0.01, 0.0]), True, 0.0)     # latched at some t_w in [first.t_s, after.t_s]
+    drv.write(np.array([0.01, 0.0]), True, 0.0)  # latched at some t_w in [first.t_s, after.t_s]
     after = drv.read(0.0)
     time.sleep(0.03)
     last = drv.read(0.0)
@@ -73,7 +74,11 @@ def test_realtime_time_base_follows_the_monotonic_clock():
     tau = drv.actuator.generalized_torques_nm
     qdd = drv.true_model.forward_dynamics(params.initial_q_rad, (0.0, 0.0), tau)[0]
     moved = drv.true_q[0] - params.initial_q_rad[0]
-    assert 0.5 * qdd * (last.t_s - after.t_s) ** 2 * (1 - 1e-6) <= moved <= 0.5 * qdd * (last.t_s - first.t_s) ** 2 * (1 + 1e-6)
+    assert (
+        0.5 * qdd * (last.t_s - after.t_s) ** 2 * (1 - 1e-6)
+        <= moved
+        <= 0.5 * qdd * (last.t_s - first.t_s) ** 2 * (1 + 1e-6)
+    )
 
 
 def test_lockstep_is_deterministic_per_seed():
@@ -84,12 +89,13 @@ def test_lockstep_is_deterministic_per_seed():
             vs.append(cycle(drv, (0.05 * math.sin(k / 50), 0.04)).volts)
             qs.append(drv.true_q)
         return np.array(vs), np.array(qs)
+
     v1, q1 = trace(3)
     v2, q2 = trace(3)
     v3, q3 = trace(4)
     assert np.array_equal(v1, v2) and np.array_equal(q1, q2)
     assert not np.array_equal(v1, v3)
-    assert np.array_equal(q1, q3)          # noise is in the sensors only: same open-loop truth
+    assert np.array_equal(q1, q3)  # noise is in the sensors only: same open-loop truth
 
 
 def test_read_before_open_is_refused():
@@ -115,7 +121,7 @@ def test_rejects_a_bad_rate_and_motor_count_mismatches():
 def test_motor_ao_map_routes_outputs():
     drv = opened(SimParams(channels={"motor_ao": (1, 0)}))
     cycle(drv, (0.1, -0.2))
-    act = drv.actuator      # motor A is on AO1
+    act = drv.actuator  # motor A is on AO1
     assert act.requested_units == (-0.2, 0.1)
     assert act.motor_torques_nm[0] < 0.0 < act.motor_torques_nm[1]
 
@@ -135,6 +141,7 @@ def test_rig_and_sepa_serial_through_the_same_driver():
 
 # --- faults ------------------------------------------------------------------------------------
 
+
 def twins(**params):
     """Two identical drivers (same seed); the first gets the faults."""
     p = SimParams(**params)
@@ -142,20 +149,30 @@ def twins(**params):
 
 
 def test_every_fault_kind_is_known():
-    assert set(FAULT_KINDS) == {"stale", "open_wiper", "open_tach", "noise_burst", "read_timeout",
-                                "write_timeout", "disturbance", "payload", "output_reversed", "output_dead"}
+    assert set(FAULT_KINDS) == {
+        "stale",
+        "open_wiper",
+        "open_tach",
+        "noise_burst",
+        "read_timeout",
+        "write_timeout",
+        "disturbance",
+        "payload",
+        "output_reversed",
+        "output_dead",
+    }
 
 
 def test_stale_freezes_volts_and_counter():
     drv = opened(SimParams(initial_qd_rad_s=(2.0, 0.0)))
     collect(drv, 10)
     last = cycle(drv)
-    drv.inject("stale", t_end_s=drv.t_s + 0.0045)   # samples t .. t + 4 ms
+    drv.inject("stale", t_end_s=drv.t_s + 0.0045)  # samples t .. t + 4 ms
     frozen = collect(drv, 5)
     for s in frozen:
         assert s.sample_counter == last.sample_counter
         assert np.array_equal(s.volts, last.volts)
-    assert [s.t_s for s in frozen] == sorted({s.t_s for s in frozen})     # time keeps advancing
+    assert [s.t_s for s in frozen] == sorted({s.t_s for s in frozen})  # time keeps advancing
     after = collect(drv, 2)
     assert after[-1].sample_counter == last.sample_counter + 2
     assert not np.array_equal(after[-1].volts, last.volts)
@@ -188,7 +205,7 @@ def test_noise_burst_adds_noise_on_its_channel_only():
     assert np.std(a[:, 0] - b[:, 0]) == pytest.approx(0.05, rel=0.08)
     assert np.array_equal(a[:, 1:], b[:, 1:])
     all_ch, clean2 = twins(**params)
-    all_ch.inject("noise_burst", rms_v=0.05)          # no channel: every channel
+    all_ch.inject("noise_burst", rms_v=0.05)  # no channel: every channel
     diff = np.array([cycle(all_ch).volts - cycle(clean2).volts for _ in range(800)])
     assert np.all(diff.std(axis=0) > 0.04)
 
@@ -203,7 +220,7 @@ def test_read_timeout_raises_then_recovers():
         assert err.value.kind == "timeout"
         times.append(drv.t_s)
         drv.safe()
-    assert times == pytest.approx([0.005, 0.006, 0.007])     # each failed cycle still takes a period
+    assert times == pytest.approx([0.005, 0.006, 0.007])  # each failed cycle still takes a period
     assert drv.stats.timeouts == 3
     assert drv.read(0.0).t_s == pytest.approx(0.008)
 
@@ -218,7 +235,7 @@ def test_write_timeout_raises_and_latches_nothing():
         drv.write(np.array([0.4, -0.4]), True, 0.0)
     assert err.value.kind == "timeout" and drv.stats.timeouts == 1
     assert drv.actuator == before
-    drv.read(0.0)              # the failed cycle's period elapses here
+    drv.read(0.0)  # the failed cycle's period elapses here
     drv.read(0.0)
     drv.write(np.array([0.4, -0.4]), True, 0.0)
     assert drv.actuator.requested_units == (0.4, -0.4)
@@ -230,14 +247,14 @@ def test_disturbance_torque_drives_the_plant():
     clean.clear_faults()
     q0 = drv.true_q.copy()
     collect(drv, 100, enable=False)
-    assert np.array_equal(drv.true_q, q0)            # nothing before t_start
+    assert np.array_equal(drv.true_q, q0)  # nothing before t_start
     assert drv.actuator.disturbance_nm == (0.0, 0.0)
     collect(drv, 50, enable=False)
     collect(clean, 150, enable=False)
     assert drv.actuator.disturbance_nm == (0.02, -0.01)
     assert np.array_equal(clean.true_q, q0)
     qdd = drv.true_model.forward_dynamics(q0, (0.0, 0.0), (0.02, -0.01))
-    assert drv.true_q - q0 == pytest.approx(0.5 * qdd * 0.05 ** 2, rel=2e-2)
+    assert drv.true_q - q0 == pytest.approx(0.5 * qdd * 0.05**2, rel=2e-2)
 
 
 def test_disturbance_breaks_static_friction_only_above_breakaway():
@@ -254,8 +271,11 @@ def test_disturbance_breaks_static_friction_only_above_breakaway():
 
 def test_payload_change_mid_run():
     model = sepa("redundant")
-    params = SimParams(ideal=True, actuators={"kind": "ideal_torque", "full_scale_nm": 6.5},
-                       faults=[{"kind": "payload", "t_start_s": 0.05, "t_end_s": 0.1, "payload_kg": 1.0}])
+    params = SimParams(
+        ideal=True,
+        actuators={"kind": "ideal_torque", "full_scale_nm": 6.5},
+        faults=[{"kind": "payload", "t_start_s": 0.05, "t_end_s": 0.1, "payload_kg": 1.0}],
+    )
     drv = opened(params, model)
     units = (0.05, 0.05, 0.0)
     collect(drv, 50, units)
@@ -273,7 +293,7 @@ def test_payload_change_mid_run():
     cycle(drv, units)
     assert drv.true_q == pytest.approx(q_next_expect, abs=1e-9)
     collect(drv, 60, units)
-    assert drv.true_payload_kg == 0.0                 # reverted at t_end_s
+    assert drv.true_payload_kg == 0.0  # reverted at t_end_s
 
 
 def test_payload_in_params_is_the_truth():
@@ -294,6 +314,7 @@ def test_clear_faults_removes_scheduled_and_injected():
 
 # --- validation --------------------------------------------------------------------------------
 
+
 def test_unknown_fault_kind_is_refused_with_the_allowed_kinds():
     drv = opened()
     with pytest.raises(ValueError) as err:
@@ -306,16 +327,16 @@ def test_unknown_fault_kind_is_refused_with_the_allowed_kinds():
 
 def test_bad_fault_channel_names_the_field():
     with pytest.raises(ValidationError) as err:
-        SimParams(faults=[{"kind": "open_wiper", "channel": 2}])          # 2 is a tachometer
+        SimParams(faults=[{"kind": "open_wiper", "channel": 2}])  # 2 is a tachometer
     assert "faults[0].channel" in str(err.value) and "potentiometer" in str(err.value)
     with pytest.raises(ValidationError) as err:
         SimParams(faults=[{"kind": "noise_burst", "channel": 9, "rms_v": 0.1}])
     assert "channel" in str(err.value)
     drv = opened()
     with pytest.raises(ValueError, match="channel"):
-        drv.inject("open_tach", channel=0)                                  # 0 is a potentiometer
+        drv.inject("open_tach", channel=0)  # 0 is a potentiometer
     with pytest.raises(ValidationError, match="channel"):
-        drv.inject("stale", channel=1)                                      # stale has no channel
+        drv.inject("stale", channel=1)  # stale has no channel
 
 
 def test_fault_field_errors():
@@ -369,6 +390,7 @@ def test_params_refuse_unphysical_values():
 
 def test_params_from_a_toml_document():
     import tomllib
+
     doc = tomllib.loads("""
 seed = 9
 time_base = "lockstep"
@@ -400,9 +422,9 @@ torque_nm = [0.1, 0.0]
 
 def test_actuation_delay_holds_the_previous_outputs_for_part_of_the_period():
     """With a delay d, a new command acts for (period − d) of its cycle: less motion in the first period."""
-    from sepa.robots import rig
     from sepa.drivers.base import DriverError
     from sepa.drivers.sim import SimDriver, SimParams
+    from sepa.robots import rig
 
     def first_period_speed(delay):
         d = SimDriver(SimParams(ideal=True, actuation_delay_s=delay), rig(), 100.0)

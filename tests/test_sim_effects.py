@@ -33,11 +33,12 @@ def run(drv: SimDriver, n: int, units=(0.0, 0.0), enable=True):
 
 # --- analogue low-pass ------------------------------------------------------------------------
 
+
 def test_analog_lowpass_step_response_is_the_rc_exponential():
     f = AnalogLowPass(50.0)
     f.reset(0.0)
     tau = 1.0 / (2 * math.pi * 50.0)
-    y = [f.advance(1e-4, 1.0) for _ in range(100)]   # a step held from the start of each substep on
+    y = [f.advance(1e-4, 1.0) for _ in range(100)]  # a step held from the start of each substep on
     # first-order hold from 0 to 1 over the first 0.1 ms, then 1: exact within the ramp's half-step
     t = 1e-2
     assert y[-1] == pytest.approx(1.0 - math.exp(-(t - 0.5e-4) / tau), abs=2e-4)
@@ -47,7 +48,7 @@ def test_analog_lowpass_follows_a_ramp_exactly_with_lag_tau():
     f = AnalogLowPass(20.0)
     tau = f.tau_s
     f.reset(0.0)
-    s = 3.0   # V/s
+    s = 3.0  # V/s
     for k in range(1, 2001):
         f.advance(2.5e-4, s * k * 2.5e-4)
     t = 2000 * 2.5e-4
@@ -66,8 +67,14 @@ def test_analog_filter_lags_the_tachometer_and_passes_dc():
     """A 50 Hz analogue filter at 100 Hz sampling (legal: no Nyquist limit in continuous time)."""
     quiet = {"tach_noise_v": 0.0, "pot_noise_v": 0.0, "adc_noise_v": 0.0, "quantise": False}
     plain = opened(SimParams(sensors=quiet, friction={"static_nm": (0, 0), "viscous_nms": (0, 0)}), 100.0)
-    filt = opened(SimParams(sensors=quiet, friction={"static_nm": (0, 0), "viscous_nms": (0, 0)},
-                            analog_filters={"tach_cutoff_hz": (50.0, 50.0)}), 100.0)
+    filt = opened(
+        SimParams(
+            sensors=quiet,
+            friction={"static_nm": (0, 0), "viscous_nms": (0, 0)},
+            analog_filters={"tach_cutoff_hz": (50.0, 50.0)},
+        ),
+        100.0,
+    )
     u = (0.05, 0.0)
     a = run(plain, 30, u)
     b = run(filt, 30, u)
@@ -83,13 +90,20 @@ def test_analog_filter_lags_the_tachometer_and_passes_dc():
 
 def test_analog_filter_settles_on_the_initial_state():
     quiet = {"tach_noise_v": 0.0, "pot_noise_v": 0.0, "adc_noise_v": 0.0, "quantise": False}
-    drv = opened(SimParams(sensors=quiet, initial_qd_rad_s=(0.5, 0.0), ideal=True,
-                           analog_filters={"tach_cutoff_hz": (50.0, 50.0), "pot_cutoff_hz": (100.0, 100.0)}))
+    drv = opened(
+        SimParams(
+            sensors=quiet,
+            initial_qd_rad_s=(0.5, 0.0),
+            ideal=True,
+            analog_filters={"tach_cutoff_hz": (50.0, 50.0), "pot_cutoff_hz": (100.0, 100.0)},
+        )
+    )
     s = drv.read(0.0)
     assert s.volts[2] == pytest.approx(0.5 / 7.48, rel=1e-12)
 
 
 # --- amplifier current lag -----------------------------------------------------------------------
+
 
 def test_current_lag_delays_the_torque_by_its_time_constant():
     free = {"static_nm": (0, 0), "viscous_nms": (0, 0)}
@@ -121,13 +135,18 @@ def test_external_torque_bypasses_the_current_lag():
 
 # --- compliance ---------------------------------------------------------------------------------
 
+
 def test_stiff_compliance_tends_to_the_rigid_plant():
     free = {"static_nm": (0, 0), "viscous_nms": (0.01, 0.01)}
     rigid = opened(SimParams(friction=free))
     errs = []
     for k in (300.0, 3000.0):
-        soft = opened(SimParams(friction=free, effects={"compliance": {"stiffness_nm_per_rad": (k, k),
-                                                                       "damping_nms_per_rad": (0.02, 0.02)}}))
+        soft = opened(
+            SimParams(
+                friction=free,
+                effects={"compliance": {"stiffness_nm_per_rad": (k, k), "damping_nms_per_rad": (0.02, 0.02)}},
+            )
+        )
         for i in range(400):
             u = (0.05 * math.sin(0.02 * i), 0.03 * math.cos(0.015 * i))
             run(soft, 1, u)
@@ -141,9 +160,13 @@ def test_stiff_compliance_tends_to_the_rigid_plant():
 def test_compliance_static_deflection_is_torque_over_stiffness():
     """Held against static friction, the spring winds up by τ/k; the tachometer (on the rotor) reads 0 again."""
     k = 200.0
-    drv = opened(SimParams(sensors={"tach_noise_v": 0.0, "quantise": False},
-                           effects={"compliance": {"stiffness_nm_per_rad": (k, k), "damping_nms_per_rad": (0.05, 0.05)}}))
-    u = 0.05 / KA_KT / 10.0   # 0.05 N·m, below the 0.09 N·m breakaway
+    drv = opened(
+        SimParams(
+            sensors={"tach_noise_v": 0.0, "quantise": False},
+            effects={"compliance": {"stiffness_nm_per_rad": (k, k), "damping_nms_per_rad": (0.05, 0.05)}},
+        )
+    )
+    u = 0.05 / KA_KT / 10.0  # 0.05 N·m, below the 0.09 N·m breakaway
     run(drv, 500, (u, 0.0))
     dyn = drv._plant._drive
     assert dyn.thm1 - drv.true_q[0] == pytest.approx(0.05 / k, rel=1e-3)
@@ -158,6 +181,7 @@ def test_compliance_refuses_bad_parameters():
 
 
 # --- unactuated-joint friction --------------------------------------------------------------------
+
 
 @pytest.mark.parametrize("joint,fs", [(0, 0.09), (1, 0.10)])
 def test_passive_friction_split_keeps_the_one_motor_off_breakaway(joint, fs):
@@ -197,7 +221,9 @@ def test_passive_friction_off_is_the_plain_plant():
 
 def test_passive_friction_slipping_dissipates_energy():
     """Unpowered, coasting from a spread of speeds: kinetic energy only falls, and the arm comes to rest."""
-    params = SimParams(initial_qd_rad_s=(2.0, -1.0), effects={"unactuated_friction": {"static_nm": 0.03, "viscous_nms": 0.003}})
+    params = SimParams(
+        initial_qd_rad_s=(2.0, -1.0), effects={"unactuated_friction": {"static_nm": 0.03, "viscous_nms": 0.003}}
+    )
     drv = opened(params)
     energy = [drv.kinetic_energy_j]
     for _ in range(300):

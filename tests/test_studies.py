@@ -43,6 +43,7 @@ def assert_png(path) -> None:
 
 # --- payload study --------------------------------------------------------------------------------
 
+
 @pytest.fixture(scope="module")
 def payload_result() -> payload.PayloadStudyResult:
     return payload.run_payload_study()
@@ -70,8 +71,9 @@ def _direct_peak(mode: str, payload_kg: float, samples: int = 20001) -> float:
     model = sepa(mode, mass_kg=0.25, half_length_m=0.125, motor_mass_kg=motor_mass, payload_kg=payload_kg)
     t = np.linspace(0.0, 1.0, samples)
     q, qd, qdd = payload.quintic_motion(t, (0.1745, 0.7854), (1.5708, 2.8798), 1.0)
-    return max(float(np.max(np.abs(model.motor_torques(model.inverse_dynamics(q[i], qd[i], qdd[i])))))
-               for i in range(samples))
+    return max(
+        float(np.max(np.abs(model.motor_torques(model.inverse_dynamics(q[i], qd[i], qdd[i]))))) for i in range(samples)
+    )
 
 
 @pytest.mark.parametrize("mode", payload.MODES)
@@ -113,8 +115,9 @@ def test_motor_split_reproduces_the_generalised_torques(mode):
     motors = payload.motor_torque_history(model, q, qd, qdd)
     assert motors.shape == (51, 2 if mode == "normal" else 3)
     for i in range(len(t)):
-        np.testing.assert_allclose(model.generalized_torques(motors[i]), model.inverse_dynamics(q[i], qd[i], qdd[i]),
-                                   atol=1e-12)
+        np.testing.assert_allclose(
+            model.generalized_torques(motors[i]), model.inverse_dynamics(q[i], qd[i], qdd[i]), atol=1e-12
+        )
         if mode == "redundant":  # minimum norm: no component along the null space (−1, 1, 1) of (A+C, B−C)
             assert abs(motors[i] @ np.array([-1.0, 1.0, 1.0])) < 1e-12
         if mode == "serial":  # main motors share equally, C drives the outer link (θ3)
@@ -136,7 +139,9 @@ def test_source_finding_redundant_is_worse_unloaded_because_motor_c_rides_on_the
     assert _direct_peak("redundant", 0.0, 4001) > _direct_peak("normal", 0.0, 4001)
     # the split alone is never worse: with a massless motor C the redundant peak is below the normal one
     massless = payload.PayloadStudyParams(motor_mass_kg=0.0)
-    assert payload.peak_motor_torque_nm("redundant", massless, 0.0) < payload.peak_motor_torque_nm("normal", massless, 0.0)
+    assert payload.peak_motor_torque_nm("redundant", massless, 0.0) < payload.peak_motor_torque_nm(
+        "normal", massless, 0.0
+    )
     # "slightly": the penalty is small against the limit, and the modes' order flips as the payload grows
     assert red.unloaded_peak_nm - normal.unloaded_peak_nm < 0.05 * payload_result.params.torque_limit_nm
     params = payload_result.params
@@ -166,12 +171,25 @@ def test_cli_payload_json_shape(sepa_main, capsys, payload_result):
 
 
 def test_cli_payload_options_change_the_model(sepa_main, capsys):
-    rc, out, _ = sepa_main(capsys, "study", "payload", "--json", "--torque-limit", "3", "--motor-mass", "0",
-                           "--mass", "0.3", "--half-length", "0.1")
+    rc, out, _ = sepa_main(
+        capsys,
+        "study",
+        "payload",
+        "--json",
+        "--torque-limit",
+        "3",
+        "--motor-mass",
+        "0",
+        "--mass",
+        "0.3",
+        "--half-length",
+        "0.1",
+    )
     assert rc == 0
     doc = json.loads(out)
-    expected = payload.run_payload_study(payload.PayloadStudyParams(torque_limit_nm=3, motor_mass_kg=0, mass_kg=0.3,
-                                                                    half_length_m=0.1))
+    expected = payload.run_payload_study(
+        payload.PayloadStudyParams(torque_limit_nm=3, motor_mass_kg=0, mass_kg=0.3, half_length_m=0.1)
+    )
     assert doc["torque_limit_nm"] == 3
     assert doc["modes"] == {m: c.payload_kg for m, c in expected.modes.items()}
 
@@ -188,6 +206,7 @@ def test_cli_payload_text_and_plot(sepa_main, capsys, tmp_path):
 
 # --- redundant-motor placement study -----------------------------------------------------------
 
+
 def _rod_mass_matrix(p: redundancy.RedundantCellParams, q: np.ndarray) -> np.ndarray:
     """M(θ) from first principles: four uniform rods (mass m, length 2ℓ) and point masses, summed
     as Σ m Jvᵀ Jv + I Jωᵀ Jω. AD, BC pivot at the base (θ1, θ2); DP from D at θ2; CP from C at θ1;
@@ -199,8 +218,8 @@ def _rod_mass_matrix(p: redundancy.RedundantCellParams, q: np.ndarray) -> np.nda
     zero = np.zeros(2)
     # (centre-of-mass velocity Jacobian columns, angular velocity Jacobian) per rod
     rods = [
-        (np.column_stack([ell * e1, zero]), np.array([1.0, 0.0])),        # AD
-        (np.column_stack([zero, ell * e2]), np.array([0.0, 1.0])),        # BC
+        (np.column_stack([ell * e1, zero]), np.array([1.0, 0.0])),  # AD
+        (np.column_stack([zero, ell * e2]), np.array([0.0, 1.0])),  # BC
         (np.column_stack([2 * ell * e1, ell * e2]), np.array([0.0, 1.0])),  # DP, hangs from D
         (np.column_stack([ell * e1, 2 * ell * e2]), np.array([1.0, 0.0])),  # CP, hangs from C
     ]
@@ -226,18 +245,26 @@ def test_reduced_equations_match_a_lagrangian_of_the_rods():
     rng = np.random.default_rng(7)
     for _ in range(25):
         p = redundancy.RedundantCellParams(
-            mass_kg=rng.uniform(0.1, 1.0), half_length_m=rng.uniform(0.03, 0.2),
-            middle_motor_mass_kg=rng.uniform(0, 1), tip_motor_mass_kg=rng.uniform(0, 1),
-            payload_kg=rng.uniform(0, 1), tip_force_n=tuple(rng.uniform(-10, 10, 2)))
+            mass_kg=rng.uniform(0.1, 1.0),
+            half_length_m=rng.uniform(0.03, 0.2),
+            middle_motor_mass_kg=rng.uniform(0, 1),
+            tip_motor_mass_kg=rng.uniform(0, 1),
+            payload_kg=rng.uniform(0, 1),
+            tip_force_n=tuple(rng.uniform(-10, 10, 2)),
+        )
         q = rng.uniform(-math.pi, math.pi, 2)
         qd = rng.uniform(-3, 3, 2)
         qdd = rng.uniform(-5, 5, 2)
         mass = _rod_mass_matrix(p, q)
         # Coriolis from the Christoffel symbols of the rod mass matrix (numerical derivatives)
         dm = [(_rod_mass_matrix(p, q + 1e-6 * e) - _rod_mass_matrix(p, q - 1e-6 * e)) / 2e-6 for e in np.eye(2)]
-        coriolis = np.array([sum((dm[k][i, j] - 0.5 * dm[i][j, k]) * qd[j] * qd[k] for j in range(2) for k in range(2))
-                             for i in range(2)])
-        force = _numeric_jacobian(lambda x: _tip(p.half_length_m, x), q).T @ np.array(p.tip_force_n)
+        coriolis = np.array(
+            [
+                sum((dm[k][i, j] - 0.5 * dm[i][j, k]) * qd[j] * qd[k] for j in range(2) for k in range(2))
+                for i in range(2)
+            ]
+        )
+        force = _numeric_jacobian(lambda x, p=p: _tip(p.half_length_m, x), q).T @ np.array(p.tip_force_n)
         expected = mass @ qdd + coriolis - force
         np.testing.assert_allclose(redundancy.reduced_equations(p, q, qd, qdd), expected, rtol=1e-6, atol=1e-8)
 
@@ -249,18 +276,28 @@ def test_reduced_equations_without_motor_mass_equal_the_sepa_normal_model():
         q, qd, qdd = rng.uniform(-3, 3, 2), rng.uniform(-3, 3, 2), rng.uniform(-5, 5, 2)
         bare = redundancy.RedundantCellParams(mass_kg=m, half_length_m=ell, payload_kg=mp)
         plain = sepa("normal", mass_kg=m, half_length_m=ell, motor_mass_kg=0.0, payload_kg=mp)
-        np.testing.assert_allclose(redundancy.reduced_equations(bare, q, qd, qdd), plain.inverse_dynamics(q, qd, qdd),
-                                   rtol=1e-10, atol=1e-12)
+        np.testing.assert_allclose(
+            redundancy.reduced_equations(bare, q, qd, qdd), plain.inverse_dynamics(q, qd, qdd), rtol=1e-10, atol=1e-12
+        )
         # a motor at the tip is a point mass at P, like the payload
         tip = bare.model_copy(update={"tip_motor_mass_kg": mm})
-        np.testing.assert_allclose(redundancy.reduced_equations(tip, q, qd, qdd),
-                                   sepa("normal", mass_kg=m, half_length_m=ell, motor_mass_kg=0.0,
-                                        payload_kg=mp + mm).inverse_dynamics(q, qd, qdd), rtol=1e-10, atol=1e-12)
+        np.testing.assert_allclose(
+            redundancy.reduced_equations(tip, q, qd, qdd),
+            sepa("normal", mass_kg=m, half_length_m=ell, motor_mass_kg=0.0, payload_kg=mp + mm).inverse_dynamics(
+                q, qd, qdd
+            ),
+            rtol=1e-10,
+            atol=1e-12,
+        )
         # a motor at the middle joint D is SEPA's motor C (at C) mirrored: swap the two coordinates
         mid = bare.model_copy(update={"middle_motor_mass_kg": mm})
         mirrored = sepa("normal", mass_kg=m, half_length_m=ell, motor_mass_kg=mm, payload_kg=mp)
-        np.testing.assert_allclose(redundancy.reduced_equations(mid, q, qd, qdd),
-                                   mirrored.inverse_dynamics(q[::-1], qd[::-1], qdd[::-1])[::-1], rtol=1e-10, atol=1e-12)
+        np.testing.assert_allclose(
+            redundancy.reduced_equations(mid, q, qd, qdd),
+            mirrored.inverse_dynamics(q[::-1], qd[::-1], qdd[::-1])[::-1],
+            rtol=1e-10,
+            atol=1e-12,
+        )
 
 
 def test_static_tip_force_term_is_the_virtual_work_of_the_force():
@@ -400,6 +437,7 @@ def test_cli_redundancy_text_and_plot(sepa_main, capsys, tmp_path):
 
 # --- static balancing ----------------------------------------------------------------------------
 
+
 @pytest.mark.parametrize("junctions,counter_over_m,xi,psi", [(0, 0, 20, 24), (1, 6, 114, 204), (2, 16, 328, 624)])
 def test_balance_values(junctions, counter_over_m, xi, psi):
     m = 0.2
@@ -441,13 +479,16 @@ def test_cli_balance_text_lists_unbalanced_and_balanced_inertia(sepa_main, capsy
 
 # --- workspace -----------------------------------------------------------------------------------
 
+
 def test_reach_radius_is_the_distance_of_the_model_tip():
     rng = np.random.default_rng(2)
     for cells in (1, 2, 5):
         model = multicell(cells=cells, half_length_m=0.09)
         for _ in range(10):
             q = rng.uniform(-math.pi, math.pi, 2)
-            assert workspace.reach_radius_m(cells, 0.09, q[0], q[1]) == pytest.approx(np.linalg.norm(model.tip_position(q)))
+            assert workspace.reach_radius_m(cells, 0.09, q[0], q[1]) == pytest.approx(
+                np.linalg.norm(model.tip_position(q))
+            )
         assert workspace.max_reach_m(cells, 0.09) == pytest.approx(model.max_reach_m())
 
 
@@ -474,8 +515,9 @@ def test_inertia_grows_as_n_cubed_while_reach_grows_linearly():
 
 def test_cli_workspace_json_and_plot(sepa_main, capsys, tmp_path):
     png = tmp_path / "ws.png"
-    rc, out, _ = sepa_main(capsys, "study", "workspace", "--cells", "3", "--singularity-margin", "0.25",
-                           "--json", "--plot", str(png))
+    rc, out, _ = sepa_main(
+        capsys, "study", "workspace", "--cells", "3", "--singularity-margin", "0.25", "--json", "--plot", str(png)
+    )
     assert rc == 0
     doc = json.loads(out)
     assert doc["cells"] == 3 and doc["region"]["shape"] == "annulus"
@@ -489,20 +531,24 @@ def test_cli_workspace_json_and_plot(sepa_main, capsys, tmp_path):
 
 # --- bad input -----------------------------------------------------------------------------------
 
-@pytest.mark.parametrize("argv,option", [
-    (["balance", "--cells", "0"], "--cells"),
-    (["workspace", "--cells", "-2"], "--cells"),
-    (["balance", "--cells", "2", "--mass=-0.1"], "--mass"),
-    (["payload", "--mass=-1"], "--mass"),
-    (["payload", "--motor-mass=-0.44"], "--motor-mass"),
-    (["payload", "--torque-limit", "0"], "--torque-limit"),
-    (["workspace", "--cells", "2", "--half-length", "0"], "--half-length"),
-    (["workspace", "--cells", "2", "--singularity-margin", "1"], "--singularity-margin"),
-    (["redundancy", "--case", "III"], "--case"),
-    (["balance"], "--cells"),
-    (["payload", "--plot", "figure.svg"], "--plot"),
-    (["redundancy", "--plot", "/no/such/dir/p.png"], "--plot"),
-])
+
+@pytest.mark.parametrize(
+    "argv,option",
+    [
+        (["balance", "--cells", "0"], "--cells"),
+        (["workspace", "--cells", "-2"], "--cells"),
+        (["balance", "--cells", "2", "--mass=-0.1"], "--mass"),
+        (["payload", "--mass=-1"], "--mass"),
+        (["payload", "--motor-mass=-0.44"], "--motor-mass"),
+        (["payload", "--torque-limit", "0"], "--torque-limit"),
+        (["workspace", "--cells", "2", "--half-length", "0"], "--half-length"),
+        (["workspace", "--cells", "2", "--singularity-margin", "1"], "--singularity-margin"),
+        (["redundancy", "--case", "III"], "--case"),
+        (["balance"], "--cells"),
+        (["payload", "--plot", "figure.svg"], "--plot"),
+        (["redundancy", "--plot", "/no/such/dir/p.png"], "--plot"),
+    ],
+)
 def test_bad_input_exits_2_naming_the_option(sepa_main, capsys, argv, option):
     rc, out, err = sepa_main(capsys, "study", *argv)
     assert rc == 2

@@ -73,7 +73,9 @@ def test_sine_defaults_start_and_constant_difference():
         assert qd[1] == pytest.approx(qd[0]) and qdd[1] == pytest.approx(qdd[0])
     # spec formula at one time
     t = 3.3
-    assert tr.sample(t)[0] == pytest.approx([PI / 2 - PI / 4 * math.cos(PI / 4 * t), PI - PI / 4 * math.cos(PI / 4 * t)])
+    assert tr.sample(t)[0] == pytest.approx(
+        [PI / 2 - PI / 4 * math.cos(PI / 4 * t), PI - PI / 4 * math.cos(PI / 4 * t)]
+    )
 
 
 @pytest.mark.parametrize("speed,omega", [("slow", PI / 8), ("medium", PI / 4), ("fast", PI / 2)])
@@ -181,8 +183,11 @@ def test_quintic_from_a_moving_start_meets_its_six_boundary_conditions():
 
 # --- steps ---------------------------------------------------------------------------------------
 def test_steps_hold_values_and_times():
-    tr = build_trajectory(TrajectoryParams(kind="steps", start_rad=(0.8, 2.3), start_hold_s=0.5,
-                                           targets_rad=[(1.0, 2.5), (1.2, 2.4)], hold_s=2.0))
+    tr = build_trajectory(
+        TrajectoryParams(
+            kind="steps", start_rad=(0.8, 2.3), start_hold_s=0.5, targets_rad=[(1.0, 2.5), (1.2, 2.4)], hold_s=2.0
+        )
+    )
     assert isinstance(tr, StepsTrajectory)
     assert tr.duration_s == pytest.approx(4.5)
     steps = tr.steps()
@@ -197,8 +202,9 @@ def test_steps_hold_values_and_times():
 
 
 def test_double_steps_with_per_set_point_holds():
-    tr = build_trajectory(TrajectoryParams(kind="steps", targets_rad=[(1.0, 2.5), (1.3, 2.6), (0.9, 2.2)],
-                                           hold_s=[0.15, 3.0, 2.0]))
+    tr = build_trajectory(
+        TrajectoryParams(kind="steps", targets_rad=[(1.0, 2.5), (1.3, 2.6), (0.9, 2.2)], hold_s=[0.15, 3.0, 2.0])
+    )
     times = [t for t, _ in tr.steps()]
     assert times == pytest.approx([1.0, 1.15, 4.15])  # default start hold 1 s
     assert tr.sample(1.1)[0] == pytest.approx([1.0, 2.5])  # the first step has not settled...
@@ -256,8 +262,7 @@ def write_table(path, t, q, qd=None, qdd=None, header=None):
 def test_table_interpolant_derivatives_match_the_generating_function(tmp_path, columns):
     t = np.linspace(0.0, 6.0, 121)  # 50 ms spacing
     q, qd, qdd = gen(t)
-    path = write_table(tmp_path / "ref.csv", t, q, qd if "qd" in columns else None,
-                       qdd if columns == "q+qd+qdd" else None)
+    write_table(tmp_path / "ref.csv", t, q, qd if "qd" in columns else None, qdd if columns == "q+qd+qdd" else None)
     tr = build_trajectory(TrajectoryParams(kind="table", csv_path="ref.csv"), base_dir=tmp_path)
     assert isinstance(tr, TableTrajectory) and tr.duration_s == pytest.approx(6.0)
     tt = np.linspace(0.2, 5.8, 97) + 0.013  # between the knots
@@ -382,7 +387,9 @@ def test_steps_to_or_across_the_singularity_are_refused():
 def test_beyond_the_joint_limits_is_refused():
     limits = TrajectoryLimits(q_min_rad=(0.5, 1.0), q_max_rad=(2.0, 3.0))
     tr = build_trajectory(TrajectoryParams(kind="quintic"))  # starts at θ1 = 0.1745
-    with pytest.raises(TrajectoryRefused, match=r"refused at t=0.000 s: θ1 = 0.17\d rad is below its lower limit q_min_rad\[0\]"):
+    with pytest.raises(
+        TrajectoryRefused, match=r"refused at t=0.000 s: θ1 = 0.17\d rad is below its lower limit q_min_rad\[0\]"
+    ):
         validate_trajectory(tr, RIG, limits)
     tr = quintic_between((1.0, 2.0), (1.5, 3.2), 2.0)
     with pytest.raises(TrajectoryRefused, match=r"θ2 = 3.00\d rad is above its upper limit q_max_rad\[1\] = 3.000"):
@@ -393,18 +400,27 @@ def test_beyond_the_joint_limits_is_refused():
 
 def test_speed_and_acceleration_limits():
     tr = build_trajectory(TrajectoryParams(kind="quintic"))  # peak speeds 2.62, 3.93 rad/s
-    with pytest.raises(TrajectoryRefused, match=r"refused at t=0.500 s: θ2 peak speed 3.927 rad/s exceeds qd_max_rad_s\[1\] = 3.000"):
+    with pytest.raises(
+        TrajectoryRefused, match=r"refused at t=0.500 s: θ2 peak speed 3.927 rad/s exceeds qd_max_rad_s\[1\] = 3.000"
+    ):
         validate_trajectory(tr, robots.sepa("normal"), TrajectoryLimits(qd_max_rad_s=(5.0, 3.0), torque_limit_nm=6.5))
-    with pytest.raises(TrajectoryRefused, match=r"refused at t=0.211 s: θ2 peak acceleration .* exceeds qdd_max_rad_s2\[1\]"):
-        validate_trajectory(tr, robots.sepa("normal"), TrajectoryLimits(qdd_max_rad_s2=(40.0, 5.0), torque_limit_nm=6.5))
+    with pytest.raises(
+        TrajectoryRefused, match=r"refused at t=0.211 s: θ2 peak acceleration .* exceeds qdd_max_rad_s2\[1\]"
+    ):
+        validate_trajectory(
+            tr, robots.sepa("normal"), TrajectoryLimits(qdd_max_rad_s2=(40.0, 5.0), torque_limit_nm=6.5)
+        )
     validate_trajectory(tr, robots.sepa("normal"), TrajectoryLimits(torque_limit_nm=6.5))
 
 
 def test_beyond_the_drives_is_refused_using_the_estimate_model():
     tr = build_trajectory(TrajectoryParams(speed="fast"))
     validate_trajectory(tr, RIG, TrajectoryLimits())  # within the rig's 1.29 N·m
-    with pytest.raises(TrajectoryRefused, match=r"refused at t=\d+\.\d{3} s: motor [AB] needs \d\.\d{3} N·m \(estimate model\), "
-                                                r"beyond its torque limit 0.050 N·m"):
+    with pytest.raises(
+        TrajectoryRefused,
+        match=r"refused at t=\d+\.\d{3} s: motor [AB] needs \d\.\d{3} N·m \(estimate model\), "
+        r"beyond its torque limit 0.050 N·m",
+    ):
         validate_trajectory(tr, RIG, TrajectoryLimits(torque_limit_nm=0.05))
     # a heavier estimate is what is checked: the same limit passes a light model and fails a heavy one
     light = robots.rig(j_kgm2=1e-4, coulomb_nm=(0.0, 0.0), viscous_nms=(0.0, 0.0))  # peak ≈ 0.03 N·m
@@ -418,7 +434,11 @@ def test_beyond_the_drives_is_refused_using_the_estimate_model():
     # three motors: motor C of the redundant split carries (τ1 − τ2)/3
     p2p = quintic_between((0.5, 1.5), (1.5, 2.0), 0.5)
     with pytest.raises(TrajectoryRefused, match="motor C needs"):
-        validate_trajectory(p2p, robots.sepa("redundant"), TrajectoryLimits(torque_limit_nm=[50.0, 50.0, 0.01], qdd_max_rad_s2=(100, 100)))
+        validate_trajectory(
+            p2p,
+            robots.sepa("redundant"),
+            TrajectoryLimits(torque_limit_nm=[50.0, 50.0, 0.01], qdd_max_rad_s2=(100, 100)),
+        )
 
 
 def test_steps_check_the_holding_torque_on_a_vertical_robot():
@@ -467,6 +487,7 @@ def test_table_reference_is_validated_and_bad_times_are_refused():
 
 def test_the_braking_factor_is_the_peak_acceleration_of_a_quintic_back_to_its_start():
     from sepa.trajectories import QUINTIC_BRAKING_FACTOR
+
     v0, tf = (0.7, -1.3), 0.4
     _, _, qdd = quintic_between((1.0, 2.0), (1.0, 2.0), tf, v0).sample_many(np.linspace(0, tf, 200001))
     assert np.abs(qdd).max(0) == pytest.approx(QUINTIC_BRAKING_FACTOR * np.abs(v0) / tf, rel=1e-4)

@@ -58,8 +58,13 @@ def comparison_rows(results: Sequence[dict]) -> list[tuple[str, list]]:
     return rows
 
 
-def compare(logs: Sequence, labels: Sequence[str], t_from: float | None = None, t_to: float | None = None,
-            progress: bool | None = None) -> dict:
+def compare(
+    logs: Sequence,
+    labels: Sequence[str],
+    t_from: float | None = None,
+    t_to: float | None = None,
+    progress: bool | None = None,
+) -> dict:
     """Analyse every log over the same window: {"labels", "runs" (the analyses), "table"}."""
     results = [analyze(log, t_from, t_to, progress=progress) for log in logs]
     rows = comparison_rows(results)

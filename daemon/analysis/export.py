@@ -48,7 +48,7 @@ def write_csv(cycles: np.ndarray, out: TextIO, progress: bool | None = None) -> 
     n = len(cycles)
     with Progress("exporting", total=n, active=progress) as bar:
         for k0 in range(0, n, BLOCK):
-            cols = _column_arrays(cycles[k0:k0 + BLOCK])
+            cols = _column_arrays(cycles[k0 : k0 + BLOCK])
             out.write("".join(fmt % row for row in zip(*cols)))
             bar.set(min(n, k0 + BLOCK))
     return n

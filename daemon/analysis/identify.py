@@ -77,7 +77,7 @@ MIN_SPEED_RAD_S = 0.05
 #: refusal thresholds
 MIN_MOVING_SAMPLES = 500
 MIN_DIRECTION_FRACTION = 0.1
-MIN_SPEED_SPREAD = 0.05          # std(|q̇|)/mean(|q̇|) over the moving samples
+MIN_SPEED_SPREAD = 0.05  # std(|q̇|)/mean(|q̇|) over the moving samples
 MAX_CONDITION = 1000.0
 MAX_RELATIVE_CI_S = 0.25
 Z95 = 1.959963984540054
@@ -113,8 +113,9 @@ class ZeroPhaseFilter:
         from scipy.signal import butter
 
         if not (cutoff_hz > 0 and math.isfinite(cutoff_hz)) or cutoff_hz >= 0.5 * rate_hz:
-            raise UsageError(f"--cutoff {cutoff_hz:g} Hz: must be positive and below half the log's rate "
-                             f"({0.5 * rate_hz:g} Hz)")
+            raise UsageError(
+                f"--cutoff {cutoff_hz:g} Hz: must be positive and below half the log's rate ({0.5 * rate_hz:g} Hz)"
+            )
         self.cutoff_hz, self.rate_hz, self.order = float(cutoff_hz), float(rate_hz), int(order)
         self.sos = butter(order, cutoff_hz, btype="low", output="sos", fs=rate_hz)
         n = int(8 * rate_hz / cutoff_hz) | 1
@@ -175,8 +176,12 @@ def tach_noise(log, config=None) -> dict:
     speed = np.asarray(cyc["qd_raw_rad_s"], dtype=float) if len(cyc) else np.zeros((0, 2))
     sigma_rad_s = np.sqrt(white_noise_variance(speed)) if len(speed) >= 4 else np.zeros(2)
     sigma_v = sigma_rad_s / gains
-    return {"rms_v": [float(x) for x in sigma_v], "rms_rad_s": [float(x) for x in sigma_rad_s],
-            "samples": int(len(speed)), "method": "var(Δ²x)/6 of the unfiltered tachometer speed, in volts at the A/D"}
+    return {
+        "rms_v": [float(x) for x in sigma_v],
+        "rms_rad_s": [float(x) for x in sigma_rad_s],
+        "samples": int(len(speed)),
+        "method": "var(Δ²x)/6 of the unfiltered tachometer speed, in volts at the A/D",
+    }
 
 
 def _dilate(flag: np.ndarray, half: int) -> np.ndarray:
@@ -186,8 +191,14 @@ def _dilate(flag: np.ndarray, half: int) -> np.ndarray:
     return np.convolve(flag.astype(float), np.ones(2 * half + 1), mode="same") > 0.5
 
 
-def build_regression(log, config=None, cutoff_hz: float = CUTOFF_HZ, min_speed_rad_s: float = MIN_SPEED_RAD_S,
-                     model=None, speed_source: str = "pot") -> dict:
+def build_regression(
+    log,
+    config=None,
+    cutoff_hz: float = CUTOFF_HZ,
+    min_speed_rad_s: float = MIN_SPEED_RAD_S,
+    model=None,
+    speed_source: str = "pot",
+) -> dict:
     """The regression data: rows of X (n, 5) and y (n,), each row's time index and joint and M̂ row,
     the noise variances of the q̈ and q̇ regressors, the exclusion counts and the moving speeds.
     ``model``: the base model (default: the nominal model of the logged robot)."""
@@ -228,20 +239,25 @@ def build_regression(log, config=None, cutoff_hz: float = CUTOFF_HZ, min_speed_r
         cs = np.cos(d)
         # the known terms and the torque, both through F (the equation is filtered as a whole)
         q_l = np.asarray(seg["q_raw_rad"], float)
-        vg_raw = np.stack([-model.b * np.sin(q_l[:, 1] - q_l[:, 0]) * v_f[:, 1] ** 2 + model.gravity_nm * np.cos(q_l[:, 0]),
-                           model.b * np.sin(q_l[:, 1] - q_l[:, 0]) * v_f[:, 0] ** 2 + model.gravity_nm * np.cos(q_l[:, 1])],
-                          axis=1)
+        vg_raw = np.stack(
+            [
+                -model.b * np.sin(q_l[:, 1] - q_l[:, 0]) * v_f[:, 1] ** 2 + model.gravity_nm * np.cos(q_l[:, 0]),
+                model.b * np.sin(q_l[:, 1] - q_l[:, 0]) * v_f[:, 0] ** 2 + model.gravity_nm * np.cos(q_l[:, 1]),
+            ],
+            axis=1,
+        )
         tau = np.asarray(seg["tau_motor_nm"][:, :nm], float) @ bmap.T
         y_all = filt(tau)[:-1] - _mid(filt(vg_raw))
         # Coulomb regressor F[sgn q̇]: the sign of a lightly filtered speed (crossing times kept), then F
         sgn_f = _mid(filt(np.sign(_derivatives(sign_filt(np.asarray(seg["q_raw_rad"], float)), dt, 1)[1])))
-        m_a = np.stack([model.a11 * am[:, 0] + model.a12 * cs * am[:, 1],
-                        model.a12 * cs * am[:, 0] + model.a22 * am[:, 1]], axis=1)
+        m_a = np.stack(
+            [model.a11 * am[:, 0] + model.a12 * cs * am[:, 1], model.a12 * cs * am[:, 0] + model.a22 * am[:, 1]], axis=1
+        )
         bad = (seg["drive_enable"] == 0) | (seg["saturation_mask"] != 0)
         unusable = _dilate(bad, half + 1)[:-1]
         ends = np.zeros(n - 1, dtype=bool)
         ends[: half + 2] = True
-        ends[-(half + 2):] = True
+        ends[-(half + 2) :] = True
         for j in range(2):
             # slow or reversing anywhere in the filter support: the friction there is not f sgn(q̇)
             slow_here = np.abs(v_f[:, j]) < min_speed_rad_s
@@ -274,12 +290,24 @@ def build_regression(log, config=None, cutoff_hz: float = CUTOFF_HZ, min_speed_r
     Mr = cat["m"] if cat["m"] is not None else np.zeros((0, 2))
     order = np.lexsort((J, T))
     sigma2 = noise_acc / noise_w if noise_w else np.zeros(2)
-    return {"X": X[order], "y": Y[order], "t_index": T[order], "joint": J[order], "m_row": Mr[order],
-            "half_support": half, "filter": filt, "rate_hz": rate,
-            "accel_noise_var": sigma2 * gain_a, "speed_noise_var": sigma2 * gain_v,
-            "signal_noise": np.sqrt(sigma2).tolist(), "speed_source": speed_source,
-            "excluded": excl, "moving": [np.concatenate(m) if m else np.zeros(0) for m in moving],
-            "time_samples": time_index, "model": model}
+    return {
+        "X": X[order],
+        "y": Y[order],
+        "t_index": T[order],
+        "joint": J[order],
+        "m_row": Mr[order],
+        "half_support": half,
+        "filter": filt,
+        "rate_hz": rate,
+        "accel_noise_var": sigma2 * gain_a,
+        "speed_noise_var": sigma2 * gain_v,
+        "signal_noise": np.sqrt(sigma2).tolist(),
+        "speed_source": speed_source,
+        "excluded": excl,
+        "moving": [np.concatenate(m) if m else np.zeros(0) for m in moving],
+        "time_samples": time_index,
+        "model": model,
+    }
 
 
 def _hac_covariance(X: np.ndarray, e: np.ndarray, t_index: np.ndarray, lag: int, A_inv: np.ndarray) -> np.ndarray:
@@ -298,13 +326,19 @@ def _hac_covariance(X: np.ndarray, e: np.ndarray, t_index: np.ndarray, lag: int,
     for i in range(p):
         for k in range(i, p):
             c = np.fft.irfft(G[:, i] * np.conj(G[:, k]), n=nfft)  # c[l] = Σ_t g_i[t + l] g_k[t]
-            pos, neg = c[1:lag + 1], c[::-1][:lag]              # lags +1…+lag and −1…−lag
+            pos, neg = c[1 : lag + 1], c[::-1][:lag]  # lags +1…+lag and −1…−lag
             S[i, k] = S[k, i] = c[0] + float(np.sum(w * (pos + neg)))
     return A_inv @ S @ A_inv
 
 
-def identify(log, config=None, cutoff_hz: float = CUTOFF_HZ, min_speed_rad_s: float = MIN_SPEED_RAD_S,
-             eiv_correction: bool = True, speed_source: str = "pot") -> dict:
+def identify(
+    log,
+    config=None,
+    cutoff_hz: float = CUTOFF_HZ,
+    min_speed_rad_s: float = MIN_SPEED_RAD_S,
+    eiv_correction: bool = True,
+    speed_source: str = "pot",
+) -> dict:
     """Identify (s, f1, f2, b1, b2) from ``log`` (see the module docstring). Raises
     :class:`IdentificationRefused` (with the result so far) when the excitation is insufficient."""
     config = config if config is not None else log_config(log)
@@ -318,34 +352,59 @@ def identify(log, config=None, cutoff_hz: float = CUTOFF_HZ, min_speed_rad_s: fl
         pos, neg = int(np.count_nonzero(v > 0)), int(np.count_nonzero(v < 0))
         av = np.abs(v)
         spread = float(np.std(av) / np.mean(av)) if n else 0.0
-        excitation.append({"moving_samples": n, "positive": pos, "negative": neg,
-                           "speed_p5_rad_s": float(np.percentile(av, 5)) if n else 0.0,
-                           "speed_p95_rad_s": float(np.percentile(av, 95)) if n else 0.0,
-                           "speed_spread": spread})
+        excitation.append(
+            {
+                "moving_samples": n,
+                "positive": pos,
+                "negative": neg,
+                "speed_p5_rad_s": float(np.percentile(av, 5)) if n else 0.0,
+                "speed_p95_rad_s": float(np.percentile(av, 95)) if n else 0.0,
+                "speed_spread": spread,
+            }
+        )
         if n < MIN_MOVING_SAMPLES:
-            reasons.append(f"joint {j + 1}: {n} usable moving samples, at least {MIN_MOVING_SAMPLES} needed "
-                           f"(|q̇| ≥ {min_speed_rad_s:g} rad/s, not saturated, drives enabled)")
+            reasons.append(
+                f"joint {j + 1}: {n} usable moving samples, at least {MIN_MOVING_SAMPLES} needed "
+                f"(|q̇| ≥ {min_speed_rad_s:g} rad/s, not saturated, drives enabled)"
+            )
             continue
         if min(pos, neg) < MIN_DIRECTION_FRACTION * n:
-            reasons.append(f"joint {j + 1} moved in one direction only ({pos} samples forward, {neg} backward): "
-                           "Coulomb friction cannot be told from an offset")
+            reasons.append(
+                f"joint {j + 1} moved in one direction only ({pos} samples forward, {neg} backward): "
+                "Coulomb friction cannot be told from an offset"
+            )
         if spread < MIN_SPEED_SPREAD:
-            reasons.append(f"joint {j + 1}: speed range too narrow (std/mean of |q̇| = {spread:.3f} < "
-                           f"{MIN_SPEED_SPREAD}): Coulomb and viscous friction cannot be separated")
+            reasons.append(
+                f"joint {j + 1}: speed range too narrow (std/mean of |q̇| = {spread:.3f} < "
+                f"{MIN_SPEED_SPREAD}): Coulomb and viscous friction cannot be separated"
+            )
     result: dict = {
         "log": str(log.paths[0]) if log.paths else None,
-        "model": {"kind": model.kind, "a11": model.a11, "a22": model.a22, "a12": model.a12, "b": model.b,
-                  "gravity_nm": model.gravity_nm},
-        "filtering": {"method": "Butterworth low-pass, forward-backward (zero phase), both sides of the equation",
-                      "order": FILTER_ORDER, "cutoff_hz": cutoff_hz,
-                      "support_s": 2 * data["half_support"] / data["rate_hz"],
-                      "speed_source": {"pot": "q_raw_rad (potentiometer), differentiated",
-                                       "tach": "qd_raw_rad_s (tachometer, unfiltered)"}[speed_source],
-                      "signal_noise_rms": data["signal_noise"], "errors_in_variables_correction": eiv_correction},
+        "model": {
+            "kind": model.kind,
+            "a11": model.a11,
+            "a22": model.a22,
+            "a12": model.a12,
+            "b": model.b,
+            "gravity_nm": model.gravity_nm,
+        },
+        "filtering": {
+            "method": "Butterworth low-pass, forward-backward (zero phase), both sides of the equation",
+            "order": FILTER_ORDER,
+            "cutoff_hz": cutoff_hz,
+            "support_s": 2 * data["half_support"] / data["rate_hz"],
+            "speed_source": {
+                "pot": "q_raw_rad (potentiometer), differentiated",
+                "tach": "qd_raw_rad_s (tachometer, unfiltered)",
+            }[speed_source],
+            "signal_noise_rms": data["signal_noise"],
+            "errors_in_variables_correction": eiv_correction,
+        },
         "samples": {"time_samples": data["time_samples"], "rows": int(len(y)), "excluded": data["excluded"]},
         "excitation": {"joints": excitation},
         "tach_noise": tach_noise(log, config),
-        "refused": False, "reasons": [],
+        "refused": False,
+        "reasons": [],
     }
     if len(y) < 5:
         reasons.append(f"only {len(y)} usable equations")
@@ -357,8 +416,10 @@ def identify(log, config=None, cutoff_hz: float = CUTOFF_HZ, min_speed_rad_s: fl
     cond = float(np.linalg.cond(Xn))
     result["fit"] = {"condition_number": cond}
     if not math.isfinite(cond) or cond > MAX_CONDITION:
-        reasons.append(f"the regression is ill-conditioned (condition number {cond:.3g} > {MAX_CONDITION:g}): "
-                       "the motion does not separate inertia, Coulomb and viscous friction")
+        reasons.append(
+            f"the regression is ill-conditioned (condition number {cond:.3g} > {MAX_CONDITION:g}): "
+            "the motion does not separate inertia, Coulomb and viscous friction"
+        )
     if reasons:
         result.update(refused=True, reasons=reasons)
         raise IdentificationRefused(reasons, result)
@@ -372,19 +433,28 @@ def identify(log, config=None, cutoff_hz: float = CUTOFF_HZ, min_speed_rad_s: fl
     cov = _hac_covariance(X, e, data["t_index"], lag, A_inv)
     se = np.sqrt(np.maximum(np.diag(cov), 0.0))
     ss_tot = float(np.sum((y - y.mean()) ** 2))
-    result["fit"].update({"rms_residual_nm": float(np.sqrt(np.mean(e * e))),
-                          "r2": 1.0 - float(np.sum(e * e)) / ss_tot if ss_tot > 0 else None,
-                          "hac_lag_cycles": lag})
+    result["fit"].update(
+        {
+            "rms_residual_nm": float(np.sqrt(np.mean(e * e))),
+            "r2": 1.0 - float(np.sum(e * e)) / ss_tot if ss_tot > 0 else None,
+            "hac_lag_cycles": lag,
+        }
+    )
 
     def est(i: int) -> dict:
-        return {"value": float(theta[i]), "se": float(se[i]),
-                "ci95": [float(theta[i] - Z95 * se[i]), float(theta[i] + Z95 * se[i])]}
+        return {
+            "value": float(theta[i]),
+            "se": float(se[i]),
+            "ci95": [float(theta[i] - Z95 * se[i]), float(theta[i] + Z95 * se[i])],
+        }
 
     result["parameters"] = {"inertia_scale": est(0), "coulomb_nm": [est(1), est(2)], "viscous_nms": [est(3), est(4)]}
     s = theta[0]
     if not s > 0 or Z95 * se[0] > MAX_RELATIVE_CI_S * abs(s):
-        reasons.append(f"the inertia scale is not determined by the data (s = {s:.3g} ± {Z95 * se[0]:.2g}): "
-                       "not enough acceleration in the motion")
+        reasons.append(
+            f"the inertia scale is not determined by the data (s = {s:.3g} ± {Z95 * se[0]:.2g}): "
+            "not enough acceleration in the motion"
+        )
         result.update(refused=True, reasons=reasons)
         raise IdentificationRefused(reasons, result)
     return result
@@ -449,17 +519,21 @@ def format_text(result: dict) -> str:
     def line(name: str, x: dict, unit: str) -> str:
         return f"{name:<26} {x['value']:.5g} {unit}  ± {x['ci95'][1] - x['value']:.2g}  (95 % CI {x['ci95'][0]:.5g} … {x['ci95'][1]:.5g})"
 
-    out = [f"log:      {result['log']}",
-           f"model:    nominal {result['model']['kind']}; {result['samples']['rows']} equations from "
-           f"{result['samples']['time_samples']} cycles; RMS residual {result['fit']['rms_residual_nm']:.4g} N·m; "
-           f"condition number {result['fit']['condition_number']:.3g}",
-           line("inertia scale s", p["inertia_scale"], ""),
-           line("Coulomb friction joint 1", p["coulomb_nm"][0], "N·m"),
-           line("Coulomb friction joint 2", p["coulomb_nm"][1], "N·m"),
-           line("viscous friction joint 1", p["viscous_nms"][0], "N·m·s/rad"),
-           line("viscous friction joint 2", p["viscous_nms"][1], "N·m·s/rad")]
+    out = [
+        f"log:      {result['log']}",
+        f"model:    nominal {result['model']['kind']}; {result['samples']['rows']} equations from "
+        f"{result['samples']['time_samples']} cycles; RMS residual {result['fit']['rms_residual_nm']:.4g} N·m; "
+        f"condition number {result['fit']['condition_number']:.3g}",
+        line("inertia scale s", p["inertia_scale"], ""),
+        line("Coulomb friction joint 1", p["coulomb_nm"][0], "N·m"),
+        line("Coulomb friction joint 2", p["coulomb_nm"][1], "N·m"),
+        line("viscous friction joint 1", p["viscous_nms"][0], "N·m·s/rad"),
+        line("viscous friction joint 2", p["viscous_nms"][1], "N·m·s/rad"),
+    ]
     tn = result.get("tach_noise")
     if tn:
-        out.append(f"{'tachometer noise at A/D':<26} {tn['rms_v'][0] * 1e3:.3g} / {tn['rms_v'][1] * 1e3:.3g} mV RMS "
-                   f"(sim.sensors.tach_noise_v)")
+        out.append(
+            f"{'tachometer noise at A/D':<26} {tn['rms_v'][0] * 1e3:.3g} / {tn['rms_v'][1] * 1e3:.3g} mV RMS "
+            f"(sim.sensors.tach_noise_v)"
+        )
     return "\n".join(out)

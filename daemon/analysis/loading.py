@@ -83,8 +83,10 @@ def run_parts(paths: Sequence[Path | str]) -> tuple[list[Path], list[str]]:
     if len(paths) == 1:
         idx = peek_sepa_metadata(paths[0]).get("part_index", "0")
         if idx.isdigit() and int(idx) > 0:
-            notes.append(f"{paths[0]} is part {int(idx)} of its run: the parts before it are not read "
-                         "(give the first part to read the whole run)")
+            notes.append(
+                f"{paths[0]} is part {int(idx)} of its run: the parts before it are not read "
+                "(give the first part to read the whole run)"
+            )
     if len(paths) > 1:
         ids = {}
         for p in paths:
@@ -92,8 +94,10 @@ def run_parts(paths: Sequence[Path | str]) -> tuple[list[Path], list[str]]:
             ids.setdefault(rid, []).append(p)
         if len(ids) > 1 and "" not in ids:
             listing = "; ".join(f"run {rid[:8]}: {', '.join(str(x) for x in ps)}" for rid, ps in ids.items())
-            raise UsageError(f"the LOG files belong to {len(ids)} different runs ({listing}): give the parts of "
-                             "one run, or compare runs with `sepa compare`")
+            raise UsageError(
+                f"the LOG files belong to {len(ids)} different runs ({listing}): give the parts of "
+                "one run, or compare runs with `sepa compare`"
+            )
     return paths, notes
 
 
@@ -124,8 +128,10 @@ def log_config(log: Log):
     text = log_config_json(log)
     name = str(log.paths[0]) if log.paths else "log"
     if text is None:
-        raise SepaError(f"{name}: the log carries no resolved configuration (metadata {META_CONFIG!r}); "
-                        "it is needed to rebuild the controller and the model")
+        raise SepaError(
+            f"{name}: the log carries no resolved configuration (metadata {META_CONFIG!r}); "
+            "it is needed to rebuild the controller and the model"
+        )
     try:
         data = json.loads(text)
     except ValueError as exc:
@@ -133,8 +139,10 @@ def log_config(log: Log):
     try:
         return SepaConfig.model_validate(data)
     except ValidationError as exc:
-        raise SepaError(f"{name}: the logged configuration does not validate with this sepa:\n"
-                        + format_validation_error(exc, f"{name} [{META_CONFIG}]")) from None
+        raise SepaError(
+            f"{name}: the logged configuration does not validate with this sepa:\n"
+            + format_validation_error(exc, f"{name} [{META_CONFIG}]")
+        ) from None
 
 
 def rate_of(log: Log) -> float:

@@ -45,6 +45,7 @@ MOTOR_NAMES = ("A", "B", "C")
 
 # --- selection ----------------------------------------------------------------------------------
 
+
 def window(cycles: np.ndarray, t_from: float | None = None, t_to: float | None = None) -> np.ndarray:
     """The cycles with t_from ≤ t_s ≤ t_to (a view when t_s is sorted, as in every run's log)."""
     if t_from is not None and t_to is not None and t_from > t_to:
@@ -93,6 +94,7 @@ def tracking_segments(cycles: np.ndarray) -> list[tuple[int, int]]:
 
 # --- steps --------------------------------------------------------------------------------------
 
+
 def detect_steps(cycles: np.ndarray) -> list[dict]:
     """Steps of the logged reference in one tracking segment: [{"index", "t_s", "target", "before"}]
     (index into ``cycles``, reference time s, set point after and before, rad)."""
@@ -103,8 +105,15 @@ def detect_steps(cycles: np.ndarray) -> list[dict]:
     jump = np.any(np.abs(q[1:] - q[:-1]) > STEP_MIN_RAD, axis=1)
     still = np.all(qd[1:] == 0.0, axis=1) & np.all(qd[:-1] == 0.0, axis=1)
     idx = np.nonzero(jump & still)[0] + 1
-    return [{"index": int(i), "t_s": float(cycles["ref_t_s"][i]), "target": q[i].astype(float).copy(),
-             "before": q[i - 1].astype(float).copy()} for i in idx]
+    return [
+        {
+            "index": int(i),
+            "t_s": float(cycles["ref_t_s"][i]),
+            "target": q[i].astype(float).copy(),
+            "before": q[i - 1].astype(float).copy(),
+        }
+        for i in idx
+    ]
 
 
 def _crossing_time(t: np.ndarray, p: np.ndarray, level: float) -> float | None:
@@ -155,8 +164,8 @@ def step_responses(cycles: np.ndarray) -> list[dict]:
         q = seg["q_raw_rad"]
         for k, (s, m) in enumerate(zip(steps, metrics)):
             end = steps[k + 1]["index"] if k + 1 < len(steps) else len(seg)
-            tw = t[s["index"]:end]
-            qw = q[s["index"]:end]
+            tw = t[s["index"] : end]
+            qw = q[s["index"] : end]
             m["loop_t_s"] = float(seg["t_s"][s["index"]])
             m["rise_time_s"] = rise_times(tw, qw, s["before"], s["target"])
             m["final_error_rad"] = [float(s["target"][j] - qw[-1, j]) if len(qw) else None for j in range(2)]
@@ -165,6 +174,7 @@ def step_responses(cycles: np.ndarray) -> list[dict]:
 
 
 # --- joints, outputs, timing --------------------------------------------------------------------
+
 
 def _hold_durations(cycles: np.ndarray, rate_hz: float) -> np.ndarray:
     """How long each cycle's output was held: to the next cycle's t_s (the last: one period), s."""
@@ -226,17 +236,19 @@ def output_metrics(cycles: np.ndarray, rate_hz: float, n_outputs: int) -> list[d
     out = []
     for i in range(n_outputs):
         sat = ((mask >> np.uint64(i)) & np.uint64(1)).astype(bool) & drive
-        out.append({
-            "channel": MOTOR_NAMES[i],
-            "rms_torque_nm": _rms(cycles["tau_motor_nm"][:, i][drive]),
-            "max_abs_torque_nm": _maxabs(cycles["tau_motor_nm"][:, i][drive]),
-            "rms_command_v": _rms(cycles["command_v"][:, i][drive]),
-            "max_abs_command_v": _maxabs(cycles["command_v"][:, i][drive]),
-            "saturated_cycles": int(np.count_nonzero(sat)),
-            "saturated_s": float(np.sum(hold[sat])),
-            "saturated_fraction": float(np.count_nonzero(sat) / n_drive) if n_drive else 0.0,
-            "longest_saturation_s": _longest_run_s(sat, hold),
-        })
+        out.append(
+            {
+                "channel": MOTOR_NAMES[i],
+                "rms_torque_nm": _rms(cycles["tau_motor_nm"][:, i][drive]),
+                "max_abs_torque_nm": _maxabs(cycles["tau_motor_nm"][:, i][drive]),
+                "rms_command_v": _rms(cycles["command_v"][:, i][drive]),
+                "max_abs_command_v": _maxabs(cycles["command_v"][:, i][drive]),
+                "saturated_cycles": int(np.count_nonzero(sat)),
+                "saturated_s": float(np.sum(hold[sat])),
+                "saturated_fraction": float(np.count_nonzero(sat) / n_drive) if n_drive else 0.0,
+                "longest_saturation_s": _longest_run_s(sat, hold),
+            }
+        )
     return out
 
 
@@ -262,20 +274,23 @@ def loop_metrics(cycles: np.ndarray) -> dict:
     comp = cycles["compute_s"] * 1e6
     drv = cycles["driver_s"] * 1e6
     late = np.nonzero(cycles["missed_deadlines"])[0]
-    m.update({
-        "period_min_us": float(period.min()) if len(period) else 0.0,
-        "period_max_us": float(period.max()) if len(period) else 0.0,
-        "compute_max_us": float(comp.max()) if len(comp) else 0.0,
-        "driver_p50_us": float(np.percentile(drv, 50)) if len(drv) else 0.0,
-        "driver_p99_us": float(np.percentile(drv, 99)) if len(drv) else 0.0,
-        "missed_deadlines": int(np.sum(cycles["missed_deadlines"], dtype=np.uint64)),
-        "late_cycle_t_s": cycles["t_s"][late[:MAX_LISTED]].tolist(),
-        "histograms": {"period_us": histogram(period), "latency_us": histogram(lat), "compute_us": histogram(comp)},
-    })
+    m.update(
+        {
+            "period_min_us": float(period.min()) if len(period) else 0.0,
+            "period_max_us": float(period.max()) if len(period) else 0.0,
+            "compute_max_us": float(comp.max()) if len(comp) else 0.0,
+            "driver_p50_us": float(np.percentile(drv, 50)) if len(drv) else 0.0,
+            "driver_p99_us": float(np.percentile(drv, 99)) if len(drv) else 0.0,
+            "missed_deadlines": int(np.sum(cycles["missed_deadlines"], dtype=np.uint64)),
+            "late_cycle_t_s": cycles["t_s"][late[:MAX_LISTED]].tolist(),
+            "histograms": {"period_us": histogram(period), "latency_us": histogram(lat), "compute_us": histogram(comp)},
+        }
+    )
     return m
 
 
 # --- events, guards, recorder -------------------------------------------------------------------
+
 
 def _event_text(e: dict) -> str:
     kind = e.get("kind", "")
@@ -307,17 +322,24 @@ def guard_metrics(cycles: np.ndarray) -> dict:
     if len(mask) == 0:
         return {"changes": [], "tripped_at_end": [], "tripped_cycles": 0}
     ch = np.nonzero(np.r_[mask[0] != 0, mask[1:] != mask[:-1]])[0]
-    changes = [{"t_s": float(cycles["t_s"][i]), "mask": int(mask[i]), "tripped": guard_names(int(mask[i]))}
-               for i in ch[:MAX_LISTED]]
-    return {"changes": changes, "tripped_at_end": guard_names(int(mask[-1])),
-            "tripped_cycles": int(np.count_nonzero(mask))}
+    changes = [
+        {"t_s": float(cycles["t_s"][i]), "mask": int(mask[i]), "tripped": guard_names(int(mask[i]))}
+        for i in ch[:MAX_LISTED]
+    ]
+    return {
+        "changes": changes,
+        "tripped_at_end": guard_names(int(mask[-1])),
+        "tripped_cycles": int(np.count_nonzero(mask)),
+    }
 
 
 def recorder_metrics(log, cycles: np.ndarray) -> dict:
     """Records in the window; dropped = the larger of what the recorder reported (its last
     ``recorder.dropped`` event) and the cycle indexes missing between consecutive records of the
-    whole log, less those missing where damaged ranges were skipped; the window's own gaps; damage (truncation, bytes lost, chunks skipped as damaged
+    whole log, less those missing where damaged ranges were skipped; the window's own gaps; damage (truncation,
+    bytes lost, chunks skipped as damaged
     or repeated, records dropped as repeats or put back in order, salvage)."""
+
     def last_total(kind: str) -> int:
         vals = [int(e.get("dropped_total", 0)) for e in log.events if e.get("kind") == kind]
         return max(vals) if vals else 0
@@ -376,8 +398,10 @@ def n_outputs_of(log, config=None) -> int:
 
 # --- the whole analysis -------------------------------------------------------------------------
 
-def analyze(log, t_from: float | None = None, t_to: float | None = None, config=None,
-            progress: bool | None = None) -> dict:
+
+def analyze(
+    log, t_from: float | None = None, t_to: float | None = None, config=None, progress: bool | None = None
+) -> dict:
     """The metrics of ``log`` (a read :class:`sepa.recorder.reader.Log`) over [t_from, t_to] s.
 
     Keys: every key of the run summary (sepa.summary.summarize) plus window, outputs, events,
@@ -396,8 +420,11 @@ def analyze(log, t_from: float | None = None, t_to: float | None = None, config=
         cyc = window(log.cycles, t_from, t_to)
         parts = [str(p) for p in log.paths]
         events = timeline(log.events, t_from, t_to)
-        trips = [t for t in run_summary.trips(log.events)
-                 if (t_from is None or t["t_s"] >= t_from) and (t_to is None or t["t_s"] <= t_to)]
+        trips = [
+            t
+            for t in run_summary.trips(log.events)
+            if (t_from is None or t["t_s"] >= t_from) and (t_to is None or t["t_s"] <= t_to)
+        ]
         out = {
             "log": parts[0] if parts else None,
             "log_parts": parts,
@@ -423,15 +450,19 @@ def analyze(log, t_from: float | None = None, t_to: float | None = None, config=
             codes, counts = np.unique(cyc["state"], return_counts=True)
             states = {STATE_NAMES.get(int(c), str(int(c))): int(n) for c, n in zip(codes, counts)}
         out["window"] = {
-            "from_s": t_from, "to_s": t_to,
-            "t_first_s": float(t[0]) if len(t) else None, "t_last_s": float(t[-1]) if len(t) else None,
+            "from_s": t_from,
+            "to_s": t_to,
+            "t_first_s": float(t[0]) if len(t) else None,
+            "t_last_s": float(t[-1]) if len(t) else None,
             "duration_s": float(t[-1] - t[0]) if len(t) else 0.0,
             "log_cycles": int(len(log.cycles)),
         }
         out["states"] = states
         out["events"] = events
         out["guards"] = guard_metrics(cyc)
-        out["controller"] = config.controller.name if config is not None else log.metadata.get("sepa", {}).get("controller")
+        out["controller"] = (
+            config.controller.name if config is not None else log.metadata.get("sepa", {}).get("controller")
+        )
         out["warnings"] = list(log.warnings)
         bar.advance()
     return out
@@ -442,33 +473,49 @@ def format_text(result: dict) -> str:
     lines = [run_summary.format_text(result)]
     w = result["window"]
     if w["t_first_s"] is not None:
-        lines.append(f"window:   {w['t_first_s']:.3f} … {w['t_last_s']:.3f} s ({result['cycles']} of "
-                     f"{w['log_cycles']} cycles)" + (f", controller {result['controller']}" if result.get("controller") else ""))
+        lines.append(
+            f"window:   {w['t_first_s']:.3f} … {w['t_last_s']:.3f} s ({result['cycles']} of "
+            f"{w['log_cycles']} cycles)" + (f", controller {result['controller']}" if result.get("controller") else "")
+        )
     for i, j in enumerate(result["joints"], 1):
-        lines.append(f"joint {i}:  mean error {j['mean_error_rad']:+.5f} rad, rms error rate {j['rms_error_rate_rad_s']:.4f} "
-                     f"rad/s, effort rms {j['rms_torque_nm']:.4f} N·m max {j['max_abs_torque_nm']:.4f} N·m")
+        lines.append(
+            f"joint {i}:  mean error {j['mean_error_rad']:+.5f} rad, rms error rate {j['rms_error_rate_rad_s']:.4f} "
+            f"rad/s, effort rms {j['rms_torque_nm']:.4f} N·m max {j['max_abs_torque_nm']:.4f} N·m"
+        )
     for o in result["outputs"]:
-        lines.append(f"motor {o['channel']}:  command rms {o['rms_command_v']:.3f} V max {o['max_abs_command_v']:.3f} V; "
-                     f"saturated {o['saturated_s']:.3f} s ({100 * o['saturated_fraction']:.2f} %), longest "
-                     f"{o['longest_saturation_s']:.3f} s")
+        lines.append(
+            f"motor {o['channel']}:  command rms {o['rms_command_v']:.3f} V max {o['max_abs_command_v']:.3f} V; "
+            f"saturated {o['saturated_s']:.3f} s ({100 * o['saturated_fraction']:.2f} %), longest "
+            f"{o['longest_saturation_s']:.3f} s"
+        )
     for s in result["steps"]:
         rt = ", ".join("—" if x is None else f"{x:.3g} s" for x in s["rise_time_s"])
         lines.append(f"step at {s['t_s']:.3f} s: rise time (10–90 %) {rt}")
     lo = result["loop"]
-    lines.append(f"timing:   period {lo['period_min_us']:.0f} … {lo['period_max_us']:.0f} µs, compute max "
-                 f"{lo['compute_max_us']:.0f} µs, driver p50 {lo['driver_p50_us']:.0f} µs, missed deadlines "
-                 f"{lo['missed_deadlines']}")
+    lines.append(
+        f"timing:   period {lo['period_min_us']:.0f} … {lo['period_max_us']:.0f} µs, compute max "
+        f"{lo['compute_max_us']:.0f} µs, driver p50 {lo['driver_p50_us']:.0f} µs, missed deadlines "
+        f"{lo['missed_deadlines']}"
+    )
     rec = result["recorder"]
     if rec.get("damaged"):
-        lost = "" if rec.get("records_lost") is None else f", {rec['records_lost']} of {rec['records_expected']} records lost"
-        lines.append(f"DAMAGED:  {rec['damaged_ranges']} damaged or repeated ranges ({rec['bytes_damaged']} bytes) "
-                     f"skipped ({rec['records_lost_to_damage']} cycle records lost there), "
-                     f"{rec['duplicates_dropped']} repeated records dropped, {rec['reordered_records']} "
-                     f"records put back in order{lost} (see the warnings)")
+        lost = (
+            ""
+            if rec.get("records_lost") is None
+            else f", {rec['records_lost']} of {rec['records_expected']} records lost"
+        )
+        lines.append(
+            f"DAMAGED:  {rec['damaged_ranges']} damaged or repeated ranges ({rec['bytes_damaged']} bytes) "
+            f"skipped ({rec['records_lost_to_damage']} cycle records lost there), "
+            f"{rec['duplicates_dropped']} repeated records dropped, {rec['reordered_records']} "
+            f"records put back in order{lost} (see the warnings)"
+        )
     if rec["cycle_gaps"] or rec["truncated"] or rec["events_dropped"]:
-        lines.append(f"recorder: {rec['cycle_gaps']} gaps ({rec['missing_records']} records missing) in the window, "
-                     f"{rec['events_dropped']} events dropped" + (f"; TRUNCATED, {rec['bytes_lost']} bytes lost"
-                                                                   if rec["truncated"] else ""))
+        lines.append(
+            f"recorder: {rec['cycle_gaps']} gaps ({rec['missing_records']} records missing) in the window, "
+            f"{rec['events_dropped']} events dropped"
+            + (f"; TRUNCATED, {rec['bytes_lost']} bytes lost" if rec["truncated"] else "")
+        )
     for e in result["events"]:
         if e["kind"] != "trip":
             lines.append(f"event at {e['t_s']:.3f} s [{e['kind']}]: {e['text']}")

@@ -77,8 +77,16 @@ def mark_events(ax, events: Sequence[dict], label: bool = False) -> None:
             style = dict(color="tab:orange", lw=0.8, ls=":")
         ax.axvline(e["t_s"], **style, zorder=0.5)
         if label and shown < 12:
-            ax.annotate(e["text"][:40], xy=(e["t_s"], 1.0), xycoords=("data", "axes fraction"), rotation=90,
-                        va="top", ha="right", fontsize=6, color=style["color"])
+            ax.annotate(
+                e["text"][:40],
+                xy=(e["t_s"], 1.0),
+                xycoords=("data", "axes fraction"),
+                rotation=90,
+                va="top",
+                ha="right",
+                fontsize=6,
+                color=style["color"],
+            )
             shown += 1
 
 
@@ -114,6 +122,7 @@ def _no_data(ax, what: str = "no cycles in the window") -> None:
 
 
 # --- single-run figures ---------------------------------------------------------------------------
+
 
 def figure_tracking(cycles: np.ndarray, events: Sequence[dict], steps: Sequence[dict] = ()) -> Figure:
     """Joint angles (potentiometer) against the reference, one panel per joint."""
@@ -160,7 +169,9 @@ def figure_errors(cycles: np.ndarray, events: Sequence[dict], joints: Sequence[d
     return fig
 
 
-def figure_commands(cycles: np.ndarray, events: Sequence[dict], n_outputs: int, limits_v: Sequence[float] = ()) -> Figure:
+def figure_commands(
+    cycles: np.ndarray, events: Sequence[dict], n_outputs: int, limits_v: Sequence[float] = ()
+) -> Figure:
     """Controller torques (generalised) and motor commands (V), saturated spans shaded."""
     fig = new_figure(10, 5.5)
     ax1, ax2 = fig.subplots(2, 1, sharex=True)
@@ -212,8 +223,9 @@ def figure_phase_planes(cycles: np.ndarray) -> Figure:
     return fig
 
 
-def _hist_panel(ax, x_us: np.ndarray, title: str, nominal_us: float | None = None, color: str = "tab:blue",
-                label: str | None = None) -> None:
+def _hist_panel(
+    ax, x_us: np.ndarray, title: str, nominal_us: float | None = None, color: str = "tab:blue", label: str | None = None
+) -> None:
     if len(x_us) == 0:
         _no_data(ax)
         ax.set_title(title)
@@ -251,8 +263,14 @@ def figure_events(cycles: np.ndarray, events: Sequence[dict]) -> Figure:
     if len(t):
         _plot(ax1, t, cycles["state"].astype(float), color="k", lw=1.2, drawstyle="steps-post")
         _plot(ax2, t, (cycles["guard_mask"] != 0).astype(float), color="tab:red", lw=1.0, drawstyle="steps-post")
-        _plot(ax2, t, (cycles["saturation_mask"] != 0).astype(float) * 0.5, color="tab:purple", lw=0.8,
-              drawstyle="steps-post")
+        _plot(
+            ax2,
+            t,
+            (cycles["saturation_mask"] != 0).astype(float) * 0.5,
+            color="tab:purple",
+            lw=0.8,
+            drawstyle="steps-post",
+        )
     else:
         _no_data(ax1)
     codes = sorted(STATE_NAMES)
@@ -298,6 +316,7 @@ def figure_main(cycles: np.ndarray, events: Sequence[dict], n_outputs: int, titl
 
 
 # --- several runs -----------------------------------------------------------------------------------
+
 
 def figure_compare_tracking(runs: Sequence[tuple[str, np.ndarray]]) -> Figure:
     """Overlaid angles (with the first run's reference) and errors of several runs, per joint."""

@@ -41,8 +41,14 @@ class Progress:
     enough for one updating thread plus the drawing caller.
     """
 
-    def __init__(self, label: str, total: float | None = None, active: bool | None = None,
-                 stream: TextIO | None = None, unit: str = ""):
+    def __init__(
+        self,
+        label: str,
+        total: float | None = None,
+        active: bool | None = None,
+        stream: TextIO | None = None,
+        unit: str = "",
+    ):
         self.label = label
         self.total = total
         self.done = 0.0

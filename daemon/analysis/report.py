@@ -61,21 +61,33 @@ def table(header: Sequence[str], rows: Sequence[Sequence], left_cols: int = 1) -
     out += [f'<th class="{"l" if i < left_cols else ""}">{_esc(h)}</th>' for i, h in enumerate(header)]
     out.append("</tr>")
     for r in rows:
-        out.append("<tr>" + "".join(f'<td class="{"l" if i < left_cols else ""}">{_fmt(v)}</td>'
-                                    for i, v in enumerate(r)) + "</tr>")
+        out.append(
+            "<tr>"
+            + "".join(f'<td class="{"l" if i < left_cols else ""}">{_fmt(v)}</td>' for i, v in enumerate(r))
+            + "</tr>"
+        )
     out.append("</table>")
     return "".join(out)
 
 
 def figure_html(fig_id: str, caption: str, fig) -> str:
     data = base64.b64encode(plots.png_bytes(fig)).decode("ascii")
-    return (f'<figure id="fig-{_esc(fig_id)}"><img alt="{_esc(fig_id)}" src="data:image/png;base64,{data}">'
-            f"<figcaption>{_esc(caption)}</figcaption></figure>")
+    return (
+        f'<figure id="fig-{_esc(fig_id)}"><img alt="{_esc(fig_id)}" src="data:image/png;base64,{data}">'
+        f"<figcaption>{_esc(caption)}</figcaption></figure>"
+    )
 
 
 def page(title: str, body: Sequence[str]) -> str:
-    return ("<!DOCTYPE html><html><head><meta charset=\"utf-8\"><title>" + _esc(title) + "</title><style>" + _CSS
-            + "</style></head><body>" + "\n".join(body) + "</body></html>\n")
+    return (
+        "<!DOCTYPE html><html><head><meta charset=\"utf-8\"><title>"
+        + _esc(title)
+        + "</title><style>"
+        + _CSS
+        + "</style></head><body>"
+        + "\n".join(body)
+        + "</body></html>\n"
+    )
 
 
 def warnings_html(warnings: Sequence[str]) -> str:
@@ -102,40 +114,125 @@ def run_figures(cycles: np.ndarray, result: dict, limits_v: Sequence[float] = ()
 def _metrics_sections(r: dict) -> list[str]:
     body = []
     body.append("<h2>Tracking</h2>")
-    body.append(table(["joint", "RMS error, rad", "max |error|, rad", "at t, s", "mean error, rad",
-                       "RMS error rate, rad/s", "RMS τ, N·m", "max |τ|, N·m"],
-                      [[j + 1, m["rms_error_rad"], m["max_error_rad"], m["max_error_t_s"], m["mean_error_rad"],
-                        m["rms_error_rate_rad_s"], m["rms_torque_nm"], m["max_abs_torque_nm"]]
-                       for j, m in enumerate(r["joints"])]))
+    body.append(
+        table(
+            [
+                "joint",
+                "RMS error, rad",
+                "max |error|, rad",
+                "at t, s",
+                "mean error, rad",
+                "RMS error rate, rad/s",
+                "RMS τ, N·m",
+                "max |τ|, N·m",
+            ],
+            [
+                [
+                    j + 1,
+                    m["rms_error_rad"],
+                    m["max_error_rad"],
+                    m["max_error_t_s"],
+                    m["mean_error_rad"],
+                    m["rms_error_rate_rad_s"],
+                    m["rms_torque_nm"],
+                    m["max_abs_torque_nm"],
+                ]
+                for j, m in enumerate(r["joints"])
+            ],
+        )
+    )
     if r["steps"]:
         body.append("<h2>Steps</h2>")
-        body.append(table(["t, s", "size, rad", "overshoot, %", "rise time 10–90 %, s", "settling 2 %, s",
-                           "final error, rad"],
-                          [[s["t_s"], s["size_rad"], s["overshoot_pct"], s["rise_time_s"], s["settling_time_s"],
-                            s["final_error_rad"]] for s in r["steps"]]))
+        body.append(
+            table(
+                ["t, s", "size, rad", "overshoot, %", "rise time 10–90 %, s", "settling 2 %, s", "final error, rad"],
+                [
+                    [
+                        s["t_s"],
+                        s["size_rad"],
+                        s["overshoot_pct"],
+                        s["rise_time_s"],
+                        s["settling_time_s"],
+                        s["final_error_rad"],
+                    ]
+                    for s in r["steps"]
+                ],
+            )
+        )
     body.append("<h2>Outputs</h2>")
-    body.append(table(["motor", "RMS command, V", "max |command|, V", "RMS torque, N·m", "saturated, s",
-                       "saturated, %", "longest saturation, s"],
-                      [[o["channel"], o["rms_command_v"], o["max_abs_command_v"], o["rms_torque_nm"], o["saturated_s"],
-                        100 * o["saturated_fraction"], o["longest_saturation_s"]] for o in r["outputs"]]))
+    body.append(
+        table(
+            [
+                "motor",
+                "RMS command, V",
+                "max |command|, V",
+                "RMS torque, N·m",
+                "saturated, s",
+                "saturated, %",
+                "longest saturation, s",
+            ],
+            [
+                [
+                    o["channel"],
+                    o["rms_command_v"],
+                    o["max_abs_command_v"],
+                    o["rms_torque_nm"],
+                    o["saturated_s"],
+                    100 * o["saturated_fraction"],
+                    o["longest_saturation_s"],
+                ]
+                for o in r["outputs"]
+            ],
+        )
+    )
     lo = r["loop"]
     body.append("<h2>Loop timing</h2>")
-    body.append(table(["", "p50, µs", "p99, µs", "max, µs"], [
-        ["period", lo["period_p50_us"], lo["period_p99_us"], lo["period_max_us"]],
-        ["latency", lo["latency_p50_us"], lo["latency_p99_us"], lo["latency_max_us"]],
-        ["compute", lo["compute_p50_us"], lo["compute_p99_us"], lo["compute_max_us"]],
-        ["driver", lo["driver_p50_us"], lo["driver_p99_us"], None]]))
+    body.append(
+        table(
+            ["", "p50, µs", "p99, µs", "max, µs"],
+            [
+                ["period", lo["period_p50_us"], lo["period_p99_us"], lo["period_max_us"]],
+                ["latency", lo["latency_p50_us"], lo["latency_p99_us"], lo["latency_max_us"]],
+                ["compute", lo["compute_p50_us"], lo["compute_p99_us"], lo["compute_max_us"]],
+                ["driver", lo["driver_p50_us"], lo["driver_p99_us"], None],
+            ],
+        )
+    )
     body.append(f"<p>Late cycles: <b>{lo['late_cycles']}</b> ({lo['missed_deadlines']} deadlines missed).</p>")
     rec = r["recorder"]
     body.append("<h2>Recorder</h2>")
-    body.append(table(["records", "dropped", "gaps in window", "records missing", "events dropped", "truncated",
-                       "bytes lost", "parts"],
-                      [[rec["records"], rec["dropped"], rec["cycle_gaps"], rec["missing_records"], rec["events_dropped"],
-                        rec["truncated"], rec["bytes_lost"], rec["parts"]]], left_cols=0))
+    body.append(
+        table(
+            [
+                "records",
+                "dropped",
+                "gaps in window",
+                "records missing",
+                "events dropped",
+                "truncated",
+                "bytes lost",
+                "parts",
+            ],
+            [
+                [
+                    rec["records"],
+                    rec["dropped"],
+                    rec["cycle_gaps"],
+                    rec["missing_records"],
+                    rec["events_dropped"],
+                    rec["truncated"],
+                    rec["bytes_lost"],
+                    rec["parts"],
+                ]
+            ],
+            left_cols=0,
+        )
+    )
     body.append("<h2>Events</h2>")
     if r["events"]:
-        body.append(table(["t, s", "kind", "what"], [[e["t_s"], e["kind"], e["text"]] for e in r["events"][:500]],
-                          left_cols=3))
+        body.append(
+            table(["t, s", "kind", "what"], [[e["t_s"], e["kind"], e["text"]] for e in r["events"][:500]], left_cols=3)
+        )
     else:
         body.append("<p>No events in the window.</p>")
     return body
@@ -147,35 +244,54 @@ def run_report(path: Path | str, cycles: np.ndarray, result: dict, limits_v: Seq
     path = Path(path)
     w = result["window"]
     title = f"sepa run report: {Path(result['log']).name if result['log'] else 'log'}"
-    body = [f"<h1>{_esc(title)}</h1>",
-            f"<p>Log: <code>{_esc(', '.join(result['log_parts']))}</code><br>"
-            f"Controller: <b>{_esc(result.get('controller') or '?')}</b>, {result['rate_hz']:g} Hz; final state "
-            f"<b>{_esc(result['state'])}</b>; window {_fmt(w['t_first_s'])} … {_fmt(w['t_last_s'])} s, "
-            f"{result['cycles']} of {w['log_cycles']} cycles.</p>",
-            warnings_html(result["warnings"])]
+    body = [
+        f"<h1>{_esc(title)}</h1>",
+        f"<p>Log: <code>{_esc(', '.join(result['log_parts']))}</code><br>"
+        f"Controller: <b>{_esc(result.get('controller') or '?')}</b>, {result['rate_hz']:g} Hz; final state "
+        f"<b>{_esc(result['state'])}</b>; window {_fmt(w['t_first_s'])} … {_fmt(w['t_last_s'])} s, "
+        f"{result['cycles']} of {w['log_cycles']} cycles.</p>",
+        warnings_html(result["warnings"]),
+    ]
     figs = run_figures(cycles, result, limits_v)
     body += _metrics_sections(result)
     body.append("<h2>Figures</h2>")
     for fid, caption in RUN_FIGURES:
         body.append(figure_html(fid, caption, figs[fid]))
-    body.append("<h2>All metrics (JSON)</h2><details><summary>show</summary><pre>"
-                + _esc(json.dumps(result, indent=1)) + "</pre></details>")
+    body.append(
+        "<h2>All metrics (JSON)</h2><details><summary>show</summary><pre>"
+        + _esc(json.dumps(result, indent=1))
+        + "</pre></details>"
+    )
     path.write_text(page(title, body), encoding="utf-8")
     return path
 
 
-def compare_report(path: Path | str, labels: Sequence[str], results: Sequence[dict], cycles: Sequence[np.ndarray],
-                   rows: Sequence[tuple[str, Sequence]]) -> Path:
+def compare_report(
+    path: Path | str,
+    labels: Sequence[str],
+    results: Sequence[dict],
+    cycles: Sequence[np.ndarray],
+    rows: Sequence[tuple[str, Sequence]],
+) -> Path:
     """Several runs side by side: the comparison table (rows: (metric, values per run)) and overlays."""
     path = Path(path)
     title = "sepa comparison: " + ", ".join(labels)
     warns = [f"{lab}: {w}" for lab, r in zip(labels, results) for w in r["warnings"]]
-    body = [f"<h1>{_esc(title)}</h1>", warnings_html(warns),
-            "<h2>Metrics</h2>", table(["metric", *labels], [[name, *vals] for name, vals in rows])]
+    body = [
+        f"<h1>{_esc(title)}</h1>",
+        warnings_html(warns),
+        "<h2>Metrics</h2>",
+        table(["metric", *labels], [[name, *vals] for name, vals in rows]),
+    ]
     runs = list(zip(labels, cycles))
     body.append("<h2>Figures</h2>")
-    body.append(figure_html("compare-tracking", "Angles (first run's reference dashed) and tracking errors",
-                            plots.figure_compare_tracking(runs)))
+    body.append(
+        figure_html(
+            "compare-tracking",
+            "Angles (first run's reference dashed) and tracking errors",
+            plots.figure_compare_tracking(runs),
+        )
+    )
     body.append(figure_html("compare-commands", "Controller torques", plots.figure_compare_commands(runs)))
     body.append(figure_html("compare-phase", "Phase planes", plots.figure_compare_phase(runs)))
     body.append(figure_html("compare-timing", "Loop period and compute time", plots.figure_compare_timing(runs)))

@@ -26,13 +26,37 @@ import numpy as np
 import zstandard
 from mcap.data_stream import RecordBuilder
 from mcap.opcode import Opcode
-from mcap.records import (Attachment, AttachmentIndex, Channel, Chunk, ChunkIndex, DataEnd, Footer, Header, Message,
-                          MessageIndex, Metadata, MetadataIndex, Schema, Statistics, SummaryOffset)
+from mcap.records import (
+    Attachment,
+    AttachmentIndex,
+    Channel,
+    Chunk,
+    ChunkIndex,
+    DataEnd,
+    Footer,
+    Header,
+    Message,
+    MessageIndex,
+    Metadata,
+    MetadataIndex,
+    Schema,
+    Statistics,
+    SummaryOffset,
+)
 
 from sepa import LOG_SCHEMA_VERSION, __version__
 from sepa.record_layout import CDR_LE_HEADER, CYCLE_DTYPE, CYCLE_RECORD_SIZE, CYCLE_SCHEMA_NAME, CYCLE_SCHEMA_TEXT
-from sepa.recorder.channels import (CYCLE_TOPIC, EVENT_JSON_SCHEMA, EVENT_SCHEMA_NAME, EVENT_TOPIC, META_CONFIG,
-                                      META_SEPA, STATUS_JSON_SCHEMA, STATUS_SCHEMA_NAME, STATUS_TOPIC)
+from sepa.recorder.channels import (
+    CYCLE_TOPIC,
+    EVENT_JSON_SCHEMA,
+    EVENT_SCHEMA_NAME,
+    EVENT_TOPIC,
+    META_CONFIG,
+    META_SEPA,
+    STATUS_JSON_SCHEMA,
+    STATUS_SCHEMA_NAME,
+    STATUS_TOPIC,
+)
 from sepa.recorder.reader import CYCLE_MESSAGE_DTYPE
 from sepa.states import STATE_CODES
 
@@ -71,8 +95,9 @@ def _t_ns(t_s: float) -> int:
 
 def _json_message(channel: int, seq: int, msg: Mapping) -> Message:
     t_ns = _t_ns(float(msg.get("t_s", 0.0)))
-    return Message(channel_id=channel, log_time=t_ns, data=json.dumps(dict(msg)).encode(), publish_time=t_ns,
-                   sequence=seq)
+    return Message(
+        channel_id=channel, log_time=t_ns, data=json.dumps(dict(msg)).encode(), publish_time=t_ns, sequence=seq
+    )
 
 
 def _message_rows(cycles: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -132,12 +157,18 @@ def write_log(
     events = sorted((dict(e) for e in events), key=lambda e: float(e.get("t_s", 0.0)))
     status = sorted((dict(s) for s in status), key=lambda s: float(s.get("t_s", 0.0)))
     sepa = {
-        "log_schema_version": str(LOG_SCHEMA_VERSION), "sepa_version": __version__,
-        "run_id": run_id or uuid.uuid4().hex, "part_index": str(part_index),
-        "first_part": first_part or path.name, "start_wall_time_ns": "1700000000000000000",
-        "lockstep": "true" if lockstep else "false", "cycle_schema": CYCLE_SCHEMA_NAME,
-        "cycle_record_bytes": str(CYCLE_RECORD_SIZE), "recorder_compression": compression or "none",
-        "rate_hz": repr(float(rate_hz)), "config_name": "config.toml" if config_text is not None else "",
+        "log_schema_version": str(LOG_SCHEMA_VERSION),
+        "sepa_version": __version__,
+        "run_id": run_id or uuid.uuid4().hex,
+        "part_index": str(part_index),
+        "first_part": first_part or path.name,
+        "start_wall_time_ns": "1700000000000000000",
+        "lockstep": "true" if lockstep else "false",
+        "cycle_schema": CYCLE_SCHEMA_NAME,
+        "cycle_record_bytes": str(CYCLE_RECORD_SIZE),
+        "recorder_compression": compression or "none",
+        "rate_hz": repr(float(rate_hz)),
+        "config_name": "config.toml" if config_text is not None else "",
     }
     sepa.update(metadata or {})
 
@@ -151,12 +182,16 @@ def write_log(
 
     Header(profile="", library=f"sepa-synthetic/{__version__}").write(rb)
     flush()
-    schemas = [Schema(id=1, name=CYCLE_SCHEMA_NAME, encoding="ros2msg", data=CYCLE_SCHEMA_TEXT.encode()),
-               Schema(id=2, name=EVENT_SCHEMA_NAME, encoding="jsonschema", data=EVENT_JSON_SCHEMA.encode()),
-               Schema(id=3, name=STATUS_SCHEMA_NAME, encoding="jsonschema", data=STATUS_JSON_SCHEMA.encode())]
-    channels = [Channel(id=_CH_CYCLE, topic=CYCLE_TOPIC, message_encoding="cdr", schema_id=1, metadata={}),
-                Channel(id=_CH_EVENT, topic=EVENT_TOPIC, message_encoding="json", schema_id=2, metadata={}),
-                Channel(id=_CH_STATUS, topic=STATUS_TOPIC, message_encoding="json", schema_id=3, metadata={})]
+    schemas = [
+        Schema(id=1, name=CYCLE_SCHEMA_NAME, encoding="ros2msg", data=CYCLE_SCHEMA_TEXT.encode()),
+        Schema(id=2, name=EVENT_SCHEMA_NAME, encoding="jsonschema", data=EVENT_JSON_SCHEMA.encode()),
+        Schema(id=3, name=STATUS_SCHEMA_NAME, encoding="jsonschema", data=STATUS_JSON_SCHEMA.encode()),
+    ]
+    channels = [
+        Channel(id=_CH_CYCLE, topic=CYCLE_TOPIC, message_encoding="cdr", schema_id=1, metadata={}),
+        Channel(id=_CH_EVENT, topic=EVENT_TOPIC, message_encoding="json", schema_id=2, metadata={}),
+        Channel(id=_CH_STATUS, topic=STATUS_TOPIC, message_encoding="json", schema_id=3, metadata={}),
+    ]
     for s in schemas:
         s.write(rb)
     for c in channels:
@@ -172,13 +207,27 @@ def write_log(
         metadata_indexes.append(MetadataIndex(offset=flush(), length=n, name=name))
     attachment_indexes = []
     if config_text is not None:
-        att = Attachment(create_time=1700000000000000000, log_time=0, name="config.toml",
-                         media_type="application/toml", data=config_text.encode())
+        att = Attachment(
+            create_time=1700000000000000000,
+            log_time=0,
+            name="config.toml",
+            media_type="application/toml",
+            data=config_text.encode(),
+        )
         att.write(rb)
         n = rb.count
         off = flush()
-        attachment_indexes.append(AttachmentIndex(offset=off, length=n, log_time=0, create_time=att.create_time,
-                                                  data_size=len(att.data), name=att.name, media_type=att.media_type))
+        attachment_indexes.append(
+            AttachmentIndex(
+                offset=off,
+                length=n,
+                log_time=0,
+                create_time=att.create_time,
+                data_size=len(att.data),
+                name=att.name,
+                media_type=att.media_type,
+            )
+        )
 
     counts = {_CH_CYCLE: 0, _CH_EVENT: 0, _CH_STATUS: 0}
     chunk_indexes = []
@@ -222,8 +271,14 @@ def write_log(
         t_max = max(t_max, hi)
         data = bytes(body)
         packed = compressor.compress(data) if compression == "zstd" else data
-        chunk = Chunk(compression=compression, data=packed, message_start_time=lo, message_end_time=hi,
-                      uncompressed_crc=zlib.crc32(data), uncompressed_size=len(data))
+        chunk = Chunk(
+            compression=compression,
+            data=packed,
+            message_start_time=lo,
+            message_end_time=hi,
+            uncompressed_crc=zlib.crc32(data),
+            uncompressed_size=len(data),
+        )
         chunk.write(rb)
         chunk_len = rb.count
         chunk_start = flush()
@@ -238,10 +293,19 @@ def write_log(
             MessageIndex(channel_id=channel, records=entries).write(rb)
             flush()
             counts[channel] += len(entries)
-        chunk_indexes.append(ChunkIndex(
-            message_start_time=lo, message_end_time=hi, chunk_start_offset=chunk_start, chunk_length=chunk_len,
-            message_index_offsets=index_offsets, message_index_length=len(out) - index_start,
-            compression=compression, compressed_size=len(packed), uncompressed_size=len(data)))
+        chunk_indexes.append(
+            ChunkIndex(
+                message_start_time=lo,
+                message_end_time=hi,
+                chunk_start_offset=chunk_start,
+                chunk_length=chunk_len,
+                message_index_offsets=index_offsets,
+                message_index_length=len(out) - index_start,
+                compression=compression,
+                compressed_size=len(packed),
+                uncompressed_size=len(data),
+            )
+        )
 
     DataEnd(data_section_crc=0).write(rb)
     flush()
@@ -254,14 +318,28 @@ def write_log(
         for r in records:
             r.write(sb)
         if sb.count > g0:
-            groups.append(SummaryOffset(group_opcode=opcode, group_start=summary_start + g0, group_length=sb.count - g0))
+            groups.append(
+                SummaryOffset(group_opcode=opcode, group_start=summary_start + g0, group_length=sb.count - g0)
+            )
 
     group(Opcode.SCHEMA, schemas)
     group(Opcode.CHANNEL, channels)
-    group(Opcode.STATISTICS, [Statistics(
-        message_count=sum(counts.values()), schema_count=len(schemas), channel_count=len(channels),
-        attachment_count=len(attachment_indexes), metadata_count=len(metadata_indexes), chunk_count=len(chunk_indexes),
-        message_start_time=t_min or 0, message_end_time=t_max, channel_message_counts=counts)])
+    group(
+        Opcode.STATISTICS,
+        [
+            Statistics(
+                message_count=sum(counts.values()),
+                schema_count=len(schemas),
+                channel_count=len(channels),
+                attachment_count=len(attachment_indexes),
+                metadata_count=len(metadata_indexes),
+                chunk_count=len(chunk_indexes),
+                message_start_time=t_min or 0,
+                message_end_time=t_max,
+                channel_message_counts=counts,
+            )
+        ],
+    )
     group(Opcode.CHUNK_INDEX, chunk_indexes)
     group(Opcode.ATTACHMENT_INDEX, attachment_indexes)
     group(Opcode.METADATA_INDEX, metadata_indexes)
@@ -293,8 +371,11 @@ def chunk_ends(path: Path | str) -> list[tuple[int, int]]:
             f.seek(ci.chunk_start_offset)
             raw = f.read(ci.chunk_length)
         chunk = Chunk.read(_stream(raw[9:]))
-        data = zstandard.ZstdDecompressor().decompress(chunk.data, max_output_size=chunk.uncompressed_size) \
-            if chunk.compression == "zstd" else chunk.data
+        data = (
+            zstandard.ZstdDecompressor().decompress(chunk.data, max_output_size=chunk.uncompressed_size)
+            if chunk.compression == "zstd"
+            else chunk.data
+        )
         p = 0
         n = 0
         while p < len(data):

@@ -60,6 +60,7 @@ MAX_HORIZON_STARTS = 400
 
 # --- model and torques ---------------------------------------------------------------------------
 
+
 def model_under_test(config, robot_kind: str | None = None):
     """(model, description): the controller estimate of ``config``, or the nominal model of a kind."""
     from sepa.robots import ROBOT_KINDS, RobotParams
@@ -100,8 +101,16 @@ def _plant(model, q, v, max_step_s: float):
 
     f = tuple(float(x) for x in model.coulomb_nm)
     b = tuple(float(x) for x in model.viscous_nms)
-    return Plant(model.without_friction(), (0.0, 0.0, 0.0), f, f, b, (float(q[0]), float(q[1])),
-                 (float(v[0]), float(v[1])), max_step_s)
+    return Plant(
+        model.without_friction(),
+        (0.0, 0.0, 0.0),
+        f,
+        f,
+        b,
+        (float(q[0]), float(q[1])),
+        (float(v[0]), float(v[1])),
+        max_step_s,
+    )
 
 
 def _smoothing_window(n: int, rate_hz: float, window_s: float = SPEED_SMOOTHING_S) -> int | None:
@@ -146,14 +155,16 @@ def noise_floors(cycles: np.ndarray, rate_hz: float, horizon: int) -> dict:
     ends and the start speed's noise over the horizon: √(2σ_q² + (σ_v·√Σc²·H·dt)²)."""
     c = _smoothing_coeffs(len(cycles), rate_hz)
     shifted = np.zeros(len(c) + horizon)
-    shifted[:len(c)] += c
+    shifted[: len(c)] += c
     shifted[horizon:] -= c
     sigma_v = white_noise_rms(cycles["qd_raw_rad_s"])
     sigma_q = white_noise_rms(cycles["q_raw_rad"])
     sigma_v0 = sigma_v * math.sqrt(float(np.sum(c * c)))
     span_s = horizon / rate_hz
-    return {"speed": (sigma_v * math.sqrt(float(np.sum(shifted * shifted)))).tolist(),
-            "angle": np.sqrt(2.0 * sigma_q**2 + (sigma_v0 * span_s) ** 2).tolist()}
+    return {
+        "speed": (sigma_v * math.sqrt(float(np.sum(shifted * shifted)))).tolist(),
+        "angle": np.sqrt(2.0 * sigma_q**2 + (sigma_v0 * span_s) ** 2).tolist(),
+    }
 
 
 def tracking_range(cycles: np.ndarray) -> tuple[int, int, int]:
@@ -167,6 +178,7 @@ def tracking_range(cycles: np.ndarray) -> tuple[int, int, int]:
 
 
 # --- closed loop -----------------------------------------------------------------------------------
+
 
 @dataclass
 class Replay:
@@ -193,8 +205,9 @@ def replay_closed_loop(cycles: np.ndarray, config, model, rate_hz: float, progre
     controller = create_controller(config.controller.name, config.controller, estimate, rate_hz)
     output = OutputStage(config.output, estimate)
     if output.n != model.n_motors:
-        raise UsageError(f"the model ({model.kind}) has {model.n_motors} motors but the logged output stage has "
-                         f"{output.n} channels")
+        raise UsageError(
+            f"the model ({model.kind}) has {model.n_motors} motors but the logged output stage has {output.n} channels"
+        )
     from sepa.output_stage import CARD_FULL_SCALE_V
 
     gains = [ch.sign * ch.nm_per_v * CARD_FULL_SCALE_V for ch in config.output.channels]
@@ -238,8 +251,12 @@ def replay_closed_loop(cycles: np.ndarray, config, model, rate_hz: float, progre
     signals.reset(v)
     sig = signals.process(float(t[0]), v, counter)
     controller.prepare(sample, float(ref_t[0]), float(ref_t[-1] - ref_t[0]), rate_hz)
-    controller.reset(float(t[0]), JointState(sig.q, sig.qd), Reference(q_ref[0].copy(), qd_ref[0].copy(),
-                                                                       qdd_ref[0].copy(), float(ref_t[0])), None)
+    controller.reset(
+        float(t[0]),
+        JointState(sig.q, sig.qd),
+        Reference(q_ref[0].copy(), qd_ref[0].copy(), qdd_ref[0].copy(), float(ref_t[0])),
+        None,
+    )
     joint_sat = np.zeros(2, dtype=bool)
     nominal_dt = 1.0 / rate_hz
     with Progress("replaying", total=n, active=progress) as bar:
@@ -247,9 +264,13 @@ def replay_closed_loop(cycles: np.ndarray, config, model, rate_hz: float, progre
             counter += 1
             sig = signals.process(float(t[k]), read(), counter)
             dt = period[k] if period[k] > 0.0 else nominal_dt
-            tau = controller.update(float(t[k]), dt, JointState(sig.q, sig.qd),
-                                    Reference(q_ref[k].copy(), qd_ref[k].copy(), qdd_ref[k].copy(), float(ref_t[k])),
-                                    joint_sat)
+            tau = controller.update(
+                float(t[k]),
+                dt,
+                JointState(sig.q, sig.qd),
+                Reference(q_ref[k].copy(), qd_ref[k].copy(), qdd_ref[k].copy(), float(ref_t[k])),
+                joint_sat,
+            )
             joint_sat = output.compute(tau)
             motor = [float(output.units[i]) * gains[i] for i in range(output.n)]
             g1 = sum(bmap[0, i] * motor[i] for i in range(output.n))
@@ -266,6 +287,7 @@ def replay_closed_loop(cycles: np.ndarray, config, model, rate_hz: float, progre
 
 # --- open loop -------------------------------------------------------------------------------------
 
+
 def predict(model, q0, v0, torques: np.ndarray, dts: np.ndarray, max_step_s: float) -> tuple[np.ndarray, np.ndarray]:
     """Integrate ``model`` from (q0, v0) under the torques (H, 2) held for dts (H,): the final (q, v)."""
     plant = _plant(model, q0, v0, max_step_s)
@@ -275,8 +297,17 @@ def predict(model, q0, v0, torques: np.ndarray, dts: np.ndarray, max_step_s: flo
     return np.array([plant.q1, plant.q2]), np.array([plant.v1, plant.v2])
 
 
-def prediction_errors(cycles: np.ndarray, model, tau: np.ndarray, speed: np.ndarray, horizon: int, max_starts: int,
-                      max_step_s: float, progress: bool | None = None, label: str = "predicting") -> dict:
+def prediction_errors(
+    cycles: np.ndarray,
+    model,
+    tau: np.ndarray,
+    speed: np.ndarray,
+    horizon: int,
+    max_starts: int,
+    max_step_s: float,
+    progress: bool | None = None,
+    label: str = "predicting",
+) -> dict:
     """Open-loop prediction over ``horizon`` cycles from evenly spread starts; errors per joint."""
     n = len(cycles)
     last = n - horizon
@@ -290,7 +321,7 @@ def prediction_errors(cycles: np.ndarray, model, tau: np.ndarray, speed: np.ndar
     ev = np.empty((len(starts), 2))
     with Progress(label, total=len(starts), active=progress) as bar:
         for i, k in enumerate(starts):
-            qp, vp = predict(model, q[k], speed[k], tau[k:k + horizon], dt_all[k:k + horizon], max_step_s)
+            qp, vp = predict(model, q[k], speed[k], tau[k : k + horizon], dt_all[k : k + horizon], max_step_s)
             eq[i] = qp - q[k + horizon]
             ev[i] = vp - speed[k + horizon]
             if i % 200 == 0:
@@ -302,13 +333,23 @@ def prediction_errors(cycles: np.ndarray, model, tau: np.ndarray, speed: np.ndar
     for j in range(2):
         rq, rv = _rms(eq[:, j]), _rms(ev[:, j])
         sq, sv = _rms(dq_acc[:, j]), _rms(dv[:, j])
-        joints.append({
-            "rms_angle_rad": rq, "max_angle_rad": float(np.max(np.abs(eq[:, j]))),
-            "rms_speed_rad_s": rv, "max_speed_rad_s": float(np.max(np.abs(ev[:, j]))),
-            "relative_angle": rq / sq if sq > 0 else None, "relative_speed": rv / sv if sv > 0 else None,
-        })
-    return {"starts": int(len(starts)), "horizon_cycles": int(horizon), "joints": joints,
-            "t_s": t[starts].tolist(), "speed_error_rad_s": ev.tolist()}
+        joints.append(
+            {
+                "rms_angle_rad": rq,
+                "max_angle_rad": float(np.max(np.abs(eq[:, j]))),
+                "rms_speed_rad_s": rv,
+                "max_speed_rad_s": float(np.max(np.abs(ev[:, j]))),
+                "relative_angle": rq / sq if sq > 0 else None,
+                "relative_speed": rv / sv if sv > 0 else None,
+            }
+        )
+    return {
+        "starts": int(len(starts)),
+        "horizon_cycles": int(horizon),
+        "joints": joints,
+        "t_s": t[starts].tolist(),
+        "speed_error_rad_s": ev.tolist(),
+    }
 
 
 def _rms(x: np.ndarray) -> float:
@@ -317,14 +358,21 @@ def _rms(x: np.ndarray) -> float:
 
 # --- the whole validation --------------------------------------------------------------------------
 
-def validate_model(log, robot_kind: str | None = None, horizon_s: float = HORIZON_S,
-                   progress: bool | None = None, t_from: float | None = None,
-                   t_to: float | None = None) -> tuple[dict, Replay]:
+
+def validate_model(
+    log,
+    robot_kind: str | None = None,
+    horizon_s: float = HORIZON_S,
+    progress: bool | None = None,
+    t_from: float | None = None,
+    t_to: float | None = None,
+) -> tuple[dict, Replay]:
     """Validate a model against ``log`` (see the module docstring). Returns (result dict, replay).
 
     ``t_from``/``t_to`` (loop time, s) restrict it to the first tracking phase inside the window;
     a replay that starts inside a tracking phase starts the controller afresh there (integral 0)."""
     from .metrics import window
+
     config = log_config(log)
     rate = rate_of(log)
     model, described = model_under_test(config, robot_kind)
@@ -343,9 +391,16 @@ def validate_model(log, robot_kind: str | None = None, horizon_s: float = HORIZO
         dq = replay.q[:, j] - cyc["q_raw_rad"][:, j]
         dv = replay.qd[:, j] - cyc["qd_rad_s"][:, j]
         dt = replay.tau[:, j] - cyc["tau_ctrl_nm"][:, j]
-        closed.append({"rms_angle_rad": _rms(dq), "max_angle_rad": float(np.max(np.abs(dq))),
-                       "rms_speed_rad_s": _rms(dv), "max_speed_rad_s": float(np.max(np.abs(dv))),
-                       "rms_torque_nm": _rms(dt), "max_torque_nm": float(np.max(np.abs(dt)))})
+        closed.append(
+            {
+                "rms_angle_rad": _rms(dq),
+                "max_angle_rad": float(np.max(np.abs(dq))),
+                "rms_speed_rad_s": _rms(dv),
+                "max_speed_rad_s": float(np.max(np.abs(dv))),
+                "rms_torque_nm": _rms(dt),
+                "max_torque_nm": float(np.max(np.abs(dt))),
+            }
+        )
     tau = applied_torques(cyc, config, model)
     speed = smoothed_speed(cyc, rate)
     step = config.sim.integrator_step_s
@@ -360,9 +415,17 @@ def validate_model(log, robot_kind: str | None = None, horizon_s: float = HORIZO
     result = {
         "log": str(log.paths[0]) if log.paths else None,
         "log_parts": [str(p) for p in log.paths],
-        "model": {"described": described, "kind": model.kind, "a11": model.a11, "a22": model.a22, "a12": model.a12,
-                  "b": model.b, "gravity_nm": model.gravity_nm, "coulomb_nm": list(model.coulomb_nm),
-                  "viscous_nms": list(model.viscous_nms)},
+        "model": {
+            "described": described,
+            "kind": model.kind,
+            "a11": model.a11,
+            "a22": model.a22,
+            "a12": model.a12,
+            "b": model.b,
+            "gravity_nm": model.gravity_nm,
+            "coulomb_nm": list(model.coulomb_nm),
+            "viscous_nms": list(model.viscous_nms),
+        },
         "controller": config.controller.name,
         "rate_hz": rate,
         "tracking": {"t_first_s": float(cyc["t_s"][0]), "t_last_s": float(cyc["t_s"][-1]), "cycles": int(len(cyc))},
@@ -381,24 +444,32 @@ def public(result: dict) -> dict:
 
 
 def format_text(result: dict) -> str:
-    lines = [f"log:      {result['log']}",
-             f"model:    {result['model']['described']}: a11 {result['model']['a11']:.5g}, a22 {result['model']['a22']:.5g}, "
-             f"a12 {result['model']['a12']:.5g}, b {result['model']['b']:.5g} kg·m², f {result['model']['coulomb_nm']} N·m, "
-             f"b_v {result['model']['viscous_nms']} N·m·s/rad",
-             f"replayed: {result['controller']} at {result['rate_hz']:g} Hz over {result['tracking']['cycles']} tracking "
-             f"cycles ({result['tracking']['t_first_s']:.3f} … {result['tracking']['t_last_s']:.3f} s)"]
+    lines = [
+        f"log:      {result['log']}",
+        f"model:    {result['model']['described']}: a11 {result['model']['a11']:.5g}, a22 {result['model']['a22']:.5g}, "
+        f"a12 {result['model']['a12']:.5g}, b {result['model']['b']:.5g} kg·m², f {result['model']['coulomb_nm']} N·m, "
+        f"b_v {result['model']['viscous_nms']} N·m·s/rad",
+        f"replayed: {result['controller']} at {result['rate_hz']:g} Hz over {result['tracking']['cycles']} tracking "
+        f"cycles ({result['tracking']['t_first_s']:.3f} … {result['tracking']['t_last_s']:.3f} s)",
+    ]
     for j, m in enumerate(result["closed_loop"]["joints"], 1):
-        lines.append(f"closed loop, joint {j}: angle rms {m['rms_angle_rad']:.3e} max {m['max_angle_rad']:.3e} rad; "
-                     f"speed rms {m['rms_speed_rad_s']:.3e} max {m['max_speed_rad_s']:.3e} rad/s")
+        lines.append(
+            f"closed loop, joint {j}: angle rms {m['rms_angle_rad']:.3e} max {m['max_angle_rad']:.3e} rad; "
+            f"speed rms {m['rms_speed_rad_s']:.3e} max {m['max_speed_rad_s']:.3e} rad/s"
+        )
     for key, name in (("one_step", "one step"), ("horizon", f"{result['horizon']['horizon_s'] * 1000:.0f} ms ahead")):
         for j, m in enumerate(result[key]["joints"], 1):
             rel = m["relative_speed"]
-            lines.append(f"{name}, joint {j}: angle rms {m['rms_angle_rad']:.3e} max {m['max_angle_rad']:.3e} rad; speed rms "
-                         f"{m['rms_speed_rad_s']:.3e} max {m['max_speed_rad_s']:.3e} rad/s"
-                         + ("" if rel is None else f" ({100 * rel:.1f} % of the speed change)")
-                         + f"  [{result[key]['starts']} starts]")
-            lines.append(f"{' ' * len(name)}  sensor-noise floor: angle {m['noise_floor_angle_rad']:.1e} rad, "
-                         f"speed {m['noise_floor_speed_rad_s']:.1e} rad/s")
+            lines.append(
+                f"{name}, joint {j}: angle rms {m['rms_angle_rad']:.3e} max {m['max_angle_rad']:.3e} rad; speed rms "
+                f"{m['rms_speed_rad_s']:.3e} max {m['max_speed_rad_s']:.3e} rad/s"
+                + ("" if rel is None else f" ({100 * rel:.1f} % of the speed change)")
+                + f"  [{result[key]['starts']} starts]"
+            )
+            lines.append(
+                f"{' ' * len(name)}  sensor-noise floor: angle {m['noise_floor_angle_rad']:.1e} rad, "
+                f"speed {m['noise_floor_speed_rad_s']:.1e} rad/s"
+            )
     return "\n".join(lines)
 
 

@@ -14,13 +14,16 @@ from pathlib import Path
 
 from sepa.errors import UsageError
 
-EPILOG_PARTS = ("LOG: a .mcap log; the rotated parts of one run (run.mcap run.001.mcap …) may be given "
-                "together, and a first part alone brings its later parts in.")
+EPILOG_PARTS = (
+    "LOG: a .mcap log; the rotated parts of one run (run.mcap run.001.mcap …) may be given "
+    "together, and a first part alone brings its later parts in."
+)
 FORMATTER = argparse.RawDescriptionHelpFormatter
 
 
 def to_json(obj) -> str:
     """JSON with non-finite floats as null (a NaN sensor reading must not make invalid JSON)."""
+
     def clean(x):
         if isinstance(x, float):
             return x if math.isfinite(x) else None
@@ -31,6 +34,7 @@ def to_json(obj) -> str:
         if hasattr(x, "tolist"):
             return clean(x.tolist())
         return x
+
     return json.dumps(clean(obj), allow_nan=False)
 
 

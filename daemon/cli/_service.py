@@ -20,8 +20,10 @@ from sepa.errors import UsageError
 if TYPE_CHECKING:
     from sepa.service.instance import InstancePaths
 
-EPILOG = ("Negative numbers go after '=': --q=-0.5,1.2. The daemon starts disarmed; it never arms itself.\n"
-          "docs/service.md: states, socket protocol, systemd installation.")
+EPILOG = (
+    "Negative numbers go after '=': --q=-0.5,1.2. The daemon starts disarmed; it never arms itself.\n"
+    "docs/service.md: states, socket protocol, systemd installation."
+)
 FORMATTER = argparse.RawDescriptionHelpFormatter
 #: ``ServiceParams().stop_timeout_s``, s (tests/test_cli_imports.py holds the two equal).
 DEFAULT_STOP_TIMEOUT_S = 15.0
@@ -30,8 +32,9 @@ DEFAULT_STOP_TIMEOUT_S = 15.0
 def address_parent() -> argparse.ArgumentParser:
     """The ``--config FILE | --socket PATH`` options of stop, status and send (a parent parser)."""
     address = argparse.ArgumentParser(add_help=False)
-    add_config(address, help="find the daemon by this configuration's socket (service.socket_path)",
-               default=argparse.SUPPRESS)
+    add_config(
+        address, help="find the daemon by this configuration's socket (service.socket_path)", default=argparse.SUPPRESS
+    )
     address.add_argument("--socket", metavar="PATH", default=argparse.SUPPRESS, help="the daemon's control socket")
     return address
 
@@ -40,9 +43,9 @@ def address_parent() -> argparse.ArgumentParser:
 class Address:
     """A daemon as the client finds it."""
 
-    socket: Path                #: its control socket
-    paths: InstancePaths        #: its lock and state files
-    stop_timeout_s: float       #: service.stop_timeout_s of its configuration, s
+    socket: Path  #: its control socket
+    paths: InstancePaths  #: its lock and state files
+    stop_timeout_s: float  #: service.stop_timeout_s of its configuration, s
 
 
 def address(args) -> Address:

@@ -15,14 +15,17 @@ HELP = "metrics, report and plots of a recorded run over any window"
 
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
-        VERB, help=HELP,
+        VERB,
+        help=HELP,
         description="Compute a recorded run's metrics over a time window: every key of `sepa run --json` plus "
         "tracking-error statistics, step responses (overshoot, 10–90 % rise, 2 % settling, from the logged "
         "reference), control effort and time in saturation, loop timing histograms and late cycles, guard and "
         "other events, recorder drops and damage (docs/analysis.md). A truncated log is analysed up to its last "
         "complete chunk, with a warning saying how much was lost.",
         epilog=EPILOG_PARTS + "\nexamples:\n  sepa analyze logs/run.mcap --report run.html\n"
-        "  sepa analyze logs/run.mcap --from 2 --to 4 --json", formatter_class=FORMATTER)
+        "  sepa analyze logs/run.mcap --from 2 --to 4 --json",
+        formatter_class=FORMATTER,
+    )
     p.add_argument("logs", nargs="+", metavar="LOG", help="the log (or the parts of one run)")
     add_window(p)
     p.add_argument("--json", action="store_true", help="print the metrics as one JSON object")
@@ -54,8 +57,12 @@ def cmd_analyze(args) -> int:
     if png is not None:
         from sepa.analysis import plots
 
-        fig = plots.figure_main(cyc, result["events"], len(result["outputs"]),
-                                f"{Path(result['log']).name if result['log'] else 'log'}: {result.get('controller') or ''}")
+        fig = plots.figure_main(
+            cyc,
+            result["events"],
+            len(result["outputs"]),
+            f"{Path(result['log']).name if result['log'] else 'log'}: {result.get('controller') or ''}",
+        )
         png.write_bytes(plots.png_bytes(fig))
         print(f"plot: {png}", file=sys.stderr)
     print(to_json(result) if args.json else metrics.format_text(result))

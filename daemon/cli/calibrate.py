@@ -38,33 +38,67 @@ examples:
 
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
-        VERB, help=HELP,
+        VERB,
+        help=HELP,
         description="Potentiometers: the arm is placed at two known poses (--positions); at each, the pot volts are "
         "averaged once the arm is still; gain = Δangle/ΔV, centre = angle − gain·V. Tachometers: a constant-speed "
         "move per joint (by hand: --tach manual; by the daemon's controller: --tach drive); the scale is the ratio "
         "of the differentiated-pot speed to the tach volts over the steady part. Works with every daq.backend. "
         "The result replaces signals.pot_rad_per_v, pot_center_rad, tach_rad_s_per_v (and tach_sign) in the "
         "config file, every other line kept, the original saved as FILE.bak.",
-        epilog=EPILOG, formatter_class=argparse.RawDescriptionHelpFormatter)
+        epilog=EPILOG,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
     add_config(p, help="TOML configuration to calibrate (and to write, unless --output/--dry-run)")
     add_set(p, help="override a config key for this command, e.g. daq.port=/dev/ttyUSB0 (not written; repeatable)")
-    p.add_argument("--positions", metavar="A1,B1;A2,B2",
-                   help="known angles, rad: joint 1 at pose 1 and pose 2; joint 2 at pose 1 and pose 2 "
-                   "(omitted: keep the configured potentiometer calibration)")
-    p.add_argument("--tach", choices=("manual", "drive", "skip"), default="manual",
-                   help="tachometers: moved by hand (manual, default), driven by the controller (drive), or not (skip)")
-    p.add_argument("--no-prompt", action="store_true",
-                   help="never wait for Enter: measure each pose once the arm has moved there and is still; "
-                   "record each manual move at once")
+    p.add_argument(
+        "--positions",
+        metavar="A1,B1;A2,B2",
+        help="known angles, rad: joint 1 at pose 1 and pose 2; joint 2 at pose 1 and pose 2 "
+        "(omitted: keep the configured potentiometer calibration)",
+    )
+    p.add_argument(
+        "--tach",
+        choices=("manual", "drive", "skip"),
+        default="manual",
+        help="tachometers: moved by hand (manual, default), driven by the controller (drive), or not (skip)",
+    )
+    p.add_argument(
+        "--no-prompt",
+        action="store_true",
+        help="never wait for Enter: measure each pose once the arm has moved there and is still; "
+        "record each manual move at once",
+    )
     p.add_argument("--yes", action="store_true", help="--tach drive: the motion is confirmed (needed with --no-prompt)")
     p.add_argument("--average", metavar="S", type=float, default=0.5, help="pot averaging window, s (default 0.5)")
-    p.add_argument("--still", metavar="V", type=float, default=0.005,
-                   help="largest pot drift over the window that counts as still, V (default 0.005)")
-    p.add_argument("--speed", metavar="RAD_S", type=float, default=1.0, help="constant speed of the tach moves, rad/s (default 1)")
-    p.add_argument("--distance", metavar="RAD", type=float, default=1.0, help="--tach drive: distance per joint, rad (default 1)")
-    p.add_argument("--record", metavar="S", type=float, default=3.0, help="--tach manual: recording per joint, s (default 3)")
-    p.add_argument("--wait", metavar="S", type=float, default=120.0, help="longest wait for the arm or a key press, s (default 120)")
-    p.add_argument("--log", metavar="PATH", help="--tach drive: log of the move (default <recorder.directory>/calibrate-<time>.mcap)")
+    p.add_argument(
+        "--still",
+        metavar="V",
+        type=float,
+        default=0.005,
+        help="largest pot drift over the window that counts as still, V (default 0.005)",
+    )
+    p.add_argument(
+        "--speed", metavar="RAD_S", type=float, default=1.0, help="constant speed of the tach moves, rad/s (default 1)"
+    )
+    p.add_argument(
+        "--distance", metavar="RAD", type=float, default=1.0, help="--tach drive: distance per joint, rad (default 1)"
+    )
+    p.add_argument(
+        "--record", metavar="S", type=float, default=3.0, help="--tach manual: recording per joint, s (default 3)"
+    )
+    p.add_argument(
+        "--wait",
+        metavar="S",
+        type=float,
+        default=120.0,
+        help="longest wait for the arm or a key press, s (default 120)",
+    )
+    p.add_argument(
+        "--log",
+        metavar="PATH",
+        help="--tach drive: log of the move (default <recorder.directory>/calibrate-<time>.mcap)",
+    )
     out = p.add_mutually_exclusive_group()
     out.add_argument("--dry-run", action="store_true", help="measure and print, write nothing")
     out.add_argument("--output", metavar="FILE", help="write the calibrated configuration to FILE instead of --config")
@@ -93,7 +127,9 @@ class TerminalConsole:
             try:
                 ready = select.select([self.inp], [], [], 0.0)[0]
             except (ValueError, OSError):
-                raise CalibrationError("cannot wait for an answer: standard input is not readable (use --no-prompt)") from None
+                raise CalibrationError(
+                    "cannot wait for an answer: standard input is not readable (use --no-prompt)"
+                ) from None
             if ready:
                 line = self.inp.readline()
                 if not line:
@@ -106,8 +142,14 @@ class TerminalConsole:
 def cmd_calibrate(args: argparse.Namespace) -> int:
     from pydantic import ValidationError
 
-    from sepa.calibrate import CalibrationParams, Calibrator, parse_positions, set_toml_keys, write_calibration, \
-        write_config_text
+    from sepa.calibrate import (
+        CalibrationParams,
+        Calibrator,
+        parse_positions,
+        set_toml_keys,
+        write_calibration,
+        write_config_text,
+    )
     from sepa.config import load_config
 
     if args.config is None and args.output is None and not args.dry_run:
@@ -115,9 +157,17 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
     positions = parse_positions(args.positions) if args.positions is not None else None
     try:
         params = CalibrationParams(
-            positions_rad=positions, tach=args.tach, prompt=not args.no_prompt, confirm_motion=args.yes,
-            average_s=args.average, still_v=args.still, tach_speed_rad_s=args.speed, tach_distance_rad=args.distance,
-            tach_record_s=args.record, wait_s=args.wait)
+            positions_rad=positions,
+            tach=args.tach,
+            prompt=not args.no_prompt,
+            confirm_motion=args.yes,
+            average_s=args.average,
+            still_v=args.still,
+            tach_speed_rad_s=args.speed,
+            tach_distance_rad=args.distance,
+            tach_record_s=args.record,
+            wait_s=args.wait,
+        )
     except ValidationError as exc:
         first = exc.errors()[0]
         where = ".".join(str(x) for x in first["loc"])
@@ -125,9 +175,11 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
     loaded = load_config(args.config, args.overrides)
     console = TerminalConsole(out=sys.stderr if args.json else sys.stdout)
     cal = Calibrator(loaded, params, console, log_path=Path(args.log).absolute() if args.log else None)
-    console.say(f"sepa calibrate: daq.backend {loaded.config.daq.backend} at {loaded.config.loop.rate_hz:g} Hz "
-                f"(config {loaded.source}); the outputs stay at 0 V, drives disabled"
-                + (" except during the drive move" if params.tach == "drive" else ""))
+    console.say(
+        f"sepa calibrate: daq.backend {loaded.config.daq.backend} at {loaded.config.loop.rate_hz:g} Hz "
+        f"(config {loaded.source}); the outputs stay at 0 V, drives disabled"
+        + (" except during the drive move" if params.tach == "drive" else "")
+    )
     result = cal.run()
     written = backup = None
     if not args.dry_run:
@@ -139,11 +191,14 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
             target = Path(args.config)
             backup = write_calibration(result, target, backup=not args.no_backup)
         written = str(target)
-        console.say(f"wrote [signals] {', '.join(result.values)} to {target}"
-                    + (f" (the original is {backup})" if backup else ""))
+        console.say(
+            f"wrote [signals] {', '.join(result.values)} to {target}"
+            + (f" (the original is {backup})" if backup else "")
+        )
     else:
-        console.say("dry run: nothing written; [signals] would be: " +
-                    "; ".join(f"{k} = {v}" for k, v in result.values.items()))
+        console.say(
+            "dry run: nothing written; [signals] would be: " + "; ".join(f"{k} = {v}" for k, v in result.values.items())
+        )
     if args.json:
         out = result.as_dict()
         out["written"] = written

@@ -16,12 +16,15 @@ HELP = "several runs side by side: metrics table and overlaid plots"
 
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
-        VERB, help=HELP,
+        VERB,
+        help=HELP,
         description="Analyse several runs over the same window and show their metrics side by side (a table, or "
         "JSON), with overlaid angle, error, torque, phase-plane and timing plots in the report — e.g. one "
         "controller at 100 Hz and at 1 kHz, or two gain sets.",
         epilog="Each LOG is one run (a first part brings its later parts in).\nexample:\n"
-        "  sepa compare logs/ct-100hz.mcap logs/ct-1khz.mcap --report compare.html", formatter_class=FORMATTER)
+        "  sepa compare logs/ct-100hz.mcap logs/ct-1khz.mcap --report compare.html",
+        formatter_class=FORMATTER,
+    )
     p.add_argument("logs", nargs="+", metavar="LOG", help="two or more runs")
     add_window(p)
     p.add_argument("--json", action="store_true", help="print the comparison as JSON")
@@ -42,8 +45,9 @@ def cmd_compare(args) -> int:
     if rep is not None:
         from sepa.analysis import report
 
-        report.compare_report(rep, labels, result["runs"], compare.windows_of(logs, args.t_from, args.t_to),
-                              list(result["table"].items()))
+        report.compare_report(
+            rep, labels, result["runs"], compare.windows_of(logs, args.t_from, args.t_to), list(result["table"].items())
+        )
         print(f"report: {rep}", file=sys.stderr)
     print(to_json(result) if args.json else compare.format_table(result))
     return 0

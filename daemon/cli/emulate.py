@@ -40,8 +40,9 @@ HELP = "run a DAQ device emulator (for tests and demos)"
 
 def register(subparsers) -> argparse.ArgumentParser:
     """Add ``emulate`` with its devices ``canbridge`` and ``ad512`` to the top-level sub-parsers."""
-    emulate = subparsers.add_parser(VERB, help=HELP,
-                                    description="Run a DAQ device emulator with the simulated rig behind it.")
+    emulate = subparsers.add_parser(
+        VERB, help=HELP, description="Run a DAQ device emulator with the simulated rig behind it."
+    )
     devices = emulate.add_subparsers(dest="device", metavar="DEVICE")
     add_canbridge_parser(devices)
     add_ad512_parser(devices)
@@ -52,9 +53,16 @@ def register(subparsers) -> argparse.ArgumentParser:
 def add_canbridge_parser(devices: argparse._SubParsersAction) -> argparse.ArgumentParser:
     """Add the ``canbridge`` device to the ``sepa emulate`` sub-parsers."""
     p = devices.add_parser(
-        "canbridge", help="CiA 401 CAN I/O bridge on a sepa-socket bus segment",
-        description="Emulate the CiA 401 CAN I/O bridge in this process, hosting the sepa-socket bus at --socket.")
-    p.add_argument("--socket", required=True, metavar="PATH", help="Unix socket path of the bus segment (this process hosts the hub)")
+        "canbridge",
+        help="CiA 401 CAN I/O bridge on a sepa-socket bus segment",
+        description="Emulate the CiA 401 CAN I/O bridge in this process, hosting the sepa-socket bus at --socket.",
+    )
+    p.add_argument(
+        "--socket",
+        required=True,
+        metavar="PATH",
+        help="Unix socket path of the bus segment (this process hosts the hub)",
+    )
     add_config(p, help="sepa TOML config ([daq.canbridge], [sim], [robot], loop.rate_hz); default: built-in defaults")
     p.add_argument("--record", metavar="FILE.jsonl", help="record outputs, drive enable and events as JSON lines")
     p.add_argument("--control", metavar="PATH", help="JSON-lines control socket (default: PATH.ctl)")
@@ -98,8 +106,11 @@ def run_canbridge(args) -> int:
         control = ControlServer(emulator, control_path, on_shutdown=stop.set).start()
         for sig in (signal.SIGTERM, signal.SIGINT):
             old[sig] = signal.signal(sig, lambda *_: stop.set())
-        print(f"ready: canbridge node {params.node_id} on sepa-socket {args.socket} (control {control_path}, "
-              f"record {args.record or 'none'})", flush=True)
+        print(
+            f"ready: canbridge node {params.node_id} on sepa-socket {args.socket} (control {control_path}, "
+            f"record {args.record or 'none'})",
+            flush=True,
+        )
         deadline = None if args.duration is None else time.monotonic() + args.duration
         while not stop.is_set() and emulator.running:
             if deadline is not None and time.monotonic() >= deadline:
@@ -122,7 +133,8 @@ def run_canbridge(args) -> int:
 def add_ad512_parser(devices: argparse._SubParsersAction) -> argparse.ArgumentParser:
     """Add the ``ad512`` device to the ``sepa emulate`` sub-parsers."""
     a = devices.add_parser(
-        "ad512", help="the AD512-class card on a pseudo-terminal, the simulated rig behind it",
+        "ad512",
+        help="the AD512-class card on a pseudo-terminal, the simulated rig behind it",
         description="Serve the AD512 link protocol on a pseudo-terminal (PATH becomes a symlink to it) with "
         "the simulated robot behind the card. Replies are delayed by the configured link's wire time "
         "(UART: 10 bits per byte at the baud rate; USB: replies on frame boundaries). Faults are injected "
@@ -131,7 +143,8 @@ def add_ad512_parser(devices: argparse._SubParsersAction) -> argparse.ArgumentPa
         "  sepa emulate ad512 --pty-link /tmp/ad512 --record /tmp/ad512.jsonl\n"
         "  sepa emulate ad512 --pty-link /tmp/ad512 --set daq.ad512.link.kind=usb --fault-socket /tmp/ad512.ctl\n"
         "  echo '{\"cmd\": \"inject\", \"kind\": \"estop_open\"}' | socat - UNIX-CONNECT:/tmp/ad512.ctl",
-        formatter_class=argparse.RawDescriptionHelpFormatter)
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
     a.add_argument("--pty-link", metavar="PATH", required=True, help="symlink to create for the pty slave (daq.port)")
     add_config(a, help="sepa TOML config: [robot], [sim], [daq.ad512] are used")
     add_set(a, help="override a config key by its dotted path, e.g. daq.ad512.link.baud_rate=921600 (repeatable)")
@@ -159,8 +172,15 @@ def cmd_emulate_ad512(args: argparse.Namespace) -> int:
     if args.duration is not None and not args.duration > 0:
         raise UsageError(f"--duration: {args.duration} must be positive")
     try:
-        emu = Ad512Emulator(args.pty_link, params, sim_params=sim, robot=robot, record_path=args.record,
-                            fault_socket=args.fault_socket, seed=args.seed)
+        emu = Ad512Emulator(
+            args.pty_link,
+            params,
+            sim_params=sim,
+            robot=robot,
+            record_path=args.record,
+            fault_socket=args.fault_socket,
+            seed=args.seed,
+        )
     except ValueError as exc:
         raise UsageError(str(exc)) from None
     except OSError as exc:
@@ -177,8 +197,11 @@ def cmd_emulate_ad512(args: argparse.Namespace) -> int:
         timer.start()
 
     def _ready():
-        print(f"ad512 emulator: {emu.link_path} -> {emu.pty_name} ({params.describe_link()}, "
-              f"drive enable DO{params.drive_enable_bit})", flush=True)
+        print(
+            f"ad512 emulator: {emu.link_path} -> {emu.pty_name} ({params.describe_link()}, "
+            f"drive enable DO{params.drive_enable_bit})",
+            flush=True,
+        )
         if args.fault_socket:
             print(f"ad512 emulator: fault socket {emu._ctl_path}: {FAULT_HELP}", flush=True)
 

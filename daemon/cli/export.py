@@ -14,9 +14,13 @@ HELP = "the cycle channel as CSV"
 
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
-        VERB, help=HELP,
+        VERB,
+        help=HELP,
         description="Write the /sepa/cycle records as CSV (array fields flattened as name_0, name_1 …; floats "
-        "exact) for other tools.", epilog=EPILOG_PARTS, formatter_class=FORMATTER)
+        "exact) for other tools.",
+        epilog=EPILOG_PARTS,
+        formatter_class=FORMATTER,
+    )
     p.add_argument("logs", nargs="+", metavar="LOG")
     p.add_argument("--csv", metavar="FILE", help="output file (default: standard output)")
     add_window(p)

@@ -16,22 +16,33 @@ HELP = "least-squares friction and inertia-scale estimates from a run"
 
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
-        VERB, help=HELP,
+        VERB,
+        help=HELP,
         description="Estimate per-joint Coulomb and viscous friction and an inertia scale factor, with 95 % "
         "confidence intervals, from a run with enough excitation (e.g. a fast sine): "
         "τ − (V̂ + Ĝ) = s·M̂(q) q̈ + f sgn(q̇) + b q̇ with the nominal model, both sides through one zero-phase "
         "low-pass. Refuses, with the reason, when the excitation is insufficient.",
         epilog=EPILOG_PARTS + "\nexample:\n  sepa identify logs/fast-sine.mcap --write-config identified.toml",
-        formatter_class=FORMATTER)
+        formatter_class=FORMATTER,
+    )
     p.add_argument("logs", nargs="+", metavar="LOG")
     add_window(p)
-    p.add_argument("--cutoff", type=float, default=None, metavar="HZ", help="zero-phase low-pass cut-off, Hz (default 5)")
-    p.add_argument("--min-speed", type=float, default=None, metavar="RAD_S",
-                   help="exclude speeds below this, rad/s (default 0.05)")
-    p.add_argument("--speed-source", choices=("pot", "tach"), default="pot",
-                   help="derive q̇, q̈ from the potentiometer (default) or the tachometer")
+    p.add_argument(
+        "--cutoff", type=float, default=None, metavar="HZ", help="zero-phase low-pass cut-off, Hz (default 5)"
+    )
+    p.add_argument(
+        "--min-speed", type=float, default=None, metavar="RAD_S", help="exclude speeds below this, rad/s (default 0.05)"
+    )
+    p.add_argument(
+        "--speed-source",
+        choices=("pot", "tach"),
+        default="pot",
+        help="derive q̇, q̈ from the potentiometer (default) or the tachometer",
+    )
     p.add_argument("--json", action="store_true", help="print the result as JSON")
-    p.add_argument("--write-config", metavar="FILE", help="write a TOML [controller.model] table with the identified values")
+    p.add_argument(
+        "--write-config", metavar="FILE", help="write a TOML [controller.model] table with the identified values"
+    )
     p.set_defaults(func=cmd_identify)
 
 

@@ -18,8 +18,7 @@ HELP = "work with recorded MCAP logs"
 
 
 def register(subparsers) -> argparse.ArgumentParser:
-    log = subparsers.add_parser(VERB, help=HELP,
-                                description="Work with recorded MCAP logs.")
+    log = subparsers.add_parser(VERB, help=HELP, description="Work with recorded MCAP logs.")
     log_sub = log.add_subparsers(dest="log_command", metavar="LOG_COMMAND")
     register_log_commands(log_sub)
     log.set_defaults(func=lambda args: (log.print_help(), 2)[1])
@@ -28,12 +27,19 @@ def register(subparsers) -> argparse.ArgumentParser:
 
 def register_log_commands(log_subparsers) -> None:
     p = log_subparsers.add_parser(
-        "salvage", help="rewrite a truncated log (writer killed, disk full) into a valid one",
+        "salvage",
+        help="rewrite a truncated log (writer killed, disk full) into a valid one",
         description="Copy every complete record of a truncated MCAP log and append a new summary "
-        "and footer, so any MCAP reader reads it completely.")
+        "and footer, so any MCAP reader reads it completely.",
+    )
     p.add_argument("file", type=Path, metavar="FILE", help="the truncated .mcap file")
-    p.add_argument("-o", "--output", type=Path, metavar="OUT",
-                   help="output file (default: FILE with .salvaged.mcap); never overwritten")
+    p.add_argument(
+        "-o",
+        "--output",
+        type=Path,
+        metavar="OUT",
+        help="output file (default: FILE with .salvaged.mcap); never overwritten",
+    )
     p.add_argument("--json", action="store_true", help="print the report as JSON")
     p.set_defaults(func=run_salvage)
 
@@ -55,10 +61,12 @@ def run_salvage(args) -> int:
         print(json.dumps({"source": str(src), "output": str(dst), **report.as_dict()}, indent=2))
     else:
         last = "no cycles" if report.last_t_s is None else f"last cycle at t = {report.last_t_s:.6f} s"
-        print(f"salvaged {src} -> {dst}: {report.messages_recovered} messages "
-              f"({report.cycles_recovered} cycles, {report.events_recovered} events, "
-              f"{report.status_recovered} status) in {report.chunks} chunks; "
-              f"{report.bytes_lost} bytes lost; {last}")
+        print(
+            f"salvaged {src} -> {dst}: {report.messages_recovered} messages "
+            f"({report.cycles_recovered} cycles, {report.events_recovered} events, "
+            f"{report.status_recovered} status) in {report.chunks} chunks; "
+            f"{report.bytes_lost} bytes lost; {last}"
+        )
         for w in report.warnings:
             print(f"  note: {w}")
     return 0

@@ -83,23 +83,41 @@ class _ModelParser(argparse.ArgumentParser):
 
 # --- parser -----------------------------------------------------------------------------------
 
+
 def _add_robot_options(parser: argparse.ArgumentParser) -> None:
     g = parser.add_argument_group("robot (the physical options are refused for --robot rig: fixed coefficients)")
     g.add_argument("--robot", required=True, choices=ROBOT_KINDS, help="robot variant (see below)")
-    g.add_argument("--cells", type=_integer, metavar="C",
-                   help="multicell: number of cells C >= 1 (junctions n = C - 1); default 1")
-    g.add_argument("--orientation", choices=("horizontal", "vertical"),
-                   help="multicell: plane of motion; default horizontal, vertical when --balanced")
-    g.add_argument("--balanced", action="store_true", default=None,
-                   help="multicell only: statically balanced by a counter-cell and mass Mc = 2 m n (n+2)")
-    g.add_argument("--mass", type=_number, metavar="KG",
-                   help="link mass m, kg (default 0.25 for sepa-*, 0.1467 for multicell)")
-    g.add_argument("--half-length", type=_number, metavar="M",
-                   help="link half-length L, m; links are 2L long (default 0.125 for sepa-*, 0.0904 for multicell)")
+    g.add_argument(
+        "--cells", type=_integer, metavar="C", help="multicell: number of cells C >= 1 (junctions n = C - 1); default 1"
+    )
+    g.add_argument(
+        "--orientation",
+        choices=("horizontal", "vertical"),
+        help="multicell: plane of motion; default horizontal, vertical when --balanced",
+    )
+    g.add_argument(
+        "--balanced",
+        action="store_true",
+        default=None,
+        help="multicell only: statically balanced by a counter-cell and mass Mc = 2 m n (n+2)",
+    )
+    g.add_argument(
+        "--mass", type=_number, metavar="KG", help="link mass m, kg (default 0.25 for sepa-*, 0.1467 for multicell)"
+    )
+    g.add_argument(
+        "--half-length",
+        type=_number,
+        metavar="M",
+        help="link half-length L, m; links are 2L long (default 0.125 for sepa-*, 0.0904 for multicell)",
+    )
     g.add_argument("--payload", type=_number, metavar="KG", help="point payload at the tip, kg (default 0)")
-    g.add_argument("--motor-mass", type=_number, metavar="KG",
-                   help="sepa-*: mass m_m of motor C at joint C, kg (default 0.44; 0 for sepa-normal, "
-                   "motor C removed as in the payload study)")
+    g.add_argument(
+        "--motor-mass",
+        type=_number,
+        metavar="KG",
+        help="sepa-*: mass m_m of motor C at joint C, kg (default 0.44; 0 for sepa-normal, "
+        "motor C removed as in the payload study)",
+    )
     parser.add_argument("--json", action="store_true", help="print one JSON object instead of text")
 
 
@@ -107,7 +125,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     """Add `sepa model torque` and `sepa model kinematics`."""
     fmt = argparse.RawDescriptionHelpFormatter
     model = subparsers.add_parser(
-        VERB, formatter_class=fmt, help=HELP,
+        VERB,
+        formatter_class=fmt,
+        help=HELP,
         description="Evaluate a robot model (docs/domain/robots.md): inverse dynamics or kinematics.",
         epilog=_NEGATIVE_NUMBERS_EPILOG,
     )
@@ -120,7 +140,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     model.set_defaults(func=usage)
 
     torque = actions.add_parser(
-        "torque", formatter_class=fmt, help="generalised torques tau = M(q) qdd + V(q, qd) + G(q) + F(qd)",
+        "torque",
+        formatter_class=fmt,
+        help="generalised torques tau = M(q) qdd + V(q, qd) + G(q) + F(qd)",
         description="Inverse dynamics: tau = M(q) qdd + V(q, qd) + G(q) + F(qd), N*m, for the robot's two\n"
         "coordinates (for sepa-serial the second coordinate is theta3), with the motor torques\n"
         "(A, B, C) for sepa-redundant (minimum-norm split) and sepa-serial (tauA = tauB).\n\nexample:\n"
@@ -129,14 +151,21 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     )
     _add_robot_options(torque)
     s = torque.add_argument_group("state")
-    s.add_argument("--q", type=_number_pair, required=True, metavar="A,B",
-                   help="joint angles (theta1, theta2), rad; sepa-serial: (theta1, theta3)")
+    s.add_argument(
+        "--q",
+        type=_number_pair,
+        required=True,
+        metavar="A,B",
+        help="joint angles (theta1, theta2), rad; sepa-serial: (theta1, theta3)",
+    )
     s.add_argument("--qd", type=_number_pair, required=True, metavar="A,B", help="joint rates, rad/s")
     s.add_argument("--qdd", type=_number_pair, required=True, metavar="A,B", help="joint accelerations, rad/s^2")
     torque.set_defaults(func=run_torque)
 
     kin = actions.add_parser(
-        "kinematics", formatter_class=fmt, help="tip position, Jacobian, singularity measure; or inverse kinematics",
+        "kinematics",
+        formatter_class=fmt,
+        help="tip position, Jacobian, singularity measure; or inverse kinematics",
         description="Forward kinematics from --q (tip, Jacobian dP/dq, singularity measure |sin(q2 - q1)|),\n"
         "or inverse kinematics from --tip on the assembly branch --branch (+: q2 - q1 > 0,\n"
         "-: q2 - q1 < 0).\n\n"
@@ -147,15 +176,23 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     _add_robot_options(kin)
     s = kin.add_argument_group("configuration (one of --q or --tip)")
     which = s.add_mutually_exclusive_group(required=True)
-    which.add_argument("--q", type=_number_pair, metavar="A,B",
-                       help="joint angles (theta1, theta2), rad; sepa-serial: (theta1, theta3)")
+    which.add_argument(
+        "--q",
+        type=_number_pair,
+        metavar="A,B",
+        help="joint angles (theta1, theta2), rad; sepa-serial: (theta1, theta3)",
+    )
     which.add_argument("--tip", type=_number_pair, metavar="X,Y", help="tip position, m (inverse kinematics)")
-    s.add_argument("--branch", choices=("+", "-"),
-                   help="with --tip: assembly branch, + gives q2 - q1 > 0 (the rig's branch), - gives q2 - q1 < 0")
+    s.add_argument(
+        "--branch",
+        choices=("+", "-"),
+        help="with --tip: assembly branch, + gives q2 - q1 > 0 (the rig's branch), - gives q2 - q1 < 0",
+    )
     kin.set_defaults(func=run_kinematics)
 
 
 # --- building the robot ---------------------------------------------------------------------
+
 
 def robot_params_from_args(args: argparse.Namespace) -> RobotParams:
     """RobotParams from the parsed options; a refusal is a UsageError naming the option."""
@@ -164,8 +201,12 @@ def robot_params_from_args(args: argparse.Namespace) -> RobotParams:
     from sepa.robots import RobotParams
 
     given = {
-        "cells": args.cells, "orientation": args.orientation, "balanced": args.balanced,
-        "mass_kg": args.mass, "half_length_m": args.half_length, "payload_kg": args.payload,
+        "cells": args.cells,
+        "orientation": args.orientation,
+        "balanced": args.balanced,
+        "mass_kg": args.mass,
+        "half_length_m": args.half_length,
+        "payload_kg": args.payload,
         "motor_mass_kg": args.motor_mass,
     }
     try:
@@ -195,10 +236,12 @@ def _parameter_summary(params: RobotParams, model: RobotModel) -> str:
 
     if params.kind == "rig":
         j = robots.RIG_J_KGM2
-        return (f"fixed refined model: J = {j:g} kg*m^2, M11 = M22 = {model.a11 / j:g} J, "
-                f"coupling {model.a12 / j:g} J; Coulomb friction {model.coulomb_nm[0]:g}, "
-                f"{model.coulomb_nm[1]:g} N*m; viscous {model.viscous_nms[0]:g}, {model.viscous_nms[1]:g} N*m*s/rad; "
-                f"half-length L = {model.half_length_m:.4g} m")
+        return (
+            f"fixed refined model: J = {j:g} kg*m^2, M11 = M22 = {model.a11 / j:g} J, "
+            f"coupling {model.a12 / j:g} J; Coulomb friction {model.coulomb_nm[0]:g}, "
+            f"{model.coulomb_nm[1]:g} N*m; viscous {model.viscous_nms[0]:g}, {model.viscous_nms[1]:g} N*m*s/rad; "
+            f"half-length L = {model.half_length_m:.4g} m"
+        )
     p = params.resolved()
     common = f"link mass m = {p.mass_kg:g} kg, half-length L = {p.half_length_m:g} m, payload {p.payload_kg:g} kg"
     if p.kind == "multicell":
@@ -221,6 +264,7 @@ def _build(args: argparse.Namespace) -> tuple[RobotParams, RobotModel]:
 
 
 # --- formatting -----------------------------------------------------------------------------
+
 
 def _fmt(x: float) -> str:
     return f"{x + 0.0:.6g}"  # + 0.0 turns -0.0 into 0.0
@@ -250,6 +294,7 @@ def _header(params: RobotParams, model: RobotModel) -> list[str]:
 
 
 # --- commands -------------------------------------------------------------------------------
+
 
 def run_torque(args: argparse.Namespace) -> int:
     """`sepa model torque`: τ = M q̈ + V + G + F at the given state."""

@@ -19,7 +19,8 @@ NO_APPROACH_OVERRIDE = "trajectory.approach=false"
 
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
-        VERB, help=HELP,
+        VERB,
+        help=HELP,
         description="Run the configured task in the foreground (Ctrl-C is a controlled stop) and print a "
         "summary computed from the recorded log. Without --config the embedded default runs: the simulated "
         "two-cell rig, computed torque with integral action on the medium sine, 1 kHz, 10 s.",
@@ -31,8 +32,11 @@ def register(sub: argparse._SubParsersAction) -> None:
     add_set(p, help="override a config key by its dotted path; VALUE is TOML, else a plain string (repeatable)")
     p.add_argument("--duration", metavar="S", type=float, help="task length, s (default: loop.duration_s)")
     p.add_argument("--lockstep", action="store_true", help="simulated time, as fast as the CPU allows (sim backend)")
-    p.add_argument("--no-approach", action="store_true",
-                   help="refuse to start when the arm is not at the trajectory's start (no approach move)")
+    p.add_argument(
+        "--no-approach",
+        action="store_true",
+        help="refuse to start when the arm is not at the trajectory's start (no approach move)",
+    )
     p.add_argument("--log", metavar="PATH", help="log file (default: <recorder.directory>/run-<time>.mcap)")
     p.add_argument("--json", action="store_true", help="print the summary as one JSON object")
     p.set_defaults(func=cmd_run)

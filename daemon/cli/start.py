@@ -28,15 +28,22 @@ HELP = "run the control daemon as a service (in the background unless --foregrou
 
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
-        VERB, help=HELP,
+        VERB,
+        help=HELP,
         description="Start the control daemon: it comes up disarmed and is driven through its control socket "
         "(sepa send ...). Without --foreground it runs in the background and this command returns once its "
         "loop is running, or with the reason it could not start. A second daemon on the same socket or "
-        "hardware is refused.", epilog=EPILOG, formatter_class=FORMATTER)
+        "hardware is refused.",
+        epilog=EPILOG,
+        formatter_class=FORMATTER,
+    )
     add_config(p)
     add_set(p, help="override a config key by its dotted path (repeatable)")
-    p.add_argument("--foreground", action="store_true",
-                   help="run in this process (systemd: Type=notify; SIGTERM is a controlled stop)")
+    p.add_argument(
+        "--foreground",
+        action="store_true",
+        help="run in this process (systemd: Type=notify; SIGTERM is a controlled stop)",
+    )
     p.set_defaults(func=cmd_start)
 
 
@@ -62,8 +69,10 @@ def _start_background(args, loaded) -> int:
     svc = loaded.config.service
     holder = running_daemon(paths)
     if holder is not None:
-        raise SepaError(f"a sepa daemon already runs on {paths.socket} (pid {holder.get('pid', '?')}, config "
-                        f"{holder.get('config', '?')}): stop it first (sepa stop --socket {paths.socket})")
+        raise SepaError(
+            f"a sepa daemon already runs on {paths.socket} (pid {holder.get('pid', '?')}, config "
+            f"{holder.get('config', '?')}): stop it first (sepa stop --socket {paths.socket})"
+        )
     ensure_directory(paths.state_directory, what="state directory")
     out_path = paths.output_file
     cmd = [sys.executable, "-m", "sepa.service.daemon_main"]
@@ -79,8 +88,16 @@ def _start_background(args, loaded) -> int:
     with open(out_path, "ab") as out:
         out.write(f"--- sepa start {time.strftime('%Y-%m-%d %H:%M:%S')}: {' '.join(cmd[3:])}\n".encode())
         out.flush()
-        proc = subprocess.Popen(cmd + ["--ready-fd", str(w)], pass_fds=(w,), stdin=subprocess.DEVNULL, stdout=out,
-                                stderr=out, start_new_session=True, close_fds=True, env=env)
+        proc = subprocess.Popen(
+            cmd + ["--ready-fd", str(w)],
+            pass_fds=(w,),
+            stdin=subprocess.DEVNULL,
+            stdout=out,
+            stderr=out,
+            start_new_session=True,
+            close_fds=True,
+            env=env,
+        )
     os.close(w)
     try:
         line = _read_line(r, svc.start_timeout_s)
@@ -92,20 +109,26 @@ def _start_background(args, loaded) -> int:
         except subprocess.TimeoutExpired:
             os.killpg(proc.pid, signal.SIGKILL)
             proc.wait()
-            raise SepaError(f"the daemon did not start its loop within service.start_timeout_s = "
-                            f"{svc.start_timeout_s:g} s: killed (its output: {out_path})") from None
-        raise SepaError(f"the daemon exited with status {rc} before its loop ran; its output:\n"
-                        + _tail(out_path))
+            raise SepaError(
+                f"the daemon did not start its loop within service.start_timeout_s = "
+                f"{svc.start_timeout_s:g} s: killed (its output: {out_path})"
+            ) from None
+        raise SepaError(f"the daemon exited with status {rc} before its loop ran; its output:\n" + _tail(out_path))
     if line.startswith("READY "):
         info = json.loads(line[6:])
         for w in info.get("warnings") or []:
             print(f"warning: {w}", file=sys.stderr)
         crash = info.get("crash")
         if crash:
-            print(f"warning: the previous daemon (pid {crash.get('pid')}) did not stop cleanly: recorded as "
-                  f"crash_detected" + (f"; {crash['hint']}" if crash.get("hint") else ""), file=sys.stderr)
-        print(f"sepa daemon started: pid {info['pid']}, state {info['state']} (arm it with: sepa send "
-              f"--socket {info['socket']} arm)\n  socket {info['socket']}\n  log {info['log']}\n  output {out_path}")
+            print(
+                f"warning: the previous daemon (pid {crash.get('pid')}) did not stop cleanly: recorded as "
+                f"crash_detected" + (f"; {crash['hint']}" if crash.get("hint") else ""),
+                file=sys.stderr,
+            )
+        print(
+            f"sepa daemon started: pid {info['pid']}, state {info['state']} (arm it with: sepa send "
+            f"--socket {info['socket']} arm)\n  socket {info['socket']}\n  log {info['log']}\n  output {out_path}"
+        )
         return 0
     _, _, rest = line.partition(" ")
     status, _, reason = rest.partition(" ")

@@ -9,16 +9,21 @@ import json
 from sepa.cli._service import EPILOG, FORMATTER, address, address_parent, call
 from sepa.errors import SepaError
 
-
 #: The verb this module adds, and its line in `sepa --help` (also shown before it is registered).
 VERB = "status"
 HELP = "state, controller, reference, timing of a running daemon"
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser(VERB, parents=[address_parent()], help=HELP,
-                       description="Ask a running daemon for its status: state, pid, controller, trajectory, cycles, "
-                       "trips, recent loop timing percentiles, log.", epilog=EPILOG, formatter_class=FORMATTER)
+    p = sub.add_parser(
+        VERB,
+        parents=[address_parent()],
+        help=HELP,
+        description="Ask a running daemon for its status: state, pid, controller, trajectory, cycles, "
+        "trips, recent loop timing percentiles, log.",
+        epilog=EPILOG,
+        formatter_class=FORMATTER,
+    )
     p.add_argument("--json", action="store_true", help="print the status as one JSON object")
     p.set_defaults(func=cmd_status)
 
@@ -38,7 +43,9 @@ def cmd_status(args) -> int:
 def format_status(st: dict) -> str:
     lp = st.get("loop") or {}
     trips = st.get("trips") or []
-    state = st["state"] + (" (disarming)" if st.get("disarming") else "") + (f" [{st['phase']}]" if st.get("phase") else "")
+    state = (
+        st["state"] + (" (disarming)" if st.get("disarming") else "") + (f" [{st['phase']}]" if st.get("phase") else "")
+    )
     lines = [
         f"sepa daemon pid {st.get('pid')}: {state}",
         f"  controller  {st.get('controller')}",

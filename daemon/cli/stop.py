@@ -15,19 +15,27 @@ import time
 from sepa.cli._service import EPILOG, FORMATTER, address, address_parent, call
 from sepa.errors import SepaError, UsageError
 
-
 #: The verb this module adds, and its line in `sepa --help` (also shown before it is registered).
 VERB = "stop"
 HELP = "controlled stop of a running daemon"
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser(VERB, parents=[address_parent()], help=HELP,
-                       description="Controlled stop: hold, ramp the torque to zero, disable the drives, close the "
-                       "log, exit. If the daemon has not exited within --timeout it is killed (SIGKILL).",
-                       epilog=EPILOG, formatter_class=FORMATTER)
-    p.add_argument("--timeout", metavar="S", type=float, help="seconds to wait before SIGKILL "
-                   "(default: service.stop_timeout_s, 15)")
+    p = sub.add_parser(
+        VERB,
+        parents=[address_parent()],
+        help=HELP,
+        description="Controlled stop: hold, ramp the torque to zero, disable the drives, close the "
+        "log, exit. If the daemon has not exited within --timeout it is killed (SIGKILL).",
+        epilog=EPILOG,
+        formatter_class=FORMATTER,
+    )
+    p.add_argument(
+        "--timeout",
+        metavar="S",
+        type=float,
+        help="seconds to wait before SIGKILL (default: service.stop_timeout_s, 15)",
+    )
     p.set_defaults(func=cmd_stop)
 
 
@@ -73,6 +81,9 @@ def cmd_stop(args) -> int:
         print(f"sepa daemon pid {pid} stopped")
         return 0
     wait_for_exit(pid, 5.0)
-    print(f"sepa stop: the daemon (pid {pid}) did not stop within {timeout:g} s: killed (SIGKILL); its log may "
-          "need `sepa log salvage`", file=sys.stderr)
+    print(
+        f"sepa stop: the daemon (pid {pid}) did not stop within {timeout:g} s: killed (SIGKILL); its log may "
+        "need `sepa log salvage`",
+        file=sys.stderr,
+    )
     return 1

@@ -85,11 +85,17 @@ def _print_json(doc: dict) -> None:
 
 # --- sub-commands -----------------------------------------------------------------------------
 
+
 def _cmd_payload(args: argparse.Namespace) -> int:
     from sepa.studies import payload
 
-    params = _params(payload.PayloadStudyParams, torque_limit_nm=args.torque_limit, mass_kg=args.mass,
-                     half_length_m=args.half_length, motor_mass_kg=args.motor_mass)
+    params = _params(
+        payload.PayloadStudyParams,
+        torque_limit_nm=args.torque_limit,
+        mass_kg=args.mass,
+        half_length_m=args.half_length,
+        motor_mass_kg=args.motor_mass,
+    )
     plot = _plot_path(args.plot)
     result = payload.run_payload_study(params)
     if args.json:
@@ -131,8 +137,13 @@ def _cmd_balance(args: argparse.Namespace) -> int:
 def _cmd_workspace(args: argparse.Namespace) -> int:
     from sepa.studies import workspace
 
-    params = _params(workspace.WorkspaceStudyParams, cells=args.cells, half_length_m=args.half_length,
-                     mass_kg=args.mass, singularity_margin=args.singularity_margin)
+    params = _params(
+        workspace.WorkspaceStudyParams,
+        cells=args.cells,
+        half_length_m=args.half_length,
+        mass_kg=args.mass,
+        singularity_margin=args.singularity_margin,
+    )
     plot = _plot_path(args.plot)
     result = workspace.run_workspace_study(params)
     if args.json:
@@ -162,10 +173,14 @@ def cmd_experiments(args: argparse.Namespace) -> int:
     else:
         print(experiments.format_text(result))
     if md is not None:
-        command = ("sepa study experiments" + (" --no-effects" if args.no_effects else "") + f" --markdown {args.markdown}"
-                   + (f" --plot {args.plot}" if plot else ""))
+        command = (
+            "sepa study experiments"
+            + (" --no-effects" if args.no_effects else "")
+            + f" --markdown {args.markdown}"
+            + (f" --plot {args.plot}" if plot else "")
+        )
         figure = None
-        if plot is not None:   # linked relative to the report when it sits beside it
+        if plot is not None:  # linked relative to the report when it sits beside it
             try:
                 figure = str(plot.resolve().relative_to(md.resolve().parent))
             except ValueError:
@@ -182,10 +197,15 @@ def cmd_experiments(args: argparse.Namespace) -> int:
 
 def add_experiments_parser(sub) -> None:
     """The `experiments` sub-command's options."""
-    e = sub.add_parser("experiments", help="replay the source's rig experiments (config/source/) beside its figures",
-                       description="Run every configuration of config/source/ in lockstep and print the source's "
-                                   "figure, the simulator's, their ratio and whether each finding of the source holds.")
-    e.add_argument("--configs", metavar="DIR", help="the source configurations (default: the repository's config/source/)")
+    e = sub.add_parser(
+        "experiments",
+        help="replay the source's rig experiments (config/source/) beside its figures",
+        description="Run every configuration of config/source/ in lockstep and print the source's "
+        "figure, the simulator's, their ratio and whether each finding of the source holds.",
+    )
+    e.add_argument(
+        "--configs", metavar="DIR", help="the source configurations (default: the repository's config/source/)"
+    )
     e.add_argument("--no-effects", action="store_true", help="skip the plant-effect variants of the fast-sine run")
     e.add_argument("--markdown", metavar="FILE.md", help="write the report (docs/EXPERIMENTS.md is written this way)")
     e.add_argument("--plot", metavar="FILE.png", help="write source vs simulator bars and the effect variants")
@@ -199,8 +219,9 @@ def _case(value: str) -> str:
 
 def register(subparsers: argparse._SubParsersAction) -> None:
     """Add `study` with its sub-commands to the `sepa` parser."""
-    study = subparsers.add_parser(VERB, help=HELP,
-                                  description="Offline design studies built on the robot models (docs/domain/studies.md).")
+    study = subparsers.add_parser(
+        VERB, help=HELP, description="Offline design studies built on the robot models (docs/domain/studies.md)."
+    )
     sub = study.add_subparsers(dest="study", metavar="STUDY")
 
     def _no_study(_args: argparse.Namespace) -> int:
@@ -209,9 +230,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
     study.set_defaults(func=_no_study)
 
-    p = sub.add_parser("payload", help="payload capacity of the SEPA modes along the quintic",
-                       description="Heaviest payload (to the gram) whose peak motor torque along the quintic "
-                                   "stays within the limit, for the normal, redundant and serial modes.")
+    p = sub.add_parser(
+        "payload",
+        help="payload capacity of the SEPA modes along the quintic",
+        description="Heaviest payload (to the gram) whose peak motor torque along the quintic "
+        "stays within the limit, for the normal, redundant and serial modes.",
+    )
     p.add_argument("--torque-limit", type=float, metavar="N·M", help="torque limit of every motor, N·m (default 6.5)")
     p.add_argument("--mass", type=float, metavar="KG", help="link mass m, kg (default 0.25)")
     p.add_argument("--half-length", type=float, metavar="M", help="link half-length L, m (default 0.125)")
@@ -220,30 +244,48 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--plot", metavar="FILE.png", help="write capacity bars and peak torque vs payload curves")
     p.set_defaults(func=_cmd_payload)
 
-    r = sub.add_parser("redundancy", help="redundant motor at the middle joint vs at the tip",
-                       description="Peak and RMS of |τ1|+|τ2|+|τ_redundant| along the cubic for the eight load "
-                                   "tests, redundant motor at the middle joint or at the tip joint.")
-    r.add_argument("--case", type=_case, choices=REDUNDANCY_CASES, default="I",
-                   help="I: motor 0.44 kg, II: motor 0.88 kg (default I)")
+    r = sub.add_parser(
+        "redundancy",
+        help="redundant motor at the middle joint vs at the tip",
+        description="Peak and RMS of |τ1|+|τ2|+|τ_redundant| along the cubic for the eight load "
+        "tests, redundant motor at the middle joint or at the tip joint.",
+    )
+    r.add_argument(
+        "--case",
+        type=_case,
+        choices=REDUNDANCY_CASES,
+        default="I",
+        help="I: motor 0.44 kg, II: motor 0.88 kg (default I)",
+    )
     r.add_argument("--json", action="store_true", help="print the result as JSON")
     r.add_argument("--plot", metavar="FILE.png", help="write summed torque vs time, a panel per test")
     r.set_defaults(func=_cmd_redundancy)
 
-    b = sub.add_parser("balance", help="counter mass of a statically balanced vertical multi-cell robot",
-                       description="Counter mass Mc = 2 m n (n+2) and the balanced inertia coefficients.")
+    b = sub.add_parser(
+        "balance",
+        help="counter mass of a statically balanced vertical multi-cell robot",
+        description="Counter mass Mc = 2 m n (n+2) and the balanced inertia coefficients.",
+    )
     b.add_argument("--cells", type=int, required=True, metavar="C", help="number of cells (n = C − 1 junctions)")
     b.add_argument("--mass", type=float, metavar="KG", help="link mass m, kg (default: the rig's 0.1467)")
     b.add_argument("--half-length", type=float, metavar="M", help="link half-length L, m (default: the rig's)")
     b.add_argument("--json", action="store_true", help="print the result as JSON")
     b.set_defaults(func=_cmd_balance)
 
-    w = sub.add_parser("workspace", help="reachable region and inertia growth vs number of cells",
-                       description="Reach 4L(n+1)|cos((θ2−θ1)/2)| on the branch 0 < θ2 − θ1 < π and inertia vs cells.")
+    w = sub.add_parser(
+        "workspace",
+        help="reachable region and inertia growth vs number of cells",
+        description="Reach 4L(n+1)|cos((θ2−θ1)/2)| on the branch 0 < θ2 − θ1 < π and inertia vs cells.",
+    )
     w.add_argument("--cells", type=int, required=True, metavar="C", help="number of cells (n = C − 1 junctions)")
     w.add_argument("--half-length", type=float, metavar="M", help="link half-length L, m (default: the rig's)")
     w.add_argument("--mass", type=float, metavar="KG", help="link mass m for inertia in kg·m² (default: the rig's)")
-    w.add_argument("--singularity-margin", type=float, metavar="S",
-                   help="smallest allowed |sin(θ2 − θ1)|, 0 ≤ S < 1 (default 0: whole open disc)")
+    w.add_argument(
+        "--singularity-margin",
+        type=float,
+        metavar="S",
+        help="smallest allowed |sin(θ2 − θ1)|, 0 ≤ S < 1 (default 0: whole open disc)",
+    )
     w.add_argument("--json", action="store_true", help="print the result as JSON")
     w.add_argument("--plot", metavar="FILE.png", help="draw the reachable region for several cell counts")
     w.set_defaults(func=_cmd_workspace)

@@ -20,8 +20,17 @@ from .feedforward import FeedforwardController
 from .modulated_pd import ModulatedPdController
 from .nonlinear_pid import NonlinearPidController
 from .params import (
-    CONTROLLER_NAMES, PARAMS_KEYS, ComputedTorqueParams, ControllerParams, FeedforwardParams, ModulatedPdParams,
-    NonlinearPidParams, PhasePlanePdParams, PidParams, RobustComputedTorqueParams, SlidingModeParams,
+    CONTROLLER_NAMES,
+    PARAMS_KEYS,
+    ComputedTorqueParams,
+    ControllerParams,
+    FeedforwardParams,
+    ModulatedPdParams,
+    NonlinearPidParams,
+    PhasePlanePdParams,
+    PidParams,
+    RobustComputedTorqueParams,
+    SlidingModeParams,
 )
 from .phase_plane_pd import PhasePlanePdController
 from .pid import PidController
@@ -30,9 +39,16 @@ from .sliding_mode import SlidingModeController
 
 #: Law name -> controller class.
 CONTROLLER_CLASSES: dict[str, type[Controller]] = {
-    cls.name: cls for cls in (
-        PidController, FeedforwardController, ComputedTorqueController, SlidingModeController,
-        RobustComputedTorqueController, NonlinearPidController, ModulatedPdController, PhasePlanePdController,
+    cls.name: cls
+    for cls in (
+        PidController,
+        FeedforwardController,
+        ComputedTorqueController,
+        SlidingModeController,
+        RobustComputedTorqueController,
+        NonlinearPidController,
+        ModulatedPdController,
+        PhasePlanePdController,
     )
 }
 assert tuple(CONTROLLER_CLASSES) == CONTROLLER_NAMES
@@ -58,10 +74,31 @@ def create_controller(name: str, params: ControllerParams, model: RobotModel | N
 
 
 __all__ = [
-    "CONTROLLER_CLASSES", "CONTROLLER_NAMES", "MODEL_BASED", "PARAMS_KEYS", "ComputedTorqueController",
-    "ComputedTorqueParams", "Controller", "ControllerError", "ControllerParams", "FeedforwardController",
-    "FeedforwardParams", "JointState", "ModulatedPdController", "ModulatedPdParams", "NonlinearPidController",
-    "NonlinearPidParams", "PhasePlanePdController", "PhasePlanePdParams", "PidController", "PidParams", "Reference",
-    "RobustComputedTorqueController", "RobustComputedTorqueParams", "SlidingModeController", "SlidingModeParams",
-    "TrajectorySample", "create_controller",
+    "CONTROLLER_CLASSES",
+    "CONTROLLER_NAMES",
+    "MODEL_BASED",
+    "PARAMS_KEYS",
+    "ComputedTorqueController",
+    "ComputedTorqueParams",
+    "Controller",
+    "ControllerError",
+    "ControllerParams",
+    "FeedforwardController",
+    "FeedforwardParams",
+    "JointState",
+    "ModulatedPdController",
+    "ModulatedPdParams",
+    "NonlinearPidController",
+    "NonlinearPidParams",
+    "PhasePlanePdController",
+    "PhasePlanePdParams",
+    "PidController",
+    "PidParams",
+    "Reference",
+    "RobustComputedTorqueController",
+    "RobustComputedTorqueParams",
+    "SlidingModeController",
+    "SlidingModeParams",
+    "TrajectorySample",
+    "create_controller",
 ]

@@ -89,8 +89,9 @@ class ModelTerms:
 
     __slots__ = ("a11", "a22", "a12", "b", "g", "f1", "f2", "bv1", "bv2", "band", "coriolis", "friction")
 
-    def __init__(self, model: RobotModel, *, coriolis: bool = True, friction: bool = True,
-                 friction_band_rad_s: float = 0.0):
+    def __init__(
+        self, model: RobotModel, *, coriolis: bool = True, friction: bool = True, friction_band_rad_s: float = 0.0
+    ):
         self.a11, self.a22, self.a12 = float(model.a11), float(model.a22), float(model.a12)
         self.b = float(model.b) if coriolis else 0.0
         self.g = float(model.gravity_nm)
@@ -108,8 +109,9 @@ class ModelTerms:
             return 0.0, 0.0
         return g * math.cos(q1), g * math.cos(q2)
 
-    def inverse_dynamics(self, q1: float, q2: float, qd1: float, qd2: float, a1: float, a2: float,
-                         w1: float, w2: float) -> tuple[float, float]:
+    def inverse_dynamics(
+        self, q1: float, q2: float, qd1: float, qd2: float, a1: float, a2: float, w1: float, w2: float
+    ) -> tuple[float, float]:
         """M̂(q) a + V̂(q, q̇) + Ĝ(q) + F̂(w), N·m (a in rad/s², w the friction speed in rad/s)."""
         d = q2 - q1
         m12 = self.a12 * math.cos(d)
@@ -201,14 +203,16 @@ class Controller(abc.ABC):
             params = getattr(params, PARAMS_KEYS[self.name])
         if not isinstance(params, self.params_type):
             raise ControllerError(
-                f"{self.name}: params must be ControllerParams or {self.params_type.__name__}, got {type(params).__name__}")
+                f"{self.name}: params must be ControllerParams or {self.params_type.__name__}, got {type(params).__name__}"
+            )
         if not (isinstance(rate_hz, (int, float)) and math.isfinite(rate_hz) and rate_hz > 0):
             raise ControllerError(f"{self.name}: rate_hz must be a positive finite number, got {rate_hz!r}")
         if model is not None and not isinstance(model, RobotModel):
             raise ControllerError(f"{self.name}: model must be a sepa.robots.RobotModel, got {type(model).__name__}")
         if self.requires_model and model is None:
             raise ControllerError(
-                f"{self.name} is model-based: it needs the controller's model estimate, got model=None")
+                f"{self.name} is model-based: it needs the controller's model estimate, got model=None"
+            )
         self.params = params
         self.model = model
         self.rate_hz = float(rate_hz)
@@ -218,7 +222,8 @@ class Controller(abc.ABC):
         if self.model is None:
             raise ControllerError(
                 f"{self.name}: gravity_compensation needs the controller's model estimate (model=None given); "
-                f"give a model or set gravity_compensation = false")
+                f"give a model or set gravity_compensation = false"
+            )
 
     @abc.abstractmethod
     def reset(self, t_s: float, state: JointState, reference: Reference, tau_prev: np.ndarray | None = None) -> None:
@@ -227,15 +232,19 @@ class Controller(abc.ABC):
         ``tau_prev`` as closely as the law allows.  Laws without an integral ignore ``tau_prev``."""
 
     @abc.abstractmethod
-    def update(self, t_s: float, dt_s: float, state: JointState, reference: Reference, saturated: np.ndarray) -> np.ndarray:
+    def update(
+        self, t_s: float, dt_s: float, state: JointState, reference: Reference, saturated: np.ndarray
+    ) -> np.ndarray:
         """Generalised joint torques, N·m (2,).  t_s: cycle time, s; dt_s: time since the previous
         cycle, s (integration step; no integration unless dt_s > 0); saturated: bool (2,), the
         previous output was clamped in that joint's direction (anti-windup)."""
 
-    def prepare(self, trajectory_sample: TrajectorySample, t0_s: float, duration_s: float, rate_hz: float) -> None:
+    def prepare(  # noqa: B027 - an optional hook: most laws precompute nothing
+        self, trajectory_sample: TrajectorySample, t0_s: float, duration_s: float, rate_hz: float
+    ) -> None:
         """Optional precomputation along a reference before motion starts (default: nothing)."""
 
-    def forget_reference(self) -> None:
+    def forget_reference(self) -> None:  # noqa: B027 - an optional hook, as prepare()
         """The reference changed (a new motion, a hold): drop what prepare() precomputed along the old one."""
 
     def diagnostics(self) -> dict[str, float]:
@@ -342,11 +351,13 @@ def sampled_spectral_radius(kp: float, kv: float, ki: float, dt: float) -> float
     Necessary, not sufficient, on a real robot (filter lag, model error are not in it).
     """
     h = dt
-    a = np.array([
-        [1.0 - 0.5 * h * h * kp, h - 0.5 * h * h * kv, -0.5 * h * h],
-        [-h * kp, 1.0 - h * kv, -h],
-        [ki * h, 0.0, 1.0],
-    ])
+    a = np.array(
+        [
+            [1.0 - 0.5 * h * h * kp, h - 0.5 * h * h * kv, -0.5 * h * h],
+            [-h * kp, 1.0 - h * kv, -h],
+            [ki * h, 0.0, 1.0],
+        ]
+    )
     if ki == 0.0:
         a = a[:2, :2]  # no integral state (it would be a constant, eigenvalue 1)
     return float(np.max(np.abs(np.linalg.eigvals(a))))
@@ -360,4 +371,5 @@ def refuse_unstable_sampling(name: str, kp: list[float], kv: list[float], ki: li
         if not rho < 1.0:
             raise ControllerError(
                 f"{name} joint {j + 1}: gains kp = {kp[j]:g} 1/s², kv = {kv[j]:g} 1/s, ki = {ki[j]:g} 1/s³ are unstable "
-                f"when sampled at {rate_hz:g} Hz (spectral radius {rho:.3f} ≥ 1): raise the rate or lower the gains")
+                f"when sampled at {rate_hz:g} Hz (spectral radius {rho:.3f} ≥ 1): raise the rate or lower the gains"
+            )

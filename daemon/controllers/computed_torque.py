@@ -30,7 +30,9 @@ class ComputedTorqueController(Controller):
         super().__init__(params, model, rate_hz)
         p: ComputedTorqueParams = self.params
         refuse_unstable_sampling(self.name, p.kp, p.kv, p.ki, self.rate_hz)
-        self._terms = ModelTerms(self.model, friction=p.include_friction, friction_band_rad_s=p.friction_sign_band_rad_s)
+        self._terms = ModelTerms(
+            self.model, friction=p.include_friction, friction_band_rad_s=p.friction_sign_band_rad_s
+        )
         self._measured_friction = p.friction_speed == "measured"
         self._kp1, self._kp2 = p.kp
         self._kv1, self._kv2 = p.kv

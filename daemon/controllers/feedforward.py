@@ -20,7 +20,7 @@ from array import array
 
 import numpy as np
 
-from .base import IntegralTorqueLaw, ControllerError, Integral, ModelTerms
+from .base import ControllerError, Integral, IntegralTorqueLaw, ModelTerms
 from .params import FeedforwardParams
 
 #: A reference time within this fraction of a period of a table cycle uses the table.
@@ -35,7 +35,9 @@ class FeedforwardController(IntegralTorqueLaw):
     def __init__(self, params, model, rate_hz):
         super().__init__(params, model, rate_hz)
         p: FeedforwardParams = self.params
-        self._terms = ModelTerms(self.model, friction=p.include_friction, friction_band_rad_s=p.friction_sign_band_rad_s)
+        self._terms = ModelTerms(
+            self.model, friction=p.include_friction, friction_band_rad_s=p.friction_sign_band_rad_s
+        )
         self._kp1, self._kp2 = p.kp
         self._kv1, self._kv2 = p.kv
         self._integral = Integral(p.ki, p.integral_limit_nm, p.anti_windup)
@@ -61,7 +63,9 @@ class FeedforwardController(IntegralTorqueLaw):
             if not (isinstance(v, (int, float)) and math.isfinite(v)):
                 raise ControllerError(f"feedforward.prepare: {what} must be a finite number, got {v!r}")
         if duration_s < 0 or rate_hz <= 0:
-            raise ControllerError(f"feedforward.prepare: needs duration_s ≥ 0 and rate_hz > 0, got {duration_s!r}, {rate_hz!r}")
+            raise ControllerError(
+                f"feedforward.prepare: needs duration_s ≥ 0 and rate_hz > 0, got {duration_s!r}, {rate_hz!r}"
+            )
         n = min(int(math.floor(duration_s * rate_hz + 1e-9)) + 1, self.params.max_table_cycles)
         table = array("d", bytes(16 * n))
         for k in range(n):
@@ -107,4 +111,6 @@ class FeedforwardController(IntegralTorqueLaw):
         return u1, u2, e1, e2
 
     def _diagnostics_extra(self) -> dict[str, float]:
-        return dict(table_cycles=float(self._table_n), table_hits=float(self._table_hits), online_cycles=float(self._online))
+        return dict(
+            table_cycles=float(self._table_n), table_hits=float(self._table_hits), online_cycles=float(self._online)
+        )

@@ -10,8 +10,7 @@ ignores ``tau_prev``.  Units: k0 N·m/rad, k1 N·m/rad², b0 and d_min N·m·s/r
 
 from __future__ import annotations
 
-
-from .base import StaticLaw, ModelTerms
+from .base import ModelTerms, StaticLaw
 from .params import ModulatedPdParams
 
 

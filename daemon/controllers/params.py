@@ -28,33 +28,45 @@ from pydantic import BaseModel, ConfigDict, Field, model_validator
 from .units import source_gains_to_params
 
 CONTROLLER_NAMES = (
-    "pid", "feedforward", "computed-torque", "sliding-mode", "robust-computed-torque",
-    "nonlinear-pid", "modulated-pd", "phase-plane-pd",
+    "pid",
+    "feedforward",
+    "computed-torque",
+    "sliding-mode",
+    "robust-computed-torque",
+    "nonlinear-pid",
+    "modulated-pd",
+    "phase-plane-pd",
 )
 ControllerName = Literal[
-    "pid", "feedforward", "computed-torque", "sliding-mode", "robust-computed-torque",
-    "nonlinear-pid", "modulated-pd", "phase-plane-pd",
+    "pid",
+    "feedforward",
+    "computed-torque",
+    "sliding-mode",
+    "robust-computed-torque",
+    "nonlinear-pid",
+    "modulated-pd",
+    "phase-plane-pd",
 ]
 
 #: Ceilings per unit: no sane rig needs more (the two-cell rig's amplifiers give 1.29 N·m; a gain at
 #: the ceiling saturates them at a fraction of a milliradian), yet each is far above every shipped,
 #: spec or source gain set. They exist so a typo (1e12 for 1e2) is refused, not run.
-MAX_NM_PER_RAD = 1e4          # N·m/rad: stiffness (pid, feedforward, nonlinear-pid, pd laws)
-MAX_NM_PER_RAD2 = 1e5         # N·m/rad²: modulated-pd stiffness growth
-MAX_NMS_PER_RAD = 1e3         # N·m·s/rad: damping
-MAX_NMS_PER_RAD2 = 1e4        # N·m·s/rad²: modulated-pd damping decrease
-MAX_NM_PER_RAD_S = 1e5        # N·m/(rad·s): integral gain in torque units
-MAX_PER_S2 = 1e6              # 1/s²: acceleration-domain kp (ω_n = 1000 rad/s)
-MAX_PER_S = 1e4               # 1/s: acceleration-domain kv, surface slopes Λ, reaching gain K
-MAX_PER_S3 = 1e8              # 1/s³: acceleration-domain ki
-MAX_RAD_S2 = 1e5              # rad/s² (or (rad/s²)/(rad/s)^α): reaching gains, disturbance bounds
-MAX_BAND_RAD_S = 100.0        # rad/s: speed bands and boundary layers (beyond any joint speed limit)
-MAX_INTEGRAL_NM = 1e3         # N·m: integral clamps in torque units
-MAX_INTEGRAL_RAD_S2 = 1e6     # rad/s²: integral clamp of computed torque
-MAX_DIMENSIONLESS = 1e3       # nonlinear-pid K0, |K1|
-MAX_PER_RAD = 1e3             # 1/rad: nonlinear-pid K2
-MAX_S_PER_RAD = 1e3           # s/rad: phase-plane sharpness k
-MAX_EXPONENT = 20.0           # phase-plane exponent clip: Ω ≤ 1 + e^20 ≈ 4.9e8
+MAX_NM_PER_RAD = 1e4  # N·m/rad: stiffness (pid, feedforward, nonlinear-pid, pd laws)
+MAX_NM_PER_RAD2 = 1e5  # N·m/rad²: modulated-pd stiffness growth
+MAX_NMS_PER_RAD = 1e3  # N·m·s/rad: damping
+MAX_NMS_PER_RAD2 = 1e4  # N·m·s/rad²: modulated-pd damping decrease
+MAX_NM_PER_RAD_S = 1e5  # N·m/(rad·s): integral gain in torque units
+MAX_PER_S2 = 1e6  # 1/s²: acceleration-domain kp (ω_n = 1000 rad/s)
+MAX_PER_S = 1e4  # 1/s: acceleration-domain kv, surface slopes Λ, reaching gain K
+MAX_PER_S3 = 1e8  # 1/s³: acceleration-domain ki
+MAX_RAD_S2 = 1e5  # rad/s² (or (rad/s²)/(rad/s)^α): reaching gains, disturbance bounds
+MAX_BAND_RAD_S = 100.0  # rad/s: speed bands and boundary layers (beyond any joint speed limit)
+MAX_INTEGRAL_NM = 1e3  # N·m: integral clamps in torque units
+MAX_INTEGRAL_RAD_S2 = 1e6  # rad/s²: integral clamp of computed torque
+MAX_DIMENSIONLESS = 1e3  # nonlinear-pid K0, |K1|
+MAX_PER_RAD = 1e3  # 1/rad: nonlinear-pid K2
+MAX_S_PER_RAD = 1e3  # s/rad: phase-plane sharpness k
+MAX_EXPONENT = 20.0  # phase-plane exponent clip: Ω ≤ 1 + e^20 ≈ 4.9e8
 
 
 def _range(lo: float | None, hi: float, strict_lo: bool = False):
@@ -114,27 +126,35 @@ class _Strict(BaseModel):
 
 class _IntegralOptions(_Strict):
     anti_windup: bool = Field(
-        True, description="conditional integration: while a joint's previous output was clamped, do not "
+        True,
+        description="conditional integration: while a joint's previous output was clamped, do not "
         "integrate that joint's error if it would push the output further into the clamp "
-        "(integration resumes at once when the error reverses, so the integral unwinds)")
+        "(integration resumes at once when the error reverses, so the integral unwinds)",
+    )
 
 
 class _FrictionEstimate(_Strict):
     include_friction: bool = Field(
-        True, description="add the estimate's friction F̂ = f sgn(w) + b w (N·m); false drops it")
+        True, description="add the estimate's friction F̂ = f sgn(w) + b w (N·m); false drops it"
+    )
     friction_sign_band_rad_s: _range(0.0, MAX_BAND_RAD_S) = Field(
-        0.05, description="smooth sign for F̂: sgn(w) is replaced by clip(w / band, −1, 1) within this "
-        f"speed band, rad/s, 0…{MAX_BAND_RAD_S:g} (0 = exact sign; a noisy speed then chatters the Coulomb term by ±f)")
+        0.05,
+        description="smooth sign for F̂: sgn(w) is replaced by clip(w / band, −1, 1) within this "
+        f"speed band, rad/s, 0…{MAX_BAND_RAD_S:g} (0 = exact sign; a noisy speed then chatters the Coulomb term by ±f)",
+    )
 
 
 class _MeasuredFrictionEstimate(_FrictionEstimate):
     friction_speed: Literal["measured", "reference"] = Field(
-        "measured", description="speed w fed to F̂: 'measured' (θ̇, the source's F̂(θ̇); smoothed by the band) "
-        "or 'reference' (θ̇d: noise-free, no feedback through the friction term)")
+        "measured",
+        description="speed w fed to F̂: 'measured' (θ̇, the source's F̂(θ̇); smoothed by the band) "
+        "or 'reference' (θ̇d: noise-free, no feedback through the friction term)",
+    )
 
 
 class PidParams(_IntegralOptions):
-    """docs/domain/control-laws.md#independent-joint-pid P, PI, PD, PID: u = Kp e + Kd ė + Ki ∫e dt (+ Ĝ(θ)); the variant is set by zero gains.
+    """docs/domain/control-laws.md#independent-joint-pid P, PI, PD, PID: u = Kp e + Kd ė + Ki ∫e dt (+ Ĝ(θ)); the
+    variant is set by zero gains.
 
     Defaults: the source's (kp 3, kv 1, ki 0.3) read as sensor volts -> command volts, the
     derivative on the differentiated potentiometer signal (units.py), i.e. 2.79 N·m/rad,
@@ -143,15 +163,21 @@ class PidParams(_IntegralOptions):
 
     kp: _pos_pair(MAX_NM_PER_RAD) = Field(
         default_factory=_default(_PID_RIG, "kp"),
-        description=f"proportional gain per joint, N·m/rad, > 0 and ≤ {MAX_NM_PER_RAD:g} (every variant has the P term)")
+        description=f"proportional gain per joint, N·m/rad, > 0 and ≤ {MAX_NM_PER_RAD:g} (every variant has the P term)",
+    )
     kd: _nonneg_pair(MAX_NMS_PER_RAD) = Field(
-        default_factory=_default(_PID_RIG, "kd"), description=f"derivative gain per joint, N·m·s/rad, {_rng(MAX_NMS_PER_RAD, '')}")
+        default_factory=_default(_PID_RIG, "kd"),
+        description=f"derivative gain per joint, N·m·s/rad, {_rng(MAX_NMS_PER_RAD, '')}",
+    )
     ki: _nonneg_pair(MAX_NM_PER_RAD_S) = Field(
         default_factory=_default(_PID_RIG, "ki"),
-        description=f"integral gain per joint, N·m/(rad·s), {_rng(MAX_NM_PER_RAD_S, '')} (0 = no integral)")
+        description=f"integral gain per joint, N·m/(rad·s), {_rng(MAX_NM_PER_RAD_S, '')} (0 = no integral)",
+    )
     derivative_on: Literal["error", "measurement"] = Field(
-        "measurement", description="'measurement': damp −θ̇ (set-point variant, the source's default for "
-        "regulation); 'error': damp ė = θ̇d − θ̇ (tracking variant)")
+        "measurement",
+        description="'measurement': damp −θ̇ (set-point variant, the source's default for "
+        "regulation); 'error': damp ė = θ̇d − θ̇ (tracking variant)",
+    )
     gravity_compensation: bool = Field(False, description="add the estimate's gravity Ĝ(θ), N·m (vertical robots)")
     integral_limit_nm: _IntegralLimitNm = Field(None, description=_INTEGRAL_LIMIT_NM_DOC)
 
@@ -165,15 +191,24 @@ class FeedforwardParams(_IntegralOptions, _FrictionEstimate):
 
     kp: _pos_pair(MAX_NM_PER_RAD) = Field(
         default_factory=_default(_FF_RIG, "kp"),
-        description=f"proportional gain per joint, N·m/rad, > 0 and ≤ {MAX_NM_PER_RAD:g} (the feedback that corrects the model)")
+        description=f"proportional gain per joint, N·m/rad, > 0 and ≤ {MAX_NM_PER_RAD:g} (the feedback that corrects the model)",
+    )
     kv: _nonneg_pair(MAX_NMS_PER_RAD) = Field(
-        default_factory=_default(_FF_RIG, "kv"), description=f"derivative gain on ė per joint, N·m·s/rad, {_rng(MAX_NMS_PER_RAD, '')}")
+        default_factory=_default(_FF_RIG, "kv"),
+        description=f"derivative gain on ė per joint, N·m·s/rad, {_rng(MAX_NMS_PER_RAD, '')}",
+    )
     ki: _nonneg_pair(MAX_NM_PER_RAD_S) = Field(
-        default_factory=_default(_FF_RIG, "ki"), description=f"integral gain per joint, N·m/(rad·s), {_rng(MAX_NM_PER_RAD_S, '')}")
+        default_factory=_default(_FF_RIG, "ki"),
+        description=f"integral gain per joint, N·m/(rad·s), {_rng(MAX_NM_PER_RAD_S, '')}",
+    )
     integral_limit_nm: _IntegralLimitNm = Field(None, description=_INTEGRAL_LIMIT_NM_DOC)
     max_table_cycles: int = Field(
-        2_000_000, ge=0, le=50_000_000, description="largest τ_model table prepare() builds, cycles "
-        "(16 bytes each); beyond it τ_model is computed online")
+        2_000_000,
+        ge=0,
+        le=50_000_000,
+        description="largest τ_model table prepare() builds, cycles "
+        "(16 bytes each); beyond it τ_model is computed online",
+    )
 
 
 class ComputedTorqueParams(_IntegralOptions, _MeasuredFrictionEstimate):
@@ -184,13 +219,19 @@ class ComputedTorqueParams(_IntegralOptions, _MeasuredFrictionEstimate):
     """
 
     kp: _nonneg_pair(MAX_PER_S2) = Field(
-        default_factory=_default(_CT_RIG, "kp"), description=f"position gain per joint, 1/s², {_rng(MAX_PER_S2, '')} (Routh–Hurwitz below)")
+        default_factory=_default(_CT_RIG, "kp"),
+        description=f"position gain per joint, 1/s², {_rng(MAX_PER_S2, '')} (Routh–Hurwitz below)",
+    )
     kv: _nonneg_pair(MAX_PER_S) = Field(
-        default_factory=_default(_CT_RIG, "kv"), description=f"velocity gain per joint, 1/s, {_rng(MAX_PER_S, '')}")
+        default_factory=_default(_CT_RIG, "kv"), description=f"velocity gain per joint, 1/s, {_rng(MAX_PER_S, '')}"
+    )
     ki: _nonneg_pair(MAX_PER_S3) = Field(
-        default_factory=_default(_CT_RIG, "ki"), description=f"integral gain per joint, 1/s³, {_rng(MAX_PER_S3, '')} (0 = no integral)")
+        default_factory=_default(_CT_RIG, "ki"),
+        description=f"integral gain per joint, 1/s³, {_rng(MAX_PER_S3, '')} (0 = no integral)",
+    )
     integral_limit_rad_s2: _range(0.0, MAX_INTEGRAL_RAD_S2, strict_lo=True) | None = Field(
-        None, description=f"clamp |Ki ∫e| per joint, rad/s², > 0 and ≤ {MAX_INTEGRAL_RAD_S2:g} (None = no clamp)")
+        None, description=f"clamp |Ki ∫e| per joint, rad/s², > 0 and ≤ {MAX_INTEGRAL_RAD_S2:g} (None = no clamp)"
+    )
 
     @model_validator(mode="after")
     def _routh_hurwitz(self) -> "ComputedTorqueParams":
@@ -201,14 +242,18 @@ class ComputedTorqueParams(_IntegralOptions, _MeasuredFrictionEstimate):
                 if not (kp > 0.0 and kv > 0.0):
                     raise ValueError(
                         f"{where} is not stable by Routh–Hurwitz (ë + kv ė + kp e = 0 needs kp > 0 and kv > 0): "
-                        f"got kp = {kp:g} 1/s², kv = {kv:g} 1/s")
+                        f"got kp = {kp:g} 1/s², kv = {kv:g} 1/s"
+                    )
             else:
                 if not kv > 0.0:
-                    raise ValueError(f"{where} with integral is not stable by Routh–Hurwitz: needs kv > 0, got kv = {kv:g} 1/s")
+                    raise ValueError(
+                        f"{where} with integral is not stable by Routh–Hurwitz: needs kv > 0, got kv = {kv:g} 1/s"
+                    )
                 if not kv * kp > ki:
                     raise ValueError(
                         f"{where} with integral is not stable by Routh–Hurwitz: needs kv·kp > ki, "
-                        f"got kv·kp = {kv:g}·{kp:g} = {kv * kp:g} ≤ ki = {ki:g} 1/s³")
+                        f"got kv·kp = {kv:g}·{kp:g} = {kv * kp:g} ≤ ki = {ki:g} 1/s³"
+                    )
         return self
 
 
@@ -221,23 +266,30 @@ class SlidingModeParams(_MeasuredFrictionEstimate):
     """
 
     lam: _pos_pair(MAX_PER_S) = Field(
-        default_factory=lambda: [5.0, 5.0], description=f"surface slope Λ per joint, 1/s, > 0 and ≤ {MAX_PER_S:g}")
+        default_factory=lambda: [5.0, 5.0], description=f"surface slope Λ per joint, 1/s, > 0 and ≤ {MAX_PER_S:g}"
+    )
     q: _nonneg_pair(MAX_RAD_S2) = Field(
-        default_factory=lambda: [5.0, 5.0], description=f"reaching gain Q per joint, rad/s², {_rng(MAX_RAD_S2, '')}")
+        default_factory=lambda: [5.0, 5.0], description=f"reaching gain Q per joint, rad/s², {_rng(MAX_RAD_S2, '')}"
+    )
     disturbance_bound: _nonneg_pair(MAX_RAD_S2) = Field(
         default_factory=lambda: [5.0, 5.0],
-        description=f"bound f on |M⁻¹ T_d| per joint (an acceleration), rad/s², {_rng(MAX_RAD_S2, '')}")
+        description=f"bound f on |M⁻¹ T_d| per joint (an acceleration), rad/s², {_rng(MAX_RAD_S2, '')}",
+    )
     switching: Literal["sign", "boundary-layer"] = Field(
-        "boundary-layer", description="'sign': sgn(σ) (chatters when sampled); 'boundary-layer': sat(σ/φ)")
+        "boundary-layer", description="'sign': sgn(σ) (chatters when sampled); 'boundary-layer': sat(σ/φ)"
+    )
     boundary_layer: _pos_pair(MAX_BAND_RAD_S) = Field(
         default_factory=lambda: [0.5, 0.5],
-        description=f"boundary-layer width φ per joint, rad/s (units of σ), > 0 and ≤ {MAX_BAND_RAD_S:g}")
+        description=f"boundary-layer width φ per joint, rad/s (units of σ), > 0 and ≤ {MAX_BAND_RAD_S:g}",
+    )
 
     @model_validator(mode="after")
     def _reaching_gain(self) -> "SlidingModeParams":
         for j in range(2):
             if not self.q[j] + self.disturbance_bound[j] > 0.0:
-                raise ValueError(f"sliding_mode joint {j + 1}: the effective reaching gain Q̃ = q + disturbance_bound must be > 0")
+                raise ValueError(
+                    f"sliding_mode joint {j + 1}: the effective reaching gain Q̃ = q + disturbance_bound must be > 0"
+                )
         return self
 
     def effective_gain(self) -> list[float]:
@@ -253,14 +305,23 @@ class RobustComputedTorqueParams(_MeasuredFrictionEstimate):
     """
 
     k: _pos_pair(MAX_PER_S) = Field(
-        default_factory=_default(_RCT_RIG, "k"), description=f"linear reaching gain K per joint, 1/s, > 0 and ≤ {MAX_PER_S:g}")
+        default_factory=_default(_RCT_RIG, "k"),
+        description=f"linear reaching gain K per joint, 1/s, > 0 and ≤ {MAX_PER_S:g}",
+    )
     lam: _pos_pair(MAX_PER_S) = Field(
-        default_factory=_default(_RCT_RIG, "lam"), description=f"surface slope Λ per joint, 1/s, > 0 and ≤ {MAX_PER_S:g}")
+        default_factory=_default(_RCT_RIG, "lam"),
+        description=f"surface slope Λ per joint, 1/s, > 0 and ≤ {MAX_PER_S:g}",
+    )
     q: _pos_pair(MAX_RAD_S2) = Field(
         default_factory=_default(_RCT_RIG, "q"),
-        description=f"power-rate gain q per joint, (rad/s²)/(rad/s)^α, > 0 and ≤ {MAX_RAD_S2:g}")
-    alpha: float = Field(_RCT_RIG["alpha"], gt=0.0, lt=1.0, description="power-rate exponent α, 0 < α < 1 (dimensionless)")
-    include_coriolis: bool = Field(True, description="include V̂(θ, θ̇); false = the variant that drops the Coriolis estimate")
+        description=f"power-rate gain q per joint, (rad/s²)/(rad/s)^α, > 0 and ≤ {MAX_RAD_S2:g}",
+    )
+    alpha: float = Field(
+        _RCT_RIG["alpha"], gt=0.0, lt=1.0, description="power-rate exponent α, 0 < α < 1 (dimensionless)"
+    )
+    include_coriolis: bool = Field(
+        True, description="include V̂(θ, θ̇); false = the variant that drops the Coriolis estimate"
+    )
 
 
 class NonlinearPidParams(_IntegralOptions):
@@ -274,21 +335,29 @@ class NonlinearPidParams(_IntegralOptions):
 
     shape: Literal["hyperbolic", "sigmoidal"] = Field("hyperbolic", description="gain shape K(e)")
     k0: _nonneg_pair(MAX_DIMENSIONLESS) = Field(
-        default_factory=_default(_NPID_RIG, "k0"), description=f"K0 = K(0) per joint, dimensionless, {_rng(MAX_DIMENSIONLESS, '')}")
+        default_factory=_default(_NPID_RIG, "k0"),
+        description=f"K0 = K(0) per joint, dimensionless, {_rng(MAX_DIMENSIONLESS, '')}",
+    )
     k1: _pair(_range(-MAX_DIMENSIONLESS, MAX_DIMENSIONLESS)) = Field(
         default_factory=_default(_NPID_RIG, "k1"),
-        description=f"K1 = K(∞) − K(0) per joint, dimensionless, −{MAX_DIMENSIONLESS:g}…{MAX_DIMENSIONLESS:g} (k0 + k1 > 0)")
+        description=f"K1 = K(∞) − K(0) per joint, dimensionless, −{MAX_DIMENSIONLESS:g}…{MAX_DIMENSIONLESS:g} (k0 + k1 > 0)",
+    )
     k2: _nonneg_pair(MAX_PER_RAD) = Field(
-        default_factory=_default(_NPID_RIG, "k2"), description=f"K2 error scale per joint, 1/rad, {_rng(MAX_PER_RAD, '')}")
+        default_factory=_default(_NPID_RIG, "k2"),
+        description=f"K2 error scale per joint, 1/rad, {_rng(MAX_PER_RAD, '')}",
+    )
     kp: _pos_pair(MAX_NM_PER_RAD) = Field(
         default_factory=_default(_NPID_RIG, "kp"),
-        description=f"proportional gain on ẽ per joint, N·m/rad, > 0 and ≤ {MAX_NM_PER_RAD:g}")
+        description=f"proportional gain on ẽ per joint, N·m/rad, > 0 and ≤ {MAX_NM_PER_RAD:g}",
+    )
     kv: _nonneg_pair(MAX_NMS_PER_RAD) = Field(
         default_factory=_default(_NPID_RIG, "kv"),
-        description=f"derivative gain on dẽ/dt per joint, N·m·s/rad, {_rng(MAX_NMS_PER_RAD, '')}")
+        description=f"derivative gain on dẽ/dt per joint, N·m·s/rad, {_rng(MAX_NMS_PER_RAD, '')}",
+    )
     ki: _nonneg_pair(MAX_NM_PER_RAD_S) = Field(
         default_factory=_default(_NPID_RIG, "ki"),
-        description=f"integral gain on ẽ per joint, N·m/(rad·s), {_rng(MAX_NM_PER_RAD_S, '')}")
+        description=f"integral gain on ẽ per joint, N·m/(rad·s), {_rng(MAX_NM_PER_RAD_S, '')}",
+    )
     gravity_compensation: bool = Field(False, description="add the estimate's gravity Ĝ(θ), N·m (vertical robots)")
     integral_limit_nm: _IntegralLimitNm = Field(None, description=_INTEGRAL_LIMIT_NM_DOC.replace("Ki ∫e", "ki ∫ẽ"))
 
@@ -298,7 +367,8 @@ class NonlinearPidParams(_IntegralOptions):
             if not self.k0[j] + self.k1[j] > 0.0:
                 raise ValueError(
                     f"nonlinear_pid joint {j + 1}: K(e) must stay positive (sector-bounded): needs k0 + k1 > 0, "
-                    f"got {self.k0[j]:g} + {self.k1[j]:g}")
+                    f"got {self.k0[j]:g} + {self.k1[j]:g}"
+                )
         return self
 
 
@@ -311,17 +381,25 @@ class ModulatedPdParams(_Strict):
     """
 
     k0: _pos_pair(MAX_NM_PER_RAD) = Field(
-        default_factory=_default(_MPD_RIG, "k0"), description=f"P gain at zero error per joint, N·m/rad, > 0 and ≤ {MAX_NM_PER_RAD:g}")
+        default_factory=_default(_MPD_RIG, "k0"),
+        description=f"P gain at zero error per joint, N·m/rad, > 0 and ≤ {MAX_NM_PER_RAD:g}",
+    )
     k1: _nonneg_pair(MAX_NM_PER_RAD2) = Field(
-        default_factory=_default(_MPD_RIG, "k1"), description=f"P gain growth with |e| per joint, N·m/rad², {_rng(MAX_NM_PER_RAD2, '')}")
+        default_factory=_default(_MPD_RIG, "k1"),
+        description=f"P gain growth with |e| per joint, N·m/rad², {_rng(MAX_NM_PER_RAD2, '')}",
+    )
     b0: _nonneg_pair(MAX_NMS_PER_RAD) = Field(
-        default_factory=_default(_MPD_RIG, "b0"), description=f"damping at zero error per joint, N·m·s/rad, {_rng(MAX_NMS_PER_RAD, '')}")
+        default_factory=_default(_MPD_RIG, "b0"),
+        description=f"damping at zero error per joint, N·m·s/rad, {_rng(MAX_NMS_PER_RAD, '')}",
+    )
     b1: _nonneg_pair(MAX_NMS_PER_RAD2) = Field(
         default_factory=_default(_MPD_RIG, "b1"),
-        description=f"damping decrease with |e| per joint, N·m·s/rad², {_rng(MAX_NMS_PER_RAD2, '')}")
+        description=f"damping decrease with |e| per joint, N·m·s/rad², {_rng(MAX_NMS_PER_RAD2, '')}",
+    )
     min_damping: _nonneg_pair(MAX_NMS_PER_RAD) = Field(
         default_factory=lambda: [0.0, 0.0],
-        description=f"floor of the damping b0 − b1|e| per joint, N·m·s/rad, {_rng(MAX_NMS_PER_RAD, '')}")
+        description=f"floor of the damping b0 − b1|e| per joint, N·m·s/rad, {_rng(MAX_NMS_PER_RAD, '')}",
+    )
     gravity_compensation: bool = Field(False, description="add the estimate's gravity Ĝ(θ), N·m (vertical robots)")
 
 
@@ -337,21 +415,35 @@ class PhasePlanePdParams(_IntegralOptions):
     """
 
     kp: _pos_pair(MAX_NM_PER_RAD) = Field(
-        default_factory=_default(_PPD_RIG, "kp"), description=f"proportional gain per joint, N·m/rad, > 0 and ≤ {MAX_NM_PER_RAD:g}")
+        default_factory=_default(_PPD_RIG, "kp"),
+        description=f"proportional gain per joint, N·m/rad, > 0 and ≤ {MAX_NM_PER_RAD:g}",
+    )
     kv: _nonneg_pair(MAX_NMS_PER_RAD) = Field(
-        default_factory=_default(_PPD_RIG, "kv"), description=f"least damping gain per joint, N·m·s/rad, {_rng(MAX_NMS_PER_RAD, '')}")
+        default_factory=_default(_PPD_RIG, "kv"),
+        description=f"least damping gain per joint, N·m·s/rad, {_rng(MAX_NMS_PER_RAD, '')}",
+    )
     lam: _nonneg_pair(MAX_PER_S) = Field(
-        default_factory=_default(_PPD_RIG, "lam"), description=f"phase-plane line slope λ per joint, 1/s, {_rng(MAX_PER_S, '')}")
+        default_factory=_default(_PPD_RIG, "lam"),
+        description=f"phase-plane line slope λ per joint, 1/s, {_rng(MAX_PER_S, '')}",
+    )
     k: _nonneg_pair(MAX_S_PER_RAD) = Field(
-        default_factory=_default(_PPD_RIG, "k"), description=f"modulation sharpness k per joint, s/rad, {_rng(MAX_S_PER_RAD, '')}")
+        default_factory=_default(_PPD_RIG, "k"),
+        description=f"modulation sharpness k per joint, s/rad, {_rng(MAX_S_PER_RAD, '')}",
+    )
     max_exponent: float = Field(
-        4.0, ge=0.0, le=MAX_EXPONENT,
-        description=f"upper clip of the exponent −kψ (dimensionless), 0…{MAX_EXPONENT:g}: Ω ≤ 1 + e^max_exponent")
+        4.0,
+        ge=0.0,
+        le=MAX_EXPONENT,
+        description=f"upper clip of the exponent −kψ (dimensionless), 0…{MAX_EXPONENT:g}: Ω ≤ 1 + e^max_exponent",
+    )
     ki: _nonneg_pair(MAX_NM_PER_RAD_S) = Field(
         default_factory=lambda: [0.0, 0.0],
-        description=f"optional integral gain per joint, N·m/(rad·s), {_rng(MAX_NM_PER_RAD_S, '')} (0 = off)")
+        description=f"optional integral gain per joint, N·m/(rad·s), {_rng(MAX_NM_PER_RAD_S, '')} (0 = off)",
+    )
     integral_limit_nm: _IntegralLimitNm = Field(None, description=_INTEGRAL_LIMIT_NM_DOC)
-    gravity_compensation: bool = Field(True, description="add the estimate's gravity Ĝ(θ), N·m (part of the law; needs a model)")
+    gravity_compensation: bool = Field(
+        True, description="add the estimate's gravity Ĝ(θ), N·m (part of the law; needs a model)"
+    )
 
 
 class ControllerParams(_Strict):

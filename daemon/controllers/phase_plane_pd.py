@@ -15,8 +15,7 @@ from __future__ import annotations
 
 import math
 
-
-from .base import IntegralTorqueLaw, Integral, ModelTerms
+from .base import Integral, IntegralTorqueLaw, ModelTerms
 from .params import PhasePlanePdParams
 
 

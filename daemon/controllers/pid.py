@@ -9,8 +9,7 @@ measurement, never from differencing the position.  Anti-windup and bumpless sta
 
 from __future__ import annotations
 
-
-from .base import IntegralTorqueLaw, Integral, JointState, ModelTerms, Reference
+from .base import Integral, IntegralTorqueLaw, JointState, ModelTerms, Reference
 from .params import PidParams
 
 

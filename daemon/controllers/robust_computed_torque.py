@@ -15,8 +15,7 @@ from __future__ import annotations
 
 import math
 
-
-from .base import StaticLaw, ModelTerms, refuse_unstable_sampling
+from .base import ModelTerms, StaticLaw, refuse_unstable_sampling
 from .params import RobustComputedTorqueParams
 
 
@@ -40,8 +39,12 @@ class RobustComputedTorqueController(StaticLaw):
     def __init__(self, params, model, rate_hz):
         super().__init__(params, model, rate_hz)
         p: RobustComputedTorqueParams = self.params
-        self._terms = ModelTerms(self.model, coriolis=p.include_coriolis, friction=p.include_friction,
-                                 friction_band_rad_s=p.friction_sign_band_rad_s)
+        self._terms = ModelTerms(
+            self.model,
+            coriolis=p.include_coriolis,
+            friction=p.include_friction,
+            friction_band_rad_s=p.friction_sign_band_rad_s,
+        )
         self._measured_friction = p.friction_speed == "measured"
         k1, k2 = p.k
         self._lam1, self._lam2 = p.lam
@@ -49,8 +52,9 @@ class RobustComputedTorqueController(StaticLaw):
         self._kp1, self._kp2 = k1 * self._lam1, k2 * self._lam2
         self._q1, self._q2 = p.q
         self._alpha = float(p.alpha)
-        refuse_unstable_sampling(f"{self.name} (linear part)", [self._kp1, self._kp2], [self._kv1, self._kv2],
-                                 [0.0, 0.0], self.rate_hz)
+        refuse_unstable_sampling(
+            f"{self.name} (linear part)", [self._kp1, self._kp2], [self._kv1, self._kv2], [0.0, 0.0], self.rate_hz
+        )
         self._s1 = self._s2 = 0.0
 
     def _torque(self, state, reference) -> tuple[float, float]:

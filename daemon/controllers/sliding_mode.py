@@ -13,8 +13,7 @@ function of state and reference).  F̂ as in computed_torque.py.
 
 from __future__ import annotations
 
-
-from .base import StaticLaw, ModelTerms, refuse_unstable_sampling
+from .base import ModelTerms, StaticLaw, refuse_unstable_sampling
 from .params import SlidingModeParams
 
 
@@ -26,7 +25,9 @@ class SlidingModeController(StaticLaw):
     def __init__(self, params, model, rate_hz):
         super().__init__(params, model, rate_hz)
         p: SlidingModeParams = self.params
-        self._terms = ModelTerms(self.model, friction=p.include_friction, friction_band_rad_s=p.friction_sign_band_rad_s)
+        self._terms = ModelTerms(
+            self.model, friction=p.include_friction, friction_band_rad_s=p.friction_sign_band_rad_s
+        )
         self._measured_friction = p.friction_speed == "measured"
         self._lam1, self._lam2 = p.lam
         self._qt1, self._qt2 = p.effective_gain()

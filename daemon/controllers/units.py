@@ -85,9 +85,15 @@ def _check_positive(**values: float) -> None:
 
 
 def conversion_factor(
-    torque_out: int, pos_power: int, speed_power: int, *, speed_signal: SpeedSignal | None = None,
-    ka: float = KA_A_PER_V, kt: float = KT_NM_PER_A,
-    pot_gain: float = POT_GAIN_RAD_PER_V, tach_gain: float = TACH_GAIN_RAD_S_PER_V,
+    torque_out: int,
+    pos_power: int,
+    speed_power: int,
+    *,
+    speed_signal: SpeedSignal | None = None,
+    ka: float = KA_A_PER_V,
+    kt: float = KT_NM_PER_A,
+    pot_gain: float = POT_GAIN_RAD_PER_V,
+    tach_gain: float = TACH_GAIN_RAD_S_PER_V,
 ) -> float:
     """Factor f with torque-form gain = f × volts-form gain.
 
@@ -105,7 +111,7 @@ def conversion_factor(
             raise ValueError(f"speed_signal must be 'tach' or 'pot' for a speed gain, got {speed_signal!r}")
     else:
         speed_gain = 1.0
-    return (ka * kt) ** torque_out / (pot_gain ** pos_power * speed_gain ** speed_power)
+    return (ka * kt) ** torque_out / (pot_gain**pos_power * speed_gain**speed_power)
 
 
 def _kind_factor(kind: str, ka: float, kt: float, pot_gain: float, tach_gain: float) -> float:
@@ -123,8 +129,12 @@ def _scale(value: float | Sequence[float], factor: float) -> float | list[float]
 
 
 def volts_gain_to_torque(
-    value: float | Sequence[float], kind: GainKind, ka: float = KA_A_PER_V, kt: float = KT_NM_PER_A,
-    pot_gain: float = POT_GAIN_RAD_PER_V, tach_gain: float = TACH_GAIN_RAD_S_PER_V,
+    value: float | Sequence[float],
+    kind: GainKind,
+    ka: float = KA_A_PER_V,
+    kt: float = KT_NM_PER_A,
+    pot_gain: float = POT_GAIN_RAD_PER_V,
+    tach_gain: float = TACH_GAIN_RAD_S_PER_V,
 ) -> float | list[float]:
     """A source volts gain (scalar or per-joint list) in torque units; see the module table.
 
@@ -135,8 +145,12 @@ def volts_gain_to_torque(
 
 
 def torque_gain_to_volts(
-    value: float | Sequence[float], kind: GainKind, ka: float = KA_A_PER_V, kt: float = KT_NM_PER_A,
-    pot_gain: float = POT_GAIN_RAD_PER_V, tach_gain: float = TACH_GAIN_RAD_S_PER_V,
+    value: float | Sequence[float],
+    kind: GainKind,
+    ka: float = KA_A_PER_V,
+    kt: float = KT_NM_PER_A,
+    pot_gain: float = POT_GAIN_RAD_PER_V,
+    tach_gain: float = TACH_GAIN_RAD_S_PER_V,
 ) -> float | list[float]:
     """Inverse of :func:`volts_gain_to_torque` (torque-form gain -> source volts form)."""
     return _scale(value, 1.0 / _kind_factor(kind, ka, kt, pot_gain, tach_gain))
@@ -155,16 +169,25 @@ FIELD_DIMENSIONS: dict[str, dict[str, tuple[int, int, int, str | None]]] = {
     "robust-computed-torque": {},
     # ẽ_V = K(e_V)·e_V: K0, K1 dimensionless, K2 multiplies e_V -> 1/rad = (1/V)/pot_gain.
     "nonlinear-pid": {
-        "k2": (0, 1, 0, None), "kp": (1, 1, 0, None), "kv": (1, 0, 1, "given"), "ki": (1, 1, 0, None),
+        "k2": (0, 1, 0, None),
+        "kp": (1, 1, 0, None),
+        "kv": (1, 0, 1, "given"),
+        "ki": (1, 1, 0, None),
     },
     # u_V = (k0 + k1|e_V|) e_V − (b0 − b1|e_V|) w_V
     "modulated-pd": {
-        "k0": (1, 1, 0, None), "k1": (1, 2, 0, None), "b0": (1, 0, 1, "given"), "b1": (1, 1, 1, "given"),
+        "k0": (1, 1, 0, None),
+        "k1": (1, 2, 0, None),
+        "b0": (1, 0, 1, "given"),
+        "b1": (1, 1, 1, "given"),
     },
     # u_V = Kp e_V − Ω Kv w_V, ψ_V = λ|e_V| − |w_V|, Ω = 1 + exp(−k ψ_V)
     "phase-plane-pd": {
-        "kp": (1, 1, 0, None), "kv": (1, 0, 1, "given"), "lam": (0, 1, -1, "given"),
-        "k": (0, 0, 1, "given"), "ki": (1, 1, 0, None),
+        "kp": (1, 1, 0, None),
+        "kv": (1, 0, 1, "given"),
+        "lam": (0, 1, -1, "given"),
+        "k": (0, 0, 1, "given"),
+        "ki": (1, 1, 0, None),
     },
 }
 
@@ -200,37 +223,72 @@ class SourceGainSet:
 #: The source's gain sets, verbatim.  Keys: (law, variant).
 SOURCE_GAIN_SETS: dict[tuple[str, str], SourceGainSet] = {
     ("pid", "rig"): SourceGainSet(
-        "pid", {"kp": 3.0, "kd": 1.0, "ki": 0.3}, "unstated", 200.0,
-        "nonlinear-PID study comparison of P, PI, PD, PID (also run at 0.75×)"),
+        "pid",
+        {"kp": 3.0, "kd": 1.0, "ki": 0.3},
+        "unstated",
+        200.0,
+        "nonlinear-PID study comparison of P, PI, PD, PID (also run at 0.75×)",
+    ),
     ("feedforward", "rig"): SourceGainSet(
-        "feedforward", {"kp": (5.0, 5.0), "kv": (0.08, 0.05), "ki": (2.5, 2.5)}, "volts", 100.0,
-        "errors in sensor volts (V, V/s) to command volts; model term already torque here"),
+        "feedforward",
+        {"kp": (5.0, 5.0), "kv": (0.08, 0.05), "ki": (2.5, 2.5)},
+        "volts",
+        100.0,
+        "errors in sensor volts (V, V/s) to command volts; model term already torque here",
+    ),
     ("computed-torque", "rig"): SourceGainSet(
-        "computed-torque", {"kp": (100.0, 100.0), "kv": (20.0, 20.0), "ki": (80.0, 80.0)}, "rad", 100.0,
-        "acceleration-domain gains, errors in rad"),
+        "computed-torque",
+        {"kp": (100.0, 100.0), "kv": (20.0, 20.0), "ki": (80.0, 80.0)},
+        "rad",
+        100.0,
+        "acceleration-domain gains, errors in rad",
+    ),
     ("robust-computed-torque", "rig"): SourceGainSet(
-        "robust-computed-torque", {"k": (9.0, 8.0), "lam": (10.0, 10.0), "q": (5.0, 8.0), "alpha": 0.7},
-        "rad", 100.0, "tachometers filtered at 50 Hz"),
+        "robust-computed-torque",
+        {"k": (9.0, 8.0), "lam": (10.0, 10.0), "q": (5.0, 8.0), "alpha": 0.7},
+        "rad",
+        100.0,
+        "tachometers filtered at 50 Hz",
+    ),
     ("robust-computed-torque", "simulation"): SourceGainSet(
-        "robust-computed-torque", {"k": (5.0, 5.0), "lam": (5.0, 5.0), "q": (3.0, 3.0), "alpha": 0.7},
-        "rad", 100.0, "against the deliberately wrong model on all SEPA modes", variant="simulation"),
+        "robust-computed-torque",
+        {"k": (5.0, 5.0), "lam": (5.0, 5.0), "q": (3.0, 3.0), "alpha": 0.7},
+        "rad",
+        100.0,
+        "against the deliberately wrong model on all SEPA modes",
+        variant="simulation",
+    ),
     ("nonlinear-pid", "rig"): SourceGainSet(
         "nonlinear-pid",
         {"shape": "hyperbolic", "k0": 0.5, "k1": 0.5, "k2": 0.5, "kp": 3.0, "kv": 1.0, "ki": 0.3},
-        "unstated", 200.0, "K runs from 0.5 at zero error to 1 at large error"),
+        "unstated",
+        200.0,
+        "K runs from 0.5 at zero error to 1 at large error",
+    ),
     ("modulated-pd", "rig"): SourceGainSet(
-        "modulated-pd", {"k0": 3.0, "k1": 4.0, "b0": 20.0, "b1": 5.0}, "unstated", 200.0, "double steps"),
+        "modulated-pd", {"k0": 3.0, "k1": 4.0, "b0": 20.0, "b1": 5.0}, "unstated", 200.0, "double steps"
+    ),
     ("phase-plane-pd", "rig"): SourceGainSet(
-        "phase-plane-pd", {"kp": (5.0, 3.0), "kv": (14.0, 14.0), "lam": 0.025, "k": 40.0}, "unstated", 200.0,
-        "no overshoot, no saturation on the rig"),
+        "phase-plane-pd",
+        {"kp": (5.0, 3.0), "kv": (14.0, 14.0), "lam": 0.025, "k": 40.0},
+        "unstated",
+        200.0,
+        "no overshoot, no saturation on the rig",
+    ),
     ("phase-plane-pd", "simulation"): SourceGainSet(
-        "phase-plane-pd", {"kp": (9.0, 9.0), "kv": (4.5, 4.5), "lam": 2.0, "k": 2.0}, "rad", 1000.0,
-        "all SEPA modes, one set; friction ignored", variant="simulation"),
+        "phase-plane-pd",
+        {"kp": (9.0, 9.0), "kv": (4.5, 4.5), "lam": 2.0, "k": 2.0},
+        "rad",
+        1000.0,
+        "all SEPA modes, one set; friction ignored",
+        variant="simulation",
+    ),
 }
 
 
-def _field_factor(law: str, name: str, speed_signal: SpeedSignal | None, ka: float, kt: float,
-                  pot_gain: float, tach_gain: float) -> float:
+def _field_factor(
+    law: str, name: str, speed_signal: SpeedSignal | None, ka: float, kt: float, pot_gain: float, tach_gain: float
+) -> float:
     dims = FIELD_DIMENSIONS[law].get(name)
     if dims is None:
         return 1.0
@@ -239,13 +297,23 @@ def _field_factor(law: str, name: str, speed_signal: SpeedSignal | None, ka: flo
         if speed_signal not in ("tach", "pot"):
             raise ValueError(
                 f"{law}.{name} is a speed gain whose signal the source does not state: pass "
-                f"speed_signal='tach' (tachometer volts) or 'pot' (differentiated potentiometer volts)")
+                f"speed_signal='tach' (tachometer volts) or 'pot' (differentiated potentiometer volts)"
+            )
         speed = speed_signal
     return conversion_factor(t, a, b, speed_signal=speed, ka=ka, kt=kt, pot_gain=pot_gain, tach_gain=tach_gain)  # type: ignore[arg-type]
 
 
-def _convert_set(law: str, gains: Mapping[str, object], speed_signal: SpeedSignal | None, ka: float, kt: float,
-                 pot_gain: float, tach_gain: float, inverse: bool, identity: bool = False) -> dict[str, object]:
+def _convert_set(
+    law: str,
+    gains: Mapping[str, object],
+    speed_signal: SpeedSignal | None,
+    ka: float,
+    kt: float,
+    pot_gain: float,
+    tach_gain: float,
+    inverse: bool,
+    identity: bool = False,
+) -> dict[str, object]:
     if law not in FIELD_DIMENSIONS:
         raise ValueError(f"unknown law {law!r}: expected one of {', '.join(FIELD_DIMENSIONS)}")
     out: dict[str, object] = {}
@@ -267,9 +335,15 @@ def _convert_set(law: str, gains: Mapping[str, object], speed_signal: SpeedSigna
 
 
 def source_gains_to_params(
-    law: str, gains: Mapping[str, object] | None = None, *, variant: str = "rig",
-    speed_signal: SpeedSignal | None = None, ka: float = KA_A_PER_V, kt: float = KT_NM_PER_A,
-    pot_gain: float = POT_GAIN_RAD_PER_V, tach_gain: float = TACH_GAIN_RAD_S_PER_V,
+    law: str,
+    gains: Mapping[str, object] | None = None,
+    *,
+    variant: str = "rig",
+    speed_signal: SpeedSignal | None = None,
+    ka: float = KA_A_PER_V,
+    kt: float = KT_NM_PER_A,
+    pot_gain: float = POT_GAIN_RAD_PER_V,
+    tach_gain: float = TACH_GAIN_RAD_S_PER_V,
 ) -> dict[str, object]:
     """Keyword arguments for the law's params model, in the daemon's units, from volts gains.
 
@@ -292,9 +366,14 @@ def source_gains_to_params(
 
 
 def params_to_source_gains(
-    law: str, params: Mapping[str, object], *, speed_signal: SpeedSignal | None = None,
-    ka: float = KA_A_PER_V, kt: float = KT_NM_PER_A,
-    pot_gain: float = POT_GAIN_RAD_PER_V, tach_gain: float = TACH_GAIN_RAD_S_PER_V,
+    law: str,
+    params: Mapping[str, object],
+    *,
+    speed_signal: SpeedSignal | None = None,
+    ka: float = KA_A_PER_V,
+    kt: float = KT_NM_PER_A,
+    pot_gain: float = POT_GAIN_RAD_PER_V,
+    tach_gain: float = TACH_GAIN_RAD_S_PER_V,
 ) -> dict[str, object]:
     """Inverse of :func:`source_gains_to_params` for volts/unstated sets: torque form -> volts form.
 

@@ -74,12 +74,17 @@ class LoopNeeds:
     def from_config(cls, cfg) -> "LoopNeeds":
         """From a validated :class:`sepa.config.SepaConfig`."""
         rt, daq = cfg.loop.realtime, cfg.daq
-        return cls(rate_hz=cfg.loop.rate_hz, fifo_priority=rt.fifo_priority or None, lock_memory=rt.lock_memory,
-                   cpus=tuple(rt.cpus) if rt.cpus else None, backend=daq.backend,
-                   serial_port=daq.port if daq.backend == "ad512" else None,
-                   can_interface=daq.interface if daq.backend == "canbridge" else None,
-                   can_channel=daq.channel if daq.backend == "canbridge" else None,
-                   can_bitrate_bit_s=daq.canbridge.bitrate_bit_s if daq.backend == "canbridge" else None)
+        return cls(
+            rate_hz=cfg.loop.rate_hz,
+            fifo_priority=rt.fifo_priority or None,
+            lock_memory=rt.lock_memory,
+            cpus=tuple(rt.cpus) if rt.cpus else None,
+            backend=daq.backend,
+            serial_port=daq.port if daq.backend == "ad512" else None,
+            can_interface=daq.interface if daq.backend == "canbridge" else None,
+            can_channel=daq.channel if daq.backend == "canbridge" else None,
+            can_bitrate_bit_s=daq.canbridge.bitrate_bit_s if daq.backend == "canbridge" else None,
+        )
 
 
 @dataclass(frozen=True)
@@ -107,9 +112,13 @@ class ProcessLimits:
         caps = re.search(r"^CapEff:\s*([0-9a-fA-F]+)", status, re.M)
         eff = int(caps.group(1), 16) if caps else 0
         vm = re.search(r"^VmSize:\s*(\d+)\s*kB", status, re.M)
-        return cls(rtprio=lim(resource.RLIMIT_RTPRIO), memlock=lim(resource.RLIMIT_MEMLOCK),
-                   cap_sys_nice=bool(eff >> CAP_SYS_NICE & 1), cap_ipc_lock=bool(eff >> CAP_IPC_LOCK & 1),
-                   vm_size_bytes=int(vm.group(1)) * 1024 if vm else None)
+        return cls(
+            rtprio=lim(resource.RLIMIT_RTPRIO),
+            memlock=lim(resource.RLIMIT_MEMLOCK),
+            cap_sys_nice=bool(eff >> CAP_SYS_NICE & 1),
+            cap_ipc_lock=bool(eff >> CAP_IPC_LOCK & 1),
+            vm_size_bytes=int(vm.group(1)) * 1024 if vm else None,
+        )
 
 
 @dataclass(frozen=True)
@@ -117,14 +126,15 @@ class UnitLimits:
     """What the systemd unit grants the service (unit file plus drop-ins, the last setting wins)."""
 
     path: str
-    installed: bool                  #: found where systemd loads units (else the shipped copy)
-    rtprio: float | None             #: LimitRTPRIO soft value; None = not set (systemd's default, 0)
-    memlock: float | None            #: LimitMEMLOCK soft value, bytes; math.inf for infinity
+    installed: bool  #: found where systemd loads units (else the shipped copy)
+    rtprio: float | None  #: LimitRTPRIO soft value; None = not set (systemd's default, 0)
+    memlock: float | None  #: LimitMEMLOCK soft value, bytes; math.inf for infinity
     restrict_realtime: bool = False
     user: str | None = None
 
 
 # --- reading helpers ---------------------------------------------------------------------------
+
 
 def _read(path: Path) -> str | None:
     try:
@@ -211,9 +221,14 @@ def parse_unit(texts: list[str], path: str, installed: bool) -> UnitLimits:
         memlock = parse_systemd_size(values["LimitMEMLOCK"]) if values.get("LimitMEMLOCK") else None
     except ValueError as exc:
         raise ValueError(f"{path}: {exc}") from None
-    return UnitLimits(path=path, installed=installed, rtprio=rtprio, memlock=memlock,
-                      restrict_realtime=values.get("RestrictRealtime", "no").lower() in ("yes", "true", "1", "on"),
-                      user=values.get("User") or None)
+    return UnitLimits(
+        path=path,
+        installed=installed,
+        rtprio=rtprio,
+        memlock=memlock,
+        restrict_realtime=values.get("RestrictRealtime", "no").lower() in ("yes", "true", "1", "on"),
+        user=values.get("User") or None,
+    )
 
 
 def manager_defaults(root: Path) -> list[str]:
@@ -263,8 +278,9 @@ def read_can_details(channel: str) -> dict | None:
     if ip is None:
         return None
     try:
-        proc = subprocess.run([ip, "-details", "-json", "link", "show", channel], capture_output=True, text=True,
-                              timeout=5)
+        proc = subprocess.run(
+            [ip, "-details", "-json", "link", "show", channel], capture_output=True, text=True, timeout=5
+        )
         data = json.loads(proc.stdout) if proc.returncode == 0 else None
     except (OSError, subprocess.SubprocessError, ValueError):
         return None
@@ -272,6 +288,7 @@ def read_can_details(channel: str) -> dict | None:
 
 
 # --- the checks --------------------------------------------------------------------------------
+
 
 def check_kernel(root: Path) -> Finding:
     """PREEMPT_RT (ok), a preemptible kernel (warning), or one that does not preempt (problem)."""
@@ -287,15 +304,30 @@ def check_kernel(root: Path) -> Finding:
         mode_text = _read(root / "sys/kernel/debug/sched/preempt")
         mode = re.search(r"\((\w+)\)", mode_text or "")
         if mode and mode.group(1) in ("none", "voluntary"):
-            return Finding("kernel", PROBLEM, f"{release}: PREEMPT_DYNAMIC running preempt={mode.group(1)}, not real-time",
-                           "boot with preempt=full at least; better " + fix_rt, src + ", /sys/kernel/debug/sched/preempt")
+            return Finding(
+                "kernel",
+                PROBLEM,
+                f"{release}: PREEMPT_DYNAMIC running preempt={mode.group(1)}, not real-time",
+                "boot with preempt=full at least; better " + fix_rt,
+                src + ", /sys/kernel/debug/sched/preempt",
+            )
         running = f"running preempt={mode.group(1)}" if mode else "mode unknown (debugfs not readable)"
-        return Finding("kernel", WARNING, f"{release}: PREEMPT_DYNAMIC, {running}, not PREEMPT_RT: "
-                       "wake-ups of hundreds of µs to ms under load", fix_rt, src)
+        return Finding(
+            "kernel",
+            WARNING,
+            f"{release}: PREEMPT_DYNAMIC, {running}, not PREEMPT_RT: wake-ups of hundreds of µs to ms under load",
+            fix_rt,
+            src,
+        )
     if "PREEMPT" in tokens:
         return Finding("kernel", WARNING, f"{release}: PREEMPT (low-latency desktop), not PREEMPT_RT", fix_rt, src)
-    return Finding("kernel", PROBLEM, f"{release}: no kernel preemption (server kernel): wake-ups wait for "
-                   "system calls of other tasks to finish", fix_rt, src)
+    return Finding(
+        "kernel",
+        PROBLEM,
+        f"{release}: no kernel preemption (server kernel): wake-ups wait for system calls of other tasks to finish",
+        fix_rt,
+        src,
+    )
 
 
 def check_governor(root: Path) -> Finding:
@@ -304,15 +336,24 @@ def check_governor(root: Path) -> Finding:
     govs = {k: v for k, v in govs.items() if v}
     src = "/sys/devices/system/cpu/cpu*/cpufreq/scaling_governor"
     if not govs:
-        return Finding("governor", OK, "no cpufreq driver: this kernel does not scale the clock "
-                       "(fixed frequency, or a VM whose host decides)", "", src)
+        return Finding(
+            "governor",
+            OK,
+            "no cpufreq driver: this kernel does not scale the clock (fixed frequency, or a VM whose host decides)",
+            "",
+            src,
+        )
     other = {k: v for k, v in govs.items() if v != "performance"}
     if not other:
         return Finding("governor", OK, f"performance on all {len(govs)} CPUs", "", src)
     listed = ", ".join(f"{k} {v}" for k, v in other.items())
-    return Finding("governor", WARNING, f"{listed}: the clock ramps up only after the load, so cycles run slow "
-                   "and wake-ups from a low clock are late",
-                   "cpupower frequency-set -g performance (persist: cpufrequtils GOVERNOR=performance, or tuned)", src)
+    return Finding(
+        "governor",
+        WARNING,
+        f"{listed}: the clock ramps up only after the load, so cycles run slow and wake-ups from a low clock are late",
+        "cpupower frequency-set -g performance (persist: cpufrequtils GOVERNOR=performance, or tuned)",
+        src,
+    )
 
 
 def check_smt(root: Path) -> Finding:
@@ -320,9 +361,14 @@ def check_smt(root: Path) -> Finding:
     ctl = _read(root / "sys/devices/system/cpu/smt/control")
     src = "/sys/devices/system/cpu/smt/control"
     if ctl == "on":
-        return Finding("smt", WARNING, "on: a sibling hardware thread shares the loop's core (its caches and "
-                       "execution units), stretching compute and wake-up",
-                       "boot with nosmt (or: echo off > /sys/devices/system/cpu/smt/control)", src)
+        return Finding(
+            "smt",
+            WARNING,
+            "on: a sibling hardware thread shares the loop's core (its caches and "
+            "execution units), stretching compute and wake-up",
+            "boot with nosmt (or: echo off > /sys/devices/system/cpu/smt/control)",
+            src,
+        )
     if ctl in ("off", "forceoff"):
         return Finding("smt", OK, f"{ctl}", "", src)
     return Finding("smt", OK, f"{ctl or 'not reported'}: no SMT on this CPU", "", src)
@@ -339,24 +385,50 @@ def check_isolation(root: Path, needs: LoopNeeds) -> Finding:
     pinned = f"loop.realtime.cpus = {pins}" if pins else "loop not pinned (loop.realtime.cpus unset)"
     missing = [c for c in pins if c not in online]
     if missing:
-        return Finding("isolation", PROBLEM, f"{pinned} but CPU {format_cpulist(missing)} is not online "
-                       f"(online: {format_cpulist(online)}): the pinning is refused", "set loop.realtime.cpus to an "
-                       f"online, isolated CPU ({format_cpulist(isolated) or format_cpulist(online[-1:])})", src)
-    spare = (online[-1:] if online else [1])
+        return Finding(
+            "isolation",
+            PROBLEM,
+            f"{pinned} but CPU {format_cpulist(missing)} is not online "
+            f"(online: {format_cpulist(online)}): the pinning is refused",
+            "set loop.realtime.cpus to an "
+            f"online, isolated CPU ({format_cpulist(isolated) or format_cpulist(online[-1:])})",
+            src,
+        )
+    spare = online[-1:] if online else [1]
     if not isolated and len(online) < 2:
-        return Finding("isolation", WARNING, f"{iso}; one CPU online: other tasks share the loop's CPU",
-                       "use a machine with two or more CPUs, one of them isolated for the loop", src)
+        return Finding(
+            "isolation",
+            WARNING,
+            f"{iso}; one CPU online: other tasks share the loop's CPU",
+            "use a machine with two or more CPUs, one of them isolated for the loop",
+            src,
+        )
     if not isolated:
-        return Finding("isolation", WARNING, f"{iso}; {pinned}: other tasks share the loop's CPU",
-                       f"boot with isolcpus={format_cpulist(spare)} nohz_full={format_cpulist(spare)} "
-                       f"rcu_nocbs={format_cpulist(spare)} and set loop.realtime.cpus = {spare}", src)
+        return Finding(
+            "isolation",
+            WARNING,
+            f"{iso}; {pinned}: other tasks share the loop's CPU",
+            f"boot with isolcpus={format_cpulist(spare)} nohz_full={format_cpulist(spare)} "
+            f"rcu_nocbs={format_cpulist(spare)} and set loop.realtime.cpus = {spare}",
+            src,
+        )
     if not pins:
-        return Finding("isolation", WARNING, f"{iso}; {pinned}: the loop does not use the isolated CPU",
-                       f"set loop.realtime.cpus = [{isolated[-1]}]", src)
+        return Finding(
+            "isolation",
+            WARNING,
+            f"{iso}; {pinned}: the loop does not use the isolated CPU",
+            f"set loop.realtime.cpus = [{isolated[-1]}]",
+            src,
+        )
     outside = [c for c in pins if c not in isolated]
     if outside:
-        return Finding("isolation", WARNING, f"{iso}; {pinned}: CPU {format_cpulist(outside)} is not isolated",
-                       f"set loop.realtime.cpus = [{isolated[-1]}]", src)
+        return Finding(
+            "isolation",
+            WARNING,
+            f"{iso}; {pinned}: CPU {format_cpulist(outside)} is not isolated",
+            f"set loop.realtime.cpus = [{isolated[-1]}]",
+            src,
+        )
     return Finding("isolation", OK, f"{iso}; {pinned}", "", src)
 
 
@@ -391,9 +463,13 @@ def check_irq_affinity(root: Path, needs: LoopNeeds) -> Finding:
     if offenders:
         shown = ", ".join(offenders[:6]) + (f" and {len(offenders) - 6} more" if len(offenders) > 6 else "")
         keep = format_cpulist(set(_online(root)) - target) or "0"
-        return Finding("irq_affinity", WARNING, f"{len(offenders)} device interrupt(s) can run on CPU {cpus_text}: {shown}",
-                       f"for each: echo {keep} > /proc/irq/N/smp_affinity_list; irqbalance: "
-                       f"IRQBALANCE_BANNED_CPULIST={cpus_text}", src)
+        return Finding(
+            "irq_affinity",
+            WARNING,
+            f"{len(offenders)} device interrupt(s) can run on CPU {cpus_text}: {shown}",
+            f"for each: echo {keep} > /proc/irq/N/smp_affinity_list; irqbalance: IRQBALANCE_BANNED_CPULIST={cpus_text}",
+            src,
+        )
     return Finding("irq_affinity", OK, f"no device interrupt on CPU {cpus_text}", "", src)
 
 
@@ -422,27 +498,45 @@ def check_cpu_dma_latency(root: Path, needs: LoopNeeds) -> Finding:
     if qos is None:
         held = "unreadable"
     value = f"cpu_dma_latency {held}; deepest idle state allowed: {worst_name} ({worst:g} µs exit latency)"
-    fix = ("hold /dev/cpu_dma_latency at 0 while the daemon runs (tuned-adm profile latency-performance), "
-           "or boot with intel_idle.max_cstate=1 processor.max_cstate=1")
+    fix = (
+        "hold /dev/cpu_dma_latency at 0 while the daemon runs (tuned-adm profile latency-performance), "
+        "or boot with intel_idle.max_cstate=1 processor.max_cstate=1"
+    )
     if worst <= IDLE_EXIT_OK_US:
         return Finding("cpu_dma_latency", OK, value, "", src)
     if worst > needs.period_us / 10:
-        return Finding("cpu_dma_latency", PROBLEM, value + f": over a tenth of the {needs.period_us:g} µs period", fix, src)
+        return Finding(
+            "cpu_dma_latency", PROBLEM, value + f": over a tenth of the {needs.period_us:g} µs period", fix, src
+        )
     return Finding("cpu_dma_latency", WARNING, value, fix, src)
 
 
 def check_rt_throttling(root: Path) -> Finding:
     """sched_rt_runtime_us: off (-1) or ≥ 90 % of the period ok; 50–90 % warning; less problem."""
-    runtime, period = _read(root / "proc/sys/kernel/sched_rt_runtime_us"), _read(root / "proc/sys/kernel/sched_rt_period_us")
+    runtime, period = (
+        _read(root / "proc/sys/kernel/sched_rt_runtime_us"),
+        _read(root / "proc/sys/kernel/sched_rt_period_us"),
+    )
     src = "/proc/sys/kernel/sched_rt_{runtime,period}_us"
     try:
         rt, per = int(runtime), int(period or 1_000_000)
     except (TypeError, ValueError):
-        return Finding("rt_throttling", WARNING, f"unreadable (sched_rt_runtime_us {runtime!r})",
-                       "check /proc/sys/kernel/sched_rt_runtime_us", src)
+        return Finding(
+            "rt_throttling",
+            WARNING,
+            f"unreadable (sched_rt_runtime_us {runtime!r})",
+            "check /proc/sys/kernel/sched_rt_runtime_us",
+            src,
+        )
     if rt < 0:
-        return Finding("rt_throttling", OK, "off (sched_rt_runtime_us = -1): a runaway SCHED_FIFO thread is not "
-                       "stopped by the kernel; the systemd watchdog still restarts a stuck loop", "", src)
+        return Finding(
+            "rt_throttling",
+            OK,
+            "off (sched_rt_runtime_us = -1): a runaway SCHED_FIFO thread is not "
+            "stopped by the kernel; the systemd watchdog still restarts a stuck loop",
+            "",
+            src,
+        )
     share = rt / per
     value = f"SCHED_FIFO threads may use {share:.0%} of each {per / 1e6:g} s (sched_rt_runtime_us = {rt})"
     if share >= 0.9:
@@ -475,10 +569,14 @@ def check_rtprio(needs: LoopNeeds, process: ProcessLimits, unit: UnitLimits | No
     """RLIMIT_RTPRIO for the service: the systemd unit's LimitRTPRIO when a unit is found (that is
     what the service user gets), else this process's limit. Below fifo_priority: problem."""
     p = needs.fifo_priority
-    here = (f"this process: RLIMIT_RTPRIO soft {_fmt_limit(process.rtprio[0])}, "
-            f"CAP_SYS_NICE {'yes' if process.cap_sys_nice else 'no'}")
+    here = (
+        f"this process: RLIMIT_RTPRIO soft {_fmt_limit(process.rtprio[0])}, "
+        f"CAP_SYS_NICE {'yes' if process.cap_sys_nice else 'no'}"
+    )
     if not p:
-        return Finding("rlimit_rtprio", NA, "loop.realtime.fifo_priority unset: the loop runs SCHED_OTHER", "", "config")
+        return Finding(
+            "rlimit_rtprio", NA, "loop.realtime.fifo_priority unset: the loop runs SCHED_OTHER", "", "config"
+        )
     if unit is not None:
         src = f"{unit.path} LimitRTPRIO" + ("" if unit.installed else " (shipped unit; not installed)")
         granted = unit.rtprio if unit.rtprio is not None else 0
@@ -486,18 +584,33 @@ def check_rtprio(needs: LoopNeeds, process: ProcessLimits, unit: UnitLimits | No
         if unit.user in (None, "root"):
             return Finding("rlimit_rtprio", OK, value + "; the service runs as root (CAP_SYS_NICE)", "", src)
         if unit.restrict_realtime:
-            return Finding("rlimit_rtprio", PROBLEM, value + "; but RestrictRealtime=yes refuses SCHED_FIFO",
-                           f"set RestrictRealtime=no in {unit.path}", src)
+            return Finding(
+                "rlimit_rtprio",
+                PROBLEM,
+                value + "; but RestrictRealtime=yes refuses SCHED_FIFO",
+                f"set RestrictRealtime=no in {unit.path}",
+                src,
+            )
         if granted >= p:
             return Finding("rlimit_rtprio", OK, value, "", src)
-        return Finding("rlimit_rtprio", PROBLEM, value + ": SCHED_FIFO is refused, the loop runs SCHED_OTHER",
-                       f"set LimitRTPRIO={max(p, 90)} in [Service] of {unit.path} (systemctl daemon-reload)", src)
+        return Finding(
+            "rlimit_rtprio",
+            PROBLEM,
+            value + ": SCHED_FIFO is refused, the loop runs SCHED_OTHER",
+            f"set LimitRTPRIO={max(p, 90)} in [Service] of {unit.path} (systemctl daemon-reload)",
+            src,
+        )
     src = "this process (resource.getrlimit; no sepa.service found)"
     if process.cap_sys_nice or process.rtprio[0] >= p:
         return Finding("rlimit_rtprio", OK, f"{here}: SCHED_FIFO {p} permitted", "", src)
-    return Finding("rlimit_rtprio", PROBLEM, f"{here}: SCHED_FIFO {p} is refused, the loop runs SCHED_OTHER",
-                   f"install systemd/sepa.service (LimitRTPRIO=90), or for a shell: a line "
-                   f"'USER - rtprio {max(p, 90)}' in /etc/security/limits.d/sepa.conf", src)
+    return Finding(
+        "rlimit_rtprio",
+        PROBLEM,
+        f"{here}: SCHED_FIFO {p} is refused, the loop runs SCHED_OTHER",
+        f"install systemd/sepa.service (LimitRTPRIO=90), or for a shell: a line "
+        f"'USER - rtprio {max(p, 90)}' in /etc/security/limits.d/sepa.conf",
+        src,
+    )
 
 
 def check_memlock(needs: LoopNeeds, process: ProcessLimits, unit: UnitLimits | None) -> Finding:
@@ -524,8 +637,12 @@ def check_memlock(needs: LoopNeeds, process: ProcessLimits, unit: UnitLimits | N
     if math.isinf(limit):
         return Finding("rlimit_memlock", OK, f"{who}; {need}", "", src)
     if size is not None and limit < size:
-        return Finding("rlimit_memlock", PROBLEM, f"{who}; {need}: mlockall fails, page faults can stall the loop", fix, src)
-    return Finding("rlimit_memlock", WARNING, f"{who}; {need}: mlockall(MCL_FUTURE) fails once the daemon maps more", fix, src)
+        return Finding(
+            "rlimit_memlock", PROBLEM, f"{who}; {need}: mlockall fails, page faults can stall the loop", fix, src
+        )
+    return Finding(
+        "rlimit_memlock", WARNING, f"{who}; {need}: mlockall(MCL_FUTURE) fails once the daemon maps more", fix, src
+    )
 
 
 def check_swap(root: Path, needs: LoopNeeds) -> Finding:
@@ -539,10 +656,20 @@ def check_swap(root: Path, needs: LoopNeeds) -> Finding:
     value = f"swap on {', '.join(devices)} (swappiness {swappiness or '?'})"
     fix = "swapoff -a and remove the swap lines from /etc/fstab"
     if needs.lock_memory:
-        return Finding("swap", WARNING, value + ": the loop's memory is locked, but its recorder and the rest of "
-                       "the machine can stall on swap-in", fix, src)
-    return Finding("swap", PROBLEM, value + " and loop.realtime.lock_memory = false: the loop's pages can be swapped out",
-                   fix + " (or set loop.realtime.lock_memory = true)", src)
+        return Finding(
+            "swap",
+            WARNING,
+            value + ": the loop's memory is locked, but its recorder and the rest of the machine can stall on swap-in",
+            fix,
+            src,
+        )
+    return Finding(
+        "swap",
+        PROBLEM,
+        value + " and loop.realtime.lock_memory = false: the loop's pages can be swapped out",
+        fix + " (or set loop.realtime.lock_memory = true)",
+        src,
+    )
 
 
 def _resolve_under(root: Path, path: str, hops: int = 10) -> Path | None:
@@ -567,8 +694,13 @@ def check_serial_latency_timer(root: Path, needs: LoopNeeds) -> Finding:
         return Finding("serial_latency_timer", PROBLEM, "daq.port unset", "set daq.port (e.g. /dev/ttyUSB0)", "config")
     dev = _resolve_under(root, port)
     if dev is None:
-        return Finding("serial_latency_timer", PROBLEM, f"daq.port {port} does not exist (adapter unplugged, or the "
-                       "emulator not running)", f"plug in the adapter or point daq.port at it (ls /dev/serial/by-id/)", port)
+        return Finding(
+            "serial_latency_timer",
+            PROBLEM,
+            f"daq.port {port} does not exist (adapter unplugged, or the emulator not running)",
+            "plug in the adapter or point daq.port at it (ls /dev/serial/by-id/)",
+            port,
+        )
     tty = dev.name
     try:
         shown = "/" + str(dev.relative_to(root))
@@ -578,22 +710,35 @@ def check_serial_latency_timer(root: Path, needs: LoopNeeds) -> Finding:
     src = f"/sys/bus/usb-serial/devices/{tty}/latency_timer"
     text = _read(lt_path)
     if text is None:
-        return Finding("serial_latency_timer", OK, f"{port} → {shown}: no latency timer (not a USB serial adapter: "
-                       "native UART, CDC ACM or pty)", "", src)
+        return Finding(
+            "serial_latency_timer",
+            OK,
+            f"{port} → {shown}: no latency timer (not a USB serial adapter: native UART, CDC ACM or pty)",
+            "",
+            src,
+        )
     try:
         ms = int(text)
     except ValueError:
-        return Finding("serial_latency_timer", WARNING, f"{tty}: unreadable latency timer {text!r}",
-                       f"cat {src} (the adapter's driver, e.g. ftdi_sio, writes it)", src)
+        return Finding(
+            "serial_latency_timer",
+            WARNING,
+            f"{tty}: unreadable latency timer {text!r}",
+            f"cat {src} (the adapter's driver, e.g. ftdi_sio, writes it)",
+            src,
+        )
     period_ms = needs.period_us / 1000
     value = f"{port} → {shown}: latency timer {ms} ms (period {period_ms:g} ms)"
-    fix = (f"echo 1 > {src}; persist with a udev rule: ACTION==\"add\", SUBSYSTEM==\"usb-serial\", "
-           f"DRIVER==\"ftdi_sio\", ATTR{{latency_timer}}=\"1\"")
+    fix = (
+        f"echo 1 > {src}; persist with a udev rule: ACTION==\"add\", SUBSYSTEM==\"usb-serial\", "
+        f"DRIVER==\"ftdi_sio\", ATTR{{latency_timer}}=\"1\""
+    )
     if ms <= 1:
         return Finding("serial_latency_timer", OK, value, "", src)
     if ms >= period_ms:
-        return Finding("serial_latency_timer", PROBLEM, value + ": a short reply waits up to that long in the adapter",
-                       fix, src)
+        return Finding(
+            "serial_latency_timer", PROBLEM, value + ": a short reply waits up to that long in the adapter", fix, src
+        )
     return Finding("serial_latency_timer", WARNING, value + ": short replies are delayed", fix, src)
 
 
@@ -608,54 +753,101 @@ def check_can(root: Path, needs: LoopNeeds, details: dict | None) -> Finding:
     if needs.backend != "canbridge":
         return Finding("can", NA, f"daq.backend = {needs.backend!r}: no CAN link", "", "config")
     if needs.can_interface != "socketcan":
-        return Finding("can", NA, f"daq.interface = {needs.can_interface!r}: no CAN interface on this host "
-                       "(emulated or in another process)", "", "config")
+        return Finding(
+            "can",
+            NA,
+            f"daq.interface = {needs.can_interface!r}: no CAN interface on this host (emulated or in another process)",
+            "",
+            "config",
+        )
     ch, want = needs.can_channel, needs.can_bitrate_bit_s
     up_fix = f"ip link set {ch} up type can bitrate {want} restart-ms 100"
     src = f"/sys/class/net/{ch}/operstate, ip -details -json link show {ch}"
     net = root / "sys/class/net" / str(ch)
     if not net.exists():
-        return Finding("can", PROBLEM, f"no network interface {ch} (daq.channel)",
-                       "plug in the CAN adapter / load its driver (ip -br link shows the interfaces)", src)
+        return Finding(
+            "can",
+            PROBLEM,
+            f"no network interface {ch} (daq.channel)",
+            "plug in the CAN adapter / load its driver (ip -br link shows the interfaces)",
+            src,
+        )
     oper = _read(net / "operstate") or "unknown"
     if details is None:
-        return Finding("can", WARNING, f"{ch}: operstate {oper}; state and bitrate unknown (no `ip` to ask)",
-                       "install iproute2", src)
+        return Finding(
+            "can",
+            WARNING,
+            f"{ch}: operstate {oper}; state and bitrate unknown (no `ip` to ask)",
+            "install iproute2",
+            src,
+        )
     info = details.get("linkinfo") or {}
     kind = info.get("info_kind")
     data = info.get("info_data") or {}
     if kind == "vcan":
-        return Finding("can", WARNING, f"{ch} is a virtual CAN interface (vcan): no bus, no bitrate",
-                       "set daq.channel to the adapter's interface (e.g. can0)", src)
+        return Finding(
+            "can",
+            WARNING,
+            f"{ch} is a virtual CAN interface (vcan): no bus, no bitrate",
+            "set daq.channel to the adapter's interface (e.g. can0)",
+            src,
+        )
     if kind != "can":
-        return Finding("can", PROBLEM, f"{ch} is not a CAN interface (kind {kind!r})", "set daq.channel to the CAN adapter's interface", src)
+        return Finding(
+            "can",
+            PROBLEM,
+            f"{ch} is not a CAN interface (kind {kind!r})",
+            "set daq.channel to the CAN adapter's interface",
+            src,
+        )
     state = data.get("state", "unknown")
     bitrate = (data.get("bittiming") or {}).get("bitrate")
     value = f"{ch}: operstate {oper}, {state}, bitrate {bitrate} bit/s (configured {want})"
     if oper != "up" or "UP" not in details.get("flags", ["UP"]):
         return Finding("can", PROBLEM, value + ": the interface is down", up_fix, src)
     if state in ("BUS-OFF", "STOPPED"):
-        return Finding("can", PROBLEM, value, f"check wiring and termination, then: ip link set {ch} down; {up_fix}", src)
+        return Finding(
+            "can", PROBLEM, value, f"check wiring and termination, then: ip link set {ch} down; {up_fix}", src
+        )
     if bitrate != want:
-        return Finding("can", PROBLEM, value + ": not the configured bitrate",
-                       f"ip link set {ch} down; {up_fix} (or set daq.canbridge.bitrate_bit_s = {bitrate})", src)
+        return Finding(
+            "can",
+            PROBLEM,
+            value + ": not the configured bitrate",
+            f"ip link set {ch} down; {up_fix} (or set daq.canbridge.bitrate_bit_s = {bitrate})",
+            src,
+        )
     if state in CAN_STATES_WARN:
-        return Finding("can", WARNING, value + ": bus errors", "check wiring, termination (120 Ω at both ends) and the "
-                       "other nodes' bitrate", src)
+        return Finding(
+            "can",
+            WARNING,
+            value + ": bus errors",
+            "check wiring, termination (120 Ω at both ends) and the other nodes' bitrate",
+            src,
+        )
     if state not in CAN_STATES_OK:
         return Finding("can", WARNING, value + ": an unknown controller state", f"ip -details link show {ch}", src)
     return Finding("can", OK, value, "", src)
 
 
-def run_checks(root: Path, needs: LoopNeeds, process: ProcessLimits, unit: UnitLimits | None,
-               can_details: dict | None = None) -> list[Finding]:
+def run_checks(
+    root: Path, needs: LoopNeeds, process: ProcessLimits, unit: UnitLimits | None, can_details: dict | None = None
+) -> list[Finding]:
     """Every check, in the order docs/realtime.md prepares a rig PC."""
     root = Path(root)
     return [
-        check_kernel(root), check_governor(root), check_smt(root), check_isolation(root, needs),
-        check_irq_affinity(root, needs), check_cpu_dma_latency(root, needs), check_rt_throttling(root),
-        check_rtprio(needs, process, unit), check_memlock(needs, process, unit), check_swap(root, needs),
-        check_serial_latency_timer(root, needs), check_can(root, needs, can_details),
+        check_kernel(root),
+        check_governor(root),
+        check_smt(root),
+        check_isolation(root, needs),
+        check_irq_affinity(root, needs),
+        check_cpu_dma_latency(root, needs),
+        check_rt_throttling(root),
+        check_rtprio(needs, process, unit),
+        check_memlock(needs, process, unit),
+        check_swap(root, needs),
+        check_serial_latency_timer(root, needs),
+        check_can(root, needs, can_details),
     ]
 
 

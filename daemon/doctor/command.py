@@ -18,10 +18,13 @@ DESCRIPTION = (
     "and the CAN link the configuration uses, each ok / warning / problem with its fix. Then run the "
     "configured loop on the simulated backend in real time (drives never touched) and, when installed, "
     "cyclictest after it; report wake-up latency percentiles, maximum, late cycles and the margin at the "
-    "configured rate. docs/realtime.md: preparing a rig PC.")
-EPILOG = ("examples:\n  sepa doctor\n  sepa doctor --config /etc/sepa/sepa.toml --duration 60 --plot latency.png\n"
-          "  sepa doctor --duration 0 --json      # the checks only\n"
-          "exit status: 0 ready (warnings allowed), 1 problems found or the test failed, 2 bad usage")
+    "configured rate. docs/realtime.md: preparing a rig PC."
+)
+EPILOG = (
+    "examples:\n  sepa doctor\n  sepa doctor --config /etc/sepa/sepa.toml --duration 60 --plot latency.png\n"
+    "  sepa doctor --duration 0 --json      # the checks only\n"
+    "exit status: 0 ready (warnings allowed), 1 problems found or the test failed, 2 bad usage"
+)
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -29,10 +32,19 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.description = DESCRIPTION
     parser.epilog = EPILOG
     parser.formatter_class = argparse.RawDescriptionHelpFormatter
-    parser.add_argument("--config", metavar="FILE", help="TOML configuration whose rate, [loop.realtime] and "
-                        "[daq] link are checked (default: the embedded default)")
-    parser.add_argument("--duration", metavar="S", type=float, default=10.0,
-                        help="length of the latency test, s (default 10; 0 = the checks only)")
+    parser.add_argument(
+        "--config",
+        metavar="FILE",
+        help="TOML configuration whose rate, [loop.realtime] and "
+        "[daq] link are checked (default: the embedded default)",
+    )
+    parser.add_argument(
+        "--duration",
+        metavar="S",
+        type=float,
+        default=10.0,
+        help="length of the latency test, s (default 10; 0 = the checks only)",
+    )
     parser.add_argument("--json", action="store_true", help="print the report as one JSON object")
     parser.add_argument("--plot", metavar="FILE.png", help="write the latency histogram (log scale) to this PNG")
 
@@ -65,16 +77,25 @@ def run(args: argparse.Namespace) -> int:
     cfg = loaded.config
     needs = LoopNeeds.from_config(cfg)
     findings = host_checks(needs)
-    config = {"source": loaded.source, "rate_hz": cfg.loop.rate_hz, "period_us": needs.period_us,
-              "backend": cfg.daq.backend, "fifo_priority": needs.fifo_priority, "lock_memory": needs.lock_memory,
-              "cpus": list(needs.cpus) if needs.cpus else None}
+    config = {
+        "source": loaded.source,
+        "rate_hz": cfg.loop.rate_hz,
+        "period_us": needs.period_us,
+        "backend": cfg.daq.backend,
+        "fifo_priority": needs.fifo_priority,
+        "lock_memory": needs.lock_memory,
+        "cpus": list(needs.cpus) if needs.cpus else None,
+    }
 
     latency = error = plot = None
     verdict = None
     if duration > 0:
         if not args.json:
-            print(f"sepa doctor: running the loop for {duration:g} s at {cfg.loop.rate_hz:g} Hz (simulated backend)...",
-                  file=sys.stderr, flush=True)
+            print(
+                f"sepa doctor: running the loop for {duration:g} s at {cfg.loop.rate_hz:g} Hz (simulated backend)...",
+                file=sys.stderr,
+                flush=True,
+            )
         try:
             loop = lat.run_loop_latency(loaded, duration)
         except UsageError as exc:
@@ -86,8 +107,10 @@ def run(args: argparse.Namespace) -> int:
             verdict = lat.verdict(loop, cyclic)
             latency = report.latency_dict(loop, cyclic, verdict)
             if args.plot:
-                title = (f"sepa doctor: wake-up latency at {loop.rate_hz:g} Hz, {loop.duration_s:g} s, "
-                         f"kernel {report.host_dict()['kernel']}")
+                title = (
+                    f"sepa doctor: wake-up latency at {loop.rate_hz:g} Hz, {loop.duration_s:g} s, "
+                    f"kernel {report.host_dict()['kernel']}"
+                )
                 try:
                     report.plot_histogram(Path(args.plot), loop, cyclic, title)
                     plot = str(args.plot)

@@ -25,7 +25,8 @@ HISTOGRAM_US = 10000
 def find_cyclictest() -> str | None:
     """Path of an installed cyclictest (Debian/Ubuntu: package rt-tests), or None."""
     return shutil.which("cyclictest") or next(
-        (p for p in ("/usr/bin/cyclictest", "/usr/sbin/cyclictest") if os.access(p, os.X_OK)), None)
+        (p for p in ("/usr/bin/cyclictest", "/usr/sbin/cyclictest") if os.access(p, os.X_OK)), None
+    )
 
 
 @dataclass
@@ -73,28 +74,44 @@ def parse_cyclictest(text: str) -> CyclictestResult:
     if "Total" not in summary:
         raise ValueError("cyclictest output has no '# Total:' line (was it run with -h?)")
     overflows = summary.get("Histogram Overflows", 0)
-    return CyclictestResult(samples=summary["Total"] + overflows, histogram=hist, overflows=overflows,
-                            min_us=float(summary.get("Min Latencies", math.nan)),
-                            avg_us=float(summary.get("Avg Latencies", math.nan)),
-                            max_us=float(summary.get("Max Latencies", math.nan)))
+    return CyclictestResult(
+        samples=summary["Total"] + overflows,
+        histogram=hist,
+        overflows=overflows,
+        min_us=float(summary.get("Min Latencies", math.nan)),
+        avg_us=float(summary.get("Avg Latencies", math.nan)),
+        max_us=float(summary.get("Max Latencies", math.nan)),
+    )
 
 
-def cyclictest_command(path: str, loops: int, interval_us: int = 1000, priority: int = 80,
-                       extra: list[str] | None = None) -> list[str]:
-    return [path, "-m", "-p", str(priority), "-i", str(interval_us), "-l", str(loops), "-q",
-            "-h", str(HISTOGRAM_US)] + list(extra or [])
+def cyclictest_command(
+    path: str, loops: int, interval_us: int = 1000, priority: int = 80, extra: list[str] | None = None
+) -> list[str]:
+    return [
+        path,
+        "-m",
+        "-p",
+        str(priority),
+        "-i",
+        str(interval_us),
+        "-l",
+        str(loops),
+        "-q",
+        "-h",
+        str(HISTOGRAM_US),
+    ] + list(extra or [])
 
 
-def run_cyclictest(path: str, loops: int, extra: list[str] | None = None, interval_us: int = 1000,
-                   priority: int = 80) -> tuple[list[str], CyclictestResult]:
+def run_cyclictest(
+    path: str, loops: int, extra: list[str] | None = None, interval_us: int = 1000, priority: int = 80
+) -> tuple[list[str], CyclictestResult]:
     """Run cyclictest (bounded: killed if it overruns its expected time by 60 s).
 
     Raises RuntimeError (non-zero exit, with its error output), ValueError (unparsable output),
     OSError. On any exception, including KeyboardInterrupt, cyclictest is stopped first.
     """
     cmd = cyclictest_command(path, loops, interval_us, priority, extra)
-    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                            start_new_session=True)
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
     try:
         out, err = proc.communicate(timeout=loops * interval_us * 1e-6 * 1.5 + 60)
     except BaseException:

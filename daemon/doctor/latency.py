@@ -29,8 +29,8 @@ from pathlib import Path
 import numpy as np
 
 from sepa.config import LoadedConfig, load_config
-from sepa.errors import SepaError
 from sepa.doctor.cyclictest import CyclictestResult, find_cyclictest, run_cyclictest
+from sepa.errors import SepaError
 from sepa.loop import RunTask
 from sepa.recorder.reader import read_log
 from sepa.run import Runtime
@@ -57,18 +57,24 @@ class Distribution:
         v = np.asarray(values_us, dtype=float)
         if not len(v):
             return cls(0, {f"p{q:g}": math.nan for q in PERCENTILES}, math.nan, math.nan)
-        return cls(len(v), {f"p{q:g}": float(np.percentile(v, q)) for q in PERCENTILES}, float(v.max()), float(v.mean()))
+        return cls(
+            len(v), {f"p{q:g}": float(np.percentile(v, q)) for q in PERCENTILES}, float(v.max()), float(v.mean())
+        )
 
     def as_dict(self) -> dict:
-        return {"samples": self.samples, **{f"{k}_us": v for k, v in self.percentiles_us.items()},
-                "max_us": self.max_us, "mean_us": self.mean_us}
+        return {
+            "samples": self.samples,
+            **{f"{k}_us": v for k, v in self.percentiles_us.items()},
+            "max_us": self.max_us,
+            "mean_us": self.mean_us,
+        }
 
 
 def log2_histogram(values_us: np.ndarray, top_us: float | None = None) -> dict:
     """Counts in power-of-two bins [0, 1), [1, 2), [2, 4), … µs: a compact log-scale histogram."""
     v = np.asarray(values_us, dtype=float)
     top = max(float(v.max()) if len(v) else 1.0, top_us or 1.0, 1.0)
-    edges = [0.0] + [2.0 ** k for k in range(0, int(math.ceil(math.log2(top))) + 2)]
+    edges = [0.0] + [2.0**k for k in range(0, int(math.ceil(math.log2(top))) + 2)]
     counts, _ = np.histogram(np.clip(v, 0.0, None), bins=edges)
     return {"edges_us": edges, "counts": [int(c) for c in counts]}
 
@@ -84,11 +90,11 @@ class LoopLatency:
     compute_us: np.ndarray = field(repr=False)
     late_cycles: int
     missed_deadlines: int
-    fifo_priority: int | None   #: as configured; ``warnings`` says when it was refused
-    lock_memory: bool           #: as configured; ``warnings`` says when mlockall failed
-    cpus: list[int] | None      #: as configured
-    warnings: list[str]         #: what the real-time setup could not do, and the log reader's
-    trips: list[dict]           #: guard trips during the test (t_s, guard, reason)
+    fifo_priority: int | None  #: as configured; ``warnings`` says when it was refused
+    lock_memory: bool  #: as configured; ``warnings`` says when mlockall failed
+    cpus: list[int] | None  #: as configured
+    warnings: list[str]  #: what the real-time setup could not do, and the log reader's
+    trips: list[dict]  #: guard trips during the test (t_s, guard, reason)
     log_dropped: int
 
     @property
@@ -121,9 +127,9 @@ class CyclictestRun:
 
 @dataclass
 class Verdict:
-    status: str     #: ok / warning / problem (sepa.doctor.checks statuses)
-    text: str       #: one line: what the margin means at this rate
-    fix: str = ""   #: one line, empty when ok
+    status: str  #: ok / warning / problem (sepa.doctor.checks statuses)
+    text: str  #: one line: what the margin means at this rate
+    fix: str = ""  #: one line, empty when ok
 
 
 def forced_config(loaded: LoadedConfig) -> LoadedConfig:
@@ -154,11 +160,20 @@ def run_loop_latency(loaded: LoadedConfig, duration_s: float, log_dir: Path | No
         raise SepaError(f"the latency test's log has no cycle ({'; '.join(log.warnings) or 'nothing recorded'})")
     rtp = forced.config.loop.realtime
     return LoopLatency(
-        rate_hz=rt.rate_hz, period_us=1e6 / rt.rate_hz, duration_s=duration_s,
-        latency_us=c["latency_s"] * 1e6, compute_us=c["compute_s"] * 1e6,
-        late_cycles=int(np.count_nonzero(c["missed_deadlines"])), missed_deadlines=int(c["missed_deadlines"].sum()),
-        fifo_priority=rtp.fifo_priority or None, lock_memory=rtp.lock_memory, cpus=rtp.cpus,
-        warnings=list(rt.warnings) + list(log.warnings), trips=trips(log.events), log_dropped=int(result.dropped))
+        rate_hz=rt.rate_hz,
+        period_us=1e6 / rt.rate_hz,
+        duration_s=duration_s,
+        latency_us=c["latency_s"] * 1e6,
+        compute_us=c["compute_s"] * 1e6,
+        late_cycles=int(np.count_nonzero(c["missed_deadlines"])),
+        missed_deadlines=int(c["missed_deadlines"].sum()),
+        fifo_priority=rtp.fifo_priority or None,
+        lock_memory=rtp.lock_memory,
+        cpus=rtp.cpus,
+        warnings=list(rt.warnings) + list(log.warnings),
+        trips=trips(log.events),
+        log_dropped=int(result.dropped),
+    )
 
 
 def run_cyclictest_beside(loop: LoopLatency, priority: int | None, cpus: list[int] | None) -> CyclictestRun:
@@ -181,22 +196,28 @@ def verdict(loop: LoopLatency, cyclic: CyclictestRun | None = None) -> Verdict:
     problem: no margin, or late cycles. Says whether the host's own wake-up (cyclictest) explains it."""
     period, margin = loop.period_us, loop.margin_us
     wake, comp = float(loop.latency_us.max()), float(loop.compute_us.max())
-    text = (f"at {loop.rate_hz:g} Hz (period {period:.0f} µs): worst wake-up {wake:.0f} µs + worst compute "
-            f"{comp:.0f} µs leaves a margin of {margin:.0f} µs ({margin / period:.0%} of the period)")
+    text = (
+        f"at {loop.rate_hz:g} Hz (period {period:.0f} µs): worst wake-up {wake:.0f} µs + worst compute "
+        f"{comp:.0f} µs leaves a margin of {margin:.0f} µs ({margin / period:.0%} of the period)"
+    )
     if loop.late_cycles:
         text += f"; {loop.late_cycles} late cycle(s) ({loop.missed_deadlines} deadlines skipped)"
     host = ""
     if cyclic is not None and cyclic.result is not None:
         ct = cyclic.result
         host_share = ct.max_us / wake if wake > 0 else math.nan
-        host = (f"; cyclictest's worst wake-up {ct.max_us:.0f} µs is {host_share:.0%} of the loop's: "
-                + ("the host's scheduling causes it" if host_share >= 0.5 else "the host wakes faster than the loop: "
-                   "look at the loop's process (the recorder, Python, memory)"))
+        host = f"; cyclictest's worst wake-up {ct.max_us:.0f} µs is {host_share:.0%} of the loop's: " + (
+            "the host's scheduling causes it"
+            if host_share >= 0.5
+            else "the host wakes faster than the loop: look at the loop's process (the recorder, Python, memory)"
+        )
     if margin > MARGIN_OK_SHARE * period and not loop.late_cycles:
         return Verdict("ok", text + host)
-    fix = ("prepare the host (docs/realtime.md: PREEMPT_RT, isolated CPU pinned, performance governor), "
-           f"or lower loop.rate_hz (the worst cycle, {loop.worst_cycle_us:.0f} µs, fits "
-           f"{1e6 / max(loop.worst_cycle_us / (1 - MARGIN_OK_SHARE), 1.0):.0f} Hz with a fifth to spare)")
+    fix = (
+        "prepare the host (docs/realtime.md: PREEMPT_RT, isolated CPU pinned, performance governor), "
+        f"or lower loop.rate_hz (the worst cycle, {loop.worst_cycle_us:.0f} µs, fits "
+        f"{1e6 / max(loop.worst_cycle_us / (1 - MARGIN_OK_SHARE), 1.0):.0f} Hz with a fifth to spare)"
+    )
     if margin > 0 and not loop.late_cycles:
         return Verdict("warning", text + host, fix)
     return Verdict("problem", text + host, fix)

@@ -24,7 +24,9 @@ _RANK = {OK: 0, NA: 0, WARNING: 1, PROBLEM: 2}
 
 def overall(findings: list[Finding], verdict: Verdict | None, latency_failed: bool = False) -> str:
     """The worst status of the checks and the latency verdict (a failed test is a problem)."""
-    statuses = [f.status for f in findings] + ([verdict.status] if verdict else []) + ([PROBLEM] if latency_failed else [])
+    statuses = (
+        [f.status for f in findings] + ([verdict.status] if verdict else []) + ([PROBLEM] if latency_failed else [])
+    )
     worst = max((_RANK[s] for s in statuses), default=0)
     return {0: OK, 1: WARNING, 2: PROBLEM}[worst]
 
@@ -45,21 +47,39 @@ def cyclictest_dict(run: CyclictestRun, period_us: float) -> dict:
     out: dict = {"status": run.status, "command": " ".join(run.command) if run.command else None}
     ct = run.result
     if ct is not None:
-        out.update({"samples": ct.samples, **{f"p{q:g}_us": ct.percentile_us(q) for q in (50, 90, 99, 99.9)},
-                    "min_us": ct.min_us, "avg_us": ct.avg_us, "max_us": ct.max_us,
-                    "overflows_over_10ms": ct.overflows, "late_cycles": ct.late(period_us)})
+        out.update(
+            {
+                "samples": ct.samples,
+                **{f"p{q:g}_us": ct.percentile_us(q) for q in (50, 90, 99, 99.9)},
+                "min_us": ct.min_us,
+                "avg_us": ct.avg_us,
+                "max_us": ct.max_us,
+                "overflows_over_10ms": ct.overflows,
+                "late_cycles": ct.late(period_us),
+            }
+        )
     return out
 
 
 def latency_dict(loop: LoopLatency, cyclic: CyclictestRun | None, verdict: Verdict) -> dict:
     return {
-        "duration_s": loop.duration_s, "rate_hz": loop.rate_hz, "period_us": loop.period_us, "forced": FORCED,
+        "duration_s": loop.duration_s,
+        "rate_hz": loop.rate_hz,
+        "period_us": loop.period_us,
+        "forced": FORCED,
         "realtime": {"fifo_priority": loop.fifo_priority, "lock_memory": loop.lock_memory, "cpus": loop.cpus},
-        "loop": {"wakeup": loop.wakeup.as_dict(), "compute": loop.compute.as_dict(),
-                 "late_cycles": loop.late_cycles, "missed_deadlines": loop.missed_deadlines,
-                 "worst_cycle_us": loop.worst_cycle_us, "margin_us": loop.margin_us,
-                 "histogram": log2_histogram(loop.latency_us), "warnings": loop.warnings, "trips": loop.trips,
-                 "log_dropped": loop.log_dropped},
+        "loop": {
+            "wakeup": loop.wakeup.as_dict(),
+            "compute": loop.compute.as_dict(),
+            "late_cycles": loop.late_cycles,
+            "missed_deadlines": loop.missed_deadlines,
+            "worst_cycle_us": loop.worst_cycle_us,
+            "margin_us": loop.margin_us,
+            "histogram": log2_histogram(loop.latency_us),
+            "warnings": loop.warnings,
+            "trips": loop.trips,
+            "log_dropped": loop.log_dropped,
+        },
         "cyclictest": cyclictest_dict(cyclic, loop.period_us) if cyclic is not None else None,
         "verdict": {"status": verdict.status, "text": verdict.text, "fix": verdict.fix},
     }
@@ -70,21 +90,43 @@ def host_dict() -> dict:
         load = list(os.getloadavg())
     except OSError:
         load = None
-    return {"hostname": platform.node(), "kernel": platform.release(), "cpus": os.cpu_count(),
-            "python": platform.python_version(), "load_average": load,
-            "time_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}
+    return {
+        "hostname": platform.node(),
+        "kernel": platform.release(),
+        "cpus": os.cpu_count(),
+        "python": platform.python_version(),
+        "load_average": load,
+        "time_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+    }
 
 
-def document(config: dict, findings: list[Finding], latency: dict | None, latency_error: str | None,
-             plot: str | None, status: str) -> dict:
+def document(
+    config: dict,
+    findings: list[Finding],
+    latency: dict | None,
+    latency_error: str | None,
+    plot: str | None,
+    status: str,
+) -> dict:
     """The whole `sepa doctor --json` object."""
     counts = {s: sum(f.status == s for f in findings) for s in STATUSES}
-    return _finite({"sepa_version": __version__, "host": host_dict(), "config": config,
-                    "checks": [f.as_dict() for f in findings], "check_counts": counts,
-                    "latency": latency, "latency_error": latency_error, "plot": plot, "status": status})
+    return _finite(
+        {
+            "sepa_version": __version__,
+            "host": host_dict(),
+            "config": config,
+            "checks": [f.as_dict() for f in findings],
+            "check_counts": counts,
+            "latency": latency,
+            "latency_error": latency_error,
+            "plot": plot,
+            "status": status,
+        }
+    )
 
 
 # --- text ---------------------------------------------------------------------------------------
+
 
 def _us(x: float | None) -> str:
     return "—" if x is None or not math.isfinite(x) else f"{x:.0f}" if x >= 100 else f"{x:.1f}"
@@ -92,8 +134,11 @@ def _us(x: float | None) -> str:
 
 def format_text(doc: dict) -> str:
     cfg = doc["config"]
-    lines = [f"sepa doctor: this host for the real-time loop (config {cfg['source']}, {cfg['rate_hz']:g} Hz, "
-             f"backend {cfg['backend']})", ""]
+    lines = [
+        f"sepa doctor: this host for the real-time loop (config {cfg['source']}, {cfg['rate_hz']:g} Hz, "
+        f"backend {cfg['backend']})",
+        "",
+    ]
     width = max(len(c["item"]) for c in doc["checks"]) if doc["checks"] else 10
     for c in doc["checks"]:
         lines.append(f"  {c['status']:<8} {c['item']:<{width}}  {c['value']}")
@@ -103,26 +148,50 @@ def format_text(doc: dict) -> str:
     if lat is not None:
         rtp = lat["realtime"]
         sched = f"SCHED_FIFO {rtp['fifo_priority']}" if rtp["fifo_priority"] else "SCHED_OTHER"
-        lines += ["", f"Latency test: {lat['duration_s']:g} s of the configured loop at {lat['rate_hz']:g} Hz "
-                  f"({', '.join(lat['forced'])}; {sched}, lock_memory {str(rtp['lock_memory']).lower()}, "
-                  f"cpus {rtp['cpus'] or 'not pinned'}), read back from its MCAP log", ""]
+        lines += [
+            "",
+            f"Latency test: {lat['duration_s']:g} s of the configured loop at {lat['rate_hz']:g} Hz "
+            f"({', '.join(lat['forced'])}; {sched}, lock_memory {str(rtp['lock_memory']).lower()}, "
+            f"cpus {rtp['cpus'] or 'not pinned'}), read back from its MCAP log",
+            "",
+        ]
         head = ["", "samples", "p50", "p90", "p99", "p99.9", "max", "late"]
         rows = []
         loop = lat["loop"]
-        for label, d, late in (("loop wake-up µs", loop["wakeup"], loop["late_cycles"]),
-                               ("loop compute µs", loop["compute"], "")):
-            rows.append([label, str(d["samples"]), *(_us(d[f"p{q}_us"]) for q in ("50", "90", "99", "99.9")),
-                         _us(d["max_us"]), str(late)])
+        for label, d, late in (
+            ("loop wake-up µs", loop["wakeup"], loop["late_cycles"]),
+            ("loop compute µs", loop["compute"], ""),
+        ):
+            rows.append(
+                [
+                    label,
+                    str(d["samples"]),
+                    *(_us(d[f"p{q}_us"]) for q in ("50", "90", "99", "99.9")),
+                    _us(d["max_us"]),
+                    str(late),
+                ]
+            )
         ct = lat["cyclictest"]
         if ct and ct.get("samples") is not None:
-            rows.append(["cyclictest µs", str(ct["samples"]), *(_us(ct[f"p{q}_us"]) for q in ("50", "90", "99", "99.9")),
-                         _us(ct["max_us"]), str(ct["late_cycles"])])
+            rows.append(
+                [
+                    "cyclictest µs",
+                    str(ct["samples"]),
+                    *(_us(ct[f"p{q}_us"]) for q in ("50", "90", "99", "99.9")),
+                    _us(ct["max_us"]),
+                    str(ct["late_cycles"]),
+                ]
+            )
         widths = [max(len(r[i]) for r in rows + [head]) for i in range(len(head))]
         for r in [head] + rows:
-            lines.append("  " + "  ".join(s.ljust(widths[i]) if i == 0 else s.rjust(widths[i]) for i, s in enumerate(r)))
+            lines.append(
+                "  " + "  ".join(s.ljust(widths[i]) if i == 0 else s.rjust(widths[i]) for i, s in enumerate(r))
+            )
         if ct:
-            lines.append(f"  cyclictest: {ct['command'] or ct['status']}" + (" (run after the loop, same cycles)"
-                                                                               if ct["command"] else ""))
+            lines.append(
+                f"  cyclictest: {ct['command'] or ct['status']}"
+                + (" (run after the loop, same cycles)" if ct["command"] else "")
+            )
         for w in loop["warnings"]:
             lines.append(f"  warning from the loop: {w}")
         for t in loop["trips"]:
@@ -136,12 +205,16 @@ def format_text(doc: dict) -> str:
     if doc["plot"]:
         lines.append(f"  histogram: {doc['plot']}")
     n = doc["check_counts"]
-    lines += ["", f"Overall: {doc['status']} ({n[OK]} ok, {n[WARNING]} warning, {n[PROBLEM]} problem, "
-              f"{n[NA]} n/a among the checks)"]
+    lines += [
+        "",
+        f"Overall: {doc['status']} ({n[OK]} ok, {n[WARNING]} warning, {n[PROBLEM]} problem, "
+        f"{n[NA]} n/a among the checks)",
+    ]
     return "\n".join(lines)
 
 
 # --- plot ---------------------------------------------------------------------------------------
+
 
 def plot_histogram(path: Path, loop: LoopLatency, cyclic: CyclictestRun | None, title: str) -> None:
     """Wake-up latency histogram, counts on a log scale (as LinuxCNC's latency-histogram): the
@@ -168,8 +241,12 @@ def plot_histogram(path: Path, loop: LoopLatency, cyclic: CyclictestRun | None, 
     if ct is not None:
         us = np.arange(HISTOGRAM_US)
         counts, _ = np.histogram(us, bins=edges, weights=ct.histogram)
-        ax.step(centres, np.maximum(counts, FLOOR), where="mid",
-                label=f"cyclictest wake-up (n={ct.samples}, {ct.overflows} over 10 ms)")
+        ax.step(
+            centres,
+            np.maximum(counts, FLOOR),
+            where="mid",
+            label=f"cyclictest wake-up (n={ct.samples}, {ct.overflows} over 10 ms)",
+        )
     ax.axvline(loop.period_us, color="red", linestyle="--", label=f"period {loop.period_us:.0f} µs")
     ax.set_yscale("log")
     ax.set_ylim(bottom=0.8)  # empty bins drawn at FLOOR, below the axis: single cycles stay visible

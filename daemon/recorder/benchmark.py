@@ -42,8 +42,12 @@ class CycleSource:
         self.values[CYCLE_OFFSETS["state"][0]] = 3
         self.values[CYCLE_OFFSETS["drive_enable"][0]] = 1
         self.noise = np.random.default_rng(seed).standard_normal(4096).tolist()
-        self.float_slots = [i for name, (start, count) in CYCLE_OFFSETS.items() if name not in UINT
-                            and name not in ("t_s",) for i in range(start, start + count)]
+        self.float_slots = [
+            i
+            for name, (start, count) in CYCLE_OFFSETS.items()
+            if name not in UINT and name not in ("t_s",)
+            for i in range(start, start + count)
+        ]
 
     def at(self, i: int) -> list:
         v = self.values
@@ -85,9 +89,14 @@ def put_cost(directory: Path, bursts: int = 20, burst: int = 20000) -> dict:
         t0 = clock()
         empty.append(clock() - t0)
     a = np.array(samples) / 1000.0
-    return {"put_cycle_us_p50": float(np.percentile(a, 50)), "put_cycle_us_p99": float(np.percentile(a, 99)),
-            "put_cycle_us_max": float(a.max()), "timer_overhead_us_p50": float(np.median(empty)) / 1000.0,
-            "samples": len(a), "dropped": result.dropped}
+    return {
+        "put_cycle_us_p50": float(np.percentile(a, 50)),
+        "put_cycle_us_p99": float(np.percentile(a, 99)),
+        "put_cycle_us_max": float(a.max()),
+        "timer_overhead_us_p50": float(np.median(empty)) / 1000.0,
+        "samples": len(a),
+        "dropped": result.dropped,
+    }
 
 
 def throughput_and_decode(directory: Path, records: int) -> dict:
@@ -108,9 +117,18 @@ def throughput_and_decode(directory: Path, records: int) -> dict:
     t_read = time.perf_counter() - t1
     assert len(log.cycles) == records, (len(log.cycles), records)
     raw = records * log.cycles.dtype.itemsize
-    return {"records": records, "writer_records_per_s": records / t_write, "producer_s": t_put,
-            "write_total_s": t_write, "file_bytes": size, "raw_bytes": raw, "compression_ratio": raw / size,
-            "read_log_s": t_read, "read_log_records_per_s": records / t_read, "errors": result.errors}
+    return {
+        "records": records,
+        "writer_records_per_s": records / t_write,
+        "producer_s": t_put,
+        "write_total_s": t_write,
+        "file_bytes": size,
+        "raw_bytes": raw,
+        "compression_ratio": raw / size,
+        "read_log_s": t_read,
+        "read_log_records_per_s": records / t_read,
+        "errors": result.errors,
+    }
 
 
 def paced(directory: Path, rate_hz: float, seconds: float) -> dict:
@@ -147,10 +165,18 @@ def paced(directory: Path, rate_hz: float, seconds: float) -> dict:
         gc.enable()
     result = rec.close()
     us = costs * 1e6
-    return {"rate_hz": rate_hz, "seconds": seconds, "records": n, "dropped": dropped,
-            "written": result.records, "late_cycles": late, "put_cycle_us_p50": float(np.percentile(us, 50)),
-            "put_cycle_us_p99": float(np.percentile(us, 99)), "put_cycle_us_max": float(us.max()),
-            "errors": result.errors}
+    return {
+        "rate_hz": rate_hz,
+        "seconds": seconds,
+        "records": n,
+        "dropped": dropped,
+        "written": result.records,
+        "late_cycles": late,
+        "put_cycle_us_p50": float(np.percentile(us, 50)),
+        "put_cycle_us_p99": float(np.percentile(us, 99)),
+        "put_cycle_us_max": float(us.max()),
+        "errors": result.errors,
+    }
 
 
 def startup(directory: Path, n: int = 5) -> dict:

@@ -54,6 +54,7 @@ STATUS_JSON_SCHEMA = json.dumps(
     indent=1,
 )
 
+
 def part_path(first: Path, index: int) -> Path:
     """Path of part ``index`` of the run whose first part is ``first`` (``<stem>.mcap``).
 
@@ -62,4 +63,3 @@ def part_path(first: Path, index: int) -> Path:
     if index == 0:
         return first
     return first.with_name(f"{first.name[: -len('.mcap')]}.{index:03d}.mcap")
-

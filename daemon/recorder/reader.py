@@ -56,16 +56,30 @@ except ImportError:  # pragma: no cover - mcap depends on it
 MCAP_MAGIC = b"\x89MCAP0\r\n"
 #: what a corrupt or cut record can raise while it is parsed or decompressed
 _RECORD_ERRORS: tuple[type[BaseException], ...] = (
-    McapError, struct.error, ValueError, UnicodeDecodeError, KeyError, IndexError, RuntimeError, EOFError,
+    McapError,
+    struct.error,
+    ValueError,
+    UnicodeDecodeError,
+    KeyError,
+    IndexError,
+    RuntimeError,
+    EOFError,
 ) + ((zstandard.ZstdError,) if zstandard is not None else ())
 _OPLEN = struct.Struct("<BQ")
 _MSG_HDR = struct.Struct("<HIQQ")  # channel id, sequence, log time, publish time
 _U16 = struct.Struct("<H")
 #: one Message record of a /sepa/cycle message, as stored inside a chunk
-CYCLE_MESSAGE_DTYPE = np.dtype([
-    ("op", "u1"), ("len", "<u8"), ("ch", "<u2"), ("seq", "<u4"), ("log", "<u8"), ("pub", "<u8"),
-    ("payload", CYCLE_DTYPE),
-])
+CYCLE_MESSAGE_DTYPE = np.dtype(
+    [
+        ("op", "u1"),
+        ("len", "<u8"),
+        ("ch", "<u2"),
+        ("seq", "<u4"),
+        ("log", "<u8"),
+        ("pub", "<u8"),
+        ("payload", CYCLE_DTYPE),
+    ]
+)
 _CYCLE_MESSAGE_BYTES = CYCLE_MESSAGE_DTYPE.itemsize
 _CYCLE_BODY_BYTES = _CYCLE_MESSAGE_BYTES - 9
 
@@ -107,8 +121,8 @@ class Log:
     #: cycle records missing where damaged ranges were skipped (the gap in cycle numbers there)
     records_lost_to_damage: int = 0
     duplicates_dropped: int = 0  #: cycle records whose cycle number was already read (dropped)
-    reordered: int = 0           #: cycle records that were out of cycle-number order (put back)
-    expected_cycles: int = 0     #: cycle records the intact summaries count (0: unknown)
+    reordered: int = 0  #: cycle records that were out of cycle-number order (put back)
+    expected_cycles: int = 0  #: cycle records the intact summaries count (0: unknown)
     salvaged: dict | None = None  #: the ``sepa.salvage`` metadata when this file was salvaged
 
     @property
@@ -166,7 +180,7 @@ class _CycleSink:
         self.count = 0
         self.last_t_s: float | None = None
         self.last_cycle: int | None = None  #: cycle number of the last record added
-        self.lost_to_damage = 0              #: cycle numbers skipped across damaged ranges
+        self.lost_to_damage = 0  #: cycle numbers skipped across damaged ranges
         self._gap = False
         self._rows = _alloc_rows(max(expected, 1024) if keep else 0)
 
@@ -193,7 +207,7 @@ class _CycleSink:
         self.last_cycle = struct.unpack_from("<Q", rows[-1, 4:12].tobytes())[0]
         if self.keep:
             self._reserve(k)
-            self._rows[self.count: self.count + k] = rows
+            self._rows[self.count : self.count + k] = rows
         self.count += k
 
     def add_bytes(self, data: bytes) -> None:
@@ -245,8 +259,19 @@ class _Handled(_Skipped):
 
 
 #: records the sepa writer puts in a data section (anything else there is damage)
-_DATA_OPS = frozenset({Opcode.HEADER, Opcode.SCHEMA, Opcode.CHANNEL, Opcode.MESSAGE, Opcode.CHUNK,
-                       Opcode.MESSAGE_INDEX, Opcode.ATTACHMENT, Opcode.METADATA, Opcode.DATA_END})
+_DATA_OPS = frozenset(
+    {
+        Opcode.HEADER,
+        Opcode.SCHEMA,
+        Opcode.CHANNEL,
+        Opcode.MESSAGE,
+        Opcode.CHUNK,
+        Opcode.MESSAGE_INDEX,
+        Opcode.ATTACHMENT,
+        Opcode.METADATA,
+        Opcode.DATA_END,
+    }
+)
 _COMPRESSIONS = ("zstd", "lz4", "")
 #: a chunk claiming to decompress to more than this is damaged (the recorder writes ~1 MiB chunks)
 _MAX_CHUNK_BYTES = 1 << 30
@@ -262,8 +287,14 @@ class FileScan:
     salvage copies); ``damage`` the ranges that were skipped and why.
     """
 
-    def __init__(self, path: Path, decode: bool = True, validate_crcs: bool = True,
-                 sink: "_CycleSink | None" = None, peek: bool = False):
+    def __init__(
+        self,
+        path: Path,
+        decode: bool = True,
+        validate_crcs: bool = True,
+        sink: "_CycleSink | None" = None,
+        peek: bool = False,
+    ):
         self.path = Path(path)
         self.peek = peek  # stop at the first chunk: header, metadata, attachments only
         self.expected_cycles = 0  # from the summary's statistics, 0 when unknown
@@ -285,23 +316,23 @@ class FileScan:
         self.status: list[dict] = []
         self.cycle_channel: int | None = None
         self.data_end: int | None = None  #: offset of the DataEnd record
-        self.data_crc = 0                  #: the DataEnd's data-section CRC (0: not written)
-        self.good_end = 0                  #: end of the last data-section record read
+        self.data_crc = 0  #: the DataEnd's data-section CRC (0: not written)
+        self.good_end = 0  #: end of the last data-section record read
         self.footer_ok = False
         self.truncated = False
         self.bytes_lost = 0
         self.warnings: list[str] = []
-        self.spans: list[tuple[int, int]] = []   #: (start, end) of each intact data-section record
-        self.damage: list[dict] = []             #: {"file", "offset", "length", "what"} per skip
+        self.spans: list[tuple[int, int]] = []  #: (start, end) of each intact data-section record
+        self.damage: list[dict] = []  #: {"file", "offset", "length", "what"} per skip
         self.duplicate_chunks = 0
-        self._summary_start: int | None = None   #: from an intact footer
+        self._summary_start: int | None = None  #: from an intact footer
         self._summary_schemas: dict[int, Schema] = {}
         self._summary_channels: dict[int, Channel] = {}
-        self._fallback_schemas: dict[int, Schema] = {}    # from a summary failing its CRC
+        self._fallback_schemas: dict[int, Schema] = {}  # from a summary failing its CRC
         self._fallback_channels: dict[int, Channel] = {}
         self._seen_chunks: set[tuple[int, int, int, int]] = set()
         self._index_target: ChunkInfo | None = None  # the chunk the next message indexes belong to
-        self._index_data: bytes | None = None         # and its decompressed records
+        self._index_data: bytes | None = None  # and its decompressed records
         self._warned: set[str] = set()
 
     # -- entry -----------------------------------------------------------------------------------
@@ -353,10 +384,18 @@ class FileScan:
                 f.seek(summary_start)
                 summary = f.read(footer_at - summary_start)
                 if zlib.crc32(tail[:25], zlib.crc32(summary)) != crc:
-                    self.damage.append({"file": str(self.path), "offset": summary_start,
-                                        "length": footer_at - summary_start, "what": "a summary that fails its CRC"})
-                    self.warnings.append(f"{self.path}: the summary section fails its CRC: not used (the "
-                                         "records are read from the data section)")
+                    self.damage.append(
+                        {
+                            "file": str(self.path),
+                            "offset": summary_start,
+                            "length": footer_at - summary_start,
+                            "what": "a summary that fails its CRC",
+                        }
+                    )
+                    self.warnings.append(
+                        f"{self.path}: the summary section fails its CRC: not used (the "
+                        "records are read from the data section)"
+                    )
                     # its schema and channel records may still be whole: candidates, used only for
                     # sepa's own topics when the data section's are lost (see _adopt_summary_channels)
                     self._fallback_schemas, self._fallback_channels, _ = _summary_records(summary)
@@ -381,10 +420,12 @@ class FileScan:
                 return
             wrong = sum(a != b for a, b in zip(magic, MCAP_MAGIC))
             if len(magic) == 9 and wrong <= 2 and magic[8] == Opcode.HEADER:  # a damaged magic
-                self.damage.append({"file": str(self.path), "offset": 0, "length": 8,
-                                    "what": f"a damaged MCAP magic {magic[:8]!r}"})
-                self.warnings.append(f"{self.path}: the MCAP magic is damaged ({magic[:8]!r}) but an MCAP "
-                                     "header follows it: read on")
+                self.damage.append(
+                    {"file": str(self.path), "offset": 0, "length": 8, "what": f"a damaged MCAP magic {magic[:8]!r}"}
+                )
+                self.warnings.append(
+                    f"{self.path}: the MCAP magic is damaged ({magic[:8]!r}) but an MCAP header follows it: read on"
+                )
             else:
                 raise LogReadError(f"{self.path} is not an MCAP file (bad magic {magic[:8]!r})")
         pos = len(MCAP_MAGIC)
@@ -481,7 +522,7 @@ class FileScan:
 
     def _chunk_at(self, f, at: int, window: bytes, i: int, limit: int) -> bool:
         """Whether a complete, valid chunk record starts at ``at`` (window[i] is its first byte)."""
-        head = window[i:i + 9 + _CHUNK_HEAD.size]
+        head = window[i : i + 9 + _CHUNK_HEAD.size]
         if len(head) < 9 + _CHUNK_HEAD.size:
             f.seek(at)
             head = f.read(9 + _CHUNK_HEAD.size + 16 + 8)
@@ -506,15 +547,15 @@ class FileScan:
         self.cycles.mark_gap()
         self.warnings.append(
             f"{self.path}: damaged at byte {at}: {why}; {nxt - at} bytes skipped, reading goes on at "
-            f"byte {nxt} (the records in them are lost)")
+            f"byte {nxt} (the records in them are lost)"
+        )
         self._index_target = None
 
     def _damaged_chunk(self, start: int, total: int, why: str) -> None:
         """A chunk whose framing is intact but whose content is not: that chunk is lost."""
         self.damage.append({"file": str(self.path), "offset": start, "length": total, "what": why})
         self.cycles.mark_gap()
-        self.warnings.append(f"{self.path}: chunk at byte {start} ({total} bytes) {why}: skipped, "
-                             "its records are lost")
+        self.warnings.append(f"{self.path}: chunk at byte {start} ({total} bytes) {why}: skipped, its records are lost")
         self._index_target = None
 
     def _cut(self, at: int, why: str) -> None:
@@ -524,18 +565,21 @@ class FileScan:
             self.warnings.append(
                 f"{self.path}: truncated at byte {at} of {self.size} ({why}): the last "
                 f"{self.bytes_lost} bytes hold no complete record and were not read; "
-                f"{self.cycle_count} cycle records up to there were read")
+                f"{self.cycle_count} cycle records up to there were read"
+            )
         else:
             self.warnings.append(
                 f"{self.path}: ends at byte {at} after a complete record but without a footer "
                 f"(the writer did not finish): {self.cycle_count} cycle records were read; "
-                "whatever the writer had not yet written is lost")
+                "whatever the writer had not yet written is lost"
+            )
 
     def _summary_cut(self, at: int) -> None:
         self.truncated = True
         self.warnings.append(
             f"{self.path}: the data section is complete but the summary after byte {at} is cut "
-            "(the writer was stopped while finishing): no records lost")
+            "(the writer was stopped while finishing): no records lost"
+        )
 
     def _check_data_crc(self, f) -> None:
         """Check the data-section CRC when the writer recorded one (it covers the records outside
@@ -551,10 +595,13 @@ class FileScan:
             crc = zlib.crc32(block, crc)
             left -= len(block)
         if crc != self.data_crc:
-            self.damage.append({"file": str(self.path), "offset": 0, "length": self.data_end,
-                                "what": "data-section CRC mismatch"})
-            self.warnings.append(f"{self.path}: the data section fails its CRC although every chunk passes "
-                                 "its own: a record outside the chunks (metadata, attachment) is damaged")
+            self.damage.append(
+                {"file": str(self.path), "offset": 0, "length": self.data_end, "what": "data-section CRC mismatch"}
+            )
+            self.warnings.append(
+                f"{self.path}: the data section fails its CRC although every chunk passes "
+                "its own: a record outside the chunks (metadata, attachment) is damaged"
+            )
 
     def _warn_once(self, key: str, text: str) -> None:
         if key not in self._warned:
@@ -575,10 +622,18 @@ class FileScan:
                 ch = _U16.unpack_from(body, 0)[0]
                 # read_log does not use message indexes; salvage copies them, so it checks them
                 if not self.decode and not self._index_matches(ch, body):
-                    self.damage.append({"file": str(self.path), "offset": start, "length": total,
-                                        "what": "a message index that does not match its chunk"})
-                    self.warnings.append(f"{self.path}: message index at byte {start} (channel {ch}) does not "
-                                         "match its chunk (damaged): not used, the chunk is read whole")
+                    self.damage.append(
+                        {
+                            "file": str(self.path),
+                            "offset": start,
+                            "length": total,
+                            "what": "a message index that does not match its chunk",
+                        }
+                    )
+                    self.warnings.append(
+                        f"{self.path}: message index at byte {start} (channel {ch}) does not "
+                        "match its chunk (damaged): not used, the chunk is read whole"
+                    )
                     raise _Handled()
                 c.index_offsets[ch] = start
                 c.index_length += total
@@ -586,7 +641,7 @@ class FileScan:
         self._index_target = None
         if op == Opcode.MESSAGE:
             ch, _seq, log_t, _pub = _MSG_HDR.unpack_from(body, 0)
-            self._message(ch, log_t, body[_MSG_HDR.size:], None)
+            self._message(ch, log_t, body[_MSG_HDR.size :], None)
         elif op == Opcode.SCHEMA:
             self._schema(Schema.read(_stream(body)), start)
         elif op == Opcode.CHANNEL:
@@ -626,25 +681,38 @@ class FileScan:
     def _schema(self, s: Schema, start: int | None = None) -> None:
         copy = self._summary_schemas.get(s.id)
         if copy is not None and (copy.name, copy.encoding, bytes(copy.data)) != (s.name, s.encoding, bytes(s.data)):
-            self._warn_once(f"schema{s.id}", f"schema record {s.id} at byte {start} differs from the summary's "
-                            "copy (damaged): the summary's is used")
+            self._warn_once(
+                f"schema{s.id}",
+                f"schema record {s.id} at byte {start} differs from the summary's "
+                "copy (damaged): the summary's is used",
+            )
             s = copy
         self.schemas[s.id] = s
 
     def _channel(self, c: Channel, start: int | None = None) -> None:
         copy = self._summary_channels.get(c.id)
         if copy is not None and (copy.topic, copy.schema_id, copy.message_encoding) != (
-                c.topic, c.schema_id, c.message_encoding):
-            self._warn_once(f"channel{c.id}", f"channel record {c.id} at byte {start} differs from the "
-                            "summary's copy (damaged): the summary's is used")
+            c.topic,
+            c.schema_id,
+            c.message_encoding,
+        ):
+            self._warn_once(
+                f"channel{c.id}",
+                f"channel record {c.id} at byte {start} differs from the "
+                "summary's copy (damaged): the summary's is used",
+            )
             c = copy
         self.channels[c.id] = c
         if c.topic != CYCLE_TOPIC:
             return
         schema = self.schemas.get(c.schema_id)
-        ok = (schema is not None and schema.name == CYCLE_SCHEMA_NAME and schema.encoding == "ros2msg"
-              and bytes(schema.data).decode("utf-8", "replace") == CYCLE_SCHEMA_TEXT
-              and c.message_encoding == "cdr")
+        ok = (
+            schema is not None
+            and schema.name == CYCLE_SCHEMA_NAME
+            and schema.encoding == "ros2msg"
+            and bytes(schema.data).decode("utf-8", "replace") == CYCLE_SCHEMA_TEXT
+            and c.message_encoding == "cdr"
+        )
         if ok:
             self.cycle_channel = c.id
         elif self.decode:
@@ -652,16 +720,23 @@ class FileScan:
             raise LogReadError(
                 f"{self.path}: {CYCLE_TOPIC} has {got} whose layout differs from this sepa's "
                 f"record layout (log_schema_version {LOG_SCHEMA_VERSION}); read it with the sepa "
-                "version that wrote it")
+                "version that wrote it"
+            )
 
     def _adopt_summary_channels(self) -> None:
         """Before the first chunk's own records: the summary's schemas and channels, so a first
         chunk lost to damage does not make every later message unattributable."""
         trusted = bool(self._summary_channels)
         schemas = self._summary_schemas if trusted else self._fallback_schemas
-        channels = self._summary_channels if trusted else {
-            i: c for i, c in self._fallback_channels.items()  # untrusted: sepa's own topics only
-            if c.topic in (CYCLE_TOPIC, EVENT_TOPIC, STATUS_TOPIC)}
+        channels = (
+            self._summary_channels
+            if trusted
+            else {
+                i: c
+                for i, c in self._fallback_channels.items()  # untrusted: sepa's own topics only
+                if c.topic in (CYCLE_TOPIC, EVENT_TOPIC, STATUS_TOPIC)
+            }
+        )
         for sid, s in schemas.items():
             self.schemas.setdefault(sid, s)
         for cid, c in channels.items():
@@ -701,17 +776,25 @@ class FileScan:
         key = (crc, chunk.uncompressed_size, chunk.message_start_time, chunk.message_end_time)
         if key in self._seen_chunks:
             self.duplicate_chunks += 1
-            self.damage.append({"file": str(self.path), "offset": start, "length": total,
-                                "what": "a repeat of an earlier chunk"})
-            self.warnings.append(f"{self.path}: chunk at byte {start} repeats an earlier chunk byte for byte: "
-                                 "read once")
+            self.damage.append(
+                {"file": str(self.path), "offset": start, "length": total, "what": "a repeat of an earlier chunk"}
+            )
+            self.warnings.append(
+                f"{self.path}: chunk at byte {start} repeats an earlier chunk byte for byte: read once"
+            )
             self._index_target = None
             raise _Duplicate()
         if not self.chunks:
             self._adopt_summary_channels()
-        info = ChunkInfo(offset=start, length=total, compression=chunk.compression,
-                         compressed_size=len(chunk.data), uncompressed_size=chunk.uncompressed_size,
-                         message_start_time=chunk.message_start_time, message_end_time=chunk.message_end_time)
+        info = ChunkInfo(
+            offset=start,
+            length=total,
+            compression=chunk.compression,
+            compressed_size=len(chunk.data),
+            uncompressed_size=chunk.uncompressed_size,
+            message_start_time=chunk.message_start_time,
+            message_end_time=chunk.message_end_time,
+        )
         if not (self.validate_crcs and chunk.uncompressed_crc):
             try:  # no CRC vouches for the content: check that it parses before taking any of it
                 self._chunk_records(data, info, dry=True)
@@ -722,12 +805,19 @@ class FileScan:
         self._chunk_records(data, info)
         if info.t_lo is not None and (info.t_lo, info.t_hi) != (info.message_start_time, info.message_end_time):
             # the chunk's time range is outside its CRC: a flip there misleads indexed readers
-            self.damage.append({"file": str(self.path), "offset": start, "length": 24,
-                                "what": "a chunk header whose time range differs from its messages'"})
+            self.damage.append(
+                {
+                    "file": str(self.path),
+                    "offset": start,
+                    "length": 24,
+                    "what": "a chunk header whose time range differs from its messages'",
+                }
+            )
             self.warnings.append(
                 f"{self.path}: chunk at byte {start} claims messages from {info.message_start_time} to "
                 f"{info.message_end_time} ns but holds {info.t_lo} to {info.t_hi} ns (damaged header; its "
-                "records are intact and read; salvage writes the true range)")
+                "records are intact and read; salvage writes the true range)"
+            )
             info.message_start_time, info.message_end_time = info.t_lo, info.t_hi
         self.chunks.append(info)
         self._index_target = info
@@ -757,7 +847,7 @@ class FileScan:
                     p += self._cycle_run(data, p, n, info) * _CYCLE_MESSAGE_BYTES
                     continue
                 ch, _seq, log_t, _pub = _MSG_HDR.unpack_from(data, body)
-                self._message(ch, log_t, data[body + _MSG_HDR.size:end], info)
+                self._message(ch, log_t, data[body + _MSG_HDR.size : end], info)
             elif op == Opcode.SCHEMA:
                 s = Schema.read(_stream(data[body:end]))
                 if not dry:
@@ -786,7 +876,7 @@ class FileScan:
             break
         run = np.frombuffer(data, dtype=CYCLE_MESSAGE_DTYPE, count=k, offset=p)
         rows = np.frombuffer(data, dtype=np.uint8, count=k * _CYCLE_MESSAGE_BYTES, offset=p)
-        self.cycles.add_rows(rows.reshape(k, _CYCLE_MESSAGE_BYTES)[:, _CYCLE_MESSAGE_BYTES - CYCLE_RECORD_SIZE:])
+        self.cycles.add_rows(rows.reshape(k, _CYCLE_MESSAGE_BYTES)[:, _CYCLE_MESSAGE_BYTES - CYCLE_RECORD_SIZE :])
         self.msg_counts[cid] = self.msg_counts.get(cid, 0) + k
         log = run["log"]
         lo, hi = int(log.min()), int(log.max())
@@ -812,8 +902,9 @@ class FileScan:
             if ch == self.cycle_channel and len(data) == CYCLE_RECORD_SIZE:
                 self.cycles.add_bytes(data)
             else:
-                self._warn_once("cyclelen", f"{CYCLE_TOPIC} message of {len(data)} bytes (expected "
-                                f"{CYCLE_RECORD_SIZE}): skipped")
+                self._warn_once(
+                    "cyclelen", f"{CYCLE_TOPIC} message of {len(data)} bytes (expected {CYCLE_RECORD_SIZE}): skipped"
+                )
             return
         if not self.decode or topic not in (EVENT_TOPIC, STATUS_TOPIC):
             return
@@ -851,7 +942,7 @@ def _summary_records(summary: bytes) -> tuple[dict[int, Schema], dict[int, Chann
     try:
         while p + 9 <= len(summary):
             op, length = _OPLEN.unpack_from(summary, p)
-            body = summary[p + 9: p + 9 + length]
+            body = summary[p + 9 : p + 9 + length]
             if op == Opcode.SCHEMA:
                 sc = Schema.read(_stream(body))
                 schemas[sc.id] = sc
@@ -874,14 +965,20 @@ def _chunk_view(body: bytes) -> Chunk:
     compressed data: ``data`` is a memoryview of ``body``."""
     start_t, end_t, size, crc, clen = _CHUNK_HEAD.unpack_from(body, 0)
     p = _CHUNK_HEAD.size
-    compression = bytes(body[p:p + clen]).decode("utf-8")
+    compression = bytes(body[p : p + clen]).decode("utf-8")
     p += clen
     (dlen,) = struct.unpack_from("<Q", body, p)
     p += 8
     if p + dlen != len(body):
         raise ValueError(f"chunk data of {dlen} bytes does not fill its record of {len(body)}")
-    return Chunk(compression=compression, data=memoryview(body)[p:p + dlen], message_end_time=end_t,
-                 message_start_time=start_t, uncompressed_crc=crc, uncompressed_size=size)
+    return Chunk(
+        compression=compression,
+        data=memoryview(body)[p : p + dlen],
+        message_end_time=end_t,
+        message_start_time=start_t,
+        uncompressed_crc=crc,
+        uncompressed_size=size,
+    )
 
 
 def _stream(data) -> ReadDataStream:
@@ -902,7 +999,7 @@ def find_parts(first: Path | str) -> list[Path]:
     stem = first.name[: -len(".mcap")]
     found: list[tuple[int, Path]] = [(0, first)] if first.exists() else []
     for p in first.parent.glob(f"{stem}.[0-9][0-9][0-9]*.mcap"):
-        rest = p.name[len(stem) + 1: -len(".mcap")]
+        rest = p.name[len(stem) + 1 : -len(".mcap")]
         if rest.isdigit():
             found.append((int(rest), p))
     return [p for _, p in sorted(found)]
@@ -979,14 +1076,22 @@ def read_log(paths: list[Path] | Path | str, validate_crcs: bool = True) -> Log:
     for name, note in _check_metadata(metadata):
         warnings.append(f"{first_meta.path}: {note}")
         at = next(((off, n) for nm, _, off, n in first_meta.metadata if nm == name), (0, 0))
-        damage.append({"file": str(first_meta.path), "offset": at[0], "length": at[1],
-                       "what": f"a damaged {name} metadata record"})
+        damage.append(
+            {
+                "file": str(first_meta.path),
+                "offset": at[0],
+                "length": at[1],
+                "what": f"a damaged {name} metadata record",
+            }
+        )
     expected = sum(s.expected_cycles for s in scans)
     if salvaged is not None:  # the salvaged file's own summary counts only what was recovered
         expected = int(salvaged.get("cycles_expected", "0") or 0)
     if (damage or truncated) and expected and expected != len(cycles) + dups:
-        warnings.append(f"the summary counts {expected} cycle records; {len(cycles)} were read"
-                        + (f" ({expected - len(cycles)} lost)" if expected > len(cycles) else ""))
+        warnings.append(
+            f"the summary counts {expected} cycle records; {len(cycles)} were read"
+            + (f" ({expected - len(cycles)} lost)" if expected > len(cycles) else "")
+        )
     return Log(
         cycles=cycles,
         events=events,
@@ -1002,8 +1107,8 @@ def read_log(paths: list[Path] | Path | str, validate_crcs: bool = True) -> Log:
         reordered=reordered,
         expected_cycles=expected,
         salvaged=salvaged,
-        records_lost_to_damage=lost_to_damage + (int(salvaged.get("records_lost_to_damage", "0") or 0)
-                                                 if salvaged else 0),
+        records_lost_to_damage=lost_to_damage
+        + (int(salvaged.get("records_lost_to_damage", "0") or 0) if salvaged else 0),
     )
 
 
@@ -1029,7 +1134,7 @@ def _check_rate(meta: dict[str, str], cycles: np.ndarray) -> str | None:
         return f"metadata rate_hz {value!r} is not a loop rate (damaged metadata?)"
     if len(cycles) <= 10:
         return None
-    block = cycles[: _RATE_SAMPLE]  # a long block is as good as the whole log, and far cheaper
+    block = cycles[:_RATE_SAMPLE]  # a long block is as good as the whole log, and far cheaper
     steps = np.diff(block["cycle"].astype(np.int64))
     ok = steps > 0
     period = np.diff(block["t_s"])[ok] / steps[ok]  # per cycle, across gaps too
@@ -1038,8 +1143,10 @@ def _check_rate(meta: dict[str, str], cycles: np.ndarray) -> str | None:
         return None
     median = float(np.median(period))
     if abs(median * rate - 1.0) > _RATE_TOLERANCE:
-        return (f"metadata rate_hz {value} disagrees with the cycles' median period {median * 1e3:.4g} ms "
-                f"({1.0 / median:.6g} Hz): damaged metadata, or a loop that mostly ran late")
+        return (
+            f"metadata rate_hz {value} disagrees with the cycles' median period {median * 1e3:.4g} ms "
+            f"({1.0 / median:.6g} Hz): damaged metadata, or a loop that mostly ran late"
+        )
     return None
 
 
@@ -1061,8 +1168,13 @@ def _check_metadata(metadata: dict[str, dict[str, str]]) -> list[tuple[str, str]
         try:
             json.loads(config)
         except ValueError as exc:
-            notes.append((META_CONFIG, f"metadata {META_CONFIG} is not valid JSON ({exc}): damaged; the run's "
-                          "configuration cannot be used"))
+            notes.append(
+                (
+                    META_CONFIG,
+                    f"metadata {META_CONFIG} is not valid JSON ({exc}): damaged; the run's "
+                    "configuration cannot be used",
+                )
+            )
     return notes
 
 
@@ -1103,9 +1215,11 @@ def _order_cycles(cycles: np.ndarray) -> tuple[np.ndarray, int, int, str | None]
         raw = cycles.view(np.uint8).reshape(len(cycles), CYCLE_RECORD_SIZE)
         differ = int(np.count_nonzero(np.any(raw[~keep] != raw[owner], axis=1)))
         repeated = np.unique(num[~keep])
-        notes.append(f"{dups} cycle records repeat a cycle number already read (cycles {int(repeated[0])}"
-                     f"…{int(repeated[-1])}; a repeated chunk?): the first copy is kept"
-                     + (f"; {differ} of the repeats differ from it" if differ else ""))
+        notes.append(
+            f"{dups} cycle records repeat a cycle number already read (cycles {int(repeated[0])}"
+            f"…{int(repeated[-1])}; a repeated chunk?): the first copy is kept"
+            + (f"; {differ} of the repeats differ from it" if differ else "")
+        )
         cycles = cycles[keep]
     return cycles, reordered, dups, "; ".join(notes)
 
@@ -1120,8 +1234,10 @@ def _salvage_notes(path: Path, mark: dict[str, str]) -> tuple[bool, int, list[st
     notes = []
     src = mark.get("source", "?")
     if truncated:
-        notes.append(f"{path}: salvaged from {src}, which was truncated ({lost} bytes after its last complete "
-                     "record lost): whatever the writer had not written is missing")
+        notes.append(
+            f"{path}: salvaged from {src}, which was truncated ({lost} bytes after its last complete "
+            "record lost): whatever the writer had not written is missing"
+        )
     damaged = mark.get("bytes_damaged", "0")
     if damaged not in ("", "0"):
         notes.append(f"{path}: salvaged from {src}, in which {damaged} damaged or repeated bytes were skipped")
@@ -1131,8 +1247,15 @@ def _salvage_notes(path: Path, mark: dict[str, str]) -> tuple[bool, int, list[st
 def _salvage_damage(mark: dict[str, str]) -> list[dict]:
     try:
         ranges = json.loads(mark.get("damage", "[]"))
-        return [{"file": mark.get("source", "?"), "offset": int(d["offset"]), "length": int(d["length"]),
-                 "what": f"{d['what']} (before salvage)"} for d in ranges]
+        return [
+            {
+                "file": mark.get("source", "?"),
+                "offset": int(d["offset"]),
+                "length": int(d["length"]),
+                "what": f"{d['what']} (before salvage)",
+            }
+            for d in ranges
+        ]
     except (ValueError, TypeError, KeyError):
         return [{"file": mark.get("source", "?"), "offset": 0, "length": 0, "what": "unreadable salvage record"}]
 
@@ -1158,6 +1281,8 @@ def _order_parts(scans: list[FileScan]) -> tuple[list[FileScan], list[str]]:
         expected = list(range(indexes[0], indexes[0] + len(indexes)))
         if indexes[0] != 0 or indexes != expected:
             missing = sorted(set(range(0, indexes[-1] + 1)) - set(indexes))
-            warnings.append(f"parts {missing} of this run are not among the files read "
-                            "(deleted by retention?): the cycles have gaps there")
+            warnings.append(
+                f"parts {missing} of this run are not among the files read "
+                "(deleted by retention?): the cycles have gaps there"
+            )
     return [k[3] for k in keyed], warnings

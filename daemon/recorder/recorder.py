@@ -48,11 +48,23 @@ from sepa.recorder.params import RecorderParams
 from sepa.recorder.spawn import take_writer
 
 #: keys of the "sepa" metadata record that the recorder owns
-RESERVED_SEPA_KEYS = frozenset({
-    "log_schema_version", "sepa_version", "run_id", "part_index", "first_part",
-    "start_wall_time_ns", "start_wall_time_utc", "lockstep", "cycle_schema", "cycle_record_bytes",
-    "recorder_compression", "recorder_chunk_bytes", "config_name",
-})
+RESERVED_SEPA_KEYS = frozenset(
+    {
+        "log_schema_version",
+        "sepa_version",
+        "run_id",
+        "part_index",
+        "first_part",
+        "start_wall_time_ns",
+        "start_wall_time_utc",
+        "lockstep",
+        "cycle_schema",
+        "cycle_record_bytes",
+        "recorder_compression",
+        "recorder_chunk_bytes",
+        "config_name",
+    }
+)
 
 
 class RecorderError(SepaError):
@@ -63,32 +75,32 @@ class RecorderError(SepaError):
 class RecorderStats:
     """Live counts (cheap: read from shared memory; call it about once a second, not per cycle)."""
 
-    records: int        #: cycle records in complete chunks on disk
-    dropped: int        #: cycle records not logged so far (ring full + discarded by a stopped writer)
-    queued: int         #: cycle records waiting in the ring
-    events: int         #: event messages on disk
-    status: int         #: status messages on disk
+    records: int  #: cycle records in complete chunks on disk
+    dropped: int  #: cycle records not logged so far (ring full + discarded by a stopped writer)
+    queued: int  #: cycle records waiting in the ring
+    events: int  #: event messages on disk
+    status: int  #: status messages on disk
     events_dropped: int  #: events/status not logged so far
     disk_full: bool
     writer_alive: bool
-    bytes: int          #: bytes written so far, all parts
+    bytes: int  #: bytes written so far, all parts
 
 
 @dataclass
 class RecorderResult:
     """What a closed recorder wrote. Counts are exact when ``errors`` is empty."""
 
-    parts: list[Path]             #: parts on disk, in order (deleted ones not included)
-    records: int                  #: cycle records written
-    dropped: int                  #: cycle records given to put_cycle and not written (any reason)
-    events: int                   #: event messages written (the recorder's own included)
+    parts: list[Path]  #: parts on disk, in order (deleted ones not included)
+    records: int  #: cycle records written
+    dropped: int  #: cycle records given to put_cycle and not written (any reason)
+    events: int  #: event messages written (the recorder's own included)
     disk_full: bool
     errors: list[str]
-    status: int = 0               #: status messages written
-    events_dropped: int = 0       #: put_event/put_status messages not written (any reason)
-    ring_full_drops: int = 0      #: part of ``dropped``: the cycle ring was full (real-time mode)
+    status: int = 0  #: status messages written
+    events_dropped: int = 0  #: put_event/put_status messages not written (any reason)
+    ring_full_drops: int = 0  #: part of ``dropped``: the cycle ring was full (real-time mode)
     deleted_parts: list[Path] = field(default_factory=list)  #: parts removed by retention
-    bytes: int = 0                #: bytes written, all parts (deleted ones included)
+    bytes: int = 0  #: bytes written, all parts (deleted ones included)
 
 
 def _clean_json(obj):
@@ -207,16 +219,20 @@ class Recorder:
                 sepa[key] = value
             elif isinstance(value, Mapping):
                 if key == META_SEPA:
-                    raise RecorderError("metadata record 'sepa' is the recorder's: pass its keys "
-                                        "as plain str values instead")
+                    raise RecorderError(
+                        "metadata record 'sepa' is the recorder's: pass its keys as plain str values instead"
+                    )
                 for k, v in value.items():
                     if not isinstance(k, str) or not isinstance(v, str):
-                        raise RecorderError(f"metadata[{key!r}][{k!r}]: keys and values must be str, "
-                                            f"got {type(k).__name__} -> {type(v).__name__}")
+                        raise RecorderError(
+                            f"metadata[{key!r}][{k!r}]: keys and values must be str, "
+                            f"got {type(k).__name__} -> {type(v).__name__}"
+                        )
                 records[key] = dict(value)
             else:
-                raise RecorderError(f"metadata[{key!r}]: must be str or a str -> str mapping, "
-                                    f"got {type(value).__name__}")
+                raise RecorderError(
+                    f"metadata[{key!r}]: must be str or a str -> str mapping, got {type(value).__name__}"
+                )
         if rate_hz is not None:
             if not (isinstance(rate_hz, (int, float)) and math.isfinite(rate_hz) and rate_hz > 0):
                 raise RecorderError(f"rate_hz must be a positive number, got {rate_hz!r}")
@@ -260,7 +276,8 @@ class Recorder:
             if st.f_bavail * st.f_frsize < total:
                 raise RecorderError(
                     f"/dev/shm has {st.f_bavail * st.f_frsize} bytes free, the recorder ring needs {total}: "
-                    "lower recorder.ring_records / event_ring_slots")
+                    "lower recorder.ring_records / event_ring_slots"
+                )
         except OSError:
             pass
         self._shm = shared_memory.SharedMemory(create=True, size=total)
@@ -271,7 +288,7 @@ class Recorder:
         # every header in one strided copy
         end = self._base + self._cap * self._size
         for k in range(len(CDR_LE_HEADER)):
-            buf[self._base + k:end:self._size] = CDR_LE_HEADER[k:k + 1] * self._cap
+            buf[self._base + k : end : self._size] = CDR_LE_HEADER[k : k + 1] * self._cap
         mb, ms = self._layout.msg_base, self._layout.msg_slot_bytes
         for i in range(self._layout.msg_slots):
             buf[mb + i * ms] = 0
@@ -297,8 +314,9 @@ class Recorder:
             "first_path": str(self.path),
             "params": p.model_dump(),
             "metadata": metadata,
-            "attachment": None if self._config_text is None else {
-                "name": self._config_name, "media_type": "application/toml", "text": self._config_text},
+            "attachment": None
+            if self._config_text is None
+            else {"name": self._config_name, "media_type": "application/toml", "text": self._config_text},
             "cycle_schema": {"name": CYCLE_SCHEMA_NAME, "text": CYCLE_SCHEMA_TEXT},
             "library": f"sepa-recorder/{__version__}",
             "start_wall_time_ns": wall_ns,
@@ -316,8 +334,9 @@ class Recorder:
         os.set_blocking(ctl_w, False)
         reply = self._read_reply(p.start_timeout_s)
         if reply is None:
-            raise RecorderError(f"recorder writer did not start within {p.start_timeout_s} s "
-                                f"(exit status {self._proc.poll()})")
+            raise RecorderError(
+                f"recorder writer did not start within {p.start_timeout_s} s (exit status {self._proc.poll()})"
+            )
         if reply.get("type") != "ready":
             raise RecorderError(f"recorder cannot log to {self.path}: {reply.get('error', reply)}")
 
@@ -372,7 +391,9 @@ class Recorder:
         try:
             n = len(values)
         except TypeError:
-            return f"put_cycle(values): values must be a sequence of {CYCLE_N_VALUES} numbers, got {type(values).__name__}"
+            return (
+                f"put_cycle(values): values must be a sequence of {CYCLE_N_VALUES} numbers, got {type(values).__name__}"
+            )
         if n != CYCLE_N_VALUES:
             return f"put_cycle(values): expected {CYCLE_N_VALUES} values (record_layout.CYCLE_FIELDS), got {n}"
         return f"put_cycle(values): a value has the wrong type for its field ({exc}); uint64 fields take ints"
@@ -471,7 +492,7 @@ class Recorder:
             off = self._layout.msg_base + (head % slots) * self._layout.msg_slot_bytes
             ring.MSG_HEADER.pack_into(buf, off, len(payload), kind, t_s)
             start = off + ring.MSG_HEADER.size
-            buf[start:start + len(payload)] = payload
+            buf[start : start + len(payload)] = payload
             self._msg_head = head + 1
             ring.write_u64(buf, ring.OFF_MSG_HEAD, head + 1)
         return True
@@ -546,8 +567,9 @@ class Recorder:
             r = self._result
             if r is None:
                 return RecorderStats(0, 0, 0, 0, 0, 0, False, False, 0)
-            return RecorderStats(r.records, r.dropped, 0, r.events, r.status, r.events_dropped,
-                                 r.disk_full, False, r.bytes)
+            return RecorderStats(
+                r.records, r.dropped, 0, r.events, r.status, r.events_dropped, r.disk_full, False, r.bytes
+            )
         tail = ring.read_u64(buf, ring.OFF_CYC_TAIL)
         return RecorderStats(
             records=ring.read_u64(buf, ring.OFF_RECORDS),
@@ -590,8 +612,10 @@ class Recorder:
             if self._proc.poll() is None:
                 self._proc.kill()
                 self._proc.wait()
-                errors.append(f"recorder writer did not finish within {timeout_s} s and was killed; "
-                              f"the last part may be truncated (salvage it)")
+                errors.append(
+                    f"recorder writer did not finish within {timeout_s} s and was killed; "
+                    f"the last part may be truncated (salvage it)"
+                )
         buf = self._buf
         if reply is not None and reply.get("type") == "result":
             records = int(reply["records"])
@@ -613,8 +637,10 @@ class Recorder:
             records = ring.read_u64(buf, ring.OFF_RECORDS) if buf is not None else 0
             parts_n = ring.read_u64(buf, ring.OFF_PARTS) if buf is not None else 0
             parts = [p for p in (part_path(self.path, i) for i in range(max(parts_n, 1))) if p.exists()]
-            errors.append(f"recorder writer ended (exit status {rc}) without reporting; its last part "
-                          f"is probably truncated: salvage it (counts are the last ones it published)")
+            errors.append(
+                f"recorder writer ended (exit status {rc}) without reporting; its last part "
+                f"is probably truncated: salvage it (counts are the last ones it published)"
+            )
             result = RecorderResult(
                 parts=parts,
                 records=records,
@@ -662,4 +688,3 @@ class Recorder:
     def __exit__(self, *exc) -> None:
         if self._state in ("running", "starting"):
             self.close()
-

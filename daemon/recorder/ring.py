@@ -35,23 +35,23 @@ MAGIC = 0x5345504152494E47  # "SEPARING"
 HEADER_BYTES = 256
 
 # -- producer-owned words (control process writes) --------------------------------------------
-OFF_CYC_HEAD = 0          # records put into the cycle ring
-OFF_CYC_DROPPED = 8       # records dropped because the ring was full
-OFF_MSG_HEAD = 16         # messages put into the message ring
-OFF_MSG_DROPPED = 24      # messages dropped because the ring was full
-OFF_CLOSING = 32          # 1 once the control side has asked the writer to finish
+OFF_CYC_HEAD = 0  # records put into the cycle ring
+OFF_CYC_DROPPED = 8  # records dropped because the ring was full
+OFF_MSG_HEAD = 16  # messages put into the message ring
+OFF_MSG_DROPPED = 24  # messages dropped because the ring was full
+OFF_CLOSING = 32  # 1 once the control side has asked the writer to finish
 # -- consumer-owned words (writer process writes), own cache line -----------------------------
-OFF_CYC_TAIL = 64         # records taken out of the cycle ring
-OFF_MSG_TAIL = 72         # messages taken out of the message ring
-OFF_RECORDS = 80          # cycle records written to disk (in complete chunks)
-OFF_EVENTS = 88           # event messages written to disk
-OFF_STATUS = 96           # status messages written to disk
-OFF_DISK_FULL = 104       # 1 once the disk was found full (writing stopped)
-OFF_WRITER_STATE = 112    # see WRITER_* below
-OFF_DISCARDED = 120       # cycle records taken from the ring but not written (after a stop)
-OFF_MSG_DISCARDED = 128   # messages taken from the ring but not written
-OFF_PARTS = 136           # parts opened so far
-OFF_BYTES = 144           # bytes written so far, all parts
+OFF_CYC_TAIL = 64  # records taken out of the cycle ring
+OFF_MSG_TAIL = 72  # messages taken out of the message ring
+OFF_RECORDS = 80  # cycle records written to disk (in complete chunks)
+OFF_EVENTS = 88  # event messages written to disk
+OFF_STATUS = 96  # status messages written to disk
+OFF_DISK_FULL = 104  # 1 once the disk was found full (writing stopped)
+OFF_WRITER_STATE = 112  # see WRITER_* below
+OFF_DISCARDED = 120  # cycle records taken from the ring but not written (after a stop)
+OFF_MSG_DISCARDED = 128  # messages taken from the ring but not written
+OFF_PARTS = 136  # parts opened so far
+OFF_BYTES = 144  # bytes written so far, all parts
 # -- layout description (control process writes once, writer checks) ------------------------
 OFF_MAGIC = 192
 OFF_CYC_CAPACITY = 200
@@ -61,7 +61,7 @@ OFF_MSG_SLOT_BYTES = 224
 
 WRITER_STARTING = 0
 WRITER_RUNNING = 1
-WRITER_STOPPED = 2        # writing stopped (disk full or write error); still draining the rings
+WRITER_STOPPED = 2  # writing stopped (disk full or write error); still draining the rings
 WRITER_FINISHED = 3
 
 

@@ -53,12 +53,12 @@ class SalvageReport:
     messages_recovered: int
     cycles_recovered: int
     bytes_lost: int
-    last_t_s: float | None          #: t_s of the last recovered cycle, s (None: no cycles)
+    last_t_s: float | None  #: t_s of the last recovered cycle, s (None: no cycles)
     events_recovered: int = 0
     status_recovered: int = 0
     chunks: int = 0
     source_truncated: bool = False  #: False when the source was already a complete file
-    bytes_damaged: int = 0          #: bytes of damaged or repeated records left out
+    bytes_damaged: int = 0  #: bytes of damaged or repeated records left out
     damage: list[dict] = field(default_factory=list)  #: {"offset", "length", "what"} left out
     warnings: list[str] = field(default_factory=list)
 
@@ -92,8 +92,9 @@ def salvage(src: Path | str, dst: Path | str, overwrite: bool = False) -> Salvag
         raise SalvageError(f"salvage: {dst} already exists (not overwritten)")
     scan = scan_file(src, decode=False, validate_crcs=True)
     if scan.header is None and not scan.chunks:
-        raise SalvageError(f"salvage: {src} ({scan.size} bytes) is cut before the end of its MCAP "
-                           "header: nothing to recover")
+        raise SalvageError(
+            f"salvage: {src} ({scan.size} bytes) is cut before the end of its MCAP header: nothing to recover"
+        )
     old_marks = {off for name, _, off, _ in scan.metadata if name == META_SALVAGE}
     end = scan.data_end if scan.data_end is not None else scan.good_end
     spans = _merge([sp for sp in scan.spans if sp[0] < end and sp[0] not in old_marks])
@@ -218,45 +219,67 @@ def _tail(scan: FileScan, data_end: int, moved: "_Mover", mark: tuple[int, int])
         for r in records:
             r.write(sb)
         if sb.count > start:
-            offsets.append(SummaryOffset(group_opcode=opcode, group_start=summary_start + start,
-                                         group_length=sb.count - start))
+            offsets.append(
+                SummaryOffset(group_opcode=opcode, group_start=summary_start + start, group_length=sb.count - start)
+            )
 
     used_channels = {c for c in scan.channels}
     kept_meta = [(name, moved(off), length) for name, _, off, length in scan.metadata if name != META_SALVAGE]
     group(Opcode.SCHEMA, [scan.schemas[i] for i in sorted(scan.schemas)])
     group(Opcode.CHANNEL, [scan.channels[i] for i in sorted(used_channels)])
-    group(Opcode.STATISTICS, [Statistics(
-        message_count=scan.message_count,
-        schema_count=len(scan.schemas),
-        channel_count=len(scan.channels),
-        attachment_count=len(scan.attachments),
-        metadata_count=len(kept_meta) + 1,
-        chunk_count=len(scan.chunks),
-        message_start_time=scan.time_min or 0,
-        message_end_time=scan.time_max or 0,
-        channel_message_counts=dict(scan.msg_counts),
-    )])
+    group(
+        Opcode.STATISTICS,
+        [
+            Statistics(
+                message_count=scan.message_count,
+                schema_count=len(scan.schemas),
+                channel_count=len(scan.channels),
+                attachment_count=len(scan.attachments),
+                metadata_count=len(kept_meta) + 1,
+                chunk_count=len(scan.chunks),
+                message_start_time=scan.time_min or 0,
+                message_end_time=scan.time_max or 0,
+                channel_message_counts=dict(scan.msg_counts),
+            )
+        ],
+    )
     chunk_indexes = []
     for c in scan.chunks:
         complete = c.channels <= set(c.index_offsets)  # every channel of the chunk has its index
-        chunk_indexes.append(ChunkIndex(
-            message_start_time=c.message_start_time,
-            message_end_time=c.message_end_time,
-            chunk_start_offset=moved(c.offset),
-            chunk_length=c.length,
-            message_index_offsets={ch: moved(o) for ch, o in c.index_offsets.items()} if complete else {},
-            message_index_length=c.index_length if complete else 0,
-            compression=c.compression,
-            compressed_size=c.compressed_size,
-            uncompressed_size=c.uncompressed_size,
-        ))
+        chunk_indexes.append(
+            ChunkIndex(
+                message_start_time=c.message_start_time,
+                message_end_time=c.message_end_time,
+                chunk_start_offset=moved(c.offset),
+                chunk_length=c.length,
+                message_index_offsets={ch: moved(o) for ch, o in c.index_offsets.items()} if complete else {},
+                message_index_length=c.index_length if complete else 0,
+                compression=c.compression,
+                compressed_size=c.compressed_size,
+                uncompressed_size=c.uncompressed_size,
+            )
+        )
     group(Opcode.CHUNK_INDEX, chunk_indexes)
-    group(Opcode.ATTACHMENT_INDEX, [AttachmentIndex(
-        offset=moved(off), length=length, log_time=a.log_time, create_time=a.create_time,
-        data_size=len(a.data), name=a.name, media_type=a.media_type) for a, off, length in scan.attachments])
-    group(Opcode.METADATA_INDEX, [MetadataIndex(offset=off, length=length, name=name)
-                                  for name, off, length in kept_meta]
-          + [MetadataIndex(offset=mark[0], length=mark[1], name=META_SALVAGE)])
+    group(
+        Opcode.ATTACHMENT_INDEX,
+        [
+            AttachmentIndex(
+                offset=moved(off),
+                length=length,
+                log_time=a.log_time,
+                create_time=a.create_time,
+                data_size=len(a.data),
+                name=a.name,
+                media_type=a.media_type,
+            )
+            for a, off, length in scan.attachments
+        ],
+    )
+    group(
+        Opcode.METADATA_INDEX,
+        [MetadataIndex(offset=off, length=length, name=name) for name, off, length in kept_meta]
+        + [MetadataIndex(offset=mark[0], length=mark[1], name=META_SALVAGE)],
+    )
     summary_offset_start = summary_start + sb.count
     for o in offsets:
         o.write(sb)

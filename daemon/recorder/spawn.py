@@ -27,9 +27,9 @@ class WriterProcess:
     """A started writer process, waiting for its configuration line on ``ctl_w``."""
 
     proc: subprocess.Popen
-    ctl_w: int                #: write end of its control pipe (configuration, wake-ups; EOF = finish)
-    res_r: int                #: read end of its result pipe (ready/error line, result line)
-    environ: dict[str, str]   #: ``os.environ`` it was started from
+    ctl_w: int  #: write end of its control pipe (configuration, wake-ups; EOF = finish)
+    res_r: int  #: read end of its result pipe (ready/error line, result line)
+    environ: dict[str, str]  #: ``os.environ`` it was started from
 
 
 def spawn_writer() -> WriterProcess:
@@ -43,7 +43,10 @@ def spawn_writer() -> WriterProcess:
     try:
         proc = subprocess.Popen(
             [sys.executable, "-m", "sepa.recorder.writer", str(ctl_r), str(res_w)],
-            pass_fds=(ctl_r, res_w), stdin=subprocess.DEVNULL, env=env, close_fds=True,
+            pass_fds=(ctl_r, res_w),
+            stdin=subprocess.DEVNULL,
+            env=env,
+            close_fds=True,
         )
     except BaseException:
         os.close(ctl_w)

@@ -272,8 +272,13 @@ class WriterSession:
         att = self.cfg.get("attachment")
         if att:
             start_ns = int(self.cfg["start_wall_time_ns"])
-            w.add_attachment(create_time=start_ns, log_time=_t_ns(self.last_t_s), name=att["name"],
-                             media_type=att["media_type"], data=att["text"].encode())
+            w.add_attachment(
+                create_time=start_ns,
+                log_time=_t_ns(self.last_t_s),
+                name=att["name"],
+                media_type=att["media_type"],
+                data=att["text"].encode(),
+            )
 
     def _finish_part(self) -> bool:
         """Finish the current part (summary, footer), close it. False if that failed."""
@@ -341,9 +346,15 @@ class WriterSession:
         for i in range(3):
             self.lost_unwritten[i] += self.pending[i]
             self.pending[i] = 0
-        event = {"t_s": self.last_t_s, "kind": "recorder.disk_full" if full else "recorder.write_error",
-                 "errno": exc.errno, "error": str(exc), "during": during, "path": str(path),
-                 "policy": self.params["on_disk_full"]}
+        event = {
+            "t_s": self.last_t_s,
+            "kind": "recorder.disk_full" if full else "recorder.write_error",
+            "errno": exc.errno,
+            "error": str(exc),
+            "during": during,
+            "path": str(path),
+            "policy": self.params["on_disk_full"],
+        }
         self._abort_part(event)
         self.stopped = True
         ring.write_u64(self.mm, ring.OFF_WRITER_STATE, ring.WRITER_STOPPED)
@@ -389,14 +400,21 @@ class WriterSession:
     def _event_records(self, event: dict) -> bytes:
         """Schema + channel + message records of one event, for writing outside a chunk."""
         rb = RecordBuilder()
-        Schema(id=self.event_schema_id, name=EVENT_SCHEMA_NAME, encoding="jsonschema",
-               data=EVENT_JSON_SCHEMA.encode()).write(rb)
-        Channel(id=self.ch_event, topic=EVENT_TOPIC, message_encoding="json", metadata={},
-                schema_id=self.event_schema_id).write(rb)
+        Schema(
+            id=self.event_schema_id, name=EVENT_SCHEMA_NAME, encoding="jsonschema", data=EVENT_JSON_SCHEMA.encode()
+        ).write(rb)
+        Channel(
+            id=self.ch_event, topic=EVENT_TOPIC, message_encoding="json", metadata={}, schema_id=self.event_schema_id
+        ).write(rb)
         t_ns = _t_ns(self.last_t_s)
         self.event_seq += 1
-        Message(channel_id=self.ch_event, log_time=t_ns, data=_json_bytes(event), publish_time=t_ns,
-                sequence=self.event_seq & 0xFFFFFFFF).write(rb)
+        Message(
+            channel_id=self.ch_event,
+            log_time=t_ns,
+            data=_json_bytes(event),
+            publish_time=t_ns,
+            sequence=self.event_seq & 0xFFFFFFFF,
+        ).write(rb)
         return rb.end()
 
     def _stop_disk_full(self, free: int) -> None:
@@ -406,9 +424,12 @@ class WriterSession:
             f"{self.params['min_free_bytes']}; writing stopped, later records are discarded"
         )
         if self.mcap is not None:
-            self._own_event("recorder.disk_full", free_bytes=free,
-                            min_free_bytes=self.params["min_free_bytes"],
-                            policy=self.params["on_disk_full"])
+            self._own_event(
+                "recorder.disk_full",
+                free_bytes=free,
+                min_free_bytes=self.params["min_free_bytes"],
+                policy=self.params["on_disk_full"],
+            )
         ok = self._finish_part()
         if ok:
             for i in range(3):
@@ -524,7 +545,7 @@ class WriterSession:
         write = self._write_cycle
         for seq in range(tail, tail + n):
             off = base + (seq % cap) * size
-            data = mm[off:off + size]
+            data = mm[off : off + size]
             write(data, t_s_of(data, ring.RECORD_T_S_OFFSET)[0], cycle_of(data, ring.RECORD_CYCLE_OFFSET)[0])
         self.cyc_tail = tail + n
         ring.U64.pack_into(mm, ring.OFF_CYC_TAIL, self.cyc_tail)
@@ -543,7 +564,7 @@ class WriterSession:
         for seq in range(tail, tail + n):
             off = base + (seq % slots) * slot_bytes
             length, kind, t_s = hdr.unpack_from(mm, off)
-            payload = mm[off + hdr.size: off + hdr.size + length]
+            payload = mm[off + hdr.size : off + hdr.size + length]
             self._write_message(kind, t_s, payload)
         self.msg_tail = tail + n
         ring.U64.pack_into(mm, ring.OFF_MSG_TAIL, self.msg_tail)
@@ -568,14 +589,22 @@ class WriterSession:
                 self._apply_retention()
         dropped = ring.read_u64(mm, ring.OFF_CYC_DROPPED)
         if dropped > self.reported_dropped and (final or now - self.last_drop_event >= DROP_EVENT_PERIOD_S):
-            self._own_event("recorder.dropped", dropped_total=dropped, dropped_new=dropped - self.reported_dropped,
-                            reason="cycle ring full")
+            self._own_event(
+                "recorder.dropped",
+                dropped_total=dropped,
+                dropped_new=dropped - self.reported_dropped,
+                reason="cycle ring full",
+            )
             self.reported_dropped = dropped
             self.last_drop_event = now
         mdropped = ring.read_u64(mm, ring.OFF_MSG_DROPPED)
         if mdropped > self.reported_msg_dropped and (final or now - self.last_drop_event >= DROP_EVENT_PERIOD_S):
-            self._own_event("recorder.events_dropped", dropped_total=mdropped,
-                            dropped_new=mdropped - self.reported_msg_dropped, reason="event ring full")
+            self._own_event(
+                "recorder.events_dropped",
+                dropped_total=mdropped,
+                dropped_new=mdropped - self.reported_msg_dropped,
+                reason="event ring full",
+            )
             self.reported_msg_dropped = mdropped
             self.last_drop_event = now
         self.publish_stats()
@@ -586,8 +615,7 @@ class WriterSession:
         ring.write_u64(mm, ring.OFF_EVENTS, self.committed[1])
         ring.write_u64(mm, ring.OFF_STATUS, self.committed[2])
         ring.write_u64(mm, ring.OFF_DISCARDED, self.discarded + self.lost_unwritten[0])
-        ring.write_u64(mm, ring.OFF_MSG_DISCARDED,
-                       self.msg_discarded + self.lost_unwritten[1] + self.lost_unwritten[2])
+        ring.write_u64(mm, ring.OFF_MSG_DISCARDED, self.msg_discarded + self.lost_unwritten[1] + self.lost_unwritten[2])
         ring.write_u64(mm, ring.OFF_BYTES, self.bytes_written)
 
     # -- main loop -------------------------------------------------------------------------------
@@ -624,8 +652,9 @@ class WriterSession:
                 finishing = True
                 self.end_reason = "sigterm"
         if self.end_reason == "parent_died":
-            self._own_event("recorder.parent_died", ppid=self.ppid,
-                            note="control process ended without closing the recorder")
+            self._own_event(
+                "recorder.parent_died", ppid=self.ppid, note="control process ended without closing the recorder"
+            )
         elif self.end_reason == "sigterm":
             self._own_event("recorder.sigterm", note="writer got SIGTERM and the control process did not close it")
         self.chores(time.monotonic(), final=True)

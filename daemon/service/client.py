@@ -37,8 +37,9 @@ def request(socket_path: str | Path, req: dict, timeout_s: float = 10.0) -> dict
         except ConnectionRefusedError:
             raise SocketUnavailable(f"no sepa daemon at {path}: connection refused (stale socket)") from None
         except PermissionError:
-            raise SocketUnavailable(f"cannot connect to {path}: permission denied (are you in the "
-                                    "service's group?)") from None
+            raise SocketUnavailable(
+                f"cannot connect to {path}: permission denied (are you in the service's group?)"
+            ) from None
         except OSError as exc:
             raise SocketUnavailable(f"cannot connect to {path}: {exc.strerror or exc}") from None
         try:

@@ -56,8 +56,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from sepa.errors import SepaError, UsageError
-from sepa.service.params import LOOP_GRACE_S
 from sepa.service.client import SocketUnavailable, request  # noqa: F401 - the one client, re-exported
+from sepa.service.params import LOOP_GRACE_S
 from sepa.service.protocol import RequestError, Response, parse_request, why_not
 from sepa.states import STATE_CODES
 
@@ -139,8 +139,9 @@ class AccessPolicy:
                 groups.add(db_gid)
         if groups & self.gids:
             return True, "service.allowed_groups"
-        return False, (f"user {name or '?'} (uid {uid}, gid {gid}) is not allowed on this socket "
-                       f"(allowed: {self.describe()})")
+        return False, (
+            f"user {name or '?'} (uid {uid}, gid {gid}) is not allowed on this socket (allowed: {self.describe()})"
+        )
 
 
 # ================================================================================================
@@ -168,16 +169,16 @@ class Client:
     who: dict
     inbuf: bytearray = field(default_factory=bytearray)
     out: bytearray = field(default_factory=bytearray)
-    busy: bool = False          # a request is being served (planner or loop)
-    eof: bool = False           # the peer will send no more
-    closing: bool = False       # close once ``out`` is flushed
+    busy: bool = False  # a request is being served (planner or loop)
+    eof: bool = False  # the peer will send no more
+    closing: bool = False  # close once ``out`` is flushed
     #: when it connected or was last answered, monotonic s: a whole request line must arrive within
     #: service.client_idle_timeout_s of it (bytes trickling in do not extend it)
     last_active: float = 0.0
     #: beyond max_clients: only estop and status, one request, its line within reserved_request_timeout_s
     reserved: bool = False
     registered: int = -1
-    drain_until: float = 0.0    # refused: last response sent, input read and dropped until EOF or then
+    drain_until: float = 0.0  # refused: last response sent, input read and dropped until EOF or then
     shut: bool = False
 
 
@@ -244,8 +245,15 @@ class ControlServer:
         self._cmd_registered = False
         self.clients: dict[int, Client] = {}
         self._resume: set[Client] = set()
-        self.info: dict = {"state": "starting", "disarming": False, "phase": None, "controller": "",
-                           "trajectory": "", "trips": [], "ref_t0_s": None}
+        self.info: dict = {
+            "state": "starting",
+            "disarming": False,
+            "phase": None,
+            "controller": "",
+            "trajectory": "",
+            "trips": [],
+            "ref_t0_s": None,
+        }
         self.queue: collections.deque[Pending] = collections.deque()
         self.in_flight: Pending | None = None
         self.seq = 0
@@ -253,11 +261,11 @@ class ControlServer:
         # several workers: a plan that overruns its deadline (it cannot be killed, only ignored) leaves
         # the others to plan the next commands; hold, estop, disarm, stop and status never wait for them
         self.executor = ThreadPoolExecutor(max_workers=PLANNER_WORKERS, thread_name_prefix="sepa-planner")
-        self.overrun: list[object] = []   # futures of plans answered 'timeout' that still run
+        self.overrun: list[object] = []  # futures of plans answered 'timeout' that still run
         # the motions of the last goto/track the loop accepted, by reference name (approach, reference,
         # move): what the loop follows, for predicting where a new motion starts
         self.segments: dict[str, object] = {}
-        self.plan_ema_s = 0.1             # how long a plan takes, s (exponential average)
+        self.plan_ema_s = 0.1  # how long a plan takes, s (exponential average)
         self.received = 0
         self.rejects = TokenBucket(self.params.rejected_events_per_s)
         self.counts = collections.Counter()
@@ -311,8 +319,15 @@ class ControlServer:
     def _shutdown(self) -> None:
         for c in list(self.clients.values()):
             if c.busy:
-                self._respond(c, Response(ok=False, error="unavailable", state=self.info["state"],
-                                          message="the daemon ended before the command was taken"))
+                self._respond(
+                    c,
+                    Response(
+                        ok=False,
+                        error="unavailable",
+                        state=self.info["state"],
+                        message="the daemon ended before the command was taken",
+                    ),
+                )
             self._flush(c)
             self._close(c)
         self.executor.shutdown(wait=False, cancel_futures=True)
@@ -347,7 +362,9 @@ class ControlServer:
                 self.counts["unauthorized"] += 1
                 self._reject_record(who, "unauthorized", why, None)
                 self._last_word(client, Response(ok=False, error="unauthorized", message=why))
-            elif sum(1 for c in self.clients.values() if not c.drain_until and not c.reserved) > self.params.max_clients:
+            elif (
+                sum(1 for c in self.clients.values() if not c.drain_until and not c.reserved) > self.params.max_clients
+            ):
                 self._admit_reserved(client)
             else:
                 self._interest(client)
@@ -362,9 +379,17 @@ class ControlServer:
             idle = [c for c in reserved if not c.busy]
             if not idle:
                 self.counts["busy"] += 1
-                self._last_word(client, Response(ok=False, error="busy", message=(
-                    f"too many connections (service.max_clients = {self.params.max_clients}, and the "
-                    f"{self.params.reserved_clients} reserved for estop and status are all answering): try again")))
+                self._last_word(
+                    client,
+                    Response(
+                        ok=False,
+                        error="busy",
+                        message=(
+                            f"too many connections (service.max_clients = {self.params.max_clients}, and the "
+                            f"{self.params.reserved_clients} reserved for estop and status are all answering): try again"
+                        ),
+                    ),
+                )
                 return
             oldest = min(idle, key=lambda c: c.last_active)
             self.counts["displaced"] += 1
@@ -512,8 +537,14 @@ class ControlServer:
         except RequestError as exc:
             self.counts[exc.code] += 1
             self._reject_record(c.who, exc.code, exc.message, line[:80], exc.op)
-            resp = Response(ok=False, op=exc.op, id=exc.request_id, error=exc.code, state=self.info["state"],
-                            message=exc.message + (": connection closed" if exc.code == "too_large" else ""))
+            resp = Response(
+                ok=False,
+                op=exc.op,
+                id=exc.request_id,
+                error=exc.code,
+                state=self.info["state"],
+                message=exc.message + (": connection closed" if exc.code == "too_large" else ""),
+            )
             if exc.code == "too_large" or c.reserved:  # as the protocol says: an oversized line ends it
                 self._last_word(c, resp)
             else:
@@ -523,22 +554,46 @@ class ControlServer:
         op, rid = req.op, req.id
         if c.reserved and op not in RESERVED_OPS:
             self.counts["busy"] += 1
-            self._last_word(c, Response(ok=False, op=op, id=rid, error="busy", state=self.info["state"], message=(
-                f"{op}: too many connections (service.max_clients = {self.params.max_clients}); on this reserved "
-                "connection only estop and status are served: try again")))
+            self._last_word(
+                c,
+                Response(
+                    ok=False,
+                    op=op,
+                    id=rid,
+                    error="busy",
+                    state=self.info["state"],
+                    message=(
+                        f"{op}: too many connections (service.max_clients = {self.params.max_clients}); on this reserved "
+                        "connection only estop and status are served: try again"
+                    ),
+                ),
+            )
             return
         self.received += 1
         if op == "status":
-            self._respond(c, Response(ok=True, op=op, id=rid, state=self.info["state"], message=self.info["state"],
-                                      data=self.status()))
+            self._respond(
+                c,
+                Response(
+                    ok=True, op=op, id=rid, state=self.info["state"], message=self.info["state"], data=self.status()
+                ),
+            )
             return
         if self.info["state"] == "starting":  # no info frame yet: the state the loop last published
             from sepa.states import STATE_NAMES
 
             self.info["state"] = STATE_NAMES.get(self.status_reader.snapshot().state_code, "starting")
         if op == "stop" and self.info["state"] in ("stopping", "stopped", "completed"):
-            self._respond(c, Response(ok=True, op=op, id=rid, state=self.info["state"], data={
-                "pid": self.boot.get("daemon_pid")}, message=f"already {self.info['state']}"))
+            self._respond(
+                c,
+                Response(
+                    ok=True,
+                    op=op,
+                    id=rid,
+                    state=self.info["state"],
+                    data={"pid": self.boot.get("daemon_pid")},
+                    message=f"already {self.info['state']}",
+                ),
+            )
             return
         reason = why_not(op, self.info["state"], self.info.get("disarming", False))
         if reason is not None:
@@ -550,9 +605,17 @@ class ControlServer:
         if op in ("goto", "track", "switch"):
             self.overrun = [f for f in self.overrun if not f.done()]
             if len(self.overrun) >= PLANNER_WORKERS:
-                self._refuse(c, op, rid, (
-                    f"{op}: the planner is still busy with {len(self.overrun)} plans that overran "
-                    f"service.plan_timeout_s = {self.params.plan_timeout_s:g} s: try again later"), req, "busy")
+                self._refuse(
+                    c,
+                    op,
+                    rid,
+                    (
+                        f"{op}: the planner is still busy with {len(self.overrun)} plans that overran "
+                        f"service.plan_timeout_s = {self.params.plan_timeout_s:g} s: try again later"
+                    ),
+                    req,
+                    "busy",
+                )
                 return
             pending.deadline = now + self.params.plan_timeout_s
             snap = self.status_reader.snapshot()
@@ -630,8 +693,10 @@ class ControlServer:
 
         size = len(pickle.dumps(plan, protocol=pickle.HIGHEST_PROTOCOL))
         if size > MAX_FRAME_BYTES - 65536:
-            raise PlanRefused(f"{plan.op} refused: the planned motion takes {size / 2**20:.1f} MiB to hand to the "
-                              f"loop, more than the link's {MAX_FRAME_BYTES / 2**20:.0f} MiB: use a shorter table")
+            raise PlanRefused(
+                f"{plan.op} refused: the planned motion takes {size / 2**20:.1f} MiB to hand to the "
+                f"loop, more than the link's {MAX_FRAME_BYTES / 2**20:.0f} MiB: use a shorter table"
+            )
 
     def _remember(self, plan) -> None:
         """The motions of a goto/track the loop accepted, by the names the loop gives them."""
@@ -680,31 +745,50 @@ class ControlServer:
                 self._refuse(c, req.op, req.id, str(exc), req, "refused")
                 continue
             except Exception as exc:  # noqa: BLE001 - report, never die
-                self._refuse(c, req.op, req.id, f"{req.op}: internal error: {type(exc).__name__}: {exc}", req,
-                             "internal")
+                self._refuse(
+                    c, req.op, req.id, f"{req.op}: internal error: {type(exc).__name__}: {exc}", req, "internal"
+                )
                 continue
             frame = {"op": req.op, "args": req.model_dump(exclude={"op", "id"}, exclude_none=True), "who": c.who}
             frame["controller" if req.op == "switch" else "plan"] = result
             pending.deadline = time.monotonic() + self.params.loop_reply_timeout_s
             if req.op in ("goto", "track"):  # motions act in the order received: an older one still planning is void
-                self._cancel_plans(lambda p, o=pending.order: p.op in ("goto", "track") and p.order < o,
-                                   f"a later {req.op} was planned first")
+                self._cancel_plans(
+                    lambda p, o=pending.order: p.op in ("goto", "track") and p.order < o,
+                    f"a later {req.op} was planned first",
+                )
             self._forward(pending, frame)
 
     def _plan_timeout(self, pending: Pending, req) -> None:
         pending.cancelled = True
         self.counts["plan_timeout"] += 1
         if pending.client is not None and pending.client.busy:
-            self._refuse(pending.client, pending.op, pending.rid, (
-                f"{pending.op}: planning took longer than service.plan_timeout_s = "
-                f"{self.params.plan_timeout_s:g} s: not executed"), req, "timeout")
+            self._refuse(
+                pending.client,
+                pending.op,
+                pending.rid,
+                (
+                    f"{pending.op}: planning took longer than service.plan_timeout_s = "
+                    f"{self.params.plan_timeout_s:g} s: not executed"
+                ),
+                req,
+                "timeout",
+            )
 
     def _forward(self, pending: Pending, frame: dict) -> None:
         waiting = len(self.queue) + (self.in_flight is not None) + len(self.planning)
         if pending.client is not None and frame["op"] != "estop" and waiting > self.params.max_queued_commands:
-            self._refuse(pending.client, pending.op, pending.rid, (
-                f"{pending.op}: {waiting} commands are waiting for the loop "
-                f"(service.max_queued_commands = {self.params.max_queued_commands}): try again"), None, "busy")
+            self._refuse(
+                pending.client,
+                pending.op,
+                pending.rid,
+                (
+                    f"{pending.op}: {waiting} commands are waiting for the loop "
+                    f"(service.max_queued_commands = {self.params.max_queued_commands}): try again"
+                ),
+                None,
+                "busy",
+            )
             return
         pending.frame = frame
         if pending.client is not None and frame["op"] != "estop":
@@ -774,21 +858,36 @@ class ControlServer:
                         data = msg.get("data") or None
                         if p.op == "stop":
                             data = {**(data or {}), "pid": self.boot.get("daemon_pid")}
-                        self._respond(p.client, Response(
-                            ok=bool(msg.get("ok")), op=p.op, id=p.rid, state=msg.get("state"),
-                            error=msg.get("error"), message=msg.get("message", ""), data=data))
+                        self._respond(
+                            p.client,
+                            Response(
+                                ok=bool(msg.get("ok")),
+                                op=p.op,
+                                id=p.rid,
+                                state=msg.get("state"),
+                                error=msg.get("error"),
+                                message=msg.get("message", ""),
+                                data=data,
+                            ),
+                        )
                 self._pump()
         if self.from_loop.eof:
             self.running = False
 
     def _on_info(self, msg: dict) -> None:
         old = self.info.get("state")
-        self.info = {k: msg.get(k) for k in ("state", "disarming", "phase", "controller", "trajectory", "trips", "t_s",
-                                             "ref_t0_s")}
+        self.info = {
+            k: msg.get(k)
+            for k in ("state", "disarming", "phase", "controller", "trajectory", "trips", "t_s", "ref_t0_s")
+        }
         if self.state_file is not None and (msg.get("state") != old or msg.get("trips")):
             try:
-                self.state_file.update(state=msg.get("state"), state_t_s=msg.get("t_s"),
-                                       controller=msg.get("controller"), trips=msg.get("trips"))
+                self.state_file.update(
+                    state=msg.get("state"),
+                    state_t_s=msg.get("t_s"),
+                    controller=msg.get("controller"),
+                    trips=msg.get("trips"),
+                )
             except OSError:
                 pass
 
@@ -798,25 +897,55 @@ class ControlServer:
         # the loop answers a frame it took in time (applied) or late (refused as expired); only when it
         # does not answer at all does the server answer for it
         if p is not None and now > p.deadline + LOOP_GRACE_S and p.client is not None and p.client.busy:
-            self._respond(p.client, Response(ok=False, op=p.op, id=p.rid, error="timeout", state=self.info["state"],
-                                             message=(f"the control loop did not answer {p.op} within "
-                                                      f"{self.params.loop_reply_timeout_s:g} s (it may be stuck "
-                                                      "or stopping); it refuses the command if it takes it "
-                                                      "after that")))
+            self._respond(
+                p.client,
+                Response(
+                    ok=False,
+                    op=p.op,
+                    id=p.rid,
+                    error="timeout",
+                    state=self.info["state"],
+                    message=(
+                        f"the control loop did not answer {p.op} within "
+                        f"{self.params.loop_reply_timeout_s:g} s (it may be stuck "
+                        "or stopping); it refuses the command if it takes it "
+                        "after that"
+                    ),
+                ),
+            )
             p.client = None
         for q in list(self.queue):
             if q.client is not None and now > q.deadline and q.client.busy:
                 if q.op == "estop":  # an e-stop stays queued for the loop, however late
-                    self._respond(q.client, Response(ok=False, op=q.op, id=q.rid, error="timeout",
-                                                     state=self.info["state"], message=(
-                                                         "the control loop did not take the estop within "
-                                                         f"{self.params.loop_reply_timeout_s:g} s; it stays queued")))
+                    self._respond(
+                        q.client,
+                        Response(
+                            ok=False,
+                            op=q.op,
+                            id=q.rid,
+                            error="timeout",
+                            state=self.info["state"],
+                            message=(
+                                "the control loop did not take the estop within "
+                                f"{self.params.loop_reply_timeout_s:g} s; it stays queued"
+                            ),
+                        ),
+                    )
                     q.client = None
                     continue
                 self.queue.remove(q)
-                self._respond(q.client, Response(ok=False, op=q.op, id=q.rid, error="timeout", state=self.info["state"],
-                                                 message=f"{q.op} waited {self.params.loop_reply_timeout_s:g} s for "
-                                                 "the control loop: not applied"))
+                self._respond(
+                    q.client,
+                    Response(
+                        ok=False,
+                        op=q.op,
+                        id=q.rid,
+                        error="timeout",
+                        state=self.info["state"],
+                        message=f"{q.op} waited {self.params.loop_reply_timeout_s:g} s for "
+                        "the control loop: not applied",
+                    ),
+                )
         for future, pending, req in list(self.planning):
             if now > pending.deadline and not pending.cancelled:
                 self.planning.remove((future, pending, req))
@@ -829,7 +958,8 @@ class ControlServer:
                 if now > c.drain_until:
                     self._close(c)
             elif not c.busy and now - c.last_active > (
-                    min(idle, self.params.reserved_request_timeout_s) if c.reserved else idle):
+                min(idle, self.params.reserved_request_timeout_s) if c.reserved else idle
+            ):
                 self.counts["idle_closed"] += 1
                 self._close(c)
 
@@ -841,29 +971,51 @@ class ControlServer:
 
         snap = self.status_reader.snapshot()
         rows = self.status_reader.timings(snap.cycles)
-        cyc = np.zeros(len(rows), dtype=[("period_s", "f8"), ("latency_s", "f8"), ("compute_s", "f8"),
-                                         ("missed_deadlines", "f8")])
+        cyc = np.zeros(
+            len(rows), dtype=[("period_s", "f8"), ("latency_s", "f8"), ("compute_s", "f8"), ("missed_deadlines", "f8")]
+        )
         if len(rows):
             cyc["period_s"], cyc["latency_s"], cyc["compute_s"], cyc["missed_deadlines"] = rows.T
         info = self.info
         b = self.boot
         return {
-            "state": info["state"], "disarming": bool(info.get("disarming")), "phase": info.get("phase"),
-            "pid": b.get("daemon_pid"), "controller": info.get("controller"), "trajectory": info.get("trajectory"),
-            "cycles": snap.cycles, "t_s": snap.t_s, "trips": info.get("trips") or [],
+            "state": info["state"],
+            "disarming": bool(info.get("disarming")),
+            "phase": info.get("phase"),
+            "pid": b.get("daemon_pid"),
+            "controller": info.get("controller"),
+            "trajectory": info.get("trajectory"),
+            "cycles": snap.cycles,
+            "t_s": snap.t_s,
+            "trips": info.get("trips") or [],
             "loop": loop_timing(cyc) if len(rows) else loop_timing(np.zeros(0, dtype=cyc.dtype)),
             "loop_window_cycles": int(len(rows)),
-            "late_cycles_total": snap.late_cycles, "missed_deadlines_total": snap.missed_deadlines,
+            "late_cycles_total": snap.late_cycles,
+            "missed_deadlines_total": snap.missed_deadlines,
             "max_latency_us_total": snap.max_latency_s * 1e6,
             "heartbeat_age_s": max(0.0, (time.monotonic_ns() - snap.heartbeat_ns) / 1e9) if snap.heartbeat_ns else None,
-            "q_rad": list(snap.q_rad), "q_ref_rad": list(snap.q_ref_rad), "qd_rad_s": list(snap.qd_rad_s),
-            "tau_nm": list(snap.tau_nm), "drive_enable": snap.drive_enable, "guard_mask": snap.guard_mask,
-            "log": b.get("log"), "socket": b.get("socket"), "config": b.get("config_source"),
-            "rate_hz": self.cfg.loop.rate_hz, "started_utc": b.get("started_utc"),
-            "uptime_s": time.time() - self.started, "last_crash": b.get("crash"),
-            "server": {"pid": os.getpid(), "clients": len(self.clients), "planning": len(self.planning),
-                       "plans_overrunning": sum(1 for f in self.overrun if not f.done()),
-                       "plan_avg_s": self.plan_ema_s, "plan_lead_s": self.plan_lead_s(), **dict(self.counts)},
+            "q_rad": list(snap.q_rad),
+            "q_ref_rad": list(snap.q_ref_rad),
+            "qd_rad_s": list(snap.qd_rad_s),
+            "tau_nm": list(snap.tau_nm),
+            "drive_enable": snap.drive_enable,
+            "guard_mask": snap.guard_mask,
+            "log": b.get("log"),
+            "socket": b.get("socket"),
+            "config": b.get("config_source"),
+            "rate_hz": self.cfg.loop.rate_hz,
+            "started_utc": b.get("started_utc"),
+            "uptime_s": time.time() - self.started,
+            "last_crash": b.get("crash"),
+            "server": {
+                "pid": os.getpid(),
+                "clients": len(self.clients),
+                "planning": len(self.planning),
+                "plans_overrunning": sum(1 for f in self.overrun if not f.done()),
+                "plan_avg_s": self.plan_ema_s,
+                "plan_lead_s": self.plan_lead_s(),
+                **dict(self.counts),
+            },
         }
 
 
@@ -879,9 +1031,13 @@ def start_server_process(listen: socket.socket, cmd_w: int, reply_r: int, boot: 
     env = dict(os.environ)
     pkg_root = str(Path(__file__).resolve().parents[2])
     env["PYTHONPATH"] = pkg_root + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
-    proc = subprocess.Popen([sys.executable, "-m", "sepa.service.control_socket"],
-                            pass_fds=(listen.fileno(), cmd_w, reply_r), stdin=subprocess.PIPE, env=env,
-                            close_fds=True)
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "sepa.service.control_socket"],
+        pass_fds=(listen.fileno(), cmd_w, reply_r),
+        stdin=subprocess.PIPE,
+        env=env,
+        close_fds=True,
+    )
     try:
         proc.stdin.write(json.dumps(boot).encode())
         proc.stdin.close()

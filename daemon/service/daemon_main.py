@@ -171,8 +171,9 @@ def _run(loaded, ready: ReadyPipe) -> int:
     cfg = loaded.config
     svc = cfg.service
     if cfg.sim.time_base == "lockstep" and cfg.daq.backend == "sim":
-        raise UsageError("the service runs in real time: set sim.time_base = 'realtime' (lockstep time is for "
-                         "`sepa run --lockstep`)")
+        raise UsageError(
+            "the service runs in real time: set sim.time_base = 'realtime' (lockstep time is for `sepa run --lockstep`)"
+        )
     paths = instance_paths(cfg)
     AccessPolicy(svc)  # refuses unknown user/group names before anything starts
     notifier = Notifier.from_environment(unset=True)
@@ -196,9 +197,16 @@ def _run(loaded, ready: ReadyPipe) -> int:
         cmd_r, cmd_w = os.pipe2(os.O_CLOEXEC)
         reply_r, reply_w = os.pipe2(os.O_CLOEXEC)
         boot = {
-            "config_json": cfg.model_dump_json(), "config_source": loaded.source, "shm_path": block.path,
-            "daemon_pid": os.getpid(), "daemon_uid": os.geteuid(), "socket": str(paths.socket),
-            "log": str(log_path), "state_file": str(paths.state_file), "started_utc": started, "crash": crash,
+            "config_json": cfg.model_dump_json(),
+            "config_source": loaded.source,
+            "shm_path": block.path,
+            "daemon_pid": os.getpid(),
+            "daemon_uid": os.geteuid(),
+            "socket": str(paths.socket),
+            "log": str(log_path),
+            "state_file": str(paths.state_file),
+            "started_utc": started,
+            "crash": crash,
         }
         server = start_server_process(listener, cmd_w, reply_r, boot, svc)
         os.close(cmd_w)
@@ -209,8 +217,10 @@ def _run(loaded, ready: ReadyPipe) -> int:
         rt = build_runtime(loaded, log_path=log_path)  # validates everything while the server process imports
 
         loop = rt.loop
-        old = {s: signal.signal(s, lambda signum, _f: loop.request_stop(f"{signal.Signals(signum).name} received"))
-               for s in (signal.SIGTERM, signal.SIGINT)}
+        old = {
+            s: signal.signal(s, lambda signum, _f: loop.request_stop(f"{signal.Signals(signum).name} received"))
+            for s in (signal.SIGTERM, signal.SIGINT)
+        }
         cleanup.append(lambda: [signal.signal(s, h) for s, h in old.items()])
         signal.signal(signal.SIGHUP, signal.SIG_IGN)
 
@@ -218,19 +228,44 @@ def _run(loaded, ready: ReadyPipe) -> int:
         hello = link.wait_for("hello", 60.0)
         if hello is None:
             raise SepaError(f"the control-socket server did not start (exit status {server.poll()})")
-        state.start(status="running", pid=os.getpid(), server_pid=server.pid, started_utc=started,
-                    config=loaded.source, socket=str(paths.socket), log=str(rt.log_path), state="starting",
-                    shm=[n for n in (block.name, rt.recorder.shm_name) if n])
+        state.start(
+            status="running",
+            pid=os.getpid(),
+            server_pid=server.pid,
+            started_utc=started,
+            config=loaded.source,
+            socket=str(paths.socket),
+            log=str(rt.log_path),
+            state="starting",
+            shm=[n for n in (block.name, rt.recorder.shm_name) if n],
+        )
         if crash:
-            print(f"sepa: the previous daemon (pid {crash.get('pid')}) did not stop cleanly: recorded as "
-                  f"crash_detected" + (f"; {crash['hint']}" if crash.get("hint") else ""), file=sys.stderr)
+            print(
+                f"sepa: the previous daemon (pid {crash.get('pid')}) did not stop cleanly: recorded as "
+                f"crash_detected" + (f"; {crash['hint']}" if crash.get("hint") else ""),
+                file=sys.stderr,
+            )
 
         def on_ready(lp) -> None:
-            ready.ready({"pid": os.getpid(), "socket": str(paths.socket), "log": str(rt.log_path),
-                         "state": lp.state, "warnings": list(rt.warnings), "crash": crash})
+            ready.ready(
+                {
+                    "pid": os.getpid(),
+                    "socket": str(paths.socket),
+                    "log": str(rt.log_path),
+                    "state": lp.state,
+                    "warnings": list(rt.warnings),
+                    "crash": crash,
+                }
+            )
 
-        task = ServiceTask(link, notifier, status_period_s=svc.notify_status_period_s,
-                           plan_tolerance_rad=svc.plan_tolerance_rad, crash=crash, on_ready=on_ready)
+        task = ServiceTask(
+            link,
+            notifier,
+            status_period_s=svc.notify_status_period_s,
+            plan_tolerance_rad=svc.plan_tolerance_rad,
+            crash=crash,
+            on_ready=on_ready,
+        )
         try:
             loop.run(task)
         except BaseException as exc:
@@ -242,10 +277,14 @@ def _run(loaded, ready: ReadyPipe) -> int:
         result = rt.finish()
         rt = None
         _stop_server(server, link)  # before the last state-file update: the server writes it too
-        for w in (result.errors if result is not None else []):
+        for w in result.errors if result is not None else []:
             print(f"sepa: recorder: {w}", file=sys.stderr)
-        state.update(status="stopped", state=end, ended_utc=utc_now(),
-                     log_parts=[str(p) for p in (result.parts if result is not None else [])])
+        state.update(
+            status="stopped",
+            state=end,
+            ended_utc=utc_now(),
+            log_parts=[str(p) for p in (result.parts if result is not None else [])],
+        )
         return 1 if task.link_lost else 0
     finally:
         if rt is not None:

@@ -72,8 +72,10 @@ def resolve_socket_path(service) -> Path:
     path = Path(service.socket_path) if service.socket_path else default_socket_path()
     path = path.absolute()
     if len(os.fsencode(str(path))) > MAX_SOCKET_PATH:
-        raise UsageError(f"service.socket_path: {path} is longer than the {MAX_SOCKET_PATH} bytes an AF_UNIX "
-                         "socket address holds: choose a shorter path")
+        raise UsageError(
+            f"service.socket_path: {path} is longer than the {MAX_SOCKET_PATH} bytes an AF_UNIX "
+            "socket address holds: choose a shorter path"
+        )
     return path
 
 
@@ -100,8 +102,8 @@ class InstancePaths:
     socket: Path
     lock_directory: Path
     state_directory: Path
-    keys: list[str]                  #: lock keys: the socket's, then the hardware's (if any)
-    instance: str                    #: file-name stem of this instance (from its main key)
+    keys: list[str]  #: lock keys: the socket's, then the hardware's (if any)
+    instance: str  #: file-name stem of this instance (from its main key)
 
     @property
     def state_file(self) -> Path:
@@ -201,8 +203,9 @@ class InstanceLock:
                 who += f", socket {holder['socket']}"
             if holder.get("config"):
                 who += f", config {holder['config']}"
-            raise InstanceRunning(f"another sepa daemon already runs on {key} ({who}; lock {path}): "
-                                  "stop it first (sepa stop)") from None
+            raise InstanceRunning(
+                f"another sepa daemon already runs on {key} ({who}; lock {path}): stop it first (sepa stop)"
+            ) from None
         os.ftruncate(fd, 0)
         os.write(fd, (json.dumps({**info, "key": key}) + "\n").encode())
         self._fds.append(fd)
@@ -251,8 +254,11 @@ class StateFile:
         prev = self.read()
         if not prev or prev.get("status") not in ("running", "failed"):
             return None
-        info = {k: prev.get(k) for k in ("pid", "started_utc", "updated_utc", "state", "log", "config", "socket",
-                                         "error", "shm") if prev.get(k) is not None}
+        info = {
+            k: prev.get(k)
+            for k in ("pid", "started_utc", "updated_utc", "state", "log", "config", "socket", "error", "shm")
+            if prev.get(k) is not None
+        }
         info["previous_status"] = prev["status"]
         info["state_file"] = str(self.path)
         log = prev.get("log")

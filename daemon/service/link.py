@@ -32,7 +32,7 @@ from sepa.record_layout import CYCLE_OFFSETS
 
 MAGIC = b"SEPASVC1"
 VERSION = 1
-_HEADER = struct.Struct("<8sII")       # magic, version, ring slots
+_HEADER = struct.Struct("<8sII")  # magic, version, ring slots
 _U64 = struct.Struct("<Q")
 OFF_SEQ = 16
 OFF_SNAP = 24
@@ -40,13 +40,29 @@ OFF_SNAP = 24
 #: late_cycles, missed_deadlines, max_latency_s, heartbeat monotonic ns
 _SNAP = struct.Struct("<QddQddddddddQQQQdQ")
 RING_BASE = 256
-_SLOT = struct.Struct("<dddd")          # period_s, latency_s, compute_s, missed_deadlines
+_SLOT = struct.Struct("<dddd")  # period_s, latency_s, compute_s, missed_deadlines
 FRAME = struct.Struct("<I")
 MAX_FRAME_BYTES = 16 << 20
 
-_I = {name: CYCLE_OFFSETS[name][0] for name in (
-    "cycle", "t_s", "ref_t_s", "state", "q_rad", "qd_rad_s", "q_ref_rad", "tau_ctrl_nm", "drive_enable",
-    "guard_mask", "period_s", "latency_s", "compute_s", "missed_deadlines")}
+_I = {
+    name: CYCLE_OFFSETS[name][0]
+    for name in (
+        "cycle",
+        "t_s",
+        "ref_t_s",
+        "state",
+        "q_rad",
+        "qd_rad_s",
+        "q_ref_rad",
+        "tau_ctrl_nm",
+        "drive_enable",
+        "guard_mask",
+        "period_s",
+        "latency_s",
+        "compute_s",
+        "missed_deadlines",
+    )
+}
 
 
 def block_bytes(ring_cycles: int) -> int:
@@ -96,14 +112,38 @@ class StatusBlock:
         i = _I
         _U64.pack_into(buf, OFF_SEQ, seq)
         q, qd, qr, tau = i["q_rad"], i["qd_rad_s"], i["q_ref_rad"], i["tau_ctrl_nm"]
-        _SNAP.pack_into(buf, OFF_SNAP, counters.cycles, v[i["t_s"]], v[i["ref_t_s"]], v[i["state"]],
-                        v[q], v[q + 1], v[qd], v[qd + 1], v[qr], v[qr + 1], v[tau], v[tau + 1],
-                        v[i["drive_enable"]], v[i["guard_mask"]], counters.late_cycles,
-                        counters.missed_deadlines, counters.max_latency_s, time.monotonic_ns())
+        _SNAP.pack_into(
+            buf,
+            OFF_SNAP,
+            counters.cycles,
+            v[i["t_s"]],
+            v[i["ref_t_s"]],
+            v[i["state"]],
+            v[q],
+            v[q + 1],
+            v[qd],
+            v[qd + 1],
+            v[qr],
+            v[qr + 1],
+            v[tau],
+            v[tau + 1],
+            v[i["drive_enable"]],
+            v[i["guard_mask"]],
+            counters.late_cycles,
+            counters.missed_deadlines,
+            counters.max_latency_s,
+            time.monotonic_ns(),
+        )
         _U64.pack_into(buf, OFF_SEQ, seq + 1)
         self._seq = seq + 1
-        _SLOT.pack_into(buf, RING_BASE + (v[i["cycle"]] % self.ring_cycles) * _SLOT.size,
-                        v[i["period_s"]], v[i["latency_s"]], v[i["compute_s"]], float(v[i["missed_deadlines"]]))
+        _SLOT.pack_into(
+            buf,
+            RING_BASE + (v[i["cycle"]] % self.ring_cycles) * _SLOT.size,
+            v[i["period_s"]],
+            v[i["latency_s"]],
+            v[i["compute_s"]],
+            float(v[i["missed_deadlines"]]),
+        )
 
     def close(self) -> None:
         self._buf = None
@@ -146,8 +186,9 @@ class StatusReader:
         else:  # the writer is stuck half-way (or dead): report what is there
             vals = _SNAP.unpack_from(mm, OFF_SNAP)
         (cycles, t, rt, state, q1, q2, w1, w2, r1, r2, t1, t2, en, mask, late, missed, maxlat, hb) = vals
-        return Snapshot(cycles, t, rt, state, (q1, q2), (w1, w2), (r1, r2), (t1, t2), bool(en), mask, late,
-                        missed, maxlat, hb)
+        return Snapshot(
+            cycles, t, rt, state, (q1, q2), (w1, w2), (r1, r2), (t1, t2), bool(en), mask, late, missed, maxlat, hb
+        )
 
     def timings(self, cycles: int) -> np.ndarray:
         """The last min(cycles, ring) cycles' (period_s, latency_s, compute_s, missed) rows, unordered."""
@@ -200,8 +241,8 @@ class FrameReader:
             return None
         if len(buf) < 4 + n:
             return None
-        payload = bytes(buf[4:4 + n])
-        del buf[:4 + n]
+        payload = bytes(buf[4 : 4 + n])
+        del buf[: 4 + n]
         return pickle.loads(payload)
 
 

@@ -34,50 +34,79 @@ class ServiceParams(BaseModel):
 
     # --- where ------------------------------------------------------------------------------
     socket_path: str | None = Field(
-        None, description="control socket (Unix domain); unset = the default location (module docstring)")
+        None, description="control socket (Unix domain); unset = the default location (module docstring)"
+    )
     socket_mode: int = Field(0o660, ge=0, le=0o777, description="file mode of the socket (TOML: 0o660)")
     socket_group: str | None = Field(
-        None, description="group the socket file is given (chown; needs the daemon to be in it or root); "
-        "unset = the daemon's own group")
+        None,
+        description="group the socket file is given (chown; needs the daemon to be in it or root); "
+        "unset = the daemon's own group",
+    )
     lock_directory: str | None = Field(
-        None, description="directory of the single-instance lock files; unset = the socket's directory")
+        None, description="directory of the single-instance lock files; unset = the socket's directory"
+    )
     state_directory: str | None = Field(
-        None, description="directory of the state file used to detect a crashed previous run; unset = default")
+        None, description="directory of the state file used to detect a crashed previous run; unset = default"
+    )
 
     # --- who --------------------------------------------------------------------------------
     allowed_users: list[str | int] = Field(
-        default_factory=list, description="users (names or uids) allowed on the socket besides the daemon's own user")
+        default_factory=list, description="users (names or uids) allowed on the socket besides the daemon's own user"
+    )
     allowed_groups: list[str | int] = Field(
         default_factory=list,
-        description="groups (names or gids) whose members are allowed: primary or supplementary, per the user database")
+        description="groups (names or gids) whose members are allowed: primary or supplementary, per the user database",
+    )
     allow_root: bool = Field(True, description="uid 0 may always use the socket")
 
     # --- how much ---------------------------------------------------------------------------
     request_max_bytes: int = Field(
-        4096, ge=64, le=1 << 20, description="longest request line (JSON, newline excluded), bytes; longer is refused")
-    max_clients: int = Field(16, ge=1, le=1024, description="connections served at once; more go to the reserved "
-                             "slots (estop and status only)")
+        4096, ge=64, le=1 << 20, description="longest request line (JSON, newline excluded), bytes; longer is refused"
+    )
+    max_clients: int = Field(
+        16,
+        ge=1,
+        le=1024,
+        description="connections served at once; more go to the reserved slots (estop and status only)",
+    )
     reserved_clients: int = Field(
-        4, ge=1, le=64, description="connections accepted beyond max_clients on which only estop and status are "
-        "served (one request each, sent within reserved_request_timeout_s); a newer one displaces the oldest")
+        4,
+        ge=1,
+        le=64,
+        description="connections accepted beyond max_clients on which only estop and status are "
+        "served (one request each, sent within reserved_request_timeout_s); a newer one displaces the oldest",
+    )
     reserved_request_timeout_s: float = Field(
-        2.0, gt=0, le=30.0, description="a reserved connection must send its request line within this, s")
+        2.0, gt=0, le=30.0, description="a reserved connection must send its request line within this, s"
+    )
     client_idle_timeout_s: float = Field(
-        10.0, gt=0, le=3600.0, description="a connection is closed when this long has passed since it connected or "
-        "was last answered without a whole request line from it (idle, or a partial line), s")
+        10.0,
+        gt=0,
+        le=3600.0,
+        description="a connection is closed when this long has passed since it connected or "
+        "was last answered without a whole request line from it (idle, or a partial line), s",
+    )
     loop_reply_timeout_s: float = Field(
-        2.0, gt=0, le=20.0, description="longest wait for the control loop to take a command, s (then 'timeout'; "
-        "the loop refuses a command it takes later)")
+        2.0,
+        gt=0,
+        le=20.0,
+        description="longest wait for the control loop to take a command, s (then 'timeout'; "
+        "the loop refuses a command it takes later)",
+    )
     max_queued_commands: int = Field(32, ge=1, le=4096, description="commands waiting for the loop; more are 'busy'")
     rejected_events_per_s: float = Field(
-        10.0, gt=0, description="malformed/unauthorised requests recorded in the log at most this often, 1/s "
-        "(the rest are counted)")
+        10.0,
+        gt=0,
+        description="malformed/unauthorised requests recorded in the log at most this often, 1/s "
+        "(the rest are counted)",
+    )
     start_timeout_s: float = Field(60.0, gt=0, description="`sepa start` waits this long for the loop to run, s")
     stop_timeout_s: float = Field(15.0, gt=0, description="default `sepa stop --timeout`, s (then SIGKILL)")
 
     # --- status and systemd -----------------------------------------------------------------
     timing_ring_cycles: int = Field(
-        4096, ge=16, le=1 << 20, description="recent cycles kept for the status percentiles, cycles")
+        4096, ge=16, le=1 << 20, description="recent cycles kept for the status percentiles, cycles"
+    )
     notify_status_period_s: float = Field(1.0, gt=0, description="period of STATUS= to systemd, s")
 
     # --- the control-socket server process --------------------------------------------------
@@ -86,26 +115,47 @@ class ServiceParams(BaseModel):
 
     # --- motions -----------------------------------------------------------------------------
     ik_branch: Literal["+", "-"] = Field(
-        "+", description="assembly branch of `goto --tip` (inverse kinematics): + gives q2 − q1 > 0 (the rig's)")
+        "+", description="assembly branch of `goto --tip` (inverse kinematics): + gives q2 − q1 > 0 (the rig's)"
+    )
     approach_speed_fraction: float = Field(
-        0.5, gt=0, le=1, description="planned moves (goto without --time, track's approach) use at most this "
-        "fraction of limits.qd_max_rad_s and limits.qdd_max_rad_s2")
+        0.5,
+        gt=0,
+        le=1,
+        description="planned moves (goto without --time, track's approach) use at most this "
+        "fraction of limits.qd_max_rad_s and limits.qdd_max_rad_s2",
+    )
     approach_min_duration_s: float = Field(0.5, gt=0, description="shortest planned move, s")
     plan_tolerance_rad: float = Field(
-        0.05, gt=0, description="a move planned from the measured state is refused when the arm has moved more "
-        "than this before the loop takes it, rad")
+        0.05,
+        gt=0,
+        description="a move planned from the measured state is refused when the arm has moved more "
+        "than this before the loop takes it, rad",
+    )
     plan_timeout_s: float = Field(
-        10.0, gt=0, le=20.0, description="longest planning and validation of a goto, track or switch, s: one that "
-        "takes longer is answered 'timeout' and never executed")
+        10.0,
+        gt=0,
+        le=20.0,
+        description="longest planning and validation of a goto, track or switch, s: one that "
+        "takes longer is answered 'timeout' and never executed",
+    )
     trajectory_dirs: list[str] = Field(
-        default_factory=list, description="directories `track` may read table trajectories (csv_path) from, "
-        "symbolic links resolved; relative to the config file's directory; empty = the config file's directory")
+        default_factory=list,
+        description="directories `track` may read table trajectories (csv_path) from, "
+        "symbolic links resolved; relative to the config file's directory; empty = the config file's directory",
+    )
     trajectory_max_bytes: int = Field(
-        1 << 20, ge=1024, le=8 << 20, description="largest table trajectory `track` reads, bytes (a planned "
-        "table goes to the loop in one frame of at most 16 MiB, about nine times the CSV's size)")
+        1 << 20,
+        ge=1024,
+        le=8 << 20,
+        description="largest table trajectory `track` reads, bytes (a planned "
+        "table goes to the loop in one frame of at most 16 MiB, about nine times the CSV's size)",
+    )
     from_here_max_offset_rad: float = Field(
-        0.5, gt=0, description="`track --from-here`: largest distance from the arm to the reference's start "
-        "accepted without an approach, rad (per joint)")
+        0.5,
+        gt=0,
+        description="`track --from-here`: largest distance from the arm to the reference's start "
+        "accepted without an approach, rad (per joint)",
+    )
 
     @field_validator("allowed_users", "allowed_groups")
     @classmethod
@@ -124,10 +174,19 @@ class ServiceParams(BaseModel):
             raise ValueError(f"CPU numbers must be >= 0, got {v}")
         return v
 
-    @field_validator("client_idle_timeout_s", "loop_reply_timeout_s", "start_timeout_s", "stop_timeout_s",
-                     "notify_status_period_s", "approach_min_duration_s", "plan_tolerance_rad",
-                     "from_here_max_offset_rad", "rejected_events_per_s", "plan_timeout_s",
-                     "reserved_request_timeout_s")
+    @field_validator(
+        "client_idle_timeout_s",
+        "loop_reply_timeout_s",
+        "start_timeout_s",
+        "stop_timeout_s",
+        "notify_status_period_s",
+        "approach_min_duration_s",
+        "plan_tolerance_rad",
+        "from_here_max_offset_rad",
+        "rejected_events_per_s",
+        "plan_timeout_s",
+        "reserved_request_timeout_s",
+    )
     @classmethod
     def _finite(cls, v):
         if not math.isfinite(v):
@@ -148,5 +207,6 @@ class ServiceParams(BaseModel):
             raise ValueError(
                 f"plan_timeout_s ({self.plan_timeout_s:g} s) + loop_reply_timeout_s ({self.loop_reply_timeout_s:g} s) "
                 f"+ {LOOP_GRACE_S:g} s of grace = {total:g} s: must stay below the {CLIENT_WAIT_S:g} s `sepa send` "
-                "waits for an answer, so that every command is answered before its client gives up")
+                "waits for an answer, so that every command is answered before its client gives up"
+            )
         return self

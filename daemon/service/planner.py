@@ -36,15 +36,14 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-
 from pydantic import ValidationError
 
 from sepa.config import ControllerSection, SepaConfig, apply_override, format_validation_error, parse_override
 from sepa.controllers import create_controller
 from sepa.errors import SepaError, UsageError
+from sepa.motion import MotionContext, MotionRefused, shortest_move, validate_motion
 from sepa.output_stage import OutputStage
 from sepa.robots import ModelError
-from sepa.motion import MotionContext, MotionRefused, shortest_move, validate_motion
 from sepa.run import trajectory_limits
 from sepa.service.supervisor import fmt_q as _fmt
 from sepa.trajectories import (
@@ -55,7 +54,6 @@ from sepa.trajectories import (
     load_table,
     quintic_between,
 )
-
 
 
 class PlanRefused(SepaError):
@@ -71,10 +69,10 @@ class Plan:
     """What the loop is to run: an optional approach, then the main trajectory."""
 
     op: str
-    q0_rad: tuple[float, float]      #: the measured angles the plan starts from, rad
-    trajectory: object               #: the main trajectory (goto: the move; track: the reference)
+    q0_rad: tuple[float, float]  #: the measured angles the plan starts from, rad
+    trajectory: object  #: the main trajectory (goto: the move; track: the reference)
     name: str
-    approach: object | None = None   #: track: the planned move to the reference's start
+    approach: object | None = None  #: track: the planned move to the reference's start
     detail: str = ""
     #: loop time of the moving state the first motion starts from, s: the loop starts it there on its
     #: time axis; None: a start at rest, at the next cycle
@@ -102,8 +100,9 @@ class Planner:
         self.config_dir = Path(os.path.abspath(Path(src).parent)) if src else None
         base = self.config_dir or Path(os.getcwd())
         dirs = self.service.trajectory_dirs
-        self.trajectory_dirs = ([base / d for d in dirs] if dirs else
-                                [self.config_dir] if self.config_dir is not None else [])
+        self.trajectory_dirs = (
+            [base / d for d in dirs] if dirs else [self.config_dir] if self.config_dir is not None else []
+        )
         self.estimate = cfg.estimate()
         self.output = OutputStage(cfg.output, self.estimate)
         self.limits = trajectory_limits(cfg, self.output)
@@ -150,8 +149,9 @@ class Planner:
         """The shortest quintic q0 → qf (from speed v0, rad/s, or from rest) ending at rest, within
         the planning limits, that validates (:func:`sepa.motion.shortest_move`)."""
         try:
-            return shortest_move(self.motion, q0, qf, self.service.approach_speed_fraction,
-                                 self.service.approach_min_duration_s, v0)
+            return shortest_move(
+                self.motion, q0, qf, self.service.approach_speed_fraction, self.service.approach_min_duration_s, v0
+            )
         except MotionRefused as exc:
             raise PlanRefused(f"{what}: {exc}") from None
 
@@ -175,8 +175,14 @@ class Planner:
             except SepaError as exc:
                 raise PlanRefused(f"goto refused: {exc}") from None
         via = f" (tip {_fmt(tip_m)} m, branch {self.service.ik_branch})" if tip_m is not None else ""
-        return Plan("goto", tuple(q0), move, f"goto {_fmt(qf)} rad{via} in {move.duration_s:.3g} s",
-                    detail=move.describe(), t0_s=t0)
+        return Plan(
+            "goto",
+            tuple(q0),
+            move,
+            f"goto {_fmt(qf)} rad{via} in {move.duration_s:.3g} s",
+            detail=move.describe(),
+            t0_s=t0,
+        )
 
     def track(self, q_now, overrides: list[str], from_here: bool, moving=None) -> Plan:
         """The configured reference changed by ``overrides``, after a planned approach from ``q_now``
@@ -199,25 +205,28 @@ class Planner:
                 raise PlanRefused(
                     f"track --from-here refused: the arm is {offset:.3f} rad from the reference's start "
                     f"{_fmt(start)} rad, more than service.from_here_max_offset_rad = "
-                    f"{self.service.from_here_max_offset_rad:g} rad: track without --from-here for a planned approach")
-            return Plan("track", tuple(q0), reference, name, None,
-                        f"from here: initial error {_fmt(start - q0)} rad")
+                    f"{self.service.from_here_max_offset_rad:g} rad: track without --from-here for a planned approach"
+                )
+            return Plan("track", tuple(q0), reference, name, None, f"from here: initial error {_fmt(start - q0)} rad")
         v0, t0 = _moving(moving)
         approach = self.shortest_move(q0, start, "track refused: the approach to the reference's start", v0)
-        return Plan("track", tuple(q0), reference, name, approach,
-                    f"approach {approach.describe()}, then {name}", t0_s=t0)
+        return Plan(
+            "track", tuple(q0), reference, name, approach, f"approach {approach.describe()}, then {name}", t0_s=t0
+        )
 
     def table(self, csv_path: str):
         """The table trajectory ``csv_path`` under the rules of the module docstring."""
         if not self.trajectory_dirs:
             raise PlanRefused(
                 "track refused: no directory may hold table trajectories: set service.trajectory_dirs (the "
-                "default, the config file's directory, does not exist: the daemon runs on the embedded default)")
+                "default, the config file's directory, does not exist: the daemon runs on the embedded default)"
+            )
         path = Path(csv_path)
         if not path.is_absolute():
             path = (self.config_dir or self.trajectory_dirs[0]) / path
-        return load_table(path, max_bytes=self.service.trajectory_max_bytes, allowed_dirs=self.trajectory_dirs,
-                          quote_content=False)
+        return load_table(
+            path, max_bytes=self.service.trajectory_max_bytes, allowed_dirs=self.trajectory_dirs, quote_content=False
+        )
 
     def trajectory_params(self, overrides: list[str]) -> TrajectoryParams:
         """The configured [trajectory] changed by ``trajectory.KEY=VALUE`` items (a new kind starts afresh)."""
@@ -275,7 +284,7 @@ class Handover(Trajectory):
 
     def __init__(self, before: Trajectory, before_t0_s: float, after: Trajectory, t0_s: float):
         self.before, self.after = before, after
-        self.offset_s = float(t0_s) - float(before_t0_s)   # reference time of ``before`` at the hand-over
+        self.offset_s = float(t0_s) - float(before_t0_s)  # reference time of ``before`` at the hand-over
         self.kind = after.kind
         self.duration_s = after.duration_s
         self.period_s = after.period_s

@@ -109,8 +109,18 @@ class SwitchRequest(_Request):
 
 
 Request = Annotated[
-    Union[StatusRequest, ArmRequest, DisarmRequest, ResetRequest, HoldRequest, StopRequest, EstopRequest,
-          GotoRequest, TrackRequest, SwitchRequest],
+    Union[
+        StatusRequest,
+        ArmRequest,
+        DisarmRequest,
+        ResetRequest,
+        HoldRequest,
+        StopRequest,
+        EstopRequest,
+        GotoRequest,
+        TrackRequest,
+        SwitchRequest,
+    ],
     Field(discriminator="op"),
 ]
 REQUEST_ADAPTER: TypeAdapter = TypeAdapter(Request)

@@ -49,7 +49,7 @@ class Motion:
     phase: str
     end_t_s: float
     name: str
-    then: tuple | None = None     # approach: (trajectory, name) of the reference that follows
+    then: tuple | None = None  # approach: (trajectory, name) of the reference that follows
 
 
 class ServiceTask:
@@ -60,8 +60,16 @@ class ServiceTask:
     run (recorded as ``crash_detected``); ``on_ready(loop)``: called once the loop runs.
     """
 
-    def __init__(self, link, notifier, *, status_period_s: float = 1.0, plan_tolerance_rad: float = 0.05,
-                 crash: dict | None = None, on_ready=None):
+    def __init__(
+        self,
+        link,
+        notifier,
+        *,
+        status_period_s: float = 1.0,
+        plan_tolerance_rad: float = 0.05,
+        crash: dict | None = None,
+        on_ready=None,
+    ):
         self.link = link
         self.notifier = notifier
         self.crash = crash
@@ -103,8 +111,12 @@ class ServiceTask:
         if m is not None and t_s >= m.end_t_s:
             self._motion_done(loop, t_s, m)
         seen = self._seen
-        if (loop.state != seen[0] or len(loop.p.guards.trips) != seen[1] or loop.p.controller is not seen[2]
-                or loop.reference is not seen[3]):
+        if (
+            loop.state != seen[0]
+            or len(loop.p.guards.trips) != seen[1]
+            or loop.p.controller is not seen[2]
+            or loop.reference is not seen[3]
+        ):
             self._changed(loop, t_s)
         now = time.monotonic()
         if now >= self._next_note:
@@ -148,20 +160,32 @@ class ServiceTask:
         if expires_ns is not None and time.monotonic_ns() > expires_ns:
             # its client has been (or is being) told 'timeout': executing it now would act behind its back
             late_ms = (time.monotonic_ns() - expires_ns) / 1e6
-            ok, text, data, error = False, f"{op} not applied: the loop took it {late_ms:.0f} ms after its deadline", \
-                None, "timeout"
+            ok, text, data, error = (
+                False,
+                f"{op} not applied: the loop took it {late_ms:.0f} ms after its deadline",
+                None,
+                "timeout",
+            )
         else:
             try:
                 handler = getattr(self, f"_op_{op}")
                 ok, text, data = handler(loop, t_s, msg, who)
             except Exception as exc:  # noqa: BLE001 - a bug in one command must not take the loop down
                 ok, text, data = False, f"{op}: internal error: {type(exc).__name__}: {exc}", None
-        event = dict(op=op, **who, args=msg.get("args") or {}, result="accepted" if ok else "refused",
-                     message=text)
+        event = dict(op=op, **who, args=msg.get("args") or {}, result="accepted" if ok else "refused", message=text)
         loop.p.recorder.put_event(t_s, "command", **event)
         if self.link is not None and "seq" in msg:
-            self.link.send({"op": "reply", "seq": msg["seq"], "ok": ok, "message": text, "state": loop.state,
-                            "data": data, "error": None if ok else error})
+            self.link.send(
+                {
+                    "op": "reply",
+                    "seq": msg["seq"],
+                    "ok": ok,
+                    "message": text,
+                    "state": loop.state,
+                    "data": data,
+                    "error": None if ok else error,
+                }
+            )
         self._changed(loop, t_s)
 
     def _refusal(self, loop, op: str) -> str | None:
@@ -174,8 +198,12 @@ class ServiceTask:
         q = np.array(loop.measured_q, dtype=float)
         self._hold(loop, t_s, q, f"hold at {fmt_q(q)} rad")
         z = np.zeros(2)
-        loop.p.controller.reset(t_s, JointState(q.copy(), np.array(loop.measured_qd, dtype=float)),
-                                Reference(q.copy(), z, z.copy(), 0.0), None)
+        loop.p.controller.reset(
+            t_s,
+            JointState(q.copy(), np.array(loop.measured_qd, dtype=float)),
+            Reference(q.copy(), z, z.copy(), 0.0),
+            None,
+        )
         loop.set_state(t_s, "idle", f"armed by {who_text(who)}: holding at {fmt_q(q)} rad")
         return True, f"armed: holding at {fmt_q(q)} rad", None
 
@@ -192,7 +220,11 @@ class ServiceTask:
         loop.start_torque_ramp()
         self._disarming = True
         loop.set_state(t_s, "idle", f"disarm by {who_text(who)}: holding at {fmt_q(q)} rad, torque ramping to zero")
-        return True, f"disarming: torque ramps to zero over {loop.p.stop_ramp_s:g} s, then the drives are disabled", None
+        return (
+            True,
+            f"disarming: torque ramps to zero over {loop.p.stop_ramp_s:g} s, then the drives are disabled",
+            None,
+        )
 
     def _op_estop(self, loop, t_s, msg, who):
         reason = (msg.get("args") or {}).get("reason") or ""
@@ -235,14 +267,24 @@ class ServiceTask:
         if loop.p.recorder.hold_requested:
             return False, f"{op} refused: logging has stopped (disk full or writer lost); the arm holds", None
         if plan.t0_s is not None and loop.state != "tracking":
-            return False, (f"{op} refused: it was planned from the arm's motion, and the arm is {loop.state} "
-                           "now: send it again"), None
+            return (
+                False,
+                (f"{op} refused: it was planned from the arm's motion, and the arm is {loop.state} now: send it again"),
+                None,
+            )
         from_ref = getattr(plan, "from_ref", None)
-        if from_ref is not None and (loop.reference.name != from_ref[0]
-                                     or abs(loop.reference.t0_s - from_ref[1]) > 1e-9):
+        if from_ref is not None and (
+            loop.reference.name != from_ref[0] or abs(loop.reference.t0_s - from_ref[1]) > 1e-9
+        ):
             # planned to take over from a reference the loop no longer follows (a hold, another motion)
-            return False, (f"{op} refused: it was planned to take over from the reference {from_ref[0]!r}, and the "
-                           f"loop follows {loop.reference.name!r} now: send it again"), None
+            return (
+                False,
+                (
+                    f"{op} refused: it was planned to take over from the reference {from_ref[0]!r}, and the "
+                    f"loop follows {loop.reference.name!r} now: send it again"
+                ),
+                None,
+            )
         # a move planned from a moving arm starts on the loop's time axis where its state was measured
         # (or, taking over from the reference, where it was predicted: until then it is that reference):
         # the arm should be where the move is by now
@@ -251,16 +293,27 @@ class ServiceTask:
         expected = plan.q0_rad if plan.t0_s is None else plan.first.sample(t_s - plan.t0_s)[0]
         moved = float(np.max(np.abs(np.asarray(loop.measured_q) - np.asarray(expected))))
         if from_ref is None and moved > self.plan_tolerance_rad:
-            return False, (f"{op} refused: the arm moved {moved:.3f} rad since the move was planned "
-                           f"(more than service.plan_tolerance_rad = {self.plan_tolerance_rad:g}): send it again"), None
+            return (
+                False,
+                (
+                    f"{op} refused: the arm moved {moved:.3f} rad since the move was planned "
+                    f"(more than service.plan_tolerance_rad = {self.plan_tolerance_rad:g}): send it again"
+                ),
+                None,
+            )
         if plan.approach is not None:
             loop.start_reference(t_s, plan.approach, f"approach to {plan.name}", plan.t0_s)
-            self._motion = Motion("approach", loop.reference.t0_s + plan.approach.duration_s,
-                                  loop.reference.name, (plan.trajectory, plan.name))
+            self._motion = Motion(
+                "approach",
+                loop.reference.t0_s + plan.approach.duration_s,
+                loop.reference.name,
+                (plan.trajectory, plan.name),
+            )
         else:
             loop.start_reference(t_s, plan.trajectory, plan.name, plan.t0_s)
-            self._motion = Motion("goto" if op == "goto" else "reference",
-                                  loop.reference.t0_s + plan.trajectory.duration_s, plan.name)
+            self._motion = Motion(
+                "goto" if op == "goto" else "reference", loop.reference.t0_s + plan.trajectory.duration_s, plan.name
+            )
         loop.set_state(t_s, "tracking", f"{op} by {who_text(who)}: {plan.detail or plan.name}")
         return True, f"{op}: {plan.detail or plan.name}", {"phase": self._motion.phase}
 
@@ -330,8 +383,11 @@ class ServiceTask:
 
     def _link_lost(self, loop, t_s: float) -> None:
         self.link_lost = True
-        loop.p.recorder.put_event(t_s, "warning", message="the control-socket server process ended: "
-                                  "no commands can reach the daemon; stopping (controlled)")
+        loop.p.recorder.put_event(
+            t_s,
+            "warning",
+            message="the control-socket server process ended: no commands can reach the daemon; stopping (controlled)",
+        )
         loop.request_stop("control-socket server lost")
 
     # --- change notices ------------------------------------------------------------------------
@@ -343,11 +399,19 @@ class ServiceTask:
         trips = loop.p.guards.trips
         self._seen = (loop.state, len(trips), loop.p.controller, loop.reference)
         if self.link is not None:
-            self.link.send({"op": "info", "t_s": t_s, "state": loop.state, "disarming": self._disarming,
-                            "phase": self._motion.phase if self._motion else None,
-                            "controller": loop.p.controller.name, "trajectory": loop.reference.name,
-                            "ref_t0_s": loop.reference.t0_s,
-                            "trips": [t.as_dict() for t in trips]})
+            self.link.send(
+                {
+                    "op": "info",
+                    "t_s": t_s,
+                    "state": loop.state,
+                    "disarming": self._disarming,
+                    "phase": self._motion.phase if self._motion else None,
+                    "controller": loop.p.controller.name,
+                    "trajectory": loop.reference.name,
+                    "ref_t0_s": loop.reference.t0_s,
+                    "trips": [t.as_dict() for t in trips],
+                }
+            )
 
     def _notify(self, loop, now: float) -> None:
         n = self.notifier
@@ -372,5 +436,7 @@ class ServiceTask:
         c = loop.counters
         state = loop.state + (" (disarming)" if self._disarming else "")
         phase = f" [{self._motion.phase}]" if self._motion is not None else ""
-        return (f"{state}{phase}; {loop.p.controller.name}; {c.cycles} cycles, {c.late_cycles} late, "
-                f"max latency {c.max_latency_s * 1e6:.0f} us")
+        return (
+            f"{state}{phase}; {loop.p.controller.name}; {c.cycles} cycles, {c.late_cycles} late, "
+            f"max latency {c.max_latency_s * 1e6:.0f} us"
+        )

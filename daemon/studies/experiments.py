@@ -49,10 +49,12 @@ SOURCE_STATEMENTS: dict[int, str] = {
     1: "feed-forward: good at low speed, poor at each reversal of motion (stiction)",
     2: "computed torque better than feed-forward; the slower sine better than the faster",
     3: "from a disturbed start feed-forward converges slowly, computed torque quickly",
-    4: "robust CT ≈ 0.05 rad on the slow sine", 5: "robust CT ≈ 0.05 rad on the medium sine",
-    6: "robust CT ≈ 0.2 rad on the fast sine", 7: "the sampling rate is the most effective parameter",
+    4: "robust CT ≈ 0.05 rad on the slow sine",
+    5: "robust CT ≈ 0.05 rad on the medium sine",
+    6: "robust CT ≈ 0.2 rad on the fast sine",
+    7: "the sampling rate is the most effective parameter",
     8: "P, PI oscillate (nonlinear less); PI case II into the singularity; PD/PID linear ≈ nonlinear; "
-       "linear PID (higher gains) beats stiction, nonlinear not; overshoot in all",
+    "linear PID (higher gains) beats stiction, nonlinear not; overshoot in all",
     9: "on a sine the higher linear gains track best; linear ≈ nonlinear",
     10: "modulated PD rises faster than linear PD; overshoots where the outputs saturate; offsets remain",
     11: "phase-plane PD: no overshoot, no saturation; small dry-friction offsets",
@@ -60,25 +62,56 @@ SOURCE_STATEMENTS: dict[int, str] = {
 
 #: The plant effects the source named, each at a physically plausible value (why: the third field).
 _LAG = ["sim.effects.current_time_constant_s=0.0002"]
-_SOFT = ["sim.effects.compliance.stiffness_nm_per_rad=[300,300]", "sim.effects.compliance.damping_nms_per_rad=[0.02,0.02]"]
-_STIFF = ["sim.effects.compliance.stiffness_nm_per_rad=[2600,2600]", "sim.effects.compliance.damping_nms_per_rad=[0.058,0.058]"]
+_SOFT = [
+    "sim.effects.compliance.stiffness_nm_per_rad=[300,300]",
+    "sim.effects.compliance.damping_nms_per_rad=[0.02,0.02]",
+]
+_STIFF = [
+    "sim.effects.compliance.stiffness_nm_per_rad=[2600,2600]",
+    "sim.effects.compliance.damping_nms_per_rad=[0.058,0.058]",
+]
 _PASSIVE = ["sim.effects.unactuated_friction.static_nm=0.03", "sim.effects.unactuated_friction.viscous_nms=0.003"]
 _ALL = _LAG + _SOFT + _PASSIVE
 
 #: Variants of the robust runs (experiments 4–6): label, configuration, --set overrides, why this value.
 EFFECT_VARIANTS: list[tuple[str, str, list[str], str]] = [
     ("as configured", "06-robust-fast", [], "30 mV tach noise, rigid drives, instantaneous current"),
-    ("tach noise 0 mV", "06-robust-fast", ["sim.sensors.tach_noise_v=0"], "no pickup at all: the noise's share of the error"),
-    ("sampling 1 kHz", "06-robust-fast", ["loop.rate_hz=1000", "signals.tach_cutoff_hz=499"],
-     "experiment 7: the rate the source could not reach (digital filter again just under Nyquist)"),
-    ("current lag 0.2 ms", "06-robust-fast", _LAG,
-     "a current loop of ≈ 800 Hz bandwidth, the slow end for a PWM current amplifier on a low-inductance motor"),
-    ("compliance 300 N·m/rad", "06-robust-fast", _SOFT,
-     "a 6 mm steel shaft 30 mm long (G·πd⁴/32L ≈ 335 N·m/rad), 5 % damping of the rotor mode (≈ 240 Hz)"),
-    ("compliance 2600 N·m/rad", "06-robust-fast", _STIFF,
-     "a 10 mm steel shaft 30 mm long (≈ 2600 N·m/rad), 5 % damping (rotor mode ≈ 710 Hz)"),
-    ("unactuated friction 0.03 N·m", "06-robust-fast", _PASSIVE,
-     "a third of the measured breakaway in the two passive joints, split out of it (readings unchanged)"),
+    (
+        "tach noise 0 mV",
+        "06-robust-fast",
+        ["sim.sensors.tach_noise_v=0"],
+        "no pickup at all: the noise's share of the error",
+    ),
+    (
+        "sampling 1 kHz",
+        "06-robust-fast",
+        ["loop.rate_hz=1000", "signals.tach_cutoff_hz=499"],
+        "experiment 7: the rate the source could not reach (digital filter again just under Nyquist)",
+    ),
+    (
+        "current lag 0.2 ms",
+        "06-robust-fast",
+        _LAG,
+        "a current loop of ≈ 800 Hz bandwidth, the slow end for a PWM current amplifier on a low-inductance motor",
+    ),
+    (
+        "compliance 300 N·m/rad",
+        "06-robust-fast",
+        _SOFT,
+        "a 6 mm steel shaft 30 mm long (G·πd⁴/32L ≈ 335 N·m/rad), 5 % damping of the rotor mode (≈ 240 Hz)",
+    ),
+    (
+        "compliance 2600 N·m/rad",
+        "06-robust-fast",
+        _STIFF,
+        "a 10 mm steel shaft 30 mm long (≈ 2600 N·m/rad), 5 % damping (rotor mode ≈ 710 Hz)",
+    ),
+    (
+        "unactuated friction 0.03 N·m",
+        "06-robust-fast",
+        _PASSIVE,
+        "a third of the measured breakaway in the two passive joints, split out of it (readings unchanged)",
+    ),
     ("all effects", "06-robust-fast", _ALL, "current lag, the softer shaft and the passive friction together"),
     ("all effects, slow sine", "04-robust-slow", _ALL, "the same plant on the slow sine: speed dependence"),
     ("all effects, medium sine", "05-robust-medium", _ALL, "the same plant on the medium sine"),
@@ -86,8 +119,12 @@ EFFECT_VARIANTS: list[tuple[str, str, list[str], str]] = [
 
 #: Tachometer-noise sensitivity (the level has no source figure): configuration, noise at the A/D in V RMS.
 NOISE_VARIANTS: list[tuple[str, float]] = [
-    ("06-robust-fast", 0.0), ("06-robust-fast", 0.01), ("06-robust-fast", 0.03),
-    ("11-phase-plane-pd", 0.0), ("11-phase-plane-pd", 0.01), ("11-phase-plane-pd", 0.03),
+    ("06-robust-fast", 0.0),
+    ("06-robust-fast", 0.01),
+    ("06-robust-fast", 0.03),
+    ("11-phase-plane-pd", 0.0),
+    ("11-phase-plane-pd", 0.01),
+    ("11-phase-plane-pd", 0.03),
 ]
 
 #: |error| below which a disturbed start counts as pulled in, rad
@@ -110,10 +147,12 @@ class RunMetrics:
     max_error_rad: list[float]
     rms_error_rad: list[float]
     saturation_fraction: float
-    steps: list[dict] = field(default_factory=list)   # single steps only: overshoot %, rise s, final error rad, sign changes
-    converged_s: float | None = None                 # disturbed start: time to |e| < CONVERGED_RAD on both joints
-    max_error_at_reversal: bool | None = None        # sine: the largest error falls where |θ̇d| < 30 % of its peak
-    min_sin_phi: float = 1.0                         # smallest |sin(θ2 − θ1)| measured
+    steps: list[dict] = field(
+        default_factory=list
+    )  # single steps only: overshoot %, rise s, final error rad, sign changes
+    converged_s: float | None = None  # disturbed start: time to |e| < CONVERGED_RAD on both joints
+    max_error_at_reversal: bool | None = None  # sine: the largest error falls where |θ̇d| < 30 % of its peak
+    min_sin_phi: float = 1.0  # smallest |sin(θ2 − θ1)| measured
     wall_s: float = 0.0
 
     @property
@@ -135,10 +174,17 @@ class _DisturbedStartRuntime(Runtime):
     def _plan_start(self, q_meas, qd_meas):
         start = np.asarray(self.trajectory.start(), dtype=float)
         q = np.asarray(q_meas, dtype=float)
-        self.recorder.put_event(0.0, "start_check", measured_q_rad=q.tolist(), measured_qd_rad_s=list(map(float, qd_meas)),
-                                start_q_rad=start.tolist(), error_rad=(start - q).tolist(),
-                                tolerance_rad=self.cfg.trajectory.start_tolerance_rad, approach=False,
-                                note="sepa study experiments: disturbed start replayed as the source did")
+        self.recorder.put_event(
+            0.0,
+            "start_check",
+            measured_q_rad=q.tolist(),
+            measured_qd_rad_s=list(map(float, qd_meas)),
+            start_q_rad=start.tolist(),
+            error_rad=(start - q).tolist(),
+            tolerance_rad=self.cfg.trajectory.start_tolerance_rad,
+            approach=False,
+            note="sepa study experiments: disturbed start replayed as the source did",
+        )
         return None
 
 
@@ -147,7 +193,7 @@ def _single_steps(traj) -> list[tuple[int, float, float]]:
     at least 1 s (both halves of a double step excluded: their sizes do not describe the motion)."""
     steps = traj.steps() or []
     out = []
-    prev_t = 0.0 if not steps else steps[0][0] - 1.0   # the start is held before the first step
+    prev_t = 0.0 if not steps else steps[0][0] - 1.0  # the start is held before the first step
     for k, (t0, _target) in enumerate(steps):
         t1 = steps[k + 1][0] if k + 1 < len(steps) else math.inf
         if t1 - t0 >= 1.0 and t0 - prev_t >= 1.0:
@@ -163,12 +209,18 @@ def _step_metrics(cycles, traj) -> list[dict]:
     out = []
     for k, t0, t1 in _single_steps(traj):
         if not len(t) or t0 >= t[-1]:
-            break   # the run ended before this step
+            break  # the run ended before this step
         prev = np.asarray(steps[k - 1][1] if k else traj.start(), float)
         target = np.asarray(steps[k][1], float)
         win = (t >= t0) & (t < min(t1, t[-1] + 1.0 if len(t) else t1))
-        entry = {"t_s": float(t0), "size_rad": (target - prev).tolist(), "overshoot_pct": [], "rise_s": [],
-                 "final_error_rad": [], "sign_changes": []}
+        entry = {
+            "t_s": float(t0),
+            "size_rad": (target - prev).tolist(),
+            "overshoot_pct": [],
+            "rise_s": [],
+            "final_error_rad": [],
+            "sign_changes": [],
+        }
         for j in range(2):
             size = target[j] - prev[j]
             qj, tj, ej = q[win, j], t[win], e[win, j]
@@ -219,10 +271,17 @@ def run_one(name: str, config: Path, overrides: list[str], workdir: Path, distur
     sat = float(np.mean(track["saturation_mask"] != 0)) if len(track) else 0.0
     q = track["q_raw_rad"]
     min_sin = float(np.min(np.abs(np.sin(q[:, 1] - q[:, 0])))) if len(q) else 1.0
-    m = RunMetrics(name=name, config=str(config), overrides=list(overrides), state=summary["state"], trips=summary["trips"],
-                   max_error_rad=[j["max_error_rad"] for j in summary["joints"]],
-                   rms_error_rad=[j["rms_error_rad"] for j in summary["joints"]], saturation_fraction=sat,
-                   min_sin_phi=min_sin)
+    m = RunMetrics(
+        name=name,
+        config=str(config),
+        overrides=list(overrides),
+        state=summary["state"],
+        trips=summary["trips"],
+        max_error_rad=[j["max_error_rad"] for j in summary["joints"]],
+        rms_error_rad=[j["rms_error_rad"] for j in summary["joints"]],
+        saturation_fraction=sat,
+        min_sin_phi=min_sin,
+    )
     if rt.trajectory.steps():
         m.steps = _step_metrics(cycles, rt.trajectory)
     elif len(track):
@@ -248,11 +307,11 @@ class Finding:
     number: int
     statement: str
     evidence: str
-    holds: bool | None   # None: not reproducible here (the table says why)
+    holds: bool | None  # None: not reproducible here (the table says why)
 
     def __post_init__(self):
         if self.holds is not None:
-            self.holds = bool(self.holds)   # numpy comparisons give numpy booleans
+            self.holds = bool(self.holds)  # numpy comparisons give numpy booleans
 
 
 @dataclass
@@ -261,14 +320,17 @@ class ExperimentsResult:
     effects: list[tuple[str, str, RunMetrics]]
     findings: list[Finding]
     wall_s: float
-    noise: list[tuple[float, RunMetrics]] = field(default_factory=list)   # (tach noise V RMS, run)
+    noise: list[tuple[float, RunMetrics]] = field(default_factory=list)  # (tach noise V RMS, run)
 
     def to_json_dict(self) -> dict:
-        return {"runs": {k: v.to_json_dict() for k, v in self.runs.items()},
-                "effects": [{"label": lab, "why": why, **m.to_json_dict()} for lab, why, m in self.effects],
-                "findings": [f.__dict__ for f in self.findings], "source_figures_rad": SOURCE_FIGURES,
-                "tach_noise": [{"tach_noise_v": v, **m.to_json_dict()} for v, m in self.noise],
-                "wall_s": self.wall_s}
+        return {
+            "runs": {k: v.to_json_dict() for k, v in self.runs.items()},
+            "effects": [{"label": lab, "why": why, **m.to_json_dict()} for lab, why, m in self.effects],
+            "findings": [f.__dict__ for f in self.findings],
+            "source_figures_rad": SOURCE_FIGURES,
+            "tach_noise": [{"tach_noise_v": v, **m.to_json_dict()} for v, m in self.noise],
+            "wall_s": self.wall_s,
+        }
 
 
 def source_configs(directory: Path = SOURCE_CONFIG_DIR) -> list[Path]:
@@ -279,8 +341,9 @@ def source_configs(directory: Path = SOURCE_CONFIG_DIR) -> list[Path]:
     return files
 
 
-def run_experiments(directory: Path = SOURCE_CONFIG_DIR, effects: bool = True,
-                    progress: Callable[[str], None] | None = None) -> ExperimentsResult:
+def run_experiments(
+    directory: Path = SOURCE_CONFIG_DIR, effects: bool = True, progress: Callable[[str], None] | None = None
+) -> ExperimentsResult:
     """Replay every source configuration (and the effect variants of experiment 6); compute the findings."""
     t0 = time.perf_counter()
     work = Path(tempfile.mkdtemp(prefix="sepa-experiments-"))
@@ -301,14 +364,18 @@ def run_experiments(directory: Path = SOURCE_CONFIG_DIR, effects: bool = True,
             for stem, level in NOISE_VARIANTS:
                 if progress:
                     progress(f"{stem}: tach noise {1e3 * level:g} mV")
-                noise.append((level, run_one(stem, directory / f"{stem}.toml", [f"sim.sensors.tach_noise_v={level!r}"], work)))
+                noise.append(
+                    (level, run_one(stem, directory / f"{stem}.toml", [f"sim.sensors.tach_noise_v={level!r}"], work))
+                )
     finally:
         shutil.rmtree(work, ignore_errors=True)
-    return ExperimentsResult(runs=runs, effects=variants, findings=findings(runs, variants), wall_s=time.perf_counter() - t0,
-                             noise=noise)
+    return ExperimentsResult(
+        runs=runs, effects=variants, findings=findings(runs, variants), wall_s=time.perf_counter() - t0, noise=noise
+    )
 
 
 # --- the source's qualitative findings, each checked on the replays ----------------------------
+
 
 def _f(x: float | None, unit: str = "rad", digits: int = 3) -> str:
     return "—" if x is None else f"{x:.{digits}g} {unit}".strip()
@@ -345,99 +412,225 @@ def findings(runs: dict[str, RunMetrics], effects: list[tuple[str, str, RunMetri
     if have("01-ff-medium", "01-ff-fast"):
         ff = [r["01-ff-medium"], r["01-ff-fast"]]
         at_rev = [m.max_error_at_reversal for m in ff]
-        out.append(Finding(1, "feed-forward: the largest error at the reversals of motion",
-                           f"largest error at a reversal (|θ̇d| < 30 % of peak): medium {at_rev[0]}, fast {at_rev[1]}",
-                           all(bool(a) for a in at_rev)))
+        out.append(
+            Finding(
+                1,
+                "feed-forward: the largest error at the reversals of motion",
+                f"largest error at a reversal (|θ̇d| < 30 % of peak): medium {at_rev[0]}, fast {at_rev[1]}",
+                all(bool(a) for a in at_rev),
+            )
+        )
     if have("01-ff-medium", "01-ff-fast", "02-ct-medium", "02-ct-fast"):
         pairs = [(r[f"01-ff-{s}"].worst_rad, r[f"02-ct-{s}"].worst_rad) for s in ("medium", "fast")]
-        out.append(Finding(2, "computed torque tracks better than feed-forward",
-                           "max |e| FF vs CT: medium " + f"{pairs[0][0]:.3f} vs {pairs[0][1]:.3f}, fast {pairs[1][0]:.3f} vs {pairs[1][1]:.3f} rad",
-                           all(ff > MARGIN * ct for ff, ct in pairs)))
-        out.append(Finding(2, "computed torque: the slower sine tracks better than the faster",
-                           f"CT max |e| medium {pairs[0][1]:.3f} rad, fast {pairs[1][1]:.3f} rad (a difference under "
-                           f"{100 * (MARGIN - 1):.0f} % counts as none)", pairs[1][1] > MARGIN * pairs[0][1]))
+        out.append(
+            Finding(
+                2,
+                "computed torque tracks better than feed-forward",
+                "max |e| FF vs CT: medium "
+                + f"{pairs[0][0]:.3f} vs {pairs[0][1]:.3f}, fast {pairs[1][0]:.3f} vs {pairs[1][1]:.3f} rad",
+                all(ff > MARGIN * ct for ff, ct in pairs),
+            )
+        )
+        out.append(
+            Finding(
+                2,
+                "computed torque: the slower sine tracks better than the faster",
+                f"CT max |e| medium {pairs[0][1]:.3f} rad, fast {pairs[1][1]:.3f} rad (a difference under "
+                f"{100 * (MARGIN - 1):.0f} % counts as none)",
+                pairs[1][1] > MARGIN * pairs[0][1],
+            )
+        )
     if have("03-ff-disturbed", "03-ct-disturbed"):
         a, b = r["03-ff-disturbed"].converged_s, r["03-ct-disturbed"].converged_s
-        out.append(Finding(3, "from the disturbed start computed torque converges faster than feed-forward",
-                           f"time to |e| < {CONVERGED_RAD} rad on both joints: FF {_f(a, 's')}, CT {_f(b, 's')}",
-                           None if b is None else (a is None or a > MARGIN * b)))
+        out.append(
+            Finding(
+                3,
+                "from the disturbed start computed torque converges faster than feed-forward",
+                f"time to |e| < {CONVERGED_RAD} rad on both joints: FF {_f(a, 's')}, CT {_f(b, 's')}",
+                None if b is None else (a is None or a > MARGIN * b),
+            )
+        )
     if have("04-robust-slow", "06-robust-fast"):
         slow, fast = r["04-robust-slow"].worst_rad, r["06-robust-fast"].worst_rad
-        src = SOURCE_FIGURES["06-robust-fast"] / SOURCE_FIGURES["04-robust-slow"]
-        out.append(Finding(6, "robust CT: the error grows with speed (source: fast/slow ≈ 4)",
-                           f"fast/slow max |e| = {fast / slow:.2f}", fast / slow >= 2.0))
+        out.append(
+            Finding(
+                6,
+                "robust CT: the error grows with speed (source: fast/slow ≈ 4)",
+                f"fast/slow max |e| = {fast / slow:.2f}",
+                fast / slow >= 2.0,
+            )
+        )
     var = {lab: m for lab, _w, m in effects}
     if "all effects" in var and "all effects, slow sine" in var:
         fast, slow = var["all effects"].worst_rad, var["all effects, slow sine"].worst_rad
-        out.append(Finding(6, "robust CT: the error grows with speed, with every named effect on",
-                           f"fast/slow max |e| = {fast / slow:.2f}", fast / slow >= 2.0))
+        out.append(
+            Finding(
+                6,
+                "robust CT: the error grows with speed, with every named effect on",
+                f"fast/slow max |e| = {fast / slow:.2f}",
+                fast / slow >= 2.0,
+            )
+        )
     base, rate = var.get("as configured"), var.get("sampling 1 kHz")
     if base is not None and rate is not None:
-        others = {lab: m.worst_rad for lab, _w, m in effects if lab not in ("sampling 1 kHz", "as configured")
-                  and not lab.startswith("all effects")}
+        others = {
+            lab: m.worst_rad
+            for lab, _w, m in effects
+            if lab not in ("sampling 1 kHz", "as configured") and not lab.startswith("all effects")
+        }
         gain_rate = base.worst_rad / rate.worst_rad
-        best_other = max(others.items(), key=lambda kv: abs(math.log(base.worst_rad / kv[1]))) if others else ("", base.worst_rad)
-        out.append(Finding(7, "the sampling rate is the most effective parameter",
-                           f"fast robust: 100 Hz → 1 kHz changes max |e| ×{1 / gain_rate:.2f}; the largest other change: "
-                           f"{best_other[0]} ×{best_other[1] / base.worst_rad:.2f}",
-                           abs(math.log(gain_rate)) > abs(math.log(base.worst_rad / best_other[1]))))
+        best_other = (
+            max(others.items(), key=lambda kv: abs(math.log(base.worst_rad / kv[1])))
+            if others
+            else ("", base.worst_rad)
+        )
+        out.append(
+            Finding(
+                7,
+                "the sampling rate is the most effective parameter",
+                f"fast robust: 100 Hz → 1 kHz changes max |e| ×{1 / gain_rate:.2f}; the largest other change: "
+                f"{best_other[0]} ×{best_other[1] / base.worst_rad:.2f}",
+                abs(math.log(gain_rate)) > abs(math.log(base.worst_rad / best_other[1])),
+            )
+        )
     if have("08-pid-p-caseI", "08-pid-pi-caseI"):
         lin = [r["08-pid-p-caseI"], r["08-pid-pi-caseI"]]
-        out.append(Finding(8, "P and PI oscillate",
-                           f"error sign changes after a single step: P {_osc(lin[0])}, PI {_osc(lin[1])}",
-                           all(_osc(m) >= 2 for m in lin)))
+        out.append(
+            Finding(
+                8,
+                "P and PI oscillate",
+                f"error sign changes after a single step: P {_osc(lin[0])}, PI {_osc(lin[1])}",
+                all(_osc(m) >= 2 for m in lin),
+            )
+        )
         if have("08-nlpid-p", "08-nlpid-pi"):
             nl = [r["08-nlpid-p"], r["08-nlpid-pi"]]
-            out.append(Finding(8, "the nonlinear P and PI oscillate less",
-                               f"sign changes nonlinear P {_osc(nl[0])}, PI {_osc(nl[1])} vs linear {_osc(lin[0])}, {_osc(lin[1])}; "
-                               f"overshoot {_max_overshoot(nl[0]):.0f} %, {_max_overshoot(nl[1]):.0f} % vs "
-                               f"{_max_overshoot(lin[0]):.0f} %, {_max_overshoot(lin[1]):.0f} %",
-                               all(_max_overshoot(n) <= _max_overshoot(m) for n, m in zip(nl, lin))))
+            out.append(
+                Finding(
+                    8,
+                    "the nonlinear P and PI oscillate less",
+                    f"sign changes nonlinear P {_osc(nl[0])}, PI {_osc(nl[1])} vs linear {_osc(lin[0])}, {_osc(lin[1])}; "
+                    f"overshoot {_max_overshoot(nl[0]):.0f} %, {_max_overshoot(nl[1]):.0f} % vs "
+                    f"{_max_overshoot(lin[0]):.0f} %, {_max_overshoot(lin[1]):.0f} %",
+                    all(_max_overshoot(n) <= _max_overshoot(m) for n, m in zip(nl, lin)),
+                )
+            )
     if "08-pid-pi-caseII" in r:
         m = r["08-pid-pi-caseII"]
         sing = [t for t in m.trips if t["guard"] == "singularity"]
-        out.append(Finding(8, "linear PI case II oscillates into the singularity",
-                           f"smallest |sin(θ2 − θ1)| {m.min_sin_phi:.2f} (guard at 0.17), sign changes {_osc(m)}"
-                           + ("; the singularity guard stopped it" if sing else
-                              "; the daemon's step targets keep θ2 − θ1 near π/2, far from it (the source's targets are not given)"),
-                           True if sing else None))
+        out.append(
+            Finding(
+                8,
+                "linear PI case II oscillates into the singularity",
+                f"smallest |sin(θ2 − θ1)| {m.min_sin_phi:.2f} (guard at 0.17), sign changes {_osc(m)}"
+                + (
+                    "; the singularity guard stopped it"
+                    if sing
+                    else "; the daemon's step targets keep θ2 − θ1 near π/2, far from it (the source's targets are not given)"
+                ),
+                True if sing else None,
+            )
+        )
     if have("08-pid-pd-caseI", "08-nlpid-pd", "08-pid-pid-caseI", "08-nlpid-pid"):
-        pd = [(r["08-pid-pd-caseI"].worst_rad, r["08-nlpid-pd"].worst_rad), (r["08-pid-pid-caseI"].worst_rad, r["08-nlpid-pid"].worst_rad)]
-        out.append(Finding(8, "PD and PID: linear ≈ nonlinear",
-                           f"max |e| linear vs nonlinear: PD {pd[0][0]:.3f} vs {pd[0][1]:.3f}, PID {pd[1][0]:.3f} vs {pd[1][1]:.3f} rad",
-                           all(max(a, b) / min(a, b) < 1.5 for a, b in pd)))
+        pd = [
+            (r["08-pid-pd-caseI"].worst_rad, r["08-nlpid-pd"].worst_rad),
+            (r["08-pid-pid-caseI"].worst_rad, r["08-nlpid-pid"].worst_rad),
+        ]
+        out.append(
+            Finding(
+                8,
+                "PD and PID: linear ≈ nonlinear",
+                f"max |e| linear vs nonlinear: PD {pd[0][0]:.3f} vs {pd[0][1]:.3f}, PID {pd[1][0]:.3f} vs {pd[1][1]:.3f} rad",
+                all(max(a, b) / min(a, b) < 1.5 for a, b in pd),
+            )
+        )
         a, b = _final(r["08-pid-pid-caseI"]), _final(r["08-nlpid-pid"])
-        out.append(Finding(8, "linear PID (higher gains) overcomes stiction, the nonlinear PID does not",
-                           f"mean |e| over the last 0.2 s of each single step: linear {a:.4f}, nonlinear {b:.4f} rad", b > MARGIN * a))
+        out.append(
+            Finding(
+                8,
+                "linear PID (higher gains) overcomes stiction, the nonlinear PID does not",
+                f"mean |e| over the last 0.2 s of each single step: linear {a:.4f}, nonlinear {b:.4f} rad",
+                b > MARGIN * a,
+            )
+        )
         laws = [n for n in r if n.startswith("08-") and ("pd" in n.split("-")[2] or n.split("-")[2] == "pid")]
         over = {n: _max_overshoot(r[n]) for n in sorted(laws)}
-        out.append(Finding(8, "overshoot is present in every PD and PID",
-                           ", ".join(f"{n[3:]} {v:.0f} %" for n, v in over.items()), all(v > 1.0 for v in over.values())))
+        out.append(
+            Finding(
+                8,
+                "overshoot is present in every PD and PID",
+                ", ".join(f"{n[3:]} {v:.0f} %" for n, v in over.items()),
+                all(v > 1.0 for v in over.values()),
+            )
+        )
     if have("09-pid-sine-caseI", "09-pid-sine-caseII", "09-nlpid-sine"):
         a, b, c = (r[n].worst_rad for n in ("09-pid-sine-caseI", "09-pid-sine-caseII", "09-nlpid-sine"))
-        out.append(Finding(9, "on a sine the linear PID with the higher gains tracks best",
-                           f"max |e| case I {a:.3f}, case II {b:.3f}, nonlinear {c:.3f} rad", MARGIN * a <= min(b, c)))
-        out.append(Finding(9, "on a sine linear and nonlinear differ little", f"nonlinear/linear = {c / a:.2f}", max(a, c) / min(a, c) < 1.5))
+        out.append(
+            Finding(
+                9,
+                "on a sine the linear PID with the higher gains tracks best",
+                f"max |e| case I {a:.3f}, case II {b:.3f}, nonlinear {c:.3f} rad",
+                MARGIN * a <= min(b, c),
+            )
+        )
+        out.append(
+            Finding(
+                9,
+                "on a sine linear and nonlinear differ little",
+                f"nonlinear/linear = {c / a:.2f}",
+                max(a, c) / min(a, c) < 1.5,
+            )
+        )
     if have("10-modulated-pd", "08-pid-pd-caseI"):
         m, pd = r["10-modulated-pd"], r["08-pid-pd-caseI"]
         ra, rb = _rise(m), _rise(pd)
-        out.append(Finding(10, "modulated PD rises faster than the linear PD",
-                           f"mean 90 % rise time {_f(ra, 's')} vs {_f(rb, 's')}", None if ra is None or rb is None else rb > MARGIN * ra))
-        out.append(Finding(10, "modulated PD overshoots where the outputs saturate",
-                           f"overshoot {_max_overshoot(m):.1f} %, saturated {100 * m.saturation_fraction:.1f} % of cycles",
-                           _max_overshoot(m) > 1.0 and m.saturation_fraction > 0.0))
+        out.append(
+            Finding(
+                10,
+                "modulated PD rises faster than the linear PD",
+                f"mean 90 % rise time {_f(ra, 's')} vs {_f(rb, 's')}",
+                None if ra is None or rb is None else rb > MARGIN * ra,
+            )
+        )
+        out.append(
+            Finding(
+                10,
+                "modulated PD overshoots where the outputs saturate",
+                f"overshoot {_max_overshoot(m):.1f} %, saturated {100 * m.saturation_fraction:.1f} % of cycles",
+                _max_overshoot(m) > 1.0 and m.saturation_fraction > 0.0,
+            )
+        )
     if "11-phase-plane-pd" in r:
         m = r["11-phase-plane-pd"]
-        out.append(Finding(11, "phase-plane PD: no overshoot", f"largest overshoot {_max_overshoot(m):.1f} % (single steps)",
-                           _max_overshoot(m) < 1.0))
-        out.append(Finding(11, "phase-plane PD: no saturation", f"saturated {100 * m.saturation_fraction:.2f} % of cycles",
-                           m.saturation_fraction == 0.0))
-        out.append(Finding(11, "phase-plane PD: small dry-friction offsets remain", f"mean final |e| {_final(m):.4f} rad",
-                           0.0 < _final(m) < 0.05))
+        out.append(
+            Finding(
+                11,
+                "phase-plane PD: no overshoot",
+                f"largest overshoot {_max_overshoot(m):.1f} % (single steps)",
+                _max_overshoot(m) < 1.0,
+            )
+        )
+        out.append(
+            Finding(
+                11,
+                "phase-plane PD: no saturation",
+                f"saturated {100 * m.saturation_fraction:.2f} % of cycles",
+                m.saturation_fraction == 0.0,
+            )
+        )
+        out.append(
+            Finding(
+                11,
+                "phase-plane PD: small dry-friction offsets remain",
+                f"mean final |e| {_final(m):.4f} rad",
+                0.0 < _final(m) < 0.05,
+            )
+        )
     return out
 
 
 # --- output ----------------------------------------------------------------------------------
+
 
 def _yn(h: bool | None) -> str:
     return "yes" if h is True else ("no" if h is False else "n/a")
@@ -450,59 +643,86 @@ def _cell(text: str) -> str:
 
 def format_markdown(res: ExperimentsResult, command: str, plot_name: str | None = None) -> str:
     """The report (docs/EXPERIMENTS.md): figures, findings, effects, per-run detail; ``plot_name``: a figure beside it."""
-    L = ["# The source's rig experiments, replayed on the simulated rig", "",
-         f"Generated by `{command}` — do not edit by hand. Every configuration of `config/source/` ran once in "
-         "lockstep (deterministic: simulated time, seeded noise) through the daemon's loop; the figures come "
-         "from each run's MCAP log. The source's figures are what its text states about its rig "
-         "([domain/experiments.md](domain/experiments.md)); \"≈\" there, so a ratio within about 1.5 is agreement. "
-         f"Wall time of the study: {res.wall_s:.0f} s.", ""]
+    L = [
+        "# The source's rig experiments, replayed on the simulated rig",
+        "",
+        f"Generated by `{command}` — do not edit by hand. Every configuration of `config/source/` ran once in "
+        "lockstep (deterministic: simulated time, seeded noise) through the daemon's loop; the figures come "
+        "from each run's MCAP log. The source's figures are what its text states about its rig "
+        "([domain/experiments.md](domain/experiments.md)); \"≈\" there, so a ratio within about 1.5 is agreement. "
+        f"Wall time of the study: {res.wall_s:.0f} s.",
+        "",
+    ]
     if plot_name:
         L += [f"![source vs simulator, and the effect variants]({plot_name})", ""]
     L += [
-"## Figures", "",
-         "| # | configuration | source, max \\|e\\| rad | simulator j1 / j2, rad | ratio sim/source |",
-         "| --- | --- | --- | --- | --- |"]
+        "## Figures",
+        "",
+        "| # | configuration | source, max \\|e\\| rad | simulator j1 / j2, rad | ratio sim/source |",
+        "| --- | --- | --- | --- | --- |",
+    ]
     for name, src in SOURCE_FIGURES.items():
         m = res.runs.get(name)
         if m is None:
             continue
-        L.append(f"| {int(name[:2])} | `{name}` | ≈ {src:g} | {m.max_error_rad[0]:.3f} / {m.max_error_rad[1]:.3f} | "
-                 f"{m.worst_rad / src:.2f} |")
+        L.append(
+            f"| {int(name[:2])} | `{name}` | ≈ {src:g} | {m.max_error_rad[0]:.3f} / {m.max_error_rad[1]:.3f} | "
+            f"{m.worst_rad / src:.2f} |"
+        )
     L += ["", "## The source's findings", "", "| # | finding | simulator | holds |", "| --- | --- | --- | --- |"]
     for f in res.findings:
         L.append(f"| {f.number} | {_cell(f.statement)} | {_cell(f.evidence)} | {_yn(f.holds)} |")
-    L += ["", f"A comparison between two single runs (\"better\", \"faster\") needs a margin of {100 * (MARGIN - 1):.0f} %; "
-          "\"n/a\": the replay cannot show it, the evidence column says why. Experiment 12 (sliding mode) was "
-          "never run on the rig and has no configuration.", ""]
+    L += [
+        "",
+        f"A comparison between two single runs (\"better\", \"faster\") needs a margin of {100 * (MARGIN - 1):.0f} %; "
+        "\"n/a\": the replay cannot show it, the evidence column says why. Experiment 12 (sliding mode) was "
+        "never run on the rig and has no configuration.",
+        "",
+    ]
     if res.effects:
         base = res.effects[0][2].worst_rad
-        L += ["## Experiment 6 (fast sine) with the effects the source named", "",
-              "Each variant changes one thing of `config/source/06-robust-fast.toml` (the last two: of the slow and "
-              "medium sine files) with the `--set` shown, at a value chosen for its physics, not to meet the "
-              "source's 0.2 rad. \"vs as configured\" compares with the first row; sim/source with the source's "
-              "figure for that sine.", "",
-              "| variant | why this value | j1 / j2 max \\|e\\| rad | vs as configured | sim/source |",
-              "| --- | --- | --- | --- | --- |"]
+        L += [
+            "## Experiment 6 (fast sine) with the effects the source named",
+            "",
+            "Each variant changes one thing of `config/source/06-robust-fast.toml` (the last two: of the slow and "
+            "medium sine files) with the `--set` shown, at a value chosen for its physics, not to meet the "
+            "source's 0.2 rad. \"vs as configured\" compares with the first row; sim/source with the source's "
+            "figure for that sine.",
+            "",
+            "| variant | why this value | j1 / j2 max \\|e\\| rad | vs as configured | sim/source |",
+            "| --- | --- | --- | --- | --- |",
+        ]
         for label, why, m in res.effects:
             sets = " ".join(f"`{o}`" for o in m.overrides) or "—"
             src = SOURCE_FIGURES[Path(m.config).stem]
-            L.append(f"| {label} {sets} | {why} | {m.max_error_rad[0]:.3f} / {m.max_error_rad[1]:.3f} | "
-                     f"×{m.worst_rad / base:.2f} | {m.worst_rad / src:.2f} |")
+            L.append(
+                f"| {label} {sets} | {why} | {m.max_error_rad[0]:.3f} / {m.max_error_rad[1]:.3f} | "
+                f"×{m.worst_rad / base:.2f} | {m.worst_rad / src:.2f} |"
+            )
         L.append("")
     if res.noise:
-        L += ["## Tachometer noise", "",
-              "The source gives no level for the tachometers' PWM pickup; the simulator's 30 mV RMS at the A/D has no "
-              "figure behind it ([domain/experiments.md](domain/experiments.md#tachometer-noise)). The same "
-              "configurations at three levels (`--set sim.sensors.tach_noise_v=…`):", "",
-              "| configuration | tach noise at the A/D | j1 / j2 max \\|e\\| rad | saturated | overshoot (single steps) |",
-              "| --- | --- | --- | --- | --- |"]
+        L += [
+            "## Tachometer noise",
+            "",
+            "The source gives no level for the tachometers' PWM pickup; the simulator's 30 mV RMS at the A/D has no "
+            "figure behind it ([domain/experiments.md](domain/experiments.md#tachometer-noise)). The same "
+            "configurations at three levels (`--set sim.sensors.tach_noise_v=…`):",
+            "",
+            "| configuration | tach noise at the A/D | j1 / j2 max \\|e\\| rad | saturated | overshoot (single steps) |",
+            "| --- | --- | --- | --- | --- |",
+        ]
         for level, m in res.noise:
-            L.append(f"| `{Path(m.config).stem}` | {1e3 * level:g} mV | {m.max_error_rad[0]:.3f} / {m.max_error_rad[1]:.3f} | "
-                     f"{100 * m.saturation_fraction:.1f} % | {(f'{_max_overshoot(m):.1f} %' if m.steps else '—')} |")
+            L.append(
+                f"| `{Path(m.config).stem}` | {1e3 * level:g} mV | {m.max_error_rad[0]:.3f} / {m.max_error_rad[1]:.3f} | "
+                f"{100 * m.saturation_fraction:.1f} % | {(f'{_max_overshoot(m):.1f} %' if m.steps else '—')} |"
+            )
         L.append("")
-    L += ["## Every run", "",
-          "| configuration | end state | j1 / j2 max \\|e\\| rad | j1 / j2 RMS rad | saturated | overshoot (single steps) | notes |",
-          "| --- | --- | --- | --- | --- | --- | --- |"]
+    L += [
+        "## Every run",
+        "",
+        "| configuration | end state | j1 / j2 max \\|e\\| rad | j1 / j2 RMS rad | saturated | overshoot (single steps) | notes |",
+        "| --- | --- | --- | --- | --- | --- | --- |",
+    ]
     for name, m in res.runs.items():
         notes = []
         if m.trips:
@@ -511,9 +731,11 @@ def format_markdown(res: ExperimentsResult, command: str, plot_name: str | None 
             notes.append(f"converged in {_f(m.converged_s, 's')}")
         if m.steps:
             notes.append(f"final |e| {_final(m):.4f} rad, rise {_f(_rise(m), 's')}")
-        L.append(f"| `{name}` | {m.state} | {m.max_error_rad[0]:.3f} / {m.max_error_rad[1]:.3f} | "
-                 f"{m.rms_error_rad[0]:.3f} / {m.rms_error_rad[1]:.3f} | {100 * m.saturation_fraction:.1f} % | "
-                 f"{(f'{_max_overshoot(m):.0f} %' if m.steps else '—')} | {_cell('; '.join(notes))} |")
+        L.append(
+            f"| `{name}` | {m.state} | {m.max_error_rad[0]:.3f} / {m.max_error_rad[1]:.3f} | "
+            f"{m.rms_error_rad[0]:.3f} / {m.rms_error_rad[1]:.3f} | {100 * m.saturation_fraction:.1f} % | "
+            f"{(f'{_max_overshoot(m):.0f} %' if m.steps else '—')} | {_cell('; '.join(notes))} |"
+        )
     L.append("")
     return "\n".join(L)
 
@@ -524,7 +746,9 @@ def format_text(res: ExperimentsResult) -> str:
     for name, src in SOURCE_FIGURES.items():
         m = res.runs.get(name)
         if m:
-            L.append(f"{name:<22}{src:>11.3g}{m.max_error_rad[0]:>9.3f}{m.max_error_rad[1]:>9.3f}{m.worst_rad / src:>7.2f}")
+            L.append(
+                f"{name:<22}{src:>11.3g}{m.max_error_rad[0]:>9.3f}{m.max_error_rad[1]:>9.3f}{m.worst_rad / src:>7.2f}"
+            )
     L.append("")
     for f in res.findings:
         L.append(f"[{_yn(f.holds):>3}] {f.number:>2} {f.statement}: {f.evidence}")
@@ -532,14 +756,18 @@ def format_text(res: ExperimentsResult) -> str:
         L.append("")
         L.append("experiments 4–6 with the named effects (max |e| j1 / j2, source's figure):")
         for label, _why, m in res.effects:
-            L.append(f"  {label:<32} {m.max_error_rad[0]:.3f} / {m.max_error_rad[1]:.3f} rad   "
-                     f"(source {SOURCE_FIGURES[Path(m.config).stem]:g})")
+            L.append(
+                f"  {label:<32} {m.max_error_rad[0]:.3f} / {m.max_error_rad[1]:.3f} rad   "
+                f"(source {SOURCE_FIGURES[Path(m.config).stem]:g})"
+            )
     if res.noise:
         L.append("")
         L.append("tachometer noise at the A/D (max |e| j1 / j2, saturated cycles):")
         for level, m in res.noise:
-            L.append(f"  {Path(m.config).stem:<20} {1e3 * level:>4g} mV   {m.max_error_rad[0]:.3f} / {m.max_error_rad[1]:.3f} rad"
-                     f"   {100 * m.saturation_fraction:.1f} %")
+            L.append(
+                f"  {Path(m.config).stem:<20} {1e3 * level:>4g} mV   {m.max_error_rad[0]:.3f} / {m.max_error_rad[1]:.3f} rad"
+                f"   {100 * m.saturation_fraction:.1f} %"
+            )
     return "\n".join(L)
 
 

@@ -1,6 +1,7 @@
 """Payload capacity of the SEPA robot's three working modes (docs/domain/studies.md#payload-capacity-of-the-sepa-modes).
 
-The SEPA robot (docs/domain/robots.md#sepa-robot) follows the quintic point-to-point motion of docs/domain/trajectories.md#quintic-point-to-point by
+The SEPA robot (docs/domain/robots.md#sepa-robot) follows the quintic point-to-point motion of
+docs/domain/trajectories.md#quintic-point-to-point by
 inverse dynamics; the point payload at P is raised until the largest absolute motor torque
 anywhere along the motion reaches the torque limit common to all motors.
 
@@ -52,28 +53,41 @@ _MAX_SAMPLES = 1_000_001
 
 
 class PayloadStudyParams(BaseModel):
-    """Parameters of the payload study (defaults: docs/domain/robots.md#sepa-robot design study, docs/domain/trajectories.md#quintic-point-to-point quintic)."""
+    """Parameters of the payload study (defaults: docs/domain/robots.md#sepa-robot design study,
+    docs/domain/trajectories.md#quintic-point-to-point quintic)."""
 
     model_config = ConfigDict(extra="forbid", frozen=True)
 
-    torque_limit_nm: float = Field(DEFAULT_TORQUE_LIMIT_NM, gt=0, allow_inf_nan=False,
-                                   description="torque limit common to all motors, N·m")
+    torque_limit_nm: float = Field(
+        DEFAULT_TORQUE_LIMIT_NM, gt=0, allow_inf_nan=False, description="torque limit common to all motors, N·m"
+    )
     mass_kg: float = Field(SEPA_LINK_MASS_KG, gt=0, allow_inf_nan=False, description="link mass m, kg")
-    half_length_m: float = Field(SEPA_HALF_LENGTH_M, gt=0, allow_inf_nan=False,
-                                 description="link half-length L, m (links are 2L long)")
-    motor_mass_kg: float = Field(SEPA_MOTOR_MASS_KG, ge=0, allow_inf_nan=False,
-                                 description="mass of motor C at joint C, kg (redundant and serial modes; "
-                                             "the normal mode has motor C removed)")
+    half_length_m: float = Field(
+        SEPA_HALF_LENGTH_M, gt=0, allow_inf_nan=False, description="link half-length L, m (links are 2L long)"
+    )
+    motor_mass_kg: float = Field(
+        SEPA_MOTOR_MASS_KG,
+        ge=0,
+        allow_inf_nan=False,
+        description="mass of motor C at joint C, kg (redundant and serial modes; the normal mode has motor C removed)",
+    )
     theta0_rad: tuple[float, float] = Field(QUINTIC_THETA0_RAD, description="start joint angles (θ1, θ2), rad")
     thetaf_rad: tuple[float, float] = Field(QUINTIC_THETAF_RAD, description="end joint angles (θ1, θ2), rad")
     duration_s: float = Field(QUINTIC_DURATION_S, gt=0, allow_inf_nan=False, description="motion duration tf, s")
-    samples: int = Field(2001, ge=11, le=_MAX_SAMPLES,
-                         description="initial number of time samples (the grid is refined until the payload is stable)")
+    samples: int = Field(
+        2001,
+        ge=11,
+        le=_MAX_SAMPLES,
+        description="initial number of time samples (the grid is refined until the payload is stable)",
+    )
 
 
 # --- the motion -------------------------------------------------------------------------------
 
-def quintic_motion(t_s: np.ndarray, theta0_rad, thetaf_rad, duration_s: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+
+def quintic_motion(
+    t_s: np.ndarray, theta0_rad, thetaf_rad, duration_s: float
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Quintic point-to-point reference of docs/domain/trajectories.md#quintic-point-to-point, analytically differentiated.
 
     θ(t) = θ0 + (θf − θ0)(10τ³ − 15τ⁴ + 6τ⁵), τ = t/tf, zero speed and acceleration at both ends.
@@ -94,13 +108,19 @@ def time_grid(params: PayloadStudyParams, samples: int | None = None) -> np.ndar
 
 # --- models and torques -----------------------------------------------------------------------
 
+
 def mode_model(mode: str, params: PayloadStudyParams, payload_kg: float = 0.0) -> RobotModel:
     """The SEPA model of one mode with a point payload at P (normal mode: motor C removed)."""
     if mode not in MODES:
         raise SepaError(f"unknown SEPA mode {mode!r}: expected one of {', '.join(MODES)}")
     motor_mass = 0.0 if mode == "normal" else params.motor_mass_kg
-    return sepa(mode, mass_kg=params.mass_kg, half_length_m=params.half_length_m,  # type: ignore[arg-type]
-                motor_mass_kg=motor_mass, payload_kg=payload_kg)
+    return sepa(
+        mode,
+        mass_kg=params.mass_kg,
+        half_length_m=params.half_length_m,  # type: ignore[arg-type]
+        motor_mass_kg=motor_mass,
+        payload_kg=payload_kg,
+    )
 
 
 def motor_torque_history(model: RobotModel, q: np.ndarray, qd: np.ndarray, qdd: np.ndarray) -> np.ndarray:
@@ -146,6 +166,7 @@ def affine_torques(mode: str, params: PayloadStudyParams, samples: int | None = 
 
 
 # --- capacity ---------------------------------------------------------------------------------
+
 
 @dataclass(frozen=True)
 class ModeCapacity:
@@ -193,8 +214,10 @@ def payload_capacity(mode: str, params: PayloadStudyParams) -> ModeCapacity:
         previous = p
         samples = 2 * samples  # a new grid that shares only its ends with the old one (no aliasing)
         if samples > _MAX_SAMPLES:
-            raise SepaError(f"payload of mode {mode} did not settle to {REFINEMENT_TOLERANCE_KG * 1e3:g} g "
-                            f"within {_MAX_SAMPLES} time samples")
+            raise SepaError(
+                f"payload of mode {mode} did not settle to {REFINEMENT_TOLERANCE_KG * 1e3:g} g "
+                f"within {_MAX_SAMPLES} time samples"
+            )
     grams = math.floor(p / REPORT_RESOLUTION_KG + 1e-9)
     reported = round(grams * REPORT_RESOLUTION_KG, 3)
     return ModeCapacity(mode, reported, p, unloaded_peak, aff.motors[j], float(aff.t_s[i]), samples)
@@ -209,8 +232,10 @@ class PayloadStudyResult:
 
     def to_json_dict(self) -> dict:
         """``{"torque_limit_nm": .., "modes": {"normal": kg, "redundant": kg, "serial": kg}}``."""
-        return {"torque_limit_nm": self.params.torque_limit_nm,
-                "modes": {m: c.payload_kg for m, c in self.modes.items()}}
+        return {
+            "torque_limit_nm": self.params.torque_limit_nm,
+            "modes": {m: c.payload_kg for m, c in self.modes.items()},
+        }
 
     def gain_over_normal(self, mode: str) -> float | None:
         """Relative payload gain of a mode over the normal mode (0.035 = +3.5 %), from the exact payloads."""
@@ -241,7 +266,9 @@ def format_payload_table(result: PayloadStudyResult) -> str:
         motor = c.limiting_motor or "-"
         when = "-" if c.limiting_time_s is None else f"{c.limiting_time_s:.3f}"
         lines.append(f"{mode:<10} {pay:>10} {gain_s:>10} {c.unloaded_peak_nm:>11.4f} {motor:>9} {when:>7}")
-    lines.append("payloads are rounded down to the gram: the heaviest payload whose peak motor torque stays within the limit")
+    lines.append(
+        "payloads are rounded down to the gram: the heaviest payload whose peak motor torque stays within the limit"
+    )
     return "\n".join(lines)
 
 

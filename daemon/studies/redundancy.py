@@ -83,12 +83,15 @@ class RedundantCellParams(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True)
 
     mass_kg: float = Field(REDUNDANT_CELL_MASS_KG, gt=0, allow_inf_nan=False, description="link mass m, kg")
-    half_length_m: float = Field(REDUNDANT_CELL_HALF_LENGTH_M, gt=0, allow_inf_nan=False,
-                                 description="link half-length ℓ, m (links are 2ℓ long)")
-    middle_motor_mass_kg: float = Field(0.0, ge=0, allow_inf_nan=False,
-                                        description="m_n: redundant motor mass at the middle joint D, kg")
-    tip_motor_mass_kg: float = Field(0.0, ge=0, allow_inf_nan=False,
-                                     description="m_m: redundant motor mass at the tip joint P, kg")
+    half_length_m: float = Field(
+        REDUNDANT_CELL_HALF_LENGTH_M, gt=0, allow_inf_nan=False, description="link half-length ℓ, m (links are 2ℓ long)"
+    )
+    middle_motor_mass_kg: float = Field(
+        0.0, ge=0, allow_inf_nan=False, description="m_n: redundant motor mass at the middle joint D, kg"
+    )
+    tip_motor_mass_kg: float = Field(
+        0.0, ge=0, allow_inf_nan=False, description="m_m: redundant motor mass at the tip joint P, kg"
+    )
     payload_kg: float = Field(0.0, ge=0, allow_inf_nan=False, description="m_p: point payload at P, kg")
     tip_force_n: tuple[float, float] = Field((0.0, 0.0), description="(f_x, f_y): force on the robot at P, N")
 
@@ -119,13 +122,23 @@ def reduced_equations(params: RedundantCellParams, q: np.ndarray, qd: np.ndarray
     k1, k2, k3 = params.k
     fx, fy = params.tip_force_n
     ell2 = 2.0 * params.half_length_m
-    c12 = np.cos(t1 - t2)  # θ1 − θ2, as docs/domain/studies.md#where-a-redundant-motor-belongs writes it (not the usual θ2 − θ1)
+    c12 = np.cos(
+        t1 - t2
+    )  # θ1 − θ2, as docs/domain/studies.md#where-a-redundant-motor-belongs writes it (not the usual θ2 − θ1)
     s12 = np.sin(t1 - t2)
     coupling = 6.0 * j * (k2 + 1.0)
-    u1 = (j * (k1 + 4.0) * qdd[..., 0] + coupling * c12 * qdd[..., 1] + coupling * s12 * qd[..., 1] ** 2
-          - ell2 * (fy * np.cos(t1) - fx * np.sin(t1)))
-    u2 = (coupling * c12 * qdd[..., 0] + 4.0 * j * (k3 + 4.0) * qdd[..., 1] - coupling * s12 * qd[..., 0] ** 2
-          - ell2 * (fy * np.cos(t2) - fx * np.sin(t2)))
+    u1 = (
+        j * (k1 + 4.0) * qdd[..., 0]
+        + coupling * c12 * qdd[..., 1]
+        + coupling * s12 * qd[..., 1] ** 2
+        - ell2 * (fy * np.cos(t1) - fx * np.sin(t1))
+    )
+    u2 = (
+        coupling * c12 * qdd[..., 0]
+        + 4.0 * j * (k3 + 4.0) * qdd[..., 1]
+        - coupling * s12 * qd[..., 0] ** 2
+        - ell2 * (fy * np.cos(t2) - fx * np.sin(t2))
+    )
     return np.stack([u1, u2], axis=-1)
 
 
@@ -156,7 +169,9 @@ def generalized_from_motors(placement: str, motor: np.ndarray) -> np.ndarray:
     raise SepaError(f"unknown placement {placement!r}: expected one of {', '.join(PLACEMENTS)}")
 
 
-def cubic_motion(t_s: np.ndarray, theta0_rad, thetaf_rad, duration_s: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def cubic_motion(
+    t_s: np.ndarray, theta0_rad, thetaf_rad, duration_s: float
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Cubic point-to-point reference of docs/domain/trajectories.md#cubic-point-to-point, analytically differentiated.
 
     θ(t) = θ0 + (θf − θ0)(3τ² − 2τ³), τ = t/tf.  Returns (θ rad, θ̇ rad/s, θ̈ rad/s²), shape (N, 2).
@@ -176,8 +191,9 @@ class RedundancyStudyParams(BaseModel):
 
     case: Literal["I", "II"] = Field("I", description="source case: redundant motor 0.44 kg (I) or 0.88 kg (II)")
     mass_kg: float = Field(REDUNDANT_CELL_MASS_KG, gt=0, allow_inf_nan=False, description="link mass m, kg")
-    half_length_m: float = Field(REDUNDANT_CELL_HALF_LENGTH_M, gt=0, allow_inf_nan=False,
-                                 description="link half-length ℓ, m")
+    half_length_m: float = Field(
+        REDUNDANT_CELL_HALF_LENGTH_M, gt=0, allow_inf_nan=False, description="link half-length ℓ, m"
+    )
     theta0_rad: tuple[float, float] = Field(CUBIC_THETA0_RAD, description="start joint angles, rad")
     thetaf_rad: tuple[float, float] = Field(CUBIC_THETAF_RAD, description="end joint angles, rad")
     duration_s: float = Field(CUBIC_DURATION_S, gt=0, allow_inf_nan=False, description="motion duration tf, s")
@@ -195,14 +211,18 @@ def placement_params(placement: str, study: RedundancyStudyParams, test: LoadTes
         raise SepaError(f"unknown placement {placement!r}: expected one of {', '.join(PLACEMENTS)}")
     mass = study.motor_mass_kg
     return RedundantCellParams(
-        mass_kg=study.mass_kg, half_length_m=study.half_length_m,
+        mass_kg=study.mass_kg,
+        half_length_m=study.half_length_m,
         middle_motor_mass_kg=mass if placement == "middle" else 0.0,
         tip_motor_mass_kg=mass if placement == "tip" else 0.0,
-        payload_kg=test.payload_kg, tip_force_n=(test.fx_n, test.fy_n),
+        payload_kg=test.payload_kg,
+        tip_force_n=(test.fx_n, test.fy_n),
     )
 
 
-def summed_torque_history(placement: str, study: RedundancyStudyParams, test: LoadTest) -> tuple[np.ndarray, np.ndarray]:
+def summed_torque_history(
+    placement: str, study: RedundancyStudyParams, test: LoadTest
+) -> tuple[np.ndarray, np.ndarray]:
     """(t s, |τ1| + |τ2| + |τ_redundant| N·m) along the cubic for one placement and test."""
     t = np.linspace(0.0, study.duration_s, study.samples)
     q, qd, qdd = cubic_motion(t, study.theta0_rad, study.thetaf_rad, study.duration_s)
@@ -261,8 +281,12 @@ class RedundancyStudyResult:
         """The `sepa study redundancy --json` document (torques rounded to 1 µN·m)."""
         rows = []
         for cmp in self.tests:
-            row: dict = {"test": cmp.test.number, "payload_kg": cmp.test.payload_kg,
-                         "fx_n": cmp.test.fx_n, "fy_n": cmp.test.fy_n}
+            row: dict = {
+                "test": cmp.test.number,
+                "payload_kg": cmp.test.payload_kg,
+                "fx_n": cmp.test.fx_n,
+                "fy_n": cmp.test.fy_n,
+            }
             for name, s in cmp.placements.items():
                 row[name] = {"peak_nm": round(s.peak_nm, 6), "rms_nm": round(s.rms_nm, 6)}
             row["better"] = cmp.better
@@ -298,7 +322,8 @@ def format_redundancy_table(result: RedundancyStudyResult) -> str:
         lines.append(
             f"{cmp.test.number:>4} {cmp.test.payload_kg:>6g} {cmp.test.fx_n:>5g} {cmp.test.fy_n:>5g} "
             f"{m.peak_nm:>11.5f} {m.rms_nm:>8.5f} {t.peak_nm:>9.5f} {t.rms_nm:>8.5f} "
-            f"{cmp.peak_gap * 100:>+9.1f}% {cmp.better:>7}")
+            f"{cmp.peak_gap * 100:>+9.1f}% {cmp.better:>7}"
+        )
     return "\n".join(lines)
 
 
@@ -322,8 +347,10 @@ def plot_redundancy_study(result: RedundancyStudyResult, path: str | Path) -> Pa
     axes[0].set_ylabel("|τ1|+|τ2|+|τr|, N·m")
     axes[4].set_ylabel("|τ1|+|τ2|+|τr|, N·m")
     axes[0].legend()
-    fig.suptitle(f"redundant motor at the middle joint vs the tip, case {result.params.case} "
-                 f"({result.params.motor_mass_kg:g} kg)")
+    fig.suptitle(
+        f"redundant motor at the middle joint vs the tip, case {result.params.case} "
+        f"({result.params.motor_mass_kg:g} kg)"
+    )
     fig.tight_layout()
     out = Path(path)
     fig.savefig(out, format="png", dpi=90)

@@ -31,12 +31,18 @@ class WorkspaceStudyParams(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True)
 
     cells: int = Field(ge=1, le=50, description="number of cells (junctions n = cells − 1)")
-    half_length_m: float = Field(RIG_HALF_LENGTH_M, gt=0, allow_inf_nan=False,
-                                 description="link half-length L, m (links are 2L long)")
-    mass_kg: float = Field(RIG_LINK_MASS_KG, gt=0, allow_inf_nan=False,
-                           description="normal link mass m, kg (only for the inertia entries in kg·m²)")
-    singularity_margin: float = Field(0.0, ge=0, lt=1, allow_inf_nan=False,
-                                      description="smallest allowed |sin(θ2 − θ1)| (0: the whole open disc)")
+    half_length_m: float = Field(
+        RIG_HALF_LENGTH_M, gt=0, allow_inf_nan=False, description="link half-length L, m (links are 2L long)"
+    )
+    mass_kg: float = Field(
+        RIG_LINK_MASS_KG,
+        gt=0,
+        allow_inf_nan=False,
+        description="normal link mass m, kg (only for the inertia entries in kg·m²)",
+    )
+    singularity_margin: float = Field(
+        0.0, ge=0, lt=1, allow_inf_nan=False, description="smallest allowed |sin(θ2 − θ1)| (0: the whole open disc)"
+    )
 
 
 def reach_radius_m(cells: int, half_length_m: float, theta1_rad, theta2_rad):
@@ -89,13 +95,29 @@ class WorkspaceResult:
     def to_json_dict(self) -> dict:
         p = self.params
         return {
-            "cells": p.cells, "half_length_m": p.half_length_m, "max_reach_m": round(self.max_reach_m, 9),
+            "cells": p.cells,
+            "half_length_m": p.half_length_m,
+            "max_reach_m": round(self.max_reach_m, 9),
             "singularity_margin": p.singularity_margin,
-            "region": {"shape": self.shape, "inner_radius_m": round(self.inner_radius_m, 9),
-                       "outer_radius_m": round(self.outer_radius_m, 9), "branch": "0 < theta2 - theta1 < pi"},
-            "growth": [{"cells": g.cells, "max_reach_m": round(g.max_reach_m, 9), "reach_ratio": g.reach_ratio,
-                        "xi": g.xi, "psi": g.psi, "m11_kgm2": round(g.m11_kgm2, 12), "m12_kgm2": round(g.m12_kgm2, 12),
-                        "inertia_ratio": round(g.inertia_ratio, 9)} for g in self.growth],
+            "region": {
+                "shape": self.shape,
+                "inner_radius_m": round(self.inner_radius_m, 9),
+                "outer_radius_m": round(self.outer_radius_m, 9),
+                "branch": "0 < theta2 - theta1 < pi",
+            },
+            "growth": [
+                {
+                    "cells": g.cells,
+                    "max_reach_m": round(g.max_reach_m, 9),
+                    "reach_ratio": g.reach_ratio,
+                    "xi": g.xi,
+                    "psi": g.psi,
+                    "m11_kgm2": round(g.m11_kgm2, 12),
+                    "m12_kgm2": round(g.m12_kgm2, 12),
+                    "inertia_ratio": round(g.inertia_ratio, 9),
+                }
+                for g in self.growth
+            ],
         }
 
 
@@ -115,19 +137,25 @@ def run_workspace_study(params: WorkspaceStudyParams) -> WorkspaceResult:
 def format_workspace_report(r: WorkspaceResult) -> str:
     p = r.params
     if r.shape == "disc":
-        region = (f"open disc of radius {r.outer_radius_m:.4f} m (rim: fully extended singularity, "
-                  f"centre: folded singularity)")
+        region = (
+            f"open disc of radius {r.outer_radius_m:.4f} m (rim: fully extended singularity, "
+            f"centre: folded singularity)"
+        )
     else:
-        region = (f"annulus {r.inner_radius_m:.4f} m to {r.outer_radius_m:.4f} m "
-                  f"(|sin(theta2 - theta1)| >= {p.singularity_margin:g})")
+        region = (
+            f"annulus {r.inner_radius_m:.4f} m to {r.outer_radius_m:.4f} m "
+            f"(|sin(theta2 - theta1)| >= {p.singularity_margin:g})"
+        )
     lines = [
         f"Workspace of the {p.cells}-cell robot, L = {p.half_length_m:.6g} m, branch 0 < theta2 - theta1 < pi",
         f"max reach 4L(n+1) = {r.max_reach_m:.4f} m; reachable region: {region}",
         f"{'cells':>5} {'reach m':>8} {'x reach':>8} {'2xi':>6} {'psi':>6} {'M11 kg·m²':>11} {'x inertia':>10}",
     ]
     for g in r.growth:
-        lines.append(f"{g.cells:>5} {g.max_reach_m:>8.4f} {g.reach_ratio:>8.1f} {2 * g.xi:>6} {g.psi:>6} "
-                     f"{g.m11_kgm2:>11.5g} {g.inertia_ratio:>10.2f}")
+        lines.append(
+            f"{g.cells:>5} {g.max_reach_m:>8.4f} {g.reach_ratio:>8.1f} {2 * g.xi:>6} {g.psi:>6} "
+            f"{g.m11_kgm2:>11.5g} {g.inertia_ratio:>10.2f}"
+        )
     return "\n".join(lines)
 
 
@@ -158,8 +186,19 @@ def plot_workspace(result: WorkspaceResult, path: str | Path, max_rings: int = 6
     colours = matplotlib.colormaps["viridis"](np.linspace(0.15, 0.85, len(counts)))
     for colour, k in zip(reversed(colours), reversed(counts)):
         inner, outer = reachable_radii_m(k, p.half_length_m, p.singularity_margin)
-        ax.add_patch(Wedge((0, 0), outer, 0, 360, width=outer - inner, facecolor=colour, alpha=0.35,
-                           edgecolor=colour, label=f"{k} cell(s): {inner:.3f} m < r < {outer:.3f} m"))
+        ax.add_patch(
+            Wedge(
+                (0, 0),
+                outer,
+                0,
+                360,
+                width=outer - inner,
+                facecolor=colour,
+                alpha=0.35,
+                edgecolor=colour,
+                label=f"{k} cell(s): {inner:.3f} m < r < {outer:.3f} m",
+            )
+        )
     # tip positions of the requested robot sampled over (θ1, δ) inside the margin, as a check of the formula
     lowest = max(math.asin(p.singularity_margin), 1e-3)
     delta = np.linspace(lowest, math.pi - lowest, 40)

@@ -38,11 +38,31 @@ import numpy as np
 
 from sepa.drivers.ad512.codes import ADC_BITS, DAC_BITS, DAC_ZERO_CODE, RANGES, units_to_dac_code
 from sepa.drivers.ad512.params import CARD_N_AI, CARD_N_AO, Ad512Params
-from sepa.drivers.ad512.protocol import (MSG_ARM, MSG_CONFIGURE, MSG_CYCLE, MSG_IDENTIFY, MSG_NAK, PROTOCOL_VERSION,
-                                    ST_APPLIED, ST_ARMED, ST_ESTOP_LATCHED, ST_ESTOP_OPEN, ST_WDOG_LATCHED,
-                                    CycleCodec, Frame, Identity, ProtocolError, config_checksum, decode_arm_reply,
-                                    decode_configure_reply, decode_nak, describe_nak, encode_arm, encode_configure,
-                                    ERR_ESTOP_OPEN)
+from sepa.drivers.ad512.protocol import (
+    ERR_ESTOP_OPEN,
+    MSG_ARM,
+    MSG_CONFIGURE,
+    MSG_CYCLE,
+    MSG_IDENTIFY,
+    MSG_NAK,
+    PROTOCOL_VERSION,
+    ST_APPLIED,
+    ST_ARMED,
+    ST_ESTOP_LATCHED,
+    ST_ESTOP_OPEN,
+    ST_WDOG_LATCHED,
+    CycleCodec,
+    Frame,
+    Identity,
+    ProtocolError,
+    config_checksum,
+    decode_arm_reply,
+    decode_configure_reply,
+    decode_nak,
+    describe_nak,
+    encode_arm,
+    encode_configure,
+)
 from sepa.drivers.ad512.transport import Ad512Link
 from sepa.drivers.base import (
     DaqDriver,
@@ -50,10 +70,10 @@ from sepa.drivers.base import (
     DriverDeviceFault,
     DriverDisconnected,
     DriverError,
-    driver_error,
     DriverEstop,
     DriverLinkError,
     InputSample,
+    driver_error,
 )
 
 #: Percentiles of the round-trip time are refreshed every this many cycles (and by refresh_stats()).
@@ -97,7 +117,7 @@ class Ad512Driver(DaqDriver):
             _, bipolar, fs = RANGES[params.input_ranges[ch]]
             decode.append((ch, bipolar, (fs / 2048.0) if bipolar else (fs / 4096.0)))
         self._decode = tuple(decode)
-        self._nan_volts = np.full(CARD_N_AI, np.nan)      # channels not sampled read NaN
+        self._nan_volts = np.full(CARD_N_AI, np.nan)  # channels not sampled read NaN
         self._budget_s = params.request_timeout_s * (1 + params.max_retries)
         self._open = False
         self._reset_cycle_state()
@@ -145,12 +165,22 @@ class Ad512Driver(DaqDriver):
         p = self.params
         n = p.link_check_cycles
         req, rep = p.cycle_frame_bytes()
-        check: dict = {"backend": "ad512", "cycles": n, "link": p.describe_link(), "request_bytes": req,
-                       "reply_bytes": rep, "expected_round_trip_s": p.round_trip_s(worst=False),
-                       "verdict": "not measured"}
+        check: dict = {
+            "backend": "ad512",
+            "cycles": n,
+            "link": p.describe_link(),
+            "request_bytes": req,
+            "reply_bytes": rep,
+            "expected_round_trip_s": p.round_trip_s(worst=False),
+            "verdict": "not measured",
+        }
         if self.rate_hz:
-            check.update(rate_hz=float(self.rate_hz), period_s=1.0 / self.rate_hz,
-                         budget_s=p.max_round_trip_share / self.rate_hz, max_round_trip_share=p.max_round_trip_share)
+            check.update(
+                rate_hz=float(self.rate_hz),
+                period_s=1.0 / self.rate_hz,
+                budget_s=p.max_round_trip_share / self.rate_hz,
+                max_round_trip_share=p.max_round_trip_share,
+            )
         self.link_check = check
         if n == 0:
             return
@@ -161,29 +191,38 @@ class Ad512Driver(DaqDriver):
                 self._check_counter(values)
                 rtts.append(self.link.rtt_last_s)
         except DriverError as exc:
-            raise DriverError(exc.kind, f"link self-check at open(): {exc.message} (the {n} cycles of "
-                                        f"daq.ad512.link_check_cycles)") from None
-        self.stats.cycles = 0                       # the check's cycles are not the loop's
+            raise DriverError(
+                exc.kind, f"link self-check at open(): {exc.message} (the {n} cycles of daq.ad512.link_check_cycles)"
+            ) from None
+        self.stats.cycles = 0  # the check's cycles are not the loop's
         rtts.sort()
         median = rtts[len(rtts) // 2]
-        fastest = rtts[0]       # the link's own time; what the others add is this host's scheduling
+        fastest = rtts[0]  # the link's own time; what the others add is this host's scheduling
         check.update(round_trip_p50_s=median, round_trip_min_s=rtts[0], round_trip_max_s=rtts[-1], verdict="ok")
         wire = max(fastest - p.link.device_turnaround_s, 1e-9)
         if p.link.kind == "uart":
             check["implied_baud_rate"] = 10.0 * (req + rep) / wire
-            implies = (f"a UART at about {check['implied_baud_rate']:.0f} baud or slower (daq.ad512.link.baud_rate = "
-                       f"{p.link.baud_rate} expects {1e3 * p.round_trip_s(worst=False):.2f} ms)")
+            implies = (
+                f"a UART at about {check['implied_baud_rate']:.0f} baud or slower (daq.ad512.link.baud_rate = "
+                f"{p.link.baud_rate} expects {1e3 * p.round_trip_s(worst=False):.2f} ms)"
+            )
         else:
-            implies = (f"more than the {1e6 * p.link.usb_frame_s:g} µs USB frames of daq.ad512.link.usb_frame_s "
-                       f"(expected {1e3 * p.round_trip_s(worst=False):.2f} ms)")
+            implies = (
+                f"more than the {1e6 * p.link.usb_frame_s:g} µs USB frames of daq.ad512.link.usb_frame_s "
+                f"(expected {1e3 * p.round_trip_s(worst=False):.2f} ms)"
+            )
         if self.rate_hz and fastest > check["budget_s"]:
             check["verdict"] = "refused"
-            raise DriverConfigError((
-                f"ad512 {self.port}: link self-check: a CYCLE round trip ({req} + {rep} bytes) takes {1e3 * fastest:.2f} ms "
-                f"at best (fastest of {n}; median {1e3 * median:.2f} ms, slowest {1e3 * rtts[-1]:.2f} ms), more than {p.max_round_trip_share:.0%} of "
-                f"the {1e3 / self.rate_hz:.3g} ms period at {self.rate_hz:g} Hz ({1e3 * check['budget_s']:.2f} ms): the link "
-                f"behaves like {implies}. Make the card's link and daq.ad512.link agree (e.g. `sepa emulate ad512 "
-                f"--config` with the daemon's file), or lower loop.rate_hz, or raise daq.ad512.max_round_trip_share"))
+            raise DriverConfigError(
+                (
+                    f"ad512 {self.port}: link self-check: a CYCLE round trip ({req} + {rep} bytes) takes {1e3 * fastest:.2f} ms "
+                    f"at best (fastest of {n}; median {1e3 * median:.2f} ms, slowest {1e3 * rtts[-1]:.2f} ms), "
+                    f"more than {p.max_round_trip_share:.0%} of "
+                    f"the {1e3 / self.rate_hz:.3g} ms period at {self.rate_hz:g} Hz ({1e3 * check['budget_s']:.2f} ms): the link "
+                    f"behaves like {implies}. Make the card's link and daq.ad512.link agree (e.g. `sepa emulate ad512 "
+                    f"--config` with the daemon's file), or lower loop.rate_hz, or raise daq.ad512.max_round_trip_share"
+                )
+            )
 
     def close(self) -> None:
         """Disarm the card (it then holds its outputs safe) and close the port. Never raises."""
@@ -223,8 +262,9 @@ class Ad512Driver(DaqDriver):
         values = card_units.tolist() if isinstance(card_units, np.ndarray) else list(card_units)
         chans = self._ao_channels
         if len(values) != len(chans):
-            raise DriverConfigError(f"ad512: write got {len(values)} analog outputs, "
-                                        f"daq.ad512.ao_channels maps {len(chans)}")
+            raise DriverConfigError(
+                f"ad512: write got {len(values)} analog outputs, daq.ad512.ao_channels maps {len(chans)}"
+            )
         codes = self._ao_codes
         for ch, u in zip(chans, values):
             codes[ch] = units_to_dac_code(float(u))
@@ -319,9 +359,11 @@ class Ad512Driver(DaqDriver):
         except ProtocolError as exc:
             raise DriverLinkError(f"ad512 {self.port}: {exc}") from None
         if checksum != self._expected_checksum:
-            raise DriverConfigError(f"ad512 {self.port}: configuration checksum 0x{checksum:04X} from the card, "
-                                        f"0x{self._expected_checksum:04X} expected for input_ranges "
-                                        f"{list(self.params.input_ranges)}")
+            raise DriverConfigError(
+                f"ad512 {self.port}: configuration checksum 0x{checksum:04X} from the card, "
+                f"0x{self._expected_checksum:04X} expected for input_ranges "
+                f"{list(self.params.input_ranges)}"
+            )
 
     def _arm(self, timeout_ms: int) -> None:
         reply = self._request(MSG_ARM, encode_arm(timeout_ms), "ARM")
@@ -330,17 +372,19 @@ class Ad512Driver(DaqDriver):
         except ProtocolError as exc:
             raise DriverLinkError(f"ad512 {self.port}: {exc}") from None
         if echoed != timeout_ms or not status & ST_ARMED:
-            raise DriverDeviceFault(f"ad512 {self.port}: ARM {timeout_ms} ms answered with {echoed} ms, "
-                                        f"status 0x{status:02X}")
+            raise DriverDeviceFault(
+                f"ad512 {self.port}: ARM {timeout_ms} ms answered with {echoed} ms, status 0x{status:02X}"
+            )
         self.device_status = status
 
     def _cycle(self, deadline_s: float, retries: int | None = None) -> tuple[tuple, float]:
         """One CYCLE round trip with the stored outputs. → (decoded reply values, reception time)."""
         do = self._do
-        self._sent_enable = bool(do & self._enable_mask)   # attempted: a failed drop is not retried by write()
+        self._sent_enable = bool(do & self._enable_mask)  # attempted: a failed drop is not retried by write()
         try:
-            reply, t_rx = self.link.transact(MSG_CYCLE, self._codec.encode_request(self._ao_codes, do), deadline_s,
-                                             retries)
+            reply, t_rx = self.link.transact(
+                MSG_CYCLE, self._codec.encode_request(self._ao_codes, do), deadline_s, retries
+            )
             if reply.mtype == MSG_NAK:
                 self.naks += 1
                 raise DriverDeviceFault(f"ad512 {self.port}: {describe_nak(reply.payload)}")
@@ -365,8 +409,10 @@ class Ad512Driver(DaqDriver):
         delta = (raw - last) & 0xFFFF
         if delta == 0:
             self.stale_samples += 1
-            raise DriverDeviceFault(f"ad512 {self.port}: stale sample: the card's sample counter stayed at {raw} "
-                                        "(the inputs were not sampled again)")
+            raise DriverDeviceFault(
+                f"ad512 {self.port}: stale sample: the card's sample counter stayed at {raw} "
+                "(the inputs were not sampled again)"
+            )
         if delta > 1:
             self.skipped_samples += delta - 1
         self._counter += delta
@@ -375,18 +421,23 @@ class Ad512Driver(DaqDriver):
         self._check_counter(values)
         status = values[0]
         estop_open = bool(status & ST_ESTOP_OPEN)
-        if not estop_open:                 # an open chain is reported in the sample (the estop guard trips)
+        if not estop_open:  # an open chain is reported in the sample (the estop guard trips)
             if status & ST_WDOG_LATCHED:
-                raise DriverDeviceFault(f"ad512 {self.port}: the card's watchdog fired (no cycle request within "
-                                            f"{self.params.watchdog_timeout_ms} ms): outputs held at 0 V, drive "
-                                            "enable low, until re-armed")
+                raise DriverDeviceFault(
+                    f"ad512 {self.port}: the card's watchdog fired (no cycle request within "
+                    f"{self.params.watchdog_timeout_ms} ms): outputs held at 0 V, drive "
+                    "enable low, until re-armed"
+                )
             if status & ST_ESTOP_LATCHED:
-                raise DriverEstop(f"ad512 {self.port}: the emergency-stop chain opened since arming: outputs "
-                                           "held safe until re-armed")
+                raise DriverEstop(
+                    f"ad512 {self.port}: the emergency-stop chain opened since arming: outputs held safe until re-armed"
+                )
             if not status & ST_ARMED:
                 raise DriverDeviceFault(f"ad512 {self.port}: the card is not armed (was it reset?): outputs held safe")
             if self._sent_enable and not status & ST_APPLIED:
-                raise DriverDeviceFault(f"ad512 {self.port}: the card did not apply the outputs (status 0x{status:02X})")
+                raise DriverDeviceFault(
+                    f"ad512 {self.port}: the card did not apply the outputs (status 0x{status:02X})"
+                )
         volts = self._nan_volts.copy()
         k = 3
         for ch, bipolar, scale in self._decode:
@@ -397,8 +448,9 @@ class Ad512Driver(DaqDriver):
             if bipolar and field & 0x800:
                 field -= 0x1000
             volts[ch] = field * scale
-        return InputSample(t_s=t_rx, volts=volts, digital_in=values[1], sample_counter=self._counter,
-                           estop_open=estop_open)
+        return InputSample(
+            t_s=t_rx, volts=volts, digital_in=values[1], sample_counter=self._counter, estop_open=estop_open
+        )
 
 
 def create(daq, sim=None, plant=None, rate_hz: float | None = None, *, port: str | None = None) -> Ad512Driver:

@@ -40,8 +40,8 @@ class LinkModel:
         else:
             self.byte_s = 8.0 / USB_FULL_SPEED_BPS
             self.frame_s = float(link.usb_frame_s)
-        self._rx_free_s = -math.inf   # host → device line free from
-        self._tx_free_s = -math.inf   # device → host line free from
+        self._rx_free_s = -math.inf  # host → device line free from
+        self._tx_free_s = -math.inf  # device → host line free from
 
     def reset(self) -> None:
         self._rx_free_s = self._tx_free_s = -math.inf
@@ -77,7 +77,7 @@ def next_frame_boundary_s(t_s: float, frame_s: float) -> float:
     """The first multiple of frame_s at or after t_s (USB start-of-frame grid), s."""
     k = math.ceil(t_s / frame_s)
     b = k * frame_s
-    while b < t_s:          # guard against float rounding of k·frame_s
+    while b < t_s:  # guard against float rounding of k·frame_s
         k += 1
         b = k * frame_s
     return b

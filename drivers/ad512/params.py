@@ -49,9 +49,18 @@ class LinkParams(BaseModel):
 
     kind: Literal["uart", "usb"] = Field("uart", description="uart: 8N1 serial line; usb: native USB CDC device")
     baud_rate: int = Field(921600, ge=1200, le=12_000_000, description="uart: line rate, bit/s (8N1: 10 bits per byte)")
-    usb_frame_s: float = Field(1e-3, gt=0, le=0.01, description="usb: (micro)frame period replies wait for, s (1 ms full speed, 125 µs high speed)")
+    usb_frame_s: float = Field(
+        1e-3,
+        gt=0,
+        le=0.01,
+        description="usb: (micro)frame period replies wait for, s (1 ms full speed, 125 µs high speed)",
+    )
     device_turnaround_s: float = Field(
-        5e-5, ge=0, le=0.01, description="card firmware time from a request's last byte to its reply being ready (A/D included), s")
+        5e-5,
+        ge=0,
+        le=0.01,
+        description="card firmware time from a request's last byte to its reply being ready (A/D included), s",
+    )
 
 
 class Ad512Params(BaseModel):
@@ -63,18 +72,32 @@ class Ad512Params(BaseModel):
     request_timeout_s: float = Field(0.01, gt=0, le=5.0, description="wait for one reply before retransmitting, s")
     max_retries: int = Field(2, ge=0, le=10, description="retransmissions of a request before DriverError('timeout')")
     watchdog_timeout_ms: int = Field(
-        100, ge=1, le=65535, description="card watchdog: outputs to 0 V and drive enable low if no cycle request arrives for this long, ms")
+        100,
+        ge=1,
+        le=65535,
+        description="card watchdog: outputs to 0 V and drive enable low if no cycle request arrives for this long, ms",
+    )
     input_ranges: tuple[InputRange, ...] = Field(
-        ("bipolar_10v",) * CARD_N_AI, description="A/D range per input AI0…AI7 (one name for all, or eight)")
+        ("bipolar_10v",) * CARD_N_AI, description="A/D range per input AI0…AI7 (one name for all, or eight)"
+    )
     ai_channels: tuple[int, ...] = Field((0, 1, 2, 3), description="inputs sampled and returned every cycle, ascending")
-    ao_channels: tuple[int, ...] = Field((0, 1), description="D/A channel of each driver output (write's card_units[i])")
+    ao_channels: tuple[int, ...] = Field(
+        (0, 1), description="D/A channel of each driver output (write's card_units[i])"
+    )
     drive_enable_bit: int = Field(0, ge=0, le=7, description="digital-output bit of the amplifiers' drive enable")
-    link_check_cycles: int = Field(16, ge=0, le=1000,
-                                   description="CYCLE round trips measured at open() (0: no link self-check), cycles")
-    max_round_trip_share: float = Field(MAX_LINK_SHARE_OF_PERIOD, gt=0.0, le=1.0,
-                                        description="largest share of the control period a cycle round trip may take "
-                                                    "(the link model's worst case, and the fastest measured at open()), 1")
-    low_latency: bool = Field(True, description="ask the serial driver for ASYNC_LOW_LATENCY (a warning where unsupported)")
+    link_check_cycles: int = Field(
+        16, ge=0, le=1000, description="CYCLE round trips measured at open() (0: no link self-check), cycles"
+    )
+    max_round_trip_share: float = Field(
+        MAX_LINK_SHARE_OF_PERIOD,
+        gt=0.0,
+        le=1.0,
+        description="largest share of the control period a cycle round trip may take "
+        "(the link model's worst case, and the fastest measured at open()), 1",
+    )
+    low_latency: bool = Field(
+        True, description="ask the serial driver for ASYNC_LOW_LATENCY (a warning where unsupported)"
+    )
 
     @field_validator("input_ranges", mode="before")
     @classmethod
@@ -92,7 +115,9 @@ class Ad512Params(BaseModel):
     def _consistent(self) -> "Ad512Params":
         ai = list(self.ai_channels)
         if not ai or any(not 0 <= c < CARD_N_AI for c in ai) or sorted(set(ai)) != ai:
-            raise ValueError(f"ai_channels {ai} must be distinct inputs within 0…{CARD_N_AI - 1}, ascending, at least one")
+            raise ValueError(
+                f"ai_channels {ai} must be distinct inputs within 0…{CARD_N_AI - 1}, ascending, at least one"
+            )
         ao = list(self.ao_channels)
         if not ao or any(not 0 <= c < CARD_N_AO for c in ao) or len(set(ao)) != len(ao):
             raise ValueError(f"ao_channels {ao} must be distinct D/A channels within 0…{CARD_N_AO - 1}")
@@ -100,12 +125,14 @@ class Ad512Params(BaseModel):
         if self.request_timeout_s < 1.5 * rtt:
             raise ValueError(
                 f"request_timeout_s {self.request_timeout_s:g} s is shorter than 1.5 × the link's cycle round trip "
-                f"({rtt * 1e3:.2f} ms on {self.describe_link()}): every request would be retransmitted")
+                f"({rtt * 1e3:.2f} ms on {self.describe_link()}): every request would be retransmitted"
+            )
         budget_s = self.request_timeout_s * (1 + self.max_retries)
         if self.watchdog_timeout_ms * 1e-3 < budget_s - 1e-9:
             raise ValueError(
                 f"watchdog_timeout_ms {self.watchdog_timeout_ms} ms is shorter than one request's retry budget "
-                f"request_timeout_s × (1 + max_retries) = {budget_s * 1e3:g} ms: a recoverable lost frame would trip it")
+                f"request_timeout_s × (1 + max_retries) = {budget_s * 1e3:g} ms: a recoverable lost frame would trip it"
+            )
         return self
 
     # --- derived figures ---------------------------------------------------------------------
@@ -142,4 +169,5 @@ class Ad512Params(BaseModel):
                 f"({self.cycle_frame_bytes()[0]} + {self.cycle_frame_bytes()[1]} bytes), more than "
                 f"{self.max_round_trip_share:.0%} of the {1e3 / rate_hz:.3g} ms period at {rate_hz:g} Hz: "
                 f"the highest rate it sustains is {self.max_rate_hz():.0f} Hz (raise daq.ad512.link.baud_rate, "
-                f"sample fewer ai_channels, or lower loop.rate_hz)")
+                f"sample fewer ai_channels, or lower loop.rate_hz)"
+            )

@@ -43,10 +43,17 @@ REPLY = 0x80
 MSG_NAK = 0xFF
 REQUEST_TYPES = (MSG_IDENTIFY, MSG_CONFIGURE, MSG_CYCLE, MSG_ARM)
 REPLY_TYPES = tuple(t | REPLY for t in REQUEST_TYPES) + (MSG_NAK,)
-TYPE_NAMES = {MSG_IDENTIFY: "IDENTIFY", MSG_CONFIGURE: "CONFIGURE", MSG_CYCLE: "CYCLE", MSG_ARM: "ARM",
-              MSG_NAK: "NAK", **{t | REPLY: f"{n}_REPLY" for t, n in
-                                 ((MSG_IDENTIFY, "IDENTIFY"), (MSG_CONFIGURE, "CONFIGURE"),
-                                  (MSG_CYCLE, "CYCLE"), (MSG_ARM, "ARM"))}}
+TYPE_NAMES = {
+    MSG_IDENTIFY: "IDENTIFY",
+    MSG_CONFIGURE: "CONFIGURE",
+    MSG_CYCLE: "CYCLE",
+    MSG_ARM: "ARM",
+    MSG_NAK: "NAK",
+    **{
+        t | REPLY: f"{n}_REPLY"
+        for t, n in ((MSG_IDENTIFY, "IDENTIFY"), (MSG_CONFIGURE, "CONFIGURE"), (MSG_CYCLE, "CYCLE"), (MSG_ARM, "ARM"))
+    },
+}
 
 # --- NAK error codes -------------------------------------------------------------------------
 ERR_UNKNOWN_TYPE = 1
@@ -54,17 +61,21 @@ ERR_BAD_LENGTH = 2
 ERR_BAD_VALUE = 3
 ERR_NOT_CONFIGURED = 4
 ERR_ESTOP_OPEN = 5
-ERROR_NAMES = {ERR_UNKNOWN_TYPE: "unknown message type", ERR_BAD_LENGTH: "wrong payload length",
-               ERR_BAD_VALUE: "value out of range", ERR_NOT_CONFIGURED: "not configured since reset",
-               ERR_ESTOP_OPEN: "emergency-stop chain open"}
+ERROR_NAMES = {
+    ERR_UNKNOWN_TYPE: "unknown message type",
+    ERR_BAD_LENGTH: "wrong payload length",
+    ERR_BAD_VALUE: "value out of range",
+    ERR_NOT_CONFIGURED: "not configured since reset",
+    ERR_ESTOP_OPEN: "emergency-stop chain open",
+}
 
 # --- status byte (CONFIGURE, CYCLE and ARM replies) ----------------------------------------------
-ST_APPLIED = 0x01        # this request's outputs were latched to the D/A and DO
-ST_ARMED = 0x02          # watchdog armed
-ST_WDOG_LATCHED = 0x04   # the watchdog fired since the last ARM: outputs held safe
-ST_ESTOP_OPEN = 0x08     # the emergency-stop chain is open now
+ST_APPLIED = 0x01  # this request's outputs were latched to the D/A and DO
+ST_ARMED = 0x02  # watchdog armed
+ST_WDOG_LATCHED = 0x04  # the watchdog fired since the last ARM: outputs held safe
+ST_ESTOP_OPEN = 0x08  # the emergency-stop chain is open now
 ST_ESTOP_LATCHED = 0x10  # the chain opened since the last ARM: outputs held safe
-ST_CONFIGURED = 0x20     # a CONFIGURE was accepted since reset
+ST_CONFIGURED = 0x20  # a CONFIGURE was accepted since reset
 #: Digital-input bit wired to the emergency-stop chain (1 = chain closed; open wire reads 0).
 ESTOP_DI_BIT = 7
 
@@ -128,8 +139,7 @@ class FrameDecoder:
     part of a good frame), ``resyncs`` (times alignment was lost: a run of discarded bytes).
     """
 
-    __slots__ = ("buf", "max_payload", "plausible", "frames", "crc_errors", "discarded_bytes", "resyncs",
-                 "_aligned")
+    __slots__ = ("buf", "max_payload", "plausible", "frames", "crc_errors", "discarded_bytes", "resyncs", "_aligned")
 
     def __init__(self, max_payload: int = MAX_PAYLOAD, plausible: Callable[[int, int], bool] | None = None):
         self.buf = bytearray()
@@ -183,7 +193,7 @@ class FrameDecoder:
                 self.crc_errors += 1
                 self._discard(1)
                 continue
-            out.append(Frame(buf[2], buf[3], bytes(buf[HEADER_LEN:HEADER_LEN + n])))
+            out.append(Frame(buf[2], buf[3], bytes(buf[HEADER_LEN : HEADER_LEN + n])))
             del buf[:total]
             self.frames += 1
             self._aligned = True
@@ -219,8 +229,18 @@ class Identity:
     serial_number: int
 
     def encode(self) -> bytes:
-        return _IDENTITY.pack(self.protocol_version, *self.firmware, self.n_ai, self.n_ao, self.n_di_bits,
-                              self.n_do_bits, self.adc_bits, self.dac_bits, self.config_checksum, self.serial_number)
+        return _IDENTITY.pack(
+            self.protocol_version,
+            *self.firmware,
+            self.n_ai,
+            self.n_ao,
+            self.n_di_bits,
+            self.n_do_bits,
+            self.adc_bits,
+            self.dac_bits,
+            self.config_checksum,
+            self.serial_number,
+        )
 
     @classmethod
     def decode(cls, payload: bytes) -> "Identity":

@@ -26,8 +26,7 @@ from array import array
 import numpy as np
 
 from sepa.drivers.ad512.params import Ad512Params
-from sepa.drivers.ad512.protocol import (MSG_NAK, REPLY, TYPE_NAMES, Frame, FrameDecoder, encode_frame,
-                                    reply_plausible)
+from sepa.drivers.ad512.protocol import MSG_NAK, REPLY, TYPE_NAMES, Frame, FrameDecoder, encode_frame, reply_plausible
 from sepa.drivers.base import DriverDisconnected, DriverError, DriverLinkError, DriverTimeout
 
 #: Round trips kept for the percentiles.
@@ -96,8 +95,10 @@ class Ad512Link:
             try:
                 ser.set_low_latency_mode(True)
             except (ValueError, NotImplementedError, OSError, AttributeError) as exc:
-                warnings.append(f"{self.port}: low-latency mode (ASYNC_LOW_LATENCY) not available, "
-                                f"the serial driver may batch bytes: {exc}")
+                warnings.append(
+                    f"{self.port}: low-latency mode (ASYNC_LOW_LATENCY) not available, "
+                    f"the serial driver may batch bytes: {exc}"
+                )
         self._serial = ser
         self._fd = ser.fileno()
         self._rlist = [self._fd]
@@ -186,7 +187,9 @@ class Ad512Link:
                 raise DriverTimeout(f"{self.port}: the port did not accept the request in time (output buffer full)")
 
     # --- one request/reply ---------------------------------------------------------------------------
-    def transact(self, mtype: int, payload: bytes, deadline_s: float, retries: int | None = None) -> tuple[Frame, float]:
+    def transact(
+        self, mtype: int, payload: bytes, deadline_s: float, retries: int | None = None
+    ) -> tuple[Frame, float]:
         """Send one request and return (its reply frame — possibly a NAK —, reception time in
         time.monotonic() seconds). Retransmits up to ``retries`` (default max_retries) times
         within ``deadline_s`` (time.monotonic()). Raises DriverError."""
@@ -218,12 +221,16 @@ class Ad512Link:
                 spent = (time.monotonic() - t_first) * 1e3
                 if why == "crc":
                     self.link_failures += 1
-                    raise DriverLinkError(f"{self.port}: {name} seq {seq}: only corrupted replies "
-                                              f"(CRC errors) in {attempt + 1} attempt(s), {spent:.1f} ms")
+                    raise DriverLinkError(
+                        f"{self.port}: {name} seq {seq}: only corrupted replies "
+                        f"(CRC errors) in {attempt + 1} attempt(s), {spent:.1f} ms"
+                    )
                 self.timeouts += 1
-                raise DriverTimeout(f"{self.port}: {name} seq {seq}: no reply in {attempt + 1} "
-                                             f"attempt(s), {spent:.1f} ms (request timeout "
-                                             f"{self.request_timeout_s * 1e3:g} ms)")
+                raise DriverTimeout(
+                    f"{self.port}: {name} seq {seq}: no reply in {attempt + 1} "
+                    f"attempt(s), {spent:.1f} ms (request timeout "
+                    f"{self.request_timeout_s * 1e3:g} ms)"
+                )
             attempt += 1
             self.retransmits += 1
 
@@ -246,7 +253,7 @@ class Ad512Link:
                     return f, ""
                 self.stale_frames += 1
             if dec.crc_errors != crc0 and dec.pending == 0:
-                return None, "crc"     # the reply was corrupted: retransmit at once
+                return None, "crc"  # the reply was corrupted: retransmit at once
 
     # --- statistics --------------------------------------------------------------------------------
     def rtt_percentiles_s(self) -> tuple[float, float, float]:

@@ -15,15 +15,28 @@ See docs/canbridge.md for the frames and objects the driver expects of a bridge.
 
 from __future__ import annotations
 
-from sepa.drivers.base import DriverConfigError, DriverError
+from sepa.drivers.base import DriverConfigError
 from sepa.drivers.canbridge.bustime import cycle_bus_time_s
 from sepa.drivers.canbridge.driver import CanBridgeDriver, open_bus
 from sepa.drivers.canbridge.params import BridgeEmulatorParams, CanBridgeParams, CobIdParams
 from sepa.drivers.canbridge.socketbus import INTERFACE_NAME, SocketBus, SocketBusHub
 
-__all__ = ["BridgeEmulator", "BridgeEmulatorParams", "CanBridgeDriver", "CanBridgeParams", "CobIdParams",
-           "ControlServer", "INTERFACE_NAME", "SocketBus", "SocketBusHub", "bus_load", "control_request", "create",
-           "open_bus", "read_record"]
+__all__ = [
+    "BridgeEmulator",
+    "BridgeEmulatorParams",
+    "CanBridgeDriver",
+    "CanBridgeParams",
+    "CobIdParams",
+    "ControlServer",
+    "INTERFACE_NAME",
+    "SocketBus",
+    "SocketBusHub",
+    "bus_load",
+    "control_request",
+    "create",
+    "open_bus",
+    "read_record",
+]
 
 
 _EMULATOR_NAMES = ("BridgeEmulator", "ControlServer", "control_request", "read_record")
@@ -44,12 +57,23 @@ def bus_load(params: CanBridgeParams, rate_hz: float) -> float:
     period_s = 1.0 / rate_hz
     tpdo_bytes = [2 * len(subs) for _, _, subs in params.tpdo_groups()]
     rpdo_bytes = [2 * params.n_analog_outputs, 1]
-    heartbeats = period_s / (params.daemon_heartbeat_period_ms / 1e3) + period_s / (params.bridge_heartbeat_period_ms / 1e3)
+    heartbeats = period_s / (params.daemon_heartbeat_period_ms / 1e3) + period_s / (
+        params.bridge_heartbeat_period_ms / 1e3
+    )
     return cycle_bus_time_s(tpdo_bytes, rpdo_bytes, params.bitrate_bit_s, heartbeats) * rate_hz
 
 
-def create(params: CanBridgeParams, sim, plant, rate_hz: float, *, interface: str = "virtual", channel: str = "sepa0",
-           emulate_bridge: bool = False, record_path=None) -> CanBridgeDriver:
+def create(
+    params: CanBridgeParams,
+    sim,
+    plant,
+    rate_hz: float,
+    *,
+    interface: str = "virtual",
+    channel: str = "sepa0",
+    emulate_bridge: bool = False,
+    record_path=None,
+) -> CanBridgeDriver:
     """The CAN-bridge driver for the configured link.
 
     params: ``[daq.canbridge]``; interface/channel/emulate_bridge: ``daq.interface``,
@@ -61,14 +85,18 @@ def create(params: CanBridgeParams, sim, plant, rate_hz: float, *, interface: st
     """
     load = bus_load(params, rate_hz)
     if load > params.max_bus_load:
-        raise DriverConfigError(f"daq.canbridge: at {rate_hz:g} Hz one cycle's frames need {100 * load:.0f} % of the "
-                                    f"{params.bitrate_bit_s / 1e6:g} Mbit/s bus (max_bus_load {100 * params.max_bus_load:.0f} %): "
-                                    f"lower loop.rate_hz or raise bitrate_bit_s")
+        raise DriverConfigError(
+            f"daq.canbridge: at {rate_hz:g} Hz one cycle's frames need {100 * load:.0f} % of the "
+            f"{params.bitrate_bit_s / 1e6:g} Mbit/s bus (max_bus_load {100 * params.max_bus_load:.0f} %): "
+            f"lower loop.rate_hz or raise bitrate_bit_s"
+        )
     emulator = None
     if emulate_bridge:
         if interface != "virtual":
-            raise DriverConfigError(f"daq.emulate_bridge needs daq.interface = 'virtual' (got {interface!r}); "
-                                        f"for another process use `sepa emulate canbridge --socket PATH`")
+            raise DriverConfigError(
+                f"daq.emulate_bridge needs daq.interface = 'virtual' (got {interface!r}); "
+                f"for another process use `sepa emulate canbridge --socket PATH`"
+            )
         from sepa.drivers.emulators.canbridge import BridgeEmulator
         from sepa.drivers.sim import SimDriver
 
@@ -76,6 +104,11 @@ def create(params: CanBridgeParams, sim, plant, rate_hz: float, *, interface: st
             # a lockstep sim's time is not the wall clock's: a round trip measured against it means
             # nothing, and every SYNC of the check would advance the simulated arm a period
             params = params.model_copy(update={"link_check_syncs": 0})
-        emulator = BridgeEmulator(params, SimDriver(sim, plant, rate_hz, card_watchdog=False), interface=interface, channel=channel,
-                                  record_path=record_path or params.emulator.record_path)
+        emulator = BridgeEmulator(
+            params,
+            SimDriver(sim, plant, rate_hz, card_watchdog=False),
+            interface=interface,
+            channel=channel,
+            record_path=record_path or params.emulator.record_path,
+        )
     return CanBridgeDriver(params, interface, channel, emulator=emulator, rate_hz=rate_hz)

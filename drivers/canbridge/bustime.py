@@ -31,14 +31,14 @@ def _stuffed_region(can_id: int, data: bytes | bytearray, extended: bool, remote
     """The stuffed part of the frame before the CRC as (value, bit count), MSB first."""
     dlc = len(data)
     if extended:
-        value, n = 0, 1                                   # SOF (dominant 0)
+        value, n = 0, 1  # SOF (dominant 0)
         value = (value << 11) | ((can_id >> 18) & 0x7FF)  # base id
-        value = (value << 2) | 0b11                       # SRR, IDE (recessive)
-        value = (value << 18) | (can_id & 0x3FFFF)        # id extension
+        value = (value << 2) | 0b11  # SRR, IDE (recessive)
+        value = (value << 18) | (can_id & 0x3FFFF)  # id extension
         value = (value << 3) | ((1 if remote else 0) << 2)  # RTR, r1, r0
         n += 11 + 2 + 18 + 3
     else:
-        value = (can_id & 0x7FF)                          # SOF 0 then id
+        value = can_id & 0x7FF  # SOF 0 then id
         value = (value << 3) | ((1 if remote else 0) << 2)  # RTR, IDE 0, r0 0
         n = 1 + 11 + 3
     value = (value << 4) | (dlc & 0xF)
@@ -69,7 +69,7 @@ def crc15(value: int, nbits: int) -> int:
     """CAN CRC-15 (polynomial 0x4599) of the ``nbits`` most significant bits of ``value``."""
     crc = 0
     lead = nbits % 8
-    for i in range(nbits - 1, nbits - 1 - lead, -1):          # the bits before the first whole byte
+    for i in range(nbits - 1, nbits - 1 - lead, -1):  # the bits before the first whole byte
         bit = (value >> i) & 1
         top = ((crc >> 14) & 1) ^ bit
         crc = (crc << 1) & 0x7FFF
@@ -102,8 +102,13 @@ def stuff_bit_count(value: int, nbits: int) -> int:
     return count
 
 
-def frame_bits(can_id: int, data: bytes | bytearray = b"", extended: bool = False, remote: bool = False,
-               stuffing: Literal["exact", "worst", "none"] = "exact") -> int:
+def frame_bits(
+    can_id: int,
+    data: bytes | bytearray = b"",
+    extended: bool = False,
+    remote: bool = False,
+    stuffing: Literal["exact", "worst", "none"] = "exact",
+) -> int:
     """Bits the frame occupies on the bus, intermission included.
 
     ``stuffing``: ``exact`` counts this frame's stuff bits (CRC included), ``worst`` adds the
@@ -130,8 +135,9 @@ def worst_case_frame_bits(n_bytes: int, extended: bool = False) -> int:
     return frame_bits(0, bytes(n_bytes), extended=extended, stuffing="worst")
 
 
-def cycle_bus_time_s(n_tpdo_bytes: list[int], n_rpdo_bytes: list[int], bitrate_bit_s: float,
-                     heartbeats_per_cycle: float = 0.0) -> float:
+def cycle_bus_time_s(
+    n_tpdo_bytes: list[int], n_rpdo_bytes: list[int], bitrate_bit_s: float, heartbeats_per_cycle: float = 0.0
+) -> float:
     """Worst-case bus time of one control cycle: a SYNC, the TPDOs, the RPDOs, and a share of
     heartbeat frames (``heartbeats_per_cycle``, 1 data byte each), s."""
     bits = worst_case_frame_bits(0)

@@ -33,45 +33,62 @@ NMT_STOP = 0x02
 NMT_ENTER_PRE_OPERATIONAL = 0x80
 NMT_RESET_NODE = 0x81
 NMT_RESET_COMMUNICATION = 0x82
-NMT_COMMANDS = {NMT_START: "start", NMT_STOP: "stop", NMT_ENTER_PRE_OPERATIONAL: "enter pre-operational",
-                NMT_RESET_NODE: "reset node", NMT_RESET_COMMUNICATION: "reset communication"}
+NMT_COMMANDS = {
+    NMT_START: "start",
+    NMT_STOP: "stop",
+    NMT_ENTER_PRE_OPERATIONAL: "enter pre-operational",
+    NMT_RESET_NODE: "reset node",
+    NMT_RESET_COMMUNICATION: "reset communication",
+}
 
 # NMT states as a heartbeat reports them
 STATE_BOOTUP = 0x00
 STATE_STOPPED = 0x04
 STATE_OPERATIONAL = 0x05
 STATE_PRE_OPERATIONAL = 0x7F
-STATE_NAMES = {STATE_BOOTUP: "boot-up", STATE_STOPPED: "stopped", STATE_OPERATIONAL: "operational",
-               STATE_PRE_OPERATIONAL: "pre-operational"}
+STATE_NAMES = {
+    STATE_BOOTUP: "boot-up",
+    STATE_STOPPED: "stopped",
+    STATE_OPERATIONAL: "operational",
+    STATE_PRE_OPERATIONAL: "pre-operational",
+}
 
 # --- predefined connection set (CiA 301 §7.3.5): function code bases, COB-ID = base + node id ---
 SYNC_COB_ID = 0x080
 EMCY_BASE = 0x080
-TPDO_BASE = (0x180, 0x280, 0x380, 0x480)   # TPDO1…4
-RPDO_BASE = (0x200, 0x300, 0x400, 0x500)   # RPDO1…4
-SDO_SERVER_TX_BASE = 0x580                 # server → client (responses)
-SDO_SERVER_RX_BASE = 0x600                 # client → server (requests)
+TPDO_BASE = (0x180, 0x280, 0x380, 0x480)  # TPDO1…4
+RPDO_BASE = (0x200, 0x300, 0x400, 0x500)  # RPDO1…4
+SDO_SERVER_TX_BASE = 0x580  # server → client (responses)
+SDO_SERVER_RX_BASE = 0x600  # client → server (requests)
 HEARTBEAT_BASE = 0x700
 
 #: CAN ids CiA 301 reserves (no PDO or SYNC may use them), as inclusive ranges.
-RESTRICTED_CAN_IDS = ((0x000, 0x000), (0x001, 0x07F), (0x101, 0x180), (0x581, 0x5FF), (0x601, 0x67F),
-                      (0x6E0, 0x6FF), (0x701, 0x77F), (0x780, 0x7FF))
+RESTRICTED_CAN_IDS = (
+    (0x000, 0x000),
+    (0x001, 0x07F),
+    (0x101, 0x180),
+    (0x581, 0x5FF),
+    (0x601, 0x67F),
+    (0x6E0, 0x6FF),
+    (0x701, 0x77F),
+    (0x780, 0x7FF),
+)
 
 # --- object dictionary indices ---------------------------------------------------------------
 OD_DEVICE_TYPE = 0x1000
 OD_ERROR_REGISTER = 0x1001
 OD_COB_ID_SYNC = 0x1005
-OD_GUARD_TIME = 0x100C      # node guarding: guard time, ms (UNSIGNED16)
+OD_GUARD_TIME = 0x100C  # node guarding: guard time, ms (UNSIGNED16)
 OD_LIFE_TIME_FACTOR = 0x100D  # node guarding: life time factor (UNSIGNED8)
 OD_COB_ID_EMCY = 0x1014
 OD_CONSUMER_HEARTBEAT = 0x1016
 OD_PRODUCER_HEARTBEAT = 0x1017
 OD_IDENTITY = 0x1018
 OD_ERROR_BEHAVIOR = 0x1029
-OD_RPDO_COMM = 0x1400      # + n (RPDO n+1): sub1 COB-ID, sub2 transmission type
-OD_RPDO_MAP = 0x1600       # + n: sub0 count, sub1… mapping entries
-OD_TPDO_COMM = 0x1800      # + n: sub1 COB-ID, sub2 transmission type, sub3 inhibit time, sub5 event timer
-OD_TPDO_MAP = 0x1A00       # + n
+OD_RPDO_COMM = 0x1400  # + n (RPDO n+1): sub1 COB-ID, sub2 transmission type
+OD_RPDO_MAP = 0x1600  # + n: sub0 count, sub1… mapping entries
+OD_TPDO_COMM = 0x1800  # + n: sub1 COB-ID, sub2 transmission type, sub3 inhibit time, sub5 event timer
+OD_TPDO_MAP = 0x1A00  # + n
 OD_DIGITAL_INPUT_8 = 0x6000
 OD_DIGITAL_OUTPUT_8 = 0x6200
 OD_DO_ERROR_MODE_8 = 0x6206
@@ -83,15 +100,15 @@ OD_AO_ERROR_MODE = 0x6443
 OD_AO_ERROR_VALUE = 0x6444
 
 #: PDO COB-ID entry flags (1400h/1800h sub 1)
-PDO_COB_INVALID = 0x8000_0000     # bit 31: PDO does not exist / is not valid
-PDO_COB_NO_RTR = 0x4000_0000      # bit 30: no RTR allowed on this PDO
+PDO_COB_INVALID = 0x8000_0000  # bit 31: PDO does not exist / is not valid
+PDO_COB_NO_RTR = 0x4000_0000  # bit 30: no RTR allowed on this PDO
 
 #: PDO transmission types (1400h/1800h sub 2)
 TT_SYNC_ACYCLIC = 0
-TT_SYNC_EVERY = 1                 # 1…240: every n-th SYNC
+TT_SYNC_EVERY = 1  # 1…240: every n-th SYNC
 TT_SYNC_MAX = 240
 TT_EVENT_MANUFACTURER = 254
-TT_EVENT_PROFILE = 255            # CiA 401 default for analog inputs: event-driven
+TT_EVENT_PROFILE = 255  # CiA 401 default for analog inputs: event-driven
 
 #: 1029h sub 1 values: what a communication error (heartbeat loss) does to the NMT state
 ERROR_BEHAVIOR_PRE_OPERATIONAL = 0
@@ -107,14 +124,16 @@ DEVICE_TYPE_ANALOG_OUT = 1 << 19
 
 #: EMCY error codes used here (CiA 301 table 21)
 EMCY_NO_ERROR = 0x0000
-EMCY_HEARTBEAT = 0x8130           # life guard error or heartbeat error
-EMCY_PDO_LENGTH = 0x8210          # PDO not processed due to length error
+EMCY_HEARTBEAT = 0x8130  # life guard error or heartbeat error
+EMCY_PDO_LENGTH = 0x8210  # PDO not processed due to length error
 EMCY_CAN_OVERRUN = 0x8110
 EMCY_BUS_OFF_RECOVERED = 0x8140
-EMCY_DESCRIPTIONS = {EMCY_HEARTBEAT: "life guard or heartbeat error (a heartbeat it consumes was lost)",
-                     EMCY_PDO_LENGTH: "PDO not processed: length error",
-                     EMCY_CAN_OVERRUN: "CAN overrun (frames lost)",
-                     EMCY_BUS_OFF_RECOVERED: "recovered from bus-off"}
+EMCY_DESCRIPTIONS = {
+    EMCY_HEARTBEAT: "life guard or heartbeat error (a heartbeat it consumes was lost)",
+    EMCY_PDO_LENGTH: "PDO not processed: length error",
+    EMCY_CAN_OVERRUN: "CAN overrun (frames lost)",
+    EMCY_BUS_OFF_RECOVERED: "recovered from bus-off",
+}
 
 #: 1001h error register bits
 ERROR_REGISTER_GENERIC = 0x01
@@ -249,16 +268,21 @@ def parse_consumer_heartbeat_entry(value: int) -> tuple[int, int]:
 
 def device_type_401(digital_in: bool, digital_out: bool, analog_in: bool, analog_out: bool) -> int:
     """1000h value of a CiA 401 device with the given kinds of I/O."""
-    return (PROFILE_401 | (DEVICE_TYPE_DIGITAL_IN if digital_in else 0) | (DEVICE_TYPE_DIGITAL_OUT if digital_out else 0)
-            | (DEVICE_TYPE_ANALOG_IN if analog_in else 0) | (DEVICE_TYPE_ANALOG_OUT if analog_out else 0))
+    return (
+        PROFILE_401
+        | (DEVICE_TYPE_DIGITAL_IN if digital_in else 0)
+        | (DEVICE_TYPE_DIGITAL_OUT if digital_out else 0)
+        | (DEVICE_TYPE_ANALOG_IN if analog_in else 0)
+        | (DEVICE_TYPE_ANALOG_OUT if analog_out else 0)
+    )
 
 
 # --- SDO expedited transfer ----------------------------------------------------------------------
 #: command specifiers (upper 3 bits of byte 0)
-_CCS_DOWNLOAD = 1   # client: initiate download
-_CCS_UPLOAD = 2     # client: initiate upload
-_SCS_UPLOAD = 2     # server: initiate upload response
-_SCS_DOWNLOAD = 3   # server: initiate download response
+_CCS_DOWNLOAD = 1  # client: initiate download
+_CCS_UPLOAD = 2  # client: initiate upload
+_SCS_UPLOAD = 2  # server: initiate upload response
+_SCS_DOWNLOAD = 3  # server: initiate download response
 _CS_ABORT = 4
 
 
@@ -299,7 +323,7 @@ def sdo_download_request(index: int, sub: int, value: bytes) -> bytes:
     n = len(value)
     if not 1 <= n <= 4:
         raise ValueError(f"expedited SDO download carries 1…4 bytes, got {n}")
-    cmd = (_CCS_DOWNLOAD << 5) | ((4 - n) << 2) | 0x02 | 0x01   # e = 1, s = 1
+    cmd = (_CCS_DOWNLOAD << 5) | ((4 - n) << 2) | 0x02 | 0x01  # e = 1, s = 1
     return bytes((cmd, index & 0xFF, index >> 8, sub)) + bytes(value).ljust(4, b"\x00")
 
 
@@ -338,7 +362,7 @@ def parse_sdo_request(data: bytes | bytearray) -> SdoRequest:
         if not e:
             raise FrameError("segmented SDO download is not supported (expedited only)")
         size = 4 - n if s else 4
-        return SdoRequest("download", index, sub, bytes(data[4:4 + size]))
+        return SdoRequest("download", index, sub, bytes(data[4 : 4 + size]))
     if cs == _CCS_UPLOAD:
         return SdoRequest("upload", index, sub)
     if cs == _CS_ABORT:
@@ -360,7 +384,7 @@ def parse_sdo_response(data: bytes | bytearray) -> SdoResponse:
             size = struct.unpack_from("<I", data, 4)[0] if s else None
             return SdoResponse("segmented", index, sub, size=size)
         size = 4 - n if s else 4
-        return SdoResponse("upload", index, sub, bytes(data[4:4 + size]))
+        return SdoResponse("upload", index, sub, bytes(data[4 : 4 + size]))
     if cs == _CS_ABORT:
         return SdoResponse("abort", index, sub, abort_code=struct.unpack_from("<I", data, 4)[0])
     raise FrameError(f"SDO server command specifier {cs} is not known")
@@ -448,17 +472,25 @@ CAN_ERR_PROT_BIT = 0x01
 CAN_ERR_PROT_FORM = 0x02
 CAN_ERR_PROT_STUFF = 0x04
 
-_ERROR_CLASS_NAMES = ((CAN_ERR_TX_TIMEOUT, "TX timeout"), (CAN_ERR_LOSTARB, "lost arbitration"),
-                      (CAN_ERR_CRTL, "controller problem"), (CAN_ERR_PROT, "protocol violation"),
-                      (CAN_ERR_TRX, "transceiver status"), (CAN_ERR_ACK, "no ACK on transmission"),
-                      (CAN_ERR_BUSOFF, "bus-off"), (CAN_ERR_BUSERROR, "bus error"),
-                      (CAN_ERR_RESTARTED, "controller restarted"))
+_ERROR_CLASS_NAMES = (
+    (CAN_ERR_TX_TIMEOUT, "TX timeout"),
+    (CAN_ERR_LOSTARB, "lost arbitration"),
+    (CAN_ERR_CRTL, "controller problem"),
+    (CAN_ERR_PROT, "protocol violation"),
+    (CAN_ERR_TRX, "transceiver status"),
+    (CAN_ERR_ACK, "no ACK on transmission"),
+    (CAN_ERR_BUSOFF, "bus-off"),
+    (CAN_ERR_BUSERROR, "bus error"),
+    (CAN_ERR_RESTARTED, "controller restarted"),
+)
 
 
 def error_frame_protocol(tx_errors: int, rx_errors: int, kind: int = CAN_ERR_PROT_STUFF) -> tuple[int, bytes]:
     """``(error_class, data)`` of a protocol-violation error frame with the error counters."""
-    return (CAN_ERR_PROT | CAN_ERR_BUSERROR | CAN_ERR_CNT,
-            bytes((0, 0, kind, 0, 0, 0, min(tx_errors, 255), min(rx_errors, 255))))
+    return (
+        CAN_ERR_PROT | CAN_ERR_BUSERROR | CAN_ERR_CNT,
+        bytes((0, 0, kind, 0, 0, 0, min(tx_errors, 255), min(rx_errors, 255))),
+    )
 
 
 def error_frame_controller(status: int, tx_errors: int, rx_errors: int) -> tuple[int, bytes]:
@@ -477,10 +509,19 @@ def describe_error_frame(error_class: int, data: bytes | bytearray) -> str:
     text = ", ".join(names)
     if error_class & CAN_ERR_CRTL and len(data) > 1:
         st = data[1]
-        flags = [n for b, n in ((CAN_ERR_CRTL_RX_PASSIVE, "RX passive"), (CAN_ERR_CRTL_TX_PASSIVE, "TX passive"),
-                                (CAN_ERR_CRTL_RX_WARNING, "RX warning"), (CAN_ERR_CRTL_TX_WARNING, "TX warning"),
-                                (CAN_ERR_CRTL_RX_OVERFLOW, "RX overflow"), (CAN_ERR_CRTL_TX_OVERFLOW, "TX overflow"),
-                                (CAN_ERR_CRTL_ACTIVE, "back to error active")) if st & b]
+        flags = [
+            n
+            for b, n in (
+                (CAN_ERR_CRTL_RX_PASSIVE, "RX passive"),
+                (CAN_ERR_CRTL_TX_PASSIVE, "TX passive"),
+                (CAN_ERR_CRTL_RX_WARNING, "RX warning"),
+                (CAN_ERR_CRTL_TX_WARNING, "TX warning"),
+                (CAN_ERR_CRTL_RX_OVERFLOW, "RX overflow"),
+                (CAN_ERR_CRTL_TX_OVERFLOW, "TX overflow"),
+                (CAN_ERR_CRTL_ACTIVE, "back to error active"),
+            )
+            if st & b
+        ]
         if flags:
             text += f" ({', '.join(flags)})"
     if error_class & CAN_ERR_CNT and len(data) >= 8:

@@ -66,11 +66,11 @@ from sepa.drivers.base import (
     DriverDeviceFault,
     DriverDisconnected,
     DriverError,
-    clamp_card_units,
-    driver_error,
     DriverLinkError,
     DriverTimeout,
     InputSample,
+    clamp_card_units,
+    driver_error,
 )
 from sepa.drivers.canbridge import cia401 as c
 from sepa.drivers.canbridge.bustime import worst_case_frame_bits
@@ -105,8 +105,16 @@ class CanBridgeDriver(DaqDriver):
 
     name = "canbridge"
 
-    def __init__(self, params: CanBridgeParams, interface: str = "virtual", channel: str = "sepa0", *,
-                 emulator=None, bus_kwargs: dict | None = None, rate_hz: float | None = None):
+    def __init__(
+        self,
+        params: CanBridgeParams,
+        interface: str = "virtual",
+        channel: str = "sepa0",
+        *,
+        emulator=None,
+        bus_kwargs: dict | None = None,
+        rate_hz: float | None = None,
+    ):
         super().__init__()
         self.params = params
         self.rate_hz = rate_hz
@@ -141,15 +149,18 @@ class CanBridgeDriver(DaqDriver):
         self._bridge_timeout_s = params.bridge_heartbeat_timeout_ms / 1000.0
         # preallocated frames (python-can interfaces copy or pack the data on send)
         self._sync_msg = can.Message(arbitration_id=ids["sync"], is_extended_id=False, data=b"")
-        self._hb_msg = can.Message(arbitration_id=ids["daemon_heartbeat"], is_extended_id=False,
-                                   data=c.heartbeat(c.STATE_OPERATIONAL))
+        self._hb_msg = can.Message(
+            arbitration_id=ids["daemon_heartbeat"], is_extended_id=False, data=c.heartbeat(c.STATE_OPERATIONAL)
+        )
         self._heartbeat_msg = self._hb_msg
         # node guarding (a module without 1016h): the guard request replaces the daemon's heartbeat
-        self._guard_msg = can.Message(arbitration_id=ids["bridge_heartbeat"], is_extended_id=False, is_remote_frame=True,
-                                      dlc=1)
+        self._guard_msg = can.Message(
+            arbitration_id=ids["bridge_heartbeat"], is_extended_id=False, is_remote_frame=True, dlc=1
+        )
         self._guarding = False
-        self._ao_msg = can.Message(arbitration_id=ids["rpdo_ao"], is_extended_id=False,
-                                   data=bytes(2 * params.n_analog_outputs))
+        self._ao_msg = can.Message(
+            arbitration_id=ids["rpdo_ao"], is_extended_id=False, data=bytes(2 * params.n_analog_outputs)
+        )
         self._do_msg = can.Message(arbitration_id=ids["rpdo_do"], is_extended_id=False, data=bytes(1))
         self._bus: can.BusABC | None = None
         self._reset_runtime()
@@ -158,8 +169,8 @@ class CanBridgeDriver(DaqDriver):
         self._latched: DriverError | None = None
         self._guarding = False
         self._hb_msg = self._heartbeat_msg
-        self._guard_factor = 0                   # node guarding: life time factor the first write() sets
-        self._guard_arm_deadline: float | None = None   # its SDO download sent, not yet acknowledged
+        self._guard_factor = 0  # node guarding: life time factor the first write() sets
+        self._guard_arm_deadline: float | None = None  # its SDO download sent, not yet acknowledged
         self._guard_unanswered_since: float | None = None
         self._guard_factor_sent = 0
         self._hb_armed = False
@@ -175,9 +186,20 @@ class CanBridgeDriver(DaqDriver):
         self.stats.cycles = 0
         self.stats.timeouts = 0
         self.stats.round_trip_s_last = 0.0
-        self.stats.extra = {"rtt_p50_s": math.nan, "rtt_p99_s": math.nan, "rtt_max_s": math.nan, "error_frames": 0,
-                            "error_score": 0, "late_tpdo": 0, "emcy": 0, "heartbeats_sent": 0, "bridge_heartbeats": 0,
-                            "sdo_transfers": 0, "open_s": math.nan, "bridge_state": c.state_name(c.STATE_BOOTUP)}
+        self.stats.extra = {
+            "rtt_p50_s": math.nan,
+            "rtt_p99_s": math.nan,
+            "rtt_max_s": math.nan,
+            "error_frames": 0,
+            "error_score": 0,
+            "late_tpdo": 0,
+            "emcy": 0,
+            "heartbeats_sent": 0,
+            "bridge_heartbeats": 0,
+            "sdo_transfers": 0,
+            "open_s": math.nan,
+            "bridge_state": c.state_name(c.STATE_BOOTUP),
+        }
 
     # --- lifecycle -------------------------------------------------------------------------------
     def open(self) -> None:
@@ -205,13 +227,18 @@ class CanBridgeDriver(DaqDriver):
     def _close_link(self) -> None:
         if self._bus is not None:
             self.safe()
-            self._started = False           # the bridge's pre-operational answer is expected now
+            self._started = False  # the bridge's pre-operational answer is expected now
             try:
-                self._bus.send(can.Message(arbitration_id=c.NMT_COB_ID, is_extended_id=False,
-                                           data=c.nmt_command(c.NMT_ENTER_PRE_OPERATIONAL, self._node)),
-                               timeout=_SAFE_SEND_TIMEOUT_S)
+                self._bus.send(
+                    can.Message(
+                        arbitration_id=c.NMT_COB_ID,
+                        is_extended_id=False,
+                        data=c.nmt_command(c.NMT_ENTER_PRE_OPERATIONAL, self._node),
+                    ),
+                    timeout=_SAFE_SEND_TIMEOUT_S,
+                )
                 if self._guarding:
-                    self._sdo_download(c.OD_GUARD_TIME, 0, 0, 2)      # life guarding off
+                    self._sdo_download(c.OD_GUARD_TIME, 0, 0, 2)  # life guarding off
                 else:
                     self._sdo_download(c.OD_CONSUMER_HEARTBEAT, 1, 0, 4)
             except (DriverError, can.CanError):
@@ -244,8 +271,11 @@ class CanBridgeDriver(DaqDriver):
         if self._guarding:
             self._check_guarding(now)
         elif now - self._bridge_hb_t > self._bridge_timeout_s:
-            self._latch("link", f"bridge node {self._node} heartbeat lost: none for {1e3 * (now - self._bridge_hb_t):.0f} ms "
-                                f"(bridge_heartbeat_timeout_ms = {self.params.bridge_heartbeat_timeout_ms})")
+            self._latch(
+                "link",
+                f"bridge node {self._node} heartbeat lost: none for {1e3 * (now - self._bridge_hb_t):.0f} ms "
+                f"(bridge_heartbeat_timeout_ms = {self.params.bridge_heartbeat_timeout_ms})",
+            )
         if self._hb_armed and now >= self._hb_next:
             self._heartbeat(now)
         self._send(self._sync_msg, timeout_s)
@@ -258,8 +288,10 @@ class CanBridgeDriver(DaqDriver):
             if remaining <= 0.0:
                 self.stats.timeouts += 1
                 missing = [f"0x{cob:03X}" for i, (_, cob, _) in enumerate(self._groups) if not got >> i & 1]
-                raise DriverTimeout(f"no analog-input TPDO {', '.join(missing)} from bridge node {self._node} "
-                                             f"within {1e3 * timeout_s:.1f} ms of SYNC")
+                raise DriverTimeout(
+                    f"no analog-input TPDO {', '.join(missing)} from bridge node {self._node} "
+                    f"within {1e3 * timeout_s:.1f} ms of SYNC"
+                )
             try:
                 msg = bus.recv(remaining)
             except can.CanError as exc:
@@ -269,8 +301,11 @@ class CanBridgeDriver(DaqDriver):
             slot = self._dispatch(msg, time.monotonic())
             if slot >= 0:
                 if len(msg.data) < self._tpdo_structs[slot].size:
-                    self._latch("device", f"bridge node {self._node} TPDO 0x{msg.arbitration_id:03X} has {len(msg.data)} "
-                                          f"data bytes, {self._tpdo_structs[slot].size} mapped")
+                    self._latch(
+                        "device",
+                        f"bridge node {self._node} TPDO 0x{msg.arbitration_id:03X} has {len(msg.data)} "
+                        f"data bytes, {self._tpdo_structs[slot].size} mapped",
+                    )
                 off = self._tpdo_offsets[slot]
                 k = self._in_per_count
                 for j, counts in enumerate(self._tpdo_structs[slot].unpack_from(msg.data)):
@@ -298,7 +333,9 @@ class CanBridgeDriver(DaqDriver):
         values = card_units.tolist() if isinstance(card_units, np.ndarray) else list(card_units)
         n = self.n_analog_outputs
         if len(values) != n:
-            raise DriverConfigError(f"canbridge: write got {len(values)} analog outputs, the bridge is configured for {n}")
+            raise DriverConfigError(
+                f"canbridge: write got {len(values)} analog outputs, the bridge is configured for {n}"
+            )
         counts = [0] * n
         k = self._out_counts_per_v * 10.0
         for i, x in enumerate(values):
@@ -387,12 +424,18 @@ class CanBridgeDriver(DaqDriver):
         download unacknowledged as long → DriverError('device')."""
         since = self._guard_unanswered_since
         if since is not None and now - since > self._bridge_timeout_s:
-            self._latch("link", f"bridge node {self._node} does not answer node guarding: no answer for "
-                                f"{1e3 * (now - since):.0f} ms (bridge_heartbeat_timeout_ms = {self.params.bridge_heartbeat_timeout_ms})")
+            self._latch(
+                "link",
+                f"bridge node {self._node} does not answer node guarding: no answer for "
+                f"{1e3 * (now - since):.0f} ms (bridge_heartbeat_timeout_ms = {self.params.bridge_heartbeat_timeout_ms})",
+            )
         if self._guard_arm_deadline is not None and now > self._guard_arm_deadline:
-            self._latch("device", f"bridge node {self._node} did not acknowledge 100Dh (life time factor "
-                                  f"{self._guard_factor_sent}) within {self.params.bridge_heartbeat_timeout_ms} ms: its life "
-                                  f"guarding, the dead-man on the daemon, is not armed")
+            self._latch(
+                "device",
+                f"bridge node {self._node} did not acknowledge 100Dh (life time factor "
+                f"{self._guard_factor_sent}) within {self.params.bridge_heartbeat_timeout_ms} ms: its life "
+                f"guarding, the dead-man on the daemon, is not armed",
+            )
 
     def _arm_life_guarding(self, now: float) -> None:
         """First write(): the life time factor, by an expedited SDO download sent without waiting
@@ -412,9 +455,14 @@ class CanBridgeDriver(DaqDriver):
             return
         self._guard_arm_deadline = None
         if rsp.kind == "abort":
-            self._latch("config", f"bridge node {self._node} refused the life time factor 100Dh = {self._guard_factor_sent}: "
-                                  f"SDO abort 0x{rsp.abort_code:08X} ({c.abort_message(rsp.abort_code)})")
-        self.stats.extra["life_guarding"] = f"armed: {self.params.daemon_heartbeat_period_ms} ms × {self._guard_factor_sent}"
+            self._latch(
+                "config",
+                f"bridge node {self._node} refused the life time factor 100Dh = {self._guard_factor_sent}: "
+                f"SDO abort 0x{rsp.abort_code:08X} ({c.abort_message(rsp.abort_code)})",
+            )
+        self.stats.extra["life_guarding"] = (
+            f"armed: {self.params.daemon_heartbeat_period_ms} ms × {self._guard_factor_sent}"
+        )
 
     def _latch(self, kind: str, message: str) -> None:
         self._latched = driver_error(kind, message)
@@ -453,18 +501,26 @@ class CanBridgeDriver(DaqDriver):
             self._guard_unanswered_since = None
             self._bridge_state = state = msg.data[0] & 0x7F
             self.stats.extra["bridge_heartbeats"] += 1
-            if self._bus.state == can.BusState.ERROR:     # interfaces that report it (pcan, kvaser, …)
-                self._latch("link", f"CAN bus-off on {self.interface}:{self.channel}: the interface reports BusState.ERROR")
+            if self._bus.state == can.BusState.ERROR:  # interfaces that report it (pcan, kvaser, …)
+                self._latch(
+                    "link", f"CAN bus-off on {self.interface}:{self.channel}: the interface reports BusState.ERROR"
+                )
             if state != c.STATE_OPERATIONAL and self._started:
-                self._latch("device", f"bridge node {self._node} reports {c.state_name(state)}, not operational: "
-                                      f"it ignores the outputs (heartbeat consumer timeout, reset or NMT command)")
+                self._latch(
+                    "device",
+                    f"bridge node {self._node} reports {c.state_name(state)}, not operational: "
+                    f"it ignores the outputs (heartbeat consumer timeout, reset or NMT command)",
+                )
         elif aid == ids["emcy"] and len(msg.data) == 8:
             code, reg = c.parse_emcy(msg.data)
             if code != c.EMCY_NO_ERROR:
                 self.stats.extra["emcy"] += 1
                 if self._started:
-                    self._latch("device", f"bridge node {self._node} EMCY 0x{code:04X} ({c.emcy_description(code)}), "
-                                          f"error register 0x{reg:02X}")
+                    self._latch(
+                        "device",
+                        f"bridge node {self._node} EMCY 0x{code:04X} ({c.emcy_description(code)}), "
+                        f"error register 0x{reg:02X}",
+                    )
         return -1
 
     def _on_error_frame(self, msg: can.Message) -> None:
@@ -482,8 +538,11 @@ class CanBridgeDriver(DaqDriver):
         self._error_score += 8
         ex["error_score"] = self._error_score
         if self._error_score >= self.params.error_frame_limit:
-            self._latch("link", f"{ex['error_frames']} CAN error frames on {self.interface}:{self.channel}: error score "
-                                f"{self._error_score} reached error_frame_limit {self.params.error_frame_limit} (last: {what})")
+            self._latch(
+                "link",
+                f"{ex['error_frames']} CAN error frames on {self.interface}:{self.channel}: error score "
+                f"{self._error_score} reached error_frame_limit {self.params.error_frame_limit} (last: {what})",
+            )
 
     # --- configuration (open) ------------------------------------------------------------------------
     _started = False
@@ -494,26 +553,33 @@ class CanBridgeDriver(DaqDriver):
         self._started = False
         self._drain_quiet()
         self._nmt(c.NMT_RESET_COMMUNICATION)
-        self._wait_heartbeat(c.STATE_BOOTUP, p.boot_timeout_s,
-                             f"bridge node {node} did not boot up within {p.boot_timeout_s:g} s of NMT reset communication "
-                             f"(is it on {self.interface}:{self.channel} with node id {node}, at the same bitrate?)")
+        self._wait_heartbeat(
+            c.STATE_BOOTUP,
+            p.boot_timeout_s,
+            f"bridge node {node} did not boot up within {p.boot_timeout_s:g} s of NMT reset communication "
+            f"(is it on {self.interface}:{self.channel} with node id {node}, at the same bitrate?)",
+        )
         dev = self._sdo_upload(c.OD_DEVICE_TYPE, 0)
         need = c.DEVICE_TYPE_ANALOG_IN | c.DEVICE_TYPE_ANALOG_OUT | c.DEVICE_TYPE_DIGITAL_OUT
         if dev & 0xFFFF != c.PROFILE_401 or dev & need != need:
-            raise DriverConfigError(f"bridge node {node}: device type 1000h = 0x{dev:08X} is not a CiA 401 module with "
-                                        f"analog inputs, analog outputs and digital outputs (expected profile 401, bits 17…19)")
+            raise DriverConfigError(
+                f"bridge node {node}: device type 1000h = 0x{dev:08X} is not a CiA 401 module with "
+                f"analog inputs, analog outputs and digital outputs (expected profile 401, bits 17…19)"
+            )
         self.warnings = []
         setup = configure_module(SdoAccess(self._sdo_read_or_none, self._sdo_try_download), p, node)
         self.warnings = list(setup.warnings)
         self.dead_man = setup.dead_man
         expected: dict[tuple[int, int], tuple[int, bool, str]] = {}
-        for index, sub, value, size, signed, what in setup.written:
+        for index, sub, value, _size, signed, what in setup.written:
             expected[(index, sub)] = (value, signed, what)
         for (index, sub), (value, signed, what) in expected.items():
             got = self._sdo_upload(index, sub, signed)
             if got != value:
-                raise DriverConfigError(f"bridge node {node}: {index:04X}h sub {sub} ({what}) reads back "
-                                            f"{_fmt(got)}, expected {_fmt(value)}: the bridge did not take the configuration")
+                raise DriverConfigError(
+                    f"bridge node {node}: {index:04X}h sub {sub} ({what}) reads back "
+                    f"{_fmt(got)}, expected {_fmt(value)}: the bridge did not take the configuration"
+                )
         self._nmt(c.NMT_START)
         self._started = True
         if setup.dead_man == DEAD_MAN_NODE_GUARDING:
@@ -521,11 +587,14 @@ class CanBridgeDriver(DaqDriver):
             # guarding stays off (100Dh = 0) until the first write() sends the factor
             self._guarding = True
             self._hb_msg = self._guard_msg
-            self._hb_armed = True               # guard requests from now on; life guarding is still off
+            self._hb_armed = True  # guard requests from now on; life guarding is still off
             self._hb_next = time.monotonic()
             self._guard_factor = setup.life_time_factor
-        self._wait_heartbeat(c.STATE_OPERATIONAL, self._bridge_timeout_s,
-                             f"bridge node {node} did not report operational within {self._bridge_timeout_s * 1e3:.0f} ms of NMT start")
+        self._wait_heartbeat(
+            c.STATE_OPERATIONAL,
+            self._bridge_timeout_s,
+            f"bridge node {node} did not report operational within {self._bridge_timeout_s * 1e3:.0f} ms of NMT start",
+        )
         self._link_self_check()
 
     def _link_self_check(self) -> None:
@@ -538,11 +607,21 @@ class CanBridgeDriver(DaqDriver):
         tpdo_bytes = [2 * len(subs) for _, _, subs in self._groups]
         bits = worst_case_frame_bits(0) + sum(worst_case_frame_bits(b) for b in tpdo_bytes)
         wire_s = bits / p.bitrate_bit_s
-        check: dict = {"backend": "canbridge", "syncs": n, "bitrate_bit_s": p.bitrate_bit_s,
-                       "expected_wire_s": wire_s, "dead_man": self.dead_man, "verdict": "not measured"}
+        check: dict = {
+            "backend": "canbridge",
+            "syncs": n,
+            "bitrate_bit_s": p.bitrate_bit_s,
+            "expected_wire_s": wire_s,
+            "dead_man": self.dead_man,
+            "verdict": "not measured",
+        }
         if self.rate_hz:
-            check.update(rate_hz=float(self.rate_hz), period_s=1.0 / self.rate_hz,
-                         budget_s=p.max_round_trip_share / self.rate_hz, max_round_trip_share=p.max_round_trip_share)
+            check.update(
+                rate_hz=float(self.rate_hz),
+                period_s=1.0 / self.rate_hz,
+                budget_s=p.max_round_trip_share / self.rate_hz,
+                max_round_trip_share=p.max_round_trip_share,
+            )
         self.link_check = check
         if n == 0:
             return
@@ -552,54 +631,72 @@ class CanBridgeDriver(DaqDriver):
                 self.read(p.sdo_timeout_s)
                 rtts.append(self.stats.round_trip_s_last)
         except DriverError as exc:
-            raise DriverError(exc.kind, f"link self-check at open(): {exc.message} (the {n} SYNCs of "
-                                        f"daq.canbridge.link_check_syncs)") from None
+            raise DriverError(
+                exc.kind, f"link self-check at open(): {exc.message} (the {n} SYNCs of daq.canbridge.link_check_syncs)"
+            ) from None
         rtts.sort()
         median = rtts[len(rtts) // 2]
-        fastest = rtts[0]       # the link's own time; what the others add is this host's scheduling
+        fastest = rtts[0]  # the link's own time; what the others add is this host's scheduling
         implied = bits / fastest if fastest > 0 else None
-        check.update(round_trip_p50_s=median, round_trip_min_s=rtts[0], round_trip_max_s=rtts[-1],
-                     implied_bitrate_max_bit_s=implied, verdict="ok")
+        check.update(
+            round_trip_p50_s=median,
+            round_trip_min_s=rtts[0],
+            round_trip_max_s=rtts[-1],
+            implied_bitrate_max_bit_s=implied,
+            verdict="ok",
+        )
         # the check's cycles are not the loop's
         self.stats.cycles = 0
         self._rtt_n = self._rtt_i = 0
         self.stats.round_trip_s_last = 0.0
         if self.rate_hz and fastest > check["budget_s"]:
             check["verdict"] = "refused"
-            raise DriverConfigError((
-                f"link self-check: the SYNC → TPDO round trip to bridge node {self._node} takes {1e3 * fastest:.2f} ms "
-                f"at best (fastest of {n}; median {1e3 * median:.2f} ms, slowest {1e3 * rtts[-1]:.2f} ms), more than "
-                f"{p.max_round_trip_share:.0%} of the {1e3 / self.rate_hz:.3g} ms period at {self.rate_hz:g} Hz "
-                f"({1e3 * check['budget_s']:.2f} ms). SYNC + input TPDO(s) are {bits} bits, {1e3 * wire_s:.3f} ms at "
-                f"daq.canbridge.bitrate_bit_s = {p.bitrate_bit_s}; the measured time means a bus of at most "
-                f"{implied / 1e3:.0f} kbit/s, or a slow module or busy host. Check the bus bitrate (the adapter's and "
-                f"daq.canbridge.bitrate_bit_s), or lower loop.rate_hz, or raise daq.canbridge.max_round_trip_share"))
+            raise DriverConfigError(
+                (
+                    f"link self-check: the SYNC → TPDO round trip to bridge node {self._node} takes {1e3 * fastest:.2f} ms "
+                    f"at best (fastest of {n}; median {1e3 * median:.2f} ms, slowest {1e3 * rtts[-1]:.2f} ms), more than "
+                    f"{p.max_round_trip_share:.0%} of the {1e3 / self.rate_hz:.3g} ms period at {self.rate_hz:g} Hz "
+                    f"({1e3 * check['budget_s']:.2f} ms). SYNC + input TPDO(s) are {bits} bits, {1e3 * wire_s:.3f} ms at "
+                    f"daq.canbridge.bitrate_bit_s = {p.bitrate_bit_s}; the measured time means a bus of at most "
+                    f"{implied / 1e3:.0f} kbit/s, or a slow module or busy host. Check the bus bitrate (the adapter's and "
+                    f"daq.canbridge.bitrate_bit_s), or lower loop.rate_hz, or raise daq.canbridge.max_round_trip_share"
+                )
+            )
 
     def _sdo_read_or_none(self, index: int, sub: int, signed: bool = False) -> int | None:
         rsp = self._sdo_transfer(c.sdo_upload_request(index, sub), index, sub, "reading")
         if rsp.kind == "abort" and rsp.abort_code in (c.ABORT_NO_OBJECT, c.ABORT_NO_SUBINDEX):
             return None
         if rsp.kind == "abort":
-            raise DriverConfigError(f"bridge node {self._node} refused reading {index:04X}h sub {sub}: "
-                                        f"SDO abort 0x{rsp.abort_code:08X} ({c.abort_message(rsp.abort_code)})")
+            raise DriverConfigError(
+                f"bridge node {self._node} refused reading {index:04X}h sub {sub}: "
+                f"SDO abort 0x{rsp.abort_code:08X} ({c.abort_message(rsp.abort_code)})"
+            )
         if rsp.kind != "upload":
-            raise DriverConfigError(f"bridge node {self._node}: {index:04X}h sub {sub} needs a {rsp.kind} SDO transfer "
-                                        f"(only expedited transfers are supported)")
+            raise DriverConfigError(
+                f"bridge node {self._node}: {index:04X}h sub {sub} needs a {rsp.kind} SDO transfer "
+                f"(only expedited transfers are supported)"
+            )
         return c.decode_value(rsp.data, signed)
 
     def _sdo_try_download(self, index: int, sub: int, value: int, size: int, signed: bool = False) -> int:
         """An SDO download: 0, or the abort code that refused it. Raises DriverError otherwise."""
-        rsp = self._sdo_transfer(c.sdo_download_request(index, sub, c.encode_value(value, size, signed)), index, sub,
-                                 "writing")
+        rsp = self._sdo_transfer(
+            c.sdo_download_request(index, sub, c.encode_value(value, size, signed)), index, sub, "writing"
+        )
         if rsp.kind == "abort":
             return rsp.abort_code
         if rsp.kind != "download":
-            raise DriverDeviceFault(f"bridge node {self._node}: unexpected SDO {rsp.kind} response writing {index:04X}h sub {sub}")
+            raise DriverDeviceFault(
+                f"bridge node {self._node}: unexpected SDO {rsp.kind} response writing {index:04X}h sub {sub}"
+            )
         return 0
 
     def _nmt(self, command: int) -> None:
-        self._send(can.Message(arbitration_id=c.NMT_COB_ID, is_extended_id=False, data=c.nmt_command(command, self._node)),
-                   self.params.sdo_timeout_s)
+        self._send(
+            can.Message(arbitration_id=c.NMT_COB_ID, is_extended_id=False, data=c.nmt_command(command, self._node)),
+            self.params.sdo_timeout_s,
+        )
 
     def _drain_quiet(self) -> None:
         while True:
@@ -632,7 +729,7 @@ class CanBridgeDriver(DaqDriver):
         hb = self._ids["bridge_heartbeat"]
         while True:
             if self._guarding and time.monotonic() >= self._hb_next:
-                self._heartbeat(time.monotonic())      # node guarding: the answer is the state
+                self._heartbeat(time.monotonic())  # node guarding: the answer is the state
             wait_until = min(deadline, self._hb_next) if self._guarding else deadline
             try:
                 msg = self._next_frame(wait_until, message)
@@ -648,12 +745,16 @@ class CanBridgeDriver(DaqDriver):
 
     def _sdo_transfer(self, request: bytes, index: int, sub: int, what: str) -> c.SdoResponse:
         self.stats.extra["sdo_transfers"] += 1
-        self._send(can.Message(arbitration_id=self._ids["sdo_request"], is_extended_id=False, data=request),
-                   self.params.sdo_timeout_s)
+        self._send(
+            can.Message(arbitration_id=self._ids["sdo_request"], is_extended_id=False, data=request),
+            self.params.sdo_timeout_s,
+        )
         deadline = time.monotonic() + self.params.sdo_timeout_s
         rsp_id = self._ids["sdo_response"]
-        no_reply = (f"bridge node {self._node}: no SDO response {what} {index:04X}h sub {sub} "
-                    f"within {self.params.sdo_timeout_s:g} s")
+        no_reply = (
+            f"bridge node {self._node}: no SDO response {what} {index:04X}h sub {sub} "
+            f"within {self.params.sdo_timeout_s:g} s"
+        )
         while True:
             msg = self._next_frame(deadline, no_reply)
             if msg.arbitration_id != rsp_id:
@@ -662,7 +763,9 @@ class CanBridgeDriver(DaqDriver):
             try:
                 rsp = c.parse_sdo_response(msg.data)
             except c.FrameError as exc:
-                raise DriverDeviceFault(f"bridge node {self._node}: bad SDO response {what} {index:04X}h sub {sub}: {exc}") from None
+                raise DriverDeviceFault(
+                    f"bridge node {self._node}: bad SDO response {what} {index:04X}h sub {sub}: {exc}"
+                ) from None
             if (rsp.index, rsp.sub) != (index, sub):
                 continue
             return rsp
@@ -674,19 +777,27 @@ class CanBridgeDriver(DaqDriver):
             raise DriverConfigError(f"{index:04X}h sub {sub}: {exc}") from None
         rsp = self._sdo_transfer(c.sdo_download_request(index, sub, raw), index, sub, "writing")
         if rsp.kind == "abort":
-            raise DriverConfigError(f"bridge node {self._node} refused writing {_fmt(value)} to {index:04X}h sub {sub}: "
-                                        f"SDO abort 0x{rsp.abort_code:08X} ({c.abort_message(rsp.abort_code)})")
+            raise DriverConfigError(
+                f"bridge node {self._node} refused writing {_fmt(value)} to {index:04X}h sub {sub}: "
+                f"SDO abort 0x{rsp.abort_code:08X} ({c.abort_message(rsp.abort_code)})"
+            )
         if rsp.kind != "download":
-            raise DriverDeviceFault(f"bridge node {self._node}: unexpected SDO {rsp.kind} response writing {index:04X}h sub {sub}")
+            raise DriverDeviceFault(
+                f"bridge node {self._node}: unexpected SDO {rsp.kind} response writing {index:04X}h sub {sub}"
+            )
 
     def _sdo_upload(self, index: int, sub: int, signed: bool = False) -> int:
         rsp = self._sdo_transfer(c.sdo_upload_request(index, sub), index, sub, "reading")
         if rsp.kind == "abort":
-            raise DriverConfigError(f"bridge node {self._node} refused reading {index:04X}h sub {sub}: "
-                                        f"SDO abort 0x{rsp.abort_code:08X} ({c.abort_message(rsp.abort_code)})")
+            raise DriverConfigError(
+                f"bridge node {self._node} refused reading {index:04X}h sub {sub}: "
+                f"SDO abort 0x{rsp.abort_code:08X} ({c.abort_message(rsp.abort_code)})"
+            )
         if rsp.kind != "upload":
-            raise DriverConfigError(f"bridge node {self._node}: {index:04X}h sub {sub} needs a {rsp.kind} SDO transfer "
-                                        f"(only expedited transfers are supported)")
+            raise DriverConfigError(
+                f"bridge node {self._node}: {index:04X}h sub {sub} needs a {rsp.kind} SDO transfer "
+                f"(only expedited transfers are supported)"
+            )
         return c.decode_value(rsp.data, signed)
 
 

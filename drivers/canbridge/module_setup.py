@@ -103,12 +103,15 @@ class _Configurator:
             self.out.written.append((index, sub, value, size, signed, what))
         return code
 
-    def must_write(self, index: int, sub: int, value: int, size: int, what: str, signed: bool = False,
-                   hint: str = "") -> None:
+    def must_write(
+        self, index: int, sub: int, value: int, size: int, what: str, signed: bool = False, hint: str = ""
+    ) -> None:
         code = self.write(index, sub, value, size, what, signed)
         if code:
-            raise self.refuse(f"refused writing {_fmt(value)} to {index:04X}h sub {sub} ({what}): SDO abort "
-                              f"0x{code:08X} ({c.abort_message(code)}){hint}")
+            raise self.refuse(
+                f"refused writing {_fmt(value)} to {index:04X}h sub {sub} ({what}): SDO abort "
+                f"0x{code:08X} ({c.abort_message(code)}){hint}"
+            )
 
     def ensure(self, index: int, sub: int, value: int, size: int, what: str, signed: bool = False) -> str:
         """Read, and write only if different: ``"ok"``, ``"missing"`` or ``"fixed"`` (the module
@@ -121,8 +124,16 @@ class _Configurator:
         return "fixed" if self.write(index, sub, value, size, what, signed) else "ok"
 
     # --- PDOs ---------------------------------------------------------------------------------
-    def pdo(self, kind: str, n: int, cob: int, tt_ok: tuple[int, ...], entries: list[int], cob_key: str,
-            map_hint: Callable[[list[int]], str]) -> None:
+    def pdo(
+        self,
+        kind: str,
+        n: int,
+        cob: int,
+        tt_ok: tuple[int, ...],
+        entries: list[int],
+        cob_key: str,
+        map_hint: Callable[[list[int]], str],
+    ) -> None:
         """One PDO the driver uses: ``kind`` "TPDO"/"RPDO", ``n`` 0-based, ``cob`` its 11-bit id,
         ``tt_ok`` acceptable transmission types (the first is written if none matches)."""
         name = f"{kind}{n + 1}"
@@ -130,8 +141,10 @@ class _Configurator:
         mapping = (c.OD_TPDO_MAP if kind == "TPDO" else c.OD_RPDO_MAP) + n
         cur_cob = self.sdo.read(comm, 1, False)
         if cur_cob is None:
-            raise self.refuse(f"has no {name} ({comm:04X}h sub 1 missing), which carries the "
-                              f"{'analog inputs' if kind == 'TPDO' else 'outputs'}")
+            raise self.refuse(
+                f"has no {name} ({comm:04X}h sub 1 missing), which carries the "
+                f"{'analog inputs' if kind == 'TPDO' else 'outputs'}"
+            )
         cur_tt = self.sdo.read(comm, 2, False)
         count = self.sdo.read(mapping, 0, False)
         if count is None:
@@ -145,20 +158,27 @@ class _Configurator:
             self.out.untouched.append(name)
             return
         rtr = c.PDO_COB_NO_RTR if kind == "TPDO" else 0
-        fixed_cob = (f": set daq.canbridge.cob_ids.{cob_key} = 0x{cur_cob & 0x7FF:03X} to use it as it is"
-                     if not cob_same else "")
+        fixed_cob = (
+            f": set daq.canbridge.cob_ids.{cob_key} = 0x{cur_cob & 0x7FF:03X} to use it as it is"
+            if not cob_same
+            else ""
+        )
         if not map_same:
             if valid:
                 code = self.write(comm, 1, cur_cob | c.PDO_COB_INVALID, 4, f"{name} COB-ID, invalid while remapped")
                 if code:
-                    raise self.refuse(f"{name} maps {_mapping_text(found)}, the configuration needs "
-                                      f"{_mapping_text(entries)}, and its COB-ID {comm:04X}h sub 1 cannot be written "
-                                      f"(SDO abort 0x{code:08X}: {c.abort_message(code)}): a fixed mapping{map_hint(found)}")
+                    raise self.refuse(
+                        f"{name} maps {_mapping_text(found)}, the configuration needs "
+                        f"{_mapping_text(entries)}, and its COB-ID {comm:04X}h sub 1 cannot be written "
+                        f"(SDO abort 0x{code:08X}: {c.abort_message(code)}): a fixed mapping{map_hint(found)}"
+                    )
             code = self.write(mapping, 0, 0, 1, f"{name} mapping disabled")
             if code:
-                raise self.refuse(f"{name} has a fixed mapping ({mapping:04X}h sub 0 refused: SDO abort 0x{code:08X}, "
-                                  f"{c.abort_message(code)}): it maps {_mapping_text(found)}, the configuration needs "
-                                  f"{_mapping_text(entries)}{map_hint(found)}")
+                raise self.refuse(
+                    f"{name} has a fixed mapping ({mapping:04X}h sub 0 refused: SDO abort 0x{code:08X}, "
+                    f"{c.abort_message(code)}): it maps {_mapping_text(found)}, the configuration needs "
+                    f"{_mapping_text(entries)}{map_hint(found)}"
+                )
             for k, e in enumerate(entries, start=1):
                 idx, s, bits = c.parse_map_entry(e)
                 self.must_write(mapping, k, e, 4, f"{name} entry {k}: {idx:04X}h sub {s}, {bits} bits")
@@ -166,14 +186,22 @@ class _Configurator:
             valid = False
         if not tt_same:
             code = self.write(comm, 2, tt_ok[0], 1, f"{name} transmission type {tt_ok[0]}")
-            if code and valid and not self.write(comm, 1, cur_cob | c.PDO_COB_INVALID, 4, f"{name} COB-ID, invalid while changed"):
-                valid = False                   # some modules change a PDO's parameters only while it is invalid
+            if (
+                code
+                and valid
+                and not self.write(comm, 1, cur_cob | c.PDO_COB_INVALID, 4, f"{name} COB-ID, invalid while changed")
+            ):
+                valid = False  # some modules change a PDO's parameters only while it is invalid
                 code = self.write(comm, 2, tt_ok[0], 1, f"{name} transmission type {tt_ok[0]}")
             if code:
-                raise self.refuse(f"{name} transmission type {comm:04X}h sub 2 is fixed at {cur_tt}, the driver needs "
-                                  f"{' or '.join(map(str, tt_ok))} (SDO abort 0x{code:08X}: {c.abort_message(code)})")
+                raise self.refuse(
+                    f"{name} transmission type {comm:04X}h sub 2 is fixed at {cur_tt}, the driver needs "
+                    f"{' or '.join(map(str, tt_ok))} (SDO abort 0x{code:08X}: {c.abort_message(code)})"
+                )
         if not cob_same and valid:
-            self.must_write(comm, 1, cur_cob | c.PDO_COB_INVALID, 4, f"{name} COB-ID, invalid while changed", hint=fixed_cob)
+            self.must_write(
+                comm, 1, cur_cob | c.PDO_COB_INVALID, 4, f"{name} COB-ID, invalid while changed", hint=fixed_cob
+            )
             valid = False
         if not valid:
             self.must_write(comm, 1, cob | rtr, 4, f"{name} COB-ID 0x{cob:03X}, valid", hint=fixed_cob)
@@ -185,8 +213,10 @@ class _Configurator:
         if cob is None or cob & c.PDO_COB_INVALID:
             return
         if self.write(comm, 1, cob | c.PDO_COB_INVALID, 4, f"{name} disabled (unused)"):
-            self.out.warnings.append(f"bridge node {self.node}: {name} (COB-ID 0x{cob & 0x7FF:03X}) is not used but cannot "
-                                     f"be disabled ({comm:04X}h sub 1 is read-only): its frames are ignored")
+            self.out.warnings.append(
+                f"bridge node {self.node}: {name} (COB-ID 0x{cob & 0x7FF:03X}) is not used but cannot "
+                f"be disabled ({comm:04X}h sub 1 is read-only): its frames are ignored"
+            )
 
 
 def configure_module(sdo: SdoAccess, params: CanBridgeParams, node: int) -> ModuleSetup:
@@ -205,8 +235,10 @@ def configure_module(sdo: SdoAccess, params: CanBridgeParams, node: int) -> Modu
     if now & 0x7FF != sync or now & 0x4000_0000:
         code = k.write(c.OD_COB_ID_SYNC, 0, sync, 4, "COB-ID SYNC (consumer)")
         if code:
-            raise k.refuse(f"1005h (COB-ID SYNC) is fixed at 0x{now & 0x7FF:03X}, the configuration needs 0x{sync:03X}: "
-                           f"set daq.canbridge.cob_ids.sync = 0x{now & 0x7FF:03X}")
+            raise k.refuse(
+                f"1005h (COB-ID SYNC) is fixed at 0x{now & 0x7FF:03X}, the configuration needs 0x{sync:03X}: "
+                f"set daq.canbridge.cob_ids.sync = 0x{now & 0x7FF:03X}"
+            )
     # PDOs
     groups = p.tpdo_groups()
     used = {n for n, _, _ in groups}
@@ -227,27 +259,88 @@ def configure_module(sdo: SdoAccess, params: CanBridgeParams, node: int) -> Modu
         return ""
 
     for n, cob, subs in groups:
-        k.pdo("TPDO", n, cob, (c.TT_SYNC_EVERY,), [c.map_entry(c.OD_ANALOG_INPUT_16, s, 16) for s in subs],
-              "tpdo_ai" if n == 1 else "tpdo_ai_high", ai_hint)
-    k.pdo("RPDO", 0, ids["rpdo_do"], (c.TT_EVENT_PROFILE, c.TT_EVENT_MANUFACTURER),
-          [c.map_entry(c.OD_DIGITAL_OUTPUT_8, 1, 8)], "rpdo_do", lambda found: "")
-    k.pdo("RPDO", 1, ids["rpdo_ao"], (c.TT_EVENT_PROFILE, c.TT_EVENT_MANUFACTURER),
-          [c.map_entry(c.OD_ANALOG_OUTPUT_16, s, 16) for s in p.ao_subindices], "rpdo_ao", ao_hint)
+        k.pdo(
+            "TPDO",
+            n,
+            cob,
+            (c.TT_SYNC_EVERY,),
+            [c.map_entry(c.OD_ANALOG_INPUT_16, s, 16) for s in subs],
+            "tpdo_ai" if n == 1 else "tpdo_ai_high",
+            ai_hint,
+        )
+    k.pdo(
+        "RPDO",
+        0,
+        ids["rpdo_do"],
+        (c.TT_EVENT_PROFILE, c.TT_EVENT_MANUFACTURER),
+        [c.map_entry(c.OD_DIGITAL_OUTPUT_8, 1, 8)],
+        "rpdo_do",
+        lambda found: "",
+    )
+    k.pdo(
+        "RPDO",
+        1,
+        ids["rpdo_ao"],
+        (c.TT_EVENT_PROFILE, c.TT_EVENT_MANUFACTURER),
+        [c.map_entry(c.OD_ANALOG_OUTPUT_16, s, 16) for s in p.ao_subindices],
+        "rpdo_ao",
+        ao_hint,
+    )
     for n in (2, 3):
         k.disable_unused("RPDO", n)
     # what the outputs do on an error (optional objects: see the policy in the module doc)
-    fault_objects = [(c.OD_ERROR_BEHAVIOR, 1, c.ERROR_BEHAVIOR_PRE_OPERATIONAL, 1, False,
-                      "error behaviour: pre-operational on a communication error",
-                      "the module's own reaction to a lost heartbeat or bus error (its NMT state) is its default"),
-                     (c.OD_DO_ERROR_MODE_8, 1, 0xFF, 1, False, "digital outputs take their error value on a device failure",
-                      "whether the digital outputs (drive enable) go to an error value is the module's default"),
-                     (c.OD_DO_ERROR_VALUE_8, 1, 0x00, 1, False, "digital-output error value: all low (drive enable low)",
-                      "the digital outputs' error value (drive enable) is the module's default")]
+    fault_objects = [
+        (
+            c.OD_ERROR_BEHAVIOR,
+            1,
+            c.ERROR_BEHAVIOR_PRE_OPERATIONAL,
+            1,
+            False,
+            "error behaviour: pre-operational on a communication error",
+            "the module's own reaction to a lost heartbeat or bus error (its NMT state) is its default",
+        ),
+        (
+            c.OD_DO_ERROR_MODE_8,
+            1,
+            0xFF,
+            1,
+            False,
+            "digital outputs take their error value on a device failure",
+            "whether the digital outputs (drive enable) go to an error value is the module's default",
+        ),
+        (
+            c.OD_DO_ERROR_VALUE_8,
+            1,
+            0x00,
+            1,
+            False,
+            "digital-output error value: all low (drive enable low)",
+            "the digital outputs' error value (drive enable) is the module's default",
+        ),
+    ]
     for s in p.ao_subindices:
-        fault_objects.append((c.OD_AO_ERROR_MODE, s, 1, 1, False, f"analog output {s} takes its error value on a device failure",
-                              f"whether analog output {s} goes to an error value is the module's default"))
-        fault_objects.append((c.OD_AO_ERROR_VALUE, s, 0, 4, True, f"analog output {s} error value 0",
-                              f"analog output {s}'s error value is the module's default, not 0 V"))
+        fault_objects.append(
+            (
+                c.OD_AO_ERROR_MODE,
+                s,
+                1,
+                1,
+                False,
+                f"analog output {s} takes its error value on a device failure",
+                f"whether analog output {s} goes to an error value is the module's default",
+            )
+        )
+        fault_objects.append(
+            (
+                c.OD_AO_ERROR_VALUE,
+                s,
+                0,
+                4,
+                True,
+                f"analog output {s} error value 0",
+                f"analog output {s}'s error value is the module's default, not 0 V",
+            )
+        )
     problems = []
     for index, sub, value, size, signed, what, consequence in fault_objects:
         got = k.ensure(index, sub, value, size, what, signed)
@@ -256,12 +349,16 @@ def configure_module(sdo: SdoAccess, params: CanBridgeParams, node: int) -> Modu
         state = "is missing" if got == "missing" else "is read-only with another value"
         problems.append(f"{index:04X}h sub {sub} ({what}) {state}")
         if p.accept_module_fault_defaults:
-            k.out.warnings.append(f"bridge node {node}: {index:04X}h sub {sub} {state}: not configured, "
-                                  f"{consequence} (daq.canbridge.accept_module_fault_defaults = true)")
+            k.out.warnings.append(
+                f"bridge node {node}: {index:04X}h sub {sub} {state}: not configured, "
+                f"{consequence} (daq.canbridge.accept_module_fault_defaults = true)"
+            )
     if problems and not p.accept_module_fault_defaults:
-        raise k.refuse(f"{'; '.join(problems)}. These choose what the outputs do on an error; set "
-                       f"daq.canbridge.accept_module_fault_defaults = true to accept the module's built-in behaviour "
-                       f"(docs/canbridge.md, \"What a module must, should and may offer\")")
+        raise k.refuse(
+            f"{'; '.join(problems)}. These choose what the outputs do on an error; set "
+            f"daq.canbridge.accept_module_fault_defaults = true to accept the module's built-in behaviour "
+            f"(docs/canbridge.md, \"What a module must, should and may offer\")"
+        )
     # outputs 0
     k.must_write(c.OD_DIGITAL_OUTPUT_8, 1, 0, 1, "digital outputs low")
     for s in p.ao_subindices:
@@ -271,18 +368,29 @@ def configure_module(sdo: SdoAccess, params: CanBridgeParams, node: int) -> Modu
     consumer = sdo.read(c.OD_CONSUMER_HEARTBEAT, 1, False)
     if consumer is not None:
         if producer is None:
-            raise k.refuse("has a heartbeat consumer (1016h) but no heartbeat producer (1017h): the daemon could not "
-                           "tell that the bridge is alive")
+            raise k.refuse(
+                "has a heartbeat consumer (1016h) but no heartbeat producer (1017h): the daemon could not "
+                "tell that the bridge is alive"
+            )
         if producer != p.bridge_heartbeat_period_ms:
-            k.must_write(c.OD_PRODUCER_HEARTBEAT, 0, p.bridge_heartbeat_period_ms, 2, "bridge heartbeat producer time, ms")
-        k.must_write(c.OD_CONSUMER_HEARTBEAT, 1, c.consumer_heartbeat_entry(p.host_node_id, p.daemon_heartbeat_timeout_ms), 4,
-                     f"heartbeat consumer: node {p.host_node_id}, {p.daemon_heartbeat_timeout_ms} ms")
+            k.must_write(
+                c.OD_PRODUCER_HEARTBEAT, 0, p.bridge_heartbeat_period_ms, 2, "bridge heartbeat producer time, ms"
+            )
+        k.must_write(
+            c.OD_CONSUMER_HEARTBEAT,
+            1,
+            c.consumer_heartbeat_entry(p.host_node_id, p.daemon_heartbeat_timeout_ms),
+            4,
+            f"heartbeat consumer: node {p.host_node_id}, {p.daemon_heartbeat_timeout_ms} ms",
+        )
         return k.out
     guard = sdo.read(c.OD_GUARD_TIME, 0, False)
     life = sdo.read(c.OD_LIFE_TIME_FACTOR, 0, False)
     if guard is None or life is None:
-        raise k.refuse("offers neither a heartbeat consumer (1016h) nor node guarding (100Ch/100Dh): nothing would "
-                       "zero its outputs and drop drive enable if the daemon stopped; such a module cannot be used")
+        raise k.refuse(
+            "offers neither a heartbeat consumer (1016h) nor node guarding (100Ch/100Dh): nothing would "
+            "zero its outputs and drop drive enable if the daemon stopped; such a module cannot be used"
+        )
     factor = max(2, min(255, p.daemon_heartbeat_timeout_ms // p.daemon_heartbeat_period_ms))
     if producer:
         k.must_write(c.OD_PRODUCER_HEARTBEAT, 0, 0, 2, "bridge heartbeat off (node guarding answers instead)")

@@ -36,10 +36,18 @@ class CobIdParams(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True)
 
     sync: int = Field(cia401.SYNC_COB_ID, ge=0x001, le=0x7FF, description="SYNC COB-ID (1005h)")
-    tpdo_ai: int | None = Field(None, ge=0x001, le=0x7FF, description="TPDO with analog inputs 1…4 (default TPDO2 0x280 + node)")
-    tpdo_ai_high: int | None = Field(None, ge=0x001, le=0x7FF, description="TPDO with analog inputs 5…8 (default TPDO3 0x380 + node)")
-    rpdo_do: int | None = Field(None, ge=0x001, le=0x7FF, description="RPDO with the digital outputs (default RPDO1 0x200 + node)")
-    rpdo_ao: int | None = Field(None, ge=0x001, le=0x7FF, description="RPDO with the analog outputs (default RPDO2 0x300 + node)")
+    tpdo_ai: int | None = Field(
+        None, ge=0x001, le=0x7FF, description="TPDO with analog inputs 1…4 (default TPDO2 0x280 + node)"
+    )
+    tpdo_ai_high: int | None = Field(
+        None, ge=0x001, le=0x7FF, description="TPDO with analog inputs 5…8 (default TPDO3 0x380 + node)"
+    )
+    rpdo_do: int | None = Field(
+        None, ge=0x001, le=0x7FF, description="RPDO with the digital outputs (default RPDO1 0x200 + node)"
+    )
+    rpdo_ao: int | None = Field(
+        None, ge=0x001, le=0x7FF, description="RPDO with the analog outputs (default RPDO2 0x300 + node)"
+    )
 
 
 class BridgeEmulatorParams(BaseModel):
@@ -48,21 +56,43 @@ class BridgeEmulatorParams(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True)
 
     analog_inputs: int = Field(8, ge=1, le=8, description="6401h entries (fed by the simulated card's inputs 0…n−1)")
-    analog_outputs: int = Field(4, ge=1, le=4, description="6411h entries (outputs 1…k drive the simulated card's outputs 0…k−1)")
+    analog_outputs: int = Field(
+        4, ge=1, le=4, description="6411h entries (outputs 1…k drive the simulated card's outputs 0…k−1)"
+    )
     bus_timing: bool = Field(True, description="delay deliveries by the frames' bus time at bitrate_bit_s")
-    stuffing: Literal["exact", "worst", "none"] = Field("exact", description="bit-stuffing estimate of the bus-time accounting")
-    processing_delay_s: float = Field(5e-5, ge=0.0, le=0.01, description="firmware time from SYNC received to TPDO queued, s")
-    plant_step_s: float = Field(0.01, gt=0.0, le=0.1,
-                                description="realtime sim: the emulator advances the simulated rig (and refreshes 6401h) at least "
-                                            "this often, busy or idle, so no answer waits for a long integration, s")
-    record_interval_s: float = Field(0.005, ge=0.0, le=1.0,
-                                     description="record analog-output changes at most this often (drive-enable changes and events always), s")
-    record_path: str | None = Field(None, description="in-process emulator (daq.emulate_bridge): JSON-lines record file")
+    stuffing: Literal["exact", "worst", "none"] = Field(
+        "exact", description="bit-stuffing estimate of the bus-time accounting"
+    )
+    processing_delay_s: float = Field(
+        5e-5, ge=0.0, le=0.01, description="firmware time from SYNC received to TPDO queued, s"
+    )
+    plant_step_s: float = Field(
+        0.01,
+        gt=0.0,
+        le=0.1,
+        description="realtime sim: the emulator advances the simulated rig (and refreshes 6401h) at least "
+        "this often, busy or idle, so no answer waits for a long integration, s",
+    )
+    record_interval_s: float = Field(
+        0.005,
+        ge=0.0,
+        le=1.0,
+        description="record analog-output changes at most this often (drive-enable changes and events always), s",
+    )
+    record_path: str | None = Field(
+        None, description="in-process emulator (daq.emulate_bridge): JSON-lines record file"
+    )
     omit_objects: tuple[int, ...] = Field(
-        (), description="module variant: optional objects the node lacks, from 1016h, 1029h, 6206h, 6207h, 6443h, 6444h "
-                        "(its built-in fault behaviour then applies: error values 0 / low, pre-operational on an error)")
-    fixed_mapping: bool = Field(False, description="module variant: PDO mappings (1600h…/1A00h…) read-only at the CiA 401 defaults")
-    node_guarding: bool = Field(False, description="module variant: offers node guarding (100Ch guard time, 100Dh life time factor)")
+        (),
+        description="module variant: optional objects the node lacks, from 1016h, 1029h, 6206h, 6207h, 6443h, 6444h "
+        "(its built-in fault behaviour then applies: error values 0 / low, pre-operational on an error)",
+    )
+    fixed_mapping: bool = Field(
+        False, description="module variant: PDO mappings (1600h…/1A00h…) read-only at the CiA 401 defaults"
+    )
+    node_guarding: bool = Field(
+        False, description="module variant: offers node guarding (100Ch guard time, 100Dh life time factor)"
+    )
     vendor_id: int = Field(0x0000_5E9A, ge=0, le=0xFFFF_FFFF, description="1018h sub 1 (emulator's made-up vendor id)")
 
 
@@ -76,57 +106,116 @@ class CanBridgeParams(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True)
 
     node_id: int = Field(1, ge=1, le=127, description="the bridge's CANopen node id")
-    host_node_id: int = Field(127, ge=1, le=127, description="the daemon's node id (its heartbeat is COB-ID 0x700 + id)")
+    host_node_id: int = Field(
+        127, ge=1, le=127, description="the daemon's node id (its heartbeat is COB-ID 0x700 + id)"
+    )
     cob_ids: CobIdParams = Field(default_factory=CobIdParams)
     ai_subindices: tuple[int, ...] = Field(
-        (1, 2, 3, 4), min_length=1, max_length=8,
-        description="6401h sub-index of each driver analog input, in order (rig: AI0 pot 1, AI1 pot 2, AI2 tach 1, AI3 tach 2)")
+        (1, 2, 3, 4),
+        min_length=1,
+        max_length=8,
+        description="6401h sub-index of each driver analog input, in order (rig: AI0 pot 1, AI1 pot 2, AI2 tach 1, AI3 tach 2)",
+    )
     ao_subindices: tuple[int, ...] = Field(
-        (1, 2), min_length=1, max_length=4, description="6411h sub-index of each driver analog output (AO0 amplifier 1, AO1 amplifier 2)")
-    drive_enable_bit: int = Field(0, ge=0, le=7, description="bit of digital output 6200h sub 1 that enables the amplifiers (low = safe)")
-    input_counts_per_v: float = Field(cia401.DEFAULT_COUNTS_PER_V, gt=0.0,
-                                      description="INTEGER16 counts per volt of the analog inputs (±32767 ↔ ±10 V)")
-    output_counts_per_v: float = Field(cia401.DEFAULT_COUNTS_PER_V, gt=0.0,
-                                       description="INTEGER16 counts per volt of the analog outputs (±32767 ↔ ±10 V)")
-    daemon_heartbeat_period_ms: int = Field(20, ge=1, le=0xFFFF,
-                                            description="the daemon's heartbeat period (produced from the control cycle), ms")
-    daemon_heartbeat_timeout_ms: int = Field(100, ge=1, le=0xFFFF,
-                                             description="bridge's consumer time for the daemon's heartbeat (1016h): outputs zeroed after it, ms")
-    bridge_heartbeat_period_ms: int = Field(50, ge=1, le=0xFFFF, description="bridge's heartbeat producer time (1017h), ms")
-    bridge_heartbeat_timeout_ms: int = Field(250, ge=1, le=0xFFFF,
-                                             description="the daemon's consumer time for the bridge's heartbeat: DriverError('link') after it, ms")
+        (1, 2),
+        min_length=1,
+        max_length=4,
+        description="6411h sub-index of each driver analog output (AO0 amplifier 1, AO1 amplifier 2)",
+    )
+    drive_enable_bit: int = Field(
+        0, ge=0, le=7, description="bit of digital output 6200h sub 1 that enables the amplifiers (low = safe)"
+    )
+    input_counts_per_v: float = Field(
+        cia401.DEFAULT_COUNTS_PER_V,
+        gt=0.0,
+        description="INTEGER16 counts per volt of the analog inputs (±32767 ↔ ±10 V)",
+    )
+    output_counts_per_v: float = Field(
+        cia401.DEFAULT_COUNTS_PER_V,
+        gt=0.0,
+        description="INTEGER16 counts per volt of the analog outputs (±32767 ↔ ±10 V)",
+    )
+    daemon_heartbeat_period_ms: int = Field(
+        20, ge=1, le=0xFFFF, description="the daemon's heartbeat period (produced from the control cycle), ms"
+    )
+    daemon_heartbeat_timeout_ms: int = Field(
+        100,
+        ge=1,
+        le=0xFFFF,
+        description="bridge's consumer time for the daemon's heartbeat (1016h): outputs zeroed after it, ms",
+    )
+    bridge_heartbeat_period_ms: int = Field(
+        50, ge=1, le=0xFFFF, description="bridge's heartbeat producer time (1017h), ms"
+    )
+    bridge_heartbeat_timeout_ms: int = Field(
+        250,
+        ge=1,
+        le=0xFFFF,
+        description="the daemon's consumer time for the bridge's heartbeat: DriverError('link') after it, ms",
+    )
     sdo_timeout_s: float = Field(0.2, gt=0.0, le=10.0, description="time to wait for each SDO response, s")
-    boot_timeout_s: float = Field(2.0, gt=0.0, le=60.0, description="time to wait for the boot-up after NMT reset communication, s")
-    bitrate_bit_s: int = Field(1_000_000, ge=10_000, le=1_000_000, description="CAN bitrate for bus-time accounting (set on the link itself), bit/s")
-    max_bus_load: float = Field(0.7, gt=0.0, le=1.0, description="largest bus load (worst-case stuffing) the loop rate may need, 1")
-    error_frame_limit: int = Field(128, ge=8, le=4096,
-                                   description="error-frame score that trips DriverError('link'): +8 per error frame, −1 per good frame (128 = error passive)")
+    boot_timeout_s: float = Field(
+        2.0, gt=0.0, le=60.0, description="time to wait for the boot-up after NMT reset communication, s"
+    )
+    bitrate_bit_s: int = Field(
+        1_000_000,
+        ge=10_000,
+        le=1_000_000,
+        description="CAN bitrate for bus-time accounting (set on the link itself), bit/s",
+    )
+    max_bus_load: float = Field(
+        0.7, gt=0.0, le=1.0, description="largest bus load (worst-case stuffing) the loop rate may need, 1"
+    )
+    error_frame_limit: int = Field(
+        128,
+        ge=8,
+        le=4096,
+        description="error-frame score that trips DriverError('link'): +8 per error frame, −1 per good frame (128 = error passive)",
+    )
     accept_module_fault_defaults: bool = Field(
-        False, description="accept a module without 1029h/6206h/6207h/6443h/6444h (or with them read-only): its built-in "
-                           "fault behaviour is then used, and a warning names each object not configured")
-    link_check_syncs: int = Field(16, ge=0, le=1000,
-                                  description="SYNC → TPDO round trips measured at open() (0: no link self-check), cycles")
-    max_round_trip_share: float = Field(0.75, gt=0.0, le=1.0,
-                                        description="largest share of the control period the fastest SYNC → TPDO round trip of the check may take, 1")
-    rtt_window: int = Field(1024, ge=16, le=1_000_000, description="round trips kept for the p50/p99 statistics, cycles")
+        False,
+        description="accept a module without 1029h/6206h/6207h/6443h/6444h (or with them read-only): its built-in "
+        "fault behaviour is then used, and a warning names each object not configured",
+    )
+    link_check_syncs: int = Field(
+        16, ge=0, le=1000, description="SYNC → TPDO round trips measured at open() (0: no link self-check), cycles"
+    )
+    max_round_trip_share: float = Field(
+        0.75,
+        gt=0.0,
+        le=1.0,
+        description="largest share of the control period the fastest SYNC → TPDO round trip of the check may take, 1",
+    )
+    rtt_window: int = Field(
+        1024, ge=16, le=1_000_000, description="round trips kept for the p50/p99 statistics, cycles"
+    )
     emulator: BridgeEmulatorParams = Field(default_factory=BridgeEmulatorParams)
 
     @model_validator(mode="after")
     def _consistent(self) -> "CanBridgeParams":
         bad = [f"{i:04X}h" for i in self.emulator.omit_objects if i not in OMITTABLE_OBJECTS]
         if bad:
-            raise ValueError(f"emulator.omit_objects: {', '.join(bad)} cannot be omitted: only "
-                             f"{', '.join(f'{i:04X}h' for i in OMITTABLE_OBJECTS)} are optional objects the driver has a policy for")
-        for name, subs, top in (("ai_subindices", self.ai_subindices, 0xFE), ("ao_subindices", self.ao_subindices, 0xFE)):
+            raise ValueError(
+                f"emulator.omit_objects: {', '.join(bad)} cannot be omitted: only "
+                f"{', '.join(f'{i:04X}h' for i in OMITTABLE_OBJECTS)} are optional objects the driver has a policy for"
+            )
+        for name, subs, top in (
+            ("ai_subindices", self.ai_subindices, 0xFE),
+            ("ao_subindices", self.ao_subindices, 0xFE),
+        ):
             if any(not 1 <= s <= top for s in subs):
                 raise ValueError(f"{name}: sub-indices must be within 1…254, got {list(subs)}")
             if len(set(subs)) != len(subs):
                 raise ValueError(f"{name}: sub-indices must be distinct, got {list(subs)}")
-        for what, period, timeout in (("daemon", self.daemon_heartbeat_period_ms, self.daemon_heartbeat_timeout_ms),
-                                      ("bridge", self.bridge_heartbeat_period_ms, self.bridge_heartbeat_timeout_ms)):
+        for what, period, timeout in (
+            ("daemon", self.daemon_heartbeat_period_ms, self.daemon_heartbeat_timeout_ms),
+            ("bridge", self.bridge_heartbeat_period_ms, self.bridge_heartbeat_timeout_ms),
+        ):
             if timeout < 2 * period:
-                raise ValueError(f"{what}_heartbeat_timeout_ms ({timeout} ms) must be at least twice "
-                                 f"{what}_heartbeat_period_ms ({period} ms): one late heartbeat would trip it")
+                raise ValueError(
+                    f"{what}_heartbeat_timeout_ms ({timeout} ms) must be at least twice "
+                    f"{what}_heartbeat_period_ms ({period} ms): one late heartbeat would trip it"
+                )
         if self.host_node_id == self.node_id:
             raise ValueError(f"host_node_id and node_id are both {self.node_id}: two nodes cannot share an id")
         for name in ("input_counts_per_v", "output_counts_per_v"):
@@ -150,8 +239,13 @@ class CanBridgeParams(BaseModel):
 
     def _predefined(self, name: str) -> int:
         n = self.node_id
-        return {"sync": cia401.SYNC_COB_ID, "tpdo_ai": cia401.TPDO_BASE[1] + n, "tpdo_ai_high": cia401.TPDO_BASE[2] + n,
-                "rpdo_do": cia401.RPDO_BASE[0] + n, "rpdo_ao": cia401.RPDO_BASE[1] + n}[name]
+        return {
+            "sync": cia401.SYNC_COB_ID,
+            "tpdo_ai": cia401.TPDO_BASE[1] + n,
+            "tpdo_ai_high": cia401.TPDO_BASE[2] + n,
+            "rpdo_do": cia401.RPDO_BASE[0] + n,
+            "rpdo_ao": cia401.RPDO_BASE[1] + n,
+        }[name]
 
     def can_ids(self) -> dict[str, int]:
         """Every CAN id of the path, resolved (predefined connection set where not configured)."""

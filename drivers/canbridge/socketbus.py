@@ -54,7 +54,7 @@ _FD, _BRS, _ESI = 0x01, 0x02, 0x04
 
 def encode_frame(msg: Message) -> bytes:
     """One packet for ``msg``."""
-    if msg.is_error_frame:                  # the error class lives in the id bits
+    if msg.is_error_frame:  # the error class lives in the id bits
         can_id = (msg.arbitration_id & 0x1FFF_FFFF) | _ERR
     else:
         can_id = msg.arbitration_id & (0x1FFF_FFFF if msg.is_extended_id else 0x7FF)
@@ -74,10 +74,20 @@ def decode_frame(packet: bytes, channel: Any = None) -> Message:
     is_error = bool(can_id & _ERR)
     is_ext = bool(can_id & _EFF)
     arbitration_id = can_id & (0x1FFF_FFFF if (is_ext or is_error) else 0x7FF)
-    return Message(timestamp=timestamp, arbitration_id=arbitration_id, is_extended_id=is_ext,
-                   is_remote_frame=bool(can_id & _RTR), is_error_frame=is_error, channel=channel,
-                   dlc=dlc, data=packet[_HEADER.size:], is_fd=bool(flags & _FD), is_rx=True,
-                   bitrate_switch=bool(flags & _BRS), error_state_indicator=bool(flags & _ESI))
+    return Message(
+        timestamp=timestamp,
+        arbitration_id=arbitration_id,
+        is_extended_id=is_ext,
+        is_remote_frame=bool(can_id & _RTR),
+        is_error_frame=is_error,
+        channel=channel,
+        dlc=dlc,
+        data=packet[_HEADER.size :],
+        is_fd=bool(flags & _FD),
+        is_rx=True,
+        bitrate_switch=bool(flags & _BRS),
+        error_state_indicator=bool(flags & _ESI),
+    )
 
 
 class SegmentClosed(CanOperationError):
@@ -191,7 +201,7 @@ class SocketBusHub:
 
     def _relay_from(self, fd: int) -> None:
         sock = self._clients[fd]
-        for _ in range(64):                     # drain a burst, then let others speak
+        for _ in range(64):  # drain a burst, then let others speak
             try:
                 packet = sock.recv(_MAX_PACKET)
             except (BlockingIOError, InterruptedError):
@@ -268,9 +278,15 @@ class SocketBus(BusABC):
     (host a new hub in this process), ``auto`` (connect, else host it).
     """
 
-    def __init__(self, channel: str, can_filters=None, receive_own_messages: bool = False,
-                 hub: Literal["connect", "create", "auto"] = "connect", connect_timeout_s: float = 2.0,
-                 **kwargs: Any) -> None:
+    def __init__(
+        self,
+        channel: str,
+        can_filters=None,
+        receive_own_messages: bool = False,
+        hub: Literal["connect", "create", "auto"] = "connect",
+        connect_timeout_s: float = 2.0,
+        **kwargs: Any,
+    ) -> None:
         if not channel:
             raise CanInitializationError("sepa-socket: channel must be the hub's socket path")
         self.channel_id = str(channel)
@@ -282,8 +298,10 @@ class SocketBus(BusABC):
             raise CanInitializationError(f"sepa-socket: hub={hub!r} is not one of connect, create, auto")
         if hub == "create":
             self.hub = SocketBusHub(self.channel_id).start()
-        self._sock = self._connect(connect_timeout_s if hub == "connect" else (0.0 if hub == "auto" else connect_timeout_s),
-                                   allow_create=hub == "auto")
+        self._sock = self._connect(
+            connect_timeout_s if hub == "connect" else (0.0 if hub == "auto" else connect_timeout_s),
+            allow_create=hub == "auto",
+        )
         self._sock.setblocking(False)
         self._poll = select.poll()
         self._poll.register(self._sock.fileno(), select.POLLIN)
@@ -303,17 +321,20 @@ class SocketBus(BusABC):
                     try:
                         self.hub = SocketBusHub(self.channel_id).start()
                     except CanInitializationError:
-                        pass            # someone else just became the hub: connect to theirs
+                        pass  # someone else just became the hub: connect to theirs
                     deadline = time.monotonic() + 2.0
                     continue
                 if time.monotonic() >= deadline:
                     raise CanInitializationError(
                         f"sepa-socket: no hub at {self.channel_id} ({exc.strerror}): start one "
-                        f"(sepa emulate canbridge --socket {self.channel_id}, or hub='create')") from None
+                        f"(sepa emulate canbridge --socket {self.channel_id}, or hub='create')"
+                    ) from None
                 time.sleep(0.01)
             except OSError as exc:
                 sock.close()
-                raise CanInitializationError(f"sepa-socket: cannot connect to {self.channel_id}: {exc.strerror}") from None
+                raise CanInitializationError(
+                    f"sepa-socket: cannot connect to {self.channel_id}: {exc.strerror}"
+                ) from None
 
     def send(self, msg: Message, timeout: float | None = None) -> None:
         if self._is_shutdown:

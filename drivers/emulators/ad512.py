@@ -43,10 +43,10 @@ from typing import Annotated, Literal, Union
 from pydantic import BaseModel, ConfigDict, Field, TypeAdapter
 
 from sepa.drivers.ad512.codes import RANGE_NAMES, dac_code_to_units
-from sepa.drivers.emulators.ad512_device import Ad512Device
 from sepa.drivers.ad512.link_model import LinkModel
 from sepa.drivers.ad512.params import CARD_N_AO, Ad512Params
-from sepa.drivers.ad512.protocol import FRAME_GAP_S, ESTOP_DI_BIT, FrameDecoder, frame_length, request_plausible
+from sepa.drivers.ad512.protocol import ESTOP_DI_BIT, FRAME_GAP_S, FrameDecoder, frame_length, request_plausible
+from sepa.drivers.emulators.ad512_device import Ad512Device
 
 
 # --- fault commands ------------------------------------------------------------------------------
@@ -56,6 +56,7 @@ class _Cmd(BaseModel):
 
 class DropCommand(_Cmd):
     """Lose the next ``count`` frames in one direction (a reply lost: the card executed the request)."""
+
     kind: Literal["drop"]
     direction: Literal["request", "reply"] = "reply"
     count: int = Field(1, ge=1, le=1_000_000)
@@ -63,6 +64,7 @@ class DropCommand(_Cmd):
 
 class CorruptCommand(_Cmd):
     """Flip one bit in the next ``count`` frames in one direction (the receiver sees a CRC error)."""
+
     kind: Literal["corrupt"]
     direction: Literal["request", "reply"] = "reply"
     count: int = Field(1, ge=1, le=1_000_000)
@@ -70,6 +72,7 @@ class CorruptCommand(_Cmd):
 
 class DelayCommand(_Cmd):
     """Deliver the next ``count`` replies ``delay_s`` late (count 0: every reply until ``clear``)."""
+
     kind: Literal["delay"]
     delay_s: float = Field(gt=0, le=600)
     count: int = Field(1, ge=0, le=1_000_000)
@@ -77,55 +80,83 @@ class DelayCommand(_Cmd):
 
 class GarbageCommand(_Cmd):
     """Send ``n_bytes`` random bytes (seeded) just before the next reply."""
+
     kind: Literal["garbage"]
     n_bytes: int = Field(32, ge=1, le=4096)
 
 
 class StaleCommand(_Cmd):
     """The next ``count`` cycles repeat the previous sample and counter (a firmware fault)."""
+
     kind: Literal["stale"]
     count: int = Field(1, ge=1, le=1_000_000)
 
 
 class DisconnectCommand(_Cmd):
     """Unplug: close the pty master and remove the symlink (the host sees EOF/EIO)."""
+
     kind: Literal["disconnect"]
 
 
 class ReconnectCommand(_Cmd):
     """Plug in again: a new pty behind the same symlink; ``reset_device`` models a power cycle."""
+
     kind: Literal["reconnect"]
     reset_device: bool = False
 
 
 class EstopOpenCommand(_Cmd):
     """Open the emergency-stop chain (DI bit 7 reads 0)."""
+
     kind: Literal["estop_open"]
 
 
 class EstopCloseCommand(_Cmd):
     """Close the emergency-stop chain again (the card stays latched until re-armed)."""
+
     kind: Literal["estop_close"]
 
 
 class ClearCommand(_Cmd):
     """Cancel pending drop/corrupt/delay/garbage/stale faults."""
+
     kind: Literal["clear"]
 
 
 FaultCommand = Annotated[
-    Union[DropCommand, CorruptCommand, DelayCommand, GarbageCommand, StaleCommand, DisconnectCommand,
-          ReconnectCommand, EstopOpenCommand, EstopCloseCommand, ClearCommand],
+    Union[
+        DropCommand,
+        CorruptCommand,
+        DelayCommand,
+        GarbageCommand,
+        StaleCommand,
+        DisconnectCommand,
+        ReconnectCommand,
+        EstopOpenCommand,
+        EstopCloseCommand,
+        ClearCommand,
+    ],
     Field(discriminator="kind"),
 ]
 _FAULT_ADAPTER: TypeAdapter = TypeAdapter(FaultCommand)
-FAULT_KINDS = ("drop", "corrupt", "delay", "garbage", "stale", "disconnect", "reconnect", "estop_open",
-               "estop_close", "clear")
+FAULT_KINDS = (
+    "drop",
+    "corrupt",
+    "delay",
+    "garbage",
+    "stale",
+    "disconnect",
+    "reconnect",
+    "estop_open",
+    "estop_close",
+    "clear",
+)
 FAULT_HELP = (
     'control channel: one JSON object per line, answered by one line. {"cmd": "inject", "kind": KIND, ...fields} '
     '(kinds: drop/corrupt [direction request|reply, count], delay [delay_s, count; 0 = until clear], '
     'garbage [n_bytes], stale [count], disconnect, reconnect [reset_device], estop_open, estop_close, clear); '
-    '{"cmd": "stats"}.')
+    '{"cmd": "stats"}.'
+)
 
 
 def parse_fault(data: dict):
@@ -145,8 +176,8 @@ class SimBackplane:
     def __init__(self, sim_params=None, robot=None, drive_enable_bit: int = 0):
         import numpy as np
 
-        from sepa.robots import rig
         from sepa.drivers.sim import SimDriver, SimParams
+        from sepa.robots import rig
 
         params = (sim_params or SimParams()).model_copy(update={"time_base": "realtime"})
         robot = robot if robot is not None else rig()
@@ -161,7 +192,7 @@ class SimBackplane:
         self.sim.open()
 
     def apply_outputs(self, ao_codes: list[int], do_port: int) -> None:
-        units = self._np.array([dac_code_to_units(c) for c in ao_codes[:self._n]])
+        units = self._np.array([dac_code_to_units(c) for c in ao_codes[: self._n]])
         self.sim.write(units, bool(do_port & self._enable_mask), 0.0)
 
     def sample_volts(self) -> list[float]:
@@ -217,17 +248,29 @@ class Ad512Emulator:
     Use ``start()``/``stop()`` (a thread of this process) or ``run()`` (blocking, for a process).
     """
 
-    def __init__(self, link_path: str, params: Ad512Params | None = None, *, sim_params=None, robot=None,
-                 backplane=None, record_path: str | None = None, fault_socket: str | None = None, seed: int = 0,
-                 stats_every_s: float = 1.0, idle_tick_s: float = 0.01):
+    def __init__(
+        self,
+        link_path: str,
+        params: Ad512Params | None = None,
+        *,
+        sim_params=None,
+        robot=None,
+        backplane=None,
+        record_path: str | None = None,
+        fault_socket: str | None = None,
+        seed: int = 0,
+        stats_every_s: float = 1.0,
+        idle_tick_s: float = 0.01,
+    ):
         self.link_path = os.path.abspath(link_path)
         self.params = params or Ad512Params()
         self.link = LinkModel(self.params.link)
-        self.backplane = backplane if backplane is not None else SimBackplane(
-            sim_params, robot, self.params.drive_enable_bit)
+        self.backplane = (
+            backplane if backplane is not None else SimBackplane(sim_params, robot, self.params.drive_enable_bit)
+        )
         self._enable_mask = 1 << self.params.drive_enable_bit
         self.record = RecordWriter(record_path)
-        self.outputs_history: deque = deque(maxlen=100_000)   # (t_s, ao, do, cause)
+        self.outputs_history: deque = deque(maxlen=100_000)  # (t_s, ao, do, cause)
         self.watchdog_events: list[dict] = []
         self.device = Ad512Device(self.backplane, events=self._device_event)
         self._rng = random.Random(seed)
@@ -236,9 +279,21 @@ class Ad512Emulator:
         self._heap_n = 0
         self._stats_every_s = stats_every_s
         self._idle_tick_s = idle_tick_s
-        self.counts = {"rx_bytes": 0, "tx_frames": 0, "tx_bytes": 0, "tx_overflow_bytes": 0, "dropped_requests": 0,
-                       "dropped_replies": 0, "corrupted_requests": 0, "corrupted_replies": 0, "delayed_replies": 0,
-                       "garbage_bytes": 0, "disconnects": 0, "reconnects": 0, "faults": 0}
+        self.counts = {
+            "rx_bytes": 0,
+            "tx_frames": 0,
+            "tx_bytes": 0,
+            "tx_overflow_bytes": 0,
+            "dropped_requests": 0,
+            "dropped_replies": 0,
+            "corrupted_requests": 0,
+            "corrupted_replies": 0,
+            "delayed_replies": 0,
+            "garbage_bytes": 0,
+            "disconnects": 0,
+            "reconnects": 0,
+            "faults": 0,
+        }
         self._drop = {"request": 0, "reply": 0}
         self._corrupt = {"request": 0, "reply": 0}
         self._delay_s = 0.0
@@ -303,8 +358,15 @@ class Ad512Emulator:
         if self._ctl_path:
             self._open_control()
         now = time.monotonic()
-        self.record.put("start", now, link=self.params.link.model_dump(), pty=self.pty_name, link_path=self.link_path,
-                        watchdog_default_ms=self.params.watchdog_timeout_ms, drive_enable_bit=self.params.drive_enable_bit)
+        self.record.put(
+            "start",
+            now,
+            link=self.params.link.model_dump(),
+            pty=self.pty_name,
+            link_path=self.link_path,
+            watchdog_default_ms=self.params.watchdog_timeout_ms,
+            drive_enable_bit=self.params.drive_enable_bit,
+        )
 
     def _teardown(self) -> None:
         if self._stopped:
@@ -336,9 +398,9 @@ class Ad512Emulator:
         if os.path.lexists(self.link_path) and not os.path.islink(self.link_path):
             raise FileExistsError(f"--pty-link {self.link_path} exists and is not a symlink: refusing to replace it")
         master, slave = os.openpty()
-        tty.setraw(slave)          # no echo, no line editing, no CR/LF translation
+        tty.setraw(slave)  # no echo, no line editing, no CR/LF translation
         os.set_blocking(master, False)
-        self._master, self._slave = master, slave   # the emulator keeps a slave open: no EIO between host opens
+        self._master, self._slave = master, slave  # the emulator keeps a slave open: no EIO between host opens
         self.pty_name = os.ttyname(slave)
         tmp = f"{self.link_path}.{os.getpid()}.tmp"
         if os.path.lexists(tmp):
@@ -401,12 +463,24 @@ class Ad512Emulator:
         d, dec = self.device, self._decoder
         out = dict(self.counts)
         out.update(d.counts)
-        out.update(rx_frames=dec.frames, rx_crc_errors=dec.crc_errors, rx_resyncs=dec.resyncs,
-                   rx_discarded_bytes=dec.discarded_bytes, ao=list(d.ao), do=d.do,
-                   drive_enable=bool(d.do & self._enable_mask), armed=d.armed, watchdog_timeout_ms=d.timeout_ms,
-                   wdog_latched=d.wdog_latched, estop_open=d.estop_open, estop_latched=d.estop_latched,
-                   configured=d.configured, ranges=[RANGE_NAMES[c] for c in d.ranges], config_checksum=d.checksum,
-                   sample_counter=d.counter)
+        out.update(
+            rx_frames=dec.frames,
+            rx_crc_errors=dec.crc_errors,
+            rx_resyncs=dec.resyncs,
+            rx_discarded_bytes=dec.discarded_bytes,
+            ao=list(d.ao),
+            do=d.do,
+            drive_enable=bool(d.do & self._enable_mask),
+            armed=d.armed,
+            watchdog_timeout_ms=d.timeout_ms,
+            wdog_latched=d.wdog_latched,
+            estop_open=d.estop_open,
+            estop_latched=d.estop_latched,
+            configured=d.configured,
+            ranges=[RANGE_NAMES[c] for c in d.ranges],
+            config_checksum=d.checksum,
+            sample_counter=d.counter,
+        )
         return out
 
     # --- the loop --------------------------------------------------------------------------------------------------
@@ -435,8 +509,12 @@ class Ad512Emulator:
         idle = getattr(self.backplane, "idle", None)
         while not self._stop:
             now = time.monotonic()
-            t_next = min(self._heap[0][0] if self._heap else math.inf, self.device.next_deadline_s(), next_stats,
-                         next_idle if idle else math.inf)
+            t_next = min(
+                self._heap[0][0] if self._heap else math.inf,
+                self.device.next_deadline_s(),
+                next_stats,
+                next_idle if idle else math.inf,
+            )
             rlist = [self._wake_r]
             if self._master >= 0:
                 rlist.append(self._master)
@@ -453,7 +531,7 @@ class Ad512Emulator:
                     os.read(self._wake_r, 4096)
                 except OSError:
                     pass
-            while self._cmds:                    # faults first: they were injected before any later request
+            while self._cmds:  # faults first: they were injected before any later request
                 cmd, done, failed = self._cmds.popleft()
                 try:
                     self._apply(cmd, now)
@@ -482,7 +560,7 @@ class Ad512Emulator:
         heap = self._heap
         while heap and heap[0][0] <= time.monotonic():
             t_e, _, kind, data = heapq.heappop(heap)
-            self.device.poll(t_e)       # a deadline before this event fires first
+            self.device.poll(t_e)  # a deadline before this event fires first
             if kind == "process":
                 self._process(data, t_e)
                 handled = True
@@ -496,7 +574,7 @@ class Ad512Emulator:
         except (BlockingIOError, InterruptedError):
             return
         except OSError:
-            return                           # no slave side open right now; nothing was sent
+            return  # no slave side open right now; nothing was sent
         if not data:
             return
         self.counts["rx_bytes"] += len(data)
@@ -507,7 +585,7 @@ class Ad512Emulator:
             self.record.put("fault", now, applied="corrupt", direction="request")
         dec = self._decoder
         if dec.pending and now - self._last_rx_s > self._gap_s:
-            dec.reset()                      # a partial frame followed by silence: abandoned (§3.4)
+            dec.reset()  # a partial frame followed by silence: abandoned (§3.4)
             self.record.put("resync", now, reason="inter-byte gap")
         self._last_rx_s = now
         frames = dec.feed(data)
@@ -540,7 +618,7 @@ class Ad512Emulator:
             self._corrupt["reply"] -= 1
             self.counts["corrupted_replies"] += 1
             i = len(reply) // 2
-            reply = reply[:i] + bytes((reply[i] ^ 0x04,)) + reply[i + 1:]
+            reply = reply[:i] + bytes((reply[i] ^ 0x04,)) + reply[i + 1 :]
         if self._garbage:
             reply = self._garbage + reply
             self._garbage = b""
@@ -554,7 +632,7 @@ class Ad512Emulator:
 
     def _deliver(self, data: bytes) -> None:
         if self._master < 0:
-            return                          # unplugged: the bytes go nowhere
+            return  # unplugged: the bytes go nowhere
         try:
             n = os.write(self._master, data)
         except (BlockingIOError, InterruptedError):
@@ -563,7 +641,7 @@ class Ad512Emulator:
             return
         self.counts["tx_frames"] += 1
         self.counts["tx_bytes"] += n
-        if n < len(data):                   # the host is not reading: a UART would lose these too
+        if n < len(data):  # the host is not reading: a UART would lose these too
             self.counts["tx_overflow_bytes"] += len(data) - n
 
     def _device_event(self, name: str, t_s: float, **fields) -> None:

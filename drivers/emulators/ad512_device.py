@@ -33,12 +33,36 @@ from typing import Callable, Protocol
 
 from sepa.drivers.ad512.codes import ADC_BITS, DAC_BITS, DAC_CODE_MAX, DAC_ZERO_CODE, RANGE_NAMES, adc_field
 from sepa.drivers.ad512.params import CARD_N_AI, CARD_N_AO
-from sepa.drivers.ad512.protocol import (ERR_BAD_LENGTH, ERR_BAD_VALUE, ERR_ESTOP_OPEN, ERR_NOT_CONFIGURED, ERR_UNKNOWN_TYPE,
-                                    ESTOP_DI_BIT, MSG_ARM, MSG_CONFIGURE, MSG_CYCLE, MSG_IDENTIFY, MSG_NAK,
-                                    PROTOCOL_VERSION, REPLY, ST_APPLIED, ST_ARMED, ST_CONFIGURED,
-                                    ST_ESTOP_LATCHED, ST_ESTOP_OPEN, ST_WDOG_LATCHED, Frame, Identity,
-                                    config_checksum, cycle_request_len, encode_arm_reply, encode_configure_reply,
-                                    encode_cycle_reply, encode_frame, encode_nak)
+from sepa.drivers.ad512.protocol import (
+    ERR_BAD_LENGTH,
+    ERR_BAD_VALUE,
+    ERR_ESTOP_OPEN,
+    ERR_NOT_CONFIGURED,
+    ERR_UNKNOWN_TYPE,
+    ESTOP_DI_BIT,
+    MSG_ARM,
+    MSG_CONFIGURE,
+    MSG_CYCLE,
+    MSG_IDENTIFY,
+    MSG_NAK,
+    PROTOCOL_VERSION,
+    REPLY,
+    ST_APPLIED,
+    ST_ARMED,
+    ST_CONFIGURED,
+    ST_ESTOP_LATCHED,
+    ST_ESTOP_OPEN,
+    ST_WDOG_LATCHED,
+    Frame,
+    Identity,
+    config_checksum,
+    cycle_request_len,
+    encode_arm_reply,
+    encode_configure_reply,
+    encode_cycle_reply,
+    encode_frame,
+    encode_nak,
+)
 
 FIRMWARE_VERSION = (1, 0, 0)
 SERIAL_NUMBER = 0x00512001
@@ -59,14 +83,27 @@ class Ad512Device:
     ``watchdog`` (deadline_s, last_request_t_s, timeout_ms), ``estop`` (open), ``armed``,
     ``configured``, ``duplicate``, ``nak``."""
 
-    def __init__(self, backplane: Backplane, events: EventSink | None = None,
-                 firmware: tuple[int, int, int] = FIRMWARE_VERSION, serial_number: int = SERIAL_NUMBER):
+    def __init__(
+        self,
+        backplane: Backplane,
+        events: EventSink | None = None,
+        firmware: tuple[int, int, int] = FIRMWARE_VERSION,
+        serial_number: int = SERIAL_NUMBER,
+    ):
         self.backplane = backplane
         self._events = events or (lambda *a, **k: None)
         self.firmware = firmware
         self.serial_number = serial_number
-        self.counts = {"requests": 0, "cycles": 0, "duplicates": 0, "naks": 0, "watchdog_trips": 0,
-                       "watchdog_idle_expiries": 0, "estop_trips": 0, "backplane_errors": 0}
+        self.counts = {
+            "requests": 0,
+            "cycles": 0,
+            "duplicates": 0,
+            "naks": 0,
+            "watchdog_trips": 0,
+            "watchdog_idle_expiries": 0,
+            "estop_trips": 0,
+            "backplane_errors": 0,
+        }
         #: fault hook: the next N cycles repeat the previous sample and counter (firmware bug)
         self.stale_pending = 0
         #: fault hook: CONFIGURE is acknowledged but the power-on ranges stay (a card variant without
@@ -117,8 +154,18 @@ class Ad512Device:
         return s
 
     def identity(self) -> Identity:
-        return Identity(PROTOCOL_VERSION, self.firmware, CARD_N_AI, CARD_N_AO, 8, 8, ADC_BITS, DAC_BITS,
-                        self.checksum, self.serial_number)
+        return Identity(
+            PROTOCOL_VERSION,
+            self.firmware,
+            CARD_N_AI,
+            CARD_N_AO,
+            8,
+            8,
+            ADC_BITS,
+            DAC_BITS,
+            self.checksum,
+            self.serial_number,
+        )
 
     def next_deadline_s(self) -> float:
         """When poll() next has something to do (the watchdog), s; inf if nothing is pending."""
@@ -150,8 +197,13 @@ class Ad512Device:
             if self.outputs_live:
                 self.wdog_latched = True
                 self.counts["watchdog_trips"] += 1
-                self._events("watchdog", t_s, deadline_s=self.deadline_s, last_request_t_s=self.last_request_t_s,
-                             timeout_ms=self.timeout_ms)
+                self._events(
+                    "watchdog",
+                    t_s,
+                    deadline_s=self.deadline_s,
+                    last_request_t_s=self.last_request_t_s,
+                    timeout_ms=self.timeout_ms,
+                )
                 self._go_safe(t_s, "watchdog")
             else:
                 self.counts["watchdog_idle_expiries"] += 1
@@ -225,8 +277,9 @@ class Ad512Device:
                 self._push_outputs(t_s, "cycle")
             status |= ST_APPLIED
         self._restart_watchdog(t_s)
-        return encode_frame(seq, MSG_CYCLE | REPLY,
-                            encode_cycle_reply(status, self.backplane.digital_inputs(), self.counter, fields))
+        return encode_frame(
+            seq, MSG_CYCLE | REPLY, encode_cycle_reply(status, self.backplane.digital_inputs(), self.counter, fields)
+        )
 
     def _configure(self, seq: int, payload: bytes, t_s: float) -> bytes:
         if len(payload) != CARD_N_AI:

@@ -71,8 +71,8 @@ from sepa.drivers.canbridge.socketbus import INTERFACE_NAME, SocketBus
 #: fault kinds of :meth:`BridgeEmulator.inject`
 FAULT_KINDS = ("stop_heartbeat", "drop_tpdo", "error_frames", "bus_off")
 
-_TX_OBJECTS = (c.OD_DIGITAL_INPUT_8, c.OD_ANALOG_INPUT_16)     # mappable into TPDOs
-_RX_OBJECTS = (c.OD_DIGITAL_OUTPUT_8, c.OD_ANALOG_OUTPUT_16)   # mappable into RPDOs
+_TX_OBJECTS = (c.OD_DIGITAL_INPUT_8, c.OD_ANALOG_INPUT_16)  # mappable into TPDOs
+_RX_OBJECTS = (c.OD_DIGITAL_OUTPUT_8, c.OD_ANALOG_OUTPUT_16)  # mappable into RPDOs
 
 
 @dataclass
@@ -84,7 +84,7 @@ class OdEntry:
     access: str
     default: int
     value: int = 0
-    comm: bool = False          # 1000h…1FFFh: reset by NMT reset communication
+    comm: bool = False  # 1000h…1FFFh: reset by NMT reset communication
 
 
 class ObjectDictionary:
@@ -114,8 +114,16 @@ class ObjectDictionary:
                 e.value = e.default
 
 
-def build_object_dictionary(node_id: int, n_ai: int, n_ao: int, vendor_id: int, *, omit: tuple[int, ...] = (),
-                            fixed_mapping: bool = False, node_guarding: bool = False) -> ObjectDictionary:
+def build_object_dictionary(
+    node_id: int,
+    n_ai: int,
+    n_ao: int,
+    vendor_id: int,
+    *,
+    omit: tuple[int, ...] = (),
+    fixed_mapping: bool = False,
+    node_guarding: bool = False,
+) -> ObjectDictionary:
     """The emulated module's object dictionary with CiA 401 defaults (``n_ai`` ≤ 8, ``n_ao`` ≤ 4).
 
     Module variants: ``omit`` optional indices the node lacks; ``fixed_mapping``: the PDO
@@ -152,8 +160,12 @@ def _build_object_dictionary(node_id: int, n_ai: int, n_ao: int, vendor_id: int)
     od.add(c.OD_ERROR_BEHAVIOR, 0, 1, "const", 1)
     od.add(c.OD_ERROR_BEHAVIOR, 1, 1, "rw", c.ERROR_BEHAVIOR_PRE_OPERATIONAL)
     # RPDOs (CiA 401: RPDO1 digital outputs, RPDO2 analog outputs 1…4)
-    rpdo_maps = [[c.map_entry(c.OD_DIGITAL_OUTPUT_8, 1, 8)],
-                 [c.map_entry(c.OD_ANALOG_OUTPUT_16, s, 16) for s in range(1, min(n_ao, 4) + 1)], [], []]
+    rpdo_maps = [
+        [c.map_entry(c.OD_DIGITAL_OUTPUT_8, 1, 8)],
+        [c.map_entry(c.OD_ANALOG_OUTPUT_16, s, 16) for s in range(1, min(n_ao, 4) + 1)],
+        [],
+        [],
+    ]
     for n in range(4):
         valid = bool(rpdo_maps[n])
         od.add(c.OD_RPDO_COMM + n, 0, 1, "const", 2)
@@ -163,14 +175,22 @@ def _build_object_dictionary(node_id: int, n_ai: int, n_ao: int, vendor_id: int)
         for s in range(1, 9):
             od.add(c.OD_RPDO_MAP + n, s, 4, "rw", rpdo_maps[n][s - 1] if s <= len(rpdo_maps[n]) else 0)
     # TPDOs (CiA 401: TPDO1 digital inputs, TPDO2 analog inputs 1…4, TPDO3 5…8)
-    tpdo_maps = [[c.map_entry(c.OD_DIGITAL_INPUT_8, 1, 8)],
-                 [c.map_entry(c.OD_ANALOG_INPUT_16, s, 16) for s in range(1, min(n_ai, 4) + 1)],
-                 [c.map_entry(c.OD_ANALOG_INPUT_16, s, 16) for s in range(5, n_ai + 1)], []]
+    tpdo_maps = [
+        [c.map_entry(c.OD_DIGITAL_INPUT_8, 1, 8)],
+        [c.map_entry(c.OD_ANALOG_INPUT_16, s, 16) for s in range(1, min(n_ai, 4) + 1)],
+        [c.map_entry(c.OD_ANALOG_INPUT_16, s, 16) for s in range(5, n_ai + 1)],
+        [],
+    ]
     for n in range(4):
         valid = bool(tpdo_maps[n])
         od.add(c.OD_TPDO_COMM + n, 0, 1, "const", 5)
-        od.add(c.OD_TPDO_COMM + n, 1, 4, "rw",
-               (c.TPDO_BASE[n] + node_id) | c.PDO_COB_NO_RTR | (0 if valid else c.PDO_COB_INVALID))
+        od.add(
+            c.OD_TPDO_COMM + n,
+            1,
+            4,
+            "rw",
+            (c.TPDO_BASE[n] + node_id) | c.PDO_COB_NO_RTR | (0 if valid else c.PDO_COB_INVALID),
+        )
         od.add(c.OD_TPDO_COMM + n, 2, 1, "rw", c.TT_EVENT_PROFILE)
         od.add(c.OD_TPDO_COMM + n, 3, 2, "rw", 0)
         od.add(c.OD_TPDO_COMM + n, 5, 2, "rw", 0)
@@ -186,8 +206,11 @@ def _build_object_dictionary(node_id: int, n_ai: int, n_ao: int, vendor_id: int)
     od.add(c.OD_ANALOG_INPUT_16, 0, 1, "const", n_ai)
     for s in range(1, n_ai + 1):
         od.add(c.OD_ANALOG_INPUT_16, s, 2, "ro", 0, signed=True)
-    for index, size, signed, default in ((c.OD_ANALOG_OUTPUT_16, 2, True, 0), (c.OD_AO_ERROR_MODE, 1, False, 1),
-                                         (c.OD_AO_ERROR_VALUE, 4, True, 0)):
+    for index, size, signed, default in (
+        (c.OD_ANALOG_OUTPUT_16, 2, True, 0),
+        (c.OD_AO_ERROR_MODE, 1, False, 1),
+        (c.OD_AO_ERROR_VALUE, 4, True, 0),
+    ):
         od.add(index, 0, 1, "const", n_ao)
         for s in range(1, n_ao + 1):
             od.add(index, s, size, "rw", default, signed=signed)
@@ -251,8 +274,16 @@ class BridgeEmulator:
     interface/channel: where to join (``virtual`` in-process; ``sepa-socket`` across processes).
     """
 
-    def __init__(self, params: CanBridgeParams, sim=None, *, interface: str = "virtual", channel: str = "sepa0",
-                 record_path: str | os.PathLike | None = None, clock=time.monotonic):
+    def __init__(
+        self,
+        params: CanBridgeParams,
+        sim=None,
+        *,
+        interface: str = "virtual",
+        channel: str = "sepa0",
+        record_path: str | os.PathLike | None = None,
+        clock=time.monotonic,
+    ):
         self.params = params
         ep = params.emulator
         self.node_id = params.node_id
@@ -261,9 +292,16 @@ class BridgeEmulator:
         self._clock = clock
         self._bit_s = 1.0 / params.bitrate_bit_s
         self._n_ai, self._n_ao = ep.analog_inputs, ep.analog_outputs
-        self.od = build_object_dictionary(self.node_id, self._n_ai, self._n_ao, ep.vendor_id, omit=ep.omit_objects,
-                                          fixed_mapping=ep.fixed_mapping, node_guarding=ep.node_guarding)
-        self._life = _Consumer()                 # node guarding: the master's guard requests
+        self.od = build_object_dictionary(
+            self.node_id,
+            self._n_ai,
+            self._n_ao,
+            ep.vendor_id,
+            omit=ep.omit_objects,
+            fixed_mapping=ep.fixed_mapping,
+            node_guarding=ep.node_guarding,
+        )
+        self._life = _Consumer()  # node guarding: the master's guard requests
         self._guard_toggle = 0
         self._ai_v = [0.0] * self._n_ai
         self._lockstep = getattr(getattr(sim, "params", None), "time_base", "realtime") == "lockstep"
@@ -276,8 +314,8 @@ class BridgeEmulator:
         self._tpdo_count = [0, 0, 0, 0]
         self._tpdo_last: list[bytes | None] = [None] * 4
         self._tpdo_event_next = [0.0] * 4
-        self._plant_next = 0.0                   # realtime sim: next bounded plant step (off the bus path)
-        self._held_volts: list[float] | None = None   # lockstep: inputs sampled by SDO, reused by the next SYNC
+        self._plant_next = 0.0  # realtime sim: next bounded plant step (off the bus path)
+        self._held_volts: list[float] | None = None  # lockstep: inputs sampled by SDO, reused by the next SYNC
         self._rpdo_pending: list[tuple[int, bytes]] = []
         self._outputs_pending = False
         self._sim_units: list[float] = []
@@ -288,13 +326,24 @@ class BridgeEmulator:
         self._bus_free = 0.0
         # faults
         self._hb_stopped = False
-        self._drop_tpdo: int | None = 0          # None: drop all; n > 0: drop the next n
-        self._err_burst: list[float] = []        # send times of pending error frames
+        self._drop_tpdo: int | None = 0  # None: drop all; n > 0: drop the next n
+        self._err_burst: list[float] = []  # send times of pending error frames
         self._err_count = 0
         self._bus_off = False
         # counters
-        self.counters = {"frames_rx": 0, "frames_tx": 0, "syncs": 0, "tpdo_tx": 0, "tpdo_dropped": 0, "rpdo_rx": 0,
-                         "rpdo_ignored": 0, "sdo": 0, "heartbeats_tx": 0, "error_frames_tx": 0, "bus_bits": 0}
+        self.counters = {
+            "frames_rx": 0,
+            "frames_tx": 0,
+            "syncs": 0,
+            "tpdo_tx": 0,
+            "tpdo_dropped": 0,
+            "rpdo_rx": 0,
+            "rpdo_ignored": 0,
+            "sdo": 0,
+            "heartbeats_tx": 0,
+            "error_frames_tx": 0,
+            "bus_bits": 0,
+        }
         self._bus: can.BusABC | None = None
         self._thread: threading.Thread | None = None
         self._stop = threading.Event()
@@ -311,7 +360,7 @@ class BridgeEmulator:
             return self
         if not self._started_once:
             self._t0 = self._clock()
-        if self._record_path is not None:       # a restart appends to the same record
+        if self._record_path is not None:  # a restart appends to the same record
             self.record = JsonlRecord(self._record_path, self._t0, append=self._started_once)
         self._started_once = True
         if self.interface == INTERFACE_NAME:
@@ -370,8 +419,12 @@ class BridgeEmulator:
         """
         if kind not in FAULT_KINDS:
             raise ValueError(f"fault kind {kind!r} is not one of {', '.join(FAULT_KINDS)}")
-        allowed = {"stop_heartbeat": set(), "drop_tpdo": {"count"}, "error_frames": {"count", "interval_s"},
-                   "bus_off": set()}[kind]
+        allowed = {
+            "stop_heartbeat": set(),
+            "drop_tpdo": {"count"},
+            "error_frames": {"count", "interval_s"},
+            "bus_off": set(),
+        }[kind]
         extra = set(fields) - allowed
         if extra:
             raise ValueError(f"fault {kind!r} takes {sorted(allowed) or 'no fields'}, not {sorted(extra)}")
@@ -410,10 +463,17 @@ class BridgeEmulator:
                 "ao_v": [n / self.params.output_counts_per_v for n in counts],
                 "digital_out": self.od[(c.OD_DIGITAL_OUTPUT_8, 1)],
                 "drive_enable": self._drive_enable(),
-                "consumers": [{"node": k.node, "timeout_s": k.timeout_s, "armed": k.armed, "lost": k.lost}
-                              for k in self._consumers if k.node],
-                "faults": {"stop_heartbeat": self._hb_stopped, "drop_tpdo": self._drop_tpdo, "bus_off": self._bus_off,
-                           "error_frames_pending": len(self._err_burst)},
+                "consumers": [
+                    {"node": k.node, "timeout_s": k.timeout_s, "armed": k.armed, "lost": k.lost}
+                    for k in self._consumers
+                    if k.node
+                ],
+                "faults": {
+                    "stop_heartbeat": self._hb_stopped,
+                    "drop_tpdo": self._drop_tpdo,
+                    "bus_off": self._bus_off,
+                    "error_frames_pending": len(self._err_burst),
+                },
                 "counters": dict(self.counters),
             }
 
@@ -436,7 +496,7 @@ class BridgeEmulator:
                     drained = msg is None
                     if msg is not None:
                         self._on_frame(msg)
-                        for _ in range(64):             # what is queued was on the wire already
+                        for _ in range(64):  # what is queued was on the wire already
                             try:
                                 msg = bus.recv(0.0)
                             except can.CanError:
@@ -520,8 +580,13 @@ class BridgeEmulator:
             # the frames ahead of it): the node acts at that end time. No sleep here: the next
             # transmission waits for the bus (one sleep per frame sent, not per frame seen).
             age = max(0.0, time.time() - msg.timestamp) if msg.timestamp else 0.0
-            bits = ERROR_FRAME_BITS if msg.is_error_frame else frame_bits(
-                msg.arbitration_id, msg.data, msg.is_extended_id, msg.is_remote_frame, self.params.emulator.stuffing)
+            bits = (
+                ERROR_FRAME_BITS
+                if msg.is_error_frame
+                else frame_bits(
+                    msg.arbitration_id, msg.data, msg.is_extended_id, msg.is_remote_frame, self.params.emulator.stuffing
+                )
+            )
             now = max(now, self._wire(bits, now - min(age, 0.05)))
         if msg.is_remote_frame and not msg.is_extended_id and msg.arbitration_id == c.HEARTBEAT_BASE + self.node_id:
             self._on_guard_request(now)
@@ -581,8 +646,10 @@ class BridgeEmulator:
         if self.params.emulator.bus_timing:
             self._sleep_until(self._wire(ERROR_FRAME_BITS, now))
         try:
-            self._bus.send(can.Message(arbitration_id=error_class, data=data, is_error_frame=True, is_extended_id=False),
-                           timeout=0.1)
+            self._bus.send(
+                can.Message(arbitration_id=error_class, data=data, is_error_frame=True, is_extended_id=False),
+                timeout=0.1,
+            )
             self.counters["error_frames_tx"] += 1
         except can.CanError:
             pass
@@ -596,7 +663,9 @@ class BridgeEmulator:
         if new == c.STATE_OPERATIONAL:
             self._restart_event_timers(now)
         if self.record is not None:
-            self.record.put(now, "nmt", flush=True, **{"from": c.state_name(old), "to": c.state_name(new), "cause": cause})
+            self.record.put(
+                now, "nmt", flush=True, **{"from": c.state_name(old), "to": c.state_name(new), "cause": cause}
+            )
         if old == c.STATE_OPERATIONAL:
             self._apply_error_values(now, f"left operational ({cause})")
         if new != c.STATE_BOOTUP and self._hb_period_s() > 0.0 and not self._hb_stopped:
@@ -615,7 +684,7 @@ class BridgeEmulator:
         if self.comm_error:
             self.comm_error = False
             self.od[(c.OD_ERROR_REGISTER, 0)] = 0
-        self._send(c.HEARTBEAT_BASE + self.node_id, c.heartbeat(c.STATE_BOOTUP), now)   # boot-up message
+        self._send(c.HEARTBEAT_BASE + self.node_id, c.heartbeat(c.STATE_BOOTUP), now)  # boot-up message
         if self.record is not None:
             self.record.put(now, "boot", flush=True, cause=cause)
         self._hb_next = now + self._hb_period_s()
@@ -660,7 +729,9 @@ class BridgeEmulator:
     def _load_consumer(self, sub: int) -> None:
         node, ms = c.parse_consumer_heartbeat_entry(self.od[(c.OD_CONSUMER_HEARTBEAT, sub)])
         k = self._consumers[sub - 1]
-        k.node, k.timeout_s, k.armed, k.lost = (node, ms / 1000.0, False, False) if node and ms else (0, 0.0, False, False)
+        k.node, k.timeout_s, k.armed, k.lost = (
+            (node, ms / 1000.0, False, False) if node and ms else (0, 0.0, False, False)
+        )
 
     def _on_heartbeat(self, node: int, now: float) -> None:
         for k in self._consumers:
@@ -676,7 +747,7 @@ class BridgeEmulator:
         guarding (guard time 100Ch × life time factor 100Dh, when both are non-zero)."""
         if c.OD_GUARD_TIME not in self.od.indices or self.state == c.STATE_BOOTUP:
             return
-        if not self._hb_stopped:                # stop_heartbeat: the node's answers fall silent
+        if not self._hb_stopped:  # stop_heartbeat: the node's answers fall silent
             self._send(c.HEARTBEAT_BASE + self.node_id, bytes([(self._guard_toggle << 7) | self.state]), now)
             self._guard_toggle ^= 1
         life_s = self.od[(c.OD_GUARD_TIME, 0)] * self.od[(c.OD_LIFE_TIME_FACTOR, 0)] / 1000.0
@@ -694,11 +765,17 @@ class BridgeEmulator:
         self.comm_error = True
         self.od[(c.OD_ERROR_REGISTER, 0)] = c.ERROR_REGISTER_GENERIC | c.ERROR_REGISTER_COMMUNICATION
         if self.record is not None:
-            self.record.put(now, "life_guarding_lost" if k is self._life else "heartbeat_lost", flush=True,
-                            node=k.node, timeout_s=k.timeout_s,
-                            last_heartbeat_t_s=round(k.last_s - self._t0, 6), silent_s=round(now - k.last_s, 6))
+            self.record.put(
+                now,
+                "life_guarding_lost" if k is self._life else "heartbeat_lost",
+                flush=True,
+                node=k.node,
+                timeout_s=k.timeout_s,
+                last_heartbeat_t_s=round(k.last_s - self._t0, 6),
+                silent_s=round(now - k.last_s, 6),
+            )
         self._emcy(c.EMCY_HEARTBEAT, now)
-        behavior = self.od.get(c.OD_ERROR_BEHAVIOR, 1, c.ERROR_BEHAVIOR_PRE_OPERATIONAL)   # built in without 1029h
+        behavior = self.od.get(c.OD_ERROR_BEHAVIOR, 1, c.ERROR_BEHAVIOR_PRE_OPERATIONAL)  # built in without 1029h
         what = "life guarding: no guard request" if k is self._life else f"heartbeat of node {k.node}"
         self._apply_error_values(now, f"{what} lost")
         if behavior == c.ERROR_BEHAVIOR_PRE_OPERATIONAL and self.state == c.STATE_OPERATIONAL:
@@ -767,7 +844,7 @@ class BridgeEmulator:
         interval = self.params.emulator.record_interval_s
         enable_changed = self._last_out is None or enable != self._last_out[1]
         if not force and not enable_changed and cause == "RPDO" and now < self._out_record_due:
-            self._out_record_pending = cause       # record the latest value when the interval ends
+            self._out_record_pending = cause  # record the latest value when the interval ends
             return
         if force and key == self._last_out:
             self._out_record_pending = None
@@ -775,9 +852,16 @@ class BridgeEmulator:
         self._last_out = key
         self._out_record_pending = None
         self._out_record_due = now + interval
-        self.record.put(now, "outputs", flush=cause != "RPDO", cause=cause, ao_counts=list(counts),
-                        ao_v=[round(n / self.params.output_counts_per_v, 6) for n in counts], drive_enable=enable,
-                        nmt_state=c.state_name(self.state))
+        self.record.put(
+            now,
+            "outputs",
+            flush=cause != "RPDO",
+            cause=cause,
+            ao_counts=list(counts),
+            ao_v=[round(n / self.params.output_counts_per_v, 6) for n in counts],
+            drive_enable=enable,
+            nmt_state=c.state_name(self.state),
+        )
 
     # --- PDOs --------------------------------------------------------------------------------------
     def _mapping(self, map_index: int) -> list[tuple[int, int, int]]:
@@ -806,7 +890,7 @@ class BridgeEmulator:
         for index, sub, bits in mapping:
             size = bits // 8
             e = self.od.entries[(index, sub)]
-            e.value = int.from_bytes(data[pos:pos + size], "little", signed=e.signed)
+            e.value = int.from_bytes(data[pos : pos + size], "little", signed=e.signed)
             pos += size
 
     def _pack_tpdo(self, n: int) -> bytes:
@@ -820,7 +904,7 @@ class BridgeEmulator:
         """Read the card behind the bridge into 6401h. False if the card did not answer."""
         volts = self._ai_v
         if self.sim is not None and self._held_volts is not None and not self._outputs_pending:
-            volts = self._held_volts               # lockstep: this cycle's sample, taken by an SDO read
+            volts = self._held_volts  # lockstep: this cycle's sample, taken by an SDO read
         elif self.sim is not None:
             if self._lockstep and self._outputs_pending:
                 try:
@@ -846,7 +930,7 @@ class BridgeEmulator:
             return
         if self._lockstep:
             if self._outputs_pending:
-                return                  # the next SYNC applies the outputs first; keep 6401h as sampled
+                return  # the next SYNC applies the outputs first; keep 6401h as sampled
             try:
                 volts = self.sim.read(0.0).volts.tolist()
             except Exception:  # noqa: BLE001 - a card fault: 6401h keeps its last value
@@ -894,7 +978,7 @@ class BridgeEmulator:
             return
         if not self._sample_inputs():
             return
-        start = now + self.params.emulator.processing_delay_s      # firmware: SYNC seen → TPDO queued
+        start = now + self.params.emulator.processing_delay_s  # firmware: SYNC seen → TPDO queued
         for n, tt in due:
             if tt == c.TT_SYNC_ACYCLIC and self._pack_tpdo(n) == self._tpdo_last[n]:
                 continue
@@ -902,9 +986,11 @@ class BridgeEmulator:
 
     def _event_timer_active(self, n: int) -> bool:
         """An asynchronous TPDO (254/255) with an event timer (1800h+n sub 5 ≠ 0)."""
-        return (not self.od[(c.OD_TPDO_COMM + n, 1)] & c.PDO_COB_INVALID
-                and self.od[(c.OD_TPDO_COMM + n, 2)] >= c.TT_EVENT_MANUFACTURER
-                and self.od[(c.OD_TPDO_COMM + n, 5)] != 0)
+        return (
+            not self.od[(c.OD_TPDO_COMM + n, 1)] & c.PDO_COB_INVALID
+            and self.od[(c.OD_TPDO_COMM + n, 2)] >= c.TT_EVENT_MANUFACTURER
+            and self.od[(c.OD_TPDO_COMM + n, 5)] != 0
+        )
 
     def _restart_event_timers(self, now: float) -> None:
         for n in range(4):
@@ -990,13 +1076,16 @@ class BridgeEmulator:
         cob_now = od[(comm, 1)]
         if index == comm and sub == 1:
             if value & 0x3FFF_F800:
-                return c.ABORT_VALUE_RANGE           # 29-bit ids are not supported
+                return c.ABORT_VALUE_RANGE  # 29-bit ids are not supported
             new_valid = not value & c.PDO_COB_INVALID
-            if new_valid and c.is_restricted_can_id(value & 0x7FF) and (value & 0x7FF) != (
-                    (c.RPDO_BASE if is_rpdo else c.TPDO_BASE)[n] + self.node_id):
+            if (
+                new_valid
+                and c.is_restricted_can_id(value & 0x7FF)
+                and (value & 0x7FF) != ((c.RPDO_BASE if is_rpdo else c.TPDO_BASE)[n] + self.node_id)
+            ):
                 return c.ABORT_VALUE_RANGE
             if new_valid and not cob_now & c.PDO_COB_INVALID and (value & 0x7FF) != (cob_now & 0x7FF):
-                return c.ABORT_VALUE_RANGE           # the id of a valid PDO cannot change
+                return c.ABORT_VALUE_RANGE  # the id of a valid PDO cannot change
             return 0
         if index == comm and sub == 2:
             ok = value <= c.TT_SYNC_MAX or value in (c.TT_EVENT_MANUFACTURER, c.TT_EVENT_PROFILE)
@@ -1005,7 +1094,7 @@ class BridgeEmulator:
             return 0
         # mapping parameter
         if not cob_now & c.PDO_COB_INVALID:
-            return c.ABORT_UNSUPPORTED_ACCESS        # destroy the PDO (COB-ID bit 31) before remapping
+            return c.ABORT_UNSUPPORTED_ACCESS  # destroy the PDO (COB-ID bit 31) before remapping
         allowed = _RX_OBJECTS if is_rpdo else _TX_OBJECTS
         if sub == 0:
             if value > 8:
@@ -1018,7 +1107,7 @@ class BridgeEmulator:
                 total += od[(index, s)] & 0xFF
             return c.ABORT_PDO_LENGTH if total > 64 else 0
         if od[(index, 0)] != 0:
-            return c.ABORT_UNSUPPORTED_ACCESS        # set sub 0 to 0 before changing the entries
+            return c.ABORT_UNSUPPORTED_ACCESS  # set sub 0 to 0 before changing the entries
         return self._check_map_entry(value, allowed) if value else 0
 
     def _check_map_entry(self, value: int, allowed: tuple[int, ...]) -> int:

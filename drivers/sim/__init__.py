@@ -6,7 +6,23 @@ Public API: ``SimParams`` (config ``[sim]``), ``SimDriver(params, robot, rate_hz
 
 from sepa.drivers.sim.driver import ActuatorState, SimDriver
 from sepa.drivers.sim.faults import FAULT_KINDS
-from sepa.drivers.sim.params import AmplifierParams, ChannelMap, FrictionParams, IdealTorqueParams, SensorParams, SimParams
+from sepa.drivers.sim.params import (
+    AmplifierParams,
+    ChannelMap,
+    FrictionParams,
+    IdealTorqueParams,
+    SensorParams,
+    SimParams,
+)
 
-__all__ = ["ActuatorState", "AmplifierParams", "ChannelMap", "FAULT_KINDS", "FrictionParams", "IdealTorqueParams",
-           "SensorParams", "SimDriver", "SimParams"]
+__all__ = [
+    "ActuatorState",
+    "AmplifierParams",
+    "ChannelMap",
+    "FAULT_KINDS",
+    "FrictionParams",
+    "IdealTorqueParams",
+    "SensorParams",
+    "SimDriver",
+    "SimParams",
+]

@@ -29,9 +29,9 @@ class AnalogLowPass:
             raise ValueError(f"analogue filter cut-off must be a positive finite frequency, got {cutoff_hz!r} Hz")
         self.cutoff_hz = float(cutoff_hz)
         self.tau_s = 1.0 / (2.0 * math.pi * self.cutoff_hz)
-        self.y = 0.0       # output, V
-        self._u = 0.0      # input at the end of the last step, V
-        self._h = -1.0     # step of the cached decay factor, s
+        self.y = 0.0  # output, V
+        self._u = 0.0  # input at the end of the last step, V
+        self._h = -1.0  # step of the cached decay factor, s
         self._a = 0.0
 
     def reset(self, u_volts: float) -> None:

@@ -19,11 +19,11 @@ from __future__ import annotations
 import math
 import random
 
+# the D/A code maths of a ±10 V 12-bit card is written once, in the card's codes (NaN → the 0 V code)
+from sepa.drivers.ad512.codes import dac_code, dac_volts  # noqa: F401 - re-exported for the simulator
 from sepa.drivers.sim.analog import AnalogLowPass
 from sepa.drivers.sim.faults import N_ANALOG_INPUTS, SensorEffects
 from sepa.drivers.sim.params import AmplifierParams, AnalogFilterParams, ChannelMap, IdealTorqueParams, SensorParams
-# the D/A code maths of a ±10 V 12-bit card is written once, in the card's codes (NaN → the 0 V code)
-from sepa.drivers.ad512.codes import dac_code, dac_volts  # noqa: F401 - re-exported for the simulator
 
 #: Card range, V (±10 V ↦ ±1 card unit).
 FULL_SCALE_V = 10.0
@@ -57,9 +57,9 @@ class Amplifier:
         self.continuous_a = p.continuous_current_a
         self.foldback = p.continuous_limit == "foldback"
         self.tau_s = p.thermal_time_constant_s
-        self.release_a2 = p.foldback_release_fraction * self.continuous_a ** 2
-        self.trip_a2 = self.continuous_a ** 2
-        self.thermal_a2 = 0.0     # low-passed I², A²
+        self.release_a2 = p.foldback_release_fraction * self.continuous_a**2
+        self.trip_a2 = self.continuous_a**2
+        self.thermal_a2 = 0.0  # low-passed I², A²
         self.folded = False
 
     @property
@@ -124,8 +124,9 @@ def make_actuator(p):
 class SensorChain:
     """Potentiometers, tachometers and the A/D of the card: true state → 8 channel voltages."""
 
-    def __init__(self, sensors: SensorParams, channels: ChannelMap, seed: int,
-                 analog: AnalogFilterParams | None = None):
+    def __init__(
+        self, sensors: SensorParams, channels: ChannelMap, seed: int, analog: AnalogFilterParams | None = None
+    ):
         self.pot_ch = channels.pot_ai
         self.tach_ch = channels.tach_ai
         self.pot_gain = sensors.pot_rad_per_v
@@ -140,7 +141,7 @@ class SensorChain:
         self.sigma = sigma
         self.adc_noise_v = sensors.adc_noise_v
         self.noisy = any(s > 0.0 for s in sigma)
-        self._rng = random.Random(seed)                  # the sensors' own noise
+        self._rng = random.Random(seed)  # the sensors' own noise
         self._burst_rng = random.Random(f"sim-noise-burst-{seed}")  # fault noise, a separate stream
         # analogue low-pass per sensor (None: unfiltered): [pot1, pot2], [tach1, tach2]
         analog = analog or AnalogFilterParams()
@@ -188,7 +189,7 @@ class SensorChain:
         volts[self.pot_ch[1]] = self.pot_volts(1, q2)
         volts[self.tach_ch[0]] = v1 / self.tach_gain[0]
         volts[self.tach_ch[1]] = v2 / self.tach_gain[1]
-        if self.pot_filters:      # the analogue filter's output is what reaches the A/D
+        if self.pot_filters:  # the analogue filter's output is what reaches the A/D
             volts[self.pot_ch[0]] = self.pot_filters[0].y
             volts[self.pot_ch[1]] = self.pot_filters[1].y
         if self.tach_filters:
@@ -197,7 +198,7 @@ class SensorChain:
         if self.noisy:
             gauss = self._rng.gauss
             sigma = self.sigma
-            for ch in range(N_ANALOG_INPUTS):   # always one draw per channel: streams stay aligned
+            for ch in range(N_ANALOG_INPUTS):  # always one draw per channel: streams stay aligned
                 volts[ch] += gauss(0.0, 1.0) * sigma[ch]
         if eff.any_channel:
             burst = self._burst_rng.gauss

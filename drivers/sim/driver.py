@@ -29,19 +29,19 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from sepa.robots import RobotModel
 from sepa.drivers.base import (
-    clamp_card_units,
     DaqDriver,
     DriverConfigError,
     DriverDisconnected,
     DriverTimeout,
     InputSample,
+    clamp_card_units,
 )
-from sepa.drivers.sim.card import (FULL_SCALE_V, N_ANALOG_INPUTS, SensorChain, dac_code, dac_volts, make_actuator)
+from sepa.drivers.sim.card import FULL_SCALE_V, N_ANALOG_INPUTS, SensorChain, dac_code, dac_volts, make_actuator
 from sepa.drivers.sim.faults import FaultSchedule, check_fault_channels, parse_fault
 from sepa.drivers.sim.params import SimParams
 from sepa.drivers.sim.plant import make_plant
+from sepa.robots import RobotModel
 
 
 @dataclass(frozen=True)
@@ -83,8 +83,9 @@ class SimDriver(DaqDriver):
     name = "sim"
     n_analog_inputs = N_ANALOG_INPUTS
 
-    def __init__(self, params: SimParams, robot: RobotModel, rate_hz: float, clock=time.monotonic,
-                 card_watchdog: bool = True):
+    def __init__(
+        self, params: SimParams, robot: RobotModel, rate_hz: float, clock=time.monotonic, card_watchdog: bool = True
+    ):
         """``clock``: the realtime time base, s (``time.monotonic``; a test may give a simulated one).
         ``card_watchdog``: this simulated card's own output watchdog (``sim.output_watchdog_s``); an
         emulated card (AD512, CAN bridge) that drives this simulator as its plant has its own, and
@@ -98,11 +99,15 @@ class SimDriver(DaqDriver):
         self.period_s = 1.0 / self.rate_hz
         self._realtime = params.time_base == "realtime"
         if params.actuation_delay_s >= self.period_s:
-            raise DriverConfigError(f"sim.actuation_delay_s = {params.actuation_delay_s} s must be below one period "
-                              f"({self.period_s} s at {self.rate_hz:g} Hz)")
+            raise DriverConfigError(
+                f"sim.actuation_delay_s = {params.actuation_delay_s} s must be below one period "
+                f"({self.period_s} s at {self.rate_hz:g} Hz)"
+            )
         if card_watchdog and params.output_watchdog_s < 2.0 * self.period_s:
-            raise DriverConfigError(f"sim.output_watchdog_s = {params.output_watchdog_s} s must be at least two "
-                              f"periods ({2.0 * self.period_s:g} s at {self.rate_hz:g} Hz), else it expires between writes")
+            raise DriverConfigError(
+                f"sim.output_watchdog_s = {params.output_watchdog_s} s must be at least two "
+                f"periods ({2.0 * self.period_s:g} s at {self.rate_hz:g} Hz), else it expires between writes"
+            )
         n = robot.n_motors
         self.n_analog_outputs = n
         try:
@@ -123,13 +128,21 @@ class SimDriver(DaqDriver):
         self._payload_kg = params.payload_kg
         fr = params.friction
         try:
-            self._plant = make_plant(self._base_model.with_tip_payload(self._payload_kg), self._rotor_matrix,
-                                     fr.static_nm, fr.kinetic, fr.viscous_nms, params.initial_q_rad,
-                                     params.initial_qd_rad_s, params.integrator_step_s, effects=params.effects)
-        except ValueError as exc:   # e.g. sim.effects that do not fit this robot
+            self._plant = make_plant(
+                self._base_model.with_tip_payload(self._payload_kg),
+                self._rotor_matrix,
+                fr.static_nm,
+                fr.kinetic,
+                fr.viscous_nms,
+                params.initial_q_rad,
+                params.initial_qd_rad_s,
+                params.integrator_step_s,
+                effects=params.effects,
+            )
+        except ValueError as exc:  # e.g. sim.effects that do not fit this robot
             raise DriverConfigError(f"sim: {exc}") from None
         self._sensors = SensorChain(params.sensors, params.channels, params.seed, params.analog_filters)
-        self._sensors.attach(self._plant)   # analogue filters, advanced with the plant (issue 14)
+        self._sensors.attach(self._plant)  # analogue filters, advanced with the plant (issue 14)
         self._quantise = params.sensors.quantise
         self._faults = FaultSchedule(params.faults)
         self._t = 0.0
@@ -147,8 +160,8 @@ class SimDriver(DaqDriver):
         # time and sampling
         self._k = 0
         self._t = 0.0
-        self._tp = 0.0                 # simulated time the plant has been integrated to, s
-        self._last_write_tp = 0.0      # plant time of the last write (the output watchdog's start), s
+        self._tp = 0.0  # simulated time the plant has been integrated to, s
+        self._last_write_tp = 0.0  # plant time of the last write (the output watchdog's start), s
         self._watchdog_s = params.output_watchdog_s if card_watchdog else math.inf
         self._watchdog_expired = False
         #: times the output watchdog zeroed the outputs (no write for sim.output_watchdog_s)
@@ -182,7 +195,7 @@ class SimDriver(DaqDriver):
         if self._realtime:
             self._advance_to_now()
         elif self._last_op == "read":
-            self._advance_period()          # this cycle's write was skipped: outputs held
+            self._advance_period()  # this cycle's write was skipped: outputs held
         self._last_op = "read"
         t = self._t
         eff = self._faults.sensor_effects(t)
@@ -208,12 +221,16 @@ class SimDriver(DaqDriver):
         self._check_open()
         values = np.asarray(card_units, dtype=float).ravel().tolist()
         if len(values) != self.n_analog_outputs:
-            raise DriverConfigError(f"sim: write got {len(values)} analog outputs, the card has {self.n_analog_outputs}")
+            raise DriverConfigError(
+                f"sim: write got {len(values)} analog outputs, the card has {self.n_analog_outputs}"
+            )
         if self._realtime:
             self._advance_to_now()
         if self._faults.write_timeout(self._t):
             self.stats.timeouts += 1
-            raise DriverTimeout(f"sim: the card did not acknowledge the write at t = {self._t:.6f} s (write_timeout fault)")
+            raise DriverTimeout(
+                f"sim: the card did not acknowledge the write at t = {self._t:.6f} s (write_timeout fault)"
+            )
         delay = self.params.actuation_delay_s
         if delay > 0.0 and not self._realtime:
             self._integrate(delay)  # the previous outputs act until this cycle's are latched
@@ -265,8 +282,10 @@ class SimDriver(DaqDriver):
 
     def _check_output_channel(self, fault, where: str) -> None:
         if fault.kind in ("output_reversed", "output_dead") and fault.channel >= self.n_analog_outputs:
-            raise DriverConfigError(f"{where}.channel: {fault.kind} needs an analog-output channel 0 … "
-                              f"{self.n_analog_outputs - 1} (one per motor), got {fault.channel}")
+            raise DriverConfigError(
+                f"{where}.channel: {fault.kind} needs an analog-output channel 0 … "
+                f"{self.n_analog_outputs - 1} (one per motor), got {fault.channel}"
+            )
 
     def clear_faults(self) -> None:
         """Remove every fault, scheduled or injected (the payload returns to sim.payload_kg)."""
@@ -330,13 +349,17 @@ class SimDriver(DaqDriver):
         return ActuatorState(
             requested_units=tuple(self._requested[a] for a in self._motor_ao),
             clamped=tuple(self._clamped[a] for a in self._motor_ao),
-            dac_codes=tuple(o[0] for o in out), dac_volts=tuple(o[1] for o in out),
-            currents_a=tuple(o[2] for o in out), motor_torques_nm=tuple(o[3] for o in out),
+            dac_codes=tuple(o[0] for o in out),
+            dac_volts=tuple(o[1] for o in out),
+            currents_a=tuple(o[2] for o in out),
+            motor_torques_nm=tuple(o[3] for o in out),
             saturated=tuple(o[4] for o in out),
             current_limit_a=tuple(a.limit_a for a in self._actuators),
             folded_back=tuple(a.folded for a in self._actuators),
             thermal_a2=tuple(a.thermal_a2 for a in self._actuators),
-            generalized_torques_nm=(g1, g2), disturbance_nm=self._dist, drive_enable=self._enable,
+            generalized_torques_nm=(g1, g2),
+            disturbance_nm=self._dist,
+            drive_enable=self._enable,
         )
 
     # --- internals ---------------------------------------------------------------------------

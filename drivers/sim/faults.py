@@ -36,8 +36,18 @@ from pydantic import BaseModel, ConfigDict, Field, TypeAdapter, model_validator
 #: Number of analog-input channels of the simulated card.
 N_ANALOG_INPUTS = 8
 
-FAULT_KINDS = ("stale", "open_wiper", "open_tach", "noise_burst", "read_timeout", "write_timeout",
-               "disturbance", "payload", "output_reversed", "output_dead")
+FAULT_KINDS = (
+    "stale",
+    "open_wiper",
+    "open_tach",
+    "noise_burst",
+    "read_timeout",
+    "write_timeout",
+    "disturbance",
+    "payload",
+    "output_reversed",
+    "output_dead",
+)
 
 #: Largest analog-output channel number of the simulated card (motors A, B, C).
 MAX_ANALOG_OUTPUT = 2
@@ -132,8 +142,18 @@ class OutputDeadFault(_FaultBase):
 
 
 FaultSpec = Annotated[
-    Union[StaleFault, OpenWiperFault, OpenTachFault, NoiseBurstFault, ReadTimeoutFault, WriteTimeoutFault,
-          DisturbanceFault, PayloadFault, OutputReversedFault, OutputDeadFault],
+    Union[
+        StaleFault,
+        OpenWiperFault,
+        OpenTachFault,
+        NoiseBurstFault,
+        ReadTimeoutFault,
+        WriteTimeoutFault,
+        DisturbanceFault,
+        PayloadFault,
+        OutputReversedFault,
+        OutputDeadFault,
+    ],
     Field(discriminator="kind"),
 ]
 
@@ -148,7 +168,9 @@ def parse_fault(data: dict) -> _FaultBase:
 def check_fault_channels(fault: _FaultBase, pot_ai: tuple[int, int], tach_ai: tuple[int, int], where: str) -> None:
     """Refuse a sensor fault whose channel is not a channel of the right sensor. Raises ValueError."""
     if isinstance(fault, OpenWiperFault) and fault.channel not in pot_ai:
-        raise ValueError(f"{where}.channel: open_wiper needs a potentiometer channel {list(pot_ai)}, got {fault.channel}")
+        raise ValueError(
+            f"{where}.channel: open_wiper needs a potentiometer channel {list(pot_ai)}, got {fault.channel}"
+        )
     if isinstance(fault, OpenTachFault) and fault.channel not in tach_ai:
         raise ValueError(f"{where}.channel: open_tach needs a tachometer channel {list(tach_ai)}, got {fault.channel}")
 

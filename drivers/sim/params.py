@@ -30,15 +30,15 @@ RIG_POT_CENTER_RAD = (math.pi / 2.0, math.pi)
 RIG_TACH_RAD_S_PER_V = 7.48
 
 #: Bounds on the simulated truth: far beyond any rig, small enough that the plant stays finite.
-MAX_FRICTION = 1000.0              # N·m, N·m·s/rad
-MAX_NOISE_V = 10.0                 # V RMS: the whole ±10 V range
+MAX_FRICTION = 1000.0  # N·m, N·m·s/rad
+MAX_NOISE_V = 10.0  # V RMS: the whole ±10 V range
 MAX_PAYLOAD_KG = 1000.0
 MAX_ROTOR_INERTIA_KGM2 = 10.0
-MAX_DISTURBANCE_NM = 1000.0        # external torque of a 'disturbance' fault, N·m
+MAX_DISTURBANCE_NM = 1000.0  # external torque of a 'disturbance' fault, N·m
 
 
 def _finite(values, what: str):
-    for v in (values if isinstance(values, (tuple, list)) else (values,)):
+    for v in values if isinstance(values, (tuple, list)) else (values,):
         if not math.isfinite(v):
             raise ValueError(f"{what} must be finite, got {v}")
     return values
@@ -70,8 +70,12 @@ class FrictionParams(BaseModel):
 
     model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
 
-    static_nm: tuple[float, float] = Field(RIG_STATIC_FRICTION_NM, description="breakaway (static) friction per joint, N·m")
-    kinetic_nm: tuple[float, float] | None = Field(None, description="kinetic Coulomb friction per joint, N·m; default = static_nm")
+    static_nm: tuple[float, float] = Field(
+        RIG_STATIC_FRICTION_NM, description="breakaway (static) friction per joint, N·m"
+    )
+    kinetic_nm: tuple[float, float] | None = Field(
+        None, description="kinetic Coulomb friction per joint, N·m; default = static_nm"
+    )
     viscous_nms: tuple[float, float] = Field(RIG_VISCOUS_NMS, description="viscous friction per joint, N·m·s/rad")
 
     @model_validator(mode="after")
@@ -85,7 +89,9 @@ class FrictionParams(BaseModel):
                 raise ValueError(f"{name} must be within 0…{MAX_FRICTION:g} per joint, got {list(vals)}")
         for j, (fk, fs) in enumerate(zip(self.kinetic, self.static_nm)):
             if fk > fs:
-                raise ValueError(f"kinetic_nm[{j}] = {fk} N·m exceeds static_nm[{j}] = {fs} N·m (kinetic friction cannot exceed breakaway)")
+                raise ValueError(
+                    f"kinetic_nm[{j}] = {fk} N·m exceeds static_nm[{j}] = {fs} N·m (kinetic friction cannot exceed breakaway)"
+                )
         return self
 
     @property
@@ -110,19 +116,31 @@ class AmplifierParams(BaseModel):
 
     kind: Literal["amplifier"] = "amplifier"
     ka_a_per_v: float = Field(RIG_KA_A_PER_V, ge=1e-3, le=100.0, description="transconductance, A/V, 0.001…100")
-    kt_nm_per_a: float = Field(RIG_KT_NM_PER_A, ge=1e-4, le=100.0, description="motor torque constant, N·m/A, 0.0001…100")
-    peak_current_a: float = Field(RIG_PEAK_CURRENT_A, ge=1e-3, le=1000.0, description="peak current limit, A, 0.001…1000")
+    kt_nm_per_a: float = Field(
+        RIG_KT_NM_PER_A, ge=1e-4, le=100.0, description="motor torque constant, N·m/A, 0.0001…100"
+    )
+    peak_current_a: float = Field(
+        RIG_PEAK_CURRENT_A, ge=1e-3, le=1000.0, description="peak current limit, A, 0.001…1000"
+    )
     continuous_current_a: float = Field(
-        RIG_CONTINUOUS_CURRENT_A, ge=1e-3, le=1000.0, description="continuous (mean) current limit, A, 0.001…1000")
-    continuous_limit: Literal["foldback", "none"] = Field("foldback", description="continuous-current policy (i²t foldback or none)")
+        RIG_CONTINUOUS_CURRENT_A, ge=1e-3, le=1000.0, description="continuous (mean) current limit, A, 0.001…1000"
+    )
+    continuous_limit: Literal["foldback", "none"] = Field(
+        "foldback", description="continuous-current policy (i²t foldback or none)"
+    )
     thermal_time_constant_s: float = Field(
-        10.0, ge=1e-3, le=1e5, description="i²t thermal time constant, s, 0.001…100000")
-    foldback_release_fraction: float = Field(0.9, gt=0, lt=1, description="foldback releases when x < this × continuous², 1")
+        10.0, ge=1e-3, le=1e5, description="i²t thermal time constant, s, 0.001…100000"
+    )
+    foldback_release_fraction: float = Field(
+        0.9, gt=0, lt=1, description="foldback releases when x < this × continuous², 1"
+    )
 
     @model_validator(mode="after")
     def _limits(self) -> "AmplifierParams":
         if self.continuous_current_a > self.peak_current_a:
-            raise ValueError(f"continuous_current_a ({self.continuous_current_a} A) exceeds peak_current_a ({self.peak_current_a} A)")
+            raise ValueError(
+                f"continuous_current_a ({self.continuous_current_a} A) exceeds peak_current_a ({self.peak_current_a} A)"
+            )
         return self
 
 
@@ -159,14 +177,22 @@ class SensorParams(BaseModel):
 
     model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
 
-    pot_rad_per_v: tuple[float, float] = Field((RIG_POT_RAD_PER_V,) * 2, description="potentiometer gain per channel, rad/V")
+    pot_rad_per_v: tuple[float, float] = Field(
+        (RIG_POT_RAD_PER_V,) * 2, description="potentiometer gain per channel, rad/V"
+    )
     pot_center_rad: tuple[float, float] = Field(RIG_POT_CENTER_RAD, description="angle read as 0 V per channel, rad")
-    tach_rad_s_per_v: tuple[float, float] = Field((RIG_TACH_RAD_S_PER_V,) * 2, description="tachometer gain per channel, rad/s per V")
-    pot_noise_v: float = Field(0.002, ge=0, le=MAX_NOISE_V, description=f"potentiometer noise, V RMS, 0…{MAX_NOISE_V:g}")
+    tach_rad_s_per_v: tuple[float, float] = Field(
+        (RIG_TACH_RAD_S_PER_V,) * 2, description="tachometer gain per channel, rad/s per V"
+    )
+    pot_noise_v: float = Field(
+        0.002, ge=0, le=MAX_NOISE_V, description=f"potentiometer noise, V RMS, 0…{MAX_NOISE_V:g}"
+    )
     tach_noise_v: float = Field(
-        0.03, ge=0, le=MAX_NOISE_V, description=f"tachometer noise (amplifier PWM pickup), V RMS, 0…{MAX_NOISE_V:g}")
+        0.03, ge=0, le=MAX_NOISE_V, description=f"tachometer noise (amplifier PWM pickup), V RMS, 0…{MAX_NOISE_V:g}"
+    )
     adc_noise_v: float = Field(
-        0.001, ge=0, le=MAX_NOISE_V, description=f"A/D noise floor on unused and open inputs, V RMS, 0…{MAX_NOISE_V:g}")
+        0.001, ge=0, le=MAX_NOISE_V, description=f"A/D noise floor on unused and open inputs, V RMS, 0…{MAX_NOISE_V:g}"
+    )
     quantise: bool = Field(True, description="12-bit quantisation of the A/D (±10 V) and D/A")
 
     @field_validator("pot_rad_per_v", "tach_rad_s_per_v")
@@ -193,7 +219,9 @@ class ChannelMap(BaseModel):
 
     pot_ai: tuple[int, int] = Field((0, 1), description="analog inputs of potentiometers 1, 2")
     tach_ai: tuple[int, int] = Field((2, 3), description="analog inputs of tachometers 1, 2")
-    motor_ao: tuple[int, ...] | None = Field(None, description="analog output driving motor A, B[, C]; default 0, 1[, 2]")
+    motor_ao: tuple[int, ...] | None = Field(
+        None, description="analog output driving motor A, B[, C]; default 0, 1[, 2]"
+    )
     drive_enable_bit: int = Field(0, ge=0, le=7, description="digital-output bit of the drive enable")
 
     @model_validator(mode="after")
@@ -204,7 +232,9 @@ class ChannelMap(BaseModel):
                 if not 0 <= ch < N_ANALOG_INPUTS:
                     raise ValueError(f"{name}: channel {ch} is not an analog input 0…{N_ANALOG_INPUTS - 1}")
         if len(set(used)) != len(used):
-            raise ValueError(f"pot_ai {list(self.pot_ai)} and tach_ai {list(self.tach_ai)} must be four distinct channels")
+            raise ValueError(
+                f"pot_ai {list(self.pot_ai)} and tach_ai {list(self.tach_ai)} must be four distinct channels"
+            )
         if self.motor_ao is not None and sorted(self.motor_ao) != list(range(len(self.motor_ao))):
             raise ValueError(f"motor_ao {list(self.motor_ao)} must be a permutation of 0…{len(self.motor_ao) - 1}")
         return self
@@ -222,8 +252,12 @@ class AnalogFilterParams(BaseModel):
 
     model_config = ConfigDict(extra="forbid", frozen=True)
 
-    pot_cutoff_hz: tuple[float, float] | None = Field(None, description="cut-off per potentiometer channel, Hz (none: unfiltered)")
-    tach_cutoff_hz: tuple[float, float] | None = Field(None, description="cut-off per tachometer channel, Hz (none: unfiltered)")
+    pot_cutoff_hz: tuple[float, float] | None = Field(
+        None, description="cut-off per potentiometer channel, Hz (none: unfiltered)"
+    )
+    tach_cutoff_hz: tuple[float, float] | None = Field(
+        None, description="cut-off per tachometer channel, Hz (none: unfiltered)"
+    )
 
     @field_validator("pot_cutoff_hz", "tach_cutoff_hz")
     @classmethod
@@ -272,9 +306,13 @@ class UnactuatedFrictionParams(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True)
 
     static_nm: float = Field(0.0, ge=0, description="breakaway friction on θ2 − θ1, N·m")
-    kinetic_nm: float | None = Field(None, ge=0, description="kinetic Coulomb friction on θ2 − θ1, N·m; default = static_nm")
+    kinetic_nm: float | None = Field(
+        None, ge=0, description="kinetic Coulomb friction on θ2 − θ1, N·m; default = static_nm"
+    )
     viscous_nms: float = Field(0.0, ge=0, description="viscous friction on θ2 − θ1, N·m·s/rad")
-    split: bool = Field(True, description="take the static/kinetic part out of the per-joint friction (breakaway readings unchanged)")
+    split: bool = Field(
+        True, description="take the static/kinetic part out of the per-joint friction (breakaway readings unchanged)"
+    )
 
     @property
     def kinetic(self) -> float:
@@ -299,7 +337,9 @@ class PlantEffectsParams(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True)
 
     current_time_constant_s: float = Field(0.0, ge=0, le=0.01, description="amplifier current-loop lag, s (0: none)")
-    compliance: ComplianceParams | None = Field(None, description="spring–damper between rotor and link per drive (none: rigid)")
+    compliance: ComplianceParams | None = Field(
+        None, description="spring–damper between rotor and link per drive (none: rigid)"
+    )
     unactuated_friction: UnactuatedFrictionParams = Field(default_factory=UnactuatedFrictionParams)
 
 
@@ -315,36 +355,57 @@ class SimParams(BaseModel):
 
     model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
 
-    ideal: bool = Field(False, description="defaults for an ideal plant: no rotor inertia, friction, noise, quantisation")
-    initial_q_rad: tuple[float, float] = Field((math.pi / 4.0, 3.0 * math.pi / 4.0), description="initial joint angles, rad")
+    ideal: bool = Field(
+        False, description="defaults for an ideal plant: no rotor inertia, friction, noise, quantisation"
+    )
+    initial_q_rad: tuple[float, float] = Field(
+        (math.pi / 4.0, 3.0 * math.pi / 4.0), description="initial joint angles, rad"
+    )
     initial_qd_rad_s: tuple[float, float] = Field((0.0, 0.0), description="initial joint rates, rad/s")
     seed: int = Field(0, ge=0, le=(1 << 63) - 1, description="seed of the sensor-noise generators, 0…2⁶³−1")
-    time_base: Literal["lockstep", "realtime"] = Field("lockstep", description="lockstep: one period per write; realtime: follows time.monotonic()")
+    time_base: Literal["lockstep", "realtime"] = Field(
+        "lockstep", description="lockstep: one period per write; realtime: follows time.monotonic()"
+    )
     integrator_step_s: float = Field(
-        2.5e-4, ge=1e-6, le=0.01, description="largest RK4 substep, s, 1e-6…0.01 (smaller only costs time)")
+        2.5e-4, ge=1e-6, le=0.01, description="largest RK4 substep, s, 1e-6…0.01 (smaller only costs time)"
+    )
     actuation_delay_s: float = Field(
-        0.0, ge=0, le=1.0, description="lockstep: time from a cycle's sample to its outputs taking effect (the computer's "
-        "compute and D/A latency), s; the previous outputs hold until then. Must be below one period")
+        0.0,
+        ge=0,
+        le=1.0,
+        description="lockstep: time from a cycle's sample to its outputs taking effect (the computer's "
+        "compute and D/A latency), s; the previous outputs hold until then. Must be below one period",
+    )
     rotor_inertia_kgm2: float | tuple[float, ...] = Field(
-        RIG_ROTOR_INERTIA_KGM2, description="rotor inertia per motor (one value for all, or one per motor), kg·m²")
+        RIG_ROTOR_INERTIA_KGM2, description="rotor inertia per motor (one value for all, or one per motor), kg·m²"
+    )
     friction: FrictionParams = Field(default_factory=FrictionParams, description="joint friction (stick–slip)")
     actuators: ActuatorParams | tuple[ActuatorParams, ...] = Field(
-        default_factory=AmplifierParams, description="actuator per output channel (one for all, or one per motor)")
+        default_factory=AmplifierParams, description="actuator per output channel (one for all, or one per motor)"
+    )
     sensors: SensorParams = Field(default_factory=SensorParams)
     channels: ChannelMap = Field(default_factory=ChannelMap)
     faults: tuple[FaultSpec, ...] = Field((), description="scheduled fault injections")
     payload_kg: float = Field(
-        0.0, ge=0, le=MAX_PAYLOAD_KG,
-        description=f"true point payload at the tip (added to the robot model's own), kg, 0…{MAX_PAYLOAD_KG:g}")
+        0.0,
+        ge=0,
+        le=MAX_PAYLOAD_KG,
+        description=f"true point payload at the tip (added to the robot model's own), kg, 0…{MAX_PAYLOAD_KG:g}",
+    )
     output_watchdog_s: float = Field(
-        0.05, gt=0, le=10.0,
+        0.05,
+        gt=0,
+        le=10.0,
         description="the card's output watchdog, as the AD512's: when no write came for this long (simulated time), "
-        "every output goes to 0 V and drive enable low until the next write, s")
+        "every output goes to 0 V and drive enable low until the next write, s",
+    )
     # --- issue 14: the source's analogue filters and the plant effects it named (all off by default) ---
     analog_filters: AnalogFilterParams = Field(
-        default_factory=AnalogFilterParams, description="first-order analogue low-pass filters ahead of the A/D")
+        default_factory=AnalogFilterParams, description="first-order analogue low-pass filters ahead of the A/D"
+    )
     effects: PlantEffectsParams = Field(
-        default_factory=PlantEffectsParams, description="plant effects the source named but did not size (all off)")
+        default_factory=PlantEffectsParams, description="plant effects the source named but did not size (all off)"
+    )
 
     @model_validator(mode="before")
     @classmethod
@@ -364,10 +425,14 @@ class SimParams(BaseModel):
         _finite(self.initial_qd_rad_s, "initial_qd_rad_s")
         rotor = self.rotor_inertia_kgm2 if isinstance(self.rotor_inertia_kgm2, tuple) else (self.rotor_inertia_kgm2,)
         if not rotor or any(not math.isfinite(j) or not 0.0 <= j <= MAX_ROTOR_INERTIA_KGM2 for j in rotor):
-            raise ValueError(f"rotor_inertia_kgm2 must be within 0…{MAX_ROTOR_INERTIA_KGM2:g} kg·m² per motor, "
-                             f"got {self.rotor_inertia_kgm2}")
-        for name, values, bound in (("initial_q_rad", self.initial_q_rad, 100.0),
-                                    ("initial_qd_rad_s", self.initial_qd_rad_s, 1000.0)):
+            raise ValueError(
+                f"rotor_inertia_kgm2 must be within 0…{MAX_ROTOR_INERTIA_KGM2:g} kg·m² per motor, "
+                f"got {self.rotor_inertia_kgm2}"
+            )
+        for name, values, bound in (
+            ("initial_q_rad", self.initial_q_rad, 100.0),
+            ("initial_qd_rad_s", self.initial_qd_rad_s, 1000.0),
+        ):
             if any(abs(v) > bound for v in values):
                 raise ValueError(f"{name} must be within ±{bound:g} per joint, got {list(values)}")
         for i, fault in enumerate(self.faults):
@@ -381,7 +446,9 @@ class SimParams(BaseModel):
         if not isinstance(self.rotor_inertia_kgm2, tuple):
             return (float(self.rotor_inertia_kgm2),) * n_motors
         if len(self.rotor_inertia_kgm2) != n_motors:
-            raise ValueError(f"sim.rotor_inertia_kgm2 has {len(self.rotor_inertia_kgm2)} values, the robot has {n_motors} motors")
+            raise ValueError(
+                f"sim.rotor_inertia_kgm2 has {len(self.rotor_inertia_kgm2)} values, the robot has {n_motors} motors"
+            )
         return self.rotor_inertia_kgm2
 
     def actuator_list(self, n_motors: int) -> tuple:

@@ -70,9 +70,18 @@ class Plant:
     ``rotor_kgm2`` the reflected rotor inertia (R11, R12, R22); friction tuples per coordinate.
     """
 
-    def __init__(self, model, rotor_kgm2: tuple[float, float, float], static_nm: tuple[float, float],
-                 kinetic_nm: tuple[float, float], viscous_nms: tuple[float, float],
-                 q_rad: tuple[float, float], qd_rad_s: tuple[float, float], max_step_s: float, effects=None):
+    def __init__(
+        self,
+        model,
+        rotor_kgm2: tuple[float, float, float],
+        static_nm: tuple[float, float],
+        kinetic_nm: tuple[float, float],
+        viscous_nms: tuple[float, float],
+        q_rad: tuple[float, float],
+        qd_rad_s: tuple[float, float],
+        max_step_s: float,
+        effects=None,
+    ):
         """``effects``: a ``sepa.drivers.sim.params.PlantEffectsParams`` (None: none; see ``_setup_effects``)."""
         if not max_step_s > 0.0:
             raise ValueError(f"max_step_s must be > 0, got {max_step_s}")
@@ -83,7 +92,7 @@ class Plant:
         if effects is not None:
             self._drive = DriveDynamics.build(effects, (self._r11, self._r12, self._r22), q_rad, qd_rad_s)
             if self._drive is not None and self._drive.compliant:
-                self._r11 = self._r12 = self._r22 = 0.0   # the rotors are their own bodies, behind the springs
+                self._r11 = self._r12 = self._r22 = 0.0  # the rotors are their own bodies, behind the springs
         self._fs = (float(static_nm[0]), float(static_nm[1]))
         self._fk = (float(kinetic_nm[0]), float(kinetic_nm[1]))
         self._b1, self._b2 = float(viscous_nms[0]), float(viscous_nms[1])
@@ -96,9 +105,9 @@ class Plant:
         self._st1 = self._st2 = False
         self._d1 = self._d2 = 0.0
         self._c1 = self._c2 = 0.0
-        self._k = (0.0, 0.0, 0.0, 0.0)   # right-hand side at the current state and mode
+        self._k = (0.0, 0.0, 0.0, 0.0)  # right-hand side at the current state and mode
         self._needs_resolve = True
-        self.events = 0                  # mode events handled so far (diagnostics)
+        self.events = 0  # mode events handled so far (diagnostics)
         self.set_model(model)
 
     # --- inputs ------------------------------------------------------------------------------
@@ -167,7 +176,7 @@ class Plant:
         if drive is None:
             self._prepare()
         for _ in range(n):
-            if drive is not None:   # the drives' torque over this substep, then the link under it
+            if drive is not None:  # the drives' torque over this substep, then the link under it
                 t1, t2 = drive.step(h, self.q1, self.q2, self.v1, self.v2)
                 if t1 != self.tau1 or t2 != self.tau2:
                     self.tau1, self.tau2 = t1, t2
@@ -220,8 +229,12 @@ class Plant:
         kd = self._eval(q1d, q2d, v1d, v2d)
         d1, d2 = kd[0], kd[1]
         h6 = h / 6.0
-        return (q1 + h6 * (v1 + 2.0 * (v1b + v1c) + v1d), q2 + h6 * (v2 + 2.0 * (v2b + v2c) + v2d),
-                v1 + h6 * (a1 + 2.0 * (b1 + c1) + d1), v2 + h6 * (a2 + 2.0 * (b2 + c2) + d2))
+        return (
+            q1 + h6 * (v1 + 2.0 * (v1b + v1c) + v1d),
+            q2 + h6 * (v2 + 2.0 * (v2b + v2c) + v2d),
+            v1 + h6 * (a1 + 2.0 * (b1 + c1) + d1),
+            v2 + h6 * (a2 + 2.0 * (b2 + c2) + d2),
+        )
 
     def _g_event(self, j: int, y, k) -> float | None:
         """Event function of joint j (>= 0 while its mode holds), or None if it has no events."""
@@ -247,7 +260,7 @@ class Plant:
             if not fired or handled >= MAX_EVENTS_PER_STEP:
                 self.q1, self.q2, self.v1, self.v2 = y1
                 self._k = k1
-                if fired:           # safety bound reached: accept the step, then fix the modes
+                if fired:  # safety bound reached: accept the step, then fix the modes
                     self._on_event()
                 return
             if len(fired) == 2:  # the earlier of the two by linear estimate
@@ -410,8 +423,8 @@ class DriveDynamics:
     def __init__(self, lag_s: float, rotor: tuple[float, float], stiffness, damping, q_rad, qd_rad_s):
         self.lag_s = float(lag_s)
         self.compliant = stiffness is not None
-        self.cmd = (0.0, 0.0)        # commanded motor torque (generalised), N·m
-        self.ext = (0.0, 0.0)        # external torque, N·m
+        self.cmd = (0.0, 0.0)  # commanded motor torque (generalised), N·m
+        self.ext = (0.0, 0.0)  # external torque, N·m
         self.delivered = [0.0, 0.0]  # motor torque after the current lag, N·m
         if self.compliant:
             self.J = (float(rotor[0]), float(rotor[1]))
@@ -430,11 +443,18 @@ class DriveDynamics:
         if effects.current_time_constant_s <= 0.0 and comp is None:
             return None
         if comp is not None and rotor_matrix[1] != 0.0:
-            raise ValueError("sim.effects.compliance is for one motor per coordinate (direct drive, the rig); "
-                             "this robot has a motor acting on both coordinates")
-        return cls(effects.current_time_constant_s, (rotor_matrix[0], rotor_matrix[2]),
-                   comp.stiffness_nm_per_rad if comp else None, comp.damping_nms_per_rad if comp else (0.0, 0.0),
-                   q_rad, qd_rad_s)
+            raise ValueError(
+                "sim.effects.compliance is for one motor per coordinate (direct drive, the rig); "
+                "this robot has a motor acting on both coordinates"
+            )
+        return cls(
+            effects.current_time_constant_s,
+            (rotor_matrix[0], rotor_matrix[2]),
+            comp.stiffness_nm_per_rad if comp else None,
+            comp.damping_nms_per_rad if comp else (0.0, 0.0),
+            q_rad,
+            qd_rad_s,
+        )
 
     def set_command(self, m1: float, m2: float, e1: float, e2: float) -> None:
         self.cmd = (m1, m2)
@@ -469,7 +489,7 @@ class DriveDynamics:
         def acc(t_in, th_, w_):
             return (torque - k * (th_ - (q0 + v * t_in)) - c * (w_ - v)) / J
 
-        spring = lambda t_in, th_, w_: k * (th_ - (q0 + v * t_in)) + c * (w_ - v)   # noqa: E731
+        spring = lambda t_in, th_, w_: k * (th_ - (q0 + v * t_in)) + c * (w_ - v)  # noqa: E731
         total = 0.5 * spring(0.0, th, w)
         tt = 0.0
         for i in range(n):
@@ -511,8 +531,10 @@ class PassiveFrictionPlant(Plant):
         if split:
             for j in (0, 1):
                 if fs_r > self._fs[j] or fk_r > self._fk[j]:
-                    raise ValueError(f"sim.effects.unactuated_friction ({fs_r:g} N·m static, {fk_r:g} kinetic) exceeds joint "
-                                     f"{j + 1}'s friction ({self._fs[j]:g}, {self._fk[j]:g} N·m) it is split from")
+                    raise ValueError(
+                        f"sim.effects.unactuated_friction ({fs_r:g} N·m static, {fk_r:g} kinetic) exceeds joint "
+                        f"{j + 1}'s friction ({self._fs[j]:g}, {self._fk[j]:g} N·m) it is split from"
+                    )
             self._fs = (self._fs[0] - fs_r, self._fs[1] - fs_r)
             self._fk = (self._fk[0] - fk_r, self._fk[1] - fk_r)
             self._has_friction = (self._fs[0] > 0.0, self._fs[1] > 0.0)
@@ -583,9 +605,11 @@ class PassiveFrictionPlant(Plant):
                     self._on_event()
                 return
             if len(fired) > 1:  # the earliest by linear estimate
-                def est(j):
+
+                def est(j, y0=y0, k0=k0, g1=g1):  # bound now: sorted at once, in this iteration
                     g0 = self._g_event(j, y0, k0) or 0.0
                     return g0 / (g0 - g1[j]) if g0 > g1[j] else 0.0
+
                 fired.sort(key=est)
             frac, ye, ke = self._locate3(fired[0], y0, k0, remaining, y1, k1)
             self.q1, self.q2, self.v1, self.v2 = ye
@@ -629,7 +653,7 @@ class PassiveFrictionPlant(Plant):
 
     def _resolve_modes(self) -> None:
         v1, v2 = self.v1, self.v2
-        sgn = lambda x: 1.0 if x > 0.0 else (-1.0 if x < 0.0 else 0.0)   # noqa: E731
+        sgn = lambda x: 1.0 if x > 0.0 else (-1.0 if x < 0.0 else 0.0)  # noqa: E731
         rest = [j for j in (0, 1) if self._has_friction[j] and ((self._st1, self._st2)[j] or (v1, v2)[j] == 0.0)]
         rel_rest = self._fsr > 0.0 and (self._str or (self._st1 and self._st2) or v1 == v2)
         # moving contacts slip with their speed's sign
@@ -668,7 +692,7 @@ class PassiveFrictionPlant(Plant):
 
         cands: list[tuple[set, dict]] = []
         if v1 == 0.0 and v2 == 0.0 and len(contacts) >= 2:
-            cands.append((set(contacts), {}))          # all held
+            cands.append((set(contacts), {}))  # all held
         for s in [set([c]) for c in contacts] + [set()]:
             free = [c for c in contacts if c not in s]
             for bits in range(1 << len(free)):
@@ -692,10 +716,23 @@ class PassiveFrictionPlant(Plant):
         self._k = self._eval(*y)
 
 
-def make_plant(model, rotor_kgm2, static_nm, kinetic_nm, viscous_nms, q_rad, qd_rad_s, max_step_s, effects=None) -> Plant:
+def make_plant(
+    model, rotor_kgm2, static_nm, kinetic_nm, viscous_nms, q_rad, qd_rad_s, max_step_s, effects=None
+) -> Plant:
     """The plant for the simulator's parameters: a PassiveFrictionPlant when the unactuated-joint friction is on."""
     uf = getattr(effects, "unactuated_friction", None)
     if uf is not None and (uf.static_nm > 0.0 or uf.viscous_nms > 0.0):
-        return PassiveFrictionPlant(model, rotor_kgm2, static_nm, kinetic_nm, viscous_nms, q_rad, qd_rad_s, max_step_s,
-                                    effects=effects, passive=(uf.static_nm, uf.kinetic, uf.viscous_nms), split=uf.split)
+        return PassiveFrictionPlant(
+            model,
+            rotor_kgm2,
+            static_nm,
+            kinetic_nm,
+            viscous_nms,
+            q_rad,
+            qd_rad_s,
+            max_step_s,
+            effects=effects,
+            passive=(uf.static_nm, uf.kinetic, uf.viscous_nms),
+            split=uf.split,
+        )
     return Plant(model, rotor_kgm2, static_nm, kinetic_nm, viscous_nms, q_rad, qd_rad_s, max_step_s, effects=effects)
