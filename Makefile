@@ -5,13 +5,13 @@ PY     := $(VENV)/bin/python
 SEPA   := $(VENV)/bin/sepa
 STAMP  := $(VENV)/.installed
 
-.PHONY: run test bench venv clean
+.PHONY: run test bench lint venv clean
 
 venv: $(STAMP)
 
 $(STAMP): pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
-	$(PY) -m pip install --quiet --disable-pip-version-check -e '.[test]'
+	$(PY) -m pip install --quiet --disable-pip-version-check -e '.[test,lint]'
 	touch $(STAMP)
 
 ## The main job on the embedded default: the simulated rig, a log written and summarised.
@@ -22,9 +22,18 @@ run: $(STAMP)
 test: $(STAMP)
 	$(PY) -m pytest
 
+## Lint, format check and type check (.ci/run runs it before the tests).
+TYPECHECK := build/typecheck
+lint: $(STAMP)
+	$(VENV)/bin/ruff check daemon drivers tests bench
+	$(VENV)/bin/ruff format --check daemon drivers tests bench
+	rm -rf $(TYPECHECK) && mkdir -p $(TYPECHECK)/sepa
+	cp -rs $(CURDIR)/daemon/. $(TYPECHECK)/sepa/ && ln -sfn $(CURDIR)/drivers $(TYPECHECK)/sepa/drivers
+	cd $(TYPECHECK) && $(CURDIR)/$(VENV)/bin/mypy --config-file $(CURDIR)/pyproject.toml -p sepa
+
 ## Benchmarks: timing is measured here, never asserted by unit tests.
 bench: $(STAMP)
 	$(PY) -m bench
 
 clean:
-	rm -rf $(VENV) logs out .pytest_cache
+	rm -rf $(VENV) logs out .pytest_cache build

@@ -32,6 +32,7 @@ from sepa.realtime import DeadlineSleeper, GcGuard
 from sepa.record_layout import CYCLE_N_VALUES, CYCLE_OFFSETS, N_AI, N_OUT
 from sepa.signals import SignalConditioner
 from sepa.states import DRIVING_STATES, STATE_CODES, State, check_transition
+from sepa.trajectories import Trajectory
 
 
 class SwitchRefused(SepaError):
@@ -55,7 +56,7 @@ class LoopCounters:
 class ActiveReference:
     """A trajectory placed on the loop's time axis: reference time = loop time − t0_s."""
 
-    trajectory: object
+    trajectory: Trajectory | None  #: None for a hold (hold_q set)
     t0_s: float
     name: str
     hold_q: np.ndarray | None = None  # when set, the reference is "hold here" (zero speed)
@@ -65,8 +66,23 @@ class ActiveReference:
             z = np.zeros(2)
             return self.hold_q, z, z, t_s - self.t0_s
         tr = t_s - self.t0_s
+        assert self.trajectory is not None  # a reference without hold_q has a trajectory
         q, qd, qdd = self.trajectory.sample(tr)
         return q, qd, qdd, tr
+
+
+class CycleRecorder(Protocol):
+    """What the loop records through (sepa.recorder.Recorder): never blocking, never raising."""
+
+    hold_requested: bool
+
+    def put_cycle(self, values: list) -> None: ...
+
+    def put_event(self, t_s: float, kind: str, **fields) -> None: ...
+
+    def put_status(self, t_s: float, status: dict) -> None: ...
+
+    def status_due(self, t_s: float) -> bool: ...
 
 
 @dataclass
@@ -78,7 +94,7 @@ class LoopParts:
     controller: Controller
     output: OutputStage
     guards: Guards
-    recorder: object
+    recorder: CycleRecorder
     rate_hz: float
     lockstep: bool
     read_timeout_s: float
@@ -196,7 +212,7 @@ class ControlLoop:
         self._joint_sat = np.zeros(2, dtype=bool)
         self._vals = [0.0] * CYCLE_N_VALUES
         self._last_fresh_t = 0.0
-        self._last_counter = None
+        self._last_counter: int | None = None
         self._tau = np.zeros(2)
         self._zero_units = np.zeros(parts.output.n)
         # reference continuity and the following-error band (see _check_reference)
@@ -357,8 +373,8 @@ class ControlLoop:
         self._check_reference(t_s, qr, qdr, sig, driving)
 
         # 5. controller
-        driving = driving and not g.tripped
-        if driving:
+        driving = driving and not g.tripped and sig is not None
+        if driving and sig is not None:
             ramping = self._ramping
             # dt = 0 freezes the integral: the ramp takes authority away and it would wind up against it
             dt_s = 0.0 if ramping else (period_s if period_s > 0.0 else self.period_s)

@@ -20,7 +20,7 @@ from sepa.guards import Guards
 from sepa.loop import ActiveReference, ControlLoop, LoopParts, RunTask
 from sepa.motion import MotionContext, MotionRefused, shortest_move, validate_motion
 from sepa.output_stage import OutputStage
-from sepa.realtime import release_control_thread, setup_control_thread
+from sepa.realtime import RealtimeReport, release_control_thread, setup_control_thread
 from sepa.recorder import Recorder
 from sepa.recorder.reader import read_log
 from sepa.signals import SignalConditioner
@@ -168,7 +168,7 @@ class Runtime:
             stop_ramp_s=cfg.loop.stop_ramp_s,
         )
         self.loop = ControlLoop(parts, ActiveReference(self.trajectory, 0.0, self.trajectory.describe()))
-        self._rt = None
+        self._rt: RealtimeReport | None = None
         self._started = False
         #: the planned move to the reference's start (set by start() when the arm is elsewhere)
         self.approach = None
