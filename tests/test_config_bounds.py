@@ -110,8 +110,8 @@ LEAD_EXPECTED_REFUSALS = [
         (
             "sepa-normal",
             ["robot.mass_kg=1e300"],
-            "sim: (34, 'Numerical result out of range')",
-        ),  # robots.py: no ceiling yet
+            "robot.mass_kg: Input should be less than or equal to 1000",
+        ),
         (
             None,
             ["sim.integrator_step_s=5e-324"],
