@@ -33,6 +33,7 @@ GUARD_BITS: dict[str, int] = {
     "recorder": 10,
     "following_error": 11,
     "reference": 12,
+    "software": 13,
 }
 
 #: Ceilings that keep a limit meaningful (a larger value would disable its guard in practice).

@@ -175,9 +175,15 @@ class RunTask:
             return True
         # tracking covers reference time 0 … duration_s
         done = self._then is None and t_s - self.t_track0_s + 0.5 * loop.period_s >= self.duration_s
-        if loop.state == "tracking" and (done or loop.stop_requested):
+        # idle: logging stopped and the arm holds (recorder.on_disk_full = "hold"); the run still ends
+        if loop.state in ("tracking", "idle") and (done or loop.stop_requested):
             self.stopping = True
-            loop.begin_stop(t_s, loop.stop_reason or "task complete", "stopped" if loop.stop_requested else "completed")
+            if loop.state == "idle":  # not completed: the trajectory was abandoned when logging stopped
+                loop.begin_stop(t_s, loop.stop_reason or "run over; the arm was held since logging stopped", "stopped")
+            else:
+                loop.begin_stop(
+                    t_s, loop.stop_reason or "task complete", "stopped" if loop.stop_requested else "completed"
+                )
         elif loop.state == "faulted" and (
             t_s + 0.5 * loop.period_s >= self.t_track0_s + self.duration_s or loop.stop_requested
         ):
@@ -378,11 +384,17 @@ class ControlLoop:
             ramping = self._ramping
             # dt = 0 freezes the integral: the ramp takes authority away and it would wind up against it
             dt_s = 0.0 if ramping else (period_s if period_s > 0.0 else self.period_s)
-            tau = p.controller.update(
-                t_s, dt_s, JointState(sig.q, sig.qd), Reference(qr, qdr, qddr, ref_t), self._joint_sat
-            )
-            if ramping:
-                tau = tau * (self._ramp_left / self._ramp_cycles)
+            try:
+                tau = p.controller.update(
+                    t_s, dt_s, JointState(sig.q, sig.qd), Reference(qr, qdr, qddr, ref_t), self._joint_sat
+                )
+            except Exception as exc:  # noqa: BLE001 - a law that fails drives the safe state, not a crash
+                g.trip(t_s, "software", f"controller {p.controller.name} raised {type(exc).__name__}: {exc}")
+                driving = False
+                tau = np.zeros(2)
+            else:
+                if ramping:
+                    tau = tau * (self._ramp_left / self._ramp_cycles)
         else:
             tau = np.zeros(2)
         self._tau = tau

@@ -455,3 +455,48 @@ def test_a_run_through_the_can_bridge_approaches_from_where_its_arm_is(tmp_path)
     c = run.cycles
     assert np.max(np.abs(c["command_v"][:20])) < 2.0, c["command_v"][:20]
     assert run.summary["approach"] is not None and run.summary["trips"] == [], run.summary["trips"]
+
+
+# --- a law that raises, a run whose logging stopped ------------------------------------------------
+def test_an_exception_inside_the_controller_trips_software_and_the_run_goes_on(tmp_path):
+    from sepa.controllers import CONTROLLER_CLASSES
+
+    base = CONTROLLER_CLASSES["computed-torque"]
+
+    class RaisesAt(base):
+        def update(self, t_s, dt_s, state, reference, saturated):
+            if t_s >= 0.3 - 1e-12:
+                raise RuntimeError("injected: the law failed")
+            return super().update(t_s, dt_s, state, reference, saturated)
+
+    def setup(rt):
+        rt.controller = RaisesAt(rt.cfg.controller, rt.estimate, rt.rate_hz)
+        rt.loop.p.controller = rt.controller
+
+    run = run_loop(tmp_path, duration_s=0.6, setup=setup, task=SnapshotTask(0.6))
+    i = _trip(run, "software")
+    assert run.cycles["t_s"][i] == pytest.approx(0.3, abs=1e-9)
+    assert "raised RuntimeError: injected: the law failed" in run.summary["trips"][0]["reason"]
+    assert run.summary["state"] == "faulted" and len(run.cycles) == 601  # recorded to the end
+
+
+def test_a_run_held_because_logging_stopped_still_ends_at_its_duration(tmp_path):
+    rt = build_runtime(tmp_path, duration_s=0.5)
+    rt.start()
+    task = rt.task()
+    try:
+        task.begin(rt.loop, 0.0)
+        rt.loop.set_state(0.1, "idle", "test: logging stopped, holding")
+        rt.loop.hold(0.1)
+        k = 0
+        while True:  # the lockstep executive, without begin() again
+            t = k * rt.loop.period_s
+            rt.loop.cycle(t, rt.loop.period_s if k else 0.0, 0.0, 0)
+            rt.loop.counters.cycles += 1
+            k += 1
+            if not rt.loop._after_cycle(t, task) or k > 5000:
+                break
+    finally:
+        run = finish(rt)
+    assert k < 1000, "the held run never ended"
+    assert run.summary["state"] == "stopped"
