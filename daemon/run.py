@@ -25,15 +25,11 @@ from sepa.recorder import Recorder
 from sepa.recorder.reader import read_log
 from sepa.signals import SignalConditioner
 from sepa.summary import summarize
-from sepa.trajectories import TrajectoryLimits, build_trajectory
+from sepa.trajectories import TrajectoryLimits, build_trajectory, fmt_q
 
 #: above this measured speed (rad/s, any joint) an approach starts from the arm's motion, below it from
 #: rest (the unpowered arm's tachometer noise is ≈ 0.2 rad/s RMS on the rig)
 APPROACH_FROM_MOTION_RAD_S = 0.5
-
-
-def _fmt2(q) -> str:
-    return f"({float(q[0]):.4f}, {float(q[1]):.4f})"
 
 
 def trajectory_limits(cfg: SepaConfig, output: OutputStage) -> TrajectoryLimits:
@@ -244,7 +240,7 @@ class Runtime:
         if offset <= tp.start_tolerance_rad:
             return None
         where = (
-            f"the arm is at {_fmt2(q)} rad, {offset:.4f} rad from the reference's start {_fmt2(start)} rad "
+            f"the arm is at {fmt_q(q)} rad, {offset:.4f} rad from the reference's start {fmt_q(start)} rad "
             f"(more than trajectory.start_tolerance_rad = {tp.start_tolerance_rad:g})"
         )
         if not tp.approach:

@@ -99,15 +99,23 @@ MIN_MOTION_PERIODS = 10
 MIN_VALIDATION_POINTS = 200
 
 
-def _pair(x: Sequence[float], what: str) -> np.ndarray:
+def finite_pair(x: Sequence[float], what: str, error: type[Exception] | None = None) -> np.ndarray:
+    """``x`` as an array of 2 finite floats, or ``error`` (default TrajectoryError) naming ``what``."""
     a = np.asarray(x, dtype=float).reshape(-1)
     if a.shape != (2,) or not np.all(np.isfinite(a)):
-        raise TrajectoryError(f"{what} needs 2 finite values, got {list(np.asarray(x).reshape(-1))}")
+        raise (error or TrajectoryError)(f"{what} needs 2 finite values, got {list(np.asarray(x).reshape(-1))}")
     return a
 
 
-def _fmt(q: Sequence[float]) -> str:
+_pair = finite_pair
+
+
+def fmt_q(q: Sequence[float]) -> str:
+    """A pair of joint values for messages: ``(0.7854, 2.3562)``."""
     return "(" + ", ".join(f"{float(v):.4f}" for v in q) + ")"
+
+
+_fmt = fmt_q
 
 
 # ================================================================================================

@@ -18,12 +18,13 @@ from typing import Sequence
 
 from sepa.errors import SepaError, UsageError
 from sepa.recorder.channels import META_CONFIG, META_SEPA
+from sepa.recorder.mcap_format import MCAP_MAGIC as _MAGIC
 from sepa.recorder.reader import Log, find_parts, read_log
 
 from .progress import watch_reading
 
 _OPLEN = struct.Struct("<BQ")
-_MAGIC = b"\x89MCAP0\r\n"
+
 _OP_METADATA = 0x0C
 _OP_CHUNK = 0x06
 #: how far into a file the metadata is looked for (the recorder writes it before the first chunk)

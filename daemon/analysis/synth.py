@@ -57,10 +57,10 @@ from sepa.recorder.channels import (
     STATUS_SCHEMA_NAME,
     STATUS_TOPIC,
 )
+from sepa.recorder.mcap_format import MCAP_MAGIC
 from sepa.recorder.reader import CYCLE_MESSAGE_DTYPE
 from sepa.states import STATE_CODES
 
-MCAP_MAGIC = b"\x89MCAP0\r\n"
 _CYCLE_BODY_BYTES = CYCLE_MESSAGE_DTYPE.itemsize - 9
 _INDEX_HEAD = struct.Struct("<BQHI")  # opcode, record length, channel id, entries byte length
 _CH_CYCLE, _CH_EVENT, _CH_STATUS = 1, 2, 3

@@ -43,6 +43,7 @@ from sepa import LOG_SCHEMA_VERSION
 from sepa.errors import SepaError
 from sepa.record_layout import CYCLE_DTYPE, CYCLE_RECORD_SIZE, CYCLE_SCHEMA_NAME, CYCLE_SCHEMA_TEXT
 from sepa.recorder.channels import CYCLE_TOPIC, EVENT_TOPIC, META_CONFIG, META_SALVAGE, META_SEPA, STATUS_TOPIC
+from sepa.recorder.mcap_format import MCAP_MAGIC
 
 try:
     import zstandard
@@ -53,7 +54,7 @@ try:
 except ImportError:  # pragma: no cover - mcap depends on it
     lz4_frame = None
 
-MCAP_MAGIC = b"\x89MCAP0\r\n"
+
 #: what a corrupt or cut record can raise while it is parsed or decompressed
 _RECORD_ERRORS: tuple[type[BaseException], ...] = (
     McapError,

@@ -54,8 +54,8 @@ from sepa.recorder.channels import (
     STATUS_TOPIC,
     part_path,
 )
+from sepa.recorder.mcap_format import MCAP_MAGIC
 
-MCAP_MAGIC = b"\x89MCAP0\r\n"
 #: records drained per pass before the tail is published
 BATCH = 2048
 #: sleep of the writer when both rings are empty, s

@@ -25,6 +25,7 @@ from datetime import datetime, timezone
 from pathlib import Path
 
 from sepa.errors import SepaError, UsageError
+from sepa.recorder.mcap_format import MCAP_MAGIC
 
 SOCKET_NAME = "sepa.sock"
 #: longest path an AF_UNIX socket address holds (sun_path is 108 bytes with its NUL)
@@ -295,7 +296,7 @@ def log_is_complete(path: Path) -> bool | None:
             if size < 8:
                 return False
             f.seek(size - 8)
-            return f.read(8) == b"\x89MCAP0\r\n"
+            return f.read(8) == MCAP_MAGIC
     except OSError:
         return None
 

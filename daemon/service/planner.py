@@ -45,15 +45,16 @@ from sepa.motion import MotionContext, MotionRefused, shortest_move, validate_mo
 from sepa.output_stage import OutputStage
 from sepa.robots import ModelError
 from sepa.run import trajectory_limits
-from sepa.service.supervisor import fmt_q as _fmt
 from sepa.trajectories import (
     TableTrajectory,
     Trajectory,
     TrajectoryParams,
     build_trajectory,
+    finite_pair,
     load_table,
     quintic_between,
 )
+from sepa.trajectories import fmt_q as _fmt
 
 
 class PlanRefused(SepaError):
@@ -315,10 +316,7 @@ def _moving(moving) -> tuple[np.ndarray | None, float | None]:
 
 
 def _pair(q) -> np.ndarray:
-    a = np.asarray(q, dtype=float).reshape(-1)
-    if a.shape != (2,) or not np.all(np.isfinite(a)):
-        raise PlanRefused(f"needs 2 finite angles, got {list(a)}")
-    return a
+    return finite_pair(q, "a plan", PlanRefused)
 
 
 def _short_validation(exc: Exception) -> str:

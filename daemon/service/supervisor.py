@@ -31,10 +31,7 @@ import numpy as np
 from sepa.controllers.base import JointState, Reference
 from sepa.loop import ActiveReference, SwitchRefused
 from sepa.service.protocol import why_not
-
-
-def fmt_q(q) -> str:
-    return "(" + ", ".join(f"{float(v):.4f}" for v in q) + ")"
+from sepa.trajectories import fmt_q
 
 
 def who_text(who: dict) -> str:
