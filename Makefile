@@ -5,7 +5,7 @@ PY     := $(VENV)/bin/python
 SEPA   := $(VENV)/bin/sepa
 STAMP  := $(VENV)/.installed
 
-.PHONY: run test bench venv clean
+.PHONY: run test bench venv clean faults soak
 
 venv: $(STAMP)
 
@@ -28,3 +28,12 @@ bench: $(STAMP)
 
 clean:
 	rm -rf $(VENV) logs out .pytest_cache
+
+## The fault matrix: every fault scenario run, docs/RELIABILITY.md written (and the fuzz tests at length).
+faults: $(STAMP)
+	$(PY) -m bench.faults
+
+## A soak of the service under use: `make soak DURATION=1800`; writes docs/SOAK.md.
+DURATION ?= 300
+soak: $(STAMP)
+	$(PY) -m bench.soak --duration $(DURATION)
