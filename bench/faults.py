@@ -1174,7 +1174,7 @@ def run_scenario(ctx: Ctx, sc: Scenario) -> Row:
 def run_fuzz(examples: int) -> dict:
     """``SEPA_FUZZ_EXAMPLES=examples pytest tests/ -k fuzz`` with hypothesis's statistics."""
     env = dict(os.environ, SEPA_FUZZ_EXAMPLES=str(examples))
-    cmd = [sys.executable, "-m", "pytest", "tests/", "-k", "fuzz", "-q", "-p", "no:cacheprovider",
+    cmd = [sys.executable, "-m", "pytest", "tests/", "-k", "fuzz", "-p", "no:cacheprovider",
            "--hypothesis-show-statistics", "--hypothesis-seed=0"]
     t0 = time.perf_counter()
     r = subprocess.run(cmd, capture_output=True, text=True, cwd=common.REPO, env=env, timeout=6 * 3600)
@@ -1183,7 +1183,7 @@ def run_fuzz(examples: int) -> dict:
     if r.returncode == 5:
         out["summary"] = "no fuzz tests found"
         return out
-    # hypothesis statistics: "tests/x.py::test_y:" then "  - during generate phase (…): … N passing examples, M failing …"
+    # hypothesis statistics: "tests/x.py::test_y:" then, per phase, "- N passing, M failing, and K invalid test cases"
     current = None
     for line in r.stdout.splitlines():
         m = re.match(r"^(tests/\S+::\S+?):?\s*$", line.strip())
@@ -1191,7 +1191,7 @@ def run_fuzz(examples: int) -> dict:
             current = {"test": m.group(1), "passing": 0, "failing": 0, "invalid": 0}
             out["tests"].append(current)
             continue
-        m = re.search(r"(\d+) passing examples?, (\d+) failing examples?, (\d+) invalid examples?", line)
+        m = re.search(r"(\d+) passing(?: examples?)?, (\d+) failing(?: examples?)?,? (?:and )?(\d+) invalid", line)
         if m and current is not None:
             current["passing"] += int(m.group(1))
             current["failing"] += int(m.group(2))
