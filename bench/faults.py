@@ -337,9 +337,12 @@ def controller_raises(ctx: Ctx, row: Row) -> None:
     row.note = "; ".join(notes)
 
 
-def _ref_scenario(make_traj, guards: tuple[str, ...], duration_s: float = 3.0, overrides: tuple[str, ...] = ()):
+def _ref_scenario(make_traj, guards: tuple[str, ...], crossed, duration_s: float = 3.0,
+                  overrides: tuple[str, ...] = ()):
     """A reference that goes where no validated motion may go (a planner defect, a bad table): the
-    guard must stop it anyway. ``make_traj(q0)`` builds it from the reference's start."""
+    guard must stop it anyway. ``make_traj(q0)`` builds it from the reference's start; detection is
+    counted from the first cycle whose filtered state (q_rad, qd_rad_s) is beyond the limit,
+    ``crossed(cycles) -> bool mask``."""
 
     def body(ctx: Ctx, row: Row) -> None:
         from sepa.loop import ActiveReference
@@ -353,9 +356,13 @@ def _ref_scenario(make_traj, guards: tuple[str, ...], duration_s: float = 3.0, o
             rt.loop.run(task)
         finally:
             _, log, summary = _finish(rt)
-        judge_trip(row, log, _fault_cycle(log, T_FAULT_S), guards, rt.loop.counters.cycles, summary["state"])
+        beyond = np.nonzero(crossed(log.cycles))[0]
+        k0 = int(beyond[0]) if len(beyond) else _fault_cycle(log, T_FAULT_S)
+        judge_trip(row, log, k0, guards, rt.loop.counters.cycles, summary["state"])
         overran(row, task, rt)
-        row.note = (row.note + "; " if row.note else "") + f"reference: {traj.describe()}"
+        row.note = (row.note + "; " if row.note else "") + (
+            f"reference: {traj.describe()}; the state first crossed the limit in cycle {k0}" if len(beyond)
+            else f"reference: {traj.describe()}; the logged state never crossed the limit")
     return body
 
 
@@ -392,7 +399,12 @@ def writer_killed(ctx: Ctx, row: Row) -> None:
     rt = _runtime(ctx, ["recorder.flush_period_s=0.1"], 1.5, stem=row.name)
     rt.start()
     pid = rt.recorder.writer_pid
-    task = bounded(TaskAt(1.5, T_FAULT_S, lambda loop: os.kill(pid, signal.SIGKILL)), 6.5)
+    def kill(loop) -> None:
+        # lockstep outruns the writer's wall-clock flush: wait until records are on disk, then kill
+        wait_for(lambda: rt.recorder.stats().records >= 200, 20.0, 0.01)
+        os.kill(pid, signal.SIGKILL)
+
+    task = bounded(TaskAt(1.5, T_FAULT_S, kill), 6.5)
     try:
         rt.loop.run(task)
     finally:
@@ -524,7 +536,6 @@ def stall(ctx: Ctx, row: Row) -> None:
                             cwd=common.REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
         # running once its log holds cycles (the writer flushes at least every second)
-        from sepa.recorder.reader import read_log
         wait_for(lambda: log_path.exists() and log_path.stat().st_size > 20000, 60.0, 0.1)
         time.sleep(1.0)
         proc.send_signal(signal.SIGSTOP)
@@ -535,17 +546,23 @@ def stall(ctx: Ctx, row: Row) -> None:
         if proc.poll() is None:
             proc.kill()
             proc.wait(10)
+    from sepa.recorder.reader import read_log
+
     log = read_log(log_path)
     c = log.cycles
     k_stall = int(np.argmax(c["latency_s"])) if len(c) else 0
-    summary_cycles = re.search(r"(\d+) cycles", out)
-    judge_trip(row, log, k_stall, ("timing",), len(c), _state_of(log))
+    judge_trip(row, log, k_stall, ("timing",), cycles_from_summary(out, len(c)), _state_of(log))
     row.note = (f"the stalled cycle woke {c['latency_s'][k_stall]:.3f} s late ({c['missed_deadlines'][k_stall]} missed "
                 f"deadlines); `sepa run` exit {proc.returncode}; arm moved "
                 f"{float(np.max(np.abs(c['q_raw_rad'][min(k_stall, len(c) - 1)] - c['q_raw_rad'][max(k_stall - 1, 0)]))):.3f} rad "
                 f"over the stall (the simulated card's output watchdog)" + ("; " + row.note if row.note else ""))
-    row.cycles_run = len(c) if summary_cycles is None else row.cycles_run
     row.passed = row.passed and c["latency_s"][k_stall] > 1.4
+
+
+def cycles_from_summary(stdout: str, default: int) -> int:
+    """Cycles a `sepa run` ran: records + dropped of its printed summary ("recorder: N records, M dropped")."""
+    m = re.search(r"recorder: (\d+) records, (\d+) dropped", stdout)
+    return int(m.group(1)) + int(m.group(2)) if m else default
 
 
 def _state_of(log) -> str:
@@ -661,8 +678,6 @@ def daemon_sigkill(ctx: Ctx, row: Row) -> None:
         orphans_gone = wait_for(lambda: not any(pid_alive(p) for p in kids), 60.0, 0.1)
     finally:
         d.kill()
-        for p in d.children():
-            pass
     log = read_log_wait(log_path, 60.0)
     c = log.cycles
     died = [e for e in log.events if e.get("kind") == "recorder.parent_died"]
@@ -805,7 +820,12 @@ def bad_config(sets: list[str] = (), text: bytes | None = None, names: str = "")
         clean = {k: ("Traceback" not in r.stderr) for k, r in outs.items()}
         refused = {k: r.returncode in (1, 2) for k, r in outs.items()}
         named = {k: names.lower() in (r.stderr + r.stdout).lower() for k, r in outs.items()}
-        first = lambda r: next((ln for ln in r.stderr.splitlines() if ln.strip() and "Traceback" not in ln), "")  # noqa: E731
+        def first(r) -> str:
+            """The error line: a traceback's last line, else the first line of stderr."""
+            lines = [ln for ln in r.stderr.splitlines() if ln.strip()]
+            if not lines:
+                return ""
+            return ("traceback: " + lines[-1]) if "Traceback" in r.stderr else lines[0]
         row.detected = all(refused.values())
         row.detect_cycles = 0 if row.detected else None
         row.safe_cycle = 0 if row.detected and not log.exists() else None
@@ -986,7 +1006,7 @@ def daemon_heartbeat_lost(ctx: Ctx, row: Row) -> None:
         time.sleep(1.5)
         during = control_request(emu["ctl"], {"cmd": "status"})
         proc.send_signal(signal.SIGCONT)
-        proc.communicate(timeout=60)
+        out, _ = proc.communicate(timeout=60)
     finally:
         if proc.poll() is None:
             proc.kill()
@@ -1000,7 +1020,7 @@ def daemon_heartbeat_lost(ctx: Ctx, row: Row) -> None:
     k = first_trip(c)
     trips = trip_events(log)
     row.detected = bool(lost)
-    row.records, row.cycles_run, row.state = len(c), len(c), _state_of(log)
+    row.records, row.cycles_run, row.state = len(c), cycles_from_summary(out, len(c)), _state_of(log)
     row.detect_cycles = 0 if lost else None
     row.safe_cycle = 0 if off is not None and off["drive_enable"] is False else None
     row.reason = (f"bridge: heartbeat_lost after {rec[lost[0]]['silent_s']:.3f} s silent (timeout "
@@ -1009,7 +1029,7 @@ def daemon_heartbeat_lost(ctx: Ctx, row: Row) -> None:
     row.note = (f"bridge status during the stall: drive_enable {during.get('drive_enable')}, ao {during.get('ao_counts')}; "
                 f"driven before: {bool(driving)}; `sepa run` exit {proc.returncode}")
     row.passed = bool(driving and lost and row.safe_cycle == 0 and during.get("drive_enable") is False
-                      and trips and k is not None and stays_safe(c, k) and contiguous(c))
+                      and trips and k is not None and stays_safe(c, k) and contiguous(c) and row.records == row.cycles_run)
 
 
 # ==================================================================================================
@@ -1036,7 +1056,8 @@ def scenarios() -> list[Scenario]:
           sim_fault(_spec("open_wiper", channel=1, rail="low"), ("sensor",))),
         S("open tachometer", "sim", "sim.faults open_tach channel 2 (tach 1) reads 0 V while moving",
           "sensor trips (tach/pot cross-check)", sim_fault(_spec("open_tach", channel=2), ("sensor",))),
-        S("noise burst", "sim", "sim.faults noise_burst 2 V RMS on channel 0 (pot 1)", "sensor trips",
+        S("noise burst", "sim", "sim.faults noise_burst 2 V RMS on channel 0 (pot 1)",
+          "a guard trips (sensor plausibility or following error)",
           sim_fault(_spec("noise_burst", channel=0, rms_v=2.0), SENSOR + fe)),
         S("read timeout", "sim", "sim.faults read_timeout: read() raises DriverError('timeout')", "driver trips",
           sim_fault(_spec("read_timeout"), ("driver",)), fast=True),
@@ -1055,16 +1076,21 @@ def scenarios() -> list[Scenario]:
         S("exception in the controller", "sim", "the law's update() raises RuntimeError from t = 0.5 s",
           "outputs safe, the exception named in the log", controller_raises, fast=True),
         S("singularity approach", "sim", "a reference ramping θ1 towards θ2 at 1 rad/s (unvalidated)",
-          "singularity trips", _ref_scenario(lambda q0: _ramp(q0, [1.0, 0.0], 10.0), ("singularity",)), fast=True),
+          "singularity trips", _ref_scenario(lambda q0: _ramp(q0, [1.0, 0.0], 10.0), ("singularity",),
+                                             lambda c: np.abs(np.sin(c["q_rad"][:, 1] - c["q_rad"][:, 0])) < 0.17),
+          fast=True),
         S("joint-limit violation", "sim", "a reference ramping θ1 down past q_min = −0.5 rad at 1 rad/s",
-          "joint_limit trips", _ref_scenario(lambda q0: _ramp(q0, [-1.0, -0.6], 10.0), ("joint_limit",))),
+          "joint_limit trips", _ref_scenario(lambda q0: _ramp(q0, [-1.0, -0.6], 10.0), ("joint_limit",),
+                                             lambda c: c["q_rad"][:, 0] < -0.5)),
         S("speed-limit violation", "sim", "a reference accelerating both joints at 30 rad/s² to 12 rad/s "
           "(following-error band widened to its maximum, 1 rad + 1 s·|θ̇d|, so the speed guard is the one tried)",
           "speed_limit trips", _ref_scenario(lambda q0: _ramp(q0, [12.0, 12.0], 30.0), ("speed_limit",),
+                                             lambda c: np.any(np.abs(c["qd_rad_s"]) > 8.0, axis=1),
                                              overrides=("limits.following_error_rad=1.0",
                                                         "limits.following_error_per_rad_s=1.0"))),
         # --- recorder ------------------------------------------------------------------------------
-        S("recorder writer killed", "recorder", "SIGKILL of the recorder's writer process at t = 0.5 s",
+        S("recorder writer killed", "recorder", "SIGKILL of the recorder's writer process at t = 0.5 s (once "
+          "200 records are on disk)",
           "the loss is detected and reported, the loop holds, no hang", writer_killed),
         S("disk full, policy hold", "recorder", "ENOSPC after 600 kB (SEPA_RECORDER_FAULT_ENOSPC_AFTER_BYTES), "
           "recorder.on_disk_full = hold", "log closed intact, the arm holds", disk_full("hold")),
