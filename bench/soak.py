@@ -139,6 +139,23 @@ def slope_per_hour(t_s: np.ndarray, y: np.ndarray) -> float:
     return float(np.polyfit(t_s, y, 1)[0] * 3600.0)
 
 
+def unexpected_trips(events: list[dict]) -> list[dict]:
+    """Trips that no injected fault explains (not the wiper's sensor trip, not an estop), each with
+    the last accepted command and the state before it: what the daemon was doing when it tripped."""
+    out, last_cmd, state = [], None, None
+    for e in events:
+        kind = e.get("kind")
+        if kind == "command" and e.get("result") == "accepted":
+            last_cmd = e
+        elif kind == "state":
+            state = e.get("to")
+        elif kind == "trip" and e.get("guard") not in ("sensor", "estop"):
+            out.append({"t_s": e.get("t_s"), "guard": e.get("guard"), "reason": e.get("reason"), "state": state,
+                        "after_command": None if last_cmd is None else
+                        f"{last_cmd.get('op')} {json.dumps(last_cmd.get('args') or {})} at t = {common.fmt(last_cmd.get('t_s'))} s"})
+    return out
+
+
 def run(duration_s: float, poll_s: float, command_period_s: float, fault_period_s: float,
         rate_hz: float, keep: bool) -> dict:
     from sepa.recorder import read_log
@@ -264,7 +281,8 @@ def run(duration_s: float, poll_s: float, command_period_s: float, fault_period_
                 "last_status_cycles": last["cycles"] if last else None, "truncated": bool(log.truncated),
                 "warnings": list(log.warnings), "dropped": dropped,
                 "trips": [e.get("guard") for e in log.events if e.get("kind") == "trip"],
-                "trip_reasons": {e.get("guard"): e.get("reason") for e in reversed(log.events) if e.get("kind") == "trip"}},
+                "trip_reasons": {e.get("guard"): e.get("reason") for e in reversed(log.events) if e.get("kind") == "trip"},
+                "unexpected_trips": unexpected_trips(log.events)},
         "late_cycles": late, "late_fraction": late / max(1, len(c)),
         "missed_deadlines": int(c["missed_deadlines"].sum()) if len(c) else 0,
         "latency_us": common.spread_us(lat, (50, 99, 99.9, 99.99)),
@@ -319,6 +337,9 @@ def report(res: dict, machine: dict, command: str) -> str:
         "",
         *[f"- {g} ×{lg['trips'].count(g)}: {r}" for g, r in lg["trip_reasons"].items()],
         "",
+        *(["Trips no injected fault explains, with the last accepted command before each:", ""]
+          + [f"- t = {common.fmt(u['t_s'])} s, {u['guard']} (state {u['state']}, after {u['after_command']}): {(u['reason'] or '')[:160]}"
+             for u in lg["unexpected_trips"]] + [""] if lg["unexpected_trips"] else []),
         "## Loop timing (from the log, every cycle)",
         "",
         "```",
