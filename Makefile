@@ -5,7 +5,7 @@ PY     := $(VENV)/bin/python
 SEPA   := $(VENV)/bin/sepa
 STAMP  := $(VENV)/.installed
 
-.PHONY: run test bench lint venv clean
+.PHONY: run test bench lint venv clean faults soak
 
 venv: $(STAMP)
 
@@ -37,3 +37,12 @@ bench: $(STAMP)
 
 clean:
 	rm -rf $(VENV) logs out .pytest_cache build
+
+## The fault matrix: every fault scenario run, docs/RELIABILITY.md written (and the fuzz tests at length).
+faults: $(STAMP)
+	$(PY) -m bench.faults
+
+## A soak of the service under use: `make soak DURATION=1800`; writes docs/SOAK.md.
+DURATION ?= 300
+soak: $(STAMP)
+	$(PY) -m bench.soak --duration $(DURATION)
