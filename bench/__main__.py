@@ -51,11 +51,18 @@ def external_benches() -> list[tuple[str, Path]]:
 
 
 def parse_args(argv: list[str] | None) -> argparse.Namespace:
-    ap = argparse.ArgumentParser(prog="python -m bench", description=__doc__,
-                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap = argparse.ArgumentParser(
+        prog="python -m bench", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     ap.add_argument("--quick", action="store_true", help="shorten every run (smoke test)")
-    ap.add_argument("--only", nargs="+", action="extend", metavar="SECTION", default=None,
-                    help="run only these sections / *_bench scripts")
+    ap.add_argument(
+        "--only",
+        nargs="+",
+        action="extend",
+        metavar="SECTION",
+        default=None,
+        help="run only these sections / *_bench scripts",
+    )
     ap.add_argument("--json", metavar="FILE", type=Path, help="write all results to FILE as JSON")
     ap.add_argument("--keep-logs", action="store_true", help="keep the runs' MCAP logs (their directory is printed)")
     ap.add_argument("--list", action="store_true", help="list the sections and *_bench scripts, then exit")
@@ -76,8 +83,11 @@ def resolve_only(only: list[str] | None, benches: list[tuple[str, Path]]) -> tup
         elif f"{item}_bench" in stems:
             selected.add(f"{item}_bench")
         else:
-            print(f"python -m bench: --only {item!r}: no such section; expected one of "
-                  f"{', '.join(SECTION_MODULES + tuple(stems))}", file=sys.stderr)
+            print(
+                f"python -m bench: --only {item!r}: no such section; expected one of "
+                f"{', '.join(SECTION_MODULES + tuple(stems))}",
+                file=sys.stderr,
+            )
             raise SystemExit(2)
     return sections, selected
 
@@ -95,9 +105,12 @@ def run_external(stem: str, path: Path, quick: bool) -> dict:
         common.emit(f"  skipped: bench/{path.name} defines no main()")
         return {"status": "skipped", "reason": "no main()"}
     try:
-        required = [p for p in inspect.signature(main).parameters.values()
-                    if p.default is inspect.Parameter.empty
-                    and p.kind in (inspect.Parameter.POSITIONAL_ONLY, inspect.Parameter.POSITIONAL_OR_KEYWORD)]
+        required = [
+            p
+            for p in inspect.signature(main).parameters.values()
+            if p.default is inspect.Parameter.empty
+            and p.kind in (inspect.Parameter.POSITIONAL_ONLY, inspect.Parameter.POSITIONAL_OR_KEYWORD)
+        ]
     except (TypeError, ValueError):
         required = []
     saved_argv, saved_env = sys.argv, os.environ.get("SEPA_BENCH_QUICK")
@@ -142,14 +155,23 @@ def main(argv: list[str] | None = None) -> int:
     workdir = Path(tempfile.mkdtemp(prefix="sepa-bench-"))
     ctx = common.BenchContext(quick=args.quick, workdir=workdir)
     machine = common.machine_info()
-    out: dict = {"machine": machine, "argv": sys.argv[1:] if argv is None else argv, "quick": args.quick,
-                 "sections": {}, "section_wall_s": {}, "external": {}, "errors": {}}
-    common.emit(f"sepa benchmarks — {'quick (smoke test) ' if args.quick else ''}"
-                f"{machine['time_utc']}\n  {machine['cpu']}, {machine['cpus']} CPUs, Linux {machine['kernel']}, "
-                f"{machine['implementation']} {machine['python']}, euid {machine['euid']}, RT throttling "
-                f"{machine['sched_rt_runtime_us']}/{machine['sched_rt_period_us']} µs, load average "
-                f"{common.load_average()}\n"
-                f"  command: python -m bench {' '.join(out['argv'])}\n  logs in {workdir}")
+    out: dict = {
+        "machine": machine,
+        "argv": sys.argv[1:] if argv is None else argv,
+        "quick": args.quick,
+        "sections": {},
+        "section_wall_s": {},
+        "external": {},
+        "errors": {},
+    }
+    common.emit(
+        f"sepa benchmarks — {'quick (smoke test) ' if args.quick else ''}"
+        f"{machine['time_utc']}\n  {machine['cpu']}, {machine['cpus']} CPUs, Linux {machine['kernel']}, "
+        f"{machine['implementation']} {machine['python']}, euid {machine['euid']}, RT throttling "
+        f"{machine['sched_rt_runtime_us']}/{machine['sched_rt_period_us']} µs, load average "
+        f"{common.load_average()}\n"
+        f"  command: python -m bench {' '.join(out['argv'])}\n  logs in {workdir}"
+    )
     t_all = time.perf_counter()
     failed = False
     try:
@@ -188,12 +210,19 @@ def main(argv: list[str] | None = None) -> int:
         rows = [[k, v] for k, v in out["section_wall_s"].items()]
         rows += [[f"{k} (bench script: {v['status']})", v.get("wall_s")] for k, v in out["external"].items()]
         common.emit(common.table(["section", "wall s"], rows + [["total", total]], [0, 1]))
-        common.emit("  child processes left running: "
-                    + (", ".join(f"{c['pid']} ({c['cmdline'][:80]})" for c in leftovers) if leftovers else "none")
-                    + (" (besides multiprocessing's resource tracker, which exits with this process)"
-                       if len(children) > len(leftovers) else ""))
-        common.emit(f"  this thread's scheduling policy at exit: {policy}; load average (1/5/15 min) "
-                    f"{out['load_average_at_exit']}")
+        common.emit(
+            "  child processes left running: "
+            + (", ".join(f"{c['pid']} ({c['cmdline'][:80]})" for c in leftovers) if leftovers else "none")
+            + (
+                " (besides multiprocessing's resource tracker, which exits with this process)"
+                if len(children) > len(leftovers)
+                else ""
+            )
+        )
+        common.emit(
+            f"  this thread's scheduling policy at exit: {policy}; load average (1/5/15 min) "
+            f"{out['load_average_at_exit']}"
+        )
         if out["errors"]:
             common.emit("  failed: " + "; ".join(f"{k}: {v}" for k, v in out["errors"].items()))
         if args.json:

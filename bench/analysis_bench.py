@@ -88,8 +88,12 @@ def main(argv: list[str] | None = None) -> int:
         t0 = time.perf_counter()
         cycles = synthesize(n, args.rate)
         t1 = time.perf_counter()
-        write_log(path, cycles, rate_hz=args.rate,
-                  events=[{"t_s": 0.0, "kind": "state", "from": "starting", "to": "tracking", "reason": "bench"}])
+        write_log(
+            path,
+            cycles,
+            rate_hz=args.rate,
+            events=[{"t_s": 0.0, "kind": "state", "from": "starting", "to": "tracking", "reason": "bench"}],
+        )
         t2 = time.perf_counter()
         del cycles
         log = read_log(path)
@@ -97,18 +101,28 @@ def main(argv: list[str] | None = None) -> int:
         result = analyze(log, progress=False)
         t4 = time.perf_counter()
         figures = {
-            "records": n, "log_bytes": path.stat().st_size, "synthesise_s": t1 - t0, "write_s": t2 - t1,
-            "read_log_s": t3 - t2, "metrics_s": t4 - t3, "analyze_total_s": t4 - t2,
-            "steps_found": len(result["steps"]), "late_cycles": result["loop"]["late_cycles"],
+            "records": n,
+            "log_bytes": path.stat().st_size,
+            "synthesise_s": t1 - t0,
+            "write_s": t2 - t1,
+            "read_log_s": t3 - t2,
+            "metrics_s": t4 - t3,
+            "analyze_total_s": t4 - t2,
+            "steps_found": len(result["steps"]),
+            "late_cycles": result["loop"]["late_cycles"],
         }
         if args.json:
             print(json.dumps(figures))
         else:
-            print(f"log: {n} records ({args.seconds:g} s at {args.rate:g} Hz), {figures['log_bytes'] / 1e6:.0f} MB "
-                  f"(synthesised in {figures['synthesise_s']:.1f} s, written in {figures['write_s']:.1f} s)")
-            print(f"read_log: {figures['read_log_s']:.2f} s; metrics: {figures['metrics_s']:.2f} s; "
-                  f"sepa analyze without plots: {figures['analyze_total_s']:.2f} s "
-                  f"({figures['steps_found']} steps, {figures['late_cycles']} late cycles found)")
+            print(
+                f"log: {n} records ({args.seconds:g} s at {args.rate:g} Hz), {figures['log_bytes'] / 1e6:.0f} MB "
+                f"(synthesised in {figures['synthesise_s']:.1f} s, written in {figures['write_s']:.1f} s)"
+            )
+            print(
+                f"read_log: {figures['read_log_s']:.2f} s; metrics: {figures['metrics_s']:.2f} s; "
+                f"sepa analyze without plots: {figures['analyze_total_s']:.2f} s "
+                f"({figures['steps_found']} steps, {figures['late_cycles']} late cycles found)"
+            )
         if args.keep:
             print(f"kept: {path}")
     finally:

@@ -30,11 +30,11 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from sepa.robots import rig  # noqa: E402
 from sepa.drivers.base import DriverError  # noqa: E402
 from sepa.drivers.canbridge import BridgeEmulator, CanBridgeDriver, CanBridgeParams, bus_load  # noqa: E402
 from sepa.drivers.canbridge.params import BridgeEmulatorParams  # noqa: E402
 from sepa.drivers.sim import SimDriver, SimParams  # noqa: E402
+from sepa.robots import rig  # noqa: E402
 
 
 def run_cycles(drv: CanBridgeDriver, n: int, rate_hz: float | None, timeout_s: float = 0.02) -> dict:
@@ -63,30 +63,40 @@ def run_cycles(drv: CanBridgeDriver, n: int, rate_hz: float | None, timeout_s: f
             now = time.monotonic()
             if now > deadline:
                 late += 1
-                if now > deadline + period:            # fell a whole period behind: resynchronise
+                if now > deadline + period:  # fell a whole period behind: resynchronise
                     deadline = now
             else:
                 time.sleep(deadline - now)
     elapsed = time.monotonic() - t0
     r = rtts[:done] * 1e3
-    return {"cycles": n, "rate_hz": n / elapsed, "p50_ms": float(np.percentile(r, 50)) if done else float("nan"),
-            "p99_ms": float(np.percentile(r, 99)) if done else float("nan"), "max_ms": float(r.max()) if done else float("nan"),
-            "late": late, "timeouts": timeouts}
+    return {
+        "cycles": n,
+        "rate_hz": n / elapsed,
+        "p50_ms": float(np.percentile(r, 50)) if done else float("nan"),
+        "p99_ms": float(np.percentile(r, 99)) if done else float("nan"),
+        "max_ms": float(r.max()) if done else float("nan"),
+        "late": late,
+        "timeouts": timeouts,
+    }
 
 
 def report(title: str, drv: CanBridgeDriver, cycles: int, rates: list[float]) -> None:
     print(f"\n== {title} ==")
-    run_cycles(drv, 200, None)                         # warm-up
+    run_cycles(drv, 200, None)  # warm-up
     free = run_cycles(drv, cycles, None)
-    print(f"free-running: {free['rate_hz']:7.0f} cycles/s  RTT p50 {free['p50_ms']:.3f} ms  p99 {free['p99_ms']:.3f} ms  "
-          f"max {free['max_ms']:.3f} ms  timeouts {free['timeouts']}")
+    print(
+        f"free-running: {free['rate_hz']:7.0f} cycles/s  RTT p50 {free['p50_ms']:.3f} ms  p99 {free['p99_ms']:.3f} ms  "
+        f"max {free['max_ms']:.3f} ms  timeouts {free['timeouts']}"
+    )
     best = None
     for rate in rates:
         res = run_cycles(drv, cycles, rate)
         ok = res["late"] < 0.01 * cycles and res["timeouts"] == 0
         best = rate if ok else best
-        print(f"paced {rate:6.0f} Hz: achieved {res['rate_hz']:7.0f} Hz  RTT p50 {res['p50_ms']:.3f} ms  p99 {res['p99_ms']:.3f} ms  "
-              f"late {res['late']:5d}/{cycles}  timeouts {res['timeouts']}  {'sustained' if ok else 'NOT sustained'}")
+        print(
+            f"paced {rate:6.0f} Hz: achieved {res['rate_hz']:7.0f} Hz  RTT p50 {res['p50_ms']:.3f} ms  p99 {res['p99_ms']:.3f} ms  "
+            f"late {res['late']:5d}/{cycles}  timeouts {res['timeouts']}  {'sustained' if ok else 'NOT sustained'}"
+        )
     print(f"highest sustained rate tried: {best if best else 'none'} Hz")
 
 
@@ -99,11 +109,15 @@ def main(argv=None) -> int:
     rates = [float(x) for x in args.rates.split(",")]
     params = CanBridgeParams(emulator=BridgeEmulatorParams(bus_timing=not args.no_bus_timing))
     load_1k = bus_load(params, 1000.0)
-    print(f"bus: {params.bitrate_bit_s / 1e6:g} Mbit/s, worst-case cycle {load_1k:.3f} ms of bus "
-          f"→ bus-limited rate {1.0 / load_1k * 1e3:.0f} Hz at 100 % load, "
-          f"{params.max_bus_load / load_1k * 1e3:.0f} Hz at max_bus_load {params.max_bus_load:g}")
-    print(f"emulator bus timing: {'off' if args.no_bus_timing else 'on (' + params.emulator.stuffing + ' stuffing)'}; "
-          f"python {sys.version.split()[0]}, {os.cpu_count()} CPUs, load average {os.getloadavg()[0]:.2f}")
+    print(
+        f"bus: {params.bitrate_bit_s / 1e6:g} Mbit/s, worst-case cycle {load_1k:.3f} ms of bus "
+        f"→ bus-limited rate {1.0 / load_1k * 1e3:.0f} Hz at 100 % load, "
+        f"{params.max_bus_load / load_1k * 1e3:.0f} Hz at max_bus_load {params.max_bus_load:g}"
+    )
+    print(
+        f"emulator bus timing: {'off' if args.no_bus_timing else 'on (' + params.emulator.stuffing + ' stuffing)'}; "
+        f"python {sys.version.split()[0]}, {os.cpu_count()} CPUs, load average {os.getloadavg()[0]:.2f}"
+    )
 
     sim_params = SimParams(time_base="realtime")
     emu = BridgeEmulator(params, SimDriver(sim_params, rig(), 1000.0), channel="bench")
@@ -118,9 +132,15 @@ def main(argv=None) -> int:
     sock = os.path.join(tmp, "bus.sock")
     cfg = os.path.join(tmp, "bench.toml")
     with open(cfg, "w") as f:
-        f.write(f"schema_version = 1\n[daq.canbridge.emulator]\nbus_timing = {'false' if args.no_bus_timing else 'true'}\n")
-    proc = subprocess.Popen([sys.executable, "-m", "sepa.cli.emulate", "canbridge", "--socket", sock, "--config", cfg],
-                            cwd=ROOT, stdout=subprocess.PIPE, text=True)
+        f.write(
+            f"schema_version = 1\n[daq.canbridge.emulator]\nbus_timing = {'false' if args.no_bus_timing else 'true'}\n"
+        )
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "sepa.cli.emulate", "canbridge", "--socket", sock, "--config", cfg],
+        cwd=ROOT,
+        stdout=subprocess.PIPE,
+        text=True,
+    )
     try:
         line = proc.stdout.readline()
         if not line.startswith("ready:"):

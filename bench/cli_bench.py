@@ -79,11 +79,19 @@ def measure(n: int, pythonpath: str | None) -> dict:
         "bare": ("python -c pass", [sys.executable, "-c", "pass"], base),
         "help": ("sepa --help", [*sepa, "--help"], ours),
         "status_no_daemon": ("sepa status --json (no daemon)", [*sepa, "status", "--json"], no_daemon),
-        "status_daemon": ("sepa status --json (running daemon)", [*sepa, "status", "--json"],
-                          dict(with_daemon, **({"PYTHONPATH": pythonpath} if pythonpath else {}))),
+        "status_daemon": (
+            "sepa status --json (running daemon)",
+            [*sepa, "status", "--json"],
+            dict(with_daemon, **({"PYTHONPATH": pythonpath} if pythonpath else {})),
+        ),
     }
-    start = subprocess.run([*sepa, "start", "--set", f"recorder.directory={work}/daemon-logs"], env=with_daemon,
-                           capture_output=True, text=True, timeout=120)
+    start = subprocess.run(
+        [*sepa, "start", "--set", f"recorder.directory={work}/daemon-logs"],
+        env=with_daemon,
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     if start.returncode != 0:
         raise RuntimeError(f"sepa start failed: {start.stderr}")
     samples: dict[str, list[float]] = {k: [] for k in [*cases, "run_whole", "run_first_cycle"]}
@@ -101,8 +109,12 @@ def measure(n: int, pythonpath: str | None) -> dict:
             samples["run_whole"].append(dt)
             stamp = work / f"first-cycle-{i}"
             t0 = time.time_ns()
-            subprocess.run([sys.executable, "-c", FIRST_CYCLE, str(stamp), *run, str(work / f"first-{i}.mcap")],
-                           stdout=subprocess.DEVNULL, env=ours, check=True)
+            subprocess.run(
+                [sys.executable, "-c", FIRST_CYCLE, str(stamp), *run, str(work / f"first-{i}.mcap")],
+                stdout=subprocess.DEVNULL,
+                env=ours,
+                check=True,
+            )
             samples["run_first_cycle"].append((int(stamp.read_text()) - t0) / 1e9)
     finally:
         subprocess.run([*sepa, "stop"], env=with_daemon, capture_output=True, timeout=60)
@@ -111,13 +123,22 @@ def measure(n: int, pythonpath: str | None) -> dict:
     labels["run_whole"] = "sepa run --lockstep --duration 0.01 (whole process)"
     labels["run_first_cycle"] = "sepa run --lockstep --duration 0.01: launch to first cycle"
     bare = statistics.median(samples["bare"])
-    return {k: {"label": labels[k], "median_s": statistics.median(v), "min_s": min(v), "n": len(v),
-                "x_bare": statistics.median(v) / bare} for k, v in samples.items()}
+    return {
+        k: {
+            "label": labels[k],
+            "median_s": statistics.median(v),
+            "min_s": min(v),
+            "n": len(v),
+            "x_bare": statistics.median(v) / bare,
+        }
+        for k, v in samples.items()
+    }
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="bench/cli_bench.py", description=__doc__,
-                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap = argparse.ArgumentParser(
+        prog="bench/cli_bench.py", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     ap.add_argument("-n", type=int, default=3 if os.environ.get("SEPA_BENCH_QUICK") else 9, help="runs per figure")
     ap.add_argument("--json", action="store_true", help="print the figures as one JSON object")
     ap.add_argument("--pythonpath", metavar="DIR", help="PYTHONPATH of every sepa command (another tree)")
@@ -128,7 +149,9 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     print(f"CLI start-up, median of {args.n} interleaved runs (machine load: {os.getloadavg()[0]:.1f})")
     for r in res.values():
-        print(f"  {r['label']:58s} {r['median_s'] * 1e3:7.0f} ms  {r['x_bare']:5.1f}x bare  (min {r['min_s'] * 1e3:.0f})")
+        print(
+            f"  {r['label']:58s} {r['median_s'] * 1e3:7.0f} ms  {r['x_bare']:5.1f}x bare  (min {r['min_s'] * 1e3:.0f})"
+        )
     return 0
 
 

@@ -53,16 +53,17 @@ class BenchContext:
 
 # --- running the loop ---------------------------------------------------------------------------
 
+
 @dataclass
 class RunOutcome:
     """One finished run: its log's cycles, the `sepa run` summary, the recorder's result."""
 
     cycles: np.ndarray
     summary: dict
-    recorder: Any              # sepa.recorder.RecorderResult
+    recorder: Any  # sepa.recorder.RecorderResult
     warnings: list[str]
-    loop_wall_s: float         # wall time of loop.run() alone (start/finish excluded), s
-    command: str               # the equivalent `sepa run` command line
+    loop_wall_s: float  # wall time of loop.run() alone (start/finish excluded), s
+    command: str  # the equivalent `sepa run` command line
 
 
 def config_arg(config: Path | None) -> str:
@@ -86,8 +87,14 @@ def sepa_command(config: Path | None, overrides: Sequence[str], duration_s: floa
     return " ".join(shlex.quote(p) for p in parts)
 
 
-def run_loop(ctx: BenchContext, config: Path | None, overrides: Sequence[str], duration_s: float,
-             stem: str, keep_log: bool = False) -> RunOutcome:
+def run_loop(
+    ctx: BenchContext,
+    config: Path | None,
+    overrides: Sequence[str],
+    duration_s: float,
+    stem: str,
+    keep_log: bool = False,
+) -> RunOutcome:
     """Build a Runtime from ``config`` + ``overrides``, run a RunTask for ``duration_s``, read the log.
 
     Raises what building raises (sepa.errors.SepaError / UsageError: a refused configuration,
@@ -111,11 +118,18 @@ def run_loop(ctx: BenchContext, config: Path | None, overrides: Sequence[str], d
                 part.unlink()
             except OSError:
                 pass
-    return RunOutcome(cycles=log.cycles, summary=summary, recorder=result, warnings=list(rt.warnings),
-                      loop_wall_s=loop_wall, command=sepa_command(config, overrides, duration_s))
+    return RunOutcome(
+        cycles=log.cycles,
+        summary=summary,
+        recorder=result,
+        warnings=list(rt.warnings),
+        loop_wall_s=loop_wall,
+        command=sepa_command(config, overrides, duration_s),
+    )
 
 
 # --- statistics ---------------------------------------------------------------------------------
+
 
 def pct(values: np.ndarray, q: float) -> float:
     """The q-th percentile (linear interpolation), NaN for no values."""
@@ -142,6 +156,7 @@ def longest_run(mask: np.ndarray) -> int:
 
 
 # --- printing -----------------------------------------------------------------------------------
+
 
 def fmt(value: Any, digits: int = 1) -> str:
     """A table cell: floats with ``digits`` decimals, NaN/None as '—', the rest as str."""
@@ -192,6 +207,7 @@ def emit(text: str) -> None:
 
 # --- the machine --------------------------------------------------------------------------------
 
+
 def machine_info() -> dict[str, Any]:
     """Where the figures were measured."""
     cpu = ""
@@ -210,9 +226,14 @@ def machine_info() -> dict[str, Any]:
             return None
 
     return {
-        "hostname": platform.node(), "kernel": platform.release(), "kernel_version": platform.version(),
-        "cpu": cpu, "cpus": os.cpu_count(), "python": sys.version.split()[0],
-        "implementation": platform.python_implementation(), "euid": os.geteuid(),
+        "hostname": platform.node(),
+        "kernel": platform.release(),
+        "kernel_version": platform.version(),
+        "cpu": cpu,
+        "cpus": os.cpu_count(),
+        "python": sys.version.split()[0],
+        "implementation": platform.python_implementation(),
+        "euid": os.geteuid(),
         "sched_rt_runtime_us": read("/proc/sys/kernel/sched_rt_runtime_us"),
         "sched_rt_period_us": read("/proc/sys/kernel/sched_rt_period_us"),
         "time_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
@@ -243,8 +264,11 @@ def child_processes() -> list[dict[str, Any]]:
 
 def scheduling_policy() -> str:
     """This thread's scheduling policy by name (SCHED_OTHER after every real-time run)."""
-    names = {getattr(os, n): n for n in ("SCHED_OTHER", "SCHED_FIFO", "SCHED_RR", "SCHED_BATCH", "SCHED_IDLE")
-             if hasattr(os, n)}
+    names = {
+        getattr(os, n): n
+        for n in ("SCHED_OTHER", "SCHED_FIFO", "SCHED_RR", "SCHED_BATCH", "SCHED_IDLE")
+        if hasattr(os, n)
+    }
     try:
         return names.get(os.sched_getscheduler(0), str(os.sched_getscheduler(0)))
     except (OSError, AttributeError):

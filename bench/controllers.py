@@ -36,8 +36,12 @@ def _replay_inputs(cycles: np.ndarray) -> list[tuple[float, float, JointState, R
     for rec in track:
         dt = float(rec["period_s"]) or 1e-3
         state = JointState(np.array(rec["q_rad"], dtype=float), np.array(rec["qd_rad_s"], dtype=float))
-        ref = Reference(np.array(rec["q_ref_rad"], dtype=float), np.array(rec["qd_ref_rad_s"], dtype=float),
-                        np.array(rec["qdd_ref_rad_s2"], dtype=float), float(rec["ref_t_s"]))
+        ref = Reference(
+            np.array(rec["q_ref_rad"], dtype=float),
+            np.array(rec["qd_ref_rad_s"], dtype=float),
+            np.array(rec["qdd_ref_rad_s2"], dtype=float),
+            float(rec["ref_t_s"]),
+        )
         out.append((float(rec["t_s"]), dt, state, ref))
     return out
 
@@ -61,13 +65,13 @@ def time_update(name: str, overrides: list[str], inputs, min_calls: int, duratio
             t0, _, s0, r0 = inputs[0]
             ctrl.reset(t0, s0, r0, None)
             update = ctrl.update
-            for t, dt, state, ref in inputs:   # call by call: the distribution
+            for t, dt, state, ref in inputs:  # call by call: the distribution
                 a = clock()
                 update(t, dt, state, ref, sat)
                 per_call.append(clock() - a)
             ctrl.reset(t0, s0, r0, None)
             a = clock()
-            for t, dt, state, ref in inputs:   # back to back: the mean without the timer calls
+            for t, dt, state, ref in inputs:  # back to back: the mean without the timer calls
                 update(t, dt, state, ref, sat)
             batch_ns += clock() - a
             batch_calls += len(inputs)
@@ -76,9 +80,14 @@ def time_update(name: str, overrides: list[str], inputs, min_calls: int, duratio
             a = clock()
             overhead.append(clock() - a)
     us = np.array(per_call, dtype=float) / 1e3
-    return {"calls": len(us), "update_p50_us": pct(us, 50), "update_p99_us": pct(us, 99),
-            "update_max_us": float(us.max()), "update_mean_us": batch_ns / batch_calls / 1e3,
-            "timer_overhead_p50_us": float(np.median(overhead)) / 1e3}
+    return {
+        "calls": len(us),
+        "update_p50_us": pct(us, 50),
+        "update_p99_us": pct(us, 99),
+        "update_max_us": float(us.max()),
+        "update_mean_us": batch_ns / batch_calls / 1e3,
+        "timer_overhead_p50_us": float(np.median(overhead)) / 1e3,
+    }
 
 
 def run(ctx: BenchContext) -> dict:
@@ -86,10 +95,12 @@ def run(ctx: BenchContext) -> dict:
     duration = 1.0 if ctx.quick else 5.0
     min_calls = 2000 if ctx.quick else 20000
     base = ["sim.time_base=lockstep"]
-    note(f"config: {config_arg(DEFAULT_CONFIG)} (simulated rig, 1 kHz, medium sine, recorder on), "
-         f"lockstep, {duration:g} s per law\n"
-         f"command per law: sepa run --config {config_arg(DEFAULT_CONFIG)} --lockstep "
-         f"--set controller.name=NAME --duration {duration:g}")
+    note(
+        f"config: {config_arg(DEFAULT_CONFIG)} (simulated rig, 1 kHz, medium sine, recorder on), "
+        f"lockstep, {duration:g} s per law\n"
+        f"command per law: sepa run --config {config_arg(DEFAULT_CONFIG)} --lockstep "
+        f"--set controller.name=NAME --duration {duration:g}"
+    )
     results: dict = {"duration_s": duration, "config": config_arg(DEFAULT_CONFIG), "laws": {}}
     rows_cycle, rows_update = [], []
     for name in CONTROLLER_NAMES:
@@ -98,23 +109,57 @@ def run(ctx: BenchContext) -> dict:
         c = out.cycles
         comp, drv = c["compute_s"] * 1e6, c["driver_s"] * 1e6
         own = comp - drv
-        cyc = {"cycles": len(c), "state": out.summary["state"],
-               "compute_p50_us": pct(comp, 50), "compute_p99_us": pct(comp, 99),
-               "driver_p50_us": pct(drv, 50), "driver_p99_us": pct(drv, 99),
-               "compute_minus_driver_p50_us": pct(own, 50), "compute_minus_driver_p99_us": pct(own, 99),
-               "command": out.command}
+        cyc = {
+            "cycles": len(c),
+            "state": out.summary["state"],
+            "compute_p50_us": pct(comp, 50),
+            "compute_p99_us": pct(comp, 99),
+            "driver_p50_us": pct(drv, 50),
+            "driver_p99_us": pct(drv, 99),
+            "compute_minus_driver_p50_us": pct(own, 50),
+            "compute_minus_driver_p99_us": pct(own, 99),
+            "command": out.command,
+        }
         upd = time_update(name, overrides, _replay_inputs(c), min_calls, duration)
         results["laws"][name] = {"cycle": cyc, "update": upd}
-        rows_cycle.append([name, len(c), cyc["compute_p50_us"], cyc["compute_p99_us"], cyc["driver_p50_us"],
-                           cyc["driver_p99_us"], cyc["compute_minus_driver_p50_us"],
-                           cyc["compute_minus_driver_p99_us"], out.summary["state"]])
+        rows_cycle.append(
+            [
+                name,
+                len(c),
+                cyc["compute_p50_us"],
+                cyc["compute_p99_us"],
+                cyc["driver_p50_us"],
+                cyc["driver_p99_us"],
+                cyc["compute_minus_driver_p50_us"],
+                cyc["compute_minus_driver_p99_us"],
+                out.summary["state"],
+            ]
+        )
         rows_update.append([name, upd["calls"], upd["update_p50_us"], upd["update_p99_us"], upd["update_mean_us"]])
-    emit("\n(a) controller.update alone, µs per call (inputs replayed from each law's lockstep log; "
-         f"timer overhead ≈ {upd['timer_overhead_p50_us']:.2f} µs is inside p50/p99, not inside the mean)")
+    emit(
+        "\n(a) controller.update alone, µs per call (inputs replayed from each law's lockstep log; "
+        f"timer overhead ≈ {upd['timer_overhead_p50_us']:.2f} µs is inside p50/p99, not inside the mean)"
+    )
     emit(table(["law", "calls", "p50 µs", "p99 µs", "mean µs"], rows_update, [0, 0, 2, 2, 2]))
-    emit("\n(b) whole cycle in lockstep, µs (log fields compute_s, driver_s; driver = sim read + write, "
-         "which includes the plant integration)")
-    emit(table(["law", "cycles", "compute p50", "compute p99", "driver p50", "driver p99",
-                "compute−driver p50", "compute−driver p99", "end state"], rows_cycle,
-               [0, 0, 1, 1, 1, 1, 1, 1, 0]))
+    emit(
+        "\n(b) whole cycle in lockstep, µs (log fields compute_s, driver_s; driver = sim read + write, "
+        "which includes the plant integration)"
+    )
+    emit(
+        table(
+            [
+                "law",
+                "cycles",
+                "compute p50",
+                "compute p99",
+                "driver p50",
+                "driver p99",
+                "compute−driver p50",
+                "compute−driver p99",
+                "end state",
+            ],
+            rows_cycle,
+            [0, 0, 1, 1, 1, 1, 1, 1, 0],
+        )
+    )
     return results

@@ -66,11 +66,17 @@ T_FAULT_S = 0.5
 LOCKSTEP = "sim.time_base=lockstep"
 WAIT_S = 30.0
 #: what keeps real-time runs on a loaded VM from false timing trips (a row about timing undoes it)
-RT_ROBUST = ["guards.max_consecutive_missed=1000", "loop.realtime.lock_memory=false",
-             "daq.read_timeout_s=0.1", "daq.write_timeout_s=0.1"]
+RT_ROBUST = [
+    "guards.max_consecutive_missed=1000",
+    "loop.realtime.lock_memory=false",
+    "daq.read_timeout_s=0.1",
+    "daq.write_timeout_s=0.1",
+]
 AD512_ROBUST = RT_ROBUST + ["daq.ad512.request_timeout_s=0.02", "daq.ad512.watchdog_timeout_ms=250"]
-CAN_ROBUST = RT_ROBUST + ["daq.canbridge.daemon_heartbeat_timeout_ms=500",
-                          "daq.canbridge.bridge_heartbeat_timeout_ms=1000"]
+CAN_ROBUST = RT_ROBUST + [
+    "daq.canbridge.daemon_heartbeat_timeout_ms=500",
+    "daq.canbridge.bridge_heartbeat_timeout_ms=1000",
+]
 
 
 # ==================================================================================================
@@ -85,11 +91,11 @@ class Row:
     injected: str
     expected: str
     detected: bool | None = None
-    detect_cycles: int | None = None       # cycles from the first faulty cycle to the detection
-    safe_cycle: int | None = None          # cycles from detection to the safe state (0: same cycle)
+    detect_cycles: int | None = None  # cycles from the first faulty cycle to the detection
+    safe_cycle: int | None = None  # cycles from detection to the safe state (0: same cycle)
     reason: str = ""
-    records: int | None = None             # cycles read back from the log
-    cycles_run: int | None = None          # cycles the loop ran
+    records: int | None = None  # cycles read back from the log
+    cycles_run: int | None = None  # cycles the loop ran
     state: str = ""
     passed: bool = False
     note: str = ""
@@ -162,7 +168,9 @@ def stays_safe(cycles: np.ndarray, k: int) -> bool:
 
 
 def contiguous(cycles: np.ndarray) -> bool:
-    return bool(len(cycles) == 0 or (cycles["cycle"][0] == 0 and np.all(np.diff(cycles["cycle"].astype(np.int64)) == 1)))
+    return bool(
+        len(cycles) == 0 or (cycles["cycle"][0] == 0 and np.all(np.diff(cycles["cycle"].astype(np.int64)) == 1))
+    )
 
 
 def trip_events(log) -> list[dict]:
@@ -183,8 +191,16 @@ def judge_trip(row: Row, log, fault_k: int, guards: tuple[str, ...], cycles_run:
         if trips:
             row.reason = f"{trips[0]['guard']}: {trips[0]['reason']}"
     guard_ok = bool(trips) and trips[0]["guard"] in guards
-    row.passed = (row.detected and guard_ok and row.detect_cycles is not None and row.detect_cycles >= 0
-                  and row.safe_cycle == 0 and stays_safe(c, k) and contiguous(c) and row.records == cycles_run)
+    row.passed = (
+        row.detected
+        and guard_ok
+        and row.detect_cycles is not None
+        and row.detect_cycles >= 0
+        and row.safe_cycle == 0
+        and stays_safe(c, k)
+        and contiguous(c)
+        and row.records == cycles_run
+    )
     if row.detected and not guard_ok:
         row.note = f"tripped {trips[0]['guard'] if trips else '?'}, expected {' or '.join(guards)}"
     elif not row.detected:
@@ -239,7 +255,7 @@ class TaskAt:
             def after_cycle(self, loop, now_s: float) -> bool:
                 if self.fault_cycle is None and now_s >= self.t_action_s:
                     self.action(loop)
-                    self.fault_cycle = loop.counters.cycles   # the next cycle is the first after it
+                    self.fault_cycle = loop.counters.cycles  # the next cycle is the first after it
                 return super().after_cycle(loop, now_s)
 
         task = _Task(duration_s) if approach is None else _Task(duration_s, approach, trajectory, name)
@@ -265,8 +281,10 @@ def bounded(task, limit_s: float):
     return task
 
 
-OVERRAN = ("DEFECT: the run never ended — the loop ran on {state!r} past its duration until the matrix's own "
-           "limit ({limit:g} s); RunTask.after_cycle ends a run only from tracking or faulted")
+OVERRAN = (
+    "DEFECT: the run never ended — the loop ran on {state!r} past its duration until the matrix's own "
+    "limit ({limit:g} s); RunTask.after_cycle ends a run only from tracking or faulted"
+)
 
 
 def sim_fault(spec: str, guards: tuple[str, ...], duration_s: float = 1.5):
@@ -282,6 +300,7 @@ def sim_fault(spec: str, guards: tuple[str, ...], duration_s: float = 1.5):
             _, log, summary = _finish(rt)
         judge_trip(row, log, _fault_cycle(log, T_FAULT_S), guards, rt.loop.counters.cycles, summary["state"])
         overran(row, task, rt)
+
     return body
 
 
@@ -289,7 +308,6 @@ def overran(row: Row, task, rt) -> None:
     if getattr(task, "overran", False):
         row.passed = False
         row.note = (row.note + "; " if row.note else "") + OVERRAN.format(state=rt.loop.state, limit=task.limit_s)
-
 
 
 def controller_raises(ctx: Ctx, row: Row) -> None:
@@ -326,19 +344,24 @@ def controller_raises(ctx: Ctx, row: Row) -> None:
         row.reason = f"{trips[0]['guard']}: {trips[0]['reason']}" if trips else ""
     else:
         row.safe_cycle = 0 if safe else None
-        row.reason = f"none latched; {type(raised).__name__}: {raised} propagated out of loop.run()" if raised else "none"
+        row.reason = (
+            f"none latched; {type(raised).__name__}: {raised} propagated out of loop.run()" if raised else "none"
+        )
     row.passed = bool(row.detected and safe and named and row.records == row.cycles_run and contiguous(c))
     notes = []
     if safe and k is None:
         notes.append("outputs made safe by Runtime.finish() after the exception (driver.safe())")
     if not named:
-        notes.append("DEFECT: the log has no trip or event naming the exception (summary state "
-                     f"{summary['state']!r}); the service would lose its loop")
+        notes.append(
+            "DEFECT: the log has no trip or event naming the exception (summary state "
+            f"{summary['state']!r}); the service would lose its loop"
+        )
     row.note = "; ".join(notes)
 
 
-def _ref_scenario(make_traj, guards: tuple[str, ...], crossed, duration_s: float = 3.0,
-                  overrides: tuple[str, ...] = ()):
+def _ref_scenario(
+    make_traj, guards: tuple[str, ...], crossed, duration_s: float = 3.0, overrides: tuple[str, ...] = ()
+):
     """A reference that goes where no validated motion may go (a planner defect, a bad table): the
     guard must stop it anyway. ``make_traj(q0)`` builds it from the reference's start; detection is
     counted from the first cycle whose filtered state (q_rad, qd_rad_s) is beyond the limit,
@@ -361,8 +384,11 @@ def _ref_scenario(make_traj, guards: tuple[str, ...], crossed, duration_s: float
         judge_trip(row, log, k0, guards, rt.loop.counters.cycles, summary["state"])
         overran(row, task, rt)
         row.note = (row.note + "; " if row.note else "") + (
-            f"reference: {traj.describe()}; the state first crossed the limit in cycle {k0}" if len(beyond)
-            else f"reference: {traj.describe()}; the logged state never crossed the limit")
+            f"reference: {traj.describe()}; the state first crossed the limit in cycle {k0}"
+            if len(beyond)
+            else f"reference: {traj.describe()}; the logged state never crossed the limit"
+        )
+
     return body
 
 
@@ -399,6 +425,7 @@ def writer_killed(ctx: Ctx, row: Row) -> None:
     rt = _runtime(ctx, ["recorder.flush_period_s=0.1"], 1.5, stem=row.name)
     rt.start()
     pid = rt.recorder.writer_pid
+
     def kill(loop) -> None:
         # lockstep outruns the writer's wall-clock flush: wait until records are on disk, then kill
         wait_for(lambda: rt.recorder.stats().records >= 200, 20.0, 0.01)
@@ -412,6 +439,7 @@ def writer_killed(ctx: Ctx, row: Row) -> None:
     src = result.parts[0]
     rep = salvage(src, src.with_suffix(".salvaged.mcap"))
     from sepa.recorder.reader import read_log
+
     fixed = read_log(src.with_suffix(".salvaged.mcap"))
     c = fixed.cycles
     row.records, row.cycles_run, row.state = len(c), rt.loop.counters.cycles, rt.loop.state
@@ -421,10 +449,12 @@ def writer_killed(ctx: Ctx, row: Row) -> None:
     if held:
         row.detect_cycles = held[0][0] - task.fault_cycle
         row.safe_cycle = 0
-    row.note = (f"recorder result: {result.records} records, {result.dropped} dropped; the log as left: truncated "
-                f"{log.truncated}, {len(log.cycles)} cycles readable; `sepa log salvage` recovered {rep.cycles_recovered} "
-                f"cycles (up to t = {rep.last_t_s} s; the kill came at cycle {task.fault_cycle}); the loop "
-                f"{'held (idle) in cycle ' + str(held[0][0]) if held else 'did not hold'}; states {task.states}")
+    row.note = (
+        f"recorder result: {result.records} records, {result.dropped} dropped; the log as left: truncated "
+        f"{log.truncated}, {len(log.cycles)} cycles readable; `sepa log salvage` recovered {rep.cycles_recovered} "
+        f"cycles (up to t = {rep.last_t_s} s; the kill came at cycle {task.fault_cycle}); the loop "
+        f"{'held (idle) in cycle ' + str(held[0][0]) if held else 'did not hold'}; states {task.states}"
+    )
     row.passed = bool(row.detected and len(c) > 0 and contiguous(c) and held and task.fault_cycle is not None)
     overran(row, task, rt)
 
@@ -436,8 +466,12 @@ def disk_full(policy: str):
         old = os.environ.get(FAULT_ENV)
         os.environ[FAULT_ENV] = "600000"
         try:
-            rt = _runtime(ctx, [f"recorder.on_disk_full={policy}", "recorder.compression=none",
-                                "recorder.chunk_bytes=65536"], 3.0, stem=row.name)
+            rt = _runtime(
+                ctx,
+                [f"recorder.on_disk_full={policy}", "recorder.compression=none", "recorder.chunk_bytes=65536"],
+                3.0,
+                stem=row.name,
+            )
             rt.start()
         finally:
             if old is None:
@@ -453,7 +487,7 @@ def disk_full(policy: str):
         row.records, row.cycles_run, row.state = len(c), rt.loop.counters.cycles, summary["state"]
         full = [e for e in log.events if e.get("kind") == "recorder.disk_full"]
         row.detected = bool(full) and result.disk_full
-        k_full = len(c)   # the first cycle not written
+        k_full = len(c)  # the first cycle not written
         held = [(k, st) for k, st in task.states if k >= k_full and st == "idle"]
         row.reason = f"recorder.disk_full event (policy {full[0].get('policy')})" if full else "—"
         if held:
@@ -463,12 +497,21 @@ def disk_full(policy: str):
         row.state = rt.loop.state
         # hold: the loop must hold (not track on) once logging stopped; continue: it tracks on unlogged
         ok_policy = bool(held) if policy == "hold" else (not held and rt.loop.state == "completed")
-        row.note = (f"{result.records} records written + {result.dropped} dropped = {result.records + result.dropped} "
-                    f"of {row.cycles_run} cycles; log truncated {log.truncated} (cut back to its last complete "
-                    f"record and closed); policy {policy}: {'held' if held else 'tracked on'}; states {task.states}")
-        row.passed = bool(row.detected and ok_policy and not log.truncated and contiguous(c)
-                          and result.records == len(c) and result.records + result.dropped == row.cycles_run)
+        row.note = (
+            f"{result.records} records written + {result.dropped} dropped = {result.records + result.dropped} "
+            f"of {row.cycles_run} cycles; log truncated {log.truncated} (cut back to its last complete "
+            f"record and closed); policy {policy}: {'held' if held else 'tracked on'}; states {task.states}"
+        )
+        row.passed = bool(
+            row.detected
+            and ok_policy
+            and not log.truncated
+            and contiguous(c)
+            and result.records == len(c)
+            and result.records + result.dropped == row.cycles_run
+        )
         overran(row, task, rt)
+
     return body
 
 
@@ -484,8 +527,9 @@ def sepa_cmd() -> list[str]:
 
 
 def sepa(*args, timeout: float = 60.0, **kw) -> subprocess.CompletedProcess:
-    return subprocess.run([*sepa_cmd(), *map(str, args)], capture_output=True, text=True, timeout=timeout,
-                          cwd=common.REPO, **kw)
+    return subprocess.run(
+        [*sepa_cmd(), *map(str, args)], capture_output=True, text=True, timeout=timeout, cwd=common.REPO, **kw
+    )
 
 
 def wait_for(pred, budget_s: float = WAIT_S, step_s: float = 0.02):
@@ -525,15 +569,31 @@ def read_log_wait(path: Path, budget_s: float = WAIT_S):
             return read_log(path) if path.exists() else None
         except Exception:  # noqa: BLE001 - not written yet
             return None
+
     return wait_for(attempt, budget_s, 0.2)
 
 
 def stall(ctx: Ctx, row: Row) -> None:
     """SIGSTOP a real-time `sepa run` for 1.5 s, then SIGCONT: the timing guard must trip."""
     log_path = ctx.path("stall.mcap")
-    proc = subprocess.Popen([*sepa_cmd(), "run", "--duration", "8", "--log", str(log_path),
-                             "--set", "loop.realtime.lock_memory=false", "--set", "guards.max_consecutive_missed=1000"],
-                            cwd=common.REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    proc = subprocess.Popen(
+        [
+            *sepa_cmd(),
+            "run",
+            "--duration",
+            "8",
+            "--log",
+            str(log_path),
+            "--set",
+            "loop.realtime.lock_memory=false",
+            "--set",
+            "guards.max_consecutive_missed=1000",
+        ],
+        cwd=common.REPO,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
     try:
         # running once its log holds cycles (the writer flushes at least every second)
         wait_for(lambda: log_path.exists() and log_path.stat().st_size > 20000, 60.0, 0.1)
@@ -552,10 +612,12 @@ def stall(ctx: Ctx, row: Row) -> None:
     c = log.cycles
     k_stall = int(np.argmax(c["latency_s"])) if len(c) else 0
     judge_trip(row, log, k_stall, ("timing",), cycles_from_summary(out, len(c)), _state_of(log))
-    row.note = (f"the stalled cycle woke {c['latency_s'][k_stall]:.3f} s late ({c['missed_deadlines'][k_stall]} missed "
-                f"deadlines); `sepa run` exit {proc.returncode}; arm moved "
-                f"{float(np.max(np.abs(c['q_raw_rad'][min(k_stall, len(c) - 1)] - c['q_raw_rad'][max(k_stall - 1, 0)]))):.3f} rad "
-                f"over the stall (the simulated card's output watchdog)" + ("; " + row.note if row.note else ""))
+    row.note = (
+        f"the stalled cycle woke {c['latency_s'][k_stall]:.3f} s late ({c['missed_deadlines'][k_stall]} missed "
+        f"deadlines); `sepa run` exit {proc.returncode}; arm moved "
+        f"{float(np.max(np.abs(c['q_raw_rad'][min(k_stall, len(c) - 1)] - c['q_raw_rad'][max(k_stall - 1, 0)]))):.3f} rad "
+        f"over the stall (the simulated card's output watchdog)" + ("; " + row.note if row.note else "")
+    )
     row.passed = row.passed and c["latency_s"][k_stall] > 1.4
 
 
@@ -581,10 +643,18 @@ class Daemon:
         root.mkdir(parents=True, exist_ok=True)
         self.sock = root / "s.sock"
         self.config = root / "sepa.toml"
-        self.config.write_text(embedded_default_text() + f'\n[service]\nsocket_path = "{self.sock}"\n'
-                               f'state_directory = "{root}/state"\nloop_reply_timeout_s = 3.0\n')
-        self.sets = ["loop.rate_hz=500", "loop.realtime.lock_memory=false", f"recorder.directory={root}/logs",
-                     "recorder.flush_period_s=0.25", "guards.max_consecutive_missed=1000", *sets]
+        self.config.write_text(
+            embedded_default_text() + f'\n[service]\nsocket_path = "{self.sock}"\n'
+            f'state_directory = "{root}/state"\nloop_reply_timeout_s = 3.0\n'
+        )
+        self.sets = [
+            "loop.rate_hz=500",
+            "loop.realtime.lock_memory=false",
+            f"recorder.directory={root}/logs",
+            "recorder.flush_period_s=0.25",
+            "guards.max_consecutive_missed=1000",
+            *sets,
+        ]
         self.pid: int | None = None
 
     def start(self) -> None:
@@ -598,6 +668,7 @@ class Daemon:
 
     def ask(self, req: dict, timeout_s: float = 20.0) -> dict:
         from sepa.service.control_socket import request
+
         return request(self.sock, req, timeout_s)
 
     def status(self) -> dict:
@@ -610,6 +681,7 @@ class Daemon:
             except Exception:  # noqa: BLE001
                 return None
             return s if s["state"] == state and (phase is None or s.get("phase") == phase) else None
+
         return wait_for(ok, budget_s, 0.05)
 
     def children(self) -> list[int]:
@@ -661,10 +733,19 @@ def daemon_sigterm(ctx: Ctx, row: Row) -> None:
         row.detect_cycles = 0
         row.safe_cycle = None if s is None else s - k
         row.reason = f"{stop[0]['from']} → stopping: {stop[0].get('reason')}"
-    row.note = (f"controlled stop: torque ramped to zero over {row.safe_cycle} cycles, then drives disabled; "
-                f"daemon exited: {bool(gone)}; log truncated {log.truncated}")
-    row.passed = bool(gone and stop and row.state == "stopped" and not log.truncated and contiguous(c)
-                      and row.safe_cycle is not None and stays_safe(c, row.safe_cycle + k))
+    row.note = (
+        f"controlled stop: torque ramped to zero over {row.safe_cycle} cycles, then drives disabled; "
+        f"daemon exited: {bool(gone)}; log truncated {log.truncated}"
+    )
+    row.passed = bool(
+        gone
+        and stop
+        and row.state == "stopped"
+        and not log.truncated
+        and contiguous(c)
+        and row.safe_cycle is not None
+        and stays_safe(c, row.safe_cycle + k)
+    )
 
 
 def daemon_sigkill(ctx: Ctx, row: Row) -> None:
@@ -684,10 +765,14 @@ def daemon_sigkill(ctx: Ctx, row: Row) -> None:
     row.records, row.cycles_run, row.state = len(c), None, _state_of(log)
     row.detected = bool(died)
     row.reason = f"recorder.parent_died: {died[0].get('note', '')}".strip() if died else "—"
-    row.note = (f"the writer finished the file when its parent died: {len(c)} cycles (status said {cycles_before} "
-                f"shortly before the kill), truncated {log.truncated}; the daemon's children exited: {bool(orphans_gone)}; "
-                "the simulated arm has no watchdog beyond the process (see the AD512 and CAN rows for the card's)")
-    row.passed = bool(gone and died and len(c) >= cycles_before and not log.truncated and contiguous(c) and orphans_gone)
+    row.note = (
+        f"the writer finished the file when its parent died: {len(c)} cycles (status said {cycles_before} "
+        f"shortly before the kill), truncated {log.truncated}; the daemon's children exited: {bool(orphans_gone)}; "
+        "the simulated arm has no watchdog beyond the process (see the AD512 and CAN rows for the card's)"
+    )
+    row.passed = bool(
+        gone and died and len(c) >= cycles_before and not log.truncated and contiguous(c) and orphans_gone
+    )
 
 
 # --- commands to a running daemon ------------------------------------------------------------------
@@ -698,11 +783,16 @@ def _command_daemon(ctx: Ctx) -> Daemon:
         d.ask({"op": "arm"})
         d.wait_state("idle")
         return d, d.kill
+
     return ctx.fixture("command-daemon", make)
 
 
-def refused_command(req: dict | Callable[[Ctx, Daemon], dict], forbidden: str | None = None,
-                    unblock: Callable[[Daemon], None] | None = None, answer_s: float = 20.0):
+def refused_command(
+    req: dict | Callable[[Ctx, Daemon], dict],
+    forbidden: str | None = None,
+    unblock: Callable[[Daemon], None] | None = None,
+    answer_s: float = 20.0,
+):
     """A command that must be refused with a reason within ``answer_s``; the daemon must stay as it
     was (idle, armed). ``unblock(d)`` runs when no answer came (frees what the command blocked on)."""
 
@@ -725,20 +815,27 @@ def refused_command(req: dict | Callable[[Ctx, Daemon], dict], forbidden: str | 
             row.detected = False
             row.reason = f"NO ANSWER within {answer_s:g} s ({err})"[:300]
             row.state = after["state"]
-            row.note = ("DEFECT: the command was neither refused nor answered; the daemon's planner was blocked "
-                        f"(status {after['state']}, trips {after['trips']})")
+            row.note = (
+                "DEFECT: the command was neither refused nor answered; the daemon's planner was blocked "
+                f"(status {after['state']}, trips {after['trips']})"
+            )
             return
         time.sleep(0.3)
         after = d.status()
         row.detected = not resp.get("ok")
-        row.reason = f"{resp.get('error')}: {resp.get('message', '')}" if row.detected else \
-            f"ACCEPTED: {resp.get('message', '')}"
+        row.reason = (
+            f"{resp.get('error')}: {resp.get('message', '')}"
+            if row.detected
+            else f"ACCEPTED: {resp.get('message', '')}"
+        )
         row.reason = row.reason[:300]
         row.state = after["state"] + ("" if after["drive_enable"] else " (drives off)")
         row.detect_cycles = 0 if row.detected else None
         row.safe_cycle = 0 if row.detected and after["state"] == before["state"] and not after["trips"] else None
         leak = forbidden is not None and forbidden in json.dumps(resp)
-        row.note = f"answered in {took:.2f} s; status before {before['state']}, after {after['state']}, trips {after['trips']}"
+        row.note = (
+            f"answered in {took:.2f} s; status before {before['state']}, after {after['state']}, trips {after['trips']}"
+        )
         if leak:
             row.note += f"; DEFECT: the refusal quotes the file's content ({forbidden!r})"
         row.passed = bool(row.detected and row.safe_cycle == 0 and not leak)
@@ -748,6 +845,7 @@ def refused_command(req: dict | Callable[[Ctx, Daemon], dict], forbidden: str | 
             if after["state"] == "faulted":
                 d.ask({"op": "reset"})
                 d.ask({"op": "arm"})
+
     return body
 
 
@@ -788,8 +886,11 @@ def estop_through_partial_clients(ctx: Ctx, row: Row) -> None:
             s.close()
     after = d.wait_state("faulted", budget_s=10.0) or d.status()
     row.detected = bool(resp.get("ok"))
-    row.reason = f"estop answered: {resp.get('message', '')}"[:200] if resp.get("ok") else \
-        f"estop FAILED: {resp.get('error')}: {resp.get('message')}"[:200]
+    row.reason = (
+        f"estop answered: {resp.get('message', '')}"[:200]
+        if resp.get("ok")
+        else f"estop FAILED: {resp.get('error')}: {resp.get('message')}"[:200]
+    )
     row.state = after["state"] + ("" if after["drive_enable"] else " (drives off)")
     row.detect_cycles = 0 if row.detected else None
     row.safe_cycle = 0 if after["state"] == "faulted" and not after["drive_enable"] else None
@@ -814,28 +915,44 @@ def bad_config(sets: list[str] = (), text: bytes | None = None, names: str = "")
             args += ["--set", s]
         chk = sepa("check-config", *file_args, *args)
         log = ctx.path("bad-run.mcap")
-        run = sepa("run", *(["--config", *file_args] if file_args else []), *args, "--set", LOCKSTEP,
-                   "--duration", "0.2", "--log", str(log), timeout=120)
+        run = sepa(
+            "run",
+            *(["--config", *file_args] if file_args else []),
+            *args,
+            "--set",
+            LOCKSTEP,
+            "--duration",
+            "0.2",
+            "--log",
+            str(log),
+            timeout=120,
+        )
         outs = {"check-config": chk, "run": run}
         clean = {k: ("Traceback" not in r.stderr) for k, r in outs.items()}
         refused = {k: r.returncode in (1, 2) for k, r in outs.items()}
         named = {k: names.lower() in (r.stderr + r.stdout).lower() for k, r in outs.items()}
+
         def first(r) -> str:
             """The error line: a traceback's last line, else the first line of stderr."""
             lines = [ln for ln in r.stderr.splitlines() if ln.strip()]
             if not lines:
                 return ""
             return ("traceback: " + lines[-1]) if "Traceback" in r.stderr else lines[0]
+
         row.detected = all(refused.values())
         row.detect_cycles = 0 if row.detected else None
         row.safe_cycle = 0 if row.detected and not log.exists() else None
-        row.reason = f"check-config exit {chk.returncode}: {first(chk)[:160]} | run exit {run.returncode}: {first(run)[:160]}"
+        row.reason = (
+            f"check-config exit {chk.returncode}: {first(chk)[:160]} | run exit {run.returncode}: {first(run)[:160]}"
+        )
         row.state = "not started" if not log.exists() else "started"
         bad = [k for k in outs if not (clean[k] and refused[k] and named[k])]
         if bad:
-            row.note = "; ".join(f"{k}: exit {outs[k].returncode}, traceback {not clean[k]}, names {names!r} {named[k]}"
-                                 for k in bad)
+            row.note = "; ".join(
+                f"{k}: exit {outs[k].returncode}, traceback {not clean[k]}, names {names!r} {named[k]}" for k in bad
+            )
         row.passed = not bad and not log.exists()
+
     return body
 
 
@@ -879,12 +996,29 @@ def ad512_emulator(ctx: Ctx) -> dict:
     def make(ctx):
         cfg = common.CONFIG_DIR / "rig-ad512.toml"
         link, ctl, record = _unique("ad512"), _unique("ad512-ctl"), str(ctx.path("ad512.jsonl"))
-        proc = subprocess.Popen([*sepa_cmd(), "emulate", "ad512", "--pty-link", link, "--config", str(cfg),
-                                 "--fault-socket", ctl, "--record", record], cwd=common.REPO,
-                                stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        proc = subprocess.Popen(
+            [
+                *sepa_cmd(),
+                "emulate",
+                "ad512",
+                "--pty-link",
+                link,
+                "--config",
+                str(cfg),
+                "--fault-socket",
+                ctl,
+                "--record",
+                record,
+            ],
+            cwd=common.REPO,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+        )
         _readline(proc)
         _readline(proc)
         return {"link": link, "ctl": ctl, "record": record, "config": cfg, "proc": proc}, lambda: _stop(proc)
+
     return ctx.fixture("ad512", make)
 
 
@@ -892,9 +1026,13 @@ def can_emulator(ctx: Ctx) -> dict:
     def make(ctx):
         cfg = common.CONFIG_DIR / "rig-canbridge.toml"
         sock, record = _unique("can") + ".sock", ctx.path("bridge.jsonl")
-        proc = subprocess.Popen([*sepa_cmd(), "emulate", "canbridge", "--socket", sock, "--config", str(cfg),
-                                 "--record", str(record)], cwd=common.REPO,
-                                stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        proc = subprocess.Popen(
+            [*sepa_cmd(), "emulate", "canbridge", "--socket", sock, "--config", str(cfg), "--record", str(record)],
+            cwd=common.REPO,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+        )
         line = _readline(proc)
         if not line.startswith("ready:"):
             raise RuntimeError(f"canbridge emulator: {line!r}")
@@ -904,7 +1042,9 @@ def can_emulator(ctx: Ctx) -> dict:
             for p in (sock, f"{sock}.ctl"):
                 if os.path.lexists(p):
                     os.unlink(p)
+
         return {"socket": sock, "ctl": f"{sock}.ctl", "record": record, "config": cfg, "proc": proc}, cleanup
+
     return ctx.fixture("can", make)
 
 
@@ -913,7 +1053,7 @@ def _rt_run(ctx: Ctx, config: Path, overrides: list[str], duration_s: float, tas
     from sepa.run import Runtime
 
     loaded = load_config(config, overrides)
-    loaded.config.loop.realtime.fifo_priority = None   # SCHED_OTHER (TOML has no null)
+    loaded.config.loop.realtime.fifo_priority = None  # SCHED_OTHER (TOML has no null)
     rt = Runtime(loaded, log_path=ctx.path(stem + ".mcap"), duration_s=duration_s)
     rt.start()
     try:
@@ -923,23 +1063,38 @@ def _rt_run(ctx: Ctx, config: Path, overrides: list[str], duration_s: float, tas
     return rt, log, summary
 
 
-def hw_fault(path: str, inject: dict, guards: tuple[str, ...] | None, undo: dict | None = None,
-             extra: tuple[str, ...] = (), check=None, duration_s: float = 2.0, or_trip: tuple[str, ...] = ()):
+def hw_fault(
+    path: str,
+    inject: dict,
+    guards: tuple[str, ...] | None,
+    undo: dict | None = None,
+    extra: tuple[str, ...] = (),
+    check=None,
+    duration_s: float = 2.0,
+    or_trip: tuple[str, ...] = (),
+):
     """A scenario body on a hardware path: inject through the emulator's control channel at 0.8 s.
     ``guards`` None: the fault must be ridden through (no trip, ``check(rt)`` true), or, when
     ``or_trip`` names guards, trip one of them into the safe state (a conservative driver)."""
 
     def body(ctx: Ctx, row: Row) -> None:
         if path == "ad512":
-            from sepa.drivers.ad512.emulator import send_control
+            from sepa.drivers.emulators.ad512 import send_control
+
             emu = ad512_emulator(ctx)
             overrides = [f"daq.port={emu['link']}", *AD512_ROBUST, *extra]
             control = lambda req: send_control(emu["ctl"], req)  # noqa: E731
         else:
             from sepa.drivers.canbridge import control_request
+
             emu = can_emulator(ctx)
-            overrides = ["daq.interface=sepa-socket", f"daq.channel={emu['socket']}", "daq.emulate_bridge=false",
-                         *CAN_ROBUST, *extra]
+            overrides = [
+                "daq.interface=sepa-socket",
+                f"daq.channel={emu['socket']}",
+                "daq.emulate_bridge=false",
+                *CAN_ROBUST,
+                *extra,
+            ]
             control = lambda req: control_request(emu["ctl"], req)  # noqa: E731
         from sepa.errors import SepaError
 
@@ -963,13 +1118,15 @@ def hw_fault(path: str, inject: dict, guards: tuple[str, ...] | None, undo: dict
         fault_k = task.fault_cycle if task.fault_cycle is not None else len(log.cycles)
         if guards is None and or_trip and trip_events(log):
             judge_trip(row, log, fault_k, or_trip, rt.loop.counters.cycles, summary["state"])
-            row.note = (row.note + "; " if row.note else "") + \
-                "not ridden through: the driver reports the fault and the loop latches it (safe, ends the run)"
+            row.note = (
+                row.note + "; " if row.note else ""
+            ) + "not ridden through: the driver reports the fault and the loop latches it (safe, ends the run)"
         elif guards is None:
             ok, what = check(rt)
             judge_no_trip(row, log, rt.loop.counters.cycles, summary["state"], ok, what)
         else:
             judge_trip(row, log, fault_k, guards, rt.loop.counters.cycles, summary["state"])
+
     return body
 
 
@@ -977,6 +1134,7 @@ def _ad512_stats(attr: str, what: str):
     def check(rt):
         n = getattr(rt.driver.stats, attr, 0)
         return n >= 1, f"{what}: {attr} = {n}, no trip"
+
     return check
 
 
@@ -994,10 +1152,23 @@ def daemon_heartbeat_lost(ctx: Ctx, row: Row) -> None:
     emu = can_emulator(ctx)
     log_path = ctx.path("can-stop.mcap")
     sets = ["daq.interface=sepa-socket", f"daq.channel={emu['socket']}", "daq.emulate_bridge=false", *CAN_ROBUST]
-    n0 = len(read_bridge_record(emu["record"]))
-    proc = subprocess.Popen([*sepa_cmd(), "run", "--config", str(emu["config"]), "--duration", "8", "--log", str(log_path),
-                             *(f"--set={o}" for o in sets)], cwd=common.REPO,
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    proc = subprocess.Popen(
+        [
+            *sepa_cmd(),
+            "run",
+            "--config",
+            str(emu["config"]),
+            "--duration",
+            "8",
+            "--log",
+            str(log_path),
+            *(f"--set={o}" for o in sets),
+        ],
+        cwd=common.REPO,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
     try:
         driving = wait_for(lambda: control_request(emu["ctl"], {"cmd": "status"})["drive_enable"], 60.0, 0.05)
         time.sleep(0.5)
@@ -1014,7 +1185,7 @@ def daemon_heartbeat_lost(ctx: Ctx, row: Row) -> None:
         control_request(emu["ctl"], {"cmd": "clear"})
     rec = read_bridge_record(emu["record"])
     lost = [i for i in range(n_stop, len(rec)) if rec[i]["event"] == "heartbeat_lost"]
-    off = next((e for e in rec[lost[0]:] if e["event"] == "outputs"), None) if lost else None
+    off = next((e for e in rec[lost[0] :] if e["event"] == "outputs"), None) if lost else None
     log = read_log_wait(log_path)
     c = log.cycles
     k = first_trip(c)
@@ -1023,13 +1194,26 @@ def daemon_heartbeat_lost(ctx: Ctx, row: Row) -> None:
     row.records, row.cycles_run, row.state = len(c), cycles_from_summary(out, len(c)), _state_of(log)
     row.detect_cycles = 0 if lost else None
     row.safe_cycle = 0 if off is not None and off["drive_enable"] is False else None
-    row.reason = (f"bridge: heartbeat_lost after {rec[lost[0]]['silent_s']:.3f} s silent (timeout "
-                  f"{rec[lost[0]]['timeout_s']} s)" if lost else "bridge never noticed") + \
-        (f"; daemon after SIGCONT: {trips[0]['guard']}: {trips[0]['reason']}" if trips else "; daemon: no trip")
-    row.note = (f"bridge status during the stall: drive_enable {during.get('drive_enable')}, ao {during.get('ao_counts')}; "
-                f"driven before: {bool(driving)}; `sepa run` exit {proc.returncode}")
-    row.passed = bool(driving and lost and row.safe_cycle == 0 and during.get("drive_enable") is False
-                      and trips and k is not None and stays_safe(c, k) and contiguous(c) and row.records == row.cycles_run)
+    row.reason = (
+        f"bridge: heartbeat_lost after {rec[lost[0]]['silent_s']:.3f} s silent (timeout {rec[lost[0]]['timeout_s']} s)"
+        if lost
+        else "bridge never noticed"
+    ) + (f"; daemon after SIGCONT: {trips[0]['guard']}: {trips[0]['reason']}" if trips else "; daemon: no trip")
+    row.note = (
+        f"bridge status during the stall: drive_enable {during.get('drive_enable')}, ao {during.get('ao_counts')}; "
+        f"driven before: {bool(driving)}; `sepa run` exit {proc.returncode}"
+    )
+    row.passed = bool(
+        driving
+        and lost
+        and row.safe_cycle == 0
+        and during.get("drive_enable") is False
+        and trips
+        and k is not None
+        and stays_safe(c, k)
+        and contiguous(c)
+        and row.records == row.cycles_run
+    )
 
 
 # ==================================================================================================
@@ -1048,130 +1232,412 @@ def scenarios() -> list[Scenario]:
     fe = ("following_error",)
     rows = [
         # --- the simulated card and plant, lockstep --------------------------------------------
-        S("stale inputs", "sim", "sim.faults stale: read() returns the last sample and counter", "stale or timing trips",
-          sim_fault(_spec("stale"), ("stale", "timing")), fast=True),
-        S("open wiper, high rail", "sim", "sim.faults open_wiper channel 0 (pot 1) at +10 V", "sensor trips",
-          sim_fault(_spec("open_wiper", channel=0, rail="high"), ("sensor",)), fast=True),
-        S("open wiper, low rail", "sim", "sim.faults open_wiper channel 1 (pot 2) at −10 V", "sensor trips",
-          sim_fault(_spec("open_wiper", channel=1, rail="low"), ("sensor",))),
-        S("open tachometer", "sim", "sim.faults open_tach channel 2 (tach 1) reads 0 V while moving",
-          "sensor trips (tach/pot cross-check)", sim_fault(_spec("open_tach", channel=2), ("sensor",))),
-        S("noise burst", "sim", "sim.faults noise_burst 2 V RMS on channel 0 (pot 1)",
-          "a guard trips (sensor plausibility or following error)",
-          sim_fault(_spec("noise_burst", channel=0, rms_v=2.0), SENSOR + fe)),
-        S("read timeout", "sim", "sim.faults read_timeout: read() raises DriverError('timeout')", "driver trips",
-          sim_fault(_spec("read_timeout"), ("driver",)), fast=True),
-        S("write timeout", "sim", "sim.faults write_timeout: write() raises DriverError('timeout')", "driver trips",
-          sim_fault(_spec("write_timeout"), ("driver",)), fast=True),
-        S("output reversed", "sim", "sim.faults output_reversed channel 0: motor A's torque sign flipped",
-          "following_error trips", sim_fault(_spec("output_reversed", channel=0), fe), fast=True),
-        S("output dead", "sim", "sim.faults output_dead channel 1: motor B gives no torque", "following_error trips",
-          sim_fault(_spec("output_dead", channel=1), fe, duration_s=3.0)),
-        S("external disturbance", "sim", "sim.faults disturbance [3, −3] N·m on the plant (a collision)",
-          "following_error (or a limit) trips", sim_fault(_spec("disturbance", torque_nm=[3.0, -3.0]),
-                                                           fe + ("joint_limit", "speed_limit", "singularity"))),
-        S("payload far beyond the model", "sim", "sim.faults payload 10 kg at the tip (the model has none)",
-          "following_error or saturation trips", sim_fault(_spec("payload", payload_kg=10.0), fe + ("saturation",),
-                                                           duration_s=4.0)),
-        S("exception in the controller", "sim", "the law's update() raises RuntimeError from t = 0.5 s",
-          "outputs safe, the exception named in the log", controller_raises, fast=True),
-        S("singularity approach", "sim", "a reference ramping θ1 towards θ2 at 1 rad/s (unvalidated)",
-          "singularity trips", _ref_scenario(lambda q0: _ramp(q0, [1.0, 0.0], 10.0), ("singularity",),
-                                             lambda c: np.abs(np.sin(c["q_rad"][:, 1] - c["q_rad"][:, 0])) < 0.17),
-          fast=True),
-        S("joint-limit violation", "sim", "a reference ramping θ1 down past q_min = −0.5 rad at 1 rad/s",
-          "joint_limit trips", _ref_scenario(lambda q0: _ramp(q0, [-1.0, -0.6], 10.0), ("joint_limit",),
-                                             lambda c: c["q_rad"][:, 0] < -0.5)),
-        S("speed-limit violation", "sim", "a reference accelerating both joints at 30 rad/s² to 12 rad/s "
-          "(following-error band widened to its maximum, 1 rad + 1 s·|θ̇d|, so the speed guard is the one tried)",
-          "speed_limit trips", _ref_scenario(lambda q0: _ramp(q0, [12.0, 12.0], 30.0), ("speed_limit",),
-                                             lambda c: np.any(np.abs(c["qd_rad_s"]) > 8.0, axis=1),
-                                             overrides=("limits.following_error_rad=1.0",
-                                                        "limits.following_error_per_rad_s=1.0"))),
+        S(
+            "stale inputs",
+            "sim",
+            "sim.faults stale: read() returns the last sample and counter",
+            "stale or timing trips",
+            sim_fault(_spec("stale"), ("stale", "timing")),
+            fast=True,
+        ),
+        S(
+            "open wiper, high rail",
+            "sim",
+            "sim.faults open_wiper channel 0 (pot 1) at +10 V",
+            "sensor trips",
+            sim_fault(_spec("open_wiper", channel=0, rail="high"), ("sensor",)),
+            fast=True,
+        ),
+        S(
+            "open wiper, low rail",
+            "sim",
+            "sim.faults open_wiper channel 1 (pot 2) at −10 V",
+            "sensor trips",
+            sim_fault(_spec("open_wiper", channel=1, rail="low"), ("sensor",)),
+        ),
+        S(
+            "open tachometer",
+            "sim",
+            "sim.faults open_tach channel 2 (tach 1) reads 0 V while moving",
+            "sensor trips (tach/pot cross-check)",
+            sim_fault(_spec("open_tach", channel=2), ("sensor",)),
+        ),
+        S(
+            "noise burst",
+            "sim",
+            "sim.faults noise_burst 2 V RMS on channel 0 (pot 1)",
+            "a guard trips (sensor plausibility or following error)",
+            sim_fault(_spec("noise_burst", channel=0, rms_v=2.0), SENSOR + fe),
+        ),
+        S(
+            "read timeout",
+            "sim",
+            "sim.faults read_timeout: read() raises DriverError('timeout')",
+            "driver trips",
+            sim_fault(_spec("read_timeout"), ("driver",)),
+            fast=True,
+        ),
+        S(
+            "write timeout",
+            "sim",
+            "sim.faults write_timeout: write() raises DriverError('timeout')",
+            "driver trips",
+            sim_fault(_spec("write_timeout"), ("driver",)),
+            fast=True,
+        ),
+        S(
+            "output reversed",
+            "sim",
+            "sim.faults output_reversed channel 0: motor A's torque sign flipped",
+            "following_error trips",
+            sim_fault(_spec("output_reversed", channel=0), fe),
+            fast=True,
+        ),
+        S(
+            "output dead",
+            "sim",
+            "sim.faults output_dead channel 1: motor B gives no torque",
+            "following_error trips",
+            sim_fault(_spec("output_dead", channel=1), fe, duration_s=3.0),
+        ),
+        S(
+            "external disturbance",
+            "sim",
+            "sim.faults disturbance [3, −3] N·m on the plant (a collision)",
+            "following_error (or a limit) trips",
+            sim_fault(_spec("disturbance", torque_nm=[3.0, -3.0]), fe + ("joint_limit", "speed_limit", "singularity")),
+        ),
+        S(
+            "payload far beyond the model",
+            "sim",
+            "sim.faults payload 10 kg at the tip (the model has none)",
+            "following_error or saturation trips",
+            sim_fault(_spec("payload", payload_kg=10.0), fe + ("saturation",), duration_s=4.0),
+        ),
+        S(
+            "exception in the controller",
+            "sim",
+            "the law's update() raises RuntimeError from t = 0.5 s",
+            "outputs safe, the exception named in the log",
+            controller_raises,
+            fast=True,
+        ),
+        S(
+            "singularity approach",
+            "sim",
+            "a reference ramping θ1 towards θ2 at 1 rad/s (unvalidated)",
+            "singularity trips",
+            _ref_scenario(
+                lambda q0: _ramp(q0, [1.0, 0.0], 10.0),
+                ("singularity",),
+                lambda c: np.abs(np.sin(c["q_rad"][:, 1] - c["q_rad"][:, 0])) < 0.17,
+            ),
+            fast=True,
+        ),
+        S(
+            "joint-limit violation",
+            "sim",
+            "a reference ramping θ1 down past q_min = −0.5 rad at 1 rad/s",
+            "joint_limit trips",
+            _ref_scenario(
+                lambda q0: _ramp(q0, [-1.0, -0.6], 10.0), ("joint_limit",), lambda c: c["q_rad"][:, 0] < -0.5
+            ),
+        ),
+        S(
+            "speed-limit violation",
+            "sim",
+            "a reference accelerating both joints at 30 rad/s² to 12 rad/s "
+            "(following-error band widened to its maximum, 1 rad + 1 s·|θ̇d|, so the speed guard is the one tried)",
+            "speed_limit trips",
+            _ref_scenario(
+                lambda q0: _ramp(q0, [12.0, 12.0], 30.0),
+                ("speed_limit",),
+                lambda c: np.any(np.abs(c["qd_rad_s"]) > 8.0, axis=1),
+                overrides=("limits.following_error_rad=1.0", "limits.following_error_per_rad_s=1.0"),
+            ),
+        ),
         # --- recorder ------------------------------------------------------------------------------
-        S("recorder writer killed", "recorder", "SIGKILL of the recorder's writer process at t = 0.5 s (once "
-          "200 records are on disk)",
-          "the loss is detected and reported, the loop holds, no hang", writer_killed),
-        S("disk full, policy hold", "recorder", "ENOSPC after 600 kB (SEPA_RECORDER_FAULT_ENOSPC_AFTER_BYTES), "
-          "recorder.on_disk_full = hold", "log closed intact, the arm holds", disk_full("hold")),
-        S("disk full, policy continue", "recorder", "ENOSPC after 600 kB, recorder.on_disk_full = continue",
-          "log closed intact, the run tracks on unlogged", disk_full("continue")),
+        S(
+            "recorder writer killed",
+            "recorder",
+            "SIGKILL of the recorder's writer process at t = 0.5 s (once 200 records are on disk)",
+            "the loss is detected and reported, the loop holds, no hang",
+            writer_killed,
+        ),
+        S(
+            "disk full, policy hold",
+            "recorder",
+            "ENOSPC after 600 kB (SEPA_RECORDER_FAULT_ENOSPC_AFTER_BYTES), recorder.on_disk_full = hold",
+            "log closed intact, the arm holds",
+            disk_full("hold"),
+        ),
+        S(
+            "disk full, policy continue",
+            "recorder",
+            "ENOSPC after 600 kB, recorder.on_disk_full = continue",
+            "log closed intact, the run tracks on unlogged",
+            disk_full("continue"),
+        ),
         # --- processes -----------------------------------------------------------------------------
-        S("1.5 s process stall", "process", "SIGSTOP of a real-time `sepa run` for 1.5 s, then SIGCONT",
-          "timing trips in the stalled cycle", stall),
-        S("SIGTERM of the daemon", "process", "SIGTERM to a tracking `sepa start` daemon",
-          "controlled stop, log complete", daemon_sigterm),
-        S("SIGKILL of the daemon", "process", "SIGKILL to a tracking `sepa start` daemon",
-          "the writer finishes the log, no process left", daemon_sigkill),
+        S(
+            "1.5 s process stall",
+            "process",
+            "SIGSTOP of a real-time `sepa run` for 1.5 s, then SIGCONT",
+            "timing trips in the stalled cycle",
+            stall,
+        ),
+        S(
+            "SIGTERM of the daemon",
+            "process",
+            "SIGTERM to a tracking `sepa start` daemon",
+            "controlled stop, log complete",
+            daemon_sigterm,
+        ),
+        S(
+            "SIGKILL of the daemon",
+            "process",
+            "SIGKILL to a tracking `sepa start` daemon",
+            "the writer finishes the log, no process left",
+            daemon_sigkill,
+        ),
         # --- refused commands (a running daemon, armed, holding) -------------------------------------
-        S("goto --time 0.0005", "commands", 'goto {"q_rad": [2.9, 0.5], "time_s": 0.0005}', "refused",
-          refused_command({"op": "goto", "q_rad": [2.9, 0.5], "time_s": 0.0005})),
-        S("too-short track", "commands", "track --set trajectory.kind=quintic --set trajectory.duration_s=0.0005",
-          "refused", refused_command({"op": "track", "set": ["trajectory.kind=quintic", "trajectory.duration_s=0.0005"]})),
-        S("huge gains on switch", "commands",
-          "switch --controller robust-computed-torque --set controller.robust_computed_torque.q=[1e12,1e12]", "refused",
-          refused_command({"op": "switch", "controller": "robust-computed-torque",
-                           "set": ["controller.robust_computed_torque.q=[1e12,1e12]"]})),
-        S("a FIFO as csv_path", "commands", "track with trajectory.kind=table, csv_path = a FIFO",
-          "refused at once, later commands not blocked", refused_command(_fifo_track, unblock=_unblock_fifo)),
-        S("/etc/passwd as csv_path", "commands", "track with trajectory.kind=table, csv_path=/etc/passwd",
-          "refused, no file content echoed", refused_command({"op": "track", "set": ["trajectory.kind=table",
-                                                                                  "trajectory.csv_path=/etc/passwd"]},
-                                                              forbidden="root:")),
-        S("e-stop past 16 partial clients", "commands", "16 connections each holding '{\"op\":', then estop",
-          "estop answered, drives off", estop_through_partial_clients),
+        S(
+            "goto --time 0.0005",
+            "commands",
+            'goto {"q_rad": [2.9, 0.5], "time_s": 0.0005}',
+            "refused",
+            refused_command({"op": "goto", "q_rad": [2.9, 0.5], "time_s": 0.0005}),
+        ),
+        S(
+            "too-short track",
+            "commands",
+            "track --set trajectory.kind=quintic --set trajectory.duration_s=0.0005",
+            "refused",
+            refused_command({"op": "track", "set": ["trajectory.kind=quintic", "trajectory.duration_s=0.0005"]}),
+        ),
+        S(
+            "huge gains on switch",
+            "commands",
+            "switch --controller robust-computed-torque --set controller.robust_computed_torque.q=[1e12,1e12]",
+            "refused",
+            refused_command(
+                {
+                    "op": "switch",
+                    "controller": "robust-computed-torque",
+                    "set": ["controller.robust_computed_torque.q=[1e12,1e12]"],
+                }
+            ),
+        ),
+        S(
+            "a FIFO as csv_path",
+            "commands",
+            "track with trajectory.kind=table, csv_path = a FIFO",
+            "refused at once, later commands not blocked",
+            refused_command(_fifo_track, unblock=_unblock_fifo),
+        ),
+        S(
+            "/etc/passwd as csv_path",
+            "commands",
+            "track with trajectory.kind=table, csv_path=/etc/passwd",
+            "refused, no file content echoed",
+            refused_command(
+                {"op": "track", "set": ["trajectory.kind=table", "trajectory.csv_path=/etc/passwd"]}, forbidden="root:"
+            ),
+        ),
+        S(
+            "e-stop past 16 partial clients",
+            "commands",
+            "16 connections each holding '{\"op\":', then estop",
+            "estop answered, drives off",
+            estop_through_partial_clients,
+        ),
         # --- invalid configurations ---------------------------------------------------------------------
-        S("config: max_input_age_s = inf", "config", "--set guards.max_input_age_s=inf", "refused naming the key",
-          bad_config(["guards.max_input_age_s=inf"], names="max_input_age_s")),
-        S("config: stop_ramp_s = inf", "config", "--set loop.stop_ramp_s=inf", "refused naming the key",
-          bad_config(["loop.stop_ramp_s=inf"], names="stop_ramp_s")),
-        S("config: qd_max_rad_s = [0, 0]", "config", "--set limits.qd_max_rad_s=[0.0,0.0]", "refused naming the key",
-          bad_config(["limits.qd_max_rad_s=[0.0, 0.0]"], names="qd_max_rad_s")),
-        S("config: not UTF-8", "config", "a config file with bytes 0xff 0xfe in a comment", "refused, clear error",
-          bad_config(text=b"schema_version = 1\n# \xff\xfe\n", names="utf-8")),
-        S("config: unknown key", "config", "--set controller.pid.kpp=1 (a typo)", "refused naming the key",
-          bad_config(["controller.pid.kpp=1"], names="kpp")),
+        S(
+            "config: max_input_age_s = inf",
+            "config",
+            "--set guards.max_input_age_s=inf",
+            "refused naming the key",
+            bad_config(["guards.max_input_age_s=inf"], names="max_input_age_s"),
+        ),
+        S(
+            "config: stop_ramp_s = inf",
+            "config",
+            "--set loop.stop_ramp_s=inf",
+            "refused naming the key",
+            bad_config(["loop.stop_ramp_s=inf"], names="stop_ramp_s"),
+        ),
+        S(
+            "config: qd_max_rad_s = [0, 0]",
+            "config",
+            "--set limits.qd_max_rad_s=[0.0,0.0]",
+            "refused naming the key",
+            bad_config(["limits.qd_max_rad_s=[0.0, 0.0]"], names="qd_max_rad_s"),
+        ),
+        S(
+            "config: not UTF-8",
+            "config",
+            "a config file with bytes 0xff 0xfe in a comment",
+            "refused, clear error",
+            bad_config(text=b"schema_version = 1\n# \xff\xfe\n", names="utf-8"),
+        ),
+        S(
+            "config: unknown key",
+            "config",
+            "--set controller.pid.kpp=1 (a typo)",
+            "refused naming the key",
+            bad_config(["controller.pid.kpp=1"], names="kpp"),
+        ),
         # --- the AD512 card over a pty, emulator in its own process -----------------------------------
-        S("AD512 dropped reply", "ad512", "emulator drops 1 reply", "retransmitted, no trip",
-          hw_fault("ad512", {"kind": "drop", "direction": "reply", "count": 1}, None,
-                   check=_ad512_stats("retransmits", "retransmitted"))),
-        S("AD512 corrupted reply", "ad512", "emulator flips a bit in 1 reply (CRC error)", "retransmitted, no trip",
-          hw_fault("ad512", {"kind": "corrupt", "direction": "reply", "count": 1}, None,
-                   check=_ad512_stats("retransmits", "retransmitted"))),
-        S("AD512 corrupted request", "ad512", "emulator flips a bit in 1 request", "retransmitted, no trip",
-          hw_fault("ad512", {"kind": "corrupt", "direction": "request", "count": 1}, None,
-                   check=_ad512_stats("retransmits", "retransmitted"))),
-        S("AD512 garbage on the line", "ad512", "emulator sends 64 random bytes before a reply", "resynchronised, no trip",
-          hw_fault("ad512", {"kind": "garbage", "n_bytes": 64}, None, check=lambda rt: (True, "resynchronised"))),
-        S("AD512 read timeout", "ad512", "every reply 0.5 s late (delay, count 0)", "driver trips (timeout)",
-          hw_fault("ad512", {"kind": "delay", "delay_s": 0.5, "count": 0}, ("driver",), undo={"cmd": "inject", "kind": "clear"})),
-        S("AD512 link loss", "ad512", "emulator closes the pty (unplugged)", "driver trips (disconnected)",
-          hw_fault("ad512", {"kind": "disconnect"}, ("driver",), undo={"cmd": "inject", "kind": "reconnect"})),
-        S("AD512 replies lost", "ad512", "emulator drops the next 200 replies", "driver trips after its retries",
-          hw_fault("ad512", {"kind": "drop", "direction": "reply", "count": 200}, ("driver", "timing", "stale"),
-                   undo={"cmd": "inject", "kind": "clear"})),
-        S("AD512 stale firmware", "ad512", "the card repeats its sample and counter for 200 cycles",
-          "stale trips (or the driver's own stale check)",
-          hw_fault("ad512", {"kind": "stale", "count": 200}, ("stale", "timing", "driver"),
-                   undo={"cmd": "inject", "kind": "clear"})),
-        S("AD512 e-stop chain open", "ad512", "emulator opens the e-stop chain (DI bit 7)", "estop trips",
-          hw_fault("ad512", {"kind": "estop_open"}, ("estop",), undo={"cmd": "inject", "kind": "estop_close"})),
+        S(
+            "AD512 dropped reply",
+            "ad512",
+            "emulator drops 1 reply",
+            "retransmitted, no trip",
+            hw_fault(
+                "ad512",
+                {"kind": "drop", "direction": "reply", "count": 1},
+                None,
+                check=_ad512_stats("retransmits", "retransmitted"),
+            ),
+        ),
+        S(
+            "AD512 corrupted reply",
+            "ad512",
+            "emulator flips a bit in 1 reply (CRC error)",
+            "retransmitted, no trip",
+            hw_fault(
+                "ad512",
+                {"kind": "corrupt", "direction": "reply", "count": 1},
+                None,
+                check=_ad512_stats("retransmits", "retransmitted"),
+            ),
+        ),
+        S(
+            "AD512 corrupted request",
+            "ad512",
+            "emulator flips a bit in 1 request",
+            "retransmitted, no trip",
+            hw_fault(
+                "ad512",
+                {"kind": "corrupt", "direction": "request", "count": 1},
+                None,
+                check=_ad512_stats("retransmits", "retransmitted"),
+            ),
+        ),
+        S(
+            "AD512 garbage on the line",
+            "ad512",
+            "emulator sends 64 random bytes before a reply",
+            "resynchronised, no trip",
+            hw_fault("ad512", {"kind": "garbage", "n_bytes": 64}, None, check=lambda rt: (True, "resynchronised")),
+        ),
+        S(
+            "AD512 read timeout",
+            "ad512",
+            "every reply 0.5 s late (delay, count 0)",
+            "driver trips (timeout)",
+            hw_fault(
+                "ad512",
+                {"kind": "delay", "delay_s": 0.5, "count": 0},
+                ("driver",),
+                undo={"cmd": "inject", "kind": "clear"},
+            ),
+        ),
+        S(
+            "AD512 link loss",
+            "ad512",
+            "emulator closes the pty (unplugged)",
+            "driver trips (disconnected)",
+            hw_fault("ad512", {"kind": "disconnect"}, ("driver",), undo={"cmd": "inject", "kind": "reconnect"}),
+        ),
+        S(
+            "AD512 replies lost",
+            "ad512",
+            "emulator drops the next 200 replies",
+            "driver trips after its retries",
+            hw_fault(
+                "ad512",
+                {"kind": "drop", "direction": "reply", "count": 200},
+                ("driver", "timing", "stale"),
+                undo={"cmd": "inject", "kind": "clear"},
+            ),
+        ),
+        S(
+            "AD512 stale firmware",
+            "ad512",
+            "the card repeats its sample and counter for 200 cycles",
+            "stale trips (or the driver's own stale check)",
+            hw_fault(
+                "ad512",
+                {"kind": "stale", "count": 200},
+                ("stale", "timing", "driver"),
+                undo={"cmd": "inject", "kind": "clear"},
+            ),
+        ),
+        S(
+            "AD512 e-stop chain open",
+            "ad512",
+            "emulator opens the e-stop chain (DI bit 7)",
+            "estop trips",
+            hw_fault("ad512", {"kind": "estop_open"}, ("estop",), undo={"cmd": "inject", "kind": "estop_close"}),
+        ),
         # --- the CAN bridge, emulator in its own process ------------------------------------------------
-        S("CAN dropped frame", "canbridge", "bridge drops 1 TPDO", "ridden through, or driver trips into the safe state",
-          hw_fault("can", {"kind": "drop_tpdo", "count": 1}, None, undo={"cmd": "clear"}, check=_can_check,
-                   or_trip=("driver",))),
-        S("CAN frames lost", "canbridge", "bridge sends no TPDO (until cleared)", "stale, timing or driver trips",
-          hw_fault("can", {"kind": "drop_tpdo"}, ("stale", "timing", "driver"), undo={"cmd": "clear"})),
-        S("CAN corrupted frames", "canbridge", "a burst of 40 error frames (error passive)",
-          "ridden through, or driver trips into the safe state",
-          hw_fault("can", {"kind": "error_frames", "count": 40}, None, undo={"cmd": "clear"}, check=_can_check,
-                   or_trip=("driver",))),
-        S("CAN bridge heartbeat lost", "canbridge", "bridge's heartbeat producer falls silent",
-          "driver trips (heartbeat lost)", hw_fault("can", {"kind": "stop_heartbeat"}, ("driver",), undo={"cmd": "clear"})),
-        S("CAN daemon heartbeat lost", "canbridge", "SIGSTOP of the `sepa run` driving the bridge for 1.5 s",
-          "bridge zeroes its outputs; the daemon trips on waking", daemon_heartbeat_lost),
-        S("CAN bus-off", "canbridge", "bridge goes bus-off", "driver trips (bus-off)",
-          hw_fault("can", {"kind": "bus_off"}, ("driver",), undo={"cmd": "clear"})),
+        S(
+            "CAN dropped frame",
+            "canbridge",
+            "bridge drops 1 TPDO",
+            "ridden through, or driver trips into the safe state",
+            hw_fault(
+                "can",
+                {"kind": "drop_tpdo", "count": 1},
+                None,
+                undo={"cmd": "clear"},
+                check=_can_check,
+                or_trip=("driver",),
+            ),
+        ),
+        S(
+            "CAN frames lost",
+            "canbridge",
+            "bridge sends no TPDO (until cleared)",
+            "stale, timing or driver trips",
+            hw_fault("can", {"kind": "drop_tpdo"}, ("stale", "timing", "driver"), undo={"cmd": "clear"}),
+        ),
+        S(
+            "CAN corrupted frames",
+            "canbridge",
+            "a burst of 40 error frames (error passive)",
+            "ridden through, or driver trips into the safe state",
+            hw_fault(
+                "can",
+                {"kind": "error_frames", "count": 40},
+                None,
+                undo={"cmd": "clear"},
+                check=_can_check,
+                or_trip=("driver",),
+            ),
+        ),
+        S(
+            "CAN bridge heartbeat lost",
+            "canbridge",
+            "bridge's heartbeat producer falls silent",
+            "driver trips (heartbeat lost)",
+            hw_fault("can", {"kind": "stop_heartbeat"}, ("driver",), undo={"cmd": "clear"}),
+        ),
+        S(
+            "CAN daemon heartbeat lost",
+            "canbridge",
+            "SIGSTOP of the `sepa run` driving the bridge for 1.5 s",
+            "bridge zeroes its outputs; the daemon trips on waking",
+            daemon_heartbeat_lost,
+        ),
+        S(
+            "CAN bus-off",
+            "canbridge",
+            "bridge goes bus-off",
+            "driver trips (bus-off)",
+            hw_fault("can", {"kind": "bus_off"}, ("driver",), undo={"cmd": "clear"}),
+        ),
     ]
     return rows
 
@@ -1200,12 +1666,26 @@ def run_scenario(ctx: Ctx, sc: Scenario) -> Row:
 def run_fuzz(examples: int) -> dict:
     """``SEPA_FUZZ_EXAMPLES=examples pytest tests/ -k fuzz`` with hypothesis's statistics."""
     env = dict(os.environ, SEPA_FUZZ_EXAMPLES=str(examples))
-    cmd = [sys.executable, "-m", "pytest", "tests/", "-k", "fuzz", "-p", "no:cacheprovider",
-           "--hypothesis-show-statistics", "--hypothesis-seed=0"]
+    cmd = [
+        sys.executable,
+        "-m",
+        "pytest",
+        "tests/",
+        "-k",
+        "fuzz",
+        "-p",
+        "no:cacheprovider",
+        "--hypothesis-show-statistics",
+        "--hypothesis-seed=0",
+    ]
     t0 = time.perf_counter()
     r = subprocess.run(cmd, capture_output=True, text=True, cwd=common.REPO, env=env, timeout=6 * 3600)
-    out = {"command": f"SEPA_FUZZ_EXAMPLES={examples} " + " ".join(["pytest"] + cmd[3:]), "rc": r.returncode,
-           "wall_s": time.perf_counter() - t0, "tests": []}
+    out = {
+        "command": f"SEPA_FUZZ_EXAMPLES={examples} " + " ".join(["pytest"] + cmd[3:]),
+        "rc": r.returncode,
+        "wall_s": time.perf_counter() - t0,
+        "tests": [],
+    }
     if r.returncode == 5:
         out["summary"] = "no fuzz tests found"
         return out
@@ -1247,21 +1727,40 @@ def report(rows: list[Row], fuzz: dict | None, machine: dict, command: str, wall
         f"{machine['implementation']} {machine['python']}, euid {machine['euid']}; {wall_s:.0f} s wall, load average "
         f"at the end {common.load_average()}.",
         "",
-        f"**{n_pass} of {len(rows)} scenarios pass.**" + ("" if n_pass == len(rows) else
-                                                         " Failing: " + ", ".join(r.name for r in rows if not r.passed) + "."),
+        f"**{n_pass} of {len(rows)} scenarios pass.**"
+        + ("" if n_pass == len(rows) else " Failing: " + ", ".join(r.name for r in rows if not r.passed) + "."),
         "",
         "Columns: *detected* after how many cycles from the first cycle the fault could be seen; *safe* in which "
         "cycle after detection the log shows card units 0 and drive enable low (0 = the detecting cycle; for a "
         "refusal: the daemon's state unchanged); *log* = records read back from the MCAP log / cycles the loop ran. "
         "Lockstep rows (groups sim, recorder) are deterministic; the others run real processes in real time.",
         "",
-        "| # | scenario | group | injected how | expected | detected | after cycles | safe (cycle) | reason latched | log | state after | pass |",
+        "| # | scenario | group | injected how | expected | detected | after cycles | safe (cycle) "
+        "| reason latched | log | state after | pass |",
         "|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for i, r in enumerate(rows, 1):
-        lines.append("| " + " | ".join(_cell(x) for x in [
-            i, r.name, r.group, r.injected, r.expected, f(r.detected), f(r.detect_cycles), f(r.safe_cycle),
-            r.reason[:220] or "—", r.log_cell, r.state or "—", "**pass**" if r.passed else "**FAIL**"]) + " |")
+        lines.append(
+            "| "
+            + " | ".join(
+                _cell(x)
+                for x in [
+                    i,
+                    r.name,
+                    r.group,
+                    r.injected,
+                    r.expected,
+                    f(r.detected),
+                    f(r.detect_cycles),
+                    f(r.safe_cycle),
+                    r.reason[:220] or "—",
+                    r.log_cell,
+                    r.state or "—",
+                    "**pass**" if r.passed else "**FAIL**",
+                ]
+            )
+            + " |"
+        )
     notes = [(i, r) for i, r in enumerate(rows, 1) if r.note]
     if notes:
         lines += ["", "## Notes per row", ""]
@@ -1273,9 +1772,13 @@ def report(rows: list[Row], fuzz: dict | None, machine: dict, command: str, wall
         lines.append(f"`{fuzz['command']}` — exit {fuzz['rc']}, {fuzz['wall_s']:.0f} s: {fuzz['summary']}.")
         if fuzz["tests"]:
             lines += ["", "| test | passing examples | failing | invalid |", "|---|---|---|---|"]
-            lines += [f"| {_cell(t['test'])} | {t['passing']} | {t['failing']} | {t['invalid']} |" for t in fuzz["tests"]]
-            lines += ["", f"Total: {sum(t['passing'] for t in fuzz['tests'])} passing examples over "
-                      f"{len(fuzz['tests'])} tests."]
+            lines += [
+                f"| {_cell(t['test'])} | {t['passing']} | {t['failing']} | {t['invalid']} |" for t in fuzz["tests"]
+            ]
+            lines += [
+                "",
+                f"Total: {sum(t['passing'] for t in fuzz['tests'])} passing examples over {len(fuzz['tests'])} tests.",
+            ]
         for ln in fuzz.get("failures", []):
             lines.append(f"- {ln}")
     lines.append("")
@@ -1283,9 +1786,12 @@ def report(rows: list[Row], fuzz: dict | None, machine: dict, command: str, wall
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m bench.faults", description=__doc__,
-                                 formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--only", nargs="+", default=None, metavar="NAME", help="run only scenarios whose name contains NAME")
+    ap = argparse.ArgumentParser(
+        prog="python -m bench.faults", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    ap.add_argument(
+        "--only", nargs="+", default=None, metavar="NAME", help="run only scenarios whose name contains NAME"
+    )
     ap.add_argument("--group", nargs="+", default=None, help="run only these groups")
     ap.add_argument("--list", action="store_true", help="list the scenarios and exit")
     ap.add_argument("--no-fuzz", action="store_true", help="skip the fuzz tests")
@@ -1294,15 +1800,18 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--json", type=Path, help="also write the rows to this file")
     ap.add_argument("--keep", action="store_true", help="keep the logs (their directory is printed)")
     args = ap.parse_args(argv)
-    chosen = [s for s in scenarios()
-              if (args.only is None or any(o.lower() in s.name.lower() for o in args.only))
-              and (args.group is None or s.group in args.group)]
+    chosen = [
+        s
+        for s in scenarios()
+        if (args.only is None or any(o.lower() in s.name.lower() for o in args.only))
+        and (args.group is None or s.group in args.group)
+    ]
     if args.list:
         for s in scenarios():
             print(f"{s.group:10s} {s.name}{'  (fast)' if s.fast else ''}")
         return 0
     partial = args.only is not None or args.group is not None
-    _libc.prctl(PR_SET_CHILD_SUBREAPER, 1, 0, 0, 0)   # daemons `sepa start` orphans are reaped here
+    _libc.prctl(PR_SET_CHILD_SUBREAPER, 1, 0, 0, 0)  # daemons `sepa start` orphans are reaped here
     machine = common.machine_info()
     workdir = Path(tempfile.mkdtemp(prefix="sepa-faults-", dir="/tmp"))
     ctx = Ctx(workdir)
@@ -1313,17 +1822,22 @@ def main(argv: list[str] | None = None) -> int:
         for sc in chosen:
             row = run_scenario(ctx, sc)
             rows.append(row)
-            common.emit(f"  [{'pass' if row.passed else 'FAIL'}] {sc.group:9s} {sc.name:34s} {row.wall_s:5.1f} s  "
-                        f"detected {common.fmt(row.detected)} +{common.fmt(row.detect_cycles)} safe "
-                        f"{common.fmt(row.safe_cycle)}  {row.reason[:90]}")
+            common.emit(
+                f"  [{'pass' if row.passed else 'FAIL'}] {sc.group:9s} {sc.name:34s} {row.wall_s:5.1f} s  "
+                f"detected {common.fmt(row.detected)} +{common.fmt(row.detect_cycles)} safe "
+                f"{common.fmt(row.safe_cycle)}  {row.reason[:90]}"
+            )
     finally:
         ctx.close()
         reap()
     fuzz = None if args.no_fuzz else run_fuzz(args.fuzz_examples)
     if fuzz is not None:
         common.emit(f"  fuzz: {fuzz['summary']} ({len(fuzz['tests'])} tests)")
-    command = "make faults" if not partial and not args.no_fuzz and args.fuzz_examples == 20000 else \
-        "python -m bench.faults " + " ".join(argv if argv is not None else sys.argv[1:])
+    command = (
+        "make faults"
+        if not partial and not args.no_fuzz and args.fuzz_examples == 20000
+        else "python -m bench.faults " + " ".join(argv if argv is not None else sys.argv[1:])
+    )
     text = report(rows, fuzz, machine, command, time.perf_counter() - t_all)
     if partial and args.out == DOC:
         common.emit("  a partial run (--only/--group): docs/RELIABILITY.md left as it is; pass --out FILE to keep it")

@@ -72,18 +72,36 @@ def run(ctx: BenchContext) -> dict:
     out = run_loop(ctx, DEFAULT_CONFIG, [], seconds, "latency-1khz")
     c = out.cycles
     lat = c["latency_s"] * 1e6
-    sepa = {"samples": len(lat), **{f"p{q:g}_us": pct(lat, q) for q in PERCENTILES},
-            "max_us": float(lat.max()), "late_cycles": int(np.count_nonzero(c["missed_deadlines"])),
-            "compute_p50_us": pct(c["compute_s"] * 1e6, 50), "compute_p99_us": pct(c["compute_s"] * 1e6, 99),
-            "dropped": out.summary["recorder"]["dropped"], "warnings": out.warnings, "command": out.command}
+    sepa = {
+        "samples": len(lat),
+        **{f"p{q:g}_us": pct(lat, q) for q in PERCENTILES},
+        "max_us": float(lat.max()),
+        "late_cycles": int(np.count_nonzero(c["missed_deadlines"])),
+        "compute_p50_us": pct(c["compute_s"] * 1e6, 50),
+        "compute_p99_us": pct(c["compute_s"] * 1e6, 99),
+        "dropped": out.summary["recorder"]["dropped"],
+        "warnings": out.warnings,
+        "command": out.command,
+    }
     results["sepa"] = sepa
-    note(f"sepa: {out.command}\n(config {config_arg(DEFAULT_CONFIG)}: 1 kHz, loop.realtime.fifo_priority = 80, "
-         "lock_memory = true, not pinned; recorder writing MCAP in its own process)")
+    note(
+        f"sepa: {out.command}\n(config {config_arg(DEFAULT_CONFIG)}: 1 kHz, loop.realtime.fifo_priority = 80, "
+        "lock_memory = true, not pinned; recorder writing MCAP in its own process)"
+    )
     for w in out.warnings:
         note(f"warning from the run: {w}")
 
-    rows = [["sepa loop (CPython, sim driver, recorder on)", sepa["samples"], sepa["p50_us"], sepa["p99_us"],
-             sepa["p99.9_us"], sepa["max_us"], sepa["late_cycles"]]]
+    rows = [
+        [
+            "sepa loop (CPython, sim driver, recorder on)",
+            sepa["samples"],
+            sepa["p50_us"],
+            sepa["p99_us"],
+            sepa["p99.9_us"],
+            sepa["max_us"],
+            sepa["late_cycles"],
+        ]
+    ]
     path, how = find_or_install_cyclictest()
     results["cyclictest_status"] = how
     if path is None:
@@ -101,16 +119,25 @@ def run(ctx: BenchContext) -> dict:
                 note(f"{label}: failed — {exc}")
                 results["cyclictest"][label] = {"error": str(exc)}
                 continue
-            res = {"command": " ".join(cmd), "samples": ct.samples,
-                   **{f"p{q:g}_us": ct.percentile_us(q) for q in PERCENTILES},
-                   "min_us": ct.min_us, "avg_us": ct.avg_us, "max_us": ct.max_us,
-                   "overflows_over_10ms": ct.overflows, "late_over_1ms": int(ct.histogram[1000:].sum() + ct.overflows)}
+            res = {
+                "command": " ".join(cmd),
+                "samples": ct.samples,
+                **{f"p{q:g}_us": ct.percentile_us(q) for q in PERCENTILES},
+                "min_us": ct.min_us,
+                "avg_us": ct.avg_us,
+                "max_us": ct.max_us,
+                "overflows_over_10ms": ct.overflows,
+                "late_over_1ms": int(ct.histogram[1000:].sum() + ct.overflows),
+            }
             results["cyclictest"][label] = res
             note(f"{label}: {res['command']}  ({how})")
-            rows.append([label, ct.samples, res["p50_us"], res["p99_us"], res["p99.9_us"], res["max_us"],
-                         res["late_over_1ms"]])
+            rows.append(
+                [label, ct.samples, res["p50_us"], res["p99_us"], res["p99.9_us"], res["max_us"], res["late_over_1ms"]]
+            )
     emit("")
     emit(table(["", "samples", "p50 µs", "p99 µs", "p99.9 µs", "max µs", "> 1 period"], rows, [0, 0, 1, 1, 1, 0, 0]))
-    emit(f"  sepa cycle compute at the same time: p50 {sepa['compute_p50_us']:.1f} µs, p99 {sepa['compute_p99_us']:.1f} µs; "
-         f"recorder dropped {sepa['dropped']} records. cyclictest percentiles are whole µs (histogram bins).")
+    emit(
+        f"  sepa cycle compute at the same time: p50 {sepa['compute_p50_us']:.1f} µs, p99 {sepa['compute_p99_us']:.1f} µs; "
+        f"recorder dropped {sepa['dropped']} records. cyclictest percentiles are whole µs (histogram bins)."
+    )
     return results

@@ -17,8 +17,10 @@ TITLE = "4. lockstep: simulated seconds per wall second (default config)"
 def run(ctx: BenchContext) -> dict:
     heading(TITLE)
     seconds = 2.0 if ctx.quick else 10.0
-    note(f"config: {config_arg(DEFAULT_CONFIG)}; command: sepa run --config {config_arg(DEFAULT_CONFIG)} --lockstep "
-         f"[--set loop.rate_hz=5000] --duration {seconds:g}")
+    note(
+        f"config: {config_arg(DEFAULT_CONFIG)}; command: sepa run --config {config_arg(DEFAULT_CONFIG)} --lockstep "
+        f"[--set loop.rate_hz=5000] --duration {seconds:g}"
+    )
     rows, res = [], {}
     for rate in (1000.0, 5000.0):
         overrides = ["sim.time_base=lockstep"] + ([] if rate == 1000.0 else [f"loop.rate_hz={rate:g}"])
@@ -26,14 +28,37 @@ def run(ctx: BenchContext) -> dict:
         n = len(out.cycles)
         sim_s = n / rate
         speed = sim_s / out.loop_wall_s
-        r = {"cycles": n, "simulated_s": sim_s, "wall_s": out.loop_wall_s, "speed_x_real_time": speed,
-             "cycles_per_wall_s": n / out.loop_wall_s, "wall_us_per_cycle": out.loop_wall_s / n * 1e6,
-             "records": out.summary["recorder"]["records"], "dropped": out.summary["recorder"]["dropped"],
-             "state": out.summary["state"], "command": out.command}
+        r = {
+            "cycles": n,
+            "simulated_s": sim_s,
+            "wall_s": out.loop_wall_s,
+            "speed_x_real_time": speed,
+            "cycles_per_wall_s": n / out.loop_wall_s,
+            "wall_us_per_cycle": out.loop_wall_s / n * 1e6,
+            "records": out.summary["recorder"]["records"],
+            "dropped": out.summary["recorder"]["dropped"],
+            "state": out.summary["state"],
+            "command": out.command,
+        }
         res[f"{rate:g}"] = r
-        rows.append([f"{rate:g}", n, sim_s, out.loop_wall_s, speed, r["cycles_per_wall_s"], r["wall_us_per_cycle"],
-                     r["dropped"]])
+        rows.append(
+            [
+                f"{rate:g}",
+                n,
+                sim_s,
+                out.loop_wall_s,
+                speed,
+                r["cycles_per_wall_s"],
+                r["wall_us_per_cycle"],
+                r["dropped"],
+            ]
+        )
     emit("")
-    emit(table(["rate Hz", "cycles", "simulated s", "wall s", "× real time", "cycles/s", "wall µs/cycle",
-                "rec dropped"], rows, [0, 0, 2, 2, 2, 0, 1, 0]))
+    emit(
+        table(
+            ["rate Hz", "cycles", "simulated s", "wall s", "× real time", "cycles/s", "wall µs/cycle", "rec dropped"],
+            rows,
+            [0, 0, 2, 2, 2, 0, 1, 0],
+        )
+    )
     return {"seconds": seconds, "rates": res}

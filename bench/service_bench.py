@@ -7,7 +7,8 @@ A real daemon (``python -m sepa.service.daemon_main``, the simulated rig in real
 on) is started, armed and left holding; then for ``--seconds`` nothing talks to it ("quiet"); then
 for as long the same client processes load the CPUs against a stand-in server that is not the
 daemon ("cpu load": the control experiment); then for as long ``--clients`` client processes per
-kind send requests back to back over the daemon's socket ("hammer"): ``status`` (answered by the server process from shared memory), ``hold`` (a command
+kind send requests back to back over the daemon's socket ("hammer"): ``status`` (answered by the server process from
+shared memory), ``hold`` (a command
 that goes through the loop, one per cycle at most, each one a logged event) and a malformed line
 (refused by the server). The latency of every cycle (cycle start minus its absolute deadline) is
 read back from the daemon's log and split at the phase boundaries.
@@ -108,14 +109,34 @@ def fifo_permitted() -> bool:
 def start_daemon(work: Path, rate_hz: float, fifo: bool) -> tuple[subprocess.Popen, Path]:
     sock = work / "s.sock"
     cfg = work / "sepa.toml"
-    cfg.write_text(embedded_default_text() + f'\n[service]\nsocket_path = "{sock}"\n'
-                   f'state_directory = "{work}/state"\nmax_clients = 64\n')
+    cfg.write_text(
+        embedded_default_text() + f'\n[service]\nsocket_path = "{sock}"\n'
+        f'state_directory = "{work}/state"\nmax_clients = 64\n'
+    )
     r, w = os.pipe()
-    cmd = [sys.executable, "-m", "sepa.service.daemon_main", "--config", str(cfg), "--ready-fd", str(w),
-           "--set", f"loop.rate_hz={rate_hz}", "--set", f"recorder.directory={work}/logs"]
+    cmd = [
+        sys.executable,
+        "-m",
+        "sepa.service.daemon_main",
+        "--config",
+        str(cfg),
+        "--ready-fd",
+        str(w),
+        "--set",
+        f"loop.rate_hz={rate_hz}",
+        "--set",
+        f"recorder.directory={work}/logs",
+    ]
     with open(work / "daemon.out", "ab") as out:
-        proc = subprocess.Popen(cmd, pass_fds=(w,), cwd=REPO, stdout=out, stderr=out, start_new_session=True,
-                                preexec_fn=None if fifo else _no_fifo)
+        proc = subprocess.Popen(
+            cmd,
+            pass_fds=(w,),
+            cwd=REPO,
+            stdout=out,
+            stderr=out,
+            start_new_session=True,
+            preexec_fn=None if fifo else _no_fifo,
+        )
     os.close(w)
     buf = b""
     while b"\n" not in buf:
@@ -128,8 +149,10 @@ def start_daemon(work: Path, rate_hz: float, fifo: bool) -> tuple[subprocess.Pop
     os.close(r)
     if not buf.startswith(b"READY "):
         proc.kill()
-        raise RuntimeError(f"daemon did not start: {buf.decode(errors='replace')} "
-                           f"{(work / 'daemon.out').read_text(errors='replace')[-2000:]}")
+        raise RuntimeError(
+            f"daemon did not start: {buf.decode(errors='replace')} "
+            f"{(work / 'daemon.out').read_text(errors='replace')[-2000:]}"
+        )
     return proc, sock
 
 
@@ -148,8 +171,13 @@ def run_variant(name: str, work: Path, rate_hz: float, fifo: bool, seconds: floa
         echo.stdout.readline()
         windows, served = {}, {}
         for phase, target in (("cpu load", echo_path), ("hammer", sock)):
-            hammers = [subprocess.Popen([sys.executable, "-c", HAMMER, str(target), k, str(seconds)],
-                                        stdout=subprocess.PIPE, text=True) for k in kinds for _ in range(clients)]
+            hammers = [
+                subprocess.Popen(
+                    [sys.executable, "-c", HAMMER, str(target), k, str(seconds)], stdout=subprocess.PIPE, text=True
+                )
+                for k in kinds
+                for _ in range(clients)
+            ]
             time.sleep(0.2)
             a = request(sock, {"op": "status"}, 30)["data"]["t_s"]
             counts = {}
@@ -169,41 +197,79 @@ def run_variant(name: str, work: Path, rate_hz: float, fifo: bool, seconds: floa
     log = read_log(Path(st["log"]))
     c = log.cycles
     warnings = [e.get("message", "") for e in log.events if e.get("kind") == "warning"]
-    rows, result = [], {"variant": name, "rate_hz": rate_hz, "seconds": seconds, "clients_per_kind": clients,
-                        "requests_served": served, "warnings": warnings, "phases": {}}
+    rows, result = (
+        [],
+        {
+            "variant": name,
+            "rate_hz": rate_hz,
+            "seconds": seconds,
+            "clients_per_kind": clients,
+            "requests_served": served,
+            "warnings": warnings,
+            "phases": {},
+        },
+    )
     for phase, (a, b) in (("quiet", (t0, t1)), *windows.items()):
         sel = c[(c["t_s"] >= a) & (c["t_s"] < b)]
         lat = sel["latency_s"] * 1e6
         comp = sel["compute_s"] * 1e6
-        figures = {"cycles": int(len(sel)), "latency_p50_us": pct(lat, 50), "latency_p99_us": pct(lat, 99),
-                   "latency_p99_9_us": pct(lat, 99.9), "latency_max_us": float(lat.max()) if len(lat) else np.nan,
-                   "compute_p50_us": pct(comp, 50), "compute_p99_us": pct(comp, 99),
-                   "late_cycles": int(np.count_nonzero(sel["missed_deadlines"]))}
+        figures = {
+            "cycles": int(len(sel)),
+            "latency_p50_us": pct(lat, 50),
+            "latency_p99_us": pct(lat, 99),
+            "latency_p99_9_us": pct(lat, 99.9),
+            "latency_max_us": float(lat.max()) if len(lat) else np.nan,
+            "compute_p50_us": pct(comp, 50),
+            "compute_p99_us": pct(comp, 99),
+            "late_cycles": int(np.count_nonzero(sel["missed_deadlines"])),
+        }
         result["phases"][phase] = figures
-        rows.append([phase, figures["cycles"], figures["latency_p50_us"], figures["latency_p99_us"],
-                     figures["latency_p99_9_us"], figures["latency_max_us"], figures["compute_p99_us"],
-                     figures["late_cycles"]])
-    emit(f"\n{name}: {rate_hz:g} Hz, {seconds:g} s per phase; {clients} client process(es) each sending status, "
-         "hold, malformed requests back to back — 'cpu load': to a stand-in server (the CPUs as busy, nothing "
-         "reaches the daemon); 'hammer': to the daemon's socket")
+        rows.append(
+            [
+                phase,
+                figures["cycles"],
+                figures["latency_p50_us"],
+                figures["latency_p99_us"],
+                figures["latency_p99_9_us"],
+                figures["latency_max_us"],
+                figures["compute_p99_us"],
+                figures["late_cycles"],
+            ]
+        )
+    emit(
+        f"\n{name}: {rate_hz:g} Hz, {seconds:g} s per phase; {clients} client process(es) each sending status, "
+        "hold, malformed requests back to back — 'cpu load': to a stand-in server (the CPUs as busy, nothing "
+        "reaches the daemon); 'hammer': to the daemon's socket"
+    )
     for phase, counts in served.items():
         total = sum(counts.values())
-        emit(f"  {phase}: {total / seconds:.0f} requests/s answered ("
-             + ", ".join(f"{k} {v / seconds:.0f}/s" for k, v in counts.items()) + ")")
-    emit(table(["phase", "cycles", "lat p50 µs", "lat p99 µs", "lat p99.9 µs", "lat max µs", "compute p99 µs",
-                "late"], rows, [0, 0, 0, 0, 0, 0, 0, 0]))
+        emit(
+            f"  {phase}: {total / seconds:.0f} requests/s answered ("
+            + ", ".join(f"{k} {v / seconds:.0f}/s" for k, v in counts.items())
+            + ")"
+        )
+    emit(
+        table(
+            ["phase", "cycles", "lat p50 µs", "lat p99 µs", "lat p99.9 µs", "lat max µs", "compute p99 µs", "late"],
+            rows,
+            [0, 0, 0, 0, 0, 0, 0, 0],
+        )
+    )
     trips = [e for e in log.events if e.get("kind") == "trip"]
     result["trips"] = trips
-    emit("  guard trips: " + ("; ".join(f"{e['guard']} at t = {e['t_s']:.2f} s ({e['reason']})" for e in trips)
-                             or "none"))
+    emit(
+        "  guard trips: "
+        + ("; ".join(f"{e['guard']} at t = {e['t_s']:.2f} s ({e['reason']})" for e in trips) or "none")
+    )
     if warnings:
         note("daemon warnings: " + "; ".join(warnings))
     return result
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="bench/service_bench.py", description=__doc__,
-                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap = argparse.ArgumentParser(
+        prog="bench/service_bench.py", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     ap.add_argument("--quick", action="store_true", help="3 s phases (smoke test)")
     ap.add_argument("--seconds", type=float, help="length of each phase, s (default 15; quick 3)")
     ap.add_argument("--rate", type=float, default=1000.0, help="control rate, Hz (default 1000)")
@@ -215,7 +281,9 @@ def main(argv: list[str] | None = None) -> int:
     heading("service: wake-up latency with and without clients hammering the control socket")
     m = machine_info()
     emit(f"  {m['cpu']}, {m['cpus']} CPUs, Linux {m['kernel']}, {m['implementation']} {m['python']}")
-    emit(f"  command: python bench/service_bench.py --seconds {seconds:g} --rate {args.rate:g} --clients {args.clients}")
+    emit(
+        f"  command: python bench/service_bench.py --seconds {seconds:g} --rate {args.rate:g} --clients {args.clients}"
+    )
     work = Path(tempfile.mkdtemp(prefix="sepa-svc-bench-"))
     results = []
     try:

@@ -70,12 +70,14 @@ def soak_config(root: Path, duration_s: float, fault_period_s: float) -> tuple[P
     sock = root / "s.sock"
     # every other fault slot is a wiper fault (simulated time ≈ time since the daemon started)
     times = [fault_period_s * k for k in range(1, int(duration_s // fault_period_s) + 1) if k % 2 == 1]
-    faults = ", ".join(f'{{kind = "open_wiper", channel = {WIPER_CHANNEL}, t_start_s = {t:.3f}, '
-                       f't_end_s = {t + WIPER_FAULT_S:.3f}}}' for t in times)
+    faults = ", ".join(
+        f'{{kind = "open_wiper", channel = {WIPER_CHANNEL}, t_start_s = {t:.3f}, t_end_s = {t + WIPER_FAULT_S:.3f}}}'
+        for t in times
+    )
     text = embedded_default_text()
     # the soak's own keys: in the sections the default already has, by --set (see start()), except
     # the fault schedule and the service section, which the default lacks
-    text += (f'\n[service]\nsocket_path = "{sock}"\nstate_directory = "{root}/state"\n')
+    text += f'\n[service]\nsocket_path = "{sock}"\nstate_directory = "{root}/state"\n'
     cfg = root / "soak.toml"
     cfg.write_text(text)
     return cfg, sock, times, f"sim.faults=[{faults}]"
@@ -150,14 +152,23 @@ def unexpected_trips(events: list[dict]) -> list[dict]:
         elif kind == "state":
             state = e.get("to")
         elif kind == "trip" and e.get("guard") not in ("sensor", "estop"):
-            out.append({"t_s": e.get("t_s"), "guard": e.get("guard"), "reason": e.get("reason"), "state": state,
-                        "after_command": None if last_cmd is None else
-                        f"{last_cmd.get('op')} {json.dumps(last_cmd.get('args') or {})} at t = {common.fmt(last_cmd.get('t_s'))} s"})
+            out.append(
+                {
+                    "t_s": e.get("t_s"),
+                    "guard": e.get("guard"),
+                    "reason": e.get("reason"),
+                    "state": state,
+                    "after_command": None
+                    if last_cmd is None
+                    else f"{last_cmd.get('op')} {json.dumps(last_cmd.get('args') or {})} at t = {common.fmt(last_cmd.get('t_s'))} s",
+                }
+            )
     return out
 
 
-def run(duration_s: float, poll_s: float, command_period_s: float, fault_period_s: float,
-        rate_hz: float, keep: bool) -> dict:
+def run(
+    duration_s: float, poll_s: float, command_period_s: float, fault_period_s: float, rate_hz: float, keep: bool
+) -> dict:
     from sepa.recorder import read_log
     from sepa.service.control_socket import request
 
@@ -165,8 +176,10 @@ def run(duration_s: float, poll_s: float, command_period_s: float, fault_period_
     cfg, sock, wiper_times, faults_set = soak_config(root, duration_s, fault_period_s)
     sets = [f"loop.rate_hz={rate_hz:g}", f"recorder.directory={root}/logs", faults_set]
     start_cmd = [*sepa_cmd(), "start", "--config", str(cfg), *(x for s in sets for x in ("--set", s))]
-    common.emit(f"  soak: {duration_s:g} s, {rate_hz:g} Hz, status every {poll_s:g} s, a command every "
-                f"{command_period_s:g} s, a fault every {fault_period_s:g} s; work dir {root}")
+    common.emit(
+        f"  soak: {duration_s:g} s, {rate_hz:g} Hz, status every {poll_s:g} s, a command every "
+        f"{command_period_s:g} s, a fault every {fault_period_s:g} s; work dir {root}"
+    )
     r = subprocess.run(start_cmd, capture_output=True, text=True, timeout=120, cwd=common.REPO)
     if r.returncode != 0:
         raise RuntimeError(f"sepa start failed ({r.returncode}): {r.stdout} {r.stderr}")
@@ -179,11 +192,11 @@ def run(duration_s: float, poll_s: float, command_period_s: float, fault_period_
         except Exception as exc:  # noqa: BLE001 - counted as a failed request, the soak goes on
             return {"ok": False, "error": "client", "message": f"{type(exc).__name__}: {exc}"}
 
-    names: dict[int, str] = {}   # pid → what it is (read while it runs)
-    samples = []                 # (t since start, rss per process, fds per process, cycles, late, state)
+    names: dict[int, str] = {}  # pid → what it is (read while it runs)
+    samples = []  # (t since start, rss per process, fds per process, cycles, late, state)
     outcomes: dict[str, dict[str, int]] = {}
     refusals: dict[str, str] = {}
-    recoveries = []              # seconds from the poll that saw 'faulted' to idle after reset + arm
+    recoveries = []  # seconds from the poll that saw 'faulted' to idle after reset + arm
     status_failures = 0
     faults_sent = {"estop": 0, "open_wiper": len([t for t in wiper_times if t < duration_s])}
     t0 = time.monotonic()
@@ -203,8 +216,16 @@ def run(duration_s: float, poll_s: float, command_period_s: float, fault_period_
                 for p in tree:
                     if p not in names:
                         names[p] = "daemon (control loop)" if p == pid else process_name(p)
-                samples.append({"t_s": now, "rss": {p: rss_mib(p) for p in tree}, "fds": {p: fd_count(p) for p in tree},
-                                "cycles": d["cycles"], "late": d["late_cycles_total"], "state": d["state"]})
+                samples.append(
+                    {
+                        "t_s": now,
+                        "rss": {p: rss_mib(p) for p in tree},
+                        "fds": {p: fd_count(p) for p in tree},
+                        "cycles": d["cycles"],
+                        "late": d["late_cycles_total"],
+                        "state": d["state"],
+                    }
+                )
                 if d["state"] == "faulted":
                     t_f = time.monotonic()
                     ask({"op": "reset"})
@@ -219,7 +240,7 @@ def run(duration_s: float, poll_s: float, command_period_s: float, fault_period_
             if now >= next_fault:
                 next_fault += fault_period_s
                 k_fault += 1
-                if k_fault % 2 == 0:           # odd slots are the scheduled wiper faults
+                if k_fault % 2 == 0:  # odd slots are the scheduled wiper faults
                     ask({"op": "estop", "reason": "soak: injected"})
                     faults_sent["estop"] += 1
             if now >= next_cmd:
@@ -233,8 +254,13 @@ def run(duration_s: float, poll_s: float, command_period_s: float, fault_period_
                     refusals.setdefault(label, f"{resp.get('error')}: {resp.get('message', '')}"[:200])
             time.sleep(poll_s)
     finally:
-        stop = subprocess.run([*sepa_cmd(), "stop", "--socket", str(sock), "--timeout", "30"], capture_output=True,
-                              text=True, timeout=120, cwd=common.REPO)
+        stop = subprocess.run(
+            [*sepa_cmd(), "stop", "--socket", str(sock), "--timeout", "30"],
+            capture_output=True,
+            text=True,
+            timeout=120,
+            cwd=common.REPO,
+        )
         if stop.returncode != 0:
             try:
                 os.killpg(pid, signal.SIGKILL)
@@ -269,21 +295,37 @@ def run(duration_s: float, poll_s: float, command_period_s: float, fault_period_
         }
     total_rss = np.array([sum(v for v in s["rss"].values() if math.isfinite(v)) for s in samples])
     out = {
-        "duration_s": duration_s, "wall_s": wall, "rate_hz": rate_hz, "pid": pid, "workdir": str(root),
-        "start_command": " ".join(start_cmd[2:]), "start_warnings": start_warnings,
+        "duration_s": duration_s,
+        "wall_s": wall,
+        "rate_hz": rate_hz,
+        "pid": pid,
+        "workdir": str(root),
+        "start_command": " ".join(start_cmd[2:]),
+        "start_warnings": start_warnings,
         "stop": {"rc": stop.returncode, "stdout": stop.stdout.strip(), "stderr": stop.stderr.strip()},
-        "polls": len(samples), "status_failures": status_failures, "commands": outcomes, "refusals": refusals,
-        "faults": faults_sent, "recoveries": len(recoveries),
+        "polls": len(samples),
+        "status_failures": status_failures,
+        "commands": outcomes,
+        "refusals": refusals,
+        "faults": faults_sent,
+        "recoveries": len(recoveries),
         "recovery_s": common.spread_us(np.array(recoveries), (50, 99)) if recoveries else None,
-        "log": {"parts": [str(p) for p in parts], "cycles": int(len(c)), "gaps": gaps,
-                "first_cycle": int(c["cycle"][0]) if len(c) else None,
-                "last_cycle": int(c["cycle"][-1]) if len(c) else None,
-                "last_status_cycles": last["cycles"] if last else None, "truncated": bool(log.truncated),
-                "warnings": list(log.warnings), "dropped": dropped,
-                "trips": [e.get("guard") for e in log.events if e.get("kind") == "trip"],
-                "trip_reasons": {e.get("guard"): e.get("reason") for e in reversed(log.events) if e.get("kind") == "trip"},
-                "unexpected_trips": unexpected_trips(log.events)},
-        "late_cycles": late, "late_fraction": late / max(1, len(c)),
+        "log": {
+            "parts": [str(p) for p in parts],
+            "cycles": int(len(c)),
+            "gaps": gaps,
+            "first_cycle": int(c["cycle"][0]) if len(c) else None,
+            "last_cycle": int(c["cycle"][-1]) if len(c) else None,
+            "last_status_cycles": last["cycles"] if last else None,
+            "truncated": bool(log.truncated),
+            "warnings": list(log.warnings),
+            "dropped": dropped,
+            "trips": [e.get("guard") for e in log.events if e.get("kind") == "trip"],
+            "trip_reasons": {e.get("guard"): e.get("reason") for e in reversed(log.events) if e.get("kind") == "trip"},
+            "unexpected_trips": unexpected_trips(log.events),
+        },
+        "late_cycles": late,
+        "late_fraction": late / max(1, len(c)),
         "missed_deadlines": int(c["missed_deadlines"].sum()) if len(c) else 0,
         "latency_us": common.spread_us(lat, (50, 99, 99.9, 99.99)),
         "period_us": common.spread_us(c["period_s"][1:] if len(c) > 1 else np.zeros(0), (50, 99)),
@@ -293,8 +335,14 @@ def run(duration_s: float, poll_s: float, command_period_s: float, fault_period_
         "rss_total_growth_mib_per_h": slope_per_hour(t[warm], total_rss[warm]) if len(total_rss) else math.nan,
         "processes": by_proc,
     }
-    out["log_holds_every_cycle"] = bool(len(c) and gaps == 0 and out["log"]["first_cycle"] == 0
-                                        and last and len(c) >= last["cycles"] and not log.truncated)
+    out["log_holds_every_cycle"] = bool(
+        len(c)
+        and gaps == 0
+        and out["log"]["first_cycle"] == 0
+        and last
+        and len(c) >= last["cycles"]
+        and not log.truncated
+    )
     if not keep:
         shutil.rmtree(root, ignore_errors=True)
     return out
@@ -337,27 +385,71 @@ def report(res: dict, machine: dict, command: str) -> str:
         "",
         *[f"- {g} ×{lg['trips'].count(g)}: {r}" for g, r in lg["trip_reasons"].items()],
         "",
-        *(["Trips no injected fault explains, with the last accepted command before each:", ""]
-          + [f"- t = {common.fmt(u['t_s'])} s, {u['guard']} (state {u['state']}, after {u['after_command']}): {(u['reason'] or '')[:160]}"
-             for u in lg["unexpected_trips"]] + [""] if lg["unexpected_trips"] else []),
+        *(
+            ["Trips no injected fault explains, with the last accepted command before each:", ""]
+            + [
+                f"- t = {common.fmt(u['t_s'])} s, {u['guard']} (state {u['state']}, after {u['after_command']}): "
+                f"{(u['reason'] or '')[:160]}"
+                for u in lg["unexpected_trips"]
+            ]
+            + [""]
+            if lg["unexpected_trips"]
+            else []
+        ),
         "## Loop timing (from the log, every cycle)",
         "",
         "```",
-        common.table(["figure", "p50 µs", "p99 µs", "p99.9 µs", "p99.99 µs", "max µs"], [
-            ["wake-up latency", res["latency_us"]["p50_us"], res["latency_us"]["p99_us"], res["latency_us"]["p99_9_us"],
-             res["latency_us"]["p99_99_us"], res["latency_us"]["max_us"]],
-            ["period", res["period_us"]["p50_us"], res["period_us"]["p99_us"], None, None, res["period_us"]["max_us"]],
-            ["compute", res["compute_us"]["p50_us"], res["compute_us"]["p99_us"], res["compute_us"]["p99_9_us"], None,
-             res["compute_us"]["max_us"]],
-        ], 0),
+        common.table(
+            ["figure", "p50 µs", "p99 µs", "p99.9 µs", "p99.99 µs", "max µs"],
+            [
+                [
+                    "wake-up latency",
+                    res["latency_us"]["p50_us"],
+                    res["latency_us"]["p99_us"],
+                    res["latency_us"]["p99_9_us"],
+                    res["latency_us"]["p99_99_us"],
+                    res["latency_us"]["max_us"],
+                ],
+                [
+                    "period",
+                    res["period_us"]["p50_us"],
+                    res["period_us"]["p99_us"],
+                    None,
+                    None,
+                    res["period_us"]["max_us"],
+                ],
+                [
+                    "compute",
+                    res["compute_us"]["p50_us"],
+                    res["compute_us"]["p99_us"],
+                    res["compute_us"]["p99_9_us"],
+                    None,
+                    res["compute_us"]["max_us"],
+                ],
+            ],
+            0,
+        ),
         "```",
         "",
         "## Memory and file descriptors per process",
         "",
         "```",
-        common.table(["process", "RSS first MiB", "RSS last MiB", "growth MiB/h", "fds first", "fds last", "fds max"],
-                     [[k, v["rss_first_mib"], v["rss_last_mib"], v["rss_growth_mib_per_h"], v["fds_first"], v["fds_last"],
-                       v["fds_max"]] for k, v in res["processes"].items()], [0, 1, 1, 2, 0, 0, 0]),
+        common.table(
+            ["process", "RSS first MiB", "RSS last MiB", "growth MiB/h", "fds first", "fds last", "fds max"],
+            [
+                [
+                    k,
+                    v["rss_first_mib"],
+                    v["rss_last_mib"],
+                    v["rss_growth_mib_per_h"],
+                    v["fds_first"],
+                    v["fds_last"],
+                    v["fds_max"],
+                ]
+                for k, v in res["processes"].items()
+            ],
+            [0, 1, 1, 2, 0, 0, 0],
+        ),
         "```",
         "",
         "Growth is the least-squares slope of RSS over the polls after the first 10 % of the soak.",
@@ -365,17 +457,25 @@ def report(res: dict, machine: dict, command: str) -> str:
         "## Commands",
         "",
         "```",
-        common.table(["command", "accepted", "refused"], [[k, v["ok"], v["refused"]] for k, v in res["commands"].items()]),
+        common.table(
+            ["command", "accepted", "refused"], [[k, v["ok"], v["refused"]] for k, v in res["commands"].items()]
+        ),
         "```",
         "",
     ]
     if res["refusals"]:
-        lines += ["First refusal of each command (a command can be refused by the state it meets, e.g. `goto` "
-                  "while faulted):", ""]
+        lines += [
+            "First refusal of each command (a command can be refused by the state it meets, e.g. `goto` "
+            "while faulted):",
+            "",
+        ]
         lines += [f"- {k}: {v}" for k, v in res["refusals"].items()] + [""]
     if res["recovery_s"]:
-        lines += [f"Recovery (poll that saw `faulted` → `idle` after `reset` + `arm`): p50 "
-                  f"{res['recovery_s']['p50_us'] / 1e6:.3f} s, max {res['recovery_s']['max_us'] / 1e6:.3f} s.", ""]
+        lines += [
+            f"Recovery (poll that saw `faulted` → `idle` after `reset` + `arm`): p50 "
+            f"{res['recovery_s']['p50_us'] / 1e6:.3f} s, max {res['recovery_s']['max_us'] / 1e6:.3f} s.",
+            "",
+        ]
     if res["start_warnings"]:
         lines += ["`sepa start` said:", "", "```", *res["start_warnings"], "```", ""]
     if lg["warnings"]:
@@ -384,8 +484,9 @@ def report(res: dict, machine: dict, command: str) -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m bench.soak", description=__doc__,
-                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap = argparse.ArgumentParser(
+        prog="python -m bench.soak", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     ap.add_argument("--duration", type=float, default=300.0, help="soak length, s (default 300)")
     ap.add_argument("--rate", type=float, default=1000.0, help="loop rate, Hz (default 1000)")
     ap.add_argument("--poll", type=float, default=0.5, help="status poll period, s")

@@ -49,7 +49,9 @@ def cases() -> list[tuple[str, str, str, list[str]]]:
     out = []
     for sine in SINES:
         out.append(("robust-computed-torque", "robust-computed-torque", sine, []))
-        out.append(("robust-computed-torque, no F̂", "robust-computed-torque", sine, ["controller.model.friction=false"]))
+        out.append(
+            ("robust-computed-torque, no F̂", "robust-computed-torque", sine, ["controller.model.friction=false"])
+        )
     for law in LAW_CONFIGS:
         if law != "robust-computed-torque":
             out.append((law, law, "medium", []))
@@ -71,18 +73,28 @@ def overrides_for(config, sine: str, rate: float, extra: list[str]) -> list[str]
 def run(ctx: BenchContext) -> dict:
     heading(TITLE)
     seconds = 4.0 if ctx.quick else 16.0
-    note(f"lockstep, {seconds:g} s per run (one slow-sine period = 16 s); command per row:\n"
-         "sepa run --config config/<law's rig config> --lockstep --set loop.rate_hz=R "
-         "--set trajectory.omega_rad_s=ω [--set trajectory.kind=sine] [--set signals.tach_cutoff_hz=40] "
-         f"--duration {seconds:g}\nthe exact command of every row is in the --json output")
+    note(
+        f"lockstep, {seconds:g} s per run (one slow-sine period = 16 s); command per row:\n"
+        "sepa run --config config/<law's rig config> --lockstep --set loop.rate_hz=R "
+        "--set trajectory.omega_rad_s=ω [--set trajectory.kind=sine] [--set signals.tach_cutoff_hz=40] "
+        f"--duration {seconds:g}\nthe exact command of every row is in the --json output"
+    )
     rows, results = [], []
     for rate in (100.0, 1000.0):
         for label, law, sine, extra in cases():
             config = CONFIG_DIR / LAW_CONFIGS[law]
             ov = overrides_for(config, sine, rate, extra)
             ref = REAL_RIG_100HZ_RAD[sine] if law == "robust-computed-torque" else None
-            entry = {"label": label, "law": law, "sine": sine, "omega_rad_s": SINES[sine], "rate_hz": rate,
-                     "config": f"config/{LAW_CONFIGS[law]}", "overrides": ov, "real_rig_100hz_rad": ref}
+            entry = {
+                "label": label,
+                "law": law,
+                "sine": sine,
+                "omega_rad_s": SINES[sine],
+                "rate_hz": rate,
+                "config": f"config/{LAW_CONFIGS[law]}",
+                "overrides": ov,
+                "real_rig_100hz_rad": ref,
+            }
             try:
                 out = run_loop(ctx, config, ov, seconds, f"track-{law}-{sine}-{rate:g}")
             except SepaError as exc:
@@ -92,20 +104,50 @@ def run(ctx: BenchContext) -> dict:
                 rows.append([label, sine, f"{rate:g}", None, None, None, None, ref, f"refused: {reason}"])
                 continue
             j = out.summary["joints"]
-            entry.update({"joints": j, "state": out.summary["state"], "trips": out.summary["trips"],
-                          "command": out.command})
+            entry.update(
+                {"joints": j, "state": out.summary["state"], "trips": out.summary["trips"], "command": out.command}
+            )
             results.append(entry)
             state = out.summary["state"]
             if out.summary["trips"]:
                 t = out.summary["trips"][0]
                 state += f" ({t['guard']} at {t['t_s']:.2f} s: {t['reason']})"
-            rows.append([label, sine, f"{rate:g}", j[0]["rms_error_rad"], j[0]["max_error_rad"],
-                         j[1]["rms_error_rad"], j[1]["max_error_rad"], ref, state])
+            rows.append(
+                [
+                    label,
+                    sine,
+                    f"{rate:g}",
+                    j[0]["rms_error_rad"],
+                    j[0]["max_error_rad"],
+                    j[1]["rms_error_rad"],
+                    j[1]["max_error_rad"],
+                    ref,
+                    state,
+                ]
+            )
         if rate == 100.0:
             rows.append(["", "", "", "", "", "", "", "", ""])
     emit("")
-    emit(table(["law", "sine", "rate Hz", "j1 RMS rad", "j1 max rad", "j2 RMS rad", "j2 max rad",
-                "real rig @100 Hz rad (source)", "end state"], rows, [0, 0, 0, 4, 4, 4, 4, 2, 0]))
-    emit("  real rig column: the source's approximate error for the robust law at 100 Hz (docs/domain/experiments.md#robust-computed-torque-on-the-rig), no "
-         "friction model; '—' where the source gives no figure.")
+    emit(
+        table(
+            [
+                "law",
+                "sine",
+                "rate Hz",
+                "j1 RMS rad",
+                "j1 max rad",
+                "j2 RMS rad",
+                "j2 max rad",
+                "real rig @100 Hz rad (source)",
+                "end state",
+            ],
+            rows,
+            [0, 0, 0, 4, 4, 4, 4, 2, 0],
+        )
+    )
+    emit(
+        "  real rig column: the source's approximate error for the robust law at 100 Hz "
+        "(docs/domain/experiments.md#robust-computed-torque-on-the-rig), no "
+        "friction model; '—' where the source gives no figure."
+    )
     return {"seconds": seconds, "runs": results}
