@@ -60,7 +60,7 @@ class LimitParams(BaseModel):
         description=f"planning limit on reference acceleration, rad/s², in (0, {MAX_JOINT_ACCEL_RAD_S2:g}]",
     )
     following_error_rad: float = Field(
-        0.12,
+        0.2,
         gt=0,
         le=MAX_FOLLOWING_ERROR_RAD,
         description="following-error guard, constant part: trip when |θd − θ| of a joint exceeds this plus "

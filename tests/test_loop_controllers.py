@@ -48,7 +48,7 @@ def test_every_law_has_a_bound():
 @pytest.mark.parametrize("law", CONTROLLER_NAMES)
 def test_every_law_tracks_the_medium_sine_on_the_default_rig(tmp_path, law):
     # the phase-plane PD is a set-point law: it lags a moving reference by up to 0.45 rad, which the
-    # default following-error band (0.12 rad + 0.1 s·|θ̇d|) trips on, so its band is widened here
+    # default following-error band (0.2 rad + 0.1 s·|θ̇d|) trips on, so its band is widened here
     wide = ["limits.following_error_per_rad_s=1.0"] if law == "phase-plane-pd" else []
     run = run_loop(tmp_path, overrides=[f"controller.name={law}", *wide], duration_s=2.0)
     s = run.summary

@@ -145,7 +145,7 @@ def test_a_step_reference_widens_the_band_by_its_step(tmp_path):
 
     run = run_loop(tmp_path, config_path("rig-steps-phase-plane-pd"), duration_s=3.0)
     assert run.summary["trips"] == []
-    assert float(np.max(np.abs(run.cycles["error_rad"]))) > 0.2  # outside the constant band of 0.12 rad
+    assert float(np.max(np.abs(run.cycles["error_rad"]))) > 0.2  # outside the constant band of 0.2 rad
 
 
 def test_a_blocked_arm_during_a_step_trips(tmp_path):
