@@ -13,7 +13,7 @@ function of state and reference).  F̂ as in computed_torque.py.
 
 from __future__ import annotations
 
-from .base import ModelTerms, StaticLaw, refuse_unstable_sampling
+from .base import ModelTerms, StaticLaw, refuse_unstable_sampling, smooth_sign
 from .params import SlidingModeParams
 
 
@@ -44,10 +44,8 @@ class SlidingModeController(StaticLaw):
         return [lam[j] + qt[j] / phi[j] for j in range(2)], [qt[j] * lam[j] / phi[j] for j in range(2)]
 
     def _switch(self, s: float, phi: float) -> float:
-        if self._boundary:
-            x = s / phi
-            return 1.0 if x > 1.0 else (-1.0 if x < -1.0 else x)
-        return 1.0 if s > 0.0 else (-1.0 if s < 0.0 else 0.0)
+        """sw(σ): sat(σ/φ) in the boundary layer, else sgn σ."""
+        return smooth_sign(s, phi if self._boundary else 0.0)
 
     def _torque(self, state, reference) -> tuple[float, float]:
         q1, q2 = state.q.tolist()
