@@ -11,6 +11,7 @@ is not one (``--set controller.name=pid``, ``--set 'trajectory.targets_rad=[[0.8
 
 from __future__ import annotations
 
+import difflib
 import json
 import math
 import re
@@ -318,6 +319,10 @@ def format_validation_error(exc: ValidationError, source: str, root: type[BaseMo
         msg = err["msg"].removeprefix("Value error, ")
         if err["type"] == "extra_forbidden":
             msg = "unknown key"
+            if root is not None:
+                near = nearest_keys(tuple(err["loc"]), root)
+                if near:
+                    msg += f" (did you mean {' or '.join(near)}?)"
         elif err["type"] == "missing":
             msg = "required key is missing"
         if root is not None and err["type"] in _RANGE_ERRORS:
@@ -357,6 +362,23 @@ def field_description(loc: tuple, root: type[BaseModel]) -> str | None:
         info = owner.model_fields[part]
         desc, models = info.description, _models_in(info.annotation)
     return desc
+
+
+def nearest_keys(loc: tuple, root: type[BaseModel], n: int = 2) -> list[str]:
+    """The keys of the section holding ``loc`` (an unknown key's location) whose names are closest to
+    its last part, for "did you mean" (empty when none is close)."""
+    key = loc[-1] if loc and isinstance(loc[-1], str) else None
+    if key is None:
+        return []
+    models = [root]
+    for part in loc[:-1]:
+        if not isinstance(part, str):
+            continue
+        owner = next((m for m in models if part in m.model_fields), None)
+        if owner is not None:
+            models = _models_in(owner.model_fields[part].annotation)
+    names = sorted({name for m in models for name in m.model_fields})
+    return difflib.get_close_matches(key, names, n=n, cutoff=0.6)
 
 
 def _is_internal_loc(part) -> bool:

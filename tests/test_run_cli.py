@@ -218,7 +218,11 @@ def test_check_config_accepts_every_shipped_file(path, capsys):
     rc = sepa_main(["check-config", str(path)])
     out = capsys.readouterr().out
     assert rc == 0
-    assert json.loads(out) == load_config(path).config.model_dump(mode="json")
+    printed = json.loads(out)
+    mode = printed["service"]["socket_mode"]  # a file mode is shown in octal, as TOML writes it
+    assert mode.startswith("0o")
+    printed["service"]["socket_mode"] = int(mode, 8)
+    assert printed == load_config(path).config.model_dump(mode="json")
 
 
 def test_check_config_subprocess_on_a_shipped_file():

@@ -19,8 +19,22 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def cmd_check_config(args: argparse.Namespace) -> int:
-    from sepa.config import load_config, resolved_json
+    import json
+
+    from sepa.config import load_config
 
     loaded = load_config(args.file, args.overrides)
-    print(resolved_json(loaded.config))
+    print(json.dumps(_for_people(loaded.config.model_dump(mode="json")), indent=2, sort_keys=False))
     return 0
+
+
+def _for_people(data):
+    """The resolved configuration as a person reads it: file modes (``*_mode``) in octal, as they are
+    written in TOML (``0o660``), not as the decimal integers JSON would show (432)."""
+    if isinstance(data, dict):
+        return {
+            k: (f"0o{v:o}" if k.endswith("_mode") and isinstance(v, int) else _for_people(v)) for k, v in data.items()
+        }
+    if isinstance(data, list):
+        return [_for_people(v) for v in data]
+    return data
