@@ -220,7 +220,9 @@ def format_text(summary: dict) -> str:
             f"max error on the way ({ap['max_error_rad'][0]:.5f}, {ap['max_error_rad'][1]:.5f}) rad "
             "(not in the tracking figures below)"
         )
-    for i, j in enumerate(summary["joints"], 1):
+    if not summary["cycles"]:  # zeros would read like perfect tracking
+        lines.append("joints:   no cycles recorded")
+    for i, j in enumerate(summary["joints"] if summary["cycles"] else (), 1):
         lines.append(f"joint {i}:  rms error {j['rms_error_rad']:.5f} rad   max error {j['max_error_rad']:.5f} rad")
     for s in summary["steps"]:
 

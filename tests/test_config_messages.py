@@ -36,3 +36,19 @@ def test_check_config_prints_file_modes_in_octal(capsys):
     printed = json.loads(capsys.readouterr().out)
     assert printed["service"]["socket_mode"] == "0o640"
     assert printed["loop"]["rate_hz"] == 1000.0  # numbers stay numbers
+
+
+def test_an_empty_log_is_summarised_as_no_cycles_not_as_perfect_tracking(tmp_path):
+    from _loop_helpers import build_runtime
+
+    from sepa.errors import SepaError
+    from sepa.recorder.reader import read_log
+    from sepa.summary import format_text, summarize
+
+    rt = build_runtime(tmp_path, overrides=["sim.initial_q_rad=[1.05, 2.2]", "trajectory.approach=false"])
+    with pytest.raises(SepaError, match="refused before motion"):
+        rt.start()  # refused before any cycle: the log is closed with its start_check event only
+    summary = summarize(read_log(rt.log_path), [str(rt.log_path)], rt.rate_hz, [], rt.trajectory.start(), 0)
+    text = format_text(summary)
+    assert summary["cycles"] == 0
+    assert "no cycles recorded" in text and "rms error" not in text
