@@ -123,6 +123,7 @@ class Runtime:
         self.estimate = cfg.estimate()
         self.output = OutputStage(cfg.output, self.estimate)
         self.limits = trajectory_limits(cfg, self.output)
+        self.motion = MotionContext(self.estimate, self.limits, rate)
         self.trajectory = reference if reference is not None else build_trajectory(cfg.trajectory)
         self.validate(self.trajectory, self.duration_s)
         self.controller = controller if controller is not None else self.make_controller(cfg.controller)
@@ -171,7 +172,7 @@ class Runtime:
 
     def validate(self, trajectory, duration_s: float) -> None:
         """Refuse (MotionRefused, a SepaError naming time and reason) a reference the arm must not follow."""
-        validate_motion(MotionContext(self.estimate, self.limits, self.rate_hz), trajectory, duration_s)
+        validate_motion(self.motion, trajectory, duration_s)
 
     def make_controller(self, params):
         """A new controller from validated parameters, on the configured estimate."""
@@ -253,7 +254,7 @@ class Runtime:
         svc = self.cfg.service
         try:
             move = shortest_move(
-                MotionContext(self.estimate, self.limits, self.rate_hz),
+                self.motion,
                 q,
                 start,
                 svc.approach_speed_fraction,

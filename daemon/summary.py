@@ -75,11 +75,7 @@ def approach_report(cycles: np.ndarray, events: list[dict]) -> dict | None:
     windows = approach_windows(events)
     if not windows:
         return None
-    start = (
-        next(e for e in events if e.get("kind") == "start_check")
-        if any(e.get("kind") == "start_check" for e in events)
-        else None
-    )
+    start = next((e for e in events if e.get("kind") == "start_check"), None)
     sel = cycles[in_windows(cycles["t_s"], windows) & (cycles["state"] == STATE_CODES["tracking"])]
     e = np.abs(sel["error_rad"]) if len(sel) else np.zeros((0, 2))
     first = next(ev for ev in events if ev.get("kind") == "motion" and ev.get("phase") == "approach")
@@ -91,16 +87,20 @@ def approach_report(cycles: np.ndarray, events: list[dict]) -> dict | None:
     }
 
 
-def joint_errors(cycles: np.ndarray, events: list[dict] | None = None) -> list[dict]:
-    """RMS and maximum |error| per joint over the cycles in the tracking state, the approach moves
-    (``events``' motion segments) left out: they are reported beside (approach_report)."""
-    track_mask = cycles["state"] == STATE_CODES["tracking"]
+def tracked_mask(cycles: np.ndarray, events: list[dict] | None = None) -> np.ndarray:
+    """The cycles the tracking figures cover: in the tracking state, the approach moves (``events``'
+    motion segments) left out — they are reported beside (approach_report)."""
+    mask = cycles["state"] == STATE_CODES["tracking"]
     if events:
-        track_mask &= ~in_windows(cycles["t_s"], approach_windows(events))
-    track = cycles[track_mask]
+        mask &= ~in_windows(cycles["t_s"], approach_windows(events))
+    return mask
+
+
+def error_figures(error_rad: np.ndarray) -> list[dict]:
+    """RMS and maximum |error| per joint of an (N, 2) array of errors, rad (0 for none)."""
     out = []
     for j in range(2):
-        e = track["error_rad"][:, j] if len(track) else np.zeros(0)
+        e = error_rad[:, j] if len(error_rad) else np.zeros(0)
         out.append(
             {
                 "rms_error_rad": float(np.sqrt(np.mean(e * e))) if len(e) else 0.0,
@@ -108,6 +108,11 @@ def joint_errors(cycles: np.ndarray, events: list[dict] | None = None) -> list[d
             }
         )
     return out
+
+
+def joint_errors(cycles: np.ndarray, events: list[dict] | None = None) -> list[dict]:
+    """RMS and maximum |error| per joint over the tracked cycles (:func:`tracked_mask`)."""
+    return error_figures(cycles["error_rad"][tracked_mask(cycles, events)])
 
 
 def step_metrics(

@@ -108,6 +108,26 @@ def clamp_card_units(x: float) -> tuple[float, bool]:
     return x, False
 
 
+def link_budget(rate_hz: float | None, max_round_trip_share: float) -> dict:
+    """The link self-check's budget at the loop's rate (none without a rate): a round trip may take
+    ``max_round_trip_share`` of the period. Keys rate_hz, period_s, budget_s (s), max_round_trip_share."""
+    if not rate_hz:
+        return {}
+    return {
+        "rate_hz": float(rate_hz),
+        "period_s": 1.0 / rate_hz,
+        "budget_s": max_round_trip_share / rate_hz,
+        "max_round_trip_share": max_round_trip_share,
+    }
+
+
+def round_trip_figures(rtts: list[float]) -> dict:
+    """Fastest, median and slowest of measured round trips, s (the fastest is the link's own time;
+    what the others add is this host's scheduling)."""
+    r = sorted(rtts)
+    return {"round_trip_min_s": r[0], "round_trip_p50_s": r[len(r) // 2], "round_trip_max_s": r[-1]}
+
+
 @dataclass
 class InputSample:
     """Every input of one cycle, sampled together.

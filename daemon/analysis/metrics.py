@@ -198,10 +198,8 @@ def joint_metrics(cycles: np.ndarray, events: list[dict] | None = None) -> list[
     """Per joint: the summary's RMS/max tracking error (tracking cycles, approach moves left out)
     plus the mean error, the time of the largest error, the RMS error rate, and the control effort
     over driving cycles."""
-    base = run_summary.joint_errors(compact(cycles, ("state", "error_rad", "t_s")), events)
-    trk = cycles["state"] == TRACKING
-    if events:
-        trk &= ~run_summary.in_windows(cycles["t_s"], run_summary.approach_windows(events))
+    trk = run_summary.tracked_mask(cycles, events)
+    base = run_summary.error_figures(cycles["error_rad"][trk])
     drive = cycles["drive_enable"] != 0
     t = cycles["t_s"]
     for j, m in enumerate(base):

@@ -9,7 +9,7 @@ Two processes (docs/service.md has the diagrams):
 * the **control-socket server** (:mod:`.control_socket`), a separate process so that nothing it
   does can hold the control process's GIL: it accepts clients, checks their peer credentials,
   parses and validates requests (pydantic, size-limited), plans and validates every motion
-  (:mod:`.planner`, the same validation as ``Runtime.validate``), builds new controllers, and
+  (:mod:`.planner`, the same validation as ``sepa.motion.validate_motion``), builds new controllers, and
   answers ``status`` from the shared snapshot, so the loop only ever receives small, checked,
   ready-to-use commands.
 

@@ -74,6 +74,8 @@ from sepa.drivers.base import (
     DriverLinkError,
     InputSample,
     driver_error,
+    link_budget,
+    round_trip_figures,
 )
 
 #: Percentiles of the round-trip time are refreshed every this many cycles (and by refresh_stats()).
@@ -174,13 +176,7 @@ class Ad512Driver(DaqDriver):
             "expected_round_trip_s": p.round_trip_s(worst=False),
             "verdict": "not measured",
         }
-        if self.rate_hz:
-            check.update(
-                rate_hz=float(self.rate_hz),
-                period_s=1.0 / self.rate_hz,
-                budget_s=p.max_round_trip_share / self.rate_hz,
-                max_round_trip_share=p.max_round_trip_share,
-            )
+        check.update(link_budget(self.rate_hz, p.max_round_trip_share))
         self.link_check = check
         if n == 0:
             return
@@ -195,10 +191,8 @@ class Ad512Driver(DaqDriver):
                 exc.kind, f"link self-check at open(): {exc.message} (the {n} cycles of daq.ad512.link_check_cycles)"
             ) from None
         self.stats.cycles = 0  # the check's cycles are not the loop's
-        rtts.sort()
-        median = rtts[len(rtts) // 2]
-        fastest = rtts[0]  # the link's own time; what the others add is this host's scheduling
-        check.update(round_trip_p50_s=median, round_trip_min_s=rtts[0], round_trip_max_s=rtts[-1], verdict="ok")
+        check.update(round_trip_figures(rtts), verdict="ok")
+        fastest, median, slowest = check["round_trip_min_s"], check["round_trip_p50_s"], check["round_trip_max_s"]
         wire = max(fastest - p.link.device_turnaround_s, 1e-9)
         if p.link.kind == "uart":
             check["implied_baud_rate"] = 10.0 * (req + rep) / wire
@@ -216,7 +210,7 @@ class Ad512Driver(DaqDriver):
             raise DriverConfigError(
                 (
                     f"ad512 {self.port}: link self-check: a CYCLE round trip ({req} + {rep} bytes) takes {1e3 * fastest:.2f} ms "
-                    f"at best (fastest of {n}; median {1e3 * median:.2f} ms, slowest {1e3 * rtts[-1]:.2f} ms), "
+                    f"at best (fastest of {n}; median {1e3 * median:.2f} ms, slowest {1e3 * slowest:.2f} ms), "
                     f"more than {p.max_round_trip_share:.0%} of "
                     f"the {1e3 / self.rate_hz:.3g} ms period at {self.rate_hz:g} Hz ({1e3 * check['budget_s']:.2f} ms): the link "
                     f"behaves like {implies}. Make the card's link and daq.ad512.link agree (e.g. `sepa emulate ad512 "

@@ -71,6 +71,8 @@ from sepa.drivers.base import (
     InputSample,
     clamp_card_units,
     driver_error,
+    link_budget,
+    round_trip_figures,
 )
 from sepa.drivers.canbridge import cia401 as c
 from sepa.drivers.canbridge.bustime import worst_case_frame_bits
@@ -615,13 +617,7 @@ class CanBridgeDriver(DaqDriver):
             "dead_man": self.dead_man,
             "verdict": "not measured",
         }
-        if self.rate_hz:
-            check.update(
-                rate_hz=float(self.rate_hz),
-                period_s=1.0 / self.rate_hz,
-                budget_s=p.max_round_trip_share / self.rate_hz,
-                max_round_trip_share=p.max_round_trip_share,
-            )
+        check.update(link_budget(self.rate_hz, p.max_round_trip_share))
         self.link_check = check
         if n == 0:
             return
@@ -634,17 +630,10 @@ class CanBridgeDriver(DaqDriver):
             raise DriverError(
                 exc.kind, f"link self-check at open(): {exc.message} (the {n} SYNCs of daq.canbridge.link_check_syncs)"
             ) from None
-        rtts.sort()
-        median = rtts[len(rtts) // 2]
-        fastest = rtts[0]  # the link's own time; what the others add is this host's scheduling
+        check.update(round_trip_figures(rtts), verdict="ok")
+        fastest, median, slowest = check["round_trip_min_s"], check["round_trip_p50_s"], check["round_trip_max_s"]
         implied = bits / fastest if fastest > 0 else None
-        check.update(
-            round_trip_p50_s=median,
-            round_trip_min_s=rtts[0],
-            round_trip_max_s=rtts[-1],
-            implied_bitrate_max_bit_s=implied,
-            verdict="ok",
-        )
+        check["implied_bitrate_max_bit_s"] = implied
         # the check's cycles are not the loop's
         self.stats.cycles = 0
         self._rtt_n = self._rtt_i = 0
@@ -654,7 +643,7 @@ class CanBridgeDriver(DaqDriver):
             raise DriverConfigError(
                 (
                     f"link self-check: the SYNC → TPDO round trip to bridge node {self._node} takes {1e3 * fastest:.2f} ms "
-                    f"at best (fastest of {n}; median {1e3 * median:.2f} ms, slowest {1e3 * rtts[-1]:.2f} ms), more than "
+                    f"at best (fastest of {n}; median {1e3 * median:.2f} ms, slowest {1e3 * slowest:.2f} ms), more than "
                     f"{p.max_round_trip_share:.0%} of the {1e3 / self.rate_hz:.3g} ms period at {self.rate_hz:g} Hz "
                     f"({1e3 * check['budget_s']:.2f} ms). SYNC + input TPDO(s) are {bits} bits, {1e3 * wire_s:.3f} ms at "
                     f"daq.canbridge.bitrate_bit_s = {p.bitrate_bit_s}; the measured time means a bus of at most "
