@@ -59,6 +59,7 @@ from sepa.errors import SepaError, UsageError
 from sepa.service.client import SocketUnavailable, request  # noqa: F401 - the one client, re-exported
 from sepa.service.params import LOOP_GRACE_S
 from sepa.service.protocol import RequestError, Response, parse_request, why_not
+from sepa.service.tracking import SAMPLE_PERIOD_S, TrackingMonitor, joint_error
 from sepa.states import STATE_CODES
 
 _CRED = struct.Struct("3i")  # struct ucred: pid, uid, gid
@@ -231,6 +232,9 @@ class ControlServer:
         self.policy = AccessPolicy(self.params, boot.get("daemon_uid"))
         self.planner = Planner(self.cfg, boot.get("config_source"))
         self.status_reader = StatusReader(boot["shm_path"])
+        # the tracking error's window and trend, sampled from the status block (the loop does nothing more)
+        self.tracking = TrackingMonitor()
+        self._next_sample = 0.0
         self.listen = listen
         listen.setblocking(False)
         os.set_blocking(cmd_fd, False)
@@ -278,7 +282,8 @@ class ControlServer:
         self.to_loop.send({"op": "hello", "pid": os.getpid()})
         while self.running:
             self._update_cmd_interest()
-            for key, events in self.sel.select(timeout=0.1):
+            wait_s = min(0.1, max(0.0, self._next_sample - time.monotonic()))
+            for key, events in self.sel.select(timeout=wait_s):
                 tag = key.data
                 try:
                     if tag == "listen":
@@ -300,6 +305,7 @@ class ControlServer:
                     break
             try:
                 self._timers()
+                self._sample_tracking()
                 self._resume_clients()
             except Exception:  # noqa: BLE001
                 traceback.print_exc()
@@ -964,6 +970,22 @@ class ControlServer:
                 self._close(c)
 
     # --- status --------------------------------------------------------------------------------
+    def _sample_tracking(self) -> None:
+        """Every SAMPLE_PERIOD_S: one status-block snapshot into the tracking-error window and trend."""
+        now = time.monotonic()
+        if now >= self._next_sample:
+            self._next_sample = now + SAMPLE_PERIOD_S
+            self.tracking.add(self.status_reader.snapshot())
+
+    def tracking_figures(self, snap) -> dict:
+        """The status's tracking-error fields; the error figures are null unless the loop tracks
+        (idle, disarmed, faulted, … have no tracking error to show: no misleading number)."""
+        fig = self.tracking.figures(snap.t_s)
+        tracking = self.info["state"] == "tracking" and snap.state_code == STATE_CODES["tracking"]
+        if not tracking:
+            fig["rms_error_rad"] = fig["max_abs_error_rad"] = None
+        return {"error_rad": list(joint_error(snap)) if tracking else None, **fig}
+
     def status(self) -> dict:
         import numpy as np
 
@@ -996,6 +1018,7 @@ class ControlServer:
             "heartbeat_age_s": max(0.0, (time.monotonic_ns() - snap.heartbeat_ns) / 1e9) if snap.heartbeat_ns else None,
             "q_rad": list(snap.q_rad),
             "q_ref_rad": list(snap.q_ref_rad),
+            **self.tracking_figures(snap),
             "qd_rad_s": list(snap.qd_rad_s),
             "tau_nm": list(snap.tau_nm),
             "drive_enable": snap.drive_enable,
