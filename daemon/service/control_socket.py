@@ -21,7 +21,8 @@ and "The e-stop is always reachable" give the rules):
 * newline-delimited JSON requests of at most ``request_max_bytes``; one response line each, in
   order; one request at a time per connection; malformed, oversized, unknown or invalid requests
   get an error response and the server carries on (an oversized line also closes the connection);
-* ``status`` is answered here from the shared status block; ``goto``/``track``/``switch`` are
+* ``status`` is answered here from the shared status block (and the tracking-error window and trend
+  this process samples from it, :mod:`sepa.service.tracking`); ``goto``/``track``/``switch`` are
   planned and validated in a planner thread within ``plan_timeout_s`` (later: ``timeout``, never
   executed; a hold, estop, disarm, stop or reset cancels them); every command is then forwarded to
   the loop with its deadline, one frame in flight at a time (``estop`` jumps the queue), and
