@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import json
 import math
+import signal
 import subprocess
 import time
 from pathlib import Path
@@ -97,23 +98,39 @@ def test_status_while_tracking_matches_the_log_and_a_fault_shows_no_error(daemon
     assert max(trend) <= np.abs(tracked["q_ref_rad"] - tracked["q_rad"]).max() + 1e-12
 
 
-def test_watch_ends_with_a_message_when_the_daemon_stops(daemon):
-    daemon.start()
-    watcher = subprocess.Popen(
-        SEPA + ["status", "--config", str(daemon.config), "--watch", "0.2"],
+def watcher(d: Daemon) -> subprocess.Popen:
+    """`sepa status --watch 0.2` in the background, once it has printed its first block."""
+    p = subprocess.Popen(
+        SEPA + ["status", "--config", str(d.config), "--watch", "0.2"],
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
         text=True,
         cwd=REPO,
         preexec_fn=never_fifo,
     )
+    assert p.stdout is not None and p.stdout.readline().startswith("sepa daemon pid")
+    return p
+
+
+def finish(p: subprocess.Popen) -> tuple[str, str]:
     try:
-        time.sleep(1.0)
-        assert sepa("stop", "--config", daemon.config).returncode == 0
-        out, err = watcher.communicate(timeout=30)
+        return p.communicate(timeout=30)
     finally:
-        if watcher.poll() is None:
-            watcher.kill()
-            watcher.wait()
-    assert watcher.returncode == 1 and out.count("sepa daemon pid") >= 1
+        if p.poll() is None:
+            p.kill()
+            p.wait()
+
+
+def test_watch_ends_on_ctrl_c_and_with_a_message_when_the_daemon_stops(daemon):
+    daemon.start()
+    w = watcher(daemon)
+    time.sleep(0.5)
+    w.send_signal(signal.SIGINT)
+    out, err = finish(w)
+    assert w.returncode == 0 and err == ""
+
+    w = watcher(daemon)
+    assert sepa("stop", "--config", daemon.config).returncode == 0
+    out, err = finish(w)
+    assert w.returncode == 1, (out, err)
     assert "sepa status: the daemon went away after" in err and str(daemon.sock) in err
