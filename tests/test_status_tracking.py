@@ -13,6 +13,7 @@ import io
 import json
 import math
 import os
+import select
 import socket
 import struct
 import termios
@@ -211,6 +212,11 @@ def test_states_that_do_not_track_say_so_instead_of_a_figure(state, why):
     assert lines == [f"  error       none: not tracking ({why})"]
 
 
+def test_a_daemon_without_the_tracking_fields_gets_no_error_lines():
+    old = {k: v for k, v in status().items() if "error" not in k and "trend" not in k}
+    assert error_lines(old) == [] and "sepa daemon pid 1234: tracking" in format_status(old)
+
+
 def test_a_fault_shows_the_fault_and_no_error_figure():
     trip = {"guard": "following_error", "t_s": 3.2, "reason": "joint 1 |e| 0.31 rad > 0.2 rad"}
     text = format_status(status("faulted", trips=[trip]))
@@ -255,6 +261,14 @@ def test_watch_count_prints_that_many_blocks_when_not_a_terminal(tmp_path):
     assert [f"cycles      {k} at" in b for k, b in zip((1, 2, 3), blocks)] == [True] * 3
 
 
+def read_all(fd: int) -> bytes:
+    """Everything written to the pty so far (a pty read returns a part at a time)."""
+    data = b""
+    while select.select([fd], [], [], 0.5)[0]:
+        data += os.read(fd, 1 << 16)
+    return data
+
+
 def test_watch_on_a_terminal_redraws_in_place(tmp_path):
     srv = StatusServer(tmp_path / "s.sock", 2)
     master, slave = os.openpty()
@@ -262,7 +276,7 @@ def test_watch_on_a_terminal_redraws_in_place(tmp_path):
     try:
         with open(slave, "w", encoding="utf-8", closefd=False) as out:
             assert watch(srv.path, 0.05, 2, False, out) == 0
-        data = os.read(master, 1 << 16).decode()
+        data = read_all(master).decode()
     finally:
         os.close(master)
         os.close(slave)

@@ -171,11 +171,14 @@ def error_lines(st: dict) -> list[str]:
     """The tracking-error lines of the status text: the error now and over the window, and the trend;
     or, when the daemon is not tracking, a line saying so (and why) instead of any figure."""
     state = str(st.get("state"))
-    if st.get("error_rad") is None:
+    if "error_rad" not in st:  # a daemon of a version without the tracking error
+        return []
+    if st["error_rad"] is None:
         trips = st.get("trips") or []
         why = {
             "idle": "idle, holding position",
             "disarmed": "disarmed, drives disabled",
+            "tracking": "no tracking cycle published yet",
             "faulted": "faulted, latched" + (f" by {trips[0].get('guard')}: {trips[0].get('reason')}" if trips else ""),
         }.get(state, state)
         return [f"  error       none: not tracking ({why})"]
