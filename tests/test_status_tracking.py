@@ -203,6 +203,14 @@ def test_tracking_text_shows_the_error_and_the_trend_with_its_scale():
     assert f"|e| 1 s ▁▅█{GAP} max 4.20 mrad" in text
 
 
+def test_an_error_of_a_stale_cycle_says_how_old_it_is():
+    assert (
+        "mrad (of a cycle 2.5 s old: the loop has published nothing since)"
+        in error_lines(status(heartbeat_age_s=2.5))[0]
+    )
+    assert error_lines(status(heartbeat_age_s=0.01))[0].endswith("(1.20, -4.20) mrad")
+
+
 @pytest.mark.parametrize(
     "state, why",
     [("idle", "idle, holding position"), ("disarmed", "disarmed, drives disabled"), ("stopping", "stopping")],

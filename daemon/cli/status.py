@@ -26,6 +26,8 @@ HELP = "state, controller, reference, tracking error, timing of a running daemon
 DEFAULT_WATCH_S = 1.0
 #: the sparkline's levels, lowest first
 BLOCKS = "▁▂▃▄▅▆▇█"
+#: a published cycle older than this (s) is flagged: its error is not the arm's now
+STALE_S = 0.5
 #: what a trend point without a tracking sample (or not finite) is drawn as
 GAP = " "
 
@@ -184,7 +186,9 @@ def error_lines(st: dict) -> list[str]:
         return [f"  error       none: not tracking ({why})"]
     win = st.get("error_window_s", 0)
     n = st.get("error_window_samples", 0)
-    lines = [f"  error       θd − θ now {_mrad(st['error_rad'])} mrad"]
+    age = st.get("heartbeat_age_s") or 0.0
+    stale = f" (of a cycle {age:.1f} s old: the loop has published nothing since)" if age > STALE_S else ""
+    lines = [f"  error       θd − θ now {_mrad(st['error_rad'])} mrad{stale}"]
     if n and st.get("rms_error_rad") is not None:
         lines.append(
             f"              last {win:g} s ({n} samples): rms {_mrad(st['rms_error_rad'])}, "
