@@ -49,14 +49,10 @@ def _index(t_s: float, period_s: float) -> int:
     return math.floor(t_s / period_s + 1e-9)
 
 
-def _max_abs(values) -> float:
+def _max_abs(values: list[float]) -> float:
     """max |v|, NaN if any v is NaN (Python's max() would depend on where the NaN is)."""
-    m = 0.0
-    for v in values:
-        if v != v:
-            return math.nan
-        m = max(m, abs(v))
-    return m
+    mags = [abs(v) for v in values]
+    return math.nan if any(v != v for v in mags) else max(mags, default=0.0)
 
 
 class TrackingMonitor:
@@ -127,8 +123,9 @@ class TrackingMonitor:
         rms: list[float] | None
         peak: list[float] | None
         if n:
-            rms = [math.sqrt(sum(r[j] * r[j] for r in rows) / n) for j in (1, 2)]
-            peak = [_max_abs(r[j] for r in rows) for j in (1, 2)]
+            cols = [[r[j] for r in rows] for j in (1, 2)]
+            rms = [math.sqrt(math.fsum(v * v for v in col) / n) for col in cols]
+            peak = [_max_abs(col) for col in cols]
         else:
             rms = peak = None
         return {
