@@ -18,6 +18,7 @@ import time
 
 from sepa.cli._service import EPILOG, FORMATTER, address, address_parent, call
 from sepa.errors import SepaError
+from sepa.service.tracking import TREND_PERIOD_S, TREND_POINTS, WINDOW_S
 
 #: The verb this module adds, and its line in `sepa --help` (also shown before it is registered).
 VERB = "status"
@@ -37,13 +38,13 @@ def register(sub: argparse._SubParsersAction) -> None:
         VERB,
         parents=[address_parent()],
         help=HELP,
-        description="Ask a running daemon for its status: state, pid, controller, trajectory, the tracking "
-        "error θd − θ per joint with its RMS and max over the last seconds and a one-line trend, cycles, "
-        "trips, recent loop timing percentiles, log.",
+        description="Ask a running daemon for its status: state, pid, controller, trajectory, the tracking\n"
+        f"error θd − θ per joint (now, RMS and max |e| over the last {WINDOW_S:g} s, a one-line trend of the last\n"
+        f"{TREND_POINTS * TREND_PERIOD_S:g} s; none unless tracking), cycles, trips, recent loop timing percentiles, log.",
         epilog=EPILOG,
         formatter_class=FORMATTER,
     )
-    p.add_argument("--json", action="store_true", help="print the status as one JSON object")
+    p.add_argument("--json", action="store_true", help="print the status as one JSON object (with --watch: one a line)")
     p.add_argument(
         "--watch",
         nargs="?",
