@@ -21,7 +21,8 @@ and "The e-stop is always reachable" give the rules):
 * newline-delimited JSON requests of at most ``request_max_bytes``; one response line each, in
   order; one request at a time per connection; malformed, oversized, unknown or invalid requests
   get an error response and the server carries on (an oversized line also closes the connection);
-* ``status`` is answered here from the shared status block; ``goto``/``track``/``switch`` are
+* ``status`` is answered here from the shared status block (and the tracking-error window and trend
+  this process samples from it, :mod:`sepa.service.tracking`); ``goto``/``track``/``switch`` are
   planned and validated in a planner thread within ``plan_timeout_s`` (later: ``timeout``, never
   executed; a hold, estop, disarm, stop or reset cancels them); every command is then forwarded to
   the loop with its deadline, one frame in flight at a time (``estop`` jumps the queue), and
@@ -59,6 +60,7 @@ from sepa.errors import SepaError, UsageError
 from sepa.service.client import SocketUnavailable, request  # noqa: F401 - the one client, re-exported
 from sepa.service.params import LOOP_GRACE_S
 from sepa.service.protocol import RequestError, Response, parse_request, why_not
+from sepa.service.tracking import SAMPLE_PERIOD_S, TrackingMonitor, joint_error
 from sepa.states import STATE_CODES
 
 _CRED = struct.Struct("3i")  # struct ucred: pid, uid, gid
@@ -231,6 +233,9 @@ class ControlServer:
         self.policy = AccessPolicy(self.params, boot.get("daemon_uid"))
         self.planner = Planner(self.cfg, boot.get("config_source"))
         self.status_reader = StatusReader(boot["shm_path"])
+        # the tracking error's window and trend, sampled from the status block (the loop does nothing more)
+        self.tracking = TrackingMonitor()
+        self._next_sample = 0.0
         self.listen = listen
         listen.setblocking(False)
         os.set_blocking(cmd_fd, False)
@@ -278,7 +283,8 @@ class ControlServer:
         self.to_loop.send({"op": "hello", "pid": os.getpid()})
         while self.running:
             self._update_cmd_interest()
-            for key, events in self.sel.select(timeout=0.1):
+            wait_s = min(0.1, max(0.0, self._next_sample - time.monotonic()))
+            for key, events in self.sel.select(timeout=wait_s):
                 tag = key.data
                 try:
                     if tag == "listen":
@@ -300,6 +306,7 @@ class ControlServer:
                     break
             try:
                 self._timers()
+                self._sample_tracking()
                 self._resume_clients()
             except Exception:  # noqa: BLE001
                 traceback.print_exc()
@@ -964,6 +971,22 @@ class ControlServer:
                 self._close(c)
 
     # --- status --------------------------------------------------------------------------------
+    def _sample_tracking(self) -> None:
+        """Every SAMPLE_PERIOD_S: one status-block snapshot into the tracking-error window and trend."""
+        now = time.monotonic()
+        if now >= self._next_sample:
+            self._next_sample = now + SAMPLE_PERIOD_S
+            self.tracking.add(self.status_reader.snapshot())
+
+    def tracking_figures(self, snap) -> dict:
+        """The status's tracking-error fields; the error figures are null unless the loop tracks
+        (idle, disarmed, faulted, … have no tracking error to show: no misleading number)."""
+        fig = self.tracking.figures(snap.t_s)
+        tracking = self.info["state"] == "tracking" and snap.state_code == STATE_CODES["tracking"]
+        if not tracking:
+            fig["rms_error_rad"] = fig["max_abs_error_rad"] = None
+        return {"error_rad": list(joint_error(snap)) if tracking else None, **fig}
+
     def status(self) -> dict:
         import numpy as np
 
@@ -996,6 +1019,7 @@ class ControlServer:
             "heartbeat_age_s": max(0.0, (time.monotonic_ns() - snap.heartbeat_ns) / 1e9) if snap.heartbeat_ns else None,
             "q_rad": list(snap.q_rad),
             "q_ref_rad": list(snap.q_ref_rad),
+            **self.tracking_figures(snap),
             "qd_rad_s": list(snap.qd_rad_s),
             "tau_nm": list(snap.tau_nm),
             "drive_enable": snap.drive_enable,
