@@ -542,17 +542,44 @@ def load_config(path: str | Path | None = None, overrides: list[str] | None = No
         _restart_section_if_redefined(data, section, discriminator, parsed)
     for key, value in parsed:
         apply_override(data, key, value)
-    check_values(data, source)
     try:
-        config = SepaConfig.model_validate(data)
-    except ValidationError as exc:
-        raise UsageError(format_validation_error(exc, source, SepaConfig)) from None
-    except ArithmeticError as exc:  # a validator's arithmetic overflowed (pydantic passes only ValueError on)
-        raise UsageError(
-            f"{source}: a value is too large to check ({exc}): see the ranges in the field descriptions"
-        ) from None
-    check_buildable(config, source)
+        check_values(data, source)
+        try:
+            config = SepaConfig.model_validate(data)
+        except ValidationError as exc:
+            raise UsageError(format_validation_error(exc, source, SepaConfig)) from None
+        except ArithmeticError as exc:  # a validator's arithmetic overflowed (pydantic passes only ValueError on)
+            raise UsageError(
+                f"{source}: a value is too large to check ({exc}): see the ranges in the field descriptions"
+            ) from None
+        check_buildable(config, source)
+    except UsageError as exc:
+        if not overrides:
+            raise
+        raise UsageError(blame_overrides(str(exc), source, overrides, parsed)) from None
     return LoadedConfig(config=config, source=source, text=text, overrides=overrides)
+
+
+def blame_overrides(message: str, source: str, overrides: list[str], parsed: list[tuple[list[str], Any]]) -> str:
+    """``message`` (lines ``SOURCE: key...: why``) with each line about a key that a ``--set`` gave
+    blamed on that option (``--set loop.rate_hz=abc: loop.rate_hz: ...``), not on the file or the
+    embedded default, which never held that value."""
+    out = []
+    for line in message.split("\n"):
+        head = line.removeprefix(f"{source}: ")
+        key = re.match(r"[A-Za-z0-9_.\-]+", head) if head != line else None
+        if key is not None:
+            where = key.group().rstrip(".")
+            for item, (path, _) in reversed(list(zip(overrides, parsed))):
+                dotted = ".".join(path)
+                if where == dotted or where.startswith(dotted + ".") or dotted.startswith(where + "."):
+                    line = f"--set {item.strip()}: {head}"
+                    break
+                if re.search(rf"(?<![\w.]){re.escape(dotted)}(?![\w.])", head):  # a cross-check naming it
+                    line = f"{source} with --set {item.strip()}: {head}"
+                    break
+        out.append(line)
+    return "\n".join(out)
 
 
 def resolved_json(config: SepaConfig) -> str:

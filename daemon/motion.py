@@ -5,6 +5,9 @@ configured trajectory of `sepa run`, the service's goto/track moves, an approach
 singularity margin, speed, acceleration and the estimate's motor torque along the whole path at
 the loop's rate (see :func:`sepa.trajectories.validate_trajectory`).
 
+A refused point-to-point move says the shortest duration of it that passes, or that none does
+(:class:`MotionRefused`).
+
 ``shortest_move`` plans the daemon's own moves: a quintic from a measured state (angles, and the
 speeds when the arm moves) to rest at a target, the shortest whose speed and acceleration stay
 within a fraction of the limits and that validates — lengthened in steps of 25 % while only the
@@ -13,7 +16,9 @@ torque limit (or, from a moving start, the speed or acceleration limit) refuses 
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
+from typing import Callable
 
 import numpy as np
 
@@ -21,6 +26,8 @@ from sepa.errors import SepaError
 from sepa.trajectories import (
     MIN_MOTION_PERIODS,
     QUINTIC_BRAKING_FACTOR,
+    MovingStartQuintic,
+    PointToPointTrajectory,
     TrajectoryLimits,
     TrajectoryRefused,
     quintic_between,
@@ -32,14 +39,47 @@ from sepa.trajectories import (
 LENGTHEN_RETRIES = 8
 
 
+#: Refusal kinds a longer duration can relieve (a slower move needs less speed, acceleration and
+#: inertial torque); the others (joint limits, singularity margin, non-finite) are the path's own.
+TIME_RELIEVED = ("speed", "acceleration", "torque", "duration")
+#: The longest duration the search for the shortest feasible one tries, as a multiple of the first.
+LONGEST_FACTOR = 1000.0
+#: The search stops when the feasible and the refused duration are this close (relative).
+DURATION_TOLERANCE = 1e-4
+
+
 class MotionRefused(SepaError):
     """A motion that must not be run; ``kind`` is the validation's refusal kind (see
-    :data:`sepa.trajectories.REFUSAL_KINDS`), ``t_s`` the reference time of the violation, s."""
+    :data:`sepa.trajectories.REFUSAL_KINDS`), ``t_s`` the reference time of the violation, s.
 
-    def __init__(self, message: str, kind: str = "other", t_s: float = 0.0):
+    ``shortest_s``: the shortest duration, s, of the same move that passes (None when not known
+    or when none does); ``no_time_helps``: True when the path itself is refused, so no duration
+    passes (the joint limits, the singularity margin, or the torque of holding still)."""
+
+    def __init__(
+        self,
+        message: str,
+        kind: str = "other",
+        t_s: float = 0.0,
+        shortest_s: float | None = None,
+        no_time_helps: bool = False,
+    ):
         super().__init__(message)
         self.kind = kind
         self.t_s = t_s
+        self.shortest_s = shortest_s
+        self.no_time_helps = no_time_helps
+
+    def suggested_s(self) -> float | None:
+        """``shortest_s`` rounded up to two significant digits (0.496 -> 0.5), s: a value to type."""
+        return None if self.shortest_s is None else round_up_2(self.shortest_s)
+
+
+def round_up_2(x: float) -> float:
+    """``x`` > 0 rounded up to two significant digits, never below ``x`` (0.496 -> 0.5, 1.234 -> 1.3)."""
+    step = 10.0 ** (math.floor(math.log10(x)) - 1)
+    value = float(f"{math.ceil(x / step - 1e-9) * step:.2g}")
+    return value if value >= x else float(f"{(math.ceil(x / step - 1e-9) + 1) * step:.2g}")
 
 
 @dataclass(frozen=True)
@@ -52,13 +92,114 @@ class MotionContext:
     rate_hz: float
 
 
-def validate_motion(ctx: MotionContext, trajectory, duration_s: float = 0.0) -> None:
+def validate_motion(ctx: MotionContext, trajectory, duration_s: float = 0.0, suggest: bool = True) -> None:
     """Refuse (MotionRefused, naming time and reason) a reference the arm must not follow;
-    ``duration_s``: how long the run follows it (0: as long as the reference lasts), s."""
+    ``duration_s``: how long the run follows it (0: as long as the reference lasts), s.
+
+    A point-to-point move (rest-to-rest quintic or cubic, or a quintic from a moving start) refused
+    for speed, acceleration or torque says the shortest duration of the same move that passes
+    (``MotionRefused.shortest_s``); one refused for its path (joint limits, singularity margin)
+    says that no duration helps. ``suggest`` False: neither (no search; a planner that lengthens
+    the move itself)."""
     try:
-        validate_trajectory(trajectory, ctx.estimate, ctx.limits, duration_s, 1.0 / ctx.rate_hz)
+        _validate(ctx, trajectory, duration_s)
     except TrajectoryRefused as exc:
-        raise MotionRefused(f"trajectory refused before motion: {exc}", exc.kind, exc.t_s) from None
+        message = f"trajectory refused before motion: {exc}"
+        retime = _retimer(trajectory) if suggest else None
+        if retime is None:
+            raise MotionRefused(message, exc.kind, exc.t_s) from None
+        if exc.kind not in TIME_RELIEVED:
+            raise MotionRefused(
+                f"{message}; no duration helps: the path itself is refused, not its speed",
+                exc.kind,
+                exc.t_s,
+                no_time_helps=True,
+            ) from None
+        shortest, path_refusal = shortest_duration_s(ctx, trajectory, retime, duration_s)
+        if shortest is None:
+            why = f": slower, it is refused for its path: {path_refusal.reason}" if path_refusal else ""
+            raise MotionRefused(
+                f"{message}; no duration of this move passes{why}",
+                exc.kind,
+                exc.t_s,
+                no_time_helps=True,
+            ) from None
+        raise MotionRefused(
+            f"{message}; this move needs at least {shortest:.3f} s", exc.kind, exc.t_s, shortest_s=shortest
+        ) from None
+
+
+def _validate(ctx: MotionContext, trajectory, duration_s: float) -> None:
+    validate_trajectory(trajectory, ctx.estimate, ctx.limits, duration_s, 1.0 / ctx.rate_hz)
+
+
+def _retimer(trajectory) -> Callable[[float], object] | None:
+    """The same move with another duration (s), for the moves whose duration is a free choice."""
+    if isinstance(trajectory, PointToPointTrajectory):
+        return lambda tf: PointToPointTrajectory(trajectory.q0_rad, trajectory.qf_rad, tf, trajectory.profile)
+    if isinstance(trajectory, MovingStartQuintic):
+        return lambda tf: MovingStartQuintic(trajectory.q0_rad, trajectory.v0_rad_s, trajectory.qf_rad, tf)
+    return None
+
+
+def shortest_duration_s(
+    ctx: MotionContext, trajectory, retime: Callable[[float], object], duration_s: float = 0.0
+) -> tuple[float | None, TrajectoryRefused | None]:
+    """(the shortest duration, s, for which ``retime(duration)`` validates, None), or (None, the
+    refusal of its path) when a slower move is refused for a reason no duration relieves, or
+    (None, None) when none up to LONGEST_FACTOR times the first candidate passes.
+
+    The first candidate is the closed form of a rest-to-rest move (peak speed kv·Δ/T, peak
+    acceleration ka·Δ/T², kv = 15/8 and ka = 10/√3 for the quintic, 1.5 and 6 for the cubic, and at
+    least MIN_MOTION_PERIODS loop periods); the torque limit (and a moving start) need a search:
+    lengthened ×1.25 until the move passes, then bisected to DURATION_TOLERANCE."""
+    lim = ctx.limits
+    t_min = MIN_MOTION_PERIODS / ctx.rate_hz
+    if isinstance(trajectory, PointToPointTrajectory):
+        kv, ka = (1.875, 10.0 / math.sqrt(3.0)) if trajectory.profile == "quintic" else (1.5, 6.0)
+        d = np.abs(np.asarray(trajectory.qf_rad) - np.asarray(trajectory.q0_rad))
+        t_min = max(
+            t_min,
+            float(np.max(kv * d / np.asarray(lim.qd_max_rad_s))),
+            float(np.max(np.sqrt(ka * d / np.asarray(lim.qdd_max_rad_s2)))),
+        )
+    t_min *= 1.0 + 1e-9  # the limits themselves are allowed: do not let rounding refuse them
+
+    path_refusal: list[TrajectoryRefused] = []
+
+    def passes(tf: float) -> bool | None:
+        """True: passes; False: refused for a time-relieved reason; None: refused for its path."""
+        try:
+            _validate(ctx, retime(tf), duration_s)
+        except TrajectoryRefused as exc:
+            if exc.kind in TIME_RELIEVED:
+                return False
+            path_refusal.append(exc)
+            return None
+        return True
+
+    first = passes(t_min)
+    if first:
+        return t_min, None
+    if first is None:
+        return None, path_refusal[0]
+    lo, hi = t_min, t_min * 1.25
+    while True:
+        ok = passes(hi)
+        if ok:
+            break
+        if ok is None:
+            return None, path_refusal[0]
+        if hi > LONGEST_FACTOR * t_min:
+            return None, None
+        lo, hi = hi, hi * 1.25
+    while hi - lo > DURATION_TOLERANCE * hi:
+        mid = 0.5 * (lo + hi)
+        if passes(mid):
+            hi = mid
+        else:  # refused (for whatever reason): the shortest passing duration is above mid
+            lo = mid
+    return hi, None
 
 
 def shortest_move(ctx: MotionContext, q0, qf, speed_fraction: float, min_duration_s: float, v0=None):
@@ -76,7 +217,7 @@ def shortest_move(ctx: MotionContext, q0, qf, speed_fraction: float, min_duratio
     for attempt in range(LENGTHEN_RETRIES + 1):
         move = quintic_between(q0, qf, tf, v0)
         try:
-            validate_motion(ctx, move)
+            validate_motion(ctx, move, suggest=False)
             return move
         except MotionRefused as exc:
             if exc.kind not in lengthen_on or attempt == LENGTHEN_RETRIES:

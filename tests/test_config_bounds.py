@@ -66,7 +66,7 @@ def check_config(*args: str, capsys) -> tuple[int, str]:
 )
 def test_issue_cases_are_refused_naming_the_key(override, key):
     msg = refusal([override])
-    assert msg.startswith("<embedded default>: "), msg
+    assert msg.startswith(f"--set {override}: "), msg  # blamed on the option that gave the value
     assert key in msg, msg
     assert "Traceback" not in msg and "pydantic" not in msg, msg
 

@@ -351,8 +351,6 @@ TORQUE_STATE = ["--q=0.1,1.0", "--qd=0,0", "--qdd=0,0"]
         ),
         (["model", "torque", "--robot", "multicell", "--cells", "0", *TORQUE_STATE], ["--cells"]),
         (["model", "torque", "--robot", "multicell", "--cells", "two", *TORQUE_STATE], ["--cells", "'two'"]),
-        (["model", "kinematics", "--robot", "sepa-normal", "--tip=0.4,0.4", "--branch", "+"], ["--tip", "reach 0.5 m"]),
-        (["model", "kinematics", "--robot", "sepa-normal", "--tip=0,0", "--branch", "+"], ["--tip", "singularity"]),
         (["model", "kinematics", "--robot", "sepa-normal", "--tip=0.1,0.2"], ["--tip", "--branch"]),
         (["model", "kinematics", "--robot", "sepa-normal", "--q=0.1,0.2", "--branch", "+"], ["--branch"]),
         (["model", "kinematics", "--robot", "sepa-normal", "--q=0.1,0.2", "--tip=0.1,0.2"], ["--q", "--tip"]),

@@ -1,5 +1,8 @@
 """`sepa log salvage FILE [-o OUT] [--json]`: rewrite a truncated log into a valid MCAP file.
 
+An intact log (complete, no damage) is not copied: the command says there is nothing to salvage
+and exits 0.
+
 ``register(subparsers)`` adds the ``log`` command with its ``salvage`` sub-command; a later
 ``sepa log`` sub-command joins ``register_log_commands``.
 """
@@ -10,7 +13,7 @@ import argparse
 import json
 from pathlib import Path
 
-from sepa.errors import UsageError
+from sepa.errors import SepaError, UsageError
 
 #: The verb this module adds, and its line in `sepa --help` (also shown before it is registered).
 VERB = "log"
@@ -50,15 +53,27 @@ def default_output(src: Path) -> Path:
 
 
 def run_salvage(args) -> int:
-    from sepa.recorder.salvage import salvage
+    from sepa.recorder.reader import LogReadError
+    from sepa.recorder.salvage import intact, salvage
 
     src: Path = args.file
     if not src.is_file():
         raise UsageError(f"FILE {src}: no such file")
+    try:
+        whole = intact(src)
+    except LogReadError as exc:
+        raise SepaError(f"salvage: {exc}") from None
+    if whole is not None:  # no copy written: an identical file helps nobody
+        if args.json:
+            print(json.dumps({"source": str(src), "output": None, "intact": True, "cycles": whole.cycles}, indent=2))
+        else:
+            also = "; it is itself a salvaged copy" if whole.salvaged_copy else ""
+            print(f"nothing to salvage: {src} is intact ({whole.cycles} cycles{also}); no copy written")
+        return 0
     dst: Path = args.output or default_output(src)
     report = salvage(src, dst)
     if args.json:
-        print(json.dumps({"source": str(src), "output": str(dst), **report.as_dict()}, indent=2))
+        print(json.dumps({"source": str(src), "output": str(dst), "intact": False, **report.as_dict()}, indent=2))
     else:
         last = "no cycles" if report.last_t_s is None else f"last cycle at t = {report.last_t_s:.6f} s"
         print(

@@ -10,7 +10,8 @@ either a labelled text form with units or, with ``--json``, exactly one JSON obj
                 {"q": [q1, q2], "tip": [x, y], "singularity_measure": s}            (--tip)
 
 Units: rad, rad/s, rad/s², N·m, kg·m², m, m/rad.  Bad input exits with status 2 and a message
-naming the option (argparse errors, or ``UsageError`` mapped by sepa.cli).
+naming the option (argparse errors, or ``UsageError`` mapped by sepa.cli); a well-formed question
+the model refuses (torques at a singularity, a tip outside the workspace) exits with status 1.
 """
 
 from __future__ import annotations
@@ -23,7 +24,7 @@ from typing import TYPE_CHECKING, Any, Sequence
 from sepa.cli._args import integer as _integer
 from sepa.cli._args import number as _number
 from sepa.cli._args import number_pair as _number_pair
-from sepa.errors import UsageError
+from sepa.errors import SepaError, UsageError
 
 #: The verb this module adds, and its line in `sepa --help` (also shown before it is registered).
 VERB = "model"
@@ -295,11 +296,29 @@ def _header(params: RobotParams, model: RobotModel) -> list[str]:
 
 # --- commands -------------------------------------------------------------------------------
 
+#: |sin(q2 − q1)| below which a configuration is at its singularity to rounding (a few ulps of
+#: the angles): no torque answer is given there.
+SINGULAR_MEASURE = 1e-9
+
+
+def _refuse_singular(model: RobotModel, q: Sequence[float]) -> None:
+    """SepaError (exit 1, refused) when ``q`` is at the singularity of the model's coordinates: the
+    mechanism's tip force there is undefined, so printed torques would be a number with no meaning."""
+    s = model.singularity_measure(q)
+    if s < SINGULAR_MEASURE:
+        q1, q2 = model.coordinates
+        raise SepaError(
+            f"refused: --q={_fmt(q[0])},{_fmt(q[1])} is at the singularity {q2} − {q1} = kπ "
+            f"(|sin({q2} − {q1})| = {_fmt(s)}): the mechanism cannot be driven there and its "
+            f"torques are not defined; move {q2} away from {q1} (e.g. --q={_fmt(q[0])},{_fmt(q[1] + 0.5)})"
+        )
+
 
 def run_torque(args: argparse.Namespace) -> int:
     """`sepa model torque`: τ = M q̈ + V + G + F at the given state."""
     params, model = _build(args)
     q, qd, qdd = args.q, args.qd, args.qdd
+    _refuse_singular(model, q)
     M = model.mass_matrix(q)
     V, G, F = model.coriolis(q, qd), model.gravity(q), model.friction(qd)
     tau = model.inverse_dynamics(q, qd, qdd)
@@ -355,8 +374,8 @@ def run_kinematics(args: argparse.Namespace) -> int:
 
     try:
         q = model.inverse_kinematics(args.tip, args.branch)
-    except ModelError as exc:
-        raise UsageError(f"--tip: {exc}") from None
+    except ModelError as exc:  # well-formed but unreachable: a refusal (1), not bad usage (2)
+        raise SepaError(f"refused: --tip: {exc}") from None
     tip, sing = model.tip_position(q), model.singularity_measure(q)
     if args.json:
         print(json.dumps({"q": _floats(q), "tip": _floats(tip), "singularity_measure": float(sing)}))

@@ -78,6 +78,26 @@ class SalvageReport:
         }
 
 
+@dataclass
+class Intact:
+    """A log with nothing to salvage: complete, footer and summary in place, no damage."""
+
+    cycles: int
+    salvaged_copy: bool  #: the file is itself the output of an earlier salvage
+
+
+def intact(src: Path | str) -> Intact | None:
+    """``Intact`` when ``src`` is a complete MCAP log with nothing to salvage (ends in its footer,
+    every record read whole, CRCs good, no damage or repeats), else None. LogReadError when
+    ``src`` is not MCAP."""
+    scan = scan_file(Path(src), decode=False, validate_crcs=True)
+    if not scan.footer_ok or scan.truncated or scan.data_end is None or scan.header is None:
+        return None
+    if scan.damage or scan.warnings or scan.duplicate_chunks or scan.bytes_damaged:
+        return None
+    return Intact(cycles=scan.cycle_count, salvaged_copy=any(name == META_SALVAGE for name, *_ in scan.metadata))
+
+
 def salvage(src: Path | str, dst: Path | str, overwrite: bool = False) -> SalvageReport:
     """Write a valid MCAP file ``dst`` with everything complete and intact in ``src``.
 
