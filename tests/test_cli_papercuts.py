@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import json
 import math
+import tomllib
 from pathlib import Path
 
 import pytest
@@ -205,3 +206,90 @@ def test_goto_with_too_short_a_time_suggests_the_time_to_type():
     planner.goto((0.5, 2.0), (1.0, 2.5), time_s=0.43)  # the suggestion passes
     with pytest.raises(PlanRefused, match=r"no --time helps"):
         planner.goto((0.5, 2.0), (2.0, 2.1), time_s=5.0)
+
+
+# --- identify --write-config: a valid configuration -----------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def fast_sine_log(tmp_path_factory):
+    """A lockstep run of the simulated rig on a fast sine (5 rad/s, 0.25 rad, 6 s): enough excitation."""
+    d = tmp_path_factory.mktemp("ident")
+    log = d / "fast-sine.mcap"
+    q0 = f"[{math.pi / 2 - 0.25}, {math.pi - 0.25}]"
+    sets = ["trajectory.omega_rad_s=5.0", "trajectory.amplitude_rad=0.25", f"sim.initial_q_rad={q0}"]
+    argv = ["run", "--lockstep", "--duration", "6", "--json", "--log", str(log)]
+    assert main(argv + [a for s in sets for a in ("--set", s)]) == 0
+    return log
+
+
+def _identified(capsys, *argv) -> dict:
+    capsys.readouterr()
+    assert main(["identify", *argv, "--json"]) == 0
+    return json.loads(capsys.readouterr().out)["parameters"]
+
+
+def _assert_holds_the_identified_model(path: Path, p: dict) -> None:
+    from sepa.robots import rig
+
+    est = load_config(path).config.estimate()
+    assert est.a11 == pytest.approx(p["inertia_scale"]["value"] * rig().a11)
+    assert est.coulomb_nm == pytest.approx([max(0.0, x["value"]) for x in p["coulomb_nm"]])
+    assert est.viscous_nms == pytest.approx([max(0.0, x["value"]) for x in p["viscous_nms"]])
+
+
+def test_identify_write_config_writes_a_complete_valid_configuration(fast_sine_log, tmp_path, capsys):
+    out = tmp_path / "identified.toml"
+    p = _identified(capsys, str(fast_sine_log), "--write-config", str(out))
+    assert main(["check-config", str(out)]) == 0
+    capsys.readouterr()
+    _assert_holds_the_identified_model(out, p)
+    # the rest is the run's own configuration, as the log recorded it
+    from sepa.analysis.loading import log_config
+    from sepa.recorder.reader import read_log
+
+    run = log_config(read_log(fast_sine_log)).model_dump(mode="json")
+    written = load_config(out).config.model_dump(mode="json")
+    assert written["controller"]["model"]["form"] == "coefficients"
+    run["controller"].pop("model"), written["controller"].pop("model")
+    assert written == run
+
+
+def test_identify_write_config_merges_into_the_given_config_keeping_the_rest(fast_sine_log, tmp_path, capsys):
+    base = tmp_path / "mine.toml"
+    original = (
+        (REPO / "config" / "default.toml")
+        .read_text()
+        .replace("[controller.pid]", "# my own note, kept\n[controller.pid]", 1)
+    )
+    base.write_text(original)
+    out = tmp_path / "merged.toml"
+    p = _identified(capsys, str(fast_sine_log), "--config", str(base), "--write-config", str(out))
+    assert main(["check-config", str(out)]) == 0
+    capsys.readouterr()
+    _assert_holds_the_identified_model(out, p)
+    merged = out.read_text()
+    assert "# my own note, kept\n[controller.pid]" in merged
+    # every line of the given file outside its [controller.model] table is there, in order
+    model_lines = {'form = "nominal"', "friction = true", "[controller.model]"}
+    kept = [ln for ln in original.splitlines() if ln not in model_lines]
+    it = iter(merged.splitlines())
+    assert all(any(ln == m for m in it) for ln in kept)
+    a, b = tomllib.loads(original), tomllib.loads(merged)
+    a["controller"].pop("model"), b["controller"].pop("model")
+    assert a == b
+    assert base.read_text() == original  # the given file itself is not touched
+
+
+def test_identify_config_without_write_config_is_bad_usage(fast_sine_log, capsys):
+    assert main(["identify", str(fast_sine_log), "--config", "config/default.toml"]) == 2
+    assert "--write-config" in capsys.readouterr().err
+
+
+def test_a_table_given_as_dotted_keys_is_not_merged_blind():
+    from sepa.analysis.config_write import replace_table
+    from sepa.errors import SepaError
+
+    text = '[controller]\nname = "pid"\nmodel.form = "nominal"\n'
+    with pytest.raises(SepaError, match="dotted keys or an inline table"):
+        replace_table(text, ("controller", "model"), '[controller.model]\nform = "coefficients"\n')

@@ -57,6 +57,7 @@ inertia scale the data cannot pin down (its 95 % interval wider than ±25 %).
 from __future__ import annotations
 
 import math
+from pathlib import Path
 from typing import Sequence
 
 import numpy as np
@@ -511,6 +512,70 @@ def config_fragment(result: dict, source: str) -> str:
         f"viscous_nms = [{b[0]!r}, {b[1]!r}]",
     ]
     return "\n".join(lines) + "\n"
+
+
+def write_config(result: dict, log, out: Path | str, config: Path | str | None = None) -> str:
+    """Write ``out``, a configuration `sepa run` and `sepa check-config` accept, with the identified
+    ``[controller.model]`` (:func:`config_fragment`), and return what it was built from.
+
+    ``config`` given: that file with its ``[controller.model]`` table replaced and every other
+    line, comment included, as it was. Else a complete file: the run's own resolved configuration
+    (from the log) with the identified model; the embedded default when the log carries none. The
+    result is read back with :func:`sepa.config.load_config` before it replaces ``out``; a result
+    that does not load, or whose estimate is not the identified one, is not written (SepaError)."""
+    import json
+    import os
+    import tomllib
+
+    from sepa.analysis import config_write
+    from sepa.analysis.loading import log_config_json
+    from sepa.config import embedded_default_text, load_config, read_config_text
+
+    out = Path(out)
+    fragment = config_fragment(result, ", ".join(str(p) for p in log.paths))
+    model = tomllib.loads(fragment)["controller"]["model"]
+    resolved = None if config is not None else log_config_json(log)
+    if config is not None:
+        base = f"{config} with the identified [controller.model]"
+        text = config_write.replace_table(read_config_text(config), ("controller", "model"), fragment)
+    elif resolved is not None:
+        data = json.loads(resolved)
+        data["controller"]["model"] = model
+        base = "the run's configuration (from the log) with the identified [controller.model]"
+        comments = [ln for ln in fragment.splitlines() if ln.startswith("#") and "Replaces" not in ln]
+        header = "# A complete sepa configuration: the run's own, as the log recorded it resolved.\n" + "\n".join(
+            comments
+        )
+        text = config_write.dumps(data, header + "\n")
+    else:
+        base = "the embedded default with the identified [controller.model] (the log carries no configuration)"
+        text = config_write.replace_table(embedded_default_text(), ("controller", "model"), fragment)
+    tmp = out.with_name(f".{out.name}.identify-{os.getpid()}")
+    try:
+        tmp.write_text(text)
+        try:
+            loaded = load_config(tmp)
+        except SepaError as exc:
+            raise SepaError(f"--write-config {out}: the written configuration does not load: {exc}") from None
+        if loaded.config.controller.model.model_dump(mode="json") != _model_as_loaded(model):
+            raise SepaError(f"--write-config {out}: the written configuration does not hold the identified model")
+        if resolved is not None:
+            want = json.loads(resolved)
+            want["controller"]["model"] = loaded.config.controller.model.model_dump(mode="json")
+            if loaded.config.model_dump(mode="json") != want:
+                raise SepaError(f"--write-config {out}: the written configuration differs from the run's")
+        os.replace(tmp, out)
+    finally:
+        if tmp.exists():
+            tmp.unlink()
+    return base
+
+
+def _model_as_loaded(model: dict) -> dict:
+    """The ``[controller.model]`` table as the configuration validates it (defaults filled in)."""
+    from sepa.config import EstimateParams
+
+    return EstimateParams.model_validate(model).model_dump(mode="json")
 
 
 def format_text(result: dict) -> str:

@@ -6,6 +6,7 @@ import argparse
 import sys
 from pathlib import Path
 
+from sepa.cli._args import add_config
 from sepa.cli._logs import EPILOG_PARTS, FORMATTER, add_window, check_window, load, to_json
 from sepa.errors import UsageError
 
@@ -22,7 +23,8 @@ def register(sub: argparse._SubParsersAction) -> None:
         "confidence intervals, from a run with enough excitation (e.g. a fast sine): "
         "τ − (V̂ + Ĝ) = s·M̂(q) q̈ + f sgn(q̇) + b q̇ with the nominal model, both sides through one zero-phase "
         "low-pass. Refuses, with the reason, when the excitation is insufficient.",
-        epilog=EPILOG_PARTS + "\nexample:\n  sepa identify logs/fast-sine.mcap --write-config identified.toml",
+        epilog=EPILOG_PARTS + "\nexamples:\n  sepa identify logs/fast-sine.mcap --write-config identified.toml\n"
+        "  sepa identify logs/fast-sine.mcap --config config/default.toml --write-config rig-identified.toml",
         formatter_class=FORMATTER,
     )
     p.add_argument("logs", nargs="+", metavar="LOG")
@@ -41,8 +43,12 @@ def register(sub: argparse._SubParsersAction) -> None:
     )
     p.add_argument("--json", action="store_true", help="print the result as JSON")
     p.add_argument(
-        "--write-config", metavar="FILE", help="write a TOML [controller.model] table with the identified values"
+        "--write-config",
+        metavar="FILE",
+        help="write a configuration with the identified [controller.model]: --config's file with that "
+        "table replaced (every other line kept), else the run's own configuration, complete",
     )
+    add_config(p, help="with --write-config: the configuration to merge the identified model into")
     p.set_defaults(func=cmd_identify)
 
 
@@ -53,6 +59,10 @@ def cmd_identify(args) -> int:
     from sepa.analysis.metrics import window
 
     check_window(args)
+    if args.config is not None and not args.write_config:
+        raise UsageError("--config is the configuration --write-config merges into: give --write-config FILE")
+    if args.config is not None and not Path(args.config).is_file():
+        raise UsageError(f"--config {args.config}: no such file")
     log = load(args.logs)
     if args.t_from is not None or args.t_to is not None:
         log = replace(log, cycles=window(log.cycles, args.t_from, args.t_to))
@@ -73,7 +83,7 @@ def cmd_identify(args) -> int:
             return 1
         raise
     if args.write_config:
-        Path(args.write_config).write_text(ident.config_fragment(result, ", ".join(str(p) for p in log.paths)))
-        print(f"config fragment: {args.write_config}", file=sys.stderr)
+        built_from = ident.write_config(result, log, Path(args.write_config), args.config)
+        print(f"configuration written: {args.write_config} ({built_from})", file=sys.stderr)
     print(to_json(result) if args.json else ident.format_text(result))
     return 0
