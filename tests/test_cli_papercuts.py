@@ -293,3 +293,61 @@ def test_a_table_given_as_dotted_keys_is_not_merged_blind():
     text = '[controller]\nname = "pid"\nmodel.form = "nominal"\n'
     with pytest.raises(SepaError, match="dotted keys or an inline table"):
         replace_table(text, ("controller", "model"), '[controller.model]\nform = "coefficients"\n')
+
+
+# --- check-config: units beside every gain --------------------------------------------------------
+
+LAWS = (
+    "pid",
+    "feedforward",
+    "computed-torque",
+    "sliding-mode",
+    "robust-computed-torque",
+    "nonlinear-pid",
+    "modulated-pd",
+    "phase-plane-pd",
+)
+
+
+@pytest.mark.parametrize("law", LAWS)
+def test_check_config_prints_every_gain_of_the_law_with_its_unit(law, capsys):
+    assert main(["check-config", "--set", f"controller.name={law}"]) == 0
+    out, err = capsys.readouterr()
+    resolved = json.loads(out)  # standard output stays the resolved configuration, JSON
+    key = law.replace("-", "_")
+    section = resolved["controller"][key]
+    numeric = [k for k, v in section.items() if isinstance(v, (int, float, list)) and not isinstance(v, bool)]
+    lines = {ln.split(" = ")[0].strip(): ln for ln in err.splitlines() if " = " in ln}
+    for name in numeric:
+        line = lines[f"controller.{key}.{name}"]
+        assert "(unit not stated)" not in line, line
+        assert json.dumps(section[name]) in line.replace("'", '"'), (line, section[name])
+
+
+@pytest.mark.parametrize(
+    "law, key, unit",
+    [
+        ("pid", "kp", "N·m/rad"),
+        ("pid", "kd", "N·m·s/rad"),
+        ("pid", "ki", "N·m/(rad·s)"),
+        ("computed-torque", "kp", "1/s²"),
+        ("computed-torque", "ki", "1/s³"),
+        ("robust-computed-torque", "q", "(rad/s²)/(rad/s)^α"),
+        ("robust-computed-torque", "alpha", "dimensionless"),
+        ("modulated-pd", "k1", "N·m/rad²"),
+        ("phase-plane-pd", "k", "s/rad"),
+        ("nonlinear-pid", "k2", "1/rad"),
+    ],
+)
+def test_check_config_units_are_the_ones_of_the_parameter(law, key, unit, capsys):
+    assert main(["check-config", "--set", f"controller.name={law}"]) == 0
+    err = capsys.readouterr().err
+    (line,) = [ln for ln in err.splitlines() if ln.strip().startswith(f"controller.{law.replace('-', '_')}.{key} = ")]
+    assert line.endswith(f" {unit}"), line
+
+
+def test_check_config_says_where_the_source_left_units_unstated(capsys):
+    assert main(["check-config", "--set", "controller.name=modulated-pd"]) == 0
+    assert "left the units of its modulated-pd gains unstated" in capsys.readouterr().err
+    assert main(["check-config", "--set", "controller.name=feedforward"]) == 0
+    assert "gains were in volts" in capsys.readouterr().err
