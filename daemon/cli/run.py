@@ -24,8 +24,10 @@ def register(sub: argparse._SubParsersAction) -> None:
         description="Run the configured task in the foreground (Ctrl-C is a controlled stop) and print a "
         "summary computed from the recorded log. Without --config the embedded default runs: the simulated "
         "two-cell rig, computed torque with integral action on the medium sine, 1 kHz, 10 s.",
-        epilog="examples:\n  sepa run --lockstep --duration 2 --json\n  sepa run --set controller.name=pid "
-        "--set 'sim.initial_q_rad=[0.436, 1.833]'\n  sepa run --config config/rig-robust.toml --set loop.rate_hz=100",
+        epilog="examples:\n  sepa run --lockstep --duration 2 --json\n  sepa run --duration 3 --set controller.name=pid "
+        "--set 'sim.initial_q_rad=[0.436, 1.833]'\n  sepa run --config config/rig-robust.toml --set loop.rate_hz=200 "
+        "--duration 3\n(at 100 Hz the 50 Hz tachometer filter of rig-robust.toml is at Nyquist: config/rig-robust-100hz.toml "
+        "uses 40 Hz)",
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     add_config(p)

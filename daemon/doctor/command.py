@@ -21,7 +21,8 @@ DESCRIPTION = (
     "configured rate. docs/realtime.md: preparing a rig PC."
 )
 EPILOG = (
-    "examples:\n  sepa doctor\n  sepa doctor --config /etc/sepa/sepa.toml --duration 60 --plot latency.png\n"
+    "examples:\n  sepa doctor\n  sepa doctor --config config/rig-pid.toml --duration 5 --plot latency.png   "
+    "# on the rig: --config /etc/sepa/sepa.toml\n"
     "  sepa doctor --duration 0 --json      # the checks only\n"
     "exit status: 0 ready (warnings allowed), 1 problems found or the test failed, 2 bad usage"
 )
