@@ -230,7 +230,7 @@ def test_doctor_example_runs_and_gives_its_verdict(workdir, example):
         import json
 
         report = json.loads(p.stdout)
-        assert report["checks"] and "verdict" in report, report.keys()
+        assert report["checks"] and report["status"] in ("ok", "warning", "problem"), report["status"]
     else:
         assert "Overall:" in p.stdout, p.stdout
     if "--plot" in example.argv:
