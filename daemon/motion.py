@@ -136,9 +136,11 @@ def _validate(ctx: MotionContext, trajectory, duration_s: float) -> None:
 def _retimer(trajectory) -> Callable[[float], object] | None:
     """The same move with another duration (s), for the moves whose duration is a free choice."""
     if isinstance(trajectory, PointToPointTrajectory):
-        return lambda tf: PointToPointTrajectory(trajectory.q0_rad, trajectory.qf_rad, tf, trajectory.profile)
+        q0, qf = tuple(trajectory.q0_rad), tuple(trajectory.qf_rad)
+        return lambda tf: PointToPointTrajectory(q0, qf, tf, trajectory.profile)
     if isinstance(trajectory, MovingStartQuintic):
-        return lambda tf: MovingStartQuintic(trajectory.q0_rad, trajectory.v0_rad_s, trajectory.qf_rad, tf)
+        q0, v0, qf = tuple(trajectory.q0_rad), tuple(trajectory.v0_rad_s), tuple(trajectory.qf_rad)
+        return lambda tf: MovingStartQuintic(q0, v0, qf, tf)
     return None
 
 

@@ -73,7 +73,9 @@ _UNIT = re.compile(r"^\(*(?:N·m|rad|1/|s/|kg|Hz|V\b|A/)\S*$|^dimensionless$|^cy
 
 def _segments(text: str) -> list[str]:
     """``text`` split at its commas outside parentheses."""
-    parts, depth, cur = [], 0, []
+    parts: list[str] = []
+    cur: list[str] = []
+    depth = 0
     for ch in text:
         depth += ch == "("
         depth -= ch == ")"
