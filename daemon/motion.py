@@ -45,7 +45,7 @@ TIME_RELIEVED = ("speed", "acceleration", "torque", "duration")
 #: The longest duration the search for the shortest feasible one tries, as a multiple of the first.
 LONGEST_FACTOR = 1000.0
 #: The search stops when the feasible and the refused duration are this close (relative).
-DURATION_TOLERANCE = 1e-4
+DURATION_TOLERANCE = 2e-3
 
 
 class MotionRefused(SepaError):
