@@ -43,7 +43,7 @@ LENGTHEN_RETRIES = 8
 #: inertial torque); the others (joint limits, singularity margin, non-finite) are the path's own.
 TIME_RELIEVED = ("speed", "acceleration", "torque", "duration")
 #: The longest duration the search for the shortest feasible one tries, as a multiple of the first.
-LONGEST_FACTOR = 1000.0
+LONGEST_FACTOR = 100.0
 #: The search stops when the feasible and the refused duration are this close (relative).
 DURATION_TOLERANCE = 2e-3
 
@@ -117,7 +117,7 @@ def validate_motion(ctx: MotionContext, trajectory, duration_s: float = 0.0, sug
             ) from None
         shortest, path_refusal = shortest_duration_s(ctx, trajectory, retime, duration_s)
         if shortest is None:
-            why = f": slower, it is refused for its path: {path_refusal.reason}" if path_refusal else ""
+            why = f": slower, it is still refused: {path_refusal.reason}" if path_refusal else ""
             raise MotionRefused(
                 f"{message}; no duration of this move passes{why}",
                 exc.kind,
@@ -167,6 +167,9 @@ def shortest_duration_s(
         )
     t_min *= 1.0 + 1e-9  # the limits themselves are allowed: do not let rounding refuse them
 
+    holding = _holding_refusal(ctx, trajectory)
+    if holding is not None:  # the torque left as the move slows down (gravity) is already too much
+        return None, holding
     path_refusal: list[TrajectoryRefused] = []
 
     def passes(tf: float) -> bool | None:
@@ -202,6 +205,33 @@ def shortest_duration_s(
         else:  # refused (for whatever reason): the shortest passing duration is above mid
             lo = mid
     return hi, None
+
+
+#: Points along a rest-to-rest path at which the holding torque is checked before any search.
+HOLDING_POINTS = 200
+
+
+def _holding_refusal(ctx: MotionContext, trajectory) -> TrajectoryRefused | None:
+    """For a rest-to-rest move (whose path does not depend on its duration): the refusal of the
+    torque of holding still somewhere on the path (gravity, what remains of τ as T grows), if any."""
+    if not isinstance(trajectory, PointToPointTrajectory):
+        return None
+    model = ctx.estimate
+    limit = ctx.limits.torque_limits_for(model)
+    q0, d = np.asarray(trajectory.q0_rad), np.asarray(trajectory.qf_rad) - np.asarray(trajectory.q0_rad)
+    zero = np.zeros(2)
+    for s in np.linspace(0.0, 1.0, HOLDING_POINTS):
+        q = q0 + s * d
+        tau = model.motor_torques(model.inverse_dynamics(q, zero, zero))
+        for k, name in enumerate(model.motors):
+            if not abs(tau[k]) <= limit[k]:
+                return TrajectoryRefused(
+                    0.0,
+                    f"holding still at ({q[0]:.3f}, {q[1]:.3f}) rad, motor {name} needs {abs(tau[k]):.3f} N·m "
+                    f"(estimate model), beyond its torque limit {limit[k]:.3f} N·m",
+                    "torque",
+                )
+    return None
 
 
 def shortest_move(ctx: MotionContext, q0, qf, speed_fraction: float, min_duration_s: float, v0=None):

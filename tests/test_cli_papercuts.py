@@ -351,3 +351,11 @@ def test_check_config_says_where_the_source_left_units_unstated(capsys):
     assert "left the units of its modulated-pd gains unstated" in capsys.readouterr().err
     assert main(["check-config", "--set", "controller.name=feedforward"]) == 0
     assert "gains were in volts" in capsys.readouterr().err
+
+
+def test_a_move_whose_holding_torque_is_too_much_says_no_duration_helps():
+    # a vertical cell: gravity alone needs 0.5 N·m at the start, the limit is 0.2 N·m
+    vertical = _context("robot.kind=multicell", "robot.orientation=vertical", "limits.torque_limit_nm=[0.2, 0.2]")
+    exc = _refusal(vertical, quintic_between((1.4, 2.9), (1.5, 3.0), 0.02))
+    assert exc is not None and exc.no_time_helps and exc.shortest_s is None, exc
+    assert "no duration of this move passes" in str(exc) and "holding still at (1.400, 2.900) rad" in str(exc)
