@@ -204,7 +204,7 @@ def test_goto_with_too_short_a_time_suggests_the_time_to_type():
     assert msg.endswith(": try --time 0.43"), msg
     assert "needs at least 0.423 s" in msg
     planner.goto((0.5, 2.0), (1.0, 2.5), time_s=0.43)  # the suggestion passes
-    with pytest.raises(PlanRefused, match=r"no --time helps"):
+    with pytest.raises(PlanRefused, match=r"no duration helps: the path itself is refused"):
         planner.goto((0.5, 2.0), (2.0, 2.1), time_s=5.0)
 
 

@@ -174,11 +174,9 @@ class Planner:
             try:
                 self.validate(move)
             except SepaError as exc:
-                hint = ""
+                hint = ""  # the refusal says the shortest duration that passes, or that none does
                 if isinstance(exc, MotionRefused) and exc.suggested_s() is not None:
                     hint = f": try --time {exc.suggested_s():g}"
-                elif isinstance(exc, MotionRefused) and exc.no_time_helps:
-                    hint = " (no --time helps)"
                 raise PlanRefused(f"goto refused: {exc}{hint}") from None
         via = f" (tip {_fmt(tip_m)} m, branch {self.service.ik_branch})" if tip_m is not None else ""
         return Plan(
