@@ -10,7 +10,7 @@ checkout in use:
   ``config/rig-ad512.toml`` (and ``rig.toml``, the name the scripted calibrate example uses)
   pointing at the AD512 emulator this test runs;
 - ``logs/``: the logs the examples name (``run.mcap``, ``fast-sine.mcap``, ``ct-100hz.mcap``,
-  ``ct-1khz.mcap``), recorded here in lockstep;
+  ``ct-1khz.mcap``), recorded here in lockstep, and ``cut.mcap``, a cut copy of ``run.mcap``;
 - paths under ``/tmp/`` in an example are moved into the test's own directory (two test runs,
   or another user of the machine, must not share a pty link or socket).
 
@@ -19,14 +19,20 @@ until a signal (it is started, used while it runs — the ``socat`` line of its 
 fault socket — and stopped with SIGINT: exit 0); `sepa calibrate` runs against the AD512 emulator
 with a simulated hand on the arm that answers its prompts (test_calibrate's ``HandOnTheArm``);
 `sepa doctor`'s verdict is the host's (0 ready or 1 problems found, either with its report), never
-bad usage. Every other example must exit 0. An example line of a kind this test does not know fails.
+bad usage; the service verbs' examples (start, status, send, stop) are one session, run in the
+order the help gives, against the daemon the first of them starts (runtime and state directories
+in the test's directory, as systemd would set them). Every other example must exit 0. Every
+example runs with SCHED_FIFO out of reach (a shared host). An example line of a kind this test does
+not know fails.
 """
 
 from __future__ import annotations
 
 import argparse
+import ctypes
 import os
 import re
+import resource
 import select
 import shlex
 import shutil
@@ -71,7 +77,7 @@ def examples_in(help_text: str) -> list[str]:
     found, inside = [], False
     for raw in help_text.splitlines():
         text = raw.strip()
-        if text in ("example:", "examples:"):
+        if re.fullmatch(r"examples?( \(.*\))?:", text):
             inside = True
             continue
         if inside:
@@ -105,6 +111,8 @@ def kind_of(example: Example) -> str:
         return "calibrate"
     if argv[:2] == ["sepa", "doctor"]:
         return "doctor"
+    if argv[1] in ("start", "stop", "status", "send"):
+        return "service"
     if argv[0] == "sepa":
         return "plain"
     return "unknown"
@@ -136,10 +144,26 @@ class Workdir:
         return line.replace("/tmp/", f"{self.tmp}/")
 
     def env(self) -> dict:
+        """The examples' environment: this venv's `sepa` first on PATH; the service's runtime and
+        state directories (as systemd would set them) in the test's own directory."""
         env = dict(os.environ)
         env["PATH"] = f"{SEPA.parent}{os.pathsep}{env.get('PATH', '')}"
         env.pop("NOTIFY_SOCKET", None)
+        env["RUNTIME_DIRECTORY"] = str(self.tmp / "run")
+        env["STATE_DIRECTORY"] = str(self.tmp / "state")
         return env
+
+
+_libc = ctypes.CDLL(None, use_errno=True)
+PR_CAPBSET_DROP, CAP_SYS_NICE = 24, 23
+
+
+def never_fifo() -> None:
+    """preexec of every example: it and its children can never take SCHED_FIFO (a shared test host;
+    a refused real-time priority is logged as a warning and the loop runs on)."""
+    resource.setrlimit(resource.RLIMIT_RTPRIO, (0, 0))
+    if os.geteuid() == 0:
+        _libc.prctl(PR_CAPBSET_DROP, CAP_SYS_NICE, 0, 0, 0)
 
 
 def _record(argv: list[str]) -> None:
@@ -182,6 +206,10 @@ def workdir(tmp_path_factory) -> Workdir:
     _record([*base, "--duration", "6", "--log", str(logs / "fast-sine.mcap"), *[f"--set={s}" for s in fast]])
     _record([*base, "--duration", "2", "--log", str(logs / "ct-1khz.mcap")])
     _record([*base, "--duration", "2", "--log", str(logs / "ct-100hz.mcap"), "--set=loop.rate_hz=100"])
+    whole = (logs / "run.mcap").read_bytes()
+    (logs / "cut.mcap").write_bytes(whole[: len(whole) * 2 // 3])  # a writer killed mid-run
+    for d in ("run", "state"):
+        (tmp / d).mkdir()
     return Workdir(root, tmp, link)
 
 
@@ -196,6 +224,7 @@ def run_example(wd: Workdir, example: Example, **kwargs) -> subprocess.Completed
         text=True,
         timeout=EXAMPLE_TIMEOUT_S,
         stdin=subprocess.DEVNULL,
+        preexec_fn=never_fifo,
         **kwargs,
     )
 
@@ -277,7 +306,13 @@ def test_emulate_examples_run_until_a_signal_and_the_fault_socket_answers(workdi
         argv = shlex.split(line, comments=True)
         link = Path(argv[argv.index("--pty-link") + 1])
         proc = subprocess.Popen(
-            argv, cwd=workdir.path, env=workdir.env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True
+            argv,
+            cwd=workdir.path,
+            env=workdir.env(),
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+            preexec_fn=never_fifo,
         )
         try:
             _wait_for(link, proc)
@@ -364,6 +399,7 @@ def test_calibrate_example_runs_against_the_emulated_card(workdir, arm, example)
         stdin=subprocess.PIPE,
         stdout=subprocess.PIPE,
         stderr=subprocess.STDOUT,
+        preexec_fn=never_fifo,
     )
     seen: list[str] = []
     pose, buf = 0, b""
@@ -412,3 +448,22 @@ def test_calibrate_example_runs_against_the_emulated_card(workdir, arm, example)
     assert rc == 0, f"`{example.line}` exited {rc}:\n" + "\n".join(seen[-30:])
     assert any(line.startswith("wrote [signals]") or '"values"' in line for line in seen), seen[-30:]
     assert config.read_text() != before  # the calibration was written into the configuration
+
+
+# --- the service verbs: one session, in the order the help gives -----------------------------------
+
+
+def test_service_examples_run_as_one_session(workdir):
+    """`sepa start` (a real daemon, the simulated rig in real time, never SCHED_FIFO here), the
+    commands, `sepa stop`: each exits 0. The daemon is stopped whatever happens."""
+    session = _of_kind("service")
+    assert [e.argv[1] for e in session[:1]] == ["start"] and session[-1].argv[1] == "stop", _ids(session)
+    try:
+        for example in session:
+            p = run_example(workdir, example)
+            assert p.returncode == 0, f"`{example.line}` exited {p.returncode}:\n{p.stderr}\n{p.stdout}"
+            assert "Traceback" not in p.stderr
+    finally:
+        subprocess.run(
+            ["sepa", "stop"], cwd=workdir.path, env=workdir.env(), capture_output=True, timeout=60, check=False
+        )

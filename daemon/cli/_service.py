@@ -22,7 +22,16 @@ if TYPE_CHECKING:
 
 EPILOG = (
     "Negative numbers go after '=': --q=-0.5,1.2. The daemon starts disarmed; it never arms itself.\n"
-    "docs/service.md: states, socket protocol, systemd installation."
+    "docs/service.md: states, socket protocol, systemd installation.\n"
+    "\n"
+    "examples (one session, in this order):\n"
+    "  sepa start --set loop.rate_hz=200\n"
+    "  sepa status\n"
+    "  sepa send arm\n"
+    "  sepa send goto --q=1.0,2.5 --time 0.5\n"
+    "  sepa send switch --controller pid\n"
+    "  sepa send disarm\n"
+    "  sepa stop"
 )
 FORMATTER = argparse.RawDescriptionHelpFormatter
 #: ``ServiceParams().stop_timeout_s``, s (tests/test_cli_imports.py holds the two equal).

@@ -18,7 +18,8 @@ def register(sub: argparse._SubParsersAction) -> None:
         help=HELP,
         description="Write the /sepa/cycle records as CSV (array fields flattened as name_0, name_1 …; floats "
         "exact) for other tools.",
-        epilog=EPILOG_PARTS,
+        epilog=EPILOG_PARTS + "\nexamples:\n  sepa export logs/run.mcap --csv run.csv\n"
+        "  sepa export logs/run.mcap --from 2 --to 3 --csv window.csv",
         formatter_class=FORMATTER,
     )
     p.add_argument("logs", nargs="+", metavar="LOG")

@@ -33,7 +33,10 @@ def register_log_commands(log_subparsers) -> None:
         "salvage",
         help="rewrite a truncated log (writer killed, disk full) into a valid one",
         description="Copy every complete record of a truncated MCAP log and append a new summary "
-        "and footer, so any MCAP reader reads it completely.",
+        "and footer, so any MCAP reader reads it completely. An intact log is not copied.",
+        epilog="examples:\n  sepa log salvage logs/cut.mcap\n  sepa log salvage logs/cut.mcap -o /tmp/fixed.mcap --json\n"
+        "  sepa log salvage logs/run.mcap      # intact: nothing to salvage, no copy",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     p.add_argument("file", type=Path, metavar="FILE", help="the truncated .mcap file")
     p.add_argument(
