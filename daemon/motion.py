@@ -18,7 +18,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Callable
+from typing import Any, Callable
 
 import numpy as np
 
@@ -216,7 +216,7 @@ def _holding_refusal(ctx: MotionContext, trajectory) -> TrajectoryRefused | None
     torque of holding still somewhere on the path (gravity, what remains of τ as T grows), if any."""
     if not isinstance(trajectory, PointToPointTrajectory):
         return None
-    model = ctx.estimate
+    model: Any = ctx.estimate  # a RobotModel (MotionContext keeps it untyped)
     limit = ctx.limits.torque_limits_for(model)
     q0, d = np.asarray(trajectory.q0_rad), np.asarray(trajectory.qf_rad) - np.asarray(trajectory.q0_rad)
     zero = np.zeros(2)
