@@ -281,6 +281,12 @@ def test_identify_write_config_merges_into_the_given_config_keeping_the_rest(fas
     assert base.read_text() == original  # the given file itself is not touched
 
 
+def test_identify_write_config_into_a_missing_directory_says_so(fast_sine_log, tmp_path, capsys):
+    out = tmp_path / "no-such-dir" / "x.toml"
+    assert main(["identify", str(fast_sine_log), "--write-config", str(out)]) == 1
+    assert f"--write-config {out}: cannot write: No such file or directory" in capsys.readouterr().err
+
+
 def test_identify_config_without_write_config_is_bad_usage(fast_sine_log, capsys):
     assert main(["identify", str(fast_sine_log), "--config", "config/default.toml"]) == 2
     assert "--write-config" in capsys.readouterr().err

@@ -552,7 +552,10 @@ def write_config(result: dict, log, out: Path | str, config: Path | str | None =
         text = config_write.replace_table(embedded_default_text(), ("controller", "model"), fragment)
     tmp = out.with_name(f".{out.name}.identify-{os.getpid()}")
     try:
-        tmp.write_text(text)
+        try:
+            tmp.write_text(text)
+        except OSError as exc:
+            raise SepaError(f"--write-config {out}: cannot write: {exc.strerror}") from None
         try:
             loaded = load_config(tmp)
         except SepaError as exc:
