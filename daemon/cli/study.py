@@ -235,6 +235,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         help="payload capacity of the SEPA modes along the quintic",
         description="Heaviest payload (to the gram) whose peak motor torque along the quintic "
         "stays within the limit, for the normal, redundant and serial modes.",
+        epilog="examples:\n  sepa study payload --plot payload.png\n  sepa study payload --torque-limit 5 --json",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     p.add_argument("--torque-limit", type=float, metavar="N·M", help="torque limit of every motor, N·m (default 6.5)")
     p.add_argument("--mass", type=float, metavar="KG", help="link mass m, kg (default 0.25)")
@@ -249,6 +251,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         help="redundant motor at the middle joint vs at the tip",
         description="Peak and RMS of |τ1|+|τ2|+|τ_redundant| along the cubic for the eight load "
         "tests, redundant motor at the middle joint or at the tip joint.",
+        epilog="examples:\n  sepa study redundancy\n  sepa study redundancy --case II --plot redundancy.png",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     r.add_argument(
         "--case",
@@ -265,6 +269,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "balance",
         help="counter mass of a statically balanced vertical multi-cell robot",
         description="Counter mass Mc = 2 m n (n+2) and the balanced inertia coefficients.",
+        epilog="example:\n  sepa study balance --cells 3",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     b.add_argument("--cells", type=int, required=True, metavar="C", help="number of cells (n = C − 1 junctions)")
     b.add_argument("--mass", type=float, metavar="KG", help="link mass m, kg (default: the rig's 0.1467)")
@@ -276,6 +282,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "workspace",
         help="reachable region and inertia growth vs number of cells",
         description="Reach 4L(n+1)|cos((θ2−θ1)/2)| on the branch 0 < θ2 − θ1 < π and inertia vs cells.",
+        epilog="examples:\n  sepa study workspace --cells 2\n"
+        "  sepa study workspace --cells 3 --singularity-margin 0.26 --plot workspace.png",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     w.add_argument("--cells", type=int, required=True, metavar="C", help="number of cells (n = C − 1 junctions)")
     w.add_argument("--half-length", type=float, metavar="M", help="link half-length L, m (default: the rig's)")
