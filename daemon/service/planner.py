@@ -174,7 +174,10 @@ class Planner:
             try:
                 self.validate(move)
             except SepaError as exc:
-                raise PlanRefused(f"goto refused: {exc}") from None
+                hint = ""  # the refusal says the shortest duration that passes, or that none does
+                if isinstance(exc, MotionRefused) and exc.suggested_s() is not None:
+                    hint = f": try --time {exc.suggested_s():g}"
+                raise PlanRefused(f"goto refused: {exc}{hint}") from None
         via = f" (tip {_fmt(tip_m)} m, branch {self.service.ik_branch})" if tip_m is not None else ""
         return Plan(
             "goto",
