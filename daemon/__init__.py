@@ -8,5 +8,7 @@ __version__ = "0.1.0"
 
 #: Version of the configuration file layout (key `schema_version` in every config).
 CONFIG_SCHEMA_VERSION = 1
-#: Version of the MCAP log layout (metadata `sepa.log_schema_version`).
-LOG_SCHEMA_VERSION = 1
+#: Version of the MCAP log layout (metadata `sepa.log_schema_version`). 1: message log times are
+#: the loop time (ns since t_s = 0); 2: they are wall-clock Unix ns (start_wall_time_ns + loop
+#: time) and the JSON channels' schemas type every field. Both are read.
+LOG_SCHEMA_VERSION = 2

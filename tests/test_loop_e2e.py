@@ -71,7 +71,8 @@ def test_log_is_valid_mcap_read_back_through_the_mcap_library(tmp_path):
     period = run.period_s
     assert np.all(np.diff(c["t_s"]) > 0)
     assert np.allclose(np.diff(c["t_s"]), period, rtol=0, atol=1e-12)
-    assert np.array_equal(m.cycle_log_times_ns, np.round(c["t_s"] * 1e9).astype(np.int64))
+    wall0 = int(m.metadata["sepa"]["start_wall_time_ns"])  # log times: wall-clock start + loop time
+    assert np.array_equal(m.cycle_log_times_ns, wall0 + np.round(c["t_s"] * 1e9).astype(np.int64))
     assert np.all(c["_cdr_header"] == np.void(b"\x00\x01\x00\x00"))
     assert m.statistics_message_count == len(c) + len(m.events) + len(m.status)
 

@@ -167,7 +167,8 @@ def test_round_trip_through_mcap_library_and_read_log(tmp_path):
     assert got.tobytes() == want.tobytes()
     assert all(m.data[:4] == b"\x00\x01\x00\x00" for _, _, m in cyc[:10])
     log_times = np.array([m.log_time for _, _, m in cyc])
-    assert np.array_equal(log_times, np.round(want["t_s"] * 1e9).astype(np.int64))
+    # log times are wall clock: the run's start (pinned above) + the loop time (log_schema_version 2)
+    assert np.array_equal(log_times, 1_700_000_000_000_000_000 + np.round(want["t_s"] * 1e9).astype(np.int64))
     assert all(m.publish_time == m.log_time for _, _, m in cyc[:100])
     ev = [(s, c, m) for s, c, m in msgs if c.topic == "/sepa/events"]
     assert [json.loads(m.data)["kind"] for _, _, m in ev] == ["state", "trip", "command"]

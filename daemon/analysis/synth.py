@@ -56,6 +56,7 @@ from sepa.recorder.channels import (
     STATUS_JSON_SCHEMA,
     STATUS_SCHEMA_NAME,
     STATUS_TOPIC,
+    log_time_base_ns,
 )
 from sepa.recorder.mcap_format import MCAP_MAGIC
 from sepa.recorder.reader import CYCLE_MESSAGE_DTYPE
@@ -89,21 +90,28 @@ def _set_headers(c: np.ndarray) -> None:
         c.view(np.uint8).reshape(len(c), CYCLE_RECORD_SIZE)[:, :4] = np.frombuffer(CDR_LE_HEADER, np.uint8)
 
 
+#: the wall-clock start of a synthetic run unless told otherwise (2023-11-14T22:13:20Z), Unix ns
+DEFAULT_START_WALL_TIME_NS = 1_700_000_000_000_000_000
+
+
 def _t_ns(t_s: float) -> int:
+    """Loop time s -> ns since the loop started (0 for negative or non-finite times)."""
     return int(t_s * 1e9 + 0.5) if 0.0 <= t_s < 1.8e10 else 0
 
 
-def _json_message(channel: int, seq: int, msg: Mapping) -> Message:
-    t_ns = _t_ns(float(msg.get("t_s", 0.0)))
+def _json_message(channel: int, seq: int, msg: Mapping, base_ns: int) -> Message:
+    t_ns = base_ns + _t_ns(float(msg.get("t_s", 0.0)))
     return Message(
         channel_id=channel, log_time=t_ns, data=json.dumps(dict(msg)).encode(), publish_time=t_ns, sequence=seq
     )
 
 
-def _message_rows(cycles: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """The Message records of these cycles as CYCLE_MESSAGE_DTYPE rows, and their log times (ns)."""
+def _message_rows(cycles: np.ndarray, base_ns: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    """The Message records of these cycles as CYCLE_MESSAGE_DTYPE rows, and their log times
+    (``base_ns`` + loop time, ns)."""
     t = cycles["t_s"]
     log_ns = np.where((t >= 0.0) & (t < 1.8e10), np.floor(t * 1e9 + 0.5), 0.0).astype(np.uint64)
+    log_ns += np.uint64(base_ns)
     rows = np.empty(len(cycles), dtype=CYCLE_MESSAGE_DTYPE)
     rows["op"] = int(Opcode.MESSAGE)
     rows["len"] = _CYCLE_BODY_BYTES
@@ -139,12 +147,17 @@ def write_log(
     metadata: Mapping[str, str] | None = None,
     chunk_records: int = 2600,
     compression: str = "zstd",
+    start_wall_time_ns: int = DEFAULT_START_WALL_TIME_NS,
+    log_schema_version: int = LOG_SCHEMA_VERSION,
 ) -> Path:
     """Write ``cycles`` (a CYCLE_DTYPE array) and the JSON ``events``/``status`` (dicts with ``t_s``)
     as one MCAP part. ``config_json``: the resolved configuration (``sepa.config.resolved_json``),
     stored as the ``sepa.config`` metadata record; ``config_text`` is attached as ``config.toml``.
-    ``chunk_records`` cycle records per chunk (2600 ≈ the recorder's 1 MiB chunks). Returns the path.
-    Existing files are overwritten (test data)."""
+    ``chunk_records`` cycle records per chunk (2600 ≈ the recorder's 1 MiB chunks).
+    ``start_wall_time_ns``: the run's wall-clock start (Unix ns); message log times are it plus the
+    loop time, as the recorder writes them (log_schema_version 2). ``log_schema_version`` 1 writes
+    a log as older sepa versions did: log times are the loop time (tests of reading old logs).
+    Returns the path. Existing files are overwritten (test data)."""
     path = Path(path)
     if cycles.dtype != CYCLE_DTYPE:
         raise TypeError(f"cycles must have dtype CYCLE_DTYPE, got {cycles.dtype}")
@@ -157,12 +170,12 @@ def write_log(
     events = sorted((dict(e) for e in events), key=lambda e: float(e.get("t_s", 0.0)))
     status = sorted((dict(s) for s in status), key=lambda s: float(s.get("t_s", 0.0)))
     sepa = {
-        "log_schema_version": str(LOG_SCHEMA_VERSION),
+        "log_schema_version": str(int(log_schema_version)),
         "sepa_version": __version__,
         "run_id": run_id or uuid.uuid4().hex,
         "part_index": str(part_index),
         "first_part": first_part or path.name,
-        "start_wall_time_ns": "1700000000000000000",
+        "start_wall_time_ns": str(int(start_wall_time_ns)),
         "lockstep": "true" if lockstep else "false",
         "cycle_schema": CYCLE_SCHEMA_NAME,
         "cycle_record_bytes": str(CYCLE_RECORD_SIZE),
@@ -171,6 +184,7 @@ def write_log(
         "config_name": "config.toml" if config_text is not None else "",
     }
     sepa.update(metadata or {})
+    base_ns = log_time_base_ns(sepa)
 
     out = bytearray(MCAP_MAGIC)
     rb = RecordBuilder()
@@ -208,8 +222,8 @@ def write_log(
     attachment_indexes = []
     if config_text is not None:
         att = Attachment(
-            create_time=1700000000000000000,
-            log_time=0,
+            create_time=int(start_wall_time_ns),
+            log_time=base_ns,
             name="config.toml",
             media_type="application/toml",
             data=config_text.encode(),
@@ -221,7 +235,7 @@ def write_log(
             AttachmentIndex(
                 offset=off,
                 length=n,
-                log_time=0,
+                log_time=att.log_time,
                 create_time=att.create_time,
                 data_size=len(att.data),
                 name=att.name,
@@ -242,7 +256,7 @@ def write_log(
     for k, k0 in enumerate(starts):
         k1 = min(n, k0 + step)
         last = k == len(starts) - 1
-        rows, log_ns = _message_rows(cycles[k0:k1])
+        rows, log_ns = _message_rows(cycles[k0:k1], base_ns)
         body = bytearray(rows.tobytes())
         offsets = {_CH_CYCLE: (log_ns, np.arange(k1 - k0, dtype=np.uint64) * CYCLE_MESSAGE_DTYPE.itemsize)}
         t_hi = float(cycles["t_s"][k1]) if not last else np.inf
@@ -251,7 +265,7 @@ def write_log(
             i = ei if idx_name == "e" else si
             while i < len(items) and (last or float(items[i].get("t_s", 0.0)) < t_hi):
                 seq += 1
-                msg = _json_message(channel, seq, items[i])
+                msg = _json_message(channel, seq, items[i], base_ns)
                 mb = RecordBuilder()
                 msg.write(mb)
                 extra.setdefault(channel, []).append((msg.log_time, len(body)))

@@ -42,7 +42,15 @@ from mcap.records import Attachment, Channel, Chunk, Header, Metadata, Schema, S
 from sepa import LOG_SCHEMA_VERSION
 from sepa.errors import SepaError
 from sepa.record_layout import CYCLE_DTYPE, CYCLE_RECORD_SIZE, CYCLE_SCHEMA_NAME, CYCLE_SCHEMA_TEXT
-from sepa.recorder.channels import CYCLE_TOPIC, EVENT_TOPIC, META_CONFIG, META_SALVAGE, META_SEPA, STATUS_TOPIC
+from sepa.recorder.channels import (
+    CYCLE_TOPIC,
+    EVENT_TOPIC,
+    META_CONFIG,
+    META_SALVAGE,
+    META_SEPA,
+    STATUS_TOPIC,
+    log_time_base_ns,
+)
 from sepa.recorder.mcap_format import MCAP_MAGIC
 
 try:
@@ -83,6 +91,11 @@ CYCLE_MESSAGE_DTYPE = np.dtype(
 )
 _CYCLE_MESSAGE_BYTES = CYCLE_MESSAGE_DTYPE.itemsize
 _CYCLE_BODY_BYTES = _CYCLE_MESSAGE_BYTES - 9
+
+
+#: log_schema_versions this reader reads without a warning: 1 (log times = loop time) and 2 (log
+#: times = wall clock; the cycle layout is the same). Loop time always comes from the records' t_s.
+READABLE_LOG_SCHEMA_VERSIONS = frozenset({"1", str(LOG_SCHEMA_VERSION)})
 
 
 class LogReadError(SepaError):
@@ -916,7 +929,8 @@ class FileScan:
             return
         if not isinstance(msg, dict):
             msg = {"value": msg}
-        msg.setdefault("t_s", log_t / 1e9)
+        if "t_s" not in msg:  # the loop time is the message's own field; the log time is the wall clock
+            msg["t_s"] = (log_t - log_time_base_ns(self.sepa_metadata)) / 1e9
         (self.events if topic == EVENT_TOPIC else self.status).append(msg)
 
     # -- results ---------------------------------------------------------------------------------
@@ -1034,7 +1048,7 @@ def read_log(paths: list[Path] | Path | str, validate_crcs: bool = True) -> Log:
     first_meta = next((s for s in scans if s.metadata), scans[0])
     metadata = {name: dict(data) for name, data, _, _ in first_meta.metadata}
     version = metadata.get(META_SEPA, {}).get("log_schema_version")
-    if version is not None and version != str(LOG_SCHEMA_VERSION):
+    if version is not None and version not in READABLE_LOG_SCHEMA_VERSIONS:
         warnings.append(f"log_schema_version {version} differs from this sepa's {LOG_SCHEMA_VERSION}")
     attachments: list[LogAttachment] = []
     seen: set[tuple[str, bytes]] = set()

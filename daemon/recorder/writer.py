@@ -161,7 +161,7 @@ def _json_bytes(obj: dict) -> bytes:
 
 
 def _t_ns(t_s: float) -> int:
-    """Cycle time in s -> MCAP log time in ns (0 for negative or non-finite times)."""
+    """Cycle time in s -> ns since the loop started (0 for negative or non-finite times)."""
     if 0.0 <= t_s < 1.8e10:
         return int(t_s * 1e9 + 0.5)
     return 0
@@ -182,6 +182,9 @@ class WriterSession:
         self.fault_budget: int | None = int(fault) if fault else None
         low_free = os.environ.get(FAULT_LOW_FREE_ENV)
         self.fault_low_free_after: int | None = int(low_free) if low_free else None
+        #: MCAP log/publish times are this wall-clock start (Unix ns, the loop's t_s = 0) plus the
+        #: loop time (log_schema_version 2); the loop time itself stays in every record (t / t_s)
+        self.wall0_ns = int(config.get("start_wall_time_ns") or 0)
         self.bytes_written = 0
         self.part_index = -1
         self.parts: list[Path] = []
@@ -213,6 +216,10 @@ class WriterSession:
         self.last_free_check = -1e9
         self.event_seq = 0
         self.end_reason = ""
+
+    def _log_ns(self, t_s: float) -> int:
+        """MCAP log time of loop time ``t_s`` (s): the run's wall-clock start + t_s, Unix ns."""
+        return self.wall0_ns + _t_ns(t_s)
 
     # -- parts ---------------------------------------------------------------------------------
 
@@ -274,7 +281,7 @@ class WriterSession:
             start_ns = int(self.cfg["start_wall_time_ns"])
             w.add_attachment(
                 create_time=start_ns,
-                log_time=_t_ns(self.last_t_s),
+                log_time=self._log_ns(self.last_t_s),
                 name=att["name"],
                 media_type=att["media_type"],
                 data=att["text"].encode(),
@@ -406,7 +413,7 @@ class WriterSession:
         Channel(
             id=self.ch_event, topic=EVENT_TOPIC, message_encoding="json", metadata={}, schema_id=self.event_schema_id
         ).write(rb)
-        t_ns = _t_ns(self.last_t_s)
+        t_ns = self._log_ns(self.last_t_s)
         self.event_seq += 1
         Message(
             channel_id=self.ch_event,
@@ -480,7 +487,7 @@ class WriterSession:
                     self.discarded += 1
                     return
         self.last_t_s = t_s
-        t_ns = _t_ns(t_s)
+        t_ns = self.wall0_ns + _t_ns(t_s)
         if self.pending[0] + self.pending[1] + self.pending[2] == 0:
             self.pending_since = time.monotonic()
         self.pending[0] += 1
@@ -506,7 +513,7 @@ class WriterSession:
             channel, slot = self.ch_event, 1
         else:
             channel, slot = self.ch_status, 2
-        t_ns = _t_ns(t_s)
+        t_ns = self._log_ns(t_s)
         if self.pending[0] + self.pending[1] + self.pending[2] == 0:
             self.pending_since = time.monotonic()
         self.pending[slot] += 1
