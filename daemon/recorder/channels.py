@@ -181,9 +181,7 @@ STATUS_FIELDS: dict[str, dict] = {
     "driver": {
         "type": "object",
         "description": "the DAQ driver's link statistics",
-        "properties": {
-            k: v for k, v in EVENT_KIND_FIELDS["driver_stats"].items() if k != "*"
-        },
+        "properties": {k: v for k, v in EVENT_KIND_FIELDS["driver_stats"].items() if k != "*"},
         "additionalProperties": EVENT_KIND_FIELDS["driver_stats"]["*"],
     },
     "truncated": _t(_BOOL, "true when the message was too large and was shortened to fit"),
