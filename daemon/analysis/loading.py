@@ -102,12 +102,15 @@ def run_parts(paths: Sequence[Path | str]) -> tuple[list[Path], list[str]]:
     return paths, notes
 
 
-def load_run(paths: Sequence[Path | str], progress: bool | None = None) -> tuple[Log, list[str]]:
+def load_run(
+    paths: Sequence[Path | str], progress: bool | None = None, columns: Sequence[str] = ()
+) -> tuple[Log, list[str]]:
     """Read the run named by ``paths`` (see :func:`run_parts`). Returns the log and notes
-    (which parts were read); the log's own warnings (truncation, gaps) are in ``log.warnings``."""
+    (which parts were read); the log's own warnings (truncation, gaps) are in ``log.warnings``.
+    ``columns``: cycle fields also wanted as contiguous arrays (read_log's ``columns``)."""
     files, notes = run_parts(paths)
     with watch_reading(files, active=progress):
-        log = read_log(files)
+        log = read_log(files, columns=columns)
     return log, notes
 
 

@@ -62,9 +62,98 @@ def window(cycles: np.ndarray, t_from: float | None = None, t_to: float | None =
     return cycles[(t >= lo) & (t <= hi)]
 
 
-def compact(cycles: np.ndarray, fields: Sequence[str]) -> np.ndarray:
+#: the cycle fields the metrics read: :func:`columns` copies them out of the records once
+FIELDS = (
+    "cycle",
+    "t_s",
+    "ref_t_s",
+    "state",
+    "drive_enable",
+    "saturation_mask",
+    "guard_mask",
+    "missed_deadlines",
+    "period_s",
+    "latency_s",
+    "compute_s",
+    "driver_s",
+    "q_ref_rad",
+    "qd_ref_rad_s",
+    "q_raw_rad",
+    "error_rad",
+    "error_rate_rad_s",
+    "tau_ctrl_nm",
+    "tau_motor_nm",
+    "command_v",
+)
+#: records per block of the copy: a block's records stay in the CPU cache while each field is taken
+_BLOCK = 8192
+
+
+class Columns:
+    """Some fields of a cycle array as contiguous arrays, indexed like the structured array.
+
+    ``c["t_s"]`` is a contiguous array (a (n, k) one for a k-vector field); ``c[i:j]``, ``c[mask]``
+    select rows of every column (views for slices); ``len(c)`` is the number of rows. The metrics
+    and sepa.summary's functions use nothing else of the array they are given, so they take either.
+    A field of a 396-byte record read from the structured array costs a cache line per record each
+    time it is read; here each is read from memory once (:func:`columns`) and then streams.
+    """
+
+    __slots__ = ("_cols", "_n")
+
+    def __init__(self, cols: dict[str, np.ndarray], n: int):
+        self._cols = cols
+        self._n = n
+
+    def __len__(self) -> int:
+        return self._n
+
+    def __getitem__(self, key):
+        if isinstance(key, str):
+            return self._cols[key]
+        sub = {name: a[key] for name, a in self._cols.items()}
+        n = len(next(iter(sub.values()))) if sub else 0
+        return Columns(sub, n)
+
+    @property
+    def fields(self) -> tuple[str, ...]:
+        return tuple(self._cols)
+
+    def only(self, fields: Sequence[str]) -> "Columns":
+        """The same rows, only ``fields`` (no copy)."""
+        return Columns({f: self._cols[f] for f in fields}, self._n)
+
+
+def columns(cycles, fields: Sequence[str] = FIELDS) -> Columns:
+    """``fields`` of a CYCLE_DTYPE array as :class:`Columns`, in one pass over the records."""
+    if isinstance(cycles, Columns):
+        return cycles.only(fields)
+    n = len(cycles)
+    dt = cycles.dtype
+    cols = {f: np.empty((n,) + dt.fields[f][0].shape, dtype=dt.fields[f][0].base) for f in fields}
+    for i in range(0, n, _BLOCK):
+        block = cycles[i : i + _BLOCK]
+        for f in fields:
+            cols[f][i : i + _BLOCK] = block[f]
+    return Columns(cols, n)
+
+
+def log_columns(log) -> Columns:
+    """The :data:`FIELDS` of a read log as Columns: the reader's (``read_log(columns=FIELDS)``,
+    copied while each chunk was in cache) when it has them, else copied from ``log.cycles`` now."""
+    cols = getattr(log, "columns", None)
+    n = len(log.cycles)
+    if cols and all(f in cols and len(cols[f]) == n for f in FIELDS):
+        return Columns({f: cols[f] for f in FIELDS}, n)
+    return columns(log.cycles)
+
+
+def compact(cycles, fields: Sequence[str]):
     """A small structured array with only ``fields`` (sepa.summary's functions select rows of the
-    array they are given; on a 396-byte record that would copy every field)."""
+    array they are given; on a 396-byte record that would copy every field). Columns: those
+    columns, no copy."""
+    if isinstance(cycles, Columns):
+        return cycles.only(fields)
     dtype = np.dtype([(f, cycles.dtype.fields[f][0]) for f in fields])
     out = np.empty(len(cycles), dtype=dtype)
     for f in fields:
@@ -202,12 +291,13 @@ def joint_metrics(cycles: np.ndarray, events: list[dict] | None = None) -> list[
     base = run_summary.error_figures(cycles["error_rad"][trk])
     drive = cycles["drive_enable"] != 0
     t = cycles["t_s"]
+    rows = np.flatnonzero(trk)
     for j, m in enumerate(base):
-        e = cycles["error_rad"][:, j][trk]
-        er = cycles["error_rate_rad_s"][:, j][trk]
+        e = cycles["error_rad"][:, j][rows]
+        er = cycles["error_rate_rad_s"][:, j][rows]
         tau = cycles["tau_ctrl_nm"][:, j][drive]
         m["mean_error_rad"] = float(np.mean(e)) if len(e) else 0.0
-        m["max_error_t_s"] = float(t[trk][int(np.argmax(np.abs(e)))]) if len(e) else None
+        m["max_error_t_s"] = float(t[rows[int(np.argmax(np.abs(e)))]]) if len(e) else None
         m["rms_error_rate_rad_s"] = _rms(er)
         m["rms_torque_nm"] = _rms(tau)
         m["max_abs_torque_nm"] = _maxabs(tau)
@@ -250,41 +340,65 @@ def output_metrics(cycles: np.ndarray, rate_hz: float, n_outputs: int) -> list[d
     return out
 
 
-def histogram(x: np.ndarray, bins: int = HIST_BINS) -> dict:
+def histogram(x: np.ndarray, bins: int = HIST_BINS, p999: float | None = None) -> dict:
     """Counts of x (µs) in ``bins`` equal bins from its minimum to its 99.9th percentile, plus
-    the counts above (the long tail, e.g. stalls) — so one outlier does not flatten the rest."""
+    the counts above (the long tail, e.g. stalls) — so one outlier does not flatten the rest.
+    ``p999``: that percentile when already known."""
     if len(x) == 0:
         return {"edges_us": [], "counts": [], "above": 0}
     lo = float(np.min(x))
-    hi = float(np.percentile(x, 99.9))
+    hi = float(np.percentile(x, 99.9)) if p999 is None else float(p999)
     if hi <= lo:
         hi = lo + 1.0
     counts, edges = np.histogram(x, bins=bins, range=(lo, hi))
     return {"edges_us": edges.tolist(), "counts": counts.tolist(), "above": int(np.count_nonzero(x > hi))}
 
 
-def loop_metrics(cycles: np.ndarray) -> dict:
+def _percentiles(x: np.ndarray, qs: Sequence[float]) -> list[float]:
+    """np.percentile of x at every q of qs in one partition (the same values as one call per q)."""
+    if not len(x):
+        return [0.0] * len(qs)
+    return [float(v) for v in np.percentile(x, list(qs))]
+
+
+def loop_metrics(cycles) -> dict:
     """The summary's loop timing plus extremes, driver time, missed deadlines, the late cycles'
-    times and the histograms of period, latency and compute time."""
-    m = run_summary.loop_timing(cycles)
+    times and the histograms of period, latency and compute time.
+
+    The summary's keys are sepa.summary.loop_timing's (same percentiles, computed here with the
+    99.9th the histograms need in one partition per signal; tests hold the two equal)."""
     period = cycles["period_s"][1:] * 1e6 if len(cycles) > 1 else np.zeros(0)
     lat = cycles["latency_s"] * 1e6
     comp = cycles["compute_s"] * 1e6
     drv = cycles["driver_s"] * 1e6
-    late = np.nonzero(cycles["missed_deadlines"])[0]
-    m.update(
-        {
-            "period_min_us": float(period.min()) if len(period) else 0.0,
-            "period_max_us": float(period.max()) if len(period) else 0.0,
-            "compute_max_us": float(comp.max()) if len(comp) else 0.0,
-            "driver_p50_us": float(np.percentile(drv, 50)) if len(drv) else 0.0,
-            "driver_p99_us": float(np.percentile(drv, 99)) if len(drv) else 0.0,
-            "missed_deadlines": int(np.sum(cycles["missed_deadlines"], dtype=np.uint64)),
-            "late_cycle_t_s": cycles["t_s"][late[:MAX_LISTED]].tolist(),
-            "histograms": {"period_us": histogram(period), "latency_us": histogram(lat), "compute_us": histogram(comp)},
-        }
-    )
-    return m
+    missed = cycles["missed_deadlines"]
+    late = np.flatnonzero(missed)
+    p_period = _percentiles(period, (50, 99, 99.9))
+    p_lat = _percentiles(lat, (50, 99, 99.9))
+    p_comp = _percentiles(comp, (50, 99, 99.9))
+    p_drv = _percentiles(drv, (50, 99))
+    return {
+        "period_p50_us": p_period[0],
+        "period_p99_us": p_period[1],
+        "latency_p50_us": p_lat[0],
+        "latency_p99_us": p_lat[1],
+        "latency_max_us": float(lat.max()) if len(lat) else 0.0,
+        "compute_p50_us": p_comp[0],
+        "compute_p99_us": p_comp[1],
+        "late_cycles": int(len(late)),
+        "period_min_us": float(period.min()) if len(period) else 0.0,
+        "period_max_us": float(period.max()) if len(period) else 0.0,
+        "compute_max_us": float(comp.max()) if len(comp) else 0.0,
+        "driver_p50_us": p_drv[0],
+        "driver_p99_us": p_drv[1],
+        "missed_deadlines": int(np.sum(missed, dtype=np.uint64)),
+        "late_cycle_t_s": cycles["t_s"][late[:MAX_LISTED]].tolist(),
+        "histograms": {
+            "period_us": histogram(period, p999=p_period[2] if len(period) else None),
+            "latency_us": histogram(lat, p999=p_lat[2] if len(lat) else None),
+            "compute_us": histogram(comp, p999=p_comp[2] if len(comp) else None),
+        },
+    }
 
 
 # --- events, guards, recorder -------------------------------------------------------------------
@@ -331,7 +445,7 @@ def guard_metrics(cycles: np.ndarray) -> dict:
     }
 
 
-def recorder_metrics(log, cycles: np.ndarray) -> dict:
+def recorder_metrics(log, cycles, log_cycles=None) -> dict:
     """Records in the window; dropped = the larger of what the recorder reported (its last
     ``recorder.dropped`` event) and the cycle indexes missing between consecutive records of the
     whole log, less those missing where damaged ranges were skipped; the window's own gaps; damage (truncation,
@@ -350,7 +464,7 @@ def recorder_metrics(log, cycles: np.ndarray) -> dict:
         return int(len(g)), int(np.sum(g - 1))
 
     n_gaps, missing = gaps(cycles)
-    _, missing_all = gaps(log.cycles)
+    _, missing_all = gaps(log.cycles if log_cycles is None else log_cycles)
     # records missing where damaged ranges were skipped were lost to damage, not dropped
     missing_all = max(0, missing_all - int(getattr(log, "records_lost_to_damage", 0)))
     return {
@@ -384,14 +498,25 @@ def damage_metrics(log) -> dict:
     }
 
 
-def n_outputs_of(log, config=None) -> int:
-    """Motor channels used: from the configuration, else 3 if channel C ever carried a command."""
+def n_outputs_of(log, config=None, cycles=None) -> int:
+    """Motor channels used: from the configuration, else 3 if channel C ever carried a command
+    (in ``cycles``, the whole log's, as an array or Columns; default log.cycles)."""
     if config is not None:
         return len(config.output.channels)
-    c = log.cycles
+    c = log.cycles if cycles is None else cycles
     if len(c) and (np.any(c["command_v"][:, 2] != 0.0) or np.any(c["tau_motor_nm"][:, 2] != 0.0)):
         return 3
     return 2
+
+
+def _value_counts(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """np.unique(x, return_counts=True) for small non-negative codes without sorting."""
+    top = int(x.max())
+    if top < 4096:
+        counts = np.bincount(x.astype(np.intp, copy=False), minlength=top + 1)
+        codes = np.flatnonzero(counts)
+        return codes, counts[codes]
+    return np.unique(x, return_counts=True)
 
 
 # --- the whole analysis -------------------------------------------------------------------------
@@ -415,7 +540,8 @@ def analyze(
             config = None
     rate = rate_of(log)
     with Progress("metrics", total=6, active=progress) as bar:
-        cyc = window(log.cycles, t_from, t_to)
+        whole = t_from is None and t_to is None
+        cyc = window(log_columns(log), t_from, t_to)
         parts = [str(p) for p in log.paths]
         events = timeline(log.events, t_from, t_to)
         trips = [
@@ -439,13 +565,13 @@ def analyze(
         bar.advance()
         out["loop"] = loop_metrics(cyc)
         bar.advance()
-        out["recorder"] = recorder_metrics(log, cyc)
-        out["outputs"] = output_metrics(cyc, rate, n_outputs_of(log, config))
+        out["recorder"] = recorder_metrics(log, cyc, cyc if whole else None)
+        out["outputs"] = output_metrics(cyc, rate, n_outputs_of(log, config, cyc if whole else None))
         bar.advance()
         t = cyc["t_s"]
         states = {}
         if len(cyc):
-            codes, counts = np.unique(cyc["state"], return_counts=True)
+            codes, counts = _value_counts(cyc["state"])
             states = {STATE_NAMES.get(int(c), str(int(c))): int(n) for c, n in zip(codes, counts)}
         out["window"] = {
             "from_s": t_from,

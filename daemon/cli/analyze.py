@@ -41,7 +41,7 @@ def cmd_analyze(args) -> int:
     check_window(args)
     rep = out_path(args.report, ".html", "--report")
     png = out_path(args.plot, ".png", "--plot")
-    log = load(args.logs)
+    log = load(args.logs, columns=metrics.FIELDS)  # the metrics' fields copied out while reading
     try:
         config = log_config(log)
     except Exception:  # noqa: BLE001 - analysed without it

@@ -30,8 +30,10 @@ import mmap
 import os
 import struct
 import zlib
+from concurrent.futures import Future
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Sequence
 
 import numpy as np
 from mcap.data_stream import ReadDataStream
@@ -138,6 +140,9 @@ class Log:
     reordered: int = 0  #: cycle records that were out of cycle-number order (put back)
     expected_cycles: int = 0  #: cycle records the intact summaries count (0: unknown)
     salvaged: dict | None = None  #: the ``sepa.salvage`` metadata when this file was salvaged
+    #: the fields asked for with ``read_log(columns=...)`` as contiguous arrays, row for row the
+    #: same as ``cycles``' (None: not asked for)
+    columns: dict[str, np.ndarray] | None = None
 
     @property
     def damaged(self) -> bool:
@@ -189,7 +194,7 @@ class _CycleSink:
     """Copies cycle payloads out of decompressed chunks into one growing byte matrix (one row per
     record), so each chunk can be freed at once; or, with keep=False, only counts them."""
 
-    def __init__(self, keep: bool, expected: int = 0):
+    def __init__(self, keep: bool, expected: int = 0, fields: tuple[str, ...] = ()):
         self.keep = keep
         self.count = 0
         self.last_t_s: float | None = None
@@ -197,13 +202,21 @@ class _CycleSink:
         self.lost_to_damage = 0  #: cycle numbers skipped across damaged ranges
         self._gap = False
         self._rows = _alloc_rows(max(expected, 1024) if keep else 0)
+        #: ``fields`` also as contiguous columns, copied from each chunk's rows while they are in cache
+        self.fields = fields if keep else ()
+        self._cols = {f: _alloc_column(f, len(self._rows)) for f in self.fields}
 
     def _reserve(self, n: int) -> None:
         need = self.count + n
         if need > len(self._rows):
-            grown = _alloc_rows(max(need, int(len(self._rows) * 1.5)))
+            size = max(need, int(len(self._rows) * 1.5))
+            grown = _alloc_rows(size)
             grown[: self.count] = self._rows[: self.count]
             self._rows = grown
+            for f, col in self._cols.items():
+                bigger = _alloc_column(f, size)
+                bigger[: self.count] = col[: self.count]
+                self._cols[f] = bigger
 
     def mark_gap(self) -> None:
         """Records were lost here (a damaged range was skipped): the gap in cycle numbers up to
@@ -221,7 +234,12 @@ class _CycleSink:
         self.last_cycle = struct.unpack_from("<Q", rows[-1, 4:12].tobytes())[0]
         if self.keep:
             self._reserve(k)
-            self._rows[self.count : self.count + k] = rows
+            c = self.count
+            self._rows[c : c + k] = rows
+            if self._cols:
+                rec = self._rows[c : c + k].reshape(-1).view(CYCLE_DTYPE)
+                for f, col in self._cols.items():
+                    col[c : c + k] = rec[f]
         self.count += k
 
     def add_bytes(self, data: bytes) -> None:
@@ -236,23 +254,37 @@ class _CycleSink:
                 rows = rows[: self.count]
         return rows.reshape(-1).view(CYCLE_DTYPE)
 
+    def columns(self) -> dict[str, np.ndarray]:
+        """The ``fields`` columns of the records added (views)."""
+        return {f: col[: self.count] for f, col in self._cols.items()}
+
 
 #: arrays at least this large are mapped with MAP_POPULATE: the kernel fills the pages in one go,
 #: which on a VM is 2-3x faster than faulting them in one by one while copying
 _POPULATE_BYTES = 64 << 20
 
 
-def _alloc_rows(n: int) -> np.ndarray:
-    """An uninitialised (n, CYCLE_RECORD_SIZE) uint8 matrix."""
-    size = n * CYCLE_RECORD_SIZE
+def _alloc_bytes(size: int) -> np.ndarray:
+    """An uninitialised uint8 array of ``size`` bytes (pre-faulted when large)."""
     populate = getattr(mmap, "MAP_POPULATE", 0)
     if size >= _POPULATE_BYTES and populate:
         try:
             m = mmap.mmap(-1, size, flags=mmap.MAP_PRIVATE | mmap.MAP_ANONYMOUS | populate)
-            return np.frombuffer(m, dtype=np.uint8).reshape(n, CYCLE_RECORD_SIZE)
+            return np.frombuffer(m, dtype=np.uint8)
         except (OSError, ValueError):
             pass
-    return np.empty((n, CYCLE_RECORD_SIZE), dtype=np.uint8)
+    return np.empty(size, dtype=np.uint8)
+
+
+def _alloc_rows(n: int) -> np.ndarray:
+    """An uninitialised (n, CYCLE_RECORD_SIZE) uint8 matrix."""
+    return _alloc_bytes(n * CYCLE_RECORD_SIZE).reshape(n, CYCLE_RECORD_SIZE)
+
+
+def _alloc_column(name: str, n: int) -> np.ndarray:
+    """An uninitialised contiguous column of n values of cycle field ``name`` ((n, k) for a k-vector)."""
+    sub = CYCLE_DTYPE.fields[name][0]
+    return _alloc_bytes(n * sub.itemsize).view(sub.base).reshape((n,) + sub.shape)
 
 
 class _Damaged(Exception):
@@ -348,6 +380,7 @@ class FileScan:
         self._index_target: ChunkInfo | None = None  # the chunk the next message indexes belong to
         self._index_data: bytes | None = None  # and its decompressed records
         self._warned: set[str] = set()
+        self._prefetch: _ChunkPrefetch | None = None
 
     # -- entry -----------------------------------------------------------------------------------
 
@@ -362,9 +395,15 @@ class FileScan:
             f.seek(0)
             if self.decode and not self.cycles.keep and not self.peek:
                 self.cycles = _CycleSink(keep=True, expected=self.expected_cycles)
-            self._walk(f)
-            if not self.peek:
-                self._check_data_crc(f)
+            self._prefetch = None if self.peek else _ChunkPrefetch.start(self, f.fileno())
+            try:
+                self._walk(f)
+                if not self.peek:
+                    self._check_data_crc(f)
+            finally:
+                if self._prefetch is not None:
+                    self._prefetch.close()
+                    self._prefetch = None
         return self
 
     @property
@@ -477,11 +516,16 @@ class FileScan:
             elif length > self.size - pos - 9:
                 why = f"a record (opcode {op:#04x}) longer than the rest of the file"
             if why is None:
-                body = f.read(length)
+                # a chunk the prefetch threads are decompressing: not read again here
+                ready = self._prefetch.take(pos, length) if self._prefetch is not None and op == Opcode.CHUNK else None
+                body = f.read(length) if ready is None else b""
                 if self.peek and op in (Opcode.CHUNK, Opcode.DATA_END, Opcode.MESSAGE):
                     return
                 try:
-                    self._record(op, body, pos, 9 + length)
+                    if ready is not None:
+                        self._chunk(body, pos, 9 + length, ready)
+                    else:
+                        self._record(op, body, pos, 9 + length)
                 except _Skipped:
                     pos += 9 + length
                     continue
@@ -600,14 +644,11 @@ class FileScan:
         chunks too: metadata, attachments, the header)."""
         if not self.data_crc or self.data_end is None or not self.validate_crcs or self.damage:
             return
-        f.seek(0)
-        crc, left = 0, self.data_end
-        while left:
-            block = f.read(min(left, 1 << 22))
-            if not block:
+        crc = self._prefetch.data_crc(self.data_end) if self._prefetch is not None else None
+        if crc is None:
+            crc = _crc_of(f.fileno(), self.data_end)
+            if crc is None:
                 return
-            crc = zlib.crc32(block, crc)
-            left -= len(block)
         if crc != self.data_crc:
             self.damage.append(
                 {"file": str(self.path), "offset": 0, "length": self.data_end, "what": "data-section CRC mismatch"}
@@ -784,8 +825,9 @@ class FileScan:
             raise _Damaged("fails its CRC")
         return chunk, data
 
-    def _chunk(self, body: bytes, start: int, total: int) -> None:
-        chunk, data = self._decode_chunk(body, start)
+    def _chunk(self, body: bytes, start: int, total: int, ready: "Future | None" = None) -> None:
+        # ready: the same _decode_chunk of this record, run ahead by a prefetch thread
+        chunk, data = ready.result() if ready is not None else self._decode_chunk(body, start)
         crc = chunk.uncompressed_crc or zlib.crc32(data)
         key = (crc, chunk.uncompressed_size, chunk.message_start_time, chunk.message_end_time)
         if key in self._seen_chunks:
@@ -947,6 +989,111 @@ class FileScan:
         return sum(self.msg_counts.values())
 
 
+def _crc_of(fd: int, length: int) -> int | None:
+    """CRC-32 of the first ``length`` bytes of the file (None: the file is shorter)."""
+    crc, pos = 0, 0
+    while pos < length:
+        block = os.pread(fd, min(length - pos, 1 << 22), pos)
+        if not block:
+            return None
+        crc = zlib.crc32(block, crc)  # releases the GIL for large blocks
+        pos += len(block)
+    return crc
+
+
+class _ChunkPrefetch:
+    """Chunks decompressed (and CRC-checked) by worker threads ahead of the walk.
+
+    Before the walk, the record framing of the data section is followed from the start (9-byte
+    headers only) as far as it is intact; every chunk found is a job for a thread pool:
+    :meth:`FileScan._decode_chunk` of the record read with ``os.pread`` (zstd, lz4 and zlib.crc32
+    release the GIL, so the chunks decompress in parallel while the walk copies the previous
+    ones' records). The walk asks for the chunk at each offset it reaches (:meth:`take`); it gets
+    the job's future only if the framing scan found a chunk of the same length there, else None
+    and it decodes the record itself — so damage, resync and cut files behave exactly as without
+    the prefetch. At most ``window`` chunks are in flight (bounded memory). The data-section CRC,
+    when the DataEnd carries one, is computed by one more job.
+    """
+
+    #: below this many chunks the threads are not worth starting
+    MIN_CHUNKS = 4
+
+    def __init__(self, scan: "FileScan", fd: int, chunks: list[tuple[int, int]], data_end: int | None, workers: int):
+        from concurrent.futures import ThreadPoolExecutor
+
+        self.scan = scan
+        self.fd = fd
+        self.chunks = chunks
+        self.at = {pos: i for i, (pos, _) in enumerate(chunks)}
+        self.pool = ThreadPoolExecutor(max_workers=workers, thread_name_prefix="sepa-read")
+        self.window = 2 * workers + 2
+        self.futures: dict[int, Future] = {}
+        self.submitted = 0
+        self._crc: tuple[int, Future] | None = None
+        if data_end is not None:
+            self._crc = (data_end, self.pool.submit(_crc_of, fd, data_end))
+
+    @classmethod
+    def start(cls, scan: "FileScan", fd: int) -> "_ChunkPrefetch | None":
+        workers = min(4, os.cpu_count() or 1)
+        if workers < 2:
+            return None
+        chunks, data_end = cls._framing(fd, scan.size)
+        if len(chunks) < cls.MIN_CHUNKS:
+            return None
+        crc_end = None
+        if data_end is not None and scan.validate_crcs:
+            tail = os.pread(fd, 13, data_end)
+            if len(tail) == 13 and struct.unpack_from("<I", tail, 9)[0]:
+                crc_end = data_end
+        return cls(scan, fd, chunks, crc_end, workers)
+
+    @staticmethod
+    def _framing(fd: int, size: int) -> tuple[list[tuple[int, int]], int | None]:
+        """(offset, body length) of each chunk record while the framing is intact, and the DataEnd's
+        offset if it was reached."""
+        chunks: list[tuple[int, int]] = []
+        pos = len(MCAP_MAGIC)
+        while pos + 9 <= size:
+            head = os.pread(fd, 9, pos)
+            if len(head) < 9:
+                break
+            op, length = _OPLEN.unpack(head)
+            if op == 0 or op not in _DATA_OPS or length > size - pos - 9:
+                break
+            if op == Opcode.CHUNK:
+                chunks.append((pos, length))
+            elif op == Opcode.DATA_END:
+                return chunks, pos
+            pos += 9 + length
+        return chunks, None
+
+    def _job(self, pos: int, length: int):
+        body = os.pread(self.fd, length, pos + 9)
+        if len(body) != length:
+            raise _Damaged(f"reads {len(body)} of its {length} bytes")
+        return self.scan._decode_chunk(body, pos)
+
+    def take(self, pos: int, length: int) -> "Future | None":
+        i = self.at.get(pos)
+        if i is None or self.chunks[i][1] != length:
+            return None
+        while self.submitted < min(len(self.chunks), i + self.window):
+            p, n = self.chunks[self.submitted]
+            self.futures[p] = self.pool.submit(self._job, p, n)
+            self.submitted += 1
+        return self.futures.pop(pos, None)
+
+    def data_crc(self, data_end: int) -> int | None:
+        if self._crc is None or self._crc[0] != data_end:
+            return None
+        return self._crc[1].result()
+
+    def close(self) -> None:
+        self.pool.shutdown(wait=True, cancel_futures=True)
+        self.futures.clear()
+
+
 def _summary_records(summary: bytes) -> tuple[dict[int, Schema], dict[int, Channel], dict[int, int] | None]:
     """The schemas, channels and per-channel message counts in a summary section's bytes (what
     parses of them: a damaged record ends the walk)."""
@@ -1020,13 +1167,17 @@ def find_parts(first: Path | str) -> list[Path]:
     return [p for _, p in sorted(found)]
 
 
-def read_log(paths: list[Path] | Path | str, validate_crcs: bool = True) -> Log:
+def read_log(paths: list[Path] | Path | str, validate_crcs: bool = True, columns: Sequence[str] = ()) -> Log:
     """Read a log: one file, or the rotated parts of one run (any order; sorted by part index).
 
     A truncated part is read up to its last complete chunk (``truncated`` set, a warning says how
     many bytes were lost); missing parts (deleted by retention) and parts of different runs are
     warned about. Raises LogReadError for a missing file, a file that is not MCAP, or a cycle
     schema of another layout.
+
+    ``columns``: cycle fields also wanted as contiguous arrays (``Log.columns``), copied out of
+    each chunk while it is in the CPU cache (what an analysis of a long log reads, far cheaper
+    than from the 396-byte records afterwards).
     """
     if isinstance(paths, (str, Path)):
         paths = [Path(paths)]
@@ -1041,7 +1192,10 @@ def read_log(paths: list[Path] | Path | str, validate_crcs: bool = True) -> Log:
     else:
         expected = FileScan(paths[0], decode=False, peek=True).run().expected_cycles
     # one array for all parts, sized from the summaries when they are intact: no concatenation
-    sink = _CycleSink(keep=True, expected=expected)
+    for name in columns:
+        if name not in CYCLE_DTYPE.names or name.startswith("_"):
+            raise ValueError(f"read_log(columns=...): {name!r} is not a cycle field")
+    sink = _CycleSink(keep=True, expected=expected, fields=tuple(columns))
     scans = [FileScan(p, decode=True, validate_crcs=validate_crcs, sink=sink).run() for p in paths]
     for s in scans:
         warnings += s.warnings
@@ -1073,6 +1227,7 @@ def read_log(paths: list[Path] | Path | str, validate_crcs: bool = True) -> Log:
         warnings += notes
         damage += _salvage_damage(mark)
     cycles = sink.array()
+    cols = sink.columns() if columns else None
     lost_to_damage = sink.lost_to_damage
     events = [e for s in scans for e in s.events]
     status = [m for s in scans for m in s.status]
@@ -1082,6 +1237,8 @@ def read_log(paths: list[Path] | Path | str, validate_crcs: bool = True) -> Log:
         cycles, reordered, dups, note = _order_cycles(cycles)
         if note:
             warnings.append(note)
+        if cols is not None and (reordered or dups):  # rows moved: the columns follow the array
+            cols = {f: np.ascontiguousarray(cycles[f]) for f in cols}
         if reordered:  # the events and status of the displaced chunks are out of order too
             events.sort(key=lambda e: _t_of(e))
             status.sort(key=lambda e: _t_of(e))
@@ -1124,6 +1281,7 @@ def read_log(paths: list[Path] | Path | str, validate_crcs: bool = True) -> Log:
         salvaged=salvaged,
         records_lost_to_damage=lost_to_damage
         + (int(salvaged.get("records_lost_to_damage", "0") or 0) if salvaged else 0),
+        columns=cols,
     )
 
 
