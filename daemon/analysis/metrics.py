@@ -26,7 +26,6 @@ import numpy as np
 
 from sepa import summary as run_summary
 from sepa.errors import UsageError
-from sepa.guards import GUARD_BITS
 from sepa.states import STATE_CODES, STATE_NAMES
 
 from .progress import Progress
@@ -425,6 +424,10 @@ def timeline(events: list[dict], t_from: float | None = None, t_to: float | None
 
 
 def guard_names(mask: int) -> list[str]:
+    if not mask:
+        return []
+    from sepa.guards import GUARD_BITS  # pydantic: imported only for a log with a trip
+
     return [name for name, bit in GUARD_BITS.items() if mask & (1 << bit)]
 
 
@@ -509,6 +512,37 @@ def n_outputs_of(log, config=None, cycles=None) -> int:
     return 2
 
 
+class _RunFacts:
+    """What the metrics need of the run's configuration: the number of motor channels and the
+    controller's name. From a validated SepaConfig when the caller has one; else straight from the
+    logged resolved configuration (metadata ``sepa.config``), without validating it — so
+    ``sepa analyze --json`` needs neither pydantic nor the configuration model (the log says what
+    the run used). None for what the log does not say."""
+
+    __slots__ = ("n_outputs", "controller")
+
+    def __init__(self, n_outputs: int | None, controller: str | None):
+        self.n_outputs = n_outputs
+        self.controller = controller
+
+    @classmethod
+    def of(cls, log, config=None) -> "_RunFacts":
+        if config is not None:
+            return cls(len(config.output.channels), config.controller.name)
+        from .loading import log_config_json
+
+        try:
+            data = json.loads(log_config_json(log) or "null")
+        except ValueError:
+            data = None
+        if not isinstance(data, dict):
+            return cls(None, None)
+        channels = (data.get("output") or {}).get("channels") if isinstance(data.get("output"), dict) else None
+        name = (data.get("controller") or {}).get("name") if isinstance(data.get("controller"), dict) else None
+        n = len(channels) if isinstance(channels, list) and 1 <= len(channels) <= len(MOTOR_NAMES) else None
+        return cls(n, name if isinstance(name, str) else None)
+
+
 def _value_counts(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """np.unique(x, return_counts=True) for small non-negative codes without sorting."""
     top = int(x.max())
@@ -531,13 +565,9 @@ def analyze(
     guards, states, warnings (docs/analysis.md). ``config``: the run's SepaConfig, if known (for
     the number of motor channels); taken from the log's metadata otherwise.
     """
-    from .loading import log_config, rate_of
+    from .loading import rate_of
 
-    if config is None:
-        try:
-            config = log_config(log)
-        except Exception:  # noqa: BLE001 - a log without (valid) config is still analysed
-            config = None
+    facts = _RunFacts.of(log, config)
     rate = rate_of(log)
     with Progress("metrics", total=6, active=progress) as bar:
         whole = t_from is None and t_to is None
@@ -566,7 +596,7 @@ def analyze(
         out["loop"] = loop_metrics(cyc)
         bar.advance()
         out["recorder"] = recorder_metrics(log, cyc, cyc if whole else None)
-        out["outputs"] = output_metrics(cyc, rate, n_outputs_of(log, config, cyc if whole else None))
+        out["outputs"] = output_metrics(cyc, rate, facts.n_outputs or n_outputs_of(log, None, cyc if whole else None))
         bar.advance()
         t = cyc["t_s"]
         states = {}
@@ -584,9 +614,7 @@ def analyze(
         out["states"] = states
         out["events"] = events
         out["guards"] = guard_metrics(cyc)
-        out["controller"] = (
-            config.controller.name if config is not None else log.metadata.get("sepa", {}).get("controller")
-        )
+        out["controller"] = facts.controller or log.metadata.get("sepa", {}).get("controller")
         out["warnings"] = list(log.warnings)
         bar.advance()
     return out

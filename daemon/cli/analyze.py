@@ -36,17 +36,23 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 def cmd_analyze(args) -> int:
     from sepa.analysis import metrics
-    from sepa.analysis.loading import log_config
 
     check_window(args)
     rep = out_path(args.report, ".html", "--report")
     png = out_path(args.plot, ".png", "--plot")
     log = load(args.logs, columns=metrics.FIELDS)  # the metrics' fields copied out while reading
-    try:
-        config = log_config(log)
-    except Exception:  # noqa: BLE001 - analysed without it
-        config = None
+    config = None
+    if rep is not None or png is not None:  # the plots need the validated configuration; --json does not
+        from sepa.analysis.loading import log_config
+
+        try:
+            config = log_config(log)
+        except Exception:  # noqa: BLE001 - analysed without it
+            config = None
     result = metrics.analyze(log, args.t_from, args.t_to, config=config)
+    if rep is None and png is None:
+        print(to_json(result) if args.json else metrics.format_text(result))
+        return 0
     cyc = metrics.window(log.cycles, args.t_from, args.t_to)
     limits = [ch.limit_v for ch in config.output.channels] if config is not None else []
     if rep is not None:
