@@ -1,20 +1,31 @@
-"""Analysis benchmark: how long `sepa analyze` (metrics, no plots) takes on a one-hour 1 kHz log.
+"""Analysis benchmark: how long `sepa analyze` takes on a one-hour 1 kHz log, whole process.
 
-    python bench/analysis_bench.py [--seconds 3600] [--rate 1000] [--dir DIR] [--keep] [--json]
+    python bench/analysis_bench.py [--seconds 3600] [--rate 1000] [--log FILE] [--repeat 3]
+                                   [--no-report] [--dir DIR] [--keep] [--json]
 
 Synthesises a log of ``seconds × rate`` cycle records (3.6 M by default) with plausible signals —
 a sine reference tracked with a small noisy error, a few step changes, motor commands that
 saturate now and then, loop timing with a handful of late cycles — writes it as a real MCAP file
-with the real schema (sepa.analysis.synth.write_log: numpy-built chunks, zstd), then times
-reading it (read_log) and computing the metrics (sepa.analysis.metrics.analyze), separately and
-together. Timing is measured here, never asserted by tests.
+with the real schema (sepa.analysis.synth.write_log: numpy-built chunks, zstd, wall-clock log
+times and the data-section CRC the recorder writes), or takes ``--log FILE`` (a recorded run).
+Then it times, best of ``--repeat``:
+
+* in this process: ``read_log(columns=metrics.FIELDS)`` (parallel chunk decompression, the
+  metrics' columns copied out while reading) and ``metrics.analyze``;
+* whole processes, as a user runs them: ``sepa analyze LOG --json`` (goal ≤ 3 s for an hour) and
+  ``sepa analyze LOG --report FILE.html`` (goal ≤ 5 s; its plotting is sepa.analysis.report's).
+
+Timing is measured here, never asserted by tests. The machine's load average and CPU count are
+printed with the figures: wall-clock figures on a shared machine are only as good as its load.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
 import shutil
+import subprocess
 import sys
 import tempfile
 import time
@@ -26,9 +37,13 @@ ROOT = Path(__file__).resolve().parents[1]
 if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
-from sepa.analysis.metrics import analyze  # noqa: E402
+from sepa.analysis import metrics  # noqa: E402
 from sepa.analysis.synth import blank_cycles, write_log  # noqa: E402
 from sepa.recorder.reader import read_log  # noqa: E402
+
+#: the goals of issue 13, whole process, s
+GOAL_JSON_S = 3.0
+GOAL_REPORT_S = 5.0
 
 
 def synthesize(n: int, rate_hz: float, seed: int = 7) -> np.ndarray:
@@ -73,57 +88,109 @@ def synthesize(n: int, rate_hz: float, seed: int = 7) -> np.ndarray:
     return c
 
 
+def build_log(path: Path, seconds: float, rate_hz: float) -> dict:
+    """Synthesise and write the benchmark log; returns the times it took."""
+    n = int(round(seconds * rate_hz))
+    t0 = time.perf_counter()
+    cycles = synthesize(n, rate_hz)
+    t1 = time.perf_counter()
+    write_log(
+        path,
+        cycles,
+        rate_hz=rate_hz,
+        events=[{"t_s": 0.0, "kind": "state", "from": "starting", "to": "tracking", "reason": "bench"}],
+        start_wall_time_ns=time.time_ns(),
+        data_crc=True,
+    )
+    t2 = time.perf_counter()
+    return {"synthesise_s": t1 - t0, "write_s": t2 - t1}
+
+
+def _best(fn, repeat: int) -> tuple[float, object]:
+    best, out = float("inf"), None
+    for _ in range(max(1, repeat)):
+        t0 = time.perf_counter()
+        out = fn()
+        best = min(best, time.perf_counter() - t0)
+    return best, out
+
+
+def whole_process(args: list[str], repeat: int) -> float:
+    """Best wall time of ``python -m sepa ARGS`` (stdout discarded), s; raises on failure."""
+
+    def once():
+        r = subprocess.run(
+            [sys.executable, "-m", "sepa", *args], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True
+        )
+        if r.returncode != 0:
+            raise SystemExit(f"sepa {' '.join(args)} failed ({r.returncode}): {r.stderr[-2000:]}")
+
+    return _best(once, repeat)[0]
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seconds", type=float, default=3600.0, help="log length, s of cycle time (default 3600)")
     ap.add_argument("--rate", type=float, default=1000.0, help="loop rate, Hz (default 1000)")
+    ap.add_argument("--log", type=Path, help="analyse this log instead of synthesising one")
+    ap.add_argument("--repeat", type=int, default=3, help="runs per figure, the best is kept (default 3)")
+    ap.add_argument("--no-report", action="store_true", help="skip the --report figure")
     ap.add_argument("--dir", type=Path, help="where to write the log (default: a temporary directory)")
     ap.add_argument("--keep", action="store_true", help="keep the synthesised log")
     ap.add_argument("--json", action="store_true", help="print the figures as JSON")
     args = ap.parse_args(argv)
-    n = int(round(args.seconds * args.rate))
     tmp = Path(tempfile.mkdtemp(prefix="sepa-analysis-bench-", dir=args.dir))
     try:
-        path = tmp / "hour.mcap"
-        t0 = time.perf_counter()
-        cycles = synthesize(n, args.rate)
-        t1 = time.perf_counter()
-        write_log(
-            path,
-            cycles,
-            rate_hz=args.rate,
-            events=[{"t_s": 0.0, "kind": "state", "from": "starting", "to": "tracking", "reason": "bench"}],
+        figures: dict = {"cpus": os.cpu_count(), "load_average_1min": round(os.getloadavg()[0], 2)}
+        if args.log is not None:
+            path = args.log
+        else:
+            path = tmp / "hour.mcap"
+            figures.update(build_log(path, args.seconds, args.rate))
+        read_s, loaded = _best(lambda: read_log(path, columns=metrics.FIELDS), args.repeat)
+        metrics_s, result = _best(lambda lg=loaded: metrics.analyze(lg, progress=False), args.repeat)
+        n = len(loaded.cycles)
+        del loaded  # the processes below need the memory
+        json_s = whole_process(["analyze", str(path), "--json"], args.repeat)
+        report_s = None
+        if not args.no_report:
+            report_s = whole_process(["analyze", str(path), "--report", str(tmp / "report.html")], args.repeat)
+        figures.update(
+            {
+                "records": n,
+                "log_bytes": path.stat().st_size,
+                "read_log_s": read_s,
+                "metrics_s": metrics_s,
+                "analyze_json_process_s": json_s,
+                "analyze_report_process_s": report_s,
+                "goal_json_s": GOAL_JSON_S,
+                "goal_report_s": GOAL_REPORT_S,
+                "steps_found": len(result["steps"]),
+                "late_cycles": result["loop"]["late_cycles"],
+            }
         )
-        t2 = time.perf_counter()
-        del cycles
-        log = read_log(path)
-        t3 = time.perf_counter()
-        result = analyze(log, progress=False)
-        t4 = time.perf_counter()
-        figures = {
-            "records": n,
-            "log_bytes": path.stat().st_size,
-            "synthesise_s": t1 - t0,
-            "write_s": t2 - t1,
-            "read_log_s": t3 - t2,
-            "metrics_s": t4 - t3,
-            "analyze_total_s": t4 - t2,
-            "steps_found": len(result["steps"]),
-            "late_cycles": result["loop"]["late_cycles"],
-        }
         if args.json:
             print(json.dumps(figures))
         else:
+            if "write_s" in figures:
+                print(
+                    f"log: {n} records ({n / args.rate:g} s at {args.rate:g} Hz), {figures['log_bytes'] / 1e6:.0f} MB "
+                    f"(synthesised in {figures['synthesise_s']:.1f} s, written in {figures['write_s']:.1f} s)"
+                )
+            else:
+                print(f"log: {path}, {n} records, {figures['log_bytes'] / 1e6:.0f} MB")
             print(
-                f"log: {n} records ({args.seconds:g} s at {args.rate:g} Hz), {figures['log_bytes'] / 1e6:.0f} MB "
-                f"(synthesised in {figures['synthesise_s']:.1f} s, written in {figures['write_s']:.1f} s)"
-            )
-            print(
-                f"read_log: {figures['read_log_s']:.2f} s; metrics: {figures['metrics_s']:.2f} s; "
-                f"sepa analyze without plots: {figures['analyze_total_s']:.2f} s "
+                f"in process: read_log {read_s:.2f} s, metrics {metrics_s:.2f} s "
                 f"({figures['steps_found']} steps, {figures['late_cycles']} late cycles found)"
             )
-        if args.keep:
+            print(f"sepa analyze --json:   {json_s:.2f} s whole process (goal <= {GOAL_JSON_S:g} s)")
+            if report_s is not None:
+                print(f"sepa analyze --report: {report_s:.2f} s whole process (goal <= {GOAL_REPORT_S:g} s)")
+            print(
+                f"(best of {args.repeat}; {figures['cpus']} CPUs, load average {figures['load_average_1min']} "
+                "when the run began)"
+            )
+        if args.keep and args.log is None:
             print(f"kept: {path}")
     finally:
         if not args.keep:

@@ -149,6 +149,7 @@ def write_log(
     compression: str = "zstd",
     start_wall_time_ns: int = DEFAULT_START_WALL_TIME_NS,
     log_schema_version: int = LOG_SCHEMA_VERSION,
+    data_crc: bool = False,
 ) -> Path:
     """Write ``cycles`` (a CYCLE_DTYPE array) and the JSON ``events``/``status`` (dicts with ``t_s``)
     as one MCAP part. ``config_json``: the resolved configuration (``sepa.config.resolved_json``),
@@ -157,7 +158,8 @@ def write_log(
     ``start_wall_time_ns``: the run's wall-clock start (Unix ns); message log times are it plus the
     loop time, as the recorder writes them (log_schema_version 2). ``log_schema_version`` 1 writes
     a log as older sepa versions did: log times are the loop time (tests of reading old logs).
-    Returns the path. Existing files are overwritten (test data)."""
+    ``data_crc``: write the data-section CRC in the DataEnd, as the recorder does (the reader then
+    checks it: the benchmark's log costs what a recorded one does). Returns the path. Existing files are overwritten (test data)."""
     path = Path(path)
     if cycles.dtype != CYCLE_DTYPE:
         raise TypeError(f"cycles must have dtype CYCLE_DTYPE, got {cycles.dtype}")
@@ -321,7 +323,7 @@ def write_log(
             )
         )
 
-    DataEnd(data_section_crc=0).write(rb)
+    DataEnd(data_section_crc=zlib.crc32(out) if data_crc else 0).write(rb)
     flush()
     summary_start = len(out)
     sb = RecordBuilder()

@@ -204,7 +204,7 @@ class _CycleSink:
         self._rows = _alloc_rows(max(expected, 1024) if keep else 0)
         #: ``fields`` also as contiguous columns, copied from each chunk's rows while they are in cache
         self.fields = fields if keep else ()
-        self._cols = {f: _alloc_column(f, len(self._rows)) for f in self.fields}
+        self._cols = _alloc_columns(self.fields, len(self._rows))
 
     def _reserve(self, n: int) -> None:
         need = self.count + n
@@ -213,10 +213,10 @@ class _CycleSink:
             grown = _alloc_rows(size)
             grown[: self.count] = self._rows[: self.count]
             self._rows = grown
+            bigger = _alloc_columns(self.fields, size)
             for f, col in self._cols.items():
-                bigger = _alloc_column(f, size)
-                bigger[: self.count] = col[: self.count]
-                self._cols[f] = bigger
+                bigger[f][: self.count] = col[: self.count]
+            self._cols = bigger
 
     def mark_gap(self) -> None:
         """Records were lost here (a damaged range was skipped): the gap in cycle numbers up to
@@ -281,10 +281,17 @@ def _alloc_rows(n: int) -> np.ndarray:
     return _alloc_bytes(n * CYCLE_RECORD_SIZE).reshape(n, CYCLE_RECORD_SIZE)
 
 
-def _alloc_column(name: str, n: int) -> np.ndarray:
-    """An uninitialised contiguous column of n values of cycle field ``name`` ((n, k) for a k-vector)."""
-    sub = CYCLE_DTYPE.fields[name][0]
-    return _alloc_bytes(n * sub.itemsize).view(sub.base).reshape((n,) + sub.shape)
+def _alloc_columns(names: Sequence[str], n: int) -> dict[str, np.ndarray]:
+    """Uninitialised contiguous columns of n values of the cycle fields ``names`` ((n, k) for a
+    k-vector), carved out of one allocation (one pre-faulted mapping instead of many faulted ones)."""
+    subs = [CYCLE_DTYPE.fields[name][0] for name in names]
+    block = _alloc_bytes(sum(n * sub.itemsize for sub in subs))
+    out, at = {}, 0
+    for name, sub in zip(names, subs):
+        size = n * sub.itemsize  # every field is a multiple of 8 bytes: each column stays aligned
+        out[name] = block[at : at + size].view(sub.base).reshape((n,) + sub.shape)
+        at += size
+    return out
 
 
 class _Damaged(Exception):
