@@ -133,6 +133,35 @@ def test_every_message_of_a_real_log_is_typed_by_its_channels_schema(faulted_run
     assert problems == []
 
 
+def test_every_message_of_a_service_run_is_typed(tmp_path):
+    """The service's events: commands with their sender (accepted and refused), a controller
+    switch, motions of the goto and track phases, the arm."""
+    from test_service_task import Harness
+
+    h = Harness(tmp_path)
+    h.run(
+        [
+            (0.1, h.op("arm")),
+            (0.2, h.track()),
+            (0.6, h.switch("pid")),
+            (0.8, h.op("no_such_op")),
+            (1.0, h.op("hold")),
+        ],
+        end_t_s=1.4,
+    )
+    msgs = _json_messages([tmp_path / "service.mcap"])
+    kinds = {m["kind"] for t, _, m in msgs if t == EVENT_TOPIC}
+    assert {"command", "controller", "motion", "state"} <= kinds, kinds
+    commands = [m for t, _, m in msgs if t == EVENT_TOPIC and m["kind"] == "command"]
+    assert {c["result"] for c in commands} == {"accepted", "refused"}
+    problems: list[str] = []
+    for topic, schema, msg in msgs:
+        found: list[str] = []
+        validate(msg, schema, "", found)
+        problems += [f"{topic} {msg.get('kind', '')}: {p}" for p in found]
+    assert problems == []
+
+
 def test_the_validator_fails_on_untyped_and_mistyped_fields():
     ev = json.loads(EVENT_JSON_SCHEMA)
     st = json.loads(STATUS_JSON_SCHEMA)
