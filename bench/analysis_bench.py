@@ -115,17 +115,26 @@ def _best(fn, repeat: int) -> tuple[float, object]:
     return best, out
 
 
-def whole_process(args: list[str], repeat: int) -> float:
-    """Best wall time of ``python -m sepa ARGS`` (stdout discarded), s; raises on failure."""
+def whole_process(args: list[str], repeat: int) -> tuple[float, float]:
+    """Best wall time of ``python -m sepa ARGS`` (stdout discarded) and the CPU time (user + system,
+    all its threads) of that run, s; raises on failure. The CPU time depends far less on what
+    else the machine runs than the wall time does."""
+    import resource
 
-    def once():
+    best = (float("inf"), 0.0)
+    for _ in range(max(1, repeat)):
+        before = resource.getrusage(resource.RUSAGE_CHILDREN)
+        t0 = time.perf_counter()
         r = subprocess.run(
             [sys.executable, "-m", "sepa", *args], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True
         )
+        wall = time.perf_counter() - t0
+        after = resource.getrusage(resource.RUSAGE_CHILDREN)
         if r.returncode != 0:
             raise SystemExit(f"sepa {' '.join(args)} failed ({r.returncode}): {r.stderr[-2000:]}")
-
-    return _best(once, repeat)[0]
+        cpu = (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)
+        best = min(best, (wall, cpu))
+    return best
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -151,10 +160,12 @@ def main(argv: list[str] | None = None) -> int:
         metrics_s, result = _best(lambda lg=loaded: metrics.analyze(lg, progress=False), args.repeat)
         n = len(loaded.cycles)
         del loaded  # the processes below need the memory
-        json_s = whole_process(["analyze", str(path), "--json"], args.repeat)
-        report_s = None
+        json_s, json_cpu = whole_process(["analyze", str(path), "--json"], args.repeat)
+        report_s = report_cpu = None
         if not args.no_report:
-            report_s = whole_process(["analyze", str(path), "--report", str(tmp / "report.html")], args.repeat)
+            report_s, report_cpu = whole_process(
+                ["analyze", str(path), "--report", str(tmp / "report.html")], args.repeat
+            )
         figures.update(
             {
                 "records": n,
@@ -162,7 +173,9 @@ def main(argv: list[str] | None = None) -> int:
                 "read_log_s": read_s,
                 "metrics_s": metrics_s,
                 "analyze_json_process_s": json_s,
+                "analyze_json_process_cpu_s": json_cpu,
                 "analyze_report_process_s": report_s,
+                "analyze_report_process_cpu_s": report_cpu,
                 "goal_json_s": GOAL_JSON_S,
                 "goal_report_s": GOAL_REPORT_S,
                 "steps_found": len(result["steps"]),
@@ -183,9 +196,14 @@ def main(argv: list[str] | None = None) -> int:
                 f"in process: read_log {read_s:.2f} s, metrics {metrics_s:.2f} s "
                 f"({figures['steps_found']} steps, {figures['late_cycles']} late cycles found)"
             )
-            print(f"sepa analyze --json:   {json_s:.2f} s whole process (goal <= {GOAL_JSON_S:g} s)")
+            print(
+                f"sepa analyze --json:   {json_s:.2f} s whole process (goal <= {GOAL_JSON_S:g} s), CPU {json_cpu:.2f} s"
+            )
             if report_s is not None:
-                print(f"sepa analyze --report: {report_s:.2f} s whole process (goal <= {GOAL_REPORT_S:g} s)")
+                print(
+                    f"sepa analyze --report: {report_s:.2f} s whole process (goal <= {GOAL_REPORT_S:g} s), "
+                    f"CPU {report_cpu:.2f} s"
+                )
             print(
                 f"(best of {args.repeat}; {figures['cpus']} CPUs, load average {figures['load_average_1min']} "
                 "when the run began)"
