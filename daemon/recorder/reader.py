@@ -15,11 +15,17 @@ number read twice is kept once (every record carries its cycle number). Each of 
 in ``Log.damage`` and in ``Log.warnings``; nothing is dropped or reordered silently.
 
 How it is fast: the file is walked record by record (the mcap library's record classes parse
-headers, schemas, channels, metadata, attachments and chunks); inside each decompressed chunk,
-runs of consecutive ``/sepa/cycle`` messages (all the same length) are recognised with numpy and
-taken as one strided view of the records' payloads (no per-message Python work), and all views
-are concatenated once into a ``CYCLE_DTYPE`` array. An hour at 1 kHz (3.6 M records) reads in
-a few seconds (see daemon/recorder/benchmark.py).
+headers, schemas, channels, metadata, attachments and chunks); the chunks are decompressed and
+CRC-checked by worker threads a few chunks ahead of the walk (:class:`_ChunkPrefetch`; zstd, lz4
+and CRC-32 release the GIL); inside each decompressed chunk, runs of consecutive ``/sepa/cycle``
+messages (all the same length) are recognised with numpy and copied as one strided block into
+one pre-faulted ``CYCLE_DTYPE`` array (no per-message Python work), and, when asked
+(``read_log(columns=...)``), the fields an analysis reads are copied out into contiguous columns
+while the block is in the CPU cache. An hour at 1 kHz (3.6 M records) reads in a few seconds
+(bench/analysis_bench.py).
+
+Loop time is the records' own ``t_s`` field, never the MCAP log time (wall-clock Unix ns since
+log_schema_version 2, the loop time before; both versions read the same).
 """
 
 from __future__ import annotations
