@@ -33,6 +33,7 @@ from sepa.drivers.sim.faults import N_ANALOG_INPUTS as SIM_N_AI
 from sepa.drivers.sim.params import SimParams
 from sepa.errors import SepaError, UsageError
 from sepa.guards import GuardParams, Guards, LimitParams
+from sepa.live.params import LiveParams
 from sepa.output_stage import OutputParams, OutputStage
 from sepa.recorder.params import RecorderParams
 from sepa.robots import CoefficientModelParams, RobotModel, RobotParams
@@ -208,6 +209,9 @@ class SepaConfig(BaseModel):
     loop: LoopParams = Field(default_factory=LoopParams)
     recorder: RecorderParams = Field(default_factory=RecorderParams)
     service: ServiceParams = Field(default_factory=ServiceParams)
+    live: LiveParams = Field(
+        default_factory=LiveParams, description="live telemetry (Foxglove WebSocket, read-only); off by default"
+    )
 
     @model_validator(mode="after")
     def _cross_section(self) -> "SepaConfig":

@@ -15,6 +15,8 @@ HELP = "run the configured task in the foreground and summarise its log"
 
 #: The override ``--no-approach`` stands for.
 NO_APPROACH_OVERRIDE = "trajectory.approach=false"
+#: The override ``--live`` stands for (`sepa start --live` too).
+LIVE_OVERRIDE = "live.enabled=true"
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -38,6 +40,11 @@ def register(sub: argparse._SubParsersAction) -> None:
         help="refuse to start when the arm is not at the trajectory's start (no approach move)",
     )
     p.add_argument("--log", metavar="PATH", help="log file (default: <recorder.directory>/run-<time>.mcap)")
+    p.add_argument(
+        "--live",
+        action="store_true",
+        help="serve live telemetry for Foxglove on ws://live.host:live.port (default 127.0.0.1:8765, read-only)",
+    )
     p.add_argument("--json", action="store_true", help="print the summary as one JSON object")
     p.set_defaults(func=cmd_run)
 
@@ -49,6 +56,8 @@ def run_overrides(args: argparse.Namespace) -> list[str]:
         overrides.append("sim.time_base=lockstep")
     if args.no_approach:
         overrides.append(NO_APPROACH_OVERRIDE)
+    if getattr(args, "live", False):
+        overrides.append(LIVE_OVERRIDE)
     return overrides
 
 
@@ -65,6 +74,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     from sepa.summary import format_text
 
     loaded = load_config(args.config, overrides)
+    announce_live(loaded.config.live)
     result = run_task(loaded, log_path=args.log, duration_s=args.duration, install_sigint=True)
     for w in result.warnings:
         print(f"warning: {w}", file=sys.stderr)
@@ -73,3 +83,21 @@ def cmd_run(args: argparse.Namespace) -> int:
     else:
         print(format_text(result.summary))
     return 1 if result.summary["state"] == "faulted" else 0
+
+
+def announce_live(live) -> None:
+    """With ``[live] enabled``: refuse now if its port cannot be bound, else say where to connect."""
+    if not live.enabled:
+        return
+    from sepa.errors import SepaError
+    from sepa.live import LiveError, check_port
+
+    try:
+        check_port(live.host, live.port)
+    except LiveError as exc:
+        raise SepaError(str(exc)) from None
+    host = f"[{live.host}]" if ":" in live.host else live.host
+    print(
+        f"live telemetry (read-only, {live.rate_hz:g} Hz): connect Foxglove to ws://{host}:{live.port}",
+        file=sys.stderr,
+    )

@@ -40,6 +40,11 @@ def register(sub: argparse._SubParsersAction) -> None:
     add_config(p)
     add_set(p, help="override a config key by its dotted path (repeatable)")
     p.add_argument(
+        "--live",
+        action="store_true",
+        help="serve live telemetry for Foxglove on ws://live.host:live.port (default 127.0.0.1:8765, read-only)",
+    )
+    p.add_argument(
         "--foreground",
         action="store_true",
         help="run in this process (systemd: Type=notify; SIGTERM is a controlled stop)",
@@ -48,6 +53,10 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def cmd_start(args) -> int:
+    if getattr(args, "live", False):
+        from sepa.cli.run import LIVE_OVERRIDE
+
+        args.overrides = [*args.overrides, LIVE_OVERRIDE]
     if args.foreground:  # this process runs the loop: its log's writer starts while it imports
         from sepa.recorder.spawn import prestart_writer
 
@@ -128,6 +137,7 @@ def _start_background(args, loaded) -> int:
         print(
             f"sepa daemon started: pid {info['pid']}, state {info['state']} (arm it with: sepa send "
             f"--socket {info['socket']} arm)\n  socket {info['socket']}\n  log {info['log']}\n  output {out_path}"
+            + (f"\n  live {info['live']} (read-only, for Foxglove)" if info.get("live") else "")
         )
         return 0
     _, _, rest = line.partition(" ")

@@ -4,7 +4,8 @@ Started for a :class:`sepa.recorder.recorder.Recorder` by :mod:`sepa.recorder.sp
 ``python -m sepa.recorder.writer CTL_FD RESULT_FD`` (a fresh interpreter: nothing is forked from a
 process that may hold threads, and the caller's ``__main__`` is not re-imported), possibly before
 the recorder exists (it waits for its configuration line). Stdlib + ``mcap`` only, so it starts in
-about 70 ms.
+about 70 ms; a run with ``[live] enabled`` also serves live telemetry from here (:mod:`sepa.live`,
+which imports ``foxglove`` and ``numpy`` only then).
 
 Protocol
   * CTL_FD (read end of a pipe whose write end only the control process holds): first one JSON
@@ -42,6 +43,7 @@ from mcap.opcode import Opcode
 from mcap.records import Channel, DataEnd, Footer, Message, Schema
 from mcap.writer import CompressionType, IndexType, Writer
 
+from sepa.live import LiveError, start_for_writer
 from sepa.recorder import ring
 from sepa.recorder.channels import (
     CYCLE_TOPIC,
@@ -213,10 +215,16 @@ class WriterSession:
         self.last_free_check = -1e9
         self.event_seq = 0
         self.end_reason = ""
+        #: the live telemetry server (sepa.live) when the run has [live] enabled, else None
+        self.live = None
 
     # -- parts ---------------------------------------------------------------------------------
 
     def open_first_part(self) -> None:
+        try:
+            self.live = start_for_writer(self.cfg)  # before any file exists: a refused port leaves nothing
+        except LiveError as exc:
+            raise StartError(str(exc)) from None
         free = self._free_bytes()
         if free is not None and free < self.params["min_free_bytes"]:
             raise StartError(
@@ -547,6 +555,8 @@ class WriterSession:
             off = base + (seq % cap) * size
             data = mm[off : off + size]
             write(data, t_s_of(data, ring.RECORD_T_S_OFFSET)[0], cycle_of(data, ring.RECORD_CYCLE_OFFSET)[0])
+        if self.live is not None:  # before the tail moves: the slots are still ours
+            self.live.publish_ring(mm, self.layout, tail, n)
         self.cyc_tail = tail + n
         ring.U64.pack_into(mm, ring.OFF_CYC_TAIL, self.cyc_tail)
         return n
@@ -566,6 +576,8 @@ class WriterSession:
             length, kind, t_s = hdr.unpack_from(mm, off)
             payload = mm[off + hdr.size : off + hdr.size + length]
             self._write_message(kind, t_s, payload)
+            if self.live is not None:
+                self.live.publish_message(kind, t_s, payload)
         self.msg_tail = tail + n
         ring.U64.pack_into(mm, ring.OFF_MSG_TAIL, self.msg_tail)
         return n
@@ -607,6 +619,8 @@ class WriterSession:
             )
             self.reported_msg_dropped = mdropped
             self.last_drop_event = now
+        if self.live is not None:
+            self.live.tick(now)
         self.publish_stats()
 
     def publish_stats(self) -> None:
@@ -661,8 +675,15 @@ class WriterSession:
         if not self.stopped:
             if self._finish_part():
                 self.on_chunk_written()  # finish() wrote the last chunk
+        self.close_live()
         self.publish_stats()
         ring.write_u64(self.mm, ring.OFF_WRITER_STATE, ring.WRITER_FINISHED)
+
+    def close_live(self) -> None:
+        """Stop the live server (after the log is complete); its errors join the result's."""
+        if self.live is not None:
+            live, self.live = self.live, None
+            self.errors.extend(live.close())
 
     def result(self) -> dict:
         return {
@@ -747,6 +768,7 @@ def main(argv: list[str]) -> int:
 
         session.errors.append(f"writer failed: {type(exc).__name__}: {exc}\n{traceback.format_exc()}")
         session._abort_part()
+        session.close_live()
     _send(res_fd, session.result())
     return 0
 

@@ -174,6 +174,13 @@ def _run(loaded, ready: ReadyPipe) -> int:
         raise UsageError(
             "the service runs in real time: set sim.time_base = 'realtime' (lockstep time is for `sepa run --lockstep`)"
         )
+    if cfg.live.enabled:  # refused before anything starts when its port is taken
+        from sepa.live import LiveError, check_port
+
+        try:
+            check_port(cfg.live.host, cfg.live.port)
+        except LiveError as exc:
+            raise SepaError(str(exc)) from None
     paths = instance_paths(cfg)
     AccessPolicy(svc)  # refuses unknown user/group names before anything starts
     notifier = Notifier.from_environment(unset=True)
@@ -255,6 +262,7 @@ def _run(loaded, ready: ReadyPipe) -> int:
                     "state": lp.state,
                     "warnings": list(rt.warnings),
                     "crash": crash,
+                    "live": _live_url(cfg.live),
                 }
             )
 
@@ -295,6 +303,14 @@ def _run(loaded, ready: ReadyPipe) -> int:
             except Exception:  # noqa: BLE001 - clean up everything we can
                 pass
         notifier.close()
+
+
+def _live_url(live) -> str | None:
+    """ws://host:port of the live telemetry server, None when live is off."""
+    if not live.enabled:
+        return None
+    host = f"[{live.host}]" if ":" in live.host else live.host
+    return f"ws://{host}:{live.port}"
 
 
 def main(argv: list[str] | None = None) -> int:
