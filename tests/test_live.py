@@ -12,8 +12,10 @@ No wall-clock time is asserted; waits have generous timeouts and only bound a ha
 from __future__ import annotations
 
 import json
+import re
 import socket
 import struct
+import subprocess
 import threading
 import time
 from collections import defaultdict
@@ -21,13 +23,14 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from _loop_helpers import REPO, sepa_command
 from websockets.sync.client import connect
 
 from sepa.config import load_config
 from sepa.live import channels
 from sepa.live.arm import link_segments
-from sepa.record_layout import CYCLE_DTYPE, CYCLE_SCHEMA_NAME
-from sepa.recorder import read_log
+from sepa.record_layout import CYCLE_DTYPE, CYCLE_FIELDS, CYCLE_SCHEMA_NAME
+from sepa.recorder import Recorder, RecorderError, read_log
 from sepa.run import build_runtime
 
 SUBPROTOCOLS = ["foxglove.sdk.v1", "foxglove.websocket.v1"]
@@ -256,3 +259,160 @@ def test_info_names_the_run_and_its_subscriber(streamed_run):
     info = client.json_messages(channels.INFO)[0]
     assert info["run_id"] == log.metadata["sepa"]["run_id"]
     assert info["clients"] == 1 and info["rate_hz"] == 50.0 and info["loop_rate_hz"] == 1000.0
+
+
+# --- read-only, and clients that misbehave -------------------------------------------------------------------
+
+
+def test_clients_cannot_publish_and_a_vanished_or_stalled_client_changes_nothing(tmp_path):
+    """A client that advertises and publishes (what a command would take), asks for parameters,
+    assets and services, one that subscribes and never reads, one that vanishes: all refused or
+    dropped by the server, and the run and its log are what they are without them."""
+    port = free_port()
+    rt = live_runtime(tmp_path, port, duration_s=0.5)
+    rt.start()
+    stalled = None
+    try:
+        good = subscribed_client(port)
+        rogue = LiveClient(f"ws://127.0.0.1:{port}")
+        command = {"id": 1, "topic": "/sepa/command", "encoding": "json", "schemaName": "cmd"}
+        rogue.ws.send(json.dumps({"op": "advertise", "channels": [command]}))
+        rogue.ws.send(struct.pack("<BI", 1, 1) + json.dumps({"op": "stop"}).encode())  # client message data
+        rogue.ws.send(json.dumps({"op": "setParameters", "parameters": [{"name": "live.rate_hz", "value": 1}]}))
+        rogue.ws.send(json.dumps({"op": "fetchAsset", "uri": "file:///etc/passwd", "requestId": 3}))
+        rogue.ws.send(struct.pack("<BIII", 2, 1, 1, 4) + b"json{}")  # a service call: there is no service
+        rogue.wait_for(lambda: len(rogue.statuses) >= 4, "four refusals")
+        stalled = LiveClient(f"ws://127.0.0.1:{port}")
+        stalled.subscribe(sorted(stalled.channels))
+        stalled._cond.acquire()  # its reader blocks: its socket fills and the server must drop for it
+        vanished = LiveClient(f"ws://127.0.0.1:{port}")
+        vanished.subscribe(sorted(vanished.channels))
+        vanished.ws.socket.close()  # gone without a close handshake
+        rt.loop.run(rt.task())
+        complete = rt.loop.counters.cycles // 20
+        good.wait_for(lambda: len(good.messages[channels.JOINTS]) >= complete, f"{complete} slots")
+    finally:
+        result = rt.finish()
+        if stalled is not None:
+            stalled._cond.release()
+    refusals = " | ".join(s["message"] for s in rogue.statuses)
+    for what in ("clientPublish", "Unknown channel ID: 1", "parameters", "assets"):
+        assert what in refusals, refusals
+    assert all(s["level"] == 2 for s in rogue.statuses)  # errors
+    log = read_log(result.parts)
+    assert result.errors == [] and result.dropped == 0 and len(log.cycles) == rt.loop.counters.cycles
+    states = [e["to"] for e in log.events if e["kind"] == "state"]
+    assert states[-1] == "completed" and "stopped" not in states  # nobody stopped it
+    assert not any("command" in e["kind"] for e in log.events)
+    assert [m["cycle"] for m in good.json_messages(channels.JOINTS)][:complete] == list(range(19, 20 * complete, 20))
+
+
+# --- refusals ---------------------------------------------------------------------------------------------
+
+
+@pytest.fixture
+def held_port():
+    """A port some other program listens on."""
+    s = socket.socket()
+    s.bind(("127.0.0.1", 0))
+    s.listen(1)
+    yield s.getsockname()[1]
+    s.close()
+
+
+def test_sepa_run_live_on_a_taken_port_is_refused_naming_live_port(tmp_path, held_port):
+    log = tmp_path / "x.mcap"
+    r = subprocess.run(
+        [
+            *sepa_command(),
+            "run",
+            "--live",
+            "--lockstep",
+            "--duration",
+            "0.1",
+            "--set",
+            f"live.port={held_port}",
+            "--log",
+            str(log),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert r.returncode == 1, (r.stdout, r.stderr)
+    assert f"live.port {held_port} on live.host 127.0.0.1" in r.stderr and "in use" in r.stderr, r.stderr
+    assert not log.exists()
+
+
+def test_the_writer_refuses_a_taken_port_before_any_log_file_exists(tmp_path, held_port):
+    """The writer's own check (the port taken between the CLI's check and the server's bind)."""
+    cfg = load_config(None, ["live.enabled=true", f"live.port={held_port}"]).config
+    rec = Recorder(cfg.recorder, tmp_path / "w.mcap", lockstep=True, metadata={"sepa.config": cfg.model_dump_json()})
+    with pytest.raises(RecorderError, match=rf"live\.port {held_port} on live\.host 127\.0\.0\.1: .*in use"):
+        rec.start()
+    assert list(tmp_path.iterdir()) == []
+
+
+# --- the layouts ------------------------------------------------------------------------------------------
+
+
+def layout_topics(path: Path) -> set[str]:
+    """Every topic a Foxglove layout names: message paths (/topic.field…), topicPath, 3D topics."""
+    doc = json.loads(path.read_text())
+    topics: set[str] = set()
+
+    def walk(node):
+        if isinstance(node, dict):
+            for key, value in node.items():
+                if key == "topics" and isinstance(value, dict):
+                    topics.update(value)
+                walk(value)
+        elif isinstance(node, list):
+            for value in node:
+                walk(value)
+        elif isinstance(node, str):
+            m = re.fullmatch(r"(/[\w/]+)(?:[.{].*)?", node)
+            if m:
+                topics.add(m.group(1))
+
+    walk(doc["configById"])
+    return topics
+
+
+@pytest.mark.parametrize("name", ["sepa-layout.json", "sepa-live-layout.json"])
+def test_each_layout_names_only_topics_the_live_server_advertises_and_a_log_has(streamed_run, name):
+    client, _, result, _ = streamed_run
+    from mcap.reader import make_reader
+
+    with open(result.parts[0], "rb") as f:
+        logged = {ch.topic for ch in make_reader(f).get_summary().channels.values()}
+    topics = layout_topics(REPO / "foxglove" / name)
+    assert topics, name
+    assert topics <= set(client.channels), topics - set(client.channels)
+    live_only = topics & set(channels.LIVE_ONLY_TOPICS)
+    assert topics - live_only <= logged, topics - live_only - logged
+    doc = json.loads((REPO / "foxglove" / name).read_text())
+    panels: list[str] = []
+
+    def leaves(node):
+        if isinstance(node, str):
+            panels.append(node)
+        else:
+            leaves(node["first"])
+            leaves(node["second"])
+
+    leaves(doc["layout"])
+    assert sorted(panels) == sorted(doc["configById"])  # every panel placed, none missing
+    fields = {name: count for name, _, count, _ in CYCLE_FIELDS}
+    for cfg in doc["configById"].values():
+        for p in [p["value"] for p in cfg.get("paths", [])] + [
+            cfg.get("xAxisPath", {}).get("value", "/sepa/cycle.t_s")
+        ]:
+            m = re.fullmatch(r"/sepa/cycle\.(\w+)(?:\[(\d+)\])?", p)
+            assert m and m.group(1) in fields, p
+            assert (m.group(2) is None) == (fields[m.group(1)] == 1), p
+    if name == "sepa-layout.json":
+        assert live_only == set()  # the log's layout opens against the live server unchanged
+    else:
+        # the live view adds only the arm (a view the log does not store); everything else is in both
+        assert live_only == {channels.ARM}
