@@ -244,3 +244,78 @@ def test_check_port_names_the_key_when_the_port_is_taken():
         with pytest.raises(LiveError, match=rf"live\.port {port} on live\.host 127\.0\.0\.1: .*in use"):
             check_port("127.0.0.1", port)
     check_port("127.0.0.1", port)  # free again
+
+
+# --- the server object in this process ----------------------------------------------------------------------
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def live_server(**live):
+    from sepa.live.params import LiveParams
+    from sepa.live.server import LiveServer
+
+    params = LiveParams(enabled=True, port=free_port(), **live)
+    server = LiveServer(params, RobotParams().build(), loop_rate_hz=1000.0, start_wall_ns=10**18)
+    server.start()
+    return server
+
+
+def ring_with(arr: np.ndarray, capacity: int, first_seq: int):
+    """A shared block laid out as the recorder's, records ``first_seq…`` placed at ``seq % capacity``."""
+    from sepa.recorder import ring
+
+    layout = ring.RingLayout(cycle_capacity=capacity, record_size=CYCLE_DTYPE.itemsize, msg_slots=4, msg_slot_bytes=64)
+    mm = bytearray(layout.total_bytes)
+    for i, rec in enumerate(arr):
+        off = layout.cycle_base + ((first_seq + i) % capacity) * layout.record_size
+        mm[off : off + layout.record_size] = rec.tobytes()
+    return mm, layout
+
+
+def test_records_across_the_end_of_the_ring_are_read_in_order():
+    server = live_server(rate_hz=500.0)  # a slot every 2 cycles
+    try:
+        arr = records(7)
+        mm, layout = ring_with(arr, capacity=8, first_seq=13)  # slots 5, 6, 7 then 0, 1, 2, 3
+        server.publish_ring(bytes(mm), layout, 13, 7)
+        assert not server.failed, server.errors
+        assert server.cycles_seen == 7 and server.slots_published == 3 and server.last_cycle == 5
+        (open_slot,) = server.decimator.flush()
+        assert int(open_slot.last["cycle"]) == 6
+    finally:
+        assert server.close() == []
+
+
+def test_a_failing_live_view_is_switched_off_and_reported_not_raised():
+    from sepa.recorder import ring
+
+    server = live_server()
+    layout = ring.RingLayout(cycle_capacity=8, record_size=100, msg_slots=4, msg_slot_bytes=64)  # not a record's size
+    mm = bytes(layout.total_bytes)
+    server.publish_ring(mm, layout, 0, 3)  # the decoder fails
+    assert server.failed and "live telemetry switched off" in server.errors[0], server.errors
+    server.publish_ring(mm, layout, 0, 3)  # a no-op from now on
+    server.publish_message(1, 0.0, b"{}")
+    server.tick(1e9)
+    assert len(server.errors) == 1
+    assert server.close() == server.errors
+
+
+def test_a_second_server_on_the_same_port_is_refused_naming_live_port():
+    from sepa.live.params import LiveParams
+    from sepa.live.server import LiveServer
+
+    first = live_server()
+    try:
+        second = LiveServer(
+            LiveParams(enabled=True, port=first.port), RobotParams().build(), loop_rate_hz=1e3, start_wall_ns=0
+        )
+        with pytest.raises(LiveError, match=rf"live\.port {first.port} on live\.host 127\.0\.0\.1: .*in use"):
+            second.start()
+    finally:
+        first.close()
