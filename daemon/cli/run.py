@@ -90,14 +90,13 @@ def announce_live(live) -> None:
     if not live.enabled:
         return
     from sepa.errors import SepaError
-    from sepa.live import LiveError, check_port
+    from sepa.live import LiveError, check_port, url
 
     try:
         check_port(live.host, live.port)
     except LiveError as exc:
         raise SepaError(str(exc)) from None
-    host = f"[{live.host}]" if ":" in live.host else live.host
     print(
-        f"live telemetry (read-only, {live.rate_hz:g} Hz): connect Foxglove to ws://{host}:{live.port}",
+        f"live telemetry (read-only, {live.rate_hz:g} Hz): connect Foxglove to {url(live.host, live.port)}",
         file=sys.stderr,
     )

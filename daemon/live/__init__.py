@@ -20,7 +20,7 @@ from __future__ import annotations
 import json
 import socket
 
-__all__ = ["LiveError", "check_port", "live_section", "start_for_writer"]
+__all__ = ["LiveError", "check_port", "live_section", "start_for_writer", "url"]
 
 
 class LiveError(Exception):
@@ -63,6 +63,11 @@ def start_for_writer(writer_config: dict):
     server = LiveServer.from_config(section, config, writer_config)
     server.start()
     return server
+
+
+def url(host: str, port: int) -> str:
+    """``ws://host:port`` (an IPv6 address in brackets): where a Foxglove client connects."""
+    return f"ws://[{host}]:{port}" if ":" in host else f"ws://{host}:{port}"
 
 
 def check_port(host: str, port: int) -> None:

@@ -148,7 +148,7 @@ INFO_SCHEMA = _object(
         "cycles_seen": _int("cycle records the writer has handed to the live server"),
         "slots_published": _int("slots published so far"),
         "last_cycle": _int("cycle index of the last slot published (0 before the first)"),
-        "clients": _int("WebSocket clients connected now"),
+        "clients": _int("WebSocket clients subscribed to at least one topic now"),
     },
 )
 

@@ -23,7 +23,7 @@ import foxglove
 from foxglove import Channel, Context, Schema
 from foxglove.websocket import ServerListener
 
-from sepa.live import LiveError, channels
+from sepa.live import LiveError, channels, url
 from sepa.live.arm import scene_update
 from sepa.live.decimate import Decimator, Slot
 from sepa.live.params import LiveParams
@@ -124,8 +124,7 @@ class LiveServer:
 
     @property
     def url(self) -> str:
-        host = self.params.host
-        return f"ws://[{host}]:{self.port}" if ":" in host else f"ws://{host}:{self.port}"
+        return url(self.params.host, self.port)
 
     @property
     def port(self) -> int:

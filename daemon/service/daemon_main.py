@@ -262,7 +262,7 @@ def _run(loaded, ready: ReadyPipe) -> int:
                     "state": lp.state,
                     "warnings": list(rt.warnings),
                     "crash": crash,
-                    "live": _live_url(cfg.live),
+                    "live": _live_url(cfg.live),  # where `sepa start` says to connect Foxglove
                 }
             )
 
@@ -309,8 +309,9 @@ def _live_url(live) -> str | None:
     """ws://host:port of the live telemetry server, None when live is off."""
     if not live.enabled:
         return None
-    host = f"[{live.host}]" if ":" in live.host else live.host
-    return f"ws://{host}:{live.port}"
+    from sepa.live import url
+
+    return url(live.host, live.port)
 
 
 def main(argv: list[str] | None = None) -> int:
