@@ -319,3 +319,20 @@ def test_a_second_server_on_the_same_port_is_refused_naming_live_port():
             second.start()
     finally:
         first.close()
+
+
+def test_the_server_speaks_foxglove_sdk_v1_and_refuses_the_older_subprotocol_alone():
+    """What a client must offer: Foxglove's apps offer both; the SDK picks foxglove.sdk.v1."""
+    from websockets.exceptions import InvalidStatus
+    from websockets.sync.client import connect
+
+    server = live_server()
+    try:
+        both = ["foxglove.websocket.v1", "foxglove.sdk.v1"]
+        with connect(server.url, subprotocols=both, proxy=None) as ws:
+            assert ws.subprotocol == "foxglove.sdk.v1"
+            assert '"op":"serverInfo"' in ws.recv(timeout=10)
+        with pytest.raises(InvalidStatus, match="400"):
+            connect(server.url, subprotocols=["foxglove.websocket.v1"], proxy=None).close()
+    finally:
+        server.close()
