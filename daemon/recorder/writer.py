@@ -507,6 +507,8 @@ class WriterSession:
             self._rotate()
 
     def _write_message(self, kind: int, t_s: float, payload: bytes) -> None:
+        if self.live is not None:  # every event and status, the recorder's own included
+            self.live.publish_message(kind, t_s, payload)
         if self.stopped:
             self.msg_discarded += 1
             return
@@ -576,8 +578,6 @@ class WriterSession:
             length, kind, t_s = hdr.unpack_from(mm, off)
             payload = mm[off + hdr.size : off + hdr.size + length]
             self._write_message(kind, t_s, payload)
-            if self.live is not None:
-                self.live.publish_message(kind, t_s, payload)
         self.msg_tail = tail + n
         ring.U64.pack_into(mm, ring.OFF_MSG_TAIL, self.msg_tail)
         return n
