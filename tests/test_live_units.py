@@ -336,3 +336,28 @@ def test_the_server_speaks_foxglove_sdk_v1_and_refuses_the_older_subprotocol_alo
             connect(server.url, subprotocols=["foxglove.websocket.v1"], proxy=None).close()
     finally:
         server.close()
+
+
+# --- what stays light ---------------------------------------------------------------------------------------
+
+
+def imported(*args: str) -> set[str]:
+    """Top-level names of every module ``python -X importtime ARGS`` imports."""
+    import subprocess
+    import sys
+
+    r = subprocess.run([sys.executable, "-X", "importtime", *args], capture_output=True, text=True, timeout=120)
+    names = set()
+    for line in r.stderr.splitlines():
+        if line.startswith("import time:") and not line.rstrip().endswith("package"):
+            names.add(line.rsplit("|", 1)[1].strip().split(".")[0])
+    return names
+
+
+def test_the_writer_and_the_client_verbs_import_no_foxglove_and_no_numpy(tmp_path):
+    writer = imported("-c", "import sepa.recorder.writer")
+    assert "sepa" in writer and not writer & {"foxglove", "numpy", "pydantic"}
+    for verb in (["status", "--json"], ["stop"], ["send", "arm"]):
+        names = imported("-m", "sepa", *verb, "--socket", str(tmp_path / "none.sock"))
+        assert "sepa" in names and "foxglove" not in names, verb
+    assert "foxglove" in imported("-c", "import sepa.live.server")  # the probe sees it where it is
