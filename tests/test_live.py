@@ -172,18 +172,23 @@ def test_server_speaks_the_foxglove_protocol_read_only(streamed_run):
     assert (cyc["encoding"], cyc["schemaEncoding"], cyc["schemaName"]) == ("cdr", "ros2msg", CYCLE_SCHEMA_NAME)
 
 
+def assert_slot_cycles(cycles: list[int], log) -> None:
+    """1 kHz decimated to 50 Hz: each slot's last cycle, 19, 39, …, through the task's 1 s and the
+    stop ramp after it. The slot still open at the end is sent as the server stops, and the SDK may
+    close the connection before it goes out: it may be missing, nothing else may."""
+    n = len(log.cycles)
+    expected = list(range(19, n, 20)) + ([n - 1] if n % 20 else [])
+    assert cycles in (expected, expected[:-1]), (cycles[-3:], expected[-3:])
+
+
 def test_joint_angles_streamed_are_those_logged_at_the_same_cycle(streamed_run):
     client, log, result, _ = streamed_run
     assert result.errors == [] and result.dropped == 0
     rows = {int(r["cycle"]): r for r in log.cycles}
     joints = client.json_messages(channels.JOINTS)
     # 1 kHz decimated to 50 Hz: each slot's last cycle, 19, 39, …; the task's 1 s and the stop ramp after it
-    n = len(log.cycles)
-    assert n > 1000
-    expected = list(range(19, n, 20)) + ([n - 1] if n % 20 else [])
-    cycles = [m["cycle"] for m in joints]
-    # the slot still open at the end is sent as the server stops: the SDK may close before it goes out
-    assert cycles in (expected, expected[:-1])
+    assert len(log.cycles) > 1000
+    assert_slot_cycles([m["cycle"] for m in joints], log)
     for m in joints:
         r = rows[m["cycle"]]
         assert m["t_s"] == float(r["t_s"])
@@ -201,7 +206,7 @@ def test_joint_angles_streamed_are_those_logged_at_the_same_cycle(streamed_run):
 def test_cycle_topic_carries_the_logged_record_bytes(streamed_run):
     client, log, *_ = streamed_run
     recs = np.frombuffer(b"".join(p for _, p in client.messages[channels.CYCLE]), dtype=CYCLE_DTYPE)
-    assert recs["cycle"].tolist() == [m["cycle"] for m in client.json_messages(channels.JOINTS)]
+    assert_slot_cycles(recs["cycle"].tolist(), log)
     logged = log.cycles[np.isin(log.cycles["cycle"], recs["cycle"])]
     for name in CYCLE_DTYPE.names[1:]:
         np.testing.assert_array_equal(recs[name], logged[name], err_msg=name)
@@ -210,6 +215,8 @@ def test_cycle_topic_carries_the_logged_record_bytes(streamed_run):
 def test_drive_state_and_timing_views_match_the_log(streamed_run):
     client, log, *_ = streamed_run
     rows = {int(r["cycle"]): r for r in log.cycles}
+    for topic in (channels.DRIVE, channels.STATE, channels.TIMING):
+        assert_slot_cycles([m["cycle"] for m in client.json_messages(topic)], log)
     for m in client.json_messages(channels.DRIVE):
         r = rows[m["cycle"]]
         for key in ("tau_ctrl_nm", "tau_motor_nm", "command_v", "card_units"):
@@ -227,14 +234,15 @@ def test_drive_state_and_timing_views_match_the_log(streamed_run):
 
 def test_arm_view_draws_the_links_at_the_logged_angles(streamed_run):
     client, log, _, rt = streamed_run
-    rows = {int(r["cycle"]): r for r in log.cycles}
-    joints = client.json_messages(channels.JOINTS)
-    scenes = client.json_messages(channels.ARM)
-    assert len(scenes) == len(joints)
+    start_ns = int(log.metadata["sepa"]["start_wall_time_ns"])
+    by_time = {start_ns + round(float(r["t_s"]) * 1e9): r for r in log.cycles}
+    scenes = [(t, json.loads(p)) for t, p in client.messages[channels.ARM]]
+    assert_slot_cycles([int(by_time[t]["cycle"]) for t, _ in scenes], log)
     model = rt.cfg.robot.build()
-    for scene, j in zip(scenes, joints):
+    for t, scene in scenes:
         arm = {e["id"]: e for e in scene["entities"]}
-        q, q_ref = rows[j["cycle"]]["q_rad"], rows[j["cycle"]]["q_ref_rad"]
+        assert arm["arm"]["timestamp"] == {"sec": t // 10**9, "nsec": t % 10**9}
+        q, q_ref = by_time[t]["q_rad"], by_time[t]["q_ref_rad"]
         for entity_id, angles in (("arm", q), ("reference", q_ref)):
             pts = arm[entity_id]["lines"][0]["points"]
             drawn = [((a["x"], a["y"]), (b["x"], b["y"])) for a, b in zip(pts[::2], pts[1::2])]
