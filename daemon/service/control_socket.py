@@ -898,61 +898,36 @@ class ControlServer:
             except OSError:
                 pass
 
+    def _answer_timeout(self, pending: Pending, message: str) -> None:
+        """Answer ``timeout`` for a command the loop has not answered; its client gets no other answer."""
+        assert pending.client is not None
+        self._respond(
+            pending.client,
+            Response(
+                ok=False, op=pending.op, id=pending.rid, error="timeout", state=self.info["state"], message=message
+            ),
+        )
+        pending.client = None
+
     def _timers(self) -> None:
         now = time.monotonic()
         p = self.in_flight
         # the loop answers a frame it took in time (applied) or late (refused as expired); only when it
         # does not answer at all does the server answer for it
+        wait = f"{self.params.loop_reply_timeout_s:g} s"
         if p is not None and now > p.deadline + LOOP_GRACE_S and p.client is not None and p.client.busy:
-            self._respond(
-                p.client,
-                Response(
-                    ok=False,
-                    op=p.op,
-                    id=p.rid,
-                    error="timeout",
-                    state=self.info["state"],
-                    message=(
-                        f"the control loop did not answer {p.op} within "
-                        f"{self.params.loop_reply_timeout_s:g} s (it may be stuck "
-                        "or stopping); it refuses the command if it takes it "
-                        "after that"
-                    ),
-                ),
+            self._answer_timeout(
+                p,
+                f"the control loop did not answer {p.op} within {wait} (it may be stuck or stopping); "
+                "it refuses the command if it takes it after that",
             )
-            p.client = None
         for q in list(self.queue):
             if q.client is not None and now > q.deadline and q.client.busy:
                 if q.op == "estop":  # an e-stop stays queued for the loop, however late
-                    self._respond(
-                        q.client,
-                        Response(
-                            ok=False,
-                            op=q.op,
-                            id=q.rid,
-                            error="timeout",
-                            state=self.info["state"],
-                            message=(
-                                "the control loop did not take the estop within "
-                                f"{self.params.loop_reply_timeout_s:g} s; it stays queued"
-                            ),
-                        ),
-                    )
-                    q.client = None
+                    self._answer_timeout(q, f"the control loop did not take the estop within {wait}; it stays queued")
                     continue
                 self.queue.remove(q)
-                self._respond(
-                    q.client,
-                    Response(
-                        ok=False,
-                        op=q.op,
-                        id=q.rid,
-                        error="timeout",
-                        state=self.info["state"],
-                        message=f"{q.op} waited {self.params.loop_reply_timeout_s:g} s for "
-                        "the control loop: not applied",
-                    ),
-                )
+                self._answer_timeout(q, f"{q.op} waited {wait} for the control loop: not applied")
         for future, pending, req in list(self.planning):
             if now > pending.deadline and not pending.cancelled:
                 self.planning.remove((future, pending, req))
