@@ -3,11 +3,13 @@
 Keys (``sepa run --json``)::
 
     {"log", "log_parts", "state", "cycles", "rate_hz", "trips": [{"t_s", "guard", "reason"}],
+     "controllers": [{"controller", "from_s", "to_s", "switch_t_s"}],
+     "untracked": [{"state", "from_s", "to_s", "cycles"}],
      "joints": [{"rms_error_rad", "max_error_rad"}] * 2,
      "approach": null | {"duration_s", "start_error_rad": [,], "max_error_rad": [,], "cycles"},
      "steps": [{"t_s", "size_rad": [,], "overshoot_pct": [,], "settling_time_s": [,]}],
      "loop": {"period_p50_us", "period_p99_us", "latency_p50_us", "latency_p99_us",
-              "latency_max_us", "compute_p50_us", "compute_p99_us", "late_cycles"},
+              "latency_max_us", "compute_p50_us", "compute_p99_us", "late_cycles", "missed_deadlines"},
      "recorder": {"records", "dropped"}}
 
 Errors are reference minus measured potentiometer angle over the tracking phase; an approach
@@ -15,6 +17,16 @@ move that brought the arm to the reference's start first is left out of them and
 overshoot is the excursion past the target as a percentage of that joint's step (0 when there is
 none, null for a joint whose step is zero); the settling time runs from the step to the last
 entry into ±2 % of the step around the target (null if it never settles before the next step).
+
+Controllers: the law of each segment of the run, loop time s, from the controller the run started
+with and each ``controller`` event (a switch, ``sepa send switch``); ``switch_t_s`` is null for the
+first. Untracked: the spans of consecutive cycles the error figures leave out (not tracking, or an
+approach move), each with its state name ("approach" for an approach move) and the loop times of
+its first and last cycle, s.
+
+Loop timing: a *late cycle* is a cycle that started after one or more deadlines had passed
+(``missed_deadlines`` > 0 in its record); *deadlines missed* counts those deadlines, periods
+skipped in all — one late cycle can skip several, so deadlines missed ≥ late cycles.
 """
 
 from __future__ import annotations
@@ -47,19 +59,50 @@ def loop_timing(cycles: np.ndarray) -> dict:
         "compute_p50_us": _pct(comp, 50),
         "compute_p99_us": _pct(comp, 99),
         "late_cycles": int(np.count_nonzero(cycles["missed_deadlines"])),
+        "missed_deadlines": int(np.sum(cycles["missed_deadlines"], dtype=np.uint64)),
     }
 
 
-def approach_windows(events: list[dict]) -> list[tuple[float, float]]:
+#: how the two timing counts are worded wherever they are printed (one definition, one word each)
+LATE_CYCLES_TEXT = "late cycles {late} (started after a missed deadline); deadlines missed {missed} (periods skipped)"
+
+
+def late_text(loop: dict) -> str:
+    """The late-cycle and missed-deadline counts of a ``loop`` dict, in the one wording."""
+    return LATE_CYCLES_TEXT.format(late=loop["late_cycles"], missed=loop.get("missed_deadlines", "?"))
+
+
+def approach_windows(events: list[dict], period_s: float = 0.0) -> list[tuple[float, float]]:
     """Loop-time windows [start, end) of the approach moves, s: from each ``motion`` event of phase
-    ``approach`` to the next ``motion`` event (or the end of the log)."""
+    ``approach`` to the next ``motion`` event (or the end of the log). The service logs no
+    approach event, only the ``motion`` event noted ``approach complete`` when the reference takes
+    over: its approach ran from the last change to ``tracking`` before it to one period
+    (``period_s``) after it (the reference's first cycle)."""
     motions = [e for e in events if e.get("kind") == "motion" and "t0_s" in e]
     out = []
     for k, e in enumerate(motions):
         if e.get("phase") == "approach":
             end = float(motions[k + 1]["t0_s"]) if k + 1 < len(motions) else math.inf
             out.append((float(e["t0_s"]), end))
-    return out
+    last_tracking = None
+    for e in sorted(events, key=lambda e: float(e.get("t_s", 0.0))):
+        if e.get("kind") == "state" and e.get("to") == "tracking":
+            last_tracking = float(e["t_s"])
+        elif (
+            e.get("kind") == "motion"
+            and "t0_s" not in e
+            and e.get("note") == "approach complete"
+            and last_tracking is not None
+        ):
+            out.append((last_tracking, float(e["t_s"]) + period_s))
+            last_tracking = None
+    return sorted(out)
+
+
+def _period_of(cycles: np.ndarray) -> float:
+    """The cycles' period, s (median of the first steps; 0 for fewer than two cycles)."""
+    t = cycles["t_s"]
+    return float(np.median(np.diff(t[:200]))) if len(t) > 1 else 0.0
 
 
 def in_windows(t: np.ndarray, windows: list[tuple[float, float]]) -> np.ndarray:
@@ -72,15 +115,15 @@ def in_windows(t: np.ndarray, windows: list[tuple[float, float]]) -> np.ndarray:
 def approach_report(cycles: np.ndarray, events: list[dict]) -> dict | None:
     """The approach that preceded the trajectory (None when there was none): its duration, the
     error it started from and the largest error while it ran, rad per joint."""
-    windows = approach_windows(events)
+    windows = approach_windows(events, _period_of(cycles))
     if not windows:
         return None
     start = next((e for e in events if e.get("kind") == "start_check"), None)
     sel = cycles[in_windows(cycles["t_s"], windows) & (cycles["state"] == STATE_CODES["tracking"])]
     e = np.abs(sel["error_rad"]) if len(sel) else np.zeros((0, 2))
-    first = next(ev for ev in events if ev.get("kind") == "motion" and ev.get("phase") == "approach")
+    first = next((ev for ev in events if ev.get("kind") == "motion" and ev.get("phase") == "approach"), None)
     return {
-        "duration_s": float(first.get("duration_s", 0.0)),
+        "duration_s": float(first.get("duration_s", 0.0)) if first else windows[0][1] - windows[0][0],
         "start_error_rad": [float(x) for x in start["error_rad"]] if start else None,
         "max_error_rad": [float(e[:, 0].max()), float(e[:, 1].max())] if len(e) else [0.0, 0.0],
         "cycles": int(len(sel)),
@@ -92,8 +135,117 @@ def tracked_mask(cycles: np.ndarray, events: list[dict] | None = None) -> np.nda
     motion segments) left out — they are reported beside (approach_report)."""
     mask = cycles["state"] == STATE_CODES["tracking"]
     if events:
-        mask &= ~in_windows(cycles["t_s"], approach_windows(events))
+        mask &= ~in_windows(cycles["t_s"], approach_windows(events, _period_of(cycles)))
     return mask
+
+
+#: label of the tracking cycles of an approach move in :func:`untracked_spans`
+APPROACH = "approach"
+_APPROACH_CODE = 1 << 16  # outside every state code
+
+
+def untracked_spans(cycles: np.ndarray, events: list[dict] | None = None) -> list[dict]:
+    """The runs of consecutive cycles :func:`tracked_mask` leaves out, one per state:
+    [{"state", "from_s", "to_s", "cycles"}] — the state's name (``"approach"`` for an approach
+    move's tracking cycles) and the loop times of the run's first and last cycle, s."""
+    if not len(cycles):
+        return []
+    state = cycles["state"].astype(np.int64)
+    tracked = tracked_mask(cycles, events)
+    label = np.where(state == STATE_CODES["tracking"], _APPROACH_CODE, state)
+    label = np.where(tracked, -1, label)
+    change = np.nonzero(label[1:] != label[:-1])[0] + 1
+    starts = np.r_[0, change]
+    ends = np.r_[change, len(label)]
+    t = cycles["t_s"]
+    out = []
+    for a, b in zip(starts.tolist(), ends.tolist()):
+        code = int(label[a])
+        if code == -1:
+            continue
+        name = APPROACH if code == _APPROACH_CODE else STATE_NAMES.get(code, f"state {code}")
+        out.append({"state": name, "from_s": float(t[a]), "to_s": float(t[b - 1]), "cycles": int(b - a)})
+    return out
+
+
+def span_mask(t: np.ndarray, spans: Sequence[dict]) -> np.ndarray:
+    """True for the times ``t`` (s) inside one of ``spans`` (:func:`untracked_spans`: first and
+    last cycle both in). ``~span_mask(cycles["t_s"], untracked_spans(cycles, events))`` is
+    :func:`tracked_mask`."""
+    mask = np.zeros(len(t), dtype=bool)
+    if not spans:
+        return mask
+    lo = np.array([s["from_s"] for s in spans]) - 1e-9
+    hi = np.array([s["to_s"] for s in spans]) + 1e-9
+    order = np.argsort(lo)
+    lo, hi = lo[order], hi[order]
+    k = np.searchsorted(lo, t, side="right") - 1  # the last span starting at or before each t
+    ok = k >= 0
+    mask[ok] = t[ok] <= hi[k[ok]]
+    return mask
+
+
+def spans_text(spans: Sequence[dict], limit: int = 8) -> str:
+    """``faulted 12.40–24.40 s, approach 30.00–32.00 s`` (the first ``limit``; then how many more)."""
+    parts = [f"{s['state']} {s['from_s']:.2f}–{s['to_s']:.2f} s" for s in spans[:limit]]
+    if len(spans) > limit:
+        parts.append(f"… {len(spans) - limit} more")
+    return ", ".join(parts)
+
+
+def first_controller(log) -> str | None:
+    """The controller the run started with: the logged configuration's, else the ``sepa``
+    metadata's, else the first switch's ``from`` (None when nothing says)."""
+    meta = getattr(log, "metadata", {}) or {}
+    name = (meta.get("sepa") or {}).get("controller")
+    if not name:
+        raw = (meta.get("sepa.config") or {}).get("json")
+        if raw:
+            try:
+                import json
+
+                name = (json.loads(raw).get("controller") or {}).get("name")
+            except (ValueError, AttributeError):
+                name = None
+    return name or None
+
+
+def controller_segments(
+    cycles: np.ndarray,
+    events: Sequence[dict],
+    first: str | None,
+    t_from: float | None = None,
+    t_to: float | None = None,
+) -> list[dict]:
+    """The controller of each segment of the cycles' time span (or [t_from, t_to], s):
+    [{"controller", "from_s", "to_s", "switch_t_s"}]. ``first`` is the controller the run
+    started with; each ``controller`` event (kind "controller", keys from/to) starts a segment
+    (``switch_t_s`` its time; None for the first segment). A switch before the window sets the
+    window's first controller. [] for a window with no cycles."""
+    t = cycles["t_s"]
+    if not len(t):
+        return []
+    lo = float(t[0]) if t_from is None else max(float(t_from), float(t[0]))
+    hi = float(t[-1]) if t_to is None else min(float(t_to), float(t[-1]))
+    switches = sorted((float(e.get("t_s", 0.0)), e) for e in events if e.get("kind") == "controller" and e.get("to"))
+    name = first or (str(switches[0][1].get("from")) if switches and switches[0][1].get("from") else "?")
+    segs = [{"controller": name, "from_s": lo, "to_s": hi, "switch_t_s": None}]
+    for ts, e in switches:
+        if ts <= lo:
+            segs[0]["controller"] = str(e["to"])
+        elif ts <= hi:
+            segs[-1]["to_s"] = ts
+            segs.append({"controller": str(e["to"]), "from_s": ts, "to_s": hi, "switch_t_s": ts})
+    return segs
+
+
+def segments_text(segments: Sequence[dict]) -> str:
+    """``0.00–12.40 s computed-torque, 12.40–30.00 s sliding-mode (switch at 12.40 s)``."""
+    body = ", ".join(f"{s['from_s']:.2f}–{s['to_s']:.2f} s {s['controller']}" for s in segments)
+    sw = [f"{s['switch_t_s']:.2f} s" for s in segments if s["switch_t_s"] is not None]
+    if sw:
+        body += f" ({'switch' if len(sw) == 1 else 'switches'} at {', '.join(sw)})"
+    return body
 
 
 def error_figures(error_rad: np.ndarray) -> list[dict]:
@@ -185,6 +337,57 @@ def final_state(cycles: np.ndarray, events: list[dict], truncated: bool = False)
     return f"ended while {last}" if last else "stopped"
 
 
+#: event text at most this long, characters (the full event stays in the log)
+EVENT_TEXT_MAX = 160
+
+
+def _value_text(v) -> str:
+    if isinstance(v, float):
+        return f"{v:.4g}"
+    if isinstance(v, (list, tuple)):
+        return "(" + ", ".join(_value_text(x) for x in v[:6]) + (", …" if len(v) > 6 else "") + ")"
+    if isinstance(v, dict):
+        return (
+            "{"
+            + ", ".join(f"{k} {_value_text(x)}" for k, x in list(v.items())[:4])
+            + (", …" if len(v) > 4 else "")
+            + "}"
+        )
+    return str(v)
+
+
+def event_text(e: dict) -> str:
+    """One readable line for an event (plain text, never escaped JSON; at most EVENT_TEXT_MAX
+    characters): the state change, the trip, the command and its answer, the switch, the motion,
+    a message; other events as ``key value`` pairs."""
+    kind = e.get("kind", "")
+    if kind == "state":
+        reason = e.get("reason")
+        text = f"{e.get('from', '?')} → {e.get('to', '?')}" + (f" ({reason})" if reason else "")
+    elif kind == "trip":
+        text = f"{e.get('guard', '?')}: {e.get('reason', '')}"
+    elif kind == "controller":
+        text = f"controller {e.get('from', '?')} → {e.get('to', '?')}" + (f" by {e['by']}" if e.get("by") else "")
+    elif kind == "command":
+        who = e.get("user") or (f"uid {e['uid']}" if "uid" in e else "")
+        args = e.get("args") or {}
+        text = (
+            f"{e.get('op', '?')}"
+            + (f" {_value_text(args)}" if args else "")
+            + (f" by {who}" if who else "")
+            + (f": {e['result']}" if e.get("result") else "")
+            + (f" — {e['message']}" if e.get("message") else "")
+        )
+    elif kind == "motion":
+        text = f"{e.get('phase', '?')}: {e.get('name', '')}" + (f" ({e['note']})" if e.get("note") else "")
+    elif "message" in e:
+        text = str(e["message"])
+    else:
+        rest = {k: v for k, v in e.items() if k not in ("t_s", "kind")}
+        text = ", ".join(f"{k} {_value_text(v)}" for k, v in rest.items())
+    return text if len(text) <= EVENT_TEXT_MAX else text[: EVENT_TEXT_MAX - 1] + "…"
+
+
 def trips(events: list[dict]) -> list[dict]:
     return [
         {"t_s": float(e["t_s"]), "guard": e["guard"], "reason": e["reason"]} for e in events if e.get("kind") == "trip"
@@ -201,6 +404,8 @@ def summarize(log, parts: list[str], rate_hz: float, steps, q_start, dropped: in
         "cycles": int(len(cycles)),
         "rate_hz": float(rate_hz),
         "trips": trips(log.events),
+        "controllers": controller_segments(cycles, log.events, first_controller(log)),
+        "untracked": untracked_spans(cycles, log.events),
         "joints": joint_errors(cycles, log.events),
         "approach": approach_report(cycles, log.events),
         "steps": step_metrics(cycles, steps, q_start) if steps else [],
@@ -217,6 +422,10 @@ def format_text(summary: dict) -> str:
         + (f"  (+{len(summary['log_parts']) - 1} parts)" if len(summary["log_parts"]) > 1 else ""),
         f"state:    {summary['state']}   cycles: {summary['cycles']} at {summary['rate_hz']:g} Hz",
     ]
+    if summary.get("controllers"):
+        lines.append(f"control:  {segments_text(summary['controllers'])}")
+    if summary.get("untracked"):
+        lines.append(f"untracked: {spans_text(summary['untracked'])} (not in the tracking figures)")
     ap = summary.get("approach")
     if ap:
         se = ap["start_error_rad"] or [math.nan, math.nan]
@@ -241,8 +450,9 @@ def format_text(summary: dict) -> str:
     lines.append(
         f"loop:     period p50 {lo['period_p50_us']:.0f} µs p99 {lo['period_p99_us']:.0f} µs; latency p50 "
         f"{lo['latency_p50_us']:.0f} µs p99 {lo['latency_p99_us']:.0f} µs max {lo['latency_max_us']:.0f} µs; "
-        f"compute p50 {lo['compute_p50_us']:.0f} µs p99 {lo['compute_p99_us']:.0f} µs; late cycles {lo['late_cycles']}"
+        f"compute p50 {lo['compute_p50_us']:.0f} µs p99 {lo['compute_p99_us']:.0f} µs"
     )
+    lines.append(f"timing:   {late_text(lo)}")
     rec = summary["recorder"]
     lines.append(f"recorder: {rec['records']} records, {rec['dropped']} dropped")
     for t in summary["trips"]:

@@ -22,6 +22,8 @@ SUMMARY_KEYS = {
     "cycles",
     "rate_hz",
     "trips",
+    "controllers",
+    "untracked",
     "joints",
     "steps",
     "approach",
@@ -37,6 +39,7 @@ LOOP_KEYS = {
     "compute_p50_us",
     "compute_p99_us",
     "late_cycles",
+    "missed_deadlines",
 }
 RECORDER_KEYS = {"records", "dropped"}
 

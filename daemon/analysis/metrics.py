@@ -18,7 +18,6 @@ that set point, the set point before it the previous one. Overshoot and 2 % sett
 
 from __future__ import annotations
 
-import json
 import math
 from typing import Sequence
 
@@ -297,8 +296,7 @@ def _event_text(e: dict) -> str:
         return f"{e.get('from', '?')} → {e.get('to', '?')}" + (f" ({reason})" if reason else "")
     if kind == "trip":
         return f"{e.get('guard', '?')}: {e.get('reason', '')}"
-    rest = {k: v for k, v in e.items() if k not in ("t_s", "kind")}
-    return json.dumps(rest, default=str)[:300]
+    return run_summary.event_text(e)
 
 
 def timeline(events: list[dict], t_from: float | None = None, t_to: float | None = None) -> list[dict]:
@@ -461,6 +459,8 @@ def analyze(
         out["controller"] = (
             config.controller.name if config is not None else log.metadata.get("sepa", {}).get("controller")
         )
+        out["controllers"] = run_summary.controller_segments(cyc, log.events, out["controller"], t_from, t_to)
+        out["untracked"] = run_summary.untracked_spans(cyc, log.events)
         out["warnings"] = list(log.warnings)
         bar.advance()
     return out
@@ -472,8 +472,7 @@ def format_text(result: dict) -> str:
     w = result["window"]
     if w["t_first_s"] is not None:
         lines.append(
-            f"window:   {w['t_first_s']:.3f} … {w['t_last_s']:.3f} s ({result['cycles']} of "
-            f"{w['log_cycles']} cycles)" + (f", controller {result['controller']}" if result.get("controller") else "")
+            f"window:   {w['t_first_s']:.3f} … {w['t_last_s']:.3f} s ({result['cycles']} of {w['log_cycles']} cycles)"
         )
     for i, j in enumerate(result["joints"], 1):
         lines.append(
@@ -492,8 +491,7 @@ def format_text(result: dict) -> str:
     lo = result["loop"]
     lines.append(
         f"timing:   period {lo['period_min_us']:.0f} … {lo['period_max_us']:.0f} µs, compute max "
-        f"{lo['compute_max_us']:.0f} µs, driver p50 {lo['driver_p50_us']:.0f} µs, missed deadlines "
-        f"{lo['missed_deadlines']}"
+        f"{lo['compute_max_us']:.0f} µs, driver p50 {lo['driver_p50_us']:.0f} µs"
     )
     rec = result["recorder"]
     if rec.get("damaged"):

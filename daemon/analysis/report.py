@@ -15,16 +15,31 @@ from typing import Callable, Sequence
 
 import numpy as np
 
+from sepa.summary import late_text, segments_text, spans_text
+
 from . import plots
 
 #: (id, caption) of the figures of a run report, in order
 RUN_FIGURES = (
-    ("tracking", "Joint angles (potentiometer) against the reference; steps green, events marked"),
-    ("errors", "Tracking errors e = θd − θ with their RMS band"),
+    (
+        "tracking",
+        "Joint angles (potentiometer) against the reference; steps green; shaded: not tracked (by state); "
+        "numbers: the events of the table below the figures",
+    ),
+    (
+        "errors",
+        "Tracking errors e = θd − θ with their RMS band, over the cycles the tables use; the spans not tracked "
+        "(faulted, stopping, idle, approach …) shaded with their state instead of drawn as error",
+    ),
     ("commands", "Controller torques and amplifier commands; saturated spans shaded, dashed: amplifier limits"),
-    ("phase-planes", "Phase planes: error against error rate over the tracking phase"),
-    ("timing", "Loop timing: period, latency and compute-time histograms"),
-    ("events", "Daemon state, guard trips and saturation with every event on the time axis"),
+    (
+        "phase-planes",
+        "Phase planes: error against error rate over the tracked cycles; the error rate from the loop's "
+        f"filtered speeds, both zero-phase smoothed ({plots.PHASE_CUTOFF_HZ:g} Hz 2nd-order Butterworth low-pass "
+        "run forward and backward, scipy.signal.sosfiltfilt)",
+    ),
+    ("timing", "Loop timing: period, latency and compute-time histograms (every cycle counted)"),
+    ("events", "Daemon state to the run's end state, guard trips and saturation; every event a numbered marker"),
 )
 
 _CSS = """
@@ -96,19 +111,25 @@ def warnings_html(warnings: Sequence[str]) -> str:
     return '<div class="warn"><b>Warnings</b><ul>' + "".join(f"<li>{_esc(w)}</li>" for w in warnings) + "</ul></div>"
 
 
-def run_figures(cycles: np.ndarray, result: dict, limits_v: Sequence[float] = ()) -> dict[str, object]:
-    """The figures of :data:`RUN_FIGURES` for the analysed window, by id."""
+def run_figures_one(fig_id: str, cycles: np.ndarray, result: dict, limits_v: Sequence[float] = ()):
+    """One figure of :data:`RUN_FIGURES` for the analysed window."""
     ev = result["events"]
     n_out = len(result["outputs"])
+    spans = result.get("untracked")
     makers: dict[str, Callable[[], object]] = {
-        "tracking": lambda: plots.figure_tracking(cycles, ev, result["steps"]),
-        "errors": lambda: plots.figure_errors(cycles, ev, result["joints"]),
+        "tracking": lambda: plots.figure_tracking(cycles, ev, result["steps"], spans),
+        "errors": lambda: plots.figure_errors(cycles, ev, result["joints"], spans),
         "commands": lambda: plots.figure_commands(cycles, ev, n_out, limits_v),
-        "phase-planes": lambda: plots.figure_phase_planes(cycles),
-        "timing": lambda: plots.figure_timing(cycles, result["rate_hz"], result["loop"]["late_cycles"]),
-        "events": lambda: plots.figure_events(cycles, ev),
+        "phase-planes": lambda: plots.figure_phase_planes(cycles, spans, result["rate_hz"]),
+        "timing": lambda: plots.figure_timing(cycles, result["rate_hz"], result["loop"]),
+        "events": lambda: plots.figure_events(cycles, ev, result.get("state")),
     }
-    return {fid: makers[fid]() for fid, _ in RUN_FIGURES}
+    return makers[fig_id]()
+
+
+def run_figures(cycles: np.ndarray, result: dict, limits_v: Sequence[float] = ()) -> dict[str, object]:
+    """The figures of :data:`RUN_FIGURES` for the analysed window, by id."""
+    return {fid: run_figures_one(fid, cycles, result, limits_v) for fid, _ in RUN_FIGURES}
 
 
 def _metrics_sections(r: dict) -> list[str]:
@@ -198,7 +219,7 @@ def _metrics_sections(r: dict) -> list[str]:
             ],
         )
     )
-    body.append(f"<p>Late cycles: <b>{lo['late_cycles']}</b> ({lo['missed_deadlines']} deadlines missed).</p>")
+    body.append(f"<p>{_esc(late_text(lo).capitalize())}.</p>")
     rec = r["recorder"]
     body.append("<h2>Recorder</h2>")
     body.append(
@@ -228,14 +249,46 @@ def _metrics_sections(r: dict) -> list[str]:
             left_cols=0,
         )
     )
-    body.append("<h2>Events</h2>")
-    if r["events"]:
-        body.append(
-            table(["t, s", "kind", "what"], [[e["t_s"], e["kind"], e["text"]] for e in r["events"][:500]], left_cols=3)
-        )
-    else:
-        body.append("<p>No events in the window.</p>")
     return body
+
+
+def events_section(events: Sequence[dict], limit: int = 500) -> list[str]:
+    """The event table: the numbers are those of the figures' markers (plots.event_rows)."""
+    body = ['<h2 id="events">Events</h2>']
+    if not events:
+        return body + ["<p>No events in the window.</p>"]
+    body.append(
+        f"<p>The numbered markers on the figures' time axes (the first {plots.MAX_NUMBERED} events are numbered "
+        "there).</p>"
+    )
+    body.append(table(["#", "t, s", "kind", "what"], plots.event_rows(events, limit), left_cols=4))
+    if len(events) > limit:
+        body.append(f"<p>… {len(events) - limit} more events (<code>sepa analyze LOG</code> lists them all).</p>")
+    return body
+
+
+def segments_html(result: dict) -> str:
+    """The controller segments and the spans left out of the tracking figures, as a paragraph."""
+    out = []
+    segs = result.get("controllers") or []
+    if segs:
+        out.append(f"Controller: <b>{_esc(segments_text(segs))}</b>")
+    else:
+        out.append(f"Controller: <b>{_esc(result.get('controller') or '?')}</b>")
+    spans = result.get("untracked") or []
+    if spans:
+        out.append(
+            f"Not tracked (shaded on the figures, left out of the tracking figures): {_esc(spans_text(spans, 20))}"
+        )
+    return "<p>" + "<br>".join(out) + "</p>"
+
+
+def run_title(result: dict) -> str:
+    """The report's title: the log's name and the controller segments."""
+    name = Path(result["log"]).name if result.get("log") else "log"
+    segs = result.get("controllers") or []
+    ctrl = segments_text(segs) if segs else (result.get("controller") or "")
+    return f"sepa run report: {name}" + (f" — {ctrl}" if ctrl else "")
 
 
 def run_report(path: Path | str, cycles: np.ndarray, result: dict, limits_v: Sequence[float] = ()) -> Path:
@@ -243,20 +296,23 @@ def run_report(path: Path | str, cycles: np.ndarray, result: dict, limits_v: Seq
     same window). Returns the path."""
     path = Path(path)
     w = result["window"]
-    title = f"sepa run report: {Path(result['log']).name if result['log'] else 'log'}"
+    title = run_title(result)
     body = [
         f"<h1>{_esc(title)}</h1>",
         f"<p>Log: <code>{_esc(', '.join(result['log_parts']))}</code><br>"
-        f"Controller: <b>{_esc(result.get('controller') or '?')}</b>, {result['rate_hz']:g} Hz; final state "
+        f"{result['rate_hz']:g} Hz; final state "
         f"<b>{_esc(result['state'])}</b>; window {_fmt(w['t_first_s'])} … {_fmt(w['t_last_s'])} s, "
         f"{result['cycles']} of {w['log_cycles']} cycles.</p>",
+        segments_html(result),
         warnings_html(result["warnings"]),
     ]
-    figs = run_figures(cycles, result, limits_v)
     body += _metrics_sections(result)
     body.append("<h2>Figures</h2>")
     for fid, caption in RUN_FIGURES:
-        body.append(figure_html(fid, caption, figs[fid]))
+        fig = run_figures_one(fid, cycles, result, limits_v)
+        body.append(figure_html(fid, caption, fig))
+        fig.clear()  # its arrays are freed before the next figure is drawn
+    body += events_section(result["events"])
     body.append(
         "<h2>All metrics (JSON)</h2><details><summary>show</summary><pre>"
         + _esc(json.dumps(result, indent=1))

@@ -56,12 +56,18 @@ def cmd_analyze(args) -> int:
         print(f"report: {rep}", file=sys.stderr)
     if png is not None:
         from sepa.analysis import plots
+        from sepa.summary import segments_text
 
+        name = Path(result["log"]).name if result["log"] else "log"
+        ctrl = segments_text(result["controllers"]) if result.get("controllers") else result.get("controller") or ""
         fig = plots.figure_main(
             cyc,
             result["events"],
             len(result["outputs"]),
-            f"{Path(result['log']).name if result['log'] else 'log'}: {result.get('controller') or ''}",
+            f"{name}: {ctrl}",
+            spans=result.get("untracked"),
+            final_state=result.get("state"),
+            joints=result["joints"],
         )
         png.write_bytes(plots.png_bytes(fig))
         print(f"plot: {png}", file=sys.stderr)
