@@ -18,12 +18,13 @@ figures in the HTML report). Saturated output spans are shaded on the command pa
 from __future__ import annotations
 
 import io
-from typing import Sequence
+from typing import Sequence, Union, cast
 
 import numpy as np
 from matplotlib.backends.backend_agg import FigureCanvasAgg
+from matplotlib.collections import PolyCollection
 from matplotlib.figure import Figure
-from matplotlib.ticker import MaxNLocator
+from matplotlib.ticker import FuncFormatter, LogLocator, MaxNLocator, NullLocator
 
 from sepa import summary
 from sepa.states import STATE_CODES, STATE_NAMES
@@ -51,8 +52,58 @@ MAX_NUMBERED = 60
 MAX_EVENT_LINES = 400
 #: rows of the event table under a PNG at most
 MAX_TABLE_ROWS = 40
-#: zero-phase smoothing of the phase planes: 2nd-order Butterworth low-pass, forward and backward, Hz
-PHASE_CUTOFF_HZ = 10.0
+#: zero-phase smoothing of the phase planes: a centred moving average this long, applied twice, s
+PHASE_SMOOTHING_S = 0.05
+#: how the phase planes' smoothing is described in titles and captions
+PHASE_SMOOTHING_TEXT = (
+    f"zero-phase smoothed: centred {PHASE_SMOOTHING_S * 1000:g} ms moving average applied twice "
+    f"(−3 dB near {0.32 / PHASE_SMOOTHING_S:.0f} Hz)"
+)
+
+
+#: the cycle fields the figures read
+PLOT_FIELDS = (
+    "t_s",
+    "state",
+    "q_ref_rad",
+    "q_raw_rad",
+    "error_rad",
+    "error_rate_rad_s",
+    "tau_ctrl_nm",
+    "command_v",
+    "saturation_mask",
+    "guard_mask",
+    "period_s",
+    "latency_s",
+    "compute_s",
+)
+
+
+class Columns:
+    """The fields of a cycle array the figures read, each copied once into its own contiguous
+    array: a log's record is ~400 bytes, so every read of one field from the record array streams
+    the whole log through the cache; the figures read each field many times. Indexed like the
+    record array (``c["error_rad"][:, 0]``, ``len(c)``)."""
+
+    def __init__(self, cycles: np.ndarray, fields: Sequence[str] = PLOT_FIELDS):
+        names = cycles.dtype.names or ()
+        self._cols = {f: np.ascontiguousarray(cycles[f]) for f in fields if f in names}
+        self._n = len(cycles)
+
+    def __getitem__(self, field: str) -> np.ndarray:
+        return self._cols[field]
+
+    def __len__(self) -> int:
+        return self._n
+
+
+#: what the figure functions accept: a cycle record array or its :class:`Columns`
+Cycles = Union[np.ndarray, Columns]
+
+
+def columns(cycles: Cycles) -> Columns:
+    """``cycles`` as :class:`Columns` (as it is when it is already)."""
+    return cycles if isinstance(cycles, Columns) else Columns(cycles)
 
 
 def new_figure(width_in: float, height_in: float) -> Figure:
@@ -63,8 +114,12 @@ def new_figure(width_in: float, height_in: float) -> Figure:
 
 def png_bytes(fig: Figure, dpi: int = 100) -> bytes:
     """The figure as PNG bytes."""
+    import matplotlib
+
     buf = io.BytesIO()
-    fig.savefig(buf, format="png", dpi=dpi)
+    # long paths drawn in chunks: Agg strokes a dense self-crossing line (a phase plane) much faster so
+    with matplotlib.rc_context({"agg.path.chunksize": 2000}):
+        fig.savefig(buf, format="png", dpi=dpi)
     return buf.getvalue()
 
 
@@ -181,8 +236,22 @@ def mark_events(ax, events: Sequence[dict], numbers: bool = False) -> None:
     """A vertical line at each event's time (styles: module docstring); with ``numbers``, the
     events' numbers (:func:`event_rows`) in boxes at the top of the axis — events close together
     share a box ("3–5"), boxes that would overlap alternate between two rows."""
+    by_kind: dict[str, list[float]] = {}
     for e in events[:MAX_EVENT_LINES]:
-        ax.axvline(e["t_s"], **_event_style(e["kind"]), zorder=0.5)
+        key = e["kind"] if e["kind"] in ("trip", "state", "controller") else "other"
+        by_kind.setdefault(key, []).append(float(e["t_s"]))
+    for key, ts in by_kind.items():  # one collection per style: cheap to draw however many events
+        st = _event_style(key)
+        ax.vlines(
+            ts,
+            0,
+            1,
+            transform=ax.get_xaxis_transform(),
+            colors=st["color"],
+            lw=st["lw"],
+            linestyles=st["ls"],
+            zorder=0.5,
+        )
     if not numbers or not len(events):
         return
     x0, x1 = ax.get_xlim()
@@ -310,22 +379,32 @@ def shade_spans(ax, spans: Sequence[dict], period_s: float, t_range: float, labe
     return patches
 
 
-def shade_saturation(ax, cycles: np.ndarray, n_outputs: int) -> None:
+def shade_saturation(ax, cycles: Cycles, n_outputs: int, buckets: int = MAX_POINTS // 2) -> None:
+    """Shade where each output channel was clamped: one filled collection per channel over
+    ``buckets`` time buckets, a bucket shaded when any of its cycles saturated (none is lost)."""
     t = cycles["t_s"]
-    mask = cycles["saturation_mask"]
+    if not len(t):
+        return
+    mask = np.asarray(cycles["saturation_mask"])
+    edges = np.linspace(0, len(t), min(buckets, len(t)) + 1).astype(int)
+    x = np.r_[t[edges[:-1]], t[-1]]
     for i in range(n_outputs):
         flag = ((mask >> np.uint64(i)) & np.uint64(1)).astype(bool)
-        spans = runs_of(flag)
-        if len(spans) > 300:  # merge: one span per bucket keeps the picture honest and cheap
-            edges = np.linspace(0, len(t), 301).astype(int)
-            spans = [(a, b) for a, b in zip(edges[:-1], edges[1:]) if flag[a:b].any()]
-        for a, b in spans:
-            ax.axvspan(t[a], t[min(b, len(t) - 1)], color=CHANNEL_COLORS[i], alpha=0.15, lw=0)
+        if not flag.any():
+            continue
+        hit = np.maximum.reduceat(flag, edges[:-1])
+        verts = [[(x[a], 0.0), (x[a], 1.0), (x[b], 1.0), (x[b], 0.0)] for a, b in runs_of(hit)]
+        ax.add_collection(
+            PolyCollection(
+                verts, transform=ax.get_xaxis_transform(), facecolors=CHANNEL_COLORS[i], alpha=0.15, linewidths=0
+            ),
+            autolim=False,
+        )
 
 
-def _spans_of(cycles: np.ndarray, spans: Sequence[dict] | None) -> list[dict]:
+def _spans_of(cycles: Cycles, spans: Sequence[dict] | None) -> list[dict]:
     """The given spans, or (none given) the cycles not in the tracking state."""
-    return list(spans) if spans is not None else summary.untracked_spans(cycles)
+    return list(spans) if spans is not None else summary.untracked_spans(cast(np.ndarray, cycles))
 
 
 def _legend(ax, **kw) -> None:
@@ -349,27 +428,33 @@ def _no_data(ax, what: str = "no cycles in the window") -> None:
     ax.text(0.5, 0.5, what, transform=ax.transAxes, ha="center", va="center", color="0.5")
 
 
-def _state_strip(ax, cycles: np.ndarray, final_state: str | None, events: Sequence[dict] = (), **kw) -> None:
-    """The state per cycle as a step line, continued to the end state the run reached after its
-    last cycle (``completed``, ``stopped`` … are entered after the last recorded cycle)."""
+def _state_strip(ax, cycles: Cycles, final_state: str | None, events: Sequence[dict] = (), **kw) -> None:
+    """The state per cycle as a step line, ending in a visible step for the end state the run
+    reached (``completed``, ``stopped`` … are entered at the last recorded cycle or after it; the
+    last sample of a plain step line has no width)."""
+    codes = sorted(STATE_NAMES)
+    ax.set_yticks(codes, [STATE_NAMES[c] for c in codes], fontsize=6)
+    ax.set_ylim(-0.5, max(codes) + 0.5)
     t = cycles["t_s"]
     st = cycles["state"].astype(float)
     tt, yy = envelope(t, st)
     code = STATE_CODES.get(final_state or "")
-    if code is not None and len(t) and int(cycles["state"][-1]) != code:
-        t_end = max([float(t[-1]) + _period(t)] + [float(e["t_s"]) for e in events if e.get("kind") == "state"])
-        tt = np.r_[tt, t_end, t_end + max(_period(t), 0.01 * (t_end - float(t[0])))]
-        yy = np.r_[yy, code, code]
+    if not len(t):
+        return
+    if code is None:
+        code = int(cycles["state"][-1])
+    # the end state is entered at (or after) the last cycle: give it a visible step of its own
+    t_end = max([float(t[-1]) + _period(t)] + [float(e["t_s"]) for e in events if e.get("kind") == "state"])
+    tail = max(_period(t), 0.01 * (t_end - float(t[0])))
+    tt = np.r_[tt, t_end, t_end + tail]
+    yy = np.r_[yy, code, code]
     ax.plot(tt, yy, drawstyle="steps-post", **kw)
-    codes = sorted(STATE_NAMES)
-    ax.set_yticks(codes, [STATE_NAMES[c] for c in codes], fontsize=6)
-    ax.set_ylim(-0.5, max(codes) + 0.5)
 
 
 # --- single-run figures ---------------------------------------------------------------------------
 
 
-def _tracked(cycles: np.ndarray, spans: Sequence[dict]) -> np.ndarray:
+def _tracked(cycles: Cycles, spans: Sequence[dict]) -> np.ndarray:
     return ~summary.span_mask(cycles["t_s"], spans)
 
 
@@ -378,7 +463,7 @@ def _t_range(t: np.ndarray) -> float:
 
 
 def figure_tracking(
-    cycles: np.ndarray, events: Sequence[dict], steps: Sequence[dict] = (), spans: Sequence[dict] | None = None
+    cycles: Cycles, events: Sequence[dict], steps: Sequence[dict] = (), spans: Sequence[dict] | None = None
 ) -> Figure:
     """Joint angles (potentiometer) against the reference, one panel per joint; the spans not
     tracked shaded."""
@@ -405,7 +490,7 @@ def figure_tracking(
 
 
 def figure_errors(
-    cycles: np.ndarray, events: Sequence[dict], joints: Sequence[dict] = (), spans: Sequence[dict] | None = None
+    cycles: Cycles, events: Sequence[dict], joints: Sequence[dict] = (), spans: Sequence[dict] | None = None
 ) -> Figure:
     """Tracking errors e = θd − θ per joint with their RMS band, over the cycles the metrics use;
     the other spans shaded with their state, not drawn as error."""
@@ -435,9 +520,7 @@ def figure_errors(
     return fig
 
 
-def figure_commands(
-    cycles: np.ndarray, events: Sequence[dict], n_outputs: int, limits_v: Sequence[float] = ()
-) -> Figure:
+def figure_commands(cycles: Cycles, events: Sequence[dict], n_outputs: int, limits_v: Sequence[float] = ()) -> Figure:
     """Controller torques (generalised) and motor commands (V), saturated spans shaded."""
     fig = new_figure(10, 5.5)
     ax1, ax2 = fig.subplots(2, 1, sharex=True)
@@ -464,30 +547,41 @@ def figure_commands(
     return fig
 
 
-def smooth_zero_phase(
-    t: np.ndarray, x: np.ndarray, rate_hz: float, cutoff_hz: float = PHASE_CUTOFF_HZ
-) -> tuple[np.ndarray, np.ndarray]:
-    """x(t) (one run of consecutive cycles) low-passed without phase lag: averaged over blocks of
-    cycles down to about 20 × cutoff_hz first (block means are centred: no lag either), then a
-    2nd-order Butterworth at cutoff_hz run forward and backward (scipy.signal.sosfiltfilt).
-    Returns (t, x) at the reduced rate; a run too short to filter comes back as it is."""
-    from scipy.signal import butter, sosfiltfilt
+def centred_mean(x: np.ndarray, half: int) -> np.ndarray:
+    """The mean of x over a centred window of 2·half + 1 samples (narrower at the ends): a
+    zero-phase smoother, O(n) with one cumulative sum."""
+    n = len(x)
+    if half < 1 or n < 3:
+        return np.asarray(x, float)
+    cs = np.r_[0.0, np.cumsum(x, dtype=float)]
+    i = np.arange(n)
+    lo = np.maximum(i - half, 0)
+    hi = np.minimum(i + half + 1, n)
+    return (cs[hi] - cs[lo]) / (hi - lo)
 
-    k = max(1, int(rate_hz // (20.0 * cutoff_hz)))
+
+def smooth_zero_phase(
+    t: np.ndarray, x: np.ndarray, rate_hz: float, window_s: float = PHASE_SMOOTHING_S
+) -> tuple[np.ndarray, np.ndarray]:
+    """x(t) (one run of consecutive cycles) smoothed without phase lag: averaged over blocks of
+    cycles down to about 10 samples per ``window_s`` first, then a centred moving average over
+    ``window_s`` applied twice (a triangular window of 2 × window_s; −3 dB near 0.32/window_s Hz).
+    Returns (t, x) at the reduced rate."""
+    t = np.asarray(t, float)
+    x = np.array(x, dtype=float)  # contiguous: reducing a strided record column is slow
+    k = max(1, int(rate_hz * window_s / 10.0))
     m = len(x) // k
     if m < 2:
-        return np.asarray(t, float), np.asarray(x, float)
-    tb = np.asarray(t[: m * k], float).reshape(m, k).mean(axis=1)
-    xb = np.asarray(x[: m * k], float).reshape(m, k).mean(axis=1)
-    fs = rate_hz / k
-    if m <= 12 or cutoff_hz >= 0.5 * fs:
-        return tb, xb
-    sos = butter(2, cutoff_hz, fs=fs, output="sos")
-    return tb, sosfiltfilt(sos, xb)
+        return t, x
+    cs = np.cumsum(x[: m * k])[k - 1 :: k]  # block sums from one cumulative sum (a reshape-mean is slower)
+    xb = np.diff(cs, prepend=0.0) / k
+    tb = 0.5 * (t[0 : m * k : k] + t[k - 1 : m * k : k])
+    half = int(round(rate_hz / k * window_s / 2.0))
+    return tb, centred_mean(centred_mean(xb, half), half)
 
 
 def phase_curve(
-    cycles: np.ndarray, j: int, tracked: np.ndarray, rate_hz: float, cutoff_hz: float = PHASE_CUTOFF_HZ
+    cycles: Cycles, j: int, tracked: np.ndarray, rate_hz: float, window_s: float = PHASE_SMOOTHING_S
 ) -> tuple[np.ndarray, np.ndarray]:
     """Joint j's (e, ė) over the tracked cycles, each run of consecutive tracked cycles smoothed
     on its own (:func:`smooth_zero_phase`) and the runs joined by NaN gaps."""
@@ -495,8 +589,8 @@ def phase_curve(
     ys: list[np.ndarray] = []
     t = cycles["t_s"]
     for a, b in runs_of(tracked):
-        _, e = smooth_zero_phase(t[a:b], cycles["error_rad"][a:b, j], rate_hz, cutoff_hz)
-        _, ed = smooth_zero_phase(t[a:b], cycles["error_rate_rad_s"][a:b, j], rate_hz, cutoff_hz)
+        _, e = smooth_zero_phase(t[a:b], cycles["error_rad"][a:b, j], rate_hz, window_s)
+        _, ed = smooth_zero_phase(t[a:b], cycles["error_rate_rad_s"][a:b, j], rate_hz, window_s)
         xs += [e, np.array([np.nan])]
         ys += [ed, np.array([np.nan])]
     if not xs:
@@ -508,12 +602,10 @@ def _readable_ticks(ax) -> None:
     """At most 5 ticks per axis, in scientific notation beyond 1e-2 … 1e3 (no overlapping labels)."""
     ax.xaxis.set_major_locator(MaxNLocator(nbins=5))
     ax.yaxis.set_major_locator(MaxNLocator(nbins=6))
-    ax.ticklabel_format(style="sci", scilimits=(-2, 3), useMathText=True)
+    ax.ticklabel_format(style="sci", scilimits=(-2, 3))
 
 
-def figure_phase_planes(
-    cycles: np.ndarray, spans: Sequence[dict] | None = None, rate_hz: float | None = None
-) -> Figure:
+def figure_phase_planes(cycles: Cycles, spans: Sequence[dict] | None = None, rate_hz: float | None = None) -> Figure:
     """Error against error rate per joint over the tracked cycles (start ○, end ×), from the
     loop's filtered speeds, zero-phase smoothed (:func:`phase_curve`)."""
     fig = new_figure(10, 4.5)
@@ -525,7 +617,7 @@ def figure_phase_planes(
         e, ed = phase_curve(cycles, j, tracked, rate)
         if len(e):
             ee, eed = envelope_xy(e, ed)
-            ax.plot(ee, eed, color=JOINT_COLORS[j], lw=0.7, alpha=0.85)
+            ax.plot(ee, eed, color=JOINT_COLORS[j], lw=0.7)
             ax.plot(e[0], ed[0], "o", color="k", mfc="none", label="start")
             ax.plot(e[-1], ed[-1], "x", color="k", label="end")
             _legend(ax, fontsize=8)
@@ -538,11 +630,7 @@ def figure_phase_planes(
         ax.set_ylabel(f"ė{j + 1}, rad/s")
         ax.set_title(f"Phase plane, joint {j + 1}")
         ax.grid(alpha=0.3)
-    fig.suptitle(
-        f"Tracked cycles; ė from the loop's filtered speeds; both zero-phase smoothed ({PHASE_CUTOFF_HZ:g} Hz low-pass, "
-        "forward and backward)",
-        fontsize=9,
-    )
+    fig.suptitle(f"Tracked cycles; ė from the loop's filtered speeds; both {PHASE_SMOOTHING_TEXT}", fontsize=9)
     return fig
 
 
@@ -555,6 +643,15 @@ def hist_counts(x: np.ndarray, bins: int = 80) -> tuple[np.ndarray, np.ndarray]:
     return np.histogram(x, bins=bins, range=(lo, hi))
 
 
+def _log_counts(ax) -> None:
+    """A log count axis with a few plain tick labels (the default log ticks cost more than the plot)."""
+    ax.set_yscale("log")
+    ax.set_ylim(0.7, None)
+    ax.yaxis.set_major_locator(LogLocator(numticks=6))
+    ax.yaxis.set_minor_locator(NullLocator())
+    ax.yaxis.set_major_formatter(FuncFormatter(lambda v, _: f"{v:.0f}" if v < 1e4 else f"{v:.0e}"))
+
+
 def _hist_panel(
     ax, x_us: np.ndarray, title: str, nominal_us: float | None = None, color: str = "tab:blue", label: str | None = None
 ) -> None:
@@ -564,8 +661,7 @@ def _hist_panel(
         return
     counts, edges = hist_counts(x_us)
     ax.stairs(counts, edges, fill=True, color=color, alpha=0.75, label=label)
-    ax.set_yscale("log")
-    ax.set_ylim(0.7, None)
+    _log_counts(ax)
     if nominal_us:
         ax.axvline(nominal_us, color="k", lw=0.8, ls="--")
     ax.set_title(title, fontsize=10)
@@ -575,7 +671,7 @@ def _hist_panel(
     ax.grid(alpha=0.3)
 
 
-def figure_timing(cycles: np.ndarray, rate_hz: float, loop: dict | int) -> Figure:
+def figure_timing(cycles: Cycles, rate_hz: float, loop: dict | int) -> Figure:
     """Histograms of the loop period, the latency and the compute time (log counts). ``loop``:
     the summary's loop dict (its late cycles and deadlines missed go in the title)."""
     fig = new_figure(11, 3.8)
@@ -590,7 +686,7 @@ def figure_timing(cycles: np.ndarray, rate_hz: float, loop: dict | int) -> Figur
     return fig
 
 
-def figure_events(cycles: np.ndarray, events: Sequence[dict], final_state: str | None = None) -> Figure:
+def figure_events(cycles: Cycles, events: Sequence[dict], final_state: str | None = None) -> Figure:
     """The daemon state (to the end state the run reached) and the guard mask over time, with
     every event a numbered marker."""
     fig = new_figure(10, 3.6)
@@ -622,7 +718,7 @@ def figure_events(cycles: np.ndarray, events: Sequence[dict], final_state: str |
 
 
 def figure_main(
-    cycles: np.ndarray,
+    cycles: Cycles,
     events: Sequence[dict],
     n_outputs: int,
     title: str = "",
@@ -735,9 +831,7 @@ def figure_compare_phase(runs: Sequence[tuple[str, np.ndarray]]) -> Figure:
         ax.set_title(f"Phase planes compared, joint {j + 1}")
         ax.grid(alpha=0.3)
         _legend(ax, fontsize=7)
-    fig.suptitle(
-        f"Tracking cycles, zero-phase smoothed ({PHASE_CUTOFF_HZ:g} Hz low-pass, forward and backward)", fontsize=9
-    )
+    fig.suptitle(f"Tracked cycles, {PHASE_SMOOTHING_TEXT}", fontsize=9)
     return fig
 
 
@@ -752,7 +846,7 @@ def figure_compare_timing(runs: Sequence[tuple[str, np.ndarray]]) -> Figure:
             axes[1].stairs(*hist_counts(c["compute_s"] * 1e6), color=color, label=label)
     for ax, title in zip(axes, ("period", "compute")):
         if ax.has_data():
-            ax.set_yscale("log")
+            _log_counts(ax)
         ax.set_title(title)
         ax.set_xlabel("µs")
         ax.grid(alpha=0.3)

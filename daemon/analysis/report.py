@@ -35,8 +35,7 @@ RUN_FIGURES = (
     (
         "phase-planes",
         "Phase planes: error against error rate over the tracked cycles; the error rate from the loop's "
-        f"filtered speeds, both zero-phase smoothed ({plots.PHASE_CUTOFF_HZ:g} Hz 2nd-order Butterworth low-pass "
-        "run forward and backward, scipy.signal.sosfiltfilt)",
+        f"filtered speeds, both {plots.PHASE_SMOOTHING_TEXT}, each run of tracked cycles on its own",
     ),
     ("timing", "Loop timing: period, latency and compute-time histograms (every cycle counted)"),
     ("events", "Daemon state to the run's end state, guard trips and saturation; every event a numbered marker"),
@@ -111,8 +110,9 @@ def warnings_html(warnings: Sequence[str]) -> str:
     return '<div class="warn"><b>Warnings</b><ul>' + "".join(f"<li>{_esc(w)}</li>" for w in warnings) + "</ul></div>"
 
 
-def run_figures_one(fig_id: str, cycles: np.ndarray, result: dict, limits_v: Sequence[float] = ()):
+def run_figures_one(fig_id: str, cycles: plots.Cycles, result: dict, limits_v: Sequence[float] = ()):
     """One figure of :data:`RUN_FIGURES` for the analysed window."""
+    cycles = plots.columns(cycles)
     ev = result["events"]
     n_out = len(result["outputs"])
     spans = result.get("untracked")
@@ -129,7 +129,8 @@ def run_figures_one(fig_id: str, cycles: np.ndarray, result: dict, limits_v: Seq
 
 def run_figures(cycles: np.ndarray, result: dict, limits_v: Sequence[float] = ()) -> dict[str, object]:
     """The figures of :data:`RUN_FIGURES` for the analysed window, by id."""
-    return {fid: run_figures_one(fid, cycles, result, limits_v) for fid, _ in RUN_FIGURES}
+    cols = plots.columns(cycles)
+    return {fid: run_figures_one(fid, cols, result, limits_v) for fid, _ in RUN_FIGURES}
 
 
 def _metrics_sections(r: dict) -> list[str]:
@@ -308,8 +309,9 @@ def run_report(path: Path | str, cycles: np.ndarray, result: dict, limits_v: Seq
     ]
     body += _metrics_sections(result)
     body.append("<h2>Figures</h2>")
+    cols = plots.columns(cycles)  # each field copied once for all the figures
     for fid, caption in RUN_FIGURES:
-        fig = run_figures_one(fid, cycles, result, limits_v)
+        fig = run_figures_one(fid, cols, result, limits_v)
         body.append(figure_html(fid, caption, fig))
         fig.clear()  # its arrays are freed before the next figure is drawn
     body += events_section(result["events"])

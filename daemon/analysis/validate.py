@@ -487,10 +487,15 @@ def figure_validation(replay: Replay, result: dict):
         plots._plot(axes[0, j], t, replay.q[:, j], color="k", lw=0.8, ls="--", label="model")
         plots._plot(axes[1, j], t, cycles["qd_rad_s"][:, j], color=c, lw=1.0, label="logged (filtered)")
         plots._plot(axes[1, j], t, replay.qd[:, j], color="k", lw=0.8, ls="--", label="model")
-        plots._plot(axes[2, j], t, replay.q[:, j] - cycles["q_raw_rad"][:, j], color=c, lw=0.8, label="angle, rad")
+        plots._plot(
+            axes[2, j], t, replay.q[:, j] - cycles["q_raw_rad"][:, j], color=c, lw=0.9, label="angle Δ, rad (left)"
+        )
         axr = axes[2, j].twinx()
-        plots._plot(axr, t, replay.qd[:, j] - cycles["qd_rad_s"][:, j], color="0.4", lw=0.6, label="speed, rad/s")
+        plots._plot(
+            axr, t, replay.qd[:, j] - cycles["qd_rad_s"][:, j], color="0.55", lw=0.6, label="speed Δ, rad/s (right)"
+        )
         axr.set_ylabel("speed Δ, rad/s", fontsize=8)
+        plots.twin_legend(axes[2, j], axr, fontsize=7, loc="upper left")
         tr = result["_horizon_trace"]
         if tr["t_s"]:
             axes[3, j].plot(tr["t_s"], np.asarray(tr["speed_error_rad_s"])[:, j], ".", ms=2, color=c)
