@@ -126,7 +126,7 @@ def test_envelope_xy_keeps_the_extremes_on_both_axes():
     rng = np.random.default_rng(5)
     x, y = rng.standard_normal(200_000), rng.standard_normal(200_000)
     xx, yy = plots.envelope_xy(x, y)
-    assert len(xx) <= 4 * plots.MAX_POINTS + 4
+    assert len(xx) <= 2 * plots.MAX_POINTS + 4
     assert xx.max() == x.max() and xx.min() == x.min() and yy.max() == y.max() and yy.min() == y.min()
 
 
@@ -286,3 +286,14 @@ def test_the_validate_model_plot_second_axis_has_its_legend_and_hides_nothing(tm
         labels = [t.get_text() for t in front.get_legend().get_texts()]
         assert any("angle" in lab for lab in labels) and any("speed" in lab for lab in labels)
         assert front.get_lines() and back.get_lines()
+
+
+def test_columns_copies_every_plotted_field_exactly():
+    rng = np.random.default_rng(2)
+    c = blank_cycles(plots.Columns.BLOCK * 2 + 17, RATE)
+    for f in ("error_rad", "command_v", "q_ref_rad", "compute_s"):
+        c[f] = rng.standard_normal(c[f].shape)
+    cols = plots.columns(c)
+    assert len(cols) == len(c) and plots.columns(cols) is cols
+    for f in plots.PLOT_FIELDS:
+        assert np.array_equal(cols[f], c[f]) and cols[f].flags.c_contiguous

@@ -82,12 +82,21 @@ PLOT_FIELDS = (
 class Columns:
     """The fields of a cycle array the figures read, each copied once into its own contiguous
     array: a log's record is ~400 bytes, so every read of one field from the record array streams
-    the whole log through the cache; the figures read each field many times. Indexed like the
-    record array (``c["error_rad"][:, 0]``, ``len(c)``)."""
+    the whole log through the cache, and the figures read each field several times. Indexed like
+    the record array (``c["error_rad"][:, 0]``, ``len(c)``)."""
+
+    #: records copied per block: a block (~3 MB) stays in the cache while all its fields are copied
+    BLOCK = 8192
 
     def __init__(self, cycles: np.ndarray, fields: Sequence[str] = PLOT_FIELDS):
         names = cycles.dtype.names or ()
-        self._cols = {f: np.ascontiguousarray(cycles[f]) for f in fields if f in names}
+        fields = [f for f in fields if f in names]
+        self._cols = {f: np.empty(cycles[f].shape, cycles[f].dtype) for f in fields}
+        # block by block: the log streams through memory once instead of once per field (3-4× faster)
+        for a in range(0, len(cycles), self.BLOCK):
+            block = cycles[a : a + self.BLOCK]
+            for f in fields:
+                self._cols[f][a : a + self.BLOCK] = block[f]
         self._n = len(cycles)
 
     def __getitem__(self, field: str) -> np.ndarray:
@@ -119,7 +128,9 @@ def png_bytes(fig: Figure, dpi: int = 100) -> bytes:
     buf = io.BytesIO()
     # long paths drawn in chunks: Agg strokes a dense self-crossing line (a phase plane) much faster so
     with matplotlib.rc_context({"agg.path.chunksize": 2000}):
-        fig.savefig(buf, format="png", dpi=dpi)
+        fig.savefig(
+            buf, format="png", dpi=dpi, pil_kwargs={"compress_level": 1}
+        )  # line art: level 1 is ~15 % larger, faster
     return buf.getvalue()
 
 
@@ -159,7 +170,7 @@ def envelope(
     return t2, y2
 
 
-def envelope_xy(x: np.ndarray, y: np.ndarray, max_points: int = 4 * MAX_POINTS) -> tuple[np.ndarray, np.ndarray]:
+def envelope_xy(x: np.ndarray, y: np.ndarray, max_points: int = 2 * MAX_POINTS) -> tuple[np.ndarray, np.ndarray]:
     """A curve (x, y) reduced to at most ~max_points points, for the phase planes: each bucket of
     consecutive samples keeps the samples of its minimum and maximum x and y, in their order
     (NaN separators are kept as gaps)."""
