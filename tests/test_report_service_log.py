@@ -216,3 +216,13 @@ def test_marker_groups_join_events_closer_than_the_gap_and_keep_the_most_severe_
         (1.002, "3", "state"),
         (2.0, "4", "warning"),
     ]
+
+
+def test_compare_shows_the_switched_runs_segments_and_both_timing_counts(service_log, analysed):
+    from sepa.analysis.compare import comparison_rows
+
+    rows = dict(comparison_rows([analysed]))
+    ts = _switch_t(service_log)
+    assert rows["controller"] == [f"computed-torque → sliding-mode at {ts:.2f} s"]
+    assert rows["late cycles"] == [analysed["loop"]["late_cycles"]]
+    assert rows["deadlines missed"] == [analysed["loop"]["missed_deadlines"]]

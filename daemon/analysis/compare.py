@@ -29,6 +29,16 @@ def _step_stat(r: dict, key: str, fn) -> float | None:
     return float(fn(vals)) if vals else None
 
 
+def _controllers(r: dict) -> str | None:
+    """The run's controller, or its segments when it was switched (``pid → sliding-mode at 12.40 s``)."""
+    segs = r.get("controllers") or []
+    if len(segs) <= 1:
+        return r.get("controller") or (segs[0]["controller"] if segs else None)
+    return " → ".join(
+        s["controller"] + (f" at {s['switch_t_s']:.2f} s" if s["switch_t_s"] is not None else "") for s in segs
+    )
+
+
 def comparison_rows(results: Sequence[dict]) -> list[tuple[str, list]]:
     """(metric name with unit, value per run) rows of the comparison table."""
     rows: list[tuple[str, list]] = []
@@ -36,7 +46,7 @@ def comparison_rows(results: Sequence[dict]) -> list[tuple[str, list]]:
     def row(name, fn):
         rows.append((name, [fn(r) for r in results]))
 
-    row("controller", lambda r: r.get("controller"))
+    row("controller", _controllers)
     row("rate, Hz", lambda r: r["rate_hz"])
     row("cycles", lambda r: r["cycles"])
     row("final state", lambda r: r["state"])
@@ -52,6 +62,7 @@ def comparison_rows(results: Sequence[dict]) -> list[tuple[str, list]]:
     row("period p99, µs", lambda r: r["loop"]["period_p99_us"])
     row("compute p99, µs", lambda r: r["loop"]["compute_p99_us"])
     row("late cycles", lambda r: r["loop"]["late_cycles"])
+    row("deadlines missed", lambda r: r["loop"]["missed_deadlines"])
     row("trips", lambda r: len(r["trips"]))
     row("records dropped", lambda r: r["recorder"]["dropped"])
     row("truncated", lambda r: r["recorder"]["truncated"])
