@@ -113,8 +113,9 @@ def in_windows(t: np.ndarray, windows: list[tuple[float, float]]) -> np.ndarray:
 
 
 def approach_report(cycles: np.ndarray, events: list[dict]) -> dict | None:
-    """The approach that preceded the trajectory (None when there was none): its duration, the
-    error it started from and the largest error while it ran, rad per joint."""
+    """The approach that preceded the trajectory (None when there was none): its duration (the
+    first move's), the error it started from (the run's start check; None for the service's moves)
+    and the largest error while any approach ran, rad per joint."""
     windows = approach_windows(events, _period_of(cycles))
     if not windows:
         return None
@@ -124,7 +125,8 @@ def approach_report(cycles: np.ndarray, events: list[dict]) -> dict | None:
     first = next((ev for ev in events if ev.get("kind") == "motion" and ev.get("phase") == "approach"), None)
     return {
         "duration_s": float(first.get("duration_s", 0.0)) if first else windows[0][1] - windows[0][0],
-        "start_error_rad": [float(x) for x in start["error_rad"]] if start else None,
+        # the start check measures the run's start, not a service move's (it has no approach event)
+        "start_error_rad": [float(x) for x in start["error_rad"]] if start and first else None,
         "max_error_rad": [float(e[:, 0].max()), float(e[:, 1].max())] if len(e) else [0.0, 0.0],
         "cycles": int(len(sel)),
     }
@@ -428,9 +430,10 @@ def format_text(summary: dict) -> str:
         lines.append(f"untracked: {spans_text(summary['untracked'])} (not in the tracking figures)")
     ap = summary.get("approach")
     if ap:
-        se = ap["start_error_rad"] or [math.nan, math.nan]
+        se = ap["start_error_rad"]
+        start = f" from an error of ({se[0]:+.4f}, {se[1]:+.4f}) rad" if se else ""
         lines.append(
-            f"approach: {ap['duration_s']:.3g} s from an error of ({se[0]:+.4f}, {se[1]:+.4f}) rad; "
+            f"approach: {ap['duration_s']:.3g} s{start}; "
             f"max error on the way ({ap['max_error_rad'][0]:.5f}, {ap['max_error_rad'][1]:.5f}) rad "
             "(not in the tracking figures below)"
         )

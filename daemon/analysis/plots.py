@@ -296,7 +296,7 @@ def events_table(ax, events: Sequence[dict], max_rows: int = MAX_TABLE_ROWS) -> 
         ax.text(0.0, 1.0, "no events in the window", va="top", fontsize=8, color="0.4", transform=ax.transAxes)
         return
     two = len(rows) > max_rows // 2
-    width = 58 if two else 120
+    width = 44 if two else 110  # characters of text per row: two columns fit side by side at 6 pt
     lines = [f"{n:>3}  {t:9.3f} s  {kind[:12]:<12} {text[:width]}" for n, t, kind, text in rows]
     if len(events) > len(rows):
         lines.append(f"     … {len(events) - len(rows)} more events (sepa analyze LOG lists them all)")
@@ -309,7 +309,7 @@ def events_table(ax, events: Sequence[dict], max_rows: int = MAX_TABLE_ROWS) -> 
             va="top",
             ha="left",
             family="monospace",
-            fontsize=6.5,
+            fontsize=6,
             transform=ax.transAxes,
         )
 
@@ -494,7 +494,7 @@ def figure_tracking(
         mark_events(ax, events, numbers=j == 0)
         ax.set_ylabel(f"θ{j + 1}, rad")
         ax.grid(alpha=0.3)
-        _legend(ax, loc="lower right", fontsize=8)
+        _legend(ax, loc="upper left", bbox_to_anchor=(1.01, 1.0), fontsize=7)  # outside: never over the data
     axes[0].set_title("Joint angles against the reference (numbered: events; shaded: not tracked)")
     axes[-1].set_xlabel("t, s")
     return fig
@@ -525,7 +525,7 @@ def figure_errors(
         ax.axhline(0.0, color="k", lw=0.5)
         ax.set_ylabel(f"e{j + 1}, rad")
         ax.grid(alpha=0.3)
-        _legend(ax, loc="upper right", fontsize=8)
+        _legend(ax, loc="upper left", bbox_to_anchor=(1.01, 1.0), fontsize=7)  # outside: never over the data
     axes[0].set_title("Tracking errors (reference − measured angle) over the tracked cycles")
     axes[-1].set_xlabel("t, s")
     return fig
@@ -767,7 +767,7 @@ def figure_main(
         ax.set_ylabel(lab)
         ax.grid(alpha=0.3)
     for ax in axes[:3]:
-        _legend(ax, loc="upper right", fontsize=8, ncol=3)
+        _legend(ax, loc="upper left", bbox_to_anchor=(1.01, 1.0), fontsize=7)  # outside: never over the data
         ax.tick_params(labelbottom=False)
     axes[3].set_xlabel("t, s")
     axes[0].set_title(title or "Run overview")
