@@ -297,3 +297,13 @@ def test_columns_copies_every_plotted_field_exactly():
     assert len(cols) == len(c) and plots.columns(cols) is cols
     for f in plots.PLOT_FIELDS:
         assert np.array_equal(cols[f], c[f]) and cols[f].flags.c_contiguous
+
+
+def test_compared_errors_leave_out_each_runs_untracked_cycles(tmp_path):
+    a = _log(tmp_path, _tracked_then_stopping(), name="a.mcap")
+    b = _log(tmp_path, _tracked_then_stopping(seed=4), name="b.mcap")
+    results = [metrics.analyze(x, progress=False) for x in (a, b)]
+    fig = plots.figure_compare_tracking([("a", a.cycles), ("b", b.cycles)], [r["untracked"] for r in results])
+    for ax in fig.axes[2:]:
+        for line in ax.lines:
+            assert np.nanmin(np.asarray(line.get_ydata(), float)) > -0.0105  # not the stopping cycles' −0.022

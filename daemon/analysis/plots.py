@@ -778,8 +778,12 @@ def figure_main(
 # --- several runs -----------------------------------------------------------------------------------
 
 
-def figure_compare_tracking(runs: Sequence[tuple[str, np.ndarray]]) -> Figure:
-    """Overlaid angles (with the first run's reference) and errors of several runs, per joint."""
+def figure_compare_tracking(
+    runs: Sequence[tuple[str, np.ndarray]], spans: Sequence[Sequence[dict] | None] = ()
+) -> Figure:
+    """Overlaid angles (with the first run's reference) and errors of several runs, per joint; each
+    run's errors over its tracked cycles only (``spans``: each run's untracked spans; by state
+    when not given)."""
     fig = new_figure(11, 8)
     axes = fig.subplots(4, 1, sharex=True)
     for k, (label, c) in enumerate(runs):
@@ -787,18 +791,19 @@ def figure_compare_tracking(runs: Sequence[tuple[str, np.ndarray]]) -> Figure:
         t = c["t_s"]
         if not len(t):
             continue
+        tracked = _tracked(c, _spans_of(c, spans[k] if k < len(spans) else None))
         for j in range(2):
             if k == 0:
                 _plot(axes[j], t, c["q_ref_rad"][:, j], color="k", lw=0.9, ls="--", label="θd (first run)")
             _plot(axes[j], t, c["q_raw_rad"][:, j], color=color, lw=0.9, label=label)
-            _plot(axes[2 + j], t, c["error_rad"][:, j], color=color, lw=0.8, label=label)
+            _plot(axes[2 + j], t, c["error_rad"][:, j], valid=tracked, color=color, lw=0.8, label=label)
     for j in range(2):
         axes[j].set_ylabel(f"θ{j + 1}, rad")
         axes[2 + j].set_ylabel(f"e{j + 1}, rad")
     for ax in axes:
         ax.grid(alpha=0.3)
         _legend(ax, loc="upper right", fontsize=7)
-    axes[0].set_title("Runs compared: angles and tracking errors")
+    axes[0].set_title("Runs compared: angles, and tracking errors over each run's tracked cycles")
     axes[-1].set_xlabel("t, s")
     return fig
 

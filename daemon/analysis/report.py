@@ -346,8 +346,8 @@ def compare_report(
     body.append(
         figure_html(
             "compare-tracking",
-            "Angles (first run's reference dashed) and tracking errors",
-            plots.figure_compare_tracking(runs),
+            "Angles (first run's reference dashed) and tracking errors over each run's tracked cycles",
+            plots.figure_compare_tracking(runs, [r.get("untracked") for r in results]),
         )
     )
     body.append(figure_html("compare-commands", "Controller torques", plots.figure_compare_commands(runs)))
