@@ -113,7 +113,7 @@ def in_windows(t: np.ndarray, windows: list[tuple[float, float]]) -> np.ndarray:
 
 
 def approach_report(cycles: np.ndarray, events: list[dict]) -> dict | None:
-    """The approach that preceded the trajectory (None when there was none): its duration (the
+    """The approach that preceded the trajectory (None when there was none in ``cycles``): its duration (the
     first move's), the error it started from (the run's start check; None for the service's moves)
     and the largest error while any approach ran, rad per joint."""
     windows = approach_windows(events, _period_of(cycles))
@@ -121,13 +121,15 @@ def approach_report(cycles: np.ndarray, events: list[dict]) -> dict | None:
         return None
     start = next((e for e in events if e.get("kind") == "start_check"), None)
     sel = cycles[in_windows(cycles["t_s"], windows) & (cycles["state"] == STATE_CODES["tracking"])]
-    e = np.abs(sel["error_rad"]) if len(sel) else np.zeros((0, 2))
+    if not len(sel):  # none in these cycles (a window elsewhere): no figures that read like a perfect approach
+        return None
+    e = np.abs(sel["error_rad"])
     first = next((ev for ev in events if ev.get("kind") == "motion" and ev.get("phase") == "approach"), None)
     return {
         "duration_s": float(first.get("duration_s", 0.0)) if first else windows[0][1] - windows[0][0],
         # the start check measures the run's start, not a service move's (it has no approach event)
         "start_error_rad": [float(x) for x in start["error_rad"]] if start and first else None,
-        "max_error_rad": [float(e[:, 0].max()), float(e[:, 1].max())] if len(e) else [0.0, 0.0],
+        "max_error_rad": [float(e[:, 0].max()), float(e[:, 1].max())],
         "cycles": int(len(sel)),
     }
 

@@ -226,3 +226,10 @@ def test_compare_shows_the_switched_runs_segments_and_both_timing_counts(service
     assert rows["controller"] == [f"computed-torque → sliding-mode at {ts:.2f} s"]
     assert rows["late cycles"] == [analysed["loop"]["late_cycles"]]
     assert rows["deadlines missed"] == [analysed["loop"]["missed_deadlines"]]
+
+
+def test_a_window_without_cycles_reports_no_approach_and_no_segments(service_log):
+    r = metrics.analyze(service_log, 10.0, 20.0, progress=False)
+    assert r["cycles"] == 0 and r["approach"] is None and r["controllers"] == [] and r["untracked"] == []
+    text = metrics.format_text(r)
+    assert "approach:" not in text and "no cycles recorded" in text
