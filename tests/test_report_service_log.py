@@ -233,3 +233,12 @@ def test_a_window_without_cycles_reports_no_approach_and_no_segments(service_log
     assert r["cycles"] == 0 and r["approach"] is None and r["controllers"] == [] and r["untracked"] == []
     text = metrics.format_text(r)
     assert "approach:" not in text and "no cycles recorded" in text
+
+
+def test_a_window_ending_before_the_log_does_not_claim_the_logs_end_state(service_log):
+    r = metrics.analyze(service_log, 1.0, 2.0, progress=False)
+    assert report.end_state(r) is None
+    fig = plots.figure_events(metrics.window(service_log.cycles, 1.0, 2.0), r["events"], report.end_state(r))
+    assert float(np.asarray(fig.axes[0].lines[0].get_ydata())[-1]) == CODE["tracking"]
+    whole = metrics.analyze(service_log, 0.0, 100.0, progress=False)
+    assert report.end_state(whole) == "stopped"

@@ -110,6 +110,16 @@ def warnings_html(warnings: Sequence[str]) -> str:
     return '<div class="warn"><b>Warnings</b><ul>' + "".join(f"<li>{_esc(w)}</li>" for w in warnings) + "</ul></div>"
 
 
+def end_state(result: dict) -> str | None:
+    """The state the run ended in, when the analysed window reaches the log's end (the state strip
+    ends in it); None for a window that ends earlier (its strip ends in its last cycle's state)."""
+    w = result.get("window") or {}
+    to_s, last = w.get("to_s"), w.get("t_last_s")
+    if to_s is None or last is None:
+        return result.get("state")
+    return result.get("state") if to_s > last + 1.5 / result["rate_hz"] else None
+
+
 def run_figures_one(fig_id: str, cycles: plots.Cycles, result: dict, limits_v: Sequence[float] = ()):
     """One figure of :data:`RUN_FIGURES` for the analysed window."""
     cycles = plots.columns(cycles)
@@ -122,7 +132,7 @@ def run_figures_one(fig_id: str, cycles: plots.Cycles, result: dict, limits_v: S
         "commands": lambda: plots.figure_commands(cycles, ev, n_out, limits_v),
         "phase-planes": lambda: plots.figure_phase_planes(cycles, spans, result["rate_hz"]),
         "timing": lambda: plots.figure_timing(cycles, result["rate_hz"], result["loop"]),
-        "events": lambda: plots.figure_events(cycles, ev, result.get("state")),
+        "events": lambda: plots.figure_events(cycles, ev, end_state(result)),
     }
     return makers[fig_id]()
 

@@ -55,18 +55,18 @@ def cmd_analyze(args) -> int:
         report.run_report(rep, cyc, result, limits)
         print(f"report: {rep}", file=sys.stderr)
     if png is not None:
-        from sepa.analysis import plots
+        from sepa.analysis import plots, report
         from sepa.summary import segments_text
 
         name = Path(result["log"]).name if result["log"] else "log"
         ctrl = segments_text(result["controllers"]) if result.get("controllers") else result.get("controller") or ""
         fig = plots.figure_main(
-            cyc,
+            plots.columns(cyc),  # each plotted field copied once
             result["events"],
             len(result["outputs"]),
             f"{name}: {ctrl}",
             spans=result.get("untracked"),
-            final_state=result.get("state"),
+            final_state=report.end_state(result),
             joints=result["joints"],
         )
         png.write_bytes(plots.png_bytes(fig))
