@@ -242,3 +242,8 @@ def test_a_window_ending_before_the_log_does_not_claim_the_logs_end_state(servic
     assert float(np.asarray(fig.axes[0].lines[0].get_ydata())[-1]) == CODE["tracking"]
     whole = metrics.analyze(service_log, 0.0, 100.0, progress=False)
     assert report.end_state(whole) == "stopped"
+
+
+def test_the_event_table_gives_times_to_the_millisecond_however_long_the_log():
+    html = "\n".join(report.events_section([{"t_s": 3599.1234, "kind": "warning", "text": "late"}]))
+    assert "<td class=\"l\">3599.123</td>" in html

@@ -272,7 +272,8 @@ def events_section(events: Sequence[dict], limit: int = 500) -> list[str]:
         f"<p>The numbered markers on the figures' time axes (the first {plots.MAX_NUMBERED} events are numbered "
         "there).</p>"
     )
-    body.append(table(["#", "t, s", "kind", "what"], plots.event_rows(events, limit), left_cols=4))
+    rows = [[n, f"{t:.3f}", kind, text] for n, t, kind, text in plots.event_rows(events, limit)]  # ms, not 4 digits
+    body.append(table(["#", "t, s", "kind", "what"], rows, left_cols=4))
     if len(events) > limit:
         body.append(f"<p>… {len(events) - limit} more events (<code>sepa analyze LOG</code> lists them all).</p>")
     return body
