@@ -18,6 +18,7 @@ that set point, the set point before it the previous one. Overshoot and 2 % sett
 
 from __future__ import annotations
 
+import json
 import math
 from typing import Sequence
 
