@@ -304,7 +304,7 @@ class ButterworthLowpass:
     __slots__ = ("order", "cutoff_hz", "rate_hz", "sos", "_coef", "_zi_unit", "_state")
 
     def __init__(self, order: int, cutoff_hz: float, rate_hz: float, key: str = "cutoff_hz"):
-        from scipy.signal import butter, sosfilt_zi  # design time only
+        from sepa.filter_design import butter, sosfilt_zi  # scipy.signal.butter's algorithm, without scipy
 
         if not rate_hz > 0 or not math.isfinite(rate_hz):
             raise UsageError(f"sample rate must be a positive number of Hz, got {rate_hz}")
