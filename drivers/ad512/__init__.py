@@ -10,10 +10,33 @@ Public API:
   ``transport`` — the host's port and retransmission; ``device`` — the card firmware model;
   ``link_model`` — UART/USB wire timing
 
+The names are imported on first use (PEP 562), so the configuration, which needs only
+``sepa.drivers.ad512.params``, does not import the driver (nor, on its open, pyserial).
+
 The protocol specification is docs/ad512-protocol.md.
 """
 
-from sepa.drivers.ad512.driver import Ad512Driver, create
-from sepa.drivers.ad512.params import Ad512Params, LinkParams
+from __future__ import annotations
+
+import importlib
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:
+    from sepa.drivers.ad512.driver import Ad512Driver, create
+    from sepa.drivers.ad512.params import Ad512Params, LinkParams
+
+_EXPORTS = {
+    "Ad512Driver": "sepa.drivers.ad512.driver",
+    "create": "sepa.drivers.ad512.driver",
+    "Ad512Params": "sepa.drivers.ad512.params",
+    "LinkParams": "sepa.drivers.ad512.params",
+}
 
 __all__ = ["Ad512Driver", "Ad512Params", "LinkParams", "create"]
+
+
+def __getattr__(name: str):
+    module = _EXPORTS.get(name)
+    if module is None:
+        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+    return getattr(importlib.import_module(module), name)

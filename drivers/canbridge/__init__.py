@@ -10,16 +10,25 @@ Public API:
 - ``SocketBus``/``SocketBusHub``: the ``sepa-socket`` python-can interface (registered through
   python-can's ``can.interface`` entry point, pyproject.toml).
 
+The driver (and python-can with it) and the ``sepa-socket`` bus are imported on first use too, so
+the configuration, which needs only ``sepa.drivers.canbridge.params``, does not import python-can.
+
 See docs/canbridge.md for the frames and objects the driver expects of a bridge.
 """
 
 from __future__ import annotations
 
+import importlib
+from typing import TYPE_CHECKING
+
 from sepa.drivers.base import DriverConfigError
 from sepa.drivers.canbridge.bustime import cycle_bus_time_s
-from sepa.drivers.canbridge.driver import CanBridgeDriver, open_bus
 from sepa.drivers.canbridge.params import BridgeEmulatorParams, CanBridgeParams, CobIdParams
-from sepa.drivers.canbridge.socketbus import INTERFACE_NAME, SocketBus, SocketBusHub
+
+if TYPE_CHECKING:
+    from sepa.drivers.canbridge.driver import CanBridgeDriver, open_bus
+    from sepa.drivers.canbridge.socketbus import INTERFACE_NAME, SocketBus, SocketBusHub
+    from sepa.drivers.emulators.canbridge import BridgeEmulator, ControlServer, control_request, read_record
 
 __all__ = [
     "BridgeEmulator",
@@ -39,16 +48,25 @@ __all__ = [
 ]
 
 
-_EMULATOR_NAMES = ("BridgeEmulator", "ControlServer", "control_request", "read_record")
+#: names imported on first use (PEP 562): the driver and bus need python-can, the emulator the simulator
+_LAZY = {
+    "CanBridgeDriver": "sepa.drivers.canbridge.driver",
+    "open_bus": "sepa.drivers.canbridge.driver",
+    "INTERFACE_NAME": "sepa.drivers.canbridge.socketbus",
+    "SocketBus": "sepa.drivers.canbridge.socketbus",
+    "SocketBusHub": "sepa.drivers.canbridge.socketbus",
+    **{
+        n: "sepa.drivers.emulators.canbridge"
+        for n in ("BridgeEmulator", "ControlServer", "control_request", "read_record")
+    },
+}
 
 
 def __getattr__(name: str):
-    """The emulator's names, imported on first use (PEP 562)."""
-    if name in _EMULATOR_NAMES:
-        from sepa.drivers.emulators import canbridge as emulator
-
-        return getattr(emulator, name)
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+    module = _LAZY.get(name)
+    if module is None:
+        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+    return getattr(importlib.import_module(module), name)
 
 
 def bus_load(params: CanBridgeParams, rate_hz: float) -> float:
@@ -73,7 +91,7 @@ def create(
     channel: str = "sepa0",
     emulate_bridge: bool = False,
     record_path=None,
-) -> CanBridgeDriver:
+) -> "CanBridgeDriver":
     """The CAN-bridge driver for the configured link.
 
     params: ``[daq.canbridge]``; interface/channel/emulate_bridge: ``daq.interface``,
@@ -111,4 +129,6 @@ def create(
             channel=channel,
             record_path=record_path or params.emulator.record_path,
         )
+    from sepa.drivers.canbridge.driver import CanBridgeDriver
+
     return CanBridgeDriver(params, interface, channel, emulator=emulator, rate_hz=rate_hz)
