@@ -3,7 +3,9 @@
 from __future__ import annotations
 
 import json
+import os
 import signal
+import time
 from dataclasses import dataclass
 from datetime import datetime
 from pathlib import Path
@@ -26,6 +28,22 @@ from sepa.recorder.reader import read_log
 from sepa.signals import SignalConditioner
 from sepa.summary import summarize
 from sepa.trajectories import TrajectoryLimits, build_trajectory, fmt_q
+
+#: the event a started runtime records just before its first cycle (see Runtime.start)
+STARTUP_EVENT = "startup"
+
+
+def process_age_s() -> float | None:
+    """Seconds since this process started (its fork), from ``/proc/self/stat``'s start time, which
+    counts clock ticks (``SC_CLK_TCK``, 100 Hz here: a 10 ms resolution); None where that is unreadable."""
+    try:
+        with open("/proc/self/stat", "rb") as f:
+            stat = f.read()
+        start_ticks = int(stat[stat.rindex(b")") + 2 :].split()[19])  # field 22, after the command name
+        return time.clock_gettime(time.CLOCK_BOOTTIME) - start_ticks / os.sysconf("SC_CLK_TCK")
+    except (OSError, ValueError, IndexError):
+        return None
+
 
 #: above this measured speed (rad/s, any joint) an approach starts from the arm's motion, below it from
 #: rest (the unpowered arm's tachometer noise is ≈ 0.2 rad/s RMS on the rig)
@@ -211,12 +229,21 @@ class Runtime:
                 for w in self._rt.warnings:
                     self.warnings.append(w)
                     self.recorder.put_event(0.0, "warning", message=w)
+            self._record_startup()
         except DriverError as exc:
             self.finish()
             raise SepaError(f"daq.backend {self.cfg.daq.backend!r} could not start: {exc}") from None
         except BaseException:
             self.finish()
             raise
+
+    def _record_startup(self) -> None:
+        """The ``startup`` event: the wall time (ns since the epoch) at which this runtime is ready, its
+        first cycle next (lockstep: at once; real time: one period later), and the process's age then
+        (s, 10 ms resolution). `make bench` measures `sepa run`'s start-up from it."""
+        self.recorder.put_event(
+            0.0, STARTUP_EVENT, wall_time_ns=time.time_ns(), process_age_s=process_age_s(), pid=os.getpid()
+        )
 
     def _plan_start(self, q_meas, qd_meas):
         """Every motion starts from the measured arm: compare it (drives off, the start-up sample) with

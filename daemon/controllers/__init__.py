@@ -12,13 +12,13 @@ The torques are for the robot's two coordinates; the redundant/serial split over
 
 from __future__ import annotations
 
+import importlib
+from collections.abc import Iterator, Mapping
+from typing import TYPE_CHECKING
+
 from sepa.robots import RobotModel
 
 from .base import Controller, ControllerError, JointState, Reference, TrajectorySample
-from .computed_torque import ComputedTorqueController
-from .feedforward import FeedforwardController
-from .modulated_pd import ModulatedPdController
-from .nonlinear_pid import NonlinearPidController
 from .params import (
     CONTROLLER_NAMES,
     PARAMS_KEYS,
@@ -32,30 +32,66 @@ from .params import (
     RobustComputedTorqueParams,
     SlidingModeParams,
 )
-from .phase_plane_pd import PhasePlanePdController
-from .pid import PidController
-from .robust_computed_torque import RobustComputedTorqueController
-from .sliding_mode import SlidingModeController
+
+if TYPE_CHECKING:
+    from .computed_torque import ComputedTorqueController
+    from .feedforward import FeedforwardController
+    from .modulated_pd import ModulatedPdController
+    from .nonlinear_pid import NonlinearPidController
+    from .phase_plane_pd import PhasePlanePdController
+    from .pid import PidController
+    from .robust_computed_torque import RobustComputedTorqueController
+    from .sliding_mode import SlidingModeController
+
+#: Law name -> (module, class): a law's module is imported when it is first built (a run builds one).
+_LAWS: dict[str, tuple[str, str]] = {
+    "pid": ("pid", "PidController"),
+    "feedforward": ("feedforward", "FeedforwardController"),
+    "computed-torque": ("computed_torque", "ComputedTorqueController"),
+    "sliding-mode": ("sliding_mode", "SlidingModeController"),
+    "robust-computed-torque": ("robust_computed_torque", "RobustComputedTorqueController"),
+    "nonlinear-pid": ("nonlinear_pid", "NonlinearPidController"),
+    "modulated-pd": ("modulated_pd", "ModulatedPdController"),
+    "phase-plane-pd": ("phase_plane_pd", "PhasePlanePdController"),
+}
+assert tuple(_LAWS) == CONTROLLER_NAMES
+_CLASS_MODULES = {cls: module for module, cls in _LAWS.values()}
+
+
+def _law_class(name: str) -> type[Controller]:
+    module, cls_name = _LAWS[name]
+    cls = getattr(importlib.import_module(f"{__name__}.{module}"), cls_name)
+    assert cls.name == name, (cls, name)
+    return cls
+
+
+class _LawClasses(Mapping[str, type[Controller]]):
+    """Law name -> controller class, in CONTROLLER_NAMES order; a class is imported on first access."""
+
+    def __getitem__(self, name: str) -> type[Controller]:
+        if name not in _LAWS:
+            raise KeyError(name)
+        return _law_class(name)
+
+    def __iter__(self) -> Iterator[str]:
+        return iter(_LAWS)
+
+    def __len__(self) -> int:
+        return len(_LAWS)
+
 
 #: Law name -> controller class.
-CONTROLLER_CLASSES: dict[str, type[Controller]] = {
-    cls.name: cls
-    for cls in (
-        PidController,
-        FeedforwardController,
-        ComputedTorqueController,
-        SlidingModeController,
-        RobustComputedTorqueController,
-        NonlinearPidController,
-        ModulatedPdController,
-        PhasePlanePdController,
-    )
-}
-assert tuple(CONTROLLER_CLASSES) == CONTROLLER_NAMES
+CONTROLLER_CLASSES: Mapping[str, type[Controller]] = _LawClasses()
 
-#: Laws that need the model estimate (refuse model=None).  The others need it only for gravity
-#: compensation.
-MODEL_BASED = tuple(n for n, c in CONTROLLER_CLASSES.items() if c.requires_model)
+
+def __getattr__(name: str):
+    """The law classes, and MODEL_BASED (laws that need the model estimate, refusing model=None; the
+    others need it only for gravity compensation), imported on first use (PEP 562)."""
+    if name in _CLASS_MODULES:
+        return getattr(importlib.import_module(f"{__name__}.{_CLASS_MODULES[name]}"), name)
+    if name == "MODEL_BASED":
+        return tuple(n for n, c in CONTROLLER_CLASSES.items() if c.requires_model)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 
 def create_controller(name: str, params: ControllerParams, model: RobotModel | None, rate_hz: float) -> Controller:
@@ -64,13 +100,11 @@ def create_controller(name: str, params: ControllerParams, model: RobotModel | N
     ``name`` normally is ``params.name``; another name builds that law from the same params.
     Raises ControllerError for an unknown name, a missing model or an unusable rate or gain set.
     """
-    try:
-        cls = CONTROLLER_CLASSES[name]
-    except (KeyError, TypeError):
-        raise ControllerError(f"unknown controller {name!r}: expected one of {', '.join(CONTROLLER_NAMES)}") from None
+    if not isinstance(name, str) or name not in _LAWS:
+        raise ControllerError(f"unknown controller {name!r}: expected one of {', '.join(CONTROLLER_NAMES)}")
     if not isinstance(params, ControllerParams):
         raise ControllerError(f"create_controller needs ControllerParams, got {type(params).__name__}")
-    return cls(params, model, rate_hz)
+    return _law_class(name)(params, model, rate_hz)
 
 
 __all__ = [
