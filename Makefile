@@ -31,9 +31,12 @@ lint: $(STAMP)
 	cp -rs $(CURDIR)/daemon/. $(TYPECHECK)/sepa/ && ln -sfn $(CURDIR)/drivers $(TYPECHECK)/sepa/drivers
 	cd $(TYPECHECK) && $(CURDIR)/$(VENV)/bin/mypy --config-file $(CURDIR)/pyproject.toml -p sepa
 
-## Benchmarks: timing is measured here, never asserted by unit tests.
+## Benchmarks: timing is measured here, never asserted by unit tests. Ends by writing
+## docs/PERFORMANCE.md (every goal's figure, its command and its peer, from this run) and
+## build/bench.json (all figures). `make bench BENCH_ARGS=--quick` is a smoke test (no doc written).
+BENCH_ARGS ?=
 bench: $(STAMP)
-	$(PY) -m bench
+	$(PY) -m bench --json build/bench.json $(if $(findstring --quick,$(BENCH_ARGS)),,--performance docs/PERFORMANCE.md) $(BENCH_ARGS)
 
 clean:
 	rm -rf $(VENV) logs out .pytest_cache build

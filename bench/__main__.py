@@ -1,6 +1,7 @@
 """`python -m bench` (`make bench`): sepa's benchmarks, section by section.
 
-    python -m bench [--quick] [--only SECTION ...] [--json FILE] [--keep-logs] [--list]
+    python -m bench [--quick] [--only SECTION ...] [--json FILE] [--performance FILE]
+                    [--baseline REF | --no-baseline] [--keep-logs] [--list]
 
 Sections, in order (one module each in bench/):
   controllers  compute time per cycle of each law: update() alone, and the whole lockstep cycle
@@ -10,11 +11,20 @@ Sections, in order (one module each in bench/):
   recorder     recorder drops in real time at 1 kHz and 5 kHz, put_cycle cost
   tracking     tracking error per law on the simulated rig, 100 Hz and 1 kHz
 
-Then every ``bench/*_bench.py`` that defines ``main()`` (other engineers' benches), in name
-order; one that fails to import, or has no main(), is skipped with a message. ``main()`` is
-called with no arguments (or with ``[]`` if it requires an argv list), with ``sys.argv`` set to
-just its path, and with the environment variable ``SEPA_BENCH_QUICK=1`` under ``--quick``.
-``--only`` takes section names and those benches' names (``service_bench`` or ``service``).
+Then every ``bench/*_bench.py`` that defines ``bench_figures(quick)`` or ``main()`` (other
+engineers' benches), in name order; one that fails to import, or has neither, is skipped with a
+message. ``bench_figures(quick)`` measures, prints and returns its figures (recorded in the JSON
+and shown in docs/PERFORMANCE.md, bench/performance.py); else ``main()`` is called with no
+arguments (or with ``[]`` if it requires an argv list), with ``sys.argv`` set to just its path.
+Either runs with the environment variable ``SEPA_BENCH_QUICK=1`` under ``--quick``.
+
+Then ``baseline``: the previous release's lockstep cycle and 60 s run, measured beside this
+checkout's (bench/baseline.py; ``--baseline REF``, default the latest tag, else the commit before
+this round; ``--no-baseline`` leaves it out). ``--only`` takes section names, ``baseline``, and
+the benches' names (``service_bench`` or ``service``).
+
+``--performance FILE`` (``make bench``: docs/PERFORMANCE.md) writes the goals of issue 13 with
+the figures of this run, the command behind each and its peer, and the machine.
 
 ``--quick`` shortens every run (a smoke test of a minute or so); the full run takes a few
 minutes on a 2-core machine. ``--json FILE`` writes every figure, with the command that
@@ -35,7 +45,7 @@ import time
 import traceback
 from pathlib import Path
 
-from bench import common
+from bench import baseline, common, performance
 
 SECTION_MODULES = ("controllers", "latency", "rates", "lockstep", "recorder", "tracking")
 BENCH_DIR = Path(__file__).resolve().parent
@@ -64,19 +74,29 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
         help="run only these sections / *_bench scripts",
     )
     ap.add_argument("--json", metavar="FILE", type=Path, help="write all results to FILE as JSON")
+    ap.add_argument(
+        "--performance", metavar="FILE", type=Path, help="write the goals' figures to FILE (docs/PERFORMANCE.md)"
+    )
+    group = ap.add_mutually_exclusive_group()
+    group.add_argument(
+        "--baseline",
+        metavar="REF",
+        help=f"the previous release to measure the cycle of (default: the latest tag, else {baseline.DEFAULT_BASELINE})",
+    )
+    group.add_argument("--no-baseline", action="store_true", help="do not measure the previous release")
     ap.add_argument("--keep-logs", action="store_true", help="keep the runs' MCAP logs (their directory is printed)")
     ap.add_argument("--list", action="store_true", help="list the sections and *_bench scripts, then exit")
     return ap.parse_args(argv)
 
 
 def resolve_only(only: list[str] | None, benches: list[tuple[str, Path]]) -> tuple[set[str], set[str]]:
-    """The sections and external benches --only selects (all when it is absent)."""
+    """The sections (and ``baseline``) and external benches --only selects (all when it is absent)."""
     stems = [s for s, _ in benches]
     if not only:
-        return set(SECTION_MODULES), set(stems)
+        return {*SECTION_MODULES, "baseline"}, set(stems)
     sections, selected = set(), set()
     for item in only:
-        if item in SECTION_MODULES:
+        if item in SECTION_MODULES or item == "baseline":
             sections.add(item)
         elif item in stems:
             selected.add(item)
@@ -85,7 +105,7 @@ def resolve_only(only: list[str] | None, benches: list[tuple[str, Path]]) -> tup
         else:
             print(
                 f"python -m bench: --only {item!r}: no such section; expected one of "
-                f"{', '.join(SECTION_MODULES + tuple(stems))}",
+                f"{', '.join(SECTION_MODULES + ('baseline',) + tuple(stems))}",
                 file=sys.stderr,
             )
             raise SystemExit(2)
@@ -100,10 +120,13 @@ def run_external(stem: str, path: Path, quick: bool) -> dict:
     except Exception as exc:  # noqa: BLE001 - any import failure skips the bench
         common.emit(f"  skipped: bench/{path.name} failed to import: {type(exc).__name__}: {exc}")
         return {"status": "skipped", "reason": f"import failed: {type(exc).__name__}: {exc}"}
+    figures_fn = getattr(module, "bench_figures", None)
+    if callable(figures_fn):
+        return _run_figures(figures_fn, path, quick)
     main = getattr(module, "main", None)
     if not callable(main):
-        common.emit(f"  skipped: bench/{path.name} defines no main()")
-        return {"status": "skipped", "reason": "no main()"}
+        common.emit(f"  skipped: bench/{path.name} defines no bench_figures() or main()")
+        return {"status": "skipped", "reason": "no bench_figures() or main()"}
     try:
         required = [
             p
@@ -139,11 +162,50 @@ def run_external(stem: str, path: Path, quick: bool) -> dict:
     return {"status": status, "return": rc, "wall_s": wall}
 
 
+def _run_figures(figures_fn, path: Path, quick: bool) -> dict:
+    """A bench's bench_figures(quick): its figures, or the reason it failed."""
+    saved_env = os.environ.get("SEPA_BENCH_QUICK")
+    if quick:
+        os.environ["SEPA_BENCH_QUICK"] = "1"
+    t0 = time.perf_counter()
+    try:
+        figures = figures_fn(quick)
+        status, rc = "ok", None
+    except Exception as exc:  # noqa: BLE001 - report and carry on with the other benches
+        traceback.print_exc()
+        figures, status, rc = None, "failed", f"{type(exc).__name__}: {exc}"
+        common.emit(f"  bench/{path.name}: bench_figures() failed: {rc}")
+    finally:
+        if saved_env is None:
+            os.environ.pop("SEPA_BENCH_QUICK", None)
+        else:
+            os.environ["SEPA_BENCH_QUICK"] = saved_env
+    return {"status": status, "return": rc, "wall_s": time.perf_counter() - t0, "figures": figures}
+
+
+def run_baseline(ref: str | None, quick: bool, out: dict) -> bool:
+    """The previous release's cycle beside this checkout's (out["baseline"]); False if it failed."""
+    common.heading("baseline: the previous release's lockstep cycle and 60 s run, beside this checkout's")
+    t0 = time.perf_counter()
+    try:
+        out["baseline"] = res = baseline.measure(ref, quick)
+        baseline.report(res)
+        ok = True
+    except Exception as exc:  # noqa: BLE001 - a missing ref or a failing old tree is reported, not fatal
+        traceback.print_exc()
+        out["baseline_error"] = f"{type(exc).__name__}: {exc}"
+        out["errors"]["baseline"] = out["baseline_error"]
+        common.emit(f"  baseline FAILED: {out['baseline_error']}")
+        ok = False
+    out["section_wall_s"]["baseline"] = time.perf_counter() - t0
+    return ok
+
+
 def main(argv: list[str] | None = None) -> int:
     args = parse_args(argv)
     benches = external_benches()
     if args.list:
-        print("sections: " + ", ".join(SECTION_MODULES))
+        print("sections: " + ", ".join(SECTION_MODULES) + ", baseline")
         print("*_bench scripts: " + (", ".join(s for s, _ in benches) or "none"))
         return 0
     sections, selected = resolve_only(args.only, benches)
@@ -163,6 +225,7 @@ def main(argv: list[str] | None = None) -> int:
         "section_wall_s": {},
         "external": {},
         "errors": {},
+        "load_average_at_start": common.load_average(),
     }
     common.emit(
         f"sepa benchmarks — {'quick (smoke test) ' if args.quick else ''}"
@@ -193,6 +256,8 @@ def main(argv: list[str] | None = None) -> int:
             if stem in selected:
                 out["external"][stem] = res = run_external(stem, path, args.quick)
                 failed |= res["status"] == "failed"
+        if "baseline" in sections and not args.no_baseline:
+            failed |= not run_baseline(args.baseline, args.quick, out)
     except (KeyboardInterrupt, BenchTerminated) as exc:
         failed = True
         out["errors"]["interrupted"] = repr(exc)
@@ -228,6 +293,9 @@ def main(argv: list[str] | None = None) -> int:
         if args.json:
             common.write_json(args.json, out)
             common.emit(f"  results written to {args.json}")
+        if args.performance:
+            performance.write(common.to_jsonable(out), args.performance)
+            common.emit(f"  {args.performance} written from this run's figures")
         if args.keep_logs:
             common.emit(f"  logs kept in {workdir}")
         else:

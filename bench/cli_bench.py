@@ -147,12 +147,24 @@ def main(argv: list[str] | None = None) -> int:
     if args.json:
         print(json.dumps(res))
         return 0
-    print(f"CLI start-up, median of {args.n} interleaved runs (machine load: {os.getloadavg()[0]:.1f})")
+    report(res)
+    return 0
+
+
+def report(res: dict) -> None:
+    n = next(iter(res.values()))["n"]
+    print(f"CLI start-up, median of {n} interleaved runs (machine load: {os.getloadavg()[0]:.1f})")
     for r in res.values():
         print(
             f"  {r['label']:58s} {r['median_s'] * 1e3:7.0f} ms  {r['x_bare']:5.1f}x bare  (min {r['min_s'] * 1e3:.0f})"
         )
-    return 0
+
+
+def bench_figures(quick: bool) -> dict:
+    """What `python -m bench` records (and docs/PERFORMANCE.md shows): the figures, printed as well."""
+    res = measure(3 if quick else 9, None)
+    report(res)
+    return res
 
 
 if __name__ == "__main__":

@@ -31,9 +31,10 @@ VERBS = [m.VERB for m in MODULES if hasattr(m, "VERB")]
 
 
 def imported_modules(
-    *args: str, env: dict | None = None, timeout: float = 60.0
+    *args: str, env: dict | None = None, timeout: float = 60.0, full: bool = False
 ) -> tuple[set[str], subprocess.CompletedProcess]:
-    """Run ``python -X importtime -m sepa ARGS``; the top-level names of every module it imported."""
+    """Run ``python -X importtime -m sepa ARGS``; the top-level names of every module it imported
+    (``full``: the full dotted names)."""
     r = subprocess.run(
         [sys.executable, "-X", "importtime", "-m", "sepa", *args],
         capture_output=True,
@@ -41,17 +42,22 @@ def imported_modules(
         timeout=timeout,
         env=env,
     )
+    names, r.stderr = _importtime_names(r.stderr, full)
+    return names, r
+
+
+def _importtime_names(stderr: str, full: bool = False) -> tuple[set[str], str]:
+    """(the modules an ``-X importtime`` stderr names, the rest of that stderr)."""
     names = set()
     rest = []
-    for line in r.stderr.splitlines():
+    for line in stderr.splitlines():
         if line.startswith("import time:"):
             name = line.rsplit("|", 1)[1].strip()
-            if name != "package":  # the header line
-                names.add(name.split(".")[0])
+            if name not in ("package", "imported package"):  # the header line
+                names.add(name if full else name.split(".")[0])
         else:
             rest.append(line)
-    r.stderr = "\n".join(rest)
-    return names, r
+    return names, "\n".join(rest)
 
 
 # --- what a verb imports ----------------------------------------------------------------------------------
@@ -280,6 +286,106 @@ def test_client_names_a_daemon_that_hangs_up(tmp_path):
     finally:
         t.join(5.0)
         server.close()
+
+
+# --- what `sepa run` imports before its first cycle -------------------------------------------------------
+
+#: What the simulated default's run never needs: the analysis' libraries (the Butterworth design is
+#: sepa.filter_design's), the other drivers' links.
+NOT_ON_THE_SIM_RUN = {"scipy", "matplotlib", "can", "serial"}
+
+
+@pytest.mark.parametrize("mode", [["--lockstep"], []])
+def test_the_sim_default_run_imports_no_scipy_matplotlib_can_or_serial(tmp_path, mode):
+    names, r = imported_modules(
+        "run", *mode, "--duration", "0.01", "--json", "--log", str(tmp_path / "run.mcap"), full=True
+    )
+    assert r.returncode == 0, r.stderr
+    assert json.loads(r.stdout)["cycles"] > 0
+    tops = {n.split(".")[0] for n in names}
+    assert tops & NOT_ON_THE_SIM_RUN == set(), sorted(n for n in names if n.split(".")[0] in NOT_ON_THE_SIM_RUN)
+    assert "numpy" in tops and "sepa.filter_design" in names  # the probe sees the run's real imports
+    # one law is built, so one law's module is imported
+    laws = {n for n in names if n.startswith("sepa.controllers.")} - {
+        "sepa.controllers.base",
+        "sepa.controllers.params",
+        "sepa.controllers.units",
+    }
+    assert laws == {"sepa.controllers.computed_torque"}, laws
+
+
+def test_the_drivers_params_import_no_driver():
+    """The configuration needs the drivers' parameters only: no python-can, pyserial or driver module."""
+    r = subprocess.run(
+        [
+            sys.executable,
+            "-X",
+            "importtime",
+            "-c",
+            "import sepa.drivers.ad512.params, sepa.drivers.canbridge.params, sepa.drivers.sim.params",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert r.returncode == 0, r.stderr
+    names, _ = _importtime_names(r.stderr, full=True)
+    assert "sepa.drivers.canbridge.params" in names
+    assert {n.split(".")[0] for n in names} & {"can", "serial"} == set()
+    assert not names & {"sepa.drivers.ad512.driver", "sepa.drivers.canbridge.driver", "sepa.drivers.sim.driver"}
+
+
+def test_the_lazy_driver_and_law_names_still_resolve():
+    import sepa.controllers as controllers
+    import sepa.drivers.ad512 as ad512
+    import sepa.drivers.canbridge as canbridge
+
+    assert canbridge.CanBridgeDriver.__module__ == "sepa.drivers.canbridge.driver"
+    assert canbridge.SocketBus.__module__ == "sepa.drivers.canbridge.socketbus"
+    assert ad512.Ad512Driver.__module__ == "sepa.drivers.ad512.driver"
+    assert controllers.PidController is controllers.CONTROLLER_CLASSES["pid"]
+    assert tuple(controllers.CONTROLLER_CLASSES) == controllers.CONTROLLER_NAMES
+    with pytest.raises(AttributeError, match="no attribute 'NoSuchLaw'"):
+        controllers.NoSuchLaw  # noqa: B018
+    with pytest.raises(controllers.ControllerError, match="unknown controller 'nope'"):
+        controllers.create_controller("nope", controllers.ControllerParams(), None, 1000.0)
+    with pytest.raises(controllers.ControllerError, match="unknown controller"):
+        controllers.create_controller(["pid"], controllers.ControllerParams(), None, 1000.0)  # type: ignore[arg-type]
+
+
+def test_the_writer_process_imports_only_the_writers_needs():
+    """The recorder's writer (``python -m sepa.recorder.writer``) imports mcap and three small recorder
+    modules, never numpy, pydantic or the rest of the product."""
+    import os
+
+    ctl_r, ctl_w = os.pipe()
+    res_r, res_w = os.pipe()
+    proc = subprocess.Popen(
+        [sys.executable, "-X", "importtime", "-m", "sepa.recorder.writer", str(ctl_r), str(res_w)],
+        pass_fds=(ctl_r, res_w),
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    os.close(ctl_r)
+    os.close(res_w)
+    os.close(ctl_w)  # EOF before a configuration: the writer reports it and exits
+    try:
+        _, err = proc.communicate(timeout=60)
+        reply = os.read(res_r, 65536)
+    finally:
+        os.close(res_r)
+    assert proc.returncode == 1 and b'"type": "error"' in reply.replace(b'"type":"error"', b'"type": "error"')
+    names, _ = _importtime_names(err, full=True)
+    assert "mcap.writer" in names
+    assert {n.split(".")[0] for n in names} & HEAVY == {"mcap", "zstandard", "lz4"} & HEAVY
+    sepa_modules = {n for n in names if n == "sepa" or n.startswith("sepa.")}
+    assert sepa_modules <= {
+        "sepa",
+        "sepa.recorder",
+        "sepa.recorder.ring",
+        "sepa.recorder.channels",
+        "sepa.recorder.mcap_format",
+    }, sepa_modules
 
 
 # --- the writer process `sepa run` starts before it imports -----------------------------------------------

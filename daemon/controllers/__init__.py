@@ -12,7 +12,6 @@ The torques are for the robot's two coordinates; the redundant/serial split over
 
 from __future__ import annotations
 
-import importlib
 from collections.abc import Iterator, Mapping
 from typing import TYPE_CHECKING
 
@@ -60,7 +59,7 @@ _CLASS_MODULES = {cls: module for module, cls in _LAWS.values()}
 
 def _law_class(name: str) -> type[Controller]:
     module, cls_name = _LAWS[name]
-    cls = getattr(importlib.import_module(f"{__name__}.{module}"), cls_name)
+    cls = getattr(__import__(f"{__name__}.{module}", fromlist=[cls_name]), cls_name)  # seen by -X importtime
     assert cls.name == name, (cls, name)
     return cls
 
@@ -88,7 +87,7 @@ def __getattr__(name: str):
     """The law classes, and MODEL_BASED (laws that need the model estimate, refusing model=None; the
     others need it only for gravity compensation), imported on first use (PEP 562)."""
     if name in _CLASS_MODULES:
-        return getattr(importlib.import_module(f"{__name__}.{_CLASS_MODULES[name]}"), name)
+        return getattr(__import__(f"{__name__}.{_CLASS_MODULES[name]}", fromlist=[name]), name)
     if name == "MODEL_BASED":
         return tuple(n for n, c in CONTROLLER_CLASSES.items() if c.requires_model)
     raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

@@ -18,7 +18,6 @@ See docs/canbridge.md for the frames and objects the driver expects of a bridge.
 
 from __future__ import annotations
 
-import importlib
 from typing import TYPE_CHECKING
 
 from sepa.drivers.base import DriverConfigError
@@ -66,7 +65,7 @@ def __getattr__(name: str):
     module = _LAZY.get(name)
     if module is None:
         raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
-    return getattr(importlib.import_module(module), name)
+    return getattr(__import__(module, fromlist=[name]), name)  # __import__: seen by -X importtime
 
 
 def bus_load(params: CanBridgeParams, rate_hz: float) -> float:
