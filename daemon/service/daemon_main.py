@@ -299,6 +299,9 @@ def _run(loaded, ready: ReadyPipe) -> int:
 
 def main(argv: list[str] | None = None) -> int:
     """``python -m sepa.service.daemon_main [--config FILE] [--set K=V ...] [--ready-fd N]``."""
+    from sepa.recorder.spawn import prestart_writer
+
+    prestart_writer()  # the log's writer process starts while this one imports and builds the loop
     from sepa.config import load_config
 
     ap = argparse.ArgumentParser(prog="python -m sepa.service.daemon_main")
