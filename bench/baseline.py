@@ -137,7 +137,7 @@ def measure(ref: str | None, quick: bool) -> dict:
     """The cycle and the whole 60 s run of this checkout ("new") and of ``ref`` ("old"), interleaved."""
     ref = ref or default_ref()
     cycle_s = 2.0 if quick else 10.0
-    whole_s = 60.0
+    whole_s = 10.0 if quick else 60.0  # the goal's run is 60 s; --quick only smoke-tests the measurement
     repeats = 1 if quick else 3
     work = Path(tempfile.mkdtemp(prefix="sepa-baseline-"))
     logs = work / "logs"

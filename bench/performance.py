@@ -172,7 +172,8 @@ def cycle_rows(res: dict) -> list[dict]:
     x = _num(dig(new, "whole_run_x_real_time"))
     rows.append(
         {
-            "figure": "the 60 s default run as a whole process (launch to exit), × real time",
+            "figure": "the 60 s default run as a whole process (launch to exit), × real time"
+            + (" (--quick: a 10 s run)" if res.get("quick") else ""),
             "goal": "≥ 30×",
             "measured": f"{x:.1f}× ({new['whole_run_wall_s']:.2f} s)" if x is not None and new else (base_why or "—"),
             "met": met(x, 30.0, below=False),
@@ -282,15 +283,16 @@ def import_profile(res: dict) -> list[str]:
     return lines + [""]
 
 
-def render(res: dict, command: str = "make bench") -> str:
+def render(res: dict, command: str | None = None) -> str:
     m = res.get("machine") or {}
     quick = " (**--quick: a smoke test, not the figures of record**)" if res.get("quick") else ""
-    only = res.get("argv") or []
+    command = command or " ".join(["python -m bench", *(res.get("argv") or [])])
     base = res.get("baseline") or {}
     lines = [
         "# Performance",
         "",
-        f"Written by `{command}` (`python -m bench {' '.join(only)}`){quick}; do not edit: rerun it. "
+        f"Written by `{command}` (`make bench` runs `python -m bench --json build/bench.json --performance "
+        f"docs/PERFORMANCE.md`){quick}; do not edit: rerun it. "
         "Every figure below was measured in that one run, each beside its peer measured in the same run.",
         "",
         f"- date: {m.get('time_utc', '?')}",
@@ -300,7 +302,7 @@ def render(res: dict, command: str = "make bench") -> str:
         f"{res.get('load_average_at_exit', '?')} (other work on a shared machine slows every figure; the "
         "ratios to the peers hold better)",
         f"- previous release (the lean cycle's peer): {base.get('ref')} = {str(base.get('commit', ''))[:10]} "
-        f"({base.get('subject', '')})"
+        f"({_short(base.get('subject', ''))})"
         if base.get("commit")
         else f"- previous release: not measured ({res.get('baseline_error') or 'no baseline in this run'})",
         f"- whole run: {res.get('total_wall_s', 0):.0f} s wall",
@@ -336,6 +338,10 @@ def render(res: dict, command: str = "make bench") -> str:
     return "\n".join(lines).rstrip() + "\n"
 
 
-def write(res: dict, path: Path, command: str = "make bench") -> None:
+def _short(text: str, n: int = 90) -> str:
+    return text if len(text) <= n else text[: n - 1] + "…"
+
+
+def write(res: dict, path: Path, command: str | None = None) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text(render(res, command))

@@ -27,6 +27,7 @@ Units: ``cutoff`` and ``fs`` in Hz (``fs`` given) or ``Wn`` as a fraction of Nyq
 from __future__ import annotations
 
 import math
+from typing import Any, Literal, overload
 
 import numpy as np
 
@@ -34,7 +35,17 @@ import numpy as np
 _REAL_TOL = 100 * np.finfo(float).eps
 
 
-def butter(N: int, Wn: float, btype: str = "low", output: str = "sos", fs: float | None = None) -> np.ndarray | tuple:
+@overload
+def butter(N: int, Wn: float, btype: str = ..., output: Literal["sos"] = ..., fs: float | None = ...) -> np.ndarray: ...
+@overload
+def butter(
+    N: int, Wn: float, btype: str = ..., *, output: Literal["zpk"], fs: float | None = ...
+) -> tuple[np.ndarray, np.ndarray, float]: ...
+@overload
+def butter(
+    N: int, Wn: float, btype: str = ..., *, output: Literal["ba"], fs: float | None = ...
+) -> tuple[np.ndarray, np.ndarray]: ...
+def butter(N: int, Wn: float, btype: str = "low", output: str = "sos", fs: float | None = None) -> Any:
     """A digital Butterworth low-pass of order ``N`` and −3 dB frequency ``Wn``.
 
     ``Wn`` in Hz when ``fs`` (the sample rate, Hz) is given, else as a fraction of the Nyquist

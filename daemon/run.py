@@ -24,9 +24,7 @@ from sepa.motion import MotionContext, MotionRefused, shortest_move, validate_mo
 from sepa.output_stage import OutputStage
 from sepa.realtime import RealtimeReport, release_control_thread, setup_control_thread
 from sepa.recorder import Recorder
-from sepa.recorder.reader import read_log
 from sepa.signals import SignalConditioner
-from sepa.summary import summarize
 from sepa.trajectories import TrajectoryLimits, build_trajectory, fmt_q
 
 #: the event a started runtime records just before its first cycle (see Runtime.start)
@@ -320,6 +318,9 @@ class Runtime:
 
     def summary(self, result) -> dict:
         """The run summary computed from the log the recorder wrote."""
+        from sepa.recorder.reader import read_log  # after the run: the reader (and mcap's) stay off the start-up
+        from sepa.summary import summarize
+
         log = read_log(result.parts)
         self.warnings.extend(log.warnings)
         return summarize(
