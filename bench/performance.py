@@ -266,9 +266,24 @@ def import_profile(res: dict) -> list[str]:
     prof = dig(_ext(res, "startup_bench"), "import_profile")
     if not prof:
         return []
-    lines = [
-        "## Where `sepa run`'s start-up goes",
-        "",
+    phases = dig(_ext(res, "startup_bench"), "phases_s") or {}
+    lines = ["## Where `sepa run`'s start-up goes", ""]
+    if phases:
+        names = list(next(iter(phases.values())))
+        lines += [
+            "Launch to first cycle, step by step (medians, ms; from each run's `startup` event: `before the "
+            "runtime` is launch to the runtime's build — the interpreter, the imports, the configuration "
+            "read and validated —; `recorder`: its ring and log opened; `driver`: opened and first sample "
+            "read; `motion`: the start check and the controller's reset; `realtime`: SCHED_FIFO and mlockall):",
+            "",
+            "| run | " + " | ".join(names) + " |",
+            "|---|" + "---|" * len(names),
+        ]
+        for mode, ph in phases.items():
+            label = "`sepa run --lockstep`" if mode == "lockstep" else "`sepa run` (real time)"
+            lines.append(f"| {label} | " + " | ".join(f"{ph[k] * 1e3:.0f}" if k in ph else "—" for k in names) + " |")
+        lines.append("")
+    lines += [
         f"Import time of `{prof['command']}` per package (self times, so nothing is counted twice; "
         f"`-X importtime` slows the imports a little): {prof['total_s'] * 1e3:.0f} ms in all. The rest of the "
         "launch-to-first-cycle time is the interpreter's own start (the peer above), validating the "

@@ -73,25 +73,31 @@ def _spawn(cmd: list[str], env: dict) -> tuple[int, float, subprocess.CompletedP
     return launch, time.perf_counter() - t0, r
 
 
-def startup_wall_ns(log: Path) -> int:
-    """The wall time (ns) of the run's ``startup`` event."""
+def startup_event(log: Path) -> dict:
+    """The run's ``startup`` event (sepa.run.Runtime._record_startup)."""
     from sepa.recorder import read_log
     from sepa.run import STARTUP_EVENT
 
     events = read_log(log).events_of(STARTUP_EVENT)
     if not events:
         raise RuntimeError(f"{log}: no {STARTUP_EVENT!r} event (a sepa older than the event?)")
-    return int(events[0]["wall_time_ns"])
+    return events[0]
 
 
-def _run_once(env: dict, work: Path, tag: str, lockstep: bool) -> tuple[float, float]:
-    """(launch → first cycle s, whole process s) of one `sepa run`."""
+def _run_once(env: dict, work: Path, tag: str, lockstep: bool, phases: list | None = None) -> tuple[float, float]:
+    """(launch → first cycle s, whole process s) of one `sepa run`; its start-up phases (s) appended to
+    ``phases``: ``before the runtime`` (launch → the runtime's build: the interpreter, the imports,
+    the configuration read and validated) and the event's ``phases_s``."""
     log = work / "logs" / f"{tag}.mcap"
     cmd = [*SEPA, *RUN_ARGS, *(["--lockstep"] if lockstep else []), "--log", str(log)]
     launch, whole, r = _spawn(cmd, env)
     if r.returncode != 0:
         raise RuntimeError(f"{' '.join(cmd[len(SEPA) :])}: exit status {r.returncode}: {r.stderr.strip()}")
-    first = (startup_wall_ns(log) - launch) / 1e9
+    event = startup_event(log)
+    first = (int(event["wall_time_ns"]) - launch) / 1e9
+    if phases is not None:
+        steps = {k: float(v) for k, v in (event.get("phases_s") or {}).items()}
+        phases.append({"before the runtime": first - sum(steps.values()), **steps})
     for part in log.parent.glob(f"{tag}*.mcap"):
         part.unlink()
     return first, whole
@@ -168,6 +174,7 @@ def measure(n: int, bytecode_cache: bool = True, cold_too: bool = True) -> dict:
         k: []
         for k in ("bare_first", "bare_whole", "run_first", "run_whole", "lockstep_first", "lockstep_whole", "start")
     }
+    phases: dict[str, list[dict]] = {"run": [], "lockstep": []}
     try:
         # unmeasured: fills the bytecode cache (and the page cache) for every command
         _bare_once(env)
@@ -178,10 +185,10 @@ def measure(n: int, bytecode_cache: bool = True, cold_too: bool = True) -> dict:
             first, whole = _bare_once(env)
             samples["bare_first"].append(first)
             samples["bare_whole"].append(whole)
-            first, whole = _run_once(env, work, f"rt-{i}", lockstep=False)
+            first, whole = _run_once(env, work, f"rt-{i}", lockstep=False, phases=phases["run"])
             samples["run_first"].append(first)
             samples["run_whole"].append(whole)
-            first, whole = _run_once(env, work, f"ls-{i}", lockstep=True)
+            first, whole = _run_once(env, work, f"ls-{i}", lockstep=True, phases=phases["lockstep"])
             samples["lockstep_first"].append(first)
             samples["lockstep_whole"].append(whole)
             samples["start"].append(_start_once(env, work))
@@ -231,8 +238,13 @@ def measure(n: int, bytecode_cache: bool = True, cold_too: bool = True) -> dict:
             "command": f"PYTHONDONTWRITEBYTECODE=1 {sepa} --lockstep",
             **_stats(cold, bare),
         }
+    phase_medians = {
+        mode: {k: statistics.median(p[k] for p in runs if k in p) for k in runs[0]} if runs else {}
+        for mode, runs in phases.items()
+    }
     return {
         "n": n,
+        "phases_s": phase_medians,
         "bytecode_cache": bytecode_cache,
         "goal_s": GOAL_S,
         "load_average": os.getloadavg(),
@@ -254,6 +266,9 @@ def report(res: dict) -> None:
         print(
             f"  {f['label']:70s} {f['median_s'] * 1e3:7.0f} ms  {ratio}  (min {f['min_s'] * 1e3:.0f}, max {f['max_s'] * 1e3:.0f})"
         )
+    for mode, ph in res.get("phases_s", {}).items():
+        steps = ", ".join(f"{k} {v * 1e3:.0f}" for k, v in ph.items())
+        print(f"  phases of `sepa run{' --lockstep' if mode == 'lockstep' else ''}`, median ms: {steps}")
     prof = res["import_profile"]
     print(f"  imports of {prof['command']}: {prof['total_s'] * 1e3:.0f} ms in all (self times per package):")
     for name, s in list(prof["self_s"].items())[:12]:

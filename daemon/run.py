@@ -128,6 +128,9 @@ class Runtime:
     ):
         """``driver``, ``controller``, ``reference``: use these (an open driver whose session carries on,
         a ready law, a trajectory) instead of building them from the configuration; see build_runtime."""
+        #: start-up phases for the ``startup`` event: (name, perf_counter s) marks
+        self._marks: list[tuple[str, float]] = [("build", time.perf_counter())]
+        self._age_at_build_s = process_age_s()
         cfg = self.cfg = loaded.config
         self.loaded = loaded
         self.duration_s = duration_s if duration_s is not None else cfg.loop.duration_s
@@ -185,6 +188,7 @@ class Runtime:
         self._started = False
         #: the planned move to the reference's start (set by start() when the arm is elsewhere)
         self.approach = None
+        self._marks.append(("built", time.perf_counter()))
 
     def validate(self, trajectory, duration_s: float) -> None:
         """Refuse (MotionRefused, a SepaError naming time and reason) a reference the arm must not follow."""
@@ -201,7 +205,9 @@ class Runtime:
         (or refuse) — what `sepa run` does; the service, which never runs the configured trajectory
         on its own, starts disarmed instead."""
         self.log_path.parent.mkdir(parents=True, exist_ok=True)
+        self._marks.append(("start", time.perf_counter()))
         self.recorder.start()
+        self._marks.append(("recorder", time.perf_counter()))
         self._started = True
         try:
             self.driver.open()
@@ -212,6 +218,7 @@ class Runtime:
             if link_check:
                 self.recorder.put_event(0.0, "link_check", **link_check)
             first = self.driver.read(self.cfg.daq.read_timeout_s)
+            self._marks.append(("driver", time.perf_counter()))
             self.signals.reset(first.volts)
             q_meas, qd_meas = self.signals.current()
             self.loop.pending_sample = first  # cycle 0 conditions it: reading again would skip a sample
@@ -221,9 +228,11 @@ class Runtime:
             if self.approach is None and plan_start:  # the service follows no configured reference on its own
                 self.controller.prepare(self.trajectory.sample, 0.0, self.duration_s, self.rate_hz)
             self.controller.reset(0.0, JointState(q_meas, qd_meas), Reference(q0, qd0, qdd0, 0.0), None)
+            self._marks.append(("motion", time.perf_counter()))
             if not self.lockstep:
                 rtp = self.cfg.loop.realtime
                 self._rt = setup_control_thread(rtp.fifo_priority, rtp.lock_memory, rtp.cpus)
+                self._marks.append(("realtime", time.perf_counter()))
                 for w in self._rt.warnings:
                     self.warnings.append(w)
                     self.recorder.put_event(0.0, "warning", message=w)
@@ -237,10 +246,25 @@ class Runtime:
 
     def _record_startup(self) -> None:
         """The ``startup`` event: the wall time (ns since the epoch) at which this runtime is ready, its
-        first cycle next (lockstep: at once; real time: one period later), and the process's age then
-        (s, 10 ms resolution). `make bench` measures `sepa run`'s start-up from it."""
+        first cycle next (lockstep: at once; real time: one period later); the process's age then and
+        when this runtime began to be built (s, 10 ms resolution: before it, the interpreter's start,
+        the imports and the configuration); and ``phases_s``, how long each step since took, s:
+        ``build`` (the runtime built), ``between`` (built → ``start()``), ``recorder`` (ring and log
+        open), ``driver`` (opened, first sample read), ``motion`` (start check, approach plan,
+        controller reset), ``realtime`` (SCHED_FIFO, mlockall; real time only), ``event``.
+        `make bench` measures `sepa run`'s start-up from it."""
+        now = time.perf_counter()
+        marks = self._marks + [("event", now)]
+        names = {"built": "build", "start": "between"}
+        phases = {names.get(name, name): t - marks[i - 1][1] for i, (name, t) in enumerate(marks) if i > 0}
         self.recorder.put_event(
-            0.0, STARTUP_EVENT, wall_time_ns=time.time_ns(), process_age_s=process_age_s(), pid=os.getpid()
+            0.0,
+            STARTUP_EVENT,
+            wall_time_ns=time.time_ns(),
+            process_age_s=process_age_s(),
+            process_age_at_build_s=self._age_at_build_s,
+            phases_s=phases,
+            pid=os.getpid(),
         )
 
     def _plan_start(self, q_meas, qd_meas):
