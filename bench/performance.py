@@ -263,13 +263,17 @@ def bench_goal_tables(res: dict, shown: set[str]) -> list[str]:
 
 
 def import_profile(res: dict) -> list[str]:
-    prof = dig(_ext(res, "startup_bench"), "import_profile")
-    if not prof:
+    """Where the start-up goes: the steps of the start-up event, and the import time per package."""
+    fig = _ext(res, "startup_bench")
+    prof = dig(fig, "import_profile")
+    phases = dig(fig, "phases_s") or {}
+    if not prof and not phases:
         return []
-    phases = dig(_ext(res, "startup_bench"), "phases_s") or {}
     lines = ["## Where `sepa run`'s start-up goes", ""]
     if phases:
-        names = list(next(iter(phases.values())))
+        names: list[str] = []
+        for ph in phases.values():
+            names += [k for k in ph if k not in names]
         lines += [
             "Launch to first cycle, step by step (medians, ms; from each run's `startup` event: `before the "
             "runtime` is launch to the runtime's build — the interpreter, the imports, the configuration "
@@ -283,19 +287,20 @@ def import_profile(res: dict) -> list[str]:
             label = "`sepa run --lockstep`" if mode == "lockstep" else "`sepa run` (real time)"
             lines.append(f"| {label} | " + " | ".join(f"{ph[k] * 1e3:.0f}" if k in ph else "—" for k in names) + " |")
         lines.append("")
-    lines += [
-        f"Import time of `{prof['command']}` per package (self times, so nothing is counted twice; "
-        f"`-X importtime` slows the imports a little): {prof['total_s'] * 1e3:.0f} ms in all. The rest of the "
-        "launch-to-first-cycle time is the interpreter's own start (the peer above), validating the "
-        "configuration, building the loop, the recorder's start (its writer process was started first "
-        "and imports in parallel) and, in real time, SCHED_FIFO and mlockall.",
-        "",
-        "| package | import time |",
-        "|---|---|",
-    ]
-    for name, s in list(prof["self_s"].items())[:15]:
-        lines.append(f"| {name} | {s * 1e3:.0f} ms |")
-    return lines + [""]
+    if prof:
+        lines += [
+            f"Import time of `{prof['command']}` per package (self times, so nothing is counted twice; "
+            f"`-X importtime` slows the imports a little): {prof['total_s'] * 1e3:.0f} ms in all, most of "
+            "`before the runtime` above; the rest of it is the interpreter's own start (the peer above) and "
+            "the configuration's validation.",
+            "",
+            "| package | import time |",
+            "|---|---|",
+        ]
+        for name, sec in list(prof["self_s"].items())[:15]:
+            lines.append(f"| {name} | {sec * 1e3:.0f} ms |")
+        lines.append("")
+    return lines
 
 
 def render(res: dict, command: str | None = None) -> str:
