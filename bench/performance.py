@@ -290,9 +290,10 @@ def import_profile(res: dict) -> list[str]:
     if prof:
         lines += [
             f"Import time of `{prof['command']}` per package (self times, so nothing is counted twice; "
-            f"`-X importtime` slows the imports a little): {prof['total_s'] * 1e3:.0f} ms in all, most of "
-            "`before the runtime` above; the rest of it is the interpreter's own start (the peer above) and "
-            "the configuration's validation.",
+            f"`-X importtime` slows the imports a little): {prof['total_s'] * 1e3:.0f} ms in all, for the whole "
+            "process (the log reader and the summary, imported after the run, included). Those before the "
+            "first cycle are most of `before the runtime` above; the rest of it is the interpreter's own "
+            "start (the peer above) and the configuration's validation.",
             "",
             "| package | import time |",
             "|---|---|",
@@ -303,18 +304,39 @@ def import_profile(res: dict) -> list[str]:
     return lines
 
 
-def render(res: dict, command: str | None = None) -> str:
+#: a run that starts with a 1-min load average above this many per CPU is marked as measured on a loaded machine
+LOADED_PER_CPU = 0.5
+
+
+def loaded_warning(res: dict) -> list[str]:
+    """A warning line (and a blank) when other work loaded the machine at the run's start."""
+    try:
+        load = float(str(res.get("load_average_at_start")).split("/")[0])
+        cpus = int((res.get("machine") or {}).get("cpus") or 1)
+    except ValueError:
+        return []
+    if load <= LOADED_PER_CPU * cpus:
+        return []
+    return [
+        f"**Measured on a loaded machine** (1-min load average {load:.2f} on {cpus} CPUs at the start): "
+        "other work slowed these figures; rerun `make bench` on a quiet machine for figures of record.",
+        "",
+    ]
+
+
+def render(res: dict, command: str | None = None, note: str | None = None) -> str:
     m = res.get("machine") or {}
     quick = " (**--quick: a smoke test, not the figures of record**)" if res.get("quick") else ""
     command = command or " ".join(["python -m bench", *(res.get("argv") or [])])
+    made_by = " (what `make bench` runs)" if "--performance" in command and not res.get("quick") else ""
     base = res.get("baseline") or {}
     lines = [
         "# Performance",
         "",
-        f"Written by `{command}` (`make bench` runs `python -m bench --json build/bench.json --performance "
-        f"docs/PERFORMANCE.md`){quick}; do not edit: rerun it. "
+        f"Written by `{command}`{made_by}{quick}; do not edit: rerun it. "
         "Every figure below was measured in that one run, each beside its peer measured in the same run.",
         "",
+        *loaded_warning(res),
         f"- date: {m.get('time_utc', '?')}",
         f"- machine: {m.get('cpu') or '?'}, {m.get('cpus', '?')} CPUs, Linux {m.get('kernel', '?')}, "
         f"{m.get('implementation', 'Python')} {m.get('python', '?')}, euid {m.get('euid', '?')}",
@@ -355,6 +377,8 @@ def render(res: dict, command: str | None = None) -> str:
     errors = res.get("errors") or {}
     if errors:
         lines += ["## Failures in this run", ""] + [f"- {k}: {v}" for k, v in errors.items()] + [""]
+    if note:
+        lines += [note, ""]
     return "\n".join(lines).rstrip() + "\n"
 
 
@@ -362,6 +386,28 @@ def _short(text: str, n: int = 90) -> str:
     return text if len(text) <= n else text[: n - 1] + "…"
 
 
-def write(res: dict, path: Path, command: str | None = None) -> None:
+def write(res: dict, path: Path, command: str | None = None, note: str | None = None) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(render(res, command))
+    path.write_text(render(res, command, note))
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``python -m bench.performance RESULTS.json [OUT.md]``: the document again from a run's results
+    (``python -m bench --json``), e.g. after a change to this generator; the figures stay that run's."""
+    import argparse
+    import json
+
+    ap = argparse.ArgumentParser(prog="python -m bench.performance", description=main.__doc__)
+    ap.add_argument("results", type=Path, help="the JSON a `python -m bench --json FILE` run wrote")
+    ap.add_argument(
+        "out", type=Path, nargs="?", default=Path("docs/PERFORMANCE.md"), help="default docs/PERFORMANCE.md"
+    )
+    args = ap.parse_args(argv)
+    note = f"_Rendered again from {args.results} by `python -m bench.performance`; the figures are that run's._"
+    write(json.loads(args.results.read_text()), args.out, note=note)
+    print(f"{args.out} written from {args.results}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

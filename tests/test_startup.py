@@ -163,3 +163,9 @@ def test_another_benchs_goals_get_a_table():
 def test_a_quick_run_is_marked_as_not_of_record(quick):
     doc = performance.render(_results(quick=quick))
     assert ("not the figures of record" in doc) is quick
+
+
+@pytest.mark.parametrize("load,marked", [("0.40/0.3/0.2", False), ("5.54/5.90/4.72", True)])
+def test_a_run_on_a_loaded_machine_is_marked(load, marked):
+    doc = performance.render(_results(load_average_at_start=load))
+    assert ("Measured on a loaded machine" in doc) is marked
