@@ -97,7 +97,9 @@ def test_two_identical_lockstep_runs_give_identical_records(tmp_path):
     # the timing fields are real wall-clock measurements of every cycle
     for name in TIMING_FIELDS:
         assert np.all(a[name] > 0) and np.all(b[name] > 0)
-    assert runs[0].log.events == runs[1].log.events
+    # the startup event is a wall-clock measurement (like the timing fields): its kind and place match
+    events = [[{"kind": e["kind"]} if e["kind"] == "startup" else e for e in r.log.events] for r in runs]
+    assert events[0] == events[1] and {"kind": "startup"} in events[0]
     # and the noise is seeded, not absent: another seed changes the inputs
     other = run_loop(tmp_path / "seed", overrides=["sim.seed=2"], duration_s=0.2)
     assert other.cycles["volts_in"][:100].tobytes() != a["volts_in"][:100].tobytes()
