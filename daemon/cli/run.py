@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 
 from sepa.cli._args import add_config, add_set
@@ -59,6 +60,9 @@ def cmd_run(args: argparse.Namespace) -> int:
     overrides = run_overrides(args)
     if args.duration is not None and not args.duration > 0:
         raise UsageError(f"--duration: {args.duration} must be positive")
+    # this process runs the loop: no idle BLAS worker threads in it (numpy is not imported yet), nor
+    # their buffers for mlockall to fault in (≈ 40 MB); set before the writer starts with this environment
+    os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
     prestart_writer()  # the log's writer process starts while this one imports and builds the loop
     from sepa.config import load_config
     from sepa.run import run_task

@@ -51,6 +51,7 @@ def cmd_start(args) -> int:
     if args.foreground:  # this process runs the loop: its log's writer starts while it imports
         from sepa.recorder.spawn import prestart_writer
 
+        os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")  # no idle BLAS threads in it (as in the background)
         prestart_writer()
     from sepa.config import load_config
 
