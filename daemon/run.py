@@ -3,7 +3,9 @@
 from __future__ import annotations
 
 import json
+import os
 import signal
+import time
 from dataclasses import dataclass
 from datetime import datetime
 from pathlib import Path
@@ -22,10 +24,24 @@ from sepa.motion import MotionContext, MotionRefused, shortest_move, validate_mo
 from sepa.output_stage import OutputStage
 from sepa.realtime import RealtimeReport, release_control_thread, setup_control_thread
 from sepa.recorder import Recorder
-from sepa.recorder.reader import read_log
 from sepa.signals import SignalConditioner
-from sepa.summary import summarize
 from sepa.trajectories import TrajectoryLimits, build_trajectory, fmt_q
+
+#: the event a started runtime records just before its first cycle (see Runtime.start)
+STARTUP_EVENT = "startup"
+
+
+def process_age_s() -> float | None:
+    """Seconds since this process started (its fork), from ``/proc/self/stat``'s start time, which
+    counts clock ticks (``SC_CLK_TCK``, 100 Hz here: a 10 ms resolution); None where that is unreadable."""
+    try:
+        with open("/proc/self/stat", "rb") as f:
+            stat = f.read()
+        start_ticks = int(stat[stat.rindex(b")") + 2 :].split()[19])  # field 22, after the command name
+        return time.clock_gettime(time.CLOCK_BOOTTIME) - start_ticks / os.sysconf("SC_CLK_TCK")
+    except (OSError, ValueError, IndexError):
+        return None
+
 
 #: above this measured speed (rad/s, any joint) an approach starts from the arm's motion, below it from
 #: rest (the unpowered arm's tachometer noise is ≈ 0.2 rad/s RMS on the rig)
@@ -112,6 +128,9 @@ class Runtime:
     ):
         """``driver``, ``controller``, ``reference``: use these (an open driver whose session carries on,
         a ready law, a trajectory) instead of building them from the configuration; see build_runtime."""
+        #: start-up phases for the ``startup`` event: (name, perf_counter s) marks
+        self._marks: list[tuple[str, float]] = [("build", time.perf_counter())]
+        self._age_at_build_s = process_age_s()
         cfg = self.cfg = loaded.config
         self.loaded = loaded
         self.duration_s = duration_s if duration_s is not None else cfg.loop.duration_s
@@ -169,6 +188,7 @@ class Runtime:
         self._started = False
         #: the planned move to the reference's start (set by start() when the arm is elsewhere)
         self.approach = None
+        self._marks.append(("built", time.perf_counter()))
 
     def validate(self, trajectory, duration_s: float) -> None:
         """Refuse (MotionRefused, a SepaError naming time and reason) a reference the arm must not follow."""
@@ -185,7 +205,9 @@ class Runtime:
         (or refuse) — what `sepa run` does; the service, which never runs the configured trajectory
         on its own, starts disarmed instead."""
         self.log_path.parent.mkdir(parents=True, exist_ok=True)
+        self._marks.append(("start", time.perf_counter()))
         self.recorder.start()
+        self._marks.append(("recorder", time.perf_counter()))
         self._started = True
         try:
             self.driver.open()
@@ -196,6 +218,7 @@ class Runtime:
             if link_check:
                 self.recorder.put_event(0.0, "link_check", **link_check)
             first = self.driver.read(self.cfg.daq.read_timeout_s)
+            self._marks.append(("driver", time.perf_counter()))
             self.signals.reset(first.volts)
             q_meas, qd_meas = self.signals.current()
             self.loop.pending_sample = first  # cycle 0 conditions it: reading again would skip a sample
@@ -205,18 +228,44 @@ class Runtime:
             if self.approach is None and plan_start:  # the service follows no configured reference on its own
                 self.controller.prepare(self.trajectory.sample, 0.0, self.duration_s, self.rate_hz)
             self.controller.reset(0.0, JointState(q_meas, qd_meas), Reference(q0, qd0, qdd0, 0.0), None)
+            self._marks.append(("motion", time.perf_counter()))
             if not self.lockstep:
                 rtp = self.cfg.loop.realtime
                 self._rt = setup_control_thread(rtp.fifo_priority, rtp.lock_memory, rtp.cpus)
+                self._marks.append(("realtime", time.perf_counter()))
                 for w in self._rt.warnings:
                     self.warnings.append(w)
                     self.recorder.put_event(0.0, "warning", message=w)
+            self._record_startup()
         except DriverError as exc:
             self.finish()
             raise SepaError(f"daq.backend {self.cfg.daq.backend!r} could not start: {exc}") from None
         except BaseException:
             self.finish()
             raise
+
+    def _record_startup(self) -> None:
+        """The ``startup`` event: the wall time (ns since the epoch) at which this runtime is ready, its
+        first cycle next (lockstep: at once; real time: one period later); the process's age then and
+        when this runtime began to be built (s, 10 ms resolution: before it, the interpreter's start,
+        the imports and the configuration); and ``phases_s``, how long each step since took, s:
+        ``build`` (the runtime built), ``between`` (built → ``start()``), ``recorder`` (ring and log
+        open), ``driver`` (opened, first sample read), ``motion`` (start check, approach plan,
+        controller reset), ``realtime`` (SCHED_FIFO, mlockall; real time only), ``event``.
+        `make bench` measures `sepa run`'s start-up from it."""
+        now = time.perf_counter()
+        marks = self._marks + [("event", now)]
+        names = {"built": "build", "start": "between"}
+        phases = {names.get(name, name): t - marks[i - 1][1] for i, (name, t) in enumerate(marks) if i > 0}
+        self.recorder.put_event(
+            0.0,
+            STARTUP_EVENT,
+            wall_time_ns=time.time_ns(),
+            process_age_s=process_age_s(),
+            process_age_at_build_s=self._age_at_build_s,
+            phases_s=phases,
+            pid=os.getpid(),
+        )
 
     def _plan_start(self, q_meas, qd_meas):
         """Every motion starts from the measured arm: compare it (drives off, the start-up sample) with
@@ -293,6 +342,9 @@ class Runtime:
 
     def summary(self, result) -> dict:
         """The run summary computed from the log the recorder wrote."""
+        from sepa.recorder.reader import read_log  # after the run: the reader (and mcap's) stay off the start-up
+        from sepa.summary import summarize
+
         log = read_log(result.parts)
         self.warnings.extend(log.warnings)
         return summarize(
