@@ -42,11 +42,11 @@ def run(ctx: BenchContext) -> dict:
     note(
         f"config: {config_arg(DEFAULT_CONFIG)}, real time, {seconds:g} s per rate; command per rate:\n"
         f"sepa run --config {config_arg(DEFAULT_CONFIG)} --set loop.rate_hz=R "
-        f"--set guards.max_consecutive_missed=1000000000 --duration {seconds:g}"
+        f"--set guards.max_consecutive_missed=1000 --duration {seconds:g}"
     )
     rows, per_rate = [], {}
     for rate in rates:
-        overrides = [f"loop.rate_hz={rate:g}", "guards.max_consecutive_missed=1000000000"]
+        overrides = [f"loop.rate_hz={rate:g}", "guards.max_consecutive_missed=1000"]
         out = run_loop(ctx, DEFAULT_CONFIG, overrides, seconds, f"rate-{rate:g}")
         c = out.cycles
         late = c["missed_deadlines"] > 0

@@ -354,8 +354,9 @@ def test_the_lazy_driver_and_law_names_still_resolve():
 
 
 def test_the_writer_process_imports_only_the_writers_needs():
-    """The recorder's writer (``python -m sepa.recorder.writer``) imports mcap and three small recorder
-    modules, never numpy, pydantic or the rest of the product."""
+    """The recorder's writer (``python -m sepa.recorder.writer``) imports mcap, three small recorder
+    modules and the live view's standard-library front (``sepa.live``: the SDK only when live is on),
+    never numpy, pydantic, foxglove or the rest of the product."""
     import os
 
     ctl_r, ctl_w = os.pipe()
@@ -385,7 +386,9 @@ def test_the_writer_process_imports_only_the_writers_needs():
         "sepa.recorder.ring",
         "sepa.recorder.channels",
         "sepa.recorder.mcap_format",
+        "sepa.live",
     }, sepa_modules
+    assert "foxglove" not in {n.split(".")[0] for n in names}
 
 
 # --- the writer process `sepa run` starts before it imports -----------------------------------------------
