@@ -59,6 +59,7 @@ from typing import Callable
 import numpy as np
 
 from bench import common
+from bench.process_lines import read_process_line
 
 DOC = common.REPO / "docs" / "RELIABILITY.md"
 RATE_HZ = 1000.0
@@ -964,24 +965,6 @@ def _unique(tag: str) -> str:
     return f"/tmp/sepa-faults-{tag}-{os.getpid()}-{next(_seq)}"
 
 
-def _readline(proc: subprocess.Popen, budget_s: float = 60.0) -> str:
-    import select
-
-    fd, line = proc.stdout.fileno(), b""
-    end = time.monotonic() + budget_s
-    while time.monotonic() < end:
-        if select.select([fd], [], [], 0.1)[0]:
-            ch = os.read(fd, 1)
-            if not ch:
-                break
-            line += ch
-            if ch == b"\n":
-                return line.decode()
-        elif proc.poll() is not None:
-            break
-    raise RuntimeError(f"no line from pid {proc.pid} within {budget_s} s (exit {proc.poll()}): {line!r}")
-
-
 def _stop(proc: subprocess.Popen) -> None:
     if proc.poll() is None:
         proc.send_signal(signal.SIGTERM)
@@ -1015,8 +998,8 @@ def ad512_emulator(ctx: Ctx) -> dict:
             stderr=subprocess.PIPE,
             text=True,
         )
-        _readline(proc)
-        _readline(proc)
+        read_process_line(proc, 60.0)
+        read_process_line(proc, 60.0)
         return {"link": link, "ctl": ctl, "record": record, "config": cfg, "proc": proc}, lambda: _stop(proc)
 
     return ctx.fixture("ad512", make)
@@ -1033,7 +1016,7 @@ def can_emulator(ctx: Ctx) -> dict:
             stderr=subprocess.PIPE,
             text=True,
         )
-        line = _readline(proc)
+        line = read_process_line(proc, 60.0)
         if not line.startswith("ready:"):
             raise RuntimeError(f"canbridge emulator: {line!r}")
 

@@ -37,6 +37,7 @@ import numpy as np
 import pytest
 from _loop_helpers import REPO, config_path, finish, first_set, guard_bit, rms, sepa_command, tracking
 
+from bench.process_lines import read_process_line
 from sepa.config import load_config
 from sepa.drivers.canbridge import control_request
 from sepa.drivers.canbridge import read_record as read_bridge_record
@@ -89,28 +90,6 @@ def wait_for(predicate, budget_s: float = WAIT_S, step_s: float = 0.02):
             return value
         time.sleep(step_s)
     return None
-
-
-def readline(proc: subprocess.Popen, budget_s: float = 30.0) -> str:
-    """One line of ``proc``'s stdout, read from the descriptor byte by byte (a buffered readline
-    could read the next line ahead, hiding it from the next select())."""
-    import select
-
-    fd = proc.stdout.fileno()
-    line = b""
-    deadline = time.monotonic() + budget_s
-    while time.monotonic() < deadline:
-        if select.select([fd], [], [], 0.1)[0]:
-            ch = os.read(fd, 1)
-            if not ch:
-                break
-            line += ch
-            if ch == b"\n":
-                return line.decode()
-        elif proc.poll() is not None:
-            break
-    err = proc.stderr.read() if proc.poll() is not None else ""
-    raise AssertionError(f"no line from pid {proc.pid} within {budget_s} s (exit {proc.poll()}): {line!r} {err}")
 
 
 def stop_process(proc: subprocess.Popen) -> None:
@@ -232,9 +211,9 @@ def ad512_emulator(tmp_path_factory):
         text=True,
     )
     try:
-        line = readline(proc)
+        line = read_process_line(proc)
         assert "ad512 emulator" in line and link in line, line
-        readline(proc)  # the fault-socket line
+        read_process_line(proc)  # the fault-socket line
         yield {"link": link, "ctl": ctl, "record": record}
     finally:
         stop_process(proc)
@@ -494,7 +473,7 @@ def can_emulator(tmp_path_factory):
         text=True,
     )
     try:
-        line = readline(proc)
+        line = read_process_line(proc)
         assert line.startswith("ready:"), line
         yield {"socket": sock, "ctl": f"{sock}.ctl", "record": record}
     finally:
