@@ -34,6 +34,34 @@ from sepa.signals import SignalConditioner
 from sepa.states import DRIVING_STATES, STATE_CODES, State, check_transition
 from sepa.trajectories import Trajectory
 
+#: start of each field in the flat record (record_layout.CYCLE_FIELDS), bound once for the cycle
+_O_CYCLE = CYCLE_OFFSETS["cycle"][0]
+_O_T = CYCLE_OFFSETS["t_s"][0]
+_O_REF_T = CYCLE_OFFSETS["ref_t_s"][0]
+_O_VOLTS = CYCLE_OFFSETS["volts_in"][0]
+_O_Q_RAW = CYCLE_OFFSETS["q_raw_rad"][0]
+_O_QD_RAW = CYCLE_OFFSETS["qd_raw_rad_s"][0]
+_O_Q = CYCLE_OFFSETS["q_rad"][0]
+_O_QD = CYCLE_OFFSETS["qd_rad_s"][0]
+_O_Q_REF = CYCLE_OFFSETS["q_ref_rad"][0]
+_O_QD_REF = CYCLE_OFFSETS["qd_ref_rad_s"][0]
+_O_QDD_REF = CYCLE_OFFSETS["qdd_ref_rad_s2"][0]
+_O_ERR = CYCLE_OFFSETS["error_rad"][0]
+_O_ERR_RATE = CYCLE_OFFSETS["error_rate_rad_s"][0]
+_O_TAU = CYCLE_OFFSETS["tau_ctrl_nm"][0]
+_O_MOTOR = CYCLE_OFFSETS["tau_motor_nm"][0]
+_O_COMMAND = CYCLE_OFFSETS["command_v"][0]
+_O_UNITS = CYCLE_OFFSETS["card_units"][0]
+_O_SAT = CYCLE_OFFSETS["saturation_mask"][0]
+_O_GUARD = CYCLE_OFFSETS["guard_mask"][0]
+_O_STATE = CYCLE_OFFSETS["state"][0]
+_O_ENABLE = CYCLE_OFFSETS["drive_enable"][0]
+_O_PERIOD = CYCLE_OFFSETS["period_s"][0]
+_O_LATENCY = CYCLE_OFFSETS["latency_s"][0]
+_O_DRIVER = CYCLE_OFFSETS["driver_s"][0]
+_O_MISSED = CYCLE_OFFSETS["missed_deadlines"][0]
+_O_COMPUTE = CYCLE_OFFSETS["compute_s"][0]
+
 
 class SwitchRefused(SepaError):
     """A controller switch that would not be bumpless (the message says by how much)."""
@@ -339,9 +367,10 @@ class ControlLoop:
 
     # --- one cycle ---------------------------------------------------------------------------
     def cycle(self, t_s: float, period_s: float, latency_s: float, missed: int) -> None:
-        p, g, v, off = self.p, self.p.guards, self._vals, CYCLE_OFFSETS
+        p, g, v = self.p, self.p.guards, self._vals
         n_trips = len(g.trips)
-        c0 = time.perf_counter()
+        perf = time.perf_counter
+        c0 = perf()
         driver_s = 0.0
 
         # 1. inputs (the start-up sample, taken before the loop, is cycle 0's)
@@ -351,7 +380,7 @@ class ControlLoop:
                 sample = p.driver.read(p.read_timeout_s)
             except DriverError as exc:
                 g.trip(t_s, "driver", f"read failed: {exc}")
-        driver_s += time.perf_counter() - c0
+        driver_s += perf() - c0
 
         # 2. signals
         sig = None
@@ -368,15 +397,21 @@ class ControlLoop:
 
         # 3. reference
         qr, qdr, qddr, ref_t = self.reference.sample(t_s)
+        qr1, qr2 = qr.tolist() if type(qr) is np.ndarray else (float(qr[0]), float(qr[1]))
+        qdr1, qdr2 = qdr.tolist() if type(qdr) is np.ndarray else (float(qdr[0]), float(qdr[1]))
 
         # 4. guards (pre)
+        q_meas = None
         if sig is not None:
-            g.check_state(t_s, sig.q, sig.qd)
+            q1, q2 = sig.q.tolist()
+            qd1, qd2 = sig.qd.tolist()
+            q_meas = (q1, q2)
+            g.check_state(t_s, q_meas, (qd1, qd2))
             self._last_q = sig.q
             self._last_qd = sig.qd
         g.check_timing(t_s, self.counters.consecutive_late, t_s - self._last_fresh_t, latency_s)
         driving = self.state in DRIVING_STATES and not g.tripped
-        self._check_reference(t_s, qr, qdr, sig, driving)
+        self._check_reference(t_s, qr1, qr2, qdr1, qdr2, q_meas, driving)
 
         # 5. controller
         driving = driving and not g.tripped and sig is not None
@@ -400,103 +435,107 @@ class ControlLoop:
         self._tau = tau
 
         # 6. output stage
-        self._joint_sat = p.output.compute(tau)
+        out = p.output
+        self._joint_sat = out.compute(tau)
 
         # 7. guards (post)
         if driving:
-            g.check_outputs(t_s, tau, p.output.saturation_mask)
+            g.check_outputs(t_s, tau, out.saturation_mask)
         if len(g.trips) > n_trips:
             self._trip_events(t_s, n_trips)
 
         # 8. write, or the safe state in this same cycle
-        w0 = time.perf_counter()
+        w0 = perf()
         enable = self.state in DRIVING_STATES and not g.tripped
         if not enable:
-            p.output.zero()
+            out.zero()
         try:
-            p.driver.write(p.output.units if enable else self._zero_units, enable, p.write_timeout_s)
+            p.driver.write(out.units if enable else self._zero_units, enable, p.write_timeout_s)
         except DriverError as exc:
             p.driver.safe()
-            p.output.zero()
+            out.zero()
             enable = False
             if g.trip(t_s, "driver", f"write failed: {exc}"):
                 self._trip_events(t_s, len(g.trips) - 1)
-        w1 = time.perf_counter()
+        w1 = perf()
         driver_s += w1 - w0
         compute_s = w1 - c0
 
-        # 9. record
-        s0, _ = off["cycle"]
-        v[s0] = self.counters.cycles
-        v[off["t_s"][0]] = t_s
-        v[off["ref_t_s"][0]] = ref_t
-        i0 = off["volts_in"][0]
+        # 9. record (offsets: record_layout.CYCLE_FIELDS, bound below as _O_*)
+        v[_O_CYCLE] = self.counters.cycles
+        v[_O_T] = t_s
+        v[_O_REF_T] = ref_t
         if sample is not None:
-            volts = sample.volts
-            nv = min(len(volts), N_AI)
-            for i in range(nv):
-                v[i0 + i] = volts[i]
-            for i in range(nv, N_AI):
-                v[i0 + i] = 0.0
+            volts = sample.volts.tolist() if isinstance(sample.volts, np.ndarray) else list(sample.volts)
+            nv = len(volts)
+            if nv >= N_AI:
+                v[_O_VOLTS : _O_VOLTS + N_AI] = volts[:N_AI]
+            else:
+                v[_O_VOLTS : _O_VOLTS + N_AI] = volts + [0.0] * (N_AI - nv)
         if sig is not None:
-            self._put2(off["q_raw_rad"][0], sig.q_raw)
-            self._put2(off["qd_raw_rad_s"][0], sig.qd_raw)
-            self._put2(off["q_rad"][0], sig.q)
-            self._put2(off["qd_rad_s"][0], sig.qd)
-            v[off["error_rad"][0]] = qr[0] - sig.q_raw[0]
-            v[off["error_rad"][0] + 1] = qr[1] - sig.q_raw[1]
-            v[off["error_rate_rad_s"][0]] = qdr[0] - sig.qd[0]
-            v[off["error_rate_rad_s"][0] + 1] = qdr[1] - sig.qd[1]
-        self._put2(off["q_ref_rad"][0], qr)
-        self._put2(off["qd_ref_rad_s"][0], qdr)
-        self._put2(off["qdd_ref_rad_s2"][0], qddr)
-        self._put2(off["tau_ctrl_nm"][0], tau)
-        out = p.output
-        for name, arr in (("tau_motor_nm", out.motor_nm), ("command_v", out.command_v), ("card_units", out.units)):
-            j = off[name][0]
-            for i in range(N_OUT):
-                v[j + i] = float(arr[i]) if i < out.n else 0.0
-        v[off["saturation_mask"][0]] = out.saturation_mask
-        v[off["guard_mask"][0]] = g.mask
-        v[off["state"][0]] = STATE_CODES[self.state]
-        v[off["drive_enable"][0]] = 1 if enable else 0
-        v[off["period_s"][0]] = period_s
-        v[off["latency_s"][0]] = latency_s
-        v[off["driver_s"][0]] = driver_s
-        v[off["missed_deadlines"][0]] = missed
-        v[off["compute_s"][0]] = compute_s
+            qw1, qw2 = sig.q_raw.tolist()
+            v[_O_Q_RAW : _O_Q_RAW + 2] = qw1, qw2
+            v[_O_QD_RAW : _O_QD_RAW + 2] = sig.qd_raw.tolist()
+            v[_O_Q : _O_Q + 2] = q1, q2
+            v[_O_QD : _O_QD + 2] = qd1, qd2
+            v[_O_ERR] = qr1 - qw1
+            v[_O_ERR + 1] = qr2 - qw2
+            v[_O_ERR_RATE] = qdr1 - qd1
+            v[_O_ERR_RATE + 1] = qdr2 - qd2
+        v[_O_Q_REF : _O_Q_REF + 2] = qr1, qr2
+        v[_O_QD_REF : _O_QD_REF + 2] = qdr1, qdr2
+        v[_O_QDD_REF] = float(qddr[0])
+        v[_O_QDD_REF + 1] = float(qddr[1])
+        v[_O_TAU : _O_TAU + 2] = float(tau[0]), float(tau[1])
+        n = out.n
+        if n == N_OUT:
+            v[_O_MOTOR : _O_MOTOR + N_OUT] = out.motor_nm.tolist()
+            v[_O_COMMAND : _O_COMMAND + N_OUT] = out.command_v.tolist()
+            v[_O_UNITS : _O_UNITS + N_OUT] = out.units.tolist()
+        else:
+            pad = [0.0] * (N_OUT - n)
+            v[_O_MOTOR : _O_MOTOR + N_OUT] = out.motor_nm.tolist() + pad
+            v[_O_COMMAND : _O_COMMAND + N_OUT] = out.command_v.tolist() + pad
+            v[_O_UNITS : _O_UNITS + N_OUT] = out.units.tolist() + pad
+        v[_O_SAT] = out.saturation_mask
+        v[_O_GUARD] = g.mask
+        v[_O_STATE] = STATE_CODES[self.state]
+        v[_O_ENABLE] = 1 if enable else 0
+        v[_O_PERIOD] = period_s
+        v[_O_LATENCY] = latency_s
+        v[_O_DRIVER] = driver_s
+        v[_O_MISSED] = missed
+        v[_O_COMPUTE] = compute_s
         p.recorder.put_cycle(v)
 
-    def _check_reference(self, t_s: float, qr, qdr, sig, driving: bool) -> None:
+    def _check_reference(self, t_s: float, qr1: float, qr2: float, qdr1: float, qdr2: float, q, driving: bool) -> None:
         """Reference continuity and following error while the drives are on.
 
-        A continuous reference may move at most what the speed limit allows in one period (plus the
-        following-error band: a new motion starts at the measured arm, not at the old reference); a
-        set-point reference jumps by design, and the following-error band then grows by the step.
-        Neither check runs during a torque ramp, which takes the law's authority away on purpose."""
-        g = self.p.guards
+        ``qr``, ``qdr``: this cycle's reference angles (rad) and speeds (rad/s); ``q``: the measured
+        angles (rad), None without a sample. A continuous reference may move at most what the speed
+        limit allows in one period (plus the following-error band: a new motion starts at the
+        measured arm, not at the old reference); a set-point reference jumps by design, and the
+        following-error band then grows by the step. Neither check runs during a torque ramp, which
+        takes the law's authority away on purpose."""
         ref = self.reference
         stepwise = ref.hold_q is None and ref.trajectory is not None and ref.trajectory.piecewise_constant
         last_qr, last_stepwise = self._last_qr, self._last_stepwise
         new_motion = ref is not self._last_ref
-        self._last_qr, self._last_stepwise, self._last_ref = (float(qr[0]), float(qr[1])), stepwise, ref
+        self._last_qr, self._last_stepwise, self._last_ref = (qr1, qr2), stepwise, ref
         extra = self._fe_extra
         if new_motion:
             extra[0] = extra[1] = 0.0
-            if sig is not None:  # the band starts from where the arm is when the motion begins
-                extra[0], extra[1] = abs(qr[0] - sig.q[0]), abs(qr[1] - sig.q[1])
-        elif stepwise and last_qr is not None and (qr[0] != last_qr[0] or qr[1] != last_qr[1]):
-            extra[0], extra[1] = abs(qr[0] - last_qr[0]), abs(qr[1] - last_qr[1])
+            if q is not None:  # the band starts from where the arm is when the motion begins
+                extra[0], extra[1] = abs(qr1 - q[0]), abs(qr2 - q[1])
+        elif stepwise and last_qr is not None and (qr1 != last_qr[0] or qr2 != last_qr[1]):
+            extra[0], extra[1] = abs(qr1 - last_qr[0]), abs(qr2 - last_qr[1])
         if not driving or self._ramping:
             return
+        g = self.p.guards
         if last_qr is not None and not stepwise and not last_stepwise:
-            g.check_reference_step(t_s, (qr[0] - last_qr[0], qr[1] - last_qr[1]), self.period_s)
-        if sig is not None:
-            g.check_following(t_s, qr, qdr, sig.q, extra)
-
-    def _put2(self, start: int, arr) -> None:
-        self._vals[start] = float(arr[0])
-        self._vals[start + 1] = float(arr[1])
+            g.check_reference_step(t_s, (qr1 - last_qr[0], qr2 - last_qr[1]), self.period_s)
+        if q is not None:
+            g.check_following(t_s, (qr1, qr2), (qdr1, qdr2), q, extra)
 
     def _sensor_trips(self, t_s: float, sig) -> None:
         g = self.p.guards

@@ -185,21 +185,21 @@ class SensorChain:
     def sample(self, q1: float, q2: float, v1: float, v2: float, eff: SensorEffects) -> list[float]:
         """Voltages of all inputs as the A/D reports them, V."""
         volts = [0.0] * N_ANALOG_INPUTS
-        volts[self.pot_ch[0]] = self.pot_volts(0, q1)
-        volts[self.pot_ch[1]] = self.pot_volts(1, q2)
-        volts[self.tach_ch[0]] = v1 / self.tach_gain[0]
-        volts[self.tach_ch[1]] = v2 / self.tach_gain[1]
+        pc0, pc1 = self.pot_ch
+        tc0, tc1 = self.tach_ch
+        tg = self.tach_gain
+        volts[pc0] = self.pot_volts(0, q1)
+        volts[pc1] = self.pot_volts(1, q2)
+        volts[tc0] = v1 / tg[0]
+        volts[tc1] = v2 / tg[1]
         if self.pot_filters:  # the analogue filter's output is what reaches the A/D
-            volts[self.pot_ch[0]] = self.pot_filters[0].y
-            volts[self.pot_ch[1]] = self.pot_filters[1].y
+            volts[pc0] = self.pot_filters[0].y
+            volts[pc1] = self.pot_filters[1].y
         if self.tach_filters:
-            volts[self.tach_ch[0]] = self.tach_filters[0].y
-            volts[self.tach_ch[1]] = self.tach_filters[1].y
+            volts[tc0] = self.tach_filters[0].y
+            volts[tc1] = self.tach_filters[1].y
         if self.noisy:
-            gauss = self._rng.gauss
-            sigma = self.sigma
-            for ch in range(N_ANALOG_INPUTS):  # always one draw per channel: streams stay aligned
-                volts[ch] += gauss(0.0, 1.0) * sigma[ch]
+            _add_gauss(self._rng, volts, self.sigma)  # always one draw per channel: streams stay aligned
         if eff.any_channel:
             burst = self._burst_rng.gauss
             for ch in range(N_ANALOG_INPUTS):
@@ -211,8 +211,9 @@ class SensorChain:
                 if rms > 0.0:
                     volts[ch] += burst(0.0, 1.0) * rms
         if self.quantise:
+            floor = math.floor
             for ch in range(N_ANALOG_INPUTS):
-                code = math.floor(volts[ch] / LSB_V + 0.5)
+                code = floor(volts[ch] / LSB_V + 0.5)
                 if code > ADC_CODE_MAX:
                     code = ADC_CODE_MAX
                 elif code < ADC_CODE_MIN:
@@ -226,3 +227,28 @@ class SensorChain:
                 elif v < -10.0:
                     volts[ch] = -10.0
         return volts
+
+
+def _add_gauss(rng: random.Random, volts: list[float], sigma: list[float]) -> None:
+    """``volts[ch] += rng.gauss(0.0, 1.0) * sigma[ch]`` for every channel, in channel order.
+
+    ``random.Random.gauss`` written out (CPython's Box–Muller pair with its cached second value,
+    ``gauss_next``), so the stream and every value are the method's own without its per-call
+    overhead; tests/test_lean_units.py holds it against ``rng.gauss`` draw for draw.
+    """
+    rnd = rng.random
+    nxt = rng.gauss_next  # type: ignore[attr-defined]
+    cos, sin, sqrt, log = math.cos, math.sin, math.sqrt, math.log
+    for ch in range(len(volts)):
+        if nxt is None:
+            x2pi = rnd() * _GAUSS_TWOPI
+            g2rad = sqrt(-2.0 * log(1.0 - rnd()))
+            z = cos(x2pi) * g2rad
+            nxt = sin(x2pi) * g2rad
+        else:
+            z, nxt = nxt, None
+        volts[ch] += (0.0 + z * 1.0) * sigma[ch]
+    rng.gauss_next = nxt  # type: ignore[attr-defined]
+
+
+_GAUSS_TWOPI = random.TWOPI  # type: ignore[attr-defined]

@@ -219,7 +219,10 @@ class SimDriver(DaqDriver):
         number of outputs, DriverError('timeout') on a write_timeout fault (nothing latched).
         """
         self._check_open()
-        values = np.asarray(card_units, dtype=float).ravel().tolist()
+        if type(card_units) is np.ndarray and card_units.dtype == np.float64 and card_units.ndim == 1:
+            values = card_units.tolist()
+        else:
+            values = np.asarray(card_units, dtype=float).ravel().tolist()
         if len(values) != self.n_analog_outputs:
             raise DriverConfigError(
                 f"sim: write got {len(values)} analog outputs, the card has {self.n_analog_outputs}"
@@ -234,9 +237,9 @@ class SimDriver(DaqDriver):
         delay = self.params.actuation_delay_s
         if delay > 0.0 and not self._realtime:
             self._integrate(delay)  # the previous outputs act until this cycle's are latched
-        units, clamped = self._units, self._clamped
+        units, clamped, requested = self._units, self._clamped, self._requested
         for i, x in enumerate(values):
-            self._requested[i] = x
+            requested[i] = x
             units[i], clamped[i] = clamp_card_units(x)
         self._enable = bool(drive_enable)
         self._watchdog_expired = False
@@ -368,15 +371,17 @@ class SimDriver(DaqDriver):
         out = []
         quantise = self._quantise
         faults = self._faults
+        any_fault = bool(faults.faults)
+        units, motor_ao, enable = self._units, self._motor_ao, self._enable
         for m, act in enumerate(self._actuators):
-            ao = self._motor_ao[m]
-            v = self._units[ao] * FULL_SCALE_V
-            if faults.faults:  # a reversed or dead channel acts behind the D/A, on the wire to the amplifier
+            ao = motor_ao[m]
+            v = units[ao] * FULL_SCALE_V
+            if any_fault:  # a reversed or dead channel acts behind the D/A, on the wire to the amplifier
                 v *= faults.output_gain(ao, self._t)
             code = dac_code(v)
             if quantise:
                 v = dac_volts(code)
-            current, torque, sat = act.output(v, self._enable)
+            current, torque, sat = act.output(v, enable)
             out.append((code, v, current, torque, sat))
         self._motor_out = out
 
@@ -389,13 +394,20 @@ class SimDriver(DaqDriver):
 
     def _apply_plant_inputs(self, t: float) -> None:
         faults = self._faults
-        payload = faults.payload_kg(t, self.params.payload_kg) if faults.faults else self.params.payload_kg
-        if payload != self._payload_kg:
-            self._payload_kg = payload
-            self._plant.set_model(self._base_model.with_tip_payload(payload))
-        self._dist = faults.disturbance_nm(t) if faults.faults else (0.0, 0.0)
+        if faults.faults:
+            payload = faults.payload_kg(t, self.params.payload_kg)
+            if payload != self._payload_kg:
+                self._payload_kg = payload
+                self._plant.set_model(self._base_model.with_tip_payload(payload))
+            self._dist = dist = faults.disturbance_nm(t)
+        else:
+            payload = self.params.payload_kg
+            if payload != self._payload_kg:
+                self._payload_kg = payload
+                self._plant.set_model(self._base_model.with_tip_payload(payload))
+            self._dist = dist = (0.0, 0.0)
         g1, g2 = self._generalized()
-        self._plant.set_torque(g1 + self._dist[0], g2 + self._dist[1], motor_nm=(g1, g2))
+        self._plant.set_torque(g1 + dist[0], g2 + dist[1], motor_nm=(g1, g2))
 
     def _integrate(self, dt: float) -> None:
         if not self._watchdog_expired:
@@ -424,7 +436,8 @@ class SimDriver(DaqDriver):
         self._plant.advance(dt)
         changed = False
         for act, o in zip(self._actuators, self._motor_out):
-            changed |= act.heat(o[2], dt)
+            if act.heat(o[2], dt):
+                changed = True
         if changed:
             self._latch_outputs()
 

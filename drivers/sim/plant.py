@@ -63,6 +63,69 @@ MAX_EVENTS_PER_STEP = 16
 _MAX_LOCATE_ITERATIONS = 30
 
 
+def _free_rk4(q1, q2, v1, v2, a1, a2, h, a12, r12, bc, g, m11, m22, tau1, tau2, b1, b2, c1, c2):
+    """One classical RK4 step with neither joint stuck, in closed form (the arithmetic of
+    ``Plant._eval``'s free branch, operation for operation, inlined at the three stages and the end).
+
+    (a1, a2): q̈ at the start, rad/s². The other arguments are the plant's coefficients (see
+    ``Plant.set_model``), the held torques and the friction terms of the current mode.
+    Returns (q1, q2, v1, v2, q̈1, q̈2) at the end of the step: rad, rad/s, rad/s².
+    """
+    hh = 0.5 * h
+    # stage b
+    q1b, q2b, v1b, v2b = q1 + hh * v1, q2 + hh * v2, v1 + hh * a1, v2 + hh * a2
+    d = q2b - q1b
+    m12 = a12 * math.cos(d) + r12
+    bs = bc * math.sin(d)
+    r1 = tau1 + bs * v2b * v2b - b1 * v1b - c1
+    r2 = tau2 - bs * v1b * v1b - b2 * v2b - c2
+    if g != 0.0:
+        r1 -= g * math.cos(q1b)
+        r2 -= g * math.cos(q2b)
+    det = m11 * m22 - m12 * m12
+    b1_, b2_ = (m22 * r1 - m12 * r2) / det, (m11 * r2 - m12 * r1) / det
+    # stage c
+    q1c, q2c, v1c, v2c = q1 + hh * v1b, q2 + hh * v2b, v1 + hh * b1_, v2 + hh * b2_
+    d = q2c - q1c
+    m12 = a12 * math.cos(d) + r12
+    bs = bc * math.sin(d)
+    r1 = tau1 + bs * v2c * v2c - b1 * v1c - c1
+    r2 = tau2 - bs * v1c * v1c - b2 * v2c - c2
+    if g != 0.0:
+        r1 -= g * math.cos(q1c)
+        r2 -= g * math.cos(q2c)
+    det = m11 * m22 - m12 * m12
+    c1_, c2_ = (m22 * r1 - m12 * r2) / det, (m11 * r2 - m12 * r1) / det
+    # stage d
+    q1d, q2d, v1d, v2d = q1 + h * v1c, q2 + h * v2c, v1 + h * c1_, v2 + h * c2_
+    d = q2d - q1d
+    m12 = a12 * math.cos(d) + r12
+    bs = bc * math.sin(d)
+    r1 = tau1 + bs * v2d * v2d - b1 * v1d - c1
+    r2 = tau2 - bs * v1d * v1d - b2 * v2d - c2
+    if g != 0.0:
+        r1 -= g * math.cos(q1d)
+        r2 -= g * math.cos(q2d)
+    det = m11 * m22 - m12 * m12
+    d1_, d2_ = (m22 * r1 - m12 * r2) / det, (m11 * r2 - m12 * r1) / det
+    h6 = h / 6.0
+    q1e = q1 + h6 * (v1 + 2.0 * (v1b + v1c) + v1d)
+    q2e = q2 + h6 * (v2 + 2.0 * (v2b + v2c) + v2d)
+    v1e = v1 + h6 * (a1 + 2.0 * (b1_ + c1_) + d1_)
+    v2e = v2 + h6 * (a2 + 2.0 * (b2_ + c2_) + d2_)
+    # the end: q̈ there (the next step's first stage)
+    d = q2e - q1e
+    m12 = a12 * math.cos(d) + r12
+    bs = bc * math.sin(d)
+    r1 = tau1 + bs * v2e * v2e - b1 * v1e - c1
+    r2 = tau2 - bs * v1e * v1e - b2 * v2e - c2
+    if g != 0.0:
+        r1 -= g * math.cos(q1e)
+        r2 -= g * math.cos(q2e)
+    det = m11 * m22 - m12 * m12
+    return q1e, q2e, v1e, v2e, (m22 * r1 - m12 * r2) / det, (m11 * r2 - m12 * r1) / det
+
+
 class Plant:
     """State (q, q̇) of the true plant and its integrator. Units: rad, rad/s, N·m, kg·m², s.
 
@@ -247,6 +310,27 @@ class Plant:
         return self._d2 * y[3] if self._d2 != 0.0 else None
 
     def _substep(self, h: float) -> None:
+        """One RK4 substep of length h: the free-mode closed form when both joints slip and no
+        event fires in it (the common case), else the general path with event location."""
+        if self._st1 or self._st2:
+            self._substep_events(h)
+            return
+        q1, q2, v1, v2 = self.q1, self.q2, self.v1, self.v2
+        k = self._k
+        y = _free_rk4(
+            q1, q2, v1, v2, k[0], k[1], h,
+            self._a12, self._r12, self._bc, self._g, self._m11, self._m22,
+            self.tau1, self.tau2, self._b1, self._b2, self._c1, self._c2,
+        )  # fmt: skip
+        d1, d2 = self._d1, self._d2
+        if (d1 != 0.0 and d1 * y[2] < 0.0) or (d2 != 0.0 and d2 * y[3] < 0.0):
+            self._substep_events(h)  # a joint stops inside this step: locate it (recomputes the same step)
+            return
+        self.q1, self.q2, self.v1, self.v2 = y[0], y[1], y[2], y[3]
+        self._k = (y[4], y[5], 0.0, 0.0)
+
+    def _substep_events(self, h: float) -> None:
+        """One substep under any mode, mode-change events located inside it (see the module docstring)."""
         remaining = h
         handled = 0
         while True:
