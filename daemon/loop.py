@@ -403,10 +403,10 @@ class ControlLoop:
         # 4. guards (pre)
         q_meas = None
         if sig is not None:
-            q1, q2 = sig.q.tolist()
-            qd1, qd2 = sig.qd.tolist()
-            q_meas = (q1, q2)
-            g.check_state(t_s, q_meas, (qd1, qd2))
+            q_meas = sig.q_f
+            q1, q2 = q_meas
+            qd1, qd2 = sig.qd_f
+            g.check_state(t_s, q_meas, sig.qd_f)
             self._last_q = sig.q
             self._last_qd = sig.qd
         g.check_timing(t_s, self.counters.consecutive_late, t_s - self._last_fresh_t, latency_s)
@@ -473,9 +473,9 @@ class ControlLoop:
             else:
                 v[_O_VOLTS : _O_VOLTS + N_AI] = volts + [0.0] * (N_AI - nv)
         if sig is not None:
-            qw1, qw2 = sig.q_raw.tolist()
+            qw1, qw2 = sig.q_raw_f
             v[_O_Q_RAW : _O_Q_RAW + 2] = qw1, qw2
-            v[_O_QD_RAW : _O_QD_RAW + 2] = sig.qd_raw.tolist()
+            v[_O_QD_RAW : _O_QD_RAW + 2] = sig.qd_raw_f
             v[_O_Q : _O_Q + 2] = q1, q2
             v[_O_QD : _O_QD + 2] = qd1, qd2
             v[_O_ERR] = qr1 - qw1

@@ -104,12 +104,18 @@ class OutputStage:
 
     def compute(self, tau: np.ndarray) -> np.ndarray:
         """Torques (N·m, generalised) → card units. Returns per-joint saturation (bool, 2)."""
-        motor = self.model.motor_torques(tau)
+        if type(tau) is np.ndarray and tau.dtype == np.float64:
+            t1, t2 = tau.tolist()
+        else:
+            t1, t2 = float(tau[0]), float(tau[1])
+        motor = self.model.motor_torques_scalar(t1, t2)
         mask = 0
+        v_per_nm, limit_v = self._v_per_nm, self._limit_v
+        motor_nm, command_v, units, saturated = self.motor_nm, self.command_v, self.units, self.saturated
         for i in range(self.n):
-            m = float(motor[i])
-            v = m * self._v_per_nm[i]
-            lim = self._limit_v[i]
+            m = motor[i]
+            v = m * v_per_nm[i]
+            lim = limit_v[i]
             if not math.isfinite(v):
                 c, sat = 0.0, True  # never write a non-finite command; the post-guard trips on it
             elif v > lim:
@@ -119,16 +125,16 @@ class OutputStage:
             else:
                 c, sat = v / CARD_FULL_SCALE_V, False
             c = 1.0 if c > 1.0 else (-1.0 if c < -1.0 else c)
-            self.motor_nm[i] = m
-            self.command_v[i] = v
-            self.units[i] = c
-            self.saturated[i] = sat
+            motor_nm[i] = m
+            command_v[i] = v
+            units[i] = c
+            saturated[i] = sat
             if sat:
                 mask |= 1 << i
         self.saturation_mask = mask
         if self.n == 2:
-            self.joint_saturated[0] = self.saturated[0]
-            self.joint_saturated[1] = self.saturated[1]
+            self.joint_saturated[0] = mask & 1
+            self.joint_saturated[1] = mask & 2
         else:  # a saturated motor of a three-motor split limits both coordinates
             self.joint_saturated[:] = mask != 0
         return self.joint_saturated

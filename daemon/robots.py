@@ -186,15 +186,18 @@ class RobotModel:
         Serial: τA = τB = (τ1 + τ3)/2, τC = τ3.  Motor C's torque is multiplied by
         ``motor_c_sign`` (−1 for a motor wired the other way).
         """
-        t1, t2 = float(tau[0]), float(tau[1])
+        return np.array(self.motor_torques_scalar(float(tau[0]), float(tau[1])))
+
+    def motor_torques_scalar(self, t1: float, t2: float) -> tuple[float, ...]:
+        """:meth:`motor_torques` on two floats, as a tuple of 2 or 3 floats, N·m (the per-cycle form)."""
         if self.distribution == "direct":
-            return np.array([t1, t2])
+            return t1, t2
         if self.distribution == "redundant":
             a, b_, c = (2 * t1 + t2) / 3.0, (t1 + 2 * t2) / 3.0, (t1 - t2) / 3.0
         else:
             a = b_ = 0.5 * (t1 + t2)
             c = t2
-        return np.array([a, b_, self.motor_c_sign * c])
+        return a, b_, self.motor_c_sign * c
 
     def generalized_torques(self, motor: Sequence[float]) -> np.ndarray:
         """Generalised torques produced by motor torques (A, B[, C]): the inverse map, N·m."""

@@ -374,26 +374,56 @@ class SensorFault:
         return f"{self.name}: {self.detail}"
 
 
-@dataclass(slots=True)
 class Signals:
-    """The conditioned sensor signals of one cycle (new object, new arrays, every cycle).
+    """The conditioned sensor signals of one cycle (a new object every cycle).
 
-    t_s: the sample's timestamp, s.  q_raw: calibrated pot angles, rad.  qd_raw: calibrated
-    tach speeds, unfiltered, rad/s.  q: angles for the controller (position-filtered, or q_raw),
-    rad.  qd: Butterworth-filtered tach speeds, rad/s.  pot_speed: differentiated, filtered pot
-    angle, rad/s.  faults: this cycle's :class:`SensorFault` objects (the empty tuple when every
+    t_s: the sample's timestamp, s.  q_raw: calibrated pot angles, unfiltered, rad.  qd_raw:
+    calibrated tach speeds, unfiltered, rad/s.  q: angles for the controller (position-filtered, or
+    q_raw), rad.  qd: Butterworth-filtered tach speeds, rad/s.  pot_speed: differentiated, filtered
+    pot angle, rad/s.  faults: this cycle's :class:`SensorFault` objects (the empty tuple when every
     reading is plausible).  fault_mask: the same as a bit mask (:data:`FAULT_BITS`), 0 when
     plausible.
+
+    ``q`` and ``qd`` are numpy arrays of 2 (what the controller takes); ``q_raw``, ``qd_raw`` and
+    ``pot_speed`` are built as arrays when read (a new array each time); the ``*_f`` attributes hold
+    every vector as a tuple of 2 floats, for the per-cycle path.
     """
 
-    t_s: float
-    q_raw: np.ndarray
-    qd_raw: np.ndarray
-    q: np.ndarray
-    qd: np.ndarray
-    pot_speed: np.ndarray
-    faults: tuple[SensorFault, ...]
-    fault_mask: int
+    __slots__ = ("t_s", "q_raw_f", "qd_raw_f", "q", "qd", "q_f", "qd_f", "pot_speed_f", "faults", "fault_mask")
+
+    def __init__(
+        self,
+        t_s: float,
+        q_raw_f: tuple[float, float],
+        qd_raw_f: tuple[float, float],
+        q_f: tuple[float, float],
+        qd_f: tuple[float, float],
+        pot_speed_f: tuple[float, float],
+        faults: tuple[SensorFault, ...],
+        fault_mask: int,
+    ):
+        self.t_s = t_s
+        self.q_raw_f = q_raw_f
+        self.qd_raw_f = qd_raw_f
+        self.q_f = q_f
+        self.qd_f = qd_f
+        self.q = np.array(q_f)
+        self.qd = np.array(qd_f)
+        self.pot_speed_f = pot_speed_f
+        self.faults = faults
+        self.fault_mask = fault_mask
+
+    @property
+    def q_raw(self) -> np.ndarray:
+        return np.array(self.q_raw_f)
+
+    @property
+    def qd_raw(self) -> np.ndarray:
+        return np.array(self.qd_raw_f)
+
+    @property
+    def pot_speed(self) -> np.ndarray:
+        return np.array(self.pot_speed_f)
 
     @property
     def fault_names(self) -> list[str]:
@@ -402,6 +432,12 @@ class Signals:
     @property
     def ok(self) -> bool:
         return self.fault_mask == 0
+
+    def __repr__(self) -> str:
+        return (
+            f"Signals(t_s={self.t_s!r}, q_raw={self.q_raw_f!r}, qd_raw={self.qd_raw_f!r}, q={self.q_f!r}, "
+            f"qd={self.qd_f!r}, pot_speed={self.pot_speed_f!r}, faults={self.faults!r}, fault_mask={self.fault_mask!r})"
+        )
 
 
 # --- the conditioner ----------------------------------------------------------------------------
@@ -572,11 +608,25 @@ class SignalConditioner:
         qd_raw = [0.0, 0.0]
         pot_ok = [False, False]
         tach_ok = [False, False]
-        for j, vp, vt in ((0, vp0, vt0), (1, vp1, vt1)):
+        isfinite = math.isfinite
+        p0, pg, tg = self._p0, self._pg, self._tg
+        primed_pot, primed_tach = self._primed_pot, self._primed_tach
+        out_q, out_qd, out_ps, out_ps_in, out_tc = (
+            self._out_q,
+            self._out_qd,
+            self._out_ps,
+            self._out_ps_in,
+            self._out_tc,
+        )
+        last_q, last_q_t, last_tach = self._last_q, self._last_q_t, self._last_tach
+        pos_f, ps_f, tach_f = self._pos_f, self._ps_f, self._tach_f
+        dt_nom = self.dt_s
+        for j in (0, 1):
+            vp, vt = (vp0, vt0) if j == 0 else (vp1, vt1)
             # potentiometer
-            q = self._p0[j] + self._pg[j] * vp
+            q = p0[j] + pg[j] * vp
             q_raw[j] = q
-            if not math.isfinite(vp):
+            if not isfinite(vp):
                 faults |= FAULT_NAN_INPUT
             elif abs(vp) > vmax:
                 faults |= FAULT_OUT_OF_RANGE
@@ -584,48 +634,45 @@ class SignalConditioner:
                 faults |= FAULT_OPEN_WIPER[j]
             else:
                 pot_ok[j] = True
-                if not self._primed_pot[j]:
+                if not primed_pot[j]:
                     self._prime_pot(j, q, t_s)
                 else:
-                    if self._pos_f is not None:
-                        self._out_q[j] = self._pos_f[j].step(q)
-                    else:
-                        self._out_q[j] = q
+                    out_q[j] = pos_f[j].step(q) if pos_f is not None else q
                     h, ht = self._hist_q[j], self._hist_qt[j]
                     # the median, and the time of the sample it is: the speed is the change between two
                     # samples over the time between *those* samples (a late cycle is not a fast joint)
                     m, mt = _median3_timed(h[0], ht[0], h[1], ht[1], q, t_s)
                     h[0], ht[0] = h[1], ht[1]
                     h[1], ht[1] = q, t_s
-                    dt = mt - self._last_q_t[j]
+                    dt = mt - last_q_t[j]
                     if dt != dt:  # NaN: the first difference after a reset without a time
-                        dt = self.dt_s
-                    if dt >= 0.25 * self.dt_s:
-                        self._out_ps_in[j] = (m - self._last_q[j]) / dt
-                        self._out_ps[j] = self._ps_f[j].step(self._out_ps_in[j])
-                        self._last_q[j] = m
-                        self._last_q_t[j] = mt
+                        dt = dt_nom
+                    if dt >= 0.25 * dt_nom:
+                        out_ps_in[j] = (m - last_q[j]) / dt
+                        out_ps[j] = ps_f[j].step(out_ps_in[j])
+                        last_q[j] = m
+                        last_q_t[j] = mt
                     else:  # two samples too close to difference: hold the speed, span the next interval
-                        self._out_ps[j] = self._ps_f[j].step(self._out_ps_in[j])
+                        out_ps[j] = ps_f[j].step(out_ps_in[j])
             # tachometer
-            w = self._tg[j] * vt
+            w = tg[j] * vt
             qd_raw[j] = w
-            if not math.isfinite(vt):
+            if not isfinite(vt):
                 faults |= FAULT_NAN_INPUT
             elif abs(vt) > vmax or abs(vt) >= rail:
                 faults |= FAULT_OUT_OF_RANGE
             else:
                 tach_ok[j] = True
-                if not self._primed_tach[j]:
+                if not primed_tach[j]:
                     self._prime_tach(j, w)
                 else:
-                    self._out_qd[j] = self._tach_f[j].step(w)
+                    out_qd[j] = tach_f[j].step(w)
                     h = self._hist_w[j]
                     m = _median3(h[0], h[1], w)
                     h[0] = h[1]
                     h[1] = w
-                    self._out_tc[j] = self._ps_f[2 + j].step(0.5 * (m + self._last_tach[j]))
-                    self._last_tach[j] = m
+                    out_tc[j] = ps_f[2 + j].step(0.5 * (m + last_tach[j]))
+                    last_tach[j] = m
 
         # --- tach cross-check -------------------------------------------------------------------
         if self._check and not stale:
@@ -654,11 +701,11 @@ class SignalConditioner:
 
         return Signals(
             t_s,
-            np.array(q_raw),
-            np.array(qd_raw),
-            np.array(self._out_q),
-            np.array(self._out_qd),
-            np.array(self._out_ps),
+            (q_raw[0], q_raw[1]),
+            (qd_raw[0], qd_raw[1]),
+            (out_q[0], out_q[1]),
+            (out_qd[0], out_qd[1]),
+            (out_ps[0], out_ps[1]),
             self._describe(faults, (vp0, vp1), (vt0, vt1)) if faults else (),
             faults,
         )

@@ -71,59 +71,76 @@ def _free_rk4(q1, q2, v1, v2, a1, a2, h, a12, r12, bc, g, m11, m22, tau1, tau2, 
     ``Plant.set_model``), the held torques and the friction terms of the current mode.
     Returns (q1, q2, v1, v2, q̈1, q̈2) at the end of the step: rad, rad/s, rad/s².
     """
+    cos, sin = _cos, _sin
+    m1122 = m11 * m22
     hh = 0.5 * h
-    # stage b
-    q1b, q2b, v1b, v2b = q1 + hh * v1, q2 + hh * v2, v1 + hh * a1, v2 + hh * a2
+    # stage b: q̈ at y + h/2·k1
+    q1b = q1 + hh * v1
+    q2b = q2 + hh * v2
+    v1b = v1 + hh * a1
+    v2b = v2 + hh * a2
     d = q2b - q1b
-    m12 = a12 * math.cos(d) + r12
-    bs = bc * math.sin(d)
+    m12 = a12 * cos(d) + r12
+    bs = bc * sin(d)
     r1 = tau1 + bs * v2b * v2b - b1 * v1b - c1
     r2 = tau2 - bs * v1b * v1b - b2 * v2b - c2
     if g != 0.0:
-        r1 -= g * math.cos(q1b)
-        r2 -= g * math.cos(q2b)
-    det = m11 * m22 - m12 * m12
-    b1_, b2_ = (m22 * r1 - m12 * r2) / det, (m11 * r2 - m12 * r1) / det
-    # stage c
-    q1c, q2c, v1c, v2c = q1 + hh * v1b, q2 + hh * v2b, v1 + hh * b1_, v2 + hh * b2_
+        r1 -= g * cos(q1b)
+        r2 -= g * cos(q2b)
+    det = m1122 - m12 * m12
+    kb1 = (m22 * r1 - m12 * r2) / det
+    kb2 = (m11 * r2 - m12 * r1) / det
+    # stage c: at y + h/2·k2
+    q1c = q1 + hh * v1b
+    q2c = q2 + hh * v2b
+    v1c = v1 + hh * kb1
+    v2c = v2 + hh * kb2
     d = q2c - q1c
-    m12 = a12 * math.cos(d) + r12
-    bs = bc * math.sin(d)
+    m12 = a12 * cos(d) + r12
+    bs = bc * sin(d)
     r1 = tau1 + bs * v2c * v2c - b1 * v1c - c1
     r2 = tau2 - bs * v1c * v1c - b2 * v2c - c2
     if g != 0.0:
-        r1 -= g * math.cos(q1c)
-        r2 -= g * math.cos(q2c)
-    det = m11 * m22 - m12 * m12
-    c1_, c2_ = (m22 * r1 - m12 * r2) / det, (m11 * r2 - m12 * r1) / det
-    # stage d
-    q1d, q2d, v1d, v2d = q1 + h * v1c, q2 + h * v2c, v1 + h * c1_, v2 + h * c2_
+        r1 -= g * cos(q1c)
+        r2 -= g * cos(q2c)
+    det = m1122 - m12 * m12
+    kc1 = (m22 * r1 - m12 * r2) / det
+    kc2 = (m11 * r2 - m12 * r1) / det
+    # stage d: at y + h·k3
+    q1d = q1 + h * v1c
+    q2d = q2 + h * v2c
+    v1d = v1 + h * kc1
+    v2d = v2 + h * kc2
     d = q2d - q1d
-    m12 = a12 * math.cos(d) + r12
-    bs = bc * math.sin(d)
+    m12 = a12 * cos(d) + r12
+    bs = bc * sin(d)
     r1 = tau1 + bs * v2d * v2d - b1 * v1d - c1
     r2 = tau2 - bs * v1d * v1d - b2 * v2d - c2
     if g != 0.0:
-        r1 -= g * math.cos(q1d)
-        r2 -= g * math.cos(q2d)
-    det = m11 * m22 - m12 * m12
-    d1_, d2_ = (m22 * r1 - m12 * r2) / det, (m11 * r2 - m12 * r1) / det
+        r1 -= g * cos(q1d)
+        r2 -= g * cos(q2d)
+    det = m1122 - m12 * m12
+    kd1 = (m22 * r1 - m12 * r2) / det
+    kd2 = (m11 * r2 - m12 * r1) / det
     h6 = h / 6.0
     q1e = q1 + h6 * (v1 + 2.0 * (v1b + v1c) + v1d)
     q2e = q2 + h6 * (v2 + 2.0 * (v2b + v2c) + v2d)
-    v1e = v1 + h6 * (a1 + 2.0 * (b1_ + c1_) + d1_)
-    v2e = v2 + h6 * (a2 + 2.0 * (b2_ + c2_) + d2_)
+    v1e = v1 + h6 * (a1 + 2.0 * (kb1 + kc1) + kd1)
+    v2e = v2 + h6 * (a2 + 2.0 * (kb2 + kc2) + kd2)
     # the end: q̈ there (the next step's first stage)
     d = q2e - q1e
-    m12 = a12 * math.cos(d) + r12
-    bs = bc * math.sin(d)
+    m12 = a12 * cos(d) + r12
+    bs = bc * sin(d)
     r1 = tau1 + bs * v2e * v2e - b1 * v1e - c1
     r2 = tau2 - bs * v1e * v1e - b2 * v2e - c2
     if g != 0.0:
-        r1 -= g * math.cos(q1e)
-        r2 -= g * math.cos(q2e)
-    det = m11 * m22 - m12 * m12
+        r1 -= g * cos(q1e)
+        r2 -= g * cos(q2e)
+    det = m1122 - m12 * m12
     return q1e, q2e, v1e, v2e, (m22 * r1 - m12 * r2) / det, (m11 * r2 - m12 * r1) / det
+
+
+_cos, _sin = math.cos, math.sin
 
 
 class Plant:

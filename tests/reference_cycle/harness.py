@@ -73,3 +73,19 @@ def run_both(cases: list[dict], tmp: Path) -> tuple[dict, dict]:
             raise RuntimeError(f"the {side} side failed (exit {proc.returncode}):\n{stdout}\n{stderr}")
         results[side] = pickle.loads((tmp / f"{side}.pkl").read_bytes())
     return results["frozen"], results["current"]
+
+
+def load_frozen(rel: str):
+    """Import one frozen module (``rel`` like "daemon/signals.py") under its own name, next to the
+    current one (it imports the current package for everything else)."""
+    import importlib.util
+
+    name = "sepa_frozen_" + rel.replace("/", "_").removesuffix(".py")
+    if name in sys.modules:
+        return sys.modules[name]
+    spec = importlib.util.spec_from_file_location(name, FROZEN / rel)
+    assert spec is not None and spec.loader is not None
+    mod = importlib.util.module_from_spec(spec)
+    sys.modules[name] = mod  # dataclasses look their module up while the class is built
+    spec.loader.exec_module(mod)
+    return mod
