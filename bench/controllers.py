@@ -1,7 +1,10 @@
 """Section `controllers`: compute time per cycle of each of the eight control laws.
 
 (b) first: a short lockstep run of the default configuration (simulated rig, 1 kHz, medium sine)
-per law; its log's ``compute_s`` (cycle start to end of the output write: driver read, signals,
+per law, every ``ControlLoop.cycle`` call timed from its start to its return (the whole cycle:
+the simulated driver's read and write with the plant's integration, signals, reference, guards,
+the law, the output stage, record packing and put_cycle; figures ``cycle_p50_us``,
+``cycle_p99_us``, see bench/lockstep.py), and its log's ``compute_s`` (cycle start to end of the output write: driver read, signals,
 reference, guards, controller, output stage, driver write — the simulator's plant step is inside
 the driver time) and ``driver_s`` (driver read + write) are reported, and compute − driver per
 cycle (the daemon's own work).
@@ -18,7 +21,8 @@ import time
 
 import numpy as np
 
-from bench.common import DEFAULT_CONFIG, BenchContext, config_arg, emit, heading, note, pct, run_loop, table
+from bench.common import DEFAULT_CONFIG, BenchContext, config_arg, emit, heading, note, pct, table
+from bench.lockstep import timed_run
 from sepa.config import load_config
 from sepa.controllers import CONTROLLER_NAMES, JointState, Reference, create_controller
 from sepa.realtime import GcGuard
@@ -105,20 +109,21 @@ def run(ctx: BenchContext) -> dict:
     rows_cycle, rows_update = [], []
     for name in CONTROLLER_NAMES:
         overrides = base + [f"controller.name={name}"]
-        out = run_loop(ctx, DEFAULT_CONFIG, overrides, duration, f"ctrl-{name}")
-        c = out.cycles
+        whole, c, state = timed_run(ctx, [f"controller.name={name}"], duration, f"ctrl-{name}")
         comp, drv = c["compute_s"] * 1e6, c["driver_s"] * 1e6
         own = comp - drv
         cyc = {
             "cycles": len(c),
-            "state": out.summary["state"],
+            "state": state,
+            "cycle_p50_us": whole["p50_us"],
+            "cycle_p99_us": whole["p99_us"],
             "compute_p50_us": pct(comp, 50),
             "compute_p99_us": pct(comp, 99),
             "driver_p50_us": pct(drv, 50),
             "driver_p99_us": pct(drv, 99),
             "compute_minus_driver_p50_us": pct(own, 50),
             "compute_minus_driver_p99_us": pct(own, 99),
-            "command": out.command,
+            "command": whole["command"],
         }
         upd = time_update(name, overrides, _replay_inputs(c), min_calls, duration)
         results["laws"][name] = {"cycle": cyc, "update": upd}
@@ -126,13 +131,15 @@ def run(ctx: BenchContext) -> dict:
             [
                 name,
                 len(c),
+                cyc["cycle_p50_us"],
+                cyc["cycle_p99_us"],
                 cyc["compute_p50_us"],
                 cyc["compute_p99_us"],
                 cyc["driver_p50_us"],
                 cyc["driver_p99_us"],
                 cyc["compute_minus_driver_p50_us"],
                 cyc["compute_minus_driver_p99_us"],
-                out.summary["state"],
+                state,
             ]
         )
         rows_update.append([name, upd["calls"], upd["update_p50_us"], upd["update_p99_us"], upd["update_mean_us"]])
@@ -142,14 +149,16 @@ def run(ctx: BenchContext) -> dict:
     )
     emit(table(["law", "calls", "p50 µs", "p99 µs", "mean µs"], rows_update, [0, 0, 2, 2, 2]))
     emit(
-        "\n(b) whole cycle in lockstep, µs (log fields compute_s, driver_s; driver = sim read + write, "
-        "which includes the plant integration)"
+        "\n(b) whole cycle in lockstep, µs (cycle = ControlLoop.cycle start to return, record packing included; "
+        "log fields compute_s, driver_s; driver = sim read + write, which includes the plant integration)"
     )
     emit(
         table(
             [
                 "law",
                 "cycles",
+                "cycle p50",
+                "cycle p99",
                 "compute p50",
                 "compute p99",
                 "driver p50",
@@ -159,7 +168,7 @@ def run(ctx: BenchContext) -> dict:
                 "end state",
             ],
             rows_cycle,
-            [0, 0, 1, 1, 1, 1, 1, 1, 0],
+            [0, 0, 1, 1, 1, 1, 1, 1, 1, 1, 0],
         )
     )
     return results
