@@ -6,7 +6,8 @@ in its own interpreter; every cycle's record values (q, qd, filtered signals, re
 commands, card units, guard mask, state, …; wall-clock fields excepted) and every event (trips,
 state changes, motions) must agree. Cases: the default configuration, each of the eight control
 laws on it, every shipped configuration with the simulated backend, and the default with sim
-faults injected (disturbance, noise burst, payload, stale inputs that trip, an output reversed).
+faults injected (disturbance, noise burst, payload, stale inputs that trip, an output reversed),
+the drive effects, 5 kHz, and the A/D unquantised (so the plant's own numbers show in the volts).
 """
 
 from __future__ import annotations
@@ -75,6 +76,15 @@ def _cases() -> list[dict]:
     cases.append({"name": "sim-effects", "config": DEFAULT, "overrides": effects, "duration_s": 1.0})
     compliance = ["sim.effects.compliance={stiffness_nm_per_rad = [40.0, 40.0], damping_nms_per_rad = [0.01, 0.01]}"]
     cases.append({"name": "sim-compliance", "config": DEFAULT, "overrides": compliance, "duration_s": 1.0})
+    # without the A/D's 12-bit quantisation a difference in the plant reaches the volts at once
+    cases.append(
+        {
+            "name": "default-unquantised",
+            "config": DEFAULT,
+            "overrides": ["sim.sensors.quantise=false"],
+            "duration_s": 2.0,
+        }
+    )
     cases.append({"name": "default-5khz", "config": DEFAULT, "overrides": ["loop.rate_hz=5000"], "duration_s": 0.5})
     return cases
 

@@ -150,6 +150,9 @@ class Plant:
     ``rotor_kgm2`` the reflected rotor inertia (R11, R12, R22); friction tuples per coordinate.
     """
 
+    #: the free mode's closed-form step applies (a subclass with other contacts sets False)
+    _free_closed_form = True
+
     def __init__(
         self,
         model,
@@ -255,6 +258,9 @@ class Plant:
         drive, observers = self._drive, self.observers
         if drive is None:
             self._prepare()
+            if not observers and self._free_closed_form:
+                self._advance_plain(n, h)
+                return
         for _ in range(n):
             if drive is not None:  # the drives' torque over this substep, then the link under it
                 t1, t2 = drive.step(h, self.q1, self.q2, self.v1, self.v2)
@@ -267,6 +273,29 @@ class Plant:
                 r1, r2 = self.tach_rates()
                 for ob in observers:
                     ob(h, self.q1, self.q2, r1, r2)
+
+    def _advance_plain(self, n: int, h: float) -> None:
+        """``n`` substeps of length h with the torque held and nothing observing: the loop of
+        :meth:`_substep` with the coefficients bound once (the friction terms are re-read after
+        every step that went through the event path, which may change the mode)."""
+        a12, r12, bc, g, m11, m22 = self._a12, self._r12, self._bc, self._g, self._m11, self._m22
+        tau1, tau2, b1, b2 = self.tau1, self.tau2, self._b1, self._b2
+        step = _free_rk4
+        for _ in range(n):
+            if self._st1 or self._st2:
+                self._substep_events(h)
+                continue
+            k = self._k
+            d1, d2 = self._d1, self._d2
+            y = step(
+                self.q1, self.q2, self.v1, self.v2, k[0], k[1], h,
+                a12, r12, bc, g, m11, m22, tau1, tau2, b1, b2, self._c1, self._c2,
+            )  # fmt: skip
+            if (d1 != 0.0 and d1 * y[2] < 0.0) or (d2 != 0.0 and d2 * y[3] < 0.0):
+                self._substep_events(h)  # a joint stops inside this step: locate it (recomputes the same step)
+                continue
+            self.q1, self.q2, self.v1, self.v2 = y[0], y[1], y[2], y[3]
+            self._k = (y[4], y[5], 0.0, 0.0)
 
     def _prepare(self) -> None:
         if self._needs_resolve:
@@ -625,6 +654,8 @@ class PassiveFrictionPlant(Plant):
     with ``split`` the per-joint friction is reduced by fs_r, so the reading stays fs1 as identified.
     Events, location and integration are the base class's, over three contacts.
     """
+
+    _free_closed_form = False  # a third contact: every substep goes through _substep below
 
     def __init__(self, *args, passive=None, split: bool = True, **kwargs):
         super().__init__(*args, **kwargs)
