@@ -208,18 +208,20 @@ class Guards:
     def check_state(self, t_s: float, q, qd) -> None:
         """Joint limits, speed limits and the singularity margin on the measured state."""
         lim = self.limits
-        for i in range(2):
+        q_min, q_max, qd_max = lim.q_min_rad, lim.q_max_rad, lim.qd_max_rad_s
+        isfinite = math.isfinite
+        for i in (0, 1):
             qi, vi = q[i], qd[i]
-            if not (math.isfinite(qi) and math.isfinite(vi)):
+            if not (isfinite(qi) and isfinite(vi)):
                 self.trip(t_s, "nonfinite", f"joint {i + 1} input is not finite (q={qi}, qd={vi})")
                 return
-            if qi < lim.q_min_rad[i] or qi > lim.q_max_rad[i]:
+            if qi < q_min[i] or qi > q_max[i]:
                 self.trip(
                     t_s,
                     "joint_limit",
                     f"joint {i + 1} at {qi:.4f} rad is outside [{lim.q_min_rad[i]}, {lim.q_max_rad[i]}] rad",
                 )
-            if abs(vi) > lim.qd_max_rad_s[i]:
+            if abs(vi) > qd_max[i]:
                 self.trip(t_s, "speed_limit", f"joint {i + 1} speed {vi:.3f} rad/s exceeds {lim.qd_max_rad_s[i]} rad/s")
         s = self._measure(q)
         if s < lim.singularity_margin:
@@ -233,9 +235,10 @@ class Guards:
         """Following error: |θd − θ| per joint within following_error_rad + following_error_per_rad_s·|θ̇d|
         + ``extra_rad`` (rad per joint: the last set-point step of a piecewise-constant reference)."""
         lim = self.limits
-        for i in range(2):
+        band, per_speed = lim.following_error_rad, lim.following_error_per_rad_s
+        for i in (0, 1):
             err = q_ref[i] - q[i]
-            allowed = lim.following_error_rad + lim.following_error_per_rad_s * abs(qd_ref[i]) + extra_rad[i]
+            allowed = band + per_speed * abs(qd_ref[i]) + extra_rad[i]
             if not abs(err) <= allowed:
                 self.trip(
                     t_s,
@@ -253,8 +256,9 @@ class Guards:
         than the speed limit allows (plus the following-error band, for a new motion that starts at the
         measured arm rather than at the old reference)."""
         lim = self.limits
-        for i in range(2):
-            allowed = lim.qd_max_rad_s[i] * period_s * 1.5 + lim.following_error_rad
+        qd_max, band = lim.qd_max_rad_s, lim.following_error_rad
+        for i in (0, 1):
+            allowed = qd_max[i] * period_s * 1.5 + band
             if not abs(step_rad[i]) <= allowed:
                 self.trip(
                     t_s,

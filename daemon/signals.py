@@ -338,8 +338,15 @@ class ButterworthLowpass:
     def step(self, x: float) -> float:
         """Filter one sample; returns the output sample."""
         s = self._state
+        coef = self._coef
+        if len(coef) == 1:  # order 1 or 2: one section, no loop
+            b0, b1, b2, a1, a2 = coef[0]
+            y = b0 * x + s[0]
+            s[0] = b1 * x - a1 * y + s[1]
+            s[1] = b2 * x - a2 * y
+            return y
         i = 0
-        for b0, b1, b2, a1, a2 in self._coef:
+        for b0, b1, b2, a1, a2 in coef:
             y = b0 * x + s[i]
             s[i] = b1 * x - a1 * y + s[i + 1]
             s[i + 1] = b2 * x - a2 * y
