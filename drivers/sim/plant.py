@@ -474,6 +474,13 @@ class Plant:
 
     def _resolve_modes(self) -> None:
         """Decide every joint's friction mode at the current state and torque; refresh the rhs."""
+        v1, v2 = self.v1, self.v2
+        if v1 != 0.0 and v2 != 0.0 and not (self._st1 or self._st2):  # both moving: each slips its way
+            hf1, hf2 = self._has_friction
+            self._set_mode(0, False, (1.0 if v1 > 0.0 else -1.0) if hf1 else 0.0)
+            self._set_mode(1, False, (1.0 if v2 > 0.0 else -1.0) if hf2 else 0.0)
+            self._k = self._eval(self.q1, self.q2, v1, v2)
+            return
         vel = (self.v1, self.v2)
         stuck_now = (self._st1, self._st2)
         at_rest = []
