@@ -42,7 +42,11 @@ Frictionless unforced motion (ideal plant plus rotor inertia, 3 and −2 rad/s):
 drift 2.5e-11 relative over 60 s.
 
 Plain float arithmetic throughout (no numpy per substep): one 1 kHz period at the default step
-is 4 RK4 steps = 16 right-hand-side evaluations.
+is 4 RK4 steps = 16 right-hand-side evaluations. The common case — both joints slipping, no
+event inside the step — runs as one closed-form function (:func:`_free_rk4`, ``_eval``'s free
+branch inlined operation for operation, so it computes the same numbers bit for bit); every
+other case takes the general path with event location (tests/test_lean_units.py holds the two
+against the pre-rewrite plant).
 
 Effects the source named (``sim.effects``, issue 14; all off by default, and then the code paths
 above are untouched): the amplifiers' current lag and a rotor–link compliance per drive
