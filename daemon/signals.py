@@ -683,26 +683,27 @@ class SignalConditioner:
 
         # --- tach cross-check -------------------------------------------------------------------
         if self._check and not stale:
+            min_speed, open_max, persist = self._min_speed, self._open_max, self._persist
+            dis_abs, dis_ratio = self._dis_abs, self._dis_ratio
+            open_run, mism_run = self._open_run, self._mism_run
             for j in (0, 1):
                 if not (pot_ok[j] and tach_ok[j]):
                     continue  # counters held
-                ps = self._out_ps[j]
-                tw = self._out_tc[j]
+                ps = out_ps[j]
+                tw = out_tc[j]
                 aps = abs(ps)
-                if aps > self._min_speed and abs(tw) <= self._open_max:
-                    self._open_run[j] += 1
-                    self._mism_run[j] = 0
-                elif (aps > self._min_speed or abs(tw) > self._min_speed) and abs(
-                    ps - tw
-                ) > self._dis_abs + self._dis_ratio * aps:
-                    self._mism_run[j] += 1
-                    self._open_run[j] = 0
+                if aps > min_speed and abs(tw) <= open_max:
+                    open_run[j] += 1
+                    mism_run[j] = 0
+                elif (aps > min_speed or abs(tw) > min_speed) and abs(ps - tw) > dis_abs + dis_ratio * aps:
+                    mism_run[j] += 1
+                    open_run[j] = 0
                 else:
-                    self._open_run[j] = 0
-                    self._mism_run[j] = 0
-                if self._open_run[j] >= self._persist:
+                    open_run[j] = 0
+                    mism_run[j] = 0
+                if open_run[j] >= persist:
                     faults |= FAULT_OPEN_TACH[j]
-                if self._mism_run[j] >= self._persist:
+                if mism_run[j] >= persist:
                     faults |= FAULT_TACH_MISMATCH[j]
         self._have_last = True
 
