@@ -433,6 +433,7 @@ class ControlLoop:
         else:
             tau = np.zeros(2)
         self._tau = tau
+        tau_f = tau.tolist() if type(tau) is np.ndarray and tau.ndim == 1 else [float(x) for x in tau]
 
         # 6. output stage
         out = p.output
@@ -440,7 +441,7 @@ class ControlLoop:
 
         # 7. guards (post)
         if driving:
-            g.check_outputs(t_s, tau, out.saturation_mask)
+            g.check_outputs(t_s, tau_f, out.saturation_mask)
         if len(g.trips) > n_trips:
             self._trip_events(t_s, n_trips)
 
@@ -486,7 +487,8 @@ class ControlLoop:
         v[_O_QD_REF : _O_QD_REF + 2] = qdr1, qdr2
         v[_O_QDD_REF] = float(qddr[0])
         v[_O_QDD_REF + 1] = float(qddr[1])
-        v[_O_TAU : _O_TAU + 2] = float(tau[0]), float(tau[1])
+        v[_O_TAU] = float(tau_f[0])
+        v[_O_TAU + 1] = float(tau_f[1])
         n = out.n
         if n == N_OUT:
             v[_O_MOTOR : _O_MOTOR + N_OUT] = out.motor_nm.tolist()

@@ -104,7 +104,7 @@ class OutputStage:
 
     def compute(self, tau: np.ndarray) -> np.ndarray:
         """Torques (N·m, generalised) → card units. Returns per-joint saturation (bool, 2)."""
-        if type(tau) is np.ndarray and tau.dtype == np.float64:
+        if type(tau) is np.ndarray and tau.shape == (2,) and tau.dtype == np.float64:
             t1, t2 = tau.tolist()
         else:
             t1, t2 = float(tau[0]), float(tau[1])
