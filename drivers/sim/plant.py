@@ -42,7 +42,11 @@ Frictionless unforced motion (ideal plant plus rotor inertia, 3 and −2 rad/s):
 drift 2.5e-11 relative over 60 s.
 
 Plain float arithmetic throughout (no numpy per substep): one 1 kHz period at the default step
-is 4 RK4 steps = 16 right-hand-side evaluations.
+is 4 RK4 steps = 16 right-hand-side evaluations. The common case — both joints slipping, no
+event inside the step — runs as one closed-form function (:func:`_free_rk4`, ``_eval``'s free
+branch inlined operation for operation, so it computes the same numbers bit for bit); every
+other case takes the general path with event location (tests/test_lean_units.py holds the two
+against the pre-rewrite plant).
 
 Effects the source named (``sim.effects``, issue 14; all off by default, and then the code paths
 above are untouched): the amplifiers' current lag and a rotor–link compliance per drive
@@ -63,12 +67,95 @@ MAX_EVENTS_PER_STEP = 16
 _MAX_LOCATE_ITERATIONS = 30
 
 
+def _free_rk4(q1, q2, v1, v2, a1, a2, h, a12, r12, bc, g, m11, m22, tau1, tau2, b1, b2, c1, c2):
+    """One classical RK4 step with neither joint stuck, in closed form (the arithmetic of
+    ``Plant._eval``'s free branch, operation for operation, inlined at the three stages and the end).
+
+    (a1, a2): q̈ at the start, rad/s². The other arguments are the plant's coefficients (see
+    ``Plant.set_model``), the held torques and the friction terms of the current mode.
+    Returns (q1, q2, v1, v2, q̈1, q̈2) at the end of the step: rad, rad/s, rad/s².
+    """
+    cos, sin = _cos, _sin
+    m1122 = m11 * m22
+    hh = 0.5 * h
+    # stage b: q̈ at y + h/2·k1
+    q1b = q1 + hh * v1
+    q2b = q2 + hh * v2
+    v1b = v1 + hh * a1
+    v2b = v2 + hh * a2
+    d = q2b - q1b
+    m12 = a12 * cos(d) + r12
+    bs = bc * sin(d)
+    r1 = tau1 + bs * v2b * v2b - b1 * v1b - c1
+    r2 = tau2 - bs * v1b * v1b - b2 * v2b - c2
+    if g != 0.0:
+        r1 -= g * cos(q1b)
+        r2 -= g * cos(q2b)
+    det = m1122 - m12 * m12
+    kb1 = (m22 * r1 - m12 * r2) / det
+    kb2 = (m11 * r2 - m12 * r1) / det
+    # stage c: at y + h/2·k2
+    q1c = q1 + hh * v1b
+    q2c = q2 + hh * v2b
+    v1c = v1 + hh * kb1
+    v2c = v2 + hh * kb2
+    d = q2c - q1c
+    m12 = a12 * cos(d) + r12
+    bs = bc * sin(d)
+    r1 = tau1 + bs * v2c * v2c - b1 * v1c - c1
+    r2 = tau2 - bs * v1c * v1c - b2 * v2c - c2
+    if g != 0.0:
+        r1 -= g * cos(q1c)
+        r2 -= g * cos(q2c)
+    det = m1122 - m12 * m12
+    kc1 = (m22 * r1 - m12 * r2) / det
+    kc2 = (m11 * r2 - m12 * r1) / det
+    # stage d: at y + h·k3
+    q1d = q1 + h * v1c
+    q2d = q2 + h * v2c
+    v1d = v1 + h * kc1
+    v2d = v2 + h * kc2
+    d = q2d - q1d
+    m12 = a12 * cos(d) + r12
+    bs = bc * sin(d)
+    r1 = tau1 + bs * v2d * v2d - b1 * v1d - c1
+    r2 = tau2 - bs * v1d * v1d - b2 * v2d - c2
+    if g != 0.0:
+        r1 -= g * cos(q1d)
+        r2 -= g * cos(q2d)
+    det = m1122 - m12 * m12
+    kd1 = (m22 * r1 - m12 * r2) / det
+    kd2 = (m11 * r2 - m12 * r1) / det
+    h6 = h / 6.0
+    q1e = q1 + h6 * (v1 + 2.0 * (v1b + v1c) + v1d)
+    q2e = q2 + h6 * (v2 + 2.0 * (v2b + v2c) + v2d)
+    v1e = v1 + h6 * (a1 + 2.0 * (kb1 + kc1) + kd1)
+    v2e = v2 + h6 * (a2 + 2.0 * (kb2 + kc2) + kd2)
+    # the end: q̈ there (the next step's first stage)
+    d = q2e - q1e
+    m12 = a12 * cos(d) + r12
+    bs = bc * sin(d)
+    r1 = tau1 + bs * v2e * v2e - b1 * v1e - c1
+    r2 = tau2 - bs * v1e * v1e - b2 * v2e - c2
+    if g != 0.0:
+        r1 -= g * cos(q1e)
+        r2 -= g * cos(q2e)
+    det = m1122 - m12 * m12
+    return q1e, q2e, v1e, v2e, (m22 * r1 - m12 * r2) / det, (m11 * r2 - m12 * r1) / det
+
+
+_cos, _sin = math.cos, math.sin
+
+
 class Plant:
     """State (q, q̇) of the true plant and its integrator. Units: rad, rad/s, N·m, kg·m², s.
 
     ``model`` is a frictionless RobotModel (its coulomb/viscous terms are ignored here);
     ``rotor_kgm2`` the reflected rotor inertia (R11, R12, R22); friction tuples per coordinate.
     """
+
+    #: the free mode's closed-form step applies (a subclass with other contacts sets False)
+    _free_closed_form = True
 
     def __init__(
         self,
@@ -175,6 +262,9 @@ class Plant:
         drive, observers = self._drive, self.observers
         if drive is None:
             self._prepare()
+            if not observers and self._free_closed_form:
+                self._advance_plain(n, h)
+                return
         for _ in range(n):
             if drive is not None:  # the drives' torque over this substep, then the link under it
                 t1, t2 = drive.step(h, self.q1, self.q2, self.v1, self.v2)
@@ -187,6 +277,29 @@ class Plant:
                 r1, r2 = self.tach_rates()
                 for ob in observers:
                     ob(h, self.q1, self.q2, r1, r2)
+
+    def _advance_plain(self, n: int, h: float) -> None:
+        """``n`` substeps of length h with the torque held and nothing observing: the loop of
+        :meth:`_substep` with the coefficients bound once (the friction terms are re-read after
+        every step that went through the event path, which may change the mode)."""
+        a12, r12, bc, g, m11, m22 = self._a12, self._r12, self._bc, self._g, self._m11, self._m22
+        tau1, tau2, b1, b2 = self.tau1, self.tau2, self._b1, self._b2
+        step = _free_rk4
+        for _ in range(n):
+            if self._st1 or self._st2:
+                self._substep_events(h)
+                continue
+            k = self._k
+            d1, d2 = self._d1, self._d2
+            y = step(
+                self.q1, self.q2, self.v1, self.v2, k[0], k[1], h,
+                a12, r12, bc, g, m11, m22, tau1, tau2, b1, b2, self._c1, self._c2,
+            )  # fmt: skip
+            if (d1 != 0.0 and d1 * y[2] < 0.0) or (d2 != 0.0 and d2 * y[3] < 0.0):
+                self._substep_events(h)  # a joint stops inside this step: locate it (recomputes the same step)
+                continue
+            self.q1, self.q2, self.v1, self.v2 = y[0], y[1], y[2], y[3]
+            self._k = (y[4], y[5], 0.0, 0.0)
 
     def _prepare(self) -> None:
         if self._needs_resolve:
@@ -247,6 +360,27 @@ class Plant:
         return self._d2 * y[3] if self._d2 != 0.0 else None
 
     def _substep(self, h: float) -> None:
+        """One RK4 substep of length h: the free-mode closed form when both joints slip and no
+        event fires in it (the common case), else the general path with event location."""
+        if self._st1 or self._st2:
+            self._substep_events(h)
+            return
+        q1, q2, v1, v2 = self.q1, self.q2, self.v1, self.v2
+        k = self._k
+        y = _free_rk4(
+            q1, q2, v1, v2, k[0], k[1], h,
+            self._a12, self._r12, self._bc, self._g, self._m11, self._m22,
+            self.tau1, self.tau2, self._b1, self._b2, self._c1, self._c2,
+        )  # fmt: skip
+        d1, d2 = self._d1, self._d2
+        if (d1 != 0.0 and d1 * y[2] < 0.0) or (d2 != 0.0 and d2 * y[3] < 0.0):
+            self._substep_events(h)  # a joint stops inside this step: locate it (recomputes the same step)
+            return
+        self.q1, self.q2, self.v1, self.v2 = y[0], y[1], y[2], y[3]
+        self._k = (y[4], y[5], 0.0, 0.0)
+
+    def _substep_events(self, h: float) -> None:
+        """One substep under any mode, mode-change events located inside it (see the module docstring)."""
         remaining = h
         handled = 0
         while True:
@@ -344,6 +478,13 @@ class Plant:
 
     def _resolve_modes(self) -> None:
         """Decide every joint's friction mode at the current state and torque; refresh the rhs."""
+        v1, v2 = self.v1, self.v2
+        if v1 != 0.0 and v2 != 0.0 and not (self._st1 or self._st2):  # both moving: each slips its way
+            hf1, hf2 = self._has_friction
+            self._set_mode(0, False, (1.0 if v1 > 0.0 else -1.0) if hf1 else 0.0)
+            self._set_mode(1, False, (1.0 if v2 > 0.0 else -1.0) if hf2 else 0.0)
+            self._k = self._eval(self.q1, self.q2, v1, v2)
+            return
         vel = (self.v1, self.v2)
         stuck_now = (self._st1, self._st2)
         at_rest = []
@@ -524,6 +665,8 @@ class PassiveFrictionPlant(Plant):
     with ``split`` the per-joint friction is reduced by fs_r, so the reading stays fs1 as identified.
     Events, location and integration are the base class's, over three contacts.
     """
+
+    _free_closed_form = False  # a third contact: every substep goes through _substep below
 
     def __init__(self, *args, passive=None, split: bool = True, **kwargs):
         super().__init__(*args, **kwargs)
