@@ -9,8 +9,8 @@ Calibration (docs/domain/rig.md#sensors; per joint j, defaults until a rig is ca
     q_raw[j]  = pot_center_rad[j] + pot_rad_per_v[j] · V_pot[j]                  rad
     qd_raw[j] = tach_sign[j] · tach_rad_s_per_v[j] · V_tach[j]                   rad/s
 
-Filtering: every filter is a digital Butterworth low-pass designed by
-``scipy.signal.butter(order, cutoff_hz, fs=rate_hz, output="sos")`` for the loop's real sample
+Filtering: every filter is a digital Butterworth low-pass designed by :func:`sepa.filter_design.butter`
+(scipy.signal.butter's algorithm, ``output="sos"``, without importing scipy) for the loop's real sample
 rate, run per cycle as a transposed direct-form-II recursion in plain floats (the same recursion
 ``scipy.signal.sosfilt`` uses, so the two agree sample for sample), and started at the steady
 state of its first sample (no start transient). A cut-off at or above half the sample rate is
@@ -294,7 +294,8 @@ def _median3(a: float, b: float, c: float) -> float:
 class ButterworthLowpass:
     """One channel of a digital Butterworth low-pass, stepped one sample at a time.
 
-    Designed with ``scipy.signal.butter(order, cutoff_hz, fs=rate_hz, output="sos")``;
+    Designed with :func:`sepa.filter_design.butter` (what ``scipy.signal.butter(order, cutoff_hz,
+    fs=rate_hz, output="sos")`` gives, to 1e-12);
     :meth:`step` runs the second-order sections in transposed direct form II with plain floats
     (identical to ``scipy.signal.sosfilt``). :meth:`reset` puts the state at the steady state
     for a constant input (``sosfilt_zi(sos) · x0``), so a constant input passes unchanged from
