@@ -140,6 +140,19 @@ EVENT_KIND_FIELDS: dict[str, dict[str, dict]] = {
         "hint": _t(_STR, "what to look at"),
         "*": _t(_SCALAR, "what else is known about the crashed run"),
     },
+    "startup": {
+        "wall_time_ns": _t(
+            _INT, "wall clock when the runtime was ready, its first cycle next, ns since the Unix epoch"
+        ),
+        "process_age_s": _t(_NUM, "the process's age then, s (10 ms resolution)"),
+        "process_age_at_build_s": _t(_NUM, "the process's age when the runtime began to be built, s"),
+        "phases_s": _t(
+            "object",
+            "how long each start-up step took (build, between, recorder, driver, motion, realtime, event), s",
+            additionalProperties={"type": _NUM},
+        ),
+        "pid": _t(_INT, "the process id"),
+    },
     "recorder.dropped": {
         "dropped_total": _t(_INT, "cycle records dropped so far (ring full)"),
         "dropped_new": _t(_INT, "dropped since the last such event"),
