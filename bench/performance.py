@@ -156,17 +156,23 @@ def cycle_rows(res: dict) -> list[dict]:
             return base_why or "—"
         return f"previous release {ref}: {unit(_num(old.get(key)))}; this checkout, same script: {unit(_num(new.get(key)))}"
 
+    whole = dig(res, "sections", "lockstep", "whole_cycle")
     rows = []
     for q, limit in (("50", 25.0), ("99", 40.0)):
-        v = _num(dig(ctl, f"compute_p{q}_us"))
+        v = _num(dig(whole, f"p{q}_us"))
+        comp = _num(dig(whole, f"compute_p{q}_us"))
+        if v is None:  # no lockstep section in this run: the controllers section's compute_s
+            v = _num(dig(ctl, f"compute_p{q}_us"))
         rows.append(
             {
-                "figure": f"lockstep whole cycle incl. simulated driver (compute_s), p{q}",
+                "figure": f"lockstep whole cycle incl. simulated driver and record packing, p{q}",
                 "goal": f"≤ {limit:g} µs",
-                "measured": us(v) if v is not None else _why_missing(res, section="controllers"),
+                "measured": (us(v) + (f" (the log's compute_s: {us(comp)})" if comp is not None else ""))
+                if v is not None
+                else _why_missing(res, section="lockstep"),
                 "met": met(v, limit),
-                "command": dig(ctl, "command") or "section controllers (computed-torque)",
-                "peer": peer(f"compute_p{q}_us", us),
+                "command": dig(whole, "command") or dig(ctl, "command") or "section lockstep",
+                "peer": peer(f"compute_p{q}_us", us) + " (compute_s)",
             }
         )
     x = _num(dig(new, "whole_run_x_real_time"))

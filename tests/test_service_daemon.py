@@ -209,6 +209,7 @@ def test_end_to_end_start_status_track_switch_goto_stop(daemon):
         "compute_p50_us",
         "compute_p99_us",
         "late_cycles",
+        "missed_deadlines",
     }
     assert st["cycles"] > 0 and 1500 < st["loop"]["period_p50_us"] < 2500  # 500 Hz
 
