@@ -103,14 +103,15 @@ def run_parts(paths: Sequence[Path | str]) -> tuple[list[Path], list[str]]:
 
 
 def load_run(
-    paths: Sequence[Path | str], progress: bool | None = None, columns: Sequence[str] = ()
+    paths: Sequence[Path | str], progress: bool | None = None, columns: Sequence[str] = (), records: bool = True
 ) -> tuple[Log, list[str]]:
     """Read the run named by ``paths`` (see :func:`run_parts`). Returns the log and notes
     (which parts were read); the log's own warnings (truncation, gaps) are in ``log.warnings``.
-    ``columns``: cycle fields also wanted as contiguous arrays (read_log's ``columns``)."""
+    ``columns``: cycle fields also wanted as contiguous arrays (read_log's ``columns``);
+    ``records=False``: only those (read_log's: ``log.cycles`` is then their CycleColumns)."""
     files, notes = run_parts(paths)
     with watch_reading(files, active=progress):
-        log = read_log(files, columns=columns)
+        log = read_log(files, columns=columns, records=records)
     return log, notes
 
 

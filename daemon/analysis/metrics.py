@@ -26,6 +26,7 @@ import numpy as np
 
 from sepa import summary as run_summary
 from sepa.errors import UsageError
+from sepa.recorder.reader import CycleColumns
 from sepa.states import STATE_CODES, STATE_NAMES
 
 from .progress import Progress
@@ -88,39 +89,11 @@ FIELDS = (
 _BLOCK = 8192
 
 
-class Columns:
-    """Some fields of a cycle array as contiguous arrays, indexed like the structured array.
-
-    ``c["t_s"]`` is a contiguous array (a (n, k) one for a k-vector field); ``c[i:j]``, ``c[mask]``
-    select rows of every column (views for slices); ``len(c)`` is the number of rows. The metrics
-    and sepa.summary's functions use nothing else of the array they are given, so they take either.
-    A field of a 396-byte record read from the structured array costs a cache line per record each
-    time it is read; here each is read from memory once (:func:`columns`) and then streams.
-    """
-
-    __slots__ = ("_cols", "_n")
-
-    def __init__(self, cols: dict[str, np.ndarray], n: int):
-        self._cols = cols
-        self._n = n
-
-    def __len__(self) -> int:
-        return self._n
-
-    def __getitem__(self, key):
-        if isinstance(key, str):
-            return self._cols[key]
-        sub = {name: a[key] for name, a in self._cols.items()}
-        n = len(next(iter(sub.values()))) if sub else 0
-        return Columns(sub, n)
-
-    @property
-    def fields(self) -> tuple[str, ...]:
-        return tuple(self._cols)
-
-    def only(self, fields: Sequence[str]) -> "Columns":
-        """The same rows, only ``fields`` (no copy)."""
-        return Columns({f: self._cols[f] for f in fields}, self._n)
+#: Some fields of a cycle array as contiguous arrays, indexed like the structured array (the
+#: reader's class: ``read_log(columns=..., records=False)`` gives one as ``Log.cycles``). The
+#: metrics and sepa.summary's functions use nothing else of the array they are given, so they take
+#: either.
+Columns = CycleColumns
 
 
 def columns(cycles, fields: Sequence[str] = FIELDS) -> Columns:

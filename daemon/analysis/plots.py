@@ -111,8 +111,15 @@ Cycles = Union[np.ndarray, Columns]
 
 
 def columns(cycles: Cycles) -> Columns:
-    """``cycles`` as :class:`Columns` (as it is when it is already)."""
-    return cycles if isinstance(cycles, Columns) else Columns(cycles)
+    """``cycles`` as :class:`Columns` (as it is when it is already, or when it is the reader's
+    :class:`sepa.recorder.reader.CycleColumns` with every plotted field: no copy)."""
+    from sepa.recorder.reader import CycleColumns
+
+    if isinstance(cycles, Columns):
+        return cycles
+    if isinstance(cycles, CycleColumns) and all(f in cycles.fields for f in PLOT_FIELDS):
+        return cast(Columns, cycles)  # indexed the same way (fields, len)
+    return Columns(cycles)
 
 
 def new_figure(width_in: float, height_in: float) -> Figure:

@@ -65,12 +65,12 @@ def out_path(value: str | None, suffix: str, flag: str) -> Path | None:
     return p
 
 
-def load(paths, columns=()):
-    """The run of the log parts ``paths``, its notes and warnings printed to stderr (``columns``:
-    see sepa.analysis.loading.load_run)."""
+def load(paths, columns=(), records=True):
+    """The run of the log parts ``paths``, its notes and warnings printed to stderr (``columns``,
+    ``records``: see sepa.analysis.loading.load_run)."""
     from sepa.analysis.loading import load_run
 
-    log, notes = load_run(paths, columns=columns)
+    log, notes = load_run(paths, columns=columns, records=records)
     for n in notes:
         print(f"note: {n}", file=sys.stderr)
     for w in log.warnings:

@@ -40,7 +40,14 @@ def cmd_analyze(args) -> int:
     check_window(args)
     rep = out_path(args.report, ".html", "--report")
     png = out_path(args.plot, ".png", "--plot")
-    log = load(args.logs, columns=metrics.FIELDS)  # the metrics' fields copied out while reading
+    fields: tuple[str, ...] = metrics.FIELDS
+    if rep is not None or png is not None:
+        from sepa.analysis.plots import PLOT_FIELDS
+
+        fields = tuple(dict.fromkeys(fields + PLOT_FIELDS))
+    # only the fields the metrics (and the figures) read, decoded straight from each chunk: one
+    # extraction that both share; the full record array is never built
+    log = load(args.logs, columns=fields, records=False)
     config = None
     if rep is not None or png is not None:  # the plots need the validated configuration; --json does not
         from sepa.analysis.loading import log_config

@@ -35,11 +35,10 @@ import json
 import mmap
 import os
 import struct
-import zlib
 from concurrent.futures import Future
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Sequence
+from typing import Sequence, cast
 
 import numpy as np
 from mcap.data_stream import ReadDataStream
@@ -61,6 +60,10 @@ from sepa.recorder.channels import (
 )
 from sepa.recorder.mcap_format import MCAP_MAGIC
 
+try:  # ISA-L's CRC-32 is ~6x zlib's (0.17 s instead of 1.07 s of CPU for an hour's two CRC passes)
+    from isal.isal_zlib import crc32 as _crc32
+except ImportError:  # pragma: no cover - the same values, slower
+    from zlib import crc32 as _crc32
 try:
     import zstandard
 except ImportError:  # pragma: no cover - mcap depends on it
@@ -127,7 +130,8 @@ class LogAttachment:
 
 @dataclass
 class Log:
-    """A log read back. ``cycles`` has dtype :data:`sepa.record_layout.CYCLE_DTYPE`."""
+    """A log read back. ``cycles`` has dtype :data:`sepa.record_layout.CYCLE_DTYPE` (a
+    :class:`CycleColumns` of the fields asked for with ``read_log(..., records=False)``)."""
 
     cycles: np.ndarray
     events: list[dict]
@@ -178,6 +182,41 @@ class Log:
         return [e for e in self.events if e.get("kind") == kind]
 
 
+class CycleColumns:
+    """Some fields of the cycle records as contiguous arrays, indexed like the structured array.
+
+    ``c["t_s"]`` is a contiguous array (a (n, k) one for a k-vector field); ``c[i:j]``, ``c[mask]``
+    select rows of every column (views for slices); ``len(c)`` is the number of rows. What
+    ``read_log(columns=..., records=False)`` gives as ``Log.cycles``: a field of a 396-byte
+    record read from the structured array costs a cache line per record each time it is read;
+    here each streams from its own array.
+    """
+
+    __slots__ = ("_cols", "_n")
+
+    def __init__(self, cols: dict[str, np.ndarray], n: int):
+        self._cols = cols
+        self._n = n
+
+    def __len__(self) -> int:
+        return self._n
+
+    def __getitem__(self, key):
+        if isinstance(key, str):
+            return self._cols[key]
+        sub = {name: a[key] for name, a in self._cols.items()}
+        n = len(next(iter(sub.values()))) if sub else 0
+        return CycleColumns(sub, n)
+
+    @property
+    def fields(self) -> tuple[str, ...]:
+        return tuple(self._cols)
+
+    def only(self, fields: Sequence[str]) -> "CycleColumns":
+        """The same rows, only ``fields`` (no copy)."""
+        return CycleColumns({f: self._cols[f] for f in fields}, self._n)
+
+
 @dataclass
 class ChunkInfo:
     """Where a complete chunk is in the file and what it holds (for salvage's chunk index)."""
@@ -198,39 +237,47 @@ class ChunkInfo:
 
 class _CycleSink:
     """Copies cycle payloads out of decompressed chunks into one growing byte matrix (one row per
-    record), so each chunk can be freed at once; or, with keep=False, only counts them."""
+    record), so each chunk can be freed at once; or, with keep=False, only counts them.
 
-    def __init__(self, keep: bool, expected: int = 0, fields: tuple[str, ...] = ()):
+    ``fields``: also copied into contiguous columns while each chunk is in the CPU cache.
+    ``rows=False``: the columns only, straight from the chunk (the record matrix, 396 bytes a
+    record, is never built: what an analysis that reads a few fields needs)."""
+
+    def __init__(self, keep: bool, expected: int = 0, fields: tuple[str, ...] = (), rows: bool = True):
         self.keep = keep
         self.count = 0
         self.last_t_s: float | None = None
         self.last_cycle: int | None = None  #: cycle number of the last record added
         self.lost_to_damage = 0  #: cycle numbers skipped across damaged ranges
         self._gap = False
-        self._rows = _alloc_rows(max(expected, 1024) if keep else 0)
-        #: ``fields`` also as contiguous columns, copied from each chunk's rows while they are in cache
+        self.rows = rows or not keep
+        self._cap = max(expected, 1024) if keep else 0
+        self._rows = _alloc_rows(self._cap if self.rows else 0)
         self.fields = fields if keep else ()
-        self._cols = _alloc_columns(self.fields, len(self._rows))
+        self._cols = _alloc_columns(self.fields, self._cap)
 
     def _reserve(self, n: int) -> None:
         need = self.count + n
-        if need > len(self._rows):
-            size = max(need, int(len(self._rows) * 1.5))
-            grown = _alloc_rows(size)
-            grown[: self.count] = self._rows[: self.count]
-            self._rows = grown
+        if need > self._cap:
+            size = max(need, int(self._cap * 1.5))
+            if self.rows:
+                grown = _alloc_rows(size)
+                grown[: self.count] = self._rows[: self.count]
+                self._rows = grown
             bigger = _alloc_columns(self.fields, size)
             for f, col in self._cols.items():
                 bigger[f][: self.count] = col[: self.count]
             self._cols = bigger
+            self._cap = size
 
     def mark_gap(self) -> None:
         """Records were lost here (a damaged range was skipped): the gap in cycle numbers up to
         the next record added counts as lost to damage."""
         self._gap = True
 
-    def add_rows(self, rows: np.ndarray) -> None:
-        """rows: (k, CYCLE_RECORD_SIZE) uint8, possibly strided."""
+    def add_rows(self, rows: np.ndarray, rec: np.ndarray | None = None) -> None:
+        """rows: (k, CYCLE_RECORD_SIZE) uint8, possibly strided; rec: the same records as a
+        (strided) CYCLE_DTYPE array (needed with rows=False)."""
         k = len(rows)
         self.last_t_s = struct.unpack_from("<d", rows[-1, 12:20].tobytes())[0]
         first = struct.unpack_from("<Q", rows[0, 4:12].tobytes())[0]
@@ -241,15 +288,18 @@ class _CycleSink:
         if self.keep:
             self._reserve(k)
             c = self.count
-            self._rows[c : c + k] = rows
-            if self._cols:
+            if self.rows:
+                self._rows[c : c + k] = rows
                 rec = self._rows[c : c + k].reshape(-1).view(CYCLE_DTYPE)
-                for f, col in self._cols.items():
-                    col[c : c + k] = rec[f]
+            assert rec is not None
+            for f, col in self._cols.items():
+                col[c : c + k] = rec[f]
         self.count += k
 
     def add_bytes(self, data: bytes) -> None:
-        self.add_rows(np.frombuffer(data, dtype=np.uint8).reshape(1, CYCLE_RECORD_SIZE))
+        self.add_rows(
+            np.frombuffer(data, dtype=np.uint8).reshape(1, CYCLE_RECORD_SIZE), np.frombuffer(data, CYCLE_DTYPE)
+        )
 
     def array(self) -> np.ndarray:
         rows = self._rows
@@ -449,7 +499,7 @@ class FileScan:
             if crc:  # trust the summary only when it is the one the footer describes
                 f.seek(summary_start)
                 summary = f.read(footer_at - summary_start)
-                if zlib.crc32(tail[:25], zlib.crc32(summary)) != crc:
+                if _crc32(tail[:25], _crc32(summary)) != crc:
                     self.damage.append(
                         {
                             "file": str(self.path),
@@ -719,7 +769,7 @@ class FileScan:
             self.metadata.append((m.name, m.metadata, start, total))
         elif op == Opcode.ATTACHMENT:
             crc = struct.unpack_from("<I", body, len(body) - 4)[0] if len(body) >= 4 else 0
-            if crc and self.validate_crcs and zlib.crc32(memoryview(body)[:-4]) != crc:
+            if crc and self.validate_crcs and _crc32(memoryview(body)[:-4]) != crc:
                 raise _Damaged("an attachment that fails its CRC")
             self.attachments.append((Attachment.read(_stream(body)), start, total))
         elif op == Opcode.HEADER:
@@ -834,14 +884,14 @@ class FileScan:
             data = bytes(chunk.data)
         if len(data) != chunk.uncompressed_size:
             raise _Damaged(f"decompresses to {len(data)} bytes, expected {chunk.uncompressed_size}")
-        if self.validate_crcs and chunk.uncompressed_crc and zlib.crc32(data) != chunk.uncompressed_crc:
+        if self.validate_crcs and chunk.uncompressed_crc and _crc32(data) != chunk.uncompressed_crc:
             raise _Damaged("fails its CRC")
         return chunk, data
 
     def _chunk(self, body: bytes, start: int, total: int, ready: "Future | None" = None) -> None:
         # ready: the same _decode_chunk of this record, run ahead by a prefetch thread
         chunk, data = ready.result() if ready is not None else self._decode_chunk(body, start)
-        crc = chunk.uncompressed_crc or zlib.crc32(data)
+        crc = chunk.uncompressed_crc or _crc32(data)
         key = (crc, chunk.uncompressed_size, chunk.message_start_time, chunk.message_end_time)
         if key in self._seen_chunks:
             self.duplicate_chunks += 1
@@ -945,7 +995,9 @@ class FileScan:
             break
         run = np.frombuffer(data, dtype=CYCLE_MESSAGE_DTYPE, count=k, offset=p)
         rows = np.frombuffer(data, dtype=np.uint8, count=k * _CYCLE_MESSAGE_BYTES, offset=p)
-        self.cycles.add_rows(rows.reshape(k, _CYCLE_MESSAGE_BYTES)[:, _CYCLE_MESSAGE_BYTES - CYCLE_RECORD_SIZE :])
+        self.cycles.add_rows(
+            rows.reshape(k, _CYCLE_MESSAGE_BYTES)[:, _CYCLE_MESSAGE_BYTES - CYCLE_RECORD_SIZE :], run["payload"]
+        )
         self.msg_counts[cid] = self.msg_counts.get(cid, 0) + k
         log = run["log"]
         lo, hi = int(log.min()), int(log.max())
@@ -1009,7 +1061,7 @@ def _crc_of(fd: int, length: int) -> int | None:
         block = os.pread(fd, min(length - pos, 1 << 22), pos)
         if not block:
             return None
-        crc = zlib.crc32(block, crc)  # releases the GIL for large blocks
+        crc = _crc32(block, crc)  # releases the GIL
         pos += len(block)
     return crc
 
@@ -1019,7 +1071,7 @@ class _ChunkPrefetch:
 
     Before the walk, the record framing of the data section is followed from the start (9-byte
     headers only) as far as it is intact; every chunk found is a job for a thread pool:
-    :meth:`FileScan._decode_chunk` of the record read with ``os.pread`` (zstd, lz4 and zlib.crc32
+    :meth:`FileScan._decode_chunk` of the record read with ``os.pread`` (zstd, lz4 and CRC-32
     release the GIL, so the chunks decompress in parallel while the walk copies the previous
     ones' records). The walk asks for the chunk at each offset it reaches (:meth:`take`); it gets
     the job's future only if the framing scan found a chunk of the same length there, else None
@@ -1180,7 +1232,9 @@ def find_parts(first: Path | str) -> list[Path]:
     return [p for _, p in sorted(found)]
 
 
-def read_log(paths: list[Path] | Path | str, validate_crcs: bool = True, columns: Sequence[str] = ()) -> Log:
+def read_log(
+    paths: list[Path] | Path | str, validate_crcs: bool = True, columns: Sequence[str] = (), records: bool = True
+) -> Log:
     """Read a log: one file, or the rotated parts of one run (any order; sorted by part index).
 
     A truncated part is read up to its last complete chunk (``truncated`` set, a warning says how
@@ -1191,6 +1245,13 @@ def read_log(paths: list[Path] | Path | str, validate_crcs: bool = True, columns
     ``columns``: cycle fields also wanted as contiguous arrays (``Log.columns``), copied out of
     each chunk while it is in the CPU cache (what an analysis of a long log reads, far cheaper
     than from the 396-byte records afterwards).
+
+    ``records=False`` (with ``columns``): the full record array is never built; ``Log.cycles`` is
+    a :class:`CycleColumns` of ``columns`` plus ``cycle`` and ``t_s``, decoded straight from each
+    chunk (an hour's 1.4 GB of records neither allocated nor copied). Every check and warning is
+    the same. When the cycle numbers are not in order (moved or repeated chunks, where the repeats
+    are compared record byte for byte) the log is read again the plain way, so the result is
+    exactly that of ``records=True`` then.
     """
     if isinstance(paths, (str, Path)):
         paths = [Path(paths)]
@@ -1208,7 +1269,12 @@ def read_log(paths: list[Path] | Path | str, validate_crcs: bool = True, columns
     for name in columns:
         if name not in CYCLE_DTYPE.names or name.startswith("_"):
             raise ValueError(f"read_log(columns=...): {name!r} is not a cycle field")
-    sink = _CycleSink(keep=True, expected=expected, fields=tuple(columns))
+    fields = tuple(columns)
+    if not records:
+        if not columns:
+            raise ValueError("read_log(records=False) needs the columns to keep")
+        fields = tuple(dict.fromkeys(("cycle", "t_s", *columns)))
+    sink = _CycleSink(keep=True, expected=expected, fields=fields, rows=records)
     scans = [FileScan(p, decode=True, validate_crcs=validate_crcs, sink=sink).run() for p in paths]
     for s in scans:
         warnings += s.warnings
@@ -1239,8 +1305,19 @@ def read_log(paths: list[Path] | Path | str, validate_crcs: bool = True, columns
         bytes_lost += lost
         warnings += notes
         damage += _salvage_damage(mark)
-    cycles = sink.array()
-    cols = sink.columns() if columns else None
+    cycles: np.ndarray
+    if records:
+        cycles = sink.array()
+        cols = sink.columns() if columns else None
+    else:
+        table = sink.columns()
+        num = table["cycle"]
+        if len(num) > 1 and not bool(np.all(num[1:] > num[:-1])):
+            # moved or repeated chunks: put in order and compared from the whole records
+            return read_log(paths, validate_crcs, columns)
+        cols = {f: table[f] for f in columns}
+        # typed as the array it stands in for: it is indexed the same way (fields, rows, len)
+        cycles = cast(np.ndarray, CycleColumns(table, sink.count))
     lost_to_damage = sink.lost_to_damage
     events = [e for s in scans for e in s.events]
     status = [m for s in scans for m in s.status]
