@@ -85,6 +85,24 @@ FIELDS = (
     "tau_motor_nm",
     "command_v",
 )
+#: the cycle fields the figures read (sepa.analysis.plots.PLOT_FIELDS)
+PLOT_FIELDS = (
+    "t_s",
+    "state",
+    "q_ref_rad",
+    "q_raw_rad",
+    "error_rad",
+    "error_rate_rad_s",
+    "tau_ctrl_nm",
+    "command_v",
+    "saturation_mask",
+    "guard_mask",
+    "period_s",
+    "latency_s",
+    "compute_s",
+)
+#: what `sepa analyze --report/--plot` reads: the metrics' and the figures' fields, read once
+REPORT_FIELDS = tuple(dict.fromkeys(FIELDS + PLOT_FIELDS))
 #: records per block of the copy: a block's records stay in the CPU cache while each field is taken
 _BLOCK = 8192
 

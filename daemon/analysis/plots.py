@@ -27,6 +27,7 @@ from matplotlib.figure import Figure
 from matplotlib.ticker import FuncFormatter, LogLocator, MaxNLocator, NullLocator
 
 from sepa import summary
+from sepa.analysis.metrics import PLOT_FIELDS as _PLOT_FIELDS
 from sepa.states import STATE_CODES, STATE_NAMES
 
 #: line points per series at most (a min/max pair per pixel column of a 1000-pixel-wide axis)
@@ -61,22 +62,9 @@ PHASE_SMOOTHING_TEXT = (
 )
 
 
-#: the cycle fields the figures read
-PLOT_FIELDS = (
-    "t_s",
-    "state",
-    "q_ref_rad",
-    "q_raw_rad",
-    "error_rad",
-    "error_rate_rad_s",
-    "tau_ctrl_nm",
-    "command_v",
-    "saturation_mask",
-    "guard_mask",
-    "period_s",
-    "latency_s",
-    "compute_s",
-)
+#: the cycle fields the figures read (defined with the metrics' fields, so that the reader can be
+#: asked for both without importing matplotlib)
+PLOT_FIELDS = _PLOT_FIELDS
 
 
 class Columns:
@@ -129,15 +117,26 @@ def new_figure(width_in: float, height_in: float) -> Figure:
 
 
 def png_bytes(fig: Figure, dpi: int = 100) -> bytes:
-    """The figure as PNG bytes."""
+    """The figure as PNG bytes, drawn once by its Agg canvas (``savefig`` draws a constrained-layout
+    figure twice: once to lay it out, once to render; the bytes are the same)."""
     import matplotlib
+    from matplotlib.image import imsave
 
+    canvas = fig.canvas if isinstance(fig.canvas, FigureCanvasAgg) else FigureCanvasAgg(fig)
+    fig.set_dpi(dpi)
     buf = io.BytesIO()
     # long paths drawn in chunks: Agg strokes a dense self-crossing line (a phase plane) much faster so
     with matplotlib.rc_context({"agg.path.chunksize": 2000}):
-        fig.savefig(
-            buf, format="png", dpi=dpi, pil_kwargs={"compress_level": 1}
-        )  # line art: level 1 is ~15 % larger, faster
+        canvas.draw()
+    imsave(
+        buf,
+        canvas.buffer_rgba(),
+        format="png",
+        origin="upper",
+        dpi=dpi,
+        metadata={"Software": f"Matplotlib version{matplotlib.__version__}, https://matplotlib.org/"},
+        pil_kwargs={"compress_level": 1},  # line art: level 1 is ~15 % larger, faster
+    )
     return buf.getvalue()
 
 

@@ -85,7 +85,11 @@ def table(header: Sequence[str], rows: Sequence[Sequence], left_cols: int = 1) -
 
 
 def figure_html(fig_id: str, caption: str, fig) -> str:
-    data = base64.b64encode(plots.png_bytes(fig)).decode("ascii")
+    return png_html(fig_id, caption, plots.png_bytes(fig))
+
+
+def png_html(fig_id: str, caption: str, png: bytes) -> str:
+    data = base64.b64encode(png).decode("ascii")
     return (
         f'<figure id="fig-{_esc(fig_id)}"><img alt="{_esc(fig_id)}" src="data:image/png;base64,{data}">'
         f"<figcaption>{_esc(caption)}</figcaption></figure>"
@@ -135,6 +139,67 @@ def run_figures_one(fig_id: str, cycles: plots.Cycles, result: dict, limits_v: S
         "events": lambda: plots.figure_events(cycles, ev, end_state(result)),
     }
     return makers[fig_id]()
+
+
+#: the figures' rough rendering costs on an hour's log, heaviest first (the order they are handed to
+#: the worker processes: the heaviest starts first)
+_FIGURE_COST = ("phase-planes", "commands", "tracking", "errors", "timing", "events")
+#: what the forked renderers read (set before the fork, inherited copy-on-write: nothing pickled)
+_SHARED: tuple | None = None
+
+
+def _render(fig_id: str, cols, result: dict, limits_v: Sequence[float]) -> bytes:
+    fig = run_figures_one(fig_id, cols, result, limits_v)
+    data = plots.png_bytes(fig)
+    fig.clear()  # its arrays are freed before the next figure is drawn
+    return data
+
+
+def _render_shared(fig_id: str) -> bytes:
+    assert _SHARED is not None
+    return _render(fig_id, *_SHARED)
+
+
+def _render_workers(n_figures: int) -> int:
+    """Processes the figures are rendered in: one per CPU this process may use, forked (so the
+    columns are shared, not copied or re-read, and nothing is imported again); 1 (in this process)
+    where fork is not available or there is one CPU."""
+    import multiprocessing
+    import os
+
+    if "fork" not in multiprocessing.get_all_start_methods():
+        return 1
+    try:
+        cpus = len(os.sched_getaffinity(0))
+    except (AttributeError, OSError):
+        cpus = os.cpu_count() or 1
+    return max(1, min(cpus, n_figures))
+
+
+def render_run_figures(cycles: plots.Cycles, result: dict, limits_v: Sequence[float] = ()) -> dict[str, bytes]:
+    """The PNG bytes of every figure of :data:`RUN_FIGURES`, by id: rendered in parallel by forked
+    worker processes (Agg holds the GIL, so threads would not help), each figure the same bytes as
+    when rendered here; in this process when there is one CPU or a worker fails."""
+    global _SHARED
+    cols = plots.columns(cycles)  # each field copied once for all the figures (none for the reader's)
+    ids = [fid for fid, _ in RUN_FIGURES]
+    workers = _render_workers(len(ids))
+    if workers > 1:
+        import multiprocessing
+        from concurrent.futures import ProcessPoolExecutor
+        from concurrent.futures.process import BrokenProcessPool
+
+        order = sorted(ids, key=lambda f: _FIGURE_COST.index(f) if f in _FIGURE_COST else len(_FIGURE_COST))
+        _SHARED = (cols, result, tuple(limits_v))
+        try:
+            with ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("fork")) as pool:
+                futures = {fid: pool.submit(_render_shared, fid) for fid in order}
+                return {fid: futures[fid].result() for fid in ids}
+        except (BrokenProcessPool, OSError):  # a worker killed or not forked: rendered here instead
+            pass
+        finally:
+            _SHARED = None
+    return {fid: _render(fid, cols, result, limits_v) for fid in ids}
 
 
 def run_figures(cycles: np.ndarray, result: dict, limits_v: Sequence[float] = ()) -> dict[str, object]:
@@ -320,11 +385,9 @@ def run_report(path: Path | str, cycles: np.ndarray, result: dict, limits_v: Seq
     ]
     body += _metrics_sections(result)
     body.append("<h2>Figures</h2>")
-    cols = plots.columns(cycles)  # each field copied once for all the figures
+    pngs = render_run_figures(cycles, result, limits_v)
     for fid, caption in RUN_FIGURES:
-        fig = run_figures_one(fid, cols, result, limits_v)
-        body.append(figure_html(fid, caption, fig))
-        fig.clear()  # its arrays are freed before the next figure is drawn
+        body.append(png_html(fid, caption, pngs[fid]))
     body += events_section(result["events"])
     body.append(
         "<h2>All metrics (JSON)</h2><details><summary>show</summary><pre>"

@@ -34,20 +34,34 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=cmd_analyze)
 
 
+def _import_figure_modules() -> None:
+    """The modules the figures need (~0.7 s of imports), imported by a thread while the log is read:
+    the read's decompression runs in threads that release the GIL, so a CPU is free meanwhile."""
+    import sepa.analysis.plots  # noqa: F401
+    import sepa.analysis.report  # noqa: F401
+    import sepa.config  # noqa: F401
+
+
 def cmd_analyze(args) -> int:
     from sepa.analysis import metrics
 
     check_window(args)
     rep = out_path(args.report, ".html", "--report")
     png = out_path(args.plot, ".png", "--plot")
-    fields: tuple[str, ...] = metrics.FIELDS
-    if rep is not None or png is not None:
-        from sepa.analysis.plots import PLOT_FIELDS
+    figures = rep is not None or png is not None
+    ahead = None
+    if figures:  # matplotlib and the configuration model imported while the log is read
+        import threading
 
-        fields = tuple(dict.fromkeys(fields + PLOT_FIELDS))
+        import sepa.analysis.loading  # noqa: F401 - what the read imports, before the thread starts
+
+        ahead = threading.Thread(target=_import_figure_modules, name="sepa-import", daemon=True)
+        ahead.start()
     # only the fields the metrics (and the figures) read, decoded straight from each chunk: one
     # extraction that both share; the full record array is never built
-    log = load(args.logs, columns=fields, records=False)
+    log = load(args.logs, columns=metrics.REPORT_FIELDS if figures else metrics.FIELDS, records=False)
+    if ahead is not None:
+        ahead.join()
     config = None
     if rep is not None or png is not None:  # the plots need the validated configuration; --json does not
         from sepa.analysis.loading import log_config
