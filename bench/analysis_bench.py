@@ -10,8 +10,9 @@ with the real schema (sepa.analysis.synth.write_log: numpy-built chunks, zstd, w
 times and the data-section CRC the recorder writes), or takes ``--log FILE`` (a recorded run).
 Then it times, best of ``--repeat``:
 
-* in this process: ``read_log(columns=metrics.FIELDS)`` (parallel chunk decompression, the
-  metrics' columns copied out while reading) and ``metrics.analyze``;
+* in this process: ``read_log(columns=metrics.FIELDS, records=False)`` as `sepa analyze --json`
+  reads (parallel chunk decompression and CRCs, only the metrics' columns decoded from each chunk,
+  no record array) and ``metrics.analyze``;
 * whole processes, as a user runs them: ``sepa analyze LOG --json`` (goal ≤ 3 s for an hour) and
   ``sepa analyze LOG --report FILE.html`` (goal ≤ 5 s; its plotting is sepa.analysis.report's).
 
@@ -156,7 +157,7 @@ def main(argv: list[str] | None = None) -> int:
         else:
             path = tmp / "hour.mcap"
             figures.update(build_log(path, args.seconds, args.rate))
-        read_s, loaded = _best(lambda: read_log(path, columns=metrics.FIELDS), args.repeat)
+        read_s, loaded = _best(lambda: read_log(path, columns=metrics.FIELDS, records=False), args.repeat)
         metrics_s, result = _best(lambda lg=loaded: metrics.analyze(lg, progress=False), args.repeat)
         n = len(loaded.cycles)
         del loaded  # the processes below need the memory

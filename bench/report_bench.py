@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import resource
 import shutil
 import subprocess
@@ -76,8 +77,11 @@ def timed_process(args: list[str]) -> dict:
 
 
 def figure_times(log_path: Path) -> dict:
-    """Per figure of the run report: (make s, render s) of CPU time, and the Columns copy."""
-    log = read_log(log_path)
+    """Per figure of the run report: (make s, render s) of CPU time, the Columns step (none: the
+    reader's columns are the figures' when read as `sepa analyze --report` reads,
+    ``records=False``), and the wall time of all six rendered by report.render_run_figures (forked
+    workers, one per CPU)."""
+    log = read_log(log_path, columns=metrics.REPORT_FIELDS, records=False)
     result = metrics.analyze(log, progress=False)
     pt = time.process_time
     t0 = pt()
@@ -89,6 +93,10 @@ def figure_times(log_path: Path) -> dict:
         b = pt()
         plots.png_bytes(fig)
         out["figures"][fid] = {"make_s": b - a, "render_s": pt() - b}
+    t0 = time.perf_counter()
+    report.render_run_figures(cols, result, [])
+    out["all_figures_parallel_wall_s"] = time.perf_counter() - t0
+    out["render_workers"] = report._render_workers(len(report.RUN_FIGURES))
     return out
 
 
@@ -114,8 +122,10 @@ def main(argv: list[str] | None = None) -> int:
         plain = timed_process(sepa)
         with_report = timed_process([*sepa, "--report", str(tmp / "report.html")])
         figs = figure_times(path)
-        records = len(read_log(path).cycles)
+        records = len(read_log(path, columns=("t_s",), records=False).cycles)
         res = {
+            "cpus": os.cpu_count(),
+            "load_average_1min": round(os.getloadavg()[0], 2),
             "log": str(path),
             "records": records,
             "analyze": plain,
@@ -135,6 +145,10 @@ def main(argv: list[str] | None = None) -> int:
             print(f"in process: each plotted field copied once {figs['columns_s']:.2f} s cpu; per figure (cpu):")
             for fid, f in figs["figures"].items():
                 print(f"  {fid:14s} draw {f['make_s']:.2f} s, render PNG {f['render_s']:.2f} s")
+            print(
+                f"all six in {figs['render_workers']} forked workers: {figs['all_figures_parallel_wall_s']:.2f} s wall "
+                f"({res['cpus']} CPUs, load average {res['load_average_1min']} at the end)"
+            )
         if args.keep:
             print(f"kept: {tmp}", file=sys.stderr)
     finally:

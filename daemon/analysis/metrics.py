@@ -555,13 +555,20 @@ def analyze(
     guards, states, warnings (docs/analysis.md). ``config``: the run's SepaConfig, if known (for
     the number of motor channels); taken from the log's metadata otherwise.
     """
+    from concurrent.futures import ThreadPoolExecutor
+
     from .loading import rate_of
 
     facts = _RunFacts.of(log, config)
     rate = rate_of(log)
-    with Progress("metrics", total=6, active=progress) as bar:
+    with Progress("metrics", total=6, active=progress) as bar, ThreadPoolExecutor(1, "sepa-metrics") as pool:
         whole = t_from is None and t_to is None
         cyc = window(log_columns(log), t_from, t_to)
+        # the tracking errors and the loop timing (numpy reductions, percentiles, histograms: work
+        # that releases the GIL) computed by a thread while the step responses, the control effort
+        # and the rest are computed here; the same numbers either way, in the same key order
+        joints = pool.submit(joint_metrics, cyc, log.events)
+        loop = pool.submit(loop_metrics, cyc)
         parts = [str(p) for p in log.paths]
         events = timeline(log.events, t_from, t_to)
         trips = [
@@ -578,15 +585,19 @@ def analyze(
             "trips": trips,
         }
         bar.advance()
-        out["joints"] = joint_metrics(cyc, log.events)
-        out["approach"] = run_summary.approach_report(cyc, log.events)
+        approach = run_summary.approach_report(cyc, log.events)
+        steps = step_responses(cyc)
         bar.advance()
-        out["steps"] = step_responses(cyc)
+        recorder = recorder_metrics(log, cyc, cyc if whole else None)
+        outputs = output_metrics(cyc, rate, facts.n_outputs or n_outputs_of(log, None, cyc if whole else None))
         bar.advance()
-        out["loop"] = loop_metrics(cyc)
+        out["joints"] = joints.result()
+        out["approach"] = approach
+        out["steps"] = steps
         bar.advance()
-        out["recorder"] = recorder_metrics(log, cyc, cyc if whole else None)
-        out["outputs"] = output_metrics(cyc, rate, facts.n_outputs or n_outputs_of(log, None, cyc if whole else None))
+        out["loop"] = loop.result()
+        out["recorder"] = recorder
+        out["outputs"] = outputs
         bar.advance()
         t = cyc["t_s"]
         states = {}
