@@ -157,3 +157,22 @@ def test_a_flipped_data_section_byte_outside_the_chunks_is_still_caught(logs, tm
     fast = read_log(p, columns=FIELDS, records=False)
     assert fast.damage  # detected (the data-section CRC, or the record's own parse)
     _same_read(plain, fast)
+
+
+def test_the_data_section_crc_combined_from_the_chunks_is_the_files(logs, monkeypatch):
+    """The prefetch combines the data-section CRC from each chunk record's CRC and the bytes
+    between the chunks: it is the CRC of the whole data section read in one pass."""
+    if (os.cpu_count() or 1) < 2 or reader_mod._crc32_combine is None:
+        pytest.skip("no prefetch threads or no crc32_combine here: the data section is read in one pass")
+    seen: list[tuple[int | None, int | None]] = []
+    combined = reader_mod._ChunkPrefetch._combined_crc
+
+    def checked(self, data_end):
+        value = combined(self, data_end)
+        seen.append((value, reader_mod._crc_of(self.fd, data_end)))
+        return value
+
+    monkeypatch.setattr(reader_mod._ChunkPrefetch, "_combined_crc", checked)
+    log = read_log(logs["intact"], columns=FIELDS, records=False)
+    assert not log.damage
+    assert len(seen) == 1 and seen[0][0] is not None and seen[0][0] == seen[0][1]

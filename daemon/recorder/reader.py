@@ -62,8 +62,11 @@ from sepa.recorder.mcap_format import MCAP_MAGIC
 
 try:  # ISA-L's CRC-32 is ~6x zlib's (0.17 s instead of 1.07 s of CPU for an hour's two CRC passes)
     from isal.isal_zlib import crc32 as _crc32
+    from isal.isal_zlib import crc32_combine as _crc32_combine
 except ImportError:  # pragma: no cover - the same values, slower
     from zlib import crc32 as _crc32
+
+    _crc32_combine = None
 try:
     import zstandard
 except ImportError:  # pragma: no cover - mcap depends on it
@@ -1054,6 +1057,18 @@ class FileScan:
         return sum(self.msg_counts.values())
 
 
+def _crc_range(fd: int, start: int, end: int, crc: int) -> int | None:
+    """``crc`` carried on over the file's bytes [start, end) (None: the file is shorter)."""
+    pos = start
+    while pos < end:
+        block = os.pread(fd, min(end - pos, 1 << 22), pos)
+        if not block:
+            return None
+        crc = _crc32(block, crc)
+        pos += len(block)
+    return crc
+
+
 def _crc_of(fd: int, length: int) -> int | None:
     """CRC-32 of the first ``length`` bytes of the file (None: the file is shorter)."""
     crc, pos = 0, 0
@@ -1077,7 +1092,9 @@ class _ChunkPrefetch:
     the job's future only if the framing scan found a chunk of the same length there, else None
     and it decodes the record itself — so damage, resync and cut files behave exactly as without
     the prefetch. At most ``window`` chunks are in flight (bounded memory). The data-section CRC,
-    when the DataEnd carries one, is computed by one more job.
+    when the DataEnd carries one, is combined from the CRC each job takes of its chunk record and
+    the bytes between the chunks (``crc32_combine``: the section is not read twice); without
+    ``crc32_combine`` (zlib fallback), one more job reads it.
     """
 
     #: below this many chunks the threads are not worth starting
@@ -1095,8 +1112,13 @@ class _ChunkPrefetch:
         self.futures: dict[int, Future] = {}
         self.submitted = 0
         self._crc: tuple[int, Future] | None = None
-        if data_end is not None:
+        #: CRC-32 of each chunk record (its 9-byte header and body), computed by the chunk's job from
+        #: the bytes it read anyway: the data-section CRC is then combined from them and the bytes
+        #: between the chunks (_crc32_combine), instead of reading the whole data section again
+        self.record_crcs: dict[int, int] | None = {} if data_end is not None and _crc32_combine else None
+        if data_end is not None and self.record_crcs is None:
             self._crc = (data_end, self.pool.submit(_crc_of, fd, data_end))
+        self._crc_end = data_end
 
     @classmethod
     def start(cls, scan: "FileScan", fd: int) -> "_ChunkPrefetch | None":
@@ -1137,6 +1159,8 @@ class _ChunkPrefetch:
         body = os.pread(self.fd, length, pos + 9)
         if len(body) != length:
             raise _Damaged(f"reads {len(body)} of its {length} bytes")
+        if self.record_crcs is not None:
+            self.record_crcs[pos] = _crc32(body, _crc32(_OPLEN.pack(Opcode.CHUNK, length)))
         return self.scan._decode_chunk(body, pos)
 
     def take(self, pos: int, length: int) -> "Future | None":
@@ -1150,9 +1174,28 @@ class _ChunkPrefetch:
         return self.futures.pop(pos, None)
 
     def data_crc(self, data_end: int) -> int | None:
+        """The data section's CRC-32 (None: not computed here; the caller reads the file)."""
+        if self.record_crcs is not None and self._crc_end == data_end:
+            return self._combined_crc(data_end)
         if self._crc is None or self._crc[0] != data_end:
             return None
         return self._crc[1].result()
+
+    def _combined_crc(self, data_end: int) -> int | None:
+        """The CRC of [0, data_end) from the chunk records' CRCs and the bytes between them (None
+        when a chunk's job did not run, e.g. it was cancelled)."""
+        assert self.record_crcs is not None and _crc32_combine is not None
+        crcs = self.record_crcs
+        if any(pos not in crcs for pos, _ in self.chunks):
+            return None
+        crc, at = 0, 0
+        for pos, length in self.chunks:
+            crc = _crc_range(self.fd, at, pos, crc)
+            if crc is None:
+                return None
+            crc = _crc32_combine(crc, crcs[pos], 9 + length)
+            at = pos + 9 + length
+        return _crc_range(self.fd, at, data_end, crc)
 
     def close(self) -> None:
         self.pool.shutdown(wait=True, cancel_futures=True)
