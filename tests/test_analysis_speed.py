@@ -176,3 +176,17 @@ def test_the_data_section_crc_combined_from_the_chunks_is_the_files(logs, monkey
     log = read_log(logs["intact"], columns=FIELDS, records=False)
     assert not log.damage
     assert len(seen) == 1 and seen[0][0] is not None and seen[0][0] == seen[0][1]
+
+
+def test_the_figures_rendered_by_forked_workers_are_the_same_bytes(logs, monkeypatch):
+    from sepa.analysis import report
+
+    log = read_log(logs["flipped-and-cut"], columns=FIELDS, records=False)
+    result = metrics.analyze(log, progress=False)
+    monkeypatch.setattr(report, "_render_workers", lambda n: 2)
+    forked = report.render_run_figures(log.cycles, result, [4.67, 4.67])
+    monkeypatch.setattr(report, "_render_workers", lambda n: 1)
+    here = report.render_run_figures(log.cycles, result, [4.67, 4.67])
+    assert list(forked) == [fid for fid, _ in report.RUN_FIGURES]
+    assert forked == here
+    assert all(png.startswith(b"\x89PNG") for png in here.values())

@@ -163,11 +163,13 @@ def _render_shared(fig_id: str) -> bytes:
 def _render_workers(n_figures: int) -> int:
     """Processes the figures are rendered in: one per CPU this process may use, forked (so the
     columns are shared, not copied or re-read, and nothing is imported again); 1 (in this process)
-    where fork is not available or there is one CPU."""
+    where fork is not available, there is one CPU, or the process runs other threads (a fork
+    copies only this one: a lock another thread holds would stay held in the child)."""
     import multiprocessing
     import os
+    import threading
 
-    if "fork" not in multiprocessing.get_all_start_methods():
+    if "fork" not in multiprocessing.get_all_start_methods() or threading.active_count() > 1:
         return 1
     try:
         cpus = len(os.sched_getaffinity(0))
