@@ -26,6 +26,7 @@ import numpy as np
 
 from sepa import summary as run_summary
 from sepa.errors import UsageError
+from sepa.recorder.reader import CycleColumns
 from sepa.states import STATE_CODES, STATE_NAMES
 
 from .progress import Progress
@@ -84,43 +85,33 @@ FIELDS = (
     "tau_motor_nm",
     "command_v",
 )
+#: the cycle fields the figures read (sepa.analysis.plots.PLOT_FIELDS)
+PLOT_FIELDS = (
+    "t_s",
+    "state",
+    "q_ref_rad",
+    "q_raw_rad",
+    "error_rad",
+    "error_rate_rad_s",
+    "tau_ctrl_nm",
+    "command_v",
+    "saturation_mask",
+    "guard_mask",
+    "period_s",
+    "latency_s",
+    "compute_s",
+)
+#: what `sepa analyze --report/--plot` reads: the metrics' and the figures' fields, read once
+REPORT_FIELDS = tuple(dict.fromkeys(FIELDS + PLOT_FIELDS))
 #: records per block of the copy: a block's records stay in the CPU cache while each field is taken
 _BLOCK = 8192
 
 
-class Columns:
-    """Some fields of a cycle array as contiguous arrays, indexed like the structured array.
-
-    ``c["t_s"]`` is a contiguous array (a (n, k) one for a k-vector field); ``c[i:j]``, ``c[mask]``
-    select rows of every column (views for slices); ``len(c)`` is the number of rows. The metrics
-    and sepa.summary's functions use nothing else of the array they are given, so they take either.
-    A field of a 396-byte record read from the structured array costs a cache line per record each
-    time it is read; here each is read from memory once (:func:`columns`) and then streams.
-    """
-
-    __slots__ = ("_cols", "_n")
-
-    def __init__(self, cols: dict[str, np.ndarray], n: int):
-        self._cols = cols
-        self._n = n
-
-    def __len__(self) -> int:
-        return self._n
-
-    def __getitem__(self, key):
-        if isinstance(key, str):
-            return self._cols[key]
-        sub = {name: a[key] for name, a in self._cols.items()}
-        n = len(next(iter(sub.values()))) if sub else 0
-        return Columns(sub, n)
-
-    @property
-    def fields(self) -> tuple[str, ...]:
-        return tuple(self._cols)
-
-    def only(self, fields: Sequence[str]) -> "Columns":
-        """The same rows, only ``fields`` (no copy)."""
-        return Columns({f: self._cols[f] for f in fields}, self._n)
+#: Some fields of a cycle array as contiguous arrays, indexed like the structured array (the
+#: reader's class: ``read_log(columns=..., records=False)`` gives one as ``Log.cycles``). The
+#: metrics and sepa.summary's functions use nothing else of the array they are given, so they take
+#: either.
+Columns = CycleColumns
 
 
 def columns(cycles, fields: Sequence[str] = FIELDS) -> Columns:
@@ -564,13 +555,20 @@ def analyze(
     guards, states, warnings (docs/analysis.md). ``config``: the run's SepaConfig, if known (for
     the number of motor channels); taken from the log's metadata otherwise.
     """
+    from concurrent.futures import ThreadPoolExecutor
+
     from .loading import rate_of
 
     facts = _RunFacts.of(log, config)
     rate = rate_of(log)
-    with Progress("metrics", total=6, active=progress) as bar:
+    with Progress("metrics", total=6, active=progress) as bar, ThreadPoolExecutor(1, "sepa-metrics") as pool:
         whole = t_from is None and t_to is None
         cyc = window(log_columns(log), t_from, t_to)
+        # the tracking errors and the loop timing (numpy reductions, percentiles, histograms: work
+        # that releases the GIL) computed by a thread while the step responses, the control effort
+        # and the rest are computed here; the same numbers either way, in the same key order
+        joints = pool.submit(joint_metrics, cyc, log.events)
+        loop = pool.submit(loop_metrics, cyc)
         parts = [str(p) for p in log.paths]
         events = timeline(log.events, t_from, t_to)
         trips = [
@@ -587,15 +585,19 @@ def analyze(
             "trips": trips,
         }
         bar.advance()
-        out["joints"] = joint_metrics(cyc, log.events)
-        out["approach"] = run_summary.approach_report(cyc, log.events)
+        approach = run_summary.approach_report(cyc, log.events)
+        steps = step_responses(cyc)
         bar.advance()
-        out["steps"] = step_responses(cyc)
+        recorder = recorder_metrics(log, cyc, cyc if whole else None)
+        outputs = output_metrics(cyc, rate, facts.n_outputs or n_outputs_of(log, None, cyc if whole else None))
         bar.advance()
-        out["loop"] = loop_metrics(cyc)
+        out["joints"] = joints.result()
+        out["approach"] = approach
+        out["steps"] = steps
         bar.advance()
-        out["recorder"] = recorder_metrics(log, cyc, cyc if whole else None)
-        out["outputs"] = output_metrics(cyc, rate, facts.n_outputs or n_outputs_of(log, None, cyc if whole else None))
+        out["loop"] = loop.result()
+        out["recorder"] = recorder
+        out["outputs"] = outputs
         bar.advance()
         t = cyc["t_s"]
         states = {}
