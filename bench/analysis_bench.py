@@ -138,7 +138,7 @@ def whole_process(args: list[str], repeat: int) -> tuple[float, float]:
     return best
 
 
-def main(argv: list[str] | None = None) -> int:
+def parse_args(argv: list[str] | None) -> argparse.Namespace:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seconds", type=float, default=3600.0, help="log length, s of cycle time (default 3600)")
     ap.add_argument("--rate", type=float, default=1000.0, help="loop rate, Hz (default 1000)")
@@ -148,7 +148,22 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--dir", type=Path, help="where to write the log (default: a temporary directory)")
     ap.add_argument("--keep", action="store_true", help="keep the synthesised log")
     ap.add_argument("--json", action="store_true", help="print the figures as JSON")
-    args = ap.parse_args(argv)
+    return ap.parse_args(argv)
+
+
+def main(argv: list[str] | None = None) -> int:
+    run(parse_args(argv))
+    return 0
+
+
+def bench_figures(quick: bool) -> dict:
+    """What `python -m bench` records (docs/PERFORMANCE.md shows ``analyze_json_s`` and
+    ``analyze_report_s``): the hour (``--quick``: ten minutes) synthesised, best of 2 (1)."""
+    return run(parse_args(["--seconds", "600" if quick else "3600", "--repeat", "1" if quick else "2"]))
+
+
+def run(args: argparse.Namespace) -> dict:
+    """Measure as ``args`` say, print the figures and return them."""
     tmp = Path(tempfile.mkdtemp(prefix="sepa-analysis-bench-", dir=args.dir))
     try:
         figures: dict = {"cpus": os.cpu_count(), "load_average_1min": round(os.getloadavg()[0], 2)}
@@ -174,8 +189,10 @@ def main(argv: list[str] | None = None) -> int:
                 "read_log_s": read_s,
                 "metrics_s": metrics_s,
                 "analyze_json_process_s": json_s,
+                "analyze_json_s": json_s if n >= 3_600_000 else None,
                 "analyze_json_process_cpu_s": json_cpu,
                 "analyze_report_process_s": report_s,
+                "analyze_report_s": report_s if n >= 3_600_000 else None,
                 "analyze_report_process_cpu_s": report_cpu,
                 "goal_json_s": GOAL_JSON_S,
                 "goal_report_s": GOAL_REPORT_S,
@@ -214,7 +231,7 @@ def main(argv: list[str] | None = None) -> int:
     finally:
         if not args.keep:
             shutil.rmtree(tmp, ignore_errors=True)
-    return 0
+    return figures
 
 
 if __name__ == "__main__":

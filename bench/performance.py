@@ -239,19 +239,30 @@ def latency_rows(res: dict) -> list[dict]:
 def analysis_rows(res: dict) -> list[dict]:
     f = _ext(res, "analysis_bench")
     rows = []
-    for what, keys, limit in (
-        ("`sepa analyze --json` of an hour of 1 kHz log", ("analyze_json_s", "json_s", "analyze_total_s"), 3.0),
-        ("`sepa analyze --report` of an hour of 1 kHz log", ("analyze_report_s", "report_s"), 5.0),
+    for what, key, limit in (
+        ("`sepa analyze --json` of an hour of 1 kHz log (3.6 M cycles), whole process, best wall", "json", 3.0),
+        ("`sepa analyze --report` of an hour of 1 kHz log (3.6 M cycles), whole process, best wall", "report", 5.0),
     ):
-        v = next((_num(f[k]) for k in keys if isinstance(f, dict) and _num(f.get(k)) is not None), None)
+        v = _num(f.get(f"analyze_{key}_s")) if isinstance(f, dict) else None
+        cpu = _num(f.get(f"analyze_{key}_process_cpu_s")) if isinstance(f, dict) else None
+        if v is not None:
+            measured = f"{v:.2f} s (CPU {cpu:.2f} s, {f.get('log_bytes', 0) / 1e6:.0f} MB log)"
+        elif isinstance(f, dict) and _num(f.get(f"analyze_{key}_process_s")) is not None:
+            measured = (
+                f"not an hour in this run (--quick): {f.get('records')} cycles in {f[f'analyze_{key}_process_s']:.2f} s"
+            )
+        else:
+            measured = _why_missing(res, "analysis_bench")
         rows.append(
             {
                 "figure": what,
                 "goal": f"≤ {limit:g} s",
-                "measured": f"{v:.2f} s" if v is not None else _why_missing(res, "analysis_bench"),
+                "measured": measured,
                 "met": met(v, limit),
-                "command": "bench/analysis_bench.py",
-                "peer": "—",
+                "command": f"bench/analysis_bench.py: `sepa analyze LOG --{key}{' FILE.html' if key == 'report' else ''}`",
+                "peer": f"read_log {f['read_log_s']:.2f} s + metrics {f['metrics_s']:.2f} s in process"
+                if isinstance(f, dict) and _num(f.get("read_log_s")) is not None
+                else "—",
             }
         )
     return rows

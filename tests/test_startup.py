@@ -63,6 +63,9 @@ def _results(**over) -> dict:
         "quick": False,
         "sections": {
             "controllers": {"laws": {"computed-torque": {"cycle": {"compute_p50_us": 20.0, "compute_p99_us": 55.0}}}},
+            "lockstep": {
+                "whole_cycle": {"p50_us": 24.0, "p99_us": 61.0, "compute_p50_us": 20.0, "compute_p99_us": 55.0}
+            },
             "latency": {
                 "sepa": {"p50_us": 8.0, "p99_us": 30.0, "compute_p50_us": 40.0, "compute_p99_us": 90.0},
                 "cyclictest": None,
@@ -123,8 +126,10 @@ def test_the_document_shows_each_goal_met_or_not_with_its_peer():
     assert "| yes |" in _row(doc, "`sepa status --json` against a running daemon")
     run = _row(doc, "`sepa run` (embedded default, real time)")
     assert "610 ms" in run and "| **no** |" in run and "20 ms" in run  # the bare interpreter beside it
-    assert "| yes |" in _row(doc, "compute_s), p50") and "| **no** |" in _row(doc, "compute_s), p99")
-    p50 = _row(doc, "compute_s), p50")
+    assert "| yes |" in _row(doc, "whole cycle incl. simulated driver and record packing, p50")
+    assert "| **no** |" in _row(doc, "whole cycle incl. simulated driver and record packing, p99")
+    p50 = _row(doc, "record packing, p50")
+    assert "24.0 µs (the log's compute_s: 20.0 µs)" in p50
     assert "previous release v0.1 (0123456789): 60.0 µs" in p50
     assert "| yes |" in _row(doc, "× real time") and "9.0×" in _row(doc, "× real time")
     assert "| yes |" in _row(doc, "real-time cycle compute")
@@ -135,7 +140,7 @@ def test_what_a_run_did_not_measure_is_said_never_made_up():
     res = _results(sections={}, baseline=None, baseline_error="RuntimeError: no such ref")
     res["errors"] = {"latency": "OSError: nope"}
     doc = performance.render(res)
-    assert "section controllers was not run" in _row(doc, "compute_s), p50")
+    assert "section lockstep was not run" in _row(doc, "record packing, p50")
     assert "section latency failed: OSError: nope" in _row(doc, "real-time cycle compute")
     assert "RuntimeError: no such ref" in _row(doc, "× real time")
     assert "bench/analysis_bench.py: failed (ValueError: boom)" in _row(doc, "`sepa analyze --json`")
