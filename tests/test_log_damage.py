@@ -266,3 +266,25 @@ def test_metadata_whose_form_is_broken_is_reported_as_damage(tmp_path):
     assert log.start_wall_time_ns is None  # no crash on the damaged value
     r = metrics.analyze(log)  # analysed without the configuration, the damage reported
     assert r["recorder"]["damaged"] and r["cycles"] == 200
+
+
+def test_a_damaged_length_field_before_the_first_chunk_loses_no_cycle(tmp_path):
+    """A bit flipped in the length of the header record (or of a record before the first chunk) made
+    the walk jump 64 KiB into the chunks and lose every cycle before the landing point (found by
+    `make faults`' 20 000-example log fuzz). The header's length now comes from its own content; any
+    other non-chunk record whose length leads to no record is skipped as damaged."""
+    from sepa.config import load_config
+    from sepa.run import run_task
+
+    path = tmp_path / "run.mcap"
+    loaded = load_config(None, ["sim.time_base=lockstep", "recorder.chunk_bytes=32768", "recorder.compression=none"])
+    run_task(loaded, log_path=path, duration_s=1.0)
+    intact = read_log(path)
+    for byte in (11, 47):  # the header's length field; the next record's
+        data = bytearray(path.read_bytes())
+        data[byte] ^= 1
+        bad = tmp_path / f"flip{byte}.mcap"
+        bad.write_bytes(bytes(data))
+        log = read_log(bad)
+        assert log.damaged and log.warnings
+        assert len(log.cycles) == len(intact.cycles), (byte, log.warnings)

@@ -574,6 +574,8 @@ class FileScan:
                 self._cut(pos, "no footer" if not head else "the file ends inside a record header")
                 return
             op, length = _OPLEN.unpack(head)
+            if op == Opcode.HEADER and pos == len(MCAP_MAGIC):
+                length = self._header_length(f, pos, length)
             why = None
             if op == 0:
                 why = "zero bytes where a record should start"
@@ -581,6 +583,9 @@ class FileScan:
                 why = f"a record of opcode {op:#04x}, which does not belong there"
             elif length > self.size - pos - 9:
                 why = f"a record (opcode {op:#04x}) longer than the rest of the file"
+            elif op != Opcode.CHUNK and not self._record_starts_at(f, pos + 9 + length):
+                # a chunk's length is checked by its CRC; any other record's only by what follows it
+                why = f"a record (opcode {op:#04x}) whose length ({length} bytes) leads to no record: a damaged length"
             if why is None:
                 # a chunk the prefetch threads are decompressing: not read again here
                 ready = self._prefetch.take(pos, length) if self._prefetch is not None and op == Opcode.CHUNK else None
@@ -614,6 +619,56 @@ class FileScan:
                 self.data_end = self.spans[-1][0]
                 self.data_crc = struct.unpack_from("<I", body, 0)[0] if len(body) >= 4 else 0
                 in_summary = True
+
+    def _record_starts_at(self, f, at: int) -> bool:
+        """Whether ``at`` is the end of the file or holds an MCAP opcode (0x01–0x10); ``f`` is left
+        where it was."""
+        if at >= self.size:
+            return at == self.size
+        here = f.tell()
+        f.seek(at)
+        b = f.read(1)
+        f.seek(here)
+        return bool(b) and 0x01 <= b[0] <= 0x10
+
+    def _header_length(self, f, pos: int, length: int) -> int:
+        """The header record's length, from its own content (two length-prefixed strings) when its
+        length field disagrees and the content's length is followed by a record: a damaged length
+        field would otherwise make the walk jump past the first chunks. ``f`` is left where the
+        record's body starts."""
+        body_at = pos + 9
+        f.seek(body_at)
+        own = 0
+        for _ in range(2):  # profile, library
+            n = f.read(4)
+            if len(n) < 4:
+                own = -1
+                break
+            k = struct.unpack("<I", n)[0]
+            if k > 4096 or own + 4 + k > self.size - body_at:
+                own = -1
+                break
+            own += 4 + k
+            f.seek(body_at + own)
+        if own >= 0 and own != length:
+            f.seek(body_at + own)
+            nxt = f.read(1)
+            if nxt and nxt[0] in _DATA_OPS and nxt[0] != Opcode.HEADER:
+                self.damage.append(
+                    {
+                        "file": str(self.path),
+                        "offset": pos + 1,
+                        "length": 8,
+                        "what": f"the header's length field says {length} bytes, its content is {own}",
+                    }
+                )
+                self.warnings.append(
+                    f"{self.path}: damaged at byte {pos + 1}: the header record's length field says {length} "
+                    f"bytes but its two strings take {own}: read on after them"
+                )
+                length = own
+        f.seek(body_at)
+        return length
 
     # -- damage ----------------------------------------------------------------------------------
 
