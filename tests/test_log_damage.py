@@ -271,8 +271,9 @@ def test_metadata_whose_form_is_broken_is_reported_as_damage(tmp_path):
 def test_a_damaged_length_field_before_the_first_chunk_loses_no_cycle(tmp_path):
     """A bit flipped in the length of the header record (or of a record before the first chunk) made
     the walk jump 64 KiB into the chunks and lose every cycle before the landing point (found by
-    `make faults`' 20 000-example log fuzz). The header's length now comes from its own content; any
-    other non-chunk record whose length leads to no record is skipped as damaged."""
+    `make faults`' 20 000-example log fuzz). The header's length now comes from its own content, so
+    this case is exact; the check that any other non-chunk record's length leads to a record header
+    depends on the bytes it lands on and is exercised by the log fuzz."""
     from sepa.config import load_config
     from sepa.run import run_task
 
@@ -280,11 +281,10 @@ def test_a_damaged_length_field_before_the_first_chunk_loses_no_cycle(tmp_path):
     loaded = load_config(None, ["sim.time_base=lockstep", "recorder.chunk_bytes=32768", "recorder.compression=none"])
     run_task(loaded, log_path=path, duration_s=1.0)
     intact = read_log(path)
-    for byte in (11, 47):  # the header's length field; the next record's
-        data = bytearray(path.read_bytes())
-        data[byte] ^= 1
-        bad = tmp_path / f"flip{byte}.mcap"
-        bad.write_bytes(bytes(data))
-        log = read_log(bad)
-        assert log.damaged and log.warnings
-        assert len(log.cycles) == len(intact.cycles), (byte, log.warnings)
+    data = bytearray(path.read_bytes())
+    data[11] ^= 1  # bit 16 of the header record's length field: the walk would jump 64 KiB
+    bad = tmp_path / "flip.mcap"
+    bad.write_bytes(bytes(data))
+    log = read_log(bad)
+    assert log.damaged and log.warnings
+    assert len(log.cycles) == len(intact.cycles), log.warnings
