@@ -19,11 +19,11 @@ from __future__ import annotations
 import copy
 import time
 from dataclasses import dataclass
-from typing import Protocol
+from typing import Callable, Protocol, Sequence
 
 import numpy as np
 
-from sepa.controllers.base import Controller, JointState, Reference
+from sepa.controllers.base import Controller, JointState, Reference, float_update
 from sepa.drivers.base import DaqDriver, DriverError
 from sepa.errors import SepaError
 from sepa.guards import Guards
@@ -61,6 +61,14 @@ _O_LATENCY = CYCLE_OFFSETS["latency_s"][0]
 _O_DRIVER = CYCLE_OFFSETS["driver_s"][0]
 _O_MISSED = CYCLE_OFFSETS["missed_deadlines"][0]
 _O_COMPUTE = CYCLE_OFFSETS["compute_s"][0]
+#: the field order ControlLoop.cycle builds its record in (its list display and slices rely on it)
+_RECORD_ORDER = (
+    "cycle t_s ref_t_s volts_in q_raw_rad qd_raw_rad_s q_rad qd_rad_s q_ref_rad qd_ref_rad_s qdd_ref_rad_s2 "
+    "error_rad error_rate_rad_s tau_ctrl_nm tau_motor_nm command_v card_units saturation_mask guard_mask state "
+    "drive_enable period_s latency_s compute_s driver_s missed_deadlines"
+).split()
+if list(CYCLE_OFFSETS) != _RECORD_ORDER:  # pragma: no cover - a layout change must change the cycle too
+    raise ImportError("record_layout.CYCLE_FIELDS changed order: update ControlLoop.cycle's record (loop.py)")
 
 
 class SwitchRefused(SepaError):
@@ -236,8 +244,8 @@ class ControlLoop:
         self.stop_requested = False
         self.stop_reason = ""
         self._finished = False
-        self._last_q = np.zeros(2)
-        self._last_qd = np.zeros(2)
+        self._last_q: tuple[float, float] = (0.0, 0.0)  # the last measured angles, rad (a pair of floats)
+        self._last_qd: tuple[float, float] = (0.0, 0.0)  # and filtered speeds, rad/s
         self._ramping = False
         self._ramp_cycles = max(1, int(round(parts.stop_ramp_s * parts.rate_hz)))
         self._ramp_left = self._ramp_cycles
@@ -247,13 +255,16 @@ class ControlLoop:
         self._vals = [0.0] * CYCLE_N_VALUES
         self._last_fresh_t = 0.0
         self._last_counter: int | None = None
-        self._tau = np.zeros(2)
+        self._tau: tuple[float, float] = (0.0, 0.0)  # the last cycle's law output, N·m
         self._zero_units = np.zeros(parts.output.n)
         # reference continuity and the following-error band (see _check_reference)
         self._last_qr: tuple[float, float] | None = None
         self._last_stepwise = False
         self._last_ref: ActiveReference | None = None
         self._fe_extra = [0.0, 0.0]
+        #: the controller the loop last ran and its float update (controllers.base.float_update), or None
+        self._ctrl: Controller | None = None
+        self._ctrl_f: Callable[..., tuple[float, float]] | None = None
 
     # --- state and commands (call between cycles: they take effect at the next cycle) ---------
     def set_state(self, t_s: float, new: str, reason: str = "") -> None:
@@ -317,7 +328,7 @@ class ControlLoop:
         of a channel's peak torque."""
         # this cycle's state with this cycle's reference: the new law's output there equals the old one's
         q, qd, qdd, ref_t = self.reference.sample(t_s)
-        state = JointState(self._last_q.copy(), self._last_qd.copy())
+        state = JointState(np.array(self._last_q), np.array(self._last_qd))
         reference = Reference(q, qd, qdd, ref_t)
         out = self.p.output
         tau_now = out.deliverable(self._tau)
@@ -344,12 +355,13 @@ class ControlLoop:
 
     @property
     def measured_q(self) -> np.ndarray:
-        return self._last_q
+        """The last cycle's joint angles as the controller got them, rad (a new array; read between cycles)."""
+        return np.array(self._last_q)
 
     @property
     def measured_qd(self) -> np.ndarray:
-        """The last cycle's filtered joint speeds, rad/s (read between cycles)."""
-        return self._last_qd
+        """The last cycle's filtered joint speeds, rad/s (a new array; read between cycles)."""
+        return np.array(self._last_qd)
 
     @property
     def last_record(self) -> list:
@@ -367,7 +379,12 @@ class ControlLoop:
 
     # --- one cycle ---------------------------------------------------------------------------
     def cycle(self, t_s: float, period_s: float, latency_s: float, missed: int) -> None:
-        p, g, v = self.p, self.p.guards, self._vals
+        """One cycle (the module docstring's stages), on Python floats from the signals to the record.
+
+        The per-cycle path holds every vector as a pair of floats; numpy arrays only where an
+        interface takes them (a law without ``update_f``, the driver's card units). What it computes
+        is held to the frozen pre-rewrite cycle (tests/reference_cycle) by tests/test_lean_equivalence.py."""
+        p, g = self.p, self.p.guards
         n_trips = len(g.trips)
         perf = time.perf_counter
         c0 = perf()
@@ -386,9 +403,10 @@ class ControlLoop:
         sig = None
         if sample is not None:
             # the sample's own time, not the cycle's deadline: a late cycle is not a fast joint
-            sig = p.signals.process(sample.t_s, sample.volts, sample.sample_counter)
-            if sample.sample_counter != self._last_counter:
-                self._last_counter = sample.sample_counter
+            counter = sample.sample_counter
+            sig = p.signals.process(sample.t_s, sample.volts, counter)
+            if counter != self._last_counter:
+                self._last_counter = counter
                 self._last_fresh_t = t_s
             if sample.estop_open:
                 g.trip(t_s, "estop", "external emergency-stop chain is open")
@@ -396,58 +414,71 @@ class ControlLoop:
                 self._sensor_trips(t_s, sig)
 
         # 3. reference
-        qr, qdr, qddr, ref_t = self.reference.sample(t_s)
+        ref = self.reference
+        qr, qdr, qddr, ref_t = ref.sample(t_s)
         qr1, qr2 = qr.tolist() if type(qr) is np.ndarray else (float(qr[0]), float(qr[1]))
         qdr1, qdr2 = qdr.tolist() if type(qdr) is np.ndarray else (float(qdr[0]), float(qdr[1]))
+        qdd1, qdd2 = qddr.tolist() if type(qddr) is np.ndarray else (float(qddr[0]), float(qddr[1]))
 
         # 4. guards (pre)
         q_meas = None
         if sig is not None:
             q_meas = sig.q_f
-            q1, q2 = q_meas
-            qd1, qd2 = sig.qd_f
-            g.check_state(t_s, q_meas, sig.qd_f)
-            self._last_q = sig.q
-            self._last_qd = sig.qd
+            qd_meas = sig.qd_f
+            g.check_state(t_s, q_meas, qd_meas)
+            self._last_q = q_meas
+            self._last_qd = qd_meas
         g.check_timing(t_s, self.counters.consecutive_late, t_s - self._last_fresh_t, latency_s)
-        driving = self.state in DRIVING_STATES and not g.tripped
-        self._check_reference(t_s, qr1, qr2, qdr1, qdr2, q_meas, driving)
+        driving = self.state in DRIVING_STATES and not g.mask
+        self._check_reference(t_s, ref, qr1, qr2, qdr1, qdr2, q_meas, driving)
 
         # 5. controller
-        driving = driving and not g.tripped and sig is not None
+        driving = driving and not g.mask and sig is not None
         if driving and sig is not None:
             ramping = self._ramping
             # dt = 0 freezes the integral: the ramp takes authority away and it would wind up against it
             dt_s = 0.0 if ramping else (period_s if period_s > 0.0 else self.period_s)
+            ctrl = p.controller
+            if ctrl is not self._ctrl:  # a new law (switch, or a test's): is its update_f its update?
+                self._ctrl, self._ctrl_f = ctrl, float_update(ctrl)
+            fast = self._ctrl_f
             try:
-                tau = p.controller.update(
-                    t_s, dt_s, JointState(sig.q, sig.qd), Reference(qr, qdr, qddr, ref_t), self._joint_sat
-                )
+                if fast is not None:
+                    t1, t2 = fast(
+                        t_s, dt_s, q_meas, qd_meas, (qr1, qr2), (qdr1, qdr2), (qdd1, qdd2), ref_t, self._joint_sat
+                    )
+                else:
+                    tau = ctrl.update(
+                        t_s, dt_s, JointState(sig.q, sig.qd), Reference(qr, qdr, qddr, ref_t), self._joint_sat
+                    )
+                    t1, t2 = float(tau[0]), float(tau[1])
             except Exception as exc:  # noqa: BLE001 - a law that fails drives the safe state, not a crash
-                g.trip(t_s, "software", f"controller {p.controller.name} raised {type(exc).__name__}: {exc}")
+                g.trip(t_s, "software", f"controller {ctrl.name} raised {type(exc).__name__}: {exc}")
                 driving = False
-                tau = np.zeros(2)
+                t1 = t2 = 0.0
             else:
                 if ramping:
-                    tau = tau * (self._ramp_left / self._ramp_cycles)
+                    r = self._ramp_left / self._ramp_cycles
+                    t1 *= r
+                    t2 *= r
         else:
-            tau = np.zeros(2)
-        self._tau = tau
-        tau_f = tau.tolist() if type(tau) is np.ndarray and tau.ndim == 1 else [float(x) for x in tau]
+            t1 = t2 = 0.0
+        self._tau = (t1, t2)
 
         # 6. output stage
         out = p.output
-        self._joint_sat = out.compute(tau)
+        self._joint_sat = out.compute_f(t1, t2)
 
         # 7. guards (post)
         if driving:
-            g.check_outputs(t_s, tau_f, out.saturation_mask)
+            g.check_outputs(t_s, (t1, t2), out.saturation_mask)
         if len(g.trips) > n_trips:
             self._trip_events(t_s, n_trips)
 
         # 8. write, or the safe state in this same cycle
         w0 = perf()
-        enable = self.state in DRIVING_STATES and not g.tripped
+        state = self.state
+        enable = state in DRIVING_STATES and not g.mask
         if not enable:
             out.zero()
         try:
@@ -458,59 +489,47 @@ class ControlLoop:
             enable = False
             if g.trip(t_s, "driver", f"write failed: {exc}"):
                 self._trip_events(t_s, len(g.trips) - 1)
+                state = self.state
         w1 = perf()
         driver_s += w1 - w0
-        compute_s = w1 - c0
 
-        # 9. record (offsets: record_layout.CYCLE_FIELDS, bound below as _O_*)
-        v[_O_CYCLE] = self.counters.cycles
-        v[_O_T] = t_s
-        v[_O_REF_T] = ref_t
-        if sample is not None:
+        # 9. record, in record_layout.CYCLE_FIELDS order (checked against CYCLE_OFFSETS at import: _RECORD_ORDER)
+        motor: Sequence[float] = out.motor_f
+        command: Sequence[float] = out.command_f
+        units: Sequence[float] = out.units_f
+        if out.n != N_OUT:
+            pad = (0.0,) * (N_OUT - out.n)
+            motor, command, units = (*motor, *pad), (*command, *pad), (*units, *pad)
+        if sig is not None and sample is not None:
             volts = sample.volts.tolist() if isinstance(sample.volts, np.ndarray) else list(sample.volts)
-            nv = len(volts)
-            if nv >= N_AI:
-                v[_O_VOLTS : _O_VOLTS + N_AI] = volts[:N_AI]
-            else:
-                v[_O_VOLTS : _O_VOLTS + N_AI] = volts + [0.0] * (N_AI - nv)
-        if sig is not None:
+            if len(volts) != N_AI:
+                volts = volts[:N_AI] if len(volts) > N_AI else volts + [0.0] * (N_AI - len(volts))
             qw1, qw2 = sig.q_raw_f
-            v[_O_Q_RAW : _O_Q_RAW + 2] = qw1, qw2
-            v[_O_QD_RAW : _O_QD_RAW + 2] = sig.qd_raw_f
-            v[_O_Q : _O_Q + 2] = q1, q2
-            v[_O_QD : _O_QD + 2] = qd1, qd2
-            v[_O_ERR] = qr1 - qw1
-            v[_O_ERR + 1] = qr2 - qw2
-            v[_O_ERR_RATE] = qdr1 - qd1
-            v[_O_ERR_RATE + 1] = qdr2 - qd2
-        v[_O_Q_REF : _O_Q_REF + 2] = qr1, qr2
-        v[_O_QD_REF : _O_QD_REF + 2] = qdr1, qdr2
-        v[_O_QDD_REF] = float(qddr[0])
-        v[_O_QDD_REF + 1] = float(qddr[1])
-        v[_O_TAU] = float(tau_f[0])
-        v[_O_TAU + 1] = float(tau_f[1])
-        n = out.n
-        if n == N_OUT:
-            v[_O_MOTOR : _O_MOTOR + N_OUT] = out.motor_nm.tolist()
-            v[_O_COMMAND : _O_COMMAND + N_OUT] = out.command_v.tolist()
-            v[_O_UNITS : _O_UNITS + N_OUT] = out.units.tolist()
-        else:
-            pad = [0.0] * (N_OUT - n)
-            v[_O_MOTOR : _O_MOTOR + N_OUT] = out.motor_nm.tolist() + pad
-            v[_O_COMMAND : _O_COMMAND + N_OUT] = out.command_v.tolist() + pad
-            v[_O_UNITS : _O_UNITS + N_OUT] = out.units.tolist() + pad
-        v[_O_SAT] = out.saturation_mask
-        v[_O_GUARD] = g.mask
-        v[_O_STATE] = STATE_CODES[self.state]
-        v[_O_ENABLE] = 1 if enable else 0
-        v[_O_PERIOD] = period_s
-        v[_O_LATENCY] = latency_s
-        v[_O_DRIVER] = driver_s
-        v[_O_MISSED] = missed
-        v[_O_COMPUTE] = compute_s
+            q1, q2 = sig.q_f
+            qd1, qd2 = sig.qd_f
+            v = [
+                self.counters.cycles, t_s, ref_t, *volts, qw1, qw2, *sig.qd_raw_f, q1, q2, qd1, qd2,
+                qr1, qr2, qdr1, qdr2, qdd1, qdd2, qr1 - qw1, qr2 - qw2, qdr1 - qd1, qdr2 - qd2, t1, t2,
+                *motor, *command, *units, out.saturation_mask, g.mask, STATE_CODES[state], 1 if enable else 0,
+                period_s, latency_s, w1 - c0, driver_s, missed,
+            ]  # fmt: skip
+            self._vals = v
+        else:  # no sample: the measured fields keep the last cycle's values
+            v = self._vals
+            v[_O_CYCLE] = self.counters.cycles
+            v[_O_T] = t_s
+            v[_O_REF_T] = ref_t
+            v[_O_Q_REF : _O_QDD_REF + 2] = qr1, qr2, qdr1, qdr2, qdd1, qdd2
+            v[_O_TAU : _O_UNITS + N_OUT] = t1, t2, *motor, *command, *units
+            v[_O_SAT : _O_MISSED + 1] = (
+                out.saturation_mask, g.mask, STATE_CODES[state], 1 if enable else 0,
+                period_s, latency_s, w1 - c0, driver_s, missed,
+            )  # fmt: skip
         p.recorder.put_cycle(v)
 
-    def _check_reference(self, t_s: float, qr1: float, qr2: float, qdr1: float, qdr2: float, q, driving: bool) -> None:
+    def _check_reference(
+        self, t_s: float, ref: ActiveReference, qr1: float, qr2: float, qdr1: float, qdr2: float, q, driving: bool
+    ) -> None:
         """Reference continuity and following error while the drives are on.
 
         ``qr``, ``qdr``: this cycle's reference angles (rad) and speeds (rad/s); ``q``: the measured
@@ -518,8 +537,7 @@ class ControlLoop:
         limit allows in one period (plus the following-error band: a new motion starts at the
         measured arm, not at the old reference); a set-point reference jumps by design, and the
         following-error band then grows by the step. Neither check runs during a torque ramp, which
-        takes the law's authority away on purpose."""
-        ref = self.reference
+        takes the law's authority away on purpose. ``ref``: the loop's reference (self.reference)."""
         stepwise = ref.hold_q is None and ref.trajectory is not None and ref.trajectory.piecewise_constant
         last_qr, last_stepwise = self._last_qr, self._last_stepwise
         new_motion = ref is not self._last_ref

@@ -101,6 +101,11 @@ class OutputStage:
         self.saturated = np.zeros(self.n, dtype=bool)
         self.joint_saturated = np.zeros(2, dtype=bool)
         self.saturation_mask = 0
+        self._direct = model.distribution == "direct" and self.n == 2
+        #: the last compute's values as Python floats (see compute_f)
+        self.motor_f: tuple[float, ...] = (0.0,) * self.n
+        self.command_f = [0.0] * self.n
+        self.units_f = [0.0] * self.n
 
     def compute(self, tau: np.ndarray) -> np.ndarray:
         """Torques (N·m, generalised) → card units. Returns per-joint saturation (bool, 2)."""
@@ -108,15 +113,21 @@ class OutputStage:
             t1, t2 = tau.tolist()
         else:
             t1, t2 = float(tau[0]), float(tau[1])
-        motor = self.model.motor_torques_scalar(t1, t2)
+        return self.compute_f(t1, t2)
+
+    def compute_f(self, t1: float, t2: float) -> np.ndarray:
+        """:meth:`compute` on two Python floats (N·m): the loop's per-cycle entry. Also leaves the
+        channels' motor torques, command volts and card units as lists of floats in ``motor_f``,
+        ``command_f``, ``units_f`` (``n`` entries each), for the record."""
+        motor = (t1, t2) if self._direct else self.model.motor_torques_scalar(t1, t2)
         mask = 0
-        v_per_nm, limit_v = self._v_per_nm, self._limit_v
         motor_nm, command_v, units, saturated = self.motor_nm, self.command_v, self.units, self.saturated
-        for i in range(self.n):
-            m = motor[i]
-            v = m * v_per_nm[i]
-            lim = limit_v[i]
-            if not math.isfinite(v):
+        command_f, units_f = self.command_f, self.units_f
+        isfinite = math.isfinite
+        i = 0
+        for m, vpn, lim in zip(motor, self._v_per_nm, self._limit_v):
+            v = m * vpn
+            if not isfinite(v):
                 c, sat = 0.0, True  # never write a non-finite command; the post-guard trips on it
             elif v > lim:
                 c, sat = lim / CARD_FULL_SCALE_V, True
@@ -129,15 +140,20 @@ class OutputStage:
             command_v[i] = v
             units[i] = c
             saturated[i] = sat
+            command_f[i] = v
+            units_f[i] = c
             if sat:
                 mask |= 1 << i
+            i += 1
+        self.motor_f = motor
         self.saturation_mask = mask
+        js = self.joint_saturated
         if self.n == 2:
-            self.joint_saturated[0] = mask & 1
-            self.joint_saturated[1] = mask & 2
+            js[0] = mask & 1
+            js[1] = mask & 2
         else:  # a saturated motor of a three-motor split limits both coordinates
-            self.joint_saturated[:] = mask != 0
-        return self.joint_saturated
+            js[:] = mask != 0
+        return js
 
     def deliverable(self, tau) -> np.ndarray:
         """``tau`` (N·m, generalised) scaled down, direction kept, until every motor's torque is within
@@ -163,6 +179,9 @@ class OutputStage:
         self.units[:] = 0.0
         self.command_v[:] = 0.0
         self.motor_nm[:] = 0.0
+        self.motor_f = (0.0,) * self.n
+        self.command_f[:] = self.motor_f
+        self.units_f[:] = self.motor_f
         self.saturated[:] = False
         self.joint_saturated[:] = False
         self.saturation_mask = 0

@@ -392,12 +392,12 @@ class Signals:
     reading is plausible).  fault_mask: the same as a bit mask (:data:`FAULT_BITS`), 0 when
     plausible.
 
-    ``q`` and ``qd`` are numpy arrays of 2 (what the controller takes); ``q_raw``, ``qd_raw`` and
-    ``pot_speed`` are built as arrays when read (a new array each time); the ``*_f`` attributes hold
-    every vector as a tuple of 2 floats, for the per-cycle path.
+    ``q``, ``qd``, ``q_raw``, ``qd_raw`` and ``pot_speed`` are numpy arrays of 2 built when read (a
+    new array each time: the per-cycle path reads none of them); the ``*_f`` attributes hold every
+    vector as a tuple of 2 floats, for the per-cycle path.
     """
 
-    __slots__ = ("t_s", "q_raw_f", "qd_raw_f", "q", "qd", "q_f", "qd_f", "pot_speed_f", "faults", "fault_mask")
+    __slots__ = ("t_s", "q_raw_f", "qd_raw_f", "q_f", "qd_f", "pot_speed_f", "faults", "fault_mask")
 
     def __init__(
         self,
@@ -415,11 +415,17 @@ class Signals:
         self.qd_raw_f = qd_raw_f
         self.q_f = q_f
         self.qd_f = qd_f
-        self.q = np.array(q_f)
-        self.qd = np.array(qd_f)
         self.pot_speed_f = pot_speed_f
         self.faults = faults
         self.fault_mask = fault_mask
+
+    @property
+    def q(self) -> np.ndarray:
+        return np.array(self.q_f)
+
+    @property
+    def qd(self) -> np.ndarray:
+        return np.array(self.qd_f)
 
     @property
     def q_raw(self) -> np.ndarray:
@@ -478,6 +484,14 @@ class SignalConditioner:
             ButterworthLowpass(p.pot_speed_filter_order, p.pot_speed_cutoff_hz, rate_hz, "signals.pot_speed_cutoff_hz")
             for _ in range(4)
         ]
+        # Every filter a single second-order section (order 1 or 2, the configured defaults): process()
+        # runs the section's recursion inline on these (state list, coefficients) pairs instead of
+        # calling ButterworthLowpass.step; the state lists are the filters' own (reset() writes them).
+        filters = self._tach_f + self._ps_f + (self._pos_f or [])
+        self._inline = all(len(f._coef) == 1 for f in filters)
+        self._tach_sc = [(f._state, f._coef[0]) for f in self._tach_f]
+        self._ps_sc = [(f._state, f._coef[0]) for f in self._ps_f]
+        self._pos_sc = None if self._pos_f is None else [(f._state, f._coef[0]) for f in self._pos_f]
         # calibration constants as plain floats
         self._pc = p.pot_channels
         self._tc = p.tach_channels
@@ -628,6 +642,7 @@ class SignalConditioner:
         )
         last_q, last_q_t, last_tach = self._last_q, self._last_q_t, self._last_tach
         pos_f, ps_f, tach_f = self._pos_f, self._ps_f, self._tach_f
+        inline, pos_sc, ps_sc, tach_sc = self._inline, self._pos_sc, self._ps_sc, self._tach_sc
         dt_nom = self.dt_s
         for j in (0, 1):
             vp, vt = (vp0, vt0) if j == 0 else (vp1, vt1)
@@ -645,23 +660,45 @@ class SignalConditioner:
                 if not primed_pot[j]:
                     self._prime_pot(j, q, t_s)
                 else:
-                    out_q[j] = pos_f[j].step(q) if pos_f is not None else q
+                    if pos_sc is None:
+                        out_q[j] = q
+                    elif inline:  # ButterworthLowpass.step, one section
+                        st, (b0, b1, b2, a1, a2) = pos_sc[j]
+                        y = b0 * q + st[0]
+                        st[0] = b1 * q - a1 * y + st[1]
+                        st[1] = b2 * q - a2 * y
+                        out_q[j] = y
+                    else:
+                        out_q[j] = pos_f[j].step(q)  # type: ignore[index]
                     h, ht = self._hist_q[j], self._hist_qt[j]
                     # the median, and the time of the sample it is: the speed is the change between two
                     # samples over the time between *those* samples (a late cycle is not a fast joint)
-                    m, mt = _median3_timed(h[0], ht[0], h[1], ht[1], q, t_s)
-                    h[0], ht[0] = h[1], ht[1]
+                    ha, hb = h  # _median3_timed(ha, hta, hb, htb, q, t_s)
+                    if (ha <= hb <= q) or (q <= hb <= ha):
+                        m, mt = hb, ht[1]
+                    elif (hb <= ha <= q) or (q <= ha <= hb):
+                        m, mt = ha, ht[0]
+                    else:
+                        m, mt = q, t_s
+                    h[0], ht[0] = hb, ht[1]
                     h[1], ht[1] = q, t_s
                     dt = mt - last_q_t[j]
                     if dt != dt:  # NaN: the first difference after a reset without a time
                         dt = dt_nom
                     if dt >= 0.25 * dt_nom:
-                        out_ps_in[j] = (m - last_q[j]) / dt
-                        out_ps[j] = ps_f[j].step(out_ps_in[j])
+                        x = out_ps_in[j] = (m - last_q[j]) / dt
                         last_q[j] = m
                         last_q_t[j] = mt
                     else:  # two samples too close to difference: hold the speed, span the next interval
-                        out_ps[j] = ps_f[j].step(out_ps_in[j])
+                        x = out_ps_in[j]
+                    if inline:
+                        st, (b0, b1, b2, a1, a2) = ps_sc[j]
+                        y = b0 * x + st[0]
+                        st[0] = b1 * x - a1 * y + st[1]
+                        st[1] = b2 * x - a2 * y
+                        out_ps[j] = y
+                    else:
+                        out_ps[j] = ps_f[j].step(x)
             # tachometer
             w = tg[j] * vt
             qd_raw[j] = w
@@ -674,13 +711,29 @@ class SignalConditioner:
                 if not primed_tach[j]:
                     self._prime_tach(j, w)
                 else:
-                    out_qd[j] = tach_f[j].step(w)
                     h = self._hist_w[j]
-                    m = _median3(h[0], h[1], w)
-                    h[0] = h[1]
+                    a, b = h  # _median3(a, b, w)
+                    h[0] = b
                     h[1] = w
-                    out_tc[j] = ps_f[2 + j].step(0.5 * (m + last_tach[j]))
+                    if a > b:
+                        a, b = b, a
+                    m = a if w <= a else (b if w >= b else w)
+                    x = 0.5 * (m + last_tach[j])
                     last_tach[j] = m
+                    if inline:
+                        st, (b0, b1, b2, a1, a2) = tach_sc[j]
+                        y = b0 * w + st[0]
+                        st[0] = b1 * w - a1 * y + st[1]
+                        st[1] = b2 * w - a2 * y
+                        out_qd[j] = y
+                        st, (b0, b1, b2, a1, a2) = ps_sc[2 + j]
+                        y = b0 * x + st[0]
+                        st[0] = b1 * x - a1 * y + st[1]
+                        st[1] = b2 * x - a2 * y
+                        out_tc[j] = y
+                    else:
+                        out_qd[j] = tach_f[j].step(w)
+                        out_tc[j] = ps_f[2 + j].step(x)
 
         # --- tach cross-check -------------------------------------------------------------------
         if self._check and not stale:

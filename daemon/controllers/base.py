@@ -197,6 +197,12 @@ class Controller(abc.ABC):
     name: ClassVar[str]
     params_type: ClassVar[type[BaseModel]]
     requires_model: ClassVar[bool] = False
+    #: The loop's per-cycle entry on floats, for a law that has one (None: the loop calls ``update``
+    #: with arrays).  ``update_f(t_s, dt_s, q, qd, r, rd, rdd, ref_t, saturated) -> (τ1, τ2)``: ``q``, ``qd``
+    #: the measured angles (rad) and speeds (rad/s), ``r``, ``rd``, ``rdd`` the reference (rad, rad/s,
+    #: rad/s²), each a pair of Python floats; ``ref_t`` s; ``saturated`` as for ``update``; returns the
+    #: torques (N·m) as floats, the same numbers ``update`` returns, with the same side effects.
+    update_f: ClassVar[Callable[..., tuple[float, float]] | None] = None
 
     def __init__(self, params: ControllerParams | BaseModel, model: RobotModel | None, rate_hz: float):
         if isinstance(params, ControllerParams):
@@ -332,6 +338,23 @@ class IntegralTorqueLaw(Controller):
         d = super().diagnostics()
         d.update(self._diagnostics_extra(), integral_1_nm=self._integral.i1, integral_2_nm=self._integral.i2)
         return d
+
+
+def float_update(controller) -> Callable[..., tuple[float, float]] | None:
+    """``controller.update_f`` (bound) when it is the float form of the ``update`` the controller
+    actually has, else None (the caller then calls ``update`` with arrays).
+
+    It is when the class that defines the ``update_f`` in use also defines the ``update`` in use:
+    a subclass (or an instance) that overrides ``update`` alone, e.g. a test's law that goes NaN,
+    gets None, so its own ``update`` runs.  Any object without ``update_f`` gets None."""
+    if "update" in getattr(controller, "__dict__", {}):  # an instance's own update (a profiler's wrapper, a test's)
+        return None
+    mro = type(controller).__mro__
+    owner_update = next((k for k in mro if "update" in vars(k)), None)
+    owner_fast = next((k for k in mro if vars(k).get("update_f") is not None), None)
+    if owner_fast is None or owner_fast is not owner_update:
+        return None
+    return controller.update_f
 
 
 def tau_prev_pair(name: str, tau_prev) -> tuple[float, float]:

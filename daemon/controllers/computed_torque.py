@@ -15,6 +15,8 @@ within ``friction_sign_band_rad_s`` (0 restores the exact sign).
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 from .base import Controller, Integral, ModelTerms, refuse_unstable_sampling
@@ -66,11 +68,66 @@ class ComputedTorqueController(Controller):
             integ.preset(z1, z2)
 
     def update(self, t_s, dt_s, state, reference, saturated) -> np.ndarray:
-        q1, q2, w1, w2, a1, a2, e1, e2, f1, f2 = self._parts(state, reference)
+        return np.array(
+            self.update_f(
+                t_s,
+                dt_s,
+                state.q.tolist(),
+                state.qd.tolist(),
+                reference.q.tolist(),
+                reference.qd.tolist(),
+                reference.qdd.tolist(),
+                reference.t_s,
+                saturated,
+            )
+        )
+
+    def update_f(self, t_s, dt_s, q, qd, r, rd, rdd, ref_t, saturated) -> tuple[float, float]:  # type: ignore[override]
+        """:meth:`update` on float pairs (Controller.update_f), one function: ``_parts`` and
+        ``ModelTerms.inverse_dynamics`` inlined, the same operations in the same order (held to the
+        frozen law by tests/test_loopcycle_units.py and tests/test_lean_equivalence.py)."""
+        q1, q2 = q
+        w1, w2 = qd
+        r1, r2 = r
+        v1, v2 = rd
+        c1, c2 = rdd
+        e1 = r1 - q1
+        e2 = r2 - q2
         integ = self._integral
-        t1, t2 = self._terms.inverse_dynamics(q1, q2, w1, w2, a1 + integ.i1, a2 + integ.i2, f1, f2)
+        a1 = c1 + self._kv1 * (v1 - w1) + self._kp1 * e1 + integ.i1
+        a2 = c2 + self._kv2 * (v2 - w2) + self._kp2 * e2 + integ.i2
+        # M̂(q) a + V̂(q, q̇) + Ĝ(q) + F̂(w): ModelTerms.inverse_dynamics
+        m = self._terms
+        d = q2 - q1
+        m12 = m.a12 * math.cos(d)
+        t1 = m.a11 * a1 + m12 * a2
+        t2 = m12 * a1 + m.a22 * a2
+        b = m.b
+        if b != 0.0:
+            bs = b * math.sin(d)
+            t1 -= bs * w2 * w2
+            t2 += bs * w1 * w1
+        g = m.g
+        if g != 0.0:
+            t1 += g * math.cos(q1)
+            t2 += g * math.cos(q2)
+        if m.friction:
+            f1, f2 = (w1, w2) if self._measured_friction else (v1, v2)
+            band = m.band
+            if band > 0.0:  # smooth_sign
+                x = f1 / band
+                s1 = 1.0 if x > 1.0 else (-1.0 if x < -1.0 else x)
+                x = f2 / band
+                s2 = 1.0 if x > 1.0 else (-1.0 if x < -1.0 else x)
+            else:
+                s1 = 1.0 if f1 > 0.0 else (-1.0 if f1 < 0.0 else 0.0)
+                s2 = 1.0 if f2 > 0.0 else (-1.0 if f2 < 0.0 else 0.0)
+            t1 += m.f1 * s1 + m.bv1 * f1
+            t2 += m.f2 * s2 + m.bv2 * f2
         integ.advance(e1, e2, dt_s, saturated, self._last1, self._last2)
-        return self._remember(t1, t2)
+        self._last1 = t1
+        self._last2 = t2
+        return t1, t2
 
     def diagnostics(self) -> dict[str, float]:
         d = super().diagnostics()
