@@ -16,12 +16,17 @@ Goal ≥ 30×.
 the recorder's start and close excluded); simulated time is cycles / rate. In lockstep the recorder
 applies back-pressure, so every record is written.
 
+(d) where a lockstep cycle's time goes: :func:`tests.reference_cycle.stages.profile_stages` on
+the default configuration (each stage timed by a wrapper whose own cost is taken off; nested rows
+inside the row above), for docs/PERFORMANCE.md's stage table.
+
 Figures in the section's JSON (names kept stable for docs/PERFORMANCE.md):
 ``whole_cycle`` {``cycles``, ``p50_us``, ``p99_us``, ``max_us``, ``mean_us``, ``compute_p50_us``,
 ``compute_p99_us``, ``driver_p50_us``, ``driver_p99_us``, ``command``}; ``process_60s``
 {``duration_s``, ``wall_s``, ``speed_x_real_time``, ``exit_code``, ``command``}; ``rates`` {rate:
 {``cycles``, ``simulated_s``, ``wall_s``, ``speed_x_real_time``, ``cycles_per_wall_s``,
-``wall_us_per_cycle``, ``records``, ``dropped``, ``state``, ``command``}}; ``goals`` {figure:
+``wall_us_per_cycle``, ``records``, ``dropped``, ``state``, ``command``}}; ``stages`` {``rows``
+[[stage, µs per cycle]], ``seconds``, ``command``}; ``goals`` {figure:
 [goal, met]}. Times in µs unless named _s.
 """
 
@@ -140,6 +145,18 @@ def process_run(ctx: BenchContext, duration_s: float) -> dict:
     }
 
 
+def stage_profile(seconds: float) -> dict:
+    """Part (d): the default configuration's lockstep cycle, stage by stage (tests/reference_cycle/stages.py)."""
+    from tests.reference_cycle.stages import profile_stages
+
+    rows = profile_stages(DEFAULT_CONFIG, seconds)
+    return {
+        "rows": [[label, us] for label, us in rows],
+        "seconds": seconds,
+        "command": f"python -m tests.reference_cycle.stages --seconds {seconds:g}",
+    }
+
+
 def _goal(value: float, goal: tuple[float, str]) -> list:
     limit, how = goal
     return [limit, bool(value <= limit if how == "le" else value >= limit)]
@@ -225,6 +242,11 @@ def run(ctx: BenchContext) -> dict:
             [0, 0, 2, 2, 2, 0, 1, 0],
         )
     )
+    stages = stage_profile(seconds)
+    note(
+        f"\n(d) where the cycle's time goes: {stages['command']} (µs per cycle; indented rows are inside the row above)"
+    )
+    emit(table(["stage", "µs per cycle"], [list(r) for r in stages["rows"]], [0, 2]))
     goals = {
         "whole_cycle_p50_us": [wc["p50_us"], *_goal(wc["p50_us"], GOALS["whole_cycle_p50_us"])],
         "whole_cycle_p99_us": [wc["p99_us"], *_goal(wc["p99_us"], GOALS["whole_cycle_p99_us"])],
@@ -234,4 +256,11 @@ def run(ctx: BenchContext) -> dict:
         "\nissue 13 goals (figure, measured, goal, met): "
         + "; ".join(f"{k} {v[0]:.1f} (goal {v[1]:g}: {'met' if v[2] else 'not met'})" for k, v in goals.items())
     )
-    return {"seconds": seconds, "whole_cycle": wc, "process_60s": proc, "rates": res, "goals": goals}
+    return {
+        "seconds": seconds,
+        "whole_cycle": wc,
+        "process_60s": proc,
+        "rates": res,
+        "stages": stages,
+        "goals": goals,
+    }

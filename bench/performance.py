@@ -279,6 +279,30 @@ def bench_goal_tables(res: dict, shown: set[str]) -> list[str]:
     return out
 
 
+def stage_table(res: dict) -> list[str]:
+    """Where a lockstep cycle's time goes: the lockstep section's stage profile (part d), or nothing."""
+    st = dig(res, "sections", "lockstep", "stages")
+    if not st or not st.get("rows"):
+        return []
+    lines = [
+        "## Where a lockstep cycle's time goes",
+        "",
+        f"Default configuration, {st['seconds']:g} simulated s, by `{st['command']}`: each stage timed by a "
+        "wrapper whose own cost is taken off, µs per cycle; indented rows are inside the row above; "
+        "`cycle: its own code` is the cycle less its top-level stages (float conversions, state checks, the "
+        "record's list). The wrappers' cost is an estimate, so the rows are approximate; §3's whole-cycle figure "
+        "(no wrappers) is the one of record.",
+        "",
+        "| stage | µs per cycle |",
+        "|---|---|",
+    ]
+    for label, us_ in st["rows"]:
+        name = label.strip()
+        lines.append(f"| {'&nbsp;&nbsp;' + name if label.startswith(' ') else name} | {us_:.2f} |")
+    lines.append("")
+    return lines
+
+
 def import_profile(res: dict) -> list[str]:
     """Where the start-up goes: the steps of the start-up event, and the import time per package."""
     fig = _ext(res, "startup_bench")
@@ -382,6 +406,7 @@ def render(res: dict, command: str | None = None, note: str | None = None) -> st
         "",
         table(latency_rows(res)),
         "",
+        *stage_table(res),
         "## 4. `sepa analyze` of an hour of 1 kHz log",
         "",
         table(analysis_rows(res)),
