@@ -209,6 +209,19 @@ class Guards:
         """Joint limits, speed limits and the singularity margin on the measured state."""
         lim = self.limits
         q_min, q_max, qd_max = lim.q_min_rad, lim.q_max_rad, lim.qd_max_rad_s
+        q1, q2 = q[0], q[1]
+        v1, v2 = qd[0], qd[1]
+        # every value inside its (finite) limits, so finite: none of the per-joint checks below trips
+        if (
+            q_min[0] <= q1 <= q_max[0]
+            and q_min[1] <= q2 <= q_max[1]
+            and -qd_max[0] <= v1 <= qd_max[0]
+            and -qd_max[1] <= v2 <= qd_max[1]
+        ):
+            s = self._measure(q)
+            if s < lim.singularity_margin:
+                self._singular(t_s, s, q)
+            return
         isfinite = math.isfinite
         for i in (0, 1):
             qi, vi = q[i], qd[i]
@@ -225,17 +238,27 @@ class Guards:
                 self.trip(t_s, "speed_limit", f"joint {i + 1} speed {vi:.3f} rad/s exceeds {lim.qd_max_rad_s[i]} rad/s")
         s = self._measure(q)
         if s < lim.singularity_margin:
-            self.trip(
-                t_s,
-                "singularity",
-                f"|sin(q2 − q1)| = {s:.4f} is below the margin {lim.singularity_margin} (q = {q[0]:.4f}, {q[1]:.4f} rad)",
-            )
+            self._singular(t_s, s, q)
+
+    def _singular(self, t_s: float, s: float, q) -> None:
+        self.trip(
+            t_s,
+            "singularity",
+            f"|sin(q2 − q1)| = {s:.4f} is below the margin {self.limits.singularity_margin} "
+            f"(q = {q[0]:.4f}, {q[1]:.4f} rad)",
+        )
 
     def check_following(self, t_s: float, q_ref, qd_ref, q, extra_rad) -> None:
         """Following error: |θd − θ| per joint within following_error_rad + following_error_per_rad_s·|θ̇d|
         + ``extra_rad`` (rad per joint: the last set-point step of a piecewise-constant reference)."""
         lim = self.limits
         band, per_speed = lim.following_error_rad, lim.following_error_per_rad_s
+        # both joints within their bands (the comparison below, joint by joint): nothing to trip
+        if (
+            abs(q_ref[0] - q[0]) <= band + per_speed * abs(qd_ref[0]) + extra_rad[0]
+            and abs(q_ref[1] - q[1]) <= band + per_speed * abs(qd_ref[1]) + extra_rad[1]
+        ):
+            return
         for i in (0, 1):
             err = q_ref[i] - q[i]
             allowed = band + per_speed * abs(qd_ref[i]) + extra_rad[i]
@@ -257,6 +280,11 @@ class Guards:
         measured arm rather than at the old reference)."""
         lim = self.limits
         qd_max, band = lim.qd_max_rad_s, lim.following_error_rad
+        if (
+            abs(step_rad[0]) <= qd_max[0] * period_s * 1.5 + band
+            and abs(step_rad[1]) <= qd_max[1] * period_s * 1.5 + band
+        ):
+            return  # both within what the speed limit allows (the comparison below, joint by joint)
         for i in (0, 1):
             allowed = qd_max[i] * period_s * 1.5 + band
             if not abs(step_rad[i]) <= allowed:

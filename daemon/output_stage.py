@@ -95,10 +95,11 @@ class OutputStage:
         self._v_per_nm = [ch.sign / ch.nm_per_v for ch in params.channels]
         self._limit_v = [ch.limit_v for ch in params.channels]
         self.peak_torque_nm = [ch.peak_torque_nm for ch in params.channels]
-        self.motor_nm = np.zeros(self.n)
-        self.command_v = np.zeros(self.n)
+        #: card units per channel, -1…1 (what the driver is given; written in place)
         self.units = np.zeros(self.n)
+        #: per channel: either clip acted (follows saturation_mask: rewritten only when the mask changes)
         self.saturated = np.zeros(self.n, dtype=bool)
+        #: per joint, for anti-windup (likewise)
         self.joint_saturated = np.zeros(2, dtype=bool)
         self.saturation_mask = 0
         self._direct = model.distribution == "direct" and self.n == 2
@@ -106,6 +107,16 @@ class OutputStage:
         self.motor_f: tuple[float, ...] = (0.0,) * self.n
         self.command_f = [0.0] * self.n
         self.units_f = [0.0] * self.n
+
+    @property
+    def motor_nm(self) -> np.ndarray:
+        """Motor torques after the split, N·m (a new array of ``motor_f``)."""
+        return np.array(self.motor_f, dtype=float)
+
+    @property
+    def command_v(self) -> np.ndarray:
+        """Amplifier commands before the clamp, V (a new array of ``command_f``)."""
+        return np.array(self.command_f, dtype=float)
 
     def compute(self, tau: np.ndarray) -> np.ndarray:
         """Torques (N·m, generalised) → card units. Returns per-joint saturation (bool, 2)."""
@@ -121,38 +132,39 @@ class OutputStage:
         ``command_f``, ``units_f`` (``n`` entries each), for the record."""
         motor = (t1, t2) if self._direct else self.model.motor_torques_scalar(t1, t2)
         mask = 0
-        motor_nm, command_v, units, saturated = self.motor_nm, self.command_v, self.units, self.saturated
-        command_f, units_f = self.command_f, self.units_f
+        units, command_f, units_f = self.units, self.command_f, self.units_f
         isfinite = math.isfinite
         i = 0
         for m, vpn, lim in zip(motor, self._v_per_nm, self._limit_v):
             v = m * vpn
             if not isfinite(v):
-                c, sat = 0.0, True  # never write a non-finite command; the post-guard trips on it
+                c = 0.0  # never write a non-finite command; the post-guard trips on it
+                mask |= 1 << i
             elif v > lim:
-                c, sat = lim / CARD_FULL_SCALE_V, True
+                c = lim / CARD_FULL_SCALE_V
+                mask |= 1 << i
             elif v < -lim:
-                c, sat = -lim / CARD_FULL_SCALE_V, True
+                c = -lim / CARD_FULL_SCALE_V
+                mask |= 1 << i
             else:
-                c, sat = v / CARD_FULL_SCALE_V, False
+                c = v / CARD_FULL_SCALE_V
             c = 1.0 if c > 1.0 else (-1.0 if c < -1.0 else c)
-            motor_nm[i] = m
-            command_v[i] = v
             units[i] = c
-            saturated[i] = sat
             command_f[i] = v
             units_f[i] = c
-            if sat:
-                mask |= 1 << i
             i += 1
         self.motor_f = motor
-        self.saturation_mask = mask
         js = self.joint_saturated
-        if self.n == 2:
-            js[0] = mask & 1
-            js[1] = mask & 2
-        else:  # a saturated motor of a three-motor split limits both coordinates
-            js[:] = mask != 0
+        if mask != self.saturation_mask:  # the flag arrays follow the mask
+            self.saturation_mask = mask
+            sat = self.saturated
+            for k in range(self.n):
+                sat[k] = bool(mask & (1 << k))
+            if self.n == 2:
+                js[0] = mask & 1
+                js[1] = mask & 2
+            else:  # a saturated motor of a three-motor split limits both coordinates
+                js[:] = mask != 0
         return js
 
     def deliverable(self, tau) -> np.ndarray:
@@ -177,8 +189,6 @@ class OutputStage:
     def zero(self) -> None:
         """The safe state's outputs: every channel 0."""
         self.units[:] = 0.0
-        self.command_v[:] = 0.0
-        self.motor_nm[:] = 0.0
         self.motor_f = (0.0,) * self.n
         self.command_f[:] = self.motor_f
         self.units_f[:] = self.motor_f
