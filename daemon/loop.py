@@ -18,7 +18,7 @@ from __future__ import annotations
 
 import copy
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Callable, Protocol, Sequence
 
 import numpy as np
@@ -32,7 +32,7 @@ from sepa.realtime import DeadlineSleeper, GcGuard
 from sepa.record_layout import CYCLE_N_VALUES, CYCLE_OFFSETS, N_AI, N_OUT
 from sepa.signals import SignalConditioner
 from sepa.states import DRIVING_STATES, STATE_CODES, State, check_transition
-from sepa.trajectories import Trajectory
+from sepa.trajectories import Trajectory, float_sample
 
 #: start of each field in the flat record (record_layout.CYCLE_FIELDS), bound once for the cycle
 _O_CYCLE = CYCLE_OFFSETS["cycle"][0]
@@ -96,6 +96,20 @@ class ActiveReference:
     t0_s: float
     name: str
     hold_q: np.ndarray | None = None  # when set, the reference is "hold here" (zero speed)
+    _f_of: Trajectory | None = field(default=None, repr=False, compare=False)  # sample_f's cache
+    _f: Callable | None = field(default=None, repr=False, compare=False)
+
+    def sample_f(self, t_s: float) -> tuple[float, float, float, float, float, float, float]:
+        """:meth:`sample` as floats: (θd1, θd2, θ̇d1, θ̇d2, θ̈d1, θ̈d2, reference time), rad, rad/s,
+        rad/s², s; the trajectory's float form (trajectories.float_sample), found once per trajectory."""
+        tr = t_s - self.t0_s
+        h = self.hold_q
+        if h is not None:
+            return float(h[0]), float(h[1]), 0.0, 0.0, 0.0, 0.0, tr
+        trajectory = self.trajectory
+        if trajectory is not self._f_of:
+            self._f_of, self._f = trajectory, float_sample(trajectory)
+        return (*self._f(tr), tr)
 
     def sample(self, t_s: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
         if self.hold_q is not None:
@@ -415,10 +429,7 @@ class ControlLoop:
 
         # 3. reference
         ref = self.reference
-        qr, qdr, qddr, ref_t = ref.sample(t_s)
-        qr1, qr2 = qr.tolist() if type(qr) is np.ndarray else (float(qr[0]), float(qr[1]))
-        qdr1, qdr2 = qdr.tolist() if type(qdr) is np.ndarray else (float(qdr[0]), float(qdr[1]))
-        qdd1, qdd2 = qddr.tolist() if type(qddr) is np.ndarray else (float(qddr[0]), float(qddr[1]))
+        qr1, qr2, qdr1, qdr2, qdd1, qdd2, ref_t = ref.sample_f(t_s)
 
         # 4. guards (pre)
         q_meas = None
@@ -448,9 +459,9 @@ class ControlLoop:
                         t_s, dt_s, q_meas, qd_meas, (qr1, qr2), (qdr1, qdr2), (qdd1, qdd2), ref_t, self._joint_sat
                     )
                 else:
-                    tau = ctrl.update(
-                        t_s, dt_s, JointState(sig.q, sig.qd), Reference(qr, qdr, qddr, ref_t), self._joint_sat
-                    )
+                    state = JointState(sig.q, sig.qd)
+                    reference = Reference(np.array((qr1, qr2)), np.array((qdr1, qdr2)), np.array((qdd1, qdd2)), ref_t)
+                    tau = ctrl.update(t_s, dt_s, state, reference, self._joint_sat)
                     t1, t2 = float(tau[0]), float(tau[1])
             except Exception as exc:  # noqa: BLE001 - a law that fails drives the safe state, not a crash
                 g.trip(t_s, "software", f"controller {ctrl.name} raised {type(exc).__name__}: {exc}")

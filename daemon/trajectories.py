@@ -58,6 +58,8 @@ STEPS_HOLD_S = 3.0
 
 Pair = tuple[float, float]
 Sample = tuple[np.ndarray, np.ndarray, np.ndarray]
+#: one sample as floats: θd1, θd2 rad, θ̇d1, θ̇d2 rad/s, θ̈d1, θ̈d2 rad/s² (Trajectory.sample_f)
+SampleF = tuple[float, float, float, float, float, float]
 
 
 class TrajectoryError(UsageError):
@@ -139,6 +141,13 @@ class Trajectory(abc.ABC):
     def sample(self, t_s: float) -> Sample:
         """(θd, θ̇d, θ̈d) at reference time t_s: three arrays of 2, rad, rad/s, rad/s²."""
 
+    def sample_f(self, t_s: float) -> SampleF:
+        """:meth:`sample` as six Python floats (θd1, θd2, θ̇d1, θ̇d2, θ̈d1, θ̈d2): the loop's per-cycle
+        form. This generic one converts sample()'s arrays; a kind may override it with float math
+        that computes the same numbers (see :func:`float_sample` for when the loop uses it)."""
+        q, qd, qdd = self.sample(t_s)
+        return float(q[0]), float(q[1]), float(qd[0]), float(qd[1]), float(qdd[0]), float(qdd[1])
+
     def sample_many(self, t_s: np.ndarray) -> Sample:
         """Vectorised sample: arrays of shape (N, 2) for N times (validation, plots)."""
         t = np.asarray(t_s, dtype=float).reshape(-1)
@@ -198,6 +207,8 @@ class SineTrajectory(Trajectory):
         self._a = (float(self.amplitude_rad[0]), float(self.amplitude_rad[1]))
         self._q_start = self._position(0.0)
         self._q_end = self._position(self.duration_s) if math.isfinite(self.duration_s) else None
+        self._q_start_f = (*self._q_start.tolist(), 0.0, 0.0, 0.0, 0.0)
+        self._q_end_f = None if self._q_end is None else (*self._q_end.tolist(), 0.0, 0.0, 0.0, 0.0)
 
     def _position(self, t: float) -> np.ndarray:
         c = math.cos(self.omega_rad_s * t)
@@ -217,6 +228,18 @@ class SineTrajectory(Trajectory):
             np.array([a1 * w * s, a2 * w * s]),
             np.array([a1 * w * w * c, a2 * w * w * c]),
         )
+
+    def sample_f(self, t_s: float) -> SampleF:
+        """:meth:`sample` in floats, the same operations (tests/test_loopcycle_units.py)."""
+        if t_s < 0.0:
+            return self._q_start_f
+        if t_s >= self.duration_s:
+            return self._q_end_f  # type: ignore[return-value]  # duration finite here
+        w = self.omega_rad_s
+        c = math.cos(w * t_s)
+        s = math.sin(w * t_s)
+        (o1, o2), (a1, a2) = self._o, self._a
+        return o1 - a1 * c, o2 - a2 * c, a1 * w * s, a2 * w * s, a1 * w * w * c, a2 * w * w * c
 
     def sample_many(self, t_s: np.ndarray) -> Sample:
         t = np.asarray(t_s, dtype=float).reshape(-1)
@@ -573,9 +596,13 @@ class ShiftedTrajectory(Trajectory):
         self.period_s = inner.period_s
         self.periodic_from_s = self.t0_s + inner.periodic_from_s
         self.piecewise_constant = inner.piecewise_constant
+        self._inner_f = float_sample(inner)
 
     def sample(self, t_s: float) -> Sample:
         return self.inner.sample(t_s - self.t0_s)
+
+    def sample_f(self, t_s: float) -> SampleF:
+        return self._inner_f(t_s - self.t0_s)
 
     def sample_many(self, t_s: np.ndarray) -> Sample:
         return self.inner.sample_many(np.asarray(t_s, dtype=float) - self.t0_s)
@@ -588,6 +615,18 @@ class ShiftedTrajectory(Trajectory):
 
     def describe(self) -> str:
         return f"{self.inner.describe()}, started at t = {self.t0_s:g} s"
+
+
+def float_sample(trajectory: Trajectory):
+    """The trajectory's ``sample_f`` (bound) when it is the float form of its ``sample``, else the
+    generic conversion of its ``sample`` (:meth:`Trajectory.sample_f`): a subclass that overrides
+    ``sample`` alone (a test's jumping reference) is sampled through its own ``sample``."""
+    mro = type(trajectory).__mro__
+    owner_sample = next((k for k in mro if "sample" in vars(k)), None)
+    owner_f = next((k for k in mro if "sample_f" in vars(k)), None)
+    if "sample" in getattr(trajectory, "__dict__", {}) or owner_f not in (owner_sample, Trajectory):
+        return Trajectory.sample_f.__get__(trajectory)
+    return trajectory.sample_f
 
 
 def shifted(trajectory: Trajectory, t0_s: float) -> Trajectory:

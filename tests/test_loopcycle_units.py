@@ -232,3 +232,84 @@ def test_signal_conditioner_equals_the_frozen_one_for_every_filter_shape(variant
             old.reset(volts)
             new.reset(volts)
     assert faults & (1 << 5) or faults & (1 << 7)  # the cross-check fired (open tach or mismatch)
+
+
+# --- the reference in floats ------------------------------------------------------------------------
+
+
+def _trajectories():
+    from sepa.trajectories import (
+        MovingStartQuintic,
+        PointToPointTrajectory,
+        SineTrajectory,
+        StepsTrajectory,
+        shifted,
+    )
+
+    sine = SineTrajectory(0.9, offset_rad=(1.0, 2.0), amplitude_rad=(0.3, 0.2))
+    bounded = SineTrajectory(2.1, offset_rad=(0.8, 2.2), amplitude_rad=(0.25, 0.35), duration_s=1.7)
+    return {
+        "sine": sine,
+        "sine-bounded": bounded,
+        "sine-shifted": shifted(bounded, 0.4),
+        "sine-shifted-twice": shifted(shifted(sine, 0.3), -0.1),
+        "point-to-point": PointToPointTrajectory((0.5, 2.0), (1.0, 1.6), 1.2),
+        "moving-start": MovingStartQuintic((0.5, 2.0), (0.3, -0.2), (1.0, 1.6), 1.2),
+        "steps": StepsTrajectory((0.5, 2.0), [(0.7, 1.8), (0.6, 2.1)], 0.5),
+    }
+
+
+@pytest.mark.parametrize("name", list(_trajectories()))
+def test_trajectory_sample_f_equals_the_frozen_sample(name):
+    """Before the start, along the motion, at and after the end: the floats are the frozen arrays' values."""
+    trajectories_old = load_frozen("daemon/trajectories.py")
+    from sepa.trajectories import float_sample
+
+    now = _trajectories()[name]
+    old = _frozen_trajectories(trajectories_old)[name]
+    f = float_sample(now)
+    rng = random.Random(name)
+    times = [-0.5, -1e-9, 0.0, 1.2, 1.7, 2.1, 2.1 + 1e-9, 9.0] + [rng.uniform(-0.3, 3.0) for _ in range(2000)]
+    for t in times:
+        q, qd, qdd = old.sample(t)
+        expect = [*q.tolist(), *qd.tolist(), *qdd.tolist()]
+        assert close(expect, list(f(t))), (t, expect, f(t))
+        assert close(expect, list(now.sample_f(t))), t
+
+
+def _frozen_trajectories(mod):
+    sine = mod.SineTrajectory(0.9, offset_rad=(1.0, 2.0), amplitude_rad=(0.3, 0.2))
+    bounded = mod.SineTrajectory(2.1, offset_rad=(0.8, 2.2), amplitude_rad=(0.25, 0.35), duration_s=1.7)
+    return {
+        "sine": sine,
+        "sine-bounded": bounded,
+        "sine-shifted": mod.shifted(bounded, 0.4),
+        "sine-shifted-twice": mod.shifted(mod.shifted(sine, 0.3), -0.1),
+        "point-to-point": mod.PointToPointTrajectory((0.5, 2.0), (1.0, 1.6), 1.2),
+        "moving-start": mod.MovingStartQuintic((0.5, 2.0), (0.3, -0.2), (1.0, 1.6), 1.2),
+        "steps": mod.StepsTrajectory((0.5, 2.0), [(0.7, 1.8), (0.6, 2.1)], 0.5),
+    }
+
+
+def test_float_sample_uses_a_subclass_s_own_sample_and_the_active_reference_agrees():
+    from sepa.loop import ActiveReference
+    from sepa.trajectories import SineTrajectory, float_sample, shifted
+
+    class Jumping(SineTrajectory):  # overrides sample alone, as a test's reference does
+        def sample(self, t_s):
+            q, qd, qdd = super().sample(t_s)
+            return q + (1.0 if t_s > 0.5 else 0.0), qd, qdd
+
+    jump = Jumping(0.9, offset_rad=(1.0, 2.0), amplitude_rad=(0.3, 0.2))
+    for tr in (jump, shifted(jump, 0.2)):
+        f = float_sample(tr)
+        for t in (0.1, 0.9):
+            q, qd, qdd = tr.sample(t)
+            assert list(f(t)) == [*q.tolist(), *qd.tolist(), *qdd.tolist()], t
+    ref = ActiveReference(jump, 0.25, "jump")
+    for t in (0.0, 0.3, 1.0):
+        q, qd, qdd, tr_ = ref.sample(t)
+        assert list(ref.sample_f(t)) == [*q.tolist(), *qd.tolist(), *qdd.tolist(), tr_]
+    ref.hold_q = np.array([0.7, 1.9])  # ControlLoop.hold: the same object, now a hold
+    q, qd, qdd, tr_ = ref.sample(2.0)
+    assert list(ref.sample_f(2.0)) == [*q.tolist(), *qd.tolist(), *qdd.tolist(), tr_] == [0.7, 1.9, 0, 0, 0, 0, 1.75]

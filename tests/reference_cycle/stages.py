@@ -116,7 +116,11 @@ def profile_stages(
     wrap(getattr(p.driver, "_plant", None), "advance", "  sim plant: advance")
     wrap(p.driver, "_latch_outputs", "  sim card: D/A latch")
     wrap(p.signals, "process", "signals.process")
-    wrap(ActiveReference, "sample", "reference sample (trajectory)")
+    wrap(
+        ActiveReference,
+        "sample_f" if hasattr(ActiveReference, "sample_f") else "sample",
+        "reference sample (trajectory)",
+    )
     fast = float_update(ctrl)
     wrap(ctrl, "update_f" if fast is not None else "update", f"controller.update ({ctrl.name})")
     wrap(p.output, "compute_f" if hasattr(p.output, "compute_f") else "compute", "output.compute")
