@@ -107,9 +107,11 @@ class ActiveReference:
         if h is not None:
             return float(h[0]), float(h[1]), 0.0, 0.0, 0.0, 0.0, tr
         trajectory = self.trajectory
-        if trajectory is not self._f_of:
-            self._f_of, self._f = trajectory, float_sample(trajectory)
-        return (*self._f(tr), tr)
+        assert trajectory is not None  # a reference without hold_q has a trajectory
+        f = self._f
+        if trajectory is not self._f_of or f is None:
+            self._f_of, self._f = trajectory, (f := float_sample(trajectory))
+        return (*f(tr), tr)
 
     def sample(self, t_s: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
         if self.hold_q is not None:
@@ -459,9 +461,9 @@ class ControlLoop:
                         t_s, dt_s, q_meas, qd_meas, (qr1, qr2), (qdr1, qdr2), (qdd1, qdd2), ref_t, self._joint_sat
                     )
                 else:
-                    state = JointState(sig.q, sig.qd)
+                    measured = JointState(sig.q, sig.qd)
                     reference = Reference(np.array((qr1, qr2)), np.array((qdr1, qdr2)), np.array((qdd1, qdd2)), ref_t)
-                    tau = ctrl.update(t_s, dt_s, state, reference, self._joint_sat)
+                    tau = ctrl.update(t_s, dt_s, measured, reference, self._joint_sat)
                     t1, t2 = float(tau[0]), float(tau[1])
             except Exception as exc:  # noqa: BLE001 - a law that fails drives the safe state, not a crash
                 g.trip(t_s, "software", f"controller {ctrl.name} raised {type(exc).__name__}: {exc}")
