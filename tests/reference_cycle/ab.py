@@ -1,6 +1,7 @@
 """Before/after, side by side: the frozen pre-rewrite cycle against the current one, same load.
 
     python -m tests.reference_cycle.ab [--rounds 3] [--seconds 10] [--process-seconds 60]
+    python -m tests.reference_cycle.ab --pinning [--rounds 3] [--seconds 10]
 
 Each round runs, alternately for the frozen overlay (tests/reference_cycle/harness.py) and the
 current package, each in its own interpreter: (a) a lockstep run of the default configuration with
@@ -8,7 +9,9 @@ every ``ControlLoop.cycle`` call timed (bench/lockstep.py ``timed_run``: the who
 simulated driver and record packing), and (b) ``sepa run --config config/default.toml --lockstep
 --duration N`` as a whole process, spawn to exit. Prints one row per run and the medians over the
 rounds; interleaving keeps the two sides under the same machine load. A measuring tool for the
-lean-cycle work, not a test (nothing here asserts time).
+lean-cycle work, not a test (nothing here asserts time). ``--pinning`` instead compares real-time
+runs of the current package unpinned and with the control thread and the recorder's writer pinned
+to different CPUs (the summary's compute_s and wake-up latency), interleaved likewise.
 """
 
 from __future__ import annotations
@@ -69,12 +72,62 @@ def process_wall(overlay: Path | None, seconds: float, log_dir: Path) -> float:
     return wall
 
 
+def realtime_figures(overrides: list[str], seconds: float, log_dir: Path) -> dict:
+    """One real-time ``sepa run`` of the default configuration with ``overrides``: its summary's loop
+    timing (compute_s and wake-up latency p50/p99, µs)."""
+    log = log_dir / f"rt-{time.monotonic_ns()}.mcap"
+    sets = [a for o in overrides for a in ("--set", o)]
+    cmd = [sys.executable, "-c", "import sys; from sepa.cli import main; sys.exit(main())", "run", "--json"]
+    args = ["--config", str(REPO / "config" / "default.toml"), "--duration", f"{seconds:g}", *sets, "--log", str(log)]
+    out = subprocess.run([*cmd, *args], env=_env(None), cwd=REPO, capture_output=True, text=True, check=True)
+    for part in log_dir.glob(log.stem + "*"):
+        part.unlink()
+    loop = json.loads(out.stdout)["loop"]
+    return {k: loop[k] for k in ("compute_p50_us", "compute_p99_us", "latency_p50_us", "latency_p99_us")}
+
+
+def pinning(rounds: int, seconds: float) -> int:
+    """Real time, default configuration: unpinned against the control thread on the last CPU and the
+    recorder's writer on the others (loop.realtime.cpus, recorder.writer_cpus), interleaved."""
+    n = os.cpu_count() or 1
+    if n < 2:
+        print("one CPU: nothing to pin apart")
+        return 0
+    last = n - 1
+    sides = {
+        "unpinned": [],
+        f"control on CPU {last}, writer on {'0' if last == 1 else f'0-{last - 1}'}": [
+            f"loop.realtime.cpus=[{last}]",
+            f"recorder.writer_cpus=[{', '.join(str(i) for i in range(last))}]",
+        ],
+    }
+    rows: dict[str, list[dict]] = {k: [] for k in sides}
+    with tempfile.TemporaryDirectory() as tmp:
+        for _ in range(rounds):
+            for side, overrides in sides.items():
+                fig = realtime_figures(overrides, seconds, Path(tmp))
+                rows[side].append(fig)
+                print(f"{side:34s} " + ", ".join(f"{k} {v:.1f}" for k, v in fig.items()), flush=True)
+    print(f"medians over {rounds} rounds of {seconds:g} s (os.cpu_count() = {n}):")
+    for side, figs in rows.items():
+        med = {k: statistics.median(f[k] for f in figs) for k in figs[0]}
+        print(f"  {side:34s} " + ", ".join(f"{k} {v:.1f}" for k, v in med.items()))
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m tests.reference_cycle.ab", description=__doc__.split("\n\n")[0])
     ap.add_argument("--rounds", type=int, default=3)
     ap.add_argument("--seconds", type=float, default=10.0, help="simulated s of the timed lockstep run")
     ap.add_argument("--process-seconds", type=float, default=60.0, help="--duration of the whole-process run")
+    ap.add_argument(
+        "--pinning",
+        action="store_true",
+        help="instead: real-time runs unpinned against control thread and writer pinned apart (--rounds, --seconds)",
+    )
     a = ap.parse_args(argv)
+    if a.pinning:
+        return pinning(a.rounds, a.seconds)
     with tempfile.TemporaryDirectory() as tmp:
         overlay = build_overlay(Path(tmp) / "overlay")
         rows: dict[str, list[dict]] = {"before": [], "after": []}
