@@ -83,9 +83,10 @@ class ComputedTorqueController(Controller):
         )
 
     def update_f(self, t_s, dt_s, q, qd, r, rd, rdd, ref_t, saturated) -> tuple[float, float]:  # type: ignore[override]
-        """:meth:`update` on float pairs (Controller.update_f), one function: ``_parts`` and
-        ``ModelTerms.inverse_dynamics`` inlined, the same operations in the same order (held to the
-        frozen law by tests/test_loopcycle_units.py and tests/test_lean_equivalence.py)."""
+        """:meth:`update` on float pairs (Controller.update_f), one function: ``_parts``,
+        ``ModelTerms.inverse_dynamics`` and ``Integral.advance`` inlined, the same operations in the
+        same order (held to the frozen law by tests/test_loopcycle_units.py and
+        tests/test_lean_equivalence.py)."""
         q1, q2 = q
         w1, w2 = qd
         r1, r2 = r
@@ -124,7 +125,17 @@ class ComputedTorqueController(Controller):
                 s2 = 1.0 if f2 > 0.0 else (-1.0 if f2 < 0.0 else 0.0)
             t1 += m.f1 * s1 + m.bv1 * f1
             t2 += m.f2 * s2 + m.bv2 * f2
-        integ.advance(e1, e2, dt_s, saturated, self._last1, self._last2)
+        if dt_s > 0.0:  # Integral.advance(e1, e2, dt_s, saturated, last1, last2)
+            lim = integ.limit
+            aw = integ.anti_windup
+            ki = integ.ki1
+            if ki != 0.0 and not (aw and saturated[0] and e1 * self._last1 >= 0.0):
+                i = integ.i1 + ki * e1 * dt_s
+                integ.i1 = lim if i > lim else (-lim if i < -lim else i)
+            ki = integ.ki2
+            if ki != 0.0 and not (aw and saturated[1] and e2 * self._last2 >= 0.0):
+                i = integ.i2 + ki * e2 * dt_s
+                integ.i2 = lim if i > lim else (-lim if i < -lim else i)
         self._last1 = t1
         self._last2 = t2
         return t1, t2
