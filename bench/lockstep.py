@@ -21,7 +21,9 @@ the default configuration (each stage timed by a wrapper whose own cost is taken
 inside the row above), for docs/PERFORMANCE.md's stage table.
 
 Figures in the section's JSON (names kept stable for docs/PERFORMANCE.md):
-``whole_cycle`` {``cycles``, ``p50_us``, ``p99_us``, ``max_us``, ``mean_us``, ``compute_p50_us``,
+``whole_cycle`` {``cycles``, ``p50_us``, ``p99_us``, ``p10_us``, ``max_us``, ``mean_us``,
+``cpu_us_per_cycle`` (the control thread's CPU time in loop.run per cycle: what a loaded machine
+inflates least), ``compute_p50_us``,
 ``compute_p99_us``, ``driver_p50_us``, ``driver_p99_us``, ``command``}; ``process_60s``
 {``duration_s``, ``wall_s``, ``speed_x_real_time``, ``exit_code``, ``command``}; ``rates`` {rate:
 {``cycles``, ``simulated_s``, ``wall_s``, ``speed_x_real_time``, ``cycles_per_wall_s``,
@@ -81,9 +83,11 @@ def timed_run(ctx: BenchContext, overrides: list[str], seconds: float, stem: str
         append(clock() - a)
 
     loop.cycle = timed_cycle  # type: ignore[method-assign]
+    cpu0 = time.thread_time()
     try:
         with GcGuard():
             loop.run(rt.task())
+        cpu_s = time.thread_time() - cpu0
     finally:
         loop.cycle = inner  # type: ignore[method-assign]
         result = rt.finish()
@@ -98,6 +102,9 @@ def timed_run(ctx: BenchContext, overrides: list[str], seconds: float, stem: str
         "cycles": len(us),
         "p50_us": pct(us, 50),
         "p99_us": pct(us, 99),
+        "p10_us": pct(us, 10),
+        # the control thread's CPU time in loop.run per cycle (time it was descheduled not counted)
+        "cpu_us_per_cycle": cpu_s / max(len(us), 1) * 1e6,
         "max_us": float(us.max()),
         "mean_us": float(us.mean()),
         "compute_p50_us": pct(comp, 50),
