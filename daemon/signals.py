@@ -641,6 +641,7 @@ class SignalConditioner:
             self._out_tc,
         )
         last_q, last_q_t, last_tach = self._last_q, self._last_q_t, self._last_tach
+        hist_q, hist_qt, hist_w = self._hist_q, self._hist_qt, self._hist_w
         pos_f, ps_f, tach_f = self._pos_f, self._ps_f, self._tach_f
         inline, pos_sc, ps_sc, tach_sc = self._inline, self._pos_sc, self._ps_sc, self._tach_sc
         dt_nom = self.dt_s
@@ -670,7 +671,7 @@ class SignalConditioner:
                         out_q[j] = y
                     else:
                         out_q[j] = pos_f[j].step(q)  # type: ignore[index]
-                    h, ht = self._hist_q[j], self._hist_qt[j]
+                    h, ht = hist_q[j], hist_qt[j]
                     # the median, and the time of the sample it is: the speed is the change between two
                     # samples over the time between *those* samples (a late cycle is not a fast joint)
                     ha, hb = h  # _median3_timed(ha, hta, hb, htb, q, t_s)
@@ -711,7 +712,7 @@ class SignalConditioner:
                 if not primed_tach[j]:
                     self._prime_tach(j, w)
                 else:
-                    h = self._hist_w[j]
+                    h = hist_w[j]
                     a, b = h  # _median3(a, b, w)
                     h[0] = b
                     h[1] = w
