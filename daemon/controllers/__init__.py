@@ -6,6 +6,10 @@
     ctrl.reset(t_s, state, reference, tau_prev=None)        # bumpless start
     tau = ctrl.update(t_s, dt_s, state, reference, saturated)   # N·m (2,) generalised torques
 
+The loop calls a law's float form instead where it has one (``update_f`` on pairs of floats,
+returning two floats; computed torque, the default, has it): ``base.float_update(ctrl)`` says when
+it is the law's own ``update`` in floats; every other law is called through ``update``.
+
 The torques are for the robot's two coordinates; the redundant/serial split over the motors
 (docs/domain/robots.md#torque-distribution) is the output stage's job (``RobotModel.motor_torques``).
 """
