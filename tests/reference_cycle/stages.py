@@ -8,7 +8,9 @@ update, the output stage, the guards, the reference checks, put_cycle, the work 
 with ``time.perf_counter`` and returns µs per cycle for each, the cost of the wrapper itself
 (measured on an empty function, per call) taken off. Nested rows (indented) are inside the row
 above them. ``cycle: its own code`` is the cycle total less its top-level stages: what
-``ControlLoop.cycle`` does inline (the float conversions, the state checks, the record's list).
+``ControlLoop.cycle`` does inline (the float conversions, the state checks, the record's list) and
+what the wrappers cost beyond their hot-loop figure (cold caches); :func:`inline_code_us`, the last
+row, measures the inline code alone with every stage stubbed.
 ``--before`` runs the frozen pre-rewrite cycle (tests/reference_cycle/harness.py overlay) in a
 child interpreter instead; ``--against REF`` runs git revision REF's daemon/drivers trees and this
 checkout alternately (medians of ``--rounds`` pairs) and prints both columns. A profiling tool, not
@@ -19,6 +21,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 import subprocess
 import sys
@@ -63,6 +66,66 @@ def _wrapper_costs_s(clock) -> tuple[float, float]:
         own = min(own, a[0] / n)
         outer = min(outer, (wrapped - plain) / n)
     return max(own, 0.0), max(outer, 0.0)
+
+
+def inline_code_us(config: str | Path = DEFAULT_CONFIG, overrides: list[str] | tuple[str, ...] = ()) -> float:
+    """µs per cycle of ``ControlLoop.cycle``'s own code alone: a tracking loop whose every stage
+    (driver, signals, reference, law, output stage, guards, reference checks, recorder) is replaced
+    by a stub returning that stage's last real result, fastest of 7 blocks of 5000 cycles, less the
+    stubs' call cost. Hot caches: a floor, not what a cycle in the run pays."""
+    from sepa.config import load_config
+    from sepa.run import Runtime
+
+    loaded = load_config(Path(config), ["sim.time_base=lockstep", *overrides])
+    rt = Runtime(loaded, Path(tempfile.mkdtemp()) / "stages-inline.mcap", 1.0)
+    rt.start()
+    loop, p = rt.loop, rt.loop.p
+    try:
+        task = rt.task()
+        task.begin(loop, 0.0)
+        for k in range(300):
+            loop.cycle(k * loop.period_s, loop.period_s, 0.0, 0)
+            loop.counters.cycles += 1
+            loop._after_cycle(k * loop.period_s, task)
+        if not hasattr(loop.reference, "sample_f") or not hasattr(p.output, "compute_f"):
+            return math.nan  # a cycle from before the float path (--before): not stubbed the same way
+        sample = p.driver.read(p.read_timeout_s)
+        sig = p.signals.process(sample.t_s, sample.volts, sample.sample_counter)
+        ref_f = loop.reference.sample_f(0.3)
+        js = p.output.joint_saturated
+
+        def noop(*a, **kw):
+            return None
+
+        stubs = [
+            (p.driver, "read", lambda *a: sample),
+            (p.signals, "process", lambda *a: sig),
+            (loop.reference, "sample_f", lambda t: ref_f),
+            (p.output, "compute_f", lambda a, b: js),
+            (loop, "_check_reference", noop),
+            (p.driver, "write", noop),
+            (p.recorder, "put_cycle", noop),
+        ] + [(p.guards, name, noop) for name in ("check_state", "check_timing", "check_outputs")]
+        for obj, name, f in stubs:
+            setattr(obj, name, f)
+        loop._ctrl, loop._ctrl_f = p.controller, lambda *a: (0.1, -0.1)
+        n, best = 5000, math.inf
+        for _ in range(7):
+            t0 = time.perf_counter()
+            for _ in range(n):
+                loop.cycle(0.3, loop.period_s, 0.0, 0)
+            best = min(best, (time.perf_counter() - t0) / n)
+        t0 = time.perf_counter()
+        for _ in range(n):  # one call per stub, as the cycle makes them
+            noop(1, 2), noop(1, 2), noop(1, 2), noop(1, 2), noop(1, 2), noop(1, 2)
+            noop(1, 2), noop(1, 2), noop(1, 2), noop(1, 2), noop(1, 2)
+        calls = (time.perf_counter() - t0) / n
+        for obj, name, _ in stubs:
+            if name in vars(obj):
+                delattr(obj, name)
+        return max(best - calls, 0.0) * 1e6
+    finally:
+        rt.finish()
 
 
 def profile_stages(
@@ -156,6 +219,7 @@ def profile_stages(
     rows = [(label, per[label]) for label in acc]
     rows.insert(1, (OWN, max(per[TOTAL] - sum(per[k] for k in top), 0.0)))
     rows.append(("loop.run per cycle (wrappers included)", wall / n * 1e6))
+    rows.append(("cycle's inline code alone, stages stubbed (hot)", inline_code_us(config, overrides)))
     return rows
 
 
