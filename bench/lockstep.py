@@ -16,12 +16,19 @@ Goal ≥ 30×.
 the recorder's start and close excluded); simulated time is cycles / rate. In lockstep the recorder
 applies back-pressure, so every record is written.
 
+(d) where a lockstep cycle's time goes: :func:`tests.reference_cycle.stages.profile_stages` on
+the default configuration (each stage timed by a wrapper whose own cost is taken off; nested rows
+inside the row above), for docs/PERFORMANCE.md's stage table.
+
 Figures in the section's JSON (names kept stable for docs/PERFORMANCE.md):
-``whole_cycle`` {``cycles``, ``p50_us``, ``p99_us``, ``max_us``, ``mean_us``, ``compute_p50_us``,
+``whole_cycle`` {``cycles``, ``p50_us``, ``p99_us``, ``p10_us``, ``max_us``, ``mean_us``,
+``cpu_us_per_cycle`` (the control thread's CPU time in loop.run per cycle: what a loaded machine
+inflates least), ``compute_p50_us``,
 ``compute_p99_us``, ``driver_p50_us``, ``driver_p99_us``, ``command``}; ``process_60s``
 {``duration_s``, ``wall_s``, ``speed_x_real_time``, ``exit_code``, ``command``}; ``rates`` {rate:
 {``cycles``, ``simulated_s``, ``wall_s``, ``speed_x_real_time``, ``cycles_per_wall_s``,
-``wall_us_per_cycle``, ``records``, ``dropped``, ``state``, ``command``}}; ``goals`` {figure:
+``wall_us_per_cycle``, ``records``, ``dropped``, ``state``, ``command``}}; ``stages`` {``rows``
+[[stage, µs per cycle]], ``seconds``, ``command``}; ``goals`` {figure:
 [goal, met]}. Times in µs unless named _s.
 """
 
@@ -76,9 +83,11 @@ def timed_run(ctx: BenchContext, overrides: list[str], seconds: float, stem: str
         append(clock() - a)
 
     loop.cycle = timed_cycle  # type: ignore[method-assign]
+    cpu0 = time.thread_time()
     try:
         with GcGuard():
             loop.run(rt.task())
+        cpu_s = time.thread_time() - cpu0
     finally:
         loop.cycle = inner  # type: ignore[method-assign]
         result = rt.finish()
@@ -93,6 +102,9 @@ def timed_run(ctx: BenchContext, overrides: list[str], seconds: float, stem: str
         "cycles": len(us),
         "p50_us": pct(us, 50),
         "p99_us": pct(us, 99),
+        "p10_us": pct(us, 10),
+        # the control thread's CPU time in loop.run per cycle (time it was descheduled not counted)
+        "cpu_us_per_cycle": cpu_s / max(len(us), 1) * 1e6,
         "max_us": float(us.max()),
         "mean_us": float(us.mean()),
         "compute_p50_us": pct(comp, 50),
@@ -137,6 +149,18 @@ def process_run(ctx: BenchContext, duration_s: float) -> dict:
         "exit_code": proc.returncode,
         "stderr_tail": proc.stderr[-400:] if proc.returncode else "",
         "command": f"sepa run --config {config_arg(DEFAULT_CONFIG)} --lockstep --duration {duration_s:g}",
+    }
+
+
+def stage_profile(seconds: float) -> dict:
+    """Part (d): the default configuration's lockstep cycle, stage by stage (tests/reference_cycle/stages.py)."""
+    from tests.reference_cycle.stages import profile_stages
+
+    rows = profile_stages(DEFAULT_CONFIG, seconds)
+    return {
+        "rows": [[label, us] for label, us in rows],
+        "seconds": seconds,
+        "command": f"python -m tests.reference_cycle.stages --seconds {seconds:g}",
     }
 
 
@@ -225,6 +249,11 @@ def run(ctx: BenchContext) -> dict:
             [0, 0, 2, 2, 2, 0, 1, 0],
         )
     )
+    stages = stage_profile(seconds)
+    note(
+        f"\n(d) where the cycle's time goes: {stages['command']} (µs per cycle; indented rows are inside the row above)"
+    )
+    emit(table(["stage", "µs per cycle"], [list(r) for r in stages["rows"]], [0, 2]))
     goals = {
         "whole_cycle_p50_us": [wc["p50_us"], *_goal(wc["p50_us"], GOALS["whole_cycle_p50_us"])],
         "whole_cycle_p99_us": [wc["p99_us"], *_goal(wc["p99_us"], GOALS["whole_cycle_p99_us"])],
@@ -234,4 +263,11 @@ def run(ctx: BenchContext) -> dict:
         "\nissue 13 goals (figure, measured, goal, met): "
         + "; ".join(f"{k} {v[0]:.1f} (goal {v[1]:g}: {'met' if v[2] else 'not met'})" for k, v in goals.items())
     )
-    return {"seconds": seconds, "whole_cycle": wc, "process_60s": proc, "rates": res, "goals": goals}
+    return {
+        "seconds": seconds,
+        "whole_cycle": wc,
+        "process_60s": proc,
+        "rates": res,
+        "stages": stages,
+        "goals": goals,
+    }

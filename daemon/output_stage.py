@@ -95,12 +95,28 @@ class OutputStage:
         self._v_per_nm = [ch.sign / ch.nm_per_v for ch in params.channels]
         self._limit_v = [ch.limit_v for ch in params.channels]
         self.peak_torque_nm = [ch.peak_torque_nm for ch in params.channels]
-        self.motor_nm = np.zeros(self.n)
-        self.command_v = np.zeros(self.n)
+        #: card units per channel, -1…1 (what the driver is given; written in place)
         self.units = np.zeros(self.n)
+        #: per channel: either clip acted (follows saturation_mask: rewritten only when the mask changes)
         self.saturated = np.zeros(self.n, dtype=bool)
+        #: per joint, for anti-windup (likewise)
         self.joint_saturated = np.zeros(2, dtype=bool)
         self.saturation_mask = 0
+        self._direct = model.distribution == "direct" and self.n == 2
+        #: the last compute's values as Python floats (see compute_f)
+        self.motor_f: tuple[float, ...] = (0.0,) * self.n
+        self.command_f = [0.0] * self.n
+        self.units_f = [0.0] * self.n
+
+    @property
+    def motor_nm(self) -> np.ndarray:
+        """Motor torques after the split, N·m (a new array of ``motor_f``)."""
+        return np.array(self.motor_f, dtype=float)
+
+    @property
+    def command_v(self) -> np.ndarray:
+        """Amplifier commands before the clamp, V (a new array of ``command_f``)."""
+        return np.array(self.command_f, dtype=float)
 
     def compute(self, tau: np.ndarray) -> np.ndarray:
         """Torques (N·m, generalised) → card units. Returns per-joint saturation (bool, 2)."""
@@ -108,36 +124,48 @@ class OutputStage:
             t1, t2 = tau.tolist()
         else:
             t1, t2 = float(tau[0]), float(tau[1])
-        motor = self.model.motor_torques_scalar(t1, t2)
+        return self.compute_f(t1, t2)
+
+    def compute_f(self, t1: float, t2: float) -> np.ndarray:
+        """:meth:`compute` on two Python floats (N·m): the loop's per-cycle entry. Also leaves the
+        channels' motor torques, command volts and card units as lists of floats in ``motor_f``,
+        ``command_f``, ``units_f`` (``n`` entries each), for the record."""
+        motor = (t1, t2) if self._direct else self.model.motor_torques_scalar(t1, t2)
         mask = 0
-        v_per_nm, limit_v = self._v_per_nm, self._limit_v
-        motor_nm, command_v, units, saturated = self.motor_nm, self.command_v, self.units, self.saturated
-        for i in range(self.n):
-            m = motor[i]
-            v = m * v_per_nm[i]
-            lim = limit_v[i]
-            if not math.isfinite(v):
-                c, sat = 0.0, True  # never write a non-finite command; the post-guard trips on it
-            elif v > lim:
-                c, sat = lim / CARD_FULL_SCALE_V, True
-            elif v < -lim:
-                c, sat = -lim / CARD_FULL_SCALE_V, True
-            else:
-                c, sat = v / CARD_FULL_SCALE_V, False
-            c = 1.0 if c > 1.0 else (-1.0 if c < -1.0 else c)
-            motor_nm[i] = m
-            command_v[i] = v
-            units[i] = c
-            saturated[i] = sat
-            if sat:
+        units, command_f, units_f = self.units, self.command_f, self.units_f
+        isfinite = math.isfinite
+        i = 0
+        for m, vpn, lim in zip(motor, self._v_per_nm, self._limit_v):
+            v = m * vpn
+            if not isfinite(v):
+                c = 0.0  # never write a non-finite command; the post-guard trips on it
                 mask |= 1 << i
-        self.saturation_mask = mask
-        if self.n == 2:
-            self.joint_saturated[0] = mask & 1
-            self.joint_saturated[1] = mask & 2
-        else:  # a saturated motor of a three-motor split limits both coordinates
-            self.joint_saturated[:] = mask != 0
-        return self.joint_saturated
+            elif v > lim:
+                c = lim / CARD_FULL_SCALE_V
+                mask |= 1 << i
+            elif v < -lim:
+                c = -lim / CARD_FULL_SCALE_V
+                mask |= 1 << i
+            else:
+                c = v / CARD_FULL_SCALE_V
+            c = 1.0 if c > 1.0 else (-1.0 if c < -1.0 else c)
+            units[i] = c
+            command_f[i] = v
+            units_f[i] = c
+            i += 1
+        self.motor_f = motor
+        js = self.joint_saturated
+        if mask != self.saturation_mask:  # the flag arrays follow the mask
+            self.saturation_mask = mask
+            sat = self.saturated
+            for k in range(self.n):
+                sat[k] = bool(mask & (1 << k))
+            if self.n == 2:
+                js[0] = mask & 1
+                js[1] = mask & 2
+            else:  # a saturated motor of a three-motor split limits both coordinates
+                js[:] = mask != 0
+        return js
 
     def deliverable(self, tau) -> np.ndarray:
         """``tau`` (N·m, generalised) scaled down, direction kept, until every motor's torque is within
@@ -161,8 +189,9 @@ class OutputStage:
     def zero(self) -> None:
         """The safe state's outputs: every channel 0."""
         self.units[:] = 0.0
-        self.command_v[:] = 0.0
-        self.motor_nm[:] = 0.0
+        self.motor_f = (0.0,) * self.n
+        self.command_f[:] = self.motor_f
+        self.units_f[:] = self.motor_f
         self.saturated[:] = False
         self.joint_saturated[:] = False
         self.saturation_mask = 0
