@@ -1,8 +1,12 @@
 """`sepa start [--config FILE] [--set KEY=VALUE ...] [--foreground]`: the control daemon as a service.
 
-In the background (default) the daemon is ``python -m sepa.service.daemon_main`` in a session of
-its own; this command returns once its loop runs (its READY line on a pipe), or with the reason
-it could not start. Exit status: 0 started, 1 refused or failed, 2 bad usage or configuration.
+In the background (default) this command loads and validates the configuration, checks that no
+daemon holds its socket, then forks the daemon (:func:`sepa.service.daemon_main.forked_main`: a
+session of its own, the imports and configuration of this process, no second interpreter), or,
+when this process holds a thread it must not fork with, execs ``python -m
+sepa.service.daemon_main`` in a session of its own. It returns once the loop runs (the daemon's
+READY line on a pipe), or with the reason it could not start. Exit status: 0 started, 1 refused
+or failed, 2 bad usage or configuration.
 """
 
 from __future__ import annotations
@@ -14,6 +18,7 @@ import select
 import signal
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -57,10 +62,11 @@ def cmd_start(args) -> int:
         from sepa.cli.run import LIVE_OVERRIDE
 
         args.overrides = [*args.overrides, LIVE_OVERRIDE]
+    # no idle BLAS worker threads in the control process; and without them this one can fork it
+    os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
     if args.foreground:  # this process runs the loop: its log's writer starts while it imports
         from sepa.recorder.spawn import prestart_writer
 
-        os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")  # no idle BLAS threads in it (as in the background)
         prestart_writer()
     from sepa.config import load_config
 
@@ -73,6 +79,7 @@ def cmd_start(args) -> int:
 
 
 def _start_background(args, loaded) -> int:
+    from sepa.service.daemon_main import daemon_argv
     from sepa.service.instance import ensure_directory, instance_paths, running_daemon
 
     paths = instance_paths(loaded.config)
@@ -85,49 +92,34 @@ def _start_background(args, loaded) -> int:
         )
     ensure_directory(paths.state_directory, what="state directory")
     out_path = paths.output_file
-    cmd = [sys.executable, "-m", "sepa.service.daemon_main"]
-    if args.config:
-        cmd += ["--config", args.config]
-    for item in args.overrides:
-        cmd += ["--set", item]
-    env = dict(os.environ)
-    env.setdefault("OPENBLAS_NUM_THREADS", "1")  # no idle BLAS worker threads in the control process
-    pkg_root = str(Path(__file__).resolve().parents[2])  # the directory holding the package
-    env["PYTHONPATH"] = pkg_root + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
+    argv = daemon_argv(args.config, args.overrides)
+    blocker = fork_blocker()
     r, w = os.pipe2(os.O_CLOEXEC)
-    with open(out_path, "ab") as out:
-        out.write(f"--- sepa start {time.strftime('%Y-%m-%d %H:%M:%S')}: {' '.join(cmd[3:])}\n".encode())
-        out.flush()
-        proc = subprocess.Popen(
-            cmd + ["--ready-fd", str(w)],
-            pass_fds=(w,),
-            stdin=subprocess.DEVNULL,
-            stdout=out,
-            stderr=out,
-            start_new_session=True,
-            close_fds=True,
-            env=env,
-        )
-    os.close(w)
+    try:
+        with open(out_path, "ab") as out:
+            how = "" if blocker is None else f" (python -m sepa.service.daemon_main: {blocker})"
+            out.write(f"--- sepa start {time.strftime('%Y-%m-%d %H:%M:%S')}: {' '.join(argv)}{how}\n".encode())
+            out.flush()
+            daemon = _fork(loaded, argv, w, out.fileno()) if blocker is None else _exec(argv, w, out)
+    finally:
+        os.close(w)
     try:
         line = _read_line(r, svc.start_timeout_s)
     finally:
         os.close(r)
     if line is None:
-        try:
-            rc = proc.wait(timeout=0.5)
-        except subprocess.TimeoutExpired:
-            os.killpg(proc.pid, signal.SIGKILL)
-            proc.wait()
+        rc = daemon.wait(0.5)
+        if rc is None:
+            daemon.kill()
             raise SepaError(
-                f"the daemon did not start its loop within service.start_timeout_s = "
+                f"the daemon (pid {daemon.pid}) did not start its loop within service.start_timeout_s = "
                 f"{svc.start_timeout_s:g} s: killed (its output: {out_path})"
-            ) from None
+            )
         raise SepaError(f"the daemon exited with status {rc} before its loop ran; its output:\n" + _tail(out_path))
     if line.startswith("READY "):
         info = json.loads(line[6:])
-        for w in info.get("warnings") or []:
-            print(f"warning: {w}", file=sys.stderr)
+        for warning in info.get("warnings") or []:
+            print(f"warning: {warning}", file=sys.stderr)
         crash = info.get("crash")
         if crash:
             print(
@@ -143,13 +135,89 @@ def _start_background(args, loaded) -> int:
         return 0
     _, _, rest = line.partition(" ")
     status, _, reason = rest.partition(" ")
-    try:
-        proc.wait(timeout=10)
-    except subprocess.TimeoutExpired:
-        proc.kill()
+    if daemon.wait(10.0) is None:
+        daemon.kill()
     if status == "2":
         raise UsageError(reason)
     raise SepaError(reason)
+
+
+def fork_blocker() -> str | None:
+    """Why this process must not fork the daemon, None when it may: a forked child has only the
+    forking thread, so a lock another thread held (numpy's BLAS pool, a reader's prefetch) would
+    stay locked in it for ever."""
+    try:
+        threads = len(os.listdir("/proc/self/task"))  # native threads too (BLAS), not only Python's
+    except OSError:
+        threads = 0
+    threads = max(threads, threading.active_count())
+    return None if threads == 1 else f"{threads} threads in the sepa start process"
+
+
+class _Launched:
+    """The background daemon this command started: forked (``proc`` None) or exec'd."""
+
+    def __init__(self, pid: int, proc: subprocess.Popen | None = None):
+        self.pid = pid
+        self.proc = proc
+
+    def wait(self, timeout_s: float) -> int | None:
+        """Its exit status once it exited (negative: the signal that ended it), None if it still runs."""
+        if self.proc is not None:
+            try:
+                return self.proc.wait(timeout=timeout_s)
+            except subprocess.TimeoutExpired:
+                return None
+        from sepa.service.instance import wait_for_exit
+
+        if not wait_for_exit(self.pid, timeout_s):
+            return None
+        _, status = os.waitpid(self.pid, 0)
+        return os.waitstatus_to_exitcode(status)
+
+    def kill(self) -> None:
+        """SIGKILL to its process group (its writer and socket server with it), then reap it."""
+        try:
+            os.killpg(self.pid, signal.SIGKILL)
+        except ProcessLookupError:  # not yet its own group (a forked child before its setsid)
+            os.kill(self.pid, signal.SIGKILL)
+        if self.proc is not None:
+            self.proc.wait()
+        else:
+            os.waitpid(self.pid, 0)
+
+
+def _fork(loaded, argv: list[str], ready_w: int, out_fd: int) -> _Launched:
+    """Fork the daemon from this process (its imports and configuration are the daemon's)."""
+    from sepa.service.daemon_main import forked_main
+
+    sys.stdout.flush()  # or the child would write what is buffered here a second time
+    sys.stderr.flush()
+    pid = os.fork()
+    if pid == 0:
+        try:
+            forked_main(loaded, argv, ready_w, out_fd)
+        finally:
+            os._exit(1)
+    return _Launched(pid)
+
+
+def _exec(argv: list[str], ready_w: int, out) -> _Launched:
+    """Start ``python -m sepa.service.daemon_main`` in a session of its own (when this process cannot fork)."""
+    env = dict(os.environ)
+    pkg_root = str(Path(__file__).resolve().parents[2])  # the directory holding the package
+    env["PYTHONPATH"] = pkg_root + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "sepa.service.daemon_main", *argv, "--ready-fd", str(ready_w)],
+        pass_fds=(ready_w,),
+        stdin=subprocess.DEVNULL,
+        stdout=out,
+        stderr=out,
+        start_new_session=True,
+        close_fds=True,
+        env=env,
+    )
+    return _Launched(proc.pid, proc)
 
 
 def _read_line(fd: int, timeout_s: float) -> str | None:

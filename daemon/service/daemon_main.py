@@ -21,6 +21,8 @@ Exit status: 0 after a requested stop; 1 when the control-socket server was lost
 from __future__ import annotations
 
 import argparse
+import atexit
+import fcntl
 import grp
 import json
 import os
@@ -29,8 +31,10 @@ import socket
 import stat
 import subprocess
 import sys
+import traceback
 from datetime import datetime
 from pathlib import Path
+from typing import NoReturn
 
 from sepa.errors import SepaError, UsageError
 
@@ -314,8 +318,81 @@ def _live_url(live) -> str | None:
     return url(live.host, live.port)
 
 
+def serve(loaded, ready_fd: int | None = None) -> int:
+    """:func:`run_daemon` as a process: a start-up failure printed on stderr (the daemon's output
+    file), exit status 0, 1 or 2. What both launches of the background daemon run."""
+    try:
+        return run_daemon(loaded, ready_fd)
+    except UsageError as exc:
+        print(f"sepa start: error: {exc}", file=sys.stderr)
+        return 2
+    except SepaError as exc:
+        print(f"sepa start: {exc}", file=sys.stderr)
+        return 1
+
+
+def daemon_argv(config: str | None, overrides: list[str]) -> list[str]:
+    """The arguments of ``python -m sepa.service.daemon_main`` for a configuration (no ``--ready-fd``)."""
+    argv = ["--config", config] if config else []
+    for item in overrides:
+        argv += ["--set", item]
+    return argv
+
+
+def forked_main(loaded, argv: list[str], ready_fd: int, output_fd: int) -> NoReturn:
+    """The daemon in a child that `sepa start` forked (never returns: ``os._exit``).
+
+    What a fresh ``python -m sepa.service.daemon_main`` started in a session of its own would be,
+    from a process that has loaded and validated ``loaded`` already and holds no thread: a session
+    of its own (the start timeout kills the process group), stdin ``/dev/null``, stdout and stderr
+    on ``output_fd`` (the instance's output file, opened for appending), no file descriptor but
+    those and the READY/ERROR pipe ``ready_fd``, ``sys.argv`` the daemon's, none of the forking
+    program's atexit handlers (its own run at the end, as at an interpreter's exit), and its log's
+    writer started first, as its own child. umask, cwd and environment are the parent's, as an
+    exec'd daemon's would be."""
+    rc = 1
+    try:
+        os.setsid()
+        # out of stdio's way first: a parent started with fd 0-2 closed may have its pipe there
+        ready = fcntl.fcntl(ready_fd, fcntl.F_DUPFD_CLOEXEC, 10)
+        out = fcntl.fcntl(output_fd, fcntl.F_DUPFD_CLOEXEC, 10)
+        null = os.open(os.devnull, os.O_RDONLY)  # inheritable: stdin stays /dev/null
+        os.dup2(null, 0)
+        os.dup2(out, 1)
+        os.dup2(out, 2)
+        os.dup2(ready, 3, inheritable=False)  # ready >= 10: never 3 itself
+        os.closerange(4, _max_fd())  # everything else the parent held or inherited
+        sys.argv = [__file__, *argv, "--ready-fd", "3"]
+        atexit._clear()  # the CLI's handlers are the CLI's (it runs them when it exits)
+        from sepa.recorder.spawn import prestart_writer
+
+        prestart_writer()  # the log's writer process starts while this one imports and builds the loop
+        rc = serve(loaded, 3)
+    except SystemExit as exc:
+        rc = exc.code if isinstance(exc.code, int) else 1
+    except BaseException:  # noqa: BLE001 - an exec'd daemon would print the traceback and exit 1
+        traceback.print_exc()
+        rc = 1
+    finally:
+        try:
+            atexit._run_exitfuncs()
+            sys.stdout.flush()
+            sys.stderr.flush()
+        finally:
+            os._exit(rc)
+
+
+def _max_fd() -> int:
+    try:
+        return max(os.sysconf("SC_OPEN_MAX"), 256)
+    except (OSError, ValueError):
+        return 65536
+
+
 def main(argv: list[str] | None = None) -> int:
-    """``python -m sepa.service.daemon_main [--config FILE] [--set K=V ...] [--ready-fd N]``."""
+    """``python -m sepa.service.daemon_main [--config FILE] [--set K=V ...] [--ready-fd N]``.
+
+    What systemd-less callers exec (the benchmarks, the tests, `sepa start` when it cannot fork)."""
     from sepa.recorder.spawn import prestart_writer
 
     prestart_writer()  # the log's writer process starts while this one imports and builds the loop
@@ -334,14 +411,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"sepa start: error: {exc}", file=sys.stderr)
         return 2
     ready.fd = None  # run_daemon reports from here on
-    try:
-        return run_daemon(loaded, args.ready_fd)
-    except UsageError as exc:
-        print(f"sepa start: error: {exc}", file=sys.stderr)
-        return 2
-    except SepaError as exc:
-        print(f"sepa start: {exc}", file=sys.stderr)
-        return 1
+    return serve(loaded, args.ready_fd)
 
 
 if __name__ == "__main__":
