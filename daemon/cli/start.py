@@ -18,7 +18,6 @@ import select
 import signal
 import subprocess
 import sys
-import threading
 import time
 from pathlib import Path
 
@@ -75,11 +74,28 @@ def cmd_start(args) -> int:
         from sepa.service.daemon_main import run_daemon
 
         return run_daemon(loaded)
-    return _start_background(args, loaded)
+    rc = _start_background(args, loaded)
+    if _is_the_program():
+        # The daemon runs and nothing here needs finalising: tearing this interpreter down (every
+        # module, and each page written copy-on-write while the daemon shares it) would take longer
+        # than the rest of the command.
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(rc)
+    return rc
+
+
+def _is_the_program() -> bool:
+    """True when this process is the `sepa` command (its ``__main__`` is the entry point, or
+    ``python -m sepa``), which exits when this verb returns; False for a caller in-process."""
+    from sepa.cli import main
+
+    return getattr(sys.modules.get("__main__"), "main", None) is main
 
 
 def _start_background(args, loaded) -> int:
     from sepa.service.daemon_main import daemon_argv
+    from sepa.service.forking import fork_blocker
     from sepa.service.instance import ensure_directory, instance_paths, running_daemon
 
     paths = instance_paths(loaded.config)
@@ -108,13 +124,14 @@ def _start_background(args, loaded) -> int:
     finally:
         os.close(r)
     if line is None:
-        rc = daemon.wait(0.5)
-        if rc is None:
-            daemon.kill()
+        try:
+            rc = daemon.wait(0.5)
+        except subprocess.TimeoutExpired:
+            _kill_group(daemon)
             raise SepaError(
                 f"the daemon (pid {daemon.pid}) did not start its loop within service.start_timeout_s = "
                 f"{svc.start_timeout_s:g} s: killed (its output: {out_path})"
-            )
+            ) from None
         raise SepaError(f"the daemon exited with status {rc} before its loop ran; its output:\n" + _tail(out_path))
     if line.startswith("READY "):
         info = json.loads(line[6:])
@@ -135,74 +152,24 @@ def _start_background(args, loaded) -> int:
         return 0
     _, _, rest = line.partition(" ")
     status, _, reason = rest.partition(" ")
-    if daemon.wait(10.0) is None:
-        daemon.kill()
+    try:
+        daemon.wait(10.0)
+    except subprocess.TimeoutExpired:
+        _kill_group(daemon)
     if status == "2":
         raise UsageError(reason)
     raise SepaError(reason)
 
 
-def fork_blocker() -> str | None:
-    """Why this process must not fork the daemon, None when it may: a forked child has only the
-    forking thread, so a lock another thread held (numpy's BLAS pool, a reader's prefetch) would
-    stay locked in it for ever."""
-    try:
-        threads = len(os.listdir("/proc/self/task"))  # native threads too (BLAS), not only Python's
-    except OSError:
-        threads = 0
-    threads = max(threads, threading.active_count())
-    return None if threads == 1 else f"{threads} threads in the sepa start process"
-
-
-class _Launched:
-    """The background daemon this command started: forked (``proc`` None) or exec'd."""
-
-    def __init__(self, pid: int, proc: subprocess.Popen | None = None):
-        self.pid = pid
-        self.proc = proc
-
-    def wait(self, timeout_s: float) -> int | None:
-        """Its exit status once it exited (negative: the signal that ended it), None if it still runs."""
-        if self.proc is not None:
-            try:
-                return self.proc.wait(timeout=timeout_s)
-            except subprocess.TimeoutExpired:
-                return None
-        from sepa.service.instance import wait_for_exit
-
-        if not wait_for_exit(self.pid, timeout_s):
-            return None
-        _, status = os.waitpid(self.pid, 0)
-        return os.waitstatus_to_exitcode(status)
-
-    def kill(self) -> None:
-        """SIGKILL to its process group (its writer and socket server with it), then reap it."""
-        try:
-            os.killpg(self.pid, signal.SIGKILL)
-        except ProcessLookupError:  # not yet its own group (a forked child before its setsid)
-            os.kill(self.pid, signal.SIGKILL)
-        if self.proc is not None:
-            self.proc.wait()
-        else:
-            os.waitpid(self.pid, 0)
-
-
-def _fork(loaded, argv: list[str], ready_w: int, out_fd: int) -> _Launched:
+def _fork(loaded, argv: list[str], ready_w: int, out_fd: int):
     """Fork the daemon from this process (its imports and configuration are the daemon's)."""
-    from sepa.service.daemon_main import forked_main
+    from sepa.service.daemon_main import serve_forked
+    from sepa.service.forking import fork_child
 
-    sys.stdout.flush()  # or the child would write what is buffered here a second time
-    sys.stderr.flush()
-    pid = os.fork()
-    if pid == 0:
-        try:
-            forked_main(loaded, argv, ready_w, out_fd)
-        finally:
-            os._exit(1)
-    return _Launched(pid)
+    return fork_child(lambda fds: serve_forked(loaded, argv, fds[0]), [ready_w], stdout_fd=out_fd, new_session=True)
 
 
-def _exec(argv: list[str], ready_w: int, out) -> _Launched:
+def _exec(argv: list[str], ready_w: int, out) -> subprocess.Popen:
     """Start ``python -m sepa.service.daemon_main`` in a session of its own (when this process cannot fork)."""
     env = dict(os.environ)
     pkg_root = str(Path(__file__).resolve().parents[2])  # the directory holding the package
@@ -217,7 +184,16 @@ def _exec(argv: list[str], ready_w: int, out) -> _Launched:
         close_fds=True,
         env=env,
     )
-    return _Launched(proc.pid, proc)
+    return proc
+
+
+def _kill_group(daemon) -> None:
+    """SIGKILL to the daemon's process group (its writer and socket server with it), then reap it."""
+    try:
+        os.killpg(daemon.pid, signal.SIGKILL)
+    except ProcessLookupError:  # not yet its own group (a forked child before its setsid)
+        daemon.kill()
+    daemon.wait()
 
 
 def _read_line(fd: int, timeout_s: float) -> str | None:

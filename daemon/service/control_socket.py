@@ -1064,15 +1064,20 @@ def _lower_priority(params) -> None:
 
 
 def main() -> int:
+    serve_boot(json.loads(sys.stdin.buffer.read()))
+    return 0
+
+
+def serve_boot(boot: dict) -> None:
+    """Serve until the daemon closes the link: the server process's work, given its ``boot`` (also
+    run by a server the daemon forked, :func:`sepa.service.daemon_main.fork_server`)."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     signal.signal(signal.SIGTERM, signal.SIG_IGN)  # the daemon decides when serving ends (pipe EOF)
-    boot = json.loads(sys.stdin.buffer.read())
     listen = socket.socket(fileno=boot["listen_fd"])
     server = ControlServer(boot, listen, boot["cmd_fd"], boot["reply_fd"])
     _lower_priority(server.params)
     threading.current_thread().name = "sepa-control-socket"
     server.serve()
-    return 0
 
 
 if __name__ == "__main__":

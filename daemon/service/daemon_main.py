@@ -21,8 +21,6 @@ Exit status: 0 after a requested stop; 1 when the control-socket server was lost
 from __future__ import annotations
 
 import argparse
-import atexit
-import fcntl
 import grp
 import json
 import os
@@ -31,12 +29,14 @@ import socket
 import stat
 import subprocess
 import sys
-import traceback
 from datetime import datetime
 from pathlib import Path
-from typing import NoReturn
+from typing import TYPE_CHECKING
 
 from sepa.errors import SepaError, UsageError
+
+if TYPE_CHECKING:
+    from sepa.service.forking import ForkedChild
 
 
 class ReadyPipe:
@@ -140,7 +140,7 @@ def _unlink_socket(path: Path, inode: int) -> None:
         pass
 
 
-def _stop_server(proc: subprocess.Popen, link) -> None:
+def _stop_server(proc: subprocess.Popen | ForkedChild, link) -> None:
     link.close()  # EOF on its reply pipe: the server ends
     try:
         proc.wait(timeout=3.0)
@@ -166,7 +166,7 @@ def run_daemon(loaded, ready_fd: int | None = None) -> int:
 
 def _run(loaded, ready: ReadyPipe) -> int:
     from sepa.run import build_runtime
-    from sepa.service.control_socket import AccessPolicy, start_server_process
+    from sepa.service.control_socket import AccessPolicy
     from sepa.service.instance import InstanceLock, StateFile, instance_paths, utc_now
     from sepa.service.link import LoopLink, StatusBlock
     from sepa.service.notify import Notifier
@@ -219,7 +219,7 @@ def _run(loaded, ready: ReadyPipe) -> int:
             "started_utc": started,
             "crash": crash,
         }
-        server = start_server_process(listener, cmd_w, reply_r, boot, svc)
+        server = start_server(listener, cmd_w, reply_r, boot, svc)
         os.close(cmd_w)
         os.close(reply_r)
         listener.close()  # the server holds the listening socket now
@@ -235,7 +235,11 @@ def _run(loaded, ready: ReadyPipe) -> int:
         cleanup.append(lambda: [signal.signal(s, h) for s, h in old.items()])
         signal.signal(signal.SIGHUP, signal.SIG_IGN)
 
-        rt.start(plan_start=False)  # the service comes up disarmed: no motion is planned until a command
+        try:
+            rt.start(plan_start=False)  # the service comes up disarmed: no motion is planned until a command
+        except BaseException:
+            rt = None  # start() finished it: a second finish() would hide why it failed
+            raise
         hello = link.wait_for("hello", 60.0)
         if hello is None:
             raise SepaError(f"the control-socket server did not start (exit status {server.poll()})")
@@ -339,54 +343,36 @@ def daemon_argv(config: str | None, overrides: list[str]) -> list[str]:
     return argv
 
 
-def forked_main(loaded, argv: list[str], ready_fd: int, output_fd: int) -> NoReturn:
-    """The daemon in a child that `sepa start` forked (never returns: ``os._exit``).
+def serve_forked(loaded, argv: list[str], ready_fd: int) -> int:
+    """The daemon in a child `sepa start` forked (:func:`sepa.service.forking.fork_child`, a session
+    of its own, stdout/stderr on the instance's output file): what ``python -m
+    sepa.service.daemon_main ARGV --ready-fd N`` would run, with the configuration it loaded."""
+    sys.argv = [__file__, *argv, "--ready-fd", str(ready_fd)]
+    from sepa.recorder.spawn import prestart_writer
 
-    What a fresh ``python -m sepa.service.daemon_main`` started in a session of its own would be,
-    from a process that has loaded and validated ``loaded`` already and holds no thread: a session
-    of its own (the start timeout kills the process group), stdin ``/dev/null``, stdout and stderr
-    on ``output_fd`` (the instance's output file, opened for appending), no file descriptor but
-    those and the READY/ERROR pipe ``ready_fd``, ``sys.argv`` the daemon's, none of the forking
-    program's atexit handlers (its own run at the end, as at an interpreter's exit), and its log's
-    writer started first, as its own child. umask, cwd and environment are the parent's, as an
-    exec'd daemon's would be."""
-    rc = 1
-    try:
-        os.setsid()
-        # out of stdio's way first: a parent started with fd 0-2 closed may have its pipe there
-        ready = fcntl.fcntl(ready_fd, fcntl.F_DUPFD_CLOEXEC, 10)
-        out = fcntl.fcntl(output_fd, fcntl.F_DUPFD_CLOEXEC, 10)
-        null = os.open(os.devnull, os.O_RDONLY)  # inheritable: stdin stays /dev/null
-        os.dup2(null, 0)
-        os.dup2(out, 1)
-        os.dup2(out, 2)
-        os.dup2(ready, 3, inheritable=False)  # ready >= 10: never 3 itself
-        os.closerange(4, _max_fd())  # everything else the parent held or inherited
-        sys.argv = [__file__, *argv, "--ready-fd", "3"]
-        atexit._clear()  # the CLI's handlers are the CLI's (it runs them when it exits)
-        from sepa.recorder.spawn import prestart_writer
-
-        prestart_writer()  # the log's writer process starts while this one imports and builds the loop
-        rc = serve(loaded, 3)
-    except SystemExit as exc:
-        rc = exc.code if isinstance(exc.code, int) else 1
-    except BaseException:  # noqa: BLE001 - an exec'd daemon would print the traceback and exit 1
-        traceback.print_exc()
-        rc = 1
-    finally:
-        try:
-            atexit._run_exitfuncs()
-            sys.stdout.flush()
-            sys.stderr.flush()
-        finally:
-            os._exit(rc)
+    prestart_writer()  # the log's writer process (this one's child) starts while this one imports and builds
+    return serve(loaded, ready_fd)
 
 
-def _max_fd() -> int:
-    try:
-        return max(os.sysconf("SC_OPEN_MAX"), 256)
-    except (OSError, ValueError):
-        return 65536
+def start_server(listener: socket.socket, cmd_w: int, reply_r: int, boot: dict, params):
+    """The control-socket server process: forked from this one, which has its configuration and
+    modules already (:func:`sepa.service.control_socket.serve_boot`, only the listening socket and
+    the link's two ends, stdin ``/dev/null``), or ``python -m sepa.service.control_socket`` when
+    this process holds a thread. Before the loop turns real-time: it never inherits SCHED_FIFO.
+    Returns its process (``poll``, ``wait``, ``kill``, ``pid``)."""
+    from sepa.service.control_socket import start_server_process
+    from sepa.service.forking import fork_blocker, fork_child
+
+    if fork_blocker() is not None:
+        return start_server_process(listener, cmd_w, reply_r, boot, params)
+
+    def body(fds: list[int]) -> int:
+        from sepa.service.control_socket import serve_boot
+
+        serve_boot({**boot, "listen_fd": fds[0], "cmd_fd": fds[1], "reply_fd": fds[2]})
+        return 0
+
+    return fork_child(body, [listener.fileno(), cmd_w, reply_r])
 
 
 def main(argv: list[str] | None = None) -> int:
