@@ -138,7 +138,7 @@ def startup_rows(res: dict) -> list[dict]:
                 "met": met(v, 0.5) if goal else "—",
                 "command": f"bench/startup_bench.py: `{dig(fig, 'command') or 'sepa start'}`, "
                 f"median of {dig(_ext(res, 'startup_bench'), 'n') or '?'}",
-                "peer": peer if key != "start_ready" else "the same (two interpreters: `sepa start`, its daemon)",
+                "peer": peer if key != "start_ready" else "the same (one interpreter: `sepa start` forks its daemon)",
             }
         )
     return rows

@@ -14,7 +14,8 @@ load hits them alike; the ratio to the bare interpreter's start is what holds on
   whole process (the run, the log closed and summarised);
 - ``sepa start`` (the embedded default, sockets and state in a temporary directory): launch to the
   command's return, which waits for the daemon's READY, sent at its first cycle boundary; then
-  ``sepa stop``.
+  ``sepa stop``. The daemon is forked from the command (one interpreter); its log's ``startup``
+  event splits the time as for `sepa run`, plus ``ready → return``.
 
 "Launch" is the wall time just before ``subprocess.Popen`` forks. The `sepa` entry point of this
 interpreter's environment is used (else ``python -m sepa``).
@@ -103,15 +104,27 @@ def _run_once(env: dict, work: Path, tag: str, lockstep: bool, phases: list | No
     return first, whole
 
 
-def _start_once(env: dict, work: Path) -> float:
-    """launch → `sepa start` returned (the daemon's loop runs), s; the daemon is stopped afterwards."""
+def _start_once(env: dict, work: Path, phases: list | None = None) -> float:
+    """launch → `sepa start` returned (the daemon's loop runs), s; the daemon is stopped afterwards.
+    Its start-up phases (s) appended to ``phases``, from the ``startup`` event of the daemon's log:
+    ``before the runtime`` (launch → the runtime's build: the command's interpreter, imports and
+    configuration, the fork, the daemon's own imports, locks, socket and server), the event's
+    ``phases_s``, and ``ready → return`` (the server's hello, the first cycle, READY, the exit)."""
     cmd = [*SEPA, "start", "--set", f"recorder.directory={work}/daemon-logs"]
-    _, whole, r = _spawn(cmd, env)
+    launch, whole, r = _spawn(cmd, env)
     stop = subprocess.run([*SEPA, "stop"], env=env, capture_output=True, text=True, timeout=120)
     if r.returncode != 0:
         raise RuntimeError(f"sepa start: exit status {r.returncode}: {r.stderr.strip()}")
     if stop.returncode != 0:
         raise RuntimeError(f"sepa stop: exit status {stop.returncode}: {stop.stderr.strip()}")
+    if phases is not None:
+        log = Path(next(line.split("log ", 1)[1] for line in r.stdout.splitlines() if line.startswith("  log ")))
+        event = startup_event(log)
+        ready = (int(event["wall_time_ns"]) - launch) / 1e9
+        steps = {k: float(v) for k, v in (event.get("phases_s") or {}).items()}
+        phases.append({"before the runtime": ready - sum(steps.values()), **steps, "ready → return": whole - ready})
+        for part in log.parent.glob(f"{log.stem}*.mcap"):
+            part.unlink()
     return whole
 
 
@@ -175,6 +188,7 @@ def measure(n: int, bytecode_cache: bool = True, cold_too: bool = True) -> dict:
         for k in ("bare_first", "bare_whole", "run_first", "run_whole", "lockstep_first", "lockstep_whole", "start")
     }
     phases: dict[str, list[dict]] = {"run": [], "lockstep": []}
+    start_phases: list[dict] = []
     try:
         # unmeasured: fills the bytecode cache (and the page cache) for every command
         _bare_once(env)
@@ -191,7 +205,7 @@ def measure(n: int, bytecode_cache: bool = True, cold_too: bool = True) -> dict:
             first, whole = _run_once(env, work, f"ls-{i}", lockstep=True, phases=phases["lockstep"])
             samples["lockstep_first"].append(first)
             samples["lockstep_whole"].append(whole)
-            samples["start"].append(_start_once(env, work))
+            samples["start"].append(_start_once(env, work, start_phases))
         cold: list[float] = []
         if cold_too and bytecode_cache:
             cold_env = _env(work, bytecode_cache=False)
@@ -245,6 +259,9 @@ def measure(n: int, bytecode_cache: bool = True, cold_too: bool = True) -> dict:
     return {
         "n": n,
         "phases_s": phase_medians,
+        "start_phases_s": {k: statistics.median(p[k] for p in start_phases) for k in start_phases[0]}
+        if start_phases
+        else {},
         "bytecode_cache": bytecode_cache,
         "goal_s": GOAL_S,
         "load_average": os.getloadavg(),
@@ -269,6 +286,9 @@ def report(res: dict) -> None:
     for mode, ph in res.get("phases_s", {}).items():
         steps = ", ".join(f"{k} {v * 1e3:.0f}" for k, v in ph.items())
         print(f"  phases of `sepa run{' --lockstep' if mode == 'lockstep' else ''}`, median ms: {steps}")
+    if res.get("start_phases_s"):
+        steps = ", ".join(f"{k} {v * 1e3:.0f}" for k, v in res["start_phases_s"].items())
+        print(f"  phases of `sepa start` (its daemon's startup event), median ms: {steps}")
     prof = res["import_profile"]
     print(f"  imports of {prof['command']}: {prof['total_s'] * 1e3:.0f} ms in all (self times per package):")
     for name, s in list(prof["self_s"].items())[:12]:

@@ -1,14 +1,22 @@
-"""The daemon in the foreground: what `sepa start --foreground` (and systemd) runs.
+"""The daemon: what `sepa start` runs in the background, and `sepa start --foreground` (systemd).
 
-    run_daemon(loaded, ready_fd=None) -> exit status
+    run_daemon(loaded, ready_fd=None) -> exit status        the daemon in this process
+    serve(loaded, ready_fd) -> exit status                  the same, a failure printed on stderr
+    serve_forked(loaded, argv, ready_fd) -> exit status     in the child `sepa start` forked
+    main(argv)                                              ``python -m sepa.service.daemon_main``
+
+`sepa start` forks the daemon from itself (:mod:`sepa.service.forking`: the configuration it
+validated, its imports) and runs :func:`serve_forked` in the child; when it cannot fork (a thread
+of its own), it execs :func:`main` with the same arguments. Both write ``READY``/``ERROR`` on
+``ready_fd``.
 
 Start-up, in this order (any failure is reported, and to ``ready_fd`` for `sepa start`):
 single-instance locks → crash check (state file) → control socket bound (mode, group) → shared
-status block and link pipes → control-socket server process (long before the control thread turns
-real-time, so it never inherits SCHED_FIFO) → ``Runtime`` (validates everything while the server
-imports) → ``Runtime.start()``
-(log, driver, real-time) → the server's hello → state file ``running`` → the loop runs the
-service task (READY=1 and ``READY`` on ``ready_fd`` at its first cycle boundary).
+status block and link pipes → control-socket server process (forked from this one when it holds
+no other thread: :func:`start_server`; long before the control thread turns real-time, so it
+never inherits SCHED_FIFO) → ``Runtime`` (validates everything while the server starts) →
+``Runtime.start()`` (log, driver, real-time) → the server's hello → state file ``running`` → the
+loop runs the service task (READY=1 and ``READY`` on ``ready_fd`` at its first cycle boundary).
 
 SIGTERM and SIGINT are a controlled stop (hold, torque ramped to zero, drives disabled, log
 closed), exactly like ``sepa stop``. At the end: ``Runtime.finish()``, the server is told to end

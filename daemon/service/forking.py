@@ -8,7 +8,8 @@ fresh interpreter that imports the product and loads the configuration again. A 
 made to look like an exec'd one: only the file descriptors it is given (moved to 3, 4, ...),
 stdin ``/dev/null``, stdout/stderr its parent's or ``stdout_fd``, none of the parent's atexit
 handlers, and it ends with ``os._exit`` (the parent's frames below it never unwind, so nothing
-the parent owns is closed or flushed a second time in it).
+the parent owns is closed or flushed a second time in it; threads the child started are not
+waited for: the socket server's idle planner threads would never end by themselves).
 """
 
 from __future__ import annotations
@@ -50,9 +51,13 @@ class ForkedChild:
     def poll(self) -> int | None:
         """Its exit status if it has exited (negative: the signal that ended it), else None."""
         if self.returncode is None:
-            pid, status = os.waitpid(self.pid, os.WNOHANG)
-            if pid:
-                self.returncode = os.waitstatus_to_exitcode(status)
+            try:
+                pid, status = os.waitpid(self.pid, os.WNOHANG)
+            except ChildProcessError:  # reaped already (SIGCHLD ignored): as subprocess.Popen, 0
+                self.returncode = 0
+            else:
+                if pid:
+                    self.returncode = os.waitstatus_to_exitcode(status)
         return self.returncode
 
     def wait(self, timeout: float | None = None) -> int:
@@ -62,8 +67,12 @@ class ForkedChild:
 
             if timeout is not None and not wait_for_exit(self.pid, timeout):
                 raise subprocess.TimeoutExpired(f"pid {self.pid}", timeout)
-            _, status = os.waitpid(self.pid, 0)
-            self.returncode = os.waitstatus_to_exitcode(status)
+            try:
+                _, status = os.waitpid(self.pid, 0)
+            except ChildProcessError:
+                self.returncode = 0
+            else:
+                self.returncode = os.waitstatus_to_exitcode(status)
         return self.returncode
 
     def kill(self) -> None:
