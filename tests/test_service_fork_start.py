@@ -261,3 +261,29 @@ def test_fork_child_reports_a_failing_body_as_status_1_with_its_traceback(tmp_pa
     res, child_out = _probe(tmp_path, "raise")
     assert res["status"] == 1
     assert "RuntimeError: body failed" in child_out and "Traceback" in child_out
+
+
+def test_a_cli_started_with_stdin_and_stderr_closed_still_starts_the_daemon(tmp_path):
+    """The CLI's pipe then takes descriptor 0 or 2, where the child's stdio goes (and the CLI has no
+    sys.stderr to flush before it forks)."""
+    d = Daemon(tmp_path)
+
+    def closed_stdio() -> None:
+        never_fifo()
+        os.close(0)
+        os.close(2)
+
+    r = subprocess.run(
+        SEPA + start_args(d), stdout=subprocess.PIPE, text=True, timeout=60, preexec_fn=closed_stdio, cwd=REPO
+    )
+    assert r.returncode == 0 and "sepa daemon started" in r.stdout, r.stdout
+    d.pid = pid = int(r.stdout.split("pid ")[1].split(",")[0])
+    try:
+        out_file = re.search(r"^  output (.+)$", r.stdout, re.M).group(1)
+        fds = fd_targets(pid)
+        assert fds[0] == "/dev/null" and fds[1] == fds[2] == out_file
+        stop = sepa("stop", "--socket", d.sock)
+        assert stop.returncode == 0, stop.stderr
+        assert wait_for_exit(pid, 10.0)
+    finally:
+        d.kill()

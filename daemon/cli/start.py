@@ -79,8 +79,9 @@ def cmd_start(args) -> int:
         # The daemon runs and nothing here needs finalising: tearing this interpreter down (every
         # module, and each page written copy-on-write while the daemon shares it) would take longer
         # than the rest of the command.
-        sys.stdout.flush()
-        sys.stderr.flush()
+        from sepa.service.forking import flush_stdio
+
+        flush_stdio()
         os._exit(rc)
     return rc
 

@@ -99,8 +99,7 @@ def fork_child(
     multiprocessing resource tracker's (shared with it, as multiprocessing's own fork children do),
     the objects it inherits frozen (gc.freeze: no finaliser of the parent's garbage closes a
     descriptor number it reuses), and the parent's atexit handlers dropped (its own run at exit)."""
-    sys.stdout.flush()  # or the child would write what is buffered here a second time
-    sys.stderr.flush()
+    flush_stdio()  # or the child would write what is buffered here a second time
     gc.freeze()
     try:
         pid = os.fork()
@@ -115,6 +114,11 @@ def fork_child(
         if new_session:
             os.setsid()
         mine = _arrange_fds(list(fds), stdout_fd)
+        # a parent started with fd 1 or 2 closed has no sys.stdout/stderr; the child has the descriptors
+        if sys.stdout is None:
+            sys.stdout = open(1, "w", closefd=False)  # noqa: SIM115 - lives as long as the process
+        if sys.stderr is None:
+            sys.stderr = open(2, "w", buffering=1, errors="backslashreplace", closefd=False)  # noqa: SIM115
         atexit._clear()
         rc = body(mine)
     except SystemExit as exc:
@@ -125,10 +129,16 @@ def fork_child(
     finally:
         try:
             atexit._run_exitfuncs()
-            sys.stdout.flush()
-            sys.stderr.flush()
+            flush_stdio()
         finally:
             os._exit(rc)
+
+
+def flush_stdio() -> None:
+    """Flush sys.stdout and sys.stderr (either may be None: started with that descriptor closed)."""
+    for stream in (sys.stdout, sys.stderr):
+        if stream is not None:
+            stream.flush()
 
 
 def _arrange_fds(fds: list[int], stdout_fd: int | None) -> list[int]:
