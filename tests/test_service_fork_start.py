@@ -22,6 +22,7 @@ import sys
 import textwrap
 from pathlib import Path
 
+import pytest
 from test_service_daemon import REPO, SEPA, Daemon, never_fifo, reap, sepa, subreaper  # noqa: F401 - subreaper: fixture
 
 from sepa.recorder import read_log
@@ -168,17 +169,20 @@ def test_the_start_timeout_kills_the_forked_daemon_and_its_process_group(tmp_pat
     assert live_children_of_this_process() - before == set()
 
 
+#: the CLI, holding a thread of its own when it starts the daemon
+WITH_THREAD = [
+    sys.executable,
+    "-c",
+    "import sys, threading, sepa.cli as c\n"
+    "threading.Thread(target=threading.Event().wait, daemon=True).start()\n"
+    "sys.exit(c.main())",
+]
+
+
 def test_a_cli_holding_a_thread_execs_the_daemon_instead(tmp_path):
     d = Daemon(tmp_path)
-    with_thread = [
-        sys.executable,
-        "-c",
-        "import sys, threading, sepa.cli as c\n"
-        "threading.Thread(target=threading.Event().wait, daemon=True).start()\n"
-        "sys.exit(c.main())",
-    ]
     r = subprocess.run(
-        with_thread + start_args(d), capture_output=True, text=True, timeout=60, preexec_fn=never_fifo, cwd=REPO
+        WITH_THREAD + start_args(d), capture_output=True, text=True, timeout=60, preexec_fn=never_fifo, cwd=REPO
     )
     assert r.returncode == 0, r.stderr
     d.pid = pid = int(r.stdout.split("pid ")[1].split(",")[0])
@@ -263,9 +267,10 @@ def test_fork_child_reports_a_failing_body_as_status_1_with_its_traceback(tmp_pa
     assert "RuntimeError: body failed" in child_out and "Traceback" in child_out
 
 
-def test_a_cli_started_with_stdin_and_stderr_closed_still_starts_the_daemon(tmp_path):
-    """The CLI's pipe then takes descriptor 0 or 2, where the child's stdio goes (and the CLI has no
-    sys.stderr to flush before it forks)."""
+@pytest.mark.parametrize("how", ["fork", "exec"])
+def test_a_cli_started_with_stdin_and_stderr_closed_still_starts_the_daemon(tmp_path, how):
+    """The CLI's pipe would then take descriptors 0 and 2, where the child's stdio goes (and the CLI
+    has no sys.stderr to flush before it forks). ``exec``: a CLI holding a thread."""
     d = Daemon(tmp_path)
 
     def closed_stdio() -> None:
@@ -273,12 +278,14 @@ def test_a_cli_started_with_stdin_and_stderr_closed_still_starts_the_daemon(tmp_
         os.close(0)
         os.close(2)
 
+    cli = SEPA if how == "fork" else WITH_THREAD
     r = subprocess.run(
-        SEPA + start_args(d), stdout=subprocess.PIPE, text=True, timeout=60, preexec_fn=closed_stdio, cwd=REPO
+        cli + start_args(d), stdout=subprocess.PIPE, text=True, timeout=60, preexec_fn=closed_stdio, cwd=REPO
     )
     assert r.returncode == 0 and "sepa daemon started" in r.stdout, r.stdout
     d.pid = pid = int(r.stdout.split("pid ")[1].split(",")[0])
     try:
+        assert ("sepa.service.daemon_main" in cmdline(pid)) == (how == "exec")
         out_file = re.search(r"^  output (.+)$", r.stdout, re.M).group(1)
         fds = fd_targets(pid)
         assert fds[0] == "/dev/null" and fds[1] == fds[2] == out_file

@@ -111,7 +111,7 @@ def _start_background(args, loaded) -> int:
     out_path = paths.output_file
     argv = daemon_argv(args.config, args.overrides)
     blocker = fork_blocker()
-    r, w = os.pipe2(os.O_CLOEXEC)
+    r, w = (_above_stdio(fd) for fd in os.pipe2(os.O_CLOEXEC))
     try:
         with open(out_path, "ab") as out:
             how = "" if blocker is None else f" (python -m sepa.service.daemon_main: {blocker})"
@@ -186,6 +186,18 @@ def _exec(argv: list[str], ready_w: int, out) -> subprocess.Popen:
         env=env,
     )
     return proc
+
+
+def _above_stdio(fd: int) -> int:
+    """``fd``, moved above 2 if it is there (this process was started with stdin, stdout or stderr
+    closed): an exec'd daemon's stdio would otherwise replace its READY pipe."""
+    if fd > 2:
+        return fd
+    import fcntl
+
+    moved = fcntl.fcntl(fd, fcntl.F_DUPFD_CLOEXEC, 3)
+    os.close(fd)
+    return moved
 
 
 def _kill_group(daemon) -> None:
