@@ -87,11 +87,14 @@ def cmd_start(args) -> int:
 
 
 def _is_the_program() -> bool:
-    """True when this process is the `sepa` command (its ``__main__`` is the entry point, or
-    ``python -m sepa``), which exits when this verb returns; False for a caller in-process."""
+    """True when this process is the `sepa` command, which exits when this verb returns: its
+    ``__main__`` is the ``sepa`` entry-point script or ``python -m sepa``, and calls
+    ``sepa.cli.main``. False for a caller in-process (a test, a script of the user's)."""
     from sepa.cli import main
 
-    return getattr(sys.modules.get("__main__"), "main", None) is main
+    top = sys.modules.get("__main__")
+    name = Path(getattr(top, "__file__", None) or "").name
+    return getattr(top, "main", None) is main and name in ("sepa", "__main__.py")
 
 
 def _start_background(args, loaded) -> int:
