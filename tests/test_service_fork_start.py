@@ -9,6 +9,7 @@ in real time at 500 Hz, never SCHED_FIFO, everything under tmp_path), launched b
 - a start that fails after the fork reports the daemon's reason, exit 1, nothing left running;
 - the start timeout kills the forked daemon's whole process group;
 - a CLI that holds a thread does not fork: it execs ``python -m sepa.service.daemon_main``;
+- a CLI started with stdin and stderr closed starts its daemon either way (forked or exec'd);
 - :func:`sepa.service.forking.fork_child` itself (in a subprocess, which holds no thread).
 """
 
