@@ -110,16 +110,16 @@ def fork_child(
         gc.unfreeze()
         return ForkedChild(pid)
     rc = 1
+    atexit._clear()  # first: the parent's handlers are the parent's, whatever fails below
     try:
         if new_session:
             os.setsid()
         mine = _arrange_fds(list(fds), stdout_fd)
-        # a parent started with fd 1 or 2 closed has no sys.stdout/stderr; the child has the descriptors
-        if sys.stdout is None:
-            sys.stdout = open(1, "w", closefd=False)  # noqa: SIM115 - lives as long as the process
-        if sys.stderr is None:
-            sys.stderr = open(2, "w", buffering=1, errors="backslashreplace", closefd=False)  # noqa: SIM115
-        atexit._clear()
+        if stdout_fd is not None:  # a parent started with fd 1 or 2 closed has no sys.stdout/stderr
+            if sys.stdout is None:
+                sys.stdout = open(1, "w", closefd=False)  # noqa: SIM115 - lives as long as the process
+            if sys.stderr is None:
+                sys.stderr = open(2, "w", buffering=1, errors="backslashreplace", closefd=False)  # noqa: SIM115
         rc = body(mine)
     except SystemExit as exc:
         rc = exc.code if isinstance(exc.code, int) else (0 if exc.code is None else 1)
