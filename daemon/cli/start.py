@@ -1,8 +1,12 @@
 """`sepa start [--config FILE] [--set KEY=VALUE ...] [--foreground]`: the control daemon as a service.
 
-In the background (default) the daemon is ``python -m sepa.service.daemon_main`` in a session of
-its own; this command returns once its loop runs (its READY line on a pipe), or with the reason
-it could not start. Exit status: 0 started, 1 refused or failed, 2 bad usage or configuration.
+In the background (default) this command loads and validates the configuration, checks that no
+daemon holds its socket, then forks the daemon (:func:`sepa.service.daemon_main.forked_main`: a
+session of its own, the imports and configuration of this process, no second interpreter), or,
+when this process holds a thread it must not fork with, execs ``python -m
+sepa.service.daemon_main`` in a session of its own. It returns once the loop runs (the daemon's
+READY line on a pipe), or with the reason it could not start. Exit status: 0 started, 1 refused
+or failed, 2 bad usage or configuration.
 """
 
 from __future__ import annotations
@@ -57,10 +61,11 @@ def cmd_start(args) -> int:
         from sepa.cli.run import LIVE_OVERRIDE
 
         args.overrides = [*args.overrides, LIVE_OVERRIDE]
+    # no idle BLAS worker threads in the control process; and without them this one can fork it
+    os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
     if args.foreground:  # this process runs the loop: its log's writer starts while it imports
         from sepa.recorder.spawn import prestart_writer
 
-        os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")  # no idle BLAS threads in it (as in the background)
         prestart_writer()
     from sepa.config import load_config
 
@@ -69,10 +74,32 @@ def cmd_start(args) -> int:
         from sepa.service.daemon_main import run_daemon
 
         return run_daemon(loaded)
-    return _start_background(args, loaded)
+    rc = _start_background(args, loaded)
+    if _is_the_program():
+        # The daemon runs and nothing here needs finalising: tearing this interpreter down (every
+        # module, and each page written copy-on-write while the daemon shares it) would take longer
+        # than the rest of the command.
+        from sepa.service.forking import flush_stdio
+
+        flush_stdio()
+        os._exit(rc)
+    return rc
+
+
+def _is_the_program() -> bool:
+    """True when this process is the `sepa` command, which exits when this verb returns: its
+    ``__main__`` is the ``sepa`` entry-point script or ``python -m sepa``, and calls
+    ``sepa.cli.main``. False for a caller in-process (a test, a script of the user's)."""
+    from sepa.cli import main
+
+    top = sys.modules.get("__main__")
+    name = Path(getattr(top, "__file__", None) or "").name
+    return getattr(top, "main", None) is main and name in ("sepa", "__main__.py")
 
 
 def _start_background(args, loaded) -> int:
+    from sepa.service.daemon_main import daemon_argv
+    from sepa.service.forking import fork_blocker
     from sepa.service.instance import ensure_directory, instance_paths, running_daemon
 
     paths = instance_paths(loaded.config)
@@ -85,49 +112,35 @@ def _start_background(args, loaded) -> int:
         )
     ensure_directory(paths.state_directory, what="state directory")
     out_path = paths.output_file
-    cmd = [sys.executable, "-m", "sepa.service.daemon_main"]
-    if args.config:
-        cmd += ["--config", args.config]
-    for item in args.overrides:
-        cmd += ["--set", item]
-    env = dict(os.environ)
-    env.setdefault("OPENBLAS_NUM_THREADS", "1")  # no idle BLAS worker threads in the control process
-    pkg_root = str(Path(__file__).resolve().parents[2])  # the directory holding the package
-    env["PYTHONPATH"] = pkg_root + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
-    r, w = os.pipe2(os.O_CLOEXEC)
-    with open(out_path, "ab") as out:
-        out.write(f"--- sepa start {time.strftime('%Y-%m-%d %H:%M:%S')}: {' '.join(cmd[3:])}\n".encode())
-        out.flush()
-        proc = subprocess.Popen(
-            cmd + ["--ready-fd", str(w)],
-            pass_fds=(w,),
-            stdin=subprocess.DEVNULL,
-            stdout=out,
-            stderr=out,
-            start_new_session=True,
-            close_fds=True,
-            env=env,
-        )
-    os.close(w)
+    argv = daemon_argv(args.config, args.overrides)
+    blocker = fork_blocker()
+    r, w = (_above_stdio(fd) for fd in os.pipe2(os.O_CLOEXEC))
+    try:
+        with open(out_path, "ab") as out:
+            how = "" if blocker is None else f" (python -m sepa.service.daemon_main: {blocker})"
+            out.write(f"--- sepa start {time.strftime('%Y-%m-%d %H:%M:%S')}: {' '.join(argv)}{how}\n".encode())
+            out.flush()
+            daemon = _fork(loaded, argv, w, out.fileno()) if blocker is None else _exec(argv, w, out)
+    finally:
+        os.close(w)
     try:
         line = _read_line(r, svc.start_timeout_s)
     finally:
         os.close(r)
     if line is None:
         try:
-            rc = proc.wait(timeout=0.5)
+            rc = daemon.wait(0.5)
         except subprocess.TimeoutExpired:
-            os.killpg(proc.pid, signal.SIGKILL)
-            proc.wait()
+            _kill_group(daemon)
             raise SepaError(
-                f"the daemon did not start its loop within service.start_timeout_s = "
+                f"the daemon (pid {daemon.pid}) did not start its loop within service.start_timeout_s = "
                 f"{svc.start_timeout_s:g} s: killed (its output: {out_path})"
             ) from None
         raise SepaError(f"the daemon exited with status {rc} before its loop ran; its output:\n" + _tail(out_path))
     if line.startswith("READY "):
         info = json.loads(line[6:])
-        for w in info.get("warnings") or []:
-            print(f"warning: {w}", file=sys.stderr)
+        for warning in info.get("warnings") or []:
+            print(f"warning: {warning}", file=sys.stderr)
         crash = info.get("crash")
         if crash:
             print(
@@ -144,12 +157,59 @@ def _start_background(args, loaded) -> int:
     _, _, rest = line.partition(" ")
     status, _, reason = rest.partition(" ")
     try:
-        proc.wait(timeout=10)
+        daemon.wait(10.0)
     except subprocess.TimeoutExpired:
-        proc.kill()
+        _kill_group(daemon)
     if status == "2":
         raise UsageError(reason)
     raise SepaError(reason)
+
+
+def _fork(loaded, argv: list[str], ready_w: int, out_fd: int):
+    """Fork the daemon from this process (its imports and configuration are the daemon's)."""
+    from sepa.service.daemon_main import serve_forked
+    from sepa.service.forking import fork_child
+
+    return fork_child(lambda fds: serve_forked(loaded, argv, fds[0]), [ready_w], stdout_fd=out_fd, new_session=True)
+
+
+def _exec(argv: list[str], ready_w: int, out) -> subprocess.Popen:
+    """Start ``python -m sepa.service.daemon_main`` in a session of its own (when this process cannot fork)."""
+    env = dict(os.environ)
+    pkg_root = str(Path(__file__).resolve().parents[2])  # the directory holding the package
+    env["PYTHONPATH"] = pkg_root + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "sepa.service.daemon_main", *argv, "--ready-fd", str(ready_w)],
+        pass_fds=(ready_w,),
+        stdin=subprocess.DEVNULL,
+        stdout=out,
+        stderr=out,
+        start_new_session=True,
+        close_fds=True,
+        env=env,
+    )
+    return proc
+
+
+def _above_stdio(fd: int) -> int:
+    """``fd``, moved above 2 if it is there (this process was started with stdin, stdout or stderr
+    closed): an exec'd daemon's stdio would otherwise replace its READY pipe."""
+    if fd > 2:
+        return fd
+    import fcntl
+
+    moved = fcntl.fcntl(fd, fcntl.F_DUPFD_CLOEXEC, 3)
+    os.close(fd)
+    return moved
+
+
+def _kill_group(daemon) -> None:
+    """SIGKILL to the daemon's process group (its writer and socket server with it), then reap it."""
+    try:
+        os.killpg(daemon.pid, signal.SIGKILL)
+    except ProcessLookupError:  # not yet its own group (a forked child before its setsid)
+        daemon.kill()
+    daemon.wait()
 
 
 def _read_line(fd: int, timeout_s: float) -> str | None:

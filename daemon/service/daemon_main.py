@@ -1,14 +1,22 @@
-"""The daemon in the foreground: what `sepa start --foreground` (and systemd) runs.
+"""The daemon: what `sepa start` runs in the background, and `sepa start --foreground` (systemd).
 
-    run_daemon(loaded, ready_fd=None) -> exit status
+    run_daemon(loaded, ready_fd=None) -> exit status        the daemon in this process
+    serve(loaded, ready_fd) -> exit status                  the same, a failure printed on stderr
+    serve_forked(loaded, argv, ready_fd) -> exit status     in the child `sepa start` forked
+    main(argv)                                              ``python -m sepa.service.daemon_main``
+
+`sepa start` forks the daemon from itself (:mod:`sepa.service.forking`: the configuration it
+validated, its imports) and runs :func:`serve_forked` in the child; when it cannot fork (a thread
+of its own), it execs :func:`main` with the same arguments. Both write ``READY``/``ERROR`` on
+``ready_fd``.
 
 Start-up, in this order (any failure is reported, and to ``ready_fd`` for `sepa start`):
 single-instance locks → crash check (state file) → control socket bound (mode, group) → shared
-status block and link pipes → control-socket server process (long before the control thread turns
-real-time, so it never inherits SCHED_FIFO) → ``Runtime`` (validates everything while the server
-imports) → ``Runtime.start()``
-(log, driver, real-time) → the server's hello → state file ``running`` → the loop runs the
-service task (READY=1 and ``READY`` on ``ready_fd`` at its first cycle boundary).
+status block and link pipes → control-socket server process (forked from this one when it holds
+no other thread: :func:`start_server`; long before the control thread turns real-time, so it
+never inherits SCHED_FIFO) → ``Runtime`` (validates everything while the server starts) →
+``Runtime.start()`` (log, driver, real-time) → the server's hello → state file ``running`` → the
+loop runs the service task (READY=1 and ``READY`` on ``ready_fd`` at its first cycle boundary).
 
 SIGTERM and SIGINT are a controlled stop (hold, torque ramped to zero, drives disabled, log
 closed), exactly like ``sepa stop``. At the end: ``Runtime.finish()``, the server is told to end
@@ -31,8 +39,12 @@ import subprocess
 import sys
 from datetime import datetime
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from sepa.errors import SepaError, UsageError
+
+if TYPE_CHECKING:
+    from sepa.service.forking import ForkedChild
 
 
 class ReadyPipe:
@@ -136,7 +148,7 @@ def _unlink_socket(path: Path, inode: int) -> None:
         pass
 
 
-def _stop_server(proc: subprocess.Popen, link) -> None:
+def _stop_server(proc: subprocess.Popen | ForkedChild, link) -> None:
     link.close()  # EOF on its reply pipe: the server ends
     try:
         proc.wait(timeout=3.0)
@@ -162,7 +174,7 @@ def run_daemon(loaded, ready_fd: int | None = None) -> int:
 
 def _run(loaded, ready: ReadyPipe) -> int:
     from sepa.run import build_runtime
-    from sepa.service.control_socket import AccessPolicy, start_server_process
+    from sepa.service.control_socket import AccessPolicy
     from sepa.service.instance import InstanceLock, StateFile, instance_paths, utc_now
     from sepa.service.link import LoopLink, StatusBlock
     from sepa.service.notify import Notifier
@@ -215,7 +227,7 @@ def _run(loaded, ready: ReadyPipe) -> int:
             "started_utc": started,
             "crash": crash,
         }
-        server = start_server_process(listener, cmd_w, reply_r, boot, svc)
+        server = start_server(listener, cmd_w, reply_r, boot, svc)
         os.close(cmd_w)
         os.close(reply_r)
         listener.close()  # the server holds the listening socket now
@@ -231,7 +243,11 @@ def _run(loaded, ready: ReadyPipe) -> int:
         cleanup.append(lambda: [signal.signal(s, h) for s, h in old.items()])
         signal.signal(signal.SIGHUP, signal.SIG_IGN)
 
-        rt.start(plan_start=False)  # the service comes up disarmed: no motion is planned until a command
+        try:
+            rt.start(plan_start=False)  # the service comes up disarmed: no motion is planned until a command
+        except BaseException:
+            rt = None  # start() finished it: a second finish() would hide why it failed
+            raise
         hello = link.wait_for("hello", 60.0)
         if hello is None:
             raise SepaError(f"the control-socket server did not start (exit status {server.poll()})")
@@ -314,8 +330,63 @@ def _live_url(live) -> str | None:
     return url(live.host, live.port)
 
 
+def serve(loaded, ready_fd: int | None = None) -> int:
+    """:func:`run_daemon` as a process: a start-up failure printed on stderr (the daemon's output
+    file), exit status 0, 1 or 2. What both launches of the background daemon run."""
+    try:
+        return run_daemon(loaded, ready_fd)
+    except UsageError as exc:
+        print(f"sepa start: error: {exc}", file=sys.stderr)
+        return 2
+    except SepaError as exc:
+        print(f"sepa start: {exc}", file=sys.stderr)
+        return 1
+
+
+def daemon_argv(config: str | None, overrides: list[str]) -> list[str]:
+    """The arguments of ``python -m sepa.service.daemon_main`` for a configuration (no ``--ready-fd``)."""
+    argv = ["--config", config] if config else []
+    for item in overrides:
+        argv += ["--set", item]
+    return argv
+
+
+def serve_forked(loaded, argv: list[str], ready_fd: int) -> int:
+    """The daemon in a child `sepa start` forked (:func:`sepa.service.forking.fork_child`, a session
+    of its own, stdout/stderr on the instance's output file): what ``python -m
+    sepa.service.daemon_main ARGV --ready-fd N`` would run, with the configuration it loaded."""
+    sys.argv = [__file__, *argv, "--ready-fd", str(ready_fd)]
+    from sepa.recorder.spawn import prestart_writer
+
+    prestart_writer()  # the log's writer process (this one's child) starts while this one imports and builds
+    return serve(loaded, ready_fd)
+
+
+def start_server(listener: socket.socket, cmd_w: int, reply_r: int, boot: dict, params):
+    """The control-socket server process: forked from this one, which has its configuration and
+    modules already (:func:`sepa.service.control_socket.serve_boot`, only the listening socket and
+    the link's two ends, stdin ``/dev/null``), or ``python -m sepa.service.control_socket`` when
+    this process holds a thread. Before the loop turns real-time: it never inherits SCHED_FIFO.
+    Returns its process (``poll``, ``wait``, ``kill``, ``pid``)."""
+    from sepa.service.control_socket import start_server_process
+    from sepa.service.forking import fork_blocker, fork_child
+
+    if fork_blocker() is not None:
+        return start_server_process(listener, cmd_w, reply_r, boot, params)
+
+    def body(fds: list[int]) -> int:
+        from sepa.service.control_socket import serve_boot
+
+        serve_boot({**boot, "listen_fd": fds[0], "cmd_fd": fds[1], "reply_fd": fds[2]})
+        return 0
+
+    return fork_child(body, [listener.fileno(), cmd_w, reply_r])
+
+
 def main(argv: list[str] | None = None) -> int:
-    """``python -m sepa.service.daemon_main [--config FILE] [--set K=V ...] [--ready-fd N]``."""
+    """``python -m sepa.service.daemon_main [--config FILE] [--set K=V ...] [--ready-fd N]``.
+
+    What systemd-less callers exec (the benchmarks, the tests, `sepa start` when it cannot fork)."""
     from sepa.recorder.spawn import prestart_writer
 
     prestart_writer()  # the log's writer process starts while this one imports and builds the loop
@@ -334,14 +405,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"sepa start: error: {exc}", file=sys.stderr)
         return 2
     ready.fd = None  # run_daemon reports from here on
-    try:
-        return run_daemon(loaded, args.ready_fd)
-    except UsageError as exc:
-        print(f"sepa start: error: {exc}", file=sys.stderr)
-        return 2
-    except SepaError as exc:
-        print(f"sepa start: {exc}", file=sys.stderr)
-        return 1
+    return serve(loaded, args.ready_fd)
 
 
 if __name__ == "__main__":
