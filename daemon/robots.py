@@ -227,6 +227,33 @@ class RobotModel:
         """
         return abs(math.sin(q[1] - q[0]))
 
+    # --- many points at once (screening a whole reference before it runs) ----------------------
+    def singularity_measure_many(self, q: np.ndarray) -> np.ndarray:
+        """:meth:`singularity_measure` at N points: ``q`` (N, 2) rad, returns (N,). numpy's sine may
+        differ from ``math.sin`` in the last bits: a screen, not the decision."""
+        return np.abs(np.sin(q[:, 1] - q[:, 0]))
+
+    def motor_torques_many(self, q: np.ndarray, qd: np.ndarray, qdd: np.ndarray) -> np.ndarray:
+        """``motor_torques(inverse_dynamics(q, q̇, q̈))`` at N points: (N, 2) arrays in rad, rad/s,
+        rad/s²; returns (N, n_motors) N·m, the same formula term by term (numpy's cos/sin may differ
+        from ``math``'s in the last bits: a screen, not the decision)."""
+        d = q[:, 1] - q[:, 0]
+        m12 = self.a12 * np.cos(d)
+        bs = self.b * np.sin(d)
+        g, f, v = self.gravity_nm, self.coulomb_nm, self.viscous_nms
+        t1 = self.a11 * qdd[:, 0] + m12 * qdd[:, 1] - bs * qd[:, 1] * qd[:, 1] + g * np.cos(q[:, 0])
+        t2 = m12 * qdd[:, 0] + self.a22 * qdd[:, 1] + bs * qd[:, 0] * qd[:, 0] + g * np.cos(q[:, 1])
+        t1 = t1 + f[0] * np.sign(qd[:, 0]) + v[0] * qd[:, 0]
+        t2 = t2 + f[1] * np.sign(qd[:, 1]) + v[1] * qd[:, 1]
+        if self.distribution == "direct":
+            return np.stack([t1, t2], axis=1)
+        if self.distribution == "redundant":
+            a, b_, c = (2 * t1 + t2) / 3.0, (t1 + 2 * t2) / 3.0, (t1 - t2) / 3.0
+        else:
+            a = b_ = 0.5 * (t1 + t2)
+            c = t2
+        return np.stack([a, b_, self.motor_c_sign * c], axis=1)
+
     def max_reach_m(self) -> float:
         """Largest tip distance from the base, m (the fully extended singularity)."""
         return 2.0 * self.reach_m

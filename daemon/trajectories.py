@@ -1052,6 +1052,31 @@ def _singularity_reason(model, q, margin: float, labels) -> str | None:
     return None
 
 
+#: How close (relative and absolute, in the check's own unit) a point's screened value may come to a
+#: limit and still be skipped: far above the last-bits difference of numpy's and math's cos/sin.
+_SCREEN_TOLERANCE = 1e-9
+
+
+def _model_check_candidates(model, Q, QD, QDD, n: int, margin: float, tlim) -> Sequence[int]:
+    """The indices below ``n``, in order, at which the per-point singularity and torque checks of
+    :func:`validate_trajectory` can fail: every point whose screened value (the model's ``*_many``
+    forms on the whole array) comes within :data:`_SCREEN_TOLERANCE` of the margin or a torque limit,
+    or is not a number. The others pass those checks for certain, so the per-point loop over these
+    alone decides exactly what the loop over all would, at a fraction of the model calls. A model
+    without the ``*_many`` forms: every index."""
+    sing_many = getattr(model, "singularity_measure_many", None)
+    torque_many = getattr(model, "motor_torques_many", None)
+    if n <= 0 or sing_many is None or torque_many is None:
+        return range(max(n, 0))
+    tol = _SCREEN_TOLERANCE
+    with np.errstate(all="ignore"):
+        near_singular = ~(sing_many(Q[:n]) >= margin + tol * (1.0 + abs(margin)))
+        tau = np.abs(torque_many(Q[:n], QD[:n], QDD[:n]))
+        lim = np.asarray(tlim, float)
+        near_limit = ~(tau <= lim - tol * (1.0 + np.abs(lim) + tau)).all(axis=1)
+    return np.flatnonzero(near_singular | near_limit).tolist()
+
+
 def validate_trajectory(
     traj: Trajectory, model, limits: TrajectoryLimits, run_duration_s: float = 0.0, dt_s: float = 0.001
 ) -> None:
@@ -1140,7 +1165,7 @@ def validate_trajectory(
     # the model calls, up to the earliest violation found so far
     i_sing = len(times)
     i_torque = len(times)
-    for i in range(best):
+    for i in _model_check_candidates(model, Q, QD, QDD, best, margin, tlim):
         q = Q[i]
         if model.singularity_measure(q) < margin:
             i_sing = i
