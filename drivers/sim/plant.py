@@ -195,6 +195,8 @@ class Plant:
         self._k = (0.0, 0.0, 0.0, 0.0)  # right-hand side at the current state and mode
         self._needs_resolve = True
         self.events = 0  # mode events handled so far (diagnostics)
+        self._split_dt = self._split_step = -1.0  # advance(): the last interval's substep split (n, h)
+        self._split = (1, 0.0)
         self.set_model(model)
 
     # --- inputs ------------------------------------------------------------------------------
@@ -257,14 +259,18 @@ class Plant:
         """Integrate over dt_s with the torque held (ZOH), in even substeps <= max_step_s."""
         if dt_s <= 0.0:
             return
-        n = max(1, math.ceil(dt_s / self.max_step_s - 1e-9))
-        h = dt_s / n
+        if dt_s == self._split_dt and self.max_step_s == self._split_step:
+            n, h = self._split  # the same interval as last time (every lockstep period): the same split
+        else:
+            n = max(1, math.ceil(dt_s / self.max_step_s - 1e-9))
+            h = dt_s / n
+            self._split_dt, self._split_step, self._split = dt_s, self.max_step_s, (n, h)
         drive, observers = self._drive, self.observers
         if drive is None:
-            self._prepare()
             if not observers and self._free_closed_form:
                 self._advance_plain(n, h)
                 return
+            self._prepare()
         for _ in range(n):
             if drive is not None:  # the drives' torque over this substep, then the link under it
                 t1, t2 = drive.step(h, self.q1, self.q2, self.v1, self.v2)
@@ -279,27 +285,140 @@ class Plant:
                     ob(h, self.q1, self.q2, r1, r2)
 
     def _advance_plain(self, n: int, h: float) -> None:
-        """``n`` substeps of length h with the torque held and nothing observing: the loop of
-        :meth:`_substep` with the coefficients bound once (the friction terms are re-read after
-        every step that went through the event path, which may change the mode)."""
+        """``n`` substeps of length h with the torque held and nothing observing: ``_prepare()``
+        then ``n`` × :meth:`_substep`, in one function.
+
+        Equal to that general loop bit for bit (tests/test_simcycle_plant.py; against the frozen
+        pre-rewrite plant: tests/test_lean_units.py): the free mode's RK4 step is
+        :func:`_free_rk4`'s arithmetic written out here (operation for operation, so no per-step
+        call or tuple), with the state in locals between steps; a step in which a joint stops, or
+        any step while a joint is stuck, goes through :meth:`_substep_events` from the same state,
+        and the mode's terms are re-read after it. The mode decision that a new torque requires is
+        skipped when both joints slip and keep slipping their way (see below).
+        """
         a12, r12, bc, g, m11, m22 = self._a12, self._r12, self._bc, self._g, self._m11, self._m22
         tau1, tau2, b1, b2 = self.tau1, self.tau2, self._b1, self._b2
-        step = _free_rk4
-        for _ in range(n):
-            if self._st1 or self._st2:
-                self._substep_events(h)
-                continue
-            k = self._k
+        cos, sin = _cos, _sin
+        q1, q2, v1, v2 = self.q1, self.q2, self.v1, self.v2
+        if self._needs_resolve:
+            self._needs_resolve = False
+            hf1, hf2 = self._has_friction
             d1, d2 = self._d1, self._d2
-            y = step(
-                self.q1, self.q2, self.v1, self.v2, k[0], k[1], h,
-                a12, r12, bc, g, m11, m22, tau1, tau2, b1, b2, self._c1, self._c2,
-            )  # fmt: skip
-            if (d1 != 0.0 and d1 * y[2] < 0.0) or (d2 != 0.0 and d2 * y[3] < 0.0):
-                self._substep_events(h)  # a joint stops inside this step: locate it (recomputes the same step)
-                continue
-            self.q1, self.q2, self.v1, self.v2 = y[0], y[1], y[2], y[3]
-            self._k = (y[4], y[5], 0.0, 0.0)
+            if (
+                v1 != 0.0
+                and v2 != 0.0
+                and not (self._st1 or self._st2)
+                and d1 == ((1.0 if v1 > 0.0 else -1.0) if hf1 else 0.0)
+                and d2 == ((1.0 if v2 > 0.0 else -1.0) if hf2 else 0.0)
+            ):
+                # _resolve_modes' both-moving branch would set the modes they already are (slip
+                # directions d1, d2 and, as every _set_mode leaves them, c_j = fk_j·d_j) and then
+                # take _eval's free branch here: that branch, written out
+                d = q2 - q1
+                m12 = a12 * cos(d) + r12
+                bs = bc * sin(d)
+                r1 = tau1 + bs * v2 * v2 - b1 * v1 - self._c1
+                r2 = tau2 - bs * v1 * v1 - b2 * v2 - self._c2
+                if g != 0.0:
+                    r1 -= g * cos(q1)
+                    r2 -= g * cos(q2)
+                det = m11 * m22 - m12 * m12
+                self._k = ((m22 * r1 - m12 * r2) / det, (m11 * r2 - m12 * r1) / det, 0.0, 0.0)
+            else:
+                self._resolve_modes()
+        k = self._k
+        a1, a2 = k[0], k[1]
+        d1, d2, c1, c2 = self._d1, self._d2, self._c1, self._c2
+        stuck = self._st1 or self._st2
+        grav = g != 0.0
+        m1122 = m11 * m22
+        hh = 0.5 * h
+        h6 = h / 6.0
+        dirty = False  # the locals are ahead of self (q, v, k)
+        for _ in range(n):
+            if not stuck:
+                # --- _free_rk4, written out: stage b, q̈ at y + h/2·k1
+                q1b = q1 + hh * v1
+                q2b = q2 + hh * v2
+                v1b = v1 + hh * a1
+                v2b = v2 + hh * a2
+                d = q2b - q1b
+                m12 = a12 * cos(d) + r12
+                bs = bc * sin(d)
+                r1 = tau1 + bs * v2b * v2b - b1 * v1b - c1
+                r2 = tau2 - bs * v1b * v1b - b2 * v2b - c2
+                if grav:
+                    r1 -= g * cos(q1b)
+                    r2 -= g * cos(q2b)
+                det = m1122 - m12 * m12
+                kb1 = (m22 * r1 - m12 * r2) / det
+                kb2 = (m11 * r2 - m12 * r1) / det
+                # stage c: at y + h/2·k2
+                q1c = q1 + hh * v1b
+                q2c = q2 + hh * v2b
+                v1c = v1 + hh * kb1
+                v2c = v2 + hh * kb2
+                d = q2c - q1c
+                m12 = a12 * cos(d) + r12
+                bs = bc * sin(d)
+                r1 = tau1 + bs * v2c * v2c - b1 * v1c - c1
+                r2 = tau2 - bs * v1c * v1c - b2 * v2c - c2
+                if grav:
+                    r1 -= g * cos(q1c)
+                    r2 -= g * cos(q2c)
+                det = m1122 - m12 * m12
+                kc1 = (m22 * r1 - m12 * r2) / det
+                kc2 = (m11 * r2 - m12 * r1) / det
+                # stage d: at y + h·k3
+                q1d = q1 + h * v1c
+                q2d = q2 + h * v2c
+                v1d = v1 + h * kc1
+                v2d = v2 + h * kc2
+                d = q2d - q1d
+                m12 = a12 * cos(d) + r12
+                bs = bc * sin(d)
+                r1 = tau1 + bs * v2d * v2d - b1 * v1d - c1
+                r2 = tau2 - bs * v1d * v1d - b2 * v2d - c2
+                if grav:
+                    r1 -= g * cos(q1d)
+                    r2 -= g * cos(q2d)
+                det = m1122 - m12 * m12
+                kd1 = (m22 * r1 - m12 * r2) / det
+                kd2 = (m11 * r2 - m12 * r1) / det
+                v1e = v1 + h6 * (a1 + 2.0 * (kb1 + kc1) + kd1)
+                v2e = v2 + h6 * (a2 + 2.0 * (kb2 + kc2) + kd2)
+                if not ((d1 != 0.0 and d1 * v1e < 0.0) or (d2 != 0.0 and d2 * v2e < 0.0)):
+                    q1 = q1 + h6 * (v1 + 2.0 * (v1b + v1c) + v1d)
+                    q2 = q2 + h6 * (v2 + 2.0 * (v2b + v2c) + v2d)
+                    v1, v2 = v1e, v2e
+                    # the end: q̈ there (the next step's first stage)
+                    d = q2 - q1
+                    m12 = a12 * cos(d) + r12
+                    bs = bc * sin(d)
+                    r1 = tau1 + bs * v2 * v2 - b1 * v1 - c1
+                    r2 = tau2 - bs * v1 * v1 - b2 * v2 - c2
+                    if grav:
+                        r1 -= g * cos(q1)
+                        r2 -= g * cos(q2)
+                    det = m1122 - m12 * m12
+                    a1 = (m22 * r1 - m12 * r2) / det
+                    a2 = (m11 * r2 - m12 * r1) / det
+                    dirty = True
+                    continue
+                # a joint stops inside this step: located by the event path (recomputes the same step)
+            if dirty:
+                self.q1, self.q2, self.v1, self.v2 = q1, q2, v1, v2
+                self._k = (a1, a2, 0.0, 0.0)
+                dirty = False
+            self._substep_events(h)
+            q1, q2, v1, v2 = self.q1, self.q2, self.v1, self.v2
+            k = self._k
+            a1, a2 = k[0], k[1]
+            d1, d2, c1, c2 = self._d1, self._d2, self._c1, self._c2
+            stuck = self._st1 or self._st2
+        if dirty:
+            self.q1, self.q2, self.v1, self.v2 = q1, q2, v1, v2
+            self._k = (a1, a2, 0.0, 0.0)
 
     def _prepare(self) -> None:
         if self._needs_resolve:
