@@ -180,6 +180,8 @@ class Plant:
             self._drive = DriveDynamics.build(effects, (self._r11, self._r12, self._r22), q_rad, qd_rad_s)
             if self._drive is not None and self._drive.compliant:
                 self._r11 = self._r12 = self._r22 = 0.0  # the rotors are their own bodies, behind the springs
+        #: the tachometers turn at the link rates (v1, v2): what :meth:`tach_rates` returns, without a compliance
+        self.tach_on_links = self._drive is None or not self._drive.compliant
         self._fs = (float(static_nm[0]), float(static_nm[1]))
         self._fk = (float(kinetic_nm[0]), float(kinetic_nm[1]))
         self._b1, self._b2 = float(viscous_nms[0]), float(viscous_nms[1])
