@@ -22,7 +22,7 @@ import random
 # the D/A code maths of a ±10 V 12-bit card is written once, in the card's codes (NaN → the 0 V code)
 from sepa.drivers.ad512.codes import dac_code, dac_volts  # noqa: F401 - re-exported for the simulator
 from sepa.drivers.sim.analog import AnalogLowPass
-from sepa.drivers.sim.faults import N_ANALOG_INPUTS, SensorEffects
+from sepa.drivers.sim.faults import _NO_EFFECTS, N_ANALOG_INPUTS, SensorEffects
 from sepa.drivers.sim.params import AmplifierParams, AnalogFilterParams, ChannelMap, IdealTorqueParams, SensorParams
 
 #: Card range, V (±10 V ↦ ±1 card unit).
@@ -32,6 +32,7 @@ LSB_V = 20.0 / 4096.0
 DAC_CODE_MAX = 4095
 ADC_CODE_MIN, ADC_CODE_MAX = -2048, 2047
 _TWO_PI = 2.0 * math.pi
+_PI = math.pi
 
 
 def adc_code(volts: float) -> int:
@@ -61,6 +62,8 @@ class Amplifier:
         self.trip_a2 = self.continuous_a**2
         self.thermal_a2 = 0.0  # low-passed I², A²
         self.folded = False
+        self._decay_dt = -1.0  # heat(): the dt_s of the cached decay factor, s
+        self._decay = 0.0
 
     @property
     def limit_a(self) -> float:
@@ -83,13 +86,17 @@ class Amplifier:
         """Advance the i²t state over dt_s at a constant current; True if the limit changed."""
         if not self.foldback:
             return False
+        if dt_s != self._decay_dt:  # the decay over dt_s, kept while dt_s repeats (every lockstep period)
+            self._decay_dt = dt_s
+            self._decay = math.exp(-dt_s / self.tau_s)
         i2 = current_a * current_a
-        self.thermal_a2 = i2 + (self.thermal_a2 - i2) * math.exp(-dt_s / self.tau_s)
-        if not self.folded and self.thermal_a2 >= self.trip_a2:
+        x = self.thermal_a2 = i2 + (self.thermal_a2 - i2) * self._decay
+        if self.folded:
+            if x < self.release_a2:
+                self.folded = False
+                return True
+        elif x >= self.trip_a2:
             self.folded = True
-            return True
-        if self.folded and self.thermal_a2 < self.release_a2:
-            self.folded = False
             return True
         return False
 
@@ -226,6 +233,53 @@ class SensorChain:
                     volts[ch] = 10.0
                 elif v < -10.0:
                     volts[ch] = -10.0
+        return volts
+
+    def sample_clean(self, q1: float, q2: float, v1: float, v2: float) -> list[float]:
+        """``sample(q1, q2, v1, v2, e)`` for a sample no fault acts on (``e`` without effects), V.
+
+        The common case — noise on, 12-bit A/D, the noise stream at the start of a Box–Muller
+        pair (``gauss_next`` None: 8 draws a sample keep it there) — in one pass: each pair of
+        draws, then the two channels' noise and quantisation, the same operations in the same
+        order as :meth:`sample` with :func:`_add_gauss` (per channel the steps are independent
+        of the other channels, so fusing the passes changes no value). Anything else goes
+        through :meth:`sample`. tests/test_simcycle_card.py holds the two equal value for value.
+        """
+        rng = self._rng
+        if not (self.noisy and self.quantise) or rng.gauss_next is not None:  # type: ignore[attr-defined]
+            return self.sample(q1, q2, v1, v2, _NO_EFFECTS)
+        volts = [0.0] * N_ANALOG_INPUTS
+        pc0, pc1 = self.pot_ch
+        tc0, tc1 = self.tach_ch
+        if self.pot_filters:  # the analogue filter's output is what reaches the A/D
+            volts[pc0] = self.pot_filters[0].y
+            volts[pc1] = self.pot_filters[1].y
+        else:  # pot_volts, written out
+            centre, gain = self.pot_center, self.pot_gain
+            v = ((q1 - centre[0] + _PI) % _TWO_PI - _PI) / gain[0]
+            volts[pc0] = 10.0 if v > 10.0 else (-10.0 if v < -10.0 else v)
+            v = ((q2 - centre[1] + _PI) % _TWO_PI - _PI) / gain[1]
+            volts[pc1] = 10.0 if v > 10.0 else (-10.0 if v < -10.0 else v)
+        if self.tach_filters:
+            volts[tc0] = self.tach_filters[0].y
+            volts[tc1] = self.tach_filters[1].y
+        else:
+            tg = self.tach_gain
+            volts[tc0] = v1 / tg[0]
+            volts[tc1] = v2 / tg[1]
+        rnd = rng.random
+        sigma = self.sigma
+        floor, cos, sin, sqrt, log = math.floor, math.cos, math.sin, math.sqrt, math.log
+        lsb, lo, hi = LSB_V, ADC_CODE_MIN, ADC_CODE_MAX
+        for ch in range(0, N_ANALOG_INPUTS, 2):
+            # random.Random.gauss twice: a fresh pair, then its cached second value
+            x2pi = rnd() * _GAUSS_TWOPI
+            g2rad = sqrt(-2.0 * log(1.0 - rnd()))
+            # ``+= (mu + z·sigma)·σ_ch`` with mu = 0, sigma = 1 (z·1.0 is z exactly), then the A/D
+            code = floor((volts[ch] + (0.0 + cos(x2pi) * g2rad) * sigma[ch]) / lsb + 0.5)
+            volts[ch] = (hi if code > hi else (lo if code < lo else code)) * lsb
+            code = floor((volts[ch + 1] + (0.0 + sin(x2pi) * g2rad) * sigma[ch + 1]) / lsb + 0.5)
+            volts[ch + 1] = (hi if code > hi else (lo if code < lo else code)) * lsb
         return volts
 
 

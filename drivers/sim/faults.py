@@ -196,6 +196,9 @@ class FaultSchedule:
 
     def __init__(self, faults=()) -> None:
         self._faults: list = list(faults)
+        #: the schedule's list itself (add and clear change it in place): while it is empty no fault
+        #: can act, which the simulated driver tests once per cycle to take its fault-free path
+        self.entries: list = self._faults
 
     @property
     def faults(self) -> tuple:
