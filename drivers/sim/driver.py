@@ -29,6 +29,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from sepa.drivers.ad512.codes import DAC_CODE_MAX, DAC_LSB_V, DAC_ZERO_CODE
 from sepa.drivers.base import (
     DaqDriver,
     DriverConfigError,
@@ -145,6 +146,7 @@ class SimDriver(DaqDriver):
         self._sensors.attach(self._plant)  # analogue filters, advanced with the plant (issue 14)
         self._quantise = params.sensors.quantise
         self._faults = FaultSchedule(params.faults)
+        self._fault_list = self._faults.entries  # empty: no fault can act (the lean path's per-cycle test)
         self._t = 0.0
         for i, fault in enumerate(params.faults):
             self._check_output_channel(fault, f"sim.faults[{i}]")
@@ -171,6 +173,10 @@ class SimDriver(DaqDriver):
         self._counter = 0
         self._last_sample: InputSample | None = None
         self._open = False
+        #: write() may take _write_lean (lockstep, no actuation delay; checked per cycle: no fault)
+        self._lean = not self._realtime and params.actuation_delay_s == 0.0
+        self._lean_motors = tuple(zip(self._actuators, self._motor_ao, self._b_map))
+        self._tach_on_links = self._plant.tach_on_links
 
     # --- lifecycle ---------------------------------------------------------------------------
     def open(self) -> None:
@@ -191,24 +197,30 @@ class SimDriver(DaqDriver):
     # --- the cycle ---------------------------------------------------------------------------
     def read(self, timeout_s: float = 0.0) -> InputSample:
         """Sample every input at the current simulated time. Raises DriverError on a timeout fault."""
-        self._check_open()
+        if not self._open:
+            self._check_open()
         if self._realtime:
             self._advance_to_now()
         elif self._last_op == "read":
             self._advance_period()  # this cycle's write was skipped: outputs held
         self._last_op = "read"
         t = self._t
-        eff = self._faults.sensor_effects(t)
-        if eff.read_timeout:
-            self.stats.timeouts += 1
-            raise DriverTimeout(f"sim: no answer from the card at t = {t:.6f} s (read_timeout fault)")
-        if eff.stale and self._last_sample is not None:
-            last = self._last_sample
-            return InputSample(t_s=t, volts=last.volts.copy(), sample_counter=last.sample_counter)
         p = self._plant
-        volts = self._sensors.sample(p.q1, p.q2, *p.tach_rates(), eff)
+        if self._fault_list:
+            eff = self._faults.sensor_effects(t)
+            if eff.read_timeout:
+                self.stats.timeouts += 1
+                raise DriverTimeout(f"sim: no answer from the card at t = {t:.6f} s (read_timeout fault)")
+            if eff.stale and self._last_sample is not None:
+                last = self._last_sample
+                return InputSample(t_s=t, volts=last.volts.copy(), sample_counter=last.sample_counter)
+            volts = self._sensors.sample(p.q1, p.q2, *p.tach_rates(), eff)
+        elif self._tach_on_links:  # no fault scheduled: sample(…, no effects), the tachs on the link rates
+            volts = self._sensors.sample_clean(p.q1, p.q2, p.v1, p.v2)
+        else:
+            volts = self._sensors.sample_clean(p.q1, p.q2, *p.tach_rates())
         self._counter += 1
-        sample = InputSample(t_s=t, volts=np.array(volts), sample_counter=self._counter)
+        sample = InputSample(t, np.array(volts), 0, self._counter)  # t_s, volts, digital_in, sample_counter
         self._last_sample = sample
         return sample
 
@@ -218,7 +230,8 @@ class SimDriver(DaqDriver):
         Lockstep: then advance the plant one period. Raises DriverError('config') on a wrong
         number of outputs, DriverError('timeout') on a write_timeout fault (nothing latched).
         """
-        self._check_open()
+        if not self._open:
+            self._check_open()
         if type(card_units) is np.ndarray and card_units.dtype == np.float64 and card_units.ndim == 1:
             values = card_units.tolist()
         else:
@@ -227,6 +240,9 @@ class SimDriver(DaqDriver):
             raise DriverConfigError(
                 f"sim: write got {len(values)} analog outputs, the card has {self.n_analog_outputs}"
             )
+        if self._lean and not self._fault_list:
+            self._write_lean(values, drive_enable)
+            return
         if self._realtime:
             self._advance_to_now()
         if self._faults.write_timeout(self._t):
@@ -249,6 +265,77 @@ class SimDriver(DaqDriver):
         if not self._realtime:
             self._advance_period(self.period_s - delay)
             self._last_op = "write"
+
+    def _write_lean(self, values: list[float], drive_enable: bool) -> None:
+        """``write()``'s general path for its common case, in one function: lockstep, no actuation
+        delay, no fault scheduled (so no write timeout, no output fault, no disturbance, the
+        configured payload). Latches the outputs (clamp_card_units, _latch_outputs with dac_code
+        and dac_volts written out, the generalised torques summed as _generalized sums them) and
+        advances the plant one period (_advance_period → _integrate → _integrate_held →
+        _apply_plant_inputs); a watchdog that would expire inside the period takes _integrate.
+        The same operations in the same order: tests/test_simcycle_driver.py runs it against the
+        general path (``_lean = False``) value for value.
+        """
+        units, clamped, requested = self._units, self._clamped, self._requested
+        for i, x in enumerate(values):  # clamp_card_units
+            requested[i] = x
+            if x != x:
+                units[i], clamped[i] = 0.0, True
+            elif x > 1.0:
+                units[i], clamped[i] = 1.0, True
+            elif x < -1.0:
+                units[i], clamped[i] = -1.0, True
+            else:
+                units[i], clamped[i] = x, False
+        enable = self._enable = bool(drive_enable)
+        self._watchdog_expired = False
+        tp = self._last_write_tp = self._tp
+        quantise = self._quantise
+        floor = math.floor
+        out = []
+        g1 = g2 = 0.0
+        for act, ao, (b1, b2) in self._lean_motors:
+            v = units[ao] * FULL_SCALE_V
+            if v != v:  # dac_code
+                code = DAC_ZERO_CODE
+            elif v >= 10.0:
+                code = DAC_CODE_MAX
+            elif v <= -10.0:
+                code = 0
+            else:
+                code = floor(4096.0 * (v + 10.0) / 20.0 + 0.5)
+                if code > DAC_CODE_MAX:
+                    code = DAC_CODE_MAX
+            if quantise:
+                v = code * DAC_LSB_V - 10.0  # dac_volts (the code is in range)
+            current, torque, sat = act.output(v, enable)
+            out.append((code, v, current, torque, sat))
+            g1 += b1 * torque
+            g2 += b2 * torque
+        self._motor_out = out
+        self.stats.cycles += 1
+        dt = self.period_s
+        if tp + self._watchdog_s - tp < dt:  # _integrate's test (the last write is now)
+            self._integrate(dt)
+        else:
+            self._tp = tp + dt
+            payload = self.params.payload_kg
+            if payload != self._payload_kg:  # a payload fault was cleared
+                self._payload_kg = payload
+                self._plant.set_model(self._base_model.with_tip_payload(payload))
+            self._dist = (0.0, 0.0)
+            plant = self._plant
+            plant.set_torque(g1 + 0.0, g2 + 0.0, (g1, g2))
+            plant.advance(dt)
+            changed = False
+            for act, o in zip(self._actuators, out):
+                if act.heat(o[2], dt):
+                    changed = True
+            if changed:
+                self._latch_outputs()
+        self._k += 1
+        self._t = self._k * self.period_s
+        self._last_op = "write"
 
     def safe(self) -> None:
         """Outputs 0, drive enable low (amplifiers inhibited). Never raises; does not advance time."""
