@@ -49,10 +49,12 @@ def measure(seconds: float) -> None:
 
     wrap(loop, "cycle", "cycle (total)")
     wrap(p.driver, "read", "driver.read")
-    wrap(p.driver._sensors, "sample", "  sim card: sample")
+    sensors = p.driver._sensors  # a fault-free read samples through sample_clean where it exists
+    wrap(sensors, "sample_clean" if hasattr(sensors, "sample_clean") else "sample", "  sim card: sample")
     wrap(p.driver, "write", "driver.write")
     wrap(p.driver._plant, "advance", "  sim plant: advance")
-    wrap(p.driver, "_latch_outputs", "  sim card: D/A latch")
+    if not hasattr(p.driver, "_write_lean"):  # the lean write latches in its own body
+        wrap(p.driver, "_latch_outputs", "  sim card: D/A latch")
     wrap(p.signals, "process", "signals.process")
     wrap(p.controller, "update", f"controller.update ({p.controller.name})")
     wrap(p.output, "compute", "output.compute")
