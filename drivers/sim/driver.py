@@ -44,6 +44,9 @@ from sepa.drivers.sim.params import SimParams
 from sepa.drivers.sim.plant import make_plant
 from sepa.robots import RobotModel
 
+#: the float64 dtype object (an array of another dtype, or an equal one, takes np.asarray: the same values)
+_FLOAT64 = np.dtype(np.float64)
+
 
 @dataclass(frozen=True)
 class ActuatorState:
@@ -232,7 +235,7 @@ class SimDriver(DaqDriver):
         """
         if not self._open:
             self._check_open()
-        if type(card_units) is np.ndarray and card_units.dtype == np.float64 and card_units.ndim == 1:
+        if type(card_units) is np.ndarray and card_units.dtype is _FLOAT64 and card_units.ndim == 1:
             values = card_units.tolist()
         else:
             values = np.asarray(card_units, dtype=float).ravel().tolist()
@@ -241,8 +244,10 @@ class SimDriver(DaqDriver):
                 f"sim: write got {len(values)} analog outputs, the card has {self.n_analog_outputs}"
             )
         if self._lean and not self._fault_list:
-            self._write_lean(values, drive_enable)
-            return
+            tp = self._tp  # and _integrate's watchdog test with the last write now:
+            if not tp + self._watchdog_s - tp < self.period_s:
+                self._write_lean(values, drive_enable)
+                return
         if self._realtime:
             self._advance_to_now()
         if self._faults.write_timeout(self._t):
@@ -267,35 +272,42 @@ class SimDriver(DaqDriver):
             self._last_op = "write"
 
     def _write_lean(self, values: list[float], drive_enable: bool) -> None:
-        """``write()``'s general path for its common case, in one function: lockstep, no actuation
-        delay, no fault scheduled (so no write timeout, no output fault, no disturbance, the
-        configured payload). Latches the outputs (clamp_card_units, _latch_outputs with dac_code
-        and dac_volts written out, the generalised torques summed as _generalized sums them) and
-        advances the plant one period (_advance_period → _integrate → _integrate_held →
-        _apply_plant_inputs); a watchdog that would expire inside the period takes _integrate.
+        """``write()``'s general path for its common case, in one function and one pass over the
+        motors: lockstep, no actuation delay, no fault scheduled (so no write timeout, no output
+        fault, no disturbance, the configured payload), and a card watchdog that cannot expire
+        inside the period (write() checks these).
+
+        Per motor (``motor_ao`` is a permutation: each output channel once): clamp_card_units,
+        _latch_outputs' D/A and amplifier (dac_code and dac_volts written out), the generalised
+        torques summed as _generalized sums them, and the amplifier's i²t step (``heat``) — taken
+        here rather than after the plant's step because it only changes the amplifier's own state
+        for the next latch, not this period's latched torque. Then the period's integration
+        without the _advance_period → _integrate → _integrate_held → _apply_plant_inputs chain.
         The same operations in the same order: tests/test_simcycle_driver.py runs it against the
         general path (``_lean = False``) value for value.
         """
         units, clamped, requested = self._units, self._clamped, self._requested
-        for i, x in enumerate(values):  # clamp_card_units
-            requested[i] = x
-            if x != x:
-                units[i], clamped[i] = 0.0, True
-            elif x > 1.0:
-                units[i], clamped[i] = 1.0, True
-            elif x < -1.0:
-                units[i], clamped[i] = -1.0, True
-            else:
-                units[i], clamped[i] = x, False
         enable = self._enable = bool(drive_enable)
         self._watchdog_expired = False
-        tp = self._last_write_tp = self._tp
+        self._last_write_tp = tp = self._tp
         quantise = self._quantise
+        dt = self.period_s
         floor = math.floor
         out = []
         g1 = g2 = 0.0
+        changed = False
         for act, ao, (b1, b2) in self._lean_motors:
-            v = units[ao] * FULL_SCALE_V
+            x = requested[ao] = values[ao]
+            if x != x:  # clamp_card_units
+                x, clamped[ao] = 0.0, True
+            elif x > 1.0:
+                x, clamped[ao] = 1.0, True
+            elif x < -1.0:
+                x, clamped[ao] = -1.0, True
+            else:
+                clamped[ao] = False
+            units[ao] = x
+            v = x * FULL_SCALE_V
             if v != v:  # dac_code
                 code = DAC_ZERO_CODE
             elif v >= 10.0:
@@ -312,27 +324,21 @@ class SimDriver(DaqDriver):
             out.append((code, v, current, torque, sat))
             g1 += b1 * torque
             g2 += b2 * torque
+            if act.heat(current, dt):
+                changed = True
         self._motor_out = out
         self.stats.cycles += 1
-        dt = self.period_s
-        if tp + self._watchdog_s - tp < dt:  # _integrate's test (the last write is now)
-            self._integrate(dt)
-        else:
-            self._tp = tp + dt
-            payload = self.params.payload_kg
-            if payload != self._payload_kg:  # a payload fault was cleared
-                self._payload_kg = payload
-                self._plant.set_model(self._base_model.with_tip_payload(payload))
-            self._dist = (0.0, 0.0)
-            plant = self._plant
-            plant.set_torque(g1 + 0.0, g2 + 0.0, (g1, g2))
-            plant.advance(dt)
-            changed = False
-            for act, o in zip(self._actuators, out):
-                if act.heat(o[2], dt):
-                    changed = True
-            if changed:
-                self._latch_outputs()
+        self._tp = tp + dt
+        payload = self.params.payload_kg
+        if payload != self._payload_kg:  # a payload fault was cleared
+            self._payload_kg = payload
+            self._plant.set_model(self._base_model.with_tip_payload(payload))
+        self._dist = (0.0, 0.0)
+        plant = self._plant
+        plant.set_torque(g1 + 0.0, g2 + 0.0, (g1, g2))
+        plant.advance(dt)
+        if changed:  # the foldback limit changed: the next period's currents
+            self._latch_outputs()
         self._k += 1
         self._t = self._k * self.period_s
         self._last_op = "write"
