@@ -107,3 +107,32 @@ def test_lean_period_is_the_frozen_plant_with_gravity_and_a_new_torque_every_int
     lean, frozen = _pair(seed, gravity=0.2, module=plant_old)
     frozen.observers.clear()  # the frozen plant's own plain path
     _drive(lean, frozen, seed, 1500, scale=(0.5, 0.4), hold=1)
+
+
+@pytest.mark.parametrize("hold", [1, 5])
+def test_the_pending_end_point_evaluation_is_the_one_the_general_loop_makes(hold):
+    """A lean period leaves q̈ at its end unevaluated (``_k`` evaluates it when read); here it is
+    read only every 50 intervals, so most periods start from a pending one (torque held) or
+    replace it (new torque) — the states must still be the general loop's, bit for bit."""
+    lean, general = _pair(13)
+    rng = random.Random(13)
+    pending = 0
+    for k in range(1500):
+        if k % hold == 0:
+            t1, t2 = rng.uniform(-0.3, 0.3), rng.uniform(-0.3, 0.3)
+            lean.set_torque(t1, t2)
+            general.set_torque(t1, t2)
+        lean.advance(1e-3)
+        general.advance(1e-3)
+        pending += lean._kv is None
+        assert (lean.q1, lean.q2, lean.v1, lean.v2, lean.stuck) == (
+            general.q1,
+            general.q2,
+            general.v1,
+            general.v2,
+            general.stuck,
+        )
+        if k % 50 == 49:
+            assert lean._k == general._k and lean.accelerations() == general.accelerations()
+            assert lean.holding_torque_nm() == general.holding_torque_nm()
+    assert pending > 1000

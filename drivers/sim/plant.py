@@ -194,7 +194,7 @@ class Plant:
         self._st1 = self._st2 = False
         self._d1 = self._d2 = 0.0
         self._c1 = self._c2 = 0.0
-        self._k = (0.0, 0.0, 0.0, 0.0)  # right-hand side at the current state and mode
+        self._kv: tuple | None = (0.0, 0.0, 0.0, 0.0)  # self._k (None: not yet evaluated)
         self._needs_resolve = True
         self.events = 0  # mode events handled so far (diagnostics)
         self._split_dt = self._split_step = -1.0  # advance(): the last interval's substep split (n, h)
@@ -296,7 +296,9 @@ class Plant:
         call or tuple), with the state in locals between steps; a step in which a joint stops, or
         any step while a joint is stuck, goes through :meth:`_substep_events` from the same state,
         and the mode's terms are re-read after it. The mode decision that a new torque requires is
-        skipped when both joints slip and keep slipping their way (see below).
+        skipped when both joints slip and keep slipping their way (see below), and a period that
+        ends on a free step leaves q̈ at its end pending (:attr:`_k`): the next period's new
+        torque replaces it, so it is evaluated only when the torque is held or something reads it.
         """
         a12, r12, bc, g, m11, m22 = self._a12, self._r12, self._bc, self._g, self._m11, self._m22
         tau1, tau2, b1, b2 = self.tau1, self.tau2, self._b1, self._b2
@@ -325,10 +327,12 @@ class Plant:
                     r1 -= g * cos(q1)
                     r2 -= g * cos(q2)
                 det = m11 * m22 - m12 * m12
-                self._k = ((m22 * r1 - m12 * r2) / det, (m11 * r2 - m12 * r1) / det, 0.0, 0.0)
+                self._kv = ((m22 * r1 - m12 * r2) / det, (m11 * r2 - m12 * r1) / det, 0.0, 0.0)
             else:
                 self._resolve_modes()
-        k = self._k
+        k = self._kv
+        if k is None:  # the torque held since the last period: its pending end-point evaluation
+            k = self._k
         a1, a2 = k[0], k[1]
         d1, d2, c1, c2 = self._d1, self._d2, self._c1, self._c2
         stuck = self._st1 or self._st2
@@ -337,7 +341,7 @@ class Plant:
         hh = 0.5 * h
         h6 = h / 6.0
         dirty = False  # the locals are ahead of self (q, v, k)
-        for _ in range(n):
+        for left in range(n - 1, -1, -1):  # left: substeps after this one
             if not stuck:
                 # --- _free_rk4, written out: stage b, q̈ at y + h/2·k1
                 q1b = q1 + hh * v1
@@ -393,6 +397,9 @@ class Plant:
                     q1 = q1 + h6 * (v1 + 2.0 * (v1b + v1c) + v1d)
                     q2 = q2 + h6 * (v2 + 2.0 * (v2b + v2c) + v2d)
                     v1, v2 = v1e, v2e
+                    dirty = True
+                    if not left:  # the period's end: q̈ there is left pending (see _k)
+                        break
                     # the end: q̈ there (the next step's first stage)
                     d = q2 - q1
                     m12 = a12 * cos(d) + r12
@@ -405,27 +412,43 @@ class Plant:
                     det = m1122 - m12 * m12
                     a1 = (m22 * r1 - m12 * r2) / det
                     a2 = (m11 * r2 - m12 * r1) / det
-                    dirty = True
                     continue
                 # a joint stops inside this step: located by the event path (recomputes the same step)
             if dirty:
                 self.q1, self.q2, self.v1, self.v2 = q1, q2, v1, v2
-                self._k = (a1, a2, 0.0, 0.0)
+                self._kv = (a1, a2, 0.0, 0.0)
                 dirty = False
             self._substep_events(h)
             q1, q2, v1, v2 = self.q1, self.q2, self.v1, self.v2
-            k = self._k
-            a1, a2 = k[0], k[1]
+            k = self._kv
+            a1, a2 = k[0], k[1]  # type: ignore[index] # the event path leaves it evaluated
             d1, d2, c1, c2 = self._d1, self._d2, self._c1, self._c2
             stuck = self._st1 or self._st2
-        if dirty:
+        if dirty:  # the last substep was a free step
             self.q1, self.q2, self.v1, self.v2 = q1, q2, v1, v2
-            self._k = (a1, a2, 0.0, 0.0)
+            self._kv = None
 
     def _prepare(self) -> None:
         if self._needs_resolve:
             self._resolve_modes()
             self._needs_resolve = False
+
+    @property
+    def _k(self) -> tuple:
+        """The right-hand side (q̈1, q̈2, F1, F2[, …]) at the current state and mode (after ``_prepare()``).
+
+        Evaluated when first read after a lean period left it pending: ``_advance_plain`` skips
+        its last step's end-point evaluation, which the next period's new torque replaces anyway;
+        read, it is that evaluation (``_eval``'s free branch is the same arithmetic).
+        """
+        k = self._kv
+        if k is None:
+            k = self._kv = self._eval(self.q1, self.q2, self.v1, self.v2)
+        return k
+
+    @_k.setter
+    def _k(self, value: tuple) -> None:
+        self._kv = value
 
     def _eval(self, q1: float, q2: float, v1: float, v2: float) -> tuple[float, float, float, float]:
         """(q̈1, q̈2, F1, F2) under the current mode; F_j is the holding friction of a stuck joint."""
