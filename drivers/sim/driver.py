@@ -464,7 +464,7 @@ class SimDriver(DaqDriver):
         out = []
         quantise = self._quantise
         faults = self._faults
-        any_fault = bool(faults.faults)
+        any_fault = bool(self._fault_list)
         units, motor_ao, enable = self._units, self._motor_ao, self._enable
         for m, act in enumerate(self._actuators):
             ao = motor_ao[m]
@@ -487,7 +487,7 @@ class SimDriver(DaqDriver):
 
     def _apply_plant_inputs(self, t: float) -> None:
         faults = self._faults
-        if faults.faults:
+        if self._fault_list:
             payload = faults.payload_kg(t, self.params.payload_kg)
             if payload != self._payload_kg:
                 self._payload_kg = payload
