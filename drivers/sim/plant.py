@@ -43,10 +43,14 @@ drift 2.5e-11 relative over 60 s.
 
 Plain float arithmetic throughout (no numpy per substep): one 1 kHz period at the default step
 is 4 RK4 steps = 16 right-hand-side evaluations. The common case — both joints slipping, no
-event inside the step — runs as one closed-form function (:func:`_free_rk4`, ``_eval``'s free
-branch inlined operation for operation, so it computes the same numbers bit for bit); every
-other case takes the general path with event location (tests/test_lean_units.py holds the two
-against the pre-rewrite plant).
+event inside the step — runs in closed form (:func:`_free_rk4`, ``_eval``'s free branch inlined
+operation for operation, so it computes the same numbers bit for bit); with nothing observing
+the substeps a whole period of such steps runs in :meth:`Plant._advance_plain` (the same
+arithmetic written out once more, the state in locals: no call per substep). Every other case
+takes the general path with event location (tests/test_simcycle_plant.py holds the lean period
+against the general loop bit for bit, tests/test_lean_units.py both against the pre-rewrite
+plant). What a period then costs is that arithmetic: about 600 float operations and 32 sin/cos
+calls (the right-hand side at the start under the new torque, 4 × 3 RK4 stages, 3 end points).
 
 Effects the source named (``sim.effects``, issue 14; all off by default, and then the code paths
 above are untouched): the amplifiers' current lag and a rotor–link compliance per drive
