@@ -43,10 +43,14 @@ drift 2.5e-11 relative over 60 s.
 
 Plain float arithmetic throughout (no numpy per substep): one 1 kHz period at the default step
 is 4 RK4 steps = 16 right-hand-side evaluations. The common case — both joints slipping, no
-event inside the step — runs as one closed-form function (:func:`_free_rk4`, ``_eval``'s free
-branch inlined operation for operation, so it computes the same numbers bit for bit); every
-other case takes the general path with event location (tests/test_lean_units.py holds the two
-against the pre-rewrite plant).
+event inside the step — runs in closed form (:func:`_free_rk4`, ``_eval``'s free branch inlined
+operation for operation, so it computes the same numbers bit for bit); with nothing observing
+the substeps a whole period of such steps runs in :meth:`Plant._advance_plain` (the same
+arithmetic written out once more, the state in locals: no call per substep). Every other case
+takes the general path with event location (tests/test_simcycle_plant.py holds the lean period
+against the general loop bit for bit, tests/test_lean_units.py both against the pre-rewrite
+plant). What a period then costs is that arithmetic: about 600 float operations and 32 sin/cos
+calls (the right-hand side at the start under the new torque, 4 × 3 RK4 stages, 3 end points).
 
 Effects the source named (``sim.effects``, issue 14; all off by default, and then the code paths
 above are untouched): the amplifiers' current lag and a rotor–link compliance per drive
@@ -180,6 +184,8 @@ class Plant:
             self._drive = DriveDynamics.build(effects, (self._r11, self._r12, self._r22), q_rad, qd_rad_s)
             if self._drive is not None and self._drive.compliant:
                 self._r11 = self._r12 = self._r22 = 0.0  # the rotors are their own bodies, behind the springs
+        #: the tachometers turn at the link rates (v1, v2): what :meth:`tach_rates` returns, without a compliance
+        self.tach_on_links = self._drive is None or not self._drive.compliant
         self._fs = (float(static_nm[0]), float(static_nm[1]))
         self._fk = (float(kinetic_nm[0]), float(kinetic_nm[1]))
         self._b1, self._b2 = float(viscous_nms[0]), float(viscous_nms[1])
@@ -192,9 +198,11 @@ class Plant:
         self._st1 = self._st2 = False
         self._d1 = self._d2 = 0.0
         self._c1 = self._c2 = 0.0
-        self._k = (0.0, 0.0, 0.0, 0.0)  # right-hand side at the current state and mode
+        self._kv: tuple | None = (0.0, 0.0, 0.0, 0.0)  # self._k (None: not yet evaluated)
         self._needs_resolve = True
         self.events = 0  # mode events handled so far (diagnostics)
+        self._split_dt = self._split_step = -1.0  # advance(): the last interval's substep split (n, h)
+        self._split = (1, 0.0)
         self.set_model(model)
 
     # --- inputs ------------------------------------------------------------------------------
@@ -257,14 +265,18 @@ class Plant:
         """Integrate over dt_s with the torque held (ZOH), in even substeps <= max_step_s."""
         if dt_s <= 0.0:
             return
-        n = max(1, math.ceil(dt_s / self.max_step_s - 1e-9))
-        h = dt_s / n
+        if dt_s == self._split_dt and self.max_step_s == self._split_step:
+            n, h = self._split  # the same interval as last time (every lockstep period): the same split
+        else:
+            n = max(1, math.ceil(dt_s / self.max_step_s - 1e-9))
+            h = dt_s / n
+            self._split_dt, self._split_step, self._split = dt_s, self.max_step_s, (n, h)
         drive, observers = self._drive, self.observers
         if drive is None:
-            self._prepare()
             if not observers and self._free_closed_form:
                 self._advance_plain(n, h)
                 return
+            self._prepare()
         for _ in range(n):
             if drive is not None:  # the drives' torque over this substep, then the link under it
                 t1, t2 = drive.step(h, self.q1, self.q2, self.v1, self.v2)
@@ -279,32 +291,168 @@ class Plant:
                     ob(h, self.q1, self.q2, r1, r2)
 
     def _advance_plain(self, n: int, h: float) -> None:
-        """``n`` substeps of length h with the torque held and nothing observing: the loop of
-        :meth:`_substep` with the coefficients bound once (the friction terms are re-read after
-        every step that went through the event path, which may change the mode)."""
+        """``n`` substeps of length h with the torque held and nothing observing: ``_prepare()``
+        then ``n`` × :meth:`_substep`, in one function.
+
+        Equal to that general loop bit for bit (tests/test_simcycle_plant.py; against the frozen
+        pre-rewrite plant: tests/test_lean_units.py): the free mode's RK4 step is
+        :func:`_free_rk4`'s arithmetic written out here (operation for operation, so no per-step
+        call or tuple), with the state in locals between steps; a step in which a joint stops, or
+        any step while a joint is stuck, goes through :meth:`_substep_events` from the same state,
+        and the mode's terms are re-read after it. The mode decision that a new torque requires is
+        skipped when both joints slip and keep slipping their way (see below), and a period that
+        ends on a free step leaves q̈ at its end pending (:attr:`_k`): the next period's new
+        torque replaces it, so it is evaluated only when the torque is held or something reads it.
+        """
         a12, r12, bc, g, m11, m22 = self._a12, self._r12, self._bc, self._g, self._m11, self._m22
         tau1, tau2, b1, b2 = self.tau1, self.tau2, self._b1, self._b2
-        step = _free_rk4
-        for _ in range(n):
-            if self._st1 or self._st2:
-                self._substep_events(h)
-                continue
-            k = self._k
+        cos, sin = _cos, _sin
+        q1, q2, v1, v2 = self.q1, self.q2, self.v1, self.v2
+        if self._needs_resolve:
+            self._needs_resolve = False
+            hf1, hf2 = self._has_friction
             d1, d2 = self._d1, self._d2
-            y = step(
-                self.q1, self.q2, self.v1, self.v2, k[0], k[1], h,
-                a12, r12, bc, g, m11, m22, tau1, tau2, b1, b2, self._c1, self._c2,
-            )  # fmt: skip
-            if (d1 != 0.0 and d1 * y[2] < 0.0) or (d2 != 0.0 and d2 * y[3] < 0.0):
-                self._substep_events(h)  # a joint stops inside this step: locate it (recomputes the same step)
-                continue
-            self.q1, self.q2, self.v1, self.v2 = y[0], y[1], y[2], y[3]
-            self._k = (y[4], y[5], 0.0, 0.0)
+            if (
+                v1 != 0.0
+                and v2 != 0.0
+                and not (self._st1 or self._st2)
+                and d1 == ((1.0 if v1 > 0.0 else -1.0) if hf1 else 0.0)
+                and d2 == ((1.0 if v2 > 0.0 else -1.0) if hf2 else 0.0)
+            ):
+                # _resolve_modes' both-moving branch would set the modes they already are (slip
+                # directions d1, d2 and, as every _set_mode leaves them, c_j = fk_j·d_j) and then
+                # take _eval's free branch here: that branch, written out
+                d = q2 - q1
+                m12 = a12 * cos(d) + r12
+                bs = bc * sin(d)
+                r1 = tau1 + bs * v2 * v2 - b1 * v1 - self._c1
+                r2 = tau2 - bs * v1 * v1 - b2 * v2 - self._c2
+                if g != 0.0:
+                    r1 -= g * cos(q1)
+                    r2 -= g * cos(q2)
+                det = m11 * m22 - m12 * m12
+                self._kv = ((m22 * r1 - m12 * r2) / det, (m11 * r2 - m12 * r1) / det, 0.0, 0.0)
+            else:
+                self._resolve_modes()
+        k = self._kv
+        if k is None:  # the torque held since the last period: its pending end-point evaluation
+            k = self._k
+        a1, a2 = k[0], k[1]
+        d1, d2, c1, c2 = self._d1, self._d2, self._c1, self._c2
+        stuck = self._st1 or self._st2
+        grav = g != 0.0
+        m1122 = m11 * m22
+        hh = 0.5 * h
+        h6 = h / 6.0
+        dirty = False  # the locals are ahead of self (q, v, k)
+        for left in range(n - 1, -1, -1):  # left: substeps after this one
+            if not stuck:
+                # --- _free_rk4, written out: stage b, q̈ at y + h/2·k1
+                q1b = q1 + hh * v1
+                q2b = q2 + hh * v2
+                v1b = v1 + hh * a1
+                v2b = v2 + hh * a2
+                d = q2b - q1b
+                m12 = a12 * cos(d) + r12
+                bs = bc * sin(d)
+                r1 = tau1 + bs * v2b * v2b - b1 * v1b - c1
+                r2 = tau2 - bs * v1b * v1b - b2 * v2b - c2
+                if grav:
+                    r1 -= g * cos(q1b)
+                    r2 -= g * cos(q2b)
+                det = m1122 - m12 * m12
+                kb1 = (m22 * r1 - m12 * r2) / det
+                kb2 = (m11 * r2 - m12 * r1) / det
+                # stage c: at y + h/2·k2
+                q1c = q1 + hh * v1b
+                q2c = q2 + hh * v2b
+                v1c = v1 + hh * kb1
+                v2c = v2 + hh * kb2
+                d = q2c - q1c
+                m12 = a12 * cos(d) + r12
+                bs = bc * sin(d)
+                r1 = tau1 + bs * v2c * v2c - b1 * v1c - c1
+                r2 = tau2 - bs * v1c * v1c - b2 * v2c - c2
+                if grav:
+                    r1 -= g * cos(q1c)
+                    r2 -= g * cos(q2c)
+                det = m1122 - m12 * m12
+                kc1 = (m22 * r1 - m12 * r2) / det
+                kc2 = (m11 * r2 - m12 * r1) / det
+                # stage d: at y + h·k3
+                q1d = q1 + h * v1c
+                q2d = q2 + h * v2c
+                v1d = v1 + h * kc1
+                v2d = v2 + h * kc2
+                d = q2d - q1d
+                m12 = a12 * cos(d) + r12
+                bs = bc * sin(d)
+                r1 = tau1 + bs * v2d * v2d - b1 * v1d - c1
+                r2 = tau2 - bs * v1d * v1d - b2 * v2d - c2
+                if grav:
+                    r1 -= g * cos(q1d)
+                    r2 -= g * cos(q2d)
+                det = m1122 - m12 * m12
+                kd1 = (m22 * r1 - m12 * r2) / det
+                kd2 = (m11 * r2 - m12 * r1) / det
+                v1e = v1 + h6 * (a1 + 2.0 * (kb1 + kc1) + kd1)
+                v2e = v2 + h6 * (a2 + 2.0 * (kb2 + kc2) + kd2)
+                if not ((d1 != 0.0 and d1 * v1e < 0.0) or (d2 != 0.0 and d2 * v2e < 0.0)):
+                    q1 = q1 + h6 * (v1 + 2.0 * (v1b + v1c) + v1d)
+                    q2 = q2 + h6 * (v2 + 2.0 * (v2b + v2c) + v2d)
+                    v1, v2 = v1e, v2e
+                    dirty = True
+                    if not left:  # the period's end: q̈ there is left pending (see _k)
+                        break
+                    # the end: q̈ there (the next step's first stage)
+                    d = q2 - q1
+                    m12 = a12 * cos(d) + r12
+                    bs = bc * sin(d)
+                    r1 = tau1 + bs * v2 * v2 - b1 * v1 - c1
+                    r2 = tau2 - bs * v1 * v1 - b2 * v2 - c2
+                    if grav:
+                        r1 -= g * cos(q1)
+                        r2 -= g * cos(q2)
+                    det = m1122 - m12 * m12
+                    a1 = (m22 * r1 - m12 * r2) / det
+                    a2 = (m11 * r2 - m12 * r1) / det
+                    continue
+                # a joint stops inside this step: located by the event path (recomputes the same step)
+            if dirty:
+                self.q1, self.q2, self.v1, self.v2 = q1, q2, v1, v2
+                self._kv = (a1, a2, 0.0, 0.0)
+                dirty = False
+            self._substep_events(h)
+            q1, q2, v1, v2 = self.q1, self.q2, self.v1, self.v2
+            k = self._kv
+            a1, a2 = k[0], k[1]  # type: ignore[index] # the event path leaves it evaluated
+            d1, d2, c1, c2 = self._d1, self._d2, self._c1, self._c2
+            stuck = self._st1 or self._st2
+        if dirty:  # the last substep was a free step
+            self.q1, self.q2, self.v1, self.v2 = q1, q2, v1, v2
+            self._kv = None
 
     def _prepare(self) -> None:
         if self._needs_resolve:
             self._resolve_modes()
             self._needs_resolve = False
+
+    @property
+    def _k(self) -> tuple:
+        """The right-hand side (q̈1, q̈2, F1, F2[, …]) at the current state and mode (after ``_prepare()``).
+
+        Evaluated when first read after a lean period left it pending: ``_advance_plain`` skips
+        its last step's end-point evaluation, which the next period's new torque replaces anyway;
+        read, it is that evaluation (``_eval``'s free branch is the same arithmetic).
+        """
+        k = self._kv
+        if k is None:
+            k = self._kv = self._eval(self.q1, self.q2, self.v1, self.v2)
+        return k
+
+    @_k.setter
+    def _k(self, value: tuple) -> None:
+        self._kv = value
 
     def _eval(self, q1: float, q2: float, v1: float, v2: float) -> tuple[float, float, float, float]:
         """(q̈1, q̈2, F1, F2) under the current mode; F_j is the holding friction of a stuck joint."""

@@ -174,10 +174,12 @@ def profile_stages(
     ctrl = p.controller
     wrap(loop, "cycle", TOTAL)
     wrap(p.driver, "read", "driver.read")
-    wrap(getattr(p.driver, "_sensors", None), "sample", "  sim card: sample")
+    sensors = getattr(p.driver, "_sensors", None)  # a fault-free read samples through sample_clean where it exists
+    wrap(sensors, "sample_clean" if hasattr(sensors, "sample_clean") else "sample", "  sim card: sample")
     wrap(p.driver, "write", "driver.write")
     wrap(getattr(p.driver, "_plant", None), "advance", "  sim plant: advance")
-    wrap(p.driver, "_latch_outputs", "  sim card: D/A latch")
+    if not hasattr(p.driver, "_write_lean"):  # the lean write latches in its own body
+        wrap(p.driver, "_latch_outputs", "  sim card: D/A latch")
     wrap(p.signals, "process", "signals.process")
     wrap(
         ActiveReference,
