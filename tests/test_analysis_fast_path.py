@@ -149,6 +149,58 @@ def test_the_prefetch_is_used_on_an_intact_log(log_path, monkeypatch):
         assert len(taken) == 40 and all(taken)  # every chunk came from the threads
 
 
+def _without_plans(monkeypatch) -> None:
+    """The prefetch threads decompress only; the walk reads every chunk's records itself."""
+    monkeypatch.setattr(reader_mod, "_plan_chunk", lambda *a, **k: None)
+
+
+def test_chunk_plans_made_by_the_threads_replay_exactly_as_the_walks_own(log_path, tmp_path, monkeypatch):
+    damaged = _damaged_copy(log_path, tmp_path / "damaged.mcap")
+    kinds = ({}, {"columns": metrics.FIELDS}, {"columns": metrics.FIELDS, "records": False})
+    planned = [read_log(p, **kw) for p in (log_path, damaged) for kw in kinds]
+    _without_plans(monkeypatch)
+    plain = [read_log(p, **kw) for p in (log_path, damaged) for kw in kinds]
+    for a, b in zip(planned, plain):
+        if isinstance(a.cycles, np.ndarray):
+            _same_log(a, b)
+        else:  # the columns-only read: each column the same
+            assert a.cycles.fields == b.cycles.fields
+            for f in a.cycles.fields:
+                assert a.cycles[f].tobytes() == b.cycles[f].tobytes(), f
+            assert (a.events, a.warnings, a.damage) == (b.events, b.warnings, b.damage)
+        if a.columns is not None:
+            assert {f: c.tobytes() for f, c in a.columns.items()} == {f: c.tobytes() for f, c in b.columns.items()}
+
+
+def test_the_threads_plans_are_used_on_an_intact_log(log_path, monkeypatch):
+    replayed = []
+    orig = reader_mod.FileScan._replay
+
+    def replay(self, data, info, plan):
+        replayed.append(plan.cid)
+        return orig(self, data, info, plan)
+
+    monkeypatch.setattr(reader_mod.FileScan, "_replay", replay)
+    log = read_log(log_path, columns=metrics.FIELDS, records=False)
+    if (reader_mod.os.cpu_count() or 1) >= 2:
+        # every chunk (this log's schema and channel records are outside them, before the first)
+        assert len(replayed) == 40 and set(replayed) == {1}
+    assert len(log.cycles) == 40_000
+
+
+def test_a_plan_made_for_another_cycle_channel_is_not_used(log_path):
+    with open(log_path, "rb") as f:
+        chunk = sorted(make_reader(f).get_summary().chunk_indexes, key=lambda c: c.chunk_start_offset)[3]
+    scan = reader_mod.FileScan(log_path)
+    body = log_path.read_bytes()[chunk.chunk_start_offset + 9 : chunk.chunk_start_offset + chunk.chunk_length]
+    _, data = scan._decode_chunk(body, chunk.chunk_start_offset)
+    mine = reader_mod._plan_chunk(data, 1, ("t_s",), False)
+    other = reader_mod._plan_chunk(data, 7, ("t_s",), False)
+    assert mine is not None and other is not None
+    assert [len(op) for op in mine.ops] == [5] and all(len(op) == 4 for op in other.ops)  # one run / messages
+    assert len(mine.ops[0][2]["t_s"]) == len(other.ops)  # every message of the chunk is a cycle record
+
+
 def test_read_log_columns_are_the_cycle_fields(log_path, tmp_path):
     log = read_log(log_path, columns=metrics.FIELDS)
     assert set(log.columns) == set(metrics.FIELDS)

@@ -20,8 +20,10 @@ CRC-checked by worker threads a few chunks ahead of the walk (:class:`_ChunkPref
 and CRC-32 release the GIL); inside each decompressed chunk, runs of consecutive ``/sepa/cycle``
 messages (all the same length) are recognised with numpy and copied as one strided block into
 one pre-faulted ``CYCLE_DTYPE`` array (no per-message Python work), and, when asked
-(``read_log(columns=...)``), the fields an analysis reads are copied out into contiguous columns
-while the block is in the CPU cache. An hour at 1 kHz (3.6 M records) reads in a few seconds
+(``read_log(columns=...)``), the fields an analysis reads are copied out into contiguous columns.
+The recognising and the copying out are done by the thread that decompressed the chunk, while it
+is in that CPU's cache (:func:`_plan_chunk`); the walk replays the plan in file order with the
+same calls it would make itself (:meth:`FileScan._replay`), so every check stays the walk's. An hour at 1 kHz (3.6 M records) reads in a few seconds
 (bench/analysis_bench.py).
 
 Loop time is the records' own ``t_s`` field, never the MCAP log time (wall-clock Unix ns since
@@ -278,9 +280,10 @@ class _CycleSink:
         the next record added counts as lost to damage."""
         self._gap = True
 
-    def add_rows(self, rows: np.ndarray, rec: np.ndarray | None = None) -> None:
+    def add_rows(self, rows: np.ndarray, rec: np.ndarray | None = None, cols: dict | None = None) -> None:
         """rows: (k, CYCLE_RECORD_SIZE) uint8, possibly strided; rec: the same records as a
-        (strided) CYCLE_DTYPE array (needed with rows=False)."""
+        (strided) CYCLE_DTYPE array (needed with rows=False); cols: the ``fields`` of these
+        records already copied out (contiguous), else they are taken from the records here."""
         k = len(rows)
         self.last_t_s = struct.unpack_from("<d", rows[-1, 12:20].tobytes())[0]
         first = struct.unpack_from("<Q", rows[0, 4:12].tobytes())[0]
@@ -294,9 +297,13 @@ class _CycleSink:
             if self.rows:
                 self._rows[c : c + k] = rows
                 rec = self._rows[c : c + k].reshape(-1).view(CYCLE_DTYPE)
-            assert rec is not None
-            for f, col in self._cols.items():
-                col[c : c + k] = rec[f]
+            if cols is not None:
+                for f, col in self._cols.items():
+                    col[c : c + k] = cols[f]
+            else:
+                assert rec is not None
+                for f, col in self._cols.items():
+                    col[c : c + k] = rec[f]
         self.count += k
 
     def add_bytes(self, data: bytes) -> None:
@@ -947,8 +954,13 @@ class FileScan:
         return chunk, data
 
     def _chunk(self, body: bytes, start: int, total: int, ready: "Future | None" = None) -> None:
-        # ready: the same _decode_chunk of this record, run ahead by a prefetch thread
-        chunk, data = ready.result() if ready is not None else self._decode_chunk(body, start)
+        # ready: the same _decode_chunk of this record, run ahead by a prefetch thread, with the
+        # plan of its records (see _plan_chunk) made there too
+        plan: _ChunkPlan | None = None
+        if ready is not None:
+            chunk, data, plan = ready.result()
+        else:
+            chunk, data = self._decode_chunk(body, start)
         crc = chunk.uncompressed_crc or _crc32(data)
         key = (crc, chunk.uncompressed_size, chunk.message_start_time, chunk.message_end_time)
         if key in self._seen_chunks:
@@ -979,7 +991,10 @@ class FileScan:
                 self._damaged_chunk(start, total, f"holds records that do not parse ({exc})")
                 raise _Handled() from None
         self._seen_chunks.add(key)
-        self._chunk_records(data, info)
+        if plan is not None and plan.cid == self.cycle_channel:
+            self._replay(data, info, plan)
+        else:  # no plan, or one made for another cycle channel than the walk's now
+            self._chunk_records(data, info)
         if info.t_lo is not None and (info.t_lo, info.t_hi) != (info.message_start_time, info.message_end_time):
             # the chunk's time range is outside its CRC: a flip there misleads indexed readers
             self.damage.append(
@@ -1037,33 +1052,46 @@ class FileScan:
 
     def _cycle_run(self, data: bytes, p: int, n: int, info: ChunkInfo) -> int:
         """Length of the run of cycle messages starting at p; its payloads go to the sink."""
-        maxk = (n - p) // _CYCLE_MESSAGE_BYTES
         cid = self.cycle_channel
-        k = 0
-        window = 256
-        while k < maxk:
-            m = min(window, maxk - k)
-            arr = np.frombuffer(data, dtype=CYCLE_MESSAGE_DTYPE, count=m, offset=p + k * _CYCLE_MESSAGE_BYTES)
-            ok = (arr["op"] == Opcode.MESSAGE) & (arr["len"] == _CYCLE_BODY_BYTES) & (arr["ch"] == cid)
-            if ok.all():
-                k += m
-                window *= 4
-                continue
-            k += int(np.argmin(ok))
-            break
+        assert cid is not None
+        k = _run_length(data, p, n, cid)
         run = np.frombuffer(data, dtype=CYCLE_MESSAGE_DTYPE, count=k, offset=p)
         rows = np.frombuffer(data, dtype=np.uint8, count=k * _CYCLE_MESSAGE_BYTES, offset=p)
-        self.cycles.add_rows(
-            rows.reshape(k, _CYCLE_MESSAGE_BYTES)[:, _CYCLE_MESSAGE_BYTES - CYCLE_RECORD_SIZE :], run["payload"]
-        )
-        self.msg_counts[cid] = self.msg_counts.get(cid, 0) + k
         log = run["log"]
-        lo, hi = int(log.min()), int(log.max())
+        self._add_run(
+            info,
+            rows.reshape(k, _CYCLE_MESSAGE_BYTES)[:, _CYCLE_MESSAGE_BYTES - CYCLE_RECORD_SIZE :],
+            run["payload"],
+            None,
+            int(log.min()),
+            int(log.max()),
+        )
+        return k
+
+    def _add_run(self, info: ChunkInfo, rows: np.ndarray, rec: np.ndarray, cols: dict | None, lo: int, hi: int) -> None:
+        """A run of cycle records to the sink (``rows``, ``rec``, ``cols``: see _CycleSink.add_rows)
+        and to the counts; lo, hi: the run's earliest and latest log time, ns."""
+        cid = self.cycle_channel
+        assert cid is not None
+        info.channels.add(cid)
+        self.cycles.add_rows(rows, rec, cols)
+        self.msg_counts[cid] = self.msg_counts.get(cid, 0) + len(rows)
         self.time_min = lo if self.time_min is None else min(self.time_min, lo)
         self.time_max = hi if self.time_max is None else max(self.time_max, hi)
         info.t_lo = lo if info.t_lo is None else min(info.t_lo, lo)
         info.t_hi = hi if info.t_hi is None else max(info.t_hi, hi)
-        return k
+
+    def _replay(self, data: bytes, info: ChunkInfo, plan: "_ChunkPlan") -> None:
+        """What :meth:`_chunk_records` does for this chunk, from the plan a prefetch thread made of
+        it (the runs' detection and column copies already done there, while the chunk was in that
+        CPU's cache): the same calls, in the same order, with the same arguments."""
+        for op in plan.ops:
+            if len(op) == 4:  # a message outside the cycle runs
+                ch, log_t, s, e = op
+                info.channels.add(ch)
+                self._message(ch, log_t, data[s:e], info)
+            else:
+                self._add_run(info, *op)
 
     def _message(self, ch: int, log_t: int, data: bytes, info: ChunkInfo | None) -> None:
         self.msg_counts[ch] = self.msg_counts.get(ch, 0) + 1
@@ -1136,6 +1164,83 @@ def _crc_of(fd: int, length: int) -> int | None:
     return crc
 
 
+def _run_length(data: bytes, p: int, n: int, cid: int) -> int:
+    """How many consecutive /sepa/cycle message records (channel ``cid``, the cycle message's
+    length) start at byte p of a decompressed chunk of n bytes (≥ 1: the one at p is one)."""
+    maxk = (n - p) // _CYCLE_MESSAGE_BYTES
+    k = 0
+    window = 256
+    while k < maxk:
+        m = min(window, maxk - k)
+        arr = np.frombuffer(data, dtype=CYCLE_MESSAGE_DTYPE, count=m, offset=p + k * _CYCLE_MESSAGE_BYTES)
+        ok = (arr["op"] == Opcode.MESSAGE) & (arr["len"] == _CYCLE_BODY_BYTES) & (arr["ch"] == cid)
+        if ok.all():
+            k += m
+            window *= 4
+            continue
+        k += int(np.argmin(ok))
+        break
+    return k
+
+
+class _ChunkPlan:
+    """What :meth:`FileScan._chunk_records` would do with one decompressed chunk, worked out by a
+    prefetch thread for cycle channel ``cid``: ``ops`` in record order, each either a message
+    outside the cycle runs ``(channel, log time, payload start, payload end)`` or a cycle run
+    ``(rows, rec, cols, lo, hi)`` — the arguments of :meth:`FileScan._add_run` (``rows`` the
+    records' bytes, aligned copies when the sink keeps rows; ``cols`` the sink's fields already
+    copied out into contiguous arrays, None when it keeps none)."""
+
+    __slots__ = ("cid", "ops")
+
+    def __init__(self, cid: int | None, ops: list[tuple]):
+        self.cid = cid
+        self.ops = ops
+
+
+def _plan_chunk(data: bytes, cid: int | None, fields: tuple[str, ...], rows: bool) -> _ChunkPlan | None:
+    """The plan of a decompressed chunk's records (see :class:`_ChunkPlan`); None when the chunk
+    holds a schema or channel record (they change what the walk knows, so the walk reads that
+    chunk itself) or anything that does not parse (the walk then meets it and says so)."""
+    try:
+        ops: list[tuple] = []
+        n = len(data)
+        p = 0
+        while p < n:
+            if n - p < 9:
+                return None
+            op, length = _OPLEN.unpack_from(data, p)
+            body = p + 9
+            end = body + length
+            if end > n:
+                return None
+            if op == Opcode.MESSAGE:
+                if length < _MSG_HDR.size:
+                    return None
+                ch, _seq, log_t, _pub = _MSG_HDR.unpack_from(data, body)
+                if ch == cid and length == _CYCLE_BODY_BYTES:
+                    k = _run_length(data, p, n, ch)
+                    run = np.frombuffer(data, dtype=CYCLE_MESSAGE_DTYPE, count=k, offset=p)
+                    raw = np.frombuffer(data, dtype=np.uint8, count=k * _CYCLE_MESSAGE_BYTES, offset=p)
+                    raw = raw.reshape(k, _CYCLE_MESSAGE_BYTES)[:, _CYCLE_MESSAGE_BYTES - CYCLE_RECORD_SIZE :]
+                    rec = run["payload"]
+                    if rows:  # one aligned copy: the walk's copy into the sink is then a memcpy
+                        raw = raw.copy()
+                        rec = raw.reshape(-1).view(CYCLE_DTYPE)
+                    cols = {f: np.ascontiguousarray(rec[f]) for f in fields} if fields else None
+                    log = run["log"]
+                    ops.append((raw, rec, cols, int(log.min()), int(log.max())))
+                    p += k * _CYCLE_MESSAGE_BYTES
+                    continue
+                ops.append((ch, log_t, body + _MSG_HDR.size, end))
+            elif op in (Opcode.SCHEMA, Opcode.CHANNEL):
+                return None
+            p = end
+        return _ChunkPlan(cid, ops)
+    except _RECORD_ERRORS:
+        return None
+
+
 class _ChunkPrefetch:
     """Chunks decompressed (and CRC-checked) by worker threads ahead of the walk.
 
@@ -1174,6 +1279,8 @@ class _ChunkPrefetch:
         if data_end is not None and self.record_crcs is None:
             self._crc = (data_end, self.pool.submit(_crc_of, fd, data_end))
         self._crc_end = data_end
+        ids = [c.id for c in scan._summary_channels.values() if c.topic == CYCLE_TOPIC]
+        self.summary_cid: int | None = ids[0] if len(ids) == 1 else None
 
     @classmethod
     def start(cls, scan: "FileScan", fd: int) -> "_ChunkPrefetch | None":
@@ -1210,13 +1317,21 @@ class _ChunkPrefetch:
             pos += 9 + length
         return chunks, None
 
-    def _job(self, pos: int, length: int):
+    def _job(self, pos: int, length: int, cid: int | None):
         body = os.pread(self.fd, length, pos + 9)
         if len(body) != length:
             raise _Damaged(f"reads {len(body)} of its {length} bytes")
         if self.record_crcs is not None:
             self.record_crcs[pos] = _crc32(body, _crc32(_OPLEN.pack(Opcode.CHUNK, length)))
-        return self.scan._decode_chunk(body, pos)
+        chunk, data = self.scan._decode_chunk(body, pos)
+        sink = self.scan.cycles
+        return chunk, data, _plan_chunk(data, cid, sink.fields, sink.keep and sink.rows)
+
+    def _cid(self) -> int | None:
+        """The cycle channel the next job plans for: the walk's, else the summary's (a guess:
+        a plan for another channel than the walk's when it is replayed is not used)."""
+        cid = self.scan.cycle_channel
+        return cid if cid is not None else self.summary_cid
 
     def take(self, pos: int, length: int) -> "Future | None":
         i = self.at.get(pos)
@@ -1224,7 +1339,7 @@ class _ChunkPrefetch:
             return None
         while self.submitted < min(len(self.chunks), i + self.window):
             p, n = self.chunks[self.submitted]
-            self.futures[p] = self.pool.submit(self._job, p, n)
+            self.futures[p] = self.pool.submit(self._job, p, n, self._cid())
             self.submitted += 1
         return self.futures.pop(pos, None)
 
