@@ -181,9 +181,11 @@ def detect_steps(cycles: np.ndarray) -> list[dict]:
         return []
     q = cycles["q_ref_rad"]
     qd = cycles["qd_ref_rad_s"]
-    jump = np.any(np.abs(q[1:] - q[:-1]) > STEP_MIN_RAD, axis=1)
-    still = np.all(qd[1:] == 0.0, axis=1) & np.all(qd[:-1] == 0.0, axis=1)
-    idx = np.nonzero(jump & still)[0] + 1
+    zero = (qd[:, 0] == 0.0) & (qd[:, 1] == 0.0)
+    # cycles i (≥ 1) with a zero reference speed on both i - 1 and i, and a set-point change
+    # from i - 1 to i larger than STEP_MIN_RAD on either joint (looked at only where still)
+    i = np.flatnonzero(zero[1:] & zero[:-1]) + 1
+    idx = i[(np.abs(q[i, 0] - q[i - 1, 0]) > STEP_MIN_RAD) | (np.abs(q[i, 1] - q[i - 1, 1]) > STEP_MIN_RAD)]
     return [
         {
             "index": int(i),
@@ -278,20 +280,39 @@ def joint_metrics(cycles: np.ndarray, events: list[dict] | None = None) -> list[
     plus the mean error, the time of the largest error, the RMS error rate, and the control effort
     over driving cycles."""
     trk = run_summary.tracked_mask(cycles, events)
-    base = run_summary.error_figures(cycles["error_rad"][trk])
+    every = bool(trk.all())  # the usual hour of tracking: no selection to copy, the same numbers
+    err = cycles["error_rad"]
+    # error_figures reads the errors only through e * e and |e|, the same from a view
+    base = run_summary.error_figures(err if every else err[trk])
     drive = cycles["drive_enable"] != 0
     t = cycles["t_s"]
-    rows = np.flatnonzero(trk)
+    rows = None if every else np.flatnonzero(trk)
+    tau_all = _selector(drive)
     for j, m in enumerate(base):
-        e = cycles["error_rad"][:, j][rows]
-        er = cycles["error_rate_rad_s"][:, j][rows]
-        tau = cycles["tau_ctrl_nm"][:, j][drive]
+        # a reduction is fed what the selection gave before, a contiguous copy (its sum's rounding
+        # may depend on the layout); e * e and |x| make one themselves
+        e = np.ascontiguousarray(err[:, j]) if rows is None else err[:, j][rows]
+        er = cycles["error_rate_rad_s"][:, j]
+        er = er if rows is None else er[rows]
+        tau = tau_all(cycles["tau_ctrl_nm"][:, j])
         m["mean_error_rad"] = float(np.mean(e)) if len(e) else 0.0
-        m["max_error_t_s"] = float(t[rows[int(np.argmax(np.abs(e)))]]) if len(e) else None
+        if len(e):
+            k = int(np.argmax(np.abs(e)))
+            m["max_error_t_s"] = float(t[k if rows is None else rows[k]])
+        else:
+            m["max_error_t_s"] = None
         m["rms_error_rate_rad_s"] = _rms(er)
         m["rms_torque_nm"] = _rms(tau)
         m["max_abs_torque_nm"] = _maxabs(tau)
     return base
+
+
+def _selector(mask: np.ndarray):
+    """x -> x[mask] for the arrays _rms and _maxabs reduce (they read x only through x * x and
+    |x|, which are the same from the unselected view): no copy when the mask is all True."""
+    if bool(mask.all()):
+        return lambda x: x
+    return lambda x: x[mask]
 
 
 def _longest_run_s(flag: np.ndarray, hold: np.ndarray) -> float:
@@ -311,16 +332,19 @@ def output_metrics(cycles: np.ndarray, rate_hz: float, n_outputs: int) -> list[d
     hold = _hold_durations(cycles, rate_hz)
     mask = cycles["saturation_mask"]
     n_drive = int(np.count_nonzero(drive))
+    driving = _selector(drive)
     out = []
     for i in range(n_outputs):
         sat = ((mask >> np.uint64(i)) & np.uint64(1)).astype(bool) & drive
+        tau = driving(cycles["tau_motor_nm"][:, i])
+        cmd = driving(cycles["command_v"][:, i])
         out.append(
             {
                 "channel": MOTOR_NAMES[i],
-                "rms_torque_nm": _rms(cycles["tau_motor_nm"][:, i][drive]),
-                "max_abs_torque_nm": _maxabs(cycles["tau_motor_nm"][:, i][drive]),
-                "rms_command_v": _rms(cycles["command_v"][:, i][drive]),
-                "max_abs_command_v": _maxabs(cycles["command_v"][:, i][drive]),
+                "rms_torque_nm": _rms(tau),
+                "max_abs_torque_nm": _maxabs(tau),
+                "rms_command_v": _rms(cmd),
+                "max_abs_command_v": _maxabs(cmd),
                 "saturated_cycles": int(np.count_nonzero(sat)),
                 "saturated_s": float(np.sum(hold[sat])),
                 "saturated_fraction": float(np.count_nonzero(sat) / n_drive) if n_drive else 0.0,

@@ -1241,6 +1241,33 @@ def _plan_chunk(data: bytes, cid: int | None, fields: tuple[str, ...], rows: boo
         return None
 
 
+#: bytes glibc's malloc keeps at the top of a heap when it grows or trims it (M_TOP_PAD, set once)
+_HEAP_TOP_PAD = 64 << 20
+_heap_pad_set = False
+
+
+def _keep_heap_pages() -> None:
+    """Have glibc's malloc keep :data:`_HEAP_TOP_PAD` bytes at the top of each heap instead of
+    handing freed pages back to the kernel at once (mallopt M_TOP_PAD; process-wide, once).
+
+    The prefetch threads allocate, and the walk frees, a ~1 MiB decompressed chunk at a time: with
+    glibc's default each freed chunk's pages went back and the next one faulted them in again (an
+    hour's read: ~250 000 page faults, ~0.4 s of system CPU). Only how much freed memory stays
+    mapped changes; nothing at all elsewhere than glibc."""
+    global _heap_pad_set
+    if _heap_pad_set:
+        return
+    _heap_pad_set = True
+    try:
+        if not os.confstr("CS_GNU_LIBC_VERSION"):
+            return
+        import ctypes
+
+        ctypes.CDLL(None).mallopt(ctypes.c_int(-2), ctypes.c_int(_HEAP_TOP_PAD))  # -2: M_TOP_PAD
+    except (ValueError, OSError, AttributeError):  # not glibc, or no such call
+        pass
+
+
 class _ChunkPrefetch:
     """Chunks decompressed (and CRC-checked) by worker threads ahead of the walk.
 
@@ -1290,6 +1317,7 @@ class _ChunkPrefetch:
         chunks, data_end = cls._framing(fd, scan.size)
         if len(chunks) < cls.MIN_CHUNKS:
             return None
+        _keep_heap_pages()
         crc_end = None
         if data_end is not None and scan.validate_crcs:
             tail = os.pread(fd, 13, data_end)
