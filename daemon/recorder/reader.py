@@ -23,7 +23,8 @@ one pre-faulted ``CYCLE_DTYPE`` array (no per-message Python work), and, when as
 (``read_log(columns=...)``), the fields an analysis reads are copied out into contiguous columns.
 The recognising and the copying out are done by the thread that decompressed the chunk, while it
 is in that CPU's cache (:func:`_plan_chunk`); the walk replays the plan in file order with the
-same calls it would make itself (:meth:`FileScan._replay`), so every check stays the walk's. An hour at 1 kHz (3.6 M records) reads in a few seconds
+same calls it would make itself (:meth:`FileScan._replay`), so every check stays the walk's.
+An hour at 1 kHz (3.6 M records) reads in a few seconds
 (bench/analysis_bench.py).
 
 Loop time is the records' own ``t_s`` field, never the MCAP log time (wall-clock Unix ns since
