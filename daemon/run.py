@@ -343,9 +343,9 @@ class Runtime:
     def summary(self, result) -> dict:
         """The run summary computed from the log the recorder wrote."""
         from sepa.recorder.reader import read_log  # after the run: the reader (and mcap's) stay off the start-up
-        from sepa.summary import summarize
+        from sepa.summary import SUMMARY_FIELDS, summarize
 
-        log = read_log(result.parts)
+        log = read_log(result.parts, columns=SUMMARY_FIELDS, records=False)  # only what it reads
         self.warnings.extend(log.warnings)
         return summarize(
             log,

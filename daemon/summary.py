@@ -39,6 +39,19 @@ import numpy as np
 from sepa.states import STATE_CODES, STATE_NAMES
 
 SETTLING_BAND = 0.02
+#: the cycle fields the summary reads: ``read_log(..., columns=SUMMARY_FIELDS, records=False)``
+#: is all :func:`summarize` needs (no 396-byte record array built)
+SUMMARY_FIELDS = (
+    "t_s",
+    "ref_t_s",
+    "state",
+    "missed_deadlines",
+    "period_s",
+    "latency_s",
+    "compute_s",
+    "error_rad",
+    "q_raw_rad",
+)
 
 
 def _pct(x: np.ndarray, q: float) -> float:

@@ -254,3 +254,16 @@ def test_loop_figures_are_the_run_summarys(log_path):
     m = metrics.loop_metrics(metrics.columns(cyc))
     for key, value in summary.loop_timing(cyc).items():
         assert m[key] == value, key
+
+
+def test_the_run_summary_from_its_fields_alone_is_the_full_records_summary(log_path):
+    from sepa import summary
+
+    full = read_log(log_path)
+    cols = read_log(log_path, columns=summary.SUMMARY_FIELDS, records=False)
+    steps = metrics.detect_steps(full.cycles)
+    assert steps
+    args = ([str(log_path)], 1000.0, [(s["t_s"], s["target"]) for s in steps], steps[0]["before"], 3)
+    a, b = summary.summarize(full, *args), summary.summarize(cols, *args)
+    assert a["steps"] and a["untracked"] and a["loop"]["late_cycles"]
+    assert json.dumps(a, default=str) == json.dumps(b, default=str)
