@@ -267,3 +267,32 @@ def test_the_run_summary_from_its_fields_alone_is_the_full_records_summary(log_p
     a, b = summary.summarize(full, *args), summary.summarize(cols, *args)
     assert a["steps"] and a["untracked"] and a["loop"]["late_cycles"]
     assert json.dumps(a, default=str) == json.dumps(b, default=str)
+
+
+@pytest.mark.parametrize("p", [0.0, 0.002, 0.5, 0.999, 1.0])
+def test_longest_saturation_is_the_plain_formulas(p):
+    rng = np.random.default_rng(11)
+    for n in (1, 2, 3, 5000):
+        flag = rng.random(n) < p
+        hold = 1e-3 + 1e-4 * rng.random(n)
+        if not flag.any():
+            plain = 0.0
+        else:  # the straightforward way: edges of the padded flag, a running sum with a 0 first
+            d = np.diff(np.r_[False, flag, False].astype(np.int8))
+            csum = np.r_[0.0, np.cumsum(hold)]
+            plain = float(np.max(csum[np.nonzero(d == -1)[0]] - csum[np.nonzero(d == 1)[0]]))
+        assert metrics._longest_run_s(flag, metrics._elapsed(hold)) == plain
+
+
+def test_steps_are_found_as_the_plain_formula_finds_them():
+    rng = np.random.default_rng(12)
+    c = blank_cycles(20_000)
+    c["q_ref_rad"] = np.repeat(rng.random((200, 2)), 100, axis=0)  # a new set point every 100 cycles
+    c["q_ref_rad"][rng.random(20_000) < 0.01, 1] += 1e-13  # changes below STEP_MIN_RAD
+    c["qd_ref_rad_s"][rng.random(20_000) < 0.05] = 0.3  # moving now and then: not a step there
+    q, qd = c["q_ref_rad"], c["qd_ref_rad_s"]
+    jump = np.any(np.abs(q[1:] - q[:-1]) > metrics.STEP_MIN_RAD, axis=1)
+    still = np.all(qd[1:] == 0.0, axis=1) & np.all(qd[:-1] == 0.0, axis=1)
+    plain = np.nonzero(jump & still)[0] + 1
+    found = [s["index"] for s in metrics.detect_steps(c)]
+    assert found == plain.tolist() and 100 < len(found) < 199

@@ -315,15 +315,31 @@ def _selector(mask: np.ndarray):
     return lambda x: x[mask]
 
 
-def _longest_run_s(flag: np.ndarray, hold: np.ndarray) -> float:
-    """Longest time of consecutive True cycles, s."""
+def _longest_run_s(flag: np.ndarray, elapsed) -> float:
+    """Longest time of consecutive True cycles, s. ``elapsed()``: the hold durations' running
+    sums with a 0 before them (:func:`_elapsed`), asked for only when some flag is True."""
     if not flag.any():
         return 0.0
-    f = np.r_[False, flag, False].astype(np.int8)
-    d = np.diff(f)
-    starts, ends = np.nonzero(d == 1)[0], np.nonzero(d == -1)[0]
-    csum = np.r_[0.0, np.cumsum(hold)]
-    return float(np.max(csum[ends] - csum[starts]))
+    # each run [start, end): the flag's changes, with the ends of the array where it is True
+    edges = np.flatnonzero(flag[1:] != flag[:-1]) + 1
+    bounds = np.concatenate(([0] if flag[0] else [], edges, [len(flag)] if flag[-1] else [])).astype(np.intp)
+    csum = elapsed()
+    return float(np.max(csum[bounds[1::2]] - csum[bounds[0::2]]))
+
+
+def _elapsed(hold: np.ndarray):
+    """A function giving ``[0, cumsum(hold)...]`` (n + 1 values), computed once on first call."""
+    memo: list[np.ndarray] = []
+
+    def get() -> np.ndarray:
+        if not memo:
+            csum = np.empty(len(hold) + 1)
+            csum[0] = 0.0
+            np.cumsum(hold, out=csum[1:])
+            memo.append(csum)
+        return memo[0]
+
+    return get
 
 
 def output_metrics(cycles: np.ndarray, rate_hz: float, n_outputs: int) -> list[dict]:
@@ -333,9 +349,10 @@ def output_metrics(cycles: np.ndarray, rate_hz: float, n_outputs: int) -> list[d
     mask = cycles["saturation_mask"]
     n_drive = int(np.count_nonzero(drive))
     driving = _selector(drive)
+    elapsed = _elapsed(hold)
     out = []
     for i in range(n_outputs):
-        sat = ((mask >> np.uint64(i)) & np.uint64(1)).astype(bool) & drive
+        sat = ((mask & np.uint64(1 << i)) != 0) & drive
         tau = driving(cycles["tau_motor_nm"][:, i])
         cmd = driving(cycles["command_v"][:, i])
         out.append(
@@ -348,7 +365,7 @@ def output_metrics(cycles: np.ndarray, rate_hz: float, n_outputs: int) -> list[d
                 "saturated_cycles": int(np.count_nonzero(sat)),
                 "saturated_s": float(np.sum(hold[sat])),
                 "saturated_fraction": float(np.count_nonzero(sat) / n_drive) if n_drive else 0.0,
-                "longest_saturation_s": _longest_run_s(sat, hold),
+                "longest_saturation_s": _longest_run_s(sat, elapsed),
             }
         )
     return out
