@@ -16,6 +16,8 @@ Then it times, best of ``--repeat``:
 * whole processes, as a user runs them: ``sepa analyze LOG --json`` (goal ≤ 3 s for an hour) and
   ``sepa analyze LOG --report FILE.html`` (goal ≤ 5 s; its plotting is sepa.analysis.report's).
 
+The processes get a bytecode cache of their own (PYTHONPYCACHEPREFIX, filled before the measured
+runs), as an installed package has its bytecode, also where PYTHONDONTWRITEBYTECODE=1 is set.
 Timing is measured here, never asserted by tests. The machine's load average and CPU count are
 printed with the figures: wall-clock figures on a shared machine are only as good as its load.
 """
@@ -116,18 +118,42 @@ def _best(fn, repeat: int) -> tuple[float, object]:
     return best, out
 
 
-def whole_process(args: list[str], repeat: int) -> tuple[float, float]:
+#: what fills the bytecode cache before the measured runs: the modules `sepa analyze` imports
+_WARM = (
+    "import sepa.cli, sepa.cli.analyze, sepa.cli._logs, sepa.analysis.metrics, sepa.analysis.loading, "
+    "sepa.recorder.reader, sepa.summary, sepa.analysis.report, sepa.analysis.plots, sepa.config"
+)
+
+
+def _env(pycache: Path) -> dict[str, str]:
+    """The processes' environment: a bytecode cache of their own (PYTHONPYCACHEPREFIX), as an
+    installed package has its bytecode — this environment may set PYTHONDONTWRITEBYTECODE=1, under
+    which every run would compile sepa's modules from source (as bench/startup_bench.py does)."""
+    env = dict(os.environ)
+    env.pop("PYTHONDONTWRITEBYTECODE", None)
+    env["PYTHONPYCACHEPREFIX"] = str(pycache)
+    return env
+
+
+def whole_process(args: list[str], repeat: int, env: dict[str, str] | None = None) -> tuple[float, float]:
     """Best wall time of ``python -m sepa ARGS`` (stdout discarded) and the CPU time (user + system,
     all its threads) of that run, s; raises on failure. The CPU time depends far less on what
-    else the machine runs than the wall time does."""
+    else the machine runs than the wall time does. ``env``: the processes' environment (with a
+    bytecode cache: one more, unmeasured run fills it first)."""
     import resource
 
     best = (float("inf"), 0.0)
+    if env is not None and "PYTHONPYCACHEPREFIX" in env and not Path(env["PYTHONPYCACHEPREFIX"]).exists():
+        subprocess.run([sys.executable, "-c", _WARM], env=env, check=True)
     for _ in range(max(1, repeat)):
         before = resource.getrusage(resource.RUSAGE_CHILDREN)
         t0 = time.perf_counter()
         r = subprocess.run(
-            [sys.executable, "-m", "sepa", *args], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True
+            [sys.executable, "-m", "sepa", *args],
+            stdout=subprocess.DEVNULL,
+            stderr=subprocess.PIPE,
+            text=True,
+            env=env,
         )
         wall = time.perf_counter() - t0
         after = resource.getrusage(resource.RUSAGE_CHILDREN)
@@ -176,11 +202,12 @@ def run(args: argparse.Namespace) -> dict:
         metrics_s, result = _best(lambda lg=loaded: metrics.analyze(lg, progress=False), args.repeat)
         n = len(loaded.cycles)
         del loaded  # the processes below need the memory
-        json_s, json_cpu = whole_process(["analyze", str(path), "--json"], args.repeat)
+        env = _env(tmp / "pycache")
+        json_s, json_cpu = whole_process(["analyze", str(path), "--json"], args.repeat, env)
         report_s = report_cpu = None
         if not args.no_report:
             report_s, report_cpu = whole_process(
-                ["analyze", str(path), "--report", str(tmp / "report.html")], args.repeat
+                ["analyze", str(path), "--report", str(tmp / "report.html")], args.repeat, env
             )
         figures.update(
             {
