@@ -296,3 +296,20 @@ def test_steps_are_found_as_the_plain_formula_finds_them():
     plain = np.nonzero(jump & still)[0] + 1
     found = [s["index"] for s in metrics.detect_steps(c)]
     assert found == plain.tolist() and 100 < len(found) < 199
+
+
+@pytest.mark.parametrize("half", [0, 1, 2, 5, 50])
+def test_the_phase_planes_centred_mean_is_the_plain_formulas(half):
+    from sepa.analysis import plots
+
+    rng = np.random.default_rng(13)
+    for n in (0, 1, 2, 3, 4, 7, 11, 12, 101, 10_001):
+        x = rng.standard_normal(n)
+        if half < 1 or n < 3:
+            plain = np.asarray(x, float)
+        else:  # every window by index arrays, narrower at the ends
+            cs = np.r_[0.0, np.cumsum(x, dtype=float)]
+            i = np.arange(n)
+            lo, hi = np.maximum(i - half, 0), np.minimum(i + half + 1, n)
+            plain = (cs[hi] - cs[lo]) / (hi - lo)
+        assert plots.centred_mean(x, half).tobytes() == plain.tobytes(), n

@@ -570,11 +570,21 @@ def centred_mean(x: np.ndarray, half: int) -> np.ndarray:
     n = len(x)
     if half < 1 or n < 3:
         return np.asarray(x, float)
-    cs = np.r_[0.0, np.cumsum(x, dtype=float)]
-    i = np.arange(n)
-    lo = np.maximum(i - half, 0)
-    hi = np.minimum(i + half + 1, n)
-    return (cs[hi] - cs[lo]) / (hi - lo)
+    cs = np.empty(n + 1)
+    cs[0] = 0.0
+    np.cumsum(x, dtype=float, out=cs[1:])
+    out = np.empty(n)
+    w = 2 * half + 1
+    if n >= w:  # the full windows [i - half, i + half], as slices (no index arrays)
+        np.subtract(cs[w:], cs[: n + 1 - w], out=out[half : n - half])
+        out[half : n - half] /= float(w)
+        ends = np.r_[0:half, n - half : n]
+    else:
+        ends = np.arange(n)
+    lo = np.maximum(ends - half, 0)
+    hi = np.minimum(ends + half + 1, n)
+    out[ends] = (cs[hi] - cs[lo]) / (hi - lo)
+    return out
 
 
 def smooth_zero_phase(
