@@ -190,3 +190,22 @@ def test_the_figures_rendered_by_forked_workers_are_the_same_bytes(logs, monkeyp
     assert list(forked) == [fid for fid, _ in report.RUN_FIGURES]
     assert forked == here
     assert all(png.startswith(b"\x89PNG") for png in here.values())
+
+
+@pytest.mark.parametrize("window", [(None, None), (2.0, 7.5)])
+def test_figures_started_before_the_metrics_are_the_same_bytes(logs, monkeypatch, window):
+    from sepa.analysis import report
+    from sepa.analysis.loading import rate_of
+
+    log = read_log(logs["flipped-and-cut"], columns=metrics.REPORT_FIELDS, records=False)
+    cyc = metrics.window(log.cycles, *window)
+    monkeypatch.setattr(report, "_render_workers", lambda n: 2)
+    renderer = report.FigureRenderer(cyc, log.events, rate_of(log), [4.67, 4.67])
+    assert renderer.pool is not None and set(renderer.futures) == set(report._EARLY)
+    result = metrics.analyze(log, *window, progress=False)  # while the early figures render
+    early = renderer.finish(result)
+    assert renderer.pool is None  # the workers are gone
+    monkeypatch.setattr(report, "_render_workers", lambda n: 1)
+    assert early == report.render_run_figures(cyc, result, [4.67, 4.67])
+    alone = report.FigureRenderer(cyc, log.events, rate_of(log), [4.67, 4.67])  # no workers: all here
+    assert alone.pool is None and alone.finish(result) == early

@@ -127,16 +127,15 @@ def end_state(result: dict) -> str | None:
 def run_figures_one(fig_id: str, cycles: plots.Cycles, result: dict, limits_v: Sequence[float] = ()):
     """One figure of :data:`RUN_FIGURES` for the analysed window."""
     cycles = plots.columns(cycles)
-    ev = result["events"]
-    n_out = len(result["outputs"])
-    spans = result.get("untracked")
+    # each figure reads only its own keys of the result (the phase planes', _EARLY_KEYS, are
+    # known before the metrics are computed: see FigureRenderer)
     makers: dict[str, Callable[[], object]] = {
-        "tracking": lambda: plots.figure_tracking(cycles, ev, result["steps"], spans),
-        "errors": lambda: plots.figure_errors(cycles, ev, result["joints"], spans),
-        "commands": lambda: plots.figure_commands(cycles, ev, n_out, limits_v),
-        "phase-planes": lambda: plots.figure_phase_planes(cycles, spans, result["rate_hz"]),
+        "tracking": lambda: plots.figure_tracking(cycles, result["events"], result["steps"], result.get("untracked")),
+        "errors": lambda: plots.figure_errors(cycles, result["events"], result["joints"], result.get("untracked")),
+        "commands": lambda: plots.figure_commands(cycles, result["events"], len(result["outputs"]), limits_v),
+        "phase-planes": lambda: plots.figure_phase_planes(cycles, result.get("untracked"), result["rate_hz"]),
         "timing": lambda: plots.figure_timing(cycles, result["rate_hz"], result["loop"]),
-        "events": lambda: plots.figure_events(cycles, ev, end_state(result)),
+        "events": lambda: plots.figure_events(cycles, result["events"], end_state(result)),
     }
     return makers[fig_id]()
 
@@ -202,6 +201,83 @@ def render_run_figures(cycles: plots.Cycles, result: dict, limits_v: Sequence[fl
         finally:
             _SHARED = None
     return {fid: _render(fid, cols, result, limits_v) for fid in ids}
+
+
+#: figures that need of the metrics only :data:`_EARLY_KEYS`, computed from the cycles and the
+#: events: rendered while the metrics are computed (FigureRenderer), the heaviest of them first
+_EARLY = ("phase-planes",)
+_EARLY_KEYS = ("untracked", "rate_hz")
+
+
+def _render_early(fig_id: str) -> bytes:
+    """A figure of :data:`_EARLY` in a forked worker: its keys of the result computed here, as
+    metrics.analyze computes them (run_summary.untracked_spans of the window's cycles and events)."""
+    from sepa import summary as run_summary
+
+    assert _SHARED is not None
+    cols, partial, limits_v = _SHARED
+    result = dict(partial, untracked=run_summary.untracked_spans(cols, partial["events"]))
+    return _render(fig_id, cols, result, limits_v)
+
+
+def _render_with(fig_id: str, result: dict) -> bytes:
+    assert _SHARED is not None
+    return _render(fig_id, _SHARED[0], result, _SHARED[2])
+
+
+class FigureRenderer:
+    """The report's figures rendered by forked workers, the :data:`_EARLY` ones started at once —
+    before the metrics are computed, so they render while the metrics run — the rest handed the
+    metrics when :meth:`finish` gets them. Each figure the same bytes as from
+    :func:`render_run_figures`. Create it while this is the process's only thread (the workers are
+    forked then); without workers everything is rendered in :meth:`finish`, here.
+
+    ``cycles``: the analysed window's; ``events``: the log's; ``rate_hz``: the result's rate."""
+
+    def __init__(self, cycles: plots.Cycles, events: list[dict], rate_hz: float, limits_v: Sequence[float] = ()):
+        global _SHARED
+        self.cols = plots.columns(cycles)
+        self.limits_v = tuple(limits_v)
+        self.pool = None
+        self.futures: dict = {}
+        workers = _render_workers(len(RUN_FIGURES))
+        if workers < 2:
+            return
+        import multiprocessing
+        from concurrent.futures import ProcessPoolExecutor
+
+        _SHARED = (self.cols, {"events": events, "rate_hz": float(rate_hz)}, self.limits_v)
+        try:
+            self.pool = ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("fork"))
+            for fid in _EARLY:  # the first submit forks every worker (they inherit _SHARED)
+                self.futures[fid] = self.pool.submit(_render_early, fid)
+        except OSError:
+            self.close()
+        finally:
+            _SHARED = None
+
+    def finish(self, result: dict) -> dict[str, bytes]:
+        """The PNG bytes of every figure of :data:`RUN_FIGURES`, by id, for ``result``."""
+        from concurrent.futures.process import BrokenProcessPool
+
+        ids = [fid for fid, _ in RUN_FIGURES]
+        if self.pool is not None:
+            try:
+                order = sorted(ids, key=lambda f: _FIGURE_COST.index(f) if f in _FIGURE_COST else len(_FIGURE_COST))
+                for fid in order:
+                    if fid not in self.futures:
+                        self.futures[fid] = self.pool.submit(_render_with, fid, result)
+                return {fid: self.futures[fid].result() for fid in ids}
+            except (BrokenProcessPool, OSError):  # a worker killed: rendered here instead
+                pass
+            finally:
+                self.close()
+        return {fid: _render(fid, self.cols, result, self.limits_v) for fid in ids}
+
+    def close(self) -> None:
+        if self.pool is not None:
+            self.pool.shutdown(wait=True, cancel_futures=True)
+            self.pool = None
 
 
 def run_figures(cycles: np.ndarray, result: dict, limits_v: Sequence[float] = ()) -> dict[str, object]:
@@ -370,9 +446,16 @@ def run_title(result: dict) -> str:
     return f"sepa run report: {name}" + (f" — {ctrl}" if ctrl else "")
 
 
-def run_report(path: Path | str, cycles: np.ndarray, result: dict, limits_v: Sequence[float] = ()) -> Path:
+def run_report(
+    path: Path | str,
+    cycles: np.ndarray,
+    result: dict,
+    limits_v: Sequence[float] = (),
+    renderer: FigureRenderer | None = None,
+) -> Path:
     """Write the HTML report of one analysed run (``result`` from metrics.analyze, ``cycles`` the
-    same window). Returns the path."""
+    same window). ``renderer``: the figures' FigureRenderer, started before the metrics (made
+    for the same cycles and limits); else they are rendered now. Returns the path."""
     path = Path(path)
     w = result["window"]
     title = run_title(result)
@@ -387,7 +470,7 @@ def run_report(path: Path | str, cycles: np.ndarray, result: dict, limits_v: Seq
     ]
     body += _metrics_sections(result)
     body.append("<h2>Figures</h2>")
-    pngs = render_run_figures(cycles, result, limits_v)
+    pngs = renderer.finish(result) if renderer is not None else render_run_figures(cycles, result, limits_v)
     for fid, caption in RUN_FIGURES:
         body.append(png_html(fid, caption, pngs[fid]))
     body += events_section(result["events"])

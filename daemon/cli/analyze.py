@@ -70,7 +70,20 @@ def cmd_analyze(args) -> int:
             config = log_config(log)
         except Exception:  # noqa: BLE001 - analysed without it
             config = None
-    result = metrics.analyze(log, args.t_from, args.t_to, config=config)
+    renderer = None
+    if rep is not None:  # the report's figures that need no metrics render while they are computed
+        from sepa.analysis import report
+        from sepa.analysis.loading import rate_of
+
+        cyc = metrics.window(log.cycles, args.t_from, args.t_to)
+        limits = [ch.limit_v for ch in config.output.channels] if config is not None else []
+        renderer = report.FigureRenderer(cyc, log.events, rate_of(log), limits)
+    try:
+        result = metrics.analyze(log, args.t_from, args.t_to, config=config)
+    except BaseException:
+        if renderer is not None:
+            renderer.close()
+        raise
     if rep is None and png is None:
         print(to_json(result) if args.json else metrics.format_text(result))
         return 0
@@ -79,7 +92,7 @@ def cmd_analyze(args) -> int:
     if rep is not None:
         from sepa.analysis import report
 
-        report.run_report(rep, cyc, result, limits)
+        report.run_report(rep, cyc, result, limits, renderer=renderer)
         print(f"report: {rep}", file=sys.stderr)
     if png is not None:
         from sepa.analysis import plots, report
