@@ -602,11 +602,11 @@ def analyze(
 
     facts = _RunFacts.of(log, config)
     rate = rate_of(log)
-    with Progress("metrics", total=6, active=progress) as bar, ThreadPoolExecutor(1, "sepa-metrics") as pool:
+    with Progress("metrics", total=6, active=progress) as bar, ThreadPoolExecutor(2, "sepa-metrics") as pool:
         whole = t_from is None and t_to is None
         cyc = window(log_columns(log), t_from, t_to)
         # the tracking errors and the loop timing (numpy reductions, percentiles, histograms: work
-        # that releases the GIL) computed by a thread while the step responses, the control effort
+        # that releases the GIL) computed by two threads while the step responses, the control effort
         # and the rest are computed here; the same numbers either way, in the same key order
         joints = pool.submit(joint_metrics, cyc, log.events)
         loop = pool.submit(loop_metrics, cyc)
