@@ -149,6 +149,58 @@ def test_the_prefetch_is_used_on_an_intact_log(log_path, monkeypatch):
         assert len(taken) == 40 and all(taken)  # every chunk came from the threads
 
 
+def _without_plans(monkeypatch) -> None:
+    """The prefetch threads decompress only; the walk reads every chunk's records itself."""
+    monkeypatch.setattr(reader_mod, "_plan_chunk", lambda *a, **k: None)
+
+
+def test_chunk_plans_made_by_the_threads_replay_exactly_as_the_walks_own(log_path, tmp_path, monkeypatch):
+    damaged = _damaged_copy(log_path, tmp_path / "damaged.mcap")
+    kinds = ({}, {"columns": metrics.FIELDS}, {"columns": metrics.FIELDS, "records": False})
+    planned = [read_log(p, **kw) for p in (log_path, damaged) for kw in kinds]
+    _without_plans(monkeypatch)
+    plain = [read_log(p, **kw) for p in (log_path, damaged) for kw in kinds]
+    for a, b in zip(planned, plain):
+        if isinstance(a.cycles, np.ndarray):
+            _same_log(a, b)
+        else:  # the columns-only read: each column the same
+            assert a.cycles.fields == b.cycles.fields
+            for f in a.cycles.fields:
+                assert a.cycles[f].tobytes() == b.cycles[f].tobytes(), f
+            assert (a.events, a.warnings, a.damage) == (b.events, b.warnings, b.damage)
+        if a.columns is not None:
+            assert {f: c.tobytes() for f, c in a.columns.items()} == {f: c.tobytes() for f, c in b.columns.items()}
+
+
+def test_the_threads_plans_are_used_on_an_intact_log(log_path, monkeypatch):
+    replayed = []
+    orig = reader_mod.FileScan._replay
+
+    def replay(self, data, info, plan):
+        replayed.append(plan.cid)
+        return orig(self, data, info, plan)
+
+    monkeypatch.setattr(reader_mod.FileScan, "_replay", replay)
+    log = read_log(log_path, columns=metrics.FIELDS, records=False)
+    if (reader_mod.os.cpu_count() or 1) >= 2:
+        # every chunk (this log's schema and channel records are outside them, before the first)
+        assert len(replayed) == 40 and set(replayed) == {1}
+    assert len(log.cycles) == 40_000
+
+
+def test_a_plan_made_for_another_cycle_channel_is_not_used(log_path):
+    with open(log_path, "rb") as f:
+        chunk = sorted(make_reader(f).get_summary().chunk_indexes, key=lambda c: c.chunk_start_offset)[3]
+    scan = reader_mod.FileScan(log_path)
+    body = log_path.read_bytes()[chunk.chunk_start_offset + 9 : chunk.chunk_start_offset + chunk.chunk_length]
+    _, data = scan._decode_chunk(body, chunk.chunk_start_offset)
+    mine = reader_mod._plan_chunk(data, 1, ("t_s",), False)
+    other = reader_mod._plan_chunk(data, 7, ("t_s",), False)
+    assert mine is not None and other is not None
+    assert [len(op) for op in mine.ops] == [5] and all(len(op) == 4 for op in other.ops)  # one run / messages
+    assert len(mine.ops[0][2]["t_s"]) == len(other.ops)  # every message of the chunk is a cycle record
+
+
 def test_read_log_columns_are_the_cycle_fields(log_path, tmp_path):
     log = read_log(log_path, columns=metrics.FIELDS)
     assert set(log.columns) == set(metrics.FIELDS)
@@ -202,3 +254,62 @@ def test_loop_figures_are_the_run_summarys(log_path):
     m = metrics.loop_metrics(metrics.columns(cyc))
     for key, value in summary.loop_timing(cyc).items():
         assert m[key] == value, key
+
+
+def test_the_run_summary_from_its_fields_alone_is_the_full_records_summary(log_path):
+    from sepa import summary
+
+    full = read_log(log_path)
+    cols = read_log(log_path, columns=summary.SUMMARY_FIELDS, records=False)
+    steps = metrics.detect_steps(full.cycles)
+    assert steps
+    args = ([str(log_path)], 1000.0, [(s["t_s"], s["target"]) for s in steps], steps[0]["before"], 3)
+    a, b = summary.summarize(full, *args), summary.summarize(cols, *args)
+    assert a["steps"] and a["untracked"] and a["loop"]["late_cycles"]
+    assert json.dumps(a, default=str) == json.dumps(b, default=str)
+
+
+@pytest.mark.parametrize("p", [0.0, 0.002, 0.5, 0.999, 1.0])
+def test_longest_saturation_is_the_plain_formulas(p):
+    rng = np.random.default_rng(11)
+    for n in (1, 2, 3, 5000):
+        flag = rng.random(n) < p
+        hold = 1e-3 + 1e-4 * rng.random(n)
+        if not flag.any():
+            plain = 0.0
+        else:  # the straightforward way: edges of the padded flag, a running sum with a 0 first
+            d = np.diff(np.r_[False, flag, False].astype(np.int8))
+            csum = np.r_[0.0, np.cumsum(hold)]
+            plain = float(np.max(csum[np.nonzero(d == -1)[0]] - csum[np.nonzero(d == 1)[0]]))
+        assert metrics._longest_run_s(flag, metrics._elapsed(hold)) == plain
+
+
+def test_steps_are_found_as_the_plain_formula_finds_them():
+    rng = np.random.default_rng(12)
+    c = blank_cycles(20_000)
+    c["q_ref_rad"] = np.repeat(rng.random((200, 2)), 100, axis=0)  # a new set point every 100 cycles
+    c["q_ref_rad"][rng.random(20_000) < 0.01, 1] += 1e-13  # changes below STEP_MIN_RAD
+    c["qd_ref_rad_s"][rng.random(20_000) < 0.05] = 0.3  # moving now and then: not a step there
+    q, qd = c["q_ref_rad"], c["qd_ref_rad_s"]
+    jump = np.any(np.abs(q[1:] - q[:-1]) > metrics.STEP_MIN_RAD, axis=1)
+    still = np.all(qd[1:] == 0.0, axis=1) & np.all(qd[:-1] == 0.0, axis=1)
+    plain = np.nonzero(jump & still)[0] + 1
+    found = [s["index"] for s in metrics.detect_steps(c)]
+    assert found == plain.tolist() and 100 < len(found) < 199
+
+
+@pytest.mark.parametrize("half", [0, 1, 2, 5, 50])
+def test_the_phase_planes_centred_mean_is_the_plain_formulas(half):
+    from sepa.analysis import plots
+
+    rng = np.random.default_rng(13)
+    for n in (0, 1, 2, 3, 4, 7, 11, 12, 101, 10_001):
+        x = rng.standard_normal(n)
+        if half < 1 or n < 3:
+            plain = np.asarray(x, float)
+        else:  # every window by index arrays, narrower at the ends
+            cs = np.r_[0.0, np.cumsum(x, dtype=float)]
+            i = np.arange(n)
+            lo, hi = np.maximum(i - half, 0), np.minimum(i + half + 1, n)
+            plain = (cs[hi] - cs[lo]) / (hi - lo)
+        assert plots.centred_mean(x, half).tobytes() == plain.tobytes(), n

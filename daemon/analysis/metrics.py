@@ -181,9 +181,11 @@ def detect_steps(cycles: np.ndarray) -> list[dict]:
         return []
     q = cycles["q_ref_rad"]
     qd = cycles["qd_ref_rad_s"]
-    jump = np.any(np.abs(q[1:] - q[:-1]) > STEP_MIN_RAD, axis=1)
-    still = np.all(qd[1:] == 0.0, axis=1) & np.all(qd[:-1] == 0.0, axis=1)
-    idx = np.nonzero(jump & still)[0] + 1
+    zero = (qd[:, 0] == 0.0) & (qd[:, 1] == 0.0)
+    # cycles i (≥ 1) with a zero reference speed on both i - 1 and i, and a set-point change
+    # from i - 1 to i larger than STEP_MIN_RAD on either joint (looked at only where still)
+    i = np.flatnonzero(zero[1:] & zero[:-1]) + 1
+    idx = i[(np.abs(q[i, 0] - q[i - 1, 0]) > STEP_MIN_RAD) | (np.abs(q[i, 1] - q[i - 1, 1]) > STEP_MIN_RAD)]
     return [
         {
             "index": int(i),
@@ -278,31 +280,66 @@ def joint_metrics(cycles: np.ndarray, events: list[dict] | None = None) -> list[
     plus the mean error, the time of the largest error, the RMS error rate, and the control effort
     over driving cycles."""
     trk = run_summary.tracked_mask(cycles, events)
-    base = run_summary.error_figures(cycles["error_rad"][trk])
+    every = bool(trk.all())  # the usual hour of tracking: no selection to copy, the same numbers
+    err = cycles["error_rad"]
+    # error_figures reads the errors only through e * e and |e|, the same from a view
+    base = run_summary.error_figures(err if every else err[trk])
     drive = cycles["drive_enable"] != 0
     t = cycles["t_s"]
-    rows = np.flatnonzero(trk)
+    rows = None if every else np.flatnonzero(trk)
+    tau_all = _selector(drive)
     for j, m in enumerate(base):
-        e = cycles["error_rad"][:, j][rows]
-        er = cycles["error_rate_rad_s"][:, j][rows]
-        tau = cycles["tau_ctrl_nm"][:, j][drive]
+        # a reduction is fed what the selection gave before, a contiguous copy (its sum's rounding
+        # may depend on the layout); e * e and |x| make one themselves
+        e = np.ascontiguousarray(err[:, j]) if rows is None else err[:, j][rows]
+        er = cycles["error_rate_rad_s"][:, j]
+        er = er if rows is None else er[rows]
+        tau = tau_all(cycles["tau_ctrl_nm"][:, j])
         m["mean_error_rad"] = float(np.mean(e)) if len(e) else 0.0
-        m["max_error_t_s"] = float(t[rows[int(np.argmax(np.abs(e)))]]) if len(e) else None
+        if len(e):
+            k = int(np.argmax(np.abs(e)))
+            m["max_error_t_s"] = float(t[k if rows is None else rows[k]])
+        else:
+            m["max_error_t_s"] = None
         m["rms_error_rate_rad_s"] = _rms(er)
         m["rms_torque_nm"] = _rms(tau)
         m["max_abs_torque_nm"] = _maxabs(tau)
     return base
 
 
-def _longest_run_s(flag: np.ndarray, hold: np.ndarray) -> float:
-    """Longest time of consecutive True cycles, s."""
+def _selector(mask: np.ndarray):
+    """x -> x[mask] for the arrays _rms and _maxabs reduce (they read x only through x * x and
+    |x|, which are the same from the unselected view): no copy when the mask is all True."""
+    if bool(mask.all()):
+        return lambda x: x
+    return lambda x: x[mask]
+
+
+def _longest_run_s(flag: np.ndarray, elapsed) -> float:
+    """Longest time of consecutive True cycles, s. ``elapsed()``: the hold durations' running
+    sums with a 0 before them (:func:`_elapsed`), asked for only when some flag is True."""
     if not flag.any():
         return 0.0
-    f = np.r_[False, flag, False].astype(np.int8)
-    d = np.diff(f)
-    starts, ends = np.nonzero(d == 1)[0], np.nonzero(d == -1)[0]
-    csum = np.r_[0.0, np.cumsum(hold)]
-    return float(np.max(csum[ends] - csum[starts]))
+    # each run [start, end): the flag's changes, with the ends of the array where it is True
+    edges = np.flatnonzero(flag[1:] != flag[:-1]) + 1
+    bounds = np.concatenate(([0] if flag[0] else [], edges, [len(flag)] if flag[-1] else [])).astype(np.intp)
+    csum = elapsed()
+    return float(np.max(csum[bounds[1::2]] - csum[bounds[0::2]]))
+
+
+def _elapsed(hold: np.ndarray):
+    """A function giving ``[0, cumsum(hold)...]`` (n + 1 values), computed once on first call."""
+    memo: list[np.ndarray] = []
+
+    def get() -> np.ndarray:
+        if not memo:
+            csum = np.empty(len(hold) + 1)
+            csum[0] = 0.0
+            np.cumsum(hold, out=csum[1:])
+            memo.append(csum)
+        return memo[0]
+
+    return get
 
 
 def output_metrics(cycles: np.ndarray, rate_hz: float, n_outputs: int) -> list[dict]:
@@ -311,20 +348,24 @@ def output_metrics(cycles: np.ndarray, rate_hz: float, n_outputs: int) -> list[d
     hold = _hold_durations(cycles, rate_hz)
     mask = cycles["saturation_mask"]
     n_drive = int(np.count_nonzero(drive))
+    driving = _selector(drive)
+    elapsed = _elapsed(hold)
     out = []
     for i in range(n_outputs):
-        sat = ((mask >> np.uint64(i)) & np.uint64(1)).astype(bool) & drive
+        sat = ((mask & np.uint64(1 << i)) != 0) & drive
+        tau = driving(cycles["tau_motor_nm"][:, i])
+        cmd = driving(cycles["command_v"][:, i])
         out.append(
             {
                 "channel": MOTOR_NAMES[i],
-                "rms_torque_nm": _rms(cycles["tau_motor_nm"][:, i][drive]),
-                "max_abs_torque_nm": _maxabs(cycles["tau_motor_nm"][:, i][drive]),
-                "rms_command_v": _rms(cycles["command_v"][:, i][drive]),
-                "max_abs_command_v": _maxabs(cycles["command_v"][:, i][drive]),
+                "rms_torque_nm": _rms(tau),
+                "max_abs_torque_nm": _maxabs(tau),
+                "rms_command_v": _rms(cmd),
+                "max_abs_command_v": _maxabs(cmd),
                 "saturated_cycles": int(np.count_nonzero(sat)),
                 "saturated_s": float(np.sum(hold[sat])),
                 "saturated_fraction": float(np.count_nonzero(sat) / n_drive) if n_drive else 0.0,
-                "longest_saturation_s": _longest_run_s(sat, hold),
+                "longest_saturation_s": _longest_run_s(sat, elapsed),
             }
         )
     return out
@@ -561,11 +602,11 @@ def analyze(
 
     facts = _RunFacts.of(log, config)
     rate = rate_of(log)
-    with Progress("metrics", total=6, active=progress) as bar, ThreadPoolExecutor(1, "sepa-metrics") as pool:
+    with Progress("metrics", total=6, active=progress) as bar, ThreadPoolExecutor(2, "sepa-metrics") as pool:
         whole = t_from is None and t_to is None
         cyc = window(log_columns(log), t_from, t_to)
         # the tracking errors and the loop timing (numpy reductions, percentiles, histograms: work
-        # that releases the GIL) computed by a thread while the step responses, the control effort
+        # that releases the GIL) computed by two threads while the step responses, the control effort
         # and the rest are computed here; the same numbers either way, in the same key order
         joints = pool.submit(joint_metrics, cyc, log.events)
         loop = pool.submit(loop_metrics, cyc)
