@@ -1056,17 +1056,9 @@ class FileScan:
         cid = self.cycle_channel
         assert cid is not None
         k = _run_length(data, p, n, cid)
-        run = np.frombuffer(data, dtype=CYCLE_MESSAGE_DTYPE, count=k, offset=p)
-        rows = np.frombuffer(data, dtype=np.uint8, count=k * _CYCLE_MESSAGE_BYTES, offset=p)
+        run, rows = _run_views(data, p, k)
         log = run["log"]
-        self._add_run(
-            info,
-            rows.reshape(k, _CYCLE_MESSAGE_BYTES)[:, _CYCLE_MESSAGE_BYTES - CYCLE_RECORD_SIZE :],
-            run["payload"],
-            None,
-            int(log.min()),
-            int(log.max()),
-        )
+        self._add_run(info, rows, run["payload"], None, int(log.min()), int(log.max()))
         return k
 
     def _add_run(self, info: ChunkInfo, rows: np.ndarray, rec: np.ndarray, cols: dict | None, lo: int, hi: int) -> None:
@@ -1148,21 +1140,14 @@ def _crc_range(fd: int, start: int, end: int, crc: int) -> int | None:
         block = os.pread(fd, min(end - pos, 1 << 22), pos)
         if not block:
             return None
-        crc = _crc32(block, crc)
+        crc = _crc32(block, crc)  # releases the GIL
         pos += len(block)
     return crc
 
 
 def _crc_of(fd: int, length: int) -> int | None:
     """CRC-32 of the first ``length`` bytes of the file (None: the file is shorter)."""
-    crc, pos = 0, 0
-    while pos < length:
-        block = os.pread(fd, min(length - pos, 1 << 22), pos)
-        if not block:
-            return None
-        crc = _crc32(block, crc)  # releases the GIL
-        pos += len(block)
-    return crc
+    return _crc_range(fd, 0, length, 0)
 
 
 def _run_length(data: bytes, p: int, n: int, cid: int) -> int:
@@ -1182,6 +1167,14 @@ def _run_length(data: bytes, p: int, n: int, cid: int) -> int:
         k += int(np.argmin(ok))
         break
     return k
+
+
+def _run_views(data: bytes, p: int, k: int) -> tuple[np.ndarray, np.ndarray]:
+    """The run of k cycle message records at byte p of a decompressed chunk, without copying: as
+    CYCLE_MESSAGE_DTYPE records, and as their payloads' bytes ((k, CYCLE_RECORD_SIZE) uint8, strided)."""
+    run = np.frombuffer(data, dtype=CYCLE_MESSAGE_DTYPE, count=k, offset=p)
+    raw = np.frombuffer(data, dtype=np.uint8, count=k * _CYCLE_MESSAGE_BYTES, offset=p)
+    return run, raw.reshape(k, _CYCLE_MESSAGE_BYTES)[:, _CYCLE_MESSAGE_BYTES - CYCLE_RECORD_SIZE :]
 
 
 class _ChunkPlan:
@@ -1221,9 +1214,7 @@ def _plan_chunk(data: bytes, cid: int | None, fields: tuple[str, ...], rows: boo
                 ch, _seq, log_t, _pub = _MSG_HDR.unpack_from(data, body)
                 if ch == cid and length == _CYCLE_BODY_BYTES:
                     k = _run_length(data, p, n, ch)
-                    run = np.frombuffer(data, dtype=CYCLE_MESSAGE_DTYPE, count=k, offset=p)
-                    raw = np.frombuffer(data, dtype=np.uint8, count=k * _CYCLE_MESSAGE_BYTES, offset=p)
-                    raw = raw.reshape(k, _CYCLE_MESSAGE_BYTES)[:, _CYCLE_MESSAGE_BYTES - CYCLE_RECORD_SIZE :]
+                    run, raw = _run_views(data, p, k)
                     rec = run["payload"]
                     if rows:  # one aligned copy: the walk's copy into the sink is then a memcpy
                         raw = raw.copy()
