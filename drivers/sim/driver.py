@@ -329,10 +329,7 @@ class SimDriver(DaqDriver):
         self._motor_out = out
         self.stats.cycles += 1
         self._tp = tp + dt
-        payload = self.params.payload_kg
-        if payload != self._payload_kg:  # a payload fault was cleared
-            self._payload_kg = payload
-            self._plant.set_model(self._base_model.with_tip_payload(payload))
+        self._set_payload(self.params.payload_kg)  # a payload fault may have been cleared
         self._dist = (0.0, 0.0)
         plant = self._plant
         plant.set_torque(g1 + 0.0, g2 + 0.0, (g1, g2))
@@ -486,21 +483,21 @@ class SimDriver(DaqDriver):
         return g1, g2
 
     def _apply_plant_inputs(self, t: float) -> None:
-        faults = self._faults
         if self._fault_list:
-            payload = faults.payload_kg(t, self.params.payload_kg)
-            if payload != self._payload_kg:
-                self._payload_kg = payload
-                self._plant.set_model(self._base_model.with_tip_payload(payload))
+            faults = self._faults
+            self._set_payload(faults.payload_kg(t, self.params.payload_kg))
             self._dist = dist = faults.disturbance_nm(t)
         else:
-            payload = self.params.payload_kg
-            if payload != self._payload_kg:
-                self._payload_kg = payload
-                self._plant.set_model(self._base_model.with_tip_payload(payload))
+            self._set_payload(self.params.payload_kg)
             self._dist = dist = (0.0, 0.0)
         g1, g2 = self._generalized()
         self._plant.set_torque(g1 + dist[0], g2 + dist[1], motor_nm=(g1, g2))
+
+    def _set_payload(self, payload_kg: float) -> None:
+        """The plant's model with this tip payload (kg), rebuilt only when it changes."""
+        if payload_kg != self._payload_kg:
+            self._payload_kg = payload_kg
+            self._plant.set_model(self._base_model.with_tip_payload(payload_kg))
 
     def _integrate(self, dt: float) -> None:
         if not self._watchdog_expired:
