@@ -545,7 +545,7 @@ class ControlLoop:
     ) -> None:
         """Reference continuity and following error while the drives are on.
 
-        ``qr``, ``qdr``: this cycle's reference angles (rad) and speeds (rad/s); ``q``: the measured
+        ``qr1, qr2``, ``qdr1, qdr2``: this cycle's reference angles (rad) and speeds (rad/s); ``q``: the measured
         angles (rad), None without a sample. A continuous reference may move at most what the speed
         limit allows in one period (plus the following-error band: a new motion starts at the
         measured arm, not at the old reference); a set-point reference jumps by design, and the

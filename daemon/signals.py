@@ -272,25 +272,6 @@ class SignalParams(BaseModel):
         return self
 
 
-def _median3_timed(a: float, ta: float, b: float, tb: float, c: float, tc: float) -> tuple[float, float]:
-    """The median of three samples and the timestamp of the sample it is (the middle one on ties)."""
-    if (a <= b <= c) or (c <= b <= a):
-        return b, tb
-    if (b <= a <= c) or (c <= a <= b):
-        return a, ta
-    return c, tc
-
-
-def _median3(a: float, b: float, c: float) -> float:
-    """Median of three floats (a single-sample glitch filter)."""
-    if a > b:
-        a, b = b, a
-    if c <= a:
-        return a
-    return b if c >= b else c
-
-
-# --- the filter ---------------------------------------------------------------------------------
 class ButterworthLowpass:
     """One channel of a digital Butterworth low-pass, stepped one sample at a time.
 
@@ -674,7 +655,7 @@ class SignalConditioner:
                     h, ht = hist_q[j], hist_qt[j]
                     # the median, and the time of the sample it is: the speed is the change between two
                     # samples over the time between *those* samples (a late cycle is not a fast joint)
-                    ha, hb = h  # _median3_timed(ha, hta, hb, htb, q, t_s)
+                    ha, hb = h  # the median of (ha, hb, q) and its sample's time; the middle one on ties
                     if (ha <= hb <= q) or (q <= hb <= ha):
                         m, mt = hb, ht[1]
                     elif (hb <= ha <= q) or (q <= ha <= hb):
@@ -713,7 +694,7 @@ class SignalConditioner:
                     self._prime_tach(j, w)
                 else:
                     h = hist_w[j]
-                    a, b = h  # _median3(a, b, w)
+                    a, b = h  # m: the median of (a, b, w), a single-sample glitch filter
                     h[0] = b
                     h[1] = w
                     if a > b:
