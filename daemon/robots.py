@@ -245,14 +245,8 @@ class RobotModel:
         t2 = m12 * qdd[:, 0] + self.a22 * qdd[:, 1] + bs * qd[:, 0] * qd[:, 0] + g * np.cos(q[:, 1])
         t1 = t1 + f[0] * np.sign(qd[:, 0]) + v[0] * qd[:, 0]
         t2 = t2 + f[1] * np.sign(qd[:, 1]) + v[1] * qd[:, 1]
-        if self.distribution == "direct":
-            return np.stack([t1, t2], axis=1)
-        if self.distribution == "redundant":
-            a, b_, c = (2 * t1 + t2) / 3.0, (t1 + 2 * t2) / 3.0, (t1 - t2) / 3.0
-        else:
-            a = b_ = 0.5 * (t1 + t2)
-            c = t2
-        return np.stack([a, b_, self.motor_c_sign * c], axis=1)
+        # motor_torques_scalar's split is plain arithmetic: it works on arrays alike
+        return np.stack(self.motor_torques_scalar(t1, t2), axis=1)  # type: ignore[arg-type]
 
     def max_reach_m(self) -> float:
         """Largest tip distance from the base, m (the fully extended singularity)."""
