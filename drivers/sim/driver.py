@@ -329,7 +329,8 @@ class SimDriver(DaqDriver):
         self._motor_out = out
         self.stats.cycles += 1
         self._tp = tp + dt
-        self._set_payload(self.params.payload_kg)  # a payload fault may have been cleared
+        if self.params.payload_kg != self._payload_kg:  # a payload fault was cleared
+            self._set_payload(self.params.payload_kg)
         self._dist = (0.0, 0.0)
         plant = self._plant
         plant.set_torque(g1 + 0.0, g2 + 0.0, (g1, g2))
