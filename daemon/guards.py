@@ -274,24 +274,27 @@ class Guards:
                 )
                 return
 
-    def check_reference_step(self, t_s: float, step_rad, period_s: float) -> None:
-        """The last line behind the planner: a continuous reference never moves further in one period
-        than the speed limit allows (plus the following-error band, for a new motion that starts at the
-        measured arm rather than at the old reference)."""
+    def check_reference_step(self, t_s: float, step_rad, elapsed_s: float) -> None:
+        """The last line behind the planner: a continuous reference never moves further between two
+        cycles than the speed limit allows over the reference time between them (plus the
+        following-error band, for a new motion that starts at the measured arm rather than at the old
+        reference). ``step_rad``: the reference's change per joint, rad; ``elapsed_s``: the reference
+        time between the two samples, s — one period, or more when the loop skipped deadlines after a
+        late wake-up (the stall itself is the timing guard's to judge, not this one's)."""
         lim = self.limits
         qd_max, band = lim.qd_max_rad_s, lim.following_error_rad
         if (
-            abs(step_rad[0]) <= qd_max[0] * period_s * 1.5 + band
-            and abs(step_rad[1]) <= qd_max[1] * period_s * 1.5 + band
+            abs(step_rad[0]) <= qd_max[0] * elapsed_s * 1.5 + band
+            and abs(step_rad[1]) <= qd_max[1] * elapsed_s * 1.5 + band
         ):
             return  # both within what the speed limit allows (the comparison below, joint by joint)
         for i in (0, 1):
-            allowed = qd_max[i] * period_s * 1.5 + band
+            allowed = qd_max[i] * elapsed_s * 1.5 + band
             if not abs(step_rad[i]) <= allowed:
                 self.trip(
                     t_s,
                     "reference",
-                    f"joint {i + 1} reference moved {step_rad[i]:+.4f} rad in one period ({period_s * 1e3:.3g} ms), "
+                    f"joint {i + 1} reference moved {step_rad[i]:+.4f} rad in {elapsed_s * 1e3:.3g} ms, "
                     f"more than the speed limit allows ({allowed:.4f} rad): the motion was not validated",
                 )
                 return

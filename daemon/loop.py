@@ -275,6 +275,7 @@ class ControlLoop:
         self._zero_units = np.zeros(parts.output.n)
         # reference continuity and the following-error band (see _check_reference)
         self._last_qr: tuple[float, float] | None = None
+        self._last_qr_t = 0.0  # the loop time _last_qr was sampled at, s
         self._last_stepwise = False
         self._last_ref: ActiveReference | None = None
         self._fe_extra = [0.0, 0.0]
@@ -547,14 +548,15 @@ class ControlLoop:
 
         ``qr1, qr2``, ``qdr1, qdr2``: this cycle's reference angles (rad) and speeds (rad/s); ``q``: the measured
         angles (rad), None without a sample. A continuous reference may move at most what the speed
-        limit allows in one period (plus the following-error band: a new motion starts at the
-        measured arm, not at the old reference); a set-point reference jumps by design, and the
+        limit allows over the loop time since the last cycle — one period, or more after skipped
+        deadlines (plus the following-error band: a new motion starts at the measured arm, not at
+        the old reference); a set-point reference jumps by design, and the
         following-error band then grows by the step. Neither check runs during a torque ramp, which
         takes the law's authority away on purpose. ``ref``: the loop's reference (self.reference)."""
         stepwise = ref.hold_q is None and ref.trajectory is not None and ref.trajectory.piecewise_constant
-        last_qr, last_stepwise = self._last_qr, self._last_stepwise
+        last_qr, last_stepwise, last_t = self._last_qr, self._last_stepwise, self._last_qr_t
         new_motion = ref is not self._last_ref
-        self._last_qr, self._last_stepwise, self._last_ref = (qr1, qr2), stepwise, ref
+        self._last_qr, self._last_stepwise, self._last_ref, self._last_qr_t = (qr1, qr2), stepwise, ref, t_s
         extra = self._fe_extra
         if new_motion:
             extra[0] = extra[1] = 0.0
@@ -566,7 +568,10 @@ class ControlLoop:
             return
         g = self.p.guards
         if last_qr is not None and not stepwise and not last_stepwise:
-            g.check_reference_step(t_s, (qr1 - last_qr[0], qr2 - last_qr[1]), self.period_s)
+            elapsed = t_s - last_t  # more than a period after skipped deadlines: the reference went on meanwhile
+            g.check_reference_step(
+                t_s, (qr1 - last_qr[0], qr2 - last_qr[1]), elapsed if elapsed > self.period_s else self.period_s
+            )
         if q is not None:
             g.check_following(t_s, (qr1, qr2), (qdr1, qdr2), q, extra)
 

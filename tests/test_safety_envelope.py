@@ -241,7 +241,7 @@ def test_a_reference_that_jumps_trips_the_loop_in_that_cycle(tmp_path):
         run = finish(rt)
     i = _trip(run, "reference")
     assert run.cycles["t_s"][i] == pytest.approx(0.2, abs=1e-9)
-    assert "moved +0.3000 rad in one period" in run.summary["trips"][0]["reason"]
+    assert "moved +0.3000 rad in 1 ms" in run.summary["trips"][0]["reason"]
 
 
 # --- switching laws ----------------------------------------------------------------------------
@@ -365,6 +365,21 @@ def test_without_the_watchdog_the_same_stall_would_have_run_the_arm_on(tmp_path)
     i = _trip(run, "timing")
     assert driver.watchdog_expiries == 0
     assert float(np.max(np.abs(c["q_raw_rad"][i] - c["q_raw_rad"][i - 1]))) > 0.1
+
+
+def test_a_stall_within_its_budget_mid_motion_is_not_taken_for_a_reference_jump(tmp_path):
+    # 200 ms late at the fast sine's peak speed (1.23 rad/s): the reference went on by ≈ 0.25 rad
+    # meanwhile, more than one period's allowance (0.212 rad) but what 200 ms at the speed limit allow
+    stall_at, stall_ns = 1000, 200_000_000
+    clock = SimulatedMonotonic(lambda k: stall_ns if k == stall_at else 0)
+    run, driver = _realtime_run(
+        tmp_path, clock, ["guards.max_stall_s=0.5", "trajectory.omega_rad_s=1.5707963267948966"], duration_s=1.5
+    )
+    c = run.cycles
+    i = int(np.flatnonzero(c["missed_deadlines"] > 0)[0])
+    step = float(np.max(np.abs(c["q_ref_rad"][i] - c["q_ref_rad"][i - 1])))
+    assert 0.22 < step < 0.3, step
+    assert run.summary["trips"] == [], run.summary["trips"]
 
 
 def test_the_simulated_cards_watchdog_acts_in_lockstep_too(tmp_path):
