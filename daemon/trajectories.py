@@ -31,6 +31,7 @@ import csv
 import math
 import os
 import stat
+from array import array
 from pathlib import Path
 from typing import Literal, Sequence
 
@@ -495,6 +496,12 @@ class TableTrajectory(Trajectory):
 
     θ̇d, θ̈d are the exact derivatives of the interpolant. Evaluation per call: a bisection and
     a Horner scheme in plain floats.
+
+    The breakpoints and the coefficients are kept as flat ``array('d')`` buffers, and the scipy
+    polynomials that :meth:`sample_many` uses are rebuilt from them on first use and never
+    pickled. So a table handed to the running loop (``sepa send track``) unpickles as a few
+    memory copies — no per-sample Python objects, no scipy import in the control thread — however
+    long it is.
     """
 
     kind = "table"
@@ -533,15 +540,35 @@ class TableTrajectory(Trajectory):
                 bp = BPoly.from_derivatives(t, np.column_stack([q[:, j], qd, qdd]))
                 pp = PPoly.from_bernstein_basis(bp)
             polys.append(PPoly(pp.c, pp.x, extrapolate=False))
-        self._pp = polys
-        self._pp_d = [p.derivative(1) for p in polys]
-        self._pp_dd = [p.derivative(2) for p in polys]
         self.duration_s = float(t[-1])
-        self._breaks = [float(x) for x in t]
-        # per interval, per joint: polynomial coefficients, highest power first
-        self._coef = [[[float(v) for v in polys[j].c[:, i]] for j in range(2)] for i in range(t.size - 1)]
+        self._breaks = array("d", t.tobytes())
+        #: coefficients per interval i, joint j, highest power first: flat index (i·2 + j)·order + m
+        self._order = int(polys[0].c.shape[0])
+        coef = np.stack([np.asarray(p.c, dtype=float).T for p in polys], axis=1)  # (intervals, joint, order)
+        self._coef = array("d", np.ascontiguousarray(coef).tobytes())
         self._q_start = np.array([float(q[0, 0]), float(q[0, 1])])
         self._q_end = np.array([float(q[-1, 0]), float(q[-1, 1])])
+        self._polys: tuple[list, list, list] | None = (
+            polys,
+            [p.derivative(1) for p in polys],
+            [p.derivative(2) for p in polys],
+        )
+
+    def __getstate__(self) -> dict:
+        state = self.__dict__.copy()
+        state["_polys"] = None  # rebuilt from _breaks and _coef where sample_many is used
+        return state
+
+    def _piecewise(self) -> tuple[list, list, list]:
+        """The scipy polynomials of q, q̇, q̈ per joint (rebuilt from the buffers after unpickling)."""
+        if self._polys is None:
+            from scipy.interpolate import PPoly
+
+            x = np.frombuffer(self._breaks, dtype=float)
+            coef = np.frombuffer(self._coef, dtype=float).reshape(x.size - 1, 2, self._order)
+            polys = [PPoly(np.ascontiguousarray(coef[:, j, :].T), x, extrapolate=False) for j in range(2)]
+            self._polys = (polys, [p.derivative(1) for p in polys], [p.derivative(2) for p in polys])
+        return self._polys
 
     def sample(self, t_s: float) -> Sample:
         if t_s <= 0.0:
@@ -553,14 +580,17 @@ class TableTrajectory(Trajectory):
         else:
             i = bisect.bisect_right(self._breaks, t_s) - 1
         x = t_s - self._breaks[i]
+        k = self._order
+        base = 2 * k * i
+        c = self._coef[base : base + 2 * k]
         out = []
-        for c in self._coef[i]:
+        for lo in (0, k):
             # Horner for p, p', p'' at once
             p = dp = ddp = 0.0
-            for a in c:
+            for m in range(lo, lo + k):
                 ddp = ddp * x + 2.0 * dp
                 dp = dp * x + p
-                p = p * x + a
+                p = p * x + c[m]
             out.append((p, dp, ddp))
         (p1, d1, dd1), (p2, d2, dd2) = out
         return np.array([p1, p2]), np.array([d1, d2]), np.array([dd1, dd2])
@@ -568,9 +598,10 @@ class TableTrajectory(Trajectory):
     def sample_many(self, t_s: np.ndarray) -> Sample:
         t = np.asarray(t_s, dtype=float).reshape(-1)
         tc = np.clip(t, 0.0, self.duration_s)
-        q = np.column_stack([p(tc) for p in self._pp])
-        qd = np.column_stack([p(tc) for p in self._pp_d])
-        qdd = np.column_stack([p(tc) for p in self._pp_dd])
+        pp, pp_d, pp_dd = self._piecewise()
+        q = np.column_stack([p(tc) for p in pp])
+        qd = np.column_stack([p(tc) for p in pp_d])
+        qdd = np.column_stack([p(tc) for p in pp_dd])
         outside = (t < 0.0) | (t >= self.duration_s)
         qd[outside] = 0.0
         qdd[outside] = 0.0

@@ -240,7 +240,7 @@ def patient(tmp_path_factory):
     root = tmp_path_factory.mktemp("patient")
     tdir = root / "tables"
     tdir.mkdir()
-    slow_table(tdir / "slow.csv", duration_s=50.0)  # seconds to plan, and it fits the link (12 MiB)
+    slow_table(tdir / "slow.csv")  # seconds to plan (a goto: a fraction of one), and it fits the link (11 MiB)
     d = Daemon(
         root, *TOLERANT, service=f'plan_timeout_s = 15.0\ntrajectory_dirs = ["{tdir}"]\ntrajectory_max_bytes = 8388608'
     )
@@ -259,12 +259,17 @@ def in_background(d, req) -> tuple[threading.Thread, dict]:
     return t, answer
 
 
+def wait_planning(d) -> None:
+    """Until the server says a plan is being made (the slow table's takes seconds from then)."""
+    wait_until(lambda: d.status()["server"].get("planning", 0) >= 1, 30.0, show=d.status)
+
+
 def test_a_motion_whose_client_hung_up_while_it_was_planned_is_never_executed(patient):
     d = patient
     st = d.status()
     before, q_before = st["server"].get("client_gone", 0), st["q_ref_rad"]
     s = connect(d.sock, json.dumps(d.slow).encode() + b"\n")
-    time.sleep(0.2)
+    wait_planning(d)
     s.close()  # the client gives up while the plan runs
     wait_until(lambda: d.status()["server"].get("client_gone", 0) > before, 60.0, show=d.status)
     time.sleep(1.0)
@@ -275,12 +280,13 @@ def test_a_motion_whose_client_hung_up_while_it_was_planned_is_never_executed(pa
 def test_a_hold_cancels_a_motion_still_being_planned(patient):
     d = patient
     t, answer = in_background(d, d.slow)
-    wait_until(lambda: d.status()["server"].get("requests", 0) >= 1, 30.0)
-    time.sleep(0.3)
+    wait_planning(d)
     assert request(d.sock, {"op": "hold"}, 30.0)["ok"] is True
     t.join(40.0)
-    assert answer["error"] == "cancelled" and "a hold was received while it was being planned" in answer["message"]
-    time.sleep(8.0)  # generous: the cancelled plan has ended by now, and nothing came of it
+    assert answer.get("error") == "cancelled", answer
+    assert "a hold was received while it was being planned" in answer["message"]
+    wait_until(lambda: d.status()["server"]["plans_overrunning"] == 0, 60.0, show=d.status)
+    time.sleep(1.0)  # the cancelled plan has ended: nothing came of it
     st = d.status()
     assert st["state"] == "idle" and st["phase"] is None, st
 
@@ -288,12 +294,14 @@ def test_a_hold_cancels_a_motion_still_being_planned(patient):
 def test_a_later_motion_voids_an_older_one_still_planning(patient):
     d = patient
     t, answer = in_background(d, d.slow)
-    time.sleep(0.5)
+    wait_planning(d)
     r = request(d.sock, {"op": "goto", "q_rad": [0.9, 2.45]}, 30.0)
-    assert r["ok"] is True, r
+    assert r["ok"] is True, (r.get("message"), d.status()["trips"])
     t.join(40.0)
-    assert answer["error"] == "cancelled" and "a later goto was planned first" in answer["message"]
+    assert answer.get("error") == "cancelled", answer
+    assert "a later goto was planned first" in answer["message"]
     d.wait_state("idle", limit_s=30.0)  # the goto ends and holds; the slow track never starts
-    time.sleep(6.0)
+    wait_until(lambda: d.status()["server"]["plans_overrunning"] == 0, 60.0, show=d.status)
+    time.sleep(1.0)  # the voided plan has ended: nothing came of it
     st = d.status()
     assert st["state"] == "idle" and abs(st["q_ref_rad"][0] - 0.9) < 1e-6, st

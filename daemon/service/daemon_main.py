@@ -176,7 +176,7 @@ def _run(loaded, ready: ReadyPipe) -> int:
     from sepa.run import build_runtime
     from sepa.service.control_socket import AccessPolicy
     from sepa.service.instance import InstanceLock, StateFile, instance_paths, utc_now
-    from sepa.service.link import LoopLink, StatusBlock
+    from sepa.service.link import LoopLink, StatusBlock, import_frame_classes
     from sepa.service.notify import Notifier
     from sepa.service.supervisor import ServiceTask
 
@@ -248,6 +248,7 @@ def _run(loaded, ready: ReadyPipe) -> int:
         except BaseException:
             rt = None  # start() finished it: a second finish() would hide why it failed
             raise
+        import_frame_classes()  # while the server process imports: no command frame imports in the loop
         hello = link.wait_for("hello", 60.0)
         if hello is None:
             raise SepaError(f"the control-socket server did not start (exit status {server.poll()})")

@@ -200,6 +200,21 @@ class StatusReader:
         self._mm.close()
 
 
+def import_frame_classes() -> None:
+    """Import every module whose classes a command frame can carry: the planner's ``Plan`` and
+    ``Handover``, the trajectories, and every control law (a ``switch`` carries a built
+    controller). The daemon calls this before its loop runs, so that unpickling a frame in the
+    control thread never imports a module — an import there costs the loop milliseconds (tens of
+    them without a bytecode cache) while the arm may be moving. tests/test_service_frames.py checks
+    that no frame the server builds imports anything after this."""
+    import sepa.service.planner  # noqa: F401 - Plan, Handover
+    import sepa.trajectories  # noqa: F401
+    from sepa.controllers import CONTROLLER_CLASSES
+
+    for name in CONTROLLER_CLASSES:
+        CONTROLLER_CLASSES[name]  # imports the law's module
+
+
 def encode_frame(obj) -> bytes:
     payload = pickle.dumps(obj, protocol=pickle.HIGHEST_PROTOCOL)
     if len(payload) > MAX_FRAME_BYTES:
