@@ -31,6 +31,7 @@ import csv
 import math
 import os
 import stat
+import time
 from array import array
 from pathlib import Path
 from typing import Literal, Sequence
@@ -691,6 +692,9 @@ _COLUMN_SETS = (
 #: the largest table trajectory read at all, bytes (``sepa run``; the service has its own, smaller
 #: ``service.trajectory_max_bytes``)
 TABLE_MAX_BYTES = 64 << 20
+#: test hook: reading a table file first takes this many seconds (a table on a slow network disk), so
+#: a service test can hold a table's plan in progress for as long as it needs, whatever the machine's load
+TABLE_READ_DELAY_ENV = "SEPA_TRAJECTORY_FAULT_TABLE_READ_DELAY_S"
 
 
 def read_table_file(
@@ -732,6 +736,9 @@ def read_table_file(
                 )
         if st.st_size > max_bytes:
             raise TrajectoryError(f"{where}: {st.st_size} bytes, more than the limit of {max_bytes} bytes: refused")
+        delay_s = os.environ.get(TABLE_READ_DELAY_ENV)
+        if delay_s:
+            time.sleep(float(delay_s))
         chunks, total = [], 0
         while True:  # read at most max_bytes + 1: a file that grows while read is caught too
             chunk = os.read(fd, min(1 << 20, max_bytes + 1 - total))

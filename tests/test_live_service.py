@@ -50,6 +50,8 @@ def daemon_config(tmp_path) -> list[str]:
         f"recorder.directory={tmp_path}/logs",
         "--set",
         "guards.max_stall_s=1.0",
+        "--set",
+        "guards.max_consecutive_missed=250",  # late wake-ups on a loaded 2-core machine are not these tests' subject
     ]
 
 

@@ -98,28 +98,34 @@ def wait_until(pred, limit_s=15.0, every_s=0.05, show=None):
 class Daemon:
     """One test daemon: its config file, socket, logs and state under ``root``."""
 
-    def __init__(self, root: Path, *sets: str, socket_dir: Path | None = None, service: str = ""):
+    def __init__(
+        self, root: Path, *sets: str, socket_dir: Path | None = None, service: str = "", env: dict | None = None
+    ):
         self.root = root
         self.sock = (socket_dir or root) / "s.sock"
         assert len(str(self.sock)) < 100
         self.config = root / "sepa.toml"
         self.config.write_text(embedded_default_text() + textwrap_service(self.sock, root, service))
-        # a VM stall of a few hundred ms is not what these tests are about (tests/test_safety_envelope.py is)
+        # a VM stall of a few hundred ms, or a few late wake-ups in a row while other processes start
+        # on a 2-core machine, is not what these tests are about (tests/test_safety_envelope.py and
+        # tests/test_loop_guards.py are): the timing guard gets room, every other guard stays as configured
         self.sets = [
             "loop.rate_hz=500",
             "loop.realtime.lock_memory=false",
             f"recorder.directory={root}/logs",
             "guards.max_stall_s=1.0",
+            "guards.max_consecutive_missed=250",
             "recorder.flush_period_s=0.25",
             *sets,
         ]
+        self.env = None if env is None else {**os.environ, **env}  # the daemon's environment: the CLI's, plus these
         self.pid = None
 
     def start(self, expect_rc=0) -> subprocess.CompletedProcess:
         args = ["start", "--config", self.config]
         for s in self.sets:
             args += ["--set", s]
-        r = sepa(*args)
+        r = sepa(*args, env=self.env)
         assert r.returncode == expect_rc, (r.stdout, r.stderr)
         if expect_rc == 0:
             self.pid = int(r.stdout.split("pid ")[1].split(",")[0])

@@ -23,11 +23,13 @@ from test_service_daemon import Daemon, sepa, subreaper, wait_until  # noqa: F40
 
 from sepa.recorder import read_log
 from sepa.service.control_socket import request
+from sepa.trajectories import TABLE_READ_DELAY_ENV
 
 PARTIAL = b'{"op":'
 #: these tests are about the socket and the planner, not the loop's timing: on a loaded test machine
 #: (the big tables are parsed beside the loop) a timing trip would fault the daemon and hide them
 TOLERANT = ("guards.max_consecutive_missed=250",)
+SLOW_READ_S = 4.0  # the 'patient' daemon's table reads (see its fixture)
 
 
 def connect(sock: Path, payload: bytes = b"") -> socket.socket:
@@ -138,8 +140,8 @@ def test_a_request_line_over_the_limit_gets_too_large_and_its_connection_is_clos
         d.kill()
 
 
-def slow_table(path: Path, duration_s: float = 150.0, rate_hz: float = 1000.0) -> None:
-    """A valid, gentle table long enough that reading and validating it takes seconds."""
+def slow_table(path: Path, duration_s: float = 10.0, rate_hz: float = 1000.0) -> None:
+    """A valid, gentle table; its daemon reads it slowly (TABLE_READ_DELAY_ENV, SLOW_READ_S)."""
     t = np.arange(0.0, duration_s, 1.0 / rate_hz)
     q1 = np.pi / 2 + 0.05 * np.sin(0.5 * t)
     q2 = np.pi + 0.05 * np.sin(0.5 * t)
@@ -154,7 +156,8 @@ def tables(tmp_path):
     d = Daemon(
         tmp_path,
         *TOLERANT,
-        service=f'plan_timeout_s = 0.2\ntrajectory_dirs = ["{tdir}"]\ntrajectory_max_bytes = 8388608',
+        service=f'plan_timeout_s = 0.2\ntrajectory_dirs = ["{tdir}"]',
+        env={TABLE_READ_DELAY_ENV: str(SLOW_READ_S)},  # the plan takes 20× its 0.2 s
     )
     d.tdir = tdir
     d.start()
@@ -187,7 +190,8 @@ def test_a_slow_plan_is_answered_timeout_never_executed_and_never_blocks_hold_or
     assert "not executed" in answer["message"]
     # the plan's thread may run on for seconds: wait for it, then make sure nothing was executed
     wait_until(lambda: d.status()["server"].get("plan_timeout", 0) + d.status()["server"].get("cancelled", 0) >= 1)
-    time.sleep(6.0)  # generous: the overrunning plan has finished by now (it is ignored)
+    wait_until(lambda: d.status()["server"]["plans_overrunning"] == 0, 60.0, show=d.status)
+    time.sleep(1.0)  # the overrunning plan has ended (it is ignored)
     st = d.status()
     assert st["state"] == "idle" and st["phase"] is None, st["trips"]
     assert sepa("stop", "--config", d.config).returncode == 0
@@ -236,13 +240,17 @@ def test_changing_the_sine_of_a_tracking_arm_is_accepted_every_time(tmp_path):
 
 @pytest.fixture(scope="module")
 def patient(tmp_path_factory):
-    """A daemon that gives plans 15 s, and a table that takes seconds to plan."""
+    """A daemon that gives plans 15 s, and a table whose plan takes 4 s: its file reads as from a slow
+    disk (a goto's plan takes a fraction of a second)."""
     root = tmp_path_factory.mktemp("patient")
     tdir = root / "tables"
     tdir.mkdir()
-    slow_table(tdir / "slow.csv")  # seconds to plan (a goto: a fraction of one), and it fits the link (11 MiB)
+    slow_table(tdir / "slow.csv")
     d = Daemon(
-        root, *TOLERANT, service=f'plan_timeout_s = 15.0\ntrajectory_dirs = ["{tdir}"]\ntrajectory_max_bytes = 8388608'
+        root,
+        *TOLERANT,
+        service=f'plan_timeout_s = 15.0\ntrajectory_dirs = ["{tdir}"]',
+        env={TABLE_READ_DELAY_ENV: str(SLOW_READ_S)},
     )
     d.slow = {"op": "track", "set": ["trajectory.kind=table", f"trajectory.csv_path={tdir / 'slow.csv'}"]}
     d.start()
@@ -260,7 +268,7 @@ def in_background(d, req) -> tuple[threading.Thread, dict]:
 
 
 def wait_planning(d) -> None:
-    """Until the server says a plan is being made (the slow table's takes seconds from then)."""
+    """Until the server says a plan is being made (the slow table's takes SLOW_READ_S from then)."""
     wait_until(lambda: d.status()["server"].get("planning", 0) >= 1, 30.0, show=d.status)
 
 
