@@ -106,7 +106,9 @@ def fifo_permitted() -> bool:
     return os.geteuid() == 0 or soft == resource.RLIM_INFINITY or soft >= 80
 
 
-def start_daemon(work: Path, rate_hz: float, fifo: bool) -> tuple[subprocess.Popen, Path]:
+def start_daemon(work: Path, rate_hz: float, fifo: bool, sets: tuple[str, ...] = ()) -> tuple[subprocess.Popen, Path]:
+    """A daemon in ``work`` (its config, socket, state, logs) at ``rate_hz``, SCHED_FIFO if ``fifo``,
+    with ``sets`` as further --set overrides; returns once it is READY."""
     sock = work / "s.sock"
     cfg = work / "sepa.toml"
     cfg.write_text(
@@ -126,6 +128,7 @@ def start_daemon(work: Path, rate_hz: float, fifo: bool) -> tuple[subprocess.Pop
         f"loop.rate_hz={rate_hz}",
         "--set",
         f"recorder.directory={work}/logs",
+        *(a for kv in sets for a in ("--set", kv)),
     ]
     with open(work / "daemon.out", "ab") as out:
         proc = subprocess.Popen(

@@ -256,9 +256,10 @@ class FrameReader:
             return None
         if len(buf) < 4 + n:
             return None
-        payload = bytes(buf[4 : 4 + n])
+        with memoryview(buf) as view:  # no copy of a big frame (a table's plan is megabytes) before it loads
+            obj = pickle.loads(view[4 : 4 + n])
         del buf[: 4 + n]
-        return pickle.loads(payload)
+        return obj
 
 
 class FrameWriter:

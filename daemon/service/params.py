@@ -148,7 +148,7 @@ class ServiceParams(BaseModel):
         ge=1024,
         le=8 << 20,
         description="largest table trajectory `track` reads, bytes (a planned "
-        "table goes to the loop in one frame of at most 16 MiB, about nine times the CSV's size)",
+        "table goes to the loop in one frame of at most 16 MiB, about three times the CSV's size)",
     )
     from_here_max_offset_rad: float = Field(
         0.5,
