@@ -26,7 +26,6 @@ import argparse
 import json
 import os
 import pickle
-import signal
 import subprocess
 import sys
 import tempfile
@@ -41,7 +40,7 @@ if str(REPO) not in sys.path:
 import numpy as np  # noqa: E402
 
 from bench.common import write_json  # noqa: E402
-from bench.service_bench import start_daemon  # noqa: E402
+from bench.service_bench import kill_daemon, start_daemon, stop_daemon  # noqa: E402
 from sepa.recorder import read_log  # noqa: E402
 from sepa.service.control_socket import request  # noqa: E402
 
@@ -153,13 +152,9 @@ def daemon_figures(work: Path, quiet_s: float) -> dict:
         took_s = time.monotonic() - wall
         t1 = request(sock, {"op": "status"})["data"]["t_s"]
         time.sleep(0.5)
-        st = request(sock, {"op": "status"})["data"]
-        request(sock, {"op": "stop"})
-        proc.wait(60)
+        st = stop_daemon(proc, sock, 60.0)
     finally:
-        if proc.poll() is None:
-            os.killpg(proc.pid, signal.SIGKILL)
-            proc.wait()
+        kill_daemon(proc)
     c = read_log(Path(st["log"])).cycles
     t, lat = c["t_s"], c["latency_s"]
 

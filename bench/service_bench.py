@@ -159,6 +159,21 @@ def start_daemon(work: Path, rate_hz: float, fifo: bool, sets: tuple[str, ...] =
     return proc, sock
 
 
+def stop_daemon(proc: subprocess.Popen, sock: Path, timeout_s: float) -> dict:
+    """Stop a daemon of :func:`start_daemon` over its socket and wait for it to exit; its last status."""
+    st = request(sock, {"op": "status"})["data"]
+    request(sock, {"op": "stop"})
+    proc.wait(timeout_s)
+    return st
+
+
+def kill_daemon(proc: subprocess.Popen) -> None:
+    """SIGKILL a daemon of :func:`start_daemon` and its process group if it is still running."""
+    if proc.poll() is None:
+        os.killpg(proc.pid, signal.SIGKILL)
+        proc.wait()
+
+
 def run_variant(name: str, work: Path, rate_hz: float, fifo: bool, seconds: float, clients: int) -> dict:
     work.mkdir(parents=True)
     proc, sock = start_daemon(work, rate_hz, fifo)
@@ -190,13 +205,9 @@ def run_variant(name: str, work: Path, rate_hz: float, fifo: bool, seconds: floa
             served[phase] = counts
         echo.kill()
         echo.wait()
-        st = request(sock, {"op": "status"})["data"]
-        request(sock, {"op": "stop"})
-        proc.wait(30)
+        st = stop_daemon(proc, sock, 30.0)
     finally:
-        if proc.poll() is None:
-            os.killpg(proc.pid, signal.SIGKILL)
-            proc.wait()
+        kill_daemon(proc)
     log = read_log(Path(st["log"]))
     c = log.cycles
     warnings = [e.get("message", "") for e in log.events if e.get("kind") == "warning"]
