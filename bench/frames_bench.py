@@ -30,6 +30,7 @@ import subprocess
 import sys
 import tempfile
 import textwrap
+import threading
 import time
 from pathlib import Path
 
@@ -42,6 +43,7 @@ import numpy as np  # noqa: E402
 from bench.common import write_json  # noqa: E402
 from bench.service_bench import kill_daemon, start_daemon, stop_daemon  # noqa: E402
 from sepa.recorder import read_log  # noqa: E402
+from sepa.service.control_socket import PLANNER_WORKERS as PLANNER_THREADS  # noqa: E402
 from sepa.service.control_socket import request  # noqa: E402
 
 #: what the daemon process has imported when its loop starts (daemon_main._run's imports)
@@ -152,6 +154,8 @@ def daemon_figures(work: Path, quiet_s: float) -> dict:
         took_s = time.monotonic() - wall
         t1 = request(sock, {"op": "status"})["data"]["t_s"]
         time.sleep(0.5)
+        assert request(sock, {"op": "hold"})["ok"]
+        contention = {n: status_while_planning(sock, csv, n) for n in (1, PLANNER_THREADS)}
         st = stop_daemon(proc, sock, 60.0)
     finally:
         kill_daemon(proc)
@@ -171,6 +175,32 @@ def daemon_figures(work: Path, quiet_s: float) -> dict:
         "worst_latency_ms_track": worst_ms(t0, t1 + 0.1),
         "worst_latency_ms_quiet": worst_ms(max(q0, t0 - span), t0),
         "trips": st.get("trips", []),
+        "status_while_planning": contention,
+    }
+
+
+def status_while_planning(sock: Path, csv: Path, plans: int) -> dict:
+    """Status round trips (ms) while ``plans`` table tracks are planned at once: the socket's
+    serving thread shares the server's GIL with the planner threads (an e-stop waits the same)."""
+    req = {"op": "track", "set": ["trajectory.kind=table", f"trajectory.csv_path={csv}"], "from_here": True}
+    clients = [threading.Thread(target=request, args=(sock, req, 60.0)) for _ in range(plans)]
+    for c in clients:
+        c.start()
+    rtt = []
+    while any(c.is_alive() for c in clients):
+        a = time.monotonic()
+        planning = request(sock, {"op": "status"}, 30.0)["data"]["server"]["planning"]
+        if planning:
+            rtt.append((time.monotonic() - a) * 1e3)
+        time.sleep(0.02)
+    for c in clients:
+        c.join()
+    request(sock, {"op": "hold"})
+    time.sleep(0.5)
+    return {
+        "n": len(rtt),
+        "max_ms": max(rtt, default=float("nan")),
+        "median_ms": float(np.median(rtt)) if rtt else float("nan"),
     }
 
 
@@ -214,6 +244,18 @@ def goals(res: dict) -> list[dict]:
             "met": "yes" if d["accepted"] and d["worst_latency_ms_track"] < 50.0 and not d["trips"] else "no",
             "command": "python bench/frames_bench.py",
             "peer": f"quiet stretch just before: {d['worst_latency_ms_quiet']:.1f} ms",
+        }
+    )
+    sw = d["status_while_planning"]
+    one, many = sw[1], sw[PLANNER_THREADS]
+    rows.append(
+        {
+            "figure": f"status round trip while {PLANNER_THREADS} table tracks (50 s) are planned at once, worst",
+            "goal": "(no goal: an e-stop over the socket waits as long; the planner shares the server's GIL)",
+            "measured": f"{many['max_ms']:.0f} ms (median {many['median_ms']:.0f} ms, {many['n']} answers)",
+            "met": "—",
+            "command": "python bench/frames_bench.py",
+            "peer": f"one plan at a time: worst {one['max_ms']:.0f} ms (median {one['median_ms']:.0f} ms)",
         }
     )
     return rows

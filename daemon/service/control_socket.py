@@ -66,6 +66,8 @@ from sepa.states import STATE_CODES
 _CRED = struct.Struct("3i")  # struct ucred: pid, uid, gid
 #: planner threads (motions and controllers are planned in parallel; each has service.plan_timeout_s)
 PLANNER_WORKERS = 4
+#: the server process's GIL switch interval, s (see serve_boot)
+SWITCH_INTERVAL_S = 0.0005
 #: a moving start is predicted at least this far ahead of the snapshot, s (and 3 × the average
 #: planning time + the margin, the way to the loop, when that is longer)
 PLAN_LEAD_MIN_S = 0.15
@@ -1077,6 +1079,11 @@ def serve_boot(boot: dict) -> None:
     server = ControlServer(boot, listen, boot["cmd_fd"], boot["reply_fd"])
     _lower_priority(server.params)
     threading.current_thread().name = "sepa-control-socket"
+    # The planner threads share this process's GIL with the thread that serves the socket, e-stop
+    # included. At CPython's default 5 ms switch interval, four big-table plans at once delayed a
+    # status answer by up to 0.77 s in one measurement, at 0.5 ms by up to 0.23 s; bench/frames_bench.py
+    # measures it in every `make bench`.
+    sys.setswitchinterval(SWITCH_INTERVAL_S)
     server.serve()
 
 
