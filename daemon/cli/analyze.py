@@ -71,12 +71,13 @@ def cmd_analyze(args) -> int:
         except Exception:  # noqa: BLE001 - analysed without it
             config = None
     renderer = None
+    if rep is not None or png is not None:  # the window and the output limits the figures are drawn for
+        cyc = metrics.window(log.cycles, args.t_from, args.t_to)
+        limits = [ch.limit_v for ch in config.output.channels] if config is not None else []
     if rep is not None:  # the report's figures that need no metrics render while they are computed
         from sepa.analysis import report
         from sepa.analysis.loading import rate_of
 
-        cyc = metrics.window(log.cycles, args.t_from, args.t_to)
-        limits = [ch.limit_v for ch in config.output.channels] if config is not None else []
         renderer = report.FigureRenderer(cyc, log.events, rate_of(log), limits)
     try:
         result = metrics.analyze(log, args.t_from, args.t_to, config=config)
@@ -87,8 +88,6 @@ def cmd_analyze(args) -> int:
     if rep is None and png is None:
         print(to_json(result) if args.json else metrics.format_text(result))
         return 0
-    cyc = metrics.window(log.cycles, args.t_from, args.t_to)
-    limits = [ch.limit_v for ch in config.output.channels] if config is not None else []
     if rep is not None:
         from sepa.analysis import report
 
