@@ -21,6 +21,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from test_service_socket_limits import gentle_table
 
 from sepa.config import load_config
 from sepa.controllers import CONTROLLER_NAMES
@@ -44,16 +45,10 @@ DAEMON_IMPORTS = textwrap.dedent(
 )
 
 
-def _table_csv(path: Path, duration_s: float) -> None:
-    t = np.arange(0.0, duration_s, 1e-3)
-    q = np.column_stack([np.pi / 2 + 0.05 * np.sin(0.5 * t), np.pi + 0.05 * np.sin(0.5 * t)])
-    np.savetxt(path, np.column_stack([t, q]), fmt="%.6f", delimiter=",", header="t_s,q1_rad,q2_rad", comments="")
-
-
 @pytest.fixture(scope="module")
 def frames(tmp_path_factory) -> dict[str, bytes]:
     root = tmp_path_factory.mktemp("frames")
-    _table_csv(root / "table.csv", 20.0)
+    gentle_table(root / "table.csv", 20.0)
     loaded = load_config(None, [f"service.trajectory_dirs=[{json.dumps(str(root))}]"])
     planner = Planner(loaded.config, loaded.source)
     start = (np.pi / 2, np.pi)

@@ -26,9 +26,6 @@ from sepa.service.control_socket import request
 from sepa.trajectories import TABLE_READ_DELAY_ENV
 
 PARTIAL = b'{"op":'
-#: these tests are about the socket and the planner, not the loop's timing: on a loaded test machine
-#: (the big tables are parsed beside the loop) a timing trip would fault the daemon and hide them
-TOLERANT = ("guards.max_consecutive_missed=250",)
 SLOW_READ_S = 4.0  # the 'patient' daemon's table reads (see its fixture)
 
 
@@ -49,7 +46,7 @@ def events(log, kind):
 def held(tmp_path):
     """A daemon with the default max_clients (16) and a long idle timeout: only the reserved slots
     can let a client through while 16 partial requests hold the socket."""
-    d = Daemon(tmp_path, *TOLERANT, service="client_idle_timeout_s = 600.0")
+    d = Daemon(tmp_path, service="client_idle_timeout_s = 600.0")
     d.start()
     yield d
     d.kill()
@@ -84,7 +81,7 @@ def test_estop_gets_through_sixteen_partial_clients_and_is_applied(held):
 
 
 def test_a_partial_request_trickled_byte_by_byte_is_closed_after_the_idle_timeout(tmp_path):
-    d = Daemon(tmp_path, *TOLERANT, service="client_idle_timeout_s = 1.0")
+    d = Daemon(tmp_path, service="client_idle_timeout_s = 1.0")
     d.start()
     try:
         s = connect(d.sock, b"{")
@@ -120,7 +117,7 @@ def test_a_partial_request_trickled_byte_by_byte_is_closed_after_the_idle_timeou
 
 
 def test_a_request_line_over_the_limit_gets_too_large_and_its_connection_is_closed(tmp_path):
-    d = Daemon(tmp_path, *TOLERANT)
+    d = Daemon(tmp_path)
     d.start()
     try:
         s = connect(d.sock)
@@ -140,8 +137,9 @@ def test_a_request_line_over_the_limit_gets_too_large_and_its_connection_is_clos
         d.kill()
 
 
-def slow_table(path: Path, duration_s: float = 10.0, rate_hz: float = 1000.0) -> None:
-    """A valid, gentle table; its daemon reads it slowly (TABLE_READ_DELAY_ENV, SLOW_READ_S)."""
+def gentle_table(path: Path, duration_s: float = 10.0, rate_hz: float = 1000.0) -> None:
+    """A valid, gentle table around the rig's start (π/2, π) rad (these tests' daemons read it slowly:
+    TABLE_READ_DELAY_ENV, SLOW_READ_S)."""
     t = np.arange(0.0, duration_s, 1.0 / rate_hz)
     q1 = np.pi / 2 + 0.05 * np.sin(0.5 * t)
     q2 = np.pi + 0.05 * np.sin(0.5 * t)
@@ -152,10 +150,9 @@ def slow_table(path: Path, duration_s: float = 10.0, rate_hz: float = 1000.0) ->
 def tables(tmp_path):
     tdir = tmp_path / "tables"
     tdir.mkdir()
-    slow_table(tdir / "slow.csv")
+    gentle_table(tdir / "slow.csv")
     d = Daemon(
         tmp_path,
-        *TOLERANT,
         service=f'plan_timeout_s = 0.2\ntrajectory_dirs = ["{tdir}"]',
         env={TABLE_READ_DELAY_ENV: str(SLOW_READ_S)},  # the plan takes 20× its 0.2 s
     )
@@ -190,8 +187,7 @@ def test_a_slow_plan_is_answered_timeout_never_executed_and_never_blocks_hold_or
     assert "not executed" in answer["message"]
     # the plan's thread may run on for seconds: wait for it, then make sure nothing was executed
     wait_until(lambda: d.status()["server"].get("plan_timeout", 0) + d.status()["server"].get("cancelled", 0) >= 1)
-    wait_until(lambda: d.status()["server"]["plans_overrunning"] == 0, 60.0, show=d.status)
-    time.sleep(1.0)  # the overrunning plan has ended (it is ignored)
+    wait_plans_ended(d)
     st = d.status()
     assert st["state"] == "idle" and st["phase"] is None, st["trips"]
     assert sepa("stop", "--config", d.config).returncode == 0
@@ -220,7 +216,7 @@ def test_changing_the_sine_of_a_tracking_arm_is_accepted_every_time(tmp_path):
     """Issue 15: `track --set trajectory.omega_rad_s=1.5708` while tracking, three times in a row, at
     wherever the arm happens to be on its path: each is accepted (planned from the state the
     reference predicts for the cycle it starts in)."""
-    d = Daemon(tmp_path, *TOLERANT)
+    d = Daemon(tmp_path)
     d.start()
     try:
         d.send("arm")
@@ -245,10 +241,9 @@ def patient(tmp_path_factory):
     root = tmp_path_factory.mktemp("patient")
     tdir = root / "tables"
     tdir.mkdir()
-    slow_table(tdir / "slow.csv")
+    gentle_table(tdir / "slow.csv")
     d = Daemon(
         root,
-        *TOLERANT,
         service=f'plan_timeout_s = 15.0\ntrajectory_dirs = ["{tdir}"]',
         env={TABLE_READ_DELAY_ENV: str(SLOW_READ_S)},
     )
@@ -272,6 +267,13 @@ def wait_planning(d) -> None:
     wait_until(lambda: d.status()["server"].get("planning", 0) >= 1, 30.0, show=d.status)
 
 
+def wait_plans_ended(d) -> None:
+    """Until no cancelled or timed-out plan is still running, and a second more for anything that
+    might come of one (nothing should)."""
+    wait_until(lambda: d.status()["server"]["plans_overrunning"] == 0, 60.0, show=d.status)
+    time.sleep(1.0)
+
+
 def test_a_motion_whose_client_hung_up_while_it_was_planned_is_never_executed(patient):
     d = patient
     st = d.status()
@@ -293,8 +295,7 @@ def test_a_hold_cancels_a_motion_still_being_planned(patient):
     t.join(40.0)
     assert answer.get("error") == "cancelled", answer
     assert "a hold was received while it was being planned" in answer["message"]
-    wait_until(lambda: d.status()["server"]["plans_overrunning"] == 0, 60.0, show=d.status)
-    time.sleep(1.0)  # the cancelled plan has ended: nothing came of it
+    wait_plans_ended(d)
     st = d.status()
     assert st["state"] == "idle" and st["phase"] is None, st
 
@@ -309,7 +310,6 @@ def test_a_later_motion_voids_an_older_one_still_planning(patient):
     assert answer.get("error") == "cancelled", answer
     assert "a later goto was planned first" in answer["message"]
     d.wait_state("idle", limit_s=30.0)  # the goto ends and holds; the slow track never starts
-    wait_until(lambda: d.status()["server"]["plans_overrunning"] == 0, 60.0, show=d.status)
-    time.sleep(1.0)  # the voided plan has ended: nothing came of it
+    wait_plans_ended(d)
     st = d.status()
     assert st["state"] == "idle" and abs(st["q_ref_rad"][0] - 0.9) < 1e-6, st

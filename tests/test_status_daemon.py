@@ -27,8 +27,7 @@ from sepa.states import STATE_CODES
 
 @pytest.fixture
 def daemon(tmp_path):
-    # a loaded test machine must not fault the daemon on timing: the fault here is the e-stop's
-    d = Daemon(tmp_path, "guards.max_consecutive_missed=250")
+    d = Daemon(tmp_path)  # tolerant of late cycles (the Daemon's default): the fault here is the e-stop's
     yield d
     d.kill()
 
